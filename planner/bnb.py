@@ -71,23 +71,15 @@ class Tree:
         ahi = np.concatenate([np.tile(desc.agent_room[q][1], nk) for q in range(nq)])
         rows, rhs = [Rm, -Rm], [ahi - cm, -(alo - cm)]
 
-        def face_row(terms, b):
-            row = sum(coef * desc.R[q, k, d] for q, k, d, coef in terms)
-            return row, b - sum(coef * desc.c[q, k, d] for q, k, d, coef in terms)
-
         for terms, b, _ in desc.linear:
-            r, bb = face_row(terms, b)
+            r, bb = desc.row(terms, b)
             rows.append(r[None]), rhs.append([bb])
-        F, fb, group = [], [], []
-        self.dis_agents = []
-        for j, faces in enumerate(desc.disjunctions):
-            self.dis_agents.append(frozenset(q for terms, _, _ in faces for q, *_ in terms))
-            for terms, b, _ in faces:
-                r, bb = face_row(terms, b)
-                F.append(r), fb.append(bb), group.append(j)
-        self.F = np.array(F).reshape(-1, nt)
-        self.fb, self.group = np.array(fb), np.array(group, dtype=int)
-        self.first_face = np.searchsorted(self.group, np.arange(len(desc.disjunctions)))
+        self.F, self.fb, face_of, self.disj_of = desc.face_matrix()
+        F = self.F
+        self.face_start = np.searchsorted(face_of, np.arange(len(self.disj_of) + 1))
+        self.disj_start = np.searchsorted(self.disj_of, np.arange(len(desc.disjunctions)))
+        self.dis_agents = [frozenset(q for face in faces for terms, _, _ in face for q, *_ in terms)
+                           for faces in desc.disjunctions]
         self.face0 = sum(len(r) for r in rows)
         rows.append(self.F), rhs.append(self.fb)
         M = [np.hstack([np.vstack(rows), np.zeros((self.face0 + len(F), na))])]
@@ -144,7 +136,8 @@ class Tree:
             base = self._full if hasattr(self, "_full") else self.__dict__.setdefault("_full", self.base())
         E, e, free = base["E"], base["e"], base["free"]
         col = {c: i for i, c in enumerate(free)}
-        faces = [self.face0 + i for kind, i, _ in changes if kind == "face"]
+        faces = [self.face0 + r for kind, f, _ in changes if kind == "face"
+                 for r in range(self.face_start[f], self.face_start[f + 1])]
         fa = [(col[i], v) for kind, i, v in changes if kind == "a" and i in col]
         if fa:
             U = np.zeros((len(fa), len(free)))
@@ -167,27 +160,32 @@ class Tree:
         return float(x[:self.nt] @ x[:self.nt]) + self.desc.const
 
     def violations(self, x, active=None):
-        """Per disjunction: the smallest violation among its faces [m] (0: satisfied)."""
+        """Per disjunction: the smallest violation among its faces [m] (0: satisfied), and
+        per face its largest row violation."""
         if not len(self.F):
             return np.zeros(0), np.zeros(0)
-        viol = np.maximum(self.F @ x[:self.nt] - self.fb, 0.0)
-        worst = np.minimum.reduceat(viol, self.first_face)
+        viol = np.maximum.reduceat(np.maximum(self.F @ x[:self.nt] - self.fb, 0.0), self.face_start[:-1])
+        worst = np.minimum.reduceat(viol, self.disj_start)
         if active is not None:
             worst = np.where(active, worst, 0.0)
         return worst, viol
 
-    def _branch(self, x, active):
+    def _branch(self, x, active, n_candidates=1):
+        """Branching candidates at x: [[child change, ...], ...], or None when x satisfies
+        every (active) disjunction.  A fractional assignment entry is the only candidate;
+        else the ``n_candidates`` most violated disjunctions, one child per face."""
         frac = {i: x[i] for i in self.aidx.values() if 1e-4 < x[i] < 1 - 1e-4}
         if frac:
             i = max(frac, key=lambda j: min(frac[j], 1 - frac[j]))
-            return [("a", i, 1.0), ("a", i, 0.0)]
+            return [[("a", i, 1.0), ("a", i, 0.0)]]
         if not len(self.F):
             return None
-        worst, viol = self.violations(x, active)
+        worst, _ = self.violations(x, active)
         if worst.max() <= FEAS_TOL:
             return None
-        j = int(np.argmax(worst))
-        return [("face", int(i), None) for i in np.flatnonzero(self.group == j)]
+        top = np.argsort(-worst)[:n_candidates]
+        return [[("face", int(f), None) for f in np.flatnonzero(self.disj_of == j)]
+                for j in top if worst[j] > FEAS_TOL]
 
     def search(self, *, base=None, active=None, time_limit: float, gap: float, incumbent=None,
                t_start=None, verbose=False, tag="bnb"):
@@ -217,8 +215,8 @@ class Tree:
                 if cost >= cutoff():
                     pruned = min(pruned, cost)
                     break
-                kids = self._branch(x, active)
-                if kids is None:                             # all disjunctions hold
+                cands = self._branch(x, active, self.opt.strong)
+                if cands is None:                            # all disjunctions hold
                     best, best_x = self.exact_cost(x), x
                     if np.isnan(t_first):
                         t_first = time.perf_counter() - t0
@@ -226,13 +224,20 @@ class Tree:
                         print(f"[{tag}] {time.perf_counter() - t0:7.2f} s  incumbent {best:.6g}  "
                               f"nodes {self.n_nodes}", flush=True)
                     break
-                done = []
-                for ch in kids:
-                    out = self.evaluate(changes + (ch,), y, base, cutoff())
-                    if out is None:             # infeasible, or its bound reached the cutoff
-                        pruned = min(pruned, cutoff())
-                        continue
-                    done.append((out[0], next(tie), changes + (ch,), out[1], out[2]))
+                done, score, lost = None, -np.inf, False     # strong branching: the candidate
+                for kids in cands:                           # whose cheapest child costs most
+                    ev = []
+                    for ch in kids:
+                        out = self.evaluate(changes + (ch,), y, base, cutoff())
+                        if out is not None:    # else infeasible, or its bound reached the cutoff
+                            ev.append((out[0], next(tie), changes + (ch,), out[1], out[2]))
+                    s = min((n[0] for n in ev), default=np.inf)
+                    if s > score:
+                        done, score, lost = ev, s, len(ev) < len(kids)
+                    if not ev:                               # no child survives: prune the node
+                        break
+                if lost:
+                    pruned = min(pruned, cutoff())
                 if not done:
                     break
                 done.sort(key=lambda n: n[0])
@@ -290,30 +295,137 @@ def prioritised(tree, order=None, time_limit: float = 10.0, verbose=False, t_sta
     return cost, x
 
 
+def _agent_cols(desc, q):
+    return [j for d in range(3) for j in range(desc.tslice[q][d].start, desc.tslice[q][d].stop)]
+
+
+def _neighbours(tree, x, size):
+    """For each agent, itself and its size - 1 closest agents (mean horizontal distance
+    between their paths x at the sample times), as sorted tuples."""
+    desc = tree.desc
+    p = np.einsum("qkdn,n->qkd", desc.R[:, :, :2], x[:tree.nt]) + desc.c[:, :, :2]
+    near = np.linalg.norm(p[:, None] - p[None], axis=-1).mean(axis=-1)
+    return [tuple(sorted(np.argsort(near[q], kind="stable")[:size].tolist())) for q in range(len(near))]
+
+
+def improve(tree, inc, size=3, time_limit=10.0, verbose=False, t_start=None):
+    """Large-neighbourhood search from the incumbent inc = (cost, x): re-plan each agent
+    together with its size - 1 closest neighbours (mean horizontal distance between
+    their incumbent paths at the sample times), the others fixed at the incumbent and the
+    assignment kept, optimally in this same tree; keep every improvement; repeat rounds
+    until one improves nothing or ``time_limit`` [s] is spent.  Returns (cost, x)."""
+    desc = tree.desc
+    nq = len(desc.agents)
+    if nq <= size:
+        return inc
+    deadline = time.perf_counter() + time_limit
+    cost, x = inc
+    fix_a = {i: float(round(x[i])) for i in tree.aidx.values()}
+    improved = True
+    while improved and time.perf_counter() < deadline:
+        improved = False
+        for q, cluster in enumerate(_neighbours(tree, x, size)):
+            left = deadline - time.perf_counter()
+            if left <= 0:
+                break
+            fix_t = {j: float(x[j]) for r in range(nq) if r not in cluster for j in _agent_cols(desc, r)}
+            r = tree.search(base=tree.base(fix_t, fix_a), gap=1e-4, incumbent=(cost, x), t_start=t_start,
+                            time_limit=min(left, time_limit / nq), verbose=False)
+            if r["best"] < cost * (1 - 1e-4):       # a round that gains less ends the search
+                cost, x, improved = r["best"], r["x"], True
+                if verbose:
+                    print(f"[lns] {time.perf_counter() - t_start:7.2f} s  incumbent {cost:.6g} "
+                          f"(agents {sorted(cluster)} re-planned)", flush=True)
+    return cost, x
+
+
+def cover_bound(tree, x, size=4, time_limit=10.0, verbose=False, t_start=None):
+    """Decomposition lower bound on the joint optimum (fixed goals only).
+
+    Dropping every constraint between a cluster C of agents and the rest leaves a smaller
+    MIQP whose optimum LB(C) is at most the joint optimum's cost over C.  So for weights
+    w_C >= 0 with sum_{C containing q} w_C <= 1 for every agent q, sum_C w_C LB(C) is a
+    lower bound (costs are non-negative).  Clusters: every agent with its size - 1 closest
+    neighbours on the incumbent x, and every agent alone; each solved in this same tree
+    (the others' coordinates fixed at their own unconstrained optimum, t = 0, and their
+    disjunctions off) to its proven bound (smallest clusters first; one cut short by the
+    time limit still gives a bound); the weights by an LP (scipy's HiGHS) over the
+    clusters bounded in ``time_limit`` [s].  Returns the bound."""
+    from scipy.optimize import linprog
+
+    desc = tree.desc
+    nq = len(desc.agents)
+    const = np.array([sum(b.const for b in desc.bases[q]) for q in range(nq)])
+    clusters = sorted(set(_neighbours(tree, x, size)) | {(q,) for q in range(nq)}, key=len)
+    deadline = time.perf_counter() + time_limit
+    lbs = []
+    for C in clusters:
+        left = deadline - time.perf_counter()
+        if left <= 0:
+            break
+        fix_t = {j: 0.0 for r in range(nq) if r not in C for j in _agent_cols(desc, r)}
+        active = np.array([A <= set(C) for A in tree.dis_agents], bool)
+        r = tree.search(base=tree.base(fix_t), active=active, gap=1e-3, t_start=t_start,
+                        time_limit=left, verbose=False)
+        lbs.append(r["bound"] - const.sum() + const[list(C)].sum())
+    clusters = clusters[:len(lbs)]
+    A = np.zeros((nq, len(clusters)))
+    for i, C in enumerate(clusters):
+        A[list(C), i] = 1.0
+    lp = linprog(-np.array(lbs), A_ub=A, b_ub=np.ones(nq), bounds=(0, None), method="highs")
+    bound = -lp.fun if lp.status == 0 else -np.inf
+    if verbose:
+        print(f"[cover] {time.perf_counter() - t_start:7.2f} s  bound {bound:.6g} from {len(clusters)} clusters "
+              f"of up to {max(map(len, clusters), default=0)} agents", flush=True)
+    return bound
+
+
 def solve_bnb(desc, opt: MIQPOptions) -> MIQPResult:
     """Solve the description ``desc`` (:func:`.miqp.describe`); blocks up to opt.time_limit."""
-    if desc.free:                                   # goal assignment: OSQP nodes (see bnb_osqp)
-        from .bnb_osqp import solve_bnb as solve_osqp
-        return solve_osqp(desc, opt)
     t0 = time.perf_counter()
     tree = Tree(desc, opt)
-    inc = None
     n_obst = sum(len(A) == 1 for A in tree.dis_agents)
+    if desc.free and not n_obst:                    # goal assignment alone: OSQP nodes (bnb_osqp)
+        from .bnb_osqp import solve_bnb as solve_osqp
+        return solve_osqp(desc, opt)
+    inc, t_inc = None, float("nan")
     if len(desc.agents) > 1 and n_obst:             # obstacles: the joint dive alone struggles
         starts = np.array([a.start for a in desc.agents])
         nq = len(starts)
-        orders = [list(range(nq)), list(range(nq))[::-1],        # given, reversed, middle out
-                  list(np.argsort(np.linalg.norm(starts - starts.mean(0), axis=1), kind="stable"))]
+        # middle out first (the agents with the most neighbours claim their paths first:
+        # in the window scenario the given order leaves no slot for the last group), given, reversed
+        orders = [list(np.argsort(np.linalg.norm(starts - starts.mean(0), axis=1), kind="stable")),
+                  list(range(nq)), list(range(nq))[::-1]]
         orders = [o for i, o in enumerate(orders) if o not in orders[:i]]
         for o in orders:
             r = prioritised(tree, o, time_limit=opt.time_limit / (2 * len(orders)), verbose=opt.verbose, t_start=t0)
             if r is not None and (inc is None or r[0] < inc[0]):
                 inc = r
+                t_inc = time.perf_counter() - t0 if np.isnan(t_inc) else t_inc
         if inc is not None and opt.verbose:
             print(f"[bnb] {time.perf_counter() - t0:7.2f} s  prioritised incumbent {inc[0]:.6g}", flush=True)
-    t_inc = time.perf_counter() - t0 if inc is not None else float("nan")
-    r = tree.search(time_limit=max(opt.time_limit - (time.perf_counter() - t0), 0.0), gap=opt.gap,
-                    incumbent=inc, t_start=t0, verbose=opt.verbose)
+    floor, deadline = -np.inf, t0 + opt.time_limit
+    if inc is not None:
+        inc = improve(tree, inc, time_limit=opt.time_limit / 4, verbose=opt.verbose, t_start=t0)
+    size = 3
+    while inc is not None and not desc.free and len(desc.agents) > size + 1:   # cover_bound docstring
+        size += 1
+        left = deadline - time.perf_counter()
+        if left <= 0:
+            break
+        floor = max(floor, cover_bound(tree, inc[1], size, time_limit=left / 2, verbose=opt.verbose, t_start=t0))
+        if floor >= inc[0] * (1 - opt.gap):
+            break
+        inc = improve(tree, inc, size, time_limit=(deadline - time.perf_counter()) / 3, verbose=opt.verbose,
+                      t_start=t0)
+        if floor >= inc[0] * (1 - opt.gap):
+            break
+    if inc is not None and floor >= inc[0] * (1 - opt.gap):     # proven without the joint tree
+        r = dict(best=inc[0], x=inc[1], bound=floor, status="optimal", t_first=t_inc)
+    else:
+        r = tree.search(time_limit=max(opt.time_limit - (time.perf_counter() - t0), 0.0), gap=opt.gap,
+                        incumbent=inc, t_start=t0, verbose=opt.verbose)
+        r["bound"] = max(r["bound"], floor)
     t_solve = time.perf_counter() - t0
     if r["x"] is None:
         from .errors import PlanInfeasible
@@ -325,6 +437,6 @@ def solve_bnb(desc, opt: MIQPOptions) -> MIQPResult:
                   for q in range(len(desc.agents))]
     t_first = t_inc if inc is not None else r["t_first"]
     res = MIQPResult(splines_from(desc, best_x[:desc.n_t], opt), assignment, best, r["bound"], gap,
-                     r["status"], t_first, t_solve, len(tree.F), desc.times)
+                     r["status"], t_first, t_solve, len(tree.disj_of), desc.times)
     res.nodes = tree.n_nodes
     return res

@@ -34,21 +34,12 @@ def solve_bnb(desc, opt: MIQPOptions) -> MIQPResult:
     cm = desc.c.reshape(-1)
     blocks, lower, upper = [Rm], [np.tile(lo, nq * nk) - cm], [np.tile(hi, nq * nk) - cm]
 
-    def face_row(terms, rhs):
-        row = sum(coef * desc.R[q, k, d] for q, k, d, coef in terms)
-        return row, rhs - sum(coef * desc.c[q, k, d] for q, k, d, coef in terms)
-
     for terms, rhs, _ in desc.linear:
-        r, b = face_row(terms, rhs)
+        r, b = desc.row(terms, rhs)
         blocks.append(r[None]), lower.append([-np.inf]), upper.append([b])
-    F, fb, group = [], [], []
-    for j, faces in enumerate(desc.disjunctions):
-        for terms, rhs, _ in faces:
-            r, b = face_row(terms, rhs)
-            F.append(r), fb.append(b), group.append(j)
-    F = np.array(F).reshape(-1, nt)
-    fb, group = np.array(fb), np.array(group, dtype=int)
-    first_face = np.searchsorted(group, np.arange(len(desc.disjunctions)))
+    F, fb, face_of, disj_of = desc.face_matrix()
+    face_start = np.searchsorted(face_of, np.arange(len(disj_of) + 1))
+    disj_start = np.searchsorted(disj_of, np.arange(len(desc.disjunctions)))
     face0 = sum(len(b) for b in blocks)
     A = [sp.hstack([sp.csr_matrix(np.vstack(blocks)), sp.csr_matrix((face0, na))])]
     A.append(sp.hstack([sp.csr_matrix(F), sp.csr_matrix((len(F), na))]))
@@ -86,7 +77,8 @@ def solve_bnb(desc, opt: MIQPOptions) -> MIQPResult:
         l, u = l0.copy(), u0.copy()
         for kind, i, val in changes:
             if kind == "face":
-                u[face0 + i] = fb[i]
+                rows = np.arange(face_start[i], face_start[i + 1])
+                u[face0 + rows] = fb[rows]
             else:                                # assignment a_i fixed to val
                 l[a0 + i - nt] = u[a0 + i - nt] = val
         return l, u
@@ -139,8 +131,9 @@ def solve_bnb(desc, opt: MIQPOptions) -> MIQPResult:
             i = max(frac, key=lambda j: min(frac[j], 1 - frac[j]))
             kids = [("a", i, 1.0), ("a", i, 0.0)] if frac[i] >= 0.5 else [("a", i, 0.0), ("a", i, 1.0)]
         else:
-            viol = np.maximum(F @ t - fb, 0.0) if len(F) else np.zeros(0)
-            worst = np.minimum.reduceat(viol, first_face) if len(F) else np.zeros(0)
+            viol = (np.maximum.reduceat(np.maximum(F @ t - fb, 0.0), face_start[:-1]) if len(F)
+                    else np.zeros(0))                    # per face, then per disjunction
+            worst = np.minimum.reduceat(viol, disj_start) if len(F) else np.zeros(0)
             if not len(worst) or worst.max() <= FEAS_TOL:
                 best, best_x = cost, x
                 if np.isnan(t_first):
@@ -150,7 +143,7 @@ def solve_bnb(desc, opt: MIQPOptions) -> MIQPResult:
                           flush=True)
                 continue
             j = int(np.argmax(worst))
-            idx = np.flatnonzero(group == j)
+            idx = np.flatnonzero(disj_of == j)
             kids = [("face", int(i), None) for i in idx[np.argsort(viol[idx])]]
         node = (changes + (kids[0],), (x, y))
         for kid in kids[:0:-1]:
@@ -175,4 +168,4 @@ def solve_bnb(desc, opt: MIQPOptions) -> MIQPResult:
     assignment = [next((g for (qq, g), i in aidx.items() if qq == q and best_x[i] > 0.5), None)
                   for q in range(nq)]
     return MIQPResult(splines_from(desc, best_x[:nt], opt), assignment, best, bound, gap,
-                      stop, t_first, t_solve, len(F), desc.times)
+                      stop, t_first, t_solve, len(disj_of), desc.times)

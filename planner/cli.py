@@ -26,6 +26,8 @@ def add_parser(subparsers):
     p.add_argument("--out", required=True, metavar="PLAN.json", help="where to write the plan")
     p.add_argument("--export-csv", metavar="FILE", help="also write uniformly sampled states (CSV)")
     p.add_argument("--rate", type=float, default=100.0, metavar="HZ", help="CSV sample rate [Hz] (default 100)")
+    p.add_argument("--time-limit", type=float, metavar="S",
+                   help="MIQP time limit per solve [s] (default: the scenario's options.time_limit)")
     p.add_argument("--verbose", action="store_true", help="print solver progress")
     return p
 
@@ -42,6 +44,10 @@ def run(args) -> int:
     scn = load_scenario(args.scenario)
     if args.verbose:
         scn.options["verbose"] = True
+    if args.time_limit is not None:
+        if not args.time_limit > 0:
+            raise ConfigError(None, "--time-limit", "must be positive")
+        scn.options["time_limit"] = args.time_limit
     try:
         plan = plan_scenario(scn)
     except PlanError as e:

@@ -19,6 +19,11 @@ Formulation choices (measured on the benchmark, tools/bench/planner_miqp.py):
   whole quadratic form.
 - **Samples.**  Positions p(t_k) at ``n_k`` times per segment are explicit variables tied
   to t by one equality each, so every disjunctive row below has two or three nonzeros.
+- **Chords.**  A binary selects a face for a pair of consecutive samples (the fixed start
+  and end included), not for one sample: both ends of the chord lie in the face's
+  half-space, so the chord does too, and the spline, within the margin of its chord
+  (|p - chord| <= h^2 a_max / 8 over a sample spacing h), cannot cut an obstacle's corner
+  or jump a thin wall between samples, which eq. 14 at single samples allows.
 - **Obstacles, eq. 13-14.**  Boxes inflated by the agent's half prism plus its spread;
   faces whose half-space misses the room are dropped; one binary per remaining face with
   exactly one face selected (sum z = 1: the paper's sum b <= n_f - 1 with b = 1 - z,
@@ -70,7 +75,12 @@ class MIQPOptions:
     continuity order (None: 2 k_r - 2); time limit [s] and relative gap; verbose prints
     progress and each new incumbent; backend "bnb" (:mod:`.bnb`) or "scip"; margin [m]
     added to obstacle inflation and separation at the sample times, so that the motion
-    between samples stays clear of the nominal limits the sampled check applies."""
+    between samples stays clear of the nominal limits the sampled check applies; chords:
+    consecutive samples (start and end included) must satisfy the same face of every
+    disjunction, so the chord between them is clear too (False: each sample on its own,
+    the paper's eq. 14-15, which lets a path cut a corner or jump a wall between samples);
+    strong: branching candidates tried at every node of :mod:`.bnb` (1: the most violated
+    disjunction alone)."""
 
     segments: int = 4
     n_k: int = 5
@@ -82,6 +92,8 @@ class MIQPOptions:
     verbose: bool = False
     backend: str = "bnb"
     margin: float = 0.02
+    chords: str = "obstacles"
+    strong: int = 4
 
 
 @dataclasses.dataclass
@@ -179,8 +191,10 @@ def sample_times(knots, n_k: int, extra=()) -> np.ndarray:
 class _Description:
     """The MIQP in the reduced variables t (module docstring), backend-independent.
 
-    Positions p[q, k, d] = c[q, k, d] + R[(q, k, d)] @ t at sample k; disjunctions: lists of
-    faces (terms [(q, k, d, coef)], rhs, big_M) meaning sum coef p <= rhs, at least one face.
+    Positions p[q, k, d] = c[q, k, d] + R[(q, k, d)] @ t at time k (``times``: the start,
+    the sample times, the end).  A row (terms [(q, k, d, coef)], rhs, big_M) means
+    sum coef p <= rhs; a face is a list of rows that hold together (one binary); a
+    disjunction is a list of faces of which at least one holds; ``linear`` rows always hold.
     """
 
     agents: list
@@ -201,6 +215,24 @@ class _Description:
     goal_c: dict
     agent_room: list = None        # [q] -> (lo, hi): the room shrunk by the agent's spread
 
+    def row(self, terms, rhs):
+        """A row in the reduced variables: (r (n_t,), b) with r @ t <= b."""
+        r = sum(coef * self.R[q, k, d] for q, k, d, coef in terms)
+        return r, rhs - sum(coef * self.c[q, k, d] for q, k, d, coef in terms)
+
+    def face_matrix(self):
+        """Every disjunct face's rows stacked: F t <= fb.  face_of[i]: the face of row i;
+        disj_of[f]: the disjunction of face f; both non-decreasing."""
+        F, fb, face_of, disj_of = [], [], [], []
+        for j, faces in enumerate(self.disjunctions):
+            for face in faces:
+                for terms, rhs, _ in face:
+                    r, b = self.row(terms, rhs)
+                    F.append(r), fb.append(b), face_of.append(len(disj_of))
+                disj_of.append(j)
+        return (np.array(F).reshape(-1, self.n_t), np.array(fb), np.array(face_of, int),
+                np.array(disj_of, int))
+
 
 def describe(agents, *, room, obstacles=(), goals=None, safety, duration,
              options: MIQPOptions, extra_times=()) -> _Description:
@@ -208,7 +240,7 @@ def describe(agents, *, room, obstacles=(), goals=None, safety, duration,
     opt = options
     lo, hi = (np.asarray(v, float) for v in room)
     knots = knots_for(duration, opt.segments, agents)
-    times = sample_times(knots, opt.n_k, extra_times)
+    times = np.r_[knots[0], sample_times(knots, opt.n_k, extra_times), knots[-1]]
     bases, tslice, n_t, const = [], [], 0, 0.0
     for ag in agents:
         wps = [(int(np.argmin(abs(knots - t))), p) for t, p in ag.waypoints]
@@ -234,13 +266,34 @@ def describe(agents, *, room, obstacles=(), goals=None, safety, duration,
                 goal_R.setdefault(q, np.zeros((3, n_t)))[d, tslice[q][d]] = b.goal_row
                 goal_c.setdefault(q, np.zeros(3))[d] = -b.goal_row @ b.h
     disj, linear = [], []
+    span = hi - lo
+    if opt.chords not in ("all", "obstacles", "none"):
+        raise ValueError(f"MIQPOptions.chords: {opt.chords!r} is not all, obstacles or none")
+    chords = [(k, k + 1) for k in range(nk - 1)]      # pairs over [start, samples..., end]
+    samples = [(k,) for k in range(1, nk - 1)]        # the interior samples alone
 
-    def add(faces):
-        (linear.append(faces[0]) if len(faces) == 1 else disj.append(faces))
+    def add(faces, what):
+        """faces: [[row, ...], ...], rows (terms, rhs, M); rows fixed by the start or end are
+        decided now (against the nominal limit: the margin is for motion between samples)."""
+        kept = []
+        for face in faces:
+            rows, possible = [], True
+            for terms, rhs, M in face:
+                if max(np.abs(R[q, k, d]).max() for q, k, d, _ in terms) > 1e-9:
+                    rows.append((terms, rhs, M))
+                elif sum(cf * c[q, k, d] for q, k, d, cf in terms) - rhs > opt.margin + 1e-9:
+                    possible = False
+            if possible and not rows:
+                return                                   # always holds
+            if possible:
+                kept.append(rows)
+        if not kept:
+            raise PlanInfeasible(f"{what} at the start or end", "model")
+        (linear.extend(kept[0]) if len(kept) == 1 else disj.append(kept))
 
     for q, ag in enumerate(agents):                          # eq. 13-14
         infl = ag.half + ag.spread + opt.margin
-        for olo, ohi in obstacles:
+        for o, (olo, ohi) in enumerate(obstacles):
             olo, ohi = np.asarray(olo, float), np.asarray(ohi, float)
             faces = []
             for d in range(3):
@@ -251,15 +304,16 @@ def describe(agents, *, room, obstacles=(), goals=None, safety, duration,
                     faces.append((d, -1.0, -above, above - lo[d]))
             if not faces:
                 raise PlanInfeasible(f"obstacle {olo}..{ohi} fills the room for {ag.name}", "model")
-            for k in range(nk):
-                add([([(q, k, d, sgn)], rhs, M) for d, sgn, rhs, M in faces])
-    span = hi - lo
+            for ks in (samples if opt.chords == "none" else chords):
+                add([[([(q, k, d, sgn)], rhs, M) for k in ks] for d, sgn, rhs, M in faces],
+                    f"{ag.name} inside obstacle {o} (inflated by {infl.round(3).tolist()} m)")
     for q in range(nq):                                      # eq. 15
         for r in range(q + 1, nq):
             dxy = safety + opt.margin + agents[q].spread[:2] + agents[r].spread[:2]
-            for k in range(nk):
-                add([([(q, k, d, -sgn), (r, k, d, sgn)], -dxy[d], dxy[d] + span[d])
-                     for d in (0, 1) for sgn in (+1.0, -1.0)])
+            for ks in (chords if opt.chords == "all" else samples):
+                add([[([(q, k, d, -sgn), (r, k, d, sgn)], -dxy[d], dxy[d] + span[d]) for k in ks]
+                     for d in (0, 1) for sgn in (+1.0, -1.0)],
+                    f"{agents[q].name} and {agents[r].name} closer than {safety} m")
     free = [q for q, ag in enumerate(agents) if ag.goal is None]
     G = None if goals is None else np.asarray(goals, float)
     if free and (G is None or len(G) == 0):
@@ -327,8 +381,9 @@ def _solve_scip(desc: _Description, opt: MIQPOptions) -> MIQPResult:
     for faces in desc.disjunctions:                          # exactly one face selected
         z = [m.addVar(vtype="B") for _ in faces]
         n_bin += len(z)
-        for (terms, rhs, M), zi in zip(faces, z):
-            m.addCons(lhs(terms) - rhs <= M * (1 - zi))
+        for face, zi in zip(faces, z):
+            for terms, rhs, M in face:
+                m.addCons(lhs(terms) - rhs <= M * (1 - zi))
         m.addCons(quicksum(z) == 1)
     a = {}
     if desc.free:                                            # eq. 16-17

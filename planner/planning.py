@@ -62,7 +62,7 @@ def _vehicle_plans(splines, members):
 def _options(scn):
     o = scn.options
     return MIQPOptions(o["segments"], o["n_k"], o["degree"], o["derivative"], None, o["time_limit"], o["gap"],
-                       o["verbose"], o["backend"], o["margin"])
+                       o["verbose"], o["backend"], o["margin"], o["chords"])
 
 
 def _check(scn, plans, t0=None, t1=None):

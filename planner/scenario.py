@@ -17,7 +17,7 @@ TOP = {"duration", "room", "vehicle", "vehicles", "goals", "obstacles", "options
        "regions", "formation", "team"}
 OPTIONS = {"derivative": 4, "degree": 7, "segments": 4, "n_k": 5, "time_limit": 60.0, "gap": 0.01,
            "backend": "bnb", "solver": "auto", "max_refinements": 6, "check_rate": 200.0,
-           "tolerance": 0.001, "margin": 0.02, "verbose": False}
+           "tolerance": 0.001, "margin": 0.02, "chords": "obstacles", "verbose": False}
 
 
 @dataclasses.dataclass
@@ -102,6 +102,9 @@ def load_scenario(path) -> Scenario:
         raise ConfigError(file, "options.derivative", "k_r must be 1..4")
     if opts["degree"] < 7:
         raise ConfigError(file, "options.degree", "must be >= 7")
+    for k, allowed in (("chords", ("all", "obstacles", "none")), ("backend", ("bnb", "scip"))):
+        if opts[k] not in allowed:
+            raise ConfigError(file, f"options.{k}", f"must be one of {', '.join(allowed)}, got {opts[k]!r}")
     if opts["check_rate"] < 100:
         raise ConfigError(file, "options.check_rate", "must be >= 100 Hz")
     room = _box(file, "room", _req(file, doc, "room", ""))

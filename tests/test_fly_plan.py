@@ -14,6 +14,7 @@ import pytest
 from microswarm.bridge.flight_log import read_tlog
 from microswarm.cli import main
 from microswarm.planner.plan import load_plan
+from microswarm.planner.scenario import load_scenario
 
 SCENARIOS = "planner/scenarios"
 
@@ -44,11 +45,24 @@ def min_airborne_separation(tracks, z_min=0.3):
     return best
 
 
-@pytest.mark.parametrize("name", ["pyramid", "figure_eight"])
+def obstacle_clearance(tracks, obstacles):
+    """Smallest distance [m] from a flown vehicle centre to an obstacle box (negative: inside)."""
+    best = np.inf
+    for _, x in tracks.values():
+        for lo, hi in obstacles:
+            c, r = (np.asarray(lo) + hi) / 2, (np.asarray(hi) - lo) / 2
+            out = np.abs(x - c) - r
+            d = np.where(out.max(axis=1) > 0, np.linalg.norm(np.maximum(out, 0), axis=1), out.max(axis=1))
+            best = min(best, float(d.min()))
+    return best
+
+
+@pytest.mark.parametrize("name", ["pyramid", "figure_eight", "window"])
 def test_plan_flies_in_loopback_without_separation_violation(tmp_path, name):
     # GIVEN a planned scenario that passed its sampled check,
     plan_file = tmp_path / "plan.json"
-    assert main(["plan", f"{SCENARIOS}/{name}.toml", "--out", str(plan_file)]) == 0
+    limit = ["--time-limit", "15"] if name == "window" else []
+    assert main(["plan", f"{SCENARIOS}/{name}.toml", "--out", str(plan_file), *limit]) == 0
     plan = load_plan(plan_file)
     refs = plan.references()
     # WHEN it is flown by loopback vehicles,
@@ -60,6 +74,13 @@ def test_plan_flies_in_loopback_without_separation_violation(tmp_path, name):
     sep = min_airborne_separation(tracks)
     print(f"{name}: min flown horizontal separation {sep:.3f} m")
     assert sep >= 0.35
+    # AND no airframe touched an obstacle (the window's wall): centre farther than half the
+    # 21 cm tip-to-tip span (the plan keeps the 25 cm prism plus a 2 cm margin clear)
+    obstacles = load_scenario(f"{SCENARIOS}/{name}.toml").obstacles
+    if obstacles:
+        clear = obstacle_clearance(tracks, obstacles)
+        print(f"{name}: min flown centre-to-obstacle distance {clear:.3f} m")
+        assert clear >= 0.105
     # AND each vehicle flew its own trajectory: the mocap positions, shifted by one common
     # time offset (the take-off before the plan), match the plan within a few cm
     shift = None

@@ -74,14 +74,32 @@ def test_bnb_and_scip_agree():
     assert b.cost == pytest.approx(s.cost, rel=1e-3)
 
 
-def test_wall_is_jumped_between_samples_and_the_check_sees_it():
-    # constraints hold only at sample times: a closed wall is "passed" between two samples;
-    # the sampled check is what catches it
+def test_wall_is_jumped_between_samples_unless_chords_hold():
+    # GIVEN a closed wall across the room: eq. 14 at single samples lets the path "pass" it
+    # between two samples, and the sampled check is what catches that
     a = [Agent("1", np.array([-2, 0, 1.0]), np.array([2, 0, 1.0]), HALF)]
     wall = [(np.array([-0.1, -3, 0]), np.array([0.1, 3, 2.5]))]
-    res = solve_miqp(a, room=ROOM, obstacles=wall, safety=0.35, duration=6, options=OPT)
+    samples = MIQPOptions(segments=4, n_k=5, time_limit=30, chords="none")
+    res = solve_miqp(a, room=ROOM, obstacles=wall, safety=0.35, duration=6, options=samples)
     chk = _check(res, wall)
     assert not chk.ok and chk.violations[0].kind == "obstacle"
+    # THEN with chords (consecutive samples on one face) the wall is proven impassable
+    with pytest.raises(PlanInfeasible, match="no feasible plan"):
+        solve_miqp(a, room=ROOM, obstacles=wall, safety=0.35, duration=6, options=OPT)
+
+
+def test_chords_stop_corner_cutting():
+    # GIVEN a pillar whose corner lies across the straight line, samples far apart: single
+    # samples put one point on each side and the path between them clips the corner
+    a = [Agent("1", np.array([-2, -1.0, 1.0]), np.array([2, 1.0, 1.0]), HALF)]
+    pillar = [(np.array([-0.5, -0.2, 0]), np.array([1.5, 2.5, 2.5]))]
+    coarse = dict(segments=2, n_k=2, time_limit=30)
+    cut = solve_miqp(a, room=ROOM, obstacles=pillar, safety=0.35, duration=6,
+                     options=MIQPOptions(chords="none", **coarse))
+    assert not _check(cut, pillar).ok
+    # THEN with chords the same coarse samples give a clear path
+    res = solve_miqp(a, room=ROOM, obstacles=pillar, safety=0.35, duration=6, options=MIQPOptions(**coarse))
+    assert _check(res, pillar).ok and res.cost > cut.cost
 
 
 def test_obstacle_filling_the_room_raises():

@@ -21,12 +21,14 @@ def _run(tmp_path, name, *extra):
     return rc, out
 
 
-@pytest.mark.parametrize("name", ["waypoints", "assignment", "obstacles", "figure_eight",
-                                  pytest.param("window", marks=pytest.mark.skip(
-                                      reason="open: no feasible plan found within the time limit (bnb and scip)")),
+# the window's MIQP has no proof of optimality in reach: its time limit only bounds the wait
+LIMITS = {"window": ["--time-limit", "15"]}
+
+
+@pytest.mark.parametrize("name", ["waypoints", "assignment", "obstacles", "figure_eight", "window",
                                   "helix", "pyramid"])
 def test_scenario_plans_and_passes_check(tmp_path, name):
-    rc, out = _run(tmp_path, name)
+    rc, out = _run(tmp_path, name, *LIMITS.get(name, []))
     plan = load_plan(out)
     assert rc == 0 and plan.ok, plan.check["violations"][:3]
     refs = plan.references()

@@ -5,6 +5,7 @@ vehicles 0.4 m to 2.8 m apart), and the sub-region case of planner/scenarios/hel
 (8 vehicles per region with goal assignment).  Each run has a time limit (default 60 s);
 prints a table and one JSON line of medians over ``--repeats`` runs.
 Usage: .venv/bin/python tools/bench/planner_miqp.py [--time-limit S] [--repeats N] [--backend bnb|scip]
+       [--cases 2_vehicles,4_vehicles,8_vehicles,subregion_8]
 """
 import argparse
 import json
@@ -37,11 +38,15 @@ def main() -> None:
     ap.add_argument("--time-limit", type=float, default=60.0)
     ap.add_argument("--repeats", type=int, default=1)
     ap.add_argument("--backend", default="bnb")
+    ap.add_argument("--cases", default="2_vehicles,4_vehicles,8_vehicles,subregion_8",
+                    help="comma-separated subset of the cases")
     a = ap.parse_args()
     cases = {"2_vehicles": lambda: crossing(2), "4_vehicles": lambda: crossing(4),
              "8_vehicles": lambda: crossing(8), "subregion_8": subregion}
     out = {}
     for name, make in cases.items():
+        if name not in a.cases.split(","):
+            continue
         first, total, gaps = [], [], []
         for _ in range(a.repeats):
             agents, obs, goals = make()
@@ -51,7 +56,7 @@ def main() -> None:
                            options=MIQPOptions(segments=4, n_k=5, time_limit=a.time_limit, backend=a.backend))
             build = time.perf_counter() - t0 - r.t_solve
             first.append(r.t_first + build)
-            total.append(r.t_solve + build if r.gap <= 0.01 else float("nan"))
+            total.append(r.t_solve + build if r.gap <= 0.01 * (1 + 1e-9) else float("nan"))
             gaps.append(r.gap)
         out[name] = {"first_feasible_s": statistics.median(first), "gap_1pct_s": statistics.median(total),
                      "final_gap": statistics.median(gaps), "binaries": r.n_binaries}
