@@ -405,10 +405,10 @@ def solve_bnb(desc, opt: MIQPOptions) -> MIQPResult:
         if inc is not None and opt.verbose:
             print(f"[bnb] {time.perf_counter() - t0:7.2f} s  prioritised incumbent {inc[0]:.6g}", flush=True)
     floor, deadline = -np.inf, t0 + opt.time_limit
-    if inc is not None:
+    if inc is not None and opt.decompose:
         inc = improve(tree, inc, time_limit=opt.time_limit / 4, verbose=opt.verbose, t_start=t0)
     size = 3
-    while inc is not None and not desc.free and len(desc.agents) > size + 1:   # cover_bound docstring
+    while opt.decompose and inc is not None and not desc.free and len(desc.agents) > size + 1:   # cover_bound
         size += 1
         left = deadline - time.perf_counter()
         if left <= 0:

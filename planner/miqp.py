@@ -80,7 +80,9 @@ class MIQPOptions:
     disjunction, so the chord between them is clear too (False: each sample on its own,
     the paper's eq. 14-15, which lets a path cut a corner or jump a wall between samples);
     strong: branching candidates tried at every node of :mod:`.bnb` (1: the most violated
-    disjunction alone)."""
+    disjunction alone; more was measured no better); decompose: with fixed goals and more
+    than four agents, improve the incumbent by re-planning neighbourhoods and bound it by
+    the cluster cover of :func:`.bnb.cover_bound` before the joint tree."""
 
     segments: int = 4
     n_k: int = 5
@@ -93,7 +95,8 @@ class MIQPOptions:
     backend: str = "bnb"
     margin: float = 0.02
     chords: str = "obstacles"
-    strong: int = 4
+    strong: int = 1
+    decompose: bool = True
 
 
 @dataclasses.dataclass

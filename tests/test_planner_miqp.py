@@ -106,3 +106,21 @@ def test_obstacle_filling_the_room_raises():
     a = [Agent("1", np.array([-2, 0, 1.0]), np.array([2, 0, 1.0]), HALF)]
     with pytest.raises(PlanInfeasible):
         solve_miqp(a, room=ROOM, obstacles=[(ROOM[0] - 1, ROOM[1] + 1)], safety=0.35, duration=6, options=OPT)
+
+
+def test_cover_bound_agrees_with_the_joint_tree():
+    # GIVEN five vehicles crossing between two pillars, spread so that the joint tree alone
+    # proves its optimum: the decomposition (neighbourhood search, cluster-cover bound)
+    # must reach the same optimum and never bound above the joint tree's plan
+    obs = [(np.array([-0.6, -0.9, 0]), np.array([-0.2, 0.1, 2.5])),
+           (np.array([0.4, -0.1, 0]), np.array([0.8, 0.9, 2.5]))]
+    a = [Agent(str(i), np.array([-2.2, y, 1.0]), np.array([2.2, y, 1.0]), HALF)
+         for i, y in enumerate(np.linspace(-1.4, 1.4, 5))]
+    kw = dict(room=ROOM, obstacles=obs, safety=0.35, duration=8)
+    joint = solve_miqp(a, options=MIQPOptions(time_limit=60, gap=1e-3, decompose=False), **kw)
+    assert joint.gap <= 1e-3 * (1 + 1e-9)
+    res = solve_miqp(a, options=MIQPOptions(time_limit=60, gap=1e-3), **kw)
+    assert res.bound <= joint.cost * (1 + 1e-9) and joint.bound <= res.cost * (1 + 1e-9)
+    assert res.cost == pytest.approx(joint.cost, rel=2e-3)
+    # (obstacles hold on chords; separation between samples is the planner's refinement's job)
+    assert not [v for v in _check(res, obs).violations if v.kind == "obstacle"]
