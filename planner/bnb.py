@@ -30,6 +30,16 @@ its dual bound at the root value (measured: 4 vehicles, two obstacles, 82 % gap 
   rows and the assignment fixed to the Hungarian one).  The result satisfies every
   disjunction and is the starting incumbent of the joint search; for the window scenario
   (Fig. 14) it is what makes a first plan appear at all.
+- **Neighbourhood search** (:func:`improve`): from that incumbent, each agent and its
+  nearest neighbours are re-planned together, the others fixed (measured on the
+  8-vehicle benchmark: 20.35 -> 16.37 in 11 s, where the joint tree had reached 17.9
+  in 30 s).
+- **Cluster-cover bound** (:func:`cover_bound`): the joint tree's bound rises slowly
+  (every node relaxes all but a few disjunctions; 13.9 after 30 s on that benchmark,
+  against an optimum near 16.3), while dropping the constraints between a cluster of
+  agents and the rest gives small MIQPs whose optima, weighted by an LP so that no agent
+  counts more than once, bound the joint optimum: 16.18 from clusters of four.  Clusters
+  grow (4, 5, ...) with the neighbourhood search between them until the gap is proven.
 - Pruning at incumbent (1 - gap): stopping with an empty queue proves the relative gap.
 """
 from __future__ import annotations

@@ -23,7 +23,11 @@ Formulation choices (measured on the benchmark, tools/bench/planner_miqp.py):
   and end included), not for one sample: both ends of the chord lie in the face's
   half-space, so the chord does too, and the spline, within the margin of its chord
   (|p - chord| <= h^2 a_max / 8 over a sample spacing h), cannot cut an obstacle's corner
-  or jump a thin wall between samples, which eq. 14 at single samples allows.
+  or jump a thin wall between samples, which eq. 14 at single samples allows.  Default
+  for obstacles only (``chords = "obstacles"``): on separation rows, "all", it doubles the
+  rows of the goal-assignment tree (measured: the sub-region case went from a 1 % gap in
+  20 s to 16 % at 30 s), and the sampled check's refinement catches what is left.  Faces
+  that the fixed start or end already decide are settled when the model is built.
 - **Obstacles, eq. 13-14.**  Boxes inflated by the agent's half prism plus its spread;
   faces whose half-space misses the room are dropped; one binary per remaining face with
   exactly one face selected (sum z = 1: the paper's sum b <= n_f - 1 with b = 1 - z,
