@@ -48,6 +48,11 @@ def run(args) -> int:
         if not args.time_limit > 0:
             raise ConfigError(None, "--time-limit", "must be positive")
         scn.options["time_limit"] = args.time_limit
+    if not scn.options["verbose"]:
+        o = scn.options
+        print(f"plan: planning {args.scenario} (MIQPs, if any, stop at a {100 * o['gap']:g} % gap or after "
+              f"{o['time_limit']:g} s, up to {o['max_refinements']} re-solves; --verbose shows progress)",
+              file=sys.stderr, flush=True)
     try:
         plan = plan_scenario(scn)
     except PlanError as e:
