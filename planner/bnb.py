@@ -306,6 +306,7 @@ def prioritised(tree, order=None, time_limit: float = 10.0, verbose=False, t_sta
 
 
 def _agent_cols(desc, q):
+    """Indices of agent q's reduced variables t (all three axes)."""
     return [j for d in range(3) for j in range(desc.tslice[q][d].start, desc.tslice[q][d].stop)]
 
 
@@ -334,7 +335,7 @@ def improve(tree, inc, size=3, time_limit=10.0, verbose=False, t_start=None):
     improved = True
     while improved and time.perf_counter() < deadline:
         improved = False
-        for q, cluster in enumerate(_neighbours(tree, x, size)):
+        for cluster in _neighbours(tree, x, size):
             left = deadline - time.perf_counter()
             if left <= 0:
                 break
