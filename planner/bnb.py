@@ -67,59 +67,34 @@ class Tree:
 
     def __init__(self, desc, opt: MIQPOptions):
         self.desc, self.opt = desc, opt
-        lo, hi = desc.room
-        nq, nk = desc.R.shape[:2]
         nt = self.nt = desc.n_t
         free, G = desc.free, desc.goals
         na = len(free) * (0 if G is None else len(G))
         nv = self.nv = nt + na
         sa = 1.0 / np.sqrt(EPS_A)                    # a = sa * w_a
         self.sa = sa
-        Rm = desc.R.reshape(nq * nk * 3, nt)
-        cm = desc.c.reshape(-1)
-        alo = np.concatenate([np.tile(desc.agent_room[q][0], nk) for q in range(nq)])
-        ahi = np.concatenate([np.tile(desc.agent_room[q][1], nk) for q in range(nq)])
-        rows, rhs = [Rm, -Rm], [ahi - cm, -(alo - cm)]
-
+        Rm, rlo, rhi = desc.room_rows()
+        rows, rhs = [Rm, -Rm], [rhi, -rlo]
         for terms, b, _ in desc.linear:
             r, bb = desc.row(terms, b)
             rows.append(r[None]), rhs.append([bb])
-        self.F, self.fb, face_of, self.disj_of = desc.face_matrix()
-        F = self.F
-        self.face_start = np.searchsorted(face_of, np.arange(len(self.disj_of) + 1))
-        self.disj_start = np.searchsorted(self.disj_of, np.arange(len(desc.disjunctions)))
+        self.faces = desc.faces()
         self.dis_agents = [frozenset(q for face in faces for terms, _, _ in face for q, *_ in terms)
                            for faces in desc.disjunctions]
         self.face0 = sum(len(r) for r in rows)
-        rows.append(self.F), rhs.append(self.fb)
-        M = [np.hstack([np.vstack(rows), np.zeros((self.face0 + len(F), na))])]
+        rows.append(self.faces.F), rhs.append(self.faces.fb)
+        M = [np.hstack([np.vstack(rows), np.zeros((self.face0 + len(self.faces.F), na))])]
         d = [np.concatenate([np.ravel(x) for x in rhs])]
         E, e = np.zeros((0, nv)), np.zeros(0)
         self.aidx = {}
         if na:
-            self.aidx = {(q, g): nt + i * len(G) + g for i, q in enumerate(free) for g in range(len(G))}
-            er, ev = [], []
-            for q in free:
-                for dd in range(3):
-                    r = np.zeros(nv)
-                    r[:nt] = desc.goal_R[q][dd]
-                    for g in range(len(G)):
-                        r[self.aidx[q, g]] = -G[g, dd] * sa
-                    er.append(r), ev.append(-desc.goal_c[q][dd])
-                r = np.zeros(nv)
-                r[[self.aidx[q, g] for g in range(len(G))]] = sa
-                er.append(r), ev.append(1.0)
-            E, e = np.array(er), np.array(ev)
-            r = np.zeros((len(G), nv))
-            for (q, g), i in self.aidx.items():
-                r[g, i] = sa
+            self.aidx, E, e, U = desc.assignment_rows(sa)
             I = np.hstack([np.zeros((na, nt)), sa * np.eye(na)])
-            M += [r, -I, I]
+            M += [U, -I, I]
             d += [np.ones(len(G)), np.zeros(na), np.ones(na)]
         self.M, self.d = np.vstack(M), np.concatenate(d)
         self.E0, self.e0 = E, e
-        n_face = len(F)
-        self.base_rows = np.r_[np.arange(self.face0), np.arange(self.face0 + n_face, len(self.d))]
+        self.base_rows = np.r_[np.arange(self.face0), np.arange(self.face0 + len(self.faces.F), len(self.d))]
         self.shift = desc.const - EPS_A * len(free)
         self.n_nodes = 0
 
@@ -146,8 +121,7 @@ class Tree:
             base = self._full if hasattr(self, "_full") else self.__dict__.setdefault("_full", self.base())
         E, e, free = base["E"], base["e"], base["free"]
         col = {c: i for i, c in enumerate(free)}
-        faces = [self.face0 + r for kind, f, _ in changes if kind == "face"
-                 for r in range(self.face_start[f], self.face_start[f + 1])]
+        faces = [self.face0 + r for kind, f, _ in changes if kind == "face" for r in self.faces.rows(f)]
         fa = [(col[i], v) for kind, i, v in changes if kind == "a" and i in col]
         if fa:
             U = np.zeros((len(fa), len(free)))
@@ -172,30 +146,26 @@ class Tree:
     def violations(self, x, active=None):
         """Per disjunction: the smallest violation among its faces [m] (0: satisfied), and
         per face its largest row violation."""
-        if not len(self.F):
-            return np.zeros(0), np.zeros(0)
-        viol = np.maximum.reduceat(np.maximum(self.F @ x[:self.nt] - self.fb, 0.0), self.face_start[:-1])
-        worst = np.minimum.reduceat(viol, self.disj_start)
+        worst, viol = self.faces.violations(x[:self.nt])
         if active is not None:
             worst = np.where(active, worst, 0.0)
         return worst, viol
 
-    def _branch(self, x, active, n_candidates=1):
-        """Branching candidates at x: [[child change, ...], ...], or None when x satisfies
-        every (active) disjunction.  A fractional assignment entry is the only candidate;
-        else the ``n_candidates`` most violated disjunctions, one child per face."""
+    def _branch(self, x, active):
+        """Children of the node at x ([change, ...]), or None when x satisfies every
+        (active) disjunction: a fractional assignment entry fixed to 1 and 0, else one
+        child per face of the most violated disjunction."""
         frac = {i: x[i] for i in self.aidx.values() if 1e-4 < x[i] < 1 - 1e-4}
         if frac:
             i = max(frac, key=lambda j: min(frac[j], 1 - frac[j]))
-            return [[("a", i, 1.0), ("a", i, 0.0)]]
-        if not len(self.F):
+            return [("a", i, 1.0), ("a", i, 0.0)]
+        if not len(self.faces.F):
             return None
         worst, _ = self.violations(x, active)
         if worst.max() <= FEAS_TOL:
             return None
-        top = np.argsort(-worst)[:n_candidates]
-        return [[("face", int(f), None) for f in np.flatnonzero(self.disj_of == j)]
-                for j in top if worst[j] > FEAS_TOL]
+        j = int(np.argmax(worst))
+        return [("face", int(f), None) for f in np.flatnonzero(self.faces.disj_of == j)]
 
     def search(self, *, base=None, active=None, time_limit: float, gap: float, incumbent=None,
                t_start=None, verbose=False, tag="bnb"):
@@ -225,8 +195,8 @@ class Tree:
                 if cost >= cutoff():
                     pruned = min(pruned, cost)
                     break
-                cands = self._branch(x, active, self.opt.strong)
-                if cands is None:                            # all disjunctions hold
+                kids = self._branch(x, active)
+                if kids is None:                             # all disjunctions hold
                     best, best_x = self.exact_cost(x), x
                     if np.isnan(t_first):
                         t_first = time.perf_counter() - t0
@@ -234,20 +204,13 @@ class Tree:
                         print(f"[{tag}] {time.perf_counter() - t0:7.2f} s  incumbent {best:.6g}  "
                               f"nodes {self.n_nodes}", flush=True)
                     break
-                done, score, lost = None, -np.inf, False     # strong branching: the candidate
-                for kids in cands:                           # whose cheapest child costs most
-                    ev = []
-                    for ch in kids:
-                        out = self.evaluate(changes + (ch,), y, base, cutoff())
-                        if out is not None:    # else infeasible, or its bound reached the cutoff
-                            ev.append((out[0], next(tie), changes + (ch,), out[1], out[2]))
-                    s = min((n[0] for n in ev), default=np.inf)
-                    if s > score:
-                        done, score, lost = ev, s, len(ev) < len(kids)
-                    if not ev:                               # no child survives: prune the node
-                        break
-                if lost:
-                    pruned = min(pruned, cutoff())
+                done = []
+                for ch in kids:
+                    out = self.evaluate(changes + (ch,), y, base, cutoff())
+                    if out is None:             # infeasible, or its bound reached the cutoff
+                        pruned = min(pruned, cutoff())
+                        continue
+                    done.append((out[0], next(tie), changes + (ch,), out[1], out[2]))
                 if not done:
                     break
                 done.sort(key=lambda n: n[0])
@@ -391,6 +354,24 @@ def cover_bound(tree, x, size=4, time_limit=10.0, verbose=False, t_start=None):
     return bound
 
 
+def _decompose(tree, inc, opt: MIQPOptions, t0: float):
+    """The neighbourhood search from inc, then (fixed goals) cover bounds of clusters of
+    4, 5, ... agents, each followed by a neighbourhood search of that size, until the gap
+    is proven or the time limit is spent (what is left goes to the joint tree).  Returns (inc, bound)."""
+    deadline = t0 + opt.time_limit
+    inc = improve(tree, inc, time_limit=opt.time_limit / 4, verbose=opt.verbose, t_start=t0)
+    floor = -np.inf
+    for size in range(4, 0 if tree.desc.free else len(tree.desc.agents)):
+        left = deadline - time.perf_counter()
+        if left <= 0 or floor >= inc[0] * (1 - opt.gap):
+            break
+        floor = max(floor, cover_bound(tree, inc[1], size, time_limit=left / 2, verbose=opt.verbose, t_start=t0))
+        if floor < inc[0] * (1 - opt.gap):
+            inc = improve(tree, inc, size, time_limit=(deadline - time.perf_counter()) / 3,
+                          verbose=opt.verbose, t_start=t0)
+    return inc, floor
+
+
 def solve_bnb(desc, opt: MIQPOptions) -> MIQPResult:
     """Solve the description ``desc`` (:func:`.miqp.describe`); blocks up to opt.time_limit."""
     t0 = time.perf_counter()
@@ -415,22 +396,9 @@ def solve_bnb(desc, opt: MIQPOptions) -> MIQPResult:
                 t_inc = time.perf_counter() - t0 if np.isnan(t_inc) else t_inc
         if inc is not None and opt.verbose:
             print(f"[bnb] {time.perf_counter() - t0:7.2f} s  prioritised incumbent {inc[0]:.6g}", flush=True)
-    floor, deadline = -np.inf, t0 + opt.time_limit
+    floor = -np.inf
     if inc is not None and opt.decompose:
-        inc = improve(tree, inc, time_limit=opt.time_limit / 4, verbose=opt.verbose, t_start=t0)
-    size = 3
-    while opt.decompose and inc is not None and not desc.free and len(desc.agents) > size + 1:   # cover_bound
-        size += 1
-        left = deadline - time.perf_counter()
-        if left <= 0:
-            break
-        floor = max(floor, cover_bound(tree, inc[1], size, time_limit=left / 2, verbose=opt.verbose, t_start=t0))
-        if floor >= inc[0] * (1 - opt.gap):
-            break
-        inc = improve(tree, inc, size, time_limit=(deadline - time.perf_counter()) / 3, verbose=opt.verbose,
-                      t_start=t0)
-        if floor >= inc[0] * (1 - opt.gap):
-            break
+        inc, floor = _decompose(tree, inc, opt, t0)
     if inc is not None and floor >= inc[0] * (1 - opt.gap):     # proven without the joint tree
         r = dict(best=inc[0], x=inc[1], bound=floor, status="optimal", t_first=t_inc)
     else:
@@ -448,6 +416,6 @@ def solve_bnb(desc, opt: MIQPOptions) -> MIQPResult:
                   for q in range(len(desc.agents))]
     t_first = t_inc if inc is not None else r["t_first"]
     res = MIQPResult(splines_from(desc, best_x[:desc.n_t], opt), assignment, best, r["bound"], gap,
-                     r["status"], t_first, t_solve, len(tree.disj_of), desc.times)
+                     r["status"], t_first, t_solve, len(tree.faces.disj_of), desc.times)
     res.nodes = tree.n_nodes
     return res

@@ -24,46 +24,27 @@ FEAS_TOL = 1e-5     # [m] a face "holds" when violated by at most this much
 def solve_bnb(desc, opt: MIQPOptions) -> MIQPResult:
     """Solve the description ``desc`` (:func:`.miqp.describe`); blocks up to opt.time_limit."""
     t0 = time.perf_counter()
-    lo, hi = desc.room
-    nq, nk = desc.R.shape[:2]
     nt = desc.n_t
     free, G = desc.free, desc.goals
     na = len(free) * (0 if G is None else len(G))
     nv = nt + na
-    Rm = desc.R.reshape(nq * nk * 3, nt)
-    cm = desc.c.reshape(-1)
-    blocks, lower, upper = [Rm], [np.tile(lo, nq * nk) - cm], [np.tile(hi, nq * nk) - cm]
-
+    Rm, rlo, rhi = desc.room_rows()
+    blocks, lower, upper = [Rm], [rlo], [rhi]
     for terms, rhs, _ in desc.linear:
         r, b = desc.row(terms, rhs)
         blocks.append(r[None]), lower.append([-np.inf]), upper.append([b])
-    F, fb, face_of, disj_of = desc.face_matrix()
-    face_start = np.searchsorted(face_of, np.arange(len(disj_of) + 1))
-    disj_start = np.searchsorted(disj_of, np.arange(len(desc.disjunctions)))
+    faces = desc.faces()
+    F, fb = faces.F, faces.fb
     face0 = sum(len(b) for b in blocks)
     A = [sp.hstack([sp.csr_matrix(np.vstack(blocks)), sp.csr_matrix((face0, na))])]
     A.append(sp.hstack([sp.csr_matrix(F), sp.csr_matrix((len(F), na))]))
     lower.append(np.full(len(F), -np.inf)), upper.append(np.full(len(F), np.inf))
     aidx = {}
     if na:
-        aidx = {(q, g): nt + i * len(G) + g for i, q in enumerate(free) for g in range(len(G))}
-        rows, lv = [], []
-        for q in free:
-            for d in range(3):
-                r = np.zeros(nv)
-                r[:nt] = desc.goal_R[q][d]
-                for g in range(len(G)):
-                    r[aidx[q, g]] = -G[g, d]
-                rows.append(r), lv.append(-desc.goal_c[q][d])
-            r = np.zeros(nv)
-            r[[aidx[q, g] for g in range(len(G))]] = 1.0
-            rows.append(r), lv.append(1.0)
-        A.append(sp.csr_matrix(np.array(rows)))
-        lower.append(lv), upper.append(lv)
-        r = np.zeros((len(G), nv))
-        for (q, g), i in aidx.items():
-            r[g, i] = 1.0
-        A.append(sp.csr_matrix(r)), lower.append(np.full(len(G), -np.inf)), upper.append(np.ones(len(G)))
+        aidx, E, e, U = desc.assignment_rows()
+        A.append(sp.csr_matrix(E))
+        lower.append(e), upper.append(e)
+        A.append(sp.csr_matrix(U)), lower.append(np.full(len(G), -np.inf)), upper.append(np.ones(len(G)))
         a0 = sum(m.shape[0] for m in A)
         A.append(sp.hstack([sp.csr_matrix((na, nt)), sp.identity(na)]))
         lower.append(np.zeros(na)), upper.append(np.ones(na))
@@ -77,7 +58,7 @@ def solve_bnb(desc, opt: MIQPOptions) -> MIQPResult:
         l, u = l0.copy(), u0.copy()
         for kind, i, val in changes:
             if kind == "face":
-                rows = np.arange(face_start[i], face_start[i + 1])
+                rows = faces.rows(i)
                 u[face0 + rows] = fb[rows]
             else:                                # assignment a_i fixed to val
                 l[a0 + i - nt] = u[a0 + i - nt] = val
@@ -131,9 +112,7 @@ def solve_bnb(desc, opt: MIQPOptions) -> MIQPResult:
             i = max(frac, key=lambda j: min(frac[j], 1 - frac[j]))
             kids = [("a", i, 1.0), ("a", i, 0.0)] if frac[i] >= 0.5 else [("a", i, 0.0), ("a", i, 1.0)]
         else:
-            viol = (np.maximum.reduceat(np.maximum(F @ t - fb, 0.0), face_start[:-1]) if len(F)
-                    else np.zeros(0))                    # per face, then per disjunction
-            worst = np.minimum.reduceat(viol, disj_start) if len(F) else np.zeros(0)
+            worst, viol = faces.violations(t)
             if not len(worst) or worst.max() <= FEAS_TOL:
                 best, best_x = cost, x
                 if np.isnan(t_first):
@@ -143,7 +122,7 @@ def solve_bnb(desc, opt: MIQPOptions) -> MIQPResult:
                           flush=True)
                 continue
             j = int(np.argmax(worst))
-            idx = np.flatnonzero(disj_of == j)
+            idx = np.flatnonzero(faces.disj_of == j)
             kids = [("face", int(i), None) for i in idx[np.argsort(viol[idx])]]
         node = (changes + (kids[0],), (x, y))
         for kid in kids[:0:-1]:
@@ -166,6 +145,6 @@ def solve_bnb(desc, opt: MIQPOptions) -> MIQPResult:
                 + ([cost] if node is not None else []))
     gap = (best - bound) / max(abs(best), 1e-12)
     assignment = [next((g for (qq, g), i in aidx.items() if qq == q and best_x[i] > 0.5), None)
-                  for q in range(nq)]
+                  for q in range(len(desc.agents))]
     return MIQPResult(splines_from(desc, best_x[:nt], opt), assignment, best, bound, gap,
-                      stop, t_first, t_solve, len(disj_of), desc.times)
+                      stop, t_first, t_solve, len(faces.disj_of), desc.times)

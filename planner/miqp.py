@@ -80,11 +80,11 @@ class MIQPOptions:
     progress and each new incumbent; backend "bnb" (:mod:`.bnb`) or "scip"; margin [m]
     added to obstacle inflation and separation at the sample times, so that the motion
     between samples stays clear of the nominal limits the sampled check applies; chords:
-    consecutive samples (start and end included) must satisfy the same face of every
-    disjunction, so the chord between them is clear too (False: each sample on its own,
-    the paper's eq. 14-15, which lets a path cut a corner or jump a wall between samples);
-    strong: branching candidates tried at every node of :mod:`.bnb` (1: the most violated
-    disjunction alone; more was measured no better); decompose: with fixed goals and more
+    "obstacles" (default) or "all" makes consecutive samples (start and end included)
+    satisfy the same face of every obstacle (and separation) disjunction, so the chord
+    between them is clear too; "none": each sample on its own, the paper's eq. 14-15, which
+    lets a path cut a corner or jump a wall between samples;
+    decompose: with fixed goals and more
     than four agents, improve the incumbent by re-planning neighbourhoods and bound it by
     the cluster cover of :func:`.bnb.cover_bound` before the joint tree."""
 
@@ -99,7 +99,6 @@ class MIQPOptions:
     backend: str = "bnb"
     margin: float = 0.02
     chords: str = "obstacles"
-    strong: int = 1
     decompose: bool = True
 
 
@@ -227,9 +226,8 @@ class _Description:
         r = sum(coef * self.R[q, k, d] for q, k, d, coef in terms)
         return r, rhs - sum(coef * self.c[q, k, d] for q, k, d, coef in terms)
 
-    def face_matrix(self):
-        """Every disjunct face's rows stacked: F t <= fb.  face_of[i]: the face of row i;
-        disj_of[f]: the disjunction of face f; both non-decreasing."""
+    def faces(self) -> "Faces":
+        """Every disjunct face's rows stacked (:class:`Faces`)."""
         F, fb, face_of, disj_of = [], [], [], []
         for j, faces in enumerate(self.disjunctions):
             for face in faces:
@@ -237,8 +235,64 @@ class _Description:
                     r, b = self.row(terms, rhs)
                     F.append(r), fb.append(b), face_of.append(len(disj_of))
                 disj_of.append(j)
-        return (np.array(F).reshape(-1, self.n_t), np.array(fb), np.array(face_of, int),
-                np.array(disj_of, int))
+        disj_of = np.array(disj_of, int)
+        return Faces(np.array(F).reshape(-1, self.n_t), np.array(fb),
+                     np.searchsorted(face_of, np.arange(len(disj_of) + 1)), disj_of,
+                     np.searchsorted(disj_of, np.arange(len(self.disjunctions))))
+
+    def room_rows(self):
+        """Every sample position inside its agent's room: lo <= Rm t <= hi, rows (q, k, d)."""
+        nq, nk = self.R.shape[:2]
+        cm = self.c.reshape(-1)
+        lo = np.concatenate([np.tile(self.agent_room[q][0], nk) for q in range(nq)])
+        hi = np.concatenate([np.tile(self.agent_room[q][1], nk) for q in range(nq)])
+        return self.R.reshape(nq * nk * 3, self.n_t), lo - cm, hi - cm
+
+    def assignment_rows(self, scale: float = 1.0):
+        """Eq. 16-17 (at least as many goals as agents) over v = [t, a / scale]: aidx
+        {(q, g): column of a_qg}; equalities E v = e (goal_q = sum_g a_qg goal_g and
+        sum_g a_qg = 1 per free agent); per goal rows U v <= 1 (sum_q a_qg <= 1)."""
+        G, nt = self.goals, self.n_t
+        nv = nt + len(self.free) * len(G)
+        aidx = {(q, g): nt + i * len(G) + g for i, q in enumerate(self.free) for g in range(len(G))}
+        E, e = [], []
+        for q in self.free:
+            for d in range(3):
+                r = np.zeros(nv)
+                r[:nt] = self.goal_R[q][d]
+                for g in range(len(G)):
+                    r[aidx[q, g]] = -G[g, d] * scale
+                E.append(r), e.append(-self.goal_c[q][d])
+            r = np.zeros(nv)
+            r[[aidx[q, g] for g in range(len(G))]] = scale
+            E.append(r), e.append(1.0)
+        U = np.zeros((len(G), nv))
+        for (q, g), i in aidx.items():
+            U[g, i] = scale
+        return aidx, np.array(E), np.array(e), U
+
+
+@dataclasses.dataclass
+class Faces:
+    """Disjunct faces as rows F t <= fb: face f is rows face_start[f]:face_start[f + 1] and
+    belongs to disjunction disj_of[f]; disjunction j's faces start at disj_start[j]."""
+
+    F: np.ndarray
+    fb: np.ndarray
+    face_start: np.ndarray
+    disj_of: np.ndarray
+    disj_start: np.ndarray
+
+    def rows(self, f: int) -> np.ndarray:
+        return np.arange(self.face_start[f], self.face_start[f + 1])
+
+    def violations(self, t: np.ndarray):
+        """(per disjunction the smallest violation among its faces, per face its largest
+        row violation) [m] at t; 0: satisfied."""
+        if not len(self.F):
+            return np.zeros(len(self.disj_start)), np.zeros(0)
+        viol = np.maximum.reduceat(np.maximum(self.F @ t - self.fb, 0.0), self.face_start[:-1])
+        return np.minimum.reduceat(viol, self.disj_start), viol
 
 
 def describe(agents, *, room, obstacles=(), goals=None, safety, duration,
