@@ -34,7 +34,8 @@ from typing import Mapping
 import numpy as np
 
 from microswarm.bridge.loopback.sensors import MocapBatch
-from microswarm.bridge.mavlink_boundary import ned_to_enu, quat_multiply, quat_ned_frd_to_enu_flu
+from microswarm.bridge.mavlink_boundary import ned_to_enu, quat_ned_frd_to_enu_flu
+from microswarm.rotations import quat_multiply
 from microswarm.errors import ConfigError, LinkError
 
 _S = math.sqrt(0.5)

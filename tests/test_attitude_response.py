@@ -26,7 +26,8 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
 from microswarm.airframe import GRAVITY, load_airframe
-from microswarm.bridge.mavlink_boundary import VehicleCodec, TelemetryDecoder, flu_to_frd
+from microswarm.bridge.mavlink_boundary import VehicleCodec, flu_to_frd
+from microswarm.bridge.telemetry import VehicleTelemetry
 from microswarm.clock import VirtualClock
 
 fw = pytest.importorskip("microswarm.bridge.loopback.firmware")
@@ -62,7 +63,7 @@ def tilt(r):
 
 
 class Rig:
-    """One loopback vehicle, the base station's codec and decoder, and a truth recorder."""
+    """One loopback vehicle, the base station's codec and telemetry (bridge/telemetry.py), and a truth recorder."""
 
     def __init__(self, z0, seed):
         self.clock = VirtualClock()
@@ -71,7 +72,7 @@ class Rig:
         except fw.FirmwareNotBuilt as exc:
             pytest.fail(str(exc))
         self.codec = VehicleCodec(1, self.clock)
-        self.decoder = TelemetryDecoder()
+        self.telemetry = VehicleTelemetry(1)
         self.received = []
         self.z_ref = z0
         self.rng = np.random.default_rng(seed + 1000)
@@ -82,7 +83,7 @@ class Rig:
         self.fleet.firmware.rx(0, frame)
 
     def replies(self, kind):
-        return [m for m in self.received if getattr(m, "get_type", lambda: "")() == kind]
+        return [m for m in self.received if m.get_type() == kind]
 
     def thrust(self, tilt_cmd=0.0):
         """Normalised thrust of a vertical hold at z_ref (stand-in for eq. 5's z row),
@@ -128,7 +129,7 @@ class Rig:
                 self.mocap()
             self.fleet.advance_to(self.fleet.time + self.fleet.dt)
             self.clock.sleep_until(self.fleet.time)
-            self.received += self.decoder.decode(self.fleet.firmware.tx(0))
+            self.received += self.telemetry.feed(self.fleet.firmware.tx(0), self.clock.now())
             p = self.fleet.plant
             self.t.append(self.fleet.time)
             self.R.append(p.R[0].copy())

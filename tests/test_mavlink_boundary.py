@@ -7,8 +7,9 @@ from pymavlink.dialects.v20 import common as mavlink
 from scipy.spatial.transform import Rotation
 
 from microswarm.bridge import mavlink_boundary as mb
-from microswarm.bridge.control import AttitudeCommand, matrix_from_quat, quat_from_matrix
-from microswarm.bridge.reference import FlatState
+from microswarm.bridge.control import matrix_from_quat, quat_from_matrix
+from microswarm.bridge.telemetry import FW_STATES, VehicleTelemetry
+from microswarm.clock import VirtualClock
 
 T = np.array([[0, 1, 0], [1, 0, 0], [0, 0, -1.0]])
 F = np.diag([1.0, -1.0, -1.0])
@@ -54,12 +55,9 @@ def test_set_attitude_target_yawed_and_pitched_decodes_to_ned():
     # roll keeps its sign (right wing down is positive about the forward axis in both), so a
     # flip applied to every angle fails too.
     q_enu = _enu_quat(math.pi / 2, -math.radians(20), math.radians(10))
-    rates_flu = np.array([[0.1, 0.2, 0.3]])
-    cmd = AttitudeCommand(quat=q_enu[None], thrust=np.array([0.46]), body_rates=rates_flu,
-                          R_des=matrix_from_quat(q_enu)[None], saturated=np.array([False]))
-    enc = mb.SetpointEncoder([7])
+    codec = mb.VehicleCodec(7, VirtualClock(start=12.3456))
     # WHEN encoded and decoded by pymavlink
-    msg, = _parse(enc.encode(cmd, t=12.3456))
+    msg, = _parse([codec.set_attitude_target(q_enu, [0.1, 0.2, 0.3], 0.46)])
     # THEN
     assert msg.get_type() == "SET_ATTITUDE_TARGET"
     assert (msg.target_system, msg.target_component, msg.type_mask) == (7, 1, 0)
@@ -73,26 +71,26 @@ def test_set_attitude_target_yawed_and_pitched_decodes_to_ned():
 
 
 def test_each_vehicle_link_has_its_own_sequence():
-    n = 3
-    q = np.tile([1.0, 0, 0, 0], (n, 1))
-    cmd = AttitudeCommand(q, np.full(n, 0.5), np.zeros((n, 3)), np.tile(np.eye(3), (n, 1, 1)), np.zeros(n, bool))
-    enc, log = mb.SetpointEncoder([1, 2, 3]), mb.LogEncoder([1, 2, 3])
+    clock = VirtualClock()
+    codecs = [mb.VehicleCodec(s, clock) for s in (1, 2, 3)]
     seqs = []
     for k in range(300):
-        frames = enc.encode(cmd, k * 0.01)
-        log.position_targets(FlatState(*(np.zeros((n, 3)),) * 5, np.zeros(n), np.zeros(n)), k * 0.01)
+        clock.advance(0.01)
+        frames = []
+        for c in codecs:
+            sat, _ = c.control_frames([1.0, 0, 0, 0], [0.0, 0, 0], 0.5, [0.0] * 3, [0.0] * 3, [0.0] * 3, k * 10)
+            c.att_pos_mocap(clock.now(), [0, 0, 1.0], [1.0, 0, 0, 0])
+            frames.append(sat)
         seqs.append([m.get_seq() for m in _parse(frames)])
     seqs = np.array(seqs)
     # logging does not advance the links' sequences; each link counts 0, 1, ... mod 256
-    np.testing.assert_array_equal(seqs, np.tile((np.arange(300) % 256)[:, None], (1, n)))
+    np.testing.assert_array_equal(seqs, np.tile((np.arange(300) % 256)[:, None], (1, 3)))
 
 
 def test_position_target_and_mocap_frames_for_the_log():
-    ref = FlatState(pos=np.array([[1.0, 2.0, 0.5]]), vel=np.array([[0.1, -0.2, 0.3]]),
-                    acc=np.array([[1.0, -0.5, 0.3]]), jerk=np.zeros((1, 3)), snap=np.zeros((1, 3)),
-                    yaw=np.array([0.0]), yaw_rate=np.array([0.2]))
-    log = mb.LogEncoder([4])
-    pt, = _parse(log.position_targets(ref, 1.0))
+    clock = VirtualClock(start=1.0)
+    codec = mb.VehicleCodec(4, clock)
+    pt, = _parse([codec.position_target([1.0, 2.0, 0.5], [0.1, -0.2, 0.3], [1.0, -0.5, 0.3], yaw=0.0, yaw_rate=0.2)])
     assert pt.coordinate_frame == mavlink.MAV_FRAME_LOCAL_NED and pt.type_mask == 0
     np.testing.assert_allclose([pt.x, pt.y, pt.z], [2.0, 1.0, -0.5], rtol=1e-6)
     np.testing.assert_allclose([pt.vx, pt.vy, pt.vz], [-0.2, 0.1, -0.3], rtol=1e-6)
@@ -101,8 +99,8 @@ def test_position_target_and_mocap_frames_for_the_log():
     assert pt.yaw == pytest.approx(math.pi / 2) and pt.yaw_rate == pytest.approx(-0.2)
 
     q_enu = _enu_quat(math.pi / 2, 0.0, 0.0)
-    m, = _parse([log.att_pos_mocap(0, 1_700_000_000_123_456, [1.0, 2.0, 0.5], q_enu)])
-    assert m.get_type() == "ATT_POS_MOCAP" and m.time_usec == 1_700_000_000_123_456
+    m, = _parse([codec.att_pos_mocap(0.987654, [1.0, 2.0, 0.5], q_enu)])
+    assert m.get_type() == "ATT_POS_MOCAP" and m.time_usec == round(clock.unix_time(0.987654) * 1e6)
     np.testing.assert_allclose([m.x, m.y, m.z], [2.0, 1.0, -0.5], rtol=1e-6)
     np.testing.assert_allclose(m.q, [1, 0, 0, 0], atol=1e-7)     # facing north = NED identity
     assert math.isnan(m.covariance[0])
@@ -113,30 +111,31 @@ def test_yaw_conversion_wraps():
                                [math.pi / 2, 0.0, -math.pi / 2, math.pi])
 
 
-def test_telemetry_decoder_round_trip_and_loss_count():
-    # GIVEN a vehicle (system 3) sending ATTITUDE_QUATERNION in NED/FRD and a HEARTBEAT
-    q_enu = _enu_quat(0.7, 0.2, -0.4)
-    w_flu = np.array([0.5, -1.0, 2.0])
+def test_vehicle_telemetry_counts_loss_bad_frames_and_reads_state():
+    # GIVEN a vehicle (system 3) sending ATTITUDE_QUATERNION and an armed, flying HEARTBEAT
     veh = mavlink.MAVLink(None, srcSystem=3, srcComponent=1)
-    qn, wn = mb.quat_enu_flu_to_ned_frd(q_enu), mb.flu_to_frd(w_flu)
     frames = []
     for k in range(5):
-        msg = veh.attitude_quaternion_encode(1000 + k, *qn, *wn)
-        frames.append(msg.pack(veh))
+        frames.append(veh.attitude_quaternion_encode(1000 + k, 1, 0, 0, 0, 0, 0, 0).pack(veh))
         veh.seq = (veh.seq + 1) % 256
-    hb = veh.heartbeat_encode(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_GENERIC, 0, 0,
-                              mavlink.MAV_STATE_ACTIVE)
+    hb = veh.heartbeat_encode(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_GENERIC,
+                              mavlink.MAV_MODE_FLAG_SAFETY_ARMED, FW_STATES.index("flying"), mavlink.MAV_STATE_ACTIVE)
     frames.append(hb.pack(veh))
-    dec = mb.TelemetryDecoder()
-    # WHEN frame 2 is lost on the way
-    out = dec.decode(b"".join(frames[:2] + frames[3:]))
-    # THEN attitudes come back in ENU/FLU, and one loss is counted
-    atts = [o for o in out if isinstance(o, mb.AttitudeTelemetry)]
-    assert [a.time_boot_ms for a in atts] == [1000, 1001, 1003, 1004]
-    np.testing.assert_allclose(abs(atts[0].quat @ q_enu), 1.0, atol=1e-6)
-    np.testing.assert_allclose(atts[0].body_rates, w_flu, rtol=1e-6)
-    assert isinstance(out[-1], mb.HeartbeatTelemetry) and out[-1].system_status == mavlink.MAV_STATE_ACTIVE
-    assert dec.lost[3] == 1 and dec.received[3] == 5
+    other = mavlink.MAVLink(None, srcSystem=4, srcComponent=1)
+    stray = other.attitude_quaternion_encode(0, 1, 0, 0, 0, 0, 0, 0).pack(other)
+    corrupt = bytearray(frames[4])
+    corrupt[12] ^= 0xFF                                       # payload byte: the CRC fails
+    tel = VehicleTelemetry(3)
+    # WHEN frame 2 is lost, frame 4 arrives corrupted, and a frame of system 4 comes in
+    out = tel.feed(b"".join(frames[:2] + frames[3:4] + [bytes(corrupt), stray, frames[5]]), now=2.0)
+    # THEN the good frames of system 3 come out; both gaps in its sequence count as lost
+    assert [m.get_type() for m in out] == ["ATTITUDE_QUATERNION"] * 3 + ["HEARTBEAT"]
+    assert tel.lost == 2 and tel.frames == 4 and tel.bad >= 2
+    assert tel.armed and tel.fw_state == "flying" and tel.last_frame == 2.0
+    # AND a jump back (a reboot) is not counted as 250 lost frames
+    veh.seq = 0
+    tel.feed(veh.attitude_quaternion_encode(0, 1, 0, 0, 0, 0, 0, 0).pack(veh), now=3.0)
+    assert tel.lost == 2
 
 
 def test_quat_conversion_matches_attitude_command_from_controller_matrix():
@@ -147,7 +146,6 @@ def test_quat_conversion_matches_attitude_command_from_controller_matrix():
 
 
 def test_vehicle_codec_frames():
-    from microswarm.clock import VirtualClock
     clock = VirtualClock(start=2.5)
     codec = mb.VehicleCodec(9, clock)
     q_enu = _enu_quat(math.pi / 2, 0.0, 0.0)                 # facing north: NED identity

@@ -12,7 +12,7 @@ from scipy.spatial.transform import Rotation
 from microswarm.bridge.loopback.plant import exp_so3, hat, quat_to_rot
 from microswarm.config import grid_layout
 from microswarm.mocap.markers import MarkerCloudModel, MarkerMocapSource, MarkerNoise, pattern_from_config
-from microswarm.mocap.pose_fit import (DEFAULT_PATTERN, FLIP, JUMP, OK, TOO_FEW, PoseFitter, kabsch,
+from microswarm.mocap.pose_fit import (DEFAULT_PATTERN, FLIP, JUMP, TOO_FEW, PoseFitter, kabsch,
                                        rotation_angle)
 from microswarm.errors import ConfigError
 
