@@ -62,7 +62,7 @@ class FlightLog:
     def record(self, sysid: int, unix_time: float, frame: bytes) -> None:
         """Append one frame, stamped with the flight clock's Unix time [s]."""
         buf = self._buf[sysid]
-        buf += _STAMP.pack(int(unix_time * 1e6))
+        buf += self.stamp(unix_time)
         buf += frame
 
     @staticmethod

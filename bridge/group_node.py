@@ -33,11 +33,11 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from microswarm.bridge import reference as ref_mod
-from microswarm.bridge.control.position import PositionController, PositionGains, matrix_from_quat
+from microswarm.bridge.control.position import PositionController, PositionGains
+from microswarm.rotations import matrix_from_quat
 from microswarm.bridge.mavlink_boundary import VehicleCodec, _ms, enu_to_ned, flu_to_frd, quat_enu_flu_to_ned_frd
 from microswarm.bridge.status import Event, GroupStatus, VehicleStatus
 from microswarm.bridge.telemetry import VehicleTelemetry
-from microswarm.clock import Clock
 
 ON_GROUND_Z = 0.03           # [m] below this after a landing the vehicle is disarmed
 MOCAP_FAILSAFE = 0.1         # [s] unseen by mocap: level, slowly descending attitude
@@ -245,15 +245,9 @@ class GroupNode:
             every = 1.0 / self.settings.mocap_to_vehicle_hz if self.settings.mocap_to_vehicle_hz > 0 else math.inf
             raw_ned = enu_to_ned(p.raw[idx]).tolist()          # one conversion for the group
             q_ned = quat_enu_flu_to_ned_frd(p.quat[idx]).tolist()
-            # time_usec: the samples' Unix time [us], as Clock.unix_time(t_sample)
-            clock = self.clock
-            if type(clock).unix_time is Clock.unix_time:
-                epoch = clock.wall_epoch
-                usec = [int(round((epoch + ts) * 1e6)) for ts in p.t_sample[idx].tolist()]
-            else:
-                usec = [int(round(clock.unix_time(ts) * 1e6)) for ts in p.t_sample[idx].tolist()]
+            usec = self.clock.unix_usec(p.t_sample[idx].tolist())     # time_usec of each sample
             gate = every - 1e-9
-            vehicles, stamp = self.vehicles, self._stamp
+            vehicles = self.vehicles
             for k, i in enumerate(idx.tolist()):
                 v = vehicles[i]
                 v.mocap_used += 1
@@ -262,9 +256,6 @@ class GroupNode:
                 if forward:                 # logged once, when the module sends it
                     v.module.queue(v.channel, frame)
                     v.last_mocap_sent = t
-                elif stamp is not None and (buf := v.log_buf) is not None:
-                    buf += stamp
-                    buf += frame
                 else:
                     self._log(v, frame)
 
@@ -384,8 +375,7 @@ class GroupNode:
         thrust = thrust.tolist()
         p_ned, v_ned, a_ned = [enu_to_ned(x).tolist() for x in (ref.pos, ref.vel, ref.acc)]
         blind = blind.tolist()
-        ms = self._ms_now if self._ms_now is not None else _ms(self.clock.now())
-        stamp = self._stamp
+        ms = self._ms_now                          # set by tick(), the only caller
         if len(active) == len(self.vehicles):      # all of them, in row order (vehicles[i].index == i)
             rows = zip(active, blind, q_ned, w_frd, thrust, p_ned, v_ned, a_ned)
         else:
@@ -397,11 +387,7 @@ class GroupNode:
                 self._event(v, f"unseen by mocap for {1e3 * MOCAP_FAILSAFE:.0f} ms: level, descending")
             setpoint, frame = v.codec.control_frames(q, w, th, pp, vv, aa, ms)
             v.module.submit_setpoint(v.channel, setpoint, t)
-            if stamp is not None and (buf := v.log_buf) is not None:
-                buf += stamp
-                buf += frame
-            else:
-                self._log(v, frame)
+            self._log(v, frame)
 
     # --- logging and status ---------------------------------------------------------------
     def _on_sent(self, channel: int, frames: list, t_slot: float, module: str, with_setpoint: bool) -> None:
@@ -409,18 +395,8 @@ class GroupNode:
         v = on_module.get(channel) if on_module is not None else None
         if v is None:
             return
-        stamp, buf = self._stamp, v.log_buf
-        if stamp is not None and buf is not None:
-            if len(frames) == 1:
-                buf += stamp
-                buf += frames[0]
-            else:
-                for frame in frames:
-                    buf += stamp
-                    buf += frame
-        else:
-            for frame in frames:
-                self._log(v, frame)
+        for frame in frames:
+            self._log(v, frame)
         if not with_setpoint:
             return
         self.latency.append(time.monotonic() - self._pose_pub[v.index])
@@ -433,13 +409,14 @@ class GroupNode:
         v.setpoints += 1
 
     def _log(self, v: VehicleSession, frame: bytes) -> None:
-        # the flight clock now: the wall clock in real time, start + virtual time with --fast
-        if self.log is not None:
-            if self._stamp is not None and v.log_buf is not None:    # in a tick: its stamp
-                v.log_buf += self._stamp
-                v.log_buf += frame
-            else:
-                self.log.record(v.sysid, self.clock.unix_time(), frame)
+        """Append a frame to v's log: in a tick into its buffer with the tick's stamp, else
+        stamped now (the wall clock in real time, start + virtual time with --fast)."""
+        buf = v.log_buf
+        if buf is not None and self._stamp is not None:
+            buf += self._stamp
+            buf += frame
+        elif self.log is not None:
+            self.log.record(v.sysid, self.clock.unix_time(), frame)
 
     def _event(self, v: VehicleSession, text: str) -> None:
         self.events.append(Event(self.t, f"vehicle {v.sysid}", text))

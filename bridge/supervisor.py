@@ -66,14 +66,13 @@ def mocap_events(node: MocapNode, seen: dict) -> list[Event]:
     out = []
     for owner, source in ((node, "mocap"), (node.source, "mocap source")):
         events = getattr(owner, "events", None)
-        if events is None:
+        last = seen.get(id(events))
+        if not events or events[-1] is last:      # nothing new: the common case, every tick
             continue
         items = list(events)              # a bounded deque: find the last one taken by identity
-        last = seen.get(id(events))
         k = next((i + 1 for i in range(len(items) - 1, -1, -1) if items[i] is last), 0) if last is not None else 0
         out += [Event(t, source, f"{kind}: {text}") for t, kind, text in items[k:]]
-        if items:
-            seen[id(events)] = items[-1]
+        seen[id(events)] = items[-1]
     return out
 
 

@@ -21,9 +21,7 @@ class VehicleTelemetry:
     sysid: int
     fw_state: str = "unknown"
     armed: bool = False
-    last_heartbeat: float | None = None     # flight time [s]
     last_frame: float | None = None
-    attitude_quat: tuple | None = None       # NED/FRD as received, w x y z
     battery_remaining: int = -1
     frames: int = 0
     lost: int = 0                            # from gaps in the vehicle's sequence numbers
@@ -64,11 +62,8 @@ class VehicleTelemetry:
     def _apply(self, m, now: float) -> None:
         kind = m.get_type()
         if kind == "HEARTBEAT":
-            self.last_heartbeat = now
             self.armed = bool(m.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
             self.fw_state = FW_STATES[m.custom_mode] if m.custom_mode < len(FW_STATES) else "unknown"
-        elif kind == "ATTITUDE_QUATERNION":
-            self.attitude_quat = (m.q1, m.q2, m.q3, m.q4)
         elif kind == "SYS_STATUS":
             self.battery_remaining = m.battery_remaining
         elif kind == "COMMAND_ACK":

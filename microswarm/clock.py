@@ -31,6 +31,12 @@ class Clock(abc.ABC):
         """Unix time [s] of clock time t (default: now)."""
         return self.wall_epoch + (self.now() if t is None else t)
 
+    def unix_usec(self, ts) -> list[int]:
+        """Unix times [us], as ints, of the clock times ts [s] (a sequence; one pass for a
+        group's mocap samples)."""
+        epoch = self.wall_epoch
+        return [int(round((epoch + t) * 1e6)) for t in ts]
+
 
 class RealClock(Clock):
     def __init__(self) -> None:

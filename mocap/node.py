@@ -35,7 +35,7 @@ import collections
 
 import numpy as np
 
-from microswarm.bridge.loopback.plant import quat_to_rot
+from microswarm.rotations import quat_to_rot
 from microswarm.mocap.pose_bus import PoseBus
 from microswarm.mocap.velocity import AttitudeRateFilter, VelocityFilter
 

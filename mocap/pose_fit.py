@@ -44,7 +44,7 @@ from scipy.sparse.csgraph import min_weight_full_bipartite_matching
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from microswarm.bridge.loopback.plant import exp_so3, rot_to_quat
+from microswarm.rotations import exp_so3, rot_to_quat
 from microswarm.rotations import _QI, _QJ, _QUAT_TO_R9
 
 # The 75 g airframe's default pattern, body FLU [m]: four markers on the arms and the top,

@@ -158,7 +158,7 @@ def plan_scenario(scn: Scenario) -> Plan:
     else:
         splines = [None] * len(agents)
         solved = []                                        # (region, agent idx, goals, splines)
-        info["regions"] = []
+        info.update(solver="regions", regions=[])          # each region's solver in its entry
         for r, box in enumerate(scn.regions):
             idx = [q for q, a in enumerate(agents) if _inside(a.start, box)]
             G = np.array([g for g in (goals if goals is not None else []) if _inside(g, box)]).reshape(-1, 3)

@@ -109,7 +109,7 @@ class Rig:
 
     def mocap(self):
         """ATT_POS_MOCAP from the plant's truth with Vicon-class noise (3 mrad), as the bridge sends it."""
-        from microswarm.bridge.loopback.plant import exp_so3, rot_to_quat
+        from microswarm.rotations import exp_so3, rot_to_quat
         p = self.fleet.plant
         r = p.R[:1] @ exp_so3(0.003 * self.rng.standard_normal((1, 3)))
         self.send(self.codec.att_pos_mocap(self.fleet.time, p.pos[0], rot_to_quat(r)[0], to_vehicle=True))

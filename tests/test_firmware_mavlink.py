@@ -64,6 +64,13 @@ class Station:
         return self.send(self.mav.set_attitude_target_encode(0, target, 1, mask, list(q_ned), *rates,
                                                              thrust), i)
 
+    def fly(self):
+        """Arm, step, send a setpoint, step: the vehicle is flying."""
+        self.arm()
+        self.step()
+        self.setpoint(thrust=0.5)
+        self.step()
+
 
 def q_ned_of_enu(q_enu):
     """NED/FRD quaternion of an ENU/FLU one, from the matrices of docs/conventions.md."""
@@ -278,10 +285,7 @@ def test_flying_to_failsafe_at_0p2_s_and_back_on_setpoint():
 
 def test_failsafe_to_disarmed_at_1_s_motors_off():
     st = Station()
-    st.arm()
-    st.step()
-    st.setpoint(thrust=0.5)
-    st.step()
+    st.fly()
     k, s = run_until_change(st, RATE)
     k2, s2 = run_until_change(st, 2 * RATE)
     assert s2 == "disarmed" and k + k2 == RATE  # 1.0 s after the last setpoint
@@ -290,10 +294,7 @@ def test_failsafe_to_disarmed_at_1_s_motors_off():
 
 def test_flight_termination_latches_until_reset():
     st = Station()
-    st.arm()
-    st.step()
-    st.setpoint(thrust=0.5)
-    st.step()
+    st.fly()
     st.send(st.mav.command_long_encode(1, 1, mavlink.MAV_CMD_DO_FLIGHTTERMINATION, 0, 1, 0, 0, 0, 0, 0, 0))
     assert np.all(st.step() == 0) and st.state() == "terminated"
     st.arm()

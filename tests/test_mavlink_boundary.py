@@ -7,7 +7,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from scipy.spatial.transform import Rotation
 
 from microswarm.bridge import mavlink_boundary as mb
-from microswarm.bridge.control import matrix_from_quat, quat_from_matrix
+from microswarm.rotations import matrix_from_quat, quat_from_matrix
 from microswarm.bridge.telemetry import FW_STATES, VehicleTelemetry
 from microswarm.clock import VirtualClock
 

@@ -10,7 +10,7 @@ import time
 import numpy as np
 import pytest
 
-from microswarm.bridge.loopback.plant import quat_to_rot
+from microswarm.rotations import quat_to_rot
 from microswarm.clock import RealClock, VirtualClock
 from microswarm.mocap.natnet_server import NatNetServer
 from microswarm.mocap.sources import (LogReplaySource, MocapConnectError, MotionCaptureSource,

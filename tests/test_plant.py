@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 from microswarm.airframe import GRAVITY, load_airframe
-from microswarm.bridge.loopback.plant import (
-    Plant, exp_so3, ground_effect_factor, hover_std, quat_to_rot, rot_to_quat)
+from microswarm.bridge.loopback.plant import Plant, ground_effect_factor, hover_std
+from microswarm.rotations import exp_so3, quat_to_rot, rot_to_quat
 
 DT = 1.0 / 600.0
 AF = load_airframe()

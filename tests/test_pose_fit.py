@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from microswarm.bridge.loopback.plant import exp_so3, hat, quat_to_rot
+from microswarm.rotations import exp_so3, hat, quat_to_rot
 from microswarm.config import grid_layout
 from microswarm.mocap.markers import MarkerCloudModel, MarkerMocapSource, MarkerNoise, pattern_from_config
 from microswarm.mocap.pose_fit import (DEFAULT_PATTERN, FLIP, JUMP, TOO_FEW, PoseFitter, kabsch,

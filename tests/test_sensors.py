@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from microswarm.airframe import GRAVITY, load_airframe
-from microswarm.bridge.loopback.plant import Plant, exp_so3, quat_to_rot
+from microswarm.bridge.loopback.plant import Plant
+from microswarm.rotations import exp_so3, quat_to_rot
 from microswarm.bridge.loopback.sensors import Imu, ImuNoise, MocapModel, MocapNoise
 
 AF = load_airframe()

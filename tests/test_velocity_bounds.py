@@ -12,7 +12,7 @@ import types
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from microswarm.bridge.loopback.plant import exp_so3, quat_to_rot
+from microswarm.rotations import exp_so3, quat_to_rot
 from microswarm.bridge.loopback.sensors import MocapModel, MocapNoise
 from microswarm.mocap.node import MocapNode
 from microswarm.mocap.pose_bus import PoseBus

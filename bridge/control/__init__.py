@@ -1,6 +1,4 @@
 """Base-station control path: the position controller of paper 4.1 (eq. 5)."""
-from microswarm.bridge.control.position import (AttitudeCommand, PositionController, PositionGains,
-                                                 matrix_from_quat, quat_from_matrix)
+from microswarm.bridge.control.position import AttitudeCommand, PositionController, PositionGains
 
-__all__ = ["AttitudeCommand", "PositionController", "PositionGains", "matrix_from_quat",
-           "quat_from_matrix"]
+__all__ = ["AttitudeCommand", "PositionController", "PositionGains"]

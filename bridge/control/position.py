@@ -36,7 +36,7 @@ import numpy as np
 
 from microswarm.airframe import GRAVITY, Airframe
 from microswarm.bridge.reference import FlatState
-from microswarm.rotations import matrix_from_quat, quat_from_matrix  # noqa: F401 (re-exported)
+from microswarm.rotations import quat_from_matrix
 
 _A3 = np.array([0.0, 0.0, 1.0])
 
@@ -131,6 +131,8 @@ class PositionController:
         ki = np.asarray(self.gains.ki, float)
         with np.errstate(divide="ignore"):
             self._i_max = np.where(ki > 0, self.gains.i_limit / np.where(ki > 0, ki, 1.0), 0.0)
+        self._i_on = self._i_max > 0
+        self._tan_max_tilt = np.tan(self.gains.max_tilt)
 
     def reset(self, idx=None) -> None:
         """Clear the integral of vehicles idx (default all), e.g. on take-off."""
@@ -154,13 +156,14 @@ class PositionController:
         # tilt limit: keep the vertical part (>= 0), shorten the horizontal one
         Fz = np.maximum(F[:, 2], 0.0)
         h = np.linalg.norm(F[:, :2], axis=1)
-        h_max = Fz * np.tan(g.max_tilt)
+        h_max = Fz * self._tan_max_tilt
         tilt_limited = h > h_max
         scale = np.where(tilt_limited, h_max / np.where(h > 0, h, 1.0), 1.0)
         F = np.column_stack([F[:, :2] * scale[:, None], Fz])
         F_norm = np.linalg.norm(F, axis=1)
         ok = F_norm > 1e-9 * m * GRAVITY
-        b3 = np.where(ok[:, None], F / np.where(ok, F_norm, 1.0)[:, None], _A3)
+        F_safe = np.where(ok, F_norm, 1.0)
+        b3 = np.where(ok[:, None], F / F_safe[:, None], _A3)
 
         # eq. 5: u1 = F_des . b3 (measured b3), clamped to what the rotors give
         u1_raw = _dot(F, R[:, :, 2])
@@ -179,14 +182,14 @@ class PositionController:
 
         # flatness feed-forward of the body rates (M&K eq. 7-8; exact r, module docstring)
         j = ref.jerk
-        h_w = (m / np.where(ok, F_norm, 1.0))[:, None] * (j - _dot(b3, j)[:, None] * b3)
+        h_w = (m / F_safe)[:, None] * (j - _dot(b3, j)[:, None] * b3)
         h_w[~ok] = 0.0
         p = -_dot(h_w, b2)
         q = _dot(h_w, b1)
         r = (p * _dot(b3, x_c) + ref.yaw_rate * _dot(b2, y_c)) / _dot(b1, x_c)
 
         # integral with anti-windup: frozen while saturated, clamped to i_limit
-        grow = (~saturated)[:, None] & (self._i_max > 0)
+        grow = (~saturated)[:, None] & self._i_on
         self.integral = np.clip(self.integral + np.where(grow, e_p * dt, 0.0), -self._i_max, self._i_max)
 
         return AttitudeCommand(quat=quat_from_matrix(R_des), thrust=u1 / self.max_thrust,

@@ -73,8 +73,19 @@ class Link(abc.ABC):
 
     def recv_all(self) -> list[tuple[int, bytes]]:
         """Everything that has arrived by now, without waiting."""
+        if self._closed:
+            raise LinkError(f"{self.name}: recv on a closed link")
+        out = self._recv_ready()
+        if out:
+            self.stats.frames_received += len(out)
+            self.stats.bytes_received += sum(len(item[1]) for item in out)
+        return out
+
+    def _recv_ready(self) -> list[tuple[int, bytes]]:
+        """Every item that has arrived, without waiting; a link that can take them in one
+        batch overrides this (default: _recv_internal(0) until it has nothing)."""
         out = []
-        while (item := self.recv(0.0)) is not None:
+        while (item := self._recv_internal(0.0)) is not None:
             out.append(item)
         return out
 

@@ -20,7 +20,6 @@ import numpy as np
 
 from microswarm.bridge.links.base import Link
 from microswarm.clock import Clock
-from microswarm.errors import LinkError
 
 
 @dataclasses.dataclass(slots=True)
@@ -98,7 +97,10 @@ class RadioMedium:
     def take_for_vehicles(self, now: float) -> list[tuple[int, bytes]]:
         """Transmissions whose delivery time has come, as (channel, bytes); collided ones vanish."""
         k = bisect.bisect_right(self._keys, now)
-        due, self._down, self._keys = self._down[:k], self._down[k:], self._keys[k:]
+        if not k:                       # most 600 Hz ticks: nothing due
+            return []
+        due = self._down[:k]
+        del self._down[:k], self._keys[:k]
         for t in due:
             self._on_air[t.channel].remove(t)
         return [(t.channel, t.data) for t in due if not t.lost]
@@ -129,32 +131,6 @@ class LoopbackLink(Link):
         self.channels = list(channels)
         self._inbox: collections.deque = collections.deque()
 
-    def send(self, channel: int, data: bytes, slot: tuple[float, float] | None = None) -> None:
-        """Link.send, with the loopback's _send_internal inlined (the 100 Hz path)."""
-        if self._closed:
-            raise LinkError(f"{self.name}: send on a closed link")
-        stats = self.stats
-        if not self.medium.transmit(self.name, channel, data, slot):
-            stats.dropped_tx += 1
-        stats.frames_sent += 1
-        stats.bytes_sent += len(data)
-
-    def recv_all(self) -> list[tuple[int, bytes]]:
-        """Link.recv_all without a recv() per item: what is waiting, then what the medium
-        has for these channels until it has nothing more (the same items, the same counts)."""
-        if self._closed:
-            raise LinkError(f"{self.name}: recv on a closed link")
-        out = list(self._inbox)
-        self._inbox.clear()
-        medium, channels, clock = self.medium, self.channels, self.clock
-        while batch := medium.receive(channels, clock.now()):
-            out.extend(batch)
-        if out:
-            stats = self.stats
-            stats.frames_received += len(out)
-            stats.bytes_received += sum(len(item[1]) for item in out)
-        return out
-
     def _send_internal(self, channel: int, data: bytes, slot=None) -> None:
         if not self.medium.transmit(self.name, channel, data, slot):
             self.stats.dropped_tx += 1
@@ -165,3 +141,10 @@ class LoopbackLink(Link):
         if not self._inbox:
             self._inbox.extend(self.medium.receive(self.channels, self.clock.now()))
         return self._inbox.popleft() if self._inbox else None
+
+    def _recv_ready(self) -> list[tuple[int, bytes]]:
+        """What recv() left waiting, then everything the medium has due for these channels."""
+        out = list(self._inbox)
+        self._inbox.clear()
+        out += self.medium.receive(self.channels, self.clock.now())
+        return out

@@ -106,12 +106,15 @@ class FirmwareFleet:
     def tx(self, i: int) -> bytes:
         """All bytes vehicle i has queued to send (MAVLink v2 frames), emptying its buffer."""
         self._check(i)
-        out = bytearray()
-        while True:
-            k = self._lib.fw_tx(self._p, i, self._ptx, len(self._txbuf))
-            out += self._txbuf[:k].tobytes()
-            if k < len(self._txbuf):
-                return bytes(out)
+        n = len(self._txbuf)
+        k = self._lib.fw_tx(self._p, i, self._ptx, n)
+        if k < n:                       # always, while the buffer exceeds FW_TX_CAP: one copy
+            return self._txbuf[:k].tobytes()
+        out = bytearray(self._txbuf[:k])
+        while k == n:
+            k = self._lib.fw_tx(self._p, i, self._ptx, n)
+            out += self._txbuf[:k]
+        return bytes(out)
 
     def status(self, i: int) -> dict:
         """Vehicle i's fw_status_t as a dict (arrays as tuples; 'state_name' added)."""

@@ -36,7 +36,7 @@ import math
 import numpy as np
 
 from microswarm.airframe import GRAVITY, Airframe
-from microswarm.rotations import exp_so3, hat, quat_to_rot, rot_to_quat  # noqa: F401 (re-exported)
+from microswarm.rotations import exp_so3, rot_to_quat
 
 GROUND_DAMPING_TIME = 0.02   # [s] time constant with which the floor stops sliding and turning
 REORTHONORMALISE_EVERY = 64  # steps between Newton re-orthonormalisations of R

@@ -13,7 +13,8 @@ import math
 import numpy as np
 
 from microswarm.airframe import Airframe
-from microswarm.bridge.loopback.plant import Plant, exp_so3, rot_to_quat
+from microswarm.bridge.loopback.plant import Plant
+from microswarm.rotations import exp_so3, rot_to_quat
 
 IMU_RATE_HZ = 600.0    # firmware tick (paper 3.3)
 MOCAP_RATE_HZ = 100.0  # Vicon rate of the paper (sect. 3.3)

@@ -21,7 +21,7 @@ void att_ctrl_step(att_ctrl_t *self, const att_ctrl_in_t *in, att_ctrl_out_t *ou
         /* eq. 6: e_R = 1/2 (R_des^T R - R^T R_des)^vee */
         out->e_r = v3_scale(m3_vee(a), 0.5f);
         /* e_w = w - R^T R_des w_des: the feed-forward rate brought into the current body */
-        out->e_w = v3_sub(in->w, m3_vec(m3_transpose(r), m3_vec(r_des, in->w_des)));
+        out->e_w = v3_sub(in->w, m3_vec(b, in->w_des));
     }
     /* eq. 6: [u2, u3, u4] = -K_R e_R - K_w e_w */
     out->moments = v3_sub(v3_scale(v3_mul(in->gains.kr, out->e_r), -1.0f),

@@ -33,9 +33,10 @@ void estimator_init(estimator_t *self)
     self->mocap_age = 1e9f;
 }
 
-float estimator_accel_weight(vec3_t accel, float gate)
+/* Accelerometer weight for a reading of norm n: 1 at |n| = g, falling to 0 at
+ * |n - g| = gate g (in flight the reading is thrust/m, not gravity). */
+static float accel_weight_of_norm(float n, float gate)
 {
-    float n = v3_norm(accel);
     float w;
     if (!isfinite(n) || !(gate > 0.0f)) {
         return 0.0f;
@@ -69,7 +70,8 @@ static float wrap_pi(float a)
 void estimator_step(estimator_t *self, const estimator_in_t *in, estimator_out_t *out)
 {
     const estimator_gains_t *g = &in->gains;
-    float wa = estimator_accel_weight(in->accel, g->acc_gate);
+    float a_norm = v3_norm(in->accel);
+    float wa = accel_weight_of_norm(a_norm, g->acc_gate);
     vec3_t e = v3(0.0f, 0.0f, 0.0f);
     if (self->mocap_age < EST_MOCAP_FRESH_S) {
         wa *= g->acc_mocap;
@@ -81,22 +83,23 @@ void estimator_step(estimator_t *self, const estimator_in_t *in, estimator_out_t
         self->initialised = 1;
     }
     if (wa > 0.0f) {
-        vec3_t a_hat = v3_scale(in->accel, 1.0f / v3_norm(in->accel));
+        vec3_t a_hat = v3_scale(in->accel, 1.0f / a_norm);
         vec3_t v_hat = q_rotate_inv(self->q, v3(0.0f, 0.0f, 1.0f));
         e = v3_scale(v3_cross(a_hat, v_hat), wa);
     }
     if (v3_finite(in->gyro)) {
         self->bias = v3_sub(self->bias, v3_scale(e, g->ki * in->dt));
-        w = v3_add(v3_sub(in->gyro, self->bias), v3_scale(e, g->kp));
-        self->q = q_normalize(q_mul(self->q, q_from_rotvec(v3_scale(w, in->dt))));
         out->rates = v3_sub(in->gyro, self->bias);
+        w = v3_add(out->rates, v3_scale(e, g->kp));
+        self->q = q_normalize(q_mul(self->q, q_from_rotvec(v3_scale(w, in->dt))));
     } else {
         out->rates = v3(0.0f, 0.0f, 0.0f);
     }
 
     if (in->has_mocap && q_finite(in->q_mocap)) {
         /* twist about world z of the error rotation q_err = q_mocap (x) q^-1 */
-        quat_t q_err = q_mul(q_normalize(in->q_mocap), q_conj(self->q));
+        quat_t q_moc = q_normalize(in->q_mocap);
+        quat_t q_err = q_mul(q_moc, q_conj(self->q));
         float yaw_err = wrap_pi(2.0f * atan2f(q_err.z, q_err.w));
         vec3_t e_b = q_rotate_inv(self->q, v3(0.0f, 0.0f, yaw_err));
         vec3_t b3_est, b3_moc, axis;
@@ -104,7 +107,7 @@ void estimator_step(estimator_t *self, const estimator_in_t *in, estimator_out_t
         self->q = q_normalize(q_mul(q_about_z(g->k_yaw * yaw_err), self->q));
         self->bias = v3_sub(self->bias, v3_scale(e_b, g->ki_yaw));
         b3_est = q_rotate(self->q, v3(0.0f, 0.0f, 1.0f));
-        b3_moc = q_rotate(q_normalize(in->q_mocap), v3(0.0f, 0.0f, 1.0f));
+        b3_moc = q_rotate(q_moc, v3(0.0f, 0.0f, 1.0f));
         axis = v3_cross(b3_est, b3_moc);              /* |axis| = sin(angle) */
         s = v3_norm(axis);
         c = v3_dot(b3_est, b3_moc);

@@ -49,6 +49,5 @@ typedef struct {
 
 void estimator_init(estimator_t *self);
 void estimator_step(estimator_t *self, const estimator_in_t *in, estimator_out_t *out);
-float estimator_accel_weight(vec3_t accel, float gate);
 
 #endif

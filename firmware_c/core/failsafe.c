@@ -18,7 +18,6 @@ fs_output_t failsafe_output(fw_state_t state)
 
 void failsafe_step(failsafe_t *self, const failsafe_in_t *in, failsafe_out_t *out)
 {
-    out->arm_refused = 0;
     /* age saturates instead of wrapping, so a long-disarmed vehicle cannot time "in" */
     if (in->setpoint) {
         self->age_ticks = 0;
@@ -30,7 +29,7 @@ void failsafe_step(failsafe_t *self, const failsafe_in_t *in, failsafe_out_t *ou
         self->state = FW_STATE_TERMINATED;
     }
     if (self->state == FW_STATE_TERMINATED) {
-        out->arm_refused = in->arm;
+        /* latched: arm and disarm are ignored (mav_adapter NACKs the arm) */
     } else if (in->disarm) {
         self->state = FW_STATE_DISARMED;
     } else if (in->arm && self->state == FW_STATE_DISARMED) {

@@ -48,7 +48,6 @@ typedef enum {
 typedef struct {
     fw_state_t state;
     fs_output_t output;
-    int arm_refused;       /* an arm request was refused (terminated) */
 } failsafe_out_t;
 
 void failsafe_init(failsafe_t *self);

@@ -64,7 +64,7 @@ static void test_termination_latches(int *fails)
     step_with(&fs, 0, 0, 1, 1, &o);
     CHECK(o.state == FW_STATE_TERMINATED && o.output == FS_OUT_OFF);
     step_with(&fs, 1, 0, 0, 1, &o);
-    CHECK(o.state == FW_STATE_TERMINATED && o.arm_refused);
+    CHECK(o.state == FW_STATE_TERMINATED && o.output == FS_OUT_OFF);
     step_with(&fs, 0, 1, 0, 0, &o);
     CHECK(o.state == FW_STATE_TERMINATED);
     failsafe_init(&fs);

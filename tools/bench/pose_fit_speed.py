@@ -15,7 +15,7 @@ import time
 
 import numpy as np
 
-from microswarm.bridge.loopback.plant import exp_so3, quat_to_rot
+from microswarm.rotations import exp_so3, quat_to_rot
 from microswarm.config import grid_layout
 from microswarm.mocap.markers import MarkerCloudModel, MarkerNoise
 from microswarm.mocap.pose_fit import PoseFitter
