@@ -360,3 +360,66 @@ class Dashboard:
             self._thread = None
         self._draw()
         self._live.stop()
+
+
+def _dashboard_main(snapshots, refresh_hz: float) -> None:
+    """Entry point of :class:`DashboardProcess`'s child: draw what arrives until None."""
+    import queue
+    import signal
+    signal.signal(signal.SIGINT, signal.SIG_IGN)     # Ctrl-C is the daemon's to handle
+    with Dashboard(refresh_hz=refresh_hz) as dash:
+        while True:
+            try:
+                status = snapshots.get(timeout=1.0)
+            except queue.Empty:
+                continue
+            if status is None:
+                return
+            dash.update(status)
+
+
+class DashboardProcess:
+    """The same live view, rendered and drawn in a process of its own, so that neither its
+    CPU nor the GIL is taken from the daemon's loop.  :meth:`update` pickles the snapshot
+    onto a queue of one and never blocks: a snapshot that finds the queue full replaces
+    nothing and is dropped (the view is a few Hz; the next one comes soon).  On exit the
+    final snapshot is drawn and the terminal released."""
+
+    FINAL_TIMEOUT = 3.0   # [s] to hand over the final snapshot and let the child draw it
+
+    def __init__(self, refresh_hz: float = 4.0):
+        import multiprocessing as mp
+        ctx = mp.get_context("spawn")       # a clean interpreter, whatever threads the daemon has
+        self._queue = ctx.Queue(maxsize=1)
+        self._process = ctx.Process(target=_dashboard_main, args=(self._queue, refresh_hz),
+                                    name="microswarm-dashboard", daemon=True)
+        self.dropped = 0                     # snapshots not handed over (the child was busy)
+
+    def update(self, status: FlightStatus) -> None:
+        import queue
+        try:
+            self._queue.put_nowait(status)
+        except queue.Full:
+            self.dropped += 1
+
+    def __enter__(self) -> DashboardProcess:
+        self._process.start()
+        return self
+
+    def final(self, status: FlightStatus) -> None:
+        """The snapshot to draw last, when the view closes."""
+        self._final = status
+
+    def __exit__(self, *exc_info) -> None:
+        import queue
+        deadline = time.monotonic() + self.FINAL_TIMEOUT
+        final = getattr(self, "_final", None)
+        for item in ([final] if final is not None else []) + [None]:     # None: draw, release, exit
+            try:
+                self._queue.put(item, timeout=max(0.01, deadline - time.monotonic()))
+            except queue.Full:
+                break
+        self._process.join(timeout=max(0.1, deadline - time.monotonic()))
+        if self._process.is_alive():
+            self._process.terminate()
+        self._queue.close()

@@ -108,6 +108,8 @@ def run_fly(args) -> int:
         fleet, medium, links = build_loopback(cfg, af, clock, rng)
         sup = Supervisor(cfg, af, clock, links, fleet=fleet, scenario=scenario, log=log,
                          gains=gains_from(cfg, af), on_status=status, commands=server)
+    elif not args.fast:
+        return _fly_with_sim_process(args, cfg, af, clock, scenario, log, server)
     else:
         from microswarm.bridge.supervisor import ProcessSupervisor
         fleet = loopback_fleet(cfg, af, rng)
@@ -123,15 +125,16 @@ def run_fly(args) -> int:
             server.close()
 
 
-def _fly(sup, args, log, medium) -> int:
-    """Run the supervisor to the end (or an interrupt), close the log, print the summary."""
+def _fly(sup, args, log, medium, after=None) -> int:
+    """Run the supervisor to the end (or an interrupt), close the log, print the summary.
+    ``after(summary)`` may add to the summary before the log is closed."""
     wall0 = time.monotonic()
     interrupted = False
     previous = signal.signal(signal.SIGTERM, _raise_interrupt)
     dashboard = None
-    if not args.headless:       # the default view: the terminal dashboard, fed at 5 Hz
-        from microswarm.bridge.dashboard import Dashboard
-        dashboard = Dashboard()
+    if not args.headless:       # the default view: the terminal dashboard, fed at 5 Hz, in its own process
+        from microswarm.bridge.dashboard import DashboardProcess
+        dashboard = DashboardProcess()
         dashboard.__enter__()
         sup.on_status = dashboard.update
     try:
@@ -141,9 +144,11 @@ def _fly(sup, args, log, medium) -> int:
         summary = {**sup.summary(), "interrupted": True}
     finally:
         if dashboard is not None:
-            dashboard.update(sup.status())           # the last view is the end of the flight
+            dashboard.final(sup.status())            # the last view is the end of the flight
             dashboard.__exit__(None, None, None)
         signal.signal(signal.SIGTERM, previous)
+        if after is not None:
+            after(summary)
         if log is not None:
             log.close(summary)
         sup.close()
@@ -154,6 +159,107 @@ def _fly(sup, args, log, medium) -> int:
     if interrupted:
         return 1
     return 0 if all(v["state"] == "disarmed" for v in summary["vehicles"].values()) else 1
+
+
+class SimProcess:
+    """The loopback world of a real-time ``fly --sim N`` in a process of its own
+    (``bridge/sim_server.py``): vehicles on UDP ports, mocap as a NatNet server, the daemon
+    reaching both as it reaches hardware.  A context manager; raises RuntimeError if the
+    simulator cannot start."""
+
+    START_TIMEOUT = 60.0   # [s] to import, build the fleet and bind its ports (a loaded machine)
+
+    def __init__(self, cfg: Config, airframe, host: str = "127.0.0.1"):
+        import multiprocessing as mp
+        from microswarm.bridge.sim_server import sim_process_main
+        ctx = mp.get_context("fork")            # before any worker or mocap thread starts
+        self._conn, child = ctx.Pipe(duplex=False)
+        self._stop = ctx.Event()
+        self.process = ctx.Process(target=sim_process_main, name="microswarm-sim", daemon=True,
+                                   args=(cfg, airframe, host, child, self._stop, int(time.time_ns() % 2**32)))
+        self.process.start()
+        child.close()
+        if not self._conn.poll(self.START_TIMEOUT):
+            self.close()
+            raise RuntimeError(f"the simulator process did not start within {self.START_TIMEOUT:g} s")
+        try:
+            info = self._conn.recv()
+        except EOFError:
+            self.close()
+            raise RuntimeError(f"the simulator process exited (status {self.process.exitcode}) before it started") from None
+        if "error" in info:
+            self.close()
+            raise RuntimeError(f"the simulator could not bind its ports: {info['error']}")
+        self.host, self.udp_base, self.natnet_port = host, info["udp_base"], info["natnet_port"]
+        self.scheduling = info.get("scheduling")
+        self.figures: dict = {}
+
+    def addresses(self, cfg: Config) -> dict:
+        """sysid -> (host, port) of each vehicle's UDP endpoint."""
+        return {v.sysid: (self.host, self.udp_base + v.sysid - 1) for v in cfg.vehicles}
+
+    def close(self) -> None:
+        """Stop the world (bounded: a few seconds at worst) and keep its figures."""
+        self._stop.set()
+        self.process.join(timeout=5.0)
+        if self.process.is_alive():
+            self.process.terminate()
+            self.process.join(timeout=2.0)
+        try:
+            while self._conn.poll(0):
+                self.figures = self._conn.recv()
+        except (EOFError, OSError):
+            pass
+        self._conn.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def _fly_with_sim_process(args, cfg: Config, af, clock, scenario, log, server) -> int:
+    """Real-time loopback: the simulator in its own process, the daemon as on hardware (UDP
+    links, NatNet mocap through libmotioncapture, worker processes)."""
+    from microswarm.bridge.supervisor import ProcessSupervisor
+    from microswarm.mocap.sources import MotionCaptureSource, MocapError
+    sched = _apply_daemon_scheduling(cfg)
+    sim = SimProcess(cfg, af)
+    source = sup = None
+    try:
+        try:
+            source = MotionCaptureSource("optitrack", sim.host, {f"vehicle{v.sysid}": i for i, v in
+                                                                 enumerate(cfg.vehicles)},
+                                         clock, connect_timeout=max(10.0, cfg["mocap"]["connect_timeout"]),
+                                         n=len(cfg.vehicles), latency_s=cfg["sim"]["mocap_latency"],
+                                         port_command=sim.natnet_port)
+        except MocapError as exc:
+            print(f"microswarm fly: simulator mocap: {exc}", file=sys.stderr)
+            return 1
+        sup = ProcessSupervisor(cfg, af, clock, sim.addresses(cfg), mocap_source=source, scenario=scenario,
+                                log_dir=log.dir if log else None, gains=gains_from(cfg, af), commands=server)
+        sup.scheduling = {"supervisor": sched, "sim": sim.scheduling}
+        return _fly(sup, args, log, None, after=lambda summary: summary.update(sim=_sim_figures(sim)))
+    finally:
+        if source is not None:
+            source.close()
+        sim.close()
+        if server is not None:
+            server.close()
+        if sup is None and log is not None:
+            log.close()
+
+
+def _sim_figures(sim: SimProcess) -> dict:
+    sim.close()
+    return sim.figures
+
+
+def _apply_daemon_scheduling(cfg: Config) -> dict:
+    from microswarm.bridge import scheduling
+    d = cfg["daemon"]
+    return scheduling.apply(d["cpus"], d["realtime"], d["nice"])
 
 
 def run_fly_hardware(args) -> int:
@@ -193,9 +299,11 @@ def run_fly_hardware(args) -> int:
     scenario = Scenario(args.scenario, args.duration, cfg["flight"], cfg["layout"]["hover_height"])
     sup = None
     try:
+        sched = _apply_daemon_scheduling(cfg)
         sup = ProcessSupervisor(cfg, af, clock, {v.sysid: v.udp_address for v in cfg.vehicles}, mocap_source=source,
                                 scenario=scenario, log_dir=log.dir if log else None, gains=gains_from(cfg, af),
                                 commands=server)
+        sup.scheduling = {"supervisor": sched}
         return _fly(sup, args, log, None)
     finally:
         source.close()

@@ -6,13 +6,18 @@ and every MAVLink tool read it as it is.  Records are buffered per vehicle and
 written with one ``os.write`` of whole records at most every ``flush_interval`` of
 flight time (50 ms), so a daemon killed with SIGKILL leaves files that read back
 to within the last 100 ms and never end inside a record written by a whole write.
+With ``background=True`` (the real-time workers) the writes happen in a writer
+thread: the tick only copies its buffers and hands them over, so nothing on the
+pose-to-setpoint path waits for the disk.
 """
 from __future__ import annotations
 
 import datetime as _dt
 import json
 import os
+import queue
 import struct
+import threading
 from pathlib import Path
 
 from microswarm import __version__
@@ -28,11 +33,13 @@ def default_log_dir(base: str | Path = "flights") -> Path:
 
 
 class FlightLog:
-    """Writes one flight's log as the flight goes.  Not thread-safe: one writer per process."""
+    """Writes one flight's log as the flight goes.  Not thread-safe: one caller per process
+    (with ``background``, one caller and the log's own writer thread)."""
 
-    def __init__(self, directory: str | Path, manifest: dict | None, sysids, flush_interval: float = 0.05):
-        """``manifest`` None: only the tlogs of ``sysids`` (a group node process; the
-        supervisor writes the manifest)."""
+    def __init__(self, directory: str | Path, manifest: dict | None, sysids, flush_interval: float = 0.05,
+                 background: bool = False):
+        """``manifest`` None: only the tlogs of ``sysids`` (a worker process; the
+        supervisor writes the manifest).  ``background``: write in a thread of its own."""
         self.dir = Path(directory)
         parent = self.dir.resolve().parent
         if not parent.is_dir():
@@ -53,6 +60,13 @@ class FlightLog:
         self._closed = False
         self._last_flush = None
         self.bytes_written = 0
+        self.write_error: OSError | None = None     # the first failed write (the writer thread's)
+        self._queue: queue.SimpleQueue | None = None
+        self._writer: threading.Thread | None = None
+        if background:
+            self._queue = queue.SimpleQueue()
+            self._writer = threading.Thread(target=self._write_behind, name="flight-log", daemon=True)
+            self._writer.start()
 
     def _write_manifest(self) -> None:
         tmp = self.dir / "manifest.json.tmp"
@@ -82,11 +96,36 @@ class FlightLog:
             self._last_flush = flight_time
 
     def flush(self) -> None:
+        """Write out every buffer (with ``background``: hand copies to the writer thread)."""
+        if self._queue is None:
+            for sysid, buf in self._buf.items():
+                if buf:
+                    self._write(self._fd[sysid], buf)
+                    buf.clear()
+            return
+        batch = []
         for sysid, buf in self._buf.items():
             if buf:
-                os.write(self._fd[sysid], buf)
-                self.bytes_written += len(buf)
+                batch.append((self._fd[sysid], bytes(buf)))
                 buf.clear()
+        if batch:
+            self._queue.put(batch)
+
+    def _write(self, fd: int, data) -> None:
+        view = memoryview(data)
+        try:
+            while view:
+                view = view[os.write(fd, view):]
+        except OSError as exc:
+            if self.write_error is None:
+                self.write_error = exc
+            return
+        self.bytes_written += len(data)
+
+    def _write_behind(self) -> None:
+        while (batch := self._queue.get()) is not None:
+            for fd, data in batch:
+                self._write(fd, data)
 
     def close(self, summary: dict | None = None) -> None:
         """Write what is buffered, close the tlogs and add ``ended_at`` (and a summary) to the manifest."""
@@ -94,6 +133,9 @@ class FlightLog:
             return
         self._closed = True
         self.flush()
+        if self._writer is not None:       # everything handed over is on disk before the files close
+            self._queue.put(None)
+            self._writer.join()
         for fd in self._fd.values():
             os.close(fd)
         self._fd = {}

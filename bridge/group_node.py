@@ -1,11 +1,14 @@
-"""A group node: the position control of one group of vehicles and its radio module(s).
+"""A group node: the position control of one or more groups of vehicles and their radio modules.
 
 The paper's control node (section 6.1, Fig. 10): it reads its vehicles' poses from
-the pose bus, runs their position controllers (eq. 5, one numpy pass for the group),
-and drives its radio module(s).  One node per group; nodes run in one process
-(virtual time, deterministic) or each in its own OS process (``bridge/supervisor.py``).
-Nothing here depends on how the node is hosted: it sees a clock, a pose bus, its
-radio modules and a stream of commands.
+the pose bus, runs their position controllers (eq. 5, one numpy pass over every
+vehicle it hosts), and drives its groups' radio modules.  A group stays the unit of
+command targeting, of radio and of status; a node may host several groups so that
+one worker process ticks them in one batched pass (``bridge/node_process.py``).
+Nodes run in one process (virtual time, deterministic: one node per group) or in a
+pool of worker processes (real time: one node per worker).  Nothing here depends on
+how the node is hosted: it sees a clock, a pose bus, its radio modules and a stream
+of commands.
 
 One tick (100 Hz):
 
@@ -14,8 +17,11 @@ One tick (100 Hz):
    a few times a second, sent to the vehicle (its estimator corrects yaw with it);
 3. commands (take-off, land, go-to, hold, trajectory, arm, disarm, emergency stop)
    are applied; each vehicle's flight state advances, read from its telemetry;
-4. host failsafes: unseen by mocap for 100 ms: level, slowly descending attitude;
-   for 1 s: disarmed; telemetry silent for 0.5 s: link lost; out of the room: land;
+4. host failsafes: unseen by mocap for 100 ms: level, slowly descending attitude,
+   and back to its task when poses return ("mocap back after N ms"); for 1 s:
+   disarmed; a vehicle that has not yet left the floor is never put in failsafe
+   (it idles on the floor, and is disarmed after 1 s); telemetry silent for 0.5 s:
+   link lost; out of the room: land;
 5. the controller runs once for every vehicle; each vehicle's SET_ATTITUDE_TARGET
    is offered to its module, which sends it in the vehicle's slot of the hop cycle;
    the reference goes to the log as POSITION_TARGET_LOCAL_NED.
@@ -47,6 +53,7 @@ FAILSAFE_THRUST = 0.97       # x hover thrust: a slow descent (about 0.3 m/s^2) 
 ESTOP_REPEAT = 1.0           # [s] flight termination repeated until acknowledged, at most this long
 ROOM_MARGIN = 0.05           # [m] beyond the room's bounds by this much: land
 GCS_HEARTBEAT = 1.0          # [s] between the base station's HEARTBEATs to each vehicle
+AIRBORNE_HEIGHT = 0.05       # [m] above its start height a taking-off vehicle counts as airborne
 FLYING = ("taking off", "flying", "landing", "failsafe")   # states in which setpoints go out
 _ARMED_OR_FLYING = ("armed",) + FLYING
 
@@ -98,6 +105,10 @@ class VehicleSession:
         self.link_lost = False
         self.out_of_room = False
         self.last_gcs_heartbeat = -math.inf
+        self.airborne = False            # has left the floor since it was armed (host failsafe applies)
+        self.floor_z = 0.0               # [m] its height when told to take off
+        self.failsafe_from: str | None = None   # the state a host mocap failsafe interrupted
+        self.blind_since: float | None = None   # flight time the host mocap failsafe began
         self.log_buf: bytearray | None = None   # this vehicle's tlog buffer (set by the node)
 
 
@@ -112,6 +123,9 @@ class GroupNode:
         self.dt = 1.0 / settings.rate_hz
         self.vehicles = [VehicleSession(s, i, modules[s.radio_module], clock) for i, s in enumerate(specs)]
         self.by_sysid = {v.sysid: v for v in self.vehicles}
+        self.groups: dict[str, list[VehicleSession]] = {}      # hosted groups, in layout order
+        for v in self.vehicles:
+            self.groups.setdefault(v.spec.group or name, []).append(v)
         self.by_channel = {(v.spec.radio_module, v.channel): v for v in self.vehicles}
         n = len(self.vehicles)
         self.controller = PositionController(airframe, n, gains)
@@ -119,6 +133,12 @@ class GroupNode:
         self.vel = np.zeros((n, 3))
         self.R = np.broadcast_to(np.eye(3), (n, 3, 3)).copy()
         self.seen = np.full(n, -np.inf)               # t_sample of the latest valid pose
+        # The node's own stalls (a tick more than two periods after the one before: the host
+        # did not run it) are not mocap loss: their time, summed in `stalled`, is not counted
+        # against a vehicle's mocap (see unseen()), so a paused host raises no failsafe of its own.
+        self.stalled = 0.0                            # [s] summed excess of late ticks
+        self.seen_stalled = np.zeros(n)               # `stalled` when each vehicle's pose was seen
+        self._t_prev: float | None = None
         self.pose_pub = np.full(n, np.nan)            # time.monotonic() the pose bus got that pose
         self._pose_pub = self.pose_pub.tolist()
         self.latency = collections.deque(maxlen=20000)  # pose on the bus -> setpoint handed to the link [s]
@@ -145,7 +165,7 @@ class GroupNode:
         if target in (None, "all"):
             return list(self.vehicles)
         if "group" in target:
-            return list(self.vehicles) if target["group"] == self.name else []
+            return list(self.groups.get(target["group"], ()))
         return [self.by_sysid[s] for s in target.get("vehicles", []) if s in self.by_sysid]
 
     def command(self, cmd: dict) -> None:
@@ -162,6 +182,8 @@ class GroupNode:
                 dur = cmd.get("duration", self.settings.takeoff_time)
                 floor = np.array([self.pos[i][0], self.pos[i][1], min(self.pos[i][2], 0.0)])
                 self._set_reference(v, ref_mod.take_off(floor, h, t, duration=dur), "taking off")
+                v.airborne, v.failsafe_from, v.blind_since = False, None, None
+                v.floor_z = float(self.pos[i][2])
                 self.controller.reset(np.array([i]))
             elif kind == "land" and v.state in FLYING:
                 dur = cmd.get("duration", self.settings.land_time)
@@ -200,7 +222,9 @@ class GroupNode:
     def tick(self, t: float, commands=()) -> None:
         """One 100 Hz tick at flight time t [s]; never blocks."""
         w0 = time.perf_counter()
-        self.t = t
+        if self._t_prev is not None and t - self._t_prev > 2.0 * self.dt:
+            self.stalled += t - self._t_prev - self.dt
+        self._t_prev = self.t = t
         # the flight clock now, once a tick: time_boot_ms of the setpoints and the stamp of
         # every log record of this tick (the wall clock in real time, start + virtual time with --fast)
         clock = self.clock
@@ -240,6 +264,7 @@ class GroupNode:
             self.vel[idx] = p.vel[idx]
             self.R[idx] = matrix_from_quat(p.quat[idx])
             self.seen[idx] = p.t_sample[idx]
+            self.seen_stalled[idx] = self.stalled
             self.pose_pub[idx] = p.t_pub[idx]
             self._pose_pub = self.pose_pub.tolist()       # the same, as floats, for _on_sent
             every = 1.0 / self.settings.mocap_to_vehicle_hz if self.settings.mocap_to_vehicle_hz > 0 else math.inf
@@ -262,7 +287,7 @@ class GroupNode:
     def _sequence(self, t: float) -> None:
         st = self.settings
         outside = self._outside_room(self.pos).tolist()
-        seen = self.seen.tolist()           # not changed in this loop
+        unseen_all = self.unseen(t).tolist()   # not changed in this loop
         for v in self.vehicles:
             tm, i = v.tm, v.index
             if v.estop_until is not None:
@@ -284,14 +309,17 @@ class GroupNode:
                 v.link_lost = False
                 self._event(v, "link back")
             if v.state in FLYING:
-                unseen = t - seen[i]
+                unseen = unseen_all[i]
                 # Fix (found by tests/test_failsafes.py): fire once, not again on every tick
                 # while the disarm is pending; re-firing logged one event per tick and reset
                 # cmd_tries/cmd_sent_at, so the disarm was re-sent every tick and the arm
                 # timeout and retry limit never applied.
                 if unseen > MOCAP_DISARM and v.want_armed is not False:
                     self._event(v, f"unseen by mocap for {MOCAP_DISARM} s: disarming")
-                    v.state, v.want_armed, v.cmd_tries, v.cmd_sent_at = "failsafe", False, 0, None
+                    v.state = "failsafe" if v.airborne else v.state
+                    v.want_armed, v.cmd_tries, v.cmd_sent_at, v.failsafe_from = False, 0, None, None
+                if not v.airborne and self.pos[i][2] > v.floor_z + AIRBORNE_HEIGHT and unseen <= MOCAP_FAILSAFE:
+                    v.airborne = True
                 if not v.out_of_room and outside[i]:
                     v.out_of_room = True
                     self._event(v, "left the room's bounds: landing")
@@ -349,6 +377,11 @@ class GroupNode:
         else:
             v.module.queue(v.channel, v.codec.terminate())
 
+    def unseen(self, t: float) -> np.ndarray:
+        """(n,) [s] how long each vehicle has been unseen by mocap at flight time t, less the
+        time this node itself was stalled meanwhile (-inf seen: inf)."""
+        return (t - self.seen) - (self.stalled - self.seen_stalled)
+
     def _outside_room(self, p) -> np.ndarray:
         """(n,) True where a position (n, 3) is beyond the room's walls or ceiling."""
         lo, hi = np.asarray(self.settings.room_min), np.asarray(self.settings.room_max)
@@ -362,13 +395,15 @@ class GroupNode:
             return
         cmd = self.controller.update(self.pos, self.vel, self.R, ref, self.dt)
         quat, rates, thrust = cmd.quat, cmd.body_rates, cmd.thrust
-        blind = t - self.seen > MOCAP_FAILSAFE
+        blind = self.unseen(t) > MOCAP_FAILSAFE
         if blind.any():                     # host failsafe: level at the last heading, sink slowly
             quat, rates, thrust = quat.copy(), rates.copy(), thrust.copy()
             yaw = np.arctan2(self.R[blind, 1, 0], self.R[blind, 0, 0])
             quat[blind] = np.stack([np.cos(yaw / 2), 0 * yaw, 0 * yaw, np.sin(yaw / 2)], axis=1)
             rates[blind] = 0.0
-            thrust[blind] = FAILSAFE_THRUST * self.airframe.hover_thrust_normalised
+            airborne = np.array([v.airborne for v in self.vehicles])
+            # on the floor: idle (level, no thrust) rather than a descent it cannot make
+            thrust[blind] = np.where(airborne[blind], FAILSAFE_THRUST * self.airframe.hover_thrust_normalised, 0.0)
         # NED/FRD for the whole group in one pass (the MAVLink boundary), then one frame each
         q_ned = quat_enu_flu_to_ned_frd(quat).tolist()
         w_frd = flu_to_frd(rates).tolist()
@@ -382,12 +417,31 @@ class GroupNode:
             rows = ((v, blind[i], q_ned[i], w_frd[i], thrust[i], p_ned[i], v_ned[i], a_ned[i])
                     for v in active for i in (v.index,))
         for v, b, q, w, th, pp, vv, aa in rows:
-            if b and v.state != "failsafe":
-                v.state = "failsafe"
-                self._event(v, f"unseen by mocap for {1e3 * MOCAP_FAILSAFE:.0f} ms: level, descending")
+            if b or v.failsafe_from is not None:
+                self._mocap_failsafe(v, b, t)
             setpoint, frame = v.codec.control_frames(q, w, th, pp, vv, aa, ms)
             v.module.submit_setpoint(v.channel, setpoint, t)
             self._log(v, frame)
+
+    def _mocap_failsafe(self, v: VehicleSession, blind: bool, t: float) -> None:
+        """Host failsafe state of a vehicle in flight that the mocap does not see (``blind``),
+        or that it sees again: failsafe on entry (airborne vehicles only), back to the
+        interrupted state when poses return, unless the 1 s disarm has begun."""
+        if blind and v.blind_since is None:
+            v.blind_since = t
+            if not v.airborne:
+                self._event(v, f"unseen by mocap for {1e3 * MOCAP_FAILSAFE:.0f} ms before lift-off: idling")
+            elif v.state != "failsafe":
+                v.failsafe_from, v.state = v.state, "failsafe"
+                self._event(v, f"unseen by mocap for {1e3 * MOCAP_FAILSAFE:.0f} ms: level, descending")
+        elif not blind and v.blind_since is not None:
+            gone = t - v.blind_since + MOCAP_FAILSAFE
+            v.blind_since = None
+            if v.failsafe_from is not None and v.state == "failsafe" and v.want_armed is not False:
+                v.state, v.failsafe_from = v.failsafe_from, None
+                self._event(v, f"mocap back after {1e3 * gone:.0f} ms: {v.state}")
+            elif v.want_armed is not False:
+                self._event(v, f"mocap back after {1e3 * gone:.0f} ms")
 
     # --- logging and status ---------------------------------------------------------------
     def _on_sent(self, channel: int, frames: list, t_slot: float, module: str, with_setpoint: bool) -> None:
@@ -422,39 +476,47 @@ class GroupNode:
         self.events.append(Event(self.t, f"vehicle {v.sysid}", text))
         self._log(v, v.codec.statustext(text))
 
-    def status(self) -> GroupStatus:
-        """A snapshot for the dashboard (a few Hz, off the control path)."""
+    def status(self) -> list[GroupStatus]:
+        """A snapshot of each hosted group, for the dashboard (a few Hz, off the control path)."""
         t = self.t
         ref = self.ref_now
         err = (self.pos - ref.pos) if ref is not None else np.full_like(self.pos, np.nan)
         flying = np.array([v.state in FLYING for v in self.vehicles])
-        e_f = err[flying].mean(axis=0) if flying.any() else None        # eq. 10: formation error
-        e_l = (np.linalg.norm(err[flying] - e_f, axis=1).max()) if flying.any() else None
-        out = []
-        for v in self.vehicles:
-            i = v.index
-            stats = v.module.stats[v.channel]
-            seen = np.isfinite(self.seen[i])
-            out.append(VehicleStatus(
-                sysid=v.sysid, group=self.name, radio_module=v.spec.radio_module, channel=v.channel,
-                state=v.state, fw_state=v.tm.fw_state,
-                pos=tuple(float(x) for x in self.pos[i]) if seen else None,
-                error_m=float(np.linalg.norm(err[i])) if seen and v.state in FLYING else None,
-                setpoint_hz=stats.rate(stats.sent_times, t), telemetry_hz=stats.rate(stats.rx_times, t),
-                loss=v.tm.loss_ratio,
-                setpoint_age_ms=1e3 * stats.last_age if math.isfinite(stats.last_age) else None,
-                battery=v.tm.battery_remaining, link_lost=v.link_lost,
-                tracking_lost=bool(seen and t - self.seen[i] > MOCAP_FAILSAFE)))
         cpu, wall = time.process_time() - self._cpu0[0], time.monotonic() - self._cpu0[1]
-        return GroupStatus(self.name, out,
-                           float(np.linalg.norm(e_f)) if e_f is not None else None,
-                           float(e_l) if e_l is not None else None,
-                           float(np.median(self._tick_ms)) if self._tick_ms else 0.0,
-                           100.0 * cpu / wall if wall > 0 else 0.0, t, latency_percentiles(self.latency))
+        tick_ms = float(np.median(self._tick_ms)) if self._tick_ms else 0.0
+        cpu_percent = 100.0 * cpu / wall if wall > 0 else 0.0
+        latency = latency_percentiles(self.latency)
+        unseen = self.unseen(t)
+        out = []
+        for group, members in self.groups.items():
+            rows = np.array([v.index for v in members])
+            fly = rows[flying[rows]]
+            e_f = err[fly].mean(axis=0) if len(fly) else None        # eq. 10: formation error
+            e_l = np.linalg.norm(err[fly] - e_f, axis=1).max() if len(fly) else None
+            out.append(GroupStatus(group, [self._vehicle_status(v, err, unseen, t) for v in members],
+                                   float(np.linalg.norm(e_f)) if e_f is not None else None,
+                                   float(e_l) if e_l is not None else None,
+                                   tick_ms, cpu_percent, t, latency, node=self.name))
+        return out
+
+    def _vehicle_status(self, v: VehicleSession, err: np.ndarray, unseen: np.ndarray, t: float) -> VehicleStatus:
+        i = v.index
+        stats = v.module.stats[v.channel]
+        seen = np.isfinite(self.seen[i])
+        return VehicleStatus(
+            sysid=v.sysid, group=v.spec.group or self.name, radio_module=v.spec.radio_module, channel=v.channel,
+            state=v.state, fw_state=v.tm.fw_state,
+            pos=tuple(float(x) for x in self.pos[i]) if seen else None,
+            error_m=float(np.linalg.norm(err[i])) if seen and v.state in FLYING else None,
+            setpoint_hz=stats.rate(stats.sent_times, t), telemetry_hz=stats.rate(stats.rx_times, t),
+            loss=v.tm.loss_ratio,
+            setpoint_age_ms=1e3 * stats.last_age if math.isfinite(stats.last_age) else None,
+            battery=v.tm.battery_remaining, link_lost=v.link_lost,
+            tracking_lost=bool(seen and unseen[i] > MOCAP_FAILSAFE))
 
     def summary(self) -> dict:
         return {str(v.sysid): {
-            "group": self.name, "state": v.state, "setpoints": v.setpoints,
+            "group": v.spec.group or self.name, "state": v.state, "setpoints": v.setpoints,
             "max_setpoint_gap_s": round(v.max_setpoint_gap, 4), "telemetry_frames": v.tm.frames,
             "telemetry_lost": v.tm.lost, "mocap_used": v.mocap_used,
             "setpoints_superseded": v.module.stats[v.channel].superseded} for v in self.vehicles}

@@ -1,18 +1,23 @@
-"""Group nodes as OS processes (paper 6.1: one control node per group).
+"""Group nodes in a pool of worker processes (paper 6.1: a control node per group, hosted).
 
-Each node process builds its own radio links (UDP to the vehicles: real sockets),
-attaches to the pose bus in shared memory by name, writes the tlogs of its own
-vehicles and runs the same :class:`~microswarm.bridge.group_node.GroupNode` as the
-in-process mode.  The supervisor talks to it through a command queue and a status
-queue, both off the 100 Hz path.
+The groups are shared out over a bounded pool of workers (:func:`assign_workers`, by
+default one per CPU the daemon may use); each worker is one OS process that hosts
+one :class:`~microswarm.bridge.group_node.GroupNode` over all of its groups, so a
+tick is one batched pass (one controller call, one codec call, one log write) for
+all of them.  A worker builds its own radio links (UDP to the vehicles: real
+sockets), attaches to the pose bus in shared memory by name and writes the tlogs of
+its own vehicles (behind the tick, in a writer thread).  The supervisor talks to it
+through a command queue and a status queue, both off the 100 Hz path.
 
-Time: a node ticks when the supervisor tells it that new poses are on the bus
+Time: a worker ticks when the supervisor tells it that new poses are on the bus
 (event ``go``), so a pose is turned into a setpoint as soon as it is published (the
-mocap-to-setpoint latency is the node's own compute, not a wait for its next
-period).  In real time a node that hears nothing for 1.5 periods ticks on the
-clock anyway, so its failsafes still run without mocap.  In virtual time
+mocap-to-setpoint latency is the worker's own compute, not a wait for its next
+period).  In real time a worker that hears nothing for 1.5 periods ticks on the
+clock anyway, so its failsafes still run without mocap; a tick that starts more
+than one period after the previous one is counted as an overrun.  In virtual time
 (``--fast``) the supervisor also waits for ``done`` after each tick: lockstep.  A
-node that stops answering is found dead by its process state, not by waiting forever.
+worker that stops answering is found dead by its process state, not by waiting
+forever; the supervisor then lands its vehicles.
 """
 from __future__ import annotations
 
@@ -25,22 +30,46 @@ import queue
 import time
 import traceback
 
+from microswarm.bridge import scheduling
 from microswarm.bridge.flight_log import FlightLog
 from microswarm.bridge.group_node import GroupNode, latency_percentiles
 from microswarm.bridge.links.udp import UdpLink
 from microswarm.bridge.radio import RadioModule
+from microswarm.bridge.status import Event
 from microswarm.clock import RealClock, VirtualClock
 
 STATUS_PERIOD = 0.2     # [s] flight time between status snapshots sent to the supervisor
 STEP_TIMEOUT = 5.0      # [s] wall time a lockstep node may take for one tick before it is presumed dead
 
 
+def assign_workers(groups: dict[str, list], workers: int) -> list[list[str]]:
+    """Share the groups out over at most ``workers`` workers, balancing vehicles per worker
+    (largest group first onto the least loaded worker; groups keep their layout order
+    within a worker).  Returns the group names of each worker, none empty."""
+    workers = max(1, min(int(workers), len(groups)))
+    load, share = [0] * workers, [[] for _ in range(workers)]
+    order = {g: k for k, g in enumerate(groups)}
+    for g in sorted(groups, key=lambda g: (-len(groups[g]), order[g])):
+        w = min(range(workers), key=lambda k: (load[k], k))
+        share[w].append(g)
+        load[w] += len(groups[g])
+    return [sorted(names, key=order.get) for names in share if names]
+
+
+def default_workers(cpus=None) -> int:
+    """One worker per CPU the daemon may use (its affinity mask), at least one."""
+    try:
+        return max(1, len(cpus) if cpus else len(os.sched_getaffinity(0)))
+    except AttributeError:
+        return max(1, os.cpu_count() or 1)
+
+
 @dataclasses.dataclass
 class NodeSpec:
-    """Everything a node process needs, picklable."""
+    """Everything a worker process needs, picklable."""
 
     name: str
-    specs: list                       # VehicleSpec of the group's vehicles
+    specs: list                       # VehicleSpec of the vehicles of every group the worker hosts
     settings: object                  # NodeSettings
     airframe: object
     gains: object
@@ -52,6 +81,10 @@ class NodeSpec:
     virtual: bool
     t0_monotonic: float               # RealClock origin, shared by every process
     wall_epoch: float                 # Unix time of flight time 0 (log timestamps)
+    groups: list = dataclasses.field(default_factory=list)   # the group names it hosts
+    cpus: list = dataclasses.field(default_factory=list)     # CPU affinity ([] : inherited)
+    realtime: bool = False            # SCHED_FIFO where permitted (else the nice value)
+    nice: int = 0
 
 
 class NodeHandle:
@@ -67,10 +100,11 @@ class NodeHandle:
         self.process = ctx.Process(target=node_main, name=f"microswarm-node-{spec.name}",
                                    args=(spec, self.commands, self.status, self.go, self.done, self.stop),
                                    daemon=True)
-        self.latest = None            # latest GroupStatus
+        self.latest = None            # latest [GroupStatus] of its groups
         self.events: list = []        # the node's events so far
         self.final = None             # the node's summary when it ended
         self.dead = False
+        self.scheduling = None        # what the worker's CPU affinity and scheduling are
 
     def drain_status(self) -> None:
         while True:
@@ -109,21 +143,61 @@ def _die_with_parent() -> int:
     return parent
 
 
+class Overruns:
+    """Counts a real-time worker's tick overruns: a tick whose compute took longer than the
+    control period, or that began more than two periods after the one before (the worker
+    was not woken or not scheduled in time).  Reported as events: the first at once, then
+    at most one per ``REPORT_PERIOD`` with the count so far."""
+
+    REPORT_PERIOD = 1.0   # [s]
+
+    def __init__(self, period: float):
+        self.period = period
+        self.count = 0
+        self.worst_ms = 0.0
+        self._last_start: float | None = None
+        self._reported_at = -float("inf")
+        self._reported = 0
+
+    def tick(self, start: float, end: float) -> bool:
+        """Record one tick's wall start and end [s]; True if it overran."""
+        late = self._last_start is not None and start - self._last_start > 2.0 * self.period
+        interval = start - self._last_start if self._last_start is not None else 0.0
+        self._last_start = start
+        if late or end - start > self.period:
+            self.count += 1
+            self.worst_ms = max(self.worst_ms, 1e3 * max(end - start, interval))
+            return True
+        return False
+
+    def report(self, t: float) -> str | None:
+        """An event text if there are unreported overruns and one is due at flight time t."""
+        if self.count > self._reported and t - self._reported_at >= self.REPORT_PERIOD:
+            self._reported, self._reported_at = self.count, t
+            return f"tick overruns: {self.count} so far (worst {self.worst_ms:.1f} ms, period {1e3 * self.period:.0f} ms)"
+        return None
+
+    def as_dict(self) -> dict:
+        return {"count": self.count, "worst_ms": round(self.worst_ms, 2)}
+
+
 def node_main(spec: NodeSpec, commands, status, go, done, stop) -> None:
-    """Entry point of a node process: build, signal ready, tick until told to stop."""
+    """Entry point of a worker process: build, signal ready, tick until told to stop."""
     log = None
     parent = _die_with_parent()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     try:
+        sched = scheduling.apply(spec.cpus, spec.realtime, spec.nice)
         clock = _clock(spec)
         links = {name: UdpLink(clock, endpoints, name=name) for name, endpoints in spec.udp.items()}
         modules = {name: RadioModule(name, links[name], list(spec.udp[name]), spec.timing) for name in spec.udp}
         if spec.log_dir is not None:
-            log = FlightLog(spec.log_dir, None, [s.sysid for s in spec.specs])
+            log = FlightLog(spec.log_dir, None, [s.sysid for s in spec.specs], background=True)
         node = GroupNode(spec.name, spec.specs, spec.settings, spec.airframe, clock, spec.bus,
                          spec.bus_index, modules, log=log, gains=spec.gains)
-        status.put(("ready", None))
+        status.put(("ready", sched))
         dt = 1.0 / spec.settings.rate_hz
+        overruns = Overruns(dt)
         k, next_status, sent_events = 0, 0.0, 0
         while not stop.is_set():
             woke = go.wait(timeout=0.5 if spec.virtual else 1.5 * dt)
@@ -132,6 +206,7 @@ def node_main(spec: NodeSpec, commands, status, go, done, stop) -> None:
             if spec.virtual and not woke:
                 continue
             go.clear()
+            w0 = time.monotonic()
             t = k * dt if spec.virtual else clock.now()
             clock.sleep_until(t)
             cmds = []
@@ -141,6 +216,10 @@ def node_main(spec: NodeSpec, commands, status, go, done, stop) -> None:
                 except queue.Empty:
                     break
             node.tick(t, cmds)
+            if not spec.virtual and overruns.tick(w0, time.monotonic()):
+                text = overruns.report(t)
+                if text is not None:
+                    node.events.append(Event(t, f"worker {spec.name}", text))
             if t >= next_status:
                 status.put(("status", (node.status(), node.events[sent_events:])))
                 sent_events = len(node.events)
@@ -149,8 +228,9 @@ def node_main(spec: NodeSpec, commands, status, go, done, stop) -> None:
                 done.set()
             k += 1
         status.put(("final", {"vehicles": node.summary(), "events": [dataclasses.asdict(e) for e in node.events],
-                              "latency_ms": latency_percentiles(node.latency), "status": node.status()}))
-    except Exception:  # reported to the supervisor, which lands this group's vehicles
+                              "latency_ms": latency_percentiles(node.latency), "status": node.status(),
+                              "overruns": overruns.as_dict(), "scheduling": sched, "groups": spec.groups}))
+    except Exception:  # reported to the supervisor, which lands this worker's vehicles
         status.put(("error", traceback.format_exc(limit=8)))
     finally:
         if log is not None:
@@ -158,7 +238,7 @@ def node_main(spec: NodeSpec, commands, status, go, done, stop) -> None:
 
 
 def start_nodes(specs: list[NodeSpec], ready_timeout: float = 30.0) -> list[NodeHandle]:
-    """Start one process per node and wait until each has built itself."""
+    """Start one process per worker and wait until each has built itself."""
     ctx = mp.get_context("fork")
     handles = [NodeHandle(s, ctx) for s in specs]
     for h in handles:
@@ -171,6 +251,7 @@ def start_nodes(specs: list[NodeSpec], ready_timeout: float = 30.0) -> list[Node
             except queue.Empty:
                 raise RuntimeError(f"group node {h.name} did not start within {ready_timeout} s") from None
             if kind == "ready":
+                h.scheduling = payload
                 break
             if kind == "error":
                 raise RuntimeError(f"group node {h.name} failed to start:\n{payload}")

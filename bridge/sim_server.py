@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import signal
 import sys
+import time
 
 import numpy as np
 
@@ -24,6 +25,7 @@ from microswarm.errors import ConfigError
 
 DEFAULT_NATNET_PORT = 1510
 TICK = 0.01                 # [s] the loop advances the fleet and serves mocap every 10 ms
+SLIP = 0.05                 # [s] further behind real time than this: the world slips (see SimWorld.run)
 REPORT_PERIOD = 5.0         # [s] between one-line progress reports
 
 
@@ -42,54 +44,123 @@ def add_parser(sub) -> None:
 
 
 def run(args) -> int:
-    from microswarm.mocap.natnet_server import NatNetError, NatNetServer
-    from microswarm.bridge.flight import loopback_fleet
+    from microswarm.mocap.natnet_server import NatNetError
     if not 1 <= args.vehicles <= 250:
         raise ConfigError(None, "--vehicles", f"{args.vehicles}: must be 1..250")
     if not 1 <= args.udp_base <= 65535 - args.vehicles:
         raise ConfigError(None, "--udp-base", f"{args.udp_base}: ports PORT..PORT+N-1 must be valid")
     cfg = load_config(args.config, n_sim=args.vehicles)
     af = airframe_mod.load_airframe(cfg.airframe_path) if cfg.airframe_path else airframe_mod.load_airframe()
-    fleet = loopback_fleet(cfg, af, np.random.default_rng(cfg["sim"]["seed"]))
-    channels = {v.sysid: v.sysid for v in cfg.vehicles}        # one endpoint per vehicle, keyed by sysid
-    try:
-        io = UdpVehicles(channels, args.udp_base)
-    except OSError as exc:
-        raise ConfigError(None, "--udp-base", str(exc)) from None
-    fleet.attach(io, channels)
-    try:
-        natnet = NatNetServer({v.sysid: f"vehicle{v.sysid}" for v in cfg.vehicles}, command_port=args.natnet_port)
-    except NatNetError as exc:
-        io.close()
-        raise ConfigError(None, "--natnet-port", str(exc)) from None
     stop = []
     signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
-    clock = RealClock()
-    print(f"microswarm sim: {args.vehicles} vehicles on UDP 127.0.0.1:{args.udp_base}.."
-          f"{args.udp_base + args.vehicles - 1}, NatNet on 127.0.0.1:{natnet.command_port} "
-          f"(data {natnet.data_port}); Ctrl-C to stop", flush=True)
-    k, frame_no, next_report = 0, 0, REPORT_PERIOD
-    sysid_of = np.array([v.sysid for v in cfg.vehicles])
     try:
-        while not stop and (args.duration is None or k * TICK < args.duration):
+        world = SimWorld(cfg, af, args.udp_base, args.natnet_port)
+    except OSError as exc:
+        raise ConfigError(None, "--udp-base", str(exc)) from None
+    except NatNetError as exc:
+        raise ConfigError(None, "--natnet-port", str(exc)) from None
+    print(f"microswarm sim: {args.vehicles} vehicles on UDP 127.0.0.1:{args.udp_base}.."
+          f"{args.udp_base + args.vehicles - 1}, NatNet on 127.0.0.1:{world.natnet.command_port} "
+          f"(data {world.natnet.data_port}); Ctrl-C to stop", flush=True)
+    try:
+        world.run(lambda: bool(stop), args.duration, report=lambda line: print(line, flush=True))
+    except KeyboardInterrupt:
+        pass
+    finally:
+        world.close()
+    print("microswarm sim: stopped", file=sys.stderr)
+    return 0
+
+
+class SimWorld:
+    """The loopback world in real time: the fleet (plant, sensors, C firmware at 600 Hz) on
+    UDP endpoints, and its mocap as a NatNet server.  Reached only as hardware is: MAVLink
+    over UDP and NatNet.  Raises OSError (UDP ports) or NatNetError (NatNet port)."""
+
+    def __init__(self, cfg, airframe, udp_base: int, natnet_port: int, host: str = "127.0.0.1"):
+        from microswarm.mocap.natnet_server import NatNetServer
+        from microswarm.bridge.flight import loopback_fleet
+        self.cfg = cfg
+        self.fleet = loopback_fleet(cfg, airframe, np.random.default_rng(cfg["sim"]["seed"]))
+        channels = {v.sysid: v.sysid for v in cfg.vehicles}        # one endpoint per vehicle, keyed by sysid
+        self.io = UdpVehicles(channels, udp_base, host=host)
+        self.fleet.attach(self.io, channels)
+        try:
+            self.natnet = NatNetServer({v.sysid: f"vehicle{v.sysid}" for v in cfg.vehicles}, host=host,
+                                       command_port=natnet_port)
+        except BaseException:
+            self.io.close()
+            raise
+        self.sysid_of = np.array([v.sysid for v in cfg.vehicles])
+        self.behind_max = 0.0          # [s] the worst lag of a tick behind real time
+        self.slips = 0                 # times the world fell more than SLIP behind and slipped
+        self.slipped = 0.0             # [s] real time the world did not simulate
+        self.ticks = 0
+
+    def run(self, should_stop, duration: float | None = None, report=None) -> None:
+        """Advance in real time, 10 ms at a time, until ``should_stop()`` or ``duration`` [s]."""
+        clock = RealClock()
+        k, frame_no, next_report = 0, 0, REPORT_PERIOD
+        fleet, natnet = self.fleet, self.natnet
+        while not should_stop() and (duration is None or k * TICK < duration):
             t = k * TICK
             clock.sleep_until(t)
             fleet.advance_to(t)
             for frame in fleet.mocap.ready(t):
                 frame_no += 1
-                poses = {int(sysid_of[i]): (frame.pos[i], frame.quat[i]) for i in frame.vehicle}
+                poses = {int(self.sysid_of[i]): (frame.pos[i], frame.quat[i]) for i in frame.vehicle}
                 natnet.publish(frame_no, frame.t_sample, poses, latency=t - frame.t_sample)
-            if t >= next_report:
+            behind = clock.now() - t
+            self.behind_max = max(self.behind_max, behind)
+            if behind > SLIP:
+                # The process was not run for a while (a loaded or paused host): rather than
+                # fly the vehicles through the lost time in a burst, with their setpoints held
+                # back, the world slips, as a paused world would.  Counted and reported.
+                clock.shift(behind - TICK)
+                self.slips += 1
+                self.slipped += behind - TICK
+            if report is not None and t >= next_report:
                 st = [fleet.firmware.status(i)["state_name"] for i in range(fleet.n)]
-                print(f"  t = {t:6.1f} s: {sum(s == 'flying' for s in st)} flying, {st.count('disarmed')} disarmed, "
-                      f"{natnet.stats['frames']} mocap frames, {len(natnet.clients)} NatNet clients, "
-                      f"behind real time {1e3 * max(0.0, clock.now() - t):.1f} ms", flush=True)
+                report(f"  t = {t:6.1f} s: {sum(s == 'flying' for s in st)} flying, {st.count('disarmed')} disarmed, "
+                       f"{natnet.stats['frames']} mocap frames, {len(natnet.clients)} NatNet clients, "
+                       f"behind real time {1e3 * max(0.0, clock.now() - t):.1f} ms")
                 next_report += REPORT_PERIOD
             k += 1
-    except KeyboardInterrupt:
-        pass
+        self.ticks = k
+
+    def close(self) -> None:
+        self.natnet.close()
+        self.io.close()
+
+
+def sim_process_main(cfg, airframe, host: str, ready, stop, seed_ports: int) -> None:
+    """Entry point of ``fly --sim N``'s simulator process (real time): bind free ports, say
+    where (``ready.send``), run until ``stop`` is set or the daemon dies, then send its
+    figures.  Pinned to ``[sim] cpus`` if given."""
+    from microswarm.bridge import scheduling
+    from microswarm.bridge.node_process import _die_with_parent
+    from microswarm.mocap.natnet_server import NatNetError
+    parent = _die_with_parent()
+    signal.signal(signal.SIGINT, signal.SIG_IGN)        # the daemon decides when the world ends
+    sched = scheduling.apply(cfg["sim"]["cpus"])
+    rng = np.random.default_rng(seed_ports)
+    world, error = None, None
+    for _ in range(8):
+        base = int(rng.integers(20000, 60000 - 256))
+        try:
+            world = SimWorld(cfg, airframe, base, 0, host=host)
+            break
+        except (OSError, NatNetError) as exc:
+            error = exc
+    if world is None:
+        ready.send({"error": str(error)})
+        return
+    ready.send({"udp_base": base, "natnet_port": world.natnet.command_port, "scheduling": sched})
+    import os
+    try:
+        world.run(lambda: stop.is_set() or os.getppid() != parent)
     finally:
-        natnet.close()
-        io.close()
-    print("microswarm sim: stopped", file=sys.stderr)
-    return 0
+        world.close()
+        ready.send({"behind_max_ms": round(1e3 * world.behind_max, 2), "ticks": world.ticks,
+                    "slips": world.slips, "cpu_s": round(time.process_time(), 3), "slipped_ms": round(1e3 * world.slipped, 1),
+                    "natnet_frames": world.natnet.stats["frames"], "scheduling": sched})

@@ -39,6 +39,7 @@ class GroupStatus:
     cpu_percent: float               # this node's CPU use
     t: float                         # flight time of the snapshot [s]
     latency_ms: dict = dataclasses.field(default_factory=dict)  # pose on the bus -> setpoint on the link: p50, p99
+    node: str = ""                   # the node (worker) that hosts the group; tick_ms and cpu_percent are its
 
 
 @dataclasses.dataclass

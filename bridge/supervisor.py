@@ -7,8 +7,9 @@ flight log's manifest.  Two ways to run the nodes:
 - **in one process** (:meth:`Supervisor.run`): every 100 Hz tick the loopback fleet
   runs up to now, the mocap node publishes, then each group node ticks in turn.
   In virtual time this is lockstep and deterministic (tests, ``--fast``).
-- **one process per group** (``bridge/node_process.py``): the same GroupNode code in
-  OS processes, reading the pose bus in shared memory.
+- **in a pool of worker processes** (``bridge/node_process.py``): the groups shared
+  out over a few workers, each one GroupNode over all of its groups, reading the pose
+  bus in shared memory and woken the moment new poses are on it.
 
 Nodes see commands, never the scenario: the built-in scenarios and ``microswarm
 ctl`` speak the same command schema (``bridge/commands.py``).
@@ -161,7 +162,7 @@ class Supervisor(_Operator):
         return {v.sysid: v.state for node in self.nodes for v in node.vehicles}
 
     def status(self) -> FlightStatus:
-        groups = [node.status() for node in self.nodes]
+        groups = [g for node in self.nodes for g in node.status()]
         events = sorted((e for node in self.nodes for e in node.events), key=lambda e: e.t) + self.events
         mocap_hz = 0.0
         if self.mocap is not None and self.t > 0:
@@ -208,7 +209,7 @@ class Supervisor(_Operator):
 
 
 class ProcessSupervisor(_Operator):
-    """Runs one flight with each group node in its own OS process (``bridge/node_process.py``).
+    """Runs one flight with the groups in a pool of worker processes (``bridge/node_process.py``).
 
     The vehicles are reached over UDP: loopback vehicles served by this process
     (``bridge/loopback/udp_vehicles.py``) or anything else that speaks MAVLink on UDP
@@ -219,7 +220,7 @@ class ProcessSupervisor(_Operator):
 
     def __init__(self, cfg: Config, airframe, clock, udp_addresses: dict, *, mocap_source, fleet=None,
                  scenario=None, log_dir=None, gains=None, on_status=None, commands=None):
-        from microswarm.bridge.node_process import NodeSpec, start_nodes
+        from microswarm.bridge.node_process import NodeSpec, assign_workers, default_workers, start_nodes
         self.cfg, self.airframe, self.clock = cfg, airframe, clock
         self.fleet, self.scenario, self.on_status, self.commands = fleet, scenario, on_status, commands
         self.gains, self.log_dir, self.udp_addresses = gains, log_dir, udp_addresses
@@ -228,16 +229,24 @@ class ProcessSupervisor(_Operator):
         self.bus = PoseBus(n)
         self.index = {v.sysid: i for i, v in enumerate(cfg.vehicles)}
         self.mocap = MocapNode(mocap_source, n, self.bus, cfg["sim"]["mocap_pos_std"])
+        self.mocap.period = self.dt
         self.virtual = clock.virtual
         self.settings, self.timing = node_settings(cfg), radio_timing(cfg)
         self.groups = groups_of(cfg)
-        specs = [NodeSpec(name=g, specs=vs, settings=self.settings, airframe=airframe, gains=gains, bus=self.bus,
-                          bus_index=[self.index[v.sysid] for v in vs], udp=self._udp_of(vs), timing=self.timing,
-                          log_dir=str(log_dir) if log_dir is not None else None, virtual=self.virtual,
-                          t0_monotonic=getattr(clock, "_t0", 0.0), wall_epoch=clock.wall_epoch)
-                 for g, vs in self.groups.items()]
+        d = cfg["daemon"]
+        shares = assign_workers(self.groups, d["workers"] or default_workers(d["cpus"]))
+        specs = []
+        for k, names in enumerate(shares):
+            vs = [v for g in names for v in self.groups[g]]
+            specs.append(NodeSpec(name=f"w{k + 1}", specs=vs, settings=self.settings, airframe=airframe, gains=gains,
+                                  bus=self.bus, bus_index=[self.index[v.sysid] for v in vs], udp=self._udp_of(vs),
+                                  timing=self.timing, log_dir=str(log_dir) if log_dir is not None else None,
+                                  virtual=self.virtual, t0_monotonic=getattr(clock, "_t0", 0.0),
+                                  wall_epoch=clock.wall_epoch, groups=names, cpus=d["cpus"],
+                                  realtime=d["realtime"], nice=d["nice"]))
         self.handles = start_nodes(specs)
         self.rescue: list = []
+        self.scheduling: dict | None = None    # the supervisor process's, set by whoever applied it
         self.events: list[Event] = []
         self._mocap_seen: dict[int, tuple] = {}
         self.t = 0.0
@@ -253,14 +262,14 @@ class ProcessSupervisor(_Operator):
         out = {v.sysid: "disarmed" for v in self.cfg.vehicles}
         for h in self.handles:
             if h.latest is not None:
-                out.update({v.sysid: v.state for v in h.latest.vehicles})
+                out.update({v.sysid: v.state for g in h.latest for v in g.vehicles})
         for node in self.rescue:
             out.update({v.sysid: v.state for v in node.vehicles})
         return out
 
     def status(self) -> FlightStatus:
-        groups = [h.latest for h in self.handles if h.latest is not None and not h.dead]
-        groups += [node.status() for node in self.rescue]
+        groups = [g for h in self.handles if h.latest is not None and not h.dead for g in h.latest]
+        groups += [g for node in self.rescue for g in node.status()]
         events = sorted(self.events + [e for h in self.handles for e in h.events]
                         + [e for node in self.rescue for e in node.events], key=lambda e: e.t)
         return FlightStatus(self.t, self.mocap.frames / self.t if self.t > 0 else 0.0, groups, events)
@@ -293,17 +302,18 @@ class ProcessSupervisor(_Operator):
         from microswarm.bridge.links.udp import UdpLink
         h.dead = True
         h.drain_status()
-        self.events.append(Event(self.t, f"group {h.name}", "node process died: landing its vehicles"))
-        specs = self.groups[h.name]
+        self.events.append(Event(self.t, f"worker {h.name}", f"worker process died: landing the vehicles of "
+                                 f"group{'s' if len(h.spec.groups) > 1 else ''} {', '.join(h.spec.groups)}"))
+        specs = h.spec.specs
         udp = self._udp_of(specs)
         modules = {m: RadioModule(m, UdpLink(self.clock, ep, name=m), list(ep), self.timing) for m, ep in udp.items()}
         node = GroupNode(f"{h.name}-rescue", specs, self.settings, self.airframe, self.clock, self.bus,
                          [self.index[v.sysid] for v in specs], modules, gains=self.gains)
-        last = {v.sysid: v.state for v in h.latest.vehicles} if h.latest is not None else {}
+        last = {v.sysid: v.state for g in h.latest for v in g.vehicles} if h.latest is not None else {}
         node.t = self.t
         for v in node.vehicles:
             v.state = "flying" if last.get(v.sysid) in ("taking off", "flying", "landing", "failsafe") else "disarmed"
-            v.tm.armed = v.state == "flying"
+            v.tm.armed = v.airborne = v.state == "flying"
             v.tm.fw_state = "flying" if v.tm.armed else "unknown"
         node._poses(self.t)                                  # noqa: SLF001 - start from the last poses
         node.references = ref_mod.ReferenceBatch([ref_mod.hold(p) for p in node.pos])
@@ -313,10 +323,17 @@ class ProcessSupervisor(_Operator):
 
     def run(self, max_time: float = float("inf")) -> dict:
         k, next_status = 0, 0.0
+        # real time with a source that signals arrivals (hardware, the simulator process):
+        # the loop wakes on each mocap frame, at most 1.5 periods apart when none comes
+        wake_on = getattr(self.mocap.source, "wait", None) if not self.virtual and self.fleet is None else None
         try:
             while True:
-                t = self.t = k * self.dt
-                self.clock.sleep_until(t)
+                if wake_on is not None:
+                    wake_on(1.5 * self.dt)
+                    t = self.t = self.clock.now()
+                else:
+                    t = self.t = k * self.dt
+                    self.clock.sleep_until(t)
                 if self.fleet is not None:
                     self.fleet.advance_to(t)
                 self.mocap.tick(t)
@@ -354,14 +371,19 @@ class ProcessSupervisor(_Operator):
                 vehicles.update(h.final["vehicles"])
                 events += [Event(**e) for e in h.final["events"]]
                 latency[h.name] = h.final["latency_ms"]
-                st = h.final["status"]
-                nodes[h.name] = {"cpu_percent": round(st.cpu_percent, 1), "tick_ms": round(st.tick_ms, 3)}
+                st = h.final["status"][0] if h.final["status"] else None
+                nodes[h.name] = {"groups": h.final["groups"], "vehicles": len(h.spec.specs),
+                                 "cpu_percent": round(st.cpu_percent, 1) if st else 0.0,
+                                 "tick_ms": round(st.tick_ms, 3) if st else 0.0,
+                                 "overruns": h.final["overruns"], "scheduling": h.final["scheduling"]}
             else:
                 events += h.events
         for node in self.rescue:
             vehicles.update(node.summary())
             events += node.events
+        overruns = sum(n["overruns"]["count"] for n in nodes.values())
         return {"flight_time_s": round(self.t, 3), "vehicles": vehicles, "latency_ms": latency, "nodes": nodes,
+                "tick_overruns": overruns, "scheduling": self.scheduling,
                 "supervisor_cpu_percent": round(100 * time.process_time() / max(time.monotonic() - self._wall0, 1e-9), 1),
                 "events": [dataclasses.asdict(e) for e in sorted(events, key=lambda e: e.t)]}
 

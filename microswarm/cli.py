@@ -48,8 +48,10 @@ def _parser() -> argparse.ArgumentParser:
     fly.add_argument("--fast", action="store_true",
                      help="virtual time, as fast as the machine allows (default: real time)")
     fly.add_argument("--nodes", choices=("inline", "process"), default=None,
-                     help="run the group nodes in this process or one OS process each "
-                          "(default: daemon.nodes of the config: process in real time, inline with --fast)")
+                     help="run the groups in this process (inline) or in a pool of worker processes "
+                          "(process; real time: the loopback world in a simulator process of its own, reached "
+                          "over UDP and NatNet as hardware is) (default: daemon.nodes of the config: process "
+                          "in real time, inline with --fast)")
     fly.add_argument("--socket", type=Path, default=None, metavar="PATH",
                      help="command socket for `microswarm ctl` (default: $XDG_RUNTIME_DIR/microswarm.sock "
                           "or /tmp/microswarm-$UID.sock)")

@@ -38,6 +38,9 @@ class Clock(abc.ABC):
         return [int(round((epoch + t) * 1e6)) for t in ts]
 
 
+SLEEP_QUANTUM = 0.001   # [s] longest single sleep of RealClock.sleep_until (see there)
+
+
 class RealClock(Clock):
     def __init__(self) -> None:
         super().__init__()
@@ -47,9 +50,16 @@ class RealClock(Clock):
         return time.monotonic() - self._t0
 
     def sleep_until(self, t: float) -> None:
-        delay = t - self.now()
-        if delay > 0:
-            time.sleep(delay)
+        """Sleep in pieces of at most SLEEP_QUANTUM: on a virtual machine whose idle vCPU is
+        parked, one long timed sleep can end tens of milliseconds late (measured here: a 10 ms
+        sleep, p99 68.7 ms, max 124 ms; in 1 ms pieces p99 10.7 ms).  Costs about a thousand
+        wake-ups a second while sleeping; event-driven waits (the daemon's) do not need it."""
+        while (delay := t - self.now()) > 0:
+            time.sleep(min(delay, SLEEP_QUANTUM))
+
+    def shift(self, dt: float) -> None:
+        """Move the origin dt [s] later: now() drops by dt (a real-time loop that slipped)."""
+        self._t0 += dt
 
 
 class VirtualClock(Clock):

@@ -20,7 +20,7 @@ from microswarm.errors import ConfigError
 class Key:
     """One configuration key: its kind, default, allowed range and meaning."""
 
-    kind: str                      # "float", "int", "bool", "str", "vec3", "floats"
+    kind: str                      # "float", "int", "bool", "str", "vec3", "points", "ints"
     default: Any
     doc: str
     lo: float | None = None        # inclusive bounds for numbers (each element for vectors)
@@ -39,7 +39,9 @@ SCHEMA: dict[str, dict[str, Key]] = {
     },
     "layout": {
         "vehicles": Key("int", 0, "without [[vehicles]]: this many vehicles in the grid (--sim N overrides)", 0, 250),
-        "spacing": Key("float", 0.35, "grid spacing of the default start layout [m] (paper Fig. 12a)", 0.05, 10.0),
+        "spacing": Key("float", 0.5, "grid spacing of the default start layout [m]: hovering neighbours stay 15 cm "
+                       "above the 0.35 m safety distance of eq. 15 (the paper's tightest grid, Fig. 12a, is 0.35)",
+                       0.05, 10.0),
         "hover_height": Key("float", 1.0, "height of the hover scenario and of take-off [m]", 0.2, 10.0),
         "group_size": Key("int", 5, "vehicles per group (one group node each) in the default layout", 1, 250),
         "module_size": Key("int", 5, "vehicles per radio module in the default layout (a group has one or more modules)", 1, 250),
@@ -71,10 +73,19 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "latency": Key("float", 0.0, "latency assumed when the system reports none [s]", 0.0, 1.0),
     },
     "daemon": {
-        "nodes": Key("str", "auto", "where group nodes run: process (one OS process each), inline (all in the "
-                     "supervisor), auto (process in real time, inline with --fast)", choices=("auto", "process", "inline")),
+        "nodes": Key("str", "auto", "where group nodes run: process (a pool of worker processes; in real time the "
+                     "loopback world runs in a simulator process of its own), inline (all in the supervisor), auto "
+                     "(process in real time, inline with --fast)", choices=("auto", "process", "inline")),
         "udp_base": Key("int", 0, "UDP port of vehicle 1 (vehicle k: base + k - 1): loopback vehicles serving process "
                         "nodes (0: a free range), and hardware vehicles without vehicles[].udp", 0, 65000),
+        "workers": Key("int", 0, "worker processes the groups are shared over in real time (0: one per CPU the "
+                       "daemon may use)", 0, 250),
+        "cpus": Key("ints", [], "CPUs the daemon (supervisor and workers) is pinned to, e.g. [1]; empty: not pinned",
+                    0, 4095),
+        "realtime": Key("bool", False, "ask for SCHED_FIFO scheduling (needs CAP_SYS_NICE or an rtprio limit; "
+                        "refused: daemon.nice instead); what was applied is in the manifest's summary"),
+        "nice": Key("int", 0, "nice value added to the daemon's processes when not SCHED_FIFO (negative needs "
+                    "privileges)", -20, 19),
     },
     "radio": {
         "slot_time": Key("float", 0.0018, "air time of one vehicle's visit in the hop cycle [s] (paper 6.1: 5 vehicles at 100 Hz)", 1e-5, 1.0),
@@ -93,6 +104,8 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "mocap_pos_std": Key("float", 0.0003, "motion-capture position noise, 1 sigma per axis [m]", 0.0, 0.1),
         "mocap_att_std": Key("float", 0.003, "motion-capture attitude noise, 1 sigma [rad]", 0.0, 0.5),
         "mocap_dropout": Key("float", 0.002, "probability that a vehicle's mocap sample is lost", 0.0, 0.9),
+        "cpus": Key("ints", [], "CPUs the real-time loopback simulator process is pinned to, e.g. [0]; empty: "
+                    "not pinned", 0, 4095),
         "mocap_markers": Key("bool", False, "simulate raw marker clouds (noise, occlusion, ghosts, swaps) and fit "
                              "each vehicle's pose to them (mocap/pose_fit.py) instead of simulated poses"),
     },
@@ -174,6 +187,8 @@ def load_config(path: str | Path | None, n_sim: int | None = None) -> Config:
             raise ConfigError(source, None, f"not valid TOML: {exc}") from None
     values = _check_sections(raw, source)
     vehicles = _check_vehicles(raw.get("vehicles", []), values, source, n_sim)
+    if "room" not in raw and not raw.get("vehicles"):
+        _room_around_grid(values, vehicles)
     lo, hi = values["room"]["min"], values["room"]["max"]
     if any(a >= b for a, b in zip(lo, hi)):
         raise ConfigError(source, "room.max", "must be larger than room.min on every axis")
@@ -262,6 +277,20 @@ def _assign_channels(specs: list[VehicleSpec]) -> list[VehicleSpec]:
     return out
 
 
+GRID_ROOM_MARGIN = 1.0   # [m] the default room reaches at least this far beyond the grid's outer vehicles
+
+
+def _room_around_grid(values: dict, vehicles) -> None:
+    """Without a [room] table, the default room grows (in x and y) to hold the default grid
+    with GRID_ROOM_MARGIN to spare: a large swarm is not started outside its own room."""
+    if not vehicles:
+        return
+    reach = max(max(abs(v.start[0]), abs(v.start[1])) for v in vehicles) + GRID_ROOM_MARGIN
+    room = values["room"]
+    room["min"] = [min(room["min"][0], -reach), min(room["min"][1], -reach), room["min"][2]]
+    room["max"] = [max(room["max"][0], reach), max(room["max"][1], reach), room["max"][2]]
+
+
 def grid_layout(n: int, spacing: float) -> list[tuple[float, float, float]]:
     """n start positions on the floor in a near-square grid centred on the origin [m]."""
     if n <= 0:
@@ -305,6 +334,8 @@ def _check(source: str, key: str, spec: Key, value: Any) -> Any:
         "vec3": lambda v: [float(number(x)) for x in v] if isinstance(v, list) and len(v) == 3
         else fail(f"expected a list of 3 numbers, found {v!r}"),
         "points": lambda v: _points(v, fail),
+        "ints": lambda v: [int(number(x, integer=True)) for x in v] if isinstance(v, list)
+        else fail(f"expected a list of integers, found {v!r}"),
     }
     out = kinds[spec.kind](value)
     if spec.choices is not None and out not in spec.choices:

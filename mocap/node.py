@@ -62,12 +62,21 @@ class MocapNode:
         self.frames = 0
         self.samples = 0
         self._lost = np.zeros(n, bool)
+        # a tick more than two periods after the one before means this process was not run
+        # (a loaded or paused host); that time is not counted as the vehicles' tracking loss
+        self.period = 0.01                 # [s] the caller's tick period (the supervisor's 100 Hz)
+        self.host_stalled = 0.0            # [s] summed excess of late ticks
+        self._seen_stalled = np.zeros(n)
+        self._t_prev: float | None = None
         self._raw = np.zeros((n, 3))
         self._quat = np.tile([1.0, 0.0, 0.0, 0.0], (n, 1))
 
     def tick(self, t: float) -> None:
         """Ingest the frames that have arrived by flight time t [s] and publish.  Never raises
         for what the source hands over (module docstring); does not block."""
+        if self._t_prev is not None and t - self._t_prev > 2.0 * self.period:
+            self.host_stalled += t - self._t_prev - self.period
+        self._t_prev = t
         try:
             frames = self.source.ready(t)
         except Exception as exc:   # noqa: BLE001 - a source's failure must not stop the flight
@@ -84,6 +93,7 @@ class MocapNode:
             self.filter.update(idx, ts, pos)
             self.rates.update(idx, ts, quat_to_rot(quat))
             self.last_seen[idx] = ts
+            self._seen_stalled[idx] = self.host_stalled
             self._raw[idx] = pos
             self._quat[idx] = quat
             back = idx[self._lost[idx]]
@@ -103,7 +113,8 @@ class MocapNode:
         elif self.stalled and self._last_frame == t:
             self.stalled = False
             self._event(t, "resumed", "mocap frames arrive again")
-        newly_lost = (t - self.last_seen > self.tracking_timeout) & ~self._lost & np.isfinite(self.last_seen)
+        unseen = (t - self.last_seen) - (self.host_stalled - self._seen_stalled)
+        newly_lost = (unseen > self.tracking_timeout) & ~self._lost & np.isfinite(self.last_seen)
         if newly_lost.any():
             idx = np.flatnonzero(newly_lost)
             self._lost[idx] = True

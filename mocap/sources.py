@@ -150,6 +150,7 @@ class MotionCaptureSource:
         self._lock = threading.Lock()          # the queue
         self._state_lock = threading.Lock()    # stalled / last_arrival
         self._stop = threading.Event()
+        self._arrived = threading.Event()      # set when a frame is queued: wait() returns at once
         self._proc: subprocess.Popen | None = None
         self._buf = b""
         self._thread: threading.Thread | None = None
@@ -235,43 +236,46 @@ class MotionCaptureSource:
                 self.stats["malformed"] += 1
 
     def _ingest(self, msg: dict, t_arrival: float) -> None:
-        """Match rigid bodies to vehicles, reject non-finite poses, convert to ENU, queue."""
-        rows, pos, quat = [], [], []
-        for rb in msg["rb"]:
-            name, vals = str(rb[0]), np.asarray(rb[1:8], float)
-            idx = self.vehicles.get(name)
+        """Match rigid bodies to vehicles, reject non-finite poses, convert to ENU, queue
+        (one numpy pass over the frame's bodies: hundreds of them at 100 Hz)."""
+        rbs = msg["rb"]
+        names = [str(rb[0]) for rb in rbs]
+        rows = [self.vehicles.get(name) for name in names]
+        for name, idx in zip(names, rows):
             if idx is None:
                 self.stats["unknown"] += 1
                 if name not in self.unknown_names:
                     self.unknown_names.add(name)
                     self._event("unknown", f"rigid body {name!r} is not mapped to a vehicle: ignored")
-                continue
-            qn = np.linalg.norm(vals[3:7])
-            if vals.shape != (7,) or not np.all(np.isfinite(vals)) or qn < 1e-6:
-                self.stats["nonfinite"] += 1
-                continue
-            rows.append(idx)
-            pos.append(vals[:3])
-            quat.append(vals[3:7] / qn)
+        known = [k for k, idx in enumerate(rows) if idx is not None]
+        vals = np.array([rbs[k][1:8] for k in known], float).reshape(len(known), -1)
+        if vals.shape[1] != 7:
+            raise ValueError(f"rigid bodies of {vals.shape[1] + 1} fields, not 8")
+        qn = np.linalg.norm(vals[:, 3:7], axis=1)
+        good = np.isfinite(vals).all(axis=1) & (qn >= 1e-6)
+        self.stats["nonfinite"] += int((~good).sum())
+        idx = np.array([rows[k] for k in known], np.intp)[good]
+        vals, qn = vals[good], qn[good]
         self.stats["frames"] += 1
         with self._state_lock:
             self.last_arrival = t_arrival
             resumed, self.stalled = self.stalled, False
         if resumed:
             self._event("resumed", "mocap frames arrive again")
-        if not rows:
+        if not len(idx):
             return
-        p_enu, q_enu = system_to_enu(np.array(pos), np.array(quat), self.axis_up)
+        p_enu, q_enu = system_to_enu(vals[:, :3], vals[:, 3:7] / qn[:, None], self.axis_up)
         batch = MocapBatch(t_sample=t_arrival - self._latency(msg), t_arrival=t_arrival,
                            pos=np.full((self.n, 3), np.nan), quat=np.full((self.n, 4), np.nan),
                            valid=np.zeros(self.n, bool))
-        batch.pos[rows], batch.quat[rows], batch.valid[rows] = p_enu, q_enu, True
-        self.stats["bodies"] += len(rows)
+        batch.pos[idx], batch.quat[idx], batch.valid[idx] = p_enu, q_enu, True
+        self.stats["bodies"] += len(idx)
         with self._lock:
             if len(self._queue) >= self._queue_size:
                 self._queue.popleft()
                 self.stats["dropped"] += 1
             self._queue.append(batch)
+        self._arrived.set()
 
     def _latency(self, msg: dict) -> float:
         lat = msg.get("lat")
@@ -291,9 +295,15 @@ class MotionCaptureSource:
         self.events.append((self.clock.now(), kind, text))
 
     # -- source interface -----------------------------------------------------------------
+    def wait(self, timeout: float) -> bool:
+        """Block until a frame has arrived that ``ready`` has not yet handed out, at most
+        ``timeout`` [s] of real time; True if one has.  The daemon's loop wakes on this."""
+        return self._arrived.wait(max(0.0, timeout))
+
     def ready(self, t: float) -> list[MocapBatch]:
         """The frames that have arrived (oldest first), each once; also checks for a stall at t [s]."""
         with self._lock:
+            self._arrived.clear()
             out = list(self._queue)
             self._queue.clear()
         if self._thread is not None and self._thread.is_alive():

@@ -20,9 +20,9 @@ def hover_std(log_dir, sysid):
     return error_in(mocap, ref, t0, t1).std(axis=0), sp
 
 
-def test_20_vehicles_in_4_groups_hover_with_group_nodes_as_processes(tmp_path):
-    # GIVEN the paper's team: 20 vehicles, 4 groups of 5, one radio module each, every group
-    # node an OS process reading the pose bus in shared memory
+def test_20_vehicles_in_4_groups_hover_with_the_groups_on_worker_processes(tmp_path):
+    # GIVEN the paper's team: 20 vehicles, 4 groups of 5, one radio module each, the groups
+    # shared over two worker processes reading the pose bus in shared memory
     log = fly_cli(tmp_path / "log", "--sim", "20", "--nodes", "process", "--duration", "10")
     manifest = json.loads((log / "manifest.json").read_text())
     groups = {}
@@ -30,8 +30,11 @@ def test_20_vehicles_in_4_groups_hover_with_group_nodes_as_processes(tmp_path):
         groups.setdefault(v["group"], []).append(v["sysid"])
     assert {g: len(s) for g, s in groups.items()} == {"g1": 5, "g2": 5, "g3": 5, "g4": 5}
     assert len({v["radio_module"] for v in manifest["vehicles"]}) == 4
-    # the nodes really were processes: each reported its own latency figures at the end
-    assert sorted(manifest["summary"]["latency_ms"]) == ["g1", "g2", "g3", "g4"]
+    # the workers really were processes: each reported its own latency figures at the end,
+    # and between them they hosted every group once
+    nodes = manifest["summary"]["nodes"]
+    assert sorted(manifest["summary"]["latency_ms"]) == sorted(nodes) and 1 <= len(nodes) <= 4
+    assert sorted(g for n in nodes.values() for g in n["groups"]) == ["g1", "g2", "g3", "g4"]
     # WHEN each tlog is read back, THEN every vehicle got its setpoints every 10 ms through
     # the hopper and met the single-vehicle hover bounds
     worst, rates = np.zeros(3), []

@@ -1,82 +1,125 @@
-"""Swarm daemon in real time: setpoint rate, mocap-to-setpoint latency and CPU per node.
+"""Swarm daemon in real time: who flew, setpoint rate and gaps, pose-to-link latency, daemon CPU.
 
-Flies N loopback vehicles with the group nodes as OS processes, in real time
-(`microswarm fly --sim N --nodes process`), and reads from the flight's manifest and
-tlogs: the setpoint rate per vehicle, the 50th and 99th percentile of the latency from
-a pose written to the pose bus to its setpoint handed to the link (measured inside
-each node), each node's CPU, and the gap between a vehicle's setpoints in its tlog.
-The plant and the firmware of every vehicle run in the supervisor process, on the same
-two cores as the nodes.
+Flies N loopback vehicles in real time the way a user does (`microswarm fly --sim N
+--headless --log DIR`, the default group size of 5): the loopback world (plant, C
+firmware, mocap model) runs in a simulator process of its own, reached over UDP and
+NatNet like hardware; on a machine with two or more CPUs the simulator is pinned to
+CPU 0 and the daemon (supervisor, mocap client, workers) to the others.  From the
+flight's manifest and tlogs:
 
-    .venv/bin/python tools/bench/swarm_latency.py [--sizes 20,100,200] [--duration 8]
+- vehicles that flew (out of N), landed and disarmed;
+- per vehicle its setpoint rate over the steady hover (min and median over vehicles),
+  the p99 and max gap between consecutive setpoints in its tlog;
+- p50 / p99 latency from a pose written to the pose bus to its setpoint handed to the
+  link (measured inside each worker);
+- host failsafe events, tick overruns, the simulator's slips (it fell behind real time);
+- daemon CPU per vehicle: the CPU time of the fly process and all its children, less
+  the simulator's own, per vehicle per 100 Hz tick [us] and per vehicle [% of a core].
+
+A size at which vehicles did not fly is reported as such (figures of the ones that did).
+
+    .venv/bin/python tools/bench/swarm_latency.py [--sizes 20,100,200,500] [--duration 8]
 """
 from __future__ import annotations
 
 import argparse
 import json
+import os
+import resource
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
 
 EXE = str(Path(sys.executable).with_name("microswarm"))
+FAILSAFE_WORDS = ("unseen by mocap", "link lost", "left the room", "disarming", "died")
 
 
-def fly(n: int, group_size: int, duration: float, d: Path) -> dict:
+def _cpus() -> tuple[list[int], list[int]]:
+    cpus = sorted(os.sched_getaffinity(0))
+    return (cpus[:1], cpus[1:]) if len(cpus) >= 2 else ([], [])
+
+
+def _children_cpu() -> float:
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
+
+
+def fly(n: int, duration: float, d: Path) -> dict:
+    sim_cpus, daemon_cpus = _cpus()
     cfg = d / f"bench-{n}.toml"
-    cfg.write_text(f"[layout]\ngroup_size = {group_size}\nspacing = 0.35\n[room]\nmin = [-4.0, -4.0, 0.0]\n"
-                   f"max = [4.0, 4.0, 2.5]\n")
+    cfg.write_text(f"[sim]\ncpus = {sim_cpus}\n[daemon]\ncpus = {daemon_cpus}\n")
     log = d / f"log-{n}"
-    r = subprocess.run([EXE, "fly", str(cfg), "--sim", str(n), "--nodes", "process", "--duration", str(duration),
-                        "--headless", "--log", str(log)], capture_output=True, text=True, timeout=600)
-    if r.returncode not in (0, 1):
-        raise RuntimeError(r.stderr[-2000:])
-    summary = json.loads((log / "manifest.json").read_text())["summary"]
-    from microswarm.bridge.flight_log import read_tlog
-    rates, gaps = [], []
+    cpu0, wall0 = _children_cpu(), time.monotonic()
+    r = subprocess.run([EXE, "fly", str(cfg), "--sim", str(n), "--duration", str(duration), "--headless",
+                        "--log", str(log)], capture_output=True, text=True, timeout=900)
+    cpu, wall = _children_cpu() - cpu0, time.monotonic() - wall0
+    if r.returncode not in (0, 1) or not (log / "manifest.json").exists():
+        return {"vehicles": n, "error": (r.stderr or r.stdout)[-1500:]}
+    summary = json.loads((log / "manifest.json").read_text()).get("summary", {})
+    from microswarm.bridge.log_reader import read_log
+    flight = read_log(log)
+    rates, gaps, flew = [], [], 0
     for s in range(1, n + 1):
-        ts = np.array([m._timestamp for m in read_tlog(log / f"vehicle-{s}.tlog", ("SET_ATTITUDE_TARGET",))])
+        ts = np.sort(flight.vehicles[s].sp_t) if s in flight.vehicles else np.zeros(0)
         if len(ts) < 2:
-            continue                                                 # never flew (see the summary's events)
+            continue                                                 # never flew (see the events)
+        flew += 1
         steady = ts[(ts > ts[0] + 3.0) & (ts < ts[-1] - 3.0)]      # after take-off, before landing
         if len(steady) < 2:
             continue
         rates.append((len(steady) - 1) / (steady[-1] - steady[0]))
-        gaps += list(np.diff(steady))
+        gaps.append(np.diff(steady))
+    gaps = np.concatenate(gaps) if gaps else np.zeros(0)
     lat = summary.get("latency_ms", {})
-    p50 = float(np.median([v["p50"] for v in lat.values()])) if lat else float("nan")
-    p99 = float(max(v["p99"] for v in lat.values())) if lat else float("nan")
-    return {"vehicles": n, "group_size": group_size, "nodes": len(lat),
-            "setpoint_rate_hz_min": round(min(rates), 2), "setpoint_rate_hz_median": round(float(np.median(rates)), 2),
-            "gap_ms_p99": round(1e3 * float(np.percentile(gaps, 99)), 2), "gap_ms_max": round(1e3 * max(gaps), 2),
-            "latency_ms_p50": round(p50, 3), "latency_ms_p99": round(p99, 3),
-            "node_cpu_percent": {k: v["cpu_percent"] for k, v in summary.get("nodes", {}).items()},
-            "supervisor_cpu_percent": summary.get("supervisor_cpu_percent"),
-            "vehicles_flown": len(rates),
-            "disarmed_at_end": sum(v["state"] == "disarmed" for v in summary["vehicles"].values()),
-            "events": len(summary.get("events", []))}
+    sim = summary.get("sim", {})
+    daemon_cpu = cpu - sim.get("cpu_s", 0.0)
+    ticks = max(summary.get("flight_time_s", wall), 1e-9) * 100.0
+    events = summary.get("events", [])
+    out = {"vehicles": n, "flew": flew, "workers": len(summary.get("nodes", {})),
+           "disarmed_at_end": sum(v["state"] == "disarmed" for v in summary.get("vehicles", {}).values()),
+           "setpoint_rate_hz_min": round(min(rates), 2) if rates else None,
+           "setpoint_rate_hz_median": round(float(np.median(rates)), 2) if rates else None,
+           "gap_ms_p99": round(1e3 * float(np.percentile(gaps, 99)), 2) if len(gaps) else None,
+           "gap_ms_max": round(1e3 * float(gaps.max()), 2) if len(gaps) else None,
+           "latency_ms_p50": round(float(np.median([v["p50"] for v in lat.values()])), 3) if lat else None,
+           "latency_ms_p99": round(float(max(v["p99"] for v in lat.values())), 3) if lat else None,
+           "daemon_cpu_us_per_vehicle_tick": round(1e6 * daemon_cpu / ticks / n, 1),
+           "daemon_cpu_percent_per_vehicle": round(100 * daemon_cpu / wall / n, 3),
+           "sim_cpu_percent": round(100 * sim.get("cpu_s", 0.0) / wall, 1),
+           "sim_slips": sim.get("slips"), "sim_slipped_ms": sim.get("slipped_ms"),
+           "tick_overruns": summary.get("tick_overruns"),
+           "host_failsafe_events": sum(any(w in e["text"] for w in FAILSAFE_WORDS) for e in events),
+           "events": len(events), "wall_s": round(wall, 1), "flight_time_s": summary.get("flight_time_s")}
+    return out
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--sizes", default="20,100,200")
-    ap.add_argument("--group-size", type=int, default=0, help="vehicles per node (default: 5 for 20, else n/4)")
-    ap.add_argument("--duration", type=float, default=8.0)
+    ap.add_argument("--sizes", default="20,100,200,500")
+    ap.add_argument("--duration", type=float, default=8.0, help="hover time [s] (plus take-off and landing)")
     a = ap.parse_args()
     out = []
     with tempfile.TemporaryDirectory() as d:
         for n in (int(x) for x in a.sizes.split(",")):
-            g = a.group_size or (5 if n <= 20 else max(5, n // 4))
-            r = fly(n, g, a.duration, Path(d))
+            r = fly(n, a.duration, Path(d))
             out.append(r)
-            print(f"{n:4d} vehicles in {r['nodes']} nodes of {g}: setpoints {r['setpoint_rate_hz_median']:.1f} Hz "
-                  f"(min {r['setpoint_rate_hz_min']:.1f}), gap p99 {r['gap_ms_p99']:.1f} ms, "
-                  f"mocap->setpoint p50 {r['latency_ms_p50']:.2f} ms p99 {r['latency_ms_p99']:.2f} ms, "
-                  f"node CPU {r['node_cpu_percent']}, supervisor CPU {r['supervisor_cpu_percent']} %, "
-                  f"{r['vehicles_flown']}/{n} flew, {r['disarmed_at_end']}/{n} landed and disarmed, "
-                  f"{r['events']} events", flush=True)
+            if "error" in r:
+                print(f"{n:4d} vehicles: the flight did not run: {r['error']}", flush=True)
+                continue
+            head = f"{n:4d} vehicles, {r['workers']} workers: {r['flew']}/{n} flew, {r['disarmed_at_end']}/{n} landed"
+            if r["setpoint_rate_hz_median"] is None:
+                print(f"{head}; no vehicle reached a steady hover", flush=True)
+                continue
+            print(f"{head}; setpoints {r['setpoint_rate_hz_median']:.1f} Hz (min {r['setpoint_rate_hz_min']:.1f}), "
+                  f"gap p99 {r['gap_ms_p99']:.1f} ms max {r['gap_ms_max']:.1f} ms, pose->link p50 "
+                  f"{r['latency_ms_p50']:.2f} ms p99 {r['latency_ms_p99']:.2f} ms, daemon CPU "
+                  f"{r['daemon_cpu_us_per_vehicle_tick']:.1f} us per vehicle per tick, sim CPU {r['sim_cpu_percent']} %, "
+                  f"{r['host_failsafe_events']} failsafe events, {r['tick_overruns']} overruns, "
+                  f"{r['sim_slips']} sim slips ({r['sim_slipped_ms']} ms)", flush=True)
     print(json.dumps({"bench": "swarm_latency", "runs": out}))
 
 

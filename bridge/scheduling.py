@@ -1,0 +1,41 @@
+"""CPU affinity and scheduling of the daemon's processes (``[daemon] cpus``, ``realtime``, ``nice``).
+
+Real-time scheduling (``SCHED_FIFO``) needs CAP_SYS_NICE or an rtprio limit; where it
+is refused, the nice value is applied instead and the report says so.  What was
+applied is returned as plain data for the flight's manifest.
+"""
+from __future__ import annotations
+
+import os
+
+FIFO_PRIORITY = 10   # low among real-time priorities: above every normal process, below the kernel's threads
+
+
+def apply(cpus=(), realtime: bool = False, nice: int = 0) -> dict:
+    """Pin this process to ``cpus`` (empty: leave the mask), ask for SCHED_FIFO if ``realtime``,
+    else (or if refused) add ``nice``.  Never raises for a refusal; returns what holds now."""
+    out: dict = {}
+    if cpus:
+        try:
+            os.sched_setaffinity(0, set(int(c) for c in cpus))
+        except (OSError, ValueError) as exc:
+            out["cpus_error"] = str(exc)
+    try:
+        out["cpus"] = sorted(os.sched_getaffinity(0))
+    except AttributeError:
+        out["cpus"] = None
+    policy = "SCHED_OTHER"
+    if realtime:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(FIFO_PRIORITY))
+            policy = f"SCHED_FIFO {FIFO_PRIORITY}"
+        except (OSError, AttributeError) as exc:
+            out["realtime_error"] = f"SCHED_FIFO refused ({exc}); nice {nice} instead"
+    if policy == "SCHED_OTHER" and nice:
+        try:
+            os.nice(int(nice))
+        except OSError as exc:        # a negative nice value needs privileges
+            out["nice_error"] = str(exc)
+    out["policy"] = policy
+    out["nice"] = os.nice(0)
+    return out
