@@ -13,6 +13,7 @@ Flights are judged from their tlogs against the closed-loop hover bounds
 import json
 
 import numpy as np
+import pytest
 
 from microswarm.airframe import load_airframe
 from microswarm.bridge.flight import build_loopback, gains_from
@@ -39,6 +40,7 @@ def worst_hover_std(log, sysids):
     return worst
 
 
+@pytest.mark.realtime
 def test_four_vehicles_with_natnet_mocap_through_motioncapture(tmp_path):
     # GIVEN `microswarm sim` serving 4 vehicles' poses over NatNet, and `microswarm fly`
     # reading them with libmotioncapture's OptiTrack client (as it would read Motive)

@@ -117,8 +117,12 @@ def test_metrics_match_ground_truth_within_mocap_noise(formation_flight):
     for v in rep["vehicles"].values():
         assert abs(v["setpoint_rate_hz"] - 100.0) < 1.0 and v["max_setpoint_gap_s"] < 0.025
         assert v["telemetry"]["loss"] == 0.0 and v["time_in_state_s"]["flying"] > 10
-    assert 0.2 < rep["min_horizontal_separation_m"] < 0.4
+    # (the vehicles started on the default grid; moving together they keep about its spacing,
+    # which stays above the safety distance: a newcomer's first report shows no violation)
+    spacing = cfg["layout"]["spacing"]
+    assert spacing - 0.05 < rep["min_horizontal_separation_m"] <= spacing + 0.05
     assert rep["safety_distance_source"] == "default" and rep["safety_distance_m"] == 0.35
+    assert not rep["separation_below_safety_distance"]
 
 
 # -- (2) eq. 10 on a synthetic log with known offsets -------------------------------------

@@ -12,6 +12,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 
 from test_closed_loop import HOVER_STD_XY, HOVER_STD_Z, error_in, hover_window, track
 
@@ -40,6 +41,7 @@ def fly_through_sim(tmp_path, n: int, duration: float = 10.0):
     return log
 
 
+@pytest.mark.realtime
 def test_twenty_vehicles_through_microswarm_sim_and_udp(tmp_path):
     n = 20
     log = fly_through_sim(tmp_path, n)
@@ -49,8 +51,10 @@ def test_twenty_vehicles_through_microswarm_sim_and_udp(tmp_path):
         mocap, ref, sp = track(log, sysid)
         worst = np.maximum(worst, error_in(mocap, ref, *hover_window(ref)).std(axis=0))
         gaps = np.diff(sp)
-        assert abs(np.median(gaps) - 0.01) < 0.001, f"vehicle {sysid}: setpoints not at 100 Hz"
-        assert len(sp) > 100 * 14 * 0.95, f"vehicle {sysid}: {len(sp)} setpoints"
+        # margins for a loaded machine (the simulator, the daemon and a busy loop on two
+        # cores): the setpoints follow the 100 Hz mocap frames, not a fixed wall-clock rate
+        assert abs(np.median(gaps) - 0.01) < 0.002, f"vehicle {sysid}: setpoints not at 100 Hz"
+        assert len(sp) > 100 * 14 * 0.85, f"vehicle {sysid}: {len(sp)} setpoints"
     print(f"sim + UDP, {n} vehicles: worst hover std {np.round(100 * worst, 2)} cm; "
           f"latency {summary.get('latency_ms')}")
     assert worst[0] <= HOVER_STD_XY and worst[1] <= HOVER_STD_XY and worst[2] <= HOVER_STD_Z

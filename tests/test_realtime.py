@@ -1,0 +1,260 @@
+"""Real time at swarm scale (issue 11): host failsafes that return, workers, the simulator
+process, stalls that are not mocap loss, a clean flight with the dashboard on a terminal.
+
+The failsafe behaviour is judged in virtual time (deterministic, one process), the
+hosting in real time (marked ``realtime``: processes, sockets, a pseudo-terminal), with
+margins that hold on a loaded machine.
+"""
+import dataclasses
+import json
+import os
+import pty
+import select
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from microswarm.bridge.node_process import Overruns, assign_workers
+from microswarm.config import load_config
+from test_failsafes import FAULT_AT, TICK, build_flight, fly, mocap_samples, statustexts
+
+EXE = os.path.join(os.path.dirname(sys.executable), "microswarm")
+FAILSAFE_WORDS = ("unseen by mocap", "link lost", "left the room", "disarming", "died", "idling")
+
+
+class WithheldMocap:
+    """The fleet's mocap model with some vehicles' samples withheld over [t0, t1) of sample
+    time: their rows marked invalid (NaN), as a mocap system reports a lost rigid body."""
+
+    def __init__(self, inner, withheld: dict[int, tuple[float, float]]):
+        self.inner, self.withheld = inner, withheld
+
+    def ready(self, t):
+        out = []
+        for b in self.inner.ready(t):
+            gone = [i for i, (t0, t1) in self.withheld.items() if t0 - 1e-9 <= b.t_sample < t1 - 1e-9]
+            if gone:
+                valid, pos, quat = b.valid.copy(), b.pos.copy(), b.quat.copy()
+                valid[gone], pos[gone], quat[gone] = False, np.nan, np.nan
+                b = dataclasses.replace(b, valid=valid, pos=pos, quat=quat)
+            out.append(b)
+        return out
+
+
+def _flight(tmp_path, withheld, n=3, duration=5.0):
+    f = build_flight(tmp_path / "log", n, duration=duration)
+    f.sup.mocap.source = WithheldMocap(f.fleet.mocap, withheld)
+    return fly(f)
+
+
+# --- host failsafe with recovery ---------------------------------------------------------
+
+def test_mocap_withheld_for_300_ms_in_flight_goes_to_failsafe_and_back_to_flying(tmp_path):
+    # GIVEN 3 vehicles hovering; vehicle 2's mocap withheld for 300 ms from FAULT_AT
+    blind, gone = 2, 0.3
+    f = _flight(tmp_path, {blind - 1: (FAULT_AT, FAULT_AT + gone)})
+    samples = mocap_samples(f, blind)
+    last = samples[samples[:, 0] < FAULT_AT, 0].max()
+    first_back = samples[samples[:, 0] > FAULT_AT, 0].min()
+    assert first_back >= FAULT_AT + gone - 1e-6               # the fixture withheld what it says
+    # THEN it goes to failsafe 100 ms after its last sample, and back to flying with the first
+    # sample that returns (the event names how long it was gone), both in events and tlog
+    down = f.events(blind, "unseen by mocap for 100 ms: level, descending")
+    back = f.events(blind, "mocap back after")
+    assert len(down) == 1 and len(back) == 1, f.events(blind)
+    assert 0.100 < down[0]["t"] - last <= 0.100 + TICK + 1e-6
+    assert back[0]["text"].endswith(": flying")
+    latency = f.cfg["sim"]["mocap_latency"]
+    assert first_back + latency - 1e-6 <= back[0]["t"] <= first_back + latency + 2 * TICK
+    gone_ms = float(back[0]["text"].split("after ")[1].split(" ms")[0])
+    assert gone_ms == pytest.approx(1e3 * (back[0]["t"] - last), abs=1e3 * TICK + 1)
+    assert statustexts(f, blind, "mocap back after") == [pytest.approx(back[0]["t"], abs=1e-3)]
+    # the vehicle was not disarmed (it was gone for less than 1 s) and flew the rest of the
+    # hover and the landing like the others: it ends disarmed on the floor, no other event
+    assert not f.events(blind, "disarming")
+    assert [e["text"] for e in f.events(1)] == [] and [e["text"] for e in f.events(3)] == []
+    assert f.summary["vehicles"][str(blind)]["state"] == "disarmed"
+    # after its return the setpoints are the controller's again (not level, hover thrust),
+    # and its position error is back within a few centimetres a second later
+    sps = [(f.t_of(m._timestamp), m) for m in f.tlog(blind, ("SET_ATTITUDE_TARGET",))]
+    during = [m for t, m in sps if down[0]["t"] + TICK <= t < back[0]["t"] - TICK]
+    after = [m for t, m in sps if back[0]["t"] + TICK <= t < back[0]["t"] + 1.0]
+    hover = f.airframe.hover_thrust_normalised
+    assert during and all(m.thrust == pytest.approx(0.97 * hover, rel=1e-5) for m in during)
+    assert after and any(abs(m.thrust - 0.97 * hover) > 1e-3 for m in after)
+
+
+def test_a_vehicle_that_never_left_the_floor_is_never_put_in_failsafe(tmp_path):
+    # GIVEN vehicle 1 unseen from 0.3 s on: armed, its take-off begun, still on the floor
+    # (the degree-7 take-off reference is below 1 cm for its first 0.3 s)
+    f = _flight(tmp_path, {0: (0.3, 1e9)}, n=2, duration=3.0)
+    texts = [e["text"] for e in f.events(1)]
+    # THEN it idles on the floor (no level-descending failsafe it could not fly), is disarmed
+    # after 1 s unseen, and never shows the failsafe state; vehicle 2 flies on untouched
+    assert any("before lift-off: idling" in t for t in texts), texts
+    assert not any("level, descending" in t for t in texts), texts
+    assert any("disarming" in t for t in texts)
+    assert f.summary["vehicles"]["1"]["state"] == "disarmed"
+    heights = mocap_samples(f, 1)[:, 3]
+    assert heights.max() < 0.05
+    assert not f.events(2)
+    sps = [m for m in f.tlog(1, ("SET_ATTITUDE_TARGET",)) if f.t_of(m._timestamp) > 0.45]
+    assert sps and all(m.thrust == 0.0 for m in sps)            # idle: level, no thrust
+
+
+def test_a_stalled_host_is_not_mocap_loss(tmp_path):
+    # GIVEN a hovering vehicle whose group node is not run for 150 ms (a host that paused
+    # it): its ticks jump from t to t + 0.16 s, while the poses it finds are fresh
+    f = build_flight(tmp_path / "log", 1, duration=3.0)
+    node = f.sup.nodes[0]
+    tick = node.tick
+    skipped = []
+
+    def paused_tick(t, commands=()):
+        if FAULT_AT <= t < FAULT_AT + 0.15:
+            skipped.append(t)
+            return None
+        return tick(t, commands)
+    node.tick = paused_tick
+    fly(f)
+    assert len(skipped) == 15
+    # THEN its failsafe does not fire: the node's own 150 ms away are not counted as unseen
+    assert not f.events(1, "unseen by mocap"), f.events(1)
+    assert node.stalled == pytest.approx(0.15, abs=1e-6)
+    assert f.summary["vehicles"]["1"]["state"] == "disarmed"
+
+
+# --- hosting: workers and overruns --------------------------------------------------------
+
+def test_groups_are_shared_over_workers_by_vehicle_count():
+    groups = {"a": [0] * 5, "b": [0] * 5, "c": [0] * 2, "d": [0] * 5, "e": [0] * 3}
+    shares = assign_workers(groups, 2)
+    # every group once, in layout order within a worker, loads as equal as whole groups allow
+    assert sorted(g for s in shares for g in s) == sorted(groups)
+    assert all(s == sorted(s) for s in shares)
+    loads = sorted(sum(len(groups[g]) for g in s) for s in shares)
+    assert loads == [10, 10]
+    assert assign_workers(groups, 9) == [[g] for g in ["a", "b", "d", "e", "c"]] or \
+        sorted(map(tuple, assign_workers(groups, 9))) == sorted((g,) for g in groups)
+    assert assign_workers({"a": [0]}, 0) == [["a"]]
+
+
+def test_overruns_count_long_and_late_ticks_and_report_at_most_once_a_second():
+    o = Overruns(0.01)
+    assert not o.tick(0.000, 0.002)
+    assert not o.tick(0.010, 0.012)
+    assert o.tick(0.020, 0.035)                  # its compute took 15 ms
+    assert o.tick(0.060, 0.061)                  # 40 ms after the one before
+    assert o.count == 2 and o.worst_ms == pytest.approx(40.0)
+    assert o.report(1.0).startswith("tick overruns: 2 so far")
+    assert o.tick(0.200, 0.201) and o.report(1.5) is None and o.report(2.0) is not None
+
+
+# --- the default layout -------------------------------------------------------------------
+
+def test_the_default_grid_keeps_hovering_neighbours_above_the_safety_distance_with_margin():
+    safety = 0.35                                            # eq. 15, the planner's default
+    for n in (4, 20, 250):
+        cfg = load_config(None, n_sim=n)
+        p = np.array([v.start for v in cfg.vehicles])[:, :2]
+        d = np.linalg.norm(p[:, None] - p[None], axis=2) + np.eye(n) * 1e9
+        assert d.min() >= safety + 0.1                       # a hover error of cm cannot close it
+        lo, hi = np.array(cfg["room"]["min"][:2]), np.array(cfg["room"]["max"][:2])
+        assert (p > lo + 0.5).all() and (p < hi - 0.5).all(), n   # every start inside the room
+
+
+# --- real time ----------------------------------------------------------------------------
+
+def _read_all(fd, proc, timeout):
+    out, end = b"", time.monotonic() + timeout
+    while time.monotonic() < end:
+        r, _, _ = select.select([fd], [], [], 0.2)
+        if r:
+            try:
+                chunk = os.read(fd, 65536)
+            except OSError:
+                break
+            if not chunk:
+                break
+            out += chunk
+        elif proc.poll() is not None:
+            break
+    return out
+
+
+@pytest.mark.realtime
+def test_a_clean_real_time_demo_flight_with_the_dashboard_raises_no_failsafe(tmp_path):
+    # GIVEN the demo (4 vehicles, real time, the dashboard) on a pseudo-terminal of 160 x 50
+    master, slave = pty.openpty()
+    os.set_blocking(master, False)
+    import fcntl
+    import struct
+    import termios
+    fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 50, 160, 0, 0))
+    log = tmp_path / "log"
+    proc = subprocess.Popen([EXE, "fly", "--sim", "4", "--duration", "3", "--log", str(log),
+                             "--socket", str(tmp_path / "ctl.sock")],
+                            stdin=slave, stdout=slave, stderr=slave, close_fds=True, env={**os.environ, "TERM": "xterm"})
+    os.close(slave)
+    try:
+        screen = _read_all(master, proc, 120)
+        rc = proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        os.close(master)
+    text = screen.decode(errors="replace")
+    # THEN it ends well, the dashboard was drawn on the terminal, and no failsafe fired
+    assert rc == 0, text[-3000:]
+    assert "vehicles in 1 groups" in text or "4 vehicles" in text
+    summary = json.loads((log / "manifest.json").read_text())["summary"]
+    bad = [e for e in summary["events"] if any(w in e["text"] for w in FAILSAFE_WORDS)]
+    assert not bad, bad
+    assert all(v["state"] == "disarmed" for v in summary["vehicles"].values())
+    assert summary["sim"]["ticks"] > 0 and "scheduling" in summary
+
+
+def test_a_killed_worker_has_its_vehicles_landed_and_the_other_worker_flies_on(tmp_path):
+    # GIVEN 10 vehicles in two groups of 5 on two worker processes (lockstep virtual time,
+    # UDP vehicles: the process path of the daemon with its clock stopped between ticks)
+    import signal
+    from microswarm import airframe as airframe_mod
+    from microswarm.bridge.flight import _udp_vehicles, gains_from, loopback_fleet
+    from microswarm.bridge.scenario import Scenario
+    from microswarm.bridge.supervisor import ProcessSupervisor
+    from microswarm.clock import VirtualClock
+    from test_failsafes import Scripted
+    cfg_file = tmp_path / "two.toml"
+    cfg_file.write_text("[daemon]\nworkers = 2\n")
+    cfg = load_config(cfg_file, n_sim=10)
+    af = airframe_mod.load_airframe()
+    fleet = loopback_fleet(cfg, af, np.random.default_rng(1))
+    io, addresses = _udp_vehicles(cfg)
+    fleet.attach(io, {v.sysid: v.channel for v in cfg.vehicles})
+    holder = {}
+
+    def kill_w2(t):       # WHEN, in the hover, the worker hosting group g2 is killed
+        os.kill(holder["sup"].handles[1].process.pid, signal.SIGKILL)
+    scenario = Scripted(Scenario("hover", 3.0, cfg["flight"], cfg["layout"]["hover_height"]), [(FAULT_AT, kill_w2)])
+    sup = ProcessSupervisor(cfg, af, VirtualClock(), addresses, mocap_source=fleet.mocap, fleet=fleet,
+                            scenario=scenario, gains=gains_from(cfg, af))
+    holder["sup"] = sup
+    try:
+        assert [h.spec.groups for h in sup.handles] == [["g1"], ["g2"]]
+        summary = sup.run(max_time=20.0)
+    finally:
+        sup.close()
+        io.close()
+    # THEN the death is reported at once, naming the worker and its group; its vehicles are
+    # landed by the supervisor and end disarmed on the floor, as do the other group's, which
+    # saw no event at all
+    died = [e for e in summary["events"] if "died" in e["text"]]
+    assert len(died) == 1 and "w2" in died[0]["source"] and "g2" in died[0]["text"]
+    assert FAULT_AT <= died[0]["t"] <= FAULT_AT + 0.5
+    assert all(v["state"] == "disarmed" for v in summary["vehicles"].values()), summary["vehicles"]
+    assert sorted(map(int, summary["vehicles"])) == list(range(1, 11))
+    assert not [e for e in summary["events"] if e["source"] in {f"vehicle {k}" for k in range(1, 6)}]
+    assert (fleet.plant.pos[:, 2] < 0.05).all()
