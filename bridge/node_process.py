@@ -181,8 +181,25 @@ class Overruns:
         return {"count": self.count, "worst_ms": round(self.worst_ms, 2)}
 
 
+PROFILE_ENV = "MICROSWARM_PROFILE_DIR"   # set: each worker writes a cProfile of its run there
+
+
 def node_main(spec: NodeSpec, commands, status, go, done, stop) -> None:
-    """Entry point of a worker process: build, signal ready, tick until told to stop."""
+    """Entry point of a worker process: build, signal ready, tick until told to stop.
+    With ``$MICROSWARM_PROFILE_DIR`` set, the run is profiled into ``worker-<name>.prof`` there
+    (where the time goes, for tools/bench/)."""
+    where = os.environ.get(PROFILE_ENV)
+    if not where:
+        return _node_main(spec, commands, status, go, done, stop)
+    import cProfile
+    prof = cProfile.Profile()
+    try:
+        prof.runcall(_node_main, spec, commands, status, go, done, stop)
+    finally:
+        prof.dump_stats(os.path.join(where, f"worker-{spec.name}.prof"))
+
+
+def _node_main(spec: NodeSpec, commands, status, go, done, stop) -> None:
     log = None
     parent = _die_with_parent()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())

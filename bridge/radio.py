@@ -17,6 +17,7 @@ numbers by the telemetry parser (``bridge/telemetry.py``).
 """
 from __future__ import annotations
 
+import bisect
 import collections
 import dataclasses
 import math
@@ -62,7 +63,9 @@ class ChannelStats:
         if not times:
             return 0.0
         end = max(now, times[-1])
-        return sum(1 for t in times if end - t < window) / window
+        # times are in order: count those after end - window by bisection (C speed, not a
+        # Python loop over the deque: status is taken for hundreds of vehicles)
+        return (len(times) - bisect.bisect_right(times, end - window)) / window
 
 
 class RadioModule:

@@ -33,6 +33,7 @@ from microswarm.errors import LinkError
 
 MAX_DATAGRAM = 65507          # [bytes] largest IPv4 UDP payload
 _DRAIN_LIMIT = 1024           # foreign datagrams one recv call may consume
+_PER_SOCKET = 64              # datagrams one recv_all takes from one channel's socket
 DROP_POLL_PERIOD = 0.1        # [s] between two reads of the kernel's drop counters
 # Linux: SO_MEMINFO reads the socket's u32[9] memory counters; index 8 counts the
 # datagrams dropped because the receive buffer was full.
@@ -170,6 +171,26 @@ class UdpLink(Link):
                 return None
             wait = 0.0   # only foreign datagrams so far: look again at once
         return None      # a flood of foreign datagrams: give the caller its turn
+
+    def _recv_ready(self) -> list[tuple[int, bytes]]:
+        """Everything waiting, in one pass: one ``select`` over all channels, then each ready
+        socket read until it is empty (at most ``_PER_SOCKET`` datagrams, so a flooded channel
+        cannot hold the tick).  Per tick, not per datagram, as the 100 Hz path wants."""
+        self._poll_drops()
+        out = list(self._ready)
+        self._ready.clear()
+        for key, _ in self._selector.select(0):
+            channel = key.data
+            rx, remote = self._rx[channel], self._remote[channel]
+            for _ in range(_PER_SOCKET):
+                got = rx.read()
+                if got is None:
+                    break
+                if got[1] != remote:
+                    self.stats.foreign += 1
+                else:
+                    out.append((channel, got[0]))
+        return out
 
     def _poll_drops(self) -> None:
         if (now := time.monotonic()) >= self._next_drop_poll:
