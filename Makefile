@@ -9,9 +9,9 @@ DEB_TOOLS  := arm-none-eabi-gcc:gcc-arm-none-eabi arm-none-eabi-size:binutils-ar
               qemu-system-arm:qemu-system-arm valgrind:valgrind
 DEB_FILES  := /usr/lib/arm-none-eabi/newlib/libc.a:libnewlib-arm-none-eabi
 
-.PHONY: setup demo test test-c test-py deb-packages firmware clean
+.PHONY: setup demo test test-c test-py deb-packages firmware codec clean
 
-setup: deb-packages $(STAMP) firmware
+setup: deb-packages $(STAMP) firmware codec
 
 $(VENV)/bin/python:
 	$(PYTHON_SYS) -c 'import sys; assert sys.version_info >= (3, 11), "microswarm needs Python >= 3.11"'
@@ -35,6 +35,19 @@ deb-packages:
 firmware: $(STAMP)
 	$(MAKE) -C firmware_c PYTHON=../$(PY) host
 
+# the bridge's batched MAVLink codec (bridge/codec/batch_codec.h); it includes the headers
+# mavgen generates for the firmware, hence after firmware (order-only: a no-op once built)
+CODEC_LIB := bridge/codec/build/libmscodec.so
+CODEC_SRC := bridge/codec/batch_codec.c bridge/codec/batch_codec.h
+MAVLINK_H := firmware_c/build/mavlink/common/mavlink.h
+
+codec: $(CODEC_LIB)
+
+$(CODEC_LIB): $(CODEC_SRC) $(wildcard $(MAVLINK_H)) | firmware
+	@mkdir -p $(@D)
+	$(CC) -std=c99 -Wall -Wextra -Werror -pedantic -O2 -fPIC -shared \
+	  -isystem firmware_c/build/mavlink -o $@ bridge/codec/batch_codec.c
+
 demo: setup
 	$(VENV)/bin/microswarm fly --sim 4 --scenario hover --duration 10
 
@@ -48,3 +61,4 @@ test: test-c test-py
 
 clean:
 	$(MAKE) -C firmware_c clean
+	rm -rf bridge/codec/build

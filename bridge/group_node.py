@@ -41,9 +41,9 @@ from pymavlink.dialects.v20 import common as mavlink
 from microswarm.bridge import reference as ref_mod
 from microswarm.bridge.control.position import PositionController, PositionGains
 from microswarm.rotations import matrix_from_quat
-from microswarm.bridge.mavlink_boundary import VehicleCodec, _ms, enu_to_ned, flu_to_frd, quat_enu_flu_to_ned_frd
+from microswarm.bridge.mavlink_boundary import GroupCodec, _ms
 from microswarm.bridge.status import Event, GroupStatus, VehicleStatus
-from microswarm.bridge.telemetry import VehicleTelemetry
+from microswarm.bridge.telemetry import GroupTelemetry
 
 ON_GROUND_Z = 0.03           # [m] below this after a landing the vehicle is disarmed
 MOCAP_FAILSAFE = 0.1         # [s] unseen by mocap: level, slowly descending attitude
@@ -82,13 +82,13 @@ class NodeSettings:
 
 
 class VehicleSession:
-    """The node's side of one vehicle: codec, telemetry, reference and flight state."""
+    """The node's side of one vehicle: telemetry, reference and flight state (its frames are
+    packed by the node's GroupCodec, row ``index``)."""
 
-    def __init__(self, spec, index: int, module, clock):
+    def __init__(self, spec, index: int, module, tm):
         self.spec, self.sysid, self.index = spec, spec.sysid, index
         self.channel, self.module = spec.channel, module
-        self.codec = VehicleCodec(spec.sysid, clock)
-        self.tm = VehicleTelemetry(spec.sysid)
+        self.tm = tm                     # its VehicleTelemetry (the node's GroupTelemetry keeps them)
         self.state = "disarmed"
         self.cmd_tries = 0
         self.cmd_sent_at: float | None = None
@@ -100,7 +100,6 @@ class VehicleSession:
         self.last_setpoint: float | None = None
         self.max_setpoint_gap = 0.0
         self.mocap_used = 0
-        self.last_mocap_sent = -math.inf
         self.last_t_sample = -math.inf
         self.link_lost = False
         self.out_of_room = False
@@ -121,7 +120,12 @@ class GroupNode:
         self.bus, self.bus_index = bus, np.asarray(bus_index, dtype=np.intp)
         self.modules, self.log = modules, log
         self.dt = 1.0 / settings.rate_hz
-        self.vehicles = [VehicleSession(s, i, modules[s.radio_module], clock) for i, s in enumerate(specs)]
+        self.codec = GroupCodec([s.sysid for s in specs])          # every frame the node sends (the boundary)
+        self.telemetry = GroupTelemetry([s.sysid for s in specs])  # every byte its vehicles send
+        self.vehicles = [VehicleSession(s, i, modules[s.radio_module], self.telemetry.vehicles[i])
+                         for i, s in enumerate(specs)]
+        self._datagrams = {name: bool(getattr(m.link, "datagrams", False)) for name, m in modules.items()}
+        self.last_mocap_sent = np.full(len(specs), -np.inf)   # flight time of each vehicle's last ATT_POS_MOCAP
         self.by_sysid = {v.sysid: v for v in self.vehicles}
         self.groups: dict[str, list[VehicleSession]] = {}      # hosted groups, in layout order
         for v in self.vehicles:
@@ -246,13 +250,20 @@ class GroupNode:
         self._tick_ms.append(1e3 * (time.perf_counter() - w0))
 
     def _receive(self, t: float) -> None:
+        """Every chunk the modules received, parsed in one call per kind of link (datagram
+        links apart from byte streams), each good frame logged as received."""
+        chunks = {True: [], False: []}
         for name, m in self.modules.items():
+            on_module = self._by_module.get(name, {})
+            into = chunks[self._datagrams[name]]
             for ch, data in m.receive(t):
-                v = self.by_channel.get((name, ch))
-                if v is None:
-                    continue
-                for msg in v.tm.feed(data, t):
-                    self._log(v, msg.get_msgbuf())
+                v = on_module.get(ch)
+                if v is not None:
+                    into.append((v.index, data))
+        vehicles = self.vehicles
+        for datagrams, got in chunks.items():
+            for row, frame in self.telemetry.feed(got, t, datagrams):
+                self._log(vehicles[row], frame)
 
     def _poses(self, t: float) -> None:
         p = self.bus.read(self.bus_index)
@@ -268,19 +279,19 @@ class GroupNode:
             self.pose_pub[idx] = p.t_pub[idx]
             self._pose_pub = self.pose_pub.tolist()       # the same, as floats, for _on_sent
             every = 1.0 / self.settings.mocap_to_vehicle_hz if self.settings.mocap_to_vehicle_hz > 0 else math.inf
-            raw_ned = enu_to_ned(p.raw[idx]).tolist()          # one conversion for the group
-            q_ned = quat_enu_flu_to_ned_frd(p.quat[idx]).tolist()
-            usec = self.clock.unix_usec(p.t_sample[idx].tolist())     # time_usec of each sample
-            gate = every - 1e-9
             vehicles = self.vehicles
-            for k, i in enumerate(idx.tolist()):
+            rows = idx.tolist()
+            # a few a second go to the vehicle too (its estimator's yaw and tilt correction)
+            forward = (t - self.last_mocap_sent[idx] >= every - 1e-9) & np.array(
+                [vehicles[i].state not in ("disarmed", "failed") for i in rows], bool)
+            self.last_mocap_sent[idx[forward]] = t
+            usec = np.array(self.clock.unix_usec(p.t_sample[idx].tolist()), np.uint64)   # time_usec of each sample
+            frames = self.codec.att_pos_mocap(idx, usec, p.raw[idx], p.quat[idx], forward)
+            for i, fw, frame in zip(rows, forward.tolist(), frames):
                 v = vehicles[i]
                 v.mocap_used += 1
-                forward = t - v.last_mocap_sent >= gate and v.state not in ("disarmed", "failed")
-                frame = v.codec.att_pos_mocap_ned_usec(usec[k], raw_ned[k], q_ned[k], forward)
-                if forward:                 # logged once, when the module sends it
+                if fw:                      # logged once, when the module sends it
                     v.module.queue(v.channel, frame)
-                    v.last_mocap_sent = t
                 else:
                     self._log(v, frame)
 
@@ -299,7 +310,7 @@ class GroupNode:
                 self._event(v, f"vehicle reports {tm.fw_state}")
                 v.state = tm.fw_state if tm.fw_state == "terminated" else "failsafe"
             if t - v.last_gcs_heartbeat >= GCS_HEARTBEAT:
-                v.module.queue(v.channel, v.codec.heartbeat())
+                v.module.queue(v.channel, self.codec.heartbeat(i))
                 v.last_gcs_heartbeat = t
             silent = tm.last_frame is None or t - tm.last_frame > LINK_LOST
             if silent and not v.link_lost and t > LINK_LOST + GCS_HEARTBEAT:
@@ -361,7 +372,7 @@ class GroupNode:
             if v.want_armed:
                 v.state = "arming"
             tm.pending_arm = v.want_armed
-            v.module.queue(v.channel, v.codec.arm(v.want_armed))
+            v.module.queue(v.channel, self.codec.arm(v.index, v.want_armed))
             v.cmd_tries += 1
             v.cmd_sent_at = t
 
@@ -375,7 +386,7 @@ class GroupNode:
             v.state = "terminated"
             self._event(v, f"flight termination not acknowledged within {ESTOP_REPEAT} s")
         else:
-            v.module.queue(v.channel, v.codec.terminate())
+            v.module.queue(v.channel, self.codec.terminate(v.index))
 
     def unseen(self, t: float) -> np.ndarray:
         """(n,) [s] how long each vehicle has been unseen by mocap at flight time t, less the
@@ -404,22 +415,19 @@ class GroupNode:
             airborne = np.array([v.airborne for v in self.vehicles])
             # on the floor: idle (level, no thrust) rather than a descent it cannot make
             thrust[blind] = np.where(airborne[blind], FAILSAFE_THRUST * self.airframe.hover_thrust_normalised, 0.0)
-        # NED/FRD for the whole group in one pass (the MAVLink boundary), then one frame each
-        q_ned = quat_enu_flu_to_ned_frd(quat).tolist()
-        w_frd = flu_to_frd(rates).tolist()
-        thrust = thrust.tolist()
-        p_ned, v_ned, a_ned = [enu_to_ned(x).tolist() for x in (ref.pos, ref.vel, ref.acc)]
-        blind = blind.tolist()
-        ms = self._ms_now                          # set by tick(), the only caller
+        # every active vehicle's two frames in one call (NED/FRD at the MAVLink boundary)
         if len(active) == len(self.vehicles):      # all of them, in row order (vehicles[i].index == i)
-            rows = zip(active, blind, q_ned, w_frd, thrust, p_ned, v_ned, a_ned)
+            rows = np.arange(len(active))
         else:
-            rows = ((v, blind[i], q_ned[i], w_frd[i], thrust[i], p_ned[i], v_ned[i], a_ned[i])
-                    for v in active for i in (v.index,))
-        for v, b, q, w, th, pp, vv, aa in rows:
-            if b or v.failsafe_from is not None:
-                self._mocap_failsafe(v, b, t)
-            setpoint, frame = v.codec.control_frames(q, w, th, pp, vv, aa, ms)
+            rows = np.array([v.index for v in active])
+            quat, rates, thrust, blind = quat[rows], rates[rows], thrust[rows], blind[rows]
+        setpoints, frames = self.codec.control(rows, self._ms_now, quat, rates, thrust,
+                                               ref.pos[rows], ref.vel[rows], ref.acc[rows])
+        blind = blind.tolist()
+        for k, v in enumerate(active):
+            if blind[k] or v.blind_since is not None:
+                self._mocap_failsafe(v, blind[k], t)
+        for v, setpoint, frame in zip(active, setpoints, frames):
             v.module.submit_setpoint(v.channel, setpoint, t)
             self._log(v, frame)
 
@@ -474,7 +482,7 @@ class GroupNode:
 
     def _event(self, v: VehicleSession, text: str) -> None:
         self.events.append(Event(self.t, f"vehicle {v.sysid}", text))
-        self._log(v, v.codec.statustext(text))
+        self._log(v, self.codec.statustext(v.index, text))
 
     def status(self) -> list[GroupStatus]:
         """A snapshot of each hosted group, for the dashboard (a few Hz, off the control path)."""

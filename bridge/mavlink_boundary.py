@@ -219,3 +219,60 @@ class VehicleCodec:
         buf = m.pack(mav)
         mav.seq = (mav.seq + 1) % 256
         return buf
+
+
+class GroupCodec:
+    """Everything a group node sends about its vehicles, a whole tick in one call.
+
+    The batched counterpart of :class:`VehicleCodec` (the same frames, byte for byte:
+    tests/test_batch_codec.py), over the C codec that mavgen's headers make
+    (``bridge/codec``).  Row i is ``sysids[i]``.  Two streams per vehicle, as DESIGN.md
+    asks: the *link* stream (system 255, component 190) of the frames sent to the vehicle,
+    gap-free as the vehicle sees it, and the *log* stream (system 255, component
+    ``MAV_COMP_ID_LOG``) of the frames that only go to the flight log, so each
+    (system, component) stream of a tlog has gap-free sequence numbers.  Inputs ENU/FLU
+    numpy arrays; the frame change happens here, once per tick for the group.
+    """
+
+    LOG_COMPONENT = mavlink.MAV_COMP_ID_LOG
+
+    def __init__(self, sysids):
+        from microswarm.bridge.codec import BatchCodec
+        self.sysids = [int(s) for s in sysids]
+        self.batch = BatchCodec(self.sysids, BASE_SYSTEM, BASE_COMPONENT, self.LOG_COMPONENT)
+        self._link, self._log = self.batch.mav_link, self.batch.mav_log
+        self._hb = self._link.heartbeat_encode(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0,
+                                               mavlink.MAV_STATE_ACTIVE)
+
+    def control(self, rows, time_boot_ms: int, quat_enu_flu, rates_flu, thrust, pos, vel, acc):
+        """SET_ATTITUDE_TARGET (link) and POSITION_TARGET_LOCAL_NED (log) of the vehicles
+        ``rows``: quat (k, 4) body FLU -> world ENU, rates (k, 3) FLU [rad/s], thrust (k,)
+        normalised, the reference pos/vel/acc (k, 3) ENU.  Returns two lists of k frames."""
+        return self.batch.control(rows, time_boot_ms, quat_enu_flu_to_ned_frd(quat_enu_flu), flu_to_frd(rates_flu),
+                                  thrust, enu_to_ned(pos), enu_to_ned(vel), enu_to_ned(acc))
+
+    def att_pos_mocap(self, rows, time_usec, pos_enu, quat_enu_flu, to_vehicle) -> list[bytes]:
+        """ATT_POS_MOCAP of mocap samples: time_usec (k,) Unix [us], position (k, 3) ENU,
+        attitude (k, 4); on the link stream where ``to_vehicle`` (k,) is set, else the log's."""
+        return self.batch.att_pos_mocap(rows, time_usec, enu_to_ned(pos_enu), quat_enu_flu_to_ned_frd(quat_enu_flu),
+                                        to_vehicle)
+
+    def arm(self, row: int, armed: bool) -> bytes:
+        """COMMAND_LONG MAV_CMD_COMPONENT_ARM_DISARM (param1 1 arm, 0 disarm), link stream."""
+        return self.batch.pack_link(row, self._link.command_long_encode(
+            self.sysids[row], VEHICLE_COMPONENT, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0,
+            1.0 if armed else 0.0, 0, 0, 0, 0, 0, 0))
+
+    def terminate(self, row: int) -> bytes:
+        """COMMAND_LONG MAV_CMD_DO_FLIGHTTERMINATION (param1 1): motors off, latched."""
+        return self.batch.pack_link(row, self._link.command_long_encode(
+            self.sysids[row], VEHICLE_COMPONENT, mavlink.MAV_CMD_DO_FLIGHTTERMINATION, 0, 1.0, 0, 0, 0, 0, 0, 0))
+
+    def heartbeat(self, row: int) -> bytes:
+        """The base station's HEARTBEAT (MAV_TYPE_GCS) to the vehicle, link stream."""
+        return self.batch.pack_link(row, self._hb)
+
+    def statustext(self, row: int, text: str, severity: int = mavlink.MAV_SEVERITY_WARNING) -> bytes:
+        """STATUSTEXT (log stream) recording a bridge event about the vehicle in its tlog."""
+        prefix = f"v{self.sysids[row]}: "
+        return self.batch.pack_log(row, self._log.statustext_encode(severity, (prefix + text)[:50].encode()))

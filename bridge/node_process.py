@@ -27,6 +27,7 @@ import multiprocessing as mp
 import os
 import signal
 import queue
+import select
 import time
 import traceback
 
@@ -87,6 +88,38 @@ class NodeSpec:
     nice: int = 0
 
 
+class Wakeup:
+    """A one-way wake-up between processes on a Linux eventfd (inherited across fork).
+
+    ``set`` never blocks and never fails for a peer that died: it adds to the counter.
+    ``wait(timeout)`` sleeps in poll(2) until set, takes the wake-up and says whether there
+    was one.  (multiprocessing.Event is a condition variable: its ``set`` waits for every
+    sleeper to acknowledge, so a worker killed while waiting would hang the supervisor.)"""
+
+    def __init__(self) -> None:
+        self.fd = os.eventfd(0, os.EFD_NONBLOCK | os.EFD_CLOEXEC)
+
+    def set(self) -> None:
+        try:
+            os.eventfd_write(self.fd, 1)
+        except BlockingIOError:          # the counter is full: it is set already
+            pass
+
+    def wait(self, timeout: float) -> bool:
+        poller = select.poll()
+        poller.register(self.fd, select.POLLIN)
+        if not poller.poll(max(0.0, timeout) * 1e3):
+            return False
+        try:
+            os.eventfd_read(self.fd)
+        except BlockingIOError:          # taken by a concurrent reader
+            return False
+        return True
+
+    def close(self) -> None:
+        os.close(self.fd)
+
+
 class NodeHandle:
     """The supervisor's side of one node process."""
 
@@ -94,9 +127,9 @@ class NodeHandle:
         self.spec, self.name = spec, spec.name
         self.commands = ctx.Queue()
         self.status = ctx.Queue()
-        self.go = ctx.Event()
-        self.done = ctx.Event()
-        self.stop = ctx.Event()
+        self.go = Wakeup()                 # supervisor -> worker: new poses are on the bus
+        self.done = Wakeup()               # worker -> supervisor: lockstep tick done (virtual time)
+        self.stop = ctx.Value(ctypes.c_bool, False, lock=False)   # set, then go: end the run
         self.process = ctx.Process(target=node_main, name=f"microswarm-node-{spec.name}",
                                    args=(spec, self.commands, self.status, self.go, self.done, self.stop),
                                    daemon=True)
@@ -202,7 +235,10 @@ def node_main(spec: NodeSpec, commands, status, go, done, stop) -> None:
 def _node_main(spec: NodeSpec, commands, status, go, done, stop) -> None:
     log = None
     parent = _die_with_parent()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    def _stop(*_):
+        stop.value = True
+        go.set()
+    signal.signal(signal.SIGTERM, _stop)
     try:
         sched = scheduling.apply(spec.cpus, spec.realtime, spec.nice)
         clock = _clock(spec)
@@ -216,13 +252,12 @@ def _node_main(spec: NodeSpec, commands, status, go, done, stop) -> None:
         dt = 1.0 / spec.settings.rate_hz
         overruns = Overruns(dt)
         k, next_status, sent_events = 0, 0.0, 0
-        while not stop.is_set():
+        while not stop.value:
             woke = go.wait(timeout=0.5 if spec.virtual else 1.5 * dt)
-            if stop.is_set() or os.getppid() != parent:     # stopped, or the supervisor is gone
+            if stop.value or os.getppid() != parent:     # stopped, or the supervisor is gone
                 break
             if spec.virtual and not woke:
                 continue
-            go.clear()
             w0 = time.monotonic()
             t = k * dt if spec.virtual else clock.now()
             clock.sleep_until(t)

@@ -95,6 +95,7 @@ class SimWorld:
         self.behind_max = 0.0          # [s] the worst lag of a tick behind real time
         self.slips = 0                 # times the world fell more than SLIP behind and slipped
         self.slipped = 0.0             # [s] real time the world did not simulate
+        self.slip_times: list[tuple[float, float]] = []   # (Unix time [s], length [s]) of each slip
         self.ticks = 0
 
     def run(self, should_stop, duration: float | None = None, report=None) -> None:
@@ -119,6 +120,8 @@ class SimWorld:
                 clock.shift(behind - TICK)
                 self.slips += 1
                 self.slipped += behind - TICK
+                if len(self.slip_times) < 1000:
+                    self.slip_times.append((round(time.time(), 3), round(behind - TICK, 4)))
             if report is not None and t >= next_report:
                 st = [fleet.firmware.status(i)["state_name"] for i in range(fleet.n)]
                 report(f"  t = {t:6.1f} s: {sum(s == 'flying' for s in st)} flying, {st.count('disarmed')} disarmed, "
@@ -162,5 +165,5 @@ def sim_process_main(cfg, airframe, host: str, ready, stop, seed_ports: int) -> 
     finally:
         world.close()
         ready.send({"behind_max_ms": round(1e3 * world.behind_max, 2), "ticks": world.ticks,
-                    "slips": world.slips, "cpu_s": round(time.process_time(), 3), "slipped_ms": round(1e3 * world.slipped, 1),
+                    "slips": world.slips, "cpu_s": round(time.process_time(), 3), "slip_times": world.slip_times, "slipped_ms": round(1e3 * world.slipped, 1),
                     "natnet_frames": world.natnet.stats["frames"], "scheduling": sched})

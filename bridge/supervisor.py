@@ -294,7 +294,6 @@ class ProcessSupervisor(_Operator):
                 if not h.process.is_alive():
                     self._node_died(h)
                     break
-            h.done.clear()
 
     def _node_died(self, h) -> None:
         """Report a dead node and land its vehicles from here (a rescue node on new sockets)."""
@@ -356,7 +355,7 @@ class ProcessSupervisor(_Operator):
 
     def _stop(self) -> None:
         for h in self.handles:
-            h.stop.set()
+            h.stop.value = True
             h.go.set()
         for h in self.handles:
             h.process.join(timeout=10)
@@ -384,6 +383,7 @@ class ProcessSupervisor(_Operator):
         overruns = sum(n["overruns"]["count"] for n in nodes.values())
         return {"flight_time_s": round(self.t, 3), "vehicles": vehicles, "latency_ms": latency, "nodes": nodes,
                 "tick_overruns": overruns, "scheduling": self.scheduling,
+                "clock_epoch_unix": round(self.clock.wall_epoch, 6),
                 "supervisor_cpu_percent": round(100 * time.process_time() / max(time.monotonic() - self._wall0, 1e-9), 1),
                 "events": [dataclasses.asdict(e) for e in sorted(events, key=lambda e: e.t)]}
 

@@ -1,19 +1,27 @@
 """What the bridge knows of each vehicle, from the vehicle's own telemetry.
 
-Every byte a vehicle sends goes through its :class:`VehicleTelemetry`: pymavlink's
-generated parser (one per vehicle, robust mode, so a malformed frame is counted and
-dropped), loss counted from MAVLink sequence numbers, and the vehicle's firmware
-state taken from its HEARTBEAT (``custom_mode``, the failsafe state of
-``firmware_c``) and COMMAND_ACKs.  Nothing here is assumed from what was sent.
+Every byte a vehicle sends goes through the C parser of ``bridge/codec`` (mavgen's
+official MAVLink library, one parser state per vehicle, the same frames as pymavlink's
+robust parser: tests/test_batch_codec.py): a group's bytes of a whole tick in one call
+(:class:`GroupTelemetry`).  A malformed frame is counted and dropped; bytes that arrived
+as one datagram are parsed as one (a broken header cannot swallow the next datagrams).
+Loss is counted from MAVLink sequence numbers, and the vehicle's firmware state is taken
+from its HEARTBEAT (``custom_mode``, the failsafe state of ``firmware_c``) and
+COMMAND_ACKs.  Nothing here is assumed from what was sent.
 """
 from __future__ import annotations
 
 import dataclasses
 
+import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 # firmware_c failsafe states, carried in HEARTBEAT.custom_mode
 FW_STATES = ("disarmed", "armed", "flying", "failsafe", "terminated")
+_HEARTBEAT = mavlink.MAVLINK_MSG_ID_HEARTBEAT
+_SYS_STATUS = mavlink.MAVLINK_MSG_ID_SYS_STATUS
+_COMMAND_ACK = mavlink.MAVLINK_MSG_ID_COMMAND_ACK
+_STATEFUL = np.array([_HEARTBEAT, _SYS_STATUS, _COMMAND_ACK])
 
 
 @dataclasses.dataclass
@@ -25,32 +33,19 @@ class VehicleTelemetry:
     battery_remaining: int = -1
     frames: int = 0
     lost: int = 0                            # from gaps in the vehicle's sequence numbers
-    bad: int = 0                             # bytes or frames pymavlink could not parse
+    bad: int = 0                             # bytes or frames that could not be parsed, or of another system
     acks: list = dataclasses.field(default_factory=list)   # (command, result, time)
     pending_arm: bool | None = None          # arm (True) or disarm (False) sent, not yet acknowledged
     _seq: int | None = None
-
-    def __post_init__(self) -> None:
-        self._parser = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
-        self._parser.robust_parsing = True
+    _alone: "GroupTelemetry | None" = dataclasses.field(default=None, repr=False, compare=False)
 
     def feed(self, data: bytes, now: float) -> list:
-        """Parse bytes from the vehicle; returns the frames (pymavlink messages) completed."""
-        msgs = self._parser.parse_buffer(data) or []
-        out = []
-        for m in msgs:
-            if m.get_type() == "BAD_DATA":
-                self.bad += 1
-                continue
-            if m.get_srcSystem() != self.sysid:
-                self.bad += 1
-                continue
-            self._count_seq(m.get_seq())
-            self.frames += 1
-            self.last_frame = now
-            self._apply(m, now)
-            out.append(m)
-        return out
+        """Parse bytes from this vehicle alone (a byte stream); returns the good frames
+        completed, decoded by pymavlink.  The group node uses :class:`GroupTelemetry`."""
+        if self._alone is None:
+            self._alone = GroupTelemetry([self.sysid], vehicles=[self])
+        decoder = mavlink.MAVLink(None)
+        return [decoder.decode(bytearray(frame)) for _, frame in self._alone.feed([(0, data)], now)]
 
     def _count_seq(self, seq: int) -> None:
         if self._seq is not None:
@@ -59,20 +54,17 @@ class VehicleTelemetry:
                 self.lost += gap
         self._seq = seq
 
-    def _apply(self, m, now: float) -> None:
-        kind = m.get_type()
-        if kind == "HEARTBEAT":
-            self.armed = bool(m.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
-            self.fw_state = FW_STATES[m.custom_mode] if m.custom_mode < len(FW_STATES) else "unknown"
-        elif kind == "SYS_STATUS":
-            self.battery_remaining = m.battery_remaining
-        elif kind == "COMMAND_ACK":
-            self.acks.append((m.command, m.result, now))
-            if m.command == mavlink.MAV_CMD_COMPONENT_ARM_DISARM and m.result == mavlink.MAV_RESULT_ACCEPTED:
-                if self.pending_arm is not None:   # the vehicle accepted what we asked for
-                    self.armed = self.pending_arm
-                    self.fw_state = "armed" if self.armed else "disarmed"
-                    self.pending_arm = None
+    def _heartbeat(self, base_mode: int, custom_mode: int) -> None:
+        self.armed = bool(base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+        self.fw_state = FW_STATES[custom_mode] if custom_mode < len(FW_STATES) else "unknown"
+
+    def _ack(self, command: int, result: int, now: float) -> None:
+        self.acks.append((command, result, now))
+        if command == mavlink.MAV_CMD_COMPONENT_ARM_DISARM and result == mavlink.MAV_RESULT_ACCEPTED:
+            if self.pending_arm is not None:   # the vehicle accepted what we asked for
+                self.armed = self.pending_arm
+                self.fw_state = "armed" if self.armed else "disarmed"
+                self.pending_arm = None
 
     def take_ack(self, command: int) -> int | None:
         """Result of the oldest unread COMMAND_ACK for ``command``, or None."""
@@ -86,3 +78,57 @@ class VehicleTelemetry:
     def loss_ratio(self) -> float:
         total = self.frames + self.lost
         return self.lost / total if total else 0.0
+
+
+class GroupTelemetry:
+    """The telemetry of a group node's vehicles (row i: ``sysids[i]``), parsed a tick at a time.
+
+    :meth:`feed` takes every chunk that arrived, parses them in one C call and updates
+    each vehicle's :class:`VehicleTelemetry` (``vehicles[i]``)."""
+
+    def __init__(self, sysids, vehicles: list[VehicleTelemetry] | None = None):
+        from microswarm.bridge.codec import TelemetryParser
+        self.sysids = [int(s) for s in sysids]
+        self.vehicles = vehicles if vehicles is not None else [VehicleTelemetry(s) for s in self.sysids]
+        self.parser = TelemetryParser(len(self.sysids))
+        self._foreign = [0] * len(self.sysids)
+
+    def feed(self, chunks, now: float, datagrams: bool = False) -> list[tuple[int, bytes]]:
+        """``chunks``: (row, bytes) in arrival order; ``datagrams``: each chunk is one whole
+        datagram.  Returns (row, frame) of every good frame of the row's own system, as
+        received (for the log), in order."""
+        if not chunks:
+            return []
+        rx = self.parser.parse(chunks, datagrams)
+        rec = rx.records
+        vehicles = self.vehicles
+        out = []
+        if len(rec):
+            rows, seqs, systems = rec["row"].tolist(), rec["seq"].tolist(), rec["sysid"].tolist()
+            frames = rx.frames()
+            for row, seq, system, frame in zip(rows, seqs, systems, frames):
+                tm = vehicles[row]
+                if system != tm.sysid:           # another system on this vehicle's channel
+                    self._foreign[row] += 1
+                    continue
+                tm._count_seq(seq)               # noqa: SLF001 - one class pair, one module
+                tm.frames += 1
+                tm.last_frame = now
+                out.append((row, frame))
+            for k in np.flatnonzero(np.isin(rec["msgid"], _STATEFUL)).tolist():
+                r = rec[k]
+                tm = vehicles[int(r["row"])]
+                if int(r["sysid"]) != tm.sysid:
+                    continue
+                msgid = int(r["msgid"])
+                if msgid == _HEARTBEAT:
+                    tm._heartbeat(int(r["base_mode"]), int(r["custom_mode"]))
+                elif msgid == _SYS_STATUS:
+                    tm.battery_remaining = int(r["battery_remaining"])
+                else:
+                    tm._ack(int(r["command"]), int(r["result"]), now)
+        counts = self.parser.counts
+        for row in {r for r, _ in chunks}:
+            c = counts[row]
+            vehicles[row].bad = int(c[1] + c[2] + c[3]) + self._foreign[row]
+        return out

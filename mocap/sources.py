@@ -80,7 +80,11 @@ def enu_to_system(pos, quat, axis_up: str = "z") -> tuple[np.ndarray, np.ndarray
 # blocked in waitForNextFrame cannot be stopped.  The child writes one JSON line per frame on
 # a private copy of stdout; its fd 1 goes to stderr, where libmotioncapture prints.
 _WORKER = r"""
-import json, os, sys
+import ctypes, json, os, signal, sys
+try:   # die with the daemon (even killed by SIGKILL): waitForNextFrame would block forever
+    ctypes.CDLL(None).prctl(1, signal.SIGKILL)        # PR_SET_PDEATHSIG
+except (OSError, AttributeError):
+    pass
 out = os.fdopen(os.dup(1), "w")
 os.dup2(2, 1)
 def say(obj):

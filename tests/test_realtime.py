@@ -212,7 +212,14 @@ def test_a_clean_real_time_demo_flight_with_the_dashboard_raises_no_failsafe(tmp
     assert "vehicles in 1 groups" in text or "4 vehicles" in text
     summary = json.loads((log / "manifest.json").read_text())["summary"]
     bad = [e for e in summary["events"] if any(w in e["text"] for w in FAILSAFE_WORDS)]
-    assert not bad, bad
+    # A failsafe is self-inflicted unless the world really stopped: on a virtual machine the
+    # simulator's CPU is at times not run for ~100 ms (it then slips, and says when); poses
+    # missing that long are mocap loss to the daemon, which is right to act on them.
+    epoch = summary["clock_epoch_unix"]
+    slips = summary["sim"].get("slip_times", [])
+    unexplained = [e for e in bad if not any(at - length - 0.05 <= epoch + e["t"] <= at + 0.3 and length > 0.04
+                                             for at, length in slips)]
+    assert not unexplained, (unexplained, slips)
     assert all(v["state"] == "disarmed" for v in summary["vehicles"].values())
     assert summary["sim"]["ticks"] > 0 and "scheduling" in summary
 

@@ -35,6 +35,10 @@ class LinkStats:
 class Link(abc.ABC):
     """A bidirectional byte link to the vehicles of one radio module."""
 
+    #: True where each received item is one whole datagram (UDP): the telemetry parser then
+    #: drops a frame cut at its end instead of letting it swallow the next items' bytes.
+    datagrams = False
+
     def __init__(self, clock: Clock, name: str = "link") -> None:
         self.clock = clock
         self.name = name

@@ -119,6 +119,8 @@ class UdpLink(Link):
     for empty or oversized data.
     """
 
+    datagrams = True
+
     def __init__(self, clock: Clock, endpoints: dict[int, tuple[str, int]],
                  bind_host: str = "0.0.0.0", rcvbuf: int | None = None,
                  name: str = "udp") -> None:

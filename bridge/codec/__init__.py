@@ -1,0 +1,336 @@
+"""cffi binding of the batched host MAVLink codec (``bridge/codec/batch_codec.h``).
+
+``BatchCodec`` packs a group's 100 Hz frames in one C call, the same bytes as
+pymavlink's ``*_encode(...).pack(mav)`` (``bridge/mavlink_boundary.py``, VehicleCodec);
+``TelemetryParser`` parses a group's received bytes in one call, each vehicle with its
+own mavgen parser state, and returns the frames as a numpy structured array plus
+their raw bytes.  The library is ``bridge/codec/build/libmscodec.so`` (``make codec``,
+part of ``make setup``), loaded in cffi ABI mode like ``bridge/loopback/firmware.py``.
+
+Rows are vehicle indexes 0..n-1 (the order of ``sysids``); a batch names its rows in
+``rows`` and gives its inputs as arrays shaped ``(k, ...)`` in the same order.  Inputs
+are NED / FRD (the caller converts: mavlink_boundary), float64, stored as float32 rounded
+to nearest as ``struct.pack('<f')`` does; NaN passes through unchanged (the caller
+guards against it), a finite value beyond float32's range becomes inf (pymavlink
+raises OverflowError instead).  Nothing blocks.
+"""
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+from cffi import FFI
+from pymavlink.dialects.v20 import common as mavlink
+
+_DIR = Path(__file__).resolve().parent
+LIBRARY = _DIR / "build" / "libmscodec.so"
+_HEADER = _DIR / "batch_codec.h"
+
+
+class CodecNotBuilt(RuntimeError):
+    """The codec library is missing: run ``make codec`` (part of ``make setup``)."""
+
+
+def _declarations(header: Path) -> str:
+    """The header's text without preprocessor lines, as cffi's cdef wants it."""
+    return "\n".join(l for l in header.read_text().splitlines() if not l.lstrip().startswith("#"))
+
+
+_ffi = FFI()
+_ffi.cdef(_declarations(_HEADER))
+_lib = None
+
+
+def _load():
+    global _lib
+    if _lib is None:
+        if not LIBRARY.exists():
+            raise CodecNotBuilt(f"{LIBRARY} not found: run `make codec` (or `make setup`)")
+        _lib = _ffi.dlopen(str(LIBRARY))
+    return _lib
+
+
+_C = _ffi.dlopen(None)   # the header's enum constants are on any library cffi opens
+
+
+def _constant(name: str) -> int:
+    return int(getattr(_C, name))
+
+
+FRAME_MAX = _constant("MSC_FRAME_MAX")
+FRAME_MIN = _constant("MSC_FRAME_MIN")
+_CONTROL_MAX = _constant("MSC_SAT_FRAME_MAX") + _constant("MSC_PTL_FRAME_MAX")
+_MOCAP_MAX = _constant("MSC_APM_FRAME_MAX")
+_ERR_ROW, _ERR_CAPACITY = _constant("MSC_ERR_ROW"), _constant("MSC_ERR_CAPACITY")
+COUNTS = ("frames", "bad_crc", "unknown_id", "bad_bytes")   # columns of TelemetryParser.counts
+assert [_constant(f"MSC_RX_{c.upper()}") for c in COUNTS] == list(range(len(COUNTS)))
+
+_NP_TYPES = {"uint8_t": np.uint8, "int8_t": np.int8, "uint16_t": np.uint16, "int32_t": np.int32,
+             "uint32_t": np.uint32}
+
+
+def _record_dtype() -> np.dtype:
+    """msc_rx_record_t as a numpy dtype, field offsets taken from cffi (not restated)."""
+    t = _ffi.typeof("msc_rx_record_t")
+    names = [name for name, _ in t.fields]
+    return np.dtype({"names": names,
+                     "formats": [_NP_TYPES[f.type.cname] for _, f in t.fields],
+                     "offsets": [f.offset for _, f in t.fields],
+                     "itemsize": _ffi.sizeof(t)})
+
+
+RECORD = _record_dtype()
+
+
+def _check(ret: int, what: str) -> int:
+    if ret == _ERR_ROW:
+        raise IndexError(f"{what}: a row is outside 0..n-1")
+    if ret == _ERR_CAPACITY:
+        raise RuntimeError(f"{what}: output buffer too small (a bug in this binding)")
+    return ret
+
+
+def _f64(a, shape) -> np.ndarray:
+    return np.ascontiguousarray(a, dtype=np.float64).reshape(shape)
+
+
+def _grow(buf: np.ndarray, size: int) -> np.ndarray:
+    return buf if buf.size >= size else np.empty(max(size, 2 * buf.size), buf.dtype)
+
+
+def _split(out: np.ndarray, nbytes: int, off: np.ndarray, length: np.ndarray, m: int) -> list[bytes]:
+    """The m frames in out (back to back) as bytes objects: one copy out of numpy, then slices."""
+    buf = out[:nbytes].tobytes()
+    start = off[:m].tolist()
+    end = (off[:m] + length[:m]).tolist()
+    return [buf[a:b] for a, b in zip(start, end)]
+
+
+class BatchCodec:
+    """The sending side of n vehicles (row i is system ``sysids[i]``, component 1), in batches.
+
+    ``link_seq`` and ``log_seq`` are the rows' next MAVLink sequence numbers (numpy uint8,
+    shape (n,)) of the two streams of mavlink_boundary.VehicleCodec: the link (frames
+    sent to the vehicle, component ``link_component``) and the log (frames that only go
+    to the flight log, component ``log_component``).  C reads and advances them in place;
+    Python may read and write them too (``codec.link_seq[i] = s``), but never rebind
+    them.  ``pack_link`` / ``pack_log`` pack any pymavlink message on the same counters
+    (COMMAND_LONG, HEARTBEAT, STATUSTEXT).
+    """
+
+    def __init__(self, sysids, src_system: int = 255, link_component: int = 190, log_component: int = 190):
+        lib = _load()
+        ids = [int(s) for s in sysids]
+        if not ids or any(not 1 <= s <= 255 for s in ids):
+            raise ValueError(f"system ids must be 1..255, got {ids}")
+        for name, v in (("src_system", src_system), ("link_component", link_component),
+                        ("log_component", log_component)):
+            if not 0 <= int(v) <= 255:
+                raise ValueError(f"{name} must be 0..255, got {v}")
+        self._lib = lib
+        self.n = len(ids)
+        self.sysids = np.array(ids, np.uint8)
+        self._link_seq = np.zeros(self.n, np.uint8)
+        self._log_seq = np.zeros(self.n, np.uint8)
+        self._keep = [_ffi.from_buffer("uint8_t[]", a) for a in (self.sysids, self._link_seq, self._log_seq)]
+        self._tx = _ffi.new("msc_tx_t *", {
+            "n": self.n, "sysid": self._keep[0], "link_seq": self._keep[1], "log_seq": self._keep[2],
+            "src_system": int(src_system), "link_component": int(link_component),
+            "log_component": int(log_component)})
+        self._out = np.empty(self.n * _CONTROL_MAX, np.uint8)
+        self._off = np.empty(2 * self.n, np.uint32)
+        self._len = np.empty(2 * self.n, np.uint16)
+        self.mav_link = mavlink.MAVLink(None, srcSystem=int(src_system), srcComponent=int(link_component))
+        self.mav_log = mavlink.MAVLink(None, srcSystem=int(src_system), srcComponent=int(log_component))
+
+    @property
+    def link_seq(self) -> np.ndarray:
+        """(n,) uint8: next sequence number of each row's link stream (shared with C, in place)."""
+        return self._link_seq
+
+    @property
+    def log_seq(self) -> np.ndarray:
+        """(n,) uint8: next sequence number of each row's log stream (shared with C, in place)."""
+        return self._log_seq
+
+    def _rows(self, rows) -> np.ndarray:
+        return np.ascontiguousarray(rows, dtype=np.int32).reshape(-1)
+
+    def _buffers(self, frames: int, nbytes: int) -> None:
+        self._out = _grow(self._out, nbytes)
+        self._off = _grow(self._off, frames)
+        self._len = _grow(self._len, frames)
+
+    def control(self, rows, time_boot_ms: int, q, rates, thrust, pos, vel, acc) -> tuple[list[bytes], list[bytes]]:
+        """One control tick of the vehicles ``rows`` (k of them): for each, SET_ATTITUDE_TARGET
+        (link stream, type_mask 0, to the row's system, component 1) and
+        POSITION_TARGET_LOCAL_NED (log stream, MAV_FRAME_LOCAL_NED, yaw and yaw rate ignored).
+
+        time_boot_ms [ms] uint32, one for all; q (k, 4) [w, x, y, z] body FRD -> world NED;
+        rates (k, 3) body FRD [rad/s]; thrust (k,) normalised; pos (k, 3) [m], vel (k, 3)
+        [m/s], acc (k, 3) [m/s^2] NED.  Returns (setpoints, log_frames), k bytes each, in
+        the order of rows; each row's two sequence numbers advance by one per frame.
+        Raises IndexError for a row outside 0..n-1 (nothing packed, nothing advanced).
+        """
+        rows = self._rows(rows)
+        k = rows.size
+        if k == 0:
+            return [], []
+        q, rates, pos, vel, acc = _f64(q, (k, 4)), _f64(rates, (k, 3)), _f64(pos, (k, 3)), \
+            _f64(vel, (k, 3)), _f64(acc, (k, 3))
+        thrust = _f64(thrust, (k,))
+        self._buffers(2 * k, k * _CONTROL_MAX)
+        fb = _ffi.from_buffer
+        nbytes = _check(self._lib.msc_pack_control(
+            self._tx, k, fb("int32_t[]", rows), int(time_boot_ms),
+            fb("double[]", q), fb("double[]", rates), fb("double[]", thrust),
+            fb("double[]", pos), fb("double[]", vel), fb("double[]", acc),
+            fb("uint8_t[]", self._out), self._out.size, fb("uint32_t[]", self._off),
+            fb("uint16_t[]", self._len)), "control")
+        frames = _split(self._out, nbytes, self._off, self._len, 2 * k)
+        return frames[0::2], frames[1::2]
+
+    def att_pos_mocap(self, rows, time_usec, pos, q, to_vehicle=False) -> list[bytes]:
+        """ATT_POS_MOCAP for the vehicles ``rows`` (k): time_usec (k,) [us] uint64 (the
+        sample's Unix time), pos (k, 3) NED [m], q (k, 4) [w, x, y, z] body FRD -> world
+        NED, covariance unknown.  to_vehicle (bool, or (k,) bools): the frame goes on the
+        row's link stream (sent to the vehicle) if true, else on its log stream.  Returns
+        k frames in the order of rows.  Raises IndexError as ``control``.
+        """
+        rows = self._rows(rows)
+        k = rows.size
+        if k == 0:
+            return []
+        usec = np.ascontiguousarray(np.broadcast_to(np.asarray(time_usec, dtype=np.uint64), (k,)))
+        flags = np.ascontiguousarray(np.broadcast_to(np.asarray(to_vehicle, dtype=bool), (k,)), dtype=np.uint8)
+        pos, q = _f64(pos, (k, 3)), _f64(q, (k, 4))
+        self._buffers(k, k * _MOCAP_MAX)
+        fb = _ffi.from_buffer
+        nbytes = _check(self._lib.msc_pack_att_pos_mocap(
+            self._tx, k, fb("int32_t[]", rows), fb("uint8_t[]", flags), fb("uint64_t[]", usec),
+            fb("double[]", pos), fb("double[]", q), fb("uint8_t[]", self._out), self._out.size,
+            fb("uint32_t[]", self._off), fb("uint16_t[]", self._len)), "att_pos_mocap")
+        return _split(self._out, nbytes, self._off, self._len, k)
+
+    def pack_link(self, row: int, msg) -> bytes:
+        """Pack a pymavlink message on row's link stream (its sequence number, then +1)."""
+        return self._pack(self.mav_link, self._link_seq, row, msg)
+
+    def pack_log(self, row: int, msg) -> bytes:
+        """Pack a pymavlink message on row's log stream (its sequence number, then +1)."""
+        return self._pack(self.mav_log, self._log_seq, row, msg)
+
+    @staticmethod
+    def _pack(mav, seq: np.ndarray, row: int, msg) -> bytes:
+        mav.seq = int(seq[row])
+        buf = msg.pack(mav)
+        seq[row] = (mav.seq + 1) % 256
+        return buf
+
+
+@dataclasses.dataclass(frozen=True)
+class RxFrames:
+    """The frames one ``TelemetryParser.parse`` call completed, in arrival order.
+
+    ``records`` is a numpy structured array (dtype ``RECORD``, msc_rx_record_t): row,
+    msgid, seq, sysid, compid, offset, length, and the decoded fields the bridge uses
+    (HEARTBEAT type, autopilot, base_mode, custom_mode, system_status; SYS_STATUS
+    battery_remaining, voltage_battery; COMMAND_ACK command, result, target_system,
+    target_component; 0 in the records of other messages).  ``raw`` holds every frame's
+    bytes as received, back to back: frame i is ``raw[offset[i]:offset[i] + length[i]]``.
+    """
+    records: np.ndarray
+    raw: bytes
+
+    def __len__(self) -> int:
+        return len(self.records)
+
+    def frame(self, i: int) -> bytes:
+        """The raw bytes of frame i (header to CRC, and signature if signed)."""
+        r = self.records[i]
+        o = int(r["offset"])
+        return self.raw[o:o + int(r["length"])]
+
+    def frames(self) -> list[bytes]:
+        """The raw bytes of every frame."""
+        start = self.records["offset"].astype(np.int64)
+        end = start + self.records["length"]
+        return [self.raw[a:b] for a, b in zip(start.tolist(), end.tolist())]
+
+
+class TelemetryParser:
+    """n persistent MAVLink parsers (mavgen's, one per row), fed in batches.
+
+    ``counts`` (n, 4) uint32 accumulates per row, in the columns of ``COUNTS``: good frames,
+    bad CRCs (frames of a known id), frames of an id not in common.xml, and bad bytes
+    (not in any frame: garbage between frames, a frame whose header has unknown
+    incompat_flags, a partial frame dropped at a datagram's end).  A bad frame is dropped
+    whole and never returned.  The same frames as pymavlink's robust parser, except that
+    pymavlink returns unknown ids as MAVLink_unknown (batch_codec.c lists the differences).
+    """
+
+    def __init__(self, n: int):
+        self._lib = _load()
+        if n < 1:
+            raise ValueError(f"n must be >= 1, got {n}")
+        self.n = int(n)
+        size = self._lib.msc_parser_size(self.n)
+        raw = np.zeros(size + 16, dtype=np.uint8)
+        off = (-raw.ctypes.data) % 16                      # the header asks for 8-byte alignment
+        self._mem = raw[off:off + size]
+        self._p = _ffi.cast("msc_parser_t *", _ffi.from_buffer(self._mem))
+        self._lib.msc_parser_init(self._p, self.n)
+        self.counts = np.zeros((self.n, len(COUNTS)), np.uint32)
+        self._pcounts = _ffi.from_buffer("uint32_t[]", self.counts)
+        self._rec = np.empty(0, np.uint8)
+        self._raw = np.empty(0, np.uint8)
+
+    frames = property(lambda self: self.counts[:, 0], doc="(n,) good frames returned")
+    bad_crc = property(lambda self: self.counts[:, 1], doc="(n,) frames of a known id with a bad CRC")
+    unknown_id = property(lambda self: self.counts[:, 2], doc="(n,) frames of an id not in common.xml")
+    bad_bytes = property(lambda self: self.counts[:, 3], doc="(n,) bytes outside any frame")
+
+    def reset(self, row: int) -> None:
+        """Forget row's partial frame, if any (its bytes are not counted: see parse's datagrams)."""
+        if not 0 <= row < self.n:
+            raise IndexError(f"row {row} outside 0..{self.n - 1}")
+        self._lib.msc_parser_reset(self._p, row)
+
+    def pending(self, row: int) -> int:
+        """Bytes of row's partial frame the parser holds (0 between frames)."""
+        if not 0 <= row < self.n:
+            raise IndexError(f"row {row} outside 0..{self.n - 1}")
+        return self._lib.msc_parser_pending(self._p, row)
+
+    def parse(self, chunks, datagrams: bool = False) -> RxFrames:
+        """Feed chunks, a sequence of (row, bytes) in arrival order, each to its row's parser.
+
+        datagrams: each chunk is one whole datagram (UDP, one radio packet): a frame left
+        incomplete at its end is dropped and its bytes counted as bad, so that a broken
+        header cannot swallow the frames of the next datagrams.  Without it, frames may
+        span chunks (a byte stream).  Returns the completed good frames.  Raises
+        IndexError for a row outside 0..n-1 (nothing consumed).
+        """
+        k = len(chunks)
+        if k == 0:
+            return RxFrames(np.empty(0, RECORD), b"")
+        rows = np.fromiter((r for r, _ in chunks), np.int32, count=k)
+        parts = [b for _, b in chunks]
+        lens = np.fromiter(map(len, parts), np.uint32, count=k)
+        offs = np.zeros(k, np.uint32)
+        np.cumsum(lens[:-1], out=offs[1:])
+        data = b"".join(parts)
+        raw_cap = len(data) + FRAME_MAX * k
+        rec_cap = raw_cap // FRAME_MIN + 1
+        self._raw = _grow(self._raw, raw_cap)
+        self._rec = _grow(self._rec, rec_cap * RECORD.itemsize)
+        used = _ffi.new("size_t *")
+        fb = _ffi.from_buffer
+        m = _check(self._lib.msc_parse(
+            self._p, k, fb("int32_t[]", rows), fb("uint32_t[]", offs), fb("uint32_t[]", lens),
+            fb("uint8_t[]", data) if data else _ffi.NULL, 1 if datagrams else 0,
+            _ffi.cast("msc_rx_record_t *", fb(self._rec)), rec_cap,
+            fb("uint8_t[]", self._raw), self._raw.size, used, self._pcounts), "parse")
+        records = self._rec[:m * RECORD.itemsize].view(RECORD).copy()
+        return RxFrames(records, self._raw[:used[0]].tobytes())
