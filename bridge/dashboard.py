@@ -95,8 +95,16 @@ def _node_lines(groups: list[GroupStatus], width: int | None) -> list[str]:
     Packed here rather than left to rich's word wrap, which would split an entry across lines.
     """
     lines, line = [], "nodes"
+    seen = set()
     for g in groups:
-        entry = f"  {g.name} {g.tick_ms:.2f} ms {g.cpu_percent:.0f}%"
+        if g.node and g.node != g.name:   # a worker hosting groups: one entry for it
+            if g.node in seen:
+                continue
+            seen.add(g.node)
+            hosted = sum(1 for x in groups if x.node == g.node)
+            entry = f"  {g.node} ({hosted} group{'s' if hosted > 1 else ''}) {g.tick_ms:.2f} ms {g.cpu_percent:.0f}%"
+        else:
+            entry = f"  {g.name} {g.tick_ms:.2f} ms {g.cpu_percent:.0f}%"
         if len(line) + len(entry) > (width or 160) and line.strip():
             lines.append(line)
             line = "     "
