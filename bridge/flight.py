@@ -138,7 +138,7 @@ def _fly(sup, args, log, medium, after=None) -> int:
         dashboard.__enter__()
         sup.on_status = dashboard.update
     try:
-        summary = sup.run()
+        summary = _profiled(sup.run)
     except KeyboardInterrupt:
         interrupted = True
         summary = {**sup.summary(), "interrupted": True}
@@ -260,6 +260,22 @@ def _apply_daemon_scheduling(cfg: Config) -> dict:
     from microswarm.bridge import scheduling
     d = cfg["daemon"]
     return scheduling.apply(d["cpus"], d["realtime"], d["nice"])
+
+
+def _profiled(run):
+    """run(), under cProfile into $MICROSWARM_PROFILE_DIR/supervisor.prof if that is set
+    (the workers do the same: bridge/node_process.py)."""
+    import os
+    from microswarm.bridge.node_process import PROFILE_ENV
+    where = os.environ.get(PROFILE_ENV)
+    if not where:
+        return run()
+    import cProfile
+    prof = cProfile.Profile()
+    try:
+        return prof.runcall(run)
+    finally:
+        prof.dump_stats(os.path.join(where, "supervisor.prof"))
 
 
 def run_fly_hardware(args) -> int:

@@ -240,12 +240,14 @@ class ReferenceBatch:
     Vehicle i follows ``trajs[i]`` (any :class:`Trajectory`).  PiecewisePolynomials are
     stacked into one zero-padded table (n, S_max, N_DERIV, D_max+1, 4) and evaluated in one
     numpy pass; other Trajectory objects are sampled one by one.  ``set(i, traj)`` swaps a
-    vehicle's trajectory (re-stacks: meant for plan changes, not for every tick).
+    vehicle's trajectory; the table is re-stacked once, at the next ``sample`` (a command
+    for a whole swarm changes hundreds of trajectories in one tick: one re-stack, not one each).
     """
 
     def __init__(self, trajs: Sequence[Trajectory]):
         self._trajs = list(trajs)
         self._stack()
+        self._dirty = False
 
     @property
     def n(self) -> int:
@@ -256,12 +258,12 @@ class ReferenceBatch:
 
     def set(self, i: int, traj: Trajectory) -> None:
         self._trajs[i] = traj
-        self._stack()
+        self._dirty = True
 
     def _stack(self) -> None:
         polys = [i for i, tr in enumerate(self._trajs) if isinstance(tr, PiecewisePolynomial)]
         self._poly = np.array(polys, dtype=int)
-        self._other = [i for i in range(self.n) if i not in set(polys)]
+        self._other = [i for i, tr in enumerate(self._trajs) if not isinstance(tr, PiecewisePolynomial)]
         if not polys:
             return
         trs = [self._trajs[i] for i in polys]
@@ -281,6 +283,9 @@ class ReferenceBatch:
 
     def sample(self, t: float) -> FlatState:
         """Reference of every vehicle at flight time t [s]: arrays (n, 3) and (n,)."""
+        if self._dirty:
+            self._stack()
+            self._dirty = False
         out = np.empty((self.n, N_DERIV, 4))
         if len(self._poly):
             interior = self._breaks[:, 1:-1]

@@ -96,16 +96,23 @@ try:
 except Exception as e:
     say({"error": f"{type(e).__name__}: {e}"}); sys.exit(3)
 say({"connected": True})
+names = None
 while True:
     mc.waitForNextFrame()
-    rbs = [[n, *(float(v) for v in rb.position),
-            rb.rotation.w, rb.rotation.x, rb.rotation.y, rb.rotation.z] for n, rb in mc.rigidBodies.items()]
+    items = list(mc.rigidBodies.items())
+    if [n for n, _ in items] != names:      # the names once, then only when the set changes
+        names = [n for n, _ in items]
+        say({"names": names})
+    flat = []
+    for _, rb in items:
+        p, q = rb.position, rb.rotation
+        flat += (float(p[0]), float(p[1]), float(p[2]), q.w, q.x, q.y, q.z)
     lat = None
     try:   # libmotioncapture's C++ API has latency(); the Python binding of 1.1 does not
         lat = sum(float(l.value) for l in mc.latency)
     except Exception:
         pass
-    say({"rb": rbs, "lat": lat})
+    say({"v": flat, "lat": lat})
 """
 
 
@@ -155,6 +162,9 @@ class MotionCaptureSource:
         self._state_lock = threading.Lock()    # stalled / last_arrival
         self._stop = threading.Event()
         self._arrived = threading.Event()      # set when a frame is queued: wait() returns at once
+        self._bodies: int | None = None        # rigid bodies per frame, from the last names line
+        self._known = self._rows = np.zeros(0, np.intp)
+        self._unknown = 0
         self._proc: subprocess.Popen | None = None
         self._buf = b""
         self._thread: threading.Thread | None = None
@@ -232,33 +242,45 @@ class MotionCaptureSource:
                 self._check_stall(self.clock.now())
                 continue
             msg = self._parse(line)
-            if msg is None or "rb" not in msg:
+            if msg is None:
                 continue
             try:
-                self._ingest(msg, self.clock.now())
+                if "names" in msg:
+                    self._names(msg["names"])
+                elif "v" in msg:
+                    self._ingest(msg, self.clock.now())
             except (TypeError, ValueError, IndexError):
                 self.stats["malformed"] += 1
 
-    def _ingest(self, msg: dict, t_arrival: float) -> None:
-        """Match rigid bodies to vehicles, reject non-finite poses, convert to ENU, queue
-        (one numpy pass over the frame's bodies: hundreds of them at 100 Hz)."""
-        rbs = msg["rb"]
-        names = [str(rb[0]) for rb in rbs]
-        rows = [self.vehicles.get(name) for name in names]
+    def _names(self, names: list) -> None:
+        """The rigid bodies of the frames that follow, in their order: rows of vehicles
+        mapped, unknown names reported once."""
+        names = [str(n) for n in names]
+        rows = [self.vehicles.get(n) for n in names]
         for name, idx in zip(names, rows):
-            if idx is None:
-                self.stats["unknown"] += 1
-                if name not in self.unknown_names:
-                    self.unknown_names.add(name)
-                    self._event("unknown", f"rigid body {name!r} is not mapped to a vehicle: ignored")
-        known = [k for k, idx in enumerate(rows) if idx is not None]
-        vals = np.array([rbs[k][1:8] for k in known], float).reshape(len(known), -1)
-        if vals.shape[1] != 7:
-            raise ValueError(f"rigid bodies of {vals.shape[1] + 1} fields, not 8")
+            if idx is None and name not in self.unknown_names:
+                self.unknown_names.add(name)
+                self._event("unknown", f"rigid body {name!r} is not mapped to a vehicle: ignored")
+        self._known = np.array([k for k, idx in enumerate(rows) if idx is not None], np.intp)
+        self._rows = np.array([idx for idx in rows if idx is not None], np.intp)
+        self._unknown = len(rows) - len(self._known)
+        self._bodies = len(rows)
+
+    def _ingest(self, msg: dict, t_arrival: float) -> None:
+        """A frame's poses (7 numbers per body, in the order of the last names): match to
+        vehicles, reject non-finite poses, convert to ENU, queue (one numpy pass over the
+        frame's bodies: hundreds of them at 100 Hz)."""
+        if self._bodies is None:
+            raise ValueError("poses before the names of the rigid bodies")
+        allv = np.asarray(msg["v"], float)
+        if allv.shape != (7 * self._bodies,):
+            raise ValueError(f"{allv.shape} numbers for {self._bodies} rigid bodies")
+        self.stats["unknown"] += self._unknown
+        vals = allv.reshape(-1, 7)[self._known]
         qn = np.linalg.norm(vals[:, 3:7], axis=1)
         good = np.isfinite(vals).all(axis=1) & (qn >= 1e-6)
         self.stats["nonfinite"] += int((~good).sum())
-        idx = np.array([rows[k] for k in known], np.intp)[good]
+        idx = self._rows[good]
         vals, qn = vals[good], qn[good]
         self.stats["frames"] += 1
         with self._state_lock:

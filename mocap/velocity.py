@@ -84,7 +84,7 @@ class VelocityFilter:
         idx = np.asarray(idx, dtype=np.intp).reshape(-1)
         ts = np.asarray(t_sample, float).reshape(-1)
         z = np.asarray(pos, float).reshape(-1, 3)
-        if len(np.unique(idx)) < len(idx):   # several samples of one vehicle: in time order
+        if len(idx) > 1 and np.bincount(idx).max() > 1:   # several samples of one vehicle: in time order
             order = np.argsort(ts, kind="stable")
             idx, ts, z = idx[order], ts[order], z[order]
             while len(idx):
@@ -96,13 +96,14 @@ class VelocityFilter:
         self._update_unique(idx, ts, z)
 
     def _update_unique(self, idx, ts, z) -> None:
+        # idx holds each vehicle once, so counters take `a[idx[m]] += 1` (np.add.at is slow)
         finite = np.isfinite(z).all(axis=1) & np.isfinite(ts)
-        np.add.at(self.rejected, idx[~finite], 1)
+        self.rejected[idx[~finite]] += 1
         t_f = self.t[idx]
         late = finite & (ts < t_f)
         dup = finite & (ts == t_f)
-        np.add.at(self.late, idx[late], 1)
-        np.add.at(self.duplicates, idx[dup], 1)
+        self.late[idx[late]] += 1
+        self.duplicates[idx[dup]] += 1
         use = finite & (ts > t_f)
         new = use & (self.samples[idx] == 0)
         run = use & ~new
@@ -133,7 +134,7 @@ class VelocityFilter:
         self.P11[i] = P11 - K1 * P01
         self.P01[i] = (1.0 - K0) * P01
         self.t[i] = ts[run]
-        np.add.at(self.samples, idx[use], 1)
+        self.samples[idx[use]] += 1
 
     def state_at(self, t: float):
         """Estimates predicted to flight time t [s] (the control time), the filters unchanged.
@@ -196,7 +197,7 @@ class AttitudeRateFilter:
         R = np.asarray(R, float).reshape(-1, 3, 3)
         good = np.isfinite(ts) & np.isfinite(R).all(axis=(1, 2))
         dt = ts - self.t[idx]
-        np.add.at(self.ignored, idx[good & ~(dt > 0)], 1)
+        self.ignored[idx[good & ~(dt > 0)]] += 1      # one sample per vehicle: no np.add.at needed
         use = good & (dt > 0) & (dt <= self.max_dt)
         if use.any():
             i, d = idx[use], dt[use][:, None]

@@ -33,7 +33,7 @@ from microswarm.errors import LinkError
 
 MAX_DATAGRAM = 65507          # [bytes] largest IPv4 UDP payload
 _DRAIN_LIMIT = 1024           # foreign datagrams one recv call may consume
-_PER_SOCKET = 64              # datagrams one recv_all takes from one channel's socket
+_PER_SOCKET = 64              # datagrams one recv_all takes from one channel's socket (its passes)
 DROP_POLL_PERIOD = 0.1        # [s] between two reads of the kernel's drop counters
 # Linux: SO_MEMINFO reads the socket's u32[9] memory counters; index 8 counts the
 # datagrams dropped because the receive buffer was full.
@@ -175,20 +175,24 @@ class UdpLink(Link):
         return None      # a flood of foreign datagrams: give the caller its turn
 
     def _recv_ready(self) -> list[tuple[int, bytes]]:
-        """Everything waiting, in one pass: one ``select`` over all channels, then each ready
-        socket read until it is empty (at most ``_PER_SOCKET`` datagrams, so a flooded channel
-        cannot hold the tick).  Per tick, not per datagram, as the 100 Hz path wants."""
+        """Everything waiting, in a few passes: ``select`` over all channels, one datagram from
+        each ready socket, and again while any is still ready (a vehicle sends about one a
+        tick: one pass, no read that finds nothing), at most ``_PER_SOCKET`` passes, so a
+        flooded channel cannot hold the tick.  Per tick, not per datagram."""
         self._poll_drops()
         out = list(self._ready)
         self._ready.clear()
-        for key, _ in self._selector.select(0):
-            channel = key.data
-            rx, remote = self._rx[channel], self._remote[channel]
-            for _ in range(_PER_SOCKET):
-                got = rx.read()
+        rx_of, remote_of = self._rx, self._remote
+        for _ in range(_PER_SOCKET):
+            ready = self._selector.select(0)
+            if not ready:
+                break
+            for key, _ in ready:
+                channel = key.data
+                got = rx_of[channel].read()
                 if got is None:
-                    break
-                if got[1] != remote:
+                    continue
+                if got[1] != remote_of[channel]:
                     self.stats.foreign += 1
                 else:
                     out.append((channel, got[0]))

@@ -74,7 +74,7 @@ def fly(n: int, duration: float, d: Path) -> dict:
         rates.append((len(steady) - 1) / (steady[-1] - steady[0]))
         gaps.append(np.diff(steady))
     gaps = np.concatenate(gaps) if gaps else np.zeros(0)
-    lat = summary.get("latency_ms", {})
+    lat = {k: v for k, v in summary.get("latency_ms", {}).items() if v}     # workers that sent setpoints
     sim = summary.get("sim", {})
     daemon_cpu = cpu - sim.get("cpu_s", 0.0)
     ticks = max(summary.get("flight_time_s", wall), 1e-9) * 100.0
