@@ -12,19 +12,20 @@ of commands.
 
 One tick (100 Hz):
 
-1. telemetry from the radio modules is parsed per vehicle (state, loss) and logged;
-2. poses are read from the bus; a new mocap sample is logged as ATT_POS_MOCAP and,
+1. poses are read from the bus; a new mocap sample is logged as ATT_POS_MOCAP and,
    a few times a second, sent to the vehicle (its estimator corrects yaw with it);
-3. commands (take-off, land, go-to, hold, trajectory, arm, disarm, emergency stop)
+2. commands (take-off, land, go-to, hold, trajectory, arm, disarm, emergency stop)
    are applied; each vehicle's flight state advances, read from its telemetry;
-4. host failsafes: unseen by mocap for 100 ms: level, slowly descending attitude,
+3. host failsafes: unseen by mocap for 100 ms: level, slowly descending attitude,
    and back to its task when poses return ("mocap back after N ms"); for 1 s:
    disarmed; a vehicle that has not yet left the floor is never put in failsafe
    (it idles on the floor, and is disarmed after 1 s); telemetry silent for 0.5 s:
    link lost; out of the room: land;
-5. the controller runs once for every vehicle; each vehicle's SET_ATTITUDE_TARGET
+4. the controller runs once for every vehicle; each vehicle's SET_ATTITUDE_TARGET
    is offered to its module, which sends it in the vehicle's slot of the hop cycle;
-   the reference goes to the log as POSITION_TARGET_LOCAL_NED.
+   the reference goes to the log as POSITION_TARGET_LOCAL_NED;
+5. telemetry from the radio modules is parsed (one call for all vehicles: state,
+   loss) and logged; it serves the next tick, so it is off the pose-to-setpoint path.
 
 Every failsafe event is logged as a STATUSTEXT (system 255) in the vehicle's tlog.
 """
@@ -235,7 +236,8 @@ class GroupNode:
         self._ms_now = _ms(clock.now())
         self._stamp = self.log.stamp(clock.unix_time()) if self.log is not None else None
         try:
-            self._receive(t)
+            # the pose-to-setpoint path first (poses, commands, states, control, send), then
+            # the telemetry that arrived (it serves the next tick's states: 10 ms old at most)
             self._poses(t)
             for c in commands:
                 self.command(c)
@@ -243,6 +245,7 @@ class GroupNode:
             self._control(t)
             for m in self.modules.values():
                 m.run_frame(t)
+            self._receive(t)
         finally:
             self._ms_now = self._stamp = None
         if self.log is not None:

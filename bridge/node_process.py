@@ -34,7 +34,7 @@ import traceback
 from microswarm.bridge import scheduling
 from microswarm.bridge.flight_log import FlightLog
 from microswarm.bridge.group_node import GroupNode, latency_percentiles
-from microswarm.bridge.links.udp import UdpLink
+from microswarm.bridge.links.udp import UdpLink, UdpLinkView
 from microswarm.bridge.radio import RadioModule
 from microswarm.bridge.status import Event
 from microswarm.clock import RealClock, VirtualClock
@@ -176,6 +176,16 @@ def _die_with_parent() -> int:
     return parent
 
 
+def _udp_links(clock, spec: NodeSpec) -> dict:
+    """The worker's links: one UdpLink over every channel of its modules (one poll a tick for
+    all), a view of it per module; a link per module if two modules share a channel."""
+    channels = [ch for eps in spec.udp.values() for ch in eps]
+    if len(set(channels)) != len(channels):
+        return {name: UdpLink(clock, eps, name=name) for name, eps in spec.udp.items()}
+    shared = UdpLink(clock, {ch: ep for eps in spec.udp.values() for ch, ep in eps.items()}, name=f"udp-{spec.name}")
+    return {name: UdpLinkView(shared, list(eps), name=name) for name, eps in spec.udp.items()}
+
+
 class Overruns:
     """Counts a real-time worker's tick overruns: a tick whose compute took longer than the
     control period, or that began more than two periods after the one before (the worker
@@ -242,7 +252,7 @@ def _node_main(spec: NodeSpec, commands, status, go, done, stop) -> None:
     try:
         sched = scheduling.apply(spec.cpus, spec.realtime, spec.nice)
         clock = _clock(spec)
-        links = {name: UdpLink(clock, endpoints, name=name) for name, endpoints in spec.udp.items()}
+        links = _udp_links(clock, spec)
         modules = {name: RadioModule(name, links[name], list(spec.udp[name]), spec.timing) for name in spec.udp}
         if spec.log_dir is not None:
             log = FlightLog(spec.log_dir, None, [s.sysid for s in spec.specs], background=True)

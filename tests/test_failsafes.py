@@ -243,7 +243,9 @@ def test_telemetry_silent_for_half_a_second_marks_the_link_lost(faults):
     print(f"link lost {1e3 * gap:.1f} ms after the last telemetry frame (documented: 500 ms); "
           f"back {1e3 * (back[0]['t'] - first_back):.1f} ms after the first new frame")
     assert 0.500 < gap <= 0.500 + TICK + 1e-6
-    assert back[0]["t"] == pytest.approx(first_back, abs=1e-6)
+    # (telemetry is parsed at the end of a tick, after the setpoints went out: the state it
+    # brings is the next tick's, so "link back" comes one tick after the frame's record)
+    assert back[0]["t"] == pytest.approx(first_back + TICK, abs=1e-6)
     assert statustexts(f, SILENT, "link lost") == [pytest.approx(lost[0]["t"], abs=1e-3)]
     # the link loss alone does not stop the flight: it kept flying and landed normally
     assert not f.events(SILENT, "unseen") and not f.events(SILENT, "landing")

@@ -265,3 +265,35 @@ def test_a_killed_worker_has_its_vehicles_landed_and_the_other_worker_flies_on(t
     assert sorted(map(int, summary["vehicles"])) == list(range(1, 11))
     assert not [e for e in summary["events"] if e["source"] in {f"vehicle {k}" for k in range(1, 6)}]
     assert (fleet.plant.pos[:, 2] < 0.05).all()
+
+
+def test_modules_of_a_worker_share_one_udp_link_and_each_gets_its_own_channels():
+    # GIVEN three vehicle endpoints, two modules' views (channels {1, 2} and {3}) of one link
+    from microswarm.bridge.links.udp import UdpLink, UdpLinkView, UdpVehicleEndpoint
+    from microswarm.clock import RealClock
+    clock = RealClock()
+    vehicles = {ch: UdpVehicleEndpoint(0) for ch in (1, 2, 3)}
+    shared = UdpLink(clock, {ch: ep.address for ch, ep in vehicles.items()})
+    a, b = UdpLinkView(shared, [1, 2], "a"), UdpLinkView(shared, [3], "b")
+    try:
+        for ch, view in ((1, a), (2, a), (3, b)):        # each vehicle learns its peer from a send
+            view.send(ch, bytes([ch]))
+        for ch, ep in vehicles.items():
+            assert ep.recv(1.0) == bytes([ch])
+        polls = []
+        recv_all = shared.recv_all
+        shared.recv_all = lambda: polls.append(1) or recv_all()
+        for tick in range(2):
+            for ch, ep in vehicles.items():
+                ep.send(bytes([10 * tick + ch]) * 2)
+            time.sleep(0.05)
+            # WHEN each module takes what arrived, once a tick
+            got_a, got_b = a.recv_all(), b.recv_all()
+            # THEN each gets exactly its channels' datagrams, and the tick polled the sockets once
+            assert sorted(got_a) == [(1, bytes([10 * tick + 1]) * 2), (2, bytes([10 * tick + 2]) * 2)]
+            assert got_b == [(3, bytes([10 * tick + 3]) * 2)]
+            assert len(polls) == tick + 1
+    finally:
+        shared.close()
+        for ep in vehicles.values():
+            ep.close()

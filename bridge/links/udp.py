@@ -131,6 +131,8 @@ class UdpLink(Link):
         self._selector = selectors.DefaultSelector()
         self._ready: collections.deque[tuple[int, bytes]] = collections.deque()
         self._next_drop_poll = 0.0    # time.monotonic() of the next kernel counter read
+        self._taken: set[int] = set()                 # views served in this round (take)
+        self._inbox: dict[int, list[bytes]] = collections.defaultdict(list)
         try:
             for channel, (host, port) in endpoints.items():
                 remote = _resolve(host, port)
@@ -196,6 +198,22 @@ class UdpLink(Link):
                     self.stats.foreign += 1
                 else:
                     out.append((channel, got[0]))
+        return out
+
+    def take(self, view: "UdpLinkView") -> list[tuple[int, bytes]]:
+        """What arrived for ``view``'s channels (:class:`UdpLinkView`); every socket is polled
+        once a round: when the first view asks, or one asks again."""
+        if not self._taken or id(view) in self._taken:
+            self._taken.clear()
+            for channel, data in self.recv_all():
+                self._inbox[channel].append(data)
+        self._taken.add(id(view))
+        out = []
+        for channel in view.channels:
+            q = self._inbox.get(channel)
+            if q:
+                out += [(channel, d) for d in q]
+                q.clear()
         return out
 
     def _poll_drops(self) -> None:
@@ -301,3 +319,31 @@ class UdpVehicleEndpoint:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+class UdpLinkView(Link):
+    """One radio module's channels on a :class:`UdpLink` that several modules share (all the
+    modules a worker hosts): sends go out of the shared link's sockets; receives take this
+    module's channels from one poll of all the shared sockets per round (each module asks
+    once a tick, so a tick costs one poll for the worker, not one per module)."""
+
+    datagrams = True
+
+    def __init__(self, shared: UdpLink, channels, name: str = "udp") -> None:
+        super().__init__(shared.clock, name)
+        self.shared, self.channels = shared, [int(c) for c in channels]
+        self._local: collections.deque[tuple[int, bytes]] = collections.deque()
+
+    def _send_internal(self, channel: int, data: bytes, slot: tuple[float, float] | None = None) -> None:
+        self.shared.send(channel, data, slot)
+
+    def _recv_internal(self, timeout: float | None) -> tuple[int, bytes] | None:
+        if not self._local:
+            self._local.extend(self.shared.take(self))
+        return self._local.popleft() if self._local else None
+
+    def _recv_ready(self) -> list[tuple[int, bytes]]:
+        out = list(self._local)
+        self._local.clear()
+        return out + self.shared.take(self)
+
