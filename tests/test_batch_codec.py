@@ -229,8 +229,8 @@ def test_bad_rows_and_arguments_raise_and_pack_nothing():
 
 
 def test_missing_library_is_a_clear_error(monkeypatch, tmp_path):
-    monkeypatch.setattr(bc, "LIBRARY", tmp_path / "libmscodec.so")
-    monkeypatch.setattr(bc, "_lib", None)
+    monkeypatch.setattr(bc._library, "path", tmp_path / "libmscodec.so")   # not built: nothing there
+    monkeypatch.setattr(bc._library, "_lib", None)
     with pytest.raises(bc.CodecNotBuilt, match="make codec"):
         bc.BatchCodec([1])
 

@@ -323,7 +323,7 @@ def test_tx_overflow_is_counted_and_stream_stays_parseable():
 
 
 def test_missing_library_raises_a_clear_error(monkeypatch, tmp_path):
-    monkeypatch.setattr(fw, "LIBRARY", tmp_path / "libmsfw.so")
-    monkeypatch.setattr(fw, "_lib", None)
+    monkeypatch.setattr(fw._library, "path", tmp_path / "libmsfw.so")    # not built: nothing there
+    monkeypatch.setattr(fw._library, "_lib", None)
     with pytest.raises(fw.FirmwareNotBuilt, match="make setup"):
         fw.FirmwareFleet([1])

@@ -21,6 +21,8 @@ from pathlib import Path
 
 import numpy as np
 from cffi import FFI
+
+from microswarm.cbinding import LazyLibrary, declarations
 from pymavlink.dialects.v20 import common as mavlink
 
 _DIR = Path(__file__).resolve().parent
@@ -32,23 +34,10 @@ class CodecNotBuilt(RuntimeError):
     """The codec library is missing: run ``make codec`` (part of ``make setup``)."""
 
 
-def _declarations(header: Path) -> str:
-    """The header's text without preprocessor lines, as cffi's cdef wants it."""
-    return "\n".join(l for l in header.read_text().splitlines() if not l.lstrip().startswith("#"))
-
-
 _ffi = FFI()
-_ffi.cdef(_declarations(_HEADER))
-_lib = None
-
-
-def _load():
-    global _lib
-    if _lib is None:
-        if not LIBRARY.exists():
-            raise CodecNotBuilt(f"{LIBRARY} not found: run `make codec` (or `make setup`)")
-        _lib = _ffi.dlopen(str(LIBRARY))
-    return _lib
+_ffi.cdef(declarations(_HEADER))
+_library = LazyLibrary(_ffi, LIBRARY, CodecNotBuilt, "run `make codec` (or `make setup`)")
+_load = _library.get
 
 
 _C = _ffi.dlopen(None)   # the header's enum constants are on any library cffi opens

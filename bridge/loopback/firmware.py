@@ -16,6 +16,8 @@ from pathlib import Path
 import numpy as np
 from cffi import FFI
 
+from microswarm.cbinding import LazyLibrary, declarations
+
 _FW_DIR = Path(__file__).resolve().parents[2] / "firmware_c"
 LIBRARY = _FW_DIR / "build" / "host" / "libmsfw.so"
 _SIM_API = _FW_DIR / "hal" / "host" / "sim_api.h"
@@ -28,24 +30,11 @@ class FirmwareNotBuilt(RuntimeError):
     """The firmware's host library is missing: run ``make setup`` (or ``make -C firmware_c host``)."""
 
 
-def _declarations(header: Path) -> str:
-    """The header's text without preprocessor lines, as cffi's cdef wants it."""
-    return "\n".join(l for l in header.read_text().splitlines() if not l.lstrip().startswith("#"))
-
-
 _ffi = FFI()
-_ffi.cdef(_declarations(_SIM_API))
-_ffi.cdef(_declarations(_CORE_API))
-_lib = None
-
-
-def _load():
-    global _lib
-    if _lib is None:
-        if not LIBRARY.exists():
-            raise FirmwareNotBuilt(f"{LIBRARY} not found: run `make setup` (builds the firmware)")
-        _lib = _ffi.dlopen(str(LIBRARY))
-    return _lib
+_ffi.cdef(declarations(_SIM_API))
+_ffi.cdef(declarations(_CORE_API))
+_library = LazyLibrary(_ffi, LIBRARY, FirmwareNotBuilt, "run `make setup` (builds the firmware)")
+_load = _library.get
 
 
 def _f32(a, shape):
