@@ -117,7 +117,10 @@ class Wakeup:
         return True
 
     def close(self) -> None:
-        os.close(self.fd)
+        """Release the eventfd (idempotent; set and wait must not follow)."""
+        if self.fd >= 0:
+            os.close(self.fd)
+            self.fd = -1
 
 
 class NodeHandle:

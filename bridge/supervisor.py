@@ -362,6 +362,9 @@ class ProcessSupervisor(_Operator):
             h.drain_status()
             if h.process.is_alive():
                 h.process.terminate()
+                h.process.join(timeout=2)
+            h.go.close()
+            h.done.close()
 
     def summary(self) -> dict:
         vehicles, events, latency, nodes = {}, list(self.events), {}, {}

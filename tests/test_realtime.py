@@ -297,3 +297,63 @@ def test_modules_of_a_worker_share_one_udp_link_and_each_gets_its_own_channels()
         shared.close()
         for ep in vehicles.values():
             ep.close()
+
+
+@pytest.mark.realtime
+def test_a_simulator_that_was_not_run_slips_instead_of_flying_the_lost_time_in_a_burst():
+    # GIVEN the real-time loopback world of 2 vehicles, whose process is stopped for 150 ms
+    # once (its fleet step sleeps), as a paused host would stop it
+    from microswarm import airframe as airframe_mod
+    from microswarm.bridge import sim_server
+    cfg = load_config(None, n_sim=2)
+    world = None
+    for base in np.random.default_rng().integers(20000, 60000 - 256, 8):
+        try:
+            world = sim_server.SimWorld(cfg, airframe_mod.load_airframe(), int(base), 0)
+            break
+        except OSError:
+            continue
+    assert world is not None
+    advance, calls = world.fleet.advance_to, []
+
+    def paused(t):
+        calls.append(t)
+        if len(calls) == 50:
+            time.sleep(0.15)
+        return advance(t)
+    world.fleet.advance_to = paused
+    try:
+        t0 = time.monotonic()
+        world.run(lambda: False, duration=1.0)
+        wall = time.monotonic() - t0
+    finally:
+        world.close()
+    # THEN it slipped once (more, if this machine paused it too), by about the time it lost,
+    # and simulated its whole second in 10 ms steps: no step ever jumped the lost time
+    assert world.slips >= 1 and world.slipped >= 0.13
+    assert len(calls) == 100 and np.allclose(np.diff(calls), sim_server.TICK)
+    assert wall >= 1.0 + 0.13                      # the lost time was not made up by running faster
+    assert world.fleet.time == pytest.approx(1.0 - sim_server.TICK, abs=1e-9)
+
+
+def _apply_in_child(out, cpus, realtime, nice):
+    from microswarm.bridge import scheduling
+    out.put(scheduling.apply(cpus, realtime, nice))
+
+
+def test_cpu_affinity_and_scheduling_are_applied_and_reported():
+    # in a child process: SCHED_FIFO must not reach the test runner itself
+    import multiprocessing as mp
+    ctx = mp.get_context("fork")
+    first = min(os.sched_getaffinity(0))
+    for realtime, nice in ((False, 3), (True, 3)):
+        q = ctx.Queue()
+        p = ctx.Process(target=_apply_in_child, args=(q, [first], realtime, nice))
+        p.start()
+        got = q.get(timeout=30)
+        p.join(timeout=30)
+        assert got["cpus"] == [first]
+        if realtime and "realtime_error" not in got:
+            assert got["policy"].startswith("SCHED_FIFO")       # permitted here (root)
+        else:                                                   # refused or not asked: the nice value
+            assert got["policy"] == "SCHED_OTHER" and got["nice"] >= nice
