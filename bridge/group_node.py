@@ -12,8 +12,8 @@ of commands.
 
 One tick (100 Hz):
 
-1. poses are read from the bus; a new mocap sample is logged as ATT_POS_MOCAP and,
-   a few times a second, sent to the vehicle (its estimator corrects yaw with it);
+1. poses are read from the bus (each new mocap sample is logged as ATT_POS_MOCAP and,
+   a few times a second, queued for the vehicle, after the setpoints are out);
 2. commands (take-off, land, go-to, hold, trajectory, arm, disarm, emergency stop)
    are applied; each vehicle's flight state advances, read from its telemetry;
 3. host failsafes: unseen by mocap for 100 ms: level, slowly descending attitude,
@@ -158,6 +158,7 @@ class GroupNode:
         self._by_module: dict[str, dict[int, VehicleSession]] = {}   # by_channel as module -> channel -> vehicle
         for (mod, ch), v in self.by_channel.items():
             self._by_module.setdefault(mod, {})[ch] = v
+        self._fresh = None                   # this tick's new mocap samples, for _mocap_frames
         self._ms_now: int | None = None      # time_boot_ms and log stamp of the tick running, else None
         self._stamp: bytes | None = None
         if log is not None:
@@ -245,6 +246,7 @@ class GroupNode:
             self._control(t)
             for m in self.modules.values():
                 m.run_frame(t)
+            self._mocap_frames(t)
             self._receive(t)
         finally:
             self._ms_now = self._stamp = None
@@ -269,8 +271,11 @@ class GroupNode:
                 self._log(vehicles[row], frame)
 
     def _poses(self, t: float) -> None:
+        """Read the bus: the vehicles' state for this tick's control (the samples are kept for
+        :meth:`_mocap_frames`, after the setpoints have gone out)."""
         p = self.bus.read(self.bus_index)
         fresh = p.valid & (p.t_sample > self.seen)
+        self._fresh = None
         if fresh.any():
             idx = np.flatnonzero(fresh)
             dt = (t - p.t_sample[idx])[:, None]
@@ -281,22 +286,31 @@ class GroupNode:
             self.seen_stalled[idx] = self.stalled
             self.pose_pub[idx] = p.t_pub[idx]
             self._pose_pub = self.pose_pub.tolist()       # the same, as floats, for _on_sent
-            every = 1.0 / self.settings.mocap_to_vehicle_hz if self.settings.mocap_to_vehicle_hz > 0 else math.inf
-            vehicles = self.vehicles
-            rows = idx.tolist()
-            # a few a second go to the vehicle too (its estimator's yaw and tilt correction)
-            forward = (t - self.last_mocap_sent[idx] >= every - 1e-9) & np.array(
-                [vehicles[i].state not in ("disarmed", "failed") for i in rows], bool)
-            self.last_mocap_sent[idx[forward]] = t
-            usec = np.array(self.clock.unix_usec(p.t_sample[idx].tolist()), np.uint64)   # time_usec of each sample
-            frames = self.codec.att_pos_mocap(idx, usec, p.raw[idx], p.quat[idx], forward)
-            for i, fw, frame in zip(rows, forward.tolist(), frames):
-                v = vehicles[i]
-                v.mocap_used += 1
-                if fw:                      # logged once, when the module sends it
-                    v.module.queue(v.channel, frame)
-                else:
-                    self._log(v, frame)
+            self._fresh = (idx, p.t_sample[idx], p.raw[idx], p.quat[idx])
+
+    def _mocap_frames(self, t: float) -> None:
+        """This tick's new mocap samples as ATT_POS_MOCAP: each logged, and a few a second
+        queued for the vehicle too (its estimator's yaw and tilt correction; it goes out in
+        the vehicle's next slot, one tick later)."""
+        if self._fresh is None:
+            return
+        idx, t_sample, raw, quat = self._fresh
+        self._fresh = None
+        every = 1.0 / self.settings.mocap_to_vehicle_hz if self.settings.mocap_to_vehicle_hz > 0 else math.inf
+        vehicles = self.vehicles
+        rows = idx.tolist()
+        forward = (t - self.last_mocap_sent[idx] >= every - 1e-9) & np.array(
+            [vehicles[i].state not in ("disarmed", "failed") for i in rows], bool)
+        self.last_mocap_sent[idx[forward]] = t
+        usec = np.array(self.clock.unix_usec(t_sample.tolist()), np.uint64)   # time_usec of each sample
+        frames = self.codec.att_pos_mocap(idx, usec, raw, quat, forward)
+        for i, fw, frame in zip(rows, forward.tolist(), frames):
+            v = vehicles[i]
+            v.mocap_used += 1
+            if fw:                      # logged once, when the module sends it
+                v.module.queue(v.channel, frame)
+            else:
+                self._log(v, frame)
 
     def _sequence(self, t: float) -> None:
         st = self.settings
