@@ -96,11 +96,12 @@ try:
 except Exception as e:
     say({"error": f"{type(e).__name__}: {e}"}); sys.exit(3)
 say({"connected": True})
-names = None
+names, count = None, 0
 while True:
     mc.waitForNextFrame()
     items = list(mc.rigidBodies.items())
-    if [n for n, _ in items] != names:      # the names once, then only when the set changes
+    count += 1
+    if [n for n, _ in items] != names or count % 100 == 0:   # when the set changes, and every 100 frames
         names = [n for n, _ in items]
         say({"names": names})
     flat = []

@@ -74,7 +74,7 @@ def test_source_end_to_end_names_frames_unknown():
                 events = list(src.events)
         finally:
             pub.stop()
-    assert len(frames) >= 5
+    assert len(frames) >= 5, (stats, events, srv.stats)
     for fr in frames:
         assert list(fr.vehicle) == [0, 1] and fr.pos.shape == (2, 3) and fr.quat.shape == (2, 4)
         assert fr.t_sample == pytest.approx(fr.t_arrival - 0.004)
