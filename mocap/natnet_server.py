@@ -15,7 +15,8 @@ package.  The subset implemented (docs/natnet.md has the byte layouts):
 :meth:`NatNetServer.publish` sends NAT_FRAMEOFDATA, unicast, to every client that has sent
 anything to the command port: to the address it sent from (where the NatNet SDK's and the
 ``natnet`` package's unicast clients listen) and to its host at the data port (where
-libmotioncapture's unicast client binds).  Nothing is multicast.
+libmotioncapture's unicast client binds); to the former only once the client's handshake
+is over (see :meth:`NatNetServer.destinations`).  Nothing is multicast.
 
 Wire format: little-endian, packed; every packet is ``uint16 message id, uint16 payload
 bytes`` then the payload.  Frame of data as in NatNet 3.0/3.1 (the only versions served).
@@ -57,6 +58,9 @@ _POLL_S = 0.05                 # [s] how often the loop checks for close()
 
 _HEADER = struct.Struct("<HH")
 _RIGID_BODY = struct.Struct("<i3f4ffh")   # id, x y z, qx qy qz qw, mean marker error, params
+
+
+HANDSHAKE_S = 1.0   # [s] after a client's first request, frames go to its command address anyway
 
 
 class NatNetError(Exception):
@@ -111,6 +115,7 @@ class NatNetServer:
         self.data_port = self.command_port + 1 if data_port is None else int(data_port)
         self._lock = threading.Lock()
         self._clients: dict[tuple[str, int], float] = {}   # command address -> last heard [s, monotonic]
+        self._streams_at: dict[tuple[str, int], float] = {}  # command address -> when frames may go to it
         self._last_frame: bytes | None = None
         self._t0 = time.monotonic()
         self.stats = {"requests": 0, "unrecognized": 0, "frames": 0, "sends": 0, "send_errors": 0}
@@ -173,10 +178,16 @@ class NatNetServer:
             return list(self._clients)
 
     def destinations(self) -> list[tuple[str, int]]:
-        """Where a frame goes: each client's command address and each client host's data port."""
+        """Where a frame goes: each client host's data port, and each client's command address
+        once its handshake is over (it asked for the model definitions, or HANDSHAKE_S has
+        passed since it first wrote): a frame arriving on the command socket while a client
+        waits there for its MODELDEF reply can cost it the rigid bodies' names for good
+        (seen with libmotioncapture: every body then named '')."""
+        now = time.monotonic()
         with self._lock:
             addrs = list(self._clients)
-        dest = dict.fromkeys(addrs)
+            streaming = [a for a in addrs if now >= self._streams_at.get(a, 0.0)]
+        dest = dict.fromkeys(streaming)
         dest.update(dict.fromkeys((h, self.data_port) for h, _ in addrs))
         return list(dest)
 
@@ -236,8 +247,11 @@ class NatNetServer:
         with self._lock:
             if message_id == NAT_DISCONNECT:
                 self._clients.pop(addr, None)
+                self._streams_at.pop(addr, None)
                 return
-            self._clients[addr] = time.monotonic()
+            now = time.monotonic()
+            self._clients[addr] = now
+            self._streams_at.setdefault(addr, now + HANDSHAKE_S)
         if message_id == NAT_CONNECT:
             reply = self.server_info()
         elif message_id == NAT_REQUEST_MODELDEF:
@@ -253,3 +267,6 @@ class NatNetServer:
             self._sock.sendto(reply, addr)
         except OSError:
             self.stats["send_errors"] += 1
+        if message_id == NAT_REQUEST_MODELDEF:
+            with self._lock:       # the handshake is done (its reply sent first): frames may follow
+                self._streams_at[addr] = time.monotonic()

@@ -145,6 +145,10 @@ def test_command_port_requests():
 
         assert struct.unpack_from("<H", ask(nn.NAT_CONNECT, b"Ping\0"))[0] == nn.NAT_SERVERINFO
         assert ask(nn.NAT_REQUEST, b"TimelinePlay\0") == struct.pack("<HH", nn.NAT_UNRECOGNIZED_REQUEST, 0)
+        # before its handshake is over (model definitions asked for), no frame comes to the
+        # client's command socket, where it waits for replies; only to its host's data port
+        assert set(srv.destinations()) == {("127.0.0.1", srv.data_port)}
+        assert struct.unpack_from("<H", ask(nn.NAT_REQUEST_MODELDEF))[0] == nn.NAT_MODELDEF
         srv.publish(7, 0.07, POSES)
         assert c.recvfrom(65535)[0] == srv.frame(7, 0.07, POSES)           # frames come to the client
         assert ask(nn.NAT_REQUEST_FRAMEOFDATA) == srv.frame(7, 0.07, POSES)
