@@ -90,6 +90,7 @@ class VehicleSession:
         self.spec, self.sysid, self.index = spec, spec.sysid, index
         self.channel, self.module = spec.channel, module
         self.tm = tm                     # its VehicleTelemetry (the node's GroupTelemetry keeps them)
+        self.group = spec.group          # its group's name (the node's name if the spec has none)
         self.state = "disarmed"
         self.cmd_tries = 0
         self.cmd_sent_at: float | None = None
@@ -125,13 +126,13 @@ class GroupNode:
         self.telemetry = GroupTelemetry([s.sysid for s in specs])  # every byte its vehicles send
         self.vehicles = [VehicleSession(s, i, modules[s.radio_module], self.telemetry.vehicles[i])
                          for i, s in enumerate(specs)]
-        self._datagrams = {name: bool(getattr(m.link, "datagrams", False)) for name, m in modules.items()}
+        self._datagrams = {name: m.link.datagrams for name, m in modules.items()}
         self.last_mocap_sent = np.full(len(specs), -np.inf)   # flight time of each vehicle's last ATT_POS_MOCAP
         self.by_sysid = {v.sysid: v for v in self.vehicles}
         self.groups: dict[str, list[VehicleSession]] = {}      # hosted groups, in layout order
         for v in self.vehicles:
-            self.groups.setdefault(v.spec.group or name, []).append(v)
-        self.by_channel = {(v.spec.radio_module, v.channel): v for v in self.vehicles}
+            v.group = v.spec.group or name
+            self.groups.setdefault(v.group, []).append(v)
         n = len(self.vehicles)
         self.controller = PositionController(airframe, n, gains)
         self.pos = np.array([s.start for s in specs], float)
@@ -155,9 +156,9 @@ class GroupNode:
         self._cpu0 = (time.process_time(), time.monotonic())
         for m in modules.values():
             m.on_sent = self._on_sent
-        self._by_module: dict[str, dict[int, VehicleSession]] = {}   # by_channel as module -> channel -> vehicle
-        for (mod, ch), v in self.by_channel.items():
-            self._by_module.setdefault(mod, {})[ch] = v
+        self._by_module: dict[str, dict[int, VehicleSession]] = {}   # module -> channel -> vehicle
+        for v in self.vehicles:
+            self._by_module.setdefault(v.spec.radio_module, {})[v.channel] = v
         self._fresh = None                   # this tick's new mocap samples, for _mocap_frames
         self._ms_now: int | None = None      # time_boot_ms and log stamp of the tick running, else None
         self._stamp: bytes | None = None
@@ -529,7 +530,7 @@ class GroupNode:
         stats = v.module.stats[v.channel]
         seen = np.isfinite(self.seen[i])
         return VehicleStatus(
-            sysid=v.sysid, group=v.spec.group or self.name, radio_module=v.spec.radio_module, channel=v.channel,
+            sysid=v.sysid, group=v.group, radio_module=v.spec.radio_module, channel=v.channel,
             state=v.state, fw_state=v.tm.fw_state,
             pos=tuple(float(x) for x in self.pos[i]) if seen else None,
             error_m=float(np.linalg.norm(err[i])) if seen and v.state in FLYING else None,
@@ -541,7 +542,7 @@ class GroupNode:
 
     def summary(self) -> dict:
         return {str(v.sysid): {
-            "group": v.spec.group or self.name, "state": v.state, "setpoints": v.setpoints,
+            "group": v.group, "state": v.state, "setpoints": v.setpoints,
             "max_setpoint_gap_s": round(v.max_setpoint_gap, 4), "telemetry_frames": v.tm.frames,
             "telemetry_lost": v.tm.lost, "mocap_used": v.mocap_used,
             "setpoints_superseded": v.module.stats[v.channel].superseded} for v in self.vehicles}

@@ -3,7 +3,7 @@
 Each test flies one loopback vehicle in virtual time: the IMU model samples the plant at
 600 Hz, the C firmware (``firmware_c``, through ``FirmwareFleet``) steps on it, the plant
 integrates its rotor commands.  Setpoints are real MAVLink v2 bytes made by pymavlink
-(``VehicleCodec``, ENU/FLU in, NED/FRD on the wire) and fed to the vehicle's parser with
+(``GroupCodec``, ENU/FLU in, NED/FRD on the wire) and fed to the vehicle's parser with
 ``FirmwareFleet.rx`` at 100 Hz, as the bridge streams them; replies are decoded by
 pymavlink.  Default IMU noise and biases, default air disturbance, fixed seeds.
 
@@ -26,7 +26,7 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
 from microswarm.airframe import GRAVITY, load_airframe
-from microswarm.bridge.mavlink_boundary import VehicleCodec, flu_to_frd
+from microswarm.bridge.mavlink_boundary import GroupCodec, flu_to_frd
 from microswarm.bridge.telemetry import VehicleTelemetry
 from microswarm.clock import VirtualClock
 
@@ -71,7 +71,7 @@ class Rig:
             self.fleet = LoopbackFleet(AF, [1], [[0.0, 0.0, z0]], np.random.default_rng(seed))
         except fw.FirmwareNotBuilt as exc:
             pytest.fail(str(exc))
-        self.codec = VehicleCodec(1, self.clock)
+        self.codec = GroupCodec([1])      # the group node's boundary, for one vehicle
         self.telemetry = VehicleTelemetry(1)
         self.received = []
         self.z_ref = z0
@@ -93,31 +93,33 @@ class Rig:
         return float(np.clip(HOVER * (1.0 + acc / GRAVITY) / max(math.cos(tilt_cmd), 0.5), 0.0, 1.0))
 
     def attitude(self, q, thrust):
-        self.send(self.codec.set_attitude_target(q, np.zeros(3), thrust))
+        sat, _ = self.codec.control([0], int(round(self.clock.now() * 1e3)), np.asarray(q, float)[None],
+                                    np.zeros((1, 3)), np.array([thrust]), *(np.zeros((1, 3)),) * 3)
+        self.send(sat[0])
 
     def rates(self, w_flu, thrust):
         """SET_ATTITUDE_TARGET with the attitude ignored (rate-only mode), rates FLU [rad/s]."""
-        # VehicleCodec always sends type_mask 0; the same pymavlink codec and the same
+        # GroupCodec always sends type_mask 0; the same link stream and the same
         # FLU -> FRD map of the boundary, only the mask differs
-        link = self.codec.link
+        link = self.codec.batch.mav_link
         w = flu_to_frd(w_flu).tolist()
         msg = link.set_attitude_target_encode(int(round(self.clock.now() * 1e3)), 1, 1,
                                               mavlink.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE,
                                               [1.0, 0.0, 0.0, 0.0], *w, float(thrust))
-        self.send(msg.pack(link))
-        link.seq = (link.seq + 1) % 256
+        self.send(self.codec.batch.pack_link(0, msg))
 
     def mocap(self):
         """ATT_POS_MOCAP from the plant's truth with Vicon-class noise (3 mrad), as the bridge sends it."""
         from microswarm.rotations import exp_so3, rot_to_quat
         p = self.fleet.plant
         r = p.R[:1] @ exp_so3(0.003 * self.rng.standard_normal((1, 3)))
-        self.send(self.codec.att_pos_mocap(self.fleet.time, p.pos[0], rot_to_quat(r)[0], to_vehicle=True))
+        usec = np.array(self.clock.unix_usec([self.fleet.time]), np.uint64)
+        self.send(self.codec.att_pos_mocap([0], usec, p.pos[:1], rot_to_quat(r)[:1], True)[0])
 
     def set_param(self, name, value):
-        link = self.codec.link
-        self.send(link.param_set_encode(1, 1, name.encode(), value, mavlink.MAV_PARAM_TYPE_REAL32).pack(link))
-        link.seq = (link.seq + 1) % 256
+        link = self.codec.batch.mav_link
+        self.send(self.codec.batch.pack_link(0, link.param_set_encode(1, 1, name.encode(), value,
+                                                                       mavlink.MAV_PARAM_TYPE_REAL32)))
 
     # --- time ------------------------------------------------------------------------
     def fly(self, until, setpoint):
@@ -138,7 +140,7 @@ class Rig:
 
     def arm(self):
         """Arm with COMMAND_LONG; returns the COMMAND_ACK decoded by pymavlink."""
-        self.send(self.codec.arm(True))
+        self.send(self.codec.arm(0, True))
         self.fly(self.fleet.time + 1.0 / FW_RATE, lambda t: None)
         acks = self.replies("COMMAND_ACK")
         assert acks, "no COMMAND_ACK to the arm command"

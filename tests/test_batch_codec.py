@@ -25,7 +25,6 @@ from hypothesis import HealthCheck, given, settings, strategies as st
 from pymavlink.dialects.v20 import common as mavlink
 
 from microswarm.bridge import codec as bc
-from microswarm.bridge import mavlink_boundary as mb
 
 ROOT = Path(__file__).resolve().parents[1]
 FLT_MAX = float(np.finfo(np.float32).max)
@@ -57,7 +56,7 @@ def _pack(mav: mavlink.MAVLink, msg) -> bytes:
 
 
 class Reference:
-    """pymavlink's side of a BatchCodec: two MAVLink objects per row, as VehicleCodec has."""
+    """pymavlink's side of a BatchCodec: two MAVLink objects per row (its link and log streams)."""
 
     def __init__(self, sysids, link_comp, log_comp, link_seq, log_seq):
         self.sysids = list(sysids)
@@ -77,7 +76,7 @@ class Reference:
 
     def mocap(self, r, usec, p, q, to_vehicle):
         mav = self.link[r] if to_vehicle else self.log[r]
-        return _pack(mav, mav.att_pos_mocap_encode(usec, list(q), *p, list(mb._UNKNOWN_COVARIANCE)))
+        return _pack(mav, mav.att_pos_mocap_encode(usec, list(q), *p, [math.nan] + [0.0] * 20))
 
     def seqs(self):
         return [m.seq for m in self.link], [m.seq for m in self.log]
@@ -536,7 +535,6 @@ def test_parse_rejects_unknown_rows_without_consuming():
 CC = shutil.which("cc") or shutil.which("gcc")
 
 
-@pytest.mark.skipif(CC is None, reason="no C compiler")
 def test_header_is_pedantic_c99_on_its_own(tmp_path):
     # the header has no mavgen types, so it compiles without -isystem and warns about nothing
     src = tmp_path / "use.c"
@@ -545,11 +543,10 @@ def test_header_is_pedantic_c99_on_its_own(tmp_path):
                     f"-I{ROOT / 'bridge' / 'codec'}", str(src)], check=True, capture_output=True, text=True)
 
 
-@pytest.mark.skipif(CC is None, reason="no C compiler")
 def test_codec_source_compiles_without_warnings():
+    # the compiler and mavgen's headers are part of `make setup`: missing, this fails
     mav = ROOT / "firmware_c" / "build" / "mavlink"
-    if not (mav / "common" / "mavlink.h").exists():
-        pytest.skip("mavgen headers not generated (make firmware)")
+    assert CC is not None and (mav / "common" / "mavlink.h").exists(), "run `make setup`"
     subprocess.run([CC, "-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic", "-fsyntax-only",
                     "-isystem", str(mav), str(ROOT / "bridge" / "codec" / "batch_codec.c")],
                    check=True, capture_output=True, text=True)

@@ -22,6 +22,14 @@ def _parse(frames, src=mb.BASE_SYSTEM):
     return msgs
 
 
+def ZERO3_N(n):
+    """Reference position, velocity and acceleration of n vehicles at rest at the origin."""
+    return np.zeros((n, 3)), np.zeros((n, 3)), np.zeros((n, 3))
+
+
+ZERO3 = ZERO3_N(1)
+
+
 def _enu_quat(yaw, pitch, roll):
     """ENU/FLU attitude from ZYX angles (yaw about z up, then pitch about y left, roll about x)."""
     q = Rotation.from_euler("ZYX", [yaw, pitch, roll]).as_quat(scalar_first=True)
@@ -55,9 +63,10 @@ def test_set_attitude_target_yawed_and_pitched_decodes_to_ned():
     # roll keeps its sign (right wing down is positive about the forward axis in both), so a
     # flip applied to every angle fails too.
     q_enu = _enu_quat(math.pi / 2, -math.radians(20), math.radians(10))
-    codec = mb.VehicleCodec(7, VirtualClock(start=12.3456))
-    # WHEN encoded and decoded by pymavlink
-    msg, = _parse([codec.set_attitude_target(q_enu, [0.1, 0.2, 0.3], 0.46)])
+    codec = mb.GroupCodec([7])
+    # WHEN encoded (the group node's one call, here for one vehicle) and decoded by pymavlink
+    sat, _ = codec.control([0], 12346, q_enu[None], np.array([[0.1, 0.2, 0.3]]), np.array([0.46]), *ZERO3)
+    msg, = _parse(sat)
     # THEN
     assert msg.get_type() == "SET_ATTITUDE_TARGET"
     assert (msg.target_system, msg.target_component, msg.type_mask) == (7, 1, 0)
@@ -71,44 +80,39 @@ def test_set_attitude_target_yawed_and_pitched_decodes_to_ned():
 
 
 def test_each_vehicle_link_has_its_own_sequence():
-    clock = VirtualClock()
-    codecs = [mb.VehicleCodec(s, clock) for s in (1, 2, 3)]
+    codec = mb.GroupCodec([1, 2, 3])
+    level, rows = np.tile([1.0, 0, 0, 0], (3, 1)), np.arange(3)
     seqs = []
     for k in range(300):
-        clock.advance(0.01)
-        frames = []
-        for c in codecs:
-            sat, _ = c.control_frames([1.0, 0, 0, 0], [0.0, 0, 0], 0.5, [0.0] * 3, [0.0] * 3, [0.0] * 3, k * 10)
-            c.att_pos_mocap(clock.now(), [0, 0, 1.0], [1.0, 0, 0, 0])
-            frames.append(sat)
-        seqs.append([m.get_seq() for m in _parse(frames)])
+        sat, _ = codec.control(rows, k * 10, level, np.zeros((3, 3)), np.full(3, 0.5), *ZERO3_N(3))
+        codec.att_pos_mocap(rows, np.full(3, 10_000 * k, np.uint64), np.tile([0, 0, 1.0], (3, 1)), level, False)
+        seqs.append([m.get_seq() for m in _parse(sat)])
     seqs = np.array(seqs)
     # logging does not advance the links' sequences; each link counts 0, 1, ... mod 256
     np.testing.assert_array_equal(seqs, np.tile((np.arange(300) % 256)[:, None], (1, 3)))
 
 
 def test_position_target_and_mocap_frames_for_the_log():
-    clock = VirtualClock(start=1.0)
-    codec = mb.VehicleCodec(4, clock)
-    pt, = _parse([codec.position_target([1.0, 2.0, 0.5], [0.1, -0.2, 0.3], [1.0, -0.5, 0.3], yaw=0.0, yaw_rate=0.2)])
-    assert pt.coordinate_frame == mavlink.MAV_FRAME_LOCAL_NED and pt.type_mask == 0
+    codec = mb.GroupCodec([4])
+    # three distinct components per vector: a missing x/y swap or z flip cannot pass
+    ref = [np.array([v]) for v in ([1.0, 2.0, 0.5], [0.1, -0.2, 0.3], [1.0, -0.5, 0.3])]
+    _, log = codec.control([0], 1000, np.array([[1.0, 0, 0, 0]]), np.zeros((1, 3)), np.array([0.5]), *ref)
+    pt, = _parse(log, src=mb.BASE_SYSTEM)
+    assert pt.get_srcComponent() == mavlink.MAV_COMP_ID_LOG     # the log's own stream (DESIGN.md)
+    assert pt.coordinate_frame == mavlink.MAV_FRAME_LOCAL_NED
+    assert pt.type_mask == mavlink.POSITION_TARGET_TYPEMASK_YAW_IGNORE | mavlink.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
     np.testing.assert_allclose([pt.x, pt.y, pt.z], [2.0, 1.0, -0.5], rtol=1e-6)
     np.testing.assert_allclose([pt.vx, pt.vy, pt.vz], [-0.2, 0.1, -0.3], rtol=1e-6)
     np.testing.assert_allclose([pt.afx, pt.afy, pt.afz], [-0.5, 1.0, -0.3], rtol=1e-6)
-    # ENU yaw 0 faces east: NED heading +90 deg; a left (CCW from above) turn is negative in NED
-    assert pt.yaw == pytest.approx(math.pi / 2) and pt.yaw_rate == pytest.approx(-0.2)
 
+    clock = VirtualClock(start=1.0)
     q_enu = _enu_quat(math.pi / 2, 0.0, 0.0)
-    m, = _parse([codec.att_pos_mocap(0.987654, [1.0, 2.0, 0.5], q_enu)])
+    usec = np.array(clock.unix_usec([0.987654]), np.uint64)
+    m, = _parse(codec.att_pos_mocap([0], usec, np.array([[1.0, 2.0, 0.5]]), q_enu[None], False))
     assert m.get_type() == "ATT_POS_MOCAP" and m.time_usec == round(clock.unix_time(0.987654) * 1e6)
     np.testing.assert_allclose([m.x, m.y, m.z], [2.0, 1.0, -0.5], rtol=1e-6)
     np.testing.assert_allclose(m.q, [1, 0, 0, 0], atol=1e-7)     # facing north = NED identity
     assert math.isnan(m.covariance[0])
-
-
-def test_yaw_conversion_wraps():
-    np.testing.assert_allclose(mb.yaw_enu_to_ned(np.array([0.0, math.pi / 2, math.pi, -math.pi / 2])),
-                               [math.pi / 2, 0.0, -math.pi / 2, math.pi])
 
 
 def test_vehicle_telemetry_counts_loss_bad_frames_and_reads_state():
@@ -145,13 +149,16 @@ def test_quat_conversion_matches_attitude_command_from_controller_matrix():
     np.testing.assert_allclose(matrix_from_quat(qn), T @ R @ F, atol=1e-12)
 
 
-def test_vehicle_codec_frames():
+def test_group_codec_frames_and_their_two_streams():
     clock = VirtualClock(start=2.5)
-    codec = mb.VehicleCodec(9, clock)
+    codec = mb.GroupCodec([9])
     q_enu = _enu_quat(math.pi / 2, 0.0, 0.0)                 # facing north: NED identity
-    frames = [codec.arm(True), codec.set_attitude_target(q_enu, [0.1, 0.2, 0.3], 0.5),
-              codec.position_target([1, 2, 3], [0, 0, 1], [0, 0, 0]),
-              codec.att_pos_mocap(2.49, [1, 2, 3], q_enu)]
+    arm = codec.arm(0, True)
+    sat, ptl = codec.control([0], 2500, q_enu[None], np.array([[0.1, 0.2, 0.3]]), np.array([0.5]),
+                             np.array([[1.0, 2, 3]]), np.array([[0.0, 0, 1]]), np.zeros((1, 3)))
+    usec = np.array(clock.unix_usec([2.49]), np.uint64)
+    frames = [arm, sat[0], ptl[0], codec.att_pos_mocap([0], usec, np.array([[1.0, 2, 3]]), q_enu[None],
+                                                                      False)[0]]
     arm, sat, pt, mocap = _parse(frames)
     assert arm.command == mavlink.MAV_CMD_COMPONENT_ARM_DISARM and arm.param1 == 1 and arm.target_system == 9
     np.testing.assert_allclose(sat.q, [1, 0, 0, 0], atol=1e-7)
@@ -160,5 +167,6 @@ def test_vehicle_codec_frames():
     np.testing.assert_allclose([pt.x, pt.y, pt.z, pt.vz], [2, 1, -3, -1])
     assert pt.type_mask & mavlink.POSITION_TARGET_TYPEMASK_YAW_IGNORE
     assert mocap.time_usec == round(clock.unix_time(2.49) * 1e6)
-    # link frames and log frames count separately
+    # link frames and log frames count separately, each under its own component
     assert [m.get_seq() for m in (arm, sat, pt, mocap)] == [0, 1, 0, 1]
+    assert [m.get_srcComponent() for m in (arm, sat, pt, mocap)] == [mb.BASE_COMPONENT] * 2 + [mavlink.MAV_COMP_ID_LOG] * 2

@@ -149,6 +149,9 @@ def test_command_port_requests():
         # client's command socket, where it waits for replies; only to its host's data port
         assert set(srv.destinations()) == {("127.0.0.1", srv.data_port)}
         assert struct.unpack_from("<H", ask(nn.NAT_REQUEST_MODELDEF))[0] == nn.NAT_MODELDEF
+        t0 = time.monotonic()        # the server thread marks the handshake done right after its reply
+        while c.getsockname() not in srv.destinations() and time.monotonic() - t0 < 1.0:
+            time.sleep(0.001)
         srv.publish(7, 0.07, POSES)
         assert c.recvfrom(65535)[0] == srv.frame(7, 0.07, POSES)           # frames come to the client
         assert ask(nn.NAT_REQUEST_FRAMEOFDATA) == srv.frame(7, 0.07, POSES)

@@ -1,7 +1,7 @@
 """cffi binding of the batched host MAVLink codec (``bridge/codec/batch_codec.h``).
 
 ``BatchCodec`` packs a group's 100 Hz frames in one C call, the same bytes as
-pymavlink's ``*_encode(...).pack(mav)`` (``bridge/mavlink_boundary.py``, VehicleCodec);
+pymavlink's ``*_encode(...).pack(mav)`` (used through ``bridge/mavlink_boundary.GroupCodec``);
 ``TelemetryParser`` parses a group's received bytes in one call, each vehicle with its
 own mavgen parser state, and returns the frames as a numpy structured array plus
 their raw bytes.  The library is ``bridge/codec/build/libmscodec.so`` (``make codec``,
@@ -100,7 +100,7 @@ class BatchCodec:
     """The sending side of n vehicles (row i is system ``sysids[i]``, component 1), in batches.
 
     ``link_seq`` and ``log_seq`` are the rows' next MAVLink sequence numbers (numpy uint8,
-    shape (n,)) of the two streams of mavlink_boundary.VehicleCodec: the link (frames
+    shape (n,)) of each vehicle's two streams (mavlink_boundary.GroupCodec): the link (frames
     sent to the vehicle, component ``link_component``) and the log (frames that only go
     to the flight log, component ``log_component``).  C reads and advances them in place;
     Python may read and write them too (``codec.link_seq[i] = s``), but never rebind

@@ -2,9 +2,10 @@
 against the batched C codec (bridge/codec), at group sizes n.
 
 Pack: one 100 Hz tick's SET_ATTITUDE_TARGET + POSITION_TARGET_LOCAL_NED for n vehicles,
-from NED arrays shaped (n, ...).  pymavlink: VehicleCodec.control_frames per vehicle, as
-the group node calls it (the group's arrays turned into lists once per tick, inside the
-timing); batch: one BatchCodec.control call returning the two lists of bytes.
+from NED arrays shaped (n, ...).  pymavlink: each vehicle's two generated messages packed
+on its link and log MAVLink objects (the group's arrays turned into lists once per tick,
+inside the timing), what the bridge did before the batch codec; batch: one
+BatchCodec.control call returning the two lists of bytes.
 Parse: each vehicle's telemetry of one tick (HEARTBEAT, ATTITUDE_QUATERNION, SYS_STATUS:
 what firmware_c sends), one chunk per vehicle.  pymavlink: one robust parser per
 vehicle, parse_buffer per chunk; batch: one TelemetryParser.parse call.
@@ -23,8 +24,6 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from microswarm.bridge.codec import BatchCodec, TelemetryParser
-from microswarm.bridge.mavlink_boundary import VehicleCodec
-from microswarm.clock import VirtualClock
 
 
 def _median_us(fn, repeats: int) -> float:
@@ -50,12 +49,21 @@ def pack_cost(n: int, repeats: int) -> tuple[float, float]:
     sysids = [1 + i % 250 for i in range(n)]
     q, w, thrust, pos, vel, acc = _tick(n, rng)
     ms = 123456
-    clock = VirtualClock()
-    codecs = [VehicleCodec(s, clock) for s in sysids]
+    mavs = [(mavlink.MAVLink(None, srcSystem=255, srcComponent=190), mavlink.MAVLink(None, srcSystem=255, srcComponent=190))
+            for _ in sysids]
+    mask = mavlink.POSITION_TARGET_TYPEMASK_YAW_IGNORE | mavlink.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
+
+    def pack(mav, msg):
+        buf = msg.pack(mav)
+        mav.seq = (mav.seq + 1) % 256
+        return buf
 
     def py():
         ql, wl, tl, pl, vl, al = q.tolist(), w.tolist(), thrust.tolist(), pos.tolist(), vel.tolist(), acc.tolist()
-        return [c.control_frames(ql[i], wl[i], tl[i], pl[i], vl[i], al[i], ms) for i, c in enumerate(codecs)]
+        return [(pack(link, link.set_attitude_target_encode(ms, s, 1, 0, ql[i], *wl[i], tl[i])),
+                 pack(log, log.position_target_local_ned_encode(ms, mavlink.MAV_FRAME_LOCAL_NED, mask,
+                                                                *pl[i], *vl[i], *al[i], 0.0, 0.0)))
+                for i, (s, (link, log)) in enumerate(zip(sysids, mavs))]
 
     batch = BatchCodec(sysids)
     rows = np.arange(n, dtype=np.int32)

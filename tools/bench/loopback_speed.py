@@ -1,7 +1,7 @@
 """Loopback speed: simulated seconds per wall second for 1, 20 and 100 vehicles, firmware included.
 
 Every vehicle is armed over MAVLink (COMMAND_LONG) and hovers at 1 m under
-SET_ATTITUDE_TARGET frames made by pymavlink (VehicleCodec), streamed at 100 Hz as the
+SET_ATTITUDE_TARGET frames made by the bridge's codec (GroupCodec), streamed at 100 Hz as the
 bridge does, so the firmware runs its full path (parser, estimator, failsafe, eq. 6,
 mixer, telemetry).  The thrust of each frame comes from a vertical hold on the plant's
 truth (one numpy pass), standing in for the bridge's position loop.
@@ -28,13 +28,12 @@ import numpy as np
 
 from microswarm.airframe import GRAVITY, load_airframe
 from microswarm.bridge.loopback.fleet import LoopbackFleet
-from microswarm.bridge.mavlink_boundary import VehicleCodec
+from microswarm.bridge.mavlink_boundary import GroupCodec
 from microswarm.clock import VirtualClock
 
 AF = load_airframe()
 HOVER = AF.hover_thrust_normalised
 LEVEL = np.array([1.0, 0.0, 0.0, 0.0])
-ZERO3 = np.zeros(3)
 SP_EVERY = 6   # 600 Hz ticks per 100 Hz setpoint
 
 
@@ -48,9 +47,9 @@ class Swarm:
         starts = np.column_stack([xy, np.ones(n)])
         self.fleet = LoopbackFleet(AF, range(1, n + 1), starts, np.random.default_rng(seed))
         self.fw = self.fleet.firmware
-        self.codecs = [VehicleCodec(s, self.clock) for s in range(1, n + 1)]
-        for i, c in enumerate(self.codecs):
-            self.fw.rx(i, c.arm(True))
+        self.codec = GroupCodec(range(1, n + 1))
+        for i in range(n):
+            self.fw.rx(i, self.codec.arm(i, True))
         self.encode_s = 0.0
         self.rx_bytes = 0
 
@@ -59,8 +58,10 @@ class Swarm:
         t0 = time.perf_counter()
         p = self.fleet.plant
         acc = 36.0 * (1.0 - p.pos[:, 2]) - 12.0 * p.vel[:, 2]
-        thrust = np.clip(HOVER * (1.0 + acc / GRAVITY), 0.0, 1.0).tolist()
-        out = [c.set_attitude_target(LEVEL, ZERO3, th) for c, th in zip(self.codecs, thrust)]
+        thrust = np.clip(HOVER * (1.0 + acc / GRAVITY), 0.0, 1.0)
+        rest = np.zeros((self.n, 3))
+        out, _ = self.codec.control(np.arange(self.n), int(round(self.clock.now() * 1e3)),
+                                    np.tile(LEVEL, (self.n, 1)), rest, thrust, rest, rest, rest)
         self.encode_s += time.perf_counter() - t0
         return out
 
