@@ -35,10 +35,10 @@ deb-packages:
 firmware: $(STAMP)
 	$(MAKE) -C firmware_c PYTHON=../$(PY) host
 
-# the bridge's batched MAVLink codec (bridge/codec/batch_codec.h); it includes the headers
+# the bridge's batched MAVLink codec (bridge/mavlink/codec/batch_codec.h); it includes the headers
 # mavgen generates for the firmware, hence after firmware (order-only: a no-op once built)
-CODEC_LIB := bridge/codec/build/libmscodec.so
-CODEC_SRC := bridge/codec/batch_codec.c bridge/codec/batch_codec.h
+CODEC_LIB := bridge/mavlink/codec/build/libmscodec.so
+CODEC_SRC := bridge/mavlink/codec/batch_codec.c bridge/mavlink/codec/batch_codec.h
 MAVLINK_H := firmware_c/build/mavlink/common/mavlink.h
 
 codec: $(CODEC_LIB)
@@ -46,7 +46,7 @@ codec: $(CODEC_LIB)
 $(CODEC_LIB): $(CODEC_SRC) $(wildcard $(MAVLINK_H)) | firmware
 	@mkdir -p $(@D)
 	$(CC) -std=c99 -Wall -Wextra -Werror -pedantic -O2 -fPIC -shared \
-	  -isystem firmware_c/build/mavlink -o $@ bridge/codec/batch_codec.c
+	  -isystem firmware_c/build/mavlink -o $@ bridge/mavlink/codec/batch_codec.c
 
 demo: setup
 	$(VENV)/bin/microswarm fly --sim 4 --scenario hover --duration 10
@@ -61,4 +61,4 @@ test: test-c test-py
 
 clean:
 	$(MAKE) -C firmware_c clean
-	rm -rf bridge/codec/build
+	rm -rf bridge/mavlink/codec/build

@@ -13,7 +13,7 @@ from pathlib import Path
 from microswarm import __version__
 from microswarm.errors import ConfigError
 
-SCENARIOS = ("hover", "step", "idle")   # bridge/scenario.py; kept here so --help needs no heavy import
+SCENARIOS = ("hover", "step", "idle")   # bridge/daemon/scenario.py; kept here so --help needs no heavy import
 
 
 class _Parser(argparse.ArgumentParser):
@@ -57,10 +57,10 @@ def _parser() -> argparse.ArgumentParser:
                           "or /tmp/microswarm-$UID.sock)")
     fly.add_argument("--log", nargs="?", const="", default=None, metavar="DIR",
                      help="write a flight log to DIR (without DIR: a timestamped directory under ./flights/)")
-    from microswarm.bridge import ctl as ctl_cmd
-    from microswarm.bridge import sim_server
-    from microswarm.bridge import replay as replay_cmd
-    from microswarm.bridge import report as report_cmd
+    from microswarm.bridge.operator import ctl as ctl_cmd
+    from microswarm.bridge.loopback import sim_server
+    from microswarm.bridge.logs import replay as replay_cmd
+    from microswarm.bridge.logs import report as report_cmd
     from microswarm.planner import cli as plan_cmd
     sim_server.add_parser(sub)
     ctl_cmd.add_parser(sub)
@@ -78,22 +78,22 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         if args.command == "fly":
-            from microswarm.bridge.flight import run_fly
+            from microswarm.bridge.daemon.flight import run_fly
             return run_fly(args)
         if args.command == "report":
-            from microswarm.bridge import report as report_cmd
+            from microswarm.bridge.logs import report as report_cmd
             return report_cmd.run(args)
         if args.command == "replay":
-            from microswarm.bridge import replay as replay_cmd
+            from microswarm.bridge.logs import replay as replay_cmd
             return replay_cmd.run(args)
         if args.command == "plan":
             from microswarm.planner import cli as plan_cmd
             return plan_cmd.run(args)
         if args.command == "ctl":
-            from microswarm.bridge import ctl as ctl_cmd
+            from microswarm.bridge.operator import ctl as ctl_cmd
             return ctl_cmd.run(args)
         if args.command == "sim":
-            from microswarm.bridge import sim_server
+            from microswarm.bridge.loopback import sim_server
             return sim_server.run(args)
     except ConfigError as exc:
         print(f"microswarm {args.command}: {exc}", file=sys.stderr)

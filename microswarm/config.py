@@ -13,6 +13,8 @@ import tomllib
 from pathlib import Path
 from typing import Any, Callable
 
+import numpy as np
+
 from microswarm.errors import ConfigError
 
 
@@ -305,8 +307,7 @@ def grid_layout(n: int, spacing: float) -> list[tuple[float, float, float]]:
 
 
 def _points(v, fail) -> list:
-    """A marker pattern: >= 3 finite [x, y, z], not collinear (mocap/markers.py checks the geometry)."""
-    from microswarm.mocap.markers import pattern_from_config
+    """A marker pattern: >= 3 finite [x, y, z], not collinear."""
     try:
         return pattern_from_config(v).tolist()
     except ConfigError as exc:
@@ -341,3 +342,17 @@ def _check(source: str, key: str, spec: Key, value: Any) -> Any:
     if spec.choices is not None and out not in spec.choices:
         fail(f"must be one of {', '.join(map(str, spec.choices))}")
     return out
+
+
+def pattern_from_config(value, where: str = "mocap.markers") -> np.ndarray:
+    """A marker pattern from a config value: a list of >= 3 [x, y, z] body FLU [m]; a
+    ConfigError naming ``where`` otherwise."""
+    try:
+        b = np.asarray(value, float)
+    except (TypeError, ValueError):
+        raise ConfigError(None, where, "must be a list of [x, y, z] marker positions [m]") from None
+    if b.ndim != 2 or b.shape[1] != 3 or len(b) < 3 or not np.isfinite(b).all():
+        raise ConfigError(None, where, f"must be at least 3 finite [x, y, z] positions [m], got shape {b.shape}")
+    if np.linalg.matrix_rank(b - b.mean(axis=0), tol=1e-3) < 2:
+        raise ConfigError(None, where, "markers are collinear: the attitude about their line is unobservable")
+    return b

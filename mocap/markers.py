@@ -20,8 +20,7 @@ import dataclasses
 
 import numpy as np
 
-from microswarm.bridge.loopback.sensors import MocapBatch
-from microswarm.errors import ConfigError
+from microswarm.mocap.frame import MocapBatch
 from microswarm.mocap.pose_fit import DEFAULT_PATTERN, FLIP, JUMP, STATUS_NAMES, PoseFitter
 
 
@@ -60,20 +59,6 @@ class MarkerFrame:
     t_arrival: float
     points: np.ndarray
     labels: np.ndarray
-
-
-def pattern_from_config(value, where: str = "mocap.markers") -> np.ndarray:
-    """A marker pattern from a config value: a list of >= 3 [x, y, z] body FLU [m]; a
-    ConfigError naming ``where`` otherwise."""
-    try:
-        b = np.asarray(value, float)
-    except (TypeError, ValueError):
-        raise ConfigError(None, where, "must be a list of [x, y, z] marker positions [m]") from None
-    if b.ndim != 2 or b.shape[1] != 3 or len(b) < 3 or not np.isfinite(b).all():
-        raise ConfigError(None, where, f"must be at least 3 finite [x, y, z] positions [m], got shape {b.shape}")
-    if np.linalg.matrix_rank(b - b.mean(axis=0), tol=1e-3) < 2:
-        raise ConfigError(None, where, "markers are collinear: the attitude about their line is unobservable")
-    return b
 
 
 class MarkerCloudModel:

@@ -10,7 +10,7 @@ Kalman filter by the samples' timestamps and publishes every vehicle seen to the
 (raw sample, filtered position and velocity at the sample time).  A vehicle unseen
 for ``tracking_timeout`` is published as tracking lost, so that the group nodes'
 failsafes act on it.  The group nodes predict each pose from its sample time to their
-control time with the filtered velocity (``bridge/group_node.py``), which compensates the
+control time with the filtered velocity (``bridge/daemon/group_node.py``), which compensates the
 system's latency; :meth:`MocapNode.state_at` does the same here.
 
 Nothing a source hands over crashes the node.  Each of these is counted in

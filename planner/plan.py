@@ -3,7 +3,7 @@
 PLAN.json (format 1, documented in the README): world ENU [m], times [s]; per vehicle the
 breaks, position coefficients (S, D+1, 3) and yaw coefficients (S, D'+1), in powers of
 tau = t - breaks[s], highest first, exactly the layout of
-``bridge.reference.PiecewisePolynomial``.
+``microswarm.trajectory.PiecewisePolynomial``.
 """
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ import json
 
 import numpy as np
 
-from microswarm.bridge.reference import PiecewisePolynomial
+from microswarm.trajectory import PiecewisePolynomial
 from microswarm.errors import ConfigError
 
 from .errors import PlanCheckFailed

@@ -26,8 +26,8 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
 from microswarm.airframe import GRAVITY, load_airframe
-from microswarm.bridge.mavlink_boundary import GroupCodec, flu_to_frd
-from microswarm.bridge.telemetry import VehicleTelemetry
+from microswarm.bridge.mavlink.boundary import GroupCodec, flu_to_frd
+from microswarm.bridge.mavlink.telemetry import VehicleTelemetry
 from microswarm.clock import VirtualClock
 
 fw = pytest.importorskip("microswarm.bridge.loopback.firmware")
@@ -63,7 +63,7 @@ def tilt(r):
 
 
 class Rig:
-    """One loopback vehicle, the base station's codec and telemetry (bridge/telemetry.py), and a truth recorder."""
+    """One loopback vehicle, the base station's codec and telemetry (bridge/mavlink/telemetry.py), and a truth recorder."""
 
     def __init__(self, z0, seed):
         self.clock = VirtualClock()

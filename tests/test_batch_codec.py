@@ -1,4 +1,4 @@
-"""The batched C codec (bridge/codec) against pymavlink, the codec it replaces.
+"""The batched C codec (bridge/mavlink/codec) against pymavlink, the codec it replaces.
 
 Packing: every frame must equal pymavlink's ``*_encode(...).pack(mav)`` byte for byte,
 with mav = MAVLink(None, srcSystem=255, srcComponent=<the stream's component>) whose seq
@@ -24,7 +24,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
 from pymavlink.dialects.v20 import common as mavlink
 
-from microswarm.bridge import codec as bc
+from microswarm.bridge.mavlink import codec as bc
 
 ROOT = Path(__file__).resolve().parents[1]
 FLT_MAX = float(np.finfo(np.float32).max)
@@ -329,7 +329,7 @@ def _batch_frames(res: bc.RxFrames):
 
 
 class PymavlinkGroup:
-    """One robust pymavlink parser per row (bridge/telemetry.py), with the batch parser's counters."""
+    """One robust pymavlink parser per row (bridge/mavlink/telemetry.py), with the batch parser's counters."""
 
     def __init__(self, n):
         self.n = n
@@ -540,7 +540,7 @@ def test_header_is_pedantic_c99_on_its_own(tmp_path):
     src = tmp_path / "use.c"
     src.write_text('#include "batch_codec.h"\nint main(void) { msc_tx_t t; (void)t; return (int)msc_parser_size(0) * 0; }\n')
     subprocess.run([CC, "-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic", "-fsyntax-only",
-                    f"-I{ROOT / 'bridge' / 'codec'}", str(src)], check=True, capture_output=True, text=True)
+                    f"-I{ROOT / 'bridge' / 'mavlink' / 'codec'}", str(src)], check=True, capture_output=True, text=True)
 
 
 def test_codec_source_compiles_without_warnings():
@@ -548,5 +548,5 @@ def test_codec_source_compiles_without_warnings():
     mav = ROOT / "firmware_c" / "build" / "mavlink"
     assert CC is not None and (mav / "common" / "mavlink.h").exists(), "run `make setup`"
     subprocess.run([CC, "-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic", "-fsyntax-only",
-                    "-isystem", str(mav), str(ROOT / "bridge" / "codec" / "batch_codec.c")],
+                    "-isystem", str(mav), str(ROOT / "bridge" / "mavlink" / "codec" / "batch_codec.c")],
                    check=True, capture_output=True, text=True)

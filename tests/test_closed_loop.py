@@ -15,7 +15,7 @@ import time
 import numpy as np
 import pytest
 
-from microswarm.bridge.flight_log import read_tlog
+from tlogs import read_tlog
 from microswarm.cli import main
 
 HOVER_STD_XY = 0.010   # [m] issue bound; the paper's hardware: about 0.0075 (Fig. 6a)

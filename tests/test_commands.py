@@ -22,10 +22,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from microswarm.bridge import commands as C
-from microswarm.bridge import ctl
-from microswarm.bridge import reference as ref_mod
-from microswarm.bridge.scenario import Scenario
+from microswarm.bridge.operator import client, schema
+from microswarm.bridge.operator import server as server_mod
+from microswarm.bridge.operator import ctl
+from microswarm.bridge.control import reference as ref_mod
+from microswarm.trajectory import sequence
+from microswarm.bridge.daemon.scenario import Scenario
 from microswarm.errors import ConfigError
 
 ROOM = ((-3.0, -3.0, 0.0), (3.0, 3.0, 2.5))
@@ -87,7 +89,7 @@ class Polled:
     """A server polled every 2 ms in a thread by a fake supervisor (the 100 Hz loop, faster)."""
 
     def __init__(self, path, sup=None, room=ROOM):
-        self.server = C.CommandServer(path, *room) if room else C.CommandServer(path)
+        self.server = server_mod.CommandServer(path, *room) if room else server_mod.CommandServer(path)
         self.sup = sup or FakeSupervisor()
         self.commands: list = []
         self.polls = 0
@@ -152,7 +154,7 @@ V = {1, 2, 3, 4}
 
 
 def validate(obj):
-    return C.validate_request(obj, *ROOM, vehicles=V, groups=LAYOUT)
+    return schema.validate_request(obj, *ROOM, vehicles=V, groups=LAYOUT)
 
 
 @pytest.mark.parametrize("obj, expect", [
@@ -197,7 +199,7 @@ def validate(obj):
     ({"cmd": "ping", "id": [1]}, "'id' must be"),
 ])
 def test_invalid_requests_are_refused_with_the_field_named(obj, expect):
-    with pytest.raises(C.CommandError, match=None) as e:
+    with pytest.raises(schema.CommandError, match=None) as e:
         validate(obj)
     assert expect in str(e.value), str(e.value)
 
@@ -218,15 +220,15 @@ def test_valid_node_commands_become_the_dicts_group_nodes_read():
     for kind in ("arm", "disarm", "hold", "estop", "land"):
         assert validate({"cmd": kind, "id": "x1"}).command == {"cmd": kind, "target": "all"}
     assert validate({"cmd": "ping", "id": 7}).id == 7
-    assert validate({"cmd": "status"}).args == {"events": C.STATUS_EVENTS}
+    assert validate({"cmd": "status"}).args == {"events": schema.STATUS_EVENTS}
     # without a room, only finiteness is checked
-    assert C.validate_request({"cmd": "goto", "position": [50, 0, 1]}).command["position"] == [50.0, 0.0, 1.0]
+    assert schema.validate_request({"cmd": "goto", "position": [50, 0, 1]}).command["position"] == [50.0, 0.0, 1.0]
 
 
 def test_inline_trajectories_round_trip_and_target_only_their_vehicles():
     a = ref_mod.smooth_move([0, 0, 1], [1, 0, 1], 0.0, 2.0)
     b = ref_mod.smooth_move([0.35, 0, 1], [1.35, 0, 1], 1.0, 2.0)   # starts 1 s later
-    req = validate({"cmd": "trajectory", "trajectories": {"1": C.trajectory_to_json(a), "2": C.trajectory_to_json(b)},
+    req = validate({"cmd": "trajectory", "trajectories": {"1": schema.trajectory_to_json(a), "2": schema.trajectory_to_json(b)},
                     "target": {"group": "g1"}})
     cmd = req.command
     assert cmd["target"] == {"vehicles": [1, 2]} and cmd["relative"] is True
@@ -239,22 +241,22 @@ def test_inline_trajectories_round_trip_and_target_only_their_vehicles():
     assert t2.t_start == 0.0
     np.testing.assert_allclose(t2.sample(ts).pos, b.sample(ts).pos, atol=1e-12)
     # a target naming vehicles without a trajectory keeps only those with one
-    only = validate({"cmd": "trajectory", "trajectories": {"1": C.trajectory_to_json(a)}, "target": "all"})
+    only = validate({"cmd": "trajectory", "trajectories": {"1": schema.trajectory_to_json(a)}, "target": "all"})
     assert only.command["target"] == {"vehicles": [1]}
-    with pytest.raises(C.CommandError, match="no vehicle of 'trajectories' is in target"):
-        validate({"cmd": "trajectory", "trajectories": {"1": C.trajectory_to_json(a)}, "target": {"group": "g2"}})
+    with pytest.raises(schema.CommandError, match="no vehicle of 'trajectories' is in target"):
+        validate({"cmd": "trajectory", "trajectories": {"1": schema.trajectory_to_json(a)}, "target": {"group": "g2"}})
 
 
 def test_a_trajectory_leaving_the_room_is_refused_where_it_leaves():
     # ends inside the room but overshoots through the ceiling in between: only sampling catches it
-    out = ref_mod.sequence(ref_mod.smooth_move([0, 0, 1], [0, 0, 2.8], 0.0, 2.0),
+    out = sequence(ref_mod.smooth_move([0, 0, 1], [0, 0, 2.8], 0.0, 2.0),
                            ref_mod.smooth_move([0, 0, 2.8], [0, 0, 1], 2.0, 2.0))
-    with pytest.raises(C.CommandError, match=r"leaves the room at t = 1\.\d\d s"):
-        validate({"cmd": "trajectory", "trajectory": C.trajectory_to_json(out)})
+    with pytest.raises(schema.CommandError, match=r"leaves the room at t = 1\.\d\d s"):
+        validate({"cmd": "trajectory", "trajectory": schema.trajectory_to_json(out)})
 
 
 def test_jsonable_replies_have_no_nan():
-    line = C.encode({"a": float("nan"), "b": np.float64(1.5), "c": np.arange(2), "d": (1, float("inf"))})
+    line = schema.encode({"a": float("nan"), "b": np.float64(1.5), "c": np.arange(2), "d": (1, float("inf"))})
     assert json.loads(line) == {"a": None, "b": 1.5, "c": [0, 1], "d": [1, None]}
 
 
@@ -262,20 +264,20 @@ def test_jsonable_replies_have_no_nan():
 
 def test_requests_over_the_socket_and_commands_for_the_nodes(sock_path):
     with Polled(sock_path) as p:
-        assert C.send_command(sock_path, {"cmd": "ping", "id": "a"}) == {"ok": True, "cmd": "ping", "t": 12.5, "id": "a"}
-        r = C.send_command(sock_path, {"cmd": "takeoff", "height": 1.2})
+        assert client.send_command(sock_path, {"cmd": "ping", "id": "a"}) == {"ok": True, "cmd": "ping", "t": 12.5, "id": "a"}
+        r = client.send_command(sock_path, {"cmd": "takeoff", "height": 1.2})
         # accepted for all four; the nodes lift only armed vehicle 3, the reply says so
         assert r == {"ok": True, "cmd": "takeoff", "vehicles": [1, 2, 3, 4],
                      "ignored": {"1": "flying", "2": "flying", "4": "disarmed"}}
-        r = C.send_command(sock_path, {"cmd": "goto", "offset": [0.5, 0, 0], "target": {"group": "g1"}})
+        r = client.send_command(sock_path, {"cmd": "goto", "offset": [0.5, 0, 0], "target": {"group": "g1"}})
         assert r == {"ok": True, "cmd": "goto", "vehicles": [1, 2]}
-        r = C.send_command(sock_path, {"cmd": "goto", "position": [9, 0, 1]})
+        r = client.send_command(sock_path, {"cmd": "goto", "position": [9, 0, 1]})
         assert r["ok"] is False and "outside the room" in r["error"]
-        st = C.send_command(sock_path, {"cmd": "status", "events": 3})["status"]
+        st = client.send_command(sock_path, {"cmd": "status", "events": 3})["status"]
         assert [v["sysid"] for g in st["groups"] for v in g["vehicles"]] == [1, 2, 3, 4]
         assert st["events_total"] == 30 and [e["text"] for e in st["events"]] == ["event 27", "event 28", "event 29"]
         assert st["groups"][0]["vehicles"][0]["loss"] is None         # NaN travels as null
-        assert C.send_command(sock_path, {"cmd": "status", "events": 0})["status"]["events"] == []
+        assert client.send_command(sock_path, {"cmd": "status", "events": 0})["status"]["events"] == []
     # only the accepted node commands reach the nodes, in order
     assert [c["cmd"] for c in p.commands] == ["takeoff", "goto"]
     assert p.commands[0] == {"cmd": "takeoff", "target": "all", "height": 1.2}
@@ -284,7 +286,7 @@ def test_requests_over_the_socket_and_commands_for_the_nodes(sock_path):
 
 
 def test_partial_lines_are_kept_until_complete(sock_path):
-    server = C.CommandServer(sock_path, *ROOM)
+    server = server_mod.CommandServer(sock_path, *ROOM)
     sup = FakeSupervisor()
     try:
         s = raw_client(sock_path)
@@ -351,7 +353,7 @@ def test_a_client_that_disconnects_mid_line_is_dropped_and_nothing_is_sent(sock_
             time.sleep(0.01)
         assert p.server.clients == 0
         # the server goes on serving others
-        assert C.send_command(sock_path, {"cmd": "ping"})["ok"]
+        assert client.send_command(sock_path, {"cmd": "ping"})["ok"]
     assert p.commands == []
 
 
@@ -366,7 +368,7 @@ def test_a_client_that_shuts_its_side_after_a_line_still_gets_the_reply(sock_pat
 
 
 def test_an_endless_line_is_refused_and_the_client_closed(sock_path, monkeypatch):
-    monkeypatch.setattr(C, "MAX_LINE", 1000)
+    monkeypatch.setattr(server_mod, "MAX_LINE", 1000)
     with Polled(sock_path) as p:
         s = raw_client(sock_path)
         s.sendall(b"x" * 5000)
@@ -378,7 +380,7 @@ def test_an_endless_line_is_refused_and_the_client_closed(sock_path, monkeypatch
 
 
 def test_clients_beyond_the_bound_are_told_and_closed(sock_path, monkeypatch):
-    monkeypatch.setattr(C, "MAX_CLIENTS", 2)
+    monkeypatch.setattr(server_mod, "MAX_CLIENTS", 2)
     with Polled(sock_path):
         held = [raw_client(sock_path) for _ in range(2)]
         deadline = time.monotonic() + 3
@@ -394,14 +396,14 @@ def test_clients_beyond_the_bound_are_told_and_closed(sock_path, monkeypatch):
 
 
 def test_a_flood_of_requests_is_spread_over_ticks(sock_path):
-    server = C.CommandServer(sock_path, *ROOM)
+    server = server_mod.CommandServer(sock_path, *ROOM)
     sup = FakeSupervisor()
     try:
         s = raw_client(sock_path)
         s.sendall(b'{"cmd": "hold"}\n' * 100)
         time.sleep(0.05)
         per_poll = [len(server.poll(sup)) for _ in range(6)]
-        assert max(per_poll) <= C.MAX_REQUESTS_PER_POLL and sum(per_poll) == 100
+        assert max(per_poll) <= server_mod.MAX_REQUESTS_PER_POLL and sum(per_poll) == 100
         assert len(read_lines(s, 100)) == 100
         s.close()
     finally:
@@ -414,9 +416,9 @@ def test_poll_never_raises_into_the_loop(sock_path):
             raise RuntimeError("supervisor bug")
 
     with Polled(sock_path, Broken()) as p:
-        r = C.send_command(sock_path, {"cmd": "land"})
+        r = client.send_command(sock_path, {"cmd": "land"})
         assert r["ok"] is False and "internal error in the daemon: RuntimeError: supervisor bug" in r["error"]
-        assert C.send_command(sock_path, {"cmd": "land"})["ok"] is False    # still serving
+        assert client.send_command(sock_path, {"cmd": "land"})["ok"] is False    # still serving
     assert p.server.internal_errors == 2 and p.commands == []
 
 
@@ -426,55 +428,55 @@ def test_socket_file_handling(tmp_path):
     stale = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
     stale.bind(str(path))
     stale.close()
-    with C.CommandServer(path) as srv:
+    with server_mod.CommandServer(path) as srv:
         assert oct(path.stat().st_mode & 0o777) == "0o600"
         # a live one (another daemon) is a configuration error naming the path
         with pytest.raises(ConfigError, match="another daemon is listening"):
-            C.CommandServer(path)
+            server_mod.CommandServer(path)
         assert srv.poll(FakeSupervisor()) == []
     assert not path.exists()
     plain = tmp_path / "file"
     plain.write_text("x")
     with pytest.raises(ConfigError, match="not a socket"):
-        C.CommandServer(plain)
+        server_mod.CommandServer(plain)
     with pytest.raises(ConfigError, match="longer than 107 bytes"):
-        C.CommandServer(tmp_path / ("x" * 120))
+        server_mod.CommandServer(tmp_path / ("x" * 120))
     assert plain.read_text() == "x"
 
 
 def test_client_errors_are_typed(tmp_path):
-    with pytest.raises(C.DaemonUnreachable, match="no daemon is listening"):
-        C.send_command(tmp_path / "none.sock", {"cmd": "ping"})
+    with pytest.raises(client.DaemonUnreachable, match="no daemon is listening"):
+        client.send_command(tmp_path / "none.sock", {"cmd": "ping"})
     # a socket that accepts but never answers
     mute = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
     mute.bind(str(tmp_path / "mute.sock"))
     mute.listen(1)
     t0 = time.monotonic()
-    with pytest.raises(C.DaemonTimeout, match="no reply"):
-        C.send_command(tmp_path / "mute.sock", {"cmd": "ping"}, timeout=0.2)
+    with pytest.raises(client.DaemonTimeout, match="no reply"):
+        client.send_command(tmp_path / "mute.sock", {"cmd": "ping"}, timeout=0.2)
     assert time.monotonic() - t0 < 2.0
     mute.close()
 
 
 def test_default_socket_path(monkeypatch):
     monkeypatch.setenv("XDG_RUNTIME_DIR", "/run/user/1000")
-    assert C.default_socket_path() == Path("/run/user/1000/microswarm.sock")
+    assert client.default_socket_path() == Path("/run/user/1000/microswarm.sock")
     monkeypatch.delenv("XDG_RUNTIME_DIR")
-    assert C.default_socket_path() == Path(f"/tmp/microswarm-{os.getuid()}.sock")
+    assert client.default_socket_path() == Path(f"/tmp/microswarm-{os.getuid()}.sock")
 
 
 # --- trajectories and plans through the server ----------------------------------------------
 
 def test_a_trajectory_far_from_its_flying_vehicle_is_refused(sock_path):
     # vehicle 2 hovers at (0.35, 0, 1): a trajectory from (0, 0, 1) would make its reference jump
-    traj = C.trajectory_to_json(ref_mod.smooth_move([0, 0, 1], [1, 0, 1], 0.0, 2.0))
+    traj = schema.trajectory_to_json(ref_mod.smooth_move([0, 0, 1], [1, 0, 1], 0.0, 2.0))
     with Polled(sock_path) as p:
-        r = C.send_command(sock_path, {"cmd": "trajectory", "trajectory": traj, "target": {"group": "g1"}})
+        r = client.send_command(sock_path, {"cmd": "trajectory", "trajectory": traj, "target": {"group": "g1"}})
         assert r["ok"] is False and "vehicle 2 is 0.35 m from the trajectory's start" in r["error"]
-        r = C.send_command(sock_path, {"cmd": "trajectory", "trajectory": traj, "target": {"vehicles": [1]}})
+        r = client.send_command(sock_path, {"cmd": "trajectory", "trajectory": traj, "target": {"vehicles": [1]}})
         assert r == {"ok": True, "cmd": "trajectory", "vehicles": [1]}
         # an absolute trajectory (relative false) is flown on the flight clock as given
-        r = C.send_command(sock_path, {"cmd": "trajectory", "trajectory": traj, "relative": False})
+        r = client.send_command(sock_path, {"cmd": "trajectory", "trajectory": traj, "relative": False})
         assert r["ok"] and r["ignored"] == {"3": "armed", "4": "disarmed"}
     assert len(p.commands) == 2 and p.commands[0]["trajectory"].t_end == 2.0
 
@@ -493,13 +495,13 @@ def test_plan_becomes_a_trajectory_command_for_its_vehicles_in_the_target(sock_p
     plan = tmp_path / "PLAN.json"
     _write_plan(plan, {1: (0.0, 0.0, 1.0), 2: (0.35, 0.0, 1.0)}, t0s={2: 0.5})
     with Polled(sock_path) as p:
-        r = C.send_command(sock_path, {"cmd": "plan", "path": str(plan)})
+        r = client.send_command(sock_path, {"cmd": "plan", "path": str(plan)})
         assert r == {"ok": True, "cmd": "plan", "vehicles": [1, 2]}
-        r = C.send_command(sock_path, {"cmd": "plan", "path": str(plan), "target": {"vehicles": [2, 3]}})
+        r = client.send_command(sock_path, {"cmd": "plan", "path": str(plan), "target": {"vehicles": [2, 3]}})
         assert r == {"ok": True, "cmd": "plan", "vehicles": [2]}
-        r = C.send_command(sock_path, {"cmd": "plan", "path": str(plan), "target": {"group": "g2"}})
+        r = client.send_command(sock_path, {"cmd": "plan", "path": str(plan), "target": {"group": "g2"}})
         assert r["ok"] is False and "no vehicle of the plan is in target" in r["error"]
-        r = C.send_command(sock_path, {"cmd": "plan", "path": str(tmp_path / "missing.json")})
+        r = client.send_command(sock_path, {"cmd": "plan", "path": str(tmp_path / "missing.json")})
         assert r["ok"] is False and "cannot read plan" in r["error"]
     cmd = p.commands[0]
     assert cmd["cmd"] == "trajectory" and cmd["target"] == {"vehicles": [1, 2]} and cmd["relative"]
@@ -519,9 +521,9 @@ def test_plan_refused_when_it_failed_its_check_or_names_unknown_vehicles(sock_pa
     other = tmp_path / "other.json"
     _write_plan(other, {9: (0.0, 0.0, 1.0)})
     with Polled(sock_path) as p:
-        r = C.send_command(sock_path, {"cmd": "plan", "path": str(failed)})
+        r = client.send_command(sock_path, {"cmd": "plan", "path": str(failed)})
         assert r["ok"] is False and "refused" in r["error"] and "violates its check" in r["error"]
-        r = C.send_command(sock_path, {"cmd": "plan", "path": str(other)})
+        r = client.send_command(sock_path, {"cmd": "plan", "path": str(other)})
         assert r["ok"] is False and "vehicle 9 is not in this flight" in r["error"]
     assert p.commands == []
 
@@ -529,7 +531,7 @@ def test_plan_refused_when_it_failed_its_check_or_names_unknown_vehicles(sock_pa
 def test_plan_without_the_planner_is_a_clear_error(sock_path, tmp_path, monkeypatch):
     monkeypatch.setitem(sys.modules, "microswarm.planner.plan", None)    # import now fails
     with Polled(sock_path):
-        r = C.send_command(sock_path, {"cmd": "plan", "path": str(tmp_path / "PLAN.json")})
+        r = client.send_command(sock_path, {"cmd": "plan", "path": str(tmp_path / "PLAN.json")})
     assert r["ok"] is False and "the planner is not available in this daemon" in r["error"]
 
 
@@ -567,18 +569,18 @@ def test_idle_lands_at_its_duration_and_gives_up_waiting_after_the_landing_timeo
 def test_shutdown_over_the_socket_reaches_the_scenario_and_refuses_new_flight(sock_path):
     sc = Scenario("idle", 600.0, FLIGHT, 1.0)
     with Polled(sock_path, FakeSupervisor(scenario=sc)) as p:
-        assert C.send_command(sock_path, {"cmd": "shutdown"})["ok"]
+        assert client.send_command(sock_path, {"cmd": "shutdown"})["ok"]
         assert sc.shutdown and p.server.shutdown_requested
-        r = C.send_command(sock_path, {"cmd": "takeoff"})
+        r = client.send_command(sock_path, {"cmd": "takeoff"})
         assert r["ok"] is False and "shutting down" in r["error"]
-        assert C.send_command(sock_path, {"cmd": "estop", "target": {"vehicles": [1]}})["ok"]
-        assert C.send_command(sock_path, {"cmd": "status"})["status"]["shutdown_requested"] is True
+        assert client.send_command(sock_path, {"cmd": "estop", "target": {"vehicles": [1]}})["ok"]
+        assert client.send_command(sock_path, {"cmd": "status"})["status"]["shutdown_requested"] is True
     assert [c["cmd"] for c in p.commands] == ["estop"]
 
 
 def test_shutdown_without_a_scenario_is_refused(sock_path):
     with Polled(sock_path):
-        r = C.send_command(sock_path, {"cmd": "shutdown"})
+        r = client.send_command(sock_path, {"cmd": "shutdown"})
     assert r["ok"] is False and "no scenario that ends on request" in r["error"]
 
 
@@ -718,6 +720,6 @@ def test_group_targets_use_the_process_supervisors_layout(sock_path):
             return st
 
     with Polled(sock_path, ProcessLike()) as p:
-        r = C.send_command(sock_path, {"cmd": "land", "target": {"group": "g2"}})
+        r = client.send_command(sock_path, {"cmd": "land", "target": {"group": "g2"}})
     assert r == {"ok": True, "cmd": "land", "vehicles": [3, 4], "ignored": {"3": "armed", "4": "disarmed"}}
     assert p.commands == [{"cmd": "land", "target": {"group": "g2"}}]

@@ -5,7 +5,7 @@ import time
 
 from rich.console import Console
 
-from microswarm.bridge.dashboard import Dashboard, fit_limits, render, render_text
+from microswarm.bridge.operator.dashboard import Dashboard, fit_limits, render, render_text
 from microswarm.bridge.status import Event, FlightStatus, GroupStatus, VehicleStatus
 
 GROUPS = ("alpha", "bravo", "charlie", "delta")

@@ -1,4 +1,4 @@
-"""Host failsafes (bridge/group_node.py), each at its documented time, read back from the tlogs.
+"""Host failsafes (bridge/daemon/group_node.py), each at its documented time, read back from the tlogs.
 
 Flights run in one process (Supervisor), in virtual time: deterministic, and the times
 read from the log are flight times.  Every fault is injected at the boundary where it
@@ -18,10 +18,12 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
 from microswarm import airframe as airframe_mod
-from microswarm.bridge.flight import build_loopback, gains_from, manifest_for
-from microswarm.bridge.flight_log import FlightLog, read_tlog
-from microswarm.bridge.scenario import Scenario
-from microswarm.bridge.supervisor import Supervisor
+from microswarm.bridge.daemon.flight import gains_from, manifest_for
+from microswarm.bridge.loopback.build import build_loopback
+from microswarm.bridge.logs.writer import FlightLog
+from tlogs import read_tlog
+from microswarm.bridge.daemon.scenario import Scenario
+from microswarm.bridge.daemon.supervisor import Supervisor
 from microswarm.clock import VirtualClock
 from microswarm.config import load_config
 

@@ -11,7 +11,7 @@ import json
 import numpy as np
 import pytest
 
-from microswarm.bridge.flight_log import read_tlog
+from tlogs import read_tlog
 from microswarm.cli import main
 from microswarm.planner.plan import load_plan
 from microswarm.planner.scenario import load_scenario

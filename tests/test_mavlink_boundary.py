@@ -6,9 +6,9 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink
 from scipy.spatial.transform import Rotation
 
-from microswarm.bridge import mavlink_boundary as mb
+from microswarm.bridge.mavlink import boundary as mb
 from microswarm.rotations import matrix_from_quat, quat_from_matrix
-from microswarm.bridge.telemetry import FW_STATES, VehicleTelemetry
+from microswarm.bridge.mavlink.telemetry import FW_STATES, VehicleTelemetry
 from microswarm.clock import VirtualClock
 
 T = np.array([[0, 1, 0], [1, 0, 0], [0, 0, -1.0]])

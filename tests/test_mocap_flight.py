@@ -16,11 +16,12 @@ import numpy as np
 import pytest
 
 from microswarm.airframe import load_airframe
-from microswarm.bridge.flight import build_loopback, gains_from
-from microswarm.bridge.flight_log import FlightLog
-from microswarm.bridge.loopback.sensors import MocapBatch
-from microswarm.bridge.scenario import Scenario
-from microswarm.bridge.supervisor import Supervisor
+from microswarm.bridge.daemon.flight import gains_from
+from microswarm.bridge.loopback.build import build_loopback
+from microswarm.bridge.logs.writer import FlightLog
+from microswarm.mocap.frame import MocapBatch
+from microswarm.bridge.daemon.scenario import Scenario
+from microswarm.bridge.daemon.supervisor import Supervisor
 from microswarm.clock import VirtualClock
 from microswarm.config import load_config
 from microswarm.mocap.markers import MarkerMocapSource, MarkerNoise

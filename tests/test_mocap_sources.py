@@ -13,8 +13,8 @@ import pytest
 from microswarm.rotations import quat_to_rot
 from microswarm.clock import RealClock, VirtualClock
 from microswarm.mocap.natnet_server import NatNetServer
-from microswarm.mocap.sources import (LogReplaySource, MocapConnectError, MotionCaptureSource,
-                                      enu_to_system, system_to_enu)
+from microswarm.bridge.logs.mocap_replay import LogReplaySource
+from microswarm.mocap.sources import MocapConnectError, MotionCaptureSource, enu_to_system, system_to_enu
 from test_natnet import POSES, Publisher, free_ports, quat_ypr
 
 pytest.importorskip("motioncapture")

@@ -5,7 +5,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from microswarm.bridge.reference import PiecewisePolynomial
+from microswarm.trajectory import PiecewisePolynomial
 from microswarm.errors import ConfigError
 from microswarm.planner import cli
 from microswarm.planner.plan import CSV_HEADER, load_plan

@@ -11,7 +11,8 @@ from scipy.spatial.transform import Rotation
 
 from microswarm.rotations import exp_so3, hat, quat_to_rot
 from microswarm.config import grid_layout
-from microswarm.mocap.markers import MarkerCloudModel, MarkerMocapSource, MarkerNoise, pattern_from_config
+from microswarm.config import pattern_from_config
+from microswarm.mocap.markers import MarkerCloudModel, MarkerMocapSource, MarkerNoise
 from microswarm.mocap.pose_fit import (DEFAULT_PATTERN, FLIP, JUMP, TOO_FEW, PoseFitter, kabsch,
                                        rotation_angle)
 from microswarm.errors import ConfigError

@@ -6,7 +6,8 @@ from scipy.spatial.transform import Rotation
 
 from microswarm.airframe import GRAVITY, load_airframe
 from microswarm.bridge.control import PositionController, PositionGains
-from microswarm.bridge.reference import FlatState, smooth_move
+from microswarm.bridge.control.reference import smooth_move
+from microswarm.trajectory import FlatState
 
 AF = load_airframe()
 

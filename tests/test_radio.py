@@ -1,4 +1,4 @@
-"""The radio hopper (bridge/radio.py) and the loopback air (bridge/links/loopback.py).
+"""The radio hopper (bridge/daemon/radio.py) and the loopback air (bridge/links/loopback.py).
 
 Capacity follows from the timing; a slot sends only the newest setpoint; the age of a
 setpoint at its slot is measured; two modules on one channel in one slot collide.
@@ -6,8 +6,8 @@ setpoint at its slot is measured; two modules on one channel in one slot collide
 import pytest
 
 from microswarm.bridge.links.loopback import LoopbackLink, RadioMedium
-from microswarm.bridge.radio import RadioModule, RadioTiming
-from microswarm.bridge.supervisor import check_radio_capacity
+from microswarm.bridge.daemon.radio import RadioModule, RadioTiming
+from microswarm.bridge.daemon.supervisor import check_radio_capacity
 from microswarm.clock import VirtualClock
 from microswarm.config import load_config
 from microswarm.errors import ConfigError

@@ -17,7 +17,7 @@ import time
 import numpy as np
 import pytest
 
-from microswarm.bridge.node_process import Overruns, assign_workers
+from microswarm.bridge.daemon.workers import Overruns, assign_workers
 from microswarm.config import load_config
 from test_failsafes import FAULT_AT, TICK, build_flight, fly, mocap_samples, statustexts
 
@@ -229,9 +229,10 @@ def test_a_killed_worker_has_its_vehicles_landed_and_the_other_worker_flies_on(t
     # UDP vehicles: the process path of the daemon with its clock stopped between ticks)
     import signal
     from microswarm import airframe as airframe_mod
-    from microswarm.bridge.flight import _udp_vehicles, gains_from, loopback_fleet
-    from microswarm.bridge.scenario import Scenario
-    from microswarm.bridge.supervisor import ProcessSupervisor
+    from microswarm.bridge.daemon.flight import _udp_vehicles, gains_from
+    from microswarm.bridge.loopback.build import loopback_fleet
+    from microswarm.bridge.daemon.scenario import Scenario
+    from microswarm.bridge.daemon.supervisor import ProcessSupervisor
     from microswarm.clock import VirtualClock
     from test_failsafes import Scripted
     cfg_file = tmp_path / "two.toml"
@@ -304,7 +305,7 @@ def test_a_simulator_that_was_not_run_slips_instead_of_flying_the_lost_time_in_a
     # GIVEN the real-time loopback world of 2 vehicles, whose process is stopped for 150 ms
     # once (its fleet step sleeps), as a paused host would stop it
     from microswarm import airframe as airframe_mod
-    from microswarm.bridge import sim_server
+    from microswarm.bridge.loopback import sim_server
     cfg = load_config(None, n_sim=2)
     world = None
     for base in np.random.default_rng().integers(20000, 60000 - 256, 8):
@@ -337,7 +338,7 @@ def test_a_simulator_that_was_not_run_slips_instead_of_flying_the_lost_time_in_a
 
 
 def _apply_in_child(out, cpus, realtime, nice):
-    from microswarm.bridge import scheduling
+    from microswarm import scheduling
     out.put(scheduling.apply(cpus, realtime, nice))
 
 

@@ -2,8 +2,8 @@
 import numpy as np
 import pytest
 
-from microswarm.bridge.reference import (FlatState, PiecewisePolynomial, ReferenceBatch, Trajectory,
-                                         hold, land, sequence, smooth_move, step, take_off)
+from microswarm.bridge.control.reference import ReferenceBatch, hold, land, smooth_move, step, take_off
+from microswarm.trajectory import FlatState, PiecewisePolynomial, Trajectory, sequence
 
 
 def _random_poly(rng, S=3, D=7):

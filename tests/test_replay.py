@@ -5,8 +5,8 @@ import shutil
 import numpy as np
 import pytest
 
-from microswarm.bridge import replay
-from microswarm.bridge.log_reader import find_records, read_log
+from microswarm.bridge.logs import replay
+from microswarm.bridge.logs.reader import find_records, read_log
 from microswarm.cli import main
 
 

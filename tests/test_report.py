@@ -8,12 +8,14 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
 from microswarm.airframe import load_airframe
-from microswarm.bridge import reference as ref_mod
-from microswarm.bridge import report
-from microswarm.bridge.flight import build_loopback, gains_from, manifest_for
-from microswarm.bridge.flight_log import FlightLog
-from microswarm.bridge.scenario import Scenario
-from microswarm.bridge.supervisor import Supervisor
+from microswarm.bridge.control import reference as ref_mod
+from microswarm.trajectory import sequence
+from microswarm.bridge.logs import report
+from microswarm.bridge.daemon.flight import gains_from, manifest_for
+from microswarm.bridge.loopback.build import build_loopback
+from microswarm.bridge.logs.writer import FlightLog
+from microswarm.bridge.daemon.scenario import Scenario
+from microswarm.bridge.daemon.supervisor import Supervisor
 from microswarm.clock import VirtualClock
 from microswarm.cli import main
 from microswarm.config import load_config
@@ -42,7 +44,7 @@ def formation_flight(tmp_path_factory):
     plan = {}
     for v in cfg.vehicles:
         a = np.array([v.start[0], v.start[1], 1.0])
-        plan[v.sysid] = ref_mod.sequence(ref_mod.smooth_move(a, a + shift, 0.0, 3.0),
+        plan[v.sysid] = sequence(ref_mod.smooth_move(a, a + shift, 0.0, 3.0),
                                          ref_mod.smooth_move(a + shift, a, 6.0, 3.0))
     scenario = Scenario("plan", 0.0, cfg["flight"], cfg["layout"]["hover_height"], plan=plan)
     sup = Supervisor(cfg, af, clock, links, fleet=fleet, scenario=scenario, log=log, gains=gains_from(cfg, af))

@@ -35,7 +35,7 @@ import dataclasses
 import numpy as np
 
 from microswarm.airframe import GRAVITY, Airframe
-from microswarm.bridge.reference import FlatState
+from microswarm.trajectory import FlatState
 from microswarm.rotations import quat_from_matrix
 
 _A3 = np.array([0.0, 0.0, 1.0])

@@ -14,6 +14,7 @@ import numpy as np
 
 from microswarm.airframe import Airframe
 from microswarm.bridge.loopback.plant import Plant
+from microswarm.mocap.frame import MocapBatch
 from microswarm.rotations import exp_so3, rot_to_quat
 
 IMU_RATE_HZ = 600.0    # firmware tick (paper 3.3)
@@ -106,27 +107,6 @@ class MocapNoise:
     att_std: float = 0.003       # [rad] per body axis
     latency: float = 0.008       # [s] from taking a sample to its availability
     dropout_prob: float = 0.002  # [-] per sample, per vehicle
-
-
-@dataclasses.dataclass(frozen=True)
-class MocapBatch:
-    """One mocap frame of every vehicle: row i is vehicle index i (0-based).
-
-    ``t_sample`` [s] when it was taken, ``t_arrival`` [s] when it becomes available;
-    ``pos (n,3)`` world ENU [m], ``quat (n,4)`` [w, x, y, z] body-to-world; ``valid
-    (n,)`` False where the vehicle dropped out of this frame (its rows are NaN).
-    """
-
-    t_sample: float
-    t_arrival: float
-    pos: np.ndarray
-    quat: np.ndarray
-    valid: np.ndarray
-
-    @property
-    def vehicle(self) -> np.ndarray:
-        """(k,) indices of the vehicles present in this frame."""
-        return np.flatnonzero(self.valid)
 
 
 class MocapModel:

@@ -27,12 +27,12 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from microswarm.airframe import load_airframe
-from microswarm.bridge.flight_log import FlightLog
-from microswarm.bridge.group_node import GroupNode
+from microswarm.bridge.logs.writer import FlightLog
+from microswarm.bridge.daemon.group_node import GroupNode
 from microswarm.bridge.links.loopback import LoopbackLink, RadioMedium
-from microswarm.bridge.radio import RadioModule, RadioTiming
-from microswarm.bridge.reference import ReferenceBatch, hold
-from microswarm.bridge.supervisor import node_settings
+from microswarm.bridge.daemon.radio import RadioModule, RadioTiming
+from microswarm.bridge.control.reference import ReferenceBatch, hold
+from microswarm.bridge.daemon.supervisor import node_settings
 from microswarm.clock import VirtualClock
 from microswarm.config import VehicleSpec, load_config
 from microswarm.mocap.pose_bus import PoseBus

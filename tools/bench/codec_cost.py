@@ -1,4 +1,4 @@
-"""MAVLink codec cost per vehicle: pymavlink (bridge/mavlink_boundary.py, bridge/telemetry.py)
+"""MAVLink codec cost per vehicle: pymavlink (bridge/mavlink/boundary.py, bridge/mavlink/telemetry.py)
 against the batched C codec (bridge/codec), at group sizes n.
 
 Pack: one 100 Hz tick's SET_ATTITUDE_TARGET + POSITION_TARGET_LOCAL_NED for n vehicles,
@@ -23,7 +23,7 @@ import time
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
-from microswarm.bridge.codec import BatchCodec, TelemetryParser
+from microswarm.bridge.mavlink.codec import BatchCodec, TelemetryParser
 
 
 def _median_us(fn, repeats: int) -> float:

@@ -28,7 +28,7 @@ import numpy as np
 
 from microswarm.airframe import GRAVITY, load_airframe
 from microswarm.bridge.loopback.fleet import LoopbackFleet
-from microswarm.bridge.mavlink_boundary import GroupCodec
+from microswarm.bridge.mavlink.boundary import GroupCodec
 from microswarm.clock import VirtualClock
 
 AF = load_airframe()

@@ -21,8 +21,9 @@ import tempfile
 import time
 from pathlib import Path
 
-from microswarm.bridge import replay, report
-from microswarm.bridge.log_reader import read_log
+from microswarm.bridge.logs import replay
+from microswarm.bridge.logs import report
+from microswarm.bridge.logs.reader import read_log
 
 
 def ensure_log(path: Path, vehicles: int, duration: float) -> None:

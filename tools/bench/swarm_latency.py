@@ -60,7 +60,7 @@ def fly(n: int, duration: float, d: Path) -> dict:
     if r.returncode not in (0, 1) or not (log / "manifest.json").exists():
         return {"vehicles": n, "error": (r.stderr or r.stdout)[-1500:]}
     summary = json.loads((log / "manifest.json").read_text()).get("summary", {})
-    from microswarm.bridge.log_reader import read_log
+    from microswarm.bridge.logs.reader import read_log
     flight = read_log(log)
     rates, gaps, flew = [], [], 0
     for s in range(1, n + 1):

@@ -6,7 +6,9 @@ applied is returned as plain data for the flight's manifest.
 """
 from __future__ import annotations
 
+import ctypes
 import os
+import signal
 
 FIFO_PRIORITY = 10   # low among real-time priorities: above every normal process, below the kernel's threads
 
@@ -39,3 +41,15 @@ def apply(cpus=(), realtime: bool = False, nice: int = 0) -> dict:
     out["policy"] = policy
     out["nice"] = os.nice(0)
     return out
+
+
+def die_with_parent() -> int:
+    """Ask Linux to SIGTERM this process when the supervisor dies (even by SIGKILL); returns
+    the supervisor's pid so the loop can also notice a change of parent."""
+    parent = os.getppid()
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, signal.SIGTERM)          # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+    return parent

@@ -28,7 +28,7 @@ from rich.live import Live
 from rich.table import Table
 from rich.text import Text
 
-from .status import Event, FlightStatus, GroupStatus, VehicleStatus
+from microswarm.bridge.status import Event, FlightStatus, GroupStatus, VehicleStatus
 
 EVENTS_SHOWN = 12                 # events in the pane
 NARROW_WIDTH = 140                # [columns] below this: narrow vehicle columns (fit 110), groups and events stacked

@@ -4,7 +4,7 @@ The paper's control node (section 6.1, Fig. 10): it reads its vehicles' poses fr
 the pose bus, runs their position controllers (eq. 5, one numpy pass over every
 vehicle it hosts), and drives its groups' radio modules.  A group stays the unit of
 command targeting, of radio and of status; a node may host several groups so that
-one worker process ticks them in one batched pass (``bridge/node_process.py``).
+one worker process ticks them in one batched pass (``bridge/daemon/workers.py``).
 Nodes run in one process (virtual time, deterministic: one node per group) or in a
 pool of worker processes (real time: one node per worker).  Nothing here depends on
 how the node is hosted: it sees a clock, a pose bus, its radio modules and a stream
@@ -37,14 +37,15 @@ import math
 import time
 
 import numpy as np
-from pymavlink.dialects.v20 import common as mavlink
 
-from microswarm.bridge import reference as ref_mod
+from microswarm.bridge.control import reference as ref_mod
+from microswarm.bridge.control.formation import formation_errors
 from microswarm.bridge.control.position import PositionController, PositionGains
 from microswarm.rotations import matrix_from_quat
-from microswarm.bridge.mavlink_boundary import GroupCodec, _ms
+from microswarm.bridge.mavlink.boundary import GroupCodec, time_boot_ms
+from microswarm.bridge.phases import ARMED_OR_FLYING, FLYING, Phase, Trigger, transition
 from microswarm.bridge.status import Event, GroupStatus, VehicleStatus
-from microswarm.bridge.telemetry import GroupTelemetry
+from microswarm.bridge.mavlink.telemetry import RESULT_ACCEPTED, GroupTelemetry
 
 ON_GROUND_Z = 0.03           # [m] below this after a landing the vehicle is disarmed
 MOCAP_FAILSAFE = 0.1         # [s] unseen by mocap: level, slowly descending attitude
@@ -55,8 +56,6 @@ ESTOP_REPEAT = 1.0           # [s] flight termination repeated until acknowledge
 ROOM_MARGIN = 0.05           # [m] beyond the room's bounds by this much: land
 GCS_HEARTBEAT = 1.0          # [s] between the base station's HEARTBEATs to each vehicle
 AIRBORNE_HEIGHT = 0.05       # [m] above its start height a taking-off vehicle counts as airborne
-FLYING = ("taking off", "flying", "landing", "failsafe")   # states in which setpoints go out
-_ARMED_OR_FLYING = ("armed",) + FLYING
 
 
 def latency_percentiles(samples) -> dict:
@@ -91,7 +90,7 @@ class VehicleSession:
         self.channel, self.module = spec.channel, module
         self.tm = tm                     # its VehicleTelemetry (the node's GroupTelemetry keeps them)
         self.group = spec.group          # its group's name (the node's name if the spec has none)
-        self.state = "disarmed"
+        self.state = Phase.DISARMED
         self.cmd_tries = 0
         self.cmd_sent_at: float | None = None
         self.want_armed: bool | None = None
@@ -108,7 +107,7 @@ class VehicleSession:
         self.last_gcs_heartbeat = -math.inf
         self.airborne = False            # has left the floor since it was armed (host failsafe applies)
         self.floor_z = 0.0               # [m] its height when told to take off
-        self.failsafe_from: str | None = None   # the state a host mocap failsafe interrupted
+        self.failsafe_from: Phase | None = None   # the state a host mocap failsafe interrupted
         self.blind_since: float | None = None   # flight time the host mocap failsafe began
         self.log_buf: bytearray | None = None   # this vehicle's tlog buffer (set by the node)
 
@@ -176,36 +175,38 @@ class GroupNode:
         return [self.by_sysid[s] for s in target.get("vehicles", []) if s in self.by_sysid]
 
     def command(self, cmd: dict) -> None:
-        """Apply one command now (see ``bridge/commands.py`` for the schema)."""
+        """Apply one command now (see ``bridge/operator/schema.py`` for the schema)."""
         kind = cmd["cmd"]
         t = self.t
         for v in self.targets(cmd.get("target", "all")):
             i = v.index
             here = self.ref_now.pos[i] if self.ref_now is not None else self.pos[i]
+            if transition(v.state, Trigger(kind)) is None:
+                continue                     # not in this phase (the server told the operator)
             if kind in ("arm", "disarm"):
                 v.want_armed, v.cmd_tries, v.cmd_sent_at = kind == "arm", 0, None
-            elif kind == "takeoff" and v.state == "armed":
+            elif kind == "takeoff":
                 h = cmd.get("height", self.settings.hover_height)
                 dur = cmd.get("duration", self.settings.takeoff_time)
                 floor = np.array([self.pos[i][0], self.pos[i][1], min(self.pos[i][2], 0.0)])
-                self._set_reference(v, ref_mod.take_off(floor, h, t, duration=dur), "taking off")
+                self._set_reference(v, ref_mod.take_off(floor, h, t, duration=dur), Trigger.TAKEOFF)
                 v.airborne, v.failsafe_from, v.blind_since = False, None, None
                 v.floor_z = float(self.pos[i][2])
                 self.controller.reset(np.array([i]))
-            elif kind == "land" and v.state in FLYING:
+            elif kind == "land":
                 dur = cmd.get("duration", self.settings.land_time)
-                self._set_reference(v, ref_mod.land(here, t, duration=dur), "landing")
-            elif kind == "goto" and v.state in ("flying", "taking off"):
+                self._set_reference(v, ref_mod.land(here, t, duration=dur), Trigger.LAND)
+            elif kind == "goto":
                 if cmd.get("offset") is not None:
                     goal = here + np.asarray(cmd["offset"], float)
                 else:
                     goal = np.asarray(cmd["position"], float)
                 dur = cmd.get("duration", 0.0)
                 traj = ref_mod.step(here, goal, t) if dur <= 0 else ref_mod.smooth_move(here, goal, t, dur)
-                self._set_reference(v, traj, "flying")
-            elif kind == "hold" and v.state in ("flying", "taking off", "landing"):
-                self._set_reference(v, ref_mod.hold(here, t0=t), "flying")
-            elif kind == "trajectory" and v.state in ("flying", "taking off"):
+                self._set_reference(v, traj, Trigger.GOTO)
+            elif kind == "hold":
+                self._set_reference(v, ref_mod.hold(here, t0=t), Trigger.HOLD)
+            elif kind == "trajectory":
                 if "trajectories" in cmd:
                     if str(v.sysid) not in cmd["trajectories"]:
                         continue
@@ -215,15 +216,15 @@ class GroupNode:
                 else:
                     traj = cmd["trajectory"]
                     t0 = traj.t_start
-                self._set_reference(v, traj.shifted(t - t0) if cmd.get("relative", True) else traj, "flying")
+                self._set_reference(v, traj.shifted(t - t0) if cmd.get("relative", True) else traj, Trigger.TRAJECTORY)
             elif kind == "estop":
                 v.estop_until = t + ESTOP_REPEAT
                 self._event(v, "emergency stop: flight termination sent")
 
-    def _set_reference(self, v: VehicleSession, traj, state: str) -> None:
+    def _set_reference(self, v: VehicleSession, traj, trigger: Trigger) -> None:
         self.references.set(v.index, traj)
         v.ref_end = traj.t_end
-        v.state = state
+        v.state = transition(v.state, trigger) or v.state
 
     # --- one tick -------------------------------------------------------------------------
     def tick(self, t: float, commands=()) -> None:
@@ -235,7 +236,7 @@ class GroupNode:
         # the flight clock now, once a tick: time_boot_ms of the setpoints and the stamp of
         # every log record of this tick (the wall clock in real time, start + virtual time with --fast)
         clock = self.clock
-        self._ms_now = _ms(clock.now())
+        self._ms_now = time_boot_ms(clock.now())
         self._stamp = self.log.stamp(clock.unix_time()) if self.log is not None else None
         try:
             # the pose-to-setpoint path first (poses, commands, states, control, send), then
@@ -301,7 +302,7 @@ class GroupNode:
         vehicles = self.vehicles
         rows = idx.tolist()
         forward = (t - self.last_mocap_sent[idx] >= every - 1e-9) & np.array(
-            [vehicles[i].state not in ("disarmed", "failed") for i in rows], bool)
+            [vehicles[i].state not in (Phase.DISARMED, Phase.FAILED) for i in rows], bool)
         self.last_mocap_sent[idx[forward]] = t
         usec = np.array(self.clock.unix_usec(t_sample.tolist()), np.uint64)   # time_usec of each sample
         frames = self.codec.att_pos_mocap(idx, usec, raw, quat, forward)
@@ -324,9 +325,10 @@ class GroupNode:
                 continue
             if v.want_armed is not None:
                 self._arm(v, t)
-            if tm.fw_state in ("failsafe", "terminated") and v.state not in ("failsafe", "terminated"):
+            if tm.fw_state in ("failsafe", "terminated") and v.state not in (Phase.FAILSAFE, Phase.TERMINATED):
                 self._event(v, f"vehicle reports {tm.fw_state}")
-                v.state = tm.fw_state if tm.fw_state == "terminated" else "failsafe"
+                v.state = transition(v.state, Trigger.VEHICLE_TERMINATED if tm.fw_state == "terminated"
+                                     else Trigger.VEHICLE_FAILSAFE)
             if t - v.last_gcs_heartbeat >= GCS_HEARTBEAT:
                 v.module.queue(v.channel, self.codec.heartbeat(i))
                 v.last_gcs_heartbeat = t
@@ -345,7 +347,7 @@ class GroupNode:
                 # timeout and retry limit never applied.
                 if unseen > MOCAP_DISARM and v.want_armed is not False:
                     self._event(v, f"unseen by mocap for {MOCAP_DISARM} s: disarming")
-                    v.state = "failsafe" if v.airborne else v.state
+                    v.state = transition(v.state, Trigger.MOCAP_DISARM) if v.airborne else v.state
                     v.want_armed, v.cmd_tries, v.cmd_sent_at, v.failsafe_from = False, 0, None, None
                 if not v.airborne and self.pos[i][2] > v.floor_z + AIRBORNE_HEIGHT and unseen <= MOCAP_FAILSAFE:
                     v.airborne = True
@@ -354,20 +356,20 @@ class GroupNode:
                     self._event(v, "left the room's bounds: landing")
                     here = self.ref_now.pos[i] if self.ref_now is not None else self.pos[i]
                     inside = np.clip(here, np.asarray(st.room_min) + ROOM_MARGIN, np.asarray(st.room_max) - ROOM_MARGIN)
-                    self._set_reference(v, ref_mod.land(inside, t, duration=st.land_time), "landing")
-            if v.state == "taking off" and t >= v.ref_end and tm.armed:
-                v.state = "flying"
-            if v.state == "landing" and t >= v.ref_end and self.pos[i][2] < ON_GROUND_Z and v.want_armed is None and tm.armed:
+                    self._set_reference(v, ref_mod.land(inside, t, duration=st.land_time), Trigger.LEFT_ROOM)
+            if v.state == Phase.TAKING_OFF and t >= v.ref_end and tm.armed:
+                v.state = transition(v.state, Trigger.CLIMBED)
+            if v.state == Phase.LANDING and t >= v.ref_end and self.pos[i][2] < ON_GROUND_Z and v.want_armed is None and tm.armed:
                 v.want_armed, v.cmd_tries, v.cmd_sent_at = False, 0, None
-            if v.state in _ARMED_OR_FLYING and not tm.armed and v.want_armed is None and tm.fw_state == "disarmed":
-                v.state = "disarmed"
+            if v.state in ARMED_OR_FLYING and not tm.armed and v.want_armed is None and tm.fw_state == "disarmed":
+                v.state = transition(v.state, Trigger.VEHICLE_DISARMED)
 
     def _arm(self, v: VehicleSession, t: float) -> None:
         """Send arm/disarm until the vehicle acknowledges (timeout, retries)."""
         st, tm = self.settings, v.tm
-        result = tm.take_ack(mavlink.MAV_CMD_COMPONENT_ARM_DISARM)
-        if result == mavlink.MAV_RESULT_ACCEPTED:
-            v.state = "armed" if v.want_armed else "disarmed"
+        result = tm.take_arm_ack()
+        if result == RESULT_ACCEPTED:
+            v.state = transition(v.state, Trigger.ARM_ACCEPTED if v.want_armed else Trigger.DISARM_ACCEPTED)
             v.want_armed = None
             return
         if result is not None:
@@ -376,32 +378,32 @@ class GroupNode:
             # never arm a vehicle the mocap has not seen: it could not take off (its host
             # failsafe would disarm it at once); wait for a pose as long as the retries last
             if v.pose_wait_since is None:
-                v.pose_wait_since, v.state = t, "arming"
+                v.pose_wait_since, v.state = t, transition(v.state, Trigger.ARM_SENT) or v.state
             if t - v.pose_wait_since > st.arm_timeout * st.arm_retries:
                 self._event(v, "not armed: no mocap pose")
-                v.state, v.want_armed = "failed", None
+                v.state, v.want_armed = transition(v.state, Trigger.ARM_FAILED), None
             return
         if v.cmd_sent_at is None or t - v.cmd_sent_at >= st.arm_timeout:
             if v.cmd_tries >= st.arm_retries:
                 self._event(v, f"no acknowledgement after {v.cmd_tries} {'arm' if v.want_armed else 'disarm'} commands")
-                v.state = "failed" if v.want_armed else v.state
+                v.state = transition(v.state, Trigger.ARM_FAILED) if v.want_armed else v.state
                 v.want_armed = None
                 return
             if v.want_armed:
-                v.state = "arming"
+                v.state = transition(v.state, Trigger.ARM_SENT) or v.state
             tm.pending_arm = v.want_armed
             v.module.queue(v.channel, self.codec.arm(v.index, v.want_armed))
             v.cmd_tries += 1
             v.cmd_sent_at = t
 
     def _estop(self, v: VehicleSession, t: float) -> None:
-        if v.tm.take_ack(mavlink.MAV_CMD_DO_FLIGHTTERMINATION) == mavlink.MAV_RESULT_ACCEPTED:
+        if v.tm.take_termination_ack() == RESULT_ACCEPTED:
             v.estop_until = None
-            v.state = "terminated"
+            v.state = transition(v.state, Trigger.TERMINATION_DONE)
             self._event(v, "flight termination acknowledged")
         elif t > v.estop_until:
             v.estop_until = None
-            v.state = "terminated"
+            v.state = transition(v.state, Trigger.TERMINATION_DONE)
             self._event(v, f"flight termination not acknowledged within {ESTOP_REPEAT} s")
         else:
             v.module.queue(v.channel, self.codec.terminate(v.index))
@@ -457,13 +459,13 @@ class GroupNode:
             v.blind_since = t
             if not v.airborne:
                 self._event(v, f"unseen by mocap for {1e3 * MOCAP_FAILSAFE:.0f} ms before lift-off: idling")
-            elif v.state != "failsafe":
-                v.failsafe_from, v.state = v.state, "failsafe"
+            elif v.state != Phase.FAILSAFE:
+                v.failsafe_from, v.state = v.state, transition(v.state, Trigger.MOCAP_LOST)
                 self._event(v, f"unseen by mocap for {1e3 * MOCAP_FAILSAFE:.0f} ms: level, descending")
         elif not blind and v.blind_since is not None:
             gone = t - v.blind_since + MOCAP_FAILSAFE
             v.blind_since = None
-            if v.failsafe_from is not None and v.state == "failsafe" and v.want_armed is not False:
+            if v.failsafe_from is not None and v.state == Phase.FAILSAFE and v.want_armed is not False:
                 v.state, v.failsafe_from = v.failsafe_from, None
                 self._event(v, f"mocap back after {1e3 * gone:.0f} ms: {v.state}")
             elif v.want_armed is not False:
@@ -517,8 +519,10 @@ class GroupNode:
         for group, members in self.groups.items():
             rows = np.array([v.index for v in members])
             fly = rows[flying[rows]]
-            e_f = err[fly].mean(axis=0) if len(fly) else None        # eq. 10: formation error
-            e_l = np.linalg.norm(err[fly] - e_f, axis=1).max() if len(fly) else None
+            e_f, e_l = None, None
+            if len(fly):
+                e_f, e_lq = formation_errors(err[fly])                 # eq. 10
+                e_l = np.linalg.norm(e_lq, axis=1).max()
             out.append(GroupStatus(group, [self._vehicle_status(v, err, unseen, t) for v in members],
                                    float(np.linalg.norm(e_f)) if e_f is not None else None,
                                    float(e_l) if e_l is not None else None,

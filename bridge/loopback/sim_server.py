@@ -79,7 +79,7 @@ class SimWorld:
 
     def __init__(self, cfg, airframe, udp_base: int, natnet_port: int, host: str = "127.0.0.1"):
         from microswarm.mocap.natnet_server import NatNetServer
-        from microswarm.bridge.flight import loopback_fleet
+        from microswarm.bridge.loopback.build import loopback_fleet
         self.cfg = cfg
         self.fleet = loopback_fleet(cfg, airframe, np.random.default_rng(cfg["sim"]["seed"]))
         channels = {v.sysid: v.sysid for v in cfg.vehicles}        # one endpoint per vehicle, keyed by sysid
@@ -140,10 +140,9 @@ def sim_process_main(cfg, airframe, host: str, ready, stop, seed_ports: int) -> 
     """Entry point of ``fly --sim N``'s simulator process (real time): bind free ports, say
     where (``ready.send``), run until ``stop`` is set or the daemon dies, then send its
     figures.  Pinned to ``[sim] cpus`` if given."""
-    from microswarm.bridge import scheduling
-    from microswarm.bridge.node_process import _die_with_parent
+    from microswarm import scheduling
     from microswarm.mocap.natnet_server import NatNetError
-    parent = _die_with_parent()
+    parent = scheduling.die_with_parent()
     signal.signal(signal.SIGINT, signal.SIG_IGN)        # the daemon decides when the world ends
     sched = scheduling.apply(cfg["sim"]["cpus"])
     rng = np.random.default_rng(seed_ports)

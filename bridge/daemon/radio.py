@@ -13,7 +13,7 @@ which the defaults reproduce (0.2 ms tune + 1.8 ms slot = 2 ms a visit).
 
 Per vehicle the module measures the setpoint rate, the setpoint's age at its
 transmit slot and the telemetry rate; loss is counted from MAVLink sequence
-numbers by the telemetry parser (``bridge/telemetry.py``).
+numbers by the telemetry parser (``bridge/mavlink/telemetry.py``).
 """
 from __future__ import annotations
 

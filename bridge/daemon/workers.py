@@ -2,7 +2,7 @@
 
 The groups are shared out over a bounded pool of workers (:func:`assign_workers`, by
 default one per CPU the daemon may use); each worker is one OS process that hosts
-one :class:`~microswarm.bridge.group_node.GroupNode` over all of its groups, so a
+one :class:`~microswarm.bridge.daemon.group_node.GroupNode` over all of its groups, so a
 tick is one batched pass (one controller call, one codec call, one log write) for
 all of them.  A worker builds its own radio links (UDP to the vehicles: real
 sockets), attaches to the pose bus in shared memory by name and writes the tlogs of
@@ -31,11 +31,11 @@ import select
 import time
 import traceback
 
-from microswarm.bridge import scheduling
-from microswarm.bridge.flight_log import FlightLog
-from microswarm.bridge.group_node import GroupNode, latency_percentiles
+from microswarm import scheduling
+from microswarm.bridge.logs.writer import FlightLog
+from microswarm.bridge.daemon.group_node import GroupNode, latency_percentiles
 from microswarm.bridge.links.udp import UdpLink, UdpLinkView
-from microswarm.bridge.radio import RadioModule
+from microswarm.bridge.daemon.radio import RadioModule
 from microswarm.bridge.status import Event
 from microswarm.clock import RealClock, VirtualClock
 
@@ -167,18 +167,6 @@ def _clock(spec: NodeSpec):
     return clock
 
 
-def _die_with_parent() -> int:
-    """Ask Linux to SIGTERM this process when the supervisor dies (even by SIGKILL); returns
-    the supervisor's pid so the loop can also notice a change of parent."""
-    parent = os.getppid()
-    try:
-        libc = ctypes.CDLL(None, use_errno=True)
-        libc.prctl(1, signal.SIGTERM)          # PR_SET_PDEATHSIG
-    except (OSError, AttributeError):
-        pass
-    return parent
-
-
 def _udp_links(clock, spec: NodeSpec) -> dict:
     """The worker's links: one UdpLink over every channel of its modules (one poll a tick for
     all), a view of it per module; a link per module if two modules share a channel."""
@@ -247,7 +235,7 @@ def node_main(spec: NodeSpec, commands, status, go, done, stop) -> None:
 
 def _node_main(spec: NodeSpec, commands, status, go, done, stop) -> None:
     log = None
-    parent = _die_with_parent()
+    parent = scheduling.die_with_parent()
     def _stop(*_):
         stop.value = True
         go.set()

@@ -12,7 +12,7 @@ half turn about (1,1,0)/sqrt 2 and about x), so with quaternions q_ned_frd = q_T
 each map is its own inverse (up to the quaternion's sign).
 
 Encoding is :class:`GroupCodec`: a whole group's frames of a tick in one call of the C
-codec that mavgen's headers make (``bridge/codec``, byte for byte pymavlink's frames),
+codec that mavgen's headers make (``bridge/mavlink/codec``, byte for byte pymavlink's frames),
 with two gap-free sequence streams per vehicle: the frames sent to it, and the frames
 that only go to the flight log (DESIGN.md).
 """
@@ -72,14 +72,15 @@ def quat_enu_flu_to_ned_frd(q: np.ndarray) -> np.ndarray:
 quat_ned_frd_to_enu_flu = quat_enu_flu_to_ned_frd  # T^-1 = T, F^-1 = F
 
 
-def _ms(t: float) -> int:
+def time_boot_ms(t: float) -> int:
+    """MAVLink's ``time_boot_ms`` of flight time t [s]: milliseconds, wrapping at 2^32."""
     return int(round(t * 1e3)) & 0xFFFFFFFF
 
 
 class GroupCodec:
     """Everything a group node sends about its vehicles, a whole tick in one call.
 
-    Over the C codec that mavgen's headers make (``bridge/codec``: pymavlink's frames,
+    Over the C codec that mavgen's headers make (``bridge/mavlink/codec``: pymavlink's frames,
     byte for byte, tests/test_batch_codec.py).  Row i is ``sysids[i]``.  Two streams per vehicle, as DESIGN.md
     asks: the *link* stream (system 255, component 190) of the frames sent to the vehicle,
     gap-free as the vehicle sees it, and the *log* stream (system 255, component
@@ -91,7 +92,7 @@ class GroupCodec:
     LOG_COMPONENT = mavlink.MAV_COMP_ID_LOG
 
     def __init__(self, sysids):
-        from microswarm.bridge.codec import BatchCodec
+        from microswarm.bridge.mavlink.codec import BatchCodec
         self.sysids = [int(s) for s in sysids]
         self.batch = BatchCodec(self.sysids, BASE_SYSTEM, BASE_COMPONENT, self.LOG_COMPONENT)
         self._link, self._log = self.batch.mav_link, self.batch.mav_log

@@ -145,22 +145,3 @@ class FlightLog:
         if summary is not None:
             self.manifest["summary"] = summary
         self._write_manifest()
-
-
-def read_tlog(path: str | Path, types: tuple[str, ...] | None = None) -> list:
-    """Every frame of a tlog read back with pymavlink, each with ``_timestamp`` [Unix s].
-
-    ``types`` filters by MAVLink message name.  A record cut short at the end of the
-    file (a killed writer) ends the list.
-    """
-    from pymavlink import mavutil
-
-    conn = mavutil.mavlink_connection(str(path), dialect="common")
-    out = []
-    try:
-        while (m := conn.recv_match(type=list(types) if types else None)) is not None:
-            if m.get_type() != "BAD_DATA":
-                out.append(m)
-    finally:
-        conn.close()
-    return out

@@ -18,8 +18,9 @@ Damage is reported, never fatal:
   rest is read.  A manifest whose ``format`` is newer than :data:`READER_FORMAT` raises
   :class:`LogFormatError` (the command line exits 2).
 
-Frames: MAVLink is NED; every position, velocity and acceleration here is world ENU
-(x, y, z) = (y_ned, x_ned, -z_ned), converted once in this module.  Times are Unix seconds
+Frames: MAVLink is NED; every position, velocity and acceleration here is world ENU and
+every attitude body FLU -> world ENU, converted by the MAVLink boundary's functions
+(``bridge/mavlink/boundary.py``), which this reader serves.  Times are Unix seconds
 in the arrays; :attr:`FlightLogData.epoch` is the Unix time of flight time 0, so
 ``t - epoch`` is flight time [s].
 """
@@ -33,6 +34,7 @@ from pathlib import Path
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
+from microswarm.bridge.mavlink.boundary import ned_to_enu, quat_ned_frd_to_enu_flu
 from microswarm.errors import ConfigError
 
 READER_FORMAT = 1                 # the newest manifest "format" this reader understands
@@ -42,7 +44,6 @@ _HEADER = 10                      # v2 header after the 8-byte stamp: magic .. m
 _MIN_RECORD = 8 + _HEADER + 2     # stamp, header, CRC: a record with an empty payload
 _SIGNATURE = 13
 MAX_CLOCK_JUMP = 3600.0           # [s] a record this far from its neighbour is not a record
-_NED_TO_ENU = [1, 0, 2]           # axis order; z changes sign
 
 
 class LogFormatError(ConfigError):
@@ -227,8 +228,8 @@ def parse_frames(buf: bytes) -> tuple[Frames, dict]:
 # -- per vehicle ----------------------------------------------------------------------
 
 def _enu(x, y, z) -> np.ndarray:
-    """NED components (n,) each -> ENU (n, 3) float64."""
-    return np.stack([y, x, -z], axis=1).astype(np.float64) if len(x) else np.zeros((0, 3))
+    """NED components (n,) each -> ENU (n, 3) float64, by the MAVLink boundary's frame change."""
+    return ned_to_enu(np.stack([x, y, z], axis=1).astype(np.float64)) if len(x) else np.zeros((0, 3))
 
 
 @dataclasses.dataclass
@@ -248,6 +249,8 @@ class VehicleLog:
     mocap_t: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))
     mocap_rec_t: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))
     mocap_pos: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 3)))
+    mocap_quat: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 4)))  # [w x y z] FLU -> ENU
+    mocap_usec: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, np.int64))  # time_usec as sent
     mocap_order: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, np.int64))
     # references, one per control tick: record time, time_boot_ms [s], pos, vel, acc
     ref_t: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))
@@ -279,7 +282,7 @@ class VehicleLog:
 
     def telemetry_lost(self) -> int:
         """Telemetry frames lost, from the gaps in the vehicle's sequence numbers (mod 256); a jump
-        of 128 or more is a reordering or a reboot, not loss (as bridge/telemetry.py counts)."""
+        of 128 or more is a reordering or a reboot, not loss (as bridge/mavlink/telemetry.py counts)."""
         gaps = (np.diff(self.tm_seq) - 1) % 256
         return int(gaps[gaps < 128].sum())
 
@@ -310,6 +313,8 @@ def read_vehicle(path: Path, sysid: int, group: str, **spec) -> VehicleLog:
     i, m = pick("ATT_POS_MOCAP", BASE_SYSTEM)
     v.mocap_t, v.mocap_rec_t, v.mocap_order = m["time_usec"] * 1e-6, fr.t[i], i
     v.mocap_pos = _enu(m["x"], m["y"], m["z"])
+    v.mocap_quat = quat_ned_frd_to_enu_flu(m["q"].astype(np.float64)) if len(i) else np.zeros((0, 4))
+    v.mocap_usec = m["time_usec"].astype(np.int64)
     i, m = pick("POSITION_TARGET_LOCAL_NED", BASE_SYSTEM)
     v.ref_t, v.ref_boot = fr.t[i], m["time_boot_ms"] * 1e-3
     v.ref_pos, v.ref_vel, v.ref_acc = (_enu(m[a], m[b], m[c]) for a, b, c in

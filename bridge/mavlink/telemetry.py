@@ -1,6 +1,6 @@
 """What the bridge knows of each vehicle, from the vehicle's own telemetry.
 
-Every byte a vehicle sends goes through the C parser of ``bridge/codec`` (mavgen's
+Every byte a vehicle sends goes through the C parser of ``bridge/mavlink/codec`` (mavgen's
 official MAVLink library, one parser state per vehicle, the same frames as pymavlink's
 robust parser: tests/test_batch_codec.py): a group's bytes of a whole tick in one call
 (:class:`GroupTelemetry`).  A malformed frame is counted and dropped; bytes that arrived
@@ -22,6 +22,7 @@ _HEARTBEAT = mavlink.MAVLINK_MSG_ID_HEARTBEAT
 _SYS_STATUS = mavlink.MAVLINK_MSG_ID_SYS_STATUS
 _COMMAND_ACK = mavlink.MAVLINK_MSG_ID_COMMAND_ACK
 _STATEFUL = np.array([_HEARTBEAT, _SYS_STATUS, _COMMAND_ACK])
+RESULT_ACCEPTED = mavlink.MAV_RESULT_ACCEPTED     # a COMMAND_ACK's result: done
 
 
 @dataclasses.dataclass
@@ -66,6 +67,14 @@ class VehicleTelemetry:
                 self.fw_state = "armed" if self.armed else "disarmed"
                 self.pending_arm = None
 
+    def take_arm_ack(self) -> int | None:
+        """MAV_RESULT of the oldest unread acknowledgement of an arm or disarm command, or None."""
+        return self.take_ack(mavlink.MAV_CMD_COMPONENT_ARM_DISARM)
+
+    def take_termination_ack(self) -> int | None:
+        """MAV_RESULT of the oldest unread acknowledgement of a flight termination, or None."""
+        return self.take_ack(mavlink.MAV_CMD_DO_FLIGHTTERMINATION)
+
     def take_ack(self, command: int) -> int | None:
         """Result of the oldest unread COMMAND_ACK for ``command``, or None."""
         for k, (cmd, result, _) in enumerate(self.acks):
@@ -87,7 +96,7 @@ class GroupTelemetry:
     each vehicle's :class:`VehicleTelemetry` (``vehicles[i]``)."""
 
     def __init__(self, sysids, vehicles: list[VehicleTelemetry] | None = None):
-        from microswarm.bridge.codec import TelemetryParser
+        from microswarm.bridge.mavlink.codec import TelemetryParser
         self.sysids = [int(s) for s in sysids]
         self.vehicles = vehicles if vehicles is not None else [VehicleTelemetry(s) for s in self.sysids]
         self.parser = TelemetryParser(len(self.sysids))

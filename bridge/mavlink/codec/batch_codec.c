@@ -1,7 +1,7 @@
 /*
  * Batched host MAVLink codec, see batch_codec.h.
  *
- * Departures from pymavlink's robust parser (bridge/telemetry.py), which this parser
+ * Departures from pymavlink's robust parser (bridge/mavlink/telemetry.py), which this parser
  * otherwise follows frame for frame (tests/test_batch_codec.py compares the two):
  *  - a frame of a message id not in common.xml is counted (MSC_RX_UNKNOWN_ID) and not
  *    emitted; pymavlink returns it as MAVLink_unknown, CRC unchecked.

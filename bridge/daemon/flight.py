@@ -1,6 +1,6 @@
 """``microswarm fly``: validate everything, build the flight, fly it, summarise.
 
-The flight itself is the supervisor's (``bridge/supervisor.py``): a mocap node, one
+The flight itself is the supervisor's (``bridge/daemon/supervisor.py``): a mocap node, one
 group node per group with its radio modules, and a scenario that sends the same
 commands an operator would.  Here: the command line's checks, the loopback fleet
 and radio medium for ``--sim``, the flight log, the live display and the exit status.
@@ -17,11 +17,11 @@ import numpy as np
 
 from microswarm import airframe as airframe_mod
 from microswarm.bridge.control.position import PositionGains
-from microswarm.bridge.flight_log import FlightLog, default_log_dir
-from microswarm.bridge.links.loopback import LoopbackLink, RadioMedium
-from microswarm.bridge.scenario import SCENARIOS, Scenario
-from microswarm.bridge.supervisor import Supervisor, check_radio_capacity
-from microswarm.clock import Clock, RealClock, VirtualClock
+from microswarm.bridge.logs.writer import FlightLog, default_log_dir
+from microswarm.bridge.loopback.build import build_loopback, loopback_fleet
+from microswarm.bridge.daemon.scenario import SCENARIOS, Scenario
+from microswarm.bridge.daemon.supervisor import Supervisor, check_radio_capacity
+from microswarm.clock import RealClock, VirtualClock
 from microswarm.config import Config, load_config
 from microswarm.errors import ConfigError
 
@@ -31,37 +31,6 @@ def gains_from(cfg: Config, airframe) -> PositionGains:
     c = cfg["control"]
     over = {k: np.array(c[k], float) for k in ("kp", "kv", "ki") if c[k] is not None}
     return dataclasses.replace(g, max_tilt=math.radians(c["max_tilt_deg"]), **over)
-
-
-def loopback_fleet(cfg: Config, airframe, rng: np.random.Generator):
-    """The loopback vehicles (plant, sensors, C firmware) of the configuration."""
-    from microswarm.bridge.loopback.fleet import LoopbackFleet
-    from microswarm.bridge.loopback.sensors import MocapNoise
-    sim = cfg["sim"]
-    noise = MocapNoise(pos_std=sim["mocap_pos_std"], att_std=sim["mocap_att_std"],
-                       latency=sim["mocap_latency"], dropout_prob=sim["mocap_dropout"])
-    fleet = LoopbackFleet(airframe, [v.sysid for v in cfg.vehicles], [v.start for v in cfg.vehicles], rng,
-                          mocap_rate_hz=sim["mocap_rate_hz"], disturbance=sim["disturbance"],
-                          ground_effect=sim["ground_effect"], mocap_noise=noise)
-    if sim["mocap_markers"]:        # raw marker clouds through the pose fit (the paper's Vicon node)
-        from microswarm.mocap.markers import MarkerMocapSource
-        from microswarm.mocap.markers import DEFAULT_PATTERN
-        patterns = [v.markers for v in cfg.vehicles] if cfg.vehicles[0].markers else DEFAULT_PATTERN
-        fleet.mocap = MarkerMocapSource(fleet.n, rng, [v.start for v in cfg.vehicles], patterns=patterns)
-    return fleet
-
-
-def build_loopback(cfg: Config, airframe, clock: Clock, rng: np.random.Generator):
-    """The loopback fleet on a radio medium, and one loopback link per radio module."""
-    fleet = loopback_fleet(cfg, airframe, rng)
-    medium = RadioMedium(clock, cfg["link"]["latency"], cfg["link"]["loss"], rng)
-    fleet.attach(medium, {v.sysid: v.channel for v in cfg.vehicles})
-    links = {}
-    for v in cfg.vehicles:
-        if v.radio_module not in links:
-            chans = [x.channel for x in cfg.vehicles if x.radio_module == v.radio_module]
-            links[v.radio_module] = LoopbackLink(medium, chans, name=v.radio_module)
-    return fleet, medium, links
 
 
 def manifest_for(cfg: Config, airframe) -> dict:
@@ -111,7 +80,7 @@ def run_fly(args) -> int:
     elif not args.fast:
         return _fly_with_sim_process(args, cfg, af, clock, scenario, log, server)
     else:
-        from microswarm.bridge.supervisor import ProcessSupervisor
+        from microswarm.bridge.daemon.supervisor import ProcessSupervisor
         fleet = loopback_fleet(cfg, af, rng)
         vehicles_io, addresses = _udp_vehicles(cfg)
         fleet.attach(vehicles_io, {v.sysid: v.channel for v in cfg.vehicles})
@@ -133,7 +102,7 @@ def _fly(sup, args, log, medium, after=None) -> int:
     previous = signal.signal(signal.SIGTERM, _raise_interrupt)
     dashboard = None
     if not args.headless:       # the default view: the terminal dashboard, fed at 5 Hz, in its own process
-        from microswarm.bridge.dashboard import DashboardProcess
+        from microswarm.bridge.operator.dashboard import DashboardProcess
         dashboard = DashboardProcess()
         dashboard.__enter__()
         sup.on_status = dashboard.update
@@ -163,7 +132,7 @@ def _fly(sup, args, log, medium, after=None) -> int:
 
 class SimProcess:
     """The loopback world of a real-time ``fly --sim N`` in a process of its own
-    (``bridge/sim_server.py``): vehicles on UDP ports, mocap as a NatNet server, the daemon
+    (``bridge/loopback/sim_server.py``): vehicles on UDP ports, mocap as a NatNet server, the daemon
     reaching both as it reaches hardware.  A context manager; raises RuntimeError if the
     simulator cannot start."""
 
@@ -171,7 +140,7 @@ class SimProcess:
 
     def __init__(self, cfg: Config, airframe, host: str = "127.0.0.1"):
         import multiprocessing as mp
-        from microswarm.bridge.sim_server import sim_process_main
+        from microswarm.bridge.loopback.sim_server import sim_process_main
         ctx = mp.get_context("fork")            # before any worker or mocap thread starts
         self._conn, child = ctx.Pipe(duplex=False)
         self._stop = ctx.Event()
@@ -222,7 +191,7 @@ class SimProcess:
 def _fly_with_sim_process(args, cfg: Config, af, clock, scenario, log, server) -> int:
     """Real-time loopback: the simulator in its own process, the daemon as on hardware (UDP
     links, NatNet mocap through libmotioncapture, worker processes)."""
-    from microswarm.bridge.supervisor import ProcessSupervisor
+    from microswarm.bridge.daemon.supervisor import ProcessSupervisor
     from microswarm.mocap.sources import MotionCaptureSource, MocapError
     sched = _apply_daemon_scheduling(cfg)
     sim = SimProcess(cfg, af)
@@ -257,16 +226,16 @@ def _sim_figures(sim: SimProcess) -> dict:
 
 
 def _apply_daemon_scheduling(cfg: Config) -> dict:
-    from microswarm.bridge import scheduling
+    from microswarm import scheduling
     d = cfg["daemon"]
     return scheduling.apply(d["cpus"], d["realtime"], d["nice"])
 
 
 def _profiled(run):
     """run(), under cProfile into $MICROSWARM_PROFILE_DIR/supervisor.prof if that is set
-    (the workers do the same: bridge/node_process.py)."""
+    (the workers do the same: bridge/daemon/workers.py)."""
     import os
-    from microswarm.bridge.node_process import PROFILE_ENV
+    from microswarm.bridge.daemon.workers import PROFILE_ENV
     where = os.environ.get(PROFILE_ENV)
     if not where:
         return run()
@@ -281,7 +250,7 @@ def _profiled(run):
 def run_fly_hardware(args) -> int:
     """``microswarm fly CONFIG.toml``: real vehicles (or ``microswarm sim``) over UDP, mocap from
     a real system through libmotioncapture; group nodes as processes, real time."""
-    from microswarm.bridge.supervisor import ProcessSupervisor
+    from microswarm.bridge.daemon.supervisor import ProcessSupervisor
     from microswarm.mocap.sources import MotionCaptureSource, MocapError
     if args.config is None:
         raise ConfigError(None, "CONFIG.toml", "flying without --sim needs a configuration with the vehicles, "
@@ -335,7 +304,7 @@ def _command_server(args, cfg: Config):
     A virtual-time flight outruns any operator, so ``--fast`` opens none unless asked
     (and parallel test flights do not contend for the default path).  A socket in use
     is a ConfigError (exit 2), found before any node starts."""
-    from microswarm.bridge.commands import CommandServer
+    from microswarm.bridge.operator.server import CommandServer
     if args.fast and getattr(args, "socket", None) is None:
         return None
     return CommandServer(getattr(args, "socket", None), cfg["room"]["min"], cfg["room"]["max"])

@@ -1,10 +1,10 @@
-"""cffi binding of the batched host MAVLink codec (``bridge/codec/batch_codec.h``).
+"""cffi binding of the batched host MAVLink codec (``bridge/mavlink/codec/batch_codec.h``).
 
 ``BatchCodec`` packs a group's 100 Hz frames in one C call, the same bytes as
 pymavlink's ``*_encode(...).pack(mav)`` (used through ``bridge/mavlink_boundary.GroupCodec``);
 ``TelemetryParser`` parses a group's received bytes in one call, each vehicle with its
 own mavgen parser state, and returns the frames as a numpy structured array plus
-their raw bytes.  The library is ``bridge/codec/build/libmscodec.so`` (``make codec``,
+their raw bytes.  The library is ``bridge/mavlink/codec/build/libmscodec.so`` (``make codec``,
 part of ``make setup``), loaded in cffi ABI mode like ``bridge/loopback/firmware.py``.
 
 Rows are vehicle indexes 0..n-1 (the order of ``sysids``); a batch names its rows in

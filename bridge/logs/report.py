@@ -1,6 +1,6 @@
 """``microswarm report LOGDIR [--out DIR]``: the paper's metrics and plots from a flight log.
 
-Reads the log only through its documented format (``bridge/log_reader.py``) and writes
+Reads the log only through its documented format (``bridge/logs/reader.py``) and writes
 ``report.json``, PNG plots (matplotlib, Agg) and a short table.  Positions ENU [m], times
 flight time [s] (Unix time of the record minus the flight's epoch).
 
@@ -44,7 +44,8 @@ from pathlib import Path
 
 import numpy as np
 
-from microswarm.bridge.log_reader import FlightLogData, LogFormatError, VehicleLog, read_log
+from microswarm.bridge.logs.reader import FlightLogData, LogFormatError, VehicleLog, read_log
+from microswarm.bridge.control.formation import formation_errors
 from microswarm.errors import ConfigError
 
 REPORT_FORMAT = 1
@@ -206,8 +207,7 @@ def group_errors(tracks: list[VehicleTrack]) -> dict:
         return {"t": np.zeros(0), "e_f": np.zeros((0, 3)), "e_l": np.zeros((0, len(tracks), 3)),
                 "formation_error_rms_m": None, "local_error_rms_m": None}
     e = np.stack([tr.err[np.searchsorted(tr.key, keys)] for tr in tracks], axis=1)   # (m, q, 3)
-    e_f = e.mean(axis=1)
-    e_l = e - e_f[:, None, :]
+    e_f, e_l = formation_errors(e)
     t = tracks[0].t[np.searchsorted(tracks[0].key, keys)]
     return {"t": t, "e_f": e_f, "e_l": e_l,
             "formation_error_rms_m": _rms(np.linalg.norm(e_f, axis=1)),
@@ -316,7 +316,7 @@ def analyse(log: FlightLogData) -> tuple[dict, dict]:
         "min_horizontal_separation": sep,
         "safety_distance_m": float(safety) if safety is not None else DEFAULT_SAFETY_DISTANCE,
         "safety_distance_source": "config" if safety is not None else "default",
-        "definitions": "see bridge/report.py's docstring; errors: mocap minus reference, ENU, metres",
+        "definitions": "see bridge/logs/report.py's docstring; errors: mocap minus reference, ENU, metres",
     }
     report["separation_below_safety_distance"] = (sep["distance_m"] is not None
                                                   and sep["distance_m"] < report["safety_distance_m"])

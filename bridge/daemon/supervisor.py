@@ -7,12 +7,12 @@ flight log's manifest.  Two ways to run the nodes:
 - **in one process** (:meth:`Supervisor.run`): every 100 Hz tick the loopback fleet
   runs up to now, the mocap node publishes, then each group node ticks in turn.
   In virtual time this is lockstep and deterministic (tests, ``--fast``).
-- **in a pool of worker processes** (``bridge/node_process.py``): the groups shared
+- **in a pool of worker processes** (``bridge/daemon/workers.py``): the groups shared
   out over a few workers, each one GroupNode over all of its groups, reading the pose
   bus in shared memory and woken the moment new poses are on it.
 
 Nodes see commands, never the scenario: the built-in scenarios and ``microswarm
-ctl`` speak the same command schema (``bridge/commands.py``).
+ctl`` speak the same command schema (``bridge/operator/schema.py``).
 """
 from __future__ import annotations
 
@@ -20,9 +20,9 @@ import collections
 import dataclasses
 import time
 
-from microswarm.bridge import reference as ref_mod
-from microswarm.bridge.group_node import GroupNode, NodeSettings
-from microswarm.bridge.radio import RadioModule, RadioTiming
+from microswarm.bridge.control import reference as ref_mod
+from microswarm.bridge.daemon.group_node import GroupNode, NodeSettings
+from microswarm.bridge.daemon.radio import RadioModule, RadioTiming
 from microswarm.bridge.status import Event, FlightStatus
 from microswarm.config import Config
 from microswarm.mocap.node import MocapNode
@@ -209,7 +209,7 @@ class Supervisor(_Operator):
 
 
 class ProcessSupervisor(_Operator):
-    """Runs one flight with the groups in a pool of worker processes (``bridge/node_process.py``).
+    """Runs one flight with the groups in a pool of worker processes (``bridge/daemon/workers.py``).
 
     The vehicles are reached over UDP: loopback vehicles served by this process
     (``bridge/loopback/udp_vehicles.py``) or anything else that speaks MAVLink on UDP
@@ -220,7 +220,7 @@ class ProcessSupervisor(_Operator):
 
     def __init__(self, cfg: Config, airframe, clock, udp_addresses: dict, *, mocap_source, fleet=None,
                  scenario=None, log_dir=None, gains=None, on_status=None, commands=None):
-        from microswarm.bridge.node_process import NodeSpec, assign_workers, default_workers, start_nodes
+        from microswarm.bridge.daemon.workers import NodeSpec, assign_workers, default_workers, start_nodes
         self.cfg, self.airframe, self.clock = cfg, airframe, clock
         self.fleet, self.scenario, self.on_status, self.commands = fleet, scenario, on_status, commands
         self.gains, self.log_dir, self.udp_addresses = gains, log_dir, udp_addresses
@@ -297,7 +297,7 @@ class ProcessSupervisor(_Operator):
 
     def _node_died(self, h) -> None:
         """Report a dead node and land its vehicles from here (a rescue node on new sockets)."""
-        from microswarm.bridge.group_node import GroupNode
+        from microswarm.bridge.daemon.group_node import GroupNode
         from microswarm.bridge.links.udp import UdpLink
         h.dead = True
         h.drain_status()

@@ -1,10 +1,10 @@
 """``microswarm replay LOGDIR [--speed X] [--headless]``: the flight's dashboard rebuilt from its log.
 
-The log is read once (``bridge/log_reader.py``) and analysed as ``microswarm report`` does
+The log is read once (``bridge/logs/reader.py``) and analysed as ``microswarm report`` does
 (errors against the references, phases, eq. 10 per group); then one
 :class:`~microswarm.bridge.status.FlightStatus` is rebuilt every ``SNAPSHOT_S`` of flight
 time from the records up to that time, and handed to the live
-:class:`~microswarm.bridge.dashboard.Dashboard` at ``--speed`` times real time.
+:class:`~microswarm.bridge.operator.dashboard.Dashboard` at ``--speed`` times real time.
 ``--headless`` builds the same snapshots without waiting or drawing and prints the last
 one (``render_text``) and the flight's totals.
 
@@ -19,7 +19,7 @@ What a snapshot holds, from the records at or before its time t:
 - rates over the last second (setpoints sent, telemetry frames received), telemetry loss
   from the sequence numbers so far, setpoint age at its slot, battery from SYS_STATUS;
 - link lost: no telemetry for ``LINK_LOST`` s; tracking lost: no mocap sample for
-  ``TRACKING_LOST`` s while under control (the thresholds of bridge/group_node.py);
+  ``TRACKING_LOST`` s while under control (the thresholds of bridge/daemon/group_node.py);
 - events: the bridge's STATUSTEXTs and the firmware's entries into failsafe/termination.
 
 Not in a log, so shown as 0: the group nodes' tick time and CPU use.
@@ -31,14 +31,14 @@ import time
 
 import numpy as np
 
-from microswarm.bridge.log_reader import FlightLogData, LogFormatError, read_log
-from microswarm.bridge.report import FW_STATES, PHASES, analyse
+from microswarm.bridge.logs.reader import FlightLogData, LogFormatError, read_log
+from microswarm.bridge.logs.report import FW_STATES, PHASES, analyse
 from microswarm.bridge.status import Event, FlightStatus, GroupStatus, VehicleStatus
 from microswarm.errors import ConfigError
 
 SNAPSHOT_S = 0.2          # [s] of flight time between snapshots (the daemon's status rate is ~5 Hz)
-LINK_LOST = 0.5           # [s] telemetry silent (bridge/group_node.py LINK_LOST)
-TRACKING_LOST = 0.1       # [s] unseen by mocap (bridge/group_node.py MOCAP_FAILSAFE)
+LINK_LOST = 0.5           # [s] telemetry silent (bridge/daemon/group_node.py LINK_LOST)
+TRACKING_LOST = 0.1       # [s] unseen by mocap (bridge/daemon/group_node.py MOCAP_FAILSAFE)
 RATE_WINDOW = 1.0         # [s] rates are counted over the last second
 _PHASE_STATE = {"take-off": "taking off", "landing": "landing"}    # other phases: "flying"
 
@@ -195,10 +195,10 @@ def run(args) -> int:
     if args.headless:
         for k in range(len(replay)):
             status = replay.snapshot(k)
-        from microswarm.bridge.dashboard import render_text
+        from microswarm.bridge.operator.dashboard import render_text
         print(render_text(status))
     else:
-        from microswarm.bridge.dashboard import Dashboard
+        from microswarm.bridge.operator.dashboard import Dashboard
         try:
             with Dashboard() as dash:
                 wall0 = time.monotonic()

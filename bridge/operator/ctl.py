@@ -1,6 +1,6 @@
 """``microswarm ctl``: send one command to a running daemon and report its answer.
 
-Each sub-command builds one request of the command interface (``bridge/commands.py``,
+Each sub-command builds one request of the command interface (``bridge/operator/schema.py``,
 ``docs/commands.md``), sends it to the daemon's Unix socket and prints the reply in
 one line (``status``: a table).  Exit status: 0 when the daemon accepted, 1 when it
 refused or nothing listens (one line on stderr saying why), 2 for a usage error.
@@ -13,7 +13,7 @@ import math
 import sys
 from pathlib import Path
 
-from microswarm.bridge.commands import CommandClientError, default_socket_path, send_command
+from microswarm.bridge.operator.client import CommandClientError, default_socket_path, send_command
 
 COMMANDS = ("status", "ping", "arm", "disarm", "takeoff", "land", "goto", "hold", "plan", "estop", "shutdown")
 UNTARGETED = ("status", "ping", "shutdown")

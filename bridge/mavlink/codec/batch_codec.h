@@ -1,7 +1,7 @@
 /*
  * Batched host MAVLink 2 codec of the bridge: the 100 Hz frames of a whole group packed,
- * and the telemetry of a whole group parsed, in one call each (bridge/codec/__init__.py
- * is the cffi binding; bridge/mavlink_boundary.py the pymavlink codec it replaces on the
+ * and the telemetry of a whole group parsed, in one call each (bridge/mavlink/codec/__init__.py
+ * is the cffi binding; bridge/mavlink/boundary.py the pymavlink codec it replaces on the
  * hot path, byte for byte).
  *
  * Built on mavgen's C library for common.xml (firmware_c/build/mavlink), only its

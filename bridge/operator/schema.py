@@ -1,0 +1,383 @@
+"""The command schema: one JSON request line -> a validated request (docs/commands.md).
+
+An incoming JSON object becomes the command dict the group nodes take
+(``GroupNode.command``), or a request the server answers itself (``status``, ``ping``,
+``shutdown``; ``plan`` is loaded here and becomes a ``trajectory`` command).  Every error
+is one sentence that names the field and what is wrong (:class:`CommandError`).
+
+What can be known here is checked: a position inside the room (when the room is given),
+vehicles and groups that exist in this flight, finite numbers.  Whether a command
+*applies* to a vehicle is its flight phase's (``bridge/phases.py``).
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+
+import numpy as np
+
+from microswarm.bridge.control import reference as ref_mod
+from microswarm.errors import ConfigError
+from microswarm.trajectory import PiecewisePolynomial, sequence
+
+NODE_COMMANDS = ("arm", "disarm", "takeoff", "land", "goto", "hold", "trajectory", "estop")
+SERVER_REQUESTS = ("status", "ping", "shutdown", "plan")
+REQUESTS = NODE_COMMANDS + SERVER_REQUESTS
+
+STATUS_EVENTS = 20           # events in a status reply unless the request asks for another number
+START_TOLERANCE = 0.3        # [m] a trajectory must start this close to its vehicle's position
+ROOM_CHECK_RATE = 50.0       # [Hz] a trajectory is sampled this often to check it stays in the room
+SYSID_RANGE = (1, 250)
+
+
+class CommandError(ValueError):
+    """A request the daemon refuses; the message is the reply's ``error`` text."""
+
+
+@dataclasses.dataclass
+class Request:
+    """A validated request.  ``command`` is the node command dict for a node command,
+    None for a request the server answers itself; ``args`` holds that request's fields."""
+
+    kind: str
+    command: dict | None
+    id: object = None
+    args: dict = dataclasses.field(default_factory=dict)
+
+
+_FIELDS = {   # allowed fields besides "cmd", "target" and "id"
+    "arm": (), "disarm": (), "hold": (), "estop": (), "ping": (), "shutdown": (),
+    "takeoff": ("height", "duration"),
+    "land": ("duration",),
+    "goto": ("position", "offset", "duration"),
+    "trajectory": ("trajectory", "trajectories", "relative"),
+    "plan": ("path",),
+    "status": ("events",),
+}
+_TARGETED = NODE_COMMANDS + ("plan",)
+
+
+def parse_line(line: bytes | str) -> dict:
+    """One request line -> its JSON object; raises CommandError for malformed JSON or
+    anything but an object."""
+    if isinstance(line, bytes):
+        try:
+            line = line.decode("utf-8")
+        except UnicodeDecodeError:
+            raise CommandError("request is not UTF-8 text") from None
+    try:
+        obj = json.loads(line)
+    except json.JSONDecodeError as e:
+        raise CommandError(f"malformed JSON: {e.msg} at column {e.colno}") from None
+    if not isinstance(obj, dict):
+        raise CommandError(f"a request is a JSON object, got {type(obj).__name__}")
+    return obj
+
+
+def validate_request(obj: dict, room_min=None, room_max=None, vehicles=None, groups=None) -> Request:
+    """Check one request object and build what the daemon acts on.
+
+    room_min, room_max: the room's corners, world ENU [m] (None: positions are only
+    checked to be finite); vehicles: the system ids in this flight (None: not checked);
+    groups: the flight's layout {group: [sysid, ...]} (None: not checked).  Raises CommandError with the reply text.
+    A ``plan`` request is checked here (its path) but loaded by :func:`plan_command`.
+    """
+    rid = obj.get("id")
+    if isinstance(rid, bool) or not isinstance(rid, (str, int, float, type(None))):
+        raise CommandError("field 'id' must be a string or a number")
+    kind = obj.get("cmd")
+    if kind is None:
+        raise CommandError(f"missing field 'cmd' (one of: {', '.join(REQUESTS)})")
+    if not isinstance(kind, str) or kind not in REQUESTS:
+        raise CommandError(f"unknown command {kind!r} (known: {', '.join(REQUESTS)})")
+    allowed = set(_FIELDS[kind]) | {"cmd", "id"} | ({"target"} if kind in _TARGETED else set())
+    extra = sorted(set(obj) - allowed)
+    if extra:
+        raise CommandError(f"{kind}: unknown field {extra[0]!r} (allowed: {', '.join(sorted(allowed - {'cmd', 'id'})) or 'none'})")
+    room = None
+    if room_min is not None and room_max is not None:
+        room = (np.asarray(room_min, float), np.asarray(room_max, float))
+    if kind not in _TARGETED:
+        args = {}
+        if kind == "status":
+            args["events"] = _count(obj, "events", STATUS_EVENTS)
+        return Request(kind, None, rid, args)
+    cmd: dict = {"cmd": kind, "target": validate_target(obj.get("target", "all"), vehicles, groups)}
+    if kind == "takeoff":
+        if "height" in obj:
+            h = _number(obj, "height")
+            if not h > 0:
+                raise CommandError(f"takeoff: 'height' must be above the floor (> 0 m), got {h}")
+            if room is not None and not room[0][2] < h <= room[1][2]:
+                raise CommandError(f"takeoff: 'height' {h} m is outside the room "
+                                   f"(z from {room[0][2]:g} to {room[1][2]:g} m)")
+            cmd["height"] = h
+        _duration(obj, cmd)
+    elif kind == "land":
+        _duration(obj, cmd)
+    elif kind == "goto":
+        has_p, has_o = obj.get("position") is not None, obj.get("offset") is not None
+        if has_p == has_o:
+            raise CommandError("goto: give exactly one of 'position' [x, y, z] or 'offset' [dx, dy, dz]")
+        if has_p:
+            p = _vec3(obj, "position")
+            _inside(p, room, "goto: 'position'")
+            cmd["position"], cmd["offset"] = p, None
+        else:
+            cmd["position"], cmd["offset"] = None, _vec3(obj, "offset")
+        cmd["duration"] = 0.0
+        _duration(obj, cmd)
+    elif kind == "trajectory":
+        relative = obj.get("relative", True)
+        if not isinstance(relative, bool):
+            raise CommandError("trajectory: 'relative' must be true or false")
+        has_one, has_many = "trajectory" in obj, "trajectories" in obj
+        if has_one == has_many:
+            raise CommandError("trajectory: give exactly one of 'trajectory' (for every target) "
+                               "or 'trajectories' ({\"<sysid>\": trajectory, ...})")
+        if has_one:
+            tr = trajectory_from_json(obj["trajectory"], "trajectory")
+            _traj_inside(tr, room, "trajectory")
+            cmd["trajectory"] = tr
+        else:
+            many = obj["trajectories"]
+            if not isinstance(many, dict) or not many:
+                raise CommandError("trajectory: 'trajectories' must be a non-empty object {\"<sysid>\": trajectory}")
+            trajs = {}
+            for key, value in many.items():
+                sysid = _sysid_key(key)
+                if vehicles is not None and sysid not in vehicles:
+                    raise CommandError(f"trajectory: no vehicle {sysid} in this flight")
+                trajs[str(sysid)] = trajectory_from_json(value, f"trajectories.{key}")
+                _traj_inside(trajs[str(sysid)], room, f"trajectories.{key}")
+            if relative:
+                trajs = common_start(trajs)
+            cmd["trajectories"] = trajs
+            # the nodes look up every targeted vehicle in "trajectories": target only those
+            named = targeted_vehicles(cmd["target"], [int(k) for k in trajs], vehicles, groups)
+            if not named:
+                raise CommandError(f"trajectory: no vehicle of 'trajectories' is in target {json.dumps(obj.get('target', 'all'))}")
+            cmd["target"] = {"vehicles": named}
+        cmd["relative"] = relative
+    elif kind == "plan":
+        path = obj.get("path")
+        if not isinstance(path, str) or not path:
+            raise CommandError("plan: field 'path' must be the path of a PLAN.json")
+        if not os.path.isabs(path):
+            raise CommandError(f"plan: 'path' must be absolute (the daemon's directory is not yours): {path!r}")
+        return Request(kind, None, rid, {"path": path, "target": cmd["target"]})
+    return Request(kind, cmd, rid)
+
+
+def validate_target(target, vehicles=None, groups=None):
+    """ "all" | {"group": name} | {"vehicles": [sysid, ...]} -> the same, checked."""
+    if target == "all":
+        return "all"
+    if not isinstance(target, dict) or len(target) != 1 or not ({"group", "vehicles"} & set(target)):
+        raise CommandError('bad target: must be "all", {"group": NAME} or {"vehicles": [SYSID, ...]}, '
+                           f"got {json.dumps(target)}")
+    if "group" in target:
+        g = target["group"]
+        if not isinstance(g, str) or not g:
+            raise CommandError("bad target: 'group' must be a group name")
+        if groups is not None and g not in groups:
+            raise CommandError(f"bad target: no group {g!r} in this flight (groups: {', '.join(sorted(groups))})")
+        return {"group": g}
+    vs = target["vehicles"]
+    if not isinstance(vs, list) or not vs:
+        raise CommandError("bad target: 'vehicles' must be a non-empty list of system ids")
+    out = []
+    for s in vs:
+        if not isinstance(s, int) or isinstance(s, bool) or not SYSID_RANGE[0] <= s <= SYSID_RANGE[1]:
+            raise CommandError(f"bad target: vehicle {json.dumps(s)} is not a system id "
+                               f"({SYSID_RANGE[0]}..{SYSID_RANGE[1]})")
+        if vehicles is not None and s not in vehicles:
+            raise CommandError(f"bad target: no vehicle {s} in this flight (vehicles: {_ids(vehicles)})")
+        if s not in out:
+            out.append(s)
+    return {"vehicles": out}
+
+
+def trajectory_from_json(doc, where: str = "trajectory") -> PiecewisePolynomial:
+    """A trajectory in the layout of a PLAN.json vehicle: {"breaks": [S+1 times, s],
+    "coeffs": {"x": [[D+1 per segment]], "y": ..., "z": ...} [m], "yaw_coeffs":
+    [[...]] [rad] (optional)}, powers of (t - breaks[s]), highest first."""
+    if not isinstance(doc, dict):
+        raise CommandError(f"{where}: a trajectory is an object with 'breaks' and 'coeffs'")
+    extra = sorted(set(doc) - {"breaks", "coeffs", "yaw_coeffs", "sysid"})
+    if extra:
+        raise CommandError(f"{where}: unknown field {extra[0]!r} (allowed: breaks, coeffs, yaw_coeffs)")
+    try:
+        breaks = np.asarray(doc["breaks"], float)
+        c = doc["coeffs"]
+        coeffs = np.stack([np.asarray(c[ax], float) for ax in "xyz"], axis=-1)
+        yaw = np.asarray(doc["yaw_coeffs"], float) if doc.get("yaw_coeffs") is not None else None
+        if not (np.all(np.isfinite(coeffs)) and (yaw is None or np.all(np.isfinite(yaw)))):
+            raise ValueError("coefficients must be finite numbers")
+        return PiecewisePolynomial(breaks, coeffs, yaw)
+    except KeyError as e:
+        raise CommandError(f"{where}: missing field {e.args[0]!r}") from None
+    except (ValueError, TypeError) as e:
+        raise CommandError(f"{where}: malformed trajectory: {e}") from None
+
+
+def trajectory_to_json(tr: PiecewisePolynomial) -> dict:
+    """The inverse of :func:`trajectory_from_json` (for clients and tests)."""
+    return {"breaks": tr.breaks.tolist(),
+            "coeffs": {ax: tr.coeffs[:, :, i].tolist() for i, ax in enumerate("xyz")},
+            "yaw_coeffs": tr.coeffs[:, :, 3].tolist()}
+
+
+def common_start(trajs: dict) -> dict:
+    """Trajectories that all start at the earliest start: one starting later holds its
+    start state until then.  The nodes shift each trajectory of a relative command to
+    start now, so without this a team plan's time separation would be lost."""
+    t0 = min(tr.t_start for tr in trajs.values())
+    out = {}
+    for key, tr in trajs.items():
+        if tr.t_start > t0:
+            s = tr.sample(tr.t_start)
+            tr = sequence(ref_mod.hold(s.pos, float(s.yaw), t0=t0), tr)
+        out[key] = tr
+    return out
+
+
+def plan_command(path: str, target, vehicles=None, groups_of=None, room_min=None, room_max=None) -> dict:
+    """Load PLAN.json at path (the planner, ``microswarm.planner.plan``) into a
+    "trajectory" command for the plan's vehicles that the target names.
+
+    groups_of: {group: [sysid, ...]} of this flight (to resolve a group target).
+    Raises CommandError (planner missing, unreadable or failed plan, vehicles not in
+    this flight, a trajectory leaving the room)."""
+    try:
+        from microswarm.planner.plan import load_plan
+        from microswarm.planner.errors import PlanError
+    except ImportError as e:
+        raise CommandError(f"plan: the planner is not available in this daemon ({e})") from None
+    try:
+        plan = load_plan(path)
+        refs = plan.references()
+    except ConfigError as e:
+        raise CommandError(f"plan: {e}") from None
+    except PlanError as e:
+        raise CommandError(f"plan: {path}: refused, {e}") from None
+    missing = sorted(s for s in refs if vehicles is not None and s not in vehicles)
+    if missing:
+        raise CommandError(f"plan: {path}: vehicle {missing[0]} is not in this flight (vehicles: {_ids(vehicles)})")
+    named = targeted_vehicles(target, list(refs), vehicles, groups_of)
+    if not named:
+        raise CommandError(f"plan: {path}: no vehicle of the plan is in target {json.dumps(target)}")
+    room = (np.asarray(room_min, float), np.asarray(room_max, float)) if room_min is not None and room_max is not None else None
+    for s in named:
+        _traj_inside(refs[s], room, f"plan: {path}: vehicle {s}")
+    # common start over the whole plan, so that flying part of a team keeps its timing
+    trajs = common_start({str(s): refs[s] for s in refs})
+    return {"cmd": "trajectory", "target": {"vehicles": named},
+            "trajectories": {str(s): trajs[str(s)] for s in named}, "relative": True}
+
+
+def targeted_vehicles(target, sysids, vehicles, groups_of) -> list[int]:
+    """The sysids (in their order) that the target names."""
+    if target == "all":
+        return list(sysids)
+    if "vehicles" in target:
+        return [s for s in sysids if s in target["vehicles"]]
+    if not isinstance(groups_of, dict):
+        raise CommandError("a group target needs the flight's groups, which are not known here")
+    members = set(groups_of.get(target["group"], ()))
+    return [s for s in sysids if s in members]
+
+
+def _number(obj, key) -> float:
+    x = obj[key]
+    if not isinstance(x, (int, float)) or isinstance(x, bool) or not math.isfinite(x):
+        raise CommandError(f"{obj['cmd']}: '{key}' must be a finite number, got {json.dumps(x)}")
+    return float(x)
+
+
+def _duration(obj, cmd) -> None:
+    if "duration" in obj:
+        d = _number(obj, "duration")
+        if d < 0:
+            raise CommandError(f"{obj['cmd']}: 'duration' must be >= 0 s, got {d}")
+        cmd["duration"] = d
+
+
+def _count(obj, key, default) -> int:
+    x = obj.get(key, default)
+    if not isinstance(x, int) or isinstance(x, bool) or x < 0:
+        raise CommandError(f"{obj['cmd']}: '{key}' must be a whole number >= 0, got {json.dumps(x)}")
+    return x
+
+
+def _vec3(obj, key) -> list[float]:
+    v = obj[key]
+    if (not isinstance(v, list) or len(v) != 3
+            or not all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in v)):
+        raise CommandError(f"{obj['cmd']}: '{key}' must be 3 finite numbers [m], got {json.dumps(v)}")
+    return [float(x) for x in v]
+
+
+def _inside(p, room, what) -> None:
+    if room is None:
+        return
+    lo, hi = room
+    if np.any(np.asarray(p) < lo) or np.any(np.asarray(p) > hi):
+        raise CommandError(f"{what} {fmt_vec(p)} is outside the room {fmt_vec(lo)} .. {fmt_vec(hi)}")
+
+
+def _traj_inside(tr, room, what) -> None:
+    """Sample the trajectory at ROOM_CHECK_RATE and refuse it if it leaves the room."""
+    if room is None:
+        return
+    n = max(2, int(math.ceil(tr.duration * ROOM_CHECK_RATE)) + 1)
+    ts = np.linspace(tr.t_start, tr.t_end, n)
+    pos = tr.sample(ts).pos
+    bad = np.flatnonzero(((pos < room[0]) | (pos > room[1])).any(axis=1))
+    if len(bad):
+        k = bad[0]
+        raise CommandError(f"{what} leaves the room at t = {ts[k]:.2f} s, position {fmt_vec(pos[k])} "
+                           f"(room {fmt_vec(room[0])} .. {fmt_vec(room[1])})")
+
+
+def _sysid_key(key) -> int:
+    try:
+        s = int(key)
+    except ValueError:
+        s = None
+    if s is None or str(s) != key or not SYSID_RANGE[0] <= s <= SYSID_RANGE[1]:
+        raise CommandError(f"trajectory: key {key!r} of 'trajectories' is not a system id "
+                           f"({SYSID_RANGE[0]}..{SYSID_RANGE[1]})")
+    return s
+
+
+def fmt_vec(p) -> str:
+    return "(" + ", ".join(f"{float(x):.2f}" for x in p) + ")"
+
+
+def _ids(vehicles) -> str:
+    vs = sorted(vehicles)
+    return ", ".join(map(str, vs)) if len(vs) <= 12 else f"{vs[0]}..{vs[-1]} ({len(vs)})"
+
+
+def jsonable(obj):
+    """obj with numpy scalars and arrays as plain JSON values and non-finite floats as
+    null (strict JSON has no NaN)."""
+    if isinstance(obj, dict):
+        return {str(k): jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return jsonable(obj.tolist())
+    if isinstance(obj, np.generic):
+        obj = obj.item()
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
+
+
+def encode(obj) -> bytes:
+    """One reply or request line."""
+    return json.dumps(jsonable(obj), allow_nan=False, separators=(",", ":")).encode() + b"\n"

@@ -1,0 +1,355 @@
+"""The command server: JSON lines over a Unix domain socket, off the 100 Hz path.
+
+The paper's IPC path (section 6.1): an operator, a script or ``microswarm ctl``
+connects to the daemon's socket and writes one JSON object per line; the daemon
+answers every line with one JSON object on one line, ``{"ok": true, ...}`` or
+``{"ok": false, "error": "..."}``, in the order the requests came.  The protocol,
+every request and every error are documented in ``docs/commands.md``; the schema is
+``bridge/operator/schema.py``.
+
+:class:`CommandServer` is polled once per control tick by the supervisor.  Non-blocking
+throughout (``selectors``, ``setblocking(False)``), with bounded line length, bounded
+clients and a bounded amount of work per poll; it never raises into the control loop.
+The reply to a node command lists the targeted vehicles whose flight phase the command
+does not apply in (``bridge/phases.py``, the table the nodes use), so the operator is
+told at once.
+"""
+from __future__ import annotations
+
+import os
+import selectors
+import socket
+import stat
+from pathlib import Path
+
+import numpy as np
+
+from microswarm.bridge.operator.client import default_socket_path
+from microswarm.bridge.operator.schema import (START_TOLERANCE, CommandError, encode, fmt_vec, parse_line,
+                                               plan_command, targeted_vehicles, validate_request)
+from microswarm.bridge.phases import Trigger, applies
+from microswarm.errors import ConfigError
+
+MAX_LINE = 1 << 20           # [bytes] longest request line (an inline trajectory can be long)
+MAX_CLIENTS = 16             # connections served at once; one more is answered with an error and closed
+MAX_READ_PER_POLL = 256 << 10   # [bytes] read per poll over all clients: bounds the work of one tick
+MAX_REQUESTS_PER_POLL = 32   # handled per poll; the rest wait, buffered, for the next tick
+MAX_REPLY_BACKLOG = 4 << 20  # [bytes] unsent replies to one client (it stopped reading): dropped
+# Refused once a shutdown was requested: nothing may start a new flight phase.
+REFUSED_WHILE_SHUTTING_DOWN = ("arm", "takeoff", "goto", "hold", "trajectory", "plan")
+
+
+class _Client:
+    __slots__ = ("sock", "inbuf", "outbuf", "eof", "closing")
+
+    def __init__(self, sock):
+        self.sock = sock
+        self.inbuf = bytearray()
+        self.outbuf = bytearray()
+        self.eof = False             # the client has shut its side: serve the lines it sent, then close
+        self.closing = False         # close once outbuf is sent
+
+
+class CommandServer:
+    """A non-blocking Unix domain socket server of JSON-line requests.
+
+    ``poll(supervisor)`` is called once per control tick: it accepts connections, reads
+    what has arrived, answers every complete request line and returns the validated
+    node commands in the order they came.  It never blocks and never raises.
+
+    path: the socket's path (default :func:`default_socket_path`); a stale socket file
+    there is replaced, a live one (another daemon) or any other file is a ConfigError.
+    room_min, room_max: the room's corners, world ENU [m], to refuse positions outside it.
+    The socket is made readable and writable by its owner only.
+    """
+
+    def __init__(self, path: str | Path | None = None, room_min=None, room_max=None):
+        self.path = Path(path) if path is not None else default_socket_path()
+        self.room_min = tuple(room_min) if room_min is not None else None
+        self.room_max = tuple(room_max) if room_max is not None else None
+        self.shutdown_requested = False
+        self.requests = 0            # answered, ok or not
+        self.refused = 0
+        self.internal_errors = 0     # bugs caught so that the control loop goes on
+        self.last_internal_error: str | None = None
+        self._clients: dict[int, _Client] = {}
+        self._layout: dict[str, list[int]] | None = None
+        self._sel = selectors.DefaultSelector()
+        self._sock = self._bind(self.path)
+        self._sel.register(self._sock, selectors.EVENT_READ, None)
+        self._closed = False
+
+    @staticmethod
+    def _bind(path: Path) -> socket.socket:
+        if len(os.fsencode(path)) > 107:
+            raise ConfigError(str(path), None, "socket path longer than 107 bytes (the Unix socket limit); "
+                              "use a shorter --socket path")
+        if path.exists() or path.is_symlink():
+            if not stat.S_ISSOCK(path.lstat().st_mode):
+                raise ConfigError(str(path), None, "exists and is not a socket; use another --socket path")
+            probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+            probe.settimeout(0.2)
+            try:
+                probe.connect(str(path))
+            except OSError:
+                path.unlink()                  # stale: left by a daemon that did not close it
+            else:
+                raise ConfigError(str(path), None, "another daemon is listening on this socket; "
+                                  "stop it or use another --socket path")
+            finally:
+                probe.close()
+        sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        try:
+            sock.bind(str(path))
+            os.chmod(path, 0o600)
+            sock.listen(MAX_CLIENTS)
+        except OSError as e:
+            sock.close()
+            raise ConfigError(str(path), None, f"cannot listen: {e.strerror or e}") from None
+        sock.setblocking(False)
+        return sock
+
+    def __enter__(self) -> "CommandServer":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        """Close every connection and the socket, and remove the socket file."""
+        if self._closed:
+            return
+        self._closed = True
+        for c in list(self._clients.values()):
+            self._drop(c)
+        self._sel.unregister(self._sock)
+        self._sock.close()
+        self._sel.close()
+        try:
+            self.path.unlink()
+        except FileNotFoundError:
+            pass
+
+    @property
+    def clients(self) -> int:
+        return len(self._clients)
+
+    # --- one poll -----------------------------------------------------------------------
+    def poll(self, supervisor) -> list[dict]:
+        """Serve what has arrived; returns the node commands to apply this tick.  Never
+        blocks, never raises (an unexpected error is counted in ``internal_errors``)."""
+        if self._closed:
+            return []
+        commands: list[dict] = []
+        try:
+            budget = [MAX_READ_PER_POLL, MAX_REQUESTS_PER_POLL]
+            for key, mask in self._sel.select(0):
+                if key.data is None:
+                    self._accept()
+                    continue
+                c = key.data
+                if mask & selectors.EVENT_WRITE:
+                    self._flush(c)
+                if mask & selectors.EVENT_READ and c.sock.fileno() >= 0 and not (c.closing or c.eof):
+                    self._read(c, budget)
+            # lines already buffered (a burst, or the budget of earlier ticks) are served too
+            for c in list(self._clients.values()):
+                self._serve(c, supervisor, commands, budget)
+        except Exception as e:   # the 100 Hz loop must go on whatever a client sends or a bug does
+            self.internal_errors += 1
+            self.last_internal_error = f"{type(e).__name__}: {e}"
+        return commands
+
+    def _accept(self) -> None:
+        while True:
+            try:
+                sock, _ = self._sock.accept()
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:
+                return
+            sock.setblocking(False)
+            c = _Client(sock)
+            if len(self._clients) >= MAX_CLIENTS:
+                try:
+                    sock.send(encode({"ok": False, "error": f"too many clients (at most {MAX_CLIENTS})"}))
+                except OSError:
+                    pass
+                sock.close()
+                continue
+            self._clients[sock.fileno()] = c
+            self._sel.register(sock, selectors.EVENT_READ, c)
+
+    def _read(self, c: _Client, budget) -> None:
+        while budget[0] > 0:
+            try:
+                data = c.sock.recv(min(65536, budget[0]))
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:
+                self._drop(c)
+                return
+            if not data:            # the client shut its side; its complete lines are still served
+                c.eof = True
+                return
+            budget[0] -= len(data)
+            c.inbuf += data
+            if b"\n" not in data and len(c.inbuf) > MAX_LINE:
+                self._reply(c, {"ok": False, "error": f"request line longer than {MAX_LINE} bytes"})
+                c.inbuf.clear()
+                c.closing = True
+                self._flush(c)
+                return
+
+    def _serve(self, c: _Client, supervisor, commands: list, budget) -> None:
+        while budget[1] > 0 and not c.closing and c.sock.fileno() >= 0:
+            nl = c.inbuf.find(b"\n")
+            if nl < 0:
+                if c.eof:           # a partial last line goes with the client
+                    c.inbuf.clear()
+                    c.closing = True
+                    self._flush(c)
+                return
+            line = bytes(c.inbuf[:nl]).strip()
+            del c.inbuf[:nl + 1]
+            if not line:
+                continue
+            budget[1] -= 1
+            reply = self._handle(line, supervisor, commands)
+            self._reply(c, reply)
+
+    def _handle(self, line: bytes, supervisor, commands: list) -> dict:
+        """One request line -> its reply; a node command is appended to commands."""
+        self.requests += 1
+        rid = None
+        try:
+            obj = parse_line(line)
+            rid = obj.get("id") if isinstance(obj.get("id"), (str, int, float)) else None
+            reply = self._execute(obj, supervisor, commands)
+        except CommandError as e:
+            self.refused += 1
+            reply = {"ok": False, "error": str(e)}
+        except Exception as e:   # a bug must not stop the flight: say so to the client and count it
+            self.internal_errors += 1
+            self.last_internal_error = f"{type(e).__name__}: {e}"
+            reply = {"ok": False, "error": f"internal error in the daemon: {self.last_internal_error}"}
+        if rid is not None:
+            reply["id"] = rid
+        return reply
+
+    def _execute(self, obj: dict, supervisor, commands: list) -> dict:
+        states = dict(supervisor.states())
+        layout = self._groups(supervisor)
+        req = validate_request(obj, self.room_min, self.room_max, vehicles=set(states), groups=layout)
+        if self.shutdown_requested and req.kind in REFUSED_WHILE_SHUTTING_DOWN:
+            raise CommandError(f"{req.kind}: refused, the flight is shutting down (land, disarm and estop "
+                               "are still accepted)")
+        if req.kind == "ping":
+            return {"ok": True, "cmd": "ping", "t": getattr(supervisor, "t", None)}
+        if req.kind == "status":
+            st = supervisor.status().as_dict()
+            events = st.get("events", [])
+            st["events_total"] = len(events)
+            st["events"] = events[len(events) - req.args["events"]:] if req.args["events"] else []
+            st["shutdown_requested"] = self.shutdown_requested
+            return {"ok": True, "cmd": "status", "status": st}
+        if req.kind == "shutdown":
+            scenario = getattr(supervisor, "scenario", None)
+            request = getattr(scenario, "request_shutdown", None)
+            if request is None:
+                raise CommandError("shutdown: this flight has no scenario that ends on request; "
+                                   "land the vehicles and stop the daemon")
+            request()
+            self.shutdown_requested = True
+            return {"ok": True, "cmd": "shutdown", "ending": "landing every vehicle, then the flight ends"}
+        if req.kind == "plan":
+            cmd = plan_command(req.args["path"], req.args["target"], vehicles=set(states), groups_of=layout,
+                               room_min=self.room_min, room_max=self.room_max)
+        else:
+            cmd = req.command
+        if cmd["cmd"] == "trajectory":
+            self._check_start(cmd, supervisor, states, layout)
+        targeted = targeted_vehicles(cmd["target"], sorted(states), set(states), layout)
+        commands.append(cmd)
+        reply = {"ok": True, "cmd": req.kind, "vehicles": targeted}
+        trigger = Trigger(cmd["cmd"])
+        ignored = {str(s): states[s] for s in targeted if not applies(states[s], trigger)}
+        if ignored:
+            reply["ignored"] = ignored
+        return reply
+
+    def _groups(self, supervisor) -> dict[str, list[int]]:
+        """{group: [sysid, ...]} of the flight, read once (the layout does not change):
+        from the in-process supervisor's ``nodes``, the process supervisor's ``groups``
+        ({group: [VehicleSpec]}), or else a status snapshot (kept only once it covers
+        every vehicle: a node process reports its group only after its first tick)."""
+        if self._layout is not None:
+            return self._layout
+        nodes = getattr(supervisor, "nodes", None)
+        groups = getattr(supervisor, "groups", None)
+        if nodes:
+            self._layout = {n.name: [v.sysid for v in n.vehicles] for n in nodes}
+        elif isinstance(groups, dict) and groups and all(hasattr(v, "sysid") for vs in groups.values() for v in vs):
+            self._layout = {g: [v.sysid for v in vs] for g, vs in groups.items()}
+        else:
+            layout: dict[str, list[int]] = {}
+            for v in supervisor.status().vehicles:
+                layout.setdefault(v.group, []).append(v.sysid)
+            if sum(map(len, layout.values())) < len(supervisor.states()):
+                return layout
+            self._layout = layout
+        return self._layout
+
+    @staticmethod
+    def _check_start(cmd: dict, supervisor, states, layout) -> None:
+        """Refuse a trajectory that starts far from a flying vehicle (a reference jump)."""
+        if not cmd.get("relative", True):
+            return
+        pos = {v.sysid: v.pos for v in supervisor.status().vehicles}
+        for s in targeted_vehicles(cmd["target"], sorted(states), set(states), layout):
+            if not applies(states[s], Trigger.TRAJECTORY) or pos.get(s) is None:
+                continue
+            tr = cmd["trajectories"][str(s)] if "trajectories" in cmd else cmd["trajectory"]
+            start = np.asarray(tr.sample(tr.t_start).pos)
+            gap = float(np.linalg.norm(start - np.asarray(pos[s])))
+            if gap > START_TOLERANCE:
+                raise CommandError(f"{cmd['cmd']}: vehicle {s} is {gap:.2f} m from the trajectory's start "
+                                   f"{fmt_vec(start)} (at most {START_TOLERANCE} m); goto the start first")
+
+    # --- output -------------------------------------------------------------------------
+    def _reply(self, c: _Client, reply: dict) -> None:
+        c.outbuf += encode(reply)
+        if len(c.outbuf) > MAX_REPLY_BACKLOG:
+            self._drop(c)
+            return
+        self._flush(c)
+
+    def _flush(self, c: _Client) -> None:
+        while c.outbuf:
+            try:
+                n = c.sock.send(c.outbuf)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError:
+                self._drop(c)
+                return
+            del c.outbuf[:n]
+        if c.sock.fileno() < 0:
+            return
+        if not c.outbuf and c.closing:
+            self._drop(c)
+            return
+        want = (selectors.EVENT_READ if not c.eof else 0) | (selectors.EVENT_WRITE if c.outbuf else 0)
+        # an idle client at EOF stays registered for reading (it then reads as ready: cheap)
+        self._sel.modify(c.sock, want or selectors.EVENT_READ, c)
+
+    def _drop(self, c: _Client) -> None:
+        fd = c.sock.fileno()
+        if fd < 0:
+            return
+        self._clients.pop(fd, None)
+        try:
+            self._sel.unregister(c.sock)
+        except (KeyError, ValueError):
+            pass
+        c.sock.close()
