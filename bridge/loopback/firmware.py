@@ -1,4 +1,4 @@
-"""cffi binding of the C firmware's host fleet (``firmware_c/hal/host/sim_api.h``).
+"""cffi binding of the C firmware's host fleet (``firmware_c/app/sim_api.h``).
 
 The loopback plant steps the real firmware through this module: ``FirmwareFleet``
 loads ``firmware_c/build/host/libmsfw.so`` in cffi ABI mode, declares the contract
@@ -7,7 +7,7 @@ header's text with ``ffi.cdef`` and passes numpy float32 buffers to C without co
 boundary where they become float32. Frames: body FLU, world ENU; SI units.
 
 ``core()`` exposes single steps of the estimator, attitude controller and mixer
-(``hal/host/core_api.h``) for reference tests.
+(``app/core_api.h``) for reference tests.
 """
 from __future__ import annotations
 
@@ -20,8 +20,8 @@ from microswarm.cbinding import LazyLibrary, declarations
 
 _FW_DIR = Path(__file__).resolve().parents[2] / "firmware_c"
 LIBRARY = _FW_DIR / "build" / "host" / "libmsfw.so"
-_SIM_API = _FW_DIR / "hal" / "host" / "sim_api.h"
-_CORE_API = _FW_DIR / "hal" / "host" / "core_api.h"
+_SIM_API = _FW_DIR / "app" / "sim_api.h"
+_CORE_API = _FW_DIR / "app" / "core_api.h"
 
 STATES = ("disarmed", "armed", "flying", "failsafe", "terminated")  # fw_state 0..4
 

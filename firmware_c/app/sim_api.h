@@ -1,5 +1,5 @@
 /*
- * Host (loopback) HAL: a fleet of vehicles stepped together, for the cffi binding.
+ * Host (loopback) app: a fleet of vehicles stepped together, for the cffi binding.
  *
  * This header is parsed by cffi's cdef as well as by the C compiler, so it holds
  * plain declarations only: no macros, no includes besides the two below.

@@ -1,5 +1,5 @@
 /*
- * Host (loopback) HAL: implements sim_api.h over an array of vehicle_t in memory the
+ * Host (loopback) app: the host fleet, implements sim_api.h over an array of vehicle_t in memory the
  * caller owns. The fleet's header records n, so a bad index is refused, not followed.
  */
 #include "sim_api.h"

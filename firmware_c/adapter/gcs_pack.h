@@ -3,7 +3,8 @@
  * the same way the firmware's adapter packs (no mavlink channel globals). */
 #ifndef GCS_PACK_H
 #define GCS_PACK_H
-#include "vehicle.h"
+#include <stdint.h>
+#include <common/mavlink.h>
 #include <string.h>
 
 static inline int gcs_pack(mavlink_status_t *st, uint32_t id, const void *p, uint8_t len, uint8_t min_len,
