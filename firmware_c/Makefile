@@ -1,9 +1,11 @@
 # microswarm firmware: host fleet library, C unit tests, Cortex-M3 images, benches.
 #   make host    build/host/libmsfw.so (the loopback fleet, app/sim_api.h + app/core_api.h)
-#   make test    layer check, C unit tests under ASan/UBSan
+#   make test    layer check, README check, C unit tests under ASan/UBSan
 #   make cm3     Cortex-M3 product image (64 KiB flash / 20 KiB RAM) and the qemu bench image
 #   make bench   build/host/bench_host (for callgrind, tools/bench/firmware_cost.py)
 #   make layers  fails when a layer includes what it must not (README "Layers")
+#   make readme  regenerates README's parameter table from microswarm/onboard.toml
+#                (make test runs readme-check: fails when it is stale)
 # Everything generated goes to build/ (generated headers to build/gen/).
 
 PYTHON ?= ../.venv/bin/python
@@ -27,10 +29,10 @@ CORE_SRC := $(wildcard core/*.c)
 ADAPTER_SRC := $(wildcard adapter/*.c)
 VEHICLE_SRC := $(CORE_SRC) $(ADAPTER_SRC) app/vehicle.c
 HOST_SRC := app/host_fleet.c app/host_core_api.c
-GEN := $(G)/airframe_gen.h $(B)/mavlink/common/mavlink.h
+GEN := $(G)/airframe_gen.h $(G)/onboard_gen.h $(B)/mavlink/common/mavlink.h
 HDRS := $(wildcard core/*.h adapter/*.h app/*.h) $(GEN)
 
-.PHONY: all host test cm3 bench gen layers clean
+.PHONY: all host test cm3 bench gen layers readme readme-check clean
 all: host test cm3 bench
 
 gen: $(GEN)
@@ -38,6 +40,18 @@ gen: $(GEN)
 $(G)/airframe_gen.h: ../microswarm/airframe.py ../microswarm/airframes/micro75.toml
 	@mkdir -p $(G)
 	$(PYTHON) -m microswarm.airframe $@
+
+# rates, states and the parameter table (microswarm/onboard.toml)
+$(G)/onboard_gen.h: ../microswarm/onboard.py ../microswarm/onboard.toml
+	@mkdir -p $(G)
+	$(PYTHON) -m microswarm.onboard header $@
+
+# README's parameter table, between its onboard-params markers
+readme:
+	$(PYTHON) -m microswarm.onboard readme README.md
+
+readme-check:
+	$(PYTHON) -m microswarm.onboard readme README.md --check
 
 $(B)/mavlink/common/mavlink.h:
 	@mkdir -p $(B)/mavlink
@@ -67,9 +81,9 @@ $(B)/host/bench_host: $(VEHICLE_SRC) $(BENCH_SRC) bench/bench_host.c $(HDRS) $(B
 
 # ---- unit tests ----
 SAN := -O1 -g -fsanitize=address,undefined -fno-sanitize-recover=all -fno-omit-frame-pointer
-TESTS := test_math test_mixer test_failsafe test_mavlink
+TESTS := test_math test_mixer test_failsafe test_params test_mavlink
 
-test: layers $(addprefix $(B)/test/,$(TESTS))
+test: layers readme-check $(addprefix $(B)/test/,$(TESTS))
 	@set -e; for t in $(addprefix $(B)/test/,$(TESTS)); do echo "== $$t"; $$t; done
 
 $(B)/test/%: tests/%.c tests/unit.h $(VEHICLE_SRC) $(HDRS)

@@ -9,11 +9,20 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from microswarm.airframe import GRAVITY, load_airframe
+from microswarm.onboard import ONBOARD
 
 fw = pytest.importorskip("microswarm.bridge.loopback.firmware")
 
 AF = load_airframe()
-DT = 1.0 / 600
+DT = ONBOARD.tick_dt
+
+
+def est_gains(kp, ki, gate, k_yaw, ki_yaw, k_tilt=0.0, acc_mocap=1.0):
+    """Estimator parameters by name (the binding takes overrides of the firmware's
+    defaults); k_tilt = 0 and acc_mocap = 1 unless given: yaw-only mocap correction,
+    accelerometer always trusted."""
+    return {"EST_KP": kp, "EST_KI": ki, "EST_ACC_GATE": gate, "EST_K_YAW": k_yaw,
+            "EST_KI_YAW": ki_yaw, "EST_K_TILT": k_tilt, "EST_ACC_MOCAP": acc_mocap}
 
 
 @pytest.fixture(scope="module")
@@ -200,7 +209,9 @@ def qmul(a, b):
 
 
 def ref_estimator(q, b, init, gains, gyro, accel, q_mocap, dt, mocap_age=1e9):
-    kp, ki, gate, k_yaw, ki_yaw, k_tilt, acc_mocap = (list(gains) + [0.0, 1.0])[:7] if len(gains) == 5 else gains
+    g = {**ONBOARD.defaults(AF), **gains}
+    kp, ki, gate, k_yaw, ki_yaw, k_tilt, acc_mocap = (g[k] for k in (
+        "EST_KP", "EST_KI", "EST_ACC_GATE", "EST_K_YAW", "EST_KI_YAW", "EST_K_TILT", "EST_ACC_MOCAP"))
     n = np.linalg.norm(accel)
     wa = float(np.clip(1 - abs(n - GRAVITY) / (gate * GRAVITY), 0, 1))
     if mocap_age < 0.5:        # fresh mocap: the accelerometer is trusted less
@@ -242,7 +253,7 @@ def same_rotation(q1, q2, atol):
 def test_estimator_matches_reference_over_random_sequence(core):
     # GIVEN random rates, specific forces in and outside the gate, sporadic mocap samples
     rng = np.random.default_rng(5)
-    gains = np.array([1.0, 0.05, 0.15, 0.1, 0.01, 0.2, 0.1])
+    gains = est_gains(1.0, 0.05, 0.15, 0.1, 0.01, 0.2, 0.1)
     for trial in range(20):
         q_c = q_r = rand_q(rng)
         b_c = b_r = rng.normal(0, 0.02, 3)
@@ -264,7 +275,7 @@ def test_estimator_matches_reference_over_random_sequence(core):
 
 def test_estimator_gate_ignores_accel_far_from_g(core):
     # GIVEN a level estimate and an accel reading of 2 g pointing sideways
-    q, b, _, _ = core.estimator_step([1, 0, 0, 0], np.zeros(3), True, [1, 0.05, 0.15, 0.1, 0.01],
+    q, b, _, _ = core.estimator_step([1, 0, 0, 0], np.zeros(3), True, est_gains(1, 0.05, 0.15, 0.1, 0.01),
                                      np.zeros(3), [2 * GRAVITY, 0, 0])
     # THEN nothing moves
     np.testing.assert_allclose(q, [1, 0, 0, 0], atol=1e-7)
@@ -276,7 +287,7 @@ def test_estimator_mocap_correction_is_about_world_z_only(core):
     rng = np.random.default_rng(6)
     q0 = to_q(Rotation.from_euler("ZYX", [0.3, 0.2, -0.1]))
     qm = to_q(Rotation.from_euler("ZYX", [1.0, -0.3, 0.4]))
-    q1, _, _, _ = core.estimator_step(q0, np.zeros(3), True, [0, 0, 0.15, 0.5, 0],
+    q1, _, _, _ = core.estimator_step(q0, np.zeros(3), True, est_gains(0, 0, 0.15, 0.5, 0),
                                       np.zeros(3), [0, 0, 0], qm)
     # THEN the body's a3 in the world (the tilt) is unchanged and the yaw moved towards 1.0
     np.testing.assert_allclose(R(q1)[2], R(q0)[2], atol=1e-6)
@@ -290,7 +301,7 @@ def test_estimator_mocap_tilt_correction_turns_b3_not_yaw(core):
     # WHEN one mocap sample arrives with k_tilt = 0.25 and no yaw gain,
     q0 = to_q(Rotation.from_euler("ZYX", [0.7, 0.0, np.radians(20)]))
     qm = to_q(Rotation.from_euler("ZYX", [0.7, 0.0, 0.0]))
-    q1, _, _, _ = core.estimator_step(q0, np.zeros(3), True, [0, 0, 0.15, 0.0, 0, 0.25, 1.0],
+    q1, _, _, _ = core.estimator_step(q0, np.zeros(3), True, est_gains(0, 0, 0.15, 0.0, 0, 0.25, 1.0),
                                       np.zeros(3), [0, 0, 0], qm)
     # THEN the tilt is 15 deg (a quarter removed) and the heading of b1 is unchanged
     tilt = np.degrees(np.arccos(R(q1)[2, 2]))
@@ -304,7 +315,7 @@ def test_estimator_trusts_accel_less_while_mocap_is_fresh(core):
     # WHEN mocap is fresh (age 0.1 s, acc_mocap = 0) THEN the accel moves nothing,
     # and WHEN it is stale (0.6 s) THEN the estimate tilts towards the reading.
     a = GRAVITY * np.array([np.sin(np.radians(10)), 0, np.cos(np.radians(10))])
-    g = [1.0, 0.0, 0.15, 0.0, 0.0, 0.0, 0.0]
+    g = est_gains(1.0, 0.0, 0.15, 0.0, 0.0, 0.0, 0.0)
     fresh, _, _, _ = core.estimator_step([1, 0, 0, 0], np.zeros(3), True, g, np.zeros(3), a, None, DT, 0.1)
     stale, _, _, _ = core.estimator_step([1, 0, 0, 0], np.zeros(3), True, g, np.zeros(3), a, None, DT, 0.6)
     np.testing.assert_allclose(fresh, [1, 0, 0, 0], atol=1e-7)
@@ -315,6 +326,6 @@ def test_estimator_learns_gyro_bias_at_rest(core):
     bias = np.array([0.02, -0.03, 0.0])
     q, b, init = np.array([1.0, 0, 0, 0]), np.zeros(3), True
     for _ in range(600 * 60):
-        q, b, init, _ = core.estimator_step(q, b, init, [1.0, 0.05, 0.15, 0.1, 0.01], bias,
+        q, b, init, _ = core.estimator_step(q, b, init, est_gains(1.0, 0.05, 0.15, 0.1, 0.01), bias,
                                             [0, 0, GRAVITY])
     np.testing.assert_allclose(b[:2], bias[:2], atol=2e-3)

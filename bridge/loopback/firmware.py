@@ -17,13 +17,14 @@ import numpy as np
 from cffi import FFI
 
 from microswarm.cbinding import LazyLibrary, declarations
+from microswarm.onboard import ONBOARD
 
 _FW_DIR = Path(__file__).resolve().parents[2] / "firmware_c"
 LIBRARY = _FW_DIR / "build" / "host" / "libmsfw.so"
 _SIM_API = _FW_DIR / "app" / "sim_api.h"
 _CORE_API = _FW_DIR / "app" / "core_api.h"
 
-STATES = ("disarmed", "armed", "flying", "failsafe", "terminated")  # fw_state 0..4
+STATES = ONBOARD.state_names  # fw_state 0..4, from microswarm/onboard.toml
 
 
 class FirmwareNotBuilt(RuntimeError):
@@ -128,30 +129,56 @@ class _Core:
 
     def __init__(self):
         self._lib = _load()
+        self._table = None          # param_table(), read on first use
+        self._index: dict[str, int] = {}
 
     @staticmethod
     def _ptr(a):
         # a typed from_buffer keeps the array alive as long as the cdata (a cast would not)
         return _ffi.from_buffer("float[]", a)
 
-    def estimator_step(self, q, bias, initialised, gains, gyro, accel, q_mocap=None, dt=1.0 / 600,
+    def param_table(self) -> list[dict]:
+        """The firmware's parameter table in index order (core/params.c as compiled).
+
+        Each entry: name, writable, default, min, max (for a read-only one min = max =
+        its value), float32 values as Python floats.
+        """
+        out = []
+        d, lo, hi = (_ffi.new("float *") for _ in range(3))
+        for i in range(self._lib.fwc_param_count()):
+            writable = bool(self._lib.fwc_param_info(i, d, lo, hi))
+            out.append({"name": _ffi.string(self._lib.fwc_param_name(i)).decode(), "writable": writable,
+                        "default": d[0], "min": lo[0], "max": hi[0]})
+        return out
+
+    def estimator_step(self, q, bias, initialised, gains, gyro, accel, q_mocap=None, dt=ONBOARD.tick_dt,
                        mocap_age=1e9):
         """Returns (q, bias, initialised, rates) after one tick; inputs are not modified.
 
-        gains: [kp, ki, acc_gate, k_yaw, ki_yaw, k_tilt, acc_mocap]; given the first five
-        only, k_tilt = 0 and acc_mocap = 1 (yaw-only mocap correction, accel always trusted).
+        gains: parameter values by name overriding the firmware's defaults, e.g.
+        ``{"EST_KP": 1.0, "EST_K_TILT": 0.0}`` (``None`` or ``{}``: the defaults of
+        microswarm/onboard.toml, as a vehicle boots). The C side fills the estimator's gains
+        from these parameters exactly as the vehicle does. A value outside its range raises
+        ValueError, an unknown name KeyError.
         mocap_age [s]: time since the last mocap attitude before this tick.
         """
+        if self._table is None:
+            self._table = self.param_table()
+            self._index = {p["name"]: i for i, p in enumerate(self._table)}
+        values = np.array([p["default"] for p in self._table], np.float32)
+        for name, v in (gains or {}).items():
+            values[self._index[name]] = v
         q = _f32(q, 4).copy(); b = _f32(bias, 3).copy()
         flag = _ffi.new("int *", int(initialised))
         age = _ffi.new("float *", float(mocap_age))
         rates = np.zeros(3, np.float32)
-        if len(gains) == 5:
-            gains = [*gains, 0.0, 1.0]
-        g, gy, ac = _f32(gains, 7), _f32(gyro, 3), _f32(accel, 3)
+        gy, ac = _f32(gyro, 3), _f32(accel, 3)
         qm = _ffi.NULL if q_mocap is None else self._ptr(_f32(q_mocap, 4))
-        self._lib.fwc_estimator_step(self._ptr(q), self._ptr(b), flag, age, self._ptr(g), self._ptr(gy),
-                                     self._ptr(ac), qm, float(dt), self._ptr(rates))
+        refused = self._lib.fwc_estimator_step(self._ptr(q), self._ptr(b), flag, age, self._ptr(values),
+                                               self._ptr(gy), self._ptr(ac), qm, float(dt), self._ptr(rates))
+        if refused >= 0:
+            p = self._table[refused]
+            raise ValueError(f"{p['name']} = {values[refused]} refused: outside [{p['min']}, {p['max']}] or not finite")
         return q, b, bool(flag[0]), rates
 
     def att_ctrl(self, q, w, q_des, w_des, kr, kw, rate_only=False):

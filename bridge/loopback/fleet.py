@@ -16,8 +16,9 @@ from microswarm.airframe import Airframe
 from microswarm.bridge.loopback.firmware import FirmwareFleet
 from microswarm.bridge.loopback.plant import Plant
 from microswarm.bridge.loopback.sensors import Imu, MocapModel
+from microswarm.onboard import ONBOARD
 
-FW_RATE_HZ = 600.0  # the firmware's tick rate (paper 3.3), the plant's integration rate
+FW_RATE_HZ = float(ONBOARD.tick_hz)  # the firmware's tick rate (paper 3.3), the plant's integration rate
 
 
 class LoopbackFleet:

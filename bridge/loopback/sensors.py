@@ -14,9 +14,10 @@ import numpy as np
 
 from microswarm.airframe import Airframe
 from microswarm.bridge.loopback.plant import Plant
+from microswarm.onboard import ONBOARD
 from microswarm.rotations import exp_so3, rot_to_quat
 
-IMU_RATE_HZ = 600.0    # firmware tick (paper 3.3)
+IMU_RATE_HZ = float(ONBOARD.tick_hz)    # firmware tick (paper 3.3), microswarm/onboard.toml
 MOCAP_RATE_HZ = 100.0  # Vicon rate of the paper (sect. 3.3)
 
 _DEG = math.pi / 180.0

@@ -2,18 +2,27 @@
 #include "estimator.h"
 #include "att_ctrl.h"
 #include "mixer.h"
+#include "params.h"
 
 static quat_t qa(const float *a) { quat_t q; q.w = a[0]; q.x = a[1]; q.y = a[2]; q.z = a[3]; return q; }
 static vec3_t va(const float *a) { return v3(a[0], a[1], a[2]); }
 static void put3(float *d, vec3_t v) { d[0] = v.x; d[1] = v.y; d[2] = v.z; }
 
-void fwc_estimator_step(float *q, float *bias, int *initialised, float *mocap_age, const float *gains,
-                        const float *gyro, const float *accel, const float *q_mocap,
-                        float dt, float *rates_out)
+int fwc_estimator_step(float *q, float *bias, int *initialised, float *mocap_age, const float *params,
+                       const float *gyro, const float *accel, const float *q_mocap,
+                       float dt, float *rates_out)
 {
+    fw_params_t p;
     estimator_t s;
     estimator_in_t in;
     estimator_out_t out;
+    int i;
+    params_defaults(&p);
+    for (i = 0; i < params_count(); i++) {
+        if (params_writable(i) && params_set(&p, i, params[i]) != 0) {
+            return i;
+        }
+    }
     s.q = qa(q);
     s.bias = va(bias);
     s.initialised = *initialised;
@@ -23,19 +32,14 @@ void fwc_estimator_step(float *q, float *bias, int *initialised, float *mocap_ag
     in.has_mocap = q_mocap != 0;
     in.q_mocap = q_mocap ? qa(q_mocap) : q_identity();
     in.dt = dt;
-    in.gains.kp = gains[0];
-    in.gains.ki = gains[1];
-    in.gains.acc_gate = gains[2];
-    in.gains.k_yaw = gains[3];
-    in.gains.ki_yaw = gains[4];
-    in.gains.k_tilt = gains[5];
-    in.gains.acc_mocap = gains[6];
+    in.gains = p.est;
     estimator_step(&s, &in, &out);
     q[0] = s.q.w; q[1] = s.q.x; q[2] = s.q.y; q[3] = s.q.z;
     put3(bias, s.bias);
     *initialised = s.initialised;
     *mocap_age = s.mocap_age;
     put3(rates_out, out.rates);
+    return -1;
 }
 
 void fwc_att_ctrl(const float *q, const float *w, const float *q_des, const float *w_des,
@@ -71,4 +75,16 @@ int fwc_mixer(float thrust, const float *moments, float *rotor_speed)
         rotor_speed[i] = out.rotor_speed[i];
     }
     return out.clipped;
+}
+
+int fwc_param_count(void) { return params_count(); }
+
+const char *fwc_param_name(int index) { return params_name(index); }
+
+int fwc_param_info(int index, float *def, float *lo, float *hi)
+{
+    *def = params_default(index);
+    *lo = params_min(index);
+    *hi = params_max(index);
+    return params_writable(index);
 }

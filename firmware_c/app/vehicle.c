@@ -56,13 +56,7 @@ void vehicle_step(vehicle_t *self, const vehicle_in_t *in, vehicle_out_t *out)
     ei.has_mocap = inbox.has_mocap;
     ei.q_mocap = inbox.q_mocap;
     ei.dt = FW_DT;
-    ei.gains.kp = p->est_kp;
-    ei.gains.ki = p->est_ki;
-    ei.gains.acc_gate = p->est_acc_gate;
-    ei.gains.k_yaw = p->est_k_yaw;
-    ei.gains.ki_yaw = p->est_ki_yaw;
-    ei.gains.k_tilt = p->est_k_tilt;
-    ei.gains.acc_mocap = p->est_acc_mocap;
+    ei.gains = p->est;
     estimator_step(&self->est, &ei, &self->est_out);
 
     fi.arm = inbox.arm;
@@ -95,8 +89,7 @@ void vehicle_step(vehicle_t *self, const vehicle_in_t *in, vehicle_out_t *out)
         }
         ai.q = self->est_out.q;
         ai.w = self->est_out.rates;
-        ai.gains.kr = v3(p->att_kr[0], p->att_kr[1], p->att_kr[2]);
-        ai.gains.kw = v3(p->att_kw[0], p->att_kw[1], p->att_kw[2]);
+        ai.gains = p->att;
         att_ctrl_step(&self->att, &ai, &ao);
 
         mi.thrust = thrust_norm * AIRFRAME_MAX_THRUST_N;

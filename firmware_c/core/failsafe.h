@@ -14,14 +14,10 @@
 #ifndef FAILSAFE_H
 #define FAILSAFE_H
 #include <stdint.h>
+#include "onboard_gen.h"
 
-typedef enum {
-    FW_STATE_DISARMED = 0,
-    FW_STATE_ARMED = 1,
-    FW_STATE_FLYING = 2,
-    FW_STATE_FAILSAFE = 3,
-    FW_STATE_TERMINATED = 4
-} fw_state_t;
+/* fw_state_t (FW_STATE_DISARMED .. FW_STATE_TERMINATED) is generated from
+ * microswarm/onboard.toml, the one list of states the base station reads too */
 
 typedef struct {
     fw_state_t state;

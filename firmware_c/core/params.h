@@ -1,17 +1,17 @@
-/* Parameters writable over MAVLink (PARAM_SET), with their defaults from the airframe. */
+/*
+ * Parameters writable over MAVLink (PARAM_SET). Names, defaults, ranges and the order of
+ * the table are declared in microswarm/onboard.toml (generated onboard_gen.h); every float
+ * of fw_params_t is one read-write parameter there (params.c checks the count).
+ * The gains are stored as the step functions take them, so the app hands them over whole.
+ */
 #ifndef PARAMS_H
 #define PARAMS_H
+#include "att_ctrl.h"
+#include "estimator.h"
 
 typedef struct {
-    float att_kr[3];          /* K_R of eq. 6 [N m/rad] */
-    float att_kw[3];          /* K_omega of eq. 6 [N m s/rad] */
-    float est_kp;             /* Mahony kp [rad/s] */
-    float est_ki;             /* Mahony ki [rad/s^2] */
-    float est_acc_gate;       /* relative |a| error where the accel weight reaches 0 */
-    float est_k_yaw;          /* mocap yaw correction per sample, 0..1 */
-    float est_ki_yaw;         /* mocap yaw bias gain per sample */
-    float est_k_tilt;         /* mocap tilt correction per sample, 0..1 */
-    float est_acc_mocap;      /* accel weight factor while mocap is fresh, 0..1 */
+    att_ctrl_gains_t att;     /* K_R [N m/rad], K_omega [N m s/rad] of eq. 6 */
+    estimator_gains_t est;    /* Mahony and mocap correction gains, estimator.h */
     float fs_thrust;          /* failsafe normalised thrust (descends: below hover) */
     float fs_sp_timeout;      /* [s] FLYING -> FAILSAFE without setpoints */
     float fs_disarm_timeout;  /* [s] FAILSAFE -> DISARMED, since the last setpoint */
@@ -20,6 +20,7 @@ typedef struct {
     float tel_sys_hz;         /* [Hz] SYS_STATUS rate, 0 = off */
 } fw_params_t;
 
+/* every parameter at its default (the table's) */
 void params_defaults(fw_params_t *p);
 
 /* The table behind PARAM_* messages: index 0..params_count()-1. */
@@ -29,5 +30,10 @@ int params_index(const char *name16);         /* name of up to 16 chars, not 0-t
 float params_get(const fw_params_t *p, int index);
 /* 0 written, -1 read-only, -2 not finite or out of its range */
 int params_set(fw_params_t *p, int index, float value);
+/* the table's entry: 1 if writable; the default; the writable range (the value for read-only) */
+int params_writable(int index);
+float params_default(int index);
+float params_min(int index);
+float params_max(int index);
 
 #endif
