@@ -3,7 +3,8 @@ failsafe, attitude controller eq. 6, mixer, telemetry), and the Cortex-M3 footpr
 
     .venv/bin/python tools/bench/firmware_cost.py [--ticks N]
 
-Builds firmware_c's bench and cm3 targets, then prints:
+Builds firmware_c's bench and cm3 targets (sources in firmware_c/bench/: bench_tick.c is
+the tick, bench_host.c the callgrind driver, cm3_bench_main.c the qemu one), then prints:
 - host instructions per tick, from callgrind (--toggle-collect=bench_tick);
 - cm3 flash and RAM of the product image (arm-none-eabi-size) against 64 / 20 KiB;
 - cm3 instructions per tick under qemu -icount shift=0 against the 120,000-cycle budget
@@ -20,8 +21,10 @@ import sys
 import tempfile
 from pathlib import Path
 
+from microswarm.onboard import ONBOARD
+
 FW = Path(__file__).resolve().parents[2] / "firmware_c"
-BUDGET_CYCLES = 72_000_000 // 600
+BUDGET_CYCLES = 72_000_000 // ONBOARD.tick_hz   # 72 MHz Cortex-M3 (paper 3.2), one tick
 FLASH_KIB, RAM_KIB, STACK = 64, 20, 4096
 
 

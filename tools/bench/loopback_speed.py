@@ -30,11 +30,12 @@ from microswarm.airframe import GRAVITY, load_airframe
 from microswarm.bridge.loopback.fleet import LoopbackFleet
 from microswarm.bridge.mavlink_boundary import GroupCodec
 from microswarm.clock import VirtualClock
+from microswarm.onboard import ONBOARD
 
 AF = load_airframe()
 HOVER = AF.hover_thrust_normalised
 LEVEL = np.array([1.0, 0.0, 0.0, 0.0])
-SP_EVERY = 6   # 600 Hz ticks per 100 Hz setpoint
+SP_EVERY = ONBOARD.tick_hz // 100   # firmware ticks per 100 Hz setpoint
 
 
 class Swarm:
@@ -103,7 +104,7 @@ def breakdown(n: int = 100, seconds: float = 1.0) -> dict:
     f, fw = s.fleet, s.fw
     parts = dict.fromkeys(("setpoint_rx", "imu_sample", "firmware_step", "plant_step",
                            "mocap_capture", "tx_collect"), 0.0)
-    ticks = int(round(seconds * 600))
+    ticks = int(round(seconds * ONBOARD.tick_hz))
     pc = time.perf_counter
     for k in range(ticks):
         if k % SP_EVERY == 0:

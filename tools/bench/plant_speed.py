@@ -21,11 +21,12 @@ import numpy as np
 from microswarm.airframe import load_airframe
 from microswarm.bridge.loopback.plant import Plant
 from microswarm.bridge.loopback.sensors import Imu
+from microswarm.onboard import ONBOARD
 
 N_VEHICLES = (1, 20, 100)
 STEPS = 300
 REPEATS = 41
-DT = 1.0 / 600.0
+DT = ONBOARD.tick_dt
 
 
 def _median_us(fn, reset=lambda: None, steps: int = STEPS, repeats: int = REPEATS) -> float:
