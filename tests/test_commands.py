@@ -81,6 +81,12 @@ class FakeSupervisor:
     def states(self):
         return dict(self.state)
 
+    def layout(self):
+        out = {}
+        for s, g in self.group_of.items():
+            out.setdefault(g, []).append(s)
+        return out
+
     def status(self):
         return FakeStatus(self)
 
@@ -705,15 +711,11 @@ def test_ctl_takeoff_arm_takes_each_vehicle_off_once_armed(sock_path, capsys, mo
     assert p.commands[1] == {"cmd": "takeoff", "target": {"vehicles": [3]}, "height": 1.1}
 
 
-def test_group_targets_use_the_process_supervisors_layout(sock_path):
-    # the process supervisor has no `nodes` but `groups` ({group: [VehicleSpec]}); its status
-    # lacks a group whose node has not reported yet, so the layout must not come from it
+def test_group_targets_use_the_supervisors_layout_not_a_status_snapshot(sock_path):
+    """GIVEN a supervisor whose status lacks group g2 (its worker has not reported yet)
+    WHEN a command targets g2
+    THEN the group is resolved from the supervisor's layout() and every vehicle of it is named."""
     class ProcessLike(FakeSupervisor):
-        def __init__(self):
-            super().__init__()
-            self.groups = {"g1": [types.SimpleNamespace(sysid=1), types.SimpleNamespace(sysid=2)],
-                           "g2": [types.SimpleNamespace(sysid=3), types.SimpleNamespace(sysid=4)]}
-
         def status(self):
             st = FakeStatus(self)
             st.vehicles = [v for v in st.vehicles if v.group == "g1"]

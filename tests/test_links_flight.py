@@ -12,46 +12,41 @@ import can
 import numpy as np
 import pytest
 
-from microswarm.airframe import load_airframe
-from microswarm.bridge.daemon.flight import gains_from
-from microswarm.bridge.loopback.build import build_loopback
-from microswarm.bridge.logs.writer import FlightLog
+from microswarm.bridge.daemon.scenario import Scenario
 from microswarm.bridge.links.can_link import CanLink
 from microswarm.bridge.links.serial_link import SerialLink
 from microswarm.bridge.loopback.module_emulator import CanModuleEmulator, SerialModuleEmulator
-from microswarm.bridge.daemon.scenario import Scenario
-from microswarm.bridge.daemon.supervisor import Supervisor
-from microswarm.clock import VirtualClock
 from microswarm.config import load_config
+
+from flights import build_flight, fly
 
 from test_closed_loop import HOVER_STD_XY, HOVER_STD_Z, error_in, hover_window, track
 
 
 def fly_over(kind, tmp_path, n=3):
+    """n vehicles hover 10 s; the first radio module's link is a real SerialLink on a pty or
+    CanLink on a virtual bus, with the emulated module between it and the loopback air."""
+    made = {}
+
+    def module_link(cfg, clock, medium, links):
+        module = cfg.vehicles[0].radio_module
+        channels = [v.channel for v in cfg.vehicles]
+        if kind == "serial":
+            master, slave = os.openpty()
+            links[module] = SerialLink(clock, os.ttyname(slave))
+            made["emulator"] = SerialModuleEmulator(master, medium, module, channels)
+        else:
+            name = f"microswarm-test-{os.getpid()}-{id(tmp_path)}"
+            links[module] = CanLink(clock, can.Bus(interface="virtual", channel=name), module_id=3)
+            made["emulator"] = CanModuleEmulator(can.Bus(interface="virtual", channel=name), medium, module, 3, channels)
+        made["link"] = links[module]
+        return [made["emulator"]]
+
     cfg = load_config(None, n_sim=n)
-    af = load_airframe()
-    clock = VirtualClock()
-    fleet, medium, links = build_loopback(cfg, af, clock, np.random.default_rng(3))
-    module = cfg.vehicles[0].radio_module
-    channels = [v.channel for v in cfg.vehicles]
-    if kind == "serial":
-        master, slave = os.openpty()
-        links[module] = SerialLink(clock, os.ttyname(slave))
-        emulator = SerialModuleEmulator(master, medium, module, channels)
-    else:
-        name = f"microswarm-test-{os.getpid()}-{id(tmp_path)}"
-        links[module] = CanLink(clock, can.Bus(interface="virtual", channel=name), module_id=3)
-        emulator = CanModuleEmulator(can.Bus(interface="virtual", channel=name), medium, module, 3, channels)
-    log = FlightLog(tmp_path / "log", {"config": cfg.as_dict(), "airframe": af.as_dict(), "vehicles": []},
-                    [v.sysid for v in cfg.vehicles])
-    scenario = Scenario("hover", 10.0, cfg["flight"], cfg["layout"]["hover_height"])
-    sup = Supervisor(cfg, af, clock, links, fleet=fleet, scenario=scenario, log=log, gains=gains_from(cfg, af),
-                     radio_modules=[emulator])
-    try:
-        summary = sup.run(max_time=60)
-    finally:
-        log.close(), sup.close(), links[module].close()
-    return summary, emulator, log.dir, links[module]
+    flight = build_flight(tmp_path / "log", cfg=cfg, seed=3, links=module_link,
+                          scenario=Scenario("hover", 10.0, cfg["flight"], cfg["layout"]["hover_height"]))
+    fly(flight, max_time=60)
+    return flight.summary, made["emulator"], flight.log.dir, made["link"]
 
 
 @pytest.mark.parametrize("kind", ["serial", "can"])

@@ -15,19 +15,14 @@ import json
 import numpy as np
 import pytest
 
-from microswarm.airframe import load_airframe
-from microswarm.bridge.daemon.flight import gains_from
-from microswarm.bridge.loopback.build import build_loopback
-from microswarm.bridge.logs.writer import FlightLog
-from microswarm.mocap.frame import MocapBatch
 from microswarm.bridge.daemon.scenario import Scenario
-from microswarm.bridge.daemon.supervisor import Supervisor
-from microswarm.clock import VirtualClock
 from microswarm.config import load_config
+from microswarm.mocap.frame import MocapBatch
 from microswarm.mocap.markers import MarkerMocapSource, MarkerNoise
 from microswarm.mocap.node import MocapNode
 from microswarm.mocap.pose_bus import PoseBus
 
+from flights import build_flight, fly
 from test_closed_loop import HOVER_STD_XY, HOVER_STD_Z, error_in, hover_window, track
 from test_sim_udp import fly_through_sim
 
@@ -61,21 +56,17 @@ def test_four_vehicles_with_raw_marker_mocap_through_the_pose_fit(tmp_path):
     # fitted by the pose fit, which starts from the configured start positions, yaw 0
     n = 4
     cfg = load_config(None, n_sim=n)
-    af = load_airframe()
-    clock = VirtualClock()
-    rng = np.random.default_rng(11)
-    fleet, medium, links = build_loopback(cfg, af, clock, rng)
-    source = MarkerMocapSource(n, rng, [v.start for v in cfg.vehicles], noise=MarkerNoise())
-    fleet.mocap = source                         # the fleet captures clouds at 100 Hz
-    log = FlightLog(tmp_path / "log", {"config": cfg.as_dict(), "airframe": af.as_dict(), "vehicles": []},
-                    [v.sysid for v in cfg.vehicles])
-    scenario = Scenario("hover", 10.0, cfg["flight"], cfg["layout"]["hover_height"])
-    sup = Supervisor(cfg, af, clock, links, fleet=fleet, scenario=scenario, log=log, gains=gains_from(cfg, af))
+    made = {}
+
+    def markers(fleet, rng):                     # the fleet captures clouds at 100 Hz
+        made["source"] = MarkerMocapSource(n, rng, [v.start for v in cfg.vehicles], noise=MarkerNoise())
+        return made["source"]
+
+    flight = build_flight(tmp_path / "log", cfg=cfg, seed=11, mocap=markers,
+                          scenario=Scenario("hover", 10.0, cfg["flight"], cfg["layout"]["hover_height"]))
+    source, sup, log = made["source"], flight.sup, flight.log
     assert sup.mocap.source is source
-    try:
-        summary = sup.run(max_time=60)
-    finally:
-        log.close(summary if "summary" in dir() else None), sup.close()
+    summary = fly(flight, max_time=60).summary
     assert all(v["state"] == "disarmed" for v in summary["vehicles"].values()), summary["events"]
     worst = worst_hover_std(log.dir, [v.sysid for v in cfg.vehicles])
     st = source.fitter.stats

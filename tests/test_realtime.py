@@ -19,7 +19,7 @@ import pytest
 
 from microswarm.bridge.daemon.workers import Overruns, assign_workers
 from microswarm.config import load_config
-from test_failsafes import FAULT_AT, TICK, build_flight, fly, mocap_samples, statustexts
+from flights import FAULT_AT, TICK, build_flight, fly, mocap_samples, statustexts
 
 EXE = os.path.join(os.path.dirname(sys.executable), "microswarm")
 FAILSAFE_WORDS = ("unseen by mocap", "link lost", "left the room", "disarming", "died", "idling")
@@ -109,7 +109,7 @@ def test_a_stalled_host_is_not_mocap_loss(tmp_path):
     # GIVEN a hovering vehicle whose group node is not run for 150 ms (a host that paused
     # it): its ticks jump from t to t + 0.16 s, while the poses it finds are fresh
     f = build_flight(tmp_path / "log", 1, duration=3.0)
-    node = f.sup.nodes[0]
+    node = f.sup.host.nodes[0]
     tick = node.tick
     skipped = []
 
@@ -232,9 +232,9 @@ def test_a_killed_worker_has_its_vehicles_landed_and_the_other_worker_flies_on(t
     from microswarm.bridge.daemon.flight import _udp_vehicles, gains_from
     from microswarm.bridge.loopback.build import loopback_fleet
     from microswarm.bridge.daemon.scenario import Scenario
-    from microswarm.bridge.daemon.supervisor import ProcessSupervisor
+    from microswarm.bridge.daemon.supervisor import Supervisor
     from microswarm.clock import VirtualClock
-    from test_failsafes import Scripted
+    from flights import Scripted
     cfg_file = tmp_path / "two.toml"
     cfg_file.write_text("[daemon]\nworkers = 2\n")
     cfg = load_config(cfg_file, n_sim=10)
@@ -245,13 +245,13 @@ def test_a_killed_worker_has_its_vehicles_landed_and_the_other_worker_flies_on(t
     holder = {}
 
     def kill_w2(t):       # WHEN, in the hover, the worker hosting group g2 is killed
-        os.kill(holder["sup"].handles[1].process.pid, signal.SIGKILL)
+        os.kill(holder["sup"].host.handles[1].process.pid, signal.SIGKILL)
     scenario = Scripted(Scenario("hover", 3.0, cfg["flight"], cfg["layout"]["hover_height"]), [(FAULT_AT, kill_w2)])
-    sup = ProcessSupervisor(cfg, af, VirtualClock(), addresses, mocap_source=fleet.mocap, fleet=fleet,
+    sup = Supervisor.in_workers(cfg, af, VirtualClock(), addresses, mocap_source=fleet.mocap, fleet=fleet,
                             scenario=scenario, gains=gains_from(cfg, af))
     holder["sup"] = sup
     try:
-        assert [h.spec.groups for h in sup.handles] == [["g1"], ["g2"]]
+        assert [h.spec.groups for h in sup.host.handles] == [["g1"], ["g2"]]
         summary = sup.run(max_time=20.0)
     finally:
         sup.close()

@@ -7,20 +7,16 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
-from microswarm.airframe import load_airframe
 from microswarm.bridge.control import reference as ref_mod
 from microswarm.trajectory import sequence
 from microswarm.bridge.logs import report
-from microswarm.bridge.daemon.flight import gains_from, manifest_for
-from microswarm.bridge.loopback.build import build_loopback
-from microswarm.bridge.logs.writer import FlightLog
 from microswarm.bridge.daemon.scenario import Scenario
-from microswarm.bridge.daemon.supervisor import Supervisor
-from microswarm.clock import VirtualClock
+from microswarm.bridge.phases import FLYING
 from microswarm.cli import main
 from microswarm.config import load_config
 
-FLYING = ("taking off", "flying", "landing", "failsafe")
+from flights import build_flight, fly
+
 
 
 def run_cli(module, *argv) -> int:
@@ -36,32 +32,24 @@ def formation_flight(tmp_path_factory):
     """4 vehicles (one group) hover, move 0.6 m together, hover, move back, land; the plant's
     true position and the node's reference are recorded at every control tick."""
     cfg = load_config(None, n_sim=4)
-    af = load_airframe()
-    clock = VirtualClock()
-    fleet, medium, links = build_loopback(cfg, af, clock, np.random.default_rng(5))
-    log = FlightLog(tmp_path_factory.mktemp("formation") / "log", manifest_for(cfg, af), [v.sysid for v in cfg.vehicles])
     shift = np.array([0.6, 0.3, 0.2])
     plan = {}
     for v in cfg.vehicles:
         a = np.array([v.start[0], v.start[1], 1.0])
         plan[v.sysid] = sequence(ref_mod.smooth_move(a, a + shift, 0.0, 3.0),
-                                         ref_mod.smooth_move(a + shift, a, 6.0, 3.0))
-    scenario = Scenario("plan", 0.0, cfg["flight"], cfg["layout"]["hover_height"], plan=plan)
-    sup = Supervisor(cfg, af, clock, links, fleet=fleet, scenario=scenario, log=log, gains=gains_from(cfg, af))
+                                 ref_mod.smooth_move(a + shift, a, 6.0, 3.0))
+    flight = build_flight(tmp_path_factory.mktemp("formation") / "log", cfg=cfg, seed=5,
+                          scenario=Scenario("plan", 0.0, cfg["flight"], cfg["layout"]["hover_height"], plan=plan))
+    sup, fleet, log = flight.sup, flight.fleet, flight.log
     truth = {v.sysid: [] for v in cfg.vehicles}        # (t, true pos, reference pos) per active tick
-    for node in sup.nodes:
+    for node in sup.host.nodes:
         def tick(t, commands=(), node=node, inner=node.tick):
             inner(t, commands)
             for v in node.vehicles:
                 if v.state in FLYING:
                     truth[v.sysid].append((t, *fleet.plant.pos[sup.index[v.sysid]], *node.ref_now.pos[v.index]))
         node.tick = tick
-    summary = None
-    try:
-        summary = sup.run(max_time=60)
-    finally:
-        log.close(summary)
-        sup.close()
+    summary = fly(flight, max_time=60).summary
     assert all(v["state"] == "disarmed" for v in summary["vehicles"].values()), summary["events"]
     assert run_cli(report, "report", str(log.dir)) == 0
     rep = json.loads((log.dir / "report" / "report.json").read_text())

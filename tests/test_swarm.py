@@ -10,7 +10,7 @@ import numpy as np
 from microswarm.bridge.operator.dashboard import render_text
 from microswarm.config import load_config
 from test_closed_loop import HOVER_STD_XY, HOVER_STD_Z, error_in, fly as fly_cli, hover_window, track
-from test_failsafes import FAULT_AT, build_flight, fly
+from flights import FAULT_AT, build_flight, fly
 
 
 def hover_std(log_dir, sysid):

@@ -75,16 +75,15 @@ def run_fly(args) -> int:
     medium = None
     if nodes == "inline":
         fleet, medium, links = build_loopback(cfg, af, clock, rng)
-        sup = Supervisor(cfg, af, clock, links, fleet=fleet, scenario=scenario, log=log,
+        sup = Supervisor.in_process(cfg, af, clock, links, fleet=fleet, scenario=scenario, log=log,
                          gains=gains_from(cfg, af), on_status=status, commands=server)
     elif not args.fast:
         return _fly_with_sim_process(args, cfg, af, clock, scenario, log, server)
     else:
-        from microswarm.bridge.daemon.supervisor import ProcessSupervisor
         fleet = loopback_fleet(cfg, af, rng)
         vehicles_io, addresses = _udp_vehicles(cfg)
         fleet.attach(vehicles_io, {v.sysid: v.channel for v in cfg.vehicles})
-        sup = ProcessSupervisor(cfg, af, clock, addresses, mocap_source=fleet.mocap, fleet=fleet,
+        sup = Supervisor.in_workers(cfg, af, clock, addresses, mocap_source=fleet.mocap, fleet=fleet,
                                 scenario=scenario, log_dir=log.dir if log else None, gains=gains_from(cfg, af),
                                 on_status=status, commands=server)
     try:
@@ -191,7 +190,6 @@ class SimProcess:
 def _fly_with_sim_process(args, cfg: Config, af, clock, scenario, log, server) -> int:
     """Real-time loopback: the simulator in its own process, the daemon as on hardware (UDP
     links, NatNet mocap through libmotioncapture, worker processes)."""
-    from microswarm.bridge.daemon.supervisor import ProcessSupervisor
     from microswarm.mocap.sources import MotionCaptureSource, MocapError
     sched = _apply_daemon_scheduling(cfg)
     sim = SimProcess(cfg, af)
@@ -206,7 +204,7 @@ def _fly_with_sim_process(args, cfg: Config, af, clock, scenario, log, server) -
         except MocapError as exc:
             print(f"microswarm fly: simulator mocap: {exc}", file=sys.stderr)
             return 1
-        sup = ProcessSupervisor(cfg, af, clock, sim.addresses(cfg), mocap_source=source, scenario=scenario,
+        sup = Supervisor.in_workers(cfg, af, clock, sim.addresses(cfg), mocap_source=source, scenario=scenario,
                                 log_dir=log.dir if log else None, gains=gains_from(cfg, af), commands=server)
         sup.scheduling = {"supervisor": sched, "sim": sim.scheduling}
         return _fly(sup, args, log, None, after=lambda summary: summary.update(sim=_sim_figures(sim)))
@@ -250,7 +248,6 @@ def _profiled(run):
 def run_fly_hardware(args) -> int:
     """``microswarm fly CONFIG.toml``: real vehicles (or ``microswarm sim``) over UDP, mocap from
     a real system through libmotioncapture; group nodes as processes, real time."""
-    from microswarm.bridge.daemon.supervisor import ProcessSupervisor
     from microswarm.mocap.sources import MotionCaptureSource, MocapError
     if args.config is None:
         raise ConfigError(None, "CONFIG.toml", "flying without --sim needs a configuration with the vehicles, "
@@ -285,7 +282,7 @@ def run_fly_hardware(args) -> int:
     sup = None
     try:
         sched = _apply_daemon_scheduling(cfg)
-        sup = ProcessSupervisor(cfg, af, clock, {v.sysid: v.udp_address for v in cfg.vehicles}, mocap_source=source,
+        sup = Supervisor.in_workers(cfg, af, clock, {v.sysid: v.udp_address for v in cfg.vehicles}, mocap_source=source,
                                 scenario=scenario, log_dir=log.dir if log else None, gains=gains_from(cfg, af),
                                 commands=server)
         sup.scheduling = {"supervisor": sched}

@@ -226,6 +226,21 @@ class GroupNode:
         v.ref_end = traj.t_end
         v.state = transition(v.state, trigger) or v.state
 
+    def take_over(self, t: float, last: dict) -> None:
+        """Adopt vehicles that another node flew until now (a dead worker's), from the last
+        poses on the bus: each holds where it is; one whose last known phase was in flight
+        (``last``: {sysid: phase}) is taken as armed and airborne, the others as disarmed.
+        The caller then sends the commands it wants (a rescue lands them all)."""
+        self.t = t
+        self._poses(t)
+        self.references = ref_mod.ReferenceBatch([ref_mod.hold(p, t0=t) for p in self.pos])
+        self.ref_now = self.references.sample(t)
+        for v in self.vehicles:
+            flying = last.get(v.sysid) in FLYING
+            v.state = Phase.FLYING if flying else Phase.DISARMED
+            v.airborne = flying
+            v.tm.assume(armed=flying)
+
     # --- one tick -------------------------------------------------------------------------
     def tick(self, t: float, commands=()) -> None:
         """One 100 Hz tick at flight time t [s]; never blocks."""
@@ -252,8 +267,6 @@ class GroupNode:
             self._receive(t)
         finally:
             self._ms_now = self._stamp = None
-        if self.log is not None:
-            self.log.tick(t)
         self._tick_ms.append(1e3 * (time.perf_counter() - w0))
 
     def _receive(self, t: float) -> None:

@@ -1,29 +1,33 @@
-"""The supervisor: builds the flight's nodes, runs them, and watches them.
+"""The supervisor: builds the flight, runs its loop, and watches where the groups are hosted.
 
-It owns the pose bus, the mocap node, one group node per group (with its radio
-modules), the scenario or the operator's commands, the dashboard feed and the
-flight log's manifest.  Two ways to run the nodes:
+It owns the pose bus, the mocap node, the scenario or the operator's commands, the
+dashboard feed and the flight's events.  Where the group nodes run is a
+:class:`GroupHost`, chosen by how the flight is flown:
 
-- **in one process** (:meth:`Supervisor.run`): every 100 Hz tick the loopback fleet
-  runs up to now, the mocap node publishes, then each group node ticks in turn.
-  In virtual time this is lockstep and deterministic (tests, ``--fast``).
-- **in a pool of worker processes** (``bridge/daemon/workers.py``): the groups shared
-  out over a few workers, each one GroupNode over all of its groups, reading the pose
-  bus in shared memory and woken the moment new poses are on it.
+- :class:`InProcessHost`: every group node in this process, ticked in turn after the
+  mocap node publishes.  In virtual time this is lockstep and deterministic (tests,
+  ``--fast``, ``--nodes inline``).
+- :class:`WorkerHost`: the groups shared out over a pool of worker processes
+  (``bridge/daemon/workers.py``), each one GroupNode over all of its groups, reading
+  the pose bus in shared memory and woken the moment new poses are on it.  A worker
+  that dies is reported and its vehicles are landed by a rescue node in this process.
 
-Nodes see commands, never the scenario: the built-in scenarios and ``microswarm
-ctl`` speak the same command schema (``bridge/operator/schema.py``).
+One loop (:meth:`Supervisor.run`) serves both: wait for the next mocap frame or period,
+step the loopback fleet if there is one, publish the poses, hand the tick's commands to
+the host, report, snapshot.  Nodes see commands, never the scenario: the built-in
+scenarios and ``microswarm ctl`` speak the same command schema (``bridge/operator/schema.py``).
 """
 from __future__ import annotations
 
 import collections
 import dataclasses
 import time
+from typing import Callable, Protocol
 
-from microswarm.bridge.control import reference as ref_mod
 from microswarm.bridge.daemon.group_node import GroupNode, NodeSettings
 from microswarm.bridge.daemon.radio import RadioModule, RadioTiming
-from microswarm.bridge.status import Event, FlightStatus
+from microswarm.bridge.phases import Phase
+from microswarm.bridge.status import Event, FlightStatus, GroupStatus
 from microswarm.config import Config
 from microswarm.mocap.node import MocapNode
 from microswarm.mocap.pose_bus import PoseBus
@@ -77,79 +81,65 @@ def mocap_events(node: MocapNode, seen: dict) -> list[Event]:
     return out
 
 
-class _Operator:
-    """What both supervisors do each tick besides the nodes: the scenario's and the
-    operator's commands, and the dashboard snapshot a few times a second."""
+class GroupHost(Protocol):
+    """Where a flight's group nodes run.  ``tick`` is called once per control tick, after
+    the poses of that tick are on the bus; nothing here blocks longer than a tick."""
 
-    def _commands_now(self, t: float) -> list[dict]:
-        cmds = self.scenario.step(t, self.states()) if self.scenario is not None else []
-        if self.commands is not None:
-            cmds += self.commands.poll(self)
-        return cmds
-
-    def _snapshot(self, t: float, next_status: float) -> float:
-        """Call on_status if due; returns the time of the next snapshot."""
-        if self.on_status is not None and t >= next_status:
-            self.on_status(self.status())
-            return t + STATUS_PERIOD
-        return next_status
-
-    def _finished(self, t: float, max_time: float) -> bool:
-        return (self.scenario is not None and self.scenario.done) or t >= max_time
+    def tick(self, t: float, commands: list[dict]) -> None: ...
+    def states(self) -> dict[int, Phase]: ...
+    def status(self) -> list[GroupStatus]: ...
+    def events(self) -> list[Event]: ...
+    def radio_collisions(self) -> dict[int, int]: ...
+    def stop(self) -> None: ...
+    def summary(self) -> tuple[dict, list[Event], dict]: ...   # vehicles, events, extra summary keys
 
 
-class Supervisor(_Operator):
-    """Runs one flight with every group node in this process."""
+def _modules(specs, links: dict, timing: RadioTiming) -> dict[str, RadioModule]:
+    """One radio module per named module of these vehicles, on its link."""
+    out = {}
+    for s in specs:
+        if s.radio_module not in out:
+            chans = [x.channel for x in specs if x.radio_module == s.radio_module]
+            out[s.radio_module] = RadioModule(s.radio_module, links[s.radio_module], chans, timing)
+    return out
 
-    def __init__(self, cfg: Config, airframe, clock, links: dict, *, fleet=None, scenario=None,
-                 log=None, gains=None, on_status=None, commands=None, radio_modules=()):
-        """``radio_modules``: emulated modules between serial/CAN links and the loopback air
-        (``bridge/loopback/module_emulator.py``), polled before and after the nodes each tick."""
-        self.cfg, self.airframe, self.clock = cfg, airframe, clock
-        self.fleet, self.scenario, self.log = fleet, scenario, log
-        self.on_status, self.commands = on_status, commands
-        self.radio_modules = list(radio_modules)
-        self.dt = 1.0 / cfg["control"]["rate_hz"]
-        n = len(cfg.vehicles)
-        self.bus = PoseBus(n)
-        self.index = {v.sysid: i for i, v in enumerate(cfg.vehicles)}
+
+class InProcessHost:
+    """Every group node in this process, one per group, ticked in turn.
+
+    ``log``: the flight log the nodes write into (a sink: buffers and a ``tick(t)`` that
+    hands them to its writer), ticked here once per tick after every node.
+    ``radio_modules``: emulated modules between serial/CAN links and the loopback air
+    (``bridge/loopback/module_emulator.py``), polled before and after the nodes."""
+
+    def __init__(self, cfg: Config, airframe, clock, bus: PoseBus, index: dict, links: dict, *,
+                 log=None, gains=None, radio_modules=()):
+        self.log, self.radio_modules = log, list(radio_modules)
         settings, timing = node_settings(cfg), radio_timing(cfg)
-        self.nodes: list[GroupNode] = []
-        for group, specs in groups_of(cfg).items():
-            modules = {}
-            for s in specs:
-                if s.radio_module not in modules:
-                    chans = [x.channel for x in specs if x.radio_module == s.radio_module]
-                    modules[s.radio_module] = RadioModule(s.radio_module, links[s.radio_module], chans, timing)
-            self.nodes.append(GroupNode(group, specs, settings, airframe, clock, self.bus,
-                                        [self.index[s.sysid] for s in specs], modules, log=log, gains=gains))
-        self.mocap = MocapNode(fleet.mocap, n, self.bus, cfg["sim"]["mocap_pos_std"]) if fleet is not None else None
-        self.events: list[Event] = []
-        self.t = 0.0
-        # Added (found by tests/test_swarm.py): radio collisions were counted by the loopback
-        # air (RadioMedium.collisions) but reported to the operator only in `fly`'s printed
-        # summary, not in the events (dashboard, log) nor the summary of a Supervisor run.
+        self.nodes = [GroupNode(group, specs, settings, airframe, clock, bus, [index[s.sysid] for s in specs],
+                                _modules(specs, links, timing), log=log, gains=gains)
+                      for group, specs in groups_of(cfg).items()]
         airs = [getattr(link, "medium", None) for link in links.values()] + [m.medium for m in self.radio_modules]
         self._airs = list({id(m): m for m in airs if hasattr(m, "collisions")}.values())
-        self._collisions_reported: dict[int, tuple[int, float]] = {}   # channel -> (count, flight time)
-        self._mocap_seen: dict[int, tuple] = {}                        # id(event deque) -> last event taken
 
-    def _report_collisions(self, t: float) -> None:
-        """An event when a channel's collision count grows: at once, then at most every COLLISION_REPORT s."""
-        for air in self._airs:
-            for ch, count in sorted(air.collisions.items()):
-                reported, at = self._collisions_reported.get(ch, (0, -float("inf")))
-                if count > reported and t - at >= COLLISION_REPORT:
-                    modules = sorted({v.radio_module for v in self.cfg.vehicles if v.channel == ch})
-                    self.events.append(Event(t, "supervisor", f"radio collisions on channel {ch} "
-                                             f"(modules {', '.join(modules)}): {count} so far"))
-                    self._collisions_reported[ch] = (count, t)
+    def tick(self, t: float, commands: list[dict]) -> None:
+        for m in self.radio_modules:     # telemetry up to the links
+            m.poll()
+        for node in self.nodes:
+            node.tick(t, commands)
+        for m in self.radio_modules:     # setpoints on the air before the fleet's next ticks
+            m.poll()
+        if self.log is not None:
+            self.log.tick(t)
 
-    def _mocap_events(self) -> None:
-        """The mocap node's and its source's events (malformed frames, tracking lost, a
-        stalled source, rejected fits) join the flight's events (dashboard, summary)."""
-        if self.mocap is not None:
-            self.events += mocap_events(self.mocap, self._mocap_seen)
+    def states(self) -> dict[int, Phase]:
+        return {v.sysid: v.state for node in self.nodes for v in node.vehicles}
+
+    def status(self) -> list[GroupStatus]:
+        return [g for node in self.nodes for g in node.status()]
+
+    def events(self) -> list[Event]:
+        return [e for node in self.nodes for e in node.events]
 
     def radio_collisions(self) -> dict[int, int]:
         """Collisions counted so far, by channel (loopback air only; real radios do not report them)."""
@@ -158,78 +148,30 @@ class Supervisor(_Operator):
             out.update(air.collisions)
         return dict(out)
 
-    def states(self) -> dict[int, str]:
-        return {v.sysid: v.state for node in self.nodes for v in node.vehicles}
+    def stop(self) -> None:
+        pass
 
-    def status(self) -> FlightStatus:
-        groups = [g for node in self.nodes for g in node.status()]
-        events = sorted((e for node in self.nodes for e in node.events), key=lambda e: e.t) + self.events
-        mocap_hz = 0.0
-        if self.mocap is not None and self.t > 0:
-            mocap_hz = self.mocap.frames / self.t
-        return FlightStatus(self.t, mocap_hz, groups, sorted(events, key=lambda e: e.t))
-
-    def run(self, max_time: float = float("inf")) -> dict:
-        """Fly until the scenario ends (or max_time [s]); returns the summary.  Blocks."""
-        k = 0
-        next_status = 0.0
-        while True:
-            t = self.t = k * self.dt
-            self.clock.sleep_until(t)
-            if self.fleet is not None:
-                self.fleet.advance_to(t)
-            if self.mocap is not None:
-                self.mocap.tick(t)
-            cmds = self._commands_now(t)
-            for m in self.radio_modules:     # telemetry up to the links
-                m.poll()
-            for node in self.nodes:
-                node.tick(t, cmds)
-            for m in self.radio_modules:     # setpoints on the air before the fleet's next ticks
-                m.poll()
-            self._report_collisions(t)
-            self._mocap_events()
-            next_status = self._snapshot(t, next_status)
-            if self._finished(t, max_time):
-                break
-            k += 1
-        return self.summary()
-
-    def summary(self) -> dict:
+    def summary(self) -> tuple[dict, list[Event], dict]:
         vehicles = {}
         for node in self.nodes:
             vehicles.update(node.summary())
-        # in flight-time order with the supervisor's own events (collisions) among the nodes'
-        events = sorted([e for node in self.nodes for e in node.events] + self.events, key=lambda e: e.t)
-        return {"flight_time_s": round(self.t, 3), "vehicles": vehicles,
-                "events": [dataclasses.asdict(e) for e in events], "radio_collisions": self.radio_collisions()}
-
-    def close(self) -> None:
-        self.bus.close()
+        return vehicles, self.events(), {}
 
 
-class ProcessSupervisor(_Operator):
-    """Runs one flight with the groups in a pool of worker processes (``bridge/daemon/workers.py``).
+class WorkerHost:
+    """The groups in a pool of worker processes (``bridge/daemon/workers.py``), reached over UDP.
 
-    The vehicles are reached over UDP: loopback vehicles served by this process
-    (``bridge/loopback/udp_vehicles.py``) or anything else that speaks MAVLink on UDP
-    (``microswarm sim``, WiFi vehicles).  ``mocap_source`` feeds the mocap node here;
-    the nodes read the poses from the shared-memory bus.  A node that dies is reported
-    and its vehicles are landed by a rescue node run in this process.
-    """
+    ``udp_addresses``: {sysid: (host, port)} of each vehicle: loopback vehicles served by
+    this process (``bridge/loopback/udp_vehicles.py``), ``microswarm sim``, or anything
+    else that speaks MAVLink on UDP.  Each worker writes its vehicles' tlogs into
+    ``log_dir``.  A worker that dies is reported within a tick, and its vehicles are
+    landed by a rescue node run here on new sockets."""
 
-    def __init__(self, cfg: Config, airframe, clock, udp_addresses: dict, *, mocap_source, fleet=None,
-                 scenario=None, log_dir=None, gains=None, on_status=None, commands=None):
+    def __init__(self, cfg: Config, airframe, clock, bus: PoseBus, index: dict, udp_addresses: dict, *,
+                 log_dir=None, gains=None):
         from microswarm.bridge.daemon.workers import NodeSpec, assign_workers, default_workers, start_nodes
-        self.cfg, self.airframe, self.clock = cfg, airframe, clock
-        self.fleet, self.scenario, self.on_status, self.commands = fleet, scenario, on_status, commands
-        self.gains, self.log_dir, self.udp_addresses = gains, log_dir, udp_addresses
-        self.dt = 1.0 / cfg["control"]["rate_hz"]
-        n = len(cfg.vehicles)
-        self.bus = PoseBus(n)
-        self.index = {v.sysid: i for i, v in enumerate(cfg.vehicles)}
-        self.mocap = MocapNode(mocap_source, n, self.bus, cfg["sim"]["mocap_pos_std"])
-        self.mocap.period = self.dt
+        self.airframe, self.clock, self.bus, self.index = airframe, clock, bus, index
+        self.gains, self.udp_addresses = gains, udp_addresses
         self.virtual = clock.virtual
         self.settings, self.timing = node_settings(cfg), radio_timing(cfg)
         self.groups = groups_of(cfg)
@@ -239,18 +181,15 @@ class ProcessSupervisor(_Operator):
         for k, names in enumerate(shares):
             vs = [v for g in names for v in self.groups[g]]
             specs.append(NodeSpec(name=f"w{k + 1}", specs=vs, settings=self.settings, airframe=airframe, gains=gains,
-                                  bus=self.bus, bus_index=[self.index[v.sysid] for v in vs], udp=self._udp_of(vs),
+                                  bus=bus, bus_index=[index[v.sysid] for v in vs], udp=self._udp_of(vs),
                                   timing=self.timing, log_dir=str(log_dir) if log_dir is not None else None,
                                   virtual=self.virtual, t0_monotonic=getattr(clock, "_t0", 0.0),
                                   wall_epoch=clock.wall_epoch, groups=names, cpus=d["cpus"],
                                   realtime=d["realtime"], nice=d["nice"]))
         self.handles = start_nodes(specs)
-        self.rescue: list = []
-        self.scheduling: dict | None = None    # the supervisor process's, set by whoever applied it
-        self.events: list[Event] = []
-        self._mocap_seen: dict[int, tuple] = {}
+        self.rescue: list[GroupNode] = []
         self.t = 0.0
-        self._wall0 = time.monotonic()
+        self._died: list[Event] = []
 
     def _udp_of(self, specs) -> dict:
         out: dict = {}
@@ -258,24 +197,19 @@ class ProcessSupervisor(_Operator):
             out.setdefault(v.radio_module, {})[v.channel] = self.udp_addresses[v.sysid]
         return out
 
-    def states(self) -> dict[int, str]:
-        out = {v.sysid: "disarmed" for v in self.cfg.vehicles}
+    def tick(self, t: float, commands: list[dict]) -> None:
+        """Wake every live worker (its tick runs on the poses just published, with the
+        commands it already has), collect their status, land a dead worker's vehicles,
+        tick the rescue nodes, and queue this tick's commands for the next."""
+        self.t = t
+        self._wake()
         for h in self.handles:
-            if h.latest is not None:
-                out.update({v.sysid: v.state for g in h.latest for v in g.vehicles})
+            h.drain_status()
+            if not h.dead and not h.process.is_alive():
+                self._worker_died(h)
         for node in self.rescue:
-            out.update({v.sysid: v.state for v in node.vehicles})
-        return out
-
-    def status(self) -> FlightStatus:
-        groups = [g for h in self.handles if h.latest is not None and not h.dead for g in h.latest]
-        groups += [g for node in self.rescue for g in node.status()]
-        events = sorted(self.events + [e for h in self.handles for e in h.events]
-                        + [e for node in self.rescue for e in node.events], key=lambda e: e.t)
-        return FlightStatus(self.t, self.mocap.frames / self.t if self.t > 0 else 0.0, groups, events)
-
-    def _broadcast(self, cmds: list[dict]) -> None:
-        for c in cmds:
+            node.tick(t)
+        for c in commands:
             for h in self.handles:
                 if not h.dead:
                     h.commands.put(c)
@@ -283,7 +217,7 @@ class ProcessSupervisor(_Operator):
                 node.command(c)
 
     def _wake(self) -> None:
-        """New poses are on the bus: every live node ticks now; in virtual time, wait for them."""
+        """New poses are on the bus: every live worker ticks now; in virtual time, wait for them."""
         live = [h for h in self.handles if not h.dead]
         for h in live:
             h.go.set()
@@ -292,68 +226,46 @@ class ProcessSupervisor(_Operator):
         for h in live:
             while not h.done.wait(timeout=0.2):
                 if not h.process.is_alive():
-                    self._node_died(h)
+                    self._worker_died(h)
                     break
 
-    def _node_died(self, h) -> None:
-        """Report a dead node and land its vehicles from here (a rescue node on new sockets)."""
-        from microswarm.bridge.daemon.group_node import GroupNode
+    def _worker_died(self, h) -> None:
+        """Report a dead worker and land its vehicles from here (a rescue node on new sockets)."""
         from microswarm.bridge.links.udp import UdpLink
         h.dead = True
         h.drain_status()
-        self.events.append(Event(self.t, f"worker {h.name}", f"worker process died: landing the vehicles of "
-                                 f"group{'s' if len(h.spec.groups) > 1 else ''} {', '.join(h.spec.groups)}"))
+        self._died.append(Event(self.t, f"worker {h.name}", f"worker process died: landing the vehicles of "
+                                f"group{'s' if len(h.spec.groups) > 1 else ''} {', '.join(h.spec.groups)}"))
         specs = h.spec.specs
-        udp = self._udp_of(specs)
-        modules = {m: RadioModule(m, UdpLink(self.clock, ep, name=m), list(ep), self.timing) for m, ep in udp.items()}
+        links = {m: UdpLink(self.clock, ep, name=m) for m, ep in self._udp_of(specs).items()}
         node = GroupNode(f"{h.name}-rescue", specs, self.settings, self.airframe, self.clock, self.bus,
-                         [self.index[v.sysid] for v in specs], modules, gains=self.gains)
+                         [self.index[v.sysid] for v in specs], _modules(specs, links, self.timing), gains=self.gains)
         last = {v.sysid: v.state for g in h.latest for v in g.vehicles} if h.latest is not None else {}
-        node.t = self.t
-        for v in node.vehicles:
-            v.state = "flying" if last.get(v.sysid) in ("taking off", "flying", "landing", "failsafe") else "disarmed"
-            v.tm.armed = v.airborne = v.state == "flying"
-            v.tm.fw_state = "flying" if v.tm.armed else "unknown"
-        node._poses(self.t)                                  # noqa: SLF001 - start from the last poses
-        node.references = ref_mod.ReferenceBatch([ref_mod.hold(p) for p in node.pos])
-        node.ref_now = node.references.sample(self.t)
+        node.take_over(self.t, last)
         node.command({"cmd": "land", "target": "all", "duration": self.settings.land_time})
         self.rescue.append(node)
 
-    def run(self, max_time: float = float("inf")) -> dict:
-        k, next_status = 0, 0.0
-        # real time with a source that signals arrivals (hardware, the simulator process):
-        # the loop wakes on each mocap frame, at most 1.5 periods apart when none comes
-        wake_on = getattr(self.mocap.source, "wait", None) if not self.virtual and self.fleet is None else None
-        try:
-            while True:
-                if wake_on is not None:
-                    wake_on(1.5 * self.dt)
-                    t = self.t = self.clock.now()
-                else:
-                    t = self.t = k * self.dt
-                    self.clock.sleep_until(t)
-                if self.fleet is not None:
-                    self.fleet.advance_to(t)
-                self.mocap.tick(t)
-                self._wake()
-                self.events += mocap_events(self.mocap, self._mocap_seen)
-                for h in self.handles:
-                    h.drain_status()
-                    if not h.dead and not h.process.is_alive():
-                        self._node_died(h)
-                for node in self.rescue:
-                    node.tick(t)
-                self._broadcast(self._commands_now(t))
-                next_status = self._snapshot(t, next_status)
-                if self._finished(t, max_time):
-                    break
-                k += 1
-        finally:
-            self._stop()
-        return self.summary()
+    def states(self) -> dict[int, Phase]:
+        out = {v.sysid: Phase.DISARMED for vs in self.groups.values() for v in vs}
+        for h in self.handles:
+            if h.latest is not None:
+                out.update({v.sysid: v.state for g in h.latest for v in g.vehicles})
+        for node in self.rescue:
+            out.update({v.sysid: v.state for v in node.vehicles})
+        return out
 
-    def _stop(self) -> None:
+    def status(self) -> list[GroupStatus]:
+        groups = [g for h in self.handles if h.latest is not None and not h.dead for g in h.latest]
+        return groups + [g for node in self.rescue for g in node.status()]
+
+    def events(self) -> list[Event]:
+        return self._died + [e for h in self.handles for e in h.events] + [e for node in self.rescue for e in node.events]
+
+    def radio_collisions(self) -> dict[int, int]:
+        return {}                       # real radios and UDP do not report collisions
+
+    def stop(self) -> None:
+        """Stop every worker (bounded: 10 s to finish, then terminated) and collect its summary."""
         for h in self.handles:
             h.stop.value = True
             h.go.set()
@@ -366,8 +278,8 @@ class ProcessSupervisor(_Operator):
             h.go.close()
             h.done.close()
 
-    def summary(self) -> dict:
-        vehicles, events, latency, nodes = {}, list(self.events), {}, {}
+    def summary(self) -> tuple[dict, list[Event], dict]:
+        vehicles, events, latency, nodes = {}, list(self._died), {}, {}
         for h in self.handles:
             if h.final and "vehicles" in h.final:
                 vehicles.update(h.final["vehicles"])
@@ -384,11 +296,132 @@ class ProcessSupervisor(_Operator):
             vehicles.update(node.summary())
             events += node.events
         overruns = sum(n["overruns"]["count"] for n in nodes.values())
-        return {"flight_time_s": round(self.t, 3), "vehicles": vehicles, "latency_ms": latency, "nodes": nodes,
-                "tick_overruns": overruns, "scheduling": self.scheduling,
+        return vehicles, events, {"latency_ms": latency, "nodes": nodes, "tick_overruns": overruns}
+
+
+class Supervisor:
+    """Runs one flight: the mocap node, the commands, and the groups on a :class:`GroupHost`.
+
+    Build it with :meth:`in_process` or :meth:`in_workers`.  ``mocap_source`` feeds the
+    mocap node (None: no mocap, a flight without poses); ``fleet``, the loopback vehicles
+    when this process steps them; ``scenario``, the built-in scenario whose commands the
+    nodes get (None: only the operator's, through ``commands``, a CommandServer polled
+    once per tick); ``on_status(FlightStatus)`` a few times a second (the dashboard)."""
+
+    def __init__(self, cfg: Config, airframe, clock, host: Callable[[PoseBus, dict], GroupHost], *,
+                 mocap_source=None, fleet=None, scenario=None, on_status=None, commands=None, mocap_period=None):
+        self.cfg, self.airframe, self.clock = cfg, airframe, clock
+        self.fleet, self.scenario, self.on_status, self.commands = fleet, scenario, on_status, commands
+        self.dt = 1.0 / cfg["control"]["rate_hz"]
+        n = len(cfg.vehicles)
+        self.bus = PoseBus(n)
+        self.index = {v.sysid: i for i, v in enumerate(cfg.vehicles)}
+        self.mocap = MocapNode(mocap_source, n, self.bus, cfg["sim"]["mocap_pos_std"]) if mocap_source is not None else None
+        if self.mocap is not None and mocap_period is not None:
+            self.mocap.period = mocap_period
+        self._layout = {g: [v.sysid for v in vs] for g, vs in groups_of(cfg).items()}
+        self.scheduling: dict | None = None    # this process's, set by whoever applied it
+        self.events: list[Event] = []
+        self.t = 0.0
+        self._wall0 = time.monotonic()
+        self._collisions_reported: dict[int, tuple[int, float]] = {}   # channel -> (count, flight time)
+        self._mocap_seen: dict[int, tuple] = {}                        # id(event deque) -> last event taken
+        self.host = host(self.bus, self.index)
+
+    @classmethod
+    def in_process(cls, cfg: Config, airframe, clock, links: dict, *, fleet=None, scenario=None, log=None,
+                   gains=None, on_status=None, commands=None, radio_modules=()) -> "Supervisor":
+        """Every group node in this process, on ``links`` ({radio module: Link}); the mocap is
+        the loopback fleet's (if any)."""
+        def host(bus, index):
+            return InProcessHost(cfg, airframe, clock, bus, index, links, log=log, gains=gains,
+                                 radio_modules=radio_modules)
+        return cls(cfg, airframe, clock, host, mocap_source=fleet.mocap if fleet is not None else None,
+                   fleet=fleet, scenario=scenario, on_status=on_status, commands=commands)
+
+    @classmethod
+    def in_workers(cls, cfg: Config, airframe, clock, udp_addresses: dict, *, mocap_source, fleet=None,
+                   scenario=None, log_dir=None, gains=None, on_status=None, commands=None) -> "Supervisor":
+        """The groups in a pool of worker processes reaching their vehicles over UDP."""
+        def host(bus, index):
+            return WorkerHost(cfg, airframe, clock, bus, index, udp_addresses, log_dir=log_dir, gains=gains)
+        return cls(cfg, airframe, clock, host, mocap_source=mocap_source, fleet=fleet, scenario=scenario,
+                   on_status=on_status, commands=commands, mocap_period=1.0 / cfg["control"]["rate_hz"])
+
+    # --- what the command server and the dashboard read -----------------------------------
+    def layout(self) -> dict[str, list[int]]:
+        """{group: [sysid, ...]} of the flight, in layout order."""
+        return self._layout
+
+    def states(self) -> dict[int, Phase]:
+        return self.host.states()
+
+    def status(self) -> FlightStatus:
+        events = sorted(self.host.events() + self.events, key=lambda e: e.t)
+        mocap_hz = self.mocap.frames / self.t if self.mocap is not None and self.t > 0 else 0.0
+        return FlightStatus(self.t, mocap_hz, self.host.status(), events)
+
+    def radio_collisions(self) -> dict[int, int]:
+        return self.host.radio_collisions()
+
+    # --- the loop -------------------------------------------------------------------------
+    def run(self, max_time: float = float("inf")) -> dict:
+        """Fly until the scenario ends (or max_time [s]); returns the summary.  Blocks."""
+        k, next_status = 0, 0.0
+        # real time with a source that signals arrivals (hardware, the simulator process):
+        # the loop wakes on each mocap frame, at most 1.5 periods apart when none comes
+        wake_on = None
+        if not self.clock.virtual and self.fleet is None and self.mocap is not None:
+            wake_on = getattr(self.mocap.source, "wait", None)
+        try:
+            while True:
+                if wake_on is not None:
+                    wake_on(1.5 * self.dt)
+                    t = self.t = self.clock.now()
+                else:
+                    t = self.t = k * self.dt
+                    self.clock.sleep_until(t)
+                if self.fleet is not None:
+                    self.fleet.advance_to(t)
+                if self.mocap is not None:
+                    self.mocap.tick(t)
+                self.host.tick(t, self._commands_now(t))
+                self._report_collisions(t)
+                if self.mocap is not None:
+                    self.events += mocap_events(self.mocap, self._mocap_seen)
+                if self.on_status is not None and t >= next_status:
+                    self.on_status(self.status())
+                    next_status = t + STATUS_PERIOD
+                if (self.scenario is not None and self.scenario.done) or t >= max_time:
+                    break
+                k += 1
+        finally:
+            self.host.stop()
+        return self.summary()
+
+    def _commands_now(self, t: float) -> list[dict]:
+        cmds = self.scenario.step(t, self.states()) if self.scenario is not None else []
+        if self.commands is not None:
+            cmds += self.commands.poll(self)
+        return cmds
+
+    def _report_collisions(self, t: float) -> None:
+        """An event when a channel's collision count grows: at once, then at most every COLLISION_REPORT s."""
+        for ch, count in sorted(self.host.radio_collisions().items()):
+            reported, at = self._collisions_reported.get(ch, (0, -float("inf")))
+            if count > reported and t - at >= COLLISION_REPORT:
+                modules = sorted({v.radio_module for v in self.cfg.vehicles if v.channel == ch})
+                self.events.append(Event(t, "supervisor", f"radio collisions on channel {ch} "
+                                         f"(modules {', '.join(modules)}): {count} so far"))
+                self._collisions_reported[ch] = (count, t)
+
+    def summary(self) -> dict:
+        vehicles, events, extra = self.host.summary()
+        return {"flight_time_s": round(self.t, 3), "vehicles": vehicles, **extra,
+                "radio_collisions": self.radio_collisions(), "scheduling": self.scheduling,
                 "clock_epoch_unix": round(self.clock.wall_epoch, 6),
                 "supervisor_cpu_percent": round(100 * time.process_time() / max(time.monotonic() - self._wall0, 1e-9), 1),
-                "events": [dataclasses.asdict(e) for e in sorted(events, key=lambda e: e.t)]}
+                "events": [dataclasses.asdict(e) for e in sorted(events + self.events, key=lambda e: e.t)]}
 
     def close(self) -> None:
         self.bus.close()

@@ -269,6 +269,8 @@ def _node_main(spec: NodeSpec, commands, status, go, done, stop) -> None:
                 except queue.Empty:
                     break
             node.tick(t, cmds)
+            if log is not None:
+                log.tick(t)                  # the tick's buffers to the writer thread
             if not spec.virtual and overruns.tick(w0, time.monotonic()):
                 text = overruns.report(t)
                 if text is not None:

@@ -46,6 +46,7 @@ import numpy as np
 
 from microswarm.bridge.logs.reader import FlightLogData, LogFormatError, VehicleLog, read_log
 from microswarm.bridge.control.formation import formation_errors
+from microswarm.onboard import ONBOARD
 from microswarm.errors import ConfigError
 
 REPORT_FORMAT = 1
@@ -54,7 +55,7 @@ SETTLE_S = 1.0                  # [s] of hover after a move or step left out of 
 STILL_EPS = 1e-9                # [m/s, m/s^2] a reference with |v|, |a| below this is still
 JUMP_M = 0.01                   # [m] a reference position jump beyond v dt: a step
 DEFAULT_SAFETY_DISTANCE = 0.35  # [m] horizontal, eq. 15; the planner's default scenarios use it
-FW_STATES = ("disarmed", "armed", "flying", "failsafe", "terminated")   # HEARTBEAT.custom_mode
+FW_STATES = ONBOARD.state_names    # firmware states by HEARTBEAT.custom_mode (microswarm/onboard.toml)
 PHASES = ("take-off", "settle", "hover", "trajectory", "landing")
 FIG_SIZE = (12.0, 7.0)          # [in] every plot; at FIG_DPI: 1200 x 700 pixels
 FIG_DPI = 100

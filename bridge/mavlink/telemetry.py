@@ -16,8 +16,9 @@ import dataclasses
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
-# firmware_c failsafe states, carried in HEARTBEAT.custom_mode
-FW_STATES = ("disarmed", "armed", "flying", "failsafe", "terminated")
+from microswarm.onboard import ONBOARD
+
+FW_STATES = ONBOARD.state_names    # firmware states by HEARTBEAT.custom_mode (microswarm/onboard.toml)
 _HEARTBEAT = mavlink.MAVLINK_MSG_ID_HEARTBEAT
 _SYS_STATUS = mavlink.MAVLINK_MSG_ID_SYS_STATUS
 _COMMAND_ACK = mavlink.MAVLINK_MSG_ID_COMMAND_ACK
@@ -66,6 +67,12 @@ class VehicleTelemetry:
                 self.armed = self.pending_arm
                 self.fw_state = "armed" if self.armed else "disarmed"
                 self.pending_arm = None
+
+    def assume(self, armed: bool) -> None:
+        """Start from what another node knew rather than from nothing: armed and flying, or
+        not armed (state unknown until the vehicle's next HEARTBEAT says)."""
+        self.armed = armed
+        self.fw_state = "flying" if armed else "unknown"
 
     def take_arm_ack(self) -> int | None:
         """MAV_RESULT of the oldest unread acknowledgement of an arm or disarm command, or None."""

@@ -279,25 +279,9 @@ class CommandServer:
         return reply
 
     def _groups(self, supervisor) -> dict[str, list[int]]:
-        """{group: [sysid, ...]} of the flight, read once (the layout does not change):
-        from the in-process supervisor's ``nodes``, the process supervisor's ``groups``
-        ({group: [VehicleSpec]}), or else a status snapshot (kept only once it covers
-        every vehicle: a node process reports its group only after its first tick)."""
-        if self._layout is not None:
-            return self._layout
-        nodes = getattr(supervisor, "nodes", None)
-        groups = getattr(supervisor, "groups", None)
-        if nodes:
-            self._layout = {n.name: [v.sysid for v in n.vehicles] for n in nodes}
-        elif isinstance(groups, dict) and groups and all(hasattr(v, "sysid") for vs in groups.values() for v in vs):
-            self._layout = {g: [v.sysid for v in vs] for g, vs in groups.items()}
-        else:
-            layout: dict[str, list[int]] = {}
-            for v in supervisor.status().vehicles:
-                layout.setdefault(v.group, []).append(v.sysid)
-            if sum(map(len, layout.values())) < len(supervisor.states()):
-                return layout
-            self._layout = layout
+        """{group: [sysid, ...]} of the flight, read once (the layout does not change)."""
+        if self._layout is None:
+            self._layout = supervisor.layout()
         return self._layout
 
     @staticmethod
