@@ -9,7 +9,7 @@ DEB_TOOLS  := arm-none-eabi-gcc:gcc-arm-none-eabi arm-none-eabi-size:binutils-ar
               qemu-system-arm:qemu-system-arm valgrind:valgrind
 DEB_FILES  := /usr/lib/arm-none-eabi/newlib/libc.a:libnewlib-arm-none-eabi
 
-.PHONY: setup demo test test-c test-py deb-packages firmware codec clean
+.PHONY: setup demo test test-c test-py imports deb-packages firmware codec clean
 
 setup: deb-packages $(STAMP) firmware codec
 
@@ -57,7 +57,11 @@ test-c: setup
 test-py: setup
 	$(PY) -m pytest
 
-test: test-c test-py
+# the import contracts of pyproject.toml ([tool.importlinter]), with import-linter
+imports: setup
+	$(PY) tools/check_imports.py
+
+test: imports test-c test-py
 
 clean:
 	$(MAKE) -C firmware_c clean

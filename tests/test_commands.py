@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from microswarm.bridge.commands import Arm, Disarm, EStop, FollowTrajectory, GoTo, Hold, Land, TakeOff
 from microswarm.bridge.operator import client, schema
 from microswarm.bridge.operator import server as server_mod
 from microswarm.bridge.operator import ctl
@@ -107,7 +108,7 @@ class Polled:
             new = self.server.poll(self.sup)
             self.commands += new
             for c in new:
-                if c["cmd"] == "arm" and hasattr(self.sup, "armed_by"):
+                if isinstance(c, Arm) and hasattr(self.sup, "armed_by"):
                     self.sup.armed_by(c)
             self.polls += 1
             time.sleep(0.002)
@@ -210,25 +211,26 @@ def test_invalid_requests_are_refused_with_the_field_named(obj, expect):
     assert expect in str(e.value), str(e.value)
 
 
-def test_valid_node_commands_become_the_dicts_group_nodes_read():
-    # GIVEN requests with only some optional fields WHEN validated THEN absent fields are
-    # absent (the node then uses the flight's defaults), not None (which it would fly).
-    assert validate({"cmd": "takeoff"}).command == {"cmd": "takeoff", "target": "all"}
-    assert validate({"cmd": "takeoff", "height": 1, "duration": 2, "target": {"group": "g2"}}).command == {
-        "cmd": "takeoff", "target": {"group": "g2"}, "height": 1.0, "duration": 2.0}
-    assert validate({"cmd": "goto", "position": [1, 2, 1]}).command == {
-        "cmd": "goto", "target": "all", "position": [1.0, 2.0, 1.0], "offset": None, "duration": 0.0}
+def test_valid_node_commands_become_the_typed_commands_group_nodes_read():
+    """GIVEN requests with only some optional fields
+    WHEN validated
+    THEN each is its typed command (bridge/commands.py) with the absent fields None, meaning
+    the flight's defaults (a None never flies: the node substitutes the configured value),
+    vectors as floats and a vehicle target without repeats."""
+    assert validate({"cmd": "takeoff"}).command == TakeOff()
+    assert validate({"cmd": "takeoff", "height": 1, "duration": 2, "target": {"group": "g2"}}).command == TakeOff(
+        {"group": "g2"}, height=1.0, duration=2.0)
+    assert validate({"cmd": "goto", "position": [1, 2, 1]}).command == GoTo(position=(1.0, 2.0, 1.0))
     # an offset is not checked against the room (the node adds it to the reference; a
     # vehicle leaving the room lands by the host failsafe)
     g = validate({"cmd": "goto", "offset": [10, 0, 0], "duration": 3, "target": {"vehicles": [2, 1, 2]}})
-    assert g.command == {"cmd": "goto", "target": {"vehicles": [2, 1]}, "position": None,
-                         "offset": [10.0, 0.0, 0.0], "duration": 3.0}
-    for kind in ("arm", "disarm", "hold", "estop", "land"):
-        assert validate({"cmd": kind, "id": "x1"}).command == {"cmd": kind, "target": "all"}
+    assert g.command == GoTo({"vehicles": [2, 1]}, offset=(10.0, 0.0, 0.0), duration=3.0)
+    for kind, typed in (("arm", Arm), ("disarm", Disarm), ("hold", Hold), ("estop", EStop), ("land", Land)):
+        assert validate({"cmd": kind, "id": "x1"}).command == typed()
     assert validate({"cmd": "ping", "id": 7}).id == 7
     assert validate({"cmd": "status"}).args == {"events": schema.STATUS_EVENTS}
     # without a room, only finiteness is checked
-    assert schema.validate_request({"cmd": "goto", "position": [50, 0, 1]}).command["position"] == [50.0, 0.0, 1.0]
+    assert schema.validate_request({"cmd": "goto", "position": [50, 0, 1]}).command.position == (50.0, 0.0, 1.0)
 
 
 def test_inline_trajectories_round_trip_and_target_only_their_vehicles():
@@ -237,18 +239,18 @@ def test_inline_trajectories_round_trip_and_target_only_their_vehicles():
     req = validate({"cmd": "trajectory", "trajectories": {"1": schema.trajectory_to_json(a), "2": schema.trajectory_to_json(b)},
                     "target": {"group": "g1"}})
     cmd = req.command
-    assert cmd["target"] == {"vehicles": [1, 2]} and cmd["relative"] is True
+    assert isinstance(cmd, FollowTrajectory) and cmd.target == {"vehicles": [1, 2]} and cmd.relative is True
     ts = np.linspace(0, 3, 31)
-    np.testing.assert_allclose(cmd["trajectories"]["1"].sample(ts).pos, a.sample(ts).pos, atol=1e-12)
+    np.testing.assert_allclose(cmd.trajectories[1].sample(ts).pos, a.sample(ts).pos, atol=1e-12)
     # vehicle 2's trajectory now starts with vehicle 1's (at 0 s), holding its start until 1 s:
     # the nodes shift each relative trajectory to start now, so without this the 1 s of team
     # time separation would be lost
-    t2 = cmd["trajectories"]["2"]
+    t2 = cmd.trajectories[2]
     assert t2.t_start == 0.0
     np.testing.assert_allclose(t2.sample(ts).pos, b.sample(ts).pos, atol=1e-12)
     # a target naming vehicles without a trajectory keeps only those with one
     only = validate({"cmd": "trajectory", "trajectories": {"1": schema.trajectory_to_json(a)}, "target": "all"})
-    assert only.command["target"] == {"vehicles": [1]}
+    assert only.command.target == {"vehicles": [1]}
     with pytest.raises(schema.CommandError, match="no vehicle of 'trajectories' is in target"):
         validate({"cmd": "trajectory", "trajectories": {"1": schema.trajectory_to_json(a)}, "target": {"group": "g2"}})
 
@@ -285,8 +287,8 @@ def test_requests_over_the_socket_and_commands_for_the_nodes(sock_path):
         assert st["groups"][0]["vehicles"][0]["loss"] is None         # NaN travels as null
         assert client.send_command(sock_path, {"cmd": "status", "events": 0})["status"]["events"] == []
     # only the accepted node commands reach the nodes, in order
-    assert [c["cmd"] for c in p.commands] == ["takeoff", "goto"]
-    assert p.commands[0] == {"cmd": "takeoff", "target": "all", "height": 1.2}
+    assert [c.kind for c in p.commands] == ["takeoff", "goto"]
+    assert p.commands[0] == TakeOff(height=1.2)
     assert not sock_path.exists()                                       # close() removed it
     assert p.server.internal_errors == 0
 
@@ -308,13 +310,13 @@ def test_partial_lines_are_kept_until_complete(sock_path):
         deadline = time.monotonic() + 3
         while len(out) < 2 and time.monotonic() < deadline:
             out += server.poll(sup)
-        assert [c["cmd"] for c in out] == ["land", "hold"]
+        assert [c.kind for c in out] == ["land", "hold"]
         assert [r["cmd"] for r in read_lines(s, 2)] == ["land", "hold"]
         s.sendall(b'm"}\r\n\n')                                   # CRLF and blank lines are fine
         deadline = time.monotonic() + 3
         while not out[2:] and time.monotonic() < deadline:
             out += server.poll(sup)
-        assert out[2] == {"cmd": "arm", "target": "all"}
+        assert out[2] == Arm()
         s.close()
     finally:
         server.close()
@@ -331,7 +333,7 @@ def test_two_clients_get_their_own_replies_in_order(sock_path):
         assert rb[0]["id"] == "b1" and rb[0]["ok"]
         a.close()
         b.close()
-    assert sorted(c["cmd"] for c in p.commands) == ["hold", "land"]
+    assert sorted(c.kind for c in p.commands) == ["hold", "land"]
 
 
 def test_malformed_json_gets_an_error_and_the_connection_goes_on(sock_path):
@@ -344,7 +346,7 @@ def test_malformed_json_gets_an_error_and_the_connection_goes_on(sock_path):
         assert "not UTF-8" in r[2]["error"]
         assert r[3]["ok"] is True
         s.close()
-    assert [c["cmd"] for c in p.commands] == ["land"]
+    assert [c.kind for c in p.commands] == ["land"]
     assert p.server.refused == 3 and p.server.internal_errors == 0
 
 
@@ -484,7 +486,7 @@ def test_a_trajectory_far_from_its_flying_vehicle_is_refused(sock_path):
         # an absolute trajectory (relative false) is flown on the flight clock as given
         r = client.send_command(sock_path, {"cmd": "trajectory", "trajectory": traj, "relative": False})
         assert r["ok"] and r["ignored"] == {"3": "armed", "4": "disarmed"}
-    assert len(p.commands) == 2 and p.commands[0]["trajectory"].t_end == 2.0
+    assert len(p.commands) == 2 and p.commands[0].trajectory.t_end == 2.0
 
 
 def _write_plan(path, starts, t0s=None):
@@ -510,12 +512,12 @@ def test_plan_becomes_a_trajectory_command_for_its_vehicles_in_the_target(sock_p
         r = client.send_command(sock_path, {"cmd": "plan", "path": str(tmp_path / "missing.json")})
         assert r["ok"] is False and "cannot read plan" in r["error"]
     cmd = p.commands[0]
-    assert cmd["cmd"] == "trajectory" and cmd["target"] == {"vehicles": [1, 2]} and cmd["relative"]
-    assert set(cmd["trajectories"]) == {"1", "2"}
+    assert isinstance(cmd, FollowTrajectory) and cmd.target == {"vehicles": [1, 2]} and cmd.relative
+    assert set(cmd.trajectories) == {1, 2}
     # the team's time separation survives: both start at 0, vehicle 2 moves from 0.5 s on
-    assert cmd["trajectories"]["2"].t_start == 0.0
-    np.testing.assert_allclose(cmd["trajectories"]["2"].sample(0.5).pos, [0.35, 0, 1], atol=1e-12)
-    assert p.commands[1]["target"] == {"vehicles": [2]} and set(p.commands[1]["trajectories"]) == {"2"}
+    assert cmd.trajectories[2].t_start == 0.0
+    np.testing.assert_allclose(cmd.trajectories[2].sample(0.5).pos, [0.35, 0, 1], atol=1e-12)
+    assert p.commands[1].target == {"vehicles": [2]} and set(p.commands[1].trajectories) == {2}
 
 
 def test_plan_refused_when_it_failed_its_check_or_names_unknown_vehicles(sock_path, tmp_path):
@@ -555,8 +557,7 @@ def test_idle_sends_nothing_until_shutdown_then_lands_everyone_and_ends():
     cmds = sc.step(1.0, states)
     # flying vehicles land; armed ones on the ground are disarmed (never the flying one:
     # disarming in the air drops it)
-    assert cmds == [{"cmd": "land", "target": "all", "duration": 3.0},
-                    {"cmd": "disarm", "target": {"vehicles": [2, 4]}}]
+    assert cmds == [Land(duration=3.0), Disarm({"vehicles": [2, 4]})]
     assert sc.step(1.01, {1: "landing", 2: "disarmed", 3: "disarmed", 4: "disarmed"}) == [] and not sc.done
     sc.step(4.0, {1: "disarmed", 2: "disarmed", 3: "disarmed", 4: "failed"})
     assert sc.done
@@ -565,7 +566,7 @@ def test_idle_sends_nothing_until_shutdown_then_lands_everyone_and_ends():
 def test_idle_lands_at_its_duration_and_gives_up_waiting_after_the_landing_timeout():
     sc = Scenario("idle", 5.0, FLIGHT, 1.0)
     assert sc.step(4.99, {1: "flying"}) == []
-    assert sc.step(5.0, {1: "flying"})[0]["cmd"] == "land"
+    assert sc.step(5.0, {1: "flying"})[0].kind == "land"
     sc.step(5.0 + 3.0 + 4.9, {1: "landing"})
     assert not sc.done
     sc.step(5.0 + 3.0 + 5.1, {1: "landing"})
@@ -581,7 +582,7 @@ def test_shutdown_over_the_socket_reaches_the_scenario_and_refuses_new_flight(so
         assert r["ok"] is False and "shutting down" in r["error"]
         assert client.send_command(sock_path, {"cmd": "estop", "target": {"vehicles": [1]}})["ok"]
         assert client.send_command(sock_path, {"cmd": "status"})["status"]["shutdown_requested"] is True
-    assert [c["cmd"] for c in p.commands] == ["estop"]
+    assert [c.kind for c in p.commands] == ["estop"]
 
 
 def test_shutdown_without_a_scenario_is_refused(sock_path):
@@ -592,10 +593,10 @@ def test_shutdown_without_a_scenario_is_refused(sock_path):
 
 def test_existing_scenarios_are_unchanged_without_a_shutdown():
     sc = Scenario("hover", 10.0, FLIGHT, 1.0)
-    assert sc.step(0.0, {1: "disarmed"}) == [{"cmd": "arm", "target": "all"}]
-    assert sc.step(0.5, {1: "armed"})[0]["cmd"] == "takeoff"
+    assert sc.step(0.0, {1: "disarmed"}) == [Arm()]
+    assert sc.step(0.5, {1: "armed"})[0].kind == "takeoff"
     sc.request_shutdown()                       # a shutdown ends them early, landing first
-    assert sc.step(0.6, {1: "taking off"})[0]["cmd"] == "land"
+    assert sc.step(0.6, {1: "taking off"})[0].kind == "land"
 
 
 # --- microswarm ctl -------------------------------------------------------------------------
@@ -680,7 +681,7 @@ def test_ctl_against_a_daemon(sock_path, tmp_path, capsys, monkeypatch):
         assert json.loads(capsys.readouterr().out)["mocap_hz"] == 100.0
         assert run_ctl("shutdown", "--socket", sock_path) == 1               # no scenario here
         assert "refused" in capsys.readouterr().err
-    assert [c["cmd"] for c in p.commands] == ["takeoff"] + (["trajectory"] if have_planner else [])
+    assert [c.kind for c in p.commands] == ["takeoff"] + (["trajectory"] if have_planner else [])
     # nothing listens any more: exit 1, one line, no traceback
     assert run_ctl("status", "--socket", sock_path) == 1
     err = capsys.readouterr().err
@@ -707,8 +708,8 @@ def test_ctl_takeoff_arm_takes_each_vehicle_off_once_armed(sock_path, capsys, mo
     cap = capsys.readouterr()
     assert "armed and took off 1 vehicle (3)" in cap.out
     assert "1 vehicle did not arm within 0.5 s: 4 (disarmed)" in cap.err
-    assert p.commands[0] == {"cmd": "arm", "target": {"group": "g2"}}
-    assert p.commands[1] == {"cmd": "takeoff", "target": {"vehicles": [3]}, "height": 1.1}
+    assert p.commands[0] == Arm({"group": "g2"})
+    assert p.commands[1] == TakeOff({"vehicles": [3]}, height=1.1)
 
 
 def test_group_targets_use_the_supervisors_layout_not_a_status_snapshot(sock_path):
@@ -724,4 +725,4 @@ def test_group_targets_use_the_supervisors_layout_not_a_status_snapshot(sock_pat
     with Polled(sock_path, ProcessLike()) as p:
         r = client.send_command(sock_path, {"cmd": "land", "target": {"group": "g2"}})
     assert r == {"ok": True, "cmd": "land", "vehicles": [3, 4], "ignored": {"3": "armed", "4": "disarmed"}}
-    assert p.commands == [{"cmd": "land", "target": {"group": "g2"}}]
+    assert p.commands == [Land({"group": "g2"})]

@@ -15,6 +15,8 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
+from microswarm.bridge.commands import EStop, GoTo
+
 from flights import FAULT_AT, TICK, build_flight, fly, mocap_samples, statustexts
 
 
@@ -44,7 +46,7 @@ def faults(tmp_path_factory):
         medium.from_vehicle = from_vehicle
 
     def escape(t):
-        return [{"cmd": "goto", "target": {"vehicles": [ESCAPE]}, "offset": [4.0, 0.0, 0.0], "duration": 3.0}]
+        return [GoTo({"vehicles": [ESCAPE]}, offset=(4.0, 0.0, 0.0), duration=3.0)]
 
     f = build_flight(log_dir, 5, duration=6.0, blind={BLIND - 1: FAULT_AT},
                      actions=[(FAULT_AT, cut_uplink), (FAULT_AT, escape)])
@@ -172,7 +174,7 @@ def test_emergency_stop_reaches_all_20_vehicles_within_100_ms(tmp_path):
     # GIVEN 20 vehicles (4 groups, 4 modules) hovering; WHEN the operator sends emergency
     # stop at 4.5 s; THEN every vehicle acknowledges flight termination (COMMAND_ACK in its
     # tlog) or reports itself terminated in its heartbeat, each within 100 ms
-    estop = {"cmd": "estop", "target": "all"}
+    estop = EStop()
     f = fly(build_flight(tmp_path / "log", 20, duration=10.0, actions=[(FAULT_AT, lambda t: [estop])]),
             max_time=FAULT_AT + 0.6)
     reach = {}

@@ -38,6 +38,7 @@ import time
 
 import numpy as np
 
+from microswarm.bridge.commands import Arm, Command, Disarm, EStop, FollowTrajectory, GoTo, Hold, Land, TakeOff
 from microswarm.bridge.control import reference as ref_mod
 from microswarm.bridge.control.formation import formation_errors
 from microswarm.bridge.control.position import PositionController, PositionGains
@@ -174,50 +175,42 @@ class GroupNode:
             return list(self.groups.get(target["group"], ()))
         return [self.by_sysid[s] for s in target.get("vehicles", []) if s in self.by_sysid]
 
-    def command(self, cmd: dict) -> None:
-        """Apply one command now (see ``bridge/operator/schema.py`` for the schema)."""
-        kind = cmd["cmd"]
+    def command(self, cmd: Command) -> None:
+        """Apply one command now to the vehicles it targets that are in a phase it applies in
+        (``bridge/phases.py``); the others ignore it (the command server told the operator)."""
         t = self.t
-        for v in self.targets(cmd.get("target", "all")):
+        for v in self.targets(cmd.target):
+            if transition(v.state, cmd.kind) is None:
+                continue
             i = v.index
             here = self.ref_now.pos[i] if self.ref_now is not None else self.pos[i]
-            if transition(v.state, Trigger(kind)) is None:
-                continue                     # not in this phase (the server told the operator)
-            if kind in ("arm", "disarm"):
-                v.want_armed, v.cmd_tries, v.cmd_sent_at = kind == "arm", 0, None
-            elif kind == "takeoff":
-                h = cmd.get("height", self.settings.hover_height)
-                dur = cmd.get("duration", self.settings.takeoff_time)
+            if isinstance(cmd, (Arm, Disarm)):
+                v.want_armed, v.cmd_tries, v.cmd_sent_at = isinstance(cmd, Arm), 0, None
+            elif isinstance(cmd, TakeOff):
+                h = self.settings.hover_height if cmd.height is None else cmd.height
+                dur = self.settings.takeoff_time if cmd.duration is None else cmd.duration
                 floor = np.array([self.pos[i][0], self.pos[i][1], min(self.pos[i][2], 0.0)])
-                self._set_reference(v, ref_mod.take_off(floor, h, t, duration=dur), Trigger.TAKEOFF)
+                self._set_reference(v, ref_mod.take_off(floor, h, t, duration=dur), cmd.kind)
                 v.airborne, v.failsafe_from, v.blind_since = False, None, None
                 v.floor_z = float(self.pos[i][2])
                 self.controller.reset(np.array([i]))
-            elif kind == "land":
-                dur = cmd.get("duration", self.settings.land_time)
-                self._set_reference(v, ref_mod.land(here, t, duration=dur), Trigger.LAND)
-            elif kind == "goto":
-                if cmd.get("offset") is not None:
-                    goal = here + np.asarray(cmd["offset"], float)
-                else:
-                    goal = np.asarray(cmd["position"], float)
-                dur = cmd.get("duration", 0.0)
-                traj = ref_mod.step(here, goal, t) if dur <= 0 else ref_mod.smooth_move(here, goal, t, dur)
-                self._set_reference(v, traj, Trigger.GOTO)
-            elif kind == "hold":
-                self._set_reference(v, ref_mod.hold(here, t0=t), Trigger.HOLD)
-            elif kind == "trajectory":
-                if "trajectories" in cmd:
-                    if str(v.sysid) not in cmd["trajectories"]:
-                        continue
-                    traj = cmd["trajectories"][str(v.sysid)]
-                    # one shift for the whole team, so time-separated paths (eq. 11) keep their offsets
-                    t0 = min(tr.t_start for tr in cmd["trajectories"].values())
-                else:
-                    traj = cmd["trajectory"]
-                    t0 = traj.t_start
-                self._set_reference(v, traj.shifted(t - t0) if cmd.get("relative", True) else traj, Trigger.TRAJECTORY)
-            elif kind == "estop":
+            elif isinstance(cmd, Land):
+                dur = self.settings.land_time if cmd.duration is None else cmd.duration
+                self._set_reference(v, ref_mod.land(here, t, duration=dur), cmd.kind)
+            elif isinstance(cmd, GoTo):
+                goal = here + np.asarray(cmd.offset, float) if cmd.offset is not None else np.asarray(cmd.position, float)
+                traj = (ref_mod.step(here, goal, t) if cmd.duration <= 0
+                        else ref_mod.smooth_move(here, goal, t, cmd.duration))
+                self._set_reference(v, traj, cmd.kind)
+            elif isinstance(cmd, Hold):
+                self._set_reference(v, ref_mod.hold(here, t0=t), cmd.kind)
+            elif isinstance(cmd, FollowTrajectory):
+                traj = cmd.for_vehicle(v.sysid)
+                if traj is None:
+                    continue
+                # one shift for the whole team, so time-separated paths (eq. 11) keep their offsets
+                self._set_reference(v, traj.shifted(t - cmd.t_start) if cmd.relative else traj, cmd.kind)
+            elif isinstance(cmd, EStop):
                 v.estop_until = t + ESTOP_REPEAT
                 self._event(v, "emergency stop: flight termination sent")
 

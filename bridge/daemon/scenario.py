@@ -13,8 +13,11 @@ vehicle first.  A shutdown request ends the other scenarios early the same way.
 """
 from __future__ import annotations
 
+from microswarm.bridge.commands import Arm, Command, Disarm, FollowTrajectory, GoTo, Land, TakeOff
+from microswarm.bridge.phases import Phase
+
 SCENARIOS = ("hover", "step", "idle")   # and "plan", made by ``fly --plan`` with the plan's trajectories
-END_STATES = ("disarmed", "failed", "terminated")
+END_STATES = (Phase.DISARMED, Phase.FAILED, Phase.TERMINATED)
 LANDING_TIMEOUT = 5.0   # [s] after the landing reference ends, stop waiting for disarms
 
 
@@ -40,17 +43,17 @@ class Scenario:
         done once each is in an end state (or the landing timeout has passed)."""
         self.shutdown = True
 
-    def _land_all(self, t: float, states: dict[int, str]) -> list[dict]:
+    def _land_all(self, t: float, states: dict[int, Phase]) -> list[Command]:
         """Land the flying vehicles and disarm the ones armed on the ground (a take-off
         never comes now); a landing vehicle disarms by itself on the floor."""
         self.phase, self.t_land = "landing", t
-        cmds = [{"cmd": "land", "target": "all", "duration": self.fl["land_time"]}]
-        grounded = sorted(s for s, st in states.items() if st in ("armed", "arming"))
+        cmds: list[Command] = [Land(duration=self.fl["land_time"])]
+        grounded = sorted(s for s, st in states.items() if st in (Phase.ARMED, Phase.ARMING))
         if grounded:
-            cmds.append({"cmd": "disarm", "target": {"vehicles": grounded}})
+            cmds.append(Disarm({"vehicles": grounded}))
         return cmds
 
-    def step(self, t: float, states: dict[int, str]) -> list[dict]:
+    def step(self, t: float, states: dict[int, Phase]) -> list[Command]:
         """Commands to send at flight time t [s], given each vehicle's state by system id."""
         fl = self.fl
         if self.phase not in ("landing", "done") and (
@@ -61,38 +64,35 @@ class Scenario:
             return []
         if self.phase == "start":
             self.phase, self.t_arm = "arming", t
-            return [{"cmd": "arm", "target": "all"}]
+            return [Arm()]
         if self.phase == "arming":
             # every vehicle answered, or the arm retries are over: go with the armed ones (a
             # vehicle that armed and disarmed again meanwhile must not hold the others forever)
             timeout = fl["arm_timeout"] * fl["arm_retries"] + 1.0
-            answered = states and all(s in ("armed", "failed") for s in states.values())
-            if answered or (t - self.t_arm > timeout and any(s == "armed" for s in states.values())):
+            answered = states and all(s in (Phase.ARMED, Phase.FAILED) for s in states.values())
+            if answered or (t - self.t_arm > timeout and any(s == Phase.ARMED for s in states.values())):
                 self.phase, self.t_takeoff = "takeoff", t
                 if self.plan is not None:      # each vehicle to the height its trajectory starts at
-                    return [{"cmd": "takeoff", "target": {"vehicles": [s]}, "duration": fl["takeoff_time"],
-                             "height": float(tr.sample(tr.t_start).pos[2])} for s, tr in self.plan.items()]
-                return [{"cmd": "takeoff", "target": "all", "height": self.height, "duration": fl["takeoff_time"]}]
+                    return [TakeOff({"vehicles": [s]}, height=float(tr.sample(tr.t_start).pos[2]),
+                                    duration=fl["takeoff_time"]) for s, tr in self.plan.items()]
+                return [TakeOff(height=self.height, duration=fl["takeoff_time"])]
             if t - self.t_arm > timeout:         # nobody armed: nothing to fly
                 return self._land_all(t, states)
             return []
         if self.phase == "takeoff" and t >= self.t_takeoff + fl["takeoff_time"] + fl["settle_time"]:
             self.phase, self.t_go = "scenario", t
             if self.name == "step":
-                return [{"cmd": "goto", "target": "all", "offset": [fl["step_size"], 0.0, 0.0], "position": None,
-                         "duration": 0.0}]
+                return [GoTo(offset=(fl["step_size"], 0.0, 0.0))]
             if self.plan is not None:
-                return [{"cmd": "trajectory", "target": "all", "relative": True,
-                         "trajectories": {str(s): tr for s, tr in self.plan.items()}}]
+                return [FollowTrajectory(trajectories=dict(self.plan), relative=True)]
             return []
         if self.phase == "scenario":
             if self.name == "step" and not getattr(self, "_z_done", False) and t >= self.t_go + self.duration / 2:
                 self._z_done = True
-                return [{"cmd": "goto", "target": "all", "offset": [0.0, 0.0, fl["step_size"]], "position": None,
-                         "duration": 0.0}]
+                return [GoTo(offset=(0.0, 0.0, fl["step_size"]))]
             if t >= self.t_go + self.duration:
                 self.phase, self.t_land = "landing", t
-                return [{"cmd": "land", "target": "all", "duration": fl["land_time"]}]
+                return [Land(duration=fl["land_time"])]
             return []
         if self.phase == "landing":
             landed = all(s in END_STATES for s in states.values())

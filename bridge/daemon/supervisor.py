@@ -24,6 +24,7 @@ import dataclasses
 import time
 from typing import Callable, Protocol
 
+from microswarm.bridge.commands import Command, Land
 from microswarm.bridge.daemon.group_node import GroupNode, NodeSettings
 from microswarm.bridge.daemon.radio import RadioModule, RadioTiming
 from microswarm.bridge.phases import Phase
@@ -85,7 +86,7 @@ class GroupHost(Protocol):
     """Where a flight's group nodes run.  ``tick`` is called once per control tick, after
     the poses of that tick are on the bus; nothing here blocks longer than a tick."""
 
-    def tick(self, t: float, commands: list[dict]) -> None: ...
+    def tick(self, t: float, commands: list[Command]) -> None: ...
     def states(self) -> dict[int, Phase]: ...
     def status(self) -> list[GroupStatus]: ...
     def events(self) -> list[Event]: ...
@@ -122,7 +123,7 @@ class InProcessHost:
         airs = [getattr(link, "medium", None) for link in links.values()] + [m.medium for m in self.radio_modules]
         self._airs = list({id(m): m for m in airs if hasattr(m, "collisions")}.values())
 
-    def tick(self, t: float, commands: list[dict]) -> None:
+    def tick(self, t: float, commands: list[Command]) -> None:
         for m in self.radio_modules:     # telemetry up to the links
             m.poll()
         for node in self.nodes:
@@ -197,7 +198,7 @@ class WorkerHost:
             out.setdefault(v.radio_module, {})[v.channel] = self.udp_addresses[v.sysid]
         return out
 
-    def tick(self, t: float, commands: list[dict]) -> None:
+    def tick(self, t: float, commands: list[Command]) -> None:
         """Wake every live worker (its tick runs on the poses just published, with the
         commands it already has), collect their status, land a dead worker's vehicles,
         tick the rescue nodes, and queue this tick's commands for the next."""
@@ -242,7 +243,7 @@ class WorkerHost:
                          [self.index[v.sysid] for v in specs], _modules(specs, links, self.timing), gains=self.gains)
         last = {v.sysid: v.state for g in h.latest for v in g.vehicles} if h.latest is not None else {}
         node.take_over(self.t, last)
-        node.command({"cmd": "land", "target": "all", "duration": self.settings.land_time})
+        node.command(Land(duration=self.settings.land_time))
         self.rescue.append(node)
 
     def states(self) -> dict[int, Phase]:
@@ -399,7 +400,7 @@ class Supervisor:
             self.host.stop()
         return self.summary()
 
-    def _commands_now(self, t: float) -> list[dict]:
+    def _commands_now(self, t: float) -> list[Command]:
         cmds = self.scenario.step(t, self.states()) if self.scenario is not None else []
         if self.commands is not None:
             cmds += self.commands.poll(self)

@@ -18,6 +18,7 @@ import os
 
 import numpy as np
 
+from microswarm.bridge.commands import BY_NAME, Command, FollowTrajectory
 from microswarm.bridge.control import reference as ref_mod
 from microswarm.errors import ConfigError
 from microswarm.trajectory import PiecewisePolynomial, sequence
@@ -38,11 +39,12 @@ class CommandError(ValueError):
 
 @dataclasses.dataclass
 class Request:
-    """A validated request.  ``command`` is the node command dict for a node command,
-    None for a request the server answers itself; ``args`` holds that request's fields."""
+    """A validated request.  ``command`` is the typed node command (``bridge/commands.py``)
+    for a node command, None for a request the server answers itself; ``args`` holds that
+    request's fields."""
 
     kind: str
-    command: dict | None
+    command: Command | None
     id: object = None
     args: dict = dataclasses.field(default_factory=dict)
 
@@ -168,7 +170,7 @@ def validate_request(obj: dict, room_min=None, room_max=None, vehicles=None, gro
         if not os.path.isabs(path):
             raise CommandError(f"plan: 'path' must be absolute (the daemon's directory is not yours): {path!r}")
         return Request(kind, None, rid, {"path": path, "target": cmd["target"]})
-    return Request(kind, cmd, rid)
+    return Request(kind, typed(cmd), rid)
 
 
 def validate_target(target, vehicles=None, groups=None):
@@ -244,7 +246,7 @@ def common_start(trajs: dict) -> dict:
     return out
 
 
-def plan_command(path: str, target, vehicles=None, groups_of=None, room_min=None, room_max=None) -> dict:
+def plan_command(path: str, target, vehicles=None, groups_of=None, room_min=None, room_max=None) -> FollowTrajectory:
     """Load PLAN.json at path (the planner, ``microswarm.planner.plan``) into a
     "trajectory" command for the plan's vehicles that the target names.
 
@@ -274,8 +276,20 @@ def plan_command(path: str, target, vehicles=None, groups_of=None, room_min=None
         _traj_inside(refs[s], room, f"plan: {path}: vehicle {s}")
     # common start over the whole plan, so that flying part of a team keeps its timing
     trajs = common_start({str(s): refs[s] for s in refs})
-    return {"cmd": "trajectory", "target": {"vehicles": named},
-            "trajectories": {str(s): trajs[str(s)] for s in named}, "relative": True}
+    return FollowTrajectory(target={"vehicles": named}, trajectories={s: trajs[str(s)] for s in named},
+                            relative=True)
+
+
+def typed(cmd: dict) -> Command:
+    """A checked command dict ({"cmd": kind, "target": ..., fields}) as its typed value
+    (``bridge/commands.py``): trajectories by integer system id, vectors as tuples."""
+    fields = {k: v for k, v in cmd.items() if k != "cmd"}
+    if fields.get("trajectories") is not None:
+        fields["trajectories"] = {int(k): tr for k, tr in fields["trajectories"].items()}
+    for key in ("position", "offset"):
+        if fields.get(key) is not None:
+            fields[key] = tuple(float(x) for x in fields[key])
+    return BY_NAME[cmd["cmd"]](**fields)
 
 
 def targeted_vehicles(target, sysids, vehicles, groups_of) -> list[int]:

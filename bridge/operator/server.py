@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from microswarm.bridge.commands import FollowTrajectory
 from microswarm.bridge.operator.client import default_socket_path
 from microswarm.bridge.operator.schema import (START_TOLERANCE, CommandError, encode, fmt_vec, parse_line,
                                                plan_command, targeted_vehicles, validate_request)
@@ -267,13 +268,12 @@ class CommandServer:
                                room_min=self.room_min, room_max=self.room_max)
         else:
             cmd = req.command
-        if cmd["cmd"] == "trajectory":
+        if isinstance(cmd, FollowTrajectory):
             self._check_start(cmd, supervisor, states, layout)
-        targeted = targeted_vehicles(cmd["target"], sorted(states), set(states), layout)
+        targeted = targeted_vehicles(cmd.target, sorted(states), set(states), layout)
         commands.append(cmd)
         reply = {"ok": True, "cmd": req.kind, "vehicles": targeted}
-        trigger = Trigger(cmd["cmd"])
-        ignored = {str(s): states[s] for s in targeted if not applies(states[s], trigger)}
+        ignored = {str(s): states[s] for s in targeted if not applies(states[s], cmd.kind)}
         if ignored:
             reply["ignored"] = ignored
         return reply
@@ -285,19 +285,21 @@ class CommandServer:
         return self._layout
 
     @staticmethod
-    def _check_start(cmd: dict, supervisor, states, layout) -> None:
+    def _check_start(cmd: FollowTrajectory, supervisor, states, layout) -> None:
         """Refuse a trajectory that starts far from a flying vehicle (a reference jump)."""
-        if not cmd.get("relative", True):
+        if not cmd.relative:
             return
         pos = {v.sysid: v.pos for v in supervisor.status().vehicles}
-        for s in targeted_vehicles(cmd["target"], sorted(states), set(states), layout):
+        for s in targeted_vehicles(cmd.target, sorted(states), set(states), layout):
             if not applies(states[s], Trigger.TRAJECTORY) or pos.get(s) is None:
                 continue
-            tr = cmd["trajectories"][str(s)] if "trajectories" in cmd else cmd["trajectory"]
+            tr = cmd.for_vehicle(s)
+            if tr is None:
+                continue
             start = np.asarray(tr.sample(tr.t_start).pos)
             gap = float(np.linalg.norm(start - np.asarray(pos[s])))
             if gap > START_TOLERANCE:
-                raise CommandError(f"{cmd['cmd']}: vehicle {s} is {gap:.2f} m from the trajectory's start "
+                raise CommandError(f"{cmd.kind}: vehicle {s} is {gap:.2f} m from the trajectory's start "
                                    f"{fmt_vec(start)} (at most {START_TOLERANCE} m); goto the start first")
 
     # --- output -------------------------------------------------------------------------
