@@ -21,12 +21,14 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import functools
 import time
 from typing import Callable, Protocol
 
 from microswarm.bridge.commands import Command, Land
 from microswarm.bridge.daemon.group_node import GroupNode, NodeSettings
 from microswarm.bridge.daemon.radio import RadioModule, RadioTiming
+from microswarm.bridge.logs.writer import FlightLog
 from microswarm.bridge.phases import Phase
 from microswarm.bridge.status import Event, FlightStatus, GroupStatus
 from microswarm.config import Config
@@ -80,6 +82,12 @@ def mocap_events(node: MocapNode, seen: dict) -> list[Event]:
         out += [Event(t, source, f"{kind}: {text}") for t, kind, text in items[k:]]
         seen[id(events)] = items[-1]
     return out
+
+
+def worker_log(log_dir: str, sysids: list[int]) -> FlightLog:
+    """The flight log of a worker's vehicles: their tlogs in ``log_dir``, written by a thread
+    behind the tick (the supervisor writes the manifest)."""
+    return FlightLog(log_dir, None, sysids, background=True)
 
 
 class GroupHost(Protocol):
@@ -165,11 +173,12 @@ class WorkerHost:
     ``udp_addresses``: {sysid: (host, port)} of each vehicle: loopback vehicles served by
     this process (``bridge/loopback/udp_vehicles.py``), ``microswarm sim``, or anything
     else that speaks MAVLink on UDP.  Each worker writes its vehicles' tlogs into
-    ``log_dir``.  A worker that dies is reported within a tick, and its vehicles are
+    ``log(sysids)`` (a picklable factory, e.g. :func:`worker_log`: each worker builds its
+    own sink in its process).  A worker that dies is reported within a tick, and its vehicles are
     landed by a rescue node run here on new sockets."""
 
     def __init__(self, cfg: Config, airframe, clock, bus: PoseBus, index: dict, udp_addresses: dict, *,
-                 log_dir=None, gains=None):
+                 log=None, gains=None):
         from microswarm.bridge.daemon.workers import NodeSpec, assign_workers, default_workers, start_nodes
         self.airframe, self.clock, self.bus, self.index = airframe, clock, bus, index
         self.gains, self.udp_addresses = gains, udp_addresses
@@ -183,7 +192,7 @@ class WorkerHost:
             vs = [v for g in names for v in self.groups[g]]
             specs.append(NodeSpec(name=f"w{k + 1}", specs=vs, settings=self.settings, airframe=airframe, gains=gains,
                                   bus=bus, bus_index=[index[v.sysid] for v in vs], udp=self._udp_of(vs),
-                                  timing=self.timing, log_dir=str(log_dir) if log_dir is not None else None,
+                                  timing=self.timing, log=log,
                                   virtual=self.virtual, t0_monotonic=getattr(clock, "_t0", 0.0),
                                   wall_epoch=clock.wall_epoch, groups=names, cpus=d["cpus"],
                                   realtime=d["realtime"], nice=d["nice"]))
@@ -345,7 +354,8 @@ class Supervisor:
                    scenario=None, log_dir=None, gains=None, on_status=None, commands=None) -> "Supervisor":
         """The groups in a pool of worker processes reaching their vehicles over UDP."""
         def host(bus, index):
-            return WorkerHost(cfg, airframe, clock, bus, index, udp_addresses, log_dir=log_dir, gains=gains)
+            log = functools.partial(worker_log, str(log_dir)) if log_dir is not None else None
+            return WorkerHost(cfg, airframe, clock, bus, index, udp_addresses, log=log, gains=gains)
         return cls(cfg, airframe, clock, host, mocap_source=mocap_source, fleet=fleet, scenario=scenario,
                    on_status=on_status, commands=commands, mocap_period=1.0 / cfg["control"]["rate_hz"])
 

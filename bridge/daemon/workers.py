@@ -32,7 +32,6 @@ import time
 import traceback
 
 from microswarm import scheduling
-from microswarm.bridge.logs.writer import FlightLog
 from microswarm.bridge.daemon.group_node import GroupNode, latency_percentiles
 from microswarm.bridge.links.udp import UdpLink, UdpLinkView
 from microswarm.bridge.daemon.radio import RadioModule
@@ -78,7 +77,7 @@ class NodeSpec:
     bus_index: list
     udp: dict                         # radio module -> {channel: (host, port)}
     timing: object                    # RadioTiming
-    log_dir: str | None
+    log: object                       # sysids -> the log sink of these vehicles (a FlightLog), or None
     virtual: bool
     t0_monotonic: float               # RealClock origin, shared by every process
     wall_epoch: float                 # Unix time of flight time 0 (log timestamps)
@@ -245,8 +244,8 @@ def _node_main(spec: NodeSpec, commands, status, go, done, stop) -> None:
         clock = _clock(spec)
         links = _udp_links(clock, spec)
         modules = {name: RadioModule(name, links[name], list(spec.udp[name]), spec.timing) for name in spec.udp}
-        if spec.log_dir is not None:
-            log = FlightLog(spec.log_dir, None, [s.sysid for s in spec.specs], background=True)
+        if spec.log is not None:
+            log = spec.log([s.sysid for s in spec.specs])
         node = GroupNode(spec.name, spec.specs, spec.settings, spec.airframe, clock, spec.bus,
                          spec.bus_index, modules, log=log, gains=spec.gains)
         status.put(("ready", sched))

@@ -33,6 +33,7 @@ from microswarm.bridge.links.loopback import LoopbackLink, RadioMedium
 from microswarm.bridge.daemon.radio import RadioModule, RadioTiming
 from microswarm.bridge.control.reference import ReferenceBatch, hold
 from microswarm.bridge.daemon.supervisor import node_settings
+from microswarm.bridge.phases import Phase
 from microswarm.clock import VirtualClock
 from microswarm.config import VehicleSpec, load_config
 from microswarm.mocap.pose_bus import PoseBus
@@ -71,8 +72,9 @@ def build(n: int, per_group_nodes: bool, log_dir: str):
         mods = {s.radio_module: modules[s.radio_module] for s in group}
         node = GroupNode(group[0].group if per_group_nodes else "w1", group, node_settings(cfg), af, clock, bus,
                          [specs.index(s) for s in group], mods, log=log)
-        for v in node.vehicles:                     # in flight: setpoints every tick
-            v.state, v.tm.armed, v.tm.fw_state, v.tm.last_frame, v.airborne = "flying", True, "flying", 0.0, True
+        node.take_over(0.0, {s.sysid: Phase.FLYING for s in group})   # in flight: setpoints every tick
+        for v in node.vehicles:
+            v.tm.last_frame = 0.0
         node.references = ReferenceBatch([hold((p[0], p[1], 1.0)) for p in node.pos])
         nodes.append(node)
     return clock, bus, nodes, log, medium, specs
@@ -120,6 +122,7 @@ def run(n: int, per_group_nodes: bool, ticks: int) -> float:
             t0 = time.perf_counter()
             for node in nodes:
                 node.tick(t)
+            log.tick(t)                         # the host hands the tick's buffers to the writer
             per_tick.append(time.perf_counter() - t0)
             medium.take_for_vehicles(t + 1.0)   # the air is drained, as the fleet would
         frames = sum(v.tm.frames for node in nodes for v in node.vehicles)
