@@ -1,17 +1,14 @@
-"""Branch and bound for the MIQP of :mod:`.miqp`, with OSQP QP relaxations.
+"""Branch and bound for the MIQP of :mod:`.miqp_model`: one tree, pluggable node QPs.
 
 Why not only SCIP: on this problem SCIP's LP outer approximation of the snap cost keeps
 its dual bound at the root value (measured: 4 vehicles, two obstacles, 82 % gap after
 40 s).  Here every node is the exact convex QP, so bounds are tight from the start:
 
-- One OSQP problem is set up once.  Variables v = [t (n_t), a (assignment, n_free x G)],
-  cost ||t||^2 (+ const): the reduced variables of :mod:`.miqp` make P = 2 I.  Rows, in
-  order: room bounds at every sample; single-face rows; one row per face of every
-  disjunction (eq. 14, 15), inactive (u = +inf) until a node selects that face; eq. 16 as
-  the convex combination g_q = sum_g a_qg goal_g with sum_g a_qg = 1, sum_q a_qg <= 1 and
-  0 <= a <= 1 (branching moves these bounds); one identity row per t (free, or fixed by
-  the prioritised heuristic below).  A node only ``update``s l and u and is warm-started
-  from its parent's primal and dual solution.
+- **Node QPs** behind :class:`.nodeqp.NodeSolver` (variable layout x = [t, a] and rows in
+  :mod:`.nodeqp`): the dense dual active set (:class:`.nodeqp.DualNodes`, default) or
+  OSQP set up once and only ``update``d (:class:`.nodeqp.OSQPNodes`, chosen by
+  ``MIQPOptions.node_solver = "auto"`` for goal assignment without obstacles).  A node is
+  its tuple of changes from the root; a child is warm-started from its parent.
 - Disjunctions are enforced lazily: a node's QP ignores every disjunction it has not
   branched on; if its solution satisfies them all (and a is integral) it is feasible and
   its QP cost is exact.  Otherwise branch on a fractional a_qg (first) or on the most
@@ -19,17 +16,19 @@ its dual bound at the root value (measured: 4 vehicles, two obstacles, 82 % gap 
 - **Children are solved when they are created** (eager evaluation), so every open node
   is keyed by its own QP cost, not its parent's: the reported bound (the smallest open
   key) rises as the tree is explored, and a child whose own cost already reaches the
-  cutoff is never queued.
+  cutoff is never queued.  A child whose node solver failed (OSQP stopped without an
+  answer) is dropped, its parent's cost kept in the bound, so the bound stays proven.
 - **Best-bound search with plunging**: the cheapest open node is taken from the heap and
   the search dives from it to a leaf, always into its cheapest child (the siblings are
   queued with their costs).  Every dive is a primal heuristic that can improve the
   incumbent; the heap order proves the bound.
 - **Prioritised incumbent** (:func:`prioritised`): the agents are planned one at a time,
   each against the obstacles and against the already planned agents' fixed trajectories
-  (a small MIQP per agent, in this same tree with the others' t fixed by their identity
-  rows and the assignment fixed to the Hungarian one).  The result satisfies every
-  disjunction and is the starting incumbent of the joint search; for the window scenario
-  (Fig. 14) it is what makes a first plan appear at all.
+  (a small MIQP per agent, in this same tree with the others' t fixed by a restriction of
+  the node solver, :meth:`.nodeqp.NodeSolver.restricted`, and the assignment fixed to the
+  Hungarian one).  The result satisfies every disjunction and is the starting incumbent
+  of the joint search; for the window scenario (Fig. 14) it is what makes a first plan
+  appear at all.
 - **Neighbourhood search** (:func:`improve`): from that incumbent, each agent and its
   nearest neighbours are re-planned together, the others fixed (measured on the
   8-vehicle benchmark: 20.35 -> 16.37 in 11 s, where the joint tree had reached 17.9
@@ -49,96 +48,33 @@ import itertools
 import time
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
+from scipy.optimize import linear_sum_assignment, linprog
 
-from . import qpdual
-from .miqp import MIQPOptions, MIQPResult, splines_from
+from .errors import PlanInfeasible
+from .miqp_model import Description, MIQPOptions, MIQPResult, splines_from
+from .nodeqp import NodeSolver, node_solver
 
 FEAS_TOL = 1e-5     # [m] a face "holds" when violated by at most this much
 
 
-EPS_A = 1e-6        # weight of ||a||^2 added to the node cost (assignment variables scaled)
+def disjunction_agents(desc: Description) -> list[frozenset]:
+    """Per disjunction, the agents its rows involve (one: an obstacle, two: a separation)."""
+    return [frozenset(q for face in faces for terms, _, _ in face for q, *_ in terms)
+            for faces in desc.disjunctions]
 
 
 class Tree:
-    """The node QPs of a description (dense dual active set, :mod:`.qpdual`) and the
-    search over its disjunctions.  Variables w = [t, sqrt(EPS_A) a]: the cost ||t||^2
-    gains EPS_A ||a||^2 <= EPS_A n_free, subtracted again from every node bound."""
+    """The search over a description's disjunctions, its node QPs solved by ``nodes``
+    (:class:`.nodeqp.NodeSolver` of the full problem; a search over a restriction of it
+    takes ``nodes=`` in :meth:`search`)."""
 
-    def __init__(self, desc, opt: MIQPOptions):
-        self.desc, self.opt = desc, opt
-        nt = self.nt = desc.n_t
-        free, G = desc.free, desc.goals
-        na = len(free) * (0 if G is None else len(G))
-        nv = self.nv = nt + na
-        sa = 1.0 / np.sqrt(EPS_A)                    # a = sa * w_a
-        self.sa = sa
-        Rm, rlo, rhi = desc.room_rows()
-        rows, rhs = [Rm, -Rm], [rhi, -rlo]
-        for terms, b, _ in desc.linear:
-            r, bb = desc.row(terms, b)
-            rows.append(r[None]), rhs.append([bb])
+    def __init__(self, desc: Description, opt: MIQPOptions, nodes: NodeSolver):
+        self.desc, self.opt, self.nodes = desc, opt, nodes
+        self.nt = desc.n_t
+        self.aidx = nodes.aidx
         self.faces = desc.faces()
-        self.dis_agents = [frozenset(q for face in faces for terms, _, _ in face for q, *_ in terms)
-                           for faces in desc.disjunctions]
-        self.face0 = sum(len(r) for r in rows)
-        rows.append(self.faces.F), rhs.append(self.faces.fb)
-        M = [np.hstack([np.vstack(rows), np.zeros((self.face0 + len(self.faces.F), na))])]
-        d = [np.concatenate([np.ravel(x) for x in rhs])]
-        E, e = np.zeros((0, nv)), np.zeros(0)
-        self.aidx = {}
-        if na:
-            self.aidx, E, e, U = desc.assignment_rows(sa)
-            I = np.hstack([np.zeros((na, nt)), sa * np.eye(na)])
-            M += [U, -I, I]
-            d += [np.ones(len(G)), np.zeros(na), np.ones(na)]
-        self.M, self.d = np.vstack(M), np.concatenate(d)
-        self.E0, self.e0 = E, e
-        self.base_rows = np.r_[np.arange(self.face0), np.arange(self.face0 + len(self.faces.F), len(self.d))]
-        self.shift = desc.const - EPS_A * len(free)
+        self.dis_agents = disjunction_agents(desc)
         self.n_nodes = 0
-
-    # -- bounds of a node ------------------------------------------------------------
-    def base(self, fix_t=None, fix_a=None):
-        """The node problem with t entries {index: value} and assignment entries
-        {aidx: 0/1} fixed: fixed columns are substituted into the right-hand sides."""
-        fix = {i: v for i, v in (fix_t or {}).items()}
-        fix.update({i: v / self.sa for i, v in (fix_a or {}).items()})
-        free = np.array([i for i in range(self.nv) if i not in fix], int)
-        fixed = np.array(sorted(fix), int)
-        wf = np.array([fix[i] for i in fixed])
-        M, E = self.M[:, free], self.E0[:, free]
-        d = self.d - (self.M[:, fixed] @ wf if len(fixed) else 0.0)
-        e = self.e0 - (self.E0[:, fixed] @ wf if len(fixed) else 0.0)
-        live = np.abs(M).max(axis=1) > 1e-12 if M.shape[1] else np.zeros(len(d), bool)
-        keep = np.abs(E).max(axis=1) > 1e-12 if E.shape[1] else np.zeros(len(e), bool)
-        return dict(free=free, fixed=fixed, wf=wf, M=M, d=d, E=E[keep], e=e[keep], live=live,
-                    shift=self.shift + float(wf[fixed < self.nt] @ wf[fixed < self.nt]) if len(fixed) else self.shift)
-
-    def evaluate(self, changes, warm, base, cutoff=np.inf):
-        """(bound, x, warm state) of the node, or None when pruned or infeasible."""
-        if base is None:
-            base = self._full if hasattr(self, "_full") else self.__dict__.setdefault("_full", self.base())
-        E, e, free = base["E"], base["e"], base["free"]
-        col = {c: i for i, c in enumerate(free)}
-        faces = [self.face0 + r for kind, f, _ in changes if kind == "face" for r in self.faces.rows(f)]
-        fa = [(col[i], v) for kind, i, v in changes if kind == "a" and i in col]
-        if fa:
-            U = np.zeros((len(fa), len(free)))
-            U[np.arange(len(fa)), [i for i, _ in fa]] = 1.0
-            E, e = np.vstack([E, U]), np.concatenate([e, [v / self.sa for _, v in fa]])
-        rows = np.r_[self.base_rows, faces].astype(int)
-        rows = rows[base["live"][rows]]
-        self.n_nodes += 1
-        status, w, cost, state = qpdual.solve(base["M"], base["d"], rows, E, e, warm=warm, cutoff=cutoff,
-                                              const=base["shift"])
-        if status != "solved":
-            return None
-        x = np.zeros(self.nv)
-        x[free] = w
-        x[base["fixed"]] = base["wf"]
-        x[self.nt:] *= self.sa
-        return cost, x, state
 
     def exact_cost(self, x):
         return float(x[:self.nt] @ x[:self.nt]) + self.desc.const
@@ -167,19 +103,38 @@ class Tree:
         j = int(np.argmax(worst))
         return [("face", int(f), None) for f in np.flatnonzero(self.faces.disj_of == j)]
 
-    def search(self, *, base=None, active=None, time_limit: float, gap: float, incumbent=None,
-               t_start=None, verbose=False, tag="bnb"):
-        """Best-bound search with plunging (module docstring).  incumbent: (cost, x) or
-        None.  Returns dict(best, x, bound, status, t_first)."""
+    def search(self, *, nodes: NodeSolver | None = None, active=None, time_limit: float, gap: float,
+               incumbent=None, t_start=None, verbose=False, tag="bnb"):
+        """Best-bound search with plunging (module docstring) over ``nodes`` (default: the
+        full problem) and the disjunctions ``active`` (default: all).  incumbent: (cost, x)
+        or None.  Returns dict(best, x, bound, status, t_first, failed): status "optimal"
+        (the queue emptied: the gap is proven, unless nodes failed) or "timelimit"; failed:
+        (how many node solves stopped without an answer, the last one's solver status)."""
+        nodes = self.nodes if nodes is None else nodes
         t0 = time.perf_counter() if t_start is None else t_start
         deadline = time.perf_counter() + time_limit
         best, best_x = (np.inf, None) if incumbent is None else incumbent
         t_first = float("nan") if incumbent is None else 0.0
         heap, tie, pruned = [], itertools.count(), np.inf
+        failed, why = 0, ""
         cutoff = lambda: best - gap * abs(best)  # noqa: E731
-        root = self.evaluate((), None, base, cutoff())
+
+        def solve(changes, warm, parent):
+            """The node's result if solved; else None, its bound folded into ``pruned``."""
+            nonlocal pruned, failed, why
+            self.n_nodes += 1
+            out = nodes.solve(changes, warm, cutoff())
+            if out.status == "solved":
+                return out
+            if out.status == "cutoff":               # its bound reached the cutoff, or infeasible
+                pruned = min(pruned, cutoff())
+            elif out.status == "failed":             # unknown: only the parent's bound is proven
+                pruned, failed, why = min(pruned, parent), failed + 1, out.detail
+            return None
+
+        root = solve((), None, -np.inf)
         if root is not None:
-            heapq.heappush(heap, (root[0], next(tie), (), root[1], root[2]))
+            heapq.heappush(heap, (root.cost, next(tie), (), root.x, root.warm))
         status, current, last_print = "optimal", None, time.perf_counter()
         while heap:
             if heap[0][0] >= cutoff():
@@ -206,11 +161,9 @@ class Tree:
                     break
                 done = []
                 for ch in kids:
-                    out = self.evaluate(changes + (ch,), y, base, cutoff())
-                    if out is None:             # infeasible, or its bound reached the cutoff
-                        pruned = min(pruned, cutoff())
-                        continue
-                    done.append((out[0], next(tie), changes + (ch,), out[1], out[2]))
+                    out = solve(changes + (ch,), y, cost)
+                    if out is not None:
+                        done.append((out.cost, next(tie), changes + (ch,), out.x, out.warm))
                 if not done:
                     break
                 done.sort(key=lambda n: n[0])
@@ -229,7 +182,7 @@ class Tree:
         bound = min([best, pruned] + [h[0] for h in heap] + ([current] if current is not None else []))
         if status == "timelimit" and not heap and current is None:
             status = "optimal"
-        return dict(best=best, x=best_x, bound=bound, status=status, t_first=t_first)
+        return dict(best=best, x=best_x, bound=bound, status=status, t_first=t_first, failed=(failed, why))
 
 
 def _hungarian_fix(tree):
@@ -257,7 +210,7 @@ def prioritised(tree, order=None, time_limit: float = 10.0, verbose=False, t_sta
         planned = set(order[:i + 1])
         active = np.array([q in A and A <= planned for A in tree.dis_agents], bool)
         left = deadline - time.perf_counter()
-        r = tree.search(base=tree.base(fix_t, fix_a), active=active, gap=0.05, t_start=t_start,
+        r = tree.search(nodes=tree.nodes.restricted(fix_t, fix_a), active=active, gap=0.05, t_start=t_start,
                         time_limit=max(left / (nq - i), 0.05), verbose=verbose, tag=f"prio {desc.agents[q].name}")
         if r["x"] is None:
             return None
@@ -303,7 +256,7 @@ def improve(tree, inc, size=3, time_limit=10.0, verbose=False, t_start=None):
             if left <= 0:
                 break
             fix_t = {j: float(x[j]) for r in range(nq) if r not in cluster for j in _agent_cols(desc, r)}
-            r = tree.search(base=tree.base(fix_t, fix_a), gap=1e-4, incumbent=(cost, x), t_start=t_start,
+            r = tree.search(nodes=tree.nodes.restricted(fix_t, fix_a), gap=1e-4, incumbent=(cost, x), t_start=t_start,
                             time_limit=min(left, time_limit / nq), verbose=False)
             if r["best"] < cost * (1 - 1e-4):       # a round that gains less ends the search
                 cost, x, improved = r["best"], r["x"], True
@@ -325,8 +278,6 @@ def cover_bound(tree, x, size=4, time_limit=10.0, verbose=False, t_start=None):
     disjunctions off) to its proven bound (smallest clusters first; one cut short by the
     time limit still gives a bound); the weights by an LP (scipy's HiGHS) over the
     clusters bounded in ``time_limit`` [s].  Returns the bound."""
-    from scipy.optimize import linprog
-
     desc = tree.desc
     nq = len(desc.agents)
     const = np.array([sum(b.const for b in desc.bases[q]) for q in range(nq)])
@@ -339,7 +290,7 @@ def cover_bound(tree, x, size=4, time_limit=10.0, verbose=False, t_start=None):
             break
         fix_t = {j: 0.0 for r in range(nq) if r not in C for j in _agent_cols(desc, r)}
         active = np.array([A <= set(C) for A in tree.dis_agents], bool)
-        r = tree.search(base=tree.base(fix_t), active=active, gap=1e-3, t_start=t_start,
+        r = tree.search(nodes=tree.nodes.restricted(fix_t, {}), active=active, gap=1e-3, t_start=t_start,
                         time_limit=left, verbose=False)
         lbs.append(r["bound"] - const.sum() + const[list(C)].sum())
     clusters = clusters[:len(lbs)]
@@ -372,14 +323,15 @@ def _decompose(tree, inc, opt: MIQPOptions, t0: float):
     return inc, floor
 
 
-def solve_bnb(desc, opt: MIQPOptions) -> MIQPResult:
-    """Solve the description ``desc`` (:func:`.miqp.describe`); blocks up to opt.time_limit."""
+def solve_bnb(desc: Description, opt: MIQPOptions) -> MIQPResult:
+    """Solve the description ``desc`` (:func:`.miqp_model.describe`); blocks up to
+    opt.time_limit.  Raises PlanInfeasible when no feasible plan was found."""
     t0 = time.perf_counter()
-    tree = Tree(desc, opt)
-    n_obst = sum(len(A) == 1 for A in tree.dis_agents)
-    if desc.free and not n_obst:                    # goal assignment alone: OSQP nodes (bnb_osqp)
-        from .bnb_osqp import solve_bnb as solve_osqp
-        return solve_osqp(desc, opt)
+    n_obst = sum(len(A) == 1 for A in disjunction_agents(desc))
+    name = opt.node_solver
+    if name == "auto":                              # goal assignment alone: OSQP nodes
+        name = "osqp" if desc.free and not n_obst else "dual"
+    tree = Tree(desc, opt, node_solver(name, desc))
     inc, t_inc = None, float("nan")
     if len(desc.agents) > 1 and n_obst:             # obstacles: the joint dive alone struggles
         starts = np.array([a.start for a in desc.agents])
@@ -406,8 +358,10 @@ def solve_bnb(desc, opt: MIQPOptions) -> MIQPResult:
                         incumbent=inc, t_start=t0, verbose=opt.verbose)
         r["bound"] = max(r["bound"], floor)
     t_solve = time.perf_counter() - t0
+    n_failed, why = r.get("failed", (0, ""))
+    if n_failed and r["status"] == "optimal":       # the queue emptied, but not every node was solved
+        r["status"] = f"incomplete ({n_failed} node QPs failed, last: {why})"
     if r["x"] is None:
-        from .errors import PlanInfeasible
         raise PlanInfeasible("MIQP (branch and bound): no feasible plan found",
                              "infeasible" if r["status"] == "optimal" else r["status"])
     best, best_x = r["best"], r["x"]

@@ -14,7 +14,8 @@ from scipy.optimize import linear_sum_assignment
 from .check import check_plan
 from .errors import PlanInfeasible
 from .minsnap import Spline, min_snap
-from .miqp import Agent, MIQPOptions, solve_miqp
+from .miqp import solve_miqp
+from .miqp_model import Agent, MIQPOptions
 from .plan import Plan, VehiclePlan
 from .scenario import Scenario
 from .team import figure_eight

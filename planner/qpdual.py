@@ -1,8 +1,8 @@
-"""Dense dual active-set solver for the branch-and-bound node QPs of :mod:`.bnb`.
+"""Dense dual active-set solver for the branch-and-bound node QPs (:class:`.nodeqp.DualNodes`).
 
 Every node QP is a projection: minimise ||w||^2 subject to B_E w = e (equalities) and
 B_I w <= d (inequalities), w the reduced MIQP variables (cost ||t||^2, identity Hessian;
-assignment variables scaled, see :mod:`.bnb`).  Its dual is
+assignment variables scaled, see :mod:`.nodeqp`).  Its dual is
 
     min over lambda (lambda_I >= 0):  1/2 ||B^T lambda||^2 + rhs^T lambda,   w = -B^T lambda,
 

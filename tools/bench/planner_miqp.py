@@ -1,11 +1,13 @@
-"""MIQP time to first feasible and to a proven 1 % gap (branch and bound, OSQP nodes).
+"""MIQP time to first feasible and to a proven 1 % gap (branch and bound or SCIP).
 
 Cases: 2, 4 and 8 vehicles crossing the room between two pillars (fixed goals, the
 vehicles 0.4 m to 2.8 m apart), and the sub-region case of planner/scenarios/helix.toml
 (8 vehicles per region with goal assignment).  Each run has a time limit (default 60 s);
-prints a table and one JSON line of medians over ``--repeats`` runs.
+prints a table and one JSON line of medians over ``--repeats`` runs.  ``--node-solver``
+picks the branch and bound's node QPs (default auto: OSQP for the sub-region case, the
+dual active set for the others).
 Usage: .venv/bin/python tools/bench/planner_miqp.py [--time-limit S] [--repeats N] [--backend bnb|scip]
-       [--cases 2_vehicles,4_vehicles,8_vehicles,subregion_8]
+       [--node-solver auto|dual|osqp] [--cases 2_vehicles,4_vehicles,8_vehicles,subregion_8]
 """
 import argparse
 import json
@@ -38,6 +40,7 @@ def main() -> None:
     ap.add_argument("--time-limit", type=float, default=60.0)
     ap.add_argument("--repeats", type=int, default=1)
     ap.add_argument("--backend", default="bnb")
+    ap.add_argument("--node-solver", default="auto", choices=("auto", "dual", "osqp"))
     ap.add_argument("--cases", default="2_vehicles,4_vehicles,8_vehicles,subregion_8",
                     help="comma-separated subset of the cases")
     a = ap.parse_args()
@@ -53,7 +56,8 @@ def main() -> None:
             t0 = time.perf_counter()
             r = solve_miqp(agents, room=ROOM if goals is None else (ROOM[0], np.array([0, 3, 2.5])),
                            obstacles=obs, goals=goals, safety=0.35, duration=8.0,
-                           options=MIQPOptions(segments=4, n_k=5, time_limit=a.time_limit, backend=a.backend))
+                           options=MIQPOptions(segments=4, n_k=5, time_limit=a.time_limit, backend=a.backend,
+                                               node_solver=a.node_solver))
             build = time.perf_counter() - t0 - r.t_solve
             first.append(r.t_first + build)
             total.append(r.t_solve + build if r.gap <= 0.01 * (1 + 1e-9) else float("nan"))
@@ -63,7 +67,8 @@ def main() -> None:
         print(f"{name:12s} first feasible {out[name]['first_feasible_s']:7.2f} s   1 % gap "
               f"{out[name]['gap_1pct_s']:7.2f} s   final gap {100 * out[name]['final_gap']:6.2f} %   "
               f"({r.n_binaries} disjunct faces, {len(r.sample_times)} sample times)", flush=True)
-    print(json.dumps({"bench": "planner_miqp", "backend": a.backend, "time_limit_s": a.time_limit, **out}))
+    print(json.dumps({"bench": "planner_miqp", "backend": a.backend, "node_solver": a.node_solver,
+                      "time_limit_s": a.time_limit, **out}))
 
 
 if __name__ == "__main__":

@@ -1,0 +1,84 @@
+"""The one branch-and-bound tree with either node QP solver (planner/bnb.py, planner/nodeqp.py)."""
+import numpy as np
+import pytest
+
+from microswarm.planner.miqp import solve_miqp
+from microswarm.planner.miqp_model import Agent, MIQPOptions, describe
+from microswarm.planner.nodeqp import DualNodes, OSQPNodes
+
+ROOM = (np.array([-3, -3, 0.0]), np.array([3, 3, 2.5]))
+HALF = np.array([0.125, 0.125, 0.15])
+
+# Two vehicles whose goals are listed crosswise, a pillar across both straight lines.
+# The optimum needs every part of a node solver: the face rows (without them the plan is
+# the obstacle-free one, 28 % cheaper), the assignment rows and their branching (the
+# labelled assignment crosses the vehicles over), the separation faces (both detours
+# want the same side of the pillar) and the cost (any feasible detour is dearer).
+STARTS = [np.array([-1.5, -0.4, 1.0]), np.array([-1.5, 0.4, 1.0])]
+GOALS = np.array([[1.5, 0.4, 1.0], [1.5, -0.4, 1.0]])
+PILLAR = [(np.array([-0.3, -0.5, 0]), np.array([0.3, 0.5, 2.5]))]
+KW = dict(room=ROOM, goals=GOALS, safety=0.35, duration=6)
+
+
+def _agents():
+    return [Agent(str(i), s, None, HALF) for i, s in enumerate(STARTS)]
+
+
+@pytest.mark.parametrize("node_solver", ["dual", "osqp"])
+def test_both_node_solvers_reach_the_scip_optimum(node_solver):
+    """GIVEN the pillar fixture above and its optimum proven by SCIP (an independent
+    branch and bound on the same model, gap 1e-4)
+    WHEN the one tree solves it with the dense dual active-set or the OSQP node QPs
+    THEN it proves the same optimum: cost within 1e-3, its bound within its gap, the same
+    assignment, and a plan well above the obstacle-free one (the faces were enforced)."""
+    scip = solve_miqp(_agents(), obstacles=PILLAR, options=MIQPOptions(gap=1e-4, backend="scip"), **KW)
+    free = solve_miqp(_agents(), options=MIQPOptions(gap=1e-4, node_solver=node_solver), **KW)
+    res = solve_miqp(_agents(), obstacles=PILLAR, options=MIQPOptions(gap=1e-4, node_solver=node_solver), **KW)
+    assert scip.status == "optimal" and scip.cost > 1.2 * free.cost
+    assert res.status == "optimal" and res.gap <= 1e-4 * (1 + 1e-9)
+    assert res.cost == pytest.approx(scip.cost, rel=1e-3)
+    assert res.bound <= scip.cost * (1 + 1e-3)
+    assert res.assignment == scip.assignment == [1, 0]
+
+
+def test_node_solvers_agree_on_a_restricted_node():
+    """GIVEN the pillar fixture with the goals fixed (each vehicle to the goal beside it),
+    vehicle 1's coordinates fixed at 0 (its own unconstrained plan: the kind of restriction
+    prioritised planning and the cover bound search in) and, of vehicle 0's most violated
+    obstacle disjunction at the root, each face selected in turn
+    WHEN both node solvers solve those nodes
+    THEN they return the same cost and point in the shared layout x = [t, a], the fixed
+    coordinates at their values, the selected face's rows holding, and a cost above the
+    root's (the face was violated there, so a solver ignoring it cannot pass)."""
+    agents = [Agent(str(i), s, GOALS[1 - i], HALF) for i, s in enumerate(STARTS)]
+    desc = describe(agents, obstacles=PILLAR, options=MIQPOptions(), room=ROOM, safety=0.35, duration=6)
+    fix_t = {j: 0.0 for d in range(3) for j in range(desc.tslice[1][d].start, desc.tslice[1][d].stop)}
+    solvers = [cls(desc).restricted(fix_t, {}) for cls in (DualNodes, OSQPNodes)]
+    faces = desc.faces()
+    root = solvers[0].solve(())
+    worst, _ = faces.violations(root.x[:desc.n_t])
+    mine = [j for j, faces_j in enumerate(desc.disjunctions)
+            if {q for face in faces_j for terms, _, _ in face for q, *_ in terms} == {0}]
+    j = max(mine, key=lambda j: worst[j])
+    assert worst[j] > 0.05
+    solved = 0
+    for f in np.flatnonzero(faces.disj_of == j):
+        dual, osqp_ = (s.solve((("face", int(f), None),)) for s in solvers)
+        assert (dual.status == "solved") == (osqp_.status == "solved")
+        if dual.status != "solved":
+            continue
+        solved += 1
+        assert dual.cost == pytest.approx(osqp_.cost, rel=1e-4) and dual.cost > root.cost
+        assert np.allclose(dual.x, osqp_.x, atol=1e-3)
+        for o in (dual, osqp_):
+            assert np.allclose(o.x[sorted(fix_t)], 0.0, atol=1e-6)
+            assert (faces.F[faces.rows(f)] @ o.x[:desc.n_t] - faces.fb[faces.rows(f)]).max() <= 1e-5
+    assert solved >= 2          # the pillar can be passed on either side
+
+
+def test_unknown_node_solver_is_refused():
+    """GIVEN a node solver name that is neither auto, dual nor osqp
+    WHEN the branch and bound is asked to use it
+    THEN it raises ValueError naming the option, before any solve."""
+    with pytest.raises(ValueError, match="node_solver"):
+        solve_miqp(_agents(), obstacles=PILLAR, options=MIQPOptions(node_solver="simplex"), **KW)
