@@ -13,11 +13,17 @@ its dual bound at the root value (measured: 4 vehicles, two obstacles, 82 % gap 
   branched on; if its solution satisfies them all (and a is integral) it is feasible and
   its QP cost is exact.  Otherwise branch on a fractional a_qg (first) or on the most
   violated disjunction, one child per face.
-- **Children are solved when they are created** (eager evaluation), so every open node
-  is keyed by its own QP cost, not its parent's: the reported bound (the smallest open
-  key) rises as the tree is explored, and a child whose own cost already reaches the
-  cutoff is never queued.  A child whose node solver failed (OSQP stopped without an
-  answer) is dropped, its parent's cost kept in the bound, so the bound stays proven.
+- **Children are solved when they are created** (eager evaluation, the dual nodes), so
+  every open node is keyed by its own QP cost, not its parent's: the reported bound (the
+  smallest open key) rises as the tree is explored, and a child whose own cost already
+  reaches the cutoff is never queued; the dual solver abandons such a child as soon as
+  its rising bound reaches the cutoff, so this is cheap.  OSQP cannot stop early, so with
+  its nodes (``NodeSolver.eager`` false) a dive solves only the child it enters (the
+  least violated face, the nearer assignment value), the siblings wait keyed by their
+  parent's cost, depth first until the first plan (measured on helix.toml: eager
+  evaluation with OSQP nodes found no plan in 20 s, lazy in about 1 s).  A node whose
+  solver failed (OSQP stopped without an answer) is dropped, its parent's cost kept in
+  the bound, so the bound stays proven.
 - **Best-bound search with plunging**: the cheapest open node is taken from the heap and
   the search dives from it to a leaf, always into its cheapest child (the siblings are
   queued with their costs).  Every dive is a primal heuristic that can improve the
@@ -89,33 +95,39 @@ class Tree:
 
     def _branch(self, x, active):
         """Children of the node at x ([change, ...]), or None when x satisfies every
-        (active) disjunction: a fractional assignment entry fixed to 1 and 0, else one
-        child per face of the most violated disjunction."""
+        (active) disjunction: a fractional assignment entry fixed to its nearer value
+        first, then the other, else one child per face of the most violated disjunction,
+        the least violated face first (the order a lazy dive follows)."""
         frac = {i: x[i] for i in self.aidx.values() if 1e-4 < x[i] < 1 - 1e-4}
         if frac:
             i = max(frac, key=lambda j: min(frac[j], 1 - frac[j]))
-            return [("a", i, 1.0), ("a", i, 0.0)]
+            return [("a", i, 1.0), ("a", i, 0.0)] if frac[i] >= 0.5 else [("a", i, 0.0), ("a", i, 1.0)]
         if not len(self.faces.F):
             return None
-        worst, _ = self.violations(x, active)
+        worst, viol = self.violations(x, active)
         if worst.max() <= FEAS_TOL:
             return None
         j = int(np.argmax(worst))
-        return [("face", int(f), None) for f in np.flatnonzero(self.faces.disj_of == j)]
+        idx = np.flatnonzero(self.faces.disj_of == j)
+        return [("face", int(f), None) for f in idx[np.argsort(viol[idx], kind="stable")]]
 
     def search(self, *, nodes: NodeSolver | None = None, active=None, time_limit: float, gap: float,
                incumbent=None, t_start=None, verbose=False, tag="bnb"):
         """Best-bound search with plunging (module docstring) over ``nodes`` (default: the
         full problem) and the disjunctions ``active`` (default: all).  incumbent: (cost, x)
-        or None.  Returns dict(best, x, bound, status, t_first, failed): status "optimal"
-        (the queue emptied: the gap is proven, unless nodes failed) or "timelimit"; failed:
-        (how many node solves stopped without an answer, the last one's solver status)."""
+        or None.  Children are solved when created if ``nodes.eager``; else (lazy) a dive
+        solves only the child it enters, the siblings wait keyed by their parent's cost, on
+        a stack (depth first) until the first incumbent, then in the heap.  Returns
+        dict(best, x, bound, status, t_first, failed): status "optimal" (the queue emptied:
+        the gap is proven, unless nodes failed) or "timelimit"; failed: (how many node
+        solves stopped without an answer, the last one's solver status)."""
         nodes = self.nodes if nodes is None else nodes
+        eager = nodes.eager
         t0 = time.perf_counter() if t_start is None else t_start
         deadline = time.perf_counter() + time_limit
         best, best_x = (np.inf, None) if incumbent is None else incumbent
         t_first = float("nan") if incumbent is None else 0.0
-        heap, tie, pruned = [], itertools.count(), np.inf
+        heap, stack, tie, pruned = [], [], itertools.count(), np.inf
         failed, why = 0, ""
         cutoff = lambda: best - gap * abs(best)  # noqa: E731
 
@@ -127,22 +139,36 @@ class Tree:
             if out.status == "solved":
                 return out
             if out.status == "cutoff":               # its bound reached the cutoff, or infeasible
-                pruned = min(pruned, cutoff())
+                pruned = min(pruned, out.cost)
             elif out.status == "failed":             # unknown: only the parent's bound is proven
                 pruned, failed, why = min(pruned, parent), failed + 1, out.detail
             return None
 
+        # open nodes: (key: a lower bound, tie, changes, its solution x or None (lazy), warm start)
         root = solve((), None, -np.inf)
         if root is not None:
             heapq.heappush(heap, (root.cost, next(tie), (), root.x, root.warm))
         status, current, last_print = "optimal", None, time.perf_counter()
-        while heap:
-            if heap[0][0] >= cutoff():
-                pruned = min(pruned, heap[0][0])
-                heap.clear()
-                break
-            cost, _, changes, x, y = heapq.heappop(heap)
-            current = cost
+        while heap or stack:
+            if stack and np.isnan(t_first):                  # lazy: depth first to a first plan
+                key, _, changes, x, y = stack.pop()
+            else:
+                for n in stack:
+                    heapq.heappush(heap, n)
+                stack.clear()
+                if heap[0][0] >= cutoff():
+                    pruned = min(pruned, heap[0][0])
+                    heap.clear()
+                    break
+                key, _, changes, x, y = heapq.heappop(heap)
+            cost = current = key
+            if x is None:                                    # lazy: solved when taken
+                out = solve(changes, y, key)
+                if out is None:
+                    current = None
+                    continue
+                cost = current = out.cost
+                x, y = out.x, out.warm
             while True:                                      # plunge to a leaf
                 if time.perf_counter() > deadline:
                     status = "timelimit"
@@ -159,28 +185,39 @@ class Tree:
                         print(f"[{tag}] {time.perf_counter() - t0:7.2f} s  incumbent {best:.6g}  "
                               f"nodes {self.n_nodes}", flush=True)
                     break
-                done = []
-                for ch in kids:
-                    out = solve(changes + (ch,), y, cost)
-                    if out is not None:
-                        done.append((out.cost, next(tie), changes + (ch,), out.x, out.warm))
-                if not done:
-                    break
-                done.sort(key=lambda n: n[0])
-                for n in done[1:]:
-                    heapq.heappush(heap, n)
-                cost, _, changes, x, y = done[0]
+                if eager:
+                    done = []
+                    for ch in kids:
+                        out = solve(changes + (ch,), y, cost)
+                        if out is not None:
+                            done.append((out.cost, next(tie), changes + (ch,), out.x, out.warm))
+                    if not done:
+                        break
+                    done.sort(key=lambda n: n[0])
+                    for n in done[1:]:
+                        heapq.heappush(heap, n)
+                    cost, _, changes, x, y = done[0]
+                else:
+                    for ch in kids[:0:-1]:
+                        n = (cost, next(tie), changes + (ch,), None, y)
+                        stack.append(n) if np.isnan(t_first) else heapq.heappush(heap, n)
+                    changes = changes + (kids[0],)
+                    out = solve(changes, y, cost)
+                    if out is None:
+                        break
+                    cost, x, y = out.cost, out.x, out.warm
                 current = cost
             if status == "timelimit":
                 break
             current = None
             if verbose and time.perf_counter() - last_print > 1.0:
                 last_print = time.perf_counter()
-                lb = min([best] + [h[0] for h in heap[:1]])
-                print(f"[{tag}] {last_print - t0:7.2f} s  nodes {self.n_nodes}  open {len(heap)}  "
+                lb = min([best] + [h[0] for h in heap[:1]] + [s[0] for s in stack])
+                print(f"[{tag}] {last_print - t0:7.2f} s  nodes {self.n_nodes}  open {len(heap) + len(stack)}  "
                       f"incumbent {best:.6g}  bound {lb:.6g}", flush=True)
-        bound = min([best, pruned] + [h[0] for h in heap] + ([current] if current is not None else []))
-        if status == "timelimit" and not heap and current is None:
+        bound = min([best, pruned] + [h[0] for h in heap] + [s[0] for s in stack]
+                    + ([current] if current is not None else []))
+        if status == "timelimit" and not heap and not stack and current is None:
             status = "optimal"
         return dict(best=best, x=best_x, bound=bound, status=status, t_first=t_first, failed=(failed, why))
 

@@ -22,8 +22,9 @@ coordinates in prioritised planning, neighbourhood search and the cover bound.
   assignment columns scaled so that the cost is ||t||^2 + EPS_A ||a||^2, fixed columns
   substituted into the right-hand sides); stops a node as soon as its rising lower bound
   reaches the cutoff.  The default.
-- :class:`OSQPNodes`: OSQP, ``setup`` once with every row of every node (faces inactive,
-  one identity row per t for the restrictions); a node only ``update``s the bounds l, u,
+- :class:`OSQPNodes`: OSQP, ``setup`` once with every row of every node (faces inactive;
+  the restrictions share a second problem with one identity row per t); a node only
+  ``update``s the bounds l, u,
   is warm-started from its parent's primal and dual solution, and every solve's status is
   checked.  Measured better than the dual nodes on goal assignment without obstacles
   (helix.toml: the dual nodes found no plan in 20 s).
@@ -45,10 +46,11 @@ EPS_A = 1e-6        # weight of ||a||^2 added to the dual node cost (assignment 
 @dataclasses.dataclass
 class NodeResult:
     """One node solve.  status: "solved" (x optimal, cost its QP optimum); "cutoff" (the
-    node's lower bound reached the cutoff, or it is infeasible: prune it); "infeasible"
-    (proven: prune it); "failed" (the solver stopped without an answer: the tree drops the
-    node but keeps its parent's bound).  cost is a lower bound on every plan in the node
-    (for "solved"; inf otherwise); warm: the children's warm start."""
+    node's lower bound reached the cutoff, or it is infeasible: prune it; cost the bound
+    reached, at least the cutoff); "infeasible" (proven: prune it); "failed" (the solver
+    stopped without an answer: the tree drops the node but keeps its parent's bound).
+    cost is a lower bound on every plan in the node (inf for "infeasible" and "failed");
+    warm: the children's warm start."""
 
     status: str
     x: np.ndarray | None
@@ -61,6 +63,7 @@ class NodeSolver(Protocol):
     """Node QPs of one description in the layout of the module docstring."""
 
     aidx: dict          # (q, g) -> column of a_qg in x
+    eager: bool         # children worth solving when created (cheap once past the cutoff)
 
     def solve(self, changes: tuple, warm=None, cutoff: float = np.inf) -> NodeResult:
         """Solve the node ``changes`` (module docstring), warm-started from its parent's
@@ -127,6 +130,8 @@ class _DualPool:
 class DualNodes:
     """Node QPs by the dense dual active set (:mod:`.qpdual`); warm: (passive rows, multipliers)."""
 
+    eager = True
+
     def __init__(self, desc, fix_t=None, fix_a=None, *, _pool=None):
         self.desc = desc
         self.pool = _DualPool(desc) if _pool is None else _pool
@@ -150,8 +155,8 @@ class DualNodes:
         rows = rows[base["live"][rows]]
         status, w, cost, state = qpdual.solve(base["M"], base["d"], rows, E, e, warm=warm, cutoff=cutoff,
                                               const=base["shift"])
-        if status != "solved":
-            return NodeResult("cutoff", None, np.inf)
+        if status != "solved":      # the bound it reached, or (infeasible, out of steps) the cutoff
+            return NodeResult("cutoff", None, cost if np.isfinite(cost) else cutoff)
         x = np.zeros(pool.nv)
         x[free] = w
         x[base["fixed"]] = base["wf"]
@@ -168,9 +173,11 @@ _OSQP_INFEASIBLE = ("primal infeasible", "primal infeasible inaccurate")
 class _OSQPPool:
     """One OSQP problem l <= A x <= u, P = diag(2 (t), 0 (a)), set up once.  Row blocks,
     in order: room, linear, faces (u = +inf until selected), eq. 16 equalities, per goal
-    sum_q a_qg <= 1, a identity (0..1), t identity (free, or fixed by a restriction)."""
+    sum_q a_qg <= 1, a identity (0..1), and with ``t_rows`` a t identity (free, or fixed
+    by a restriction; left out of the problem that needs none, measured: every row costs
+    each ADMM iteration)."""
 
-    def __init__(self, desc):
+    def __init__(self, desc, t_rows: bool):
         nt = self.nt = desc.n_t
         G = desc.goals
         na = _assignment_size(desc)
@@ -185,7 +192,7 @@ class _OSQPPool:
         A = [sp.hstack([sp.csr_matrix(np.vstack(blocks)), sp.csr_matrix((self.face0, na))])]
         A.append(sp.hstack([sp.csr_matrix(faces.F), sp.csr_matrix((len(faces.F), na))]))
         lower.append(np.full(len(faces.F), -np.inf)), upper.append(np.full(len(faces.F), np.inf))
-        self.aidx, self.a0 = {}, None
+        self.aidx, self.a0, self.t0 = {}, None, None
         if na:
             self.aidx, E, e, U = desc.assignment_rows()
             A.append(sp.csr_matrix(E)), lower.append(e), upper.append(e)
@@ -193,9 +200,10 @@ class _OSQPPool:
             self.a0 = sum(m.shape[0] for m in A)
             A.append(sp.hstack([sp.csr_matrix((na, nt)), sp.identity(na)]))
             lower.append(np.zeros(na)), upper.append(np.ones(na))
-        self.t0 = sum(m.shape[0] for m in A)
-        A.append(sp.hstack([sp.identity(nt), sp.csr_matrix((nt, na))]))
-        lower.append(np.full(nt, -np.inf)), upper.append(np.full(nt, np.inf))
+        if t_rows:
+            self.t0 = sum(m.shape[0] for m in A)
+            A.append(sp.hstack([sp.identity(nt), sp.csr_matrix((nt, na))]))
+            lower.append(np.full(nt, -np.inf)), upper.append(np.full(nt, np.inf))
         A = sp.vstack(A, format="csc")
         self.l0 = np.concatenate([np.ravel(x) for x in lower])
         self.u0 = np.concatenate([np.ravel(x) for x in upper])
@@ -210,11 +218,16 @@ class _OSQPPool:
 
 
 class OSQPNodes:
-    """Node QPs by OSQP (set up once, bounds updated per node); warm: (x, y) of the parent."""
+    """Node QPs by OSQP (set up once, bounds updated per node); warm: (x, y) of the parent.
+    The first restriction sets up a second problem, with the t identity rows, shared by
+    every later restriction."""
+
+    eager = False
 
     def __init__(self, desc, fix_t=None, fix_a=None, *, _pool=None):
         self.desc = desc
-        self.pool = _OSQPPool(desc) if _pool is None else _pool
+        self.pool = _OSQPPool(desc, t_rows=False) if _pool is None else _pool
+        self._restricted_pool = None
         self.aidx = self.pool.aidx
         self._l, self._u = self.pool.l0.copy(), self.pool.u0.copy()
         for i, v in {**(fix_t or {}), **(fix_a or {})}.items():
@@ -222,7 +235,11 @@ class OSQPNodes:
             self._l[r] = self._u[r] = v
 
     def restricted(self, fix_t, fix_a) -> OSQPNodes:
-        return OSQPNodes(self.desc, fix_t, fix_a, _pool=self.pool)
+        if self.pool.t0 is not None:
+            return OSQPNodes(self.desc, fix_t, fix_a, _pool=self.pool)
+        if self._restricted_pool is None:
+            self._restricted_pool = _OSQPPool(self.desc, t_rows=True)
+        return OSQPNodes(self.desc, fix_t, fix_a, _pool=self._restricted_pool)
 
     def solve(self, changes, warm=None, cutoff=np.inf) -> NodeResult:
         pool = self.pool

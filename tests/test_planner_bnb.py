@@ -76,6 +76,31 @@ def test_node_solvers_agree_on_a_restricted_node():
     assert solved >= 2          # the pillar can be passed on either side
 
 
+def test_node_solvers_agree_on_an_assignment_fixed_against_the_relaxation():
+    """GIVEN the pillar fixture's description with its goal set, whose root relaxation
+    assigns each vehicle the goal beside it, and the node that fixes the crosswise
+    (labelled) assignment instead, by branching changes
+    WHEN both node solvers solve the root and that node
+    THEN both roots pick the same integral assignment, and on the node both return the
+    fixed assignment and the same, higher cost (a solver ignoring the fixes returns the
+    root's)."""
+    desc = describe(_agents(), obstacles=PILLAR, options=MIQPOptions(), **KW)
+    solvers = [DualNodes(desc), OSQPNodes(desc)]
+    aidx = solvers[0].aidx
+    assert aidx == solvers[1].aidx
+    roots = [s.solve(()) for s in solvers]
+    cols = [aidx[(0, 0)], aidx[(0, 1)], aidx[(1, 0)], aidx[(1, 1)]]
+    for r in roots:
+        assert np.allclose(r.x[cols], [0, 1, 1, 0], atol=1e-4)
+    node = (("a", aidx[(0, 0)], 1.0), ("a", aidx[(1, 1)], 1.0))
+    dual, osqp_ = (s.solve(node, r.warm) for s, r in zip(solvers, roots))
+    assert dual.status == osqp_.status == "solved"
+    for o in (dual, osqp_):
+        assert np.allclose(o.x[cols], [1, 0, 0, 1], atol=1e-4)
+    assert dual.cost == pytest.approx(osqp_.cost, rel=1e-4)
+    assert dual.cost > 1.2 * max(r.cost for r in roots)
+
+
 def test_unknown_node_solver_is_refused():
     """GIVEN a node solver name that is neither auto, dual nor osqp
     WHEN the branch and bound is asked to use it
