@@ -148,9 +148,9 @@ class DualNodes:
         faces = [pool.face0 + r for kind, f, _ in changes if kind == "face" for r in pool.faces.rows(f)]
         fa = [(col[i], v) for kind, i, v in changes if kind == "a" and i in col]
         if fa:
-            U = np.zeros((len(fa), len(free)))
-            U[np.arange(len(fa)), [i for i, _ in fa]] = 1.0
-            E, e = np.vstack([E, U]), np.concatenate([e, [v / pool.sa for _, v in fa]])
+            U = np.zeros((len(fa), len(free)))           # sa w_a = a = v, scaled like eq. 16's rows
+            U[np.arange(len(fa)), [i for i, _ in fa]] = pool.sa
+            E, e = np.vstack([E, U]), np.concatenate([e, [v for _, v in fa]])
         rows = np.r_[pool.base_rows, faces].astype(int)
         rows = rows[base["live"][rows]]
         status, w, cost, state = qpdual.solve(base["M"], base["d"], rows, E, e, warm=warm, cutoff=cutoff,

@@ -23,6 +23,8 @@ from __future__ import annotations
 import numpy as np
 
 TOL = 1e-9
+REDUNDANT_TOL = 1e-5    # a dependent row violated by at most this (relative) holds: rounding (the
+                        # regularisation of B B^T leaves ~1e-6 on the scaled assignment rows)
 
 
 def solve(M, d, rows, E, e, warm=None, cutoff=np.inf, const=0.0, cost_of=None, max_outer=400):
@@ -94,6 +96,12 @@ def solve(M, d, rows, E, e, warm=None, cutoff=np.inf, const=0.0, cost_of=None, m
                 cI = c[ne:]          # move weight onto row jj along the null direction
                 pos = cI > 1e-12
                 if not pos.any():
+                    # on the affine set of the passive rows row jj takes one value, so its
+                    # violation at w is all there is: rounding (a bound that an equality
+                    # already fixes, e.g. a_qg <= 1 with a_qg = 1) means the row holds and
+                    # the node is solved (every other row is violated less); more: infeasible
+                    if viol[j] <= REDUNDANT_TOL * (1.0 + abs(d[jj])):
+                        return "solved", w, cost, (P, lam_I)
                     return "cutoff", w, np.inf, None         # dual unbounded: infeasible
                 ratio = np.where(pos, lam_I / np.where(pos, cI, 1.0), np.inf)
                 b = int(np.argmin(ratio))
