@@ -27,7 +27,8 @@ coordinates in prioritised planning, neighbourhood search and the cover bound.
   ``update``s the bounds l, u,
   is warm-started from its parent's primal and dual solution, and every solve's status is
   checked.  Measured better than the dual nodes on goal assignment without obstacles
-  (helix.toml: the dual nodes found no plan in 20 s).
+  (tools/bench/planner_miqp.py, sub-region case: OSQP nodes a first plan in 1.1 s and a
+  1 % gap in 19 s; dual nodes a first plan in 10.6 s and 92 % gap at 60 s).
 """
 from __future__ import annotations
 
