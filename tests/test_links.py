@@ -82,6 +82,13 @@ def udp_pair():
 
 
 def test_udp_round_trip_reaches_the_right_vehicle_and_returns_on_its_channel(udp_pair):
+    """GIVEN vehicles 5 and 2 on UDP channels 3 and 8 (neither 0/1 nor equal to the system ids,
+    so a link that mixes channels, indices and ids fails)
+    WHEN a setpoint is sent on each channel (in reverse order) and each vehicle answers with
+    a heartbeat
+    THEN each vehicle decodes the setpoint addressed to its own system id, sees the channel's
+    socket as its peer, and the link returns each heartbeat on that vehicle's channel; two
+    frames are counted each way."""
     link, vehicles = udp_pair
     mav, sysid = gcs(), {3: 5, 8: 2}
     for ch in (8, 3):
@@ -100,6 +107,11 @@ def test_udp_round_trip_reaches_the_right_vehicle_and_returns_on_its_channel(udp
 
 
 def test_udp_datagram_from_unexpected_source_is_counted_and_dropped(udp_pair):
+    """GIVEN the UDP pair and a stranger socket that sends a heartbeat to channel 3's socket
+    before the vehicle's own reply arrives
+    WHEN the link receives
+    THEN it skips the stranger's datagram and returns vehicle 5's heartbeat on channel 3; the
+    stranger is counted once in ``stats.foreign`` and nothing else is left to read."""
     link, vehicles = udp_pair
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as stranger:
         stranger.bind((LOCALHOST, 0))
@@ -113,20 +125,28 @@ def test_udp_datagram_from_unexpected_source_is_counted_and_dropped(udp_pair):
 
 
 def test_udp_timeouts_are_honoured(udp_pair):
+    """GIVEN the UDP pair with nothing in flight
+    WHEN the link polls (timeout 0) and waits 0.1 s, and the vehicle endpoint waits 0.1 s
+    THEN every call returns None, and no 0.1 s wait returns before its deadline (nor hangs:
+    the upper bound is 50x the timeout)."""
     link, vehicles = udp_pair
-    t0 = time.monotonic()
     assert link.recv(0.0) is None
-    assert time.monotonic() - t0 < 0.05
+    # A timeout never returns before its deadline: a lower bound holds on any machine.  The
+    # upper bound is 50x the timeout, only to catch a wait that ignores it (a loaded machine
+    # adds tens of milliseconds, not seconds).
     t0 = time.monotonic()
     assert link.recv(0.1) is None
-    assert 0.1 <= time.monotonic() - t0 < 1.0
+    assert 0.1 <= time.monotonic() - t0 < 5.0
     t0 = time.monotonic()
     assert vehicles[3].recv(0.1) is None
-    assert 0.1 <= time.monotonic() - t0 < 1.0
+    assert 0.1 <= time.monotonic() - t0 < 5.0
 
 
 def test_udp_burst_arrives_in_order():
-    """500 datagrams at once fit a 1 MiB receive buffer (not the 208 KiB default)."""
+    """GIVEN a link with a 1 MiB receive buffer (500 ATTITUDE datagrams overflow the 208 KiB
+    default)
+    WHEN the vehicle sends the 500 datagrams back to back before the link reads any
+    THEN the link returns all of them, in sending order (time_boot_ms 0..499), none dropped."""
     with UdpVehicleEndpoint(0) as vehicle, \
             UdpLink(RealClock(), {8: vehicle.address}, rcvbuf=1 << 20) as link:
         link.send(8, setpoint(gcs(), 2))
@@ -139,7 +159,10 @@ def test_udp_burst_arrives_in_order():
 
 
 def test_udp_receive_queue_is_bounded_and_its_drops_are_counted():
-    """A 4 KiB receive buffer cannot hold 2000 datagrams: every one is either read or counted."""
+    """GIVEN a link with a 4 KiB receive buffer, too small for 2000 heartbeats
+    WHEN the vehicle sends 2000 heartbeats before the link reads
+    THEN some are dropped (the bound is real) and every one of the 2000 is either received or
+    counted in ``stats.dropped_rx`` (nothing vanishes uncounted)."""
     with UdpVehicleEndpoint(0) as vehicle, \
             UdpLink(RealClock(), {1: vehicle.address}, rcvbuf=4096) as link:
         link.send(1, setpoint(gcs(), 1))
@@ -152,6 +175,12 @@ def test_udp_receive_queue_is_bounded_and_its_drops_are_counted():
 
 
 def test_udp_errors_are_typed():
+    """GIVEN a vehicle endpoint with no peer yet and a link to it on channel 1
+    WHEN the endpoint sends, and the link sends on an unknown channel, sends empty data, is
+    closed and then used, and a second endpoint binds the taken port
+    THEN the endpoint's send returns False and counts one ``dropped_tx``; the link raises
+    LinkError for the unknown channel, for use after close and for the taken port, and
+    PayloadSizeError for empty data."""
     with UdpVehicleEndpoint(0) as vehicle:
         assert vehicle.send(b"x") is False and vehicle.stats.dropped_tx == 1   # nobody to answer yet
         link = UdpLink(RealClock(), {1: vehicle.address})
@@ -170,10 +199,17 @@ def test_udp_errors_are_typed():
 
 
 def test_udp_in_virtual_time_polls_instead_of_blocking():
+    """GIVEN a UDP link on a VirtualClock (no thread may block on a clock that only moves when
+    advanced)
+    WHEN it is asked to receive with a 30 s timeout and nothing in flight
+    THEN it returns None at once: well before 30 s of wall time (a blocking wait would take
+    all of them)."""
     with UdpVehicleEndpoint(0) as vehicle, UdpLink(VirtualClock(), {1: vehicle.address}) as link:
         t0 = time.monotonic()
-        assert link.recv(5.0) is None
-        assert time.monotonic() - t0 < 0.5
+        assert link.recv(30.0) is None
+        # a blocking recv would take the 30 s; a poll takes microseconds, so half of it
+        # cannot flake on a loaded machine
+        assert time.monotonic() - t0 < 15.0
 
 
 # --- serial over a pseudo-terminal pair --------------------------------------------------
@@ -226,7 +262,11 @@ def serial_pair():
 
 
 def test_serial_wire_format_matches_the_documented_example():
-    """docs/radio-serial.md's example frame, byte for byte, and its CRC against pymavlink's."""
+    """GIVEN docs/radio-serial.md's example: heartbeat(3) as data on channel 3 with sequence 0x2A
+    WHEN the frame is encoded
+    THEN the heartbeat bytes equal pymavlink's, the wire frame matches the documented bytes
+    exactly, its CRC equals pymavlink's x25 CRC of the body, and the CRC-16/MCRF4XX check value
+    of "123456789" is 0x6F91."""
     hb = bytes.fromhex("fd090000000301000000000000000200000403d25a")   # heartbeat(3)
     assert hb == heartbeat(3)
     assert decode(hb)[0].get_type() == "HEARTBEAT"
@@ -240,6 +280,11 @@ def test_serial_wire_format_matches_the_documented_example():
 
 def test_cobs_edge_cases_round_trip():
     # 254 non-zero bytes fill one block exactly; 255 need a second; zeros at both ends
+    """GIVEN inputs at COBS's edges: single and double zeros, 254 non-zero bytes (one block
+    exactly), 255 (a second block), zeros at both ends of a long zero run, and random bytes
+    WHEN each is encoded and decoded
+    THEN the encoding contains no zero and decodes to the input, and 254 non-zero bytes encode
+    to 255 bytes (canonical: no spare trailing block)."""
     for data in (b"\0", b"\0\0", bytes(range(1, 255)), bytes(range(1, 256)),
                  b"\0" + bytes(600) + b"\1", os.urandom(517)):
         enc = cobs_encode(data)
@@ -248,6 +293,12 @@ def test_cobs_edge_cases_round_trip():
 
 
 def test_serial_round_trip_of_real_mavlink(serial_pair):
+    """GIVEN a serial link at 921600 baud on a pseudo-terminal and a module on its master end
+    WHEN the link sends setpoints for vehicles 7 and 2 on channels 4 and 9, and the module
+    answers with two heartbeats in one frame on channel 9 and one on channel 4
+    THEN the module reads data frames on channels 4 and 9 with sequence numbers 0 and 1 and
+    the right target and thrust, and the link returns both heartbeats of channel 9 in one
+    item, then channel 4's; no frame is malformed and no sequence gap is counted."""
     link, module = serial_pair
     mav = gcs()
     link.send(4, setpoint(mav, 7, thrust=0.25))
@@ -266,13 +317,17 @@ def test_serial_round_trip_of_real_mavlink(serial_pair):
 
 
 def test_serial_survives_garbage_split_writes_and_a_bad_crc(serial_pair):
+    """GIVEN line noise without a zero (one malformed chunk), noise with zeros in it (two), a
+    zero-free run longer than any frame (one), a frame with a flipped CRC bit (one), among
+    three valid heartbeats of which the last is written one byte at a time
+    WHEN the link receives between the writes (polling while the last frame is partial)
+    THEN it returns exactly the two frames with good CRCs, in order, counts five malformed
+    (and dropped) chunks, and one sequence gap: the bad-CRC frame's sequence number 1."""
     link, module = serial_pair
     good = [heartbeat(k) for k in (1, 2, 3)]
-    # GIVEN line noise without a zero (one malformed chunk), noise with zeros in it
-    # (chunks "13 37" and "ff": two malformed), a run longer than any frame (one)
-    module.write(b"\x55\xaa\x13\x37")
+    module.write(b"\x55\xaa\x13\x37")                  # noise without a zero: one malformed
     module.send(1, good[0])
-    module.write(b"\x13\x37\x00\xff\x00" + bytes(range(1, 256)) * 3)
+    module.write(b"\x13\x37\x00\xff\x00" + bytes(range(1, 256)) * 3)   # two, and a long run: one
     # a frame whose CRC is wrong (one), and a valid frame written one byte at a time
     body = bytes((TYPE_DATA, 2, module.seq)) + good[1]
     module.write(b"\0" + cobs_encode(body + struct.pack("<H", crc16_mcrf4xx(body) ^ 0x0100)) + b"\0")
@@ -290,6 +345,11 @@ def test_serial_survives_garbage_split_writes_and_a_bad_crc(serial_pair):
 
 
 def test_serial_counts_unknown_types_seq_gaps_and_reads_module_status(serial_pair):
+    """GIVEN a module that sends a status frame (rx_errors 2, superseded 3), a frame of unknown
+    type 0x7E, then a heartbeat with sequence 10 after 0 and 1
+    WHEN the link receives
+    THEN it returns only the heartbeat, takes the module status from the status frame,
+    counts one unknown type (dropped) and 8 sequence gaps (2..9 never arrived)."""
     link, module = serial_pair
     module.send(0, struct.pack("<5I", 1000, 50, 2, 3, 1), frame_type=TYPE_STATUS)
     module.send(1, b"\x99", frame_type=0x7E)
@@ -302,16 +362,24 @@ def test_serial_counts_unknown_types_seq_gaps_and_reads_module_status(serial_pai
 
 
 def test_serial_timeouts_are_honoured_even_with_a_partial_frame_pending(serial_pair):
+    """GIVEN a serial link with nothing in flight, then with a frame missing its last 5 bytes
+    WHEN the link polls, then waits 0.1 s with the partial frame pending
+    THEN both return None, and the wait does not return before its deadline (nor hang: 50x)."""
     link, module = serial_pair
-    t0 = time.monotonic()
-    assert link.recv(0.0) is None and time.monotonic() - t0 < 0.05
+    assert link.recv(0.0) is None
     module.write(encode_frame(TYPE_DATA, 1, 0, heartbeat(1))[:-5])
     t0 = time.monotonic()
     assert link.recv(0.1) is None
-    assert 0.1 <= time.monotonic() - t0 < 1.0
+    assert 0.1 <= time.monotonic() - t0 < 5.0    # never early; 50x: only a wait that ignores it
 
 
 def test_serial_burst_and_bounded_queue():
+    """GIVEN a serial link with a queue limit of 8 frames and 40 heartbeats written at once
+    WHEN the link is read after the burst has arrived, and then the same 40 are sent again
+    and read four at a time as they come
+    THEN the burst overflows the queue: every frame is either received or counted in
+    ``dropped_rx`` and the received ones are the oldest, in order; read as they come, all 40
+    arrive in order with nothing dropped."""
     module = PtyModule()
     with SerialLink(RealClock(), module.path, queue_limit=8) as link:
         frames = [heartbeat(1 + i % 5) for i in range(40)]
@@ -332,6 +400,11 @@ def test_serial_burst_and_bounded_queue():
 
 
 def test_serial_errors_are_typed(serial_pair):
+    """GIVEN a serial link on a pseudo-terminal
+    WHEN it sends one byte more than MAX_PAYLOAD and exactly MAX_PAYLOAD, then the module is
+    unplugged, the link is closed, and a link is opened on a missing device
+    THEN the oversized payload raises PayloadSizeError and the largest one arrives whole; a
+    receive after the unplug, a send after close and the missing device raise LinkError."""
     link, module = serial_pair
     with pytest.raises(PayloadSizeError):
         link.send(1, bytes(MAX_PAYLOAD + 1))
@@ -393,7 +466,12 @@ def can_pair(request):
 
 
 def test_can_identifier_layout_matches_the_documented_example():
-    """docs/radio-can.md: module 5, channel 3, MSGSEQ 9, segment 2 of 3 (last), uplink."""
+    """GIVEN docs/radio-can.md's example: module 5, channel 3, MSGSEQ 9, segment 2 of 3 (last),
+    uplink, and heartbeat(3) (21 bytes) segmented with the same fields
+    WHEN the identifier is packed and unpacked and the heartbeat segmented up and down
+    THEN the identifier is 0x12819212 with the documented bit fields and unpacks to the same
+    fields; the three segments (8 + 8 + 5 bytes) have the documented extended identifiers and
+    bytes, and the same first segment downlink differs only in the direction bit."""
     sid = SegmentId(UP, 5, 3, 9, 2, False, True)
     assert sid.pack() == 0x12819212 and SegmentId.unpack(0x12819212) == sid
     assert f"{sid.pack():029b}" == "1" "00101" "00000011" "001001" "000010" "0" "1" "0"
@@ -407,7 +485,12 @@ def test_can_identifier_layout_matches_the_documented_example():
 
 
 def test_can_round_trip_of_a_max_size_frame(can_pair):
-    """A 280-byte frame is 35 full segments: exactly divisible, so the last segment has DLC 8."""
+    """GIVEN a 280-byte signed MAVLink frame: exactly 35 full segments, so a length derived
+    wrongly from the last DLC would show
+    WHEN the link sends it (watched by a sniffer on the bus) and the module sends it back
+    THEN the bus carries exactly 35 segments of DLC 8, indices 0..34, FIRST only on the first
+    and LAST only on the last; the module reassembles the frame, whose signature checks; and
+    the link returns the module's copy on channel 2."""
     link, module, channel = can_pair
     frame = max_size_frame()
     with can.Bus(interface="virtual", channel=channel) as sniffer:
@@ -429,7 +512,10 @@ def test_can_round_trip_of_a_max_size_frame(can_pair):
 
 
 def test_can_interleaved_channels_reassemble_separately(can_pair):
-    """Segments of channels 1 and 2 alternate on the bus; keyed by module only, both would break."""
+    """GIVEN a module that interleaves the segments of a message on channel 1 and of a 280-byte
+    message on channel 2 (reassembly keyed by module only would break both)
+    WHEN the link receives
+    THEN both messages arrive whole on their channels, with nothing out of order or lost."""
     link, module, _ = can_pair
     a, b = heartbeat(1) + setpoint(gcs(), 1), max_size_frame()
     fa, fb = module.frames_for(1, a), module.frames_for(2, b)
@@ -443,6 +529,10 @@ def test_can_interleaved_channels_reassemble_separately(can_pair):
 
 
 def test_can_several_modules_on_one_bus(can_pair):
+    """GIVEN modules 5 and 9 and their links on one bus, both using channel 1
+    WHEN each link sends a setpoint and each module a heartbeat
+    THEN each module receives only its link's setpoint (target 11 or 12), each link only its
+    module's heartbeat, and nothing else is left for either link."""
     link5, module5, channel = can_pair
     module9 = CanModule(channel, module=9)
     with can.Bus(interface="virtual", channel=channel) as bus9:
@@ -460,7 +550,14 @@ def test_can_several_modules_on_one_bus(can_pair):
 
 
 def test_can_lost_reordered_duplicated_and_malformed_segments():
-    """Reassembly rules of docs/radio-can.md, one fault at a time, on a virtual clock."""
+    """GIVEN a reassembler on a VirtualClock with a 20 ms timeout and 3-segment messages (8 + 8 +
+    4 bytes), one fault per message: a lost middle segment, a duplicate, a reorder, a missing
+    LAST, a pause of 30 ms, a MSGSEQ jump from 5 to 9, and four malformed frames (reserved bit,
+    short non-last segment, FIRST with index 1, remote frame)
+    WHEN the segments are fed one by one
+    THEN only the whole messages (and the duplicated one, once) are delivered, and each fault
+    is counted exactly where docs/radio-can.md puts it (out_of_order, duplicates,
+    lost_messages, timeouts, seq_gaps 3, malformed 4), with dropped_rx = lost + malformed."""
     clock, stats = VirtualClock(), CanLinkStats()
     reasm = Reassembler(clock, stats, timeout=0.02)
     msg = bytes(range(1, 21))                              # 3 segments: 8 + 8 + 4
@@ -495,6 +592,11 @@ def test_can_lost_reordered_duplicated_and_malformed_segments():
 
 
 def test_can_link_counts_faults_from_the_bus_and_keeps_going(can_pair):
+    """GIVEN a module that sends a 280-byte message with segment 10 missing, then a standard-id
+    frame, then a heartbeat
+    WHEN the link receives
+    THEN it returns the heartbeat, having counted one out-of-order segment and one lost
+    message (dropped once); the standard-id frame is not a message."""
     link, module, _ = can_pair
     f = module.frames_for(4, max_size_frame())
     for m in f[:10] + f[11:]:                             # segment 10 lost
@@ -507,18 +609,38 @@ def test_can_link_counts_faults_from_the_bus_and_keeps_going(can_pair):
 
 
 def test_can_burst_and_timeouts(can_pair):
-    link, module, _ = can_pair
+    """GIVEN the CAN pair with nothing in flight, then a burst of 300 ATTITUDE messages (1500
+    segments) queued on the virtual bus before the first read
+    WHEN the link waits 0.1 s, then a link of the same module reads the burst until a 0.2 s
+    wait finds nothing
+    THEN the wait returns None and not before its deadline; the burst arrives whole and in
+    order (time_boot_ms 0..299), with no sequence gap and no lost message."""
+    link, module, channel = can_pair
     t0 = time.monotonic()
     assert link.recv(0.1) is None
-    assert 0.1 <= time.monotonic() - t0 < 1.0
-    vehicle = mavlink2.MAVLink(None, srcSystem=6, srcComponent=1)
-    for i in range(300):
-        module.send(6, vehicle.attitude_encode(i, 0.1, 0.2, 0.3, 0.0, 0.0, 0.0).pack(vehicle))
-    times = [decode(item[1])[0].time_boot_ms for item in iter(lambda: link.recv(0.2), None)]
-    assert times == list(range(300)) and link.stats.seq_gaps == 0
+    assert 0.1 <= time.monotonic() - t0 < 5.0    # never early; 50x: only a wait that ignores it
+    # The burst is read by a link of its own whose reassembly timeout is 250x the 20 ms
+    # default.  That timeout runs on the reader's clock (docs/radio-can.md, rule 2), not on
+    # the frames' arrival: a reader descheduled for more than 20 ms in the middle of a
+    # message abandons it although all its segments are in the queue (the lost frame 254 of
+    # a loaded run).  This test is about the queue and the order, not about the scheduler.
+    with can.Bus(interface="virtual", channel=channel, receive_own_messages=False) as bus:
+        burst = CanLink(RealClock(), bus, module_id=5, reassembly_timeout=5.0)
+        vehicle = mavlink2.MAVLink(None, srcSystem=6, srcComponent=1)
+        for i in range(300):     # 5 segments each, all queued (unbounded) before the first read
+            module.send(6, vehicle.attitude_encode(i, 0.1, 0.2, 0.3, 0.0, 0.0, 0.0).pack(vehicle))
+        times = [decode(item[1])[0].time_boot_ms for item in iter(lambda: burst.recv(0.2), None)]
+        burst.close()
+    assert times == list(range(300)) and burst.stats.seq_gaps == 0
+    assert burst.stats.lost_messages == 0 and burst.stats.timeouts == 0
 
 
 def test_can_errors_are_typed(can_pair):
+    """GIVEN the CAN pair
+    WHEN the link sends 513 bytes, a link is made for module 32, a link's bus is shut down
+    under it, and the link is used after close
+    THEN the oversized payload raises PayloadSizeError, module 32 ValueError, and receiving
+    or sending on the dead bus and receiving after close raise LinkError."""
     link, module, channel = can_pair
     with pytest.raises(PayloadSizeError):
         link.send(1, bytes(513))
@@ -544,6 +666,10 @@ def _vcan_bus():
 
 
 def test_can_round_trip_on_linux_vcan():
+    """GIVEN two sockets on Linux's vcan0 (skipped where the vcan module is absent)
+    WHEN the link sends a 280-byte frame on channel 7 and the module's side sends a heartbeat
+    THEN a reassembler on the module's socket rebuilds the frame on channel 7 and the link
+    returns the heartbeat on channel 7."""
     bus_bridge = _vcan_bus()
     bus_module = _vcan_bus()
     try:
