@@ -16,6 +16,11 @@ def write(tmp_path, text):
 
 
 def test_defaults_give_grid_of_n_vehicles_in_groups_of_five():
+    """GIVEN no config file and 12 simulated vehicles (not a multiple of five, so the last group
+    is short)
+    WHEN the default config is loaded
+    THEN the vehicles are 1..12, g1 has five of them and the last is in g3, and no two share a
+    (radio module, channel) pair."""
     cfg = load_config(None, n_sim=12)
     assert [v.sysid for v in cfg.vehicles] == list(range(1, 13))
     assert [v.group for v in cfg.vehicles].count("g1") == 5 and cfg.vehicles[-1].group == "g3"
@@ -25,6 +30,10 @@ def test_defaults_give_grid_of_n_vehicles_in_groups_of_five():
 
 
 def test_grid_layout_spacing_is_35_cm_and_centred():
+    """GIVEN four start points on a 0.35 m grid
+    WHEN the layout is computed
+    THEN the x columns are at -0.175 and +0.175 m (centred on the origin) and every point is on
+    the floor (z = 0)."""
     pts = grid_layout(4, 0.35)
     xs = sorted({p[0] for p in pts})
     assert xs == pytest.approx([-0.175, 0.175])
@@ -43,6 +52,12 @@ def test_grid_layout_spacing_is_35_cm_and_centred():
     ("[room]\nmin = [0, 0, 0]\nmax = [1, -1, 1]\n", "room.max"),
 ])
 def test_bad_key_or_value_names_file_and_key(tmp_path, text, key):
+    """GIVEN a flight.toml with one fault each: too few coordinates, a non-number in a list, a
+    misspelt key, a probability above 1, a wrong type, an unknown section, a vehicle with no
+    start, a repeated vehicle id, a room whose max is below its min
+    WHEN it is loaded
+    THEN ConfigError is raised whose ``file`` and ``key`` are that file and the offending key
+    (with the index of the vehicle), and both are in the message."""
     p = write(tmp_path, text)
     with pytest.raises(ConfigError) as err:
         load_config(p)
@@ -51,12 +66,18 @@ def test_bad_key_or_value_names_file_and_key(tmp_path, text, key):
 
 
 def test_not_toml_names_the_file(tmp_path):
+    """GIVEN a flight.toml that is not valid TOML (an unclosed table header)
+    WHEN it is loaded
+    THEN ConfigError says "not valid TOML"."""
     p = write(tmp_path, "[room\n")
     with pytest.raises(ConfigError, match="not valid TOML"):
         load_config(p)
 
 
 def test_every_config_key_is_documented_in_the_readme():
+    """GIVEN every key of the config schema and of a vehicle entry
+    WHEN the README is searched for each, in backquotes
+    THEN none is missing."""
     text = README.read_text()
     keys = [f"{s}.{k}" for s, ks in SCHEMA.items() for k in ks] + [f"vehicles[].{k}" for k in VEHICLE_KEYS]
     missing = [k for k in keys if f"`{k}`" not in text]

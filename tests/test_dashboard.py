@@ -52,45 +52,50 @@ PAPER_TEAM = {103: {"state": "failsafe", "fw_state": "failsafe"},
 
 
 def test_twenty_vehicles_show_every_vehicle_group_and_event():
-    # GIVEN the paper's team: 20 vehicles in 4 groups of 5, one in failsafe, one with its link lost
+    """GIVEN the paper's team: 20 vehicles in 4 groups of 5 (ids from 101, so a row is found by
+    "id group", never by a number in another column), one in failsafe, one with its link lost
+    WHEN rendered to text
+    THEN every vehicle has a row in its own group, every group a row with 5 vehicles and
+    e_f, e_l in cm, every event's text and the header's title, flight time and mocap rate are
+    shown, nothing is hidden, and only the failsafe and link-lost vehicles say so on their
+    rows (the link-lost one with 100.0 % loss)."""
     status = _flight(special=PAPER_TEAM)
-    # WHEN rendered to text
     text = render_text(status)
-    # THEN every vehicle has a row, in its own group
     for v in status.vehicles:
         assert re.search(rf"^\s*{v.sysid}\s+{v.group}\s", text, re.M), v.sysid
-    # AND every group has its row with 5 vehicles and e_f, e_l in cm
     for gi, name in enumerate(GROUPS):
         assert re.search(rf"^\s*{name}\s+5\s+{gi + 1:.1f}\s+{2 * (gi + 1):.1f}\b", text, re.M), name
-    # AND every event's text, and the header's flight time and mocap rate
     for e in status.events:
         assert e.text in text
     assert "test flight" in text and "00:42.5" in text and "120 Hz" in text
     assert "hidden" not in text
-    # AND the failsafe and link-lost vehicles say so on their own rows, the others do not
     assert "failsafe" in _row(text, 103)
     assert "LINK" in _row(text, 117) and "100.0" in _row(text, 117)
     assert "failsafe" not in _row(text, 104) and "LINK" not in _row(text, 104)
 
 
 def test_state_colours():
-    # GIVEN the paper's team drawn on a colour terminal
+    """GIVEN the paper's team drawn on a 160-column colour terminal
+    WHEN the frame is exported with its ANSI styles
+    THEN flying is bold green, failsafe bold red, and the link-lost flag white on red."""
     console = Console(record=True, width=160, file=io.StringIO(), force_terminal=True, color_system="standard")
     console.print(render(_flight(special=PAPER_TEAM), 160))
     ansi = console.export_text(styles=True)
-    # THEN flying is bold green, failsafe bold red, and the link-lost flag is white on red
     assert "\x1b[1;32mflying" in ansi
     assert "\x1b[1;31mfailsafe" in ansi
     assert "\x1b[1;37;41mLINK" in ansi
 
 
 def test_missing_values_render_as_dash():
-    # GIVEN a vehicle before its first pose and setpoint, battery unknown, and a group with no error yet
+    """GIVEN vehicle 101 before its first pose and setpoint with battery unknown (-1), and its
+    group with no formation or local error yet
+    WHEN rendered to text
+    THEN its x, y, z, error, age and battery are "-" (six), its neighbour 102 has none, and
+    the group's two errors are "-"."""
     status = _flight(n_groups=1, special={101: {"pos": None, "error_m": None, "setpoint_age_ms": None,
                                                 "battery": -1}})
     status.groups[0].formation_error_m = None
     status.groups[0].local_error_m = None
-    # WHEN rendered THEN x, y, z, error, age and battery are "-", and so are the group's errors
     text = render_text(status)
     assert _row(text, 101).split().count("-") == 6
     assert _row(text, 102).split().count("-") == 0
@@ -98,23 +103,26 @@ def test_missing_values_render_as_dash():
 
 
 def test_events_pane_keeps_the_most_recent_and_counts_the_rest():
-    # GIVEN 30 events WHEN rendered THEN the 12 newest are shown and 18 are counted as hidden
+    """GIVEN 30 events
+    WHEN rendered to text
+    THEN the 12 newest (029 down to 018) are shown, newest first, 017 is not, and the 18 older
+    ones are counted as hidden."""
     text = render_text(_flight(n_events=30))
     assert "failsafe event number 029" in text and "failsafe event number 018" in text
     assert "failsafe event number 017" not in text
     assert "18 older events hidden" in text
-    # AND newest first
     assert text.index("number 029") < text.index("number 018")
 
 
 def test_two_hundred_vehicles_limited_rows_show_interesting_first():
-    # GIVEN 200 vehicles in 40 groups; the failsafe one and the link-lost one are the LAST ids,
-    # and the largest error is in the middle, so truncating in id order would hide all three
+    """GIVEN 200 vehicles in 40 groups; the failsafe and the link-lost vehicles are the LAST ids
+    and the largest error is in the middle, so truncating in id order would hide all three
+    WHEN rendered with at most 10 vehicle rows and 8 group rows
+    THEN exactly 10 vehicle rows are shown, failsafe first, then link lost, then the largest
+    error; 190 of 200 vehicles and 32 groups are counted as hidden."""
     special = {300: {"state": "failsafe"}, 299: {"link_lost": True}, 200: {"error_m": 0.5}}
     status = _flight(n_groups=40, special=special)
-    # WHEN limited to 10 rows
     text = render_text(status, max_rows=10, max_group_rows=8)
-    # THEN 10 vehicle rows, failsafe first, then link lost, then the largest error; the rest counted
     rows = re.findall(r"^\s*(\d{3})\s+(?:alpha|bravo|charlie|delta|g\d\d)\s", text, re.M)
     assert len(rows) == 10
     assert rows[:3] == ["300", "299", "200"]
@@ -122,67 +130,72 @@ def test_two_hundred_vehicles_limited_rows_show_interesting_first():
     assert "32 groups hidden" in text
 
 
-def test_two_hundred_vehicles_render_in_bounded_time():
-    # GIVEN 200 vehicles WHEN rendered in full to text THEN it takes well under a refresh period.
-    # (The figure is printed; the bound is loose so a slow machine does not fail it.)
+def test_two_hundred_vehicles_render_in_full_and_limited():
+    """GIVEN 200 vehicles in 40 groups, with a failsafe and a link-lost vehicle and 50 events
+    WHEN rendered to text in full and with the limits of 40 vehicle and 12 group rows, and
+    built as a renderable
+    THEN the full text has a row for each of the 200 vehicles and the limited one exactly 40,
+    and building the renderable does not raise."""
     status = _flight(n_groups=40, special=PAPER_TEAM, n_events=50)
-    render_text(status)                                   # warm up imports and caches
+    row = r"^\s*\d{3}\s+(?:alpha|bravo|charlie|delta|g\d\d)\s"
+    # (how long a frame takes is measured in tools/bench/, not asserted here)
     for n, limits in ((200, {}), (40, {"max_rows": 40, "max_group_rows": 12})):
-        runs = 5
-        start = time.perf_counter()
-        for _ in range(runs):
-            text = render_text(status, **limits)
-        per_frame = (time.perf_counter() - start) / runs
-        print(f"\nrender_text, 200 vehicles, {n} rows shown: {1e3 * per_frame:.1f} ms per frame")
-        assert per_frame < 2.0
-    start = time.perf_counter()
+        text = render_text(status, **limits)
+        assert len(re.findall(row, text, re.M)) == n, limits
     render(status)
-    print(f"render() alone (build the renderable): {1e3 * (time.perf_counter() - start):.2f} ms")
-    assert len(re.findall(r"^\s*\d{3}\s+(?:alpha|bravo|charlie|delta|g\d\d)\s", text, re.M)) == 40
 
 
 def test_fit_limits_keep_the_frame_within_the_terminal():
-    # GIVEN 200 vehicles in 40 groups and 30 events, with the failsafe vehicle last
+    """GIVEN 200 vehicles in 40 groups and 30 events, the failsafe vehicle last (id 300)
+    WHEN rendered with fit_limits for terminals of 160x50, 160x30 and 110x50
+    THEN each frame has no more lines than the terminal, says how many vehicles and groups are
+    hidden, and shows the failsafe vehicle's row."""
     status = _flight(n_groups=40, special={300: {"state": "failsafe"}}, n_events=30)
     for width, height in ((160, 50), (160, 30), (110, 50)):
-        # WHEN rendered with the limits for a terminal of that size
         text = render_text(status, width, **fit_limits(status, width, height))
-        # THEN it fits, says what is hidden, and the failsafe vehicle is on screen
         assert len(text.rstrip("\n").splitlines()) <= height, (width, height)
         assert "of 200 vehicles hidden" in text and "groups hidden" in text
         assert "failsafe" in _row(text, 300)
 
 
 def test_narrow_terminal_keeps_every_value_readable():
-    # GIVEN the paper's team, with every flag raised on one vehicle, on a 110-column terminal
+    """GIVEN the paper's team with every flag raised on vehicle 104 (link lost, tracking lost,
+    firmware terminated), on a 110-column terminal
+    WHEN rendered to text
+    THEN no cell is cut short (no ellipsis), every vehicle keeps its row with module/channel,
+    the position keeps its signs and digits, 104 shows LINK and FW-TERM, the units are in a
+    legend, and the events pane is below the group table, not beside it."""
     status = _flight(special={**PAPER_TEAM, 104: {"link_lost": True, "tracking_lost": True,
                                                   "fw_state": "terminated"}})
     text = render_text(status, width=110)
-    # THEN no cell is cut short, every vehicle keeps its row, the units are in a legend
     assert "\u2026" not in text
     for v in status.vehicles:
         assert re.search(rf"^\s*{v.sysid}\s+{v.group}\s+rm-{v.group}/{v.channel}\s", text, re.M)
     assert "+0.50 -0.25 +1.00" in _row(text, 101)
     assert "LINK" in _row(text, 104) and "FW-TERM" in _row(text, 104)
     assert "err [cm]" in text
-    # AND the events pane is below the group table, not beside it
     assert text.index("failsafe event number 000") > text.index("delta ")
 
 
 def test_live_dashboard_update_does_not_render_and_shows_the_latest():
-    # GIVEN a live dashboard on a recording console (a file, so rich prints only the final frame)
+    """GIVEN a live dashboard at 5 Hz on a recording console (a file, so rich prints only the
+    final frame)
+    WHEN 50 snapshots arrive back to back
+    THEN no more frames are drawn than the 0.2 s period allows in the time it took (an update
+    that rendered would draw 50), no error is recorded, and the final frame is the last
+    snapshot (t = 49 s, vehicle 103 in failsafe)."""
     console = Console(record=True, width=160, file=io.StringIO(), color_system=None)
     with Dashboard(console=console, refresh_hz=5.0) as dash:
-        # WHEN 50 snapshots arrive back to back
         snapshots = [_flight(special=PAPER_TEAM, t=float(k)) for k in range(50)]
-        start = time.perf_counter()
+        start = time.monotonic()
         for snapshot in snapshots:
             dash.update(snapshot)
-        per_update = (time.perf_counter() - start) / 50
         time.sleep(0.05)
-    print(f"\nDashboard.update: {1e6 * per_update:.1f} us per call, {dash.frames} frames drawn")
-    # THEN only a few frames were drawn (rate-limited, newest only) and the final one is the last snapshot
-    assert dash.frames <= 3
+    elapsed = time.monotonic() - start
+    # The view thread draws at most once per 0.2 s period, plus the final draw on exit.  The
+    # bound follows the measured time, so a slow machine cannot fail it (2 or 3 frames on an
+    # idle one); an update that drew each snapshot would draw 50.
+    assert dash.frames <= 2 + elapsed * 5.0
     assert dash.last_error is None
     text = console.export_text()
     assert "00:49.0" in text
@@ -190,7 +203,9 @@ def test_live_dashboard_update_does_not_render_and_shows_the_latest():
 
 
 def test_live_dashboard_survives_a_bad_snapshot():
-    # GIVEN a snapshot that cannot be rendered WHEN drawn THEN the view reports it instead of dying
+    """GIVEN a snapshot that cannot be rendered (a position that is a string)
+    WHEN the live dashboard draws it
+    THEN the view records the error and shows "cannot render snapshot" instead of dying."""
     console = Console(record=True, width=160, file=io.StringIO(), color_system=None)
     bad = _flight()
     bad.groups[0].vehicles[0].pos = "nowhere"

@@ -57,32 +57,37 @@ def obstacle_clearance(tracks, obstacles):
     return best
 
 
+@pytest.mark.flight
 @pytest.mark.parametrize("name", ["pyramid", "figure_eight", "window"])
 def test_plan_flies_in_loopback_without_separation_violation(tmp_path, name):
-    # GIVEN a planned scenario that passed its sampled check,
+    """GIVEN a planned scenario (pyramid, figure eight, window: the window with a 15 s planning
+    time limit) that passed its sampled check on the references
+    WHEN it is flown by loopback vehicles (``microswarm fly --sim N --plan --fast``) and read
+    back from the tlogs (ATT_POS_MOCAP)
+    THEN the flown airborne vehicles keep the 0.35 m horizontal safety distance (eq. 15), no
+    airframe centre comes within half the 21 cm span of an obstacle, and each vehicle flew its
+    own trajectory: shifted by one common time offset (found on the first vehicle), the RMS
+    tracking error against the plan is below 5 cm, so a wrong time shift, a swapped vehicle or
+    a lost offset between team members fails."""
     plan_file = tmp_path / "plan.json"
     limit = ["--time-limit", "15"] if name == "window" else []
     assert main(["plan", f"{SCENARIOS}/{name}.toml", "--out", str(plan_file), *limit]) == 0
     plan = load_plan(plan_file)
     refs = plan.references()
-    # WHEN it is flown by loopback vehicles,
     log = tmp_path / "log"
     assert main(["fly", "--sim", str(len(refs)), "--plan", str(plan_file), "--headless", "--fast",
                  "--log", str(log)]) == 0
     tracks = flown(log, sorted(refs))
-    # THEN the flown positions keep the safety distance (0.35 m in these scenarios)
     sep = min_airborne_separation(tracks)
     print(f"{name}: min flown horizontal separation {sep:.3f} m")
     assert sep >= 0.35
-    # AND no airframe touched an obstacle (the window's wall): centre farther than half the
-    # 21 cm tip-to-tip span (the plan keeps the 25 cm prism plus a 2 cm margin clear)
+    # centre farther than half the 21 cm tip-to-tip span (the plan keeps 25 cm + 2 cm clear)
     obstacles = load_scenario(f"{SCENARIOS}/{name}.toml").obstacles
     if obstacles:
         clear = obstacle_clearance(tracks, obstacles)
         print(f"{name}: min flown centre-to-obstacle distance {clear:.3f} m")
         assert clear >= 0.105
-    # AND each vehicle flew its own trajectory: the mocap positions, shifted by one common
-    # time offset (the take-off before the plan), match the plan within a few cm
+    # one common time offset: the take-off before the plan
     shift = None
     worst = 0.0
     for s, tr in refs.items():
@@ -107,7 +112,10 @@ def _best_shift(t, x, tr, ref_t):
 
 
 def test_fly_refuses_a_plan_that_failed_its_check(tmp_path, capsys):
-    # GIVEN a plan file marked as failing its sampled check (a violation recorded)
+    """GIVEN a valid pyramid plan whose file is edited to record a failed check (a separation
+    violation)
+    WHEN ``microswarm fly --plan`` is asked to fly it
+    THEN it refuses with exit status 2 and names the file on stderr."""
     good = tmp_path / "good.json"
     assert main(["plan", f"{SCENARIOS}/pyramid.toml", "--out", str(good)]) == 0
     doc = json.loads(good.read_text())
@@ -115,6 +123,5 @@ def test_fly_refuses_a_plan_that_failed_its_check(tmp_path, capsys):
                     "violations": [{"kind": "separation", "vehicles": [1, 2], "t": 1.0}]}
     bad = tmp_path / "bad.json"
     bad.write_text(json.dumps(doc))
-    # WHEN fly is asked to fly it, THEN it refuses with exit 2 naming the file
     assert main(["fly", "--sim", str(len(doc["vehicles"])), "--plan", str(bad), "--fast", "--headless"]) == 2
     assert str(bad) in capsys.readouterr().err

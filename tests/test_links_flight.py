@@ -49,17 +49,23 @@ def fly_over(kind, tmp_path, n=3):
     return flight.summary, made["emulator"], flight.log.dir, made["link"]
 
 
+@pytest.mark.flight
 @pytest.mark.parametrize("kind", ["serial", "can"])
 def test_loopback_flight_over_radio_module_protocol(tmp_path, kind):
-    # GIVEN three vehicles whose only path to the bridge is the module protocol,
+    """GIVEN three vehicles whose only path to the bridge is the radio-module protocol: a real
+    SerialLink on a pseudo-terminal, or a real CanLink on python-can's virtual bus, with the
+    emulated module on the far side (seed 3, a 10 s hover, in virtual time)
+    WHEN the flight is flown
+    THEN every vehicle ends disarmed, each hovers within the loopback bounds (HOVER_STD_XY,
+    HOVER_STD_Z of tests/test_closed_loop.py, from the tlogs), and the frames really crossed
+    the protocol both ways (more than 1500 setpoints down and 500 telemetry frames up per
+    vehicle), none dropped by the link."""
     summary, emulator, log, link = fly_over(kind, tmp_path)
-    # THEN every vehicle armed, hovered within the bounds and landed disarmed,
     assert all(v["state"] == "disarmed" for v in summary["vehicles"].values()), summary["events"]
     for sysid in (1, 2, 3):
         mocap, ref, sp = track(log, sysid)
         std = error_in(mocap, ref, *hover_window(ref)).std(axis=0)
         print(f"{kind}: vehicle {sysid} hover std {np.round(100 * std, 2)} cm, {len(sp)} setpoints")
         assert std[0] <= HOVER_STD_XY and std[1] <= HOVER_STD_XY and std[2] <= HOVER_STD_Z
-    # AND the frames really crossed the protocol both ways, none malformed
     assert emulator.frames_down > 3 * 1500 and emulator.frames_up > 3 * 500
     assert link.stats.dropped_rx == 0
