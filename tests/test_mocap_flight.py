@@ -38,22 +38,30 @@ def worst_hover_std(log, sysids):
 
 @pytest.mark.realtime
 def test_four_vehicles_with_natnet_mocap_through_motioncapture(tmp_path):
-    # GIVEN `microswarm sim` serving 4 vehicles' poses over NatNet, and `microswarm fly`
-    # reading them with libmotioncapture's OptiTrack client (as it would read Motive)
+    """GIVEN ``microswarm sim`` serving 4 vehicles' poses over NatNet, and ``microswarm fly``
+    reading them with libmotioncapture's OptiTrack client (as it would read Motive), UDP
+    links, in real time
+    WHEN the flight is flown
+    THEN every vehicle ends disarmed and the worst hover std meets the closed-loop bounds."""
     n = 4
     log = fly_through_sim(tmp_path, n)
     summary = json.loads((log / "manifest.json").read_text())["summary"]
     assert all(v["state"] == "disarmed" for v in summary["vehicles"].values())
     worst = worst_hover_std(log, range(1, n + 1))
     print(f"\nNatNet + motioncapture, {n} vehicles: worst hover std {np.round(100 * worst, 2)} cm")
-    # THEN every vehicle meets the closed-loop hover bounds
     assert worst[0] <= HOVER_STD_XY and worst[1] <= HOVER_STD_XY and worst[2] <= HOVER_STD_Z
 
 
+@pytest.mark.flight
 def test_four_vehicles_with_raw_marker_mocap_through_the_pose_fit(tmp_path):
-    # GIVEN 4 loopback vehicles in the 35 cm grid with identical marker patterns, whose only
-    # mocap is the marker cloud (0.4 mm noise, 5 % occluded markers, ghosts, label swaps)
-    # fitted by the pose fit, which starts from the configured start positions, yaw 0
+    """GIVEN 4 loopback vehicles in the 35 cm grid with identical marker patterns (so identity
+    comes only from tracking), whose only mocap is the marker cloud (0.4 mm noise, 5 %
+    occluded markers, ghosts, label swaps) fitted by the pose fit from the configured start
+    positions, yaw 0; seed 11, a 10 s hover in virtual time
+    WHEN the flight is flown
+    THEN the mocap node reads the marker source, every vehicle ends disarmed and meets the
+    hover bounds, the fit saw ghosts and outliers but refused no motion (no jump, no flip),
+    and more than 95 % of the vehicle-frames were fitted."""
     n = 4
     cfg = load_config(None, n_sim=n)
     made = {}
@@ -72,7 +80,6 @@ def test_four_vehicles_with_raw_marker_mocap_through_the_pose_fit(tmp_path):
     st = source.fitter.stats
     print(f"\nraw markers + pose fit, {n} vehicles: worst hover std {np.round(100 * worst, 2)} cm; "
           f"fit stats {st}; node events {list(sup.mocap.events)[:3]}")
-    # THEN every vehicle meets the hover bounds, the fit saw the ghosts and refused no motion
     assert worst[0] <= HOVER_STD_XY and worst[1] <= HOVER_STD_XY and worst[2] <= HOVER_STD_Z
     assert st["ghosts"] > 0 and st["outliers"] > 0 and st["jump"] == st["flip"] == 0
     assert st["fits"] > 0.95 * n * st["frames"]
@@ -103,9 +110,14 @@ def good(t, n=3, rows=None):
 
 
 def test_mocap_node_reports_bad_input_and_a_stopped_source_without_crashing():
-    # GIVEN a node over 3 vehicles and a source that sends, among good frames: a frame that
-    # is no frame, a frame of the wrong shape, a NaN t_sample, NaN coordinates of vehicle 1, a
-    # row 7 (a rigid body no vehicle is mapped to), a source exception, then nothing at all
+    """GIVEN a mocap node over 3 vehicles and a source that sends, among good frames: a frame
+    that is no frame, a frame of the wrong shape, a NaN t_sample, NaN coordinates of vehicle 1,
+    a row 7 (a rigid body no vehicle is mapped to), a source exception, then nothing at all
+    WHEN the node ticks 1 s at 100 Hz (the script ends at 0.16 s)
+    THEN each problem is one clear event and one count (3 malformed, 1 non-finite, 1 unknown
+    naming row 7, 1 source error naming its cause, 1 stall) plus tracking lost; the good rows
+    were still used (35 samples), and once stalled every pose on the bus is invalid and
+    tracking lost: the failsafes' cue."""
     def nan_pos(t):
         b = good(t)
         b.pos[1] = np.nan
@@ -125,7 +137,6 @@ def test_mocap_node_reports_bad_input_and_a_stopped_source_without_crashing():
             node.tick(0.01 * k)
         kinds = [e[1] for e in node.events]
         print("\n" + "\n".join(f"  {t:.2f} s {kind}: {text}" for t, kind, text in node.events))
-        # THEN each problem is one clear event and a count, and the good rows were still used
         assert node.stats == dict(malformed=3, nonfinite=1, unknown=1, source_error=1, stalls=1)
         for kind in ("malformed", "nonfinite", "unknown", "source_error", "stalled", "tracking_lost"):
             assert kind in kinds, kind
