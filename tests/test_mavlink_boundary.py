@@ -37,6 +37,12 @@ def _enu_quat(yaw, pitch, roll):
 
 
 def test_conversions_are_proper_rotations_and_involutions():
+    """GIVEN the axis maps T (ENU <-> NED) and F (FLU <-> FRD), random vectors, and 20 random
+    attitudes with some quaternion signs flipped (q and -q are one attitude)
+    WHEN vectors and attitudes are converted and converted back
+    THEN T and F are proper rotations (det 1), the vector maps are v T^T and v F^T and their
+    own inverses, the attitude map is R_ned_frd = T R F with unit quaternions, and the round
+    trip returns each attitude up to sign."""
     assert np.linalg.det(T) == pytest.approx(1.0) and np.linalg.det(F) == pytest.approx(1.0)
     rng = np.random.default_rng(0)
     v = rng.normal(size=(6, 3))
@@ -56,18 +62,19 @@ def test_conversions_are_proper_rotations_and_involutions():
 
 
 def test_set_attitude_target_yawed_and_pitched_decodes_to_ned():
-    # GIVEN ENU yaw 90 deg (facing north) with nose 20 deg up and a roll of 10 deg to the right:
-    # in NED that is yaw 0, pitch +20 deg (FRD: nose up is positive pitch), roll +10 deg
-    # (right wing down).  Yaw alone (90 deg vs 0) catches a missing x/y swap; the pitch
-    # catches a missing FLU->FRD flip (in FLU nose up is a *negative* rotation about y), while
-    # roll keeps its sign (right wing down is positive about the forward axis in both), so a
-    # flip applied to every angle fails too.
+    """GIVEN ENU yaw 90 deg (facing north), nose 20 deg up and 10 deg right wing down: in NED yaw
+    0, pitch +20 deg, roll +10 deg.  The yaw catches a missing x/y swap, the pitch a missing
+    FLU -> FRD flip (nose up is a negative rotation about FLU y), and roll keeps its sign in
+    both, so a flip applied to every angle fails too; rates (0.1, 0.2, 0.3) rad/s FLU
+    WHEN the group codec encodes the command for vehicle 7 and pymavlink decodes it
+    THEN it is a SET_ATTITUDE_TARGET to (7, 1) with type mask 0 from the base component and
+    time_boot_ms 12346, whose attitude is the NED angles, whose body rates are (0.1, -0.2,
+    -0.3) FRD and whose thrust is 0.46."""
     q_enu = _enu_quat(math.pi / 2, -math.radians(20), math.radians(10))
     codec = mb.GroupCodec([7])
-    # WHEN encoded (the group node's one call, here for one vehicle) and decoded by pymavlink
+    # the group node's one call, here for one vehicle
     sat, _ = codec.control([0], 12346, q_enu[None], np.array([[0.1, 0.2, 0.3]]), np.array([0.46]), *ZERO3)
     msg, = _parse(sat)
-    # THEN
     assert msg.get_type() == "SET_ATTITUDE_TARGET"
     assert (msg.target_system, msg.target_component, msg.type_mask) == (7, 1, 0)
     assert msg.get_srcComponent() == mb.BASE_COMPONENT
@@ -80,6 +87,10 @@ def test_set_attitude_target_yawed_and_pitched_decodes_to_ned():
 
 
 def test_each_vehicle_link_has_its_own_sequence():
+    """GIVEN a group codec for vehicles 1, 2, 3
+    WHEN it encodes 300 control ticks, each followed by the ATT_POS_MOCAP frames of the log
+    THEN each vehicle's setpoints are numbered 0, 1, ... mod 256 on their own, and logging
+    does not advance the links' sequences."""
     codec = mb.GroupCodec([1, 2, 3])
     level, rows = np.tile([1.0, 0, 0, 0], (3, 1)), np.arange(3)
     seqs = []
@@ -93,6 +104,14 @@ def test_each_vehicle_link_has_its_own_sequence():
 
 
 def test_position_target_and_mocap_frames_for_the_log():
+    """GIVEN a reference whose position, velocity and acceleration have three distinct components
+    each (a missing x/y swap or z flip cannot pass), and a mocap pose facing north
+    WHEN the codec makes the log's POSITION_TARGET_LOCAL_NED and ATT_POS_MOCAP frames and
+    pymavlink decodes them
+    THEN the target comes from the log's own component, in MAV_FRAME_LOCAL_NED with yaw and
+    yaw rate ignored, and each vector is the NED one; the mocap frame's time is the clock's Unix
+    time in microseconds, its position NED, its attitude the NED identity, and its covariance
+    marked unknown (NaN)."""
     codec = mb.GroupCodec([4])
     # three distinct components per vector: a missing x/y swap or z flip cannot pass
     ref = [np.array([v]) for v in ([1.0, 2.0, 0.5], [0.1, -0.2, 0.3], [1.0, -0.5, 0.3])]
@@ -116,7 +135,13 @@ def test_position_target_and_mocap_frames_for_the_log():
 
 
 def test_vehicle_telemetry_counts_loss_bad_frames_and_reads_state():
-    # GIVEN a vehicle (system 3) sending ATTITUDE_QUATERNION and an armed, flying HEARTBEAT
+    """GIVEN a vehicle (system 3) sending five ATTITUDE_QUATERNION frames and an armed, flying
+    HEARTBEAT, of which frame 2 is lost and frame 4 corrupted (its CRC fails), with a frame of
+    system 4 in between
+    WHEN the bytes are fed to system 3's telemetry, then a frame with sequence 0 (a reboot)
+    THEN only the good frames of system 3 come out (three attitudes and the heartbeat), both
+    gaps in its sequence count as lost (2), the bad frames are counted, the state is armed and
+    flying at the feed time, and the jump back does not count 250 lost frames."""
     veh = mavlink.MAVLink(None, srcSystem=3, srcComponent=1)
     frames = []
     for k in range(5):
@@ -130,26 +155,32 @@ def test_vehicle_telemetry_counts_loss_bad_frames_and_reads_state():
     corrupt = bytearray(frames[4])
     corrupt[12] ^= 0xFF                                       # payload byte: the CRC fails
     tel = VehicleTelemetry(3)
-    # WHEN frame 2 is lost, frame 4 arrives corrupted, and a frame of system 4 comes in
     out = tel.feed(b"".join(frames[:2] + frames[3:4] + [bytes(corrupt), stray, frames[5]]), now=2.0)
-    # THEN the good frames of system 3 come out; both gaps in its sequence count as lost
     assert [m.get_type() for m in out] == ["ATTITUDE_QUATERNION"] * 3 + ["HEARTBEAT"]
     assert tel.lost == 2 and tel.frames == 4 and tel.bad >= 2
     assert tel.armed and tel.fw_state == "flying" and tel.last_frame == 2.0
-    # AND a jump back (a reboot) is not counted as 250 lost frames
+    # a jump back (a reboot)
     veh.seq = 0
     tel.feed(veh.attitude_quaternion_encode(0, 1, 0, 0, 0, 0, 0, 0).pack(veh), now=3.0)
     assert tel.lost == 2
 
 
 def test_quat_conversion_matches_attitude_command_from_controller_matrix():
-    # R_des -> quaternion -> NED agrees with T R_des F computed on the matrix directly
+    """GIVEN a controller attitude matrix R_des with yaw, pitch and roll all non-zero
+    WHEN it goes through a quaternion to NED/FRD
+    THEN the result is T R_des F computed on the matrix directly."""
     R = Rotation.from_euler("ZYX", [1.1, 0.3, -0.2]).as_matrix()
     qn = mb.quat_enu_flu_to_ned_frd(quat_from_matrix(R))
     np.testing.assert_allclose(matrix_from_quat(qn), T @ R @ F, atol=1e-12)
 
 
 def test_group_codec_frames_and_their_two_streams():
+    """GIVEN a group codec for vehicle 9 facing north, and a VirtualClock
+    WHEN it makes an arm command, a setpoint, the log's position target and a mocap frame
+    THEN the arm command arms system 9, the setpoint is the NED identity with FRD rates and its
+    time, the target is NED (position and vz), the mocap time is the clock's Unix time, and
+    the link's frames (arm, setpoint) and the log's (target, mocap) count their sequences
+    separately, each under its own component."""
     clock = VirtualClock(start=2.5)
     codec = mb.GroupCodec([9])
     q_enu = _enu_quat(math.pi / 2, 0.0, 0.0)                 # facing north: NED identity

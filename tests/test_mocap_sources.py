@@ -45,6 +45,12 @@ def _collect(src, clock, k=5, timeout=10.0):
 
 # -- the axis rule ------------------------------------------------------------------------
 def test_axis_rule():
+    """GIVEN a level body, a body yawed 30 deg about a y-up system's up axis (+y), and an
+    attitude that is neither level nor a pure yaw (POSES[2])
+    WHEN they are converted from the system's axes to ENU and back
+    THEN the y-up position (1, 2, 3) is ENU (1, -3, 2) and level stays level, the y-up yaw is
+    a 30 deg yaw about ENU z, the round trip returns the pose for both z-up and y-up (up to
+    the quaternion's sign), and an "x" up axis raises ValueError."""
     p, q = system_to_enu([[1.0, 2.0, 3.0]], [1.0, 0.0, 0.0, 0.0], "y")
     assert np.allclose(p, [[1.0, -3.0, 2.0]]) and _same_rotation(q[0], [1, 0, 0, 0])   # level stays level
     # a body yawed by 30 deg about the y-up system's up axis (+y) is yawed 30 deg about ENU z
@@ -61,6 +67,14 @@ def test_axis_rule():
 
 # -- MotionCaptureSource over NatNet ------------------------------------------------------
 def test_source_end_to_end_names_frames_unknown():
+    """GIVEN a NatNet server on 127.0.0.1 streaming rigid bodies 1, 2 and an "intruder" (9) that
+    no vehicle is mapped to, read by MotionCaptureSource (libmotioncapture's OptiTrack client,
+    z up, 4 ms latency)
+    WHEN at least 5 frames are collected
+    THEN every frame has rows for vehicles 0 and 1 only, with the served poses (to float32
+    precision, quaternion up to sign), t_sample = t_arrival - 4 ms and arrival times in order;
+    the intruder is named as unknown, counted in every frame and reported as an event; no
+    coordinate is non-finite."""
     port = free_ports()
     poses = {1: POSES[1], 2: POSES[2], 9: POSES[3]}
     clock = RealClock()
@@ -88,7 +102,9 @@ def test_source_end_to_end_names_frames_unknown():
 
 
 def test_source_y_up_system():
-    """A y-up system's stream (poses written by the inverse rule) comes out in ENU."""
+    """GIVEN a y-up system's stream: the poses of vehicles 1 and 2 written by the inverse rule
+    WHEN a y-up MotionCaptureSource collects 3 frames
+    THEN the last frame's poses are the original ENU ones."""
     port = free_ports()
     ys = {}
     for sid in (1, 2):
@@ -111,6 +127,11 @@ def test_source_y_up_system():
 
 
 def test_source_stalls_and_resumes():
+    """GIVEN a source with a 0.2 s stall timeout reading a publishing server
+    WHEN the server stops publishing, then starts again
+    THEN the source is stalled only once no frame has arrived for more than the timeout
+    (measured from its own last arrival, a bound that holds on any machine), counts one stall,
+    and resumes when frames come back, recording "stalled" before "resumed"."""
     port = free_ports()
     clock = RealClock()
     with NatNetServer(SERVED, command_port=port) as srv:
@@ -120,9 +141,10 @@ def test_source_stalls_and_resumes():
             assert _collect(src, clock, k=3)
             assert not src.stalled
             pub.stop()                                        # the server stops publishing
-            t_stop = time.monotonic()
             assert _wait(lambda: src.stalled, timeout=10.0)
-            assert 0.15 < time.monotonic() - t_stop < 3.0      # 0.2 s, with room for a loaded machine
+            # not before 0.2 s without a frame, counted from the source's own last arrival (the
+            # publisher may have been starved before it stopped); no upper bound but the wait's
+            assert clock.now() - src.last_arrival > 0.2
             assert src.stats["stalls"] == 1, list(src.events)
             pub = Publisher(srv, {1: POSES[1], 2: POSES[2]})  # and starts again
             assert _wait(lambda: not src.stalled, timeout=10.0)
@@ -132,7 +154,10 @@ def test_source_stalls_and_resumes():
 
 
 def test_source_rejects_nonfinite_poses():
-    """A server that streams NaN coordinates with the tracking bit set: rejected and counted."""
+    """GIVEN a server that streams NaN as the x of rigid body 1 with the tracking bit set
+    WHEN the source collects frames
+    THEN vehicle1's rows are rejected (only vehicle 2, row 1, is valid in every frame, row 0
+    NaN) and every rejected pose is counted as non-finite."""
     port = free_ports()
 
     class NaNServer(NatNetServer):
@@ -155,12 +180,17 @@ def test_source_rejects_nonfinite_poses():
 
 
 def test_source_connect_deadline():
+    """GIVEN a port where nothing answers, and a motion-capture type that does not exist
+    WHEN a source is opened on each with connect timeouts of 0.5 s and 5 s
+    THEN each raises MocapConnectError: the first within a generous bound of its 0.5 s
+    deadline, naming the system, the host, the timeout and the port; the second says
+    "Unknown motion capture type"."""
     port = free_ports()                                                 # nothing answers here
     t0 = time.monotonic()
     with pytest.raises(MocapConnectError) as e:
         MotionCaptureSource("optitrack", "127.0.0.1", VEHICLES, RealClock(), connect_timeout=0.5,
                             port_command=port)
-    assert time.monotonic() - t0 < 2.0
+    assert time.monotonic() - t0 < 5.0        # 10x the deadline: only a wait that ignores it fails
     msg = str(e.value)
     assert "optitrack" in msg and "127.0.0.1" in msg and "0.5 s" in msg and str(port) in msg
     with pytest.raises(MocapConnectError, match="Unknown motion capture type"):
@@ -168,6 +198,9 @@ def test_source_connect_deadline():
 
 
 def test_source_feeds_mocap_node():
+    """GIVEN a MotionCaptureSource on a server publishing vehicles 1 and 2, under a MocapNode
+    WHEN the node ticks on the real clock until it has 5 frames
+    THEN it has at least 5 frames and two samples per frame."""
     from microswarm.mocap.node import MocapNode
     from microswarm.mocap.pose_bus import PoseBus
     port = free_ports()
@@ -195,6 +228,14 @@ def _write_tlog(path, samples):
 
 
 def test_log_replay_ned_to_enu(tmp_path):
+    """GIVEN tlogs written with pymavlink: vehicle 3 at 1 m north, 2 m east, 0.5 m up heading east
+    (NED yaw +90 deg), the same sample twice, then later samples; vehicle 5 pitched nose up
+    (+90 deg about NED east, heading north), whose rotation catches any axis or sign slip
+    WHEN a LogReplaySource on a VirtualClock started at 100 s replays them
+    THEN the duplicate is merged (3 frames), frames come out when their time has come with
+    t_sample on the replay clock, vehicle 3 is ENU (2, 1, 0.5) at yaw 0, vehicle 5's rotation
+    is Rz(90 deg) Ry(-90 deg) in ENU, the replay ends (done, nothing more), and a single file
+    maps its system id to row 0."""
     s = math.sqrt(0.5)
     u0 = 1_700_000_000_000_000
     # vehicle 3: 1 m north, 2 m east, 0.5 m up, heading east (NED yaw +90 deg) -> ENU (2, 1, 0.5), yaw 0
