@@ -33,6 +33,8 @@ from microswarm.clock import VirtualClock
 fw = pytest.importorskip("microswarm.bridge.loopback.firmware")
 from microswarm.bridge.loopback.fleet import LoopbackFleet  # noqa: E402
 
+pytestmark = pytest.mark.flight      # every test flies the C firmware in the plant
+
 AF = load_airframe()
 HOVER = AF.hover_thrust_normalised          # u1 / max_thrust at hover, about 0.46
 FW_RATE = 600                               # firmware tick [Hz] (FW_RATE_HZ)
@@ -173,13 +175,16 @@ def hover_then(rig, t_cmd, axis, angle):
 @pytest.mark.parametrize("axis,sign,seed", [(0, 1, 1), (0, -1, 2), (1, 1, 3), (1, -1, 4)],
                          ids=["roll+", "roll-", "pitch+", "pitch-"])
 def test_attitude_step_settles_like_fig5a(axis, sign, seed):
-    # GIVEN a vehicle armed over MAVLink and hovering at 1 m under level attitude setpoints,
-    #   default parameters, mocap attitude at 10 Hz as the bridge sends it:
-    # WHEN a 20 deg step about x or y is commanded (positive and negative: a sign error at
-    #   either boundary, or a swapped roll/pitch mixer row, turns the vehicle the wrong way
-    #   or about the wrong axis),
-    # THEN the true angle change settles within 5 % in under 0.2 s, overshooting less than
-    #   10 % (approximately critically damped), and the other axis stays put.
+    """GIVEN a vehicle armed over MAVLink and hovering at 1 m under level attitude setpoints,
+    default parameters, mocap attitude at 10 Hz as the bridge sends it; steps positive and
+    negative about x and about y (a sign error at either boundary, or a swapped roll/pitch
+    mixer row, turns the vehicle the wrong way or about the wrong axis), one seed each
+    WHEN a 20 deg attitude step is commanded at 1.5 s
+    THEN the arm is acknowledged, the vehicle stays flying, and the true angle change (from
+    the plant's R, relative to the angle when the step is sent) settles within 5 % in under
+    0.2 s, overshoots less than 10 % (about critically damped), rises in 10..150 ms (it moved,
+    and not by a jump), the other axis moves less than 2 deg, and the hover before was level
+    (within 3 deg)."""
     rig = Rig(1.0, seed)
     ack = rig.arm()
     assert ack.command == mavlink.MAV_CMD_COMPONENT_ARM_DISARM and ack.result == mavlink.MAV_RESULT_ACCEPTED
@@ -206,11 +211,12 @@ def test_attitude_step_settles_like_fig5a(axis, sign, seed):
 
 
 def test_default_estimator_holds_a_20deg_roll():
-    # GIVEN default parameters and mocap at 10 Hz, WHEN a 20 deg roll is held for 0.5 s
-    # after the step, THEN the true roll stays within 5 % of 20 deg from 0.2 s on (Fig. 5a's
-    # flat top).  This failed (the true roll drifted at 11 deg/s) while the estimator took
-    # the accelerometer's thrust direction for gravity in flight; the mocap tilt correction
-    # and the lower accel weight while mocap is fresh fixed it.
+    """GIVEN default parameters and mocap at 10 Hz, a vehicle hovering at 1 m
+    WHEN a 20 deg roll is commanded at 1.5 s and held for 0.7 s
+    THEN the true roll stays within 5 % of 20 deg from 0.2 s to 0.7 s after the step (Fig. 5a's
+    flat top).  This failed (the true roll drifted at 11 deg/s) while the estimator took the
+    accelerometer's thrust direction for gravity in flight; the mocap tilt correction and
+    the lower accel weight while mocap is fresh fixed it."""
     rig = Rig(1.0, 1)
     rig.arm()
     rig.fly(2.2, hover_then(rig, 1.5, 0, STEP))
@@ -228,18 +234,20 @@ def flip_rate(t_rel, period, peak):
 
 
 def test_flip_about_y_like_fig5b():
-    # GIVEN a vehicle hovering at 2 m (the flip costs about 1 m of height),
-    # WHEN a 360 deg flip about y is commanded as a body-rate profile in rate-only mode
-    #   (type_mask ATTITUDE_IGNORE): the pitch rate ramps up to 1850 deg/s and back down,
-    #   a triangle whose area is 2 pi, 4 pi / 1850 deg/s = 0.39 s long, with the thrust
-    #   cut to half of hover; then level attitude setpoints and the height hold again,
-    # THEN the true rotation is 360 +- 15 deg in 0.3 to 0.5 s, peaking within 10 % of
-    #   1850 deg/s without reaching the gyro's 2000 deg/s (a saturated gyro would corrupt
-    #   the estimate), and the vehicle is level (tilt < 5 deg) within 0.5 s, above the floor.
-    #   A profile sent with the wrong rate sign (FLU/FRD) would flip backwards: the peak
-    #   check is on +y.  Sampling the triangle at the middle of each 10 ms setpoint period
-    #   keeps the commanded area at 2 pi; the firmware's rate loop (eq. 6, e_R = 0) has no
-    #   integrator, so the rotation comes out short only by what it does not catch up.
+    """GIVEN a vehicle hovering at 2 m (the flip costs about 1 m of height)
+    WHEN a 360 deg flip about y is commanded as a body-rate profile in rate-only mode (type_mask
+    ATTITUDE_IGNORE): the pitch rate ramps up to 1850 deg/s and back down, a triangle whose
+    area is 2 pi, 4 pi / 1850 deg/s = 0.39 s long, with the thrust cut to half of hover; then
+    level attitude setpoints and the height hold again.  Sampling the triangle at the middle of
+    each 10 ms setpoint period keeps the commanded area at 2 pi; the firmware's rate loop
+    (eq. 6, e_R = 0) has no integrator, so the rotation comes out short only by what it does
+    not catch up
+    THEN the true pitch rate rises once and falls once (one flip), the true rotation is 360 +-
+    15 deg in 0.3 to 0.5 s, peaking within 10 % of 1850 deg/s on +y (a profile sent with the
+    wrong rate sign, FLU/FRD, would flip backwards) without reaching the gyro's range (a
+    saturated gyro would corrupt the estimate); roll and yaw rates stay under 50 deg/s during
+    the flip, and within 0.5 s after it the vehicle is level (tilt < 5 deg), above 0.3 m and
+    still flying."""
     rig = Rig(2.0, 5)
     ack = rig.arm()
     assert ack.result == mavlink.MAV_RESULT_ACCEPTED
