@@ -82,6 +82,12 @@ def q_ned_of_enu(q_enu):
 # ---------------- frames in, frames out ----------------
 
 def test_heartbeat_and_attitude_telemetry_decode_with_pymavlink():
+    """GIVEN one disarmed vehicle (system 1) at rest, level in ENU with body x east
+    WHEN it runs 1 s (600 ticks) and its telemetry is decoded by pymavlink
+    THEN it sent one HEARTBEAT (quadrotor, standby, not armed, custom mode 0), 45..55
+    ATTITUDE_QUATERNION (50 Hz default) and two SYS_STATUS (2 Hz), all from 1/1; the attitude
+    is NED yaw +90 deg (the ENU level pose through T and F, up to sign), and the sequence
+    numbers count 0, 1, ... mod 256."""
     st = Station()
     st.step(RATE)                                           # 1 s at rest
     msgs = st.received()
@@ -103,6 +109,9 @@ def test_heartbeat_and_attitude_telemetry_decode_with_pymavlink():
 
 
 def test_each_vehicle_has_its_own_sequence_numbers():
+    """GIVEN two vehicles, systems 3 and 7
+    WHEN they run 1 s
+    THEN each one's frames carry only its own system id and its own sequence from 0."""
     st = Station(sysids=(3, 7))
     st.step(RATE)
     for i, sysid in enumerate((3, 7)):
@@ -112,6 +121,10 @@ def test_each_vehicle_has_its_own_sequence_numbers():
 
 
 def test_arm_command_is_acked_to_the_sender_and_shows_in_heartbeat():
+    """GIVEN a disarmed vehicle
+    WHEN the base station (255/190) sends COMMAND_LONG arm and the vehicle runs 1 s
+    THEN the frame is accepted, a COMMAND_ACK (arm/disarm, accepted) is addressed to 255/190,
+    and the heartbeat shows the armed flag."""
     st = Station()
     assert st.arm() == 1
     st.step(RATE)
@@ -125,7 +138,12 @@ def test_arm_command_is_acked_to_the_sender_and_shows_in_heartbeat():
 
 
 def test_setpoint_attitude_is_converted_from_ned_once():
-    # GIVEN a vehicle flying a setpoint 0.2 rad of roll (about FLU b1) in ENU terms
+    """GIVEN an armed vehicle level at rest and a setpoint of 0.2 rad roll about FLU b1 in ENU
+    terms, sent in NED/FRD (converted twice or not at all, the sign or axis would be wrong)
+    WHEN the setpoint's tick runs
+    THEN the vehicle is flying with one setpoint accepted, the moment is eq. 6 of the ENU
+    target (e_R about +b1 is -sin 0.2: a positive roll moment kR sin 0.2, within 5 %), the
+    other moments are zero, and the thrust is 0.5 of max thrust."""
     st = Station()
     st.arm()
     st.step()
@@ -135,7 +153,7 @@ def test_setpoint_attitude_is_converted_from_ned_once():
     st.step()
     s = st.fleet.status(0)
     assert s["state_name"] == "flying" and s["setpoints_accepted"] == 1
-    # THEN the moment is eq. 6 of the ENU target: e_R about +b1 is -sin(0.2) -> positive roll moment
+    # eq. 6: e_R about +b1 is -sin(0.2) -> positive roll moment
     kr = AF.attitude_kr[0]
     assert s["moment_cmd"][0] == pytest.approx(kr * math.sin(0.2), rel=0.05)
     assert abs(s["moment_cmd"][1]) < 1e-4 and abs(s["moment_cmd"][2]) < 1e-4
@@ -143,6 +161,10 @@ def test_setpoint_attitude_is_converted_from_ned_once():
 
 
 def test_rate_only_setpoint_flies_body_rates_in_flu():
+    """GIVEN an armed vehicle at rest
+    WHEN a rate-only setpoint (attitude ignored) of FRD pitch rate +10 rad/s arrives
+    THEN it is accepted and the pitch moment is -kw * 10 (FLU -10 rad/s about b2: the FRD ->
+    FLU flip is made once)."""
     st = Station()
     st.arm()
     st.step()
@@ -156,6 +178,11 @@ def test_rate_only_setpoint_flies_body_rates_in_flu():
 
 @pytest.mark.parametrize("field", ["q", "rate", "thrust", "thrust_range", "norm"])
 def test_invalid_setpoint_is_rejected_and_never_reaches_a_motor(field):
+    """GIVEN a flying vehicle after one good setpoint, and a bad setpoint each: a NaN quaternion,
+    an infinite rate, a NaN thrust, thrust 1.5 (above 1), a quaternion of norm 1.01
+    WHEN the bad setpoint's tick runs
+    THEN it is counted as rejected (the good one stays the only one accepted) and the rotor
+    commands stay finite, unchanged (within 0.1 %) and within the rotor speed limit."""
     st = Station()
     st.arm()
     st.step()
@@ -173,6 +200,12 @@ def test_invalid_setpoint_is_rejected_and_never_reaches_a_motor(field):
 
 
 def test_params_list_read_and_set():
+    """GIVEN a vehicle at rest
+    WHEN the base station requests the parameter list, sets a writable gain (ATT_KR_X) and a
+    read-only airframe value (AF_MASS), and reads TEL_ATT_HZ
+    THEN the list holds param_count values that equal the airframe file (ATT_KR_X, AF_MASS,
+    FS_THRUST = 0.9 of hover thrust); the echoes show the gain set to 0.05, the mass unchanged
+    and the attitude telemetry rate at 50 Hz."""
     st = Station()
     st.send(st.mav.param_request_list_encode(1, 1))
     st.step(100)
@@ -194,6 +227,9 @@ def test_params_list_read_and_set():
 
 
 def test_telemetry_rate_is_a_parameter():
+    """GIVEN a vehicle at rest whose TEL_ATT_HZ is set to 100
+    WHEN it runs 1 s
+    THEN it sends 95..101 ATTITUDE_QUATERNION (not the 50 of the default)."""
     st = Station()
     st.send(st.mav.param_set_encode(1, 1, b"TEL_ATT_HZ", 100.0, mavlink.MAV_PARAM_TYPE_REAL32))
     st.step(RATE)
@@ -202,6 +238,14 @@ def test_telemetry_rate_is_a_parameter():
 
 
 def test_malformed_frames_are_counted_and_dropped():
+    """GIVEN a frame with a bad CRC, a truncated frame followed by good ones, a good frame the
+    vehicle does not handle (SYSTEM_TIME), a setpoint for system 9, the base station's
+    heartbeat and garbage bytes
+    WHEN they are fed to vehicle 1's parser one by one
+    THEN the bad CRC completes no frame and is counted; the parser resynchronises after the
+    truncated frame (good frames counted, the damage counted as bad CRC or dropped); the
+    unhandled frame and the foreign setpoint are dropped (two) and not counted as frames; the
+    heartbeat is accepted as a frame; garbage completes nothing."""
     st = Station()
     good = st.mav.system_time_encode(0, 0).pack(st.mav)     # valid, but not a message the vehicle handles
     cmd = st.mav.param_request_read_encode(1, 1, b"EST_KP", -1)
@@ -231,6 +275,9 @@ def test_malformed_frames_are_counted_and_dropped():
 
 
 def test_mocap_yaw_corrects_estimate_about_z():
+    """GIVEN a vehicle at rest (gyro 0: it cannot sense yaw) and mocap saying ENU yaw 0.5 rad
+    WHEN 100 ATT_POS_MOCAP frames arrive, one every 6 ticks (100 Hz)
+    THEN the estimate's yaw is 0.5 rad within 0.01 and its pitch and roll stay under 1 mrad."""
     st = Station()
     st.step(10)
     q_enu = Rotation.from_euler("z", 0.5)
@@ -257,6 +304,10 @@ def run_until_change(st, limit):
 
 
 def test_disarmed_rotors_zero_and_armed_idle_then_disarm_after_one_second():
+    """GIVEN a disarmed vehicle
+    WHEN it is armed and gets no setpoint
+    THEN the rotors are zero while disarmed, at idle (rotor_speed_min) on the arming tick, and
+    it disarms exactly 600 ticks (1.0 s) after the arming tick, rotors zero again."""
     st = Station()
     assert np.all(st.step() == 0)
     st.arm()
@@ -268,6 +319,10 @@ def test_disarmed_rotors_zero_and_armed_idle_then_disarm_after_one_second():
 
 
 def test_flying_to_failsafe_at_0p2_s_and_back_on_setpoint():
+    """GIVEN a vehicle flying on one setpoint
+    WHEN no further setpoint arrives, and then one does
+    THEN it enters failsafe exactly 120 ticks (0.2 s) after the setpoint's tick with thrust
+    0.9 m g, and the next setpoint brings it back to flying."""
     st = Station()
     st.arm()
     st.step()
@@ -284,6 +339,10 @@ def test_flying_to_failsafe_at_0p2_s_and_back_on_setpoint():
 
 
 def test_failsafe_to_disarmed_at_1_s_motors_off():
+    """GIVEN a vehicle flying on one setpoint
+    WHEN no further setpoint arrives
+    THEN it goes through failsafe to disarmed exactly 600 ticks (1.0 s) after the last
+    setpoint, rotors zero."""
     st = Station()
     st.fly()
     k, s = run_until_change(st, RATE)
@@ -293,6 +352,11 @@ def test_failsafe_to_disarmed_at_1_s_motors_off():
 
 
 def test_flight_termination_latches_until_reset():
+    """GIVEN a flying vehicle
+    WHEN it gets DO_FLIGHTTERMINATION, then an arm command and a setpoint, then 1 s, then a reset
+    THEN the rotors stop at once and stay zero while terminated, the arm is DENIED, the
+    heartbeat says FLIGHT_TERMINATION with custom mode 4; only the reset ends it (disarmed),
+    after which it arms again."""
     st = Station()
     st.fly()
     st.send(st.mav.command_long_encode(1, 1, mavlink.MAV_CMD_DO_FLIGHTTERMINATION, 0, 1, 0, 0, 0, 0, 0, 0))
@@ -313,6 +377,10 @@ def test_flight_termination_latches_until_reset():
 
 
 def test_tx_overflow_is_counted_and_stream_stays_parseable():
+    """GIVEN a vehicle whose radio is not drained for 3 s
+    WHEN it keeps sending telemetry
+    THEN the transmit overflow is counted, and what is in the buffer decodes to whole
+    telemetry frames of the expected kinds."""
     st = Station()
     for _ in range(3 * RATE):                  # nobody drains for 3 s
         st.fleet.step(st.gyro, st.accel)
@@ -323,6 +391,9 @@ def test_tx_overflow_is_counted_and_stream_stays_parseable():
 
 
 def test_missing_library_raises_a_clear_error(monkeypatch, tmp_path):
+    """GIVEN the firmware library's path pointing where nothing is built
+    WHEN a fleet is made
+    THEN FirmwareNotBuilt is raised, telling to run "make setup"."""
     monkeypatch.setattr(fw._library, "path", tmp_path / "libmsfw.so")    # not built: nothing there
     monkeypatch.setattr(fw._library, "_lib", None)
     with pytest.raises(fw.FirmwareNotBuilt, match="make setup"):
