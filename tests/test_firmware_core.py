@@ -65,7 +65,12 @@ def ref_att(q, w, q_des, w_des, kr, kw, rate_only=False):
 
 
 def test_att_ctrl_matches_reference_on_random_inputs_with_flipped_signs(core):
-    # GIVEN random attitudes, rates and gains, each quaternion sign flipped at random
+    """GIVEN 300 random attitudes, targets, rates and gains (every tenth with zero gains), each
+    quaternion's sign flipped at random (q and -q are one rotation, so a controller that
+    depends on the sign fails)
+    WHEN the C attitude controller runs on the flipped quaternions
+    THEN e_R, e_w and the moment equal the numpy reference of eq. 6 on the unflipped ones, and
+    zero gains give exactly zero moments."""
     rng = np.random.default_rng(1)
     for k in range(300):
         q, qd = rand_q(rng), rand_q(rng)
@@ -74,9 +79,8 @@ def test_att_ctrl_matches_reference_on_random_inputs_with_flipped_signs(core):
         if k % 10 == 0:
             kr, kw = np.zeros(3), np.zeros(3)           # zero gains: zero moments
         s1, s2 = rng.choice([-1, 1], 2)
-        # WHEN the C controller runs on sign-flipped quaternions (same rotations)
+        # sign-flipped quaternions: the same rotations
         m, er, ew = core.att_ctrl(s1 * q, w, s2 * qd, wd, kr, kw)
-        # THEN it equals the reference on the unflipped ones
         m_ref, er_ref, ew_ref = ref_att(q, w, qd, wd, kr, kw)
         np.testing.assert_allclose(er, er_ref, atol=2e-6)
         np.testing.assert_allclose(ew, ew_ref, atol=1e-4)
@@ -86,6 +90,10 @@ def test_att_ctrl_matches_reference_on_random_inputs_with_flipped_signs(core):
 
 
 def test_att_ctrl_rate_only_mode_ignores_attitude(core):
+    """GIVEN random attitudes and rates, the airframe's gains and a flip profile's target rate
+    (32 rad/s about y, about 1850 deg/s)
+    WHEN the controller runs in rate-only mode
+    THEN e_R is zero and the moment is -kw (w - w_des)."""
     rng = np.random.default_rng(2)
     kr, kw = np.array(AF.attitude_kr), np.array(AF.attitude_kw)
     w, wd = rng.normal(0, 10, 3), np.array([0.0, 32.0, 0.0])   # a flip profile, 1850 deg/s
@@ -95,11 +103,13 @@ def test_att_ctrl_rate_only_mode_ignores_attitude(core):
 
 
 def test_att_ctrl_small_roll_error_gives_restoring_moment(core):
-    # GIVEN the vehicle rolled +0.1 rad about b1 and a level target
+    """GIVEN the vehicle rolled +0.1 rad about b1, a level target, the airframe's gains
+    WHEN the controller runs
+    THEN e_R is +sin(0.1) about b1 and the moment rolls it back (negative about b1, nothing
+    about b2, b3)."""
     q = to_q(Rotation.from_rotvec([0.1, 0, 0]))
     m, er, _ = core.att_ctrl(q, np.zeros(3), [1, 0, 0, 0], np.zeros(3), np.array(AF.attitude_kr),
                              np.array(AF.attitude_kw))
-    # THEN e_R ~ +sin(0.1) about b1 and the moment rolls it back
     np.testing.assert_allclose(er, [np.sin(0.1), 0, 0], atol=1e-6)
     assert m[0] < 0 and abs(m[1]) < 1e-9 and abs(m[2]) < 1e-9
 
@@ -136,6 +146,10 @@ def moments_of(w):
 
 
 def test_mixer_unsaturated_inverts_eq2(core):
+    """GIVEN 200 random commands around hover thrust (0.6..1.4) with small moments, all within
+    the rotors' range
+    WHEN the C mixer runs
+    THEN it reports no clipping and the rotor speeds give back the command through eq. 2."""
     rng = np.random.default_rng(3)
     hover = AF.mass * GRAVITY
     for _ in range(200):
@@ -146,6 +160,12 @@ def test_mixer_unsaturated_inverts_eq2(core):
 
 
 def test_mixer_matches_reference_including_saturation(core):
+    """GIVEN 500 random commands up to 1.2 times max thrust with moments large enough to saturate
+    WHEN the C mixer runs
+    THEN its rotor speeds equal an independent reference (priorities found by bisection, not
+    the C pairwise formula: roll/pitch, then yaw, then thrust), stay within
+    [rotor_speed_min, rotor_speed_max], and clipping is reported whenever the reference had to
+    scale roll/pitch or yaw."""
     rng = np.random.default_rng(4)
     for _ in range(500):
         u = np.array([rng.uniform(0, AF.max_thrust * 1.2), *rng.normal(0, 0.03, 2), rng.normal(0, 4e-3)])
@@ -158,18 +178,23 @@ def test_mixer_matches_reference_including_saturation(core):
 
 
 def test_mixer_gives_up_yaw_before_roll_pitch_and_thrust(core):
-    # GIVEN hover thrust, a moderate roll moment and an impossible yaw moment
+    """GIVEN hover thrust, a moderate roll moment and an impossible yaw moment
+    WHEN the mixer runs
+    THEN it reports clipping, keeps thrust and roll (and zero pitch), and reduces yaw but keeps
+    its sign."""
     u = np.array([AF.mass * GRAVITY, 5e-3, 0.0, 0.05])
     w, clipped = core.mixer(u[0], u[1:])
     got = moments_of(w)
-    # THEN roll and thrust are kept, yaw is reduced but keeps its sign
     assert clipped
     np.testing.assert_allclose(got[:3], u[:3], rtol=1e-3, atol=1e-6)
     assert 0 < got[3] < u[3]
 
 
 def test_mixer_gives_up_thrust_before_roll(core):
-    # GIVEN full thrust and a roll moment: rotor 2 would exceed w_max
+    """GIVEN full thrust and a roll moment (rotor 2 would exceed w_max), then zero thrust
+    WHEN the mixer runs
+    THEN it reports clipping, keeps the roll moment and gives up thrust; zero thrust is lifted
+    to idle (rotor_speed_min), clipped, never below."""
     u = np.array([AF.max_thrust, 0.02, 0.0, 0.0])
     w, clipped = core.mixer(u[0], u[1:])
     got = moments_of(w)
@@ -182,6 +207,10 @@ def test_mixer_gives_up_thrust_before_roll(core):
 
 
 def test_mixer_scales_roll_pitch_only_when_their_spread_alone_exceeds_range(core):
+    """GIVEN hover thrust and a roll/pitch moment far beyond what the rotors can give
+    WHEN the mixer runs
+    THEN it reports clipping, keeps the direction of the (roll, pitch) moment, and the rotors
+    span their whole range (max and min speed)."""
     u = np.array([AF.mass * GRAVITY, 1.0, -0.5, 0.0])   # far beyond the rotors
     w, clipped = core.mixer(u[0], u[1:])
     got = moments_of(w)
@@ -193,6 +222,9 @@ def test_mixer_scales_roll_pitch_only_when_their_spread_alone_exceeds_range(core
 
 
 def test_mixer_non_finite_input_idles(core):
+    """GIVEN a NaN thrust
+    WHEN the mixer runs
+    THEN it reports clipping and every rotor idles at rotor_speed_min."""
     w, clipped = core.mixer(float("nan"), [0, 0, 0])
     assert clipped and np.allclose(w, AF.rotor_speed_min)
 
@@ -251,7 +283,12 @@ def same_rotation(q1, q2, atol):
 
 
 def test_estimator_matches_reference_over_random_sequence(core):
-    # GIVEN random rates, specific forces in and outside the gate, sporadic mocap samples
+    """GIVEN 20 random sequences of 50 ticks: random rates, specific forces in and outside the
+    accelerometer gate, sporadic mocap samples, fresh or stale mocap ages, half of them
+    starting uninitialised (levelled from the first sample), all gains non-zero
+    WHEN the C estimator and the numpy Mahony reference step on the same inputs (the reference
+    restarted from the C state each tick, so float32 rounding cannot accumulate)
+    THEN the initialisation, attitude (up to sign), gyro bias and rates agree at every tick."""
     rng = np.random.default_rng(5)
     gains = est_gains(1.0, 0.05, 0.15, 0.1, 0.01, 0.2, 0.1)
     for trial in range(20):
@@ -274,22 +311,27 @@ def test_estimator_matches_reference_over_random_sequence(core):
 
 
 def test_estimator_gate_ignores_accel_far_from_g(core):
-    # GIVEN a level estimate and an accel reading of 2 g pointing sideways
+    """GIVEN a level estimate, zero rates and an accelerometer reading of 2 g pointing sideways
+    (outside the 15 % gate)
+    WHEN the estimator steps
+    THEN neither the attitude nor the bias moves."""
     q, b, _, _ = core.estimator_step([1, 0, 0, 0], np.zeros(3), True, est_gains(1, 0.05, 0.15, 0.1, 0.01),
                                      np.zeros(3), [2 * GRAVITY, 0, 0])
-    # THEN nothing moves
     np.testing.assert_allclose(q, [1, 0, 0, 0], atol=1e-7)
     np.testing.assert_allclose(b, 0, atol=1e-9)
 
 
 def test_estimator_mocap_correction_is_about_world_z_only(core):
-    # GIVEN a tilted estimate and a mocap attitude with another yaw and another tilt
+    """GIVEN an estimate at yaw 0.3, pitch 0.2, roll -0.1 and a mocap attitude with another yaw
+    (1.0) and another tilt, the yaw gain 0.5, no tilt gain, no accelerometer
+    WHEN one mocap sample arrives
+    THEN the body's tilt (the world z row of R) is unchanged and the yaw moved towards 1.0,
+    without reaching it."""
     rng = np.random.default_rng(6)
     q0 = to_q(Rotation.from_euler("ZYX", [0.3, 0.2, -0.1]))
     qm = to_q(Rotation.from_euler("ZYX", [1.0, -0.3, 0.4]))
     q1, _, _, _ = core.estimator_step(q0, np.zeros(3), True, est_gains(0, 0, 0.15, 0.5, 0),
                                       np.zeros(3), [0, 0, 0], qm)
-    # THEN the body's a3 in the world (the tilt) is unchanged and the yaw moved towards 1.0
     np.testing.assert_allclose(R(q1)[2], R(q0)[2], atol=1e-6)
     yaw = lambda q: Rotation.from_quat([*q[1:], q[0]]).as_euler("ZYX")[0]  # noqa: E731
     assert yaw(q0) < yaw(q1) < 1.0
@@ -297,13 +339,13 @@ def test_estimator_mocap_correction_is_about_world_z_only(core):
 
 
 def test_estimator_mocap_tilt_correction_turns_b3_not_yaw(core):
-    # GIVEN an estimate tilted 20 deg about x and a level mocap attitude with the same yaw,
-    # WHEN one mocap sample arrives with k_tilt = 0.25 and no yaw gain,
+    """GIVEN an estimate tilted 20 deg about x and a level mocap attitude with the same yaw
+    WHEN one mocap sample arrives with k_tilt = 0.25 and no yaw gain
+    THEN the tilt is 15 deg (a quarter removed) and the heading of b1 is unchanged."""
     q0 = to_q(Rotation.from_euler("ZYX", [0.7, 0.0, np.radians(20)]))
     qm = to_q(Rotation.from_euler("ZYX", [0.7, 0.0, 0.0]))
     q1, _, _, _ = core.estimator_step(q0, np.zeros(3), True, est_gains(0, 0, 0.15, 0.0, 0, 0.25, 1.0),
                                       np.zeros(3), [0, 0, 0], qm)
-    # THEN the tilt is 15 deg (a quarter removed) and the heading of b1 is unchanged
     tilt = np.degrees(np.arccos(R(q1)[2, 2]))
     assert tilt == pytest.approx(15.0, abs=0.01)
     heading = lambda q: np.arctan2(R(q)[1, 0], R(q)[0, 0])  # noqa: E731
@@ -311,9 +353,10 @@ def test_estimator_mocap_tilt_correction_turns_b3_not_yaw(core):
 
 
 def test_estimator_trusts_accel_less_while_mocap_is_fresh(core):
-    # GIVEN a level estimate and an accel reading tilted 10 deg (inside the gate), kp = 1,
-    # WHEN mocap is fresh (age 0.1 s, acc_mocap = 0) THEN the accel moves nothing,
-    # and WHEN it is stale (0.6 s) THEN the estimate tilts towards the reading.
+    """GIVEN a level estimate, an accelerometer reading tilted 10 deg (inside the gate), kp = 1,
+    and acc_mocap = 0
+    WHEN the estimator steps with mocap fresh (age 0.1 s) and with it stale (0.6 s)
+    THEN the fresh case moves nothing and the stale one tilts towards the reading."""
     a = GRAVITY * np.array([np.sin(np.radians(10)), 0, np.cos(np.radians(10))])
     g = est_gains(1.0, 0.0, 0.15, 0.0, 0.0, 0.0, 0.0)
     fresh, _, _, _ = core.estimator_step([1, 0, 0, 0], np.zeros(3), True, g, np.zeros(3), a, None, DT, 0.1)
@@ -323,6 +366,9 @@ def test_estimator_trusts_accel_less_while_mocap_is_fresh(core):
 
 
 def test_estimator_learns_gyro_bias_at_rest(core):
+    """GIVEN a level vehicle at rest whose gyro reads a constant bias (0.02, -0.03, 0) rad/s
+    WHEN the estimator steps for 60 s at 600 Hz
+    THEN its roll and pitch bias estimates converge to the bias within 2 mrad/s."""
     bias = np.array([0.02, -0.03, 0.0])
     q, b, init = np.array([1.0, 0, 0, 0]), np.zeros(3), True
     for _ in range(600 * 60):
