@@ -99,8 +99,13 @@ def _codec_and_reference(data):
 @SETTINGS
 @given(st.data())
 def test_control_frames_are_pymavlinks_byte_for_byte(data):
-    # GIVEN a group with random ids, components and starting sequence numbers (254/255 often:
-    # the wrap), and batches naming rows in any order, some twice, some not at all
+    """GIVEN a group with random ids, components and starting sequence numbers (254/255 often:
+    the wrap), and batches naming rows in any order, some twice, some not at all, with random
+    fields (hypothesis)
+    WHEN each tick's SET_ATTITUDE_TARGET and POSITION_TARGET_LOCAL_NED frames are packed in one
+    call
+    THEN each frame is pymavlink's, byte for byte, in the order of rows, and the link and log
+    sequence numbers advanced as pymavlink's did."""
     n, codec, ref = _codec_and_reference(data)
     for _ in range(data.draw(st.integers(1, 3), label="ticks")):
         rows = data.draw(st.lists(st.integers(0, n - 1), max_size=2 * n), label="rows")
@@ -108,21 +113,23 @@ def test_control_frames_are_pymavlinks_byte_for_byte(data):
         v = np.array(data.draw(st.lists(FIELD, min_size=17 * k, max_size=17 * k), label="fields"),
                      dtype=np.float64).reshape(k, 17)
         ms = data.draw(st.one_of(st.integers(0, 2 ** 32 - 1), st.just(0)), label="ms")
-        # WHEN packed in one call
         sp, lg = codec.control(rows, ms, v[:, 0:4], v[:, 4:7], v[:, 7], v[:, 8:11], v[:, 11:14], v[:, 14:17])
-        # THEN each frame is pymavlink's, in the order of rows
         assert len(sp) == len(lg) == k
         for i, r in enumerate(rows):
             want = ref.control(r, ms, v[i, 0:4].tolist(), v[i, 4:7].tolist(), float(v[i, 7]),
                                v[i, 8:11].tolist(), v[i, 11:14].tolist(), v[i, 14:17].tolist())
             assert (sp[i], lg[i]) == want, f"row {r}"
-        # AND the sequence numbers advanced as pymavlink's did
         assert (codec.link_seq.tolist(), codec.log_seq.tolist()) == ref.seqs()
 
 
 @SETTINGS
 @given(st.data())
 def test_att_pos_mocap_frames_are_pymavlinks_on_the_chosen_stream(data):
+    """GIVEN a random group, rows in any order, random poses and times (0 and up to 2^64 - 1), each
+    frame bound for the vehicle or for the log at random (hypothesis)
+    WHEN the ATT_POS_MOCAP frames are packed in one call
+    THEN each is pymavlink's on the chosen stream, and both streams' sequence numbers
+    advanced as pymavlink's did."""
     n, codec, ref = _codec_and_reference(data)
     for _ in range(data.draw(st.integers(1, 3), label="calls")):
         rows = data.draw(st.lists(st.integers(0, n - 1), max_size=2 * n), label="rows")
@@ -139,8 +146,11 @@ def test_att_pos_mocap_frames_are_pymavlinks_on_the_chosen_stream(data):
 
 
 def test_every_sequence_number_and_its_wrap():
-    # GIVEN 256 rows whose link streams start at 0..255 and log streams at 255..0, so that
-    # every value is packed once on each stream and one row of each wraps 255 -> 0
+    """GIVEN 256 rows whose link streams start at 0..255 and log streams at 255..0, so that every
+    value is packed once on each stream and one row of each wraps 255 -> 0
+    WHEN one control tick is packed for all rows, then row 7 alone 256 more times
+    THEN every frame is pymavlink's, each header carries its row's sequence byte, every
+    counter advanced by one mod 256, and row 7 is back where it was after going round."""
     sysids = [1 + i % 250 for i in range(256)]
     codec = bc.BatchCodec(sysids, log_component=191)
     codec.link_seq[:] = np.arange(256)
@@ -154,33 +164,36 @@ def test_every_sequence_number_and_its_wrap():
         assert sp[r][4] == r and lg[r][4] == 255 - r       # the seq byte of the header
     assert codec.link_seq.tolist() == [(s + 1) % 256 for s in range(256)]
     assert codec.log_seq.tolist() == [(s + 1) % 256 for s in range(255, -1, -1)]
-    # WHEN one row goes round 256 more times THEN it is back where it was
     for _ in range(256):
         codec.control([7], 0, q[:1], w[:1], [0.5], z[:1], z[:1], z[:1])
     assert codec.link_seq[7] == 8 and codec.log_seq[7] == (255 - 7 + 1) % 256
 
 
 def test_python_packers_share_the_sequence_numbers():
-    # GIVEN a codec whose row 1 has sent two setpoints
+    """GIVEN a codec whose row 1 has sent two setpoints
+    WHEN pymavlink packs a COMMAND_LONG on its link stream and a STATUSTEXT on its log stream,
+    then the codec packs a tick, and Python writes row 0's link counter
+    THEN each stream stays gap-free across the two packers (2, 3 on both), and the counter
+    written from Python is the one C packs next (200, then 201)."""
     codec = bc.BatchCodec([3, 4])
     one = ([1.0, 0, 0, 0],), ([0.0] * 3,), [0.5], ([0.0] * 3,), ([0.0] * 3,), ([0.0] * 3,)
     codec.control([1], 0, *one)
     codec.control([1], 10, *one)
-    # WHEN pymavlink packs a COMMAND_LONG on its link stream and a STATUSTEXT on its log stream
     arm = codec.pack_link(1, codec.mav_link.command_long_encode(4, 1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM,
                                                                 0, 1.0, 0, 0, 0, 0, 0, 0))
     text = codec.pack_log(1, codec.mav_log.statustext_encode(mavlink.MAV_SEVERITY_INFO, b"v4: armed"))
     sp, lg = codec.control([1], 20, *one)
-    # THEN the streams stay gap-free across the two packers
     assert [arm[4], sp[0][4]] == [2, 3] and [text[4], lg[0][4]] == [2, 3]
     assert codec.link_seq.tolist() == [0, 4] and codec.log_seq.tolist() == [0, 4]
-    # AND Python writes to the counters reach C
     codec.link_seq[0] = 200
     assert codec.control([0], 0, *one)[0][0][4] == 200 and codec.link_seq[0] == 201
 
 
 def test_nan_and_out_of_range_floats():
-    # NaN passes through (the caller guards it); pymavlink packs it the same way
+    """GIVEN NaN in every float field (the caller guards it), then a finite value beyond float32
+    WHEN packed
+    THEN NaN passes through exactly as pymavlink packs it and decodes to NaN; the value beyond
+    float32 becomes inf (where pymavlink's struct.pack raises OverflowError)."""
     codec = bc.BatchCodec([5])
     ref = Reference([5], 190, 190, [0], [0])
     nan_q = [math.nan, 0.0, -math.nan, 1.0]
@@ -196,9 +209,12 @@ def test_nan_and_out_of_range_floats():
 
 
 def test_float32_rounding_is_to_nearest_even():
-    # GIVEN thrusts between two float32 neighbours, where truncation and rounding differ;
-    # the expected bits are written out, not taken from struct.pack, whose rounding follows
-    # the process's floating-point mode like the C conversion does
+    """GIVEN thrusts between two float32 neighbours, where truncation and rounding differ: past a
+    tie, on a tie rounding down and up to even, negative, and into the smallest subnormal; the
+    expected bits are written out, not taken from struct.pack, whose rounding follows the
+    process's floating-point mode like the C conversion does
+    WHEN packed in a SET_ATTITUDE_TARGET
+    THEN the thrust field holds exactly the round-to-nearest-even bits."""
     cases = {1.0 + 2.0 ** -24 + 2.0 ** -40: 0x3F800001,     # past the tie: up
              1.0 + 2.0 ** -24: 0x3F800000,                  # the tie, to even: down
              1.0 + 3 * 2.0 ** -24: 0x3F800002,              # the tie, to even: up
@@ -213,6 +229,11 @@ def test_float32_rounding_is_to_nearest_even():
 
 
 def test_bad_rows_and_arguments_raise_and_pack_nothing():
+    """GIVEN a codec of two rows
+    WHEN it packs for row 2 or row -1, is built with system id 0, or packs a time of 2^32 ms,
+    and packs an empty batch
+    THEN IndexError, ValueError and OverflowError are raised with no sequence number advanced,
+    and the empty batch packs nothing."""
     codec = bc.BatchCodec([1, 2])
     z = np.zeros((1, 3))
     with pytest.raises(IndexError):
@@ -228,6 +249,9 @@ def test_bad_rows_and_arguments_raise_and_pack_nothing():
 
 
 def test_missing_library_is_a_clear_error(monkeypatch, tmp_path):
+    """GIVEN the codec library's path pointing where nothing is built
+    WHEN a codec is made
+    THEN CodecNotBuilt is raised, telling to run "make codec"."""
     monkeypatch.setattr(bc._library, "path", tmp_path / "libmscodec.so")   # not built: nothing there
     monkeypatch.setattr(bc._library, "_lib", None)
     with pytest.raises(bc.CodecNotBuilt, match="make codec"):
@@ -367,19 +391,22 @@ class PymavlinkGroup:
 @settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(group_traffic(), st.integers(1, 4))
 def test_parse_equals_pymavlink_on_a_byte_stream(traffic, calls):
-    # GIVEN the group's chunks, fed in a few batch calls (a frame may span calls)
+    """GIVEN a group's random traffic (pymavlink frames truncated, MAVLink 1, signed, corrupt,
+    garbage; each vehicle's stream cut at random points and the pieces interleaved), fed in 1..4
+    batch calls so a frame may span calls (hypothesis)
+    WHEN each call is parsed as a byte stream and the same chunks fed to one robust pymavlink
+    parser per row
+    THEN the same frames come out in the same order, byte for byte, with the same fields, and
+    the same counters, counting as bad what pymavlink still holds in a frame it will drop for
+    its incompat_flags (the batch parser counts it at once)."""
     n, chunks = traffic
     parser, ref = bc.TelemetryParser(n), PymavlinkGroup(n)
     got, want = [], []
     cut = np.linspace(0, len(chunks), calls + 1).astype(int)
     for a, b in zip(cut, cut[1:]):
-        # WHEN parsed in one call
         got += _batch_frames(parser.parse(chunks[a:b]))
         want += [f for r, d in chunks[a:b] for f in ref.feed(r, d)]
-    # THEN the same frames in the same order, byte for byte, with the same fields
     assert got == want
-    # AND the same counters, counting as bad what pymavlink holds in a frame it dropped
-    # for its incompat_flags but had not yet completed (the batch parser counts it at once)
     held = np.array([parser.pending(r) for r in range(n)])
     ref_held = np.array([ref.pending(r) for r in range(n)])
     assert parser.counts[:, :3].tolist() == ref.counts[:, :3].tolist()
@@ -389,6 +416,10 @@ def test_parse_equals_pymavlink_on_a_byte_stream(traffic, calls):
 @settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(group_traffic())
 def test_parse_of_datagrams_equals_a_new_pymavlink_parser_per_datagram(traffic):
+    """GIVEN the same random group traffic, each chunk a whole datagram (hypothesis)
+    WHEN parsed with datagrams=True
+    THEN the frames and counters equal those of a new pymavlink parser per datagram, and
+    nothing is left pending."""
     n, chunks = traffic
     parser, ref = bc.TelemetryParser(n), PymavlinkGroup(n)
     got = _batch_frames(parser.parse(chunks, datagrams=True))
@@ -405,8 +436,11 @@ def _vehicle(sysid, seq=0):
 
 
 def test_decoded_fields_of_truncated_frames():
-    # GIVEN frames whose trailing zero fields MAVLink 2 drops (SYS_STATUS' extensions and
-    # more; a HEARTBEAT of all zeros keeps one payload byte): the parser must zero-fill
+    """GIVEN frames whose trailing zero fields MAVLink 2 drops (SYS_STATUS' extensions and more; a
+    HEARTBEAT of all zeros keeps one payload byte), sequence numbers from 250
+    WHEN parsed
+    THEN the parser zero-fills: the message ids, sequences, ids and every decoded field
+    (heartbeat, battery, command ack) are the ones packed, and the frames come back whole."""
     mav = _vehicle(9, 250)
     frames = [_pack(mav, mav.heartbeat_encode(0, 0, 0, 0, 0, 0)),
               _pack(mav, mav.heartbeat_encode(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_GENERIC,
@@ -432,7 +466,11 @@ def test_decoded_fields_of_truncated_frames():
 
 
 def test_bad_crc_and_garbage_are_counted_and_dropped_alone():
-    # GIVEN garbage, a frame with a bad CRC, a good frame, a frame of an unknown id, a good frame
+    """GIVEN garbage, a frame with one payload bit flipped (only the CRC notices), a good frame, a
+    frame of an unknown id, a good frame
+    WHEN fed byte by byte to row 1 of two
+    THEN the two good frames come out, each bad thing is counted in its own column (frames,
+    bad CRC, unknown, bad bytes = the garbage), and row 0 counts nothing."""
     mav = _vehicle(3)
     good = [_pack(mav, mav.heartbeat_encode(2, 3, 4, 5, 6)) for _ in range(3)]
     bad = bytearray(good[1])
@@ -440,17 +478,18 @@ def test_bad_crc_and_garbage_are_counted_and_dropped_alone():
     unknown = bytes([253, 2, 0, 0, 9, 3, 1, 0xE8, 0x03, 0x00, 7, 7, 0, 0])
     stream = b"\x00\x01garbage" + bytes(bad) + good[0] + unknown + good[2]
     p = bc.TelemetryParser(2)
-    # WHEN fed byte by byte to row 1
     res = p.parse([(1, stream[i:i + 1]) for i in range(len(stream))])
-    # THEN the two good frames, and each bad thing counted in its own column
     assert res.frames() == [good[0], good[2]]
     assert p.counts[1].tolist() == [2, 1, 1, len(b"\x00\x01garbage")]
     assert p.counts[0].tolist() == [0, 0, 0, 0]
 
 
 def test_a_signed_frame_with_a_bad_crc_counts_once():
-    # GIVEN a signed HEARTBEAT whose CRC is wrong (mavgen's parser returns BAD_CRC at the
-    # CRC and again after the 13 signature bytes), then a good frame
+    """GIVEN a signed HEARTBEAT (accepted when whole, signature unchecked), then the same frame
+    with its CRC's high byte wrong (mavgen's parser returns BAD_CRC at the CRC and again after
+    the 13 signature bytes), split across two calls, then a good frame
+    WHEN parsed
+    THEN one bad CRC is counted, no bad bytes, and the good frame comes out."""
     mav = _vehicle(8)
     mav.signing.secret_key, mav.signing.sign_outgoing = bytes(32), True
     signed = bytearray(_pack(mav, mav.heartbeat_encode(2, 3, 4, 5, 6)))
@@ -460,7 +499,6 @@ def test_a_signed_frame_with_a_bad_crc_counts_once():
     assert p.parse([(0, bytes(signed))]).frames() == [bytes(signed)]   # valid: accepted, signature unchecked
     signed[-14] ^= 0xFF                                      # the CRC's high byte
     res = p.parse([(0, bytes(signed[:-1])), (0, signed[-1:] + good)])
-    # THEN one bad CRC, and the good frame
     assert p.bad_crc[0] == 1 and res.frames() == [good] and p.bad_bytes[0] == 0
 
 
@@ -470,12 +508,16 @@ def _announces_255():
 
 
 def test_a_255_byte_header_swallows_the_next_frames_of_a_byte_stream():
-    # GIVEN a datagram that ends 12 bytes into a frame announcing 255 payload bytes, then 30
-    # datagrams of one HEARTBEAT each (21 bytes)
+    """GIVEN a datagram that ends 12 bytes into a frame announcing 255 payload bytes, then 30
+    datagrams of one HEARTBEAT each (21 bytes)
+    WHEN parsed as a byte stream
+    THEN, as pymavlink does, the broken frame takes 267 bytes: the 12 it has and the next 255,
+    all of the first 12 heartbeats and 3 bytes of the 13th (12 * 21 + 3 = 255) as payload, then
+    fails its CRC; scanning resumes inside the 13th, which is lost too: one bad CRC, 17 frames
+    from the 14th on, 18 bad bytes."""
     mav = _vehicle(4)
     frames = [_pack(mav, mav.heartbeat_encode(2, 3, 4, k, 6)) for k in range(30)]
     chunks = [(0, _announces_255())] + [(0, f) for f in frames]
-    # WHEN parsed as a byte stream
     p, ref = bc.TelemetryParser(1), PymavlinkGroup(1)
     got = _batch_frames(p.parse(chunks))
     # THEN, as pymavlink does, the broken frame takes 267 bytes: the 12 it has and the
@@ -489,27 +531,32 @@ def test_a_255_byte_header_swallows_the_next_frames_of_a_byte_stream():
 
 @pytest.mark.parametrize("recover", ["datagrams", "reset"])
 def test_a_255_byte_header_loses_only_its_datagram(recover):
+    """GIVEN the same broken header followed by 30 heartbeats, recovered either by parsing whole
+    datagrams (datagrams=True) or by the caller resetting the row after the broken datagram
+    WHEN parsed
+    THEN every later frame is found with no bad CRC; the broken datagram's 12 bytes are counted
+    as bad in datagram mode, and nothing is counted after a reset."""
     mav = _vehicle(4)
     frames = [_pack(mav, mav.heartbeat_encode(2, 3, 4, k, 6)) for k in range(30)]
     p = bc.TelemetryParser(2)
     if recover == "datagrams":
-        # GIVEN each chunk is a whole datagram WHEN parsed with datagrams=True
         res = p.parse([(1, _announces_255())] + [(1, f) for f in frames], datagrams=True)
     else:
-        # GIVEN the caller resets the row at the end of the broken datagram
         first = p.parse([(1, _announces_255())])
         assert len(first) == 0 and p.pending(1) == 12
         p.reset(1)
         res = p.parse([(1, f) for f in frames])
-    # THEN every later frame is found
     assert res.frames() == frames
     assert p.bad_crc[1] == 0
     assert p.bad_bytes[1] == (12 if recover == "datagrams" else 0)   # reset(row) counts nothing
 
 
 def test_unknown_incompat_flags_drop_the_whole_announced_frame_as_pymavlink_does():
-    # GIVEN a frame whose incompat_flags has a bit MAVLink 2 does not define, whose payload
-    # holds a valid HEARTBEAT, then a valid HEARTBEAT (mavgen alone would find the inner one)
+    """GIVEN a frame whose incompat_flags has a bit MAVLink 2 does not define, whose payload holds
+    a valid HEARTBEAT (mavgen alone would find the inner one), then a valid HEARTBEAT
+    WHEN parsed
+    THEN the result is pymavlink's: only the second heartbeat, the whole announced frame
+    counted as bad bytes."""
     mav = _vehicle(6)
     inner = _pack(mav, mav.heartbeat_encode(1, 1, 1, 1, 1))
     outer = bytes([253, len(inner), 0x02, 0, 0, 6, 1, 0, 0, 0]) + inner + b"\x00\x00"
@@ -521,6 +568,10 @@ def test_unknown_incompat_flags_drop_the_whole_announced_frame_as_pymavlink_does
 
 
 def test_parse_rejects_unknown_rows_without_consuming():
+    """GIVEN a parser of two rows
+    WHEN a batch names row 2 after a valid chunk for row 0, and empty batches are parsed
+    THEN IndexError is raised before anything is consumed or counted, and empty input gives
+    no records."""
     p = bc.TelemetryParser(2)
     mav = _vehicle(1)
     f = _pack(mav, mav.heartbeat_encode(1, 1, 1, 1, 1))
@@ -536,7 +587,9 @@ CC = shutil.which("cc") or shutil.which("gcc")
 
 
 def test_header_is_pedantic_c99_on_its_own(tmp_path):
-    # the header has no mavgen types, so it compiles without -isystem and warns about nothing
+    """GIVEN a C file that only includes batch_codec.h (which has no mavgen types)
+    WHEN it is compiled with -std=c99 -Wall -Wextra -Werror -pedantic, without -isystem
+    THEN it compiles without a warning."""
     src = tmp_path / "use.c"
     src.write_text('#include "batch_codec.h"\nint main(void) { msc_tx_t t; (void)t; return (int)msc_parser_size(0) * 0; }\n')
     subprocess.run([CC, "-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic", "-fsyntax-only",
@@ -544,7 +597,9 @@ def test_header_is_pedantic_c99_on_its_own(tmp_path):
 
 
 def test_codec_source_compiles_without_warnings():
-    # the compiler and mavgen's headers are part of `make setup`: missing, this fails
+    """GIVEN the compiler and mavgen's headers from ``make setup`` (missing, this fails)
+    WHEN batch_codec.c is compiled with -std=c99 -Wall -Wextra -Werror -pedantic
+    THEN it compiles without a warning."""
     mav = ROOT / "firmware_c" / "build" / "mavlink"
     assert CC is not None and (mav / "common" / "mavlink.h").exists(), "run `make setup`"
     subprocess.run([CC, "-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic", "-fsyntax-only",
