@@ -89,6 +89,14 @@ def _f32(v) -> np.ndarray:
 
 # -- byte layouts -------------------------------------------------------------------------
 def test_packet_layouts():
+    """GIVEN a server of three named bodies and a frame with body 1 tracked at a yawed pose
+    (qw != qx != qy != qz, so a component-order mix-up shows) and bodies 2, 3 not in it
+    WHEN its SERVERINFO, MODELDEF and FRAMEOFDATA packets are parsed here with struct
+    THEN every field is at its NatNet 3.1 offset: app name, version 3.1, clock rate, data port
+    (command + 1), one 24-byte rigid-body description per body with the right id and name and
+    nothing after them, the tracked body at its float32 pose with the quaternion as qx qy qz qw
+    and its marker error, the others untracked, and the 4 ms latency read back from the
+    mid-exposure and data-received stamps."""
     with NatNetServer(BODIES, command_port=free_ports()) as srv:
         info = srv.server_info()
         mid, size = struct.unpack_from("<HH", info)
@@ -133,6 +141,13 @@ def test_packet_layouts():
 
 
 def test_command_port_requests():
+    """GIVEN a running server and one client socket on 127.0.0.1 that talks to its command port
+    WHEN the client connects, asks for an unknown request, the model definitions and a frame,
+    sends a keep-alive and then disconnects
+    THEN each request gets its reply (unknown -> UNRECOGNIZED_REQUEST, counted once); frames go
+    to the client's command socket only after its handshake (model definitions asked for),
+    to its host's data port always; the last frame is returned on request, a keep-alive gets
+    no reply, and after the disconnect the client is forgotten and a publish reaches nobody."""
     port = free_ports()
     with NatNetServer(BODIES, command_port=port) as srv, \
             socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as c:
@@ -170,13 +185,21 @@ def test_command_port_requests():
 
 
 def test_errors_and_bounded_close():
+    """GIVEN a server bound to a command port
+    WHEN a second server asks for the same port, the first one is closed, a publish follows,
+    and servers with an unsupported NatNet version (4.1) or an empty body name are made
+    THEN the bind error names the port; close returns with the command thread stopped (not
+    merely left behind by a timed-out join) and the port free to bind again; a publish on a
+    closed server raises NatNetClosedError; the bad version and the bad name raise ValueError."""
     port = free_ports()
     srv = NatNetServer(BODIES, command_port=port)
     with pytest.raises(NatNetBindError, match=str(port)):
         NatNetServer(BODIES, command_port=port)
-    t0 = time.monotonic()
     srv.close()
-    assert time.monotonic() - t0 < 0.5
+    # bounded close, judged by its effect: the command thread ended (close joins it with a
+    # 1 s timeout) and the socket is released, so the same port binds again
+    assert not srv._thread.is_alive()
+    NatNetServer(BODIES, command_port=port).close()
     with pytest.raises(NatNetClosedError):
         srv.publish(0, 0.0, POSES)
     with pytest.raises(ValueError, match="version"):
@@ -198,6 +221,12 @@ for _ in range(5):
 
 
 def test_motioncapture_optitrack_reads_server():
+    """GIVEN the server publishing the three yawed and tilted POSES at ~100 Hz (different per body,
+    so a body or axis mix-up shows), and libmotioncapture's OptiTrack client in a child
+    process (its connect has no timeout: a hang ends in the subprocess timeout, not pytest's)
+    WHEN the client reads five frames
+    THEN every frame names the three bodies and carries each one's position and quaternion
+    exactly as float32 (NatNet's qx qy qz qw turned back into w x y z)."""
     pytest.importorskip("motioncapture")
     port = free_ports()
     with NatNetServer(BODIES, command_port=port) as srv:
@@ -219,6 +248,13 @@ def test_motioncapture_optitrack_reads_server():
 
 # -- the natnet package -------------------------------------------------------------------
 def test_natnet_package_client_reads_server():
+    """GIVEN the server with three bodies described, of which only bodies 1 and 2 are published
+    (body 3 must come out untracked), with 4 ms latency
+    WHEN the ``natnet`` package's NatNetClient connects in unicast, asks for the model
+    definitions and receives at least five frames
+    THEN it sees application "microswarm" and protocol 3.1, the described names, bodies 1 and
+    2 tracked at their float32 poses in NatNet order qx qy qz qw, body 3 not tracked, the
+    4 ms latency from the stamps, and the frame timestamp 10 ms per frame number."""
     natnet = pytest.importorskip("natnet")
     port = free_ports()
     with NatNetServer(BODIES, command_port=port) as srv:
