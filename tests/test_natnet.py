@@ -89,8 +89,8 @@ def _f32(v) -> np.ndarray:
 
 # -- byte layouts -------------------------------------------------------------------------
 def test_packet_layouts():
-    """GIVEN a server of three named bodies and a frame with body 1 tracked at a yawed pose
-    (qw != qx != qy != qz, so a component-order mix-up shows) and bodies 2, 3 not in it
+    """GIVEN a server of three named bodies and a frame with body 1 tracked, yawed 45 deg
+    (qw and qz differ and are non-zero: a w-first order on the wire shows), bodies 2, 3 not in it
     WHEN its SERVERINFO, MODELDEF and FRAMEOFDATA packets are parsed here with struct
     THEN every field is at its NatNet 3.1 offset: app name, version 3.1, clock rate, data port
     (command + 1), one 24-byte rigid-body description per body with the right id and name and
