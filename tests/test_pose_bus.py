@@ -99,10 +99,15 @@ def _start_writer(ctx, name):
 
 
 def test_readers_never_see_a_torn_pose_under_a_full_rate_writer(bus):
-    # GIVEN a writer process publishing all 200 slots as fast as it can
+    """GIVEN a writer process publishing all 200 slots as fast as it can, every counter-carrying
+    field of a slot equal to one counter (a torn slot shows as unequal fields), 25.6 kB a
+    publish so that writes are long and readers overlap them often
+    WHEN two reader processes read the whole bus through the sequence lock for 1.5 s
+    THEN no read slot is torn, no slot goes back in time and no reader gave up; and the test was
+    not vacuous: each reader made over 100 reads, the lock had to re-read slots it caught
+    mid-write, the writer published over 1000 times and the readers saw the counter move on."""
     ctx = mp.get_context("fork")
     w, stop, wout = _start_writer(ctx, bus.name)
-    # WHEN two reader processes read the whole bus through the sequence lock for 1.5 s
     outs = [ctx.Queue() for _ in range(2)]
     readers = [ctx.Process(target=_seqlock_reader, args=(bus.name, N_SLOTS, READ_SECONDS, q), daemon=True)
                for q in outs]
@@ -116,7 +121,6 @@ def test_readers_never_see_a_torn_pose_under_a_full_rate_writer(bus):
     for k, r in enumerate(results):
         print(f"reader {k}: {r['reads']} reads of {N_SLOTS} slots, {r['torn']} torn, "
               f"{r['retries']} slot re-reads by the sequence lock (writer: {writes} publishes)")
-    # THEN no read slot is torn, no slot goes back in time, no reader gave up
     for r in results:
         assert r["error"] is None, r["error"]
         assert r["torn"] == 0 and r["backwards"] == 0
@@ -128,9 +132,10 @@ def test_readers_never_see_a_torn_pose_under_a_full_rate_writer(bus):
 
 
 def test_reading_the_raw_array_without_the_lock_does_see_torn_slots(bus):
-    # GIVEN the same full-rate writer; WHEN a reader copies the shared array directly,
-    # bypassing the sequence lock; THEN within 5 s it sees a slot whose fields disagree.
-    # This is the failure the lock prevents: without it the previous test would fail.
+    """GIVEN the same full-rate writer
+    WHEN a reader copies the shared array directly, bypassing the sequence lock
+    THEN within 5 s it sees a slot whose fields disagree: the failure the lock prevents, so
+    that without the lock the previous test would fail."""
     ctx = mp.get_context("fork")
     w, stop, wout = _start_writer(ctx, bus.name)
     out = ctx.Queue()
@@ -153,20 +158,23 @@ def _attach_and_read(name: str, n: int, out) -> None:
 
 
 def test_attach_by_name_from_another_process_then_close_and_unlink():
-    # GIVEN a bus with two different poses (a reader that mixed up slots or fields would
-    # return the other vehicle's numbers, so every value differs between the slots)
+    """GIVEN an owner bus of two slots whose every value differs between them (a reader that
+    mixed up slots or fields returns the other vehicle's numbers), one valid and one lost
+    WHEN a process started by spawn (nothing inherited) attaches by name, reads slots [1, 0]
+    and closes; then a bus of 3 slots is attached to the 2-slot block; then the owner closes
+    THEN the reader gets the owner's times, positions, quaternions and flags in the order it
+    asked for; its close did not unlink the block (it attaches again); the too-large attach is
+    refused; and after the owner's close the block is gone."""
     owner = PoseBus(2)
     owner.publish([0, 1], [1.5, 2.5], [[1, 2, 3], [4, 5, 6]], [[1, 0, 0, 0], [0, 0, 0, 1]],
                   [[1.1, 2.1, 3.1], [4.1, 5.1, 6.1]], [[0, 0, 0], [0, 0, 0]],
                   valid=[True, False], tracking_lost=[False, True])
-    # WHEN a process started by spawn (nothing inherited) attaches by name and reads [1, 0]
     ctx = mp.get_context("spawn")
     out = ctx.Queue()
     p = ctx.Process(target=_attach_and_read, args=(owner.name, 2, out))
     p.start()
     t, pos, quat, valid, lost = out.get(timeout=60)
     p.join(timeout=30)
-    # THEN it reads the owner's poses, rows in the order it asked for
     assert t == [2.5, 1.5]
     assert pos == [[4.1, 5.1, 6.1], [1.1, 2.1, 3.1]]
     assert quat == [[0, 0, 0, 1], [1, 0, 0, 0]]
@@ -178,7 +186,7 @@ def test_attach_by_name_from_another_process_then_close_and_unlink():
     # a reader asking for more slots than the block holds is refused
     with pytest.raises(ValueError, match="fewer than 3 slots"):
         PoseBus(3, owner.name)
-    # WHEN the owner closes, THEN the block is gone
+    # the owner's close unlinks the block
     name = owner.name
     owner.close()
     with pytest.raises(FileNotFoundError):
@@ -186,7 +194,10 @@ def test_attach_by_name_from_another_process_then_close_and_unlink():
 
 
 def test_a_new_bus_reads_as_invalid_and_pickles_by_name():
-    # GIVEN a fresh bus, THEN nothing is valid yet (a reader must not fly on zeros)
+    """GIVEN a fresh bus of 3 slots and a copy made by pickling it
+    WHEN it is read before any publish, then slot 2 is published and read through the copy
+    THEN nothing is valid at first and times are NaN (a reader must not fly on zeros), and the
+    copy, which carries only the name, sees the publish in the same memory."""
     with PoseBus(3) as b:
         p = b.read([0, 1, 2])
         assert not p.valid.any() and np.isnan(p.t_sample).all()
