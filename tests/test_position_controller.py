@@ -33,6 +33,9 @@ def _independent_eq5(gains, pos, vel, R, ref):
 
 
 def test_default_gains_follow_the_stated_design():
+    """GIVEN the airframe's default position gains
+    WHEN their natural frequency sqrt(kp / m) and damping kv / (2 wn m) are computed per axis
+    THEN they are the stated design: wn = 7, 7, 9 rad/s and zeta = 0.95 on every axis."""
     g = PositionGains.default(AF)
     wn = np.sqrt(g.kp / AF.mass)
     np.testing.assert_allclose(wn, [7, 7, 9])
@@ -40,6 +43,10 @@ def test_default_gains_follow_the_stated_design():
 
 
 def test_zero_error_hover_gives_hover_thrust_and_identity():
+    """GIVEN two level vehicles exactly at a hover reference at 1 m, at rest
+    WHEN the controller is updated once
+    THEN the thrust is the normalised hover thrust, the attitude setpoint is the identity (as
+    quaternion and R_des), the body rates are zero and nothing is saturated."""
     ctl = PositionController(AF, 2)
     cmd = ctl.update(np.array([[0, 0, 1.0]] * 2), np.zeros((2, 3)), np.tile(np.eye(3), (2, 1, 1)), _ref(2), 0.01)
     np.testing.assert_allclose(cmd.thrust, AF.hover_thrust_normalised, rtol=1e-12)
@@ -50,10 +57,13 @@ def test_zero_error_hover_gives_hover_thrust_and_identity():
 
 
 def test_yawed_accelerating_reference_with_errors_matches_independent_eq5():
-    # GIVEN a yawed reference (psi = 1.1 rad: x_c is neither a1 nor a2, so swapped axes or a
-    # wrong sign of psi fail), an accelerating reference (a_T with all three components
-    # non-zero and of mixed sign), position and velocity errors, and measured attitudes that
-    # are tilted (so u1 = F . b3 differs from |F|)
+    """GIVEN a yawed reference (psi = 1.1 rad: x_c is neither a1 nor a2, so swapped axes or a wrong
+    sign of psi fail), an accelerating reference (a_T with all three components non-zero and of
+    mixed sign), position and velocity errors, non-default gains per axis, and measured
+    attitudes that are tilted (so u1 = F . b3 differs from |F|), for 5 vehicles
+    WHEN the controller is updated once
+    THEN thrust, R_des and the quaternion (w >= 0) agree with eq. 5 written out here per vehicle
+    with R_des from scipy's align_vectors (to 1e-12), and nothing is saturated."""
     rng = np.random.default_rng(3)
     n = 5
     gains = PositionGains(kp=np.array([3.0, 4.0, 6.0]), kv=np.array([1.0, 1.2, 1.5]),
@@ -62,9 +72,7 @@ def test_yawed_accelerating_reference_with_errors_matches_independent_eq5():
     pos = ref.pos + rng.normal(scale=0.05, size=(n, 3))
     vel = ref.vel + rng.normal(scale=0.1, size=(n, 3))
     R = Rotation.from_rotvec(rng.normal(scale=0.3, size=(n, 3))).as_matrix()
-    # WHEN
     cmd = PositionController(AF, n, gains).update(pos, vel, R, ref, 0.01)
-    # THEN thrust, R_des and the quaternion agree with the independent computation
     for i, (thrust, rot) in enumerate(_independent_eq5(gains, pos, vel, R, ref)):
         assert cmd.thrust[i] == pytest.approx(thrust, rel=1e-12)
         np.testing.assert_allclose(cmd.R_des[i], rot.as_matrix(), atol=1e-12)
@@ -74,10 +82,14 @@ def test_yawed_accelerating_reference_with_errors_matches_independent_eq5():
 
 
 def test_body_rates_match_the_derivative_of_R_des_along_the_flat_trajectory():
-    # GIVEN a vehicle exactly on a reference with non-zero jerk and yaw rate, tilted 10-20 deg
-    # (a move in x and y with a simultaneous yaw from 0.2 to 1.1 rad), so that p, q and r are
-    # all non-zero and a sign error in any of them, or the level-only r of Mellinger & Kumar,
-    # fails.  Vehicles are the samples t - h, t, t + h of the same trajectory.
+    """GIVEN vehicles exactly on a reference with non-zero jerk and yaw rate, tilted 10-20 deg (a
+    move in x and y with a simultaneous yaw from 0.2 to 1.1 rad), so that p, q and r are all
+    non-zero and a sign error in any of them, or the level-only r of Mellinger & Kumar, fails;
+    the vehicles are the samples t - h, t, t + h of the same trajectory at four times
+    WHEN the controller is updated once for all of them
+    THEN the feed-forward body rates equal vee(R_des^T dR_des/dt) by central differences of the
+    R_des it computed (to 2e-6 rad/s; paper 4.1), every component is exercised (p and q with
+    both signs), and M&K's r = psi' (a3 . b3_des) is off by more than 1e-3 here."""
     tr = smooth_move([0, 0, 1], [2.0, -1.5, 1.6], t0=0.0, duration=2.2, yaw0=0.2, yaw1=1.1)
     ts, h = np.array([0.4, 0.7, 1.5, 1.9]), 1e-5
     t_all = np.concatenate([ts - h, ts, ts + h])
@@ -101,15 +113,18 @@ def test_body_rates_match_the_derivative_of_R_des_along_the_flat_trajectory():
 
 
 def test_tilt_limit_and_anti_windup():
-    # GIVEN a vehicle 3 m to the side of its reference (F_des far beyond the tilt limit)
+    """GIVEN a vehicle 3 m to the side of its reference (F_des far beyond the tilt limit) and one
+    5 cm too high (unsaturated), both level
+    WHEN the controller is updated 500 times (5 s)
+    THEN the first one's b3_des is at max_tilt, tilting towards -x, it is flagged saturated and
+    its integral stayed frozen at zero; the second one's integral is clamped to i_limit and
+    pushes down by exactly i_limit on top of the PD term."""
     gains = PositionGains.default(AF)
     ctl = PositionController(AF, 2, gains)
     pos = np.array([[3.0, 0, 1], [0, 0, 1.05]])       # vehicle 1: 5 cm too high, unsaturated
     R = np.tile(np.eye(3), (2, 1, 1))
     for _ in range(500):
         cmd = ctl.update(pos, np.zeros((2, 3)), R, _ref(2), 0.01)
-    # THEN b3_des is at max_tilt, tilting towards -x, and the integral of the saturated
-    # vehicle stayed frozen (at zero) while the other one's is clamped to i_limit
     tilt = np.arccos(cmd.R_des[0, 2, 2])
     assert tilt == pytest.approx(gains.max_tilt, rel=1e-12)
     assert cmd.R_des[0, 0, 2] < 0
@@ -122,19 +137,26 @@ def test_tilt_limit_and_anti_windup():
 
 
 def test_thrust_clamps_and_freezes_integral():
-    # GIVEN one reference that falls faster than gravity and one that climbs at 3 g
+    """GIVEN one reference that falls faster than gravity (a_z = -2 g) and one that climbs at 3 g
+    WHEN the controller is updated once
+    THEN the thrusts are clamped to 0 and 1, the first is level with zero thrust (never
+    inverted), both are flagged saturated and neither integral moved."""
     ctl = PositionController(AF, 2)
     ref = _ref(2)
     ref.acc[0] = [0.5, 0, -2 * GRAVITY]
     ref.acc[1] = [0, 0, 3 * GRAVITY]
     cmd = ctl.update(np.array([[0, 0, 0.9]] * 2), np.zeros((2, 3)), np.tile(np.eye(3), (2, 1, 1)), ref, 0.01)
-    # THEN thrust is clamped to [0, 1]: the first is level with zero thrust (never inverted)
     np.testing.assert_allclose(cmd.thrust, [0.0, 1.0])
     np.testing.assert_allclose(cmd.R_des[0], np.eye(3), atol=1e-12)
     assert cmd.saturated.all() and np.all(ctl.integral == 0.0)
 
 
 def test_vectorised_equals_one_vehicle_at_a_time():
+    """GIVEN 7 vehicles with random references (every flat output and yaw distinct), errors and
+    random attitudes
+    WHEN the controller is updated once for all of them and once per vehicle alone
+    THEN the quaternion, thrust, body rates and R_des of each row equal those of that vehicle
+    alone (1e-14): no mixing of rows, no broadcast slip."""
     rng = np.random.default_rng(11)
     n = 7
     ref = FlatState(*(rng.normal(size=(n, 3)) for _ in range(5)), rng.uniform(-3, 3, n), rng.normal(size=n))
