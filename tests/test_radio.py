@@ -26,13 +26,15 @@ class RecordingLink:
 # --- capacity ----------------------------------------------------------------------------
 
 def test_default_timing_serves_five_vehicles_at_100_hz_and_refuses_six_with_the_numbers():
-    # GIVEN the paper's module timing: 10 ms frame, 0.2 ms tune + 1.8 ms slot.  5 visits are
-    # exactly 10 ms, so a capacity computed with a strict inequality or without the
-    # round-off tolerance would give 4: the edge case is the default.
+    """GIVEN the paper's module timing: 10 ms frame, 0.2 ms tune + 1.8 ms slot; 5 visits are exactly
+    10 ms, so a capacity computed with a strict inequality or without the round-off tolerance
+    would give 4: the edge case is the default
+    WHEN a module is made with 5 vehicles, then with 6
+    THEN the capacity is 5, five fit, and six are refused at start with ConfigError giving the
+    numbers (6 vehicles, 10 ms, holds 5, 0.2 ms tune, 1.8 ms slot)."""
     timing = RadioTiming()
     assert timing.capacity == 5
     RadioModule("m", RecordingLink(), [1, 2, 3, 4, 5], timing)          # fits
-    # WHEN a sixth vehicle is given to it, THEN it is refused at start, with the numbers
     with pytest.raises(ConfigError) as exc:
         RadioModule("m", RecordingLink(), [1, 2, 3, 4, 5, 6], timing)
     msg = str(exc.value)
@@ -42,19 +44,23 @@ def test_default_timing_serves_five_vehicles_at_100_hz_and_refuses_six_with_the_
 
 
 def test_capacity_follows_the_timing_not_a_constant():
-    # A shorter slot fits more vehicles, a slower tune fewer: a hard-coded 5 fails both.
+    """GIVEN a shorter slot, a slower tune and a 50 Hz frame (a hard-coded 5 fails all three)
+    WHEN their capacities are computed
+    THEN they are 6 (10 / 1.5 ms), 4 (10 / 2.5 ms) and 10 (twice the visits)."""
     assert RadioTiming(slot=0.0013, tune=0.0002).capacity == 6     # 10 / 1.5 = 6.67
     assert RadioTiming(slot=0.0018, tune=0.0007).capacity == 4     # 10 / 2.5 = 4
     assert RadioTiming(frame=0.02).capacity == 10                   # 50 Hz: twice the visits
 
 
 def test_flight_configuration_with_six_vehicles_on_one_module_is_refused(tmp_path):
-    # GIVEN a configuration whose layout puts 6 vehicles on one module (groups and modules of 6)
+    """GIVEN a configuration whose layout puts 6 vehicles on one module (groups and modules of 6),
+    and the default layout of 10 vehicles (modules of 5)
+    WHEN the daemon's start-up capacity check is run on each
+    THEN the first is refused with "6 vehicles do not fit" and the default passes."""
     cfg_file = tmp_path / "six.toml"
     cfg_file.write_text("[layout]\ngroup_size = 6\nmodule_size = 6\n")
     cfg = load_config(cfg_file, n_sim=6)
     assert len({v.radio_module for v in cfg.vehicles}) == 1
-    # WHEN the daemon checks it at start, THEN it refuses it with the numbers
     with pytest.raises(ConfigError, match="6 vehicles do not fit"):
         check_radio_capacity(cfg)
     # and the same layout with the default 5 passes
@@ -62,6 +68,9 @@ def test_flight_configuration_with_six_vehicles_on_one_module_is_refused(tmp_pat
 
 
 def test_two_vehicles_of_one_module_on_one_channel_are_refused():
+    """GIVEN a module asked to serve vehicles 3 and 3 (one channel twice)
+    WHEN it is made
+    THEN ConfigError says two vehicles are on one channel."""
     with pytest.raises(ConfigError, match="two vehicles on one channel"):
         RadioModule("m", RecordingLink(), [3, 3], RadioTiming())
 
@@ -69,26 +78,31 @@ def test_two_vehicles_of_one_module_on_one_channel_are_refused():
 # --- slots: newest setpoint, superseded count, age -------------------------------------------
 
 def test_a_slot_sends_only_the_newest_setpoint_and_counts_the_superseded():
-    # GIVEN three setpoints for channel 7 offered before one frame (distinct payloads, so
-    # sending the first or all three would show)
+    """GIVEN three setpoints for channel 7 offered before one frame (distinct payloads, so sending
+    the first or all three would show) and one for channel 4
+    WHEN the frame runs, then a second frame with no new setpoint
+    THEN channel 7 got sp-3 alone and two were counted superseded, channel 4 its one setpoint;
+    the second frame re-sends nothing (setpoints never queue)."""
     link = RecordingLink()
     m = RadioModule("m", link, [4, 7], RadioTiming())
     m.submit_setpoint(7, b"sp-1", 0.000)
     m.submit_setpoint(7, b"sp-2", 0.003)
     m.submit_setpoint(7, b"sp-3", 0.006)
     m.submit_setpoint(4, b"other", 0.006)
-    # WHEN the frame runs
     m.run_frame(0.010)
-    # THEN channel 7 got sp-3 alone, two were counted superseded, the other channel is untouched
     assert [(ch, data) for ch, data, _ in link.sent] == [(4, b"other"), (7, b"sp-3")]
     assert m.stats[7].sent == 1 and m.stats[7].superseded == 2
     assert m.stats[4].sent == 1 and m.stats[4].superseded == 0
-    # WHEN the next frame has no new setpoint, THEN nothing is re-sent (setpoints never queue)
+    # the next frame has no new setpoint: nothing is re-sent (setpoints never queue)
     m.run_frame(0.020)
     assert len(link.sent) == 2 and m.stats[7].sent == 1
 
 
 def test_command_frames_go_with_the_setpoint_in_the_slot_and_are_never_superseded():
+    """GIVEN two queued command frames (arm, mocap) and a setpoint for one channel
+    WHEN the frame runs
+    THEN the slot carries both commands, in order, then the setpoint, in one transmission, and
+    both commands are counted sent (not superseded like setpoints)."""
     link = RecordingLink()
     m = RadioModule("m", link, [7], RadioTiming())
     m.queue(7, b"arm")
@@ -100,9 +114,12 @@ def test_command_frames_go_with_the_setpoint_in_the_slot_and_are_never_supersede
 
 
 def test_setpoint_age_at_transmit_is_measured_from_each_channels_own_slot():
-    # GIVEN five setpoints made 3 ms before the frame starts, one per channel.  Slot k starts
-    # at frame + k * 2 ms + 0.2 ms tune, so the ages differ per channel: an age taken from
-    # the frame start (3 ms for all) or from submission (0) fails.
+    """GIVEN five setpoints made 3 ms before the frame starts, one per channel; slot k starts at
+    frame + k * 2 ms + 0.2 ms tune, so the ages differ per channel: an age taken from the frame
+    start (3 ms for all) or from submission (0) fails
+    WHEN the frame runs
+    THEN the ages are 3.2, 5.2, 7.2, 9.2, 11.2 ms; the slots are consecutive, 1.8 ms long, 2 ms
+    apart and inside the 10 ms frame; and the age percentile of the last channel is 11.2 ms."""
     link = RecordingLink()
     chans = [11, 12, 13, 14, 15]
     m = RadioModule("m", link, chans, RadioTiming())
@@ -128,29 +145,31 @@ def _air():
 
 
 def test_two_modules_on_one_channel_in_the_same_slot_collide_and_both_are_lost():
-    # GIVEN modules A and B, each with channel 3 first in its hop cycle (same slot), and A
-    # with a second channel 5 that nobody else uses
+    """GIVEN modules A and B on one loopback air, each with channel 3 first in its hop cycle (same
+    slot), and A with a second channel 5 that nobody else uses
+    WHEN both run the same frame and the air delivers
+    THEN neither frame on channel 3 arrives, one collision is counted for channel 3 only (B's
+    link counts its frame dropped), and channel 5 is unaffected."""
     clock, air = _air()
     a = RadioModule("A", LoopbackLink(air, [3, 5], name="A"), [3, 5], RadioTiming())
     b = RadioModule("B", LoopbackLink(air, [3], name="B"), [3], RadioTiming())
     a.submit_setpoint(3, b"from-A", 0.0)
     a.submit_setpoint(5, b"A-on-5", 0.0)
     b.submit_setpoint(3, b"from-B", 0.0)
-    # WHEN both run the same frame
     a.run_frame(0.0)
     b.run_frame(0.0)
     clock.sleep_until(0.02)
     delivered = air.take_for_vehicles(clock.now())
-    # THEN neither frame on channel 3 arrives, the collision is counted for channel 3 only,
-    # and channel 5 is unaffected
     assert delivered == [(5, b"A-on-5")]
     assert dict(air.collisions) == {3: 1}
     assert b.link.stats.dropped_tx == 1
 
 
 def test_one_channel_in_different_slots_does_not_collide():
-    # GIVEN channel 3 in A's first slot and in B's second slot (B visits 7 first): the same
-    # frequency, but the slots [0.2, 2.0] and [2.2, 4.0] ms do not overlap
+    """GIVEN channel 3 in A's first slot and in B's second slot (B visits 7 first): the same
+    frequency, but the slots [0.2, 2.0] and [2.2, 4.0] ms do not overlap
+    WHEN both run the same frame and the air delivers
+    THEN both frames arrive, in slot order, and no collision is counted."""
     clock, air = _air()
     a = RadioModule("A", LoopbackLink(air, [3], name="A"), [3], RadioTiming())
     b = RadioModule("B", LoopbackLink(air, [7, 3], name="B"), [7, 3], RadioTiming())
@@ -159,12 +178,17 @@ def test_one_channel_in_different_slots_does_not_collide():
     a.run_frame(0.0)
     b.run_frame(0.0)
     clock.sleep_until(0.02)
-    # THEN both arrive, in slot order, and nothing is counted
     assert air.take_for_vehicles(clock.now()) == [(3, b"from-A"), (3, b"from-B")]
     assert sum(air.collisions.values()) == 0
 
 
 def test_slots_that_only_touch_do_not_collide_and_one_module_never_collides_with_itself():
+    """GIVEN transmissions put on the air directly: A and B on channel 3 in slots that only touch
+    (one starts as the other ends), two overlapping ones of A on channel 4, then C on channel 3
+    overlapping B's
+    WHEN the collisions are counted and the air delivers
+    THEN the touching slots and A's own overlap do not collide; C's does, with B's frame (one
+    collision on channel 3, both lost), and A's frames on 3 and 4 all arrive."""
     clock, air = _air()
     air.transmit("A", 3, b"1", (0.000, 0.001))
     air.transmit("B", 3, b"2", (0.001, 0.002))     # starts as the other ends: no overlap
