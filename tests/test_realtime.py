@@ -19,7 +19,7 @@ import pytest
 
 from microswarm.bridge.daemon.workers import Overruns, assign_workers
 from microswarm.config import load_config
-from flights import FAULT_AT, TICK, build_flight, fly, mocap_samples, statustexts
+from flights import FAULT_AT, TICK, fly, mocap_samples, statustexts
 
 EXE = os.path.join(os.path.dirname(sys.executable), "microswarm")
 FAILSAFE_WORDS = ("unseen by mocap", "link lost", "left the room", "disarming", "died", "idling")
@@ -44,24 +44,33 @@ class WithheldMocap:
         return out
 
 
-def _flight(tmp_path, withheld, n=3, duration=5.0):
-    f = build_flight(tmp_path / "log", n, duration=duration)
+def _flight(loopback_flight, withheld, n=3, duration=5.0):
+    f = loopback_flight(n=n, duration=duration)
     f.sup.mocap.source = WithheldMocap(f.fleet.mocap, withheld)
     return fly(f)
 
 
 # --- host failsafe with recovery ---------------------------------------------------------
 
-def test_mocap_withheld_for_300_ms_in_flight_goes_to_failsafe_and_back_to_flying(tmp_path):
-    # GIVEN 3 vehicles hovering; vehicle 2's mocap withheld for 300 ms from FAULT_AT
+@pytest.mark.flight
+def test_mocap_withheld_for_300_ms_in_flight_goes_to_failsafe_and_back_to_flying(loopback_flight):
+    """GIVEN 3 vehicles hovering in a loopback flight, vehicle 2's mocap withheld for 300 ms from
+    FAULT_AT (checked: no sample of it in that window), the others seen throughout
+    WHEN the flight runs to its end
+    THEN vehicle 2 goes to failsafe once, 100 ms (within a tick) after its last sample, and back
+    to flying once, with the first sample that returns plus the mocap latency, the event naming
+    how long it was gone, in events and as a STATUSTEXT in its tlog; it is not disarmed (gone
+    for less than 1 s), ends disarmed on the floor like the others, which saw no event; its
+    setpoints while in failsafe are level at 0.97 x hover thrust, and after its return the
+    controller's again."""
     blind, gone = 2, 0.3
-    f = _flight(tmp_path, {blind - 1: (FAULT_AT, FAULT_AT + gone)})
+    f = _flight(loopback_flight, {blind - 1: (FAULT_AT, FAULT_AT + gone)})
     samples = mocap_samples(f, blind)
     last = samples[samples[:, 0] < FAULT_AT, 0].max()
     first_back = samples[samples[:, 0] > FAULT_AT, 0].min()
     assert first_back >= FAULT_AT + gone - 1e-6               # the fixture withheld what it says
-    # THEN it goes to failsafe 100 ms after its last sample, and back to flying with the first
-    # sample that returns (the event names how long it was gone), both in events and tlog
+    # failsafe 100 ms after its last sample, back to flying with the first sample that
+    # returns (the event names how long it was gone), both in events and tlog
     down = f.events(blind, "unseen by mocap for 100 ms: level, descending")
     back = f.events(blind, "mocap back after")
     assert len(down) == 1 and len(back) == 1, f.events(blind)
@@ -87,13 +96,16 @@ def test_mocap_withheld_for_300_ms_in_flight_goes_to_failsafe_and_back_to_flying
     assert after and any(abs(m.thrust - 0.97 * hover) > 1e-3 for m in after)
 
 
-def test_a_vehicle_that_never_left_the_floor_is_never_put_in_failsafe(tmp_path):
-    # GIVEN vehicle 1 unseen from 0.3 s on: armed, its take-off begun, still on the floor
-    # (the degree-7 take-off reference is below 1 cm for its first 0.3 s)
-    f = _flight(tmp_path, {0: (0.3, 1e9)}, n=2, duration=3.0)
+@pytest.mark.flight
+def test_a_vehicle_that_never_left_the_floor_is_never_put_in_failsafe(loopback_flight):
+    """GIVEN 2 vehicles, vehicle 1 unseen from 0.3 s on: armed, its take-off begun, still on the
+    floor (the degree-7 take-off reference is below 1 cm for its first 0.3 s)
+    WHEN the 3 s flight runs
+    THEN vehicle 1 idles on the floor (no level-descending failsafe it could not fly), is
+    disarmed after 1 s unseen, never rose above 5 cm, and its setpoints from 0.45 s on are idle
+    (zero thrust); vehicle 2 flies on without an event."""
+    f = _flight(loopback_flight, {0: (0.3, 1e9)}, n=2, duration=3.0)
     texts = [e["text"] for e in f.events(1)]
-    # THEN it idles on the floor (no level-descending failsafe it could not fly), is disarmed
-    # after 1 s unseen, and never shows the failsafe state; vehicle 2 flies on untouched
     assert any("before lift-off: idling" in t for t in texts), texts
     assert not any("level, descending" in t for t in texts), texts
     assert any("disarming" in t for t in texts)
@@ -105,10 +117,14 @@ def test_a_vehicle_that_never_left_the_floor_is_never_put_in_failsafe(tmp_path):
     assert sps and all(m.thrust == 0.0 for m in sps)            # idle: level, no thrust
 
 
-def test_a_stalled_host_is_not_mocap_loss(tmp_path):
-    # GIVEN a hovering vehicle whose group node is not run for 150 ms (a host that paused
-    # it): its ticks jump from t to t + 0.16 s, while the poses it finds are fresh
-    f = build_flight(tmp_path / "log", 1, duration=3.0)
+@pytest.mark.flight
+def test_a_stalled_host_is_not_mocap_loss(loopback_flight):
+    """GIVEN a hovering vehicle whose group node is not run for 150 ms from FAULT_AT (a host that
+    paused it): its ticks jump from t to t + 0.16 s, while the poses it then finds are fresh
+    WHEN the 3 s flight runs
+    THEN 15 ticks were skipped, its failsafe does not fire (the node's own 150 ms away are not
+    counted as unseen), the node records a 150 ms stall, and the vehicle ends disarmed."""
+    f = loopback_flight(n=1, duration=3.0)
     node = f.sup.host.nodes[0]
     tick = node.tick
     skipped = []
@@ -121,7 +137,6 @@ def test_a_stalled_host_is_not_mocap_loss(tmp_path):
     node.tick = paused_tick
     fly(f)
     assert len(skipped) == 15
-    # THEN its failsafe does not fire: the node's own 150 ms away are not counted as unseen
     assert not f.events(1, "unseen by mocap"), f.events(1)
     assert node.stalled == pytest.approx(0.15, abs=1e-6)
     assert f.summary["vehicles"]["1"]["state"] == "disarmed"
@@ -130,9 +145,13 @@ def test_a_stalled_host_is_not_mocap_loss(tmp_path):
 # --- hosting: workers and overruns --------------------------------------------------------
 
 def test_groups_are_shared_over_workers_by_vehicle_count():
+    """GIVEN five groups of 5, 5, 2, 5 and 3 vehicles (20 in all, so two workers can be loaded 10 and
+    10 only by a split by vehicle count, not by group count)
+    WHEN they are shared over 2 workers, over 9 (more workers than groups) and one group over 0
+    THEN over 2 every group is placed once, in layout order within a worker, and the loads are
+    10 and 10; over 9 each group gets its own worker; with 0 workers the one group still gets one."""
     groups = {"a": [0] * 5, "b": [0] * 5, "c": [0] * 2, "d": [0] * 5, "e": [0] * 3}
     shares = assign_workers(groups, 2)
-    # every group once, in layout order within a worker, loads as equal as whole groups allow
     assert sorted(g for s in shares for g in s) == sorted(groups)
     assert all(s == sorted(s) for s in shares)
     loads = sorted(sum(len(groups[g]) for g in s) for s in shares)
@@ -143,6 +162,11 @@ def test_groups_are_shared_over_workers_by_vehicle_count():
 
 
 def test_overruns_count_long_and_late_ticks_and_report_at_most_once_a_second():
+    """GIVEN an overrun counter for a 10 ms tick
+    WHEN ticks are given that are on time, one whose compute took 15 ms, one that starts 40 ms
+    after the one before, and reports are asked for at 1.0, 1.5 and 2.0 s
+    THEN only the long and the late tick count (2, worst 40 ms), the report says so, and a
+    second report within a second of the last is withheld."""
     o = Overruns(0.01)
     assert not o.tick(0.000, 0.002)
     assert not o.tick(0.010, 0.012)
@@ -156,6 +180,10 @@ def test_overruns_count_long_and_late_ticks_and_report_at_most_once_a_second():
 # --- the default layout -------------------------------------------------------------------
 
 def test_the_default_grid_keeps_hovering_neighbours_above_the_safety_distance_with_margin():
+    """GIVEN the default layouts of 4, 20 and 250 vehicles
+    WHEN their start positions are compared pairwise and with the room
+    THEN every pair is at least the eq. 15 safety distance (0.35 m) + 10 cm apart (a hover error
+    of cm cannot close it), and every start is 0.5 m inside the room."""
     safety = 0.35                                            # eq. 15, the planner's default
     for n in (4, 20, 250):
         cfg = load_config(None, n_sim=n)
@@ -187,7 +215,12 @@ def _read_all(fd, proc, timeout):
 
 @pytest.mark.realtime
 def test_a_clean_real_time_demo_flight_with_the_dashboard_raises_no_failsafe(tmp_path):
-    # GIVEN the demo (4 vehicles, real time, the dashboard) on a pseudo-terminal of 160 x 50
+    """GIVEN the demo (4 vehicles, 3 s, real time, the dashboard) run as `microswarm fly` on a
+    pseudo-terminal of 160 x 50
+    WHEN it runs to its end
+    THEN it exits 0, the dashboard was drawn on the terminal, every vehicle ends disarmed, the
+    simulator ticked and the scheduling was reported, and no failsafe fired that the
+    simulator's own recorded slips (a CPU that did not run it for ~100 ms) do not explain."""
     master, slave = pty.openpty()
     os.set_blocking(master, False)
     import fcntl
@@ -207,7 +240,6 @@ def test_a_clean_real_time_demo_flight_with_the_dashboard_raises_no_failsafe(tmp
             proc.kill()
         os.close(master)
     text = screen.decode(errors="replace")
-    # THEN it ends well, the dashboard was drawn on the terminal, and no failsafe fired
     assert rc == 0, text[-3000:]
     assert "vehicles in 1 groups" in text or "4 vehicles" in text
     summary = json.loads((log / "manifest.json").read_text())["summary"]
@@ -224,9 +256,14 @@ def test_a_clean_real_time_demo_flight_with_the_dashboard_raises_no_failsafe(tmp
     assert summary["sim"]["ticks"] > 0 and "scheduling" in summary
 
 
+@pytest.mark.flight
 def test_a_killed_worker_has_its_vehicles_landed_and_the_other_worker_flies_on(tmp_path):
-    # GIVEN 10 vehicles in two groups of 5 on two worker processes (lockstep virtual time,
-    # UDP vehicles: the process path of the daemon with its clock stopped between ticks)
+    """GIVEN 10 vehicles in two groups of 5 on two worker processes (lockstep virtual time, UDP
+    vehicles: the process path of the daemon with its clock stopped between ticks)
+    WHEN, in the hover at FAULT_AT, the worker hosting group g2 is killed (SIGKILL)
+    THEN the death is reported once, within 0.5 s, naming the worker and its group; its vehicles
+    are landed by the supervisor and end disarmed on the floor, as do the other group's, which
+    saw no event at all."""
     import signal
     from microswarm import airframe as airframe_mod
     from microswarm.bridge.daemon.flight import _udp_vehicles, gains_from
@@ -244,7 +281,7 @@ def test_a_killed_worker_has_its_vehicles_landed_and_the_other_worker_flies_on(t
     fleet.attach(io, {v.sysid: v.channel for v in cfg.vehicles})
     holder = {}
 
-    def kill_w2(t):       # WHEN, in the hover, the worker hosting group g2 is killed
+    def kill_w2(t):       # in the hover, the worker hosting group g2 is killed
         os.kill(holder["sup"].host.handles[1].process.pid, signal.SIGKILL)
     scenario = Scripted(Scenario("hover", 3.0, cfg["flight"], cfg["layout"]["hover_height"]), [(FAULT_AT, kill_w2)])
     sup = Supervisor.in_workers(cfg, af, VirtualClock(), addresses, mocap_source=fleet.mocap, fleet=fleet,
@@ -256,9 +293,6 @@ def test_a_killed_worker_has_its_vehicles_landed_and_the_other_worker_flies_on(t
     finally:
         sup.close()
         io.close()
-    # THEN the death is reported at once, naming the worker and its group; its vehicles are
-    # landed by the supervisor and end disarmed on the floor, as do the other group's, which
-    # saw no event at all
     died = [e for e in summary["events"] if "died" in e["text"]]
     assert len(died) == 1 and "w2" in died[0]["source"] and "g2" in died[0]["text"]
     assert FAULT_AT <= died[0]["t"] <= FAULT_AT + 0.5
@@ -269,7 +303,12 @@ def test_a_killed_worker_has_its_vehicles_landed_and_the_other_worker_flies_on(t
 
 
 def test_modules_of_a_worker_share_one_udp_link_and_each_gets_its_own_channels():
-    # GIVEN three vehicle endpoints, two modules' views (channels {1, 2} and {3}) of one link
+    """GIVEN three UDP vehicle endpoints and two modules' views (channels {1, 2} and {3}) of one
+    shared link, each vehicle knowing its peer from a first send
+    WHEN, for two ticks, every vehicle sends a datagram distinct per tick and channel and each
+    module takes what arrived
+    THEN each module gets exactly its own channels' datagrams of that tick, and each tick polled
+    the sockets once (not once per module)."""
     from microswarm.bridge.links.udp import UdpLink, UdpLinkView, UdpVehicleEndpoint
     from microswarm.clock import RealClock
     clock = RealClock()
@@ -288,9 +327,7 @@ def test_modules_of_a_worker_share_one_udp_link_and_each_gets_its_own_channels()
             for ch, ep in vehicles.items():
                 ep.send(bytes([10 * tick + ch]) * 2)
             time.sleep(0.05)
-            # WHEN each module takes what arrived, once a tick
             got_a, got_b = a.recv_all(), b.recv_all()
-            # THEN each gets exactly its channels' datagrams, and the tick polled the sockets once
             assert sorted(got_a) == [(1, bytes([10 * tick + 1]) * 2), (2, bytes([10 * tick + 2]) * 2)]
             assert got_b == [(3, bytes([10 * tick + 3]) * 2)]
             assert len(polls) == tick + 1
@@ -302,8 +339,12 @@ def test_modules_of_a_worker_share_one_udp_link_and_each_gets_its_own_channels()
 
 @pytest.mark.realtime
 def test_a_simulator_that_was_not_run_slips_instead_of_flying_the_lost_time_in_a_burst():
-    # GIVEN the real-time loopback world of 2 vehicles, whose process is stopped for 150 ms
-    # once (its fleet step sleeps), as a paused host would stop it
+    """GIVEN the real-time loopback world of 2 vehicles, whose process is stopped for 150 ms once
+    (its 50th fleet step sleeps), as a paused host would stop it
+    WHEN it runs for 1 s of simulated time
+    THEN it slipped at least once (more, if this machine paused it too) by at least 130 ms, and
+    simulated its whole second in 100 steps of 10 ms: no step ever jumped the lost time, nor was
+    it made up by running faster (the wall time is at least 1 s + the slip)."""
     from microswarm import airframe as airframe_mod
     from microswarm.bridge.loopback import sim_server
     cfg = load_config(None, n_sim=2)
@@ -329,11 +370,11 @@ def test_a_simulator_that_was_not_run_slips_instead_of_flying_the_lost_time_in_a
         wall = time.monotonic() - t0
     finally:
         world.close()
-    # THEN it slipped once (more, if this machine paused it too), by about the time it lost,
-    # and simulated its whole second in 10 ms steps: no step ever jumped the lost time
     assert world.slips >= 1 and world.slipped >= 0.13
     assert len(calls) == 100 and np.allclose(np.diff(calls), sim_server.TICK)
-    assert wall >= 1.0 + 0.13                      # the lost time was not made up by running faster
+    # the lost time was not made up by running faster: a lower bound only (a loaded machine
+    # can only make the run longer), no upper bound on the wall time
+    assert wall >= 1.0 + 0.13
     assert world.fleet.time == pytest.approx(1.0 - sim_server.TICK, abs=1e-9)
 
 
@@ -343,7 +384,11 @@ def _apply_in_child(out, cpus, realtime, nice):
 
 
 def test_cpu_affinity_and_scheduling_are_applied_and_reported():
-    # in a child process: SCHED_FIFO must not reach the test runner itself
+    """GIVEN a child process (SCHED_FIFO must not reach the test runner itself) pinned to this
+    machine's first CPU, asked for nice 3 without and then with real-time scheduling
+    WHEN scheduling.apply runs in it
+    THEN it reports the CPU set applied, and SCHED_FIFO where real time was asked for and
+    permitted, else SCHED_OTHER with a nice value of at least 3."""
     import multiprocessing as mp
     ctx = mp.get_context("fork")
     first = min(os.sched_getaffinity(0))
