@@ -21,15 +21,23 @@ def _fd_check(traj, ts, h=1e-5):
 
 
 def test_derivatives_match_finite_differences():
-    # GIVEN a random degree-7 polynomial (random coefficients: no derivative is zero by accident)
+    """GIVEN a random degree-7 piecewise polynomial of 3 segments (random coefficients: no
+    derivative is zero by accident)
+    WHEN it is sampled inside segments (times near a break left out)
+    THEN each derivative (vel to snap, yaw rate) is the central finite difference of the one
+    below it."""
     traj = _random_poly(np.random.default_rng(1))
-    # WHEN sampled inside segments THEN every derivative is the finite difference of the one below
     ts = np.array([0.7, 1.3, 2.2, 3.0])
     ts = ts[np.all(np.abs(ts[:, None] - traj.breaks) > 1e-3, axis=1)]
     _fd_check(traj, ts)
 
 
 def test_smooth_move_endpoints_at_rest_and_continuous():
+    """GIVEN a smooth move between two distinct points over 3 s from t0 = 2 s, yawing 0.1 -> 1.2 rad
+    WHEN it is sampled at its ends, half way and inside
+    THEN it starts and ends at the points and yaws with velocity, acceleration and jerk zero
+    (degree 7); half way it is at the midpoint at the peak speed 35/16 D/T (symmetric); and
+    its derivatives are the finite differences of each other."""
     p0, p1 = np.array([0.2, -0.3, 1.0]), np.array([1.5, 0.4, 0.6])
     tr = smooth_move(p0, p1, t0=2.0, duration=3.0, yaw0=0.1, yaw1=1.2)
     for t, p, yaw in [(2.0, p0, 0.1), (5.0, p1, 1.2)]:
@@ -45,6 +53,10 @@ def test_smooth_move_endpoints_at_rest_and_continuous():
 
 
 def test_holds_beyond_the_ends():
+    """GIVEN a smooth move over [1, 3] s to (1, 2, 3), yawing to 0.5 rad
+    WHEN it is sampled before its start (-5 s, just before 1 s) and after its end (just after
+    3 s, 1000 s)
+    THEN it holds its end points there, with every derivative exactly zero."""
     tr = smooth_move([0, 0, 0], [1, 2, 3], t0=1.0, duration=2.0, yaw1=0.5)
     before, after = tr.sample(np.array([-5.0, 0.999])), tr.sample(np.array([3.001, 1e3]))
     np.testing.assert_allclose(before.pos, 0.0, atol=1e-12)
@@ -56,12 +68,15 @@ def test_holds_beyond_the_ends():
 
 
 def test_sequence_is_continuous_at_joins_and_fills_gaps():
-    # GIVEN take-off, a gap (filled with a hold), a move, and a landing
+    """GIVEN a take-off, a gap of 1 s, a move and a landing put in sequence
+    WHEN the sequence is sampled at its joins, in the gap and after its end
+    THEN position to jerk are continuous across each join (one-sided limits agree), the gap is
+    filled with a hold at the take-off's end, the landing ends 5 cm below the floor (so the
+    vehicle settles on it), and the take-off's duration follows from its speed limit (peak 0.5 m/s)."""
     up = take_off([0.5, 0.5, 0.02], 1.0, t0=0.0)
     move = smooth_move([0.5, 0.5, 1.0], [1.5, 0.5, 1.0], t0=up.t_end + 1.0, duration=2.0)
     down = land([1.5, 0.5, 1.0], t0=move.t_end, floor_z=0.0, below=0.05)
     tr = sequence(up, move, down)
-    # THEN the state is continuous across each join (one-sided limits agree)
     for tb in tr.breaks[1:-1]:
         a, b = tr.sample(tb - 1e-9), tr.sample(tb + 1e-9)
         for f in ("pos", "vel", "acc", "jerk"):
@@ -75,6 +90,10 @@ def test_sequence_is_continuous_at_joins_and_fills_gaps():
 
 
 def test_step_and_hold():
+    """GIVEN a step from (0, 0, 1) to (0.3, 0, 1) at 2 s and a hold at (1, 2, 3), yaw 0.4 rad
+    WHEN they are sampled
+    THEN the step is at its start before 2 s and at its end from 2 s on; the hold is a
+    Trajectory at its point and yaw, at rest."""
     st = step([0, 0, 1], [0.3, 0, 1], t_step=2.0)
     np.testing.assert_allclose(st.sample(np.array([1.99, 2.0, 5.0])).pos, [[0, 0, 1], [0.3, 0, 1], [0.3, 0, 1]])
     h = hold([1, 2, 3], yaw=0.4)
@@ -96,7 +115,12 @@ class _Circle:
 
 
 def test_batch_matches_single_samples():
-    # GIVEN trajectories of different segment counts and degrees (padding must not leak)
+    """GIVEN trajectories of different segment counts and degrees (padding must not leak), a hold,
+    a step and a circle that is not a piecewise polynomial (the batch's slow path)
+    WHEN the batch is sampled at times before, inside and after them, then one vehicle's
+    trajectory is replaced
+    THEN every row of every flat output equals that trajectory sampled alone (1e-10), and after
+    the replacement only that vehicle's row changes."""
     rng = np.random.default_rng(7)
     trajs = [_random_poly(rng, S=3, D=7), hold([1, 2, 3], 0.3), _Circle(), _random_poly(rng, S=1, D=4),
              step([0, 0, 1], [1, 0, 1], 1.0)]
@@ -108,7 +132,7 @@ def test_batch_matches_single_samples():
             for f in ("pos", "vel", "acc", "jerk", "snap", "yaw", "yaw_rate"):
                 np.testing.assert_allclose(getattr(got, f)[i], getattr(want, f), atol=1e-10,
                                            err_msg=f"vehicle {i} {f} t={t}")
-    # WHEN one vehicle's trajectory is replaced THEN only its row changes
+    # one vehicle's trajectory replaced: only its row changes
     before = batch.sample(1.2)
     batch.set(1, hold([-1, -1, 1]))
     after = batch.sample(1.2)
@@ -117,6 +141,9 @@ def test_batch_matches_single_samples():
 
 
 def test_batch_shapes():
+    """GIVEN a batch of 100 smooth moves
+    WHEN it is sampled at one time
+    THEN positions are (100, 3) and yaws (100,)."""
     batch = ReferenceBatch([smooth_move([0, 0, 0], [i, 0, 1], 0, 2) for i in range(100)])
     s = batch.sample(1.0)
     assert s.pos.shape == (100, 3) and s.yaw.shape == (100,)
