@@ -9,6 +9,8 @@ from microswarm.bridge.logs import replay
 from microswarm.bridge.logs.reader import find_records, read_log
 from microswarm.cli import main
 
+pytestmark = pytest.mark.flight     # every test reads the module's loopback flight (fly --fast)
+
 
 def run_replay(log, capsys):
     parser = argparse.ArgumentParser()
@@ -26,6 +28,11 @@ def flight(tmp_path_factory):
 
 
 def test_headless_replay_of_a_whole_log(flight, capsys):
+    """GIVEN the log of a 2 s hover of 3 vehicles flown with `microswarm fly --fast`
+    WHEN it is replayed headless, and its snapshot at 5 s of flight time is taken
+    THEN replay exits 0 without errors and prints the flight (3 vehicles in 1 group, disarmed,
+    0 lost); mid-flight every vehicle is flying, at 95-105 Hz of setpoints, within 5 cm of its
+    reference, with its link up, and the group has a formation error."""
     rc, out, err = run_replay(flight, capsys)
     assert rc == 0 and err == ""
     assert "microswarm replay log" in out and "disarmed" in out
@@ -39,7 +46,11 @@ def test_headless_replay_of_a_whole_log(flight, capsys):
 
 
 def test_replay_of_a_log_truncated_at_a_random_byte(flight, tmp_path, capsys):
-    # GIVEN a copy whose vehicle-2.tlog is cut at a random byte (a killed daemon),
+    """GIVEN a copy of that log whose vehicle-2.tlog is cut at a random byte inside a record (a
+    killed daemon)
+    WHEN it is replayed headless
+    THEN it completes (exit 0), saying in stderr and in its output at which byte the file was cut
+    and where the last whole record starts, and every whole record before the cut was read."""
     log = tmp_path / "log"
     shutil.copytree(flight, log)
     path = log / "vehicle-2.tlog"
@@ -49,20 +60,23 @@ def test_replay_of_a_log_truncated_at_a_random_byte(flight, tmp_path, capsys):
     if cut in set(starts.tolist()):
         cut += 1                                   # inside a record, not on a boundary
     path.write_bytes(data[:cut])
-    # WHEN replayed headless, THEN it completes, saying where the file was cut
     rc, out, err = run_replay(log, capsys)
     assert rc == 0
     whole = int(starts[starts < cut][-1])
     assert f"vehicle-2.tlog: cut at byte {whole} of {cut}, inside a record" in err
     assert "at flight time" in err and "log problem: vehicle-2.tlog: cut" in out
-    # AND every whole record before the cut was read
+    # every whole record before the cut was read (the cut one is not)
     assert read_log(log).vehicles[2].records == int((starts < cut).sum()) - 1
 
 
 @pytest.mark.parametrize("where", ["payload", "length"])
 def test_replay_of_a_log_with_a_corrupted_frame(flight, tmp_path, capsys, where):
-    # GIVEN a copy with one byte of one frame flipped: in its payload (the CRC catches it) or in
-    # its length byte (the next record boundary is lost and must be found again)
+    """GIVEN a copy of that log with one byte of one frame of vehicle-1.tlog flipped: in its payload
+    (the CRC catches it) or in its length byte (the next record boundary is lost and must be
+    found again)
+    WHEN it is replayed headless
+    THEN it completes (exit 0) and names one corrupt frame skipped, and at most that one frame is
+    lost."""
     log = tmp_path / "log"
     shutil.copytree(flight, log)
     path = log / "vehicle-1.tlog"
@@ -72,15 +86,18 @@ def test_replay_of_a_log_with_a_corrupted_frame(flight, tmp_path, capsys, where)
     offset = int(starts[k]) + (8 + 10 + 1 if where == "payload" else 9)
     data[offset] ^= 0x5A
     path.write_bytes(bytes(data))
-    # WHEN replayed, THEN it completes and names the damage
     rc, out, err = run_replay(log, capsys)
     assert rc == 0
     assert "vehicle-1.tlog: 1 corrupt frame(s) skipped (bad CRC or length)" in err
-    # AND only the damaged frame is lost
+    # only the damaged frame is lost
     assert read_log(log).vehicles[1].records >= len(starts) - 1
 
 
 def test_missing_manifest_and_newer_format(flight, tmp_path, capsys):
+    """GIVEN a copy of that log without its manifest, then with a manifest of format 2
+    WHEN each is replayed headless
+    THEN the first completes (exit 0), naming the missing manifest, and still shows the flight of 3
+    vehicles; the second is refused with exit 2 as newer than this reader."""
     log = tmp_path / "log"
     shutil.copytree(flight, log)
     (log / "manifest.json").unlink()
