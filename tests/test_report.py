@@ -64,22 +64,33 @@ def _in(t, spans, phase):
     return sel
 
 
+@pytest.mark.flight
 def test_metrics_match_ground_truth_within_mocap_noise(formation_flight):
-    # GIVEN the flight's report and the plant's true positions at every control tick,
+    """GIVEN a loopback formation flight of 4 vehicles in one group (hover, a 0.6 m move together,
+    hover, the move back, landing), its report, and the plant's true positions and the node's
+    references at every control tick (truth the report never sees: it reads the mocap samples
+    of the tlogs)
+    WHEN the report's phases and metrics are compared with the same quantities of the truth
+    THEN each vehicle's phases are the flight's (take-off of 2.5 s, settle, hover, trajectory,
+    settle, hover, trajectory, settle, landing); its hover std per axis, tracking RMS and
+    maximum agree with the truth's within 3 mocap sigma (4x for the maximum), the errors being
+    larger than that noise; the group's formation and local errors of eq. 10 agree with the
+    truth's; every vehicle got 100 Hz of setpoints without gaps and lossless telemetry; and the
+    separation is about the grid spacing, above the default safety distance, with no violation."""
     rep, truth, cfg = formation_flight
     tol = 3 * cfg["sim"]["mocap_pos_std"]          # [m] the report sees truth through this noise
     steady = {}
     for s, x in truth.items():
         v = rep["vehicles"][str(s)]
         t, err = x[:, 0], x[:, 1:4] - x[:, 4:7]
-        # THEN the phases found from the references are the flight's: take-off, hover, a move,
-        # hover, a move back, landing, with take-off (2.5 s) and landing (2.5 s) as flown
+        # the phases found from the references are the flight's: take-off, hover, a move,
+        # hover, a move back, landing, with take-off (2.5 s) as flown
         names = [p["phase"] for p in v["phases"]]
         assert names == ["take-off", "settle", "hover", "trajectory", "settle", "hover", "trajectory",
                          "settle", "landing"], names
         take_off = v["phases"][0]
         assert abs(take_off["t1"] - take_off["t0"] - 2.5) < 0.1
-        # AND hover std per axis, tracking RMS and maximum agree with the truth over the same spans
+        # hover std per axis, tracking RMS and maximum agree with the truth over the same spans
         hover, moving = _in(t, v["phases"], "hover"), _in(t, v["phases"], "trajectory")
         std_true = err[hover].std(axis=0)
         norm = np.linalg.norm(err[moving], axis=1)
@@ -91,7 +102,7 @@ def test_metrics_match_ground_truth_within_mocap_noise(formation_flight):
         assert abs(v["tracking_max_m"] - norm.max()) < 4 * tol
         assert std_true.max() > 2 * tol              # the errors are real, not noise-sized
         steady[s] = {round(tk, 4): e for tk, e, ok in zip(t, err, hover | moving) if ok}
-    # AND the formation and local errors of eq. 10 agree with those of the true positions
+    # the formation and local errors of eq. 10 agree with those of the true positions
     common = sorted(set.intersection(*(set(d) for d in steady.values())))
     e = np.array([[steady[s][tk] for s in truth] for tk in common])          # (ticks, q, 3)
     e_f = e.mean(axis=1)
@@ -103,7 +114,7 @@ def test_metrics_match_ground_truth_within_mocap_noise(formation_flight):
     assert g["vehicles"] == [1, 2, 3, 4]
     assert abs(g["formation_error_rms_m"] - ef_true) < tol
     assert abs(g["local_error_rms_m"] - el_true) < tol
-    # AND rates, separation and the rest of the contract are there
+    # rates, separation and the rest of the contract are there
     for v in rep["vehicles"].values():
         assert abs(v["setpoint_rate_hz"] - 100.0) < 1.0 and v["max_setpoint_gap_s"] < 0.025
         assert v["telemetry"]["loss"] == 0.0 and v["time_in_state_s"]["flying"] > 10
@@ -149,9 +160,15 @@ def synthetic_log(directory, refs, errors, t, drop=None, fmt=1, epoch=1.7e9):
 
 
 def test_formation_and_local_errors_of_known_offsets_come_out_exactly(tmp_path):
-    # GIVEN three vehicles hovering still, their errors a common part c(t) that varies (so RMS
-    # differs from mean and max) plus a constant local part l_q with zero mean; all values
-    # are multiples of 2^-10 m so that float32 frames carry them exactly.
+    """GIVEN a synthetic log of three vehicles holding still, their errors a common part c(t) that
+    varies (so RMS differs from mean and max) plus a constant local part l_q with zero mean, all
+    values multiples of 2^-10 m so that float32 frames carry them exactly; vehicle 2 misses 3
+    mocap frames (left out for the group)
+    WHEN it is reported
+    THEN e_f is exactly c(t) and e_lq exactly l_q (eq. 10), over the frames all three have; each
+    vehicle's hover std per ENU axis is that of c (a NED/ENU swap would exchange x and y), its
+    only phase hover, no tracking RMS; and the minimum separation is the closest pair's (7 and
+    2: 0.5 m apart, errors differing by 6 u in x)."""
     u = 2.0 ** -10
     t = np.arange(400) * 0.01
     c = np.stack([np.round(8 * np.sin(t)) * u, np.round(5 * np.cos(3 * t)) * u, np.full_like(t, 2 * u)], axis=1)
@@ -159,28 +176,29 @@ def test_formation_and_local_errors_of_known_offsets_come_out_exactly(tmp_path):
     refs = {7: np.array([1.0, 0.5, 1.0]), 2: np.array([1.5, 0.5, 1.0]), 5: np.array([1.0, 1.0, 1.25])}
     drop = {2: {10, 11, 250}}                    # frames one vehicle misses are left out for the group
     synthetic_log(tmp_path / "log", refs, {s: c + local[s] for s in refs}, t, drop)
-    # WHEN reported
     assert run_cli(report, "report", str(tmp_path / "log"), "--out", str(tmp_path / "out"), "--no-plots") == 0
     rep = json.loads((tmp_path / "out" / "report.json").read_text())
-    # THEN e_f is exactly c(t) and e_lq exactly l_q (eq. 10), over the frames all three have
     keep = np.setdiff1d(np.arange(len(t)), sorted(drop[2]))
     g = rep["groups"]["a"]
     assert g["vehicles"] == [7, 2, 5] and g["frames"] == len(keep)
     assert g["formation_error_rms_m"] == pytest.approx(np.sqrt(np.mean(np.sum(c[keep] ** 2, axis=1))), abs=1e-9)
     assert g["local_error_rms_m"] == pytest.approx(np.sqrt(np.mean([l @ l for l in local.values()])), abs=1e-9)
-    # AND the hover std per ENU axis is that of c (a NED/ENU swap would exchange x and y)
+    # the hover std per ENU axis is that of c (a NED/ENU swap would exchange x and y)
     for s in refs:
         v = rep["vehicles"][str(s)]
         kept = keep if s == 2 else np.arange(len(t))
         assert v["hover_std_m"] == pytest.approx(list(c[kept].std(axis=0)), abs=1e-9)
         assert [p["phase"] for p in v["phases"]] == ["hover"] and v["tracking_rms_m"] is None
-    # AND the separation is the closest pair's (7 and 2: 0.5 m apart, errors differ by 6 u in x)
+    # the separation is the closest pair's (7 and 2: 0.5 m apart, errors differ by 6 u in x)
     sep = rep["min_horizontal_separation"]
     assert sep["pair"] == [7, 2]
     assert sep["distance_m"] == pytest.approx(np.min(np.hypot(0.5 - 6 * u, u)), abs=1e-5)
 
 
 def test_newer_format_is_refused_with_exit_2(tmp_path, capsys):
+    """GIVEN a synthetic log whose manifest says format 99, and a directory that does not exist
+    WHEN each is reported
+    THEN both exit 2, the first saying its format is newer than this reader's (1)."""
     t = np.arange(10) * 0.01
     synthetic_log(tmp_path / "log", {1: np.zeros(3) + 1}, {1: np.zeros((10, 3))}, t, fmt=99)
     assert run_cli(report, "report", str(tmp_path / "log")) == 2
@@ -190,6 +208,10 @@ def test_newer_format_is_refused_with_exit_2(tmp_path, capsys):
 
 
 def test_missing_tlog_is_named_and_the_rest_reported(tmp_path, capsys):
+    """GIVEN a synthetic log of two vehicles holding still without error, vehicle 2's tlog deleted
+    WHEN it is reported
+    THEN it exits 0 naming the missing tlog, reports vehicle 1 (zero hover std) and has no hover
+    std for vehicle 2."""
     t = np.arange(100) * 0.01
     synthetic_log(tmp_path / "log", {1: np.ones(3), 2: np.ones(3) + 1}, {1: np.zeros((100, 3)), 2: np.zeros((100, 3))}, t)
     (tmp_path / "log" / "vehicle-2.tlog").unlink()
@@ -209,7 +231,12 @@ def png_size(path):
     return struct.unpack(">II", data[16:24])
 
 
+@pytest.mark.flight
 def test_plots_of_a_20_vehicle_flight_are_valid_images(tmp_path):
+    """GIVEN a 1 s hover of 20 vehicles (4 groups) flown with `microswarm fly --fast`
+    WHEN it is reported with plots
+    THEN the report has the 20 vehicles and 4 groups and the five plots, each a PNG of the
+    configured size (read by its header and by matplotlib) that is not blank."""
     import matplotlib.image
     log = tmp_path / "log"
     assert main(["fly", "--sim", "20", "--duration", "1", "--headless", "--fast", "--log", str(log)]) == 0
