@@ -21,8 +21,11 @@ def resting(n: int) -> Plant:
 
 
 def test_gyro_saturates_at_the_airframe_range_per_axis():
-    # GIVEN 20 rad/s about b3: inside the 2000 deg/s roll/pitch range but above the
-    # 500 deg/s yaw gyro (paper 3.2), so a single scalar range cannot pass
+    """GIVEN two vehicles turning beyond range: 50 rad/s about b1 and b2 (above the 2000 deg/s
+    roll/pitch range) and 20 rad/s about b3, inside the roll/pitch range but above the 500 deg/s
+    yaw gyro (paper 3.2), so a single scalar range cannot pass; no noise
+    WHEN the IMU is sampled
+    THEN each axis reads its true rate clipped to its own range, with the sign kept."""
     p = resting(2)
     p.omega[0] = (50.0, -50.0, 20.0)
     p.omega[1] = (-20.0, 20.0, -20.0)
@@ -33,18 +36,23 @@ def test_gyro_saturates_at_the_airframe_range_per_axis():
 
 
 def test_accelerometer_saturates_at_the_airframe_range():
+    """GIVEN an airframe whose accelerometer range (5 m/s^2) is below g, a vehicle at rest, no noise
+    WHEN the IMU is sampled
+    THEN the resting reading is clipped to (0, 0, 5)."""
     af = dataclasses.replace(AF, accel_range=5.0)  # below g, so the resting reading clips
     _, accel = Imu(af, 1, np.random.default_rng(1), NO_NOISE).sample(resting(1))
     np.testing.assert_allclose(accel[0], (0, 0, 5.0))
 
 
 def test_accelerometer_at_rest_reads_g_on_b3_plus_its_bias():
-    # GIVEN vehicles resting on the floor, with bias but no white noise
+    """GIVEN 4 vehicles resting on the floor, with bias but no white noise
+    WHEN the IMU is sampled twice
+    THEN the accelerometer reads (0, 0, +g) (specific force, not gravity: a -g sign slip fails)
+    plus its bias and the gyro its bias; the biases differ per vehicle, are non-zero, and are
+    constant in time (the second sample is identical)."""
     noise = dataclasses.replace(ImuNoise(), gyro_std=0.0, accel_std=0.0)
     imu = Imu(AF, 4, np.random.default_rng(2), noise)
     gyro, accel = imu.sample(resting(4))
-    # THEN (0, 0, +g) (specific force, not gravity: a -g sign slip fails) + a bias
-    # that differs per vehicle and is constant in time
     np.testing.assert_allclose(accel, np.array([0, 0, GRAVITY]) + imu.accel_bias)
     np.testing.assert_allclose(gyro, imu.gyro_bias)
     assert np.all(np.abs(imu.accel_bias) > 0) and not np.allclose(imu.accel_bias[0], imu.accel_bias[1])
@@ -53,8 +61,12 @@ def test_accelerometer_at_rest_reads_g_on_b3_plus_its_bias():
 
 
 def test_imu_noise_std_matches_configuration():
-    # GIVEN 100 vehicles at rest, 2000 samples each: 2e5 values per axis, so the
-    # sample std is within ~0.3 % of the true one (2 % is a 6-sigma bound)
+    """GIVEN 100 vehicles at rest, 2000 samples each: 2e5 values per axis, so the sample std is
+    within ~0.3 % of the true one (2 % is a 6-sigma bound)
+    WHEN the bias and g are taken out of the samples
+    THEN the gyro and accelerometer noise std are the configured ones (2 %), which are the
+    documented conversion of the MPU-6000 densities at 600 Hz, and the gyro biases spread as
+    configured (300 values: 20 %)."""
     n, k = 100, 2000
     noise = ImuNoise()
     imu = Imu(AF, n, np.random.default_rng(3), noise)
@@ -75,23 +87,27 @@ def test_imu_noise_std_matches_configuration():
 
 
 def test_imu_random_walk_grows_as_sqrt_time():
-    # GIVEN only a bias random walk of 0.01 rad/s/sqrt(s), 400 vehicles, 1 s at 600 Hz
+    """GIVEN only a gyro bias random walk of 0.01 rad/s/sqrt(s), 400 vehicles at rest
+    WHEN the IMU is sampled for 1 s at 600 Hz
+    THEN the spread of the gyro readings is rw * sqrt(1 s) (1200 values: 10 %)."""
     rw = 0.01
     imu = Imu(AF, 400, np.random.default_rng(4), dataclasses.replace(NO_NOISE, gyro_random_walk=rw))
     p = resting(400)
     for _ in range(600):
         gyro, _ = imu.sample(p)
-    # THEN its spread after 1 s is rw * sqrt(1 s) (1200 values: 10 % bound)
     assert gyro.std() == pytest.approx(rw, rel=0.1)
 
 
 def test_mocap_sample_arrives_after_its_latency():
-    # GIVEN frames taken at 100 Hz with 8 ms latency
+    """GIVEN frames of 3 vehicles (one at (1, 2, 0.5)) taken at 100 Hz with 8 ms latency, no dropout
+    WHEN the model is polled before, at and well after the latency
+    THEN nothing is ready before t + latency; at it exactly that frame, with its sample and
+    arrival times, every row valid and the pose within the noise; a poll that falls behind gets
+    every late frame, oldest first, and then nothing."""
     p = resting(3)
     p.set_pose(1, (1.0, 2.0, 0.5))
     mocap = MocapModel(3, np.random.default_rng(5), MocapNoise(dropout_prob=0.0))
     mocap.capture(0.0, p)
-    # THEN nothing is ready before t + latency; at it, exactly that frame
     assert mocap.ready(0.0) == [] and mocap.ready(0.0079) == []
     mocap.capture(0.01, p)
     got = mocap.ready(0.008)
@@ -105,7 +121,11 @@ def test_mocap_sample_arrives_after_its_latency():
 
 
 def test_mocap_dropout_rate_and_invalid_rows():
-    # GIVEN 5 % dropout, 100 vehicles, 1000 frames: 1e5 draws, std of the rate 0.07 %
+    """GIVEN 5 % dropout, 100 vehicles, 1000 frames: 1e5 draws, so the rate's std is 0.07 %
+    WHEN every frame is taken
+    THEN the invalid fraction is 5 % (within 0.4 %), dropped rows are NaN (never a stale or zero
+    pose) and present rows finite, and dropouts are independent per vehicle (no frame loses
+    half its vehicles)."""
     n, k, prob = 100, 1000, 0.05
     mocap = MocapModel(n, np.random.default_rng(6), MocapNoise(dropout_prob=prob))
     p = resting(n)
@@ -122,8 +142,12 @@ def test_mocap_dropout_rate_and_invalid_rows():
 
 
 def test_mocap_noise_std_and_attitude_convention():
-    # GIVEN vehicles at a yawed and tilted attitude (non-commuting, so an
-    # [x, y, z, w] order or a transposed R fails the mean check)
+    """GIVEN 50 vehicles at a yawed (0.7 rad) and tilted (0.3 rad) attitude (non-commuting, so an
+    [x, y, z, w] order or a transposed R fails the mean check), 400 frames without dropout
+    WHEN the measured positions and attitudes are compared with the truth
+    THEN the position noise has the configured std (3 %) and zero mean; quaternions have w >= 0;
+    the attitude error R^T R_measured, in the body frame, has the configured std (3 %) and
+    zero mean."""
     n, k = 50, 400
     noise = MocapNoise(dropout_prob=0.0)
     r = exp_so3(np.array([[0.0, 0.0, 0.7]]))[0] @ exp_so3(np.array([[0.3, 0.0, 0.0]]))[0]
@@ -146,6 +170,9 @@ def test_mocap_noise_std_and_attitude_convention():
 
 
 def test_sensors_deterministic_under_a_seed():
+    """GIVEN two IMUs with default noise made with the same seed, on the same resting vehicles
+    WHEN each is sampled once
+    THEN their gyro and accelerometer readings are bit-identical."""
     p = resting(5)
     a = Imu(AF, 5, np.random.default_rng(11)).sample(p)
     b = Imu(AF, 5, np.random.default_rng(11)).sample(p)
