@@ -43,6 +43,14 @@ def fly_through_sim(tmp_path, n: int, duration: float = 10.0):
 
 @pytest.mark.realtime
 def test_twenty_vehicles_through_microswarm_sim_and_udp(tmp_path):
+    """GIVEN `microswarm sim` running 20 loopback vehicles as UDP MAVLink endpoints and serving their
+    poses over NatNet, and `microswarm fly CONFIG` flying them as hardware (UDP links, mocap
+    through libmotioncapture, group nodes as processes, real time) for a 10 s hover, on random ports
+    WHEN every vehicle's tlog is read back
+    THEN each got its setpoints at 100 Hz (median gap within 2 ms of 10 ms) and at least 85 % of
+    14 s worth of them, and the worst hover std meets the single-vehicle bounds of
+    test_closed_loop; the margins hold on a loaded machine (simulator, daemon and a busy loop on
+    two cores), since the setpoints follow the 100 Hz mocap frames, not a fixed wall-clock rate."""
     n = 20
     log = fly_through_sim(tmp_path, n)
     summary = json.loads((log / "manifest.json").read_text())["summary"]
