@@ -6,11 +6,14 @@ hover bounds of tests/test_closed_loop.py.
 import json
 
 import numpy as np
+import pytest
 
 from microswarm.bridge.operator.dashboard import render_text
 from microswarm.config import load_config
 from test_closed_loop import HOVER_STD_XY, HOVER_STD_Z, error_in, fly as fly_cli, hover_window, track
-from flights import FAULT_AT, build_flight, fly
+from flights import FAULT_AT, fly
+
+pytestmark = pytest.mark.flight     # every test flies loopback vehicles in virtual time
 
 
 def hover_std(log_dir, sysid):
@@ -21,8 +24,14 @@ def hover_std(log_dir, sysid):
 
 
 def test_20_vehicles_in_4_groups_hover_with_the_groups_on_worker_processes(tmp_path):
-    # GIVEN the paper's team: 20 vehicles, 4 groups of 5, one radio module each, the groups
-    # shared over two worker processes reading the pose bus in shared memory
+    """GIVEN the paper's team: 20 vehicles, 4 groups of 5, one radio module each, the groups shared
+    over worker processes reading the pose bus in shared memory (`microswarm fly --fast --nodes
+    process`, a 10 s hover)
+    WHEN the manifest and each tlog are read back
+    THEN the groups and modules are as laid out; the workers really were processes (each reported
+    its own latency figures, and between them they hosted every group once); every vehicle got
+    its setpoints every 10 ms (every gap within 0.5 ms) through the hopper and met the
+    single-vehicle hover bounds of test_closed_loop; and all end disarmed."""
     log = fly_cli(tmp_path / "log", "--sim", "20", "--nodes", "process", "--duration", "10")
     manifest = json.loads((log / "manifest.json").read_text())
     groups = {}
@@ -35,8 +44,8 @@ def test_20_vehicles_in_4_groups_hover_with_the_groups_on_worker_processes(tmp_p
     nodes = manifest["summary"]["nodes"]
     assert sorted(manifest["summary"]["latency_ms"]) == sorted(nodes) and 1 <= len(nodes) <= 4
     assert sorted(g for n in nodes.values() for g in n["groups"]) == ["g1", "g2", "g3", "g4"]
-    # WHEN each tlog is read back, THEN every vehicle got its setpoints every 10 ms through
-    # the hopper and met the single-vehicle hover bounds
+    # every vehicle got its setpoints every 10 ms through the hopper and met the
+    # single-vehicle hover bounds
     worst, rates = np.zeros(3), []
     for sysid in range(1, 21):
         std, sp = hover_std(log, sysid)
@@ -52,16 +61,18 @@ def test_20_vehicles_in_4_groups_hover_with_the_groups_on_worker_processes(tmp_p
     assert all(v["state"] == "disarmed" for v in manifest["summary"]["vehicles"].values())
 
 
-def test_20_percent_radio_loss_on_one_channel_keeps_that_vehicle_within_twice_its_bound(tmp_path):
-    # GIVEN 5 vehicles, and 20 % loss each way on vehicle 3's channel only
+def test_20_percent_radio_loss_on_one_channel_keeps_that_vehicle_within_twice_its_bound(loopback_flight):
+    """GIVEN 5 vehicles hovering for 10 s in a loopback flight, with 20 % loss each way on vehicle
+    3's channel only
+    WHEN they fly
+    THEN the loss is real (15-25 %, measured from the vehicle's MAVLink sequence numbers), that
+    vehicle stays within 2x the hover bounds without losing its link, and the others meet the
+    bounds, loss-free; all end disarmed."""
     lossy = 3
-    f = build_flight(tmp_path / "log", 5, duration=10.0)
+    f = loopback_flight(n=5, duration=10.0)
     ch = next(v.channel for v in f.cfg.vehicles if v.sysid == lossy)
     f.medium.set_channel(ch, loss=0.2)
-    # WHEN they hover
     fly(f)
-    # THEN the loss is real (measured from the vehicle's MAVLink sequence numbers), that
-    # vehicle stays within 2x the hover bounds, and the others meet the bounds, loss-free
     stds = {s: hover_std(f.log_dir, s)[0] for s in range(1, 6)}
     v = f.summary["vehicles"][str(lossy)]
     measured = v["telemetry_lost"] / (v["telemetry_frames"] + v["telemetry_lost"])
@@ -80,11 +91,17 @@ def test_20_percent_radio_loss_on_one_channel_keeps_that_vehicle_within_twice_it
             assert f.summary["vehicles"][str(k)]["state"] == "disarmed"
 
 
-def test_a_channel_collision_configured_on_purpose_is_detected_and_reported(tmp_path):
-    # GIVEN two vehicles of different radio modules (groups a, b) both given channel 3, each
-    # the first vehicle of its module, so their slots coincide in every frame; vehicle 3 in
-    # group b on channel 4 is the control.  One module alone could not be given this (it
-    # refuses two vehicles on one channel): it takes two modules sharing the air.
+def test_a_channel_collision_configured_on_purpose_is_detected_and_reported(tmp_path, loopback_flight):
+    """GIVEN two vehicles of different radio modules (groups a, b) both given channel 3, each the
+    first vehicle of its module, so their slots coincide in every frame; vehicle 3 in group b
+    on channel 4 is the control.  One module alone could not be given this (it refuses two
+    vehicles on one channel): it takes two modules sharing the air
+    WHEN the flight runs for 3 s
+    THEN the air counted collisions on channel 3 only (at least 5: while arming a slot carries
+    the arm commands, retried every 0.3 s), the summary has the same count, and the operator is
+    told early (within 50 ms) and rate-limited (at most 4 events) by an event naming the
+    channel and both modules; vehicle 3 was unaffected (arm acknowledged within 0.1 s, no
+    telemetry lost, no event), and vehicle 1 never heard its arm commands."""
     cfg_file = tmp_path / "collide.toml"
     cfg_file.write_text("""
 [[vehicles]]
@@ -108,10 +125,7 @@ channel = 4
     cfg = load_config(cfg_file)
     assert {v.sysid: (v.radio_module, v.channel) for v in cfg.vehicles} == {
         1: ("radio-a", 3), 2: ("radio-b", 3), 3: ("radio-b", 4)}
-    # WHEN the flight runs for 3 s
-    f = fly(build_flight(tmp_path / "log", cfg=cfg, duration=2.0), max_time=3.0)
-    # THEN the air counted collisions on channel 3 only, and the operator is told: an event
-    # naming the channel and both modules (dashboard, log), and the run's summary
+    f = fly(loopback_flight(cfg=cfg, duration=2.0), max_time=3.0)
     print(f"collisions by channel: {dict(f.medium.collisions)}; events: "
           + "; ".join(f"{e['t']:.2f} s {e['text']}" for e in f.events(contains="collision")))
     # (while arming, a slot carries only the arm commands, retried every 0.3 s: a few a second)
@@ -129,16 +143,18 @@ channel = 4
     assert [e["text"] for e in f.events(1)] == ["no acknowledgement after 5 arm commands"]
 
 
-def test_dashboard_text_of_a_20_vehicle_flight_shows_every_vehicle_group_and_failsafe(tmp_path):
-    # GIVEN 20 vehicles hovering, vehicle 13 blinded from 4.5 s (its failsafe and its disarm)
-    f = fly(build_flight(tmp_path / "log", 20, duration=10.0, blind={12: FAULT_AT}), max_time=FAULT_AT + 1.5)
+def test_dashboard_text_of_a_20_vehicle_flight_shows_every_vehicle_group_and_failsafe(loopback_flight):
+    """GIVEN 20 vehicles hovering, vehicle 13 blinded from FAULT_AT (its failsafe and its disarm),
+    flown to 1.5 s past it
+    WHEN the final status is rendered to text at the default width (160)
+    THEN every vehicle has exactly one row (id, group, module, channel; a missing vehicle or one
+    shown twice fails), 13 disarmed and flagged TRACK and all others flying, every group its
+    line with 5 vehicles, and both failsafe events of vehicle 13 are shown with their times."""
+    f = fly(loopback_flight(n=20, duration=10.0, blind={12: FAULT_AT}), max_time=FAULT_AT + 1.5)
     status = f.sup.status()
-    # WHEN the final status is rendered to text at the default width
     text = render_text(status, 160)
     print(text)
     lines = text.splitlines()
-    # THEN every vehicle has its row (id, group, module, channel; a missing vehicle or one
-    # shown twice fails), every group its line, and both failsafe events show
     rows = [ln.split() for ln in lines if ln.split()[:1] and ln.split()[0].isdigit() and len(ln.split()) > 5]
     by_id = {int(r[0]): r for r in rows}
     assert sorted(by_id) == list(range(1, 21)) and len(rows) == 20
