@@ -67,6 +67,17 @@ class JitteredSource:
 
 
 def test_velocity_within_documented_bound_and_better_than_finite_differences():
+    """GIVEN a known smooth flight of 4 vehicles seen by the loopback mocap model (0.3 mm, 3 mrad,
+    8 ms latency), 10 % of samples dropped and each frame's arrival jittered by up to 15 ms
+    more, so frames also arrive out of order, fed to a MocapNode in arrival order for 8 s
+    WHEN its velocity estimates, and its positions predicted to the control time, are compared
+    with the truth after 0.5 s of convergence
+    THEN the velocity error RMS per axis is within mocap/velocity.py's bound
+    sqrt(P11_ss(T / (1 - p))) (p the fraction of samples not used) and under 0.7x that of
+    finite differences of the same samples at their midpoints (their best); the predicted
+    position is within its bound for the RMS sample age and under 0.3x the error of the last
+    raw sample, which lags by v * age; and the jitter did reorder frames, which were counted
+    late, not used (9-25 % of samples not used)."""
     rng = np.random.default_rng(3)
     src = JitteredSource(rng)
     bus = PoseBus(N)
@@ -113,20 +124,26 @@ def test_velocity_within_documented_bound_and_better_than_finite_differences():
               f"(late {f.late.sum()}, duplicate {f.duplicates.sum()}, nonfinite {f.rejected.sum()})")
         print(f"position at the control time (age RMS {1e3 * tau:.1f} ms): error RMS {np.round(1e3 * rms_p, 3)} mm, "
               f"bound {1e3 * p_bound[0]:.3f} mm; last raw sample without prediction {np.round(1e3 * rms_raw, 2)} mm")
-        # THEN the velocity is within the documented bound and better than finite differences,
+        # the velocity is within the documented bound and better than finite differences,
         assert (rms_v <= v_b).all() and (rms_v < 0.7 * rms_fd).all()
         # the prediction to the control time compensates the latency (within its bound; the
         # uncompensated sample lags by v * age, several mm),
         assert (rms_p <= p_bound).all() and (rms_p < 0.3 * rms_raw).all()
-        # AND the jitter did reorder frames, which were counted, not used
+        # the jitter did reorder frames, which were counted, not used
         assert f.late.sum() > 0 and 0.09 < dropped < 0.25
     finally:
         bus.close()
 
 
 def test_body_rates_from_successive_attitudes_beat_finite_differences():
-    # GIVEN the attitudes of a flight (3 mrad noise, 10 % dropped), a duplicate and a late copy
-    # mixed in every 0.5 s, WHEN fed to the attitude-rate filter in time order
+    """GIVEN the attitudes of the same flight (3 mrad noise, 10 % dropped), with a duplicate and a
+    5 ms older copy of every vehicle's sample mixed in every 0.5 s, and the filter's
+    angular-acceleration noise set for this trajectory (2 rad/s^2)
+    WHEN they are fed to the attitude-rate filter in time order and its rates are judged at the
+    middle of each sample interval (its half-sample lag), after 0.5 s
+    THEN the filtered body rates' RMS error is under 0.8x that of finite differences of the same
+    successive attitudes on every axis, and every duplicate and late copy was ignored (at least
+    80 % of those offered: fewer when a vehicle was dropped from that frame)."""
     rng = np.random.default_rng(8)
     model = MocapModel(N, rng, MocapNoise(dropout_prob=P_DROP))
     # the model's angular-acceleration noise set for this trajectory (below 0.4 rad/s^2);
@@ -155,8 +172,6 @@ def test_body_rates_from_successive_attitudes_beat_finite_differences():
     rms, rms_fd = np.sqrt((np.concatenate(err) ** 2).mean(0)), np.sqrt((np.concatenate(efd) ** 2).mean(0))
     print(f"\nbody rate error RMS {np.round(rms, 3)} rad/s (alpha_noise {np.sqrt(arf.q):g} rad/s^2), "
           f"finite differences {np.round(rms_fd, 3)} rad/s; ignored {arf.ignored.sum()}")
-    # THEN the filtered rates beat finite differences of the same attitudes, and every
-    # duplicate and late copy was ignored
     assert (rms < 0.8 * rms_fd).all()
     copies = 2 * N * sum(1 for k in range(int(DURATION / T)) if k % 50 == 7)
     assert 0.8 * copies <= arf.ignored.sum() <= copies      # fewer: vehicles dropped from a frame

@@ -36,8 +36,14 @@ def _reference_filters(times, z):
 
 
 def test_batched_filter_matches_filterpy_with_drops_jitter_and_late_samples():
-    # GIVEN 4 vehicles sampled at 100 Hz with timestamp jitter, each missing different
-    # samples (dropped: longer predicts), and some late / duplicate samples mixed in
+    """GIVEN 4 vehicles on distinct accelerating paths sampled at 100 Hz with +-2 ms timestamp
+    jitter and 1 mm noise, each missing different samples (15 % dropped: longer predicts), and
+    late and duplicate samples mixed in (which must be ignored)
+    WHEN they are fed to the batched filter, and the samples each vehicle should have used (those
+    newer than its last) are fed in order to filterpy's KalmanFilter, one per axis
+    THEN every vehicle's position and velocity equal filterpy's (1e-9), its state predicted to
+    the last time is p + dt v, every vehicle is valid, late and duplicate samples were counted,
+    and each vehicle's sample count is that of the samples used."""
     rng = np.random.default_rng(5)
     n, steps = 4, 300
     vf = VelocityFilter(n, pos_noise_m=SIG_P, accel_noise=SIG_A, vel0_std=VEL0)
@@ -58,7 +64,6 @@ def test_batched_filter_matches_filterpy_with_drops_jitter_and_late_samples():
                 used[k][0].append(t[k])
                 used[k][1].append(z[k])
                 t_last[k] = t[k]
-    # THEN every vehicle's estimate equals filterpy's on the samples it should have used
     pos, vel, valid = vf.state_at(t_last.max())
     for k in range(n):
         p_ref, v_ref, t_ref = _reference_filters(np.array(used[k][0]), np.array(used[k][1]))
@@ -72,7 +77,10 @@ def test_batched_filter_matches_filterpy_with_drops_jitter_and_late_samples():
 
 
 def test_velocity_beats_finite_differences_under_noise():
-    # GIVEN one vehicle with 1 mm mocap noise at 100 Hz on an accelerating path
+    """GIVEN one vehicle on an accelerating path with 1 mm mocap noise at 100 Hz, for 6 s
+    WHEN the filter's velocity is compared with the truth after the first second, and so is a
+    backward finite difference of the same samples (~0.17 m/s error)
+    THEN the filter's RMS velocity error is under half that of finite differences."""
     rng = np.random.default_rng(9)
     t = np.arange(0, 6, 0.01)
     truth_p = _truth(t, 0)
@@ -87,11 +95,15 @@ def test_velocity_beats_finite_differences_under_noise():
     fd = (np.diff(z, axis=0) / 0.01)[99:]              # backward difference at the same times
     rms = lambda e: np.sqrt(np.mean(np.sum(e**2, axis=1)))  # noqa: E731
     err_kf, err_fd = rms(est - truth_v[100:]), rms(fd - truth_v[100:])
-    # THEN the filter's velocity error is well under that of finite differences (~0.17 m/s)
     assert err_kf < 0.5 * err_fd, (err_kf, err_fd)
 
 
 def test_first_samples_nan_and_staleness():
+    """GIVEN a filter of 3 vehicles with a 50 ms maximum age and no sample yet
+    WHEN vehicle 1 gets only a NaN sample and vehicles 0 and 2 two samples, 0 moving +x
+    THEN nothing is valid before a sample, the NaN one is rejected and counted (vehicle 1 stays
+    invalid, with no sample used), vehicle 0 moves +x and is predicted ahead to the asked time,
+    and 0.19 s after the last sample every vehicle is stale (invalid)."""
     vf = VelocityFilter(3, max_age=0.05)
     _, _, valid = vf.state_at(0.0)
     assert not valid.any()
@@ -105,6 +117,10 @@ def test_first_samples_nan_and_staleness():
 
 
 def test_several_samples_of_one_vehicle_in_one_call_are_used_in_time_order():
+    """GIVEN four samples of one vehicle moving along x, fed one by one to a filter, and the same
+    four in shuffled order in one call to another
+    WHEN the two velocities are compared
+    THEN they are equal (the call sorts by time) and no sample was taken as late."""
     a, b = VelocityFilter(1), VelocityFilter(1)
     ts = np.array([0.0, 0.01, 0.02, 0.03])
     zs = np.array([[0, 0, 0], [0.01, 0, 0], [0.02, 0, 0], [0.03, 0, 0.0]])
