@@ -206,13 +206,20 @@ def validate(obj):
     ({"cmd": "ping", "id": [1]}, "'id' must be"),
 ])
 def test_invalid_requests_are_refused_with_the_field_named(obj, expect):
+    """GIVEN one request per case, each wrong in exactly one way (a missing or unknown command
+    or field, a bad target, a bool or string as a system id, a negative or non-finite
+    duration, a position outside the 6 x 6 x 2.5 m room, a backwards trajectory, a relative
+    plan path ...), so that a message naming another fault does not match
+    WHEN validated against the room and vehicles 1..4 in groups g1, g2
+    THEN a CommandError is raised whose message contains the expected text naming the field."""
     with pytest.raises(schema.CommandError, match=None) as e:
         validate(obj)
     assert expect in str(e.value), str(e.value)
 
 
 def test_valid_node_commands_become_the_typed_commands_group_nodes_read():
-    """GIVEN requests with only some optional fields
+    """GIVEN requests with only some optional fields (one with a repeated vehicle in its
+    target, one with an offset that would end 10 m outside the room)
     WHEN validated
     THEN each is its typed command (bridge/commands.py) with the absent fields None, meaning
     the flight's defaults (a None never flies: the node substitutes the configured value),
@@ -234,6 +241,12 @@ def test_valid_node_commands_become_the_typed_commands_group_nodes_read():
 
 
 def test_inline_trajectories_round_trip_and_target_only_their_vehicles():
+    """GIVEN inline trajectories for vehicles 1 and 2 (1 m moves over 2 s), vehicle 2's starting
+    1 s later, so that shifting each to its own start would lose the team's time separation
+    WHEN validated with target g1, then one trajectory with target "all", then with target g2
+    THEN they round-trip through JSON to 1e-12 m; vehicle 2's starts at 0 s and holds its start
+    until 1 s; the target becomes the vehicles that have a trajectory ([1, 2], then [1]), and a
+    target holding none of them is refused."""
     a = ref_mod.smooth_move([0, 0, 1], [1, 0, 1], 0.0, 2.0)
     b = ref_mod.smooth_move([0.35, 0, 1], [1.35, 0, 1], 1.0, 2.0)   # starts 1 s later
     req = validate({"cmd": "trajectory", "trajectories": {"1": schema.trajectory_to_json(a), "2": schema.trajectory_to_json(b)},
@@ -256,7 +269,11 @@ def test_inline_trajectories_round_trip_and_target_only_their_vehicles():
 
 
 def test_a_trajectory_leaving_the_room_is_refused_where_it_leaves():
-    # ends inside the room but overshoots through the ceiling in between: only sampling catches it
+    """GIVEN a trajectory that starts and ends at 1 m but climbs to 2.8 m at its breakpoint at
+    2 s, crossing the 2.5 m ceiling at about 1.3 s: a check of its ends alone would pass it,
+    a check of its breakpoints alone would name 2.00 s
+    WHEN validated
+    THEN it is refused with the time it leaves the room, 1.xx s (found by sampling)."""
     out = sequence(ref_mod.smooth_move([0, 0, 1], [0, 0, 2.8], 0.0, 2.0),
                            ref_mod.smooth_move([0, 0, 2.8], [0, 0, 1], 2.0, 2.0))
     with pytest.raises(schema.CommandError, match=r"leaves the room at t = 1\.\d\d s"):
@@ -264,6 +281,9 @@ def test_a_trajectory_leaving_the_room_is_refused_where_it_leaves():
 
 
 def test_jsonable_replies_have_no_nan():
+    """GIVEN a reply holding NaN, a numpy scalar, a numpy array and a tuple with inf
+    WHEN encoded
+    THEN it is strict JSON: NaN and inf are null, numpy values are plain numbers and lists."""
     line = schema.encode({"a": float("nan"), "b": np.float64(1.5), "c": np.arange(2), "d": (1, float("inf"))})
     assert json.loads(line) == {"a": None, "b": 1.5, "c": [0, 1], "d": [1, None]}
 
@@ -271,6 +291,15 @@ def test_jsonable_replies_have_no_nan():
 # --- the server ----------------------------------------------------------------------------
 
 def test_requests_over_the_socket_and_commands_for_the_nodes(sock_path):
+    """GIVEN the server on a real Unix socket, polled every 2 ms by the fake supervisor
+    (1, 2 flying in g1; 3 armed, 4 disarmed in g2; 30 events), with the room set
+    WHEN ping, takeoff to 1.2 m for all, goto by an offset for g1, goto to (9, 0, 1) m and
+    two status requests are sent with the client
+    THEN the replies are exact: ping echoes its id and t = 12.5 s; takeoff names all four and
+    lists 1, 2 (flying) and 4 (disarmed) as ignored; the goto for g1 has nothing ignored; the
+    goto outside the room is refused; status gives the last 3 (then 0) of 30 events, NaN as
+    null; only the two accepted commands reach the nodes, in order; close() removes the socket
+    file; no internal error is counted."""
     with Polled(sock_path) as p:
         assert client.send_command(sock_path, {"cmd": "ping", "id": "a"}) == {"ok": True, "cmd": "ping", "t": 12.5, "id": "a"}
         r = client.send_command(sock_path, {"cmd": "takeoff", "height": 1.2})
@@ -294,6 +323,11 @@ def test_requests_over_the_socket_and_commands_for_the_nodes(sock_path):
 
 
 def test_partial_lines_are_kept_until_complete(sock_path):
+    """GIVEN a server polled directly (no thread) and a client that sends half a request line
+    WHEN it is polled 5 times, then the rest of the line arrives with a second line and half a
+    third, then the end of the third with CRLF and a blank line
+    THEN half a line gives no command and no reply; land and hold come out in order with their
+    replies once complete; the third becomes Arm() (CRLF and blank lines are accepted)."""
     server = server_mod.CommandServer(sock_path, *ROOM)
     sup = FakeSupervisor()
     try:
@@ -323,6 +357,11 @@ def test_partial_lines_are_kept_until_complete(sock_path):
 
 
 def test_two_clients_get_their_own_replies_in_order(sock_path):
+    """GIVEN two clients of one server, their requests interleaved (a: ping, hold; b: land;
+    a: an unknown command)
+    WHEN each reads its replies
+    THEN each gets only its own, in its order (a1, a2 ok, a3 refused; b1 ok), and hold and land
+    reach the nodes."""
     with Polled(sock_path) as p:
         a, b = raw_client(sock_path), raw_client(sock_path)
         a.sendall(b'{"cmd": "ping", "id": "a1"}\n{"cmd": "hold", "id": "a2"}\n')
@@ -337,6 +376,12 @@ def test_two_clients_get_their_own_replies_in_order(sock_path):
 
 
 def test_malformed_json_gets_an_error_and_the_connection_goes_on(sock_path):
+    """GIVEN one connection sending four lines: truncated JSON, a JSON list, bytes that are not
+    UTF-8, and a valid land
+    WHEN the replies are read
+    THEN each bad line gets its own error (malformed JSON, not an object, not UTF-8) and the
+    land is accepted on the same connection; only land reaches the nodes; 3 refused, 0
+    internal errors."""
     with Polled(sock_path) as p:
         s = raw_client(sock_path)
         s.sendall(b'{"cmd": "land",\n[1, 2]\n\xff\xfe\n{"cmd": "land"}\n')
@@ -351,6 +396,10 @@ def test_malformed_json_gets_an_error_and_the_connection_goes_on(sock_path):
 
 
 def test_a_client_that_disconnects_mid_line_is_dropped_and_nothing_is_sent(sock_path):
+    """GIVEN a client that sends an emergency stop without its newline, then closes
+    WHEN the server polls on (waiting up to 3 s for the drop)
+    THEN the client is dropped, others are still served (ping), and the incomplete estop never
+    reaches the nodes: half a line is not a command."""
     with Polled(sock_path) as p:
         s = raw_client(sock_path)
         s.sendall(b'{"cmd": "estop"')                 # no newline: an emergency stop never completed
@@ -366,6 +415,10 @@ def test_a_client_that_disconnects_mid_line_is_dropped_and_nothing_is_sent(sock_
 
 
 def test_a_client_that_shuts_its_side_after_a_line_still_gets_the_reply(sock_path):
+    """GIVEN a client that sends a complete ping and half a hold, then shuts its writing side
+    WHEN it reads
+    THEN it gets the ping's reply and then end of file: the complete line is served after the
+    client's EOF, the half line dropped without a reply."""
     with Polled(sock_path):
         s = raw_client(sock_path)
         s.sendall(b'{"cmd": "ping"}\n{"cmd": "hold"')   # a complete line, then half of one
@@ -376,6 +429,10 @@ def test_a_client_that_shuts_its_side_after_a_line_still_gets_the_reply(sock_pat
 
 
 def test_an_endless_line_is_refused_and_the_client_closed(sock_path, monkeypatch):
+    """GIVEN a longest line of 1000 bytes and a client sending 5000 bytes without a newline
+    WHEN it reads
+    THEN it gets one error naming the 1000-byte bound, then end of file (closed); nothing
+    reaches the nodes."""
     monkeypatch.setattr(server_mod, "MAX_LINE", 1000)
     with Polled(sock_path) as p:
         s = raw_client(sock_path)
@@ -388,6 +445,9 @@ def test_an_endless_line_is_refused_and_the_client_closed(sock_path, monkeypatch
 
 
 def test_clients_beyond_the_bound_are_told_and_closed(sock_path, monkeypatch):
+    """GIVEN at most 2 clients and 2 connections held open
+    WHEN one more client connects (again, for up to 3 s, until the held ones are accepted)
+    THEN it gets "too many clients" and is closed."""
     monkeypatch.setattr(server_mod, "MAX_CLIENTS", 2)
     with Polled(sock_path):
         held = [raw_client(sock_path) for _ in range(2)]
@@ -404,6 +464,11 @@ def test_clients_beyond_the_bound_are_told_and_closed(sock_path, monkeypatch):
 
 
 def test_a_flood_of_requests_is_spread_over_ticks(sock_path):
+    """GIVEN a server polled directly and 100 hold requests sent in one burst (already in the
+    socket's buffer when sendall returns)
+    WHEN polled 6 times
+    THEN no poll serves more than MAX_REQUESTS_PER_POLL (32), the 6 polls serve all 100, and
+    100 replies arrive."""
     server = server_mod.CommandServer(sock_path, *ROOM)
     sup = FakeSupervisor()
     try:
@@ -419,6 +484,10 @@ def test_a_flood_of_requests_is_spread_over_ticks(sock_path):
 
 
 def test_poll_never_raises_into_the_loop(sock_path):
+    """GIVEN a supervisor whose states() raises RuntimeError
+    WHEN land is sent twice
+    THEN each gets an "internal error in the daemon" reply naming the exception (the server
+    goes on serving), 2 internal errors are counted, nothing reaches the nodes."""
     class Broken(FakeSupervisor):
         def states(self):
             raise RuntimeError("supervisor bug")
@@ -431,6 +500,12 @@ def test_poll_never_raises_into_the_loop(sock_path):
 
 
 def test_socket_file_handling(tmp_path):
+    """GIVEN a stale socket file (its listener closed), then a live server's socket, a plain file
+    and a path longer than 107 bytes
+    WHEN a server is made on each
+    THEN the stale one is replaced by a socket of mode 0600; on the live one it is a
+    ConfigError and the running server still polls; close() removes the file; the plain file
+    is refused and left unchanged; the long path is refused."""
     path = tmp_path / "s.sock"
     # a stale socket (its daemon died) is replaced
     stale = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
@@ -453,6 +528,10 @@ def test_socket_file_handling(tmp_path):
 
 
 def test_client_errors_are_typed(tmp_path):
+    """GIVEN no socket at the path, then a socket that accepts connections and never answers
+    WHEN the client sends a ping, the second with a timeout of 0.2 s (the default is 2 s)
+    THEN DaemonUnreachable for the first; DaemonTimeout for the second, after at least 0.2 s
+    and naming 0.2 s: the given timeout was used, not the default."""
     with pytest.raises(client.DaemonUnreachable, match="no daemon is listening"):
         client.send_command(tmp_path / "none.sock", {"cmd": "ping"})
     # a socket that accepts but never answers
@@ -460,13 +539,18 @@ def test_client_errors_are_typed(tmp_path):
     mute.bind(str(tmp_path / "mute.sock"))
     mute.listen(1)
     t0 = time.monotonic()
-    with pytest.raises(client.DaemonTimeout, match="no reply"):
+    with pytest.raises(client.DaemonTimeout, match=r"no reply .* within 0\.2 s"):
         client.send_command(tmp_path / "mute.sock", {"cmd": "ping"}, timeout=0.2)
-    assert time.monotonic() - t0 < 2.0
+    # a lower bound only (it waited, it did not fail at once); no upper bound on the wall
+    # clock: the message shows which timeout was used, and SIGALRM bounds a hang
+    assert time.monotonic() - t0 >= 0.2 - 1e-3
     mute.close()
 
 
 def test_default_socket_path(monkeypatch):
+    """GIVEN XDG_RUNTIME_DIR set to /run/user/1000, then unset
+    WHEN the default socket path is asked for
+    THEN it is microswarm.sock in that directory, then /tmp/microswarm-<uid>.sock."""
     monkeypatch.setenv("XDG_RUNTIME_DIR", "/run/user/1000")
     assert client.default_socket_path() == Path("/run/user/1000/microswarm.sock")
     monkeypatch.delenv("XDG_RUNTIME_DIR")
@@ -476,7 +560,12 @@ def test_default_socket_path(monkeypatch):
 # --- trajectories and plans through the server ----------------------------------------------
 
 def test_a_trajectory_far_from_its_flying_vehicle_is_refused(sock_path):
-    # vehicle 2 hovers at (0.35, 0, 1): a trajectory from (0, 0, 1) would make its reference jump
+    """GIVEN vehicles 1 and 2 flying at (0, 0, 1) and (0.35, 0, 1) m, and a 1 m move over 2 s
+    starting at (0, 0, 1) m: for vehicle 2 its reference would jump 0.35 m
+    WHEN it is sent (relative) to g1, to vehicle 1 alone, then to all as absolute (relative false)
+    THEN g1 is refused naming vehicle 2 at 0.35 m from the start; vehicle 1 alone is accepted;
+    the absolute one is accepted without the start check, 3 (armed) and 4 (disarmed) ignored;
+    two commands reach the nodes, the first the trajectory ending at 2 s."""
     traj = schema.trajectory_to_json(ref_mod.smooth_move([0, 0, 1], [1, 0, 1], 0.0, 2.0))
     with Polled(sock_path) as p:
         r = client.send_command(sock_path, {"cmd": "trajectory", "trajectory": traj, "target": {"group": "g1"}})
@@ -500,6 +589,13 @@ def _write_plan(path, starts, t0s=None):
 
 
 def test_plan_becomes_a_trajectory_command_for_its_vehicles_in_the_target(sock_path, tmp_path):
+    """GIVEN a saved plan for vehicles 1 and 2 (0.5 m moves over 2 s), vehicle 2's starting 0.5 s
+    later, so that a per-vehicle shift would lose the team's time separation
+    WHEN it is sent with the default target, with target vehicles 2 and 3, with target g2
+    (none of the plan), and from a missing file
+    THEN a relative FollowTrajectory for 1 and 2, then one for 2 alone; g2 and the missing file
+    are refused; vehicle 2's trajectory starts at 0 s and is still at its start
+    (0.35, 0, 1) m at 0.5 s."""
     plan = tmp_path / "PLAN.json"
     _write_plan(plan, {1: (0.0, 0.0, 1.0), 2: (0.35, 0.0, 1.0)}, t0s={2: 0.5})
     with Polled(sock_path) as p:
@@ -521,6 +617,10 @@ def test_plan_becomes_a_trajectory_command_for_its_vehicles_in_the_target(sock_p
 
 
 def test_plan_refused_when_it_failed_its_check_or_names_unknown_vehicles(sock_path, tmp_path):
+    """GIVEN a plan saved as failing its check (a violation), and a plan for vehicle 9, not in
+    the flight
+    WHEN each is sent
+    THEN both are refused, saying why, and nothing reaches the nodes."""
     plan_mod = pytest.importorskip("microswarm.planner.plan")
     failed = tmp_path / "failed.json"
     tr = ref_mod.smooth_move([0, 0, 1], [0.5, 0, 1], 0.0, 2.0)
@@ -537,6 +637,10 @@ def test_plan_refused_when_it_failed_its_check_or_names_unknown_vehicles(sock_pa
 
 
 def test_plan_without_the_planner_is_a_clear_error(sock_path, tmp_path, monkeypatch):
+    """GIVEN the planner's module made unimportable
+    WHEN a plan is sent (its file does not exist either)
+    THEN it is refused with "the planner is not available in this daemon", not an internal
+    error nor a file error."""
     monkeypatch.setitem(sys.modules, "microswarm.planner.plan", None)    # import now fails
     with Polled(sock_path):
         r = client.send_command(sock_path, {"cmd": "plan", "path": str(tmp_path / "PLAN.json")})
@@ -550,13 +654,16 @@ FLIGHT = {"takeoff_time": 2.0, "settle_time": 1.0, "land_time": 3.0, "step_size"
 
 
 def test_idle_sends_nothing_until_shutdown_then_lands_everyone_and_ends():
+    """GIVEN the idle scenario of 600 s, vehicles flying (1), armed (2), disarmed (3), arming (4)
+    WHEN stepped for 1 s, then asked to shut down and stepped on
+    THEN nothing before the shutdown; then land for all over the 3 s land time and disarm for
+    2 and 4 only (never the flying one: disarming in the air drops it); not done while one is
+    landing, done once each is disarmed or failed."""
     sc = Scenario("idle", 600.0, FLIGHT, 1.0)
     states = {1: "flying", 2: "armed", 3: "disarmed", 4: "arming"}
     assert all(sc.step(0.01 * k, states) == [] for k in range(100))
     sc.request_shutdown()
     cmds = sc.step(1.0, states)
-    # flying vehicles land; armed ones on the ground are disarmed (never the flying one:
-    # disarming in the air drops it)
     assert cmds == [Land(duration=3.0), Disarm({"vehicles": [2, 4]})]
     assert sc.step(1.01, {1: "landing", 2: "disarmed", 3: "disarmed", 4: "disarmed"}) == [] and not sc.done
     sc.step(4.0, {1: "disarmed", 2: "disarmed", 3: "disarmed", 4: "failed"})
@@ -564,6 +671,11 @@ def test_idle_sends_nothing_until_shutdown_then_lands_everyone_and_ends():
 
 
 def test_idle_lands_at_its_duration_and_gives_up_waiting_after_the_landing_timeout():
+    """GIVEN the idle scenario of 5 s, one vehicle flying, the land time 3 s
+    WHEN stepped at 4.99 s and 5 s, then with the vehicle still landing 4.9 s and 5.1 s after
+    the landing reference ended
+    THEN nothing before 5 s, land at 5 s; not done at 4.9 s past the landing, done at 5.1 s
+    (the 5 s landing timeout)."""
     sc = Scenario("idle", 5.0, FLIGHT, 1.0)
     assert sc.step(4.99, {1: "flying"}) == []
     assert sc.step(5.0, {1: "flying"})[0].kind == "land"
@@ -574,6 +686,10 @@ def test_idle_lands_at_its_duration_and_gives_up_waiting_after_the_landing_timeo
 
 
 def test_shutdown_over_the_socket_reaches_the_scenario_and_refuses_new_flight(sock_path):
+    """GIVEN the idle scenario behind the server
+    WHEN shutdown is sent, then takeoff, estop for vehicle 1 and status
+    THEN the scenario and the server have the shutdown; takeoff is refused (shutting down),
+    estop still accepted, status reports shutdown_requested; only the estop reaches the nodes."""
     sc = Scenario("idle", 600.0, FLIGHT, 1.0)
     with Polled(sock_path, FakeSupervisor(scenario=sc)) as p:
         assert client.send_command(sock_path, {"cmd": "shutdown"})["ok"]
@@ -586,16 +702,22 @@ def test_shutdown_over_the_socket_reaches_the_scenario_and_refuses_new_flight(so
 
 
 def test_shutdown_without_a_scenario_is_refused(sock_path):
+    """GIVEN a supervisor without a scenario
+    WHEN shutdown is sent
+    THEN it is refused: there is no scenario that ends on request."""
     with Polled(sock_path):
         r = client.send_command(sock_path, {"cmd": "shutdown"})
     assert r["ok"] is False and "no scenario that ends on request" in r["error"]
 
 
 def test_existing_scenarios_are_unchanged_without_a_shutdown():
+    """GIVEN the hover scenario of 10 s
+    WHEN stepped disarmed at 0 s, armed at 0.5 s, then asked to shut down while taking off
+    THEN arm, then takeoff, as without the shutdown feature; after the request, land at once."""
     sc = Scenario("hover", 10.0, FLIGHT, 1.0)
     assert sc.step(0.0, {1: "disarmed"}) == [Arm()]
     assert sc.step(0.5, {1: "armed"})[0].kind == "takeoff"
-    sc.request_shutdown()                       # a shutdown ends them early, landing first
+    sc.request_shutdown()
     assert sc.step(0.6, {1: "taking off"})[0].kind == "land"
 
 
@@ -631,6 +753,11 @@ def run_ctl(*argv) -> int:
     (["status", "--events", "2"], {"cmd": "status", "events": 2}),
 ])
 def test_ctl_arguments_make_requests(argv, expect):
+    """GIVEN `microswarm ctl` arguments of every command (targets by group and vehicles,
+    positional and --offset vectors, options given and left out)
+    WHEN parsed and turned into a request
+    THEN the request is exactly the expected JSON object: given numbers as floats, absent
+    options left out, target "all" by default."""
     assert ctl.request_of(ctl_parser().parse_args(["ctl", *argv])) == expect
 
 
@@ -640,6 +767,10 @@ def test_ctl_arguments_make_requests(argv, expect):
     ["fly"], ["plan"],
 ])
 def test_ctl_usage_errors_exit_2(argv, capsys):
+    """GIVEN wrong ctl arguments (NaN height, negative duration, bad or zero vehicle ids, group and
+    vehicles both, a position and an offset, unknown command, plan without a path)
+    WHEN parsed
+    THEN the parser exits with status 2 and no traceback."""
     with pytest.raises(SystemExit) as e:
         ctl_parser().parse_args(["ctl", *argv])
     assert e.value.code == 2
@@ -647,6 +778,16 @@ def test_ctl_usage_errors_exit_2(argv, capsys):
 
 
 def test_ctl_against_a_daemon(sock_path, tmp_path, capsys, monkeypatch):
+    """GIVEN the polled server with the fake supervisor, and a one-vehicle plan if the planner is
+    installed
+    WHEN ctl runs ping, takeoff for g2, goto outside the room, a goto with 2 numbers, land on a
+    vehicle not in the flight, plan of a missing file, plan by a relative path, status (table
+    and --json) and shutdown; then status after the server is closed
+    THEN exit 0 with the expected line for accepted requests (naming the vehicle that ignores
+    it and its state), 1 with one line on stderr for refused ones, 2 for usage errors; the
+    status table has the time, the vehicles, the link-lost flag and the last 5 of 30 events;
+    only takeoff (and the plan's trajectory) reach the nodes; with no daemon, exit 1 and one
+    line."""
     plan = tmp_path / "PLAN.json"
     have_planner = True
     try:
@@ -689,13 +830,20 @@ def test_ctl_against_a_daemon(sock_path, tmp_path, capsys, monkeypatch):
 
 
 def test_ctl_without_a_command_exits_2(capsys):
+    """GIVEN `microswarm ctl` with no command
+    WHEN run
+    THEN exit 2, saying a command is required."""
     assert ctl.run(ctl_parser().parse_args(["ctl"])) == 2
     assert "a command is required" in capsys.readouterr().err
 
 
 def test_ctl_takeoff_arm_takes_each_vehicle_off_once_armed(sock_path, capsys, monkeypatch):
-    # the firmware disarms a vehicle left armed without setpoints for 1 s, so `takeoff --arm`
-    # sends the take-off as soon as the daemon reports each vehicle armed; vehicle 4 never arms
+    """GIVEN g2 with vehicles 3 and 4 disarmed; the fake arms 3 as soon as the arm command
+    reaches it, 4 never arms; ctl waits 0.5 s for arming (the firmware disarms a vehicle left
+    armed without setpoints for 1 s, so the take-off must follow each arm at once)
+    WHEN `ctl takeoff --arm --group g2 --height 1.1` runs
+    THEN arm for g2, then takeoff to 1.1 m for vehicle 3 alone; exit 1, saying 3 took off and
+    4 did not arm within 0.5 s."""
     class Arming(FakeSupervisor):
         def armed_by(self, cmd):
             self.state[3] = "armed"
