@@ -54,15 +54,20 @@ def faults(tmp_path_factory):
     return fly(f)
 
 
+@pytest.mark.flight
 def test_unseen_by_mocap_for_100_ms_sends_a_level_slow_descent(faults):
+    """GIVEN the 5-vehicle flight, vehicle 2 unseen by mocap from 4.5 s (no sample of it
+    logged after), hovering before with a controller whose attitude is not level
+    WHEN the host's mocap failsafe fires
+    THEN once, 100 ms after its last sample (on the first 10 ms tick past it), in the events
+    and as a STATUSTEXT in its tlog at the same time (1 ms); every setpoint from then to the
+    disarm (>= 85, about 0.9 s at 100 Hz) is level (quaternion x, y < 1e-6), with zero body
+    rates and 0.97 of hover thrust."""
     f = faults
     af = f.airframe
-    # GIVEN vehicle 2's last mocap sample before it was blinded at 4.5 s
     samples = mocap_samples(f, BLIND)
-    last = samples[samples[:, 0] < FAULT_AT, 0].max()
+    last = samples[samples[:, 0] < FAULT_AT, 0].max()       # its last sample before it was blinded
     assert not (samples[:, 0] >= FAULT_AT).any()
-    # WHEN the failsafe fires, THEN it fires 100 ms after that sample (first tick past it),
-    # in the events and as a STATUSTEXT in the vehicle's tlog at the same time
     ev = f.events(BLIND, "unseen by mocap for 100 ms")
     logged = statustexts(f, BLIND, "unseen by mocap for 100 ms")
     assert len(ev) == 1 and len(logged) == 1
@@ -70,8 +75,7 @@ def test_unseen_by_mocap_for_100_ms_sends_a_level_slow_descent(faults):
     print(f"mocap failsafe {1e3 * gap:.1f} ms after the last sample (documented: 100 ms)")
     assert 0.100 < gap <= 0.100 + TICK + 1e-6
     assert logged[0] == pytest.approx(ev[0]["t"], abs=1e-3)
-    # THEN every setpoint sent from then until the disarm is level (no roll or pitch: the
-    # NED/FRD quaternion's x and y are 0), with zero body rates and less than hover thrust
+    # level: no roll or pitch, the NED/FRD quaternion's x and y are 0
     t_disarm = f.events(BLIND, "disarming")[0]["t"]
     sps = [(f.t_of(m._timestamp), m) for m in f.tlog(BLIND, ("SET_ATTITUDE_TARGET",))]
     during = [m for t, m in sps if ev[0]["t"] - 1e-6 <= t <= t_disarm]
@@ -87,12 +91,17 @@ def test_unseen_by_mocap_for_100_ms_sends_a_level_slow_descent(faults):
     print(f"failsafe setpoints: {len(during)}, thrust {during[0].thrust:.4f} (hover {hover:.4f})")
 
 
+@pytest.mark.flight
 def test_unseen_by_mocap_for_1_s_disarms(faults):
+    """GIVEN the 5-vehicle flight, vehicle 2 unseen by mocap from 4.5 s
+    WHEN it stays unseen for 1 s
+    THEN "disarming" fires once (not once per tick until the vehicle answers), 1 s after its
+    last sample (within a 10 ms tick), in the events and its tlog; the disarm COMMAND_LONG
+    goes out within 2 ticks; its heartbeats from 0.1 s later say disarmed (firmware state 0),
+    no setpoint is sent 0.1 s after the disarm, and it ends the flight disarmed."""
     f = faults
     samples = mocap_samples(f, BLIND)
     last = samples[samples[:, 0] < FAULT_AT, 0].max()
-    # THEN the disarm fires 1 s after the last sample, once (not once per tick until the
-    # vehicle answers), logged, and the vehicle answers: disarmed in its heartbeat
     ev = f.events(BLIND, "disarming")
     assert len(ev) == 1, [e["t"] for e in ev]
     gap = ev[0]["t"] - last
@@ -112,15 +121,20 @@ def test_unseen_by_mocap_for_1_s_disarms(faults):
     assert f.summary["vehicles"][str(BLIND)]["state"] == "disarmed"
 
 
+@pytest.mark.flight
 def test_telemetry_silent_for_half_a_second_marks_the_link_lost(faults):
+    """GIVEN the 5-vehicle flight, vehicle 4's telemetry cut on the air from 4.5 s to 5.5 s
+    (its setpoints still arrive)
+    WHEN the bridge hears nothing from it for 0.5 s, and then hears it again
+    THEN "link lost" fires once, 0.5 s after the last frame received (within a 10 ms tick),
+    also in its tlog; "link back" once, a tick after the first frame back; the loss alone
+    raises no other failsafe (it flew on and landed, disarmed), and vehicle 1, never cut,
+    has no link event."""
     f = faults
-    # GIVEN vehicle 4's telemetry cut from 4.5 s to 5.5 s (its setpoints still arrive)
     rx = [f.t_of(m._timestamp) for m in f.tlog(SILENT) if m.get_srcSystem() == SILENT]
     last_rx = max(t for t in rx if t < FAULT_AT + 0.01)
     first_back = min(t for t in rx if t > FAULT_AT + 0.1)
     assert first_back > UPLINK_BACK
-    # THEN "link lost" fires 0.5 s after the last frame received, and "link back" at the first
-    # frame after it returned, both in the events and the tlog
     lost = f.events(SILENT, "link lost")
     back = f.events(SILENT, "link back")
     assert len(lost) == 1 and len(back) == 1
@@ -139,16 +153,21 @@ def test_telemetry_silent_for_half_a_second_marks_the_link_lost(faults):
     assert not f.events(CONTROL, "link")
 
 
+@pytest.mark.flight
 def test_leaving_the_room_lands_the_vehicle(faults):
+    """GIVEN the 5-vehicle flight, vehicle 5 sent 4 m towards the +x wall 3 m away at 4.5 s
+    WHEN its pose passes the wall by 5 cm
+    THEN it is landed once ("left the room", also in its tlog) within a tick before and a
+    tick plus the 8 ms mocap latency after its first mocap sample beyond (the node acts on
+    the pose predicted to now); the references after it stay inside the wall's 5 cm margin
+    and descend monotonically to the floor; it ends disarmed on the floor (< 5 cm); vehicles
+    1 and 3, which only hovered, had no event and ended disarmed."""
     f = faults
     x_max = f.cfg["room"]["max"][0]
-    # GIVEN vehicle 5 flying towards the +x wall; its first mocap sample beyond the margin
     s = mocap_samples(f, ESCAPE)
     outside = s[s[:, 1] > x_max + 0.05]
     assert len(outside), "the vehicle never left the room"
-    t_out = outside[0, 0]
-    # THEN it is landed at that moment (the node acts on the pose predicted to now, so up to
-    # a tick before the first sample beyond, at most a tick and the mocap latency after)
+    t_out = outside[0, 0]                                        # its first sample beyond the margin
     ev = f.events(ESCAPE, "left the room")
     assert len(ev) == 1
     d = ev[0]["t"] - t_out
@@ -170,12 +189,16 @@ def test_leaving_the_room_lands_the_vehicle(faults):
 
 # --- emergency stop -----------------------------------------------------------------------
 
-def test_emergency_stop_reaches_all_20_vehicles_within_100_ms(tmp_path):
-    # GIVEN 20 vehicles (4 groups, 4 modules) hovering; WHEN the operator sends emergency
-    # stop at 4.5 s; THEN every vehicle acknowledges flight termination (COMMAND_ACK in its
-    # tlog) or reports itself terminated in its heartbeat, each within 100 ms
+@pytest.mark.flight
+def test_emergency_stop_reaches_all_20_vehicles_within_100_ms(loopback_flight):
+    """GIVEN 20 vehicles (4 groups, 4 radio modules) hovering, flown to 5.1 s
+    WHEN the operator sends emergency stop to all at 4.5 s
+    THEN every vehicle acknowledges flight termination (COMMAND_ACK in its tlog) or reports
+    itself terminated (heartbeat state 4) within 100 ms of virtual time; each acknowledgement
+    is an event, no termination is sent to a vehicle after its acknowledgement, and all end
+    terminated."""
     estop = EStop()
-    f = fly(build_flight(tmp_path / "log", 20, duration=10.0, actions=[(FAULT_AT, lambda t: [estop])]),
+    f = fly(loopback_flight(n=20, duration=10.0, actions=[(FAULT_AT, lambda t: [estop])]),
             max_time=FAULT_AT + 0.6)
     reach = {}
     for v in f.cfg.vehicles:
