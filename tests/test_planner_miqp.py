@@ -20,7 +20,13 @@ def _check(res, obstacles=(), safety=0.35):
 
 
 def test_obstacle_forces_detour():
-    # GIVEN a pillar across the straight line; the straight plan hits it, the MIQP's does not
+    """GIVEN one vehicle flying (-2, 0) -> (2, 0) at z = 1 and a full-height pillar across
+    that straight line (y from -0.5 to 0.4, so one side is shorter)
+    WHEN the MIQP is solved without the pillar and with it (eq. 13-14: the prism off at
+    least one face at every sample time)
+    THEN the obstacle-free plan fails the sampled check against the pillar (the fixture
+    really blocks the line), and the plan with it costs over 5 % more, is proven within
+    the 1 % gap and passes the sampled check."""
     a = [Agent("1", np.array([-2, 0, 1.0]), np.array([2, 0, 1.0]), HALF)]
     obs = [(np.array([-0.3, -0.5, 0]), np.array([0.3, 0.4, 2.5]))]
     free = solve_miqp(a, room=ROOM, safety=0.35, duration=6, options=OPT)
@@ -31,7 +37,12 @@ def test_obstacle_forces_detour():
 
 
 def test_separation_forces_vehicles_apart():
-    # GIVEN two vehicles swapping ends of a line: without eq. 15 they meet in the middle
+    """GIVEN two vehicles swapping ends of a 3 m line, so that without eq. 15 their
+    straight plans meet in the middle
+    WHEN the MIQP is solved with safety distance 0 (and margin 0) and with 0.35 m
+    THEN without separation the plans come within 0.05 m (the fixture needs eq. 15), and
+    with it the plan costs more, passes the sampled check and keeps the horizontal
+    (Chebyshev, eq. 15) separation at or above 0.35 m at every checked instant."""
     a = [Agent("1", np.array([-1.5, 0, 1.0]), np.array([1.5, 0, 1.0]), HALF),
          Agent("2", np.array([1.5, 0, 1.0]), np.array([-1.5, 0, 1.0]), HALF)]
     none = solve_miqp(a, room=ROOM, safety=0.0, duration=6, options=MIQPOptions(margin=0.0))
@@ -43,8 +54,13 @@ def test_separation_forces_vehicles_apart():
 
 
 def test_goal_assignment_finds_known_optimum():
-    # GIVEN goals listed crosswise, the labelled assignment (i -> goal i) crosses the room;
-    # THEN the MIQP assigns each vehicle the goal beside it, at the Hungarian cost
+    """GIVEN two vehicles and two goals listed crosswise, so that the labelled assignment
+    (vehicle i -> goal i) sends both diagonally across the room
+    WHEN the MIQP assigns the goals (eq. 16-17) and, for comparison, plans the labelled
+    assignment with fixed goals
+    THEN it assigns each vehicle the goal beside it ([1, 0]), the labelled plan costs over
+    1.5 times as much, and the assignment and cost (rel 1e-3) equal the independent
+    optimum: Hungarian assignment on squared distances plus straight-line min-snap."""
     starts = [np.array([-1.5, -1.5, 1.0]), np.array([-1.5, 1.5, 1.0])]
     goals = np.array([[1.5, 1.5, 1.0], [1.5, -1.5, 1.0]])
     a = [Agent(str(i), s, None, HALF) for i, s in enumerate(starts)]
@@ -58,6 +74,10 @@ def test_goal_assignment_finds_known_optimum():
 
 
 def test_more_vehicles_than_goals_with_scip():
+    """GIVEN three vehicles in a column (y = -1, 0, 1) and a single goal level with the
+    middle one (more vehicles than goals, which always goes to SCIP)
+    WHEN the MIQP assigns the goal (eq. 16-17 with n_g < n_q)
+    THEN exactly one vehicle is assigned, and it is the middle (nearest) one."""
     a = [Agent(str(i), np.array([-1.5, y, 1.0]), None, HALF) for i, y in enumerate((-1.0, 0.0, 1.0))]
     goals = np.array([[1.5, 0.0, 1.0]])
     res = solve_miqp(a, room=ROOM, goals=goals, safety=0.35, duration=6, options=OPT)
@@ -65,6 +85,11 @@ def test_more_vehicles_than_goals_with_scip():
 
 
 def test_bnb_and_scip_agree():
+    """GIVEN two vehicles crossing diagonally around a central pillar, so the optimum needs
+    both obstacle (eq. 13-14) and separation (eq. 15) disjunctions
+    WHEN the project's branch and bound and SCIP (an independent MIQP solver on the same
+    model) solve it, each to a 1e-4 gap
+    THEN their costs agree within rel 1e-3."""
     a = [Agent("1", np.array([-2, -0.5, 1.0]), np.array([2, 0.5, 1.0]), HALF),
          Agent("2", np.array([-2, 0.5, 1.0]), np.array([2, -0.5, 1.0]), HALF)]
     obs = [(np.array([-0.3, -0.3, 0]), np.array([0.3, 0.3, 2.5]))]
@@ -75,43 +100,59 @@ def test_bnb_and_scip_agree():
 
 
 def test_wall_is_jumped_between_samples_unless_chords_hold():
-    # GIVEN a closed wall across the room: eq. 14 at single samples lets the path "pass" it
-    # between two samples, and the sampled check is what catches that
+    """GIVEN a closed wall (0.2 m thick) across the whole room between start and goal
+    WHEN the MIQP is solved with chords="none" (eq. 14 at each sample on its own, as in
+    the paper) and with the default chords (consecutive samples on one face)
+    THEN with single samples it returns a plan that jumps the wall between two samples
+    and the sampled check reports an obstacle violation, and with chords it raises
+    PlanInfeasible, no feasible plan."""
     a = [Agent("1", np.array([-2, 0, 1.0]), np.array([2, 0, 1.0]), HALF)]
     wall = [(np.array([-0.1, -3, 0]), np.array([0.1, 3, 2.5]))]
     samples = MIQPOptions(segments=4, n_k=5, time_limit=30, chords="none")
     res = solve_miqp(a, room=ROOM, obstacles=wall, safety=0.35, duration=6, options=samples)
     chk = _check(res, wall)
     assert not chk.ok and chk.violations[0].kind == "obstacle"
-    # THEN with chords (consecutive samples on one face) the wall is proven impassable
+    # with chords (consecutive samples on one face) the wall is impassable
     with pytest.raises(PlanInfeasible, match="no feasible plan"):
         solve_miqp(a, room=ROOM, obstacles=wall, safety=0.35, duration=6, options=OPT)
 
 
 def test_chords_stop_corner_cutting():
-    # GIVEN a pillar whose corner lies across the straight line, samples far apart: single
-    # samples put one point on each side and the path between them clips the corner
+    """GIVEN a pillar whose corner lies across the straight line (-2, -1) -> (2, 1), and
+    samples far apart (2 segments, n_k = 2): single samples can put one point on each side
+    of the corner and the path between them clips it
+    WHEN the MIQP is solved with chords="none" and with the default chords
+    THEN without chords the plan fails the sampled check, and with them the same coarse
+    samples give a plan that passes it and costs more."""
     a = [Agent("1", np.array([-2, -1.0, 1.0]), np.array([2, 1.0, 1.0]), HALF)]
     pillar = [(np.array([-0.5, -0.2, 0]), np.array([1.5, 2.5, 2.5]))]
     coarse = dict(segments=2, n_k=2, time_limit=30)
     cut = solve_miqp(a, room=ROOM, obstacles=pillar, safety=0.35, duration=6,
                      options=MIQPOptions(chords="none", **coarse))
     assert not _check(cut, pillar).ok
-    # THEN with chords the same coarse samples give a clear path
+    # with chords the same coarse samples give a clear path
     res = solve_miqp(a, room=ROOM, obstacles=pillar, safety=0.35, duration=6, options=MIQPOptions(**coarse))
     assert _check(res, pillar).ok and res.cost > cut.cost
 
 
 def test_obstacle_filling_the_room_raises():
+    """GIVEN an obstacle 1 m larger than the room on every side (start and goal inside it)
+    WHEN the MIQP is solved
+    THEN it raises PlanInfeasible instead of returning a plan."""
     a = [Agent("1", np.array([-2, 0, 1.0]), np.array([2, 0, 1.0]), HALF)]
     with pytest.raises(PlanInfeasible):
         solve_miqp(a, room=ROOM, obstacles=[(ROOM[0] - 1, ROOM[1] + 1)], safety=0.35, duration=6, options=OPT)
 
 
 def test_cover_bound_agrees_with_the_joint_tree():
-    # GIVEN five vehicles crossing between two pillars, spread so that the joint tree alone
-    # proves its optimum: the decomposition (neighbourhood search, cluster-cover bound)
-    # must reach the same optimum and never bound above the joint tree's plan
+    """GIVEN five vehicles crossing the room between two pillars (fixed goals), spread so
+    that the joint tree alone proves its optimum within its 60 s limit
+    WHEN it is solved by the joint tree alone (decompose=False) and with the decomposition
+    (neighbourhood search, cluster-cover bound), both to a 1e-3 gap
+    THEN the joint tree proves its 1e-3 gap; neither result's bound exceeds the other's
+    cost (a cover bound above the joint tree's plan would be invalid); the costs agree
+    within rel 2e-3; and the decomposed plan has no obstacle violation in the sampled
+    check."""
     obs = [(np.array([-0.6, -0.9, 0]), np.array([-0.2, 0.1, 2.5])),
            (np.array([0.4, -0.1, 0]), np.array([0.8, 0.9, 2.5]))]
     a = [Agent(str(i), np.array([-2.2, y, 1.0]), np.array([2.2, y, 1.0]), HALF)
