@@ -26,11 +26,15 @@ def _agents():
 
 @pytest.mark.parametrize("node_solver", ["dual", "osqp"])
 def test_both_node_solvers_reach_the_scip_optimum(node_solver):
-    """GIVEN the pillar fixture above and its optimum proven by SCIP (an independent
-    branch and bound on the same model, gap 1e-4)
-    WHEN the one tree solves it with the dense dual active-set or the OSQP node QPs
-    THEN it proves the same optimum: cost within 1e-3, its bound within its gap, the same
-    assignment, and a plan well above the obstacle-free one (the faces were enforced)."""
+    """GIVEN the pillar fixture above (obstacle faces eq. 13-14, separation eq. 15, goal
+    assignment eq. 16-17 all needed by the optimum) and its optimum proven by SCIP (an
+    independent branch and bound on the same model, gap 1e-4, status optimal)
+    WHEN the one tree solves it with the dense dual active-set or the OSQP node QPs, with
+    the pillar and without it
+    THEN it proves the same optimum: status optimal within its 1e-4 gap, cost within rel
+    1e-3 of SCIP's, its bound not above SCIP's cost (+1e-3), the same assignment [1, 0];
+    and SCIP's plan costs over 1.2 times this solver's obstacle-free one (the faces
+    matter)."""
     scip = solve_miqp(_agents(), obstacles=PILLAR, options=MIQPOptions(gap=1e-4, backend="scip"), **KW)
     free = solve_miqp(_agents(), options=MIQPOptions(gap=1e-4, node_solver=node_solver), **KW)
     res = solve_miqp(_agents(), obstacles=PILLAR, options=MIQPOptions(gap=1e-4, node_solver=node_solver), **KW)
@@ -47,9 +51,12 @@ def test_node_solvers_agree_on_a_restricted_node():
     prioritised planning and the cover bound search in) and, of vehicle 0's most violated
     obstacle disjunction at the root, each face selected in turn
     WHEN both node solvers solve those nodes
-    THEN they return the same cost and point in the shared layout x = [t, a], the fixed
-    coordinates at their values, the selected face's rows holding, and a cost above the
-    root's (the face was violated there, so a solver ignoring it cannot pass)."""
+    THEN that disjunction is violated at the root by more than 0.05 m; on every face both
+    solvers agree on whether the node solves, and where it does they return the same cost
+    (rel 1e-4) and point (1e-3) in the shared layout x = [t, a], the fixed coordinates at
+    their values, the selected face's rows holding (1e-5), and a cost above the root's
+    (the face was violated there, so a solver ignoring it cannot pass); at least two faces
+    solve (the pillar can be passed on either side)."""
     agents = [Agent(str(i), s, GOALS[1 - i], HALF) for i, s in enumerate(STARTS)]
     desc = describe(agents, obstacles=PILLAR, options=MIQPOptions(), room=ROOM, safety=0.35, duration=6)
     fix_t = {j: 0.0 for d in range(3) for j in range(desc.tslice[1][d].start, desc.tslice[1][d].stop)}
@@ -81,9 +88,10 @@ def test_node_solvers_agree_on_an_assignment_fixed_against_the_relaxation():
     assigns each vehicle the goal beside it, and the node that fixes the crosswise
     (labelled) assignment instead, by branching changes
     WHEN both node solvers solve the root and that node
-    THEN both roots pick the same integral assignment, and on the node both return the
-    fixed assignment and the same, higher cost (a solver ignoring the fixes returns the
-    root's)."""
+    THEN both solvers index the assignment columns alike and both roots pick the same
+    integral assignment (each vehicle to the goal beside it); on the node both solve,
+    return the fixed (crosswise) assignment and the same cost (rel 1e-4), over 1.05 times
+    either root's (a solver ignoring the fixes returns the root's)."""
     desc = describe(_agents(), obstacles=PILLAR, options=MIQPOptions(), **KW)
     solvers = [DualNodes(desc), OSQPNodes(desc)]
     aidx = solvers[0].aidx
@@ -104,6 +112,6 @@ def test_node_solvers_agree_on_an_assignment_fixed_against_the_relaxation():
 def test_unknown_node_solver_is_refused():
     """GIVEN a node solver name that is neither auto, dual nor osqp
     WHEN the branch and bound is asked to use it
-    THEN it raises ValueError naming the option, before any solve."""
+    THEN it raises ValueError naming the option (node_solver)."""
     with pytest.raises(ValueError, match="node_solver"):
         solve_miqp(_agents(), obstacles=PILLAR, options=MIQPOptions(node_solver="simplex"), **KW)
