@@ -35,9 +35,10 @@ import collections
 
 import numpy as np
 
-from microswarm.rotations import quat_to_rot
 from microswarm.mocap.pose_bus import PoseBus
 from microswarm.mocap.velocity import AttitudeRateFilter, VelocityFilter
+from microswarm.rotations import quat_to_rot
+from microswarm.sightings import Sightings
 
 TRACKING_TIMEOUT = 0.1   # [s] unseen this long: tracking lost (issue: host failsafe at 100 ms)
 STALL_TIMEOUT = 0.5      # [s] without any frame from the source: an event (the per-vehicle
@@ -57,26 +58,30 @@ class MocapNode:
         self._last_event: dict[str, tuple[float, int]] = {}    # kind -> (t, stats count then)
         self._last_frame = None                                 # flight time of the last frame [s]
         self.stalled = False
-        self.last_seen = np.full(n, -np.inf)
+        # a tick more than two periods after the one before means this process was not run
+        # (a loaded or paused host); that time is not counted as the vehicles' tracking loss
+        self.sightings = Sightings(n, period=0.01)   # the caller's tick period (the supervisor's 100 Hz)
+        self.last_seen = self.sightings.last
         self.tracking_timeout = tracking_timeout
         self.frames = 0
         self.samples = 0
         self._lost = np.zeros(n, bool)
-        # a tick more than two periods after the one before means this process was not run
-        # (a loaded or paused host); that time is not counted as the vehicles' tracking loss
-        self.period = 0.01                 # [s] the caller's tick period (the supervisor's 100 Hz)
-        self.host_stalled = 0.0            # [s] summed excess of late ticks
-        self._seen_stalled = np.zeros(n)
-        self._t_prev: float | None = None
         self._raw = np.zeros((n, 3))
         self._quat = np.tile([1.0, 0.0, 0.0, 0.0], (n, 1))
+
+    @property
+    def period(self) -> float:
+        """[s] the caller's tick period, by which a late tick is told from a lost vehicle."""
+        return self.sightings.period
+
+    @period.setter
+    def period(self, value: float) -> None:
+        self.sightings.period = value
 
     def tick(self, t: float) -> None:
         """Ingest the frames that have arrived by flight time t [s] and publish.  Never raises
         for what the source hands over (module docstring); does not block."""
-        if self._t_prev is not None and t - self._t_prev > 2.0 * self.period:
-            self.host_stalled += t - self._t_prev - self.period
-        self._t_prev = t
+        self.sightings.tick(t)
         try:
             frames = self.source.ready(t)
         except Exception as exc:   # noqa: BLE001 - a source's failure must not stop the flight
@@ -92,8 +97,7 @@ class MocapNode:
                 continue
             self.filter.update(idx, ts, pos)
             self.rates.update(idx, ts, quat_to_rot(quat))
-            self.last_seen[idx] = ts
-            self._seen_stalled[idx] = self.host_stalled
+            self.sightings.saw(idx, ts)
             self._raw[idx] = pos
             self._quat[idx] = quat
             back = idx[self._lost[idx]]
@@ -113,7 +117,7 @@ class MocapNode:
         elif self.stalled and self._last_frame == t:
             self.stalled = False
             self._event(t, "resumed", "mocap frames arrive again")
-        unseen = (t - self.last_seen) - (self.host_stalled - self._seen_stalled)
+        unseen = self.sightings.unseen(t)
         newly_lost = (unseen > self.tracking_timeout) & ~self._lost & np.isfinite(self.last_seen)
         if newly_lost.any():
             idx = np.flatnonzero(newly_lost)

@@ -14,6 +14,8 @@ Markers (``-m``):
 deterministic.  Helpers shared by the test files: tests/flights.py (loopback flights and
 their tlogs), tests/tlogs.py (tlogs read with pymavlink).
 """
+import re
+
 import pytest
 
 from flights import build_flight
@@ -30,7 +32,16 @@ def pytest_configure(config):
         config.addinivalue_line("markers", f"{name}: {what} (select with -m {name}, skip with -m 'not {name}')")
 
 
+GIVEN_WHEN_THEN = re.compile(r"\bGIVEN\b.*\bWHEN\b.*\bTHEN\b", re.S)
+
+
 def pytest_collection_modifyitems(config, items):
+    """Every test is a unit test unless it says it flies; and every test's docstring says
+    GIVEN, WHEN, THEN (docs/conventions.md): a test without one is not collected."""
+    undocumented = sorted({f"{item.path.name}::{item.function.__name__}" for item in items
+                           if not GIVEN_WHEN_THEN.search(getattr(item.function, "__doc__", None) or "")})
+    if undocumented:
+        raise pytest.UsageError("tests without a GIVEN / WHEN / THEN docstring: " + ", ".join(undocumented))
     for item in items:
         if not any(item.get_closest_marker(k) for k in ("flight", "realtime")):
             item.add_marker(pytest.mark.unit)

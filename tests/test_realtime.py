@@ -138,7 +138,7 @@ def test_a_stalled_host_is_not_mocap_loss(loopback_flight):
     fly(f)
     assert len(skipped) == 15
     assert not f.events(1, "unseen by mocap"), f.events(1)
-    assert node.stalled == pytest.approx(0.15, abs=1e-6)
+    assert node.sightings.stalled == pytest.approx(0.15, abs=1e-6)
     assert f.summary["vehicles"]["1"]["state"] == "disarmed"
 
 

@@ -43,6 +43,7 @@ from microswarm.bridge.control import reference as ref_mod
 from microswarm.bridge.control.formation import formation_errors
 from microswarm.bridge.control.position import PositionController, PositionGains
 from microswarm.rotations import matrix_from_quat
+from microswarm.sightings import Sightings
 from microswarm.bridge.mavlink.boundary import GroupCodec, time_boot_ms
 from microswarm.bridge.phases import ARMED_OR_FLYING, FLYING, Phase, Trigger, transition
 from microswarm.bridge.status import Event, GroupStatus, VehicleStatus
@@ -138,13 +139,8 @@ class GroupNode:
         self.pos = np.array([s.start for s in specs], float)
         self.vel = np.zeros((n, 3))
         self.R = np.broadcast_to(np.eye(3), (n, 3, 3)).copy()
-        self.seen = np.full(n, -np.inf)               # t_sample of the latest valid pose
-        # The node's own stalls (a tick more than two periods after the one before: the host
-        # did not run it) are not mocap loss: their time, summed in `stalled`, is not counted
-        # against a vehicle's mocap (see unseen()), so a paused host raises no failsafe of its own.
-        self.stalled = 0.0                            # [s] summed excess of late ticks
-        self.seen_stalled = np.zeros(n)               # `stalled` when each vehicle's pose was seen
-        self._t_prev: float | None = None
+        self.sightings = Sightings(n, self.dt)        # latest pose of each vehicle, less this node's stalls
+        self.seen = self.sightings.last               # t_sample of the latest valid pose (the same array)
         self.pose_pub = np.full(n, np.nan)            # time.monotonic() the pose bus got that pose
         self._pose_pub = self.pose_pub.tolist()
         self.latency = collections.deque(maxlen=20000)  # pose on the bus -> setpoint handed to the link [s]
@@ -238,9 +234,8 @@ class GroupNode:
     def tick(self, t: float, commands=()) -> None:
         """One 100 Hz tick at flight time t [s]; never blocks."""
         w0 = time.perf_counter()
-        if self._t_prev is not None and t - self._t_prev > 2.0 * self.dt:
-            self.stalled += t - self._t_prev - self.dt
-        self._t_prev = self.t = t
+        self.sightings.tick(t)
+        self.t = t
         # the flight clock now, once a tick: time_boot_ms of the setpoints and the stamp of
         # every log record of this tick (the wall clock in real time, start + virtual time with --fast)
         clock = self.clock
@@ -290,8 +285,7 @@ class GroupNode:
             self.pos[idx] = p.pos[idx] + dt * p.vel[idx]      # predicted to now (latency)
             self.vel[idx] = p.vel[idx]
             self.R[idx] = matrix_from_quat(p.quat[idx])
-            self.seen[idx] = p.t_sample[idx]
-            self.seen_stalled[idx] = self.stalled
+            self.sightings.saw(idx, p.t_sample[idx])
             self.pose_pub[idx] = p.t_pub[idx]
             self._pose_pub = self.pose_pub.tolist()       # the same, as floats, for _on_sent
             self._fresh = (idx, p.t_sample[idx], p.raw[idx], p.quat[idx])
@@ -416,8 +410,8 @@ class GroupNode:
 
     def unseen(self, t: float) -> np.ndarray:
         """(n,) [s] how long each vehicle has been unseen by mocap at flight time t, less the
-        time this node itself was stalled meanwhile (-inf seen: inf)."""
-        return (t - self.seen) - (self.stalled - self.seen_stalled)
+        time this node itself was stalled meanwhile (never seen: inf)."""
+        return self.sightings.unseen(t)
 
     def _outside_room(self, p) -> np.ndarray:
         """(n,) True where a position (n, 3) is beyond the room's walls or ceiling."""

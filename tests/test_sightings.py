@@ -1,0 +1,42 @@
+"""microswarm/sightings.py: unseen time, less the host's own stalls (the rule the mocap node's
+tracking loss and the group nodes' host failsafes share)."""
+import math
+
+import numpy as np
+
+from microswarm.sightings import Sightings
+
+
+def test_unseen_time_excludes_the_hosts_stalls_but_not_real_loss():
+    """GIVEN two vehicles at a 10 ms tick, vehicle 0 seen at every tick, vehicle 1 seen once at
+    t = 0.10 s, and a host that does not run between t = 0.20 s and t = 0.50 s (one tick
+    30 periods late; its excess over one period, 0.29 s, is the stall)
+    WHEN both are asked how long they have gone unseen at t = 0.60 s
+    THEN vehicle 1 has been unseen 0.50 s of clock time less the 0.29 s stall, 0.21 s (a
+    wrong rule that ignores the stall says 0.50 s and would raise a failsafe for a pause of
+    the host; one that forgives every gap says 0); vehicle 0, seen at the tick before, 0 s;
+    a vehicle never seen is unseen for ever."""
+    s = Sightings(3, period=0.01)
+    times = [round(0.01 * k, 2) for k in range(21)] + [0.50 + 0.01 * k for k in range(11)]
+    for t in times:
+        s.tick(t)
+        s.saw(np.array([0]), t)
+        if abs(t - 0.10) < 1e-9:
+            s.saw(np.array([1]), t)
+    unseen = s.unseen(0.60)
+    assert math.isclose(s.stalled, 0.29, abs_tol=1e-9)
+    assert math.isclose(unseen[1], 0.60 - 0.10 - 0.29, abs_tol=1e-9)
+    assert math.isclose(unseen[0], 0.0, abs_tol=1e-9)
+    assert unseen[2] == math.inf
+
+
+def test_a_tick_two_periods_late_is_not_a_stall():
+    """GIVEN a 10 ms tick that once comes exactly two periods after the one before (a busy
+    host, still running)
+    WHEN the stall is summed
+    THEN nothing is forgiven: only a tick more than two periods late counts, so ordinary
+    jitter can never hide a vehicle's loss."""
+    s = Sightings(1, period=0.01)
+    for t in (0.0, 0.01, 0.03, 0.04):
+        s.tick(t)
+    assert s.stalled == 0.0
