@@ -10,12 +10,11 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import tomllib
 from pathlib import Path
 
 import numpy as np
 
-from microswarm.errors import ConfigError
+from microswarm.errors import ConfigError, read_toml
 
 GRAVITY = 9.81  # [m/s^2], the value used throughout (plant, controller, firmware)
 
@@ -133,13 +132,7 @@ class Airframe:
 
 def load_airframe(path: str | Path = DEFAULT_AIRFRAME) -> Airframe:
     """Read an airframe TOML file; raises ConfigError naming the file and the key."""
-    path = Path(path)
-    try:
-        raw = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise ConfigError(str(path), None, "airframe file not found") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(str(path), None, f"not valid TOML: {exc}") from None
+    raw = read_toml(path, "airframe")
     return airframe_from_dict(raw, str(path))
 
 

@@ -9,13 +9,12 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import tomllib
 from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
 
-from microswarm.errors import ConfigError
+from microswarm.errors import ConfigError, read_toml
 
 
 @dataclasses.dataclass(frozen=True)
@@ -181,12 +180,7 @@ def load_config(path: str | Path | None, n_sim: int | None = None) -> Config:
     raw: dict = {}
     if path is not None:
         source = str(path)
-        try:
-            raw = tomllib.loads(Path(path).read_text())
-        except FileNotFoundError:
-            raise ConfigError(source, None, "config file not found") from None
-        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-            raise ConfigError(source, None, f"not valid TOML: {exc}") from None
+        raw = read_toml(path, "config")
     values = _check_sections(raw, source)
     vehicles = _check_vehicles(raw.get("vehicles", []), values, source, n_sim)
     if "room" not in raw and not raw.get("vehicles"):

@@ -27,10 +27,9 @@ import dataclasses
 import math
 import re
 import sys
-import tomllib
 from pathlib import Path
 
-from microswarm.errors import ConfigError
+from microswarm.errors import ConfigError, read_toml
 
 DEFAULT_ONBOARD = Path(__file__).with_name("onboard.toml")
 
@@ -169,13 +168,7 @@ class Onboard:
 
 def load_onboard(path: str | Path = DEFAULT_ONBOARD) -> Onboard:
     """Read an onboard TOML file; raises ConfigError naming the file and the key."""
-    path = Path(path)
-    try:
-        raw = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise ConfigError(str(path), None, "onboard file not found") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(str(path), None, f"not valid TOML: {exc}") from None
+    raw = read_toml(path, "onboard")
     return onboard_from_dict(raw, str(path))
 
 

@@ -5,11 +5,10 @@ World ENU [m], times [s].  Every error names the file and the key (ConfigError).
 from __future__ import annotations
 
 import dataclasses
-import tomllib
 
 import numpy as np
 
-from microswarm.errors import ConfigError
+from microswarm.errors import ConfigError, read_toml
 
 from . import formations
 
@@ -81,13 +80,7 @@ def _req(file, d, key, where):
 def load_scenario(path) -> Scenario:
     """Parse and validate a scenario file; raises ConfigError(file, key, problem)."""
     file = str(path)
-    try:
-        with open(file, "rb") as f:
-            doc = tomllib.load(f)
-    except OSError as e:
-        raise ConfigError(file, None, f"cannot read: {e.strerror}") from None
-    except tomllib.TOMLDecodeError as e:
-        raise ConfigError(file, None, f"not valid TOML: {e}") from None
+    doc = read_toml(file, "scenario")
     for k in doc:
         if k not in TOP:
             raise ConfigError(file, k, "unknown key")

@@ -3,6 +3,7 @@ from pathlib import Path
 
 import pytest
 
+from microswarm.airframe import load_airframe
 from microswarm.config import SCHEMA, VEHICLE_KEYS, grid_layout, load_config
 from microswarm.errors import ConfigError
 
@@ -82,3 +83,24 @@ def test_every_config_key_is_documented_in_the_readme():
     keys = [f"{s}.{k}" for s, ks in SCHEMA.items() for k in ks] + [f"vehicles[].{k}" for k in VEHICLE_KEYS]
     missing = [k for k in keys if f"`{k}`" not in text]
     assert not missing, f"README lacks {missing}"
+
+
+@pytest.mark.parametrize("make, problem", [
+    (lambda d: d / "missing.toml", "config file not found"),
+    (lambda d: d, "is a directory, not a config file"),
+    (lambda d: (d / "latin1.toml").write_bytes(b'[flight]\nname = "caf\xe9"\n') and d / "latin1.toml", "not UTF-8 text"),
+    (lambda d: (d / "bad.toml").write_text("[flight\n") and d / "bad.toml", "not valid TOML"),
+    (lambda d: Path("/dev/zero"), "larger than 1 MiB"),
+])
+def test_every_unreadable_config_is_one_clear_error(tmp_path, make, problem):
+    """GIVEN a config path that is missing, a directory, Latin-1 text, broken TOML, or
+    /dev/zero (endless: a reader without a bound would grow until the kernel kills it)
+    WHEN it is loaded, as a config and as an airframe
+    THEN each is a ConfigError naming the file and the problem, never a traceback, and
+    the same reader serves both kinds of file."""
+    path = make(tmp_path)
+    with pytest.raises(ConfigError, match=problem) as e:
+        load_config(path)
+    assert e.value.file == str(path)
+    with pytest.raises(ConfigError, match=problem.replace("config", "airframe")):
+        load_airframe(path)
