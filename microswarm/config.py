@@ -350,3 +350,38 @@ def pattern_from_config(value, where: str = "mocap.markers") -> np.ndarray:
     if np.linalg.matrix_rank(b - b.mean(axis=0), tol=1e-3) < 2:
         raise ConfigError(None, where, "markers are collinear: the attitude about their line is unobservable")
     return b
+
+
+SAFETY_DISTANCE = 0.35      # [m] eq. 15's separation of the paper's vehicles (Fig. 12a's tightest grid)
+CEILING_CLEARANCE = 0.3     # [m] a hover this far below the ceiling at least (a vehicle's size and overshoot)
+
+
+def check_flyable(cfg: Config) -> None:
+    """Refuse a configuration that cannot fly safely, with the file and the key: no vehicle,
+    a start outside the room, two starts closer than SAFETY_DISTANCE (they would touch on
+    take-off), a hover height above the ceiling less CEILING_CLEARANCE or below the floor.
+    ``load_config`` checks each value; this checks how they fit together."""
+    source = cfg.source
+    if not cfg.vehicles:
+        raise ConfigError(source, "vehicles", "no vehicle to fly: list [[vehicles]], set layout.vehicles, "
+                          "or give --sim N")
+    lo, hi = np.asarray(cfg["room"]["min"], float), np.asarray(cfg["room"]["max"], float)
+    for k, v in enumerate(cfg.vehicles):
+        p = np.asarray(v.start, float)
+        if (p < lo).any() or (p > hi).any():
+            raise ConfigError(source, f"vehicles[{k}].start", f"vehicle {v.sysid} starts at {p.tolist()}, outside "
+                              f"the room {lo.tolist()} .. {hi.tolist()}")
+    starts = np.array([v.start for v in cfg.vehicles], float)
+    if len(starts) > 1:
+        d = np.linalg.norm(starts[:, None, :2] - starts[None, :, :2], axis=2) + np.diag(np.full(len(starts), np.inf))
+        i, j = np.unravel_index(np.argmin(d), d.shape)
+        if d[i, j] < SAFETY_DISTANCE:
+            a, b = cfg.vehicles[min(i, j)], cfg.vehicles[max(i, j)]
+            raise ConfigError(source, f"vehicles[{max(i, j)}].start",
+                              f"vehicles {a.sysid} and {b.sysid} start {d[i, j]:.2f} m apart, closer than the "
+                              f"{SAFETY_DISTANCE} m safety distance (eq. 15; layout.spacing sets the default grid)")
+    h = cfg["layout"]["hover_height"]
+    if not lo[2] < h <= hi[2] - CEILING_CLEARANCE:
+        raise ConfigError(source, "layout.hover_height", f"{h} m: the room's floor is at {lo[2]:g} m and its ceiling at "
+                          f"{hi[2]:g} m; hover at most {hi[2] - CEILING_CLEARANCE:g} m (ceiling less "
+                          f"{CEILING_CLEARANCE} m)")

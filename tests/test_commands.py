@@ -181,7 +181,10 @@ def validate(obj):
     ({"cmd": "land", "target": {"vehicles": [True]}}, "not a system id"),   # bool is an int in Python
     ({"cmd": "land", "target": {"vehicles": ["1"]}}, "not a system id"),
     ({"cmd": "land", "target": {"group": "g1", "vehicles": [1]}}, "bad target"),
-    ({"cmd": "land", "duration": -1}, "'duration' must be >= 0"),
+    ({"cmd": "land", "duration": -1}, "'duration' must be 0 or 0.01 .. 10000 s"),
+    ({"cmd": "goto", "position": [0.1, 0, 1], "duration": 1e-300}, "'duration' must be 0 or 0.01"),  # divides to inf
+    ({"cmd": "goto", "offset": [1e39, 0, 0]}, "within ±1000 m"),              # beyond float32: overflowed the pack
+    ({"cmd": "takeoff", "duration": 1e300}, "'duration' must be 0 or 0.01 .. 10000 s"),
     ({"cmd": "land", "duration": "2"}, "'duration' must be a finite number"),
     ({"cmd": "takeoff", "height": 0.0}, "above the floor"),
     ({"cmd": "takeoff", "height": 3.0}, "outside the room"),
@@ -193,7 +196,7 @@ def validate(obj):
     ({"cmd": "goto", "offset": [0, 0, 1e999]}, "3 finite numbers"),            # 1e999 parses as inf
     ({"cmd": "goto", "position": [0, 3.2, 1]}, "outside the room"),
     ({"cmd": "goto", "position": [0, 0, -0.1]}, "outside the room"),
-    ({"cmd": "goto", "position": [0, 0, 1], "duration": -0.5}, ">= 0"),
+    ({"cmd": "goto", "position": [0, 0, 1], "duration": -0.5}, "must be 0 or 0.01"),
     ({"cmd": "trajectory"}, "exactly one of 'trajectory'"),
     ({"cmd": "trajectory", "trajectory": {"breaks": [0, 1]}}, "missing field 'coeffs'"),
     ({"cmd": "trajectory", "trajectory": {"breaks": [1, 0], "coeffs": {"x": [[0]], "y": [[0]], "z": [[1]]}}},

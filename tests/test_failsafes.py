@@ -15,7 +15,8 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
-from microswarm.bridge.commands import EStop, GoTo
+from microswarm.bridge.commands import EStop, FollowTrajectory, GoTo
+from microswarm.trajectory import PiecewisePolynomial
 
 from flights import FAULT_AT, TICK, build_flight, fly, mocap_samples, statustexts
 
@@ -223,3 +224,57 @@ def test_emergency_stop_reaches_all_20_vehicles_within_100_ms(loopback_flight):
         t_ack = next(e["t"] for e in acked if e["source"] == f"vehicle {v.sysid}")
         assert sent and all(t <= t_ack + 1e-6 for t in sent)
         assert f.summary["vehicles"][str(v.sysid)]["state"] == "terminated"
+
+
+# --- commands that would fly a NaN ----------------------------------------------------------
+
+class _Unshiftable:
+    """A trajectory whose every use raises: what a node must survive, whatever the schema missed."""
+
+    t_start = t_end = 0.0
+
+    def shifted(self, dt):
+        raise OverflowError("a trajectory the node cannot place in time")
+
+
+@pytest.mark.flight
+def test_a_command_that_raises_in_the_node_is_refused_and_the_flight_goes_on(loopback_flight):
+    """GIVEN 2 vehicles hovering, and at 4.5 s a trajectory command (past the schema, as a
+    bug would let one through) whose trajectory raises when the node uses it
+    WHEN the node applies it inside its tick
+    THEN the command is refused with an event naming the error on each targeted vehicle,
+    the node goes on ticking (both vehicles keep their setpoints to the end) and both land
+    disarmed; a node that let it raise would stop the control of every vehicle it hosts."""
+    bad = FollowTrajectory(trajectory=_Unshiftable())
+    f = fly(loopback_flight(n=2, duration=8.0, actions=[(FAULT_AT, lambda t: [bad])]))
+    for sysid in (1, 2):
+        ev = f.events(sysid, "trajectory refused by the node: OverflowError")
+        assert len(ev) == 1 and ev[0]["t"] == pytest.approx(FAULT_AT, abs=TICK + 1e-6), f.events(sysid)
+        assert f.summary["vehicles"][str(sysid)]["state"] == "disarmed"
+        sp = [f.t_of(m._timestamp) for m in f.tlog(sysid, ("SET_ATTITUDE_TARGET",))]
+        assert max(sp) > FAULT_AT + 3.0                   # setpoints went on long after the command
+
+
+@pytest.mark.flight
+def test_a_reference_that_overflows_never_sends_a_nan_setpoint(loopback_flight):
+    """GIVEN 2 vehicles hovering, and at 4.5 s a trajectory for vehicle 1 (past the schema)
+    with a 1e308 coefficient: its reference overflows to inf and the controller's output to NaN
+    WHEN it is flown
+    THEN no SET_ATTITUDE_TARGET in vehicle 1's tlog (pymavlink decodes every one) carries a
+    non-finite number: from the command on it gets the host failsafe's setpoint (level,
+    thrust below hover) with one event "setpoint not finite"; vehicle 2 is untouched; the
+    firmware would reject a NaN frame, so without the guard the vehicle would get no
+    setpoint at all and fall."""
+    c = np.zeros((1, 8, 3))
+    c[0, 0, 0] = 1e308                                      # x = 1e308 tau^7
+    c[0, -1] = (0.0, 0.0, 1.0)
+    huge = PiecewisePolynomial([0.0, 2.0], c)
+    cmd = FollowTrajectory(target={"vehicles": [1]}, trajectory=huge)
+    f = fly(loopback_flight(n=2, duration=8.0, actions=[(FAULT_AT, lambda t: [cmd])]), max_time=FAULT_AT + 1.5)
+    sps = f.tlog(1, ("SET_ATTITUDE_TARGET",))
+    assert sps and all(np.isfinite([*m.q, *[m.body_roll_rate, m.body_pitch_rate, m.body_yaw_rate], m.thrust]).all()
+                       for m in sps)
+    after = [m for m in sps if f.t_of(m._timestamp) > FAULT_AT + 0.05]
+    assert after and all(abs(m.q[1]) < 1e-6 and abs(m.q[2]) < 1e-6 and m.thrust < 0.7 for m in after)
+    assert len(f.events(1, "setpoint not finite")) == 1
+    assert not f.events(2)

@@ -22,7 +22,7 @@ from microswarm.bridge.loopback.build import build_loopback, loopback_fleet
 from microswarm.bridge.daemon.scenario import SCENARIOS, Scenario
 from microswarm.bridge.daemon.supervisor import Supervisor, check_radio_capacity
 from microswarm.clock import RealClock, VirtualClock
-from microswarm.config import Config, load_config
+from microswarm.config import Config, check_flyable, load_config
 from microswarm.errors import ConfigError
 
 
@@ -60,6 +60,7 @@ def run_fly(args) -> int:
     cfg = load_config(args.config, n_sim=args.sim)
     if plan is not None:
         cfg = _vehicles_under_plan(cfg, plan, args)
+    check_flyable(cfg)
     check_radio_capacity(cfg)
     af = airframe_mod.load_airframe(cfg.airframe_path) if cfg.airframe_path else airframe_mod.load_airframe()
     clock = VirtualClock() if args.fast else RealClock()
@@ -258,6 +259,7 @@ def run_fly_hardware(args) -> int:
     cfg = load_config(args.config)
     if not cfg.vehicles:
         raise ConfigError(args.config, "vehicles", "no [[vehicles]] listed")
+    check_flyable(cfg)
     if not cfg["mocap"]["system"]:
         raise ConfigError(args.config, "mocap.system", "a hardware flight needs a mocap system (e.g. optitrack)")
     missing = [v.sysid for v in cfg.vehicles if v.udp_address is None]
@@ -334,9 +336,13 @@ def _vehicles_under_plan(cfg: Config, plan: dict, args) -> Config:
     return dataclasses.replace(cfg, vehicles=tuple(specs))
 
 
+MAX_DURATION = 7 * 24 * 3600.0   # [s] the longest flight asked for on the command line
+
+
 def _check_scenario(args) -> None:
-    if not (args.duration > 0 and math.isfinite(args.duration)):
-        raise ConfigError(None, "--duration", "must be a positive number of seconds")
+    if not (0 < args.duration <= MAX_DURATION):
+        raise ConfigError(None, "--duration", f"must be a positive number of seconds, at most {MAX_DURATION:g} "
+                          f"(a week), got {args.duration:g}")
     if args.scenario not in SCENARIOS:
         raise ConfigError(None, "--scenario", f"unknown scenario {args.scenario!r} (known: {', '.join(SCENARIOS)})")
 

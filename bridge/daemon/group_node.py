@@ -112,6 +112,7 @@ class VehicleSession:
         self.failsafe_from: Phase | None = None   # the state a host mocap failsafe interrupted
         self.blind_since: float | None = None   # flight time the host mocap failsafe began
         self.log_buf: bytearray | None = None   # this vehicle's tlog buffer (set by the node)
+        self.wild_setpoint = False       # its last controller output was not finite (failsafe setpoint sent)
 
 
 class GroupNode:
@@ -210,6 +211,15 @@ class GroupNode:
                 v.estop_until = t + ESTOP_REPEAT
                 self._event(v, "emergency stop: flight termination sent")
 
+    def _apply(self, cmd: Command) -> None:
+        """A command inside the tick: one that raises is refused (an event on each targeted
+        vehicle) and the node flies on; the schema's bounds should make this never happen."""
+        try:
+            self.command(cmd)
+        except Exception as exc:   # noqa: BLE001 - no command may stop the control of the others
+            for v in self.targets(cmd.target):
+                self._event(v, f"{cmd.kind} refused by the node: {type(exc).__name__}: {exc}")
+
     def _set_reference(self, v: VehicleSession, traj, trigger: Trigger) -> None:
         self.references.set(v.index, traj)
         v.ref_end = traj.t_end
@@ -246,7 +256,7 @@ class GroupNode:
             # the telemetry that arrived (it serves the next tick's states: 10 ms old at most)
             self._poses(t)
             for c in commands:
-                self.command(c)
+                self._apply(c)
             self._sequence(t)
             self._control(t)
             for m in self.modules.values():
@@ -424,17 +434,28 @@ class GroupNode:
         active = [v for v in self.vehicles if v.state in FLYING and v.estop_until is None]
         if not active:
             return
-        cmd = self.controller.update(self.pos, self.vel, self.R, ref, self.dt)
+        with np.errstate(all="ignore"):
+            cmd = self.controller.update(self.pos, self.vel, self.R, ref, self.dt)
         quat, rates, thrust = cmd.quat, cmd.body_rates, cmd.thrust
         blind = self.unseen(t) > MOCAP_FAILSAFE
-        if blind.any():                     # host failsafe: level at the last heading, sink slowly
+        # a NaN never leaves the host: a flying vehicle whose setpoint is not finite gets the
+        # host failsafe's setpoint (level, descending) instead, and an event
+        flying = np.zeros(len(self.vehicles), bool)
+        flying[[v.index for v in active]] = True
+        wild = flying & ~(np.isfinite(quat).all(axis=1) & np.isfinite(rates).all(axis=1) & np.isfinite(thrust))
+        for v in active:
+            if wild[v.index] and not v.wild_setpoint:
+                self._event(v, "setpoint not finite: level, descending until it is")
+            v.wild_setpoint = bool(wild[v.index])
+        override = blind | wild
+        if override.any():                  # host failsafe: level at the last heading, sink slowly
             quat, rates, thrust = quat.copy(), rates.copy(), thrust.copy()
-            yaw = np.arctan2(self.R[blind, 1, 0], self.R[blind, 0, 0])
-            quat[blind] = np.stack([np.cos(yaw / 2), 0 * yaw, 0 * yaw, np.sin(yaw / 2)], axis=1)
-            rates[blind] = 0.0
+            yaw = np.arctan2(self.R[override, 1, 0], self.R[override, 0, 0])
+            quat[override] = np.stack([np.cos(yaw / 2), 0 * yaw, 0 * yaw, np.sin(yaw / 2)], axis=1)
+            rates[override] = 0.0
             airborne = np.array([v.airborne for v in self.vehicles])
             # on the floor: idle (level, no thrust) rather than a descent it cannot make
-            thrust[blind] = np.where(airborne[blind], FAILSAFE_THRUST * self.airframe.hover_thrust_normalised, 0.0)
+            thrust[override] = np.where(airborne[override], FAILSAFE_THRUST * self.airframe.hover_thrust_normalised, 0.0)
         # every active vehicle's two frames in one call (NED/FRD at the MAVLink boundary)
         if len(active) == len(self.vehicles):      # all of them, in row order (vehicles[i].index == i)
             rows = np.arange(len(active))

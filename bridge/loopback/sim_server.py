@@ -20,12 +20,13 @@ import numpy as np
 from microswarm import airframe as airframe_mod
 from microswarm.bridge.loopback.udp_vehicles import DEFAULT_UDP_BASE, UdpVehicles
 from microswarm.clock import RealClock
-from microswarm.config import load_config
+from microswarm.config import check_flyable, load_config
 from microswarm.errors import ConfigError
 
 DEFAULT_NATNET_PORT = 1510
 TICK = 0.01                 # [s] the loop advances the fleet and serves mocap every 10 ms
 SLIP = 0.05                 # [s] further behind real time than this: the world slips (see SimWorld.run)
+MAX_DURATION = 7 * 24 * 3600.0   # [s] the longest run asked for on the command line
 REPORT_PERIOD = 5.0         # [s] between one-line progress reports
 
 
@@ -49,7 +50,14 @@ def run(args) -> int:
         raise ConfigError(None, "--vehicles", f"{args.vehicles}: must be 1..250")
     if not 1 <= args.udp_base <= 65535 - args.vehicles:
         raise ConfigError(None, "--udp-base", f"{args.udp_base}: ports PORT..PORT+N-1 must be valid")
+    if not 1 <= args.natnet_port <= 65534:
+        raise ConfigError(None, "--natnet-port", f"{args.natnet_port}: the command port CMD and the data port "
+                          "CMD + 1 must both be 1..65535")
+    if args.duration is not None and not 0 < args.duration <= MAX_DURATION:
+        raise ConfigError(None, "--duration", f"must be a positive number of seconds, at most {MAX_DURATION:g} "
+                          f"(a week), got {args.duration:g}")
     cfg = load_config(args.config, n_sim=args.vehicles)
+    check_flyable(cfg)
     af = airframe_mod.load_airframe(cfg.airframe_path) if cfg.airframe_path else airframe_mod.load_airframe()
     stop = []
     signal.signal(signal.SIGTERM, lambda *_: stop.append(1))

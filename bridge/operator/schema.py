@@ -31,6 +31,8 @@ STATUS_EVENTS = 20           # events in a status reply unless the request asks 
 START_TOLERANCE = 0.3        # [m] a trajectory must start this close to its vehicle's position
 ROOM_CHECK_RATE = 50.0       # [Hz] a trajectory is sampled this often to check it stays in the room
 SYSID_RANGE = (1, 250)
+MAX_DISTANCE = 1000.0        # [m] any coordinate or offset of a command (no room is larger)
+MIN_DURATION, MAX_DURATION = 0.01, 1e4   # [s] a move's or trajectory's duration (0 for a goto: a step)
 
 
 class CommandError(ValueError):
@@ -312,10 +314,12 @@ def _number(obj, key) -> float:
 
 
 def _duration(obj, cmd) -> None:
+    """A duration of 0 (a step, for goto) or between MIN_DURATION and MAX_DURATION [s]: a
+    shorter move is a step the controller cannot follow, and 1e-300 s divides to infinity."""
     if "duration" in obj:
         d = _number(obj, "duration")
-        if d < 0:
-            raise CommandError(f"{obj['cmd']}: 'duration' must be >= 0 s, got {d}")
+        if not (d == 0 or MIN_DURATION <= d <= MAX_DURATION):
+            raise CommandError(f"{obj['cmd']}: 'duration' must be 0 or {MIN_DURATION:g} .. {MAX_DURATION:g} s, got {d:g}")
         cmd["duration"] = d
 
 
@@ -327,10 +331,13 @@ def _count(obj, key, default) -> int:
 
 
 def _vec3(obj, key) -> list[float]:
+    """3 finite numbers [m], each within MAX_DISTANCE (no room is larger; float32 packs them)."""
     v = obj[key]
     if (not isinstance(v, list) or len(v) != 3
-            or not all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in v)):
-        raise CommandError(f"{obj['cmd']}: '{key}' must be 3 finite numbers [m], got {json.dumps(v)}")
+            or not all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+                       and abs(x) <= MAX_DISTANCE for x in v)):
+        raise CommandError(f"{obj['cmd']}: '{key}' must be 3 finite numbers within ±{MAX_DISTANCE:g} m, "
+                           f"got {json.dumps(v)}")
     return [float(x) for x in v]
 
 
@@ -343,12 +350,28 @@ def _inside(p, room, what) -> None:
 
 
 def _traj_inside(tr, room, what) -> None:
-    """Sample the trajectory at ROOM_CHECK_RATE and refuse it if it leaves the room."""
-    if room is None:
-        return
+    """Sample the trajectory at ROOM_CHECK_RATE and refuse it if any of its states is not
+    finite or beyond MAX_DISTANCE (a huge coefficient overflows to inf, then NaN), or it
+    leaves the room (when known)."""
+    if not tr.duration <= MAX_DURATION:
+        raise CommandError(f"{what} lasts {tr.duration:g} s, more than {MAX_DURATION:g} s")
+    with np.errstate(all="ignore"):
+        finite = bool(np.isfinite(tr.table).all())
+    if not finite:
+        raise CommandError(f"{what}: a coefficient is so large that its derivatives overflow")
     n = max(2, int(math.ceil(tr.duration * ROOM_CHECK_RATE)) + 1)
     ts = np.linspace(tr.t_start, tr.t_end, n)
-    pos = tr.sample(ts).pos
+    with np.errstate(all="ignore"):
+        s = tr.sample(ts)
+        states = np.concatenate([s.pos, s.vel, s.acc, s.jerk, s.snap], axis=1)
+    wild = ~np.isfinite(states).all(axis=1) | (np.abs(s.pos) > MAX_DISTANCE).any(axis=1)
+    if wild.any():
+        k = np.flatnonzero(wild)[0]
+        raise CommandError(f"{what} is not a flyable trajectory at t = {ts[k]:.2f} s (its state there is not finite "
+                           f"or beyond {MAX_DISTANCE:g} m)")
+    if room is None:
+        return
+    pos = s.pos
     bad = np.flatnonzero(((pos < room[0]) | (pos > room[1])).any(axis=1))
     if len(bad):
         k = bad[0]
