@@ -449,23 +449,26 @@ def test_an_endless_line_is_refused_and_the_client_closed(sock_path, monkeypatch
     assert p.commands == []
 
 
-def test_clients_beyond_the_bound_are_told_and_closed(sock_path, monkeypatch):
-    """GIVEN at most 2 clients and 2 connections held open
-    WHEN one more client connects (again, for up to 3 s, until the held ones are accepted)
-    THEN it gets "too many clients" and is closed."""
-    monkeypatch.setattr(server_mod, "MAX_CLIENTS", 2)
-    with Polled(sock_path):
-        held = [raw_client(sock_path) for _ in range(2)]
-        deadline = time.monotonic() + 3
-        while True:                                      # wait until both are accepted
-            extra = raw_client(sock_path)
-            r = read_line(extra)
-            extra.close()
-            if not r["ok"] or time.monotonic() > deadline:
-                break
-        assert "too many clients" in r["error"]
+def test_an_emergency_stop_gets_through_17_idle_connections(sock_path):
+    """GIVEN the server's 16 client slots (MAX_CLIENTS) and 17 connections opened one after
+    the other and held idle (the first is then the longest idle one), as a stuck script or a
+    hostile local process would hold them
+    WHEN one more client connects and sends estop
+    THEN it is answered ok and the estop reaches the nodes: a new connection is never refused,
+    the longest-idle client gives up its slot instead and is told why before it is closed;
+    the server never holds more than 16."""
+    with Polled(sock_path) as p:
+        held = []
+        for _ in range(17):
+            held.append(raw_client(sock_path))
+            time.sleep(0.01)                             # accepted in this order (the poll is 2 ms)
+        assert client.send_command(sock_path, {"cmd": "estop"}, timeout=3.0)["ok"]
+        assert p.server.clients <= server_mod.MAX_CLIENTS and p.server.evicted >= 2
+        told = read_line(held[0])
+        assert "closed: idle" in told["error"] and held[0].recv(100) == b""
         for h in held:
             h.close()
+    assert [c.kind for c in p.commands] == ["estop"]
 
 
 def test_a_flood_of_requests_is_spread_over_ticks(sock_path):

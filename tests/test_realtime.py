@@ -10,6 +10,7 @@ import json
 import os
 import pty
 import select
+import signal
 import subprocess
 import sys
 import time
@@ -403,3 +404,52 @@ def test_cpu_affinity_and_scheduling_are_applied_and_reported():
             assert got["policy"].startswith("SCHED_FIFO")       # permitted here (root)
         else:                                                   # refused or not asked: the nice value
             assert got["policy"] == "SCHED_OTHER" and got["nice"] >= nice
+
+
+@pytest.mark.realtime
+def test_sigusr1_is_an_emergency_stop_that_reaches_every_vehicle(tmp_path):
+    """GIVEN `microswarm fly --sim 3` hovering in real time (worker processes, the simulator
+    process, UDP links), its command socket answering
+    WHEN the daemon gets SIGUSR1 (what an operator sends when the socket cannot be reached)
+    THEN the flight records "emergency stop (SIGUSR1)", every vehicle acknowledges flight
+    termination and ends terminated, and the flight ends by itself (exit 1: not every vehicle
+    is disarmed).  The time from the signal's tick to each vehicle's acknowledgement is printed
+    (the figure of the note); the bound asserted, 1 s, is 10x the aim so that a loaded machine
+    cannot fail it."""
+    from pymavlink.dialects.v20 import common as mavlink
+    from microswarm.bridge.operator.client import send_command
+    from tlogs import read_tlog
+    log, sock = tmp_path / "log", tmp_path / "ctl.sock"
+    proc = subprocess.Popen([EXE, "fly", "--sim", "3", "--duration", "20", "--headless", "--log", str(log),
+                             "--socket", str(sock)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    try:
+        deadline = time.monotonic() + 90
+        while time.monotonic() < deadline:               # wait until every vehicle is in the hover
+            try:
+                st = send_command(sock, {"cmd": "status"}, timeout=1.0)["status"]
+                if st["groups"] and all(v["state"] == "flying" for g in st["groups"] for v in g["vehicles"]):
+                    break
+            except Exception:                            # noqa: BLE001 - not up yet
+                pass
+            time.sleep(0.2)
+        else:
+            pytest.fail("the vehicles never reached the hover")
+        proc.send_signal(signal.SIGUSR1)
+        out = proc.communicate(timeout=60)[0].decode(errors="replace")
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 1, out[-2000:]
+    summary = json.loads((log / "manifest.json").read_text())["summary"]
+    stop = [e for e in summary["events"] if "emergency stop (SIGUSR1)" in e["text"]]
+    assert len(stop) == 1, summary["events"]
+    t_stop = summary["clock_epoch_unix"] + stop[0]["t"]
+    reach = {}
+    for sysid in (1, 2, 3):
+        acks = [m._timestamp for m in read_tlog(log / f"vehicle-{sysid}.tlog", ("COMMAND_ACK",))
+                if m.command == mavlink.MAV_CMD_DO_FLIGHTTERMINATION and m.result == 0]
+        assert acks, f"vehicle {sysid} did not acknowledge the termination"
+        reach[sysid] = acks[0] - t_stop
+        assert summary["vehicles"][str(sysid)]["state"] == "terminated"
+    print(f"\nSIGUSR1 -> termination acknowledged: {', '.join(f'{1e3 * r:.0f} ms' for r in reach.values())}")
+    assert max(reach.values()) < 1.0, reach

@@ -100,22 +100,29 @@ def _fly(sup, args, log, medium, after=None) -> int:
     wall0 = time.monotonic()
     interrupted = False
     previous = signal.signal(signal.SIGTERM, _raise_interrupt)
+    # SIGUSR1: emergency stop of every vehicle, when the command socket cannot be reached
+    previous_usr1 = signal.signal(signal.SIGUSR1, lambda *_: sup.request_estop("SIGUSR1"))
     dashboard = None
     if not args.headless:       # the default view: the terminal dashboard, fed at 5 Hz, in its own process
         from microswarm.bridge.operator.dashboard import DashboardProcess
         dashboard = DashboardProcess()
         dashboard.__enter__()
         sup.on_status = dashboard.update
+    summary = None
     try:
         summary = _profiled(sup.run)
     except KeyboardInterrupt:
         interrupted = True
-        summary = {**sup.summary(), "interrupted": True}
+        summary = {**_summary_of(sup), "interrupted": True}
+    except Exception as exc:   # reported as it is, after the log is closed with what is known
+        summary = {**_summary_of(sup), "error": f"{type(exc).__name__}: {exc}"}
+        raise
     finally:
         if dashboard is not None:
             dashboard.final(sup.status())            # the last view is the end of the flight
             dashboard.__exit__(None, None, None)
         signal.signal(signal.SIGTERM, previous)
+        signal.signal(signal.SIGUSR1, previous_usr1)
         if after is not None:
             after(summary)
         if log is not None:
@@ -361,6 +368,15 @@ def _udp_vehicles(cfg: Config):
             continue
         return io, {s: ("127.0.0.1", int(base) + s - 1) for s in channels}
     raise ConfigError(cfg.source, "daemon.udp_base", str(error))
+
+
+def _summary_of(sup) -> dict:
+    """The supervisor's summary, or as much as can be had when the flight broke."""
+    try:
+        return sup.summary()
+    except Exception as exc:   # noqa: BLE001 - the log must still be closed
+        return {"flight_time_s": round(getattr(sup, "t", 0.0), 3), "vehicles": {}, "events": [],
+                "summary_error": f"{type(exc).__name__}: {exc}"}
 
 
 def _raise_interrupt(*_):

@@ -157,6 +157,7 @@ class GroupNode:
         for v in self.vehicles:
             self._by_module.setdefault(v.spec.radio_module, {})[v.channel] = v
         self._fresh = None                   # this tick's new mocap samples, for _mocap_frames
+        self._wild = False                   # some vehicle's last setpoint was not finite
         self._ms_now: int | None = None      # time_boot_ms and log stamp of the tick running, else None
         self._stamp: bytes | None = None
         if log is not None:
@@ -443,10 +444,12 @@ class GroupNode:
         flying = np.zeros(len(self.vehicles), bool)
         flying[[v.index for v in active]] = True
         wild = flying & ~(np.isfinite(quat).all(axis=1) & np.isfinite(rates).all(axis=1) & np.isfinite(thrust))
-        for v in active:
-            if wild[v.index] and not v.wild_setpoint:
-                self._event(v, "setpoint not finite: level, descending until it is")
-            v.wild_setpoint = bool(wild[v.index])
+        if wild.any() or self._wild:         # (the common case, all finite: no per-vehicle work)
+            for v in active:
+                if wild[v.index] and not v.wild_setpoint:
+                    self._event(v, "setpoint not finite: level, descending until it is")
+                v.wild_setpoint = bool(wild[v.index])
+            self._wild = bool(wild.any())
         override = blind | wild
         if override.any():                  # host failsafe: level at the last heading, sink slowly
             quat, rates, thrust = quat.copy(), rates.copy(), thrust.copy()

@@ -25,7 +25,7 @@ import functools
 import time
 from typing import Callable, Protocol
 
-from microswarm.bridge.commands import Command, Land
+from microswarm.bridge.commands import Command, EStop, Land
 from microswarm.bridge.daemon.group_node import GroupNode, NodeSettings
 from microswarm.bridge.daemon.radio import RadioModule, RadioTiming
 from microswarm.bridge.logs.writer import FlightLog
@@ -331,6 +331,7 @@ class Supervisor:
             self.mocap.period = mocap_period
         self._layout = {g: [v.sysid for v in vs] for g, vs in groups_of(cfg).items()}
         self.scheduling: dict | None = None    # this process's, set by whoever applied it
+        self._estop_requested: str | None = None
         self.events: list[Event] = []
         self.t = 0.0
         self._wall0 = time.monotonic()
@@ -410,8 +411,17 @@ class Supervisor:
             self.host.stop()
         return self.summary()
 
+    def request_estop(self, why: str) -> None:
+        """Emergency stop of every vehicle at the next tick (safe from a signal handler: it
+        only sets a flag).  Never refused."""
+        self._estop_requested = why
+
     def _commands_now(self, t: float) -> list[Command]:
         cmds = self.scenario.step(t, self.states()) if self.scenario is not None else []
+        if self._estop_requested is not None:
+            self.events.append(Event(t, "supervisor", f"emergency stop ({self._estop_requested}): every vehicle"))
+            self._estop_requested = None
+            cmds.append(EStop())
         if self.commands is not None:
             cmds += self.commands.poll(self)
         return cmds

@@ -239,6 +239,7 @@ def _node_main(spec: NodeSpec, commands, status, go, done, stop) -> None:
         stop.value = True
         go.set()
     signal.signal(signal.SIGTERM, _stop)
+    signal.signal(signal.SIGUSR1, signal.SIG_IGN)    # the supervisor's emergency stop, not a worker's
     try:
         sched = scheduling.apply(spec.cpus, spec.realtime, spec.nice)
         clock = _clock(spec)

@@ -20,6 +20,7 @@ import os
 import selectors
 import socket
 import stat
+import time
 from pathlib import Path
 
 import numpy as np
@@ -32,7 +33,7 @@ from microswarm.bridge.phases import Trigger, applies
 from microswarm.errors import ConfigError
 
 MAX_LINE = 1 << 20           # [bytes] longest request line (an inline trajectory can be long)
-MAX_CLIENTS = 16             # connections served at once; one more is answered with an error and closed
+MAX_CLIENTS = 16             # connections served at once; one more takes the slot of the longest idle one
 MAX_READ_PER_POLL = 256 << 10   # [bytes] read per poll over all clients: bounds the work of one tick
 MAX_REQUESTS_PER_POLL = 32   # handled per poll; the rest wait, buffered, for the next tick
 MAX_REPLY_BACKLOG = 4 << 20  # [bytes] unsent replies to one client (it stopped reading): dropped
@@ -41,10 +42,11 @@ REFUSED_WHILE_SHUTTING_DOWN = ("arm", "takeoff", "goto", "hold", "trajectory", "
 
 
 class _Client:
-    __slots__ = ("sock", "inbuf", "outbuf", "eof", "closing")
+    __slots__ = ("sock", "inbuf", "outbuf", "eof", "closing", "active")
 
     def __init__(self, sock):
         self.sock = sock
+        self.active = time.monotonic()   # last time it sent anything (or connected)
         self.inbuf = bytearray()
         self.outbuf = bytearray()
         self.eof = False             # the client has shut its side: serve the lines it sent, then close
@@ -72,6 +74,7 @@ class CommandServer:
         self.requests = 0            # answered, ok or not
         self.refused = 0
         self.internal_errors = 0     # bugs caught so that the control loop goes on
+        self.evicted = 0             # idle clients closed to make room for a new one
         self.last_internal_error: str | None = None
         self._clients: dict[int, _Client] = {}
         self._layout: dict[str, list[int]] | None = None
@@ -172,14 +175,22 @@ class CommandServer:
             sock.setblocking(False)
             c = _Client(sock)
             if len(self._clients) >= MAX_CLIENTS:
-                try:
-                    sock.send(encode({"ok": False, "error": f"too many clients (at most {MAX_CLIENTS})"}))
-                except OSError:
-                    pass
-                sock.close()
-                continue
+                self._evict_idlest()
             self._clients[sock.fileno()] = c
             self._sel.register(sock, selectors.EVENT_READ, c)
+
+    def _evict_idlest(self) -> None:
+        """Make room for a new client: the one that has sent nothing for longest is told so
+        and closed.  A new connection is never refused, so an emergency stop always gets
+        through, however many connections are held open."""
+        idlest = min(self._clients.values(), key=lambda c: (bool(c.inbuf), c.active))
+        self.evicted += 1
+        try:
+            idlest.sock.send(encode({"ok": False, "error": f"closed: idle while {MAX_CLIENTS} clients were "
+                                     "connected and another one came"}))
+        except OSError:
+            pass
+        self._drop(idlest)
 
     def _read(self, c: _Client, budget) -> None:
         while budget[0] > 0:
@@ -194,6 +205,7 @@ class CommandServer:
                 c.eof = True
                 return
             budget[0] -= len(data)
+            c.active = time.monotonic()
             c.inbuf += data
             if b"\n" not in data and len(c.inbuf) > MAX_LINE:
                 self._reply(c, {"ok": False, "error": f"request line longer than {MAX_LINE} bytes"})
