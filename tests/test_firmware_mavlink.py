@@ -274,6 +274,44 @@ def test_malformed_frames_are_counted_and_dropped():
     assert st.fleet.rx(0, bytes(range(0, 250, 3))) == 0
 
 
+def test_a_datagram_with_a_lying_header_cannot_swallow_the_next_commands():
+    """GIVEN vehicle 1 and a packet holding only a MAVLink 2 header that announces 255
+    payload bytes (what a hostile or broken sender puts in one UDP datagram)
+    WHEN it arrives, followed by six valid COMMAND_LONG packets (arm requests), each its own
+    packet as the radio and UDP deliver them
+    THEN all six are acknowledged and the broken one is counted as dropped: a packet is a
+    unit, so the parser starts each afresh.  (A parser that carried the header across packet
+    boundaries took the next 255 bytes, about four of these frames, as its payload and
+    acknowledged none of them; an emergency stop sent then would have been lost.)"""
+    st = Station()
+    lying = bytes([0xFD, 255, 0, 0, 0, 255, 190, 76, 0, 0])   # magic, len 255, flags, seq, sys, comp, msgid
+    before = st.fleet.status(0)["rx_dropped"]
+    assert st.fleet.rx(0, lying) == 0
+    acked = 0
+    for k in range(6):
+        st.arm(arm=k % 2 == 0)
+        st.step()
+        acked += sum(1 for m in st.received() if m.get_type() == "COMMAND_ACK"
+                     and m.command == mavlink.MAV_CMD_COMPONENT_ARM_DISARM)
+    assert acked == 6
+    assert st.fleet.status(0)["rx_dropped"] == before + 1
+
+
+def test_a_frame_cut_by_the_end_of_its_packet_is_dropped_not_completed_by_the_next():
+    """GIVEN a valid COMMAND_LONG split in two packets (a frame never spans two on the radio)
+    WHEN the halves arrive as two packets
+    THEN no frame is completed and both halves are dropped (counted), and the next whole frame
+    is acknowledged: a stream parser would have joined the halves into a command nobody
+    sent as one."""
+    st = Station()
+    frame = st.mav.command_long_encode(1, 1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0).pack(st.mav)
+    before = st.fleet.status(0)
+    assert st.fleet.rx(0, frame[:20]) == 0 and st.fleet.rx(0, frame[20:]) == 0
+    s = st.fleet.status(0)
+    assert s["rx_frames"] == before["rx_frames"] and s["rx_dropped"] >= before["rx_dropped"] + 1
+    assert st.arm() == 1
+
+
 def test_mocap_yaw_corrects_estimate_about_z():
     """GIVEN a vehicle at rest (gyro 0: it cannot sense yaw) and mocap saying ENU yaw 0.5 rad
     WHEN 100 ATT_POS_MOCAP frames arrive, one every 6 ticks (100 Hz)

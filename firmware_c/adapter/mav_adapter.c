@@ -280,6 +280,31 @@ int mav_adapter_rx(mav_adapter_t *self, fw_params_t *params, fw_state_t state,
     return frames;
 }
 
+static void parser_reset(mav_adapter_t *self)
+{
+    self->rx_status.parse_state = MAVLINK_PARSE_STATE_IDLE;
+    self->rx_status.packet_idx = 0;
+}
+
+int mav_adapter_rx_packet(mav_adapter_t *self, fw_params_t *params, fw_state_t state,
+                          const uint8_t *bytes, int len, mav_inbox_t *inbox)
+{
+    int frames;
+    /* a radio packet (or a datagram) is a unit: a frame never spans two, so whatever an
+     * earlier packet left half-parsed (a header announcing 255 bytes that never came) is
+     * dropped here, and cannot swallow the frames of this one */
+    if (self->rx_status.parse_state > MAVLINK_PARSE_STATE_IDLE) {
+        self->rx_dropped++;
+    }
+    parser_reset(self);
+    frames = mav_adapter_rx(self, params, state, bytes, len, inbox);
+    if (self->rx_status.parse_state > MAVLINK_PARSE_STATE_IDLE) {   /* cut by the packet's end */
+        self->rx_dropped++;
+        parser_reset(self);
+    }
+    return frames;
+}
+
 /* ---- telemetry ---- */
 
 /* accumulator decimation: fires rate_hz times per FW_RATE_HZ ticks for any rate (in

@@ -50,10 +50,14 @@ typedef struct {
 } mav_telemetry_t;
 
 void mav_adapter_init(mav_adapter_t *self, uint8_t sysid);
-/* Parse bytes; fills the inbox (which the caller clears once per tick) and queues
+/* Parse bytes of a byte stream (a UART); fills the inbox (which the caller clears once per tick) and queues
  * replies (COMMAND_ACK, PARAM_VALUE). state decides the ACK of an arm request. */
 int mav_adapter_rx(mav_adapter_t *self, fw_params_t *params, fw_state_t state,
                    const uint8_t *bytes, int len, mav_inbox_t *inbox);
+/* The same for one radio packet or datagram, parsed as a unit: the parser starts afresh,
+ * and a frame the packet's end cuts is dropped (counted in rx_dropped). */
+int mav_adapter_rx_packet(mav_adapter_t *self, fw_params_t *params, fw_state_t state,
+                          const uint8_t *bytes, int len, mav_inbox_t *inbox);
 /* Once per tick: decimated HEARTBEAT / ATTITUDE_QUATERNION / SYS_STATUS, pending params. */
 void mav_adapter_tick(mav_adapter_t *self, const fw_params_t *params, const mav_telemetry_t *tel);
 int mav_adapter_tx(mav_adapter_t *self, uint8_t *buf, int cap);

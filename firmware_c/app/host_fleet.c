@@ -64,7 +64,7 @@ void fw_fleet_step(void *fleet, int n, const float *gyro, const float *accel, fl
 int fw_rx(void *fleet, int i, const uint8_t *bytes, int len)
 {
     vehicle_t *v = at(fleet, i);
-    return (v && bytes && len > 0) ? vehicle_rx(v, bytes, len) : 0;
+    return (v && bytes && len > 0) ? vehicle_rx_packet(v, bytes, len) : 0;
 }
 
 int fw_tx(void *fleet, int i, uint8_t *buf, int cap)

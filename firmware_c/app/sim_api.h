@@ -35,7 +35,8 @@ int fw_fleet_init(void *fleet, int n, const uint8_t *sysids);
  * gyro, accel: (n, 3) row-major, body FLU, [rad/s] and specific force [m/s^2]
  * rotor_cmd:   (n, 4) out, commanded rotor speeds [rad/s] (0 when disarmed) */
 void fw_fleet_step(void *fleet, int n, const float *gyro, const float *accel, float *rotor_cmd);
-/* Bytes received by vehicle i's radio, parsed at once (MAVLink v2). Returns frames completed. */
+/* One packet received by vehicle i's radio (a UDP datagram, one delivery of the loopback air),
+ * parsed as a unit (MAVLink v2): a frame never spans two packets. Returns frames completed. */
 int fw_rx(void *fleet, int i, const uint8_t *bytes, int len);
 /* Take up to cap bytes vehicle i wants to send. Returns the number written to buf. */
 int fw_tx(void *fleet, int i, uint8_t *buf, int cap);

@@ -19,6 +19,11 @@ int vehicle_rx(vehicle_t *self, const uint8_t *bytes, int len)
     return mav_adapter_rx(&self->mav, &self->params, self->fs.state, bytes, len, &self->inbox);
 }
 
+int vehicle_rx_packet(vehicle_t *self, const uint8_t *bytes, int len)
+{
+    return mav_adapter_rx_packet(&self->mav, &self->params, self->fs.state, bytes, len, &self->inbox);
+}
+
 int vehicle_tx(vehicle_t *self, uint8_t *buf, int cap)
 {
     return mav_adapter_tx(&self->mav, buf, cap);

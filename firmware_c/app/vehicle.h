@@ -52,7 +52,8 @@ typedef struct {
 
 void vehicle_init(vehicle_t *self, uint8_t sysid);
 void vehicle_step(vehicle_t *self, const vehicle_in_t *in, vehicle_out_t *out);
-int vehicle_rx(vehicle_t *self, const uint8_t *bytes, int len);
+int vehicle_rx(vehicle_t *self, const uint8_t *bytes, int len);          /* a byte stream (UART) */
+int vehicle_rx_packet(vehicle_t *self, const uint8_t *bytes, int len);   /* one radio packet or datagram */
 int vehicle_tx(vehicle_t *self, uint8_t *buf, int cap);
 
 #endif
