@@ -53,8 +53,8 @@ def _parser() -> argparse.ArgumentParser:
                           "over UDP and NatNet as hardware is) (default: daemon.nodes of the config: process "
                           "in real time, inline with --fast)")
     fly.add_argument("--socket", type=Path, default=None, metavar="PATH",
-                     help="command socket for `microswarm ctl` (default: $XDG_RUNTIME_DIR/microswarm.sock "
-                          "or /tmp/microswarm-$UID.sock)")
+                     help="command socket for `microswarm ctl` (default: $XDG_RUNTIME_DIR/microswarm/microswarm.sock "
+                          "or /tmp/microswarm-$UID/microswarm.sock, in a directory of mode 0700)")
     fly.add_argument("--log", nargs="?", const="", default=None, metavar="DIR",
                      help="write a flight log to DIR (without DIR: a timestamped directory under ./flights/)")
     from microswarm.bridge.operator import ctl as ctl_cmd

@@ -555,14 +555,68 @@ def test_client_errors_are_typed(tmp_path):
     mute.close()
 
 
-def test_default_socket_path(monkeypatch):
+def test_default_socket_path_is_in_a_private_directory(monkeypatch):
     """GIVEN XDG_RUNTIME_DIR set to /run/user/1000, then unset
     WHEN the default socket path is asked for
-    THEN it is microswarm.sock in that directory, then /tmp/microswarm-<uid>.sock."""
+    THEN it is microswarm.sock in the directory microswarm under it, then in
+    /tmp/microswarm-<uid>/: a directory of the daemon's own (mode 0700), not a name in /tmp
+    that another user can take first."""
     monkeypatch.setenv("XDG_RUNTIME_DIR", "/run/user/1000")
-    assert client.default_socket_path() == Path("/run/user/1000/microswarm.sock")
+    assert client.default_socket_path() == Path("/run/user/1000/microswarm/microswarm.sock")
     monkeypatch.delenv("XDG_RUNTIME_DIR")
-    assert client.default_socket_path() == Path(f"/tmp/microswarm-{os.getuid()}.sock")
+    assert client.default_socket_path() == Path(f"/tmp/microswarm-{os.getuid()}/microswarm.sock")
+
+
+def test_the_daemons_directory_is_made_private_and_anything_else_is_refused(tmp_path, monkeypatch):
+    """GIVEN XDG_RUNTIME_DIR pointing at a fresh directory
+    WHEN a server starts on the default path, and then its directory is opened to others, is
+    replaced by a symbolic link to another directory, or (simulated) belongs to another uid
+    THEN the first start makes microswarm/ with mode 0700 and serves there; each of the
+    others is refused with a ConfigError naming the directory (a squatter's directory
+    would receive the operator's commands)."""
+    monkeypatch.setenv("XDG_RUNTIME_DIR", str(tmp_path))
+    d = tmp_path / "microswarm"
+    with server_mod.CommandServer() as srv:
+        assert srv.path == d / "microswarm.sock" and (d.stat().st_mode & 0o777) == 0o700
+    d.chmod(0o755)
+    with pytest.raises(ConfigError, match="mode 0755: others may enter it"):
+        server_mod.CommandServer()
+    d.chmod(0o700)
+    d.rmdir()
+    (tmp_path / "elsewhere").mkdir(mode=0o700)
+    d.symlink_to(tmp_path / "elsewhere")
+    with pytest.raises(ConfigError, match="is not a directory"):
+        server_mod.CommandServer()
+    d.unlink()
+    d.mkdir(mode=0o700)
+    monkeypatch.setattr(client.os, "getuid", lambda: os.geteuid() + 1)
+    with pytest.raises(ConfigError, match="belongs to uid"):
+        client.check_private_dir(d, create=False)
+
+
+def test_the_client_and_the_server_check_each_others_user(sock_path, monkeypatch):
+    """GIVEN a server and a client on one socket
+    WHEN the client is made to believe it runs as another user (os.getuid patched, so the
+    daemon's real uid is not its own)
+    THEN the client refuses to send the command (a daemon of another user would receive it),
+    and a server that believes the same refuses the client's connection and counts it:
+    SO_PEERCRED is read on both sides; root stays trusted."""
+    real = os.getuid()
+    with Polled(sock_path) as p:
+        assert client.send_command(sock_path, {"cmd": "ping"})["ok"]
+        monkeypatch.setattr(client.os, "getuid", lambda: real + 1)
+        if real != 0:
+            with pytest.raises(client.DaemonUnreachable, match="refusing to send it commands"):
+                client.send_command(sock_path, {"cmd": "land"})
+        else:
+            assert client.trusted_uid(0)                # root is trusted by everyone
+        monkeypatch.setattr(client, "trusted_uid", lambda uid: False)
+        monkeypatch.setattr(server_mod, "trusted_uid", lambda uid: False)
+        s = raw_client(sock_path)
+        assert "refused: uid" in read_line(s)["error"]
+        s.close()
+        assert p.server.refused_peers == 1
+    assert p.commands == []
 
 
 # --- trajectories and plans through the server ----------------------------------------------
@@ -1008,3 +1062,20 @@ def test_group_targets_use_the_supervisors_layout_not_a_status_snapshot(sock_pat
         r = client.send_command(sock_path, {"cmd": "land", "target": {"group": "g2"}})
     assert r == {"ok": True, "cmd": "land", "vehicles": [3, 4], "ignored": {"3": "armed", "4": "disarmed"}}
     assert p.commands == [Land({"group": "g2"})]
+
+
+def test_every_command_is_recorded_with_its_peer_and_result(sock_path):
+    """GIVEN a supervisor that keeps the flight's events
+    WHEN a client sends land (accepted), a goto outside the room (refused) and a status
+    (read-only)
+    THEN the events hold one line per command with the client's pid and the result, and
+    nothing for the status: the flight log's audit trail of who commanded what."""
+    sup = FakeSupervisor()
+    sup.events = []
+    with Polled(sock_path, sup):
+        assert client.send_command(sock_path, {"cmd": "land"})["ok"]
+        assert not client.send_command(sock_path, {"cmd": "goto", "position": [9, 0, 1]})["ok"]
+        assert client.send_command(sock_path, {"cmd": "status"})["ok"]
+    me = f"operator (pid {os.getpid()})"
+    assert [(e.source, e.text.split(":")[0], e.text.split(": ")[1][:7]) for e in sup.events] == [
+        (me, "land", "ok"), (me, "goto", "refused")]

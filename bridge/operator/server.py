@@ -26,10 +26,12 @@ from pathlib import Path
 import numpy as np
 
 from microswarm.bridge.commands import FollowTrajectory
-from microswarm.bridge.operator.client import default_socket_path
+from microswarm.bridge.operator.client import (check_private_dir, default_socket_path, peer_credentials, runtime_dir,
+                                               trusted_uid)
 from microswarm.bridge.operator.schema import (START_TOLERANCE, CommandError, encode, fmt_vec, parse_line,
                                                plan_command, targeted_vehicles, validate_request)
 from microswarm.bridge.phases import Trigger, applies
+from microswarm.bridge.status import Event
 from microswarm.errors import ConfigError
 
 MAX_LINE = 1 << 20           # [bytes] longest request line (an inline trajectory can be long)
@@ -42,11 +44,12 @@ REFUSED_WHILE_SHUTTING_DOWN = ("arm", "takeoff", "goto", "hold", "trajectory", "
 
 
 class _Client:
-    __slots__ = ("sock", "inbuf", "outbuf", "eof", "closing", "active")
+    __slots__ = ("sock", "inbuf", "outbuf", "eof", "closing", "active", "peer")
 
     def __init__(self, sock):
         self.sock = sock
         self.active = time.monotonic()   # last time it sent anything (or connected)
+        self.peer = "?"                   # "pid N" of the client process (SO_PEERCRED)
         self.inbuf = bytearray()
         self.outbuf = bytearray()
         self.eof = False             # the client has shut its side: serve the lines it sent, then close
@@ -67,6 +70,8 @@ class CommandServer:
     """
 
     def __init__(self, path: str | Path | None = None, room_min=None, room_max=None):
+        if path is None:
+            check_private_dir(runtime_dir(), create=True)
         self.path = Path(path) if path is not None else default_socket_path()
         self.room_min = tuple(room_min) if room_min is not None else None
         self.room_max = tuple(room_max) if room_max is not None else None
@@ -75,6 +80,7 @@ class CommandServer:
         self.refused = 0
         self.internal_errors = 0     # bugs caught so that the control loop goes on
         self.evicted = 0             # idle clients closed to make room for a new one
+        self.refused_peers = 0       # connections from another user, closed at once
         self.last_internal_error: str | None = None
         self._clients: dict[int, _Client] = {}
         self._layout: dict[str, list[int]] | None = None
@@ -89,8 +95,12 @@ class CommandServer:
             raise ConfigError(str(path), None, "socket path longer than 107 bytes (the Unix socket limit); "
                               "use a shorter --socket path")
         if path.exists() or path.is_symlink():
-            if not stat.S_ISSOCK(path.lstat().st_mode):
+            st = path.lstat()
+            if not stat.S_ISSOCK(st.st_mode):
                 raise ConfigError(str(path), None, "exists and is not a socket; use another --socket path")
+            if st.st_uid != os.getuid():
+                raise ConfigError(str(path), None, f"a socket of uid {st.st_uid}, not yours: refused (another user "
+                                  "would receive your commands); use another --socket path")
             probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
             probe.settimeout(0.2)
             try:
@@ -173,7 +183,20 @@ class CommandServer:
             except OSError:
                 return
             sock.setblocking(False)
+            try:
+                pid, uid, _ = peer_credentials(sock)
+            except OSError:
+                pid, uid = -1, -1
+            if not trusted_uid(uid):
+                self.refused_peers += 1
+                try:
+                    sock.send(encode({"ok": False, "error": f"refused: uid {uid} is not the daemon's user"}))
+                except OSError:
+                    pass
+                sock.close()
+                continue
             c = _Client(sock)
+            c.peer = f"pid {pid}"
             if len(self._clients) >= MAX_CLIENTS:
                 self._evict_idlest()
             self._clients[sock.fileno()] = c
@@ -228,13 +251,16 @@ class CommandServer:
             if not line:
                 continue
             budget[1] -= 1
-            reply = self._handle(line, supervisor, commands)
+            reply = self._handle(line, supervisor, commands, c.peer)
             self._reply(c, reply)
 
-    def _handle(self, line: bytes, supervisor, commands: list) -> dict:
-        """One request line -> its reply; a node command is appended to commands."""
+    def _handle(self, line: bytes, supervisor, commands: list, peer: str = "?") -> dict:
+        """One request line -> its reply; a node command is appended to commands.  Every
+        request but the read-only ones (status, ping) goes into the flight's events with its
+        peer and its result: the audit trail of who commanded what (the manifest's summary)."""
         self.requests += 1
         rid = None
+        obj = None
         try:
             obj = parse_line(line)
             rid = obj.get("id") if isinstance(obj.get("id"), (str, int, float)) else None
@@ -248,7 +274,19 @@ class CommandServer:
             reply = {"ok": False, "error": f"internal error in the daemon: {self.last_internal_error}"}
         if rid is not None:
             reply["id"] = rid
+        kind = obj.get("cmd") if isinstance(obj, dict) else None
+        if kind not in ("status", "ping"):
+            self._audit(supervisor, peer, kind, reply)
         return reply
+
+    @staticmethod
+    def _audit(supervisor, peer: str, kind, reply: dict) -> None:
+        events = getattr(supervisor, "events", None)
+        if not isinstance(events, list):
+            return
+        what = kind if isinstance(kind, str) and len(kind) <= 32 else "request"
+        result = "ok" if reply.get("ok") else f"refused: {str(reply.get('error'))[:160]}"
+        events.append(Event(float(getattr(supervisor, "t", 0.0) or 0.0), f"operator ({peer})", f"{what}: {result}"))
 
     def _execute(self, obj: dict, supervisor, commands: list) -> dict:
         states = dict(supervisor.states())
