@@ -188,6 +188,26 @@ def _check_physics(af: Airframe, source: str) -> None:
         raise ConfigError(source, "rotor_speed_min.value", "must be in [0, rotor_speed_max)")
     if af.max_thrust <= af.mass * GRAVITY:
         raise ConfigError(source, "rotor_speed_max.value", "maximum thrust does not lift the mass")
+    if any(abs(s) != 1.0 for s in af.spin) or sum(af.spin) != 0.0:
+        raise ConfigError(source, "spin.value", f"{list(af.spin)}: each rotor spins +1 or -1 and two each "
+                          "way, or no yaw moment can be made without a net one (eq. 2)")
+    if np.linalg.cond(af.allocation_matrix / np.abs(af.allocation_matrix).max(axis=1, keepdims=True)) > 1e6:
+        raise ConfigError(source, "spin.value", f"{list(af.spin)}: the allocation matrix of eq. 2 is singular "
+                          "for these spins (thrust and the three moments cannot be set apart)")
+
+
+def check_against_firmware(af: Airframe, built: dict[str, float]) -> None:
+    """Refuse an airframe whose numbers differ from the ones the firmware was built with
+    (``built``: the firmware's read-only AF_* parameters): the onboard mixer would invert a
+    different eq. 2 than the plant flies.  Float32 rounding is allowed for."""
+    mine = {"AF_MASS": ("mass", af.mass), "AF_K_F": ("k_f", af.k_f), "AF_K_M": ("k_m", af.k_m),
+            "AF_ARM_LEN": ("arm_length", af.arm_length), "AF_W_MIN": ("rotor_speed_min", af.rotor_speed_min),
+            "AF_W_MAX": ("rotor_speed_max", af.rotor_speed_max)}
+    for name, (key, value) in mine.items():
+        if name in built and not math.isclose(value, built[name], rel_tol=1e-6):
+            raise ConfigError(af.source, f"{key}.value", f"{value:g} differs from the firmware build ({built[name]:g}, "
+                              f"from {DEFAULT_AIRFRAME.name}): the onboard mixer would not match; rebuild the "
+                              "firmware from this airframe or fly the built one")
 
 
 def _c_float(v: float) -> str:

@@ -104,3 +104,47 @@ def test_every_unreadable_config_is_one_clear_error(tmp_path, make, problem):
     assert e.value.file == str(path)
     with pytest.raises(ConfigError, match=problem.replace("config", "airframe")):
         load_airframe(path)
+
+
+def _airframe_variant(tmp_path, old: str, new: str) -> Path:
+    from microswarm.airframe import DEFAULT_AIRFRAME
+    text = DEFAULT_AIRFRAME.read_text()
+    assert old in text
+    path = tmp_path / "variant.toml"
+    path.write_text(text.replace(old, new, 1))
+    return path
+
+
+@pytest.mark.parametrize("spin, why", [
+    ("[1.0, 1.0, 1.0, 1.0]", "two each way"),              # no yaw moment without a net one
+    ("[1.0, 1.0, -1.0, -1.0]", "allocation matrix of eq. 2 is singular"),   # yaw row in the span of the others
+])
+def test_rotor_spins_that_make_eq_2_singular_are_refused(tmp_path, spin, why):
+    """GIVEN the built-in airframe with its spins changed to all alike, or to two adjacent
+    pairs (for the plus frame the yaw row of eq. 2 is then a combination of the roll and
+    pitch rows: the matrix has rank 3, although every spin is +1 or -1 and they sum to 0)
+    WHEN it is loaded
+    THEN it is a ConfigError naming spin.value, not a mixer built from a singular matrix."""
+    path = _airframe_variant(tmp_path, "value = [1.0, -1.0, 1.0, -1.0]", f"value = {spin}")
+    with pytest.raises(ConfigError, match=why) as e:
+        load_airframe(path)
+    assert e.value.key == "spin.value"
+
+
+def test_an_airframe_the_firmware_was_not_built_from_is_refused_for_loopback(tmp_path, capsys):
+    """GIVEN a config naming an airframe file identical to the built-in one but for k_F
+    (1.5e-7 instead of 1.23e-7: 22 % more thrust per rotor speed)
+    WHEN `fly --sim 1 --fast` is asked to fly it
+    THEN it exits 2 with one line naming the airframe file and k_f: the loopback firmware's
+    mixer was generated from the built-in airframe, so the plant and the mixer would
+    disagree; the built-in airframe itself passes the same check."""
+    from microswarm.airframe import load_airframe as load
+    from microswarm.bridge.loopback.firmware import check_airframe
+    from microswarm.cli import main
+    af_path = _airframe_variant(tmp_path, "value = 1.23e-7", "value = 1.5e-7")
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(f'[airframe]\nfile = "{af_path}"\n')
+    assert main(["fly", str(cfg), "--sim", "1", "--fast", "--headless", "--duration", "1"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and str(af_path) in err[0] and "k_f.value" in err[0] and "firmware build" in err[0]
+    check_airframe(load())

@@ -19,6 +19,7 @@ from microswarm import airframe as airframe_mod
 from microswarm.bridge.control.position import PositionGains
 from microswarm.bridge.logs.writer import FlightLog, default_log_dir
 from microswarm.bridge.loopback.build import build_loopback, loopback_fleet
+from microswarm.bridge.loopback.firmware import check_airframe
 from microswarm.bridge.daemon.scenario import SCENARIOS, Scenario
 from microswarm.bridge.daemon.supervisor import Supervisor, check_radio_capacity
 from microswarm.clock import RealClock, VirtualClock
@@ -63,6 +64,7 @@ def run_fly(args) -> int:
     check_flyable(cfg)
     check_radio_capacity(cfg)
     af = airframe_mod.load_airframe(cfg.airframe_path) if cfg.airframe_path else airframe_mod.load_airframe()
+    check_airframe(af)                      # the loopback firmware's mixer is built from one airframe
     clock = VirtualClock() if args.fast else RealClock()
     server = _command_server(args, cfg)
     log = open_log(args.log, cfg, af)

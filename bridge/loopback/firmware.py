@@ -200,3 +200,14 @@ class _Core:
 def core() -> _Core:
     """The core step functions of the built library (raises FirmwareNotBuilt if missing)."""
     return _Core()
+
+
+def built_airframe() -> dict[str, float]:
+    """The airframe numbers the host firmware was built with (its read-only AF_* parameters)."""
+    return {p["name"]: p["default"] for p in core().param_table() if p["name"].startswith("AF_")}
+
+
+def check_airframe(af) -> None:
+    """Refuse (ConfigError) an airframe the loopback firmware's mixer was not built from."""
+    from microswarm.airframe import check_against_firmware
+    check_against_firmware(af, built_airframe())

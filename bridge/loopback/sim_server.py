@@ -18,6 +18,7 @@ import time
 import numpy as np
 
 from microswarm import airframe as airframe_mod
+from microswarm.bridge.loopback.firmware import check_airframe
 from microswarm.bridge.loopback.udp_vehicles import DEFAULT_UDP_BASE, UdpVehicles
 from microswarm.clock import RealClock
 from microswarm.config import check_flyable, load_config
@@ -59,6 +60,7 @@ def run(args) -> int:
     cfg = load_config(args.config, n_sim=args.vehicles)
     check_flyable(cfg)
     af = airframe_mod.load_airframe(cfg.airframe_path) if cfg.airframe_path else airframe_mod.load_airframe()
+    check_airframe(af)
     stop = []
     signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
     try:
