@@ -4,6 +4,8 @@
 #   make cm3     Cortex-M3 product image (64 KiB flash / 20 KiB RAM) and the qemu bench image
 #   make bench   build/host/bench_host (for callgrind, tools/bench/firmware_cost.py)
 #   make layers  fails when a layer includes what it must not (README "Layers")
+#   make fuzz    libFuzzer (clang) over the receive path for FUZZ_SECONDS (default 600);
+#                make test runs fuzz-smoke: the same for FUZZ_SMOKE_SECONDS (30) from the seeds
 #   make readme  regenerates README's parameter table from microswarm/onboard.toml
 #                (make test runs readme-check: fails when it is stale)
 # Everything generated goes to build/ (generated headers to build/gen/).
@@ -32,7 +34,7 @@ HOST_SRC := app/host_fleet.c app/host_core_api.c
 GEN := $(G)/airframe_gen.h $(G)/onboard_gen.h $(B)/mavlink/common/mavlink.h
 HDRS := $(wildcard core/*.h adapter/*.h app/*.h) $(GEN)
 
-.PHONY: all host test cm3 bench gen layers readme readme-check clean
+.PHONY: all host test cm3 bench gen layers readme readme-check fuzz fuzz-smoke fuzz-coverage clean
 all: host test cm3 bench
 
 gen: $(GEN)
@@ -83,12 +85,38 @@ $(B)/host/bench_host: $(VEHICLE_SRC) $(BENCH_SRC) bench/bench_host.c $(HDRS) $(B
 SAN := -O1 -g -fsanitize=address,undefined -fno-sanitize-recover=all -fno-omit-frame-pointer
 TESTS := test_math test_mixer test_failsafe test_params test_mavlink
 
-test: layers readme-check $(addprefix $(B)/test/,$(TESTS))
+test: layers readme-check fuzz-smoke $(addprefix $(B)/test/,$(TESTS))
 	@set -e; for t in $(addprefix $(B)/test/,$(TESTS)); do echo "== $$t"; $$t; done
 
 $(B)/test/%: tests/%.c tests/unit.h $(VEHICLE_SRC) $(HDRS)
 	@mkdir -p $(B)/test
 	$(CC) $(WARN) $(SAN) $(APP_INC) -Itests -o $@ $< $(VEHICLE_SRC) -lm
+
+# ---- fuzzing (clang's libFuzzer, ASan, UBSan) ----
+FUZZ_CC ?= clang
+FUZZ_FLAGS := -std=c99 -Wall -Wextra -Werror -g -O1 -fsanitize=fuzzer,address,undefined -fno-sanitize-recover=all
+FUZZ_SECONDS ?= 600
+FUZZ_SMOKE_SECONDS ?= 30
+
+$(B)/fuzz/fuzz_rx: fuzz/fuzz_rx.c $(VEHICLE_SRC) $(HDRS)
+	@mkdir -p $(B)/fuzz/found
+	$(FUZZ_CC) $(FUZZ_FLAGS) $(APP_INC) -o $@ fuzz/fuzz_rx.c $(VEHICLE_SRC) -lm
+
+# new inputs go to build/fuzz/found; the committed seeds (fuzz/corpus, tools/fuzz_seeds.py) are read only
+fuzz-smoke: $(B)/fuzz/fuzz_rx
+	$< -max_total_time=$(FUZZ_SMOKE_SECONDS) -print_final_stats=1 -artifact_prefix=$(B)/fuzz/ $(B)/fuzz/found fuzz/corpus
+
+fuzz: $(B)/fuzz/fuzz_rx
+	$< -max_total_time=$(FUZZ_SECONDS) -print_final_stats=1 -artifact_prefix=$(B)/fuzz/ $(B)/fuzz/found fuzz/corpus
+
+# region coverage of the receive path by the corpus found so far (llvm-cov, clang's)
+fuzz-coverage: $(B)/fuzz/fuzz_rx
+	@mkdir -p $(B)/fuzzcov
+	$(FUZZ_CC) -std=c99 -g -O0 -fsanitize=fuzzer -fprofile-instr-generate -fcoverage-mapping $(APP_INC) \
+	  -o $(B)/fuzzcov/fuzz_rx fuzz/fuzz_rx.c $(VEHICLE_SRC) -lm
+	LLVM_PROFILE_FILE=$(B)/fuzzcov/rx.profraw $(B)/fuzzcov/fuzz_rx -runs=0 $(B)/fuzz/found fuzz/corpus >/dev/null 2>&1
+	llvm-profdata merge -o $(B)/fuzzcov/rx.profdata $(B)/fuzzcov/rx.profraw
+	llvm-cov report $(B)/fuzzcov/fuzz_rx -instr-profile=$(B)/fuzzcov/rx.profdata adapter/mav_adapter.c app/vehicle.c
 
 # ---- Cortex-M3 ----
 ARM_FLAGS := -mcpu=cortex-m3 -mthumb -Os -ffunction-sections -fdata-sections $(WARN) $(APP_INC) $(CM3_INC)
