@@ -230,3 +230,20 @@ def test_user_errors_exit_2_with_one_clear_line(tmp_path, case):
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and expect in lines[0], r.stderr
     assert "Traceback" not in r.stderr
+
+
+@pytest.mark.flight
+def test_a_flight_log_is_never_written_over(tmp_path, capsys):
+    """GIVEN a finished 1-vehicle flight logged to a directory
+    WHEN a second flight is asked to log into the same directory
+    THEN it exits 2 with one line naming the directory and what it holds, and the first
+    flight's tlog is byte for byte as it was (before, its tlogs were truncated, silently:
+    586 kB of a flight became 175 kB of the next)."""
+    log = tmp_path / "f"
+    assert main(["fly", "--sim", "1", "--duration", "1", "--headless", "--fast", "--log", str(log)]) == 0
+    before = (log / "vehicle-1.tlog").read_bytes()
+    capsys.readouterr()
+    assert main(["fly", "--sim", "1", "--duration", "1", "--headless", "--fast", "--log", str(log)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and str(log) in err[0] and "already holds a flight log" in err[0]
+    assert (log / "vehicle-1.tlog").read_bytes() == before and len(before) > 10_000

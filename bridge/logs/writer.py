@@ -50,9 +50,19 @@ class FlightLog:
             raise ConfigError(None, "--log", f"cannot create {self.dir}: {exc.strerror}") from None
         self.manifest = None
         if manifest is not None:
+            # a flight log is never written over: its tlogs would be truncated, silently
+            old = sorted(p.name for p in self.dir.iterdir() if p.name == "manifest.json" or
+                         (p.name.startswith("vehicle-") and p.name.endswith(".tlog")))
+            if old:
+                raise ConfigError(str(self.dir), "--log", f"already holds a flight log ({', '.join(old[:3])}"
+                                  f"{', ...' if len(old) > 3 else ''}); give a new directory")
             self.manifest = {"format": LOG_FORMAT, "software": f"microswarm {__version__}",
                              "started_at": _dt.datetime.now(_dt.timezone.utc).isoformat(), **manifest}
-            self._write_manifest()
+            try:
+                self._write_manifest()
+            except OSError as exc:
+                raise ConfigError(str(self.dir), "--log", f"cannot write the flight log there: "
+                                  f"{exc.strerror or exc}") from None
         flags = os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_APPEND
         self._fd = {s: os.open(self.dir / f"vehicle-{s}.tlog", flags, 0o644) for s in sysids}
         self._buf = {s: bytearray() for s in sysids}
