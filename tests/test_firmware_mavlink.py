@@ -436,3 +436,54 @@ def test_missing_library_raises_a_clear_error(monkeypatch, tmp_path):
     monkeypatch.setattr(fw._library, "_lib", None)
     with pytest.raises(fw.FirmwareNotBuilt, match="make setup"):
         fw.FirmwareFleet([1])
+
+
+def _signed(key: bytes, timestamp: int, **kw) -> mavlink.MAVLink:
+    mav = mavlink.MAVLink(None, **kw)
+    mav.signing.secret_key = key
+    mav.signing.sign_outgoing = True
+    mav.signing.link_id = 0
+    mav.signing.timestamp = timestamp
+    return mav
+
+
+def test_a_signed_vehicle_refuses_unsigned_and_replayed_commands_and_signs_its_replies():
+    """GIVEN vehicle 1 with a MAVLink 2 signing key, a base station signing with the same key
+    (pymavlink's signing), a spoofer on the link without the key, and a recording of the
+    base station's signed flight termination
+    WHEN the spoofer sends an unsigned arm, the station a signed arm, the station its signed
+    termination, then the vehicle is rebooted and the recorded termination is replayed
+    THEN the unsigned arm is refused (no acknowledgement, one bad signature counted), the
+    signed one is acknowledged with a frame signed by the vehicle (pymavlink verifies it with
+    the key), the termination terminates, and its replay after the reboot is refused and
+    counted (the vehicle kept its timestamps): an attacker who can reach the link can
+    neither command the vehicle nor repeat what it heard."""
+    from microswarm.signing import timestamp_now
+    key = bytes(range(32))
+    ts = timestamp_now()
+    st = Station()
+    st.fleet.set_signing_key(key, ts)
+    st.rx.signing.secret_key = key                        # the station's receiver verifies
+    spoofer = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+    arm = spoofer.command_long_encode(1, 1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
+    assert st.fleet.rx(0, arm.pack(spoofer)) == 0
+    st.step(3)
+    assert not [m for m in st.received() if m.get_type() == "COMMAND_ACK"]
+    assert st.fleet.status(0)["rx_bad_signature"] == 1 and st.state() == "disarmed"
+    station = _signed(key, ts + 10, srcSystem=255, srcComponent=190)
+    assert st.fleet.rx(0, station.command_long_encode(1, 1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM,
+                                                      0, 1, 0, 0, 0, 0, 0, 0).pack(station)) == 1
+    st.step(3)
+    acks = [m for m in st.received() if m.get_type() == "COMMAND_ACK"]
+    assert len(acks) == 1 and acks[0].result == mavlink.MAV_RESULT_ACCEPTED
+    assert acks[0].get_signed() and st.state() == "armed"
+    term = station.command_long_encode(1, 1, mavlink.MAV_CMD_DO_FLIGHTTERMINATION, 0, 1, 0, 0, 0, 0, 0, 0).pack(station)
+    assert st.fleet.rx(0, term) == 1
+    st.step(3)
+    assert st.state() == "terminated"
+    st.fleet.reset(0)                                     # a reboot: counters start over, keys do not
+    st.step(3)
+    assert st.state() == "disarmed" and st.fleet.status(0)["rx_bad_signature"] == 0
+    assert st.fleet.rx(0, term) == 0                      # the recording, replayed
+    st.step(3)
+    assert st.state() == "disarmed" and st.fleet.status(0)["rx_bad_signature"] == 1

@@ -119,9 +119,19 @@ class FirmwareFleet:
         return out
 
     def reset(self, i: int) -> None:
-        """Re-initialise vehicle i (clears a latched termination), keeping its system id."""
+        """Re-initialise vehicle i (clears a latched termination), keeping its system id and
+        its signing key and timestamp."""
         self._check(i)
         self._lib.fw_reset(self._p, i)
+
+    def set_signing_key(self, key: bytes, timestamp: int, vehicles=None) -> None:
+        """MAVLink 2 signing for ``vehicles`` (default every one): the 32-byte ``key`` and the
+        timestamp to start from (units of 10 us since 2015-01-01, microswarm.signing)."""
+        if len(key) != 32:
+            raise ValueError("a MAVLink signing key is 32 bytes")
+        for i in range(self.n) if vehicles is None else vehicles:
+            self._check(i)
+            self._lib.fw_set_signing_key(self._p, i, bytes(key), int(timestamp))
 
 
 class _Core:

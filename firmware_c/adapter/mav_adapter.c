@@ -267,17 +267,38 @@ int mav_adapter_rx(mav_adapter_t *self, fw_params_t *params, fw_state_t state,
         if (r == MAVLINK_FRAMING_INCOMPLETE) {
             continue;
         }
-        if (r == MAVLINK_FRAMING_OK && !(msg.incompat_flags & MAVLINK_IFLAG_SIGNED)
+        /* without a key a signed frame cannot be checked: dropped; with one, the parser has
+         * checked the signature and the sender's timestamp (a replay is older) */
+        if (r == MAVLINK_FRAMING_OK && (self->signing_on || !(msg.incompat_flags & MAVLINK_IFLAG_SIGNED))
             && dispatch(self, &msg, params, state, inbox)) {
             self->rx_frames++;
             frames++;
         } else if (r == MAVLINK_FRAMING_BAD_CRC && mavlink_get_msg_entry(msg.msgid) != 0) {
             self->rx_bad_crc++;
+        } else if (r == MAVLINK_FRAMING_BAD_SIGNATURE) {
+            self->rx_bad_signature++;
         } else {
             self->rx_dropped++;
         }
     }
     return frames;
+}
+
+void mav_adapter_set_key(mav_adapter_t *self, const uint8_t key[32], uint64_t timestamp)
+{
+    memcpy(self->signing.secret_key, key, 32);
+    self->signing.link_id = 0;
+    self->signing.flags = MAVLINK_SIGNING_FLAG_SIGN_OUTGOING;
+    if (timestamp > self->signing.timestamp) {
+        self->signing.timestamp = timestamp;
+    }
+    self->signing.accept_unsigned_callback = 0;    /* nothing unsigned is accepted */
+    memset(&self->signing_streams, 0, sizeof self->signing_streams);
+    self->rx_status.signing = &self->signing;
+    self->rx_status.signing_streams = &self->signing_streams;
+    self->tx_status.signing = &self->signing;
+    self->tx_status.signing_streams = &self->signing_streams;
+    self->signing_on = 1;
 }
 
 static void parser_reset(mav_adapter_t *self)

@@ -37,6 +37,10 @@ typedef struct {
     int hb_state;                              /* state in the last HEARTBEAT sent, -1 none */
     float thrust_norm;           /* kept for setpoints that ignore thrust */
     uint32_t rx_frames, rx_bad_crc, rx_dropped;
+    uint32_t rx_bad_signature;   /* unsigned, badly signed or replayed frames refused (key set) */
+    int signing_on;              /* a key is set: sign every frame out, accept only signed frames in */
+    mavlink_signing_t signing;   /* MAVLink 2 signing: the key, the link id, our timestamp */
+    mavlink_signing_streams_t signing_streams;   /* last timestamp seen per sender (replays) */
     uint32_t setpoints_accepted, setpoints_rejected, tx_overflow;
 } mav_adapter_t;
 
@@ -61,6 +65,12 @@ int mav_adapter_rx_packet(mav_adapter_t *self, fw_params_t *params, fw_state_t s
 /* Once per tick: decimated HEARTBEAT / ATTITUDE_QUATERNION / SYS_STATUS, pending params. */
 void mav_adapter_tick(mav_adapter_t *self, const fw_params_t *params, const mav_telemetry_t *tel);
 int mav_adapter_tx(mav_adapter_t *self, uint8_t *buf, int cap);
+/* Set the MAVLink 2 signing key (32 bytes) and the timestamp to start from (units of 10 us
+ * since 2015-01-01, at least the last one used: the library refuses a timestamp that goes
+ * back); from then on every frame sent is signed and only frames signed with this key, and
+ * newer than the sender's last, are accepted.  The key is kept across mav_adapter_init only
+ * by the caller. */
+void mav_adapter_set_key(mav_adapter_t *self, const uint8_t key[32], uint64_t timestamp);
 
 /* frame conversions, exposed for tests */
 quat_t mav_q_ned_to_enu(quat_t q_ned_frd);

@@ -99,6 +99,7 @@ void fw_status(const void *fleet, int i, fw_status_t *out)
     out->setpoints_rejected = v->mav.setpoints_rejected;
     out->tx_overflow = v->mav.tx_overflow;
     out->ticks = v->ticks;
+    out->rx_bad_signature = v->mav.rx_bad_signature;
 }
 
 void fw_reset(void *fleet, int i)
@@ -106,6 +107,21 @@ void fw_reset(void *fleet, int i)
     fleet_t *f = (fleet_t *)fleet;
     vehicle_t *v = at(fleet, i);
     if (v) {
+        int on = v->mav.signing_on;
+        mavlink_signing_t keep = v->mav.signing;
+        mavlink_signing_streams_t seen = v->mav.signing_streams;
         vehicle_init(v, f->sysid[i]);
+        if (on) {                          /* what a real vehicle keeps in flash across a reboot */
+            mav_adapter_set_key(&v->mav, keep.secret_key, keep.timestamp);
+            v->mav.signing_streams = seen;
+        }
+    }
+}
+
+void fw_set_signing_key(void *fleet, int i, const uint8_t *key, uint64_t timestamp)
+{
+    vehicle_t *v = at(fleet, i);
+    if (v && key) {
+        mav_adapter_set_key(&v->mav, key, timestamp);
     }
 }

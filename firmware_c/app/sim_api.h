@@ -26,6 +26,7 @@ typedef struct {
     uint32_t setpoints_rejected; /* NaN/inf fields, non-unit quaternion, thrust outside [0, 1] */
     uint32_t tx_overflow;       /* outgoing bytes dropped because the tx buffer was full */
     uint32_t ticks;             /* 600 Hz ticks since init */
+    uint32_t rx_bad_signature;  /* with a signing key: unsigned, badly signed or replayed frames refused */
 } fw_status_t;
 
 size_t fw_fleet_size(int n);
@@ -41,7 +42,11 @@ int fw_rx(void *fleet, int i, const uint8_t *bytes, int len);
 /* Take up to cap bytes vehicle i wants to send. Returns the number written to buf. */
 int fw_tx(void *fleet, int i, uint8_t *buf, int cap);
 void fw_status(const void *fleet, int i, fw_status_t *out);
-/* Re-initialise vehicle i (clears a latched termination), keeping its system id. */
+/* Re-initialise vehicle i (clears a latched termination), keeping its system id and its
+ * signing key and timestamp (a reboot must not let a recorded frame be replayed). */
 void fw_reset(void *fleet, int i);
+/* MAVLink 2 signing for vehicle i: the 32-byte key and the timestamp to start from (10 us
+ * since 2015-01-01); from then on it signs every frame and accepts only signed ones. */
+void fw_set_signing_key(void *fleet, int i, const uint8_t *key, uint64_t timestamp);
 
 #endif
