@@ -35,6 +35,11 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "min": Key("vec3", [-3.0, -3.0, 0.0], "room corner with the smallest coordinates, world ENU [m]"),
         "max": Key("vec3", [3.0, 3.0, 2.5], "room corner with the largest coordinates, world ENU [m]"),
     },
+    "signing": {
+        "key_file": Key("str", "", "MAVLink 2 signing: a file of 64 hex digits (32 bytes), mode 0600, relative to "
+                    "this config; every frame to and from the vehicles is signed and unsigned ones dropped "
+                    "(empty: no signing)"),
+    },
     "airframe": {
         "file": Key("str", "", "airframe TOML file, relative to this config; empty: the built-in 75 g micro quadrotor"),
     },
@@ -162,6 +167,20 @@ class Config:
             return None
         p = Path(f)
         return p if p.is_absolute() or self.source == "<built-in>" else Path(self.source).parent / p
+
+    @property
+    def signing_key_path(self) -> Path | None:
+        f = self.values["signing"]["key_file"]
+        if not f:
+            return None
+        p = Path(f)
+        return p if p.is_absolute() or self.source == "<built-in>" else Path(self.source).parent / p
+
+    def signing_key(self) -> bytes | None:
+        """The signing key of [signing] key_file, or None; a ConfigError for a bad key file."""
+        from microswarm.signing import load_key
+        path = self.signing_key_path
+        return load_key(path) if path is not None else None
 
     def as_dict(self) -> dict:
         """The configuration in full (defaults filled in), as written to the flight log."""

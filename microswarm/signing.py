@@ -11,6 +11,7 @@ from pathlib import Path
 from microswarm.errors import ConfigError
 
 EPOCH_2015 = 1420070400          # [s] Unix time of 2015-01-01 00:00:00 UTC, MAVLink's signing epoch
+SIGNING_SLACK = 60 * 100_000     # [10 us] a receiver accepts a new sender's frames this much older than its clock (1 min, as MAVLink)
 
 
 def load_key(path, what: str = "signing key file") -> bytes:

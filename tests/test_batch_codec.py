@@ -358,7 +358,7 @@ class PymavlinkGroup:
     def __init__(self, n):
         self.n = n
         self.parsers = [self._new() for _ in range(n)]
-        self.counts = np.zeros((n, 4), np.int64)     # bc.COUNTS columns
+        self.counts = np.zeros((n, len(bc.COUNTS)), np.int64)     # bc.COUNTS columns (unsigned: no bad signature)
 
     @staticmethod
     def _new():
@@ -480,8 +480,8 @@ def test_bad_crc_and_garbage_are_counted_and_dropped_alone():
     p = bc.TelemetryParser(2)
     res = p.parse([(1, stream[i:i + 1]) for i in range(len(stream))])
     assert res.frames() == [good[0], good[2]]
-    assert p.counts[1].tolist() == [2, 1, 1, len(b"\x00\x01garbage")]
-    assert p.counts[0].tolist() == [0, 0, 0, 0]
+    assert p.counts[1].tolist() == [2, 1, 1, len(b"\x00\x01garbage"), 0]
+    assert p.counts[0].tolist() == [0, 0, 0, 0, 0]
 
 
 def test_a_signed_frame_with_a_bad_crc_counts_once():

@@ -44,6 +44,7 @@ from microswarm.bridge.control.formation import formation_errors
 from microswarm.bridge.control.position import PositionController, PositionGains
 from microswarm.rotations import matrix_from_quat
 from microswarm.sightings import Sightings
+from microswarm.signing import SIGNING_SLACK, timestamp_now
 from microswarm.bridge.mavlink.boundary import GroupCodec, time_boot_ms
 from microswarm.bridge.phases import ARMED_OR_FLYING, FLYING, Phase, Trigger, transition
 from microswarm.bridge.status import Event, GroupStatus, VehicleStatus
@@ -81,6 +82,7 @@ class NodeSettings:
     mocap_to_vehicle_hz: float
     room_min: tuple
     room_max: tuple
+    signing_key: bytes | None = None   # MAVLink 2 signing of every frame to and from the vehicles
 
 
 class VehicleSession:
@@ -124,8 +126,9 @@ class GroupNode:
         self.bus, self.bus_index = bus, np.asarray(bus_index, dtype=np.intp)
         self.modules, self.log = modules, log
         self.dt = 1.0 / settings.rate_hz
-        self.codec = GroupCodec([s.sysid for s in specs])          # every frame the node sends (the boundary)
-        self.telemetry = GroupTelemetry([s.sysid for s in specs])  # every byte its vehicles send
+        key, ts = settings.signing_key, timestamp_now(clock.unix_time())
+        self.codec = GroupCodec([s.sysid for s in specs], key, ts)          # every frame the node sends
+        self.telemetry = GroupTelemetry([s.sysid for s in specs], key=key, timestamp=ts - SIGNING_SLACK)
         self.vehicles = [VehicleSession(s, i, modules[s.radio_module], self.telemetry.vehicles[i])
                          for i, s in enumerate(specs)]
         self._datagrams = {name: m.link.datagrams for name, m in modules.items()}
@@ -251,6 +254,8 @@ class GroupNode:
         # every log record of this tick (the wall clock in real time, start + virtual time with --fast)
         clock = self.clock
         self._ms_now = time_boot_ms(clock.now())
+        if self.settings.signing_key is not None:       # signed frames carry the clock's time, at least
+            self.codec.advance_signing(timestamp_now(clock.unix_time()))
         self._stamp = self.log.stamp(clock.unix_time()) if self.log is not None else None
         try:
             # the pose-to-setpoint path first (poses, commands, states, control, send), then

@@ -45,7 +45,8 @@ def node_settings(cfg: Config) -> NodeSettings:
                         takeoff_time=fl["takeoff_time"], land_time=fl["land_time"],
                         arm_timeout=fl["arm_timeout"], arm_retries=fl["arm_retries"],
                         mocap_to_vehicle_hz=fl["mocap_to_vehicle_hz"],
-                        room_min=tuple(cfg["room"]["min"]), room_max=tuple(cfg["room"]["max"]))
+                        room_min=tuple(cfg["room"]["min"]), room_max=tuple(cfg["room"]["max"]),
+                        signing_key=cfg.signing_key())
 
 
 def radio_timing(cfg: Config) -> RadioTiming:

@@ -10,8 +10,10 @@ from microswarm.clock import Clock
 from microswarm.config import Config
 
 
-def loopback_fleet(cfg: Config, airframe, rng: np.random.Generator):
-    """The loopback vehicles (plant, sensors, C firmware) of the configuration."""
+def loopback_fleet(cfg: Config, airframe, rng: np.random.Generator, signing_key: bytes | None = None):
+    """The loopback vehicles (plant, sensors, C firmware) of the configuration; their
+    firmware signs with ``signing_key`` (default: the config's [signing] key), as vehicles
+    given the key over a wire would."""
     from microswarm.bridge.loopback.fleet import LoopbackFleet
     from microswarm.bridge.loopback.sensors import MocapNoise
     sim = cfg["sim"]
@@ -25,6 +27,10 @@ def loopback_fleet(cfg: Config, airframe, rng: np.random.Generator):
         from microswarm.mocap.markers import DEFAULT_PATTERN
         patterns = [v.markers for v in cfg.vehicles] if cfg.vehicles[0].markers else DEFAULT_PATTERN
         fleet.mocap = MarkerMocapSource(fleet.n, rng, [v.start for v in cfg.vehicles], patterns=patterns)
+    key = signing_key if signing_key is not None else cfg.signing_key()
+    if key is not None:
+        from microswarm.signing import timestamp_now
+        fleet.firmware.set_signing_key(key, timestamp_now())
     return fleet
 
 

@@ -22,6 +22,7 @@ from microswarm.bridge.loopback.firmware import check_airframe
 from microswarm.bridge.loopback.udp_vehicles import DEFAULT_UDP_BASE, UdpVehicles
 from microswarm.clock import RealClock
 from microswarm.config import check_flyable, load_config
+from microswarm.signing import load_key
 from microswarm.errors import ConfigError
 
 DEFAULT_NATNET_PORT = 1510
@@ -43,6 +44,10 @@ def add_parser(sub) -> None:
     p.add_argument("--config", metavar="CONFIG.toml", help="room, layout, airframe and sim noise (see README)")
     p.add_argument("--duration", type=float, default=None, metavar="SECONDS",
                    help="stop after this long (default: run until interrupted)")
+    p.add_argument("--signing-key", metavar="FILE", default=None,
+                   help="MAVLink 2 signing: the vehicles sign every frame and drop unsigned or badly signed "
+                        "ones (a file of 64 hex digits, mode 0600; DESIGN.md); default: [signing] key_file of "
+                        "the config, else none")
 
 
 def run(args) -> int:
@@ -61,10 +66,11 @@ def run(args) -> int:
     check_flyable(cfg)
     af = airframe_mod.load_airframe(cfg.airframe_path) if cfg.airframe_path else airframe_mod.load_airframe()
     check_airframe(af)
+    key = load_key(args.signing_key) if args.signing_key else cfg.signing_key()
     stop = []
     signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
     try:
-        world = SimWorld(cfg, af, args.udp_base, args.natnet_port)
+        world = SimWorld(cfg, af, args.udp_base, args.natnet_port, signing_key=key)
     except OSError as exc:
         raise ConfigError(None, "--udp-base", str(exc)) from None
     except NatNetError as exc:
@@ -87,11 +93,12 @@ class SimWorld:
     UDP endpoints, and its mocap as a NatNet server.  Reached only as hardware is: MAVLink
     over UDP and NatNet.  Raises OSError (UDP ports) or NatNetError (NatNet port)."""
 
-    def __init__(self, cfg, airframe, udp_base: int, natnet_port: int, host: str = "127.0.0.1"):
+    def __init__(self, cfg, airframe, udp_base: int, natnet_port: int, host: str = "127.0.0.1",
+                 signing_key: bytes | None = None):
         from microswarm.mocap.natnet_server import NatNetServer
         from microswarm.bridge.loopback.build import loopback_fleet
         self.cfg = cfg
-        self.fleet = loopback_fleet(cfg, airframe, np.random.default_rng(cfg["sim"]["seed"]))
+        self.fleet = loopback_fleet(cfg, airframe, np.random.default_rng(cfg["sim"]["seed"]), signing_key)
         channels = {v.sysid: v.sysid for v in cfg.vehicles}        # one endpoint per vehicle, keyed by sysid
         self.io = UdpVehicles(channels, udp_base, host=host)
         self.fleet.attach(self.io, channels)

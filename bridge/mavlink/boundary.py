@@ -91,10 +91,14 @@ class GroupCodec:
 
     LOG_COMPONENT = mavlink.MAV_COMP_ID_LOG
 
-    def __init__(self, sysids):
+    def __init__(self, sysids, key: bytes | None = None, timestamp: int = 0):
+        """``key``: sign the link stream with this MAVLink 2 key, from ``timestamp`` on
+        (microswarm.signing); call :meth:`advance_signing` once a tick to keep it on the clock."""
         from microswarm.bridge.mavlink.codec import BatchCodec
         self.sysids = [int(s) for s in sysids]
-        self.batch = BatchCodec(self.sysids, BASE_SYSTEM, BASE_COMPONENT, self.LOG_COMPONENT)
+        self.batch = BatchCodec(self.sysids, BASE_SYSTEM, BASE_COMPONENT, self.LOG_COMPONENT, key=key,
+                                timestamp=timestamp)
+        self.advance_signing = self.batch.advance_signing
         self._link, self._log = self.batch.mav_link, self.batch.mav_log
         self._hb = self._link.heartbeat_encode(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0,
                                                mavlink.MAV_STATE_ACTIVE)

@@ -36,6 +36,7 @@ class VehicleTelemetry:
     frames: int = 0
     lost: int = 0                            # from gaps in the vehicle's sequence numbers
     bad: int = 0                             # bytes or frames that could not be parsed, or of another system
+    bad_signature: int = 0                   # with signing: frames unsigned, badly signed or replayed
     acks: list = dataclasses.field(default_factory=list)   # (command, result, time)
     pending_arm: bool | None = None          # arm (True) or disarm (False) sent, not yet acknowledged
     _seq: int | None = None
@@ -102,11 +103,14 @@ class GroupTelemetry:
     :meth:`feed` takes every chunk that arrived, parses them in one C call and updates
     each vehicle's :class:`VehicleTelemetry` (``vehicles[i]``)."""
 
-    def __init__(self, sysids, vehicles: list[VehicleTelemetry] | None = None):
+    def __init__(self, sysids, vehicles: list[VehicleTelemetry] | None = None, key: bytes | None = None,
+                 timestamp: int = 0):
+        """``key``: accept only frames signed with this MAVLink 2 key (the others are counted in
+        each vehicle's ``bad_signature``), none older than ``timestamp``."""
         from microswarm.bridge.mavlink.codec import TelemetryParser
         self.sysids = [int(s) for s in sysids]
         self.vehicles = vehicles if vehicles is not None else [VehicleTelemetry(s) for s in self.sysids]
-        self.parser = TelemetryParser(len(self.sysids))
+        self.parser = TelemetryParser(len(self.sysids), key=key, timestamp=timestamp)
         self._foreign = [0] * len(self.sysids)
 
     def feed(self, chunks, now: float, datagrams: bool = False) -> list[tuple[int, bytes]]:
@@ -146,5 +150,6 @@ class GroupTelemetry:
         counts = self.parser.counts
         for row in {r for r, _ in chunks}:
             c = counts[row]
-            vehicles[row].bad = int(c[1] + c[2] + c[3]) + self._foreign[row]
+            vehicles[row].bad = int(c[1] + c[2] + c[3] + c[4]) + self._foreign[row]
+            vehicles[row].bad_signature = int(c[4])
         return out

@@ -364,6 +364,14 @@ static void send_heartbeat(mav_adapter_t *self, fw_state_t state)
 void mav_adapter_tick(mav_adapter_t *self, const fw_params_t *params, const mav_telemetry_t *tel)
 {
     uint32_t time_ms = (uint32_t)(((uint64_t)tel->ticks * 1000u) / FW_RATE_HZ);
+    if (self->signing_on) {
+        /* the signing timestamp keeps time with the tick (10 us units: 100000 / FW_RATE_HZ
+         * per tick, the remainder carried), not only with the frames sent: a receiver
+         * refuses frames older than a minute behind its own clock */
+        self->sign_carry += 100000u;
+        self->signing.timestamp += self->sign_carry / FW_RATE_HZ;
+        self->sign_carry %= FW_RATE_HZ;
+    }
     /* 1 Hz, and at once on every state change, so the base station sees each transition
      * (armed, failsafe, disarmed) within a tick rather than within a second */
     if (due(&self->hb_phase, (float)FW_HEARTBEAT_HZ) || (int)tel->state != self->hb_state) {

@@ -52,7 +52,7 @@ FRAME_MIN = _constant("MSC_FRAME_MIN")
 _CONTROL_MAX = _constant("MSC_SAT_FRAME_MAX") + _constant("MSC_PTL_FRAME_MAX")
 _MOCAP_MAX = _constant("MSC_APM_FRAME_MAX")
 _ERR_ROW, _ERR_CAPACITY = _constant("MSC_ERR_ROW"), _constant("MSC_ERR_CAPACITY")
-COUNTS = ("frames", "bad_crc", "unknown_id", "bad_bytes")   # columns of TelemetryParser.counts
+COUNTS = ("frames", "bad_crc", "unknown_id", "bad_bytes", "bad_signature")   # columns of TelemetryParser.counts
 assert [_constant(f"MSC_RX_{c.upper()}") for c in COUNTS] == list(range(len(COUNTS)))
 
 _NP_TYPES = {"uint8_t": np.uint8, "int8_t": np.int8, "uint16_t": np.uint16, "int32_t": np.int32,
@@ -108,8 +108,14 @@ class BatchCodec:
     (COMMAND_LONG, HEARTBEAT, STATUSTEXT).
     """
 
-    def __init__(self, sysids, src_system: int = 255, link_component: int = 190, log_component: int = 190):
+    def __init__(self, sysids, src_system: int = 255, link_component: int = 190, log_component: int = 190,
+                 key: bytes | None = None, timestamp: int = 0):
+        """``key``: the 32-byte MAVLink 2 signing key of the link stream (None: unsigned), and
+        ``timestamp`` the signing timestamp to start from (10 us since 2015,
+        microswarm.signing.timestamp_now); the log stream is never signed."""
         lib = _load()
+        if key is not None and len(key) != 32:
+            raise ValueError("a MAVLink signing key is 32 bytes")
         ids = [int(s) for s in sysids]
         if not ids or any(not 1 <= s <= 255 for s in ids):
             raise ValueError(f"system ids must be 1..255, got {ids}")
@@ -122,15 +128,23 @@ class BatchCodec:
         self.sysids = np.array(ids, np.uint8)
         self._link_seq = np.zeros(self.n, np.uint8)
         self._log_seq = np.zeros(self.n, np.uint8)
+        self.sign_ts = np.full(self.n, int(timestamp), np.uint64)   # each row's signing timestamp
+        self._key = _ffi.new("uint8_t[32]", bytes(key)) if key is not None else _ffi.NULL
         self._keep = [_ffi.from_buffer("uint8_t[]", a) for a in (self.sysids, self._link_seq, self._log_seq)]
+        self._keep.append(_ffi.from_buffer("uint64_t[]", self.sign_ts))
         self._tx = _ffi.new("msc_tx_t *", {
             "n": self.n, "sysid": self._keep[0], "link_seq": self._keep[1], "log_seq": self._keep[2],
             "src_system": int(src_system), "link_component": int(link_component),
-            "log_component": int(log_component)})
+            "log_component": int(log_component), "key": self._key, "sign_ts": self._keep[3]})
         self._out = np.empty(self.n * _CONTROL_MAX, np.uint8)
         self._off = np.empty(2 * self.n, np.uint32)
         self._len = np.empty(2 * self.n, np.uint16)
         self.mav_link = mavlink.MAVLink(None, srcSystem=int(src_system), srcComponent=int(link_component))
+        self.signed = key is not None
+        if self.signed:                       # pymavlink's signing, on the rows' timestamps (pack_link)
+            self.mav_link.signing.secret_key = bytes(key)
+            self.mav_link.signing.sign_outgoing = True
+            self.mav_link.signing.link_id = 0
         self.mav_log = mavlink.MAVLink(None, srcSystem=int(src_system), srcComponent=int(log_component))
 
     @property
@@ -203,8 +217,19 @@ class BatchCodec:
         return _split(self._out, nbytes, self._off, self._len, k)
 
     def pack_link(self, row: int, msg) -> bytes:
-        """Pack a pymavlink message on row's link stream (its sequence number, then +1)."""
-        return self._pack(self.mav_link, self._link_seq, row, msg)
+        """Pack a pymavlink message on row's link stream (its sequence number, then +1; signed
+        on the row's timestamp when the codec has a key)."""
+        if not self.signed:
+            return self._pack(self.mav_link, self._link_seq, row, msg)
+        self.mav_link.signing.timestamp = int(self.sign_ts[row])
+        buf = self._pack(self.mav_link, self._link_seq, row, msg)
+        self.sign_ts[row] = self.mav_link.signing.timestamp
+        return buf
+
+    def advance_signing(self, timestamp: int) -> None:
+        """Bring every row's signing timestamp up to ``timestamp`` (the clock now): a
+        timestamp only moves forward, by one per frame and to the clock."""
+        np.maximum(self.sign_ts, np.uint64(timestamp), out=self.sign_ts)
 
     def pack_log(self, row: int, msg) -> bytes:
         """Pack a pymavlink message on row's log stream (its sequence number, then +1)."""
@@ -251,7 +276,7 @@ class RxFrames:
 class TelemetryParser:
     """n persistent MAVLink parsers (mavgen's, one per row), fed in batches.
 
-    ``counts`` (n, 4) uint32 accumulates per row, in the columns of ``COUNTS``: good frames,
+    ``counts`` (n, 5) uint32 accumulates per row, in the columns of ``COUNTS``: good frames,
     bad CRCs (frames of a known id), frames of an id not in common.xml, and bad bytes
     (not in any frame: garbage between frames, a frame whose header has unknown
     incompat_flags, a partial frame dropped at a datagram's end).  A bad frame is dropped
@@ -259,10 +284,14 @@ class TelemetryParser:
     pymavlink returns unknown ids as MAVLink_unknown (batch_codec.c lists the differences).
     """
 
-    def __init__(self, n: int):
+    def __init__(self, n: int, key: bytes | None = None, timestamp: int = 0):
+        """``key``: accept only frames signed with this 32-byte key and newer than their
+        sender's last; ``timestamp``: nothing older than this is accepted (10 us since 2015)."""
         self._lib = _load()
         if n < 1:
             raise ValueError(f"n must be >= 1, got {n}")
+        if key is not None and len(key) != 32:
+            raise ValueError("a MAVLink signing key is 32 bytes")
         self.n = int(n)
         size = self._lib.msc_parser_size(self.n)
         raw = np.zeros(size + 16, dtype=np.uint8)
@@ -270,6 +299,8 @@ class TelemetryParser:
         self._mem = raw[off:off + size]
         self._p = _ffi.cast("msc_parser_t *", _ffi.from_buffer(self._mem))
         self._lib.msc_parser_init(self._p, self.n)
+        if key is not None:
+            self._lib.msc_parser_set_key(self._p, bytes(key), int(timestamp))
         self.counts = np.zeros((self.n, len(COUNTS)), np.uint32)
         self._pcounts = _ffi.from_buffer("uint32_t[]", self.counts)
         self._rec = np.empty(0, np.uint8)
@@ -279,6 +310,7 @@ class TelemetryParser:
     bad_crc = property(lambda self: self.counts[:, 1], doc="(n,) frames of a known id with a bad CRC")
     unknown_id = property(lambda self: self.counts[:, 2], doc="(n,) frames of an id not in common.xml")
     bad_bytes = property(lambda self: self.counts[:, 3], doc="(n,) bytes outside any frame")
+    bad_signature = property(lambda self: self.counts[:, 4], doc="(n,) with a key: unsigned, badly signed or replayed frames")
 
     def reset(self, row: int) -> None:
         """Forget row's partial frame, if any (its bytes are not counted: see parse's datagrams)."""

@@ -30,10 +30,13 @@
 #include <math.h>
 #include <string.h>
 
-/* the enum's frame sizes are mavgen's (header 10 + payload + CRC 2) */
-typedef char msc_check_sat[MSC_SAT_FRAME_MAX == MAVLINK_NUM_NON_PAYLOAD_BYTES + MAVLINK_MSG_ID_SET_ATTITUDE_TARGET_LEN ? 1 : -1];
+/* the enum's frame sizes are mavgen's (header 10 + payload + CRC 2, + signature 13 for the
+ * link stream's frames, which may be signed) */
+typedef char msc_check_sat[MSC_SAT_FRAME_MAX == MAVLINK_NUM_NON_PAYLOAD_BYTES + MAVLINK_MSG_ID_SET_ATTITUDE_TARGET_LEN
+                           + MAVLINK_SIGNATURE_BLOCK_LEN ? 1 : -1];
 typedef char msc_check_ptl[MSC_PTL_FRAME_MAX == MAVLINK_NUM_NON_PAYLOAD_BYTES + MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED_LEN ? 1 : -1];
-typedef char msc_check_apm[MSC_APM_FRAME_MAX == MAVLINK_NUM_NON_PAYLOAD_BYTES + MAVLINK_MSG_ID_ATT_POS_MOCAP_LEN ? 1 : -1];
+typedef char msc_check_apm[MSC_APM_FRAME_MAX == MAVLINK_NUM_NON_PAYLOAD_BYTES + MAVLINK_MSG_ID_ATT_POS_MOCAP_LEN
+                           + MAVLINK_SIGNATURE_BLOCK_LEN ? 1 : -1];
 typedef char msc_check_max[MSC_FRAME_MAX == MAVLINK_MAX_PACKET_LEN ? 1 : -1];
 
 #define PT_NO_YAW (POSITION_TARGET_TYPEMASK_YAW_IGNORE | POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE)
@@ -69,6 +72,28 @@ static void stream_status(mavlink_status_t *st, uint8_t seq)
     st->current_tx_seq = seq;
 }
 
+/* the same for row r's link stream, signed when the codec has a key: the row's own
+ * timestamp (each vehicle checks only its own stream), advanced by the library */
+static void link_status(const msc_tx_t *tx, int r, mavlink_status_t *st, mavlink_signing_t *sg)
+{
+    stream_status(st, tx->link_seq[r]);
+    if (tx->key != NULL) {
+        memset(sg, 0, sizeof *sg);
+        memcpy(sg->secret_key, tx->key, sizeof sg->secret_key);
+        sg->flags = MAVLINK_SIGNING_FLAG_SIGN_OUTGOING;
+        sg->timestamp = tx->sign_ts[r];
+        st->signing = sg;
+    }
+}
+
+static void link_done(const msc_tx_t *tx, int r, const mavlink_status_t *st, const mavlink_signing_t *sg)
+{
+    tx->link_seq[r] = st->current_tx_seq;
+    if (tx->key != NULL) {
+        tx->sign_ts[r] = sg->timestamp;
+    }
+}
+
 long msc_pack_control(msc_tx_t *tx, int k, const int32_t *rows, uint32_t time_boot_ms,
                       const double *q, const double *rates, const double *thrust,
                       const double *pos, const double *vel, const double *acc,
@@ -76,6 +101,7 @@ long msc_pack_control(msc_tx_t *tx, int k, const int32_t *rows, uint32_t time_bo
 {
     mavlink_message_t msg;
     mavlink_status_t st;
+    mavlink_signing_t sg;
     size_t used = 0;
     int i;
     if (!rows_valid(tx->n, k, rows)) {
@@ -91,11 +117,11 @@ long msc_pack_control(msc_tx_t *tx, int k, const int32_t *rows, uint32_t time_bo
         float qf[4];
         qf[0] = (float)qi[0]; qf[1] = (float)qi[1]; qf[2] = (float)qi[2]; qf[3] = (float)qi[3];
 
-        stream_status(&st, tx->link_seq[r]);
+        link_status(tx, r, &st, &sg);
         mavlink_msg_set_attitude_target_pack_status(
             tx->src_system, tx->link_component, &st, &msg, time_boot_ms, tx->sysid[r],
             MSC_TARGET_COMPONENT, 0, qf, (float)wi[0], (float)wi[1], (float)wi[2], (float)thrust[i]);
-        tx->link_seq[r] = st.current_tx_seq;
+        link_done(tx, r, &st, &sg);
         emit(&msg, out, &used, &off[2 * i], &len[2 * i]);
 
         stream_status(&st, tx->log_seq[r]);
@@ -115,6 +141,7 @@ long msc_pack_att_pos_mocap(msc_tx_t *tx, int k, const int32_t *rows, const uint
 {
     mavlink_message_t msg;
     mavlink_status_t st;
+    mavlink_signing_t sg;
     float cov[21];
     size_t used = 0;
     int i;
@@ -135,10 +162,18 @@ long msc_pack_att_pos_mocap(msc_tx_t *tx, int k, const int32_t *rows, const uint
         const uint8_t comp = to_vehicle[i] ? tx->link_component : tx->log_component;
         float qf[4];
         qf[0] = (float)qi[0]; qf[1] = (float)qi[1]; qf[2] = (float)qi[2]; qf[3] = (float)qi[3];
-        stream_status(&st, *seq);
+        if (to_vehicle[i]) {
+            link_status(tx, r, &st, &sg);
+        } else {
+            stream_status(&st, *seq);
+        }
         mavlink_msg_att_pos_mocap_pack_status(tx->src_system, comp, &st, &msg, time_usec[i], qf,
                                               (float)p[0], (float)p[1], (float)p[2], cov);
-        *seq = st.current_tx_seq;
+        if (to_vehicle[i]) {
+            link_done(tx, r, &st, &sg);
+        } else {
+            *seq = st.current_tx_seq;
+        }
         emit(&msg, out, &used, &off[i], &len[i]);
     }
     return (long)used;
@@ -149,6 +184,8 @@ long msc_pack_att_pos_mocap(msc_tx_t *tx, int k, const int32_t *rows, const uint
 typedef struct {
     mavlink_message_t msg;        /* mavgen's frame buffer, this row's own */
     mavlink_status_t status;      /* mavgen's parser state (signing NULL: not checked) */
+    mavlink_signing_t signing;    /* with a key: the key and the newest timestamp seen */
+    mavlink_signing_streams_t streams;   /* the last timestamp of each sender (replays) */
     uint16_t held;                /* bytes of the partial frame consumed so far */
     uint16_t skip;                /* bytes still to drop of a frame with bad incompat_flags */
 } rx_row_t;
@@ -174,6 +211,20 @@ void msc_parser_init(msc_parser_t *p, int n)
 {
     memset(p, 0, msc_parser_size(n));
     p->n = n;
+}
+
+void msc_parser_set_key(msc_parser_t *p, const uint8_t *key, uint64_t timestamp)
+{
+    int r;
+    for (r = 0; r < p->n; r++) {
+        rx_row_t *s = &p->row[r];
+        memset(&s->signing, 0, sizeof s->signing);
+        memcpy(s->signing.secret_key, key, sizeof s->signing.secret_key);
+        s->signing.timestamp = timestamp;
+        memset(&s->streams, 0, sizeof s->streams);
+        s->status.signing = &s->signing;
+        s->status.signing_streams = &s->streams;
+    }
 }
 
 void msc_parser_reset(msc_parser_t *p, int row)
@@ -303,9 +354,12 @@ static int feed(rx_row_t *s, int r, uint8_t c, uint32_t *cnt, sink_t *out)
         return 0;
     }
     s->held = 0;
+    if (res == MAVLINK_FRAMING_BAD_SIGNATURE) {      /* only with a key set */
+        cnt[MSC_RX_BAD_SIGNATURE]++;
+        return 0;
+    }
     if (res != MAVLINK_FRAMING_OK) {
-        /* BAD_CRC: a bad CRC, or an id mavgen has no CRC extra for; BAD_SIGNATURE does
-         * not occur without signing set up, counted with the bad CRCs if it did */
+        /* BAD_CRC: a bad CRC, or an id mavgen has no CRC extra for */
         cnt[mavlink_get_msg_entry(s->msg.msgid) == NULL ? MSC_RX_UNKNOWN_ID : MSC_RX_BAD_CRC]++;
         return 0;
     }

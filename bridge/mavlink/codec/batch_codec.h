@@ -28,16 +28,17 @@
 enum {
     MSC_FRAME_MAX = 280,          /* [bytes] longest MAVLink 2 frame: 10 + 255 + 2 + 13 */
     MSC_FRAME_MIN = 8,            /* [bytes] shortest frame: MAVLink 1 with no payload */
-    MSC_SAT_FRAME_MAX = 51,       /* [bytes] SET_ATTITUDE_TARGET, untruncated */
+    MSC_SAT_FRAME_MAX = 64,       /* [bytes] SET_ATTITUDE_TARGET, untruncated and signed (51 + 13) */
     MSC_PTL_FRAME_MAX = 63,       /* [bytes] POSITION_TARGET_LOCAL_NED, untruncated */
-    MSC_APM_FRAME_MAX = 132,      /* [bytes] ATT_POS_MOCAP with covariance, untruncated */
+    MSC_APM_FRAME_MAX = 145,      /* [bytes] ATT_POS_MOCAP with covariance, untruncated and signed */
     MSC_TARGET_COMPONENT = 1,     /* the vehicle is component 1 (DESIGN.md) */
     /* columns of the per-row receive counters, counts[row * MSC_RX_NCOUNTS + column] */
     MSC_RX_FRAMES = 0,            /* good frames emitted as records */
     MSC_RX_BAD_CRC = 1,           /* frames of a known id whose CRC failed */
     MSC_RX_UNKNOWN_ID = 2,        /* whole frames of an id not in common.xml (CRC not checkable) */
     MSC_RX_BAD_BYTES = 3,         /* bytes in no frame: see msc_parse */
-    MSC_RX_NCOUNTS = 4,
+    MSC_RX_BAD_SIGNATURE = 4,     /* with a key: frames unsigned, badly signed or older than their sender's last */
+    MSC_RX_NCOUNTS = 5,
     /* errors returned (negative) */
     MSC_ERR_ROW = -1,             /* a row outside 0..n-1 */
     MSC_ERR_CAPACITY = -2         /* an output buffer is too small */
@@ -53,6 +54,8 @@ typedef struct {
     uint8_t src_system;           /* the base station (255) */
     uint8_t link_component;       /* source component of the link stream (190) */
     uint8_t log_component;        /* source component of the log stream */
+    const uint8_t *key;           /* [32] MAVLink 2 signing key of the link stream, or NULL: unsigned */
+    uint64_t *sign_ts;            /* [n] each row's signing timestamp (10 us since 2015), advanced by C */
 } msc_tx_t;
 
 /*
@@ -99,11 +102,15 @@ typedef struct {
     uint8_t result, target_system, target_component;     /* COMMAND_ACK */
 } msc_rx_record_t;
 
-/* Parser state of n rows, in memory the caller provides (8-byte aligned). */
+/* Parser state of n rows, in memory the caller provides (8-byte aligned). With a key
+ * (msc_parser_set_key) every row accepts only frames signed with it and newer than their
+ * sender's last (replays), the others counted in MSC_RX_BAD_SIGNATURE. */
 typedef struct msc_parser msc_parser_t;
 
 size_t msc_parser_size(int n);
 void msc_parser_init(msc_parser_t *p, int n);
+/* MAVLink 2 signing: key[32], and the timestamp below which no frame is accepted (10 us since 2015). */
+void msc_parser_set_key(msc_parser_t *p, const uint8_t *key, uint64_t timestamp);
 /* Forget row's partial frame (not counted; msc_parse counts what it discards). */
 void msc_parser_reset(msc_parser_t *p, int row);
 /* Bytes of row's partial frame held by the parser (0 between frames; the bytes of a
