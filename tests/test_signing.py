@@ -89,3 +89,91 @@ def test_a_key_file_that_others_can_read_or_that_is_not_64_hex_digits_is_refused
     with pytest.raises(ConfigError, match=problem) as e:
         load_key(p)
     assert e.value.file == str(p)
+
+
+@pytest.mark.realtime
+def test_a_signed_sim_vehicle_refuses_a_spoofed_arm_and_a_replayed_command(tmp_path):
+    """GIVEN `microswarm sim --signing-key` serving one vehicle on UDP, a spoofer without the
+    key, and the operator's station with it (pymavlink's signing)
+    WHEN the spoofer sends an unsigned arm; the station a signed arm and then a signed
+    disarm, which the spoofer records; the station arms again; and the spoofer replays the
+    recorded disarm
+    THEN the spoofed arm gets no acknowledgement and the vehicle stays disarmed; the station's
+    commands are acknowledged (signed replies, verified with the key); the replayed disarm is
+    ignored: no acknowledgement.  (The firmware's counters of these refusals are checked
+    in tests/test_firmware_mavlink.py.)"""
+    import random
+    import socket
+    import subprocess
+    import sys
+    import time
+    from pymavlink.dialects.v20 import common as mavlink
+    from microswarm.signing import timestamp_now
+    exe = os.path.join(os.path.dirname(sys.executable), "microswarm")
+    key = write_key(tmp_path / "key")
+    udp, natnet = random.randrange(20000, 40000, 100), random.randrange(40000, 60000, 2)
+    sim = subprocess.Popen([exe, "sim", "--vehicles", "1", "--udp-base", str(udp), "--natnet-port", str(natnet),
+                            "--signing-key", str(tmp_path / "key"), "--duration", "60"],
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", 0))
+    sock.settimeout(0.1)
+    rx = mavlink.MAVLink(None)
+    rx.signing.secret_key = key
+    rx.signing.allow_unsigned_callback = lambda mav, msgid: True
+
+    def listen(seconds):
+        """The vehicle's frames for a while: (acks, last heartbeat's armed flag, all signed)."""
+        acks, armed, signed = [], None, True
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            try:
+                data = sock.recv(4096)
+            except socket.timeout:
+                continue
+            for m in rx.parse_buffer(data) or []:
+                if m.get_type() == "BAD_DATA":
+                    continue
+                signed &= bool(m.get_signed())
+                if m.get_type() == "COMMAND_ACK":
+                    acks.append(m.result)
+                elif m.get_type() == "HEARTBEAT":
+                    armed = bool(m.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+        return acks, armed, signed
+
+    def arm(mav, on):
+        return mav.command_long_encode(1, 1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1 if on else 0,
+                                       0, 0, 0, 0, 0, 0).pack(mav)
+
+    try:
+        assert "NatNet" in sim.stdout.readline()          # serving
+        spoofer = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+        station = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+        station.signing.secret_key, station.signing.sign_outgoing = key, True
+        station.signing.link_id, station.signing.timestamp = 0, timestamp_now()
+        to = ("127.0.0.1", udp)
+        sock.sendto(station.heartbeat_encode(6, 8, 0, 0, 4).pack(station), to)   # the vehicle answers us
+        listen(0.5)
+        sock.sendto(arm(spoofer, True), to)
+        acks, armed, signed = listen(1.0)
+        assert acks == [] and armed is False and signed
+        sock.sendto(arm(station, True), to)
+        acks, armed, _ = listen(0.5)
+        assert acks == [mavlink.MAV_RESULT_ACCEPTED] and armed
+        disarm = arm(station, False)                        # recorded by the spoofer on the air
+        sock.sendto(disarm, to)
+        acks, armed, _ = listen(0.5)
+        assert acks == [mavlink.MAV_RESULT_ACCEPTED] and armed is False
+        sock.sendto(arm(station, True), to)
+        acks, _, _ = listen(0.3)
+        assert acks == [mavlink.MAV_RESULT_ACCEPTED]
+        sock.sendto(disarm, to)                             # the replay
+        acks, _, _ = listen(0.5)
+        # a disarm it took would be acknowledged (as above); the heartbeat's armed flag is not
+        # asserted here: without setpoints the vehicle disarms by itself after 1 s, which a
+        # loaded machine may reach
+        assert acks == []
+    finally:
+        sock.close()
+        sim.terminate()
+        sim.wait(timeout=10)
