@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
+import stat
 
 import numpy as np
 
@@ -83,14 +85,24 @@ class Plan:
         np.savetxt(path, data, delimiter=",", header=CSV_HEADER, comments="", fmt=fmt)
 
 
+MAX_PLAN_BYTES = 16 << 20   # [bytes] the largest PLAN.json read (a 250-vehicle plan is a few MiB)
+
+
 def load_plan(path) -> Plan:
     """Read PLAN.json; a malformed file raises ConfigError(file, key, problem)."""
     path = str(path)
     try:
-        with open(path) as f:
-            doc = json.load(f)
-    except (OSError, json.JSONDecodeError) as e:
+        st = os.stat(path)               # before open: opening a FIFO would block until someone writes
+        if not stat.S_ISREG(st.st_mode):
+            raise ConfigError(path, None, "cannot read plan: not a regular file")
+        if st.st_size > MAX_PLAN_BYTES:
+            raise ConfigError(path, None, f"cannot read plan: {st.st_size} bytes, more than {MAX_PLAN_BYTES >> 20} MiB")
+        with open(path, "rb") as f:
+            doc = json.loads(f.read(MAX_PLAN_BYTES + 1))
+    except (OSError, ValueError, UnicodeDecodeError) as e:
         raise ConfigError(path, None, f"cannot read plan: {e}") from None
+    if not isinstance(doc, dict):
+        raise ConfigError(path, None, "cannot read plan: not a JSON object")
     if doc.get("format") != FORMAT:
         raise ConfigError(path, "format", f"expected {FORMAT}, got {doc.get('format')!r}")
     vehicles = []

@@ -125,3 +125,30 @@ def test_fly_refuses_a_plan_that_failed_its_check(tmp_path, capsys):
     bad.write_text(json.dumps(doc))
     assert main(["fly", "--sim", str(len(doc["vehicles"])), "--plan", str(bad), "--fast", "--headless"]) == 2
     assert str(bad) in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("edit, problem", [
+    ("shift", "leaves the room"),            # the whole plan 10 m along x, its check still ok
+    ("nan", "a coefficient is not finite"),  # one coefficient NaN (JSON NaN), its check still ok
+])
+def test_fly_rechecks_a_plan_whatever_its_file_claims(tmp_path, capsys, edit, problem):
+    """GIVEN a valid pyramid plan whose file is edited, with check.ok left true: every
+    vehicle's trajectory moved 10 m outside the room, or one coefficient made NaN
+    WHEN ``microswarm fly --plan`` is asked to fly it
+    THEN it refuses (exit 2) with one line naming the file, the vehicle and what is wrong:
+    the plan's own check is not trusted, the trajectories flown are checked against this
+    flight's room and for finite states (before, both were flown)."""
+    good = tmp_path / "good.json"
+    assert main(["plan", f"{SCENARIOS}/pyramid.toml", "--out", str(good)]) == 0
+    doc = json.loads(good.read_text())
+    for v in doc["vehicles"]:
+        if edit == "shift":
+            v["coeffs"]["x"] = [seg[:-1] + [seg[-1] + 10.0] for seg in v["coeffs"]["x"]]
+    if edit == "nan":
+        doc["vehicles"][0]["coeffs"]["y"][0][0] = float("nan")
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps(doc))
+    capsys.readouterr()
+    assert main(["fly", "--sim", str(len(doc["vehicles"])), "--plan", str(bad), "--fast", "--headless"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and str(bad) in err[0] and problem in err[0], err

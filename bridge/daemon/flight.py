@@ -337,6 +337,14 @@ def _vehicles_under_plan(cfg: Config, plan: dict, args) -> Config:
         raise ConfigError(args.plan, "vehicles", f"the plan has {len(plan)} vehicles, --sim asks for {args.sim}")
     if args.config is not None and any(v.sysid not in plan for v in cfg.vehicles) and cfg.source != "<built-in>":
         raise ConfigError(args.config, "vehicles", "the config's vehicle ids differ from the plan's")
+    # a plan's own check is not trusted: every trajectory flown is finite and inside this room
+    from microswarm.bridge.operator.schema import CommandError, check_trajectory
+    room = (np.asarray(cfg["room"]["min"], float), np.asarray(cfg["room"]["max"], float))
+    for sysid, tr in plan.items():
+        try:
+            check_trajectory(tr, room, f"vehicle {sysid}'s trajectory")
+        except CommandError as exc:
+            raise ConfigError(args.plan, f"vehicles (sysid {sysid})", str(exc)) from None
     ordered = sorted(plan)
     specs = []
     for spec, sysid in zip(cfg.vehicles, ordered):

@@ -143,7 +143,7 @@ def validate_request(obj: dict, room_min=None, room_max=None, vehicles=None, gro
                                "or 'trajectories' ({\"<sysid>\": trajectory, ...})")
         if has_one:
             tr = trajectory_from_json(obj["trajectory"], "trajectory")
-            _traj_inside(tr, room, "trajectory")
+            check_trajectory(tr, room, "trajectory")
             cmd["trajectory"] = tr
         else:
             many = obj["trajectories"]
@@ -155,7 +155,7 @@ def validate_request(obj: dict, room_min=None, room_max=None, vehicles=None, gro
                 if vehicles is not None and sysid not in vehicles:
                     raise CommandError(f"trajectory: no vehicle {sysid} in this flight")
                 trajs[str(sysid)] = trajectory_from_json(value, f"trajectories.{key}")
-                _traj_inside(trajs[str(sysid)], room, f"trajectories.{key}")
+                check_trajectory(trajs[str(sysid)], room, f"trajectories.{key}")
             if relative:
                 trajs = common_start(trajs)
             cmd["trajectories"] = trajs
@@ -275,7 +275,7 @@ def plan_command(path: str, target, vehicles=None, groups_of=None, room_min=None
         raise CommandError(f"plan: {path}: no vehicle of the plan is in target {json.dumps(target)}")
     room = (np.asarray(room_min, float), np.asarray(room_max, float)) if room_min is not None and room_max is not None else None
     for s in named:
-        _traj_inside(refs[s], room, f"plan: {path}: vehicle {s}")
+        check_trajectory(refs[s], room, f"plan: {path}: vehicle {s}")
     # common start over the whole plan, so that flying part of a team keeps its timing
     trajs = common_start({str(s): refs[s] for s in refs})
     return FollowTrajectory(target={"vehicles": named}, trajectories={s: trajs[str(s)] for s in named},
@@ -349,7 +349,7 @@ def _inside(p, room, what) -> None:
         raise CommandError(f"{what} {fmt_vec(p)} is outside the room {fmt_vec(lo)} .. {fmt_vec(hi)}")
 
 
-def _traj_inside(tr, room, what) -> None:
+def check_trajectory(tr, room, what) -> None:
     """Sample the trajectory at ROOM_CHECK_RATE and refuse it if any of its states is not
     finite or beyond MAX_DISTANCE (a huge coefficient overflows to inf, then NaN), or it
     leaves the room (when known)."""
@@ -358,7 +358,7 @@ def _traj_inside(tr, room, what) -> None:
     with np.errstate(all="ignore"):
         finite = bool(np.isfinite(tr.table).all())
     if not finite:
-        raise CommandError(f"{what}: a coefficient is so large that its derivatives overflow")
+        raise CommandError(f"{what}: a coefficient is not finite, or so large that its derivatives overflow")
     n = max(2, int(math.ceil(tr.duration * ROOM_CHECK_RATE)) + 1)
     ts = np.linspace(tr.t_start, tr.t_end, n)
     with np.errstate(all="ignore"):
