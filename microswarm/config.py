@@ -160,21 +160,20 @@ class Config:
     def __getitem__(self, section: str) -> dict:
         return self.values[section]
 
-    @property
-    def airframe_path(self) -> Path | None:
-        f = self.values["airframe"]["file"]
+    def _beside(self, f: str) -> Path | None:
+        """A file named in the config: relative to the config's own directory; "" is none."""
         if not f:
             return None
         p = Path(f)
         return p if p.is_absolute() or self.source == "<built-in>" else Path(self.source).parent / p
 
     @property
+    def airframe_path(self) -> Path | None:
+        return self._beside(self.values["airframe"]["file"])
+
+    @property
     def signing_key_path(self) -> Path | None:
-        f = self.values["signing"]["key_file"]
-        if not f:
-            return None
-        p = Path(f)
-        return p if p.is_absolute() or self.source == "<built-in>" else Path(self.source).parent / p
+        return self._beside(self.values["signing"]["key_file"])
 
     def signing_key(self) -> bytes | None:
         """The signing key of [signing] key_file, or None; a ConfigError for a bad key file."""

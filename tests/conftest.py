@@ -59,3 +59,14 @@ def loopback_flight(tmp_path):
         return made[-1]
 
     return make
+
+
+@pytest.fixture(scope="session")
+def core():
+    """Single steps of the C estimator, attitude controller and mixer through the binding
+    (``bridge/loopback/firmware.core()``); a missing build fails the test, it is not skipped."""
+    from microswarm.bridge.loopback import firmware as fw
+    try:
+        return fw.core()
+    except fw.FirmwareNotBuilt as exc:
+        pytest.fail(str(exc))

@@ -25,12 +25,6 @@ def est_gains(kp, ki, gate, k_yaw, ki_yaw, k_tilt=0.0, acc_mocap=1.0):
             "EST_KI_YAW": ki_yaw, "EST_K_TILT": k_tilt, "EST_ACC_MOCAP": acc_mocap}
 
 
-@pytest.fixture(scope="module")
-def core():
-    try:
-        return fw.core()
-    except fw.FirmwareNotBuilt as exc:
-        pytest.fail(str(exc))
 
 
 def R(q):

@@ -24,12 +24,6 @@ def f32(v):
     return float(np.float32(v))
 
 
-@pytest.fixture(scope="module")
-def core():
-    try:
-        return fw.core()
-    except fw.FirmwareNotBuilt as exc:
-        pytest.fail(str(exc))
 
 
 def raw_toml():
