@@ -440,22 +440,25 @@ class GroupNode:
         active = [v for v in self.vehicles if v.state in FLYING and v.estop_until is None]
         if not active:
             return
-        with np.errstate(all="ignore"):
-            cmd = self.controller.update(self.pos, self.vel, self.R, ref, self.dt)
+        cmd = self.controller.update(self.pos, self.vel, self.R, ref, self.dt)
         quat, rates, thrust = cmd.quat, cmd.body_rates, cmd.thrust
         blind = self.unseen(t) > MOCAP_FAILSAFE
         # a NaN never leaves the host: a flying vehicle whose setpoint is not finite gets the
-        # host failsafe's setpoint (level, descending) instead, and an event
-        flying = np.zeros(len(self.vehicles), bool)
-        flying[[v.index for v in active]] = True
-        wild = flying & ~(np.isfinite(quat).all(axis=1) & np.isfinite(rates).all(axis=1) & np.isfinite(thrust))
-        if wild.any() or self._wild:         # (the common case, all finite: no per-vehicle work)
+        # host failsafe's setpoint (level, descending) instead, and an event.  One sum per
+        # vehicle tells (a NaN or an infinity anywhere makes it non-finite): the common case,
+        # all finite, costs two numpy calls
+        finite = np.isfinite(quat.sum(axis=1) + rates.sum(axis=1) + thrust)
+        override = blind
+        if not finite.all() or self._wild:
+            flying = np.zeros(len(self.vehicles), bool)
+            flying[[v.index for v in active]] = True
+            wild = flying & ~finite
             for v in active:
                 if wild[v.index] and not v.wild_setpoint:
                     self._event(v, "setpoint not finite: level, descending until it is")
                 v.wild_setpoint = bool(wild[v.index])
             self._wild = bool(wild.any())
-        override = blind | wild
+            override = blind | wild
         if override.any():                  # host failsafe: level at the last heading, sink slowly
             quat, rates, thrust = quat.copy(), rates.copy(), thrust.copy()
             yaw = np.arctan2(self.R[override, 1, 0], self.R[override, 0, 0])
