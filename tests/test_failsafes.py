@@ -256,6 +256,7 @@ def test_a_command_that_raises_in_the_node_is_refused_and_the_flight_goes_on(loo
 
 
 @pytest.mark.flight
+@pytest.mark.filterwarnings("ignore:overflow encountered:RuntimeWarning", "ignore:invalid value:RuntimeWarning")
 def test_a_reference_that_overflows_never_sends_a_nan_setpoint(loopback_flight):
     """GIVEN 2 vehicles hovering, and at 4.5 s a trajectory for vehicle 1 (past the schema)
     with a 1e308 coefficient: its reference overflows to inf and the controller's output to NaN
@@ -278,3 +279,28 @@ def test_a_reference_that_overflows_never_sends_a_nan_setpoint(loopback_flight):
     assert after and all(abs(m.q[1]) < 1e-6 and abs(m.q[2]) < 1e-6 and m.thrust < 0.7 for m in after)
     assert len(f.events(1, "setpoint not finite")) == 1
     assert not f.events(2)
+
+
+@pytest.mark.flight
+def test_a_vehicle_that_never_answers_is_left_on_the_ground_and_the_rest_fly(loopback_flight):
+    """GIVEN 4 vehicles hovering, vehicle 2's channel losing every frame both ways from the
+    start (a vehicle switched off, or out of range)
+    WHEN the hover is flown
+    THEN vehicle 2 is reported ("no acknowledgement after 5 arm commands"), never gets a
+    setpoint and ends failed, while the other three take off, hover and land disarmed with
+    no event of their own: one silent vehicle does not hold the swarm on the ground."""
+    deaf = {}
+
+    def lose_vehicle_2(cfg, clock, medium, links):
+        deaf["channel"] = next(v.channel for v in cfg.vehicles if v.sysid == 2)
+        medium.set_channel(deaf["channel"], loss=1.0)
+        return ()
+
+    f = fly(loopback_flight(n=4, duration=3.0, links=lose_vehicle_2), max_time=30.0)
+    v = f.summary["vehicles"]
+    assert [e["text"] for e in f.events(2) if "acknowledgement" in e["text"]] == [
+        "no acknowledgement after 5 arm commands"]
+    assert v["2"]["state"] == "failed" and v["2"]["setpoints"] == 0
+    for sysid in (1, 3, 4):
+        assert v[str(sysid)]["state"] == "disarmed" and v[str(sysid)]["setpoints"] > 300, v[str(sysid)]
+        assert not f.events(sysid), f.events(sysid)

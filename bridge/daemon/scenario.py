@@ -19,6 +19,7 @@ from microswarm.bridge.phases import Phase
 SCENARIOS = ("hover", "step", "idle")   # and "plan", made by ``fly --plan`` with the plan's trajectories
 END_STATES = (Phase.DISARMED, Phase.FAILED, Phase.TERMINATED)
 LANDING_TIMEOUT = 5.0   # [s] after the landing reference ends, stop waiting for disarms
+ARMED_WAIT = 0.5        # [s] the first armed vehicle waits this long for the others (half of FS_ARMED_TO)
 
 
 class Scenario:
@@ -35,6 +36,7 @@ class Scenario:
             self.duration = max(tr.t_end for tr in plan.values()) - t0
         self.phase = "start"
         self.t_arm = self.t_takeoff = self.t_go = self.t_land = None
+        self.t_first_armed: float | None = None
         self.done = False
         self.shutdown = False
 
@@ -66,11 +68,17 @@ class Scenario:
             self.phase, self.t_arm = "arming", t
             return [Arm()]
         if self.phase == "arming":
-            # every vehicle answered, or the arm retries are over: go with the armed ones (a
-            # vehicle that armed and disarmed again meanwhile must not hold the others forever)
+            # every vehicle answered, or the first armed vehicle has waited ARMED_WAIT: go with
+            # the armed ones (a vehicle armed without setpoints disarms itself after the
+            # firmware's FS_ARMED_TO, 1 s, so waiting for a silent vehicle's arm retries would
+            # ground the whole swarm); one that arms later is not taken off, and its firmware
+            # disarms it after FS_ARMED_TO
             timeout = fl["arm_timeout"] * fl["arm_retries"] + 1.0
             answered = states and all(s in (Phase.ARMED, Phase.FAILED) for s in states.values())
-            if answered or (t - self.t_arm > timeout and any(s == Phase.ARMED for s in states.values())):
+            if any(s == Phase.ARMED for s in states.values()):
+                self.t_first_armed = t if self.t_first_armed is None else self.t_first_armed
+            waited = self.t_first_armed is not None and t - self.t_first_armed >= ARMED_WAIT
+            if answered or waited:
                 self.phase, self.t_takeoff = "takeoff", t
                 if self.plan is not None:      # each vehicle to the height its trajectory starts at
                     return [TakeOff({"vehicles": [s]}, height=float(tr.sample(tr.t_start).pos[2]),
