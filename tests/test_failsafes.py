@@ -304,3 +304,24 @@ def test_a_vehicle_that_never_answers_is_left_on_the_ground_and_the_rest_fly(loo
     for sysid in (1, 3, 4):
         assert v[str(sysid)]["state"] == "disarmed" and v[str(sysid)]["setpoints"] > 300, v[str(sysid)]
         assert not f.events(sysid), f.events(sysid)
+
+
+@pytest.mark.flight
+def test_each_vehicle_gets_the_room_as_its_own_geofence_before_it_arms(loopback_flight):
+    """GIVEN 2 vehicles in the default room (x, y in [-3, 3] m, ceiling 2.5 m)
+    WHEN the hover is flown
+    THEN before its first arm command each vehicle is sent PARAM_SET of GF_X_MIN, GF_X_MAX,
+    GF_Y_MIN, GF_Y_MAX, GF_Z_MAX (the room 0.3 m beyond the host's own landing margin) and
+    GF_ENABLE = 1, and echoes every one (PARAM_VALUE from the vehicle, the values as set):
+    its geofence holds even when the base station cannot act."""
+    f = fly(loopback_flight(n=2, duration=2.0))
+    want = {"GF_X_MIN": -3.3, "GF_X_MAX": 3.3, "GF_Y_MIN": -3.3, "GF_Y_MAX": 3.3, "GF_Z_MAX": 2.8, "GF_ENABLE": 1.0}
+    for sysid in (1, 2):
+        msgs = f.tlog(sysid, ("PARAM_SET", "PARAM_VALUE", "COMMAND_LONG"))
+        first_arm = next(k for k, m in enumerate(msgs) if m.get_type() == "COMMAND_LONG"
+                         and m.command == mavlink.MAV_CMD_COMPONENT_ARM_DISARM)
+        sent = {m.param_id: m.param_value for m in msgs[:first_arm] if m.get_type() == "PARAM_SET"}
+        echoed = {m.param_id: m.param_value for m in msgs if m.get_type() == "PARAM_VALUE" and m.get_srcSystem() == sysid}
+        assert sent.keys() == want.keys() and echoed.keys() >= want.keys()
+        for name, value in want.items():
+            assert sent[name] == pytest.approx(value, abs=1e-6) and echoed[name] == pytest.approx(value, abs=1e-6)

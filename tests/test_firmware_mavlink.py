@@ -487,3 +487,30 @@ def test_a_signed_vehicle_refuses_unsigned_and_replayed_commands_and_signs_its_r
     assert st.fleet.rx(0, term) == 0                      # the recording, replayed
     st.step(3)
     assert st.state() == "disarmed" and st.fleet.status(0)["rx_bad_signature"] == 1
+
+
+def test_outside_its_geofence_a_vehicle_ignores_setpoints_whatever_the_link_says():
+    """GIVEN a flying vehicle whose geofence is set over PARAM_SET to the box x, y in [-1, 1] m,
+    z up to 2 m (GF_*, enabled), and setpoints streamed at 100 Hz throughout
+    WHEN the mocap position it is sent (ATT_POS_MOCAP, NED) is inside, then 0.5 m beyond the
+    +x wall (x_ENU = y_NED = 1.5), then inside again
+    THEN inside it flies the setpoints; outside it ignores them: failsafe (level, descending)
+    after FS_SP_TIMEOUT (0.2 s), its status says outside; back inside, the next setpoint
+    makes it fly again.  The same positions with the fence disabled (the default) change
+    nothing: the fence is the only cause."""
+    def run(enabled: bool):
+        st = Station()
+        for name, value in (("GF_X_MIN", -1.0), ("GF_X_MAX", 1.0), ("GF_Y_MIN", -1.0), ("GF_Y_MAX", 1.0),
+                            ("GF_Z_MAX", 2.0), ("GF_ENABLE", 1.0 if enabled else 0.0)):
+            st.send(st.mav.param_set_encode(1, 1, name.encode(), value, mavlink.MAV_PARAM_TYPE_REAL32))
+        st.fly()
+        states = []
+        for y_ned in (0.0, 1.5, 0.0):                     # NED y is ENU x
+            for k in range(60):                           # 0.6 s at 100 Hz, a mocap sample each time
+                st.send(st.mav.att_pos_mocap_encode(0, [1, 0, 0, 0], 0.0, y_ned, -1.0))
+                st.setpoint(thrust=0.5)
+                st.step(6)
+            states.append((st.state(), st.fleet.status(0)["outside_fence"]))
+        return states
+    assert run(True) == [("flying", 0), ("failsafe", 1), ("flying", 0)]
+    assert run(False) == [("flying", 0), ("flying", 0), ("flying", 0)]

@@ -57,6 +57,7 @@ LINK_LOST = 0.5              # [s] telemetry silent: link lost
 FAILSAFE_THRUST = 0.97       # x hover thrust: a slow descent (about 0.3 m/s^2) without position feedback
 ESTOP_REPEAT = 1.0           # [s] flight termination repeated until acknowledged, at most this long
 ROOM_MARGIN = 0.05           # [m] beyond the room's bounds by this much: land
+FENCE_MARGIN = 0.3           # [m] the vehicle's own geofence, beyond the host's landing margin (acts if the host cannot)
 GCS_HEARTBEAT = 1.0          # [s] between the base station's HEARTBEATs to each vehicle
 AIRBORNE_HEIGHT = 0.05       # [m] above its start height a taking-off vehicle counts as airborne
 
@@ -115,6 +116,7 @@ class VehicleSession:
         self.blind_since: float | None = None   # flight time the host mocap failsafe began
         self.log_buf: bytearray | None = None   # this vehicle's tlog buffer (set by the node)
         self.wild_setpoint = False       # its last controller output was not finite (failsafe setpoint sent)
+        self.fence_sent = False          # the room's geofence parameters were sent to it
 
 
 class GroupNode:
@@ -161,6 +163,10 @@ class GroupNode:
             self._by_module.setdefault(v.spec.radio_module, {})[v.channel] = v
         self._fresh = None                   # this tick's new mocap samples, for _mocap_frames
         self._wild = False                   # some vehicle's last setpoint was not finite
+        lo, hi = np.asarray(settings.room_min, float), np.asarray(settings.room_max, float)
+        self._fence = [("GF_X_MIN", lo[0] - FENCE_MARGIN), ("GF_X_MAX", hi[0] + FENCE_MARGIN),
+                       ("GF_Y_MIN", lo[1] - FENCE_MARGIN), ("GF_Y_MAX", hi[1] + FENCE_MARGIN),
+                       ("GF_Z_MAX", hi[2] + FENCE_MARGIN), ("GF_ENABLE", 1.0)]
         self._ms_now: int | None = None      # time_boot_ms and log stamp of the tick running, else None
         self._stamp: bytes | None = None
         if log is not None:
@@ -407,6 +413,10 @@ class GroupNode:
                 return
             if v.want_armed:
                 v.state = transition(v.state, Trigger.ARM_SENT) or v.state
+                if not v.fence_sent:         # the room, as the vehicle's own geofence, before it flies
+                    for name, value in self._fence:
+                        v.module.queue(v.channel, self.codec.param_set(v.index, name, value))
+                    v.fence_sent = True
             tm.pending_arm = v.want_armed
             v.module.queue(v.channel, self.codec.arm(v.index, v.want_armed))
             v.cmd_tries += 1

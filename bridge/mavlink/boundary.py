@@ -122,6 +122,11 @@ class GroupCodec:
             self.sysids[row], VEHICLE_COMPONENT, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0,
             1.0 if armed else 0.0, 0, 0, 0, 0, 0, 0))
 
+    def param_set(self, row: int, name: str, value: float) -> bytes:
+        """PARAM_SET of one REAL32 onboard parameter (microswarm/onboard.toml), link stream."""
+        return self.batch.pack_link(row, self._link.param_set_encode(
+            self.sysids[row], VEHICLE_COMPONENT, name.encode(), float(value), mavlink.MAV_PARAM_TYPE_REAL32))
+
     def terminate(self, row: int) -> bytes:
         """COMMAND_LONG MAV_CMD_DO_FLIGHTTERMINATION (param1 1): motors off, latched."""
         return self.batch.pack_link(row, self._link.command_long_encode(

@@ -239,6 +239,10 @@ static int on_mocap(const mavlink_message_t *msg, mav_inbox_t *inbox)
     }
     inbox->q_mocap = mav_q_ned_to_enu(q);
     inbox->has_mocap = 1;
+    if (isfinite(m.x) && isfinite(m.y) && isfinite(m.z)) {
+        inbox->p_mocap = v3(m.y, m.x, -m.z);          /* NED -> ENU (docs/conventions.md) */
+        inbox->has_mocap_pos = 1;
+    }
     return 1;
 }
 

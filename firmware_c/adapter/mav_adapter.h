@@ -23,6 +23,8 @@ typedef struct {
     setpoint_t setpoint;
     int has_mocap;
     quat_t q_mocap;              /* body FLU -> world ENU */
+    int has_mocap_pos;
+    vec3_t p_mocap;              /* [m] world ENU, of the same sample */
 } mav_inbox_t;
 
 typedef struct {

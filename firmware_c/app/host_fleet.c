@@ -100,6 +100,7 @@ void fw_status(const void *fleet, int i, fw_status_t *out)
     out->tx_overflow = v->mav.tx_overflow;
     out->ticks = v->ticks;
     out->rx_bad_signature = v->mav.rx_bad_signature;
+    out->outside_fence = v->outside;
 }
 
 void fw_reset(void *fleet, int i)

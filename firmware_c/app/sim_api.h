@@ -27,6 +27,7 @@ typedef struct {
     uint32_t tx_overflow;       /* outgoing bytes dropped because the tx buffer was full */
     uint32_t ticks;             /* 600 Hz ticks since init */
     uint32_t rx_bad_signature;  /* with a signing key: unsigned, badly signed or replayed frames refused */
+    int32_t outside_fence;      /* 1: beyond the geofence (GF_*), setpoints ignored */
 } fw_status_t;
 
 size_t fw_fleet_size(int n);

@@ -1,4 +1,5 @@
 #include "vehicle.h"
+#include "geofence.h"
 #include "fw_config.h"
 #include "airframe_gen.h"
 #include <string.h>
@@ -67,7 +68,18 @@ void vehicle_step(vehicle_t *self, const vehicle_in_t *in, vehicle_out_t *out)
     fi.arm = inbox.arm;
     fi.disarm = inbox.disarm;
     fi.terminate = inbox.terminate;
-    fi.setpoint = inbox.has_setpoint;
+    if (inbox.has_mocap_pos) {
+        self->p_mocap = inbox.p_mocap;
+        self->p_known = 1;
+    }
+    {
+        geofence_t fence;
+        fence.enabled = p->gf_enable > 0.5f;
+        fence.min = v3(p->gf_min_x, p->gf_min_y, 0.0f);
+        fence.max = v3(p->gf_max_x, p->gf_max_y, p->gf_max_z);
+        self->outside = self->p_known && geofence_outside(&fence, self->p_mocap);
+    }
+    fi.setpoint = inbox.has_setpoint && !self->outside;   /* outside the fence: setpoints ignored */
     fi.sp_timeout_ticks = seconds_to_ticks(p->fs_sp_timeout);
     fi.disarm_timeout_ticks = seconds_to_ticks(p->fs_disarm_timeout);
     fi.armed_timeout_ticks = seconds_to_ticks(p->fs_armed_timeout);

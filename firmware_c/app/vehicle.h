@@ -38,6 +38,9 @@ typedef struct {
     float thrust_cmd;        /* [N] */
     uint32_t mixer_clipped;
     uint32_t ticks;
+    vec3_t p_mocap;          /* [m] world ENU, the latest position the base station sent */
+    int p_known;
+    int outside;             /* beyond the geofence: setpoints are ignored */
 } vehicle_t;
 
 typedef struct {

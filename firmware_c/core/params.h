@@ -18,6 +18,8 @@ typedef struct {
     float fs_armed_timeout;   /* [s] ARMED -> DISARMED without any setpoint */
     float tel_att_hz;         /* [Hz] ATTITUDE_QUATERNION rate, 0 = off */
     float tel_sys_hz;         /* [Hz] SYS_STATUS rate, 0 = off */
+    float gf_enable;          /* onboard geofence on (1) or off (0) */
+    float gf_min_x, gf_max_x, gf_min_y, gf_max_y, gf_max_z;   /* [m] its box, world ENU */
 } fw_params_t;
 
 /* every parameter at its default (the table's) */
