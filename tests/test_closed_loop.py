@@ -207,10 +207,12 @@ def run_cli(*args):
     return subprocess.run([exe, *args], capture_output=True, text=True, timeout=60)
 
 
-@pytest.mark.parametrize("case", ["corrupt config", "unknown scenario", "missing log parent", "bad key"])
+@pytest.mark.parametrize("case", ["corrupt config", "unknown scenario", "missing log parent", "bad key",
+                                  "unresolvable udp", "config is a directory", "endless duration"])
 def test_user_errors_exit_2_with_one_clear_line(tmp_path, case):
     """GIVEN a user error each: a config that is not TOML, a bad value (control.rate_hz a
-    string), an unknown scenario, a log directory whose parent does not exist
+    string), an unknown scenario, a log directory whose parent does not exist, a vehicle's
+    UDP host that does not resolve, a directory as the config, a duration of 1e300 s
     WHEN ``microswarm fly`` is run on it as a process
     THEN it exits with status 2 and prints exactly one line on stderr that names the culprit
     (the file, the key, the scenario or "does not exist"), with no traceback."""
@@ -223,6 +225,14 @@ def test_user_errors_exit_2_with_one_clear_line(tmp_path, case):
         args, expect = ["fly", str(cfg), "--sim", "1"], "control.rate_hz"
     elif case == "unknown scenario":
         args, expect = ["fly", "--sim", "1", "--scenario", "loop-the-loop"], "loop-the-loop"
+    elif case == "unresolvable udp":
+        cfg.write_text('[mocap]\nsystem = "optitrack"\n[[vehicles]]\nid = 1\nstart = [0.0, 0.0, 0.0]\n'
+                       'udp = "nohost.invalid:14560"\n')
+        args, expect = ["fly", str(cfg), "--headless", "--socket", str(tmp_path / "s.sock")], "vehicles[0].udp"
+    elif case == "config is a directory":
+        args, expect = ["fly", str(tmp_path), "--sim", "1"], "is a directory"
+    elif case == "endless duration":
+        args, expect = ["fly", "--sim", "1", "--duration", "1e300"], "--duration"
     else:
         args, expect = ["fly", "--sim", "1", "--fast", "--log", str(tmp_path / "no" / "such" / "dir")], "does not exist"
     r = run_cli(*args)

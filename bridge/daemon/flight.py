@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import signal
+import socket
 import sys
 import time
 
@@ -275,6 +276,11 @@ def run_fly_hardware(args) -> int:
     if missing:
         raise ConfigError(args.config, "vehicles[].udp", f"vehicles {missing} have no link address "
                           "(UDP is the link this version flies; serial and CAN modules are in bridge/links/)")
+    for k, v in enumerate(cfg.vehicles):         # before any process starts: a name that does not resolve
+        try:
+            socket.getaddrinfo(v.udp_address[0], v.udp_address[1], socket.AF_INET, socket.SOCK_DGRAM)
+        except (socket.gaierror, OSError) as exc:
+            raise ConfigError(args.config, f"vehicles[{k}].udp", f"cannot resolve {v.udp}: {exc}") from None
     check_radio_capacity(cfg)
     af = airframe_mod.load_airframe(cfg.airframe_path) if cfg.airframe_path else airframe_mod.load_airframe()
     clock = RealClock()
