@@ -514,3 +514,33 @@ def test_outside_its_geofence_a_vehicle_ignores_setpoints_whatever_the_link_says
         return states
     assert run(True) == [("flying", 0), ("failsafe", 1), ("flying", 0)]
     assert run(False) == [("flying", 0), ("flying", 0), ("flying", 0)]
+
+
+def test_a_signing_key_is_installed_over_the_wire_only():
+    """GIVEN a vehicle without a key, and a SETUP_SIGNING frame (MAVLink's key installation:
+    key and initial timestamp) for it
+    WHEN the frame arrives over the radio, then over the wire (the bench UART), then an
+    all-zero key over the wire
+    THEN over the radio it is ignored (an unsigned arm is still accepted after it); over the
+    wire the key is installed (an unsigned arm is refused and counted, a signed one
+    acknowledged); the all-zero key, over the wire too and unsigned, turns signing off (an
+    unsigned arm is accepted again): whoever can reach the radio cannot install or remove a
+    key, whoever holds the vehicle can."""
+    from microswarm.signing import timestamp_now
+    key, ts = bytes(range(1, 33)), timestamp_now()
+    st = Station()
+    setup = st.mav.setup_signing_encode(1, 1, list(key), ts).pack(st.mav)
+    assert st.fleet.rx(0, setup) == 0                      # over the radio: dropped
+    assert st.arm() == 1 and st.fleet.status(0)["rx_bad_signature"] == 0
+    st.step()
+    st.arm(arm=False)
+    st.step()
+    assert st.fleet.rx_wired(0, st.mav.setup_signing_encode(1, 1, list(key), ts).pack(st.mav)) == 1
+    assert st.arm() == 0 and st.fleet.status(0)["rx_bad_signature"] == 1
+    station = _signed(key, ts + 10, srcSystem=255, srcComponent=190)
+    assert st.fleet.rx(0, station.command_long_encode(1, 1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM,
+                                                      0, 1, 0, 0, 0, 0, 0, 0).pack(station)) == 1
+    st.step()
+    assert st.state() == "armed"
+    assert st.fleet.rx_wired(0, st.mav.setup_signing_encode(1, 1, [0] * 32, 0).pack(st.mav)) == 1
+    assert st.arm(arm=False) == 1                          # unsigned, accepted: signing is off

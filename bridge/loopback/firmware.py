@@ -93,6 +93,13 @@ class FirmwareFleet:
         data = bytes(data)
         return self._lib.fw_rx(self._p, i, data, len(data)) if data else 0
 
+    def rx_wired(self, i: int, data: bytes) -> int:
+        """Feed bytes to vehicle i over its wire (the bench's UART, a byte stream: the only
+        way a signing key is installed, SETUP_SIGNING); returns the MAVLink frames completed."""
+        self._check(i)
+        data = bytes(data)
+        return self._lib.fw_rx_wired(self._p, i, data, len(data)) if data else 0
+
     def tx(self, i: int) -> bytes:
         """All bytes vehicle i has queued to send (MAVLink v2 frames), emptying its buffer."""
         self._check(i)

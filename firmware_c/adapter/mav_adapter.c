@@ -19,6 +19,8 @@
 #include "mav_adapter.h"
 #include "fw_config.h"
 #include <math.h>
+#include <stddef.h>
+#include <stdbool.h>
 #include <string.h>
 
 #define HALF_SQRT2 0.70710678f
@@ -246,10 +248,37 @@ static int on_mocap(const mavlink_message_t *msg, mav_inbox_t *inbox)
     return 1;
 }
 
+static int on_setup_signing(mav_adapter_t *self, const mavlink_message_t *msg, int wired)
+{
+    mavlink_setup_signing_t m;
+    int i, zero = 1;
+    if (!wired) {
+        return 0;                  /* keys travel over the wire only: dropped, counted */
+    }
+    mavlink_msg_setup_signing_decode(msg, &m);
+    if (m.target_system != self->sysid) {
+        return 0;
+    }
+    for (i = 0; i < 32; i++) {
+        zero &= m.secret_key[i] == 0;
+    }
+    if (zero) {                    /* MAVLink's convention: an all-zero key turns signing off */
+        self->signing_on = 0;
+        self->rx_status.signing = 0;
+        self->rx_status.signing_streams = 0;
+        self->tx_status.signing = 0;
+        self->tx_status.signing_streams = 0;
+        return 1;
+    }
+    mav_adapter_set_key(self, m.secret_key, m.initial_timestamp);
+    return 1;
+}
+
 static int dispatch(mav_adapter_t *self, const mavlink_message_t *msg, fw_params_t *p,
-                    fw_state_t state, mav_inbox_t *inbox)
+                    fw_state_t state, mav_inbox_t *inbox, int wired)
 {
     switch (msg->msgid) {
+    case MAVLINK_MSG_ID_SETUP_SIGNING: return on_setup_signing(self, msg, wired);
     case MAVLINK_MSG_ID_SET_ATTITUDE_TARGET: return on_setpoint(self, msg, inbox);
     case MAVLINK_MSG_ID_COMMAND_LONG: return on_command(self, msg, state, inbox);
     case MAVLINK_MSG_ID_PARAM_SET: return on_param_set(self, msg, p);
@@ -261,11 +290,12 @@ static int dispatch(mav_adapter_t *self, const mavlink_message_t *msg, fw_params
     }
 }
 
-int mav_adapter_rx(mav_adapter_t *self, fw_params_t *params, fw_state_t state,
-                   const uint8_t *bytes, int len, mav_inbox_t *inbox)
+static int rx_bytes(mav_adapter_t *self, fw_params_t *params, fw_state_t state,
+                    const uint8_t *bytes, int len, mav_inbox_t *inbox, int wired)
 {
     mavlink_message_t msg;
     int i, frames = 0;
+    self->rx_wired = wired;
     for (i = 0; i < len; i++) {
         uint8_t r = mavlink_frame_char_buffer(&self->rx_msg, &self->rx_status, bytes[i], &msg, 0);
         if (r == MAVLINK_FRAMING_INCOMPLETE) {
@@ -274,7 +304,7 @@ int mav_adapter_rx(mav_adapter_t *self, fw_params_t *params, fw_state_t state,
         /* without a key a signed frame cannot be checked: dropped; with one, the parser has
          * checked the signature and the sender's timestamp (a replay is older) */
         if (r == MAVLINK_FRAMING_OK && (self->signing_on || !(msg.incompat_flags & MAVLINK_IFLAG_SIGNED))
-            && dispatch(self, &msg, params, state, inbox)) {
+            && dispatch(self, &msg, params, state, inbox, wired)) {
             self->rx_frames++;
             frames++;
         } else if (r == MAVLINK_FRAMING_BAD_CRC && mavlink_get_msg_entry(msg.msgid) != 0) {
@@ -288,6 +318,21 @@ int mav_adapter_rx(mav_adapter_t *self, fw_params_t *params, fw_state_t state,
     return frames;
 }
 
+int mav_adapter_rx(mav_adapter_t *self, fw_params_t *params, fw_state_t state,
+                   const uint8_t *bytes, int len, mav_inbox_t *inbox)
+{
+    return rx_bytes(self, params, state, bytes, len, inbox, 1);
+}
+
+/* the only unsigned frame a signing vehicle accepts: SETUP_SIGNING over the wire (a key
+ * can be replaced or removed on the bench, never over the radio) */
+static bool accept_unsigned(const mavlink_status_t *status, uint32_t msgid)
+{
+    const mav_adapter_t *self = (const mav_adapter_t *)(const void *)
+        ((const char *)status - offsetof(mav_adapter_t, rx_status));
+    return msgid == MAVLINK_MSG_ID_SETUP_SIGNING && self->rx_wired;
+}
+
 void mav_adapter_set_key(mav_adapter_t *self, const uint8_t key[32], uint64_t timestamp)
 {
     memcpy(self->signing.secret_key, key, 32);
@@ -296,7 +341,7 @@ void mav_adapter_set_key(mav_adapter_t *self, const uint8_t key[32], uint64_t ti
     if (timestamp > self->signing.timestamp) {
         self->signing.timestamp = timestamp;
     }
-    self->signing.accept_unsigned_callback = 0;    /* nothing unsigned is accepted */
+    self->signing.accept_unsigned_callback = accept_unsigned;   /* only SETUP_SIGNING, only wired */
     memset(&self->signing_streams, 0, sizeof self->signing_streams);
     self->rx_status.signing = &self->signing;
     self->rx_status.signing_streams = &self->signing_streams;
@@ -322,7 +367,7 @@ int mav_adapter_rx_packet(mav_adapter_t *self, fw_params_t *params, fw_state_t s
         self->rx_dropped++;
     }
     parser_reset(self);
-    frames = mav_adapter_rx(self, params, state, bytes, len, inbox);
+    frames = rx_bytes(self, params, state, bytes, len, inbox, 0);
     if (self->rx_status.parse_state > MAVLINK_PARSE_STATE_IDLE) {   /* cut by the packet's end */
         self->rx_dropped++;
         parser_reset(self);

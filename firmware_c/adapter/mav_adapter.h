@@ -42,6 +42,7 @@ typedef struct {
     uint32_t rx_bad_signature;   /* unsigned, badly signed or replayed frames refused (key set) */
     int signing_on;              /* a key is set: sign every frame out, accept only signed frames in */
     uint32_t sign_carry;         /* remainder of the timestamp's advance per tick */
+    int rx_wired;                /* the bytes being parsed came over the wire (UART), not the radio */
     mavlink_signing_t signing;   /* MAVLink 2 signing: the key, the link id, our timestamp */
     mavlink_signing_streams_t signing_streams;   /* last timestamp seen per sender (replays) */
     uint32_t setpoints_accepted, setpoints_rejected, tx_overflow;

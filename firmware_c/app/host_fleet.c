@@ -67,6 +67,12 @@ int fw_rx(void *fleet, int i, const uint8_t *bytes, int len)
     return (v && bytes && len > 0) ? vehicle_rx_packet(v, bytes, len) : 0;
 }
 
+int fw_rx_wired(void *fleet, int i, const uint8_t *bytes, int len)
+{
+    vehicle_t *v = at(fleet, i);
+    return (v && bytes && len > 0) ? vehicle_rx(v, bytes, len) : 0;
+}
+
 int fw_tx(void *fleet, int i, uint8_t *buf, int cap)
 {
     vehicle_t *v = at(fleet, i);

@@ -40,6 +40,9 @@ void fw_fleet_step(void *fleet, int n, const float *gyro, const float *accel, fl
 /* One packet received by vehicle i's radio (a UDP datagram, one delivery of the loopback air),
  * parsed as a unit (MAVLink v2): a frame never spans two packets. Returns frames completed. */
 int fw_rx(void *fleet, int i, const uint8_t *bytes, int len);
+/* Bytes received by vehicle i over its wire (the UART of the bench), a byte stream: the only
+ * path on which SETUP_SIGNING is taken. Returns frames completed. */
+int fw_rx_wired(void *fleet, int i, const uint8_t *bytes, int len);
 /* Take up to cap bytes vehicle i wants to send. Returns the number written to buf. */
 int fw_tx(void *fleet, int i, uint8_t *buf, int cap);
 void fw_status(const void *fleet, int i, fw_status_t *out);
