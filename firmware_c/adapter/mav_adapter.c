@@ -321,6 +321,12 @@ static int rx_bytes(mav_adapter_t *self, fw_params_t *params, fw_state_t state,
 int mav_adapter_rx(mav_adapter_t *self, fw_params_t *params, fw_state_t state,
                    const uint8_t *bytes, int len, mav_inbox_t *inbox)
 {
+    return rx_bytes(self, params, state, bytes, len, inbox, 0);
+}
+
+int mav_adapter_rx_wired(mav_adapter_t *self, fw_params_t *params, fw_state_t state,
+                         const uint8_t *bytes, int len, mav_inbox_t *inbox)
+{
     return rx_bytes(self, params, state, bytes, len, inbox, 1);
 }
 

@@ -58,10 +58,14 @@ typedef struct {
 } mav_telemetry_t;
 
 void mav_adapter_init(mav_adapter_t *self, uint8_t sysid);
-/* Parse bytes of a byte stream (a UART); fills the inbox (which the caller clears once per tick) and queues
+/* Parse bytes of the radio as a byte stream (a radio on a UART); fills the inbox (which the caller clears once per tick) and queues
  * replies (COMMAND_ACK, PARAM_VALUE). state decides the ACK of an arm request. */
 int mav_adapter_rx(mav_adapter_t *self, fw_params_t *params, fw_state_t state,
                    const uint8_t *bytes, int len, mav_inbox_t *inbox);
+/* The same for the bytes of a wire (the bench's UART or USB, a byte stream): the only path
+ * on which SETUP_SIGNING (installing or removing the signing key) is taken. */
+int mav_adapter_rx_wired(mav_adapter_t *self, fw_params_t *params, fw_state_t state,
+                         const uint8_t *bytes, int len, mav_inbox_t *inbox);
 /* The same for one radio packet or datagram, parsed as a unit: the parser starts afresh,
  * and a frame the packet's end cuts is dropped (counted in rx_dropped). */
 int mav_adapter_rx_packet(mav_adapter_t *self, fw_params_t *params, fw_state_t state,

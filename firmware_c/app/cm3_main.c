@@ -34,7 +34,7 @@ int main(void)
     for (;;) {
         int n = uart_read(buf, (int)sizeof buf);
         if (n > 0) {
-            vehicle_rx(&vehicle, buf, n);
+            vehicle_rx(&vehicle, buf, n);      /* the radio's UART: no key is taken here (a bench wire would use vehicle_rx_wired) */
         }
         if (tx_off == tx_len) {
             tx_len = vehicle_tx(&vehicle, txq, (int)sizeof txq);

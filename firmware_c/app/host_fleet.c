@@ -70,7 +70,7 @@ int fw_rx(void *fleet, int i, const uint8_t *bytes, int len)
 int fw_rx_wired(void *fleet, int i, const uint8_t *bytes, int len)
 {
     vehicle_t *v = at(fleet, i);
-    return (v && bytes && len > 0) ? vehicle_rx(v, bytes, len) : 0;
+    return (v && bytes && len > 0) ? vehicle_rx_wired(v, bytes, len) : 0;
 }
 
 int fw_tx(void *fleet, int i, uint8_t *buf, int cap)

@@ -20,6 +20,11 @@ int vehicle_rx(vehicle_t *self, const uint8_t *bytes, int len)
     return mav_adapter_rx(&self->mav, &self->params, self->fs.state, bytes, len, &self->inbox);
 }
 
+int vehicle_rx_wired(vehicle_t *self, const uint8_t *bytes, int len)
+{
+    return mav_adapter_rx_wired(&self->mav, &self->params, self->fs.state, bytes, len, &self->inbox);
+}
+
 int vehicle_rx_packet(vehicle_t *self, const uint8_t *bytes, int len)
 {
     return mav_adapter_rx_packet(&self->mav, &self->params, self->fs.state, bytes, len, &self->inbox);

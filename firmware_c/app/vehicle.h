@@ -55,7 +55,8 @@ typedef struct {
 
 void vehicle_init(vehicle_t *self, uint8_t sysid);
 void vehicle_step(vehicle_t *self, const vehicle_in_t *in, vehicle_out_t *out);
-int vehicle_rx(vehicle_t *self, const uint8_t *bytes, int len);          /* a byte stream (UART) */
+int vehicle_rx(vehicle_t *self, const uint8_t *bytes, int len);          /* the radio as a byte stream (UART) */
+int vehicle_rx_wired(vehicle_t *self, const uint8_t *bytes, int len);    /* a wire: SETUP_SIGNING taken here only */
 int vehicle_rx_packet(vehicle_t *self, const uint8_t *bytes, int len);   /* one radio packet or datagram */
 int vehicle_tx(vehicle_t *self, uint8_t *buf, int cap);
 
