@@ -325,3 +325,43 @@ def test_each_vehicle_gets_the_room_as_its_own_geofence_before_it_arms(loopback_
         assert sent.keys() == want.keys() and echoed.keys() >= want.keys()
         for name, value in want.items():
             assert sent[name] == pytest.approx(value, abs=1e-6) and echoed[name] == pytest.approx(value, abs=1e-6)
+
+
+@pytest.mark.flight
+def test_a_burst_of_total_radio_loss_is_ridden_out_by_the_onboard_failsafe(loopback_flight):
+    """GIVEN 3 vehicles hovering, and at 4.5 s every channel losing every frame, both ways,
+    for 0.6 s (a radio burst: longer than the firmware's 0.2 s setpoint timeout, shorter than
+    its 1 s disarm)
+    WHEN the flight goes on
+    THEN 0.5 s into the burst every vehicle's firmware is in its own failsafe (read from the
+    firmware itself: level, descending; the radio cannot report it), 1 s after the burst
+    every one flies again on the bridge's setpoints, none was disarmed by a failsafe, and
+    all land and end disarmed: the documented safe state, and a recovery without the
+    operator."""
+    air, seen = {}, {}
+
+    def keep_medium(cfg, clock, medium, links):
+        air["medium"], air["channels"] = medium, [v.channel for v in cfg.vehicles]
+        return ()
+
+    def burst(loss):
+        def act(t):
+            for ch in air["channels"]:
+                air["medium"].set_channel(ch, loss=loss)
+        return act
+
+    def look(when):
+        def act(t):
+            fw = air["flight"].fleet.firmware
+            seen[when] = [fw.status(i)["state_name"] for i in range(fw.n)]
+        return act
+
+    f = loopback_flight(n=3, duration=6.0, links=keep_medium,
+                        actions=[(FAULT_AT, burst(1.0)), (FAULT_AT + 0.5, look("during")),
+                                 (FAULT_AT + 0.6, burst(0.0)), (FAULT_AT + 1.6, look("after"))])
+    air["flight"] = f
+    fly(f)
+    assert seen == {"during": ["failsafe"] * 3, "after": ["flying"] * 3}, seen
+    for sysid in (1, 2, 3):
+        assert not f.events(sysid, "disarming"), f.events(sysid)
+        assert f.summary["vehicles"][str(sysid)]["state"] == "disarmed"

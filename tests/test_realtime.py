@@ -453,3 +453,48 @@ def test_sigusr1_is_an_emergency_stop_that_reaches_every_vehicle(tmp_path):
         assert summary["vehicles"][str(sysid)]["state"] == "terminated"
     print(f"\nSIGUSR1 -> termination acknowledged: {', '.join(f'{1e3 * r:.0f} ms' for r in reach.values())}")
     assert max(reach.values()) < 1.0, reach
+
+
+@pytest.mark.realtime
+def test_a_daemon_stopped_for_2_s_and_resumed_flies_on_and_lands(tmp_path):
+    """GIVEN `microswarm fly --sim 3` hovering in real time, every process of it (supervisor,
+    workers, simulator, mocap client) in one process group
+    WHEN the whole group is stopped (SIGSTOP) for 2 s and resumed (SIGCONT): a host that did
+    not run, as a suspended laptop or a VM pause does
+    THEN the flight goes on as if nothing happened: no vehicle is disarmed by a host failsafe
+    (the 2 s are the host's stall, not mocap loss, and the simulated world stood still with
+    it, as the simulator's slip record says), every vehicle lands and ends disarmed, the
+    flight ends by itself with exit 0 and its log is whole (manifest with ended_at)."""
+    from microswarm.bridge.operator.client import send_command
+    log, sock = tmp_path / "log", tmp_path / "ctl.sock"
+    proc = subprocess.Popen([EXE, "fly", "--sim", "3", "--duration", "8", "--headless", "--log", str(log),
+                             "--socket", str(sock)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            start_new_session=True)
+    try:
+        deadline = time.monotonic() + 90
+        while time.monotonic() < deadline:
+            try:
+                st = send_command(sock, {"cmd": "status"}, timeout=1.0)["status"]
+                if st["groups"] and all(v["state"] == "flying" for g in st["groups"] for v in g["vehicles"]):
+                    break
+            except Exception:                            # noqa: BLE001 - not up yet
+                pass
+            time.sleep(0.2)
+        else:
+            pytest.fail("the vehicles never reached the hover")
+        os.killpg(proc.pid, signal.SIGSTOP)
+        time.sleep(2.0)
+        os.killpg(proc.pid, signal.SIGCONT)
+        out = proc.communicate(timeout=90)[0].decode(errors="replace")
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    manifest = json.loads((log / "manifest.json").read_text())
+    summary = manifest["summary"]
+    assert proc.returncode == 0, out[-2000:]
+    assert "ended_at" in manifest
+    assert all(v["state"] == "disarmed" for v in summary["vehicles"].values()), summary["vehicles"]
+    disarmed_by_host = [e for e in summary["events"] if "disarming" in e["text"]]
+    assert not disarmed_by_host, disarmed_by_host
+    slips = summary["sim"].get("slip_times", [])
+    assert any(length > 1.5 for _, length in slips), slips      # the world stood still with the host
