@@ -40,3 +40,20 @@ def test_a_tick_two_periods_late_is_not_a_stall():
     for t in (0.0, 0.01, 0.03, 0.04):
         s.tick(t)
     assert s.stalled == 0.0
+
+
+def test_a_sample_taken_before_a_stall_and_read_after_it_is_not_aged_by_the_stall():
+    """GIVEN a 10 ms tick, a host that does not run from 0.20 s to 0.50 s, and a vehicle whose
+    latest sample was taken at 0.19 s but read only after the stall (it sat in a socket or
+    the simulator stood still with the host)
+    WHEN its unseen time is asked at 0.60 s
+    THEN it is 0.41 s of clock time less the 0.29 s of the stall that fell after the sample:
+    0.12 s.  (Crediting only stalls after the sample was *read* made it 0.41 s, and a real
+    2 s pause of the whole daemon disarmed a vehicle as unseen for 1 s.)"""
+    s = Sightings(1, period=0.01)
+    for t in [round(0.01 * k, 2) for k in range(21)] + [0.50, 0.51, 0.52]:
+        s.tick(t)
+    s.saw(np.array([0]), 0.19)
+    for t in (0.53, 0.54, 0.55, 0.56, 0.57, 0.58, 0.59, 0.60):
+        s.tick(t)
+    assert math.isclose(s.unseen(0.60)[0], 0.60 - 0.19 - 0.29, abs_tol=1e-9)
