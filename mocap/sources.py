@@ -114,6 +114,94 @@ while True:
 """
 
 
+class ClientLines:
+    """The mocap client's line protocol, one line at a time: a ``{"names": [...]}`` line maps
+    the rigid bodies of the frames that follow to vehicle rows (unknown names reported once),
+    a ``{"v": [...], "lat": s}`` line holds 7 numbers per body (x y z qx qy qz qw, the system's
+    frame) and becomes a :class:`MocapBatch` in ENU.  Whatever a line holds, it is used or
+    counted in ``stats`` (malformed, unknown, nonfinite), never raised: the client is another
+    process, and its output is input.  ``on_event(kind, text)`` reports what a user should see."""
+
+    def __init__(self, vehicles: Mapping[str, int], n: int, axis_up: str, latency_s: float, stats: dict,
+                 on_event):
+        self.vehicles, self.n, self.axis_up, self.latency_s = vehicles, n, axis_up, latency_s
+        self.stats, self.on_event = stats, on_event
+        self.unknown_names: set[str] = set()
+        self._bodies: int | None = None        # rigid bodies per frame, from the last names line
+        self._known = self._rows = np.zeros(0, np.intp)
+        self._unknown = 0
+
+    def parse(self, line: bytes) -> dict | None:
+        """A line as its JSON object, or None (counted malformed)."""
+        try:
+            msg = json.loads(line)
+            if not isinstance(msg, dict):
+                raise ValueError("not an object")
+            return msg
+        except ValueError:
+            self.stats["malformed"] += 1
+            return None
+
+    def feed(self, msg: dict, t_arrival: float) -> MocapBatch | None:
+        """A names or pose message; returns the frame of a pose line with at least one vehicle
+        in it, else None.  A pose line counts in ``stats['frames']`` even when every body in
+        it is unknown or not finite; anything malformed counts in ``stats['malformed']``."""
+        try:
+            if "names" in msg:
+                self._names(msg["names"])
+            elif "v" in msg:
+                return self._poses(msg, t_arrival)
+        except (TypeError, ValueError, IndexError, OverflowError):
+            self.stats["malformed"] += 1
+        return None
+
+    def _names(self, names: list) -> None:
+        if not isinstance(names, list):
+            raise TypeError("names must be a list")
+        names = [str(n) for n in names]
+        rows = [self.vehicles.get(n) for n in names]
+        for name, idx in zip(names, rows):
+            if idx is None and name not in self.unknown_names:
+                self.unknown_names.add(name)
+                self.on_event("unknown", f"rigid body {name!r} is not mapped to a vehicle: ignored")
+        self._known = np.array([k for k, idx in enumerate(rows) if idx is not None], np.intp)
+        self._rows = np.array([idx for idx in rows if idx is not None], np.intp)
+        self._unknown = len(rows) - len(self._known)
+        self._bodies = len(rows)
+
+    def _poses(self, msg: dict, t_arrival: float) -> MocapBatch | None:
+        """7 numbers per body, in the order of the last names: match to vehicles, reject
+        non-finite poses, convert to ENU (one numpy pass over the frame's bodies)."""
+        if self._bodies is None:
+            raise ValueError("poses before the names of the rigid bodies")
+        allv = np.asarray(msg["v"], float)
+        if allv.shape != (7 * self._bodies,):
+            raise ValueError(f"{allv.shape} numbers for {self._bodies} rigid bodies")
+        self.stats["unknown"] += self._unknown
+        vals = allv.reshape(-1, 7)[self._known]
+        with np.errstate(all="ignore"):
+            qn = np.linalg.norm(vals[:, 3:7], axis=1)
+            good = np.isfinite(vals).all(axis=1) & np.isfinite(qn) & (qn >= 1e-6)
+        self.stats["nonfinite"] += int((~good).sum())
+        idx = self._rows[good]
+        vals, qn = vals[good], qn[good]
+        self.stats["frames"] += 1
+        if not len(idx):
+            return None
+        p_enu, q_enu = system_to_enu(vals[:, :3], vals[:, 3:7] / qn[:, None], self.axis_up)
+        batch = MocapBatch(t_sample=t_arrival - self._latency(msg), t_arrival=t_arrival,
+                           pos=np.full((self.n, 3), np.nan), quat=np.full((self.n, 4), np.nan),
+                           valid=np.zeros(self.n, bool))
+        batch.pos[idx], batch.quat[idx], batch.valid[idx] = p_enu, q_enu, True
+        self.stats["bodies"] += len(idx)
+        return batch
+
+    def _latency(self, msg: dict) -> float:
+        lat = msg.get("lat")
+        return float(lat) if isinstance(lat, (int, float)) and not isinstance(lat, bool) and math.isfinite(lat) \
+            and 0 <= lat < 1.0 else self.latency_s
+
+
 class MotionCaptureSource:
     """Rigid bodies of a mocap system through libmotioncapture (``motioncapture`` package).
 
@@ -150,7 +238,6 @@ class MotionCaptureSource:
         self.options = {"hostname": self.hostname,
                         **{k: (str(v).lower() if isinstance(v, bool) else str(v)) for k, v in options.items()}}
         self.stats = dict(frames=0, bodies=0, unknown=0, nonfinite=0, dropped=0, malformed=0, stalls=0)
-        self.unknown_names: set[str] = set()
         self.events: collections.deque = collections.deque(maxlen=1000)
         self.stalled = False
         self.last_arrival = -math.inf
@@ -160,9 +247,8 @@ class MotionCaptureSource:
         self._state_lock = threading.Lock()    # stalled / last_arrival
         self._stop = threading.Event()
         self._arrived = threading.Event()      # set when a frame is queued: wait() returns at once
-        self._bodies: int | None = None        # rigid bodies per frame, from the last names line
-        self._known = self._rows = np.zeros(0, np.intp)
-        self._unknown = 0
+        self.lines = ClientLines(self.vehicles, self.n, axis_up, self.latency_s, self.stats, self._event)
+        self.unknown_names = self.lines.unknown_names
         self._proc: subprocess.Popen | None = None
         self._buf = b""
         self._thread: threading.Thread | None = None
@@ -217,14 +303,7 @@ class MotionCaptureSource:
         return line
 
     def _parse(self, line: bytes) -> dict | None:
-        try:
-            msg = json.loads(line)
-            if not isinstance(msg, dict):
-                raise ValueError("not an object")
-            return msg
-        except ValueError:
-            self.stats["malformed"] += 1
-            return None
+        return self.lines.parse(line)
 
     # -- reader thread --------------------------------------------------------------------
     def _run(self) -> None:
@@ -242,68 +321,28 @@ class MotionCaptureSource:
             msg = self._parse(line)
             if msg is None:
                 continue
-            try:
-                if "names" in msg:
-                    self._names(msg["names"])
-                elif "v" in msg:
-                    self._ingest(msg, self.clock.now())
-            except (TypeError, ValueError, IndexError):
-                self.stats["malformed"] += 1
+            now = self.clock.now()
+            frames = self.stats["frames"]
+            batch = self.lines.feed(msg, now)
+            if self.stats["frames"] != frames:           # a pose line: the stream is alive
+                self._arrival(now)
+            if batch is not None:
+                self._queue_batch(batch)
 
-    def _names(self, names: list) -> None:
-        """The rigid bodies of the frames that follow, in their order: rows of vehicles
-        mapped, unknown names reported once."""
-        names = [str(n) for n in names]
-        rows = [self.vehicles.get(n) for n in names]
-        for name, idx in zip(names, rows):
-            if idx is None and name not in self.unknown_names:
-                self.unknown_names.add(name)
-                self._event("unknown", f"rigid body {name!r} is not mapped to a vehicle: ignored")
-        self._known = np.array([k for k, idx in enumerate(rows) if idx is not None], np.intp)
-        self._rows = np.array([idx for idx in rows if idx is not None], np.intp)
-        self._unknown = len(rows) - len(self._known)
-        self._bodies = len(rows)
-
-    def _ingest(self, msg: dict, t_arrival: float) -> None:
-        """A frame's poses (7 numbers per body, in the order of the last names): match to
-        vehicles, reject non-finite poses, convert to ENU, queue (one numpy pass over the
-        frame's bodies: hundreds of them at 100 Hz)."""
-        if self._bodies is None:
-            raise ValueError("poses before the names of the rigid bodies")
-        allv = np.asarray(msg["v"], float)
-        if allv.shape != (7 * self._bodies,):
-            raise ValueError(f"{allv.shape} numbers for {self._bodies} rigid bodies")
-        self.stats["unknown"] += self._unknown
-        vals = allv.reshape(-1, 7)[self._known]
-        qn = np.linalg.norm(vals[:, 3:7], axis=1)
-        good = np.isfinite(vals).all(axis=1) & (qn >= 1e-6)
-        self.stats["nonfinite"] += int((~good).sum())
-        idx = self._rows[good]
-        vals, qn = vals[good], qn[good]
-        self.stats["frames"] += 1
+    def _arrival(self, t_arrival: float) -> None:
         with self._state_lock:
             self.last_arrival = t_arrival
             resumed, self.stalled = self.stalled, False
         if resumed:
             self._event("resumed", "mocap frames arrive again")
-        if not len(idx):
-            return
-        p_enu, q_enu = system_to_enu(vals[:, :3], vals[:, 3:7] / qn[:, None], self.axis_up)
-        batch = MocapBatch(t_sample=t_arrival - self._latency(msg), t_arrival=t_arrival,
-                           pos=np.full((self.n, 3), np.nan), quat=np.full((self.n, 4), np.nan),
-                           valid=np.zeros(self.n, bool))
-        batch.pos[idx], batch.quat[idx], batch.valid[idx] = p_enu, q_enu, True
-        self.stats["bodies"] += len(idx)
+
+    def _queue_batch(self, batch: MocapBatch) -> None:
         with self._lock:
             if len(self._queue) >= self._queue_size:
                 self._queue.popleft()
                 self.stats["dropped"] += 1
             self._queue.append(batch)
         self._arrived.set()
-
-    def _latency(self, msg: dict) -> float:
-        lat = msg.get("lat")
-        return float(lat) if isinstance(lat, (int, float)) and math.isfinite(lat) and lat >= 0 else self.latency_s
 
     def _check_stall(self, now: float) -> None:
         with self._state_lock:   # called by the reader thread and by ready()

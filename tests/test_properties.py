@@ -130,3 +130,42 @@ def test_the_tlog_reader_reads_any_damage_without_raising_and_keeps_whole_record
     hb = frames.select(mavlink.MAVLINK_MSG_ID_HEARTBEAT, 7)
     assert len(hb) <= 40
     assert set(np.asarray(frames.sysid)[hb].tolist()) <= {7}
+
+
+json_values = st.recursive(st.one_of(st.none(), st.booleans(), st.integers(-10**30, 10**30), st.floats(),
+                                     st.text(max_size=6)),
+                           lambda inner: st.one_of(st.lists(inner, max_size=16), st.dictionaries(st.text(max_size=5), inner,
+                                                                                                   max_size=3)),
+                           max_leaves=40)
+
+
+@settings(max_examples=300, deadline=None)
+@given(lines=st.lists(st.one_of(
+    st.binary(max_size=40),
+    st.builds(lambda v: json.dumps({"names": v}, allow_nan=True).encode(), json_values),
+    st.builds(lambda v, lat: json.dumps({"v": v, "lat": lat}, allow_nan=True).encode(),
+              st.one_of(json_values, st.lists(st.floats(), min_size=7, max_size=21)), json_values),
+    st.just(b'{"names": ["cf1", "ghost"]}'),
+    st.builds(lambda v: json.dumps({"v": v}).encode(), st.lists(st.floats(-5, 5), min_size=14, max_size=14))),
+    max_size=12))
+def test_the_mocap_clients_lines_become_frames_or_counts_never_exceptions(lines):
+    """GIVEN any sequence of lines from the mocap client process (libmotioncapture's reader
+    of NatNet, Vicon, ...): garbage bytes, names lines and pose lines holding any JSON (NaN,
+    infinities, huge integers, nested lists, wrong lengths, latencies of any type)
+    WHEN each is parsed and fed to the client line protocol (mocap/sources.ClientLines)
+    THEN each becomes a frame or a count (malformed, unknown, nonfinite), never an
+    exception, and every frame's valid rows are finite, unit quaternions, of mapped vehicles
+    only, with a sample time no later than its arrival."""
+    from microswarm.mocap.sources import ClientLines
+    stats = dict(frames=0, bodies=0, unknown=0, nonfinite=0, dropped=0, malformed=0, stalls=0)
+    cl = ClientLines({"cf1": 0, "cf2": 1}, 2, "z", 0.004, stats, lambda kind, text: None)
+    for k, line in enumerate(lines):
+        msg = cl.parse(line)
+        if msg is None:
+            continue
+        b = cl.feed(msg, 10.0 + k)
+        if b is None:
+            continue
+        assert b.valid.any() and b.t_sample <= b.t_arrival
+        assert np.isfinite(b.pos[b.valid]).all()
+        assert np.allclose(np.linalg.norm(b.quat[b.valid], axis=1), 1.0)
