@@ -1,6 +1,9 @@
 """Errors a user can cause; the CLI turns them into one line and exit status 2."""
 from __future__ import annotations
 
+import tomllib
+from pathlib import Path
+
 
 class ConfigError(Exception):
     """A usage or configuration error: names the file, the key and what is wrong."""
@@ -26,9 +29,6 @@ def read_toml(path, what: str) -> dict:
     """The TOML document at ``path`` (a ``what`` file: "config", "airframe", ...); every way
     it can fail is a ConfigError naming the file: missing, a directory, unreadable, larger
     than MAX_TOML_BYTES (``/dev/zero`` is not a config), not UTF-8, not TOML."""
-    import tomllib
-    from pathlib import Path
-
     file = str(path)
     try:
         with open(Path(path), "rb") as f:

@@ -406,6 +406,21 @@ def test_cpu_affinity_and_scheduling_are_applied_and_reported():
             assert got["policy"] == "SCHED_OTHER" and got["nice"] >= nice
 
 
+def _wait_for_the_hover(sock, timeout: float = 90.0) -> None:
+    """Poll a running daemon's status (its command socket) until every vehicle is flying."""
+    from microswarm.bridge.operator.client import CommandClientError, send_command
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            st = send_command(sock, {"cmd": "status"}, timeout=1.0)["status"]
+            if st["groups"] and all(v["state"] == "flying" for g in st["groups"] for v in g["vehicles"]):
+                return
+        except (CommandClientError, KeyError):           # not listening yet, or no status yet
+            pass
+        time.sleep(0.2)
+    pytest.fail("the vehicles never reached the hover")
+
+
 @pytest.mark.realtime
 def test_sigusr1_is_an_emergency_stop_that_reaches_every_vehicle(tmp_path):
     """GIVEN `microswarm fly --sim 3` hovering in real time (worker processes, the simulator
@@ -417,23 +432,12 @@ def test_sigusr1_is_an_emergency_stop_that_reaches_every_vehicle(tmp_path):
     (the figure of the note); the bound asserted, 1 s, is 10x the aim so that a loaded machine
     cannot fail it."""
     from pymavlink.dialects.v20 import common as mavlink
-    from microswarm.bridge.operator.client import send_command
     from tlogs import read_tlog
     log, sock = tmp_path / "log", tmp_path / "ctl.sock"
     proc = subprocess.Popen([EXE, "fly", "--sim", "3", "--duration", "20", "--headless", "--log", str(log),
                              "--socket", str(sock)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     try:
-        deadline = time.monotonic() + 90
-        while time.monotonic() < deadline:               # wait until every vehicle is in the hover
-            try:
-                st = send_command(sock, {"cmd": "status"}, timeout=1.0)["status"]
-                if st["groups"] and all(v["state"] == "flying" for g in st["groups"] for v in g["vehicles"]):
-                    break
-            except Exception:                            # noqa: BLE001 - not up yet
-                pass
-            time.sleep(0.2)
-        else:
-            pytest.fail("the vehicles never reached the hover")
+        _wait_for_the_hover(sock)
         proc.send_signal(signal.SIGUSR1)
         out = proc.communicate(timeout=60)[0].decode(errors="replace")
     finally:
@@ -465,23 +469,12 @@ def test_a_daemon_stopped_for_2_s_and_resumed_flies_on_and_lands(tmp_path):
     (the 2 s are the host's stall, not mocap loss, and the simulated world stood still with
     it, as the simulator's slip record says), every vehicle lands and ends disarmed, the
     flight ends by itself with exit 0 and its log is whole (manifest with ended_at)."""
-    from microswarm.bridge.operator.client import send_command
     log, sock = tmp_path / "log", tmp_path / "ctl.sock"
     proc = subprocess.Popen([EXE, "fly", "--sim", "3", "--duration", "8", "--headless", "--log", str(log),
                              "--socket", str(sock)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                             start_new_session=True)
     try:
-        deadline = time.monotonic() + 90
-        while time.monotonic() < deadline:
-            try:
-                st = send_command(sock, {"cmd": "status"}, timeout=1.0)["status"]
-                if st["groups"] and all(v["state"] == "flying" for g in st["groups"] for v in g["vehicles"]):
-                    break
-            except Exception:                            # noqa: BLE001 - not up yet
-                pass
-            time.sleep(0.2)
-        else:
-            pytest.fail("the vehicles never reached the hover")
+        _wait_for_the_hover(sock)
         os.killpg(proc.pid, signal.SIGSTOP)
         time.sleep(2.0)
         os.killpg(proc.pid, signal.SIGCONT)

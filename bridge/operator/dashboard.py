@@ -370,12 +370,19 @@ class Dashboard:
         self._live.stop()
 
 
-def _dashboard_main(snapshots, refresh_hz: float) -> None:
+def _dashboard_main(snapshots, refresh_hz: float, ready=None, nice: int = 0) -> None:
     """Entry point of :class:`DashboardProcess`'s child: draw what arrives until None."""
+    import os
     import queue
     import signal
     signal.signal(signal.SIGINT, signal.SIG_IGN)     # Ctrl-C is the daemon's to handle
+    try:
+        os.nice(nice)
+    except OSError:
+        pass
     with Dashboard(refresh_hz=refresh_hz) as dash:
+        if ready is not None:
+            ready.set()
         while True:
             try:
                 status = snapshots.get(timeout=1.0)
@@ -394,12 +401,15 @@ class DashboardProcess:
     final snapshot is drawn and the terminal released."""
 
     FINAL_TIMEOUT = 3.0   # [s] to hand over the final snapshot and let the child draw it
+    READY_TIMEOUT = 15.0  # [s] for the child's interpreter to start (a loaded machine) before the flight does
+    NICE = 10             # the view yields the CPU to the flight: it is a few Hz and may lag
 
     def __init__(self, refresh_hz: float = 4.0):
         import multiprocessing as mp
         ctx = mp.get_context("spawn")       # a clean interpreter, whatever threads the daemon has
         self._queue = ctx.Queue(maxsize=1)
-        self._process = ctx.Process(target=_dashboard_main, args=(self._queue, refresh_hz),
+        self._ready = ctx.Event()
+        self._process = ctx.Process(target=_dashboard_main, args=(self._queue, refresh_hz, self._ready, self.NICE),
                                     name="microswarm-dashboard", daemon=True)
         self.dropped = 0                     # snapshots not handed over (the child was busy)
 
@@ -411,7 +421,11 @@ class DashboardProcess:
             self.dropped += 1
 
     def __enter__(self) -> DashboardProcess:
+        """Start the view and wait until its interpreter is up (its imports take a core for a
+        second: overlapping the flight's start, they delayed the mocap by 130 ms with 20
+        vehicles); a view that does not start in READY_TIMEOUT is flown without."""
         self._process.start()
+        self._ready.wait(self.READY_TIMEOUT)
         return self
 
     def final(self, status: FlightStatus) -> None:
