@@ -83,14 +83,14 @@ $(B)/host/bench_host: $(VEHICLE_SRC) $(BENCH_SRC) bench/bench_host.c $(HDRS) $(B
 
 # ---- unit tests ----
 SAN := -O1 -g -fsanitize=address,undefined -fno-sanitize-recover=all -fno-omit-frame-pointer
-TESTS := test_math test_mixer test_failsafe test_params test_mavlink
+TESTS := test_math test_mixer test_failsafe test_params test_mavlink test_keystore
 
 test: layers readme-check fuzz-smoke $(addprefix $(B)/test/,$(TESTS))
 	@set -e; for t in $(addprefix $(B)/test/,$(TESTS)); do echo "== $$t"; $$t; done
 
-$(B)/test/%: tests/%.c tests/unit.h $(VEHICLE_SRC) $(HDRS)
+$(B)/test/%: tests/%.c tests/unit.h $(VEHICLE_SRC) app/keystore.c $(HDRS)
 	@mkdir -p $(B)/test
-	$(CC) $(WARN) $(SAN) $(APP_INC) -Itests -o $@ $< $(VEHICLE_SRC) -lm
+	$(CC) $(WARN) $(SAN) $(APP_INC) -Itests -o $@ $< $(VEHICLE_SRC) app/keystore.c -lm
 
 # ---- fuzzing (clang's libFuzzer, ASan, UBSan) ----
 FUZZ_CC ?= clang
@@ -126,10 +126,10 @@ CM3_HDRS := $(wildcard hal/cm3/*.h)
 cm3: $(B)/cm3/msfw.elf $(B)/cm3/bench.elf
 	$(ARM)size $^
 
-$(B)/cm3/msfw.elf: $(VEHICLE_SRC) hal/cm3/startup.c $(CM3_HAL) app/cm3_main.c hal/cm3/product.ld $(HDRS) $(CM3_HDRS)
+$(B)/cm3/msfw.elf: $(VEHICLE_SRC) hal/cm3/startup.c $(CM3_HAL) app/cm3_main.c app/keystore.c hal/cm3/product.ld $(HDRS) $(CM3_HDRS)
 	@mkdir -p $(B)/cm3
 	$(ARM)gcc $(ARM_FLAGS) -nostartfiles --specs=nano.specs --specs=nosys.specs -Wl,--gc-sections \
-	  -T hal/cm3/product.ld -Wl,-Map=$(B)/cm3/msfw.map -o $@ $(VEHICLE_SRC) hal/cm3/startup.c $(CM3_HAL) app/cm3_main.c -lm
+	  -T hal/cm3/product.ld -Wl,-Map=$(B)/cm3/msfw.map -o $@ $(VEHICLE_SRC) hal/cm3/startup.c $(CM3_HAL) app/cm3_main.c app/keystore.c -lm
 
 $(B)/cm3/bench.elf: $(VEHICLE_SRC) hal/cm3/startup.c bench/cm3_bench_main.c $(BENCH_SRC) hal/cm3/bench.ld $(HDRS) $(CM3_HDRS) $(BENCH_HDRS)
 	@mkdir -p $(B)/cm3

@@ -19,6 +19,7 @@ RATE = 600
 T = np.array([[0, 1, 0], [1, 0, 0], [0, 0, -1]])   # ENU <-> NED
 F = np.diag([1, -1, -1])                            # FLU <-> FRD
 TYPE_ATTITUDE_IGNORE = 128
+LYING_HEADER = bytes([0xFD, 255, 0, 0, 0, 255, 190, 76, 0, 0])   # magic, len 255, flags, seq, sys, comp, msgid
 
 
 class Station:
@@ -284,9 +285,8 @@ def test_a_datagram_with_a_lying_header_cannot_swallow_the_next_commands():
     boundaries took the next 255 bytes, about four of these frames, as its payload and
     acknowledged none of them; an emergency stop sent then would have been lost.)"""
     st = Station()
-    lying = bytes([0xFD, 255, 0, 0, 0, 255, 190, 76, 0, 0])   # magic, len 255, flags, seq, sys, comp, msgid
     before = st.fleet.status(0)["rx_dropped"]
-    assert st.fleet.rx(0, lying) == 0
+    assert st.fleet.rx(0, LYING_HEADER) == 0
     acked = 0
     for k in range(6):
         st.arm(arm=k % 2 == 0)
@@ -310,6 +310,84 @@ def test_a_frame_cut_by_the_end_of_its_packet_is_dropped_not_completed_by_the_ne
     s = st.fleet.status(0)
     assert s["rx_frames"] == before["rx_frames"] and s["rx_dropped"] >= before["rx_dropped"] + 1
     assert st.arm() == 1
+
+
+def arm_acks(st):
+    return sum(1 for m in st.received() if m.get_type() == "COMMAND_ACK"
+               and m.command == mavlink.MAV_CMD_COMPONENT_ARM_DISARM)
+
+
+def arm_frames(st, k):
+    return [st.mav.command_long_encode(1, 1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0,
+                                       float(j % 2 == 0), 0, 0, 0, 0, 0, 0).pack(st.mav)
+            for j in range(k)]
+
+
+@pytest.mark.parametrize("read_size", [1, 7, 64, 10_000])
+def test_a_byte_stream_recovers_at_the_next_start_byte_after_a_lying_length(read_size):
+    """GIVEN vehicle 1's byte stream (the wire, parsed like a radio on a UART) carrying the
+    header that announces 255 payload bytes, then six valid arm/disarm COMMAND_LONGs
+    (41 bytes each: the header takes the first 245 bytes after it, about six frames)
+    WHEN the stream arrives in reads of 1, 7, 64 or all bytes
+    THEN all six are acknowledged: the frame the header began fails its CRC, and its bytes
+    after the start byte are parsed again, where the first command's start byte is.  (A
+    parser that only goes on after a bad frame acknowledged none of the six.)"""
+    st = Station()
+    stream = LYING_HEADER + b"".join(arm_frames(st, 6))
+    for k in range(0, len(stream), read_size):
+        st.fleet.rx_wired(0, stream[k:k + read_size])
+    st.step()
+    assert arm_acks(st) == 6
+    assert st.fleet.status(0)["rx_bad_crc"] + st.fleet.status(0)["rx_dropped"] >= 1
+
+
+def test_a_truncated_frame_in_a_stream_loses_only_itself():
+    """GIVEN a stream of the first 10 bytes of a command (its sender reset mid-frame), then
+    three whole commands
+    WHEN it arrives in one read
+    THEN the three are acknowledged: the truncated frame took the start of the first one as
+    its payload and failed its CRC, and the re-scan found the first one's start byte."""
+    st = Station()
+    cut, *whole = arm_frames(st, 4)
+    st.fleet.rx_wired(0, cut[:10] + b"".join(whole))
+    st.step()
+    assert arm_acks(st) == 3
+
+
+def test_a_packet_with_a_lying_header_keeps_the_frames_behind_it():
+    """GIVEN one radio packet (a UDP datagram) holding the header that announces 255 bytes,
+    then three valid commands
+    WHEN it arrives
+    THEN the three are acknowledged and the broken frame is counted as dropped: the frame
+    cut by the packet's end is parsed again from the byte after its start byte."""
+    st = Station()
+    before = st.fleet.status(0)["rx_dropped"]
+    assert st.fleet.rx(0, LYING_HEADER + b"".join(arm_frames(st, 3))) == 3
+    st.step()
+    assert arm_acks(st) == 3
+    assert st.fleet.status(0)["rx_dropped"] >= before + 1
+
+
+def test_nested_lying_headers_cost_bounded_work_and_the_stream_recovers():
+    """GIVEN 20 kB of back-to-back lying headers, every 10th byte a start byte announcing 255
+    bytes (the worst case for a re-scanning parser: each re-scan finds another)
+    WHEN they arrive in one read, then one valid command per read (one per tick), 40 reads
+    THEN the read's re-scans are budgeted (at most its length plus one frame of bytes parsed
+    again: under 100 re-scans of about 266 bytes, where an unbounded parser re-scans from
+    each of the 2000 start bytes, 266 bytes each, about 27 parser steps per byte received:
+    too many for the Cortex-M3 at 5.8 kB/s); the commands swallowed by the last headers are
+    lost, but within 10 reads (410 bytes, under two frames' length) every command is
+    acknowledged, each in its own tick."""
+    st = Station()
+    st.fleet.rx_wired(0, LYING_HEADER * 2000)
+    resyncs = st.fleet.status(0)["rx_resync"]
+    acks = []
+    for frame in arm_frames(st, 40):
+        st.fleet.rx_wired(0, frame)
+        st.step()
+        acks.append(arm_acks(st))
+    assert 1 <= resyncs < 100
+    assert acks[10:] == [1] * 30
 
 
 def test_mocap_yaw_corrects_estimate_about_z():

@@ -13,8 +13,10 @@
  *
  * Counters: rx_frames = good CRC frames addressed to this vehicle (or broadcast) of a
  * handled type; rx_bad_crc = CRC failures of known messages; rx_dropped = frames of
- * unknown id (the parser cannot check their CRC), signed frames (signing unsupported),
- * good frames of an unhandled type or for another system.
+ * unknown id (the parser cannot check their CRC), signed frames without a key, headers the
+ * parser refuses, frames cut by a packet's end, good frames of an unhandled type or for
+ * another system; rx_resync = bad frames whose bytes were parsed again from the byte after
+ * their start byte (a bad length or CRC loses only the bad frame).
  */
 #include "mav_adapter.h"
 #include "fw_config.h"
@@ -290,30 +292,90 @@ static int dispatch(mav_adapter_t *self, const mavlink_message_t *msg, fw_params
     }
 }
 
+static int handle(mav_adapter_t *self, uint8_t r, const mavlink_message_t *msg,
+                  fw_params_t *params, fw_state_t state, mav_inbox_t *inbox, int wired)
+{
+    /* without a key a signed frame cannot be checked: dropped; with one, the parser has
+     * checked the signature and the sender's timestamp (a replay is older) */
+    if (r == MAVLINK_FRAMING_OK && (self->signing_on || !(msg->incompat_flags & MAVLINK_IFLAG_SIGNED))
+        && dispatch(self, msg, params, state, inbox, wired)) {
+        self->rx_frames++;
+        return 1;
+    }
+    if (r == MAVLINK_FRAMING_BAD_CRC && mavlink_get_msg_entry(msg->msgid) != 0) {
+        self->rx_bad_crc++;
+    } else if (r == MAVLINK_FRAMING_BAD_SIGNATURE) {
+        self->rx_bad_signature++;
+    } else {
+        self->rx_dropped++;
+    }
+    return 0;
+}
+
+/* Put the bytes of the frame just found bad, after its start byte, in front of the queue
+ * (queue[*head..*n) is what is still to parse): the next start byte among them begins the
+ * next frame. Returns 0, and re-scans nothing, once *budget is spent. */
+static int rescan(mav_adapter_t *self, int *head, int *n, int *budget)
+{
+    int k = self->rx_raw_len > 0 ? self->rx_raw_len - 1 : 0;
+    int rest = *n - *head;
+    self->rx_raw_len = 0;
+    if (k == 0 || k > *budget || k + rest > (int)sizeof self->rx_queue) {
+        return 0;
+    }
+    *budget -= k;
+    memmove(self->rx_queue + k, self->rx_queue + *head, (size_t)rest);
+    memcpy(self->rx_queue, self->rx_raw + 1, (size_t)k);
+    *head = 0;
+    *n = k + rest;
+    self->rx_resync++;
+    return 1;
+}
+
+/* Parse the queue; a bad CRC or a header the parser refuses re-scans the frame's bytes. */
+static int parse_queue(mav_adapter_t *self, fw_params_t *params, fw_state_t state, int n,
+                       int *budget, mav_inbox_t *inbox, int wired)
+{
+    mavlink_message_t msg;
+    int head = 0, frames = 0;
+    while (head < n) {
+        uint8_t c = self->rx_queue[head++];
+        int was_idle = self->rx_status.parse_state <= MAVLINK_PARSE_STATE_IDLE;
+        uint8_t r;
+        if (was_idle) {
+            self->rx_raw_len = 0;
+        }
+        if (self->rx_raw_len < FW_RX_RAW_CAP) {
+            self->rx_raw[self->rx_raw_len++] = c;
+        }
+        r = mavlink_frame_char_buffer(&self->rx_msg, &self->rx_status, c, &msg, 0);
+        if (r == MAVLINK_FRAMING_INCOMPLETE) {
+            if (!was_idle && self->rx_status.parse_state <= MAVLINK_PARSE_STATE_IDLE) {
+                self->rx_dropped++;      /* header refused (length, incompatibility flags) */
+                rescan(self, &head, &n, budget);
+            }
+            continue;
+        }
+        frames += handle(self, r, &msg, params, state, inbox, wired);
+        if (r == MAVLINK_FRAMING_BAD_CRC) {
+            rescan(self, &head, &n, budget);
+        }
+    }
+    return frames;
+}
+
 static int rx_bytes(mav_adapter_t *self, fw_params_t *params, fw_state_t state,
                     const uint8_t *bytes, int len, mav_inbox_t *inbox, int wired)
 {
-    mavlink_message_t msg;
-    int i, frames = 0;
+    /* re-scans cost at most len + one frame: a stream of nested bad headers cannot make
+     * the parser's work per byte grow with the frame length */
+    int budget = len + FW_RX_RAW_CAP, frames = 0, i = 0;
     self->rx_wired = wired;
-    for (i = 0; i < len; i++) {
-        uint8_t r = mavlink_frame_char_buffer(&self->rx_msg, &self->rx_status, bytes[i], &msg, 0);
-        if (r == MAVLINK_FRAMING_INCOMPLETE) {
-            continue;
-        }
-        /* without a key a signed frame cannot be checked: dropped; with one, the parser has
-         * checked the signature and the sender's timestamp (a replay is older) */
-        if (r == MAVLINK_FRAMING_OK && (self->signing_on || !(msg.incompat_flags & MAVLINK_IFLAG_SIGNED))
-            && dispatch(self, &msg, params, state, inbox, wired)) {
-            self->rx_frames++;
-            frames++;
-        } else if (r == MAVLINK_FRAMING_BAD_CRC && mavlink_get_msg_entry(msg.msgid) != 0) {
-            self->rx_bad_crc++;
-        } else if (r == MAVLINK_FRAMING_BAD_SIGNATURE) {
-            self->rx_bad_signature++;
-        } else {
-            self->rx_dropped++;
-        }
+    while (i < len) {
+        int chunk = len - i < FW_RX_RAW_CAP ? len - i : FW_RX_RAW_CAP;
+        memcpy(self->rx_queue, bytes + i, (size_t)chunk);
+        frames += parse_queue(self, params, state, chunk, &budget, inbox, wired);
+        i += chunk;
     }
     return frames;
 }
@@ -365,7 +427,7 @@ static void parser_reset(mav_adapter_t *self)
 int mav_adapter_rx_packet(mav_adapter_t *self, fw_params_t *params, fw_state_t state,
                           const uint8_t *bytes, int len, mav_inbox_t *inbox)
 {
-    int frames;
+    int frames, budget = len + FW_RX_RAW_CAP;
     /* a radio packet (or a datagram) is a unit: a frame never spans two, so whatever an
      * earlier packet left half-parsed (a header announcing 255 bytes that never came) is
      * dropped here, and cannot swallow the frames of this one */
@@ -373,11 +435,19 @@ int mav_adapter_rx_packet(mav_adapter_t *self, fw_params_t *params, fw_state_t s
         self->rx_dropped++;
     }
     parser_reset(self);
+    self->rx_raw_len = 0;
     frames = rx_bytes(self, params, state, bytes, len, inbox, 0);
-    if (self->rx_status.parse_state > MAVLINK_PARSE_STATE_IDLE) {   /* cut by the packet's end */
+    /* a frame cut by the packet's end: dropped, and the bytes it swallowed parsed again */
+    while (self->rx_status.parse_state > MAVLINK_PARSE_STATE_IDLE) {
+        int head = 0, n = 0;
         self->rx_dropped++;
         parser_reset(self);
+        if (!rescan(self, &head, &n, &budget)) {
+            break;
+        }
+        frames += parse_queue(self, params, state, n, &budget, inbox, 0);
     }
+    parser_reset(self);
     return frames;
 }
 

@@ -16,6 +16,7 @@
 
 #define FW_COMPID 1              /* the vehicle is component 1 (DESIGN.md) */
 #define FW_TX_CAP 1024           /* [bytes] outgoing buffer; frames are dropped whole */
+#define FW_RX_RAW_CAP (MAVLINK_MAX_PACKET_LEN + 1)   /* [bytes] the frame being parsed, kept to re-scan */
 
 typedef struct {
     int arm, disarm, terminate;  /* COMMAND_LONG requests since the last tick */
@@ -32,6 +33,10 @@ typedef struct {
     mavlink_message_t rx_msg;    /* parser buffers owned by this vehicle */
     mavlink_status_t rx_status;
     mavlink_status_t tx_status;  /* own tx sequence numbers */
+    uint8_t rx_raw[FW_RX_RAW_CAP];   /* bytes of the frame being parsed, from its start byte */
+    uint16_t rx_raw_len;
+    uint8_t rx_queue[2 * FW_RX_RAW_CAP];   /* bytes to parse again after a bad frame */
+    uint32_t rx_resync;          /* bad frames re-scanned from the byte after their start */
     uint8_t tx[FW_TX_CAP];       /* ring buffer */
     uint16_t tx_head, tx_len;
     int param_list_next;         /* next index of a PARAM_REQUEST_LIST reply, -1 idle */
@@ -58,7 +63,10 @@ typedef struct {
 } mav_telemetry_t;
 
 void mav_adapter_init(mav_adapter_t *self, uint8_t sysid);
-/* Parse bytes of the radio as a byte stream (a radio on a UART); fills the inbox (which the caller clears once per tick) and queues
+/* Parse bytes of the radio as a byte stream (a radio on a UART); a frame found bad (CRC,
+ * header) is re-scanned from the byte after its start byte, so a header announcing more
+ * bytes than came swallows nothing that follows (bounded: each byte is parsed at most about
+ * three times). Fills the inbox (which the caller clears once per tick) and queues
  * replies (COMMAND_ACK, PARAM_VALUE). state decides the ACK of an arm request. */
 int mav_adapter_rx(mav_adapter_t *self, fw_params_t *params, fw_state_t state,
                    const uint8_t *bytes, int len, mav_inbox_t *inbox);
@@ -67,7 +75,8 @@ int mav_adapter_rx(mav_adapter_t *self, fw_params_t *params, fw_state_t state,
 int mav_adapter_rx_wired(mav_adapter_t *self, fw_params_t *params, fw_state_t state,
                          const uint8_t *bytes, int len, mav_inbox_t *inbox);
 /* The same for one radio packet or datagram, parsed as a unit: the parser starts afresh,
- * and a frame the packet's end cuts is dropped (counted in rx_dropped). */
+ * and a frame the packet's end cuts is dropped (counted in rx_dropped), its bytes after the
+ * start byte re-scanned for the frames it swallowed. */
 int mav_adapter_rx_packet(mav_adapter_t *self, fw_params_t *params, fw_state_t state,
                           const uint8_t *bytes, int len, mav_inbox_t *inbox);
 /* Once per tick: decimated HEARTBEAT / ATTITUDE_QUATERNION / SYS_STATUS, pending params. */

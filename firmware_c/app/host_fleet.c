@@ -107,6 +107,7 @@ void fw_status(const void *fleet, int i, fw_status_t *out)
     out->ticks = v->ticks;
     out->rx_bad_signature = v->mav.rx_bad_signature;
     out->outside_fence = v->outside;
+    out->rx_resync = v->mav.rx_resync;
 }
 
 void fw_reset(void *fleet, int i)

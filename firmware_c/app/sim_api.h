@@ -28,6 +28,7 @@ typedef struct {
     uint32_t ticks;             /* 600 Hz ticks since init */
     uint32_t rx_bad_signature;  /* with a signing key: unsigned, badly signed or replayed frames refused */
     int32_t outside_fence;      /* 1: beyond the geofence (GF_*), setpoints ignored */
+    uint32_t rx_resync;         /* bad frames whose bytes were parsed again from after their start byte */
 } fw_status_t;
 
 size_t fw_fleet_size(int n);

@@ -35,6 +35,21 @@ int vehicle_tx(vehicle_t *self, uint8_t *buf, int cap)
     return mav_adapter_tx(&self->mav, buf, cap);
 }
 
+int vehicle_signing(const vehicle_t *self, uint8_t key[32], uint64_t *timestamp)
+{
+    if (!self->mav.signing_on) {
+        return 0;
+    }
+    memcpy(key, self->mav.signing.secret_key, 32);
+    *timestamp = self->mav.signing.timestamp;
+    return 1;
+}
+
+void vehicle_set_signing_key(vehicle_t *self, const uint8_t key[32], uint64_t timestamp)
+{
+    mav_adapter_set_key(&self->mav, key, timestamp);
+}
+
 static uint32_t seconds_to_ticks(float s)
 {
     return (uint32_t)(s * (float)FW_RATE_HZ + 0.5f);

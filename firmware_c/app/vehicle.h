@@ -59,5 +59,10 @@ int vehicle_rx(vehicle_t *self, const uint8_t *bytes, int len);          /* the 
 int vehicle_rx_wired(vehicle_t *self, const uint8_t *bytes, int len);    /* a wire: SETUP_SIGNING taken here only */
 int vehicle_rx_packet(vehicle_t *self, const uint8_t *bytes, int len);   /* one radio packet or datagram */
 int vehicle_tx(vehicle_t *self, uint8_t *buf, int cap);
+/* MAVLink 2 signing: the key in force and the signing clock (10 us units); returns 1 and
+ * fills both when signing is on, 0 when off.  set_signing_key turns it on (the app's boot
+ * path, from what it kept in flash: app/keystore.h). */
+int vehicle_signing(const vehicle_t *self, uint8_t key[32], uint64_t *timestamp);
+void vehicle_set_signing_key(vehicle_t *self, const uint8_t key[32], uint64_t timestamp);
 
 #endif
