@@ -43,6 +43,15 @@ def apply(cpus=(), realtime: bool = False, nice: int = 0) -> dict:
     return out
 
 
+def name_process(name: str) -> None:
+    """The name ps, top and /proc/PID/comm show for this process (Linux keeps 15 bytes)."""
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(15, name.encode()[:15], 0, 0, 0)   # PR_SET_NAME
+    except (OSError, AttributeError):
+        pass
+
+
 def die_with_parent() -> int:
     """Ask Linux to SIGTERM this process when the supervisor dies (even by SIGKILL); returns
     the supervisor's pid so the loop can also notice a change of parent."""

@@ -365,3 +365,49 @@ def test_a_burst_of_total_radio_loss_is_ridden_out_by_the_onboard_failsafe(loopb
     for sysid in (1, 2, 3):
         assert not f.events(sysid, "disarming"), f.events(sysid)
         assert f.summary["vehicles"][str(sysid)]["state"] == "disarmed"
+
+
+# --- the disk fills up in flight ------------------------------------------------------------
+
+@pytest.mark.flight
+@pytest.mark.parametrize("nodes", ["inline", "process"])
+def test_a_full_disk_stops_the_logging_with_an_event_not_the_flight(tmp_path, nodes):
+    """GIVEN `microswarm fly --sim 2 --fast` (4 s of hover) whose files may not grow past
+    24 kB (RLIMIT_FSIZE: the kernel refuses the write with EFBIG, as a full disk refuses it
+    with ENOSPC; root cannot be kept out of a directory by its mode), nodes inline and in a
+    worker process
+    WHEN the tlogs reach that size in flight
+    THEN the flight goes on and every vehicle lands disarmed; the event "flight log: write
+    failed ... logging stopped, the flight goes on" is in the summary once per log; the
+    manifest is written whole with `ended_at` and `log_incomplete`; each tlog ends at the
+    limit and pymavlink reads it; the exit status is 1 with one line saying the log is
+    incomplete, no traceback."""
+    import json
+    import os
+    import resource
+    import subprocess
+    import sys
+    from tlogs import read_tlog
+    limit = 24_000
+
+    def cap_files():
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+
+    exe = os.path.join(os.path.dirname(sys.executable), "microswarm")
+    log = tmp_path / "log"
+    res = subprocess.run([exe, "fly", "--sim", "2", "--scenario", "hover", "--duration", "4", "--fast",
+                          "--headless", "--nodes", nodes, "--log", str(log)],
+                         capture_output=True, text=True, timeout=300, preexec_fn=cap_files)
+    assert res.returncode == 1, res.stdout + res.stderr
+    assert "Traceback" not in res.stderr
+    assert "flight log in" in res.stderr and "is incomplete" in res.stderr
+    manifest = json.loads((log / "manifest.json").read_text())
+    assert "ended_at" in manifest and manifest["log_incomplete"]
+    summary = manifest["summary"]
+    assert all(v["state"] == "disarmed" for v in summary["vehicles"].values())
+    told = [e for e in summary["events"] if "logging stopped, the flight goes on" in e["text"]]
+    assert 1 <= len(told) <= 2, summary["events"]
+    for sysid in (1, 2):
+        path = log / f"vehicle-{sysid}.tlog"
+        assert 0 < path.stat().st_size <= limit
+        assert read_tlog(path)            # what was written before the limit reads back

@@ -491,3 +491,48 @@ def test_a_daemon_stopped_for_2_s_and_resumed_flies_on_and_lands(tmp_path):
     assert not disarmed_by_host, disarmed_by_host
     slips = summary["sim"].get("slip_times", [])
     assert any(length > 1.5 for _, length in slips), slips      # the world stood still with the host
+
+
+def _child_named(pid: int, name: str) -> int:
+    """The pid of pid's child process whose /proc comm is name."""
+    for task in os.listdir(f"/proc/{pid}/task"):
+        for child in open(f"/proc/{pid}/task/{task}/children").read().split():
+            if open(f"/proc/{child}/comm").read().strip() == name:
+                return int(child)
+    pytest.fail(f"no child process named {name}")
+
+
+@pytest.mark.realtime
+def test_a_simulator_process_that_dies_ends_the_flight_with_its_log_whole(tmp_path):
+    """GIVEN `microswarm fly --sim 3 --duration 30` hovering in real time (the simulator, named
+    microswarm-sim in ps, serves the vehicles on UDP and the mocap on NatNet)
+    WHEN the simulator process is killed (SIGKILL): every vehicle and the mocap are gone at once
+    THEN the daemon says so ("the simulator process died (killed by signal 9) ...") within a
+    second, as an event and on stderr, ends the flight by itself well before its 30 s, exits 1,
+    and its log is whole: the manifest has ended_at, the summary and the event, and every
+    tlog reads back with the flight up to the death."""
+    from tlogs import read_tlog
+    log, sock = tmp_path / "log", tmp_path / "ctl.sock"
+    proc = subprocess.Popen([EXE, "fly", "--sim", "3", "--duration", "30", "--headless", "--log", str(log),
+                             "--socket", str(sock)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            start_new_session=True)
+    try:
+        _wait_for_the_hover(sock)
+        os.kill(_child_named(proc.pid, "microswarm-sim"), signal.SIGKILL)
+        killed = time.monotonic()
+        out, err = proc.communicate(timeout=60)
+        ended = time.monotonic() - killed
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    err = err.decode(errors="replace")
+    assert proc.returncode == 1, err[-2000:]
+    assert "the simulator process died (killed by signal 9)" in err and "Traceback" not in err
+    manifest = json.loads((log / "manifest.json").read_text())
+    summary = manifest["summary"]
+    assert "ended_at" in manifest and "simulator process died" in summary["ended_by"]
+    died = [e for e in summary["events"] if "simulator process died" in e["text"]]
+    assert len(died) == 1
+    assert ended < 20.0, ended
+    for sysid in (1, 2, 3):
+        assert read_tlog(log / f"vehicle-{sysid}.tlog")

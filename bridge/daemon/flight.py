@@ -135,6 +135,13 @@ def _fly(sup, args, log, medium, after=None) -> int:
     if medium is not None:
         summary["radio_collisions"] = dict(medium.collisions)
     _print_summary(args, summary, log)
+    if log is not None and (log.incomplete is not None or log.write_error is not None):
+        print(f"microswarm fly: the flight log in {log.dir} is incomplete: "
+              f"{log.incomplete or log.write_error.strerror}", file=sys.stderr)
+        return 1
+    if summary.get("ended_by"):
+        print(f"microswarm fly: {summary['ended_by']}", file=sys.stderr)
+        return 1
     if interrupted:
         return 1
     return 0 if all(v["state"] == "disarmed" for v in summary["vehicles"].values()) else 1
@@ -172,6 +179,15 @@ class SimProcess:
         self.host, self.udp_base, self.natnet_port = host, info["udp_base"], info["natnet_port"]
         self.scheduling = info.get("scheduling")
         self.figures: dict = {}
+
+    def gone(self) -> str | None:
+        """None while the simulator runs; else why the flight cannot go on (a watchdog)."""
+        if self.process.is_alive():
+            return None
+        code = self.process.exitcode
+        how = f"killed by signal {-code}" if code is not None and code < 0 else f"exit status {code}"
+        return (f"the simulator process died ({how}): its vehicles and mocap are gone, the flight ends "
+                f"(the log keeps everything up to now)")
 
     def addresses(self, cfg: Config) -> dict:
         """sysid -> (host, port) of each vehicle's UDP endpoint."""
@@ -218,6 +234,7 @@ def _fly_with_sim_process(args, cfg: Config, af, clock, scenario, log, server) -
         sup = Supervisor.in_workers(cfg, af, clock, sim.addresses(cfg), mocap_source=source, scenario=scenario,
                                 log_dir=log.dir if log else None, gains=gains_from(cfg, af), commands=server)
         sup.scheduling = {"supervisor": sched, "sim": sim.scheduling}
+        sup.watchdogs.append(sim.gone)
         return _fly(sup, args, log, None, after=lambda summary: summary.update(sim=_sim_figures(sim)))
     finally:
         if source is not None:

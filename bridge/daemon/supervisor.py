@@ -37,6 +37,7 @@ from microswarm.mocap.pose_bus import PoseBus
 
 STATUS_PERIOD = 0.2      # [s] of flight time between dashboard snapshots
 COLLISION_REPORT = 1.0   # [s] of flight time between two collision events of one channel
+WATCH_TICKS = 10         # ticks between two runs of the supervisor's watchdogs (0.1 s at 100 Hz)
 
 
 def node_settings(cfg: Config) -> NodeSettings:
@@ -141,6 +142,8 @@ class InProcessHost:
             m.poll()
         if self.log is not None:
             self.log.tick(t)
+            if (text := self.log.failure()) is not None:
+                self.nodes[0].events.append(Event(t, "supervisor", text))
 
     def states(self) -> dict[int, Phase]:
         return {v.sysid: v.state for node in self.nodes for v in node.vehicles}
@@ -290,11 +293,13 @@ class WorkerHost:
             h.done.close()
 
     def summary(self) -> tuple[dict, list[Event], dict]:
-        vehicles, events, latency, nodes = {}, list(self._died), {}, {}
+        vehicles, events, latency, nodes, log_errors = {}, list(self._died), {}, {}, {}
         for h in self.handles:
             if h.final and "vehicles" in h.final:
                 vehicles.update(h.final["vehicles"])
                 events += [Event(**e) for e in h.final["events"]]
+                if h.final.get("log_error"):
+                    log_errors[h.name] = h.final["log_error"]
                 latency[h.name] = h.final["latency_ms"]
                 st = h.final["status"][0] if h.final["status"] else None
                 nodes[h.name] = {"groups": h.final["groups"], "vehicles": len(h.spec.specs),
@@ -307,7 +312,10 @@ class WorkerHost:
             vehicles.update(node.summary())
             events += node.events
         overruns = sum(n["overruns"]["count"] for n in nodes.values())
-        return vehicles, events, {"latency_ms": latency, "nodes": nodes, "tick_overruns": overruns}
+        extra = {"latency_ms": latency, "nodes": nodes, "tick_overruns": overruns}
+        if log_errors:
+            extra["log_incomplete"] = log_errors      # {worker: the error that stopped its tlogs}
+        return vehicles, events, extra
 
 
 class Supervisor:
@@ -339,6 +347,10 @@ class Supervisor:
         self._collisions_reported: dict[int, tuple[int, float]] = {}   # channel -> (count, flight time)
         self._mocap_seen: dict[int, tuple] = {}                        # id(event deque) -> last event taken
         self.host = host(self.bus, self.index)
+        # checks of what the flight cannot go on without (the simulator process): each
+        # returns None while all is well, else why the flight ends; run every WATCH_PERIOD
+        self.watchdogs: list = []
+        self.ended_by: str | None = None
 
     @classmethod
     def in_process(cls, cfg: Config, airframe, clock, links: dict, *, fleet=None, scenario=None, log=None,
@@ -407,10 +419,21 @@ class Supervisor:
                     next_status = t + STATUS_PERIOD
                 if (self.scenario is not None and self.scenario.done) or t >= max_time:
                     break
+                if k % WATCH_TICKS == 0 and self._watch(t):
+                    break
                 k += 1
         finally:
             self.host.stop()
         return self.summary()
+
+    def _watch(self, t: float) -> bool:
+        for check in self.watchdogs:
+            why = check()
+            if why is not None:
+                self.ended_by = why
+                self.events.append(Event(t, "supervisor", why))
+                return True
+        return False
 
     def request_estop(self, why: str) -> None:
         """Emergency stop of every vehicle at the next tick (safe from a signal handler: it
@@ -443,6 +466,7 @@ class Supervisor:
                 "radio_collisions": self.radio_collisions(), "scheduling": self.scheduling,
                 "clock_epoch_unix": round(self.clock.wall_epoch, 6),
                 "supervisor_cpu_percent": round(100 * time.process_time() / max(time.monotonic() - self._wall0, 1e-9), 1),
+                **({"ended_by": self.ended_by} if self.ended_by is not None else {}),
                 "events": [dataclasses.asdict(e) for e in sorted(events + self.events, key=lambda e: e.t)]}
 
     def close(self) -> None:

@@ -235,6 +235,7 @@ def node_main(spec: NodeSpec, commands, status, go, done, stop) -> None:
 def _node_main(spec: NodeSpec, commands, status, go, done, stop) -> None:
     log = None
     parent = scheduling.die_with_parent()
+    scheduling.name_process(f"microswarm-{spec.name}")
     def _stop(*_):
         stop.value = True
         go.set()
@@ -271,6 +272,8 @@ def _node_main(spec: NodeSpec, commands, status, go, done, stop) -> None:
             node.tick(t, cmds)
             if log is not None:
                 log.tick(t)                  # the tick's buffers to the writer thread
+                if (text := log.failure()) is not None:
+                    node.events.append(Event(t, f"worker {spec.name}", text))
             if not spec.virtual and overruns.tick(w0, time.monotonic()):
                 text = overruns.report(t)
                 if text is not None:
@@ -282,7 +285,11 @@ def _node_main(spec: NodeSpec, commands, status, go, done, stop) -> None:
             if spec.virtual:
                 done.set()
             k += 1
-        status.put(("final", {"vehicles": node.summary(), "events": [dataclasses.asdict(e) for e in node.events],
+        if log is not None:
+            log.close()                      # before the final report, which says if it is whole
+        status.put(("final", {"log_error": (log.write_error.strerror or str(log.write_error))
+                              if log is not None and log.write_error is not None else None,
+                              "vehicles": node.summary(), "events": [dataclasses.asdict(e) for e in node.events],
                               "latency_ms": latency_percentiles(node.latency), "status": node.status(),
                               "overruns": overruns.as_dict(), "scheduling": sched, "groups": spec.groups}))
     except Exception:  # reported to the supervisor, which lands this worker's vehicles

@@ -71,6 +71,8 @@ class FlightLog:
         self._last_flush = None
         self.bytes_written = 0
         self.write_error: OSError | None = None     # the first failed write (the writer thread's)
+        self._error_told = False
+        self.incomplete: str | None = None           # after close: why the log is not whole, if it is not
         self._queue: queue.SimpleQueue | None = None
         self._writer: threading.Thread | None = None
         if background:
@@ -122,15 +124,28 @@ class FlightLog:
             self._queue.put(batch)
 
     def _write(self, fd: int, data) -> None:
+        if self.write_error is not None:
+            return         # logging stopped at the first disk error: the files end where it hit
         view = memoryview(data)
         try:
             while view:
                 view = view[os.write(fd, view):]
         except OSError as exc:
             if self.write_error is None:
-                self.write_error = exc
+                self.write_error = exc.with_traceback(None)   # no frame keeps the buffer exported
             return
+        finally:
+            view.release()              # the caller clears its buffer next
         self.bytes_written += len(data)
+
+    def failure(self) -> str | None:
+        """Once, after the first failed write: what to report (the flight goes on, unlogged)."""
+        if self.write_error is None or self._error_told:
+            return None
+        self._error_told = True
+        err = self.write_error
+        return (f"flight log: write failed in {self.dir} ({err.strerror or err}): logging stopped, "
+                f"the flight goes on")
 
     def _write_behind(self) -> None:
         while (batch := self._queue.get()) is not None:
@@ -143,6 +158,9 @@ class FlightLog:
             return
         self._closed = True
         self.flush()
+        reasons = [f"{self.write_error.strerror or self.write_error}"] if self.write_error is not None else []
+        reasons += [f"{who}: {why}" for who, why in ((summary or {}).get("log_incomplete") or {}).items()]
+        self.incomplete = "; ".join(reasons) or None
         if self._writer is not None:       # everything handed over is on disk before the files close
             self._queue.put(None)
             self._writer.join()
@@ -154,4 +172,10 @@ class FlightLog:
         self.manifest["ended_at"] = _dt.datetime.now(_dt.timezone.utc).isoformat()
         if summary is not None:
             self.manifest["summary"] = summary
-        self._write_manifest()
+        if self.incomplete is not None:
+            self.manifest["log_incomplete"] = self.incomplete
+        try:
+            self._write_manifest()
+        except OSError as exc:     # the disk is full: the tlogs written so far stay readable
+            self.write_error = self.write_error or exc
+            (self.dir / "manifest.json.tmp").unlink(missing_ok=True)

@@ -160,6 +160,7 @@ def sim_process_main(cfg, airframe, host: str, ready, stop, seed_ports: int) -> 
     from microswarm import scheduling
     from microswarm.mocap.natnet_server import NatNetError
     parent = scheduling.die_with_parent()
+    scheduling.name_process("microswarm-sim")
     signal.signal(signal.SIGINT, signal.SIG_IGN)        # the daemon decides when the world ends
     sched = scheduling.apply(cfg["sim"]["cpus"])
     rng = np.random.default_rng(seed_ports)
