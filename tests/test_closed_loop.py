@@ -257,3 +257,20 @@ def test_a_flight_log_is_never_written_over(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and str(log) in err[0] and "already holds a flight log" in err[0]
     assert (log / "vehicle-1.tlog").read_bytes() == before and len(before) > 10_000
+
+
+@pytest.mark.parametrize("where", ["a file", "under a file", "in /proc"])
+def test_a_log_directory_that_cannot_be_written_is_refused_before_anything_flies(tmp_path, capsys, where):
+    """GIVEN a --log path that cannot hold a flight log: an existing regular file, a path under
+    a regular file, a directory of /proc (where nobody, root included, may create one: as
+    root a mode cannot keep the daemon out)
+    WHEN `fly --sim 1` is asked to log there
+    THEN it exits 2 with one line naming --log and the path, no traceback, before the flight."""
+    blocker = tmp_path / "plain"
+    blocker.write_text("not a directory")
+    path = {"a file": blocker, "under a file": blocker / "log", "in /proc": "/proc/self/log"}[where]
+    assert main(["fly", "--sim", "1", "--duration", "1", "--headless", "--fast", "--log", str(path)]) == 2
+    out = capsys.readouterr()
+    err = out.err.strip().splitlines()
+    assert len(err) == 1 and "--log" in err[0] and "Traceback" not in out.err
+    assert "flight of" not in out.out
