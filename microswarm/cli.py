@@ -57,6 +57,20 @@ def _parser() -> argparse.ArgumentParser:
                           "or /tmp/microswarm-$UID/microswarm.sock, in a directory of mode 0700)")
     fly.add_argument("--log", nargs="?", const="", default=None, metavar="DIR",
                      help="write a flight log to DIR (without DIR: a timestamped directory under ./flights/)")
+    worker = sub.add_parser("worker", help="fly some groups of a flight whose supervisor runs on another host",
+                            description=(
+        "Host the named groups of CONFIG on this machine, with their radio links and the tlogs of their "
+        "vehicles, for a supervisor (`microswarm fly CONFIG` with [network] listen and remote_groups) on "
+        "another host, reached over zenoh. Poses, commands, status and liveness cross the network "
+        "(docs/network.md). Ends when the supervisor ends the flight (exit 0) or is lost (exit 1)."),
+        epilog="example: microswarm worker lab.toml --groups g3,g4 --connect tcp/10.0.0.1:7447 --log flights/w2")
+    worker.add_argument("config", metavar="CONFIG.toml", help="the flight's configuration (the supervisor's)")
+    worker.add_argument("--groups", required=True, metavar="NAME[,NAME...]", help="the groups this host flies")
+    worker.add_argument("--connect", default=None, metavar="ENDPOINT",
+                        help="the supervisor's zenoh endpoint, e.g. tcp/10.0.0.1:7447 (default: network.connect)")
+    worker.add_argument("--log", default=None, metavar="DIR",
+                        help="write the tlogs of this host's vehicles into DIR (the supervisor writes the manifest)")
+    worker.add_argument("--name", default=None, help="this worker's name in events (default: HOSTNAME-PID)")
     from microswarm.bridge.operator import ctl as ctl_cmd
     from microswarm.bridge.loopback import sim_server
     from microswarm.bridge.logs import replay as replay_cmd
@@ -95,6 +109,9 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "sim":
             from microswarm.bridge.loopback import sim_server
             return sim_server.run(args)
+        if args.command == "worker":
+            from microswarm.bridge.daemon.remote_worker import run_worker
+            return run_worker(args)
     except ConfigError as exc:
         print(f"microswarm {args.command}: {exc}", file=sys.stderr)
         return 2

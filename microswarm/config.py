@@ -21,7 +21,7 @@ from microswarm.errors import ConfigError, read_toml
 class Key:
     """One configuration key: its kind, default, allowed range and meaning."""
 
-    kind: str                      # "float", "int", "bool", "str", "vec3", "points", "ints"
+    kind: str                      # "float", "int", "bool", "str", "vec3", "points", "ints", "strs"
     default: Any
     doc: str
     lo: float | None = None        # inclusive bounds for numbers (each element for vectors)
@@ -92,6 +92,20 @@ SCHEMA: dict[str, dict[str, Key]] = {
                         "refused: daemon.nice instead); what was applied is in the manifest's summary"),
         "nice": Key("int", 0, "nice value added to the daemon's processes when not SCHED_FIFO (negative needs "
                     "privileges)", -20, 19),
+        "udp_host": Key("str", "", "hardware flights: the address of vehicles without vehicles[].udp, vehicle k on "
+                        "port udp_base + k - 1 (udp_base 0: 14560, `microswarm sim`'s; `sim --host ADDR`)"),
+    },
+    "network": {
+        "listen": Key("strs", [], "supervisor: zenoh endpoints workers on other hosts connect to, e.g. "
+                      "[\"tcp/10.0.0.1:7447\"] (empty: every group on this host)"),
+        "connect": Key("strs", [], "worker: the supervisor's zenoh endpoints (`worker --connect` overrides)"),
+        "remote_groups": Key("strs", [], "supervisor: the groups it leaves to workers on other hosts and waits for"),
+        "join_timeout": Key("float", 30.0, "how long the supervisor waits for its remote groups, and a worker for "
+                            "the supervisor [s]", 1.0, 3600.0),
+        "lease": Key("float", 0.3, "zenoh link lease [s]: a worker or supervisor whose session goes silent this long "
+                     "is gone (the 0.5 s liveness report needs it under 0.5)", 0.05, 60.0),
+        "prefix": Key("str", "microswarm", "the key-expression prefix of this flight (two flights on one network "
+                      "need two prefixes)"),
     },
     "radio": {
         "slot_time": Key("float", 0.0018, "air time of one vehicle's visit in the hop cycle [s] (paper 6.1: 5 vehicles at 100 Hz)", 1e-5, 1.0),
@@ -349,6 +363,8 @@ def _check(source: str, key: str, spec: Key, value: Any) -> Any:
         "points": lambda v: _points(v, fail),
         "ints": lambda v: [int(number(x, integer=True)) for x in v] if isinstance(v, list)
         else fail(f"expected a list of integers, found {v!r}"),
+        "strs": lambda v: list(v) if isinstance(v, list) and all(isinstance(x, str) and x for x in v)
+        else fail(f"expected a list of non-empty strings, found {v!r}"),
     }
     out = kinds[spec.kind](value)
     if spec.choices is not None and out not in spec.choices:

@@ -117,6 +117,18 @@ class PoseBus:
         self._data[idx] = row
         self._seq[idx] += np.uint64(1)       # even: consistent
 
+    def publish_rows(self, rows: np.ndarray) -> None:
+        """Write every slot from ``rows`` (n, SLOT) as they are (a copy of another host's bus,
+        its column 15 already in this host's monotonic time); never blocks.  One writer only."""
+        self._seq += np.uint64(1)
+        self._data[:] = rows
+        self._seq += np.uint64(1)
+
+    def rows(self) -> np.ndarray:
+        """A copy of every slot (n, SLOT), for the writer's own thread (it cannot tear what it
+        writes itself): what a pose sample to another host carries."""
+        return self._data.copy()
+
     # --- readers ---
     def read(self, idx, max_tries: int = 1000, timeout: float = 0.1) -> Poses:
         """A consistent copy of the slots of vehicles ``idx``; retries torn slots.

@@ -23,6 +23,8 @@ from microswarm.bridge.loopback.build import build_loopback, loopback_fleet
 from microswarm.bridge.loopback.firmware import check_airframe
 from microswarm.bridge.daemon.scenario import SCENARIOS, Scenario
 from microswarm.bridge.daemon.supervisor import Supervisor, check_radio_capacity
+from microswarm.bridge.network.remote import RemoteGroupsMissing, RemoteWorkers
+from microswarm.bridge.network.session import open_session
 from microswarm.clock import RealClock, VirtualClock
 from microswarm.config import Config, check_flyable, load_config
 from microswarm.errors import ConfigError
@@ -273,6 +275,76 @@ def _profiled(run):
         prof.dump_stats(os.path.join(where, "supervisor.prof"))
 
 
+SIM_UDP_BASE = 14560        # `microswarm sim`'s default UDP port of vehicle 1 (DESIGN.md)
+
+
+def vehicle_addresses(cfg: Config, source, specs) -> dict[int, tuple[str, int]]:
+    """Each vehicle's MAVLink UDP address: ``vehicles[].udp``, else ``daemon.udp_host`` on port
+    ``daemon.udp_base`` (0: 14560) + sysid - 1. ConfigError for a vehicle without one, or an
+    address that does not resolve (checked before any process starts)."""
+    host, base = cfg["daemon"]["udp_host"], cfg["daemon"]["udp_base"] or SIM_UDP_BASE
+    wanted = {v.sysid for v in specs}
+    out, missing = {}, []
+    for k, v in enumerate(cfg.vehicles):
+        if v.sysid not in wanted:
+            continue
+        if v.udp_address is not None:
+            addr, key = v.udp_address, f"vehicles[{k}].udp"
+        elif host:
+            addr, key = (host, base + v.sysid - 1), "daemon.udp_host"
+        else:
+            missing.append(v.sysid)
+            continue
+        try:
+            socket.getaddrinfo(addr[0], addr[1], socket.AF_INET, socket.SOCK_DGRAM)
+        except (socket.gaierror, OSError) as exc:
+            raise ConfigError(source, key, f"cannot resolve {addr[0]}: {exc}") from None
+        out[v.sysid] = addr
+    if missing:
+        raise ConfigError(source, "vehicles[].udp", f"vehicles {missing} have no link address: give "
+                          "vehicles[].udp or daemon.udp_host (UDP is the link this version flies; serial and CAN "
+                          "modules are in bridge/links/)")
+    return out
+
+
+def remote_groups(cfg: Config) -> list[str]:
+    """``network.remote_groups``, checked: groups of this config, and a listen endpoint for them."""
+    from microswarm.bridge.daemon.supervisor import groups_of
+    remote, groups = cfg["network"]["remote_groups"], groups_of(cfg)
+    unknown = [g for g in remote if g not in groups]
+    if unknown:
+        raise ConfigError(cfg.source, "network.remote_groups", f"{', '.join(unknown)}: not a group of this config "
+                          f"({', '.join(groups)})")
+    if remote and not cfg["network"]["listen"]:
+        raise ConfigError(cfg.source, "network.listen", "remote groups need an endpoint their workers connect to, "
+                          "e.g. listen = [\"tcp/0.0.0.0:7447\"]")
+    return list(remote)
+
+
+class _Network:
+    """The supervisor's zenoh session and, once the pose bus exists, its RemoteWorkers."""
+
+    def __init__(self, cfg: Config, remote: list[str]):
+        from microswarm.bridge.daemon.supervisor import groups_of
+        self.cfg, self.groups = cfg, {g: vs for g, vs in groups_of(cfg).items() if g in remote}
+        self.session = open_session(listen=cfg["network"]["listen"], lease=cfg["network"]["lease"],
+                                    where="network.listen")
+        self.workers = None
+
+    def remote(self, clock, bus):
+        self.workers = RemoteWorkers(self.session, self.cfg["network"]["prefix"], self.groups, clock, bus)
+        return self.workers
+
+    def close(self) -> None:
+        if self.workers is not None:
+            self.workers.close()
+        self.session.close()
+
+
+def _network(cfg: Config, remote: list[str]) -> _Network | None:
+    return _Network(cfg, remote) if remote else None
+
+
 def run_fly_hardware(args) -> int:
     """``microswarm fly CONFIG.toml``: real vehicles (or ``microswarm sim``) over UDP, mocap from
     a real system through libmotioncapture; group nodes as processes, real time."""
@@ -289,15 +361,8 @@ def run_fly_hardware(args) -> int:
     check_flyable(cfg)
     if not cfg["mocap"]["system"]:
         raise ConfigError(args.config, "mocap.system", "a hardware flight needs a mocap system (e.g. optitrack)")
-    missing = [v.sysid for v in cfg.vehicles if v.udp_address is None]
-    if missing:
-        raise ConfigError(args.config, "vehicles[].udp", f"vehicles {missing} have no link address "
-                          "(UDP is the link this version flies; serial and CAN modules are in bridge/links/)")
-    for k, v in enumerate(cfg.vehicles):         # before any process starts: a name that does not resolve
-        try:
-            socket.getaddrinfo(v.udp_address[0], v.udp_address[1], socket.AF_INET, socket.SOCK_DGRAM)
-        except (socket.gaierror, OSError) as exc:
-            raise ConfigError(args.config, f"vehicles[{k}].udp", f"cannot resolve {v.udp}: {exc}") from None
+    remote = remote_groups(cfg)
+    addresses = vehicle_addresses(cfg, args.config, [v for v in cfg.vehicles if v.group not in remote])
     check_radio_capacity(cfg)
     af = airframe_mod.load_airframe(cfg.airframe_path) if cfg.airframe_path else airframe_mod.load_airframe()
     clock = RealClock()
@@ -313,15 +378,22 @@ def run_fly_hardware(args) -> int:
     server = _command_server(args, cfg)
     log = open_log(args.log, cfg, af)
     scenario = Scenario(args.scenario, args.duration, cfg["flight"], cfg["layout"]["hover_height"])
-    sup = None
+    sup = network = None
     try:
         sched = _apply_daemon_scheduling(cfg)
-        sup = Supervisor.in_workers(cfg, af, clock, {v.sysid: v.udp_address for v in cfg.vehicles}, mocap_source=source,
-                                scenario=scenario, log_dir=log.dir if log else None, gains=gains_from(cfg, af),
-                                commands=server)
+        network = _network(cfg, remote)
+        try:
+            sup = Supervisor.in_workers(cfg, af, clock, addresses, mocap_source=source, scenario=scenario,
+                                        log_dir=log.dir if log else None, gains=gains_from(cfg, af),
+                                        commands=server, remote=network.remote if network else None)
+        except RemoteGroupsMissing as exc:
+            print(f"microswarm fly: {exc}", file=sys.stderr)
+            return 1
         sup.scheduling = {"supervisor": sched}
         return _fly(sup, args, log, None)
     finally:
+        if network is not None:
+            network.close()
         source.close()
         if server is not None:
             server.close()

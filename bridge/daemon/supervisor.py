@@ -22,6 +22,7 @@ from __future__ import annotations
 import collections
 import dataclasses
 import functools
+import sys
 import time
 from typing import Callable, Protocol
 
@@ -182,15 +183,17 @@ class WorkerHost:
     landed by a rescue node run here on new sockets."""
 
     def __init__(self, cfg: Config, airframe, clock, bus: PoseBus, index: dict, udp_addresses: dict, *,
-                 log=None, gains=None):
+                 log=None, gains=None, remote=None):
         from microswarm.bridge.daemon.workers import NodeSpec, assign_workers, default_workers, start_nodes
         self.airframe, self.clock, self.bus, self.index = airframe, clock, bus, index
         self.gains, self.udp_addresses = gains, udp_addresses
         self.virtual = clock.virtual
         self.settings, self.timing = node_settings(cfg), radio_timing(cfg)
         self.groups = groups_of(cfg)
+        self.remote = remote              # RemoteWorkers: the groups flown on other hosts (bridge/network/)
+        local = {g: vs for g, vs in self.groups.items() if remote is None or g not in remote.wanted}
         d = cfg["daemon"]
-        shares = assign_workers(self.groups, d["workers"] or default_workers(d["cpus"]))
+        shares = assign_workers(local, d["workers"] or default_workers(d["cpus"])) if local else []
         specs = []
         for k, names in enumerate(shares):
             vs = [v for g in names for v in self.groups[g]]
@@ -200,7 +203,21 @@ class WorkerHost:
                                   virtual=self.virtual, t0_monotonic=getattr(clock, "_t0", 0.0),
                                   wall_epoch=clock.wall_epoch, groups=names, cpus=d["cpus"],
                                   realtime=d["realtime"], nice=d["nice"]))
-        self.handles = start_nodes(specs)
+        self.handles = start_nodes(specs) if specs else []
+        if remote is not None:
+            told = {"at": 0.0}
+
+            def progress(missing):
+                if time.monotonic() - told["at"] >= 5.0:
+                    told["at"] = time.monotonic()
+                    print(f"microswarm fly: waiting for the workers of group{'s' if len(missing) > 1 else ''} "
+                          f"{', '.join(missing)}", file=sys.stderr, flush=True)
+            try:
+                remote.wait_joined(cfg["network"]["join_timeout"], progress)
+            except BaseException:
+                self.rescue, self.remote = [], None
+                self.stop()                        # the local workers do not outlive a flight that never began
+                raise
         self.rescue: list[GroupNode] = []
         self.t = 0.0
         self._died: list[Event] = []
@@ -216,11 +233,16 @@ class WorkerHost:
         commands it already has), collect their status, land a dead worker's vehicles,
         tick the rescue nodes, and queue this tick's commands for the next."""
         self.t = t
+        if self.remote is not None:
+            self.remote.publish_poses()          # the same sample, to the other hosts' workers
         self._wake()
         for h in self.handles:
             h.drain_status()
             if not h.dead and not h.process.is_alive():
                 self._worker_died(h)
+        if self.remote is not None:
+            self.remote.poll(t)
+            self.remote.send(commands)
         for node in self.rescue:
             node.tick(t)
         for c in commands:
@@ -259,27 +281,37 @@ class WorkerHost:
         node.command(Land(duration=self.settings.land_time))
         self.rescue.append(node)
 
+    def _all(self) -> list:
+        """The local workers' handles and the remote workers (alike in what is read here)."""
+        return self.handles + (list(self.remote.workers.values()) if self.remote is not None else [])
+
     def states(self) -> dict[int, Phase]:
         out = {v.sysid: Phase.DISARMED for vs in self.groups.values() for v in vs}
         for h in self.handles:
             if h.latest is not None:
                 out.update({v.sysid: v.state for g in h.latest for v in g.vehicles})
+        if self.remote is not None:
+            out.update(self.remote.states())
         for node in self.rescue:
             out.update({v.sysid: v.state for v in node.vehicles})
         return out
 
     def status(self) -> list[GroupStatus]:
-        groups = [g for h in self.handles if h.latest is not None and not h.dead for g in h.latest]
+        groups = [g for h in self._all() if h.latest is not None and not h.dead for g in h.latest]
         return groups + [g for node in self.rescue for g in node.status()]
 
     def events(self) -> list[Event]:
-        return self._died + [e for h in self.handles for e in h.events] + [e for node in self.rescue for e in node.events]
+        remote = self.remote.events if self.remote is not None else []
+        return (self._died + remote + [e for h in self._all() for e in h.events]
+                + [e for node in self.rescue for e in node.events])
 
     def radio_collisions(self) -> dict[int, int]:
         return {}                       # real radios and UDP do not report collisions
 
     def stop(self) -> None:
         """Stop every worker (bounded: 10 s to finish, then terminated) and collect its summary."""
+        if self.remote is not None:
+            self.remote.stop()
         for h in self.handles:
             h.stop.value = True
             h.go.set()
@@ -294,7 +326,9 @@ class WorkerHost:
 
     def summary(self) -> tuple[dict, list[Event], dict]:
         vehicles, events, latency, nodes, log_errors = {}, list(self._died), {}, {}, {}
-        for h in self.handles:
+        if self.remote is not None:
+            events += self.remote.events
+        for h in self._all():
             if h.final and "vehicles" in h.final:
                 vehicles.update(h.final["vehicles"])
                 events += [Event(**e) for e in h.final["events"]]
@@ -308,6 +342,9 @@ class WorkerHost:
                                  "overruns": h.final["overruns"], "scheduling": h.final["scheduling"]}
             else:
                 events += h.events
+            if getattr(h, "clock", None):          # a remote worker: its clock against ours
+                nodes.setdefault(h.name, {"groups": h.spec.groups, "vehicles": len(h.spec.specs)})
+                nodes[h.name].update(host=h.host, clock=h.clock, lost=h.dead)
         for node in self.rescue:
             vehicles.update(node.summary())
             events += node.events
@@ -365,11 +402,14 @@ class Supervisor:
 
     @classmethod
     def in_workers(cls, cfg: Config, airframe, clock, udp_addresses: dict, *, mocap_source, fleet=None,
-                   scenario=None, log_dir=None, gains=None, on_status=None, commands=None) -> "Supervisor":
-        """The groups in a pool of worker processes reaching their vehicles over UDP."""
+                   scenario=None, log_dir=None, gains=None, on_status=None, commands=None,
+                   remote=None) -> "Supervisor":
+        """The groups in a pool of worker processes reaching their vehicles over UDP;
+        ``remote(clock, bus)``: the RemoteWorkers of the groups flown on other hosts."""
         def host(bus, index):
             log = functools.partial(worker_log, str(log_dir)) if log_dir is not None else None
-            return WorkerHost(cfg, airframe, clock, bus, index, udp_addresses, log=log, gains=gains)
+            return WorkerHost(cfg, airframe, clock, bus, index, udp_addresses, log=log, gains=gains,
+                              remote=remote(clock, bus) if remote is not None else None)
         return cls(cfg, airframe, clock, host, mocap_source=mocap_source, fleet=fleet, scenario=scenario,
                    on_status=on_status, commands=commands, mocap_period=1.0 / cfg["control"]["rate_hz"])
 

@@ -1,7 +1,7 @@
 """``microswarm sim``: loopback vehicles as separate MAVLink endpoints, and their mocap.
 
 N vehicles (numpy plant + the real C firmware at 600 Hz) run in real time.  Vehicle k
-listens on UDP 127.0.0.1:(PORT + k - 1) and answers the address of the last datagram
+listens on UDP 127.0.0.1:(PORT + k - 1) (``--host ADDR``: on ADDR) and answers the address of the last datagram
 it received (DESIGN.md), so the daemon, or any MAVLink ground station, reaches it as
 it would reach a WiFi vehicle.  Their poses, from the mocap model (noise, latency,
 dropouts), are served as an OptiTrack NatNet server (unicast, 127.0.0.1, command port
@@ -12,6 +12,7 @@ Runs until interrupted.
 from __future__ import annotations
 
 import signal
+import socket
 import sys
 import time
 
@@ -41,6 +42,9 @@ def add_parser(sub) -> None:
                    help=f"UDP port of vehicle 1; vehicle k uses PORT + k - 1 (default {DEFAULT_UDP_BASE})")
     p.add_argument("--natnet-port", type=int, default=DEFAULT_NATNET_PORT, metavar="CMD",
                    help=f"NatNet command port; data goes to CMD + 1 (default {DEFAULT_NATNET_PORT})")
+    p.add_argument("--host", default="127.0.0.1", metavar="ADDR",
+                   help="address the UDP vehicles and the NatNet server bind to, e.g. this host's address on the "
+                        "lab network so that a daemon on another host reaches them (default 127.0.0.1)")
     p.add_argument("--config", metavar="CONFIG.toml", help="room, layout, airframe and sim noise (see README)")
     p.add_argument("--duration", type=float, default=None, metavar="SECONDS",
                    help="stop after this long (default: run until interrupted)")
@@ -62,6 +66,10 @@ def run(args) -> int:
     if args.duration is not None and not 0 < args.duration <= MAX_DURATION:
         raise ConfigError(None, "--duration", f"must be a positive number of seconds, at most {MAX_DURATION:g} "
                           f"(a week), got {args.duration:g}")
+    try:
+        socket.getaddrinfo(args.host, None, socket.AF_INET)
+    except (socket.gaierror, UnicodeError) as exc:
+        raise ConfigError(None, "--host", f"cannot resolve {args.host}: {exc}") from None
     cfg = load_config(args.config, n_sim=args.vehicles)
     check_flyable(cfg)
     af = airframe_mod.load_airframe(cfg.airframe_path) if cfg.airframe_path else airframe_mod.load_airframe()
@@ -70,13 +78,13 @@ def run(args) -> int:
     stop = []
     signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
     try:
-        world = SimWorld(cfg, af, args.udp_base, args.natnet_port, signing_key=key)
+        world = SimWorld(cfg, af, args.udp_base, args.natnet_port, host=args.host, signing_key=key)
     except OSError as exc:
-        raise ConfigError(None, "--udp-base", str(exc)) from None
+        raise ConfigError(None, "--udp-base" if "ddress" not in str(exc) else "--host", str(exc)) from None
     except NatNetError as exc:
         raise ConfigError(None, "--natnet-port", str(exc)) from None
-    print(f"microswarm sim: {args.vehicles} vehicles on UDP 127.0.0.1:{args.udp_base}.."
-          f"{args.udp_base + args.vehicles - 1}, NatNet on 127.0.0.1:{world.natnet.command_port} "
+    print(f"microswarm sim: {args.vehicles} vehicles on UDP {args.host}:{args.udp_base}.."
+          f"{args.udp_base + args.vehicles - 1}, NatNet on {args.host}:{world.natnet.command_port} "
           f"(data {world.natnet.data_port}); Ctrl-C to stop", flush=True)
     try:
         world.run(lambda: bool(stop), args.duration, report=lambda line: print(line, flush=True))
