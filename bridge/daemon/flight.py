@@ -43,14 +43,16 @@ def manifest_for(cfg: Config, airframe) -> dict:
                           "channel": v.channel} for v in cfg.vehicles]}
 
 
-def open_log(arg: str | None, cfg: Config, airframe) -> FlightLog | None:
-    """``--log`` absent: None; ``--log`` alone: a timestamped directory under ./flights/."""
+def open_log(arg: str | None, cfg: Config, airframe, sysids=None) -> FlightLog | None:
+    """``--log`` absent: None; ``--log`` alone: a timestamped directory under ./flights/.
+    ``sysids``: the vehicles whose tlogs this host writes (default all; a remote group's
+    worker writes its own)."""
     if arg is None:
         return None
     log_dir = default_log_dir() if arg == "" else arg
     if arg == "":
         log_dir.parent.mkdir(exist_ok=True)
-    return FlightLog(log_dir, manifest_for(cfg, airframe), [v.sysid for v in cfg.vehicles])
+    return FlightLog(log_dir, manifest_for(cfg, airframe), [v.sysid for v in cfg.vehicles] if sysids is None else sysids)
 
 
 def run_fly(args) -> int:
@@ -376,7 +378,7 @@ def run_fly_hardware(args) -> int:
         print(f"microswarm fly: {exc}", file=sys.stderr)
         return 1
     server = _command_server(args, cfg)
-    log = open_log(args.log, cfg, af)
+    log = open_log(args.log, cfg, af, sorted(addresses))
     scenario = Scenario(args.scenario, args.duration, cfg["flight"], cfg["layout"]["hover_height"])
     sup = network = None
     try:

@@ -475,6 +475,14 @@ class Supervisor:
                 return True
         return False
 
+    def readmit(self, groups: list[str]) -> list[str]:
+        """Let a worker on another host join again for these lost groups; returns those readmitted."""
+        remote = getattr(self.host, "remote", None)
+        back = remote.readmit(groups) if remote is not None else []
+        if back:
+            self.events.append(Event(self.t, "supervisor", f"groups {', '.join(back)} readmitted by the operator"))
+        return back
+
     def request_estop(self, why: str) -> None:
         """Emergency stop of every vehicle at the next tick (safe from a signal handler: it
         only sets a flag).  Never refused."""

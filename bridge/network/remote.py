@@ -76,6 +76,7 @@ class RemoteWorkers:
         self._t0 = getattr(clock, "_t0", 0.0)       # the flight clock's monotonic origin
         import zenoh
         fifo = zenoh.handlers.FifoChannel
+        self._put = zenoh.SampleKind.PUT
         self._poses = session.declare_publisher(self.k["poses"], congestion_control=zenoh.CongestionControl.DROP,
                                                 express=True)
         self._commands = session.declare_publisher(self.k["commands"], congestion_control=zenoh.CongestionControl.BLOCK,
@@ -170,7 +171,7 @@ class RemoteWorkers:
             w = self.workers.get(name)
             if w is None:
                 continue
-            if sample.kind.name == "PUT":
+            if sample.kind == self._put:
                 if not w.alive_seen:
                     w.alive_seen = True
                     self.events.append(Event(t, f"worker {name}", f"joined from {w.host} (pid {w.pid}) for group"
@@ -242,7 +243,8 @@ class RemoteWorkers:
 def _clock_text(clock: dict) -> str:
     if not clock:
         return ""
-    return f" (clock offset {clock.get('offset_ms', 0.0):+.2f} ms, round trip {clock.get('rtt_ms', 0.0):.2f} ms)"
+    offset = f"clock offset {clock['offset_ms']:+.2f} ms, " if "offset_ms" in clock else ""
+    return f" ({offset}round trip {clock.get('rtt_ms', 0.0):.2f} ms)"
 
 
 def this_host() -> str:

@@ -121,7 +121,7 @@ class SupervisorLink:
     def supervisor_gone(self) -> bool:
         """True once the supervisor's liveliness token has been deleted (its session ended)."""
         while self._supervisor is not None and (sample := self._supervisor.try_recv()) is not None:
-            if sample.kind.name == "DELETE":
+            if sample.kind == self._zenoh.SampleKind.DELETE:
                 self._gone = True
         return self._gone
 

@@ -15,8 +15,9 @@ from pathlib import Path
 
 from microswarm.bridge.operator.client import CommandClientError, default_socket_path, send_command
 
-COMMANDS = ("status", "ping", "arm", "disarm", "takeoff", "land", "goto", "hold", "plan", "estop", "shutdown")
-UNTARGETED = ("status", "ping", "shutdown")
+COMMANDS = ("status", "ping", "arm", "disarm", "takeoff", "land", "goto", "hold", "plan", "estop", "shutdown",
+            "readmit")
+UNTARGETED = ("status", "ping", "shutdown", "readmit")
 
 
 def _vehicles(text: str) -> list[int]:
@@ -95,6 +96,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("plan", type=Path, metavar="PLAN.json")
     add("estop", "emergency stop: flight termination (motors off, the vehicles fall)", [targeted])
     add("shutdown", "end the flight: land every vehicle, then the daemon exits", [common])
+    add("readmit", "let a worker on another host take groups lost earlier in this flight", [common]).add_argument(
+        "groups", nargs="+", metavar="GROUP", help="the groups (their worker was lost)")
     return ctl
 
 
@@ -130,6 +133,8 @@ def request_of(args) -> dict:
             obj["position"] = args.position
         if args.duration is not None:
             obj["duration"] = args.duration
+    elif kind == "readmit":
+        obj["groups"] = list(args.groups)
     elif kind == "plan":
         path = args.plan.expanduser().resolve()
         if not path.is_file():
@@ -220,6 +225,8 @@ def format_reply(kind: str, reply: dict) -> str:
         return "daemon answers" + (f" (flight time {t:.2f} s)" if isinstance(t, (int, float)) else "")
     if kind == "shutdown":
         return f"shutdown accepted: {reply.get('ending', 'the flight ends')}"
+    if kind == "readmit":
+        return f"readmitted: {', '.join(reply.get('groups', []))} (a worker may join for them again)"
     ids = reply.get("vehicles", [])
     line = f"{kind}: accepted for {_plural(len(ids), 'vehicle')} ({_idlist(ids)})"
     ignored = reply.get("ignored") or {}

@@ -24,7 +24,7 @@ from microswarm.errors import ConfigError
 from microswarm.trajectory import PiecewisePolynomial, sequence
 
 NODE_COMMANDS = ("arm", "disarm", "takeoff", "land", "goto", "hold", "trajectory", "estop")
-SERVER_REQUESTS = ("status", "ping", "shutdown", "plan")
+SERVER_REQUESTS = ("status", "ping", "shutdown", "plan", "readmit")
 REQUESTS = NODE_COMMANDS + SERVER_REQUESTS
 
 STATUS_EVENTS = 20           # events in a status reply unless the request asks for another number
@@ -59,6 +59,7 @@ _FIELDS = {   # allowed fields besides "cmd", "target" and "id"
     "trajectory": ("trajectory", "trajectories", "relative"),
     "plan": ("path",),
     "status": ("events",),
+    "readmit": ("groups",),
 }
 _TARGETED = NODE_COMMANDS + ("plan",)
 
@@ -107,6 +108,14 @@ def validate_request(obj: dict, room_min=None, room_max=None, vehicles=None, gro
         args = {}
         if kind == "status":
             args["events"] = _count(obj, "events", STATUS_EVENTS)
+        if kind == "readmit":
+            names = obj.get("groups")
+            if (not isinstance(names, list) or not names or len(names) > 250
+                    or not all(isinstance(g, str) and 0 < len(g) <= 64 for g in names)):
+                raise CommandError("readmit: 'groups' must be a list of group names")
+            if groups is not None and (unknown := [g for g in names if g not in groups]):
+                raise CommandError(f"readmit: no group {unknown[0]!r} in this flight")
+            args["groups"] = names
         return Request(kind, None, rid, args)
     cmd: dict = {"cmd": kind, "target": validate_target(obj.get("target", "all"), vehicles, groups)}
     if kind == "takeoff":

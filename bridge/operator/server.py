@@ -313,6 +313,13 @@ class CommandServer:
             request()
             self.shutdown_requested = True
             return {"ok": True, "cmd": "shutdown", "ending": "landing every vehicle, then the flight ends"}
+        if req.kind == "readmit":
+            readmit = getattr(supervisor, "readmit", None)
+            back = readmit(req.args["groups"]) if readmit is not None else []
+            if not back:
+                raise CommandError(f"readmit: none of {', '.join(req.args['groups'])} was lost by a worker on "
+                                   "another host in this flight")
+            return {"ok": True, "cmd": "readmit", "groups": back}
         if req.kind == "plan":
             cmd = plan_command(req.args["path"], req.args["target"], vehicles=set(states), groups_of=layout,
                                room_min=self.room_min, room_max=self.room_max)
