@@ -273,7 +273,7 @@ def _check_vehicles(raw: list, values: dict, source: str, n_sim: int | None) -> 
         k = (i % group_size) // module_size if not v["group"] else 0
         module = v["radio_module"] or (f"radio-{group}" if group_size <= module_size or v["group"] else f"radio-{group}-{k + 1}")
         if not v["udp"] and values["daemon"]["udp_base"] and n_sim is None:
-            v["udp"] = f"127.0.0.1:{values['daemon']['udp_base'] + v['id'] - 1}"
+            v["udp"] = f"{values['daemon']['udp_host'] or '127.0.0.1'}:{values['daemon']['udp_base'] + v['id'] - 1}"
         if v["udp"]:
             host, _, port = v["udp"].rpartition(":")
             if not host or not port.isdigit() or not 0 < int(port) < 65536:

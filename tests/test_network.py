@@ -194,3 +194,223 @@ def test_a_lost_worker_is_reported_within_half_a_second_and_refused_its_groups_u
                 pass
         sup_session.close()
         bus.close()
+
+
+# --- three hosts: the simulator, the supervisor, a worker -----------------------------------
+
+def _three_host_config(path, hosts) -> None:
+    sim, sup = hosts.addr["sim"], hosts.addr["sup"]
+    path.write_text(f"""
+[layout]
+vehicles = 12
+group_size = 3
+module_size = 3
+
+[daemon]
+udp_host = "{sim}"
+udp_base = 14560
+
+[mocap]
+system = "optitrack"
+hostname = "{sim}"
+port = 1510
+connect_timeout = 20.0
+
+[network]
+listen = ["tcp/{sup}:7447"]
+connect = ["tcp/{sup}:7447"]
+remote_groups = ["g3", "g4"]
+join_timeout = 60.0
+""")
+
+
+@pytest.fixture
+def hosts():
+    from netns import Hosts, skip_reason
+    why = skip_reason()
+    if why is not None:
+        pytest.skip(f"three hosts need network namespaces: {why}")
+    with Hosts(["sim", "sup", "wrk"]) as h:
+        yield h
+
+
+class Flight:
+    """`microswarm sim` on host sim, a worker for g3, g4 on host wrk, `microswarm fly` on host sup."""
+
+    def __init__(self, hosts, tmp_path, duration: float):
+        self.cfg, self.sock = tmp_path / "lab.toml", tmp_path / "ctl.sock"
+        self.sup_log, self.wrk_log = tmp_path / "sup", tmp_path / "wrk"
+        _three_host_config(self.cfg, hosts)
+        env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+        self.sim = subprocess.Popen(hosts.command("sim", [EXE, "sim", "--vehicles", "12", "--config", str(self.cfg),
+                                                          "--host", hosts.addr["sim"], "--duration", "300"]),
+                                    stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env, text=True,
+                                    start_new_session=True)
+        line = self.sim.stdout.readline()           # the simulator's banner: its ports are bound
+        assert "12 vehicles on UDP" in line, line
+        self.worker = subprocess.Popen(hosts.command("wrk", [EXE, "worker", str(self.cfg), "--groups", "g3,g4",
+                                                             "--log", str(self.wrk_log)]),
+                                       stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env, text=True,
+                                       start_new_session=True)
+        self.sup = subprocess.Popen(hosts.command("sup", [EXE, "fly", str(self.cfg), "--headless", "--duration",
+                                                          str(duration), "--log", str(self.sup_log),
+                                                          "--socket", str(self.sock)]),
+                                    stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env, text=True,
+                                    start_new_session=True)
+
+    def close(self) -> None:
+        for p in (self.sup, self.worker, self.sim):
+            if p.poll() is None:
+                os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
+
+
+def _setpoint_rates(tlog) -> list[float]:
+    """SET_ATTITUDE_TARGET frames per second of flight, one figure per whole second from the
+    first setpoint to the last."""
+    from tlogs import read_tlog
+    times = [m._timestamp for m in read_tlog(tlog, ("SET_ATTITUDE_TARGET",))]
+    if len(times) < 2:
+        return []
+    edges = np.arange(times[0], times[-1], 1.0)
+    return list(np.histogram(times, bins=edges)[0]) if len(edges) > 1 else []
+
+
+@pytest.mark.realtime
+def test_three_hosts_fly_twelve_vehicles_with_two_groups_on_a_worker(hosts, tmp_path):
+    """GIVEN three hosts (network namespaces on one bridge): `microswarm sim --vehicles 12
+    --host SIM` serving UDP vehicles and NatNet on its address; the supervisor (`fly CONFIG`)
+    flying g1, g2 and leaving g3, g4 to a worker (`microswarm worker CONFIG --groups g3,g4`) on
+    the third host, over zenoh
+    WHEN the hover scenario flies (take-off, 6 s hover, landing)
+    THEN both exit 0; all 12 vehicles end disarmed; the worker's join (with its measured clock
+    offset) is in the summary; the supervisor's log holds the tlogs of vehicles 1..6 and the
+    worker's of 7..12, each read back by pymavlink, each group's setpoints at 100 Hz (the
+    median second of every vehicle 95..101 setpoints) and each tlog holding its vehicle's
+    landing to disarmed."""
+    from tlogs import read_tlog
+    f = Flight(hosts, tmp_path, duration=6.0)
+    try:
+        out, err = f.sup.communicate(timeout=240)
+        w_out, w_err = f.worker.communicate(timeout=60)
+    finally:
+        f.close()
+    assert f.sup.returncode == 0, err[-3000:]
+    assert f.worker.returncode == 0, w_err[-3000:]
+    manifest = json.loads((f.sup_log / "manifest.json").read_text())
+    summary = manifest["summary"]
+    assert sorted(summary["vehicles"], key=int) == [str(s) for s in range(1, 13)]
+    assert all(v["state"] == "disarmed" for v in summary["vehicles"].values()), summary["vehicles"]
+    joined = [e for e in summary["events"] if "joined from" in e["text"]]
+    assert len(joined) == 1 and "g3, g4" in joined[0]["text"]
+    remote = [n for n in summary["nodes"].values() if "clock" in n]
+    assert len(remote) == 1 and "offset_ms" in remote[0]["clock"]
+    for sysid in range(1, 13):
+        where = f.sup_log if sysid <= 6 else f.wrk_log
+        other = f.wrk_log if sysid <= 6 else f.sup_log
+        assert not (other / f"vehicle-{sysid}.tlog").exists()
+        tlog = where / f"vehicle-{sysid}.tlog"
+        rates = _setpoint_rates(tlog)
+        assert len(rates) >= 8 and 95 <= np.median(rates) <= 101, (sysid, rates)
+        states = [m.custom_mode for m in read_tlog(tlog, ("HEARTBEAT",)) if m.get_srcSystem() == sysid]
+        assert 2 in states and states[-1] == 0, (sysid, states[-5:])        # flew, ended disarmed
+
+
+@pytest.mark.realtime
+def test_a_worker_killed_in_flight_leaves_its_vehicles_to_their_failsafe_and_the_rest_fly_on(hosts, tmp_path):
+    """GIVEN the three-host flight of 12 vehicles hovering, g3 and g4 on the worker's host
+    WHEN the worker (its whole process group) is killed with SIGKILL
+    THEN the supervisor reports it lost within 0.5 s of the kill (asserted under 1 s, for a
+    loaded machine; the figure is printed), naming g3, g4 and the onboard failsafe; the
+    worker's six vehicles, read from their own telemetry, go to their failsafe (level and
+    descend) and then disarm; the supervisor's own six vehicles hover on: their median hover
+    error in the 3 s after the kill is within 2 cm of the 3 s before; and the flight, ended
+    by `ctl shutdown`, exits 1 naming no traceback (vehicles were lost)."""
+    from microswarm.bridge.operator.client import send_command
+    from pymavlink.dialects.v20 import common as mavlink
+    f = Flight(hosts, tmp_path, duration=60.0)
+    try:
+        _wait_for_twelve_flying(f)
+        before = _hover_errors(f.sock, 3.0)
+        t_kill = send_command(f.sock, {"cmd": "ping"})["t"]
+        os.killpg(f.worker.pid, signal.SIGKILL)
+        states = _firmware_states(hosts.addr["sim"], range(7, 13), seconds=3.0)
+        after = _hover_errors(f.sock, 3.0)
+        st = send_command(f.sock, {"cmd": "status", "events": 200})["status"]
+        send_command(f.sock, {"cmd": "shutdown"})
+        out, err = f.sup.communicate(timeout=120)
+    finally:
+        f.close()
+    lost = [e for e in st["events"] if "lost" in e["text"] and e["source"].startswith("worker")]
+    assert len(lost) == 1 and "g3, g4" in lost[0]["text"] and "onboard failsafe" in lost[0]["text"]
+    delay = lost[0]["t"] - t_kill
+    print(f"worker loss reported {1e3 * delay:.0f} ms after SIGKILL")
+    assert delay < 1.0
+    for sysid, seen in states.items():
+        assert 3 in seen and seen[-1] == 0, (sysid, seen)       # failsafe (level, descend), then disarmed
+    assert np.median(after) <= np.median(before) + 0.02, (np.median(before), np.median(after))
+    assert f.sup.returncode == 1 and "Traceback" not in err
+
+
+def _wait_for_twelve_flying(f, timeout: float = 150.0) -> None:
+    from microswarm.bridge.operator.client import CommandClientError, send_command
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if f.sup.poll() is not None:
+            pytest.fail(f"the supervisor exited: {f.sup.stderr.read()[-2000:]}")
+        try:
+            st = send_command(f.sock, {"cmd": "status"}, timeout=1.0)["status"]
+            vs = [v for g in st["groups"] for v in g["vehicles"]]
+            if len(vs) == 12 and all(v["state"] == "flying" for v in vs):
+                time.sleep(1.0)
+                return
+        except (CommandClientError, KeyError):
+            pass
+        time.sleep(0.2)
+    pytest.fail("the twelve vehicles never reached the hover")
+
+
+def _hover_errors(sock, seconds: float) -> list[float]:
+    """|r - r_T| of the supervisor's own vehicles (1..6), from status snapshots over ``seconds``."""
+    from microswarm.bridge.operator.client import send_command
+    out, end = [], time.monotonic() + seconds
+    while time.monotonic() < end:
+        st = send_command(sock, {"cmd": "status", "events": 0})["status"]
+        out += [v["error_m"] for g in st["groups"] for v in g["vehicles"]
+                if v["sysid"] <= 6 and v["error_m"] is not None]
+        time.sleep(0.2)
+    return out
+
+
+def _firmware_states(host: str, sysids, seconds: float) -> dict[int, list[int]]:
+    """The firmware state (HEARTBEAT custom_mode) of each vehicle over ``seconds``, read by
+    this test from the vehicles themselves: a sim vehicle answers the last sender, so a
+    heartbeat from here makes it report here."""
+    from pymavlink.dialects.v20 import common as mavlink
+    mav = mavlink.MAVLink(None, srcSystem=254, srcComponent=190)
+    socks = {}
+    for s in sysids:
+        k = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        k.setblocking(False)
+        socks[s] = k
+    parsers = {s: mavlink.MAVLink(None) for s in sysids}
+    seen = {s: [] for s in sysids}
+    end, next_hb = time.monotonic() + seconds, 0.0
+    while time.monotonic() < end:
+        if time.monotonic() >= next_hb:
+            hb = mav.heartbeat_encode(6, 8, 0, 0, 4).pack(mav)
+            for s, k in socks.items():
+                k.sendto(hb, (host, 14560 + s - 1))
+            next_hb = time.monotonic() + 0.05
+        for s, k in socks.items():
+            try:
+                data = k.recv(65536)
+            except BlockingIOError:
+                continue
+            for m in parsers[s].parse_buffer(data) or []:
+                if m.get_type() == "HEARTBEAT" and (not seen[s] or seen[s][-1] != m.custom_mode):
+                    seen[s].append(m.custom_mode)
+        time.sleep(0.002)
+    for k in socks.values():
+        k.close()
+    return seen
