@@ -41,6 +41,7 @@ class Hosts:
         self.addr = {n: f"10.{self.net}.0.{k + 1}" for k, n in enumerate(names)}
         self.gateway = f"10.{self.net}.0.254"
         self._made: list[tuple[str, str]] = []
+        self.inner: dict[str, str] = {}
 
     def __enter__(self) -> "Hosts":
         try:
@@ -55,6 +56,7 @@ class Hosts:
                 _ip("link", "add", outer, "type", "veth", "peer", "name", inner)
                 self._made.append(("link", outer))
                 _ip("link", "set", inner, "netns", ns)
+                self.inner[name] = inner
                 _ip("link", "set", outer, "master", self.bridge)
                 _ip("link", "set", outer, "up")
                 _ip("-n", ns, "addr", "add", f"{self.addr[name]}/24", "dev", inner)
@@ -68,6 +70,11 @@ class Hosts:
     def command(self, name: str, argv: list[str]) -> list[str]:
         """argv run inside host ``name``."""
         return ["ip", "netns", "exec", self.ns[name], *argv]
+
+    def unplug(self, name: str) -> None:
+        """Take host ``name`` off the network, as a pulled cable does: its link goes down, its
+        peers get no word (no TCP reset), only silence."""
+        _ip("-n", self.ns[name], "link", "set", self.inner[name], "down")
 
     def __exit__(self, *exc) -> None:
         for kind, what in reversed(self._made):

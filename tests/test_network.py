@@ -317,11 +317,14 @@ def test_three_hosts_fly_twelve_vehicles_with_two_groups_on_a_worker(hosts, tmp_
 
 
 @pytest.mark.realtime
-def test_a_worker_killed_in_flight_leaves_its_vehicles_to_their_failsafe_and_the_rest_fly_on(hosts, tmp_path):
+@pytest.mark.parametrize("how", ["killed", "unplugged"])
+def test_a_worker_lost_in_flight_leaves_its_vehicles_to_their_failsafe_and_the_rest_fly_on(hosts, tmp_path, how):
     """GIVEN the three-host flight of 12 vehicles hovering, g3 and g4 on the worker's host
-    WHEN the worker (its whole process group) is killed with SIGKILL
-    THEN the supervisor reports it lost within 0.5 s of the kill (asserted under 1 s, for a
-    loaded machine; the figure is printed), naming g3, g4 and the onboard failsafe; the
+    WHEN the worker is killed (its whole process group, SIGKILL: its kernel closes its TCP
+    connection) or its host is unplugged (its link down: no word at all, only the 0.3 s
+    zenoh lease running out)
+    THEN the supervisor reports it lost within 0.5 s (asserted under 1 s, for a loaded
+    machine; the figure is printed), naming g3, g4 and the onboard failsafe; the
     worker's six vehicles, read from their own telemetry, go to their failsafe (level and
     descend) and then disarm; the supervisor's own six vehicles hover on: their median hover
     error in the 3 s after the kill is within 2 cm of the 3 s before; and the flight, ended
@@ -333,7 +336,10 @@ def test_a_worker_killed_in_flight_leaves_its_vehicles_to_their_failsafe_and_the
         _wait_for_twelve_flying(f)
         before = _hover_errors(f.sock, 3.0)
         t_kill = send_command(f.sock, {"cmd": "ping"})["t"]
-        os.killpg(f.worker.pid, signal.SIGKILL)
+        if how == "killed":
+            os.killpg(f.worker.pid, signal.SIGKILL)
+        else:
+            hosts.unplug("wrk")
         states = _firmware_states(hosts.addr["sim"], range(7, 13), seconds=3.0)
         after = _hover_errors(f.sock, 3.0)
         st = send_command(f.sock, {"cmd": "status", "events": 200})["status"]
@@ -344,12 +350,12 @@ def test_a_worker_killed_in_flight_leaves_its_vehicles_to_their_failsafe_and_the
     lost = [e for e in st["events"] if "lost" in e["text"] and e["source"].startswith("worker")]
     assert len(lost) == 1 and "g3, g4" in lost[0]["text"] and "onboard failsafe" in lost[0]["text"]
     delay = lost[0]["t"] - t_kill
-    print(f"worker loss reported {1e3 * delay:.0f} ms after SIGKILL")
+    print(f"worker loss ({how}) reported {1e3 * delay:.0f} ms after it happened")
     assert delay < 1.0
     for sysid, seen in states.items():
         assert 3 in seen and seen[-1] == 0, (sysid, seen)       # failsafe (level, descend), then disarmed
     assert np.median(after) <= np.median(before) + 0.02, (np.median(before), np.median(after))
-    assert f.sup.returncode == 1 and "Traceback" not in err
+    assert f.sup.returncode == 1 and "Traceback" not in err, err[-3000:]
 
 
 def _wait_for_twelve_flying(f, timeout: float = 150.0) -> None:

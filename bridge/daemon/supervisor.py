@@ -342,13 +342,17 @@ class WorkerHost:
                                  "overruns": h.final["overruns"], "scheduling": h.final["scheduling"]}
             else:
                 events += h.events
+                if getattr(h, "host", None) is not None:     # a remote worker lost before its report
+                    vehicles.update({v.sysid: {"group": v.group, "state": Phase.FAILED.value, "setpoints": 0,
+                                               "max_setpoint_gap_s": 0.0, "telemetry_frames": 0, "telemetry_lost": 0,
+                                               "mocap_used": 0, "lost_with_worker": h.name} for v in h.spec.specs})
             if getattr(h, "clock", None):          # a remote worker: its clock against ours
                 nodes.setdefault(h.name, {"groups": h.spec.groups, "vehicles": len(h.spec.specs)})
                 nodes[h.name].update(host=h.host, clock=h.clock, lost=h.dead)
         for node in self.rescue:
             vehicles.update(node.summary())
             events += node.events
-        overruns = sum(n["overruns"]["count"] for n in nodes.values())
+        overruns = sum(n.get("overruns", {}).get("count", 0) for n in nodes.values())
         extra = {"latency_ms": latency, "nodes": nodes, "tick_overruns": overruns}
         if log_errors:
             extra["log_incomplete"] = log_errors      # {worker: the error that stopped its tlogs}
