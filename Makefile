@@ -4,9 +4,10 @@ VENV       := .venv
 PY         := $(VENV)/bin/python
 STAMP      := $(VENV)/.microswarm-installed
 # Debian packages the build and the benchmarks need: the Cortex-M3 cross toolchain with
-# newlib, qemu for the M3 image, valgrind for instruction counts, clang for libFuzzer.
+# newlib, qemu for the M3 image, valgrind for instruction counts, clang for libFuzzer, iproute2
+# for the network-namespace hosts of the multi-host tests.
 DEB_TOOLS  := arm-none-eabi-gcc:gcc-arm-none-eabi arm-none-eabi-size:binutils-arm-none-eabi \
-              qemu-system-arm:qemu-system-arm valgrind:valgrind clang:clang
+              qemu-system-arm:qemu-system-arm valgrind:valgrind clang:clang ip:iproute2
 DEB_FILES  := /usr/lib/arm-none-eabi/newlib/libc.a:libnewlib-arm-none-eabi
 
 .PHONY: setup demo test test-c test-py imports deb-packages firmware codec clean

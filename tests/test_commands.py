@@ -1079,3 +1079,32 @@ def test_every_command_is_recorded_with_its_peer_and_result(sock_path):
     me = f"operator (pid {os.getpid()})"
     assert [(e.source, e.text.split(":")[0], e.text.split(": ")[1][:7]) for e in sup.events] == [
         (me, "land", "ok"), (me, "goto", "refused")]
+
+
+def test_readmit_names_groups_of_the_flight_and_is_refused_for_a_group_that_was_not_lost(sock_path):
+    """GIVEN a flight whose group g2 was lost with its worker on another host (the
+    supervisor's readmit answers for lost groups only; bridge/network/remote.py's own
+    readmission is tested in test_network)
+    WHEN the operator sends readmit for g2, then for g1 (never lost), for g9 (no such group),
+    without groups, and with a number for a group
+    THEN g2 is readmitted; g1 is refused ("none of g1 was lost"); g9, no groups and a number
+    are refused by the schema with their reason; only g2 reached the supervisor."""
+    sup = FakeSupervisor()
+    lost = {"g2"}
+    asked = []
+
+    def readmit(groups):
+        asked.append(list(groups))
+        back = [g for g in groups if g in lost]
+        lost.difference_update(back)
+        return back
+    sup.readmit = readmit
+    with Polled(sock_path, sup):
+        r = client.send_command(sock_path, {"cmd": "readmit", "groups": ["g2"]})
+        assert r["ok"] and r["groups"] == ["g2"]
+        r = client.send_command(sock_path, {"cmd": "readmit", "groups": ["g1"]})
+        assert not r["ok"] and "none of g1 was lost" in r["error"]
+        assert "no group 'g9'" in client.send_command(sock_path, {"cmd": "readmit", "groups": ["g9"]})["error"]
+        assert "list of group names" in client.send_command(sock_path, {"cmd": "readmit"})["error"]
+        assert "list of group names" in client.send_command(sock_path, {"cmd": "readmit", "groups": [3]})["error"]
+    assert asked == [["g2"], ["g1"]]

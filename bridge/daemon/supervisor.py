@@ -356,6 +356,8 @@ class WorkerHost:
         extra = {"latency_ms": latency, "nodes": nodes, "tick_overruns": overruns}
         if log_errors:
             extra["log_incomplete"] = log_errors      # {worker: the error that stopped its tlogs}
+        if self.remote is not None:
+            extra["network"] = {"malformed_messages": self.remote.malformed, "lost_groups": sorted(self.remote.lost)}
         return vehicles, events, extra
 
 
