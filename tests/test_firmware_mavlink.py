@@ -267,7 +267,8 @@ def test_malformed_frames_are_counted_and_dropped():
     st.fleet.rx(0, good)
     st.setpoint(target=9)
     s = st.fleet.status(0)
-    assert s["rx_dropped"] == before["rx_dropped"] + 2 and s["rx_frames"] == before["rx_frames"]
+    assert s["rx_ignored"] == before["rx_ignored"] + 2 and s["rx_frames"] == before["rx_frames"]
+    assert s["rx_dropped"] == before["rx_dropped"]         # well formed: not counted as a drop
     # the base station's HEARTBEAT is normal traffic: accepted, not dropped
     st.fleet.rx(0, st.mav.heartbeat_encode(6, 8, 0, 0, 4).pack(st.mav))
     assert st.fleet.status(0)["rx_frames"] == s["rx_frames"] + 1
@@ -496,14 +497,20 @@ def test_tx_overflow_is_counted_and_stream_stays_parseable():
     """GIVEN a vehicle whose radio is not drained for 3 s
     WHEN it keeps sending telemetry
     THEN the transmit overflow is counted, and what is in the buffer decodes to whole
-    telemetry frames of the expected kinds."""
+    telemetry frames of the expected kinds and nothing else: not one byte of bad data (a
+    frame cut by the overflow would leave some)."""
     st = Station()
     for _ in range(3 * RATE):                  # nobody drains for 3 s
         st.fleet.step(st.gyro, st.accel)
     s = st.fleet.status(0)
     assert s["tx_overflow"] > 0
-    msgs = st.received()
-    assert msgs and all(m.get_type() in ("HEARTBEAT", "ATTITUDE_QUATERNION", "SYS_STATUS") for m in msgs)
+    data = st.fleet.tx(0)
+    parser = mavlink.MAVLink(None)
+    parser.robust_parsing = True
+    msgs = parser.parse_buffer(data) or []
+    assert msgs and not [m for m in msgs if isinstance(m, mavlink.MAVLink_bad_data)]
+    assert sum(len(m.get_msgbuf()) for m in msgs) == len(data)
+    assert all(m.get_type() in ("HEARTBEAT", "EXTENDED_SYS_STATE", "ATTITUDE_QUATERNION", "SYS_STATUS") for m in msgs)
 
 
 def test_missing_library_raises_a_clear_error(monkeypatch, tmp_path):
@@ -622,3 +629,151 @@ def test_a_signing_key_is_installed_over_the_wire_only():
     assert st.state() == "armed"
     assert st.fleet.rx_wired(0, st.mav.setup_signing_encode(1, 1, [0] * 32, 0).pack(st.mav)) == 1
     assert st.arm(arm=False) == 1                          # unsigned, accepted: signing is off
+
+
+def _answers(st, msg, ticks=2):
+    st.send(msg)
+    st.step(ticks)
+    return st.received()
+
+
+def _ack(msgs, command):
+    acks = [m for m in msgs if m.get_type() == "COMMAND_ACK" and m.command == command]
+    assert len(acks) == 1, msgs
+    return acks[0].result
+
+
+def test_the_vehicle_tells_tools_what_it_speaks_and_acknowledges_every_command():
+    """GIVEN vehicle 1 at rest and a ground station's requests made by pymavlink
+    WHEN it asks for the autopilot's capabilities (the command and REQUEST_MESSAGE 148), its
+    landed state (REQUEST_MESSAGE 245), arms with COMMAND_INT, and sends a command the
+    vehicle does not have (NAV_TAKEOFF) as COMMAND_LONG and as COMMAND_INT
+    THEN every command gets exactly one COMMAND_ACK: accepted, accepted, accepted, accepted
+    (armed), unsupported, unsupported; AUTOPILOT_VERSION says MAVLink 2, float parameters,
+    COMMAND_INT, attitude targets and flight termination, and not missions, FTP or position
+    targets (so tools do not try them), version 0.1.0; EXTENDED_SYS_STATE says on the ground."""
+    st = Station()
+    cmd = st.mav.command_long_encode
+    msgs = _answers(st, cmd(1, 1, mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES, 0, 1, 0, 0, 0, 0, 0, 0))
+    assert _ack(msgs, mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES) == mavlink.MAV_RESULT_ACCEPTED
+    (v,) = [m for m in msgs if m.get_type() == "AUTOPILOT_VERSION"]
+    caps = v.capabilities
+    for bit in ("MAVLINK2", "PARAM_FLOAT", "COMMAND_INT", "SET_ATTITUDE_TARGET", "FLIGHT_TERMINATION"):
+        assert caps & getattr(mavlink, f"MAV_PROTOCOL_CAPABILITY_{bit}"), bit
+    for bit in ("MISSION_INT", "MISSION_FLOAT", "FTP", "SET_POSITION_TARGET_LOCAL_NED", "MISSION_FENCE"):
+        assert not caps & getattr(mavlink, f"MAV_PROTOCOL_CAPABILITY_{bit}"), bit
+    assert v.flight_sw_version >> 8 == (0 << 16) | (1 << 8) | 0
+    msgs = _answers(st, cmd(1, 1, mavlink.MAV_CMD_REQUEST_MESSAGE, 0, 148, 0, 0, 0, 0, 0, 0))
+    assert _ack(msgs, mavlink.MAV_CMD_REQUEST_MESSAGE) == mavlink.MAV_RESULT_ACCEPTED
+    assert [m.get_type() for m in msgs].count("AUTOPILOT_VERSION") == 1
+    msgs = _answers(st, cmd(1, 1, mavlink.MAV_CMD_REQUEST_MESSAGE, 0, 245, 0, 0, 0, 0, 0, 0))
+    assert [m.landed_state for m in msgs if m.get_type() == "EXTENDED_SYS_STATE"] == [mavlink.MAV_LANDED_STATE_ON_GROUND]
+    arm_int = st.mav.command_int_encode(1, 1, 0, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 0, 1, 0, 0, 0, 0, 0, 0)
+    assert _ack(_answers(st, arm_int), mavlink.MAV_CMD_COMPONENT_ARM_DISARM) == mavlink.MAV_RESULT_ACCEPTED
+    assert st.state() == "armed"
+    takeoff = mavlink.MAV_CMD_NAV_TAKEOFF
+    assert _ack(_answers(st, cmd(1, 1, takeoff, 0, 0, 0, 0, 0, 0, 0, 1.0)), takeoff) == mavlink.MAV_RESULT_UNSUPPORTED
+    takeoff_int = st.mav.command_int_encode(1, 1, 0, takeoff, 0, 0, 0, 0, 0, 0, 0, 0, 1.0)
+    assert _ack(_answers(st, takeoff_int), takeoff) == mavlink.MAV_RESULT_UNSUPPORTED
+
+
+def test_mission_and_ftp_requests_are_refused_at_once_not_left_to_time_out():
+    """GIVEN vehicle 1 and requests of the mission protocol (download, upload, clear) and of
+    MAVLink FTP (open @PARAM/param.pck, what MAVProxy and MAVSDK try first)
+    WHEN each arrives
+    THEN within the next tick a MISSION_ACK with MAV_MISSION_UNSUPPORTED answers each mission
+    request (its mission type echoed) and an FTP NAK answers the FTP one (sequence + 1, the
+    refused opcode, error UnknownCommand): a client fails fast instead of waiting seconds."""
+    st = Station()
+    for req in (st.mav.mission_request_list_encode(1, 1, 0), st.mav.mission_count_encode(1, 1, 3, 2),
+                st.mav.mission_clear_all_encode(1, 1, 1)):
+        acks = [m for m in _answers(st, req, ticks=1) if m.get_type() == "MISSION_ACK"]
+        assert len(acks) == 1 and acks[0].type == mavlink.MAV_MISSION_UNSUPPORTED
+        assert acks[0].mission_type == req.mission_type and acks[0].target_system == 255
+    payload = bytearray(251)
+    payload[0:2] = (41).to_bytes(2, "little")
+    payload[3], payload[4] = 4, 16                      # OpenFileRO, path length
+    payload[12:28] = b"@PARAM/param.pck"
+    msgs = _answers(st, st.mav.file_transfer_protocol_encode(0, 1, 1, list(payload)), ticks=1)
+    (nak,) = [m for m in msgs if m.get_type() == "FILE_TRANSFER_PROTOCOL"]
+    p = bytes(nak.payload)
+    assert int.from_bytes(p[0:2], "little") == 42 and p[3] == 129 and p[5] == 4 and p[12] == 7
+
+
+def test_a_refused_parameter_set_says_why_and_repeats_the_value_in_force():
+    """GIVEN vehicle 1's parameters
+    WHEN a ground station sets a name that does not exist, KP_ATT out of its range, and the
+    read-only AF_MASS
+    THEN it gets PARAM_ERROR DOES_NOT_EXIST for the first (and no PARAM_VALUE: there is no such
+    value), VALUE_OUT_OF_RANGE and READ_ONLY for the others, each followed by the PARAM_VALUE
+    still in force: a refusal, not a timeout."""
+    st = Station()
+    real32 = mavlink.MAV_PARAM_TYPE_REAL32
+    msgs = _answers(st, st.mav.param_set_encode(1, 1, b"NO_SUCH", 1.0, real32), ticks=1)
+    assert [m.error for m in msgs if m.get_type() == "PARAM_ERROR"] == [mavlink.MAV_PARAM_ERROR_DOES_NOT_EXIST]
+    assert not [m for m in msgs if m.get_type() == "PARAM_VALUE"]
+    for name, value, error in ((b"EST_KP", 1e9, mavlink.MAV_PARAM_ERROR_VALUE_OUT_OF_RANGE),
+                               (b"AF_MASS", 1.0, mavlink.MAV_PARAM_ERROR_READ_ONLY)):
+        before = [m for m in _answers(st, st.mav.param_request_read_encode(1, 1, name, -1), 1)
+                  if m.get_type() == "PARAM_VALUE"][0].param_value
+        msgs = _answers(st, st.mav.param_set_encode(1, 1, name, value, real32), ticks=1)
+        kinds = [m.get_type() for m in msgs if m.get_type() in ("PARAM_ERROR", "PARAM_VALUE")]
+        assert kinds == ["PARAM_ERROR", "PARAM_VALUE"], (name, kinds)
+        assert [m.error for m in msgs if m.get_type() == "PARAM_ERROR"] == [error]
+        assert [m.param_value for m in msgs if m.get_type() == "PARAM_VALUE"] == [before]
+
+
+def test_message_intervals_are_settable_for_the_streams_that_have_a_rate():
+    """GIVEN vehicle 1 sending ATTITUDE_QUATERNION at its default 50 Hz
+    WHEN a ground station sets its interval to 100 ms (SET_MESSAGE_INTERVAL), reads it back
+    (GET_MESSAGE_INTERVAL), tries the heartbeat's and an unknown message's, then disables
+    SYS_STATUS (-1)
+    THEN the first is accepted and 1 s brings 9..11 ATTITUDE_QUATERNION; the read-back says
+    100000 us; the heartbeat's is denied (fixed at 1 Hz) and the unknown one unsupported; with
+    SYS_STATUS disabled, 2 s bring none."""
+    st = Station()
+    cmd = st.mav.command_long_encode
+    interval = mavlink.MAV_CMD_SET_MESSAGE_INTERVAL
+    att = mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION
+    assert _ack(_answers(st, cmd(1, 1, interval, 0, att, 100000, 0, 0, 0, 0, 0)), interval) == mavlink.MAV_RESULT_ACCEPTED
+    st.step(RATE)
+    assert 9 <= [m.get_type() for m in st.received()].count("ATTITUDE_QUATERNION") <= 11
+    msgs = _answers(st, cmd(1, 1, mavlink.MAV_CMD_GET_MESSAGE_INTERVAL, 0, att, 0, 0, 0, 0, 0, 0))
+    assert [m.interval_us for m in msgs if m.get_type() == "MESSAGE_INTERVAL"] == [100000]
+    assert _ack(_answers(st, cmd(1, 1, interval, 0, 0, 100000, 0, 0, 0, 0, 0)), interval) == mavlink.MAV_RESULT_DENIED
+    assert _ack(_answers(st, cmd(1, 1, interval, 0, 9999, 100000, 0, 0, 0, 0, 0)), interval) == mavlink.MAV_RESULT_UNSUPPORTED
+    sys_status = mavlink.MAVLINK_MSG_ID_SYS_STATUS
+    assert _ack(_answers(st, cmd(1, 1, interval, 0, sys_status, -1, 0, 0, 0, 0, 0)), interval) == mavlink.MAV_RESULT_ACCEPTED
+    st.step(2 * RATE)
+    assert "SYS_STATUS" not in [m.get_type() for m in st.received()]
+
+
+def test_heartbeats_carry_landed_state_health_and_a_mode_no_tool_misnames():
+    """GIVEN vehicle 1 at rest, then armed, then terminated
+    WHEN its telemetry runs
+    THEN each HEARTBEAT comes with an EXTENDED_SYS_STATE (on the ground); SYS_STATUS reports
+    the pre-arm check present and healthy while it can arm and unhealthy once terminated (what
+    MAVSDK's is_armable reads); the HEARTBEAT's base mode has no custom-mode flag, so
+    pymavlink names no ArduCopter mode (it showed AUTO for failsafe and GUIDED for terminated),
+    while custom_mode still carries the state (0 disarmed, 1 armed, 4 terminated)."""
+    from pymavlink import mavutil
+    st = Station()
+    st.step(RATE)
+    msgs = st.received()
+    kinds = [m.get_type() for m in msgs]
+    assert kinds.count("EXTENDED_SYS_STATE") == kinds.count("HEARTBEAT") >= 1
+    prearm = mavlink.MAV_SYS_STATUS_PREARM_CHECK
+    sys = [m for m in msgs if m.get_type() == "SYS_STATUS"][-1]
+    assert sys.onboard_control_sensors_present & prearm and sys.onboard_control_sensors_health & prearm
+    hb = [m for m in msgs if m.get_type() == "HEARTBEAT"][-1]
+    assert not hb.base_mode & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED and hb.custom_mode == 0
+    assert mavutil.mode_string_v10(hb).startswith("Mode(")
+    st.arm()
+    st.step(3)
+    assert [m.custom_mode for m in st.received() if m.get_type() == "HEARTBEAT"][-1] == 1
+    st.send(st.mav.command_long_encode(1, 1, mavlink.MAV_CMD_DO_FLIGHTTERMINATION, 0, 1, 0, 0, 0, 0, 0, 0))
+    st.step(RATE)
+    msgs = st.received()
+    assert [m.custom_mode for m in msgs if m.get_type() == "HEARTBEAT"][-1] == 4
+    sys = [m for m in msgs if m.get_type() == "SYS_STATUS"][-1]
+    assert sys.onboard_control_sensors_present & prearm and not sys.onboard_control_sensors_health & prearm

@@ -165,6 +165,29 @@ def test_vehicle_telemetry_counts_loss_bad_frames_and_reads_state():
     assert tel.lost == 2
 
 
+def test_only_acknowledgements_addressed_to_the_base_station_are_taken_and_few_are_kept():
+    """GIVEN vehicle 3's acknowledgements of arm commands: one to a ground station (255/0,
+    what the vehicle sends a QGroundControl that shares its link), one to system 254, one to
+    the base station (255/190); then 100 more to the base station that nobody reads
+    WHEN they are fed to its telemetry
+    THEN only the base station's is taken as the answer to our arm (the result of a
+    ground station's arm is not ours to believe), the other two are counted as foreign, and
+    of the 100 unread ones only the newest ACKS_KEPT are kept (the list emptied never)."""
+    from microswarm.bridge.mavlink.telemetry import ACKS_KEPT
+    veh = mavlink.MAVLink(None, srcSystem=3, srcComponent=1)
+    arm = mavlink.MAV_CMD_COMPONENT_ARM_DISARM
+    frames = [veh.command_ack_encode(arm, result, 0, 0, target_system=ts, target_component=tc).pack(veh)
+              for result, ts, tc in ((mavlink.MAV_RESULT_DENIED, 255, 0), (mavlink.MAV_RESULT_DENIED, 254, 190),
+                                     (mavlink.MAV_RESULT_ACCEPTED, 255, 190))]
+    tel = VehicleTelemetry(3)
+    tel.feed(b"".join(frames), now=1.0)
+    assert tel.take_arm_ack() == mavlink.MAV_RESULT_ACCEPTED and tel.take_arm_ack() is None
+    assert tel.foreign_acks == 2
+    flood = [veh.command_ack_encode(arm, mavlink.MAV_RESULT_ACCEPTED, 0, 0, 255, 190).pack(veh) for _ in range(100)]
+    tel.feed(b"".join(flood), now=2.0)
+    assert len(tel.acks) == ACKS_KEPT
+
+
 def test_quat_conversion_matches_attitude_command_from_controller_matrix():
     """GIVEN a controller attitude matrix R_des with yaw, pitch and roll all non-zero
     WHEN it goes through a quaternion to NED/FRD

@@ -68,6 +68,9 @@ def run_fly(args) -> int:
         cfg = _vehicles_under_plan(cfg, plan, args)
     check_flyable(cfg)
     check_radio_capacity(cfg)
+    if cfg["network"]["remote_groups"]:
+        raise ConfigError(cfg.source, "network.remote_groups", "groups on other hosts fly with `fly CONFIG` against "
+                          "`microswarm sim --host ADDR` or real vehicles, not with --sim (its world is in this host)")
     af = airframe_mod.load_airframe(cfg.airframe_path) if cfg.airframe_path else airframe_mod.load_airframe()
     check_airframe(af)                      # the loopback firmware's mixer is built from one airframe
     clock = VirtualClock() if args.fast else RealClock()

@@ -11,11 +11,13 @@ COMMAND_ACKs.  Nothing here is assumed from what was sent.
 """
 from __future__ import annotations
 
+import collections
 import dataclasses
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
+from microswarm.bridge.mavlink.boundary import BASE_COMPONENT, BASE_SYSTEM
 from microswarm.onboard import ONBOARD
 
 FW_STATES = ONBOARD.state_names    # firmware states by HEARTBEAT.custom_mode (microswarm/onboard.toml)
@@ -24,6 +26,7 @@ _SYS_STATUS = mavlink.MAVLINK_MSG_ID_SYS_STATUS
 _COMMAND_ACK = mavlink.MAVLINK_MSG_ID_COMMAND_ACK
 _STATEFUL = np.array([_HEARTBEAT, _SYS_STATUS, _COMMAND_ACK])
 RESULT_ACCEPTED = mavlink.MAV_RESULT_ACCEPTED     # a COMMAND_ACK's result: done
+ACKS_KEPT = 16          # unread acknowledgements kept per vehicle (older ones are dropped)
 
 
 @dataclasses.dataclass
@@ -37,7 +40,9 @@ class VehicleTelemetry:
     lost: int = 0                            # from gaps in the vehicle's sequence numbers
     bad: int = 0                             # bytes or frames that could not be parsed, or of another system
     bad_signature: int = 0                   # with signing: frames unsigned, badly signed or replayed
-    acks: list = dataclasses.field(default_factory=list)   # (command, result, time)
+    # (command, result, time) of the acknowledgements addressed to us, the newest ACKS_KEPT
+    acks: collections.deque = dataclasses.field(default_factory=lambda: collections.deque(maxlen=ACKS_KEPT))
+    foreign_acks: int = 0                    # COMMAND_ACKs addressed to someone else (a ground station)
     pending_arm: bool | None = None          # arm (True) or disarm (False) sent, not yet acknowledged
     _seq: int | None = None
     _alone: "GroupTelemetry | None" = dataclasses.field(default=None, repr=False, compare=False)
@@ -145,8 +150,10 @@ class GroupTelemetry:
                     tm._heartbeat(int(r["base_mode"]), int(r["custom_mode"]))
                 elif msgid == _SYS_STATUS:
                     tm.battery_remaining = int(r["battery_remaining"])
-                else:
+                elif int(r["target_system"]) == BASE_SYSTEM and int(r["target_component"]) == BASE_COMPONENT:
                     tm._ack(int(r["command"]), int(r["result"]), now)
+                else:                            # the answer to a ground station's command, not ours
+                    tm.foreign_acks += 1
         counts = self.parser.counts
         for row in {r for r, _ in chunks}:
             c = counts[row]

@@ -12,10 +12,10 @@
  * attitude, body rates and thrust, and gains are parameters (PARAM_SET).
  *
  * Counters: rx_frames = good CRC frames addressed to this vehicle (or broadcast) of a
- * handled type; rx_bad_crc = CRC failures of known messages; rx_dropped = frames of
- * unknown id (the parser cannot check their CRC), signed frames without a key, headers the
- * parser refuses, frames cut by a packet's end, good frames of an unhandled type or for
- * another system; rx_resync = bad frames whose bytes were parsed again from the byte after
+ * handled type; rx_bad_crc = CRC failures of known messages; rx_dropped = what was
+ * malformed: headers the parser refuses, frames cut by a packet's end, signed frames without
+ * a key; rx_ignored = well-formed frames not for us or of a type not handled here, and frames
+ * of an id this dialect does not know (their CRC cannot be checked); rx_resync = bad frames whose bytes were parsed again from the byte after
  * their start byte (a bad length or CRC loses only the bad frame).
  */
 #include "mav_adapter.h"
@@ -26,6 +26,8 @@
 #include <string.h>
 
 #define HALF_SQRT2 0.70710678f
+/* AUTOPILOT_VERSION.flight_sw_version: major, minor, patch, type (microswarm 0.1.0, dev) */
+#define FW_VERSION_WORD ((0u << 24) | (1u << 16) | (0u << 8) | (uint32_t)FIRMWARE_VERSION_TYPE_DEV)
 #define PHASE_FULL ((uint32_t)FW_RATE_HZ * 1000u)   /* telemetry phase, in mHz ticks */
 
 /* the generated headers' own constants, so the payload layout is theirs */
@@ -160,7 +162,121 @@ static int on_setpoint(mav_adapter_t *self, const mavlink_message_t *msg, mav_in
     return 1;
 }
 
-static int on_command(mav_adapter_t *self, const mavlink_message_t *msg, fw_state_t state,
+static void send_autopilot_version(mav_adapter_t *self)
+{
+    mavlink_autopilot_version_t v;
+    memset(&v, 0, sizeof v);
+    /* what it speaks; no MISSION_*, FTP or position targets, so tools do not try them */
+    v.capabilities = MAV_PROTOCOL_CAPABILITY_MAVLINK2 | MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+                     | MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST | MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+                     | MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET | MAV_PROTOCOL_CAPABILITY_FLIGHT_TERMINATION;
+    v.flight_sw_version = FW_VERSION_WORD;
+    v.uid = self->sysid;
+    v.vendor_id = 0;
+    v.product_id = 0;
+    memcpy(v.flight_custom_version, "mswarm\0\0", 8);
+    MAV_SEND(self, AUTOPILOT_VERSION, &v);
+}
+
+static void send_extended_state(mav_adapter_t *self, fw_state_t state)
+{
+    mavlink_extended_sys_state_t e;
+    memset(&e, 0, sizeof e);
+    e.vtol_state = MAV_VTOL_STATE_UNDEFINED;
+    e.landed_state = (state == FW_STATE_FLYING || state == FW_STATE_FAILSAFE) ? MAV_LANDED_STATE_IN_AIR
+                                                                              : MAV_LANDED_STATE_ON_GROUND;
+    MAV_SEND(self, EXTENDED_SYS_STATE, &e);
+}
+
+/* SET_MESSAGE_INTERVAL / GET: the streams whose rate is a parameter (or fixed) */
+static int stream_param(uint32_t msgid)
+{
+    switch (msgid) {
+    case MAVLINK_MSG_ID_ATTITUDE_QUATERNION: return params_index("TEL_ATT_HZ");
+    case MAVLINK_MSG_ID_SYS_STATUS: return params_index("TEL_SYS_HZ");
+    default: return -1;
+    }
+}
+
+static uint8_t set_interval(fw_params_t *p, uint32_t msgid, float interval_us)
+{
+    int i = stream_param(msgid);
+    float hz;
+    if (i < 0) {
+        return msgid == MAVLINK_MSG_ID_HEARTBEAT ? MAV_RESULT_DENIED : MAV_RESULT_UNSUPPORTED;
+    }
+    if (!isfinite(interval_us) || (interval_us < 0.0f && interval_us != -1.0f)) {
+        return MAV_RESULT_DENIED;
+    }
+    hz = interval_us == -1.0f ? 0.0f : interval_us == 0.0f ? params_default(i) : 1e6f / interval_us;
+    return params_set(p, i, hz) == 0 ? MAV_RESULT_ACCEPTED : MAV_RESULT_DENIED;
+}
+
+static void send_interval(mav_adapter_t *self, const fw_params_t *p, uint32_t msgid)
+{
+    mavlink_message_interval_t mi;
+    int i = stream_param(msgid);
+    float hz = i >= 0 ? params_get(p, i) : msgid == MAVLINK_MSG_ID_HEARTBEAT ? (float)FW_HEARTBEAT_HZ : 0.0f;
+    memset(&mi, 0, sizeof mi);
+    mi.message_id = (uint16_t)msgid;
+    mi.interval_us = hz > 0.0f ? (int32_t)(1e6f / hz) : (i >= 0 || msgid == MAVLINK_MSG_ID_HEARTBEAT ? -1 : 0);
+    MAV_SEND(self, MESSAGE_INTERVAL, &mi);
+}
+
+/* COMMAND_LONG and COMMAND_INT alike: every command gets its COMMAND_ACK */
+static void on_any_command(mav_adapter_t *self, const mavlink_message_t *msg, uint16_t command,
+                           float param1, float param2, fw_params_t *p, fw_state_t state, mav_inbox_t *inbox)
+{
+    uint8_t result = MAV_RESULT_UNSUPPORTED;
+    int version = 0, extended = 0, interval = -1;
+    if (command == MAV_CMD_COMPONENT_ARM_DISARM && isfinite(param1)) {
+        int arm = param1 > 0.5f;
+        if (arm && state == FW_STATE_TERMINATED) {
+            result = MAV_RESULT_DENIED;                 /* latched until reset */
+        } else {
+            inbox->arm |= arm;
+            inbox->disarm |= !arm;
+            result = MAV_RESULT_ACCEPTED;
+        }
+    } else if (command == MAV_CMD_DO_FLIGHTTERMINATION && isfinite(param1)) {
+        result = param1 > 0.5f ? MAV_RESULT_ACCEPTED : MAV_RESULT_DENIED;   /* no un-terminate */
+        inbox->terminate |= param1 > 0.5f;
+    } else if (command == MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES) {
+        result = MAV_RESULT_ACCEPTED;
+        version = 1;
+    } else if (command == MAV_CMD_REQUEST_MESSAGE && isfinite(param1)) {
+        uint32_t id = (uint32_t)param1;
+        result = MAV_RESULT_ACCEPTED;
+        if (id == MAVLINK_MSG_ID_AUTOPILOT_VERSION) {
+            version = 1;
+        } else if (id == MAVLINK_MSG_ID_EXTENDED_SYS_STATE) {
+            extended = 1;
+        } else if (id == MAVLINK_MSG_ID_HEARTBEAT) {
+            self->hb_state = -1;                        /* sent at the next tick */
+        } else if (id == MAVLINK_MSG_ID_SYS_STATUS) {
+            self->sys_phase = PHASE_FULL;               /* due at the next tick */
+        } else {
+            result = MAV_RESULT_UNSUPPORTED;
+        }
+    } else if (command == MAV_CMD_SET_MESSAGE_INTERVAL && isfinite(param1)) {
+        result = set_interval(p, (uint32_t)param1, param2);
+    } else if (command == MAV_CMD_GET_MESSAGE_INTERVAL && isfinite(param1)) {
+        result = MAV_RESULT_ACCEPTED;
+        interval = (int)param1;
+    }
+    send_ack(self, msg, command, result);
+    if (version) {
+        send_autopilot_version(self);
+    }
+    if (extended) {
+        send_extended_state(self, state);
+    }
+    if (interval >= 0) {
+        send_interval(self, p, (uint32_t)interval);
+    }
+}
+
+static int on_command(mav_adapter_t *self, const mavlink_message_t *msg, fw_params_t *p, fw_state_t state,
                       mav_inbox_t *inbox)
 {
     mavlink_command_long_t m;
@@ -168,41 +284,95 @@ static int on_command(mav_adapter_t *self, const mavlink_message_t *msg, fw_stat
     if (!for_us(self, m.target_system, 1)) {
         return 0;
     }
-    if (m.command == MAV_CMD_COMPONENT_ARM_DISARM && isfinite(m.param1)) {
-        int arm = m.param1 > 0.5f;
-        if (arm && state == FW_STATE_TERMINATED) {
-            send_ack(self, msg, m.command, MAV_RESULT_DENIED);   /* latched until reset */
-        } else {
-            inbox->arm |= arm;
-            inbox->disarm |= !arm;
-            send_ack(self, msg, m.command, MAV_RESULT_ACCEPTED);
-        }
-    } else if (m.command == MAV_CMD_DO_FLIGHTTERMINATION && isfinite(m.param1)) {
-        if (m.param1 > 0.5f) {
-            inbox->terminate = 1;
-            send_ack(self, msg, m.command, MAV_RESULT_ACCEPTED);
-        } else {
-            send_ack(self, msg, m.command, MAV_RESULT_DENIED);   /* no un-terminate */
-        }
-    } else {
-        send_ack(self, msg, m.command, MAV_RESULT_UNSUPPORTED);
-    }
+    on_any_command(self, msg, m.command, m.param1, m.param2, p, state, inbox);
     return 1;
+}
+
+static int on_command_int(mav_adapter_t *self, const mavlink_message_t *msg, fw_params_t *p, fw_state_t state,
+                          mav_inbox_t *inbox)
+{
+    mavlink_command_int_t m;
+    mavlink_msg_command_int_decode(msg, &m);
+    if (!for_us(self, m.target_system, 1)) {
+        return 0;
+    }
+    on_any_command(self, msg, m.command, m.param1, m.param2, p, state, inbox);
+    return 1;
+}
+
+/* missions: none here; every request of the protocol gets a prompt MISSION_ACK refusal */
+static int on_mission(mav_adapter_t *self, const mavlink_message_t *msg, uint8_t target, uint8_t mission_type)
+{
+    mavlink_mission_ack_t a;
+    if (!for_us(self, target, 0)) {
+        return 0;
+    }
+    memset(&a, 0, sizeof a);
+    a.target_system = msg->sysid;
+    a.target_component = msg->compid;
+    a.type = MAV_MISSION_UNSUPPORTED;
+    a.mission_type = mission_type;
+    MAV_SEND(self, MISSION_ACK, &a);
+    return 1;
+}
+
+/* MAVLink FTP: not spoken; every request gets a NAK (UnknownCommand) at once */
+#define FTP_OPCODE_NAK 129
+#define FTP_ERR_UNKNOWN_COMMAND 7
+static int on_ftp(mav_adapter_t *self, const mavlink_message_t *msg)
+{
+    mavlink_file_transfer_protocol_t in, out;
+    uint16_t seq;
+    mavlink_msg_file_transfer_protocol_decode(msg, &in);
+    if (!for_us(self, in.target_system, 1) || in.payload[3] == FTP_OPCODE_NAK || in.payload[3] == 128) {
+        return 0;                    /* not ours, or an ACK/NAK (never answered) */
+    }
+    memset(&out, 0, sizeof out);
+    out.target_system = msg->sysid;
+    out.target_component = msg->compid;
+    seq = (uint16_t)(in.payload[0] | (in.payload[1] << 8));
+    seq = (uint16_t)(seq + 1u);
+    out.payload[0] = (uint8_t)(seq & 0xFFu);
+    out.payload[1] = (uint8_t)(seq >> 8);
+    out.payload[2] = in.payload[2];           /* session */
+    out.payload[3] = FTP_OPCODE_NAK;
+    out.payload[4] = 1;                       /* size: the error code */
+    out.payload[5] = in.payload[3];           /* the opcode refused */
+    out.payload[12] = FTP_ERR_UNKNOWN_COMMAND;
+    MAV_SEND(self, FILE_TRANSFER_PROTOCOL, &out);
+    return 1;
+}
+
+static void send_param_error(mav_adapter_t *self, const mavlink_message_t *req, const char *id16, uint8_t error)
+{
+    mavlink_param_error_t e;
+    memset(&e, 0, sizeof e);
+    e.target_system = req->sysid;
+    e.target_component = req->compid;
+    e.param_index = -1;
+    memcpy(e.param_id, id16, sizeof e.param_id);
+    e.error = error;
+    MAV_SEND(self, PARAM_ERROR, &e);
 }
 
 static int on_param_set(mav_adapter_t *self, const mavlink_message_t *msg, fw_params_t *p)
 {
     mavlink_param_set_t m;
-    int i;
+    int i, rc;
     mavlink_msg_param_set_decode(msg, &m);
     if (!for_us(self, m.target_system, 1)) {
         return 0;
     }
     i = params_index(m.param_id);
-    if (i >= 0) {
-        params_set(p, i, m.param_value);
-        send_param(self, p, i);   /* the value now in force: the requester sees a refusal */
+    if (i < 0) {
+        send_param_error(self, msg, m.param_id, MAV_PARAM_ERROR_DOES_NOT_EXIST);
+        return 1;
     }
+    rc = params_set(p, i, m.param_value);
+    if (rc != 0) {           /* refused: say why, then the value still in force */
+        send_param_error(self, msg, m.param_id, rc == -1 ? MAV_PARAM_ERROR_READ_ONLY : MAV_PARAM_ERROR_VALUE_OUT_OF_RANGE);
+    }
+    send_param(self, p, i);
     return 1;
 }
 
@@ -282,7 +452,18 @@ static int dispatch(mav_adapter_t *self, const mavlink_message_t *msg, fw_params
     switch (msg->msgid) {
     case MAVLINK_MSG_ID_SETUP_SIGNING: return on_setup_signing(self, msg, wired);
     case MAVLINK_MSG_ID_SET_ATTITUDE_TARGET: return on_setpoint(self, msg, inbox);
-    case MAVLINK_MSG_ID_COMMAND_LONG: return on_command(self, msg, state, inbox);
+    case MAVLINK_MSG_ID_COMMAND_LONG: return on_command(self, msg, p, state, inbox);
+    case MAVLINK_MSG_ID_COMMAND_INT: return on_command_int(self, msg, p, state, inbox);
+    case MAVLINK_MSG_ID_MISSION_REQUEST_LIST:
+        return on_mission(self, msg, mavlink_msg_mission_request_list_get_target_system(msg),
+                          mavlink_msg_mission_request_list_get_mission_type(msg));
+    case MAVLINK_MSG_ID_MISSION_COUNT:
+        return on_mission(self, msg, mavlink_msg_mission_count_get_target_system(msg),
+                          mavlink_msg_mission_count_get_mission_type(msg));
+    case MAVLINK_MSG_ID_MISSION_CLEAR_ALL:
+        return on_mission(self, msg, mavlink_msg_mission_clear_all_get_target_system(msg),
+                          mavlink_msg_mission_clear_all_get_mission_type(msg));
+    case MAVLINK_MSG_ID_FILE_TRANSFER_PROTOCOL: return on_ftp(self, msg);
     case MAVLINK_MSG_ID_PARAM_SET: return on_param_set(self, msg, p);
     case MAVLINK_MSG_ID_PARAM_REQUEST_READ: return on_param_read(self, msg, p);
     case MAVLINK_MSG_ID_PARAM_REQUEST_LIST: return on_param_list(self, msg);
@@ -306,6 +487,8 @@ static int handle(mav_adapter_t *self, uint8_t r, const mavlink_message_t *msg,
         self->rx_bad_crc++;
     } else if (r == MAVLINK_FRAMING_BAD_SIGNATURE) {
         self->rx_bad_signature++;
+    } else if (r == MAVLINK_FRAMING_OK || mavlink_get_msg_entry(msg->msgid) == 0) {
+        self->rx_ignored++;          /* well formed (or of a dialect we do not know): not a drop */
     } else {
         self->rx_dropped++;
     }
@@ -479,7 +662,11 @@ static void send_heartbeat(mav_adapter_t *self, fw_state_t state)
     memset(&hb, 0, sizeof hb);
     hb.type = MAV_TYPE_QUADROTOR;
     hb.autopilot = MAV_AUTOPILOT_GENERIC;
-    hb.base_mode = (uint8_t)(MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (armed ? MAV_MODE_FLAG_SAFETY_ARMED : 0));
+    /* no CUSTOM_MODE_ENABLED: tools would name the state with another autopilot's modes
+     * (ArduCopter's for a generic quadrotor); custom_mode still carries it, as README
+     * "Vehicle states in ground stations" documents: 0 disarmed .. 4 terminated */
+    hb.base_mode = (uint8_t)(MAV_MODE_FLAG_STABILIZE_ENABLED | MAV_MODE_FLAG_GUIDED_ENABLED
+                             | (armed ? MAV_MODE_FLAG_SAFETY_ARMED : 0));
     hb.custom_mode = (uint32_t)state;
     hb.system_status = status_of[state];
     hb.mavlink_version = 3;
@@ -501,6 +688,7 @@ void mav_adapter_tick(mav_adapter_t *self, const fw_params_t *params, const mav_
      * (armed, failsafe, disarmed) within a tick rather than within a second */
     if (due(&self->hb_phase, (float)FW_HEARTBEAT_HZ) || (int)tel->state != self->hb_state) {
         send_heartbeat(self, tel->state);
+        send_extended_state(self, tel->state);       /* landed state, with every heartbeat */
         self->hb_state = (int)tel->state;
     }
     if (due(&self->att_phase, params->tel_att_hz)) {
@@ -517,13 +705,16 @@ void mav_adapter_tick(mav_adapter_t *self, const fw_params_t *params, const mav_
         /* errors_count1 = setpoints rejected, 2 = mixer clipped ticks, 3 = tx bytes dropped */
         mavlink_sys_status_t s;
         uint32_t sensors = MAV_SYS_STATUS_SENSOR_3D_GYRO | MAV_SYS_STATUS_SENSOR_3D_ACCEL
-                           | MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION;
+                           | MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION | MAV_SYS_STATUS_PREARM_CHECK;
+        /* pre-arm check healthy whenever an arm request would be taken: not terminated */
+        uint32_t healthy = tel->state == FW_STATE_TERMINATED ? sensors & ~(uint32_t)MAV_SYS_STATUS_PREARM_CHECK
+                                                             : sensors;
         uint32_t bad = self->rx_bad_crc + self->rx_dropped;
         uint32_t all = bad + self->rx_frames;
         memset(&s, 0, sizeof s);
         s.onboard_control_sensors_present = sensors;
         s.onboard_control_sensors_enabled = sensors;
-        s.onboard_control_sensors_health = sensors;
+        s.onboard_control_sensors_health = healthy;
         s.voltage_battery = UINT16_MAX;      /* not measured */
         s.current_battery = -1;
         s.battery_remaining = -1;

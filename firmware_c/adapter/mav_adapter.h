@@ -43,7 +43,7 @@ typedef struct {
     uint32_t att_phase, sys_phase, hb_phase;   /* telemetry decimation accumulators */
     int hb_state;                              /* state in the last HEARTBEAT sent, -1 none */
     float thrust_norm;           /* kept for setpoints that ignore thrust */
-    uint32_t rx_frames, rx_bad_crc, rx_dropped;
+    uint32_t rx_frames, rx_bad_crc, rx_dropped, rx_ignored;
     uint32_t rx_bad_signature;   /* unsigned, badly signed or replayed frames refused (key set) */
     int signing_on;              /* a key is set: sign every frame out, accept only signed frames in */
     uint32_t sign_carry;         /* remainder of the timestamp's advance per tick */

@@ -108,6 +108,7 @@ void fw_status(const void *fleet, int i, fw_status_t *out)
     out->rx_bad_signature = v->mav.rx_bad_signature;
     out->outside_fence = v->outside;
     out->rx_resync = v->mav.rx_resync;
+    out->rx_ignored = v->mav.rx_ignored;
 }
 
 void fw_reset(void *fleet, int i)

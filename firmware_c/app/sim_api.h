@@ -21,7 +21,7 @@ typedef struct {
     uint32_t mixer_clipped;     /* ticks on which the mixer had to give something up */
     uint32_t rx_frames;         /* MAVLink frames accepted */
     uint32_t rx_bad_crc;        /* frames dropped for a bad CRC */
-    uint32_t rx_dropped;        /* other malformed or unsupported frames dropped */
+    uint32_t rx_dropped;        /* malformed frames dropped (refused headers, cut frames, signed without a key) */
     uint32_t setpoints_accepted;
     uint32_t setpoints_rejected; /* NaN/inf fields, non-unit quaternion, thrust outside [0, 1] */
     uint32_t tx_overflow;       /* outgoing bytes dropped because the tx buffer was full */
@@ -29,6 +29,7 @@ typedef struct {
     uint32_t rx_bad_signature;  /* with a signing key: unsigned, badly signed or replayed frames refused */
     int32_t outside_fence;      /* 1: beyond the geofence (GF_*), setpoints ignored */
     uint32_t rx_resync;         /* bad frames whose bytes were parsed again from after their start byte */
+    uint32_t rx_ignored;        /* well-formed frames not for this vehicle, of a type it does not handle, or of an unknown id */
 } fw_status_t;
 
 size_t fw_fleet_size(int n);
