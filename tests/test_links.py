@@ -174,6 +174,50 @@ def test_udp_receive_queue_is_bounded_and_its_drops_are_counted():
     assert received + link.stats.dropped_rx == 2000      # ... and nothing vanishes uncounted
 
 
+def test_a_vehicle_endpoint_serves_every_recent_peer_not_just_the_last(monkeypatch):
+    """GIVEN a vehicle endpoint heard from by the daemon's link and then by a ground station
+    (two sockets, the ground station last), as a SITL vehicle is
+    WHEN the vehicle sends; then, PEER_TIMEOUT later, only the ground station has spoken
+    again and the vehicle sends; then 12 more peers speak
+    THEN both the daemon and the ground station get the first datagram (a vehicle that
+    answered only its last sender took the daemon's replies away: "link lost" six times in
+    6 s); after the timeout only the ground station gets it; with 12 more the vehicle answers
+    at most MAX_PEERS at once, the most recent."""
+    import socket as socket_mod
+    from microswarm.bridge.links import udp as udp_mod
+    clock = {"t": 1000.0}
+    monkeypatch.setattr(udp_mod.time, "monotonic", lambda: clock["t"])
+    with UdpVehicleEndpoint(0) as vehicle:
+        peers = [socket_mod.socket(socket_mod.AF_INET, socket_mod.SOCK_DGRAM) for _ in range(14)]
+        try:
+            for p in peers:
+                p.bind(("127.0.0.1", 0))
+                p.settimeout(1.0)
+            daemon, gcs_sock = peers[0], peers[1]
+            daemon.sendto(b"from daemon", vehicle.address)
+            assert vehicle.recv(1.0) == b"from daemon"
+            gcs_sock.sendto(b"from gcs", vehicle.address)
+            assert vehicle.recv(1.0) == b"from gcs"
+            assert vehicle.send(b"telemetry 1")
+            assert daemon.recv(100) == b"telemetry 1" and gcs_sock.recv(100) == b"telemetry 1"
+            clock["t"] += udp_mod.PEER_TIMEOUT + 0.1
+            gcs_sock.sendto(b"again", vehicle.address)
+            assert vehicle.recv(1.0) == b"again"
+            vehicle.send(b"telemetry 2")
+            assert gcs_sock.recv(100) == b"telemetry 2"
+            daemon.settimeout(0.2)
+            with pytest.raises(socket_mod.timeout):
+                daemon.recv(100)
+            for p in peers[2:]:
+                p.sendto(b"hello", vehicle.address)
+                assert vehicle.recv(1.0) == b"hello"
+            assert len(vehicle.peers) == udp_mod.MAX_PEERS and vehicle.peer == peers[-1].getsockname()
+            assert set(vehicle.peers) == {p.getsockname() for p in peers[-udp_mod.MAX_PEERS:]}
+        finally:
+            for p in peers:
+                p.close()
+
+
 def test_udp_errors_are_typed():
     """GIVEN a vehicle endpoint with no peer yet and a link to it on channel 1
     WHEN the endpoint sends, and the link sends on an unknown channel, sends empty data, is

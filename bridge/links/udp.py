@@ -244,12 +244,19 @@ class UdpLink(Link):
         self._selector.close()
 
 
-class UdpVehicleEndpoint:
-    """Vehicle side: bind 127.0.0.1:``port``, answer whoever sent the last datagram.
+PEER_TIMEOUT = 5.0    # [s] a vehicle endpoint keeps answering a peer this long after it last sent
+MAX_PEERS = 8         # peers a vehicle endpoint answers at once (a bound on what a spoofer can fan out)
 
-    This is the ``microswarm sim`` contract: the vehicle listens on its port and sends
-    to the address of the last datagram it received.  ``send`` before anything was
-    received has no address to go to; it returns False and counts ``dropped_tx``.
+
+class UdpVehicleEndpoint:
+    """Vehicle side: bind 127.0.0.1:``port``, answer every peer that sent to it lately.
+
+    The ``microswarm sim`` contract: the vehicle listens on its port and sends to the
+    address of the last datagram it received, and, as SITL vehicles do, to every other
+    address that sent it a datagram in the last ``PEER_TIMEOUT`` seconds (at most
+    ``MAX_PEERS``, the least recent dropped first), so a ground station and the daemon can
+    share a vehicle.  ``send`` before anything was received has no address to go to; it
+    returns False and counts ``dropped_tx``.
     ``recv(timeout)`` blocks at most ``timeout`` [s] of ``time.monotonic()`` (0 polls,
     None waits without limit).  ``fileno()`` lets a simulator select over many endpoints.
     """
@@ -258,7 +265,8 @@ class UdpVehicleEndpoint:
         self._rx = _Receiver(_open_socket((host, port), rcvbuf))
         self._selector = selectors.DefaultSelector()
         self._selector.register(self._rx.sock, selectors.EVENT_READ)
-        self.peer: tuple[str, int] | None = None   # where replies go
+        self.peer: tuple[str, int] | None = None   # the last sender
+        self.peers: dict[tuple[str, int], float] = {}   # every recent sender -> time.monotonic() last heard
         self.stats = LinkStats()
         self._next_drop_poll = 0.0
         self._closed = False
@@ -277,16 +285,23 @@ class UdpVehicleEndpoint:
         if self.peer is None:
             self.stats.dropped_tx += 1
             return False
-        try:
-            self._rx.sock.sendto(data, self.peer)
-        except OSError as e:
-            if e.errno not in _TRANSIENT_SEND:
-                raise LinkError(f"UDP vehicle endpoint: send failed: {e}") from e
-            self.stats.dropped_tx += 1
-            return False
-        self.stats.frames_sent += 1
-        self.stats.bytes_sent += len(data)
-        return True
+        now = time.monotonic()
+        sent = False
+        for peer, heard in list(self.peers.items()):
+            if now - heard > PEER_TIMEOUT and peer != self.peer:
+                del self.peers[peer]                 # quiet for too long: forgotten
+                continue
+            try:
+                self._rx.sock.sendto(data, peer)
+            except OSError as e:
+                if e.errno not in _TRANSIENT_SEND:
+                    raise LinkError(f"UDP vehicle endpoint: send failed: {e}") from e
+                self.stats.dropped_tx += 1
+                continue
+            sent = True
+            self.stats.frames_sent += 1
+            self.stats.bytes_sent += len(data)
+        return sent
 
     def recv(self, timeout: float | None = 0.0) -> bytes | None:
         """Next datagram, or None once ``timeout`` [s] has passed; remembers its sender."""
@@ -300,6 +315,10 @@ class UdpVehicleEndpoint:
             got = self._rx.read()
             if got is not None:
                 data, self.peer = got
+                self.peers.pop(self.peer, None)
+                self.peers[self.peer] = time.monotonic()   # most recent last
+                while len(self.peers) > MAX_PEERS:
+                    del self.peers[next(iter(self.peers))]
                 self.stats.frames_received += 1
                 self.stats.bytes_received += len(data)
                 return data

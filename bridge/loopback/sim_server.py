@@ -1,9 +1,10 @@
 """``microswarm sim``: loopback vehicles as separate MAVLink endpoints, and their mocap.
 
 N vehicles (numpy plant + the real C firmware at 600 Hz) run in real time.  Vehicle k
-listens on UDP 127.0.0.1:(PORT + k - 1) (``--host ADDR``: on ADDR) and answers the address of the last datagram
-it received (DESIGN.md), so the daemon, or any MAVLink ground station, reaches it as
-it would reach a WiFi vehicle.  Their poses, from the mocap model (noise, latency,
+listens on UDP 127.0.0.1:(PORT + k - 1) (``--host ADDR``: on ADDR) and answers the address
+of the last datagram it received (DESIGN.md) and every other peer heard in the last 5 s,
+as SITL vehicles do, so the daemon and a MAVLink ground station share it as they would a
+WiFi vehicle.  Their poses, from the mocap model (noise, latency,
 dropouts), are served as an OptiTrack NatNet server (unicast, 127.0.0.1, command port
 CMD and data port CMD + 1; rigid body k is ``vehicle<k>``, z-up, ENU metres), which
 ``microswarm fly`` reads through libmotioncapture like a real OptiTrack system.

@@ -1,8 +1,9 @@
 """Loopback vehicles as UDP MAVLink endpoints (DESIGN.md, ``microswarm sim``).
 
 Vehicle k listens on 127.0.0.1:(base + k - 1) and sends to the address of the last
-datagram it received, so the daemon (or any ground station) reaches it as it would
-reach a WiFi vehicle.  :class:`UdpVehicles` gives the loopback fleet the same two
+datagram it received, and to every other peer heard in the last few seconds (as SITL
+vehicles do), so the daemon and a ground station reach it together as they would reach a
+WiFi vehicle.  :class:`UdpVehicles` gives the loopback fleet the same two
 calls as the in-process radio medium (``take_for_vehicles``, ``from_vehicle``), with
 the vehicle's channel standing for its endpoint.
 """
