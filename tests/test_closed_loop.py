@@ -274,3 +274,32 @@ def test_a_log_directory_that_cannot_be_written_is_refused_before_anything_flies
     err = out.err.strip().splitlines()
     assert len(err) == 1 and "--log" in err[0] and "Traceback" not in out.err
     assert "flight of" not in out.out
+
+
+def test_a_flight_log_records_every_parameter_and_its_times_match_the_manifest(tmp_path):
+    """GIVEN `fly --sim 2 --fast --log` (virtual time: the flight clock runs ahead of the wall
+    clock, 13 s of flight in about 2 s)
+    WHEN the log is read back by pymavlink
+    THEN each vehicle's tlog holds a PARAM_VALUE of every onboard parameter (all 32 names of
+    the table, param_count 32) within 0.5 s of its first arm command: the log says which gains
+    flew; and
+    every record's stamp lies within [started_at, ended_at] of the manifest, the last one at
+    ended_at within 50 ms (the stamps ran 2.3 s past ended_at when the manifest took the wall
+    clock's)."""
+    import datetime
+    import json
+    from microswarm.onboard import ONBOARD
+    from tlogs import read_tlog
+    log = tmp_path / "f"
+    assert main(["fly", "--sim", "2", "--duration", "3", "--headless", "--fast", "--log", str(log)]) == 0
+    manifest = json.loads((log / "manifest.json").read_text())
+    start, end = (datetime.datetime.fromisoformat(manifest[k]).timestamp() for k in ("started_at", "ended_at"))
+    names = {p.name for p in ONBOARD.params}
+    for sysid in (1, 2):
+        msgs = read_tlog(log / f"vehicle-{sysid}.tlog")
+        t_arm = next(m._timestamp for m in msgs if m.get_type() == "COMMAND_LONG")
+        values = [m for m in msgs if m.get_type() == "PARAM_VALUE" and m._timestamp <= t_arm + 0.5]
+        assert {m.param_id for m in values} == names and all(m.param_count == len(names) for m in values)
+        stamps = [m._timestamp for m in msgs]
+        assert start - 1e-3 <= min(stamps) and max(stamps) <= end + 1e-3
+        assert end - max(stamps) < 0.05

@@ -43,7 +43,7 @@ def manifest_for(cfg: Config, airframe) -> dict:
                           "channel": v.channel} for v in cfg.vehicles]}
 
 
-def open_log(arg: str | None, cfg: Config, airframe, sysids=None) -> FlightLog | None:
+def open_log(arg: str | None, cfg: Config, airframe, sysids=None, started_unix=None) -> FlightLog | None:
     """``--log`` absent: None; ``--log`` alone: a timestamped directory under ./flights/.
     ``sysids``: the vehicles whose tlogs this host writes (default all; a remote group's
     worker writes its own)."""
@@ -52,7 +52,8 @@ def open_log(arg: str | None, cfg: Config, airframe, sysids=None) -> FlightLog |
     log_dir = default_log_dir() if arg == "" else arg
     if arg == "":
         log_dir.parent.mkdir(exist_ok=True)
-    return FlightLog(log_dir, manifest_for(cfg, airframe), [v.sysid for v in cfg.vehicles] if sysids is None else sysids)
+    return FlightLog(log_dir, manifest_for(cfg, airframe), [v.sysid for v in cfg.vehicles] if sysids is None else sysids,
+                     started_unix=started_unix)
 
 
 def run_fly(args) -> int:
@@ -75,7 +76,7 @@ def run_fly(args) -> int:
     check_airframe(af)                      # the loopback firmware's mixer is built from one airframe
     clock = VirtualClock() if args.fast else RealClock()
     server = _command_server(args, cfg)
-    log = open_log(args.log, cfg, af)
+    log = open_log(args.log, cfg, af, started_unix=clock.wall_epoch)
     rng = np.random.default_rng(cfg["sim"]["seed"])
     scenario = Scenario("plan" if plan else args.scenario, args.duration, cfg["flight"],
                         cfg["layout"]["hover_height"], plan=plan)
@@ -136,7 +137,7 @@ def _fly(sup, args, log, medium, after=None) -> int:
         if after is not None:
             after(summary)
         if log is not None:
-            log.close(summary)
+            log.close(summary, ended_unix=sup.clock.unix_time(sup.t))
         sup.close()
     summary["wall_time_s"] = round(time.monotonic() - wall0, 2)
     if medium is not None:
@@ -381,7 +382,7 @@ def run_fly_hardware(args) -> int:
         print(f"microswarm fly: {exc}", file=sys.stderr)
         return 1
     server = _command_server(args, cfg)
-    log = open_log(args.log, cfg, af, sorted(addresses))
+    log = open_log(args.log, cfg, af, sorted(addresses), started_unix=clock.wall_epoch)
     scenario = Scenario(args.scenario, args.duration, cfg["flight"], cfg["layout"]["hover_height"])
     sup = network = None
     try:

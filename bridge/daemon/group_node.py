@@ -416,6 +416,8 @@ class GroupNode:
                 if not v.fence_sent:         # the room, as the vehicle's own geofence, before it flies
                     for name, value in self._fence:
                         v.module.queue(v.channel, self.codec.param_set(v.index, name, value))
+                    # and every parameter back, into its tlog: the log says which gains flew
+                    v.module.queue(v.channel, self.codec.param_request_list(v.index))
                     v.fence_sent = True
             tm.pending_arm = v.want_armed
             v.module.queue(v.channel, self.codec.arm(v.index, v.want_armed))

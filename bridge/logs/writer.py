@@ -27,6 +27,12 @@ LOG_FORMAT = 1
 _STAMP = struct.Struct(">Q")
 
 
+def _iso(unix: float | None) -> str:
+    """ISO 8601 UTC of a Unix time (None: now)."""
+    when = _dt.datetime.now(_dt.timezone.utc) if unix is None else _dt.datetime.fromtimestamp(unix, _dt.timezone.utc)
+    return when.isoformat()
+
+
 def default_log_dir(base: str | Path = "flights") -> Path:
     """A new timestamped directory name under ./flights/ (``--log`` given without a value)."""
     return Path(base) / _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
@@ -37,9 +43,11 @@ class FlightLog:
     (with ``background``, one caller and the log's own writer thread)."""
 
     def __init__(self, directory: str | Path, manifest: dict | None, sysids, flush_interval: float = 0.05,
-                 background: bool = False):
+                 background: bool = False, started_unix: float | None = None):
         """``manifest`` None: only the tlogs of ``sysids`` (a worker process; the
-        supervisor writes the manifest).  ``background``: write in a thread of its own."""
+        supervisor writes the manifest).  ``background``: write in a thread of its own.
+        ``started_unix``: the flight clock's Unix time at flight time 0, the manifest's
+        ``started_at`` (the tlogs' stamps come from the same clock; default: now)."""
         self.dir = Path(directory)
         parent = self.dir.resolve().parent
         if not parent.is_dir():
@@ -57,7 +65,7 @@ class FlightLog:
                 raise ConfigError(str(self.dir), "--log", f"already holds a flight log ({', '.join(old[:3])}"
                                   f"{', ...' if len(old) > 3 else ''}); give a new directory")
             self.manifest = {"format": LOG_FORMAT, "software": f"microswarm {__version__}",
-                             "started_at": _dt.datetime.now(_dt.timezone.utc).isoformat(), **manifest}
+                             "started_at": _iso(started_unix), **manifest}
             try:
                 self._write_manifest()
             except OSError as exc:
@@ -152,8 +160,10 @@ class FlightLog:
             for fd, data in batch:
                 self._write(fd, data)
 
-    def close(self, summary: dict | None = None) -> None:
-        """Write what is buffered, close the tlogs and add ``ended_at`` (and a summary) to the manifest."""
+    def close(self, summary: dict | None = None, ended_unix: float | None = None) -> None:
+        """Write what is buffered, close the tlogs and add ``ended_at`` (and a summary) to the
+        manifest; ``ended_unix``: the flight clock's Unix time at the end (default: now): in
+        virtual time the tlogs' stamps run on the flight clock, ahead of the wall clock."""
         if self._closed:
             return
         self._closed = True
@@ -169,7 +179,7 @@ class FlightLog:
         self._fd = {}
         if self.manifest is None:
             return
-        self.manifest["ended_at"] = _dt.datetime.now(_dt.timezone.utc).isoformat()
+        self.manifest["ended_at"] = _iso(ended_unix)
         if summary is not None:
             self.manifest["summary"] = summary
         if self.incomplete is not None:

@@ -127,6 +127,10 @@ class GroupCodec:
         return self.batch.pack_link(row, self._link.param_set_encode(
             self.sysids[row], VEHICLE_COMPONENT, name.encode(), float(value), mavlink.MAV_PARAM_TYPE_REAL32))
 
+    def param_request_list(self, row: int) -> bytes:
+        """PARAM_REQUEST_LIST: every parameter's PARAM_VALUE back, so the log records what flew."""
+        return self.batch.pack_link(row, self._link.param_request_list_encode(self.sysids[row], VEHICLE_COMPONENT))
+
     def terminate(self, row: int) -> bytes:
         """COMMAND_LONG MAV_CMD_DO_FLIGHTTERMINATION (param1 1): motors off, latched."""
         return self.batch.pack_link(row, self._link.command_long_encode(
