@@ -125,6 +125,12 @@ class PiecewisePolynomial:
         """The same trajectory dt [s] later (local-time coefficients do not change)."""
         return PiecewisePolynomial(self.breaks + dt, self.coeffs[..., :3], self.coeffs[..., 3])
 
+    def moved(self, offset) -> "PiecewisePolynomial":
+        """The same trajectory translated by ``offset`` [m] (each piece's constant term)."""
+        c = self.coeffs.copy()
+        c[:, -1, :3] += np.asarray(offset, dtype=float)
+        return PiecewisePolynomial(self.breaks, c[..., :3], c[..., 3])
+
     def sample(self, t: float | np.ndarray) -> FlatState:
         """State at flight time(s) t [s]: scalar t gives (3,) arrays, t of shape (m,) gives (m, 3)."""
         ts = np.atleast_1d(np.asarray(t, dtype=float))

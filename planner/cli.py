@@ -7,6 +7,7 @@ one line and exits 2).
 from __future__ import annotations
 
 import sys
+from pathlib import Path
 
 from .errors import PlanError
 
@@ -26,6 +27,9 @@ def add_parser(subparsers):
     p.add_argument("--out", required=True, metavar="PLAN.json", help="where to write the plan")
     p.add_argument("--export-csv", metavar="FILE", help="also write uniformly sampled states (CSV)")
     p.add_argument("--rate", type=float, default=100.0, metavar="HZ", help="CSV sample rate [Hz] (default 100)")
+    p.add_argument("--export-crazyswarm", metavar="DIR",
+                   help="also write each vehicle's trajectory as a Crazyswarm polynomial CSV, DIR/vehicle-<sysid>.csv "
+                        "(Duration, x^0..x^7, y^0..y^7, z^0..z^7, yaw^0..yaw^7; uav_trajectories' format)")
     p.add_argument("--time-limit", type=float, metavar="S",
                    help="MIQP time limit per solve [s] (default: the scenario's options.time_limit)")
     p.add_argument("--verbose", action="store_true", help="print solver progress")
@@ -41,6 +45,16 @@ def run(args) -> int:
 
     if args.rate <= 0:
         raise ConfigError(None, "--rate", "must be positive")
+    # where the results go is checked before the solve: a plan is never lost to a bad path
+    for opt, path in (("--out", args.out), ("--export-csv", args.export_csv)):
+        if path is not None and (Path(path).is_dir() or not Path(path).resolve().parent.is_dir()):
+            raise ConfigError(None, opt, f"{path}: {'is a directory' if Path(path).is_dir() else 'its folder does not exist'}")
+    if args.export_crazyswarm is not None:
+        where = Path(args.export_crazyswarm)
+        if where.exists() and not where.is_dir():
+            raise ConfigError(None, "--export-crazyswarm", f"{where} exists and is not a directory")
+        if not where.resolve().parent.is_dir():
+            raise ConfigError(None, "--export-crazyswarm", f"{where}: its folder does not exist")
     scn = load_scenario(args.scenario)
     if args.verbose:
         scn.options["verbose"] = True
@@ -61,6 +75,12 @@ def run(args) -> int:
     plan.save(args.out)
     if args.export_csv:
         plan.export_csv(args.export_csv, args.rate)
+    if args.export_crazyswarm:
+        from .crazyswarm_csv import write_csv
+        out = Path(args.export_crazyswarm)
+        out.mkdir(parents=True, exist_ok=True)
+        for v in plan.vehicles:
+            write_csv(v.to_reference(), out / f"vehicle-{v.sysid}.csv")
     i, c = plan.info, plan.check
     print(f"plan: {len(plan.vehicles)} vehicles, solver {i.get('solver')}, cost {i.get('total_cost', i.get('cost'))}, "
           f"min separation {c.get('min_separation_m')} m, check {'ok' if plan.ok else 'FAILED'} -> {args.out}")

@@ -702,16 +702,17 @@ def test_mission_and_ftp_requests_are_refused_at_once_not_left_to_time_out():
 
 def test_a_refused_parameter_set_says_why_and_repeats_the_value_in_force():
     """GIVEN vehicle 1's parameters
-    WHEN a ground station sets a name that does not exist, KP_ATT out of its range, and the
-    read-only AF_MASS
-    THEN it gets PARAM_ERROR DOES_NOT_EXIST for the first (and no PARAM_VALUE: there is no such
-    value), VALUE_OUT_OF_RANGE and READ_ONLY for the others, each followed by the PARAM_VALUE
+    WHEN a ground station sets and reads a name that does not exist, sets EST_KP out of its
+    range, and sets the read-only AF_MASS
+    THEN it gets PARAM_ERROR DOES_NOT_EXIST for the first two (and no PARAM_VALUE: there is no
+    such value; MAVSDK waited 3 s for the read), VALUE_OUT_OF_RANGE and READ_ONLY for the others, each followed by the PARAM_VALUE
     still in force: a refusal, not a timeout."""
     st = Station()
     real32 = mavlink.MAV_PARAM_TYPE_REAL32
-    msgs = _answers(st, st.mav.param_set_encode(1, 1, b"NO_SUCH", 1.0, real32), ticks=1)
-    assert [m.error for m in msgs if m.get_type() == "PARAM_ERROR"] == [mavlink.MAV_PARAM_ERROR_DOES_NOT_EXIST]
-    assert not [m for m in msgs if m.get_type() == "PARAM_VALUE"]
+    for ask in (st.mav.param_set_encode(1, 1, b"NO_SUCH", 1.0, real32), st.mav.param_request_read_encode(1, 1, b"NO_SUCH", -1)):
+        msgs = _answers(st, ask, ticks=1)
+        assert [m.error for m in msgs if m.get_type() == "PARAM_ERROR"] == [mavlink.MAV_PARAM_ERROR_DOES_NOT_EXIST]
+        assert not [m for m in msgs if m.get_type() == "PARAM_VALUE"]
     for name, value, error in ((b"EST_KP", 1e9, mavlink.MAV_PARAM_ERROR_VALUE_OUT_OF_RANGE),
                                (b"AF_MASS", 1.0, mavlink.MAV_PARAM_ERROR_READ_ONLY)):
         before = [m for m in _answers(st, st.mav.param_request_read_encode(1, 1, name, -1), 1)

@@ -65,6 +65,10 @@ def run_fly(args) -> int:
     _check_scenario(args)
     plan = _load_plan(args)
     cfg = load_config(args.config, n_sim=args.sim)
+    if plan is not None and _is_csv_plan(args.plan):
+        if len(plan) != args.sim:
+            raise ConfigError(args.plan, "vehicles", f"{len(plan)} trajectories, --sim asks for {args.sim}")
+        plan = _anchor_relative(cfg, plan)
     if plan is not None:
         cfg = _vehicles_under_plan(cfg, plan, args)
     check_flyable(cfg)
@@ -420,9 +424,14 @@ def _command_server(args, cfg: Config):
 
 
 def _load_plan(args):
-    """``--plan``: {sysid: PiecewisePolynomial}, or None; a plan that failed its check is refused."""
+    """``--plan``: {sysid: PiecewisePolynomial}, or None; a plan that failed its check is refused.
+    Crazyswarm CSVs (``a.csv,b.csv,...``: vehicle k flies the k-th) start at time 0 wherever
+    their pieces put them; :func:`_anchor_relative` moves each to its vehicle's hover point."""
     if getattr(args, "plan", None) is None:
         return None
+    if _is_csv_plan(args.plan):
+        from microswarm.planner.crazyswarm_csv import read_csv
+        return {k + 1: read_csv(path) for k, path in enumerate(p for p in args.plan.split(",") if p)}
     from microswarm.planner.errors import PlanCheckFailed
     from microswarm.planner.plan import load_plan
     plan = load_plan(args.plan)
@@ -430,6 +439,21 @@ def _load_plan(args):
         return plan.references()
     except PlanCheckFailed as exc:
         raise ConfigError(args.plan, "check", f"the plan failed its sampled check, fly refuses it: {exc}") from None
+
+
+def _is_csv_plan(arg: str) -> bool:
+    return all(p.lower().endswith(".csv") for p in arg.split(",") if p)
+
+
+def _anchor_relative(cfg: Config, plan: dict) -> dict:
+    """Crazyswarm flies a CSV relative to where the vehicle is: each trajectory shifted so
+    that it starts at its vehicle's grid position, at the hover height."""
+    out = {}
+    for spec, sysid in zip(cfg.vehicles, sorted(plan)):
+        tr = plan[sysid]
+        start = np.array([spec.start[0], spec.start[1], cfg["layout"]["hover_height"]])
+        out[sysid] = tr.moved(start - tr.sample(tr.t_start).pos)
+    return out
 
 
 def _vehicles_under_plan(cfg: Config, plan: dict, args) -> Config:

@@ -77,8 +77,9 @@ class RemoteWorkers:
         import zenoh
         fifo = zenoh.handlers.FifoChannel
         self._put = zenoh.SampleKind.PUT
-        self._poses = session.declare_publisher(self.k["poses"], congestion_control=zenoh.CongestionControl.DROP,
-                                                express=True)
+        # DROP: a sample never queues behind a slow link (the next one is 10 ms away); not
+        # express, which lost 3..26 samples in 1000 here where batching lost none
+        self._poses = session.declare_publisher(self.k["poses"], congestion_control=zenoh.CongestionControl.DROP)
         self._commands = session.declare_publisher(self.k["commands"], congestion_control=zenoh.CongestionControl.BLOCK,
                                                    reliability=zenoh.Reliability.RELIABLE)
         self._control = session.declare_publisher(self.k["control"], reliability=zenoh.Reliability.RELIABLE)

@@ -174,7 +174,7 @@ static void send_autopilot_version(mav_adapter_t *self)
     v.uid = self->sysid;
     v.vendor_id = 0;
     v.product_id = 0;
-    memcpy(v.flight_custom_version, "mswarm\0\0", 8);
+    /* flight_custom_version stays zero: tools read it as a git hash and a vendor version */
     MAV_SEND(self, AUTOPILOT_VERSION, &v);
 }
 
@@ -387,6 +387,8 @@ static int on_param_read(mav_adapter_t *self, const mavlink_message_t *msg, cons
     i = m.param_index >= 0 ? m.param_index : params_index(m.param_id);
     if (i >= 0 && i < params_count()) {
         send_param(self, p, i);
+    } else {
+        send_param_error(self, msg, m.param_id, MAV_PARAM_ERROR_DOES_NOT_EXIST);   /* not left to time out */
     }
     return 1;
 }
