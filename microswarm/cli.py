@@ -38,7 +38,9 @@ def _parser() -> argparse.ArgumentParser:
     what = fly.add_mutually_exclusive_group()
     what.add_argument("--plan", metavar="PLAN.json",
                       help="fly the trajectories of a plan (microswarm plan): take off to each vehicle's "
-                           "start, fly the plan, land; the vehicles start on the floor under the plan's starts")
+                           "start, fly the plan, land; the vehicles start on the floor under the plan's starts. "
+                           "Also Crazyswarm polynomial CSVs, A.csv,B.csv,... (the k-th flies vehicle k), each "
+                           "flown relative to its vehicle's grid position at the hover height")
     what.add_argument("--scenario", default="hover", metavar="NAME",
                      help=f"what to fly after take-off: {' | '.join(SCENARIOS)} (default: hover at 1.0 m; "
                           "idle waits for `microswarm ctl` commands)")

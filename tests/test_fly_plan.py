@@ -152,3 +152,60 @@ def test_fly_rechecks_a_plan_whatever_its_file_claims(tmp_path, capsys, edit, pr
     assert main(["fly", "--sim", str(len(doc["vehicles"])), "--plan", str(bad), "--fast", "--headless"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and str(bad) in err[0] and problem in err[0], err
+
+
+def _figure_eight(period=8.0, pieces=8, a=0.6):
+    """A figure eight, x = a sin(w t), y = a sin(2 w t) / 2 (w = 2 pi / period), as degree-7
+    pieces fitted per piece (the form Crazyswarm's uav_trajectories gives its figure eight),
+    starting at the origin as those do."""
+    from microswarm.trajectory import PiecewisePolynomial
+    w = 2 * np.pi / period
+    breaks = np.linspace(0.0, period, pieces + 1)
+    coeffs = np.zeros((pieces, 8, 3))
+    for s in range(pieces):
+        tau = np.linspace(0.0, breaks[s + 1] - breaks[s], 60)
+        t = breaks[s] + tau
+        for axis, f in enumerate((a * np.sin(w * t), a * np.sin(2 * w * t) / 2, 0.0 * t)):
+            coeffs[s, :, axis] = np.polyfit(tau, f, 7)
+    return PiecewisePolynomial(breaks, coeffs)
+
+
+def _rms_tracking(log, tr):
+    t, x = flown(log, [1])[1]
+    ref_t = np.linspace(tr.t_start, tr.t_end, 200)
+    shift = _best_shift(t, x, tr, ref_t)
+    ref_t = np.linspace(tr.t_start, tr.t_end, 400)
+    err = np.linalg.norm(np.stack([np.interp(ref_t + shift, t, x[:, k]) for k in range(3)], 1)
+                         - tr.sample(ref_t).pos, axis=1)
+    return float(np.sqrt(np.mean(err ** 2)))
+
+
+@pytest.mark.flight
+def test_a_crazyswarm_csv_flies_like_the_same_native_plan(tmp_path):
+    """GIVEN a figure eight written as a Crazyswarm polynomial CSV (Duration, x^0..x^7, ...,
+    lowest power first, starting at the origin), and the same trajectory as a native
+    PLAN.json, placed where the CSV is flown: Crazyswarm flies a CSV relative to where the
+    vehicle is, so at its grid position at the hover height
+    WHEN each is flown in loopback (`fly --sim 1 --plan ... --fast --log`)
+    THEN both fly: the CSV flight tracks its trajectory (anchored) with an RMS error below 5 cm
+    and within 10 % (+ 2 mm) of the native plan's; a reader that took the coefficients highest
+    power first, or did not anchor, would not fly this close."""
+    from microswarm.config import load_config
+    from microswarm.planner.crazyswarm_csv import write_csv
+    from microswarm.planner.plan import Plan, VehiclePlan
+    fig8 = _figure_eight()
+    csv = tmp_path / "figure8.csv"
+    write_csv(fig8, csv)
+    cfg = load_config(None, n_sim=1)
+    start = np.array([*cfg.vehicles[0].start[:2], cfg["layout"]["hover_height"]])
+    anchored = fig8.moved(start - fig8.sample(0.0).pos)
+    native = tmp_path / "plan.json"
+    Plan([VehiclePlan(1, anchored.breaks, anchored.coeffs[..., :3], anchored.coeffs[..., 3])], {"ok": True}).save(native)
+    errors = {}
+    for name, path in (("csv", csv), ("native", native)):
+        log = tmp_path / f"log-{name}"
+        assert main(["fly", "--sim", "1", "--plan", str(path), "--headless", "--fast", "--log", str(log)]) == 0
+        errors[name] = _rms_tracking(log, anchored)
+    print(f"RMS tracking error: CSV {100 * errors['csv']:.2f} cm, native plan {100 * errors['native']:.2f} cm")
+    assert errors["csv"] < 0.05
+    assert errors["csv"] <= 1.1 * errors["native"] + 0.002
