@@ -57,6 +57,11 @@ def _parser() -> argparse.ArgumentParser:
     fly.add_argument("--socket", type=Path, default=None, metavar="PATH",
                      help="command socket for `microswarm ctl` (default: $XDG_RUNTIME_DIR/microswarm/microswarm.sock "
                           "or /tmp/microswarm-$UID/microswarm.sock, in a directory of mode 0700)")
+    fly.add_argument("--gcs", action="append", default=[], metavar="URL",
+                     help="a ground-station endpoint (repeatable; also [gcs] endpoints): udpout:HOST:PORT sends to "
+                          "one listening there (QGroundControl: udpout:127.0.0.1:14550), udpin:HOST:PORT listens "
+                          "and serves every peer, tcpin:HOST:PORT accepts TCP clients (MAVProxy: "
+                          "--master=tcp:HOST:PORT). Each gets every vehicle's telemetry and position")
     fly.add_argument("--log", nargs="?", const="", default=None, metavar="DIR",
                      help="write a flight log to DIR (without DIR: a timestamped directory under ./flights/)")
     worker = sub.add_parser("worker", help="fly some groups of a flight whose supervisor runs on another host",

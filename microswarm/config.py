@@ -95,6 +95,10 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "udp_host": Key("str", "", "hardware flights: the address of vehicles without vehicles[].udp, vehicle k on "
                         "port udp_base + k - 1 (udp_base 0: 14560, `microswarm sim`'s; `sim --host ADDR`)"),
     },
+    "gcs": {
+        "endpoints": Key("strs", [], "ground-station endpoints in MAVProxy's syntax: udpout:HOST:PORT (QGroundControl "
+                         "listens on 14550), udpin:HOST:PORT, tcpin:HOST:PORT (`fly --gcs URL` adds one)"),
+    },
     "network": {
         "listen": Key("strs", [], "supervisor: zenoh endpoints workers on other hosts connect to, e.g. "
                       "[\"tcp/10.0.0.1:7447\"] (empty: every group on this host)"),

@@ -66,3 +66,170 @@ def test_mavsdk_reads_a_sim_vehicle_and_every_request_is_answered_or_refused_fas
     streams = {"discovery", "telemetry.armed", "telemetry.health", "telemetry.landed_state", "telemetry.armed after arm"}
     slow = {k: v for k, v in out.items() if k not in streams and v[0] >= 1.0}
     assert not slow, slow
+
+
+class GroundStation:
+    """A pymavlink ground station (system 254, component 190) on a UDP socket that talks to
+    the daemon's udpin endpoint: it says hello every 0.2 s and collects what comes back."""
+
+    def __init__(self, port: int):
+        from pymavlink.dialects.v20 import common as mavlink
+        self.mavlink = mavlink
+        self.mav = mavlink.MAVLink(None, srcSystem=254, srcComponent=190)
+        self.rx = mavlink.MAVLink(None)
+        self.rx.robust_parsing = True
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.settimeout(0.05)
+        self.addr = ("127.0.0.1", port)
+        self.msgs = []
+        self._hello = 0.0
+
+    def pump(self, seconds: float) -> None:
+        import time
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            if time.monotonic() >= self._hello:
+                self.send(self.mav.heartbeat_encode(self.mavlink.MAV_TYPE_GCS, self.mavlink.MAV_AUTOPILOT_INVALID,
+                                                    0, 0, 0))
+                self._hello = time.monotonic() + 0.2
+            try:
+                data = self.sock.recv(1 << 17)
+            except (socket.timeout, BlockingIOError):
+                continue
+            except ConnectionRefusedError:       # the daemon's endpoint is not up yet
+                continue
+            self.msgs += [(time.monotonic(), m) for m in self.rx.parse_buffer(data) or []
+                          if not isinstance(m, self.mavlink.MAVLink_bad_data)]
+
+    def send(self, msg) -> None:
+        try:
+            self.sock.sendto(msg.pack(self.mav), self.addr)
+        except ConnectionRefusedError:
+            pass
+
+    def of(self, kind, sysid=None, since=0.0):
+        return [m for t, m in self.msgs if t >= since and m.get_type() == kind
+                and (sysid is None or m.get_srcSystem() == sysid)]
+
+
+@pytest.mark.realtime
+def test_a_ground_station_on_the_daemon_sees_every_vehicle_and_cannot_take_over(tmp_path):
+    """GIVEN `microswarm fly --sim 4 --duration 6 --gcs udpin:127.0.0.1:PORT` in real time (the
+    simulator process, worker processes) and a pymavlink ground station (254/190) on that port
+    WHEN it listens through the flight, asks for vehicle 2's parameter list and EST_KP, tries to
+    set a parameter, sends vehicle 2 an arm while it flies (the daemon's checks take it: it
+    is armed already, nothing changes) and a take-off to 50 m (above the ceiling: refused),
+    and 50 attitude setpoints of full thrust for vehicle 3
+    THEN it receives every vehicle's HEARTBEAT and ATTITUDE_QUATERNION, each vehicle's
+    LOCAL_POSITION_NED (component 197) at about 1 m up, NED (z about -1) while hovering, and the
+    daemon's HEARTBEAT (255/190, MAV_TYPE_GCS); vehicle 2's 32 parameters and EST_KP come back;
+    the PARAM_SET is refused (PARAM_ERROR permission denied); the arm is acknowledged as
+    accepted and the take-off as denied, both from vehicle 2 to the ground station, the
+    refusal's reason as the daemon's STATUSTEXT; the setpoints change nothing: the
+    flight ends by itself with exit 0, every vehicle disarmed, no failsafe event, and the
+    audit trail names the ground station."""
+    import time
+    port = _free_udp_base()
+    log = tmp_path / "log"
+    fly = subprocess.Popen([EXE, "fly", "--sim", "4", "--duration", "6", "--headless", "--log", str(log),
+                            "--socket", str(tmp_path / "ctl.sock"), "--gcs", f"udpin:127.0.0.1:{port}"],
+                           stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    gs = GroundStation(port)
+    mav = gs.mavlink
+    try:
+        deadline = time.monotonic() + 90
+        while time.monotonic() < deadline and len({m.get_srcSystem() for m in gs.of("LOCAL_POSITION_NED")
+                                                     if abs(m.z + 1.0) < 0.1}) < 4:
+            gs.pump(0.2)
+        gs.send(gs.mav.param_request_list_encode(2, 1))
+        gs.send(gs.mav.param_request_read_encode(2, 1, b"EST_KP", -1))
+        gs.send(gs.mav.param_set_encode(2, 1, b"EST_KP", 9.0, mav.MAV_PARAM_TYPE_REAL32))
+        t_cmd = time.monotonic()
+        gs.send(gs.mav.command_long_encode(2, 1, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0))
+        gs.pump(0.3)
+        gs.send(gs.mav.command_long_encode(2, 1, mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 0, 50.0))
+        for _ in range(50):
+            gs.send(gs.mav.set_attitude_target_encode(0, 3, 1, 0, [1, 0, 0, 0], 0, 0, 0, 1.0))
+        gs.pump(1.0)
+        out = fly.communicate(timeout=120)[0]
+    finally:
+        if fly.poll() is None:
+            fly.kill()
+        gs.sock.close()
+    assert fly.returncode == 0, out[-3000:]
+    for sysid in (1, 2, 3, 4):
+        assert gs.of("HEARTBEAT", sysid) and gs.of("ATTITUDE_QUATERNION", sysid), sysid
+        pos = gs.of("LOCAL_POSITION_NED", sysid)
+        assert pos and {m.get_srcComponent() for m in pos} == {197}
+    daemon = [m for m in gs.of("HEARTBEAT", 255) if m.get_srcComponent() == 190]
+    assert daemon and daemon[0].type == mav.MAV_TYPE_GCS
+    params = {m.param_id for m in gs.of("PARAM_VALUE", 2, since=t_cmd - 1)}
+    assert len(params) == 32 and "EST_KP" in params
+    assert [m.error for m in gs.of("PARAM_ERROR", 2)] == [mav.MAV_PARAM_ERROR_PERMISSION_DENIED]
+    acks = [(a.command, a.result) for a in gs.of("COMMAND_ACK", 2, since=t_cmd) if a.target_system == 254]
+    assert acks == [(mav.MAV_CMD_COMPONENT_ARM_DISARM, mav.MAV_RESULT_ACCEPTED),
+                    (mav.MAV_CMD_NAV_TAKEOFF, mav.MAV_RESULT_DENIED)], acks
+    reasons = [m.text for m in gs.of("STATUSTEXT", 255) if "refused" in m.text]
+    assert reasons and "takeoff" in reasons[0], reasons
+    manifest = json.loads((log / "manifest.json").read_text())
+    summary = manifest["summary"]
+    assert all(v["state"] == "disarmed" for v in summary["vehicles"].values())
+    words = ("unseen by mocap", "link lost", "left the room", "disarming", "died", "idling", "failsafe")
+    assert not [e for e in summary["events"] if any(w in e["text"] for w in words)]
+    assert [e for e in summary["events"] if e["source"].startswith("operator (ground station")]
+
+
+@pytest.mark.parametrize("kind", ["udpout", "udpin", "tcpin"])
+def test_each_endpoint_kind_reaches_its_ground_stations_both_ways(kind):
+    """GIVEN a ground-station endpoint of each kind on 127.0.0.1 and a ground station the way
+    each is reached (a UDP listener for udpout, as QGroundControl listens on 14550; a UDP
+    sender for udpin; two TCP clients for tcpin, as MAVProxy's tcp: master)
+    WHEN the endpoint sends, the ground station answers, and (tcpin) one client stops reading
+    THEN the bytes arrive on both sides, each from the right peer; the endpoint counts its
+    clients; a client that stops reading costs counted drops, never a blocked send."""
+    import time
+    from microswarm.bridge.links.gcs_endpoint import GcsEndpoint
+    port = _free_udp_base()
+    if kind == "udpout":
+        gcs = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        gcs.bind(("127.0.0.1", port))
+        gcs.settimeout(1.0)
+        ep = GcsEndpoint(f"udpout:127.0.0.1:{port}")
+        ep.send(b"telemetry")
+        data, addr = gcs.recvfrom(100)
+        assert data == b"telemetry"
+        gcs.sendto(b"command", addr)
+        time.sleep(0.05)
+        got = [d for s in ep.sockets() for _, d in ep.readable(s)]
+        assert got == [b"command"]
+        gcs.close()
+    elif kind == "udpin":
+        ep = GcsEndpoint(f"udpin:127.0.0.1:{port}")
+        gcs = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        gcs.settimeout(1.0)
+        gcs.sendto(b"hello", ("127.0.0.1", port))
+        time.sleep(0.05)
+        assert [d for s in ep.sockets() for _, d in ep.readable(s)] == [b"hello"] and ep.clients == 1
+        ep.send(b"telemetry")
+        assert gcs.recv(100) == b"telemetry"
+        gcs.close()
+    else:
+        ep = GcsEndpoint(f"tcpin:127.0.0.1:{port}")
+        clients = [socket.create_connection(("127.0.0.1", port), timeout=1.0) for _ in range(2)]
+        time.sleep(0.05)
+        for s in ep.sockets():
+            ep.readable(s)                       # accepts
+        assert ep.clients == 2
+        ep.send(b"telemetry")
+        assert all(c.recv(100) == b"telemetry" for c in clients)
+        clients[0].sendall(b"command")
+        time.sleep(0.05)
+        got = [d for s in ep.sockets() for _, d in ep.readable(s)]
+        assert got == [b"command"]
+        t0 = time.monotonic()
+        for _ in range(2000):                    # client 1 stops reading: 16 MB offered
+            ep.send(b"x" * 8192)
+        assert time.monotonic() - t0 < 5.0 and ep.dropped_tx > 0
+        for c in clients:
+            c.close()
+    ep.close()

@@ -92,7 +92,8 @@ def run_fly(args) -> int:
     if nodes == "inline":
         fleet, medium, links = build_loopback(cfg, af, clock, rng)
         sup = Supervisor.in_process(cfg, af, clock, links, fleet=fleet, scenario=scenario, log=log,
-                         gains=gains_from(cfg, af), on_status=status, commands=server)
+                         gains=gains_from(cfg, af), on_status=status, commands=server,
+                         gcs=_gcs_router(args, cfg, clock, server))
     elif not args.fast:
         return _fly_with_sim_process(args, cfg, af, clock, scenario, log, server)
     else:
@@ -101,7 +102,7 @@ def run_fly(args) -> int:
         fleet.attach(vehicles_io, {v.sysid: v.channel for v in cfg.vehicles})
         sup = Supervisor.in_workers(cfg, af, clock, addresses, mocap_source=fleet.mocap, fleet=fleet,
                                 scenario=scenario, log_dir=log.dir if log else None, gains=gains_from(cfg, af),
-                                on_status=status, commands=server)
+                                on_status=status, commands=server, gcs=_gcs_router(args, cfg, clock, server))
     try:
         return _fly(sup, args, log, medium)
     finally:
@@ -244,7 +245,8 @@ def _fly_with_sim_process(args, cfg: Config, af, clock, scenario, log, server) -
             print(f"microswarm fly: simulator mocap: {exc}", file=sys.stderr)
             return 1
         sup = Supervisor.in_workers(cfg, af, clock, sim.addresses(cfg), mocap_source=source, scenario=scenario,
-                                log_dir=log.dir if log else None, gains=gains_from(cfg, af), commands=server)
+                                log_dir=log.dir if log else None, gains=gains_from(cfg, af), commands=server,
+                                gcs=_gcs_router(args, cfg, clock, server))
         sup.scheduling = {"supervisor": sched, "sim": sim.scheduling}
         sup.watchdogs.append(sim.gone)
         return _fly(sup, args, log, None, after=lambda summary: summary.update(sim=_sim_figures(sim)))
@@ -395,7 +397,8 @@ def run_fly_hardware(args) -> int:
         try:
             sup = Supervisor.in_workers(cfg, af, clock, addresses, mocap_source=source, scenario=scenario,
                                         log_dir=log.dir if log else None, gains=gains_from(cfg, af),
-                                        commands=server, remote=network.remote if network else None)
+                                        commands=server, remote=network.remote if network else None,
+                                        gcs=_gcs_router(args, cfg, clock, server))
         except RemoteGroupsMissing as exc:
             print(f"microswarm fly: {exc}", file=sys.stderr)
             return 1
@@ -409,6 +412,15 @@ def run_fly_hardware(args) -> int:
             server.close()
         if sup is None and log is not None:
             log.close()
+
+
+def _gcs_router(args, cfg: Config, clock, server):
+    """The ground-station endpoints of ``[gcs] endpoints`` and ``--gcs``, or None."""
+    urls = list(cfg["gcs"]["endpoints"]) + list(getattr(args, "gcs", None) or [])
+    if not urls:
+        return None
+    from microswarm.bridge.daemon.gcs import GcsRouter
+    return GcsRouter(urls, [v.sysid for v in cfg.vehicles], clock, server)
 
 
 def _command_server(args, cfg: Config):

@@ -34,6 +34,7 @@ from __future__ import annotations
 import collections
 import dataclasses
 import math
+import socket
 import time
 
 import numpy as np
@@ -84,6 +85,7 @@ class NodeSettings:
     room_min: tuple
     room_max: tuple
     signing_key: bytes | None = None   # MAVLink 2 signing of every frame to and from the vehicles
+    gcs_tap: tuple | None = None       # (host, port) the ground-station router takes the vehicles' frames at
 
 
 class VehicleSession:
@@ -127,6 +129,10 @@ class GroupNode:
         self.name, self.settings, self.airframe, self.clock = name, settings, airframe, clock
         self.bus, self.bus_index = bus, np.asarray(bus_index, dtype=np.intp)
         self.modules, self.log = modules, log
+        self._tap = None                 # every frame received, one datagram a tick, to the ground stations
+        if settings.gcs_tap is not None:
+            self._tap = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            self._tap.setblocking(False)
         self.dt = 1.0 / settings.rate_hz
         key, ts = settings.signing_key, timestamp_now(clock.unix_time())
         self.codec = GroupCodec([s.sysid for s in specs], key, ts)          # every frame the node sends
@@ -291,9 +297,29 @@ class GroupNode:
                 if v is not None:
                     into.append((v.index, data))
         vehicles = self.vehicles
+        tapped = [] if self._tap is not None else None
         for datagrams, got in chunks.items():
             for row, frame in self.telemetry.feed(got, t, datagrams):
                 self._log(vehicles[row], frame)
+                if tapped is not None:
+                    tapped.append(frame)
+        if tapped:
+            self._send_tap(tapped)
+
+    def _send_tap(self, frames: list) -> None:
+        """The tick's received frames to the ground-station router, whole frames in datagrams
+        of at most 60 kB; never blocks, never raises."""
+        chunk, size = [], 0
+        for f in frames + [None]:
+            if f is None or size + len(f) > 60000:
+                try:
+                    self._tap.sendto(b"".join(chunk), self.settings.gcs_tap)
+                except OSError:                  # a full buffer or a router gone: the flight goes on
+                    pass
+                chunk, size = [], 0
+            if f is not None:
+                chunk.append(bytes(f))
+                size += len(f)
 
     def _poses(self, t: float) -> None:
         """Read the bus: the vehicles' state for this tick's control (the samples are kept for

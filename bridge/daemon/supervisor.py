@@ -41,14 +41,15 @@ COLLISION_REPORT = 1.0   # [s] of flight time between two collision events of on
 WATCH_TICKS = 10         # ticks between two runs of the supervisor's watchdogs (0.1 s at 100 Hz)
 
 
-def node_settings(cfg: Config) -> NodeSettings:
+def node_settings(cfg: Config, gcs_tap=None) -> NodeSettings:
+    """``gcs_tap``: where the ground-station router takes the vehicles' frames (or None)."""
     fl = cfg["flight"]
     return NodeSettings(rate_hz=cfg["control"]["rate_hz"], hover_height=cfg["layout"]["hover_height"],
                         takeoff_time=fl["takeoff_time"], land_time=fl["land_time"],
                         arm_timeout=fl["arm_timeout"], arm_retries=fl["arm_retries"],
                         mocap_to_vehicle_hz=fl["mocap_to_vehicle_hz"],
                         room_min=tuple(cfg["room"]["min"]), room_max=tuple(cfg["room"]["max"]),
-                        signing_key=cfg.signing_key())
+                        signing_key=cfg.signing_key(), gcs_tap=gcs_tap)
 
 
 def radio_timing(cfg: Config) -> RadioTiming:
@@ -125,9 +126,9 @@ class InProcessHost:
     (``bridge/loopback/module_emulator.py``), polled before and after the nodes."""
 
     def __init__(self, cfg: Config, airframe, clock, bus: PoseBus, index: dict, links: dict, *,
-                 log=None, gains=None, radio_modules=()):
+                 log=None, gains=None, radio_modules=(), gcs_tap=None):
         self.log, self.radio_modules = log, list(radio_modules)
-        settings, timing = node_settings(cfg), radio_timing(cfg)
+        settings, timing = node_settings(cfg, gcs_tap), radio_timing(cfg)
         self.nodes = [GroupNode(group, specs, settings, airframe, clock, bus, [index[s.sysid] for s in specs],
                                 _modules(specs, links, timing), log=log, gains=gains)
                       for group, specs in groups_of(cfg).items()]
@@ -183,12 +184,12 @@ class WorkerHost:
     landed by a rescue node run here on new sockets."""
 
     def __init__(self, cfg: Config, airframe, clock, bus: PoseBus, index: dict, udp_addresses: dict, *,
-                 log=None, gains=None, remote=None):
+                 log=None, gains=None, remote=None, gcs_tap=None):
         from microswarm.bridge.daemon.workers import NodeSpec, assign_workers, default_workers, start_nodes
         self.airframe, self.clock, self.bus, self.index = airframe, clock, bus, index
         self.gains, self.udp_addresses = gains, udp_addresses
         self.virtual = clock.virtual
-        self.settings, self.timing = node_settings(cfg), radio_timing(cfg)
+        self.settings, self.timing = node_settings(cfg, gcs_tap), radio_timing(cfg)
         self.groups = groups_of(cfg)
         self.remote = remote              # RemoteWorkers: the groups flown on other hosts (bridge/network/)
         local = {g: vs for g, vs in self.groups.items() if remote is None or g not in remote.wanted}
@@ -371,7 +372,8 @@ class Supervisor:
     once per tick); ``on_status(FlightStatus)`` a few times a second (the dashboard)."""
 
     def __init__(self, cfg: Config, airframe, clock, host: Callable[[PoseBus, dict], GroupHost], *,
-                 mocap_source=None, fleet=None, scenario=None, on_status=None, commands=None, mocap_period=None):
+                 mocap_source=None, fleet=None, scenario=None, on_status=None, commands=None, mocap_period=None,
+                 gcs=None):
         self.cfg, self.airframe, self.clock = cfg, airframe, clock
         self.fleet, self.scenario, self.on_status, self.commands = fleet, scenario, on_status, commands
         self.dt = 1.0 / cfg["control"]["rate_hz"]
@@ -390,6 +392,9 @@ class Supervisor:
         self._collisions_reported: dict[int, tuple[int, float]] = {}   # channel -> (count, flight time)
         self._mocap_seen: dict[int, tuple] = {}                        # id(event deque) -> last event taken
         self.host = host(self.bus, self.index)
+        self.gcs = gcs                          # ground stations: started with the poses to read
+        if gcs is not None:
+            gcs.attach(self.bus, self.index).start()
         # checks of what the flight cannot go on without (the simulator process): each
         # returns None while all is well, else why the flight ends; run every WATCH_PERIOD
         self.watchdogs: list = []
@@ -397,27 +402,29 @@ class Supervisor:
 
     @classmethod
     def in_process(cls, cfg: Config, airframe, clock, links: dict, *, fleet=None, scenario=None, log=None,
-                   gains=None, on_status=None, commands=None, radio_modules=()) -> "Supervisor":
+                   gains=None, on_status=None, commands=None, radio_modules=(), gcs=None) -> "Supervisor":
         """Every group node in this process, on ``links`` ({radio module: Link}); the mocap is
-        the loopback fleet's (if any)."""
+        the loopback fleet's (if any).  ``gcs``: a GcsRouter (bridge/daemon/gcs.py) or None."""
         def host(bus, index):
             return InProcessHost(cfg, airframe, clock, bus, index, links, log=log, gains=gains,
-                                 radio_modules=radio_modules)
+                                 radio_modules=radio_modules, gcs_tap=gcs.tap_address if gcs else None)
         return cls(cfg, airframe, clock, host, mocap_source=fleet.mocap if fleet is not None else None,
-                   fleet=fleet, scenario=scenario, on_status=on_status, commands=commands)
+                   fleet=fleet, scenario=scenario, on_status=on_status, commands=commands, gcs=gcs)
 
     @classmethod
     def in_workers(cls, cfg: Config, airframe, clock, udp_addresses: dict, *, mocap_source, fleet=None,
                    scenario=None, log_dir=None, gains=None, on_status=None, commands=None,
-                   remote=None) -> "Supervisor":
+                   remote=None, gcs=None) -> "Supervisor":
         """The groups in a pool of worker processes reaching their vehicles over UDP;
-        ``remote(clock, bus)``: the RemoteWorkers of the groups flown on other hosts."""
+        ``remote(clock, bus)``: the RemoteWorkers of the groups flown on other hosts;
+        ``gcs``: a GcsRouter (bridge/daemon/gcs.py) or None."""
         def host(bus, index):
             log = functools.partial(worker_log, str(log_dir)) if log_dir is not None else None
             return WorkerHost(cfg, airframe, clock, bus, index, udp_addresses, log=log, gains=gains,
-                              remote=remote(clock, bus) if remote is not None else None)
+                              remote=remote(clock, bus) if remote is not None else None,
+                              gcs_tap=gcs.tap_address if gcs else None)
         return cls(cfg, airframe, clock, host, mocap_source=mocap_source, fleet=fleet, scenario=scenario,
-                   on_status=on_status, commands=commands, mocap_period=1.0 / cfg["control"]["rate_hz"])
+                   on_status=on_status, commands=commands, mocap_period=1.0 / cfg["control"]["rate_hz"], gcs=gcs)
 
     # --- what the command server and the dashboard read -----------------------------------
     def layout(self) -> dict[str, list[int]]:
@@ -460,8 +467,12 @@ class Supervisor:
                 self._report_collisions(t)
                 if self.mocap is not None:
                     self.events += mocap_events(self.mocap, self._mocap_seen)
-                if self.on_status is not None and t >= next_status:
-                    self.on_status(self.status())
+                if (self.on_status is not None or self.gcs is not None) and t >= next_status:
+                    status = self.status()
+                    if self.on_status is not None:
+                        self.on_status(status)
+                    if self.gcs is not None:
+                        self.gcs.on_status(status)
                     next_status = t + STATUS_PERIOD
                 if (self.scenario is not None and self.scenario.done) or t >= max_time:
                     break
@@ -524,4 +535,6 @@ class Supervisor:
                 "events": [dataclasses.asdict(e) for e in sorted(events + self.events, key=lambda e: e.t)]}
 
     def close(self) -> None:
+        if self.gcs is not None:
+            self.gcs.close()                    # before the bus it reads goes
         self.bus.close()

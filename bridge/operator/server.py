@@ -16,6 +16,8 @@ told at once.
 """
 from __future__ import annotations
 
+import collections
+import json
 import os
 import selectors
 import socket
@@ -39,6 +41,7 @@ MAX_CLIENTS = 16             # connections served at once; one more takes the sl
 MAX_READ_PER_POLL = 256 << 10   # [bytes] read per poll over all clients: bounds the work of one tick
 MAX_REQUESTS_PER_POLL = 32   # handled per poll; the rest wait, buffered, for the next tick
 MAX_REPLY_BACKLOG = 4 << 20  # [bytes] unsent replies to one client (it stopped reading): dropped
+MAX_SUBMITTED = 64           # requests from ground stations waiting for the next poll
 # Refused once a shutdown was requested: nothing may start a new flight phase.
 REFUSED_WHILE_SHUTTING_DOWN = ("arm", "takeoff", "goto", "hold", "trajectory", "plan")
 
@@ -83,6 +86,7 @@ class CommandServer:
         self.refused_peers = 0       # connections from another user, closed at once
         self.last_internal_error: str | None = None
         self._clients: dict[int, _Client] = {}
+        self._submitted: collections.deque = collections.deque()   # (request, peer, on_reply) from submit()
         self._layout: dict[str, list[int]] | None = None
         self._sel = selectors.DefaultSelector()
         self._sock = self._bind(self.path)
@@ -148,6 +152,18 @@ class CommandServer:
     def clients(self) -> int:
         return len(self._clients)
 
+    def submit(self, request: dict, peer: str, on_reply) -> None:
+        """A request from elsewhere than the socket (a ground station, bridge/daemon/gcs.py),
+        checked and applied at the next poll as a socket's would be; ``on_reply(reply)`` is
+        called then, on the poll's thread.  Safe from any thread; bounded (the oldest waiting
+        is refused when MAX_SUBMITTED are)."""
+        if len(self._submitted) >= MAX_SUBMITTED:
+            try:
+                self._submitted.popleft()[2]({"ok": False, "error": "too many requests waiting"})
+            except IndexError:
+                pass
+        self._submitted.append((request, peer, on_reply))
+
     # --- one poll -----------------------------------------------------------------------
     def poll(self, supervisor) -> list[dict]:
         """Serve what has arrived; returns the node commands to apply this tick.  Never
@@ -157,6 +173,10 @@ class CommandServer:
         commands: list[dict] = []
         try:
             budget = [MAX_READ_PER_POLL, MAX_REQUESTS_PER_POLL]
+            while self._submitted and budget[1] > 0:
+                request, peer, on_reply = self._submitted.popleft()
+                budget[1] -= 1
+                on_reply(self._handle(json.dumps(request).encode(), supervisor, commands, peer))
             for key, mask in self._sel.select(0):
                 if key.data is None:
                     self._accept()
