@@ -56,12 +56,16 @@ class Trigger(enum.StrEnum):
 FLYING = frozenset({Phase.TAKING_OFF, Phase.FLYING, Phase.LANDING, Phase.FAILSAFE})  # setpoints go out
 ARMED_OR_FLYING = FLYING | {Phase.ARMED}
 _ANY = frozenset(Phase)
+_GROUND = frozenset({Phase.DISARMED, Phase.ARMING, Phase.ARMED, Phase.FAILED, Phase.TERMINATED})
 _STEERABLE = frozenset({Phase.FLYING, Phase.TAKING_OFF})
 
 # (from which phases) -> to; None as target: the phase does not change
 _TABLE: dict[Trigger, tuple[frozenset, Phase | None]] = {
-    Trigger.ARM: (_ANY, None),
-    Trigger.DISARM: (_ANY, None),
+    # arm and disarm only on the ground: an arm sent to a flying vehicle stopped its setpoints
+    # while it waited for the acknowledgement (a 219 ms gap: the vehicle's own failsafe), and
+    # a disarm in flight drops it; in the air, estop is the way to stop the motors
+    Trigger.ARM: (_GROUND, None),
+    Trigger.DISARM: (_GROUND, None),
     Trigger.ESTOP: (_ANY, None),
     Trigger.TAKEOFF: (frozenset({Phase.ARMED}), Phase.TAKING_OFF),
     Trigger.LAND: (FLYING, Phase.LANDING),

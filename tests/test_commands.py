@@ -855,8 +855,12 @@ def test_the_servers_ignored_reply_is_what_the_group_nodes_do(sock_path, loopbac
 # docs/commands.md, written out here, not read from bridge/phases.py.
 EVERY = {"disarmed", "arming", "armed", "taking off", "flying", "landing", "failsafe", "terminated", "failed"}
 AIRBORNE = {"taking off", "flying", "landing", "failsafe"}
+GROUND = {"disarmed", "arming", "armed", "failed", "terminated"}
 APPLIES_IN = {                          # command -> the phases it acts in
-    "arm": EVERY, "disarm": EVERY, "estop": EVERY,      # the firmware's answer moves the phase
+    # on the ground only: in the air an arm stopped the setpoints while it waited (the vehicle's
+    # failsafe) and a disarm drops the vehicle; estop everywhere (the firmware's answer moves
+    # the phase)
+    "arm": GROUND, "disarm": GROUND, "estop": EVERY,
     "takeoff": {"armed"},
     "land": AIRBORNE,
     "goto": {"taking off", "flying"},
@@ -889,7 +893,8 @@ def test_the_transition_table_is_the_papers_flight_sequence():
     from the table, so a wrong entry in the table fails here)
     WHEN phases.transition is asked for every (phase, command) pair and every step
     THEN a command applies exactly in its listed phases and moves to its listed phase (arm,
-    disarm and estop keep it): take-off only from armed, land from every airborne phase,
+    disarm and estop keep it): arm and disarm only on the ground, take-off only from armed,
+    land from every airborne phase,
     estop from every phase, goto and trajectory never from disarmed or landing; and each step
     of the sequence goes to its next phase."""
     assert set(APPLIES_IN) == set(BY_NAME) == set(NODE_REQUESTS)    # every operator command, once

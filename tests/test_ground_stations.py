@@ -117,17 +117,19 @@ def test_a_ground_station_on_the_daemon_sees_every_vehicle_and_cannot_take_over(
     """GIVEN `microswarm fly --sim 4 --duration 6 --gcs udpin:127.0.0.1:PORT` in real time (the
     simulator process, worker processes) and a pymavlink ground station (254/190) on that port
     WHEN it listens through the flight, asks for vehicle 2's parameter list and EST_KP, tries to
-    set a parameter, sends vehicle 2 an arm while it flies (the daemon's checks take it: it
-    is armed already, nothing changes) and a take-off to 50 m (above the ceiling: refused),
-    and 50 attitude setpoints of full thrust for vehicle 3
+    set a parameter and to open a file over MAVLink FTP (what MAVProxy tries first), sends
+    vehicle 2 an arm while it flies (the daemon's checks: arm only on the ground; it once
+    stopped the vehicle's setpoints, 219 ms, and the vehicle fell into its failsafe) and a
+    take-off to 50 m (above the ceiling), and 50 attitude setpoints of full thrust for vehicle 3
     THEN it receives every vehicle's HEARTBEAT and ATTITUDE_QUATERNION, each vehicle's
     LOCAL_POSITION_NED (component 197) at about 1 m up, NED (z about -1) while hovering, and the
     daemon's HEARTBEAT (255/190, MAV_TYPE_GCS); vehicle 2's 32 parameters and EST_KP come back;
-    the PARAM_SET is refused (PARAM_ERROR permission denied); the arm is acknowledged as
-    accepted and the take-off as denied, both from vehicle 2 to the ground station, the
-    refusal's reason as the daemon's STATUSTEXT; the setpoints change nothing: the
-    flight ends by itself with exit 0, every vehicle disarmed, no failsafe event, and the
-    audit trail names the ground station."""
+    the PARAM_SET is refused (PARAM_ERROR permission denied) and the FTP request NAKed; the
+    arm and the take-off are denied, both from vehicle 2 to the ground station, the reasons
+    as the daemon's STATUSTEXT; the daemon's own streams (255/190 and each x/197) count no
+    loss by their sequence numbers; the setpoints change nothing: the flight ends by itself
+    with exit 0, every vehicle disarmed, no failsafe event, and the audit trail names the
+    ground station."""
     import time
     port = _free_udp_base()
     log = tmp_path / "log"
@@ -144,6 +146,9 @@ def test_a_ground_station_on_the_daemon_sees_every_vehicle_and_cannot_take_over(
         gs.send(gs.mav.param_request_list_encode(2, 1))
         gs.send(gs.mav.param_request_read_encode(2, 1, b"EST_KP", -1))
         gs.send(gs.mav.param_set_encode(2, 1, b"EST_KP", 9.0, mav.MAV_PARAM_TYPE_REAL32))
+        ftp = bytearray(251)
+        ftp[3], ftp[4], ftp[12:28] = 4, 16, b"@PARAM/param.pck"
+        gs.send(gs.mav.file_transfer_protocol_encode(0, 2, 1, list(ftp)))
         t_cmd = time.monotonic()
         gs.send(gs.mav.command_long_encode(2, 1, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0))
         gs.pump(0.3)
@@ -167,15 +172,22 @@ def test_a_ground_station_on_the_daemon_sees_every_vehicle_and_cannot_take_over(
     assert len(params) == 32 and "EST_KP" in params
     assert [m.error for m in gs.of("PARAM_ERROR", 2)] == [mav.MAV_PARAM_ERROR_PERMISSION_DENIED]
     acks = [(a.command, a.result) for a in gs.of("COMMAND_ACK", 2, since=t_cmd) if a.target_system == 254]
-    assert acks == [(mav.MAV_CMD_COMPONENT_ARM_DISARM, mav.MAV_RESULT_ACCEPTED),
+    assert acks == [(mav.MAV_CMD_COMPONENT_ARM_DISARM, mav.MAV_RESULT_DENIED),
                     (mav.MAV_CMD_NAV_TAKEOFF, mav.MAV_RESULT_DENIED)], acks
-    reasons = [m.text for m in gs.of("STATUSTEXT", 255) if "refused" in m.text]
-    assert reasons and "takeoff" in reasons[0], reasons
+    texts = [m.text for m in gs.of("STATUSTEXT", 255)]
+    assert any("arm does not apply" in t for t in texts) and any("takeoff refused" in t for t in texts), texts
+    naks = [bytes(m.payload) for m in gs.of("FILE_TRANSFER_PROTOCOL", 2)]
+    assert naks and naks[0][3] == 129
+    for sysid, comp in [(255, 190)] + [(s, 197) for s in (1, 2, 3, 4)]:
+        seqs = [m.get_seq() for t, m in gs.msgs if (m.get_srcSystem(), m.get_srcComponent()) == (sysid, comp)]
+        gaps = sum((b - a - 1) % 256 for a, b in zip(seqs, seqs[1:]))
+        assert len(seqs) > 5 and gaps == 0, (sysid, comp, gaps)
     manifest = json.loads((log / "manifest.json").read_text())
     summary = manifest["summary"]
     assert all(v["state"] == "disarmed" for v in summary["vehicles"].values())
     words = ("unseen by mocap", "link lost", "left the room", "disarming", "died", "idling", "failsafe")
-    assert not [e for e in summary["events"] if any(w in e["text"] for w in words)]
+    assert not [e for e in summary["events"] if any(w in e["text"] for w in words)], \
+        [(round(e["t"], 2), e["source"], e["text"][:60]) for e in summary["events"]]
     assert [e for e in summary["events"] if e["source"].startswith("operator (ground station")]
 
 

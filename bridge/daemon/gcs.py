@@ -11,6 +11,7 @@ What a ground station sends goes through the daemon's own checks, or is refused:
   operator's requests (the command server's checks, its audit trail), answered with a
   COMMAND_ACK: accepted when the daemon took it, denied with the reason's STATUSTEXT when
   not, unsupported for any other command;
+- MAVLink FTP requests get a NAK at once (it is not spoken);
 - parameters are read from what the vehicles reported (each vehicle's PARAM_VALUEs at
   connection, repeated as they were sent); a PARAM_SET is refused (PARAM_ERROR, permission
   denied: gains are set in the configuration);
@@ -178,6 +179,8 @@ class GcsRouter:
                 frame = self._params[m.target_system].get(m.param_id)
                 if frame is not None:
                     endpoint.send(frame, to=peer)
+            elif kind == "FILE_TRANSFER_PROTOCOL" and m.target_system in self.sysids and m.payload[3] not in (128, 129):
+                endpoint.send(self.codec.ftp_nak(m.target_system, m, m.get_srcSystem(), m.get_srcComponent()), to=peer)
             elif kind in SETPOINTS:
                 self.stats["setpoints_dropped"] += 1
 
@@ -205,4 +208,7 @@ class GcsRouter:
                 self._outbox.append((endpoint, peer, self.codec.ack(s, command, result, *src)))
             if not ok:
                 self._events.append(f"ground station {request['cmd']} refused: {reply.get('error')}")
+            elif ignored:
+                self._events.append(f"ground station {request['cmd']} does not apply to vehicles "
+                                    f"{', '.join(f'{k} ({v})' for k, v in ignored.items())}")
         self.server.submit(request, f"ground station {endpoint.url}", on_reply)

@@ -41,6 +41,14 @@ def split_frames(data: bytes) -> list[tuple[int, int, bytes]]:
     return out
 
 
+def _pack(mav, msg) -> bytes:
+    """``msg`` as a frame of ``mav``'s stream, its sequence number advanced (pymavlink's pack
+    alone leaves it: every frame had seq 0, and tools counted 97.7 % loss)."""
+    frame = msg.pack(mav)
+    mav.seq = (mav.seq + 1) % 256
+    return frame
+
+
 class GcsCodec:
     def __init__(self, sysids):
         self._daemon = mavlink.MAVLink(None, srcSystem=BASE_SYSTEM, srcComponent=BASE_COMPONENT)
@@ -48,12 +56,18 @@ class GcsCodec:
         self._as_vehicle = {s: mavlink.MAVLink(None, srcSystem=s, srcComponent=VEHICLE_COMPONENT) for s in sysids}
 
     def heartbeat(self, active: bool) -> bytes:
-        return self._daemon.heartbeat_encode(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0,
-                                             mavlink.MAV_STATE_ACTIVE if active else mavlink.MAV_STATE_STANDBY
-                                             ).pack(self._daemon)
+        return _pack(self._daemon, self._daemon.heartbeat_encode(
+            mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0,
+            mavlink.MAV_STATE_ACTIVE if active else mavlink.MAV_STATE_STANDBY))
 
     def statustext(self, text: str, severity: int = mavlink.MAV_SEVERITY_NOTICE) -> bytes:
-        return self._daemon.statustext_encode(severity, text.encode("utf-8", "replace")[:50]).pack(self._daemon)
+        """One event as STATUSTEXT; a text longer than 50 bytes in chunks of one id (MAVLink 2)."""
+        raw = text.encode("utf-8", "replace")[:50 * 8]
+        if len(raw) <= 50:
+            return _pack(self._daemon, self._daemon.statustext_encode(severity, raw))
+        self._text_id = getattr(self, "_text_id", 0) % 65535 + 1
+        return b"".join(_pack(self._daemon, self._daemon.statustext_encode(severity, raw[k:k + 50], self._text_id, n))
+                        for n, k in enumerate(range(0, len(raw), 50)))
 
     def positions(self, sysids, time_boot_ms: int, pos_enu: np.ndarray, vel_enu: np.ndarray) -> bytes:
         """LOCAL_POSITION_NED of each vehicle (ENU -> NED: x_N = y_E, y_E = x_N, z_D = -z_U)."""
@@ -62,17 +76,27 @@ class GcsCodec:
             if not (np.all(np.isfinite(p)) and np.all(np.isfinite(v))):
                 continue                          # a NaN never leaves the host
             mav = self._pos[s]
-            out += mav.local_position_ned_encode(time_boot_ms, float(p[1]), float(p[0]), float(-p[2]),
-                                                 float(v[1]), float(v[0]), float(-v[2])).pack(mav)
+            out += _pack(mav, mav.local_position_ned_encode(time_boot_ms, float(p[1]), float(p[0]), float(-p[2]),
+                                                            float(v[1]), float(v[0]), float(-v[2])))
         return bytes(out)
 
     def ack(self, sysid: int, command: int, result: int, to_system: int, to_component: int) -> bytes:
         mav = self._as_vehicle[sysid]
-        return mav.command_ack_encode(command, result, 0, 0, to_system, to_component).pack(mav)
+        return _pack(mav, mav.command_ack_encode(command, result, 0, 0, to_system, to_component))
 
     def param_error(self, sysid: int, name: bytes, error: int, to_system: int, to_component: int) -> bytes:
         mav = self._as_vehicle[sysid]
-        return mav.param_error_encode(to_system, to_component, name[:16], -1, error).pack(mav)
+        return _pack(mav, mav.param_error_encode(to_system, to_component, name[:16], -1, error))
+
+    def ftp_nak(self, sysid: int, request, to_system: int, to_component: int) -> bytes:
+        """MAVLink FTP is not spoken: a NAK (UnknownCommand) for the request, as the vehicle
+        would answer it, so a tool falls back at once (MAVProxy's parameter fetch waited 11 s)."""
+        p = bytes(request.payload)
+        seq = (p[0] | p[1] << 8) + 1
+        out = bytearray(251)
+        out[0], out[1], out[2], out[3], out[4], out[5], out[12] = seq & 0xFF, (seq >> 8) & 0xFF, p[2], 129, 1, p[3], 7
+        mav = self._as_vehicle[sysid]
+        return _pack(mav, mav.file_transfer_protocol_encode(0, to_system, to_component, list(out)))
 
 
 class GcsParser:
