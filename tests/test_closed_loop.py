@@ -303,3 +303,22 @@ def test_a_flight_log_records_every_parameter_and_its_times_match_the_manifest(t
         stamps = [m._timestamp for m in msgs]
         assert start - 1e-3 <= min(stamps) and max(stamps) <= end + 1e-3
         assert end - max(stamps) < 0.05
+
+
+def test_pymavlink_counts_no_loss_in_a_clean_flight_log(tmp_path):
+    """GIVEN a clean loopback flight's log (`fly --sim 2 --fast --log`: nothing is lost)
+    WHEN pymavlink reads each tlog to the end and is asked its packet loss (what mavloss.py,
+    mavlogdump.py --show-loss and MAVExplorer report)
+    THEN it reports 0 %: the log-only frames (mocap samples, targets, events) have their own
+    component, so they never interleave with the sequence numbers of the frames sent to the
+    vehicle (98.6-98.9 % "loss" when they shared 255/190)."""
+    from pymavlink import mavutil
+    log = tmp_path / "f"
+    assert main(["fly", "--sim", "2", "--duration", "3", "--headless", "--fast", "--log", str(log)]) == 0
+    for sysid in (1, 2):
+        conn = mavutil.mavlink_connection(str(log / f"vehicle-{sysid}.tlog"), dialect="common")
+        n = 0
+        while conn.recv_match() is not None:
+            n += 1
+        assert n > 1000 and conn.packet_loss() == 0.0, (sysid, conn.packet_loss())
+        conn.close()
