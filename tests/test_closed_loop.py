@@ -311,12 +311,16 @@ def test_pymavlink_counts_no_loss_in_a_clean_flight_log(tmp_path):
     mavlogdump.py --show-loss and MAVExplorer report)
     THEN it reports 0 %: the log-only frames (mocap samples, targets, events) have their own
     component, so they never interleave with the sequence numbers of the frames sent to the
-    vehicle (98.6-98.9 % "loss" when they shared 255/190)."""
+    vehicle (98.6-98.9 % "loss" when they shared 255/190).  pymavlink's mmap tlog reader
+    decodes the first frame of each message type while it indexes the file, out of order,
+    and counts those jumps as loss (17 % of this log, whatever the log): its counters are
+    started afresh after opening, as mavloss.py's own hook does."""
     from pymavlink import mavutil
     log = tmp_path / "f"
     assert main(["fly", "--sim", "2", "--duration", "3", "--headless", "--fast", "--log", str(log)]) == 0
     for sysid in (1, 2):
         conn = mavutil.mavlink_connection(str(log / f"vehicle-{sysid}.tlog"), dialect="common")
+        conn.mav_loss, conn.mav_count, conn.last_seq = 0, 0, {}
         n = 0
         while conn.recv_match() is not None:
             n += 1
