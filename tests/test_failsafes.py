@@ -4,7 +4,7 @@ Flights run in one process (Supervisor), in virtual time: deterministic, and the
 read from the log are flight times.  Every fault is injected at the boundary where it
 happens in a real room: a vehicle's mocap samples stop (a wrapper around the fleet's
 mocap model), its telemetry stops reaching the radio module (the uplink of its channel
-is cut on the loopback air), it is sent out of the room (a go-to command), and the
+is cut on the loopback air), it is sent out of the room (a trajectory through the wall), and the
 operator presses emergency stop (a command).
 
 The documented times (issue 4, group_node.py): unseen by mocap 100 ms -> level, slowly
@@ -47,7 +47,13 @@ def faults(tmp_path_factory):
         medium.from_vehicle = from_vehicle
 
     def escape(t):
-        return [GoTo({"vehicles": [ESCAPE]}, offset=(4.0, 0.0, 0.0), duration=3.0)]
+        # a trajectory through the wall (a goto there is refused by the node: the room is
+        # checked where a goto ends; a trajectory past the schema is what can still leave it)
+        from microswarm.bridge.control.reference import smooth_move
+        spec = next(v for v in holder["f"].cfg.vehicles if v.sysid == ESCAPE)
+        here = np.array([spec.start[0], spec.start[1], holder["f"].cfg["layout"]["hover_height"]])
+        return [FollowTrajectory({"vehicles": [ESCAPE]}, trajectory=smooth_move(here, here + (4.0, 0.0, 0.0), t, 3.0),
+                                 relative=False)]
 
     f = build_flight(log_dir, 5, duration=6.0, blind={BLIND - 1: FAULT_AT},
                      actions=[(FAULT_AT, cut_uplink), (FAULT_AT, escape)])
@@ -411,3 +417,26 @@ def test_a_full_disk_stops_the_logging_with_an_event_not_the_flight(tmp_path, no
         path = log / f"vehicle-{sysid}.tlog"
         assert 0 < path.stat().st_size <= limit
         assert read_tlog(path)            # what was written before the limit reads back
+
+
+@pytest.mark.flight
+@pytest.mark.parametrize("offset, where", [((0.0, 0.0, -5.0), "into the floor"), ((0.0, 0.0, -0.9), "below 0.15 m"),
+                                           ((9.0, 0.0, 0.0), "through a wall")])
+def test_a_goto_out_of_the_flight_box_is_refused_and_the_vehicle_hovers_on(loopback_flight, offset, where):
+    """GIVEN 2 vehicles hovering at 1 m, and at 4.5 s a goto for vehicle 1 by an offset that
+    ends into the floor, 10 cm above it, or through a wall (an offset passes the schema: it
+    is bounded, but its end depends on where the vehicle is)
+    WHEN the node applies it
+    THEN it is refused with an event naming the point and the floor, vehicle 1 hovers on at
+    1 m (its mocap height 1 s later within 5 cm of where it was) and both land disarmed;
+    before, a goto 5 m down drove a vehicle into the floor where it stayed "flying"."""
+    cmd = GoTo({"vehicles": [1]}, offset=offset, duration=1.0)
+    f = fly(loopback_flight(n=2, duration=7.0, actions=[(FAULT_AT, lambda t: [cmd])]))
+    ev = f.events(1, "goto refused")
+    assert len(ev) == 1 and "below 0.15 m" in ev[0]["text"], f.events(1)
+    m = mocap_samples(f, 1)
+    t, z = m[:, 0], m[:, 3]
+    before = np.median(z[(t >= FAULT_AT - 0.5) & (t < FAULT_AT)])
+    after = np.median(z[(t >= FAULT_AT + 1.0) & (t < FAULT_AT + 1.5)])
+    assert abs(after - before) < 0.05 and before > 0.9, (before, after)
+    assert all(v["state"] == "disarmed" for v in f.summary["vehicles"].values())

@@ -536,3 +536,41 @@ def test_a_simulator_process_that_dies_ends_the_flight_with_its_log_whole(tmp_pa
     assert ended < 20.0, ended
     for sysid in (1, 2, 3):
         assert read_tlog(log / f"vehicle-{sysid}.tlog")
+
+
+@pytest.mark.realtime
+def test_nodes_exit_when_their_supervisor_dies_even_with_their_status_undrained(tmp_path):
+    """GIVEN `microswarm fly --sim 3` hovering in real time, its worker nodes (microswarm-w*)
+    sending status five times a second
+    WHEN the supervisor alone is stopped (SIGSTOP) for 15 s, so that nobody drains the nodes'
+    status queues and their pipes fill, then killed (SIGKILL)
+    THEN every node process and the simulator exit within 10 s of the kill: a node exiting
+    with its last reports undrained waited for its queue's feeder thread, blocked on the full
+    pipe, forever (py-spy: Queue._finalize_join), ignoring SIGTERM and keeping its sockets."""
+    sock = tmp_path / "ctl.sock"
+    proc = subprocess.Popen([EXE, "fly", "--sim", "3", "--duration", "60", "--headless", "--socket", str(sock)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    try:
+        _wait_for_the_hover(sock)
+        children = [int(c) for task in os.listdir(f"/proc/{proc.pid}/task")
+                    for c in open(f"/proc/{proc.pid}/task/{task}/children").read().split()]
+        named = [c for c in children if open(f"/proc/{c}/comm").read().strip().startswith("microswarm-")]
+        assert any(open(f"/proc/{c}/comm").read().strip().startswith("microswarm-w") for c in named)
+        os.kill(proc.pid, signal.SIGSTOP)
+        time.sleep(15.0)
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+        deadline = time.monotonic() + 10.0
+        alive = named
+        while alive and time.monotonic() < deadline:
+            alive = [c for c in alive if os.path.exists(f"/proc/{c}") and
+                     open(f"/proc/{c}/stat").read().split()[2] != "Z"]
+            time.sleep(0.2)
+        assert not alive, [(open(f"/proc/{c}/comm").read().strip(),
+                            [open(f"/proc/{c}/task/{k}/wchan").read() for k in os.listdir(f"/proc/{c}/task")])
+                           for c in alive]
+    finally:
+        try:
+            os.killpg(proc.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass

@@ -58,6 +58,7 @@ LINK_LOST = 0.5              # [s] telemetry silent: link lost
 FAILSAFE_THRUST = 0.97       # x hover thrust: a slow descent (about 0.3 m/s^2) without position feedback
 ESTOP_REPEAT = 1.0           # [s] flight termination repeated until acknowledged, at most this long
 ROOM_MARGIN = 0.05           # [m] beyond the room's bounds by this much: land
+MIN_FLIGHT_HEIGHT = 0.15     # [m] above the floor: the lowest point a goto may go to (below it, land)
 FENCE_MARGIN = 0.3           # [m] the vehicle's own geofence, beyond the host's landing margin (acts if the host cannot)
 GCS_HEARTBEAT = 1.0          # [s] between the base station's HEARTBEATs to each vehicle
 AIRBORNE_HEIGHT = 0.05       # [m] above its start height a taking-off vehicle counts as airborne
@@ -212,6 +213,10 @@ class GroupNode:
                 self._set_reference(v, ref_mod.land(here, t, duration=dur), cmd.kind)
             elif isinstance(cmd, GoTo):
                 goal = here + np.asarray(cmd.offset, float) if cmd.offset is not None else np.asarray(cmd.position, float)
+                if not self._in_flight_box(goal):
+                    self._event(v, f"goto refused: ({goal[0]:.2f}, {goal[1]:.2f}, {goal[2]:.2f}) m is outside the room "
+                                f"or below {MIN_FLIGHT_HEIGHT} m (land to go down)")
+                    continue
                 traj = (ref_mod.step(here, goal, t) if cmd.duration <= 0
                         else ref_mod.smooth_move(here, goal, t, cmd.duration))
                 self._set_reference(v, traj, cmd.kind)
@@ -226,6 +231,13 @@ class GroupNode:
             elif isinstance(cmd, EStop):
                 v.estop_until = t + ESTOP_REPEAT
                 self._event(v, "emergency stop: flight termination sent")
+
+    def _in_flight_box(self, p) -> bool:
+        """Inside the room, and at least MIN_FLIGHT_HEIGHT above its floor: the room is a box
+        with a floor (a goto 5 m down flew a vehicle into the floor, where it stayed "flying")."""
+        lo, hi = np.asarray(self.settings.room_min, float), np.asarray(self.settings.room_max, float)
+        return bool(np.all(np.isfinite(p)) and np.all(p[:2] >= lo[:2]) and np.all(p[:2] <= hi[:2])
+                    and lo[2] + MIN_FLIGHT_HEIGHT <= p[2] <= hi[2])
 
     def _apply(self, cmd: Command) -> None:
         """A command inside the tick: one that raises is refused (an event on each targeted

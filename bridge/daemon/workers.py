@@ -40,6 +40,7 @@ from microswarm.clock import RealClock, VirtualClock
 
 STATUS_PERIOD = 0.2     # [s] flight time between status snapshots sent to the supervisor
 STEP_TIMEOUT = 5.0      # [s] wall time a lockstep node may take for one tick before it is presumed dead
+FLUSH_TIMEOUT = 5.0     # [s] a node's last reports may take to reach its status pipe before it exits
 
 
 def assign_workers(groups: dict[str, list], workers: int) -> list[list[str]]:
@@ -235,6 +236,8 @@ def node_main(spec: NodeSpec, commands, status, go, done, stop) -> None:
 def _node_main(spec: NodeSpec, commands, status, go, done, stop) -> None:
     log = None
     parent = scheduling.die_with_parent()
+    status.cancel_join_thread()          # the exit never waits on the pipe (see the end)
+    commands.cancel_join_thread()
     scheduling.name_process(f"microswarm-{spec.name}")
     def _stop(*_):
         stop.value = True
@@ -297,6 +300,14 @@ def _node_main(spec: NodeSpec, commands, status, go, done, stop) -> None:
     finally:
         if log is not None:
             log.close()
+        # the last reports get at most FLUSH_TIMEOUT to reach the pipe; then the process
+        # leaves whatever it was blocked in (with the supervisor gone, or stopped, nobody
+        # drains the pipe: an orphaned node waited on its full pipe forever, kept its sockets
+        # and ignored SIGTERM)
+        status.close()
+        feeder = getattr(status, "_thread", None)
+        if feeder is not None:
+            feeder.join(timeout=FLUSH_TIMEOUT)
 
 
 def start_nodes(specs: list[NodeSpec], ready_timeout: float = 30.0) -> list[NodeHandle]:

@@ -107,7 +107,7 @@ def command_from_dict(d: dict):
             if kwargs.get(name) is not None:
                 kwargs[name] = tuple(float(x) for x in kwargs[name])
         return cls(**kwargs)
-    except (KeyError, TypeError, ValueError) as exc:
+    except (KeyError, TypeError, ValueError, AttributeError, IndexError) as exc:
         raise WireError(f"not a command: {exc!r}") from None
 
 
@@ -123,5 +123,5 @@ def status_from_dict(d: dict) -> tuple[list[GroupStatus], list[Event]]:
                         for v in g["vehicles"]]
             groups.append(GroupStatus(**{**g, "vehicles": vehicles}))
         return groups, [Event(**e) for e in d["events"]]
-    except (KeyError, TypeError) as exc:
+    except (KeyError, TypeError, ValueError, AttributeError, IndexError) as exc:
         raise WireError(f"not a status: {exc!r}") from None
