@@ -440,3 +440,30 @@ def test_a_goto_out_of_the_flight_box_is_refused_and_the_vehicle_hovers_on(loopb
     after = np.median(z[(t >= FAULT_AT + 1.0) & (t < FAULT_AT + 1.5)])
     assert abs(after - before) < 0.05 and before > 0.9, (before, after)
     assert all(v["state"] == "disarmed" for v in f.summary["vehicles"].values())
+
+
+@pytest.mark.flight
+def test_repeated_events_are_counted_not_repeated(tmp_path):
+    """GIVEN 1 vehicle hovering whose mocap and link are both lost at 4.5 s for the rest of a
+    40 s flight (unseen, and its telemetry never arrives: the disarm is never acknowledged)
+    WHEN the node keeps trying to disarm it
+    THEN each distinct event is told at most once per 10 s (REPEAT_WINDOW), a repeat saying
+    how many it stood for: a handful of events in all, where "no acknowledgement after 5
+    disarm commands" came every 1.5 s for as long as the flight lasted."""
+    from microswarm.bridge.daemon.group_node import REPEAT_WINDOW
+    holder = {}
+
+    def cut_uplink(t):
+        medium = holder["f"].medium
+        send = medium.from_vehicle
+        medium.from_vehicle = lambda channel, data, now: None if now >= FAULT_AT else send(channel, data, now)
+
+    f = build_flight(tmp_path / "log", 1, duration=40.0, blind={0: FAULT_AT}, actions=[(FAULT_AT, cut_uplink)])
+    holder["f"] = f
+    f = fly(f, max_time=45.0)
+    texts = [e["text"] for e in f.events(1)]
+    base = [t.split(" (and ")[0] for t in texts]
+    for text in set(base):
+        assert base.count(text) <= 1 + 40.0 / REPEAT_WINDOW, (text, base.count(text))
+    assert any(" more since t = " in t for t in texts), texts
+    assert len(texts) < 25, texts

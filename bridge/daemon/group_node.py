@@ -58,6 +58,7 @@ LINK_LOST = 0.5              # [s] telemetry silent: link lost
 FAILSAFE_THRUST = 0.97       # x hover thrust: a slow descent (about 0.3 m/s^2) without position feedback
 ESTOP_REPEAT = 1.0           # [s] flight termination repeated until acknowledged, at most this long
 ROOM_MARGIN = 0.05           # [m] beyond the room's bounds by this much: land
+REPEAT_WINDOW = 10.0         # [s] the same event of one vehicle within this is counted, not repeated
 MIN_FLIGHT_HEIGHT = 0.15     # [m] above the floor: the lowest point a goto may go to (below it, land)
 FENCE_MARGIN = 0.3           # [m] the vehicle's own geofence, beyond the host's landing margin (acts if the host cannot)
 GCS_HEARTBEAT = 1.0          # [s] between the base station's HEARTBEATs to each vehicle
@@ -130,6 +131,7 @@ class GroupNode:
         self.name, self.settings, self.airframe, self.clock = name, settings, airframe, clock
         self.bus, self.bus_index = bus, np.asarray(bus_index, dtype=np.intp)
         self.modules, self.log = modules, log
+        self._last_event: dict = {}      # (sysid, text) -> (flight time it was last told, repeats since)
         self._tap = None                 # every frame received, one datagram a tick, to the ground stations
         if settings.gcs_tap is not None:
             self._tap = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -583,6 +585,20 @@ class GroupNode:
             self.log.record(v.sysid, self.clock.unix_time(), frame)
 
     def _event(self, v: VehicleSession, text: str) -> None:
+        """An event of vehicle v (the flight's events and, as STATUSTEXT, its tlog).  The same
+        text for the same vehicle again within REPEAT_WINDOW is counted, not repeated: with
+        mocap and link both lost, "no acknowledgement after 5 disarm commands" came every
+        1.5 s per vehicle for as long as the flight lasted."""
+        key = (v.sysid, text)
+        last = self._last_event.get(key)
+        if last is not None and self.t - last[0] < REPEAT_WINDOW:
+            self._last_event[key] = (last[0], last[1] + 1)
+            return
+        if last is not None and last[1]:
+            text = f"{text} (and {last[1]} more since t = {last[0]:.1f} s)"
+        self._last_event[key] = (self.t, 0)
+        if len(self._last_event) > 4096:          # bounded: the oldest keys go
+            self._last_event.pop(next(iter(self._last_event)))
         self.events.append(Event(self.t, f"vehicle {v.sysid}", text))
         self._log(v, self.codec.statustext(v.index, text))
 
