@@ -157,7 +157,28 @@ def _fly(sup, args, log, medium, after=None) -> int:
         return 1
     if interrupted:
         return 1
-    return 0 if all(v["state"] == "disarmed" for v in summary["vehicles"].values()) else 1
+    not_disarmed = sorted(int(k) for k, v in summary["vehicles"].items() if v["state"] != "disarmed")
+    failsafes = failsafe_landings(summary["events"])
+    if not_disarmed or failsafes:
+        what = [f"vehicles {', '.join(map(str, not_disarmed))} did not end disarmed"] if not_disarmed else []
+        what += [f"{who}: {why}" for who, why in failsafes.items()]
+        print(f"microswarm fly: {'; '.join(what)}", file=sys.stderr)
+        return 1
+    return 0
+
+
+# events that mean a failsafe, not the scenario, ended a vehicle's flight (exit 1, said which)
+FAILSAFE_EVENTS = ("left the room", "unseen by mocap for 1.0 s", "vehicle reports failsafe", "setpoint not finite",
+                   "worker process died", "lost (its session ended)", "emergency stop")
+
+
+def failsafe_landings(events) -> dict[str, str]:
+    """{source: the first failsafe event's text} of a flight's events (a vehicle or a worker)."""
+    out: dict[str, str] = {}
+    for e in events:
+        if any(w in e["text"] for w in FAILSAFE_EVENTS) and e["source"] not in out:
+            out[e["source"]] = e["text"]
+    return out
 
 
 class SimProcess:
