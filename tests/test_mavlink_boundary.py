@@ -224,3 +224,49 @@ def test_group_codec_frames_and_their_two_streams():
     # link frames and log frames count separately, each under its own component
     assert [m.get_seq() for m in (arm, sat, pt, mocap)] == [0, 1, 0, 1]
     assert [m.get_srcComponent() for m in (arm, sat, pt, mocap)] == [mb.BASE_COMPONENT] * 2 + [mavlink.MAV_COMP_ID_LOG] * 2
+
+
+def test_a_spoofed_heartbeat_out_of_the_vehicles_sequence_changes_nothing():
+    """GIVEN vehicle 3 flying, its stream at sequence numbers 0..29 (heartbeat flying at 29)
+    WHEN one HEARTBEAT saying terminated arrives from system 3 component 1 with sequence 200
+    (a spoofer on its address, no signing: it cannot know the vehicle's counter), then two
+    more in a row (201, 202), each between the vehicle's own frames; then the vehicle's own
+    heartbeat, in sequence, saying failsafe; then the vehicle reboots (its stream restarts at
+    0) and says disarmed after 20 frames
+    THEN the spoofs change nothing (still flying, armed; each counted as unconfirmed), the
+    vehicle's own failsafe is believed at once, the rebooted stream is taken after
+    STREAM_SWITCH frames and its disarmed believed; a 30-frame loss burst in between is
+    counted as lost, not as a reboot."""
+    from microswarm.bridge.mavlink.telemetry import STREAM_SWITCH
+    veh = mavlink.MAVLink(None, srcSystem=3, srcComponent=1)
+
+    def att():
+        f = veh.attitude_quaternion_encode(0, 1, 0, 0, 0, 0, 0, 0).pack(veh)
+        veh.seq = (veh.seq + 1) % 256
+        return f
+
+    def hb(state, armed=True):
+        f = veh.heartbeat_encode(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_GENERIC,
+                                 mavlink.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0, FW_STATES.index(state),
+                                 mavlink.MAV_STATE_ACTIVE).pack(veh)
+        veh.seq = (veh.seq + 1) % 256
+        return f
+    spoofer = mavlink.MAVLink(None, srcSystem=3, srcComponent=1)
+    tel = VehicleTelemetry(3)
+    tel.feed(b"".join([att() for _ in range(29)] + [hb("flying")]), now=1.0)
+    assert tel.fw_state == "flying" and tel.armed
+    for k in range(3):
+        spoofer.seq = 200 + k
+        spoof = spoofer.heartbeat_encode(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_GENERIC, 0,
+                                         FW_STATES.index("terminated"), mavlink.MAV_STATE_FLIGHT_TERMINATION).pack(spoofer)
+        tel.feed(spoof + att(), now=2.0 + k)
+    assert tel.fw_state == "flying" and tel.armed and tel.unconfirmed == 3
+    tel.feed(hb("failsafe"), now=6.0)
+    assert tel.fw_state == "failsafe"
+    lost_before = tel.lost
+    veh.seq = (veh.seq + 30) % 256                 # 30 frames lost on the air
+    tel.feed(b"".join(att() for _ in range(STREAM_SWITCH)), now=7.0)
+    assert tel.lost == lost_before + 30
+    veh.seq = 0                                    # a reboot
+    tel.feed(b"".join([att() for _ in range(STREAM_SWITCH)] + [hb("disarmed", armed=False)]), now=8.0)
+    assert tel.fw_state == "disarmed" and not tel.armed

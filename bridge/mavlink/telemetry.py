@@ -17,7 +17,7 @@ import dataclasses
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
-from microswarm.bridge.mavlink.boundary import BASE_COMPONENT, BASE_SYSTEM
+from microswarm.bridge.mavlink.boundary import BASE_COMPONENT, BASE_SYSTEM, VEHICLE_COMPONENT
 from microswarm.onboard import ONBOARD
 
 FW_STATES = ONBOARD.state_names    # firmware states by HEARTBEAT.custom_mode (microswarm/onboard.toml)
@@ -26,6 +26,9 @@ _SYS_STATUS = mavlink.MAVLINK_MSG_ID_SYS_STATUS
 _COMMAND_ACK = mavlink.MAVLINK_MSG_ID_COMMAND_ACK
 _STATEFUL = np.array([_HEARTBEAT, _SYS_STATUS, _COMMAND_ACK])
 RESULT_ACCEPTED = mavlink.MAV_RESULT_ACCEPTED     # a COMMAND_ACK's result: done
+IN_SEQUENCE_GAP = 16    # frames a vehicle's stream may lose between two and still be one stream (a blind
+                        # spoofer's guess lands in it 1 time in 16; with signing on, none is accepted)
+STREAM_SWITCH = 20      # frames in a row of a new stream (a reboot) before it replaces the old one
 ACKS_KEPT = 16          # unread acknowledgements kept per vehicle (older ones are dropped)
 
 
@@ -44,6 +47,9 @@ class VehicleTelemetry:
     acks: collections.deque = dataclasses.field(default_factory=lambda: collections.deque(maxlen=ACKS_KEPT))
     foreign_acks: int = 0                    # COMMAND_ACKs addressed to someone else (a ground station)
     pending_arm: bool | None = None          # arm (True) or disarm (False) sent, not yet acknowledged
+    unconfirmed: int = 0                     # state-changing HEARTBEATs out of the vehicle's sequence, not believed
+    out_of_sequence: int = 0                 # frames that did not continue the vehicle's stream
+    _candidate: tuple | None = None          # (last seq, frames in a row, first seq) of a stream that may replace it
     _seq: int | None = None
     _alone: "GroupTelemetry | None" = dataclasses.field(default=None, repr=False, compare=False)
 
@@ -55,16 +61,44 @@ class VehicleTelemetry:
         decoder = mavlink.MAVLink(None)
         return [decoder.decode(bytearray(frame)) for _, frame in self._alone.feed([(0, data)], now)]
 
-    def _count_seq(self, seq: int) -> None:
-        if self._seq is not None:
-            gap = (seq - self._seq - 1) % 256
-            if gap < 128:          # a larger jump is a reordering or a reboot, not loss
-                self.lost += gap
-        self._seq = seq
+    def _count_seq(self, seq: int) -> bool:
+        """Take one frame's sequence number; True if it continues the vehicle's stream (at most
+        IN_SEQUENCE_GAP frames lost since its last one), counting the loss.  A frame that does
+        not is a candidate for a new stream (a reboot restarts it), taken as the stream once
+        STREAM_SWITCH frames in a row continue each other with none of the old stream between:
+        one frame injected by someone else, or a burst, cannot move the stream."""
+        if self._seq is None:
+            self._seq = seq
+            return True
+        gap = (seq - self._seq - 1) % 256
+        if gap <= IN_SEQUENCE_GAP:
+            self.lost += gap
+            self._seq, self._candidate = seq, None
+            return True
+        c = self._candidate
+        if c is not None and (seq - c[0] - 1) % 256 <= IN_SEQUENCE_GAP:
+            self._candidate = (seq, c[1] + 1, c[2])
+        else:
+            self._candidate = (seq, 1, seq)
+        if self._candidate[1] >= STREAM_SWITCH:            # the vehicle's stream again, or a new one
+            jump = (self._candidate[2] - self._seq - 1) % 256
+            if jump < 128:                                 # a burst of loss, not a reboot: count it
+                self.lost += jump
+            self._seq, self._candidate = seq, None
+            return True
+        self.out_of_sequence += 1
+        return False
 
-    def _heartbeat(self, base_mode: int, custom_mode: int) -> None:
-        self.armed = bool(base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
-        self.fw_state = FW_STATES[custom_mode] if custom_mode < len(FW_STATES) else "unknown"
+    def _heartbeat(self, base_mode: int, custom_mode: int, in_sequence: bool = True) -> None:
+        """A HEARTBEAT of the vehicle (component 1).  One that changes the state is believed
+        only if its sequence number continues the vehicle's stream: a single spoofed HEARTBEAT
+        (terminated) sent from a vehicle's address made the daemon drop a flying vehicle."""
+        armed = bool(base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+        state = FW_STATES[custom_mode] if custom_mode < len(FW_STATES) else "unknown"
+        if (state, armed) != (self.fw_state, self.armed) and not in_sequence:
+            self.unconfirmed += 1
+            return
+        self.armed, self.fw_state = armed, state
 
     def _ack(self, command: int, result: int, now: float) -> None:
         self.acks.append((command, result, now))
@@ -131,12 +165,13 @@ class GroupTelemetry:
         if len(rec):
             rows, seqs, systems = rec["row"].tolist(), rec["seq"].tolist(), rec["sysid"].tolist()
             frames = rx.frames()
-            for row, seq, system, frame in zip(rows, seqs, systems, frames):
+            in_sequence = [False] * len(rows)
+            for k, (row, seq, system, frame) in enumerate(zip(rows, seqs, systems, frames)):
                 tm = vehicles[row]
                 if system != tm.sysid:           # another system on this vehicle's channel
                     self._foreign[row] += 1
                     continue
-                tm._count_seq(seq)               # noqa: SLF001 - one class pair, one module
+                in_sequence[k] = tm._count_seq(seq)   # noqa: SLF001 - one class pair, one module
                 tm.frames += 1
                 tm.last_frame = now
                 out.append((row, frame))
@@ -147,7 +182,8 @@ class GroupTelemetry:
                     continue
                 msgid = int(r["msgid"])
                 if msgid == _HEARTBEAT:
-                    tm._heartbeat(int(r["base_mode"]), int(r["custom_mode"]))
+                    if int(r["compid"]) == VEHICLE_COMPONENT:   # the autopilot's, not a peer's on its system
+                        tm._heartbeat(int(r["base_mode"]), int(r["custom_mode"]), in_sequence[k])
                 elif msgid == _SYS_STATUS:
                     tm.battery_remaining = int(r["battery_remaining"])
                 elif int(r["target_system"]) == BASE_SYSTEM and int(r["target_component"]) == BASE_COMPONENT:
