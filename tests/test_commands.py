@@ -1113,3 +1113,37 @@ def test_readmit_names_groups_of_the_flight_and_is_refused_for_a_group_that_was_
         assert "list of group names" in client.send_command(sock_path, {"cmd": "readmit"})["error"]
         assert "list of group names" in client.send_command(sock_path, {"cmd": "readmit", "groups": [3]})["error"]
     assert asked == [["g2"], ["g1"]]
+
+
+def test_a_flood_of_short_requests_is_bounded_and_the_others_are_served(sock_path):
+    """GIVEN the server polled as the 100 Hz loop polls it, and a client that sends 200,000
+    short `hold` lines as fast as it can (about 3 MB) without reading its replies
+    WHEN it floods while a second client asks for the status
+    THEN the server holds at most MAX_BUFFERED bytes of unserved lines for the flooder (the
+    rest waits in the kernel: the flood grew the daemon from 79 MB to 474 MB in 20 s), the
+    audit trail has a handful of events for the flood (one per 10 s, with its count) instead
+    of one per request, and the second client gets its status reply in time."""
+    import socket as socket_mod
+    from microswarm.bridge.operator.server import MAX_BUFFERED
+    sup = FakeSupervisor()
+    sup.events = []
+    with Polled(sock_path, sup) as p:
+        flooder = socket_mod.socket(socket_mod.AF_UNIX, socket_mod.SOCK_STREAM)
+        flooder.connect(str(sock_path))
+        flooder.setblocking(False)
+        line, sent, peak = b'{"cmd":"hold"}\n', 0, 0
+        deadline = time.monotonic() + 5.0
+        while sent < 200_000 and time.monotonic() < deadline:
+            try:
+                flooder.send(line * 1000)
+                sent += 1000
+            except BlockingIOError:
+                time.sleep(0.001)
+            peak = max([peak] + [len(c.inbuf) for c in list(p.server._clients.values())])
+        t0 = time.monotonic()
+        reply = client.send_command(sock_path, {"cmd": "status"}, timeout=5.0)
+        assert reply["ok"] and time.monotonic() - t0 < 5.0
+        flooder.close()
+    assert peak <= MAX_BUFFERED + 65536, peak
+    holds = [e for e in sup.events if "hold: ok" in e.text]
+    assert 1 <= len(holds) <= 3, len(holds)

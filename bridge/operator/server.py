@@ -42,6 +42,8 @@ MAX_READ_PER_POLL = 256 << 10   # [bytes] read per poll over all clients: bounds
 MAX_REQUESTS_PER_POLL = 32   # handled per poll; the rest wait, buffered, for the next tick
 MAX_REPLY_BACKLOG = 4 << 20  # [bytes] unsent replies to one client (it stopped reading): dropped
 MAX_SUBMITTED = 64           # requests from ground stations waiting for the next poll
+MAX_BUFFERED = 256 << 10     # [bytes] unserved request bytes held per client; beyond it, not read until served
+AUDIT_REPEAT = 10.0          # [s] the same request and result of one peer within this is counted, not logged again
 # Refused once a shutdown was requested: nothing may start a new flight phase.
 REFUSED_WHILE_SHUTTING_DOWN = ("arm", "takeoff", "goto", "hold", "trajectory", "plan")
 
@@ -87,6 +89,7 @@ class CommandServer:
         self.last_internal_error: str | None = None
         self._clients: dict[int, _Client] = {}
         self._submitted: collections.deque = collections.deque()   # (request, peer, on_reply) from submit()
+        self._audited: dict = {}                                   # (peer, text) -> (t first told, repeats since)
         self._layout: dict[str, list[int]] | None = None
         self._sel = selectors.DefaultSelector()
         self._sock = self._bind(self.path)
@@ -184,7 +187,8 @@ class CommandServer:
                 c = key.data
                 if mask & selectors.EVENT_WRITE:
                     self._flush(c)
-                if mask & selectors.EVENT_READ and c.sock.fileno() >= 0 and not (c.closing or c.eof):
+                if (mask & selectors.EVENT_READ and c.sock.fileno() >= 0 and not (c.closing or c.eof)
+                        and self._wants_more(c)):           # a flood waits in the kernel, not here
                     self._read(c, budget)
             # lines already buffered (a burst, or the budget of earlier ticks) are served too
             for c in list(self._clients.values()):
@@ -235,8 +239,14 @@ class CommandServer:
             pass
         self._drop(idlest)
 
+    @staticmethod
+    def _wants_more(c: _Client) -> bool:
+        """Read on while under MAX_BUFFERED, or while no line is complete (a long request may
+        take up to MAX_LINE); a flood of complete lines waits in the kernel until served."""
+        return len(c.inbuf) < MAX_BUFFERED or c.inbuf.find(b"\n") < 0
+
     def _read(self, c: _Client, budget) -> None:
-        while budget[0] > 0:
+        while budget[0] > 0 and self._wants_more(c):
             try:
                 data = c.sock.recv(min(65536, budget[0]))
             except (BlockingIOError, InterruptedError):
@@ -299,14 +309,27 @@ class CommandServer:
             self._audit(supervisor, peer, kind, reply)
         return reply
 
-    @staticmethod
-    def _audit(supervisor, peer: str, kind, reply: dict) -> None:
+    def _audit(self, supervisor, peer: str, kind, reply: dict) -> None:
         events = getattr(supervisor, "events", None)
         if not isinstance(events, list):
             return
         what = kind if isinstance(kind, str) and len(kind) <= 32 else "request"
         result = "ok" if reply.get("ok") else f"refused: {str(reply.get('error'))[:160]}"
-        events.append(Event(float(getattr(supervisor, "t", 0.0) or 0.0), f"operator ({peer})", f"{what}: {result}"))
+        t = float(getattr(supervisor, "t", 0.0) or 0.0)
+        text = f"{what}: {result}"
+        # a flood of the same request is one event a window, with its count (a peer sending
+        # thousands a second grew the daemon by 400 MB in 20 s)
+        key = (peer, text)
+        last = self._audited.get(key)
+        if last is not None and t - last[0] < AUDIT_REPEAT:
+            self._audited[key] = (last[0], last[1] + 1)
+            return
+        if last is not None and last[1]:
+            text = f"{text} (and {last[1]} more since t = {last[0]:.1f} s)"
+        self._audited[key] = (t, 0)
+        if len(self._audited) > 1024:
+            self._audited.pop(next(iter(self._audited)))
+        events.append(Event(t, f"operator ({peer})", text))
 
     def _execute(self, obj: dict, supervisor, commands: list) -> dict:
         states = dict(supervisor.states())
