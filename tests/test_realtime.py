@@ -264,7 +264,8 @@ def test_a_killed_worker_has_its_vehicles_landed_and_the_other_worker_flies_on(t
     WHEN, in the hover at FAULT_AT, the worker hosting group g2 is killed (SIGKILL)
     THEN the death is reported once, within 0.5 s, naming the worker and its group; its vehicles
     are landed by the supervisor and end disarmed on the floor, as do the other group's, which
-    saw no event at all."""
+    saw no event at all; the rescue's setpoints and the vehicles' last (disarmed) heartbeats
+    are in their tlogs, after what the dead worker wrote."""
     import signal
     from microswarm import airframe as airframe_mod
     from microswarm.bridge.daemon.flight import _udp_vehicles, gains_from
@@ -285,8 +286,9 @@ def test_a_killed_worker_has_its_vehicles_landed_and_the_other_worker_flies_on(t
     def kill_w2(t):       # in the hover, the worker hosting group g2 is killed
         os.kill(holder["sup"].host.handles[1].process.pid, signal.SIGKILL)
     scenario = Scripted(Scenario("hover", 3.0, cfg["flight"], cfg["layout"]["hover_height"]), [(FAULT_AT, kill_w2)])
+    log = tmp_path / "log"
     sup = Supervisor.in_workers(cfg, af, VirtualClock(), addresses, mocap_source=fleet.mocap, fleet=fleet,
-                            scenario=scenario, gains=gains_from(cfg, af))
+                            scenario=scenario, gains=gains_from(cfg, af), log_dir=log)
     holder["sup"] = sup
     try:
         assert [h.spec.groups for h in sup.host.handles] == [["g1"], ["g2"]]
@@ -301,6 +303,18 @@ def test_a_killed_worker_has_its_vehicles_landed_and_the_other_worker_flies_on(t
     assert sorted(map(int, summary["vehicles"])) == list(range(1, 11))
     assert not [e for e in summary["events"] if e["source"] in {f"vehicle {k}" for k in range(1, 6)}]
     assert (fleet.plant.pos[:, 2] < 0.05).all()
+    # the rescue is in the dead worker's vehicles' tlogs, after what the worker wrote: its
+    # setpoints down to the floor and the vehicle's disarmed heartbeat at the end (they ended
+    # at the crash)
+    from tlogs import read_tlog
+    t_died = sup.clock.unix_time(died[0]["t"])
+    for sysid in range(6, 11):
+        msgs = read_tlog(log / f"vehicle-{sysid}.tlog")
+        assert msgs[0]._timestamp < t_died - 1.0                       # the worker's part is kept
+        after = [m for m in msgs if m._timestamp > t_died]
+        assert len([m for m in after if m.get_type() == "SET_ATTITUDE_TARGET"]) > 100
+        beats = [m.custom_mode for m in after if m.get_type() == "HEARTBEAT" and m.get_srcSystem() == sysid]
+        assert beats and beats[-1] == 0, beats[-3:]
 
 
 def test_modules_of_a_worker_share_one_udp_link_and_each_gets_its_own_channels():

@@ -88,10 +88,10 @@ def mocap_events(node: MocapNode, seen: dict) -> list[Event]:
     return out
 
 
-def worker_log(log_dir: str, sysids: list[int]) -> FlightLog:
+def worker_log(log_dir: str, sysids: list[int], append: bool = False) -> FlightLog:
     """The flight log of a worker's vehicles: their tlogs in ``log_dir``, written by a thread
-    behind the tick (the supervisor writes the manifest)."""
-    return FlightLog(log_dir, None, sysids, background=True)
+    behind the tick (the supervisor writes the manifest); ``append``: after what is there."""
+    return FlightLog(log_dir, None, sysids, background=True, append=append)
 
 
 class GroupHost(Protocol):
@@ -205,6 +205,8 @@ class WorkerHost:
                                   wall_epoch=clock.wall_epoch, groups=names, cpus=d["cpus"],
                                   realtime=d["realtime"], nice=d["nice"]))
         self.handles = start_nodes(specs) if specs else []
+        self.log_factory = log            # a rescue node's vehicles' tlogs go on in the same files
+        self.rescue_logs: list = []
         if remote is not None:
             told = {"at": 0.0}
 
@@ -246,6 +248,8 @@ class WorkerHost:
             self.remote.send(commands)
         for node in self.rescue:
             node.tick(t)
+        for log in self.rescue_logs:
+            log.tick(t)
         for c in commands:
             for h in self.handles:
                 if not h.dead:
@@ -275,8 +279,16 @@ class WorkerHost:
                                 f"group{'s' if len(h.spec.groups) > 1 else ''} {', '.join(h.spec.groups)}"))
         specs = h.spec.specs
         links = {m: UdpLink(self.clock, ep, name=m) for m, ep in self._udp_of(specs).items()}
+        log = None
+        if self.log_factory is not None:   # the landing and its event go into the vehicles' tlogs
+            try:
+                log = self.log_factory([v.sysid for v in specs], append=True)
+                self.rescue_logs.append(log)
+            except Exception:  # noqa: BLE001 - no log is no reason not to land them
+                log = None
         node = GroupNode(f"{h.name}-rescue", specs, self.settings, self.airframe, self.clock, self.bus,
-                         [self.index[v.sysid] for v in specs], _modules(specs, links, self.timing), gains=self.gains)
+                         [self.index[v.sysid] for v in specs], _modules(specs, links, self.timing), gains=self.gains,
+                         log=log)
         last = {v.sysid: v.state for g in h.latest for v in g.vehicles} if h.latest is not None else {}
         node.take_over(self.t, last)
         node.command(Land(duration=self.settings.land_time))
@@ -313,6 +325,8 @@ class WorkerHost:
         """Stop every worker (bounded: 10 s to finish, then terminated) and collect its summary."""
         if self.remote is not None:
             self.remote.stop()
+        for log in self.rescue_logs:
+            log.close()
         for h in self.handles:
             h.stop.value = True
             h.go.set()

@@ -43,11 +43,13 @@ class FlightLog:
     (with ``background``, one caller and the log's own writer thread)."""
 
     def __init__(self, directory: str | Path, manifest: dict | None, sysids, flush_interval: float = 0.05,
-                 background: bool = False, started_unix: float | None = None):
+                 background: bool = False, started_unix: float | None = None, append: bool = False):
         """``manifest`` None: only the tlogs of ``sysids`` (a worker process; the
         supervisor writes the manifest).  ``background``: write in a thread of its own.
         ``started_unix``: the flight clock's Unix time at flight time 0, the manifest's
-        ``started_at`` (the tlogs' stamps come from the same clock; default: now)."""
+        ``started_at`` (the tlogs' stamps come from the same clock; default: now).
+        ``append``: add to the tlogs that are there (a rescue node's landing of a dead
+        worker's vehicles goes after what the worker wrote)."""
         self.dir = Path(directory)
         parent = self.dir.resolve().parent
         if not parent.is_dir():
@@ -71,7 +73,7 @@ class FlightLog:
             except OSError as exc:
                 raise ConfigError(str(self.dir), "--log", f"cannot write the flight log there: "
                                   f"{exc.strerror or exc}") from None
-        flags = os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_APPEND
+        flags = os.O_WRONLY | os.O_CREAT | os.O_APPEND | (0 if append else os.O_TRUNC)
         self._fd = {s: os.open(self.dir / f"vehicle-{s}.tlog", flags, 0o644) for s in sysids}
         self._buf = {s: bytearray() for s in sysids}
         self.flush_interval = flush_interval
