@@ -9,6 +9,8 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
+MAX_RATE = 10_000.0    # [Hz] the highest CSV sample rate (1e9 asked numpy for 89 GiB, after the solve)
+
 from .errors import PlanError
 
 
@@ -43,8 +45,8 @@ def run(args) -> int:
     from .planning import plan_scenario
     from .scenario import load_scenario
 
-    if args.rate <= 0:
-        raise ConfigError(None, "--rate", "must be positive")
+    if not 0 < args.rate <= MAX_RATE:
+        raise ConfigError(None, "--rate", f"must be a sample rate in (0, {MAX_RATE:g}] Hz, got {args.rate:g}")
     # where the results go is checked before the solve: a plan is never lost to a bad path
     for opt, path in (("--out", args.out), ("--export-csv", args.export_csv)):
         if path is not None and (Path(path).is_dir() or not Path(path).resolve().parent.is_dir()):

@@ -208,12 +208,15 @@ def run_cli(*args):
 
 
 @pytest.mark.parametrize("case", ["corrupt config", "unknown scenario", "missing log parent", "bad key",
-                                  "unresolvable udp", "config is a directory", "endless duration"])
+                                  "unresolvable udp", "config is a directory", "endless duration",
+                                  "two vehicles on a channel", "plan rate", "plan out is a directory"])
 def test_user_errors_exit_2_with_one_clear_line(tmp_path, case):
     """GIVEN a user error each: a config that is not TOML, a bad value (control.rate_hz a
     string), an unknown scenario, a log directory whose parent does not exist, a vehicle's
-    UDP host that does not resolve, a directory as the config, a duration of 1e300 s
-    WHEN ``microswarm fly`` is run on it as a process
+    UDP host that does not resolve, a directory as the config, a duration of 1e300 s, two
+    vehicles on one channel of a module, `plan --rate 1e9` (numpy was asked for 89 GiB after
+    the solve) and `plan --out` a directory (the plan was lost after the solve)
+    WHEN ``microswarm fly`` (or ``plan``) is run on it as a process
     THEN it exits with status 2 and prints exactly one line on stderr that names the culprit
     (the file, the key, the scenario or "does not exist"), with no traceback."""
     cfg = tmp_path / "flight.toml"
@@ -233,6 +236,15 @@ def test_user_errors_exit_2_with_one_clear_line(tmp_path, case):
         args, expect = ["fly", str(tmp_path), "--sim", "1"], "is a directory"
     elif case == "endless duration":
         args, expect = ["fly", "--sim", "1", "--duration", "1e300"], "--duration"
+    elif case == "two vehicles on a channel":
+        cfg.write_text("[[vehicles]]\nid = 1\nstart = [0.0, 0.0, 0.0]\nchannel = 3\n"
+                       "[[vehicles]]\nid = 2\nstart = [1.0, 0.0, 0.0]\nchannel = 3\n")
+        args, expect = ["fly", str(cfg), "--sim", "2", "--fast", "--headless"], f"{cfg}: vehicles[1].channel"
+    elif case == "plan rate":
+        args, expect = ["plan", "planner/scenarios/window.toml", "--out", str(tmp_path / "p.json"),
+                        "--export-csv", str(tmp_path / "p.csv"), "--rate", "1e9"], "--rate"
+    elif case == "plan out is a directory":
+        args, expect = ["plan", "planner/scenarios/window.toml", "--out", str(tmp_path)], "is a directory"
     else:
         args, expect = ["fly", "--sim", "1", "--fast", "--log", str(tmp_path / "no" / "such" / "dir")], "does not exist"
     r = run_cli(*args)

@@ -33,6 +33,7 @@ from microswarm.bridge.logs.writer import FlightLog
 from microswarm.bridge.phases import Phase
 from microswarm.bridge.status import Event, FlightStatus, GroupStatus
 from microswarm.config import Config
+from microswarm.errors import ConfigError
 from microswarm.mocap.node import MocapNode
 from microswarm.mocap.pose_bus import PoseBus
 
@@ -68,9 +69,18 @@ def groups_of(cfg: Config) -> dict[str, list]:
 def check_radio_capacity(cfg: Config) -> None:
     """Refuse, with the numbers, a module asked to serve more vehicles than its hop cycle fits."""
     timing = radio_timing(cfg)
+    seen: dict = {}
+    for k, v in enumerate(cfg.vehicles):              # before any node starts: the file and the key
+        other = seen.setdefault((v.radio_module, v.channel), v.sysid)
+        if other != v.sysid:
+            raise ConfigError(cfg.source, f"vehicles[{k}].channel", f"vehicle {v.sysid} is on channel {v.channel} "
+                              f"of radio module {v.radio_module}, as vehicle {other} is: one vehicle a channel")
     per_module = collections.Counter(v.radio_module for v in cfg.vehicles)
     for name, count in per_module.items():
-        RadioModule(name, None, range(count), timing)   # raises ConfigError when it does not fit
+        try:
+            RadioModule(name, None, range(count), timing)   # raises ConfigError when it does not fit
+        except ConfigError as exc:
+            raise ConfigError(cfg.source, f"radio module {name}", exc.problem) from None
 
 
 def mocap_events(node: MocapNode, seen: dict) -> list[Event]:
