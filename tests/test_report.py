@@ -251,3 +251,22 @@ def test_plots_of_a_20_vehicle_flight_are_valid_images(tmp_path):
         img = matplotlib.image.imread(path)
         assert img.shape[:2] == (expected[1], expected[0])
         assert img[..., :3].std() > 0.05, f"{name} is blank"
+
+
+def test_a_log_that_did_not_end_normally_is_flagged(tmp_path, capsys):
+    """GIVEN a finished flight's log whose manifest then loses ``ended_at`` (what a killed
+    daemon leaves) and gains ``log_incomplete`` (what a full disk leaves)
+    WHEN ``microswarm report`` reads it
+    THEN it still writes the report (exit 0) and says, one line each on stderr, that the
+    flight did not end normally and that the log is incomplete (it said nothing)."""
+    log = tmp_path / "f"
+    assert main(["fly", "--sim", "1", "--duration", "1", "--headless", "--fast", "--log", str(log)]) == 0
+    m = json.loads((log / "manifest.json").read_text())
+    del m["ended_at"]
+    m["log_incomplete"] = "No space left on device"
+    (log / "manifest.json").write_text(json.dumps(m))
+    capsys.readouterr()
+    assert main(["report", str(log), "--out", str(tmp_path / "r")]) == 0
+    err = capsys.readouterr().err
+    assert "no ended_at: the flight did not end normally" in err
+    assert "log_incomplete: No space left on device" in err

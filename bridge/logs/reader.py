@@ -395,7 +395,13 @@ def read_manifest(directory: Path) -> tuple[dict, list]:
     if fmt > READER_FORMAT:
         raise LogFormatError(str(path), "format", f"log format {fmt} is newer than this reader's ({READER_FORMAT}); "
                              "use a microswarm version that reads it")
-    return manifest, []
+    problems = []
+    if "ended_at" not in manifest:     # the daemon was killed, or is still flying
+        problems.append(f"{path.name}: no ended_at: the flight did not end normally (the daemon was killed or "
+                        "is still running); the tlogs hold what was flushed")
+    if manifest.get("log_incomplete"):
+        problems.append(f"{path.name}: log_incomplete: {manifest['log_incomplete']}")
+    return manifest, problems
 
 
 def read_log(directory: str | Path) -> FlightLogData:
