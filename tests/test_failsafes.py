@@ -487,3 +487,26 @@ def test_a_flight_ended_by_a_failsafe_names_its_vehicles_for_the_exit_status():
     assert failsafe_landings(events) == {"vehicle 5": "left the room: landing",
                                          "vehicle 2": "unseen by mocap for 1.0 s: disarming",
                                          "worker w2": "worker process died: landing the vehicles of group g2"}
+
+
+@pytest.mark.flight
+def test_a_vehicle_whose_mocap_pose_is_stale_is_not_armed(tmp_path):
+    """GIVEN 2 vehicles on the floor in the idle scenario, vehicle 2 unseen by mocap from
+    1.0 s on (its last pose grows old)
+    WHEN the operator arms both at 3.0 s
+    THEN vehicle 1 arms; vehicle 2 is not armed, with the event "not armed: its mocap pose is
+    ... s old", and ends failed: `ctl takeoff --arm` reported "armed and took off" for a
+    vehicle whose mocap was stale (it would then have been disarmed by its host failsafe)."""
+    from microswarm.bridge.commands import Arm
+    from microswarm.bridge.daemon.scenario import Scenario
+    from microswarm.config import load_config
+    from flights import Scripted
+    cfg = load_config(None, n_sim=2)
+    sc = Scripted(Scenario("idle", 6.0, cfg["flight"], cfg["layout"]["hover_height"]), [(3.0, lambda t: [Arm()])])
+    f = fly(build_flight(tmp_path / "log", 2, scenario=sc, blind={1: 1.0}), max_time=5.5)
+    states = f.sup.states()
+    acks = [m for m in f.tlog(1, ("COMMAND_ACK",)) if m.command == mavlink.MAV_CMD_COMPONENT_ARM_DISARM]
+    assert acks and acks[0].result == mavlink.MAV_RESULT_ACCEPTED          # vehicle 1 armed at 3.0 s
+    ev = f.events(2, "not armed: its mocap pose is")
+    assert len(ev) == 1 and states[2] == "failed", (f.events(2), states)
+    assert f.events(1, "not armed") == []

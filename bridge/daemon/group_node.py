@@ -58,6 +58,7 @@ LINK_LOST = 0.5              # [s] telemetry silent: link lost
 FAILSAFE_THRUST = 0.97       # x hover thrust: a slow descent (about 0.3 m/s^2) without position feedback
 ESTOP_REPEAT = 1.0           # [s] flight termination repeated until acknowledged, at most this long
 ROOM_MARGIN = 0.05           # [m] beyond the room's bounds by this much: land
+ARM_POSE_AGE = 0.1           # [s] a vehicle is armed only with a pose at most this old (the 100 ms of its failsafe)
 REPEAT_WINDOW = 10.0         # [s] the same event of one vehicle within this is counted, not repeated
 MIN_FLIGHT_HEIGHT = 0.15     # [m] above the floor: the lowest point a goto may go to (below it, land)
 FENCE_MARGIN = 0.3           # [m] the vehicle's own geofence, beyond the host's landing margin (acts if the host cannot)
@@ -436,13 +437,15 @@ class GroupNode:
             return
         if result is not None:
             self._event(v, f"{'arm' if v.want_armed else 'disarm'} refused (MAV_RESULT {result})")
-        if v.want_armed and not np.isfinite(self.seen[v.index]):
-            # never arm a vehicle the mocap has not seen: it could not take off (its host
-            # failsafe would disarm it at once); wait for a pose as long as the retries last
+        if v.want_armed and not self.unseen(t)[v.index] <= ARM_POSE_AGE:
+            # never arm a vehicle the mocap does not see now (never seen, or its last pose is
+            # stale): it could not take off (its host failsafe would disarm it at once); wait
+            # for a fresh pose as long as the retries last
             if v.pose_wait_since is None:
                 v.pose_wait_since, v.state = t, transition(v.state, Trigger.ARM_SENT) or v.state
             if t - v.pose_wait_since > st.arm_timeout * st.arm_retries:
-                self._event(v, "not armed: no mocap pose")
+                self._event(v, "not armed: no mocap pose" if not np.isfinite(self.seen[v.index])
+                            else f"not armed: its mocap pose is {self.unseen(t)[v.index]:.1f} s old")
                 v.state, v.want_armed = transition(v.state, Trigger.ARM_FAILED), None
             return
         if v.cmd_sent_at is None or t - v.cmd_sent_at >= st.arm_timeout:
