@@ -510,3 +510,29 @@ def test_a_vehicle_whose_mocap_pose_is_stale_is_not_armed(tmp_path):
     ev = f.events(2, "not armed: its mocap pose is")
     assert len(ev) == 1 and states[2] == "failed", (f.events(2), states)
     assert f.events(1, "not armed") == []
+
+
+@pytest.mark.flight
+def test_a_vehicle_that_disarms_itself_in_flight_is_an_event(loopback_flight):
+    """GIVEN 2 vehicles hovering, and at 4.5 s vehicle 2's channel losing every frame, both
+    ways, for 2 s (longer than its firmware's 1 s setpoint timeout: it levels, descends, then
+    stops its motors)
+    WHEN its telemetry returns
+    THEN the daemon reads it disarmed and says so once: "the vehicle disarmed itself while
+    ..." (a vehicle that disarmed during a daemon stall showed "disarmed" with no event), and
+    the flight's exit status names it; vehicle 1 has no such event."""
+    from microswarm.bridge.daemon.flight import failsafe_landings
+    air = {}
+
+    def keep_medium(cfg, clock, medium, links):
+        air["medium"], air["ch"] = medium, next(v.channel for v in cfg.vehicles if v.sysid == 2)
+        return ()
+
+    def loss(x):
+        return lambda t: air["medium"].set_channel(air["ch"], loss=x)
+    f = fly(loopback_flight(n=2, duration=8.0, links=keep_medium,
+                            actions=[(FAULT_AT, loss(1.0)), (FAULT_AT + 2.0, loss(0.0))]))
+    ev = f.events(2, "the vehicle disarmed itself while")
+    assert len(ev) == 1 and ev[0]["t"] > FAULT_AT + 2.0, f.events(2)
+    assert not f.events(1, "disarmed itself")
+    assert "vehicle 2" in failsafe_landings(f.summary["events"])

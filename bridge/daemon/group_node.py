@@ -425,6 +425,9 @@ class GroupNode:
             if v.state == Phase.LANDING and t >= v.ref_end and self.pos[i][2] < ON_GROUND_Z and v.want_armed is None and tm.armed:
                 v.want_armed, v.cmd_tries, v.cmd_sent_at = False, 0, None
             if v.state in ARMED_OR_FLYING and not tm.armed and v.want_armed is None and tm.fw_state == "disarmed":
+                if v.state != Phase.LANDING or self.pos[i][2] >= ON_GROUND_Z:   # not the end of a landing
+                    self._event(v, f"the vehicle disarmed itself while {v.state.value} (its own failsafe: no "
+                                "setpoints reached it)")
                 v.state = transition(v.state, Trigger.VEHICLE_DISARMED)
 
     def _arm(self, v: VehicleSession, t: float) -> None:
