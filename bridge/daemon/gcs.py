@@ -35,7 +35,7 @@ from microswarm.bridge.mavlink import gcs as codec
 
 POSITION_PERIOD = 0.1      # [s] LOCAL_POSITION_NED of every vehicle
 HEARTBEAT_PERIOD = 1.0     # [s] the daemon's HEARTBEAT
-STATUSTEXT_PER_SECOND = 10 # events sent as STATUSTEXT (the rest are counted)
+STATUSTEXT_PER_SECOND = 10 # events sent as STATUSTEXT a second (the rest wait; beyond 256 waiting, the oldest go)
 SETPOINTS = {"SET_ATTITUDE_TARGET", "SET_POSITION_TARGET_LOCAL_NED", "SET_POSITION_TARGET_GLOBAL_INT",
              "MANUAL_CONTROL", "RC_CHANNELS_OVERRIDE", "SET_ACTUATOR_CONTROL_TARGET"}
 
@@ -123,7 +123,6 @@ class GcsRouter:
             while self._events and texts < STATUSTEXT_PER_SECOND:
                 self._send_all(self.codec.statustext(self._events.popleft()))
                 texts += 1
-            self.stats["statustext_dropped"] += len(self._events) if texts >= STATUSTEXT_PER_SECOND else 0
 
     def _send_all(self, data: bytes) -> None:
         for e in self.endpoints:

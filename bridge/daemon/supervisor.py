@@ -306,7 +306,7 @@ class WorkerHost:
 
     def _all(self) -> list:
         """The local workers' handles and the remote workers (alike in what is read here)."""
-        return self.handles + (list(self.remote.workers.values()) if self.remote is not None else [])
+        return self.handles + (self.remote.snapshot() if self.remote is not None else [])
 
     def states(self) -> dict[int, Phase]:
         out = {v.sysid: Phase.DISARMED for vs in self.groups.values() for v in vs}

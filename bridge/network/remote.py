@@ -169,7 +169,8 @@ class RemoteWorkers:
                 self.malformed += 1
         while (sample := self._alive.try_recv()) is not None:
             name = str(sample.key_expr).rsplit("/", 1)[-1]
-            w = self.workers.get(name)
+            with self._lock:
+                w = self.workers.get(name)
             if w is None:
                 continue
             if sample.kind == self._put:
@@ -182,7 +183,8 @@ class RemoteWorkers:
                 self._lost(w, t)
 
     def _take(self, name: str, msg: dict) -> None:
-        w = self.workers.get(name)
+        with self._lock:
+            w = self.workers.get(name)
         if w is None or w.dead:
             return
         kind = msg["kind"]
@@ -213,9 +215,14 @@ class RemoteWorkers:
             back = [g for g in groups if self.lost.pop(g, None) is not None]
         return back
 
+    def snapshot(self) -> list[RemoteWorker]:
+        """The workers known so far (a copy: the join answer adds to them on zenoh's thread)."""
+        with self._lock:
+            return list(self.workers.values())
+
     def states(self) -> dict:
         out = {}
-        for w in self.workers.values():
+        for w in self.snapshot():
             if w.dead:
                 out.update({v.sysid: Phase.FAILED for v in w.spec.specs})
             elif w.latest is not None:
@@ -228,7 +235,7 @@ class RemoteWorkers:
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             self.poll(self.clock.now())
-            if all(w.dead or w.final is not None for w in self.workers.values()):
+            if all(w.dead or w.final is not None for w in self.snapshot()):
                 break
             time.sleep(JOIN_POLL)
 
