@@ -507,12 +507,20 @@ def test_a_daemon_stopped_for_2_s_and_resumed_flies_on_and_lands(tmp_path):
     assert any(length > 1.5 for _, length in slips), slips      # the world stood still with the host
 
 
-def _child_named(pid: int, name: str) -> int:
-    """The pid of pid's child process whose /proc comm is name."""
+def _children(pid: int) -> dict[int, str]:
+    """{pid: /proc comm} of pid's child processes."""
+    out = {}
     for task in os.listdir(f"/proc/{pid}/task"):
         for child in open(f"/proc/{pid}/task/{task}/children").read().split():
-            if open(f"/proc/{child}/comm").read().strip() == name:
-                return int(child)
+            out[int(child)] = open(f"/proc/{child}/comm").read().strip()
+    return out
+
+
+def _child_named(pid: int, name: str) -> int:
+    """The pid of pid's child process whose /proc comm is name."""
+    for child, comm in _children(pid).items():
+        if comm == name:
+            return child
     pytest.fail(f"no child process named {name}")
 
 
@@ -566,16 +574,14 @@ def test_nodes_exit_when_their_supervisor_dies_even_with_their_status_undrained(
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     try:
         _wait_for_the_hover(sock)
-        children = [int(c) for task in os.listdir(f"/proc/{proc.pid}/task")
-                    for c in open(f"/proc/{proc.pid}/task/{task}/children").read().split()]
-        named = [c for c in children if open(f"/proc/{c}/comm").read().strip().startswith("microswarm-")]
-        assert any(open(f"/proc/{c}/comm").read().strip().startswith("microswarm-w") for c in named)
+        named = {c: comm for c, comm in _children(proc.pid).items() if comm.startswith("microswarm-")}
+        assert any(comm.startswith("microswarm-w") for comm in named.values())
         os.kill(proc.pid, signal.SIGSTOP)
         time.sleep(15.0)
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait()
         deadline = time.monotonic() + 10.0
-        alive = named
+        alive = list(named)
         while alive and time.monotonic() < deadline:
             alive = [c for c in alive if os.path.exists(f"/proc/{c}") and
                      open(f"/proc/{c}/stat").read().split()[2] != "Z"]

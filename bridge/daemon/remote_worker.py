@@ -12,6 +12,7 @@ ended) the worker stops its node and exits 1, its vehicles left to their onboard
 from __future__ import annotations
 
 import functools
+import os
 import signal
 import sys
 import time
@@ -60,7 +61,7 @@ def run_worker(args) -> int:
                   f"{cfg['network']['join_timeout']:g} s", file=sys.stderr)
             return 1
         link.measure_clock()
-        answer = link.join(names, {"host": this_host(), "pid": _pid(), "clock": link.clock_report()},
+        answer = link.join(names, {"host": this_host(), "pid": os.getpid(), "clock": link.clock_report()},
                            cfg["network"]["join_timeout"])
         if answer is None:
             print("microswarm worker: the supervisor did not answer the join", file=sys.stderr)
@@ -108,11 +109,6 @@ def _wait_clock(link: SupervisorLink, timeout: float) -> bool:
             return True
         time.sleep(0.2)
     return False
-
-
-def _pid() -> int:
-    import os
-    return os.getpid()
 
 
 def _forward(link: SupervisorLink, handles: list, wall_epoch: float) -> int:

@@ -58,10 +58,10 @@ class SupervisorLink:
                 self.malformed += 1
                 continue
             if best is None or t1 - t0 < best[0]:
-                best = (t1 - t0, 0.5 * (t0 + t1) - sup_t, 0.5 * (t0 + t1), time.time() - 0.5 * (t1 - t0), sup_t)
+                best = (t1 - t0, 0.5 * (t0 + t1) - sup_t, time.time() - 0.5 * (t1 - t0), sup_t)
         if best is None:
             return False
-        rtt, estimate, _, unix_mid, sup_t = best
+        rtt, estimate, unix_mid, sup_t = best
         with self._lock:
             self._estimate = estimate
             if self.local_t0 is None:
