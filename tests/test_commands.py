@@ -1131,7 +1131,7 @@ def test_a_flood_of_short_requests_is_bounded_and_the_others_are_served(sock_pat
         flooder = socket_mod.socket(socket_mod.AF_UNIX, socket_mod.SOCK_STREAM)
         flooder.connect(str(sock_path))
         flooder.setblocking(False)
-        line, sent, peak = b'{"cmd":"hold"}\n', 0, 0
+        line, sent, peak, dropped = b'{"cmd":"hold"}\n', 0, 0, False
         deadline = time.monotonic() + 5.0
         while sent < 200_000 and time.monotonic() < deadline:
             try:
@@ -1139,7 +1139,14 @@ def test_a_flood_of_short_requests_is_bounded_and_the_others_are_served(sock_pat
                 sent += 1000
             except BlockingIOError:
                 time.sleep(0.001)
+            except (BrokenPipeError, ConnectionResetError):
+                # served fast enough, the flooder's unread replies passed MAX_REPLY_BACKLOG
+                # and the server closed it, as designed: the flood is over either way
+                dropped = True
+                break
             peak = max([peak] + [len(c.inbuf) for c in list(p.server._clients.values())])
+        # a drop comes only once the unread replies (86 bytes each here) fill the backlog
+        assert not dropped or sent >= server_mod.MAX_REPLY_BACKLOG // 100, sent
         t0 = time.monotonic()
         reply = client.send_command(sock_path, {"cmd": "status"}, timeout=5.0)
         assert reply["ok"] and time.monotonic() - t0 < 5.0
