@@ -20,17 +20,33 @@ Formulation (per output dimension d = x, y, z or yaw; they share nothing but the
   them to the optimiser.  Entries of ``fixed`` override this.
 - Optional corridor: boxes (lo, hi) per segment on the position at ``n_k`` evenly spaced
   interior sample times of the segment (the only inequalities).
+
+Solvers.  Without a corridor the problem has only equalities, and its optimum is the
+solution of the KKT system [2P A^T; A 0] [x; nu] = [0; b], which is banded once the
+unknowns are ordered along the path: knot w's constraint rows, then segment w's
+coefficients, and so on (with ``periodic``, the segments are folded 0, S-1, 1, S-2, ...
+so that the row tying the end to the start is inside the band too).  That system is
+solved directly (:func:`_solve_kkt`): built vectorised, scaled symmetrically (Ruiz
+equilibration, so that long and short segments mix), one banded LU with partial pivoting
+(LAPACK gbtrf) for all the dimensions that share a fixed pattern (x, y, z, yaw usually
+do), one step of iterative refinement.  A KKT matrix that is singular or too badly
+conditioned for that (redundant constraints, a free polynomial the cost does not see)
+falls back to OSQP, as does any problem with a corridor.  Both paths solve the same
+problem from the same fixed pattern (:func:`_pattern`).
 """
 from __future__ import annotations
 
 import dataclasses
+import functools
+import math
 
 import numpy as np
 import osqp
 import scipy.sparse as sp
+from scipy.linalg import lapack
 
 from .errors import PlanInfeasible
-from .poly import cost_hessian, deriv_row, to_tau_highest_first
+from .poly import cost_hessian, deriv_row, falling, to_tau_highest_first
 
 OSQP_SETTINGS = dict(eps_abs=1e-9, eps_rel=1e-9, polishing=True, max_iter=200_000,
                      verbose=False, polish_refine_iter=10)
@@ -67,13 +83,10 @@ class Spline:
         return np.stack([to_tau_highest_first(a, T) for a, T in zip(self.a, np.diff(self.breaks))])
 
 
-def assemble(times, fixed: dict[int, np.ndarray], *, derivative: int = 4, degree: int = 7,
-             continuity: int | None = None, start: str = "rest", end: str = "rest",
-             boundary_order: int | None = None, periodic: bool = False,
-             corridor=None, n_k: int = 5) -> dict:
-    """The matrices of eq. 12 in the layout of the module docstring: a dict with P (nv, nv)
-    (cost x^T P x), A, l, u (equalities first, ``n_eq`` of them, then the corridor rows),
-    ``fixed_rows`` {(k, w, d): row} and the sizes S, D, n, nv.  Arguments: MinSnapQP."""
+def _pattern(times, fixed, derivative, degree, continuity, start, end, boundary_order, periodic):
+    """Checked inputs and the fixed values after the boundary rules of the module docstring:
+    (times (S+1,), S, D, n, cont, F) with F (D+1, S+1, n) [unit / s^k], NaN = free.  The
+    one source of the problem for both solvers."""
     times = np.asarray(times, float)
     if not 1 <= derivative <= 4:
         raise ValueError("derivative k_r must be 1..4")
@@ -86,13 +99,29 @@ def assemble(times, fixed: dict[int, np.ndarray], *, derivative: int = 4, degree
     n = pos.shape[1]
     cont = derivative if continuity is None else continuity
     bo = min(derivative, (D + 1) // 2 - 1) if boundary_order is None else boundary_order
-    fx = {k: np.full((S + 1, n), np.nan) for k in range(D + 1)}
+    F = np.full((D + 1, S + 1, n), np.nan)
     for k, v in fixed.items():
-        fx[k][:] = np.asarray(v, float).reshape(S + 1, n)
-    for k in range(1, bo + 1):
+        if not 0 <= k <= D:
+            raise ValueError(f"fixed derivative order {k} is outside 0..degree")
+        F[k] = np.asarray(v, float).reshape(S + 1, n)
+    if not periodic:
         for w, mode in ((0, start), (S, end)):
-            if mode == "rest" and not periodic:
-                fx[k][w] = np.where(np.isnan(fx[k][w]), 0.0, fx[k][w])
+            if mode == "rest":
+                blk = F[1:bo + 1, w]
+                blk[np.isnan(blk)] = 0.0
+    return times, S, D, n, cont, F
+
+
+def assemble(times, fixed: dict[int, np.ndarray], *, derivative: int = 4, degree: int = 7,
+             continuity: int | None = None, start: str = "rest", end: str = "rest",
+             boundary_order: int | None = None, periodic: bool = False,
+             corridor=None, n_k: int = 5) -> dict:
+    """The matrices of eq. 12 in the layout of the module docstring: a dict with P (nv, nv)
+    (cost x^T P x), A, l, u (equalities first, ``n_eq`` of them, then the corridor rows),
+    ``fixed_rows`` {(k, w, d): row} and the sizes S, D, n, nv.  Arguments: MinSnapQP."""
+    times, S, D, n, cont, F = _pattern(times, fixed, derivative, degree, continuity, start, end,
+                                       boundary_order, periodic)
+    fx = {k: F[k] for k in range(D + 1)}
     T = np.diff(times)
     nv = n * S * (D + 1)
     idx = lambda d, s: (d * S + s) * (D + 1) + np.arange(D + 1)  # noqa: E731
@@ -141,30 +170,247 @@ def assemble(times, fixed: dict[int, np.ndarray], *, derivative: int = 4, degree
                 fixed_rows=fixed_rows)
 
 
+# A pivot of the banded LU below this fraction of the (equilibrated) KKT matrix's 1-norm
+# means the matrix is singular to working precision (redundant constraints, a polynomial
+# the cost does not see): OSQP solves instead.  Well-posed problems stay far above it
+# (their smallest pivots are about 1e-4 of the norm, tests/test_planner_minsnap.py).
+_PIVOT_MIN = 1e-12
+# After the one refinement step the correction must be this small relative to the
+# solution, or the direct solve is not trusted either.
+_REFINE_MAX = 1e-6
+_RUIZ_ITERATIONS = 4
+
+
+class _Singular(Exception):
+    """The KKT matrix is singular or too badly conditioned for the direct solve."""
+
+
+@functools.lru_cache(maxsize=32)
+def _tables(D: int, k_r: int):
+    """Rows of d^k/du^k at u = 1 and u = 0 (k, j) and the cost block's nonzeros at T = 1."""
+    j = np.arange(D + 1)
+    at1 = np.array([falling(j, k) for k in range(D + 1)])
+    at0 = np.diag([float(math.factorial(k)) for k in range(D + 1)])
+    H = cost_hessian(D, k_r, 1.0)
+    hi, hj = np.nonzero(H)
+    return at1, at0, hi, hj, 2.0 * H[hi, hj], H
+
+
+class _BandedKKT:
+    """The KKT matrix [2P A^T; A 0] of one dimension's equality-constrained QP (the fixed
+    pattern M (D+1, S+1) of known values), ordered along the path into a band, equilibrated
+    and LU-factorised once; :meth:`solve` takes the fixed values of several dimensions.
+
+    Unknowns: nv = S (D+1) coefficients in the layout of the module docstring (one
+    dimension), then the m constraint rows (multipliers): the fixed values (k, w) of M,
+    continuity of orders 0..cont at each interior knot, and with ``periodic`` end = start
+    for the orders not fixed at both ends (the rows of :func:`assemble`, in another order).
+    """
+
+    def __init__(self, T, D: int, k_r: int, cont: int, M, periodic: bool):
+        S = len(T)
+        at1, at0, hi, hj, hv, _ = _tables(D, k_r)
+        nc = D + 1
+        nv = S * nc
+        # Constraint rows as entries (row, segment, at the end u = 1?, order, sign).
+        kf, wf = np.nonzero(M)
+        nf = len(kf)
+        wc = np.repeat(np.arange(1, S), cont + 1)
+        kc = np.tile(np.arange(cont + 1), S - 1)
+        kp = np.array([k for k in range(cont + 1) if not (M[k, 0] and M[k, S])] if periodic else [], int)
+        r_c = nf + np.arange(len(wc))
+        r_p = nf + len(wc) + np.arange(len(kp))
+        m = nf + len(wc) + len(kp)
+        e_row = np.concatenate([np.arange(nf), r_c, r_c, r_p, r_p])
+        e_seg = np.concatenate([np.minimum(wf, S - 1), wc - 1, wc, np.full(len(kp), S - 1), np.zeros(len(kp), int)])
+        e_end = np.concatenate([wf == S, np.ones(len(wc), bool), np.zeros(len(wc), bool),
+                                np.ones(len(kp), bool), np.zeros(len(kp), bool)])
+        e_k = np.concatenate([kf, kc, kc, kp, kp])
+        e_sign = np.concatenate([np.ones(nf + len(wc)), -np.ones(len(wc)), np.ones(len(kp)), -np.ones(len(kp))])
+        # deriv_row(D, k, u, T) for u in {0, 1}: table row k over T^k; keep the nonzeros
+        # (j >= k at the end, j == k at the start).
+        j = np.arange(nc)
+        base = np.where(e_end[:, None], at1[e_k], at0[e_k])
+        scale = e_sign * np.asarray(T, float)[e_seg] ** -e_k.astype(float)
+        keep = np.where(e_end[:, None], j >= e_k[:, None], j == e_k[:, None])
+        a_val = (base * scale[:, None])[keep]
+        a_row = np.broadcast_to(nv + e_row[:, None], keep.shape)[keep]
+        a_col = (e_seg[:, None] * nc + j)[keep]
+        # Cost blocks 2 T^(1-2 k_r) H(1), segment by segment.
+        seg_off = (np.arange(S) * nc)[:, None]
+        p_row = (seg_off + hi).ravel()
+        p_col = (seg_off + hj).ravel()
+        p_val = (np.asarray(T, float)[:, None] ** (1.0 - 2 * k_r) * hv).ravel()
+        I = np.concatenate([p_row, a_row, a_col])
+        J = np.concatenate([p_col, a_col, a_row])
+        V = np.concatenate([p_val, a_val, a_val])
+        # Order along the path: segment s at slot fold[s]; a row just before the later of
+        # the segments it touches.
+        if periodic:
+            half = (S + 1) // 2
+            s = np.arange(S)
+            fold = np.where(s < half, 2 * s, 2 * (S - 1 - s) + 1)
+        else:
+            fold = np.arange(S)
+        row_key = np.zeros(m, int)
+        np.maximum.at(row_key, e_row, 2 * fold[e_seg])
+        key = np.concatenate([np.repeat(2 * fold + 1, nc), row_key])
+        N = nv + m
+        order = np.argsort(key, kind="stable")
+        pos = np.empty(N, int)
+        pos[order] = np.arange(N)
+        pi, pj = pos[I], pos[J]
+        # Ruiz equilibration, symmetric: V <- d_i V d_j until every column's (= row's, by
+        # symmetry) largest entry is about 1.  Entries sorted by column once, for reduceat.
+        by_col = np.argsort(pj, kind="stable")
+        pi, pj, Vs = pi[by_col], pj[by_col], V[by_col]
+        starts = np.flatnonzero(np.r_[True, pj[1:] != pj[:-1]])
+        if len(starts) != N:
+            raise _Singular("an unknown appears in no equation")
+        d = np.ones(N)
+        for _ in range(_RUIZ_ITERATIONS):
+            s_ = 1.0 / np.sqrt(np.maximum.reduceat(np.abs(Vs), starts))
+            Vs = Vs * (s_[pi] * s_[pj])
+            d *= s_
+        # LAPACK band storage (kl = ku = bw, 2 kl + ku + 1 rows, Fortran order):
+        # ab[2 bw + i - j, j] = K[i, j]; built as its C-order transpose.
+        bw = int(np.abs(pi - pj).max())
+        L = 3 * bw + 1
+        ab = np.bincount(pj * L + (2 * bw + pi - pj), Vs, minlength=N * L).reshape(N, L).T
+        anorm = float(np.abs(ab).sum(axis=0).max())
+        lu, piv, info = lapack.dgbtrf(ab, bw, bw, overwrite_ab=1)
+        if info != 0:
+            raise _Singular(f"zero pivot at {info}")
+        u_diag = np.abs(lu[2 * bw])
+        if not u_diag.min() >= _PIVOT_MIN * anorm:
+            raise _Singular(f"pivot {u_diag.min():.1e} against |K| {anorm:.1e}")
+        self._lu, self._piv, self._bw, self._N, self._nv = lu, piv, bw, N, nv
+        self._pi, self._pj, self._Vs = pi, pj, Vs
+        self._d, self._pos = d, pos
+        self._fixed = (kf, wf)
+        self._S, self._nc = S, nc
+
+    def _lu_solve(self, rhs):
+        y, info = lapack.dgbtrs(self._lu, self._bw, self._bw, rhs, self._piv)
+        if info != 0:
+            raise _Singular(f"gbtrs info {info}")
+        return y
+
+    def solve(self, F) -> np.ndarray:
+        """Coefficients (S, D+1, m) for the fixed values F (D+1, S+1, m) of m dimensions
+        with this pattern; one refinement step on the equilibrated system."""
+        kf, wf = self._fixed
+        N, nv, d, pos = self._N, self._nv, self._d, self._pos
+        rows = pos[nv + np.arange(len(kf))]
+        rhs = np.zeros((N, F.shape[2]))
+        rhs[rows] = F[kf, wf] * d[rows, None]
+        y = self._lu_solve(rhs)
+        r = rhs.copy()
+        for c in range(rhs.shape[1]):
+            r[:, c] -= np.bincount(self._pi, self._Vs * y[self._pj, c], minlength=N)
+        dy = self._lu_solve(r)
+        y += dy
+        size = np.abs(y).max()
+        if not np.abs(dy).max() <= _REFINE_MAX * size:      # also catches NaN and inf
+            raise _Singular(f"refinement changed the solution by {np.abs(dy).max() / size:.1e}")
+        vars_ = pos[:nv]
+        x = y[vars_] * d[vars_, None]
+        return x.reshape(self._S, self._nc, -1)
+
+
+def _solve_kkt(times, D: int, k_r: int, cont: int, F, periodic: bool) -> tuple[np.ndarray, float]:
+    """The equality-constrained QP of eq. 12 by banded direct solves of its KKT system, one
+    factorisation per distinct fixed pattern among the n dimensions (usually one for all):
+    (a (S, D+1, n), cost).  Raises _Singular where that is not reliable."""
+    T = np.diff(times)
+    S, n = len(T), F.shape[2]
+    known = ~np.isnan(F)
+    groups: list[list[int]] = []
+    for dim in range(n):
+        for g in groups:
+            if np.array_equal(known[:, :, g[0]], known[:, :, dim]):
+                g.append(dim)
+                break
+        else:
+            groups.append([dim])
+    a = np.empty((S, D + 1, n))
+    for g in groups:
+        kkt = _BandedKKT(T, D, k_r, cont, known[:, :, g[0]], periodic)
+        a[:, :, g] = kkt.solve(F[:, :, g])
+    H = _tables(D, k_r)[5]
+    cost = float(np.sum(np.einsum("sjd,jk->skd", a, H) * a * (T ** (1.0 - 2 * k_r))[:, None, None]))
+    return a, cost
+
+
+_QP_KEYS = ("nv", "n_eq", "A", "l", "u", "P", "fixed_rows")
+
+
 class MinSnapQP:
     """Builds the QP of eq. 12 once (see the module docstring for the layout); ``solve()``.
 
     times (S+1,) waypoint times [s]; fixed {k: (S+1, n) array, NaN = free} with k = 0 the
     waypoint positions [m] (or [rad] for yaw); corridor: None or a list of S (lo, hi) boxes
     (n,) each, for the positions at n_k interior samples per segment.
+
+    solver: "auto" (the default) solves a problem without a corridor directly (the banded
+    KKT system of the module docstring, falling back to OSQP if that matrix is singular)
+    and one with a corridor by OSQP; "osqp" always uses OSQP; "kkt" insists on the direct
+    solve (ValueError with a corridor, PlanInfeasible if the KKT matrix is singular).
+    After ``solve()``, ``method`` says which ran ("kkt" or "osqp").  The matrices of
+    :func:`assemble` (``A``, ``l``, ``u``, ``P``, ``nv``, ``n_eq``, ``fixed_rows``) are
+    attributes, built on first use.
     """
 
     def __init__(self, times, fixed: dict[int, np.ndarray], *, derivative: int = 4, degree: int = 7,
                  continuity: int | None = None, start: str = "rest", end: str = "rest",
                  boundary_order: int | None = None, periodic: bool = False,
-                 corridor=None, n_k: int = 5):
-        qp = assemble(times, fixed, derivative=derivative, degree=degree, continuity=continuity,
-                      start=start, end=end, boundary_order=boundary_order, periodic=periodic,
-                      corridor=corridor, n_k=n_k)
-        for key, val in qp.items():
-            setattr(self, key, val)
+                 corridor=None, n_k: int = 5, solver: str = "auto"):
+        if solver not in ("auto", "osqp", "kkt"):
+            raise ValueError('solver must be "auto", "osqp" or "kkt"')
+        if solver == "kkt" and corridor is not None:
+            raise ValueError("a corridor has inequalities: the direct KKT solve cannot take it")
+        self._options = dict(derivative=derivative, degree=degree, continuity=continuity, start=start,
+                             end=end, boundary_order=boundary_order, periodic=periodic,
+                             corridor=corridor, n_k=n_k)
+        self.times, self.S, self.D, self.n, self._cont, self._F = _pattern(
+            times, fixed, derivative, degree, continuity, start, end, boundary_order, periodic)
+        self.k_r = derivative
+        self._fixed = fixed
+        self.solver = "osqp" if corridor is not None else solver
+        self.method: str | None = None
+        self._solver = None
+        if self.solver == "osqp":
+            self._setup_osqp()
+
+    def __getattr__(self, name):
+        if name in _QP_KEYS and "_options" in self.__dict__:
+            qp = assemble(self.times, self._fixed, **self._options)
+            for key in _QP_KEYS:
+                self.__dict__[key] = qp[key]
+            return qp[name]
+        raise AttributeError(f"{type(self).__name__!s} has no attribute {name!r}")
+
+    def _setup_osqp(self):
         self._solver = osqp.OSQP()
         self._solver.setup(sp.triu(2 * self.P, format="csc"), np.zeros(self.nv), self.A, self.l, self.u,
                            **OSQP_SETTINGS)
 
     def solve(self) -> Spline:
-        """Solve (blocks, typically milliseconds); raises PlanInfeasible with OSQP's status."""
+        """Solve (blocks: well under a millisecond for 20 waypoints directly, milliseconds
+        with OSQP); raises PlanInfeasible with the solver's status."""
+        if self.solver != "osqp":
+            try:
+                a, cost = _solve_kkt(self.times, self.D, self.k_r, self._cont, self._F,
+                                     self._options["periodic"])
+                self.method = "kkt"
+                return Spline(self.times.copy(), a, cost)
+            except _Singular as e:
+                if self.solver == "kkt":
+                    raise PlanInfeasible("minimum-snap KKT system singular", f"kkt: {e}") from None
+            if self._solver is None:
+                self._setup_osqp()
         res = self._solver.solve(raise_error=False)
+        self.method = "osqp"
         if res.info.status not in ("solved",):
             raise PlanInfeasible("minimum-snap QP not solved", res.info.status)
         x = res.x
