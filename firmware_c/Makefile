@@ -1,5 +1,8 @@
 # microswarm firmware: host fleet library, C unit tests, Cortex-M3 images, benches.
 #   make host    build/host/libmsfw.so (the loopback fleet, app/sim_api.h + app/core_api.h)
+#   make airframe AIRFRAME=FILE.toml [AF_NAME=NAME]
+#                build/airframe/NAME/libmsfw.so: the same library built from another airframe
+#                file (NAME defaults to the file's stem); the builds above stay micro75's
 #   make test    layer check, README check, C unit tests under ASan/UBSan
 #   make cm3     Cortex-M3 product image (64 KiB flash / 20 KiB RAM) and the qemu bench image
 #   make bench   build/host/bench_host (for callgrind, tools/bench/firmware_cost.py)
@@ -34,7 +37,7 @@ HOST_SRC := app/host_fleet.c app/host_core_api.c
 GEN := $(G)/airframe_gen.h $(G)/onboard_gen.h $(B)/mavlink/common/mavlink.h
 HDRS := $(wildcard core/*.h adapter/*.h app/*.h) $(GEN)
 
-.PHONY: all host test cm3 bench gen layers readme readme-check fuzz fuzz-smoke fuzz-coverage clean
+.PHONY: all host airframe test cm3 bench gen layers readme readme-check fuzz fuzz-smoke fuzz-coverage clean
 all: host test cm3 bench
 
 gen: $(GEN)
@@ -70,6 +73,32 @@ host: $(B)/host/libmsfw.so
 $(B)/host/libmsfw.so: $(VEHICLE_SRC) $(HOST_SRC) $(HDRS)
 	@mkdir -p $(B)/host
 	$(CC) $(WARN) -O2 -fPIC -shared $(APP_INC) -o $@ $(VEHICLE_SRC) $(HOST_SRC) -lm
+
+# ---- the host library of another airframe (tools/experiments/scaling.py) ----
+# Its own airframe_gen.h in build/airframe/NAME/gen, found before build/gen's, with a copy of
+# onboard_gen.h beside it (that header includes "airframe_gen.h", looked up first in its own
+# folder); the MAVLink headers are shared. -Bsymbolic: the library calls its own functions
+# even when another airframe's library is loaded in the same process.
+AF_NAME ?= $(basename $(notdir $(AIRFRAME)))
+AF_B := $(B)/airframe/$(AF_NAME)
+
+ifeq ($(strip $(AIRFRAME)),)
+airframe:
+	@echo "make airframe needs AIRFRAME=path/to/airframe.toml" >&2; exit 2
+else
+airframe: $(AF_B)/libmsfw.so
+endif
+
+$(AF_B)/gen/airframe_gen.h: ../microswarm/airframe.py $(AIRFRAME)
+	@mkdir -p $(@D)
+	$(PYTHON) -m microswarm.airframe $@ $(AIRFRAME)
+
+$(AF_B)/gen/onboard_gen.h: $(G)/onboard_gen.h
+	@mkdir -p $(@D)
+	cp $< $@
+
+$(AF_B)/libmsfw.so: $(VEHICLE_SRC) $(HOST_SRC) $(filter-out $(G)/airframe_gen.h,$(HDRS)) $(AF_B)/gen/airframe_gen.h $(AF_B)/gen/onboard_gen.h
+	$(CC) $(WARN) -O2 -fPIC -shared -Wl,-Bsymbolic -I$(AF_B)/gen $(APP_INC) -o $@ $(VEHICLE_SRC) $(HOST_SRC) -lm
 
 # ---- benches (sources in bench/, not tests/) ----
 BENCH_SRC := bench/bench_tick.c

@@ -8,19 +8,30 @@ boundary where they become float32. Frames: body FLU, world ENU; SI units.
 
 ``core()`` exposes single steps of the estimator, attitude controller and mixer
 (``app/core_api.h``) for reference tests.
+
+The firmware is compiled with one airframe's constants (its mixer inverts that airframe's
+eq. 2).  The default build, ``build/host/libmsfw.so``, is micro75's; another airframe flies
+its own build, ``build/airframe/<name>/libmsfw.so`` (:func:`build`, or ``make -C firmware_c
+airframe AIRFRAME=FILE``), chosen by passing the airframe to :class:`FirmwareFleet`,
+:func:`core` or :func:`built_airframe`.
 """
 from __future__ import annotations
 
+import re
+import subprocess
 from pathlib import Path
 
 import numpy as np
 from cffi import FFI
 
+from microswarm.airframe import DEFAULT_AIRFRAME
 from microswarm.cbinding import LazyLibrary, declarations
 from microswarm.onboard import ONBOARD
 
 _FW_DIR = Path(__file__).resolve().parents[2] / "firmware_c"
 LIBRARY = _FW_DIR / "build" / "host" / "libmsfw.so"
+AIRFRAME_BUILDS = _FW_DIR / "build" / "airframe"    # one folder per airframe (Makefile "airframe")
+DEFAULT_NAME = DEFAULT_AIRFRAME.stem                 # the airframe of the default build
 _SIM_API = _FW_DIR / "app" / "sim_api.h"
 _CORE_API = _FW_DIR / "app" / "core_api.h"
 
@@ -36,6 +47,42 @@ _ffi.cdef(declarations(_SIM_API))
 _ffi.cdef(declarations(_CORE_API))
 _library = LazyLibrary(_ffi, LIBRARY, FirmwareNotBuilt, "run `make setup` (builds the firmware)")
 _load = _library.get
+_airframe_libraries: dict[str, LazyLibrary] = {}
+
+
+def library_path(airframe=None) -> Path:
+    """The host library built from ``airframe`` (None or the default airframe: LIBRARY)."""
+    name = DEFAULT_NAME if airframe is None else airframe.name
+    if name == DEFAULT_NAME:
+        return LIBRARY
+    if not re.fullmatch(r"[A-Za-z0-9_.-]+", name) or name.startswith("."):
+        raise ValueError(f"airframe name {name!r} cannot name a build folder")
+    return AIRFRAME_BUILDS / name / "libmsfw.so"
+
+
+def _library_for(airframe) -> LazyLibrary:
+    path = library_path(airframe)
+    if path == LIBRARY:
+        return _library
+    lib = _airframe_libraries.get(airframe.name)
+    if lib is None:
+        lib = _airframe_libraries[airframe.name] = LazyLibrary(
+            _ffi, path, FirmwareNotBuilt, f"run `make -C firmware_c airframe AIRFRAME={airframe.source}`")
+    return lib
+
+
+def build(airframe) -> Path:
+    """Build (make: only what is out of date) the host library of ``airframe``; returns its path.
+    Raises FirmwareNotBuilt with make's output when the build fails."""
+    path = library_path(airframe)
+    if path == LIBRARY:
+        args = ["host"]
+    else:
+        args = ["airframe", f"AIRFRAME={Path(airframe.source).resolve()}", f"AF_NAME={airframe.name}"]
+    done = subprocess.run(["make", "-s", "-C", str(_FW_DIR), *args], capture_output=True, text=True)
+    if done.returncode != 0:
+        raise FirmwareNotBuilt(f"building {path} failed:\n{done.stdout}{done.stderr}")
+    return path
 
 
 def _f32(a, shape):
@@ -46,10 +93,11 @@ class FirmwareFleet:
     """n firmware instances in one C memory block, stepped together at 600 Hz.
 
     Vehicle i (0-based) is MAVLink system ``sysids[i]``, component 1. Calls do not block.
+    ``airframe``: the firmware built from that airframe (default: the default build).
     """
 
-    def __init__(self, sysids):
-        self._lib = _load()
+    def __init__(self, sysids, airframe=None):
+        self._lib = _library_for(airframe).get()
         ids = [int(s) for s in sysids]
         if not ids or any(not 1 <= s <= 255 for s in ids):
             raise ValueError(f"system ids must be 1..255, got {ids}")
@@ -144,8 +192,8 @@ class FirmwareFleet:
 class _Core:
     """Single core steps on float32 arrays (reference tests)."""
 
-    def __init__(self):
-        self._lib = _load()
+    def __init__(self, airframe=None):
+        self._lib = _library_for(airframe).get()
         self._table = None          # param_table(), read on first use
         self._index: dict[str, int] = {}
 
@@ -214,14 +262,16 @@ class _Core:
         return out, bool(clipped)
 
 
-def core() -> _Core:
-    """The core step functions of the built library (raises FirmwareNotBuilt if missing)."""
-    return _Core()
+def core(airframe=None) -> _Core:
+    """The core step functions of the built library (of ``airframe``'s build if given; raises
+    FirmwareNotBuilt if missing)."""
+    return _Core(airframe)
 
 
-def built_airframe() -> dict[str, float]:
-    """The airframe numbers the host firmware was built with (its read-only AF_* parameters)."""
-    return {p["name"]: p["default"] for p in core().param_table() if p["name"].startswith("AF_")}
+def built_airframe(airframe=None) -> dict[str, float]:
+    """The airframe numbers the host firmware (``airframe``'s build if given) was built with
+    (its read-only AF_* parameters)."""
+    return {p["name"]: p["default"] for p in core(airframe).param_table() if p["name"].startswith("AF_")}
 
 
 def check_airframe(af) -> None:
