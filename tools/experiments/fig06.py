@@ -19,7 +19,7 @@ import sys
 import numpy as np
 
 import common
-import flights
+import virtual_flights as flights
 
 NAME = "fig06"
 TITLE = "Fig. 6: hover error (a) and position step responses (b), one vehicle"

@@ -28,8 +28,8 @@ class FlightFailed(RuntimeError):
 
 
 def toml_text(doc: dict) -> str:
-    """A configuration as TOML: top-level tables of scalars and lists, and arrays of tables
-    (``vehicles``) — the subset a flight configuration uses."""
+    """A configuration or scenario as TOML: top-level scalars, tables of scalars and lists,
+    and arrays of tables (``vehicles``, ``groups``): the subset those files use."""
     def value(v) -> str:
         if isinstance(v, bool):
             return "true" if v else "false"
@@ -41,8 +41,10 @@ def toml_text(doc: dict) -> str:
             return "{ " + ", ".join(f"{k} = {value(x)}" for k, x in v.items()) + " }"
         return "[" + ", ".join(value(x) for x in v) + "]"
 
-    lines = []
+    lines = [f"{k} = {value(v)}" for k, v in doc.items() if not isinstance(v, (dict, list))] + [""]
     for name, table in doc.items():
+        if not isinstance(table, (dict, list)):
+            continue
         rows = table if isinstance(table, list) else [table]
         for row in rows:
             lines.append(f"[[{name}]]" if isinstance(table, list) else f"[{name}]")
