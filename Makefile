@@ -10,7 +10,7 @@ DEB_TOOLS  := arm-none-eabi-gcc:gcc-arm-none-eabi arm-none-eabi-size:binutils-ar
               qemu-system-arm:qemu-system-arm valgrind:valgrind clang:clang ip:iproute2
 DEB_FILES  := /usr/lib/arm-none-eabi/newlib/libc.a:libnewlib-arm-none-eabi
 
-.PHONY: setup demo test test-c test-py imports deb-packages firmware codec clean
+.PHONY: setup demo test test-c test-py imports deb-packages firmware codec clean experiments
 
 setup: deb-packages $(STAMP) firmware codec
 
@@ -63,6 +63,11 @@ imports: setup
 	$(PY) tools/check_imports.py
 
 test: imports test-c test-py
+
+# every experiment of the paper in loopback (tools/experiments/run_all.py): figures, tables and
+# build/experiments/index.md; EXPERIMENTS_FLAGS=--quick for a short smoke run
+experiments: setup
+	$(PY) tools/experiments/run_all.py --out build/experiments $(EXPERIMENTS_FLAGS)
 
 clean:
 	$(MAKE) -C firmware_c clean
