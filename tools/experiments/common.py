@@ -68,8 +68,10 @@ class Result:
 
 
 def _fmt(x: float) -> str:
-    if isinstance(x, (bool, str)):
-        return str(x)
+    if isinstance(x, bool):
+        return "yes" if x else "no"
+    if isinstance(x, str):
+        return x
     if not math.isfinite(x):
         return str(x)
     return f"{x:.3g}" if abs(x) < 1000 else f"{x:.0f}"

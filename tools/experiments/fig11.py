@@ -3,7 +3,7 @@ trajectory as a formation; the formation error e_f (the group's mean error) agai
 local errors e_lq (each vehicle's error less e_f).
 
 A group of four, a 0.4 m square, planned by ``microswarm plan`` as one rigid body (eq. 10)
-from one side of the room to the other and back through a waypoint, flown with downwash on.
+from one side of the room to the other and back through a waypoint, flown in the plant's real air (virtual_flights.REAL_AIR).
 The paper: local x and y errors always under 3 cm while the formation x error reaches
 11 cm, "because all vehicles are nominally the same and run the same controller with the
 same gains".  Ours is judged on the local bound (max |e_l,x|, |e_l,y| < 3 cm) and on the
@@ -38,7 +38,7 @@ def scenario(duration: float) -> dict:
 def run(out_dir, quick=False, seed=1) -> common.Result:
     work = out_dir / "work" / NAME
     plan_file = flights.plan(work, "formation", scenario(DURATION))
-    cfg = {"layout": {"group_size": 4}, "sim": {}}
+    cfg = {"layout": {"group_size": 4}}
     _, an, series = flights.fly(work, "formation", 4, cfg, plan_file=plan_file, seed=seed)
     g = next(iter(series["groups"].values()))
     t, e_f, e_l = g["t"], g["e_f"], g["e_l"]
@@ -72,7 +72,7 @@ def run(out_dir, quick=False, seed=1) -> common.Result:
                        np.sqrt((e_f ** 2).sum(1).mean()) / np.sqrt((e_l ** 2).sum(2).mean()), "",
                        "> 1", bool(np.sqrt((e_f ** 2).sum(1).mean()) > np.sqrt((e_l ** 2).sum(2).mean())))]
     notes = [f"a 2 x 2 group, 0.4 m square, planned as one rigid body (eq. 10) over {DURATION:.0f} s, 3.6 m in x and 2 m in y, "
-             "flown with downwash on", f"{len(t)} mocap frames of the trajectory phase"]
+             "flown in the plant's real air (virtual_flights.REAL_AIR)", f"{len(t)} mocap frames of the trajectory phase"]
     return common.Result(NAME, TITLE, rows, figure, notes,
                          {"formation_max_m": ef_max.tolist(), "local_max_m": el_max.tolist()})
 

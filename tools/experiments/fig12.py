@@ -54,7 +54,7 @@ def run(out_dir, quick=False, seed=1) -> common.Result:
     single_xy = float(single[:2].mean())
 
     plan_file = flights.plan(work, "figure_eight", FIGURE_EIGHT)
-    _, an8, series8 = flights.fly(work, "figure-eight", 16, {"sim": {"downwash": True}}, plan_file=plan_file, seed=seed)
+    _, an8, series8 = flights.fly(work, "figure-eight", 16, {}, plan_file=plan_file, seed=seed)
     rms = np.array([v["tracking_rms_m"] for v in an8["vehicles"].values()], float)
     sep = an8["min_horizontal_separation_m"]
 
@@ -93,7 +93,7 @@ def run(out_dir, quick=False, seed=1) -> common.Result:
                         f">= {SAFETY - 0.05:.2f} m", bool(sep is not None and sep >= SAFETY - 0.05))]
     notes = [f"(a) {duration:.0f} s of hover scenario per spacing at {HEIGHT} m; downwash on "
              "(docs/physics.md); spacings " + ", ".join(f"{s * 100:.0f}" for s in spacings) + " cm",
-             "(b) planner/scenarios/figure_eight.toml planned by `microswarm plan`, flown with downwash on"]
+             "(b) planner/scenarios/figure_eight.toml planned by `microswarm plan`, flown in the plant's real air (virtual_flights.REAL_AIR)"]
     data = {"single_std_m": single.tolist(), "grid_mean_std_m": {str(s): m.tolist() for s, m in mean.items()},
             "figure_eight_rms_m": rms.tolist(), "figure_eight_min_separation_m": sep}
     return common.Result(NAME, TITLE, rows, figure, notes, data)

@@ -7,7 +7,7 @@ paths, in three formations, 10 runs each.
 - opposite lines: vehicles 5 and 7 along parallel lines 0.4 m either side of vehicle 6,
   which flies the other way between them.
 
-Each run is a ``fly --plan`` of the configuration with downwash on (docs/physics.md) and
+Each run is a ``fly --plan`` of the configuration in the plant's real air (downwash on, docs/physics.md) and
 a new seed (new air, new sensor noise); per run and vehicle, the standard deviation of
 the position error per axis over the trajectory phase (report.py's errors).  The paper:
 x deviations are the largest (lag), y and z stay under 5 cm, and in all 10 runs the
@@ -57,7 +57,7 @@ def run(out_dir, quick=False, seed=1) -> common.Result:
     for name, (scenario, numbers) in formations().items():
         slug = name.replace(" ", "-")
         plan_file = flights.plan(work, slug, scenario)
-        cfg = {"layout": {"group_size": len(numbers)}, "sim": {}}
+        cfg = {"layout": {"group_size": len(numbers)}}
         for r in range(runs):
             _, _, series = flights.fly(work, f"{slug}-{r}", len(numbers), cfg, plan_file=plan_file, seed=seed + r)
             for sysid, number in zip(sorted(series["tracks"]), numbers):
@@ -84,7 +84,7 @@ def run(out_dir, quick=False, seed=1) -> common.Result:
                         sum(ordered), f"of {runs}", "reported (see note)", None),
              common.Row("largest σ_y, σ_z of any vehicle and run", "< 5 cm", yz_max * 100, "cm", "< 5 cm",
                         bool(yz_max < 0.05))]
-    notes = [f"{runs} runs per formation, seeds {seed}..{seed + runs - 1}; trajectory phase only; downwash on",
+    notes = [f"{runs} runs per formation, seeds {seed}..{seed + runs - 1}; trajectory phase only; the plant's real air (downwash on)",
              "the paper's ordering comes from drafting behind a leader; the plant's wake model "
              "(docs/physics.md) acts below and beside a vehicle at its present position and is not "
              "convected behind a moving one, so it cannot produce drafting: followers and leader fly "

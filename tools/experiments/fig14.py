@@ -32,7 +32,7 @@ def run(out_dir, quick=False, seed=1) -> common.Result:
     fig.suptitle("Fig. 14: 16 vehicles in four groups through a 2.0 m x 1.4 m window (mocap paths)")
     fig.tight_layout()
     figure = flights.save_figure(fig, out_dir, NAME)
-    notes = ["planner/scenarios/window.toml planned by `microswarm plan`, flown with `fly --plan` and downwash on"]
+    notes = ["planner/scenarios/window.toml planned by `microswarm plan`, flown with `fly --plan` in the plant's real air (virtual_flights.REAL_AIR)"]
     return common.Result(NAME, TITLE, rows, figure, notes, {"report": an["groups"]})
 
 

@@ -7,6 +7,10 @@ MAVLink bytes on the loopback radio.  What is measured is read back from the fli
 through its documented format (``bridge/logs/reader.py``) and the report's definitions
 (``bridge/logs/report.py``: errors are mocap samples minus the reference at the sample's
 time; phases from the references).  Plans are made by ``microswarm plan``.
+
+Every flight is flown in the plant's real air (:data:`REAL_AIR`: downwash, inflow, ground
+and ceiling effect, battery sag, beside the default room air; docs/physics.md) unless the
+experiment's configuration switches a term off.
 """
 from __future__ import annotations
 
@@ -21,6 +25,9 @@ import numpy as np
 from microswarm import cli
 from microswarm.bridge.logs import report
 from microswarm.bridge.logs.reader import read_log
+
+
+REAL_AIR = {"downwash": True, "inflow": True, "ground_effect": True, "ceiling_effect": True, "battery": True}
 
 
 class FlightFailed(RuntimeError):
@@ -79,11 +86,12 @@ def fly(work: Path, name: str, n: int, config: dict, *, scenario: str = "hover",
     """One loopback flight of n vehicles; returns (the log read back, the report's analysis).
 
     ``config``: tables of the flight configuration (README "Configuration"), e.g.
-    ``{"layout": {"spacing": 0.35}, "sim": {"downwash": True}}``; ``sim.seed`` is set
-    from ``seed``.  The log goes to ``work/name`` (replaced)."""
+    ``{"layout": {"spacing": 0.35}, "sim": {"downwash": False}}``, its ``sim`` table over
+    :data:`REAL_AIR`; ``sim.seed`` is set from ``seed``.  The log goes to ``work/name``
+    (replaced)."""
     work.mkdir(parents=True, exist_ok=True)
     cfg = {k: dict(v) if isinstance(v, dict) else v for k, v in config.items()}
-    cfg.setdefault("sim", {})["seed"] = int(seed)
+    cfg["sim"] = {**REAL_AIR, **cfg.get("sim", {}), "seed": int(seed)}
     cfg_path = work / f"{name}.toml"
     cfg_path.write_text(toml_text(cfg))
     log_dir = work / name
