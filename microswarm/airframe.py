@@ -39,6 +39,37 @@ _SCHEMA: dict[str, tuple[str, type, int | None]] = {
     "accel_range": ("m/s^2", float, None),
     "attitude_kr": ("N m/rad", float, 3),
     "attitude_kw": ("N m s/rad", float, 3),
+    # Plant physics beyond eq. 1-4 (bridge/loopback/plant.py, docs/physics.md).  Used only by
+    # the loopback plant; every airframe file must still give them (no defaults for physics).
+    # How each scales with the characteristic length L of a smaller or larger airframe
+    # (paper sect. 2; R ~ L):
+    #   air_density              same for every size (the room's air, 1.225 kg/m^3)
+    #   blade_count              the propeller's, usually 2 at any size
+    #   blade_chord              ~ R (geometrically similar propellers: about 0.175 R)
+    #   blade_lift_slope         ~ same (5.0 /rad at Re ~ 2e4; up to 5.7 for Re > 1e5, larger props)
+    #   ceiling_effect_k1, _k2   dimensionless (k2 in units of R): the same for every size
+    #   battery_cells            the pack's series cells (2S here; 3S-4S above ~0.5 kg)
+    #   battery_capacity         ~ mass ~ L^3 (the battery is a third of the mass at every size)
+    #   battery_cell_resistance  ~ 1 / capacity (same C-rating)
+    #   battery_ocv              the chemistry's curve (Li-Po): the same for every size
+    #   battery_cutoff_voltage   per cell, the same for every Li-Po
+    #   drive_efficiency         grows with size (0.45 brushed micro motors .. 0.7 brushless)
+    #   avionics_power           about constant (the same boards)
+    #   motor_reference_voltage  ~ battery_cells (a fresh pack's voltage at hover current)
+    "air_density": ("kg/m^3", float, None),
+    "blade_count": ("-", float, None),
+    "blade_chord": ("m", float, None),
+    "blade_lift_slope": ("1/rad", float, None),
+    "ceiling_effect_k1": ("-", float, None),
+    "ceiling_effect_k2": ("-", float, None),
+    "battery_cells": ("-", float, None),
+    "battery_capacity": ("A h", float, None),
+    "battery_cell_resistance": ("ohm", float, None),
+    "battery_ocv": ("V", float, 6),
+    "battery_cutoff_voltage": ("V", float, None),
+    "drive_efficiency": ("-", float, None),
+    "avionics_power": ("W", float, None),
+    "motor_reference_voltage": ("V", float, None),
 }
 
 # Rotor azimuths of the supported frames, measured from b1 towards b2 [rad].
@@ -70,6 +101,20 @@ class Airframe:
     accel_range: float
     attitude_kr: tuple[float, ...]
     attitude_kw: tuple[float, ...]
+    air_density: float
+    blade_count: float
+    blade_chord: float
+    blade_lift_slope: float
+    ceiling_effect_k1: float
+    ceiling_effect_k2: float
+    battery_cells: float
+    battery_capacity: float
+    battery_cell_resistance: float
+    battery_ocv: tuple[float, ...]
+    battery_cutoff_voltage: float
+    drive_efficiency: float
+    avionics_power: float
+    motor_reference_voltage: float
     source: str = ""
     notes: dict = dataclasses.field(default_factory=dict, compare=False, repr=False)
 
@@ -119,6 +164,25 @@ class Airframe:
     def hover_thrust_normalised(self) -> float:
         """Normalised thrust (0..1, MAVLink's convention) needed to hover."""
         return self.mass * GRAVITY / self.max_thrust
+
+    @property
+    def blade_constant(self) -> float:
+        """rho a b c R^3 / 4 of eq. 8 [N s^2/rad^2 per rad of pitch]: F = K w^2 (theta_tip - (V + v)/(w R))."""
+        return self.air_density * self.blade_lift_slope * self.blade_count * self.blade_chord \
+            * self.prop_radius**3 / 4.0
+
+    @property
+    def hover_inflow_ratio(self) -> float:
+        """v / (w R) of a rotor at rest in still air (V = 0): eq. 7 with F = k_F w^2 gives
+        v = w sqrt(k_F / (2 rho A)), the same ratio at every rotor speed."""
+        area = math.pi * self.prop_radius**2
+        return math.sqrt(self.k_f / (2.0 * self.air_density * area)) / self.prop_radius
+
+    @property
+    def blade_pitch_tip(self) -> float:
+        """theta_tip of eq. 8 [rad], derived so that eq. 7-8 give F = k_F w^2 at V = 0 for
+        every w: k_F = K (theta_tip - lambda_0), lambda_0 = ``hover_inflow_ratio``."""
+        return self.k_f / self.blade_constant + self.hover_inflow_ratio
 
     def as_dict(self) -> dict:
         """The airframe in full, values with units and notes, as written to a flight log."""
@@ -175,13 +239,24 @@ def _check_value(source, key, value, kind, length):
 
 def _check_physics(af: Airframe, source: str) -> None:
     positive = ["mass", "prop_radius", "arm_length", "k_f", "k_m", "rotor_speed_max",
-                "motor_time_constant", "accel_range"]
+                "motor_time_constant", "accel_range", "air_density", "blade_count", "blade_chord",
+                "blade_lift_slope", "ceiling_effect_k1", "ceiling_effect_k2", "battery_cells",
+                "battery_capacity", "drive_efficiency", "battery_cutoff_voltage",
+                "motor_reference_voltage"]
     for key in positive:
         if getattr(af, key) <= 0:
             raise ConfigError(source, f"{key}.value", "must be positive")
     if any(v <= 0 for v in af.inertia + af.gyro_range):
         raise ConfigError(source, "inertia.value" if min(af.inertia) <= 0 else "gyro_range.value",
                           "must be positive")
+    if af.battery_cell_resistance < 0 or af.avionics_power < 0:
+        raise ConfigError(source, "battery_cell_resistance.value" if af.battery_cell_resistance < 0
+                          else "avionics_power.value", "must not be negative")
+    if af.ceiling_effect_k1 * af.ceiling_effect_k2 ** 2 <= 1.0:
+        raise ConfigError(source, "ceiling_effect_k2.value", "K1 K2^2 must exceed 1 (else the ceiling effect "
+                          "diverges before contact)")
+    if af.drive_efficiency > 1.0:
+        raise ConfigError(source, "drive_efficiency.value", "must be at most 1")
     if af.configuration not in _ROTOR_AZIMUTH:
         raise ConfigError(source, "configuration.value", f"must be one of {sorted(_ROTOR_AZIMUTH)}")
     if not 0 <= af.rotor_speed_min < af.rotor_speed_max:

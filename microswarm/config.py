@@ -122,6 +122,16 @@ SCHEMA: dict[str, dict[str, Key]] = {
     "sim": {
         "seed": Key("int", 1, "seed of every random draw of the loopback simulation", 0, 2**63 - 1),
         "ground_effect": Key("bool", False, "model ground effect, eq. 9"),
+        "ceiling_effect": Key("bool", False, "model the ceiling effect (paper 4.3.2, Fig. 8) under a ceiling at "
+                              "room.max's z (docs/physics.md)"),
+        "inflow": Key("bool", False, "rotor thrust from eq. 7-8 at the rotor's climb or descent speed through the "
+                      "air, instead of k_F w^2 (docs/physics.md)"),
+        "downwash": Key("bool", False, "model the vehicles' wakes (turbulent round jets) acting on vehicles below, "
+                        "and their recirculation raising the room's air disturbance (docs/physics.md)"),
+        "battery": Key("bool", False, "model each vehicle's 2S Li-Po discharging: the rotor speed a command gives "
+                       "falls with its voltage (docs/physics.md)"),
+        "battery_charge": Key("float", 1.0, "state of charge of every pack at the start, with sim.battery (0..1)",
+                              0.0, 1.0),
         "disturbance": Key("bool", True, "model the room's air currents (see bridge/loopback/plant.py)"),
         "mocap_rate_hz": Key("float", 100.0, "motion-capture sample rate [Hz] (paper 3.3)", 10.0, 1000.0),
         "mocap_latency": Key("float", 0.008, "motion-capture latency [s]", 0.0, 0.5),

@@ -19,9 +19,14 @@ def loopback_fleet(cfg: Config, airframe, rng: np.random.Generator, signing_key:
     sim = cfg["sim"]
     noise = MocapNoise(pos_std=sim["mocap_pos_std"], att_std=sim["mocap_att_std"],
                        latency=sim["mocap_latency"], dropout_prob=sim["mocap_dropout"])
+    lo, hi = cfg["room"]["min"], cfg["room"]["max"]
     fleet = LoopbackFleet(airframe, [v.sysid for v in cfg.vehicles], [v.start for v in cfg.vehicles], rng,
                           mocap_rate_hz=sim["mocap_rate_hz"], disturbance=sim["disturbance"],
-                          ground_effect=sim["ground_effect"], mocap_noise=noise)
+                          ground_effect=sim["ground_effect"], mocap_noise=noise,
+                          ceiling_height=hi[2] if sim["ceiling_effect"] else None,    # the room's top
+                          inflow=sim["inflow"], downwash=sim["downwash"],
+                          room_volume=float(np.prod(np.subtract(hi, lo))),           # where the wakes recirculate
+                          battery=sim["battery"], battery_charge=sim["battery_charge"])
     if sim["mocap_markers"]:        # raw marker clouds through the pose fit (the paper's Vicon node)
         from microswarm.mocap.markers import MarkerMocapSource
         from microswarm.mocap.markers import DEFAULT_PATTERN

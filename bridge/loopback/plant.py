@@ -113,6 +113,213 @@ def ground_effect_factor(height: np.ndarray, prop_radius: float) -> np.ndarray:
     return 1.0 / (1.0 - (prop_radius / (4.0 * z)) ** 2)
 
 
+def ceiling_effect_factor(distance: np.ndarray, prop_radius: float, k1: float, k2: float) -> np.ndarray:
+    """Ceiling effect: T / T_inf = 1 / (1 - (1/K1) (R / (d + K2 R))^2), d the distance from the
+    rotor plane up to the ceiling [m].
+
+    The form is that of Sanchez-Cuevas, Heredia and Ollero 2017 (ICUAS, "Multirotor UAS for
+    bridge inspection by contact using the ceiling effect"), with K2 here in units of R; eq. 9
+    is its K1 = 16, K2 = 0 case.  The airframe's K1, K2 (``ceiling_effect_k1``, ``_k2``) are
+    fitted to the paper's finding (4.3.2, Fig. 8) that the ceiling effect is much smaller than
+    the ground effect.  Finite at contact for K1 K2^2 > 1 (airframe check); d < 0 (above the
+    ceiling) is taken as d = 0.
+    """
+    d = np.maximum(distance, 0.0)
+    return 1.0 / (1.0 - (prop_radius / (d + k2 * prop_radius)) ** 2 / k1)
+
+
+# Vortex-ring state: Leishman's curve fit to measured induced velocities, v/v_h = k0 + k1 x +
+# k2 x^2 + k3 x^3 + k4 x^4, x = V/v_h in -2 < x < 0 (Leishman, Principles of Helicopter
+# Aerodynamics, 2nd ed. 2006, sect. 2.14).  It misses momentum theory by 0.15 at x = 0 and by
+# 0.18 at x = -2 (the fit holds the induced-power factor 1.15), and its slope at x = 0 is -1.125
+# against momentum theory's -0.5.  A quadratic correction a + b x + c x^2 takes it onto
+# momentum theory in value at both ends and in slope at x = 0: the inflow is continuous, eq. 7-8
+# give exactly k_F w^2 at V = 0, and the thrust is smooth through hover (it rises in every
+# descent).  The corrected curve peaks at v = 1.85 v_h near x = -1.5.
+_VRS_FIT = (1.15, -1.125, -1.372, -1.718, -0.655)
+
+
+def _vrs_poly(x):
+    k0, k1, k2, k3, k4 = _VRS_FIT
+    return k0 + x * (k1 + x * (k2 + x * (k3 + x * k4))), k1 + x * (2 * k2 + x * (3 * k3 + x * 4 * k4))
+
+
+_VRS_A = 1.0 - _vrs_poly(0.0)[0]                                   # value at x = 0: 1
+_VRS_B = -0.5 - _vrs_poly(0.0)[1]                                  # slope at x = 0: -1/2
+_VRS_C = (1.0 - _vrs_poly(-2.0)[0] - _VRS_A + 2.0 * _VRS_B) / 4.0   # value at x = -2: 1
+
+
+def induced_velocity_ratio(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The universal inflow curve v / v_h against x = V / v_h (V climb speed, positive up),
+    and its derivative d(v/v_h)/dx.
+
+    Momentum theory (eq. 7) in climb (x >= 0): v/v_h = -x/2 + sqrt(x^2/4 + 1); in the
+    windmill-brake state (x <= -2): -x/2 - sqrt(x^2/4 - 1); between them (vortex-ring state,
+    where eq. 7 has no solution of this branch) Leishman's fit, corrected to meet both ends
+    (see ``_VRS_FIT``).  Continuous, and smooth at x = 0; its maximum is 1.85 near x = -1.5.
+    """
+    x = np.asarray(x, dtype=float)
+    climb = x >= 0.0
+    mill = x <= -2.0
+    vrs = ~(climb | mill)
+    g = np.empty_like(x)
+    dg = np.empty_like(x)
+    if climb.any():
+        xc = x[climb]
+        root = np.sqrt(0.25 * xc * xc + 1.0)
+        g[climb] = -0.5 * xc + root
+        dg[climb] = -0.5 + 0.25 * xc / root
+    if mill.any():
+        xm = x[mill]
+        root = np.sqrt(np.maximum(0.25 * xm * xm - 1.0, 0.0))
+        g[mill] = -0.5 * xm - root
+        dg[mill] = -0.5 - 0.25 * xm / np.maximum(root, 1e-12)
+    if vrs.any():
+        xv = x[vrs]
+        p, dp = _vrs_poly(xv)
+        g[vrs] = p + _VRS_A + xv * (_VRS_B + xv * _VRS_C)
+        dg[vrs] = dp + _VRS_B + 2.0 * _VRS_C * xv
+    return g, dg
+
+
+def _inflow_root(omega, climb_speed, af: Airframe, s, max_iter: int, tol: float):
+    """Solve eq. 7-8 for s = v_h = sqrt(F / (2 rho A)) [m/s], arrays of one shape.
+
+    h(s) = 2 rho A s^2 + (K w / R) (V + v(s)) - K w^2 theta_tip = 0, with v = s g(V / s) the
+    inflow curve of :func:`induced_velocity_ratio`: eq. 8 with eq. 7 written as F = 2 rho A s^2.
+    h(0) = K w (V - w R theta_tip) / R: no thrust for V >= w R theta_tip (the rotor cannot
+    climb faster than its blades' pitch), F = 0 there.  Newton's method from ``s`` inside a
+    bracket [lo, hi] that holds the root (h(lo) < 0 < h(hi)), bisecting when a Newton step
+    leaves it; returns (s, v).
+    """
+    w = omega
+    V = climb_speed
+    c = 2.0 * af.air_density * math.pi * af.prop_radius ** 2
+    kw_r = af.blade_constant * w / af.prop_radius
+    drive = af.blade_constant * w * w * af.blade_pitch_tip
+    lo = np.zeros_like(w + V)
+    hi = np.sqrt((drive + kw_r * np.abs(V)) / c) + 1e-9
+    s = np.clip(s, 1e-9, hi) if s is not None else np.clip(np.sqrt(af.k_f * w * w / c), 1e-9, hi)
+    for _ in range(max_iter):
+        x = V / s
+        g, dg = induced_velocity_ratio(x)
+        h = c * s * s + kw_r * (V + s * g) - drive
+        dh = 2.0 * c * s + kw_r * (g - x * dg)
+        pos = h > 0.0
+        hi = np.where(pos, s, hi)
+        lo = np.where(pos, lo, s)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            s_new = s - h / dh
+        bad = ~((s_new > lo) & (s_new < hi))
+        s_new = np.where(bad, 0.5 * (lo + hi), s_new)
+        step = np.abs(s_new - s)
+        s = s_new
+        if step.max(initial=0.0) <= tol:
+            break
+    none = kw_r * V >= drive   # h(0) >= 0: no thrust (and w = 0)
+    s = np.where(none, 0.0, s)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        v = np.where(none, 0.0, s * induced_velocity_ratio(np.where(none, 0.0, V / np.maximum(s, 1e-12)))[0])
+    return s, v
+
+
+def rotor_thrust(omega, climb_speed, airframe: Airframe, *, tol: float = 1e-12,
+                 max_iter: int = 100) -> tuple[np.ndarray, np.ndarray]:
+    """Thrust F [N] and induced velocity v [m/s] of one rotor at speed ``omega`` [rad/s] moving
+    at ``climb_speed`` V [m/s] along its axis relative to the air (positive: climbing, air
+    coming from above), arrays broadcast together: eq. 7 and eq. 8 solved for F and v.
+
+    Eq. 7 is momentum theory F = 2 rho A v |V + v|, extended through the vortex-ring state
+    (-2 v_h < V < 0, where it fails) by Leishman's empirical inflow curve
+    (:func:`induced_velocity_ratio`); eq. 8 is blade-element theory
+    F = rho a b c w^2 R^3 / 4 (theta_tip - (V + v) / (w R)) with the airframe's
+    ``air_density``, ``blade_lift_slope``, ``blade_count``, ``blade_chord`` and
+    theta_tip = ``Airframe.blade_pitch_tip``, derived so that F = k_F w^2 at V = 0 for every
+    w.  F falls in climb and rises in descent; F >= 0 (no reverse thrust).  Does not block
+    (vectorised Newton iterations, at most ``max_iter``, to ``tol`` in v_h).  Use it to plot
+    thrust against air speed at several rotor speeds (paper Fig. 7a).
+    """
+    w, V = np.broadcast_arrays(np.asarray(omega, dtype=float), np.asarray(climb_speed, dtype=float))
+    w = np.maximum(w, 0.0)
+    s, v = _inflow_root(w, V, airframe, None, max_iter, tol)
+    return 2.0 * airframe.air_density * math.pi * airframe.prop_radius ** 2 * s * s, v
+
+
+def lipo_open_circuit_voltage(soc: np.ndarray, coeffs) -> np.ndarray:
+    """Open-circuit voltage of one Li-Po cell [V] at state of charge ``soc`` (0..1):
+    c0 exp(-c1 s) + c2 + c3 s + c4 s^2 + c5 s^3, the fit of Chen and Rincon-Mora 2006
+    (airframe ``battery_ocv``)."""
+    c0, c1, c2, c3, c4, c5 = coeffs
+    s = np.asarray(soc, dtype=float)
+    return c0 * np.exp(-c1 * s) + c2 + s * (c3 + s * (c4 + s * c5))
+
+
+def battery_terminal_voltage(soc, power, airframe: Airframe) -> np.ndarray:
+    """Pack voltage [V] delivering electrical ``power`` [W] at state of charge ``soc``:
+    V = V_oc - R I with I = P / V, the larger root V = (V_oc + sqrt(V_oc^2 - 4 R P)) / 2;
+    beyond the pack's maximum power (V_oc^2 / 4R) it is held at V_oc / 2."""
+    voc = airframe.battery_cells * lipo_open_circuit_voltage(soc, airframe.battery_ocv)
+    r = airframe.battery_cells * airframe.battery_cell_resistance
+    return 0.5 * (voc + np.sqrt(np.maximum(voc * voc - 4.0 * r * np.asarray(power, dtype=float), 0.0)))
+
+
+def electrical_power(rotor_speed, airframe: Airframe) -> np.ndarray:
+    """Electrical power [W] drawn by a vehicle with rotor speeds (..., 4) [rad/s]: the rotors'
+    mechanical power sum k_M w^3 (the reaction moment of eq. 1 times w) over the drive
+    efficiency, plus the avionics."""
+    w = np.asarray(rotor_speed, dtype=float)
+    return airframe.k_m * (w * w * w).sum(axis=-1) / airframe.drive_efficiency + airframe.avionics_power
+
+
+# Downwash: each vehicle's wake is one turbulent round jet along -b3 (see docs/physics.md).
+JET_SPREAD_RATE = 0.094    # S, half-velocity radius / distance of a round jet (Hussein et al. 1994; Pope 2000, Table 5.2)
+JET_WIDTH_RATE = JET_SPREAD_RATE / math.sqrt(math.log(2.0))  # beta: e-folding radius b = b0 + beta z
+JET_TURBULENCE = 0.25      # axial rms / centreline velocity on the jet's axis (Hussein et al. 1994: 0.25-0.28)
+JET_TURBULENCE_WIDTH = 1.6  # the rms profile is this much wider than the mean (Hussein et al. 1994)
+WAKE_CORRELATION_TIME = 0.03  # [s] b / U_c 0.5 m below a hovering vehicle: the jet's large-eddy time
+WAKE_ROTOR_CORRELATION = 0.5  # correlation of the fluctuation between one vehicle's rotors (eddies ~ rotor spacing)
+REFERENCE_ROOM_VOLUME = 6.0 * 6.0 * 2.5  # [m^3] the room the still-air Disturbance was calibrated for (config default)
+
+
+def wake_velocity(points: np.ndarray, source_pos: np.ndarray, source_axis: np.ndarray,
+                  thrust: np.ndarray, air_density: float, prop_radius: float,
+                  exclude_self: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """Mean air velocity (world [m/s], (k, 3)) and axial turbulence rms ([m/s], (k,)) at
+    ``points`` (k, 3) in the wakes of the vehicles at ``source_pos`` (n, 3) whose thrust
+    ``thrust`` (n,) [N] acts along ``source_axis`` (n, 3) (their b3, unit).
+
+    Each wake is a round turbulent jet along -b3: at axial distance z > 0 below the rotor
+    plane and radius r, U = U_c(z) exp(-(r / b)^2) with b = b0 + beta z; its momentum flux
+    rho U_c^2 pi b^2 / 2 equals the thrust at every z (momentum conserved:
+    U_c = sqrt(2 T / (rho pi)) / b).  b0 = 2 R makes the jet at the rotor plane the
+    fully contracted slipstream of axial momentum theory: peak speed 2 v_h (v_h of the four
+    rotors, T = 8 rho A v_h^2) at the same momentum flux.  beta from the spread rate S of
+    round jets (half-velocity radius S z).  The turbulence rms is JET_TURBULENCE U_c with a
+    profile JET_TURBULENCE_WIDTH wider; wakes add as velocities (mean) and in quadrature (rms).
+    Nothing upstream (z <= 0).  ``exclude_self``: points are the sources (k = n), a vehicle's
+    own wake is left out.  Cost O(k n).
+    """
+    d = points[:, None, :] - source_pos[None, :, :]          # (k, n, 3) source -> point
+    z = -np.einsum("knc,nc->kn", d, source_axis)              # distance below the rotor plane along the jet
+    r2 = np.maximum(np.einsum("knc,knc->kn", d, d) - z * z, 0.0)
+    b = 2.0 * prop_radius + JET_WIDTH_RATE * np.maximum(z, 0.0)
+    uc = np.sqrt(2.0 * np.maximum(thrust, 0.0) / (air_density * math.pi))[None, :] / b
+    down = z > 0.0
+    if exclude_self:
+        np.fill_diagonal(down, False)
+    q = r2 / (b * b)
+    speed = np.where(down, uc * np.exp(-q), 0.0)              # (k, n)
+    rms = np.where(down, JET_TURBULENCE * uc * np.exp(-q / JET_TURBULENCE_WIDTH ** 2), 0.0)
+    return -(speed @ source_axis), np.sqrt((rms * rms).sum(axis=1))
+
+
+def induced_power(thrust, airframe: Airframe) -> np.ndarray:
+    """Ideal induced power [W] of vehicles of total thrust ``thrust`` [N] on four rotors:
+    T v_h = T^1.5 / sqrt(2 rho 4A) (momentum theory), the power a wake puts into the room."""
+    t = np.maximum(np.asarray(thrust, dtype=float), 0.0)
+    return t ** 1.5 / math.sqrt(8.0 * airframe.air_density * math.pi * airframe.prop_radius ** 2)
+
+
 class Plant:
     """n quadrotors of one airframe, stepped together.
 
@@ -123,15 +330,38 @@ class Plant:
     ``rotor_speed (n,4)`` [rad/s] rotors 1..4 of eq. 2, ``t`` [s] time stepped so far.
     Every vehicle starts at rest on the floor at the origin, level, rotors stopped.
 
-    ``rng`` drives the air disturbance only, so a plant is deterministic under a
-    seed; ``disturbance=None`` turns it off.  ``ground_effect`` enables eq. 9.
+    ``rng`` drives the air disturbance and the wake turbulence only, so a plant is
+    deterministic under a seed; ``disturbance=None`` turns the disturbance off.  Every
+    further effect is off by default (docs/physics.md):
+
+    - ``ground_effect``: eq. 9 per rotor;
+    - ``ceiling_height`` [m] (world z of the room's top, None: no ceiling): the ceiling
+      effect (:func:`ceiling_effect_factor`) per rotor;
+    - ``inflow``: each rotor's thrust from eq. 7-8 (:func:`rotor_thrust`) at its climb speed
+      relative to the air, instead of eq. 1's k_F w^2;
+    - ``downwash``: the vehicles' wakes (:func:`wake_velocity`) act on the vehicles below
+      them through their rotors' inflow (eq. 7-8) and drag, with turbulent fluctuation; and
+      the wakes' power, recirculating in a room of ``room_volume`` [m^3], raises the room's
+      air disturbance for every vehicle (see ``recirculation``);
+    - ``battery``: each vehicle's 2S Li-Po discharges; the delivered rotor speed for a
+      command scales with the pack voltage (``battery_soc``, ``battery_voltage``,
+      ``battery_current`` (n,) are its state; ``battery_charge`` the initial state of charge).
     """
 
     def __init__(self, airframe: Airframe, n: int, rng: np.random.Generator,
                  ground_effect: bool = False,
-                 disturbance: Disturbance | None = DEFAULT_DISTURBANCE):
+                 disturbance: Disturbance | None = DEFAULT_DISTURBANCE, *,
+                 ceiling_height: float | None = None, inflow: bool = False,
+                 downwash: bool = False, room_volume: float = REFERENCE_ROOM_VOLUME,
+                 battery: bool = False, battery_charge: float = 1.0):
         self.airframe, self.n, self.rng = airframe, int(n), rng
         self.ground_effect, self.disturbance = ground_effect, disturbance
+        self.ceiling_height, self.inflow, self.downwash = ceiling_height, bool(inflow), bool(downwash)
+        self.battery, self.room_volume = bool(battery), float(room_volume)
+        if not room_volume > 0.0:
+            raise ValueError("room_volume must be positive")
+        if not 0.0 <= battery_charge <= 1.0:
+            raise ValueError("battery_charge must be in [0, 1]")
         self.pos = np.zeros((n, 3))
         self.vel = np.zeros((n, 3))
         self.R = np.tile(np.eye(3), (n, 1, 1))
@@ -158,6 +388,21 @@ class Plant:
             self._dist = self._dsig * rng.standard_normal((n, 6))
         else:
             self._dist = np.zeros((n, 6))
+        # thrust of each rotor [N] of the last step (eq. 1, or eq. 7-8 with inflow)
+        self.thrust_per_rotor = np.zeros((n, 4))
+        self._vh = np.zeros((n, 4))            # v_h of the last inflow solve, its warm start
+        # downwash: the air's mean velocity at each vehicle (world), its axial turbulence
+        self.air_velocity = np.zeros((n, 3))
+        self.wake_rms = np.zeros(n)
+        self.recirculation = 1.0               # factor on the disturbance's std (>= 1)
+        self._wake_turb = np.zeros((n, 4))     # axial air-velocity fluctuation at each rotor [m/s]
+        self._wake_age = math.inf              # [s] since the wakes were last evaluated
+        self._p_ref = float(induced_power(airframe.mass * GRAVITY, airframe)) / REFERENCE_ROOM_VOLUME
+        # battery
+        self.battery_soc = np.full(n, float(battery_charge))
+        self.battery_voltage = battery_terminal_voltage(self.battery_soc, airframe.avionics_power, airframe)
+        self.battery_current = airframe.avionics_power / self.battery_voltage
+        self._lift_modified = ground_effect or ceiling_height is not None or self.inflow or self.downwash
 
     # --- placement ----------------------------------------------------------------
     def set_pose(self, index, pos, R=None) -> None:
@@ -208,6 +453,8 @@ class Plant:
         lag, d_ground, inertia_inv_dt = self._decays(dt)
         # first-order motor lag, exact for a held command: w <- c + (w - c) e^{-dt/tau}
         cmd = np.minimum(np.maximum(cmd, 0.0), af.rotor_speed_max)
+        if self.battery:  # the motors' speed for a command scales with the pack voltage
+            cmd = cmd * (self.battery_voltage / af.motor_reference_voltage)[:, None]
         w = self.rotor_speed
         w -= cmd
         w *= lag
@@ -215,9 +462,16 @@ class Plant:
         # eq. 1-2: [u1, u2, u3, u4] = A w^2 (ground effect, eq. 9, scales the lift F_i)
         w2 = w * w
         u = w2 @ self._a_t
-        if self.ground_effect:
-            h = self.pos[:, 2:3] + self.R[:, 2, :2] @ self._rotor_xy  # rotor heights (n, 4)
-            u[:, :3] = (w2 * ground_effect_factor(h, af.prop_radius)) @ self._a_t[:, :3]
+        if self.downwash:
+            self._advance_wakes(dt)
+        if self._lift_modified:
+            lift = self._rotor_lift(w, w2)              # (n, 4) [N]
+            u[:, :3] = (lift * (1.0 / af.k_f)) @ self._a_t[:, :3]
+        else:
+            lift = w2 * af.k_f
+        self.thrust_per_rotor = lift
+        if self.battery:
+            self._discharge(w, dt)
         # air disturbance: OU advanced exactly over the time since its last update
         dist = self._dist
         if self.disturbance is not None:
@@ -225,11 +479,15 @@ class Plant:
             if self._dist_age >= DISTURBANCE_PERIOD - 1e-9:
                 d_ou = math.exp(-self._dist_age / self.disturbance.correlation_time)
                 dist *= d_ou
-                dist += (self._dsig * math.sqrt(1.0 - d_ou * d_ou)) * self.rng.standard_normal((self.n, 6))
+                sig = self._dsig if self.recirculation == 1.0 else self._dsig * self.recirculation
+                dist += (sig * math.sqrt(1.0 - d_ou * d_ou)) * self.rng.standard_normal((self.n, 6))
                 self._dist_age = 0.0
         # forces besides gravity, world [N]: eq. 3 thrust u1 b3, drag, disturbance
         f = u[:, 0:1] * self.R[:, :, 2]
-        f -= af.drag_coefficient * self.vel
+        if self.downwash:  # drag against the air's velocity, not the vehicle's
+            f -= af.drag_coefficient * (self.vel - self.air_velocity)
+        else:
+            f -= af.drag_coefficient * self.vel
         f += dist[:, :3]
         torque = u[:, 1:] + dist[:, 3:]
         # floor: held vehicles get a contact force cancelling everything but gravity
@@ -280,6 +538,68 @@ class Plant:
             self.pos[below, 2] = 0.0
             self.vel[below, 2] = np.maximum(self.vel[below, 2], 0.0)
         self.t += dt
+
+    # --- the effects beyond eq. 1-4 -----------------------------------------------------
+    def _rotor_lift(self, w: np.ndarray, w2: np.ndarray) -> np.ndarray:
+        """Lift of each rotor (n, 4) [N]: k_F w^2 (eq. 1) or eq. 7-8, times the ground and
+        ceiling factors."""
+        af = self.airframe
+        if self.inflow or self.downwash:
+            v_axis = np.zeros((self.n, 4))
+            if self.inflow:   # the vehicle's own velocity along b3
+                v_axis += np.einsum("nc,nc->n", self.vel, self.R[:, :, 2])[:, None]
+            if self.downwash:  # the air's: mean wake and its fluctuation, along -b3
+                v_axis -= np.einsum("nc,nc->n", self.air_velocity, self.R[:, :, 2])[:, None]
+                v_axis += self._wake_turb
+            # warm start from the last step: one or two Newton steps at 600 Hz
+            s, _ = _inflow_root(w, v_axis, af, self._vh if self._vh.any() else None, 30, 1e-9)
+            self._vh = s
+            lift = (2.0 * af.air_density * math.pi * af.prop_radius ** 2) * s * s
+        else:
+            lift = w2 * af.k_f
+        if self.ground_effect or self.ceiling_height is not None:
+            h = self.pos[:, 2:3] + self.R[:, 2, :2] @ self._rotor_xy  # rotor heights (n, 4)
+            if self.ground_effect:
+                lift = lift * ground_effect_factor(h, af.prop_radius)
+            if self.ceiling_height is not None:
+                lift = lift * ceiling_effect_factor(self.ceiling_height - h, af.prop_radius,
+                                                    af.ceiling_effect_k1, af.ceiling_effect_k2)
+        return lift
+
+    def _advance_wakes(self, dt: float) -> None:
+        """Every DISTURBANCE_PERIOD: the wakes' mean air velocity and turbulence at each
+        vehicle (O(n^2), :func:`wake_velocity`), the fluctuation at each rotor (an OU process
+        of std ``wake_rms`` and WAKE_CORRELATION_TIME, WAKE_ROTOR_CORRELATION between one
+        vehicle's rotors), and the room's recirculation factor on the air disturbance."""
+        self._wake_age += dt
+        if self._wake_age < DISTURBANCE_PERIOD - 1e-9:
+            return
+        af, n = self.airframe, self.n
+        age = min(self._wake_age, 10.0 * WAKE_CORRELATION_TIME)
+        self._wake_age = 0.0
+        thrust = self.thrust_per_rotor.sum(axis=1)
+        b3 = np.ascontiguousarray(self.R[:, :, 2])
+        self.air_velocity, self.wake_rms = wake_velocity(self.pos, self.pos, b3, thrust, af.air_density,
+                                                         af.prop_radius, exclude_self=True)
+        a = math.exp(-age / WAKE_CORRELATION_TIME)
+        z = self.rng.standard_normal((n, 5))
+        c = WAKE_ROTOR_CORRELATION
+        innov = math.sqrt(c) * z[:, :1] + math.sqrt(1.0 - c) * z[:, 1:]
+        self._wake_turb *= a
+        self._wake_turb += (math.sqrt(1.0 - a * a) * self.wake_rms)[:, None] * innov
+        # recirculation: the wakes' power stirs the room; u' ~ (eps L)^(1/3), eps ~ P / (rho V)
+        p = float(induced_power(thrust, af).sum()) / self.room_volume
+        self.recirculation = max(1.0, (p / self._p_ref) ** (1.0 / 3.0))
+
+    def _discharge(self, w: np.ndarray, dt: float) -> None:
+        """The pack's state over the step: the power of the rotors' speeds w (n, 4) drawn at
+        the terminal voltage of the new state of charge."""
+        af = self.airframe
+        power = electrical_power(w, af)
+        self.battery_current = power / self.battery_voltage
+        self.battery_soc -= self.battery_current * (dt / (3600.0 * af.battery_capacity))
+        np.maximum(self.battery_soc, 0.0, out=self.battery_soc)
+        self.battery_voltage = battery_terminal_voltage(self.battery_soc, power, af)
 
     # --- outputs --------------------------------------------------------------------
     def specific_force_body(self) -> np.ndarray:
