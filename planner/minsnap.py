@@ -174,20 +174,17 @@ def assemble(times, fixed: dict[int, np.ndarray], *, derivative: int = 4, degree
 # means the matrix is singular to working precision (redundant constraints, a polynomial
 # the cost does not see): OSQP solves instead.  Well-posed problems stay far above it
 # (their smallest pivots are about 1e-4 of the norm, tests/test_planner_minsnap.py).
-_PIVOT_MIN = 1e-12
+_PIVOT_MIN = 1e-14
 # After the one refinement step the correction must be this small relative to the
 # solution, or the direct solve is not trusted either.
 _REFINE_MAX = 1e-6
 _RUIZ_ITERATIONS = 4
 
 
-class _Singular(Exception):
-    """The KKT matrix is singular or too badly conditioned for the direct solve."""
-
-
 @functools.lru_cache(maxsize=32)
 def _tables(D: int, k_r: int):
-    """Rows of d^k/du^k at u = 1 and u = 0 (k, j) and the cost block's nonzeros at T = 1."""
+    """Rows of d^k/du^k at u = 1 and u = 0 (k, j), the cost block's nonzeros (rows, columns,
+    2 H) and H itself, at T = 1 (scale by T^-k and T^(1-2 k_r))."""
     j = np.arange(D + 1)
     at1 = np.array([falling(j, k) for k in range(D + 1)])
     at0 = np.diag([float(math.factorial(k)) for k in range(D + 1)])
@@ -196,126 +193,147 @@ def _tables(D: int, k_r: int):
     return at1, at0, hi, hj, 2.0 * H[hi, hj], H
 
 
-class _BandedKKT:
-    """The KKT matrix [2P A^T; A 0] of one dimension's equality-constrained QP (the fixed
-    pattern M (D+1, S+1) of known values), ordered along the path into a band, equilibrated
-    and LU-factorised once; :meth:`solve` takes the fixed values of several dimensions.
+class _Singular(Exception):
+    """The KKT matrix is singular or too badly conditioned for the direct solve."""
+
+
+class _Structure:
+    """What the banded KKT matrix [2P A^T; A 0] of one dimension's equality-constrained QP
+    is made of, without its values: the sparsity, the order of the unknowns along the path
+    and the index arrays that the numeric factorisation (:class:`_BandedKKT`) fills.  It
+    depends on the sizes and on the fixed pattern M (D+1, S+1) alone, not on the segment
+    times or the values, so it is cached (:func:`_structure`): repeated solves of one shape
+    (``refine_times``, a team's vehicles) build it once.
 
     Unknowns: nv = S (D+1) coefficients in the layout of the module docstring (one
     dimension), then the m constraint rows (multipliers): the fixed values (k, w) of M,
     continuity of orders 0..cont at each interior knot, and with ``periodic`` end = start
     for the orders not fixed at both ends (the rows of :func:`assemble`, in another order).
+    Ordered along the path: segment s at slot fold[s] (0, 1, 2, ... or, periodic, folded
+    0, S-1, 1, S-2, ...), each row just before the later of the segments it touches, so
+    every nonzero lies within ``bw`` of the diagonal.
     """
 
-    def __init__(self, T, D: int, k_r: int, cont: int, M, periodic: bool):
-        S = len(T)
-        at1, at0, hi, hj, hv, _ = _tables(D, k_r)
+    def __init__(self, S: int, D: int, k_r: int, cont: int, periodic: bool, M):
+        if cont > D:
+            raise _Singular("continuity above the degree: rows of zeros")
         nc = D + 1
         nv = S * nc
+        j = np.arange(nc)
         # Constraint rows as entries (row, segment, at the end u = 1?, order, sign).
         kf, wf = np.nonzero(M)
         nf = len(kf)
         wc = np.repeat(np.arange(1, S), cont + 1)
         kc = np.tile(np.arange(cont + 1), S - 1)
         kp = np.array([k for k in range(cont + 1) if not (M[k, 0] and M[k, S])] if periodic else [], int)
-        r_c = nf + np.arange(len(wc))
-        r_p = nf + len(wc) + np.arange(len(kp))
-        m = nf + len(wc) + len(kp)
+        nc_, np_ = len(wc), len(kp)
+        r_c = nf + np.arange(nc_)
+        r_p = nf + nc_ + np.arange(np_)
+        m = nf + nc_ + np_
         e_row = np.concatenate([np.arange(nf), r_c, r_c, r_p, r_p])
-        e_seg = np.concatenate([np.minimum(wf, S - 1), wc - 1, wc, np.full(len(kp), S - 1), np.zeros(len(kp), int)])
-        e_end = np.concatenate([wf == S, np.ones(len(wc), bool), np.zeros(len(wc), bool),
-                                np.ones(len(kp), bool), np.zeros(len(kp), bool)])
+        e_seg = np.concatenate([np.minimum(wf, S - 1), wc - 1, wc, np.full(np_, S - 1), np.zeros(np_, int)])
+        e_end = np.concatenate([wf == S, np.ones(nc_, bool), np.zeros(nc_, bool), np.ones(np_, bool),
+                                np.zeros(np_, bool)])
         e_k = np.concatenate([kf, kc, kc, kp, kp])
-        e_sign = np.concatenate([np.ones(nf + len(wc)), -np.ones(len(wc)), np.ones(len(kp)), -np.ones(len(kp))])
-        # deriv_row(D, k, u, T) for u in {0, 1}: table row k over T^k; keep the nonzeros
-        # (j >= k at the end, j == k at the start).
-        j = np.arange(nc)
-        base = np.where(e_end[:, None], at1[e_k], at0[e_k])
-        scale = e_sign * np.asarray(T, float)[e_seg] ** -e_k.astype(float)
+        e_sign = np.concatenate([np.ones(nf + nc_), -np.ones(nc_), np.ones(np_), -np.ones(np_)])
+        # deriv_row(D, k, u, T) for u in {0, 1} is (table row k) T^-k; its nonzeros are
+        # j >= k at the end, j == k at the start.
+        at1, at0, hi, hj, hv, _ = _tables(D, k_r)
         keep = np.where(e_end[:, None], j >= e_k[:, None], j == e_k[:, None])
-        a_val = (base * scale[:, None])[keep]
+        a_base = (np.where(e_end[:, None], at1[e_k], at0[e_k]) * e_sign[:, None])[keep]
         a_row = np.broadcast_to(nv + e_row[:, None], keep.shape)[keep]
         a_col = (e_seg[:, None] * nc + j)[keep]
-        # Cost blocks 2 T^(1-2 k_r) H(1), segment by segment.
-        seg_off = (np.arange(S) * nc)[:, None]
-        p_row = (seg_off + hi).ravel()
-        p_col = (seg_off + hj).ravel()
-        p_val = (np.asarray(T, float)[:, None] ** (1.0 - 2 * k_r) * hv).ravel()
+        a_seg = np.broadcast_to(e_seg[:, None], keep.shape)[keep]
+        a_pw = np.broadcast_to(e_k[:, None], keep.shape)[keep]          # power index k: T^-k
+        # Cost blocks 2 T^(1-2 k_r) H(1), segment by segment (power index nc: T^(1-2 k_r)).
+        seg = np.repeat(np.arange(S), len(hi))
+        p_row, p_col = seg * nc + np.tile(hi, S), seg * nc + np.tile(hj, S)
         I = np.concatenate([p_row, a_row, a_col])
         J = np.concatenate([p_col, a_col, a_row])
-        V = np.concatenate([p_val, a_val, a_val])
-        # Order along the path: segment s at slot fold[s]; a row just before the later of
-        # the segments it touches.
+        base = np.concatenate([np.tile(hv, S), a_base, a_base])
+        vseg = np.concatenate([seg, a_seg, a_seg])
+        vpw = np.concatenate([np.full(len(seg), nc), a_pw, a_pw])
+        fold = np.arange(S)
         if periodic:
-            half = (S + 1) // 2
-            s = np.arange(S)
-            fold = np.where(s < half, 2 * s, 2 * (S - 1 - s) + 1)
-        else:
-            fold = np.arange(S)
+            fold = np.where(fold < (S + 1) // 2, 2 * fold, 2 * (S - 1 - fold) + 1)
         row_key = np.zeros(m, int)
         np.maximum.at(row_key, e_row, 2 * fold[e_seg])
         key = np.concatenate([np.repeat(2 * fold + 1, nc), row_key])
         N = nv + m
-        order = np.argsort(key, kind="stable")
         pos = np.empty(N, int)
-        pos[order] = np.arange(N)
+        pos[np.argsort(key, kind="stable")] = np.arange(N)
         pi, pj = pos[I], pos[J]
-        # Ruiz equilibration, symmetric: V <- d_i V d_j until every column's (= row's, by
-        # symmetry) largest entry is about 1.  Entries sorted by column once, for reduceat.
-        by_col = np.argsort(pj, kind="stable")
-        pi, pj, Vs = pi[by_col], pj[by_col], V[by_col]
-        starts = np.flatnonzero(np.r_[True, pj[1:] != pj[:-1]])
-        if len(starts) != N:
+        by_col = np.argsort(pj, kind="stable")            # for the column maxima (reduceat)
+        self.pi, self.pj = pi[by_col], pj[by_col]
+        self.base, self.vseg, self.vpw = base[by_col], vseg[by_col], vpw[by_col]
+        self.starts = np.flatnonzero(np.r_[True, self.pj[1:] != self.pj[:-1]])
+        if len(self.starts) != N:
             raise _Singular("an unknown appears in no equation")
-        d = np.ones(N)
-        for _ in range(_RUIZ_ITERATIONS):
-            s_ = 1.0 / np.sqrt(np.maximum.reduceat(np.abs(Vs), starts))
-            Vs = Vs * (s_[pi] * s_[pj])
-            d *= s_
-        # LAPACK band storage (kl = ku = bw, 2 kl + ku + 1 rows, Fortran order):
-        # ab[2 bw + i - j, j] = K[i, j]; built as its C-order transpose.
         bw = int(np.abs(pi - pj).max())
-        L = 3 * bw + 1
-        ab = np.bincount(pj * L + (2 * bw + pi - pj), Vs, minlength=N * L).reshape(N, L).T
+        # LAPACK band storage (kl = ku = bw, 3 bw + 1 rows, Fortran order):
+        # ab[2 bw + i - j, j] = K[i, j], built as its C-order transpose.
+        self.band_index = self.pj * (3 * bw + 1) + (2 * bw + self.pi - self.pj)
+        self.powers = np.r_[-np.arange(nc, dtype=float), 1.0 - 2 * k_r]
+        self.S, self.nc, self.nv, self.N, self.bw = S, nc, nv, N, bw
+        self.kf, self.wf = kf, wf
+        self.fixed_pos = pos[nv + np.arange(nf)]
+        self.var_pos = pos[:nv]
+
+
+@functools.lru_cache(maxsize=16)
+def _structure(S: int, D: int, k_r: int, cont: int, periodic: bool, mask: bytes) -> _Structure:
+    return _Structure(S, D, k_r, cont, periodic, np.frombuffer(mask, bool).reshape(D + 1, S + 1))
+
+
+class _BandedKKT:
+    """The KKT matrix of a :class:`_Structure` for segment times T (S,) [s]: values,
+    symmetric Ruiz equilibration (every row's and column's largest entry about 1, so that
+    long and short segments mix), one banded LU with partial pivoting (LAPACK gbtrf);
+    :meth:`solve` takes the fixed values of several dimensions at once."""
+
+    def __init__(self, T, st: _Structure):
+        Tp = T[:, None] ** st.powers[None, :]
+        V = st.base * Tp[st.vseg, st.vpw]
+        d = np.ones(st.N)
+        for _ in range(_RUIZ_ITERATIONS):
+            s = 1.0 / np.sqrt(np.maximum.reduceat(np.abs(V), st.starts))
+            V *= s[st.pi] * s[st.pj]
+            d *= s
+        L = 3 * st.bw + 1
+        ab = np.bincount(st.band_index, V, minlength=st.N * L).reshape(st.N, L).T
         anorm = float(np.abs(ab).sum(axis=0).max())
-        lu, piv, info = lapack.dgbtrf(ab, bw, bw, overwrite_ab=1)
+        lu, piv, info = lapack.dgbtrf(ab, st.bw, st.bw, overwrite_ab=1)
         if info != 0:
             raise _Singular(f"zero pivot at {info}")
-        u_diag = np.abs(lu[2 * bw])
+        u_diag = np.abs(lu[2 * st.bw])
         if not u_diag.min() >= _PIVOT_MIN * anorm:
             raise _Singular(f"pivot {u_diag.min():.1e} against |K| {anorm:.1e}")
-        self._lu, self._piv, self._bw, self._N, self._nv = lu, piv, bw, N, nv
-        self._pi, self._pj, self._Vs = pi, pj, Vs
-        self._d, self._pos = d, pos
-        self._fixed = (kf, wf)
-        self._S, self._nc = S, nc
+        self.pivot_ratio = float(u_diag.min() / anorm)
+        self.st, self.lu, self.piv, self.V, self.d = st, lu, piv, V, d
 
     def _lu_solve(self, rhs):
-        y, info = lapack.dgbtrs(self._lu, self._bw, self._bw, rhs, self._piv)
+        y, info = lapack.dgbtrs(self.lu, self.st.bw, self.st.bw, rhs, self.piv)
         if info != 0:
             raise _Singular(f"gbtrs info {info}")
         return y
 
     def solve(self, F) -> np.ndarray:
         """Coefficients (S, D+1, m) for the fixed values F (D+1, S+1, m) of m dimensions
-        with this pattern; one refinement step on the equilibrated system."""
-        kf, wf = self._fixed
-        N, nv, d, pos = self._N, self._nv, self._d, self._pos
-        rows = pos[nv + np.arange(len(kf))]
-        rhs = np.zeros((N, F.shape[2]))
-        rhs[rows] = F[kf, wf] * d[rows, None]
+        with this pattern; one step of iterative refinement on the equilibrated system."""
+        st, d = self.st, self.d
+        m = F.shape[2]
+        rhs = np.zeros((st.N, m))
+        rhs[st.fixed_pos] = F[st.kf, st.wf] * d[st.fixed_pos, None]
         y = self._lu_solve(rhs)
-        r = rhs.copy()
-        for c in range(rhs.shape[1]):
-            r[:, c] -= np.bincount(self._pi, self._Vs * y[self._pj, c], minlength=N)
-        dy = self._lu_solve(r)
+        Ky = np.bincount((st.pi[:, None] * m + np.arange(m)).ravel(), (self.V[:, None] * y[st.pj]).ravel(),
+                         minlength=st.N * m).reshape(st.N, m)
+        dy = self._lu_solve(rhs - Ky)
         y += dy
         size = np.abs(y).max()
         if not np.abs(dy).max() <= _REFINE_MAX * size:      # also catches NaN and inf
             raise _Singular(f"refinement changed the solution by {np.abs(dy).max() / size:.1e}")
-        vars_ = pos[:nv]
-        x = y[vars_] * d[vars_, None]
-        return x.reshape(self._S, self._nc, -1)
+        x = y[st.var_pos] * d[st.var_pos, None]
+        return x.reshape(st.S, st.nc, m)
 
 
 def _solve_kkt(times, D: int, k_r: int, cont: int, F, periodic: bool) -> tuple[np.ndarray, float]:
@@ -335,8 +353,8 @@ def _solve_kkt(times, D: int, k_r: int, cont: int, F, periodic: bool) -> tuple[n
             groups.append([dim])
     a = np.empty((S, D + 1, n))
     for g in groups:
-        kkt = _BandedKKT(T, D, k_r, cont, known[:, :, g[0]], periodic)
-        a[:, :, g] = kkt.solve(F[:, :, g])
+        st = _structure(S, D, k_r, cont, bool(periodic), np.ascontiguousarray(known[:, :, g[0]]).tobytes())
+        a[:, :, g] = _BandedKKT(T, st).solve(F[:, :, g])
     H = _tables(D, k_r)[5]
     cost = float(np.sum(np.einsum("sjd,jk->skd", a, H) * a * (T ** (1.0 - 2 * k_r))[:, None, None]))
     return a, cost
