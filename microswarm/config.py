@@ -423,7 +423,7 @@ def check_flyable(cfg: Config) -> None:
     if len(starts) > 1:
         d = np.linalg.norm(starts[:, None, :2] - starts[None, :, :2], axis=2) + np.diag(np.full(len(starts), np.inf))
         i, j = np.unravel_index(np.argmin(d), d.shape)
-        if d[i, j] < SAFETY_DISTANCE:
+        if d[i, j] < SAFETY_DISTANCE - 1e-9:     # a 0.35 m grid is 0.35 m apart, not 0.3499999
             a, b = cfg.vehicles[min(i, j)], cfg.vehicles[max(i, j)]
             raise ConfigError(source, f"vehicles[{max(i, j)}].start",
                               f"vehicles {a.sysid} and {b.sysid} start {d[i, j]:.2f} m apart, closer than the "

@@ -73,12 +73,12 @@ def _library_for(airframe) -> LazyLibrary:
 
 def build(airframe) -> Path:
     """Build (make: only what is out of date) the host library of ``airframe``; returns its path.
+    The default build is ``make setup``'s and is left alone (other processes may have it loaded).
     Raises FirmwareNotBuilt with make's output when the build fails."""
     path = library_path(airframe)
     if path == LIBRARY:
-        args = ["host"]
-    else:
-        args = ["airframe", f"AIRFRAME={Path(airframe.source).resolve()}", f"AF_NAME={airframe.name}"]
+        return path
+    args = ["airframe", f"AIRFRAME={Path(airframe.source).resolve()}", f"AF_NAME={airframe.name}"]
     done = subprocess.run(["make", "-s", "-C", str(_FW_DIR), *args], capture_output=True, text=True)
     if done.returncode != 0:
         raise FirmwareNotBuilt(f"building {path} failed:\n{done.stdout}{done.stderr}")
