@@ -14,9 +14,12 @@ package.  The subset implemented (docs/natnet.md has the byte layouts):
 
 :meth:`NatNetServer.publish` sends NAT_FRAMEOFDATA, unicast, to every client that has sent
 anything to the command port: to the address it sent from (where the NatNet SDK's and the
-``natnet`` package's unicast clients listen) and to its host at the data port (where
-libmotioncapture's unicast client binds); to the former only once the client's handshake
-is over (see :meth:`NatNetServer.destinations`).  Nothing is multicast.
+``natnet`` package's unicast clients listen) and to its host at the data port its server
+info announced (where libmotioncapture's unicast client binds); to the former only once the
+client's handshake is over (see :meth:`NatNetServer.destinations`).  Each client of a host
+is announced its own data port (the data port, then the next free ones), so that clients
+on one machine each get every frame, as with Motive's unicast; a data port that refuses
+frames for RECLAIM_S is taken back.  Nothing is multicast.
 
 Wire format: little-endian, packed; every packet is ``uint16 message id, uint16 payload
 bytes`` then the payload.  Frame of data as in NatNet 3.0/3.1 (the only versions served).
@@ -61,6 +64,9 @@ _RIGID_BODY = struct.Struct("<i3f4ffh")   # id, x y z, qx qy qz qw, mean marker 
 
 
 HANDSHAKE_S = 1.0   # [s] after a client's first request, frames go to its command address anyway
+RECLAIM_S = 2.0     # [s] of refused frames (ICMP port unreachable) after which a data port is taken back
+REFUSAL_GAP_S = 0.5  # [s] refusals further apart than this do not make one streak
+MAX_CLIENTS = 64    # clients remembered; beyond, the one heard from longest ago is forgotten
 
 
 class NatNetError(Exception):
@@ -90,7 +96,10 @@ class NatNetServer:
 
     ``command_port`` is bound on ``host`` (0: any free port, read back from
     :attr:`command_port`); ``data_port`` (default command_port + 1) is announced in the
-    server info and is where frames go on each client's host; the server does not bind it.
+    server info to a host's first client, data_port + 1 to its second at the same time, and
+    so on: frames go to each client's host at the port it was announced (:meth:`data_port_of`),
+    each through its own connected socket so that a port nobody listens on is seen (ICMP
+    port unreachable) and taken back after RECLAIM_S; the server does not bind them.
     ``version`` is the NatNet protocol version served (3.0 or 3.1).  A context manager;
     :meth:`close` stops the thread within about 0.1 s.
     """
@@ -116,21 +125,27 @@ class NatNetServer:
         self._lock = threading.Lock()
         self._clients: dict[tuple[str, int], float] = {}   # command address -> last heard [s, monotonic]
         self._streams_at: dict[tuple[str, int], float] = {}  # command address -> when frames may go to it
+        self._data_ports: dict[tuple[str, int], int] = {}    # command address -> its announced data port
+        self._data_socks: dict[tuple[str, int], socket.socket] = {}  # (host, data port) -> connected socket
+        self._refused: dict[tuple[str, int], tuple[float, float]] = {}  # (host, port) -> (streak start, last)
+        self._reclaimed: set[tuple[str, int]] = set()        # clients whose data port refused frames
         self._last_frame: bytes | None = None
         self._t0 = time.monotonic()
-        self.stats = {"requests": 0, "unrecognized": 0, "frames": 0, "sends": 0, "send_errors": 0}
+        self.stats = {"requests": 0, "unrecognized": 0, "frames": 0, "sends": 0, "send_errors": 0,
+                      "refused": 0, "reclaimed": 0}
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._serve, name="natnet-server", daemon=True)
         self._thread.start()
 
     # -- packets --------------------------------------------------------------------------
-    def server_info(self) -> bytes:
+    def server_info(self, data_port: int | None = None) -> bytes:
         """NAT_SERVERINFO (sSender_Server of NatNet 3): char[256] app name, uint8[4] app
-        version, uint8[4] NatNet version, uint64 clock [ticks/s], uint16 data port,
-        uint8 multicast (0), uint8[4] multicast group (0.0.0.0)."""
+        version, uint8[4] NatNet version, uint64 clock [ticks/s], uint16 data port (``data_port``,
+        default :attr:`data_port`), uint8 multicast (0), uint8[4] multicast group (0.0.0.0)."""
         name = APP_NAME.encode().ljust(256, b"\0")
+        port = self.data_port if data_port is None else data_port
         return _packet(NAT_SERVERINFO, name + bytes(APP_VERSION) + bytes(self.version)
-                       + struct.pack("<QHB4s", CLOCK_HZ, self.data_port, 0, bytes(4)))
+                       + struct.pack("<QHB4s", CLOCK_HZ, port, 0, bytes(4)))
 
     def model_definitions(self) -> bytes:
         """NAT_MODELDEF: int32 dataset count, then per rigid body: int32 type (1), name C
@@ -177,19 +192,87 @@ class NatNetServer:
         with self._lock:
             return list(self._clients)
 
+    def data_port_of(self, client: tuple[str, int]) -> int | None:
+        """The data port announced to the client at command address ``client`` (None: not a
+        client, or its port was taken back)."""
+        with self._lock:
+            return self._data_ports.get(client)
+
     def destinations(self) -> list[tuple[str, int]]:
-        """Where a frame goes: each client host's data port, and each client's command address
-        once its handshake is over (it asked for the model definitions, or HANDSHAKE_S has
-        passed since it first wrote): a frame arriving on the command socket while a client
-        waits there for its MODELDEF reply can cost it the rigid bodies' names for good
-        (seen with libmotioncapture: every body then named '')."""
+        """Where a frame goes: each client's command address once its handshake is over (it
+        asked for the model definitions, or HANDSHAKE_S has passed since it first wrote): a
+        frame arriving on the command socket while a client waits there for its MODELDEF
+        reply can cost it the rigid bodies' names for good (seen with libmotioncapture:
+        every body then named ''); and each client's host at the data port it was announced."""
+        return self._command_destinations() + self._data_destinations()
+
+    def _command_destinations(self) -> list[tuple[str, int]]:
         now = time.monotonic()
         with self._lock:
-            addrs = list(self._clients)
-            streaming = [a for a in addrs if now >= self._streams_at.get(a, 0.0)]
-        dest = dict.fromkeys(streaming)
-        dest.update(dict.fromkeys((h, self.data_port) for h, _ in addrs))
-        return list(dest)
+            return [a for a in self._clients if now >= self._streams_at.get(a, 0.0)]
+
+    def _data_destinations(self) -> list[tuple[str, int]]:
+        with self._lock:
+            return list(dict.fromkeys((a[0], p) for a, p in self._data_ports.items()))
+
+    def _assign_data_port(self, addr: tuple[str, int]) -> int:
+        """The lowest port from :attr:`data_port` up that no other client of addr's host holds
+        (nor the command port itself, on the server's host); called with the lock held."""
+        if addr in self._data_ports or addr in self._reclaimed:
+            return self._data_ports.get(addr, self.data_port)
+        taken = {p for a, p in self._data_ports.items() if a[0] == addr[0]}
+        if addr[0] == self.host:
+            taken.add(self.command_port)
+        port = self.data_port
+        while port in taken:
+            port += 1
+        if port > 0xFFFF:
+            raise NatNetError(f"no data port left for {addr[0]}")
+        self._data_ports[addr] = port
+        return port
+
+    def _forget(self, addr: tuple[str, int]) -> None:
+        """Drop a client (lock held); its data port goes back to its host's pool (its socket
+        is closed by the next publish, the only user of the data sockets)."""
+        self._clients.pop(addr, None)
+        self._streams_at.pop(addr, None)
+        self._data_ports.pop(addr, None)
+        self._reclaimed.discard(addr)
+
+    def _close_data_sock(self, dest: tuple[str, int]) -> None:
+        sock = self._data_socks.pop(dest, None)
+        self._refused.pop(dest, None)
+        if sock is not None:
+            sock.close()
+
+    def _send_data(self, pkt: bytes, dest: tuple[str, int], now: float) -> bool:
+        """Send a frame to a data port through its own connected socket; a refusal (the
+        ICMP port unreachable of an earlier frame, reported on this one) extends the port's
+        refusal streak, and a streak of RECLAIM_S takes the port back from its clients."""
+        sock = self._data_socks.get(dest)
+        try:
+            if sock is None:
+                sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                self._data_socks[dest] = sock
+                sock.connect(dest)
+            sock.send(pkt)
+            return True
+        except ConnectionRefusedError:
+            self.stats["refused"] += 1
+            start, last = self._refused.get(dest, (now, now))
+            if now - last > REFUSAL_GAP_S:
+                start = now
+            self._refused[dest] = (start, now)
+            if now - start >= RECLAIM_S:
+                with self._lock:
+                    for a in [a for a, p in self._data_ports.items() if (a[0], p) == dest]:
+                        del self._data_ports[a]
+                        self._reclaimed.add(a)       # not given a port again: it does not listen
+                self._close_data_sock(dest)
+                self.stats["reclaimed"] += 1
+        except OSError:
+            self.stats["send_errors"] += 1
+        return False
 
     def publish(self, frame_number: int, t: float, poses: Mapping[int, tuple],
                 latency: float = 0.0, marker_error: float = 0.0) -> int:
@@ -201,12 +284,18 @@ class NatNetServer:
         self._last_frame = pkt
         self.stats["frames"] += 1
         sent = 0
-        for addr in self.destinations():
+        for addr in self._command_destinations():
             try:
                 self._sock.sendto(pkt, addr)
                 sent += 1
             except OSError:
                 self.stats["send_errors"] += 1
+        now = time.monotonic()
+        data = self._data_destinations()
+        for dest in data:
+            sent += self._send_data(pkt, dest, now)
+        for dest in set(self._data_socks) - set(data):     # clients gone: their sockets
+            self._close_data_sock(dest)
         self.stats["sends"] += sent
         return sent
 
@@ -216,6 +305,8 @@ class NatNetServer:
         if self._thread.is_alive() and threading.current_thread() is not self._thread:
             self._thread.join(timeout=1.0)
         self._sock.close()
+        for dest in list(self._data_socks):
+            self._close_data_sock(dest)
 
     def __enter__(self) -> "NatNetServer":
         return self
@@ -246,14 +337,16 @@ class NatNetServer:
         self.stats["requests"] += 1
         with self._lock:
             if message_id == NAT_DISCONNECT:
-                self._clients.pop(addr, None)
-                self._streams_at.pop(addr, None)
+                self._forget(addr)
                 return
             now = time.monotonic()
+            if addr not in self._clients and len(self._clients) >= MAX_CLIENTS:
+                self._forget(min(self._clients, key=self._clients.get))
             self._clients[addr] = now
             self._streams_at.setdefault(addr, now + HANDSHAKE_S)
+            port = self._assign_data_port(addr)
         if message_id == NAT_CONNECT:
-            reply = self.server_info()
+            reply = self.server_info(port)
         elif message_id == NAT_REQUEST_MODELDEF:
             reply = self.model_definitions()
         elif message_id == NAT_REQUEST_FRAMEOFDATA:

@@ -43,13 +43,13 @@ POSES = {
 }
 
 
-def free_ports() -> int:
-    """A random command port on 127.0.0.1 whose data port (+1) is free too (UDP)."""
+def free_ports(data_ports: int = 1) -> int:
+    """A random command port on 127.0.0.1 whose next ``data_ports`` ports are free too (UDP)."""
     for _ in range(200):
         port = random.randint(20000, 60000)
         socks = []
         try:
-            for p in (port, port + 1):
+            for p in range(port, port + 1 + data_ports):
                 s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
                 socks.append(s)
                 s.bind(("127.0.0.1", p))
@@ -244,6 +244,92 @@ def test_motioncapture_optitrack_reads_server():
             p, q = fr[name]
             assert np.array_equal(p, _f32(POSES[i][0]))          # float32 on the wire, exactly
             assert np.array_equal(q, _f32(POSES[i][1]))
+
+
+_MC_COUNTING = r"""
+import sys, time, motioncapture
+mc = motioncapture.connect("optitrack", {"hostname": "127.0.0.1", "port_command": sys.argv[1]})
+gap, last = 0.0, None
+for k in range(int(sys.argv[2])):
+    mc.waitForNextFrame()
+    now = time.monotonic()
+    if k == 0:
+        print("first", sorted(mc.rigidBodies), flush=True)
+    else:
+        gap = max(gap, now - last)
+    last = now
+print("done", sorted(mc.rigidBodies), "gap", gap, flush=True)
+"""
+
+
+def test_two_motioncapture_clients_on_one_host_each_get_every_frame():
+    """GIVEN the server publishing at ~100 Hz, and libmotioncapture client A reading 400 frames
+    (4 s) and timing the longest gap between two of them
+    WHEN, once A has its first frame, a second, passive libmotioncapture client B on the same
+    host connects and reads 200 frames (2 s: a user's viewer beside the daemon)
+    THEN both finish with every body named, and A's longest gap stays under 0.5 s: each was
+    announced its own data port (A the data port, B the next), where before B bound the same
+    port and took A's stream for as long as it ran (the daemon's vehicles were disarmed by
+    the mocap failsafe 0.9 s later)."""
+    pytest.importorskip("motioncapture")
+    port = free_ports(data_ports=2)
+    with NatNetServer(BODIES, command_port=port) as srv:
+        pub = Publisher(srv)
+        try:
+            a = subprocess.Popen([sys.executable, "-c", _MC_COUNTING, str(port), "400"],
+                                 stdout=subprocess.PIPE, text=True)
+            first = ""
+            t0 = time.monotonic()
+            while not first.startswith("first") and time.monotonic() - t0 < 20:
+                first = a.stdout.readline()
+            b = subprocess.run([sys.executable, "-c", _MC_COUNTING, str(port), "200"],
+                               capture_output=True, text=True, timeout=30)
+            try:
+                out_a = first + a.communicate(timeout=30)[0]
+            finally:
+                a.kill()
+        finally:
+            pub.stop()
+    names = str(sorted(BODIES.values()))
+    assert a.returncode == 0 and f"done {names}" in out_a, out_a
+    assert b.returncode == 0 and f"done {names}" in b.stdout, b.stdout + b.stderr
+    assert float(out_a.split("gap")[-1]) < 0.5, out_a
+
+
+def test_a_data_port_nobody_listens_on_is_taken_back():
+    """GIVEN two raw clients on one host that connect (A first) and never listen on the data
+    ports they are announced
+    WHEN frames are published at ~100 Hz for RECLAIM_S and a little more
+    THEN A was announced the data port and B the next one (in their SERVERINFO bytes); both
+    ports refused frames (ICMP port unreachable) and were taken back, so a third client that
+    connects afterwards is announced the data port again; the refusals are counted, not raised."""
+    port = free_ports(data_ports=2)
+    with NatNetServer(BODIES, command_port=port) as srv:
+        socks = []
+
+        def connect() -> int:
+            c = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            c.bind(("127.0.0.1", 0))
+            c.settimeout(1.0)
+            socks.append(c)
+            c.sendto(struct.pack("<HH", nn.NAT_CONNECT, 0), ("127.0.0.1", port))
+            info = c.recvfrom(65535)[0]
+            return struct.unpack_from("<QHB4s", info, 268)[1]
+
+        try:
+            assert [connect(), connect()] == [port + 1, port + 2]
+            t0 = time.monotonic()
+            k = 0
+            while srv.stats["reclaimed"] < 2 and time.monotonic() - t0 < 3 * nn.RECLAIM_S:
+                srv.publish(k, 0.01 * k, POSES)
+                k += 1
+                time.sleep(0.01)
+            assert srv.stats["reclaimed"] == 2 and srv.stats["refused"] > 0
+            assert time.monotonic() - t0 >= nn.RECLAIM_S
+            assert connect() == port + 1
+        finally:
+            for c in socks:
+                c.close()
 
 
 # -- the natnet package -------------------------------------------------------------------
