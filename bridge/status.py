@@ -54,8 +54,13 @@ class FlightStatus:
     t: float
     mocap_hz: float
     groups: list[GroupStatus]
-    events: list[Event]
+    events: list[Event]               # in flight-time order; the daemon's carry the latest SNAPSHOT_EVENTS
     title: str = "microswarm"
+    events_total: int | None = None   # events of the flight so far (None: len(events))
+
+    def __post_init__(self) -> None:
+        if self.events_total is None:
+            self.events_total = len(self.events)
 
     def as_dict(self) -> dict:
         return dataclasses.asdict(self)

@@ -213,3 +213,33 @@ def test_live_dashboard_survives_a_bad_snapshot():
         dash.update(bad)
     assert dash.last_error is not None
     assert "cannot render snapshot" in console.export_text()
+
+
+def test_a_long_flight_status_carries_the_latest_events_and_their_total(tmp_path):
+    """GIVEN a loopback flight of two vehicles whose supervisor and group node have 10,000
+    events between them, interleaved in time (the node's at odd tenths, the supervisor's at
+    even ones, so that a status built from the last events of each list alone would be wrong)
+    WHEN its status is taken twice (no event in between) and once more after one new event
+    THEN each snapshot holds the latest SNAPSHOT_EVENTS events in time order and the total
+    10,000 (then 10,001), the second snapshot is the first one's list (not chosen anew: the
+    status re-sorted every event five times a second), and the dashboard says how many
+    older events it hides."""
+    from flights import build_flight
+    from microswarm.bridge.daemon.supervisor import SNAPSHOT_EVENTS
+    flight = build_flight(tmp_path, 2, duration=1.0)
+    try:
+        sup, node = flight.sup, flight.sup.host.nodes[0]
+        node.events += [Event(0.1 * (2 * k + 1), "vehicle 1", f"node {k}") for k in range(5000)]
+        sup.events += [Event(0.1 * 2 * k, "supervisor", f"sup {k}") for k in range(5000)]
+        first, second = sup.status(), sup.status()
+        assert first.events_total == 10_000 and len(first.events) == SNAPSHOT_EVENTS
+        ts = [e.t for e in first.events]
+        assert ts == sorted(ts) and ts[-1] == 0.1 * 9999 and ts[0] == 0.1 * (10_000 - SNAPSHOT_EVENTS)
+        assert second.events is first.events
+        sup.events.append(Event(2000.0, "supervisor", "late"))
+        third = sup.status()
+        assert third.events_total == 10_001 and third.events[-1].text == "late"
+        text = render_text(third, width=200)
+        assert f"{10_001 - 12} older events hidden" in text
+    finally:
+        flight.sup.close()

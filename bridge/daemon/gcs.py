@@ -74,8 +74,9 @@ class GcsRouter:
 
     def on_status(self, status) -> None:
         """The supervisor's status a few times a second: its new events become STATUSTEXT."""
-        new = status.events[self._events_seen:] if len(status.events) >= self._events_seen else status.events
-        self._events_seen = len(status.events)
+        fresh = status.events_total - self._events_seen      # status.events holds the latest ones
+        new = status.events[len(status.events) - fresh:] if 0 <= fresh <= len(status.events) else status.events
+        self._events_seen = status.events_total
         self._events.extend(f"{e.source}: {e.text}" for e in new)
 
     def close(self) -> None:

@@ -22,6 +22,7 @@ from __future__ import annotations
 import collections
 import dataclasses
 import functools
+import heapq
 import sys
 import time
 from typing import Callable, Protocol
@@ -38,6 +39,7 @@ from microswarm.mocap.node import MocapNode
 from microswarm.mocap.pose_bus import PoseBus
 
 STATUS_PERIOD = 0.2      # [s] of flight time between dashboard snapshots
+SNAPSHOT_EVENTS = 256    # the latest events a status snapshot carries (ctl status asks for fewer)
 COLLISION_REPORT = 1.0   # [s] of flight time between two collision events of one channel
 WATCH_TICKS = 10         # ticks between two runs of the supervisor's watchdogs (0.1 s at 100 Hz)
 
@@ -411,6 +413,7 @@ class Supervisor:
         self.scheduling: dict | None = None    # this process's, set by whoever applied it
         self._estop_requested: str | None = None
         self.events: list[Event] = []
+        self._status_events: tuple[list[Event], int] = ([], 0)
         self.t = 0.0
         self._wall0 = time.monotonic()
         self._collisions_reported: dict[int, tuple[int, float]] = {}   # channel -> (count, flight time)
@@ -459,9 +462,18 @@ class Supervisor:
         return self.host.states()
 
     def status(self) -> FlightStatus:
-        events = sorted(self.host.events() + self.events, key=lambda e: e.t)
         mocap_hz = self.mocap.frames / self.t if self.mocap is not None and self.t > 0 else 0.0
-        return FlightStatus(self.t, mocap_hz, self.host.status(), events)
+        events, total = self._latest_events()
+        return FlightStatus(self.t, mocap_hz, self.host.status(), events, events_total=total)
+
+    def _latest_events(self) -> tuple[list[Event], int]:
+        """(the latest SNAPSHOT_EVENTS events in time order, the count of all): chosen anew only
+        when an event was added (the status re-sorted every event five times a second)."""
+        events = self.host.events() + self.events
+        if len(events) != self._status_events[1]:
+            latest = heapq.nlargest(SNAPSHOT_EVENTS, enumerate(events), key=lambda ie: (ie[1].t, ie[0]))
+            self._status_events = ([e for _, e in reversed(latest)], len(events))
+        return self._status_events
 
     def radio_collisions(self) -> dict[int, int]:
         return self.host.radio_collisions()

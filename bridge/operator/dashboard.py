@@ -216,8 +216,10 @@ def _group_table(groups: list[GroupStatus], max_rows: int | None) -> Text:
     return _lines(GROUP_COLUMNS, shown, notes)
 
 
-def _events_table(events: list[Event], max_events: int) -> Table:
-    """The last ``max_events`` events, newest first (``events`` is in flight-time order)."""
+def _events_table(events: list[Event], max_events: int, total: int | None = None) -> Table:
+    """The last ``max_events`` events, newest first (``events`` is in flight-time order, the
+    latest ``total`` events of the flight)."""
+    total = len(events) if total is None else total
     recent = events[-max_events:] if max_events > 0 else []
     table = _table(title="events, newest first")
     table.add_column(Text("t [s]"), justify="right", no_wrap=True)
@@ -225,8 +227,8 @@ def _events_table(events: list[Event], max_events: int) -> Table:
     table.add_column("text")
     for e in reversed(recent):
         table.add_row(f"{e.t:.2f}", e.source, e.text)
-    if len(recent) < len(events):
-        table.caption = f"{len(events) - len(recent)} older events hidden"
+    if len(recent) < total:
+        table.caption = f"{total - len(recent)} older events hidden"
     return table
 
 
@@ -246,7 +248,7 @@ def render(status: FlightStatus, width: int | None = None, *, max_rows: int | No
     """
     narrow = width is not None and width < NARROW_WIDTH
     groups = _group_table(status.groups, max_group_rows)
-    events = _events_table(status.events, max_events)
+    events = _events_table(status.events, max_events, status.events_total)
     if narrow:
         bottom: RenderableType = Group(groups, events)
     else:

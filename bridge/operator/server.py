@@ -343,7 +343,7 @@ class CommandServer:
         if req.kind == "status":
             st = supervisor.status().as_dict()
             events = st.get("events", [])
-            st["events_total"] = len(events)
+            st.setdefault("events_total", len(events))
             st["events"] = events[len(events) - req.args["events"]:] if req.args["events"] else []
             st["shutdown_requested"] = self.shutdown_requested
             return {"ok": True, "cmd": "status", "status": st}
