@@ -635,6 +635,32 @@ def test_can_lost_reordered_duplicated_and_malformed_segments():
     assert stats.dropped_rx == stats.lost_messages + stats.malformed
 
 
+def test_can_pauses_are_measured_on_arrival_stamps_not_on_the_readers_clock():
+    """GIVEN a reassembler with a 20 ms timeout on a VirtualClock, and 3-segment messages whose
+    frames carry arrival stamps (as SocketCAN's and the virtual bus's do)
+    WHEN message A's segments arrived 1 ms apart but are read with the reader's clock jumping
+    50 ms between them (a descheduled reader), and message B's segments arrived 30 ms apart
+    but are read with no time passing on the reader's clock
+    THEN A is delivered whole with no timeout, and B is abandoned as a timeout (its last
+    segment dropped quietly as the rest of a message given up)."""
+    clock, stats = VirtualClock(), CanLinkStats()
+    reasm = Reassembler(clock, stats, timeout=0.02)
+    msg = bytes(range(1, 21))
+    a = segment(UP, 5, 3, 0, msg)
+    for i, f in enumerate(a):
+        f.timestamp = 100.0 + 0.001 * i
+    out = []
+    for f in a:
+        out.append(reasm.feed(f))
+        clock.advance(0.05)
+    assert out[-1] == (3, msg) and stats.timeouts == 0 and stats.lost_messages == 0
+    b = segment(UP, 5, 3, 1, msg)
+    for i, f in enumerate(b):
+        f.timestamp = 101.0 + 0.03 * i
+    assert [reasm.feed(f) for f in b] == [None, None, None]
+    assert stats.timeouts == 1 and stats.lost_messages == 1
+
+
 def test_can_link_counts_faults_from_the_bus_and_keeps_going(can_pair):
     """GIVEN a module that sends a 280-byte message with segment 10 missing, then a standard-id
     frame, then a heartbeat
@@ -663,13 +689,12 @@ def test_can_burst_and_timeouts(can_pair):
     t0 = time.monotonic()
     assert link.recv(0.1) is None
     assert 0.1 <= time.monotonic() - t0 < 5.0    # never early; 50x: only a wait that ignores it
-    # The burst is read by a link of its own whose reassembly timeout is 250x the 20 ms
-    # default.  That timeout runs on the reader's clock (docs/radio-can.md, rule 2), not on
-    # the frames' arrival: a reader descheduled for more than 20 ms in the middle of a
-    # message abandons it although all its segments are in the queue (the lost frame 254 of
-    # a loaded run).  This test is about the queue and the order, not about the scheduler.
+    # The burst is read by a link of its own with the default 20 ms reassembly timeout: it
+    # runs on the frames' arrival stamps (docs/radio-can.md, rule 2), so a reader descheduled
+    # in the middle of a message whose segments are all queued loses nothing (on the
+    # reader's clock, a loaded run lost frame 254).
     with can.Bus(interface="virtual", channel=channel, receive_own_messages=False) as bus:
-        burst = CanLink(RealClock(), bus, module_id=5, reassembly_timeout=5.0)
+        burst = CanLink(RealClock(), bus, module_id=5)
         vehicle = mavlink2.MAVLink(None, srcSystem=6, srcComponent=1)
         for i in range(300):     # 5 segments each, all queued (unbounded) before the first read
             module.send(6, vehicle.attitude_encode(i, 0.1, 0.2, 0.3, 0.0, 0.0, 0.0).pack(vehicle))

@@ -112,12 +112,19 @@ class Reassembler:
     follow a gap in the same message are ``orphans``); abandoned messages and
     malformed frames also go to ``stats.dropped_rx``.  There is one partial message
     per (direction, module, channel), so memory is bounded whatever the bus carries.
+
+    Pauses are measured on the frames' arrival stamps (``msg.timestamp``: the kernel's for
+    SocketCAN, the sender's for python-can's virtual bus), not on when the receiver reads
+    them: a reader descheduled for more than the timeout in the middle of a message whose
+    segments all sit in the queue must not abandon it (the lost frames of loaded runs).
+    Frames without a stamp (0) are stamped with ``clock`` as they are fed.
     """
 
     def __init__(self, clock: Clock, stats: CanLinkStats, timeout: float = REASSEMBLY_TIMEOUT) -> None:
         self.clock, self.stats, self.timeout = clock, stats, timeout
         self._partial: dict[tuple[int, int, int], _Partial] = {}
         self._last_seq: dict[tuple[int, int, int], int] = {}
+        self._bus_now: float | None = None    # the latest arrival stamp fed (None: unstamped frames)
 
     def _abandon(self, part: _Partial) -> None:
         if not part.broken:
@@ -125,9 +132,12 @@ class Reassembler:
             self.stats.lost_messages += 1
             self.stats.dropped_rx += 1
 
-    def expire(self) -> None:
-        """Drop partial messages whose last segment is older than the timeout."""
-        now = self.clock.now()
+    def expire(self, now: float | None = None) -> None:
+        """Drop partial messages whose last segment arrived more than the timeout before
+        ``now`` (default: the latest arrival stamp fed, or the clock's time for a bus that
+        does not stamp its frames)."""
+        if now is None:
+            now = self._bus_now if self._bus_now is not None else self.clock.now()
         for key in [k for k, p in self._partial.items() if now - p.last_at > self.timeout]:
             part = self._partial.pop(key)
             if not part.broken:
@@ -142,8 +152,12 @@ class Reassembler:
             self.stats.malformed += 1
             self.stats.dropped_rx += 1
             return None
-        key, now = sid[:3], self.clock.now()
-        self.expire()
+        key = sid[:3]
+        if msg.timestamp > 0:
+            now = self._bus_now = max(msg.timestamp, self._bus_now or msg.timestamp)
+        else:
+            now = self.clock.now()
+        self.expire(now)
         part = self._partial.get(key)
         if sid.first:
             if part is not None:
