@@ -10,8 +10,8 @@ parser.  The rig records the plant's truth every tick; what the experiments judg
 truth, not the firmware's estimate.
 
 The bridge's position loop (eq. 5) is replaced by a vertical hold on the plant's true
-height and climb rate (:meth:`AttitudeRig.hold_thrust`, a PD, wn 6 rad/s and zeta 1, with
-an optional integral term), as in tests/test_attitude_response.py: it keeps the vehicle at
+height and climb rate (:meth:`AttitudeRig.hold_thrust`, a PD, wn 6 rad/s and zeta 1, or a
+PID with a triple pole at 4 rad/s), as in tests/test_attitude_response.py: it keeps the vehicle at
 its height so that a manoeuvre can be flown, and leaves roll, pitch and the horizontal
 motion to the firmware alone.
 
@@ -35,6 +35,7 @@ STEP = math.radians(20.0)                      # the attitude step of Fig. 5a
 FLIP_CAP = 0.9                                 # full-effort flip rate command, a fraction of the gyro's range
 BRAKE_LAG = 2.0                                # motor time constants before braking takes hold (fly_flip)
 HOLD_WN = 6.0                                  # [rad/s] the vertical hold's natural frequency (zeta 1)
+HOLD_POLE = 4.0                                # [rad/s] the PID hold's triple pole (same derivative gain, 3 p)
 ROOM_AIR = "room"                              # disturbance= : the default air, scaled to the airframe
 
 _built: set[str] = set()                       # airframes whose firmware this process has built
@@ -126,18 +127,20 @@ class AttitudeRig:
     ``disturbance``: ROOM_AIR (the default air scaled to ``af``, :func:`room_air`), None (still
     air) or a plant ``Disturbance``.  ``ground_effect`` (eq. 9) and ``ceiling_height`` [m]
     (world z of a ceiling, None: none) are the plant's; inflow, downwash and battery sag stay
-    off.  ``hold_ki`` [1/s^3]: the integral gain of the vertical hold (0: a PD, which sits a
-    little off z_ref when the lift differs from eq. 1's, as near a surface).  Builds the
+    off.  ``hold_integral``: the vertical hold is a PID (triple pole at HOLD_POLE) instead of the
+    PD, which sits off z_ref when the lift differs from eq. 1's (3 cm at 3 cm above the floor).  Builds the
     airframe's firmware if needed.  Calls block for the virtual time they fly
     (about 1 s of wall time per 2 s flown on one core)."""
 
     def __init__(self, af: Airframe, z0: float, seed: int, *, disturbance=ROOM_AIR,
-                 ground_effect: bool = False, ceiling_height: float | None = None, hold_ki: float = 0.0):
+                 ground_effect: bool = False, ceiling_height: float | None = None, hold_integral: bool = False):
         from microswarm.bridge.loopback import firmware
         from microswarm.bridge.loopback.fleet import LoopbackFleet
         from microswarm.bridge.mavlink.boundary import GroupCodec
         ensure_firmware(af)
-        self.af, self.z_ref, self.hold_ki = af, z0, hold_ki
+        self.af, self.z_ref = af, z0
+        p = HOLD_POLE
+        self._gains = (3 * p * p, 3 * p, p**3) if hold_integral else (HOLD_WN**2, 2.0 * HOLD_WN, 0.0)
         self._z_int = 0.0                      # integral of the height error [m s]
         air = room_air(af) if isinstance(disturbance, str) and disturbance == ROOM_AIR else disturbance
         self.fleet = LoopbackFleet(af, [1], [[0.0, 0.0, z0]], np.random.default_rng(seed),
@@ -158,12 +161,14 @@ class AttitudeRig:
 
     def hold_thrust(self, tilt: float = 0.0) -> float:
         """Normalised thrust [0, 1] holding z_ref [m] from the plant's true height and climb
-        rate (PD, wn HOLD_WN, zeta 1; plus hold_ki times the integral of the error), over
-        cos(tilt) [rad] so that a tilted vehicle keeps its height.  Call once per setpoint."""
+        rate (PD, wn HOLD_WN, zeta 1; or the PID: (s + HOLD_POLE)^3), with hover thrust fed
+        forward, over cos(tilt) [rad] so that a tilted vehicle keeps its height.  Call once per
+        setpoint."""
         p = self.plant
+        kp, kd, ki = self._gains
         err = self.z_ref - p.pos[0, 2]
         self._z_int += err * SP_EVERY / FW_RATE
-        acc = HOLD_WN**2 * err - 2.0 * HOLD_WN * p.vel[0, 2] + self.hold_ki * self._z_int
+        acc = kp * err - kd * p.vel[0, 2] + ki * self._z_int
         hover = self.af.hover_thrust_normalised
         return float(np.clip(hover * (1.0 + acc / GRAVITY) / max(math.cos(tilt), 0.5), 0.0, 1.0))
 
