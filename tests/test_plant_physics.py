@@ -137,7 +137,7 @@ def test_inflow_thrust_falls_in_climb_rises_in_descent_continuously():
     WHEN the thrust at hover speed is solved on a 1 cm/s grid
     THEN it is above k_F w^2 in every descent and below it in every climb, falls monotonically
     with V everywhere, and never jumps (steps below 0.1 g per 1 cm/s: continuous; the fit
-    uncorrected would jump 2.5 g at V = 0)."""
+    uncorrected would drop 1.6 g per rotor at V = 0)."""
     V = np.arange(-12.0, 6.0, 0.01)
     f, _ = rotor_thrust(WH, V, AF)
     f0 = AF.k_f * WH * WH
@@ -150,7 +150,7 @@ def test_inflow_slope_at_hover_is_the_linearised_eq7_8():
     """GIVEN a small climb speed (1 mm/s)
     WHEN eq. 7-8 are solved at hover speed
     THEN dF/dV is the linearisation of eq. 7-8 at V = 0 in closed form,
-    -2 rho A v_h / (1 + 4 rho A v_h R / (K w)): -1.53 g per m/s for this airframe; a solver that
+    -2 rho A v_h / (1 + 4 rho A v_h R / (K w)): -1.48 g per m/s per rotor for this airframe; a solver that
     dropped V from eq. 8 or from eq. 7 would give another slope."""
     c = 2 * RHO * AREA
     want = -c * VH / (1 + 2 * c * VH * R / (K * WH))

@@ -17,10 +17,14 @@ Departures from the paper, each a deliberate addition for simulation:
 - a stochastic air disturbance (:class:`Disturbance`), on by default;
 - a floor at z = 0 (:meth:`Plant.step` documents the contact model);
 - ground effect, eq. 9, per rotor, behind a flag (off by default, as the paper
-  keeps 0.5 m from horizontal surfaces for its experiments).
+  keeps 0.5 m from horizontal surfaces for its experiments);
+- and, each behind its own switch (off by default; docs/physics.md has the models,
+  sources and constants): the ceiling effect (Fig. 8), thrust against the rotor's
+  inflow at climb and descent speeds (eq. 7-8, Fig. 7), the downwash of each vehicle
+  on the others, and the battery's voltage sag over a flight.
 
 Not modelled: blade flapping and rotor drag (paper 4.3.1), the rotors' own
-gyroscopic moment, ceiling effect, battery sag.
+gyroscopic moment, walls, the interaction of one vehicle's rotors with each other.
 
 Integration per step of length dt (any dt; 1/600 s in use): motor lag first, then
 forces from the new rotor speeds held over the step; position by
@@ -135,7 +139,7 @@ def ceiling_effect_factor(distance: np.ndarray, prop_radius: float, k1: float, k
 # against momentum theory's -0.5.  A quadratic correction a + b x + c x^2 takes it onto
 # momentum theory in value at both ends and in slope at x = 0: the inflow is continuous, eq. 7-8
 # give exactly k_F w^2 at V = 0, and the thrust is smooth through hover (it rises in every
-# descent).  The corrected curve peaks at v = 1.85 v_h near x = -1.5.
+# descent).  The corrected curve peaks at v = 1.83 v_h near x = -1.51.
 _VRS_FIT = (1.15, -1.125, -1.372, -1.718, -0.655)
 
 
@@ -156,7 +160,7 @@ def induced_velocity_ratio(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     Momentum theory (eq. 7) in climb (x >= 0): v/v_h = -x/2 + sqrt(x^2/4 + 1); in the
     windmill-brake state (x <= -2): -x/2 - sqrt(x^2/4 - 1); between them (vortex-ring state,
     where eq. 7 has no solution of this branch) Leishman's fit, corrected to meet both ends
-    (see ``_VRS_FIT``).  Continuous, and smooth at x = 0; its maximum is 1.85 near x = -1.5.
+    (see ``_VRS_FIT``).  Continuous, and smooth at x = 0; its maximum is 1.83 near x = -1.51.
     """
     x = np.asarray(x, dtype=float)
     climb = x >= 0.0
@@ -587,7 +591,7 @@ class Plant:
         innov = math.sqrt(c) * z[:, :1] + math.sqrt(1.0 - c) * z[:, 1:]
         self._wake_turb *= a
         self._wake_turb += (math.sqrt(1.0 - a * a) * self.wake_rms)[:, None] * innov
-        # recirculation: the wakes' power stirs the room; u' ~ (eps L)^(1/3), eps ~ P / (rho V)
+        # recirculation: the wakes' power stirs the room; u' ~ (eps L)^(1/3), eps ~ P / (rho V), L held fixed
         p = float(induced_power(thrust, af).sum()) / self.room_volume
         self.recirculation = max(1.0, (p / self._p_ref) ** (1.0 / 3.0))
 
