@@ -133,14 +133,14 @@ def run(out_dir: Path, quick: bool, seed: int, airframes=None) -> common.Result:
                          f"{rpm(ref.hover_rotor_speed):,.0f} rpm with R x {r:.2f}, Froude (w ~ R^-1/2) predicts "
                          f"{rpm(ref.hover_rotor_speed * r**-FROUDE):,.0f} and Mach (w ~ 1/R) "
                          f"{rpm(ref.hover_rotor_speed * r**-MACH):,.0f}; mass {af.mass:g} kg against m ~ L^3's "
-                         f"{ref.mass * (af.arm_length / ref.arm_length)**3:.2f} kg")
+                         f"{ref.mass * (af.arm_length / ref.arm_length)**3:.3g} kg")
         if m.states != ["flying"]:
             notes.append(f"{af.name}: a flight ended {m.states} (not flying)")
     rows += exponent_rows(out)
     notes += [
         f"Measured: the C firmware built from each airframe, in the numpy plant at 600 Hz, virtual time, "
-        f"{'1 seed' if quick else f'means of {len(seeds)} seeds'}; default sensor noise and air disturbance "
-        "(sized for micro75's 75 g: small for the larger airframes).",
+        f"{'1 seed' if quick else f'means of {len(seeds)} seeds'}; default sensor noise; the default room air "
+        "scaled to each airframe's mass and inertia (attitude_rig.room_air: the same relative air at every size).",
         "Froude and Mach columns: micro75's eq. 1-2 limits scaled by L = arm length. The paper prints "
         "a ~ L for Mach scaling; its own a ~ w^2 L with w ~ 1/L gives a ~ L^-1, shown beside it.",
         "The larger airframes keep micro75's thrust-to-weight (2.17) and mass distribution (I ~ m L^2): "
@@ -235,6 +235,7 @@ def exponent_rows(out: list[dict]) -> list[common.Row]:
 
 def plot(out: list[dict], out_dir: Path) -> str:
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import NullFormatter, ScalarFormatter
     out_dir.mkdir(parents=True, exist_ok=True)
     ls = np.array([e["arm_length"] for e in out])
     grid = np.geomspace(ls.min() / 1.5, ls.max() * 1.5, 50)
@@ -250,10 +251,15 @@ def plot(out: list[dict], out_dir: Path) -> str:
             ax.plot(grid, ref * grid / ls[0], ":", color="grey", lw=1, label="Mach as printed (L^1)")
         ax.plot(ls, [e["eq2"][f"{key}_max"] for e in out], "s", mfc="none", ms=10, label="eq. 1-2 limit")
         ax.plot(ls, [e["measured"][key] for e in out], "o", label="loopback, measured")
-        for e in out:
+        for k, e in enumerate(out):        # labels above and below in turn: neighbours do not overlap
             ax.annotate(e["airframe"], (e["arm_length"], e["measured"][key]), textcoords="offset points",
-                        xytext=(6, 6), fontsize=8)
+                        xytext=(6, 8 if k % 2 == 0 else -14), fontsize=8)
         ax.set_xscale("log"), ax.set_yscale("log")
+        ax.set_xticks([0.02, 0.03, 0.05, 0.1, 0.2, 0.3])
+        ax.set_yticks([20, 50, 100, 200, 500, 1000, 2000] if key == "alpha" else [2, 3, 5, 10, 20, 30, 50])
+        for axis in (ax.xaxis, ax.yaxis):
+            axis.set_major_formatter(ScalarFormatter())
+            axis.set_minor_formatter(NullFormatter())
         ax.set_xlabel("characteristic length L (arm) [m]"), ax.set_ylabel(unit)
         ax.set_title(f"{label} acceleration against size")
         ax.grid(True, which="both", alpha=0.3), ax.legend(fontsize=8)
