@@ -132,7 +132,7 @@ def run(out_dir, quick=False, seed=1) -> common.Result:
                                    f"model {model * RPM:.0f} ({(model / w_inf - 1) * 100:+.2f} %) +- {TOL:.1%}", ok))
     worst = max(abs(h["w"] / (w_inf / math.sqrt(model_factor(af, h["z"], CEILING))) - 1.0)
                 for h in [far, *ground.values(), *ceiling.values()])
-    rows.append(common.Row("every point: largest |flown / model - 1|", "-", worst * 100, "%", f"< {TOL:.1%}",
+    rows.append(common.Row("every point: largest abs(flown / model - 1)", "-", worst * 100, "%", f"< {TOL:.1%}",
                            bool(worst <= TOL)))
     g5 = 1.0 - ground[0.05]["w"] / far["w"]
     c5 = 1.0 - ceiling[0.05]["w"] / far["w"]
