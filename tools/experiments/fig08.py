@@ -150,8 +150,8 @@ def run(out_dir, quick=False, seed=1) -> common.Result:
              f"measured over the last {measure:g} s",
              f"the ceiling is a plane at z = {CEILING} m; the distance is the rotor plane's (the vehicle's centre) "
              "to the surface, as in the plant",
-             f"micro75's rotors: R = {R * 100:g} cm, so eq. 9's effect is small over the paper's 3-25 cm "
-             f"({(1 - w_ground[0] / w_inf) * 100:.2f} % at 3 cm)"]
+             f"micro75's rotors: R = {R * 100:g} cm; over the paper's 3-25 cm eq. 9 lowers the hover speed by "
+             f"{(1 - w_ground[0] / w_inf) * 100:.2f} % to {(1 - w_ground[-1] / w_inf) * 100:.2f} %"]
     data = {"d_m": d, "w_ground_rad_s": w_ground, "w_ceiling_rad_s": w_ceiling, "w_inf_rad_s": w_inf,
             "far": far, "flown_ground": {str(k): v for k, v in ground.items()},
             "flown_ceiling": {str(k): v for k, v in ceiling.items()}}
