@@ -18,6 +18,11 @@ from microswarm.trajectory import PiecewisePolynomial
 
 Target = Union[str, dict]   # "all" | {"group": name} | {"vehicles": [sysid, ...]}
 
+# [m] above the floor: the lowest point a goto or a trajectory may go to (below it, land).
+# The room is a box with a floor: a goto 5 m down flew a vehicle into the floor, where it
+# stayed "flying".
+MIN_FLIGHT_HEIGHT = 0.15
+
 
 @dataclasses.dataclass(frozen=True)
 class Arm:

@@ -201,6 +201,9 @@ def validate(obj):
     ({"cmd": "trajectory", "trajectory": {"breaks": [0, 1]}}, "missing field 'coeffs'"),
     ({"cmd": "trajectory", "trajectory": {"breaks": [1, 0], "coeffs": {"x": [[0]], "y": [[0]], "z": [[1]]}}},
      "non-decreasing"),
+    ({"cmd": "trajectory", "trajectory": {"breaks": [0, 2], "coeffs": {"x": [[0, 0, 0]], "y": [[0, 0, 0]],
+                                                                        "z": [[0.9, -1.8, 1.0]]}}},
+     "below 0.15 m above the floor at t = 0.78 s"),     # z = 1 - 1.8 t + 0.9 t^2: 10 cm at t = 1 s
     ({"cmd": "trajectory", "trajectories": {"one": {}}}, "not a system id"),
     ({"cmd": "trajectory", "trajectories": {"9": {}}}, "no vehicle 9"),
     ({"cmd": "trajectory", "trajectory": {"breaks": [0, 1], "coeffs": {"x": [[0]], "y": [[0]], "z": [[1]]}},

@@ -39,7 +39,8 @@ import time
 
 import numpy as np
 
-from microswarm.bridge.commands import Arm, Command, Disarm, EStop, FollowTrajectory, GoTo, Hold, Land, TakeOff
+from microswarm.bridge.commands import (MIN_FLIGHT_HEIGHT, Arm, Command, Disarm, EStop, FollowTrajectory, GoTo, Hold,
+                                        Land, TakeOff)
 from microswarm.bridge.control import reference as ref_mod
 from microswarm.bridge.control.formation import formation_errors
 from microswarm.bridge.control.position import PositionController, PositionGains
@@ -60,7 +61,6 @@ ESTOP_REPEAT = 1.0           # [s] flight termination repeated until acknowledge
 ROOM_MARGIN = 0.05           # [m] beyond the room's bounds by this much: land
 ARM_POSE_AGE = 0.1           # [s] a vehicle is armed only with a pose at most this old (the 100 ms of its failsafe)
 REPEAT_WINDOW = 10.0         # [s] the same event of one vehicle within this is counted, not repeated
-MIN_FLIGHT_HEIGHT = 0.15     # [m] above the floor: the lowest point a goto may go to (below it, land)
 FENCE_MARGIN = 0.3           # [m] the vehicle's own geofence, beyond the host's landing margin (acts if the host cannot)
 GCS_HEARTBEAT = 1.0          # [s] between the base station's HEARTBEATs to each vehicle
 AIRBORNE_HEIGHT = 0.05       # [m] above its start height a taking-off vehicle counts as airborne

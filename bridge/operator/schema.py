@@ -18,7 +18,7 @@ import os
 
 import numpy as np
 
-from microswarm.bridge.commands import BY_NAME, Command, FollowTrajectory
+from microswarm.bridge.commands import BY_NAME, MIN_FLIGHT_HEIGHT, Command, FollowTrajectory
 from microswarm.bridge.control import reference as ref_mod
 from microswarm.errors import ConfigError
 from microswarm.trajectory import PiecewisePolynomial, sequence
@@ -386,6 +386,11 @@ def check_trajectory(tr, room, what) -> None:
         k = bad[0]
         raise CommandError(f"{what} leaves the room at t = {ts[k]:.2f} s, position {fmt_vec(pos[k])} "
                            f"(room {fmt_vec(room[0])} .. {fmt_vec(room[1])})")
+    low = np.flatnonzero(pos[:, 2] < room[0][2] + MIN_FLIGHT_HEIGHT)
+    if len(low):
+        k = low[0]
+        raise CommandError(f"{what} goes below {MIN_FLIGHT_HEIGHT:g} m above the floor at t = {ts[k]:.2f} s, "
+                           f"position {fmt_vec(pos[k])} (land to go down)")
 
 
 def _sysid_key(key) -> int:
