@@ -35,16 +35,22 @@ its dual bound at the root value (measured: 4 vehicles, two obstacles, 82 % gap 
   Hungarian one).  The result satisfies every disjunction and is the starting incumbent
   of the joint search; for the window scenario (Fig. 14) it is what makes a first plan
   appear at all.
-- **Neighbourhood search** (:func:`improve`): from that incumbent, each agent and its
-  nearest neighbours are re-planned together, the others fixed (measured on the
-  8-vehicle benchmark: 20.35 -> 16.37 in 11 s, where the joint tree had reached 17.9
-  in 30 s).
+- **Neighbourhood search** (:func:`improve`): each agent and its nearest neighbours are
+  re-planned together, the others fixed (measured on the 8-vehicle benchmark: 20.35 ->
+  16.37 in 11 s from the prioritised plan, where the joint tree had reached 17.9 in
+  30 s); with fixed goals it runs after each cover round below, with goal assignment
+  from the prioritised incumbent.
 - **Cluster-cover bound** (:func:`cover_bound`): the joint tree's bound rises slowly
   (every node relaxes all but a few disjunctions; 13.9 after 30 s on that benchmark,
-  against an optimum near 16.3), while dropping the constraints between a cluster of
+  against an optimum near 16.2), while dropping the constraints between a cluster of
   agents and the rest gives small MIQPs whose optima, weighted by an LP so that no agent
-  counts more than once, bound the joint optimum: 16.18 from clusters of four.  Clusters
-  grow (4, 5, ...) with the neighbourhood search between them until the gap is proven.
+  counts more than once, bound the joint optimum: 16.18 from clusters of four.  A
+  disjoint packing of the clusters, by the incumbent's excess over the agents' lone
+  optima, is solved first (on that benchmark {0-3} and {4-7}, the two that give the
+  bound), and the cover stops as soon as the gap is proven.  **Gluing** (:func:`glue`)
+  the packing's cluster plans, repaired where they break a disjunction between
+  clusters, gives the incumbent (there: the optimum, 16.21).  Clusters grow (4, 5, ...)
+  with the neighbourhood search between them until the gap is proven.
 - Pruning at incumbent (1 - gap): stopping with an empty queue proves the relative gap.
 """
 from __future__ import annotations
@@ -67,6 +73,33 @@ def disjunction_agents(desc: Description) -> list[frozenset]:
     """Per disjunction, the agents its rows involve (one: an obstacle, two: a separation)."""
     return [frozenset(q for face in faces for terms, _, _ in face for q, *_ in terms)
             for faces in desc.disjunctions]
+
+
+class _ActiveFaces:
+    """The rows of the faces of the active disjunctions (all when active is None), so that
+    a search over a few agents checks only their disjunctions at every node.  face[f]: the
+    global index of local face f; local disjunction j's faces are disj_start[j]:disj_start[j + 1]."""
+
+    def __init__(self, faces, active=None):
+        n_dis = len(faces.disj_start)
+        js = np.arange(n_dis) if active is None else np.flatnonzero(active)
+        f_end = np.r_[faces.disj_start[1:], len(faces.disj_of)].astype(int)
+        self.face = np.concatenate([np.arange(faces.disj_start[j], f_end[j]) for j in js]).astype(int) \
+            if len(js) else np.zeros(0, int)
+        self.disj_start = np.r_[0, np.cumsum(f_end[js] - faces.disj_start[js])].astype(int)
+        n_rows = faces.face_start[self.face + 1] - faces.face_start[self.face]
+        self.face_start = np.r_[0, np.cumsum(n_rows)].astype(int)
+        if active is None:
+            self.F, self.fb = faces.F, faces.fb
+        else:
+            rows = np.concatenate([np.arange(faces.face_start[f], faces.face_start[f + 1]) for f in self.face]) \
+                if len(self.face) else np.zeros(0, int)
+            self.F, self.fb = faces.F[rows], faces.fb[rows]
+
+    def violations(self, t):
+        """(per disjunction its smallest face violation, per face its largest row violation) [m]."""
+        viol = np.maximum.reduceat(np.maximum(self.F @ t - self.fb, 0.0), self.face_start[:-1])
+        return np.minimum.reduceat(viol, self.disj_start[:-1]), viol
 
 
 class Tree:
@@ -93,23 +126,23 @@ class Tree:
             worst = np.where(active, worst, 0.0)
         return worst, viol
 
-    def _branch(self, x, active):
+    def _branch(self, x, sub: _ActiveFaces):
         """Children of the node at x ([change, ...]), or None when x satisfies every
-        (active) disjunction: a fractional assignment entry fixed to its nearer value
+        disjunction of ``sub``: a fractional assignment entry fixed to its nearer value
         first, then the other, else one child per face of the most violated disjunction,
         the least violated face first (the order a lazy dive follows)."""
         frac = {i: x[i] for i in self.aidx.values() if 1e-4 < x[i] < 1 - 1e-4}
         if frac:
             i = max(frac, key=lambda j: min(frac[j], 1 - frac[j]))
             return [("a", i, 1.0), ("a", i, 0.0)] if frac[i] >= 0.5 else [("a", i, 0.0), ("a", i, 1.0)]
-        if not len(self.faces.F):
+        if not len(sub.fb):
             return None
-        worst, viol = self.violations(x, active)
-        if worst.max() <= FEAS_TOL:
-            return None
+        worst, viol = sub.violations(x[:self.nt])
         j = int(np.argmax(worst))
-        idx = np.flatnonzero(self.faces.disj_of == j)
-        return [("face", int(f), None) for f in idx[np.argsort(viol[idx], kind="stable")]]
+        if worst[j] <= FEAS_TOL:
+            return None
+        idx = np.arange(sub.disj_start[j], sub.disj_start[j + 1])
+        return [("face", int(sub.face[f]), None) for f in idx[np.argsort(viol[idx], kind="stable")]]
 
     def search(self, *, nodes: NodeSolver | None = None, active=None, time_limit: float, gap: float,
                incumbent=None, t_start=None, verbose=False, tag="bnb"):
@@ -123,6 +156,7 @@ class Tree:
         solves stopped without an answer, the last one's solver status)."""
         nodes = self.nodes if nodes is None else nodes
         eager = nodes.eager
+        sub = _ActiveFaces(self.faces, active)
         t0 = time.perf_counter() if t_start is None else t_start
         deadline = time.perf_counter() + time_limit
         best, best_x = (np.inf, None) if incumbent is None else incumbent
@@ -176,7 +210,7 @@ class Tree:
                 if cost >= cutoff():
                     pruned = min(pruned, cost)
                     break
-                kids = self._branch(x, active)
+                kids = self._branch(x, sub)
                 if kids is None:                             # all disjunctions hold
                     best, best_x = self.exact_cost(x), x
                     if np.isnan(t_first):
@@ -272,12 +306,13 @@ def _neighbours(tree, x, size):
     return [tuple(sorted(np.argsort(near[q], kind="stable")[:size].tolist())) for q in range(len(near))]
 
 
-def improve(tree, inc, size=3, time_limit=10.0, verbose=False, t_start=None):
+def improve(tree, inc, size=3, time_limit=10.0, verbose=False, t_start=None, floor=-np.inf, gap=0.0):
     """Large-neighbourhood search from the incumbent inc = (cost, x): re-plan each agent
     together with its size - 1 closest neighbours (mean horizontal distance between
     their incumbent paths at the sample times), the others fixed at the incumbent and the
     assignment kept, optimally in this same tree; keep every improvement; repeat rounds
-    until one improves nothing or ``time_limit`` [s] is spent.  Returns (cost, x)."""
+    until one improves nothing, ``time_limit`` [s] is spent or the incumbent is within
+    ``gap`` of the proven lower bound ``floor`` (nothing left to gain).  Returns (cost, x)."""
     desc = tree.desc
     nq = len(desc.agents)
     if nq <= size:
@@ -286,12 +321,13 @@ def improve(tree, inc, size=3, time_limit=10.0, verbose=False, t_start=None):
     cost, x = inc
     fix_a = {i: float(round(x[i])) for i in tree.aidx.values()}
     improved = True
-    while improved and time.perf_counter() < deadline:
+    done = lambda: cost * (1 - gap) <= floor or time.perf_counter() >= deadline  # noqa: E731
+    while improved and not done():
         improved = False
-        for cluster in _neighbours(tree, x, size):
-            left = deadline - time.perf_counter()
-            if left <= 0:
+        for cluster in dict.fromkeys(_neighbours(tree, x, size)):
+            if done():
                 break
+            left = deadline - time.perf_counter()
             fix_t = {j: float(x[j]) for r in range(nq) if r not in cluster for j in _agent_cols(desc, r)}
             r = tree.search(nodes=tree.nodes.restricted(fix_t, fix_a), gap=1e-4, incumbent=(cost, x), t_start=t_start,
                             time_limit=min(left, time_limit / nq), verbose=False)
@@ -303,7 +339,29 @@ def improve(tree, inc, size=3, time_limit=10.0, verbose=False, t_start=None):
     return cost, x
 
 
-def cover_bound(tree, x, size=4, time_limit=10.0, verbose=False, t_start=None):
+def _agent_costs(tree, x):
+    """Each agent's share of the cost ||t||^2 + const of plan x."""
+    desc = tree.desc
+    return np.array([float(x[c] @ x[c]) + sum(b.const for b in desc.bases[q])
+                     for q, c in enumerate(_agent_cols(desc, q) for q in range(len(desc.agents)))])
+
+
+def _cover_order(clusters, excess):
+    """Clusters in the order the cover solves them: every agent alone first (cheap, and
+    the reference of ``excess``), then a disjoint packing of the larger ones, greedily by
+    ``excess`` (C -> the incumbent's cost over C above its agents' lone optima: what
+    solving C together can gain at most), then the rest by excess."""
+    ones = [C for C in clusters if len(C) == 1]
+    rest = sorted((C for C in clusters if len(C) > 1), key=lambda C: -excess[C])
+    packed, used = [], set()
+    for C in rest:
+        if not used & set(C):
+            packed.append(C)
+            used |= set(C)
+    return ones, packed, [C for C in rest if C not in packed]
+
+
+def cover_bound(tree, x, size=4, time_limit=10.0, verbose=False, t_start=None, out=None, cache=None, stop=None):
     """Decomposition lower bound on the joint optimum (fixed goals only).
 
     Dropping every constraint between a cluster C of agents and the rest leaves a smaller
@@ -312,51 +370,160 @@ def cover_bound(tree, x, size=4, time_limit=10.0, verbose=False, t_start=None):
     lower bound (costs are non-negative).  Clusters: every agent with its size - 1 closest
     neighbours on the incumbent x, and every agent alone; each solved in this same tree
     (the others' coordinates fixed at their own unconstrained optimum, t = 0, and their
-    disjunctions off) to its proven bound (smallest clusters first; one cut short by the
-    time limit still gives a bound); the weights by an LP (scipy's HiGHS) over the
-    clusters bounded in ``time_limit`` [s].  Returns the bound."""
+    disjunctions off; the incumbent's part over C, feasible there, as the cutoff) to its
+    proven bound (one cut short by the time limit still gives a bound), in the order of
+    :func:`_cover_order` (a disjoint packing first: one partition of the agents is often
+    enough); the weights by an LP (scipy's HiGHS) over the clusters bounded in
+    ``time_limit`` [s], recomputed after every cluster.  ``cache`` (a dict, shared across
+    calls on one tree) keeps the clusters already solved to their gap; ``stop(bound,
+    cover)``, if given, is asked after every cluster once the packing is solved (cover as
+    ``out`` below) and ends the cover when it returns true.  Returns the bound;
+    ``out`` (a dict), if given, receives the clusters solved, their LP weights and their
+    best plans x (the others at t = 0), for :func:`glue`."""
     desc = tree.desc
     nq = len(desc.agents)
     const = np.array([sum(b.const for b in desc.bases[q]) for q in range(nq)])
-    clusters = sorted(set(_neighbours(tree, x, size)) | {(q,) for q in range(nq)}, key=len)
+    cache = {} if cache is None else cache
+    share = _agent_costs(tree, x)
+    clusters = set(_neighbours(tree, x, size)) | {(q,) for q in range(nq)}
     deadline = time.perf_counter() + time_limit
-    lbs = []
-    for C in clusters:
-        left = deadline - time.perf_counter()
-        if left <= 0:
-            break
+    done, lbs, plans, bound, weights = [], [], [], -np.inf, np.zeros(0)
+
+    def solve(C):
+        if C in cache:
+            return cache[C]
         fix_t = {j: 0.0 for r in range(nq) if r not in C for j in _agent_cols(desc, r)}
         active = np.array([A <= set(C) for A in tree.dis_agents], bool)
+        xc = x.copy()                      # the incumbent's cluster part: feasible here, a cutoff
+        xc[list(fix_t)] = 0.0
         r = tree.search(nodes=tree.nodes.restricted(fix_t, {}), active=active, gap=1e-3, t_start=t_start,
-                        time_limit=left, verbose=False)
-        lbs.append(r["bound"] - const.sum() + const[list(C)].sum())
-    clusters = clusters[:len(lbs)]
-    A = np.zeros((nq, len(clusters)))
-    for i, C in enumerate(clusters):
-        A[list(C), i] = 1.0
-    lp = linprog(-np.array(lbs), A_ub=A, b_ub=np.ones(nq), bounds=(0, None), method="highs")
-    bound = -lp.fun if lp.status == 0 else -np.inf
+                        time_limit=deadline - time.perf_counter(), verbose=False,
+                        incumbent=(tree.exact_cost(xc), xc))
+        off = const[list(C)].sum() - const.sum()
+        res = (r["bound"] + off, r["x"], r["best"] + off, r["status"])
+        if r["status"] == "optimal":
+            cache[C] = res
+        return res
+
+    def lp():
+        A = np.zeros((nq, len(done)))
+        for i, C in enumerate(done):
+            A[list(C), i] = 1.0
+        sol = linprog(-np.array(lbs), A_ub=A, b_ub=np.ones(nq), bounds=(0, None), method="highs")
+        return (-sol.fun, sol.x) if sol.status == 0 else (-np.inf, np.zeros(len(done)))
+
+    ones, packed, rest = None, None, None
+    queue = sorted(C for C in clusters if len(C) == 1)
+    while queue:
+        C = queue.pop(0)
+        if time.perf_counter() >= deadline:
+            break
+        lb, xc, best, status = solve(C)
+        done.append(C), lbs.append(lb), plans.append(xc)
+        if verbose:
+            print(f"[cover] {time.perf_counter() - t_start:7.2f} s  cluster {list(C)}  bound {lb:.6g}  "
+                  f"incumbent {best:.6g}  {status}", flush=True)
+        if ones is None and not queue:     # every agent alone: order the larger clusters
+            solo = dict(zip(done, lbs))
+            excess = {C: share[list(C)].sum() - sum(solo[(q,)] for q in C) for C in clusters}
+            ones, packed, rest = _cover_order(clusters, excess)
+            queue = packed + rest
+        bound, weights = lp()
+        complete = ones is not None and len(done) >= len(ones) + len(packed)
+        if stop is not None and complete and stop(bound, dict(clusters=done, weights=weights, plans=plans)):
+            break
+    if out is not None:
+        out.update(clusters=done, weights=weights, plans=plans)
     if verbose:
-        print(f"[cover] {time.perf_counter() - t_start:7.2f} s  bound {bound:.6g} from {len(clusters)} clusters "
-              f"of up to {max(map(len, clusters), default=0)} agents", flush=True)
+        print(f"[cover] {time.perf_counter() - t_start:7.2f} s  bound {bound:.6g} from {len(done)} clusters "
+              f"of up to {max(map(len, done), default=0)} agents", flush=True)
     return bound
 
 
+def glue(tree, inc, cover: dict, time_limit=10.0, verbose=False, t_start=None):
+    """A plan from the cover's cluster plans (``out`` of :func:`cover_bound`): every
+    cluster of LP weight above 1/2 (they are disjoint) contributes its agents' plans, the
+    others their single-agent plans; where the glued plan breaks a disjunction between
+    clusters, the agents involved and their two closest neighbours are re-planned
+    together, the rest fixed at the glued plan (the cover's plans are optimal for their
+    clusters alone, so this often lands where the neighbourhood search from the
+    prioritised plan does not).  Returns the better of that plan and the incumbent inc =
+    (cost, x)."""
+    desc = tree.desc
+    nq = len(desc.agents)
+    x = np.zeros_like(inc[1])
+    owner = {}
+    for C, w, xc in sorted(zip(cover["clusters"], cover["weights"], cover["plans"]), key=lambda c: -len(c[0])):
+        if xc is None or not (w > 0.5 or len(C) == 1):
+            continue
+        for q in C:
+            if q not in owner:
+                owner[q] = C
+                cols = _agent_cols(desc, q)
+                x[cols] = xc[cols]
+    if len(owner) < nq:
+        return inc
+    x[tree.nt:] = inc[1][tree.nt:]
+    worst, _ = tree.violations(x)
+    broken = {q for j in np.flatnonzero(worst > FEAS_TOL) for q in tree.dis_agents[j]}
+    if not broken:
+        cost = tree.exact_cost(x)
+        return (cost, x) if cost < inc[0] else inc
+    near = _neighbours(tree, x, 3)
+    free = set().union(*(near[q] for q in broken))
+    fix_t = {j: float(x[j]) for r in range(nq) if r not in free for j in _agent_cols(desc, r)}
+    fix_a = {i: float(round(x[i])) for i in tree.aidx.values()}
+    active = np.array([bool(A & free) for A in tree.dis_agents], bool)
+    r = tree.search(nodes=tree.nodes.restricted(fix_t, fix_a), active=active, gap=1e-3, incumbent=inc,
+                    t_start=t_start, time_limit=time_limit, verbose=False)
+    if verbose:
+        print(f"[glue] {time.perf_counter() - t_start:7.2f} s  agents {sorted(free)} re-planned: "
+              f"{r['best']:.6g} (incumbent {inc[0]:.6g})", flush=True)
+    return (r["best"], r["x"]) if r["best"] < inc[0] else inc
+
+
 def _decompose(tree, inc, opt: MIQPOptions, t0: float):
-    """The neighbourhood search from inc, then (fixed goals) cover bounds of clusters of
-    4, 5, ... agents, each followed by a neighbourhood search of that size, until the gap
-    is proven or the time limit is spent (what is left goes to the joint tree).  Returns (inc, bound)."""
+    """Improve the incumbent inc and bound the optimum before the joint tree, until the
+    gap is proven or the time limit is spent (what is left goes to the joint tree).
+    Returns (inc, bound).
+
+    Fixed goals: cover bounds (:func:`cover_bound`) of clusters of 4, 5, ... agents; in
+    each round, as soon as the cover's disjoint packing is solved, the incumbent is
+    replaced by the glued cluster plans (:func:`glue`) if they are cheaper, then a
+    neighbourhood search of that size (:func:`improve`) runs if the gap is still open.
+    No neighbourhood search precedes the first cover: measured on the 8-vehicle
+    benchmark, the glued plans of the first cover reach the optimum (16.21, from the
+    prioritised 20.35), which the search from the prioritised plan approaches only after
+    its whole share of the time (16.37 in 11 s).  Goal assignment (no cover bound): the
+    neighbourhood search alone, for a quarter of the time limit."""
     deadline = t0 + opt.time_limit
-    inc = improve(tree, inc, time_limit=opt.time_limit / 4, verbose=opt.verbose, t_start=t0)
     floor = -np.inf
-    for size in range(4, 0 if tree.desc.free else len(tree.desc.agents)):
+    if tree.desc.free:
+        return improve(tree, inc, time_limit=opt.time_limit / 4, verbose=opt.verbose, t_start=t0), floor
+    cache = {}
+    for size in range(4, len(tree.desc.agents)):
         left = deadline - time.perf_counter()
         if left <= 0 or floor >= inc[0] * (1 - opt.gap):
             break
-        floor = max(floor, cover_bound(tree, inc[1], size, time_limit=left / 2, verbose=opt.verbose, t_start=t0))
+        glued = False
+
+        def stop(bound, cover):
+            nonlocal inc, glued
+            if not glued and bound < inc[0] * (1 - opt.gap):
+                inc = glue(tree, inc, cover, time_limit=(deadline - time.perf_counter()) / 4, verbose=opt.verbose,
+                           t_start=t0)
+                glued = True
+            return bound >= inc[0] * (1 - opt.gap)
+
+        cover = {}
+        floor = max(floor, cover_bound(tree, inc[1], size, time_limit=left / 2, verbose=opt.verbose, t_start=t0,
+                                       out=cover, cache=cache, stop=stop))
+        if not glued and floor < inc[0] * (1 - opt.gap) and cover:
+            inc = glue(tree, inc, cover, time_limit=(deadline - time.perf_counter()) / 4, verbose=opt.verbose,
+                       t_start=t0)
         if floor < inc[0] * (1 - opt.gap):
             inc = improve(tree, inc, size, time_limit=(deadline - time.perf_counter()) / 3,
-                          verbose=opt.verbose, t_start=t0)
+                          verbose=opt.verbose, t_start=t0, floor=floor, gap=opt.gap)
     return inc, floor
 
 

@@ -124,8 +124,25 @@ class _DualPool:
         e = self.e0 - (self.E0[:, fixed] @ wf if len(fixed) else 0.0)
         live = np.abs(M).max(axis=1) > 1e-12 if M.shape[1] else np.zeros(len(d), bool)
         keep = np.abs(E).max(axis=1) > 1e-12 if E.shape[1] else np.zeros(len(e), bool)
+        rows_b = self.base_rows[live[self.base_rows]]
+        face_rows = _LiveRows(self.face0, self.faces, live)
         return dict(free=free, fixed=fixed, wf=wf, M=M, d=d, E=E[keep], e=e[keep], live=live,
+                    always=(rows_b, M[rows_b], d[rows_b]), face_rows=face_rows,
+                    col={c: i for i, c in enumerate(free)},
                     shift=self.shift + float(wf[fixed < self.nt] @ wf[fixed < self.nt]) if len(fixed) else self.shift)
+
+
+class _LiveRows(dict):
+    """face -> its rows in the pool that involve a free column (computed when first asked)."""
+
+    def __init__(self, face0, faces, live):
+        super().__init__()
+        self.face0, self.faces, self.live = face0, faces, live
+
+    def __missing__(self, f):
+        rows = [self.face0 + int(r) for r in self.faces.rows(f) if self.live[self.face0 + r]]
+        self[f] = rows
+        return rows
 
 
 class DualNodes:
@@ -145,17 +162,15 @@ class DualNodes:
     def solve(self, changes, warm=None, cutoff=np.inf) -> NodeResult:
         pool, base = self.pool, self._base
         E, e, free = base["E"], base["e"], base["free"]
-        col = {c: i for i, c in enumerate(free)}
-        faces = [pool.face0 + r for kind, f, _ in changes if kind == "face" for r in pool.faces.rows(f)]
+        col, face_rows = base["col"], base["face_rows"]
+        faces = [r for kind, f, _ in changes if kind == "face" for r in face_rows[f]]
         fa = [(col[i], v) for kind, i, v in changes if kind == "a" and i in col]
         if fa:
             U = np.zeros((len(fa), len(free)))           # sa w_a = a = v, scaled like eq. 16's rows
             U[np.arange(len(fa)), [i for i, _ in fa]] = pool.sa
             E, e = np.vstack([E, U]), np.concatenate([e, [v for _, v in fa]])
-        rows = np.r_[pool.base_rows, faces].astype(int)
-        rows = rows[base["live"][rows]]
-        status, w, cost, state = qpdual.solve(base["M"], base["d"], rows, E, e, warm=warm, cutoff=cutoff,
-                                              const=base["shift"])
+        status, w, cost, state = qpdual.solve(base["M"], base["d"], np.array(faces, int), E, e, warm=warm,
+                                              cutoff=cutoff, const=base["shift"], fixed=base["always"])
         if status != "solved":      # the bound it reached, or (infeasible, out of steps) the cutoff
             return NodeResult("cutoff", None, cost if np.isfinite(cost) else cutoff)
         x = np.zeros(pool.nv)

@@ -27,25 +27,38 @@ REDUNDANT_TOL = 1e-5    # a dependent row violated by at most this (relative) ho
                         # regularisation of B B^T leaves ~1e-6 on the scaled assignment rows)
 
 
-def solve(M, d, rows, E, e, warm=None, cutoff=np.inf, const=0.0, cost_of=None, max_outer=400):
+def solve(M, d, rows, E, e, warm=None, cutoff=np.inf, const=0.0, cost_of=None, max_outer=400, fixed=None):
     """Project the origin onto {E w = e, M[rows] w <= d[rows]}.
 
     M (m, n), d (m,): the pool of inequalities; rows: indices into it that hold at this
-    node; E (ne, n), e (ne,); warm: (passive row indices, their multipliers) or None;
+    node; fixed: None or (rows_f, M[rows_f], d[rows_f]), rows that hold at every node of a
+    search, sliced once by the caller (so that a node copies only its own rows), added to
+    ``rows``; E (ne, n), e (ne,); warm: (passive row indices, their multipliers) or None;
     cost_of(w): the node cost (default ||w||^2 + const), compared with ``cutoff``.
     Returns (status, w, cost, (P, lam)): status "solved" or "cutoff" (lower bound reached
     the cutoff, or infeasible, or out of steps; w then is the last relaxation)."""
     cost_of = cost_of or (lambda w: float(w @ w) + const)
     ne = len(e)
     rows = np.asarray(rows, dtype=int)
-    allowed = np.zeros(len(d), bool)
-    allowed[rows] = True
+    if fixed is not None:
+        rows_f, Mf, df = fixed
+        Mn, dn = M[rows], d[rows]
+        rows = np.concatenate([rows_f, rows])
+    else:
+        Mn, dn = M[rows], d[rows]
+        Mf = None
     if warm is not None:
+        allowed = np.zeros(len(d), bool)
+        allowed[rows] = True
         P = [int(j) for j, l in zip(*warm) if allowed[j]]
         lam_I = np.array([l for j, l in zip(*warm) if allowed[j]], float)
     else:
         P, lam_I = [], np.zeros(0)
-    Mr, dr = M[rows], d[rows]
+
+    def violation(w):
+        if Mf is None:
+            return Mn @ w - dn
+        return np.concatenate([Mf @ w - df, Mn @ w - dn])
 
     def inner(P, lam_I):
         for _ in range(4 * len(P) + 20):
@@ -54,7 +67,7 @@ def solve(M, d, rows, E, e, warm=None, cutoff=np.inf, const=0.0, cost_of=None, m
             if len(B) == 0:
                 return P, lam_I, np.zeros(M.shape[1])
             G = B @ B.T
-            G[np.diag_indices_from(G)] += 1e-12 * (1.0 + np.trace(G) / len(G))
+            G.flat[::len(G) + 1] += 1e-12 * (1.0 + G.trace() / len(G))
             try:
                 s = np.linalg.solve(G, -rhs)
             except np.linalg.LinAlgError:
@@ -80,7 +93,7 @@ def solve(M, d, rows, E, e, warm=None, cutoff=np.inf, const=0.0, cost_of=None, m
         cost = cost_of(w)
         if cost >= cutoff:
             return "cutoff", w, cost, (P, lam_I)
-        viol = Mr @ w - dr if len(rows) else np.zeros(0)
+        viol = violation(w) if len(rows) else np.zeros(0)
         if not len(viol):
             return "solved", w, cost, (P, lam_I)
         j = int(np.argmax(viol))
@@ -90,7 +103,7 @@ def solve(M, d, rows, E, e, warm=None, cutoff=np.inf, const=0.0, cost_of=None, m
         if jj in P:                  # numerically stuck on a row already in the set
             return "solved", w, cost, (P, lam_I)
         B = np.vstack([E, M[P]]) if P else E
-        if len(B):                   # the new row a combination of the passive ones?
+        if len(B) and _dependent(B, M[jj]):   # the new row a combination of the passive ones?
             c, *_ = np.linalg.lstsq(B.T, M[jj], rcond=None)
             if np.linalg.norm(B.T @ c - M[jj]) <= 1e-9 * (1.0 + np.linalg.norm(M[jj])):
                 cI = c[ne:]          # move weight onto row jj along the null direction
@@ -116,3 +129,14 @@ def solve(M, d, rows, E, e, warm=None, cutoff=np.inf, const=0.0, cost_of=None, m
         P = P + [jj]
         lam_I = np.append(lam_I, 0.0)
     return "cutoff", w, np.inf, None
+
+
+def _dependent(B, r) -> bool:
+    """Whether r may lie in the row space of B: its residual after projection onto the
+    row space (a QR of B^T, cheaper than the least-squares solve; with at least as many
+    rows as columns, always maybe) is within a looser tolerance than the exact test that
+    follows it."""
+    if len(B) >= B.shape[1]:
+        return True
+    Q = np.linalg.qr(B.T)[0]
+    return bool(np.linalg.norm(r - Q @ (Q.T @ r)) <= 1e-7 * (1.0 + np.linalg.norm(r)))

@@ -1,13 +1,15 @@
 """MIQP time to first feasible and to a proven 1 % gap (branch and bound or SCIP).
 
-Cases: 2, 4 and 8 vehicles crossing the room between two pillars (fixed goals, the
-vehicles 0.4 m to 2.8 m apart), and the sub-region case of planner/scenarios/helix.toml
-(8 vehicles per region with goal assignment).  Each run has a time limit (default 60 s);
-prints a table and one JSON line of medians over ``--repeats`` runs.  ``--node-solver``
-picks the branch and bound's node QPs (default auto: OSQP for the sub-region case, the
-dual active set for the others).
+Cases: 2, 4 and 8 vehicles crossing the room between two pillars (fixed goals, spread
+over y in [-1.4, 1.4], 0.4 m to 2.8 m apart), 12 at the same 0.4 m spacing (y in
+[-2.2, 2.2]: the eight of the 8-vehicle case and two more on each side), and the
+sub-region case of planner/scenarios/helix.toml (8 vehicles per region with goal
+assignment).  Each run has a time limit (default 60 s); prints a table and one JSON line
+of medians over ``--repeats`` runs (the 1 % gap time is nan for a run that did not prove
+it within the limit).  ``--node-solver`` picks the branch and bound's node QPs (default
+auto: OSQP for the sub-region case, the dual active set for the others).
 Usage: .venv/bin/python tools/bench/planner_miqp.py [--time-limit S] [--repeats N] [--backend bnb|scip]
-       [--node-solver auto|dual|osqp] [--cases 2_vehicles,4_vehicles,8_vehicles,subregion_8]
+       [--node-solver auto|dual|osqp] [--cases 2_vehicles,4_vehicles,8_vehicles,12_vehicles,subregion_8]
 """
 import argparse
 import json
@@ -25,8 +27,8 @@ PILLARS = [(np.array([-0.6, -0.9, 0]), np.array([-0.2, 0.1, 2.5])),
            (np.array([0.4, -0.1, 0]), np.array([0.8, 0.9, 2.5]))]
 
 
-def crossing(n):
-    ys = np.linspace(-1.4, 1.4, n)
+def crossing(n, y_max=1.4):
+    ys = np.linspace(-y_max, y_max, n)
     return [Agent(str(i), np.array([-2.2, y, 1.0]), np.array([2.2, y, 1.0]), HALF) for i, y in enumerate(ys)], PILLARS, None
 
 
@@ -35,17 +37,24 @@ def subregion():
     return [Agent(str(i), p, None, HALF) for i, p in enumerate(s[s[:, 0] < 0])], [], g[g[:, 0] < 0]
 
 
+def _median(xs):
+    """The median with a nan (not proven) counted as the slowest run."""
+    m = statistics.median([np.inf if np.isnan(x) else x for x in xs])
+    return float("nan") if np.isinf(m) else m
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--time-limit", type=float, default=60.0)
     ap.add_argument("--repeats", type=int, default=1)
     ap.add_argument("--backend", default="bnb")
     ap.add_argument("--node-solver", default="auto", choices=("auto", "dual", "osqp"))
-    ap.add_argument("--cases", default="2_vehicles,4_vehicles,8_vehicles,subregion_8",
+    ap.add_argument("--cases", default="2_vehicles,4_vehicles,8_vehicles,12_vehicles,subregion_8",
                     help="comma-separated subset of the cases")
     a = ap.parse_args()
     cases = {"2_vehicles": lambda: crossing(2), "4_vehicles": lambda: crossing(4),
-             "8_vehicles": lambda: crossing(8), "subregion_8": subregion}
+             "8_vehicles": lambda: crossing(8),
+             "12_vehicles": lambda: crossing(12, 2.2), "subregion_8": subregion}
     out = {}
     for name, make in cases.items():
         if name not in a.cases.split(","):
@@ -62,7 +71,7 @@ def main() -> None:
             first.append(r.t_first + build)
             total.append(r.t_solve + build if r.gap <= 0.01 * (1 + 1e-9) else float("nan"))
             gaps.append(r.gap)
-        out[name] = {"first_feasible_s": statistics.median(first), "gap_1pct_s": statistics.median(total),
+        out[name] = {"first_feasible_s": statistics.median(first), "gap_1pct_s": _median(total),
                      "final_gap": statistics.median(gaps), "binaries": r.n_binaries}
         print(f"{name:12s} first feasible {out[name]['first_feasible_s']:7.2f} s   1 % gap "
               f"{out[name]['gap_1pct_s']:7.2f} s   final gap {100 * out[name]['final_gap']:6.2f} %   "
