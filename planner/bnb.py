@@ -361,6 +361,22 @@ def _cover_order(clusters, excess):
     return ones, packed, [C for C in rest if C not in packed]
 
 
+def _solve_cluster(tree, x, C, deadline, t_start):
+    """Cluster C of the cover alone (:func:`cover_bound`), searched until ``deadline``:
+    (bound, plan x, best cost, status), costs over C's agents only."""
+    desc = tree.desc
+    nq = len(desc.agents)
+    const = np.array([sum(b.const for b in desc.bases[q]) for q in range(nq)])
+    fix_t = {j: 0.0 for r in range(nq) if r not in C for j in _agent_cols(desc, r)}
+    active = np.array([A <= set(C) for A in tree.dis_agents], bool)
+    xc = x.copy()                      # the incumbent's cluster part: feasible here, a cutoff
+    xc[list(fix_t)] = 0.0
+    r = tree.search(nodes=tree.nodes.restricted(fix_t, {}), active=active, gap=1e-3, t_start=t_start,
+                    time_limit=deadline - time.perf_counter(), verbose=False, incumbent=(tree.exact_cost(xc), xc))
+    off = const[list(C)].sum() - const.sum()
+    return r["bound"] + off, r["x"], r["best"] + off, r["status"]
+
+
 def cover_bound(tree, x, size=4, time_limit=10.0, verbose=False, t_start=None, out=None, cache=None, stop=None):
     """Decomposition lower bound on the joint optimum (fixed goals only).
 
@@ -377,33 +393,16 @@ def cover_bound(tree, x, size=4, time_limit=10.0, verbose=False, t_start=None, o
     ``time_limit`` [s], recomputed after every cluster.  ``cache`` (a dict, shared across
     calls on one tree) keeps the clusters already solved to their gap; ``stop(bound,
     cover)``, if given, is asked after every cluster once the packing is solved (cover as
-    ``out`` below) and ends the cover when it returns true.  Returns the bound;
-    ``out`` (a dict), if given, receives the clusters solved, their LP weights and their
-    best plans x (the others at t = 0), for :func:`glue`."""
+    ``out`` below) and ends the cover when it returns true.  Returns the bound; ``out``
+    (a dict), if given, receives the clusters solved, their bounds, their LP weights and
+    their best plans x (the others at t = 0), for :func:`glue`."""
     desc = tree.desc
     nq = len(desc.agents)
-    const = np.array([sum(b.const for b in desc.bases[q]) for q in range(nq)])
     cache = {} if cache is None else cache
     share = _agent_costs(tree, x)
     clusters = set(_neighbours(tree, x, size)) | {(q,) for q in range(nq)}
     deadline = time.perf_counter() + time_limit
     done, lbs, plans, bound, weights = [], [], [], -np.inf, np.zeros(0)
-
-    def solve(C):
-        if C in cache:
-            return cache[C]
-        fix_t = {j: 0.0 for r in range(nq) if r not in C for j in _agent_cols(desc, r)}
-        active = np.array([A <= set(C) for A in tree.dis_agents], bool)
-        xc = x.copy()                      # the incumbent's cluster part: feasible here, a cutoff
-        xc[list(fix_t)] = 0.0
-        r = tree.search(nodes=tree.nodes.restricted(fix_t, {}), active=active, gap=1e-3, t_start=t_start,
-                        time_limit=deadline - time.perf_counter(), verbose=False,
-                        incumbent=(tree.exact_cost(xc), xc))
-        off = const[list(C)].sum() - const.sum()
-        res = (r["bound"] + off, r["x"], r["best"] + off, r["status"])
-        if r["status"] == "optimal":
-            cache[C] = res
-        return res
 
     def lp():
         A = np.zeros((nq, len(done)))
@@ -412,28 +411,39 @@ def cover_bound(tree, x, size=4, time_limit=10.0, verbose=False, t_start=None, o
         sol = linprog(-np.array(lbs), A_ub=A, b_ub=np.ones(nq), bounds=(0, None), method="highs")
         return (-sol.fun, sol.x) if sol.status == 0 else (-np.inf, np.zeros(len(done)))
 
-    ones, packed, rest = None, None, None
-    queue = sorted(C for C in clusters if len(C) == 1)
-    while queue:
-        C = queue.pop(0)
-        if time.perf_counter() >= deadline:
-            break
-        lb, xc, best, status = solve(C)
+    def take(C, res):
+        """Record cluster C's result; True when the cover should stop."""
+        nonlocal bound, weights
+        lb, xc, best, status = res
+        if status == "optimal":
+            cache[C] = res
         done.append(C), lbs.append(lb), plans.append(xc)
         if verbose:
             print(f"[cover] {time.perf_counter() - t_start:7.2f} s  cluster {list(C)}  bound {lb:.6g}  "
                   f"incumbent {best:.6g}  {status}", flush=True)
-        if ones is None and not queue:     # every agent alone: order the larger clusters
-            solo = dict(zip(done, lbs))
-            excess = {C: share[list(C)].sum() - sum(solo[(q,)] for q in C) for C in clusters}
-            ones, packed, rest = _cover_order(clusters, excess)
-            queue = packed + rest
         bound, weights = lp()
-        complete = ones is not None and len(done) >= len(ones) + len(packed)
-        if stop is not None and complete and stop(bound, dict(clusters=done, weights=weights, plans=plans)):
+        return stop is not None and len(done) >= n_partition and stop(
+            bound, dict(clusters=done, weights=weights, plans=plans))
+
+    ones = sorted(C for C in clusters if len(C) == 1)
+    n_partition = np.inf
+    for C in ones:
+        if time.perf_counter() >= deadline:
             break
+        take(C, cache.get(C) or _solve_cluster(tree, x, C, deadline, t_start))
+    if len(done) == len(ones):
+        solo = dict(zip(done, lbs))
+        excess = {C: share[list(C)].sum() - sum(solo[(q,)] for q in C) for C in clusters}
+        _, packed, rest = _cover_order(clusters, excess)
+        n_partition = len(ones) + len(packed)
+        queue = packed + rest
+        for C in queue:
+            if C not in cache and time.perf_counter() >= deadline:
+                break
+            if take(C, cache.get(C) or _solve_cluster(tree, x, C, deadline, t_start)):
+                break
     if out is not None:
-        out.update(clusters=done, weights=weights, plans=plans)
+        out.update(clusters=done, bounds=lbs, weights=weights, plans=plans)
     if verbose:
         print(f"[cover] {time.perf_counter() - t_start:7.2f} s  bound {bound:.6g} from {len(done)} clusters "
               f"of up to {max(map(len, done), default=0)} agents", flush=True)

@@ -115,3 +115,45 @@ def test_unknown_node_solver_is_refused():
     THEN it raises ValueError naming the option (node_solver)."""
     with pytest.raises(ValueError, match="node_solver"):
         solve_miqp(_agents(), obstacles=PILLAR, options=MIQPOptions(node_solver="simplex"), **KW)
+
+
+def test_cover_bound_and_glue_against_the_joint_optimum():
+    """GIVEN four vehicles 0.4 m apart crossing between the benchmark's two pillars (fixed
+    goals: each must detour and the detours crowd each other), the joint tree's proven
+    optimum (decompose=False, gap 1e-4) and a prioritised plan
+    WHEN the cover bound of clusters of three is computed from the prioritised plan, once
+    in full and once told to stop as soon as its disjoint packing is solved, and glue
+    builds a plan from the full cover's cluster plans
+    THEN both bounds are at most the joint optimum (a cluster's constant or cost counted
+    wrongly lifts them above it) and the full one exceeds the sum of the vehicles' lone
+    optima by over 5 % of the optimum (the clusters' interactions count: a cover of
+    lone vehicles cannot pass); the stopped cover solved every vehicle alone and then
+    only disjoint clusters; the glued plan satisfies every disjunction and costs at least
+    the optimum and at most the prioritised plan."""
+    from microswarm.planner import bnb
+    from microswarm.planner.nodeqp import node_solver
+
+    pillars = [(np.array([-0.6, -0.9, 0]), np.array([-0.2, 0.1, 2.5])),
+               (np.array([0.4, -0.1, 0]), np.array([0.8, 0.9, 2.5]))]
+    agents = [Agent(str(i), np.array([-2.2, y, 1.0]), np.array([2.2, y, 1.0]), HALF)
+              for i, y in enumerate([-0.6, -0.2, 0.2, 0.6])]
+    kw = dict(room=ROOM, obstacles=pillars, safety=0.35, duration=8)
+    joint = solve_miqp(agents, options=MIQPOptions(time_limit=120, gap=1e-4, decompose=False), **kw)
+    assert joint.status == "optimal"
+    opt = MIQPOptions()
+    desc = describe(agents, options=opt, **kw)
+    tree = bnb.Tree(desc, opt, node_solver("dual", desc))
+    inc = bnb.prioritised(tree, time_limit=30)
+    full, stopped = {}, {}
+    bound = bnb.cover_bound(tree, inc[1], 3, time_limit=60, t_start=0.0, out=full)
+    early = bnb.cover_bound(tree, inc[1], 3, time_limit=60, t_start=0.0, out=stopped, stop=lambda b, c: True)
+    lone = sum(lb for C, lb in zip(full["clusters"], full["bounds"]) if len(C) == 1)
+    assert max(bound, early) <= joint.cost * (1 + 1e-9)
+    assert bound > lone + 0.05 * joint.cost
+    larger = [C for C in stopped["clusters"] if len(C) > 1]
+    assert sorted(C for C in stopped["clusters"] if len(C) == 1) == [(q,) for q in range(4)]
+    assert larger and len({q for C in larger for q in C}) == sum(map(len, larger))
+    cost, x = bnb.glue(tree, inc, full, time_limit=30, t_start=0.0)
+    worst, _ = tree.violations(x)
+    assert worst.max() <= bnb.FEAS_TOL
+    assert joint.cost * (1 - 1e-4) <= cost <= inc[0] * (1 + 1e-12)
