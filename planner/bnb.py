@@ -45,9 +45,11 @@ its dual bound at the root value (measured: 4 vehicles, two obstacles, 82 % gap 
   against an optimum near 16.2), while dropping the constraints between a cluster of
   agents and the rest gives small MIQPs whose optima, weighted by an LP so that no agent
   counts more than once, bound the joint optimum: 16.18 from clusters of four.  A
-  disjoint packing of the clusters, by the incumbent's excess over the agents' lone
-  optima, is solved first (on that benchmark {0-3} and {4-7}, the two that give the
-  bound), and the cover stops as soon as the gap is proven.  **Gluing** (:func:`glue`)
+  partition is solved first, and the cover stops as soon as the gap is proven: the
+  agents grouped by their interaction, the multipliers of the separation rows between
+  them at the incumbent (:func:`polish`, which also re-optimises the incumbent with its
+  faces fixed), so that the groups cut where the agents hardly constrain each other (on
+  that benchmark {0-3} and {4-7}, the two that give the bound).  **Gluing** (:func:`glue`)
   the packing's cluster plans, repaired where they break a disjunction between
   clusters, gives the incumbent (there: the optimum, 16.21).  Clusters grow (4, 5, ...)
   with the neighbourhood search between them until the gap is proven.
@@ -346,18 +348,83 @@ def _agent_costs(tree, x):
                      for q, c in enumerate(_agent_cols(desc, q) for q in range(len(desc.agents)))])
 
 
-def _cover_order(clusters, excess):
+def _faces_of(tree, x):
+    """The node (changes) that selects, for every disjunction, the face plan x satisfies
+    with the most slack."""
+    faces = tree.faces
+    raw = np.maximum.reduceat(faces.F @ x[:tree.nt] - faces.fb, faces.face_start[:-1])
+    ends = np.r_[faces.disj_start[1:], len(faces.disj_of)]
+    return tuple(("face", int(a + np.argmin(raw[a:e])), None) for a, e in zip(faces.disj_start, ends))
+
+
+def polish(tree, inc):
+    """The incumbent inc = (cost, x) re-optimised with its faces fixed (one node QP: every
+    disjunction keeps the face x satisfies with the most slack, so the result is feasible
+    and no dearer), and the pairwise interaction of its agents: (inc, W), W (nq, nq) the
+    multipliers of the separation rows between each pair at that QP's optimum (the cost
+    per metre the pair imposes on each other), or None for a node solver that does not
+    report them (OSQP).  Measured on the 8-vehicle benchmark's prioritised plan: 20.35 ->
+    19.44, and W zero between the two middle vehicles (the weak link of the cover)."""
+    if not len(tree.faces.fb):
+        return inc, None
+    r = tree.nodes.solve(_faces_of(tree, inc[1]))
+    if r.status == "solved" and r.cost < inc[0]:
+        x = r.x.copy()
+        x[tree.nt:] = inc[1][tree.nt:]
+        worst, _ = tree.violations(x)
+        if worst.max() <= FEAS_TOL:
+            inc = (tree.exact_cost(x), x)
+    pool = getattr(tree.nodes, "pool", None)
+    if r.status != "solved" or not isinstance(r.warm, tuple) or not hasattr(pool, "face0"):
+        return inc, None
+    nq = len(tree.desc.agents)
+    W = np.zeros((nq, nq))
+    faces = tree.faces
+    for row, lam in zip(*r.warm):
+        loc = int(row) - pool.face0
+        if 0 <= loc < len(faces.fb):
+            A = sorted(tree.dis_agents[faces.disj_of[np.searchsorted(faces.face_start, loc, "right") - 1]])
+            if len(A) == 2:
+                W[A[0], A[1]] += lam
+                W[A[1], A[0]] += lam
+    return inc, W
+
+
+def _partition(W, size):
+    """Agents grouped (agglomeratively, the pair of groups with the largest interaction
+    W between them merged first, no group over ``size``) so that the interaction left
+    between groups is small; the groups of more than one agent, as sorted tuples."""
+    groups = [[q] for q in range(len(W))]
+    while True:
+        best, pair = 0.0, None
+        for a in range(len(groups)):
+            for b in range(a + 1, len(groups)):
+                if len(groups[a]) + len(groups[b]) <= size:
+                    w = W[np.ix_(groups[a], groups[b])].sum()
+                    if w > best:
+                        best, pair = w, (a, b)
+        if pair is None:
+            return [tuple(sorted(g)) for g in groups if len(g) > 1]
+        a, b = pair
+        groups[a] += groups.pop(b)
+
+
+def _cover_order(clusters, excess, partition=None):
     """Clusters in the order the cover solves them: every agent alone first (cheap, and
-    the reference of ``excess``), then a disjoint packing of the larger ones, greedily by
-    ``excess`` (C -> the incumbent's cost over C above its agents' lone optima: what
-    solving C together can gain at most), then the rest by excess."""
+    the reference of ``excess``), then a disjoint packing of the larger ones (the
+    ``partition`` if given, else greedily by ``excess``: C -> the incumbent's cost over C
+    above its agents' lone optima, what solving C together can gain at most), then the
+    rest by excess."""
     ones = [C for C in clusters if len(C) == 1]
     rest = sorted((C for C in clusters if len(C) > 1), key=lambda C: -excess[C])
-    packed, used = [], set()
-    for C in rest:
-        if not used & set(C):
-            packed.append(C)
-            used |= set(C)
+    if partition is not None:
+        packed = list(partition)
+    else:
+        packed, used = [], set()
+        for C in rest:
+            if not used & set(C):
+                packed.append(C)
+                used |= set(C)
     return ones, packed, [C for C in rest if C not in packed]
 
 
@@ -377,7 +444,8 @@ def _solve_cluster(tree, x, C, deadline, t_start):
     return r["bound"] + off, r["x"], r["best"] + off, r["status"]
 
 
-def cover_bound(tree, x, size=4, time_limit=10.0, verbose=False, t_start=None, out=None, cache=None, stop=None):
+def cover_bound(tree, x, size=4, time_limit=10.0, verbose=False, t_start=None, out=None, cache=None, stop=None,
+                interaction=None):
     """Decomposition lower bound on the joint optimum (fixed goals only).
 
     Dropping every constraint between a cluster C of agents and the rest leaves a smaller
@@ -388,7 +456,8 @@ def cover_bound(tree, x, size=4, time_limit=10.0, verbose=False, t_start=None, o
     (the others' coordinates fixed at their own unconstrained optimum, t = 0, and their
     disjunctions off; the incumbent's part over C, feasible there, as the cutoff) to its
     proven bound (one cut short by the time limit still gives a bound), in the order of
-    :func:`_cover_order` (a disjoint packing first: one partition of the agents is often
+    :func:`_cover_order` (a disjoint packing first, the groups of :func:`_partition` by
+    ``interaction`` (W of :func:`polish`) if given: one partition of the agents is often
     enough); the weights by an LP (scipy's HiGHS) over the clusters bounded in
     ``time_limit`` [s], recomputed after every cluster.  ``cache`` (a dict, shared across
     calls on one tree) keeps the clusters already solved to their gap; ``stop(bound,
@@ -400,7 +469,8 @@ def cover_bound(tree, x, size=4, time_limit=10.0, verbose=False, t_start=None, o
     nq = len(desc.agents)
     cache = {} if cache is None else cache
     share = _agent_costs(tree, x)
-    clusters = set(_neighbours(tree, x, size)) | {(q,) for q in range(nq)}
+    partition = None if interaction is None else _partition(interaction, size)
+    clusters = set(_neighbours(tree, x, size)) | {(q,) for q in range(nq)} | set(partition or ())
     deadline = time.perf_counter() + time_limit
     done, lbs, plans, bound, weights = [], [], [], -np.inf, np.zeros(0)
 
@@ -434,7 +504,7 @@ def cover_bound(tree, x, size=4, time_limit=10.0, verbose=False, t_start=None, o
     if len(done) == len(ones):
         solo = dict(zip(done, lbs))
         excess = {C: share[list(C)].sum() - sum(solo[(q,)] for q in C) for C in clusters}
-        _, packed, rest = _cover_order(clusters, excess)
+        _, packed, rest = _cover_order(clusters, excess, partition)
         n_partition = len(ones) + len(packed)
         queue = packed + rest
         for C in queue:
@@ -498,7 +568,8 @@ def _decompose(tree, inc, opt: MIQPOptions, t0: float):
     Returns (inc, bound).
 
     Fixed goals: cover bounds (:func:`cover_bound`) of clusters of 4, 5, ... agents; in
-    each round, as soon as the cover's disjoint packing is solved, the incumbent is
+    each round the incumbent is first polished (:func:`polish`, which also gives the
+    interaction that picks the cover's partition), and as soon as the cover's disjoint packing is solved, the incumbent is
     replaced by the glued cluster plans (:func:`glue`) if they are cheaper, then a
     neighbourhood search of that size (:func:`improve`) runs if the gap is still open.
     No neighbourhood search precedes the first cover: measured on the 8-vehicle
@@ -516,6 +587,7 @@ def _decompose(tree, inc, opt: MIQPOptions, t0: float):
         if left <= 0 or floor >= inc[0] * (1 - opt.gap):
             break
         glued = False
+        inc, W = polish(tree, inc)
 
         def stop(bound, cover):
             nonlocal inc, glued
@@ -527,7 +599,7 @@ def _decompose(tree, inc, opt: MIQPOptions, t0: float):
 
         cover = {}
         floor = max(floor, cover_bound(tree, inc[1], size, time_limit=left / 2, verbose=opt.verbose, t_start=t0,
-                                       out=cover, cache=cache, stop=stop))
+                                       out=cover, cache=cache, stop=stop, interaction=W))
         if not glued and floor < inc[0] * (1 - opt.gap) and cover:
             inc = glue(tree, inc, cover, time_limit=(deadline - time.perf_counter()) / 4, verbose=opt.verbose,
                        t_start=t0)

@@ -122,14 +122,17 @@ def test_cover_bound_and_glue_against_the_joint_optimum():
     goals: each must detour and the detours crowd each other), the joint tree's proven
     optimum (decompose=False, gap 1e-4) and a prioritised plan
     WHEN the cover bound of clusters of three is computed from the prioritised plan, once
-    in full and once told to stop as soon as its disjoint packing is solved, and glue
-    builds a plan from the full cover's cluster plans
+    in full and once told to stop as soon as its disjoint packing is solved, glue builds
+    a plan from the full cover's cluster plans, and the prioritised plan is polished
     THEN both bounds are at most the joint optimum (a cluster's constant or cost counted
     wrongly lifts them above it) and the full one exceeds the sum of the vehicles' lone
     optima by over 5 % of the optimum (the clusters' interactions count: a cover of
     lone vehicles cannot pass); the stopped cover solved every vehicle alone and then
     only disjoint clusters; the glued plan satisfies every disjunction and costs at least
-    the optimum and at most the prioritised plan."""
+    the optimum and at most the prioritised plan; so does the prioritised plan polished
+    (its faces kept, one QP), whose interaction W is symmetric, non-negative and not all
+    zero (the detours crowd each other), and pairing the vehicles by it gives disjoint
+    pairs that interact."""
     from microswarm.planner import bnb
     from microswarm.planner.nodeqp import node_solver
 
@@ -157,3 +160,10 @@ def test_cover_bound_and_glue_against_the_joint_optimum():
     worst, _ = tree.violations(x)
     assert worst.max() <= bnb.FEAS_TOL
     assert joint.cost * (1 - 1e-4) <= cost <= inc[0] * (1 + 1e-12)
+    (cost, x), W = bnb.polish(tree, inc)
+    worst, _ = tree.violations(x)
+    assert worst.max() <= bnb.FEAS_TOL
+    assert joint.cost * (1 - 1e-4) <= cost <= inc[0] * (1 + 1e-12)
+    assert np.allclose(W, W.T) and W.min() >= 0 and W.sum() > 0
+    pairs = bnb._partition(W, 2)
+    assert pairs and all(W[C] > 0 for C in pairs) and len({q for C in pairs for q in C}) == 2 * len(pairs)
