@@ -86,7 +86,7 @@ def run(out_dir, quick=False, seed=1) -> common.Result:
                         bool(yz_max < 0.05))]
     notes = [f"{runs} runs per formation, seeds {seed}..{seed + runs - 1}; trajectory phase only; the plant's real air (downwash on)",
              "the paper's ordering comes from drafting behind a leader; the plant's wake model "
-             "(docs/physics.md) acts below and beside a vehicle at its present position and is not "
+             "(docs/physics.md) acts below a vehicle (a jet along -b3, spreading) at its present position and is not "
              "convected behind a moving one, so it cannot produce drafting: followers and leader fly "
              "through the same air statistics here"]
     return common.Result(NAME, TITLE, rows, figure, notes,
