@@ -66,7 +66,7 @@ from scipy.optimize import linear_sum_assignment, linprog
 
 from .errors import PlanInfeasible
 from .miqp_model import Description, MIQPOptions, MIQPResult, splines_from
-from .nodeqp import NodeSolver, node_solver
+from .nodeqp import DualNodes, NodeSolver, node_solver
 
 FEAS_TOL = 1e-5     # [m] a face "holds" when violated by at most this much
 
@@ -367,16 +367,16 @@ def polish(tree, inc):
     19.44, and W zero between the two middle vehicles (the weak link of the cover)."""
     if not len(tree.faces.fb):
         return inc, None
-    r = tree.nodes.solve(_faces_of(tree, inc[1]))
+    fix_a = {i: float(round(inc[1][i])) for i in tree.aidx.values()}     # the assignment kept
+    nodes = tree.nodes.restricted({}, fix_a) if fix_a else tree.nodes
+    r = nodes.solve(_faces_of(tree, inc[1]))
     if r.status == "solved" and r.cost < inc[0]:
-        x = r.x.copy()
-        x[tree.nt:] = inc[1][tree.nt:]
-        worst, _ = tree.violations(x)
+        worst, _ = tree.violations(r.x)
         if worst.max() <= FEAS_TOL:
-            inc = (tree.exact_cost(x), x)
-    pool = getattr(tree.nodes, "pool", None)
-    if r.status != "solved" or not isinstance(r.warm, tuple) or not hasattr(pool, "face0"):
+            inc = (tree.exact_cost(r.x), r.x)
+    if r.status != "solved" or not isinstance(nodes, DualNodes):
         return inc, None
+    pool = nodes.pool
     nq = len(tree.desc.agents)
     W = np.zeros((nq, nq))
     faces = tree.faces
@@ -520,15 +520,15 @@ def cover_bound(tree, x, size=4, time_limit=10.0, verbose=False, t_start=None, o
     return bound
 
 
-def glue(tree, inc, cover: dict, time_limit=10.0, verbose=False, t_start=None):
+def glue(tree, inc, cover: dict, time_limit=10.0, verbose=False, t_start=None, gap=1e-3):
     """A plan from the cover's cluster plans (``out`` of :func:`cover_bound`): every
     cluster of LP weight above 1/2 (they are disjoint) contributes its agents' plans, the
     others their single-agent plans; where the glued plan breaks a disjunction between
     clusters, the agents involved and their two closest neighbours are re-planned
     together, the rest fixed at the glued plan (the cover's plans are optimal for their
     clusters alone, so this often lands where the neighbourhood search from the
-    prioritised plan does not).  Returns the better of that plan and the incumbent inc =
-    (cost, x)."""
+    prioritised plan does not; the repair is a search to the relative ``gap`` for at most
+    ``time_limit`` [s]).  Returns the better of that plan and the incumbent inc = (cost, x)."""
     desc = tree.desc
     nq = len(desc.agents)
     x = np.zeros_like(inc[1])
@@ -554,7 +554,7 @@ def glue(tree, inc, cover: dict, time_limit=10.0, verbose=False, t_start=None):
     fix_t = {j: float(x[j]) for r in range(nq) if r not in free for j in _agent_cols(desc, r)}
     fix_a = {i: float(round(x[i])) for i in tree.aidx.values()}
     active = np.array([bool(A & free) for A in tree.dis_agents], bool)
-    r = tree.search(nodes=tree.nodes.restricted(fix_t, fix_a), active=active, gap=1e-3, incumbent=inc,
+    r = tree.search(nodes=tree.nodes.restricted(fix_t, fix_a), active=active, gap=gap, incumbent=inc,
                     t_start=t_start, time_limit=time_limit, verbose=False)
     if verbose:
         print(f"[glue] {time.perf_counter() - t_start:7.2f} s  agents {sorted(free)} re-planned: "
@@ -567,11 +567,12 @@ def _decompose(tree, inc, opt: MIQPOptions, t0: float):
     gap is proven or the time limit is spent (what is left goes to the joint tree).
     Returns (inc, bound).
 
-    Fixed goals: cover bounds (:func:`cover_bound`) of clusters of 4, 5, ... agents; in
+    Fixed goals: cover bounds (:func:`cover_bound`) of clusters of 4, 5, ... agents.  In
     each round the incumbent is first polished (:func:`polish`, which also gives the
-    interaction that picks the cover's partition), and as soon as the cover's disjoint packing is solved, the incumbent is
-    replaced by the glued cluster plans (:func:`glue`) if they are cheaper, then a
-    neighbourhood search of that size (:func:`improve`) runs if the gap is still open.
+    interaction that picks the cover's partition); as soon as the cover's partition is
+    solved, the incumbent is replaced by the glued cluster plans (:func:`glue`) if they
+    are cheaper; then a neighbourhood search of that size (:func:`improve`) runs if the
+    gap is still open.
     No neighbourhood search precedes the first cover: measured on the 8-vehicle
     benchmark, the glued plans of the first cover reach the optimum (16.21, from the
     prioritised 20.35), which the search from the prioritised plan approaches only after
@@ -593,7 +594,7 @@ def _decompose(tree, inc, opt: MIQPOptions, t0: float):
             nonlocal inc, glued
             if not glued and bound < inc[0] * (1 - opt.gap):
                 inc = glue(tree, inc, cover, time_limit=(deadline - time.perf_counter()) / 4, verbose=opt.verbose,
-                           t_start=t0)
+                           t_start=t0, gap=opt.gap)
                 glued = True
             return bound >= inc[0] * (1 - opt.gap)
 
@@ -602,7 +603,7 @@ def _decompose(tree, inc, opt: MIQPOptions, t0: float):
                                        out=cover, cache=cache, stop=stop, interaction=W))
         if not glued and floor < inc[0] * (1 - opt.gap) and cover:
             inc = glue(tree, inc, cover, time_limit=(deadline - time.perf_counter()) / 4, verbose=opt.verbose,
-                       t_start=t0)
+                       t_start=t0, gap=opt.gap)
         if floor < inc[0] * (1 - opt.gap):
             inc = improve(tree, inc, size, time_limit=(deadline - time.perf_counter()) / 3,
                           verbose=opt.verbose, t_start=t0, floor=floor, gap=opt.gap)
