@@ -628,11 +628,17 @@ def solve_bnb(desc: Description, opt: MIQPOptions) -> MIQPResult:
         orders = [list(np.argsort(np.linalg.norm(starts - starts.mean(0), axis=1), kind="stable")),
                   list(range(nq)), list(range(nq))[::-1]]
         orders = [o for i, o in enumerate(orders) if o not in orders[:i]]
+        # with a cover to follow, the first plan found is enough: the cover's glued plans
+        # replace it (measured on the 8-vehicle benchmark: the other two orders give 29.3
+        # and 32.9 against middle out's 20.35, for 0.6 s more); else the best of the three
+        covered = opt.decompose and not desc.free and len(desc.agents) > 4
         for o in orders:
             r = prioritised(tree, o, time_limit=opt.time_limit / (2 * len(orders)), verbose=opt.verbose, t_start=t0)
             if r is not None and (inc is None or r[0] < inc[0]):
                 inc = r
                 t_inc = time.perf_counter() - t0 if np.isnan(t_inc) else t_inc
+            if inc is not None and covered:
+                break
         if inc is not None and opt.verbose:
             print(f"[bnb] {time.perf_counter() - t0:7.2f} s  prioritised incumbent {inc[0]:.6g}", flush=True)
     floor = -np.inf
