@@ -169,7 +169,7 @@ def airframe_rows(af: Airframe, e: dict, a_ref: float, alpha_ref: float, ref_mea
     if not is_ref:
         ratio = m["alpha"] / ref_measured["alpha"]
         lo, hi = sorted((fr["alpha"], ma["alpha"]))
-        rows.append(common.Row(f"{n}: alpha_max / micro75's", f"L^-1 (Froude) .. L^-2 (Mach): {hi:.2f} .. {lo:.2f}",
+        rows.append(common.Row(f"{n}: alpha_max / micro75's", f"L^-1 (Froude) .. L^-2 (Mach): {fr['alpha']:.2f} .. {ma['alpha']:.2f}",
                                ratio, "", f"inside, +-{TOL_LAW:.0%}",
                                lo / (1 + TOL_LAW) <= ratio <= hi * (1 + TOL_LAW)))
     rows.append(common.Row(
@@ -179,7 +179,7 @@ def airframe_rows(af: Airframe, e: dict, a_ref: float, alpha_ref: float, ref_mea
     if not is_ref:
         ratio = m["a"] / ref_measured["a"]
         lo, hi = sorted((fr["a"], ma["a"]))
-        rows.append(common.Row(f"{n}: a_max / micro75's", f"L^0 (Froude) .. L^-1 (Mach, a ~ w^2 L): {hi:.2f} .. {lo:.2f}",
+        rows.append(common.Row(f"{n}: a_max / micro75's", f"L^0 (Froude) .. L^-1 (Mach, a ~ w^2 L): {fr['a']:.2f} .. {ma['a']:.2f}",
                                ratio, "", f"inside, +-{TOL_LAW:.0%}",
                                lo / (1 + TOL_LAW) <= ratio <= hi * (1 + TOL_LAW)))
     # sect. 2: a smaller vehicle turns faster.  Both rows judge the flip against its own
