@@ -681,6 +681,87 @@ def test_plan_becomes_a_trajectory_command_for_its_vehicles_in_the_target(sock_p
     assert p.commands[1].target == {"vehicles": [2]} and set(p.commands[1].trajectories) == {2}
 
 
+def _long_plan(path, duration=9000.0):
+    """A plan for vehicles 1 and 2 from their hover positions, 0.5 m moves lasting
+    ``duration`` [s]: its room check samples 2 x 50 Hz x duration states (a slow load)."""
+    plan_mod = pytest.importorskip("microswarm.planner.plan")
+    vehicles = []
+    for sysid, p0 in ((1, (0.0, 0.0, 1.0)), (2, (0.35, 0.0, 1.0))):
+        tr = ref_mod.smooth_move(p0, np.add(p0, [0.5, 0, 0]), 0.0, duration)
+        vehicles.append(plan_mod.VehiclePlan(sysid, tr.breaks, tr.coeffs[..., :3], tr.coeffs[..., 3]))
+    plan_mod.Plan(vehicles, {"ok": True}).save(path)
+
+
+def test_a_plan_is_read_and_checked_off_the_control_loop_in_real_time(sock_path, tmp_path):
+    """GIVEN a real-time flight (no virtual clock) and a plan whose reading and room check
+    take long (two 9000 s trajectories: 900,000 states sampled), followed on the same
+    connection by a ping
+    WHEN the server is polled as the 100 Hz loop polls it until both replies are in
+    THEN the plan is accepted and reaches the nodes, then the ping is answered (replies in
+    order); the poll that took the plan returned before the plan was ready, and the longest
+    poll lasted under half the time the plan took (a plan read in the loop stalled it 27 to
+    53 ms for 16 vehicles); the preparation is counted."""
+    plan = tmp_path / "PLAN.json"
+    _long_plan(plan)
+    sup = FakeSupervisor()
+    srv = server_mod.CommandServer(sock_path, *ROOM)
+    try:
+        s = raw_client(sock_path)
+        s.sendall(json.dumps({"cmd": "plan", "path": str(plan), "id": 1}).encode() + b"\n"
+                  + json.dumps({"cmd": "ping", "id": 2}).encode() + b"\n")
+        s.setblocking(False)
+        got, commands, polls, buf = [], [], [], b""
+        t0 = time.monotonic()
+        while len(got) < 2 and time.monotonic() - t0 < 60:
+            t = time.perf_counter()
+            commands += srv.poll(sup)
+            polls.append(time.perf_counter() - t)
+            try:
+                buf += s.recv(65536)
+            except BlockingIOError:
+                pass
+            while b"\n" in buf:
+                line, buf = buf.split(b"\n", 1)
+                got.append((json.loads(line), time.monotonic() - t0))
+            time.sleep(0.01)
+        s.close()
+    finally:
+        srv.close()
+    assert [r["id"] for r, _ in got] == [1, 2] and got[0][0]["ok"] and got[0][0]["vehicles"] == [1, 2], got
+    assert len(commands) == 1 and isinstance(commands[0], FollowTrajectory)
+    took = got[0][1]
+    assert len(polls) > 2 and srv.jobs_done == 1
+    assert max(polls) < took / 2, (max(polls), took)
+
+
+def test_in_virtual_time_a_plan_is_served_in_the_poll_that_reads_it(sock_path, tmp_path):
+    """GIVEN a flight on a virtual clock (tests, --fast: the loop may wait, and a flight must
+    stay deterministic) and a saved plan for vehicles 1 and 2
+    WHEN the plan request is sent and the server polled once
+    THEN that one poll returns the trajectory command and the reply is already written."""
+    plan = tmp_path / "PLAN.json"
+    _write_plan(plan, {1: (0.0, 0.0, 1.0), 2: (0.35, 0.0, 1.0)})
+    sup = FakeSupervisor()
+    sup.clock = types.SimpleNamespace(virtual=True)
+    srv = server_mod.CommandServer(sock_path, *ROOM)
+    try:
+        s = raw_client(sock_path)
+        s.sendall(json.dumps({"cmd": "plan", "path": str(plan)}).encode() + b"\n")
+        deadline = time.monotonic() + 5
+        commands: list = []
+        while not srv.clients and time.monotonic() < deadline:
+            commands += srv.poll(sup)      # accepts the connection; the line may come with it
+            time.sleep(0.001)
+        time.sleep(0.05)                   # the line is in the socket
+        commands += srv.poll(sup)
+        assert len(commands) == 1 and isinstance(commands[0], FollowTrajectory)
+        assert read_line(s) == {"ok": True, "cmd": "plan", "vehicles": [1, 2]}
+        assert srv.jobs_done == 0
+        s.close()
+    finally:
+        srv.close()
+
+
 def test_plan_refused_when_it_failed_its_check_or_names_unknown_vehicles(sock_path, tmp_path):
     """GIVEN a plan saved as failing its check (a violation), and a plan for vehicle 9, not in
     the flight

@@ -13,10 +13,20 @@ clients and a bounded amount of work per poll; it never raises into the control 
 The reply to a node command lists the targeted vehicles whose flight phase the command
 does not apply in (``bridge/phases.py``, the table the nodes use), so the operator is
 told at once.
+
+Reading a plan file and checking its trajectories, or parsing and checking a long inline
+trajectory, takes tens of milliseconds (a 16-vehicle plan: 27 to 53 ms here), several
+ticks: in real time such a request is prepared on the server's own thread against a
+snapshot of the flight (its vehicles, groups and room), and finished in a later poll (the
+start check, the shutdown check, the command handed to the nodes, the reply and the audit
+entry).  A client's later lines wait for its pending request, so replies keep their order;
+one that takes longer than JOB_DEADLINE is refused.  In virtual time the loop may wait, so
+every request is served at once and a flight stays deterministic.
 """
 from __future__ import annotations
 
 import collections
+import concurrent.futures
 import json
 import os
 import selectors
@@ -44,12 +54,42 @@ MAX_REPLY_BACKLOG = 4 << 20  # [bytes] unsent replies to one client (it stopped 
 MAX_SUBMITTED = 64           # requests from ground stations waiting for the next poll
 MAX_BUFFERED = 256 << 10     # [bytes] unserved request bytes held per client; beyond it, not read until served
 AUDIT_REPEAT = 10.0          # [s] the same request and result of one peer within this is counted, not logged again
+HEAVY_LINE = 64 << 10        # [bytes] a longer request line is parsed and checked off the loop (real time)
+JOB_DEADLINE = 10.0          # [s] a request prepared off the loop that is not ready by then is refused
 # Refused once a shutdown was requested: nothing may start a new flight phase.
 REFUSED_WHILE_SHUTTING_DOWN = ("arm", "takeoff", "goto", "hold", "trajectory", "plan")
 
 
+def _prepare(obj, line: bytes, vehicles: set, layout: dict, room: tuple):
+    """On the server's thread: parse the line (unless ``obj`` is given), check it against the
+    flight's vehicles, groups and room, and load and check a plan.  Returns (obj, request,
+    node command or None, the exception that refused it or None)."""
+    req = None
+    try:
+        if obj is None:
+            obj = parse_line(line)
+        req = validate_request(obj, room[0], room[1], vehicles=vehicles, groups=layout)
+        if req.kind == "plan":
+            cmd = plan_command(req.args["path"], req.args["target"], vehicles=vehicles, groups_of=layout,
+                               room_min=room[0], room_max=room[1])
+        else:
+            cmd = req.command          # None for a request the server answers itself
+        return obj, req, cmd, None
+    except Exception as e:       # answered in the loop, as an error raised there would be
+        return obj, req, None, e
+
+
+class _Job:
+    """A request being prepared on the server's thread; ``finish(reply)`` answers it."""
+    __slots__ = ("future", "started", "finish", "peer", "obj")
+
+    def __init__(self, future, finish, peer: str, obj):
+        self.future, self.finish, self.peer, self.obj = future, finish, peer, obj
+        self.started = time.monotonic()
+
+
 class _Client:
-    __slots__ = ("sock", "inbuf", "outbuf", "eof", "closing", "active", "peer")
+    __slots__ = ("sock", "inbuf", "outbuf", "eof", "closing", "active", "peer", "job")
 
     def __init__(self, sock):
         self.sock = sock
@@ -59,6 +99,7 @@ class _Client:
         self.outbuf = bytearray()
         self.eof = False             # the client has shut its side: serve the lines it sent, then close
         self.closing = False         # close once outbuf is sent
+        self.job: _Job | None = None  # its request being prepared off the loop: later lines wait
 
 
 class CommandServer:
@@ -91,6 +132,9 @@ class CommandServer:
         self._submitted: collections.deque = collections.deque()   # (request, peer, on_reply) from submit()
         self._audited: dict = {}                                   # (peer, text) -> (t first told, repeats since)
         self._layout: dict[str, list[int]] | None = None
+        self._jobs: list[_Job] = []                                # requests prepared off the loop
+        self._pool = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="ms-commands")
+        self.jobs_done = 0           # requests prepared off the loop
         self._sel = selectors.DefaultSelector()
         self._sock = self._bind(self.path)
         self._sel.register(self._sock, selectors.EVENT_READ, None)
@@ -141,6 +185,7 @@ class CommandServer:
         if self._closed:
             return
         self._closed = True
+        self._pool.shutdown(wait=False, cancel_futures=True)
         for c in list(self._clients.values()):
             self._drop(c)
         self._sel.unregister(self._sock)
@@ -176,10 +221,13 @@ class CommandServer:
         commands: list[dict] = []
         try:
             budget = [MAX_READ_PER_POLL, MAX_REQUESTS_PER_POLL]
+            self._finish_jobs(supervisor, commands)
             while self._submitted and budget[1] > 0:
                 request, peer, on_reply = self._submitted.popleft()
                 budget[1] -= 1
-                on_reply(self._handle(json.dumps(request).encode(), supervisor, commands, peer))
+                reply = self._handle(json.dumps(request).encode(), supervisor, commands, peer, finish=on_reply)
+                if reply is not None:
+                    on_reply(reply)
             for key, mask in self._sel.select(0):
                 if key.data is None:
                     self._accept()
@@ -268,7 +316,7 @@ class CommandServer:
                 return
 
     def _serve(self, c: _Client, supervisor, commands: list, budget) -> None:
-        while budget[1] > 0 and not c.closing and c.sock.fileno() >= 0:
+        while budget[1] > 0 and not c.closing and c.sock.fileno() >= 0 and c.job is None:
             nl = c.inbuf.find(b"\n")
             if nl < 0:
                 if c.eof:           # a partial last line goes with the client
@@ -281,33 +329,86 @@ class CommandServer:
             if not line:
                 continue
             budget[1] -= 1
-            reply = self._handle(line, supervisor, commands, c.peer)
-            self._reply(c, reply)
 
-    def _handle(self, line: bytes, supervisor, commands: list, peer: str = "?") -> dict:
+            def answer(reply, c=c):
+                self._reply(c, reply)
+                c.job = None
+            reply = self._handle(line, supervisor, commands, c.peer, finish=answer)
+            if reply is None:
+                c.job = self._jobs[-1]        # its later lines wait for this reply
+            else:
+                self._reply(c, reply)
+
+    def _handle(self, line: bytes, supervisor, commands: list, peer: str = "?", finish=None) -> dict | None:
         """One request line -> its reply; a node command is appended to commands.  Every
         request but the read-only ones (status, ping) goes into the flight's events with its
-        peer and its result: the audit trail of who commanded what (the manifest's summary)."""
+        peer and its result: the audit trail of who commanded what (the manifest's summary).
+        With ``finish`` and in real time, a long line or a plan is prepared off the loop:
+        None is returned, and ``finish(reply)`` is called by a later poll."""
         self.requests += 1
-        rid = None
         obj = None
+        defer = finish is not None and not getattr(getattr(supervisor, "clock", None), "virtual", False)
         try:
+            if defer and len(line) > HEAVY_LINE:
+                self._start_job(supervisor, None, line, finish, peer)
+                return None
             obj = parse_line(line)
-            rid = obj.get("id") if isinstance(obj.get("id"), (str, int, float)) else None
+            if defer and obj.get("cmd") == "plan":
+                self._start_job(supervisor, obj, line, finish, peer)
+                return None
             reply = self._execute(obj, supervisor, commands)
-        except CommandError as e:
+        except Exception as e:
+            reply = self._refusal(e)
+        return self._answered(supervisor, peer, obj, reply)
+
+    def _refusal(self, e: Exception) -> dict:
+        if isinstance(e, CommandError):
             self.refused += 1
-            reply = {"ok": False, "error": str(e)}
-        except Exception as e:   # a bug must not stop the flight: say so to the client and count it
-            self.internal_errors += 1
-            self.last_internal_error = f"{type(e).__name__}: {e}"
-            reply = {"ok": False, "error": f"internal error in the daemon: {self.last_internal_error}"}
-        if rid is not None:
+            return {"ok": False, "error": str(e)}
+        # a bug must not stop the flight: say so to the client and count it
+        self.internal_errors += 1
+        self.last_internal_error = f"{type(e).__name__}: {e}"
+        return {"ok": False, "error": f"internal error in the daemon: {self.last_internal_error}"}
+
+    def _answered(self, supervisor, peer: str, obj, reply: dict) -> dict:
+        """The reply with the request's id, and its audit entry."""
+        rid = obj.get("id") if isinstance(obj, dict) else None
+        if isinstance(rid, (str, int, float)):
             reply["id"] = rid
         kind = obj.get("cmd") if isinstance(obj, dict) else None
         if kind not in ("status", "ping"):
             self._audit(supervisor, peer, kind, reply)
         return reply
+
+    # --- requests prepared off the loop -------------------------------------------------
+    def _start_job(self, supervisor, obj, line: bytes, finish, peer: str) -> None:
+        """Prepare a request on the server's thread against a snapshot of the flight."""
+        states = dict(supervisor.states())
+        layout = self._groups(supervisor)
+        room = (self.room_min, self.room_max)
+        future = self._pool.submit(_prepare, obj, line, set(states), layout, room)
+        self._jobs.append(_Job(future, finish, peer, obj))
+
+    def _finish_jobs(self, supervisor, commands: list) -> None:
+        """Answer the requests whose preparation ended (or ran out of time), in this poll."""
+        now = time.monotonic()
+        for job in [j for j in self._jobs if j.future.done() or now - j.started > JOB_DEADLINE]:
+            self._jobs.remove(job)
+            obj = job.obj
+            try:
+                if not job.future.done():
+                    job.future.cancel()
+                    raise CommandError(f"refused: not read and checked within {JOB_DEADLINE:g} s")
+                obj, req, cmd, error = job.future.result()
+                if error is not None:
+                    raise error
+                # a long line that is not a node command (status, ...) is served here as usual
+                reply = (self._node_command(req, cmd, supervisor, commands) if cmd is not None
+                         else self._execute(obj, supervisor, commands))
+            except Exception as e:
+                reply = self._refusal(e)
+            self.jobs_done += 1
+            job.finish(self._answered(supervisor, job.peer, obj, reply))
 
     def _audit(self, supervisor, peer: str, kind, reply: dict) -> None:
         events = getattr(supervisor, "events", None)
@@ -335,9 +436,6 @@ class CommandServer:
         states = dict(supervisor.states())
         layout = self._groups(supervisor)
         req = validate_request(obj, self.room_min, self.room_max, vehicles=set(states), groups=layout)
-        if self.shutdown_requested and req.kind in REFUSED_WHILE_SHUTTING_DOWN:
-            raise CommandError(f"{req.kind}: refused, the flight is shutting down (land, disarm and estop "
-                               "are still accepted)")
         if req.kind == "ping":
             return {"ok": True, "cmd": "ping", "t": getattr(supervisor, "t", None)}
         if req.kind == "status":
@@ -368,6 +466,15 @@ class CommandServer:
                                room_min=self.room_min, room_max=self.room_max)
         else:
             cmd = req.command
+        return self._node_command(req, cmd, supervisor, commands)
+
+    def _node_command(self, req, cmd, supervisor, commands: list) -> dict:
+        """The checks that need the flight as it is now, then the command to the nodes."""
+        if self.shutdown_requested and req.kind in REFUSED_WHILE_SHUTTING_DOWN:
+            raise CommandError(f"{req.kind}: refused, the flight is shutting down (land, disarm and estop "
+                               "are still accepted)")
+        states = dict(supervisor.states())
+        layout = self._groups(supervisor)
         if isinstance(cmd, FollowTrajectory):
             self._check_start(cmd, supervisor, states, layout)
         targeted = targeted_vehicles(cmd.target, sorted(states), set(states), layout)
