@@ -762,6 +762,37 @@ def test_in_virtual_time_a_plan_is_served_in_the_poll_that_reads_it(sock_path, t
         srv.close()
 
 
+def test_a_plan_whose_vehicles_would_touch_is_refused_whatever_its_file_says(sock_path, tmp_path):
+    """GIVEN a plan whose file says its check passed, in which vehicles 1 (from (0, 0, 1) m) and 2
+    (from (0.35, 0, 1) m) swap places at the same height over 2 s, and a server told the
+    airframe's tip-to-tip span (0.21 m); and a plan where they move side by side, 0.35 m apart
+    WHEN each is sent
+    THEN the swap is refused naming both vehicles and when they come that close (before they
+    meet at t = 1 s),
+    nothing reaches the nodes for it; the side-by-side plan is accepted."""
+    plan_mod = pytest.importorskip("microswarm.planner.plan")
+
+    def save(path, moves):
+        vehicles = []
+        for sysid, (a, b) in moves.items():
+            tr = ref_mod.smooth_move(a, b, 0.0, 2.0)
+            vehicles.append(plan_mod.VehiclePlan(sysid, tr.breaks, tr.coeffs[..., :3], tr.coeffs[..., 3]))
+        plan_mod.Plan(vehicles, {"ok": True}).save(path)
+
+    swap, side = tmp_path / "swap.json", tmp_path / "side.json"
+    save(swap, {1: ((0.0, 0, 1), (0.35, 0, 1)), 2: ((0.35, 0, 1), (0.0, 0, 1))})
+    save(side, {1: ((0.0, 0, 1), (0.0, 1.0, 1)), 2: ((0.35, 0, 1), (0.35, 1.0, 1))})
+    with Polled(sock_path) as p:
+        p.server.separation = 0.21
+        r = client.send_command(sock_path, {"cmd": "plan", "path": str(swap)})
+        assert r["ok"] is False and "vehicles 1 and 2 come within 0.21 m" in r["error"], r
+        t = float(r["error"].split("t = ")[1].split(" s")[0])
+        assert 0.6 < t < 1.0                 # the 0.21 m box is entered before they meet at 1 s
+        r = client.send_command(sock_path, {"cmd": "plan", "path": str(side)})
+        assert r == {"ok": True, "cmd": "plan", "vehicles": [1, 2]}
+    assert len(p.commands) == 1
+
+
 def test_plan_refused_when_it_failed_its_check_or_names_unknown_vehicles(sock_path, tmp_path):
     """GIVEN a plan saved as failing its check (a violation), and a plan for vehicle 9, not in
     the flight

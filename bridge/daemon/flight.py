@@ -453,7 +453,9 @@ def _command_server(args, cfg: Config):
     from microswarm.bridge.operator.server import CommandServer
     if args.fast and getattr(args, "socket", None) is None:
         return None
-    return CommandServer(getattr(args, "socket", None), cfg["room"]["min"], cfg["room"]["max"])
+    af = airframe_mod.load_airframe(cfg.airframe_path) if cfg.airframe_path else airframe_mod.load_airframe()
+    return CommandServer(getattr(args, "socket", None), cfg["room"]["min"], cfg["room"]["max"],
+                         separation=af.tip_to_tip)
 
 
 def _load_plan(args):
@@ -495,14 +497,20 @@ def _vehicles_under_plan(cfg: Config, plan: dict, args) -> Config:
         raise ConfigError(args.plan, "vehicles", f"the plan has {len(plan)} vehicles, --sim asks for {args.sim}")
     if args.config is not None and any(v.sysid not in plan for v in cfg.vehicles) and cfg.source != "<built-in>":
         raise ConfigError(args.config, "vehicles", "the config's vehicle ids differ from the plan's")
-    # a plan's own check is not trusted: every trajectory flown is finite and inside this room
-    from microswarm.bridge.operator.schema import CommandError, check_trajectory
+    # a plan's own check is not trusted: every trajectory flown is finite and inside this
+    # room, above its floor, and no two vehicles' rotors touch
+    from microswarm.bridge.operator.schema import CommandError, check_separation, check_trajectory
     room = (np.asarray(cfg["room"]["min"], float), np.asarray(cfg["room"]["max"], float))
     for sysid, tr in plan.items():
         try:
             check_trajectory(tr, room, f"vehicle {sysid}'s trajectory")
         except CommandError as exc:
             raise ConfigError(args.plan, f"vehicles (sysid {sysid})", str(exc)) from None
+    af = airframe_mod.load_airframe(cfg.airframe_path) if cfg.airframe_path else airframe_mod.load_airframe()
+    try:
+        check_separation(plan, af.tip_to_tip, "the plan")
+    except CommandError as exc:
+        raise ConfigError(args.plan, "vehicles", str(exc)) from None
     ordered = sorted(plan)
     specs = []
     for spec, sysid in zip(cfg.vehicles, ordered):

@@ -257,13 +257,15 @@ def common_start(trajs: dict) -> dict:
     return out
 
 
-def plan_command(path: str, target, vehicles=None, groups_of=None, room_min=None, room_max=None) -> FollowTrajectory:
+def plan_command(path: str, target, vehicles=None, groups_of=None, room_min=None, room_max=None,
+                 separation: float | None = None) -> FollowTrajectory:
     """Load PLAN.json at path (the planner, ``microswarm.planner.plan``) into a
     "trajectory" command for the plan's vehicles that the target names.
 
     groups_of: {group: [sysid, ...]} of this flight (to resolve a group target).
+    separation: see :func:`check_separation` (None: not checked).
     Raises CommandError (planner missing, unreadable or failed plan, vehicles not in
-    this flight, a trajectory leaving the room)."""
+    this flight, a trajectory leaving the room, two vehicles too close)."""
     try:
         from microswarm.planner.plan import load_plan
         from microswarm.planner.errors import PlanError
@@ -285,6 +287,7 @@ def plan_command(path: str, target, vehicles=None, groups_of=None, room_min=None
     room = (np.asarray(room_min, float), np.asarray(room_max, float)) if room_min is not None and room_max is not None else None
     for s in named:
         check_trajectory(refs[s], room, f"plan: {path}: vehicle {s}")
+    check_separation({s: refs[s] for s in named}, separation, f"plan: {path}")
     # common start over the whole plan, so that flying part of a team keeps its timing
     trajs = common_start({str(s): refs[s] for s in refs})
     return FollowTrajectory(target={"vehicles": named}, trajectories={s: trajs[str(s)] for s in named},
@@ -391,6 +394,30 @@ def check_trajectory(tr, room, what) -> None:
         k = low[0]
         raise CommandError(f"{what} goes below {MIN_FLIGHT_HEIGHT:g} m above the floor at t = {ts[k]:.2f} s, "
                            f"position {fmt_vec(pos[k])} (land to go down)")
+
+
+def check_separation(trajs: dict, distance: float | None, what: str) -> None:
+    """Refuse trajectories flown together, {sysid: trajectory} on one clock, if two of
+    their vehicles come within ``distance`` [m] of each other in x and in y at once (the
+    horizontal box of eq. 15; pass the airframe's tip-to-tip span: rotors touching),
+    sampled at ROOM_CHECK_RATE over their common span (a vehicle holds its start before
+    its trajectory and its end after).  A plan's own check is not trusted: its file may
+    say anything about itself."""
+    if distance is None or len(trajs) < 2:
+        return
+    ids = sorted(trajs)
+    t0 = min(trajs[s].t_start for s in ids)
+    t1 = max(trajs[s].t_end for s in ids)
+    ts = np.linspace(t0, t1, max(2, int(math.ceil((t1 - t0) * ROOM_CHECK_RATE)) + 1))
+    xy = np.stack([np.asarray(trajs[s].sample(ts).pos)[:, :2] for s in ids])     # (n, m, 2)
+    for i in range(len(ids) - 1):
+        close = (np.abs(xy[i + 1:] - xy[i]) < distance).all(axis=2)               # (n - i - 1, m)
+        if close.any():
+            j, k = np.unravel_index(np.argmax(close), close.shape)
+            a, b = ids[i], ids[i + 1 + j]
+            raise CommandError(f"{what}: vehicles {a} and {b} come within {distance:g} m of each other at "
+                               f"t = {ts[k]:.2f} s ({fmt_vec(trajs[a].sample(ts[k]).pos)} and "
+                               f"{fmt_vec(trajs[b].sample(ts[k]).pos)}): their rotors would touch")
 
 
 def _sysid_key(key) -> int:

@@ -60,7 +60,7 @@ JOB_DEADLINE = 10.0          # [s] a request prepared off the loop that is not r
 REFUSED_WHILE_SHUTTING_DOWN = ("arm", "takeoff", "goto", "hold", "trajectory", "plan")
 
 
-def _prepare(obj, line: bytes, vehicles: set, layout: dict, room: tuple):
+def _prepare(obj, line: bytes, vehicles: set, layout: dict, room: tuple, separation: float | None):
     """On the server's thread: parse the line (unless ``obj`` is given), check it against the
     flight's vehicles, groups and room, and load and check a plan.  Returns (obj, request,
     node command or None, the exception that refused it or None)."""
@@ -71,7 +71,7 @@ def _prepare(obj, line: bytes, vehicles: set, layout: dict, room: tuple):
         req = validate_request(obj, room[0], room[1], vehicles=vehicles, groups=layout)
         if req.kind == "plan":
             cmd = plan_command(req.args["path"], req.args["target"], vehicles=vehicles, groups_of=layout,
-                               room_min=room[0], room_max=room[1])
+                               room_min=room[0], room_max=room[1], separation=separation)
         else:
             cmd = req.command          # None for a request the server answers itself
         return obj, req, cmd, None
@@ -112,15 +112,18 @@ class CommandServer:
     path: the socket's path (default :func:`default_socket_path`); a stale socket file
     there is replaced, a live one (another daemon) or any other file is a ConfigError.
     room_min, room_max: the room's corners, world ENU [m], to refuse positions outside it.
+    separation: [m] the airframe's tip-to-tip span: a plan whose vehicles come closer (in
+    x and in y at once) is refused, whatever its file says of its own check.
     The socket is made readable and writable by its owner only.
     """
 
-    def __init__(self, path: str | Path | None = None, room_min=None, room_max=None):
+    def __init__(self, path: str | Path | None = None, room_min=None, room_max=None, separation: float | None = None):
         if path is None:
             check_private_dir(runtime_dir(), create=True)
         self.path = Path(path) if path is not None else default_socket_path()
         self.room_min = tuple(room_min) if room_min is not None else None
         self.room_max = tuple(room_max) if room_max is not None else None
+        self.separation = separation   # [m] a plan's vehicles closer than this (x and y) is refused
         self.shutdown_requested = False
         self.requests = 0            # answered, ok or not
         self.refused = 0
@@ -386,7 +389,7 @@ class CommandServer:
         states = dict(supervisor.states())
         layout = self._groups(supervisor)
         room = (self.room_min, self.room_max)
-        future = self._pool.submit(_prepare, obj, line, set(states), layout, room)
+        future = self._pool.submit(_prepare, obj, line, set(states), layout, room, self.separation)
         self._jobs.append(_Job(future, finish, peer, obj))
 
     def _finish_jobs(self, supervisor, commands: list) -> None:
@@ -463,7 +466,7 @@ class CommandServer:
             return {"ok": True, "cmd": "readmit", "groups": back}
         if req.kind == "plan":
             cmd = plan_command(req.args["path"], req.args["target"], vehicles=set(states), groups_of=layout,
-                               room_min=self.room_min, room_max=self.room_max)
+                               room_min=self.room_min, room_max=self.room_max, separation=self.separation)
         else:
             cmd = req.command
         return self._node_command(req, cmd, supervisor, commands)
