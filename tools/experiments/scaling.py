@@ -154,6 +154,13 @@ def run(out_dir: Path, quick: bool, seed: int, airframes=None) -> common.Result:
     return common.Result(NAME, TITLE, rows, figure=figure, notes=notes, data={"airframes": out})
 
 
+def _law_row(quantity: str, laws: str, ratio: float, froude: float, mach: float) -> common.Row:
+    """A measured ratio to micro75's, judged inside the Froude .. Mach range (+-TOL_LAW)."""
+    lo, hi = sorted((froude, mach))
+    return common.Row(quantity, f"{laws}: {froude:.2f} .. {mach:.2f}", ratio, "", f"inside, +-{TOL_LAW:.0%}",
+                      lo / (1 + TOL_LAW) <= ratio <= hi * (1 + TOL_LAW))
+
+
 def airframe_rows(af: Airframe, e: dict, a_ref: float, alpha_ref: float, ref_measured: dict,
                   is_ref: bool) -> list[common.Row]:
     """The rows of one airframe: measured against its eq. 1-2 limits, and (not the reference)
@@ -167,21 +174,15 @@ def airframe_rows(af: Airframe, e: dict, a_ref: float, alpha_ref: float, ref_mea
         m["alpha"], "rad/s^2", f"+-{TOL_ALPHA:.0%} of eq. 1-2's {eq2['alpha_max']:.0f}",
         abs(m["alpha"] / eq2["alpha_max"] - 1.0) <= TOL_ALPHA)]
     if not is_ref:
-        ratio = m["alpha"] / ref_measured["alpha"]
-        lo, hi = sorted((fr["alpha"], ma["alpha"]))
-        rows.append(common.Row(f"{n}: alpha_max / micro75's", f"L^-1 (Froude) .. L^-2 (Mach): {fr['alpha']:.2f} .. {ma['alpha']:.2f}",
-                               ratio, "", f"inside, +-{TOL_LAW:.0%}",
-                               lo / (1 + TOL_LAW) <= ratio <= hi * (1 + TOL_LAW)))
+        rows.append(_law_row(f"{n}: alpha_max / micro75's", "L^-1 (Froude) .. L^-2 (Mach)",
+                             m["alpha"] / ref_measured["alpha"], fr["alpha"], ma["alpha"]))
     rows.append(common.Row(
         f"{n}: a_max, climb at full thrust",
         "-" if is_ref else f"Froude {fr['a'] * a_ref:.1f}; Mach as printed (L) {lam * a_ref:.1f}, by a ~ w^2 L {ma['a'] * a_ref:.1f}",
         m["a"], "m/s^2", f"+-{TOL_A:.0%} of eq. 1-2's {eq2['a_max']:.1f}", abs(m["a"] / eq2["a_max"] - 1.0) <= TOL_A))
     if not is_ref:
-        ratio = m["a"] / ref_measured["a"]
-        lo, hi = sorted((fr["a"], ma["a"]))
-        rows.append(common.Row(f"{n}: a_max / micro75's", f"L^0 (Froude) .. L^-1 (Mach, a ~ w^2 L): {fr['a']:.2f} .. {ma['a']:.2f}",
-                               ratio, "", f"inside, +-{TOL_LAW:.0%}",
-                               lo / (1 + TOL_LAW) <= ratio <= hi * (1 + TOL_LAW)))
+        rows.append(_law_row(f"{n}: a_max / micro75's", "L^0 (Froude) .. L^-1 (Mach, a ~ w^2 L)",
+                             m["a"] / ref_measured["a"], fr["a"], ma["a"]))
     # sect. 2: a smaller vehicle turns faster.  Both rows judge the flip against its own
     # prediction, and a larger vehicle's against micro75's (slower, longer); a smaller one's
     # peak rate is capped by the same gyro as micro75's, so it is judged "not below" it and
