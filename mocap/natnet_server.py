@@ -97,7 +97,7 @@ class NatNetServer:
     ``command_port`` is bound on ``host`` (0: any free port, read back from
     :attr:`command_port`); ``data_port`` (default command_port + 1) is announced in the
     server info to a host's first client, data_port + 1 to its second at the same time, and
-    so on: frames go to each client's host at the port it was announced (:meth:`data_port_of`),
+    so on: frames go to each client's host at the port it was announced,
     each through its own connected socket so that a port nobody listens on is seen (ICMP
     port unreachable) and taken back after RECLAIM_S; the server does not bind them.
     ``version`` is the NatNet protocol version served (3.0 or 3.1).  A context manager;
@@ -192,12 +192,6 @@ class NatNetServer:
         with self._lock:
             return list(self._clients)
 
-    def data_port_of(self, client: tuple[str, int]) -> int | None:
-        """The data port announced to the client at command address ``client`` (None: not a
-        client, or its port was taken back)."""
-        with self._lock:
-            return self._data_ports.get(client)
-
     def destinations(self) -> list[tuple[str, int]]:
         """Where a frame goes: each client's command address once its handshake is over (it
         asked for the model definitions, or HANDSHAKE_S has passed since it first wrote): a
@@ -226,8 +220,8 @@ class NatNetServer:
         port = self.data_port
         while port in taken:
             port += 1
-        if port > 0xFFFF:
-            raise NatNetError(f"no data port left for {addr[0]}")
+        if port > 0xFFFF:              # a data port at the top of the range: the clients share it
+            port = self.data_port
         self._data_ports[addr] = port
         return port
 

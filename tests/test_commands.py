@@ -734,6 +734,41 @@ def test_a_plan_is_read_and_checked_off_the_control_loop_in_real_time(sock_path,
     assert max(polls) < took / 2, (max(polls), took)
 
 
+def test_an_estop_behind_a_plan_being_read_does_not_wait_for_it(sock_path, tmp_path):
+    """GIVEN a real-time flight and, on one connection, a plan whose reading and checks take
+    long (as above), then an emergency stop right behind it
+    WHEN the server is polled as the 100 Hz loop polls it
+    THEN the plan is refused ("an emergency stop came after it") and the estop accepted, in
+    that order, and the estop reaches the nodes long before the plan could have been read:
+    an emergency stop never waits for a request prepared off the loop."""
+    plan = tmp_path / "PLAN.json"
+    _long_plan(plan)
+    sup = FakeSupervisor()
+    srv = server_mod.CommandServer(sock_path, *ROOM)
+    try:
+        s = raw_client(sock_path)
+        s.sendall(json.dumps({"cmd": "plan", "path": str(plan), "id": 1}).encode() + b"\n")
+        commands, t0 = [], time.monotonic()
+        while srv.requests == 0 and time.monotonic() - t0 < 10:
+            commands += srv.poll(sup)             # the plan is taken and its preparation starts
+            time.sleep(0.01)
+        s.sendall(json.dumps({"cmd": "estop", "id": 2}).encode() + b"\n")
+        t_estop = time.monotonic()
+        while not any(isinstance(c, EStop) for c in commands) and time.monotonic() - t_estop < 10:
+            commands += srv.poll(sup)
+            time.sleep(0.01)
+        reached = time.monotonic() - t_estop
+        replies = read_lines(s, 2)
+        s.close()
+    finally:
+        srv.close()
+    assert [r["id"] for r in replies] == [1, 2], replies
+    assert replies[0]["ok"] is False and "an emergency stop came after it" in replies[0]["error"]
+    assert replies[1]["ok"] is True and replies[1]["cmd"] == "estop"
+    assert [type(c) for c in commands] == [EStop]
+    assert reached < 1.0, reached                 # the plan alone takes about 2 s here
+
+
 def test_in_virtual_time_a_plan_is_served_in_the_poll_that_reads_it(sock_path, tmp_path):
     """GIVEN a flight on a virtual clock (tests, --fast: the loop may wait, and a flight must
     stay deterministic) and a saved plan for vehicles 1 and 2

@@ -65,21 +65,21 @@ def run_fly(args) -> int:
     _check_scenario(args)
     plan = _load_plan(args)
     cfg = load_config(args.config, n_sim=args.sim)
+    af = airframe_mod.load_airframe(cfg.airframe_path) if cfg.airframe_path else airframe_mod.load_airframe()
     if plan is not None and _is_csv_plan(args.plan):
         if len(plan) != args.sim:
             raise ConfigError(args.plan, "vehicles", f"{len(plan)} trajectories, --sim asks for {args.sim}")
         plan = _anchor_relative(cfg, plan)
     if plan is not None:
-        cfg = _vehicles_under_plan(cfg, plan, args)
+        cfg = _vehicles_under_plan(cfg, af, plan, args)
     check_flyable(cfg)
     check_radio_capacity(cfg)
     if cfg["network"]["remote_groups"]:
         raise ConfigError(cfg.source, "network.remote_groups", "groups on other hosts fly with `fly CONFIG` against "
                           "`microswarm sim --host ADDR` or real vehicles, not with --sim (its world is in this host)")
-    af = airframe_mod.load_airframe(cfg.airframe_path) if cfg.airframe_path else airframe_mod.load_airframe()
     check_airframe(af)                      # the loopback firmware's mixer is built from one airframe
     clock = VirtualClock() if args.fast else RealClock()
-    server = _command_server(args, cfg)
+    server = _command_server(args, cfg, af)
     log = open_log(args.log, cfg, af, started_unix=clock.wall_epoch)
     rng = np.random.default_rng(cfg["sim"]["seed"])
     scenario = Scenario("plan" if plan else args.scenario, args.duration, cfg["flight"],
@@ -408,7 +408,7 @@ def run_fly_hardware(args) -> int:
     except MocapError as exc:
         print(f"microswarm fly: {exc}", file=sys.stderr)
         return 1
-    server = _command_server(args, cfg)
+    server = _command_server(args, cfg, af)
     log = open_log(args.log, cfg, af, sorted(addresses), started_unix=clock.wall_epoch)
     scenario = Scenario(args.scenario, args.duration, cfg["flight"], cfg["layout"]["hover_height"])
     sup = network = None
@@ -444,7 +444,7 @@ def _gcs_router(args, cfg: Config, clock, server):
     return GcsRouter(urls, [v.sysid for v in cfg.vehicles], clock, server)
 
 
-def _command_server(args, cfg: Config):
+def _command_server(args, cfg: Config, af):
     """The command socket for ``microswarm ctl``: in real time, or wherever --socket asks.
 
     A virtual-time flight outruns any operator, so ``--fast`` opens none unless asked
@@ -453,7 +453,6 @@ def _command_server(args, cfg: Config):
     from microswarm.bridge.operator.server import CommandServer
     if args.fast and getattr(args, "socket", None) is None:
         return None
-    af = airframe_mod.load_airframe(cfg.airframe_path) if cfg.airframe_path else airframe_mod.load_airframe()
     return CommandServer(getattr(args, "socket", None), cfg["room"]["min"], cfg["room"]["max"],
                          separation=af.tip_to_tip)
 
@@ -491,7 +490,7 @@ def _anchor_relative(cfg: Config, plan: dict) -> dict:
     return out
 
 
-def _vehicles_under_plan(cfg: Config, plan: dict, args) -> Config:
+def _vehicles_under_plan(cfg: Config, af, plan: dict, args) -> Config:
     """Loopback vehicles on the floor under their trajectories' starts, system ids from the plan."""
     if len(plan) != args.sim:
         raise ConfigError(args.plan, "vehicles", f"the plan has {len(plan)} vehicles, --sim asks for {args.sim}")
@@ -506,7 +505,6 @@ def _vehicles_under_plan(cfg: Config, plan: dict, args) -> Config:
             check_trajectory(tr, room, f"vehicle {sysid}'s trajectory")
         except CommandError as exc:
             raise ConfigError(args.plan, f"vehicles (sysid {sysid})", str(exc)) from None
-    af = airframe_mod.load_airframe(cfg.airframe_path) if cfg.airframe_path else airframe_mod.load_airframe()
     try:
         check_separation(plan, af.tip_to_tip, "the plan")
     except CommandError as exc:

@@ -319,6 +319,9 @@ class CommandServer:
                 return
 
     def _serve(self, c: _Client, supervisor, commands: list, budget) -> None:
+        urgent = self._estop_waiting(c)         # nothing before it waits off the loop
+        if urgent and c.job is not None:
+            self._abandon(c.job, supervisor, "refused: an emergency stop came after it")
         while budget[1] > 0 and not c.closing and c.sock.fileno() >= 0 and c.job is None:
             nl = c.inbuf.find(b"\n")
             if nl < 0:
@@ -336,7 +339,7 @@ class CommandServer:
             def answer(reply, c=c):
                 self._reply(c, reply)
                 c.job = None
-            reply = self._handle(line, supervisor, commands, c.peer, finish=answer)
+            reply = self._handle(line, supervisor, commands, c.peer, finish=None if urgent else answer)
             if reply is None:
                 c.job = self._jobs[-1]        # its later lines wait for this reply
             else:
@@ -392,16 +395,40 @@ class CommandServer:
         future = self._pool.submit(_prepare, obj, line, set(states), layout, room, self.separation)
         self._jobs.append(_Job(future, finish, peer, obj))
 
+    @staticmethod
+    def _estop_waiting(c: _Client) -> bool:
+        """Whether an estop waits among the client's complete lines.  It never waits for a
+        request prepared off the loop: the pending one is refused, and the lines before it
+        are served in the loop, so that replies keep their order."""
+        end = c.inbuf.rfind(b"\n")
+        if end < 0 or c.inbuf.find(b"estop", 0, end) < 0:
+            return False
+        for line in bytes(c.inbuf[:end]).split(b"\n"):
+            if b"estop" in line:
+                try:
+                    if parse_line(line).get("cmd") == "estop":
+                        return True
+                except CommandError:
+                    pass
+        return False
+
+    def _abandon(self, job: _Job, supervisor, why: str) -> None:
+        """Answer a pending request with a refusal now (its preparation's result is dropped)."""
+        self._jobs.remove(job)
+        job.future.cancel()
+        self.refused += 1
+        self.jobs_done += 1
+        job.finish(self._answered(supervisor, job.peer, job.obj, {"ok": False, "error": why}))
+
     def _finish_jobs(self, supervisor, commands: list) -> None:
         """Answer the requests whose preparation ended (or ran out of time), in this poll."""
         now = time.monotonic()
-        for job in [j for j in self._jobs if j.future.done() or now - j.started > JOB_DEADLINE]:
+        for job in [j for j in self._jobs if not j.future.done() and now - j.started > JOB_DEADLINE]:
+            self._abandon(job, supervisor, f"refused: not read and checked within {JOB_DEADLINE:g} s")
+        for job in [j for j in self._jobs if j.future.done()]:
             self._jobs.remove(job)
             obj = job.obj
             try:
-                if not job.future.done():
-                    job.future.cancel()
-                    raise CommandError(f"refused: not read and checked within {JOB_DEADLINE:g} s")
                 obj, req, cmd, error = job.future.result()
                 if error is not None:
                     raise error
