@@ -420,19 +420,26 @@ def test_cpu_affinity_and_scheduling_are_applied_and_reported():
             assert got["policy"] == "SCHED_OTHER" and got["nice"] >= nice
 
 
-def _wait_for_the_hover(sock, timeout: float = 90.0) -> None:
-    """Poll a running daemon's status (its command socket) until every vehicle is flying."""
+def _wait_for_the_hover(sock, proc, timeout: float = 90.0) -> None:
+    """Poll a running daemon's status (its command socket) until every vehicle is flying; on
+    failure (the daemon ended, or the time ran out) say what the vehicles and the flight's
+    events were, and what the daemon printed."""
     from microswarm.bridge.operator.client import CommandClientError, send_command
     deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
+    st = None
+    while time.monotonic() < deadline and proc.poll() is None:
         try:
-            st = send_command(sock, {"cmd": "status"}, timeout=1.0)["status"]
+            st = send_command(sock, {"cmd": "status", "events": 20}, timeout=1.0)["status"]
             if st["groups"] and all(v["state"] == "flying" for g in st["groups"] for v in g["vehicles"]):
                 return
         except (CommandClientError, KeyError):           # not listening yet, or no status yet
             pass
         time.sleep(0.2)
-    pytest.fail("the vehicles never reached the hover")
+    if proc.poll() is None:
+        os.killpg(proc.pid, signal.SIGKILL)
+    out = (proc.communicate(timeout=30)[0] or b"").decode(errors="replace")
+    seen = ({v["sysid"]: v["state"] for g in st["groups"] for v in g["vehicles"]}, st["events"]) if st else None
+    pytest.fail(f"the vehicles never reached the hover; last status {seen}; the daemon printed:\n{out[-3000:]}")
 
 
 @pytest.mark.realtime
@@ -451,7 +458,7 @@ def test_sigusr1_is_an_emergency_stop_that_reaches_every_vehicle(tmp_path):
     proc = subprocess.Popen([EXE, "fly", "--sim", "3", "--duration", "20", "--headless", "--log", str(log),
                              "--socket", str(sock)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     try:
-        _wait_for_the_hover(sock)
+        _wait_for_the_hover(sock, proc)
         proc.send_signal(signal.SIGUSR1)
         out = proc.communicate(timeout=60)[0].decode(errors="replace")
     finally:
@@ -484,11 +491,11 @@ def test_a_daemon_stopped_for_2_s_and_resumed_flies_on_and_lands(tmp_path):
     it, as the simulator's slip record says), every vehicle lands and ends disarmed, the
     flight ends by itself with exit 0 and its log is whole (manifest with ended_at)."""
     log, sock = tmp_path / "log", tmp_path / "ctl.sock"
-    proc = subprocess.Popen([EXE, "fly", "--sim", "3", "--duration", "8", "--headless", "--log", str(log),
+    proc = subprocess.Popen([EXE, "fly", "--sim", "3", "--duration", "20", "--headless", "--log", str(log),
                              "--socket", str(sock)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                             start_new_session=True)
     try:
-        _wait_for_the_hover(sock)
+        _wait_for_the_hover(sock, proc)
         os.killpg(proc.pid, signal.SIGSTOP)
         time.sleep(2.0)
         os.killpg(proc.pid, signal.SIGCONT)
@@ -539,7 +546,7 @@ def test_a_simulator_process_that_dies_ends_the_flight_with_its_log_whole(tmp_pa
                              "--socket", str(sock)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             start_new_session=True)
     try:
-        _wait_for_the_hover(sock)
+        _wait_for_the_hover(sock, proc)
         os.kill(_child_named(proc.pid, "microswarm-sim"), signal.SIGKILL)
         killed = time.monotonic()
         out, err = proc.communicate(timeout=60)
@@ -573,7 +580,7 @@ def test_nodes_exit_when_their_supervisor_dies_even_with_their_status_undrained(
     proc = subprocess.Popen([EXE, "fly", "--sim", "3", "--duration", "60", "--headless", "--socket", str(sock)],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     try:
-        _wait_for_the_hover(sock)
+        _wait_for_the_hover(sock, proc)
         named = {c: comm for c, comm in _children(proc.pid).items() if comm.startswith("microswarm-")}
         assert any(comm.startswith("microswarm-w") for comm in named.values())
         os.kill(proc.pid, signal.SIGSTOP)
