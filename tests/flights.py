@@ -60,6 +60,10 @@ class Scripted:
     def done(self):
         return self.scenario.done
 
+    @property
+    def failure(self):
+        return self.scenario.failure
+
     def step(self, t, states):
         cmds = self.scenario.step(t, states)
         while self.actions and t >= self.actions[0][0] - 1e-9:

@@ -922,6 +922,24 @@ def test_shutdown_without_a_scenario_is_refused(sock_path):
     assert r["ok"] is False and "no scenario that ends on request" in r["error"]
 
 
+def test_the_scenario_waits_for_the_nodes_verdict_on_arming():
+    """GIVEN the hover scenario with arm_timeout 0.3 s and 5 retries (a node waits up to 1.5 s
+    for a fresh pose, then 1.5 s for an acknowledgement)
+    WHEN its vehicle is still arming 2.6 s after the arm (a loaded host's late mocap), then armed
+    THEN it is still waited for and taken off (a 2.5 s timeout once raced the node and ended the
+    flight with nothing said); a vehicle never answered ends the flight after 4 s as a failure."""
+    sc = Scenario("hover", 10.0, FLIGHT, 1.0)
+    assert sc.step(0.0, {1: Phase.DISARMED}) == [Arm()]
+    assert sc.step(2.6, {1: Phase.ARMING}) == []
+    assert sc.step(3.4, {1: Phase.ARMED})[0].kind == "takeoff" and sc.failure is None
+    silent = Scenario("hover", 10.0, FLIGHT, 1.0)
+    silent.step(0.0, {1: Phase.DISARMED})
+    assert silent.step(3.9, {1: Phase.ARMING}) == []
+    assert silent.step(4.1, {1: Phase.ARMING})[0].kind == "land"
+    assert silent.failure == "no vehicle armed within 4.0 s of the arm command: nothing was flown"
+    assert silent.step(4.2, {1: Phase.DISARMED}) == [] and silent.done
+
+
 def test_existing_scenarios_are_unchanged_without_a_shutdown():
     """GIVEN the hover scenario of 10 s
     WHEN stepped disarmed at 0 s, armed at 0.5 s, then asked to shut down while taking off

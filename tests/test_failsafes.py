@@ -288,6 +288,28 @@ def test_a_reference_that_overflows_never_sends_a_nan_setpoint(loopback_flight):
 
 
 @pytest.mark.flight
+def test_a_flight_whose_vehicles_all_fail_to_arm_ends_at_once_as_a_failure(loopback_flight):
+    """GIVEN 3 vehicles hovering, every channel losing every frame both ways (the radio
+    modules unplugged)
+    WHEN the hover is flown
+    THEN each vehicle is reported (its link lost, "no acknowledgement after 5 arm commands"), none gets a
+    setpoint, and the flight ends soon after the last retry with the reason as the summary's
+    ``ended_by`` (``fly`` prints it and exits 1), not as a quiet flight of nobody."""
+    def lose_everything(cfg, clock, medium, links):
+        for v in cfg.vehicles:
+            medium.set_channel(v.channel, loss=1.0)
+        return ()
+
+    f = fly(loopback_flight(n=3, duration=10.0, links=lose_everything), max_time=30.0)
+    assert f.summary["ended_by"] == "no vehicle armed: every vehicle failed to arm (the events say why)"
+    assert f.summary["flight_time_s"] < 3.0
+    for sysid in (1, 2, 3):
+        assert [e["text"] for e in f.events(sysid)] == ["link lost: no telemetry for 0.5 s",
+                                                         "no acknowledgement after 5 arm commands"]
+        assert f.summary["vehicles"][str(sysid)]["setpoints"] == 0
+
+
+@pytest.mark.flight
 def test_a_vehicle_that_never_answers_is_left_on_the_ground_and_the_rest_fly(loopback_flight):
     """GIVEN 4 vehicles hovering, vehicle 2's channel losing every frame both ways from the
     start (a vehicle switched off, or out of range)

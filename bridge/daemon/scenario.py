@@ -19,6 +19,7 @@ from microswarm.bridge.phases import Phase
 SCENARIOS = ("hover", "step", "idle")   # and "plan", made by ``fly --plan`` with the plan's trajectories
 END_STATES = (Phase.DISARMED, Phase.FAILED, Phase.TERMINATED)
 LANDING_TIMEOUT = 5.0   # [s] after the landing reference ends, stop waiting for disarms
+STATUS_LAG = 1.0        # [s] a node's state may take to reach the scenario (snapshots every 0.2 s, a loaded host)
 ARMED_WAIT = 0.5        # [s] the first armed vehicle waits this long for the others (half of FS_ARMED_TO)
 
 
@@ -39,6 +40,7 @@ class Scenario:
         self.t_first_armed: float | None = None
         self.done = False
         self.shutdown = False
+        self.failure: str | None = None   # why the flight failed as a whole (the daemon exits 1 with it)
 
     def request_shutdown(self) -> None:
         """End the flight: at the next step every vehicle is landed, and the scenario is
@@ -73,11 +75,17 @@ class Scenario:
             # firmware's FS_ARMED_TO, 1 s, so waiting for a silent vehicle's arm retries would
             # ground the whole swarm); one that arms later is not taken off, and its firmware
             # disarms it after FS_ARMED_TO
-            timeout = fl["arm_timeout"] * fl["arm_retries"] + 1.0
+            # the last word is the nodes': a vehicle waits up to arm_timeout * arm_retries for a
+            # fresh pose, then as long again for an acknowledgement, before its node declares it
+            # failed; this timeout only ends a flight whose nodes never answered at all
+            timeout = 2 * fl["arm_timeout"] * fl["arm_retries"] + STATUS_LAG
             answered = states and all(s in (Phase.ARMED, Phase.FAILED) for s in states.values())
             if any(s == Phase.ARMED for s in states.values()):
                 self.t_first_armed = t if self.t_first_armed is None else self.t_first_armed
             waited = self.t_first_armed is not None and t - self.t_first_armed >= ARMED_WAIT
+            if answered and not any(s == Phase.ARMED for s in states.values()):
+                self.failure = "no vehicle armed: every vehicle failed to arm (the events say why)"
+                return self._land_all(t, states)
             if answered or waited:
                 self.phase, self.t_takeoff = "takeoff", t
                 if self.plan is not None:      # each vehicle to the height its trajectory starts at
@@ -85,6 +93,7 @@ class Scenario:
                                     duration=fl["takeoff_time"]) for s, tr in self.plan.items()]
                 return [TakeOff(height=self.height, duration=fl["takeoff_time"])]
             if t - self.t_arm > timeout:         # nobody armed: nothing to fly
+                self.failure = f"no vehicle armed within {timeout:.1f} s of the arm command: nothing was flown"
                 return self._land_all(t, states)
             return []
         if self.phase == "takeoff" and t >= self.t_takeoff + fl["takeoff_time"] + fl["settle_time"]:

@@ -511,6 +511,9 @@ class Supervisor:
                         self.gcs.on_status(status)
                     next_status = t + STATUS_PERIOD
                 if (self.scenario is not None and self.scenario.done) or t >= max_time:
+                    if self.scenario is not None and self.scenario.failure and self.ended_by is None:
+                        self.ended_by = self.scenario.failure
+                        self.events.append(Event(t, "supervisor", self.scenario.failure))
                     break
                 if k % WATCH_TICKS == 0 and self._watch(t):
                     break
