@@ -127,7 +127,8 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "inflow": Key("bool", False, "rotor thrust from eq. 7-8 at the rotor's climb or descent speed through the "
                       "air, instead of k_F w^2 (docs/physics.md)"),
         "downwash": Key("bool", False, "model the vehicles' wakes (turbulent round jets) acting on vehicles below, "
-                        "and their recirculation raising the room's air disturbance (docs/physics.md)"),
+                        "the air they entrain and draw in acting beside and above, and their recirculation "
+                        "raising the room's air disturbance (docs/physics.md)"),
         "battery": Key("bool", False, "model each vehicle's 2S Li-Po discharging: the rotor speed a command gives "
                        "falls with its voltage (docs/physics.md)"),
         "battery_charge": Key("float", 1.0, "state of charge of every pack at the start, with sim.battery (0..1)",

@@ -265,13 +265,16 @@ def test_wake_centreline_decays_as_a_round_jet_from_the_slipstream():
     v_h of the four rotors) and follows U_c = sqrt(2T / rho pi) / (2R + beta z), the round
     jet's 1/z decay from a virtual origin 2R/beta above: its decay constant
     B = U_c z / (U_J d) = 1 / (beta sqrt 2) is within 10 % of the measured 5.8 (Hussein et al.
-    1994); nothing above the vehicle."""
-    u, rms = one_wake([(0, 0, -1e-9), (0, 0, -0.3), (0, 0, -1.0), (0, 0, -3.0), (0, 0, 0.3)])
+    1994); above the vehicle, no wake: only the rotors' inflow, a sink of momentum theory's
+    flux 4 A v_h."""
+    u, rms, lateral = one_wake([(0, 0, -1e-9), (0, 0, -0.3), (0, 0, -1.0), (0, 0, -3.0), (0, 0, 0.3)])
     vh4 = math.sqrt(T1 / (2 * RHO * 4 * AREA))
     assert -u[0, 2] == pytest.approx(2 * vh4, rel=1e-6)
     for k, z in enumerate((0.3, 1.0, 3.0), start=1):
         assert -u[k, 2] == pytest.approx(centreline(z), rel=1e-12)
-    assert np.abs(u[:, :2]).max() < 1e-12 and u[4, 2] == 0.0 and rms[4] == 0.0
+    assert np.abs(u[:, :2]).max() < 1e-12 and rms[4] == 0.0 and lateral[4] == 0.0
+    assert u[4, 2] == pytest.approx(-4 * AREA * vh4 / (2 * math.pi * 0.3 ** 2), rel=1e-12)
+    np.testing.assert_allclose(lateral[1:4] / rms[1:4], 0.2 / 0.25)
     z0 = 2 * R / JET_WIDTH_RATE
     assert (-u[3, 2] * (3.0 + z0)) == pytest.approx(-u[2, 2] * (1.0 + z0), rel=1e-12)
     assert 1 / (JET_WIDTH_RATE * math.sqrt(2)) == pytest.approx(5.8, rel=0.1)
@@ -284,16 +287,70 @@ def test_wake_conserves_momentum_flux_and_spreads_at_the_jet_rate(z):
     THEN the momentum flux rho int U^2 dA equals the thrust (to 0.5 %) at every depth, and the
     half-velocity radius grows at the round jet's rate S = 0.094 per metre."""
     r = np.arange(0.0005, 1.2, 0.001)
-    u, _ = one_wake(np.stack([r, np.zeros_like(r), np.full_like(r, -z)], axis=1))
+    u, _, _ = one_wake(np.stack([r, np.zeros_like(r), np.full_like(r, -z)], axis=1))
     flux = RHO * np.sum(u[:, 2] ** 2 * 2 * math.pi * r * 0.001)
     assert flux == pytest.approx(T1, rel=5e-3)
     half = r[np.argmin(np.abs(-u[:, 2] - 0.5 * centreline(z)))]
     half_dz = 0.001
-    u2, _ = one_wake(np.stack([r, np.zeros_like(r), np.full_like(r, -z - half_dz)], axis=1))
+    u2, _, _ = one_wake(np.stack([r, np.zeros_like(r), np.full_like(r, -z - half_dz)], axis=1))
     half2 = r[np.argmin(np.abs(-u2[:, 2] - 0.5 * centreline(z + half_dz)))]
     assert half == pytest.approx(math.sqrt(math.log(2)) * (2 * R + JET_WIDTH_RATE * z), abs=1e-3)
     assert JET_WIDTH_RATE * math.sqrt(math.log(2)) == pytest.approx(JET_SPREAD_RATE)
     assert half2 >= half
+
+
+def divergence(points, h=1e-5):
+    """div u of one hovering vehicle's mean flow at points (k, 3), by central differences."""
+    out = np.zeros(len(points))
+    for c in range(3):
+        step = np.zeros(3)
+        step[c] = h
+        out += (one_wake(points + step)[0][:, c] - one_wake(points - step)[0][:, c]) / (2 * h)
+    return out
+
+
+def test_the_flow_of_a_wake_and_its_entrainment_conserves_mass():
+    """GIVEN a hovering vehicle's mean flow
+    WHEN its divergence is taken by central differences below the rotor plane (on the jet's
+    axis, in its shear layer, beside it at 0.35 m) and above it
+    THEN it vanishes (below 0.1 % of the jet's own axial gradient): the radial velocity is the
+    one continuity demands of the spreading jet, with a wrong entrainment (say the far-field
+    inflow everywhere) the shear layer is not mass-conserving; beside the jet the inflow per
+    unit depth, 2 pi r V_r, is the growth of the jet's volume flux d(pi b^2 U_c)/dz at every
+    radius outside it, an entrainment coefficient beta / 2 = 0.056 in the measured 0.05-0.06
+    (Ricou and Spalding 1961; Fischer et al. 1979: 0.0535 +- 0.0025)."""
+    pts = np.array([(0.0, 0, -0.4), (0.06, 0, -0.4), (0.03, 0.04, -0.8), (0.35, 0, -0.3), (0.5, 0.2, -1.2),
+                    (0.35, 0, 0.2), (0.2, -0.3, 0.5)])
+    scale = centreline(0.4) * JET_WIDTH_RATE / (2 * R + JET_WIDTH_RATE * 0.4)   # |dU_c/dz| at 0.4 m
+    assert np.abs(divergence(pts)).max() < 1e-3 * scale
+    for r, z in ((0.35, 0.3), (0.6, 1.0)):
+        u, _, _ = one_wake([(r, 0, -z)])
+        m = math.sqrt(2 * T1 / (RHO * math.pi))
+        dq_dz = math.pi * JET_WIDTH_RATE * m          # d(pi b^2 U_c)/dz = pi beta M
+        assert -2 * math.pi * r * u[0, 0] == pytest.approx(dq_dz, rel=3e-3)   # the jet's tail exp(-r^2/b^2)
+        assert -2 * math.pi * r * u[0, 0] / (2 * math.pi * (2 * R + JET_WIDTH_RATE * z) * centreline(z)) == \
+            pytest.approx(JET_WIDTH_RATE / 2, rel=3e-3)
+    assert 0.05 <= JET_WIDTH_RATE / 2 <= 0.06
+
+
+def test_the_rotors_draw_momentum_theorys_flux_from_above_and_beside():
+    """GIVEN a hovering vehicle's mean flow
+    WHEN integrated over a hemisphere of 0.5 m above its rotor plane (a polar grid)
+    THEN the flux into it is the four rotors' 4 A v_h of momentum theory (to 0.5 %), drawn
+    radially: a vehicle 0.35 m beside at the same height is pulled towards it at
+    4 A v_h / (2 pi 0.35^2), with the jet's entrainment just below the plane within 2 % of that
+    (the two fields meet at the rotor plane)."""
+    vh4 = math.sqrt(T1 / (2 * RHO * 4 * AREA))
+    th = np.linspace(0, math.pi / 2, 801)[1:] - math.pi / 1600     # polar angle from the up axis
+    ph = np.linspace(0, 2 * math.pi, 65)[:-1]
+    tt, pp = np.meshgrid(th, ph, indexing="ij")
+    d = 0.5 * np.stack([np.sin(tt) * np.cos(pp), np.sin(tt) * np.sin(pp), np.cos(tt)], axis=-1).reshape(-1, 3)
+    u, _, _ = one_wake(d)
+    inflow = -np.einsum("kc,kc->k", u, d / 0.5) * (0.5 ** 2 * np.sin(tt).ravel() * (math.pi / 1600) * (2 * math.pi / 64))
+    assert inflow.sum() == pytest.approx(4 * AREA * vh4, rel=5e-3)
+    u, _, _ = one_wake([(0.35, 0, 0.0), (0.35, 0, -1e-6)])
+    assert u[0] == pytest.approx([-4 * AREA * vh4 / (2 * math.pi * 0.35 ** 2), 0, 0], rel=1e-9, abs=1e-15)
+    assert u[1, 0] == pytest.approx(u[0, 0], rel=0.02)
 
 
 def test_pairwise_wakes_equal_one_source_at_a_time():
@@ -307,39 +364,50 @@ def test_pairwise_wakes_equal_one_source_at_a_time():
     axes = rng.normal(0, 0.3, (6, 3)) + (0, 0, 1)
     axes /= np.linalg.norm(axes, axis=1, keepdims=True)
     thrust = rng.uniform(0.3, 1.0, 6)
-    u, rms = wake_velocity(pos, pos, axes, thrust, RHO, R, exclude_self=True)
+    u, rms, lateral = wake_velocity(pos, pos, axes, thrust, RHO, R, exclude_self=True)
     for i in range(6):
         others = [j for j in range(6) if j != i]
         parts = [wake_velocity(pos[i:i + 1], pos[j:j + 1], axes[j:j + 1], thrust[j:j + 1], RHO, R) for j in others]
         np.testing.assert_allclose(u[i], sum(p[0][0] for p in parts), rtol=1e-12, atol=1e-15)
         assert rms[i] == pytest.approx(math.sqrt(sum(p[1][0] ** 2 for p in parts)), rel=1e-12, abs=1e-15)
+        assert lateral[i] == pytest.approx(math.sqrt(sum(p[2][0] ** 2 for p in parts)), rel=1e-12, abs=1e-15)
     assert np.abs(u).max() > 0.1
 
 
 def test_vehicle_under_another_is_pushed_down_and_shaken():
     """GIVEN two hovering vehicles 0.4 m apart, one above the other, and a third 0.35 m beside
     the upper one at its height (the paper's tightest grid, Fig. 12a), each held in place
-    WHEN stepped for 1 s at hover speed with downwash (no room disturbance)
+    WHEN stepped for 2 s at hover speed with downwash (no room disturbance)
     THEN the lower one's thrust falls by over a fifth of its weight on average and fluctuates
-    (the wake's turbulence: std over 0.5 % of the weight), the upper and the side vehicle keep
-    their weight's thrust exactly (no wake above or beside a rotor plane); the same seed gives
-    the same run."""
+    (the wake's turbulence along it: std over 0.5 % of the weight), and its horizontal force
+    fluctuates on both axes as drag against the turbulence across the wake (std c_d 0.2 U_c / m
+    within 40 %); the upper and the side vehicle keep within 1 % of their weight's thrust (only
+    the lower one's inflow, cm/s, reaches them) and are pulled towards each other by the air
+    each one's rotors draw (drag c_d times the other's sink, to 2 %); the same seed gives the
+    same run."""
     runs = []
     for seed in (5, 5):
         p = Plant(AF, 3, np.random.default_rng(seed), disturbance=None, downwash=True)
         places = [(0, 0, 1.5), (0, 0, 1.1), (0.35, 0, 1.5)]
         w = hover(p, places)
-        thrust = []
-        for _ in range(600):
+        thrust, force = [], []
+        for _ in range(1200):
             p.step(w, DT)
             thrust.append(p.thrust_per_rotor.sum(axis=1).copy())
+            force.append(p.specific_force_body().copy())
             p.set_pose(slice(None), np.array(places))
         runs.append(np.array(thrust))
-    t = runs[0]
+    t, f = runs[0], np.array(force)
     np.testing.assert_array_equal(runs[0], runs[1])
     assert t[:, 1].mean() < 0.8 * T1
     assert t[:, 1].std() > 0.005 * T1
-    np.testing.assert_allclose(t[:, [0, 2]], T1, rtol=1e-6)
+    gust = AF.drag_coefficient * 0.2 * centreline(0.4) / AF.mass
+    assert 0.6 * gust < f[:, 1, 0].std() < 1.4 * gust and 0.6 * gust < f[:, 1, 1].std() < 1.4 * gust
+    assert np.all(np.abs(t[:, [0, 2]] / T1 - 1) < 0.01) and np.all(t[:, [0, 2]].mean(axis=0) < T1)
+    vh4 = math.sqrt(T1 / (2 * RHO * 4 * AREA))
+    pull = AF.drag_coefficient * 4 * AREA * vh4 / (2 * math.pi * 0.35 ** 2) / AF.mass   # [m/s^2]
+    assert f[:, 0, 0].mean() == pytest.approx(pull, rel=0.02)      # the upper one towards +x
+    assert f[:, 2, 0].mean() < -pull                                 # the side one towards -x (and the lower one's)
 
 
 def test_without_downwash_no_wake_acts_and_no_draw_is_taken():
@@ -369,7 +437,9 @@ def test_recirculation_raises_the_room_air_for_a_grid_at_any_spacing(spacing):
     WHEN stepped with downwash
     THEN the room's disturbance is scaled by (20 P_1 / P_1)^(1/3) = 2.71 for the grid at either
     spacing (the paper: spacing made no difference) and 1 for the single vehicle; a room 8x as
-    large halves it; the grid's vehicles get no mean wake from their neighbours."""
+    large halves it; the grid's vehicles get no wake from their neighbours (no vertical air),
+    only the air the grid's rotors draw in: horizontal, under 0.6 m/s, the outer ones' towards
+    the grid's centre."""
     for n, room, want in ((20, REFERENCE_ROOM_VOLUME, 20 ** (1 / 3)), (1, REFERENCE_ROOM_VOLUME, 1.0),
                           (20, 8 * REFERENCE_ROOM_VOLUME, 20 ** (1 / 3) / 2)):
         p = Plant(AF, n, np.random.default_rng(1), downwash=True, room_volume=room)
@@ -377,7 +447,11 @@ def test_recirculation_raises_the_room_air_for_a_grid_at_any_spacing(spacing):
         for _ in range(8):  # the wakes are evaluated every 10 ms, from the last step's thrust
             p.step(w, DT)
         assert p.recirculation == pytest.approx(want, rel=1e-9)
-        assert np.abs(p.air_velocity).max() < 1e-3
+        assert np.abs(p.air_velocity[:, 2]).max() < 1e-3
+        assert np.linalg.norm(p.air_velocity, axis=1).max() < 0.6
+        inward = p.pos[:, :2].mean(axis=0) - p.pos[:, :2]
+        corners = np.linalg.norm(inward, axis=1) > 1.5 * spacing      # the outer ring
+        assert n == 1 or np.all(np.einsum("kc,kc->k", p.air_velocity[corners, :2], inward[corners]) > 0)
 
 
 def test_grid_hover_force_fluctuates_more_than_a_single_vehicle():

@@ -279,6 +279,7 @@ def electrical_power(rotor_speed, airframe: Airframe) -> np.ndarray:
 JET_SPREAD_RATE = 0.094    # S, half-velocity radius / distance of a round jet (Hussein et al. 1994; Pope 2000, Table 5.2)
 JET_WIDTH_RATE = JET_SPREAD_RATE / math.sqrt(math.log(2.0))  # beta: e-folding radius b = b0 + beta z
 JET_TURBULENCE = 0.25      # axial rms / centreline velocity on the jet's axis (Hussein et al. 1994: 0.25-0.28)
+JET_LATERAL_TURBULENCE = 0.20  # radial and azimuthal rms / centreline velocity on the axis (Hussein et al. 1994: 0.19-0.21)
 JET_TURBULENCE_WIDTH = 1.6  # the rms profile is this much wider than the mean (Hussein et al. 1994)
 WAKE_CORRELATION_TIME = 0.03  # [s] b / U_c 0.5 m below a hovering vehicle: the jet's large-eddy time
 WAKE_ROTOR_CORRELATION = 0.5  # correlation of the fluctuation between one vehicle's rotors (eddies ~ rotor spacing)
@@ -287,34 +288,56 @@ REFERENCE_ROOM_VOLUME = 6.0 * 6.0 * 2.5  # [m^3] the room the still-air Disturba
 
 def wake_velocity(points: np.ndarray, source_pos: np.ndarray, source_axis: np.ndarray,
                   thrust: np.ndarray, air_density: float, prop_radius: float,
-                  exclude_self: bool = False) -> tuple[np.ndarray, np.ndarray]:
-    """Mean air velocity (world [m/s], (k, 3)) and axial turbulence rms ([m/s], (k,)) at
-    ``points`` (k, 3) in the wakes of the vehicles at ``source_pos`` (n, 3) whose thrust
-    ``thrust`` (n,) [N] acts along ``source_axis`` (n, 3) (their b3, unit).
+                  exclude_self: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Mean air velocity (world [m/s], (k, 3)), axial and lateral turbulence rms ([m/s],
+    (k,) each) at ``points`` (k, 3) in the flow of the vehicles at ``source_pos`` (n, 3)
+    whose thrust ``thrust`` (n,) [N] acts along ``source_axis`` (n, 3) (their b3, unit).
 
-    Each wake is a round turbulent jet along -b3: at axial distance z > 0 below the rotor
-    plane and radius r, U = U_c(z) exp(-(r / b)^2) with b = b0 + beta z; its momentum flux
-    rho U_c^2 pi b^2 / 2 equals the thrust at every z (momentum conserved:
-    U_c = sqrt(2 T / (rho pi)) / b).  b0 = 2 R makes the jet at the rotor plane the
+    Below the rotor plane (axial distance z > 0) each vehicle's wake is a round turbulent
+    jet along -b3: at radius r, U = U_c(z) exp(-(r / b)^2) with b = b0 + beta z; its momentum
+    flux rho U_c^2 pi b^2 / 2 equals the thrust at every z (momentum conserved:
+    U_c = M / b, M = sqrt(2 T / (rho pi))).  b0 = 2 R makes the jet at the rotor plane the
     fully contracted slipstream of axial momentum theory: peak speed 2 v_h (v_h of the four
     rotors, T = 8 rho A v_h^2) at the same momentum flux.  beta from the spread rate S of
-    round jets (half-velocity radius S z).  The turbulence rms is JET_TURBULENCE U_c with a
-    profile JET_TURBULENCE_WIDTH wider; wakes add as velocities (mean) and in quadrature (rms).
-    Nothing upstream (z <= 0).  ``exclude_self``: points are the sources (k = n), a vehicle's
-    own wake is left out.  Cost O(k n).
+    round jets (half-velocity radius S z).  The jet entrains the air around it: continuity
+    of this axisymmetric profile gives the radial velocity
+    V_r = -(M beta / 2 r) (1 - (1 + 2 r^2 / b^2) exp(-r^2 / b^2)), an inflow -M beta / 2 r
+    beside the jet at every depth (entrainment coefficient beta / 2 = 0.056).  Above and
+    level with the rotor plane (z <= 0) the rotors draw their momentum-theory volume flux
+    Q = 4 A v_h = pi R M from the half-space above: a point sink, -Q / (2 pi d^2) towards the
+    vehicle at distance d (at least 2 R).  The turbulence rms is JET_TURBULENCE U_c along the
+    jet and JET_LATERAL_TURBULENCE U_c across it, with a profile JET_TURBULENCE_WIDTH wider;
+    flows add as velocities (mean) and in quadrature (rms).  ``exclude_self``: points are the
+    sources (k = n), a vehicle's own flow is left out.  Cost O(k n).
     """
     d = points[:, None, :] - source_pos[None, :, :]          # (k, n, 3) source -> point
     z = -np.einsum("knc,nc->kn", d, source_axis)              # distance below the rotor plane along the jet
-    r2 = np.maximum(np.einsum("knc,knc->kn", d, d) - z * z, 0.0)
+    dist2 = np.einsum("knc,knc->kn", d, d)
+    r2 = np.maximum(dist2 - z * z, 0.0)
     b = 2.0 * prop_radius + JET_WIDTH_RATE * np.maximum(z, 0.0)
-    uc = np.sqrt(2.0 * np.maximum(thrust, 0.0) / (air_density * math.pi))[None, :] / b
+    m_jet = np.sqrt(2.0 * np.maximum(thrust, 0.0) / (air_density * math.pi))[None, :]   # M = U_c b [m^2/s]
+    uc = m_jet / b
     down = z > 0.0
     if exclude_self:
         np.fill_diagonal(down, False)
     q = r2 / (b * b)
-    speed = np.where(down, uc * np.exp(-q), 0.0)              # (k, n)
-    rms = np.where(down, JET_TURBULENCE * uc * np.exp(-q / JET_TURBULENCE_WIDTH ** 2), 0.0)
-    return -(speed @ source_axis), np.sqrt((rms * rms).sum(axis=1))
+    e = np.exp(-q)
+    speed = np.where(down, uc * e, 0.0)                       # (k, n) along -b3
+    # the radial velocity of the entraining jet, outward unit vector (d + z b3) / r
+    r = np.sqrt(r2)
+    safe_r = np.maximum(r, 1e-12)
+    v_r = np.where(down, -(0.5 * JET_WIDTH_RATE) * m_jet * (1.0 - (1.0 + 2.0 * q) * e) / safe_r, 0.0)
+    radial = d + z[:, :, None] * source_axis[None, :, :]      # (k, n, 3), length r
+    # the rotors' inflow: a sink of flux pi R M drawing on the half-space above
+    up = z <= 0.0
+    if exclude_self:
+        np.fill_diagonal(up, False)
+    dd = np.maximum(np.sqrt(dist2), 2.0 * prop_radius)
+    sink = np.where(up, -(math.pi * prop_radius) * m_jet / (2.0 * math.pi * dd ** 3), 0.0)   # times d
+    vel = -(speed @ source_axis) + np.einsum("kn,knc->kc", v_r / safe_r, radial) + np.einsum("kn,knc->kc", sink, d)
+    turb = np.where(down, uc * np.exp(-q / JET_TURBULENCE_WIDTH ** 2), 0.0)
+    rms = np.sqrt((turb * turb).sum(axis=1))
+    return vel, JET_TURBULENCE * rms, JET_LATERAL_TURBULENCE * rms
 
 
 def induced_power(thrust, airframe: Airframe) -> np.ndarray:
@@ -343,8 +366,10 @@ class Plant:
       effect (:func:`ceiling_effect_factor`) per rotor;
     - ``inflow``: each rotor's thrust from eq. 7-8 (:func:`rotor_thrust`) at its climb speed
       relative to the air, instead of eq. 1's k_F w^2;
-    - ``downwash``: the vehicles' wakes (:func:`wake_velocity`) act on the vehicles below
-      them through their rotors' inflow (eq. 7-8) and drag, with turbulent fluctuation; and
+    - ``downwash``: the vehicles' flows (:func:`wake_velocity`: their wakes below, the air
+      their wakes entrain beside, the air their rotors draw from above) act on the other
+      vehicles through their rotors' inflow (eq. 7-8) and drag, with the wakes' turbulent
+      fluctuation along and across them; and
       the wakes' power, recirculating in a room of ``room_volume`` [m^3], raises the room's
       air disturbance for every vehicle (see ``recirculation``);
     - ``battery``: each vehicle's 2S Li-Po discharges; the delivered rotor speed for a
@@ -398,6 +423,8 @@ class Plant:
         # downwash: the air's mean velocity at each vehicle (world), its axial turbulence
         self.air_velocity = np.zeros((n, 3))
         self.wake_rms = np.zeros(n)
+        self.wake_lateral_rms = np.zeros(n)
+        self._wake_gust = np.zeros((n, 3))    # horizontal air-velocity fluctuation across the wakes [m/s]
         self.recirculation = 1.0               # factor on the disturbance's std (>= 1)
         self._wake_turb = np.zeros((n, 4))     # axial air-velocity fluctuation at each rotor [m/s]
         self._wake_age = math.inf              # [s] since the wakes were last evaluated
@@ -489,7 +516,7 @@ class Plant:
         # forces besides gravity, world [N]: eq. 3 thrust u1 b3, drag, disturbance
         f = u[:, 0:1] * self.R[:, :, 2]
         if self.downwash:  # drag against the air's velocity, not the vehicle's
-            f -= af.drag_coefficient * (self.vel - self.air_velocity)
+            f -= af.drag_coefficient * (self.vel - self.air_velocity - self._wake_gust)
         else:
             f -= af.drag_coefficient * self.vel
         f += dist[:, :3]
@@ -583,14 +610,16 @@ class Plant:
         self._wake_age = 0.0
         thrust = self.thrust_per_rotor.sum(axis=1)
         b3 = np.ascontiguousarray(self.R[:, :, 2])
-        self.air_velocity, self.wake_rms = wake_velocity(self.pos, self.pos, b3, thrust, af.air_density,
-                                                         af.prop_radius, exclude_self=True)
+        self.air_velocity, self.wake_rms, self.wake_lateral_rms = wake_velocity(
+            self.pos, self.pos, b3, thrust, af.air_density, af.prop_radius, exclude_self=True)
         a = math.exp(-age / WAKE_CORRELATION_TIME)
-        z = self.rng.standard_normal((n, 5))
+        z = self.rng.standard_normal((n, 7))
         c = WAKE_ROTOR_CORRELATION
-        innov = math.sqrt(c) * z[:, :1] + math.sqrt(1.0 - c) * z[:, 1:]
+        innov = math.sqrt(c) * z[:, :1] + math.sqrt(1.0 - c) * z[:, 1:5]
         self._wake_turb *= a
         self._wake_turb += (math.sqrt(1.0 - a * a) * self.wake_rms)[:, None] * innov
+        self._wake_gust *= a       # across the (near-vertical) wakes: the world's horizontal axes
+        self._wake_gust[:, :2] += (math.sqrt(1.0 - a * a) * self.wake_lateral_rms)[:, None] * z[:, 5:]
         # recirculation: the wakes' power stirs the room; u' ~ (eps L)^(1/3), eps ~ P / (rho V), L held fixed
         p = float(induced_power(thrust, af).sum()) / self.room_volume
         self.recirculation = max(1.0, (p / self._p_ref) ** (1.0 / 3.0))
