@@ -7,7 +7,7 @@ from one side of the room to the other and back through a waypoint, flown in the
 The paper: local x and y errors always under 3 cm while the formation x error reaches
 11 cm, "because all vehicles are nominally the same and run the same controller with the
 same gains".  Ours is judged on the local bound (max |e_l,x|, |e_l,y| < 3 cm) and on the
-finding (the formation error's max exceeds the local errors').
+finding (the formation error's max exceeds the local errors'), medians over RUNS flights.
 
 Usage: .venv/bin/python tools/experiments/fig11.py [--out DIR] [--quick] [--seed N]
 """
@@ -35,20 +35,31 @@ def scenario(duration: float) -> dict:
             "options": {"segments": 4}}
 
 
-def run(out_dir, quick=False, seed=1) -> common.Result:
-    work = out_dir / "work" / NAME
-    plan_file = flights.plan(work, "formation", scenario(DURATION))
+RUNS = 5                    # flights, each with new air and sensor noise; the table gives their medians
+
+
+def one_run(work, plan_file, seed):
+    """(t, e_f (k, 3), e_l (k, 4, 3)) over the trajectory phase of one flight."""
     cfg = {"layout": {"group_size": 4}}
-    _, an, series = flights.fly(work, "formation", 4, cfg, plan_file=plan_file, seed=seed)
+    _, an, series = flights.fly(work, f"formation-{seed}", 4, cfg, plan_file=plan_file, seed=seed)
     g = next(iter(series["groups"].values()))
     t, e_f, e_l = g["t"], g["e_f"], g["e_l"]
     # the trajectory part only (eq. 10 is about following; hover frames are in STEADY too)
     tracks = series["tracks"]
     moving = np.isin(t, tracks[1].t[tracks[1].phase == 3])       # report.PHASES.index("trajectory")
-    t, e_f, e_l = t[moving], e_f[moving], e_l[moving]
-    ef_max = np.abs(e_f).max(axis=0)
-    el_max = np.abs(e_l).max(axis=(0, 1))
+    return t[moving], e_f[moving], e_l[moving]
 
+
+def run(out_dir, quick=False, seed=1) -> common.Result:
+    work = out_dir / "work" / NAME
+    plan_file = flights.plan(work, "formation", scenario(DURATION))
+    runs = [one_run(work, plan_file, seed + k) for k in range(1 if quick else RUNS)]
+    ef_all = np.array([np.abs(e_f).max(axis=0) for _, e_f, _ in runs])              # (runs, 3)
+    el_all = np.array([np.abs(e_l).max(axis=(0, 1)) for _, _, e_l in runs])
+    ratio_all = np.array([np.sqrt((e_f ** 2).sum(1).mean()) / np.sqrt((e_l ** 2).sum(2).mean()) for _, e_f, e_l in runs])
+    ef_max, el_max, ratio = np.median(ef_all, axis=0), np.median(el_all, axis=0), float(np.median(ratio_all))
+    above = int((ef_all[:, 0] > el_all[:, 0]).sum())
+    t, e_f, e_l = runs[0]
     import matplotlib.pyplot as plt
     fig, axes = plt.subplots(3, 1, figsize=(10, 7), sharex=True)
     for k, lab in enumerate("xyz"):
@@ -62,19 +73,26 @@ def run(out_dir, quick=False, seed=1) -> common.Result:
     fig.tight_layout()
     figure = flights.save_figure(fig, out_dir, NAME)
 
+    n = len(runs)
     rows = [common.Row("max local error x", "< 3 cm", el_max[0] * 100, "cm", "< 3 cm", bool(el_max[0] < 0.03)),
             common.Row("max local error y", "< 3 cm", el_max[1] * 100, "cm", "< 3 cm", bool(el_max[1] < 0.03)),
             common.Row("max local error z", "-", el_max[2] * 100, "cm", "-", None),
             common.Row("max formation error x", "up to 11 cm", ef_max[0] * 100, "cm", "> max local x",
                        bool(ef_max[0] > el_max[0])),
+            common.Row(f"runs with formation x above local x (of {n})", "-", above, "", "-", None),
             common.Row("max formation error y", "-", ef_max[1] * 100, "cm", "-", None),
-            common.Row("formation / local error RMS", "formation >> local",
-                       np.sqrt((e_f ** 2).sum(1).mean()) / np.sqrt((e_l ** 2).sum(2).mean()), "",
-                       "> 1", bool(np.sqrt((e_f ** 2).sum(1).mean()) > np.sqrt((e_l ** 2).sum(2).mean())))]
+            common.Row("formation / local error RMS", "formation >> local", ratio, "", "> 1", bool(ratio > 1))]
     notes = [f"a 2 x 2 group, 0.4 m square, planned as one rigid body (eq. 10) over {DURATION:.0f} s, 3.6 m in x and 2 m in y, "
-             "flown in the plant's real air (virtual_flights.REAL_AIR)", f"{len(t)} mocap frames of the trajectory phase"]
+             "flown in the plant's real air (virtual_flights.REAL_AIR)",
+             f"medians over {n} flight{'s' if n > 1 else ''} (seeds {seed}..{seed + n - 1}: new air and sensor noise); "
+             f"the figure is the first; {len(t)} mocap frames of its trajectory phase",
+             "the formation error is the lag all four share; ours is a few cm, not the paper's 11 cm, because the "
+             "position loop's feedforward and the plant's linear drag leave little lag (no rotor drag, docs/physics.md), "
+             "so one flight's extremes can put it either side of the local errors: the table gives medians"]
     return common.Result(NAME, TITLE, rows, figure, notes,
-                         {"formation_max_m": ef_max.tolist(), "local_max_m": el_max.tolist()})
+                         {"formation_max_m": ef_max.tolist(), "local_max_m": el_max.tolist(),
+                          "per_run": {"formation_max_m": ef_all.tolist(), "local_max_m": el_all.tolist(),
+                                      "rms_ratio": ratio_all.tolist()}})
 
 
 if __name__ == "__main__":
