@@ -94,11 +94,14 @@ def run(out_dir, quick=False, seed=1) -> common.Result:
     notes = [f"(a) {duration:.0f} s of hover scenario per spacing at {HEIGHT} m; downwash on "
              "(docs/physics.md); spacings " + ", ".join(f"{s * 100:.0f}" for s in spacings) + " cm",
              "(a) why the spacing changes nothing here: each wake is a jet along -b3 (docs/physics.md), so in a "
-             "planar grid it reaches no neighbour at its own height; what makes the grid worse than one vehicle is "
-             "the room's recirculation, which the 20 wakes' power raises (2.7 times the single vehicle's air "
-             "disturbance) at any spacing. With the same random streams, the spacings then differ only through "
-             "the slightly tilted wakes: the same std to four digits. The paper found no effect of spacing either "
-             "(sect. 6.2); near-field interaction beside a rotor is not modelled (docs/physics.md, limits)",
+             "planar grid it reaches no neighbour at its own height; beside a vehicle only the air its rotors draw "
+             "in and its wake entrains acts, a steady horizontal pull (up to 0.5 m/s of air at 35 cm, under 1 % of "
+             "the weight through drag) that the position loop's integral takes up. What makes the grid worse than "
+             "one vehicle is the room's recirculation, which the 20 wakes' power raises (2.7 times the single "
+             "vehicle's air disturbance) at any spacing. With the same random streams the spacings then differ only "
+             "through that pull and the slightly tilted wakes: the same std to a few parts in a thousand. The paper "
+             "found no effect of spacing either (sect. 6.2); tip-vortex turbulence beside a rotor is not modelled "
+             "(docs/physics.md, limits)",
              "(b) planner/scenarios/figure_eight.toml planned by `microswarm plan`, flown in the plant's real air (virtual_flights.REAL_AIR)"]
     data = {"single_std_m": single.tolist(), "grid_mean_std_m": {str(s): m.tolist() for s, m in mean.items()},
             "figure_eight_rms_m": rms.tolist(), "figure_eight_min_separation_m": sep}
