@@ -87,8 +87,10 @@ def run(out_dir, quick=False, seed=1) -> common.Result:
     notes = [f"{runs} runs per formation, seeds {seed}..{seed + runs - 1}; trajectory phase only; the plant's real air (downwash on)",
              "the paper's ordering comes from drafting behind a leader; the plant's wake model "
              "(docs/physics.md) acts below a vehicle (a jet along -b3, spreading) at its present position and is not "
-             "convected behind a moving one, so it cannot produce drafting: followers and leader fly "
-             "through the same air statistics here"]
+             "convected behind a moving one, so it cannot produce drafting; beside a vehicle only the air its rotors "
+             "draw in acts, pulling the vehicles of the line towards each other with a force that moves with the "
+             "rigid formation (a steady offset, not a deviation): followers and leader fly through the same air "
+             "statistics here"]
     return common.Result(NAME, TITLE, rows, figure, notes,
                          {"sigma_m": {str(k): a.tolist() for k, a in s.items()}, "ordered_runs": ordered})
 
