@@ -97,6 +97,21 @@ def test_inflow_thrust_is_k_f_w2_at_zero_air_speed():
     np.testing.assert_allclose(v, np.sqrt(f / (2 * RHO * AREA)), rtol=1e-10)
 
 
+def test_inflow_solve_warm_started_at_its_root_stays_there():
+    """GIVEN the roots of eq. 7-8 for 400 rotor speeds and air speeds (climb, hover, the
+    vortex-ring state, windmill brake), solved to machine precision
+    WHEN each is solved again from that root as the warm start (the plant's case every step),
+    with two iterations at most
+    THEN every root comes back unchanged (a zero Newton step is convergence: once it was taken
+    for a step out of the bracket and bisected, so the plant's solve needed 16 iterations a step
+    instead of 3)."""
+    from microswarm.bridge.loopback.plant import _inflow_root
+    w, V = np.meshgrid(np.linspace(200.0, 1800.0, 20), np.linspace(-9.0, 6.0, 20))
+    s1, _ = _inflow_root(w, V, AF, None, 200, 0.0)
+    s2, _ = _inflow_root(w, V, AF, s1, 2, 1e-12)
+    np.testing.assert_allclose(s2, s1, rtol=0, atol=1e-12)
+
+
 @pytest.mark.parametrize("V", [0.3, 1.0, 3.0, -20.0, -30.0])
 def test_inflow_solution_satisfies_eq7_and_eq8(V):
     """GIVEN climb speeds (V > 0) and fast descents beyond the vortex-ring state (V < -2 v_h,

@@ -214,7 +214,9 @@ def _inflow_root(omega, climb_speed, af: Airframe, s, max_iter: int, tol: float)
         lo = np.where(pos, lo, s)
         with np.errstate(divide="ignore", invalid="ignore"):
             s_new = s - h / dh
-        bad = ~((s_new > lo) & (s_new < hi))
+        # a step that leaves the bracket bisects; a zero step is the root itself (where
+        # h = 0 exactly the bracket closes on s, and bisecting would throw the root away)
+        bad = ~((s_new > lo) & (s_new < hi)) & (s_new != s)
         s_new = np.where(bad, 0.5 * (lo + hi), s_new)
         step = np.abs(s_new - s)
         s = s_new
