@@ -329,14 +329,17 @@ def wake_velocity(points: np.ndarray, source_pos: np.ndarray, source_axis: np.nd
     r = np.sqrt(r2)
     safe_r = np.maximum(r, 1e-12)
     v_r = np.where(down, -(0.5 * JET_WIDTH_RATE) * m_jet * (1.0 - (1.0 + 2.0 * q) * e) / safe_r, 0.0)
-    radial = d + z[:, :, None] * source_axis[None, :, :]      # (k, n, 3), length r
     # the rotors' inflow: a sink of flux pi R M drawing on the half-space above
     up = z <= 0.0
     if exclude_self:
         np.fill_diagonal(up, False)
     dd = np.maximum(np.sqrt(dist2), 2.0 * prop_radius)
     sink = np.where(up, -(math.pi * prop_radius) * m_jet / (2.0 * math.pi * dd ** 3), 0.0)   # times d
-    vel = -(speed @ source_axis) + np.einsum("kn,knc->kc", v_r / safe_r, radial) + np.einsum("kn,knc->kc", sink, d)
+    # sum over sources of -speed a + (v_r / r) (d + z a) + sink d, with d = p - s: the pairs'
+    # weights on d and on a, so that no (k, n, 3) array is formed
+    on_d = v_r / safe_r + sink
+    on_a = (v_r / safe_r) * z - speed
+    vel = on_d.sum(axis=1)[:, None] * points - on_d @ source_pos + on_a @ source_axis
     turb = np.where(down, uc * np.exp(-q / JET_TURBULENCE_WIDTH ** 2), 0.0)
     rms = np.sqrt((turb * turb).sum(axis=1))
     return vel, JET_TURBULENCE * rms, JET_LATERAL_TURBULENCE * rms
