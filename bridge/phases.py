@@ -50,6 +50,7 @@ class Trigger(enum.StrEnum):
     VEHICLE_TERMINATED = "vehicle terminated"
     VEHICLE_DISARMED = "vehicle disarmed"    # the firmware reports disarmed, nothing pending
     LEFT_ROOM = "left room"                  # beyond the room's bounds: land
+    BATTERY_LOW = "battery low"              # its SYS_STATUS charge at or below flight.battery_land_percent: land
     TERMINATION_DONE = "termination done"    # acknowledged, or given up after ESTOP_REPEAT
 
 
@@ -83,6 +84,7 @@ _TABLE: dict[Trigger, tuple[frozenset, Phase | None]] = {
     Trigger.VEHICLE_TERMINATED: (_ANY - {Phase.FAILSAFE, Phase.TERMINATED}, Phase.TERMINATED),
     Trigger.VEHICLE_DISARMED: (ARMED_OR_FLYING, Phase.DISARMED),
     Trigger.LEFT_ROOM: (FLYING, Phase.LANDING),
+    Trigger.BATTERY_LOW: (frozenset({Phase.TAKING_OFF, Phase.FLYING}), Phase.LANDING),
     Trigger.TERMINATION_DONE: (_ANY, Phase.TERMINATED),
 }
 

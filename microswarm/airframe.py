@@ -318,6 +318,10 @@ def write_c_header(af: Airframe, path: str | Path) -> None:
         "/* the gains' components as constants (static initialisers, microswarm.onboard) */",
         *(f"#define AIRFRAME_{key.upper()}_{i} {f(v)}"
           for key in ("attitude_kr", "attitude_kw") for i, v in enumerate(getattr(af, key))),
+        "/* the battery (core/battery.c): series cells, each cell's resistance [ohm] and open-circuit curve */",
+        f"#define AIRFRAME_BATTERY_CELLS {f(af.battery_cells)}",
+        f"#define AIRFRAME_BATTERY_CELL_RESISTANCE {f(af.battery_cell_resistance)}",
+        *(f"#define AIRFRAME_BATTERY_OCV_{i} {f(v)}" for i, v in enumerate(af.battery_ocv)),
         "/* eq. 2, A: rows u1 [N], u2, u3, u4 [N m]; columns rotor 1..4 (w_i^2) */",
         "#define AIRFRAME_ALLOCATION {" + ", ".join(vec(r) for r in af.allocation_matrix) + "}",
         "/* inverse of eq. 2: w_i^2 = sum_j A_inv[i][j] u_j */",

@@ -67,6 +67,8 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "arm_timeout": Key("float", 0.3, "wait for COMMAND_ACK after an arm command [s]", 0.01, 10.0),
         "arm_retries": Key("int", 5, "arm commands sent before a vehicle is declared failed", 1, 100),
         "mocap_to_vehicle_hz": Key("float", 10.0, "rate of ATT_POS_MOCAP sent to each vehicle for its yaw [Hz]", 0.0, 100.0),
+        "battery_land_percent": Key("int", 10, "land a flying vehicle whose SYS_STATUS reports this charge or less [%]; "
+                                    "0: never", 0, 100),
     },
     "mocap": {
         "system": Key("str", "", "motion-capture system for hardware flights: optitrack, vicon, qualisys, vrpn, ... "

@@ -1049,6 +1049,7 @@ SEQUENCE = [                            # (phase, trigger, next phase) of one fl
     ("flying", "mocap lost", "failsafe"),
     ("failsafe", "land", "landing"),
     ("flying", "left room", "landing"),
+    ("flying", "battery low", "landing"),
     ("flying", "estop", "flying"),
     ("flying", "termination done", "terminated"),
     ("arming", "arm failed", "failed"),

@@ -558,3 +558,30 @@ def test_a_vehicle_that_disarms_itself_in_flight_is_an_event(loopback_flight):
     assert len(ev) == 1 and ev[0]["t"] > FAULT_AT + 2.0, f.events(2)
     assert not f.events(1, "disarmed itself")
     assert "vehicle 2" in failsafe_landings(f.summary["events"])
+
+
+@pytest.mark.flight
+def test_a_vehicle_whose_battery_runs_low_is_landed(loopback_flight, tmp_path):
+    """GIVEN 2 vehicles hovering for 30 s on packs at 11.5 % (the plant's battery model: about
+    6.6 s of hover per percent) and flight.battery_land_percent = 10
+    WHEN the hover is flown
+    THEN each vehicle's SYS_STATUS (decoded by pymavlink from its tlog) reports its charge
+    falling from 11-12 % to 10 %, and at the first report of 10 % the vehicle is landed, with
+    the event "battery low: 10 % left (at or below 10 %), landing", and ends disarmed long
+    before the hover would have ended; the pack's voltage is in the same records."""
+    from microswarm.config import load_config
+    cfg_file = tmp_path / "battery.toml"
+    cfg_file.write_text("[layout]\nvehicles = 2\n[flight]\nbattery_land_percent = 10\n"
+                        "[sim]\nbattery = true\nbattery_charge = 0.115\n")
+    f = fly(loopback_flight(cfg=load_config(cfg_file), duration=30.0), max_time=60.0)
+    for sysid in (1, 2):
+        ev = f.events(sysid, "battery low")
+        assert [e["text"] for e in ev] == ["battery low: 10 % left (at or below 10 %), landing"]
+        status = [m for m in f.tlog(sysid, ("SYS_STATUS",))]
+        charge = [m.battery_remaining for m in status]
+        assert charge[0] in (11, 12) and min(charge) == 10 and sorted(charge, reverse=True) == charge
+        first_10 = f.t_of(next(m._timestamp for m in status if m.battery_remaining == 10))
+        assert 0 <= ev[0]["t"] - first_10 < 0.1
+        assert all(6000 < m.voltage_battery < 8400 for m in status)
+        assert f.summary["vehicles"][str(sysid)]["state"] == "disarmed"
+    assert f.summary["flight_time_s"] < 25.0

@@ -778,3 +778,42 @@ def test_heartbeats_carry_landed_state_health_and_a_mode_no_tool_misnames():
     assert [m.custom_mode for m in msgs if m.get_type() == "HEARTBEAT"][-1] == 4
     sys = [m for m in msgs if m.get_type() == "SYS_STATUS"][-1]
     assert sys.onboard_control_sensors_present & prearm and not sys.onboard_control_sensors_health & prearm
+
+
+def soc_of(volts, amps):
+    """The numpy reference: the state of charge whose open-circuit voltage is the terminal
+    voltage plus the internal resistance's drop (the plant's model, inverted by brentq)."""
+    from scipy.optimize import brentq
+    from microswarm.bridge.loopback.plant import lipo_open_circuit_voltage
+    v_oc = volts / AF.battery_cells + AF.battery_cell_resistance * amps
+    f = lambda s: float(lipo_open_circuit_voltage(s, AF.battery_ocv)) - v_oc   # noqa: E731
+    return 0.0 if f(0.0) >= 0 else 1.0 if f(1.0) <= 0 else brentq(f, 0.0, 1.0, xtol=1e-12)
+
+
+def test_sys_status_reports_the_packs_voltage_current_and_charge():
+    """GIVEN three vehicles whose packs (the plant's 2S Li-Po model) hold 90 %, 50 % and 7 % and
+    deliver the hover's 15 W, so that their terminal voltage sags under the current, and a
+    fourth whose battery is not measured
+    WHEN their ADC readings reach the firmware and 1 s of telemetry runs
+    THEN SYS_STATUS (decoded by pymavlink) carries each voltage [mV] and current [cA] as read,
+    and the charge to within 1 % of the numpy reference (the open-circuit curve inverted at the
+    terminal voltage plus R I: the sag is not taken for discharge, 50 % under load reads 50, not
+    the 37 of the loaded voltage alone); the unmeasured one reports unknown (UINT16_MAX, -1, -1)."""
+    from microswarm.bridge.loopback.plant import battery_terminal_voltage
+    socs = np.array([0.9, 0.5, 0.07])
+    volts = battery_terminal_voltage(socs, 15.0, AF)
+    amps = 15.0 / volts
+    st = Station(sysids=(1, 2, 3, 4))
+    st.fleet.set_battery(np.r_[volts, np.nan], np.r_[amps, np.nan])
+    st.step(RATE)
+    for i in range(4):
+        sys = [m for m in st.received(i) if m.get_type() == "SYS_STATUS"][-1]
+        if i == 3:
+            assert (sys.voltage_battery, sys.current_battery, sys.battery_remaining) == (65535, -1, -1)
+            continue
+        assert sys.voltage_battery == round(volts[i] * 1000)
+        assert sys.current_battery == round(amps[i] * 100)
+        assert abs(sys.battery_remaining - 100 * soc_of(np.float32(volts[i]), np.float32(amps[i]))) <= 1.0
+        assert abs(sys.battery_remaining - 100 * socs[i]) <= 1.0
+    loaded_only = 100 * soc_of(volts[1], 0.0)
+    assert loaded_only < 45                    # what ignoring the sag would have reported

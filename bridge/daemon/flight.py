@@ -169,7 +169,8 @@ def _fly(sup, args, log, medium, after=None) -> int:
 
 # events that mean a failsafe, not the scenario, ended a vehicle's flight (exit 1, said which)
 FAILSAFE_EVENTS = ("left the room", "unseen by mocap for 1.0 s", "vehicle reports failsafe", "setpoint not finite",
-                   "worker process died", "lost (its session ended)", "emergency stop", "disarmed itself")
+                   "worker process died", "lost (its session ended)", "emergency stop", "disarmed itself",
+                   "battery low")
 
 
 def failsafe_landings(events) -> dict[str, str]:

@@ -87,6 +87,7 @@ class NodeSettings:
     mocap_to_vehicle_hz: float
     room_min: tuple
     room_max: tuple
+    battery_land_percent: int = 0      # land a flying vehicle reporting this charge or less [%]; 0: never
     signing_key: bytes | None = None   # MAVLink 2 signing of every frame to and from the vehicles
     gcs_tap: tuple | None = None       # (host, port) the ground-station router takes the vehicles' frames at
 
@@ -114,6 +115,7 @@ class VehicleSession:
         self.last_t_sample = -math.inf
         self.link_lost = False
         self.out_of_room = False
+        self.battery_low = False         # landed for its battery once: not again
         self.last_gcs_heartbeat = -math.inf
         self.airborne = False            # has left the floor since it was armed (host failsafe applies)
         self.floor_z = 0.0               # [m] its height when told to take off
@@ -420,6 +422,13 @@ class GroupNode:
                     here = self.ref_now.pos[i] if self.ref_now is not None else self.pos[i]
                     inside = np.clip(here, np.asarray(st.room_min) + ROOM_MARGIN, np.asarray(st.room_max) - ROOM_MARGIN)
                     self._set_reference(v, ref_mod.land(inside, t, duration=st.land_time), Trigger.LEFT_ROOM)
+                charge = tm.battery_remaining
+                if (not v.battery_low and 0 <= charge <= st.battery_land_percent and st.battery_land_percent > 0
+                        and v.state in (Phase.TAKING_OFF, Phase.FLYING)):
+                    v.battery_low = True
+                    self._event(v, f"battery low: {charge} % left (at or below {st.battery_land_percent} %), landing")
+                    here = self.ref_now.pos[i] if self.ref_now is not None else self.pos[i]
+                    self._set_reference(v, ref_mod.land(here, t, duration=st.land_time), Trigger.BATTERY_LOW)
             if v.state == Phase.TAKING_OFF and t >= v.ref_end and tm.armed:
                 v.state = transition(v.state, Trigger.CLIMBED)
             if v.state == Phase.LANDING and t >= v.ref_end and self.pos[i][2] < ON_GROUND_Z and v.want_armed is None and tm.armed:

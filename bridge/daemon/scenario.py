@@ -4,7 +4,8 @@ A scenario is a small state machine: each tick it looks at the vehicles' states
 (read from their telemetry by the nodes) and returns the commands to send, the
 same commands an operator sends with ``microswarm ctl``.  Every scenario arms all
 vehicles, takes off together once every vehicle has answered the arm, settles, flies
-its part, lands and ends when every vehicle is disarmed (or failed).
+its part, lands and ends when every vehicle is disarmed (or failed); it ends early once
+every vehicle is down before that (landed or disarmed by failsafes).
 
 ``idle`` is the exception: it sends nothing and leaves the flight to the operator
 (``microswarm ctl``).  It ends at its duration, or after a ``shutdown`` request
@@ -95,6 +96,9 @@ class Scenario:
             if t - self.t_arm > timeout:         # nobody armed: nothing to fly
                 self.failure = f"no vehicle armed within {timeout:.1f} s of the arm command: nothing was flown"
                 return self._land_all(t, states)
+            return []
+        if self.phase in ("takeoff", "scenario") and states and all(s in END_STATES for s in states.values()):
+            self.phase, self.done = "done", True     # every vehicle is down (failsafes): nothing left to fly
             return []
         if self.phase == "takeoff" and t >= self.t_takeoff + fl["takeoff_time"] + fl["settle_time"]:
             self.phase, self.t_go = "scenario", t

@@ -50,7 +50,7 @@ def node_settings(cfg: Config, gcs_tap=None) -> NodeSettings:
     return NodeSettings(rate_hz=cfg["control"]["rate_hz"], hover_height=cfg["layout"]["hover_height"],
                         takeoff_time=fl["takeoff_time"], land_time=fl["land_time"],
                         arm_timeout=fl["arm_timeout"], arm_retries=fl["arm_retries"],
-                        mocap_to_vehicle_hz=fl["mocap_to_vehicle_hz"],
+                        mocap_to_vehicle_hz=fl["mocap_to_vehicle_hz"], battery_land_percent=fl["battery_land_percent"],
                         room_min=tuple(cfg["room"]["min"]), room_max=tuple(cfg["room"]["max"]),
                         signing_key=cfg.signing_key(), gcs_tap=gcs_tap)
 

@@ -131,6 +131,14 @@ class FirmwareFleet:
         self._lib.fw_fleet_step(self._p, self.n, self._pg, self._pa, self._pr)
         return self._rotor.astype(np.float64)
 
+    def set_battery(self, volts, amps) -> None:
+        """Every vehicle's battery reading (its ADC), kept until set again: terminal voltage
+        (n,) [V] and current (n,) [A], NaN for not measured (the default).  SYS_STATUS then
+        reports them and the charge they imply (firmware_c/core/battery.h)."""
+        v = np.ascontiguousarray(np.broadcast_to(volts, (self.n,)), np.float32)
+        a = np.ascontiguousarray(np.broadcast_to(amps, (self.n,)), np.float32)
+        self._lib.fw_fleet_set_battery(self._p, self.n, _ffi.from_buffer("float[]", v), _ffi.from_buffer("float[]", a))
+
     def _check(self, i):
         if not 0 <= i < self.n:
             raise IndexError(f"vehicle index {i} outside 0..{self.n - 1}")

@@ -19,6 +19,7 @@ from microswarm.bridge.loopback.sensors import Imu, MocapModel
 from microswarm.onboard import ONBOARD
 
 FW_RATE_HZ = float(ONBOARD.tick_hz)  # the firmware's tick rate (paper 3.3), the plant's integration rate
+BATTERY_SAMPLE_EVERY = 60             # ticks between battery readings handed to the firmware (its ADC at 10 Hz)
 
 
 class LoopbackFleet:
@@ -75,6 +76,8 @@ class LoopbackFleet:
                     if i is not None:
                         self.firmware.rx(i, data)
             gyro, accel = self.imu.sample(self.plant)
+            if self.plant.battery and self.ticks % BATTERY_SAMPLE_EVERY == 0:
+                self.firmware.set_battery(self.plant.battery_voltage, self.plant.battery_current)
             rotor_cmd = self.firmware.step(gyro, accel)
             self.plant.step(rotor_cmd, self.dt)
             self.ticks += 1

@@ -20,6 +20,7 @@
  */
 #include "mav_adapter.h"
 #include "fw_config.h"
+#include "battery.h"
 #include <math.h>
 #include <stddef.h>
 #include <stdbool.h>
@@ -720,6 +721,12 @@ void mav_adapter_tick(mav_adapter_t *self, const fw_params_t *params, const mav_
         s.voltage_battery = UINT16_MAX;      /* not measured */
         s.current_battery = -1;
         s.battery_remaining = -1;
+        if (tel->battery_v > 0.0f && tel->battery_v < 65.0f) {        /* [mV] in a uint16 */
+            int amps_known = tel->battery_a >= 0.0f && tel->battery_a < 327.0f;   /* [cA] in an int16 */
+            s.voltage_battery = (uint16_t)(tel->battery_v * 1000.0f + 0.5f);
+            s.current_battery = amps_known ? (int16_t)(tel->battery_a * 100.0f + 0.5f) : -1;
+            s.battery_remaining = (int8_t)battery_remaining_percent(tel->battery_v, amps_known ? tel->battery_a : 0.0f);
+        }
         s.drop_rate_comm = all ? sat16((uint32_t)(((uint64_t)bad * 10000u) / all)) : 0;
         s.errors_comm = sat16(bad);
         s.errors_count1 = sat16(self->setpoints_rejected);

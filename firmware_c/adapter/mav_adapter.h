@@ -60,6 +60,8 @@ typedef struct {
     vec3_t rates;                /* [rad/s] FLU */
     uint32_t ticks;
     uint32_t mixer_clipped;
+    float battery_v;             /* [V] terminal voltage, NaN: not measured */
+    float battery_a;             /* [A] current, NaN: not measured */
 } mav_telemetry_t;
 
 void mav_adapter_init(mav_adapter_t *self, uint8_t sysid);

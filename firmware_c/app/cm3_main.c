@@ -5,6 +5,7 @@
  * flag; all work runs in the main loop, one tick per flag. This is where the HAL's plain
  * arrays become the core's types.
  */
+#include <math.h>
 #include <stdint.h>
 #include <string.h>
 #include "vehicle.h"
@@ -105,6 +106,8 @@ int main(void)
             imu_read(gyro, accel);
             in.gyro = v3(gyro[0], gyro[1], gyro[2]);
             in.accel = v3(accel[0], accel[1], accel[2]);
+            in.battery_v = NAN;           /* no battery ADC on this board yet: SYS_STATUS says unknown */
+            in.battery_a = NAN;
             vehicle_step(&vehicle, &in, &out);
             motors_write(out.rotor_speed);
             if (vehicle_signing(&vehicle, key, &ts) && ts - saved_ts >= KS_SAVE_PERIOD) {

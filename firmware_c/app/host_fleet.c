@@ -4,6 +4,7 @@
  */
 #include "sim_api.h"
 #include "vehicle.h"
+#include <math.h>
 #include <string.h>
 
 #define FLEET_MAGIC 0x4d535746u   /* "MSWF" */
@@ -12,6 +13,7 @@ typedef struct {
     uint32_t magic;
     int32_t n;
     uint8_t sysid[256];
+    float battery_v[256], battery_a[256];   /* the packs' readings (fw_fleet_set_battery), NaN: none */
     vehicle_t v[1];               /* n of them (sized by fw_fleet_size) */
 } fleet_t;
 
@@ -37,6 +39,7 @@ int fw_fleet_init(void *fleet, int n, const uint8_t *sysids)
     f->n = n;
     for (i = 0; i < n; i++) {
         f->sysid[i] = sysids[i];
+        f->battery_v[i] = f->battery_a[i] = NAN;
         vehicle_init(&f->v[i], sysids[i]);
     }
     return 0;
@@ -54,10 +57,21 @@ void fw_fleet_step(void *fleet, int n, const float *gyro, const float *accel, fl
         }
         in.gyro = v3(gyro[3 * i], gyro[3 * i + 1], gyro[3 * i + 2]);
         in.accel = v3(accel[3 * i], accel[3 * i + 1], accel[3 * i + 2]);
+        in.battery_v = ((fleet_t *)fleet)->battery_v[i];
+        in.battery_a = ((fleet_t *)fleet)->battery_a[i];
         vehicle_step(v, &in, &out);
         for (k = 0; k < 4; k++) {
             rotor_cmd[4 * i + k] = out.rotor_speed[k];
         }
+    }
+}
+
+void fw_fleet_set_battery(void *fleet, int n, const float *volts, const float *amps)
+{
+    int i;
+    for (i = 0; i < n && at(fleet, i); i++) {
+        ((fleet_t *)fleet)->battery_v[i] = volts[i];
+        ((fleet_t *)fleet)->battery_a[i] = amps[i];
     }
 }
 

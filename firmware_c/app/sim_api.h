@@ -39,6 +39,10 @@ int fw_fleet_init(void *fleet, int n, const uint8_t *sysids);
  * gyro, accel: (n, 3) row-major, body FLU, [rad/s] and specific force [m/s^2]
  * rotor_cmd:   (n, 4) out, commanded rotor speeds [rad/s] (0 when disarmed) */
 void fw_fleet_step(void *fleet, int n, const float *gyro, const float *accel, float *rotor_cmd);
+/* The battery readings of vehicles 0..n-1 (their ADCs): terminal voltage [V] and current [A],
+ * NaN for not measured (the default); taken by every tick until set again, reported in
+ * SYS_STATUS with the charge they imply (core/battery.h). */
+void fw_fleet_set_battery(void *fleet, int n, const float *volts, const float *amps);
 /* One packet received by vehicle i's radio (a UDP datagram, one delivery of the loopback air),
  * parsed as a unit (MAVLink v2): a frame never spans two packets. Returns frames completed. */
 int fw_rx(void *fleet, int i, const uint8_t *bytes, int len);

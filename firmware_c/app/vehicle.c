@@ -154,6 +154,8 @@ void vehicle_step(vehicle_t *self, const vehicle_in_t *in, vehicle_out_t *out)
         tel.rates = self->est_out.rates;
         tel.ticks = self->ticks;
         tel.mixer_clipped = self->mixer_clipped;
+        tel.battery_v = in->battery_v;
+        tel.battery_a = in->battery_a;
         mav_adapter_tick(&self->mav, p, &tel);
     }
 }

@@ -41,11 +41,14 @@ typedef struct {
     vec3_t p_mocap;          /* [m] world ENU, the latest position the base station sent */
     int p_known;
     int outside;             /* beyond the geofence: setpoints are ignored */
+    float battery_v, battery_a;   /* the latest battery reading (vehicle_in_t) */
 } vehicle_t;
 
 typedef struct {
     vec3_t gyro;             /* [rad/s] body FLU */
     vec3_t accel;            /* [m/s^2] specific force, body FLU */
+    float battery_v;         /* [V] the pack's terminal voltage; NaN: not measured */
+    float battery_a;         /* [A] the current it delivers; NaN: not measured */
 } vehicle_in_t;
 
 typedef struct {

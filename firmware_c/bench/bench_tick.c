@@ -32,6 +32,8 @@ void bench_init(bench_t *b)
                         MAVLINK_MSG_ID_SET_ATTITUDE_TARGET_CRC, b->frame);
     b->in.gyro = v3(0.01f, -0.02f, 0.005f);
     b->in.accel = v3(0.1f, -0.05f, 9.78f);
+    b->in.battery_v = 7.6f;           /* a pack under hover load: SYS_STATUS estimates its charge */
+    b->in.battery_a = 1.9f;
     vehicle_step(&b->v, &b->in, &out);
 }
 

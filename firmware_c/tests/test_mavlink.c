@@ -3,6 +3,7 @@
 #include "unit.h"
 #include "vehicle.h"
 #include "gcs_pack.h"
+#include <math.h>
 #include <string.h>
 
 
@@ -12,6 +13,8 @@ static void tick(vehicle_t *v, int n)
     vehicle_out_t out;
     in.gyro = v3(0.0f, 0.0f, 0.0f);
     in.accel = v3(0.0f, 0.0f, 9.81f);
+    in.battery_v = NAN;         /* not measured */
+    in.battery_a = NAN;
     while (n-- > 0) {
         vehicle_step(v, &in, &out);
     }
