@@ -9,6 +9,7 @@ wait by a timeout.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import signal
@@ -643,14 +644,20 @@ def test_a_trajectory_far_from_its_flying_vehicle_is_refused(sock_path):
     assert len(p.commands) == 2 and p.commands[0].trajectory.t_end == 2.0
 
 
-def _write_plan(path, starts, t0s=None):
+def _save_moves(path, moves, duration=2.0, t0s=None):
+    """A plan file whose check says it passed: each vehicle sysid of ``moves`` {sysid: (a, b)}
+    a smooth move from a to b over ``duration`` [s], starting at ``t0s[sysid]`` (default 0)."""
     plan_mod = pytest.importorskip("microswarm.planner.plan")
     vehicles = []
-    for k, (sysid, p0) in enumerate(starts.items()):
-        t0 = (t0s or {}).get(sysid, 0.0)
-        tr = ref_mod.smooth_move(p0, np.add(p0, [0.5, 0, 0]), t0, 2.0)
+    for sysid, (a, b) in moves.items():
+        tr = ref_mod.smooth_move(a, b, (t0s or {}).get(sysid, 0.0), duration)
         vehicles.append(plan_mod.VehiclePlan(sysid, tr.breaks, tr.coeffs[..., :3], tr.coeffs[..., 3]))
     plan_mod.Plan(vehicles, {"ok": True}).save(path)
+
+
+def _write_plan(path, starts, t0s=None):
+    """0.5 m moves along x over 2 s from each vehicle's start {sysid: p0}."""
+    _save_moves(path, {sysid: (p0, np.add(p0, [0.5, 0, 0])) for sysid, p0 in starts.items()}, t0s=t0s)
 
 
 def test_plan_becomes_a_trajectory_command_for_its_vehicles_in_the_target(sock_path, tmp_path):
@@ -684,12 +691,23 @@ def test_plan_becomes_a_trajectory_command_for_its_vehicles_in_the_target(sock_p
 def _long_plan(path, duration=9000.0):
     """A plan for vehicles 1 and 2 from their hover positions, 0.5 m moves lasting
     ``duration`` [s]: its room check samples 2 x 50 Hz x duration states (a slow load)."""
-    plan_mod = pytest.importorskip("microswarm.planner.plan")
-    vehicles = []
-    for sysid, p0 in ((1, (0.0, 0.0, 1.0)), (2, (0.35, 0.0, 1.0))):
-        tr = ref_mod.smooth_move(p0, np.add(p0, [0.5, 0, 0]), 0.0, duration)
-        vehicles.append(plan_mod.VehiclePlan(sysid, tr.breaks, tr.coeffs[..., :3], tr.coeffs[..., 3]))
-    plan_mod.Plan(vehicles, {"ok": True}).save(path)
+    _save_moves(path, {1: ((0.0, 0.0, 1.0), (0.5, 0.0, 1.0)), 2: ((0.35, 0.0, 1.0), (0.85, 0.0, 1.0))}, duration)
+
+
+@contextlib.contextmanager
+def polled_by_hand(sock_path, sup=None):
+    """A command server the test polls itself (as the 100 Hz loop would, one ``poll`` at a
+    time), its fake supervisor and one raw client connected to it: (srv, sup, client)."""
+    sup = sup or FakeSupervisor()
+    srv = server_mod.CommandServer(sock_path, *ROOM)
+    try:
+        s = raw_client(sock_path)
+        try:
+            yield srv, sup, s
+        finally:
+            s.close()
+    finally:
+        srv.close()
 
 
 def test_a_plan_is_read_and_checked_off_the_control_loop_in_real_time(sock_path, tmp_path):
@@ -703,10 +721,7 @@ def test_a_plan_is_read_and_checked_off_the_control_loop_in_real_time(sock_path,
     53 ms for 16 vehicles); the preparation is counted."""
     plan = tmp_path / "PLAN.json"
     _long_plan(plan)
-    sup = FakeSupervisor()
-    srv = server_mod.CommandServer(sock_path, *ROOM)
-    try:
-        s = raw_client(sock_path)
+    with polled_by_hand(sock_path) as (srv, sup, s):
         s.sendall(json.dumps({"cmd": "plan", "path": str(plan), "id": 1}).encode() + b"\n"
                   + json.dumps({"cmd": "ping", "id": 2}).encode() + b"\n")
         s.setblocking(False)
@@ -724,9 +739,6 @@ def test_a_plan_is_read_and_checked_off_the_control_loop_in_real_time(sock_path,
                 line, buf = buf.split(b"\n", 1)
                 got.append((json.loads(line), time.monotonic() - t0))
             time.sleep(0.01)
-        s.close()
-    finally:
-        srv.close()
     assert [r["id"] for r, _ in got] == [1, 2] and got[0][0]["ok"] and got[0][0]["vehicles"] == [1, 2], got
     assert len(commands) == 1 and isinstance(commands[0], FollowTrajectory)
     took = got[0][1]
@@ -743,10 +755,7 @@ def test_an_estop_behind_a_plan_being_read_does_not_wait_for_it(sock_path, tmp_p
     an emergency stop never waits for a request prepared off the loop."""
     plan = tmp_path / "PLAN.json"
     _long_plan(plan)
-    sup = FakeSupervisor()
-    srv = server_mod.CommandServer(sock_path, *ROOM)
-    try:
-        s = raw_client(sock_path)
+    with polled_by_hand(sock_path) as (srv, sup, s):
         s.sendall(json.dumps({"cmd": "plan", "path": str(plan), "id": 1}).encode() + b"\n")
         commands, t0 = [], time.monotonic()
         while srv.requests == 0 and time.monotonic() - t0 < 10:
@@ -759,9 +768,6 @@ def test_an_estop_behind_a_plan_being_read_does_not_wait_for_it(sock_path, tmp_p
             time.sleep(0.01)
         reached = time.monotonic() - t_estop
         replies = read_lines(s, 2)
-        s.close()
-    finally:
-        srv.close()
     assert [r["id"] for r in replies] == [1, 2], replies
     assert replies[0]["ok"] is False and "an emergency stop came after it" in replies[0]["error"]
     assert replies[1]["ok"] is True and replies[1]["cmd"] == "estop"
@@ -778,9 +784,7 @@ def test_in_virtual_time_a_plan_is_served_in_the_poll_that_reads_it(sock_path, t
     _write_plan(plan, {1: (0.0, 0.0, 1.0), 2: (0.35, 0.0, 1.0)})
     sup = FakeSupervisor()
     sup.clock = types.SimpleNamespace(virtual=True)
-    srv = server_mod.CommandServer(sock_path, *ROOM)
-    try:
-        s = raw_client(sock_path)
+    with polled_by_hand(sock_path, sup) as (srv, sup, s):
         s.sendall(json.dumps({"cmd": "plan", "path": str(plan)}).encode() + b"\n")
         deadline = time.monotonic() + 5
         commands: list = []
@@ -792,9 +796,6 @@ def test_in_virtual_time_a_plan_is_served_in_the_poll_that_reads_it(sock_path, t
         assert len(commands) == 1 and isinstance(commands[0], FollowTrajectory)
         assert read_line(s) == {"ok": True, "cmd": "plan", "vehicles": [1, 2]}
         assert srv.jobs_done == 0
-        s.close()
-    finally:
-        srv.close()
 
 
 def test_a_plan_whose_vehicles_would_touch_is_refused_whatever_its_file_says(sock_path, tmp_path):
@@ -805,18 +806,9 @@ def test_a_plan_whose_vehicles_would_touch_is_refused_whatever_its_file_says(soc
     THEN the swap is refused naming both vehicles and when they come that close (before they
     meet at t = 1 s),
     nothing reaches the nodes for it; the side-by-side plan is accepted."""
-    plan_mod = pytest.importorskip("microswarm.planner.plan")
-
-    def save(path, moves):
-        vehicles = []
-        for sysid, (a, b) in moves.items():
-            tr = ref_mod.smooth_move(a, b, 0.0, 2.0)
-            vehicles.append(plan_mod.VehiclePlan(sysid, tr.breaks, tr.coeffs[..., :3], tr.coeffs[..., 3]))
-        plan_mod.Plan(vehicles, {"ok": True}).save(path)
-
     swap, side = tmp_path / "swap.json", tmp_path / "side.json"
-    save(swap, {1: ((0.0, 0, 1), (0.35, 0, 1)), 2: ((0.35, 0, 1), (0.0, 0, 1))})
-    save(side, {1: ((0.0, 0, 1), (0.0, 1.0, 1)), 2: ((0.35, 0, 1), (0.35, 1.0, 1))})
+    _save_moves(swap, {1: ((0.0, 0, 1), (0.35, 0, 1)), 2: ((0.35, 0, 1), (0.0, 0, 1))})
+    _save_moves(side, {1: ((0.0, 0, 1), (0.0, 1.0, 1)), 2: ((0.35, 0, 1), (0.35, 1.0, 1))})
     with Polled(sock_path) as p:
         p.server.separation = 0.21
         r = client.send_command(sock_path, {"cmd": "plan", "path": str(swap)})

@@ -202,7 +202,7 @@ class GroupNode:
             if transition(v.state, cmd.kind) is None:
                 continue
             i = v.index
-            here = self.ref_now.pos[i] if self.ref_now is not None else self.pos[i]
+            here = self._here(i)
             if isinstance(cmd, (Arm, Disarm)):
                 v.want_armed, v.cmd_tries, v.cmd_sent_at = isinstance(cmd, Arm), 0, None
             elif isinstance(cmd, TakeOff):
@@ -252,6 +252,10 @@ class GroupNode:
         except Exception as exc:   # noqa: BLE001 - no command may stop the control of the others
             for v in self.targets(cmd.target):
                 self._event(v, f"{cmd.kind} refused by the node: {type(exc).__name__}: {exc}")
+
+    def _here(self, i: int) -> np.ndarray:
+        """Where vehicle i is meant to be now: its reference's position (its pose before it has one)."""
+        return self.ref_now.pos[i] if self.ref_now is not None else self.pos[i]
 
     def _set_reference(self, v: VehicleSession, traj, trigger: Trigger) -> None:
         self.references.set(v.index, traj)
@@ -419,7 +423,7 @@ class GroupNode:
                 if not v.out_of_room and outside[i]:
                     v.out_of_room = True
                     self._event(v, "left the room's bounds: landing")
-                    here = self.ref_now.pos[i] if self.ref_now is not None else self.pos[i]
+                    here = self._here(i)
                     inside = np.clip(here, np.asarray(st.room_min) + ROOM_MARGIN, np.asarray(st.room_max) - ROOM_MARGIN)
                     self._set_reference(v, ref_mod.land(inside, t, duration=st.land_time), Trigger.LEFT_ROOM)
                 charge = tm.battery_remaining
@@ -427,8 +431,7 @@ class GroupNode:
                         and v.state in (Phase.TAKING_OFF, Phase.FLYING)):
                     v.battery_low = True
                     self._event(v, f"battery low: {charge} % left (at or below {st.battery_land_percent} %), landing")
-                    here = self.ref_now.pos[i] if self.ref_now is not None else self.pos[i]
-                    self._set_reference(v, ref_mod.land(here, t, duration=st.land_time), Trigger.BATTERY_LOW)
+                    self._set_reference(v, ref_mod.land(self._here(i), t, duration=st.land_time), Trigger.BATTERY_LOW)
             if v.state == Phase.TAKING_OFF and t >= v.ref_end and tm.armed:
                 v.state = transition(v.state, Trigger.CLIMBED)
             if v.state == Phase.LANDING and t >= v.ref_end and self.pos[i][2] < ON_GROUND_Z and v.want_armed is None and tm.armed:

@@ -325,10 +325,11 @@ def wake_velocity(points: np.ndarray, source_pos: np.ndarray, source_axis: np.nd
     q = r2 / (b * b)
     e = np.exp(-q)
     speed = np.where(down, uc * e, 0.0)                       # (k, n) along -b3
-    # the radial velocity of the entraining jet, outward unit vector (d + z b3) / r
-    r = np.sqrt(r2)
-    safe_r = np.maximum(r, 1e-12)
-    v_r = np.where(down, -(0.5 * JET_WIDTH_RATE) * m_jet * (1.0 - (1.0 + 2.0 * q) * e) / safe_r, 0.0)
+    # the radial velocity of the entraining jet V_r along the outward unit vector (d + z b3) / r,
+    # kept as V_r / r (the radial vector d + z b3 has length r)
+    # (1 - (1 + 2q) e^-q written with expm1: no cancellation near the axis, where it is -q)
+    v_r_over_r = np.where(down, -(0.5 * JET_WIDTH_RATE) * m_jet * (-np.expm1(-q) - 2.0 * q * e)
+                          / np.maximum(r2, 1e-24), 0.0)
     # the rotors' inflow: a sink of flux pi R M drawing on the half-space above
     up = z <= 0.0
     if exclude_self:
@@ -337,8 +338,8 @@ def wake_velocity(points: np.ndarray, source_pos: np.ndarray, source_axis: np.nd
     sink = np.where(up, -(math.pi * prop_radius) * m_jet / (2.0 * math.pi * dd ** 3), 0.0)   # times d
     # sum over sources of -speed a + (v_r / r) (d + z a) + sink d, with d = p - s: the pairs'
     # weights on d and on a, so that no (k, n, 3) array is formed
-    on_d = v_r / safe_r + sink
-    on_a = (v_r / safe_r) * z - speed
+    on_d = v_r_over_r + sink
+    on_a = v_r_over_r * z - speed
     vel = on_d.sum(axis=1)[:, None] * points - on_d @ source_pos + on_a @ source_axis
     turb = np.where(down, uc * np.exp(-q / JET_TURBULENCE_WIDTH ** 2), 0.0)
     rms = np.sqrt((turb * turb).sum(axis=1))

@@ -60,6 +60,15 @@ JOB_DEADLINE = 10.0          # [s] a request prepared off the loop that is not r
 REFUSED_WHILE_SHUTTING_DOWN = ("arm", "takeoff", "goto", "hold", "trajectory", "plan")
 
 
+def _command_of(req, vehicles: set, layout: dict, room: tuple, separation: float | None):
+    """The node command of a validated request: a plan loaded and checked, else the
+    request's own (None for one the server answers itself)."""
+    if req.kind == "plan":
+        return plan_command(req.args["path"], req.args["target"], vehicles=vehicles, groups_of=layout,
+                            room_min=room[0], room_max=room[1], separation=separation)
+    return req.command
+
+
 def _prepare(obj, line: bytes, vehicles: set, layout: dict, room: tuple, separation: float | None):
     """On the server's thread: parse the line (unless ``obj`` is given), check it against the
     flight's vehicles, groups and room, and load and check a plan.  Returns (obj, request,
@@ -69,12 +78,7 @@ def _prepare(obj, line: bytes, vehicles: set, layout: dict, room: tuple, separat
         if obj is None:
             obj = parse_line(line)
         req = validate_request(obj, room[0], room[1], vehicles=vehicles, groups=layout)
-        if req.kind == "plan":
-            cmd = plan_command(req.args["path"], req.args["target"], vehicles=vehicles, groups_of=layout,
-                               room_min=room[0], room_max=room[1], separation=separation)
-        else:
-            cmd = req.command          # None for a request the server answers itself
-        return obj, req, cmd, None
+        return obj, req, _command_of(req, vehicles, layout, room, separation), None
     except Exception as e:       # answered in the loop, as an error raised there would be
         return obj, req, None, e
 
@@ -491,19 +495,16 @@ class CommandServer:
                 raise CommandError(f"readmit: none of {', '.join(req.args['groups'])} was lost by a worker on "
                                    "another host in this flight")
             return {"ok": True, "cmd": "readmit", "groups": back}
-        if req.kind == "plan":
-            cmd = plan_command(req.args["path"], req.args["target"], vehicles=set(states), groups_of=layout,
-                               room_min=self.room_min, room_max=self.room_max, separation=self.separation)
-        else:
-            cmd = req.command
-        return self._node_command(req, cmd, supervisor, commands)
+        cmd = _command_of(req, set(states), layout, (self.room_min, self.room_max), self.separation)
+        return self._node_command(req, cmd, supervisor, commands, states)
 
-    def _node_command(self, req, cmd, supervisor, commands: list) -> dict:
-        """The checks that need the flight as it is now, then the command to the nodes."""
+    def _node_command(self, req, cmd, supervisor, commands: list, states: dict | None = None) -> dict:
+        """The checks that need the flight as it is now (``states``: the vehicles' phases read
+        in this poll, if the caller has them), then the command to the nodes."""
         if self.shutdown_requested and req.kind in REFUSED_WHILE_SHUTTING_DOWN:
             raise CommandError(f"{req.kind}: refused, the flight is shutting down (land, disarm and estop "
                                "are still accepted)")
-        states = dict(supervisor.states())
+        states = dict(supervisor.states()) if states is None else states
         layout = self._groups(supervisor)
         if isinstance(cmd, FollowTrajectory):
             self._check_start(cmd, supervisor, states, layout)
