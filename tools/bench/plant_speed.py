@@ -9,16 +9,21 @@ ceiling, inflow, downwash, battery) and all together, the vehicles in a grid of
 0.35 m (the paper's tightest, Fig. 12a) so that the downwash's pairwise arrays are
 those of a real swarm.  Prints the median time per call and one JSON line
 ``{"bench": "plant_speed", "step_us": {"1": ..}, "floor_step_us": {..}, "imu_us": {..},
-"effects_step_us": {"inflow": {"1": ..}, ..}}``.
+"effects_step_us": {"inflow": {"1": ..}, ..}}``.  ``--against TREE`` also times the effects
+with the plant of another checkout (``git worktree add /tmp/old REV``), each effect of both
+measured back to back in one run, and adds ``"against_effects_step_us"`` to the JSON line.
 
-    .venv/bin/python tools/bench/plant_speed.py
+    .venv/bin/python tools/bench/plant_speed.py [--against TREE]
 """
 from __future__ import annotations
 
+import argparse
+import importlib.util
 import json
 import math
 import platform
 import statistics
+import sys
 import time
 
 import numpy as np
@@ -58,10 +63,25 @@ def _grid(n: int, spacing: float = 0.35, z: float = 1.0) -> np.ndarray:
     return np.array([((k % cols) * spacing, (k // cols) * spacing, z) for k in range(n)])
 
 
+def _plant_of(tree: str):
+    """The Plant class of another checkout's bridge/loopback/plant.py (same imports as ours)."""
+    spec = importlib.util.spec_from_file_location("plant_against", f"{tree}/bridge/loopback/plant.py")
+    if spec is None:
+        raise SystemExit(f"plant_speed: no bridge/loopback/plant.py under {tree}")
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod             # its dataclasses look their module up there
+    spec.loader.exec_module(mod)
+    return mod.Plant
+
+
 def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--against", metavar="TREE", help="also time the effects with the plant of this checkout")
+    args = ap.parse_args()
+    classes = {"": Plant} | ({"against": _plant_of(args.against)} if args.against else {})
     af = load_airframe()
     step_us, floor_us, imu_us = {}, {}, {}
-    effects_us: dict[str, dict[str, float]] = {name: {} for name in EFFECTS}
+    effects_us: dict[str, dict[str, dict[str, float]]] = {c: {name: {} for name in EFFECTS} for c in classes}
     for n in N_VEHICLES:
         plant = Plant(af, n, np.random.default_rng(1))
         hover = np.full((n, 4), af.hover_rotor_speed)
@@ -80,18 +100,24 @@ def main() -> None:
               f" on the floor; Imu.sample {imu_us[str(n)]:6.1f} us  (median of {REPEATS} runs of {STEPS})")
         grid = _grid(n)
         for name, kw in EFFECTS.items():
-            p = Plant(af, n, np.random.default_rng(1), **kw)
+            for c, cls in classes.items():       # back to back: the ratio of one moment of the machine
+                p = cls(af, n, np.random.default_rng(1), **kw)
 
-            def placed(p=p):
-                p.set_pose(slice(None), grid)
-                p.rotor_speed[:] = hover
+                def placed(p=p):
+                    p.set_pose(slice(None), grid)
+                    p.rotor_speed[:] = hover
 
-            effects_us[name][str(n)] = _median_us(lambda p=p: p.step(hover, DT), placed, repeats=EFFECT_REPEATS)
-        print("         with " + ", ".join(f"{name} {effects_us[name][str(n)]:6.1f} us" for name in EFFECTS)
-              + f"  (grid of 0.35 m, median of {EFFECT_REPEATS} runs)")
-    print(json.dumps({"bench": "plant_speed", "python": platform.python_version(),
-                      "numpy": np.__version__, "step_us": step_us, "floor_step_us": floor_us,
-                      "imu_us": imu_us, "effects_step_us": effects_us}))
+                effects_us[c][name][str(n)] = _median_us(lambda p=p: p.step(hover, DT), placed,
+                                                         repeats=EFFECT_REPEATS)
+        for c in classes:
+            print(f"{'against' if c else '':>8s} with " + ", ".join(f"{name} {effects_us[c][name][str(n)]:6.1f} us"
+                                                               for name in EFFECTS)
+                  + f"  (grid of 0.35 m, median of {EFFECT_REPEATS} runs)")
+    out = {"bench": "plant_speed", "python": platform.python_version(), "numpy": np.__version__,
+           "step_us": step_us, "floor_step_us": floor_us, "imu_us": imu_us, "effects_step_us": effects_us[""]}
+    if args.against:
+        out["against"], out["against_effects_step_us"] = args.against, effects_us["against"]
+    print(json.dumps(out))
 
 
 if __name__ == "__main__":
