@@ -67,6 +67,9 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "arm_timeout": Key("float", 0.3, "wait for COMMAND_ACK after an arm command [s]", 0.01, 10.0),
         "arm_retries": Key("int", 5, "arm commands sent before a vehicle is declared failed", 1, 100),
         "mocap_to_vehicle_hz": Key("float", 10.0, "rate of ATT_POS_MOCAP sent to each vehicle for its yaw [Hz]", 0.0, 100.0),
+        "disarm_delay": Key("float", 10.0, "a vehicle armed on the floor (by a ground station or `ctl arm`) idles with "
+                            "setpoints flowing this long before it is disarmed, unless it takes off [s] (ArduPilot's "
+                            "DISARM_DELAY, PX4's COM_DISARM_PRFLT)", 1.0, 600.0),
         "battery_land_percent": Key("int", 10, "land a flying vehicle whose SYS_STATUS reports this charge or less [%]; "
                                     "0: never", 0, 100),
     },
@@ -100,6 +103,10 @@ SCHEMA: dict[str, dict[str, Key]] = {
     "gcs": {
         "endpoints": Key("strs", [], "ground-station endpoints in MAVProxy's syntax: udpout:HOST:PORT (QGroundControl "
                          "listens on 14550), udpin:HOST:PORT, tcpin:HOST:PORT (`fly --gcs URL` adds one)"),
+        "commands": Key("str", "", "who may command the vehicles through a ground-station endpoint: signed (only frames "
+                        "signed with the [signing] key), off (read-only: every command is DENIED), any (every peer, "
+                        "with a warning); empty: signed with a [signing] key, off without (docs/trust.md)",
+                        choices=("", "signed", "off", "any")),
     },
     "network": {
         "listen": Key("strs", [], "supervisor: zenoh endpoints workers on other hosts connect to, e.g. "
@@ -112,6 +119,12 @@ SCHEMA: dict[str, dict[str, Key]] = {
                      "is gone (the 0.5 s liveness report needs it under 0.5)", 0.05, 60.0),
         "prefix": Key("str", "microswarm", "the key-expression prefix of this flight (two flights on one network "
                       "need two prefixes)"),
+        "ca_file": Key("str", "", "zenoh TLS: the certificate authority (PEM, relative to this config) that signed "
+                       "every host's certificate; a peer without one it signed gets no session (docs/network.md)"),
+        "cert_file": Key("str", "", "zenoh TLS: this host's certificate (PEM, signed by ca_file)"),
+        "key_file": Key("str", "", "zenoh TLS: this host's private key (PEM, mode 0600)"),
+        "insecure": Key("bool", False, "allow plain tcp/ endpoints: anyone on the network may join as a worker "
+                        "(a warning is printed); without it only tls/ endpoints are accepted"),
     },
     "radio": {
         "slot_time": Key("float", 0.0018, "air time of one vehicle's visit in the hop cycle [s] (paper 6.1: 5 vehicles at 100 Hz)", 1e-5, 1.0),
@@ -212,6 +225,12 @@ class Config:
         path = self.signing_key_path
         return load_key(path) if path is not None else None
 
+    def gcs_commands(self) -> str:
+        """Who commands through ground-station endpoints: ``gcs.commands``, or by default
+        "signed" with a [signing] key and "off" without (DESIGN.md "Ground-station commands")."""
+        given = self.values["gcs"]["commands"]
+        return given or ("signed" if self.values["signing"]["key_file"] else "off")
+
     def as_dict(self) -> dict:
         """The configuration in full (defaults filled in), as written to the flight log."""
         out = {s: dict(v) for s, v in self.values.items()}
@@ -237,7 +256,27 @@ def load_config(path: str | Path | None, n_sim: int | None = None) -> Config:
     lo, hi = values["room"]["min"], values["room"]["max"]
     if any(a >= b for a, b in zip(lo, hi)):
         raise ConfigError(source, "room.max", "must be larger than room.min on every axis")
+    _check_cpus(values, source)
+    if values["gcs"]["commands"] == "signed" and not values["signing"]["key_file"]:
+        raise ConfigError(source, "gcs.commands", "\"signed\" needs a [signing] key_file (the key ground stations "
+                          "sign with); set one, or commands = \"off\"")
     return Config(values=values, vehicles=vehicles, source=source)
+
+
+def _check_cpus(values: dict, source: str) -> None:
+    """``daemon.cpus`` and ``sim.cpus`` name CPUs this process may run on (a CPU that does
+    not exist would fail the pinning silently, in every worker)."""
+    import os
+    try:
+        usable = os.sched_getaffinity(0)
+    except (AttributeError, OSError):
+        return
+    for key in ("daemon.cpus", "sim.cpus"):
+        section, name = key.split(".")
+        bad = sorted(set(values[section][name]) - usable)
+        if bad:
+            raise ConfigError(source, key, f"CPU {bad[0]} is not one this machine lets the daemon use "
+                              f"(usable: {', '.join(map(str, sorted(usable)))})")
 
 
 def _check_sections(raw: dict, source: str) -> dict:
