@@ -15,6 +15,7 @@ import dataclasses
 import json
 import math
 import os
+import sys
 
 import numpy as np
 
@@ -65,8 +66,8 @@ _TARGETED = NODE_COMMANDS + ("plan",)
 
 
 def parse_line(line: bytes | str) -> dict:
-    """One request line -> its JSON object; raises CommandError for malformed JSON or
-    anything but an object."""
+    """One request line -> its JSON object; raises CommandError for malformed JSON (also an
+    integer too long to convert or nesting past the parser's depth) or anything but an object."""
     if isinstance(line, bytes):
         try:
             line = line.decode("utf-8")
@@ -76,6 +77,12 @@ def parse_line(line: bytes | str) -> dict:
         obj = json.loads(line)
     except json.JSONDecodeError as e:
         raise CommandError(f"malformed JSON: {e.msg} at column {e.colno}") from None
+    except ValueError as e:      # an integer past sys.get_int_max_str_digits() (CVE-2020-10735's limit)
+        why = (f"an integer longer than {sys.get_int_max_str_digits()} digits" if "digits" in str(e) else str(e))
+        raise CommandError(f"malformed request: {why}") from None
+    except RecursionError:       # json's C scanner stops at the recursion limit, ~1000 levels in: cheap
+        raise CommandError("malformed request: JSON nested too deeply (the parser stops near "
+                           f"{sys.getrecursionlimit()} levels)") from None
     if not isinstance(obj, dict):
         raise CommandError(f"a request is a JSON object, got {type(obj).__name__}")
     return obj
