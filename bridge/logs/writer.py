@@ -9,13 +9,22 @@ to within the last 100 ms and never end inside a record written by a whole write
 With ``background=True`` (the real-time workers) the writes happen in a writer
 thread: the tick only copies its buffers and hands them over, so nothing on the
 pose-to-setpoint path waits for the disk.
+
+A full disk stops the tlogs, never the manifest: at open, ``manifest.json.reserve`` is
+allocated (``posix_fallocate``) for the final manifest, which is written into those
+blocks at close and renamed onto ``manifest.json``.  A final manifest larger than the
+reserve is written whole where the disk has room; where it has none, the summary's events
+are cut (the first and the last kept, ``events_omitted`` counts the rest) so that it fits.
+On copy-on-write filesystems (btrfs snapshots, ZFS) preallocation is not a promise.
 """
 from __future__ import annotations
 
 import datetime as _dt
+import errno
 import json
 import os
 import queue
+import resource
 import struct
 import threading
 from pathlib import Path
@@ -25,6 +34,9 @@ from microswarm.errors import ConfigError
 
 LOG_FORMAT = 1
 _STAMP = struct.Struct(">Q")
+RESERVE = "manifest.json.reserve"
+SUMMARY_RESERVE = 64 << 10            # [bytes] for the final manifest beyond the first's size ...
+SUMMARY_RESERVE_PER_VEHICLE = 2 << 10  # [bytes] ... and per vehicle (a summary entry is ~0.2 kB, events more)
 
 
 def _iso(unix: float | None) -> str:
@@ -59,6 +71,7 @@ class FlightLog:
         except OSError as exc:
             raise ConfigError(None, "--log", f"cannot create {self.dir}: {exc.strerror}") from None
         self.manifest = None
+        self.reserved = 0                 # [bytes] allocated for the final manifest
         if manifest is not None:
             # a flight log is never written over: its tlogs would be truncated, silently
             old = sorted(p.name for p in self.dir.iterdir() if p.name == "manifest.json" or
@@ -68,9 +81,13 @@ class FlightLog:
                                   f"{', ...' if len(old) > 3 else ''}); give a new directory")
             self.manifest = {"format": LOG_FORMAT, "software": f"microswarm {__version__}",
                              "started_at": _iso(started_unix), **manifest}
+            first = self._manifest_bytes()
             try:
-                self._write_manifest()
+                self.reserved = self._reserve(len(first) + SUMMARY_RESERVE +
+                                              SUMMARY_RESERVE_PER_VEHICLE * len(self.manifest.get("vehicles", ())))
+                self._write_manifest(first)
             except OSError as exc:
+                (self.dir / RESERVE).unlink(missing_ok=True)
                 raise ConfigError(str(self.dir), "--log", f"cannot write the flight log there: "
                                   f"{exc.strerror or exc}") from None
         flags = os.O_WRONLY | os.O_CREAT | os.O_APPEND | (0 if append else os.O_TRUNC)
@@ -90,10 +107,80 @@ class FlightLog:
             self._writer = threading.Thread(target=self._write_behind, name="flight-log", daemon=True)
             self._writer.start()
 
-    def _write_manifest(self) -> None:
+    def _manifest_bytes(self, manifest: dict | None = None, compact: bool = False) -> bytes:
+        m = self.manifest if manifest is None else manifest
+        return (json.dumps(m, separators=(",", ":")) if compact else json.dumps(m, indent=1)).encode() + b"\n"
+
+    def _write_manifest(self, data: bytes) -> None:
         tmp = self.dir / "manifest.json.tmp"
-        tmp.write_text(json.dumps(self.manifest, indent=1) + "\n")
+        tmp.write_bytes(data)
         os.replace(tmp, self.dir / "manifest.json")
+
+    def _reserve(self, size: int) -> int:
+        """Allocate RESERVE's blocks for the final manifest; returns its size [bytes] (no more
+        than a file may grow to: RLIMIT_FSIZE).  Raises OSError when the disk has no room."""
+        limit = resource.getrlimit(resource.RLIMIT_FSIZE)[0]
+        if limit != resource.RLIM_INFINITY:
+            size = min(size, limit)
+        fd = os.open(self.dir / RESERVE, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+        try:
+            try:
+                os.posix_fallocate(fd, 0, size)
+            except (AttributeError, OSError) as exc:    # no fallocate here: the blocks written out
+                if isinstance(exc, OSError) and exc.errno not in (errno.EOPNOTSUPP, errno.EINVAL, errno.ENOSYS):
+                    raise
+                _write_all(fd, bytes(size), 0)
+        finally:
+            os.close(fd)
+        return size
+
+    def _finish_manifest(self) -> None:
+        """Write the final manifest into the reserve's blocks and rename it onto manifest.json;
+        the summary's events are cut where the whole does not fit on a full disk."""
+        reserve = self.dir / RESERVE
+        data = self._manifest_bytes()
+        try:
+            fd = os.open(reserve, os.O_WRONLY)
+        except OSError:                        # no reserve (removed by hand): as before, a new file
+            self._write_manifest(data)
+            return
+        try:
+            try:
+                _write_all(fd, data, 0)
+            except OSError:                    # past the reserve on a full disk: make it fit
+                data = self._fitted(self.reserved)
+                if data is None:
+                    raise
+                _write_all(fd, data, 0)
+            os.ftruncate(fd, len(data))
+        finally:
+            os.close(fd)
+        os.replace(reserve, self.dir / "manifest.json")
+
+    def _fitted(self, size: int) -> bytes | None:
+        """The final manifest, compact and with as many of the summary's events as fit in
+        ``size`` bytes (the first and the last, alternately); None if none fits."""
+        summary = self.manifest.get("summary") or {}
+        events = list(summary.get("events") or [])
+
+        def cut(kept: list, omitted: int) -> dict:
+            m = dict(self.manifest)
+            if omitted:
+                m["summary"] = {**summary, "events": kept, "events_omitted": omitted}
+                note = f"manifest: {omitted} of {len(events)} events left out (no space)"
+                m["log_incomplete"] = "; ".join(x for x in (m.get("log_incomplete"), note) if x)
+            return m
+        room = size - len(self._manifest_bytes(cut([], len(events)), compact=True))   # the longest note
+        cost = [len(json.dumps(e, separators=(",", ":"))) + 1 for e in events]
+        head, tail = 0, len(events)         # events[:head] and events[tail:] are kept
+        while head < tail and room >= 0:
+            k = head if (head + len(events) - tail) % 2 == 0 else tail - 1
+            if cost[k] > room:
+                break
+            room -= cost[k]
+            head, tail = (head + 1, tail) if k == head else (head, tail - 1)
+        data = self._manifest_bytes(cut(events[:head] + events[tail:], tail - head), compact=True)
+        return data if len(data) <= size else None
 
     def record(self, sysid: int, unix_time: float, frame: bytes) -> None:
         """Append one frame, stamped with the flight clock's Unix time [s]."""
@@ -136,16 +223,12 @@ class FlightLog:
     def _write(self, fd: int, data) -> None:
         if self.write_error is not None:
             return         # logging stopped at the first disk error: the files end where it hit
-        view = memoryview(data)
         try:
-            while view:
-                view = view[os.write(fd, view):]
+            _write_all(fd, data)
         except OSError as exc:
             if self.write_error is None:
                 self.write_error = exc.with_traceback(None)   # no frame keeps the buffer exported
             return
-        finally:
-            view.release()              # the caller clears its buffer next
         self.bytes_written += len(data)
 
     def failure(self) -> str | None:
@@ -170,15 +253,16 @@ class FlightLog:
             return
         self._closed = True
         self.flush()
-        reasons = [f"{self.write_error.strerror or self.write_error}"] if self.write_error is not None else []
-        reasons += [f"{who}: {why}" for who, why in ((summary or {}).get("log_incomplete") or {}).items()]
-        self.incomplete = "; ".join(reasons) or None
         if self._writer is not None:       # everything handed over is on disk before the files close
             self._queue.put(None)
             self._writer.join()
         for fd in self._fd.values():
             os.close(fd)
         self._fd = {}
+        # after the writer thread's last write: its error is one of the reasons
+        reasons = [f"{self.write_error.strerror or self.write_error}"] if self.write_error is not None else []
+        reasons += [f"{who}: {why}" for who, why in ((summary or {}).get("log_incomplete") or {}).items()]
+        self.incomplete = "; ".join(reasons) or None
         if self.manifest is None:
             return
         self.manifest["ended_at"] = _iso(ended_unix)
@@ -187,7 +271,22 @@ class FlightLog:
         if self.incomplete is not None:
             self.manifest["log_incomplete"] = self.incomplete
         try:
-            self._write_manifest()
-        except OSError as exc:     # the disk is full: the tlogs written so far stay readable
+            self._finish_manifest()
+        except OSError as exc:     # not even the reserve holds it: the first manifest stays, and the tlogs
             self.write_error = self.write_error or exc
+            self.incomplete = self.incomplete or f"{exc.strerror or exc}"
             (self.dir / "manifest.json.tmp").unlink(missing_ok=True)
+            (self.dir / RESERVE).unlink(missing_ok=True)
+
+
+def _write_all(fd: int, data, offset: int | None = None) -> None:
+    """Write all of ``data`` to ``fd`` (at ``offset`` with pwrite, else at the file's position)."""
+    view = memoryview(data)
+    try:
+        while view:
+            n = os.write(fd, view) if offset is None else os.pwrite(fd, view, offset)
+            view = view[n:]
+            if offset is not None:
+                offset += n
+    finally:
+        view.release()              # the caller may clear its buffer next
