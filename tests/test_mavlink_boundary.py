@@ -234,10 +234,11 @@ def test_a_spoofed_heartbeat_out_of_the_vehicles_sequence_changes_nothing():
     heartbeat, in sequence, saying failsafe; then the vehicle reboots (its stream restarts at
     0) and says disarmed after 20 frames
     THEN the spoofs change nothing (still flying, armed; each counted as unconfirmed), the
-    vehicle's own failsafe is believed at once, the rebooted stream is taken after
+    vehicle's own failsafe is believed once its stream has gone on saying it for CONFIRM_WINDOW
+    (it would stop the setpoints), the rebooted stream is taken after
     STREAM_SWITCH frames and its disarmed believed; a 30-frame loss burst in between is
     counted as lost, not as a reboot."""
-    from microswarm.bridge.mavlink.telemetry import STREAM_SWITCH
+    from microswarm.bridge.mavlink.telemetry import CONFIRM_FRAMES, CONFIRM_WINDOW, STREAM_SWITCH
     veh = mavlink.MAVLink(None, srcSystem=3, srcComponent=1)
 
     def att():
@@ -262,6 +263,8 @@ def test_a_spoofed_heartbeat_out_of_the_vehicles_sequence_changes_nothing():
         tel.feed(spoof + att(), now=2.0 + k)
     assert tel.fw_state == "flying" and tel.armed and tel.unconfirmed == 3
     tel.feed(hb("failsafe"), now=6.0)
+    assert tel.fw_state == "flying"                # it would stop the setpoints: confirmed first
+    tel.feed(b"".join(att() for _ in range(CONFIRM_FRAMES)), now=6.05 + CONFIRM_WINDOW)
     assert tel.fw_state == "failsafe"
     lost_before = tel.lost
     veh.seq = (veh.seq + 30) % 256                 # 30 frames lost on the air
@@ -269,4 +272,5 @@ def test_a_spoofed_heartbeat_out_of_the_vehicles_sequence_changes_nothing():
     assert tel.lost == lost_before + 30
     veh.seq = 0                                    # a reboot
     tel.feed(b"".join([att() for _ in range(STREAM_SWITCH)] + [hb("disarmed", armed=False)]), now=8.0)
+    tel.feed(b"".join(att() for _ in range(CONFIRM_FRAMES)), now=8.05 + CONFIRM_WINDOW)
     assert tel.fw_state == "disarmed" and not tel.armed

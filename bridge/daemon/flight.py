@@ -396,6 +396,9 @@ def run_fly_hardware(args) -> int:
     if not cfg["mocap"]["system"]:
         raise ConfigError(args.config, "mocap.system", "a hardware flight needs a mocap system (e.g. optitrack)")
     remote = remote_groups(cfg)
+    if cfg.signing_key() is None:      # anyone on the vehicles' network can then read and write them
+        print("microswarm fly: warning: no [signing] key: the vehicles' telemetry and the daemon's commands are "
+              "not authenticated (docs/trust.md)", file=sys.stderr, flush=True)
     addresses = vehicle_addresses(cfg, args.config, [v for v in cfg.vehicles if v.group not in remote])
     check_radio_capacity(cfg)
     af = airframe_mod.load_airframe(cfg.airframe_path) if cfg.airframe_path else airframe_mod.load_airframe()

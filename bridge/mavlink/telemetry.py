@@ -29,6 +29,10 @@ RESULT_ACCEPTED = mavlink.MAV_RESULT_ACCEPTED     # a COMMAND_ACK's result: done
 IN_SEQUENCE_GAP = 16    # frames a vehicle's stream may lose between two and still be one stream (a blind
                         # spoofer's guess lands in it 1 time in 16; with signing on, none is accepted)
 STREAM_SWITCH = 20      # frames in a row of a new stream (a reboot) before it replaces the old one
+STREAM_SILENCE = 0.3    # [s] and only once the old stream has been silent this long (a reboot's; a spoofer's
+                        # burst while the vehicle still talks never is)
+CONFIRM_WINDOW = 0.3    # [s] a state that stops the vehicle's setpoints is believed after this long of one
+CONFIRM_FRAMES = 5      # stream saying it, at least this many frames of it and none out of its sequence
 ACKS_KEPT = 16          # unread acknowledgements kept per vehicle (older ones are dropped)
 
 
@@ -49,8 +53,13 @@ class VehicleTelemetry:
     pending_arm: bool | None = None          # arm (True) or disarm (False) sent, not yet acknowledged
     unconfirmed: int = 0                     # state-changing HEARTBEATs out of the vehicle's sequence, not believed
     out_of_sequence: int = 0                 # frames that did not continue the vehicle's stream
-    _candidate: tuple | None = None          # (last seq, frames in a row, first seq) of a stream that may replace it
+    refuted: int = 0                         # setpoint-stopping reports withdrawn: another stream spoke meanwhile
+    # [last seq, frames in a row, its latest heartbeat (base_mode, custom_mode, time) or None] of a
+    # stream that may replace the vehicle's
+    _candidate: list | None = None
     _seq: int | None = None
+    _seq_time: float = -1e300                # when the vehicle's stream last continued
+    _pending: list | None = None             # [state, armed, since, frames since] reported, not yet believed
     _alone: "GroupTelemetry | None" = dataclasses.field(default=None, repr=False, compare=False)
 
     def feed(self, data: bytes, now: float) -> list:
@@ -61,44 +70,76 @@ class VehicleTelemetry:
         decoder = mavlink.MAVLink(None)
         return [decoder.decode(bytearray(frame)) for _, frame in self._alone.feed([(0, data)], now)]
 
-    def _count_seq(self, seq: int) -> bool:
+    def _count_seq(self, seq: int, now: float) -> bool:
         """Take one frame's sequence number; True if it continues the vehicle's stream (at most
         IN_SEQUENCE_GAP frames lost since its last one), counting the loss.  A frame that does
         not is a candidate for a new stream (a reboot restarts it), taken as the stream once
-        STREAM_SWITCH frames in a row continue each other with none of the old stream between:
-        one frame injected by someone else, or a burst, cannot move the stream."""
+        STREAM_SWITCH frames in a row continue each other with none of the old stream between
+        and the old stream has been silent for STREAM_SILENCE: one frame injected by someone
+        else, a burst, or a second talker interleaved with the vehicle cannot move the stream.
+        A frame out of the stream withdraws a setpoint-stopping report not yet believed."""
         if self._seq is None:
-            self._seq = seq
+            self._seq, self._seq_time = seq, now
             return True
         gap = (seq - self._seq - 1) % 256
         if gap <= IN_SEQUENCE_GAP:
             self.lost += gap
-            self._seq, self._candidate = seq, None
+            self._seq, self._seq_time, self._candidate = seq, now, None
+            if self._pending is not None:
+                self._pending[3] += 1
             return True
+        if self._pending is not None:        # two talkers on the vehicle's system: believe neither
+            self._pending = None
+            self.refuted += 1
         c = self._candidate
         if c is not None and (seq - c[0] - 1) % 256 <= IN_SEQUENCE_GAP:
-            self._candidate = (seq, c[1] + 1, c[2])
+            c[0], c[1] = seq, c[1] + 1
         else:
-            self._candidate = (seq, 1, seq)
-        if self._candidate[1] >= STREAM_SWITCH:            # the vehicle's stream again, or a new one
-            jump = (self._candidate[2] - self._seq - 1) % 256
+            c = self._candidate = [seq, 1, None, seq]
+        if c[1] >= STREAM_SWITCH and now - self._seq_time >= STREAM_SILENCE:   # the vehicle's stream again, or a new one
+            jump = (c[3] - self._seq - 1) % 256
             if jump < 128:                                 # a burst of loss, not a reboot: count it
                 self.lost += jump
-            self._seq, self._candidate = seq, None
+            self._seq, self._seq_time, self._candidate = seq, now, None
+            if c[2] is not None:                           # what the new stream last said of its state
+                self._heartbeat(c[2][0], c[2][1], True, c[2][2])
             return True
         self.out_of_sequence += 1
         return False
 
-    def _heartbeat(self, base_mode: int, custom_mode: int, in_sequence: bool = True) -> None:
+    def _heartbeat(self, base_mode: int, custom_mode: int, in_sequence: bool = True, now: float = 0.0) -> None:
         """A HEARTBEAT of the vehicle (component 1).  One that changes the state is believed
         only if its sequence number continues the vehicle's stream: a single spoofed HEARTBEAT
-        (terminated) sent from a vehicle's address made the daemon drop a flying vehicle."""
+        (terminated) sent from a vehicle's address made the daemon drop a flying vehicle.  A
+        state that would stop the vehicle's setpoints (terminated, failsafe, disarmed while
+        armed) is believed only once confirmed (:meth:`_confirm`)."""
         armed = bool(base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
         state = FW_STATES[custom_mode] if custom_mode < len(FW_STATES) else "unknown"
-        if (state, armed) != (self.fw_state, self.armed) and not in_sequence:
-            self.unconfirmed += 1
+        if not in_sequence:
+            if self._candidate is not None:              # kept: it is the state if its stream is taken
+                self._candidate[2] = (base_mode, custom_mode, now)
+            if (state, armed) != (self.fw_state, self.armed):
+                self.unconfirmed += 1
             return
+        if (state, armed) == (self.fw_state, self.armed):
+            self._pending = None                         # the stream says what is believed
+            return
+        if state in ("terminated", "failsafe") or (self.armed and not armed):
+            p = self._pending
+            if p is None or (p[0], p[1]) != (state, armed):
+                self._pending = [state, armed, now, 0]
+            return
+        self._pending = None
         self.armed, self.fw_state = armed, state
+
+    def _confirm(self, now: float) -> None:
+        """Believe a setpoint-stopping report once one stream has said it for CONFIRM_WINDOW, with
+        CONFIRM_FRAMES frames of it since and none from another talker (which withdraws it):
+        a vehicle that really stopped keeps talking in its own sequence; a spoofer cannot
+        silence the vehicle, whose next frame is out of the spoofer's sequence."""
+        p = self._pending
+        if p is not None and now - p[2] >= CONFIRM_WINDOW and p[3] >= CONFIRM_FRAMES:
+            self.fw_state, self.armed, self._pending = p[0], p[1], None
 
     def _ack(self, command: int, result: int, now: float) -> None:
         self.acks.append((command, result, now))
@@ -107,6 +148,7 @@ class VehicleTelemetry:
                 self.armed = self.pending_arm
                 self.fw_state = "armed" if self.armed else "disarmed"
                 self.pending_arm = None
+                self._pending = None
 
     def assume(self, armed: bool) -> None:
         """Start from what another node knew rather than from nothing: armed and flying, or
@@ -165,34 +207,39 @@ class GroupTelemetry:
         if len(rec):
             rows, seqs, systems = rec["row"].tolist(), rec["seq"].tolist(), rec["sysid"].tolist()
             frames = rx.frames()
-            in_sequence = [False] * len(rows)
+            stateful = set(np.flatnonzero(np.isin(rec["msgid"], _STATEFUL)).tolist())
+            # one pass in arrival order: a frame out of the stream withdraws a report made before it
             for k, (row, seq, system, frame) in enumerate(zip(rows, seqs, systems, frames)):
                 tm = vehicles[row]
                 if system != tm.sysid:           # another system on this vehicle's channel
                     self._foreign[row] += 1
                     continue
-                in_sequence[k] = tm._count_seq(seq)   # noqa: SLF001 - one class pair, one module
+                in_sequence = tm._count_seq(seq, now)   # noqa: SLF001 - one class pair, one module
                 tm.frames += 1
                 tm.last_frame = now
                 out.append((row, frame))
-            for k in np.flatnonzero(np.isin(rec["msgid"], _STATEFUL)).tolist():
-                r = rec[k]
-                tm = vehicles[int(r["row"])]
-                if int(r["sysid"]) != tm.sysid:
-                    continue
-                msgid = int(r["msgid"])
-                if msgid == _HEARTBEAT:
-                    if int(r["compid"]) == VEHICLE_COMPONENT:   # the autopilot's, not a peer's on its system
-                        tm._heartbeat(int(r["base_mode"]), int(r["custom_mode"]), in_sequence[k])
-                elif msgid == _SYS_STATUS:
-                    tm.battery_remaining = int(r["battery_remaining"])
-                elif int(r["target_system"]) == BASE_SYSTEM and int(r["target_component"]) == BASE_COMPONENT:
-                    tm._ack(int(r["command"]), int(r["result"]), now)
-                else:                            # the answer to a ground station's command, not ours
-                    tm.foreign_acks += 1
+                if k in stateful:
+                    self._stateful(tm, rec[k], in_sequence, now)
+            for row in set(rows):
+                if vehicles[row]._pending is not None:
+                    vehicles[row]._confirm(now)
         counts = self.parser.counts
         for row in {r for r, _ in chunks}:
             c = counts[row]
             vehicles[row].bad = int(c[1] + c[2] + c[3] + c[4]) + self._foreign[row]
             vehicles[row].bad_signature = int(c[4])
         return out
+
+    @staticmethod
+    def _stateful(tm: VehicleTelemetry, r, in_sequence: bool, now: float) -> None:
+        """A HEARTBEAT, SYS_STATUS or COMMAND_ACK of the vehicle (record ``r``)."""
+        msgid = int(r["msgid"])
+        if msgid == _HEARTBEAT:
+            if int(r["compid"]) == VEHICLE_COMPONENT:   # the autopilot's, not a peer's on its system
+                tm._heartbeat(int(r["base_mode"]), int(r["custom_mode"]), in_sequence, now)
+        elif msgid == _SYS_STATUS:
+            tm.battery_remaining = int(r["battery_remaining"])
+        elif int(r["target_system"]) == BASE_SYSTEM and int(r["target_component"]) == BASE_COMPONENT:
+            tm._ack(int(r["command"]), int(r["result"]), now)
+        else:                            # the answer to a ground station's command, not ours
+            tm.foreign_acks += 1
