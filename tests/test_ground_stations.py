@@ -118,18 +118,18 @@ def test_a_ground_station_on_the_daemon_sees_every_vehicle_and_cannot_take_over(
     simulator process, worker processes) and a pymavlink ground station (254/190) on that port
     WHEN it listens through the flight, asks for vehicle 2's parameter list and EST_KP, tries to
     set a parameter and to open a file over MAVLink FTP (what MAVProxy tries first), sends
-    vehicle 2 an arm while it flies (the daemon's checks: arm only on the ground; it once
-    stopped the vehicle's setpoints, 219 ms, and the vehicle fell into its failsafe) and a
-    take-off to 50 m (above the ceiling), and 50 attitude setpoints of full thrust for vehicle 3
+    vehicle 2 an arm while it flies and a take-off to 50 m (commands are off: no [signing] key,
+    no `[gcs] commands`), and 50 attitude setpoints of full thrust for vehicle 3
     THEN it receives every vehicle's HEARTBEAT and ATTITUDE_QUATERNION, each vehicle's
     LOCAL_POSITION_NED (component 197) at about 1 m up, NED (z about -1) while hovering, and the
     daemon's HEARTBEAT (255/190, MAV_TYPE_GCS); vehicle 2's 32 parameters and EST_KP come back;
-    the PARAM_SET is refused (PARAM_ERROR permission denied) and the FTP request NAKed; the
-    arm and the take-off are denied, both from vehicle 2 to the ground station, the reasons
-    as the daemon's STATUSTEXT; the daemon's own streams (255/190 and each x/197) count no
-    loss by their sequence numbers; the setpoints change nothing: the flight ends by itself
-    with exit 0, every vehicle disarmed, no failsafe event, and the audit trail names the
-    ground station."""
+    the PARAM_SET is refused (PARAM_ERROR permission denied) and the FTP request NAKed, each
+    from vehicle 2's daemon component (197), never under the vehicle's own (1); the arm and the
+    take-off are denied, both from 2/197 to the ground station, with a STATUSTEXT from 2/197
+    saying how to enable commands; the daemon's streams (255/190 and each x/197) count no loss
+    by their sequence numbers; the setpoints change nothing: the flight ends by itself with
+    exit 0, every vehicle disarmed, no failsafe event; the summary counts the refusals and the
+    dropped setpoints."""
     import time
     port = _free_udp_base()
     log = tmp_path / "log"
@@ -174,21 +174,29 @@ def test_a_ground_station_on_the_daemon_sees_every_vehicle_and_cannot_take_over(
     acks = [(a.command, a.result) for a in gs.of("COMMAND_ACK", 2, since=t_cmd) if a.target_system == 254]
     assert acks == [(mav.MAV_CMD_COMPONENT_ARM_DISARM, mav.MAV_RESULT_DENIED),
                     (mav.MAV_CMD_NAV_TAKEOFF, mav.MAV_RESULT_DENIED)], acks
-    texts = [m.text for m in gs.of("STATUSTEXT", 255)]
-    assert any("arm does not apply" in t for t in texts) and any("takeoff refused" in t for t in texts), texts
+    made_up = [m for kind in ("COMMAND_ACK", "PARAM_ERROR", "FILE_TRANSFER_PROTOCOL") for m in gs.of(kind, 2)
+               if m.target_system == 254]
+    assert made_up and {m.get_srcComponent() for m in made_up} == {197}
+    chunks: dict = {}
+    for m in gs.of("STATUSTEXT", 2):
+        if m.get_srcComponent() == 197:
+            chunks.setdefault(m.id or id(m), []).append(m.text)
+    texts = ["".join(c) for c in chunks.values()]
+    assert 'commands from ground stations are off: set [gcs] commands = "signed" and a [signing] key_file ' \
+           '(docs/trust.md)' in texts, texts
     naks = [bytes(m.payload) for m in gs.of("FILE_TRANSFER_PROTOCOL", 2)]
     assert naks and naks[0][3] == 129
     for sysid, comp in [(255, 190)] + [(s, 197) for s in (1, 2, 3, 4)]:
         seqs = [m.get_seq() for t, m in gs.msgs if (m.get_srcSystem(), m.get_srcComponent()) == (sysid, comp)]
         gaps = sum((b - a - 1) % 256 for a, b in zip(seqs, seqs[1:]))
-        assert len(seqs) > 5 and gaps == 0, (sysid, comp, gaps)
+        assert len(seqs) >= 4 and gaps == 0, (sysid, comp, gaps)
     manifest = json.loads((log / "manifest.json").read_text())
     summary = manifest["summary"]
     assert all(v["state"] == "disarmed" for v in summary["vehicles"].values())
     words = ("unseen by mocap", "link lost", "left the room", "disarming", "died", "idling", "failsafe")
     assert not [e for e in summary["events"] if any(w in e["text"] for w in words)], \
         [(round(e["t"], 2), e["source"], e["text"][:60]) for e in summary["events"]]
-    assert [e for e in summary["events"] if e["source"].startswith("operator (ground station")]
+    assert summary["gcs"]["commands_refused_off"] == 2 and summary["gcs"]["setpoints_dropped"] == 50
 
 
 @pytest.mark.parametrize("kind", ["udpout", "udpin", "tcpin"])

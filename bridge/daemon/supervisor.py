@@ -51,6 +51,7 @@ def node_settings(cfg: Config, gcs_tap=None) -> NodeSettings:
                         takeoff_time=fl["takeoff_time"], land_time=fl["land_time"],
                         arm_timeout=fl["arm_timeout"], arm_retries=fl["arm_retries"],
                         mocap_to_vehicle_hz=fl["mocap_to_vehicle_hz"], battery_land_percent=fl["battery_land_percent"],
+                        disarm_delay=fl["disarm_delay"],
                         room_min=tuple(cfg["room"]["min"]), room_max=tuple(cfg["room"]["max"]),
                         signing_key=cfg.signing_key(), gcs_tap=gcs_tap)
 
@@ -550,6 +551,8 @@ class Supervisor:
             self.events.append(Event(t, "supervisor", f"emergency stop ({self._estop_requested}): every vehicle"))
             self._estop_requested = None
             cmds.append(EStop())
+        if self.gcs is not None:
+            self.gcs.poll(self)                 # the ground stations' requests, for the server's poll
         if self.commands is not None:
             cmds += self.commands.poll(self)
         return cmds
@@ -568,6 +571,7 @@ class Supervisor:
         vehicles, events, extra = self.host.summary()
         return {"flight_time_s": round(self.t, 3), "vehicles": vehicles, **extra,
                 "radio_collisions": self.radio_collisions(), "scheduling": self.scheduling,
+                **({"gcs": self.gcs.summary()} if self.gcs is not None else {}),
                 "clock_epoch_unix": round(self.clock.wall_epoch, 6),
                 "supervisor_cpu_percent": round(100 * time.process_time() / max(time.monotonic() - self._wall0, 1e-9), 1),
                 **({"ended_by": self.ended_by} if self.ended_by is not None else {}),

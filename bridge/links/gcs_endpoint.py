@@ -4,7 +4,9 @@
   on 14550); its replies come back to the same socket.
 - ``udpin:HOST:PORT``: listen there and serve every peer heard in the last ``PEER_TIMEOUT``
   seconds (at most ``MAX_PEERS``).
-- ``tcpin:HOST:PORT``: accept TCP clients (at most ``MAX_PEERS``) and serve each.
+- ``tcpin:HOST:PORT``: accept TCP clients (at most ``MAX_PEERS``) and serve each; when all
+  places are taken a new client takes the place of the one that has sent nothing for
+  longest, so idle connections cannot lock a ground station out (as the command socket does).
 
 Nothing here blocks: every socket is non-blocking, a TCP client whose send buffer is full
 loses what did not fit (counted) and one that stays full for ``STALL_LIMIT`` sends is
@@ -44,6 +46,8 @@ class GcsEndpoint:
         self.kind, host, port = parse_url(url)
         self.dropped_tx = 0
         self._peers: dict = {}                    # udpin: addr -> last heard; tcpin: socket -> stalls
+        self._heard: dict = {}                    # tcpin: socket -> last time it sent anything
+        self.evicted = 0                          # tcpin clients closed to make room for a new one
         try:
             if self.kind == "tcpin":
                 self._sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
@@ -84,6 +88,7 @@ class GcsEndpoint:
                     if not data:
                         self._drop(sock)
                         return out
+                    self._heard[sock] = time.monotonic()
                     out.append((sock, data))
                 else:
                     data, addr = sock.recvfrom(RECV_MAX)
@@ -108,13 +113,15 @@ class GcsEndpoint:
             except (BlockingIOError, InterruptedError, OSError):
                 return
             if len(self._peers) >= MAX_PEERS:
-                c.close()
-                continue
+                self.evicted += 1
+                self._drop(min(self._peers, key=lambda p: self._heard.get(p, 0.0)))
             c.setblocking(False)
             self._peers[c] = 0
+            self._heard[c] = time.monotonic()
 
     def _drop(self, sock) -> None:
         self._peers.pop(sock, None)
+        self._heard.pop(sock, None)
         try:
             sock.close()
         except OSError:

@@ -50,10 +50,14 @@ MAX_LINE = 1 << 20           # [bytes] longest request line (an inline trajector
 MAX_CLIENTS = 16             # connections served at once; one more takes the slot of the longest idle one
 MAX_READ_PER_POLL = 256 << 10   # [bytes] read per poll over all clients: bounds the work of one tick
 MAX_REQUESTS_PER_POLL = 32   # handled per poll; the rest wait, buffered, for the next tick
+LINES_PER_CLIENT = 4         # a client's lines served per poll: clients take turns (round-robin), so a flood of
+                             # lines on one connection leaves every other connection its share of each tick
 MAX_REPLY_BACKLOG = 4 << 20  # [bytes] unsent replies to one client (it stopped reading): dropped
 MAX_SUBMITTED = 64           # requests from ground stations waiting for the next poll
 MAX_BUFFERED = 256 << 10     # [bytes] unserved request bytes held per client; beyond it, not read until served
 AUDIT_REPEAT = 10.0          # [s] the same request and result of one peer within this is counted, not logged again
+ESTOP_CANDIDATES = 8         # lines holding "estop" parsed per client per poll to find an estop request
+EARLY_MARK = b"\0"           # in a client's buffer: the place of an estop already served (its reply goes there)
 HEAVY_LINE = 64 << 10        # [bytes] a longer request line is parsed and checked off the loop (real time)
 JOB_DEADLINE = 10.0          # [s] a request prepared off the loop that is not ready by then is refused
 # Refused once a shutdown was requested: nothing may start a new flight phase.
@@ -93,7 +97,7 @@ class _Job:
 
 
 class _Client:
-    __slots__ = ("sock", "inbuf", "outbuf", "eof", "closing", "active", "peer", "job")
+    __slots__ = ("sock", "inbuf", "outbuf", "eof", "closing", "active", "peer", "job", "early")
 
     def __init__(self, sock):
         self.sock = sock
@@ -104,6 +108,7 @@ class _Client:
         self.eof = False             # the client has shut its side: serve the lines it sent, then close
         self.closing = False         # close once outbuf is sent
         self.job: _Job | None = None  # its request being prepared off the loop: later lines wait
+        self.early: collections.deque = collections.deque()   # replies of estops served ahead of their lines
 
 
 class CommandServer:
@@ -136,7 +141,8 @@ class CommandServer:
         self.refused_peers = 0       # connections from another user, closed at once
         self.last_internal_error: str | None = None
         self._clients: dict[int, _Client] = {}
-        self._submitted: collections.deque = collections.deque()   # (request, peer, on_reply) from submit()
+        self._submitted: collections.deque = collections.deque()   # (request, peer, on_reply, strict) from submit()
+        self._turn = 0                                             # the client served first in the next poll
         self._audited: dict = {}                                   # (peer, text) -> (t first told, repeats since)
         self._layout: dict[str, list[int]] | None = None
         self._jobs: list[_Job] = []                                # requests prepared off the loop
@@ -207,17 +213,21 @@ class CommandServer:
     def clients(self) -> int:
         return len(self._clients)
 
-    def submit(self, request: dict, peer: str, on_reply) -> None:
+    def submit(self, request: dict, peer: str, on_reply, urgent: bool = False, strict: bool = False) -> None:
         """A request from elsewhere than the socket (a ground station, bridge/daemon/gcs.py),
         checked and applied at the next poll as a socket's would be; ``on_reply(reply)`` is
-        called then, on the poll's thread.  Safe from any thread; bounded (the oldest waiting
-        is refused when MAX_SUBMITTED are)."""
+        called then, on the poll's thread.  ``urgent`` (an estop) goes ahead of every waiting
+        request; ``strict``: a node command that applies to none of its vehicles is refused
+        (a ground station's ACK must say what the flight did).  Not thread-safe: call it on
+        the poll's thread.  Bounded (the oldest waiting is refused when MAX_SUBMITTED are)."""
         if len(self._submitted) >= MAX_SUBMITTED:
-            try:
-                self._submitted.popleft()[2]({"ok": False, "error": "too many requests waiting"})
-            except IndexError:
-                pass
-        self._submitted.append((request, peer, on_reply))
+            old = self._submitted.pop() if urgent else self._submitted.popleft()
+            old[2]({"ok": False, "error": "too many requests waiting"})
+        item = (request, peer, on_reply, strict)
+        if urgent:
+            self._submitted.appendleft(item)
+        else:
+            self._submitted.append(item)
 
     # --- one poll -----------------------------------------------------------------------
     def poll(self, supervisor) -> list[dict]:
@@ -229,29 +239,52 @@ class CommandServer:
         try:
             budget = [MAX_READ_PER_POLL, MAX_REQUESTS_PER_POLL]
             self._finish_jobs(supervisor, commands)
-            while self._submitted and budget[1] > 0:
-                request, peer, on_reply = self._submitted.popleft()
-                budget[1] -= 1
-                reply = self._handle(json.dumps(request).encode(), supervisor, commands, peer, finish=on_reply)
-                if reply is not None:
-                    on_reply(reply)
-            for key, mask in self._sel.select(0):
+            ready = self._sel.select(0)
+            for key, mask in ready:                 # connections first: a new ctl gets its turn this tick
                 if key.data is None:
                     self._accept()
-                    continue
+            for key, mask in ready:
                 c = key.data
+                if c is None:
+                    continue
                 if mask & selectors.EVENT_WRITE:
                     self._flush(c)
                 if (mask & selectors.EVENT_READ and c.sock.fileno() >= 0 and not (c.closing or c.eof)
                         and self._wants_more(c)):           # a flood waits in the kernel, not here
                     self._read(c, budget)
-            # lines already buffered (a burst, or the budget of earlier ticks) are served too
-            for c in list(self._clients.values()):
-                self._serve(c, supervisor, commands, budget)
+            # an estop anywhere, from a ground station or in any client's lines, before anything else
+            if self._submitted and self._submitted[0][0].get("cmd") == "estop":
+                self._serve_submitted(supervisor, commands, budget, 1)
+            clients = list(self._clients.values())
+            for c in clients:
+                self._serve_estop_early(c, supervisor, commands)
+            self._serve_submitted(supervisor, commands, budget, LINES_PER_CLIENT)
+            # then every client in turn, a few lines each, until the budget is spent; the
+            # first served changes every poll (a burst, or the lines of earlier ticks, wait)
+            if clients:
+                start = self._turn % len(clients)
+                self._turn += 1
+                order = clients[start:] + clients[:start]
+                while budget[1] > 0:
+                    before = budget[1]
+                    for c in order:
+                        self._serve(c, supervisor, commands, budget, limit=LINES_PER_CLIENT)
+                    if budget[1] == before:
+                        break
         except Exception as e:   # the 100 Hz loop must go on whatever a client sends or a bug does
             self.internal_errors += 1
             self.last_internal_error = f"{type(e).__name__}: {e}"
         return commands
+
+    def _serve_submitted(self, supervisor, commands: list, budget, limit: int) -> None:
+        while self._submitted and budget[1] > 0 and limit > 0:
+            request, peer, on_reply, strict = self._submitted.popleft()
+            budget[1] -= 1
+            limit -= 1
+            reply = self._handle(json.dumps(request).encode(), supervisor, commands, peer, finish=on_reply,
+                                 strict=strict)
+            if reply is not None:
+                on_reply(reply)
 
     def _accept(self) -> None:
         while True:
@@ -322,11 +355,10 @@ class CommandServer:
                 self._flush(c)
                 return
 
-    def _serve(self, c: _Client, supervisor, commands: list, budget) -> None:
-        urgent = self._estop_waiting(c)         # nothing before it waits off the loop
-        if urgent and c.job is not None:
-            self._abandon(c.job, supervisor, "refused: an emergency stop came after it")
-        while budget[1] > 0 and not c.closing and c.sock.fileno() >= 0 and c.job is None:
+    def _serve(self, c: _Client, supervisor, commands: list, budget, limit: int = LINES_PER_CLIENT) -> None:
+        """Serve up to ``limit`` of the client's complete lines, in order."""
+        served = 0
+        while budget[1] > 0 and served < limit and not c.closing and c.sock.fileno() >= 0 and c.job is None:
             nl = c.inbuf.find(b"\n")
             if nl < 0:
                 if c.eof:           # a partial last line goes with the client
@@ -338,18 +370,38 @@ class CommandServer:
             del c.inbuf[:nl + 1]
             if not line:
                 continue
+            served += 1
             budget[1] -= 1
+            if line == EARLY_MARK and c.early:   # an estop served ahead of its place: its reply, in order
+                self._reply(c, c.early.popleft())
+                continue
 
             def answer(reply, c=c):
                 self._reply(c, reply)
                 c.job = None
-            reply = self._handle(line, supervisor, commands, c.peer, finish=None if urgent else answer)
+            reply = self._handle(line, supervisor, commands, c.peer, finish=answer)
             if reply is None:
                 c.job = self._jobs[-1]        # its later lines wait for this reply
             else:
                 self._reply(c, reply)
 
-    def _handle(self, line: bytes, supervisor, commands: list, peer: str = "?", finish=None) -> dict | None:
+    def _serve_estop_early(self, c: _Client, supervisor, commands: list) -> None:
+        """An estop among a client's complete lines is applied now, ahead of the lines before
+        it (a flood of lines on the same connection must not delay it); its line is replaced
+        by a mark, so its reply still goes out in the order of the requests.  A request of
+        the client's that waits off the loop is refused."""
+        at = self._estop_line(c)
+        if at is None:
+            return
+        start, end = at
+        line = bytes(c.inbuf[start:end]).strip()
+        c.inbuf[start:end] = EARLY_MARK
+        if c.job is not None:
+            self._abandon(c.job, supervisor, "refused: an emergency stop came after it")
+        c.early.append(self._handle(line, supervisor, commands, c.peer))
+
+    def _handle(self, line: bytes, supervisor, commands: list, peer: str = "?", finish=None,
+                strict: bool = False) -> dict | None:
         """One request line -> its reply; a node command is appended to commands.  Every
         request but the read-only ones (status, ping) goes into the flight's events with its
         peer and its result: the audit trail of who commanded what (the manifest's summary).
@@ -366,7 +418,7 @@ class CommandServer:
             if defer and obj.get("cmd") == "plan":
                 self._start_job(supervisor, obj, line, finish, peer)
                 return None
-            reply = self._execute(obj, supervisor, commands)
+            reply = self._execute(obj, supervisor, commands, strict)
         except Exception as e:
             reply = self._refusal(e)
         return self._answered(supervisor, peer, obj, reply)
@@ -400,21 +452,25 @@ class CommandServer:
         self._jobs.append(_Job(future, finish, peer, obj))
 
     @staticmethod
-    def _estop_waiting(c: _Client) -> bool:
-        """Whether an estop waits among the client's complete lines.  It never waits for a
-        request prepared off the loop: the pending one is refused, and the lines before it
-        are served in the loop, so that replies keep their order."""
+    def _estop_line(c: _Client) -> tuple[int, int] | None:
+        """(start, end) in the client's buffer of its first complete line that is an estop
+        request, or None; a few candidate lines are parsed at most (lines that merely hold
+        the word cost a search, not a parse each)."""
         end = c.inbuf.rfind(b"\n")
-        if end < 0 or c.inbuf.find(b"estop", 0, end) < 0:
-            return False
-        for line in bytes(c.inbuf[:end]).split(b"\n"):
-            if b"estop" in line:
-                try:
-                    if parse_line(line).get("cmd") == "estop":
-                        return True
-                except CommandError:
-                    pass
-        return False
+        k = 0
+        for _ in range(ESTOP_CANDIDATES):
+            hit = c.inbuf.find(b"estop", k, end)
+            if hit < 0:
+                return None
+            start = c.inbuf.rfind(b"\n", 0, hit) + 1
+            stop = c.inbuf.find(b"\n", hit)
+            try:
+                if parse_line(bytes(c.inbuf[start:stop])).get("cmd") == "estop":
+                    return start, stop
+            except CommandError:
+                pass
+            k = stop + 1
+        return None
 
     def _abandon(self, job: _Job, supervisor, why: str) -> None:
         """Answer a pending request with a refusal now (its preparation's result is dropped)."""
@@ -466,7 +522,7 @@ class CommandServer:
             self._audited.pop(next(iter(self._audited)))
         events.append(Event(t, f"operator ({peer})", text))
 
-    def _execute(self, obj: dict, supervisor, commands: list) -> dict:
+    def _execute(self, obj: dict, supervisor, commands: list, strict: bool = False) -> dict:
         states = dict(supervisor.states())
         layout = self._groups(supervisor)
         req = validate_request(obj, self.room_min, self.room_max, vehicles=set(states), groups=layout)
@@ -496,9 +552,10 @@ class CommandServer:
                                    "another host in this flight")
             return {"ok": True, "cmd": "readmit", "groups": back}
         cmd = _command_of(req, set(states), layout, (self.room_min, self.room_max), self.separation)
-        return self._node_command(req, cmd, supervisor, commands, states)
+        return self._node_command(req, cmd, supervisor, commands, states, strict)
 
-    def _node_command(self, req, cmd, supervisor, commands: list, states: dict | None = None) -> dict:
+    def _node_command(self, req, cmd, supervisor, commands: list, states: dict | None = None,
+                      strict: bool = False) -> dict:
         """The checks that need the flight as it is now (``states``: the vehicles' phases read
         in this poll, if the caller has them), then the command to the nodes."""
         if self.shutdown_requested and req.kind in REFUSED_WHILE_SHUTTING_DOWN:
@@ -509,9 +566,12 @@ class CommandServer:
         if isinstance(cmd, FollowTrajectory):
             self._check_start(cmd, supervisor, states, layout)
         targeted = targeted_vehicles(cmd.target, sorted(states), set(states), layout)
+        ignored = {str(s): states[s] for s in targeted if not applies(states[s], cmd.kind)}
+        if strict and targeted and len(ignored) == len(targeted):
+            raise CommandError(f"{req.kind} does not apply to vehicle{'s' if len(ignored) > 1 else ''} "
+                               f"{', '.join(f'{k} ({v})' for k, v in ignored.items())}")
         commands.append(cmd)
         reply = {"ok": True, "cmd": req.kind, "vehicles": targeted}
-        ignored = {str(s): states[s] for s in targeted if not applies(states[s], cmd.kind)}
         if ignored:
             reply["ignored"] = ignored
         return reply
