@@ -37,9 +37,14 @@ Definitions (every error is a mocap sample minus the reference at the sample's t
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import errno
 import json
+import os
+import shutil
 import sys
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -452,16 +457,68 @@ def print_table(report: dict, file=None) -> None:
                       f"{report['safety_distance_m']:.2f} m ({report['safety_distance_source']})")
 
 
+class ReportError(Exception):
+    """The report could not be written (exit status 1); the message is one line."""
+
+
+_NO_ROOM = (errno.ENOSPC, errno.EDQUOT)    # a full disk is a failure at run time, not a usage error
+
+
+def _staging(out: Path) -> Path:
+    """A new directory inside ``out`` (made if missing) for the report's files until they are
+    all written.  Raises ConfigError (--out cannot hold files) or ReportError (a full disk)."""
+    if out.exists() and not out.is_dir():
+        raise ConfigError(str(out), "--out", "is a file, not a directory")
+    existed = out.is_dir()
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        return Path(tempfile.mkdtemp(prefix=".report-", dir=out))
+    except OSError as exc:
+        if not existed:
+            with contextlib.suppress(OSError):
+                out.rmdir()
+        if exc.errno in _NO_ROOM:
+            raise ReportError(f"cannot write the report in {out}: {exc.strerror}") from None
+        raise ConfigError(str(out), "--out", f"cannot write there: {exc.strerror or exc}") from None
+
+
 def write_report(log_dir, out=None, plots: bool = True, table_file=None) -> dict:
-    """Read the log, write report.json (and the plots) into ``out`` (default LOGDIR/report).  Blocks."""
+    """Read the log, write report.json (and the plots) into ``out`` (default LOGDIR/report).  Blocks.
+
+    The files are written into a directory of their own inside ``out`` and moved into it once
+    all are whole (report.json last): a failure leaves none of them, and any earlier report
+    there as it was.  Raises ConfigError for a LOGDIR without a flight log or an ``out`` that
+    cannot hold files, ReportError when no tlog holds a record or the disk fills."""
+    log_dir = Path(log_dir)
     log = read_log(log_dir)
-    out = Path(out) if out is not None else Path(log_dir) / "report"
-    out.mkdir(parents=True, exist_ok=True)
+    if not (log_dir / "manifest.json").exists() and not log.vehicles:
+        raise ConfigError(str(log_dir), "LOGDIR", "holds no flight log (no manifest.json, no vehicle-*.tlog)")
+    if not any(v.records for v in log.vehicles.values()):
+        why = log.messages() or ["no vehicles listed"]
+        raise ReportError(f"no readable record in {log_dir} ({'; '.join(why[:3])}{'; ...' if len(why) > 3 else ''}): "
+                          "no report written")
+    out = Path(out) if out is not None else log_dir / "report"
+    existed = out.is_dir()
     report, series = analyse(log)
-    if plots:
-        report["plots"] = plot_all(report, series, out)
-        report["plot_size_px"] = [int(FIG_SIZE[0] * FIG_DPI), int(FIG_SIZE[1] * FIG_DPI)]
-    (out / "report.json").write_text(json.dumps(report, indent=1) + "\n")
+    stage = _staging(out)
+    written = False
+    try:
+        if plots:
+            report["plots"] = plot_all(report, series, stage)
+            report["plot_size_px"] = [int(FIG_SIZE[0] * FIG_DPI), int(FIG_SIZE[1] * FIG_DPI)]
+        (stage / "report.json").write_text(json.dumps(report, indent=1) + "\n")
+        for name in [*report.get("plots", {}).values(), "report.json"]:
+            os.replace(stage / name, out / name)
+        stage.rmdir()
+        written = True
+    except OSError as exc:
+        raise ReportError(f"cannot write the report in {out}: {exc.strerror or exc}; no file of it was left") from None
+    finally:                          # also on Ctrl-C: nothing half-written stays
+        if not written:
+            shutil.rmtree(stage, ignore_errors=True)
+            if not existed:
+                with contextlib.suppress(OSError):
+                    out.rmdir()       # only if empty: the directory made for this report
     return report
 
 
@@ -477,16 +534,20 @@ def add_parser(subparsers) -> None:
 
 
 def run(args) -> int:
-    """``microswarm report``: 0 written, 2 usage error (no such LOGDIR, newer format), 1 nothing readable."""
+    """``microswarm report``: 0 written; 2 usage error (no such LOGDIR or no log in it, a newer
+    format, an --out that cannot hold files); 1 nothing readable or the report could not be
+    written (a full disk).  Every failure is one line on stderr and leaves no file of the report."""
     try:
         report = write_report(args.logdir, args.out, plots=not getattr(args, "no_plots", False))
     except (LogFormatError, ConfigError) as exc:
         print(f"microswarm report: {exc}", file=sys.stderr)
         return 2
+    except ReportError as exc:
+        print(f"microswarm report: {exc}", file=sys.stderr)
+        return 1
     for line in report["log"]["problems"]:
         print(f"microswarm report: {line}", file=sys.stderr)
     print_table(report)
     out = Path(args.out) if args.out else Path(args.logdir) / "report"
     print(f"report: {out / 'report.json'}" + (f", {len(report.get('plots', {}))} plots" if report.get("plots") else ""))
-    readable = any(v["log"]["records"] for v in report["vehicles"].values())
-    return 0 if readable else 1
+    return 0
