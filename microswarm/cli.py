@@ -69,12 +69,14 @@ def _parser() -> argparse.ArgumentParser:
         "Host the named groups of CONFIG on this machine, with their radio links and the tlogs of their "
         "vehicles, for a supervisor (`microswarm fly CONFIG` with [network] listen and remote_groups) on "
         "another host, reached over zenoh. Poses, commands, status and liveness cross the network "
-        "(docs/network.md). Ends when the supervisor ends the flight (exit 0) or is lost (exit 1)."),
-        epilog="example: microswarm worker lab.toml --groups g3,g4 --connect tcp/10.0.0.1:7447 --log flights/w2")
+        "(docs/network.md), over TLS with mutual authentication ([network] ca_file, cert_file, key_file; "
+        "plain tcp/ only with [network] insecure = true). Ends when the supervisor ends the flight (exit 0) "
+        "or is lost (exit 1)."),
+        epilog="example: microswarm worker lab.toml --groups g3,g4 --connect tls/10.0.0.1:7447 --log flights/w2")
     worker.add_argument("config", metavar="CONFIG.toml", help="the flight's configuration (the supervisor's)")
     worker.add_argument("--groups", required=True, metavar="NAME[,NAME...]", help="the groups this host flies")
     worker.add_argument("--connect", default=None, metavar="ENDPOINT",
-                        help="the supervisor's zenoh endpoint, e.g. tcp/10.0.0.1:7447 (default: network.connect)")
+                        help="the supervisor's zenoh endpoint, e.g. tls/10.0.0.1:7447 (default: network.connect)")
     worker.add_argument("--log", default=None, metavar="DIR",
                         help="write the tlogs of this host's vehicles into DIR (the supervisor writes the manifest)")
     worker.add_argument("--name", default=None, help="this worker's name in events (default: HOSTNAME-PID)")

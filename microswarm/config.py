@@ -8,7 +8,9 @@ them in step).  Any unknown key, wrong type or out-of-range value raises
 from __future__ import annotations
 
 import dataclasses
+import ipaddress
 import math
+import re
 from pathlib import Path
 from typing import Any, Callable
 
@@ -110,7 +112,7 @@ SCHEMA: dict[str, dict[str, Key]] = {
     },
     "network": {
         "listen": Key("strs", [], "supervisor: zenoh endpoints workers on other hosts connect to, e.g. "
-                      "[\"tcp/10.0.0.1:7447\"] (empty: every group on this host)"),
+                      "[\"tls/10.0.0.1:7447\"] (empty: every group on this host)"),
         "connect": Key("strs", [], "worker: the supervisor's zenoh endpoints (`worker --connect` overrides)"),
         "remote_groups": Key("strs", [], "supervisor: the groups it leaves to workers on other hosts and waits for"),
         "join_timeout": Key("float", 30.0, "how long the supervisor waits for its remote groups, and a worker for "
@@ -219,6 +221,12 @@ class Config:
     def signing_key_path(self) -> Path | None:
         return self._beside(self.values["signing"]["key_file"])
 
+    @property
+    def network_tls_paths(self) -> tuple[Path | None, Path | None, Path | None]:
+        """[network] ca_file, cert_file, key_file, relative to the config (None: not set)."""
+        n = self.values["network"]
+        return tuple(self._beside(n[k]) for k in ("ca_file", "cert_file", "key_file"))
+
     def signing_key(self) -> bytes | None:
         """The signing key of [signing] key_file, or None; a ConfigError for a bad key file."""
         from microswarm.signing import load_key
@@ -257,6 +265,7 @@ def load_config(path: str | Path | None, n_sim: int | None = None) -> Config:
     if any(a >= b for a, b in zip(lo, hi)):
         raise ConfigError(source, "room.max", "must be larger than room.min on every axis")
     _check_cpus(values, source)
+    _check_network(values, source)
     if values["gcs"]["commands"] == "signed" and not values["signing"]["key_file"]:
         raise ConfigError(source, "gcs.commands", "\"signed\" needs a [signing] key_file (the key ground stations "
                           "sign with); set one, or commands = \"off\"")
@@ -277,6 +286,69 @@ def _check_cpus(values: dict, source: str) -> None:
         if bad:
             raise ConfigError(source, key, f"CPU {bad[0]} is not one this machine lets the daemon use "
                               f"(usable: {', '.join(map(str, sorted(usable)))})")
+
+
+ENDPOINT_PROTOCOLS = ("tls", "tcp")      # zenoh links a flight may use; tcp only with network.insecure
+_LABEL = r"[A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?"          # one label of a host name (RFC 1123)
+_HOST_NAME = re.compile(rf"(?=.{{1,253}}$){_LABEL}(\.{_LABEL})*")
+
+
+def endpoint_problem(endpoint: str) -> str | None:
+    """What is wrong with a zenoh endpoint, or None: PROTO/ADDR:PORT, PROTO tls or tcp, ADDR
+    an IPv4 address, a bracketed IPv6 address or a host name, PORT 1..65535."""
+    form = f"{endpoint!r}: expected tls/ADDR:PORT (e.g. tls/10.0.0.1:7447)"
+    proto, slash, rest = endpoint.partition("/")
+    host, colon, port = rest.rpartition(":")
+    if not slash or proto not in ENDPOINT_PROTOCOLS:
+        return f"{form}; the protocol is one of {', '.join(ENDPOINT_PROTOCOLS)}"
+    if not colon or not host or not (port.isascii() and port.isdigit()) or not 0 < int(port) < 65536:
+        return f"{form}, PORT 1..65535"
+    try:
+        if host.startswith("["):
+            if not host.endswith("]"):
+                raise ValueError(host)
+            ipaddress.IPv6Address(host[1:-1])
+        elif host.replace(".", "").isdigit():
+            ipaddress.IPv4Address(host)
+        elif not _HOST_NAME.fullmatch(host):
+            raise ValueError(host)
+    except ValueError:
+        return f"{form}: {host!r} is not an IPv4 address, [IPv6] address or host name"
+    return None
+
+
+def check_network_endpoints(network: dict, endpoints, source: str, key: str) -> None:
+    """Endpoints the flight's zenoh session may use (``key`` names where they come from):
+    well formed; ``tcp/`` only with ``network.insecure``; ``tls/`` only with the three files."""
+    for ep in endpoints:
+        problem = endpoint_problem(ep)
+        if problem:
+            raise ConfigError(source, key, problem)
+        proto, _, rest = ep.partition("/")
+        if proto == "tcp" and not network["insecure"]:
+            raise ConfigError(source, key, f"{ep} is plain TCP, where anyone on the network can join the flight: "
+                              f"use tls/{rest} with network.ca_file, cert_file and key_file (docs/network.md), "
+                              f"or set network.insecure = true")
+        unset = [k for k in ("ca_file", "cert_file", "key_file") if not network[k]]
+        if proto == "tls" and unset:
+            raise ConfigError(source, f"network.{unset[0]}", f"{ep} needs network.ca_file, cert_file and key_file "
+                              f"(PEM files, docs/network.md); {unset[0]} is not set")
+
+
+def _check_network(values: dict, source: str) -> None:
+    """``network.listen``/``connect`` (see check_network_endpoints) and ``network.prefix``: one
+    chunk path of a zenoh key expression, never a wildcard that would reach other flights' keys."""
+    n = values["network"]
+    for key in ("listen", "connect"):
+        check_network_endpoints(n, n[key], source, f"network.{key}")
+    p = n["prefix"]
+    if not p or p.startswith("/") or p.endswith("/") or "//" in p:
+        raise ConfigError(source, "network.prefix", f"{p!r}: a key-expression prefix is one or more non-empty "
+                          "chunks joined by '/', with no '/' at either end (e.g. \"lab1/microswarm\")")
+    bad = sorted(set(p) & set("*$?#"))
+    if bad:
+        raise ConfigError(source, "network.prefix", f"{p!r}: {' '.join(map(repr, bad))} not allowed: no wildcards "
+                          "(* $) or selector characters (? #) in a key-expression prefix")
 
 
 def _check_sections(raw: dict, source: str) -> dict:

@@ -358,11 +358,11 @@ def remote_groups(cfg: Config) -> list[str]:
 class _Network:
     """The supervisor's zenoh session and, once the pose bus exists, its RemoteWorkers."""
 
-    def __init__(self, cfg: Config, remote: list[str]):
+    def __init__(self, cfg: Config, remote: list[str], security=None):
         from microswarm.bridge.daemon.supervisor import groups_of
         self.cfg, self.groups = cfg, {g: vs for g, vs in groups_of(cfg).items() if g in remote}
         self.session = open_session(listen=cfg["network"]["listen"], lease=cfg["network"]["lease"],
-                                    where="network.listen")
+                                    where="network.listen", security=security)
         self.workers = None
 
     def remote(self, clock, bus):
@@ -375,8 +375,20 @@ class _Network:
         self.session.close()
 
 
-def _network(cfg: Config, remote: list[str]) -> _Network | None:
-    return _Network(cfg, remote) if remote else None
+def _network(cfg: Config, remote: list[str], security=None) -> _Network | None:
+    return _Network(cfg, remote, security) if remote else None
+
+
+def _network_security(cfg: Config, remote: list[str]):
+    """The TLS files of the supervisor's zenoh session, checked before anything starts (a
+    ConfigError names the file and key); prints the one warning line of plain TCP."""
+    if not remote:
+        return None
+    from microswarm.bridge.network.security import session_security    # cryptography: only when used
+    security = session_security(cfg, cfg["network"]["listen"], "network.listen", listening=True)
+    if security.warning():
+        print(f"microswarm fly: {security.warning()}", file=sys.stderr, flush=True)
+    return security
 
 
 def run_fly_hardware(args) -> int:
@@ -396,6 +408,7 @@ def run_fly_hardware(args) -> int:
     if not cfg["mocap"]["system"]:
         raise ConfigError(args.config, "mocap.system", "a hardware flight needs a mocap system (e.g. optitrack)")
     remote = remote_groups(cfg)
+    security = _network_security(cfg, remote)
     if cfg.signing_key() is None:      # anyone on the vehicles' network can then read and write them
         print("microswarm fly: warning: no [signing] key: the vehicles' telemetry and the daemon's commands are "
               "not authenticated (docs/trust.md)", file=sys.stderr, flush=True)
@@ -418,7 +431,7 @@ def run_fly_hardware(args) -> int:
     sup = network = None
     try:
         sched = _apply_daemon_scheduling(cfg)
-        network = _network(cfg, remote)
+        network = _network(cfg, remote, security)
         try:
             sup = Supervisor.in_workers(cfg, af, clock, addresses, mocap_source=source, scenario=scenario,
                                         log_dir=log.dir if log else None, gains=gains_from(cfg, af),

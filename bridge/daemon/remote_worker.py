@@ -22,6 +22,7 @@ from microswarm.bridge.daemon.supervisor import (check_radio_capacity, groups_of
                                                  worker_log)
 from microswarm.bridge.daemon.workers import NodeSpec, start_nodes
 from microswarm.bridge.network.remote import default_worker_name, this_host
+from microswarm.bridge.network.security import session_security
 from microswarm.bridge.network.session import open_session
 from microswarm.bridge.network.worker_link import CLOCK_PERIOD, SupervisorLink, json_final
 from microswarm.config import load_config
@@ -45,20 +46,25 @@ def run_worker(args) -> int:
     connect = [args.connect] if args.connect else list(cfg["network"]["connect"])
     if not connect:
         raise ConfigError(args.config, "network.connect", "no endpoint to reach the supervisor: give --connect "
-                          "ENDPOINT (e.g. tcp/10.0.0.1:7447) or network.connect")
+                          "ENDPOINT (e.g. tls/10.0.0.1:7447) or network.connect")
+    security = session_security(cfg, connect, "--connect" if args.connect else "network.connect", listening=False)
+    if security.warning():
+        print(f"microswarm worker: {security.warning()}", file=sys.stderr, flush=True)
     check_radio_capacity(cfg)
     af = airframe_mod.load_airframe(cfg.airframe_path) if cfg.airframe_path else airframe_mod.load_airframe()
     specs = [v for g in names for v in groups[g]]
     addresses = vehicle_addresses(cfg, args.config, specs)
     name = args.name or default_worker_name()
-    session = open_session(connect=connect, lease=cfg["network"]["lease"], where="--connect")
+    session = open_session(connect=connect, lease=cfg["network"]["lease"], where="--connect", security=security)
     link = SupervisorLink(session, cfg["network"]["prefix"], name, len(cfg.vehicles))
     handles, bus = [], None
     try:
         print(f"microswarm worker {name}: reaching the supervisor at {', '.join(connect)} ...", flush=True)
         if not link.measure_clock(3) and not _wait_clock(link, cfg["network"]["join_timeout"]):
+            hint = (" (TLS: the supervisor must present a certificate signed by network.ca_file that names the "
+                    "address connected to, and accept this host's)") if security.tls else ""
             print(f"microswarm worker: no supervisor answered at {', '.join(connect)} within "
-                  f"{cfg['network']['join_timeout']:g} s", file=sys.stderr)
+                  f"{cfg['network']['join_timeout']:g} s{hint}", file=sys.stderr)
             return 1
         link.measure_clock()
         answer = link.join(names, {"host": this_host(), "pid": os.getpid(), "clock": link.clock_report()},

@@ -70,6 +70,7 @@ connect_timeout = 30.0
 [network]
 listen = ["tcp/127.0.0.1:{zport}"]
 connect = ["tcp/127.0.0.1:{zport}"]
+insecure = true       # plain TCP on loopback: the bench measures zenoh, not TLS
 remote_groups = {json.dumps(remote)}
 """)
     sim = subprocess.Popen([EXE, "sim", "--vehicles", str(n), "--config", str(cfg), "--udp-base", str(udp_base),
