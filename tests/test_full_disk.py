@@ -97,8 +97,8 @@ def test_a_summary_larger_than_the_reserve_is_cut_to_fit_a_full_disk(small_disk)
     WHEN the final manifest is written
     THEN manifest.json parses and holds `ended_at`, the summary's vehicles, the first and the
     last events in order (as many as the reserve holds, more than 100), `events_omitted`
-    counting the rest, and `log_incomplete` saying how many events were left out; it is no
-    larger than the reserve and no reserve file is left."""
+    counting the rest, and `log_incomplete` saying how many events were left out (also what
+    the log reports as incomplete); it is no larger than the reserve and no reserve file is left."""
     log = FlightLog(small_disk / "log", {"config": {}, "airframe": {}, "vehicles": [{"sysid": s} for s in range(1, 5)]},
                     [1, 2, 3, 4])
     reserved = (small_disk / "log" / RESERVE).stat().st_size
@@ -116,6 +116,7 @@ def test_a_summary_larger_than_the_reserve_is_cut_to_fit_a_full_disk(small_disk)
     half = len(kept) // 2
     assert kept[:half] == events[:half] and kept[-half:] == events[-half:]
     assert f"manifest: {omitted} of {len(events)} events left out (no space)" in manifest["log_incomplete"]
+    assert log.incomplete == manifest["log_incomplete"]       # what `fly` reports, exiting 1
 
 
 def test_a_summary_that_fits_the_reserve_is_written_whole_on_a_full_disk(small_disk):

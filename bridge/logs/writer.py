@@ -179,8 +179,12 @@ class FlightLog:
                 break
             room -= cost[k]
             head, tail = (head + 1, tail) if k == head else (head, tail - 1)
-        data = self._manifest_bytes(cut(events[:head] + events[tail:], tail - head), compact=True)
-        return data if len(data) <= size else None
+        m = cut(events[:head] + events[tail:], tail - head)
+        data = self._manifest_bytes(m, compact=True)
+        if len(data) > size:
+            return None
+        self.incomplete = m.get("log_incomplete")        # the events left out make the log incomplete too
+        return data
 
     def record(self, sysid: int, unix_time: float, frame: bytes) -> None:
         """Append one frame, stamped with the flight clock's Unix time [s]."""
