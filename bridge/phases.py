@@ -54,7 +54,10 @@ class Trigger(enum.StrEnum):
     TERMINATION_DONE = "termination done"    # acknowledged, or given up after ESTOP_REPEAT
 
 
-FLYING = frozenset({Phase.TAKING_OFF, Phase.FLYING, Phase.LANDING, Phase.FAILSAFE})  # setpoints go out
+FLYING = frozenset({Phase.TAKING_OFF, Phase.FLYING, Phase.LANDING, Phase.FAILSAFE})  # setpoints of its reference
+# setpoints go out: an armed vehicle on the floor gets idle ones (level, no thrust) until it takes
+# off or flight.disarm_delay passes (without them its firmware disarms it after FS_ARMED_TO, 1 s)
+SETPOINTS = FLYING | {Phase.ARMED}
 ARMED_OR_FLYING = FLYING | {Phase.ARMED}
 _ANY = frozenset(Phase)
 _GROUND = frozenset({Phase.DISARMED, Phase.ARMING, Phase.ARMED, Phase.FAILED, Phase.TERMINATED})
@@ -68,7 +71,7 @@ _TABLE: dict[Trigger, tuple[frozenset, Phase | None]] = {
     Trigger.ARM: (_GROUND, None),
     Trigger.DISARM: (_GROUND, None),
     Trigger.ESTOP: (_ANY, None),
-    Trigger.TAKEOFF: (frozenset({Phase.ARMED}), Phase.TAKING_OFF),
+    Trigger.TAKEOFF: (frozenset({Phase.ARMED, Phase.ARMING}), Phase.TAKING_OFF),
     Trigger.LAND: (FLYING, Phase.LANDING),
     Trigger.GOTO: (_STEERABLE, Phase.FLYING),
     Trigger.HOLD: (_STEERABLE | {Phase.LANDING}, Phase.FLYING),
@@ -88,14 +91,19 @@ _TABLE: dict[Trigger, tuple[frozenset, Phase | None]] = {
     Trigger.TERMINATION_DONE: (_ANY, Phase.TERMINATED),
 }
 
+# (trigger, phase) that applies there without changing the phase: a take-off while arming (a
+# ground station's arm() then takeoff() at once) is kept by the node and flown once armed
+_KEPT = frozenset({(Trigger.TAKEOFF, Phase.ARMING)})
+
 
 def transition(phase: Phase, trigger: Trigger) -> Phase | None:
     """The phase after ``trigger`` in ``phase``: the same phase for a trigger that applies
-    but does not change it (arm, disarm, estop), None when it does not apply there."""
+    but does not change it (arm, disarm, estop; a take-off while arming), None when it does
+    not apply there."""
     sources, target = _TABLE[trigger]
     if phase not in sources:
         return None
-    return phase if target is None else target
+    return phase if target is None or (trigger, phase) in _KEPT else target
 
 
 def applies(phase: Phase, trigger: Trigger) -> bool:

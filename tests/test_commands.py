@@ -993,14 +993,14 @@ def test_the_servers_ignored_reply_is_what_the_group_nodes_do(sock_path, loopbac
             assert [c.kind for c in p.commands] == [trigger]
             before = {}
             for s, (node, v) in vehicles.items():
-                v.state, v.want_armed, v.estop_until = PHASES[s - 1], None, None
+                v.state, v.want_armed, v.estop_until, v.takeoff_after_arm = PHASES[s - 1], None, None, None
                 before[s] = node.references[v.index]
             for node in nodes:
                 node.command(p.commands[0])
             for s, (node, v) in vehicles.items():
                 phase, after = PHASES[s - 1], transition(PHASES[s - 1], trigger)
                 acted = (node.references[v.index] is not before[s] or v.want_armed is not None
-                         or v.estop_until is not None or v.state != phase)
+                         or v.estop_until is not None or v.state != phase or v.takeoff_after_arm is not None)
                 assert (str(s) in r.get("ignored", {})) == (after is None), (trigger, phase, r)
                 assert acted == (after is not None), (trigger, phase)
                 if after is None:
@@ -1021,7 +1021,7 @@ APPLIES_IN = {                          # command -> the phases it acts in
     # failsafe) and a disarm drops the vehicle; estop everywhere (the firmware's answer moves
     # the phase)
     "arm": GROUND, "disarm": GROUND, "estop": EVERY,
-    "takeoff": {"armed"},
+    "takeoff": {"armed", "arming"},                     # while arming: kept, flown once armed
     "land": AIRBORNE,
     "goto": {"taking off", "flying"},
     "trajectory": {"taking off", "flying"},
@@ -1054,7 +1054,8 @@ def test_the_transition_table_is_the_papers_flight_sequence():
     from the table, so a wrong entry in the table fails here)
     WHEN phases.transition is asked for every (phase, command) pair and every step
     THEN a command applies exactly in its listed phases and moves to its listed phase (arm,
-    disarm and estop keep it): arm and disarm only on the ground, take-off only from armed,
+    disarm and estop keep it): arm and disarm only on the ground, take-off from armed (or
+    kept while arming),
     land from every airborne phase,
     estop from every phase, goto and trajectory never from disarmed or landing; and each step
     of the sequence goes to its next phase."""
@@ -1064,6 +1065,8 @@ def test_the_transition_table_is_the_papers_flight_sequence():
         for ph in EVERY:
             got = transition(Phase(ph), Trigger(cmd))
             want = (MOVES_TO.get(cmd, ph) if ph in phases else None)
+            if (cmd, ph) == ("takeoff", "arming"):       # the node keeps it until the arm's answer
+                want = ph
             assert got == want, (cmd, ph, got, want)
     assert all(transition(Phase(ph), Trigger.ESTOP) is not None for ph in EVERY)
     assert not {"disarmed", "landing"} & APPLIES_IN["goto"]

@@ -48,7 +48,7 @@ from microswarm.rotations import matrix_from_quat
 from microswarm.sightings import Sightings
 from microswarm.signing import SIGNING_SLACK, timestamp_now
 from microswarm.bridge.mavlink.boundary import GroupCodec, time_boot_ms
-from microswarm.bridge.phases import ARMED_OR_FLYING, FLYING, Phase, Trigger, transition
+from microswarm.bridge.phases import ARMED_OR_FLYING, FLYING, SETPOINTS, Phase, Trigger, transition
 from microswarm.bridge.status import Event, GroupStatus, VehicleStatus
 from microswarm.bridge.mavlink.telemetry import RESULT_ACCEPTED, GroupTelemetry
 
@@ -88,6 +88,7 @@ class NodeSettings:
     room_min: tuple
     room_max: tuple
     battery_land_percent: int = 0      # land a flying vehicle reporting this charge or less [%]; 0: never
+    disarm_delay: float = 10.0         # [s] an armed vehicle not taken off by then is disarmed
     signing_key: bytes | None = None   # MAVLink 2 signing of every frame to and from the vehicles
     gcs_tap: tuple | None = None       # (host, port) the ground-station router takes the vehicles' frames at
 
@@ -124,6 +125,8 @@ class VehicleSession:
         self.log_buf: bytearray | None = None   # this vehicle's tlog buffer (set by the node)
         self.wild_setpoint = False       # its last controller output was not finite (failsafe setpoint sent)
         self.fence_sent = False          # the room's geofence parameters were sent to it
+        self.armed_at: float | None = None   # flight time its arm was acknowledged (idling on the floor since)
+        self.takeoff_after_arm: TakeOff | None = None   # a take-off given while arming: flown once armed
 
 
 class GroupNode:
@@ -199,20 +202,20 @@ class GroupNode:
         (``bridge/phases.py``); the others ignore it (the command server told the operator)."""
         t = self.t
         for v in self.targets(cmd.target):
-            if transition(v.state, cmd.kind) is None:
+            # an arm given and not yet sent (this tick) is arming already: a take-off right after it is kept
+            phase = Phase.ARMING if v.want_armed and v.state in (Phase.DISARMED, Phase.FAILED) else v.state
+            if transition(phase, cmd.kind) is None:
                 continue
             i = v.index
             here = self._here(i)
             if isinstance(cmd, (Arm, Disarm)):
                 v.want_armed, v.cmd_tries, v.cmd_sent_at = isinstance(cmd, Arm), 0, None
+                v.takeoff_after_arm = None
             elif isinstance(cmd, TakeOff):
-                h = self.settings.hover_height if cmd.height is None else cmd.height
-                dur = self.settings.takeoff_time if cmd.duration is None else cmd.duration
-                floor = np.array([self.pos[i][0], self.pos[i][1], min(self.pos[i][2], 0.0)])
-                self._set_reference(v, ref_mod.take_off(floor, h, t, duration=dur), cmd.kind)
-                v.airborne, v.failsafe_from, v.blind_since = False, None, None
-                v.floor_z = float(self.pos[i][2])
-                self.controller.reset(np.array([i]))
+                if phase == Phase.ARMING:
+                    v.takeoff_after_arm = cmd
+                else:
+                    self._take_off(v, cmd, t)
             elif isinstance(cmd, Land):
                 dur = self.settings.land_time if cmd.duration is None else cmd.duration
                 self._set_reference(v, ref_mod.land(here, t, duration=dur), cmd.kind)
@@ -236,6 +239,17 @@ class GroupNode:
             elif isinstance(cmd, EStop):
                 v.estop_until = t + ESTOP_REPEAT
                 self._event(v, "emergency stop: flight termination sent")
+
+    def _take_off(self, v: VehicleSession, cmd: TakeOff, t: float) -> None:
+        i = v.index
+        h = self.settings.hover_height if cmd.height is None else cmd.height
+        dur = self.settings.takeoff_time if cmd.duration is None else cmd.duration
+        floor = np.array([self.pos[i][0], self.pos[i][1], min(self.pos[i][2], 0.0)])
+        self._set_reference(v, ref_mod.take_off(floor, h, t, duration=dur), cmd.kind)
+        v.airborne, v.failsafe_from, v.blind_since = False, None, None
+        v.floor_z = float(self.pos[i][2])
+        v.armed_at, v.takeoff_after_arm = None, None
+        self.controller.reset(np.array([i]))
 
     def _in_flight_box(self, p) -> bool:
         """Inside the room, and at least MIN_FLIGHT_HEIGHT above its floor: the room is a box
@@ -394,6 +408,9 @@ class GroupNode:
                 continue
             if v.want_armed is not None:
                 self._arm(v, t)
+            elif v.state == Phase.ARMED and v.armed_at is not None and t - v.armed_at >= st.disarm_delay:
+                self._event(v, f"disarmed: not taken off within {st.disarm_delay:g} s of arming")
+                v.want_armed, v.cmd_tries, v.cmd_sent_at, v.armed_at = False, 0, None, None
             if tm.fw_state in ("failsafe", "terminated") and v.state not in (Phase.FAILSAFE, Phase.TERMINATED):
                 self._event(v, f"vehicle reports {tm.fw_state}")
                 v.state = transition(v.state, Trigger.VEHICLE_TERMINATED if tm.fw_state == "terminated"
@@ -448,7 +465,11 @@ class GroupNode:
         result = tm.take_arm_ack()
         if result == RESULT_ACCEPTED:
             v.state = transition(v.state, Trigger.ARM_ACCEPTED if v.want_armed else Trigger.DISARM_ACCEPTED)
+            v.armed_at = t if v.want_armed else None
             v.want_armed = None
+            if v.takeoff_after_arm is not None and v.state == Phase.ARMED:
+                self._take_off(v, v.takeoff_after_arm, t)
+            v.takeoff_after_arm = None
             return
         if result is not None:
             self._event(v, f"{'arm' if v.want_armed else 'disarm'} refused (MAV_RESULT {result})")
@@ -507,7 +528,7 @@ class GroupNode:
 
     def _control(self, t: float) -> None:
         ref = self.ref_now = self.references.sample(t)
-        active = [v for v in self.vehicles if v.state in FLYING and v.estop_until is None]
+        active = [v for v in self.vehicles if v.state in SETPOINTS and v.estop_until is None]
         if not active:
             return
         cmd = self.controller.update(self.pos, self.vel, self.R, ref, self.dt)
@@ -518,7 +539,8 @@ class GroupNode:
         # vehicle tells (a NaN or an infinity anywhere makes it non-finite): the common case,
         # all finite, costs two numpy calls
         finite = np.isfinite(quat.sum(axis=1) + rates.sum(axis=1) + thrust)
-        override = blind
+        idle = np.array([v.state == Phase.ARMED for v in self.vehicles])   # on the floor: level, no thrust
+        override = blind | idle
         if not finite.all() or self._wild:
             flying = np.zeros(len(self.vehicles), bool)
             flying[[v.index for v in active]] = True
@@ -528,13 +550,13 @@ class GroupNode:
                     self._event(v, "setpoint not finite: level, descending until it is")
                 v.wild_setpoint = bool(wild[v.index])
             self._wild = bool(wild.any())
-            override = blind | wild
+            override = blind | wild | idle
         if override.any():                  # host failsafe: level at the last heading, sink slowly
             quat, rates, thrust = quat.copy(), rates.copy(), thrust.copy()
             yaw = np.arctan2(self.R[override, 1, 0], self.R[override, 0, 0])
             quat[override] = np.stack([np.cos(yaw / 2), 0 * yaw, 0 * yaw, np.sin(yaw / 2)], axis=1)
             rates[override] = 0.0
-            airborne = np.array([v.airborne for v in self.vehicles])
+            airborne = np.array([v.airborne and v.state != Phase.ARMED for v in self.vehicles])
             # on the floor: idle (level, no thrust) rather than a descent it cannot make
             thrust[override] = np.where(airborne[override], FAILSAFE_THRUST * self.airframe.hover_thrust_normalised, 0.0)
         # every active vehicle's two frames in one call (NED/FRD at the MAVLink boundary)
@@ -547,7 +569,7 @@ class GroupNode:
                                                ref.pos[rows], ref.vel[rows], ref.acc[rows])
         blind = blind.tolist()
         for k, v in enumerate(active):
-            if blind[k] or v.blind_since is not None:
+            if (blind[k] or v.blind_since is not None) and v.state in FLYING:
                 self._mocap_failsafe(v, blind[k], t)
         for v, setpoint, frame in zip(active, setpoints, frames):
             v.module.submit_setpoint(v.channel, setpoint, t)
