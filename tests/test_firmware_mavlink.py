@@ -817,3 +817,53 @@ def test_sys_status_reports_the_packs_voltage_current_and_charge():
         assert abs(sys.battery_remaining - 100 * socs[i]) <= 1.0
     loaded_only = 100 * soc_of(volts[1], 0.0)
     assert loaded_only < 45                    # what ignoring the sag would have reported
+
+
+def _fence_bits(sys_status) -> tuple[bool, bool, bool]:
+    bit = mavlink.MAV_SYS_STATUS_GEOFENCE
+    return (bool(sys_status.onboard_control_sensors_present & bit), bool(sys_status.onboard_control_sensors_enabled & bit),
+            bool(sys_status.onboard_control_sensors_health & bit))
+
+
+def test_sys_status_declares_the_geofence_present_enabled_and_healthy_unless_breached():
+    """GIVEN vehicle 1 at rest with its fence off (the default), then GF_ENABLE 1 with the box
+    x, y in [-1, 1] m (PARAM_SET)
+    WHEN its SYS_STATUS is decoded by pymavlink while the mocap position it is sent
+    (ATT_POS_MOCAP, NED) is inside, then 0.5 m beyond the +x wall, then inside again
+    THEN MAV_SYS_STATUS_GEOFENCE is present throughout; enabled only once GF_ENABLE is 1; and
+    healthy except while the vehicle is outside, off or on (MAVProxy announces "fence breach"
+    whenever the health bit is clear: it did on every connect before the bit was declared);
+    the breach and its end each bring a SYS_STATUS within a tick, not at the next 2 Hz one."""
+    st = Station()
+    st.step(RATE)
+    assert _fence_bits([m for m in st.received() if m.get_type() == "SYS_STATUS"][-1]) == (True, False, True)
+    for name, value in (("GF_X_MIN", -1.0), ("GF_X_MAX", 1.0), ("GF_Y_MIN", -1.0), ("GF_Y_MAX", 1.0),
+                        ("GF_ENABLE", 1.0)):
+        st.send(st.mav.param_set_encode(1, 1, name.encode(), value, mavlink.MAV_PARAM_TYPE_REAL32))
+    seen = []
+    for y_ned in (0.0, 1.5, 0.0):                           # NED y is ENU x
+        st.step(RATE // 2 - 1)                              # the 2 Hz phase is not due in the next tick
+        st.received()
+        st.send(st.mav.att_pos_mocap_encode(0, [1, 0, 0, 0], 0.0, y_ned, -1.0))
+        st.step(1)
+        seen.append([_fence_bits(m) for m in st.received() if m.get_type() == "SYS_STATUS"])
+    assert seen[0] == [] and seen[2] != []                  # only a change is sent at once
+    assert seen[1] == [(True, True, False)] and seen[2][-1] == (True, True, True)
+
+
+def test_standard_mode_requests_are_refused_at_once():
+    """GIVEN vehicle 1 and the requests a ground station of the MAVLink standard-modes protocol
+    makes (QGroundControl asks for AVAILABLE_MODES 435 one index at a time, others for all with
+    param2 0, then CURRENT_MODE 436, AVAILABLE_MODES_MONITOR 437, DO_SET_STANDARD_MODE)
+    WHEN each arrives
+    THEN each gets one COMMAND_ACK, MAV_RESULT_UNSUPPORTED, within a tick: pymavlink's common dialect (the firmware's, generated from it) has the enum and the command
+    but not the three messages, so the vehicle says at once that it has none, and the client's
+    request ends instead of retrying to a timeout."""
+    st = Station()
+    cmd = st.mav.command_long_encode
+    for msg_id, index in ((435, 1), (435, 0), (436, 0), (437, 0)):
+        msgs = _answers(st, cmd(1, 1, mavlink.MAV_CMD_REQUEST_MESSAGE, 0, msg_id, index, 0, 0, 0, 0, 0), ticks=1)
+        assert _ack(msgs, mavlink.MAV_CMD_REQUEST_MESSAGE) == mavlink.MAV_RESULT_UNSUPPORTED, msg_id
+    set_mode = mavlink.MAV_CMD_DO_SET_STANDARD_MODE
+    msgs = _answers(st, cmd(1, 1, set_mode, 0, mavlink.MAV_STANDARD_MODE_LAND, 0, 0, 0, 0, 0, 0), ticks=1)
+    assert _ack(msgs, set_mode) == mavlink.MAV_RESULT_UNSUPPORTED

@@ -704,6 +704,10 @@ void mav_adapter_tick(mav_adapter_t *self, const fw_params_t *params, const mav_
         a.rollspeed = w.x; a.pitchspeed = w.y; a.yawspeed = w.z;
         MAV_SEND(self, ATTITUDE_QUATERNION, &a);
     }
+    if (tel->fence_breached != self->sys_breached) {
+        self->sys_phase = PHASE_FULL;                /* a breach, or its end: SYS_STATUS at once */
+        self->sys_breached = tel->fence_breached;
+    }
     if (due(&self->sys_phase, params->tel_sys_hz)) {
         /* errors_count1 = setpoints rejected, 2 = mixer clipped ticks, 3 = tx bytes dropped */
         mavlink_sys_status_t s;
@@ -712,12 +716,16 @@ void mav_adapter_tick(mav_adapter_t *self, const fw_params_t *params, const mav_
         /* pre-arm check healthy whenever an arm request would be taken: not terminated */
         uint32_t healthy = tel->state == FW_STATE_TERMINATED ? sensors & ~(uint32_t)MAV_SYS_STATUS_PREARM_CHECK
                                                              : sensors;
+        /* the geofence (core/geofence.h) is always present, enabled by GF_ENABLE, and healthy
+         * unless breached: ground stations (MAVProxy) announce a breach when the health bit
+         * is clear, whether or not the fence is enabled */
+        uint32_t fence = MAV_SYS_STATUS_GEOFENCE;
         uint32_t bad = self->rx_bad_crc + self->rx_dropped;
         uint32_t all = bad + self->rx_frames;
         memset(&s, 0, sizeof s);
-        s.onboard_control_sensors_present = sensors;
-        s.onboard_control_sensors_enabled = sensors;
-        s.onboard_control_sensors_health = healthy;
+        s.onboard_control_sensors_present = sensors | fence;
+        s.onboard_control_sensors_enabled = sensors | (tel->fence_enabled ? fence : 0u);
+        s.onboard_control_sensors_health = healthy | (tel->fence_breached ? 0u : fence);
         s.voltage_battery = UINT16_MAX;      /* not measured */
         s.current_battery = -1;
         s.battery_remaining = -1;

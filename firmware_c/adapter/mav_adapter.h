@@ -42,6 +42,7 @@ typedef struct {
     int param_list_next;         /* next index of a PARAM_REQUEST_LIST reply, -1 idle */
     uint32_t att_phase, sys_phase, hb_phase;   /* telemetry decimation accumulators */
     int hb_state;                              /* state in the last HEARTBEAT sent, -1 none */
+    int sys_breached;                          /* fence breach as last seen by the SYS_STATUS stream */
     float thrust_norm;           /* kept for setpoints that ignore thrust */
     uint32_t rx_frames, rx_bad_crc, rx_dropped, rx_ignored;
     uint32_t rx_bad_signature;   /* unsigned, badly signed or replayed frames refused (key set) */
@@ -62,6 +63,8 @@ typedef struct {
     uint32_t mixer_clipped;
     float battery_v;             /* [V] terminal voltage, NaN: not measured */
     float battery_a;             /* [A] current, NaN: not measured */
+    int fence_enabled;           /* the geofence is on (GF_ENABLE) */
+    int fence_breached;          /* the latest mocap position is beyond it: setpoints ignored */
 } mav_telemetry_t;
 
 void mav_adapter_init(mav_adapter_t *self, uint8_t sysid);

@@ -69,6 +69,7 @@ void vehicle_step(vehicle_t *self, const vehicle_in_t *in, vehicle_out_t *out)
     estimator_in_t ei;
     failsafe_in_t fi;
     failsafe_out_t fo;
+    geofence_t fence;
     mav_inbox_t inbox = self->inbox;
     int i;
 
@@ -92,13 +93,10 @@ void vehicle_step(vehicle_t *self, const vehicle_in_t *in, vehicle_out_t *out)
         self->p_mocap = inbox.p_mocap;
         self->p_known = 1;
     }
-    {
-        geofence_t fence;
-        fence.enabled = p->gf_enable > 0.5f;
-        fence.min = v3(p->gf_min_x, p->gf_min_y, 0.0f);
-        fence.max = v3(p->gf_max_x, p->gf_max_y, p->gf_max_z);
-        self->outside = self->p_known && geofence_outside(&fence, self->p_mocap);
-    }
+    fence.enabled = p->gf_enable > 0.5f;
+    fence.min = v3(p->gf_min_x, p->gf_min_y, 0.0f);
+    fence.max = v3(p->gf_max_x, p->gf_max_y, p->gf_max_z);
+    self->outside = self->p_known && geofence_outside(&fence, self->p_mocap);
     fi.setpoint = inbox.has_setpoint && !self->outside;   /* outside the fence: setpoints ignored */
     fi.sp_timeout_ticks = seconds_to_ticks(p->fs_sp_timeout);
     fi.disarm_timeout_ticks = seconds_to_ticks(p->fs_disarm_timeout);
@@ -156,6 +154,8 @@ void vehicle_step(vehicle_t *self, const vehicle_in_t *in, vehicle_out_t *out)
         tel.mixer_clipped = self->mixer_clipped;
         tel.battery_v = in->battery_v;
         tel.battery_a = in->battery_a;
+        tel.fence_enabled = fence.enabled;
+        tel.fence_breached = self->outside;
         mav_adapter_tick(&self->mav, p, &tel);
     }
 }
