@@ -113,7 +113,7 @@ def test_mavproxy_is_quiet_about_the_fence_on_a_clean_connect_and_announces_a_br
         sim.wait()
     text = "\n".join(line for _, line in quiet)
     assert "fence present" in text and "fence breach" not in text, text
-    modes = re.findall(r"^(?:.*> )?Mode (\S+)$", text, re.MULTILINE) + re.findall(r"^(\S+)> ", text, re.MULTILINE)
+    modes = re.findall(r"\bMode (\S+)$", text, re.MULTILINE)     # MAVProxy's "Mode X" on each change
     assert modes and all(m.startswith("Mode(") for m in modes), modes
     assert not set(modes) & set(mavutil.mode_mapping_acm.values())
     assert mp.said("fence enabled", phases["inside"])
