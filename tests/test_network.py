@@ -3,8 +3,9 @@
 The wire formats against their own decoders and against malformed bytes; the supervisor's
 join, liveness and readmission against a real worker-side link over a real zenoh session
 on 127.0.0.1; and whole flights across three hosts made of Linux network namespaces (the
-simulator, the supervisor and a worker, each on its own address), skipped with the reason
-where namespaces cannot be made.
+simulator, the supervisor and a worker, each on its own address), over zenoh's TLS with
+mutual authentication, a stranger on a fourth host getting no session; skipped with the
+reason where namespaces cannot be made.
 """
 import json
 import os
@@ -198,9 +199,13 @@ def test_a_lost_worker_is_reported_within_half_a_second_and_refused_its_groups_u
 
 # --- three hosts: the simulator, the supervisor, a worker -----------------------------------
 
-def _three_host_config(path, hosts) -> None:
+def _three_host_config(tmp_path, hosts) -> dict:
+    """One lab.toml, copied to a directory of each host (sup/, wrk/) beside that host's own
+    certificate and key (host.pem, host.key) and the lab's CA (lab-ca.pem), as on real
+    hosts; the supervisor's certificate names its address. Returns {host: config path}."""
+    from pki import CA
     sim, sup = hosts.addr["sim"], hosts.addr["sup"]
-    path.write_text(f"""
+    text = f"""
 [layout]
 vehicles = 12
 group_size = 3
@@ -217,11 +222,26 @@ port = 1510
 connect_timeout = 20.0
 
 [network]
-listen = ["tcp/{sup}:7447"]
-connect = ["tcp/{sup}:7447"]
+listen = ["tls/{sup}:7447"]
+connect = ["tls/{sup}:7447"]
 remote_groups = ["g3", "g4"]
 join_timeout = 60.0
-""")
+ca_file = "lab-ca.pem"
+cert_file = "host.pem"
+key_file = "host.key"
+"""
+    ca = CA(tmp_path, "lab")
+    out = {}
+    for host, addresses in (("sup", [sup]), ("wrk", [])):
+        d = tmp_path / host
+        d.mkdir()
+        cert, key = ca.issue(host, addresses)
+        cert.rename(d / "host.pem")
+        key.rename(d / "host.key")
+        (d / "lab-ca.pem").write_bytes(ca.pem.read_bytes())
+        out[host] = d / "lab.toml"
+        out[host].write_text(text)
+    return out
 
 
 @pytest.fixture
@@ -230,7 +250,7 @@ def hosts():
     why = skip_reason()
     if why is not None:
         pytest.skip(f"three hosts need network namespaces: {why}")
-    with Hosts(["sim", "sup", "wrk"]) as h:
+    with Hosts(["sim", "sup", "wrk", "stranger"]) as h:
         yield h
 
 
@@ -238,9 +258,10 @@ class Flight:
     """`microswarm sim` on host sim, a worker for g3, g4 on host wrk, `microswarm fly` on host sup."""
 
     def __init__(self, hosts, tmp_path, duration: float):
-        self.cfg, self.sock = tmp_path / "lab.toml", tmp_path / "ctl.sock"
-        self.sup_log, self.wrk_log = tmp_path / "sup", tmp_path / "wrk"
-        _three_host_config(self.cfg, hosts)
+        self.sock = tmp_path / "ctl.sock"
+        self.sup_log, self.wrk_log = tmp_path / "sup-log", tmp_path / "wrk-log"
+        configs = _three_host_config(tmp_path, hosts)
+        self.cfg, self.tmp = configs["sup"], tmp_path
         env = {**os.environ, "PYTHONUNBUFFERED": "1"}
         self.sim = subprocess.Popen(hosts.command("sim", [EXE, "sim", "--vehicles", "12", "--config", str(self.cfg),
                                                           "--host", hosts.addr["sim"], "--duration", "300"]),
@@ -248,8 +269,8 @@ class Flight:
                                     start_new_session=True)
         line = self.sim.stdout.readline()           # the simulator's banner: its ports are bound
         assert "12 vehicles on UDP" in line, line
-        self.worker = subprocess.Popen(hosts.command("wrk", [EXE, "worker", str(self.cfg), "--groups", "g3,g4",
-                                                             "--log", str(self.wrk_log)]),
+        self.worker = subprocess.Popen(hosts.command("wrk", [EXE, "worker", str(configs["wrk"]), "--groups",
+                                                             "g3,g4", "--log", str(self.wrk_log)]),
                                        stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env, text=True,
                                        start_new_session=True)
         self.sup = subprocess.Popen(hosts.command("sup", [EXE, "fly", str(self.cfg), "--headless", "--duration",
@@ -276,14 +297,43 @@ def _setpoint_rates(tlog) -> list[float]:
     return list(np.histogram(times, bins=edges)[0]) if len(edges) > 1 else []
 
 
+def _strangers(f, hosts) -> dict:
+    """What peers on host ``stranger`` get from the supervisor's endpoint while it flies (see
+    test_network_tls.probe): one with the worker's certificate (the control: the probe can
+    see a session), one with no certificate, one with another CA's, one on plain TCP."""
+    from pki import CA
+    from test_network_tls import probe
+    sup, d = hosts.addr["sup"], f.tmp
+    other = CA(d, "other")
+    cert, key = other.issue("intruder", [hosts.addr["stranger"]])
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:          # the supervisor's listener is up
+        try:
+            socket.create_connection((sup, 7447), timeout=0.5).close()
+            break
+        except OSError:
+            time.sleep(0.2)
+    ep, ca, run = f"tls/{sup}:7447", d / "sup" / "lab-ca.pem", lambda argv: hosts.command("stranger", argv)
+    return {"worker's certificate": probe("tls", ep, ca, d / "wrk" / "host.pem", d / "wrk" / "host.key",
+                                          "microswarm", 5.0, run),
+            "no certificate": probe("tls", ep, ca, "-", "-", "microswarm", 3.0, run),
+            "another CA": probe("tls", ep, ca, cert, key, "microswarm", 3.0, run),
+            "plain TCP": probe("tcp", f"tcp/{sup}:7447", "-", "-", "-", "microswarm", 3.0, run)}
+
+
 @pytest.mark.realtime
 def test_three_hosts_fly_twelve_vehicles_with_two_groups_on_a_worker(hosts, tmp_path):
     """GIVEN three hosts (network namespaces on one bridge): `microswarm sim --vehicles 12
     --host SIM` serving UDP vehicles and NatNet on its address; the supervisor (`fly CONFIG`)
     flying g1, g2 and leaving g3, g4 to a worker (`microswarm worker CONFIG --groups g3,g4`) on
-    the third host, over zenoh
-    WHEN the hover scenario flies (take-off, 6 s hover, landing)
-    THEN both exit 0; all 12 vehicles end disarmed; the worker's join (with its measured clock
+    the third host, over zenoh's TLS with mutual authentication (each host its own certificate
+    of the lab's CA); and a fourth host, a stranger's
+    WHEN the hover scenario flies (take-off, 6 s hover, landing), and meanwhile peers on the
+    stranger's host connect to the supervisor: with a copy of the worker's certificate (the
+    control), with none, with one of another CA, and on plain TCP
+    THEN the control has a session (the supervisor as its peer, its clock answering); each
+    stranger has no peer, no clock reply, no pose sample; both exit 0; all 12 vehicles end
+    disarmed; the worker's join (with its measured clock
     offset) is in the summary; the supervisor's log holds the tlogs of vehicles 1..6 and the
     worker's of 7..12, each read back by pymavlink, each group's setpoints at 100 Hz (94..100
     setpoints in the median second of every vehicle measured on a quiet machine; asserted: at
@@ -293,10 +343,16 @@ def test_three_hosts_fly_twelve_vehicles_with_two_groups_on_a_worker(hosts, tmp_
     from tlogs import read_tlog
     f = Flight(hosts, tmp_path, duration=6.0)
     try:
+        seen = _strangers(f, hosts)
         out, err = f.sup.communicate(timeout=240)
         w_out, w_err = f.worker.communicate(timeout=60)
     finally:
         f.close()
+    print(f"\nfrom the stranger's host: {seen}")
+    control = seen.pop("worker's certificate")
+    assert control["peers"] == 1 and control["clock_replies"] >= 1, control
+    for who, got in seen.items():
+        assert got == {"peers": 0, "clock_replies": 0, "poses": 0}, (who, got)
     assert f.sup.returncode == 0, err[-3000:]
     assert f.worker.returncode == 0, w_err[-3000:]
     manifest = json.loads((f.sup_log / "manifest.json").read_text())
