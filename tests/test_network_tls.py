@@ -137,7 +137,8 @@ def test_a_bad_tls_file_names_the_file_and_the_key(lab):
         with pytest.raises(ConfigError) as e:
             _security(path, **{side: ep})
         assert e.value.key == key and words in e.value.problem, (files, str(e.value))
-        assert e.value.file.endswith(files.split(f'{key.split(".")[1]} = "')[1].split('"')[0])
+        named = load_config(path)["network"][key.split(".")[1]]        # the file of that key
+        assert e.value.file == str(lab / named), (e.value.file, named)
         return e.value
 
     ok = _security(_config(lab, TLS.format(host="sup")), listen=ep)
