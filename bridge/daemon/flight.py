@@ -458,7 +458,13 @@ def _gcs_router(args, cfg: Config, clock, server):
     if not urls:
         return None
     from microswarm.bridge.daemon.gcs import GcsRouter
-    return GcsRouter(urls, [v.sysid for v in cfg.vehicles], clock, server)
+    commands = cfg.gcs_commands()
+    if commands == "any":
+        print("warning: [gcs] commands = \"any\": every peer that reaches a ground-station endpoint can arm, "
+              "take off, land and terminate the vehicles (docs/trust.md)", file=sys.stderr, flush=True)
+    f = cfg["flight"]
+    return GcsRouter(urls, [v.sysid for v in cfg.vehicles], clock, server, commands=commands,
+                     key=cfg.signing_key(), arm_wait=2 * f["arm_timeout"] * f["arm_retries"] + 1.0)
 
 
 def _command_server(args, cfg: Config, af):
