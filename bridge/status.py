@@ -27,6 +27,9 @@ class VehicleStatus:
     battery: int                     # percent, -1 unknown
     link_lost: bool = False          # telemetry silent for 0.5 s
     tracking_lost: bool = False      # unseen by mocap for 100 ms
+    # the reference it flies: {"t_set": flight time [s], "breaks": [...], "coeffs": [S][D+1][4]}
+    # (x, y, z [m], yaw [rad]; bridge/operator/deconfliction.py reads it), None if not known
+    reference: dict | None = None
 
 
 @dataclasses.dataclass

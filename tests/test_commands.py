@@ -627,20 +627,22 @@ def test_the_client_and_the_server_check_each_others_user(sock_path, monkeypatch
 
 def test_a_trajectory_far_from_its_flying_vehicle_is_refused(sock_path):
     """GIVEN vehicles 1 and 2 flying at (0, 0, 1) and (0.35, 0, 1) m, and a 1 m move over 2 s
-    starting at (0, 0, 1) m: for vehicle 2 its reference would jump 0.35 m
+    starting at (0, 0, 1) m, away from vehicle 2: for vehicle 2 its reference would jump 0.35 m
     WHEN it is sent (relative) to g1, to vehicle 1 alone, then to all as absolute (relative false)
     THEN g1 is refused naming vehicle 2 at 0.35 m from the start; vehicle 1 alone is accepted;
     the absolute one is accepted without the start check, 3 (armed) and 4 (disarmed) ignored;
     two commands reach the nodes, the first the trajectory ending at 2 s."""
-    traj = schema.trajectory_to_json(ref_mod.smooth_move([0, 0, 1], [1, 0, 1], 0.0, 2.0))
+    # away from vehicle 2 (towards -x): through it would be refused by the separation check
+    traj = schema.trajectory_to_json(ref_mod.smooth_move([0, 0, 1], [-1, 0, 1], 0.0, 2.0))
     with Polled(sock_path) as p:
         r = client.send_command(sock_path, {"cmd": "trajectory", "trajectory": traj, "target": {"group": "g1"}})
         assert r["ok"] is False and "vehicle 2 is 0.35 m from the trajectory's start" in r["error"]
         r = client.send_command(sock_path, {"cmd": "trajectory", "trajectory": traj, "target": {"vehicles": [1]}})
         assert r == {"ok": True, "cmd": "trajectory", "vehicles": [1]}
-        # an absolute trajectory (relative false) is flown on the flight clock as given
-        r = client.send_command(sock_path, {"cmd": "trajectory", "trajectory": traj, "relative": False})
-        assert r["ok"] and r["ignored"] == {"3": "armed", "4": "disarmed"}
+        # an absolute trajectory (relative false) is flown on the flight clock as given (forced:
+        # one path for 1 and 2 at once is a collision, bridge/operator/deconfliction.py)
+        r = client.send_command(sock_path, {"cmd": "trajectory", "trajectory": traj, "relative": False, "force": True})
+        assert r["ok"] and r["ignored"] == {"3": "armed", "4": "disarmed"} and "vehicle 1 would come within" in r["forced"]
     assert len(p.commands) == 2 and p.commands[0].trajectory.t_end == 2.0
 
 
@@ -661,7 +663,7 @@ def _write_plan(path, starts, t0s=None):
 
 
 def test_plan_becomes_a_trajectory_command_for_its_vehicles_in_the_target(sock_path, tmp_path):
-    """GIVEN a saved plan for vehicles 1 and 2 (0.5 m moves over 2 s), vehicle 2's starting 0.5 s
+    """GIVEN a saved plan for vehicles 1 and 2 (0.5 m moves along y over 2 s), vehicle 2's starting 0.5 s
     later, so that a per-vehicle shift would lose the team's time separation
     WHEN it is sent with the default target, with target vehicles 2 and 3, with target g2
     (none of the plan), and from a missing file
@@ -669,7 +671,8 @@ def test_plan_becomes_a_trajectory_command_for_its_vehicles_in_the_target(sock_p
     are refused; vehicle 2's trajectory starts at 0 s and is still at its start
     (0.35, 0, 1) m at 0.5 s."""
     plan = tmp_path / "PLAN.json"
-    _write_plan(plan, {1: (0.0, 0.0, 1.0), 2: (0.35, 0.0, 1.0)}, t0s={2: 0.5})
+    # side by side along y, 0.35 m apart in x throughout (along x, 1 would fly into 2 while it waits)
+    _save_moves(plan, {1: ((0.0, 0.0, 1.0), (0.0, 0.5, 1.0)), 2: ((0.35, 0.0, 1.0), (0.35, 0.5, 1.0))}, t0s={2: 0.5})
     with Polled(sock_path) as p:
         r = client.send_command(sock_path, {"cmd": "plan", "path": str(plan)})
         assert r == {"ok": True, "cmd": "plan", "vehicles": [1, 2]}
@@ -1148,7 +1151,7 @@ def test_ctl_against_a_daemon(sock_path, tmp_path, capsys, monkeypatch):
     plan = tmp_path / "PLAN.json"
     have_planner = True
     try:
-        _write_plan(plan, {1: (0.0, 0.0, 1.0)})
+        _save_moves(plan, {1: ((0.0, 0.0, 1.0), (-0.5, 0.0, 1.0))})    # away from vehicle 2, at (0.35, 0, 1)
     except pytest.skip.Exception:
         have_planner = False
     with Polled(sock_path) as p:

@@ -51,6 +51,7 @@ from microswarm.bridge.mavlink.boundary import GroupCodec, time_boot_ms
 from microswarm.bridge.phases import ARMED_OR_FLYING, FLYING, SETPOINTS, Phase, Trigger, transition
 from microswarm.bridge.status import Event, GroupStatus, VehicleStatus
 from microswarm.bridge.mavlink.telemetry import RESULT_ACCEPTED, GroupTelemetry
+from microswarm.bridge.operator.deconfliction import reference_to_status
 
 ON_GROUND_Z = 0.03           # [m] below this after a landing the vehicle is disarmed
 MOCAP_FAILSAFE = 0.1         # [s] unseen by mocap: level, slowly descending attitude
@@ -109,6 +110,7 @@ class VehicleSession:
         self.pose_wait_since: float | None = None   # arming waits for the first mocap pose
         self.estop_until: float | None = None
         self.ref_end = 0.0               # flight time at which the current reference ends
+        self.ref_status: dict | None = None   # its reference as plain data, for the status (set with it)
         self.setpoints = 0
         self.last_setpoint: float | None = None
         self.max_setpoint_gap = 0.0
@@ -166,6 +168,8 @@ class GroupNode:
         self._pose_pub = self.pose_pub.tolist()
         self.latency = collections.deque(maxlen=20000)  # pose on the bus -> setpoint handed to the link [s]
         self.references = ref_mod.ReferenceBatch([ref_mod.hold(p) for p in self.pos])
+        for v, p in zip(self.vehicles, self.pos):
+            v.ref_status = reference_to_status(ref_mod.hold(p), 0.0)
         self.ref_now = None
         self.t = 0.0
         self.events: list[Event] = []
@@ -274,6 +278,7 @@ class GroupNode:
     def _set_reference(self, v: VehicleSession, traj, trigger: Trigger) -> None:
         self.references.set(v.index, traj)
         v.ref_end = traj.t_end
+        v.ref_status = reference_to_status(traj, self.t)
         v.state = transition(v.state, trigger) or v.state
 
     def take_over(self, t: float, last: dict) -> None:
@@ -286,6 +291,7 @@ class GroupNode:
         self.references = ref_mod.ReferenceBatch([ref_mod.hold(p, t0=t) for p in self.pos])
         self.ref_now = self.references.sample(t)
         for v in self.vehicles:
+            v.ref_status = reference_to_status(ref_mod.hold(self.pos[v.index], t0=t), t)
             flying = last.get(v.sysid) in FLYING
             v.state = Phase.FLYING if flying else Phase.DISARMED
             v.airborne = flying
@@ -680,7 +686,7 @@ class GroupNode:
             loss=v.tm.loss_ratio,
             setpoint_age_ms=1e3 * stats.last_age if math.isfinite(stats.last_age) else None,
             battery=v.tm.battery_remaining, link_lost=v.link_lost,
-            tracking_lost=bool(seen and unseen[i] > MOCAP_FAILSAFE))
+            tracking_lost=bool(seen and unseen[i] > MOCAP_FAILSAFE), reference=v.ref_status)
 
     def summary(self) -> dict:
         return {str(v.sysid): {

@@ -94,6 +94,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     add("hold", "hover where the reference is now", [targeted])
     p = add("plan", "fly the trajectories of a PLAN.json (its vehicles within the target)", [targeted])
     p.add_argument("plan", type=Path, metavar="PLAN.json")
+    for name in ("takeoff", "land", "goto", "plan"):     # the daemon refuses a move that comes too close
+        sub.choices[name].add_argument("--force", action="store_true",
+                                       help="fly it even if it brings two vehicles within the safety distance")
     add("estop", "emergency stop: flight termination (motors off, the vehicles fall)", [targeted])
     add("shutdown", "end the flight: land every vehicle, then the daemon exits", [common])
     add("readmit", "let a worker on another host take groups lost earlier in this flight", [common]).add_argument(
@@ -135,6 +138,8 @@ def request_of(args) -> dict:
             obj["duration"] = args.duration
     elif kind == "readmit":
         obj["groups"] = list(args.groups)
+    if getattr(args, "force", False):
+        obj["force"] = True
     elif kind == "plan":
         path = args.plan.expanduser().resolve()
         if not path.is_file():
@@ -233,6 +238,8 @@ def format_reply(kind: str, reply: dict) -> str:
     if ignored:
         line += (f"; {len(ignored)} of them will ignore it in their state: "
                  + ", ".join(f"{s} ({st})" for s, st in ignored.items()))
+    if reply.get("forced"):
+        line += f"; forced: {reply['forced']}"
     return line
 
 

@@ -54,11 +54,12 @@ class Request:
 
 _FIELDS = {   # allowed fields besides "cmd", "target" and "id"
     "arm": (), "disarm": (), "hold": (), "estop": (), "ping": (), "shutdown": (),
-    "takeoff": ("height", "duration"),
-    "land": ("duration",),
-    "goto": ("position", "offset", "duration"),
-    "trajectory": ("trajectory", "trajectories", "relative"),
-    "plan": ("path",),
+    # "force": fly it even where it would bring two vehicles within the safety distance (an event says so)
+    "takeoff": ("height", "duration", "force"),
+    "land": ("duration", "force"),
+    "goto": ("position", "offset", "duration", "force"),
+    "trajectory": ("trajectory", "trajectories", "relative", "force"),
+    "plan": ("path", "force"),
     "status": ("events",),
     "readmit": ("groups",),
 }
@@ -125,6 +126,9 @@ def validate_request(obj: dict, room_min=None, room_max=None, vehicles=None, gro
             args["groups"] = names
         return Request(kind, None, rid, args)
     cmd: dict = {"cmd": kind, "target": validate_target(obj.get("target", "all"), vehicles, groups)}
+    force = obj.get("force", False)
+    if not isinstance(force, bool):
+        raise CommandError(f"{kind}: 'force' must be true or false")
     if kind == "takeoff":
         if "height" in obj:
             h = _number(obj, "height")
@@ -144,6 +148,9 @@ def validate_request(obj: dict, room_min=None, room_max=None, vehicles=None, gro
         if has_p:
             p = _vec3(obj, "position")
             _inside(p, room, "goto: 'position'")
+            if room is not None and p[2] < room[0][2] + MIN_FLIGHT_HEIGHT:     # the node would refuse it
+                raise CommandError(f"goto: 'position' {fmt_vec(p)} is below {MIN_FLIGHT_HEIGHT:g} m above the floor "
+                                   "(land to go down)")
             cmd["position"], cmd["offset"] = p, None
         else:
             cmd["position"], cmd["offset"] = None, _vec3(obj, "offset")
@@ -187,8 +194,8 @@ def validate_request(obj: dict, room_min=None, room_max=None, vehicles=None, gro
             raise CommandError("plan: field 'path' must be the path of a PLAN.json")
         if not os.path.isabs(path):
             raise CommandError(f"plan: 'path' must be absolute (the daemon's directory is not yours): {path!r}")
-        return Request(kind, None, rid, {"path": path, "target": cmd["target"]})
-    return Request(kind, typed(cmd), rid)
+        return Request(kind, None, rid, {"path": path, "target": cmd["target"], "force": force})
+    return Request(kind, typed(cmd), rid, {"force": force})
 
 
 def validate_target(target, vehicles=None, groups=None):

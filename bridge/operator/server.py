@@ -40,10 +40,12 @@ import numpy as np
 from microswarm.bridge.commands import FollowTrajectory
 from microswarm.bridge.operator.client import (check_private_dir, default_socket_path, peer_credentials, runtime_dir,
                                                trusted_uid)
+from microswarm.bridge.operator.deconfliction import Deconfliction
 from microswarm.bridge.operator.schema import (START_TOLERANCE, CommandError, encode, fmt_vec, parse_line,
                                                plan_command, targeted_vehicles, validate_request)
 from microswarm.bridge.phases import Trigger, applies
 from microswarm.bridge.status import Event
+from microswarm.config import SAFETY_DISTANCE
 from microswarm.errors import ConfigError
 
 MAX_LINE = 1 << 20           # [bytes] longest request line (an inline trajectory can be long)
@@ -133,6 +135,7 @@ class CommandServer:
         self.room_min = tuple(room_min) if room_min is not None else None
         self.room_max = tuple(room_max) if room_max is not None else None
         self.separation = separation   # [m] a plan's vehicles closer than this (x and y) is refused
+        self.deconfliction = Deconfliction(SAFETY_DISTANCE, room_min, room_max)   # eq. 15 against the others
         self.shutdown_requested = False
         self.requests = 0            # answered, ok or not
         self.refused = 0
@@ -570,10 +573,13 @@ class CommandServer:
         if strict and targeted and len(ignored) == len(targeted):
             raise CommandError(f"{req.kind} does not apply to vehicle{'s' if len(ignored) > 1 else ''} "
                                f"{', '.join(f'{k} ({v})' for k, v in ignored.items())}")
+        forced = self.deconfliction.check_command(req, cmd, supervisor, states, targeted)
         commands.append(cmd)
         reply = {"ok": True, "cmd": req.kind, "vehicles": targeted}
         if ignored:
             reply["ignored"] = ignored
+        if forced:
+            reply["forced"] = forced
         return reply
 
     def _groups(self, supervisor) -> dict[str, list[int]]:
