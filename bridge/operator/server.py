@@ -52,6 +52,8 @@ MAX_LINE = 1 << 20           # [bytes] longest request line (an inline trajector
 MAX_CLIENTS = 16             # connections served at once; one more takes the slot of the longest idle one
 MAX_READ_PER_POLL = 256 << 10   # [bytes] read per poll over all clients: bounds the work of one tick
 MAX_REQUESTS_PER_POLL = 32   # handled per poll; the rest wait, buffered, for the next tick
+POLL_TIME = 0.001            # [s] a poll serves lines for this long at most (a flood of status requests cost
+                             # 3 ms of each 10 ms tick); an estop is served first, whatever the time
 LINES_PER_CLIENT = 4         # a client's lines served per poll: clients take turns (round-robin), so a flood of
                              # lines on one connection leaves every other connection its share of each tick
 MAX_REPLY_BACKLOG = 4 << 20  # [bytes] unsent replies to one client (it stopped reading): dropped
@@ -146,6 +148,7 @@ class CommandServer:
         self._clients: dict[int, _Client] = {}
         self._submitted: collections.deque = collections.deque()   # (request, peer, on_reply, strict) from submit()
         self._turn = 0                                             # the client served first in the next poll
+        self._deadline = 0.0                                       # perf_counter() when this poll stops serving lines
         self._audited: dict = {}                                   # (peer, text) -> (t first told, repeats since)
         self._layout: dict[str, list[int]] | None = None
         self._jobs: list[_Job] = []                                # requests prepared off the loop
@@ -261,6 +264,8 @@ class CommandServer:
             clients = list(self._clients.values())
             for c in clients:
                 self._serve_estop_early(c, supervisor, commands)
+            virtual = getattr(getattr(supervisor, "clock", None), "virtual", False)   # deterministic: no time budget
+            self._deadline = float("inf") if virtual else time.perf_counter() + POLL_TIME
             self._serve_submitted(supervisor, commands, budget, LINES_PER_CLIENT)
             # then every client in turn, a few lines each, until the budget is spent; the
             # first served changes every poll (a burst, or the lines of earlier ticks, wait)
@@ -361,7 +366,8 @@ class CommandServer:
     def _serve(self, c: _Client, supervisor, commands: list, budget, limit: int = LINES_PER_CLIENT) -> None:
         """Serve up to ``limit`` of the client's complete lines, in order."""
         served = 0
-        while budget[1] > 0 and served < limit and not c.closing and c.sock.fileno() >= 0 and c.job is None:
+        while (budget[1] > 0 and served < limit and not c.closing and c.sock.fileno() >= 0 and c.job is None
+               and time.perf_counter() < self._deadline):
             nl = c.inbuf.find(b"\n")
             if nl < 0:
                 if c.eof:           # a partial last line goes with the client

@@ -70,7 +70,8 @@ def _datagrams(seed: int) -> list[bytes]:
     return out
 
 
-def _sender(port: int, rate: float, seed: int, stop, counter) -> None:
+def _sender(port: int, rate: float, seed: int, stop, counter, nice: int) -> None:
+    os.nice(nice)
     data = _datagrams(seed)
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     s.setblocking(False)
@@ -90,8 +91,9 @@ def _sender(port: int, rate: float, seed: int, stop, counter) -> None:
         counter.value += sent
 
 
-def _line_flood(path: str, stop, counter) -> None:
+def _line_flood(path: str, stop, counter, nice: int) -> None:
     """One client writing request lines as fast as the daemon takes them, reading what comes back."""
+    os.nice(nice)
     s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
     s.connect(path)
     s.setblocking(False)
@@ -152,7 +154,7 @@ def _termination_times(path: Path) -> float | None:
 T0 = 8.0            # [s] flight time the window starts at: armed, taken off (2.5 s) and settled (2 s) by then
 
 
-def fly_once(work: Path, how: str, rate: float, window: float, flood: bool) -> dict:
+def fly_once(work: Path, how: str, rate: float, window: float, flood: bool, nice: int = 10) -> dict:
     from microswarm.bridge.logs.reader import read_log
     from microswarm.bridge.operator.client import send_command
     port, sock, log = _free_port(), str(work / f"{how}.sock"), work / f"log-{how}"
@@ -176,8 +178,8 @@ def fly_once(work: Path, how: str, rate: float, window: float, flood: bool) -> d
             raise RuntimeError(f"not every vehicle hovers at t = {st['t']:.1f} s: {[v['state'] for v in vehicles]}")
         stop = mp.Event()
         sent, lines = mp.Value("q", 0), mp.Value("q", 0)
-        procs = [mp.Process(target=_sender, args=(port, rate / SENDERS, k, stop, sent)) for k in range(SENDERS)]
-        procs.append(mp.Process(target=_line_flood, args=(sock, stop, lines)))
+        procs = [mp.Process(target=_sender, args=(port, rate / SENDERS, k, stop, sent, nice)) for k in range(SENDERS)]
+        procs.append(mp.Process(target=_line_flood, args=(sock, stop, lines, nice)))
         if flood:
             for p in procs:
                 p.start()
@@ -224,12 +226,16 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rate", type=float, default=40000.0, help="datagrams/s to the ground-station port, all senders")
     ap.add_argument("--window", type=float, default=8.0, help="quiet and flood windows [s]")
+    ap.add_argument("--sender-nice", type=int, default=10,
+                    help="nice value of the flooding processes: they stand for machines on the network, whose "
+                         "own CPU is not the daemon's to defend (on a 2-core host it would be taken from it)")
     args = ap.parse_args(argv)
     results = []
     with tempfile.TemporaryDirectory(prefix="microswarm-flood-") as d:
         for how, flood in (("socket", False), ("socket", True), ("sigusr1", True)):
             print(f"flight {'with a flood' if flood else 'without a flood'}, then an estop by {how} ...", flush=True)
-            r = fly_once(Path(d), f"{how}-{'flood' if flood else 'quiet'}", args.rate, args.window, flood)
+            r = fly_once(Path(d), f"{how}-{'flood' if flood else 'quiet'}", args.rate, args.window, flood,
+                         args.sender_nice)
             r["flood"] = flood
             results.append(r)
             if flood:
@@ -248,7 +254,7 @@ def main(argv=None) -> int:
     ok = (worst_ratio <= 2.0 and worst_estop <= 100.0 and all(v["in_room"] for r in results for v in r["vehicles"].values())
           and all(r["datagrams_per_s"] >= 0.9 * args.rate for r in results if r["flood"]))
     print(f"worst deviation ratio x{worst_ratio}, worst estop {worst_estop} ms: {'PASS' if ok else 'FAIL'}")
-    print(json.dumps({"bench": "flood", "rate": args.rate, "window_s": args.window, "worst_ratio": worst_ratio,
+    print(json.dumps({"bench": "flood", "rate": args.rate, "sender_nice": args.sender_nice, "window_s": args.window, "worst_ratio": worst_ratio,
                       "worst_estop_ms": worst_estop, "pass": ok, "flights": results}))
     return 0 if ok else 1
 
