@@ -160,8 +160,9 @@ def test_commands_any_warns_and_off_is_read_only(tmp_path):
     try:
         assert st.pump(60, lambda m: m.get_type() == "HEARTBEAT" and m.get_srcSystem() == 1)
         ack = st.command(1, mav.MAV_CMD_COMPONENT_ARM_DISARM, 1)
-        text = st.pump(2.0, lambda m: m.get_type() == "STATUSTEXT" and m.get_srcSystem() == 1
-                       and "are off" in m.text)
+        st.pump(2.0)                       # the text may come before the ACK (which waits for a frame to replace)
+        text = next((m for m in st.msgs if m.get_type() == "STATUSTEXT" and m.get_srcSystem() == 1
+                     and "are off" in m.text), None)
         fly.communicate(timeout=60)
     finally:
         if fly.poll() is None:

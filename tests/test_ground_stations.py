@@ -124,10 +124,11 @@ def test_a_ground_station_on_the_daemon_sees_every_vehicle_and_cannot_take_over(
     LOCAL_POSITION_NED (component 197) at about 1 m up, NED (z about -1) while hovering, and the
     daemon's HEARTBEAT (255/190, MAV_TYPE_GCS); vehicle 2's 32 parameters and EST_KP come back;
     the PARAM_SET is refused (PARAM_ERROR permission denied) and the FTP request NAKed, each
-    from vehicle 2's daemon component (197), never under the vehicle's own (1); the arm and the
-    take-off are denied, both from 2/197 to the ground station, with a STATUSTEXT from 2/197
-    saying how to enable commands; the daemon's streams (255/190 and each x/197) count no loss
-    by their sequence numbers; the setpoints change nothing: the flight ends by itself with
+    from vehicle 2's daemon component (197); the arm and the take-off are denied, both from 2/1
+    (the commanded component: MAVSDK takes no other ACK) to the ground station, with a
+    STATUSTEXT from 2/197 saying how to enable commands; the daemon's streams (255/190 and each
+    x/197) and the vehicles' own (x/1, parameters and ACKs in them) count no loss by their
+    sequence numbers; the setpoints change nothing: the flight ends by itself with
     exit 0, every vehicle disarmed, no failsafe event; the summary counts the refusals and the
     dropped setpoints."""
     import time
@@ -174,9 +175,10 @@ def test_a_ground_station_on_the_daemon_sees_every_vehicle_and_cannot_take_over(
     acks = [(a.command, a.result) for a in gs.of("COMMAND_ACK", 2, since=t_cmd) if a.target_system == 254]
     assert acks == [(mav.MAV_CMD_COMPONENT_ARM_DISARM, mav.MAV_RESULT_DENIED),
                     (mav.MAV_CMD_NAV_TAKEOFF, mav.MAV_RESULT_DENIED)], acks
-    made_up = [m for kind in ("COMMAND_ACK", "PARAM_ERROR", "FILE_TRANSFER_PROTOCOL") for m in gs.of(kind, 2)
+    made_up = [m for kind in ("PARAM_ERROR", "FILE_TRANSFER_PROTOCOL") for m in gs.of(kind, 2)
                if m.target_system == 254]
     assert made_up and {m.get_srcComponent() for m in made_up} == {197}
+    assert {a.get_srcComponent() for a in gs.of("COMMAND_ACK", 2) if a.target_system == 254} == {1}
     chunks: dict = {}
     for m in gs.of("STATUSTEXT", 2):
         if m.get_srcComponent() == 197:
@@ -186,7 +188,7 @@ def test_a_ground_station_on_the_daemon_sees_every_vehicle_and_cannot_take_over(
            '(docs/trust.md)' in texts, texts
     naks = [bytes(m.payload) for m in gs.of("FILE_TRANSFER_PROTOCOL", 2)]
     assert naks and naks[0][3] == 129
-    for sysid, comp in [(255, 190)] + [(s, 197) for s in (1, 2, 3, 4)]:
+    for sysid, comp in [(255, 190)] + [(s, c) for s in (1, 2, 3, 4) for c in (197, 1)]:
         seqs = [m.get_seq() for t, m in gs.msgs if (m.get_srcSystem(), m.get_srcComponent()) == (sysid, comp)]
         gaps = sum((b - a - 1) % 256 for a, b in zip(seqs, seqs[1:]))
         assert len(seqs) >= 4 and gaps == 0, (sysid, comp, gaps)

@@ -58,6 +58,8 @@ REFUSAL_TEXT_PERIOD = 5.0   # [s] the "commands are off" STATUSTEXT to one peer 
 ROUTER_NICE = 10            # the router's process yields to the control loop's under load
 POLL_MESSAGES = 32          # messages from the router the supervisor takes per tick at most
 PIPE_BUFFER = 1 << 20       # [bytes] socket buffers between the router and the supervisor
+IN_PLACE_WAIT = 0.5         # [s] a frame for a vehicle's own stream waits this long for a frame to replace, then
+                            # goes from the vehicle's daemon component (the vehicle is silent)
 WAITS = {"arm": (ARMED_OR_FLYING, "armed"), "disarm": (frozenset({Phase.DISARMED}), "disarmed")}
 
 _MAV = codec.mavlink
@@ -263,7 +265,11 @@ class _Router:
         self.mode = commands
         self.codec = codec.GcsCodec(self.sysids, key)
         self.verifier = codec.Verifier(key) if key is not None else None
-        self.params: dict[int, dict[str, bytes]] = collections.defaultdict(dict)   # sysid -> name -> frame
+        self.params: dict[int, dict[str, object]] = collections.defaultdict(dict)  # sysid -> name -> PARAM_VALUE
+        # frames for each vehicle's own stream, waiting for a frame of it to replace: ACKs first, then parameters
+        self.held: dict[int, tuple[collections.deque, dict]] = {s: (collections.deque(maxlen=256), {})
+                                                                for s in self.sysids}
+        self.carrier_seen = dict.fromkeys(self.sysids, 0.0)   # sysid -> when its last ATTITUDE_QUATERNION came
         self.texts: collections.deque = collections.deque(maxlen=512)             # (sysid or None, text)
         self.total = TokenBucket(*TOTAL_RATE)
         self.peers: dict = {}            # (endpoint, peer) -> [datagram bucket, command bucket, tcp rest, refusal told]
@@ -314,6 +320,7 @@ class _Router:
                 sysid, text = self.texts.popleft()
                 self._send_all(self.codec.statustext(sysid, text))
                 texts += 1
+            self._release(now)
             if now >= next_stats:
                 next_stats = now + STATS_PERIOD
                 self._expire(now)
@@ -374,12 +381,53 @@ class _Router:
                 data = self.tap.recv(1 << 17)
             except (BlockingIOError, InterruptedError):
                 return
-            self._send_all(data)                   # the vehicles' own frames, as they sent them
             self.stats["vehicle_bytes"] += len(data)
-            for sysid, msgid, frame in codec.split_frames(data):
-                if msgid == codec.PARAM_VALUE_ID:
-                    name = frame[10 + 8:10 + 24].split(b"\0", 1)[0].decode("ascii", "replace")   # PARAM_VALUE.param_id
-                    self.params[sysid][name] = frame
+            split = codec.split_frames(data)
+            data = self._carry(data, split)
+            self._send_all(data)                   # the vehicles' own frames, as they sent them
+            for sysid, msgid, frame in split:
+                if msgid == codec.PARAM_VALUE_ID and sysid in self.held:
+                    m = codec.decode(frame)
+                    if m is not None:
+                        self.params[sysid][m.param_id] = m
+
+    def _hold(self, sysid: int, msg) -> None:
+        """``msg`` to go out in vehicle ``sysid``'s own stream, in place of its next
+        ATTITUDE_QUATERNION (a COMMAND_ACK before any parameter; a parameter held once)."""
+        acks, params = self.held[sysid]
+        if msg.get_type() == "PARAM_VALUE":
+            params[msg.param_id] = msg
+        else:
+            acks.append(msg)
+
+    def _next_held(self, sysid: int):
+        acks, params = self.held[sysid]
+        return acks.popleft() if acks else params.pop(next(iter(params)))
+
+    def _carry(self, data: bytes, split) -> bytes:
+        """``data`` with held frames in place of vehicle ATTITUDE_QUATERNIONs (their sequence numbers)."""
+        now = time.monotonic()
+        holding = any(acks or params for acks, params in self.held.values())
+        out, used = bytearray(), 0
+        for sysid, msgid, frame in split:
+            used += len(frame)
+            if msgid == codec.REPLACEABLE_ID and frame[6] == codec.VEHICLE_COMPONENT and sysid in self.held:
+                self.carrier_seen[sysid] = now
+                if holding and any(self.held[sysid]):
+                    frame = self.codec.in_place(sysid, self._next_held(sysid), frame[4])
+                    self.stats["frames_in_place"] += 1
+            if holding:
+                out += frame
+        return bytes(out + data[used:]) if holding else data
+
+    def _release(self, now: float) -> None:
+        """The held frames of a vehicle that has sent nothing to replace for IN_PLACE_WAIT go
+        from its daemon component (its telemetry stopped, or TEL_ATT_HZ is 0)."""
+        for sysid, (acks, params) in self.held.items():
+            if (acks or params) and now - self.carrier_seen[sysid] > IN_PLACE_WAIT:
+                while acks or params:
+                    self._send_all(self.codec.own(sysid, self._next_held(sysid)))
+                    self.stats["frames_not_in_place"] += 1
 
     def _positions(self, now: float) -> None:
         if self.bus is None or not self.indices:
@@ -437,12 +485,12 @@ class _Router:
             return
         src = (m.get_srcSystem(), m.get_srcComponent())
         if kind == "PARAM_REQUEST_LIST":
-            for f in self.params[target].values():
-                endpoint.send(f, to=peer)
+            for p in self.params[target].values():
+                self._hold(target, p)
         elif kind == "PARAM_REQUEST_READ":
-            f = self.params[target].get(m.param_id)
-            if f is not None:
-                endpoint.send(f, to=peer)
+            p = self.params[target].get(m.param_id)
+            if p is not None:
+                self._hold(target, p)
             else:
                 self._send_all(self.codec.param_error(target, m.param_id.encode(),
                                                       _MAV.MAV_PARAM_ERROR_DOES_NOT_EXIST, *src))
@@ -450,9 +498,9 @@ class _Router:
             self.stats["param_set_refused"] += 1
             self._send_all(self.codec.param_error(target, m.param_id.encode(),
                                                   _MAV.MAV_PARAM_ERROR_PERMISSION_DENIED, *src))
-            f = self.params[target].get(m.param_id)
-            if f is not None:
-                endpoint.send(f, to=peer)
+            p = self.params[target].get(m.param_id)
+            if p is not None:
+                self._hold(target, p)
         elif kind == "FILE_TRANSFER_PROTOCOL" and m.payload[3] not in (128, 129):
             self._send_all(self.codec.ftp_nak(target, m, *src))
 
@@ -475,12 +523,12 @@ class _Router:
         if request is None or (command == _MAV.MAV_CMD_DO_FLIGHTTERMINATION and not m.param1 > 0.5):
             self.stats["commands_unsupported"] += 1
             for s in vehicles:
-                self._send_all(self.codec.ack(s, command, _MAV.MAV_RESULT_UNSUPPORTED, *src))
+                self._hold(s, codec.ack_message(command, _MAV.MAV_RESULT_UNSUPPORTED, *src))
             return
         if self.mode == "off":
             self.stats["commands_refused_off"] += 1
             for s in vehicles:
-                self._send_all(self.codec.ack(s, command, _MAV.MAV_RESULT_DENIED, *src))
+                self._hold(s, codec.ack_message(command, _MAV.MAV_RESULT_DENIED, *src))
             if now - state[3] >= REFUSAL_TEXT_PERIOD:
                 state[3] = now
                 self._send_all(self.codec.statustext(vehicles[0], "commands from ground stations are off: set "
@@ -504,7 +552,7 @@ class _Router:
         if not self._to_supervisor({"req": rid, "request": request, "vehicles": vehicles, "urgent": urgent,
                                     "peer": f"ground station {_peer_name(endpoint, peer)}"}):
             for s in vehicles:
-                self._send_all(self.codec.ack(s, command, _MAV.MAV_RESULT_TEMPORARILY_REJECTED, *src))
+                self._hold(s, codec.ack_message(command, _MAV.MAV_RESULT_TEMPORARILY_REJECTED, *src))
             return
         self.stats["commands"] += 1
         self.pending[key] = pending
@@ -517,7 +565,7 @@ class _Router:
             return
         for src in dict.fromkeys(w[2] for w in pending.waiters):   # one ACK per vehicle and asker
             for s, result in results.items():
-                self._send_all(self.codec.ack(s, pending.command, result, *src))
+                self._hold(s, codec.ack_message(pending.command, result, *src))
 
     def _expire(self, now: float) -> None:
         for key in [k for k, p in self.pending.items() if now - p.t > PENDING_DEADLINE]:

@@ -5,11 +5,18 @@ What ground stations get, beside every vehicle's own frames passed on as they ar
   MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY (197: an external position estimate, not the
   autopilot, so the vehicle's own sequence numbers stay its own and every stream is
   gapless): its mocap position and velocity as LOCAL_POSITION_NED, the answers to what a
-  ground station asks of the daemon (COMMAND_ACK, PARAM_ERROR, FTP NAK) and the daemon's
+  ground station asks of the daemon (PARAM_ERROR, FTP NAK, and a COMMAND_ACK no frame of
+  the vehicle carried within half a second: see below) and the daemon's
   events about that vehicle as STATUSTEXT (MAVProxy and MAVSDK show a vehicle's texts, not
   system 255's);
 - the daemon's HEARTBEAT (a MAV_TYPE_GCS component of system 255, component 190);
-- parameter values repeated from the vehicle's own PARAM_VALUEs.
+- in the vehicle's own stream (its system id, component 1): the COMMAND_ACKs of commands
+  (MAVLink's command protocol: the commanded component answers, and MAVSDK takes an ACK only
+  from the component it commanded) and the vehicle's PARAM_VALUEs repeated on request.  Each
+  takes the place of one of the vehicle's ATTITUDE_QUATERNIONs (50 Hz), with its sequence
+  number (``in_place``), so that the vehicle's stream stays gapless and in order (a frame
+  repeated with its old sequence number counted as 255 lost, and, signed, was dropped as a
+  replay).
 With a signing key every frame the daemon makes is signed (MAVLink 2 signing, link id 1).
 
 What ground stations send is cut into frames here without pymavlink (``frames``: a flood of
@@ -27,12 +34,13 @@ import re
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
-from microswarm.bridge.mavlink.boundary import BASE_COMPONENT, BASE_SYSTEM
+from microswarm.bridge.mavlink.boundary import BASE_COMPONENT, BASE_SYSTEM, VEHICLE_COMPONENT
 from microswarm.signing import SIGNING_SLACK, timestamp_now
 
 DAEMON_COMPONENT = mavlink.MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY   # the daemon's frames on a vehicle's system id
 POSITION_COMPONENT = DAEMON_COMPONENT
 PARAM_VALUE_ID = mavlink.MAVLINK_MSG_ID_PARAM_VALUE
+REPLACEABLE_ID = mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION   # a vehicle's 50 Hz sample: one in 50 may carry a frame of ours
 SIGNING_LINK_ID = 1          # the daemon's link id towards ground stations (the vehicles' links use 0)
 STATUSTEXT_LEN = 50          # bytes of text in one STATUSTEXT
 
@@ -45,8 +53,9 @@ SETPOINT_IDS = frozenset({mavlink.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET, mavlink.MA
                           mavlink.MAVLINK_MSG_ID_RC_CHANNELS_OVERRIDE, mavlink.MAVLINK_MSG_ID_SET_ACTUATOR_CONTROL_TARGET})
 
 # a ground station's command -> the daemon request it stands for (docs/commands.md)
-_COMMANDS = {mavlink.MAV_CMD_NAV_LAND: "land", mavlink.MAV_CMD_NAV_TAKEOFF: "takeoff",
-             mavlink.MAV_CMD_DO_FLIGHTTERMINATION: "estop"}
+# (DO_LAND_START as a command: "land now", by the mission's landing if it had one; MAVProxy's `land`)
+_COMMANDS = {mavlink.MAV_CMD_NAV_LAND: "land", mavlink.MAV_CMD_DO_LAND_START: "land",
+             mavlink.MAV_CMD_NAV_TAKEOFF: "takeoff", mavlink.MAV_CMD_DO_FLIGHTTERMINATION: "estop"}
 
 
 def split_frames(data: bytes) -> list[tuple[int, int, bytes]]:
@@ -86,8 +95,9 @@ def frames(data: bytes, limit: int = 64) -> tuple[list[tuple[int, bytes]], int, 
 
 def target_of(frame: bytes) -> int:
     """The target system of a COMMAND_LONG / COMMAND_INT frame, from its payload (0 where
-    MAVLink 2 trimmed the trailing zeros)."""
-    at = 10 + (30 if frame[7] == mavlink.MAVLINK_MSG_ID_COMMAND_LONG else 32)
+    MAVLink 2 trimmed the trailing zeros): byte 30 of both (seven 4-byte fields, then the
+    command's 2 bytes)."""
+    at = 10 + 30
     return frame[at] if at < 10 + frame[1] else 0
 
 
@@ -155,6 +165,7 @@ class GcsCodec:
     def __init__(self, sysids, key: bytes | None = None):
         self._daemon = self._stream(BASE_SYSTEM, BASE_COMPONENT, key)
         self._own = {s: self._stream(s, DAEMON_COMPONENT, key) for s in sysids}
+        self._vehicle = {s: self._stream(s, VEHICLE_COMPONENT, key) for s in sysids}
         self._text_id = 0
 
     @staticmethod
@@ -196,8 +207,20 @@ class GcsCodec:
         return bytes(out)
 
     def ack(self, sysid: int, command: int, result: int, to_system: int, to_component: int) -> bytes:
-        mav = self._own[sysid]
-        return _pack(mav, mav.command_ack_encode(command, result, 0, 0, to_system, to_component))
+        """A COMMAND_ACK from vehicle ``sysid``'s daemon component (where no frame of the
+        vehicle can carry it in its place: ``in_place``)."""
+        return self.own(sysid, ack_message(command, result, to_system, to_component))
+
+    def own(self, sysid: int, msg) -> bytes:
+        """``msg`` from vehicle ``sysid``'s daemon component."""
+        return _pack(self._own[sysid], msg)
+
+    def in_place(self, sysid: int, msg, seq: int) -> bytes:
+        """``msg`` in vehicle ``sysid``'s own stream (component 1) with ``seq``, the sequence
+        number of the vehicle's frame it replaces (signed, with the daemon's link id)."""
+        mav = self._vehicle[sysid]
+        mav.seq = seq
+        return msg.pack(mav)
 
     def param_error(self, sysid: int, name: bytes, error: int, to_system: int, to_component: int) -> bytes:
         mav = self._own[sysid]
@@ -212,6 +235,10 @@ class GcsCodec:
         out[0], out[1], out[2], out[3], out[4], out[5], out[12] = seq & 0xFF, (seq >> 8) & 0xFF, p[2], 129, 1, p[3], 7
         mav = self._own[sysid]
         return _pack(mav, mav.file_transfer_protocol_encode(0, to_system, to_component, list(out)))
+
+
+def ack_message(command: int, result: int, to_system: int, to_component: int):
+    return mavlink.MAVLink_command_ack_message(command, result, 0, 0, to_system, to_component)
 
 
 def decode(frame: bytes):
