@@ -478,17 +478,21 @@ def test_an_emergency_stop_gets_through_17_idle_connections(sock_path):
 def test_a_flood_of_requests_is_spread_over_ticks(sock_path):
     """GIVEN a server polled directly and 100 hold requests sent in one burst (already in the
     socket's buffer when sendall returns)
-    WHEN polled 6 times
-    THEN no poll serves more than MAX_REQUESTS_PER_POLL (32), the 6 polls serve all 100, and
-    100 replies arrive."""
+    WHEN polled until every request is served
+    THEN no poll serves more than MAX_REQUESTS_PER_POLL (32) (and, in real time, the polls stop
+    serving after POLL_TIME, so there may be more of them); all 100 are served, and 100 replies
+    arrive."""
     server = server_mod.CommandServer(sock_path, *ROOM)
     sup = FakeSupervisor()
     try:
         s = raw_client(sock_path)
         s.sendall(b'{"cmd": "hold"}\n' * 100)
         time.sleep(0.05)
-        per_poll = [len(server.poll(sup)) for _ in range(6)]
-        assert max(per_poll) <= server_mod.MAX_REQUESTS_PER_POLL and sum(per_poll) == 100
+        per_poll = []
+        while sum(per_poll) < 100 and len(per_poll) < 200:
+            per_poll.append(len(server.poll(sup)))
+        assert max(per_poll) <= server_mod.MAX_REQUESTS_PER_POLL and sum(per_poll) == 100, per_poll
+        assert len(per_poll) >= 100 / server_mod.MAX_REQUESTS_PER_POLL
         assert len(read_lines(s, 100)) == 100
         s.close()
     finally:

@@ -110,8 +110,9 @@ def test_signed_commands_fly_and_unsigned_or_wrongly_signed_ones_are_dropped(tmp
         landed = good.z(1)
         assert not [m for m in stranger.msgs + forger.msgs if m.get_type() == "COMMAND_ACK" and m.target_system == 254
                     and m.get_srcSystem() == 2]
-        subprocess.run([EXE, "ctl", "--socket", str(tmp_path / "log.sock"), "shutdown"], capture_output=True,
-                       timeout=10)
+        ended = subprocess.run([EXE, "ctl", "shutdown", "--socket", str(tmp_path / "log.sock")],
+                               capture_output=True, text=True, timeout=10)
+        assert ended.returncode == 0, ended.stdout + ended.stderr
         out = fly.communicate(timeout=60)[0]
     finally:
         if fly.poll() is None:
@@ -151,7 +152,7 @@ def test_commands_any_warns_and_off_is_read_only(tmp_path):
             fly.kill()
     assert ack is not None and ack.result == mav.MAV_RESULT_ACCEPTED
     warnings = [line for line in out.splitlines() if "commands = \"any\"" in line]
-    assert len(warnings) == 1 and warnings[0].startswith("warning:"), out[-2000:]
+    assert len(warnings) == 1 and warnings[0].startswith("microswarm fly: warning:"), out[-2000:]
 
     port = _free_port()
     (tmp_path / "none.toml").write_text("")

@@ -409,12 +409,12 @@ def run_fly_hardware(args) -> int:
         raise ConfigError(args.config, "mocap.system", "a hardware flight needs a mocap system (e.g. optitrack)")
     remote = remote_groups(cfg)
     security = _network_security(cfg, remote)
-    if cfg.signing_key() is None:      # anyone on the vehicles' network can then read and write them
-        print("microswarm fly: warning: no [signing] key: the vehicles' telemetry and the daemon's commands are "
-              "not authenticated (docs/trust.md)", file=sys.stderr, flush=True)
     addresses = vehicle_addresses(cfg, args.config, [v for v in cfg.vehicles if v.group not in remote])
     check_radio_capacity(cfg)
     af = airframe_mod.load_airframe(cfg.airframe_path) if cfg.airframe_path else airframe_mod.load_airframe()
+    if cfg.signing_key() is None:      # anyone on the vehicles' network can then read and write them
+        print("microswarm fly: warning: no [signing] key: the vehicles' telemetry and the daemon's commands are "
+              "not authenticated (docs/trust.md)", file=sys.stderr, flush=True)
     clock = RealClock()
     m = cfg["mocap"]
     options = {"port_command": m["port"]} if m["system"] == "optitrack" else {}
@@ -460,8 +460,8 @@ def _gcs_router(args, cfg: Config, clock, server):
     from microswarm.bridge.daemon.gcs import GcsRouter
     commands = cfg.gcs_commands()
     if commands == "any":
-        print("warning: [gcs] commands = \"any\": every peer that reaches a ground-station endpoint can arm, "
-              "take off, land and terminate the vehicles (docs/trust.md)", file=sys.stderr, flush=True)
+        print("microswarm fly: warning: [gcs] commands = \"any\": every peer that reaches a ground-station endpoint "
+              "can arm, take off, land and terminate the vehicles (docs/trust.md)", file=sys.stderr, flush=True)
     f = cfg["flight"]
     return GcsRouter(urls, [v.sysid for v in cfg.vehicles], clock, server, commands=commands,
                      key=cfg.signing_key(), arm_wait=2 * f["arm_timeout"] * f["arm_retries"] + 1.0)

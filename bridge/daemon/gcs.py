@@ -368,6 +368,9 @@ class _Router:
                 return False
             if "events" in msg:
                 for source, text in msg["events"]:
+                    if source == "ground stations":        # the router's own counts: from the daemon, once
+                        self.texts.append((None, f"{source}: {text}"))
+                        continue
                     for s in codec.vehicles_of_event(source, text, self.sysids):
                         self.texts.append((s, f"{source}: {text}" if not source.startswith("vehicle ") else text))
             elif "rep" in msg:
@@ -508,10 +511,6 @@ class _Router:
         target = codec.target_of(frame)
         if target != 0 and target not in self.sysids:
             return                                 # not for one of our vehicles
-        if self.mode == "signed" and not self.verifier.accept(frame):
-            self.stats["unsigned_commands"] += 1
-            self.dropped_by_peer[_peer_name(endpoint, peer)] += 1
-            return
         m = codec.decode(frame)
         if m is None:
             self.stats["bad_frames"] += 1
@@ -520,10 +519,19 @@ class _Router:
         src = (m.get_srcSystem(), m.get_srcComponent())
         if not vehicles:
             return
+        urgent = request is not None and request["cmd"] == "estop"
+        if not urgent and not state[1].take(now):  # an estop is never held back by the command rate
+            self.stats["dropped_command_rate"] += 1
+            self.dropped_by_peer[_peer_name(endpoint, peer)] += 1
+            return
         if request is None or (command == _MAV.MAV_CMD_DO_FLIGHTTERMINATION and not m.param1 > 0.5):
-            self.stats["commands_unsupported"] += 1
+            self.stats["commands_unsupported"] += 1   # what the daemon never does: said to anyone, signed or not
             for s in vehicles:
                 self._hold(s, codec.ack_message(command, _MAV.MAV_RESULT_UNSUPPORTED, *src))
+            return
+        if self.mode == "signed" and not self.verifier.accept(frame):
+            self.stats["unsigned_commands"] += 1
+            self.dropped_by_peer[_peer_name(endpoint, peer)] += 1
             return
         if self.mode == "off":
             self.stats["commands_refused_off"] += 1
@@ -534,11 +542,6 @@ class _Router:
                 self._send_all(self.codec.statustext(vehicles[0], "commands from ground stations are off: set "
                                                      "[gcs] commands = \"signed\" and a [signing] key_file "
                                                      "(docs/trust.md)", _MAV.MAV_SEVERITY_WARNING))
-            return
-        urgent = request["cmd"] == "estop"
-        if not urgent and not state[1].take(now):  # an estop is never held back by the command rate
-            self.stats["dropped_command_rate"] += 1
-            self.dropped_by_peer[_peer_name(endpoint, peer)] += 1
             return
         key = (id(endpoint), peer, json.dumps(request, sort_keys=True))
         pending = self.pending.get(key)

@@ -43,7 +43,7 @@ from microswarm.bridge.operator.client import (check_private_dir, default_socket
 from microswarm.bridge.operator.deconfliction import Deconfliction
 from microswarm.bridge.operator.schema import (START_TOLERANCE, CommandError, encode, fmt_vec, parse_line,
                                                plan_command, targeted_vehicles, validate_request)
-from microswarm.bridge.phases import Trigger, applies
+from microswarm.bridge.phases import Phase, Trigger, applies
 from microswarm.bridge.status import Event
 from microswarm.config import SAFETY_DISTANCE
 from microswarm.errors import ConfigError
@@ -62,6 +62,7 @@ MAX_BUFFERED = 256 << 10     # [bytes] unserved request bytes held per client; b
 AUDIT_REPEAT = 10.0          # [s] the same request and result of one peer within this is counted, not logged again
 ESTOP_CANDIDATES = 8         # lines holding "estop" parsed per client per poll to find an estop request
 EARLY_MARK = b"\0"           # in a client's buffer: the place of an estop already served (its reply goes there)
+ARM_MEMORY = 1.0             # [s] an arm let through counts as arming this long while statuses still say disarmed
 HEAVY_LINE = 64 << 10        # [bytes] a longer request line is parsed and checked off the loop (real time)
 JOB_DEADLINE = 10.0          # [s] a request prepared off the loop that is not ready by then is refused
 # Refused once a shutdown was requested: nothing may start a new flight phase.
@@ -148,6 +149,7 @@ class CommandServer:
         self._clients: dict[int, _Client] = {}
         self._submitted: collections.deque = collections.deque()   # (request, peer, on_reply, strict) from submit()
         self._turn = 0                                             # the client served first in the next poll
+        self._arms: dict[int, float] = {}                          # sysid -> monotonic time its arm went to the nodes
         self._deadline = 0.0                                       # perf_counter() when this poll stops serving lines
         self._audited: dict = {}                                   # (peer, text) -> (t first told, repeats since)
         self._layout: dict[str, list[int]] | None = None
@@ -570,12 +572,15 @@ class CommandServer:
         if self.shutdown_requested and req.kind in REFUSED_WHILE_SHUTTING_DOWN:
             raise CommandError(f"{req.kind}: refused, the flight is shutting down (land, disarm and estop "
                                "are still accepted)")
-        states = dict(supervisor.states()) if states is None else states
+        states = self._with_arms(dict(supervisor.states()) if states is None else states)
         layout = self._groups(supervisor)
         if isinstance(cmd, FollowTrajectory):
             self._check_start(cmd, supervisor, states, layout)
         targeted = targeted_vehicles(cmd.target, sorted(states), set(states), layout)
         ignored = {str(s): states[s] for s in targeted if not applies(states[s], cmd.kind)}
+        if cmd.kind == Trigger.ARM:
+            now = time.monotonic()
+            self._arms.update({s: now for s in targeted if str(s) not in ignored})
         if strict and targeted and len(ignored) == len(targeted):
             raise CommandError(f"{req.kind} does not apply to vehicle{'s' if len(ignored) > 1 else ''} "
                                f"{', '.join(f'{k} ({v})' for k, v in ignored.items())}")
@@ -587,6 +592,18 @@ class CommandServer:
         if forced:
             reply["forced"] = forced
         return reply
+
+    def _with_arms(self, states: dict) -> dict:
+        """The phases, with a vehicle whose arm this server let through in the last ARM_MEMORY
+        seconds taken as arming while its status still says disarmed (a worker's status is up
+        to 0.2 s old: a take-off sent right after the arm's ACK was refused as "disarmed")."""
+        now = time.monotonic()
+        for s, t in list(self._arms.items()):
+            if now - t > ARM_MEMORY or states.get(s) not in (Phase.DISARMED, None):
+                del self._arms[s]
+            elif states.get(s) == Phase.DISARMED:
+                states[s] = Phase.ARMING
+        return states
 
     def _groups(self, supervisor) -> dict[str, list[int]]:
         """{group: [sysid, ...]} of the flight, read once (the layout does not change)."""
