@@ -18,7 +18,13 @@ flight's manifest and tlogs:
 
 A size at which vehicles did not fly is reported as such (figures of the ones that did).
 
-    .venv/bin/python tools/bench/swarm_latency.py [--sizes 20,100,200,500] [--duration 8]
+    .venv/bin/python tools/bench/swarm_latency.py [--sizes 20,100,200,250] [--duration 8] [--runs 1]
+
+250 is the top of the range (`layout.vehicles` 1..250, one MAVLink network).  A size whose
+flight fails, or does not end within its time limit (killed then, and said so), is reported
+as such, and the other sizes still run and print.  Judged against issue 24's targets: every
+vehicle at >= 98 Hz over the hover, p99 setpoint gap <= 15 ms, no host failsafe event, no
+simulator slip; pose-to-link p50 <= 1 ms and p99 <= 3 ms at 20 vehicles, p50 <= 2 ms at 250.
 """
 from __future__ import annotations
 
@@ -54,8 +60,12 @@ def fly(n: int, duration: float, d: Path) -> dict:
     cfg.write_text(f"[sim]\ncpus = {sim_cpus}\n[daemon]\ncpus = {daemon_cpus}\n")
     log = d / f"log-{n}"
     cpu0, wall0 = _children_cpu(), time.monotonic()
-    r = subprocess.run([EXE, "fly", str(cfg), "--sim", str(n), "--duration", str(duration), "--headless",
-                        "--log", str(log)], capture_output=True, text=True, timeout=900)
+    limit = 3 * duration + 120.0
+    try:
+        r = subprocess.run([EXE, "fly", str(cfg), "--sim", str(n), "--duration", str(duration), "--headless",
+                            "--log", str(log)], capture_output=True, text=True, timeout=limit)
+    except subprocess.TimeoutExpired:
+        return {"vehicles": n, "error": f"fly did not end within {limit:.0f} s (killed)"}
     cpu, wall = _children_cpu() - cpu0, time.monotonic() - wall0
     if r.returncode not in (0, 1) or not (log / "manifest.json").exists():
         return {"vehicles": n, "error": (r.stderr or r.stdout)[-1500:]}
@@ -97,15 +107,36 @@ def fly(n: int, duration: float, d: Path) -> dict:
     return out
 
 
+def _meets(r: dict) -> bool | None:
+    """Issue 24's targets for this flight (None where it did not run)."""
+    if "error" in r or r.get("setpoint_rate_hz_min") is None:
+        return None
+    ok = (r["setpoint_rate_hz_min"] >= 98.0 and r["gap_ms_p99"] <= 15.0 and r["host_failsafe_events"] == 0
+          and not r["sim_slips"])
+    if r["vehicles"] <= 20 and r["latency_ms_p50"] is not None:
+        ok &= r["latency_ms_p50"] <= 1.0 and r["latency_ms_p99"] <= 3.0
+    elif r["vehicles"] >= 250 and r["latency_ms_p50"] is not None:
+        ok &= r["latency_ms_p50"] <= 2.0
+    return bool(ok)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--sizes", default="20,100,200,500")
+    ap.add_argument("--sizes", default="20,100,200,250", help="vehicle counts, comma-separated (1..250)")
     ap.add_argument("--duration", type=float, default=8.0, help="hover time [s] (plus take-off and landing)")
+    ap.add_argument("--runs", type=int, default=1, help="flights of each size")
     a = ap.parse_args()
     out = []
     with tempfile.TemporaryDirectory() as d:
-        for n in (int(x) for x in a.sizes.split(",")):
-            r = fly(n, a.duration, Path(d))
+        runs = [(int(x), k) for x in a.sizes.split(",") for k in range(a.runs)]
+        for n, k in runs:
+            try:
+                (Path(d) / f"run{k}").mkdir(exist_ok=True)
+                r = fly(n, a.duration, Path(d) / f"run{k}")
+            except Exception as exc:                 # noqa: BLE001 - one size's failure does not hide the others
+                r = {"vehicles": n, "error": f"{type(exc).__name__}: {exc}"}
+            r["run"] = k + 1
+            r["meets_targets"] = _meets(r)
             out.append(r)
             if "error" in r:
                 print(f"{n:4d} vehicles: the flight did not run: {r['error']}", flush=True)
@@ -119,7 +150,8 @@ def main() -> None:
                   f"{r['latency_ms_p50']:.2f} ms p99 {r['latency_ms_p99']:.2f} ms, daemon CPU "
                   f"{r['daemon_cpu_us_per_vehicle_tick']:.1f} us per vehicle per tick, sim CPU {r['sim_cpu_percent']} %, "
                   f"{r['host_failsafe_events']} failsafe events, {r['tick_overruns']} overruns, "
-                  f"{r['sim_slips']} sim slips ({r['sim_slipped_ms']} ms)", flush=True)
+                  f"{r['sim_slips']} sim slips ({r['sim_slipped_ms']} ms); targets "
+                  f"{'met' if r['meets_targets'] else 'not met'}", flush=True)
     print(json.dumps({"bench": "swarm_latency", "runs": out}))
 
 
