@@ -63,7 +63,8 @@ def fly(n: int, duration: float, d: Path) -> dict:
     limit = 3 * duration + 120.0
     try:
         r = subprocess.run([EXE, "fly", str(cfg), "--sim", str(n), "--duration", str(duration), "--headless",
-                            "--log", str(log)], capture_output=True, text=True, timeout=limit)
+                            "--log", str(log), "--socket", str(d / f"ctl-{n}.sock")],
+                           capture_output=True, text=True, timeout=limit)
     except subprocess.TimeoutExpired:
         return {"vehicles": n, "error": f"fly did not end within {limit:.0f} s (killed)"}
     cpu, wall = _children_cpu() - cpu0, time.monotonic() - wall0
