@@ -8,6 +8,11 @@ command socket, and is rebuilt from a flight log by replay.
 from __future__ import annotations
 
 import dataclasses
+import re
+
+from microswarm.sightings import vehicle_set
+
+MERGE_WINDOW = 0.5   # [s] one text from several vehicles within this of the first: one line
 
 
 @dataclasses.dataclass
@@ -43,6 +48,8 @@ class GroupStatus:
     t: float                         # flight time of the snapshot [s]
     latency_ms: dict = dataclasses.field(default_factory=dict)  # pose on the bus -> setpoint on the link: p50, p99
     node: str = ""                   # the node (worker) that hosts the group; tick_ms and cpu_percent are its
+    overruns: int = 0                # the node's tick overruns so far (real time; bridge/daemon/workers.py Overruns)
+    overrunning: bool = False        # the node is in a spell of overruns now (one less than Overruns.QUIET ago)
 
 
 @dataclasses.dataclass
@@ -71,3 +78,27 @@ class FlightStatus:
     @property
     def vehicles(self) -> list[VehicleStatus]:
         return [v for g in self.groups for v in g.vehicles]
+
+
+def merge_vehicle_events(events: list[Event], total: int | None = None,
+                         window: float = MERGE_WINDOW) -> list[tuple[Event, int]]:
+    """Events for a person to read: the same text from several vehicles (sources "vehicle N")
+    within ``window`` [s] of the first of them becomes one event at that first time, its
+    source the set of them (:func:`~microswarm.sightings.vehicle_set`: "vehicles 1-37, 40-250",
+    "all 250 vehicles" of ``total``).  Other events are kept as they are.  Returns
+    ``(event, how many events it stands for)`` in the order of the first of each; ``events``
+    in flight-time order.  Pure; for the dashboard and the flight's summary."""
+    out: list[list] = []                 # [event, sysids or None, count]
+    open_rows: dict[str, int] = {}       # text -> index in out of the row still taking vehicles
+    for e in events:
+        m = re.fullmatch(r"vehicle (\d+)", e.source)
+        k = open_rows.get(e.text) if m else None
+        if k is not None and e.t - out[k][0].t <= window:
+            out[k][1].add(int(m.group(1)))
+            out[k][2] += 1
+            continue
+        if m:
+            open_rows[e.text] = len(out)
+        out.append([e, {int(m.group(1))} if m else None, 1])
+    return [(e if ids is None or len(ids) == 1 else Event(e.t, vehicle_set(ids, total), e.text), count)
+            for e, ids, count in out]

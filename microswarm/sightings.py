@@ -1,6 +1,7 @@
 """How long each vehicle has gone unseen by the motion capture, not counting the host's own
 stalls: one rule for the mocap node (tracking lost, 100 ms) and the group nodes (host
-failsafes).  Flight times [s]."""
+failsafes).  Flight times [s].  And how a set of vehicles is named in a text a person reads
+(:func:`vehicle_set`), for the events of both."""
 from __future__ import annotations
 
 import collections
@@ -47,3 +48,34 @@ class Sightings:
         for a, b in self._stalls:                # usually none: no per-tick cost
             out = out - np.clip(min(b, t) - np.maximum(a, self.last), 0.0, None)
         return out
+
+
+SET_PARTS = 12      # ids or ranges named in a set's text; a set in more pieces is counted, its first ones named
+
+
+def vehicle_set(sysids, total: int | None = None) -> str:
+    """A set of vehicles as a person reads it, by system id, for event texts:
+    ``"vehicle 7"``, ``"vehicles 3, 5"``, ``"vehicles 1-37, 40-250"`` (runs of three or more
+    consecutive ids as ranges), ``"all 250 vehicles"`` when ``total`` (the flight's vehicle
+    count) are all named, and ``"125 vehicles: 1, 3, 5, ... and 113 more"`` for a set in more
+    than ``SET_PARTS`` pieces.  ``bridge/mavlink/gcs.py`` ``vehicles_of_event`` reads the
+    single, list and range forms back (and takes the other two as every vehicle)."""
+    ids = sorted({int(s) for s in sysids})
+    if not ids:
+        return "no vehicle"
+    if len(ids) == 1:
+        return f"vehicle {ids[0]}"
+    if total is not None and len(ids) == total:
+        return f"all {total} vehicles"
+    runs, k = [], 0                    # (first, last) of each piece
+    while k < len(ids):
+        j = k
+        while j + 1 < len(ids) and ids[j + 1] == ids[j] + 1:
+            j += 1
+        runs += [(ids[k], ids[j])] if j - k >= 2 else [(s, s) for s in ids[k:j + 1]]
+        k = j + 1
+    text = [str(a) if a == b else f"{a}-{b}" for a, b in runs]
+    if len(runs) > SET_PARTS:
+        named = sum(b - a + 1 for a, b in runs[:SET_PARTS - 2])
+        return f"{len(ids)} vehicles: {', '.join(text[:SET_PARTS - 2])} and {len(ids) - named} more"
+    return f"vehicles {', '.join(text)}"

@@ -22,6 +22,7 @@ import numpy as np
 
 from microswarm.mocap.frame import MocapBatch
 from microswarm.mocap.pose_fit import DEFAULT_PATTERN, FLIP, JUMP, STATUS_NAMES, PoseFitter
+from microswarm.sightings import vehicle_set
 
 
 @dataclasses.dataclass(frozen=True)
@@ -125,12 +126,15 @@ class MarkerMocapSource:
     each arrived cloud, oldest first, and returns one MocapBatch per cloud whose ``valid``
     rows are the accepted fits.  :attr:`quality` holds the last FitResult (RMS residual,
     markers used, status per vehicle); :attr:`events` ``(t, kind, text)`` records rejected
-    jumps and flips.
+    jumps and flips, one event per kind and cloud naming its vehicles by system id
+    (``sysids``, row i is ``sysids[i]``; default 1..n).
     """
 
     def __init__(self, n: int, rng: np.random.Generator, starts, *, patterns=DEFAULT_PATTERN,
-                 noise: MarkerNoise = MarkerNoise(), start_R=None, clouds=None, fitter: PoseFitter | None = None):
+                 noise: MarkerNoise = MarkerNoise(), start_R=None, clouds=None, fitter: PoseFitter | None = None,
+                 sysids=None):
         self.n = int(n)
+        self.sysids = np.arange(1, self.n + 1) if sysids is None else np.asarray(sysids, int).reshape(self.n)
         self.clouds = clouds if clouds is not None else MarkerCloudModel(n, rng, patterns, noise)
         self.fitter = fitter if fitter is not None else PoseFitter(n, patterns)
         self.fitter.init_known(np.arange(self.n), np.asarray(starts, float).reshape(self.n, 3), start_R)
@@ -147,10 +151,12 @@ class MarkerMocapSource:
         for c in self.clouds.ready(t):
             q = self.quality = self.fitter.fit(c.t_sample, c.points)
             self.frames += 1
-            for i in np.flatnonzero((q.status == JUMP) | (q.status == FLIP)):
-                self.events.append((c.t_sample, STATUS_NAMES[q.status[i]],
-                                    f"vehicle index {i}: physically impossible {STATUS_NAMES[q.status[i]]}, "
-                                    "fit rejected"))
+            for status in (JUMP, FLIP):
+                rejected = np.flatnonzero(q.status == status)
+                if len(rejected):
+                    self.events.append((c.t_sample, STATUS_NAMES[status],
+                                        f"{vehicle_set(self.sysids[rejected].tolist(), self.n)}: physically "
+                                        f"impossible {STATUS_NAMES[status]}, fit rejected"))
             out.append(MocapBatch(c.t_sample, c.t_arrival, q.pos, q.quat, q.valid.copy()))
         return out
 

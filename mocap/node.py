@@ -26,6 +26,9 @@ Nothing a source hands over crashes the node.  Each of these is counted in
 - ``stalled`` / ``resumed``: no frame for ``stall_timeout`` [s], then frames again;
 - ``tracking_lost`` / ``tracking_regained``: per vehicle (also published on the bus).
 
+Texts name vehicles by system id (``sysids``, row i is ``sysids[i]``), a set of them
+summarised by :func:`~microswarm.sightings.vehicle_set` ("vehicles 1-37, 40-250").
+
 Body rates from successive attitudes are in :attr:`MocapNode.rates`
 (:class:`~microswarm.mocap.velocity.AttitudeRateFilter`, ``rates.omega`` body FLU [rad/s]).
 """
@@ -38,7 +41,7 @@ import numpy as np
 from microswarm.mocap.pose_bus import PoseBus
 from microswarm.mocap.velocity import AttitudeRateFilter, VelocityFilter
 from microswarm.rotations import quat_to_rot
-from microswarm.sightings import Sightings
+from microswarm.sightings import Sightings, vehicle_set
 
 TRACKING_TIMEOUT = 0.1   # [s] unseen this long: tracking lost (issue: host failsafe at 100 ms)
 STALL_TIMEOUT = 0.5      # [s] without any frame from the source: an event (the per-vehicle
@@ -48,8 +51,10 @@ EVENT_PERIOD = 1.0       # [s] between two events of one kind (the stats count e
 
 class MocapNode:
     def __init__(self, source, n: int, bus: PoseBus, pos_noise_m: float = 3e-4,
-                 tracking_timeout: float = TRACKING_TIMEOUT, stall_timeout: float = STALL_TIMEOUT):
+                 tracking_timeout: float = TRACKING_TIMEOUT, stall_timeout: float = STALL_TIMEOUT, sysids=None):
+        """``sysids``: the system id of each row, for event texts (default 1..n)."""
         self.source, self.n, self.bus = source, n, bus
+        self.sysids = np.arange(1, n + 1) if sysids is None else np.asarray(sysids, int).reshape(n)
         self.filter = VelocityFilter(n, pos_noise_m=max(pos_noise_m, 1e-4), accel_noise=3.0)
         self.rates = AttitudeRateFilter(n)
         self.stall_timeout = stall_timeout
@@ -102,7 +107,7 @@ class MocapNode:
             self._quat[idx] = quat
             back = idx[self._lost[idx]]
             if len(back):
-                self._event(t, "tracking_regained", f"vehicle index {back.tolist()}: tracked again")
+                self._event(t, "tracking_regained", f"{self._named(back)}: tracked again")
             self._lost[idx] = False
             self.bus.publish(idx, ts, pos, quat, self.filter.p[idx], self.filter.v[idx])
             self.frames += 1
@@ -122,8 +127,7 @@ class MocapNode:
         if newly_lost.any():
             idx = np.flatnonzero(newly_lost)
             self._lost[idx] = True
-            self._event(t, "tracking_lost", f"vehicle index {idx.tolist()}: unseen for more than "
-                                            f"{self.tracking_timeout:g} s")
+            self._event(t, "tracking_lost", f"{self._named(idx)}: unseen for more than {self.tracking_timeout:g} s")
             self.bus.publish(idx, self.last_seen[idx], self._raw[idx], self._quat[idx],
                              self.filter.p[idx], self.filter.v[idx],
                              valid=False, tracking_lost=True)
@@ -154,7 +158,7 @@ class MocapNode:
         qn = np.linalg.norm(q, axis=1) if len(idx) else np.zeros(0)
         good = np.isfinite(p).all(axis=1) & np.isfinite(q).all(axis=1) & (qn > 1e-6)
         if not good.all():
-            self._count(t, "nonfinite", f"non-finite pose of vehicle index {idx[~good].tolist()} dropped",
+            self._count(t, "nonfinite", f"non-finite pose of {self._named(idx[~good])} dropped",
                         int((~good).sum()))
         idx, p, q = idx[good], p[good], q[good] / qn[good, None]
         return idx, np.full(len(idx), t_sample), p, q
@@ -166,6 +170,10 @@ class MocapNode:
             since = self.stats[kind] - (last[1] if last else 0)
             self._event(t, kind, text if since <= k else f"{text} ({since} since the last report)")
             self._last_event[kind] = (t, self.stats[kind])
+
+    def _named(self, idx) -> str:
+        """Rows ``idx`` as a person reads them: their system ids, summarised."""
+        return vehicle_set(self.sysids[idx].tolist(), self.n)
 
     def _event(self, t: float, kind: str, text: str) -> None:
         self.events.append((t, kind, text))

@@ -5,7 +5,7 @@ import time
 
 from rich.console import Console
 
-from microswarm.bridge.operator.dashboard import Dashboard, fit_limits, render, render_text
+from microswarm.bridge.operator.dashboard import WORST_SHOWN, Dashboard, fit_limits, render, render_text
 from microswarm.bridge.status import Event, FlightStatus, GroupStatus, VehicleStatus
 
 GROUPS = ("alpha", "bravo", "charlie", "delta")
@@ -134,12 +134,14 @@ def test_two_hundred_vehicles_render_in_full_and_limited():
     """GIVEN 200 vehicles in 40 groups, with a failsafe and a link-lost vehicle and 50 events
     WHEN rendered to text in full and with the limits of 40 vehicle and 12 group rows, and
     built as a renderable
-    THEN the full text has a row for each of the 200 vehicles and the limited one exactly 40,
-    and building the renderable does not raise."""
+    THEN the full text (more than EVERY_VEHICLE_UP_TO vehicles: by group) has a line for each of
+    the 40 groups and the rows of the WORST_SHOWN most interesting vehicles, the limited one
+    exactly 40 vehicle rows, and building the renderable does not raise."""
     status = _flight(n_groups=40, special=PAPER_TEAM, n_events=50)
     row = r"^\s*\d{3}\s+(?:alpha|bravo|charlie|delta|g\d\d)\s"
+    assert len(re.findall(r"^(?:alpha|bravo|charlie|delta|g\d\d)\s", render_text(status), re.M)) == 40
     # (how long a frame takes is measured in tools/bench/, not asserted here)
-    for n, limits in ((200, {}), (40, {"max_rows": 40, "max_group_rows": 12})):
+    for n, limits in ((WORST_SHOWN, {}), (40, {"max_rows": 40, "max_group_rows": 12})):
         text = render_text(status, **limits)
         assert len(re.findall(row, text, re.M)) == n, limits
     render(status)

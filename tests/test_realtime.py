@@ -162,20 +162,28 @@ def test_groups_are_shared_over_workers_by_vehicle_count():
     assert assign_workers({"a": [0]}, 0) == [["a"]]
 
 
-def test_overruns_count_long_and_late_ticks_and_report_at_most_once_a_second():
+def test_overruns_count_long_and_late_ticks_and_report_a_spell_once_when_it_begins_and_ends():
     """GIVEN an overrun counter for a 10 ms tick
     WHEN ticks are given that are on time, one whose compute took 15 ms, one that starts 40 ms
-    after the one before, and reports are asked for at 1.0, 1.5 and 2.0 s
-    THEN only the long and the late tick count (2, worst 40 ms), the report says so, and a
-    second report within a second of the last is withheld."""
+    after the one before, then on-time ticks for 3 s, reports asked for after each tick
+    THEN only the long and the late tick count (2, worst 40 ms), the first report says the
+    overruns began, none follows while they go on, and one says they ended (2 in 41 ms, worst
+    40 ms) once none has come for Overruns.QUIET; then nothing more."""
     o = Overruns(0.01)
-    assert not o.tick(0.000, 0.002)
+    assert not o.tick(0.000, 0.002) and o.report(0.002) is None
     assert not o.tick(0.010, 0.012)
     assert o.tick(0.020, 0.035)                  # its compute took 15 ms
+    assert o.report(0.035) == "tick overruns began (worst 15.0 ms, period 10 ms)"
     assert o.tick(0.060, 0.061)                  # 40 ms after the one before
     assert o.count == 2 and o.worst_ms == pytest.approx(40.0)
-    assert o.report(1.0).startswith("tick overruns: 2 so far")
-    assert o.tick(0.200, 0.201) and o.report(1.5) is None and o.report(2.0) is not None
+    texts = [o.report(0.061)]
+    for k in range(300):
+        o.tick(0.070 + 0.01 * k, 0.071 + 0.01 * k)
+        texts.append(o.report(0.071 + 0.01 * k))
+    told = [(k, x) for k, x in enumerate(texts) if x is not None]
+    assert [x for _, x in told] == ["tick overruns ended: 2 in 41 ms, worst 40 ms"], told
+    assert 0.061 + Overruns.QUIET <= 0.061 + 0.01 * told[0][0] < 0.061 + Overruns.QUIET + 0.02
+    assert o.count == 2 and not o.active and o.as_dict() == {"count": 2, "worst_ms": 40.0, "spells": 1}
 
 
 # --- the default layout -------------------------------------------------------------------

@@ -407,7 +407,9 @@ class Supervisor:
         n = len(cfg.vehicles)
         self.bus = PoseBus(n)
         self.index = {v.sysid: i for i, v in enumerate(cfg.vehicles)}
-        self.mocap = MocapNode(mocap_source, n, self.bus, cfg["sim"]["mocap_pos_std"]) if mocap_source is not None else None
+        self.mocap = (MocapNode(mocap_source, n, self.bus, cfg["sim"]["mocap_pos_std"],
+                                sysids=[v.sysid for v in cfg.vehicles])
+                      if mocap_source is not None else None)
         if self.mocap is not None and mocap_period is not None:
             self.mocap.period = mocap_period
         self._layout = {g: [v.sysid for v in vs] for g, vs in groups_of(cfg).items()}

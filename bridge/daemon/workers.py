@@ -180,39 +180,72 @@ def _udp_links(clock, spec: NodeSpec) -> dict:
 class Overruns:
     """Counts a real-time worker's tick overruns: a tick whose compute took longer than the
     control period, or that began more than two periods after the one before (the worker
-    was not woken or not scheduled in time).  Reported as events: the first at once, then
-    at most one per ``REPORT_PERIOD`` with the count so far."""
+    was not woken or not scheduled in time).  Reported as spells, two events each: when
+    overruns begin, and when none has come for ``QUIET`` [s] (or the flight ends) with the
+    spell's count, length and worst.  The count so far goes into every status (:meth:`stamp`).
+    Times are wall times [s] on one monotonic clock."""
 
-    REPORT_PERIOD = 1.0   # [s]
+    QUIET = 2.0   # [s] without an overrun: the spell has ended
 
     def __init__(self, period: float):
         self.period = period
-        self.count = 0
-        self.worst_ms = 0.0
+        self.count = 0                 # overruns of the whole run
+        self.worst_ms = 0.0            # the worst of them [ms]
+        self.spells = 0
         self._last_start: float | None = None
-        self._reported_at = -float("inf")
-        self._reported = 0
+        self._spell: dict | None = None    # the open spell: first, last [s], count, worst_ms, told
 
     def tick(self, start: float, end: float) -> bool:
         """Record one tick's wall start and end [s]; True if it overran."""
         late = self._last_start is not None and start - self._last_start > 2.0 * self.period
         interval = start - self._last_start if self._last_start is not None else 0.0
         self._last_start = start
-        if late or end - start > self.period:
-            self.count += 1
-            self.worst_ms = max(self.worst_ms, 1e3 * max(end - start, interval))
-            return True
-        return False
+        if not (late or end - start > self.period):
+            return False
+        ms = 1e3 * max(end - start, interval)
+        self.count += 1
+        self.worst_ms = max(self.worst_ms, ms)
+        if self._spell is None:
+            self.spells += 1
+            self._spell = {"first": start, "last": end, "count": 0, "worst_ms": 0.0, "told": False}
+        sp = self._spell
+        sp["last"], sp["count"], sp["worst_ms"] = end, sp["count"] + 1, max(sp["worst_ms"], ms)
+        return True
 
-    def report(self, t: float) -> str | None:
-        """An event text if there are unreported overruns and one is due at flight time t."""
-        if self.count > self._reported and t - self._reported_at >= self.REPORT_PERIOD:
-            self._reported, self._reported_at = self.count, t
-            return f"tick overruns: {self.count} so far (worst {self.worst_ms:.1f} ms, period {1e3 * self.period:.0f} ms)"
+    @property
+    def active(self) -> bool:
+        """In a spell of overruns (the last one less than QUIET ago, as of the last report)."""
+        return self._spell is not None
+
+    def report(self, now: float) -> str | None:
+        """The event text due at wall time ``now`` [s], if any: a spell began, or ended (none for
+        QUIET s).  Call every tick; at most one text a call."""
+        sp = self._spell
+        if sp is None:
+            return None
+        if not sp["told"]:
+            sp["told"] = True
+            return f"tick overruns began (worst {sp['worst_ms']:.1f} ms, period {1e3 * self.period:.0f} ms)"
+        if now - sp["last"] >= self.QUIET:
+            return self.end()
         return None
 
+    def end(self) -> str | None:
+        """The open spell's closing text (at the flight's end), or None if there is none."""
+        sp, self._spell = self._spell, None
+        if sp is None:
+            return None
+        span = sp["last"] - sp["first"]
+        return (f"tick overruns ended: {sp['count']} in {span:.1f} s, worst {sp['worst_ms']:.0f} ms"
+                if span >= 1.0 else
+                f"tick overruns ended: {sp['count']} in {1e3 * span:.0f} ms, worst {sp['worst_ms']:.0f} ms")
+
+    def stamp(self, statuses: list) -> list:
+        """``statuses`` (GroupStatus of this worker's groups) with its overrun count and spell."""
+        return [dataclasses.replace(g, overruns=self.count, overrunning=self.active) for g in statuses]
+
     def as_dict(self) -> dict:
-        return {"count": self.count, "worst_ms": round(self.worst_ms, 2)}
+        return {"count": self.count, "worst_ms": round(self.worst_ms, 2), "spells": self.spells}
 
 
 PROFILE_ENV = "MICROSWARM_PROFILE_DIR"   # set: each worker writes a cProfile of its run there
@@ -277,23 +310,25 @@ def _node_main(spec: NodeSpec, commands, status, go, done, stop) -> None:
                 log.tick(t)                  # the tick's buffers to the writer thread
                 if (text := log.failure()) is not None:
                     node.events.append(Event(t, f"worker {spec.name}", text))
-            if not spec.virtual and overruns.tick(w0, time.monotonic()):
-                text = overruns.report(t)
-                if text is not None:
+            if not spec.virtual:
+                overruns.tick(w0, time.monotonic())
+                if (text := overruns.report(time.monotonic())) is not None:
                     node.events.append(Event(t, f"worker {spec.name}", text))
             if t >= next_status:
-                status.put(("status", (node.status(), node.events[sent_events:])))
+                status.put(("status", (overruns.stamp(node.status()), node.events[sent_events:])))
                 sent_events = len(node.events)
                 next_status = t + STATUS_PERIOD
             if spec.virtual:
                 done.set()
             k += 1
+        if (text := overruns.end()) is not None:      # a spell still open at the flight's end
+            node.events.append(Event(node.t, f"worker {spec.name}", text))
         if log is not None:
             log.close()                      # before the final report, which says if it is whole
         status.put(("final", {"log_error": (log.write_error.strerror or str(log.write_error))
                               if log is not None and log.write_error is not None else None,
                               "vehicles": node.summary(), "events": [dataclasses.asdict(e) for e in node.events],
-                              "latency_ms": latency_percentiles(node.latency), "status": node.status(),
+                              "latency_ms": latency_percentiles(node.latency), "status": overruns.stamp(node.status()),
                               "overruns": overruns.as_dict(), "scheduling": sched, "groups": spec.groups}))
     except Exception:  # reported to the supervisor, which lands this worker's vehicles
         status.put(("error", traceback.format_exc(limit=8)))

@@ -31,7 +31,8 @@ def loopback_fleet(cfg: Config, airframe, rng: np.random.Generator, signing_key:
         from microswarm.mocap.markers import MarkerMocapSource
         from microswarm.mocap.markers import DEFAULT_PATTERN
         patterns = [v.markers for v in cfg.vehicles] if cfg.vehicles[0].markers else DEFAULT_PATTERN
-        fleet.mocap = MarkerMocapSource(fleet.n, rng, [v.start for v in cfg.vehicles], patterns=patterns)
+        fleet.mocap = MarkerMocapSource(fleet.n, rng, [v.start for v in cfg.vehicles], patterns=patterns,
+                                        sysids=[v.sysid for v in cfg.vehicles])
     key = signing_key if signing_key is not None else cfg.signing_key()
     if key is not None:
         from microswarm.signing import timestamp_now

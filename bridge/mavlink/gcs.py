@@ -140,14 +140,19 @@ class Verifier:
 
 def vehicles_of_event(source: str, text: str, sysids) -> list[int]:
     """The vehicles an event is about: its source's ("vehicle 3"), else the system ids its text
-    names after "vehicle"/"vehicles", else every vehicle (an event of the whole flight)."""
+    names after "vehicle"/"vehicles" ("vehicles 1, 2 and 3", ranges "vehicles 1-37, 40-250":
+    microswarm.sightings.vehicle_set), else every vehicle (an event of the whole flight, or
+    a set too large to name: "all 250 vehicles")."""
     known = set(sysids)
     m = re.fullmatch(r"vehicle (\d+)", source)
     if m and int(m.group(1)) in known:
         return [int(m.group(1))]
-    named = sorted({int(x) for grp in re.findall(r"vehicles? ((?:\d+(?:, | and |-)?)+)", text)
-                    for x in re.findall(r"\d+", grp)} & known)
-    return named or sorted(known)
+    named = set()
+    for grp in re.findall(r"vehicles? ((?:\d+(?:-\d+)?(?:, | and )?)+)", text):
+        for a, b in re.findall(r"(\d+)(?:-(\d+))?", grp):
+            lo, hi = int(a), int(b or a)
+            named |= {s for s in known if lo <= s <= hi}      # a range is read within the known ids
+    return sorted(named) or sorted(known)
 
 
 def _pack(mav, msg) -> bytes:

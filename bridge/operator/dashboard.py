@@ -6,13 +6,20 @@ The same view serves ``microswarm fly`` (live, through :class:`Dashboard`),
 
 Layout, top to bottom:
 
-- header: title, flight time, mocap rate, and per group node its tick time and CPU;
+- header: title, flight time, mocap rate, and per group node its tick time, CPU and tick
+  overruns so far ("NOW" while they go on);
 - vehicles: one compact row per vehicle.  When ``max_rows`` limits the table, the
   most interesting vehicles come first (failed / failsafe / terminated, then link or
   tracking lost, then the largest position error) and a line says how many are hidden;
 - groups: vehicle count, formation error e_f and local error e_l (eq. 10), worst e_l
   first when limited;
-- events: the most recent ones, newest first, with the count of older ones hidden.
+- events: the most recent ones, newest first, with the count of older ones hidden; one text
+  from several vehicles at once is one line ("vehicles 1-37, 40-250").
+
+A flight of more than ``EVERY_VEHICLE_UP_TO`` vehicles is shown by group instead: one line
+per group, the worst groups first, with its states, flags and its worst vehicle's error,
+rates, loss and battery (the vehicle's id beside each) and its worst vehicles' ids; then
+the ``WORST_SHOWN`` most interesting vehicles' rows; then the events.
 
 Rendering is pure: :func:`render` reads the snapshot and touches nothing else.
 """
@@ -28,9 +35,12 @@ from rich.live import Live
 from rich.table import Table
 from rich.text import Text
 
-from microswarm.bridge.status import Event, FlightStatus, GroupStatus, VehicleStatus
+from microswarm.bridge.status import Event, FlightStatus, GroupStatus, VehicleStatus, merge_vehicle_events
 
 EVENTS_SHOWN = 12                 # events in the pane
+EVERY_VEHICLE_UP_TO = 40          # vehicles shown one row each; a larger flight is shown by group
+WORST_SHOWN = 10                  # vehicle rows of a flight shown by group (the most interesting)
+WORST_NAMED = 3                   # vehicle ids on a group's line, the most interesting first
 NARROW_WIDTH = 140                # [columns] below this: narrow vehicle columns (fit 110), groups and events stacked
 LOSS_WARN = 0.05                  # telemetry loss ratio shown in yellow above this
 LOSS_BAD = 0.20                   # ... and in red above this (the swarm issue's radio-loss test uses 20 %)
@@ -89,12 +99,13 @@ def _interest(v: VehicleStatus) -> tuple:
 
 # -- sections -----------------------------------------------------------------------
 
-def _node_lines(groups: list[GroupStatus], width: int | None) -> list[str]:
-    """``name tick [ms] cpu [%]`` per group node, packed into lines of ``width`` (default 160) columns.
+def _node_lines(groups: list[GroupStatus], width: int | None) -> list[Text]:
+    """``name tick [ms] cpu [%]`` per group node, with its tick overruns if any ("NOW", in
+    red, while they go on), packed into lines of ``width`` (default 160) columns.
 
     Packed here rather than left to rich's word wrap, which would split an entry across lines.
     """
-    lines, line = [], "nodes"
+    lines, line = [], Text("nodes")
     seen = set()
     for g in groups:
         if g.node and g.node != g.name:   # a worker hosting groups: one entry for it
@@ -105,22 +116,25 @@ def _node_lines(groups: list[GroupStatus], width: int | None) -> list[str]:
             entry = f"  {g.node} ({hosted} group{'s' if hosted > 1 else ''}) {g.tick_ms:.2f} ms {g.cpu_percent:.0f}%"
         else:
             entry = f"  {g.name} {g.tick_ms:.2f} ms {g.cpu_percent:.0f}%"
-        if len(line) + len(entry) > (width or 160) and line.strip():
+        over = f" overruns {g.overruns}{' NOW' if g.overrunning else ''}" if g.overruns else ""
+        if len(line) + len(entry) + len(over) > (width or 160) and line.plain.strip():
             lines.append(line)
-            line = "     "
-        line += entry
+            line = Text("     ")
+        line.append(entry)
+        line.append(over, style="bold red" if g.overrunning else "yellow")
     return lines + [line]
 
 
 def _header(status: FlightStatus, width: int | None) -> Text:
-    """Title, flight time, mocap rate, then tick time and CPU per group node."""
+    """Title, flight time, mocap rate, then tick time, CPU and overruns per group node."""
     minutes, seconds = divmod(status.t, 60.0)
     head = Text()
     head.append(f"{status.title}", style="bold")
     head.append(f"   t {int(minutes):02d}:{seconds:04.1f}   mocap {status.mocap_hz:.0f} Hz"
                 f"   {len(status.vehicles)} vehicles in {len(status.groups)} groups")
     for line in _node_lines(status.groups, width):
-        head.append("\n" + line)
+        head.append("\n")
+        head.append_text(line)
     return head
 
 
@@ -216,19 +230,101 @@ def _group_table(groups: list[GroupStatus], max_rows: int | None) -> Text:
     return _lines(GROUP_COLUMNS, shown, notes)
 
 
-def _events_table(events: list[Event], max_events: int, total: int | None = None) -> Table:
+# -- a large flight, by group ---------------------------------------------------------
+
+def _group_interest(g: GroupStatus) -> tuple:
+    """Sort key of a group, worst first: its most interesting vehicle's (see ``_interest``)."""
+    return min((_interest(v) for v in g.vehicles), default=(3, 0.0, 0))
+
+
+def _states_cell(g: GroupStatus) -> tuple[str, str]:
+    """How many vehicles are in each host state, stopped ones first: ``flying 4, failsafe 1``."""
+    counts: dict[str, int] = {}
+    for v in g.vehicles:
+        counts[v.state] = counts.get(v.state, 0) + 1
+    order = sorted(counts, key=lambda s: (s not in _STOPPED, -counts[s], s))
+    if not order:
+        return MISSING, ""
+    return ", ".join(f"{s} {counts[s]}" for s in order), STATE_STYLES.get(order[0], "")
+
+
+def _flag_counts_cell(g: GroupStatus) -> tuple[str, str]:
+    """How many vehicles carry each flag (``FLAGS_LEGEND``): ``LINK 1 TRACK 2``."""
+    counts: dict[str, int] = {}
+    for v in g.vehicles:
+        for f in _flags_cell(v)[0].split():
+            counts[f] = counts.get(f, 0) + 1
+    return " ".join(f"{f} {k}" for f, k in counts.items()), "bold white on red" if counts else ""
+
+
+def _extreme(value, worst=max, fmt: str = ".0f", scale: float = 1.0):
+    """Cell of the group's worst ``value(v)`` (``worst`` of them) and, beside it, its vehicle's id."""
+    def cell(g: GroupStatus) -> tuple[str, str]:
+        known = [(value(v), v.sysid) for v in g.vehicles if value(v) is not None]
+        if not known:
+            return MISSING, ""
+        x, sysid = worst(known, key=lambda xs: (xs[0], -xs[1]) if worst is max else xs)
+        if all(format(y * scale, fmt) == format(x * scale, fmt) for y, _ in known):
+            return format(x * scale, fmt), ""       # every vehicle alike: no worst one to name
+        return f"{format(x * scale, fmt)} ({sysid})", ""
+    return cell
+
+
+def _worst_named(g: GroupStatus) -> tuple[str, str]:
+    """The ids of the group's ``WORST_NAMED`` most interesting vehicles, most interesting first."""
+    return " ".join(str(v.sysid) for v in sorted(g.vehicles, key=_interest)[:WORST_NAMED]), ""
+
+
+BY_GROUP_COLUMNS = [("group", "left", _plain(lambda g: g.name)),
+                    ("node", "left", _plain(lambda g: g.node or MISSING)),
+                    ("vehicles", "right", _plain(lambda g: str(len(g.vehicles)))),
+                    ("states", "left", _states_cell),
+                    ("flags", "left", _flag_counts_cell),
+                    ("e_f [cm]", "right", _plain(lambda g: _num(g.formation_error_m, ".1f", 100.0))),
+                    ("e_l [cm]", "right", _plain(lambda g: _num(g.local_error_m, ".1f", 100.0))),
+                    ("err max [cm]", "right", _extreme(lambda v: v.error_m, max, ".1f", 100.0)),
+                    ("sp min [Hz]", "right", _extreme(lambda v: v.setpoint_hz, min)),
+                    ("tm min [Hz]", "right", _extreme(lambda v: v.telemetry_hz, min)),
+                    ("loss max [%]", "right", _extreme(lambda v: v.loss, max, ".1f", 100.0)),
+                    ("batt min [%]", "right", _extreme(lambda v: v.battery if v.battery >= 0 else None, min)),
+                    ("worst", "left", _worst_named)]
+NARROW_BY_GROUP_COLUMNS = [(h.split()[0] if h != "vehicles" else "n", j, f) for h, j, f in BY_GROUP_COLUMNS
+                           if h not in ("node", "e_f [cm]", "e_l [cm]")]
+NARROW_BY_GROUP_LEGEND = "err [cm], sp/tm [Hz], loss [%], batt [%]: the group's worst, its vehicle's id in ()"
+BY_GROUP_LEGEND = "(id): the vehicle of the worst value; worst: the group's most interesting vehicles, worst first"
+
+
+def _by_group_table(groups: list[GroupStatus], max_rows: int | None, narrow: bool) -> Text:
+    """One line per group, the worst groups first (their most interesting vehicle's rank),
+    at most ``max_rows`` of them, with the count hidden."""
+    shown = sorted(groups, key=_group_interest)
+    if max_rows is not None and len(shown) > max_rows:
+        shown = shown[:max(max_rows, 0)]
+    notes = [f"{len(groups) - len(shown)} groups hidden (worst shown first)"] if len(shown) < len(groups) else []
+    notes.append(NARROW_BY_GROUP_LEGEND if narrow else BY_GROUP_LEGEND)
+    columns = NARROW_BY_GROUP_COLUMNS if narrow else BY_GROUP_COLUMNS
+    if not any(g.node and g.node != g.name for g in groups):      # each group its own node: no node column
+        columns = [c for c in columns if c[0] != "node"]
+    return _lines(columns, shown, notes)
+
+
+def _events_table(events: list[Event], max_events: int, total: int | None = None,
+                  vehicles: int | None = None) -> Table:
     """The last ``max_events`` events, newest first (``events`` is in flight-time order, the
-    latest ``total`` events of the flight)."""
+    latest ``total`` events of the flight); one text from several of the flight's ``vehicles``
+    at once is one line (``merge_vehicle_events``)."""
     total = len(events) if total is None else total
-    recent = events[-max_events:] if max_events > 0 else []
+    merged = merge_vehicle_events(events, vehicles)
+    recent = merged[-max_events:] if max_events > 0 else []
     table = _table(title="events, newest first")
     table.add_column(Text("t [s]"), justify="right", no_wrap=True)
     table.add_column("source", no_wrap=True)
     table.add_column("text")
-    for e in reversed(recent):
+    for e, _ in reversed(recent):
         table.add_row(f"{e.t:.2f}", e.source, e.text)
-    if len(recent) < total:
-        table.caption = f"{total - len(recent)} older events hidden"
+    hidden = total - sum(k for _, k in recent)
+    if hidden > 0:
+        table.caption = f"{hidden} older events hidden"
     return table
 
 
@@ -242,13 +338,18 @@ def render(status: FlightStatus, width: int | None = None, *, max_rows: int | No
             vehicle table merges radio and position columns and the group and event panes are
             stacked instead of side by side.  None: the wide layout.
         max_rows: at most this many vehicle rows, most interesting first, with the count
-            hidden; None shows every vehicle in snapshot order.
-        max_group_rows: the same for the group table.
+            hidden; None shows every vehicle in snapshot order (a flight of more than
+            ``EVERY_VEHICLE_UP_TO``: the ``WORST_SHOWN`` most interesting).
+        max_group_rows: the same for the group table (by group: the worst groups first).
         max_events: the number of most recent events shown.
     """
     narrow = width is not None and width < NARROW_WIDTH
+    events = _events_table(status.events, max_events, status.events_total, len(status.vehicles))
+    if len(status.vehicles) > EVERY_VEHICLE_UP_TO:       # by group, then the worst vehicles
+        rows = WORST_SHOWN if max_rows is None else max_rows
+        return Group(_header(status, width), Text(), _by_group_table(status.groups, max_group_rows, narrow), Text(),
+                     _vehicle_table(status, rows, narrow), Text(), events)
     groups = _group_table(status.groups, max_group_rows)
-    events = _events_table(status.events, max_events, status.events_total)
     if narrow:
         bottom: RenderableType = Group(groups, events)
     else:
@@ -271,12 +372,21 @@ def fit_limits(status: FlightStatus, width: int, height: int, max_events: int = 
     """:func:`render`'s row limits for a terminal of ``width`` x ``height`` [columns, lines].
 
     The group and event panes get a share of the height, the vehicles the rest, at least one
-    row.  A terminal too short even for that (many groups' node lines on a narrow screen)
-    overflows; ``Live`` then crops the bottom with an ellipsis.
+    row (by group: the events their share, the worst vehicles at most ``WORST_SHOWN`` rows and
+    at most half of what is left, the groups the rest).  A terminal too short even for that
+    (many groups' node lines on a narrow screen) overflows; ``Live`` then crops the bottom
+    with an ellipsis.
     """
     header = 2 + len(_node_lines(status.groups, width))           # title, node lines, blank line
     stacked = width < NARROW_WIDTH
     share = max(3, height // (6 if stacked else 4))               # rows per bottom pane
+    if len(status.vehicles) > EVERY_VEHICLE_UP_TO:
+        events = min(len(merge_vehicle_events(status.events, len(status.vehicles))), max_events, share)
+        left = height - header - (3 + events + 1) - 1             # events: title, header, rule, rows, "hidden"
+        left -= (2 + 2 + 1) + (2 + 3 + 1)                         # groups, vehicles: header, rule, notes, blank
+        rows = max(1, min(WORST_SHOWN, len(status.vehicles), left // 2))
+        return {"max_rows": rows, "max_group_rows": max(1, min(len(status.groups), left - rows)),
+                "max_events": max(events, 1)}
     groups, events = min(len(status.groups), share), min(len(status.events), max_events, share)
     group_lines = 2 + groups + 1                                  # header, rule, rows, "hidden"
     event_lines = 3 + events + 1                                  # title, header, rule, rows, "hidden"
