@@ -20,7 +20,7 @@ import time
 from microswarm import airframe as airframe_mod
 from microswarm.bridge.daemon.supervisor import (check_radio_capacity, groups_of, node_settings, radio_timing,
                                                  worker_log)
-from microswarm.bridge.daemon.workers import NodeSpec, start_nodes
+from microswarm.bridge.daemon.workers import NodeSpec, start_nodes, stop_nodes
 from microswarm.bridge.network.remote import default_worker_name, this_host
 from microswarm.bridge.network.security import session_security
 from microswarm.bridge.network.session import open_session
@@ -153,12 +153,8 @@ def _forward(link: SupervisorLink, handles: list, wall_epoch: float) -> int:
                     sent[h.name] = len(h.events)
             next_status = now + STATUS_PERIOD
         time.sleep(LOOP_PERIOD)
+    stop_nodes(handles)
     for h in handles:
-        h.stop.value = True
-        h.go.set()
-    for h in handles:
-        h.process.join(timeout=10)
-        h.drain_status()
         if h.final is not None:
             final = json_final(h.final)
             final["clock"] = link.clock_report(wall_epoch)

@@ -335,22 +335,14 @@ class WorkerHost:
         return {}                       # real radios and UDP do not report collisions
 
     def stop(self) -> None:
-        """Stop every worker (bounded: 10 s to finish, then terminated) and collect its summary."""
+        """Stop every worker and collect its summary (bounded: workers.STOP_DEADLINE to end by
+        themselves, then terminated, then killed)."""
         if self.remote is not None:
             self.remote.stop()
         for log in self.rescue_logs:
             log.close()
-        for h in self.handles:
-            h.stop.value = True
-            h.go.set()
-        for h in self.handles:
-            h.process.join(timeout=10)
-            h.drain_status()
-            if h.process.is_alive():
-                h.process.terminate()
-                h.process.join(timeout=2)
-            h.go.close()
-            h.done.close()
+        from microswarm.bridge.daemon.workers import stop_nodes
+        stop_nodes(self.handles)
 
     def summary(self) -> tuple[dict, list[Event], dict]:
         vehicles, events, latency, nodes, log_errors = {}, list(self._died), {}, {}, {}
@@ -370,6 +362,14 @@ class WorkerHost:
                                  "overruns": h.final["overruns"], "scheduling": h.final["scheduling"]}
             else:
                 events += h.events
+                if h in self.handles and not h.dead:         # it ended, but its report never came whole
+                    events.append(Event(self.t, f"worker {h.name}", f"worker process died before its final report "
+                                        f"(exit code {h.process.exitcode}): its vehicles' figures are from its "
+                                        "last status"))
+                    vehicles.update({v.sysid: {"group": g.name, "state": v.state.value, "setpoints": 0,
+                                               "max_setpoint_gap_s": 0.0, "telemetry_frames": 0, "telemetry_lost": 0,
+                                               "mocap_used": 0, "lost_with_worker": h.name}
+                                     for g in (h.latest or []) for v in g.vehicles})
                 if getattr(h, "host", None) is not None:     # a remote worker lost before its report
                     vehicles.update({v.sysid: {"group": v.group, "state": Phase.FAILED.value, "setpoints": 0,
                                                "max_setpoint_gap_s": 0.0, "telemetry_frames": 0, "telemetry_lost": 0,

@@ -18,6 +18,14 @@ than one period after the previous one is counted as an overrun.  In virtual tim
 (``--fast``) the supervisor also waits for ``done`` after each tick: lockstep.  A
 worker that stops answering is found dead by its process state, not by waiting
 forever; the supervisor then lands its vehicles.
+
+Statuses and commands travel over :class:`Channel`, a Unix SOCK_SEQPACKET pair: the kernel
+delivers each packet whole or not at all, a message larger than a packet is cut into
+numbered chunks, and neither end ever blocks on the other (a reader takes what has arrived;
+a writer that finds the buffer full drops that message, counted).  A worker that died in
+the middle of a large status leaves chunks that are never completed: they are dropped, and
+nothing waits for the rest.  (A multiprocessing.Queue's reader blocks forever on a message
+its writer died writing: `fly --sim 250` never ended.)
 """
 from __future__ import annotations
 
@@ -25,9 +33,12 @@ import ctypes
 import dataclasses
 import multiprocessing as mp
 import os
+import pickle
 import signal
 import queue
 import select
+import socket
+import struct
 import time
 import traceback
 
@@ -40,7 +51,116 @@ from microswarm.clock import RealClock, VirtualClock
 
 STATUS_PERIOD = 0.2     # [s] flight time between status snapshots sent to the supervisor
 STEP_TIMEOUT = 5.0      # [s] wall time a lockstep node may take for one tick before it is presumed dead
-FLUSH_TIMEOUT = 5.0     # [s] a node's last reports may take to reach its status pipe before it exits
+FLUSH_TIMEOUT = 2.0     # [s] a node's last report may take to reach the supervisor before the node exits
+STOP_DEADLINE = 3.0     # [s] the workers' own ending at the flight's end; then they are terminated, then killed
+CHUNK = 48 << 10        # [bytes] largest packet of a Channel (a message is cut into chunks of this)
+CHANNEL_BUFFER = 4 << 20  # [bytes] kernel buffer asked for each way (root may exceed net.core.wmem_max)
+FAULT_ENV = "MICROSWARM_FAULT"   # tests: "die-mid-status" / "die-mid-final": a worker sends the first chunk of a
+                                 # status (at t >= 1 s) / of its final report, then dies (SIGKILL in mid-write)
+_HEADER = struct.Struct("<IHH")  # message number, chunk index, chunk count
+
+
+class Channel:
+    """One direction of messages between two processes, over a Unix SOCK_SEQPACKET pair
+    made before the fork: :meth:`put` on one side, :meth:`take` on the other.  Neither
+    blocks for longer than asked: ``put`` drops a message the buffer has no room for (and
+    says so), ``take`` returns the whole messages that have arrived and keeps incomplete
+    ones only until a later message completes (a writer that died mid-message)."""
+
+    def __init__(self) -> None:
+        self._rx, self._tx = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+        for sock, opt, force in ((self._tx, socket.SO_SNDBUF, 32), (self._rx, socket.SO_RCVBUF, 33)):
+            for option in (force, opt):              # SO_SNDBUFFORCE / SO_RCVBUFFORCE, then the plain ones
+                try:
+                    sock.setsockopt(socket.SOL_SOCKET, option, CHANNEL_BUFFER)
+                    break
+                except OSError:
+                    continue
+        self._rx.setblocking(False)
+        self._next = 0
+        self._parts: dict[int, list] = {}
+        self.dropped = 0                 # messages put could not send whole
+        self.chunk = CHUNK
+
+    # the writer's side
+    def put(self, obj, timeout: float = 0.0, die_mid: bool = False) -> bool:
+        """Send ``obj`` (pickled); wait at most ``timeout`` [s] for buffer room.  False if it
+        could not be sent whole (the reader then drops the chunks that came).  ``die_mid``
+        (fault injection, tests): the process dies once the first of several chunks is out."""
+        data = pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL)
+        n = max(1, -(-len(data) // self.chunk))
+        number, self._next = self._next, (self._next + 1) & 0xFFFFFFFF
+        deadline = time.monotonic() + timeout
+        for k in range(n):
+            packet = _HEADER.pack(number, k, n) + data[k * self.chunk:(k + 1) * self.chunk]
+            while True:
+                try:
+                    self._tx.send(packet, socket.MSG_DONTWAIT)
+                    break
+                except (BlockingIOError, InterruptedError):
+                    left = deadline - time.monotonic()
+                    if left <= 0 or not select.select([], [self._tx], [], left)[1]:
+                        self.dropped += 1
+                        return False
+                except OSError:                      # the reader is gone
+                    self.dropped += 1
+                    return False
+            if die_mid and k == 0 and n > 1:
+                os.kill(os.getpid(), signal.SIGKILL)  # fault injection: dead in the middle of a message
+        return True
+
+    # the reader's side
+    def take(self, limit: int = 64) -> list:
+        """The whole messages that have arrived (at most ``limit``), oldest first; never blocks."""
+        out = []
+        while len(out) < limit:
+            try:
+                packet = self._rx.recv(self.chunk + _HEADER.size + 64, socket.MSG_DONTWAIT)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError:
+                break
+            if len(packet) < _HEADER.size:
+                break                                # end of stream (the writer closed)
+            number, k, n = _HEADER.unpack_from(packet)
+            if n == 1:
+                parts = [packet[_HEADER.size:]]
+            else:
+                parts = self._parts.get(number)
+                if k == 0 or parts is None or len(parts) != n:   # a message begins (again: its number reused)
+                    parts = self._parts[number] = [None] * n
+                if k >= n:
+                    continue
+                parts[k] = packet[_HEADER.size:]
+                if any(p is None for p in parts):
+                    continue
+                del self._parts[number]
+            for older in [m for m in self._parts if m != number]:
+                del self._parts[older]               # never to be completed: its writer moved on, or died
+            try:
+                out.append(pickle.loads(b"".join(parts)))
+            except Exception:                        # noqa: BLE001 - a torn message is dropped, not a crash
+                continue
+        return out
+
+    def wait(self, timeout: float) -> bool:
+        """Whether something can be taken within ``timeout`` [s]."""
+        return bool(select.select([self._rx], [], [], max(0.0, timeout))[0])
+
+    def writer_side(self) -> None:
+        """In the writing process: let go of the reading end."""
+        self._rx.close()
+
+    def reader_side(self) -> None:
+        """In the reading process: let go of the writing end."""
+        self._tx.close()
+
+    def close(self) -> None:
+        for sock in (self._rx, self._tx):
+            try:
+                sock.close()
+            except OSError:
+                pass
 
 
 def assign_workers(groups: dict[str, list], workers: int) -> list[list[str]]:
@@ -128,8 +248,8 @@ class NodeHandle:
 
     def __init__(self, spec: NodeSpec, ctx):
         self.spec, self.name = spec, spec.name
-        self.commands = ctx.Queue()
-        self.status = ctx.Queue()
+        self.commands = Channel()          # supervisor -> worker
+        self.status = Channel()            # worker -> supervisor
         self.go = Wakeup()                 # supervisor -> worker: new poses are on the bus
         self.done = Wakeup()               # worker -> supervisor: lockstep tick done (virtual time)
         self.stop = ctx.Value(ctypes.c_bool, False, lock=False)   # set, then go: end the run
@@ -142,12 +262,15 @@ class NodeHandle:
         self.dead = False
         self.scheduling = None        # what the worker's CPU affinity and scheduling are
 
+    def started(self) -> None:
+        """In the supervisor, once the process runs: let go of the worker's ends."""
+        self.commands.writer_side()
+        self.status.reader_side()
+
     def drain_status(self) -> None:
-        while True:
-            try:
-                kind, payload = self.status.get_nowait()
-            except queue.Empty:
-                return
+        """Take what the worker has sent; never blocks (a worker that died mid-message leaves
+        an incomplete one, dropped)."""
+        for kind, payload in self.status.take():
             if kind == "status":
                 self.latest, events = payload
                 self.events += events
@@ -155,6 +278,8 @@ class NodeHandle:
                 self.final = payload
             elif kind == "error":
                 self.final = {"error": payload}
+            elif kind == "ready":
+                self.scheduling = payload
 
 
 def _clock(spec: NodeSpec):
@@ -269,8 +394,8 @@ def node_main(spec: NodeSpec, commands, status, go, done, stop) -> None:
 def _node_main(spec: NodeSpec, commands, status, go, done, stop) -> None:
     log = None
     parent = scheduling.die_with_parent()
-    status.cancel_join_thread()          # the exit never waits on the pipe (see the end)
-    commands.cancel_join_thread()
+    status.writer_side()
+    commands.reader_side()
     scheduling.name_process(f"microswarm-{spec.name}")
     def _stop(*_):
         stop.value = True
@@ -286,7 +411,10 @@ def _node_main(spec: NodeSpec, commands, status, go, done, stop) -> None:
             log = spec.log([s.sysid for s in spec.specs])
         node = GroupNode(spec.name, spec.specs, spec.settings, spec.airframe, clock, spec.bus,
                          spec.bus_index, modules, log=log, gains=spec.gains)
-        status.put(("ready", sched))
+        status.put(("ready", sched), timeout=FLUSH_TIMEOUT)
+        fault = os.environ.get(FAULT_ENV, "")
+        if fault:
+            status.chunk = 1024              # every status in several chunks
         dt = 1.0 / spec.settings.rate_hz
         overruns = Overruns(dt)
         k, next_status, sent_events = 0, 0.0, 0
@@ -299,13 +427,7 @@ def _node_main(spec: NodeSpec, commands, status, go, done, stop) -> None:
             w0 = time.monotonic()
             t = k * dt if spec.virtual else clock.now()
             clock.sleep_until(t)
-            cmds = []
-            while True:
-                try:
-                    cmds.append(commands.get_nowait())
-                except queue.Empty:
-                    break
-            node.tick(t, cmds)
+            node.tick(t, commands.take(limit=1024))
             if log is not None:
                 log.tick(t)                  # the tick's buffers to the writer thread
                 if (text := log.failure()) is not None:
@@ -315,8 +437,11 @@ def _node_main(spec: NodeSpec, commands, status, go, done, stop) -> None:
                 if (text := overruns.report(time.monotonic())) is not None:
                     node.events.append(Event(t, f"worker {spec.name}", text))
             if t >= next_status:
-                status.put(("status", (overruns.stamp(node.status()), node.events[sent_events:])))
-                sent_events = len(node.events)
+                # never waits: a status the supervisor has no room for is dropped (the next one is
+                # 0.2 s away); its events go with the next status that does get through
+                if status.put(("status", (overruns.stamp(node.status()), node.events[sent_events:])),
+                              die_mid=fault == "die-mid-status" and t >= 1.0):
+                    sent_events = len(node.events)
                 next_status = t + STATUS_PERIOD
             if spec.virtual:
                 done.set()
@@ -329,20 +454,18 @@ def _node_main(spec: NodeSpec, commands, status, go, done, stop) -> None:
                               if log is not None and log.write_error is not None else None,
                               "vehicles": node.summary(), "events": [dataclasses.asdict(e) for e in node.events],
                               "latency_ms": latency_percentiles(node.latency), "status": overruns.stamp(node.status()),
-                              "overruns": overruns.as_dict(), "scheduling": sched, "groups": spec.groups}))
+                              "overruns": overruns.as_dict(), "scheduling": sched, "groups": spec.groups,
+                              "status_dropped": status.dropped}), timeout=FLUSH_TIMEOUT,
+                   die_mid=fault == "die-mid-final")
     except Exception:  # reported to the supervisor, which lands this worker's vehicles
-        status.put(("error", traceback.format_exc(limit=8)))
+        status.put(("error", traceback.format_exc(limit=8)), timeout=FLUSH_TIMEOUT)
     finally:
         if log is not None:
             log.close()
-        # the last reports get at most FLUSH_TIMEOUT to reach the pipe; then the process
-        # leaves whatever it was blocked in (with the supervisor gone, or stopped, nobody
-        # drains the pipe: an orphaned node waited on its full pipe forever, kept its sockets
-        # and ignored SIGTERM)
+        # the last report waited at most FLUSH_TIMEOUT for room (with the supervisor gone, or
+        # stopped, nobody reads: an orphaned node once waited on its full pipe forever)
         status.close()
-        feeder = getattr(status, "_thread", None)
-        if feeder is not None:
-            feeder.join(timeout=FLUSH_TIMEOUT)
+        commands.close()
 
 
 def start_nodes(specs: list[NodeSpec], ready_timeout: float = 30.0) -> list[NodeHandle]:
@@ -351,16 +474,54 @@ def start_nodes(specs: list[NodeSpec], ready_timeout: float = 30.0) -> list[Node
     handles = [NodeHandle(s, ctx) for s in specs]
     for h in handles:
         h.process.start()
+        h.started()
     deadline = time.monotonic() + ready_timeout
     for h in handles:
-        while True:
-            try:
-                kind, payload = h.status.get(timeout=max(0.01, deadline - time.monotonic()))
-            except queue.Empty:
-                raise RuntimeError(f"group node {h.name} did not start within {ready_timeout} s") from None
-            if kind == "ready":
-                h.scheduling = payload
-                break
-            if kind == "error":
-                raise RuntimeError(f"group node {h.name} failed to start:\n{payload}")
+        while h.scheduling is None:
+            if not h.status.wait(max(0.0, min(0.1, deadline - time.monotonic()))):
+                if time.monotonic() >= deadline or not h.process.is_alive():
+                    _stop_all(handles)
+                    raise RuntimeError(f"group node {h.name} did not start within {ready_timeout} s"
+                                       if h.process.is_alive() else f"group node {h.name} died while starting")
+                continue
+            h.drain_status()
+            if h.final is not None and "error" in h.final:
+                _stop_all(handles)
+                raise RuntimeError(f"group node {h.name} failed to start:\n{h.final['error']}")
     return handles
+
+
+def _stop_all(handles: list[NodeHandle]) -> None:
+    for h in handles:
+        if h.process.is_alive():
+            h.process.kill()
+        h.process.join(timeout=1.0)
+
+
+def stop_nodes(handles: list[NodeHandle], deadline: float = STOP_DEADLINE) -> None:
+    """End every worker: told to stop; past ``deadline`` [s] terminated, a second later
+    killed; their last reports are read all the while (a worker's final summary may wait for
+    room in its channel).  Bounded: it returns within deadline + 2 s whatever the workers do."""
+    def wait(seconds: float) -> None:
+        end = time.monotonic() + seconds
+        while time.monotonic() < end and any(h.process.is_alive() for h in handles):
+            for h in handles:
+                h.drain_status()
+            time.sleep(0.01)
+
+    for h in handles:
+        h.stop.value = True
+        h.go.set()
+    wait(deadline)
+    for end_it in ("terminate", "kill"):
+        for h in handles:
+            if h.process.is_alive():
+                getattr(h.process, end_it)()
+        wait(1.0)
+    for h in handles:
+        h.process.join(timeout=0.1)
+        h.drain_status()
+        for channel in (h.status, h.commands):
+            channel.close()
+        h.go.close()
+        h.done.close()
