@@ -51,6 +51,7 @@ class Trigger(enum.StrEnum):
     VEHICLE_DISARMED = "vehicle disarmed"    # the firmware reports disarmed, nothing pending
     LEFT_ROOM = "left room"                  # beyond the room's bounds: land
     BATTERY_LOW = "battery low"              # its SYS_STATUS charge at or below flight.battery_land_percent: land
+    STUCK_ON_FLOOR = "stuck on floor"        # meant to be up, still on the floor: idle (level, no thrust), disarm
     TERMINATION_DONE = "termination done"    # acknowledged, or given up after ESTOP_REPEAT
 
 
@@ -88,6 +89,7 @@ _TABLE: dict[Trigger, tuple[frozenset, Phase | None]] = {
     Trigger.VEHICLE_DISARMED: (ARMED_OR_FLYING, Phase.DISARMED),
     Trigger.LEFT_ROOM: (FLYING, Phase.LANDING),
     Trigger.BATTERY_LOW: (frozenset({Phase.TAKING_OFF, Phase.FLYING}), Phase.LANDING),
+    Trigger.STUCK_ON_FLOOR: (_STEERABLE, Phase.ARMED),
     Trigger.TERMINATION_DONE: (_ANY, Phase.TERMINATED),
 }
 

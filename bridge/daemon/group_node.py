@@ -20,7 +20,8 @@ One tick (100 Hz):
    and back to its task when poses return ("mocap back after N ms"); for 1 s:
    disarmed; a vehicle that has not yet left the floor is never put in failsafe
    (it idles on the floor, and is disarmed after 1 s); telemetry silent for 0.5 s:
-   link lost; out of the room: land;
+   link lost; out of the room: land; taking off or flying with its reference up but on the
+   floor for STUCK_ON_FLOOR s (tipped over: its thrust points sideways): idle and disarmed;
 4. the controller runs once for every vehicle; each vehicle's SET_ATTITUDE_TARGET
    is offered to its module, which sends it in the vehicle's slot of the hop cycle;
    the reference goes to the log as POSITION_TARGET_LOCAL_NED;
@@ -65,6 +66,8 @@ REPEAT_WINDOW = 10.0         # [s] the same event of one vehicle within this is 
 FENCE_MARGIN = 0.3           # [m] the vehicle's own geofence, beyond the host's landing margin (acts if the host cannot)
 GCS_HEARTBEAT = 1.0          # [s] between the base station's HEARTBEATs to each vehicle
 AIRBORNE_HEIGHT = 0.05       # [m] above its start height a taking-off vehicle counts as airborne
+STUCK_ON_FLOOR = 2.0         # [s] its reference STUCK_REF_HEIGHT up, the vehicle within ON_GROUND_Z of its floor: stuck
+STUCK_REF_HEIGHT = 0.1       # [m] above its floor height the reference of a vehicle meant to be off the floor
 
 
 def latency_percentiles(samples) -> dict:
@@ -122,6 +125,7 @@ class VehicleSession:
         self.last_gcs_heartbeat = -math.inf
         self.airborne = False            # has left the floor since it was armed (host failsafe applies)
         self.floor_z = 0.0               # [m] its height when told to take off
+        self.floor_since: float | None = None   # flight time since which it is meant to be up but is on the floor
         self.failsafe_from: Phase | None = None   # the state a host mocap failsafe interrupted
         self.blind_since: float | None = None   # flight time the host mocap failsafe began
         self.log_buf: bytearray | None = None   # this vehicle's tlog buffer (set by the node)
@@ -250,7 +254,7 @@ class GroupNode:
         dur = self.settings.takeoff_time if cmd.duration is None else cmd.duration
         floor = np.array([self.pos[i][0], self.pos[i][1], min(self.pos[i][2], 0.0)])
         self._set_reference(v, ref_mod.take_off(floor, h, t, duration=dur), cmd.kind)
-        v.airborne, v.failsafe_from, v.blind_since = False, None, None
+        v.airborne, v.failsafe_from, v.blind_since, v.floor_since = False, None, None, None
         v.floor_z = float(self.pos[i][2])
         v.armed_at, v.takeoff_after_arm = None, None
         self.controller.reset(np.array([i]))
@@ -443,6 +447,7 @@ class GroupNode:
                     v.want_armed, v.cmd_tries, v.cmd_sent_at, v.failsafe_from = False, 0, None, None
                 if not v.airborne and self.pos[i][2] > v.floor_z + AIRBORNE_HEIGHT and unseen <= MOCAP_FAILSAFE:
                     v.airborne = True
+                self._stuck_on_floor(v, t, unseen)
                 if not v.out_of_room and outside[i]:
                     v.out_of_room = True
                     self._event(v, "left the room's bounds: landing")
@@ -464,6 +469,29 @@ class GroupNode:
                     self._event(v, f"the vehicle disarmed itself while {v.state.value} (its own failsafe: no "
                                 "setpoints reached it)")
                 v.state = transition(v.state, Trigger.VEHICLE_DISARMED)
+
+    def _stuck_on_floor(self, v: VehicleSession, t: float, unseen: float) -> None:
+        """A vehicle taking off or flying whose reference is up but that the mocap sees on its
+        floor for STUCK_ON_FLOOR s: an event, idle setpoints (level, no thrust) and a disarm.
+        Tipped over on the floor, a vehicle took its take-off's full thrust sideways, pressed
+        itself onto the floor and stayed "flying" at thrust 1.0 with its mixer clipping (issue 23)."""
+        i = v.index
+        ref_z = float(self._here(i)[2])
+        if not (v.state in (Phase.TAKING_OFF, Phase.FLYING) and unseen <= MOCAP_FAILSAFE
+                and ref_z >= v.floor_z + STUCK_REF_HEIGHT and self.pos[i][2] < v.floor_z + ON_GROUND_Z):
+            v.floor_since = None
+            return
+        if v.floor_since is None:
+            v.floor_since = t
+        if t - v.floor_since < STUCK_ON_FLOOR:
+            return
+        tilt = math.degrees(math.acos(min(1.0, max(-1.0, float(self.R[i, 2, 2])))))
+        self._event(v, f"stuck on the floor: {t - v.floor_since:.1f} s within {100 * ON_GROUND_Z:.0f} cm of it with "
+                    f"its reference {ref_z - v.floor_z:.2f} m up (tilted {tilt:.0f} deg): motors idle, disarming")
+        floor = np.array([self.pos[i][0], self.pos[i][1], min(self.pos[i][2], 0.0)])
+        self._set_reference(v, ref_mod.hold(floor, t0=t), Trigger.STUCK_ON_FLOOR)
+        v.want_armed, v.cmd_tries, v.cmd_sent_at = False, 0, None
+        v.floor_since, v.airborne, v.armed_at = None, False, None
 
     def _arm(self, v: VehicleSession, t: float) -> None:
         """Send arm/disarm until the vehicle acknowledges (timeout, retries)."""
