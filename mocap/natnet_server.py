@@ -30,13 +30,14 @@ given [w, x, y, z] (docs/conventions.md) and sent as NatNet orders them, qx qy q
 """
 from __future__ import annotations
 
-import math
 import selectors
 import socket
 import struct
 import threading
 import time
 from typing import Mapping, Sequence
+
+import numpy as np
 
 NAT_CONNECT = 0
 NAT_SERVERINFO = 1
@@ -61,6 +62,13 @@ _POLL_S = 0.05                 # [s] how often the loop checks for close()
 
 _HEADER = struct.Struct("<HH")
 _RIGID_BODY = struct.Struct("<i3f4ffh")   # id, x y z, qx qy qz qw, mean marker error, params
+# the same layout as a numpy record (packed, little-endian): a frame's bodies packed in one pass
+_RIGID_BODY_DTYPE = np.dtype([("id", "<i4"), ("pos", "<f4", 3), ("quat", "<f4", 4), ("error", "<f4"),
+                              ("params", "<i2")])
+assert _RIGID_BODY_DTYPE.itemsize == _RIGID_BODY.size
+_FRAME_TAIL = struct.Struct("<iiiiIIdQQQhi")   # skeletons .. devices, timecode, subframe, timestamp,
+                                               # 3 stamps, frame params, end-of-data tag
+_INT32 = (-2**31, 2**31 - 1)
 
 
 HANDSHAKE_S = 1.0   # [s] after a client's first request, frames go to its command address anyway
@@ -113,6 +121,12 @@ class NatNetServer:
         for i, name in self.bodies.items():
             if not name or len(name.encode()) > MAX_NAME or "\0" in name:
                 raise ValueError(f"rigid body {i}: name {name!r} must be 1..{MAX_NAME} bytes, no NUL")
+            if not _INT32[0] <= i <= _INT32[1]:
+                raise ValueError(f"rigid body id {i} does not fit NatNet's int32")
+        self._ids = np.array(sorted(self.bodies), np.int64)            # described bodies, in frame order
+        self._untracked = np.zeros(len(self._ids), _RIGID_BODY_DTYPE)  # each one untracked: zeros, qw 1
+        self._untracked["id"] = self._ids
+        self._untracked["quat"][:, 3] = 1.0
         self.host, self.version = host, version
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
@@ -163,25 +177,56 @@ class NatNetServer:
         z] m, quat [w, x, y, z])) tracked, finite ones only; the others untracked (zeros,
         tracking-valid bit clear).  ``t`` [s] is the frame's timestamp; the camera
         mid-exposure stamp is t and the data-received and transmit stamps t + latency [s]
-        (ticks of CLOCK_HZ), so a client reads ``latency`` from them."""
-        rbs = []
-        for i in sorted(set(self.bodies) | {int(k) for k in poses}):
+        (ticks of CLOCK_HZ), so a client reads ``latency`` from them.  The same packet as
+        :meth:`frame_arrays` of the poses."""
+        ids = sorted({int(k) for k in poses})
+        pose7 = np.full((len(ids), 7), np.nan)
+        for row, i in enumerate(ids):
             pose = poses.get(i)
             vals = [float(v) for v in (*pose[0], *pose[1])] if pose is not None else []
-            if len(vals) == 7 and all(math.isfinite(v) for v in vals):
-                x, y, z, qw, qx, qy, qz = vals
-                rbs.append(_RIGID_BODY.pack(i, x, y, z, qx, qy, qz, qw, marker_error, 0x01))
-            else:
-                rbs.append(_RIGID_BODY.pack(i, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0x00))
+            if len(vals) == 7:
+                pose7[row] = vals
+        return self.frame_arrays(frame_number, t, ids, pose7[:, :3], pose7[:, 3:], latency, marker_error)
+
+    def frame_arrays(self, frame_number: int, t: float, ids, pos, quat,
+                     latency: float = 0.0, marker_error: float = 0.0) -> bytes:
+        """:meth:`frame` of the poses of bodies ``ids`` (k,) (distinct): ``pos`` (k, 3) [m],
+        ``quat`` (k, 4) [w, x, y, z], packed in one numpy pass.  A row is tracked if its seven
+        values are finite as float32 (the wire's); bodies described but not in ``ids`` are
+        untracked; ids not described are added, in id order, as NatNet frames list them."""
+        ids = np.asarray(ids, np.int64).reshape(-1)
+        k = len(ids)
+        pos = np.asarray(pos, np.float64).reshape(k, 3)
+        quat = np.asarray(quat, np.float64).reshape(k, 4)
+        at = np.searchsorted(self._ids, ids)
+        described = at < len(self._ids)
+        described[described] = self._ids[at[described]] == ids[described]
+        if described.all():
+            rbs = self._untracked.copy()
+        else:                                    # bodies nobody described: in id order among the rest
+            if ids.min() < _INT32[0] or ids.max() > _INT32[1]:
+                raise ValueError("rigid body ids must fit NatNet's int32")
+            every = np.union1d(self._ids, ids)
+            rbs = np.zeros(len(every), _RIGID_BODY_DTYPE)
+            rbs["id"] = every
+            rbs["quat"][:, 3] = 1.0
+            at = np.searchsorted(every, ids)
+        with np.errstate(over="ignore", invalid="ignore"):   # too large for float32: inf, untracked
+            p32 = pos.astype(np.float32)
+            q32 = quat[:, [1, 2, 3, 0]].astype(np.float32)  # NatNet's order: qx qy qz qw
+            err = np.float32(marker_error)
+        tracked = np.isfinite(p32).all(axis=1) & np.isfinite(q32).all(axis=1)
+        rows = at[tracked]
+        rbs["pos"][rows] = p32[tracked]
+        rbs["quat"][rows] = q32[tracked]
+        rbs["error"][rows] = err
+        rbs["params"][rows] = 0x01
         stamp = max(0, int(round(t * CLOCK_HZ)))
         later = max(0, int(round((t + latency) * CLOCK_HZ)))
         payload = b"".join([
-            struct.pack("<iii", int(frame_number) & 0x7FFFFFFF, 0, 0),   # frame, marker sets, other markers
-            struct.pack("<i", len(rbs)), *rbs,
-            struct.pack("<iiii", 0, 0, 0, 0),    # skeletons, labeled markers, force plates, devices
-            struct.pack("<IId", 0, 0, float(t)),  # timecode, subframe, timestamp [s]
-            struct.pack("<QQQ", stamp, later, later),
-            struct.pack("<hi", 0, 0),             # frame params, end-of-data tag
+            struct.pack("<iiii", int(frame_number) & 0x7FFFFFFF, 0, 0, len(rbs)),  # frame, marker sets,
+            rbs.tobytes(),                                                       # other markers, bodies
+            _FRAME_TAIL.pack(0, 0, 0, 0, 0, 0, float(t), stamp, later, later, 0, 0),
         ])
         return _packet(NAT_FRAMEOFDATA, payload)
 
@@ -274,7 +319,16 @@ class NatNetServer:
         to.  Never blocks beyond the socket send; an unreachable client is counted, not raised."""
         if self._stop.is_set():
             raise NatNetClosedError("publish() on a closed NatNetServer")
-        pkt = self.frame(frame_number, t, poses, latency, marker_error)
+        return self._send_frame(self.frame(frame_number, t, poses, latency, marker_error))
+
+    def publish_arrays(self, frame_number: int, t: float, ids, pos, quat,
+                       latency: float = 0.0, marker_error: float = 0.0) -> int:
+        """:meth:`publish` of the frame :meth:`frame_arrays` packs (no per-body Python)."""
+        if self._stop.is_set():
+            raise NatNetClosedError("publish() on a closed NatNetServer")
+        return self._send_frame(self.frame_arrays(frame_number, t, ids, pos, quat, latency, marker_error))
+
+    def _send_frame(self, pkt: bytes) -> int:
         self._last_frame = pkt
         self.stats["frames"] += 1
         sent = 0

@@ -2,9 +2,11 @@
 
 The loopback plant steps the real firmware through this module: ``FirmwareFleet``
 loads ``firmware_c/build/host/libmsfw.so`` in cffi ABI mode, declares the contract
-header's text with ``ffi.cdef`` and passes numpy float32 buffers to C without copies
+header's text with ``ffi.cdef`` and passes numpy buffers to C without copies
 (``ffi.from_buffer``). Python arrays are float64 (docs/conventions.md); this is the
-boundary where they become float32. Frames: body FLU, world ENU; SI units.
+boundary where they become float32 (the step rounds the plant's float64 in C). Frames:
+body FLU, world ENU; SI units.  A tick is one C call for the whole fleet, and so are the
+deliveries of a tick (``rx_many``) and the collection of every vehicle's bytes (``tx_all``).
 
 ``core()`` exposes single steps of the estimator, attitude controller and mixer
 (``app/core_api.h``) for reference tests.
@@ -97,7 +99,12 @@ class FirmwareFleet:
     """
 
     def __init__(self, sysids, airframe=None):
-        self._lib = _library_for(airframe).get()
+        library = _library_for(airframe)
+        self._lib = library.get()
+        try:
+            self._lib.fw_fleet_tx             # the newest entry point of sim_api.h
+        except AttributeError:
+            raise FirmwareNotBuilt(f"{library.path} predates app/sim_api.h: {library.hint}") from None
         ids = [int(s) for s in sysids]
         if not ids or any(not 1 <= s <= 255 for s in ids):
             raise ValueError(f"system ids must be 1..255, got {ids}")
@@ -109,27 +116,31 @@ class FirmwareFleet:
         self._mem = raw[off:off + size]
         self._raw = raw
         self._p = _ffi.from_buffer(self._mem)
-        self._gyro = np.zeros((self.n, 3), np.float32)
-        self._accel = np.zeros((self.n, 3), np.float32)
-        self._rotor = np.zeros((self.n, 4), np.float32)
-        self._pg = _ffi.from_buffer("float[]", self._gyro)    # zero-copy views
-        self._pa = _ffi.from_buffer("float[]", self._accel)
-        self._pr = _ffi.from_buffer("float[]", self._rotor)
-        self._txbuf = np.zeros(4096, np.uint8)
+        self._txbuf = np.zeros(4096, np.uint8)      # more than the firmware's queue (FW_TX_CAP, 1024)
         self._ptx = _ffi.from_buffer("uint8_t[]", self._txbuf)
+        self._tx_all = np.zeros(self.n * len(self._txbuf), np.uint8)    # tx_all: every vehicle's at once
+        self._ptx_all = _ffi.from_buffer("uint8_t[]", self._tx_all)
+        self._tx_end = np.zeros(self.n, np.int32)
+        self._ptx_end = _ffi.from_buffer("int32_t[]", self._tx_end)
         if self._lib.fw_fleet_init(self._p, self.n, bytes(ids)) != 0:
             raise RuntimeError("fw_fleet_init failed")
 
-    def step(self, gyro, accel) -> np.ndarray:
-        """One 600 Hz tick of every vehicle.
+    def step(self, gyro, accel, out: np.ndarray | None = None) -> np.ndarray:
+        """One 600 Hz tick of every vehicle, one C call.
 
-        gyro (n, 3) [rad/s] and accel (n, 3) specific force [m/s^2], body FLU.
-        Returns the commanded rotor speeds (n, 4) [rad/s], float64 (a new array).
+        gyro (n, 3) [rad/s] and accel (n, 3) specific force [m/s^2], body FLU, rounded to
+        float32 on the way in.  Returns the commanded rotor speeds (n, 4) [rad/s], float64:
+        ``out`` (a C-contiguous float64 (n, 4) array, written in place) or a new array.
         """
-        self._gyro[...] = np.reshape(gyro, (self.n, 3))
-        self._accel[...] = np.reshape(accel, (self.n, 3))
-        self._lib.fw_fleet_step(self._p, self.n, self._pg, self._pa, self._pr)
-        return self._rotor.astype(np.float64)
+        g = np.ascontiguousarray(gyro, dtype=np.float64).reshape(self.n, 3)
+        a = np.ascontiguousarray(accel, dtype=np.float64).reshape(self.n, 3)
+        if out is None:
+            out = np.empty((self.n, 4))
+        elif out.shape != (self.n, 4) or out.dtype != np.float64 or not out.flags.c_contiguous:
+            raise ValueError(f"out must be a C-contiguous float64 ({self.n}, 4) array")
+        self._lib.fw_fleet_step_f64(self._p, self.n, _ffi.from_buffer("double[]", g),
+                                    _ffi.from_buffer("double[]", a), _ffi.from_buffer("double[]", out))
+        return out
 
     def set_battery(self, volts, amps) -> None:
         """Every vehicle's battery reading (its ADC), kept until set again: terminal voltage
@@ -148,6 +159,23 @@ class FirmwareFleet:
         self._check(i)
         data = bytes(data)
         return self._lib.fw_rx(self._p, i, data, len(data)) if data else 0
+
+    def rx_many(self, packets) -> int:
+        """Feed packets ``[(i, bytes), ...]`` (each as :meth:`rx` would, in order) in one C call;
+        returns the MAVLink frames completed over all of them."""
+        if not packets:
+            return 0
+        index = np.fromiter((i for i, _ in packets), np.int32, len(packets))
+        if index.min() < 0 or index.max() >= self.n:
+            bad = next(int(i) for i in index if not 0 <= i < self.n)
+            raise IndexError(f"vehicle index {bad} outside 0..{self.n - 1}")
+        data = [bytes(d) for _, d in packets]
+        end = np.cumsum(np.fromiter(map(len, data), np.int64, len(data))).astype(np.int32)
+        blob = b"".join(data)
+        if len(blob) >= 2**31:
+            raise ValueError("rx_many: 2 GiB or more in one call")
+        return self._lib.fw_fleet_rx(self._p, len(data), _ffi.from_buffer("int32_t[]", index),
+                                     _ffi.from_buffer("int32_t[]", end), blob)
 
     def rx_wired(self, i: int, data: bytes) -> int:
         """Feed bytes to vehicle i over its wire (the bench's UART, a byte stream: the only
@@ -168,6 +196,19 @@ class FirmwareFleet:
             k = self._lib.fw_tx(self._p, i, self._ptx, n)
             out += self._txbuf[:k]
         return bytes(out)
+
+    def tx_all(self) -> list[bytes]:
+        """What :meth:`tx` of every vehicle returns, in one C call: n byte strings (b"": nothing
+        queued), each vehicle's buffer emptied."""
+        total = self._lib.fw_fleet_tx(self._p, self.n, self._ptx_all, len(self._tx_all), self._ptx_end)
+        blob = self._tx_all[:total].tobytes()
+        out, start = [], 0
+        for end in self._tx_end.tolist():
+            out.append(blob[start:end])
+            start = end
+        if total == len(self._tx_all):          # the buffer filled: what stayed queued
+            out = [b + self.tx(i) for i, b in enumerate(out)]
+        return out
 
     def status(self, i: int) -> dict:
         """Vehicle i's fw_status_t as a dict (arrays as tuples; 'state_name' added)."""

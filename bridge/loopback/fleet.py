@@ -4,9 +4,9 @@ One :class:`LoopbackFleet` holds n vehicles.  Each 600 Hz tick: the IMU model
 samples the plant, one C call steps every vehicle's firmware (estimator, failsafe,
 attitude controller eq. 6, mixer), the plant integrates the rotor commands.  The
 mocap model samples the truth at its own rate.  MAVLink bytes from the bridge are
-delivered to a vehicle's parser when the link says they arrive; the vehicles'
-outgoing bytes are collected once per ``tx_period`` (the radio module listens once
-per 10 ms frame, paper 6.1) and handed to the link.
+delivered to a vehicle's parser when the link says they arrive (a tick's deliveries in
+one C call); the vehicles' outgoing bytes are collected once per ``tx_period`` (the radio
+module listens once per 10 ms frame, paper 6.1; one C call for all) and handed to the link.
 """
 from __future__ import annotations
 
@@ -50,6 +50,7 @@ class LoopbackFleet:
         self.firmware = FirmwareFleet(self.sysids)
         self.dt = 1.0 / FW_RATE_HZ
         self.ticks = 0
+        self._rotor_cmd = np.zeros((self.n, 4))   # the firmware's output each tick, written in place
         self.mocap_every = max(1, round(FW_RATE_HZ / mocap_rate_hz))
         self.tx_every = max(1, round(tx_period * FW_RATE_HZ))
         self.medium = None                   # the RadioMedium the vehicles listen to
@@ -71,21 +72,20 @@ class LoopbackFleet:
         while self.ticks < target:
             now = self.time
             if self.medium is not None:
-                for channel, data in self.medium.take_for_vehicles(now):
-                    i = self._vehicle_on.get(channel)
-                    if i is not None:
-                        self.firmware.rx(i, data)
+                due = self.medium.take_for_vehicles(now)
+                if due:                     # every delivery of the tick in one C call, in order
+                    on = self._vehicle_on
+                    self.firmware.rx_many([(on[c], d) for c, d in due if c in on])
             gyro, accel = self.imu.sample(self.plant)
             if self.plant.battery and self.ticks % BATTERY_SAMPLE_EVERY == 0:
                 self.firmware.set_battery(self.plant.battery_voltage, self.plant.battery_current)
-            rotor_cmd = self.firmware.step(gyro, accel)
-            self.plant.step(rotor_cmd, self.dt)
+            self.plant.step(self.firmware.step(gyro, accel, out=self._rotor_cmd), self.dt)
             self.ticks += 1
             if self.ticks % self.mocap_every == 0:
                 self.mocap.capture(self.time, self.plant)
             if self.ticks % self.tx_every == 0 and self.medium is not None:
                 now = self.time
+                sent = self.firmware.tx_all()   # every vehicle's bytes in one C call
                 for i, channel in self.channel_of.items():
-                    data = self.firmware.tx(i)
-                    if data:
-                        self.medium.from_vehicle(channel, data, now)
+                    if sent[i]:
+                        self.medium.from_vehicle(channel, sent[i], now)

@@ -123,20 +123,17 @@ class SimWorld:
         self.slipped = 0.0             # [s] real time the world did not simulate
         self.slip_times: list[tuple[float, float]] = []   # (Unix time [s], length [s]) of each slip
         self.ticks = 0
+        self.frame_no = 0              # NatNet frames published
 
     def run(self, should_stop, duration: float | None = None, report=None) -> None:
         """Advance in real time, 10 ms at a time, until ``should_stop()`` or ``duration`` [s]."""
         clock = RealClock()
-        k, frame_no, next_report = 0, 0, REPORT_PERIOD
+        k, next_report = 0, REPORT_PERIOD
         fleet, natnet = self.fleet, self.natnet
         while not should_stop() and (duration is None or k * TICK < duration):
             t = k * TICK
             clock.sleep_until(t)
-            fleet.advance_to(t)
-            for frame in fleet.mocap.ready(t):
-                frame_no += 1
-                poses = {int(self.sysid_of[i]): (frame.pos[i], frame.quat[i]) for i in frame.vehicle}
-                natnet.publish(frame_no, frame.t_sample, poses, latency=t - frame.t_sample)
+            self.step(t)
             behind = clock.now() - t
             self.behind_max = max(self.behind_max, behind)
             if behind > SLIP:
@@ -157,15 +154,41 @@ class SimWorld:
             k += 1
         self.ticks = k
 
+    def step(self, t: float) -> None:
+        """Advance the fleet to t [s] and serve the mocap frames that have arrived by then."""
+        self.fleet.advance_to(t)
+        for frame in self.fleet.mocap.ready(t):
+            self.frame_no += 1
+            seen = frame.vehicle
+            self.natnet.publish_arrays(self.frame_no, frame.t_sample, self.sysid_of[seen], frame.pos[seen],
+                                       frame.quat[seen], latency=t - frame.t_sample)
+
     def close(self) -> None:
         self.natnet.close()
         self.io.close()
 
 
+PROFILE_ENV = "MICROSWARM_PROFILE_DIR"   # set: the simulator writes a cProfile of its run there (sim.prof)
+
+
 def sim_process_main(cfg, airframe, host: str, ready, stop, seed_ports: int) -> None:
     """Entry point of ``fly --sim N``'s simulator process (real time): bind free ports, say
     where (``ready.send``), run until ``stop`` is set or the daemon dies, then send its
-    figures.  Pinned to ``[sim] cpus`` if given."""
+    figures.  Pinned to ``[sim] cpus`` if given.  With ``$MICROSWARM_PROFILE_DIR`` set, the
+    run is profiled into ``sim.prof`` there (as the workers are, bridge/daemon/workers.py)."""
+    import os
+    where = os.environ.get(PROFILE_ENV)
+    if not where:
+        return _sim_process_main(cfg, airframe, host, ready, stop, seed_ports)
+    import cProfile
+    prof = cProfile.Profile()
+    try:
+        prof.runcall(_sim_process_main, cfg, airframe, host, ready, stop, seed_ports)
+    finally:
+        prof.dump_stats(os.path.join(where, "sim.prof"))
+
+
+def _sim_process_main(cfg, airframe, host: str, ready, stop, seed_ports: int) -> None:
     from microswarm import scheduling
     from microswarm.mocap.natnet_server import NatNetError
     parent = scheduling.die_with_parent()

@@ -39,10 +39,18 @@ class UdpVehicles:
     def take_for_vehicles(self, now: float) -> list[tuple[int, bytes]]:
         """Every datagram waiting at any vehicle's endpoint, as (channel, bytes)."""
         out = []
-        for key, _ in self._ready.select(0):
-            ep = self.endpoints[key.data]
-            while (data := ep.recv(0.0)) is not None:
-                out.append((key.data, data))
+        ready = self._ready.select(0)
+        while ready:
+            # one datagram from each ready endpoint, then ask again: an endpoint with more
+            # waiting is ready again, and none costs a read that finds nothing (a quarter of
+            # the simulator's time at 250 vehicles went to those)
+            before = len(out)
+            for key, _ in ready:
+                data = self.endpoints[key.data].recv(0.0)
+                if data is not None:
+                    out.append((key.data, data))
+            # a round that read nothing (readable for an ICMP error, not a datagram): done
+            ready = self._ready.select(0) if len(out) > before else []
         self.rx_datagrams += len(out)
         return out
 

@@ -66,6 +66,27 @@ void fw_fleet_step(void *fleet, int n, const float *gyro, const float *accel, fl
     }
 }
 
+void fw_fleet_step_f64(void *fleet, int n, const double *gyro, const double *accel, double *rotor_cmd)
+{
+    int i, k;
+    for (i = 0; i < n; i++) {
+        vehicle_t *v = at(fleet, i);
+        vehicle_in_t in;
+        vehicle_out_t out;
+        if (!v) {
+            return;
+        }
+        in.gyro = v3((float)gyro[3 * i], (float)gyro[3 * i + 1], (float)gyro[3 * i + 2]);
+        in.accel = v3((float)accel[3 * i], (float)accel[3 * i + 1], (float)accel[3 * i + 2]);
+        in.battery_v = ((fleet_t *)fleet)->battery_v[i];
+        in.battery_a = ((fleet_t *)fleet)->battery_a[i];
+        vehicle_step(v, &in, &out);
+        for (k = 0; k < 4; k++) {
+            rotor_cmd[4 * i + k] = (double)out.rotor_speed[k];
+        }
+    }
+}
+
 void fw_fleet_set_battery(void *fleet, int n, const float *volts, const float *amps)
 {
     int i;
@@ -81,6 +102,25 @@ int fw_rx(void *fleet, int i, const uint8_t *bytes, int len)
     return (v && bytes && len > 0) ? vehicle_rx_packet(v, bytes, len) : 0;
 }
 
+int fw_fleet_rx(void *fleet, int count, const int32_t *vehicle, const int32_t *end, const uint8_t *bytes)
+{
+    int k, frames = 0;
+    int32_t start = 0;
+    if (!vehicle || !end || !bytes) {
+        return 0;
+    }
+    for (k = 0; k < count; k++) {
+        vehicle_t *v = at(fleet, vehicle[k]);
+        if (v && end[k] > start) {
+            frames += vehicle_rx_packet(v, bytes + start, (int)(end[k] - start));
+        }
+        if (end[k] > start) {
+            start = end[k];
+        }
+    }
+    return frames;
+}
+
 int fw_rx_wired(void *fleet, int i, const uint8_t *bytes, int len)
 {
     vehicle_t *v = at(fleet, i);
@@ -91,6 +131,22 @@ int fw_tx(void *fleet, int i, uint8_t *buf, int cap)
 {
     vehicle_t *v = at(fleet, i);
     return (v && buf && cap > 0) ? vehicle_tx(v, buf, cap) : 0;
+}
+
+int fw_fleet_tx(void *fleet, int n, uint8_t *buf, int cap, int32_t *end)
+{
+    int i, len = 0;
+    for (i = 0; i < n; i++) {
+        vehicle_t *v = at(fleet, i);
+        int k;
+        while (v && buf && len < cap && (k = vehicle_tx(v, buf + len, cap - len)) > 0) {
+            len += k;
+        }
+        if (end) {
+            end[i] = len;
+        }
+    }
+    return len;
 }
 
 void fw_status(const void *fleet, int i, fw_status_t *out)

@@ -39,6 +39,9 @@ int fw_fleet_init(void *fleet, int n, const uint8_t *sysids);
  * gyro, accel: (n, 3) row-major, body FLU, [rad/s] and specific force [m/s^2]
  * rotor_cmd:   (n, 4) out, commanded rotor speeds [rad/s] (0 when disarmed) */
 void fw_fleet_step(void *fleet, int n, const float *gyro, const float *accel, float *rotor_cmd);
+/* fw_fleet_step on the caller's float64 arrays (the loopback plant's): each input is rounded to
+ * float once, as the float32 call's caller would, and each output widened exactly. */
+void fw_fleet_step_f64(void *fleet, int n, const double *gyro, const double *accel, double *rotor_cmd);
 /* The battery readings of vehicles 0..n-1 (their ADCs): terminal voltage [V] and current [A],
  * NaN for not measured (the default); taken by every tick until set again, reported in
  * SYS_STATUS with the charge they imply (core/battery.h). */
@@ -46,11 +49,19 @@ void fw_fleet_set_battery(void *fleet, int n, const float *volts, const float *a
 /* One packet received by vehicle i's radio (a UDP datagram, one delivery of the loopback air),
  * parsed as a unit (MAVLink v2): a frame never spans two packets. Returns frames completed. */
 int fw_rx(void *fleet, int i, const uint8_t *bytes, int len);
+/* count packets in one call, in order, each as fw_rx(fleet, vehicle[k], ...) would take it: packet
+ * k is bytes[end[k-1] .. end[k]) (end[-1] = 0). A packet for a vehicle index outside the fleet,
+ * or of no bytes, is skipped. Returns the frames completed over all packets. */
+int fw_fleet_rx(void *fleet, int count, const int32_t *vehicle, const int32_t *end, const uint8_t *bytes);
 /* Bytes received by vehicle i over its wire (the UART of the bench), a byte stream: the only
  * path on which SETUP_SIGNING is taken. Returns frames completed. */
 int fw_rx_wired(void *fleet, int i, const uint8_t *bytes, int len);
 /* Take up to cap bytes vehicle i wants to send. Returns the number written to buf. */
 int fw_tx(void *fleet, int i, uint8_t *buf, int cap);
+/* fw_tx of vehicles 0..n-1 in one call: vehicle i's bytes go to buf[end[i-1] .. end[i]) (end[-1] =
+ * 0), all it has queued while they fit in cap; what does not fit stays queued (cap >= n * 1024,
+ * the firmware's queue, takes everything). Returns the bytes written, end[n-1]. */
+int fw_fleet_tx(void *fleet, int n, uint8_t *buf, int cap, int32_t *end);
 void fw_status(const void *fleet, int i, fw_status_t *out);
 /* Re-initialise vehicle i (clears a latched termination), keeping its system id and its
  * signing key and timestamp (a reboot must not let a recorded frame be replayed). */
