@@ -170,7 +170,7 @@ def _fly(sup, args, log, medium, after=None) -> int:
 # events that mean a failsafe, not the scenario, ended a vehicle's flight (exit 1, said which)
 FAILSAFE_EVENTS = ("left the room", "unseen by mocap for 1.0 s", "vehicle reports failsafe", "setpoint not finite",
                    "worker process died", "lost (its session ended)", "emergency stop", "disarmed itself",
-                   "battery low")
+                   "battery low", "stuck on the floor")
 
 
 def failsafe_landings(events) -> dict[str, str]:
@@ -580,17 +580,31 @@ def _raise_interrupt(*_):
     raise KeyboardInterrupt
 
 
+SUMMARY_ROWS = 40     # vehicles printed one line each at the end of a flight; beyond, states and the worst
+WORST_ROWS = 10
+
+
 def _print_summary(args, summary: dict, log) -> None:
     n = len(summary["vehicles"])
     what = f"plan {args.plan}" if getattr(args, "plan", None) else f"scenario {args.scenario}"
     print(f"flight of {n} vehicles, {what}: "
           f"{summary['flight_time_s']:.2f} s flight time in {summary['wall_time_s']:.2f} s wall time")
-    for sysid, v in summary["vehicles"].items():
+    rows = list(summary["vehicles"].items())
+    if n > SUMMARY_ROWS:                 # a large swarm: its states in one line, then its worst vehicles
+        from microswarm.sightings import vehicle_set
+        by_state: dict[str, list[int]] = {}
+        for sysid, v in rows:
+            by_state.setdefault(v["state"], []).append(int(sysid))
+        print("  " + "; ".join(f"{state}: {vehicle_set(ids, n)}" for state, ids in sorted(by_state.items())))
+        rows = sorted(rows, key=lambda kv: -kv[1]["max_setpoint_gap_s"])[:WORST_ROWS]
+        print(f"  the {len(rows)} largest setpoint gaps:")
+    for sysid, v in rows:
         print(f"  vehicle {sysid:>3} [{v['group']}]: {v['state']:<10} setpoints {v['setpoints']:6d} "
               f"(largest gap {1e3 * v['max_setpoint_gap_s']:.1f} ms), telemetry {v['telemetry_frames']} frames, "
               f"{v['telemetry_lost']} lost, mocap samples {v['mocap_used']}")
-    for e in summary["events"]:
-        print(f"  t = {e['t']:.2f} s {e['source']}: {e['text']}")
+    from microswarm.bridge.status import Event, merge_vehicle_events
+    for e, count in merge_vehicle_events([Event(d["t"], d["source"], d["text"]) for d in summary["events"]], n):
+        print(f"  t = {e.t:.2f} s {e.source}: {e.text}" + (f" ({count} events)" if count > 1 else ""))
     if summary.get("radio_collisions"):
         print(f"  radio collisions by channel: {summary['radio_collisions']}")
     if log is not None:
