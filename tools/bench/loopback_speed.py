@@ -1,4 +1,4 @@
-"""Loopback speed: simulated seconds per wall second for 1, 20 and 100 vehicles, firmware included.
+"""Loopback speed: simulated seconds per wall second for 1, 20 and 100 vehicles (``--sizes``), firmware included.
 
 Every vehicle is armed over MAVLink (COMMAND_LONG) and hovers at 1 m under
 SET_ATTITUDE_TARGET frames made by the bridge's codec (GroupCodec), streamed at 100 Hz as the
@@ -7,11 +7,12 @@ mixer, telemetry).  The thrust of each frame comes from a vertical hold on the p
 truth (one numpy pass), standing in for the bridge's position loop.
 
 Timed: ``LoopbackFleet.advance_to`` (IMU model, one C call for the fleet's firmware, the
-plant, the mocap model) plus feeding the frames (``FirmwareFleet.rx``) and collecting the
-vehicles' bytes every 10 ms (``FirmwareFleet.tx``), which is what the loopback costs a
-flight; encoding the frames is the bridge's cost and is timed apart.  Median of RUNS runs.
+plant, the mocap model) plus feeding the frames (``FirmwareFleet.rx_many``, one C call) and
+collecting the vehicles' bytes every 10 ms (``FirmwareFleet.tx_all``, one C call), which is
+what the loopback costs a flight; encoding the frames is the bridge's cost and is timed apart.  Median of RUNS runs.
 
-Then, for 100 vehicles, the same loop unrolled to time each part of one 600 Hz tick.
+Then, for 100 vehicles (``--breakdown N``), the same loop unrolled to time each part of one
+600 Hz tick.
 
 ``--world N``: the simulator of ``fly --sim N`` instead (SimWorld: the vehicles on their UDP
 ports, mocap served by the NatNet server), driven over real sockets as the daemon drives it
@@ -22,7 +23,7 @@ delivered datagram and per vehicle's telemetry, a float32 step copied to a new f
 array, NatNet frames packed body by body, each endpoint read until a read finds nothing),
 then the parts of one 10 ms of the batched world.
 
-    .venv/bin/python tools/bench/loopback_speed.py [--runs 5] [--seconds 2]
+    .venv/bin/python tools/bench/loopback_speed.py [--runs 5] [--seconds 2] [--sizes 1,20,100,250] [--breakdown 250]
     .venv/bin/python tools/bench/loopback_speed.py --world 250 [--runs 5] [--seconds 2]
 
 Prints the figures and one JSON line.  Single-threaded: pin it (taskset -c 0) for one core.
@@ -85,12 +86,10 @@ class Swarm:
         t_wall = time.perf_counter()
         end = self.fleet.time + seconds
         while self.fleet.time < end - 1e-9:
-            for i, f in enumerate(self.frames()):
-                self.fw.rx(i, f)
+            self.fw.rx_many(list(enumerate(self.frames())))
             self.fleet.advance_to(self.fleet.time + SP_EVERY * self.fleet.dt)
             self.clock.sleep_until(self.fleet.time)
-            for i in range(self.n):                   # the radio listens once per 10 ms
-                self.rx_bytes += len(self.fw.tx(i))
+            self.rx_bytes += sum(map(len, self.fw.tx_all()))   # the radio listens once per 10 ms
         return time.perf_counter() - t_wall - self.encode_s
 
 
@@ -123,13 +122,12 @@ def breakdown(n: int = 100, seconds: float = 1.0) -> dict:
         if k % SP_EVERY == 0:
             frames = s.frames()
             t0 = pc()
-            for i, fr in enumerate(frames):
-                fw.rx(i, fr)
+            fw.rx_many(list(enumerate(frames)))
             parts["setpoint_rx"] += pc() - t0
         t0 = pc()
         gyro, accel = f.imu.sample(f.plant)
         t1 = pc()
-        rotor = fw.step(gyro, accel)
+        rotor = fw.step(gyro, accel, out=f._rotor_cmd)
         t2 = pc()
         f.plant.step(rotor, f.dt)
         t3 = pc()
@@ -143,8 +141,7 @@ def breakdown(n: int = 100, seconds: float = 1.0) -> dict:
             parts["mocap_capture"] += pc() - t0
         if f.ticks % SP_EVERY == 0:
             t0 = pc()
-            for i in range(n):
-                fw.tx(i)
+            fw.tx_all()
             parts["tx_collect"] += pc() - t0
     return {k: 1e6 * v / ticks for k, v in parts.items()}
 
@@ -343,6 +340,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=5)
     ap.add_argument("--seconds", type=float, default=2.0, help="virtual seconds timed per run")
+    ap.add_argument("--sizes", default="1,20,100", help="vehicle counts timed, comma-separated (1..250)")
+    ap.add_argument("--breakdown", type=int, default=100, metavar="N", help="vehicles of the per-tick breakdown")
     ap.add_argument("--world", type=int, metavar="N", help="time fly --sim N's simulator (1..250) instead")
     args = ap.parse_args()
     if args.world is not None:
@@ -357,19 +356,22 @@ def main() -> None:
             print(f"    {k:14s} {v:6.3f} ms")
         print(json.dumps({"bench": "loopback_speed_world", **r}))
         return
-    results = [speed(n, args.runs, args.seconds) for n in (1, 20, 100)]
+    sizes = [int(x) for x in args.sizes.split(",")]
+    if not all(1 <= n <= 250 for n in [*sizes, args.breakdown]):
+        ap.error("--sizes, --breakdown: 1..250 vehicles")
+    results = [speed(n, args.runs, args.seconds) for n in sizes]
     for r in results:
         print(f"{r['n']:4d} vehicles: {r['sim_s_per_wall_s']:7.2f} simulated s per wall s "
               f"(median of {args.runs}; {r['min']:.2f} .. {r['max']:.2f}), "
               f"bridge encode {r['encode_us_per_frame']:.1f} us per frame (not included)")
-    b = breakdown()
+    b = breakdown(args.breakdown)
     total = sum(b.values())
-    print("100 vehicles, per 600 Hz tick (setpoint rx and tx collection amortised over their 100 Hz):")
+    print(f"{args.breakdown} vehicles, per 600 Hz tick (setpoint rx and tx collection amortised over their 100 Hz):")
     for k, v in b.items():
         print(f"  {k:14s} {v:8.1f} us  {100 * v / total:5.1f} %")
     print(f"  {'total':14s} {total:8.1f} us  -> {1e6 / 600 / total:.2f} x real time")
-    print(json.dumps({"bench": "loopback_speed", "speed": results, "tick_breakdown_us_n100": b,
-                      "tick_total_us_n100": total}))
+    print(json.dumps({"bench": "loopback_speed", "speed": results, "breakdown_vehicles": args.breakdown,
+                      "tick_breakdown_us": b, "tick_total_us": total}))
 
 
 if __name__ == "__main__":
