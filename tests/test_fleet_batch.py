@@ -7,7 +7,8 @@
 - the loopback fleet: ``LoopbackFleet.advance_to`` against its loop as it was (per-vehicle calls),
   same seed, same radio traffic: the same plant state and the same bytes on the air;
 - the NatNet server: frames packed in one numpy pass against the per-body ``struct`` packing it
-  replaced (and read back field by field).
+  replaced (and read back field by field);
+- the vehicles' UDP endpoints: every waiting datagram taken in one call, in order.
 
 Frames to the vehicles are made by pymavlink (the base station is 255/190).
 """
@@ -308,3 +309,42 @@ def test_natnet_pose_too_large_for_float32_is_untracked():
     rb = [struct.unpack_from("<i3f4ffh", fr, 20 + 38 * j) for j in range(2)]
     assert rb[0] == (1, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0)
     assert rb[1] == (2, 1.0, 2.0, 3.0, 0.0, 0.0, 0.0, 1.0, 0.0, 1)
+
+
+# -- the vehicles' UDP endpoints -------------------------------------------------------------
+def _udp_vehicles(sysids):
+    import random
+    from microswarm.bridge.loopback.udp_vehicles import UdpVehicles
+    for _ in range(50):
+        try:
+            return UdpVehicles({s: s for s in sysids}, random.randint(20000, 60000 - 256))
+        except OSError:
+            continue
+    pytest.fail("no free UDP ports")
+
+
+def test_udp_vehicles_deliver_every_waiting_datagram_in_order_in_one_call():
+    """GIVEN the UDP endpoints of vehicles 1, 2, 3 and a daemon socket that sent five datagrams
+    to vehicle 1, one to vehicle 2 and none to vehicle 3
+    WHEN take_for_vehicles is called, then again
+    THEN the first call returns all six, each vehicle's in the order sent, and counts them; the
+    second returns nothing."""
+    import socket
+    import time as _time
+    io = _udp_vehicles([1, 2, 3])
+    daemon = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        daemon.bind(("127.0.0.1", 0))
+        port = {c: ep.address[1] for c, ep in io.endpoints.items()}
+        for k in range(5):
+            daemon.sendto(b"to1 %d" % k, ("127.0.0.1", port[1]))
+        daemon.sendto(b"to2", ("127.0.0.1", port[2]))
+        _time.sleep(0.05)
+        got = io.take_for_vehicles(0.0)
+        assert sorted(got) == sorted([(1, b"to1 %d" % k) for k in range(5)] + [(2, b"to2")])
+        assert [d for c, d in got if c == 1] == [b"to1 %d" % k for k in range(5)]
+        assert io.rx_datagrams == 6 and io.take_for_vehicles(0.0) == []
+    finally:
+        daemon.close()
+        io.close()
+
