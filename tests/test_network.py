@@ -9,6 +9,7 @@ reason where namespaces cannot be made.
 """
 import json
 import os
+import select
 import signal
 import socket
 import subprocess
@@ -195,6 +196,96 @@ def test_a_lost_worker_is_reported_within_half_a_second_and_refused_its_groups_u
                 pass
         sup_session.close()
         bus.close()
+
+
+SUPERVISOR_SIDE = """
+import sys, time
+from microswarm.bridge.network.remote import RemoteWorkers
+from microswarm.bridge.network.security import Security
+from microswarm.bridge.network.session import open_session
+from microswarm.bridge.daemon.supervisor import groups_of
+from microswarm.clock import RealClock
+from microswarm.config import load_config
+from microswarm.mocap.pose_bus import PoseBus
+ep, d = sys.argv[1], sys.argv[2]
+groups = groups_of(load_config(None, n_sim=9))
+s = open_session(listen=[ep], lease=0.3, security=Security(f"{d}/lab-ca.pem", f"{d}/sup.pem", f"{d}/sup.key"))
+clock, bus = RealClock(), PoseBus(9)
+remote = RemoteWorkers(s, "test", {"g2": groups["g1"][:3]}, clock, bus)
+print("listening", flush=True)
+remote.wait_joined(20.0)
+print("joined", flush=True)
+while not any("lost" in e.text for e in remote.events):
+    remote.publish_poses()                  # 100 Hz, as in flight: the send buffer fills once unplugged
+    remote.poll(clock.now())
+    time.sleep(0.01)
+print("lost", time.monotonic(), flush=True)
+"""
+
+WORKER_SIDE = """
+import sys, time
+from microswarm.bridge.network.security import Security
+from microswarm.bridge.network.session import open_session
+from microswarm.bridge.network.worker_link import SupervisorLink
+from microswarm.bridge.status import Event
+from microswarm.mocap.pose_bus import PoseBus
+ep, d = sys.argv[1], sys.argv[2]
+s = open_session(connect=[ep], lease=0.3, security=Security(f"{d}/lab-ca.pem", f"{d}/wrk.pem", f"{d}/wrk.key"))
+link = SupervisorLink(s, "test", "W", 9)
+assert link.measure_clock(3) and link.join(["g2"], {"host": "wrk"}, 10.0)["admit"]
+link.start(PoseBus(9), [])
+events = [Event(0.0, "worker W", "x" * 200) for _ in range(8)]
+while not link.supervisor_gone():
+    link.send_status([], events, {})        # 100 Hz of 2 kB: its send buffer fills too
+    time.sleep(0.01)
+print("gone", time.monotonic(), flush=True)
+"""
+
+
+def test_an_unplugged_host_is_reported_lost_on_both_sides_of_a_tls_link_whose_send_buffers_are_full(hosts, tmp_path):
+    """GIVEN a supervisor's RemoteWorkers on host sup and a worker's link on host wrk, over
+    zenoh's TLS with mutual authentication, each publishing at 100 Hz (pose samples one way,
+    2 kB status the other) through TCP send buffers of 8 kB (`net.ipv4.tcp_wmem` on each
+    host: a buffer that fills before the 0.3 s lease runs out, as on a slow or busy network)
+    WHEN the worker's host is unplugged (its link down: silence, no TCP reset)
+    THEN the supervisor reports the worker lost, and the worker sees the supervisor gone,
+    each within 0.5 s (asserted under 1 s). zenoh deletes a peer's liveliness tokens only
+    after closing its TLS link, which flushes into the full buffer for minutes (the worker
+    was never reported lost before bridge/network/remote.py took the link's end)."""
+    from pki import CA
+    ca = CA(tmp_path, "lab")
+    ca.issue("sup", [hosts.addr["sup"]])
+    ca.issue("wrk", [])
+    for host in ("sup", "wrk"):
+        subprocess.run(hosts.command(host, ["sysctl", "-q", "-w", "net.ipv4.tcp_wmem=4096 8192 8192"]), check=True)
+    ep = f"tls/{hosts.addr['sup']}:7447"
+    procs = []
+
+    def start(host, code):
+        procs.append(subprocess.Popen(hosts.command(host, [sys.executable, "-c", code, ep, str(tmp_path)]),
+                                      stdout=subprocess.PIPE, text=True, start_new_session=True))
+        return procs[-1]
+    try:
+        sup = start("sup", SUPERVISOR_SIDE)
+        assert sup.stdout.readline().strip() == "listening"
+        wrk = start("wrk", WORKER_SIDE)
+        assert sup.stdout.readline().strip() == "joined"
+        time.sleep(1.0)                     # both ways at 100 Hz
+        t_unplug = time.monotonic()
+        hosts.unplug("wrk")
+        seen = {}
+        for who, p in (("supervisor", sup), ("worker", wrk)):
+            if not select.select([p.stdout], [], [], max(0.0, t_unplug + 5.0 - time.monotonic()))[0]:
+                pytest.fail(f"the {who} never noticed the other's host unplugged, 5 s on")
+            seen[who] = float(p.stdout.readline().split()[-1]) - t_unplug
+        print(f"\nunplugged over TLS, full send buffers: the supervisor reported the worker lost "
+              f"{1e3 * seen['supervisor']:.0f} ms after, the worker saw it gone {1e3 * seen['worker']:.0f} ms after")
+        assert seen["supervisor"] < 1.0 and seen["worker"] < 1.0, seen
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
 
 
 # --- three hosts: the simulator, the supervisor, a worker -----------------------------------
@@ -414,7 +505,10 @@ def test_a_worker_lost_in_flight_leaves_its_vehicles_to_their_failsafe_and_the_r
     finally:
         f.close()
     lost = [e for e in st["events"] if "lost" in e["text"] and e["source"].startswith("worker")]
-    assert len(lost) == 1 and "g3, g4" in lost[0]["text"] and "onboard failsafe" in lost[0]["text"]
+    assert len(lost) == 1 and "g3, g4" in lost[0]["text"] and "onboard failsafe" in lost[0]["text"], \
+        (f"t_kill {t_kill:.2f}, status t {st['t']:.2f}, events total {st.get('events_total')}: "
+         + "; ".join(f"{e['t']:.2f} {e['source']}: {e['text'][:90]}" for e in st["events"][-30:])
+         + f"\nsupervisor's stderr: {err[-3000:]}")
     delay = lost[0]["t"] - t_kill
     print(f"worker loss ({how}) reported {1e3 * delay:.0f} ms after it happened")
     assert delay < 1.0

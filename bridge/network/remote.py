@@ -5,12 +5,16 @@ sample and command, answers workers' join and clock queries, and reads their sta
 liveliness. A worker appears to the group host as a :class:`RemoteWorker` with the same
 fields a local worker's handle has (``latest``, ``events``, ``final``, ``dead``).
 
-Liveness: each worker holds a liveliness token; when its session ends (the process
-killed, the host unplugged: the link lease runs out) the token's deletion arrives here and
-the worker is reported lost at the next tick. Its vehicles are left to their onboard
-failsafe (level and descend, then motors off): no other host can reach their radios. A
-worker that joins for groups lost earlier in the flight is refused until the operator
-readmits them (``ctl readmit GROUP``).
+Liveness: each worker holds a liveliness token and names its zenoh session's id at the
+join. It is reported lost at the next tick after its last zenoh link goes (the process
+killed: its TCP connection closed; the host unplugged: the link lease runs out) or its
+token's deletion arrives, whichever comes first. The link comes first, and is the one to
+trust: zenoh deletes a peer's tokens only once it has closed the peer's links, and closing
+a TLS link first flushes what TLS still holds, which waits as long as TCP retries
+(minutes) when the unplugged peer left the socket's send buffer full (zenoh issue #1886).
+Its vehicles are left to their onboard failsafe (level and descend, then motors off): no
+other host can reach their radios. A worker that joins for groups lost earlier in the
+flight is refused until the operator readmits them (``ctl readmit GROUP``).
 
 Threads: zenoh's callbacks only put into FIFO channels; everything is taken off them by
 ``poll`` on the supervisor's loop, so no lock guards the workers' state except the one
@@ -61,6 +65,7 @@ class RemoteWorker:
         self.final: dict | None = None
         self.dead = False
         self.alive_seen = False                     # its liveliness token has been seen
+        self.zid = str(info["zid"]) if info.get("zid") else None    # its zenoh session's id
 
 
 class RemoteWorkers:
@@ -88,6 +93,8 @@ class RemoteWorkers:
         self._join = session.declare_queryable(self.k["join"], self._on_join)
         self._clock_q = session.declare_queryable(self.k["clock"], self._on_clock)
         self._token = session.liveliness().declare_token(f"{self.k['alive']}/{SUPERVISOR}")
+        self._links = session.info.declare_link_events_listener(fifo(256), history=True)
+        self._link_count: dict[str, int] = {}       # peer zid -> its links up now
 
     # --- queries, answered on zenoh's threads ----------------------------------------------
     def _on_clock(self, query) -> None:
@@ -106,7 +113,8 @@ class RemoteWorkers:
             if why is None:
                 specs = [v for g in groups for v in self.wanted[g]]
                 self.workers[name] = RemoteWorker(name, groups, specs, ask)
-        answer = {"admit": why is None, "why": why, "wall_epoch": self.clock.wall_epoch, "t": self.clock.now()}
+        answer = {"admit": why is None, "why": why, "wall_epoch": self.clock.wall_epoch, "t": self.clock.now(),
+                  "zid": str(self.session.info.zid())}
         query.reply(self.k["join"], wire.encode_json(answer))
 
     def _refusal(self, name: str, groups: list[str]) -> str | None:
@@ -181,6 +189,10 @@ class RemoteWorkers:
                                              f"{_clock_text(w.clock)}"))
             elif not w.dead and w.final is None:
                 self._lost(w, t)
+        for zid in link_changes(self._links, self._link_count):
+            for w in self.snapshot():
+                if w.zid == zid and not w.dead and w.final is None:
+                    self._lost(w, t)
 
     def _take(self, name: str, msg: dict) -> None:
         with self._lock:
@@ -240,12 +252,28 @@ class RemoteWorkers:
             time.sleep(JOIN_POLL)
 
     def close(self) -> None:
-        for d in (self._token, self._join, self._clock_q, self._status, self._alive, self._poses, self._commands,
-                  self._control):
+        for d in (self._token, self._join, self._clock_q, self._status, self._alive, self._links, self._poses,
+                  self._commands, self._control):
             try:
                 d.undeclare()
             except Exception:   # noqa: BLE001 - the session may be closing already
                 pass
+
+
+def link_changes(listener, count: dict[str, int]) -> list[str]:
+    """Take ``listener``'s link events into ``count`` ({peer zid: links up}); the zids
+    whose last link just went."""
+    import zenoh
+    gone = []
+    while (ev := listener.try_recv()) is not None:
+        zid = str(ev.link.zid)
+        if ev.kind == zenoh.SampleKind.PUT:
+            count[zid] = count.get(zid, 0) + 1
+        elif count.get(zid, 0) > 0:
+            count[zid] -= 1
+            if count[zid] == 0:
+                gone.append(zid)
+    return gone
 
 
 def _clock_text(clock: dict) -> str:

@@ -16,7 +16,7 @@ import time
 import numpy as np
 
 from microswarm.bridge.network import wire
-from microswarm.bridge.network.remote import SUPERVISOR, keys
+from microswarm.bridge.network.remote import SUPERVISOR, keys, link_changes
 
 CLOCK_TRIES = 12
 CLOCK_PERIOD = 2.0        # [s] between two clock measurements in flight
@@ -36,8 +36,10 @@ class SupervisorLink:
         self.offset_ms = None                       # this host's Unix clock minus the supervisor's [ms]
         self._estimate: float | None = None
         self._lock = threading.Lock()
-        self._token = self._poses = self._commands = self._control = self._supervisor = None
+        self._token = self._poses = self._commands = self._control = self._supervisor = self._links = None
         self._gone = False
+        self.supervisor_zid: str | None = None      # the supervisor's zenoh session, from the join answer
+        self._link_count: dict[str, int] = {}
         self._status = session.declare_publisher(f"{self.k['status']}/{name}",
                                                  reliability=zenoh.Reliability.RELIABLE)
 
@@ -82,12 +84,14 @@ class SupervisorLink:
     # --- join ------------------------------------------------------------------------------------
     def join(self, groups: list[str], info: dict, timeout: float) -> dict | None:
         """Ask to fly ``groups``; the supervisor's answer, or None if none came in ``timeout``."""
-        ask = wire.encode_json({"worker": self.name, "groups": groups, **info})
+        ask = wire.encode_json({"worker": self.name, "groups": groups, "zid": str(self.session.info.zid()), **info})
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             for r in self.session.get(self.k["join"], payload=ask, timeout=QUERY_TIMEOUT):
                 if r.ok is not None:
-                    return wire.decode_json(r.ok.payload.to_bytes())
+                    answer = wire.decode_json(r.ok.payload.to_bytes())
+                    self.supervisor_zid = str(answer["zid"]) if answer.get("zid") else None
+                    return answer
             time.sleep(0.2)
         return None
 
@@ -117,12 +121,16 @@ class SupervisorLink:
         self._token = self.session.liveliness().declare_token(f"{self.k['alive']}/{self.name}")
         self._supervisor = self.session.liveliness().declare_subscriber(f"{self.k['alive']}/{SUPERVISOR}",
                                                                          zenoh.handlers.FifoChannel(16), history=True)
+        self._links = self.session.info.declare_link_events_listener(zenoh.handlers.FifoChannel(64), history=True)
 
     def supervisor_gone(self) -> bool:
-        """True once the supervisor's liveliness token has been deleted (its session ended)."""
+        """True once the supervisor's last link has gone or its liveliness token has been
+        deleted (its session ended), whichever came first (bridge/network/remote.py: Liveness)."""
         while self._supervisor is not None and (sample := self._supervisor.try_recv()) is not None:
             if sample.kind == self._zenoh.SampleKind.DELETE:
                 self._gone = True
+        if self._links is not None and self.supervisor_zid in link_changes(self._links, self._link_count):
+            self._gone = True
         return self._gone
 
     def commands(self) -> list:
@@ -153,7 +161,7 @@ class SupervisorLink:
         self._status.put(wire.encode_json({"kind": "error", "error": text}))
 
     def close(self) -> None:
-        for d in (self._token, self._poses, self._commands, self._control, self._supervisor, self._status):
+        for d in (self._token, self._poses, self._commands, self._control, self._supervisor, self._links, self._status):
             if d is not None:
                 try:
                     d.undeclare()
