@@ -191,7 +191,7 @@ def test_a_ground_station_on_the_daemon_sees_every_vehicle_and_cannot_take_over(
     for sysid, comp in [(255, 190)] + [(s, c) for s in (1, 2, 3, 4) for c in (197, 1)]:
         seqs = [m.get_seq() for t, m in gs.msgs if (m.get_srcSystem(), m.get_srcComponent()) == (sysid, comp)]
         gaps = sum((b - a - 1) % 256 for a, b in zip(seqs, seqs[1:]))
-        assert len(seqs) >= 4 and gaps == 0, (sysid, comp, gaps)
+        assert len(seqs) >= (2 if comp == 190 else 5) and gaps == 0, (sysid, comp, len(seqs), gaps)   # 1 Hz, 10 Hz
     manifest = json.loads((log / "manifest.json").read_text())
     summary = manifest["summary"]
     assert all(v["state"] == "disarmed" for v in summary["vehicles"].values())
