@@ -62,3 +62,20 @@ def die_with_parent() -> int:
     except (OSError, AttributeError):
         pass
     return parent
+
+
+PROFILE_ENV = "MICROSWARM_PROFILE_DIR"   # set: each process of the daemon writes a cProfile of its run there
+
+
+def run_profiled(name: str, fn, *args):
+    """``fn(*args)``; with ``$MICROSWARM_PROFILE_DIR`` set, under cProfile into ``<name>.prof``
+    there (the supervisor, each worker and the simulator: where the time goes, for tools/bench/)."""
+    where = os.environ.get(PROFILE_ENV)
+    if not where:
+        return fn(*args)
+    import cProfile
+    prof = cProfile.Profile()
+    try:
+        return prof.runcall(fn, *args)
+    finally:
+        prof.dump_stats(os.path.join(where, f"{name}.prof"))

@@ -294,19 +294,9 @@ def _apply_daemon_scheduling(cfg: Config) -> dict:
 
 
 def _profiled(run):
-    """run(), under cProfile into $MICROSWARM_PROFILE_DIR/supervisor.prof if that is set
-    (the workers do the same: bridge/daemon/workers.py)."""
-    import os
-    from microswarm.bridge.daemon.workers import PROFILE_ENV
-    where = os.environ.get(PROFILE_ENV)
-    if not where:
-        return run()
-    import cProfile
-    prof = cProfile.Profile()
-    try:
-        return prof.runcall(run)
-    finally:
-        prof.dump_stats(os.path.join(where, "supervisor.prof"))
+    """run(), under cProfile into $MICROSWARM_PROFILE_DIR/supervisor.prof if that is set."""
+    from microswarm import scheduling
+    return scheduling.run_profiled("supervisor", run)
 
 
 SIM_UDP_BASE = 14560        # `microswarm sim`'s default UDP port of vehicle 1 (DESIGN.md)

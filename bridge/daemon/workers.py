@@ -373,22 +373,10 @@ class Overruns:
         return {"count": self.count, "worst_ms": round(self.worst_ms, 2), "spells": self.spells}
 
 
-PROFILE_ENV = "MICROSWARM_PROFILE_DIR"   # set: each worker writes a cProfile of its run there
-
-
 def node_main(spec: NodeSpec, commands, status, go, done, stop) -> None:
-    """Entry point of a worker process: build, signal ready, tick until told to stop.
-    With ``$MICROSWARM_PROFILE_DIR`` set, the run is profiled into ``worker-<name>.prof`` there
-    (where the time goes, for tools/bench/)."""
-    where = os.environ.get(PROFILE_ENV)
-    if not where:
-        return _node_main(spec, commands, status, go, done, stop)
-    import cProfile
-    prof = cProfile.Profile()
-    try:
-        prof.runcall(_node_main, spec, commands, status, go, done, stop)
-    finally:
-        prof.dump_stats(os.path.join(where, f"worker-{spec.name}.prof"))
+    """Entry point of a worker process: build, signal ready, tick until told to stop
+    (profiled into ``worker-<name>.prof`` under ``$MICROSWARM_PROFILE_DIR``)."""
+    scheduling.run_profiled(f"worker-{spec.name}", _node_main, spec, commands, status, go, done, stop)
 
 
 def _node_main(spec: NodeSpec, commands, status, go, done, stop) -> None:

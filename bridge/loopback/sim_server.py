@@ -168,7 +168,6 @@ class SimWorld:
         self.io.close()
 
 
-PROFILE_ENV = "MICROSWARM_PROFILE_DIR"   # set: the simulator writes a cProfile of its run there (sim.prof)
 
 
 def sim_process_main(cfg, airframe, host: str, ready, stop, seed_ports: int) -> None:
@@ -176,16 +175,8 @@ def sim_process_main(cfg, airframe, host: str, ready, stop, seed_ports: int) -> 
     where (``ready.send``), run until ``stop`` is set or the daemon dies, then send its
     figures.  Pinned to ``[sim] cpus`` if given.  With ``$MICROSWARM_PROFILE_DIR`` set, the
     run is profiled into ``sim.prof`` there (as the workers are, bridge/daemon/workers.py)."""
-    import os
-    where = os.environ.get(PROFILE_ENV)
-    if not where:
-        return _sim_process_main(cfg, airframe, host, ready, stop, seed_ports)
-    import cProfile
-    prof = cProfile.Profile()
-    try:
-        prof.runcall(_sim_process_main, cfg, airframe, host, ready, stop, seed_ports)
-    finally:
-        prof.dump_stats(os.path.join(where, "sim.prof"))
+    from microswarm import scheduling
+    return scheduling.run_profiled("sim", _sim_process_main, cfg, airframe, host, ready, stop, seed_ports)
 
 
 def _sim_process_main(cfg, airframe, host: str, ready, stop, seed_ports: int) -> None:

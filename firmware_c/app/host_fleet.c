@@ -45,44 +45,49 @@ int fw_fleet_init(void *fleet, int n, const uint8_t *sysids)
     return 0;
 }
 
-void fw_fleet_step(void *fleet, int n, const float *gyro, const float *accel, float *rotor_cmd)
+/* One vehicle's 600 Hz step on its IMU sample; its four rotor speeds into out. */
+static void step_one(void *fleet, vehicle_t *v, int i, vec3_t gyro, vec3_t accel, float out4[4])
 {
-    int i, k;
-    for (i = 0; i < n; i++) {
-        vehicle_t *v = at(fleet, i);
-        vehicle_in_t in;
-        vehicle_out_t out;
-        if (!v) {
-            return;
-        }
-        in.gyro = v3(gyro[3 * i], gyro[3 * i + 1], gyro[3 * i + 2]);
-        in.accel = v3(accel[3 * i], accel[3 * i + 1], accel[3 * i + 2]);
-        in.battery_v = ((fleet_t *)fleet)->battery_v[i];
-        in.battery_a = ((fleet_t *)fleet)->battery_a[i];
-        vehicle_step(v, &in, &out);
-        for (k = 0; k < 4; k++) {
-            rotor_cmd[4 * i + k] = out.rotor_speed[k];
-        }
+    vehicle_in_t in;
+    vehicle_out_t out;
+    int k;
+    in.gyro = gyro;
+    in.accel = accel;
+    in.battery_v = ((fleet_t *)fleet)->battery_v[i];
+    in.battery_a = ((fleet_t *)fleet)->battery_a[i];
+    vehicle_step(v, &in, &out);
+    for (k = 0; k < 4; k++) {
+        out4[k] = out.rotor_speed[k];
     }
 }
 
+void fw_fleet_step(void *fleet, int n, const float *gyro, const float *accel, float *rotor_cmd)
+{
+    int i;
+    for (i = 0; i < n; i++) {
+        vehicle_t *v = at(fleet, i);
+        if (!v) {
+            return;
+        }
+        step_one(fleet, v, i, v3(gyro[3 * i], gyro[3 * i + 1], gyro[3 * i + 2]),
+                 v3(accel[3 * i], accel[3 * i + 1], accel[3 * i + 2]), &rotor_cmd[4 * i]);
+    }
+}
+
+/* The same on the plant's float64 arrays: rounded to float once, here. */
 void fw_fleet_step_f64(void *fleet, int n, const double *gyro, const double *accel, double *rotor_cmd)
 {
     int i, k;
     for (i = 0; i < n; i++) {
         vehicle_t *v = at(fleet, i);
-        vehicle_in_t in;
-        vehicle_out_t out;
+        float out4[4];
         if (!v) {
             return;
         }
-        in.gyro = v3((float)gyro[3 * i], (float)gyro[3 * i + 1], (float)gyro[3 * i + 2]);
-        in.accel = v3((float)accel[3 * i], (float)accel[3 * i + 1], (float)accel[3 * i + 2]);
-        in.battery_v = ((fleet_t *)fleet)->battery_v[i];
-        in.battery_a = ((fleet_t *)fleet)->battery_a[i];
-        vehicle_step(v, &in, &out);
+        step_one(fleet, v, i, v3((float)gyro[3 * i], (float)gyro[3 * i + 1], (float)gyro[3 * i + 2]),
+                 v3((float)accel[3 * i], (float)accel[3 * i + 1], (float)accel[3 * i + 2]), out4);
         for (k = 0; k < 4; k++) {
-            rotor_cmd[4 * i + k] = (double)out.rotor_speed[k];
+            rotor_cmd[4 * i + k] = (double)out4[k];
         }
     }
 }
