@@ -57,6 +57,8 @@ its dual bound at the root value (measured: 4 vehicles, two obstacles, 82 % gap 
 """
 from __future__ import annotations
 
+import dataclasses
+import enum
 import heapq
 import itertools
 import time
@@ -66,9 +68,32 @@ from scipy.optimize import linear_sum_assignment, linprog
 
 from .errors import PlanInfeasible
 from .miqp_model import Description, MIQPOptions, MIQPResult, splines_from
-from .nodeqp import DualNodes, NodeSolver, node_solver
+from .nodeqp import DualNodes, NodeSolver, NodeStatus, node_solver
 
 FEAS_TOL = 1e-5     # [m] a face "holds" when violated by at most this much
+
+
+class SearchStatus(enum.StrEnum):
+    """How a search ended; a str, so that a plan's info records the value ("optimal")."""
+
+    OPTIMAL = "optimal"         # the queue emptied: the gap is proven
+    TIMELIMIT = "timelimit"     # stopped at the time limit: the bound is proven, the gap may be open
+    INCOMPLETE = "incomplete"   # the queue emptied but some node QPs failed (their parents' bounds kept)
+
+
+@dataclasses.dataclass
+class SearchResult:
+    """One search (:meth:`Tree.search`): the best plan x (None: none found) and its cost
+    (inf), the proven lower bound, the status, the time to the first plan [s] (nan: none,
+    0: given), and how many node solves failed with the last one's solver status."""
+
+    best: float
+    x: np.ndarray | None
+    bound: float
+    status: SearchStatus
+    t_first: float
+    failed: int = 0
+    why: str = ""
 
 
 def disjunction_agents(desc: Description) -> list[frozenset]:
@@ -152,10 +177,9 @@ class Tree:
         full problem) and the disjunctions ``active`` (default: all).  incumbent: (cost, x)
         or None.  Children are solved when created if ``nodes.eager``; else (lazy) a dive
         solves only the child it enters, the siblings wait keyed by their parent's cost, on
-        a stack (depth first) until the first incumbent, then in the heap.  Returns
-        dict(best, x, bound, status, t_first, failed): status "optimal" (the queue emptied:
-        the gap is proven, unless nodes failed) or "timelimit"; failed: (how many node
-        solves stopped without an answer, the last one's solver status)."""
+        a stack (depth first) until the first incumbent, then in the heap.  Returns a
+        :class:`SearchResult`: OPTIMAL (the queue emptied: the gap is proven, unless nodes
+        failed) or TIMELIMIT."""
         nodes = self.nodes if nodes is None else nodes
         eager = nodes.eager
         sub = _ActiveFaces(self.faces, active)
@@ -172,11 +196,11 @@ class Tree:
             nonlocal pruned, failed, why
             self.n_nodes += 1
             out = nodes.solve(changes, warm, cutoff())
-            if out.status == "solved":
+            if out.status is NodeStatus.SOLVED:
                 return out
-            if out.status == "cutoff":               # its bound reached the cutoff, or infeasible
+            if out.status is NodeStatus.CUTOFF:      # its bound reached the cutoff, or infeasible
                 pruned = min(pruned, out.cost)
-            elif out.status == "failed":             # unknown: only the parent's bound is proven
+            elif out.status is NodeStatus.FAILED:    # unknown: only the parent's bound is proven
                 pruned, failed, why = min(pruned, parent), failed + 1, out.detail
             return None
 
@@ -184,7 +208,7 @@ class Tree:
         root = solve((), None, -np.inf)
         if root is not None:
             heapq.heappush(heap, (root.cost, next(tie), (), root.x, root.warm))
-        status, current, last_print = "optimal", None, time.perf_counter()
+        status, current, last_print = SearchStatus.OPTIMAL, None, time.perf_counter()
         while heap or stack:
             if stack and np.isnan(t_first):                  # lazy: depth first to a first plan
                 key, _, changes, x, y = stack.pop()
@@ -207,7 +231,7 @@ class Tree:
                 x, y = out.x, out.warm
             while True:                                      # plunge to a leaf
                 if time.perf_counter() > deadline:
-                    status = "timelimit"
+                    status = SearchStatus.TIMELIMIT
                     break
                 if cost >= cutoff():
                     pruned = min(pruned, cost)
@@ -243,7 +267,7 @@ class Tree:
                         break
                     cost, x, y = out.cost, out.x, out.warm
                 current = cost
-            if status == "timelimit":
+            if status is SearchStatus.TIMELIMIT:
                 break
             current = None
             if verbose and time.perf_counter() - last_print > 1.0:
@@ -253,9 +277,9 @@ class Tree:
                       f"incumbent {best:.6g}  bound {lb:.6g}", flush=True)
         bound = min([best, pruned] + [h[0] for h in heap] + [s[0] for s in stack]
                     + ([current] if current is not None else []))
-        if status == "timelimit" and not heap and not stack and current is None:
-            status = "optimal"
-        return dict(best=best, x=best_x, bound=bound, status=status, t_first=t_first, failed=(failed, why))
+        if status is SearchStatus.TIMELIMIT and not heap and not stack and current is None:
+            status = SearchStatus.OPTIMAL
+        return SearchResult(best, best_x, bound, status, t_first, failed, why)
 
 
 def _hungarian_fix(tree):
@@ -285,9 +309,9 @@ def prioritised(tree, order=None, time_limit: float = 10.0, verbose=False, t_sta
         left = deadline - time.perf_counter()
         r = tree.search(nodes=tree.nodes.restricted(fix_t, fix_a), active=active, gap=0.05, t_start=t_start,
                         time_limit=max(left / (nq - i), 0.05), verbose=verbose, tag=f"prio {desc.agents[q].name}")
-        if r["x"] is None:
+        if r.x is None:
             return None
-        x, cost = r["x"], r["best"]
+        x, cost = r.x, r.best
         for d in range(3):
             sl = desc.tslice[q][d]
             fix_t.update({j: float(x[j]) for j in range(sl.start, sl.stop)})
@@ -333,8 +357,8 @@ def improve(tree, inc, size=3, time_limit=10.0, verbose=False, t_start=None, flo
             fix_t = {j: float(x[j]) for r in range(nq) if r not in cluster for j in _agent_cols(desc, r)}
             r = tree.search(nodes=tree.nodes.restricted(fix_t, fix_a), gap=1e-4, incumbent=(cost, x), t_start=t_start,
                             time_limit=min(left, time_limit / nq), verbose=False)
-            if r["best"] < cost * (1 - 1e-4):       # a round that gains less ends the search
-                cost, x, improved = r["best"], r["x"], True
+            if r.best < cost * (1 - 1e-4):          # a round that gains less ends the search
+                cost, x, improved = r.best, r.x, True
                 if verbose:
                     print(f"[lns] {time.perf_counter() - t_start:7.2f} s  incumbent {cost:.6g} "
                           f"(agents {sorted(cluster)} re-planned)", flush=True)
@@ -370,11 +394,11 @@ def polish(tree, inc):
     fix_a = {i: float(round(inc[1][i])) for i in tree.aidx.values()}     # the assignment kept
     nodes = tree.nodes.restricted({}, fix_a) if fix_a else tree.nodes
     r = nodes.solve(_faces_of(tree, inc[1]))
-    if r.status == "solved" and r.cost < inc[0]:
+    if r.status is NodeStatus.SOLVED and r.cost < inc[0]:
         worst, _ = tree.violations(r.x)
         if worst.max() <= FEAS_TOL:
             inc = (tree.exact_cost(r.x), r.x)
-    if r.status != "solved" or not isinstance(nodes, DualNodes):
+    if r.status is not NodeStatus.SOLVED or not isinstance(nodes, DualNodes):
         return inc, None
     pool = nodes.pool
     nq = len(tree.desc.agents)
@@ -441,11 +465,23 @@ def _solve_cluster(tree, x, C, deadline, t_start):
     r = tree.search(nodes=tree.nodes.restricted(fix_t, {}), active=active, gap=1e-3, t_start=t_start,
                     time_limit=deadline - time.perf_counter(), verbose=False, incumbent=(tree.exact_cost(xc), xc))
     off = const[list(C)].sum() - const.sum()
-    return r["bound"] + off, r["x"], r["best"] + off, r["status"]
+    return r.bound + off, r.x, r.best + off, r.status
 
 
-def cover_bound(tree, x, size=4, time_limit=10.0, verbose=False, t_start=None, out=None, cache=None, stop=None,
-                interaction=None):
+@dataclasses.dataclass
+class Cover:
+    """A cover bound (:func:`cover_bound`): the bound, the clusters solved (tuples of
+    agents), their bounds, their LP weights and their best plans x (the others at t = 0)."""
+
+    bound: float
+    clusters: list
+    bounds: list
+    weights: np.ndarray
+    plans: list
+
+
+def cover_bound(tree, x, size=4, time_limit=10.0, verbose=False, t_start=None, cache=None, stop=None,
+                interaction=None) -> Cover:
     """Decomposition lower bound on the joint optimum (fixed goals only).
 
     Dropping every constraint between a cluster C of agents and the rest leaves a smaller
@@ -460,11 +496,10 @@ def cover_bound(tree, x, size=4, time_limit=10.0, verbose=False, t_start=None, o
     ``interaction`` (W of :func:`polish`) if given: one partition of the agents is often
     enough); the weights by an LP (scipy's HiGHS) over the clusters bounded in
     ``time_limit`` [s], recomputed after every cluster.  ``cache`` (a dict, shared across
-    calls on one tree) keeps the clusters already solved to their gap; ``stop(bound,
-    cover)``, if given, is asked after every cluster once the packing is solved (cover as
-    ``out`` below) and ends the cover when it returns true.  Returns the bound; ``out``
-    (a dict), if given, receives the clusters solved, their bounds, their LP weights and
-    their best plans x (the others at t = 0), for :func:`glue`."""
+    calls on one tree) keeps the clusters already solved to their gap; ``stop(cover)``, if
+    given, is asked after every cluster once the packing is solved (the :class:`Cover` so
+    far) and ends the cover when it returns true.  Returns the :class:`Cover` (its plans
+    for :func:`glue`)."""
     desc = tree.desc
     nq = len(desc.agents)
     cache = {} if cache is None else cache
@@ -485,15 +520,14 @@ def cover_bound(tree, x, size=4, time_limit=10.0, verbose=False, t_start=None, o
         """Record cluster C's result; True when the cover should stop."""
         nonlocal bound, weights
         lb, xc, best, status = res
-        if status == "optimal":
+        if status is SearchStatus.OPTIMAL:
             cache[C] = res
         done.append(C), lbs.append(lb), plans.append(xc)
         if verbose:
             print(f"[cover] {time.perf_counter() - t_start:7.2f} s  cluster {list(C)}  bound {lb:.6g}  "
                   f"incumbent {best:.6g}  {status}", flush=True)
         bound, weights = lp()
-        return stop is not None and len(done) >= n_partition and stop(
-            bound, dict(clusters=done, weights=weights, plans=plans))
+        return stop is not None and len(done) >= n_partition and stop(Cover(bound, done, lbs, weights, plans))
 
     ones = sorted(C for C in clusters if len(C) == 1)
     n_partition = np.inf
@@ -512,16 +546,14 @@ def cover_bound(tree, x, size=4, time_limit=10.0, verbose=False, t_start=None, o
                 break
             if take(C, cache.get(C) or _solve_cluster(tree, x, C, deadline, t_start)):
                 break
-    if out is not None:
-        out.update(clusters=done, bounds=lbs, weights=weights, plans=plans)
     if verbose:
         print(f"[cover] {time.perf_counter() - t_start:7.2f} s  bound {bound:.6g} from {len(done)} clusters "
               f"of up to {max(map(len, done), default=0)} agents", flush=True)
-    return bound
+    return Cover(bound, done, lbs, weights, plans)
 
 
-def glue(tree, inc, cover: dict, time_limit=10.0, verbose=False, t_start=None, gap=1e-3):
-    """A plan from the cover's cluster plans (``out`` of :func:`cover_bound`): every
+def glue(tree, inc, cover: Cover, time_limit=10.0, verbose=False, t_start=None, gap=1e-3):
+    """A plan from the cover's cluster plans (:func:`cover_bound`): every
     cluster of LP weight above 1/2 (they are disjoint) contributes its agents' plans, the
     others their single-agent plans; where the glued plan breaks a disjunction between
     clusters, the agents involved and their two closest neighbours are re-planned
@@ -533,7 +565,7 @@ def glue(tree, inc, cover: dict, time_limit=10.0, verbose=False, t_start=None, g
     nq = len(desc.agents)
     x = np.zeros_like(inc[1])
     owner = {}
-    for C, w, xc in sorted(zip(cover["clusters"], cover["weights"], cover["plans"]), key=lambda c: -len(c[0])):
+    for C, w, xc in sorted(zip(cover.clusters, cover.weights, cover.plans), key=lambda c: -len(c[0])):
         if xc is None or not (w > 0.5 or len(C) == 1):
             continue
         for q in C:
@@ -558,8 +590,8 @@ def glue(tree, inc, cover: dict, time_limit=10.0, verbose=False, t_start=None, g
                     t_start=t_start, time_limit=time_limit, verbose=False)
     if verbose:
         print(f"[glue] {time.perf_counter() - t_start:7.2f} s  agents {sorted(free)} re-planned: "
-              f"{r['best']:.6g} (incumbent {inc[0]:.6g})", flush=True)
-    return (r["best"], r["x"]) if r["best"] < inc[0] else inc
+              f"{r.best:.6g} (incumbent {inc[0]:.6g})", flush=True)
+    return (r.best, r.x) if r.best < inc[0] else inc
 
 
 def _decompose(tree, inc, opt: MIQPOptions, t0: float):
@@ -590,18 +622,18 @@ def _decompose(tree, inc, opt: MIQPOptions, t0: float):
         glued = False
         inc, W = polish(tree, inc)
 
-        def stop(bound, cover):
+        def stop(cover):
             nonlocal inc, glued
-            if not glued and bound < inc[0] * (1 - opt.gap):
+            if not glued and cover.bound < inc[0] * (1 - opt.gap):
                 inc = glue(tree, inc, cover, time_limit=(deadline - time.perf_counter()) / 4, verbose=opt.verbose,
                            t_start=t0, gap=opt.gap)
                 glued = True
-            return bound >= inc[0] * (1 - opt.gap)
+            return cover.bound >= inc[0] * (1 - opt.gap)
 
-        cover = {}
-        floor = max(floor, cover_bound(tree, inc[1], size, time_limit=left / 2, verbose=opt.verbose, t_start=t0,
-                                       out=cover, cache=cache, stop=stop, interaction=W))
-        if not glued and floor < inc[0] * (1 - opt.gap) and cover:
+        cover = cover_bound(tree, inc[1], size, time_limit=left / 2, verbose=opt.verbose, t_start=t0,
+                            cache=cache, stop=stop, interaction=W)
+        floor = max(floor, cover.bound)
+        if not glued and floor < inc[0] * (1 - opt.gap) and cover.clusters:
             inc = glue(tree, inc, cover, time_limit=(deadline - time.perf_counter()) / 4, verbose=opt.verbose,
                        t_start=t0, gap=opt.gap)
         if floor < inc[0] * (1 - opt.gap):
@@ -645,24 +677,23 @@ def solve_bnb(desc: Description, opt: MIQPOptions) -> MIQPResult:
     if inc is not None and opt.decompose:
         inc, floor = _decompose(tree, inc, opt, t0)
     if inc is not None and floor >= inc[0] * (1 - opt.gap):     # proven without the joint tree
-        r = dict(best=inc[0], x=inc[1], bound=floor, status="optimal", t_first=t_inc)
+        r = SearchResult(inc[0], inc[1], floor, SearchStatus.OPTIMAL, t_inc)
     else:
         r = tree.search(time_limit=max(opt.time_limit - (time.perf_counter() - t0), 0.0), gap=opt.gap,
                         incumbent=inc, t_start=t0, verbose=opt.verbose)
-        r["bound"] = max(r["bound"], floor)
+        r.bound = max(r.bound, floor)
     t_solve = time.perf_counter() - t0
-    n_failed, why = r.get("failed", (0, ""))
-    if n_failed and r["status"] == "optimal":       # the queue emptied, but not every node was solved
-        r["status"] = f"incomplete ({n_failed} node QPs failed, last: {why})"
-    if r["x"] is None:
+    detail = ""
+    if r.failed and r.status is SearchStatus.OPTIMAL:   # the queue emptied, but not every node was solved
+        r.status, detail = SearchStatus.INCOMPLETE, f"{r.failed} node QPs failed, last: {r.why}"
+    if r.x is None:
         raise PlanInfeasible("MIQP (branch and bound): no feasible plan found",
-                             "infeasible" if r["status"] == "optimal" else r["status"])
-    best, best_x = r["best"], r["x"]
-    gap = (best - r["bound"]) / max(abs(best), 1e-12)
+                             "infeasible" if r.status is SearchStatus.OPTIMAL else str(r.status))
+    best, best_x = r.best, r.x
+    gap = (best - r.bound) / max(abs(best), 1e-12)
     assignment = [next((g for (qq, g), i in tree.aidx.items() if qq == q and best_x[i] > 0.5), None)
                   for q in range(len(desc.agents))]
-    t_first = t_inc if inc is not None else r["t_first"]
-    res = MIQPResult(splines_from(desc, best_x[:desc.n_t], opt), assignment, best, r["bound"], gap,
-                     r["status"], t_first, t_solve, len(tree.faces.disj_of), desc.times)
-    res.nodes = tree.n_nodes
-    return res
+    t_first = t_inc if inc is not None else r.t_first
+    return MIQPResult(splines_from(desc, best_x[:desc.n_t], opt), assignment, best, r.bound, gap,
+                      r.status, t_first, t_solve, len(tree.faces.disj_of), desc.times, detail=detail,
+                      nodes=tree.n_nodes)

@@ -110,8 +110,10 @@ class MIQPOptions:
 @dataclasses.dataclass
 class MIQPResult:
     """Splines per agent (knots, (S, D+1, 3)), assigned goal index per agent (None for fixed
-    goals or unassigned), incumbent cost, dual bound, relative gap, SCIP status, time to the
-    first feasible solution and total solve time [s], model sizes."""
+    goals or unassigned), incumbent cost, dual bound, relative gap, status (the branch and
+    bound's :class:`.bnb.SearchStatus`, a str, or SCIP's status string), time to the first
+    feasible solution and total solve time [s], model sizes; detail: what an "incomplete"
+    status left unsolved; nodes: node QPs solved by the branch and bound."""
 
     splines: list[Spline]
     assignment: list[int | None]
@@ -123,6 +125,8 @@ class MIQPResult:
     t_solve: float
     n_binaries: int
     sample_times: np.ndarray
+    detail: str = ""
+    nodes: int = 0
 
 
 class Basis:

@@ -33,6 +33,7 @@ coordinates in prioritised planning, neighbourhood search and the cover bound.
 from __future__ import annotations
 
 import dataclasses
+import enum
 from typing import Protocol
 
 import numpy as np
@@ -44,20 +45,27 @@ from . import qpdual
 EPS_A = 1e-6        # weight of ||a||^2 added to the dual node cost (assignment variables scaled)
 
 
+class NodeStatus(enum.Enum):
+    """How a node solve ended (:class:`NodeResult`)."""
+
+    SOLVED = "solved"           # x optimal, cost its QP optimum
+    CUTOFF = "cutoff"           # its lower bound reached the cutoff, or it is infeasible: prune it
+    INFEASIBLE = "infeasible"   # proven infeasible: prune it
+    FAILED = "failed"           # no answer: the tree drops the node but keeps its parent's bound
+
+
 @dataclasses.dataclass
 class NodeResult:
-    """One node solve.  status: "solved" (x optimal, cost its QP optimum); "cutoff" (the
-    node's lower bound reached the cutoff, or it is infeasible: prune it; cost the bound
-    reached, at least the cutoff); "infeasible" (proven: prune it); "failed" (the solver
-    stopped without an answer: the tree drops the node but keeps its parent's bound).
-    cost is a lower bound on every plan in the node (inf for "infeasible" and "failed");
-    warm: the children's warm start."""
+    """One node solve (status :class:`NodeStatus`).  cost is a lower bound on every plan
+    in the node: the QP optimum (SOLVED), the bound reached, at least the cutoff (CUTOFF),
+    inf (INFEASIBLE, FAILED); warm: the children's warm start (for the dual nodes: the
+    passive rows and their multipliers)."""
 
-    status: str
+    status: NodeStatus
     x: np.ndarray | None
     cost: float
     warm: object = None
-    detail: str = ""        # the solver's own status, for "failed"
+    detail: str = ""        # the solver's own status, for FAILED
 
 
 class NodeSolver(Protocol):
@@ -172,12 +180,12 @@ class DualNodes:
         status, w, cost, state = qpdual.solve(base["M"], base["d"], np.array(faces, int), E, e, warm=warm,
                                               cutoff=cutoff, const=base["shift"], fixed=base["always"])
         if status != "solved":      # the bound it reached, or (infeasible, out of steps) the cutoff
-            return NodeResult("cutoff", None, cost if np.isfinite(cost) else cutoff)
+            return NodeResult(NodeStatus.CUTOFF, None, cost if np.isfinite(cost) else cutoff)
         x = np.zeros(pool.nv)
         x[free] = w
         x[base["fixed"]] = base["wf"]
         x[pool.nt:] *= pool.sa
-        return NodeResult("solved", x, cost, state)
+        return NodeResult(NodeStatus.SOLVED, x, cost, state)
 
 
 _OSQP_SETTINGS = dict(eps_abs=1e-7, eps_rel=1e-7, polishing=False, max_iter=20_000, verbose=False,
@@ -279,11 +287,11 @@ class OSQPNodes:
             res = pool.solver.solve(raise_error=False)
             status = res.info.status
         if status in _OSQP_INFEASIBLE:
-            return NodeResult("infeasible", None, np.inf)
+            return NodeResult(NodeStatus.INFEASIBLE, None, np.inf)
         if status not in _OSQP_SOLVED:
-            return NodeResult("failed", None, np.inf, detail=status)
+            return NodeResult(NodeStatus.FAILED, None, np.inf, detail=status)
         x = res.x.copy()
-        return NodeResult("solved", x, float(x[:pool.nt] @ x[:pool.nt]) + pool.const, (x, res.y.copy()))
+        return NodeResult(NodeStatus.SOLVED, x, float(x[:pool.nt] @ x[:pool.nt]) + pool.const, (x, res.y.copy()))
 
 
 NODE_SOLVERS = {"dual": DualNodes, "osqp": OSQPNodes}

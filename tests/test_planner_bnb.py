@@ -4,7 +4,7 @@ import pytest
 
 from microswarm.planner.miqp import solve_miqp
 from microswarm.planner.miqp_model import Agent, MIQPOptions, describe
-from microswarm.planner.nodeqp import DualNodes, OSQPNodes
+from microswarm.planner.nodeqp import DualNodes, NodeStatus, OSQPNodes
 
 ROOM = (np.array([-3, -3, 0.0]), np.array([3, 3, 2.5]))
 HALF = np.array([0.125, 0.125, 0.15])
@@ -71,8 +71,8 @@ def test_node_solvers_agree_on_a_restricted_node():
     solved = 0
     for f in np.flatnonzero(faces.disj_of == j):
         dual, osqp_ = (s.solve((("face", int(f), None),)) for s in solvers)
-        assert (dual.status == "solved") == (osqp_.status == "solved")
-        if dual.status != "solved":
+        assert (dual.status is NodeStatus.SOLVED) == (osqp_.status is NodeStatus.SOLVED)
+        if dual.status is not NodeStatus.SOLVED:
             continue
         solved += 1
         assert dual.cost == pytest.approx(osqp_.cost, rel=1e-4) and dual.cost > root.cost
@@ -102,7 +102,7 @@ def test_node_solvers_agree_on_an_assignment_fixed_against_the_relaxation():
         assert np.allclose(r.x[cols], [0, 1, 1, 0], atol=1e-4)
     node = (("a", aidx[(0, 0)], 1.0), ("a", aidx[(1, 1)], 1.0))
     dual, osqp_ = (s.solve(node, r.warm) for s, r in zip(solvers, roots))
-    assert dual.status == osqp_.status == "solved"
+    assert dual.status is osqp_.status is NodeStatus.SOLVED
     for o in (dual, osqp_):
         assert np.allclose(o.x[cols], [1, 0, 0, 1], atol=1e-4)
     assert dual.cost == pytest.approx(osqp_.cost, rel=1e-4)
@@ -147,14 +147,13 @@ def test_cover_bound_and_glue_against_the_joint_optimum():
     desc = describe(agents, options=opt, **kw)
     tree = bnb.Tree(desc, opt, node_solver("dual", desc))
     inc = bnb.prioritised(tree, time_limit=30)
-    full, stopped = {}, {}
-    bound = bnb.cover_bound(tree, inc[1], 3, time_limit=60, t_start=0.0, out=full)
-    early = bnb.cover_bound(tree, inc[1], 3, time_limit=60, t_start=0.0, out=stopped, stop=lambda b, c: True)
-    lone = sum(lb for C, lb in zip(full["clusters"], full["bounds"]) if len(C) == 1)
-    assert max(bound, early) <= joint.cost * (1 + 1e-9)
-    assert bound > lone + 0.05 * joint.cost
-    larger = [C for C in stopped["clusters"] if len(C) > 1]
-    assert sorted(C for C in stopped["clusters"] if len(C) == 1) == [(q,) for q in range(4)]
+    full = bnb.cover_bound(tree, inc[1], 3, time_limit=60, t_start=0.0)
+    stopped = bnb.cover_bound(tree, inc[1], 3, time_limit=60, t_start=0.0, stop=lambda c: True)
+    lone = sum(lb for C, lb in zip(full.clusters, full.bounds) if len(C) == 1)
+    assert max(full.bound, stopped.bound) <= joint.cost * (1 + 1e-9)
+    assert full.bound > lone + 0.05 * joint.cost
+    larger = [C for C in stopped.clusters if len(C) > 1]
+    assert sorted(C for C in stopped.clusters if len(C) == 1) == [(q,) for q in range(4)]
     assert larger and len({q for C in larger for q in C}) == sum(map(len, larger))
     cost, x = bnb.glue(tree, inc, full, time_limit=30, t_start=0.0)
     worst, _ = tree.violations(x)
