@@ -21,6 +21,7 @@ import argparse
 import importlib.util
 import json
 import math
+import os
 import platform
 import statistics
 import sys
@@ -64,14 +65,17 @@ def _grid(n: int, spacing: float = 0.35, z: float = 1.0) -> np.ndarray:
 
 
 def _plant_of(tree: str):
-    """The Plant class of another checkout's bridge/loopback/plant.py (same imports as ours)."""
-    spec = importlib.util.spec_from_file_location("plant_against", f"{tree}/bridge/loopback/plant.py")
-    if spec is None:
+    """The Plant class of another checkout's bridge/loopback/plant.py, with the modules beside it
+    (its package loaded under another name; the rest of microswarm is ours)."""
+    folder = f"{tree}/bridge/loopback"
+    spec = importlib.util.spec_from_file_location("plant_against", f"{folder}/__init__.py",
+                                                  submodule_search_locations=[folder])
+    if spec is None or not os.path.exists(f"{folder}/plant.py"):
         raise SystemExit(f"plant_speed: no bridge/loopback/plant.py under {tree}")
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod             # its dataclasses look their module up there
-    spec.loader.exec_module(mod)
-    return mod.Plant
+    package = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = package         # its dataclasses look their module up there
+    spec.loader.exec_module(package)
+    return importlib.import_module("plant_against.plant").Plant
 
 
 def main() -> None:
