@@ -84,12 +84,14 @@ def _parser() -> argparse.ArgumentParser:
     from microswarm.bridge.loopback import sim_server
     from microswarm.bridge.logs import replay as replay_cmd
     from microswarm.bridge.logs import report as report_cmd
+    from microswarm.bridge.logs import mcap_export as export_cmd
     from microswarm.planner import cli as plan_cmd
     sim_server.add_parser(sub)
     ctl_cmd.add_parser(sub)
     plan_cmd.add_parser(sub)
     replay_cmd.add_parser(sub)
     report_cmd.add_parser(sub)
+    export_cmd.add_parser(sub)
     return top
 
 
@@ -106,6 +108,9 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "report":
             from microswarm.bridge.logs import report as report_cmd
             return report_cmd.run(args)
+        if args.command == "export":
+            from microswarm.bridge.logs import mcap_export as export_cmd
+            return export_cmd.run(args)
         if args.command == "replay":
             from microswarm.bridge.logs import replay as replay_cmd
             return replay_cmd.run(args)

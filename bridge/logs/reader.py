@@ -79,6 +79,12 @@ _DTYPES = {mid: payload_dtype(mavlink.mavlink_map[mid]) for mid in MSG.values()}
 _CRC_EXTRA = {mid: cls.crc_extra for mid, cls in mavlink.mavlink_map.items()}
 
 
+def message_name(msgid: int) -> str:
+    """The ``common`` dialect's name of a message id (``MSG_<id>`` for one it does not hold)."""
+    cls = mavlink.mavlink_map.get(int(msgid))
+    return cls.msgname if cls is not None else f"MSG_{int(msgid)}"
+
+
 def _crc_table() -> np.ndarray:
     """CRC-16/MCRF4XX (MAVLink's x25 accumulate) as a 256-entry table for one byte."""
     table = np.zeros(256, np.uint32)
@@ -175,7 +181,7 @@ class Frames:
 
     def payloads(self, idx: np.ndarray, msgid: int) -> np.ndarray:
         """Decoded payloads of frames ``idx``, all of message ``msgid``, as a structured array."""
-        dt = _DTYPES[msgid]
+        dt = _DTYPES.get(msgid) or _DTYPES.setdefault(msgid, payload_dtype(mavlink.mavlink_map[msgid]))
         raw = np.zeros((len(idx), dt.itemsize), np.uint8)
         lengths = self.length[idx]
         for L in np.unique(lengths):
