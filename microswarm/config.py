@@ -31,6 +31,9 @@ class Key:
     choices: tuple | None = None
 
 
+AUTOPILOTS = ("microswarm", "ardupilot")    # what flies a vehicle (DESIGN.md, "Autopilots")
+UDPIN = "udpin:"                            # vehicles[].udp prefix: the daemon listens, the vehicle sends first
+
 # section -> key -> Key.  Vehicles are a list of tables, checked by VEHICLE_KEYS.
 SCHEMA: dict[str, dict[str, Key]] = {
     "room": {
@@ -53,6 +56,9 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "hover_height": Key("float", 1.0, "height of the hover scenario and of take-off [m]", 0.2, 10.0),
         "group_size": Key("int", 5, "vehicles per group (one group node each) in the default layout", 1, 250),
         "module_size": Key("int", 5, "vehicles per radio module in the default layout (a group has one or more modules)", 1, 250),
+        "autopilot": Key("str", "microswarm", "the autopilot of the vehicles that do not name one (vehicles[].autopilot): "
+                         "microswarm (its own firmware) or ardupilot (ArduCopter, flown in GUIDED_NOGPS; README, "
+                         "\"Flying ArduPilot vehicles\")", choices=AUTOPILOTS),
     },
     "control": {
         "rate_hz": Key("float", 100.0, "position control and setpoint rate [Hz]", 10.0, 500.0),
@@ -60,6 +66,8 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "kv": Key("vec3", None, "velocity gains K_v of eq. 5 [N s/m]; default: from the airframe's mass", 0.0, 1e3),
         "ki": Key("vec3", None, "integral gains [N/(m s)]; default: from the airframe's mass", 0.0, 1e3),
         "max_tilt_deg": Key("float", 35.0, "largest tilt the position controller commands [deg]", 1.0, 89.0),
+        "drag_feedforward": Key("bool", False, "add the airframe's drag at the reference velocity (linear and rotor "
+                                "drag, Faessler et al. 2018) to eq. 5's feed-forward; off: the paper's controller"),
     },
     "flight": {
         "takeoff_time": Key("float", 2.5, "duration of the take-off reference [s]", 0.5, 60.0),
@@ -146,6 +154,12 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "downwash": Key("bool", False, "model the vehicles' wakes (turbulent round jets) acting on vehicles below, "
                         "the air they entrain and draw in acting beside and above, and their recirculation "
                         "raising the room's air disturbance (docs/physics.md)"),
+        "rotor_drag": Key("bool", False, "model rotor drag: a force in each rotor's plane against the air's "
+                          "velocity through it, proportional to the rotor speeds (Faessler et al. 2018; the "
+                          "airframe's rotor_drag_coefficient; docs/physics.md)"),
+        "wake_trail": Key("bool", False, "with sim.downwash, each wake is a trail of puffs released along the "
+                          "vehicle's path, carried by their jet and the air and decaying with age, instead of a jet "
+                          "at the vehicle's present position (docs/physics.md)"),
         "battery": Key("bool", False, "model each vehicle's 2S Li-Po discharging: the rotor speed a command gives "
                        "falls with its voltage (docs/physics.md)"),
         "battery_charge": Key("float", 1.0, "state of charge of every pack at the start, with sim.battery (0..1)",
@@ -169,7 +183,11 @@ VEHICLE_KEYS: dict[str, Key] = {
     "group": Key("str", "", "group name; default: from layout.group_size"),
     "radio_module": Key("str", "", "radio module serving the vehicle; default: one per group"),
     "channel": Key("int", -1, "radio channel of the vehicle; default: the lowest channel no other vehicle uses", -1, 255),
-    "udp": Key("str", "", "hardware flights: the vehicle's MAVLink UDP address host:port (WiFi vehicles, `microswarm sim`)"),
+    "udp": Key("str", "", "hardware flights: the vehicle's MAVLink UDP address host:port, a vehicle that listens "
+               "(WiFi vehicles, `microswarm sim`), or udpin:HOST:PORT, where the daemon listens for a vehicle that "
+               "sends first (ArduPilot SITL, WiFi bridges) and answers where its frames come from"),
+    "autopilot": Key("str", "", "the vehicle's autopilot: microswarm or ardupilot; default: layout.autopilot",
+                     choices=("",) + AUTOPILOTS),
     "rigid_body": Key("str", "", "hardware flights: the vehicle's rigid-body name in the mocap system; default vehicle<id>"),
     "markers": Key("points", [], "the vehicle's marker pattern, [[x, y, z], ...] body FLU [m] (at least 3, not collinear), "
                    "for the marker-based pose fit; default: the 4-marker pattern of mocap/markers.py"),
@@ -186,13 +204,17 @@ class VehicleSpec:
     udp: str = ""
     rigid_body: str = ""
     markers: tuple = ()
+    autopilot: str = "microswarm"
 
     @property
-    def udp_address(self) -> tuple[str, int] | None:
+    def udp_address(self) -> tuple | None:
+        """``(host, port)`` of a vehicle that listens, ``(host, port, "udpin")`` of one that
+        sends first (bridge/links/udp.py: LISTEN), or None."""
         if not self.udp:
             return None
-        host, _, port = self.udp.rpartition(":")
-        return host, int(port)
+        listen = self.udp.startswith(UDPIN)
+        host, _, port = self.udp[len(UDPIN) if listen else 0:].rpartition(":")
+        return (host, int(port), "udpin") if listen else (host, int(port))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -266,6 +288,8 @@ def load_config(path: str | Path | None, n_sim: int | None = None) -> Config:
         raise ConfigError(source, "room.max", "must be larger than room.min on every axis")
     _check_cpus(values, source)
     _check_network(values, source)
+    if values["sim"]["wake_trail"] and not values["sim"]["downwash"]:
+        raise ConfigError(source, "sim.wake_trail", "a trail is the wakes' path: it needs sim.downwash = true")
     if values["gcs"]["commands"] == "signed" and not values["signing"]["key_file"]:
         raise ConfigError(source, "gcs.commands", "\"signed\" needs a [signing] key_file (the key ground stations "
                           "sign with); set one, or commands = \"off\"")
@@ -377,7 +401,7 @@ def _check_vehicles(raw: list, values: dict, source: str, n_sim: int | None) -> 
         raw = [{"id": i + 1, "start": list(p)} for i, p in enumerate(starts)]
     elif n_sim is not None and n_sim != len(raw):
         raise ConfigError(source, "vehicles", f"--sim {n_sim} asks for {n_sim} vehicles but the file lists {len(raw)}")
-    specs, seen = [], set()
+    specs, seen, listening = [], set(), {}
     for i, entry in enumerate(raw):
         where = f"vehicles[{i}]"
         if not isinstance(entry, dict):
@@ -403,11 +427,18 @@ def _check_vehicles(raw: list, values: dict, source: str, n_sim: int | None) -> 
         if not v["udp"] and values["daemon"]["udp_base"] and n_sim is None:
             v["udp"] = f"{values['daemon']['udp_host'] or '127.0.0.1'}:{values['daemon']['udp_base'] + v['id'] - 1}"
         if v["udp"]:
-            host, _, port = v["udp"].rpartition(":")
-            if not host or not port.isdigit() or not 0 < int(port) < 65536:
-                raise ConfigError(source, f"{where}.udp", f"expected host:port, found {v['udp']!r}")
+            listen = v["udp"].startswith(UDPIN)
+            host, _, port = v["udp"][len(UDPIN) if listen else 0:].rpartition(":")
+            if not host or ":" in host or not port.isdigit() or not 0 < int(port) < 65536:
+                raise ConfigError(source, f"{where}.udp", f"expected host:port or udpin:host:port, found {v['udp']!r}")
+            if listen and v["udp"] in listening:
+                raise ConfigError(source, f"{where}.udp", f"{v['udp']} is listened on for vehicle "
+                                  f"{listening[v['udp']]} already: one port per vehicle that sends first")
+            if listen:
+                listening[v["udp"]] = v["id"]
         specs.append(VehicleSpec(v["id"], tuple(v["start"]), group, module, v["channel"], v["udp"],
-                                 v["rigid_body"] or f"vehicle{v['id']}", tuple(map(tuple, v["markers"]))))
+                                 v["rigid_body"] or f"vehicle{v['id']}", tuple(map(tuple, v["markers"])),
+                                 v["autopilot"] or values["layout"]["autopilot"]))
     counts = {len(s.markers) for s in specs if s.markers}
     if len(counts) > 1 or (counts and any(not s.markers for s in specs)):
         raise ConfigError(source, "vehicles[].markers", "give every vehicle a pattern with the same number of markers, "

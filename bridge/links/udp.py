@@ -7,6 +7,11 @@ from it to the vehicle's address; the vehicle's replies come back to that socket
 which is how a datagram is mapped back to its channel.  A datagram on a channel's
 socket from any other source is counted (``stats.foreign``) and dropped.
 
+A vehicle that sends first (ArduPilot SITL, many WiFi bridges: a UDP *client*) is an endpoint
+``(host, port, LISTEN)`` (config ``vehicles[].udp = "udpin:HOST:PORT"``): its channel's socket
+is bound to that address, and its frames go to the address its last datagram came from;
+before it has sent anything they are counted in ``stats.dropped_tx``.
+
 One datagram carries the bytes of one ``send`` (one or more whole MAVLink frames).
 IPv4 only.  Each socket's kernel receive buffer is the link's bounded receive queue
 (``rcvbuf`` bytes); on Linux the count of datagrams the kernel dropped because it was
@@ -50,6 +55,15 @@ class PayloadSizeError(LinkError, ValueError):
 @dataclasses.dataclass
 class UdpLinkStats(LinkStats):
     foreign: int = 0          # datagrams from an unexpected source address, dropped
+    peer_changes: int = 0     # listening channels: times the vehicle's address changed (a restart)
+
+
+LISTEN = "udpin"              # third element of an endpoint: listen there, answer the sender
+
+
+def is_listening(endpoint) -> bool:
+    """Whether an endpoint ``(host, port[, LISTEN])`` is a vehicle that sends first."""
+    return len(endpoint) == 3 and endpoint[2] == LISTEN
 
 
 def _resolve(host: str, port: int) -> tuple[str, int]:
@@ -109,7 +123,8 @@ class UdpLink(Link):
 
     ``endpoints`` maps channel -> ``(host, port)`` of that vehicle.  Each channel's socket
     binds an ephemeral port on 127.0.0.1 when the vehicle is on the loopback network,
-    otherwise on ``bind_host`` (default all interfaces).  ``send`` never blocks: a
+    otherwise on ``bind_host`` (default all interfaces).  A ``(host, port, LISTEN)``
+    endpoint binds ``host:port`` itself and answers the address the vehicle sends from.  ``send`` never blocks: a
     datagram the kernel cannot take now, or one refused by the host, is counted in
     ``stats.dropped_tx``.  ``recv`` waits on all sockets at once with ``selectors`` and
     serves ready channels in turn, so a busy vehicle cannot starve the others.
@@ -126,7 +141,8 @@ class UdpLink(Link):
                  name: str = "udp") -> None:
         super().__init__(clock, name)
         self.stats = UdpLinkStats()
-        self._remote: dict[int, tuple[str, int]] = {}
+        self._remote: dict[int, tuple[str, int] | None] = {}
+        self._listen: set[int] = set()                # channels whose vehicle sends first
         self._rx: dict[int, _Receiver] = {}
         self._selector = selectors.DefaultSelector()
         self._ready: collections.deque[tuple[int, bytes]] = collections.deque()
@@ -134,10 +150,14 @@ class UdpLink(Link):
         self._taken: set[int] = set()                 # views served in this round (take)
         self._inbox: dict[int, list[bytes]] = collections.defaultdict(list)
         try:
-            for channel, (host, port) in endpoints.items():
-                remote = _resolve(host, port)
-                local = "127.0.0.1" if ipaddress.ip_address(remote[0]).is_loopback else bind_host
-                rx = _Receiver(_open_socket((local, 0), rcvbuf))
+            for channel, endpoint in endpoints.items():
+                remote = _resolve(endpoint[0], endpoint[1])
+                if is_listening(endpoint):
+                    rx, remote = _Receiver(_open_socket(remote, rcvbuf)), None
+                    self._listen.add(channel)
+                else:
+                    local = "127.0.0.1" if ipaddress.ip_address(remote[0]).is_loopback else bind_host
+                    rx = _Receiver(_open_socket((local, 0), rcvbuf))
                 self._remote[channel], self._rx[channel] = remote, rx
                 self._selector.register(rx.sock, selectors.EVENT_READ, channel)
         except BaseException:
@@ -155,6 +175,9 @@ class UdpLink(Link):
             raise LinkError(f"{self.name}: no UDP endpoint for channel {channel}")
         if not 0 < len(data) <= MAX_DATAGRAM:
             raise PayloadSizeError(f"{self.name}: {len(data)} bytes do not fit one UDP datagram")
+        if self._remote[channel] is None:      # a listening channel whose vehicle has not called in
+            self.stats.dropped_tx += 1
+            return
         try:
             self._rx[channel].sock.sendto(data, self._remote[channel])
         except OSError as e:
@@ -194,6 +217,8 @@ class UdpLink(Link):
                 got = rx_of[channel].read()
                 if got is None:
                     continue
+                if channel in self._listen:
+                    self._learn(channel, got[1])
                 if got[1] != remote_of[channel]:
                     self.stats.foreign += 1
                 else:
@@ -230,11 +255,21 @@ class UdpLink(Link):
         if got is None:
             return False
         data, src = got
+        if channel in self._listen:
+            self._learn(channel, src)
         if src != self._remote[channel]:
             self.stats.foreign += 1
         else:
             self._ready.append((channel, data))
         return True
+
+    def _learn(self, channel: int, src: tuple[str, int]) -> None:
+        """A listening channel's vehicle is where its last datagram came from (a vehicle that
+        restarts sends from a new port; as MAVProxy's udpin, the latest sender is answered)."""
+        if src != self._remote[channel]:
+            if self._remote[channel] is not None:
+                self.stats.peer_changes += 1
+            self._remote[channel] = src
 
     def close(self) -> None:
         """Close every socket; idempotent."""
