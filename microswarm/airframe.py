@@ -56,6 +56,7 @@ _SCHEMA: dict[str, tuple[str, type, int | None]] = {
     #   drive_efficiency         grows with size (0.45 brushed micro motors .. 0.7 brushless)
     #   avionics_power           about constant (the same boards)
     #   motor_reference_voltage  ~ battery_cells (a fresh pack's voltage at hover current)
+    #   rotor_drag_coefficient   ~ R^3 (a rotor's in-plane H-force per rotor speed and air speed)
     "air_density": ("kg/m^3", float, None),
     "blade_count": ("-", float, None),
     "blade_chord": ("m", float, None),
@@ -70,6 +71,7 @@ _SCHEMA: dict[str, tuple[str, type, int | None]] = {
     "drive_efficiency": ("-", float, None),
     "avionics_power": ("W", float, None),
     "motor_reference_voltage": ("V", float, None),
+    "rotor_drag_coefficient": ("kg/rad", float, None),
 }
 
 # Rotor azimuths of the supported frames, measured from b1 towards b2 [rad].
@@ -115,6 +117,7 @@ class Airframe:
     drive_efficiency: float
     avionics_power: float
     motor_reference_voltage: float
+    rotor_drag_coefficient: float
     source: str = ""
     notes: dict = dataclasses.field(default_factory=dict, compare=False, repr=False)
 

@@ -27,6 +27,12 @@ Departures from the paper / Mellinger & Kumar:
   on a vehicle whose tilt or thrust limit is active), tilt limit on F_des (the horizontal
   part is shortened, the vertical kept; with F_des pointing down the command is level
   with zero thrust), thrust clamp u1 in [0, max_thrust].
+- Optional (``PositionGains.drag_feedforward``, off: the paper's controller): the drag of the
+  airframe at the reference velocity fed forward, F_des += c_d v_T + c_r (v_T - (v_T . b3) b3),
+  the linear drag and the rotor drag of Faessler, Franchi and Scaramuzza 2018 (their
+  ``m R D R^T v_T``, D = diag(d, d, 0) for the rotor part, at hover rotor speed:
+  c_r = 4 k_r w_hover); it removes the lag a drag-blind feed-forward leaves.  Their drag terms
+  in the body-rate feed-forward are not added.
 """
 from __future__ import annotations
 
@@ -46,7 +52,8 @@ class PositionGains:
     """Gains of eq. 5 (diagonal, world axes x, y, z) and limits.
 
     kp [N/m], kv [N s/m], ki [N/(m s)], i_limit [N] (bound on each axis of the integral
-    force), max_tilt [rad] (angle of b3_des from a3).
+    force), max_tilt [rad] (angle of b3_des from a3); drag_feedforward adds the airframe's
+    drag at the reference velocity to the feed-forward (module docstring).
     """
 
     kp: np.ndarray
@@ -54,6 +61,7 @@ class PositionGains:
     ki: np.ndarray
     i_limit: float
     max_tilt: float
+    drag_feedforward: bool = False   # feed the airframe's drag at v_T forward (module docstring)
 
     def __post_init__(self):
         for name in ("kp", "kv", "ki"):
@@ -133,6 +141,9 @@ class PositionController:
             self._i_max = np.where(ki > 0, self.gains.i_limit / np.where(ki > 0, ki, 1.0), 0.0)
         self._i_on = self._i_max > 0
         self._tan_max_tilt = np.tan(self.gains.max_tilt)
+        # drag feed-forward: linear drag [N s/m] and rotor drag at hover rotor speed [N s/m]
+        self._drag_linear = airframe.drag_coefficient
+        self._drag_rotor = 4.0 * airframe.rotor_drag_coefficient * airframe.hover_rotor_speed
 
     def reset(self, idx=None) -> None:
         """Clear the integral of vehicles idx (default all), e.g. on take-off."""
@@ -152,6 +163,10 @@ class PositionController:
         # eq. 5 (full form): F_des = -Kp e_p - Kv e_v - Ki int e_p + m g a3 + m a_T
         F = -g.kp * e_p - g.kv * e_v - g.ki * self.integral + m * ref.acc
         F[:, 2] += m * GRAVITY
+        if g.drag_feedforward:   # Faessler et al. 2018: the drag at v_T, in-plane part on the measured b3
+            b3_m = R[:, :, 2]
+            v_t = ref.vel
+            F += self._drag_linear * v_t + self._drag_rotor * (v_t - _dot(v_t, b3_m)[:, None] * b3_m)
 
         # tilt limit: keep the vertical part (>= 0), shorten the horizontal one
         Fz = np.maximum(F[:, 2], 0.0)

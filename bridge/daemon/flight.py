@@ -34,7 +34,8 @@ def gains_from(cfg: Config, airframe) -> PositionGains:
     g = PositionGains.default(airframe)
     c = cfg["control"]
     over = {k: np.array(c[k], float) for k in ("kp", "kv", "ki") if c[k] is not None}
-    return dataclasses.replace(g, max_tilt=math.radians(c["max_tilt_deg"]), **over)
+    return dataclasses.replace(g, max_tilt=math.radians(c["max_tilt_deg"]), drag_feedforward=c["drag_feedforward"],
+                               **over)
 
 
 def manifest_for(cfg: Config, airframe) -> dict:

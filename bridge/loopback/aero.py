@@ -185,3 +185,19 @@ def rotor_lift(af: Airframe, w: np.ndarray, w2: np.ndarray, pos: np.ndarray, R: 
             lift = lift * ceiling_effect_factor(ceiling_height - h, af.prop_radius,
                                                 af.ceiling_effect_k1, af.ceiling_effect_k2)
     return lift, vh
+
+
+def rotor_drag_force(coefficient: float, rotor_speed: np.ndarray, b3: np.ndarray,
+                     air_velocity: np.ndarray) -> np.ndarray:
+    """Rotor drag (n, 3) world [N]: -k sum_i(w_i) (v - (v . b3) b3), the linear model of Faessler,
+    Franchi and Scaramuzza 2018 (blade flapping and induced drag, identified for the Crazyflie 2.0
+    by Förster 2015), in the rotor plane only (the axial part is eq. 7-8's).
+
+    ``coefficient`` k [kg/rad] (airframe ``rotor_drag_coefficient``), ``rotor_speed`` (n, 4)
+    [rad/s], ``b3`` (n, 3) the rotor axis (world, unit), ``air_velocity`` (n, 3) the vehicle's
+    velocity relative to the air [m/s].  Linear in the air speed at a given rotor speed, so at
+    hover rotor speed it is Faessler's ``-m R D R^T v`` with D = diag(d, d, 0), d = 4 k w_h / m.
+    """
+    v_axial = np.einsum("nc,nc->n", air_velocity, b3)
+    in_plane = air_velocity - v_axial[:, None] * b3
+    return (-coefficient * rotor_speed.sum(axis=1))[:, None] * in_plane

@@ -26,7 +26,8 @@ def loopback_fleet(cfg: Config, airframe, rng: np.random.Generator, signing_key:
                           ceiling_height=hi[2] if sim["ceiling_effect"] else None,    # the room's top
                           inflow=sim["inflow"], downwash=sim["downwash"],
                           room_volume=float(np.prod(np.subtract(hi, lo))),           # where the wakes recirculate
-                          battery=sim["battery"], battery_charge=sim["battery_charge"])
+                          battery=sim["battery"], battery_charge=sim["battery_charge"],
+                          rotor_drag=sim["rotor_drag"], wake_trail=sim["wake_trail"])
     if sim["mocap_markers"]:        # raw marker clouds through the pose fit (the paper's Vicon node)
         from microswarm.mocap.markers import MarkerMocapSource
         from microswarm.mocap.markers import DEFAULT_PATTERN

@@ -29,10 +29,11 @@ class LoopbackFleet:
                  mocap_rate_hz: float = 100.0, imu_noise=None, mocap_noise=None,
                  disturbance=True, ground_effect: bool = False, tx_period: float = 0.01,
                  ceiling_height: float | None = None, inflow: bool = False, downwash: bool = False,
-                 room_volume: float | None = None, battery: bool = False, battery_charge: float = 1.0):
+                 room_volume: float | None = None, battery: bool = False, battery_charge: float = 1.0,
+                 rotor_drag: bool = False, wake_trail: bool = False):
         """The plant's effects beyond eq. 1-4 (``ceiling_height`` [m] or None, ``inflow``,
         ``downwash`` with ``room_volume`` [m^3] (None: the plant's reference room), ``battery``
-        from ``battery_charge``) are those of :class:`Plant`, off by default."""
+        from ``battery_charge``, ``rotor_drag``, ``wake_trail``) are those of :class:`Plant`, off by default."""
         self.airframe = airframe
         self.sysids = [int(s) for s in sysids]
         self.n = len(self.sysids)
@@ -42,7 +43,7 @@ class LoopbackFleet:
             plant_kw["room_volume"] = room_volume
         self.plant = Plant(airframe, self.n, rng, ground_effect=ground_effect, ceiling_height=ceiling_height,
                            inflow=inflow, downwash=downwash, battery=battery, battery_charge=battery_charge,
-                           **plant_kw)
+                           rotor_drag=rotor_drag, wake_trail=wake_trail, **plant_kw)
         starts = np.asarray(starts, dtype=float).reshape(self.n, 3)
         self.plant.set_pose(np.ones(self.n, bool), starts, np.broadcast_to(np.eye(3), (self.n, 3, 3)))
         self.imu = Imu(airframe, self.n, rng, **({} if imu_noise is None else {"noise": imu_noise}))

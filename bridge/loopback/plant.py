@@ -27,9 +27,10 @@ Departures from the paper, each a deliberate addition for simulation:
 - and, each behind its own switch (off by default; docs/physics.md has the models,
   sources and constants): the ceiling effect (Fig. 8), thrust against the rotor's
   inflow at climb and descent speeds (eq. 7-8, Fig. 7), the downwash of each vehicle
-  on the others, and the battery's voltage sag over a flight.
+  on the others, the battery's voltage sag over a flight, and rotor drag (paper 4.3.1,
+  the linear model of Faessler et al. 2018, :func:`rotor_drag_force`).
 
-Not modelled: blade flapping and rotor drag (paper 4.3.1), the rotors' own
+Not modelled: blade flapping's moments, the rotors' own
 gyroscopic moment, walls, the interaction of one vehicle's rotors with each other.
 
 Integration per step of length dt (any dt; 1/600 s in use): motor lag first, then
@@ -50,12 +51,13 @@ from microswarm.rotations import exp_so3, rot_to_quat
 # the effects beside the step, imported relatively so that tools/bench/plant_speed.py --against
 # can load another checkout's plant with its own modules
 from .aero import (_inflow_root, ceiling_effect_factor, ground_effect_factor,  # noqa: F401
-                   induced_velocity_ratio, rotor_lift, rotor_thrust)
+                   induced_velocity_ratio, rotor_drag_force, rotor_lift, rotor_thrust)
 from .air import DEFAULT_DISTURBANCE, DISTURBANCE_PERIOD, Disturbance, RoomAir, hover_std  # noqa: F401
 from .battery import Pack, battery_terminal_voltage, electrical_power, lipo_open_circuit_voltage  # noqa: F401
 from .wakes import (JET_LATERAL_TURBULENCE, JET_SPREAD_RATE, JET_TURBULENCE,  # noqa: F401
                     JET_TURBULENCE_WIDTH, JET_WIDTH_RATE, REFERENCE_ROOM_VOLUME, WAKE_CORRELATION_TIME,
-                    WAKE_ROTOR_CORRELATION, Wakes, induced_power, wake_velocity)
+                    TRAIL_NODE_AGES, WAKE_ROTOR_CORRELATION, Wakes, induced_power, puff_travel,
+                    trail_velocity, wake_velocity)
 
 GROUND_DAMPING_TIME = 0.02   # [s] time constant with which the floor stops sliding and turning
 REORTHONORMALISE_EVERY = 64  # steps between Newton re-orthonormalisations of R
@@ -89,7 +91,11 @@ class Plant:
       air disturbance for every vehicle (see ``recirculation``);
     - ``battery``: each vehicle's 2S Li-Po discharges; the delivered rotor speed for a
       command scales with the pack voltage (``battery_soc``, ``battery_voltage``,
-      ``battery_current`` (n,) are its state; ``battery_charge`` the initial state of charge).
+      ``battery_current`` (n,) are its state; ``battery_charge`` the initial state of charge);
+    - ``rotor_drag``: a force in each rotor's plane against the vehicle's velocity relative to
+      the air, proportional to the rotor speeds (:func:`rotor_drag_force`);
+    - ``wake_trail`` (with ``downwash``): each wake trails along its vehicle's path, puffs
+      released at its past positions sinking and spreading with age (:func:`trail_velocity`).
 
     The effects' state is in ``air`` (:class:`RoomAir`), ``wakes`` (:class:`Wakes`) and
     ``pack`` (:class:`Pack`); the properties below read it.
@@ -100,8 +106,10 @@ class Plant:
                  disturbance: Disturbance | None = DEFAULT_DISTURBANCE, *,
                  ceiling_height: float | None = None, inflow: bool = False,
                  downwash: bool = False, room_volume: float = REFERENCE_ROOM_VOLUME,
-                 battery: bool = False, battery_charge: float = 1.0):
+                 battery: bool = False, battery_charge: float = 1.0, rotor_drag: bool = False,
+                 wake_trail: bool = False):
         self.airframe, self.n, self.rng = airframe, int(n), rng
+        self.rotor_drag = bool(rotor_drag)
         self.ground_effect, self.disturbance = ground_effect, disturbance
         self.ceiling_height, self.inflow, self.downwash = ceiling_height, bool(inflow), bool(downwash)
         self.battery, self.room_volume = bool(battery), float(room_volume)
@@ -125,7 +133,9 @@ class Plant:
         self._f_body_world[:, 2] = self._m * GRAVITY  # at rest on the floor
         self._decay_cache: dict[float, tuple] = {}
         self._rnew = np.empty((n, 3, 3))
-        self.wakes = Wakes(airframe, n, rng, room_volume)
+        if wake_trail and not downwash:
+            raise ValueError("wake_trail needs downwash")
+        self.wakes = Wakes(airframe, n, rng, room_volume, trail=wake_trail)
         self.pack = Pack(airframe, n, battery_charge)
         self.air = RoomAir(disturbance, n, rng)
         # thrust of each rotor [N] of the last step (eq. 1, or eq. 7-8 with inflow)
@@ -243,9 +253,13 @@ class Plant:
         # forces besides gravity, world [N]: eq. 3 thrust u1 b3, drag, disturbance
         f = u[:, 0:1] * self.R[:, :, 2]
         if self.downwash:  # drag against the air's velocity, not the vehicle's
-            f -= af.drag_coefficient * (self.vel - self.wakes.air_velocity - self.wakes.gust)
+            v_air = self.vel - self.wakes.air_velocity - self.wakes.gust
+            f -= af.drag_coefficient * v_air
         else:
+            v_air = self.vel
             f -= af.drag_coefficient * self.vel
+        if self.rotor_drag:  # in the rotor plane, against the air through it
+            f += rotor_drag_force(af.rotor_drag_coefficient, w, self.R[:, :, 2], v_air)
         f += dist[:, :3]
         torque = u[:, 1:] + dist[:, 3:]
         # floor: held vehicles get a contact force cancelling everything but gravity

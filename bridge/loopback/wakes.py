@@ -98,12 +98,21 @@ class Wakes:
     ``wake_rms``, ``wake_lateral_rms`` (n,) its turbulence along and across the wakes [m/s],
     ``gust`` (n, 3) the horizontal fluctuation across them [m/s], ``turb`` (n, 4) the axial
     fluctuation at each rotor [m/s], ``recirculation`` the factor (>= 1) on the room
-    disturbance's std in a room of ``room_volume`` [m^3].
+    disturbance's std in a room of ``room_volume`` [m^3].  ``trail``: the wakes trail behind
+    the vehicles along their paths (:func:`trail_velocity`), else each is a jet at its
+    vehicle's present position (:func:`wake_velocity`).
     """
 
-    def __init__(self, airframe: Airframe, n: int, rng: np.random.Generator, room_volume: float):
+    def __init__(self, airframe: Airframe, n: int, rng: np.random.Generator, room_volume: float,
+                 trail: bool = False):
         if not room_volume > 0.0:
             raise ValueError("room_volume must be positive")
+        # trail: the wakes laid along the vehicles' paths (:func:`trail_velocity`), from a history
+        # of their poses and thrusts every DISTURBANCE_PERIOD (row 0 the newest)
+        self.trail = bool(trail)
+        self._node_rows = np.array([round(a / DISTURBANCE_PERIOD) for a in TRAIL_NODE_AGES])
+        self._node_ages = self._node_rows * DISTURBANCE_PERIOD
+        self._history: np.ndarray | None = None       # (rows, n, 7): pos, b3, thrust
         self.airframe, self.n, self.rng, self.room_volume = airframe, n, rng, float(room_volume)
         self.air_velocity = np.zeros((n, 3))
         self.wake_rms = np.zeros(n)
@@ -129,8 +138,19 @@ class Wakes:
         self._age = 0.0
         thrust = thrust_per_rotor.sum(axis=1)
         b3 = np.ascontiguousarray(R[:, :, 2])
-        self.air_velocity, self.wake_rms, self.wake_lateral_rms = wake_velocity(
-            pos, pos, b3, thrust, af.air_density, af.prop_radius, exclude_self=True)
+        if self.trail:
+            now = np.concatenate([pos, b3, thrust[:, None]], axis=1)
+            if self._history is None:        # the past before the first evaluation: as now
+                self._history = np.repeat(now[None], self._node_rows[-1] + 1, axis=0)
+            self._history = np.roll(self._history, 1, axis=0)
+            self._history[0] = now
+            h = self._history[self._node_rows]
+            self.air_velocity, self.wake_rms, self.wake_lateral_rms = trail_velocity(
+                pos, h[..., :3], h[..., 3:6], h[..., 6], self._node_ages, af.air_density, af.prop_radius,
+                exclude_self=True)
+        else:
+            self.air_velocity, self.wake_rms, self.wake_lateral_rms = wake_velocity(
+                pos, pos, b3, thrust, af.air_density, af.prop_radius, exclude_self=True)
         a = math.exp(-age / WAKE_CORRELATION_TIME)
         z = self.rng.standard_normal((n, 7))
         c = WAKE_ROTOR_CORRELATION
@@ -142,3 +162,86 @@ class Wakes:
         # recirculation: the wakes' power stirs the room; u' ~ (eps L)^(1/3), eps ~ P / (rho V), L held fixed
         p = float(induced_power(thrust, af).sum()) / self.room_volume
         self.recirculation = max(1.0, (p / self._p_ref) ** (1.0 / 3.0))
+
+
+
+# Trailing wakes: each vehicle's wake as a polyline through puffs released at its past positions.
+TRAIL_NODE_AGES = (0.0, 0.02, 0.05, 0.1, 0.2, 0.35, 0.6, 1.0)   # [s] the puffs kept: a polyline of 7 segments
+
+
+def puff_travel(m_jet, age, prop_radius: float) -> tuple[np.ndarray, np.ndarray]:
+    """Distance s [m] that a puff of a vehicle's round jet has travelled from the rotor plane
+    after ``age`` [s], and the jet's e-folding radius b [m] there, for a jet of kinematic
+    momentum ``m_jet`` M = U_c b = sqrt(2 T / (rho pi)) [m^2/s] from b0 = 2 R.
+
+    A puff rides on the centreline, ds/dt = U_c(s) = M / (b0 + beta s), so
+    b0 s + beta s^2 / 2 = M t: b(t) = sqrt(b0^2 + 2 beta M t) and s = (b - b0) / beta.  Its
+    centreline speed M / b decays as t^(-1/2) with age while its momentum flux
+    rho U_c^2 pi b^2 / 2 = rho pi M^2 / 2 = T stays: the closed forms the tests check.
+    """
+    b0 = 2.0 * prop_radius
+    b = np.sqrt(b0 * b0 + 2.0 * JET_WIDTH_RATE * np.maximum(m_jet, 0.0) * np.asarray(age, dtype=float))
+    return (b - b0) / JET_WIDTH_RATE, b
+
+
+def trail_velocity(points: np.ndarray, released_pos: np.ndarray, released_axis: np.ndarray,
+                   released_thrust: np.ndarray, ages, air_density: float, prop_radius: float,
+                   exclude_self: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Mean air velocity (world [m/s], (k, 3)), axial and lateral turbulence rms ([m/s], (k,)
+    each) at ``points`` (k, 3) in the trailing wakes of n vehicles: :func:`wake_velocity`'s
+    round jet, laid along each vehicle's path.
+
+    ``released_pos`` (S+1, n, 3), ``released_axis`` (S+1, n, 3) (b3, unit) and
+    ``released_thrust`` (S+1, n) [N] are the vehicles' positions, axes and thrusts ``ages``
+    (S+1,) [s] ago, ages[0] = 0 (now).  The puff released at age t has travelled
+    :func:`puff_travel`'s s(t) along its -b3: it is at c = p - s a with radius b(t), speed
+    M / b(t) along -a, its thrust's momentum flux.  The wake of a vehicle is the polyline
+    through its puffs; a point takes the jet of its closest point on that polyline (s, b, the
+    axis and M interpolated along the segment) at its distance r from it, so a hovering
+    vehicle's trail is :func:`wake_velocity`'s jet exactly (its puffs lie on its axis) and a
+    moving one's lies along its past path, sinking and spreading with age.  Above and level
+    with a vehicle's present rotor plane its rotors' sink draws as in :func:`wake_velocity`;
+    past the oldest puff (ages[-1]) the jet falls off with the distance from it.  Entrainment
+    is the jet's radial inflow towards the polyline.  Cost O(k n S).
+    """
+    ages = np.asarray(ages, dtype=float)
+    m_jet = np.sqrt(2.0 * np.maximum(released_thrust, 0.0) / (air_density * math.pi))       # (S+1, n)
+    s, b = puff_travel(m_jet, ages[:, None], prop_radius)                                   # (S+1, n)
+    centre = released_pos - s[..., None] * released_axis                                    # (S+1, n, 3)
+    seg = centre[1:] - centre[:-1]                                                          # (S, n, 3)
+    seg2 = np.maximum(np.einsum("snc,snc->sn", seg, seg), 1e-24)
+    d0 = points[:, None, None, :] - centre[None, :-1]                                       # (k, S, n, 3)
+    u = np.clip(np.einsum("ksnc,snc->ksn", d0, seg) / seg2, 0.0, 1.0)
+    off = d0 - u[..., None] * seg                                                           # point - closest point
+    r2 = np.einsum("ksnc,ksnc->ksn", off, off)
+    j = np.argmin(r2, axis=1)                                                               # (k, n) closest segment
+    kk, nn = np.indices(j.shape)
+    u, r2, off = u[kk, j, nn], r2[kk, j, nn], off[kk, j, nn]                               # (k, n), (k, n, 3)
+
+    def along(x):   # x (S+1, n[, 3]) at the closest point, (k, n[, 3])
+        lo, hi = x[j, nn], x[j + 1, nn]
+        w = u if x.ndim == 2 else u[..., None]
+        return lo + w * (hi - lo)
+
+    bb, mm, axis = along(b), along(m_jet), along(released_axis)
+    axis /= np.maximum(np.linalg.norm(axis, axis=-1, keepdims=True), 1e-12)
+    # above and level with the present rotor plane, closest to the rotor itself: the rotors' sink
+    d_now = points[:, None, :] - released_pos[0][None]                                     # (k, n, 3)
+    z_now = -np.einsum("knc,nc->kn", d_now, released_axis[0])
+    up = (j == 0) & (u == 0.0) & (z_now <= 0.0)
+    down = ~up
+    if exclude_self:
+        np.fill_diagonal(up, False)
+        np.fill_diagonal(down, False)
+    q = r2 / (bb * bb)
+    e = np.exp(-q)
+    speed = np.where(down, (mm / bb) * e, 0.0)
+    v_r_over_r = np.where(down, -(0.5 * JET_WIDTH_RATE) * mm * (-np.expm1(-q) - 2.0 * q * e)
+                          / np.maximum(r2, 1e-24), 0.0)
+    m_now = m_jet[0][None, :]
+    dist = np.maximum(np.sqrt(np.einsum("knc,knc->kn", d_now, d_now)), 2.0 * prop_radius)
+    sink = np.where(up, -(math.pi * prop_radius) * m_now / (2.0 * math.pi * dist ** 3), 0.0)
+    vel = (-speed[..., None] * axis + v_r_over_r[..., None] * off + sink[..., None] * d_now).sum(axis=1)
+    turb = np.where(down, (mm / bb) * np.exp(-q / JET_TURBULENCE_WIDTH ** 2), 0.0)
+    rms = np.sqrt((turb * turb).sum(axis=1))
+    return vel, JET_TURBULENCE * rms, JET_LATERAL_TURBULENCE * rms
