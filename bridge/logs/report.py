@@ -65,6 +65,9 @@ PHASES = ("take-off", "settle", "hover", "trajectory", "landing")
 FIG_SIZE = (12.0, 7.0)          # [in] every plot; at FIG_DPI: 1200 x 700 pixels
 FIG_DPI = 100
 STEADY = ("hover", "trajectory")
+CM = 100.0                      # errors are shown in cm everywhere (table, plots, dashboard, ctl status)
+GAP_FACTOR = 5.0                # a step over this many median sample intervals is drawn as a gap, not a line
+MIN_HIST_SPAN_MS = 1.0          # [ms] a histogram spans at least this (a --fast flight's intervals are all 10 ms)
 
 
 # -- analysis -------------------------------------------------------------------------
@@ -276,7 +279,8 @@ def analyse(log: FlightLogData) -> tuple[dict, dict]:
         series["latency"][s], series["intervals"][s] = (mocap_lat, age), gaps
         if len(v.sp_t) > 1:
             edges = np.arange(np.floor(v.sp_t[0]) + 1, np.floor(v.sp_t[-1]))       # whole seconds only
-            series["rates"][s] = np.histogram(v.sp_t, edges)[0] if len(edges) > 1 else np.zeros(0)
+            series["rates"][s] = ((edges[:-1] - log.epoch, np.histogram(v.sp_t, edges)[0]) if len(edges) > 1
+                                  else (np.zeros(0), np.zeros(0)))
         lost = v.telemetry_lost()
         vehicles[str(s)] = {
             "group": v.group,
@@ -331,6 +335,31 @@ def analyse(log: FlightLogData) -> tuple[dict, dict]:
 
 # -- plots ----------------------------------------------------------------------------
 
+def gapped(t: np.ndarray, *series: np.ndarray):
+    """``t`` and each series (rows along t) with a NaN row inserted at every step of t over
+    GAP_FACTOR median intervals, so that a line stops there instead of joining across the gap."""
+    if len(t) < 2:
+        return (t, *series)
+    dt = np.diff(t)
+    cut = np.flatnonzero(dt > GAP_FACTOR * np.median(dt)) + 1
+    if not len(cut):
+        return (t, *series)
+    out_t = np.insert(np.asarray(t, float), cut, np.nan)
+    return (out_t, *(np.insert(np.asarray(y, float), cut, np.nan, axis=0) for y in series))
+
+
+def hist_bins(x: np.ndarray, n: int = 60) -> np.ndarray | int:
+    """n bins over x's range, widened to MIN_HIST_SPAN_MS around it (values in ms): identical
+    values give a readable axis, not one of width 1e-12 with an offset."""
+    if not len(x):
+        return n
+    lo, hi = float(np.min(x)), float(np.max(x))
+    if hi - lo < MIN_HIST_SPAN_MS:
+        mid = (lo + hi) / 2
+        lo, hi = mid - MIN_HIST_SPAN_MS / 2, mid + MIN_HIST_SPAN_MS / 2
+    return np.linspace(lo, hi, n + 1)
+
+
 def _figure(plt, ncols=1, nrows=1, **kw):
     fig, axes = plt.subplots(nrows, ncols, figsize=FIG_SIZE, dpi=FIG_DPI, squeeze=False, **kw)
     return fig, axes.ravel()
@@ -341,7 +370,8 @@ def plot_all(report: dict, series: dict, out: Path) -> dict:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    plt.rcParams.update({"font.size": 10, "axes.grid": True, "grid.alpha": 0.3})
+    plt.rcParams.update({"font.size": 10, "axes.grid": True, "grid.alpha": 0.3,
+                         "axes.formatter.useoffset": False})   # ticks read as the values they are
     tracks = series["tracks"]
     files = {}
     colours = plt.get_cmap("tab20")
@@ -357,10 +387,11 @@ def plot_all(report: dict, series: dict, out: Path) -> dict:
     fig, (ax_xy, ax_z) = _figure(plt, 2)
     for k, (s, tr) in enumerate(tracks.items()):
         c = colours(k % 20)
-        ax_xy.plot(tr.ref[:, 0], tr.ref[:, 1], "--", color=c, lw=0.8)
-        ax_xy.plot(tr.pos[:, 0], tr.pos[:, 1], "-", color=c, lw=0.8, label=f"{s}" if len(tracks) <= 20 else None)
-        ax_z.plot(tr.t, tr.ref[:, 2], "--", color=c, lw=0.8)
-        ax_z.plot(tr.t, tr.pos[:, 2], "-", color=c, lw=0.8)
+        t, pos, ref = gapped(tr.t, tr.pos, tr.ref)
+        ax_xy.plot(ref[:, 0], ref[:, 1], "--", color=c, lw=0.8)
+        ax_xy.plot(pos[:, 0], pos[:, 1], "-", color=c, lw=0.8, label=f"{s}" if len(tracks) <= 20 else None)
+        ax_z.plot(t, ref[:, 2], "--", color=c, lw=0.8)
+        ax_z.plot(t, pos[:, 2], "-", color=c, lw=0.8)
     ax_xy.set(xlabel="x [m] (ENU)", ylabel="y [m] (ENU)", title="top view: desired (dashed), actual (solid)")
     ax_xy.set_aspect("equal", adjustable="datalim")
     ax_z.set(xlabel="flight time [s]", ylabel="z [m]", title="height: desired (dashed), actual (solid)")
@@ -373,10 +404,10 @@ def plot_all(report: dict, series: dict, out: Path) -> dict:
     shown = groups[:4]
     fig, axes = _figure(plt, 1, max(len(shown), 1), sharex=True)
     for ax, (name, g) in zip(axes, shown):
+        t, e_l, e_f = gapped(g["t"], CM * np.linalg.norm(g["e_l"], axis=2), CM * np.linalg.norm(g["e_f"], axis=1))
         for q, s in enumerate(report["groups"][name]["vehicles"]):
-            ax.plot(g["t"], 100 * np.linalg.norm(g["e_l"][:, q], axis=1), lw=0.6, color=colours(q % 20),
-                    label=f"e_l{s}" if q < 10 else None)
-        ax.plot(g["t"], 100 * np.linalg.norm(g["e_f"], axis=1), "k", lw=1.4, label="e_f")
+            ax.plot(t, e_l[:, q], lw=0.6, color=colours(q % 20), label=f"e_l{s}" if q < 10 else None)
+        ax.plot(t, e_f, "k", lw=1.4, label="e_f")
         ax.set(ylabel="error [cm]", title=f"group {name}: formation error |e_f| and local errors |e_lq| (eq. 10)")
         ax.legend(fontsize=7, ncol=6, loc="upper right")
     axes[-1].set_xlabel("flight time [s] (hover and trajectory phases)")
@@ -389,20 +420,34 @@ def plot_all(report: dict, series: dict, out: Path) -> dict:
     std = np.array([report["vehicles"][s]["hover_std_m"] for s in ids]).reshape(-1, 3)
     x = np.arange(len(ids))
     for a, axis in enumerate("xyz"):
-        ax.bar(x + (a - 1) * 0.27, 100 * std[:, a], 0.27, label=axis)
+        ax.bar(x + (a - 1) * 0.27, CM * std[:, a], 0.27, label=axis)
     ax.set_xticks(x, ids, fontsize=8 if len(ids) <= 40 else 5)
     ax.set(xlabel="vehicle (system id)", ylabel="standard deviation of the position error [cm]",
            title="over the hover phases (take-off, settling and landing excluded)")
     ax.legend(title="axis")
     save(fig, "hover_std", "Hover standard deviation per vehicle and axis (cf. Fig. 12a)")
 
-    # setpoint rate and intervals
+    # setpoint rate against time (when it dropped, not only how far) and intervals
     fig, (a1, a2) = _figure(plt, 2)
-    rates = np.concatenate([r for r in series["rates"].values()] or [np.zeros(0)])
-    a1.hist(rates, bins=np.arange(rates.min() - 0.5, rates.max() + 1.5) if len(rates) else 10, color="C0")
-    a1.set(xlabel="setpoints sent in one second [Hz]", ylabel="vehicle-seconds", title="setpoint rate")
+    rates = {s: r for s, r in series["rates"].items() if len(r[0])}
+    if len(rates) <= 10:
+        for k, (s, (t, r)) in enumerate(rates.items()):
+            t, r = gapped(t, r.astype(float))
+            a1.step(t, r, where="post", lw=0.8, color=colours(k % 20), label=str(s))
+        if rates:
+            a1.legend(title="vehicle", fontsize=7, ncol=2, loc="lower right")
+    else:                      # many vehicles: the spread over them, second by second
+        grid = np.unique(np.concatenate([t for t, _ in rates.values()]))
+        table = np.full((len(rates), len(grid)), np.nan)
+        for k, (t, r) in enumerate(rates.values()):
+            table[k, np.searchsorted(grid, t)] = r
+        lo, mid, hi = np.nanmin(table, axis=0), np.nanmedian(table, axis=0), np.nanmax(table, axis=0)
+        a1.fill_between(grid, lo, hi, step="post", color="C0", alpha=0.3, label="min..max over vehicles")
+        a1.step(grid, mid, where="post", color="C0", lw=1.0, label="median")
+        a1.legend(fontsize=7, loc="lower right")
+    a1.set(xlabel="flight time [s]", ylabel="setpoints sent in that second [Hz]", title="setpoint rate against time")
     gaps = np.concatenate([g for g in series["intervals"].values()] or [np.zeros(0)]) * 1e3
-    a2.hist(gaps, bins=60, color="C1", log=True)
+    a2.hist(gaps, bins=hist_bins(gaps), color="C1", log=True)
     a2.set(xlabel="interval between consecutive setpoints [ms]", ylabel="setpoints (log scale)",
            title="setpoint intervals (largest = largest gap)")
     save(fig, "setpoint_rate", "Setpoint rate and gaps, all vehicles")
@@ -411,10 +456,10 @@ def plot_all(report: dict, series: dict, out: Path) -> dict:
     fig, (a1, a2) = _figure(plt, 2)
     lat = np.concatenate([m for m, _ in series["latency"].values()] or [np.zeros(0)]) * 1e3
     age = np.concatenate([a for _, a in series["latency"].values()] or [np.zeros(0)]) * 1e3
-    a1.hist(lat, bins=60, color="C2")
+    a1.hist(lat, bins=hist_bins(lat), color="C2")
     a1.set(xlabel="mocap sample time to setpoint transmit slot [ms]", ylabel="setpoints",
            title="latency: mocap sample -> setpoint on the air")
-    a2.hist(age, bins=60, color="C3")
+    a2.hist(age, bins=hist_bins(age), color="C3")
     a2.set(xlabel="setpoint age at its transmit slot [ms] (1 ms resolution)", ylabel="setpoints",
            title="setpoint age: control tick -> transmit slot")
     save(fig, "latency", "Latency histograms, all vehicles")
@@ -423,7 +468,12 @@ def plot_all(report: dict, series: dict, out: Path) -> dict:
 
 # -- table and command line ------------------------------------------------------------
 
-def _mm(x) -> str:
+def _cm(x) -> str:
+    """An error [m] in cm, 0.1 mm shown (errors are in cm everywhere)."""
+    return "-" if x is None else f"{CM * x:.2f}"
+
+
+def _ms(x) -> str:
     return "-" if x is None else f"{1e3 * x:.1f}"
 
 
@@ -432,22 +482,23 @@ def print_table(report: dict, file=None) -> None:
     from rich.console import Console
     from rich.table import Table
     console = Console(file=file or sys.stdout, width=140)
-    t = Table(title="vehicles (errors in mm)", box=None, padding=(0, 1))
-    for h in ("id", "group", "hover σx", "σy", "σz", "track rms", "max", "sp [Hz]", "gap [ms]", "loss [%]", "events"):
+    t = Table(title="vehicles (errors in cm)", box=None, padding=(0, 1))
+    # "\\[ms]": rich takes a bare [ms] for markup and drops it
+    for h in ("id", "group", "hover σx", "σy", "σz", "track rms", "max", "sp [Hz]", "gap \\[ms]", "loss [%]", "events"):
         t.add_column(h, justify="left" if h == "group" else "right")
     for s, v in report["vehicles"].items():
         std = v["hover_std_m"] or [None] * 3
         loss = v["telemetry"]["loss"]
-        t.add_row(s, v["group"], *map(_mm, std), _mm(v["tracking_rms_m"]), _mm(v["tracking_max_m"]),
+        t.add_row(s, v["group"], *map(_cm, std), _cm(v["tracking_rms_m"]), _cm(v["tracking_max_m"]),
                   "-" if v["setpoint_rate_hz"] is None else f"{v['setpoint_rate_hz']:.1f}",
-                  _mm(v["max_setpoint_gap_s"]), "-" if loss is None else f"{100 * loss:.1f}",
+                  _ms(v["max_setpoint_gap_s"]), "-" if loss is None else f"{100 * loss:.1f}",
                   str(len(v["failsafe_events"])))
     console.print(t)
-    g = Table(title="groups (eq. 10, mm)", box=None, padding=(0, 1))
+    g = Table(title="groups (eq. 10, errors in cm)", box=None, padding=(0, 1))
     for h in ("group", "vehicles", "e_f rms", "e_l rms"):
         g.add_column(h, justify="left" if h == "group" else "right")
     for name, v in report["groups"].items():
-        g.add_row(name, str(len(v["vehicles"])), _mm(v["formation_error_rms_m"]), _mm(v["local_error_rms_m"]))
+        g.add_row(name, str(len(v["vehicles"])), _cm(v["formation_error_rms_m"]), _cm(v["local_error_rms_m"]))
     console.print(g)
     sep = report["min_horizontal_separation"]
     if sep["distance_m"] is not None:

@@ -251,12 +251,12 @@ def format_status(st: dict) -> str:
             f"{_plural(len(vehicles), 'vehicle')} in {_plural(len(groups), 'group')}")
     if st.get("shutdown_requested"):
         head += "   shutting down"
-    lines = [head, f"{'id':>4} {'group':<8} {'state':<11} {'x':>7} {'y':>7} {'z':>7} {'err mm':>7} "
+    lines = [head, f"{'id':>4} {'group':<8} {'state':<11} {'x':>7} {'y':>7} {'z':>7} {'err cm':>7} "
                    f"{'sp Hz':>6} {'tm Hz':>6} {'loss':>6} {'batt':>5}  flags"]
     for v in vehicles:
         p = v.get("pos")
         xyz = " ".join(f"{c:+7.2f}" for c in p) if p else f"{'-':>7} {'-':>7} {'-':>7}"
-        err = f"{1e3 * v['error_m']:7.1f}" if v.get("error_m") is not None else f"{'-':>7}"
+        err = f"{100 * v['error_m']:7.1f}" if v.get("error_m") is not None else f"{'-':>7}"
         batt = f"{v['battery']:4d}%" if isinstance(v.get("battery"), int) and v["battery"] >= 0 else f"{'-':>5}"
         flags = ",".join(f for f, on in (("link lost", v.get("link_lost")), ("unseen", v.get("tracking_lost"))) if on)
         lines.append(f"{v['sysid']:>4} {v['group']:<8.8} {v['state']:<11} {xyz} {err} "
