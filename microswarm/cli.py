@@ -40,7 +40,12 @@ def _parser() -> argparse.ArgumentParser:
                       help="fly the trajectories of a plan (microswarm plan): take off to each vehicle's "
                            "start, fly the plan, land; the vehicles start on the floor under the plan's starts. "
                            "Also Crazyswarm polynomial CSVs, A.csv,B.csv,... (the k-th flies vehicle k), each "
-                           "flown relative to its vehicle's grid position at the hover height")
+                           "flown relative to its vehicle's grid position at the hover height (--plan-frame)")
+    fly.add_argument("--plan-frame", choices=("grid", "world"), default="grid",
+                     help="how Crazyswarm CSVs of --plan are placed: grid moves each onto its vehicle's start cell "
+                          "at the hover height (Crazyswarm's relative=True); world flies them where they are written "
+                          "(relative=False), the vehicles starting under their first points, checked against the "
+                          "room and the separation. A PLAN.json flies where it is written in both (default: grid)")
     what.add_argument("--scenario", default="hover", metavar="NAME",
                      help=f"what to fly after take-off: {' | '.join(SCENARIOS)} (default: hover at 1.0 m; "
                           "idle waits for `microswarm ctl` commands)")

@@ -31,11 +31,70 @@ def add_parser(subparsers):
     p.add_argument("--rate", type=float, default=100.0, metavar="HZ", help="CSV sample rate [Hz] (default 100)")
     p.add_argument("--export-crazyswarm", metavar="DIR",
                    help="also write each vehicle's trajectory as a Crazyswarm polynomial CSV, DIR/vehicle-<sysid>.csv "
-                        "(Duration, x^0..x^7, y^0..y^7, z^0..z^7, yaw^0..yaw^7; uav_trajectories' format)")
+                        "(Duration, x^0..x^7, y^0..y^7, z^0..z^7, yaw^0..yaw^7; uav_trajectories' format), in the "
+                        "plan's world frame (fly them with --plan-frame world); pieces above degree 7 are fitted "
+                        "by least squares within 0.5 mm and the error is printed")
     p.add_argument("--time-limit", type=float, metavar="S",
                    help="MIQP time limit per solve [s] (default: the scenario's options.time_limit)")
     p.add_argument("--verbose", action="store_true", help="print solver progress")
     return p
+
+
+def _check_export_dir(where: Path) -> None:
+    """``--export-crazyswarm DIR`` checked before the solve: DIR a directory or creatable, and
+    writable (ConfigError otherwise: exit 2, one line, and no plan lost to it)."""
+    import os
+
+    from microswarm.errors import ConfigError
+    if where.exists() and not where.is_dir():
+        raise ConfigError(None, "--export-crazyswarm", f"{where} exists and is not a directory")
+    parent = where if where.is_dir() else where.resolve().parent
+    if not parent.is_dir():
+        raise ConfigError(None, "--export-crazyswarm", f"{where}: its folder does not exist")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise ConfigError(None, "--export-crazyswarm", f"{parent}: not writable")
+
+
+def export_crazyswarm(plan, where: Path) -> list:
+    """Every vehicle's trajectory as ``where/vehicle-<sysid>.csv`` (planner/crazyswarm_csv.py);
+    converted to degree 7 first, all of them, so that a failure leaves no directory and no
+    file behind.  Returns the conversions (crazyswarm_csv.Degree7), in sysid order."""
+    from .crazyswarm_csv import to_degree7, write_csv
+    converted = [(v.sysid, *to_degree7(v.to_reference())) for v in sorted(plan.vehicles, key=lambda v: v.sysid)]
+    made = not where.exists()
+    where.mkdir(parents=True, exist_ok=True)
+    written = []
+    try:
+        for sysid, tr, _ in converted:
+            path = where / f"vehicle-{sysid}.csv"
+            written.append(path)
+            write_csv(tr, path)             # degree 7 already: written exactly
+    except OSError:
+        for path in written:
+            path.unlink(missing_ok=True)
+        if made:
+            where.rmdir()
+        raise
+    return [how for _, _, how in converted]
+
+
+def _export_line(hows: list, where: Path) -> str:
+    from .crazyswarm_csv import CRAZYFLIE_PIECES, DEGREE
+    n_in, n_out = sum(h.pieces_in for h in hows), sum(h.pieces_out for h in hows)
+    most = max(h.pieces_out for h in hows)
+    line = f"Crazyswarm CSVs of {len(hows)} vehicles -> {where}/vehicle-<sysid>.csv"
+    if any(h.fitted for h in hows):
+        err = max(h.max_position_error_m for h in hows)
+        yaw = max(h.max_yaw_error_rad for h in hows)
+        line += (f": degree {DEGREE} fitted by least squares (position, velocity and acceleration kept at every "
+                 f"break), {n_out} pieces from {n_in}, largest error {1e3 * err:.2f} mm"
+                 + (f" and {1e3 * yaw:.2f} mrad of yaw" if yaw > 0 else ""))
+    else:
+        line += f": {n_out} pieces, exact"
+    if most > CRAZYFLIE_PIECES:
+        line += (f"; warning: up to {most} pieces a vehicle, a Crazyflie's 4 KiB trajectory memory holds "
+                 f"{CRAZYFLIE_PIECES}")
+    return line
 
 
 def run(args) -> int:
@@ -44,6 +103,7 @@ def run(args) -> int:
 
     from .planning import plan_scenario
     from .scenario import load_scenario
+    from .summary import Progress, summary_lines
 
     if not 0 < args.rate <= MAX_RATE:
         raise ConfigError(None, "--rate", f"must be a sample rate in (0, {MAX_RATE:g}] Hz, got {args.rate:g}")
@@ -52,11 +112,7 @@ def run(args) -> int:
         if path is not None and (Path(path).is_dir() or not Path(path).resolve().parent.is_dir()):
             raise ConfigError(None, opt, f"{path}: {'is a directory' if Path(path).is_dir() else 'its folder does not exist'}")
     if args.export_crazyswarm is not None:
-        where = Path(args.export_crazyswarm)
-        if where.exists() and not where.is_dir():
-            raise ConfigError(None, "--export-crazyswarm", f"{where} exists and is not a directory")
-        if not where.resolve().parent.is_dir():
-            raise ConfigError(None, "--export-crazyswarm", f"{where}: its folder does not exist")
+        _check_export_dir(Path(args.export_crazyswarm))
     scn = load_scenario(args.scenario)
     if args.verbose:
         scn.options["verbose"] = True
@@ -64,29 +120,40 @@ def run(args) -> int:
         if not args.time_limit > 0:
             raise ConfigError(None, "--time-limit", "must be positive")
         scn.options["time_limit"] = args.time_limit
-    if not scn.options["verbose"]:
+    verbose = scn.options["verbose"]
+    if not verbose and not sys.stderr.isatty():
         o = scn.options
         print(f"plan: planning {args.scenario} (MIQPs, if any, stop at a {100 * o['gap']:g} % gap or after "
-              f"{o['time_limit']:g} s, up to {o['max_refinements']} re-solves; --verbose shows progress)",
+              f"{o['time_limit']:g} s, up to {o['max_refinements']} re-solves; --verbose shows the solver's progress)",
               file=sys.stderr, flush=True)
     try:
-        plan = plan_scenario(scn)
+        # the solver's own lines (--verbose) go to stdout: no live line drawn over them
+        with Progress(Path(args.scenario).name, enabled=not verbose) as progress:
+            plan = plan_scenario(scn, progress)
     except PlanError as e:
         print(f"plan: {args.scenario}: {e}", file=sys.stderr)
         return 1
     plan.save(args.out)
     if args.export_csv:
         plan.export_csv(args.export_csv, args.rate)
-    if args.export_crazyswarm:
-        from .crazyswarm_csv import write_csv
-        out = Path(args.export_crazyswarm)
-        out.mkdir(parents=True, exist_ok=True)
-        for v in plan.vehicles:
-            write_csv(v.to_reference(), out / f"vehicle-{v.sysid}.csv")
-    i, c = plan.info, plan.check
-    print(f"plan: {len(plan.vehicles)} vehicles, solver {i.get('solver')}, cost {i.get('total_cost', i.get('cost'))}, "
-          f"min separation {c.get('min_separation_m')} m, check {'ok' if plan.ok else 'FAILED'} -> {args.out}")
-    for v in c.get("violations", [])[:10]:
+    export = None
+    if args.export_crazyswarm and not plan.ok:
+        # a CSV carries no check: fly would re-check room and separation but not the obstacles
+        print(f"plan: --export-crazyswarm {args.export_crazyswarm}: not written, the plan failed its sampled check",
+              file=sys.stderr)
+    elif args.export_crazyswarm:
+        where = Path(args.export_crazyswarm)
+        try:
+            export = _export_line(export_crazyswarm(plan, where), where)
+        except (OSError, ValueError) as exc:
+            print(f"plan: --export-crazyswarm {where}: {exc} (the plan is in {args.out})", file=sys.stderr)
+            return 1
+    for line in summary_lines(plan, scn.options["check_rate"]):
+        print(f"plan: {line}")
+    if export:
+        print(f"plan: {export}")
+    print(f"plan: {'check ok' if plan.ok else 'check FAILED'} -> {args.out}")
+    for v in plan.check.get("violations", [])[:10]:
         print(f"plan: violation: {v['kind']} vehicles {v['vehicles']} at t={v['t_worst']:.3f} s "
               f"depth {1000 * v['depth']:.1f} mm at {v['where']}", file=sys.stderr)
     return 0 if plan.ok else 1

@@ -2,7 +2,8 @@
 
 World ENU [m], times [s].  ``plan_scenario`` blocks while it solves (up to the scenario's
 time limit per MIQP and refinement) and always returns a Plan: one that fails its sampled
-check carries ``check.ok = false`` and its violations, which ``fly`` refuses.
+check carries ``check.ok = false`` and its violations, which ``fly`` refuses.  ``progress``
+(a :class:`.summary.Progress`, or None) is told each stage as it begins and ends.
 """
 from __future__ import annotations
 
@@ -72,9 +73,26 @@ def _check(scn, plans, t0=None, t1=None):
                       tolerance=scn.options["tolerance"], t0=t0, t1=t1)
 
 
-def _solve(scn, agents, members, room, goals, info):
+class _Quiet:
+    """A progress that says nothing (plan_scenario without one)."""
+
+    def stage(self, text: str) -> None:
+        pass
+
+    def done(self, text: str) -> None:
+        pass
+
+
+def _field(res, name, default=None):
+    """A field of the MIQP's result, whether it comes as a typed result or as a dict."""
+    return res.get(name, default) if isinstance(res, dict) else getattr(res, name, default)
+
+
+def _solve(scn, agents, members, room, goals, info, progress=None, where=""):
     """Fast path or MIQP, then the sampled check with refinement (extra constraint times
     at the worst instant of every violation, up to max_refinements re-solves)."""
+    progress = progress or _Quiet()
+    progress.stage(f"{where}min-snap QPs of {len(agents)} agents")
     free = [a for a in agents if a.goal is None]
     if not free and len(agents) == 1 and not scn.obstacles:       # plain eq. 12 through waypoints
         a = agents[0]
@@ -94,17 +112,31 @@ def _solve(scn, agents, members, room, goals, info):
                 info.update(solver="hungarian", cost=cost, assignment=asg)
                 return sp, chk
     extra = []
-    for it in range(scn.options["max_refinements"] + 1):
+    most = scn.options["max_refinements"] + 1
+    for it in range(most):
+        progress.stage(f"{where}MIQP of {len(agents)} agents, solve {it + 1} of at most {most} "
+                       f"(stops at a {100 * scn.options['gap']:g} % gap or {scn.options['time_limit']:g} s)")
         res = solve_miqp(agents, room=room, obstacles=scn.obstacles, goals=goals, safety=scn.safety,
                          duration=scn.duration, options=_options(scn), extra_times=extra)
-        chk = _check(scn, _vehicle_plans(res.splines, members))
-        info.update(solver=f"miqp/{scn.options['backend']}", cost=res.cost, bound=res.bound, gap=res.gap,
-                    status=res.status, t_first_s=res.t_first, t_solve_s=res.t_solve, binaries=res.n_binaries,
-                    sample_times=len(res.sample_times), refinements=it, assignment=res.assignment)
+        splines = _field(res, "splines")
+        chk = _check(scn, _vehicle_plans(splines, members))
+        info.update(solver=f"miqp/{scn.options['backend']}", cost=_field(res, "cost"), bound=_field(res, "bound"),
+                    gap=_field(res, "gap"), status=_field(res, "status"), t_first_s=_field(res, "t_first"),
+                    t_solve_s=_field(res, "t_solve"), binaries=_field(res, "n_binaries"),
+                    sample_times=len(_field(res, "sample_times", ())), refinements=it,
+                    assignment=_field(res, "assignment"))
+        gap = info["gap"]
+        said = (f"{where}MIQP solve {it + 1}: cost {info['cost']:.4g}, "
+                + (f"gap {100 * gap:.1f} %" if gap is not None and np.isfinite(gap) else "gap unknown")
+                + f", {info['t_solve_s']:.2f} s; ")
         if chk.ok:
+            progress.done(said + "sampled check ok")
             break
-        extra += [t for v in chk.violations for t in (v.t_from, v.t_worst, v.t_to)]
-    return res.splines, chk
+        more = [t for v in chk.violations for t in (v.t_from, v.t_worst, v.t_to)]
+        progress.done(said + f"sampled check: {len(chk.violations)} violations"
+                      + (f", re-solving with {len(more)} more sample times" if it + 1 < most else ""))
+        extra += more
+    return splines, chk
 
 
 def _transform_candidates(r0, r1):
@@ -137,8 +169,9 @@ def _inside(p, box):
     return bool(np.all(p >= box[0] - 1e-9) and np.all(p <= box[1] + 1e-9))
 
 
-def plan_scenario(scn: Scenario) -> Plan:
-    """Plan the scenario (blocks) and return the checked plan."""
+def plan_scenario(scn: Scenario, progress=None) -> Plan:
+    """Plan the scenario (blocks) and return the checked plan; ``progress`` hears each stage."""
+    progress = progress or _Quiet()
     t0 = time.perf_counter()
     info = {}
     if scn.team is not None:
@@ -146,7 +179,9 @@ def plan_scenario(scn: Scenario) -> Plan:
         if scn.team.get("type") != "figure_eight":
             from microswarm.errors import ConfigError
             raise ConfigError(scn.file, "team.type", "only \"figure_eight\" is implemented")
+        progress.stage("team figure eight: time-separated paths")
         plans, tinfo = figure_eight(**params)
+        progress.stage("sampled check")
         info.update(solver="team/figure_eight", **tinfo)
         chk = _check(scn, plans)
         info["plan_time_s"] = time.perf_counter() - t0
@@ -155,7 +190,7 @@ def plan_scenario(scn: Scenario) -> Plan:
     agents, members = _agents(scn)
     goals = scn.goals
     if not scn.regions:
-        splines, chk = _solve(scn, agents, members, scn.room, goals, info)
+        splines, chk = _solve(scn, agents, members, scn.room, goals, info, progress)
     else:
         splines = [None] * len(agents)
         solved = []                                        # (region, agent idx, goals, splines)
@@ -185,7 +220,8 @@ def plan_scenario(scn: Scenario) -> Plan:
             if mirrored:
                 continue
             sub = {}
-            sp, _ = _solve(scn, [agents[q] for q in idx], [members[q] for q in idx], box, G, sub)
+            sp, _ = _solve(scn, [agents[q] for q in idx], [members[q] for q in idx], box, G, sub, progress,
+                           f"region {r + 1} of {len(scn.regions)}: ")
             info["regions"].append(dict(region=r, **sub))
             for i, q in enumerate(idx):
                 splines[q] = sp[i]
@@ -193,6 +229,7 @@ def plan_scenario(scn: Scenario) -> Plan:
         if any(s is None for s in splines):
             raise PlanInfeasible("some vehicles start outside every region", "model")
         chk = None
+    progress.stage("sampled check of the whole plan")
     plans = _vehicle_plans(splines, members)
     chk = _check(scn, plans)
     info["total_cost"] = float(sum(s.cost for s in splines))

@@ -68,11 +68,44 @@ def test_a_malformed_csv_names_the_file_and_the_row(tmp_path, body, key):
     assert str(path) in str(e.value) and (key is None or key in str(e.value))
 
 
-def test_a_polynomial_above_degree_seven_is_not_written(tmp_path):
-    """GIVEN a degree-9 trajectory (Crazyswarm's pieces are degree 7)
-    WHEN it is written
-    THEN ValueError says so, and no file is left."""
-    tr = PiecewisePolynomial([0.0, 1.0], np.ones((1, 10, 3)))
-    with pytest.raises(ValueError, match="degree 9"):
-        write_csv(tr, tmp_path / "x.csv")
-    assert not (tmp_path / "x.csv").exists()
+def test_a_polynomial_above_degree_seven_is_fitted_within_its_reported_error(tmp_path):
+    """GIVEN a degree-9 trajectory of three pieces (2 s, 1 s, 1.5 s) with every coefficient
+    non-zero, continuous in position, velocity and acceleration at its breaks (min-snap
+    through four points, degree 9: what planner/team.py writes)
+    WHEN it is written as a Crazyswarm CSV (degree 7) and read back
+    THEN the reported largest position error is at most the 0.5 mm tolerance and is what an
+    independent 1 kHz sampling measures (to 2 %); position, velocity and acceleration are
+    continuous at every break of the written pieces (1e-6): a fit piece by piece without the
+    end constraints jumps there, and dropping the two highest powers misses by centimetres."""
+    from microswarm.planner.crazyswarm_csv import FIT_TOLERANCE
+    from microswarm.planner.minsnap import min_snap
+    sp = min_snap([0.0, 2.0, 3.0, 4.5], np.array([[0, 0, 1], [1.2, 0.4, 1.5], [0.3, 1.0, 1.2], [0, 0, 1.0]]),
+                  degree=9)
+    tr = PiecewisePolynomial(sp.breaks, sp.tau_coeffs())
+    assert tr.coeffs.shape[1] == 10 and np.all(tr.coeffs[:, 0, :3] != 0)
+    how = write_csv(tr, tmp_path / "x.csv")
+    back = read_csv(tmp_path / "x.csv")
+    ts = np.linspace(0.0, 4.5, 4501)
+    err = np.abs(back.sample(ts).pos - tr.sample(ts).pos).max()
+    assert how.fitted and how.pieces_in == 3 and how.pieces_out >= 3
+    assert err <= FIT_TOLERANCE and how.max_position_error_m == pytest.approx(err, rel=0.02)
+    for b in back.breaks[1:-1]:
+        before, after = back.sample(b - 1e-9), back.sample(b + 1e-9)
+        for k in ("pos", "vel", "acc"):
+            assert np.allclose(getattr(before, k), getattr(after, k), atol=1e-6), (b, k)
+    assert back.breaks[-1] == pytest.approx(4.5)
+
+
+def test_a_trajectory_of_degree_seven_or_less_is_written_exactly(tmp_path):
+    """GIVEN a degree-5 trajectory starting at t = 1 s (a plan's vehicle that waits)
+    WHEN it is written and read back
+    THEN it is the same trajectory to 1e-9 m from t = 0, holding its start for its first
+    second (Crazyswarm starts every vehicle's file at once), and nothing was fitted."""
+    c = np.zeros((1, 6, 3))
+    c[0, :, 0] = [0.01, -0.02, 0.03, 0.1, 0.5, 0.2]
+    tr = PiecewisePolynomial([1.0, 3.0], c)
+    how = write_csv(tr, tmp_path / "x.csv")
+    back = read_csv(tmp_path / "x.csv")
+    ts = np.linspace(0.0, 3.0, 301)
+    assert not how.fitted and how.pieces_out == 2
+    assert np.abs(back.sample(ts).pos - tr.sample(ts).pos).max() < 1e-9

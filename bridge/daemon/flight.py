@@ -70,7 +70,8 @@ def run_fly(args) -> int:
     if plan is not None and _is_csv_plan(args.plan):
         if len(plan) != args.sim:
             raise ConfigError(args.plan, "vehicles", f"{len(plan)} trajectories, --sim asks for {args.sim}")
-        plan = _anchor_relative(cfg, plan)
+        if getattr(args, "plan_frame", "grid") == "grid":      # Crazyswarm's relative=True
+            plan = _anchor_relative(cfg, plan)
     if plan is not None:
         cfg = _vehicles_under_plan(cfg, af, plan, args)
     check_flyable(cfg)
@@ -474,7 +475,10 @@ def _command_server(args, cfg: Config, af):
 def _load_plan(args):
     """``--plan``: {sysid: PiecewisePolynomial}, or None; a plan that failed its check is refused.
     Crazyswarm CSVs (``a.csv,b.csv,...``: vehicle k flies the k-th) start at time 0 wherever
-    their pieces put them; :func:`_anchor_relative` moves each to its vehicle's hover point."""
+    their pieces put them; with ``--plan-frame grid`` :func:`_anchor_relative` moves each to its
+    vehicle's hover point, with ``world`` they fly where they are written.  A PLAN.json is
+    written in the room's frame and its vehicles start under its starts: both frames fly it
+    where it is written."""
     if getattr(args, "plan", None) is None:
         return None
     if _is_csv_plan(args.plan):
@@ -513,16 +517,36 @@ def _vehicles_under_plan(cfg: Config, af, plan: dict, args) -> Config:
     # a plan's own check is not trusted: every trajectory flown is finite and inside this
     # room, above its floor, and no two vehicles' rotors touch
     from microswarm.bridge.operator.schema import CommandError, check_separation, check_trajectory
+    from microswarm.config import SAFETY_DISTANCE
     room = (np.asarray(cfg["room"]["min"], float), np.asarray(cfg["room"]["max"], float))
+    csv = _is_csv_plan(args.plan)
+    files = [p for p in args.plan.split(",") if p] if csv else []
+    world = csv and getattr(args, "plan_frame", "grid") == "world"
+    source = (lambda sysid: files[sorted(plan).index(sysid)]) if csv else (lambda sysid: args.plan)
     for sysid, tr in plan.items():
         try:
             check_trajectory(tr, room, f"vehicle {sysid}'s trajectory")
         except CommandError as exc:
-            raise ConfigError(args.plan, f"vehicles (sysid {sysid})", str(exc)) from None
+            hint = ""
+            if world and tr.sample(tr.t_start).pos[2] < room[0][2] + 0.1:
+                # Crazyswarm's own sets (figure8, crossing4) start at z = 0: written for relative=True
+                hint = "; it starts on the floor: a file written relative to the hover point flies with --plan-frame grid"
+            raise ConfigError(source(sysid), f"vehicles (sysid {sysid})", f"{exc}{hint}") from None
+    if world:       # the start layout is the files' first points: the vehicles stand under them
+        ids = sorted(plan)
+        xy = np.array([plan[s].sample(plan[s].t_start).pos[:2] for s in ids])
+        for i in range(len(ids)):
+            for j in range(i + 1, len(ids)):
+                d = float(np.linalg.norm(xy[i] - xy[j]))
+                if d < SAFETY_DISTANCE - 1e-9:
+                    raise ConfigError(source(ids[j]), "first point", f"vehicles {ids[i]} and {ids[j]} would start "
+                                      f"{d:.2f} m apart under their trajectories' first points, closer than the "
+                                      f"{SAFETY_DISTANCE} m safety distance (eq. 15)")
     try:
         check_separation(plan, af.tip_to_tip, "the plan")
     except CommandError as exc:
-        raise ConfigError(args.plan, "vehicles", str(exc)) from None
+        hint = "; files written in the room's frame fly with --plan-frame world" if csv and not world else ""
+        raise ConfigError(args.plan, "vehicles", f"{exc}{hint}") from None
     ordered = sorted(plan)
     specs = []
     for spec, sysid in zip(cfg.vehicles, ordered):
