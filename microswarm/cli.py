@@ -67,6 +67,10 @@ def _parser() -> argparse.ArgumentParser:
                           "one listening there (QGroundControl: udpout:127.0.0.1:14550), udpin:HOST:PORT listens "
                           "and serves every peer, tcpin:HOST:PORT accepts TCP clients (MAVProxy: "
                           "--master=tcp:HOST:PORT). Each gets every vehicle's telemetry and position")
+    fly.add_argument("--foxglove", nargs="?", type=int, const=8765, default=None, metavar="PORT",
+                     help="serve the flight live to Foxglove over its WebSocket protocol on 127.0.0.1:PORT (default "
+                          "8765; in Foxglove: Open connection, Foxglove WebSocket, ws://127.0.0.1:PORT): the 3D scene, "
+                          "poses, references, states and events, from a process of its own")
     fly.add_argument("--log", nargs="?", const="", default=None, metavar="DIR",
                      help="write a flight log to DIR (without DIR: a timestamped directory under ./flights/)")
     worker = sub.add_parser("worker", help="fly some groups of a flight whose supervisor runs on another host",

@@ -120,12 +120,24 @@ def _fly(sup, args, log, medium, after=None) -> int:
     previous = signal.signal(signal.SIGTERM, _raise_interrupt)
     # SIGUSR1: emergency stop of every vehicle, when the command socket cannot be reached
     previous_usr1 = signal.signal(signal.SIGUSR1, lambda *_: sup.request_estop("SIGUSR1"))
+    live = None
+    if getattr(args, "foxglove", None) is not None:   # fly --foxglove: served live by a process of its own
+        from microswarm.bridge.daemon.foxglove_live import FoxgloveLive
+        try:
+            live = FoxgloveLive(args.foxglove, list(sup.index), sup.cfg["room"]["min"], sup.cfg["room"]["max"])
+        except ConfigError:
+            sup.close()
+            raise
     dashboard = None
     if not args.headless:       # the default view: the terminal dashboard, fed at 5 Hz, in its own process
         from microswarm.bridge.operator.dashboard import DashboardProcess
         dashboard = DashboardProcess()
         dashboard.__enter__()
         sup.on_status = dashboard.update
+    if live is not None:
+        view = sup.on_status
+        live.start(sup.bus, sup.index)
+        sup.on_status = live.on_status if view is None else (lambda s: (view(s), live.on_status(s)))
     summary = None
     try:
         summary = _profiled(sup.run)
@@ -139,6 +151,10 @@ def _fly(sup, args, log, medium, after=None) -> int:
         if dashboard is not None:
             dashboard.final(sup.status())            # the last view is the end of the flight
             dashboard.__exit__(None, None, None)
+        if live is not None:
+            live.close()
+            if summary is not None:
+                summary["foxglove"] = live.summary()
         signal.signal(signal.SIGTERM, previous)
         signal.signal(signal.SIGUSR1, previous_usr1)
         if after is not None:
