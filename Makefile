@@ -42,7 +42,15 @@ CODEC_LIB := bridge/mavlink/codec/build/libmscodec.so
 CODEC_SRC := bridge/mavlink/codec/batch_codec.c bridge/mavlink/codec/batch_codec.h
 MAVLINK_H := firmware_c/build/mavlink/common/mavlink.h
 
-codec: $(CODEC_LIB)
+# the links' batched UDP calls (bridge/links/batch_io/udp_batch.h): a tick's datagrams in one call
+IO_LIB := bridge/links/batch_io/build/libmsio.so
+IO_SRC := bridge/links/batch_io/udp_batch.c bridge/links/batch_io/udp_batch.h
+
+codec: $(CODEC_LIB) $(IO_LIB)
+
+$(IO_LIB): $(IO_SRC)
+	@mkdir -p $(@D)
+	$(CC) -std=c99 -Wall -Wextra -Werror -pedantic -O2 -fPIC -shared -o $@ bridge/links/batch_io/udp_batch.c
 
 $(CODEC_LIB): $(CODEC_SRC) $(wildcard $(MAVLINK_H)) | firmware
 	@mkdir -p $(@D)
@@ -71,4 +79,4 @@ experiments: setup
 
 clean:
 	$(MAKE) -C firmware_c clean
-	rm -rf bridge/mavlink/codec/build
+	rm -rf bridge/mavlink/codec/build bridge/links/batch_io/build

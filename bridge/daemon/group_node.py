@@ -322,8 +322,15 @@ class GroupNode:
                 self._apply(c)
             self._sequence(t)
             self._control(t)
+            # the hop cycles' datagrams go out together, one call per link (UdpLink.flush)
             for m in self.modules.values():
-                m.run_frame(t)
+                m.link.cork()
+            try:
+                for m in self.modules.values():
+                    m.run_frame(t)
+            finally:
+                for m in self.modules.values():
+                    m.link.flush()
             self._mocap_frames(t)
             self._receive(t)
         finally:

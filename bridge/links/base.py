@@ -100,6 +100,13 @@ class Link(abc.ABC):
     def _recv_internal(self, timeout: float | None) -> tuple[int, bytes] | None:
         """Return one received item, waiting at most ``timeout`` [s] (None: no limit)."""
 
+    def cork(self) -> None:
+        """Hold sends until :meth:`flush`, where the link can send a batch in one call
+        (UDP); elsewhere sends go at once and this does nothing."""
+
+    def flush(self) -> None:
+        """Send what :meth:`cork` held; idempotent."""
+
     def close(self) -> None:
         self._closed = True
 

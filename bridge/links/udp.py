@@ -26,13 +26,17 @@ import collections
 import dataclasses
 import errno
 import ipaddress
+import os
 import selectors
 import socket
 import struct
 import sys
 import time
 
+import numpy as np
+
 from microswarm.bridge.links.base import Link, LinkStats
+from microswarm.bridge.links.batch_io import SocketBatch, host_address, network_address
 from microswarm.clock import Clock
 from microswarm.errors import LinkError
 
@@ -149,6 +153,7 @@ class UdpLink(Link):
         self._next_drop_poll = 0.0    # time.monotonic() of the next kernel counter read
         self._taken: set[int] = set()                 # views served in this round (take)
         self._inbox: dict[int, list[bytes]] = collections.defaultdict(list)
+        self._corked, self._pending = False, []       # sends held until flush()
         try:
             for channel, endpoint in endpoints.items():
                 remote = _resolve(endpoint[0], endpoint[1])
@@ -160,6 +165,14 @@ class UdpLink(Link):
                     rx = _Receiver(_open_socket((local, 0), rcvbuf))
                 self._remote[channel], self._rx[channel] = remote, rx
                 self._selector.register(rx.sock, selectors.EVENT_READ, channel)
+            # the batched calls: sockets by row, the vehicles' addresses as the kernel holds them
+            self._channels = list(self._rx)
+            self._row = {ch: k for k, ch in enumerate(self._channels)}
+            net = [network_address(self._remote[ch] or ("0.0.0.0", 0)) for ch in self._channels]
+            self._listen_rows = np.array([ch in self._listen for ch in self._channels], bool)
+            self._net_ip = np.array([a for a, _ in net], np.uint32)
+            self._net_port = np.array([p for _, p in net], np.uint16)
+            self._batch = SocketBatch([self._rx[ch].sock for ch in self._channels])
         except BaseException:
             self.close()
             raise
@@ -178,12 +191,37 @@ class UdpLink(Link):
         if self._remote[channel] is None:      # a listening channel whose vehicle has not called in
             self.stats.dropped_tx += 1
             return
+        if self._corked:
+            self._pending.append((channel, data))
+            return
         try:
             self._rx[channel].sock.sendto(data, self._remote[channel])
         except OSError as e:
             if e.errno not in _TRANSIENT_SEND:
                 raise LinkError(f"{self.name}: UDP send on channel {channel} failed: {e}") from e
             self.stats.dropped_tx += 1
+
+    def cork(self) -> None:
+        """Hold sends until :meth:`flush` (a tick's datagrams then go out in one call)."""
+        self._corked = True
+
+    def flush(self) -> None:
+        """Send what :meth:`cork` held, in one call, and send at once again; never blocks.
+        A datagram the kernel cannot take now is counted in ``stats.dropped_tx``; any other
+        refusal raises LinkError once the rest have gone."""
+        self._corked = False
+        pending, self._pending = self._pending, []
+        if not pending:
+            return
+        rows = np.fromiter((self._row[ch] for ch, _ in pending), np.int64, len(pending))
+        err = self._batch.send(rows, self._net_ip[rows], self._net_port[rows], [d for _, d in pending])
+        if err.any():
+            bad = [(pending[k][0], int(e)) for k, e in enumerate(err.tolist()) if e]
+            self.stats.dropped_tx += sum(1 for _, e in bad if e in _TRANSIENT_SEND)
+            hard = [(ch, e) for ch, e in bad if e not in _TRANSIENT_SEND]
+            if hard:
+                ch, e = hard[0]
+                raise LinkError(f"{self.name}: UDP send on channel {ch} failed: {os.strerror(e)}")
 
     def _recv_internal(self, timeout: float | None) -> tuple[int, bytes] | None:
         # In virtual time no thread may block on the clock: poll.
@@ -200,29 +238,28 @@ class UdpLink(Link):
         return None      # a flood of foreign datagrams: give the caller its turn
 
     def _recv_ready(self) -> list[tuple[int, bytes]]:
-        """Everything waiting, in a few passes: ``select`` over all channels, one datagram from
-        each ready socket, and again while any is still ready (a vehicle sends about one a
-        tick: one pass, no read that finds nothing), at most ``_PER_SOCKET`` passes, so a
-        flooded channel cannot hold the tick.  Per tick, not per datagram."""
+        """Everything waiting, in a few passes, in one C call: a poll of all channels, one
+        datagram from each ready socket, and again while any is still ready (a vehicle sends
+        about one a tick: one pass, no read that finds nothing), at most ``_PER_SOCKET``
+        passes, so a flooded channel cannot hold the tick.  Per tick, not per datagram."""
         self._poll_drops()
         out = list(self._ready)
         self._ready.clear()
-        rx_of, remote_of = self._rx, self._remote
-        for _ in range(_PER_SOCKET):
-            ready = self._selector.select(0)
-            if not ready:
-                break
-            for key, _ in ready:
-                channel = key.data
-                got = rx_of[channel].read()
-                if got is None:
-                    continue
-                if channel in self._listen:
-                    self._learn(channel, got[1])
-                if got[1] != remote_of[channel]:
-                    self.stats.foreign += 1
-                else:
-                    out.append((channel, got[0]))
+        try:
+            who, ip, port, data = self._batch.recv(_PER_SOCKET)
+        except OSError as e:
+            raise LinkError(f"UDP receive failed on channel {self._channels[e.index]}: "
+                            f"{os.strerror(e.errno)}") from e
+        if not data:
+            return out
+        if self._listen:
+            for k in np.flatnonzero(self._listen_rows[who]).tolist():
+                self._learn(self._channels[who[k]], host_address(ip[k], port[k]))
+        foreign = (ip != self._net_ip[who]) | (port != self._net_port[who])
+        if foreign.any():
+            self.stats.foreign += int(foreign.sum())
+        channels = self._channels
+        out += [(channels[w], d) for w, d, f in zip(who.tolist(), data, foreign.tolist()) if not f]
         return out
 
     def take(self, view: "UdpLinkView") -> list[tuple[int, bytes]]:
@@ -270,6 +307,8 @@ class UdpLink(Link):
             if self._remote[channel] is not None:
                 self.stats.peer_changes += 1
             self._remote[channel] = src
+            row = self._row[channel]
+            self._net_ip[row], self._net_port[row] = network_address(src)
 
     def close(self) -> None:
         """Close every socket; idempotent."""
@@ -390,6 +429,12 @@ class UdpLinkView(Link):
 
     def _send_internal(self, channel: int, data: bytes, slot: tuple[float, float] | None = None) -> None:
         self.shared.send(channel, data, slot)
+
+    def cork(self) -> None:
+        self.shared.cork()
+
+    def flush(self) -> None:
+        self.shared.flush()
 
     def _recv_internal(self, timeout: float | None) -> tuple[int, bytes] | None:
         if not self._local:

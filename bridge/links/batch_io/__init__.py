@@ -1,0 +1,105 @@
+"""cffi binding of the batched UDP calls (``bridge/links/batch_io/udp_batch.h``).
+
+A link with one socket per channel sends a tick's datagrams and reads what arrived in one
+C call each, not one Python call (and one ``select``) per datagram: at 250 vehicles that
+loop was a quarter of a worker's tick.  The library is ``bridge/links/batch_io/build/libmsio.so``
+(``make codec``, part of ``make setup``), loaded in cffi ABI mode like the codec.
+"""
+from __future__ import annotations
+
+import socket
+from pathlib import Path
+
+import numpy as np
+from cffi import FFI
+
+from microswarm.cbinding import LazyLibrary, declarations
+
+_DIR = Path(__file__).resolve().parent
+LIBRARY = _DIR / "build" / "libmsio.so"
+_HEADER = _DIR / "udp_batch.h"
+MAX_DATAGRAM = 65507
+
+
+class BatchIoNotBuilt(RuntimeError):
+    """The batched UDP library is missing: run ``make codec`` (part of ``make setup``)."""
+
+
+_ffi = FFI()
+_ffi.cdef(declarations(_HEADER))
+_library = LazyLibrary(_ffi, LIBRARY, BatchIoNotBuilt, "run `make codec` (or `make setup`)")
+
+
+def network_address(addr: tuple[str, int]) -> tuple[int, int]:
+    """``(host, port)`` as the kernel holds it: the IPv4 address and the port, each as the
+    integer whose memory is in network byte order (how sockaddr_in stores them)."""
+    ip = int.from_bytes(socket.inet_aton(addr[0]), "little")
+    port = int.from_bytes(int(addr[1]).to_bytes(2, "big"), "little")
+    return ip, port
+
+
+def host_address(ip: int, port: int) -> tuple[str, int]:
+    """The inverse of :func:`network_address`."""
+    return socket.inet_ntoa(int(ip).to_bytes(4, "little")), int.from_bytes(int(port).to_bytes(2, "little"), "big")
+
+
+class SocketBatch:
+    """The sockets of one link, read and written in one call each.
+
+    ``socks`` in the order of their index (``who`` of a read, ``index`` of a send).
+    ``capacity`` bytes are read at most per call (the rest waits for the next).
+    """
+
+    def __init__(self, socks, capacity: int = 1 << 20, max_items: int = 4096):
+        self._lib = _library.get()
+        self.fds = np.array([s.fileno() for s in socks], np.int32)
+        self._n = len(self.fds)
+        self._cap = max(int(capacity), MAX_DATAGRAM)
+        self._max = int(max_items)
+        self._buf = bytearray(self._cap)
+        self._view = memoryview(self._buf)
+        self._who = np.zeros(self._max, np.int32)
+        self._off = np.zeros(self._max, np.uint32)
+        self._len = np.zeros(self._max, np.uint32)
+        self._ip = np.zeros(self._max, np.uint32)
+        self._port = np.zeros(self._max, np.uint16)
+        self._failure = np.zeros(1, np.int32)
+        f = _ffi.from_buffer
+        self._c = (f("int[]", self.fds), f("uint8_t[]", self._buf), f("int32_t[]", self._who),
+                   f("uint32_t[]", self._off), f("uint32_t[]", self._len), f("uint32_t[]", self._ip),
+                   f("uint16_t[]", self._port), f("int32_t[]", self._failure))
+
+    def recv(self, rounds: int):
+        """What is waiting: ``(who, ip, port, datagrams)``, the first three numpy arrays of the
+        items' socket index and source (network order), the last a list of bytes.  An error of
+        socket i (not ECONNREFUSED, an ICMP echo of an earlier send) raises ``OSError`` with
+        ``.index = i``."""
+        fds, buf, who, off, ln, ip, port, failure = self._c
+        k = self._lib.msio_recv(self._n, fds, rounds, buf, self._cap, self._max, who, off, ln, ip, port, failure)
+        if k < 0:
+            e = OSError(int(self._failure[0]), "UDP receive failed")
+            e.index = -k - 1
+            raise e
+        view = self._view
+        offs, lens = self._off[:k].tolist(), self._len[:k].tolist()
+        data = [bytes(view[o:o + n]) for o, n in zip(offs, lens)]
+        return self._who[:k].copy(), self._ip[:k].copy(), self._port[:k].copy(), data
+
+    def send(self, index: np.ndarray, ip: np.ndarray, port: np.ndarray, datagrams: list) -> np.ndarray:
+        """Send datagram k from socket ``index[k]`` to ``ip[k]:port[k]`` (network order);
+        returns each send's errno (0: sent)."""
+        n = len(datagrams)
+        if n == 0:
+            return np.zeros(0, np.int32)
+        lens = np.fromiter(map(len, datagrams), np.uint32, n)
+        offs = np.zeros(n, np.uint32)
+        np.cumsum(lens[:-1], out=offs[1:])
+        data = b"".join(datagrams)
+        fds = np.ascontiguousarray(self.fds[index], np.int32)
+        ip = np.ascontiguousarray(ip, np.uint32)
+        port = np.ascontiguousarray(port, np.uint16)
+        err = np.zeros(n, np.int32)
+        f = _ffi.from_buffer
+        self._lib.msio_send(n, f("int[]", fds), f("uint32_t[]", ip), f("uint16_t[]", port),
+                            f("uint8_t[]", data), f("uint32_t[]", offs), f("uint32_t[]", lens), f("int32_t[]", err))
+        return err

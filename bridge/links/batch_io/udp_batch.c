@@ -1,0 +1,94 @@
+/* See udp_batch.h. */
+#define _GNU_SOURCE
+#include "udp_batch.h"
+
+#include <errno.h>
+#include <netinet/in.h>
+#include <poll.h>
+#include <stdlib.h>
+#include <string.h>
+#include <sys/socket.h>
+
+int msio_send(int n, const int *fds, const uint32_t *ip, const uint16_t *port,
+              const uint8_t *buf, const uint32_t *off, const uint32_t *len, int32_t *err)
+{
+    int sent = 0;
+    for (int k = 0; k < n; ++k) {
+        struct sockaddr_in to;
+        memset(&to, 0, sizeof to);
+        to.sin_family = AF_INET;
+        to.sin_addr.s_addr = ip[k];
+        to.sin_port = port[k];
+        ssize_t r;
+        do {
+            r = sendto(fds[k], buf + off[k], len[k], MSG_DONTWAIT, (const struct sockaddr *)&to, sizeof to);
+        } while (r < 0 && errno == EINTR);
+        err[k] = r < 0 ? errno : 0;
+        sent += r >= 0;
+    }
+    return sent;
+}
+
+int msio_recv(int n, const int *fds, int rounds, uint8_t *buf, uint32_t cap, int max_items,
+              int32_t *who, uint32_t *off, uint32_t *len, uint32_t *ip, uint16_t *port,
+              int32_t *failure)
+{
+    struct pollfd stack[256];
+    struct pollfd *p = n <= 256 ? stack : malloc((size_t)n * sizeof *p);
+    if (p == NULL) {
+        *failure = ENOMEM;
+        return -1;
+    }
+    for (int i = 0; i < n; ++i) {
+        p[i].fd = fds[i];
+        p[i].events = POLLIN;
+    }
+    int items = 0;
+    uint32_t used = 0;
+    int result = 0;
+    for (int round = 0; round < rounds && result == 0; ++round) {
+        int ready = poll(p, (nfds_t)n, 0);
+        if (ready < 0) {
+            if (errno == EINTR)
+                continue;
+            *failure = errno;
+            result = -1;
+            break;
+        }
+        if (ready == 0)
+            break;
+        int got = 0;
+        for (int i = 0; i < n && ready > 0; ++i) {
+            if (p[i].revents == 0)
+                continue;
+            --ready;
+            if (items >= max_items || cap - used < MSIO_MAX_DATAGRAM) {
+                round = rounds;                 /* full: the rest waits for the next call */
+                break;
+            }
+            struct sockaddr_in from;
+            socklen_t from_len = sizeof from;
+            ssize_t r = recvfrom(fds[i], buf + used, cap - used, MSG_DONTWAIT, (struct sockaddr *)&from, &from_len);
+            if (r < 0) {
+                if (errno == EAGAIN || errno == EWOULDBLOCK || errno == EINTR || errno == ECONNREFUSED)
+                    continue;
+                *failure = errno;
+                result = -(1 + i);
+                break;
+            }
+            who[items] = i;
+            off[items] = used;
+            len[items] = (uint32_t)r;
+            ip[items] = from.sin_family == AF_INET ? from.sin_addr.s_addr : 0;
+            port[items] = from.sin_family == AF_INET ? from.sin_port : 0;
+            used += (uint32_t)r;
+            ++items;
+            ++got;
+        }
+        if (got == 0)
+            break;
+    }
+    if (p != stack)
+        free(p);
+    return result < 0 ? result : items;
+}

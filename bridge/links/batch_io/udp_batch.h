@@ -1,0 +1,27 @@
+/* A link's UDP datagrams in one call a tick (bridge/links/udp.py): the per-datagram loop in C.
+ *
+ * Addresses are IPv4, address and port in network byte order as the kernel holds them.
+ * Neither call blocks: sends use MSG_DONTWAIT, reads poll with a zero timeout. */
+#ifndef MS_UDP_BATCH_H
+#define MS_UDP_BATCH_H
+
+#include <stdint.h>
+
+#define MSIO_MAX_DATAGRAM 65507
+
+/* Send item k, the bytes buf[off[k] .. off[k] + len[k]), from socket fds[k] to ip[k]:port[k].
+ * err[k] is 0, or the errno of a send the kernel refused. Returns the number sent. */
+int msio_send(int n, const int *fds, const uint32_t *ip, const uint16_t *port,
+              const uint8_t *buf, const uint32_t *off, const uint32_t *len, int32_t *err);
+
+/* Poll the n sockets and read the datagrams waiting, one from each ready socket a round, at
+ * most `rounds` rounds (a flooded socket cannot hold the caller), at most max_items in all, and
+ * while buf (cap bytes) has room for a datagram of MSIO_MAX_DATAGRAM bytes. Item k came on socket
+ * index who[k], its bytes are buf[off[k] .. off[k] + len[k]), from ip[k]:port[k].  ICMP errors
+ * of earlier sends (ECONNREFUSED) are skipped. Returns the item count, or -(1 + i) where
+ * socket i failed with the errno put in *failure (the items read until then are lost). */
+int msio_recv(int n, const int *fds, int rounds, uint8_t *buf, uint32_t cap, int max_items,
+              int32_t *who, uint32_t *off, uint32_t *len, uint32_t *ip, uint16_t *port,
+              int32_t *failure);
+
+#endif
