@@ -5,7 +5,8 @@ vehicles placed at 1 m at hover rotor speed with the air disturbance on (placed
 anew before each run, so that the open-loop vehicles are still airborne: 0.5 s),
 and the same for vehicles resting on the floor (the contact path).  Then the same
 airborne step with each effect beyond eq. 1-4 switched on alone (docs/physics.md:
-ceiling, inflow, downwash, battery) and all together, the vehicles in a grid of
+ceiling, inflow, downwash, downwash with trailing wakes, battery, rotor drag) and all together
+(the trailing wakes in place of the present-position jets), the vehicles in a grid of
 0.35 m (the paper's tightest, Fig. 12a) so that the downwash's pairwise arrays are
 those of a real swarm.  Prints the median time per call and one JSON line
 ``{"bench": "plant_speed", "step_us": {"1": ..}, "floor_step_us": {..}, "imu_us": {..},
@@ -43,8 +44,11 @@ EFFECTS = {
     "ceiling": {"ceiling_height": 2.5},
     "inflow": {"inflow": True},
     "downwash": {"downwash": True},
+    "trail": {"downwash": True, "wake_trail": True},
     "battery": {"battery": True},
-    "all": {"ground_effect": True, "ceiling_height": 2.5, "inflow": True, "downwash": True, "battery": True},
+    "rotor drag": {"rotor_drag": True},
+    "all": {"ground_effect": True, "ceiling_height": 2.5, "inflow": True, "downwash": True, "wake_trail": True,
+            "battery": True, "rotor_drag": True},
 }
 
 
@@ -105,7 +109,11 @@ def main() -> None:
         grid = _grid(n)
         for name, kw in EFFECTS.items():
             for c, cls in classes.items():       # back to back: the ratio of one moment of the machine
-                p = cls(af, n, np.random.default_rng(1), **kw)
+                try:
+                    p = cls(af, n, np.random.default_rng(1), **kw)
+                except TypeError:                # an older plant without this effect
+                    effects_us[c][name][str(n)] = math.nan
+                    continue
 
                 def placed(p=p):
                     p.set_pose(slice(None), grid)
