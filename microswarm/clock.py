@@ -15,6 +15,7 @@ class Clock(abc.ABC):
     """Monotonic seconds since the clock's start, and the matching Unix time."""
 
     virtual = False  # True when only the simulation loop moves time (no thread may block on it)
+    origin: float | None = None  # time.monotonic() at now() == 0 in real time; None in virtual time
 
     def __init__(self) -> None:
         self.wall_epoch = time.time()  # Unix time [s] at now() == 0, for log timestamps only
@@ -42,9 +43,15 @@ SLEEP_QUANTUM = 0.001   # [s] longest single sleep of RealClock.sleep_until (see
 
 
 class RealClock(Clock):
-    def __init__(self) -> None:
+    def __init__(self, origin: float | None = None) -> None:
+        """``origin``: time.monotonic() at now() == 0 (default: now); clocks of several
+        processes given one origin read one flight time."""
         super().__init__()
-        self._t0 = time.monotonic()
+        self._t0 = time.monotonic() if origin is None else origin
+
+    @property
+    def origin(self) -> float:
+        return self._t0
 
     def now(self) -> float:
         return time.monotonic() - self._t0

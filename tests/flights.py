@@ -64,6 +64,9 @@ class Scripted:
     def failure(self):
         return self.scenario.failure
 
+    def request_shutdown(self):
+        self.scenario.request_shutdown()
+
     def step(self, t, states):
         cmds = self.scenario.step(t, states)
         while self.actions and t >= self.actions[0][0] - 1e-9:
@@ -98,7 +101,7 @@ class Flight:
 
 
 def build_flight(log_dir, n=None, *, cfg=None, duration=4.0, actions=(), blind=None, scenario=None,
-                 seed=None, links=None, mocap=None) -> Flight:
+                 seed=None, links=None, mocap=None, commands=None) -> Flight:
     """A loopback flight in one process, in virtual time, logged to ``log_dir``.
 
     By default the hover scenario of ``duration`` [s] with timed ``actions`` (see
@@ -108,7 +111,7 @@ def build_flight(log_dir, n=None, *, cfg=None, duration=4.0, actions=(), blind=N
     built (a serial or CAN module between bridge and air) and returns the emulated radio
     modules to poll each tick;
     ``mocap(fleet, rng)`` may replace the fleet's mocap model; ``blind`` wraps it in
-    :class:`BlindMocap`."""
+    :class:`BlindMocap`; ``commands``: a bound CommandSocket the supervisor serves."""
     cfg = cfg if cfg is not None else load_config(None, n_sim=n)
     af = airframe_mod.load_airframe()
     clock = VirtualClock()
@@ -121,7 +124,7 @@ def build_flight(log_dir, n=None, *, cfg=None, duration=4.0, actions=(), blind=N
     if scenario is None:
         scenario = Scripted(Scenario("hover", duration, cfg["flight"], cfg["layout"]["hover_height"]), actions)
     sup = Supervisor.in_process(cfg, af, clock, radio_links, fleet=fleet, scenario=scenario, log=log,
-                                gains=gains_from(cfg, af), radio_modules=radio_modules)
+                                gains=gains_from(cfg, af), radio_modules=radio_modules, commands=commands)
     if blind:
         sup.mocap.source = BlindMocap(fleet.mocap, blind)
     return Flight(cfg, af, clock, fleet, medium, sup, log, log_dir, links=radio_links)

@@ -6,9 +6,10 @@ import pytest
 
 from microswarm.bridge.commands import GoTo, Land, TakeOff
 from microswarm.bridge.control import reference as ref_mod
-from microswarm.bridge.operator.deconfliction import Deconfliction, reference_to_status
+from microswarm.bridge.control.reference import reference_to_status
+from microswarm.bridge.operator.deconfliction import Deconfliction
 from microswarm.bridge.operator.schema import CommandError
-from microswarm.bridge.operator.server import CommandServer
+from microswarm.bridge.operator.server import CommandSocket
 from microswarm.bridge.phases import Phase
 from microswarm.bridge.status import VehicleStatus
 from microswarm.config import SAFETY_DISTANCE
@@ -39,11 +40,9 @@ def readme_goto(tmp_path_factory):
     actions = [(GO_AT, submit("plain", goto)),
                (GO_AT + 0.2, submit("floor", {"cmd": "goto", "offset": [0, 0, -2.0], "target": {"vehicles": [2]}})),
                (GO_AT + 0.5, submit("forced", {**goto, "force": True}))]
-    f = build_flight(tmp_path_factory.mktemp("deconf") / "log", 4, duration=8.0, actions=actions)
-    server = holder["server"] = CommandServer(tmp_path_factory.mktemp("sock") / "ms.sock",
-                                              f.cfg["room"]["min"], f.cfg["room"]["max"])
-    f.sup.commands = server
+    server = holder["server"] = CommandSocket(tmp_path_factory.mktemp("sock") / "ms.sock")
     try:
+        f = build_flight(tmp_path_factory.mktemp("deconf") / "log", 4, duration=8.0, actions=actions, commands=server)
         fly(f)
     finally:
         server.close()

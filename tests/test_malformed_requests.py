@@ -4,9 +4,8 @@ nested 100,000 deep are refused as malformed, not answered "internal error".
 Python's json raises ValueError for an integer past ``sys.get_int_max_str_digits()`` (4300)
 and RecursionError for nesting past the recursion limit; neither is a JSONDecodeError, so
 both used to fall through to the server's catch-all and be counted as daemon bugs.  The
-server is the real CommandServer on a real Unix socket, polled in a thread by a supervisor
-reduced to what the server reads (states, layout, status, t, scenario; as in
-tests/test_commands.py).
+server is the real CommandServer on a real Unix socket, polled in a thread, serving a
+table flight (tests/support/flight.py: a Flight of the server's seam).
 """
 from __future__ import annotations
 
@@ -15,12 +14,15 @@ import socket
 import sys
 import threading
 import time
-import types
 
 import pytest
 
 from microswarm.bridge.operator import schema
-from microswarm.bridge.operator import server as server_mod
+from microswarm.bridge.operator.server import CommandServer, CommandSocket
+from microswarm.bridge.phases import Phase
+
+from support.flight import TableFlight
+from support.server import SETTINGS
 
 DIGITS = "1" * 5000
 DEEP = 100_000
@@ -64,20 +66,10 @@ def test_a_4300_digit_integer_and_nesting_of_50_still_parse():
     assert schema.parse_line('{"x": ' + "[" * 50 + "]" * 50 + '}') == json.loads('{"x": ' + "[" * 50 + "]" * 50 + '}')
 
 
-class Flight:
-    """What the server reads of a supervisor: two flying vehicles in one group, real time."""
-    t = 3.0
-    scenario = None
-
-    def states(self):
-        return {1: "flying", 2: "flying"}
-
-    def layout(self):
-        return {"g1": [1, 2]}
-
-    def status(self):
-        vehicles = [types.SimpleNamespace(sysid=s, group="g1", pos=(0.35 * s, 0.0, 1.0)) for s in (1, 2)]
-        return types.SimpleNamespace(vehicles=vehicles, as_dict=lambda: {"t": self.t, "groups": [], "events": []})
+def two_flying() -> TableFlight:
+    """Two flying vehicles in one group, real time."""
+    return TableFlight({1: "g1", 2: "g1"}, {1: Phase.FLYING, 2: Phase.FLYING},
+                       {s: (0.35 * s, 0.0, 1.0) for s in (1, 2)}, t=3.0)
 
 
 def _reply(sock: socket.socket) -> dict:
@@ -96,12 +88,13 @@ def test_malformed_requests_over_the_socket_are_refused_and_the_server_serves_on
     THEN every malformed line is answered {"ok": false} with an error naming "malformed",
     every ping after it is answered ok on the same connection, a second client's ping is
     answered too, and the server counts 0 internal errors (it counted one per line before)."""
-    server = server_mod.CommandServer(tmp_path / "ms.sock", (-3.0, -3.0, 0.0), (3.0, 3.0, 2.5))
-    flight, stop = Flight(), threading.Event()
+    flight, stop = two_flying(), threading.Event()
+    sock = CommandSocket(tmp_path / "ms.sock")
+    server = CommandServer(flight, sock, SETTINGS)
 
     def loop():
         while not stop.is_set():
-            server.poll(flight)
+            server.poll()
             time.sleep(0.002)
 
     poller = threading.Thread(target=loop, daemon=True)
@@ -126,6 +119,7 @@ def test_malformed_requests_over_the_socket_are_refused_and_the_server_serves_on
         stop.set()
         poller.join(timeout=5)
         server.close()
-    assert server.internal_errors == 0, server.last_internal_error
-    assert server.refused == len(MALFORMED)
-    assert server.jobs_done >= 4          # the four 200 kB lines went through the off-loop path
+        sock.close()
+    assert server.dispatch.internal_errors == 0, server.dispatch.last_internal_error
+    assert server.dispatch.refused == len(MALFORMED)
+    assert server.dispatch.jobs_done >= 4          # the four 200 kB lines went through the off-loop path

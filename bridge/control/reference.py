@@ -17,6 +17,18 @@ from microswarm.trajectory import (N_DERIV, FlatState, PiecewisePolynomial, Traj
 
 
 
+def reference_to_status(traj: PiecewisePolynomial, t_set: float) -> dict:
+    """A reference as plain data for ``VehicleStatus.reference`` (JSON-able, picklable):
+    {"t_set": flight time it was set [s], "breaks": [...], "coeffs": [S][D+1][4]}."""
+    return {"t_set": float(t_set), "breaks": traj.breaks.tolist(), "coeffs": traj.coeffs.tolist()}
+
+
+def reference_from_status(d: dict) -> PiecewisePolynomial:
+    """The reference of ``VehicleStatus.reference`` (:func:`reference_to_status`'s dict)."""
+    c = np.asarray(d["coeffs"], float)
+    return PiecewisePolynomial(d["breaks"], c[..., :3], c[..., 3])
+
+
 def hold(p: Sequence[float], yaw: float = 0.0, t0: float = 0.0) -> PiecewisePolynomial:
     """Hover at p [m, ENU] with yaw [rad], from t0 on (and before it)."""
     c = constant_coeffs(np.asarray(p, float), yaw)

@@ -81,40 +81,55 @@ def run_fly(args) -> int:
                           "`microswarm sim --host ADDR` or real vehicles, not with --sim (its world is in this host)")
     check_airframe(af)                      # the loopback firmware's mixer is built from one airframe
     clock = VirtualClock() if args.fast else RealClock()
-    server = _command_server(args, cfg, af)
+    server = _command_server(args)
     log = open_log(args.log, cfg, af, started_unix=clock.wall_epoch)
     rng = np.random.default_rng(cfg["sim"]["seed"])
     scenario = Scenario("plan" if plan else args.scenario, args.duration, cfg["flight"],
                         cfg["layout"]["hover_height"], plan=plan)
-    status = None          # set by _fly: the dashboard, unless --headless
     nodes = getattr(args, "nodes", None) or cfg["daemon"]["nodes"]
     if nodes == "auto":
         nodes = "inline" if args.fast else "process"
-    medium = None
+    medium = dashboard = None
     if nodes == "inline":
+        dashboard = _dashboard(args)
         fleet, medium, links = build_loopback(cfg, af, clock, rng)
         sup = Supervisor.in_process(cfg, af, clock, links, fleet=fleet, scenario=scenario, log=log,
-                         gains=gains_from(cfg, af), on_status=status, commands=server,
+                         gains=gains_from(cfg, af), on_status=_feed(dashboard), commands=server,
                          gcs=_gcs_router(args, cfg, clock, server))
     elif not args.fast:
         return _fly_with_sim_process(args, cfg, af, clock, scenario, log, server)
     else:
+        dashboard = _dashboard(args)
         fleet = loopback_fleet(cfg, af, rng)
         vehicles_io, addresses = _udp_vehicles(cfg)
         fleet.attach(vehicles_io, {v.sysid: v.channel for v in cfg.vehicles})
         sup = Supervisor.in_workers(cfg, af, clock, addresses, mocap_source=fleet.mocap, fleet=fleet,
                                 scenario=scenario, log_dir=log.dir if log else None, gains=gains_from(cfg, af),
-                                on_status=status, commands=server, gcs=_gcs_router(args, cfg, clock, server))
+                                on_status=_feed(dashboard), commands=server, gcs=_gcs_router(args, cfg, clock, server))
     try:
-        return _fly(sup, args, log, medium)
+        return _fly(sup, args, log, medium, dashboard=dashboard)
     finally:
         if server is not None:
             server.close()
 
 
-def _fly(sup, args, log, medium, after=None) -> int:
+def _dashboard(args):
+    """The default view, unless --headless: the terminal dashboard in its own process, started
+    by :func:`_fly`, fed at 5 Hz through the supervisor's on_status (:func:`_feed`)."""
+    if args.headless:
+        return None
+    from microswarm.bridge.operator.dashboard import DashboardProcess
+    return DashboardProcess()
+
+
+def _feed(dashboard):
+    return dashboard.update if dashboard is not None else None
+
+
+def _fly(sup, args, log, medium, after=None, dashboard=None) -> int:
     """Run the supervisor to the end (or an interrupt), close the log, print the summary.
-    ``after(summary)`` may add to the summary before the log is closed."""
+    ``after(summary)`` may add to the summary before the log is closed; ``dashboard``, the
+    view the supervisor feeds (:func:`_dashboard`), is started here and closed at the end."""
     wall0 = time.monotonic()
     interrupted = False
     previous = signal.signal(signal.SIGTERM, _raise_interrupt)
@@ -128,12 +143,8 @@ def _fly(sup, args, log, medium, after=None) -> int:
         except ConfigError:
             sup.close()
             raise
-    dashboard = None
-    if not args.headless:       # the default view: the terminal dashboard, fed at 5 Hz, in its own process
-        from microswarm.bridge.operator.dashboard import DashboardProcess
-        dashboard = DashboardProcess()
+    if dashboard is not None:
         dashboard.__enter__()
-        sup.on_status = dashboard.update
     if live is not None:
         view = sup.on_status
         live.start(sup.bus, sup.index)
@@ -284,12 +295,14 @@ def _fly_with_sim_process(args, cfg: Config, af, clock, scenario, log, server) -
         except MocapError as exc:
             print(f"microswarm fly: simulator mocap: {exc}", file=sys.stderr)
             return 1
+        dashboard = _dashboard(args)
         sup = Supervisor.in_workers(cfg, af, clock, sim.addresses(cfg), mocap_source=source, scenario=scenario,
                                 log_dir=log.dir if log else None, gains=gains_from(cfg, af), commands=server,
-                                gcs=_gcs_router(args, cfg, clock, server))
+                                gcs=_gcs_router(args, cfg, clock, server), on_status=_feed(dashboard),
+                                watchdogs=[sim.gone])
         sup.scheduling = {"supervisor": sched, "sim": sim.scheduling}
-        sup.watchdogs.append(sim.gone)
-        return _fly(sup, args, log, None, after=lambda summary: summary.update(sim=_sim_figures(sim)))
+        return _fly(sup, args, log, None, after=lambda summary: summary.update(sim=_sim_figures(sim)),
+                    dashboard=dashboard)
     finally:
         if source is not None:
             source.close()
@@ -433,23 +446,24 @@ def run_fly_hardware(args) -> int:
     except MocapError as exc:
         print(f"microswarm fly: {exc}", file=sys.stderr)
         return 1
-    server = _command_server(args, cfg, af)
+    server = _command_server(args)
     log = open_log(args.log, cfg, af, sorted(addresses), started_unix=clock.wall_epoch)
     scenario = Scenario(args.scenario, args.duration, cfg["flight"], cfg["layout"]["hover_height"])
     sup = network = None
     try:
         sched = _apply_daemon_scheduling(cfg)
         network = _network(cfg, remote, security)
+        dashboard = _dashboard(args)
         try:
             sup = Supervisor.in_workers(cfg, af, clock, addresses, mocap_source=source, scenario=scenario,
                                         log_dir=log.dir if log else None, gains=gains_from(cfg, af),
                                         commands=server, remote=network.remote if network else None,
-                                        gcs=_gcs_router(args, cfg, clock, server))
+                                        gcs=_gcs_router(args, cfg, clock, server), on_status=_feed(dashboard))
         except RemoteGroupsMissing as exc:
             print(f"microswarm fly: {exc}", file=sys.stderr)
             return 1
         sup.scheduling = {"supervisor": sched}
-        return _fly(sup, args, log, None)
+        return _fly(sup, args, log, None, dashboard=dashboard)
     finally:
         if network is not None:
             network.close()
@@ -475,17 +489,17 @@ def _gcs_router(args, cfg: Config, clock, server):
                      key=cfg.signing_key(), arm_wait=2 * f["arm_timeout"] * f["arm_retries"] + 1.0)
 
 
-def _command_server(args, cfg: Config, af):
-    """The command socket for ``microswarm ctl``: in real time, or wherever --socket asks.
+def _command_server(args):
+    """The command socket for ``microswarm ctl``: in real time, or wherever --socket asks; the
+    supervisor serves it (bridge/operator/server.py).
 
     A virtual-time flight outruns any operator, so ``--fast`` opens none unless asked
     (and parallel test flights do not contend for the default path).  A socket in use
     is a ConfigError (exit 2), found before any node starts."""
-    from microswarm.bridge.operator.server import CommandServer
+    from microswarm.bridge.operator.transport import CommandSocket
     if args.fast and getattr(args, "socket", None) is None:
         return None
-    return CommandServer(getattr(args, "socket", None), cfg["room"]["min"], cfg["room"]["max"],
-                         separation=af.tip_to_tip)
+    return CommandSocket(getattr(args, "socket", None))
 
 
 def _load_plan(args):

@@ -31,6 +31,7 @@ from microswarm.bridge.commands import Command, EStop, Land
 from microswarm.bridge.daemon.group_node import GroupNode, NodeSettings
 from microswarm.bridge.daemon.radio import RadioModule, RadioTiming
 from microswarm.bridge.logs.writer import FlightLog
+from microswarm.bridge.operator.server import CommandServer, CommandSocket, ServerSettings
 from microswarm.bridge.phases import Phase
 from microswarm.bridge.status import Event, FlightStatus, GroupStatus
 from microswarm.config import Config
@@ -214,7 +215,7 @@ class WorkerHost:
             specs.append(NodeSpec(name=f"w{k + 1}", specs=vs, settings=self.settings, airframe=airframe, gains=gains,
                                   bus=bus, bus_index=[index[v.sysid] for v in vs], udp=self._udp_of(vs),
                                   timing=self.timing, log=log,
-                                  virtual=self.virtual, t0_monotonic=getattr(clock, "_t0", 0.0),
+                                  virtual=self.virtual, t0_monotonic=clock.origin or 0.0,
                                   wall_epoch=clock.wall_epoch, groups=names, cpus=d["cpus"],
                                   realtime=d["realtime"], nice=d["nice"]))
         self.handles = start_nodes(specs) if specs else []
@@ -389,20 +390,59 @@ class WorkerHost:
         return vehicles, events, extra
 
 
+class OperatorSeam:
+    """The flight as the command server sees it (``bridge/operator/seam.py`` Flight): the
+    supervisor's phases, layout, status and events, its scenario's shutdown and its
+    readmission of lost groups."""
+
+    def __init__(self, sup: "Supervisor"):
+        self._sup = sup
+
+    @property
+    def virtual(self) -> bool:
+        return self._sup.clock.virtual
+
+    def time(self) -> float:
+        return self._sup.t
+
+    def states(self) -> dict[int, Phase]:
+        return self._sup.states()
+
+    def layout(self) -> dict[str, list[int]]:
+        return self._sup.layout()
+
+    def status(self) -> FlightStatus:
+        return self._sup.status()
+
+    def request_shutdown(self) -> bool:
+        if self._sup.scenario is None:
+            return False
+        self._sup.scenario.request_shutdown()
+        return True
+
+    def readmit(self, groups: list[str]) -> list[str]:
+        return self._sup.readmit(groups)
+
+    def record(self, event: Event) -> None:
+        self._sup.events.append(event)
+
+
 class Supervisor:
     """Runs one flight: the mocap node, the commands, and the groups on a :class:`GroupHost`.
 
     Build it with :meth:`in_process` or :meth:`in_workers`.  ``mocap_source`` feeds the
     mocap node (None: no mocap, a flight without poses); ``fleet``, the loopback vehicles
     when this process steps them; ``scenario``, the built-in scenario whose commands the
-    nodes get (None: only the operator's, through ``commands``, a CommandServer polled
-    once per tick); ``on_status(FlightStatus)`` a few times a second (the dashboard)."""
+    nodes get (None: only the operator's); ``commands``, the operator's CommandSocket (bound),
+    served once per tick by a CommandServer over this flight; ``on_status(FlightStatus)`` a
+    few times a second (the dashboard); ``watchdogs``: checks of what the flight cannot go on
+    without, each returning None while all is well, else why the flight ends."""
 
     def __init__(self, cfg: Config, airframe, clock, host: Callable[[PoseBus, dict], GroupHost], *,
-                 mocap_source=None, fleet=None, scenario=None, on_status=None, commands=None, mocap_period=None,
-                 gcs=None):
+                 mocap_source=None, fleet=None, scenario=None, on_status=None,
+                 commands: CommandSocket | None = None, mocap_period=None, gcs=None, watchdogs=()):
         self.cfg, self.airframe, self.clock = cfg, airframe, clock
-        self.fleet, self.scenario, self.on_status, self.commands = fleet, scenario, on_status, commands
+        self.fleet, self.scenario, self.on_status = fleet, scenario, on_status
         self.dt = 1.0 / cfg["control"]["rate_hz"]
         n = len(cfg.vehicles)
         self.bus = PoseBus(n)
@@ -425,10 +465,10 @@ class Supervisor:
         self.gcs = gcs                          # ground stations: started with the poses to read
         if gcs is not None:
             gcs.attach(self.bus, self.index).start()
-        # checks of what the flight cannot go on without (the simulator process): each
-        # returns None while all is well, else why the flight ends; run every WATCH_PERIOD
-        self.watchdogs: list = []
+        self.watchdogs = list(watchdogs)        # run every WATCH_TICKS
         self.ended_by: str | None = None
+        self.commands = (CommandServer(OperatorSeam(self), commands, ServerSettings.of(cfg, airframe))
+                         if commands is not None else None)
 
     @classmethod
     def in_process(cls, cfg: Config, airframe, clock, links: dict, *, fleet=None, scenario=None, log=None,
@@ -444,7 +484,7 @@ class Supervisor:
     @classmethod
     def in_workers(cls, cfg: Config, airframe, clock, udp_addresses: dict, *, mocap_source, fleet=None,
                    scenario=None, log_dir=None, gains=None, on_status=None, commands=None,
-                   remote=None, gcs=None) -> "Supervisor":
+                   remote=None, gcs=None, watchdogs=()) -> "Supervisor":
         """The groups in a pool of worker processes reaching their vehicles over UDP;
         ``remote(clock, bus)``: the RemoteWorkers of the groups flown on other hosts;
         ``gcs``: a GcsRouter (bridge/daemon/gcs.py) or None."""
@@ -454,7 +494,8 @@ class Supervisor:
                               remote=remote(clock, bus) if remote is not None else None,
                               gcs_tap=gcs.tap_address if gcs else None)
         return cls(cfg, airframe, clock, host, mocap_source=mocap_source, fleet=fleet, scenario=scenario,
-                   on_status=on_status, commands=commands, mocap_period=1.0 / cfg["control"]["rate_hz"], gcs=gcs)
+                   on_status=on_status, commands=commands, mocap_period=1.0 / cfg["control"]["rate_hz"], gcs=gcs,
+                   watchdogs=watchdogs)
 
     # --- what the command server and the dashboard read -----------------------------------
     def layout(self) -> dict[str, list[int]]:
@@ -556,7 +597,7 @@ class Supervisor:
         if self.gcs is not None:
             self.gcs.poll(self)                 # the ground stations' requests, for the server's poll
         if self.commands is not None:
-            cmds += self.commands.poll(self)
+            cmds += self.commands.poll()
         return cmds
 
     def _report_collisions(self, t: float) -> None:
@@ -580,6 +621,8 @@ class Supervisor:
                 "events": [dataclasses.asdict(e) for e in sorted(events + self.events, key=lambda e: e.t)]}
 
     def close(self) -> None:
+        if self.commands is not None:
+            self.commands.close()
         if self.gcs is not None:
             self.gcs.close()                    # before the bus it reads goes
         self.bus.close()

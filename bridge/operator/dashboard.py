@@ -524,6 +524,7 @@ class DashboardProcess:
         self._process = ctx.Process(target=_dashboard_main, args=(self._queue, refresh_hz, self._ready, self.NICE),
                                     name="microswarm-dashboard", daemon=True)
         self.dropped = 0                     # snapshots not handed over (the child was busy)
+        self._final: FlightStatus | None = None   # drawn last (final())
 
     def update(self, status: FlightStatus) -> None:
         import queue
@@ -547,8 +548,7 @@ class DashboardProcess:
     def __exit__(self, *exc_info) -> None:
         import queue
         deadline = time.monotonic() + self.FINAL_TIMEOUT
-        final = getattr(self, "_final", None)
-        for item in ([final] if final is not None else []) + [None]:     # None: draw, release, exit
+        for item in ([self._final] if self._final is not None else []) + [None]:     # None: draw, release, exit
             try:
                 self._queue.put(item, timeout=max(0.01, deadline - time.monotonic()))
             except queue.Full:

@@ -25,6 +25,7 @@ import numpy as np
 
 from microswarm.bridge.commands import MIN_FLIGHT_HEIGHT, FollowTrajectory, GoTo, Land, TakeOff
 from microswarm.bridge.control import reference as ref_mod
+from microswarm.bridge.control.reference import reference_from_status, reference_to_status  # noqa: F401 - group_node
 from microswarm.bridge.phases import FLYING, applies
 from microswarm.trajectory import PiecewisePolynomial
 
@@ -38,21 +39,15 @@ class Conflict(ValueError):
     """Two vehicles closer than the safety distance under a command (the reply's text)."""
 
 
-def reference_to_status(traj: PiecewisePolynomial, t_set: float) -> dict:
-    """A reference as plain data for ``VehicleStatus.reference`` (JSON-able, picklable)."""
-    return {"t_set": float(t_set), "breaks": traj.breaks.tolist(), "coeffs": traj.coeffs.tolist()}
-
-
-def reference_from_status(d: dict) -> PiecewisePolynomial:
-    c = np.asarray(d["coeffs"], float)
-    return PiecewisePolynomial(d["breaks"], c[..., :3], c[..., 3])
-
-
 class Deconfliction:
     """The check of one command server; keeps the references of the commands it let through."""
 
-    def __init__(self, safety_distance: float, room_min=None, room_max=None):
+    def __init__(self, safety_distance: float, room_min=None, room_max=None, defaults: dict | None = None,
+                 hover_height: float | None = None):
+        """``defaults``: the flight's takeoff_time and land_time [s], ``hover_height`` [m], for a
+        command that leaves them out (:meth:`check_command`)."""
         self.d = float(safety_distance)
+        self.defaults, self.hover_height = dict(defaults or {}), hover_height
         self.room = (None if room_min is None or room_max is None
                      else (np.asarray(room_min, float), np.asarray(room_max, float)))
         self._sent: dict[int, tuple[float, PiecewisePolynomial]] = {}   # sysid -> (t, predicted reference)
@@ -97,7 +92,7 @@ class Deconfliction:
     def _reference(self, v, t: float, state) -> PiecewisePolynomial | None:
         """The reference vehicle v flies (or sits at) as the supervisor knows it now."""
         sent = self._sent.get(v.sysid)
-        ref = getattr(v, "reference", None)     # a status-like snapshot without one: its pose
+        ref = v.reference                   # None: not known, its pose is taken
         status_t = ref["t_set"] if ref else -math.inf
         if sent is not None and sent[0] > status_t:
             return sent[1]
@@ -169,19 +164,15 @@ class Deconfliction:
         return (f"{what}: vehicle {a} would come within {closest:.2f} m of vehicle {b} at t + {tk - t:.1f} s "
                 f"(safety distance {self.d:g} m)")
 
-    def check_command(self, req, cmd, supervisor, states: dict, targeted: list[int]) -> str | None:
-        """:meth:`check` for the command server: the flight's time, vehicles and defaults read
-        from ``supervisor``; a forced conflict goes into the flight's events."""
+    def check_command(self, req, cmd, flight, states: dict, targeted: list[int]) -> str | None:
+        """:meth:`check` for the command server: the flight's time and vehicles read from
+        ``flight`` (a bridge/operator/seam.py Flight); a forced conflict goes into its events."""
         from microswarm.bridge.status import Event
         if not isinstance(cmd, (GoTo, TakeOff, Land, FollowTrajectory)):
             return None
-        t = float(getattr(supervisor, "t", 0.0) or 0.0)
-        cfg = getattr(supervisor, "cfg", None)
-        flight = cfg["flight"] if cfg is not None else None
-        hover = cfg["layout"]["hover_height"] if cfg is not None else None
-        text = self.check(cmd, t, supervisor.status().vehicles, states, targeted, flight, hover,
+        t = flight.time()
+        text = self.check(cmd, t, flight.status().vehicles, states, targeted, self.defaults, self.hover_height,
                           force=bool(req.args.get("force", False)))
-        events = getattr(supervisor, "events", None)
-        if text is not None and isinstance(events, list):
-            events.append(Event(t, "operator", f"{text}: flown, as forced"))
+        if text is not None:
+            flight.record(Event(t, "operator", f"{text}: flown, as forced"))
         return text
