@@ -16,6 +16,12 @@ from microswarm.errors import ConfigError
 SCENARIOS = ("hover", "step", "idle")   # bridge/daemon/scenario.py; kept here so --help needs no heavy import
 
 
+def _default_spacing_cm() -> int:
+    """The default grid's spacing [cm], as the configuration's schema gives it (--help quotes it)."""
+    from microswarm.config import SCHEMA
+    return round(100 * SCHEMA["layout"]["spacing"].default)
+
+
 class _Parser(argparse.ArgumentParser):
     def error(self, message: str):  # one line, exit 2 (argparse's own convention)
         self.exit(2, f"{self.prog}: error: {message}\n")
@@ -31,7 +37,8 @@ def _parser() -> argparse.ArgumentParser:
     fly = sub.add_parser("fly", help="fly vehicles (loopback with --sim N)", description=(
         "Take off, fly a scenario and land. With --sim N the vehicles are loopback vehicles: "
         "a numpy plant with the real C firmware at 600 Hz, MAVLink bytes both ways. "
-        "Without CONFIG a built-in room, airframe and 35 cm grid layout are used."),
+        f"Without CONFIG a built-in room, airframe and grid layout of {_default_spacing_cm()} cm spacing "
+        "(layout.spacing) are used."),
         epilog="example: microswarm fly --sim 4 --scenario step --headless --fast --log")
     fly.add_argument("config", nargs="?", metavar="CONFIG.toml", help="flight configuration (see README)")
     fly.add_argument("--sim", type=int, metavar="N", help="fly N loopback vehicles")

@@ -150,7 +150,8 @@ class Replay:
 def totals(replay: Replay) -> str:
     """The flight's totals as text: duration, per vehicle setpoints, gaps, loss, mocap, states, events."""
     rep = replay.report
-    lines = [f"flight of {len(rep['vehicles'])} vehicles in {len(rep['groups'])} groups, "
+    nv, ng = len(rep["vehicles"]), len(rep["groups"])
+    lines = [f"flight of {nv} vehicle{'' if nv == 1 else 's'} in {ng} group{'' if ng == 1 else 's'}, "
              f"{rep['log']['duration_s']:.2f} s of flight time, {rep['log']['bytes'] / 1e6:.2f} MB of log"]
     for s, v in rep["vehicles"].items():
         gap = v["max_setpoint_gap_s"]

@@ -59,6 +59,11 @@ _STOPPED = ("failsafe", "terminated", "failed")
 
 # -- cells --------------------------------------------------------------------------
 
+def _count(n: int, word: str) -> str:
+    """``1 group``, ``4 groups``."""
+    return f"{n} {word}{'' if n == 1 else 's'}"
+
+
 def _num(value: float | None, fmt: str, scale: float = 1.0) -> str:
     """``value * scale`` formatted, or ``MISSING`` for None."""
     return MISSING if value is None else format(value * scale, fmt)
@@ -131,7 +136,7 @@ def _header(status: FlightStatus, width: int | None) -> Text:
     head = Text()
     head.append(f"{status.title}", style="bold")
     head.append(f"   t {int(minutes):02d}:{seconds:04.1f}   mocap {status.mocap_hz:.0f} Hz"
-                f"   {len(status.vehicles)} vehicles in {len(status.groups)} groups")
+                f"   {_count(len(status.vehicles), 'vehicle')} in {_count(len(status.groups), 'group')}")
     for line in _node_lines(status.groups, width):
         head.append("\n")
         head.append_text(line)
