@@ -6,6 +6,8 @@ from microswarm.bridge.commands import Arm, Disarm, Land
 from microswarm.bridge.daemon.scenario import Scenario
 from microswarm.bridge.phases import Phase
 
+from support.server import time_limit  # noqa: F401 - every test bounded in time
+
 
 FLIGHT = {"takeoff_time": 2.0, "settle_time": 1.0, "land_time": 3.0, "step_size": 0.3,
           "arm_timeout": 0.3, "arm_retries": 5}

@@ -13,7 +13,7 @@ from microswarm.bridge.control import reference as ref_mod
 from microswarm.bridge.operator import schema
 from microswarm.trajectory import sequence
 
-from support.server import ROOM
+from support.server import ROOM, time_limit  # noqa: F401 - every test bounded in time
 
 LAYOUT = {"g1": [1, 2], "g2": [3, 4]}
 
