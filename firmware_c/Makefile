@@ -145,7 +145,7 @@ fuzz-coverage: $(B)/fuzz/fuzz_rx
 	  -o $(B)/fuzzcov/fuzz_rx fuzz/fuzz_rx.c $(VEHICLE_SRC) -lm
 	LLVM_PROFILE_FILE=$(B)/fuzzcov/rx.profraw $(B)/fuzzcov/fuzz_rx -runs=0 $(B)/fuzz/found fuzz/corpus >/dev/null 2>&1
 	llvm-profdata merge -o $(B)/fuzzcov/rx.profdata $(B)/fuzzcov/rx.profraw
-	llvm-cov report $(B)/fuzzcov/fuzz_rx -instr-profile=$(B)/fuzzcov/rx.profdata adapter/mav_adapter.c app/vehicle.c
+	llvm-cov report $(B)/fuzzcov/fuzz_rx -instr-profile=$(B)/fuzzcov/rx.profdata $(ADAPTER_SRC) app/vehicle.c
 
 # ---- Cortex-M3 ----
 ARM_FLAGS := -mcpu=cortex-m3 -mthumb -Os -ffunction-sections -fdata-sections $(WARN) $(APP_INC) $(CM3_INC)

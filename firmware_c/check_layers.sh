@@ -6,7 +6,8 @@
 #  2. the dependency list of every file (gcc -MM with every include path offered, so a
 #     forbidden include is found and named rather than just missing) stays inside the
 #     folders its layer may use;
-#  3. only adapter/ writes an #include of a MAVLink header.
+#  3. only adapter/ writes an #include of a MAVLink header;
+#  4. only adapter/ includes its inside, adapter/mav_protocols.h.
 # Environment: CC, ARM_CC, WARN, B (the Makefile passes them).
 set -u
 B=${B:-build}
@@ -73,6 +74,11 @@ done
 hits=$(grep -nE '^[[:space:]]*#[[:space:]]*include[[:space:]]*[<"](common/|mavlink|minimal/|standard/)' \
        core/* app/* hal/*/* bench/* 2>/dev/null)
 [ -z "$hits" ] || fail "MAVLink headers are included only in adapter/:
+$hits"
+
+# 4. the adapter's inside (one sub-protocol per file) stays behind mav_adapter.h
+hits=$(grep -nE '^[[:space:]]*#[[:space:]]*include[[:space:]]*"mav_protocols.h"' core/* app/* hal/*/* bench/* 2>/dev/null)
+[ -z "$hits" ] || fail "adapter/mav_protocols.h is included only in adapter/ (others use mav_adapter.h):
 $hits"
 
 [ $bad = 0 ] && echo "layers: ok (core, adapter, app, hal/cm3, bench)"

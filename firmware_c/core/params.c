@@ -6,6 +6,7 @@
  */
 #include "params.h"
 #include "onboard_gen.h"
+#include "fw_assert.h"
 #include <math.h>
 #include <stddef.h>
 #include <string.h>
@@ -28,8 +29,10 @@ static const param_def_t PARAM_TABLE[] = { ONBOARD_PARAMS(ROW_RW, ROW_RO) };
 
 /* every float of fw_params_t is one read-write row: a member the TOML forgot would stay
  * 0 after params_defaults, so it fails the build here instead */
-typedef char params_rows_cover_fw_params_t[
-    sizeof(fw_params_t) == ONBOARD_PARAM_RW_COUNT * sizeof(float) ? 1 : -1];
+FW_STATIC_ASSERT(sizeof(fw_params_t) == ONBOARD_PARAM_RW_COUNT * sizeof(float),
+                 params_rows_cover_fw_params_t);
+/* row i is PARAM_VALUE param_index i: one row per parameter of onboard.toml */
+FW_STATIC_ASSERT(PARAM_N == ONBOARD_PARAM_COUNT, param_table_has_one_row_per_index);
 
 void params_defaults(fw_params_t *p)
 {

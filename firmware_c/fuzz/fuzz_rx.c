@@ -1,4 +1,4 @@
-/* libFuzzer harness of the vehicle's receive path (adapter/mav_adapter.c through app/vehicle.c).
+/* libFuzzer harness of the vehicle's receive path (adapter/ through app/vehicle.c).
  *
  * The input is split into radio packets: each packet is a length byte L then up to L bytes
  * (the radio and UDP deliver units, parsed by vehicle_rx_packet); the last byte of the input
