@@ -83,6 +83,21 @@ class PositionGains:
         return cls(kp=kp, kv=2.0 * zeta * wn * mass, ki=kp * wi, i_limit=i_limit, max_tilt=max_tilt)
 
     @classmethod
+    def for_attitude_lag(cls, mass: float, tau: float, tau_z: float, max_tilt: float = 0.35,
+                         i_fraction: float = 0.1) -> "PositionGains":
+        """Gains for a vehicle whose attitude (thrust) follows its setpoint as a first-order lag
+        of time constant ``tau`` (``tau_z``) [s], an autopilot's attitude loop (ArduCopter,
+        bridge/mavlink/ardupilot.py).  Each axis is m e'' = u, u a lag of the PID force:
+        tau s^4 + s^3 + (kv/m) s^2 + (kp/m) s + ki/m = 0; all four poles at -w, w = 1/(4 tau),
+        the fastest placement without overshoot from the lag, give kv = 6 w^2 tau m,
+        kp = 4 w^3 tau m, ki = w^4 tau m.  The integral force is clamped to ``i_fraction`` of
+        the weight, the tilt to ``max_tilt`` [rad]."""
+        tau = np.array([tau, tau, tau_z], float)
+        w = 1.0 / (4.0 * tau)
+        return cls(kp=4 * w**3 * tau * mass, kv=6 * w**2 * tau * mass, ki=w**4 * tau * mass,
+                   i_limit=i_fraction * mass * GRAVITY, max_tilt=max_tilt)
+
+    @classmethod
     def default(cls, airframe: Airframe) -> "PositionGains":
         """Defaults scaled by mass.  xy: wn 7 rad/s, z: wn 9 rad/s, zeta 0.95: the outer loop
         settles in about 4.6/(zeta wn) = 0.5-0.7 s, 3-5 times slower than the attitude loop
@@ -129,18 +144,27 @@ class PositionController:
     Holds only the integral of e_p (n, 3) [m s].  Not thread-safe; one instance per group node.
     """
 
-    def __init__(self, airframe: Airframe, n: int, gains: PositionGains | None = None):
+    def __init__(self, airframe: Airframe, n: int, gains: PositionGains | None = None,
+                 vehicle_gains: dict | None = None):
+        """``vehicle_gains``: {row: PositionGains} of the vehicles flown with gains of their own
+        (an autopilot's: PositionGains.for_attitude_lag); the others fly ``gains``."""
         self.airframe = airframe
         self.n = n
         self.gains = gains if gains is not None else PositionGains.default(airframe)
         self.mass = airframe.mass
         self.max_thrust = airframe.max_thrust
         self.integral = np.zeros((n, 3))      # int(e_p) dt [m s]
-        ki = np.asarray(self.gains.ki, float)
-        with np.errstate(divide="ignore"):
-            self._i_max = np.where(ki > 0, self.gains.i_limit / np.where(ki > 0, ki, 1.0), 0.0)
+        rows = [self.gains] * n
+        for i, g in (vehicle_gains or {}).items():
+            rows[i] = g
+        # (n, 3) gains and (n,) limits: one numpy pass whatever each vehicle flies with
+        self._kp, self._kv, self._ki = (np.array([getattr(g, k) for g in rows]).reshape(n, 3)
+                                        for k in ("kp", "kv", "ki"))
+        i_limit = np.array([g.i_limit for g in rows], float).reshape(n, 1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            self._i_max = np.where(self._ki > 0, i_limit / np.where(self._ki > 0, self._ki, 1.0), 0.0)
         self._i_on = self._i_max > 0
-        self._tan_max_tilt = np.tan(self.gains.max_tilt)
+        self._tan_max_tilt = np.tan(np.array([g.max_tilt for g in rows], float))
         # drag feed-forward: linear drag [N s/m] and rotor drag at hover rotor speed [N s/m]
         self._drag_linear = airframe.drag_coefficient
         self._drag_rotor = 4.0 * airframe.rotor_drag_coefficient * airframe.hover_rotor_speed
@@ -157,13 +181,13 @@ class PositionController:
         mocap); ref the group's reference at this tick, ``ReferenceBatch.sample(t)``, arrays
         (n, 3) / (n,); dt [s] since the previous tick, for the integral.
         """
-        g, m = self.gains, self.mass
+        m = self.mass
         e_p = pos - ref.pos
         e_v = vel - ref.vel
         # eq. 5 (full form): F_des = -Kp e_p - Kv e_v - Ki int e_p + m g a3 + m a_T
-        F = -g.kp * e_p - g.kv * e_v - g.ki * self.integral + m * ref.acc
+        F = -self._kp * e_p - self._kv * e_v - self._ki * self.integral + m * ref.acc
         F[:, 2] += m * GRAVITY
-        if g.drag_feedforward:   # Faessler et al. 2018: the drag at v_T, in-plane part on the measured b3
+        if self.gains.drag_feedforward:   # Faessler et al. 2018: the drag at v_T, in-plane part on the measured b3
             b3_m = R[:, :, 2]
             v_t = ref.vel
             F += self._drag_linear * v_t + self._drag_rotor * (v_t - _dot(v_t, b3_m)[:, None] * b3_m)

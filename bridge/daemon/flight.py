@@ -85,7 +85,7 @@ def run_fly(args) -> int:
     log = open_log(args.log, cfg, af, started_unix=clock.wall_epoch)
     rng = np.random.default_rng(cfg["sim"]["seed"])
     scenario = Scenario("plan" if plan else args.scenario, args.duration, cfg["flight"],
-                        cfg["layout"]["hover_height"], plan=plan)
+                        cfg["layout"]["hover_height"], plan=plan, wait_for=_slow_to_arm(cfg))
     nodes = getattr(args, "nodes", None) or cfg["daemon"]["nodes"]
     if nodes == "auto":
         nodes = "inline" if args.fast else "process"
@@ -313,6 +313,11 @@ def _fly_with_sim_process(args, cfg: Config, af, clock, scenario, log, server) -
             log.close()
 
 
+def _slow_to_arm(cfg: Config) -> frozenset:
+    """Vehicles whose arm the take-off waits for: ArduPilot's (mode, pre-arm checks: seconds)."""
+    return frozenset(v.sysid for v in cfg.vehicles if v.autopilot == "ardupilot")
+
+
 def _sim_figures(sim: SimProcess) -> dict:
     sim.close()
     return sim.figures
@@ -448,7 +453,8 @@ def run_fly_hardware(args) -> int:
         return 1
     server = _command_server(args)
     log = open_log(args.log, cfg, af, sorted(addresses), started_unix=clock.wall_epoch)
-    scenario = Scenario(args.scenario, args.duration, cfg["flight"], cfg["layout"]["hover_height"])
+    scenario = Scenario(args.scenario, args.duration, cfg["flight"], cfg["layout"]["hover_height"],
+                        wait_for=_slow_to_arm(cfg))
     sup = network = None
     try:
         sched = _apply_daemon_scheduling(cfg)

@@ -52,6 +52,7 @@ from microswarm.bridge.mavlink.boundary import GroupCodec, time_boot_ms
 from microswarm.bridge.phases import ARMED_OR_FLYING, FLYING, SETPOINTS, Phase, Trigger, transition
 from microswarm.bridge.status import Event, GroupStatus, VehicleStatus
 from microswarm.bridge.mavlink.telemetry import RESULT_ACCEPTED, GroupTelemetry
+from microswarm.bridge.mavlink import ardupilot
 from microswarm.bridge.operator.deconfliction import reference_to_status
 
 ON_GROUND_Z = 0.03           # [m] below this after a landing the vehicle is disarmed
@@ -133,6 +134,7 @@ class VehicleSession:
         self.fence_sent = False          # the room's geofence parameters were sent to it
         self.armed_at: float | None = None   # flight time its arm was acknowledged (idling on the floor since)
         self.takeoff_after_arm: TakeOff | None = None   # a take-off given while arming: flown once armed
+        self.ap = None                   # its ArduPilotSession (bridge/mavlink/ardupilot.py) if an ArduPilot vehicle
 
 
 class GroupNode:
@@ -151,7 +153,8 @@ class GroupNode:
         self.dt = 1.0 / settings.rate_hz
         key, ts = settings.signing_key, timestamp_now(clock.unix_time())
         self.codec = GroupCodec([s.sysid for s in specs], key, ts)          # every frame the node sends
-        self.telemetry = GroupTelemetry([s.sysid for s in specs], key=key, timestamp=ts - SIGNING_SLACK)
+        self.telemetry = GroupTelemetry([s.sysid for s in specs], key=key, timestamp=ts - SIGNING_SLACK,
+                                        autopilots=[s.autopilot for s in specs])
         self.vehicles = [VehicleSession(s, i, modules[s.radio_module], self.telemetry.vehicles[i])
                          for i, s in enumerate(specs)]
         self._datagrams = {name: m.link.datagrams for name, m in modules.items()}
@@ -162,7 +165,17 @@ class GroupNode:
             v.group = v.spec.group or name
             self.groups.setdefault(v.group, []).append(v)
         n = len(self.vehicles)
-        self.controller = PositionController(airframe, n, gains)
+        # ArduPilot vehicles: their session, gains for their attitude loop, mocap to their EKF
+        self._ap_rows = np.array([v.index for v in self.vehicles if v.spec.autopilot == "ardupilot"], np.intp)
+        for i in self._ap_rows.tolist():
+            self.vehicles[i].ap = self._ardupilot_session(self.vehicles[i])
+        ap_gains = PositionGains.for_attitude_lag(airframe.mass, ardupilot.ATTITUDE_TC, ardupilot.VERTICAL_TC)
+        self.controller = PositionController(airframe, n, gains, {i: ap_gains for i in self._ap_rows.tolist()})
+        hz = settings.mocap_to_vehicle_hz
+        self._mocap_every = np.full(n, 1.0 / hz if hz > 0 else math.inf)
+        self._mocap_every[self._ap_rows] = 1.0 / ardupilot.MOCAP_HZ
+        self._mocap_always = np.zeros(n, bool)           # its EKF needs poses before arming too
+        self._mocap_always[self._ap_rows] = True
         self.pos = np.array([s.start for s in specs], float)
         self.vel = np.zeros((n, 3))
         self.R = np.broadcast_to(np.eye(3), (n, 3, 3)).copy()
@@ -195,6 +208,12 @@ class GroupNode:
         if log is not None:
             for v in self.vehicles:
                 v.log_buf = log.buffer(v.sysid)
+
+    def _ardupilot_session(self, v: VehicleSession):
+        v.fence_sent = True            # ArduCopter has FENCE_*, not GF_*: the session says what guards it
+        return ardupilot.ArduPilotSession(
+            v.tm, send=lambda msg: v.module.queue(v.channel, self.codec.batch.pack_link(v.index, msg)),
+            event=lambda text: self._event(v, text), hover_default=self.airframe.hover_thrust_normalised)
 
     # --- commands -------------------------------------------------------------------------
     def targets(self, target) -> list[VehicleSession]:
@@ -398,11 +417,10 @@ class GroupNode:
             return
         idx, t_sample, raw, quat = self._fresh
         self._fresh = None
-        every = 1.0 / self.settings.mocap_to_vehicle_hz if self.settings.mocap_to_vehicle_hz > 0 else math.inf
         vehicles = self.vehicles
         rows = idx.tolist()
-        forward = (t - self.last_mocap_sent[idx] >= every - 1e-9) & np.array(
-            [vehicles[i].state not in (Phase.DISARMED, Phase.FAILED) for i in rows], bool)
+        forward = (t - self.last_mocap_sent[idx] >= self._mocap_every[idx] - 1e-9) & (self._mocap_always[idx] | np.array(
+            [vehicles[i].state not in (Phase.DISARMED, Phase.FAILED) for i in rows], bool))
         self.last_mocap_sent[idx[forward]] = t
         usec = np.array(self.clock.unix_usec(t_sample.tolist()), np.uint64)   # time_usec of each sample
         frames = self.codec.att_pos_mocap(idx, usec, raw, quat, forward)
@@ -420,6 +438,8 @@ class GroupNode:
         unseen_all = self.unseen(t).tolist()   # not changed in this loop
         for v in self.vehicles:
             tm, i = v.tm, v.index
+            if v.ap is not None:
+                v.ap.tick(t, v.state in FLYING)
             if v.estop_until is not None:
                 self._estop(v, t)
                 continue
@@ -469,7 +489,8 @@ class GroupNode:
                     self._set_reference(v, ref_mod.land(self._here(i), t, duration=st.land_time), Trigger.BATTERY_LOW)
             if v.state == Phase.TAKING_OFF and t >= v.ref_end and tm.armed:
                 v.state = transition(v.state, Trigger.CLIMBED)
-            if v.state == Phase.LANDING and t >= v.ref_end and self.pos[i][2] < ON_GROUND_Z and v.want_armed is None and tm.armed:
+            if (v.state == Phase.LANDING and t >= v.ref_end and self.pos[i][2] < ON_GROUND_Z and v.want_armed is None
+                    and tm.armed and (v.ap is None or v.ap.landed(t))):   # ArduPilot: its land detector first
                 v.want_armed, v.cmd_tries, v.cmd_sent_at = False, 0, None
             if v.state in ARMED_OR_FLYING and not tm.armed and v.want_armed is None and tm.fw_state == "disarmed":
                 if v.state != Phase.LANDING or self.pos[i][2] >= ON_GROUND_Z:   # not the end of a landing
@@ -513,7 +534,14 @@ class GroupNode:
             v.takeoff_after_arm = None
             return
         if result is not None:
-            self._event(v, f"{'arm' if v.want_armed else 'disarm'} refused (MAV_RESULT {result})")
+            self._event(v, f"{'arm' if v.want_armed else 'disarm'} refused ({ardupilot.result_name(result)})"
+                        + (v.ap.why() if v.ap is not None else ""))
+        if v.want_armed and v.ap is not None:      # an ArduPilot vehicle is made ready first (its mode, pre-arm)
+            ready = v.ap.before_arm(t)
+            if not ready:
+                v.state = transition(v.state, Trigger.ARM_SENT if ready is None else Trigger.ARM_FAILED) or v.state
+                v.want_armed = v.want_armed if ready is None else None
+                return
         if v.want_armed and not self.unseen(t)[v.index] <= ARM_POSE_AGE:
             # never arm a vehicle the mocap does not see now (never seen, or its last pose is
             # stale): it could not take off (its host failsafe would disarm it at once); wait
@@ -600,6 +628,11 @@ class GroupNode:
             airborne = np.array([v.airborne and v.state != Phase.ARMED for v in self.vehicles])
             # on the floor: idle (level, no thrust) rather than a descent it cannot make
             thrust[override] = np.where(airborne[override], FAILSAFE_THRUST * self.airframe.hover_thrust_normalised, 0.0)
+        if len(self._ap_rows):             # ArduPilot: its hover thrust, its own tilt compensation
+            ap = self._ap_rows
+            thrust = thrust.copy()
+            thrust[ap] = ardupilot.autopilot_thrust(thrust[ap], quat[ap], self.airframe.hover_thrust_normalised,
+                                                    [self.vehicles[i].ap.hover for i in ap.tolist()])
         # every active vehicle's two frames in one call (NED/FRD at the MAVLink boundary)
         if len(active) == len(self.vehicles):      # all of them, in row order (vehicles[i].index == i)
             rows = np.arange(len(active))
@@ -714,7 +747,7 @@ class GroupNode:
         seen = np.isfinite(self.seen[i])
         return VehicleStatus(
             sysid=v.sysid, group=v.group, radio_module=v.spec.radio_module, channel=v.channel,
-            state=v.state, fw_state=v.tm.fw_state,
+            state=v.state, fw_state=v.tm.state_text,
             pos=tuple(float(x) for x in self.pos[i]) if seen else None,
             error_m=float(np.linalg.norm(err[i])) if seen and v.state in FLYING else None,
             setpoint_hz=stats.rate(stats.sent_times, t), telemetry_hz=stats.rate(stats.rx_times, t),

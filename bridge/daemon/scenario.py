@@ -22,10 +22,13 @@ END_STATES = (Phase.DISARMED, Phase.FAILED, Phase.TERMINATED)
 LANDING_TIMEOUT = 5.0   # [s] after the landing reference ends, stop waiting for disarms
 STATUS_LAG = 1.0        # [s] a node's state may take to reach the scenario (snapshots every 0.2 s, a loaded host)
 ARMED_WAIT = 0.5        # [s] the first armed vehicle waits this long for the others (half of FS_ARMED_TO)
+PREFLIGHT_WAIT = 65.0   # [s] the take-off waits this long for the vehicles of ``wait_for`` (an autopilot's
+                        # mode and pre-arm checks, bridge/mavlink/ardupilot.py PREFLIGHT_TIMEOUT, plus lag)
 
 
 class Scenario:
-    def __init__(self, name: str, duration: float, flight: dict, hover_height: float, plan: dict | None = None):
+    def __init__(self, name: str, duration: float, flight: dict, hover_height: float, plan: dict | None = None,
+                 wait_for: frozenset = frozenset()):
         """``plan``: {sysid: PiecewisePolynomial} for the "plan" scenario: each vehicle takes
         off to its trajectory's start, then all fly their trajectories together (their
         relative timing kept), then land; ``duration`` is ignored."""
@@ -33,6 +36,7 @@ class Scenario:
             raise ValueError(name)
         self.name, self.duration, self.fl, self.height = name, duration, flight, hover_height
         self.plan = plan
+        self.wait_for = wait_for          # sysids the take-off waits for, armed or failed (ArduPilot vehicles)
         if plan is not None:
             t0 = min(tr.t_start for tr in plan.values())
             self.duration = max(tr.t_end for tr in plan.values()) - t0
@@ -84,6 +88,9 @@ class Scenario:
             if any(s == Phase.ARMED for s in states.values()):
                 self.t_first_armed = t if self.t_first_armed is None else self.t_first_armed
             waited = self.t_first_armed is not None and t - self.t_first_armed >= ARMED_WAIT
+            if t - self.t_arm < PREFLIGHT_WAIT and any(states.get(s) not in (Phase.ARMED, Phase.FAILED)
+                                                       for s in self.wait_for if s in states):
+                return []
             if answered and not any(s == Phase.ARMED for s in states.values()):
                 self.failure = "no vehicle armed: every vehicle failed to arm (the events say why)"
                 return self._land_all(t, states)

@@ -8,6 +8,15 @@ as one datagram are parsed as one (a broken header cannot swallow the next datag
 Loss is counted from MAVLink sequence numbers, and the vehicle's firmware state is taken
 from its HEARTBEAT (``custom_mode``, the failsafe state of ``firmware_c``) and
 COMMAND_ACKs.  Nothing here is assumed from what was sent.
+
+An ArduPilot vehicle (``autopilot = "ardupilot"``) speaks the ardupilotmega dialect (SIMSTATE,
+AHRS2, ESC telemetry, ...), which the C parser, built from common.xml, cannot check: its frames
+would be dropped as unknown ids and their sequence numbers counted as loss.  Its bytes are
+parsed by pymavlink's ardupilotmega parser instead (robust parsing, one parser per vehicle,
+a few hundred frames a second at most), with the same sequence, state and acknowledgement
+bookkeeping; its HEARTBEAT's ``custom_mode`` is an ArduCopter mode (:func:`copter_mode_name`),
+not a firmware state, and what its session needs (parameters, pre-arm health, landed state,
+its STATUSTEXTs) is kept in :class:`AutopilotState`.
 """
 from __future__ import annotations
 
@@ -15,6 +24,7 @@ import collections
 import dataclasses
 
 import numpy as np
+from pymavlink.dialects.v20 import ardupilotmega
 from pymavlink.dialects.v20 import common as mavlink
 
 from microswarm.bridge.mavlink.boundary import BASE_COMPONENT, BASE_SYSTEM, VEHICLE_COMPONENT
@@ -34,6 +44,38 @@ STREAM_SILENCE = 0.3    # [s] and only once the old stream has been silent this 
 CONFIRM_WINDOW = 0.3    # [s] a state that stops the vehicle's setpoints is believed after this long of one
 CONFIRM_FRAMES = 5      # stream saying it, at least this many frames of it and none out of its sequence
 ACKS_KEPT = 16          # unread acknowledgements kept per vehicle (older ones are dropped)
+TEXTS_KEPT = 32         # an ArduPilot vehicle's latest STATUSTEXTs kept (its refusals say why in them)
+_COPTER_MODES = {k: e.name[len("COPTER_MODE_"):] for k, e in ardupilotmega.enums["COPTER_MODE"].items()
+                 if not e.name.endswith("ENUM_END")}
+
+
+def copter_mode_name(custom_mode: int) -> str:
+    """ArduCopter's name of a HEARTBEAT ``custom_mode`` (ardupilotmega.xml COPTER_MODE)."""
+    return _COPTER_MODES.get(int(custom_mode), f"MODE_{int(custom_mode)}")
+
+
+@dataclasses.dataclass
+class AutopilotState:
+    """What an ArduPilot vehicle's own telemetry says, for its session (bridge/mavlink/ardupilot.py)."""
+
+    mode: int | None = None                  # HEARTBEAT custom_mode, believed as the state is
+    params: dict = dataclasses.field(default_factory=dict)   # PARAM_VALUE name -> (value, time heard)
+    texts: collections.deque = dataclasses.field(default_factory=lambda: collections.deque(maxlen=TEXTS_KEPT))
+    sensors_health: int | None = None        # SYS_STATUS onboard_control_sensors_health
+    landed_state: int | None = None          # EXTENDED_SYS_STATE (MAV_LANDED_STATE)
+    origin: tuple | None = None              # GPS_GLOBAL_ORIGIN (lat, lon [degE7], alt [mm]) it reports
+    counts: collections.Counter = dataclasses.field(default_factory=collections.Counter)   # frames by type
+
+    @property
+    def mode_name(self) -> str:
+        return "unknown" if self.mode is None else copter_mode_name(self.mode)
+
+    @property
+    def prearm_ok(self) -> bool | None:
+        """SYS_STATUS says its pre-arm checks pass (MAV_SYS_STATUS_PREARM_CHECK), None before one."""
+        if self.sensors_health is None:
+            return None
+        return bool(self.sensors_health & mavlink.MAV_SYS_STATUS_PREARM_CHECK)
 
 
 @dataclasses.dataclass
@@ -61,6 +103,14 @@ class VehicleTelemetry:
     _seq_time: float = -1e300                # when the vehicle's stream last continued
     _pending: list | None = None             # [state, armed, since, frames since] reported, not yet believed
     _alone: "GroupTelemetry | None" = dataclasses.field(default=None, repr=False, compare=False)
+    ap: AutopilotState | None = None         # an ArduPilot vehicle's own state; None: microswarm firmware
+
+    @property
+    def state_text(self) -> str:
+        """Its state as people read it: the firmware state, or ArduCopter's mode and whether armed."""
+        if self.ap is None:
+            return self.fw_state
+        return f"{self.ap.mode_name} {'armed' if self.armed else 'disarmed'}"
 
     def feed(self, data: bytes, now: float) -> list:
         """Parse bytes from this vehicle alone (a byte stream); returns the good frames
@@ -114,7 +164,12 @@ class VehicleTelemetry:
         state that would stop the vehicle's setpoints (terminated, failsafe, disarmed while
         armed) is believed only once confirmed (:meth:`_confirm`)."""
         armed = bool(base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
-        state = FW_STATES[custom_mode] if custom_mode < len(FW_STATES) else "unknown"
+        if self.ap is not None:          # ArduCopter: custom_mode is its flight mode, not a failsafe state
+            state = "armed" if armed else "disarmed"
+            if in_sequence:
+                self.ap.mode = custom_mode
+        else:
+            state = FW_STATES[custom_mode] if custom_mode < len(FW_STATES) else "unknown"
         if not in_sequence:
             if self._candidate is not None:              # kept: it is the state if its stream is taken
                 self._candidate[2] = (base_mode, custom_mode, now)
@@ -185,14 +240,21 @@ class GroupTelemetry:
     each vehicle's :class:`VehicleTelemetry` (``vehicles[i]``)."""
 
     def __init__(self, sysids, vehicles: list[VehicleTelemetry] | None = None, key: bytes | None = None,
-                 timestamp: int = 0):
+                 timestamp: int = 0, autopilots=None):
         """``key``: accept only frames signed with this MAVLink 2 key (the others are counted in
-        each vehicle's ``bad_signature``), none older than ``timestamp``."""
+        each vehicle's ``bad_signature``), none older than ``timestamp``.  ``autopilots``: each
+        row's autopilot (config ``autopilot``); "ardupilot" rows are parsed as the ardupilotmega
+        dialect by pymavlink (module docstring)."""
         from microswarm.bridge.mavlink.codec import TelemetryParser
         self.sysids = [int(s) for s in sysids]
         self.vehicles = vehicles if vehicles is not None else [VehicleTelemetry(s) for s in self.sysids]
         self.parser = TelemetryParser(len(self.sysids), key=key, timestamp=timestamp)
         self._foreign = [0] * len(self.sysids)
+        self._ap: dict[int, "_DialectParser"] = {}        # row -> parser of an ArduPilot vehicle
+        for row, autopilot in enumerate(autopilots or ()):
+            if autopilot == "ardupilot":
+                self._ap[row] = _DialectParser(key, timestamp)
+                self.vehicles[row].ap = AutopilotState()
 
     def feed(self, chunks, now: float, datagrams: bool = False) -> list[tuple[int, bytes]]:
         """``chunks``: (row, bytes) in arrival order; ``datagrams``: each chunk is one whole
@@ -200,6 +262,12 @@ class GroupTelemetry:
         received (for the log), in order."""
         if not chunks:
             return []
+        ap_out = []
+        if self._ap:
+            ap_out = self._feed_dialect([c for c in chunks if c[0] in self._ap], now, datagrams)
+            chunks = [c for c in chunks if c[0] not in self._ap]
+            if not chunks:
+                return ap_out
         rx = self.parser.parse(chunks, datagrams)
         rec = rx.records
         vehicles = self.vehicles
@@ -228,7 +296,53 @@ class GroupTelemetry:
             c = counts[row]
             vehicles[row].bad = int(c[1] + c[2] + c[3] + c[4]) + self._foreign[row]
             vehicles[row].bad_signature = int(c[4])
+        return ap_out + out if ap_out else out
+
+    def _feed_dialect(self, chunks, now: float, datagrams: bool) -> list[tuple[int, bytes]]:
+        """The chunks of ArduPilot rows, through their pymavlink parsers: the same bookkeeping as
+        the C path (sequence, state, acknowledgements), and their :class:`AutopilotState`."""
+        out = []
+        for row, data in chunks:
+            tm, parser = self.vehicles[row], self._ap[row]
+            for msg in parser.parse(data, datagrams):
+                if msg.get_srcSystem() != tm.sysid:
+                    self._foreign[row] += 1
+                    continue
+                in_sequence = tm._count_seq(msg.get_seq(), now)   # noqa: SLF001 - one class pair, one module
+                tm.frames += 1
+                tm.last_frame = now
+                out.append((row, bytes(msg.get_msgbuf())))
+                self._dialect_state(tm, msg, in_sequence, now)
+            tm.bad = parser.bad + parser.bad_signature + self._foreign[row]
+            tm.bad_signature = parser.bad_signature
+            if tm._pending is not None:
+                tm._confirm(now)
         return out
+
+    @staticmethod
+    def _dialect_state(tm: VehicleTelemetry, msg, in_sequence: bool, now: float) -> None:
+        ap, kind = tm.ap, msg.get_type()
+        ap.counts[kind] += 1
+        if kind == "HEARTBEAT":
+            if msg.get_srcComponent() == VEHICLE_COMPONENT:
+                tm._heartbeat(msg.base_mode, msg.custom_mode, in_sequence, now)
+        elif kind == "SYS_STATUS":
+            tm.battery_remaining = int(msg.battery_remaining)
+            ap.sensors_health = int(msg.onboard_control_sensors_health)
+        elif kind == "COMMAND_ACK":
+            if msg.target_system == BASE_SYSTEM and msg.target_component == BASE_COMPONENT:
+                tm._ack(int(msg.command), int(msg.result), now)
+            else:
+                tm.foreign_acks += 1
+        elif kind == "PARAM_VALUE":
+            ap.params[msg.param_id] = (float(msg.param_value), now)
+        elif kind == "STATUSTEXT":
+            ap.texts.append((now, int(msg.severity), msg.text))
+        elif kind == "EXTENDED_SYS_STATE":
+            ap.landed_state = int(msg.landed_state)
+        elif kind == "GPS_GLOBAL_ORIGIN":
+            ap.origin = (int(msg.latitude), int(msg.longitude), int(msg.altitude))
+
 
     @staticmethod
     def _stateful(tm: VehicleTelemetry, r, in_sequence: bool, now: float) -> None:
@@ -243,3 +357,34 @@ class GroupTelemetry:
             tm._ack(int(r["command"]), int(r["result"]), now)
         else:                            # the answer to a ground station's command, not ours
             tm.foreign_acks += 1
+
+
+class _DialectParser:
+    """pymavlink's ardupilotmega parser of one vehicle: robust parsing (a bad frame is counted and
+    skipped), signed frames checked with ``key`` when one is set; with ``datagrams`` the bytes of
+    a frame cut at a datagram's end are dropped with it, as the C parser does."""
+
+    def __init__(self, key: bytes | None, timestamp: int):
+        self.mav = ardupilotmega.MAVLink(None)
+        self.mav.robust_parsing = True
+        if key is not None:
+            self.mav.signing.secret_key = bytearray(key)
+            self.mav.signing.timestamp = timestamp
+            self.mav.signing.allow_unsigned_callback = None
+        self.bad = 0
+        self.bad_signature = 0
+
+    def parse(self, data: bytes, datagrams: bool) -> list:
+        out = []
+        mav = self.mav
+        before = mav.signing.badsig_count + mav.signing.unsigned_count
+        for msg in mav.parse_buffer(data) or ():
+            if msg.get_type() in ("BAD_DATA", "UNKNOWN"):
+                self.bad += 1
+            else:
+                out.append(msg)
+        self.bad_signature += mav.signing.badsig_count + mav.signing.unsigned_count - before
+        if datagrams and mav.buf_len():
+            self.bad += 1
+            mav.buf, mav.buf_index = bytearray(), 0
+        return out
