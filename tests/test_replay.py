@@ -36,7 +36,7 @@ def test_headless_replay_of_a_whole_log(flight, capsys):
     rc, out, err = run_replay(flight, capsys)
     assert rc == 0 and err == ""
     assert "microswarm replay log" in out and "disarmed" in out
-    assert "flight of 3 vehicles in 1 groups" in out and "0 lost" in out
+    assert "flight of 3 vehicles in 1 group," in out and "0 lost" in out
     # the snapshots mid-flight show what the operator saw: flying, about 100 Hz of setpoints
     r = replay.Replay(read_log(flight))
     mid = r.snapshot(int(np.searchsorted(r.times, 5.0)))
