@@ -640,7 +640,8 @@ class GroupNode:
             rows = np.array([v.index for v in active])
             quat, rates, thrust, blind = quat[rows], rates[rows], thrust[rows], blind[rows]
         setpoints, frames = self.codec.control(rows, self._ms_now, quat, rates, thrust,
-                                               ref.pos[rows], ref.vel[rows], ref.acc[rows])
+                                               ref.pos[rows], ref.vel[rows], ref.acc[rows],
+                                               ref.yaw[rows], ref.yaw_rate[rows])
         blind = blind.tolist()
         for k, v in enumerate(active):
             if (blind[k] or v.blind_since is not None) and v.state in FLYING:
@@ -714,7 +715,8 @@ class GroupNode:
         if len(self._last_event) > 4096:          # bounded: the oldest keys go
             self._last_event.pop(next(iter(self._last_event)))
         self.events.append(Event(self.t, f"vehicle {v.sysid}", text))
-        self._log(v, self.codec.statustext(v.index, text))
+        for frame in self.codec.statustext(v.index, text):       # chunks of a long text: a record each
+            self._log(v, frame)
 
     def status(self) -> list[GroupStatus]:
         """A snapshot of each hosted group, for the dashboard (a few Hz, off the control path)."""

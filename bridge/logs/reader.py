@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
-from microswarm.bridge.mavlink.boundary import ned_to_enu, quat_ned_frd_to_enu_flu
+from microswarm.bridge.mavlink.boundary import ned_to_enu, ned_yaw_to_enu, quat_ned_frd_to_enu_flu
 from microswarm.errors import ConfigError
 
 READER_FORMAT = 1                 # the newest manifest "format" this reader understands
@@ -264,6 +264,8 @@ class VehicleLog:
     ref_pos: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 3)))
     ref_vel: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 3)))
     ref_acc: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 3)))
+    ref_yaw: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))       # psi_T ENU [rad], NaN: not logged
+    ref_yaw_rate: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))  # [rad/s] about up
     # SET_ATTITUDE_TARGET as sent: record time (its transmit slot), time_boot_ms [s] (its tick), file order
     sp_t: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))
     sp_boot: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))
@@ -325,6 +327,9 @@ def read_vehicle(path: Path, sysid: int, group: str, **spec) -> VehicleLog:
     v.ref_t, v.ref_boot = fr.t[i], m["time_boot_ms"] * 1e-3
     v.ref_pos, v.ref_vel, v.ref_acc = (_enu(m[a], m[b], m[c]) for a, b, c in
                                        (("x", "y", "z"), ("vx", "vy", "vz"), ("afx", "afy", "afz")))
+    no_yaw = (m["type_mask"] & mavlink.POSITION_TARGET_TYPEMASK_YAW_IGNORE) != 0     # logs from before yaw was
+    v.ref_yaw = np.where(no_yaw, np.nan, ned_yaw_to_enu(m["yaw"].astype(np.float64)))
+    v.ref_yaw_rate = np.where(no_yaw, np.nan, -m["yaw_rate"].astype(np.float64))
     i, m = pick("SET_ATTITUDE_TARGET", BASE_SYSTEM)
     v.sp_t, v.sp_boot, v.sp_order = fr.t[i], m["time_boot_ms"] * 1e-3, i
     i, m = pick("HEARTBEAT", sysid)
@@ -335,15 +340,63 @@ def read_vehicle(path: Path, sysid: int, group: str, **spec) -> VehicleLog:
     v.batt_t, v.batt = fr.t[i], m["battery_remaining"].astype(np.int64)
     i, m = pick("STATUSTEXT", BASE_SYSTEM)
     prefix = f"v{sysid}: "
-    for t, raw in zip(fr.t[i], m["text"]):
-        text = raw.split(b"\0", 1)[0].decode("utf-8", "replace")
-        v.events.append((float(t), text[len(prefix):] if text.startswith(prefix) else text))
+    for t, text in statustexts(fr.t[i], m):
+        v.events.append((t, text[len(prefix):] if text.startswith(prefix) else text))
     v.commands_sent = len(fr.select(MSG["COMMAND_LONG"], BASE_SYSTEM))
     v.acks = len(fr.select(MSG["COMMAND_ACK"], sysid))
     if v.cut is not None:
         v.problems.append(f"{path.name}: cut at byte {v.cut} of {v.bytes}, inside a record; "
                           "read up to the last whole record")
     return v
+
+
+def yaw_of(quat: np.ndarray) -> np.ndarray:
+    """Headings [rad] ENU (about z up, from x) of attitudes (n, 4) [w, x, y, z] body FLU -> world ENU."""
+    w, x, y, z = (quat[:, k] for k in range(4))
+    return np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+
+
+def yaw_errors(v: VehicleLog) -> np.ndarray:
+    """Flown minus reference heading [rad], wrapped to [-pi, pi), at each mocap sample of v: the
+    reference of the last control tick at or before the sample, advanced by its yaw rate (NaN
+    without one, or in a log that holds no yaw)."""
+    out = np.full(len(v.mocap_t), np.nan)
+    if not len(v.ref_t) or not len(v.mocap_t):
+        return out
+    j = np.searchsorted(v.ref_t, v.mocap_t + 1e-5, side="right") - 1    # record stamps are truncated to 1 us
+    tick = float(np.median(np.diff(v.ref_t))) if len(v.ref_t) > 1 else 0.01
+    ok = j >= 0
+    dt = v.mocap_t[ok] - v.ref_t[j[ok]]
+    ref = v.ref_yaw[j[ok]] + v.ref_yaw_rate[j[ok]] * dt
+    err = np.mod(yaw_of(v.mocap_quat[ok]) - ref + np.pi, 2 * np.pi) - np.pi
+    out[ok] = np.where(dt <= 1.5 * tick, err, np.nan)
+    return out
+
+
+STATUSTEXT_LEN = 50               # bytes of text in one STATUSTEXT
+
+
+def statustexts(t: np.ndarray, m: np.ndarray) -> list[tuple[float, str]]:
+    """Whole texts of STATUSTEXT payloads ``m`` recorded at times ``t`` [s], in order: a frame
+    of id 0 is a text; frames of one id (not 0) are chunks joined in chunk_seq order, the text
+    ending at a chunk shorter than 50 bytes (MAVLink 2), stamped with its first chunk's time.
+    A text whose last chunk never came (a cut log) is kept with " [...]" after what came."""
+    out, pending = [], {}
+    for ti, raw, cid, seq in zip(t, m["text"], m["id"], m["chunk_seq"]):
+        piece = raw.split(b"\0", 1)[0]
+        cid, seq = int(cid), int(seq)
+        if cid == 0:
+            out.append((float(ti), piece.decode("utf-8", "replace")))
+            continue
+        if seq == 0 or cid not in pending:
+            pending[cid] = (float(ti), {})
+        pending[cid][1][seq] = piece
+        if len(piece) < STATUSTEXT_LEN:                       # the last chunk
+            t0, chunks = pending.pop(cid)
+            out.append((t0, b"".join(chunks[k] for k in sorted(chunks)).decode("utf-8", "replace")))
+    for t0, chunks in pending.values():
+        out.append((t0, b"".join(chunks[k] for k in sorted(chunks)).decode("utf-8", "replace") + " [...]"))
+    return sorted(out, key=lambda e: e[0])
 
 
 @dataclasses.dataclass

@@ -18,7 +18,8 @@ Definitions (every error is a mocap sample minus the reference at the sample's t
   step (a jump of the reference position), while the vehicle converges.
 - ``hover_std_m``: standard deviation per axis of the error over the hover phases (Fig. 6a,
   12a); ``tracking_rms_m`` / ``tracking_max_m``: RMS and maximum of |e| over the trajectory
-  phases; null when the flight has no such phase.
+  phases; null when the flight has no such phase.  ``yaw_tracking_rms_rad`` / ``_max_rad``:
+  the same of the heading error (mocap yaw less the logged reference psi_T, wrapped).
 - per group, at the mocap frames in which every vehicle of the group has a sample in a
   hover or trajectory phase (eq. 10, Fig. 11b): e_f(t) = mean over the group of e_pq(t),
   e_lq(t) = e_pq(t) - e_f(t); ``formation_error_rms_m`` = RMS of |e_f|,
@@ -49,7 +50,7 @@ from pathlib import Path
 
 import numpy as np
 
-from microswarm.bridge.logs.reader import FlightLogData, LogFormatError, VehicleLog, read_log
+from microswarm.bridge.logs.reader import FlightLogData, LogFormatError, VehicleLog, read_log, yaw_errors
 from microswarm.bridge.control.formation import formation_errors
 from microswarm.onboard import ONBOARD
 from microswarm.errors import ConfigError
@@ -274,6 +275,8 @@ def analyse(log: FlightLogData) -> tuple[dict, dict]:
         tr = tracks[s]
         hov = tr.err[tr.phase == PHASES.index("hover")]
         trk = np.linalg.norm(tr.err[tr.phase == PHASES.index("trajectory")], axis=1)
+        yaw = np.abs(yaw_errors(v)[tr.phase == PHASES.index("trajectory")])     # flown vs reference heading
+        yaw = yaw[np.isfinite(yaw)]
         gaps = np.diff(v.sp_t)
         mocap_lat, age = setpoint_latency(v, log.epoch)
         series["latency"][s], series["intervals"][s] = (mocap_lat, age), gaps
@@ -289,6 +292,8 @@ def analyse(log: FlightLogData) -> tuple[dict, dict]:
             "tracking_rms_m": None if not len(trk) else round(_rms(trk), 9),
             "tracking_max_m": None if not len(trk) else round(float(trk.max()), 9),
             "tracking_samples": int(len(trk)),
+            "yaw_tracking_rms_rad": None if not len(yaw) else round(_rms(yaw), 6),
+            "yaw_tracking_max_rad": None if not len(yaw) else round(float(yaw.max()), 6),
             "setpoint_rate_hz": round((len(v.sp_t) - 1) / (v.sp_t[-1] - v.sp_t[0]), 3) if len(v.sp_t) > 1 else None,
             "max_setpoint_gap_s": round(float(gaps.max()), 5) if len(gaps) else None,
             "setpoints": int(len(v.sp_t)),

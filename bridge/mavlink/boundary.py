@@ -26,6 +26,8 @@ from pymavlink.dialects.v20 import common as mavlink
 BASE_SYSTEM = 255
 BASE_COMPONENT = 190
 VEHICLE_COMPONENT = 1
+STATUSTEXT_LEN = 50         # bytes of text in one STATUSTEXT
+STATUSTEXT_CHUNKS = 20      # chunks of one text at most (999 bytes; the rest is cut)
 
 _S = math.sqrt(0.5)
 _Q_T = np.array([0.0, _S, _S, 0.0])   # ENU <-> NED, a half turn about (1, 1, 0)/sqrt 2
@@ -72,6 +74,15 @@ def quat_enu_flu_to_ned_frd(q: np.ndarray) -> np.ndarray:
 quat_ned_frd_to_enu_flu = quat_enu_flu_to_ned_frd  # T^-1 = T, F^-1 = F
 
 
+def enu_yaw_to_ned(yaw: np.ndarray) -> np.ndarray:
+    """Headings [rad] ENU (from x east towards y north, about up) -> NED (from north towards
+    east, about down): pi/2 - yaw, wrapped to [-pi, pi)."""
+    return np.mod(np.pi / 2 - np.asarray(yaw, float) + np.pi, 2 * np.pi) - np.pi
+
+
+ned_yaw_to_enu = enu_yaw_to_ned  # the map is its own inverse (up to the wrap)
+
+
 def time_boot_ms(t: float) -> int:
     """MAVLink's ``time_boot_ms`` of flight time t [s]: milliseconds, wrapping at 2^32."""
     return int(round(t * 1e3)) & 0xFFFFFFFF
@@ -100,15 +111,21 @@ class GroupCodec:
                                 timestamp=timestamp)
         self.advance_signing = self.batch.advance_signing
         self._link, self._log = self.batch.mav_link, self.batch.mav_log
+        self._text_id = 0               # the id of the last chunked STATUSTEXT
         self._hb = self._link.heartbeat_encode(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0,
                                                mavlink.MAV_STATE_ACTIVE)
 
-    def control(self, rows, time_boot_ms: int, quat_enu_flu, rates_flu, thrust, pos, vel, acc):
+    def control(self, rows, time_boot_ms: int, quat_enu_flu, rates_flu, thrust, pos, vel, acc, yaw=None,
+                yaw_rate=None):
         """SET_ATTITUDE_TARGET (link) and POSITION_TARGET_LOCAL_NED (log) of the vehicles
         ``rows``: quat (k, 4) body FLU -> world ENU, rates (k, 3) FLU [rad/s], thrust (k,)
-        normalised, the reference pos/vel/acc (k, 3) ENU.  Returns two lists of k frames."""
+        normalised, the reference pos/vel/acc (k, 3) ENU and its yaw psi_T (k,) [rad] (from x
+        towards y about z up) and yaw rate (k,) [rad/s] (None: logged as ignored).  Returns
+        two lists of k frames."""
+        yaw_ned = None if yaw is None else enu_yaw_to_ned(yaw)
+        rate_ned = None if yaw_rate is None else -np.asarray(yaw_rate, float)   # about down, not up
         return self.batch.control(rows, time_boot_ms, quat_enu_flu_to_ned_frd(quat_enu_flu), flu_to_frd(rates_flu),
-                                  thrust, enu_to_ned(pos), enu_to_ned(vel), enu_to_ned(acc))
+                                  thrust, enu_to_ned(pos), enu_to_ned(vel), enu_to_ned(acc), yaw_ned, rate_ned)
 
     def att_pos_mocap(self, rows, time_usec, pos_enu, quat_enu_flu, to_vehicle) -> list[bytes]:
         """ATT_POS_MOCAP of mocap samples: time_usec (k,) Unix [us], position (k, 3) ENU,
@@ -140,7 +157,19 @@ class GroupCodec:
         """The base station's HEARTBEAT (MAV_TYPE_GCS) to the vehicle, link stream."""
         return self.batch.pack_link(row, self._hb)
 
-    def statustext(self, row: int, text: str, severity: int = mavlink.MAV_SEVERITY_WARNING) -> bytes:
-        """STATUSTEXT (log stream) recording a bridge event about the vehicle in its tlog."""
-        prefix = f"v{self.sysids[row]}: "
-        return self.batch.pack_log(row, self._log.statustext_encode(severity, (prefix + text)[:50].encode()))
+    def statustext(self, row: int, text: str, severity: int = mavlink.MAV_SEVERITY_WARNING) -> list[bytes]:
+        """STATUSTEXT frames (log stream) recording a bridge event about the vehicle in its tlog,
+        each its own tlog record: one frame (id 0) for a text of up to 50 bytes, else chunks of
+        50 bytes of one id (1..65535) with chunk_seq 0, 1, ..., as MAVLink 2 says; the last
+        chunk is shorter than 50 bytes, an empty one after a full last chunk (it ends the text);
+        a text is cut at 999 bytes (20 frames)."""
+        # at most STATUSTEXT_CHUNKS frames: the last one shorter than 50 bytes ends the text
+        raw = (f"v{self.sysids[row]}: " + text).encode("utf-8", "replace")[:STATUSTEXT_LEN * STATUSTEXT_CHUNKS - 1]
+        if len(raw) <= STATUSTEXT_LEN:
+            return [self.batch.pack_log(row, self._log.statustext_encode(severity, raw))]
+        self._text_id = self._text_id % 65535 + 1
+        chunks = [raw[k:k + STATUSTEXT_LEN] for k in range(0, len(raw), STATUSTEXT_LEN)]
+        if len(chunks[-1]) == STATUSTEXT_LEN:
+            chunks.append(b"")
+        return [self.batch.pack_log(row, self._log.statustext_encode(severity, c, self._text_id, n))
+                for n, c in enumerate(chunks)]

@@ -165,10 +165,12 @@ class BatchCodec:
         self._off = _grow(self._off, frames)
         self._len = _grow(self._len, frames)
 
-    def control(self, rows, time_boot_ms: int, q, rates, thrust, pos, vel, acc) -> tuple[list[bytes], list[bytes]]:
+    def control(self, rows, time_boot_ms: int, q, rates, thrust, pos, vel, acc, yaw=None,
+                yaw_rate=None) -> tuple[list[bytes], list[bytes]]:
         """One control tick of the vehicles ``rows`` (k of them): for each, SET_ATTITUDE_TARGET
         (link stream, type_mask 0, to the row's system, component 1) and
-        POSITION_TARGET_LOCAL_NED (log stream, MAV_FRAME_LOCAL_NED, yaw and yaw rate ignored).
+        POSITION_TARGET_LOCAL_NED (log stream, MAV_FRAME_LOCAL_NED; yaw (k,) [rad] and yaw_rate
+        (k,) [rad/s] NED, from north towards east, or None: yaw and yaw rate 0 and ignored).
 
         time_boot_ms [ms] uint32, one for all; q (k, 4) [w, x, y, z] body FRD -> world NED;
         rates (k, 3) body FRD [rad/s]; thrust (k,) normalised; pos (k, 3) [m], vel (k, 3)
@@ -185,10 +187,15 @@ class BatchCodec:
         thrust = _f64(thrust, (k,))
         self._buffers(2 * k, k * _CONTROL_MAX)
         fb = _ffi.from_buffer
+        if yaw is None or yaw_rate is None:
+            yaw_p = yaw_rate_p = _ffi.NULL
+        else:
+            yaw, yaw_rate = _f64(yaw, (k,)), _f64(yaw_rate, (k,))
+            yaw_p, yaw_rate_p = fb("double[]", yaw), fb("double[]", yaw_rate)
         nbytes = _check(self._lib.msc_pack_control(
             self._tx, k, fb("int32_t[]", rows), int(time_boot_ms),
             fb("double[]", q), fb("double[]", rates), fb("double[]", thrust),
-            fb("double[]", pos), fb("double[]", vel), fb("double[]", acc),
+            fb("double[]", pos), fb("double[]", vel), fb("double[]", acc), yaw_p, yaw_rate_p,
             fb("uint8_t[]", self._out), self._out.size, fb("uint32_t[]", self._off),
             fb("uint16_t[]", self._len)), "control")
         frames = _split(self._out, nbytes, self._off, self._len, 2 * k)

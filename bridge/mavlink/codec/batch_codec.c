@@ -97,8 +97,11 @@ static void link_done(const msc_tx_t *tx, int r, const mavlink_status_t *st, con
 long msc_pack_control(msc_tx_t *tx, int k, const int32_t *rows, uint32_t time_boot_ms,
                       const double *q, const double *rates, const double *thrust,
                       const double *pos, const double *vel, const double *acc,
+                      const double *yaw, const double *yaw_rate,
                       uint8_t *out, size_t out_cap, uint32_t *off, uint16_t *len)
 {
+    /* the reference's yaw is logged when given; without it the fields say "ignored" */
+    const uint16_t mask = (yaw != NULL && yaw_rate != NULL) ? 0 : PT_NO_YAW;
     mavlink_message_t msg;
     mavlink_status_t st;
     mavlink_signing_t sg;
@@ -126,9 +129,9 @@ long msc_pack_control(msc_tx_t *tx, int k, const int32_t *rows, uint32_t time_bo
 
         stream_status(&st, tx->log_seq[r]);
         mavlink_msg_position_target_local_ned_pack_status(
-            tx->src_system, tx->log_component, &st, &msg, time_boot_ms, MAV_FRAME_LOCAL_NED, PT_NO_YAW,
+            tx->src_system, tx->log_component, &st, &msg, time_boot_ms, MAV_FRAME_LOCAL_NED, mask,
             (float)p[0], (float)p[1], (float)p[2], (float)v[0], (float)v[1], (float)v[2],
-            (float)a[0], (float)a[1], (float)a[2], 0.0f, 0.0f);
+            (float)a[0], (float)a[1], (float)a[2], mask ? 0.0f : (float)yaw[i], mask ? 0.0f : (float)yaw_rate[i]);
         tx->log_seq[r] = st.current_tx_seq;
         emit(&msg, out, &used, &off[2 * i + 1], &len[2 * i + 1]);
     }

@@ -63,8 +63,10 @@ typedef struct {
  * seq link_seq[r], then link_seq[r]++ mod 256; target sysid[r], component 1, type_mask 0)
  * from q[4i..4i+3] (w, x, y, z; body FRD -> world NED), rates[3i..3i+2] (roll, pitch,
  * yaw rate FRD [rad/s]) and thrust[i] (normalised); then POSITION_TARGET_LOCAL_NED (log
- * stream: log_component, log_seq[r]; MAV_FRAME_LOCAL_NED, yaw and yaw rate ignored and 0)
- * from pos, vel, acc[3i..3i+2] (NED [m], [m/s], [m/s^2]). Both at time_boot_ms [ms].
+ * stream: log_component, log_seq[r]; MAV_FRAME_LOCAL_NED) from pos, vel, acc[3i..3i+2]
+ * (NED [m], [m/s], [m/s^2]) and yaw[i], yaw_rate[i] (NED, from north towards east [rad],
+ * [rad/s]); yaw and yaw_rate NULL: both 0 and marked ignored in type_mask. Both at
+ * time_boot_ms [ms].
  * Frames are written back to back into out: frame 2i (setpoint) and 2i+1 (log) at
  * out + off[j], len[j] bytes (MAVLink 2 drops trailing zero payload bytes, so lengths vary).
  * out_cap must be at least k * (MSC_SAT_FRAME_MAX + MSC_PTL_FRAME_MAX), checked before
@@ -74,6 +76,7 @@ typedef struct {
 long msc_pack_control(msc_tx_t *tx, int k, const int32_t *rows, uint32_t time_boot_ms,
                       const double *q, const double *rates, const double *thrust,
                       const double *pos, const double *vel, const double *acc,
+                      const double *yaw, const double *yaw_rate,
                       uint8_t *out, size_t out_cap, uint32_t *off, uint16_t *len);
 
 /*
