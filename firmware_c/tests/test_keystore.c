@@ -49,18 +49,26 @@ static void key_of(uint8_t key[32], int seed)
     for (i = 0; i < 32; i++) key[i] = (uint8_t)(seed * 31 + i * 7 + 1);
 }
 
-static void test_empty_flash_holds_no_key(int *fails)
+/* GIVEN an erased flash, then an all-zero one WHEN the key is loaded THEN there is none */
+static void testThatAnErasedOrZeroFlashHoldsNoKey(int *fails)
 {
+    /* Fixture */
     keystore_t ks = fresh();
     uint8_t key[32];
     uint64_t ts = 7;
+
+    /* Test, Assert */
     CHECK(keystore_load(&ks, key, &ts) == 0);
     memset(mem, 0, sizeof mem);       /* all zero (never erased) is no record either */
     CHECK(keystore_load(&ks, key, &ts) == 0);
 }
 
-static void test_key_and_clock_survive_and_the_clock_starts_a_period_ahead(int *fails)
+/* GIVEN a saved key WHEN the clock is saved 300 times (more than both log pages, 128 slots
+ * each, so each is erased in turn) THEN key and clock load back, the clock a save period
+ * past the newest entry, and no bit was programmed from 0 to 1 */
+static void testThatKeyAndClockSurviveAndTheClockStartsAPeriodAhead(int *fails)
 {
+    /* Fixture */
     keystore_t ks = fresh();
     uint8_t key[32], got[32];
     uint64_t ts = 0, t = 0x0000123456789ABCull;   /* 48-bit signing clock, high word used */
@@ -68,21 +76,26 @@ static void test_key_and_clock_survive_and_the_clock_starts_a_period_ahead(int *
     key_of(key, 1);
     CHECK(keystore_save_key(&ks, key, t) == 0);
     CHECK(keystore_load(&ks, got, &ts) == 1 && memcmp(got, key, 32) == 0 && ts == t);
-    /* 300 saves: more than both log pages (128 slots each), so each is erased in turn */
+
+    /* Test */
     for (k = 1; k <= 300; k++) {
         CHECK(keystore_save_timestamp(&ks, t + (uint64_t)k * KS_SAVE_PERIOD) == 0);
     }
+
+    /* Assert */
     CHECK(keystore_load(&ks, got, &ts) == 1);
     CHECK(ts == t + 301ull * KS_SAVE_PERIOD);
     CHECK(violations == 0);
 }
 
-static void test_a_power_cut_at_any_point_never_moves_the_clock_back(int *fails)
+/* GIVEN a key and 130 saves WHEN the 131st..140th saves are cut after every possible
+ * number of operations THEN the loaded clock is at least the last completed save + a period
+ * (never back) and at most a period past the last attempted one */
+static void testThatAPowerCutAtAnyPointNeverMovesTheClockBack(int *fails)
 {
-    /* after a key and 130 saves, the 131st..140th saves are cut after every possible number
-     * of operations: the loaded clock is at least the last completed save + a period */
     long cut;
     for (cut = 0; cut < 40; cut++) {
+        /* Fixture */
         keystore_t ks = fresh();
         uint8_t key[32], got[32];
         uint64_t ts = 0, t0 = 1000000000ull, done = t0;
@@ -93,6 +106,8 @@ static void test_a_power_cut_at_any_point_never_moves_the_clock_back(int *fails)
             keystore_save_timestamp(&ks, t0 + (uint64_t)k * KS_SAVE_PERIOD);
         }
         done = t0 + 130ull * KS_SAVE_PERIOD;
+
+        /* Test */
         ops_left = cut;
         for (k = 131; k <= 140; k++) {
             if (keystore_save_timestamp(&ks, t0 + (uint64_t)k * KS_SAVE_PERIOD) == 0) {
@@ -100,18 +115,22 @@ static void test_a_power_cut_at_any_point_never_moves_the_clock_back(int *fails)
             }
         }
         ops_left = -1;
+
+        /* Assert */
         CHECK(keystore_load(&ks, got, &ts) == 1 && memcmp(got, key, 32) == 0);
         CHECK(ts >= done + KS_SAVE_PERIOD);
         CHECK(ts <= t0 + 141ull * KS_SAVE_PERIOD);
     }
 }
 
-static void test_a_cut_key_write_leaves_no_key_never_a_wrong_one(int *fails)
+/* GIVEN key 3 saved WHEN its replacement by key 4 (14 operations: erase, 12 words, the
+ * check word last) is cut after every possible number of operations THEN cut before the
+ * erase, key 3 stays; cut after it, no key; all 14 done, key 4: never a wrong key */
+static void testThatACutKeyWriteLeavesNoKeyNeverAWrongOne(int *fails)
 {
-    /* replacing key 3 by key 4 takes 14 operations (erase, 12 words, the check word last):
-     * cut before the erase, key 3 stays; cut after it, no key; all 14 done, key 4 */
     long cut;
     for (cut = 0; cut <= 14; cut++) {
+        /* Fixture */
         keystore_t ks = fresh();
         uint8_t old[32], key[32], got[32];
         uint64_t ts = 0;
@@ -119,10 +138,14 @@ static void test_a_cut_key_write_leaves_no_key_never_a_wrong_one(int *fails)
         key_of(old, 3);
         keystore_save_key(&ks, old, 5);
         key_of(key, 4);
+
+        /* Test */
         ops_left = cut;
         keystore_save_key(&ks, key, 6);
         ops_left = -1;
         found = keystore_load(&ks, got, &ts);
+
+        /* Assert */
         if (cut == 0) {
             CHECK(found == 1 && memcmp(got, old, 32) == 0 && ts == 5);
         } else if (cut < 14) {
@@ -133,8 +156,12 @@ static void test_a_cut_key_write_leaves_no_key_never_a_wrong_one(int *fails)
     }
 }
 
-static void test_an_all_zero_key_removes_the_record_but_not_the_clock(int *fails)
+/* GIVEN a key and a clock entry WHEN an all-zero key is saved (signing off) and later a
+ * key with an older timestamp THEN there is no key in between, and the new key's clock
+ * starts past the old one's, not at its own older timestamp */
+static void testThatAnAllZeroKeyRemovesTheRecordButNotTheClock(int *fails)
 {
+    /* Fixture */
     keystore_t ks = fresh();
     uint8_t key[32], zero[32], got[32];
     uint64_t ts = 0;
@@ -142,19 +169,23 @@ static void test_an_all_zero_key_removes_the_record_but_not_the_clock(int *fails
     memset(zero, 0, sizeof zero);
     keystore_save_key(&ks, key, 100);
     keystore_save_timestamp(&ks, 50000000ull);
+
+    /* Test */
     CHECK(keystore_save_key(&ks, zero, 0) == 0);
     CHECK(keystore_load(&ks, got, &ts) == 0);
-    keystore_save_key(&ks, key, 100);  /* a new key starts past the old one's clock */
+    keystore_save_key(&ks, key, 100);
+
+    /* Assert */
     CHECK(keystore_load(&ks, got, &ts) == 1 && ts == 50000000ull + KS_SAVE_PERIOD);
 }
 
 int main(void)
 {
     int fails = 0;
-    RUN(test_empty_flash_holds_no_key);
-    RUN(test_key_and_clock_survive_and_the_clock_starts_a_period_ahead);
-    RUN(test_a_power_cut_at_any_point_never_moves_the_clock_back);
-    RUN(test_a_cut_key_write_leaves_no_key_never_a_wrong_one);
-    RUN(test_an_all_zero_key_removes_the_record_but_not_the_clock);
+    RUN(testThatAnErasedOrZeroFlashHoldsNoKey);
+    RUN(testThatKeyAndClockSurviveAndTheClockStartsAPeriodAhead);
+    RUN(testThatAPowerCutAtAnyPointNeverMovesTheClockBack);
+    RUN(testThatACutKeyWriteLeavesNoKeyNeverAWrongOne);
+    RUN(testThatAnAllZeroKeyRemovesTheRecordButNotTheClock);
     return fails != 0;
 }
