@@ -80,6 +80,7 @@ def run_fly(args) -> int:
         raise ConfigError(cfg.source, "network.remote_groups", "groups on other hosts fly with `fly CONFIG` against "
                           "`microswarm sim --host ADDR` or real vehicles, not with --sim (its world is in this host)")
     check_airframe(af)                      # the loopback firmware's mixer is built from one airframe
+    views = _Views(args, cfg)
     clock = VirtualClock() if args.fast else RealClock()
     server = _command_server(args)
     log = open_log(args.log, cfg, af, started_unix=clock.wall_epoch)
@@ -89,66 +90,83 @@ def run_fly(args) -> int:
     nodes = getattr(args, "nodes", None) or cfg["daemon"]["nodes"]
     if nodes == "auto":
         nodes = "inline" if args.fast else "process"
-    medium = dashboard = None
+    medium = None
     if nodes == "inline":
-        dashboard = _dashboard(args)
         fleet, medium, links = build_loopback(cfg, af, clock, rng)
         sup = Supervisor.in_process(cfg, af, clock, links, fleet=fleet, scenario=scenario, log=log,
-                         gains=gains_from(cfg, af), on_status=_feed(dashboard), commands=server,
+                         gains=gains_from(cfg, af), on_status=views.feed, commands=server,
                          gcs=_gcs_router(args, cfg, clock, server))
     elif not args.fast:
-        return _fly_with_sim_process(args, cfg, af, clock, scenario, log, server)
+        return _fly_with_sim_process(args, cfg, af, clock, scenario, log, server, views)
     else:
-        dashboard = _dashboard(args)
         fleet = loopback_fleet(cfg, af, rng)
         vehicles_io, addresses = _udp_vehicles(cfg)
         fleet.attach(vehicles_io, {v.sysid: v.channel for v in cfg.vehicles})
         sup = Supervisor.in_workers(cfg, af, clock, addresses, mocap_source=fleet.mocap, fleet=fleet,
                                 scenario=scenario, log_dir=log.dir if log else None, gains=gains_from(cfg, af),
-                                on_status=_feed(dashboard), commands=server, gcs=_gcs_router(args, cfg, clock, server))
+                                on_status=views.feed, commands=server, gcs=_gcs_router(args, cfg, clock, server))
     try:
-        return _fly(sup, args, log, medium, dashboard=dashboard)
+        return _fly(sup, args, log, medium, views=views)
     finally:
         if server is not None:
             server.close()
 
 
-def _dashboard(args):
-    """The default view, unless --headless: the terminal dashboard in its own process, started
-    by :func:`_fly`, fed at 5 Hz through the supervisor's on_status (:func:`_feed`)."""
-    if args.headless:
-        return None
-    from microswarm.bridge.operator.dashboard import DashboardProcess
-    return DashboardProcess()
+class _Views:
+    """What the supervisor's status feeds a few times a second: the terminal dashboard (unless
+    --headless) and ``--foxglove``'s live server, each in a process of its own.  Built before
+    the flight (a port in use is a ConfigError before anything starts), its listener given to
+    the supervisor at construction (:attr:`feed`), started by :func:`_fly` once the pose bus
+    exists, closed at the end."""
+
+    def __init__(self, args, cfg: Config):
+        self.dashboard = self.live = None
+        if getattr(args, "foxglove", None) is not None:
+            from microswarm.bridge.daemon.foxglove_live import FoxgloveLive
+            self.live = FoxgloveLive(args.foxglove, [v.sysid for v in cfg.vehicles], cfg["room"]["min"],
+                                     cfg["room"]["max"])
+        if not args.headless:
+            from microswarm.bridge.operator.dashboard import DashboardProcess
+            self.dashboard = DashboardProcess()
+
+    @property
+    def feed(self):
+        """The supervisor's on_status, or None when there is no view (no status is made then)."""
+        return self.on_status if self.dashboard is not None or self.live is not None else None
+
+    def on_status(self, status) -> None:
+        if self.dashboard is not None:
+            self.dashboard.update(status)
+        if self.live is not None:
+            self.live.on_status(status)
+
+    def start(self, sup) -> None:
+        if self.live is not None:
+            self.live.start(sup.bus, sup.index)
+        if self.dashboard is not None:
+            self.dashboard.__enter__()
+
+    def close(self, sup, summary: dict | None) -> None:
+        if self.dashboard is not None:
+            self.dashboard.final(sup.status())      # the last view is the end of the flight
+            self.dashboard.__exit__(None, None, None)
+        if self.live is not None:
+            self.live.close()
+            if summary is not None:
+                summary["foxglove"] = self.live.summary()
 
 
-def _feed(dashboard):
-    return dashboard.update if dashboard is not None else None
-
-
-def _fly(sup, args, log, medium, after=None, dashboard=None) -> int:
+def _fly(sup, args, log, medium, after=None, views=None) -> int:
     """Run the supervisor to the end (or an interrupt), close the log, print the summary.
-    ``after(summary)`` may add to the summary before the log is closed; ``dashboard``, the
-    view the supervisor feeds (:func:`_dashboard`), is started here and closed at the end."""
+    ``after(summary)`` may add to the summary before the log is closed; ``views``, what the
+    supervisor feeds (:class:`_Views`), are started here and closed at the end."""
     wall0 = time.monotonic()
     interrupted = False
     previous = signal.signal(signal.SIGTERM, _raise_interrupt)
     # SIGUSR1: emergency stop of every vehicle, when the command socket cannot be reached
     previous_usr1 = signal.signal(signal.SIGUSR1, lambda *_: sup.request_estop("SIGUSR1"))
-    live = None
-    if getattr(args, "foxglove", None) is not None:   # fly --foxglove: served live by a process of its own
-        from microswarm.bridge.daemon.foxglove_live import FoxgloveLive
-        try:
-            live = FoxgloveLive(args.foxglove, list(sup.index), sup.cfg["room"]["min"], sup.cfg["room"]["max"])
-        except ConfigError:
-            sup.close()
-            raise
-    if dashboard is not None:
-        dashboard.__enter__()
-    if live is not None:
-        view = sup.on_status
-        live.start(sup.bus, sup.index)
-        sup.on_status = live.on_status if view is None else (lambda s: (view(s), live.on_status(s)))
+    if views is not None:
+        views.start(sup)
     summary = None
     try:
         summary = _profiled(sup.run)
@@ -159,13 +177,8 @@ def _fly(sup, args, log, medium, after=None, dashboard=None) -> int:
         summary = {**_summary_of(sup), "error": f"{type(exc).__name__}: {exc}"}
         raise
     finally:
-        if dashboard is not None:
-            dashboard.final(sup.status())            # the last view is the end of the flight
-            dashboard.__exit__(None, None, None)
-        if live is not None:
-            live.close()
-            if summary is not None:
-                summary["foxglove"] = live.summary()
+        if views is not None:
+            views.close(sup, summary)
         signal.signal(signal.SIGTERM, previous)
         signal.signal(signal.SIGUSR1, previous_usr1)
         if after is not None:
@@ -278,7 +291,7 @@ class SimProcess:
         self.close()
 
 
-def _fly_with_sim_process(args, cfg: Config, af, clock, scenario, log, server) -> int:
+def _fly_with_sim_process(args, cfg: Config, af, clock, scenario, log, server, views) -> int:
     """Real-time loopback: the simulator in its own process, the daemon as on hardware (UDP
     links, NatNet mocap through libmotioncapture, worker processes)."""
     from microswarm.mocap.sources import MotionCaptureSource, MocapError
@@ -295,14 +308,13 @@ def _fly_with_sim_process(args, cfg: Config, af, clock, scenario, log, server) -
         except MocapError as exc:
             print(f"microswarm fly: simulator mocap: {exc}", file=sys.stderr)
             return 1
-        dashboard = _dashboard(args)
         sup = Supervisor.in_workers(cfg, af, clock, sim.addresses(cfg), mocap_source=source, scenario=scenario,
                                 log_dir=log.dir if log else None, gains=gains_from(cfg, af), commands=server,
-                                gcs=_gcs_router(args, cfg, clock, server), on_status=_feed(dashboard),
+                                gcs=_gcs_router(args, cfg, clock, server), on_status=views.feed,
                                 watchdogs=[sim.gone])
         sup.scheduling = {"supervisor": sched, "sim": sim.scheduling}
         return _fly(sup, args, log, None, after=lambda summary: summary.update(sim=_sim_figures(sim)),
-                    dashboard=dashboard)
+                    views=views)
     finally:
         if source is not None:
             source.close()
@@ -442,6 +454,7 @@ def run_fly_hardware(args) -> int:
         print("microswarm fly: warning: no [signing] key: the vehicles' telemetry and the daemon's commands are "
               "not authenticated (docs/trust.md)", file=sys.stderr, flush=True)
     clock = RealClock()
+    views = _Views(args, cfg)
     m = cfg["mocap"]
     options = {"port_command": m["port"]} if m["system"] == "optitrack" else {}
     try:
@@ -459,17 +472,16 @@ def run_fly_hardware(args) -> int:
     try:
         sched = _apply_daemon_scheduling(cfg)
         network = _network(cfg, remote, security)
-        dashboard = _dashboard(args)
         try:
             sup = Supervisor.in_workers(cfg, af, clock, addresses, mocap_source=source, scenario=scenario,
                                         log_dir=log.dir if log else None, gains=gains_from(cfg, af),
                                         commands=server, remote=network.remote if network else None,
-                                        gcs=_gcs_router(args, cfg, clock, server), on_status=_feed(dashboard))
+                                        gcs=_gcs_router(args, cfg, clock, server), on_status=views.feed)
         except RemoteGroupsMissing as exc:
             print(f"microswarm fly: {exc}", file=sys.stderr)
             return 1
         sup.scheduling = {"supervisor": sched}
-        return _fly(sup, args, log, None, dashboard=dashboard)
+        return _fly(sup, args, log, None, views=views)
     finally:
         if network is not None:
             network.close()
