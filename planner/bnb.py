@@ -68,7 +68,9 @@ from scipy.optimize import linear_sum_assignment, linprog
 
 from .errors import PlanInfeasible
 from .miqp_model import Description, MIQPOptions, MIQPResult, splines_from
+from .lagrange import lagrangian_bound
 from .nodeqp import DualNodes, NodeSolver, NodeStatus, node_solver
+from .workers import FORKED, pool as worker_pool
 
 FEAS_TOL = 1e-5     # [m] a face "holds" when violated by at most this much
 
@@ -452,9 +454,10 @@ def _cover_order(clusters, excess, partition=None):
     return ones, packed, [C for C in rest if C not in packed]
 
 
-def _solve_cluster(tree, x, C, deadline, t_start):
-    """Cluster C of the cover alone (:func:`cover_bound`), searched until ``deadline``:
-    (bound, plan x, best cost, status), costs over C's agents only."""
+def _solve_cluster(tree, x, C, deadline, t_start, gap=1e-3):
+    """Cluster C of the cover alone (:func:`cover_bound`), searched to the relative
+    ``gap`` until ``deadline``: (bound, plan x, best cost, status), costs over C's agents
+    only."""
     desc = tree.desc
     nq = len(desc.agents)
     const = np.array([sum(b.const for b in desc.bases[q]) for q in range(nq)])
@@ -462,7 +465,7 @@ def _solve_cluster(tree, x, C, deadline, t_start):
     active = np.array([A <= set(C) for A in tree.dis_agents], bool)
     xc = x.copy()                      # the incumbent's cluster part: feasible here, a cutoff
     xc[list(fix_t)] = 0.0
-    r = tree.search(nodes=tree.nodes.restricted(fix_t, {}), active=active, gap=1e-3, t_start=t_start,
+    r = tree.search(nodes=tree.nodes.restricted(fix_t, {}), active=active, gap=gap, t_start=t_start,
                     time_limit=deadline - time.perf_counter(), verbose=False, incumbent=(tree.exact_cost(xc), xc))
     off = const[list(C)].sum() - const.sum()
     return r.bound + off, r.x, r.best + off, r.status
@@ -480,8 +483,12 @@ class Cover:
     plans: list
 
 
+def _cluster_in_worker(x, C, time_left, gap):
+    return _solve_cluster(FORKED["tree"], x, C, time.perf_counter() + time_left, time.perf_counter(), gap)
+
+
 def cover_bound(tree, x, size=4, time_limit=10.0, verbose=False, t_start=None, cache=None, stop=None,
-                interaction=None) -> Cover:
+                interaction=None, gap=1e-3, workers=1) -> Cover:
     """Decomposition lower bound on the joint optimum (fixed goals only).
 
     Dropping every constraint between a cluster C of agents and the rest leaves a smaller
@@ -496,7 +503,9 @@ def cover_bound(tree, x, size=4, time_limit=10.0, verbose=False, t_start=None, c
     ``interaction`` (W of :func:`polish`) if given: one partition of the agents is often
     enough); the weights by an LP (scipy's HiGHS) over the clusters bounded in
     ``time_limit`` [s], recomputed after every cluster.  ``cache`` (a dict, shared across
-    calls on one tree) keeps the clusters already solved to their gap; ``stop(cover)``, if
+    calls on one tree) keeps the clusters already solved to their ``gap``; the clusters of
+    more than one agent are solved by ``workers`` processes (:func:`.workers.pool`) in the
+    same order; ``stop(cover)``, if
     given, is asked after every cluster once the packing is solved (the :class:`Cover` so
     far) and ends the cover when it returns true.  Returns the :class:`Cover` (its plans
     for :func:`glue`)."""
@@ -534,18 +543,32 @@ def cover_bound(tree, x, size=4, time_limit=10.0, verbose=False, t_start=None, c
     for C in ones:
         if time.perf_counter() >= deadline:
             break
-        take(C, cache.get(C) or _solve_cluster(tree, x, C, deadline, t_start))
+        take(C, cache.get(C) or _solve_cluster(tree, x, C, deadline, t_start, gap))
     if len(done) == len(ones):
         solo = dict(zip(done, lbs))
         excess = {C: share[list(C)].sum() - sum(solo[(q,)] for q in C) for C in clusters}
         _, packed, rest = _cover_order(clusters, excess, partition)
         n_partition = len(ones) + len(packed)
-        queue = packed + rest
-        for C in queue:
-            if C not in cache and time.perf_counter() >= deadline:
-                break
-            if take(C, cache.get(C) or _solve_cluster(tree, x, C, deadline, t_start)):
-                break
+        queue = [C for C in packed + rest if C in cache or time.perf_counter() < deadline]
+        pool = worker_pool(workers, tree=tree)
+        try:
+            futs = {}                       # cluster -> its search in a worker, at most two ahead
+            for k, C in enumerate(queue):
+                if pool is not None:
+                    for D in queue[k:k + 2]:
+                        if D not in cache and D not in futs:
+                            futs[D] = pool.apply_async(_cluster_in_worker, (x, D, deadline - time.perf_counter(), gap))
+                    res = cache.get(C) or futs.pop(C).get()
+                else:
+                    if C not in cache and time.perf_counter() >= deadline:
+                        break
+                    res = cache.get(C) or _solve_cluster(tree, x, C, deadline, t_start, gap)
+                if take(C, res):
+                    break
+        finally:
+            if pool is not None:
+                pool.terminate()
+                pool.join()
     if verbose:
         print(f"[cover] {time.perf_counter() - t_start:7.2f} s  bound {bound:.6g} from {len(done)} clusters "
               f"of up to {max(map(len, done), default=0)} agents", flush=True)
@@ -594,7 +617,7 @@ def glue(tree, inc, cover: Cover, time_limit=10.0, verbose=False, t_start=None, 
     return (r.best, r.x) if r.best < inc[0] else inc
 
 
-def _decompose(tree, inc, opt: MIQPOptions, t0: float):
+def _decompose(tree, inc, opt: MIQPOptions, t0: float, trace: list):
     """Improve the incumbent inc and bound the optimum before the joint tree, until the
     gap is proven or the time limit is spent (what is left goes to the joint tree).
     Returns (inc, bound).
@@ -608,8 +631,12 @@ def _decompose(tree, inc, opt: MIQPOptions, t0: float):
     No neighbourhood search precedes the first cover: measured on the 8-vehicle
     benchmark, the glued plans of the first cover reach the optimum (16.21, from the
     prioritised 20.35), which the search from the prioritised plan approaches only after
-    its whole share of the time (16.37 in 11 s).  Goal assignment (no cover bound): the
-    neighbourhood search alone, for a quarter of the time limit."""
+    its whole share of the time (16.37 in 11 s).  With ``opt.bound = "lagrange"``, a
+    gap still open after the first round goes to the Lagrangian decomposition of
+    :mod:`.lagrange` (overlapping clusters, the constraints between them kept) for the
+    time left.  Goal assignment (no cover bound): the neighbourhood search alone, for a
+    quarter of the time limit.  ``trace`` receives (t [s], bound, incumbent) as they
+    change."""
     deadline = t0 + opt.time_limit
     floor = -np.inf
     if tree.desc.free:
@@ -624,6 +651,7 @@ def _decompose(tree, inc, opt: MIQPOptions, t0: float):
 
         def stop(cover):
             nonlocal inc, glued
+            trace.append((time.perf_counter() - t0, max(floor, cover.bound), inc[0]))
             if not glued and cover.bound < inc[0] * (1 - opt.gap):
                 inc = glue(tree, inc, cover, time_limit=(deadline - time.perf_counter()) / 4, verbose=opt.verbose,
                            t_start=t0, gap=opt.gap)
@@ -631,14 +659,25 @@ def _decompose(tree, inc, opt: MIQPOptions, t0: float):
             return cover.bound >= inc[0] * (1 - opt.gap)
 
         cover = cover_bound(tree, inc[1], size, time_limit=left / 2, verbose=opt.verbose, t_start=t0,
-                            cache=cache, stop=stop, interaction=W)
+                            cache=cache, stop=stop, interaction=W, gap=opt.gap / 4, workers=opt.workers)
         floor = max(floor, cover.bound)
         if not glued and floor < inc[0] * (1 - opt.gap) and cover.clusters:
             inc = glue(tree, inc, cover, time_limit=(deadline - time.perf_counter()) / 4, verbose=opt.verbose,
                        t_start=t0, gap=opt.gap)
+        trace.append((time.perf_counter() - t0, floor, inc[0]))
         if floor < inc[0] * (1 - opt.gap):
             inc = improve(tree, inc, size, time_limit=(deadline - time.perf_counter()) / 3,
                           verbose=opt.verbose, t_start=t0, floor=floor, gap=opt.gap)
+            trace.append((time.perf_counter() - t0, floor, inc[0]))
+        if opt.bound == "lagrange" and floor < inc[0] * (1 - opt.gap) and deadline > time.perf_counter():
+            def step(t, bound):
+                trace.append((t, max(floor, bound), inc[0]))
+
+            inc, W = polish(tree, inc)
+            lag = lagrangian_bound(tree, inc, W, time_limit=deadline - time.perf_counter(), gap=opt.gap,
+                                   verbose=opt.verbose, t_start=t0, workers=opt.workers, on_step=step)
+            floor = max(floor, lag.bound)
+            break
     return inc, floor
 
 
@@ -646,6 +685,8 @@ def solve_bnb(desc: Description, opt: MIQPOptions) -> MIQPResult:
     """Solve the description ``desc`` (:func:`.miqp_model.describe`); blocks up to
     opt.time_limit.  Raises PlanInfeasible when no feasible plan was found."""
     t0 = time.perf_counter()
+    if opt.bound not in ("cover", "lagrange"):
+        raise ValueError(f"MIQPOptions.bound: {opt.bound!r} is not cover or lagrange")
     n_obst = sum(len(A) == 1 for A in disjunction_agents(desc))
     name = opt.node_solver
     if name == "auto":                              # goal assignment alone: OSQP nodes
@@ -673,9 +714,11 @@ def solve_bnb(desc: Description, opt: MIQPOptions) -> MIQPResult:
                 break
         if inc is not None and opt.verbose:
             print(f"[bnb] {time.perf_counter() - t0:7.2f} s  prioritised incumbent {inc[0]:.6g}", flush=True)
-    floor = -np.inf
+    floor, trace = -np.inf, []
+    if inc is not None:
+        trace.append((time.perf_counter() - t0, -np.inf, inc[0]))
     if inc is not None and opt.decompose:
-        inc, floor = _decompose(tree, inc, opt, t0)
+        inc, floor = _decompose(tree, inc, opt, t0, trace)
     if inc is not None and floor >= inc[0] * (1 - opt.gap):     # proven without the joint tree
         r = SearchResult(inc[0], inc[1], floor, SearchStatus.OPTIMAL, t_inc)
     else:
@@ -694,6 +737,7 @@ def solve_bnb(desc: Description, opt: MIQPOptions) -> MIQPResult:
     assignment = [next((g for (qq, g), i in tree.aidx.items() if qq == q and best_x[i] > 0.5), None)
                   for q in range(len(desc.agents))]
     t_first = t_inc if inc is not None else r.t_first
+    trace.append((t_solve, r.bound, best))
     return MIQPResult(splines_from(desc, best_x[:desc.n_t], opt), assignment, best, r.bound, gap,
                       r.status, t_first, t_solve, len(tree.faces.disj_of), desc.times, detail=detail,
-                      nodes=tree.n_nodes)
+                      nodes=tree.n_nodes, trace=trace)

@@ -90,7 +90,11 @@ class MIQPOptions:
     than four agents, improve the incumbent by re-planning neighbourhoods and bound it by
     the cluster cover of :func:`.bnb.cover_bound` before the joint tree; node_solver: the
     branch-and-bound node QPs (:mod:`.nodeqp`), "dual" (dense dual active set), "osqp",
-    or "auto" (default): OSQP for goal assignment without obstacles, else dual."""
+    or "auto" (default): OSQP for goal assignment without obstacles, else dual; workers:
+    processes for the decomposition's independent searches (at most 2, the machine's
+    cores); bound: with decompose, "cover" (the cluster cover alone) or "lagrange" (the
+    cover's first round, then the Lagrangian decomposition of :mod:`.lagrange`, which keeps
+    the constraints between clusters)."""
 
     segments: int = 4
     n_k: int = 5
@@ -105,6 +109,8 @@ class MIQPOptions:
     chords: str = "obstacles"
     decompose: bool = True
     node_solver: str = "auto"
+    workers: int = 2
+    bound: str = "cover"
 
 
 @dataclasses.dataclass
@@ -113,7 +119,8 @@ class MIQPResult:
     goals or unassigned), incumbent cost, dual bound, relative gap, status (the branch and
     bound's :class:`.bnb.SearchStatus`, a str, or SCIP's status string), time to the first
     feasible solution and total solve time [s], model sizes; detail: what an "incomplete"
-    status left unsolved; nodes: node QPs solved by the branch and bound."""
+    status left unsolved; nodes: node QPs solved by the branch and bound; trace: the
+    branch and bound's progress [(t [s], proven bound, incumbent cost)]."""
 
     splines: list[Spline]
     assignment: list[int | None]
@@ -127,6 +134,7 @@ class MIQPResult:
     sample_times: np.ndarray
     detail: str = ""
     nodes: int = 0
+    trace: list = dataclasses.field(default_factory=list)
 
 
 class Basis:

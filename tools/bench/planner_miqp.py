@@ -7,9 +7,14 @@ sub-region case of planner/scenarios/helix.toml (8 vehicles per region with goal
 assignment).  Each run has a time limit (default 60 s); prints a table and one JSON line
 of medians over ``--repeats`` runs (the 1 % gap time is nan for a run that did not prove
 it within the limit).  ``--node-solver`` picks the branch and bound's node QPs (default
-auto: OSQP for the sub-region case, the dual active set for the others).
+auto: OSQP for the sub-region case, the dual active set for the others); ``--bound`` the
+decomposition's lower bound (cover, the default, or lagrange: MIQPOptions.bound);
+``--workers`` its processes (at most 2).  ``--curve PNG`` runs each case once with each
+bound, prints their gaps at 10, 30 and the time limit, adds them to the JSON line and
+plots the gap against time of both (the branch and bound's trace) into PNG.
 Usage: .venv/bin/python tools/bench/planner_miqp.py [--time-limit S] [--repeats N] [--backend bnb|scip]
-       [--node-solver auto|dual|osqp] [--cases 2_vehicles,4_vehicles,8_vehicles,12_vehicles,subregion_8]
+       [--node-solver auto|dual|osqp] [--bound cover|lagrange] [--workers N] [--curve PNG]
+       [--cases 2_vehicles,4_vehicles,8_vehicles,12_vehicles,subregion_8]
 """
 import argparse
 import json
@@ -43,31 +48,79 @@ def _median(xs):
     return float("nan") if np.isinf(m) else m
 
 
+def _solve(make, a, bound):
+    agents, obs, goals = make()
+    t0 = time.perf_counter()
+    r = solve_miqp(agents, room=ROOM if goals is None else (ROOM[0], np.array([0, 3, 2.5])),
+                   obstacles=obs, goals=goals, safety=0.35, duration=8.0,
+                   options=MIQPOptions(segments=4, n_k=5, time_limit=a.time_limit, backend=a.backend,
+                                       node_solver=a.node_solver, bound=bound, workers=a.workers))
+    return r, time.perf_counter() - t0 - r.t_solve
+
+
+def _gap_at(trace, build, t):
+    """The relative gap proven by time t [s] (from the model's build on) of a trace."""
+    gaps = [(inc - b) / inc for tt, b, inc in trace if tt + build <= t and np.isfinite(b)]
+    return min(gaps) if gaps else float("nan")
+
+
+def _curves(cases, a):
+    """Each case with each bound: their gaps at 10 s, 30 s, the time limit, and the plot."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4.2))
+    out = {}
+    for name, make in cases.items():
+        for bound, style in (("cover", "--"), ("lagrange", "-")):
+            r, build = _solve(make, a, bound)
+            pts = [(t + build, 100 * (inc - b) / inc) for t, b, inc in r.trace if np.isfinite(b)]
+            at = {f"gap_at_{int(t)}s": _gap_at(r.trace, build, t) for t in (10, 30, a.time_limit)}
+            out[f"{name}/{bound}"] = {**at, "final_gap": r.gap, "cost": r.cost, "bound": r.bound}
+            print(f"{name:12s} {bound:8s} gap at 10 s {100 * at['gap_at_10s']:6.2f} %   30 s "
+                  f"{100 * at['gap_at_30s']:6.2f} %   {a.time_limit:.0f} s {100 * r.gap:6.2f} %   "
+                  f"(plan {r.cost:.4g}, bound {r.bound:.4g})", flush=True)
+            if pts:
+                ts, gs = zip(*pts)
+                ax.step(list(ts) + [r.t_solve + build], list(gs) + [100 * r.gap], where="post", ls=style,
+                        label=f"{name}, {'Lagrangian decomposition' if bound == 'lagrange' else 'cluster cover'}")
+    ax.axhline(1.0, color="grey", lw=0.8)
+    ax.set(xlabel="time [s]", ylabel="proven gap [%]", yscale="log",
+           title="MIQP branch and bound: proven gap against time")
+    ax.legend(fontsize=8)
+    ax.grid(True, which="both", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(a.curve, dpi=110)
+    print(f"curve: {a.curve}")
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--time-limit", type=float, default=60.0)
     ap.add_argument("--repeats", type=int, default=1)
     ap.add_argument("--backend", default="bnb")
     ap.add_argument("--node-solver", default="auto", choices=("auto", "dual", "osqp"))
+    ap.add_argument("--bound", default="cover", choices=("lagrange", "cover"))
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--curve", default=None, help="PNG: gap against time of both bounds")
     ap.add_argument("--cases", default="2_vehicles,4_vehicles,8_vehicles,12_vehicles,subregion_8",
                     help="comma-separated subset of the cases")
     a = ap.parse_args()
     cases = {"2_vehicles": lambda: crossing(2), "4_vehicles": lambda: crossing(4),
              "8_vehicles": lambda: crossing(8),
              "12_vehicles": lambda: crossing(12, 2.2), "subregion_8": subregion}
+    cases = {k: v for k, v in cases.items() if k in a.cases.split(",")}
+    if a.curve:
+        print(json.dumps({"bench": "planner_miqp", "curve": a.curve, "time_limit_s": a.time_limit,
+                          "workers": a.workers, **_curves(cases, a)}))
+        return
     out = {}
     for name, make in cases.items():
-        if name not in a.cases.split(","):
-            continue
         first, total, gaps = [], [], []
         for _ in range(a.repeats):
-            agents, obs, goals = make()
-            t0 = time.perf_counter()
-            r = solve_miqp(agents, room=ROOM if goals is None else (ROOM[0], np.array([0, 3, 2.5])),
-                           obstacles=obs, goals=goals, safety=0.35, duration=8.0,
-                           options=MIQPOptions(segments=4, n_k=5, time_limit=a.time_limit, backend=a.backend,
-                                               node_solver=a.node_solver))
-            build = time.perf_counter() - t0 - r.t_solve
+            r, build = _solve(make, a, a.bound)
             first.append(r.t_first + build)
             total.append(r.t_solve + build if r.gap <= 0.01 * (1 + 1e-9) else float("nan"))
             gaps.append(r.gap)
@@ -77,6 +130,7 @@ def main() -> None:
               f"{out[name]['gap_1pct_s']:7.2f} s   final gap {100 * out[name]['final_gap']:6.2f} %   "
               f"({r.n_binaries} disjunct faces, {len(r.sample_times)} sample times)", flush=True)
     print(json.dumps({"bench": "planner_miqp", "backend": a.backend, "node_solver": a.node_solver,
+                      "bound": a.bound, "workers": a.workers,
                       "time_limit_s": a.time_limit, **out}))
 
 
