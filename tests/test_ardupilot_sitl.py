@@ -156,6 +156,20 @@ class TruthMocap:
             s.close()
 
 
+def _realtime() -> None:
+    """SITL keeps ArduCopter's clock on the wall clock only if it wakes on time (it sleeps between its
+    1.2 kHz physics steps): on a loaded 2-core host it fell to 35-60 % of real time (SIM_STATE 35-60
+    a second instead of 100) and its 2 s arming delay took 5 s.  SCHED_FIFO where allowed (it uses
+    about 5 % of a core), else nice -10, else as it is."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
+    except (OSError, AttributeError):
+        try:
+            os.nice(-10)
+        except OSError:
+            pass
+
+
 class Sitl:
     """N ArduCopter SITL instances from the tarball, vehicle k (system id k) at (SPACING (k-1), 0)
     east/north of SITL's home, its SERIAL0 a UDP client of ``udp[k-1]`` (the daemon's udpin) and
@@ -178,7 +192,7 @@ class Sitl:
                  "--sysid", str(k), "--home", f"{HOME[0]},{lon},{HOME[2]},90", "--defaults", defaults,
                  "--serial0", f"udpclient:127.0.0.1:{self.udp[k - 1]}",
                  "--serial1", f"udpclient:127.0.0.1:{truth_ports[k - 1]}", "--serial2", "none"],
-                cwd=inst, stdout=open(inst / "sitl.log", "w"), stderr=subprocess.STDOUT))
+                cwd=inst, stdout=open(inst / "sitl.log", "w"), stderr=subprocess.STDOUT, preexec_fn=_realtime))
 
     def start_of(self, k: int) -> list[float]:
         return [SPACING * (k - 1), 0.0, 0.0]
@@ -187,6 +201,8 @@ class Sitl:
         """A fly config for the SITL vehicles ``vehicles`` (system ids), udpin links, NatNet truth."""
         lines = ["[room]", "min = [-2.0, -2.0, 0.0]", f"max = [{2.0 + SPACING * (self.n - 1)}, 2.0, 2.5]",
                  "[layout]", 'autopilot = "ardupilot"',
+                 # SCHED_FIFO where allowed: a real-time flight on a shared 2-core CI host (refused: nice 0)
+                 "[daemon]", "realtime = true",
                  "[mocap]", 'system = "optitrack"', 'hostname = "127.0.0.1"', f"port = {self.truth.port}",
                  "[flight]"] + [f"{k} = {v}" for k, v in flight.items()]
         for k in vehicles:
@@ -258,7 +274,7 @@ def _hover_figures(log: Path, sysid: int) -> np.ndarray:
 
 
 def _check_hover_flight(sitl, tmp_path, vehicles):
-    code, out, log = fly(sitl, tmp_path, vehicles, "--duration", "10")
+    code, out, log = fly(sitl, tmp_path, vehicles, "--duration", "11")   # 10.5 s held: its take-off waits 2.5 s
     assert code == 0, out[-3000:]
     worst = np.zeros(3)
     for k in vehicles:

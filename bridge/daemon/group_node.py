@@ -272,7 +272,8 @@ class GroupNode:
         h = self.settings.hover_height if cmd.height is None else cmd.height
         dur = self.settings.takeoff_time if cmd.duration is None else cmd.duration
         floor = np.array([self.pos[i][0], self.pos[i][1], min(self.pos[i][2], 0.0)])
-        self._set_reference(v, ref_mod.take_off(floor, h, t, duration=dur), cmd.kind)
+        t0 = t if v.ap is None else v.ap.takeoff_time(t)     # ArduPilot: once its motors spin
+        self._set_reference(v, ref_mod.take_off(floor, h, t0, duration=dur), cmd.kind)
         v.airborne, v.failsafe_from, v.blind_since, v.floor_since = False, None, None, None
         v.floor_z = float(self.pos[i][2])
         v.armed_at, v.takeoff_after_arm = None, None

@@ -74,6 +74,9 @@ SEND_BUDGET = 4                   # frames the session queues a tick at most (a 
 STREAM_RETRY = 1.0                # [s] between two asks for a stream or the origin (it starts them after its boot)
 HOVER_REREAD = 2.0                # [s] MOT_THST_HOVER re-read while it flies
 PREFLIGHT_TIMEOUT = 60.0          # [s] from the arm asked: mode and pre-arm checks, else not armed
+MOTORS_AFTER_ARM = 2.5            # [s] ArduCopter spins its motors only this long after arming: its arming
+                                  # delay (2 s, ARMING_DELAY_SEC) and spool-up (MOT_SPOOL_TIME 0.5 s); measured
+                                  # on SITL: PWM 1000 for 1.9 s after "Arming motors", lift-off from 2.4 s
 LAND_TIMEOUT = 10.0               # [s] in LAND mode without its land detector firing: disarm anyway (it refuses, counted)
 ATTITUDE_TC = 0.25                # [s] ArduCopter's attitude response, declared: ATC_INPUT_TC 0.15 s of input
                                   # shaping plus its angle loop (about 0.1 s); see autopilot_gains
@@ -140,6 +143,7 @@ class ArduPilotSession:
         self._mode_req = _Request()
         self._land_since: float | None = None
         self._refused: dict[int, int] = {}   # command -> refusals seen
+        self._armed_since: float | None = None   # flight time its HEARTBEAT (or ack) first said armed
         self._budget = SEND_BUDGET
 
     # --- connection -----------------------------------------------------------------------
@@ -154,6 +158,10 @@ class ArduPilotSession:
         self._budget = SEND_BUDGET
         if self.tm.last_frame is None:
             return
+        if self.tm.armed and self._armed_since is None:
+            self._armed_since = t
+        elif not self.tm.armed:
+            self._armed_since = None
         ap = self.ap
         if not self._heard:
             self._heard = True
@@ -278,6 +286,16 @@ class ArduPilotSession:
             if text.startswith(("PreArm", "Arm", "Disarm", "Fence", "EKF", "Mode", "Flight mode")):
                 return f': "{text}"'
         return ""
+
+    def takeoff_time(self, t: float) -> float:
+        """When a take-off asked at flight time t may begin: once its motors spin
+        (MOTORS_AFTER_ARM after it armed); the reference holds it on the floor until then."""
+        armed = self._armed_since if self._armed_since is not None else t
+        start = max(t, armed + MOTORS_AFTER_ARM)
+        if start > t:
+            self._say(f"take-off in {start - t:.1f} s: its motors spin {MOTORS_AFTER_ARM:g} s after arming "
+                      "(arming delay and spool-up)")
+        return start
 
     # --- landing --------------------------------------------------------------------------
     def landed(self, t: float) -> bool:
