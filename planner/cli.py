@@ -82,7 +82,7 @@ def _export_line(hows: list, where: Path) -> str:
     from .crazyswarm_csv import CRAZYFLIE_PIECES, DEGREE
     n_in, n_out = sum(h.pieces_in for h in hows), sum(h.pieces_out for h in hows)
     most = max(h.pieces_out for h in hows)
-    line = f"Crazyswarm CSVs of {len(hows)} vehicles -> {where}/vehicle-<sysid>.csv"
+    line = f"Crazyswarm CSVs of {len(hows)} vehicle{'s' if len(hows) != 1 else ''} -> {where}/vehicle-<sysid>.csv"
     if any(h.fitted for h in hows):
         err = max(h.max_position_error_m for h in hows)
         yaw = max(h.max_yaw_error_rad for h in hows)

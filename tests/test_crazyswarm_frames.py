@@ -26,15 +26,20 @@ def _one_line(capsys) -> str:
     return err
 
 
-def test_crossing4_in_the_world_frame_is_refused_in_one_line_naming_its_file(capsys):
-    """GIVEN Crazyswarm's crossing4 set, whose z starts at 0 (written for relative=True)
-    WHEN it is flown where it is written (``--plan-frame world``)
-    THEN fly exits 2 before anything flies, with one line naming pp1.csv, the room it leaves
-    (z below the floor) and the frame it was written for: a world frame that anchored the
-    files, or checked nothing, would have flown vehicles on the floor."""
-    assert main(["fly", "--sim", "4", "--plan", CROSSING4, "--plan-frame", "world", "--fast", "--headless"]) == 2
+@pytest.mark.parametrize("files, n, named", [(CROSSING4, 4, "crossing4/pp1.csv"),
+                                             (f"{DATA}/figure8.csv", 1, "figure8.csv")])
+def test_crazyswarms_own_files_in_the_world_frame_are_refused_in_one_line(capsys, files, n, named):
+    """GIVEN Crazyswarm's crossing4 set and its figure8, whose z starts at 0 (written for
+    relative=True)
+    WHEN they are flown where they are written (``--plan-frame world``)
+    THEN fly exits 2 before anything flies, with one line naming the (first) file, how it
+    leaves the room (crossing4 dips below the floor, figure8 stays on it) and the frame it was
+    written for: a world frame that anchored the files, or checked nothing, would have flown
+    vehicles on the floor."""
+    assert main(["fly", "--sim", str(n), "--plan", files, "--plan-frame", "world", "--fast", "--headless"]) == 2
     err = _one_line(capsys)
-    assert "crossing4/pp1.csv" in err and "leaves the room" in err and "--plan-frame grid" in err
+    assert named in err and ("leaves the room" in err or "below 0.15 m above the floor" in err), err
+    assert "it starts on the floor" in err and "--plan-frame grid" in err
 
 
 def test_crossing4_where_crazyswarm_flies_it_is_refused_for_vehicles_above_one_another(tmp_path, capsys):
@@ -104,9 +109,9 @@ def test_an_exported_plan_flies_the_same_path_as_the_plan(tmp_path, scenario, ca
     THEN the export line reports the fit (degree 9) or an exact copy (degree 7), and every
     vehicle's flown path is the plan's to 1 mm at every mocap sample: a CSV read with the
     wrong power order, moved onto the grid, or fitted without its end constraints does not."""
-    if scenario == "figure_eight_1":       # one vehicle on a half-size eight: a 13 s flight
+    if scenario == "figure_eight_1":       # one vehicle on a half-size eight: a 10 s flight
         text = open("planner/scenarios/figure_eight.toml").read()
-        for a, b in (("n = 16", "n = 1"), ("period = 20.0", "period = 10.0"), ("ramp = 3.0", "ramp = 1.5"),
+        for a, b in (("n = 16", "n = 1"), ("period = 20.0", "period = 8.0"), ("ramp = 3.0", "ramp = 1.0"),
                      ("half_length = 2.6", "half_length = 1.3"), ("half_width = 1.3", "half_width = 0.65")):
             assert a in text
             text = text.replace(a, b)
