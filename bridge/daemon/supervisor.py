@@ -119,6 +119,7 @@ class GroupHost(Protocol):
     def radio_collisions(self) -> dict[int, int]: ...
     def stop(self) -> None: ...
     def summary(self) -> tuple[dict, list[Event], dict]: ...   # vehicles, events, extra summary keys
+    def readmit(self, groups: list[str]) -> list[str]: ...     # lost groups let join again (see Supervisor)
 
 
 def _modules(specs, links: dict, timing: RadioTiming) -> dict[str, RadioModule]:
@@ -179,6 +180,9 @@ class InProcessHost:
 
     def stop(self) -> None:
         pass
+
+    def readmit(self, groups: list[str]) -> list[str]:
+        return []                       # every group is in this process: none is lost to another host
 
     def summary(self) -> tuple[dict, list[Event], dict]:
         vehicles = {}
@@ -334,6 +338,9 @@ class WorkerHost:
 
     def radio_collisions(self) -> dict[int, int]:
         return {}                       # real radios and UDP do not report collisions
+
+    def readmit(self, groups: list[str]) -> list[str]:
+        return self.remote.readmit(groups) if self.remote is not None else []
 
     def stop(self) -> None:
         """Stop every worker and collect its summary (bounded: workers.STOP_DEADLINE to end by
@@ -577,8 +584,7 @@ class Supervisor:
 
     def readmit(self, groups: list[str]) -> list[str]:
         """Let a worker on another host join again for these lost groups; returns those readmitted."""
-        remote = getattr(self.host, "remote", None)
-        back = remote.readmit(groups) if remote is not None else []
+        back = self.host.readmit(groups)
         if back:
             self.events.append(Event(self.t, "supervisor", f"groups {', '.join(back)} readmitted by the operator"))
         return back
