@@ -74,11 +74,13 @@ static int handle(mav_adapter_t *self, uint8_t r, const mavlink_message_t *msg,
         self->rx_frames++;
         return 1;
     }
-    if (r == MAVLINK_FRAMING_BAD_CRC && mavlink_get_msg_entry(msg->msgid) != 0) {
+    /* a bad frame is classified by the parser's own buffer: the parser reports a signed
+     * frame's bad CRC before it copies the frame out, so msg may hold an earlier frame */
+    if (r == MAVLINK_FRAMING_BAD_CRC && mavlink_get_msg_entry(self->rx_msg.msgid) != 0) {
         self->rx_bad_crc++;
     } else if (r == MAVLINK_FRAMING_BAD_SIGNATURE) {
         self->rx_bad_signature++;
-    } else if (r == MAVLINK_FRAMING_OK || mavlink_get_msg_entry(msg->msgid) == 0) {
+    } else if (r == MAVLINK_FRAMING_OK || mavlink_get_msg_entry(self->rx_msg.msgid) == 0) {
         self->rx_ignored++;          /* well formed (or of a dialect we do not know): not a drop */
     } else {
         self->rx_dropped++;
@@ -104,6 +106,12 @@ static int rescan(mav_adapter_t *self, int *head, int *n, int *budget)
     *n = k + rest;
     self->rx_resync++;
     return 1;
+}
+
+static void parser_reset(mav_adapter_t *self)
+{
+    self->rx_status.parse_state = MAVLINK_PARSE_STATE_IDLE;
+    self->rx_status.packet_idx = 0;
 }
 
 /* Parse the queue; a bad CRC or a header the parser refuses re-scans the frame's bytes. */
@@ -132,6 +140,9 @@ static int parse_queue(mav_adapter_t *self, fw_params_t *params, fw_state_t stat
         }
         frames += handle(self, r, &msg, params, state, inbox, wired);
         if (r == MAVLINK_FRAMING_BAD_CRC) {
+            /* the re-scan starts from an idle parser: a signed frame's bad CRC comes before
+             * its signature, which the parser would otherwise take from the re-scanned bytes */
+            parser_reset(self);
             rescan(self, &head, &n, budget);
         }
     }
@@ -164,12 +175,6 @@ int mav_adapter_rx_wired(mav_adapter_t *self, fw_params_t *params, fw_state_t st
                          const uint8_t *bytes, int len, mav_inbox_t *inbox)
 {
     return rx_bytes(self, params, state, bytes, len, inbox, 1);
-}
-
-static void parser_reset(mav_adapter_t *self)
-{
-    self->rx_status.parse_state = MAVLINK_PARSE_STATE_IDLE;
-    self->rx_status.packet_idx = 0;
 }
 
 int mav_adapter_rx_packet(mav_adapter_t *self, fw_params_t *params, fw_state_t state,

@@ -168,6 +168,84 @@ static void testThatTheHeartbeatSystemStatusFollowsEveryState(int *fails)
     }
 }
 
+static const uint8_t KEY[32] = {1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16,
+                                 17, 18, 19, 20, 21, 22, 23, 24, 25, 26, 27, 28, 29, 30, 31, 32};
+
+/* a vehicle signing with KEY, and a base station status that signs with it too */
+static void fixture_signing(vehicle_t *v, mavlink_status_t *gcs, mavlink_signing_t *gcs_signing)
+{
+    vehicle_init(v, 7);
+    vehicle_set_signing_key(v, KEY, 1000);
+    memset(gcs, 0, sizeof *gcs);
+    memset(gcs_signing, 0, sizeof *gcs_signing);
+    memcpy(gcs_signing->secret_key, KEY, 32);
+    gcs_signing->flags = MAVLINK_SIGNING_FLAG_SIGN_OUTGOING;
+    gcs_signing->timestamp = 2000;
+    gcs->signing = gcs_signing;
+}
+
+/* GIVEN a signing vehicle WHEN one read holds a good signed HEARTBEAT and then a signed frame
+ * of an id this dialect does not know THEN the unknown frame is ignored (its CRC cannot be
+ * checked), not counted as a bad CRC: it is classified by its own id, which the parser has
+ * not yet copied out when it reports a signed frame's CRC (the copy still held the
+ * HEARTBEAT, a known id) */
+static void testThatASignedFrameOfAnUnknownIdIsIgnoredNotABadCrc(int *fails)
+{
+    /* Fixture */
+    static vehicle_t v;
+    mavlink_status_t gcs;
+    mavlink_signing_t gcs_signing;
+    mavlink_heartbeat_t hb;
+    uint8_t buf[300];
+    /* v2, 1 byte of payload, signed, seq 0, from 255/190, msgid 0x7F7F7F (none in common.xml),
+     * any CRC, a 13-byte signature; no byte of it is a start byte (0xFD, or v1's 0xFE) */
+    static const uint8_t unknown[] = {0xFD, 1, MAVLINK_IFLAG_SIGNED, 0, 0, 255, 190, 0x7F, 0x7F, 0x7F,
+                                      0x00, 0x12, 0x34, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0};
+    int n;
+    fixture_signing(&v, &gcs, &gcs_signing);
+    memset(&hb, 0, sizeof hb);
+    hb.type = MAV_TYPE_GCS;
+    n = PACK(&gcs, HEARTBEAT, &hb, buf);
+    memcpy(buf + n, unknown, sizeof unknown);
+
+    /* Test */
+    vehicle_rx(&v, buf, n + (int)sizeof unknown);
+
+    /* Assert */
+    CHECK(v.mav.rx_frames == 1);                 /* the HEARTBEAT */
+    CHECK(v.mav.rx_bad_crc == 0);
+    CHECK(v.mav.rx_ignored >= 1);
+}
+
+/* GIVEN a signing vehicle WHEN a signed arm command arrives with a CRC byte flipped THEN
+ * nothing is armed and one bad CRC is counted, once: the parser is not left waiting for the
+ * bad frame's signature while its bytes are re-scanned (the re-scan starts afresh) */
+static void testThatASignedFrameWithABadCrcIsCountedOnce(int *fails)
+{
+    /* Fixture */
+    static vehicle_t v;
+    mavlink_status_t gcs;
+    mavlink_signing_t gcs_signing;
+    mavlink_command_long_t cmd;
+    uint8_t buf[300];
+    int n;
+    fixture_signing(&v, &gcs, &gcs_signing);
+    memset(&cmd, 0, sizeof cmd);
+    cmd.target_system = 7; cmd.target_component = 1;
+    cmd.command = MAV_CMD_COMPONENT_ARM_DISARM; cmd.param1 = 1.0f;
+    n = PACK(&gcs, COMMAND_LONG, &cmd, buf);
+    buf[n - MAVLINK_SIGNATURE_BLOCK_LEN - 1] ^= 0x55;     /* the CRC's high byte */
+
+    /* Test */
+    vehicle_rx(&v, buf, n);
+    tick(&v, 1);
+
+    /* Assert */
+    CHECK(v.fs.state == FW_STATE_DISARMED);
+    CHECK(v.mav.rx_bad_crc == 1);
+    CHECK(v.mav.rx_ignored == 0 && v.mav.rx_dropped == 0 && v.mav.rx_bad_signature == 0);
+}
+
 /* GIVEN the world ENU identity (body x east) WHEN converted to NED and back THEN it is yaw
  * +90 deg there, q = (c, 0, 0, s), and the identity again (either sign) */
 static void testThatTheEnuIdentityIsYawNinetyInNedAndBack(int *fails)
@@ -189,6 +267,8 @@ int main(void)
     RUN(testThatArmThenSetpointFliesWithAHeartbeatAtEachStateChange);
     RUN(testThatAFrameWithABadCrcIsCountedAndNotTaken);
     RUN(testThatTheHeartbeatSystemStatusFollowsEveryState);
+    RUN(testThatASignedFrameOfAnUnknownIdIsIgnoredNotABadCrc);
+    RUN(testThatASignedFrameWithABadCrcIsCountedOnce);
     RUN(testThatTheEnuIdentityIsYawNinetyInNedAndBack);
     return fails != 0;
 }
