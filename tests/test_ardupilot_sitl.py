@@ -94,6 +94,7 @@ class TruthMocap:
         self.rest = [None] * self.n                   # [m] height of its origin at rest on the floor
         self.record = [[] for _ in range(self.n)]
         self.asked = [0.0] * self.n
+        self.heartbeat = [None] * self.n              # (t_monotonic, custom_mode, base_mode): its own word
         self.server = NatNetServer({k + 1: f"vehicle{k + 1}" for k in range(self.n)}, command_port=0)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="truth-mocap", daemon=True)
@@ -118,6 +119,8 @@ class TruthMocap:
                     for msg in self.parsers[k].parse_buffer(data) or ():
                         if msg.get_type() == "SIM_STATE":
                             self._sim_state(k, msg)
+                        elif msg.get_type() == "HEARTBEAT" and msg.get_srcComponent() == 1:
+                            self.heartbeat[k] = (time.monotonic(), msg.custom_mode, msg.base_mode)
             now = time.monotonic()
             for k, s in enumerate(self.socks):      # its streams start after its boot: ask until SIM_STATE flows
                 if self.peer[k] is not None and (self.pose[k] is None or now - self.record[k][-1][0] > 1.0) \
@@ -198,8 +201,10 @@ class Sitl:
     def start_of(self, k: int) -> list[float]:
         return [SPACING * (k - 1), 0.0, 0.0]
 
-    def config(self, path: Path, vehicles, **flight) -> Path:
-        """A fly config for the SITL vehicles ``vehicles`` (system ids), udpin links, NatNet truth."""
+    def config(self, path: Path, vehicles, ports=None, **flight) -> Path:
+        """A fly config for the SITL vehicles ``vehicles`` (system ids), udpin links (``ports``
+        {sysid: port} instead of the ports the SITL call), NatNet truth."""
+        ports = ports or {}
         lines = ["[room]", "min = [-2.0, -2.0, 0.0]", f"max = [{2.0 + SPACING * (self.n - 1)}, 2.0, 2.5]",
                  "[layout]", 'autopilot = "ardupilot"',
                  # SCHED_FIFO where allowed: a real-time flight on a shared 2-core CI host (refused: nice 0)
@@ -208,7 +213,7 @@ class Sitl:
                  "[flight]"] + [f"{k} = {v}" for k, v in flight.items()]
         for k in vehicles:
             lines += ["[[vehicles]]", f"id = {k}", f"start = {self.start_of(k)}",
-                      f'udp = "udpin:127.0.0.1:{self.udp[k - 1]}"']
+                      f'udp = "udpin:127.0.0.1:{ports.get(k, self.udp[k - 1])}"']
         path.write_text("\n".join(lines) + "\n")
         return path
 
@@ -242,10 +247,10 @@ def sitl(tmp_path_factory):
     s.close()
 
 
-def fly(sitl: Sitl, tmp_path: Path, vehicles, *args, timeout: float = 150.0, during=None, **flight):
+def fly(sitl: Sitl, tmp_path: Path, vehicles, *args, timeout: float = 150.0, during=None, ports=None, **flight):
     """`microswarm fly` of the SITL vehicles; ``during(proc, socket)`` runs while it flies.
     Returns (completed process's returncode, stdout + stderr, log directory)."""
-    cfg = sitl.config(tmp_path / "flight.toml", vehicles, **flight)
+    cfg = sitl.config(tmp_path / "flight.toml", vehicles, ports, **flight)
     log, sock = tmp_path / "log", tmp_path / "ctl.sock"
     proc = subprocess.Popen([EXE, "fly", str(cfg), "--headless", "--log", str(log), "--socket", str(sock), *args],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
@@ -375,3 +380,90 @@ def test_estop_stops_the_motors_at_once(sitl, tmp_path):
     assert "flight termination acknowledged" in out or any("flight termination acknowledged" in e
                                                            for e in events_of(log)), out[-3000:]
     assert sitl.truth.pose[1][0][2] < 0.05
+
+
+class Relay:
+    """A radio that can be cut: forwards one SITL's datagrams (it sends to ``listen``) to the
+    daemon's udpin port ``to`` and the daemon's answers back; :attr:`cut` drops both ways."""
+
+    def __init__(self, listen: int, to: int):
+        self.vehicle_side = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.vehicle_side.bind(("127.0.0.1", listen))
+        self.daemon_side = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.daemon_side.bind(("127.0.0.1", 0))
+        self.to, self.vehicle, self.cut = ("127.0.0.1", to), None, False
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        socks = [self.vehicle_side, self.daemon_side]
+        while not self._stop.is_set():
+            for s in select.select(socks, [], [], 0.05)[0]:
+                try:
+                    data, src = s.recvfrom(65535)
+                except OSError:
+                    continue
+                if self.cut:
+                    continue
+                try:
+                    if s is self.vehicle_side:
+                        self.vehicle = src
+                        self.daemon_side.sendto(data, self.to)
+                    elif self.vehicle is not None:
+                        self.vehicle_side.sendto(data, self.vehicle)
+                except OSError:
+                    pass
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=2)
+        self.vehicle_side.close()
+        self.daemon_side.close()
+
+
+def test_a_lost_link_is_reported_and_arducopter_lands_itself(sitl, tmp_path):
+    """GIVEN ArduCopter SITL vehicle 3 hovering at 1 m under `microswarm fly` through a radio that
+    can be cut (a UDP relay), its lab parameters GUID_TIMEOUT 0.5 s and FS_GCS_ENABLE 5 (LAND) after
+    FS_GCS_TIMEOUT 2 s without the base station's HEARTBEATs
+    WHEN the radio is cut for 12 s, then restored
+    THEN the daemon reports "link lost" within a second (the host failsafe: nothing else can reach
+    it), the vehicle, on its own, is in LAND within 4 s of the cut (its truth-link HEARTBEAT),
+    reaches its floor and disarms itself before the link returns, and the daemon then reports
+    "link back" and that the vehicle disarmed itself."""
+    daemon_port = _free_ports(1)[0]
+    relay = Relay(sitl.udp[2], daemon_port)
+    marks = {}
+
+    def during(proc, sock):
+        end = time.monotonic() + 90
+        while time.monotonic() < end and _ctl(sock, "arm", "--vehicles", "3").returncode != 0:
+            time.sleep(0.5)
+        assert _ctl(sock, "takeoff", "--vehicles", "3", "--height", "1.0").returncode == 0
+        _wait_for_height(sitl, 3, 0.95, 60)
+        time.sleep(2.0)
+        marks["cut"] = time.monotonic()
+        relay.cut = True
+        while time.monotonic() < marks["cut"] + 12:
+            hb = sitl.truth.heartbeat[2]
+            if hb is not None and hb[1] == 9 and "land" not in marks:       # ArduCopter's LAND
+                marks["land"] = hb[0]
+            if hb is not None and not hb[2] & apm.MAV_MODE_FLAG_SAFETY_ARMED and "disarmed" not in marks:
+                marks["disarmed"] = hb[0]
+            time.sleep(0.05)
+        marks["z"] = sitl.truth.pose[2][0][2]
+        relay.cut = False
+        time.sleep(3.0)
+        _ctl(sock, "shutdown")
+
+    try:
+        code, out, log = fly(sitl, tmp_path, [3], "--scenario", "idle", "--duration", "150", during=during,
+                             ports={3: daemon_port})
+    finally:
+        relay.close()
+    assert "link lost" in out and "link back" in out, out[-3000:]
+    assert "land" in marks and marks["land"] - marks["cut"] <= 4.0, (marks, out[-3000:])
+    assert "disarmed" in marks and marks["z"] < 0.05, (marks, out[-3000:])
+    assert "disarmed itself" in out, out[-3000:]
+    print(f"link cut: LAND after {marks['land'] - marks['cut']:.1f} s, disarmed after "
+          f"{marks['disarmed'] - marks['cut']:.1f} s")
