@@ -13,8 +13,8 @@ the position error per axis over the trajectory phase (report.py's errors).  The
 x deviations are the largest (lag), y and z stay under 5 cm, and in all 10 runs the
 followers (3, 4) show a smaller σ_x than the leader (2) and the control (1), "an
 indication of some drafting effect".  Ours is judged on the y, z bound and reports how
-many runs show the paper's ordering; a wake model without a convected, decaying wake
-behind a moving vehicle has no drafting to give (see the note it prints).
+many runs show the paper's ordering; its note says which model switches bear on it and
+why the trailing wakes (sim.wake_trail) do not give drafting at the leader's height.
 
 Usage: .venv/bin/python tools/experiments/fig13.py [--out DIR] [--quick] [--seed N]
 """
@@ -74,7 +74,7 @@ def run(out_dir, quick=False, seed=1) -> common.Result:
             axes[k].plot(np.full(len(a), number), a[:, k] * 100, "o", ms=4)
         axes[k].set(title=f"σ_{lab}", xlabel="vehicle (paper's numbering)", xticks=sorted(s))
     axes[0].set_ylabel("std of the error over the run [cm]")
-    fig.suptitle(f"Fig. 13b: {runs} runs per formation, downwash on")
+    fig.suptitle(f"Fig. 13b: {runs} runs per formation, trailing wakes and rotor drag on")
     fig.tight_layout()
     figure = flights.save_figure(fig, out_dir, NAME)
 
@@ -84,13 +84,31 @@ def run(out_dir, quick=False, seed=1) -> common.Result:
                         sum(ordered), f"of {runs}", "reported (see note)", None),
              common.Row("largest σ_y, σ_z of any vehicle and run", "< 5 cm", yz_max * 100, "cm", "< 5 cm",
                         bool(yz_max < 0.05))]
-    notes = [f"{runs} runs per formation, seeds {seed}..{seed + runs - 1}; trajectory phase only; the plant's real air (downwash on)",
-             "the paper's ordering comes from drafting behind a leader; the plant's wake model "
-             "(docs/physics.md) acts below a vehicle (a jet along -b3, spreading) at its present position and is not "
-             "convected behind a moving one, so it cannot produce drafting; beside a vehicle only the air its rotors "
-             "draw in acts, pulling the vehicles of the line towards each other with a force that moves with the "
-             "rigid formation (a steady offset, not a deviation): followers and leader fly through the same air "
-             "statistics here"]
+    # where the leader's wake is when a follower 0.5 m behind reaches the leader's past position
+    from microswarm.airframe import GRAVITY, load_airframe
+    from microswarm.bridge.loopback.wakes import puff_travel
+    af = load_airframe()
+    m_jet = (2 * af.mass * GRAVITY / (af.air_density * np.pi)) ** 0.5
+    v_mean, v_peak = 4.0 / DURATION, 1.875 * 4.0 / DURATION          # the 4 m line's mean and peak speed
+    depth_mean, _ = puff_travel(m_jet, 0.5 / v_mean, af.prop_radius)
+    depth_peak, _ = puff_travel(m_jet, 0.5 / v_peak, af.prop_radius)
+    notes = [f"{runs} runs per formation, seeds {seed}..{seed + runs - 1}; trajectory phase only; the plant's real "
+             "air (virtual_flights.REAL_AIR)",
+             "the model switches that bear on the ordering: sim.wake_trail (each wake laid along its vehicle's "
+             "path as puffs that sink and spread with age, docs/physics.md) and sim.rotor_drag (a drag growing "
+             "with the air speed through the rotors, whose lag a slipstream would reduce); both are on here",
+             f"the followers fly at the leader's height 0.5 m behind it: they reach a point of its path "
+             f"{0.5 / v_peak:.2f}-{0.5 / v_mean:.2f} s after it (peak and mean speed), when the puff it released "
+             f"there has sunk {float(depth_peak):.2f}-{float(depth_mean):.2f} m (the jet's own speed, "
+             "M / b(t): 7.7 m/s at release, 2.8 m/s at 0.3 s), so they fly above the trail, not in it: what reaches them "
+             "is the air the trail entrains towards itself (under 0.1 m/s at 0.4 m), a steady pull that moves "
+             "with the rigid formation (an offset, not a deviation). Leader and followers meet the same air "
+             "statistics, and the paper's ordering (drafting) does not appear. The physical reason: at the line's "
+             f"speeds (at most {v_peak:.1f} m/s against the rotors' induced velocity, 3.9 m/s at hover) the wake's "
+             "skew is within 30 deg of the vertical, so a moving leader's wake still falls below its path faster "
+             "than a follower 0.5 m behind arrives. What would settle it: the same formation with the followers "
+             "stepped down by the puff's depth, or the air measured 0.5 m behind a moving vehicle at its height "
+             "(a flow the trail here puts at under 0.1 m/s)"]
     return common.Result(NAME, TITLE, rows, figure, notes,
                          {"sigma_m": {str(k): a.tolist() for k, a in s.items()}, "ordered_runs": ordered})
 

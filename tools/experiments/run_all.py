@@ -13,15 +13,78 @@ The full run (the paper's durations and run counts) takes about 11 minutes on on
 """
 from __future__ import annotations
 
+import contextlib
 import importlib
 import json
 import sys
+import threading
 import time
 import traceback
+from pathlib import Path
 
 import common
 
 EXPERIMENTS = ("fig05", "fig06", "fig07", "fig08", "fig11", "fig12", "fig13", "fig14", "fig15", "scaling")
+
+
+class _Bars:
+    """rich progress bars on stderr: one for the whole run (seconds, against the last run's wall
+    times in OUT/index.json when it has them, else experiments) and one per experiment (its
+    last wall time, or a count of flights when there is none)."""
+
+    def __init__(self, progress, previous: dict[str, float], names: list[str]):
+        self.progress, self.console, self.previous = progress, progress.console, previous
+        known = all(n in previous for n in names)
+        self.unit = "s" if known else "experiments"
+        self.whole = progress.add_task("all experiments", total=sum(previous[n] for n in names) if known
+                                       else len(names))
+
+    @contextlib.contextmanager
+    def experiment(self, name: str):
+        import virtual_flights
+        t0, total = time.monotonic(), self.previous.get(name)
+        task = self.progress.add_task(name, total=total)
+        flown = [0]
+
+        def tick(_flight=None):
+            elapsed = time.monotonic() - t0
+            self.progress.update(task, completed=min(elapsed, total) if total else None,
+                                 description=f"{name}: {flown[0]} flights")
+
+        def on_flight(flight):
+            flown[0] += 1
+            tick()
+
+        stop = threading.Event()
+        ticker = threading.Thread(target=lambda: [tick() for _ in iter(lambda: stop.wait(0.5), True)], daemon=True)
+        ticker.start()
+        try:
+            with virtual_flights.flown_by(on_flight):
+                yield
+        finally:
+            stop.set()
+            ticker.join()
+            self.progress.update(self.whole, advance=self.previous[name] if self.unit == "s" else 1)
+            self.progress.remove_task(task)
+
+
+@contextlib.contextmanager
+def _progress(index: Path, names: list[str], quick: bool):
+    """The run's progress display (rich, on stderr; plain lines when stderr is not a terminal)."""
+    from rich.console import Console
+    from rich.progress import BarColumn, Progress, TaskProgressColumn, TextColumn, TimeElapsedColumn, \
+        TimeRemainingColumn
+    previous = {}
+    try:
+        doc = json.loads(index.read_text())
+        if bool(doc.get("quick")) == quick:
+            previous = {k: float(v["seconds"]) for k, v in doc["experiments"].items()}
+    except (OSError, ValueError, KeyError, TypeError):
+        pass
+    columns = (TextColumn("{task.description}"), BarColumn(), TaskProgressColumn(), TimeElapsedColumn(),
+               TimeRemainingColumn())
+    with Progress(*columns, console=Console(stderr=True), transient=False) as progress:
+        yield _Bars(progress, previous, names)
 
 
 def main() -> int:
@@ -35,18 +98,19 @@ def main() -> int:
         ap.error(f"unknown experiment {', '.join(unknown)}; choose from {', '.join(EXPERIMENTS)}")
     results, failed = [], {}
     t0 = time.monotonic()
-    for k, name in enumerate(names, 1):
-        print(f"[{k}/{len(names)}] {name} ...", file=sys.stderr, flush=True)
-        module = importlib.import_module(name)
-        try:
-            r = common.run_one(module, args.out, args.quick, args.seed)
-        except Exception as exc:       # one broken experiment is reported, the others still run
-            failed[name] = f"{type(exc).__name__}: {exc}"
-            traceback.print_exc()
-            continue
-        results.append(r)
-        print(f"[{k}/{len(names)}] {name}: {'ok' if r.ok else 'OUTSIDE TOLERANCE'} in {r.seconds:.0f} s",
-              file=sys.stderr, flush=True)
+    with _progress(args.out / "index.json", names, args.quick) as bars:
+        for k, name in enumerate(names, 1):
+            module = importlib.import_module(name)
+            try:
+                with bars.experiment(name):
+                    r = common.run_one(module, args.out, args.quick, args.seed)
+            except Exception as exc:       # one broken experiment is reported, the others still run
+                failed[name] = f"{type(exc).__name__}: {exc}"
+                bars.console.print(traceback.format_exc(), markup=False, highlight=False)
+                continue
+            results.append(r)
+            bars.console.print(f"[{k}/{len(names)}] {name}: {'ok' if r.ok else 'OUTSIDE TOLERANCE'} in "
+                               f"{r.seconds:.0f} s", markup=False, highlight=False)
     lines = ["# Kushleyev et al. 2013 in loopback: every experiment", "",
              f"{'Quick (smoke) runs: short flights, few runs. ' if args.quick else ''}"
              f"Seed {args.seed}; {time.monotonic() - t0:.0f} s in all. Each experiment's own page: "

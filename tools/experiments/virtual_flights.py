@@ -8,9 +8,9 @@ through its documented format (``bridge/logs/reader.py``) and the report's defin
 (``bridge/logs/report.py``: errors are mocap samples minus the reference at the sample's
 time; phases from the references).  Plans are made by ``microswarm plan``.
 
-Every flight is flown in the plant's real air (:data:`REAL_AIR`: downwash, inflow, ground
-and ceiling effect, battery sag, beside the default room air; docs/physics.md) unless the
-experiment's configuration switches a term off.
+Every flight is flown in the plant's real air (:data:`REAL_AIR`: downwash with trailing
+wakes, inflow, ground and ceiling effect, battery sag, rotor drag, beside the default room
+air; docs/physics.md) unless the experiment's configuration switches a term off.
 """
 from __future__ import annotations
 
@@ -27,7 +27,22 @@ from microswarm.bridge.logs import report
 from microswarm.bridge.logs.reader import read_log
 
 
-REAL_AIR = {"downwash": True, "inflow": True, "ground_effect": True, "ceiling_effect": True, "battery": True}
+REAL_AIR = {"downwash": True, "wake_trail": True, "inflow": True, "ground_effect": True, "ceiling_effect": True,
+            "battery": True, "rotor_drag": True}
+
+
+_LISTENERS: list = []      # callables(name) told of each flight flown, inside :func:`flown_by`
+
+
+@contextlib.contextmanager
+def flown_by(listener):
+    """Within the block, ``listener(name)`` is called after each flight :func:`fly` completes
+    (run_all's progress display)."""
+    _LISTENERS.append(listener)
+    try:
+        yield
+    finally:
+        _LISTENERS.remove(listener)
 
 
 class FlightFailed(RuntimeError):
@@ -100,6 +115,8 @@ def fly(work: Path, name: str, n: int, config: dict, *, scenario: str = "hover",
     argv += ["--plan", str(plan_file)] if plan_file is not None else ["--scenario", scenario,
                                                                      "--duration", str(duration)]
     _run_cli(argv)
+    for listener in _LISTENERS:
+        listener(name)
     log = read_log(log_dir)
     analysis, series = report.analyse(log)
     return log, analysis, series
