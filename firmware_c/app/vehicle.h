@@ -11,7 +11,7 @@
  *  - the inverse of eq. 2 with a saturation policy (yaw, then thrust, then roll/pitch)
  *    and an idle floor w_min, mixer.h; the paper assumes instantaneous rotors (eq. 1);
  *  - MAVLink v2 instead of the paper's custom radio packets; gains are parameters
- *    (PARAM_SET) instead of fields of every command, mav_adapter.c;
+ *    (PARAM_SET) instead of fields of every command, mav_offboard.c, mav_param.c;
  *  - a failsafe state machine, which the paper does not describe, failsafe.h.
  */
 #ifndef VEHICLE_H
