@@ -32,6 +32,7 @@ import re
 from pathlib import Path
 
 import numpy as np
+from pymavlink.dialects.v20 import ardupilotmega
 from pymavlink.dialects.v20 import common as mavlink
 
 from microswarm.bridge.mavlink.boundary import ned_to_enu, ned_yaw_to_enu, quat_ned_frd_to_enu_flu
@@ -76,7 +77,8 @@ MSG = {name: getattr(mavlink, f"MAVLINK_MSG_ID_{name}") for name in (
     "ATT_POS_MOCAP", "POSITION_TARGET_LOCAL_NED", "SET_ATTITUDE_TARGET", "HEARTBEAT", "STATUSTEXT",
     "SYS_STATUS", "COMMAND_LONG", "COMMAND_ACK")}
 _DTYPES = {mid: payload_dtype(mavlink.mavlink_map[mid]) for mid in MSG.values()}
-_CRC_EXTRA = {mid: cls.crc_extra for mid, cls in mavlink.mavlink_map.items()}
+# ardupilotmega.xml includes common.xml: an ArduPilot vehicle's own messages are frames too, not loss
+_CRC_EXTRA = {mid: cls.crc_extra for mid, cls in ardupilotmega.mavlink_map.items()}
 
 
 def message_name(msgid: int) -> str:
@@ -273,6 +275,7 @@ class VehicleLog:
     # HEARTBEATs from the vehicle: time, firmware state (custom_mode), armed flag
     hb_t: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))
     hb_state: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, np.int64))
+    hb_autopilot: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, np.int64))   # MAV_AUTOPILOT
     # every frame from the vehicle (telemetry): time and MAVLink sequence number
     tm_t: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))
     tm_seq: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, np.int64))
@@ -334,6 +337,7 @@ def read_vehicle(path: Path, sysid: int, group: str, **spec) -> VehicleLog:
     v.sp_t, v.sp_boot, v.sp_order = fr.t[i], m["time_boot_ms"] * 1e-3, i
     i, m = pick("HEARTBEAT", sysid)
     v.hb_t, v.hb_state = fr.t[i], m["custom_mode"].astype(np.int64)
+    v.hb_autopilot = m["autopilot"].astype(np.int64)
     i = np.flatnonzero(fr.sysid == sysid)
     v.tm_t, v.tm_seq = fr.t[i], fr.seq[i]
     i, m = pick("SYS_STATUS", sysid)

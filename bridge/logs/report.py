@@ -53,6 +53,7 @@ import numpy as np
 from microswarm.bridge.logs.reader import FlightLogData, LogFormatError, VehicleLog, read_log, yaw_errors
 from microswarm.bridge.control.formation import formation_errors
 from microswarm.onboard import ONBOARD
+from microswarm.bridge.mavlink.telemetry import copter_mode_name
 from microswarm.errors import ConfigError
 
 REPORT_FORMAT = 1
@@ -62,6 +63,7 @@ STILL_EPS = 1e-9                # [m/s, m/s^2] a reference with |v|, |a| below t
 JUMP_M = 0.01                   # [m] a reference position jump beyond v dt: a step
 DEFAULT_SAFETY_DISTANCE = 0.35  # [m] horizontal, eq. 15; the planner's default scenarios use it
 FW_STATES = ONBOARD.state_names    # firmware states by HEARTBEAT.custom_mode (microswarm/onboard.toml)
+MAV_AUTOPILOT_ARDUPILOTMEGA = 3    # HEARTBEAT.autopilot of ArduPilot: custom_mode is its flight mode
 PHASES = ("take-off", "settle", "hover", "trajectory", "landing")
 FIG_SIZE = (12.0, 7.0)          # [in] every plot; at FIG_DPI: 1200 x 700 pixels
 FIG_DPI = 100
@@ -183,6 +185,15 @@ def setpoint_latency(v: VehicleLog, epoch: float) -> tuple[np.ndarray, np.ndarra
     return mocap, v.sp_t - (epoch + v.sp_boot)
 
 
+def _state_name(v: VehicleLog, k: int) -> str:
+    """The name of HEARTBEAT k's custom_mode: ArduCopter's mode for an ArduPilot vehicle (its
+    AUTO 3 and GUIDED 4 are not the firmware's failsafe and terminated), else the firmware state."""
+    code = int(v.hb_state[k])
+    if len(v.hb_autopilot) and v.hb_autopilot[k] == MAV_AUTOPILOT_ARDUPILOTMEGA:
+        return copter_mode_name(code)
+    return FW_STATES[code] if 0 <= code < len(FW_STATES) else f"state {code}"
+
+
 def state_times(v: VehicleLog) -> dict:
     """Seconds in each firmware state, from the HEARTBEATs (each state lasts to the next one)."""
     if not len(v.hb_t):
@@ -190,7 +201,7 @@ def state_times(v: VehicleLog) -> dict:
     dur = np.diff(np.concatenate([v.hb_t, [max(v.end_t, v.hb_t[-1])]]))
     out = {}
     for code in np.unique(v.hb_state):
-        name = FW_STATES[code] if 0 <= code < len(FW_STATES) else f"state {code}"
+        name = _state_name(v, int(np.flatnonzero(v.hb_state == code)[0]))
         out[name] = round(float(dur[v.hb_state == code].sum()), 3)
     return out
 
@@ -199,7 +210,8 @@ def failsafe_events(v: VehicleLog, epoch: float) -> list[dict]:
     """The bridge's events (STATUSTEXT) and the firmware's entries into failsafe or termination."""
     out = [{"t": round(t - epoch, 3), "source": "bridge", "text": text} for t, text in v.events]
     prev = np.concatenate([[-1], v.hb_state[:-1]])
-    for k in np.flatnonzero((v.hb_state != prev) & np.isin(v.hb_state, (3, 4))):
+    ardupilot = v.hb_autopilot == MAV_AUTOPILOT_ARDUPILOTMEGA if len(v.hb_autopilot) == len(v.hb_state) else False
+    for k in np.flatnonzero((v.hb_state != prev) & np.isin(v.hb_state, (3, 4)) & ~ardupilot):
         out.append({"t": round(float(v.hb_t[k] - epoch), 3), "source": "firmware",
                     "text": f"reports {FW_STATES[v.hb_state[k]]}"})
     return sorted(out, key=lambda e: e["t"])
