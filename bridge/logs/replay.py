@@ -32,7 +32,8 @@ import time
 import numpy as np
 
 from microswarm.bridge.logs.reader import FlightLogData, LogFormatError, read_log
-from microswarm.bridge.logs.report import FW_STATES, PHASES, analyse
+from microswarm.bridge.logs.report import FW_STATES, MAV_AUTOPILOT_ARDUPILOTMEGA, PHASES, analyse
+from microswarm.bridge.mavlink.telemetry import copter_mode_name
 from microswarm.bridge.status import Event, FlightStatus, GroupStatus, VehicleStatus
 from microswarm.errors import ConfigError
 
@@ -73,6 +74,7 @@ class Replay:
             h = _latest(v.hb_t, at)
             fw = np.where(h >= 0, v.hb_state[np.maximum(h, 0)] if len(v.hb_t) else 0, -1)
             r["m"], r["under"], r["phase"], r["fw"] = m, under, phase, fw
+            r["ardupilot"] = bool(len(v.hb_autopilot) and (v.hb_autopilot == MAV_AUTOPILOT_ARDUPILOTMEGA).any())
             err = np.linalg.norm(tr.err, axis=1)
             r["err"] = np.where((m >= 0) & under, err[np.maximum(m, 0)] if len(err) else np.nan, np.nan)
             seen = v.mocap_rec_t[np.maximum(m, 0)] if len(m) and len(v.mocap_rec_t) else np.full(len(at), -np.inf)
@@ -113,6 +115,11 @@ class Replay:
 
     def _state(self, r: dict, k: int) -> tuple[str, str]:
         fw = int(r["fw"][k])
+        if r["ardupilot"]:               # its custom_mode is ArduCopter's flight mode
+            mode = copter_mode_name(fw) if fw >= 0 else "unknown"
+            if r["under"][k]:
+                return _PHASE_STATE.get(PHASES[r["phase"][k]], "flying"), mode
+            return "disarmed", mode
         fw_state = FW_STATES[fw] if 0 <= fw < len(FW_STATES) else "unknown"
         if fw_state in ("failsafe", "terminated"):
             return fw_state, fw_state
