@@ -617,7 +617,7 @@ def glue(tree, inc, cover: Cover, time_limit=10.0, verbose=False, t_start=None, 
     return (r.best, r.x) if r.best < inc[0] else inc
 
 
-def _decompose(tree, inc, opt: MIQPOptions, t0: float, trace: list):
+def _decompose(tree, inc, opt: MIQPOptions, t0: float, trace: list, lagrange_trace: list):
     """Improve the incumbent inc and bound the optimum before the joint tree, until the
     gap is proven or the time limit is spent (what is left goes to the joint tree).
     Returns (inc, bound).
@@ -636,7 +636,8 @@ def _decompose(tree, inc, opt: MIQPOptions, t0: float, trace: list):
     :mod:`.lagrange` (overlapping clusters, the constraints between them kept) for the
     time left.  Goal assignment (no cover bound): the neighbourhood search alone, for a
     quarter of the time limit.  ``trace`` receives (t [s], bound, incumbent) as they
-    change."""
+    change, ``lagrange_trace`` (t [s], the Lagrangian bound alone) after each of its
+    evaluations."""
     deadline = t0 + opt.time_limit
     floor = -np.inf
     if tree.desc.free:
@@ -672,6 +673,7 @@ def _decompose(tree, inc, opt: MIQPOptions, t0: float, trace: list):
         if opt.bound == "lagrange" and floor < inc[0] * (1 - opt.gap) and deadline > time.perf_counter():
             def step(t, bound):
                 trace.append((t, max(floor, bound), inc[0]))
+                lagrange_trace.append((t, bound))
 
             inc, W = polish(tree, inc)
             lag = lagrangian_bound(tree, inc, W, time_limit=deadline - time.perf_counter(), gap=opt.gap,
@@ -714,11 +716,11 @@ def solve_bnb(desc: Description, opt: MIQPOptions) -> MIQPResult:
                 break
         if inc is not None and opt.verbose:
             print(f"[bnb] {time.perf_counter() - t0:7.2f} s  prioritised incumbent {inc[0]:.6g}", flush=True)
-    floor, trace = -np.inf, []
+    floor, trace, lagrange_trace = -np.inf, [], []
     if inc is not None:
         trace.append((time.perf_counter() - t0, -np.inf, inc[0]))
     if inc is not None and opt.decompose:
-        inc, floor = _decompose(tree, inc, opt, t0, trace)
+        inc, floor = _decompose(tree, inc, opt, t0, trace, lagrange_trace)
     if inc is not None and floor >= inc[0] * (1 - opt.gap):     # proven without the joint tree
         r = SearchResult(inc[0], inc[1], floor, SearchStatus.OPTIMAL, t_inc)
     else:
@@ -740,4 +742,4 @@ def solve_bnb(desc: Description, opt: MIQPOptions) -> MIQPResult:
     trace.append((t_solve, r.bound, best))
     return MIQPResult(splines_from(desc, best_x[:desc.n_t], opt), assignment, best, r.bound, gap,
                       r.status, t_first, t_solve, len(tree.faces.disj_of), desc.times, detail=detail,
-                      nodes=tree.n_nodes, trace=trace)
+                      nodes=tree.n_nodes, trace=trace, lagrange_trace=lagrange_trace)

@@ -120,7 +120,8 @@ class MIQPResult:
     bound's :class:`.bnb.SearchStatus`, a str, or SCIP's status string), time to the first
     feasible solution and total solve time [s], model sizes; detail: what an "incomplete"
     status left unsolved; nodes: node QPs solved by the branch and bound; trace: the
-    branch and bound's progress [(t [s], proven bound, incumbent cost)]."""
+    branch and bound's progress [(t [s], proven bound, incumbent cost)]; lagrange_trace:
+    the Lagrangian decomposition's own bound [(t [s], bound)] (bound "lagrange")."""
 
     splines: list[Spline]
     assignment: list[int | None]
@@ -135,6 +136,7 @@ class MIQPResult:
     detail: str = ""
     nodes: int = 0
     trace: list = dataclasses.field(default_factory=list)
+    lagrange_trace: list = dataclasses.field(default_factory=list)
 
 
 class Basis:

@@ -65,33 +65,49 @@ def _gap_at(trace, build, t):
 
 
 def _curves(cases, a):
-    """Each case with each bound: their gaps at 10 s, 30 s, the time limit, and the plot."""
+    """Each case with each bound: their gaps at 10 s, 30 s, the time limit, and the plot
+    (left: the proven gap; right: the bounds and incumbents)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(7, 4.2))
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(12, 4.4))
     out = {}
     for name, make in cases.items():
         for bound, style in (("cover", "--"), ("lagrange", "-")):
             r, build = _solve(make, a, bound)
-            pts = [(t + build, 100 * (inc - b) / inc) for t, b, inc in r.trace if np.isfinite(b)]
+            label = f"{name}, {'Lagrangian decomposition' if bound == 'lagrange' else 'cluster cover'}"
+            pts = [(t + build, 100 * (inc - b) / inc, b, inc) for t, b, inc in r.trace if np.isfinite(b)]
             at = {f"gap_at_{int(t)}s": _gap_at(r.trace, build, t) for t in (10, 30, a.time_limit)}
-            out[f"{name}/{bound}"] = {**at, "final_gap": r.gap, "cost": r.cost, "bound": r.bound}
+            lag = [(t + build, b) for t, b in r.lagrange_trace]
+            out[f"{name}/{bound}"] = {**at, "final_gap": r.gap, "cost": r.cost, "bound": r.bound,
+                                      "lagrange_evaluations": len(lag),
+                                      "lagrange_best": max((b for _, b in lag), default=None)}
             print(f"{name:12s} {bound:8s} gap at 10 s {100 * at['gap_at_10s']:6.2f} %   30 s "
                   f"{100 * at['gap_at_30s']:6.2f} %   {a.time_limit:.0f} s {100 * r.gap:6.2f} %   "
-                  f"(plan {r.cost:.4g}, bound {r.bound:.4g})", flush=True)
+                  f"(plan {r.cost:.4g}, bound {r.bound:.4g}"
+                  + (f"; Lagrangian alone {max(b for _, b in lag):.4g} after {len(lag)} evaluations" if lag else "")
+                  + ")", flush=True)
             if pts:
-                ts, gs = zip(*pts)
-                ax.step(list(ts) + [r.t_solve + build], list(gs) + [100 * r.gap], where="post", ls=style,
-                        label=f"{name}, {'Lagrangian decomposition' if bound == 'lagrange' else 'cluster cover'}")
+                ts, gs, bs, incs = zip(*pts)
+                end = r.t_solve + build
+                line, = ax.step(list(ts) + [end], list(gs) + [100 * r.gap], where="post", ls=style, label=label)
+                bx.step(list(ts) + [end], list(bs) + [r.bound], where="post", ls=style, color=line.get_color(),
+                        label=f"{label}: bound")
+                bx.step(list(ts) + [end], list(incs) + [r.cost], where="post", ls=":", color=line.get_color(),
+                        label=f"{label}: incumbent")
+                if lag:
+                    bx.plot(*zip(*lag), "x", color=line.get_color(), label=f"{label}: L(mu) evaluations")
     ax.axhline(1.0, color="grey", lw=0.8)
-    ax.set(xlabel="time [s]", ylabel="proven gap [%]", yscale="log",
-           title="MIQP branch and bound: proven gap against time")
-    ax.legend(fontsize=8)
-    ax.grid(True, which="both", alpha=0.3)
+    ax.set(xlabel="time [s] from the model's build", ylabel="proven gap [%]", yscale="log",
+           xlim=(0, a.time_limit * 1.05), title="proven gap against time")
+    bx.set(xlabel="time [s] from the model's build", ylabel="cost (eq. 12)", xlim=(0, a.time_limit * 1.05),
+           title="bounds and incumbents")
+    for axis in (ax, bx):
+        axis.legend(fontsize=7)
+        axis.grid(True, which="both", alpha=0.3)
     fig.tight_layout()
-    fig.savefig(a.curve, dpi=110)
+    fig.savefig(a.curve, dpi=100)
     print(f"curve: {a.curve}")
     return out
 
