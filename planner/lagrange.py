@@ -24,20 +24,28 @@ the agents' trajectories shared (Geoffrion 1974, Guignard and Kim 1987).
   ||mu||^2 / (4 w) with s = sqrt(w) (t + mu / (2 w)), so a term is solved by the branch and
   bound of :mod:`.bnb` on the cluster's description with its positions rewritten in s
   (:func:`tilted`: columns scaled, offsets shifted); its proven bound (a search cut short
-  still proves one) is what the lower bound adds up, and its plan gives the subgradient.
-- **Warm start from the node QPs' duals**: at the incumbent's faces, the joint QP's
+  still proves one) is what the lower bound adds up, and its plan a plane of the bundle.
+- **Start**: mu = 0 (the cover of these clusters, every agent's cost shared equally), or
+  from the node QPs' duals (``warm="duals"``): at the incumbent's faces, the joint QP's
   multipliers lambda split over the clusters that hold each row give mu_qC = -2 w_qC t*_q -
   2 sum_r rho_rC lambda_r M_rq, for which the incumbent is a KKT point of every cluster's QP
   at those faces: L(mu0) equals the incumbent's cost but for the faces each cluster can
-  improve on alone.
-- **Ascent**: projected subgradient g_qC = t^C_q - mean over C' of t^C'_q with Polyak's
-  step alpha (UB - L) / ||g||^2, alpha halved after two steps without a better bound.
+  improve on alone (measured on the benchmark: the terms' proofs get far harder there,
+  docs/planner.md).
+- **Ascent**: a disaggregated proximal bundle method (:class:`_Bundle`): every plan found
+  for a term is an affine over-estimator of that term in mu, the master QP maximises the
+  sum of the terms' models near the current centre (OSQP), and the centre moves when the
+  proven bound rises by a tenth of the predicted rise.  The projected subgradient
+  g_qC = t^C_q - mean over C' of t^C'_q with Polyak's step sets the first step's scale.
 - **Both cores**: the clusters of one evaluation are independent MIQPs, solved by a
   process pool of at most two workers (the machine has two cores).
-- **Clusters**: the agents ordered along the chain of their interaction (the separation
-  multipliers W of :func:`.bnb.polish`; spectral order, the Fiedler vector of W's graph
-  Laplacian), windows of ``size`` agents overlapping by ``overlap``, and a pair cluster
-  for every interacting pair that no window holds.
+- **Clusters**: the agents ordered along the chain of their proximity (spectral order:
+  the Fiedler vector of the graph Laplacian of exp(-distance / h)), windows of ``size``
+  agents overlapping by ``overlap``, and a pair cluster for every interacting pair (the
+  separation multipliers W of :func:`.bnb.polish`) that no window holds.
+
+The measured bound against the cover's on the benchmark, and why it stays below it
+there: docs/planner.md.
 """
 from __future__ import annotations
 
