@@ -134,6 +134,7 @@ class VehicleSession:
         self.fence_sent = False          # the room's geofence parameters were sent to it
         self.armed_at: float | None = None   # flight time its arm was acknowledged (idling on the floor since)
         self.takeoff_after_arm: TakeOff | None = None   # a take-off given while arming: flown once armed
+        self.refused: int | None = None  # MAV_RESULT of the last refusal of the arm or disarm being sent
         self.ap = None                   # its ArduPilotSession (bridge/mavlink/ardupilot.py) if an ArduPilot vehicle
 
 
@@ -236,7 +237,7 @@ class GroupNode:
             i = v.index
             here = self._here(i)
             if isinstance(cmd, (Arm, Disarm)):
-                v.want_armed, v.cmd_tries, v.cmd_sent_at = isinstance(cmd, Arm), 0, None
+                v.want_armed, v.cmd_tries, v.cmd_sent_at, v.refused = isinstance(cmd, Arm), 0, None, None
                 v.takeoff_after_arm = None
             elif isinstance(cmd, TakeOff):
                 if phase == Phase.ARMING:
@@ -529,12 +530,13 @@ class GroupNode:
         if result == RESULT_ACCEPTED:
             v.state = transition(v.state, Trigger.ARM_ACCEPTED if v.want_armed else Trigger.DISARM_ACCEPTED)
             v.armed_at = t if v.want_armed else None
-            v.want_armed = None
+            v.want_armed, v.refused = None, None
             if v.takeoff_after_arm is not None and v.state == Phase.ARMED:
                 self._take_off(v, v.takeoff_after_arm, t)
             v.takeoff_after_arm = None
             return
         if result is not None:
+            v.refused = result
             self._event(v, f"{'arm' if v.want_armed else 'disarm'} refused ({ardupilot.result_name(result)})"
                         + (v.ap.why() if v.ap is not None else ""))
         if v.want_armed and v.ap is not None:      # an ArduPilot vehicle is made ready first (its mode, pre-arm)
@@ -556,7 +558,9 @@ class GroupNode:
             return
         if v.cmd_sent_at is None or t - v.cmd_sent_at >= st.arm_timeout:
             if v.cmd_tries >= st.arm_retries:
-                self._event(v, f"no acknowledgement after {v.cmd_tries} {'arm' if v.want_armed else 'disarm'} commands")
+                what = 'arm' if v.want_armed else 'disarm'
+                self._event(v, f"no acknowledgement after {v.cmd_tries} {what} commands" if v.refused is None else
+                            f"not {what}ed: {v.cmd_tries} {what} commands, refused ({ardupilot.result_name(v.refused)})")
                 v.state = transition(v.state, Trigger.ARM_FAILED) if v.want_armed else v.state
                 v.want_armed = None
                 return
