@@ -43,6 +43,8 @@ Attitude rate: :class:`AttitudeRateFilter` estimates body rates from successive 
 from __future__ import annotations
 
 import numpy as np
+# at import, not on the first pose: importing scipy took 1.7 s of the mocap loop under load
+from scipy.spatial.transform import Rotation
 
 
 class VelocityFilter:
@@ -191,7 +193,6 @@ class AttitudeRateFilter:
     def update(self, idx, t_sample, R) -> None:
         """Use attitudes R (k, 3, 3) body-to-world of vehicles idx (k,) at t_sample (k,) [s]
         (one sample per vehicle per call).  Does not block."""
-        from scipy.spatial.transform import Rotation
         idx = np.asarray(idx, dtype=np.intp).reshape(-1)
         ts = np.broadcast_to(np.asarray(t_sample, float), idx.shape)
         R = np.asarray(R, float).reshape(-1, 3, 3)

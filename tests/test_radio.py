@@ -82,19 +82,22 @@ def test_a_slot_sends_only_the_newest_setpoint_and_counts_the_superseded():
     the first or all three would show) and one for channel 4
     WHEN the frame runs, then a second frame with no new setpoint
     THEN channel 7 got sp-3 alone and two were counted superseded, channel 4 its one setpoint;
-    the second frame re-sends nothing (setpoints never queue)."""
+    the second frame re-sends nothing (setpoints never queue); each frame returns what it put on
+    the air (channel, frames, slot start, with a setpoint), the log's record of it."""
     link = RecordingLink()
     m = RadioModule("m", link, [4, 7], RadioTiming())
     m.submit_setpoint(7, b"sp-1", 0.000)
     m.submit_setpoint(7, b"sp-2", 0.003)
     m.submit_setpoint(7, b"sp-3", 0.006)
     m.submit_setpoint(4, b"other", 0.006)
-    m.run_frame(0.010)
-    assert [(ch, data) for ch, data, _ in link.sent] == [(4, b"other"), (7, b"sp-3")]
+    m.queue(7, b"arm")
+    sent = m.run_frame(0.010)
+    assert [(ch, data) for ch, data, _ in link.sent] == [(4, b"other"), (7, b"armsp-3")]
+    assert sent == [(4, [b"other"], pytest.approx(0.0102), True), (7, [b"arm", b"sp-3"], pytest.approx(0.0122), True)]
     assert m.stats[7].sent == 1 and m.stats[7].superseded == 2
     assert m.stats[4].sent == 1 and m.stats[4].superseded == 0
     # the next frame has no new setpoint: nothing is re-sent (setpoints never queue)
-    m.run_frame(0.020)
+    assert m.run_frame(0.020) == []
     assert len(link.sent) == 2 and m.stats[7].sent == 1
 
 

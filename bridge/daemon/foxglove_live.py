@@ -183,7 +183,7 @@ class _Live:
             [self.states.get(s) for s in self.sysids]
 
     def _status(self, status) -> None:
-        from microswarm.bridge.operator.deconfliction import reference_from_status
+        from microswarm.bridge.control.reference import reference_from_status
         fx = self.fx
         now = time.time()
         for v in status.vehicles:

@@ -43,6 +43,7 @@ import numpy as np
 from microswarm.bridge.commands import (MIN_FLIGHT_HEIGHT, Arm, Command, Disarm, EStop, FollowTrajectory, GoTo, Hold,
                                         Land, TakeOff)
 from microswarm.bridge.control import reference as ref_mod
+from microswarm.bridge.control.reference import reference_to_status
 from microswarm.bridge.control.formation import formation_errors
 from microswarm.bridge.control.position import PositionController, PositionGains
 from microswarm.rotations import matrix_from_quat
@@ -53,7 +54,6 @@ from microswarm.bridge.phases import ARMED_OR_FLYING, FLYING, SETPOINTS, Phase, 
 from microswarm.bridge.status import Event, GroupStatus, VehicleStatus
 from microswarm.bridge.mavlink.telemetry import RESULT_ACCEPTED, GroupTelemetry
 from microswarm.bridge.mavlink import ardupilot
-from microswarm.bridge.operator.deconfliction import reference_to_status
 
 ON_GROUND_Z = 0.03           # [m] below this after a landing the vehicle is disarmed
 MOCAP_FAILSAFE = 0.1         # [s] unseen by mocap: level, slowly descending attitude
@@ -115,9 +115,6 @@ class VehicleSession:
         self.estop_until: float | None = None
         self.ref_end = 0.0               # flight time at which the current reference ends
         self.ref_status: dict | None = None   # its reference as plain data, for the status (set with it)
-        self.setpoints = 0
-        self.last_setpoint: float | None = None
-        self.max_setpoint_gap = 0.0
         self.mocap_used = 0
         self.last_t_sample = -math.inf
         self.link_lost = False
@@ -183,7 +180,10 @@ class GroupNode:
         self.sightings = Sightings(n, self.dt)        # latest pose of each vehicle, less this node's stalls
         self.seen = self.sightings.last               # t_sample of the latest valid pose (the same array)
         self.pose_pub = np.full(n, np.nan)            # time.monotonic() the pose bus got that pose
-        self._pose_pub = self.pose_pub.tolist()
+        # per vehicle: setpoints put on the air, the flight time of the last, the largest gap [s]
+        self._setpoints = np.zeros(n, np.int64)
+        self._last_setpoint = np.full(n, np.nan)
+        self._max_setpoint_gap = np.zeros(n)
         self.latency = collections.deque(maxlen=20000)  # pose on the bus -> setpoint handed to the link [s]
         self.references = ref_mod.ReferenceBatch([ref_mod.hold(p) for p in self.pos])
         for v, p in zip(self.vehicles, self.pos):
@@ -193,8 +193,6 @@ class GroupNode:
         self.events: list[Event] = []
         self._tick_ms = collections.deque(maxlen=200)
         self._cpu0 = (time.process_time(), time.monotonic())
-        for m in modules.values():
-            m.on_sent = self._on_sent
         self._by_module: dict[str, dict[int, VehicleSession]] = {}   # module -> channel -> vehicle
         for v in self.vehicles:
             self._by_module.setdefault(v.spec.radio_module, {})[v.channel] = v
@@ -346,12 +344,14 @@ class GroupNode:
             # the hop cycles' datagrams go out together, one call per link (UdpLink.flush)
             for m in self.modules.values():
                 m.link.cork()
+            sent = []
             try:
                 for m in self.modules.values():
-                    m.run_frame(t)
+                    sent.append((m.name, m.run_frame(t)))
             finally:
                 for m in self.modules.values():
                     m.link.flush()
+            self._sent(sent)
             self._mocap_frames(t)
             self._receive(t)
         finally:
@@ -408,7 +408,6 @@ class GroupNode:
             self.R[idx] = matrix_from_quat(p.quat[idx])
             self.sightings.saw(idx, p.t_sample[idx])
             self.pose_pub[idx] = p.t_pub[idx]
-            self._pose_pub = self.pose_pub.tolist()       # the same, as floats, for _on_sent
             self._fresh = (idx, p.t_sample[idx], p.raw[idx], p.quat[idx])
 
     def _mocap_frames(self, t: float) -> None:
@@ -438,6 +437,8 @@ class GroupNode:
         st = self.settings
         outside = self._outside_room(self.pos).tolist()
         unseen_all = self.unseen(t).tolist()   # not changed in this loop
+        z = self.pos[:, 2].tolist()
+        ref_z = (self.ref_now.pos[:, 2] if self.ref_now is not None else self.pos[:, 2]).tolist()
         for v in self.vehicles:
             tm, i = v.tm, v.index
             if v.ap is not None:
@@ -474,9 +475,11 @@ class GroupNode:
                     self._event(v, f"unseen by mocap for {MOCAP_DISARM} s: disarming")
                     v.state = transition(v.state, Trigger.MOCAP_DISARM) if v.airborne else v.state
                     v.want_armed, v.cmd_tries, v.cmd_sent_at, v.failsafe_from = False, 0, None, None
-                if not v.airborne and self.pos[i][2] > v.floor_z + AIRBORNE_HEIGHT and unseen <= MOCAP_FAILSAFE:
+                if not v.airborne and z[i] > v.floor_z + AIRBORNE_HEIGHT and unseen <= MOCAP_FAILSAFE:
                     v.airborne = True
-                self._stuck_on_floor(v, t, unseen)
+                if v.floor_since is not None or (z[i] < v.floor_z + ON_GROUND_Z
+                                                 and ref_z[i] >= v.floor_z + STUCK_REF_HEIGHT):
+                    self._stuck_on_floor(v, t, unseen)      # (otherwise it would find nothing)
                 if not v.out_of_room and outside[i]:
                     v.out_of_room = True
                     self._event(v, "left the room's bounds: landing")
@@ -491,7 +494,7 @@ class GroupNode:
                     self._set_reference(v, ref_mod.land(self._here(i), t, duration=st.land_time), Trigger.BATTERY_LOW)
             if v.state == Phase.TAKING_OFF and t >= v.ref_end and tm.armed:
                 v.state = transition(v.state, Trigger.CLIMBED)
-            if (v.state == Phase.LANDING and t >= v.ref_end and self.pos[i][2] < ON_GROUND_Z and v.want_armed is None
+            if (v.state == Phase.LANDING and t >= v.ref_end and z[i] < ON_GROUND_Z and v.want_armed is None
                     and tm.armed and (v.ap is None or v.ap.landed(t))):   # ArduPilot: its land detector first
                 v.want_armed, v.cmd_tries, v.cmd_sent_at = False, 0, None
             if v.state in ARMED_OR_FLYING and not tm.armed and v.want_armed is None and tm.fw_state == "disarmed":
@@ -676,23 +679,36 @@ class GroupNode:
                 self._event(v, f"mocap back after {1e3 * gone:.0f} ms")
 
     # --- logging and status ---------------------------------------------------------------
-    def _on_sent(self, channel: int, frames: list, t_slot: float, module: str, with_setpoint: bool) -> None:
-        on_module = self._by_module.get(module)
-        v = on_module.get(channel) if on_module is not None else None
-        if v is None:
+    def _sent(self, sent: list) -> None:
+        """What the modules put on the air this tick (``RadioModule.run_frame``), gone from the
+        links now: each frame logged, and per setpoint its vehicle's count, largest gap and
+        pose-to-link latency (from the pose's arrival on the bus to now, past the flush)."""
+        now = time.monotonic()
+        rows, slots = [], []
+        log = self._log
+        for module, transmissions in sent:
+            on_module = self._by_module.get(module)
+            if on_module is None:
+                continue
+            for channel, frames, t_slot, with_setpoint in transmissions:
+                v = on_module.get(channel)
+                if v is None:
+                    continue
+                for frame in frames:
+                    log(v, frame)
+                if with_setpoint:
+                    rows.append(v.index)
+                    slots.append(t_slot)
+        if not rows:
             return
-        for frame in frames:
-            self._log(v, frame)
-        if not with_setpoint:
-            return
-        self.latency.append(time.monotonic() - self._pose_pub[v.index])
-        last = v.last_setpoint
-        if last is not None:
-            gap = t_slot - last
-            if gap > v.max_setpoint_gap:        # max(), keeping the first of equals
-                v.max_setpoint_gap = gap
-        v.last_setpoint = t_slot
-        v.setpoints += 1
+        rows = np.array(rows, np.intp)
+        slots = np.array(slots)
+        self.latency.extend((now - self.pose_pub[rows]).tolist())
+        last = self._last_setpoint[rows]
+        gap = np.where(np.isfinite(last), slots - last, 0.0)
+        self._max_setpoint_gap[rows] = np.maximum(self._max_setpoint_gap[rows], gap)
+        self._last_setpoint[rows] = slots
+        self._setpoints[rows] += 1
 
     def _log(self, v: VehicleSession, frame: bytes) -> None:
         """Append a frame to v's log: in a tick into its buffer with the tick's stamp, else
@@ -734,6 +750,12 @@ class GroupNode:
         cpu_percent = 100.0 * cpu / wall if wall > 0 else 0.0
         latency = latency_percentiles(self.latency)
         unseen = self.unseen(t)
+        # per vehicle, in one numpy pass each: what the rows below read as floats and flags
+        seen = np.isfinite(self.seen)
+        pos = self.pos.tolist()
+        err_m = np.linalg.norm(err, axis=1).tolist()
+        seen_l, tracking_lost = seen.tolist(), (seen & (unseen > MOCAP_FAILSAFE)).tolist()
+        flying_l = flying.tolist()
         out = []
         for group, members in self.groups.items():
             rows = np.array([v.index for v in members])
@@ -742,30 +764,29 @@ class GroupNode:
             if len(fly):
                 e_f, e_lq = formation_errors(err[fly])                 # eq. 10
                 e_l = np.linalg.norm(e_lq, axis=1).max()
-            out.append(GroupStatus(group, [self._vehicle_status(v, err, unseen, t) for v in members],
+            vehicles = []
+            for v in members:
+                i = v.index
+                stats = v.module.stats[v.channel]
+                vehicles.append(VehicleStatus(
+                    sysid=v.sysid, group=v.group, radio_module=v.spec.radio_module, channel=v.channel,
+                    state=v.state, fw_state=v.tm.state_text,
+                    pos=tuple(pos[i]) if seen_l[i] else None,
+                    error_m=err_m[i] if seen_l[i] and flying_l[i] else None,
+                    setpoint_hz=stats.rate(stats.sent_times, t), telemetry_hz=stats.rate(stats.rx_times, t),
+                    loss=v.tm.loss_ratio,
+                    setpoint_age_ms=1e3 * stats.last_age if math.isfinite(stats.last_age) else None,
+                    battery=v.tm.battery_remaining, link_lost=v.link_lost,
+                    tracking_lost=tracking_lost[i], reference=v.ref_status))
+            out.append(GroupStatus(group, vehicles,
                                    float(np.linalg.norm(e_f)) if e_f is not None else None,
                                    float(e_l) if e_l is not None else None,
                                    tick_ms, cpu_percent, t, latency, node=self.name))
         return out
 
-    def _vehicle_status(self, v: VehicleSession, err: np.ndarray, unseen: np.ndarray, t: float) -> VehicleStatus:
-        i = v.index
-        stats = v.module.stats[v.channel]
-        seen = np.isfinite(self.seen[i])
-        return VehicleStatus(
-            sysid=v.sysid, group=v.group, radio_module=v.spec.radio_module, channel=v.channel,
-            state=v.state, fw_state=v.tm.state_text,
-            pos=tuple(float(x) for x in self.pos[i]) if seen else None,
-            error_m=float(np.linalg.norm(err[i])) if seen and v.state in FLYING else None,
-            setpoint_hz=stats.rate(stats.sent_times, t), telemetry_hz=stats.rate(stats.rx_times, t),
-            loss=v.tm.loss_ratio,
-            setpoint_age_ms=1e3 * stats.last_age if math.isfinite(stats.last_age) else None,
-            battery=v.tm.battery_remaining, link_lost=v.link_lost,
-            tracking_lost=bool(seen and unseen[i] > MOCAP_FAILSAFE), reference=v.ref_status)
-
     def summary(self) -> dict:
         return {str(v.sysid): {
-            "group": v.group, "state": v.state, "setpoints": v.setpoints,
-            "max_setpoint_gap_s": round(v.max_setpoint_gap, 4), "telemetry_frames": v.tm.frames,
+            "group": v.group, "state": v.state, "setpoints": int(self._setpoints[v.index]),
+            "max_setpoint_gap_s": round(float(self._max_setpoint_gap[v.index]), 4), "telemetry_frames": v.tm.frames,
             "telemetry_lost": v.tm.lost, "mocap_used": v.mocap_used,
             "setpoints_superseded": v.module.stats[v.channel].superseded} for v in self.vehicles}

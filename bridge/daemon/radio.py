@@ -83,8 +83,6 @@ class RadioModule:
         self.channels = channels
         self.stats = {c: ChannelStats() for c in channels}
         self._latest: dict[int, tuple[bytes, float]] = {}
-        # on_sent(channel, frames, t_slot, module_name): every frame put on the air, for the log
-        self.on_sent = None
         self._queued = {c: collections.deque() for c in channels}
 
     def submit_setpoint(self, channel: int, frame: bytes, t: float) -> None:
@@ -101,12 +99,15 @@ class RadioModule:
             return
         q.append(frame)
 
-    def run_frame(self, t0: float) -> None:
-        """One hop cycle starting at flight time t0: each channel's slot, in order."""
+    def run_frame(self, t0: float) -> list[tuple[int, list, float, bool]]:
+        """One hop cycle starting at flight time t0: each channel's slot, in order.  Returns what
+        went on the air, for the log: ``(channel, frames, t_slot, with_setpoint)`` per slot used
+        (the setpoint last among the frames)."""
         tune, slot = self.timing.tune, self.timing.slot
         visit = tune + slot
         queued, stats, latest_by_ch = self._queued, self.stats, self._latest
-        send, on_sent, name = self.link.send, self.on_sent, self.name
+        send = self.link.send
+        sent = []
         for k, ch in enumerate(self.channels):
             start = t0 + k * visit + tune
             q = queued[ch]
@@ -136,8 +137,8 @@ class RadioModule:
                 stats[ch].commands_sent += len(parts)
                 data = b"".join(parts)
             send(ch, data, slot=(start, start + slot))
-            if on_sent is not None:
-                on_sent(ch, parts, start, name, latest is not None)
+            sent.append((ch, parts, start, latest is not None))
+        return sent
 
     def receive(self, now: float) -> list[tuple[int, bytes]]:
         """Telemetry that has arrived, as (channel, bytes), for this module's channels."""

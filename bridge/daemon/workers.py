@@ -286,8 +286,7 @@ def _clock(spec: NodeSpec):
     if spec.virtual:
         clock = VirtualClock()
     else:
-        clock = RealClock()
-        clock._t0 = spec.t0_monotonic  # noqa: SLF001 - one origin for every process
+        clock = RealClock(origin=spec.t0_monotonic)   # one origin for every process
     clock.wall_epoch = spec.wall_epoch
     return clock
 

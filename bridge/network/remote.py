@@ -78,7 +78,7 @@ class RemoteWorkers:
         self.malformed = 0                          # messages that did not decode, dropped
         self._lock = threading.Lock()
         self._seq = 0
-        self._t0 = getattr(clock, "_t0", 0.0)       # the flight clock's monotonic origin
+        self._t0 = clock.origin or 0.0             # the flight clock's monotonic origin (virtual: 0)
         import zenoh
         fifo = zenoh.handlers.FifoChannel
         self._put = zenoh.SampleKind.PUT

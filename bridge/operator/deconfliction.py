@@ -25,7 +25,7 @@ import numpy as np
 
 from microswarm.bridge.commands import MIN_FLIGHT_HEIGHT, FollowTrajectory, GoTo, Land, TakeOff
 from microswarm.bridge.control import reference as ref_mod
-from microswarm.bridge.control.reference import reference_from_status, reference_to_status  # noqa: F401 - group_node
+from microswarm.bridge.control.reference import reference_from_status
 from microswarm.bridge.phases import FLYING, applies
 from microswarm.trajectory import PiecewisePolynomial
 
