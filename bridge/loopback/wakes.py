@@ -199,7 +199,8 @@ def trail_velocity(points: np.ndarray, released_pos: np.ndarray, released_axis: 
     through its puffs; a point takes the jet of its closest point on that polyline (s, b, the
     axis and M interpolated along the segment) at its distance r from it, so a hovering
     vehicle's trail is :func:`wake_velocity`'s jet exactly (its puffs lie on its axis) and a
-    moving one's lies along its past path, sinking and spreading with age.  Above and level
+    moving one's lies along its past path, sinking and spreading with age (the segment taken
+    is the one at the point's depth below the vehicle's present rotor plane).  Above and level
     with a vehicle's present rotor plane its rotors' sink draws as in :func:`wake_velocity`;
     past the oldest puff (ages[-1]) the jet falls off with the distance from it.  Entrainment
     is the jet's radial inflow towards the polyline.  Cost O(k n S).
@@ -209,26 +210,33 @@ def trail_velocity(points: np.ndarray, released_pos: np.ndarray, released_axis: 
     s, b = puff_travel(m_jet, ages[:, None], prop_radius)                                   # (S+1, n)
     centre = released_pos - s[..., None] * released_axis                                    # (S+1, n, 3)
     seg = centre[1:] - centre[:-1]                                                          # (S, n, 3)
-    seg2 = np.maximum(np.einsum("snc,snc->sn", seg, seg), 1e-24)
-    d0 = points[:, None, None, :] - centre[None, :-1]                                       # (k, S, n, 3)
-    u = np.clip(np.einsum("ksnc,snc->ksn", d0, seg) / seg2, 0.0, 1.0)
-    off = d0 - u[..., None] * seg                                                           # point - closest point
-    r2 = np.einsum("ksnc,ksnc->ksn", off, off)
-    j = np.argmin(r2, axis=1)                                                               # (k, n) closest segment
-    kk, nn = np.indices(j.shape)
-    u, r2, off = u[kk, j, nn], r2[kk, j, nn], off[kk, j, nn]                               # (k, n), (k, n, 3)
-
-    def along(x):   # x (S+1, n[, 3]) at the closest point, (k, n[, 3])
-        lo, hi = x[j, nn], x[j + 1, nn]
-        w = u if x.ndim == 2 else u[..., None]
-        return lo + w * (hi - lo)
-
-    bb, mm, axis = along(b), along(m_jet), along(released_axis)
-    axis /= np.maximum(np.linalg.norm(axis, axis=-1, keepdims=True), 1e-12)
-    # above and level with the present rotor plane, closest to the rotor itself: the rotors' sink
+    n_seg, n = seg.shape[:2]
+    # the segment at the point's depth below each vehicle's present rotor plane (the trail is
+    # within 30 deg of the vertical at these speeds, so it holds the closest point; depths taken
+    # non-decreasing along the trail), then the closest point on it
     d_now = points[:, None, :] - released_pos[0][None]                                     # (k, n, 3)
     z_now = -np.einsum("knc,nc->kn", d_now, released_axis[0])
-    up = (j == 0) & (u == 0.0) & (z_now <= 0.0)
+    depth = np.maximum.accumulate(-np.einsum("snc,nc->sn", centre[1:-1] - released_pos[0][None],
+                                             released_axis[0]), axis=0)                     # (S-1, n)
+    j = np.clip((z_now[:, :, None] > depth.T[None]).sum(axis=2), 0, n_seg - 1)             # (k, n)
+    # one gather of each segment's start and step: centre, b, M, axis (S n, 8)
+    table = np.concatenate([centre[:-1], b[:-1, :, None], m_jet[:-1, :, None], released_axis[:-1]], axis=2)
+    step = np.concatenate([seg, (b[1:] - b[:-1])[..., None], (m_jet[1:] - m_jet[:-1])[..., None],
+                           released_axis[1:] - released_axis[:-1]], axis=2)
+    flat = j * n + np.arange(n)[None, :]
+    lo = table.reshape(-1, 8)[flat]                                                         # (k, n, 8)
+    dx = step.reshape(-1, 8)[flat]
+    g_j = dx[..., :3]
+    w = points[:, None, :] - lo[..., :3]
+    u = np.clip(np.einsum("knc,knc->kn", w, g_j) / np.maximum(np.einsum("knc,knc->kn", g_j, g_j), 1e-24),
+                0.0, 1.0)
+    at = lo[..., 3:] + u[..., None] * dx[..., 3:]                                           # b, M, axis there
+    off = w - u[..., None] * g_j                                                            # point - closest point
+    r2 = np.einsum("knc,knc->kn", off, off)
+    bb, mm, axis = at[..., 0], at[..., 1], at[..., 2:]
+    axis /= np.maximum(np.sqrt(np.einsum("knc,knc->kn", axis, axis)), 1e-12)[..., None]
+    # above and level with the present rotor plane: the rotors' sink
+    up = z_now <= 0.0
     down = ~up
     if exclude_self:
         np.fill_diagonal(up, False)
@@ -241,7 +249,8 @@ def trail_velocity(points: np.ndarray, released_pos: np.ndarray, released_axis: 
     m_now = m_jet[0][None, :]
     dist = np.maximum(np.sqrt(np.einsum("knc,knc->kn", d_now, d_now)), 2.0 * prop_radius)
     sink = np.where(up, -(math.pi * prop_radius) * m_now / (2.0 * math.pi * dist ** 3), 0.0)
-    vel = (-speed[..., None] * axis + v_r_over_r[..., None] * off + sink[..., None] * d_now).sum(axis=1)
+    vel = (np.einsum("kn,knc->kc", v_r_over_r, off) - np.einsum("kn,knc->kc", speed, axis)
+           + np.einsum("kn,knc->kc", sink, d_now))
     turb = np.where(down, (mm / bb) * np.exp(-q / JET_TURBULENCE_WIDTH ** 2), 0.0)
     rms = np.sqrt((turb * turb).sum(axis=1))
     return vel, JET_TURBULENCE * rms, JET_LATERAL_TURBULENCE * rms
