@@ -66,7 +66,7 @@ def test_the_readme_and_run_all_give_the_recorded_experiment_times():
     """GIVEN the recorded run_all times (tools/experiments/timings.json: the full run and --quick)
     WHEN the README's and run_all's "about N min" figures are read
     THEN each is the recorded time rounded to a minute (the README said 25 and 11 min for the
-    same run, and "about 2 min" for a quick run that took 4 of one core)."""
+    same run, and "about 2 min" for a quick run that took 5 of one core)."""
     full = round(TIMINGS["full"]["seconds"] / 60)
     quick = max(1, round(TIMINGS["quick"]["seconds"] / 60))
     m = re.search(r"make experiments +# every experiment and build/experiments/index\.md \(about (\d+) min\)", README)
@@ -78,13 +78,13 @@ def test_the_readme_and_run_all_give_the_recorded_experiment_times():
     run_all = (ROOT / "tools" / "experiments" / "run_all.py").read_text()
     m = re.search(r"takes about (\d+) minutes", run_all)
     assert m and int(m.group(1)) == full
-    m = re.search(r"`--quick` is not yet a smoke run: it takes about (\d+) min", README)
+    m = re.search(r"`--quick` is not yet a smoke run:[^.]*?takes about (\d+) min", README)
     assert m and int(m.group(1)) == quick
 
 
-@pytest.mark.xfail(strict=True, reason="issue 27 #5: the recorded --quick run takes 261 s of one core and fails "
-                   "Fig. 11's two formation rows (medians over five flights, judged on one); drop this mark, and "
-                   "the README's 'not yet a smoke run', when a recorded run passes")
+@pytest.mark.xfail(strict=True, reason="issue 27 #5: the recorded --quick run passes every judged row but takes 301 s "
+                   "of one core; drop this mark, and the README's 'not yet a smoke run', when a recorded run is "
+                   "under 3 min")
 def test_the_recorded_quick_run_is_a_smoke_run():
     """GIVEN the recorded --quick run (tools/experiments/timings.json)
     WHEN its time and verdicts are read
