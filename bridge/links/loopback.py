@@ -105,6 +105,11 @@ class RadioMedium:
             self._on_air[t.channel].remove(t)
         return [(t.channel, t.data) for t in due if not t.lost]
 
+    def from_vehicles(self, items, now: float) -> None:
+        """``(channel, bytes)`` of many vehicles at ``now``, in order."""
+        for channel, data in items:
+            self.from_vehicle(channel, data, now)
+
     def from_vehicle(self, channel: int, data: bytes, now: float) -> None:
         """Bytes a vehicle sent at ``now``; the module serving the channel hears them after the latency."""
         q = self._up[channel]

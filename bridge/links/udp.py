@@ -359,12 +359,8 @@ class UdpVehicleEndpoint:
         if self.peer is None:
             self.stats.dropped_tx += 1
             return False
-        now = time.monotonic()
         sent = False
-        for peer, heard in list(self.peers.items()):
-            if now - heard > PEER_TIMEOUT and peer != self.peer:
-                del self.peers[peer]                 # quiet for too long: forgotten
-                continue
+        for peer in self.destinations():
             try:
                 self._rx.sock.sendto(data, peer)
             except OSError as e:
@@ -377,25 +373,49 @@ class UdpVehicleEndpoint:
             self.stats.bytes_sent += len(data)
         return sent
 
+    def poll_drops(self) -> None:
+        """The kernel's count of datagrams dropped on a full buffer into ``stats.dropped_rx``
+        (at most every DROP_POLL_PERIOD)."""
+        if (now := time.monotonic()) >= self._next_drop_poll:
+            self._next_drop_poll = now + DROP_POLL_PERIOD
+            self.stats.dropped_rx += self._rx.new_drops()
+
+    @property
+    def socket(self) -> socket.socket:
+        return self._rx.sock
+
+    def destinations(self) -> list[tuple[str, int]]:
+        """Where a datagram of the vehicle goes now: every peer heard within PEER_TIMEOUT and
+        the last sender (those quiet for longer are forgotten)."""
+        if self.peer is None:
+            return []
+        now = time.monotonic()
+        for peer, heard in list(self.peers.items()):
+            if now - heard > PEER_TIMEOUT and peer != self.peer:
+                del self.peers[peer]                 # quiet for too long: forgotten
+        return list(self.peers)
+
+    def heard(self, data: bytes, source: tuple[str, int]) -> None:
+        """A datagram arrived from ``source``: it is the last sender now, and a recent peer."""
+        self.peer = source
+        self.peers.pop(source, None)
+        self.peers[source] = time.monotonic()   # most recent last
+        while len(self.peers) > MAX_PEERS:
+            del self.peers[next(iter(self.peers))]
+        self.stats.frames_received += 1
+        self.stats.bytes_received += len(data)
+
     def recv(self, timeout: float | None = 0.0) -> bytes | None:
         """Next datagram, or None once ``timeout`` [s] has passed; remembers its sender."""
         if self._closed:
             raise LinkError("UDP vehicle endpoint: recv on a closed endpoint")
         deadline = None if timeout is None else time.monotonic() + timeout
         while True:
-            if (now := time.monotonic()) >= self._next_drop_poll:
-                self._next_drop_poll = now + DROP_POLL_PERIOD
-                self.stats.dropped_rx += self._rx.new_drops()
+            self.poll_drops()
             got = self._rx.read()
             if got is not None:
-                data, self.peer = got
-                self.peers.pop(self.peer, None)
-                self.peers[self.peer] = time.monotonic()   # most recent last
-                while len(self.peers) > MAX_PEERS:
-                    del self.peers[next(iter(self.peers))]
-                self.stats.frames_received += 1
-                self.stats.bytes_received += len(data)
-                return data
+                self.heard(*got)
+                return got[0]
             remaining = None if deadline is None else deadline - time.monotonic()
             if remaining is not None and remaining <= 0:
                 return None

@@ -87,6 +87,5 @@ class LoopbackFleet:
             if self.ticks % self.tx_every == 0 and self.medium is not None:
                 now = self.time
                 sent = self.firmware.tx_all()   # every vehicle's bytes in one C call
-                for i, channel in self.channel_of.items():
-                    if sent[i]:
-                        self.medium.from_vehicle(channel, sent[i], now)
+                items = [(channel, sent[i]) for i, channel in self.channel_of.items() if sent[i]]
+                self.medium.from_vehicles(items, now)
