@@ -203,7 +203,8 @@ def trail_velocity(points: np.ndarray, released_pos: np.ndarray, released_axis: 
     is the one at the point's depth below the vehicle's present rotor plane).  Above and level
     with a vehicle's present rotor plane its rotors' sink draws as in :func:`wake_velocity`;
     past the oldest puff (ages[-1]) the jet falls off with the distance from it.  Entrainment
-    is the jet's radial inflow towards the polyline.  Cost O(k n S).
+    is the jet's radial inflow towards the polyline.  Cost O(k n) for the sink and O(P S) for
+    the P pairs below a rotor plane.
     """
     ages = np.asarray(ages, dtype=float)
     m_jet = np.sqrt(2.0 * np.maximum(released_thrust, 0.0) / (air_density * math.pi))       # (S+1, n)
@@ -211,46 +212,52 @@ def trail_velocity(points: np.ndarray, released_pos: np.ndarray, released_axis: 
     centre = released_pos - s[..., None] * released_axis                                    # (S+1, n, 3)
     seg = centre[1:] - centre[:-1]                                                          # (S, n, 3)
     n_seg, n = seg.shape[:2]
-    # the segment at the point's depth below each vehicle's present rotor plane (the trail is
-    # within 30 deg of the vertical at these speeds, so it holds the closest point; depths taken
-    # non-decreasing along the trail), then the closest point on it
     d_now = points[:, None, :] - released_pos[0][None]                                     # (k, n, 3)
     z_now = -np.einsum("knc,nc->kn", d_now, released_axis[0])
+    # above and level with the present rotor plane: the rotors' sink, every pair
+    up = z_now <= 0.0
+    if exclude_self:
+        np.fill_diagonal(up, False)
+    m_now = m_jet[0][None, :]
+    dist = np.maximum(np.sqrt(np.einsum("knc,knc->kn", d_now, d_now)), 2.0 * prop_radius)
+    sink = np.where(up, -(math.pi * prop_radius) * m_now / (2.0 * math.pi * dist ** 3), 0.0)
+    vel = np.einsum("kn,knc->kc", sink, d_now)
+    # below it, the pairs (point, vehicle) in a trail only: a swarm at one height has few
+    down = ~up
+    if exclude_self:
+        np.fill_diagonal(down, False)
+    kd, nd = np.nonzero(down)                                                               # (P,) each
+    k = len(points)
+    if kd.size == 0:
+        return vel, np.zeros(k), np.zeros(k)
+    # the segment at the point's depth below the vehicle's present rotor plane (the trail is
+    # within 30 deg of the vertical at these speeds, so it holds the closest point; depths taken
+    # non-decreasing along the trail), then the closest point on it
     depth = np.maximum.accumulate(-np.einsum("snc,nc->sn", centre[1:-1] - released_pos[0][None],
                                              released_axis[0]), axis=0)                     # (S-1, n)
-    j = np.clip((z_now[:, :, None] > depth.T[None]).sum(axis=2), 0, n_seg - 1)             # (k, n)
+    j = np.minimum((z_now[kd, nd][:, None] > depth.T[nd]).sum(axis=1), n_seg - 1)           # (P,)
     # one gather of each segment's start and step: centre, b, M, axis (S n, 8)
     table = np.concatenate([centre[:-1], b[:-1, :, None], m_jet[:-1, :, None], released_axis[:-1]], axis=2)
     step = np.concatenate([seg, (b[1:] - b[:-1])[..., None], (m_jet[1:] - m_jet[:-1])[..., None],
                            released_axis[1:] - released_axis[:-1]], axis=2)
-    flat = j * n + np.arange(n)[None, :]
-    lo = table.reshape(-1, 8)[flat]                                                         # (k, n, 8)
+    flat = j * n + nd
+    lo = table.reshape(-1, 8)[flat]                                                         # (P, 8)
     dx = step.reshape(-1, 8)[flat]
-    g_j = dx[..., :3]
-    w = points[:, None, :] - lo[..., :3]
-    u = np.clip(np.einsum("knc,knc->kn", w, g_j) / np.maximum(np.einsum("knc,knc->kn", g_j, g_j), 1e-24),
-                0.0, 1.0)
-    at = lo[..., 3:] + u[..., None] * dx[..., 3:]                                           # b, M, axis there
-    off = w - u[..., None] * g_j                                                            # point - closest point
-    r2 = np.einsum("knc,knc->kn", off, off)
-    bb, mm, axis = at[..., 0], at[..., 1], at[..., 2:]
-    axis /= np.maximum(np.sqrt(np.einsum("knc,knc->kn", axis, axis)), 1e-12)[..., None]
-    # above and level with the present rotor plane: the rotors' sink
-    up = z_now <= 0.0
-    down = ~up
-    if exclude_self:
-        np.fill_diagonal(up, False)
-        np.fill_diagonal(down, False)
+    g_j = dx[:, :3]
+    w = points[kd] - lo[:, :3]
+    u = np.clip(np.einsum("pc,pc->p", w, g_j) / np.maximum(np.einsum("pc,pc->p", g_j, g_j), 1e-24), 0.0, 1.0)
+    at = lo[:, 3:] + u[:, None] * dx[:, 3:]                                                 # b, M, axis there
+    off = w - u[:, None] * g_j                                                              # point - closest point
+    r2 = np.einsum("pc,pc->p", off, off)
+    bb, mm, axis = at[:, 0], at[:, 1], at[:, 2:]
+    axis /= np.maximum(np.sqrt(np.einsum("pc,pc->p", axis, axis)), 1e-12)[:, None]
     q = r2 / (bb * bb)
     e = np.exp(-q)
-    speed = np.where(down, (mm / bb) * e, 0.0)
-    v_r_over_r = np.where(down, -(0.5 * JET_WIDTH_RATE) * mm * (-np.expm1(-q) - 2.0 * q * e)
-                          / np.maximum(r2, 1e-24), 0.0)
-    m_now = m_jet[0][None, :]
-    dist = np.maximum(np.sqrt(np.einsum("knc,knc->kn", d_now, d_now)), 2.0 * prop_radius)
-    sink = np.where(up, -(math.pi * prop_radius) * m_now / (2.0 * math.pi * dist ** 3), 0.0)
-    vel = (np.einsum("kn,knc->kc", v_r_over_r, off) - np.einsum("kn,knc->kc", speed, axis)
-           + np.einsum("kn,knc->kc", sink, d_now))
-    turb = np.where(down, (mm / bb) * np.exp(-q / JET_TURBULENCE_WIDTH ** 2), 0.0)
-    rms = np.sqrt((turb * turb).sum(axis=1))
+    speed = (mm / bb) * e
+    v_r_over_r = -(0.5 * JET_WIDTH_RATE) * mm * (-np.expm1(-q) - 2.0 * q * e) / np.maximum(r2, 1e-24)
+    flow = v_r_over_r[:, None] * off - speed[:, None] * axis                                # (P, 3)
+    for c in range(3):
+        vel[:, c] += np.bincount(kd, weights=flow[:, c], minlength=k)
+    turb = (mm / bb) * np.exp(-q / JET_TURBULENCE_WIDTH ** 2)
+    rms = np.sqrt(np.bincount(kd, weights=turb * turb, minlength=k))
     return vel, JET_TURBULENCE * rms, JET_LATERAL_TURBULENCE * rms
