@@ -70,7 +70,7 @@ from .errors import PlanInfeasible
 from .miqp_model import Description, MIQPOptions, MIQPResult, splines_from
 from .lagrange import lagrangian_bound
 from .nodeqp import DualNodes, NodeSolver, NodeStatus, node_solver
-from .workers import FORKED, pool as worker_pool
+from .workers import FORKED, one_blas_thread, pool as worker_pool
 
 FEAS_TOL = 1e-5     # [m] a face "holds" when violated by at most this much
 
@@ -685,7 +685,13 @@ def _decompose(tree, inc, opt: MIQPOptions, t0: float, trace: list, lagrange_tra
 
 def solve_bnb(desc: Description, opt: MIQPOptions) -> MIQPResult:
     """Solve the description ``desc`` (:func:`.miqp_model.describe`); blocks up to
-    opt.time_limit.  Raises PlanInfeasible when no feasible plan was found."""
+    opt.time_limit.  Raises PlanInfeasible when no feasible plan was found.  BLAS runs
+    on one thread meanwhile (:mod:`.workers`)."""
+    with one_blas_thread():
+        return _solve_bnb(desc, opt)
+
+
+def _solve_bnb(desc: Description, opt: MIQPOptions) -> MIQPResult:
     t0 = time.perf_counter()
     if opt.bound not in ("cover", "lagrange"):
         raise ValueError(f"MIQPOptions.bound: {opt.bound!r} is not cover or lagrange")
