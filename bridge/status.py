@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import re
 
+from microswarm.bridge.events import EventKind
 from microswarm.sightings import vehicle_set
 
 MERGE_WINDOW = 0.5   # [s] one text from several vehicles within this of the first: one line
@@ -56,7 +57,17 @@ class GroupStatus:
 class Event:
     t: float                          # flight time [s]
     source: str                       # "vehicle 3", "group g1", "supervisor"
-    text: str
+    text: str                         # for people; behaviour is decided by the kind
+    kind: EventKind = EventKind.NOTE
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.kind, EventKind):      # from JSON (the wire, a manifest): its value
+            self.kind = EventKind(self.kind)
+
+    @classmethod
+    def of(cls, t: float, source: str, kind: EventKind, **fields) -> "Event":
+        """An event of ``kind``, its text the kind's template filled with ``fields``."""
+        return cls(t, source, kind.text(**fields), kind)
 
 
 @dataclasses.dataclass
@@ -100,5 +111,5 @@ def merge_vehicle_events(events: list[Event], total: int | None = None,
         if m:
             open_rows[e.text] = len(out)
         out.append([e, {int(m.group(1))} if m else None, 1])
-    return [(e if ids is None or len(ids) == 1 else Event(e.t, vehicle_set(ids, total), e.text), count)
+    return [(e if ids is None or len(ids) == 1 else Event(e.t, vehicle_set(ids, total), e.text, e.kind), count)
             for e, ids, count in out]

@@ -7,6 +7,9 @@ From the same file this module generates
 - the firmware's C header (:func:`c_header`, ``firmware_c/build/gen/onboard_gen.h``): the
   rates, the ``fw_state_t`` enum and the parameter table as an X-macro that
   ``firmware_c/core/params.c`` expands into its table and its defaults;
+- the Python enum of the firmware states (:func:`fw_state_enum`, ``onboard.FwState``: a
+  ``StrEnum`` whose members compare equal to the names, plus ``UNKNOWN`` for a vehicle not
+  heard yet), which the daemon compares states with;
 - the parameter table of ``firmware_c/README.md``, between marker comments
   (:func:`update_readme`; ``make -C firmware_c test`` fails when it is stale).
 
@@ -24,6 +27,7 @@ is passed in, never imported).
 from __future__ import annotations
 
 import dataclasses
+import enum
 import math
 import re
 import sys
@@ -43,6 +47,7 @@ _PARAM_KEYS = {
 }
 _PARAM_TYPES = ("REAL32",)
 _NAME_RE = re.compile(r"[A-Z][A-Z0-9_]{0,15}")            # MAVLink param_id: at most 16 chars
+UNKNOWN_STATE = "unknown"                                # the daemon's state of a vehicle not heard yet
 _STATE_RE = re.compile(r"[a-z][a-z0-9_]*")
 _FIELD_RE = re.compile(r"[a-z_][a-z0-9_]*(\.[a-z_][a-z0-9_]*|\[[0-9]+\])*")   # C member designator
 
@@ -231,6 +236,8 @@ def _states(value, source) -> tuple[State, ...]:
             raise ConfigError(source, f"{where}.note", "must be a string")
         if name in (s.name for s in out):
             raise ConfigError(source, f"{where}.name", "duplicate state")
+        if name == UNKNOWN_STATE:
+            raise ConfigError(source, f"{where}.name", f"{UNKNOWN_STATE!r} is reserved (a vehicle not heard yet)")
         out.append(State(name=name, value=i, note=t["note"]))
     return tuple(out)
 
@@ -350,6 +357,13 @@ def c_header(ob: Onboard) -> str:
     return "\n".join(lines)
 
 
+def fw_state_enum(ob: Onboard) -> type[enum.StrEnum]:
+    """The firmware states as an enum (``FwState.FAILSAFE == "failsafe"``), in value order,
+    then ``UNKNOWN``; a state renamed in the TOML fails where the daemon names it."""
+    members = [(st.name.upper(), st.name) for st in ob.states] + [(UNKNOWN_STATE.upper(), UNKNOWN_STATE)]
+    return enum.StrEnum("FwState", members, module=__name__)
+
+
 def write_c_header(ob: Onboard, path: str | Path) -> None:
     Path(path).write_text(c_header(ob))
 
@@ -414,6 +428,7 @@ def main(argv: list[str]) -> int:
 
 # the onboard facts as shipped (the loopback reads them from here)
 ONBOARD = load_onboard()
+FwState = fw_state_enum(ONBOARD)
 
 if __name__ == "__main__":
     sys.exit(main(sys.argv[1:]))

@@ -28,9 +28,9 @@ from pymavlink.dialects.v20 import ardupilotmega
 from pymavlink.dialects.v20 import common as mavlink
 
 from microswarm.bridge.mavlink.boundary import BASE_COMPONENT, BASE_SYSTEM, VEHICLE_COMPONENT
-from microswarm.onboard import ONBOARD
+from microswarm.onboard import ONBOARD, FwState
 
-FW_STATES = ONBOARD.state_names    # firmware states by HEARTBEAT.custom_mode (microswarm/onboard.toml)
+FW_STATES = tuple(FwState(n) for n in ONBOARD.state_names)   # by HEARTBEAT.custom_mode (microswarm/onboard.toml)
 _HEARTBEAT = mavlink.MAVLINK_MSG_ID_HEARTBEAT
 _SYS_STATUS = mavlink.MAVLINK_MSG_ID_SYS_STATUS
 _COMMAND_ACK = mavlink.MAVLINK_MSG_ID_COMMAND_ACK
@@ -81,7 +81,7 @@ class AutopilotState:
 @dataclasses.dataclass
 class VehicleTelemetry:
     sysid: int
-    fw_state: str = "unknown"
+    fw_state: FwState = FwState.UNKNOWN
     armed: bool = False
     last_frame: float | None = None
     battery_remaining: int = -1
@@ -165,11 +165,11 @@ class VehicleTelemetry:
         armed) is believed only once confirmed (:meth:`_confirm`)."""
         armed = bool(base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
         if self.ap is not None:          # ArduCopter: custom_mode is its flight mode, not a failsafe state
-            state = "armed" if armed else "disarmed"
+            state = FwState.ARMED if armed else FwState.DISARMED
             if in_sequence:
                 self.ap.mode = custom_mode
         else:
-            state = FW_STATES[custom_mode] if custom_mode < len(FW_STATES) else "unknown"
+            state = FW_STATES[custom_mode] if custom_mode < len(FW_STATES) else FwState.UNKNOWN
         if not in_sequence:
             if self._candidate is not None:              # kept: it is the state if its stream is taken
                 self._candidate[2] = (base_mode, custom_mode, now)
@@ -179,7 +179,7 @@ class VehicleTelemetry:
         if (state, armed) == (self.fw_state, self.armed):
             self._pending = None                         # the stream says what is believed
             return
-        if state in ("terminated", "failsafe") or (self.armed and not armed):
+        if state in (FwState.TERMINATED, FwState.FAILSAFE) or (self.armed and not armed):
             p = self._pending
             if p is None or (p[0], p[1]) != (state, armed):
                 self._pending = [state, armed, now, 0]
@@ -201,7 +201,7 @@ class VehicleTelemetry:
         if command == mavlink.MAV_CMD_COMPONENT_ARM_DISARM and result == mavlink.MAV_RESULT_ACCEPTED:
             if self.pending_arm is not None:   # the vehicle accepted what we asked for
                 self.armed = self.pending_arm
-                self.fw_state = "armed" if self.armed else "disarmed"
+                self.fw_state = FwState.ARMED if self.armed else FwState.DISARMED
                 self.pending_arm = None
                 self._pending = None
 
@@ -209,7 +209,7 @@ class VehicleTelemetry:
         """Start from what another node knew rather than from nothing: armed and flying, or
         not armed (state unknown until the vehicle's next HEARTBEAT says)."""
         self.armed = armed
-        self.fw_state = "flying" if armed else "unknown"
+        self.fw_state = FwState.FLYING if armed else FwState.UNKNOWN
 
     def take_arm_ack(self) -> int | None:
         """MAV_RESULT of the oldest unread acknowledgement of an arm or disarm command, or None."""
