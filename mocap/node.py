@@ -40,6 +40,7 @@ import numpy as np
 
 from microswarm.mocap.pose_bus import PoseBus
 from microswarm.mocap.velocity import AttitudeRateFilter, VelocityFilter
+from microswarm.repeats import RepeatFilter
 from microswarm.rotations import quat_to_rot
 from microswarm.sightings import Sightings, vehicle_set
 
@@ -60,7 +61,7 @@ class MocapNode:
         self.stall_timeout = stall_timeout
         self.stats = dict(malformed=0, nonfinite=0, unknown=0, source_error=0, stalls=0)
         self.events: collections.deque = collections.deque(maxlen=1000)
-        self._last_event: dict[str, tuple[float, int]] = {}    # kind -> (t, stats count then)
+        self._repeats = RepeatFilter(EVENT_PERIOD)             # kind: once a period, counted between
         self._last_frame = None                                 # flight time of the last frame [s]
         self.stalled = False
         # a tick more than two periods after the one before means this process was not run
@@ -165,11 +166,9 @@ class MocapNode:
 
     def _count(self, t: float, kind: str, text: str, k: int = 1) -> None:
         self.stats[kind] += k
-        last = self._last_event.get(kind)
-        if last is None or t - last[0] >= EVENT_PERIOD:
-            since = self.stats[kind] - (last[1] if last else 0)
-            self._event(t, kind, text if since <= k else f"{text} ({since} since the last report)")
-            self._last_event[kind] = (t, self.stats[kind])
+        told = self._repeats.admit(t, kind, k)
+        if told is not None:
+            self._event(t, kind, f"{text} ({told.repeats + k} since the last report)" if told.repeats else text)
 
     def _named(self, idx) -> str:
         """Rows ``idx`` as a person reads them: their system ids, summarised."""

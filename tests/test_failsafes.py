@@ -492,21 +492,27 @@ def test_repeated_events_are_counted_not_repeated(tmp_path):
 
 
 def test_a_flight_ended_by_a_failsafe_names_its_vehicles_for_the_exit_status():
-    """GIVEN a flight's events: an operator's goto refused, a vehicle that left the room and
-    landed, one unseen by mocap for 100 ms then 1 s (disarmed), a worker that died, and a
-    vehicle that only hovered
+    """GIVEN a flight's events as the summary holds them (kind by value): an operator's goto
+    refused, a vehicle that left the room and landed, one unseen by mocap for 100 ms then 1 s
+    (disarmed), a worker that died, and an event with no kind (an older log)
     WHEN fly decides its exit status from them (bridge/daemon/flight.py)
     THEN the room exit, the 1 s mocap loss and the worker's death are failsafe endings, each
-    source named once with its first such event; the refused goto and the 100 ms mocap
-    dropout (the vehicle flew on) are not: fly exited 0 after room-failsafe landings."""
+    source named once with its first such event; the refused goto, the 100 ms mocap dropout
+    (the vehicle flew on) and the kindless note are not, whatever their texts say: fly exited
+    0 after room-failsafe landings."""
     from microswarm.bridge.daemon.flight import failsafe_landings
-    events = [{"t": 1.0, "source": "vehicle 1", "text": "goto refused: (9.00, 0.00, 1.00) m is outside the room"},
-              {"t": 2.0, "source": "vehicle 5", "text": "left the room: landing"},
-              {"t": 3.0, "source": "vehicle 2", "text": "unseen by mocap for 100 ms: level, descending"},
-              {"t": 3.9, "source": "vehicle 2", "text": "unseen by mocap for 1.0 s: disarming"},
-              {"t": 4.0, "source": "vehicle 5", "text": "left the room: landing (and 2 more since t = 2.0 s)"},
-              {"t": 5.0, "source": "worker w2", "text": "worker process died: landing the vehicles of group g2"}]
-    assert failsafe_landings(events) == {"vehicle 5": "left the room: landing",
+    events = [{"t": 1.0, "source": "vehicle 1", "kind": "goto_refused",
+               "text": "goto refused: (9.00, 0.00, 1.00) m is outside the room"},
+              {"t": 2.0, "source": "vehicle 5", "kind": "left_room", "text": "left the room's bounds: landing"},
+              {"t": 3.0, "source": "vehicle 2", "kind": "mocap_lost",
+               "text": "unseen by mocap for 100 ms: level, descending"},
+              {"t": 3.9, "source": "vehicle 2", "kind": "mocap_disarm", "text": "unseen by mocap for 1.0 s: disarming"},
+              {"t": 4.0, "source": "vehicle 5", "kind": "left_room",
+               "text": "left the room's bounds: landing (and 2 more since t = 2.0 s)"},
+              {"t": 4.5, "source": "vehicle 7", "text": "left the room's bounds: landing"},
+              {"t": 5.0, "source": "worker w2", "kind": "worker_died",
+               "text": "worker process died: landing the vehicles of group g2"}]
+    assert failsafe_landings(events) == {"vehicle 5": "left the room's bounds: landing",
                                          "vehicle 2": "unseen by mocap for 1.0 s: disarming",
                                          "worker w2": "worker process died: landing the vehicles of group g2"}
 

@@ -23,6 +23,7 @@ from microswarm.bridge.loopback.build import build_loopback, loopback_fleet
 from microswarm.bridge.loopback.firmware import check_airframe
 from microswarm.bridge.daemon.scenario import SCENARIOS, Scenario
 from microswarm.bridge.daemon.supervisor import Supervisor, check_radio_capacity
+from microswarm.bridge.events import EventKind
 from microswarm.bridge.network.remote import RemoteGroupsMissing, RemoteWorkers
 from microswarm.bridge.network.session import open_session
 from microswarm.clock import RealClock, VirtualClock
@@ -199,27 +200,28 @@ def _fly(sup, args, log, medium, after=None, views=None) -> int:
         return 1
     if interrupted:
         return 1
-    not_disarmed = sorted(int(k) for k, v in summary["vehicles"].items() if v["state"] != "disarmed")
-    failsafes = failsafe_landings(summary["events"])
-    if not_disarmed or failsafes:
-        what = [f"vehicles {', '.join(map(str, not_disarmed))} did not end disarmed"] if not_disarmed else []
-        what += [f"{who}: {why}" for who, why in failsafes.items()]
+    what = failed_endings(summary)
+    if what:
         print(f"microswarm fly: {'; '.join(what)}", file=sys.stderr)
         return 1
     return 0
 
 
-# events that mean a failsafe, not the scenario, ended a vehicle's flight (exit 1, said which)
-FAILSAFE_EVENTS = ("left the room", "unseen by mocap for 1.0 s", "vehicle reports failsafe", "setpoint not finite",
-                   "worker process died", "lost (its session ended)", "emergency stop", "disarmed itself",
-                   "battery low", "stuck on the floor")
+def failed_endings(summary: dict) -> list[str]:
+    """What in a whole flight's summary makes ``fly`` exit 1, one phrase each: the vehicles
+    that did not end disarmed, then each source whose flight a failsafe ended."""
+    not_disarmed = sorted(int(k) for k, v in summary["vehicles"].items() if v["state"] != "disarmed")
+    what = [f"vehicles {', '.join(map(str, not_disarmed))} did not end disarmed"] if not_disarmed else []
+    return what + [f"{who}: {why}" for who, why in failsafe_landings(summary["events"]).items()]
 
 
 def failsafe_landings(events) -> dict[str, str]:
-    """{source: the first failsafe event's text} of a flight's events (a vehicle or a worker)."""
+    """{source: the first failsafe event's text} of a flight's events (dicts, as in the summary):
+    the sources (a vehicle, a worker) whose flight a failsafe ended, not the scenario (exit 1,
+    said which).  Decided by the events' kinds (``EventKind.failsafe``), never by their texts."""
     out: dict[str, str] = {}
     for e in events:
-        if any(w in e["text"] for w in FAILSAFE_EVENTS) and e["source"] not in out:
+        if EventKind(e.get("kind", EventKind.NOTE)).failsafe and e["source"] not in out:
             out[e["source"]] = e["text"]
     return out
 
@@ -666,7 +668,7 @@ def _print_summary(args, summary: dict, log) -> None:
               f"(largest gap {1e3 * v['max_setpoint_gap_s']:.1f} ms), telemetry {v['telemetry_frames']} frames, "
               f"{v['telemetry_lost']} lost, mocap samples {v['mocap_used']}")
     from microswarm.bridge.status import Event, merge_vehicle_events
-    for e, count in merge_vehicle_events([Event(d["t"], d["source"], d["text"]) for d in summary["events"]], n):
+    for e, count in merge_vehicle_events([Event(**d) for d in summary["events"]], n):
         print(f"  t = {e.t:.2f} s {e.source}: {e.text}" + (f" ({count} events)" if count > 1 else ""))
     if summary.get("radio_collisions"):
         print(f"  radio collisions by channel: {summary['radio_collisions']}")

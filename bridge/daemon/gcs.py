@@ -44,6 +44,7 @@ import time
 from microswarm.bridge.links.gcs_endpoint import GcsEndpoint
 from microswarm.bridge.mavlink import gcs as codec
 from microswarm.bridge.phases import ARMED_OR_FLYING, Phase
+from microswarm.bridge.events import EventKind as K
 from microswarm.bridge.status import Event
 
 POSITION_PERIOD = 0.1       # [s] LOCAL_POSITION_NED of every vehicle
@@ -200,9 +201,9 @@ class GcsRouter:
             for s in failed:
                 results[s] = _MAV.MAV_RESULT_FAILED
             if failed:
-                supervisor.events.append(Event(supervisor.t, "ground stations", f"{kind}: vehicle"
-                                               f"{'s' if len(failed) > 1 else ''} {', '.join(map(str, failed))} "
-                                               f"not {name} (answered FAILED)"))
+                supervisor.events.append(Event.of(
+                    supervisor.t, "ground stations", K.GCS_NOT_DONE, command=kind, done=name,
+                    vehicles=f"vehicle{'s' if len(failed) > 1 else ''} {', '.join(map(str, failed))}"))
             self._send({"rep": rid, "results": results})
         self._waiting = still
 
@@ -211,9 +212,9 @@ class GcsRouter:
         dropped = stats.get("dropped_total", 0)
         if dropped > self._drops_told:
             worst = stats.get("worst_peer")
-            supervisor.events.append(Event(supervisor.t, "ground stations", f"{dropped - self._drops_told} "
-                                           f"datagrams or commands dropped over the rate limits or unsigned "
-                                           f"({dropped} in all" + (f"; most from {worst})" if worst else ")")))
+            supervisor.events.append(Event.of(supervisor.t, "ground stations", K.GCS_DROPPED,
+                                              dropped=dropped - self._drops_told, total=dropped,
+                                              worst=f"; most from {worst}" if worst else ""))
             self._drops_told = dropped
 
     def summary(self) -> dict:

@@ -51,8 +51,11 @@ from microswarm.sightings import Sightings
 from microswarm.signing import SIGNING_SLACK, timestamp_now
 from microswarm.bridge.mavlink.boundary import GroupCodec, time_boot_ms
 from microswarm.bridge.phases import ARMED_OR_FLYING, FLYING, SETPOINTS, Phase, Trigger, transition
+from microswarm.bridge.events import EventKind as K, repeats_suffix
 from microswarm.bridge.status import Event, GroupStatus, VehicleStatus
 from microswarm.bridge.mavlink.telemetry import RESULT_ACCEPTED, GroupTelemetry
+from microswarm.onboard import FwState
+from microswarm.repeats import RepeatFilter
 from microswarm.bridge.mavlink import ardupilot
 
 ON_GROUND_Z = 0.03           # [m] below this after a landing the vehicle is disarmed
@@ -143,7 +146,7 @@ class GroupNode:
         self.name, self.settings, self.airframe, self.clock = name, settings, airframe, clock
         self.bus, self.bus_index = bus, np.asarray(bus_index, dtype=np.intp)
         self.modules, self.log = modules, log
-        self._last_event: dict = {}      # (sysid, text) -> (flight time it was last told, repeats since)
+        self._repeats = RepeatFilter(REPEAT_WINDOW)   # (sysid, text): told once a window, counted between
         self._tap = None                 # every frame received, one datagram a tick, to the ground stations
         if settings.gcs_tap is not None:
             self._tap = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -212,7 +215,8 @@ class GroupNode:
         v.fence_sent = True            # ArduCopter has FENCE_*, not GF_*: the session says what guards it
         return ardupilot.ArduPilotSession(
             v.tm, send=lambda msg: v.module.queue(v.channel, self.codec.batch.pack_link(v.index, msg)),
-            event=lambda text: self._event(v, text), hover_default=self.airframe.hover_thrust_normalised)
+            event=lambda text: self._event(v, K.AUTOPILOT_STEP, text=text),
+            hover_default=self.airframe.hover_thrust_normalised)
 
     # --- commands -------------------------------------------------------------------------
     def targets(self, target) -> list[VehicleSession]:
@@ -248,8 +252,7 @@ class GroupNode:
             elif isinstance(cmd, GoTo):
                 goal = here + np.asarray(cmd.offset, float) if cmd.offset is not None else np.asarray(cmd.position, float)
                 if not self._in_flight_box(goal):
-                    self._event(v, f"goto refused: ({goal[0]:.2f}, {goal[1]:.2f}, {goal[2]:.2f}) m is outside the room "
-                                f"or below {MIN_FLIGHT_HEIGHT} m (land to go down)")
+                    self._event(v, K.GOTO_REFUSED, x=goal[0], y=goal[1], z=goal[2], min_height=MIN_FLIGHT_HEIGHT)
                     continue
                 traj = (ref_mod.step(here, goal, t) if cmd.duration <= 0
                         else ref_mod.smooth_move(here, goal, t, cmd.duration))
@@ -264,7 +267,7 @@ class GroupNode:
                 self._set_reference(v, traj.shifted(t - cmd.t_start) if cmd.relative else traj, cmd.kind)
             elif isinstance(cmd, EStop):
                 v.estop_until = t + ESTOP_REPEAT
-                self._event(v, "emergency stop: flight termination sent")
+                self._event(v, K.ESTOP_SENT)
 
     def _take_off(self, v: VehicleSession, cmd: TakeOff, t: float) -> None:
         i = v.index
@@ -292,7 +295,7 @@ class GroupNode:
             self.command(cmd)
         except Exception as exc:   # noqa: BLE001 - no command may stop the control of the others
             for v in self.targets(cmd.target):
-                self._event(v, f"{cmd.kind} refused by the node: {type(exc).__name__}: {exc}")
+                self._event(v, K.COMMAND_REFUSED, command=cmd.kind, error=f"{type(exc).__name__}: {exc}")
 
     def _here(self, i: int) -> np.ndarray:
         """Where vehicle i is meant to be now: its reference's position (its pose before it has one)."""
@@ -449,22 +452,23 @@ class GroupNode:
             if v.want_armed is not None:
                 self._arm(v, t)
             elif v.state == Phase.ARMED and v.armed_at is not None and t - v.armed_at >= st.disarm_delay:
-                self._event(v, f"disarmed: not taken off within {st.disarm_delay:g} s of arming")
+                self._event(v, K.ARMED_IDLE_DISARMED, delay=st.disarm_delay)
                 v.want_armed, v.cmd_tries, v.cmd_sent_at, v.armed_at = False, 0, None, None
-            if tm.fw_state in ("failsafe", "terminated") and v.state not in (Phase.FAILSAFE, Phase.TERMINATED):
-                self._event(v, f"vehicle reports {tm.fw_state}")
-                v.state = transition(v.state, Trigger.VEHICLE_TERMINATED if tm.fw_state == "terminated"
-                                     else Trigger.VEHICLE_FAILSAFE)
+            if tm.fw_state in (FwState.FAILSAFE, FwState.TERMINATED) and v.state not in (Phase.FAILSAFE,
+                                                                                        Phase.TERMINATED):
+                terminated = tm.fw_state == FwState.TERMINATED
+                self._event(v, K.VEHICLE_TERMINATED if terminated else K.VEHICLE_FAILSAFE)
+                v.state = transition(v.state, Trigger.VEHICLE_TERMINATED if terminated else Trigger.VEHICLE_FAILSAFE)
             if t - v.last_gcs_heartbeat >= GCS_HEARTBEAT:
                 v.module.queue(v.channel, self.codec.heartbeat(i))
                 v.last_gcs_heartbeat = t
             silent = tm.last_frame is None or t - tm.last_frame > LINK_LOST
             if silent and not v.link_lost and t > LINK_LOST + GCS_HEARTBEAT:
                 v.link_lost = True
-                self._event(v, f"link lost: no telemetry for {LINK_LOST} s")
+                self._event(v, K.LINK_LOST, after=LINK_LOST)
             elif not silent and v.link_lost:
                 v.link_lost = False
-                self._event(v, "link back")
+                self._event(v, K.LINK_BACK)
             if v.state in FLYING:
                 unseen = unseen_all[i]
                 # Fix (found by tests/test_failsafes.py): fire once, not again on every tick
@@ -472,7 +476,7 @@ class GroupNode:
                 # cmd_tries/cmd_sent_at, so the disarm was re-sent every tick and the arm
                 # timeout and retry limit never applied.
                 if unseen > MOCAP_DISARM and v.want_armed is not False:
-                    self._event(v, f"unseen by mocap for {MOCAP_DISARM} s: disarming")
+                    self._event(v, K.MOCAP_DISARM, after=MOCAP_DISARM)
                     v.state = transition(v.state, Trigger.MOCAP_DISARM) if v.airborne else v.state
                     v.want_armed, v.cmd_tries, v.cmd_sent_at, v.failsafe_from = False, 0, None, None
                 if not v.airborne and z[i] > v.floor_z + AIRBORNE_HEIGHT and unseen <= MOCAP_FAILSAFE:
@@ -482,7 +486,7 @@ class GroupNode:
                     self._stuck_on_floor(v, t, unseen)      # (otherwise it would find nothing)
                 if not v.out_of_room and outside[i]:
                     v.out_of_room = True
-                    self._event(v, "left the room's bounds: landing")
+                    self._event(v, K.LEFT_ROOM)
                     here = self._here(i)
                     inside = np.clip(here, np.asarray(st.room_min) + ROOM_MARGIN, np.asarray(st.room_max) - ROOM_MARGIN)
                     self._set_reference(v, ref_mod.land(inside, t, duration=st.land_time), Trigger.LEFT_ROOM)
@@ -490,17 +494,16 @@ class GroupNode:
                 if (not v.battery_low and 0 <= charge <= st.battery_land_percent and st.battery_land_percent > 0
                         and v.state in (Phase.TAKING_OFF, Phase.FLYING)):
                     v.battery_low = True
-                    self._event(v, f"battery low: {charge} % left (at or below {st.battery_land_percent} %), landing")
+                    self._event(v, K.BATTERY_LOW, charge=charge, limit=st.battery_land_percent)
                     self._set_reference(v, ref_mod.land(self._here(i), t, duration=st.land_time), Trigger.BATTERY_LOW)
             if v.state == Phase.TAKING_OFF and t >= v.ref_end and tm.armed:
                 v.state = transition(v.state, Trigger.CLIMBED)
             if (v.state == Phase.LANDING and t >= v.ref_end and z[i] < ON_GROUND_Z and v.want_armed is None
                     and tm.armed and (v.ap is None or v.ap.landed(t))):   # ArduPilot: its land detector first
                 v.want_armed, v.cmd_tries, v.cmd_sent_at = False, 0, None
-            if v.state in ARMED_OR_FLYING and not tm.armed and v.want_armed is None and tm.fw_state == "disarmed":
+            if v.state in ARMED_OR_FLYING and not tm.armed and v.want_armed is None and tm.fw_state == FwState.DISARMED:
                 if v.state != Phase.LANDING or self.pos[i][2] >= ON_GROUND_Z:   # not the end of a landing
-                    self._event(v, f"the vehicle disarmed itself while {v.state.value} (its own failsafe: no "
-                                "setpoints reached it)")
+                    self._event(v, K.VEHICLE_DISARMED_ITSELF, phase=v.state.value)
                 v.state = transition(v.state, Trigger.VEHICLE_DISARMED)
 
     def _stuck_on_floor(self, v: VehicleSession, t: float, unseen: float) -> None:
@@ -519,8 +522,8 @@ class GroupNode:
         if t - v.floor_since < STUCK_ON_FLOOR:
             return
         tilt = math.degrees(math.acos(min(1.0, max(-1.0, float(self.R[i, 2, 2])))))
-        self._event(v, f"stuck on the floor: {t - v.floor_since:.1f} s within {100 * ON_GROUND_Z:.0f} cm of it with "
-                    f"its reference {ref_z - v.floor_z:.2f} m up (tilted {tilt:.0f} deg): motors idle, disarming")
+        self._event(v, K.STUCK_ON_FLOOR, for_s=t - v.floor_since, cm=100 * ON_GROUND_Z, up=ref_z - v.floor_z,
+                    tilt=tilt)
         floor = np.array([self.pos[i][0], self.pos[i][1], min(self.pos[i][2], 0.0)])
         self._set_reference(v, ref_mod.hold(floor, t0=t), Trigger.STUCK_ON_FLOOR)
         v.want_armed, v.cmd_tries, v.cmd_sent_at = False, 0, None
@@ -540,8 +543,8 @@ class GroupNode:
             return
         if result is not None:
             v.refused = result
-            self._event(v, f"{'arm' if v.want_armed else 'disarm'} refused ({ardupilot.result_name(result)})"
-                        + (v.ap.why() if v.ap is not None else ""))
+            self._event(v, K.ARM_REFUSED, what="arm" if v.want_armed else "disarm",
+                        result=ardupilot.result_name(result), why=v.ap.why() if v.ap is not None else "")
         if v.want_armed and v.ap is not None:      # an ArduPilot vehicle is made ready first (its mode, pre-arm)
             ready = v.ap.before_arm(t)
             if not ready:
@@ -555,15 +558,20 @@ class GroupNode:
             if v.pose_wait_since is None:
                 v.pose_wait_since, v.state = t, transition(v.state, Trigger.ARM_SENT) or v.state
             if t - v.pose_wait_since > st.arm_timeout * st.arm_retries:
-                self._event(v, "not armed: no mocap pose" if not np.isfinite(self.seen[v.index])
-                            else f"not armed: its mocap pose is {self.unseen(t)[v.index]:.1f} s old")
+                if not np.isfinite(self.seen[v.index]):
+                    self._event(v, K.NOT_ARMED_NO_POSE)
+                else:
+                    self._event(v, K.NOT_ARMED_STALE_POSE, age=self.unseen(t)[v.index])
                 v.state, v.want_armed = transition(v.state, Trigger.ARM_FAILED), None
             return
         if v.cmd_sent_at is None or t - v.cmd_sent_at >= st.arm_timeout:
             if v.cmd_tries >= st.arm_retries:
                 what = 'arm' if v.want_armed else 'disarm'
-                self._event(v, f"no acknowledgement after {v.cmd_tries} {what} commands" if v.refused is None else
-                            f"not {what}ed: {v.cmd_tries} {what} commands, refused ({ardupilot.result_name(v.refused)})")
+                if v.refused is None:
+                    self._event(v, K.NO_ACKNOWLEDGEMENT, tries=v.cmd_tries, what=what)
+                else:
+                    self._event(v, K.REFUSED_AFTER_RETRIES, tries=v.cmd_tries, what=what,
+                                result=ardupilot.result_name(v.refused))
                 v.state = transition(v.state, Trigger.ARM_FAILED) if v.want_armed else v.state
                 v.want_armed = None
                 return
@@ -584,11 +592,11 @@ class GroupNode:
         if v.tm.take_termination_ack() == RESULT_ACCEPTED:
             v.estop_until = None
             v.state = transition(v.state, Trigger.TERMINATION_DONE)
-            self._event(v, "flight termination acknowledged")
+            self._event(v, K.TERMINATION_ACKNOWLEDGED)
         elif t > v.estop_until:
             v.estop_until = None
             v.state = transition(v.state, Trigger.TERMINATION_DONE)
-            self._event(v, f"flight termination not acknowledged within {ESTOP_REPEAT} s")
+            self._event(v, K.TERMINATION_NOT_ACKNOWLEDGED, within=ESTOP_REPEAT)
         else:
             v.module.queue(v.channel, self.codec.terminate(v.index))
 
@@ -624,7 +632,7 @@ class GroupNode:
             wild = flying & ~finite
             for v in active:
                 if wild[v.index] and not v.wild_setpoint:
-                    self._event(v, "setpoint not finite: level, descending until it is")
+                    self._event(v, K.SETPOINT_NOT_FINITE)
                 v.wild_setpoint = bool(wild[v.index])
             self._wild = bool(wild.any())
             override = blind | wild | idle
@@ -665,18 +673,18 @@ class GroupNode:
         if blind and v.blind_since is None:
             v.blind_since = t
             if not v.airborne:
-                self._event(v, f"unseen by mocap for {1e3 * MOCAP_FAILSAFE:.0f} ms before lift-off: idling")
+                self._event(v, K.MOCAP_LOST_BEFORE_LIFT_OFF, ms=1e3 * MOCAP_FAILSAFE)
             elif v.state != Phase.FAILSAFE:
                 v.failsafe_from, v.state = v.state, transition(v.state, Trigger.MOCAP_LOST)
-                self._event(v, f"unseen by mocap for {1e3 * MOCAP_FAILSAFE:.0f} ms: level, descending")
+                self._event(v, K.MOCAP_LOST, ms=1e3 * MOCAP_FAILSAFE)
         elif not blind and v.blind_since is not None:
             gone = t - v.blind_since + MOCAP_FAILSAFE
             v.blind_since = None
             if v.failsafe_from is not None and v.state == Phase.FAILSAFE and v.want_armed is not False:
                 v.state, v.failsafe_from = v.failsafe_from, None
-                self._event(v, f"mocap back after {1e3 * gone:.0f} ms: {v.state}")
+                self._event(v, K.MOCAP_BACK_RESUMED, ms=1e3 * gone, phase=v.state)
             elif v.want_armed is not False:
-                self._event(v, f"mocap back after {1e3 * gone:.0f} ms")
+                self._event(v, K.MOCAP_BACK, ms=1e3 * gone)
 
     # --- logging and status ---------------------------------------------------------------
     def _sent(self, sent: list) -> None:
@@ -720,22 +728,16 @@ class GroupNode:
         elif self.log is not None:
             self.log.record(v.sysid, self.clock.unix_time(), frame)
 
-    def _event(self, v: VehicleSession, text: str) -> None:
-        """An event of vehicle v (the flight's events and, as STATUSTEXT, its tlog).  The same
-        text for the same vehicle again within REPEAT_WINDOW is counted, not repeated: with
-        mocap and link both lost, "no acknowledgement after 5 disarm commands" came every
-        1.5 s per vehicle for as long as the flight lasted."""
-        key = (v.sysid, text)
-        last = self._last_event.get(key)
-        if last is not None and self.t - last[0] < REPEAT_WINDOW:
-            self._last_event[key] = (last[0], last[1] + 1)
+    def _event(self, v: VehicleSession, kind: K, **fields) -> None:
+        """An event of vehicle v (the flight's events and, as STATUSTEXT, its tlog), its text
+        ``kind``'s template filled with ``fields``.  The same text for the same vehicle again
+        within REPEAT_WINDOW is counted, not repeated (one told a window, with the count)."""
+        text = kind.text(**fields)
+        told = self._repeats.admit(self.t, (v.sysid, text))
+        if told is None:
             return
-        if last is not None and last[1]:
-            text = f"{text} (and {last[1]} more since t = {last[0]:.1f} s)"
-        self._last_event[key] = (self.t, 0)
-        if len(self._last_event) > 4096:          # bounded: the oldest keys go
-            self._last_event.pop(next(iter(self._last_event)))
-        self.events.append(Event(self.t, f"vehicle {v.sysid}", text))
+        text += repeats_suffix(told.repeats, told.since)
+        self.events.append(Event(self.t, f"vehicle {v.sysid}", text, kind))
         for frame in self.codec.statustext(v.index, text):       # chunks of a long text: a record each
             self._log(v, frame)
 

@@ -33,6 +33,7 @@ from microswarm.bridge.daemon.radio import RadioModule, RadioTiming
 from microswarm.bridge.logs.writer import FlightLog
 from microswarm.bridge.operator.server import CommandServer, CommandSocket, ServerSettings
 from microswarm.bridge.phases import Phase
+from microswarm.bridge.events import EventKind as K
 from microswarm.bridge.status import Event, FlightStatus, GroupStatus
 from microswarm.config import Config
 from microswarm.errors import ConfigError
@@ -97,7 +98,7 @@ def mocap_events(node: MocapNode, seen: dict) -> list[Event]:
             continue
         items = list(events)              # a bounded deque: find the last one taken by identity
         k = next((i + 1 for i in range(len(items) - 1, -1, -1) if items[i] is last), 0) if last is not None else 0
-        out += [Event(t, source, f"{kind}: {text}") for t, kind, text in items[k:]]
+        out += [Event.of(t, source, K.MOCAP, what=kind, text=text) for t, kind, text in items[k:]]
         seen[id(events)] = items[-1]
     return out
 
@@ -160,7 +161,7 @@ class InProcessHost:
         if self.log is not None:
             self.log.tick(t)
             if (text := self.log.failure()) is not None:
-                self.nodes[0].events.append(Event(t, "supervisor", text))
+                self.nodes[0].events.append(Event.of(t, "supervisor", K.LOG_FAILURE, text=text))
 
     def states(self) -> dict[int, Phase]:
         return {v.sysid: v.state for node in self.nodes for v in node.vehicles}
@@ -293,8 +294,8 @@ class WorkerHost:
         from microswarm.bridge.links.udp import UdpLink
         h.dead = True
         h.drain_status()
-        self._died.append(Event(self.t, f"worker {h.name}", f"worker process died: landing the vehicles of "
-                                f"group{'s' if len(h.spec.groups) > 1 else ''} {', '.join(h.spec.groups)}"))
+        self._died.append(Event.of(self.t, f"worker {h.name}", K.WORKER_DIED,
+                                   groups=f"group{'s' if len(h.spec.groups) > 1 else ''} {', '.join(h.spec.groups)}"))
         specs = h.spec.specs
         links = {m: UdpLink(self.clock, ep, name=m) for m, ep in self._udp_of(specs).items()}
         log = None
@@ -371,9 +372,8 @@ class WorkerHost:
             else:
                 events += h.events
                 if h in self.handles and not h.dead:         # it ended, but its report never came whole
-                    events.append(Event(self.t, f"worker {h.name}", f"worker process died before its final report "
-                                        f"(exit code {h.process.exitcode}): its vehicles' figures are from its "
-                                        "last status"))
+                    events.append(Event.of(self.t, f"worker {h.name}", K.WORKER_DIED_UNREPORTED,
+                                           code=h.process.exitcode))
                     vehicles.update({v.sysid: {"group": g.name, "state": v.state.value, "setpoints": 0,
                                                "max_setpoint_gap_s": 0.0, "telemetry_frames": 0, "telemetry_lost": 0,
                                                "mocap_used": 0, "lost_with_worker": h.name}
@@ -564,7 +564,7 @@ class Supervisor:
                 if (self.scenario is not None and self.scenario.done) or t >= max_time:
                     if self.scenario is not None and self.scenario.failure and self.ended_by is None:
                         self.ended_by = self.scenario.failure
-                        self.events.append(Event(t, "supervisor", self.scenario.failure))
+                        self.events.append(Event.of(t, "supervisor", K.FLIGHT_FAILED, why=self.scenario.failure))
                     break
                 if k % WATCH_TICKS == 0 and self._watch(t):
                     break
@@ -578,7 +578,7 @@ class Supervisor:
             why = check()
             if why is not None:
                 self.ended_by = why
-                self.events.append(Event(t, "supervisor", why))
+                self.events.append(Event.of(t, "supervisor", K.FLIGHT_FAILED, why=why))
                 return True
         return False
 
@@ -586,7 +586,7 @@ class Supervisor:
         """Let a worker on another host join again for these lost groups; returns those readmitted."""
         back = self.host.readmit(groups)
         if back:
-            self.events.append(Event(self.t, "supervisor", f"groups {', '.join(back)} readmitted by the operator"))
+            self.events.append(Event.of(self.t, "supervisor", K.READMITTED, groups=", ".join(back)))
         return back
 
     def request_estop(self, why: str) -> None:
@@ -597,7 +597,7 @@ class Supervisor:
     def _commands_now(self, t: float) -> list[Command]:
         cmds = self.scenario.step(t, self.states()) if self.scenario is not None else []
         if self._estop_requested is not None:
-            self.events.append(Event(t, "supervisor", f"emergency stop ({self._estop_requested}): every vehicle"))
+            self.events.append(Event.of(t, "supervisor", K.ESTOP_ALL, why=self._estop_requested))
             self._estop_requested = None
             cmds.append(EStop())
         if self.gcs is not None:
@@ -612,8 +612,8 @@ class Supervisor:
             reported, at = self._collisions_reported.get(ch, (0, -float("inf")))
             if count > reported and t - at >= COLLISION_REPORT:
                 modules = sorted({v.radio_module for v in self.cfg.vehicles if v.channel == ch})
-                self.events.append(Event(t, "supervisor", f"radio collisions on channel {ch} "
-                                         f"(modules {', '.join(modules)}): {count} so far"))
+                self.events.append(Event.of(t, "supervisor", K.RADIO_COLLISIONS, channel=ch,
+                                            modules=", ".join(modules), count=count))
                 self._collisions_reported[ch] = (count, t)
 
     def summary(self) -> dict:

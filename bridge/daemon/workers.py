@@ -46,6 +46,7 @@ from microswarm import scheduling
 from microswarm.bridge.daemon.group_node import GroupNode, latency_percentiles
 from microswarm.bridge.links.udp import UdpLink, UdpLinkView
 from microswarm.bridge.daemon.radio import RadioModule
+from microswarm.bridge.events import EventKind as K
 from microswarm.bridge.status import Event
 from microswarm.clock import RealClock, VirtualClock
 
@@ -418,11 +419,11 @@ def _node_main(spec: NodeSpec, commands, status, go, done, stop) -> None:
             if log is not None:
                 log.tick(t)                  # the tick's buffers to the writer thread
                 if (text := log.failure()) is not None:
-                    node.events.append(Event(t, f"worker {spec.name}", text))
+                    node.events.append(Event.of(t, f"worker {spec.name}", K.LOG_FAILURE, text=text))
             if not spec.virtual:
                 overruns.tick(w0, time.monotonic())
                 if (text := overruns.report(time.monotonic())) is not None:
-                    node.events.append(Event(t, f"worker {spec.name}", text))
+                    node.events.append(Event.of(t, f"worker {spec.name}", K.TICK_OVERRUNS, text=text))
             if t >= next_status:
                 # never waits: a status the supervisor has no room for is dropped (the next one is
                 # 0.2 s away); its events go with the next status that does get through
@@ -434,7 +435,7 @@ def _node_main(spec: NodeSpec, commands, status, go, done, stop) -> None:
                 done.set()
             k += 1
         if (text := overruns.end()) is not None:      # a spell still open at the flight's end
-            node.events.append(Event(node.t, f"worker {spec.name}", text))
+            node.events.append(Event.of(node.t, f"worker {spec.name}", K.TICK_OVERRUNS, text=text))
         if log is not None:
             log.close()                      # before the final report, which says if it is whole
         status.put(("final", {"log_error": (log.write_error.strerror or str(log.write_error))

@@ -29,6 +29,7 @@ import time
 
 from microswarm.bridge.network import wire
 from microswarm.bridge.phases import Phase
+from microswarm.bridge.events import EventKind as K
 from microswarm.bridge.status import Event
 
 JOIN_POLL = 0.05          # [s] between two looks at the joined workers while waiting
@@ -184,9 +185,8 @@ class RemoteWorkers:
             if sample.kind == self._put:
                 if not w.alive_seen:
                     w.alive_seen = True
-                    self.events.append(Event(t, f"worker {name}", f"joined from {w.host} (pid {w.pid}) for group"
-                                             f"{'s' if len(w.spec.groups) > 1 else ''} {', '.join(w.spec.groups)}"
-                                             f"{_clock_text(w.clock)}"))
+                    self.events.append(Event.of(t, f"worker {name}", K.WORKER_JOINED, host=w.host, pid=w.pid,
+                                                groups=_groups_text(w.spec.groups), clock=_clock_text(w.clock)))
             elif not w.dead and w.final is None:
                 self._lost(w, t)
         for zid in link_changes(self._links, self._link_count):
@@ -217,9 +217,8 @@ class RemoteWorkers:
         w.dead = True
         for g in w.spec.groups:
             self.lost[g] = t
-        self.events.append(Event(t, f"worker {w.name}", f"worker on {w.host} lost (its session ended): "
-                                 f"group{'s' if len(w.spec.groups) > 1 else ''} {', '.join(w.spec.groups)} "
-                                 f"left to the vehicles' onboard failsafe (level, descend, motors off)"))
+        self.events.append(Event.of(t, f"worker {w.name}", K.WORKER_LOST, host=w.host,
+                                    groups=_groups_text(w.spec.groups)))
 
     def readmit(self, groups: list[str]) -> list[str]:
         """The operator lets a worker take these lost groups again; returns those readmitted."""
@@ -274,6 +273,10 @@ def link_changes(listener, count: dict[str, int]) -> list[str]:
             if count[zid] == 0:
                 gone.append(zid)
     return gone
+
+
+def _groups_text(groups) -> str:
+    return f"group{'s' if len(groups) > 1 else ''} {', '.join(groups)}"
 
 
 def _clock_text(clock: dict) -> str:

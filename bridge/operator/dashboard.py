@@ -35,6 +35,7 @@ from rich.live import Live
 from rich.table import Table
 from rich.text import Text
 
+from microswarm.bridge.events import EventKind
 from microswarm.bridge.status import Event, FlightStatus, GroupStatus, VehicleStatus, merge_vehicle_events
 
 EVENTS_SHOWN = 12                 # events in the pane
@@ -55,6 +56,11 @@ STATE_STYLES = {
     "disarmed": "dim",
 }
 _STOPPED = ("failsafe", "terminated", "failed")
+
+
+def event_style(kind: EventKind) -> str:
+    """An event row's colour, from its kind: a failsafe ending red, a warning yellow."""
+    return "bold red" if kind.failsafe else "yellow" if kind.warning else ""
 
 
 # -- cells --------------------------------------------------------------------------
@@ -326,7 +332,7 @@ def _events_table(events: list[Event], max_events: int, total: int | None = None
     table.add_column("source", no_wrap=True)
     table.add_column("text")
     for e, _ in reversed(recent):
-        table.add_row(f"{e.t:.2f}", e.source, e.text)
+        table.add_row(f"{e.t:.2f}", e.source, e.text, style=event_style(e.kind) or None)
     hidden = total - sum(k for _, k in recent)
     if hidden > 0:
         table.caption = f"{hidden} older events hidden"
