@@ -92,9 +92,12 @@ class Flight:
         """Flight time [s] of a log timestamp (virtual time: start + elapsed, DESIGN.md)."""
         return unix_time - self.clock.wall_epoch
 
-    def events(self, sysid=None, contains=""):
+    def events(self, sysid=None, contains="", kind=None):
+        """The summary's events of vehicle ``sysid`` (all sources: None), of ``kind`` (an EventKind)
+        if given, whose text contains ``contains``."""
         return [e for e in self.summary["events"]
-                if (sysid is None or e["source"] == f"vehicle {sysid}") and contains in e["text"]]
+                if (sysid is None or e["source"] == f"vehicle {sysid}") and contains in e["text"]
+                and (kind is None or e["kind"] == kind)]
 
     def tlog(self, sysid, types=None):
         return read_tlog(self.log_dir / f"vehicle-{sysid}.tlog", types)

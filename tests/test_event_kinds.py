@@ -67,7 +67,7 @@ def test_a_changed_mocap_disarm_threshold_still_ends_the_flight_as_a_failsafe(tm
     with the old substring "unseen by mocap for 1.0 s" this flight exited 0."""
     monkeypatch.setattr(group_node, "MOCAP_DISARM", 1.5)
     f = fly(build_flight(tmp_path / "log", 2, duration=8.0, blind={1: FAULT_AT}))
-    ev = [e for e in f.events(2) if e["kind"] == EventKind.MOCAP_DISARM]
+    ev = f.events(2, kind=EventKind.MOCAP_DISARM)
     assert len(ev) == 1 and ev[0]["text"] == "unseen by mocap for 1.5 s: disarming", f.events(2)
     assert ev[0]["t"] == pytest.approx(FAULT_AT + 1.5, abs=0.15)
     assert failsafe_landings(f.summary["events"]) == {"vehicle 2": "unseen by mocap for 1.5 s: disarming"}
@@ -76,7 +76,7 @@ def test_a_changed_mocap_disarm_threshold_still_ends_the_flight_as_a_failsafe(tm
     kinds = {e["source"]: e["kind"] for e in manifest["summary"]["events"] if e["kind"] == "mocap_disarm"}
     assert kinds == {"vehicle 2": "mocap_disarm"}
     assert all(EventKind(e["kind"]) for e in manifest["summary"]["events"])
-    assert not any(e["kind"] == "mocap_disarm" for e in f.events(1))
+    assert not f.events(1, kind=EventKind.MOCAP_DISARM)
 
 
 def test_an_event_keeps_its_kind_over_the_wire_and_in_the_dashboard():
@@ -171,3 +171,19 @@ def test_telemetry_reads_heartbeat_states_as_the_enum():
     heartbeat(99, 0.1)
     assert tm.fw_state is FwState.UNKNOWN
     assert all(isinstance(s, FwState) for s in telemetry.FW_STATES)
+
+
+def test_docs_list_every_kind_under_what_it_means():
+    """GIVEN docs/commands.md's list of event kinds
+    WHEN each kind's flags are compared with the list it is under
+    THEN every kind is listed once, the failsafe endings under failsafe, the warnings under
+    warnings: the documentation cannot drift from the enum."""
+    import pathlib
+    import re
+    doc = (pathlib.Path(__file__).parents[1] / "docs" / "commands.md").read_text()
+    part = doc[doc.index("#### Events"):]
+    failsafe, warnings, rest = re.split(r"\n- ", part[:part.index("\n\nThe same text")])[1:]
+    for k in EventKind:
+        where = failsafe if k.failsafe else warnings if k.warning else rest
+        assert f"`{k.value}`" in where, k
+        assert sum(f"`{k.value}`" in p for p in (failsafe, warnings, rest)) == 1, k

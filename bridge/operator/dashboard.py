@@ -37,6 +37,7 @@ from rich.text import Text
 
 from microswarm.bridge.events import EventKind
 from microswarm.bridge.status import Event, FlightStatus, GroupStatus, VehicleStatus, merge_vehicle_events
+from microswarm.onboard import FwState
 
 EVENTS_SHOWN = 12                 # events in the pane
 EVERY_VEHICLE_UP_TO = 40          # vehicles shown one row each; a larger flight is shown by group
@@ -55,7 +56,8 @@ STATE_STYLES = {
     "taking off": "yellow", "landing": "yellow", "armed": "cyan",
     "disarmed": "dim",
 }
-_STOPPED = ("failsafe", "terminated", "failed")
+_STOPPED = ("failsafe", "terminated", "failed")                 # host phases
+_FW_STOPPED = (FwState.FAILSAFE, FwState.TERMINATED)            # firmware states (microswarm/onboard.toml)
 
 
 def event_style(kind: EventKind) -> str:
@@ -87,8 +89,8 @@ def _flags_cell(v: VehicleStatus) -> tuple[str, str]:
         flags.append("LINK")
     if v.tracking_lost:
         flags.append("TRACK")
-    if v.fw_state in _STOPPED and v.fw_state != v.state:
-        flags.append("FW-TERM" if v.fw_state == "terminated" else "FW-FS")
+    if v.fw_state in _FW_STOPPED and v.fw_state != v.state:
+        flags.append("FW-TERM" if v.fw_state == FwState.TERMINATED else "FW-FS")
     return " ".join(flags), "bold white on red" if flags else ""
 
 
@@ -104,7 +106,7 @@ def _battery_cell(v: VehicleStatus) -> tuple[str, str]:
 
 def _interest(v: VehicleStatus) -> tuple:
     """Sort key, most interesting first: stopped, then lost, then largest error, then by id."""
-    rank = 0 if v.state in _STOPPED or v.fw_state in _STOPPED else 1 if (v.link_lost or v.tracking_lost) else 2
+    rank = 0 if v.state in _STOPPED or v.fw_state in _FW_STOPPED else 1 if (v.link_lost or v.tracking_lost) else 2
     return (rank, -(v.error_m or 0.0), v.sysid)
 
 

@@ -41,7 +41,9 @@ from pathlib import Path
 import numpy as np
 
 EXE = str(Path(sys.executable).with_name("microswarm"))
-FAILSAFE_WORDS = ("unseen by mocap", "link lost", "left the room", "disarming", "died")
+# the host failsafes counted, by event kind (bridge/events.py EventKind values)
+FAILSAFE_KINDS = ("mocap_lost", "mocap_lost_before_lift_off", "mocap_disarm", "link_lost", "left_room",
+                  "stuck_on_floor", "worker_died", "worker_died_unreported")
 
 
 def _cpus() -> tuple[list[int], list[int]]:
@@ -103,7 +105,7 @@ def fly(n: int, duration: float, d: Path) -> dict:
            "sim_cpu_percent": round(100 * sim.get("cpu_s", 0.0) / wall, 1),
            "sim_slips": sim.get("slips"), "sim_slipped_ms": sim.get("slipped_ms"),
            "tick_overruns": summary.get("tick_overruns"),
-           "host_failsafe_events": sum(any(w in e["text"] for w in FAILSAFE_WORDS) for e in events),
+           "host_failsafe_events": sum(e.get("kind") in FAILSAFE_KINDS for e in events),
            "events": len(events), "wall_s": round(wall, 1), "flight_time_s": summary.get("flight_time_s")}
     return out
 
