@@ -87,6 +87,7 @@ class EventKind(str, enum.Enum):
 
     # --- the operator's side --------------------------------------------------------------
     OPERATOR_REQUEST = "operator_request", "{request}: {result}"   # bridge/operator/audit.py
+    FORCED_MOVE = "forced_move", "{conflict}: flown, as forced", False, True   # bridge/operator/deconfliction.py
     GCS_NOT_DONE = "gcs_not_done", "{command}: {vehicles} not {done} (answered FAILED)", False, True
     GCS_DROPPED = ("gcs_dropped", "{dropped} datagrams or commands dropped over the rate limits or unsigned "
                    "({total} in all{worst})",

@@ -167,6 +167,7 @@ class Deconfliction:
     def check_command(self, req, cmd, flight, states: dict, targeted: list[int]) -> str | None:
         """:meth:`check` for the command server: the flight's time and vehicles read from
         ``flight`` (a bridge/operator/seam.py Flight); a forced conflict goes into its events."""
+        from microswarm.bridge.events import EventKind
         from microswarm.bridge.status import Event
         if not isinstance(cmd, (GoTo, TakeOff, Land, FollowTrajectory)):
             return None
@@ -174,5 +175,5 @@ class Deconfliction:
         text = self.check(cmd, t, flight.status().vehicles, states, targeted, self.defaults, self.hover_height,
                           force=bool(req.args.get("force", False)))
         if text is not None:
-            flight.record(Event(t, "operator", f"{text}: flown, as forced"))
+            flight.record(Event.of(t, "operator", EventKind.FORCED_MOVE, conflict=text))
         return text
