@@ -20,7 +20,9 @@ $(VENV)/bin/python:
 
 $(STAMP): pyproject.toml | $(VENV)/bin/python
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e '.[test]'
+	@# -qq: setuptools' editable build prints an information note ("be careful with folders ... same
+	@# name as your package") as a warning on every install; errors still show
+	$(PY) -m pip install -qq -e '.[test]'
 	touch $@
 
 deb-packages:
