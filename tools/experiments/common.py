@@ -4,7 +4,8 @@ how the result is written (Markdown, JSON, the figure's PNG) for ``run_all`` to 
 
 An experiment module defines ``NAME`` (file stem, e.g. ``fig12a``), ``TITLE`` and
 ``run(out_dir, quick, seed) -> Result``; its ``if __name__ == "__main__"`` calls
-:func:`experiment_main`.  ``quick`` shortens every flight (the tests run that way);
+:func:`experiment_main`.  ``quick`` shortens every flight (the tests run that way; take-off, settle and landing
+too: virtual_flights.QUICK_PHASES);
 without it the experiment flies what the paper flew (durations, run counts).
 """
 from __future__ import annotations
@@ -111,8 +112,10 @@ def parser(name: str, doc: str) -> argparse.ArgumentParser:
 
 def run_one(module, out_dir: Path, quick: bool, seed: int) -> Result:
     """Run one experiment module, time it, write its files; returns its result."""
+    import virtual_flights          # the daemon and plant: loaded when an experiment runs
     t0 = time.monotonic()
-    result = module.run(out_dir, quick=quick, seed=seed)
+    with virtual_flights.quick_phases(quick):
+        result = module.run(out_dir, quick=quick, seed=seed)
     result.seconds = time.monotonic() - t0
     write(result, out_dir)
     return result

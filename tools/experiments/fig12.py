@@ -16,11 +16,17 @@ vehicle and the smallest horizontal separation, against the planner's safety dis
 The paper shows snapshots only; ours is judged on separation (>= the 0.35 m safety
 distance less 5 cm of tracking error) and tracking (every vehicle's RMS under 5 cm).
 
+--quick judges the same rows on shorter flights: (a) 2 s of hover at the tightest and the
+widest spacing (35 and 100 cm) and the single vehicle, (b) half a cycle of the same figure
+eight (every vehicle t_c/16 from the next, the same speeds; ``team.cycles = 0.5``), so each
+vehicle flies half the loop.  The full run is the one to quote.
+
 Usage: .venv/bin/python tools/experiments/fig12.py [--out DIR] [--quick] [--seed N]
 """
 from __future__ import annotations
 
 import sys
+import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -34,6 +40,7 @@ SPACINGS = (0.35, 0.5, 0.7, 1.0)        # [m] centre to centre; the paper's tigh
 HEIGHT = 1.3                            # [m] the paper's hover height
 FIGURE_EIGHT = Path(__file__).resolve().parents[2] / "planner" / "scenarios" / "figure_eight.toml"
 SAFETY = 0.35                           # [m] figure_eight.toml vehicle.safety_distance
+QUICK_CYCLES = 0.5                      # --quick: half of figure_eight.toml's one cycle
 
 
 def grid_hover(work: Path, spacing: float, n: int, duration: float, seed: int, downwash: bool = True) -> np.ndarray:
@@ -45,7 +52,7 @@ def grid_hover(work: Path, spacing: float, n: int, duration: float, seed: int, d
 
 def run(out_dir, quick=False, seed=1) -> common.Result:
     work = out_dir / "work" / NAME
-    duration = 8.0 if quick else 32.0
+    duration = 2.0 if quick else 32.0
     spacings = (SPACINGS[0], SPACINGS[-1]) if quick else SPACINGS
     single = grid_hover(work, 1.0, 1, duration, seed)[0]
     per_spacing = {s: grid_hover(work, s, 20, duration, seed) for s in spacings}
@@ -53,7 +60,11 @@ def run(out_dir, quick=False, seed=1) -> common.Result:
     xy = {s: float(m[:2].mean()) for s, m in mean.items()}
     single_xy = float(single[:2].mean())
 
-    plan_file = flights.plan(work, "figure_eight", FIGURE_EIGHT)
+    eight = FIGURE_EIGHT
+    if quick:                                           # the same team, half a cycle
+        eight = tomllib.loads(FIGURE_EIGHT.read_text())
+        eight["team"]["cycles"] = QUICK_CYCLES
+    plan_file = flights.plan(work, "figure_eight", eight)
     _, an8, series8 = flights.fly(work, "figure-eight", 16, {}, plan_file=plan_file, seed=seed)
     rms = np.array([v["tracking_rms_m"] for v in an8["vehicles"].values()], float)
     sep = an8["min_horizontal_separation_m"]
@@ -102,7 +113,8 @@ def run(out_dir, quick=False, seed=1) -> common.Result:
              "through that pull and the slightly tilted wakes: the same std to a few parts in a thousand. The paper "
              "found no effect of spacing either (sect. 6.2); tip-vortex turbulence beside a rotor is not modelled "
              "(docs/physics.md, limits)",
-             "(b) planner/scenarios/figure_eight.toml planned by `microswarm plan`, flown in the plant's real air (virtual_flights.REAL_AIR)"]
+             "(b) planner/scenarios/figure_eight.toml planned by `microswarm plan`, flown in the plant's real air (virtual_flights.REAL_AIR)"
+             + (f", quick run: {QUICK_CYCLES} of its cycle (quote the full run)" if quick else "")]
     data = {"single_std_m": single.tolist(), "grid_mean_std_m": {str(s): m.tolist() for s, m in mean.items()},
             "figure_eight_rms_m": rms.tolist(), "figure_eight_min_separation_m": sep}
     return common.Result(NAME, TITLE, rows, figure, notes, data)

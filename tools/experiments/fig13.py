@@ -16,6 +16,9 @@ indication of some drafting effect".  Ours is judged on the y, z bound and repor
 many runs show the paper's ordering; its note says which model switches bear on it and
 why the trailing wakes (sim.wake_trail) do not give drafting at the leader's height.
 
+--quick flies one run per formation instead of 10: the y, z bound is judged on it, the
+ordering is reported for that one run.  The full run is the one to quote.
+
 Usage: .venv/bin/python tools/experiments/fig13.py [--out DIR] [--quick] [--seed N]
 """
 from __future__ import annotations
@@ -52,7 +55,7 @@ def formations() -> dict:
 
 def run(out_dir, quick=False, seed=1) -> common.Result:
     work = out_dir / "work" / NAME
-    runs = 2 if quick else RUNS
+    runs = 1 if quick else RUNS
     sigma: dict[int, list] = {}                  # paper's vehicle number -> [(3,) per run]
     for name, (scenario, numbers) in formations().items():
         slug = name.replace(" ", "-")

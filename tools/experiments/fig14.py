@@ -7,8 +7,12 @@ vehicle flies the plan to its end without a failsafe, no vehicle's prism (the pl
 0.25 x 0.25 x 0.30 m box) meets the wall, and the smallest horizontal separation stays
 near the planner's 0.35 m safety distance (less 5 cm of tracking error).
 
+--quick flies the same scenario and judges the same rows, with the MIQP given 8 s per solve
+instead of the scenario's 60 s (QUICK_TIME_LIMIT): a feasible, less proven plan (the
+incumbent comes within seconds; the rest of the full limit narrows the gap).  The full run
+is the one to quote.
+
 Usage: .venv/bin/python tools/experiments/fig14.py [--out DIR] [--quick] [--seed N]
-(--quick changes nothing here: the plan is the experiment.)
 """
 from __future__ import annotations
 
@@ -20,11 +24,13 @@ import scenes
 
 NAME = "fig14"
 TITLE = "Fig. 14: four groups of four through a window"
+QUICK_TIME_LIMIT = 8.0          # [s] MIQP per solve in --quick (window.toml: 60 s)
 
 
 def run(out_dir, quick=False, seed=1) -> common.Result:
     work = out_dir / "work" / NAME
-    rows, series, an, sc = scenes.fly_scene(out_dir, work, "window", scenes.SCENARIOS / "window.toml", seed)
+    rows, series, an, sc = scenes.fly_scene(out_dir, work, "window", scenes.SCENARIOS / "window.toml", seed,
+                                         QUICK_TIME_LIMIT if quick else None)
     import matplotlib.pyplot as plt
     fig, axes = plt.subplots(1, 2, figsize=(13, 5))
     scenes.plot_paths(axes[0], series, sc, "top view (x, y)", (0, 1))
@@ -33,6 +39,9 @@ def run(out_dir, quick=False, seed=1) -> common.Result:
     fig.tight_layout()
     figure = flights.save_figure(fig, out_dir, NAME)
     notes = ["planner/scenarios/window.toml planned by `microswarm plan`, flown with `fly --plan` in the plant's real air (virtual_flights.REAL_AIR)"]
+    if quick:
+        notes.append(f"quick run: the MIQP given {QUICK_TIME_LIMIT:.0f} s per solve (`plan --time-limit`), not the "
+                     "scenario's 60 s: the same rows on a less proven plan; quote the full run")
     return common.Result(NAME, TITLE, rows, figure, notes, {"report": an["groups"]})
 
 

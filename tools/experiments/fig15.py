@@ -10,8 +10,12 @@ under another (the downwash rule of eq. 15); a helix or a pyramid does stack veh
 in their final shapes at 0.6 m and more, which downwash makes visible in the hover that
 follows (its std is shown).
 
+--quick flies the pyramid only and judges its rows; the helix's rows are shown, not judged
+(QUICK_SKIPS): its MIQP alone spends two solves of a wall-clock limit (15 s at 8 s per
+solve, 43 s at the scenario's 20 s; at 4 s it found no plan here), most of what a 3 min
+smoke run has for Fig. 14 and 15.  The full run is the one to quote.
+
 Usage: .venv/bin/python tools/experiments/fig15.py [--out DIR] [--quick] [--seed N]
-(--quick changes nothing here: the plans are the experiment.)
 """
 from __future__ import annotations
 
@@ -25,6 +29,7 @@ import scenes
 
 NAME = "fig15"
 TITLE = "Fig. 15: 16 vehicles from a grid to a helix and to a pyramid"
+QUICK_SKIPS = ("helix",)                # not flown in --quick (see the docstring)
 
 
 def run(out_dir, quick=False, seed=1) -> common.Result:
@@ -33,6 +38,13 @@ def run(out_dir, quick=False, seed=1) -> common.Result:
     fig = plt.figure(figsize=(13, 5))
     rows, data = [], {}
     for k, shape in enumerate(("helix", "pyramid")):
+        if quick and shape in QUICK_SKIPS:
+            rows += [common.Row(f"{shape}: {q}", paper, float("nan"), "", "not judged in --quick (see note)", None)
+                     for q, paper in (("vehicles that flew the plan, no failsafe", "all"),
+                                      ("tracking RMS, worst vehicle", "snapshots only"),
+                                      ("smallest horizontal separation", "no collision"))]
+            fig.add_subplot(1, 2, k + 1).text(0.5, 0.5, f"{shape}: not flown in --quick", ha="center")
+            continue
         r, series, an, sc = scenes.fly_scene(out_dir, work, shape, scenes.SCENARIOS / f"{shape}.toml", seed)
         rows += r
         hover = np.array([v["hover_std_m"] for v in an["vehicles"].values() if v["hover_std_m"]])
@@ -50,6 +62,9 @@ def run(out_dir, quick=False, seed=1) -> common.Result:
     figure = flights.save_figure(fig, out_dir, NAME)
     notes = ["planner/scenarios/helix.toml and pyramid.toml planned by `microswarm plan`, flown with `fly --plan` "
              "and downwash on"]
+    if quick:
+        notes.append("quick run: the pyramid only; the helix is not flown (its MIQP alone is two solves of a "
+                     "wall-clock limit, most of a smoke run's 3 min): quote the full run")
     return common.Result(NAME, TITLE, rows, figure, notes, data)
 
 

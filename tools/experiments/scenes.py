@@ -19,10 +19,12 @@ def inside_box(pos: np.ndarray, lo: np.ndarray, hi: np.ndarray, half: np.ndarray
     return np.all((pos + half > lo) & (pos - half < hi), axis=1)
 
 
-def fly_scene(out_dir: Path, work: Path, name: str, scenario_file: Path, seed: int):
-    """Plan the scenario, fly it; returns (rows, series, analysis, scenario)."""
+def fly_scene(out_dir: Path, work: Path, name: str, scenario_file: Path, seed: int,
+              time_limit: float | None = None):
+    """Plan the scenario (``time_limit``: the MIQP's per solve, None: the scenario's), fly it;
+    returns (rows, series, analysis, scenario)."""
     sc = load_scenario(scenario_file)
-    plan_file = flights.plan(work, name, scenario_file)
+    plan_file = flights.plan(work, name, scenario_file, time_limit)
     n = len(sc.vehicles) if sc.vehicles else sum(len(g.vehicles) for g in sc.groups)
     cfg = {"layout": {"group_size": 4}}
     _, an, series = flights.fly(work, name, n, cfg, plan_file=plan_file, seed=seed)

@@ -31,6 +31,13 @@ REAL_AIR = {"downwash": True, "wake_trail": True, "inflow": True, "ground_effect
             "battery": True, "rotor_drag": True}
 
 
+# --quick flights' take-off, settle and landing (config [flight]; the defaults are 2.5, 2.0
+# and 2.5 s; 1.5 s to 1.3 m is 3.3 m/s^2 at peak, and 0.5 s is the position loop's 5 %
+# settling time): what an experiment measures lies between them, and an experiment's own
+# [flight] keys still win.  Set for a run by :func:`quick_phases`.
+QUICK_PHASES = {"takeoff_time": 1.5, "settle_time": 0.5, "land_time": 1.5}
+_PHASES: dict = {}
+
 _LISTENERS: list = []      # callables(name) told of each flight flown, inside :func:`flown_by`
 
 
@@ -43,6 +50,18 @@ def flown_by(listener):
         yield
     finally:
         _LISTENERS.remove(listener)
+
+
+@contextlib.contextmanager
+def quick_phases(on: bool = True):
+    """Within the block (when ``on``), every :func:`fly` takes off, settles and lands in
+    :data:`QUICK_PHASES` (common.run_one's --quick)."""
+    global _PHASES
+    before, _PHASES = _PHASES, (dict(QUICK_PHASES) if on else {})
+    try:
+        yield
+    finally:
+        _PHASES = before
 
 
 class FlightFailed(RuntimeError):
@@ -84,15 +103,17 @@ def _run_cli(argv: list[str]) -> str:
     return out.getvalue()
 
 
-def plan(work: Path, name: str, scenario: dict | Path) -> Path:
-    """``microswarm plan`` of a scenario (a dict written as TOML, or a file); the plan's path."""
+def plan(work: Path, name: str, scenario: dict | Path, time_limit: float | None = None) -> Path:
+    """``microswarm plan`` of a scenario (a dict written as TOML, or a file); the plan's path.
+    ``time_limit``: ``plan --time-limit`` (MIQP seconds per solve; None: the scenario's own)."""
     work.mkdir(parents=True, exist_ok=True)
     if isinstance(scenario, dict):
         path = work / f"{name}.toml"
         path.write_text(toml_text(scenario))
         scenario = path
     out = work / f"{name}.plan.json"
-    _run_cli(["plan", str(scenario), "--out", str(out)])
+    _run_cli(["plan", str(scenario), "--out", str(out)]
+             + (["--time-limit", str(time_limit)] if time_limit is not None else []))
     return out
 
 
@@ -102,11 +123,14 @@ def fly(work: Path, name: str, n: int, config: dict, *, scenario: str = "hover",
 
     ``config``: tables of the flight configuration (README "Configuration"), e.g.
     ``{"layout": {"spacing": 0.35}, "sim": {"downwash": False}}``, its ``sim`` table over
-    :data:`REAL_AIR`; ``sim.seed`` is set from ``seed``.  The log goes to ``work/name``
+    :data:`REAL_AIR`; ``sim.seed`` is set from ``seed``; its ``flight`` table over the
+    quick phases inside :func:`quick_phases`.  The log goes to ``work/name``
     (replaced)."""
     work.mkdir(parents=True, exist_ok=True)
     cfg = {k: dict(v) if isinstance(v, dict) else v for k, v in config.items()}
     cfg["sim"] = {**REAL_AIR, **cfg.get("sim", {}), "seed": int(seed)}
+    if _PHASES:
+        cfg["flight"] = {**_PHASES, **cfg.get("flight", {})}
     cfg_path = work / f"{name}.toml"
     cfg_path.write_text(toml_text(cfg))
     log_dir = work / name
