@@ -4,6 +4,7 @@ builds from, and the README's note on pymavlink's graphing tools against the ins
 matplotlib."""
 import json
 import re
+import subprocess
 import tomllib
 from pathlib import Path
 
@@ -78,19 +79,33 @@ def test_the_readme_and_run_all_give_the_recorded_experiment_times():
     run_all = (ROOT / "tools" / "experiments" / "run_all.py").read_text()
     m = re.search(r"takes about (\d+) minutes", run_all)
     assert m and int(m.group(1)) == full
-    m = re.search(r"`--quick` is not yet a smoke run:[^.]*?takes about (\d+) min", README)
-    assert m and int(m.group(1)) == quick
+    m = re.search(r"`--quick` is a smoke run: every judged row passes \((\d+) of (\d+)\) in about (\d+) min", README)
+    assert m and (int(m.group(1)), int(m.group(2))) == (TIMINGS["quick"]["rows_within"],
+                                                        TIMINGS["quick"]["rows_judged"])
+    assert int(m.group(3)) == quick
 
 
-@pytest.mark.xfail(strict=True, reason="issue 27 #5: the recorded --quick run passes every judged row but takes 301 s "
-                   "of one core; drop this mark, and the README's 'not yet a smoke run', when a recorded run is "
-                   "under 3 min")
-def test_the_recorded_quick_run_is_a_smoke_run():
-    """GIVEN the recorded --quick run (tools/experiments/timings.json)
-    WHEN its time and verdicts are read
-    THEN it took under 3 min of one core, every experiment ran, and every judged row passed."""
+def _git(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(["git", "-C", str(ROOT), *args], capture_output=True, text=True, check=False)
+
+
+def test_the_recorded_quick_run_is_a_smoke_run_of_the_experiments_as_they_are():
+    """GIVEN the recorded --quick run (tools/experiments/timings.json) and the git history
+    WHEN its time, verdicts and commit are read
+    THEN it took under 3 min of one core, every experiment of run_all ran, every judged row
+    passed, and it was recorded on the experiments as they are: the recorded commit is in
+    HEAD's history and no file of tools/experiments/ but timings.json differs from it (an
+    experiment changed since makes the record stale, and this fails until it is re-timed)."""
     q = TIMINGS["quick"]
     assert q["seconds"] < 180 and not q["failed"] and q["rows_within"] == q["rows_judged"] > 0
+    names = re.search(r"EXPERIMENTS = \(([^)]*)\)", (ROOT / "tools" / "experiments" / "run_all.py").read_text())
+    assert set(q["wall_seconds_by_experiment"]) == set(re.findall(r'"(\w+)"', names.group(1)))
+    if _git("rev-parse", "--git-dir").returncode != 0:
+        pytest.skip("not a git checkout: the record's commit cannot be compared")
+    assert _git("merge-base", "--is-ancestor", q["commit"], "HEAD").returncode == 0, q["commit"]
+    changed = _git("diff", "--name-only", q["commit"], "--", "tools/experiments",
+                   ":(exclude)tools/experiments/timings.json")
+    assert changed.returncode == 0 and changed.stdout == "", f"changed since the timed commit: {changed.stdout}"
 
 
 def _status(groups: int) -> FlightStatus:
