@@ -22,7 +22,7 @@ from microswarm.bridge.operator.server import CommandServer, CommandSocket
 from microswarm.bridge.phases import Phase
 
 from support.flight import TableFlight
-from support.server import SETTINGS
+from support.server import SETTINGS, read_line
 
 DIGITS = "1" * 5000
 DEEP = 100_000
@@ -72,13 +72,6 @@ def two_flying() -> TableFlight:
                        {s: (0.35 * s, 0.0, 1.0) for s in (1, 2)}, t=3.0)
 
 
-def _reply(sock: socket.socket) -> dict:
-    buf = b""
-    while not buf.endswith(b"\n"):
-        data = sock.recv(65536)
-        assert data, "the server closed the connection without a reply"
-        buf += data
-    return json.loads(buf)
 
 
 def test_malformed_requests_over_the_socket_are_refused_and_the_server_serves_on(tmp_path):
@@ -105,16 +98,16 @@ def test_malformed_requests_over_the_socket_are_refused_and_the_server_serves_on
             c.connect(str(tmp_path / "ms.sock"))
             for k, (what, line) in enumerate(MALFORMED.items()):
                 c.sendall(line.encode() + b"\n")
-                reply = _reply(c)
+                reply = read_line(c)
                 assert reply["ok"] is False and "malformed" in reply["error"], (what, reply)
                 assert "internal error" not in reply["error"], (what, reply)
                 c.sendall(json.dumps({"cmd": "ping", "id": k}).encode() + b"\n")
-                assert _reply(c) == {"ok": True, "cmd": "ping", "t": flight.t, "id": k}, what
+                assert read_line(c) == {"ok": True, "cmd": "ping", "t": flight.t, "id": k}, what
         with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as other:
             other.settimeout(5.0)
             other.connect(str(tmp_path / "ms.sock"))
             other.sendall(b'{"cmd": "ping", "id": "other"}\n')
-            assert _reply(other)["ok"] is True
+            assert read_line(other)["ok"] is True
     finally:
         stop.set()
         poller.join(timeout=5)
