@@ -8,7 +8,7 @@ beside ours.  Exit status 0 when every row is within its tolerance, 1 when one i
 
 Usage: .venv/bin/python tools/experiments/run_all.py [--out DIR] [--quick] [--seed N]
        [--only fig06,fig12,...]
-The full run (the paper's durations and run counts) takes about 11 minutes on one core;
+The full run (the paper's durations and run counts) takes about 13 minutes on one core;
 --quick flies short versions (a smoke run, not the paper's experiment).
 """
 from __future__ import annotations
