@@ -107,3 +107,25 @@ def test_a_flight_logs_its_long_event_whole(tmp_path):
     assert [m.chunk_seq for m in msgs] == [0, 1] and len({m.id for m in msgs}) == 1
     assert "".join(m.text for m in msgs) == f"v1: {text}"
     assert text in [t for _, t in read_log(log).vehicles[1].events]
+
+
+def test_ground_stations_get_the_same_chunks_as_the_tlogs():
+    """GIVEN the ground-station codec (bridge/mavlink/gcs.py) for vehicle 7
+    WHEN events of 5 to 1200 bytes go out as STATUSTEXT, parsed back by pymavlink
+    THEN each is as many frames as the tlog's chunking gives (at most 20: a 1000-byte text
+    once made a 21st, empty chunk) and, joined by common.xml's rule, the text cut at 999 bytes."""
+    from pymavlink.dialects.v20 import common as mavlink
+    from microswarm.bridge.mavlink.gcs import GcsCodec
+    gcs = GcsCodec([7])
+    texts = ["short", "x" * 50, "y" * 51, "z" * 100, "q" * 1000, "w" * 1200]
+    parser = mavlink.MAVLink(None)
+    parser.robust_parsing = True
+    counts, frames = [], []
+    for text in texts:
+        got = parser.parse_buffer(gcs.statustext(7, text)) or []
+        assert all(m.get_type() == "STATUSTEXT" for m in got)
+        counts.append(len(got))
+        frames += got
+    assert counts == [1, 1, 2, 3, 20, 20]
+    joined, left = _joined(frames)
+    assert joined == [t.encode()[:999] for t in texts] and not left

@@ -29,6 +29,19 @@ VEHICLE_COMPONENT = 1
 STATUSTEXT_LEN = 50         # bytes of text in one STATUSTEXT
 STATUSTEXT_CHUNKS = 20      # chunks of one text at most (999 bytes; the rest is cut)
 
+
+def text_chunks(raw: bytes) -> list[bytes]:
+    """A STATUSTEXT's text as MAVLink 2 sends it: one frame for up to 50 bytes, else chunks of
+    50 bytes (one id, chunk_seq 0, 1, ...) whose last is shorter, an empty one after a full
+    last chunk (it ends the text); at most STATUSTEXT_CHUNKS, so the text is cut at 999 bytes."""
+    raw = raw[:STATUSTEXT_LEN * STATUSTEXT_CHUNKS - 1]
+    if len(raw) <= STATUSTEXT_LEN:
+        return [raw]
+    chunks = [raw[k:k + STATUSTEXT_LEN] for k in range(0, len(raw), STATUSTEXT_LEN)]
+    if len(chunks[-1]) == STATUSTEXT_LEN:
+        chunks.append(b"")
+    return chunks
+
 _S = math.sqrt(0.5)
 _Q_T = np.array([0.0, _S, _S, 0.0])   # ENU <-> NED, a half turn about (1, 1, 0)/sqrt 2
 _Q_F = np.array([0.0, 1.0, 0.0, 0.0])  # FLU <-> FRD, a half turn about x
@@ -163,13 +176,9 @@ class GroupCodec:
         50 bytes of one id (1..65535) with chunk_seq 0, 1, ..., as MAVLink 2 says; the last
         chunk is shorter than 50 bytes, an empty one after a full last chunk (it ends the text);
         a text is cut at 999 bytes (20 frames)."""
-        # at most STATUSTEXT_CHUNKS frames: the last one shorter than 50 bytes ends the text
-        raw = (f"v{self.sysids[row]}: " + text).encode("utf-8", "replace")[:STATUSTEXT_LEN * STATUSTEXT_CHUNKS - 1]
-        if len(raw) <= STATUSTEXT_LEN:
-            return [self.batch.pack_log(row, self._log.statustext_encode(severity, raw))]
+        chunks = text_chunks((f"v{self.sysids[row]}: " + text).encode("utf-8", "replace"))
+        if len(chunks) == 1:
+            return [self.batch.pack_log(row, self._log.statustext_encode(severity, chunks[0]))]
         self._text_id = self._text_id % 65535 + 1
-        chunks = [raw[k:k + STATUSTEXT_LEN] for k in range(0, len(raw), STATUSTEXT_LEN)]
-        if len(chunks[-1]) == STATUSTEXT_LEN:
-            chunks.append(b"")
         return [self.batch.pack_log(row, self._log.statustext_encode(severity, c, self._text_id, n))
                 for n, c in enumerate(chunks)]

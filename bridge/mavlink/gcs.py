@@ -34,7 +34,7 @@ import re
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
-from microswarm.bridge.mavlink.boundary import BASE_COMPONENT, BASE_SYSTEM, VEHICLE_COMPONENT
+from microswarm.bridge.mavlink.boundary import BASE_COMPONENT, BASE_SYSTEM, VEHICLE_COMPONENT, text_chunks
 from microswarm.signing import SIGNING_SLACK, timestamp_now
 
 DAEMON_COMPONENT = mavlink.MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY   # the daemon's frames on a vehicle's system id
@@ -42,7 +42,6 @@ POSITION_COMPONENT = DAEMON_COMPONENT
 PARAM_VALUE_ID = mavlink.MAVLINK_MSG_ID_PARAM_VALUE
 REPLACEABLE_ID = mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION   # a vehicle's 50 Hz sample: one in 50 may carry a frame of ours
 SIGNING_LINK_ID = 1          # the daemon's link id towards ground stations (the vehicles' links use 0)
-STATUSTEXT_LEN = 50          # bytes of text in one STATUSTEXT
 
 # the frames a ground station sends that the daemon answers or counts; any other is skipped unparsed
 COMMAND_IDS = frozenset({mavlink.MAVLINK_MSG_ID_COMMAND_LONG, mavlink.MAVLINK_MSG_ID_COMMAND_INT})
@@ -191,13 +190,10 @@ class GcsCodec:
         daemon, 255/190); a text longer than 50 bytes in chunks of one id, as MAVLink 2 says
         (the last chunk shorter than 50 bytes, or an empty one after a full last chunk)."""
         mav = self._daemon if sysid is None else self._own[sysid]
-        raw = text.encode("utf-8", "replace")[:STATUSTEXT_LEN * 20]
-        if len(raw) <= STATUSTEXT_LEN:
-            return _pack(mav, mav.statustext_encode(severity, raw))
+        chunks = text_chunks(text.encode("utf-8", "replace"))
+        if len(chunks) == 1:
+            return _pack(mav, mav.statustext_encode(severity, chunks[0]))
         self._text_id = self._text_id % 65535 + 1
-        chunks = [raw[k:k + STATUSTEXT_LEN] for k in range(0, len(raw), STATUSTEXT_LEN)]
-        if len(chunks[-1]) == STATUSTEXT_LEN:
-            chunks.append(b"")
         return b"".join(_pack(mav, mav.statustext_encode(severity, c, self._text_id, n)) for n, c in enumerate(chunks))
 
     def positions(self, sysids, time_boot_ms: int, pos_enu: np.ndarray, vel_enu: np.ndarray) -> bytes:
