@@ -241,7 +241,8 @@ def sitl(tmp_path_factory):
             tar.extractall(work, filter="data")
         root = work / "arducopter-sitl"
     if not (root / "bin" / "arducopter").exists():
-        pytest.skip(f"{SITL_ENV}={src}: no bin/arducopter in it")
+        # the variable names SITL, so a tarball without its binary is a broken set-up, not an absence
+        pytest.fail(f"{SITL_ENV}={src}: no bin/arducopter in it")
     s = Sitl(root, work, N_SITL)
     yield s
     s.close()
@@ -333,6 +334,17 @@ def _ctl(sock: Path, *argv) -> subprocess.CompletedProcess:
         return subprocess.CompletedProcess(cmd, 1, "", "timed out")
 
 
+def _arm_and_hover(sock, sitl, sysid: int) -> None:
+    """Arm vehicle ``sysid`` by `ctl` (retried: its pre-arm checks may take 20 s), take it off to
+    1 m (a take-off given while it is arming is flown once it is) and let it settle 2 s."""
+    end = time.monotonic() + 90
+    while time.monotonic() < end and _ctl(sock, "arm", "--vehicles", str(sysid)).returncode != 0:
+        time.sleep(0.5)
+    assert _ctl(sock, "takeoff", "--vehicles", str(sysid), "--height", "1.0").returncode == 0
+    _wait_for_height(sitl, sysid, 0.95, 60)
+    time.sleep(2.0)
+
+
 def _wait_for_height(sitl, k: int, z: float, timeout: float) -> None:
     end = time.monotonic() + timeout
     while time.monotonic() < end:
@@ -355,13 +367,7 @@ def test_estop_stops_the_motors_at_once(sitl, tmp_path):
     times = {}
 
     def during(proc, sock):
-        end = time.monotonic() + 90
-        while time.monotonic() < end and _ctl(sock, "arm", "--vehicles", "2").returncode != 0:
-            time.sleep(0.5)
-        # a take-off while it is being armed is flown once it is (its pre-arm checks may take 20 s)
-        assert _ctl(sock, "takeoff", "--vehicles", "2", "--height", "1.0").returncode == 0
-        _wait_for_height(sitl, 2, 0.95, 60)
-        time.sleep(2.0)
+        _arm_and_hover(sock, sitl, 2)
         times["estop"] = time.monotonic()
         assert _ctl(sock, "estop", "--vehicles", "2").returncode == 0
         times["answered"] = time.monotonic()
@@ -436,12 +442,7 @@ def test_a_lost_link_is_reported_and_arducopter_lands_itself(sitl, tmp_path):
     marks = {}
 
     def during(proc, sock):
-        end = time.monotonic() + 90
-        while time.monotonic() < end and _ctl(sock, "arm", "--vehicles", "3").returncode != 0:
-            time.sleep(0.5)
-        assert _ctl(sock, "takeoff", "--vehicles", "3", "--height", "1.0").returncode == 0
-        _wait_for_height(sitl, 3, 0.95, 60)
-        time.sleep(2.0)
+        _arm_and_hover(sock, sitl, 3)
         marks["cut"] = time.monotonic()
         relay.cut = True
         while time.monotonic() < marks["cut"] + 12:
