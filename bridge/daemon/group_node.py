@@ -362,23 +362,31 @@ class GroupNode:
         self._tick_ms.append(1e3 * (time.perf_counter() - w0))
 
     def _receive(self, t: float) -> None:
-        """Every chunk the modules received, parsed in one call per kind of link (datagram
-        links apart from byte streams), each good frame logged as received."""
-        chunks = {True: [], False: []}
-        for name, m in self.modules.items():
-            on_module = self._by_module.get(name, {})
-            into = chunks[self._datagrams[name]]
-            for ch, data in m.receive(t):
-                v = on_module.get(ch)
-                if v is not None:
-                    into.append((v.index, data))
+        """Every chunk the modules received (one read per link: radio.Reception), parsed in one
+        call per kind of link (datagram links apart from byte streams), each good frame logged
+        as received."""
+        reception = self.__dict__.get("_reception")
+        if reception is None:            # built on first use: the modules and their vehicles are fixed
+            from microswarm.bridge.daemon.radio import Reception
+            reception = self._reception = Reception(
+                self.modules.values(), {(name, ch): v.index for name, on in self._by_module.items()
+                                        for ch, v in on.items()})
         vehicles = self.vehicles
         tapped = [] if self._tap is not None else None
-        for datagrams, got in chunks.items():
-            for row, frame in self.telemetry.feed(got, t, datagrams):
-                self._log(vehicles[row], frame)
-                if tapped is not None:
-                    tapped.append(frame)
+        stamp = self._stamp
+        for datagrams, rows, off, length, data in reception.receive(t):
+            got = self.telemetry.feed_arrays(rows, off, length, data, t, datagrams)
+            if stamp is not None:        # in a tick: each frame a record of its vehicle's buffer
+                for row, frame in got:
+                    buf = vehicles[row].log_buf
+                    if buf is not None:
+                        buf += stamp
+                        buf += frame
+            else:
+                for row, frame in got:
+                    self._log(vehicles[row], frame)
+            if tapped is not None:
+                tapped += [frame for _, frame in got]
         if tapped:
             self._send_tap(tapped)
 

@@ -156,3 +156,72 @@ class RadioModule:
     def age_percentiles(self, channel: int, q=(50, 99)) -> list[float]:
         ages = self.stats[channel].ages
         return list(np.percentile(np.fromiter(ages, float), q)) if ages else [math.nan] * len(q)
+
+
+class Reception:
+    """The telemetry of several radio modules, read in one call per link a tick (modules that
+    share a link, :class:`~microswarm.bridge.links.udp.UdpLinkView`, in one call for all) and
+    handed out as arrays by row: ``rows`` maps ``(module name, channel)`` to the row of the
+    vehicle there (a group node's vehicle index).  Each module's channel statistics are kept
+    as :meth:`RadioModule.receive` keeps them; an item on a channel of none of the modules is
+    counted in its link's ``stats.dropped_rx``, one on a module's channel with no row is dropped."""
+
+    def __init__(self, modules, rows: dict):
+        self._sources = []               # [link, row of channel (-1: none), stats of channel or None]
+        by_link: dict[int, list] = {}
+        for m in modules:
+            link = getattr(m.link, "shared", None) or m.link
+            by_link.setdefault(id(link), [link, []])[1].append(m)
+        for link, mods in by_link.values():
+            channels = [c for m in mods for c in m.channels]
+            if len(set(channels)) != len(channels):       # two modules on one channel of one link
+                for m in mods:
+                    self._sources.append(self._source(m.link, [m], rows))
+            else:
+                self._sources.append(self._source(link, mods, rows))
+
+    @staticmethod
+    def _source(link, mods, rows) -> list:
+        top = max((c for m in mods for c in m.channels), default=-1) + 1
+        row_of = np.full(top + 1, -1, np.int64)          # the last entry: channels beyond the table
+        known = np.zeros(top + 1, bool)
+        stats = [None] * (top + 1)
+        for m in mods:
+            for c in m.channels:
+                known[c], stats[c] = True, m.stats[c]
+                row_of[c] = rows.get((m.name, c), -1)
+        return [link, row_of, known, stats, top]
+
+    def receive(self, now: float) -> list[tuple[bool, np.ndarray, np.ndarray, np.ndarray, bytes]]:
+        """What arrived: ``(datagrams, rows, off, length, data)`` for each kind of link (datagram
+        links apart from byte streams), item k the bytes ``data[off[k]:off[k] + length[k]]`` of
+        the vehicle of row ``rows[k]``, in arrival order on each link."""
+        parts: dict[bool, list] = {}
+        for link, row_of, known, stats, top in self._sources:
+            got = link.recv_batch()
+            if not len(got):
+                continue
+            ch = np.minimum(got.channels, top)
+            ch[got.channels < 0] = top
+            ok = known[ch]
+            if not ok.all():
+                link.stats.dropped_rx += int((~ok).sum())
+            for c in ch[ok].tolist():              # per item: its channel's count and arrival time
+                st = stats[c]
+                st.telemetry += 1
+                st.rx_times.append(now)
+            rows = row_of[ch]
+            keep = rows >= 0
+            item = (rows, got.off, got.length, got.data) if keep.all() else \
+                (rows[keep], got.off[keep], got.length[keep], got.data)
+            parts.setdefault(bool(link.datagrams), []).append(item)
+        out = []
+        for datagrams, items in parts.items():
+            if len(items) == 1:
+                out.append((datagrams, *items[0]))
+                continue
+            base = np.cumsum([0] + [len(d) for *_, d in items[:-1]])
+            out.append((datagrams, np.concatenate([r for r, *_ in items]),
+                        np.concatenate([o.astype(np.int64) + b for (_, o, _, _), b in zip(items, base)]),
+                        np.concatenate([n for _, _, n, _ in items]), b"".join(d for *_, d in items)))
+        return out

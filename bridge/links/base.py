@@ -16,6 +16,8 @@ from __future__ import annotations
 import abc
 import dataclasses
 
+import numpy as np
+
 from microswarm.clock import Clock
 from microswarm.errors import LinkError
 
@@ -30,6 +32,33 @@ class LinkStats:
     bytes_received: int = 0
     dropped_tx: int = 0      # lost on the way out (queue full, simulated loss, collision)
     dropped_rx: int = 0      # lost on the way in (queue full, malformed)
+
+
+@dataclasses.dataclass(frozen=True)
+class Received:
+    """What a link received, as arrays: item k came on ``channels[k]``, its bytes are
+    ``data[off[k]:off[k] + length[k]]`` (every item's bytes in one object, in arrival order)."""
+
+    channels: np.ndarray     # (k,) int64
+    off: np.ndarray          # (k,) uint32
+    length: np.ndarray       # (k,) uint32
+    data: bytes
+
+    def __len__(self) -> int:
+        return len(self.channels)
+
+    @classmethod
+    def of(cls, items) -> "Received":
+        """From ``(channel, bytes)`` items."""
+        k = len(items)
+        length = np.fromiter((len(d) for _, d in items), np.uint32, k)
+        off = np.zeros(k, np.uint32)
+        np.cumsum(length[:-1], out=off[1:])
+        return cls(np.fromiter((c for c, _ in items), np.int64, k), off, length, b"".join(d for _, d in items))
+
+    def items(self) -> list[tuple[int, bytes]]:
+        data = self.data
+        return [(c, data[o:o + n]) for c, o, n in zip(self.channels.tolist(), self.off.tolist(), self.length.tolist())]
 
 
 class Link(abc.ABC):
@@ -84,6 +113,21 @@ class Link(abc.ABC):
             self.stats.frames_received += len(out)
             self.stats.bytes_received += sum(len(item[1]) for item in out)
         return out
+
+    def recv_batch(self) -> Received:
+        """Everything that has arrived by now, without waiting, as arrays (:class:`Received`):
+        one call a tick for all of the link's channels."""
+        if self._closed:
+            raise LinkError(f"{self.name}: recv on a closed link")
+        got = self._recv_batch()
+        if len(got):
+            self.stats.frames_received += len(got)
+            self.stats.bytes_received += int(got.length.sum())
+        return got
+
+    def _recv_batch(self) -> Received:
+        """A link that reads into one buffer overrides this (default: :meth:`_recv_ready`'s items)."""
+        return Received.of(self._recv_ready())
 
     def _recv_ready(self) -> list[tuple[int, bytes]]:
         """Every item that has arrived, without waiting; a link that can take them in one

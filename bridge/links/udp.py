@@ -35,7 +35,7 @@ import time
 
 import numpy as np
 
-from microswarm.bridge.links.base import Link, LinkStats
+from microswarm.bridge.links.base import Link, LinkStats, Received
 from microswarm.bridge.links.batch_io import SocketBatch, host_address, network_address
 from microswarm.clock import Clock
 from microswarm.errors import LinkError
@@ -172,6 +172,7 @@ class UdpLink(Link):
             self._listen_rows = np.array([ch in self._listen for ch in self._channels], bool)
             self._net_ip = np.array([a for a, _ in net], np.uint32)
             self._net_port = np.array([p for _, p in net], np.uint16)
+            self._channel_of = np.array(self._channels, np.int64)
             self._batch = SocketBatch([self._rx[ch].sock for ch in self._channels])
         except BaseException:
             self.close()
@@ -237,30 +238,39 @@ class UdpLink(Link):
             wait = 0.0   # only foreign datagrams so far: look again at once
         return None      # a flood of foreign datagrams: give the caller its turn
 
-    def _recv_ready(self) -> list[tuple[int, bytes]]:
-        """Everything waiting, in a few passes, in one C call: a poll of all channels, one
-        datagram from each ready socket, and again while any is still ready (a vehicle sends
-        about one a tick: one pass, no read that finds nothing), at most ``_PER_SOCKET``
-        passes, so a flooded channel cannot hold the tick.  Per tick, not per datagram."""
+    def _recv_batch(self) -> Received:
+        """Everything waiting, in a few passes, in one C call: the ready sockets (epoll), one
+        datagram from each, and again while any is still ready (a vehicle sends about one a
+        tick: one pass), at most ``_PER_SOCKET`` passes, so a flooded channel cannot hold the
+        tick.  Per tick, not per datagram: the items stay in one buffer."""
         self._poll_drops()
-        out = list(self._ready)
-        self._ready.clear()
         try:
-            who, ip, port, data = self._batch.recv(_PER_SOCKET)
+            who, ip, port, off, length, data = self._batch.recv_arrays(_PER_SOCKET)
         except OSError as e:
             raise LinkError(f"UDP receive failed on channel {self._channels[e.index]}: "
                             f"{os.strerror(e.errno)}") from e
-        if not data:
-            return out
+        if self._ready:                      # what recv() read ahead of a batch comes first
+            early = Received.of(list(self._ready))
+            self._ready.clear()
+            if len(who):
+                rest = Received(self._channel_of[who], off, length, data)
+                both = early.items() + rest.items()
+                return Received.of(both)
+            return early
+        if not len(who):
+            return Received(np.zeros(0, np.int64), off, length, data)
         if self._listen:
             for k in np.flatnonzero(self._listen_rows[who]).tolist():
                 self._learn(self._channels[who[k]], host_address(ip[k], port[k]))
         foreign = (ip != self._net_ip[who]) | (port != self._net_port[who])
         if foreign.any():
             self.stats.foreign += int(foreign.sum())
-        channels = self._channels
-        out += [(channels[w], d) for w, d, f in zip(who.tolist(), data, foreign.tolist()) if not f]
-        return out
+            keep = ~foreign
+            who, off, length = who[keep], off[keep], length[keep]
+        return Received(self._channel_of[who], off, length, data)
+
+    def _recv_ready(self) -> list[tuple[int, bytes]]:
+        return self._recv_batch().items()
 
     def take(self, view: "UdpLinkView") -> list[tuple[int, bytes]]:
         """What arrived for ``view``'s channels (:class:`UdpLinkView`); every socket is polled
@@ -313,6 +323,8 @@ class UdpLink(Link):
     def close(self) -> None:
         """Close every socket; idempotent."""
         super().close()
+        if hasattr(self, "_batch"):
+            self._batch.close()
         for rx in self._rx.values():
             rx.sock.close()
         self._selector.close()

@@ -6,6 +6,8 @@ and every MAVLink tool read it as it is.  Records are buffered per vehicle and
 written with one ``os.write`` of whole records at most every ``flush_interval`` of
 flight time (50 ms), so a daemon killed with SIGKILL leaves files that read back
 to within the last 100 ms and never end inside a record written by a whole write.
+All the buffers of one flush go out in one C call (one write(2) per file, no Python per
+file: at 250 vehicles the writer's Python per file was a sixth of a worker's time).
 With ``background=True`` (the real-time workers) the writes happen in a writer
 thread: the tick only copies its buffers and hands them over, so nothing on the
 pose-to-setpoint path waits for the disk.
@@ -29,7 +31,10 @@ import struct
 import threading
 from pathlib import Path
 
+import numpy as np
+
 from microswarm import __version__
+from microswarm.bridge.links.batch_io import write_many
 from microswarm.errors import ConfigError
 
 LOG_FORMAT = 1
@@ -209,31 +214,42 @@ class FlightLog:
             self._last_flush = flight_time
 
     def flush(self) -> None:
-        """Write out every buffer (with ``background``: hand copies to the writer thread)."""
-        if self._queue is None:
-            for sysid, buf in self._buf.items():
-                if buf:
-                    self._write(self._fd[sysid], buf)
-                    buf.clear()
+        """Write out every buffer (with ``background``: hand them to the writer thread), all of
+        them in one C call (batch_io.write_many: one write(2) per file, no Python per file)."""
+        batch = self._take()
+        if batch is None:
             return
-        batch = []
-        for sysid, buf in self._buf.items():
-            if buf:
-                batch.append((self._fd[sysid], bytes(buf)))
-                buf.clear()
-        if batch:
+        if self._queue is None:
+            self._write_batch(batch)
+        else:
             self._queue.put(batch)
 
-    def _write(self, fd: int, data) -> None:
+    def _take(self):
+        """Every non-empty buffer, emptied: ``(fds, data, off, length)``, file k's bytes
+        ``data[off[k]:off[k] + length[k]]`` (one copy of them all), or None if all are empty."""
+        fds, parts = [], []
+        for sysid, buf in self._buf.items():
+            if buf:
+                fds.append(self._fd[sysid])
+                parts.append(buf)
+        if not parts:
+            return None
+        length = np.fromiter(map(len, parts), np.uint64, len(parts))
+        off = np.zeros(len(parts), np.uint64)
+        np.cumsum(length[:-1], out=off[1:])
+        data = b"".join(parts)
+        for buf in parts:
+            buf.clear()
+        return fds, data, off, length
+
+    def _write_batch(self, batch) -> None:
         if self.write_error is not None:
             return         # logging stopped at the first disk error: the files end where it hit
-        try:
-            _write_all(fd, data)
-        except OSError as exc:
-            if self.write_error is None:
-                self.write_error = exc.with_traceback(None)   # no frame keeps the buffer exported
-            return
-        self.bytes_written += len(data)
+        fds, data, off, length = batch
+        written, err = write_many(fds, data, off, length)
+        self.bytes_written += int(length[:written].sum())
+        if err:
+            self.write_error = OSError(err, os.strerror(err))
 
     def failure(self) -> str | None:
         """Once, after the first failed write: what to report (the flight goes on, unlogged)."""
@@ -246,8 +262,7 @@ class FlightLog:
 
     def _write_behind(self) -> None:
         while (batch := self._queue.get()) is not None:
-            for fd, data in batch:
-                self._write(fd, data)
+            self._write_batch(batch)
 
     def close(self, summary: dict | None = None, ended_unix: float | None = None) -> None:
         """Write what is buffered, close the tlogs and add ``ended_at`` (and a summary) to the

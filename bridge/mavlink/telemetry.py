@@ -250,6 +250,9 @@ class GroupTelemetry:
         self.vehicles = vehicles if vehicles is not None else [VehicleTelemetry(s) for s in self.sysids]
         self.parser = TelemetryParser(len(self.sysids), key=key, timestamp=timestamp)
         self._foreign = [0] * len(self.sysids)
+        self._sysid_of = np.array(self.sysids, np.int64)
+        self._bad = np.zeros(len(self.sysids), np.int64)        # what vehicles[i].bad and bad_signature hold
+        self._bad_sig = np.zeros(len(self.sysids), np.int64)
         self._ap: dict[int, "_DialectParser"] = {}        # row -> parser of an ArduPilot vehicle
         for row, autopilot in enumerate(autopilots or ()):
             if autopilot == "ardupilot":
@@ -268,35 +271,68 @@ class GroupTelemetry:
             chunks = [c for c in chunks if c[0] not in self._ap]
             if not chunks:
                 return ap_out
-        rx = self.parser.parse(chunks, datagrams)
+        k = len(chunks)
+        rows = np.fromiter((r for r, _ in chunks), np.int32, count=k)
+        lens = np.fromiter((len(b) for _, b in chunks), np.uint32, count=k)
+        offs = np.zeros(k, np.uint32)
+        np.cumsum(lens[:-1], out=offs[1:])
+        out = self._feed_c(rows, offs, lens, b"".join(b for _, b in chunks), now, datagrams)
+        return ap_out + out if ap_out else out
+
+    def feed_arrays(self, rows, offs, lens, data: bytes, now: float, datagrams: bool = False) -> list[tuple[int, bytes]]:
+        """As :meth:`feed`, the chunks as arrays: chunk k is ``data[offs[k]:offs[k] + lens[k]]`` of
+        row ``rows[k]`` (what :class:`~microswarm.bridge.daemon.radio.Reception` hands out)."""
+        if not len(rows):
+            return []
+        if self._ap:
+            chunks = [(r, data[o:o + n]) for r, o, n in zip(np.asarray(rows).tolist(), np.asarray(offs).tolist(),
+                                                           np.asarray(lens).tolist())]
+            return self.feed(chunks, now, datagrams)
+        return self._feed_c(rows, offs, lens, data, now, datagrams)
+
+    def _feed_c(self, rows_in, offs, lens, data: bytes, now: float, datagrams: bool) -> list[tuple[int, bytes]]:
+        """The C parser's rows: one parse call, then one pass in arrival order (a frame out of the
+        stream withdraws a report made before it).  At about one frame per vehicle a tick, a
+        plain loop over the frames costs less than numpy passes over the rows (measured: the
+        fixed cost of some 25 numpy calls a tick is more than the loop's)."""
+        rx = self.parser.parse_arrays(rows_in, offs, lens, data, datagrams)
         rec = rx.records
         vehicles = self.vehicles
         out = []
         if len(rec):
-            rows, seqs, systems = rec["row"].tolist(), rec["seq"].tolist(), rec["sysid"].tolist()
-            frames = rx.frames()
-            stateful = set(np.flatnonzero(np.isin(rec["msgid"], _STATEFUL)).tolist())
-            # one pass in arrival order: a frame out of the stream withdraws a report made before it
-            for k, (row, seq, system, frame) in enumerate(zip(rows, seqs, systems, frames)):
+            rows, seqs = rec["row"].tolist(), rec["seq"].tolist()
+            own = (rec["sysid"] == self._sysid_of[rec["row"]]).tolist()
+            stateful = np.isin(rec["msgid"], _STATEFUL)
+            raw = rx.raw
+            start = rec["offset"].tolist()
+            end = (rec["offset"].astype(np.int64) + rec["length"]).tolist()
+            st = set(np.flatnonzero(stateful).tolist()) if stateful.any() else ()
+            for k, (row, seq, mine) in enumerate(zip(rows, seqs, own)):
                 tm = vehicles[row]
-                if system != tm.sysid:           # another system on this vehicle's channel
+                if not mine:                     # another system on this vehicle's channel
                     self._foreign[row] += 1
                     continue
                 in_sequence = tm._count_seq(seq, now)   # noqa: SLF001 - one class pair, one module
                 tm.frames += 1
                 tm.last_frame = now
-                out.append((row, frame))
-                if k in stateful:
+                out.append((row, raw[start[k]:end[k]]))
+                if k in st:
                     self._stateful(tm, rec[k], in_sequence, now)
             for row in set(rows):
                 if vehicles[row]._pending is not None:
                     vehicles[row]._confirm(now)
-        counts = self.parser.counts
-        for row in {r for r, _ in chunks}:
-            c = counts[row]
-            vehicles[row].bad = int(c[1] + c[2] + c[3] + c[4]) + self._foreign[row]
-            vehicles[row].bad_signature = int(c[4])
-        return ap_out + out if ap_out else out
+        self._update_bad(np.unique(np.asarray(rows_in)))
+        return out
+
+    def _update_bad(self, rows: np.ndarray) -> None:
+        """The bad-frame counts of the rows fed, where they changed."""
+        c = self.parser.counts[rows].astype(np.int64)
+        bad = c[:, 1:5].sum(axis=1) + np.asarray(self._foreign, np.int64)[rows]
+        changed = (bad != self._bad[rows]) | (c[:, 4] != self._bad_sig[rows])
+        if changed.any():
+            for r, b_, s_ in zip(rows[changed].tolist(), bad[changed].tolist(), c[changed, 4].tolist()):
+                self.vehicles[r].bad, self.vehicles[r].bad_signature = b_, s_
+            self._bad[rows[changed]], self._bad_sig[rows[changed]] = bad[changed], c[changed, 4]
 
     def _feed_dialect(self, chunks, now: float, datagrams: bool) -> list[tuple[int, bytes]]:
         """The chunks of ArduPilot rows, through their pymavlink parsers: the same bookkeeping as

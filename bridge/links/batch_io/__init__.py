@@ -7,6 +7,7 @@ loop was a quarter of a worker's tick.  The library is ``bridge/links/batch_io/b
 """
 from __future__ import annotations
 
+import select
 import socket
 from pathlib import Path
 
@@ -68,6 +69,38 @@ class SocketBatch:
         self._c = (f("int[]", self.fds), f("uint8_t[]", self._buf), f("int32_t[]", self._who),
                    f("uint32_t[]", self._off), f("uint32_t[]", self._len), f("uint32_t[]", self._ip),
                    f("uint16_t[]", self._port), f("int32_t[]", self._failure))
+        # the sockets in one epoll instance: a read costs the ready sockets, not a poll of all
+        self._epoll = select.epoll()
+        for fd in self.fds.tolist():
+            self._epoll.register(fd, select.EPOLLIN)
+        self._index_of_fd = np.full(int(self.fds.max(initial=-1)) + 1, -1, np.int32)
+        self._index_of_fd[self.fds] = np.arange(self._n, dtype=np.int32)
+        self._c_index = f("int32_t[]", self._index_of_fd) if self._n else _ffi.NULL
+
+    def close(self) -> None:
+        """Release the epoll instance (the sockets are the caller's); idempotent."""
+        self._epoll.close()
+
+    def recv_arrays(self, rounds: int):
+        """What is waiting, as arrays: ``(who, ip, port, off, len, data)``, item k the bytes
+        ``data[off[k]:off[k] + len[k]]`` from socket ``who[k]`` (one bytes object for all);
+        errors as :meth:`recv`."""
+        if self._n == 0:
+            z = np.zeros(0, np.uint32)
+            return np.zeros(0, np.int32), z, np.zeros(0, np.uint16), z, z, b""
+        fds, buf, who, off, ln, ip, port, failure = self._c
+        k = self._lib.msio_recv_epoll(self._epoll.fileno(), self._c_index, len(self._index_of_fd), rounds,
+                                      buf, self._cap, self._max, who, off, ln, ip, port, failure)
+        if k < 0:
+            e = OSError(int(self._failure[0]), "UDP receive failed")
+            e.index = -k - 1
+            raise e
+        if k == 0:
+            z = np.zeros(0, np.uint32)
+            return np.zeros(0, np.int32), z, np.zeros(0, np.uint16), z, z, b""
+        used = int(self._off[k - 1]) + int(self._len[k - 1])
+        return (self._who[:k].copy(), self._ip[:k].copy(), self._port[:k].copy(), self._off[:k].copy(),
+                self._len[:k].copy(), bytes(self._view[:used]))
 
     def recv(self, rounds: int):
         """What is waiting: ``(who, ip, port, datagrams)``, the first three numpy arrays of the
@@ -84,6 +117,11 @@ class SocketBatch:
         offs, lens = self._off[:k].tolist(), self._len[:k].tolist()
         data = [bytes(view[o:o + n]) for o, n in zip(offs, lens)]
         return self._who[:k].copy(), self._ip[:k].copy(), self._port[:k].copy(), data
+
+    def recv_ready(self, rounds: int):
+        """As :meth:`recv`, over the epoll instance (:meth:`recv_arrays`): ``(who, ip, port, datagrams)``."""
+        who, ip, port, off, ln, data = self.recv_arrays(rounds)
+        return who, ip, port, [data[o:o + n] for o, n in zip(off.tolist(), ln.tolist())]
 
     def send(self, index: np.ndarray, ip: np.ndarray, port: np.ndarray, datagrams: list) -> np.ndarray:
         """Send datagram k from socket ``index[k]`` to ``ip[k]:port[k]`` (network order);
@@ -103,3 +141,20 @@ class SocketBatch:
         self._lib.msio_send(n, f("int[]", fds), f("uint32_t[]", ip), f("uint16_t[]", port),
                             f("uint8_t[]", data), f("uint32_t[]", offs), f("uint32_t[]", lens), f("int32_t[]", err))
         return err
+
+
+def write_many(fds, data, off, length) -> tuple[int, int]:
+    """Write item k, ``data[off[k]:off[k] + length[k]]``, whole to file ``fds[k]``, all in one C call
+    (the GIL released once for all of them: a flight log's buffers).  Returns ``(written, errno)``:
+    the items written whole, and 0, or the errno of item ``written``'s failure (the rest not written)."""
+    n = len(fds)
+    if n == 0:
+        return 0, 0
+    fds = np.ascontiguousarray(fds, np.int32)
+    off = np.ascontiguousarray(off, np.uint64)
+    length = np.ascontiguousarray(length, np.uint64)
+    failure = np.zeros(1, np.int32)
+    f = _ffi.from_buffer
+    r = _library.get().msio_write_many(n, f("int[]", fds), f("uint8_t[]", data), f("uint64_t[]", off),
+                                       f("uint64_t[]", length), f("int32_t[]", failure))
+    return (n, 0) if r >= 0 else (-r - 1, int(failure[0]))

@@ -7,7 +7,9 @@
 #include <poll.h>
 #include <stdlib.h>
 #include <string.h>
+#include <sys/epoll.h>
 #include <sys/socket.h>
+#include <unistd.h>
 
 int msio_send(int n, const int *fds, const uint32_t *ip, const uint16_t *port,
               const uint8_t *buf, const uint32_t *off, const uint32_t *len, int32_t *err)
@@ -91,4 +93,73 @@ int msio_recv(int n, const int *fds, int rounds, uint8_t *buf, uint32_t cap, int
     if (p != stack)
         free(p);
     return result < 0 ? result : items;
+}
+
+int msio_recv_epoll(int epfd, const int32_t *index_of_fd, int nfd, int rounds, uint8_t *buf, uint32_t cap,
+                    int max_items, int32_t *who, uint32_t *off, uint32_t *len, uint32_t *ip, uint16_t *port,
+                    int32_t *failure)
+{
+    enum { EVENTS = 256 };
+    struct epoll_event ev[EVENTS];
+    int items = 0;
+    uint32_t used = 0;
+    for (int round = 0; round < rounds; ++round) {
+        int ready = epoll_wait(epfd, ev, EVENTS, 0);
+        if (ready < 0) {
+            if (errno == EINTR)
+                continue;
+            *failure = errno;
+            return -1;
+        }
+        int got = 0;
+        for (int e = 0; e < ready; ++e) {
+            if (items >= max_items || cap - used < MSIO_MAX_DATAGRAM)
+                return items;                   /* full: the rest waits for the next call */
+            int fd = ev[e].data.fd;
+            int index = fd >= 0 && fd < nfd ? index_of_fd[fd] : -1;
+            if (index < 0)
+                continue;
+            struct sockaddr_in from;
+            socklen_t from_len = sizeof from;
+            ssize_t r = recvfrom(fd, buf + used, cap - used, MSG_DONTWAIT, (struct sockaddr *)&from, &from_len);
+            if (r < 0) {
+                if (errno == EAGAIN || errno == EWOULDBLOCK || errno == EINTR || errno == ECONNREFUSED)
+                    continue;
+                *failure = errno;
+                return -(1 + index);
+            }
+            who[items] = index;
+            off[items] = used;
+            len[items] = (uint32_t)r;
+            ip[items] = from.sin_family == AF_INET ? from.sin_addr.s_addr : 0;
+            port[items] = from.sin_family == AF_INET ? from.sin_port : 0;
+            used += (uint32_t)r;
+            ++items;
+            ++got;
+        }
+        if (got == 0)
+            break;
+    }
+    return items;
+}
+
+int msio_write_many(int n, const int *fds, const uint8_t *buf, const uint64_t *off, const uint64_t *len,
+                    int32_t *failure)
+{
+    for (int k = 0; k < n; ++k) {
+        const uint8_t *p = buf + off[k];
+        uint64_t left = len[k];
+        while (left > 0) {
+            ssize_t r = write(fds[k], p, (size_t)left);
+            if (r < 0) {
+                if (errno == EINTR)
+                    continue;
+                *failure = errno;
+                return -(1 + k);
+            }
+            p += r;
+            left -= (uint64_t)r;
+        }
+    }
+    return n;
 }

@@ -24,4 +24,18 @@ int msio_recv(int n, const int *fds, int rounds, uint8_t *buf, uint32_t cap, int
               int32_t *who, uint32_t *off, uint32_t *len, uint32_t *ip, uint16_t *port,
               int32_t *failure);
 
+/* As msio_recv, over the sockets registered (EPOLLIN, level-triggered, data.fd their fd) with the
+ * epoll instance epfd: a round costs the ready sockets, not all n (250 sockets polled twice a
+ * tick were half of the call). who[k] is index_of_fd[fd] (fd < nfd); the failure of the socket of
+ * index i returns -(1 + i). */
+int msio_recv_epoll(int epfd, const int32_t *index_of_fd, int nfd, int rounds, uint8_t *buf, uint32_t cap,
+                    int max_items, int32_t *who, uint32_t *off, uint32_t *len, uint32_t *ip, uint16_t *port,
+                    int32_t *failure);
+
+/* Write item k, the bytes buf[off[k] .. off[k] + len[k]), whole to file fds[k] (retrying short writes
+ * and EINTR), in order; a flight log's buffers in one call.  Returns n, or -(1 + k) where item k
+ * failed with the errno put in *failure (the items after it are not written). */
+int msio_write_many(int n, const int *fds, const uint8_t *buf, const uint64_t *off, const uint64_t *len,
+                    int32_t *failure);
+
 #endif

@@ -348,8 +348,20 @@ class TelemetryParser:
         lens = np.fromiter(map(len, parts), np.uint32, count=k)
         offs = np.zeros(k, np.uint32)
         np.cumsum(lens[:-1], out=offs[1:])
-        data = b"".join(parts)
-        raw_cap = len(data) + FRAME_MAX * k
+        return self.parse_arrays(rows, offs, lens, b"".join(parts), datagrams)
+
+    def parse_arrays(self, rows, offs, lens, data: bytes, datagrams: bool = False) -> RxFrames:
+        """As :meth:`parse`, the chunks given as arrays: chunk k is ``data[offs[k]:offs[k] + lens[k]]``
+        for row ``rows[k]`` (a link's receive buffer as it is, no list of bytes)."""
+        k = len(rows)
+        if k == 0:
+            return RxFrames(np.empty(0, RECORD), b"")
+        rows = np.ascontiguousarray(rows, np.int32)
+        offs = np.ascontiguousarray(offs, np.uint32)
+        lens = np.ascontiguousarray(lens, np.uint32)
+        if len(offs) != k or len(lens) != k or int((offs.astype(np.int64) + lens).max()) > len(data):
+            raise ValueError("parse_arrays: a chunk lies outside data")
+        raw_cap = int(lens.sum()) + FRAME_MAX * k
         rec_cap = raw_cap // FRAME_MIN + 1
         self._raw = _grow(self._raw, raw_cap)
         self._rec = _grow(self._rec, rec_cap * RECORD.itemsize)
