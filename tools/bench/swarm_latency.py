@@ -14,7 +14,10 @@ flight's manifest and tlogs:
   link (measured inside each worker);
 - host failsafe events, tick overruns, the simulator's slips (it fell behind real time);
 - daemon CPU per vehicle: the CPU time of the fly process and all its children, less
-  the simulator's own, per vehicle per 100 Hz tick [us] and per vehicle [% of a core].
+  the simulator's own, per vehicle per 100 Hz tick [us] and per vehicle [% of a core];
+  and where it went, per process of the flight (the supervisor with its mocap reader
+  thread, the mocap client, each worker, the simulator), in % of a core: the median over
+  the flight's 1 s intervals (so the start-up's imports do not count), from /proc.
 
 A size at which vehicles did not fly is reported as such (figures of the ones that did).
 
@@ -56,6 +59,55 @@ def _children_cpu() -> float:
     return r.ru_utime + r.ru_stime
 
 
+def _tree_cpu(root: int) -> dict[int, tuple[str, float]]:
+    """{pid: (name, CPU seconds)} of ``root`` and its descendants now (from /proc)."""
+    tick = os.sysconf("SC_CLK_TCK")
+    stats = {}
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            raw = Path(f"/proc/{entry}/stat").read_text()
+        except OSError:
+            continue
+        name = raw[raw.index("(") + 1:raw.rindex(")")]
+        fields = raw[raw.rindex(")") + 2:].split()
+        stats[int(entry)] = (int(fields[1]), name, (int(fields[11]) + int(fields[12])) / tick)
+    tree, grew = {root}, True
+    while grew:
+        more = {pid for pid, (ppid, _, _) in stats.items() if ppid in tree} - tree
+        tree |= more
+        grew = bool(more)
+    return {pid: (stats[pid][1], stats[pid][2]) for pid in tree if pid in stats}
+
+
+def _process_name(name: str, pid: int, root: int) -> str:
+    if pid == root:
+        return "supervisor"
+    if name == "python":
+        return "mocap client"           # libmotioncapture's child (mocap/sources.py), or the resource tracker
+    return name.removeprefix("microswarm-")
+
+
+def _cpu_by_process(samples: list, root: int) -> dict[str, float]:
+    """{process: % of a core}, the median over 1 s intervals of the samples ``(t, {pid: (name, cpu_s)})``."""
+    rates: dict[str, list[float]] = {}
+    k = 0
+    for j in range(1, len(samples)):
+        (t0, a), (t1, b) = samples[k], samples[j]
+        if t1 - t0 < 1.0:
+            continue
+        per: dict[str, float] = {}
+        for pid, (name, cpu) in b.items():
+            if pid in a:
+                key = _process_name(name, pid, root)
+                per[key] = per.get(key, 0.0) + 100 * (cpu - a[pid][1]) / (t1 - t0)
+        for key, v in per.items():
+            rates.setdefault(key, []).append(v)
+        k = j
+    return {key: round(float(np.median(v)), 1) for key, v in sorted(rates.items())}
+
+
 def fly(n: int, duration: float, d: Path) -> dict:
     sim_cpus, daemon_cpus = _cpus()
     cfg = d / f"bench-{n}.toml"
@@ -63,13 +115,27 @@ def fly(n: int, duration: float, d: Path) -> dict:
     log = d / f"log-{n}"
     cpu0, wall0 = _children_cpu(), time.monotonic()
     limit = 3 * duration + 120.0
-    try:
-        r = subprocess.run([EXE, "fly", str(cfg), "--sim", str(n), "--duration", str(duration), "--headless",
-                            "--log", str(log), "--socket", str(d / f"ctl-{n}.sock")],
-                           capture_output=True, text=True, timeout=limit)
-    except subprocess.TimeoutExpired:
-        return {"vehicles": n, "error": f"fly did not end within {limit:.0f} s (killed)"}
+    samples: list[tuple[float, dict]] = []
+    with open(d / f"fly-{n}.out", "w+") as out:
+        proc = subprocess.Popen([EXE, "fly", str(cfg), "--sim", str(n), "--duration", str(duration), "--headless",
+                                 "--log", str(log), "--socket", str(d / f"ctl-{n}.sock")],
+                                stdout=out, stderr=subprocess.STDOUT, text=True)
+        try:
+            while proc.poll() is None:
+                if time.monotonic() - wall0 > limit:
+                    proc.kill()
+                    proc.wait()
+                    return {"vehicles": n, "error": f"fly did not end within {limit:.0f} s (killed)"}
+                samples.append((time.monotonic(), _tree_cpu(proc.pid)))
+                time.sleep(0.25)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+        out.seek(0)
+        text = out.read()
+    r = subprocess.CompletedProcess(proc.args, proc.returncode, text, text)
     cpu, wall = _children_cpu() - cpu0, time.monotonic() - wall0
+    processes = _cpu_by_process(samples, proc.pid)
     if r.returncode not in (0, 1) or not (log / "manifest.json").exists():
         return {"vehicles": n, "error": (r.stderr or r.stdout)[-1500:]}
     summary = json.loads((log / "manifest.json").read_text()).get("summary", {})
@@ -106,7 +172,8 @@ def fly(n: int, duration: float, d: Path) -> dict:
            "sim_slips": sim.get("slips"), "sim_slipped_ms": sim.get("slipped_ms"),
            "tick_overruns": summary.get("tick_overruns"),
            "host_failsafe_events": sum(e.get("kind") in FAILSAFE_KINDS for e in events),
-           "events": len(events), "wall_s": round(wall, 1), "flight_time_s": summary.get("flight_time_s")}
+           "events": len(events), "wall_s": round(wall, 1), "flight_time_s": summary.get("flight_time_s"),
+           "cpu_percent_by_process": processes}
     return out
 
 
@@ -155,6 +222,8 @@ def main() -> None:
                   f"{r['host_failsafe_events']} failsafe events, {r['tick_overruns']} overruns, "
                   f"{r['sim_slips']} sim slips ({r['sim_slipped_ms']} ms); targets "
                   f"{'met' if r['meets_targets'] else 'not met'}", flush=True)
+            print("      CPU by process [% of a core]: " + ", ".join(
+                f"{k} {v}" for k, v in r["cpu_percent_by_process"].items()), flush=True)
     print(json.dumps({"bench": "swarm_latency", "runs": out}))
 
 
