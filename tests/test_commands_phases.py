@@ -2,12 +2,15 @@
 actions and the paper's flight sequence agree on it."""
 from __future__ import annotations
 
+import math
+
 import pytest
 
 from microswarm.bridge.commands import BY_NAME
 from microswarm.bridge.control import reference as ref_mod
 from microswarm.bridge.operator import client, schema
 from microswarm.bridge.phases import Phase, Trigger, transition
+from microswarm.bridge.supervision import rules
 
 from support.flight import TableFlight
 from support.server import Polled, sock_path, time_limit  # noqa: F401 - fixtures
@@ -55,15 +58,19 @@ def test_the_servers_ignored_reply_is_what_the_group_nodes_do(sock_path, loopbac
             assert r["ok"] and r["vehicles"] == sorted(vehicles), r
             assert [c.kind for c in p.commands] == [trigger]
             before = {}
+            for node in nodes:               # every vehicle back in its phase, nothing wanted or pending
+                node.sup = rules.State.initial(len(node.vehicles))
+                node.sup.phase[:] = [rules.CODE[PHASES[v.sysid - 1]] for v in node.vehicles]
             for s, (node, v) in vehicles.items():
-                v.state, v.want_armed, v.estop_until, v.takeoff_after_arm = PHASES[s - 1], None, None, None
                 before[s] = node.references[v.index]
             for node in nodes:
                 node.command(p.commands[0])
             for s, (node, v) in vehicles.items():
                 phase, after = PHASES[s - 1], transition(PHASES[s - 1], trigger)
-                acted = (node.references[v.index] is not before[s] or v.want_armed is not None
-                         or v.estop_until is not None or v.state != phase or v.takeoff_after_arm is not None)
+                i = v.index
+                acted = (node.references[i] is not before[s] or node.sup.want[i] != rules.NONE
+                         or not math.isnan(node.sup.estop_until[i]) or v.state != phase
+                         or node.sup.takeoff_pending[i])
                 assert (str(s) in r.get("ignored", {})) == (after is None), (trigger, phase, r)
                 assert acted == (after is not None), (trigger, phase)
                 if after is None:

@@ -11,6 +11,7 @@ import pytest
 
 from flights import FAULT_AT, build_flight, fly
 from microswarm.bridge.daemon import group_node
+from microswarm.bridge.supervision import limits
 from microswarm.bridge.daemon.flight import failed_endings, failsafe_landings
 from microswarm.bridge.events import EventKind
 from microswarm.bridge.network.wire import decode_json, encode_json, status_from_dict, status_to_dict
@@ -59,13 +60,13 @@ def test_the_exit_status_reads_kinds_not_texts():
 
 @pytest.mark.flight
 def test_a_changed_mocap_disarm_threshold_still_ends_the_flight_as_a_failsafe(tmp_path, monkeypatch):
-    """GIVEN the group node's MOCAP_DISARM raised from 1.0 s to 1.5 s, and 2 vehicles hovering
+    """GIVEN the host failsafes' MOCAP_DISARM (bridge/supervision/limits.py) raised from 1.0 s to 1.5 s, and 2 vehicles hovering
     (virtual time) with vehicle 2 unseen by mocap from 4.5 s
     WHEN the flight ends and fly decides its exit status from the summary
     THEN vehicle 2's event says "unseen by mocap for 1.5 s: disarming" with the kind
     mocap_disarm, the manifest writes that kind, and the exit status names vehicle 2 (exit 1):
     with the old substring "unseen by mocap for 1.0 s" this flight exited 0."""
-    monkeypatch.setattr(group_node, "MOCAP_DISARM", 1.5)
+    monkeypatch.setattr(limits, "MOCAP_DISARM", 1.5)
     f = fly(build_flight(tmp_path / "log", 2, duration=8.0, blind={1: FAULT_AT}))
     ev = f.events(2, kind=EventKind.MOCAP_DISARM)
     assert len(ev) == 1 and ev[0]["text"] == "unseen by mocap for 1.5 s: disarming", f.events(2)

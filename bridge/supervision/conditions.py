@@ -1,0 +1,109 @@
+"""Supervision, stage 1: every condition of every vehicle, measured once a tick.
+
+:func:`measure` reads the poses, the telemetry, the references and the settings into one
+frozen :class:`Conditions` of per-vehicle arrays (row i: the node's vehicle i); the rules
+(:mod:`.rules`) read nothing else.  What is relative to a vehicle's own floor (airborne,
+on its floor, its reference up) is the rules', which keep the floor height.
+"""
+from __future__ import annotations
+
+import dataclasses
+from operator import attrgetter
+
+import numpy as np
+
+from microswarm.onboard import FwState
+from microswarm.bridge.supervision import limits
+
+NONE = -1          # an acknowledgement array's row without one
+_FW = {s: k for k, s in enumerate(FwState)}
+_FAILSAFE, _TERMINATED, _DISARMED = _FW[FwState.FAILSAFE], _FW[FwState.TERMINATED], _FW[FwState.DISARMED]
+_fw_state, _armed = attrgetter("fw_state"), attrgetter("armed")
+_last_frame, _battery = attrgetter("last_frame"), attrgetter("battery_remaining")
+
+
+@dataclasses.dataclass(frozen=True)
+class Conditions:
+    """What holds for each vehicle at flight time ``t`` (arrays of n rows)."""
+
+    t: float
+    unseen: np.ndarray          # [s] unseen by mocap (never seen: inf)
+    never_seen: np.ndarray      # no valid mocap pose ever
+    blind: np.ndarray           # unseen > MOCAP_FAILSAFE: the host failsafe applies
+    lost: np.ndarray            # unseen > MOCAP_DISARM: disarm
+    pose_fresh: np.ndarray      # unseen <= ARM_POSE_AGE: may be armed
+    z: np.ndarray               # [m] its height (mocap, predicted to now)
+    ref_z: np.ndarray           # [m] its reference's height (its pose before it has a reference)
+    on_ground: np.ndarray       # z < ON_GROUND_Z: at the end of a landing
+    cos_tilt: np.ndarray        # R33 of its attitude: cos of its tilt from level
+    outside: np.ndarray         # beyond the room's walls or ceiling by ROOM_MARGIN
+    battery: np.ndarray         # [%] its SYS_STATUS charge (-1: not reported)
+    battery_low: np.ndarray     # at or below flight.battery_land_percent (never when that is 0)
+    battery_limit: int          # [%] flight.battery_land_percent
+    armed: np.ndarray           # its telemetry says armed
+    fw_failsafe: np.ndarray     # its firmware reports its failsafe
+    fw_terminated: np.ndarray   # ... flight termination
+    fw_disarmed: np.ndarray     # ... disarmed
+    link_silent: np.ndarray     # no telemetry for LINK_LOST s (or never)
+    link_grace: bool            # the flight is older than LINK_LOST + GCS_HEARTBEAT: silence counts
+    ref_ended: np.ndarray       # t past the end of its reference
+    arm_accepted: np.ndarray    # its arm or disarm acknowledged as accepted this tick
+    arm_result: np.ndarray      # MAV_RESULT of that acknowledgement (NONE: none)
+    termination_accepted: np.ndarray   # its flight termination acknowledged as accepted
+    ardupilot: np.ndarray       # an ArduPilot vehicle (its session's hooks apply)
+
+
+def walls(room_min, room_max) -> tuple[np.ndarray, np.ndarray]:
+    """The bounds (low, high) (3,) [m] beyond which a vehicle is out of the room: its walls and
+    ceiling and ROOM_MARGIN (no floor: the floor is not a wall)."""
+    lo, hi, m = np.asarray(room_min, float), np.asarray(room_max, float), limits.ROOM_MARGIN
+    return np.array([lo[0] - m, lo[1] - m, -np.inf]), hi + m
+
+
+def outside_room(p, bounds) -> np.ndarray:
+    """(n,) True where a position (n, 3) is beyond the room's ``walls``."""
+    lo, hi = bounds
+    return ((p < lo) | (p > hi)).max(axis=1)
+
+
+def _acks(take, rows, n: int) -> np.ndarray:
+    """The oldest unread acknowledgement of each of ``rows`` (``take(row)``), NONE elsewhere."""
+    out = np.full(n, NONE, np.int16)
+    if not len(rows):
+        return out
+    for i in rows.tolist():
+        r = take(i)
+        if r is not None:
+            out[i] = r
+    return out
+
+
+def measure(t: float, *, unseen, seen, pos, R, ref_pos, ref_end, telemetry, waiting_arm, waiting_termination,
+            room, battery_limit: int, ardupilot, accepted: int) -> Conditions:
+    """The conditions at flight time t.  ``telemetry``: each row's VehicleTelemetry; the
+    acknowledgements are taken (read once) of the rows ``waiting_arm`` (an arm or disarm sent)
+    and ``waiting_termination`` (a flight termination sent); ``room``: its :func:`walls`;
+    ``accepted``: MAV_RESULT_ACCEPTED."""
+    n = len(telemetry)
+    fw = np.fromiter(map(_FW.__getitem__, map(_fw_state, telemetry)), np.intp, n)
+    armed = np.fromiter(map(_armed, telemetry), bool, n)
+    last = np.array(list(map(_last_frame, telemetry)), float)      # None (never heard): NaN
+    # the charge is read only where it may land a vehicle (flight.battery_land_percent 0: never)
+    battery = np.fromiter(map(_battery, telemetry), np.int64, n) if battery_limit > 0 else np.full(n, -1)
+    arm_rows, term_rows = np.flatnonzero(waiting_arm), np.flatnonzero(waiting_termination)
+    arm_result = _acks(lambda i: telemetry[i].take_arm_ack(), arm_rows, n)
+    term = _acks(lambda i: telemetry[i].take_termination_ack(), term_rows, n)
+    z = pos[:, 2]
+    return Conditions(
+        t=t, unseen=unseen, never_seen=~np.isfinite(seen),
+        blind=unseen > limits.MOCAP_FAILSAFE, lost=unseen > limits.MOCAP_DISARM,
+        pose_fresh=unseen <= limits.ARM_POSE_AGE,
+        z=z, ref_z=ref_pos[:, 2], on_ground=z < limits.ON_GROUND_Z, cos_tilt=R[:, 2, 2],
+        outside=outside_room(pos, room),
+        battery=battery, battery_low=(battery >= 0) & (battery <= battery_limit) & (battery_limit > 0),
+        battery_limit=battery_limit,
+        armed=armed, fw_failsafe=fw == _FAILSAFE, fw_terminated=fw == _TERMINATED, fw_disarmed=fw == _DISARMED,
+        link_silent=~(t - last <= limits.LINK_LOST), link_grace=t > limits.LINK_LOST + limits.GCS_HEARTBEAT,
+        ref_ended=t >= ref_end,
+        arm_accepted=arm_result == accepted, arm_result=arm_result, termination_accepted=term == accepted,
+        ardupilot=ardupilot)

@@ -1,0 +1,413 @@
+"""Supervision, stage 2: the vehicles' phases, timers and flags stepped on the conditions.
+
+:class:`State` holds every per-vehicle fact the supervision keeps between ticks (the phase of
+``bridge/phases.py``, the arm/disarm exchange, the timers of the failsafes, the flags that fire
+an event once); only this module writes it: :func:`step` once a tick, and the command
+functions (:func:`arm`, :func:`took_off`, :func:`reference_set`, :func:`estop`,
+:func:`taken_over`) when an operator's command arrives.  Each returns a new State.
+
+:func:`step` applies the rules in this priority, each over every vehicle at once (a vehicle's
+later rule sees what its earlier ones did this tick):
+
+1. an emergency stop pending: the termination's acknowledgement, or its time up, or sent again;
+   nothing else applies to that vehicle this tick;
+2. the arm or disarm being sent (acknowledged, refused, waiting for a pose, retried, given up),
+   or an armed vehicle idle on the floor for flight.disarm_delay: disarmed;
+3. the firmware reports its failsafe or termination;
+4. the base station's HEARTBEAT, once a GCS_HEARTBEAT;
+5. link lost and back;
+6. in flight: unseen for MOCAP_DISARM (disarm), lift-off, stuck on the floor, out of the room,
+   battery low;
+7. the take-off's reference ended: flying; the landing's ended on the floor: disarm;
+8. the vehicle disarmed itself;
+9. the host mocap failsafe of a vehicle whose setpoints go out: level and descend when it is
+   unseen for MOCAP_FAILSAFE (idle if it has not lifted off), back to the interrupted phase
+   when poses return (unless the MOCAP_DISARM disarm has begun).
+
+The phase changes are the transition table's (:func:`microswarm.bridge.phases.transition`,
+as an array :data:`NEXT`); an ArduPilot vehicle's session is asked through :class:`Autopilots`
+where the rules need it (before its arm is sent, and at the end of its landing).
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Protocol
+
+import numpy as np
+
+from microswarm.bridge.events import EventKind as K
+from microswarm.bridge.phases import ARMED_OR_FLYING, FLYING, SETPOINTS, Phase, Trigger, transition
+from microswarm.bridge.supervision import limits
+from microswarm.bridge.supervision.actions import Actions
+from microswarm.bridge.supervision.conditions import NONE, Conditions
+
+PHASES = tuple(Phase)                           # a phase's code: its index here
+CODE = {p: k for k, p in enumerate(PHASES)}
+# NEXT[trigger][code]: the code of transition(phase, trigger), NONE where it does not apply
+NEXT = {trig: np.array([NONE if (q := transition(p, trig)) is None else CODE[q] for p in PHASES], np.intp)
+        for trig in Trigger}
+assert all(len(row) == len(Phase) for row in NEXT.values())
+
+
+def _in(phases) -> np.ndarray:
+    return np.array([p in phases for p in PHASES])
+
+
+IN_FLYING, IN_SETPOINTS, IN_ARMED_OR_FLYING = _in(FLYING), _in(SETPOINTS), _in(ARMED_OR_FLYING)
+IN_STEERABLE = _in({Phase.TAKING_OFF, Phase.FLYING})
+IN_STOPPED = _in({Phase.FAILSAFE, Phase.TERMINATED})
+ARMED, TAKING_OFF, LANDING, FAILSAFE = (CODE[p] for p in (Phase.ARMED, Phase.TAKING_OFF, Phase.LANDING,
+                                                           Phase.FAILSAFE))
+NO, YES = 0, 1                                  # State.want: NONE (nothing to send), NO (disarm), YES (arm)
+_any = np.count_nonzero                         # (a mask's any(), at a sixth of the cost on 250 rows)
+
+
+@dataclasses.dataclass
+class State:
+    """Per vehicle (row i: the node's vehicle i); NaN: no such time, NONE: no such code.  The
+    arrays are written in place only on a copy (:meth:`copy`), inside this module."""
+
+    phase: np.ndarray           # code of its Phase (PHASES)
+    want: np.ndarray            # arm (YES) or disarm (NO) to be sent until acknowledged, else NONE
+    tries: np.ndarray           # arm or disarm commands sent for it
+    sent_at: np.ndarray         # flight time the last was sent
+    refused: np.ndarray         # MAV_RESULT of its last refusal, NONE
+    pose_wait: np.ndarray       # flight time its arm began to wait for a fresh pose
+    takeoff_pending: np.ndarray  # a take-off given while arming: flown once armed
+    armed_at: np.ndarray        # flight time its arm was acknowledged (idle on the floor since)
+    estop_until: np.ndarray     # flight termination repeated until this flight time
+    fence_sent: np.ndarray      # the room's geofence went to it
+    heartbeat_at: np.ndarray    # flight time of the last HEARTBEAT to it
+    link_lost: np.ndarray
+    airborne: np.ndarray        # has left its floor since it took off (the host failsafe applies)
+    floor_z: np.ndarray         # [m] its height when told to take off
+    floor_since: np.ndarray     # flight time since which it is meant to be up but is on its floor
+    out_of_room: np.ndarray     # landed for leaving the room once: not again
+    battery_low: np.ndarray     # landed for its battery once: not again
+    blind_since: np.ndarray     # flight time the host mocap failsafe began
+    failsafe_from: np.ndarray   # code of the phase that failsafe interrupted, NONE
+    wild: np.ndarray            # its last controller output was not finite
+
+    @classmethod
+    def initial(cls, n: int, fence_sent=None) -> "State":
+        nan, no = np.full(n, math.nan), np.zeros(n, bool)
+        return cls(phase=np.full(n, CODE[Phase.DISARMED], np.intp), want=np.full(n, NONE, np.int8),
+                   tries=np.zeros(n, np.int32), sent_at=nan, refused=np.full(n, NONE, np.int16), pose_wait=nan.copy(),
+                   takeoff_pending=no, armed_at=nan.copy(), estop_until=nan.copy(),
+                   fence_sent=no.copy() if fence_sent is None else np.asarray(fence_sent, bool).copy(),
+                   heartbeat_at=np.full(n, -math.inf), link_lost=no.copy(), airborne=no.copy(), floor_z=np.zeros(n),
+                   floor_since=nan.copy(), out_of_room=no.copy(), battery_low=no.copy(), blind_since=nan.copy(),
+                   failsafe_from=np.full(n, NONE, np.intp), wild=no.copy())
+
+    def copy(self) -> "State":
+        new = object.__new__(State)
+        new.__dict__.update({k: v.copy() for k, v in self.__dict__.items()})
+        return new
+
+    def phase_of(self, i: int) -> Phase:
+        return PHASES[self.phase[i]]
+
+
+class Autopilots(Protocol):
+    """An ArduPilot vehicle's session, by row (``bridge/mavlink/ardupilot.py``)."""
+
+    def before_arm(self, row: int, t: float) -> bool | None: ...
+    def landed(self, row: int, t: float) -> bool: ...
+
+
+def _to(phase: np.ndarray, rows: np.ndarray, trigger: Trigger) -> None:
+    """phase[rows] (a mask or row numbers) moved by the table on ``trigger``; unchanged where
+    it does not apply."""
+    if not len(rows) or (rows.dtype == bool and not _any(rows)):
+        return
+    nxt = NEXT[trigger][phase[rows]]
+    phase[rows] = np.where(nxt != NONE, nxt, phase[rows])
+
+
+def _ask_disarm(s: State, rows) -> None:
+    s.want[rows], s.tries[rows], s.sent_at[rows] = NO, 0, math.nan
+
+
+class _Told:
+    """The events of one step, each with its row."""
+
+    def __init__(self):
+        self.events = []
+
+    def __call__(self, mask, kind: K, **fields) -> None:
+        """An event of each row of ``mask``; a field given as an array is that row's value."""
+        for i in np.flatnonzero(mask).tolist():
+            self.events.append((i, kind, {k: _item(v[i]) if isinstance(v, np.ndarray) else v
+                                          for k, v in fields.items()}))
+
+
+def _item(x):
+    return x.item() if isinstance(x, np.generic) else x
+
+
+def step(state: State, c: Conditions, autopilots: Autopilots, *, arm_timeout: float, arm_retries: int,
+         disarm_delay: float) -> tuple[State, Actions]:
+    """The new state and the actions at the conditions ``c`` (module docstring: the order)."""
+    s, t, n = state.copy(), c.t, len(state.phase)
+    no = np.zeros(n, bool)
+    told = _Told()
+    terminate, fence, arm_send, take_off = no.copy(), no.copy(), no.copy(), no.copy()
+    hold_floor, land_inside, land_here = no.copy(), no.copy(), no.copy()
+    new_ref = no.copy()                  # a reference set this tick (it ends in the future)
+
+    # 1. emergency stop: nothing else for the vehicle this tick
+    estop = ~np.isnan(s.estop_until)
+    go = ~estop
+    if _any(estop):
+        acked = estop & c.termination_accepted
+        late = estop & ~acked & (t > s.estop_until)
+        told(acked, K.TERMINATION_ACKNOWLEDGED)
+        told(late, K.TERMINATION_NOT_ACKNOWLEDGED, within=limits.ESTOP_REPEAT)
+        done = acked | late
+        s.estop_until[done] = math.nan
+        _to(s.phase, done, Trigger.TERMINATION_DONE)
+        terminate = estop & ~done
+
+    # 2. arm or disarm
+    arming = go & (s.want != NONE)
+    if _any(arming):
+        _arm(s, c, arming, told, autopilots, fence, arm_send, take_off, arm_timeout, arm_retries, t)
+        new_ref |= take_off
+    arm_value = s.want == YES            # of the rows sent: what was sent
+    idle = go & ~arming & (s.phase == ARMED) & (t - s.armed_at >= disarm_delay)     # NaN: never
+    if _any(idle):
+        told(idle, K.ARMED_IDLE_DISARMED, delay=disarm_delay)
+        _ask_disarm(s, idle)
+        s.armed_at[idle] = math.nan
+
+    # 3. the firmware's own failsafe or termination
+    fw = go & (c.fw_failsafe | c.fw_terminated) & ~IN_STOPPED[s.phase]
+    if _any(fw):
+        term = fw & c.fw_terminated
+        told(term, K.VEHICLE_TERMINATED)
+        told(fw & ~term, K.VEHICLE_FAILSAFE)
+        _to(s.phase, term, Trigger.VEHICLE_TERMINATED)
+        _to(s.phase, fw & ~term, Trigger.VEHICLE_FAILSAFE)
+
+    # 4. the base station's heartbeat
+    heartbeat = go & (t - s.heartbeat_at >= limits.GCS_HEARTBEAT)
+    s.heartbeat_at[heartbeat] = t
+
+    # 5. link lost, link back
+    lost = go & c.link_silent & ~s.link_lost & c.link_grace
+    back = go & ~c.link_silent & s.link_lost
+    if _any(lost) or _any(back):
+        told(lost, K.LINK_LOST, after=limits.LINK_LOST)
+        told(back, K.LINK_BACK)
+        s.link_lost[lost], s.link_lost[back] = True, False
+
+    # 6. in flight
+    fly = go & IN_FLYING[s.phase]
+    if _any(fly):
+        disarm = fly & c.lost & (s.want != NO)
+        if _any(disarm):
+            told(disarm, K.MOCAP_DISARM, after=limits.MOCAP_DISARM)
+            _to(s.phase, disarm & s.airborne, Trigger.MOCAP_DISARM)
+            _ask_disarm(s, disarm)
+            s.failsafe_from[disarm] = NONE
+        s.airborne[fly & (c.z > s.floor_z + limits.AIRBORNE_HEIGHT) & ~c.blind] = True
+        on_floor = (c.z < s.floor_z + limits.ON_GROUND_Z) & (c.ref_z >= s.floor_z + limits.STUCK_REF_HEIGHT)
+        stuck = fly & on_floor & IN_STEERABLE[s.phase] & ~c.blind
+        s.floor_since[fly & ~stuck] = math.nan
+        if _any(stuck):
+            s.floor_since[stuck & np.isnan(s.floor_since)] = t
+            fire = stuck & (t - s.floor_since >= limits.STUCK_ON_FLOOR)
+            if _any(fire):
+                tilt = np.degrees(np.arccos(np.clip(c.cos_tilt, -1.0, 1.0)))
+                told(fire, K.STUCK_ON_FLOOR, for_s=t - s.floor_since, cm=100 * limits.ON_GROUND_Z,
+                     up=c.ref_z - s.floor_z, tilt=tilt)
+                hold_floor = fire
+                _to(s.phase, fire, Trigger.STUCK_ON_FLOOR)
+                _ask_disarm(s, fire)
+                s.floor_since[fire], s.airborne[fire], s.armed_at[fire] = math.nan, False, math.nan
+        land_inside = fly & ~s.out_of_room & c.outside
+        if _any(land_inside):
+            s.out_of_room[land_inside] = True
+            told(land_inside, K.LEFT_ROOM)
+            _to(s.phase, land_inside, Trigger.LEFT_ROOM)
+        land_here = fly & ~s.battery_low & c.battery_low & IN_STEERABLE[s.phase]
+        if _any(land_here):
+            s.battery_low[land_here] = True
+            told(land_here, K.BATTERY_LOW, charge=c.battery, limit=c.battery_limit)
+            _to(s.phase, land_here, Trigger.BATTERY_LOW)
+        new_ref |= hold_floor | land_inside | land_here
+
+    # 7. the take-off's and the landing's ends
+    ended = go & c.ref_ended & ~new_ref
+    climbed = ended & (s.phase == TAKING_OFF) & c.armed
+    _to(s.phase, climbed, Trigger.CLIMBED)
+    landed = ended & (s.phase == LANDING) & c.on_ground & (s.want == NONE) & c.armed
+    if _any(landed):
+        for i in np.flatnonzero(landed & c.ardupilot).tolist():     # ArduPilot: its land detector first
+            landed[i] = autopilots.landed(i, t)
+        _ask_disarm(s, landed)
+
+    # 8. the vehicle disarmed itself (at the end of a landing on the floor, not an event)
+    itself = go & IN_ARMED_OR_FLYING[s.phase] & ~c.armed & (s.want == NONE) & c.fw_disarmed
+    if _any(itself):
+        told(itself & ~((s.phase == LANDING) & c.on_ground), K.VEHICLE_DISARMED_ITSELF,
+             phase=np.array([p.value for p in PHASES])[s.phase])
+        _to(s.phase, itself, Trigger.VEHICLE_DISARMED)
+
+    # 9. the host mocap failsafe of a vehicle whose setpoints go out
+    setpoints = IN_SETPOINTS[s.phase] & np.isnan(s.estop_until)
+    watch = setpoints & IN_FLYING[s.phase] & (c.blind | ~np.isnan(s.blind_since))
+    if _any(watch):
+        _mocap_failsafe(s, c, watch, told, t)
+
+    level = c.blind | (s.phase == ARMED)
+    descend = s.airborne & (s.phase != ARMED)
+    told.events.sort(key=lambda e: e[0])          # by vehicle, each one's in the order of the rules
+    return s, Actions(terminate=terminate, fence=fence, arm=arm_send, arm_value=arm_value, heartbeat=heartbeat,
+                      take_off=take_off, hold_floor=hold_floor, land_inside=land_inside, land_here=land_here,
+                      setpoints=setpoints, level=level, descend=descend, events=told.events)
+
+
+def _arm(s: State, c: Conditions, arming, told: _Told, autopilots: Autopilots, fence, arm_send, take_off,
+         arm_timeout: float, arm_retries: int, t: float) -> None:
+    """Rule 2: send the arm or disarm until the vehicle acknowledges it (timeout, retries)."""
+    want_arm = s.want == YES
+    acc = arming & c.arm_accepted
+    if _any(acc):
+        _to(s.phase, acc & want_arm, Trigger.ARM_ACCEPTED)
+        _to(s.phase, acc & ~want_arm, Trigger.DISARM_ACCEPTED)
+        s.armed_at[acc] = np.where(want_arm[acc], t, math.nan)
+        s.want[acc], s.refused[acc] = NONE, NONE
+        take_off |= acc & s.takeoff_pending & (s.phase == ARMED)
+        if _any(take_off):
+            took_off_rows(s, take_off, c.z)
+        s.takeoff_pending[acc] = False
+    rest = arming & ~acc
+    refused = rest & (c.arm_result != NONE)
+    if _any(refused):
+        s.refused[refused] = c.arm_result[refused]
+        told(refused, K.ARM_REFUSED, what=np.where(want_arm, "arm", "disarm"), result=c.arm_result)
+    for i in np.flatnonzero(rest & want_arm & c.ardupilot).tolist():   # made ready first (its mode, pre-arm)
+        ready = autopilots.before_arm(i, t)
+        if not ready:
+            _to(s.phase, np.array([i]), Trigger.ARM_SENT if ready is None else Trigger.ARM_FAILED)
+            if ready is not None:
+                s.want[i] = NONE
+            rest[i] = False
+    # never arm a vehicle the mocap does not see now (never seen, or its last pose stale): it
+    # could not take off; wait for a fresh pose as long as the retries last
+    blind = rest & want_arm & ~c.pose_fresh
+    if _any(blind):
+        start = blind & np.isnan(s.pose_wait)
+        s.pose_wait[start] = t
+        _to(s.phase, start, Trigger.ARM_SENT)
+        give_up = blind & (t - s.pose_wait > arm_timeout * arm_retries)
+        told(give_up & c.never_seen, K.NOT_ARMED_NO_POSE)
+        told(give_up & ~c.never_seen, K.NOT_ARMED_STALE_POSE, age=c.unseen)
+        _to(s.phase, give_up, Trigger.ARM_FAILED)
+        s.want[give_up] = NONE
+        rest &= ~blind
+    due = rest & ~(t - s.sent_at < arm_timeout)            # NaN: never sent
+    spent = due & (s.tries >= arm_retries)
+    if _any(spent):
+        what = np.where(want_arm, "arm", "disarm")
+        told(spent & (s.refused == NONE), K.NO_ACKNOWLEDGEMENT, tries=s.tries, what=what)
+        told(spent & (s.refused != NONE), K.REFUSED_AFTER_RETRIES, tries=s.tries, what=what, result=s.refused)
+        _to(s.phase, spent & want_arm, Trigger.ARM_FAILED)
+        s.want[spent] = NONE
+    send = due & ~spent
+    _to(s.phase, send & want_arm, Trigger.ARM_SENT)
+    fence |= send & want_arm & ~s.fence_sent
+    s.fence_sent[fence] = True
+    arm_send |= send
+    s.tries[send] += 1
+    s.sent_at[send] = t
+
+
+def took_off_rows(s: State, rows, z) -> None:
+    """A take-off's effect on the state (in place; the caller holds a copy): taking off from
+    its height now, not airborne, no failsafe, no timers."""
+    _to(s.phase, rows, Trigger.TAKEOFF)
+    s.airborne[rows], s.failsafe_from[rows], s.blind_since[rows], s.floor_since[rows] = False, NONE, math.nan, math.nan
+    s.floor_z[rows] = z[rows]
+    s.armed_at[rows], s.takeoff_pending[rows] = math.nan, False
+
+
+def _mocap_failsafe(s: State, c: Conditions, watch, told: _Told, t: float) -> None:
+    """Rule 9: the failsafe on entry (airborne vehicles only), back to the interrupted phase
+    when poses return, unless the MOCAP_DISARM disarm has begun."""
+    ms = 1e3 * limits.MOCAP_FAILSAFE
+    enter = watch & c.blind & np.isnan(s.blind_since)
+    if _any(enter):
+        s.blind_since[enter] = t
+        told(enter & ~s.airborne, K.MOCAP_LOST_BEFORE_LIFT_OFF, ms=ms)
+        fail = enter & s.airborne & (s.phase != FAILSAFE)
+        s.failsafe_from[fail] = s.phase[fail]
+        _to(s.phase, fail, Trigger.MOCAP_LOST)
+        told(fail, K.MOCAP_LOST, ms=ms)
+    back = watch & ~c.blind & ~np.isnan(s.blind_since)
+    if _any(back):
+        gone = 1e3 * (t - s.blind_since + limits.MOCAP_FAILSAFE)
+        s.blind_since[back] = math.nan
+        going_on = back & (s.want != NO)
+        resume = going_on & (s.failsafe_from != NONE) & (s.phase == FAILSAFE)
+        s.phase[resume] = s.failsafe_from[resume]         # the phase it interrupted, not the table's
+        s.failsafe_from[resume] = NONE
+        told(resume, K.MOCAP_BACK_RESUMED, ms=gone, phase=np.array(PHASES, object)[s.phase])
+        told(going_on & ~resume, K.MOCAP_BACK, ms=gone)
+
+
+# --- the operator's commands (GroupNode.command) ---------------------------------------------
+def arm(state: State, rows, want: bool) -> State:
+    """An arm (``want``) or disarm to be sent to ``rows`` until acknowledged."""
+    s = state.copy()
+    s.want[rows], s.tries[rows], s.sent_at[rows], s.refused[rows] = YES if want else NO, 0, math.nan, NONE
+    s.takeoff_pending[rows] = False
+    return s
+
+
+def keep_takeoff(state: State, rows) -> State:
+    """A take-off given while arming, flown once armed."""
+    s = state.copy()
+    s.takeoff_pending[rows] = True
+    return s
+
+
+def took_off(state: State, rows, z) -> State:
+    """A take-off flown now from height z (n,)."""
+    s = state.copy()
+    took_off_rows(s, rows, z)
+    return s
+
+
+def reference_set(state: State, rows, trigger: Trigger) -> State:
+    """A new reference for ``rows`` on a command (land, goto, hold, trajectory): the table's phase."""
+    s = state.copy()
+    _to(s.phase, rows, trigger)
+    return s
+
+
+def estop(state: State, rows, t: float) -> State:
+    """A flight termination for ``rows``, sent until acknowledged or ESTOP_REPEAT has passed."""
+    s = state.copy()
+    s.estop_until[rows] = t + limits.ESTOP_REPEAT
+    return s
+
+
+def taken_over(state: State, flying) -> State:
+    """Vehicles adopted from another node: flying (and airborne) where ``flying``, else disarmed."""
+    s = state.copy()
+    s.phase[:] = np.where(flying, CODE[Phase.FLYING], CODE[Phase.DISARMED])
+    s.airborne[:] = flying
+    return s
+
+
+def wild_setpoints(state: State, setpoints, finite) -> tuple[State, list]:
+    """The controller's output checked (rows ``setpoints`` went out): a vehicle whose setpoint is
+    not finite gets the host failsafe's instead (``level``) and, the first time, an event."""
+    s = state.copy()
+    wild = setpoints & ~finite
+    events = [(i, K.SETPOINT_NOT_FINITE, {}) for i in np.flatnonzero(wild & ~s.wild).tolist()]
+    s.wild[setpoints] = wild[setpoints]
+    return s, events
