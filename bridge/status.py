@@ -8,7 +8,10 @@ command socket, and is rebuilt from a flight log by replay.
 from __future__ import annotations
 
 import dataclasses
+import math
 import re
+
+import numpy as np
 
 from microswarm.bridge.events import EventKind
 from microswarm.sightings import vehicle_set
@@ -51,6 +54,70 @@ class GroupStatus:
     node: str = ""                   # the node (worker) that hosts the group; tick_ms and cpu_percent are its
     overruns: int = 0                # the node's tick overruns so far (real time; bridge/daemon/workers.py Overruns)
     overrunning: bool = False        # the node is in a spell of overruns now (one less than Overruns.QUIET ago)
+
+
+@dataclasses.dataclass
+class StatusColumns:
+    """The snapshot of one node's groups as per-vehicle columns (numpy arrays, one row a vehicle,
+    in group order): what a worker sends to the supervisor a few times a second.  Pickled it is
+    a few arrays, not hundreds of dataclasses; :meth:`groups` makes the :class:`GroupStatus`
+    the dashboard and ``ctl status`` read, :meth:`states` each vehicle's phase.
+
+    ``groups``: per group ``(name, first row, end row)`` and the group's own figures as the
+    keyword arguments of :class:`GroupStatus` (formation errors, tick, CPU, t, latency, node,
+    overruns).  NaN stands for None in the float columns (``pos`` row, ``error_m``,
+    ``setpoint_age_ms``).  ``references``: row -> reference, of the rows whose reference is sent
+    (all of them, or those changed since the last snapshot that got through: the reader keeps
+    the others, :meth:`merge_references`)."""
+
+    groups: list                  # [(name, start, end, {GroupStatus fields but name and vehicles})]
+    sysid: np.ndarray             # (n,) int
+    radio_module: list            # (n,) str
+    channel: np.ndarray           # (n,) int
+    state: list                   # (n,) Phase
+    fw_state: list                # (n,) str
+    pos: np.ndarray               # (n, 3) float, NaN rows: not seen yet
+    error_m: np.ndarray           # (n,) float, NaN: None
+    setpoint_hz: np.ndarray       # (n,) float
+    telemetry_hz: np.ndarray      # (n,) float
+    loss: np.ndarray              # (n,) float
+    setpoint_age_ms: np.ndarray   # (n,) float, NaN: None
+    battery: np.ndarray           # (n,) int
+    link_lost: np.ndarray         # (n,) bool
+    tracking_lost: np.ndarray     # (n,) bool
+    references: dict              # row -> its reference (dict or None), the rows sent
+
+    def stamped(self, **fields) -> "StatusColumns":
+        """A copy whose groups carry ``fields`` too (a worker's overrun count and spell)."""
+        return dataclasses.replace(self, groups=[(g, a, b, {**kw, **fields}) for g, a, b, kw in self.groups])
+
+    def states(self) -> dict:
+        """sysid -> phase of every vehicle."""
+        return dict(zip(self.sysid.tolist(), self.state))
+
+    def merge_references(self, known: list | None) -> list:
+        """Every row's reference: those sent, the others from ``known`` (the last ones, by row)."""
+        refs = list(known) if known is not None and len(known) == len(self.sysid) else [None] * len(self.sysid)
+        for row, ref in self.references.items():
+            refs[row] = ref
+        return refs
+
+    def group_status(self, references: list | None = None) -> list[GroupStatus]:
+        """As :class:`GroupStatus` of each group; ``references``: every row's (default: those sent)."""
+        refs = references if references is not None else self.merge_references(None)
+        sysid, channel = self.sysid.tolist(), self.channel.tolist()
+        pos = [None if not math.isfinite(p[0]) else tuple(p) for p in self.pos.tolist()]
+        err = [None if not math.isfinite(e) else e for e in self.error_m.tolist()]
+        age = [None if not math.isfinite(a) else a for a in self.setpoint_age_ms.tolist()]
+        sp, tel, loss = self.setpoint_hz.tolist(), self.telemetry_hz.tolist(), self.loss.tolist()
+        battery, link, track = self.battery.tolist(), self.link_lost.tolist(), self.tracking_lost.tolist()
+        out = []
+        for name, start, end, kw in self.groups:
+            out.append(GroupStatus(name, [VehicleStatus(
+                sysid[i], name, self.radio_module[i], channel[i], self.state[i], self.fw_state[i], pos[i], err[i],
+                sp[i], tel[i], loss[i], age[i], battery[i], link[i], track[i], refs[i]) for i in range(start, end)],
+                **kw))
+        return out
 
 
 @dataclasses.dataclass

@@ -621,8 +621,11 @@ class GroupNode:
         for frame in self.codec.statustext(v.index, text):       # chunks of a long text: a record each
             self._log(v, frame)
 
-    def status(self) -> list[GroupStatus]:
-        """A snapshot of each hosted group, for the dashboard (a few Hz, off the control path)."""
+    def status(self, columns: bool = False):
+        """A snapshot of each hosted group, for the dashboard (a few Hz, off the control path):
+        ``[GroupStatus]``, or with ``columns`` the same as one :class:`StatusColumns` (numpy
+        columns by vehicle, what a worker sends)."""
+        from microswarm.bridge.status import StatusColumns
         t = self.t
         ref = self.ref_now
         err = (self.pos - ref.pos) if ref is not None else np.full_like(self.pos, np.nan)
@@ -632,39 +635,38 @@ class GroupNode:
         cpu_percent = 100.0 * cpu / wall if wall > 0 else 0.0
         latency = latency_percentiles(self.latency)
         unseen = self.unseen(t)
-        # per vehicle, in one numpy pass each: what the rows below read as floats and flags
         seen = np.isfinite(self.seen)
-        pos = self.pos.tolist()
-        err_m = np.linalg.norm(err, axis=1).tolist()
-        seen_l, tracking_lost = seen.tolist(), (seen & (unseen > MOCAP_FAILSAFE)).tolist()
-        flying_l = flying.tolist()
-        out = []
-        for group, members in self.groups.items():
-            rows = np.array([v.index for v in members])
-            fly = rows[flying[rows]]
-            e_f, e_l = None, None
-            if len(fly):
-                e_f, e_lq = formation_errors(err[fly])                 # eq. 10
-                e_l = np.linalg.norm(e_lq, axis=1).max()
-            vehicles = []
-            for v in members:
-                i = v.index
-                stats = v.module.stats[v.channel]
-                vehicles.append(VehicleStatus(
-                    sysid=v.sysid, group=v.group, radio_module=v.spec.radio_module, channel=v.channel,
-                    state=v.state, fw_state=v.tm.state_text,
-                    pos=tuple(pos[i]) if seen_l[i] else None,
-                    error_m=err_m[i] if seen_l[i] and flying_l[i] else None,
-                    setpoint_hz=stats.rate(stats.sent_times, t), telemetry_hz=stats.rate(stats.rx_times, t),
-                    loss=v.tm.loss_ratio,
-                    setpoint_age_ms=1e3 * stats.last_age if math.isfinite(stats.last_age) else None,
-                    battery=v.tm.battery_remaining, link_lost=v.link_lost,
-                    tracking_lost=tracking_lost[i], reference=v.ref_status))
-            out.append(GroupStatus(group, vehicles,
-                                   float(np.linalg.norm(e_f)) if e_f is not None else None,
-                                   float(e_l) if e_l is not None else None,
-                                   tick_ms, cpu_percent, t, latency, node=self.name))
-        return out
+        err_m = np.where(seen & flying, np.linalg.norm(err, axis=1), np.nan)
+        tracking_lost = seen & (unseen > MOCAP_FAILSAFE)
+        order = [v for members in self.groups.values() for v in members]       # by group
+        idx = np.array([v.index for v in order], np.intp)
+        sizes = [len(members) for members in self.groups.values()]
+        starts = np.cumsum([0] + sizes[:-1])
+        # eq. 10 over the flying vehicles of every group at once (formation_errors, by group):
+        # e_f the mean error of the group, e_l the largest |e_pq - e_f|
+        fl = flying[idx]
+        e = np.where(fl[:, None], err[idx], 0.0)
+        n_fly = np.add.reduceat(fl.astype(np.int64), starts)
+        e_f = np.add.reduceat(e, starts, axis=0) / np.maximum(n_fly, 1)[:, None]
+        local = np.where(fl, np.linalg.norm(e - np.repeat(e_f, sizes, axis=0), axis=1), -np.inf)
+        e_l = np.maximum.reduceat(local, starts)
+        e_f_norm = np.linalg.norm(e_f, axis=1).tolist()
+        groups = [(group, a, a + size, {
+            "formation_error_m": e_f_norm[k] if n else None, "local_error_m": float(e_l[k]) if n else None,
+            "tick_ms": tick_ms, "cpu_percent": cpu_percent, "t": t, "latency_ms": latency, "node": self.name})
+            for k, (group, a, size, n) in enumerate(zip(self.groups, starts.tolist(), sizes, n_fly.tolist()))]
+        stats = [v.module.stats[v.channel] for v in order]
+        pos = self.pos[idx].copy()
+        pos[~seen[idx]] = np.nan
+        cols = StatusColumns(
+            groups, np.array([v.sysid for v in order], np.int64), [v.spec.radio_module for v in order],
+            np.array([v.channel for v in order], np.int64), [v.state for v in order],
+            [v.tm.state_text for v in order], pos, err_m[idx],
+            np.array([st.rate(st.sent_times, t) for st in stats]), np.array([st.rate(st.rx_times, t) for st in stats]),
+            np.array([v.tm.loss_ratio for v in order]), 1e3 * np.array([st.last_age for st in stats]),
+            np.array([v.tm.battery_remaining for v in order], np.int64), np.array([v.link_lost for v in order], bool),
+            tracking_lost[idx], {k: v.ref_status for k, v in enumerate(order)})
+        return cols if columns else cols.group_status()
 
     def summary(self) -> dict:
         return {str(v.sysid): {

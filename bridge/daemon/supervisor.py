@@ -226,6 +226,7 @@ class WorkerHost:
         self.handles = start_nodes(specs) if specs else []
         self.log_factory = log            # a rescue node's vehicles' tlogs go on in the same files
         self.rescue_logs: list = []
+        self._states_key, self._states_local = None, {}   # states() of the local workers, by their arrivals
         if remote is not None:
             told = {"at": 0.0}
 
@@ -308,7 +309,7 @@ class WorkerHost:
         node = GroupNode(f"{h.name}-rescue", specs, self.settings, self.airframe, self.clock, self.bus,
                          [self.index[v.sysid] for v in specs], _modules(specs, links, self.timing), gains=self.gains,
                          log=log)
-        last = {v.sysid: v.state for g in h.latest for v in g.vehicles} if h.latest is not None else {}
+        last = h.states()
         node.take_over(self.t, last)
         node.command(Land(duration=self.settings.land_time))
         self.rescue.append(node)
@@ -318,10 +319,16 @@ class WorkerHost:
         return self.handles + (self.remote.snapshot() if self.remote is not None else [])
 
     def states(self) -> dict[int, Phase]:
-        out = {v.sysid: Phase.DISARMED for vs in self.groups.values() for v in vs}
-        for h in self.handles:
-            if h.latest is not None:
-                out.update({v.sysid: v.state for g in h.latest for v in g.vehicles})
+        """sysid -> phase of every vehicle: the latest statuses of the local workers (made again
+        only when one has arrived: the dict is the same between), then the remote workers' and
+        the rescue nodes'.  The caller may change what it gets."""
+        key = tuple(h.arrivals for h in self.handles)
+        if self._states_key != key:
+            local = {v.sysid: Phase.DISARMED for vs in self.groups.values() for v in vs}
+            for h in self.handles:
+                local.update(h.states())
+            self._states_key, self._states_local = key, local
+        out = dict(self._states_local)
         if self.remote is not None:
             out.update(self.remote.states())
         for node in self.rescue:

@@ -47,7 +47,7 @@ from microswarm.bridge.daemon.group_node import GroupNode, latency_percentiles
 from microswarm.bridge.links.udp import UdpLink, UdpLinkView
 from microswarm.bridge.daemon.radio import RadioModule
 from microswarm.bridge.events import EventKind as K
-from microswarm.bridge.status import Event
+from microswarm.bridge.status import Event, StatusColumns
 from microswarm.clock import RealClock, VirtualClock
 
 STATUS_PERIOD = 0.2     # [s] flight time between status snapshots sent to the supervisor
@@ -257,7 +257,11 @@ class NodeHandle:
         self.process = ctx.Process(target=node_main, name=f"microswarm-node-{spec.name}",
                                    args=(spec, self.commands, self.status, self.go, self.done, self.stop),
                                    daemon=True)
-        self.latest = None            # latest [GroupStatus] of its groups
+        self.columns: StatusColumns | None = None   # the latest status of its groups, as sent
+        self._references: list | None = None        # every row's reference, the latest of each
+        self._latest = None           # [GroupStatus] made from columns (on first read after each)
+        self._states = None           # sysid -> phase, from columns (likewise)
+        self.arrivals = 0             # statuses taken so far (what the caches above are of)
         self.events: list = []        # the node's events so far
         self.final = None             # the node's summary when it ended
         self.dead = False
@@ -268,12 +272,28 @@ class NodeHandle:
         self.commands.writer_side()
         self.status.reader_side()
 
+    @property
+    def latest(self):
+        """The latest [GroupStatus] of its groups (None before the first), made once per arrival."""
+        if self._latest is None and self.columns is not None:
+            self._latest = self.columns.group_status(self._references)
+        return self._latest
+
+    def states(self) -> dict:
+        """sysid -> phase of its vehicles in the latest status ({} before the first), once per arrival."""
+        if self._states is None:
+            self._states = self.columns.states() if self.columns is not None else {}
+        return self._states
+
     def drain_status(self) -> None:
         """Take what the worker has sent; never blocks (a worker that died mid-message leaves
         an incomplete one, dropped)."""
         for kind, payload in self.status.take():
             if kind == "status":
-                self.latest, events = payload
+                self.columns, events = payload
+                self._references = self.columns.merge_references(self._references)
+                self._latest = self._states = None
+                self.arrivals += 1
                 self.events += events
             elif kind == "final":
                 self.final = payload
@@ -365,12 +385,27 @@ class Overruns:
                 if span >= 1.0 else
                 f"tick overruns ended: {sp['count']} in {1e3 * span:.0f} ms, worst {sp['worst_ms']:.0f} ms")
 
-    def stamp(self, statuses: list) -> list:
-        """``statuses`` (GroupStatus of this worker's groups) with its overrun count and spell."""
+    def stamp(self, statuses):
+        """``statuses`` (GroupStatus of this worker's groups, or their StatusColumns) with its
+        overrun count and spell."""
+        if isinstance(statuses, StatusColumns):
+            return statuses.stamped(overruns=self.count, overrunning=self.active)
         return [dataclasses.replace(g, overruns=self.count, overrunning=self.active) for g in statuses]
 
     def as_dict(self) -> dict:
         return {"count": self.count, "worst_ms": round(self.worst_ms, 2), "spells": self.spells}
+
+
+def status_message(node, overruns: Overruns, events: list, sent_refs: list | None):
+    """The ``("status", (columns, events))`` message of a node: its StatusColumns stamped with the
+    overruns, carrying only the references that changed since ``sent_refs`` (the references of
+    the last message that got through, by row; None: all).  Returns the message and every
+    row's reference (the next call's ``sent_refs`` once this message got through)."""
+    cols = overruns.stamp(node.status(columns=True))
+    refs = [cols.references[k] for k in range(len(cols.sysid))]
+    if sent_refs is not None and len(sent_refs) == len(refs):
+        cols.references = {k: r for k, (r, old) in enumerate(zip(refs, sent_refs)) if r is not old}
+    return ("status", (cols, events)), refs
 
 
 def node_main(spec: NodeSpec, commands, status, go, done, stop) -> None:
@@ -405,7 +440,7 @@ def _node_main(spec: NodeSpec, commands, status, go, done, stop) -> None:
             status.chunk = 1024              # every status in several chunks
         dt = 1.0 / spec.settings.rate_hz
         overruns = Overruns(dt)
-        k, next_status, sent_events = 0, 0.0, 0
+        k, next_status, sent_events, sent_refs = 0, 0.0, 0, None
         while not stop.value:
             woke = go.wait(timeout=0.5 if spec.virtual else 1.5 * dt)
             if stop.value or os.getppid() != parent:     # stopped, or the supervisor is gone
@@ -427,9 +462,9 @@ def _node_main(spec: NodeSpec, commands, status, go, done, stop) -> None:
             if t >= next_status:
                 # never waits: a status the supervisor has no room for is dropped (the next one is
                 # 0.2 s away); its events go with the next status that does get through
-                if status.put(("status", (overruns.stamp(node.status()), node.events[sent_events:])),
-                              die_mid=fault == "die-mid-status" and t >= 1.0):
-                    sent_events = len(node.events)
+                message, refs = status_message(node, overruns, node.events[sent_events:], sent_refs)
+                if status.put(message, die_mid=fault == "die-mid-status" and t >= 1.0):
+                    sent_events, sent_refs = len(node.events), refs
                 next_status = t + STATUS_PERIOD
             if spec.virtual:
                 done.set()
