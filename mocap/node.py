@@ -41,7 +41,6 @@ import numpy as np
 from microswarm.mocap.pose_bus import PoseBus
 from microswarm.mocap.velocity import AttitudeRateFilter, VelocityFilter
 from microswarm.repeats import RepeatFilter
-from microswarm.rotations import quat_to_rot
 from microswarm.sightings import Sightings, vehicle_set
 
 TRACKING_TIMEOUT = 0.1   # [s] unseen this long: tracking lost (issue: host failsafe at 100 ms)
@@ -102,7 +101,7 @@ class MocapNode:
             if len(idx) == 0:
                 continue
             self.filter.update(idx, ts, pos)
-            self.rates.update(idx, ts, quat_to_rot(quat))
+            self.rates.update_quat(idx, ts, quat)
             self.sightings.saw(idx, ts)
             self._raw[idx] = pos
             self._quat[idx] = quat
@@ -155,14 +154,18 @@ class MocapNode:
             self._count(t, "unknown", f"mocap rows {unknown.tolist()} are no vehicle (0..{self.n - 1}): ignored",
                         len(unknown))
             idx = idx[idx < self.n]
-        p, q = pos[idx], quat[idx]
-        qn = np.linalg.norm(q, axis=1) if len(idx) else np.zeros(0)
+        if len(idx) == rows:                      # every row present: no copy to select them
+            p, q = pos, quat
+        else:
+            p, q = pos[idx], quat[idx]
+        with np.errstate(over="ignore", invalid="ignore"):
+            qn = np.sqrt(np.einsum("ij,ij->i", q, q))
         good = np.isfinite(p).all(axis=1) & np.isfinite(q).all(axis=1) & (qn > 1e-6)
         if not good.all():
             self._count(t, "nonfinite", f"non-finite pose of {self._named(idx[~good])} dropped",
                         int((~good).sum()))
-        idx, p, q = idx[good], p[good], q[good] / qn[good, None]
-        return idx, np.full(len(idx), t_sample), p, q
+            idx, p, q, qn = idx[good], p[good], q[good], qn[good]
+        return idx, np.full(len(idx), t_sample), p, q / qn[:, None]
 
     def _count(self, t: float, kind: str, text: str, k: int = 1) -> None:
         self.stats[kind] += k

@@ -23,6 +23,7 @@ import json
 import math
 import os
 import select
+import struct
 import subprocess
 import sys
 import threading
@@ -74,18 +75,27 @@ def enu_to_system(pos, quat, axis_up: str = "z") -> tuple[np.ndarray, np.ndarray
 
 # The motioncapture client runs in a child process: its connect() blocks without a timeout
 # and holds the GIL (the pybind11 binding releases it only in waitForNextFrame), and a thread
-# blocked in waitForNextFrame cannot be stopped.  The child writes one JSON line per frame on
-# a private copy of stdout; its fd 1 goes to stderr, where libmotioncapture prints.
+# blocked in waitForNextFrame cannot be stopped.  The child writes records (ClientStream) on a
+# private copy of stdout; its fd 1 goes to stderr, where libmotioncapture prints.  Per frame
+# it does no per-body Python beyond the binding's attribute reads (no bulk accessor in
+# motioncapture 1.1): positions are float32 arrays, joined as buffers; the quaternions' four
+# floats are read by one C-level attrgetter per body.
 _WORKER = r"""
-import ctypes, json, os, signal, sys
+import ctypes, json, os, signal, struct, sys
+from array import array
+from itertools import chain
+from operator import attrgetter
 try:   # die with the daemon (even killed by SIGKILL): waitForNextFrame would block forever
     ctypes.CDLL(None).prctl(1, signal.SIGKILL)        # PR_SET_PDEATHSIG
 except (OSError, AttributeError):
     pass
-out = os.fdopen(os.dup(1), "w")
+out = os.fdopen(os.dup(1), "wb")
 os.dup2(2, 1)
+HEAD = struct.Struct("<2sBI")
+def record(kind, payload):
+    out.write(HEAD.pack(b"MC", kind, len(payload)) + payload); out.flush()
 def say(obj):
-    out.write(json.dumps(obj) + "\n"); out.flush()
+    record(74, json.dumps(obj).encode())                # "J": a control message
 try:
     import numpy   # pybind11 converts positions through numpy: import it now, not at the first frame
     import motioncapture
@@ -93,64 +103,111 @@ try:
 except Exception as e:
     say({"error": f"{type(e).__name__}: {e}"}); sys.exit(3)
 say({"connected": True})
+POS, ROT, XYZW = attrgetter("position"), attrgetter("rotation"), attrgetter("x", "y", "z", "w")
+has_latency = hasattr(mc, "latency")   # libmotioncapture's C++ API has latency(); the binding of 1.1 not
+f32 = None
 names, count = None, 0
 while True:
     mc.waitForNextFrame()
-    items = list(mc.rigidBodies.items())
+    bodies = mc.rigidBodies                   # a dict name -> body, built anew by each access
     count += 1
-    if [n for n, _ in items] != names or count % 100 == 0:   # when the set changes, and every 100 frames
-        names = [n for n, _ in items]
+    if names is None or count % 100 == 0 or len(bodies) != len(names) or list(bodies) != names:
+        names = list(bodies)
         say({"names": names})
-    flat = []
-    for _, rb in items:
-        p, q = rb.position, rb.rotation
-        flat += (float(p[0]), float(p[1]), float(p[2]), q.w, q.x, q.y, q.z)
-    lat = None
-    try:   # libmotioncapture's C++ API has latency(); the Python binding of 1.1 does not
-        lat = sum(float(l.value) for l in mc.latency)
-    except Exception:
-        pass
-    say({"v": flat, "lat": lat})
+    rbs = bodies.values()
+    if f32 is None and rbs:
+        f32 = all(p.dtype == numpy.float32 and p.shape == (3,) for p in map(POS, rbs))
+    lat = float("nan")
+    if has_latency:
+        try:
+            lat = sum(float(l.value) for l in mc.latency)
+        except Exception:
+            pass
+    pos = b"".join(map(POS, rbs)) if f32 else numpy.array(list(map(POS, rbs)), numpy.float32).tobytes()
+    quat = array("f", chain.from_iterable(map(XYZW, map(ROT, rbs))))
+    record(80, struct.pack("<d", lat) + pos + quat.tobytes())   # "P": poses
 """
 
+REC_HEAD = struct.Struct("<2sBI")    # magic b"MC", kind, payload bytes
+MAGIC, CONTROL, POSES = b"MC", ord("J"), ord("P")
+MAX_RECORD = 1 << 22                 # [bytes] longer is no record of ours: 250 names or poses are < 100 kB
 
-class ClientLines:
-    """The mocap client's line protocol, one line at a time: a ``{"names": [...]}`` line maps
-    the rigid bodies of the frames that follow to vehicle rows (unknown names reported once),
-    a ``{"v": [...], "lat": s}`` line holds 7 numbers per body (x y z qx qy qz qw, the system's
-    frame) and becomes a :class:`MocapBatch` in ENU.  Whatever a line holds, it is used or
-    counted in ``stats`` (malformed, unknown, nonfinite), never raised: the client is another
-    process, and its output is input.  ``on_event(kind, text)`` reports what a user should see."""
+
+class ClientStream:
+    """The mocap client's byte stream: records of a 7-byte header (b"MC", kind, uint32 payload
+    bytes, little-endian) and a payload.  Kind "J": a JSON object, ``{"connected": true}``,
+    ``{"error": text}`` or ``{"names": [...]}``, which maps the rigid bodies of the frames
+    that follow to vehicle rows (unknown names reported once).  Kind "P": a frame, float64
+    latency [s] (NaN: none reported), then float32 x y z of each body, then float32 qx qy qz
+    qw of each (the system's frame, the order of the last names); it becomes a
+    :class:`MocapBatch` in ENU.  Whatever the stream holds, it is used or counted in
+    ``stats`` (malformed, unknown, nonfinite), never raised: the client is another process,
+    and its output is input.  A header without the magic, of an unknown kind or too long is
+    counted malformed and skipped to the next magic.  ``on_event(kind, text)`` reports what
+    a user should see."""
 
     def __init__(self, vehicles: Mapping[str, int], n: int, axis_up: str, latency_s: float, stats: dict,
                  on_event):
         self.vehicles, self.n, self.axis_up, self.latency_s = vehicles, n, axis_up, latency_s
         self.stats, self.on_event = stats, on_event
         self.unknown_names: set[str] = set()
-        self._bodies: int | None = None        # rigid bodies per frame, from the last names line
+        self._bodies: int | None = None        # rigid bodies per frame, from the last names
         self._known = self._rows = np.zeros(0, np.intp)
+        self._all_known = False                 # every body of the names is a vehicle, rows 0..n-1 in order
         self._unknown = 0
+        self._buf = bytearray()
 
-    def parse(self, line: bytes) -> dict | None:
-        """A line as its JSON object, or None (counted malformed)."""
+    # -- the byte stream -------------------------------------------------------------------
+    def push(self, data: bytes) -> None:
+        """Bytes read from the client, in order."""
+        self._buf += data
+
+    @property
+    def pending(self) -> int:
+        """Bytes pushed that are not yet a complete record."""
+        return len(self._buf)
+
+    def next_record(self) -> tuple[int, bytes] | None:
+        """The next complete record (kind, payload), or None until more bytes arrive."""
+        buf = self._buf
+        while len(buf) >= REC_HEAD.size:
+            magic, kind, size = REC_HEAD.unpack_from(buf)
+            if magic != MAGIC or kind not in (CONTROL, POSES) or size > MAX_RECORD:
+                self.stats["malformed"] += 1
+                at = buf.find(MAGIC, 1)
+                if at < 0:                                          # keep a last b"M": a magic may follow
+                    at = len(buf) - 1 if buf.endswith(MAGIC[:1]) else len(buf)
+                del buf[:at]
+                continue
+            end = REC_HEAD.size + size
+            if len(buf) < end:
+                return None
+            payload = bytes(buf[REC_HEAD.size:end])
+            del buf[:end]
+            return kind, payload
+        return None
+
+    def control(self, payload: bytes) -> dict | None:
+        """A control record's JSON object, or None (counted malformed)."""
         try:
-            msg = json.loads(line)
+            msg = json.loads(payload)
             if not isinstance(msg, dict):
                 raise ValueError("not an object")
             return msg
-        except ValueError:
+        except ValueError:          # also UnicodeDecodeError
             self.stats["malformed"] += 1
             return None
 
-    def feed(self, msg: dict, t_arrival: float) -> MocapBatch | None:
-        """A names or pose message; returns the frame of a pose line with at least one vehicle
-        in it, else None.  A pose line counts in ``stats['frames']`` even when every body in
-        it is unknown or not finite; anything malformed counts in ``stats['malformed']``."""
+    def feed(self, kind: int, payload: bytes, t_arrival: float) -> MocapBatch | None:
+        """A record: names are taken in, a frame returned if it has at least one vehicle in it,
+        else None.  A frame counts in ``stats['frames']`` even when every body in it is unknown
+        or not finite; anything malformed counts in ``stats['malformed']``."""
         try:
-            if "names" in msg:
+            if kind == POSES:
+                return self._poses(payload, t_arrival)
+            msg = self.control(payload)
+            if msg is not None and "names" in msg:
                 self._names(msg["names"])
-            elif "v" in msg:
-                return self._poses(msg, t_arrival)
         except (TypeError, ValueError, IndexError, OverflowError):
             self.stats["malformed"] += 1
         return None
@@ -168,38 +225,48 @@ class ClientLines:
         self._rows = np.array([idx for idx in rows if idx is not None], np.intp)
         self._unknown = len(rows) - len(self._known)
         self._bodies = len(rows)
+        self._all_known = (self._unknown == 0 and len(rows) == self.n
+                           and bool((self._rows == np.arange(self.n)).all()))
 
-    def _poses(self, msg: dict, t_arrival: float) -> MocapBatch | None:
-        """7 numbers per body, in the order of the last names: match to vehicles, reject
+    def _poses(self, payload: bytes, t_arrival: float) -> MocapBatch | None:
+        """A frame's bodies in the order of the last names: match to vehicles, reject
         non-finite poses, convert to ENU (one numpy pass over the frame's bodies)."""
         if self._bodies is None:
             raise ValueError("poses before the names of the rigid bodies")
-        allv = np.asarray(msg["v"], float)
-        if allv.shape != (7 * self._bodies,):
-            raise ValueError(f"{allv.shape} numbers for {self._bodies} rigid bodies")
+        k = self._bodies
+        if len(payload) != 8 + 28 * k:
+            raise ValueError(f"{len(payload)} bytes of poses for {k} rigid bodies")
+        (lat,) = struct.unpack_from("<d", payload)
+        vals = np.frombuffer(payload, np.float32, 7 * k, 8).astype(float)
+        pos, quat = vals[:3 * k].reshape(k, 3), vals[3 * k:].reshape(k, 4)[:, [3, 0, 1, 2]]   # w x y z
         self.stats["unknown"] += self._unknown
-        vals = allv.reshape(-1, 7)[self._known]
+        if not self._all_known:
+            pos, quat = pos[self._known], quat[self._known]
         with np.errstate(all="ignore"):
-            qn = np.linalg.norm(vals[:, 3:7], axis=1)
-            good = np.isfinite(vals).all(axis=1) & np.isfinite(qn) & (qn >= 1e-6)
-        self.stats["nonfinite"] += int((~good).sum())
-        idx = self._rows[good]
-        vals, qn = vals[good], qn[good]
+            qn = np.sqrt(np.einsum("ij,ij->i", quat, quat))
+            good = np.isfinite(pos).all(axis=1) & np.isfinite(qn) & (qn >= 1e-6)
+        bad = len(good) - int(np.count_nonzero(good))
+        self.stats["nonfinite"] += bad
         self.stats["frames"] += 1
-        if not len(idx):
+        rows = self._rows
+        if bad:
+            rows, pos, quat, qn = rows[good], pos[good], quat[good], qn[good]
+        if not len(rows):
             return None
-        p_enu, q_enu = system_to_enu(vals[:, :3], vals[:, 3:7] / qn[:, None], self.axis_up)
-        batch = MocapBatch(t_sample=t_arrival - self._latency(msg), t_arrival=t_arrival,
-                           pos=np.full((self.n, 3), np.nan), quat=np.full((self.n, 4), np.nan),
-                           valid=np.zeros(self.n, bool))
-        batch.pos[idx], batch.quat[idx], batch.valid[idx] = p_enu, q_enu, True
-        self.stats["bodies"] += len(idx)
+        quat /= qn[:, None]
+        if self.axis_up != "z":
+            pos, quat = system_to_enu(pos, quat, self.axis_up)
+        t_sample = t_arrival - (lat if math.isfinite(lat) and 0 <= lat < 1.0 else self.latency_s)
+        if self._all_known and not bad:               # every vehicle: the arrays are the frame's rows
+            batch = MocapBatch(t_sample=t_sample, t_arrival=t_arrival, pos=pos, quat=quat,
+                               valid=np.ones(self.n, bool))
+        else:
+            batch = MocapBatch(t_sample=t_sample, t_arrival=t_arrival,
+                               pos=np.full((self.n, 3), np.nan), quat=np.full((self.n, 4), np.nan),
+                               valid=np.zeros(self.n, bool))
+            batch.pos[rows], batch.quat[rows], batch.valid[rows] = pos, quat, True
+        self.stats["bodies"] += len(rows)
         return batch
-
-    def _latency(self, msg: dict) -> float:
-        lat = msg.get("lat")
-        return float(lat) if isinstance(lat, (int, float)) and not isinstance(lat, bool) and math.isfinite(lat) \
-            and 0 <= lat < 1.0 else self.latency_s
 
 
 class MotionCaptureSource:
@@ -217,7 +284,7 @@ class MotionCaptureSource:
 
     Frames are queued (at most ``queue_size``, oldest dropped and counted) by a reader
     thread.  :attr:`stats` counts frames, rigid bodies, unknown names, non-finite poses,
-    drops, malformed lines and stalls; :attr:`events` holds ``(t, kind, text)``.
+    drops, malformed records and stalls; :attr:`events` holds ``(t, kind, text)``.
     """
 
     def __init__(self, system_type: str, hostname: str, vehicles: Mapping[str, int], clock,
@@ -247,10 +314,10 @@ class MotionCaptureSource:
         self._state_lock = threading.Lock()    # stalled / last_arrival
         self._stop = threading.Event()
         self._arrived = threading.Event()      # set when a frame is queued: wait() returns at once
-        self.lines = ClientLines(self.vehicles, self.n, axis_up, self.latency_s, self.stats, self._event)
-        self.unknown_names = self.lines.unknown_names
+        self.stream = ClientStream(self.vehicles, self.n, axis_up, self.latency_s, self.stats, self._event)
+        self.unknown_names = self.stream.unknown_names
         self._proc: subprocess.Popen | None = None
-        self._buf = b""
+        self._eof = False
         self._thread: threading.Thread | None = None
         self.connect()
 
@@ -264,14 +331,15 @@ class MotionCaptureSource:
         # the network wait is in real time whatever the flight clock does
         deadline = time.monotonic() + self.connect_timeout
         while True:
-            line = self._read_line(deadline - time.monotonic())
-            if line is None:
+            rec = self._read_record(deadline - time.monotonic())
+            if rec is None:
                 code = self._proc.poll()
                 self._kill()
                 if code is None:
                     raise MocapConnectError(f"{what}: no answer within {self.connect_timeout:g} s")
                 raise MocapConnectError(f"{what}: client exited with status {code} before connecting")
-            msg = self._parse(line)
+            kind, payload = rec
+            msg = self.stream.control(payload) if kind == CONTROL else None
             if msg is None:
                 continue
             if "error" in msg:
@@ -283,11 +351,12 @@ class MotionCaptureSource:
         self._thread = threading.Thread(target=self._run, name="mocap-source", daemon=True)
         self._thread.start()
 
-    def _read_line(self, timeout: float) -> bytes | None:
-        """One line from the child within timeout [s]; None on timeout or end of file."""
+    def _read_record(self, timeout: float) -> tuple[int, bytes] | None:
+        """One record from the child within timeout [s]; None on timeout or end of file
+        (then :attr:`_eof` is set)."""
         fd = self._proc.stdout.fileno()
-        while b"\n" not in self._buf:
-            if timeout <= 0:
+        while (rec := self.stream.next_record()) is None:
+            if timeout <= 0 or self._eof:
                 return None
             t0 = time.monotonic()
             r, _, _ = select.select([fd], [], [], min(timeout, 0.05))
@@ -295,36 +364,35 @@ class MotionCaptureSource:
             if self._stop.is_set():
                 return None
             if r:
-                chunk = os.read(fd, 65536)
+                chunk = os.read(fd, 1 << 20)
                 if not chunk:
+                    self._eof = True
                     return None
-                self._buf += chunk
-        line, self._buf = self._buf.split(b"\n", 1)
-        return line
-
-    def _parse(self, line: bytes) -> dict | None:
-        return self.lines.parse(line)
+                self.stream.push(chunk)
+        return rec
 
     # -- reader thread --------------------------------------------------------------------
     def _run(self) -> None:
         while not self._stop.is_set():
-            line = self._read_line(0.05)
-            if line is None:
+            rec = self._read_record(0.05)
+            if rec is None:
                 if self._stop.is_set():
                     return
-                if self._proc.poll() is not None and b"\n" not in self._buf:
+                if self._eof:
+                    try:                           # the child closed its stdout: it exits
+                        self._proc.wait(timeout=1.0)
+                    except subprocess.TimeoutExpired:
+                        pass
                     self._event("exited", f"mocap client exited with status {self._proc.returncode}")
                     self.stalled = True
                     return
                 self._check_stall(self.clock.now())
                 continue
-            msg = self._parse(line)
-            if msg is None:
-                continue
             now = self.clock.now()
+            kind, payload = rec
             frames = self.stats["frames"]
-            batch = self.lines.feed(msg, now)
-            if self.stats["frames"] != frames:           # a pose line: the stream is alive
+            batch = self.stream.feed(kind, payload, now)
+            if self.stats["frames"] != frames:           # a frame: the stream is alive
                 self._arrival(now)
             if batch is not None:
                 self._queue_batch(batch)

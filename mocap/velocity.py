@@ -43,8 +43,44 @@ Attitude rate: :class:`AttitudeRateFilter` estimates body rates from successive 
 from __future__ import annotations
 
 import numpy as np
-# at import, not on the first pose: importing scipy took 1.7 s of the mocap loop under load
-from scipy.spatial.transform import Rotation
+
+from microswarm.rotations import matrix_from_quat, quat_from_matrix
+
+
+_YZX, _ZXY = [1, 2, 0], [2, 0, 1]
+
+
+def _rows(idx: np.ndarray, n: int):
+    """idx (distinct rows) as a slice when it is every row 0..n-1 in order (the usual frame:
+    views instead of gathers and scatters), else idx itself."""
+    if len(idx) == n and n and idx[0] == 0 and idx[-1] == n - 1 and (idx[1:] > idx[:-1]).all():
+        return slice(None)
+    return idx
+
+
+def relative_rotvec(q0, q1) -> np.ndarray:
+    """Rotation vectors (k, 3) [rad] of the rotations from attitudes q0 to q1 (k, 4) [w, x, y, z]
+    unit, body-to-world, expressed in q0's body frame: log(R0^T R1), angle in [0, pi].
+
+    Closed form, no per-call object: the quaternion q0* q1 taken with w >= 0, angle
+    2 atan2(|v|, w), rotvec = v angle / sin(angle / 2) (a Taylor series below 1e-3 rad), as
+    scipy's Rotation.as_rotvec does (tests/test_velocity_bounds.py checks it against scipy).
+    """
+    w0, v0 = q0[:, 0], q0[:, 1:]
+    w1, v1 = q1[:, 0], q1[:, 1:]
+    w = w0 * w1 + np.einsum("ij,ij->i", v0, v1)
+    v = (w0[:, None] * v1 - w1[:, None] * v0
+         - v0[:, _YZX] * v1[:, _ZXY] + v0[:, _ZXY] * v1[:, _YZX])       # - v0 x v1
+    sign = np.where(w < 0, -1.0, 1.0)
+    w, v = w * sign, v * sign[:, None]
+    s = np.sqrt(np.einsum("ij,ij->i", v, v))
+    norm = np.sqrt(w * w + s * s)
+    angle = 2.0 * np.arctan2(s, w)
+    a2 = angle * angle
+    small = angle <= 1e-3
+    scale = np.where(small, 2.0 + a2 / 12.0 + 7.0 * a2 * a2 / 2880.0,
+                     angle / (np.sin(angle / 2.0) + small))     # (+ small: no 0/0 where unused)
+    return (scale / norm)[:, None] * v
 
 
 class VelocityFilter:
@@ -100,13 +136,17 @@ class VelocityFilter:
     def _update_unique(self, idx, ts, z) -> None:
         # idx holds each vehicle once, so counters take `a[idx[m]] += 1` (np.add.at is slow)
         finite = np.isfinite(z).all(axis=1) & np.isfinite(ts)
-        self.rejected[idx[~finite]] += 1
         t_f = self.t[idx]
+        use = finite & (ts > t_f)
+        if use.all() and self.samples[idx].all():     # the usual frame: every filter runs, nothing to count
+            self._predict_update(idx, ts, z)
+            self.samples[idx] += 1
+            return
+        self.rejected[idx[~finite]] += 1
         late = finite & (ts < t_f)
         dup = finite & (ts == t_f)
         self.late[idx[late]] += 1
         self.duplicates[idx[dup]] += 1
-        use = finite & (ts > t_f)
         new = use & (self.samples[idx] == 0)
         run = use & ~new
 
@@ -115,9 +155,13 @@ class VelocityFilter:
         self.p[i], self.v[i] = z[new], 0.0
         self.P00[i], self.P01[i], self.P11[i] = self.r, 0.0, self.vel0_var
         self.t[i] = ts[new]
+        self._predict_update(idx[run], ts[run], z[run])
+        self.samples[idx[use]] += 1
 
-        i, zz = idx[run], z[run]
-        dt = (ts[run] - self.t[i])[:, None]
+    def _predict_update(self, i, ts, zz) -> None:
+        """One Kalman step of filters i (distinct, each with a state) to samples zz at ts."""
+        i = _rows(i, self.n)
+        dt = (ts - self.t[i])[:, None]
         p, v = self.p[i], self.v[i]
         P00, P01, P11 = self.P00[i], self.P01[i], self.P11[i]
         # predict: x = F x, P = F P F^T + Q (piecewise white acceleration)
@@ -135,8 +179,7 @@ class VelocityFilter:
         self.P00[i] = (1.0 - K0) * P00
         self.P11[i] = P11 - K1 * P01
         self.P01[i] = (1.0 - K0) * P01
-        self.t[i] = ts[run]
-        self.samples[idx[use]] += 1
+        self.t[i] = ts
 
     def state_at(self, t: float):
         """Estimates predicted to flight time t [s] (the control time), the filters unchanged.
@@ -185,30 +228,52 @@ class AttitudeRateFilter:
     def __init__(self, n: int, att_noise: float = 0.003, alpha_noise: float = 10.0, max_dt: float = 0.1):
         self.n, self.r_att, self.q, self.max_dt = n, att_noise**2, alpha_noise**2, max_dt
         self.t = np.full(n, -np.inf)              # time of the last attitude [s]
-        self.R = np.tile(np.eye(3), (n, 1, 1))    # last attitude, body-to-world
+        self.quat = np.tile([1.0, 0.0, 0.0, 0.0], (n, 1))   # last attitude, body-to-world [w, x, y, z]
         self.omega = np.zeros((n, 3))             # body rates [rad/s]
         self.P = np.full((n, 3), np.inf)          # variance per axis [(rad/s)^2]
         self.ignored = np.zeros(n, dtype=np.int64)
 
+    @property
+    def R(self) -> np.ndarray:
+        """(n, 3, 3) the last attitude of each vehicle, body-to-world."""
+        return matrix_from_quat(self.quat)
+
     def update(self, idx, t_sample, R) -> None:
         """Use attitudes R (k, 3, 3) body-to-world of vehicles idx (k,) at t_sample (k,) [s]
-        (one sample per vehicle per call).  Does not block."""
+        (one sample per vehicle per call): :meth:`update_quat` of their quaternions."""
+        R = np.asarray(R, float).reshape(-1, 3, 3)
+        with np.errstate(invalid="ignore"):
+            self.update_quat(idx, t_sample, quat_from_matrix(R))
+
+    def update_quat(self, idx, t_sample, quat) -> None:
+        """Use attitudes quat (k, 4) [w, x, y, z] body-to-world (normalised here) of vehicles
+        idx (k,) at t_sample (k,) [s] (one sample per vehicle per call).  Does not block."""
         idx = np.asarray(idx, dtype=np.intp).reshape(-1)
         ts = np.broadcast_to(np.asarray(t_sample, float), idx.shape)
-        R = np.asarray(R, float).reshape(-1, 3, 3)
-        good = np.isfinite(ts) & np.isfinite(R).all(axis=(1, 2))
+        q = np.asarray(quat, float).reshape(-1, 4)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            q = q / np.sqrt(np.einsum("ij,ij->i", q, q))[:, None]
+        good = np.isfinite(ts) & np.isfinite(q).all(axis=1)
         dt = ts - self.t[idx]
-        self.ignored[idx[good & ~(dt > 0)]] += 1      # one sample per vehicle: no np.add.at needed
-        use = good & (dt > 0) & (dt <= self.max_dt)
-        if use.any():
-            i, d = idx[use], dt[use][:, None]
-            rel = self.R[i].transpose(0, 2, 1) @ R[use]
-            z = Rotation.from_matrix(rel).as_rotvec() / d
+        fresh = good & (dt > 0)
+        use = fresh & (dt <= self.max_dt)
+        if not fresh.all():
+            self.ignored[idx[good & ~fresh]] += 1     # one sample per vehicle: no np.add.at needed
+        if use.all():                                 # the usual frame: no selection
+            i, d, qu = idx, dt[:, None], q
+        else:
+            i, d, qu = idx[use], dt[use][:, None], q[use]
+        if len(i):
+            i = _rows(i, self.n)
+            z = relative_rotvec(self.quat[i], qu) / d
             rz = 2.0 * self.r_att / d**2
-            first = ~np.isfinite(self.P[i])           # no rate yet: take the measurement
-            prior = np.where(first, 1.0, self.P[i] + self.q * d)
+            P = self.P[i]
+            first = ~np.isfinite(P)                   # no rate yet: take the measurement
+            prior = np.where(first, 1.0, P + self.q * d)
             k = np.where(first, 1.0, prior / (prior + rz))
             self.omega[i] += k * (z - self.omega[i])
             self.P[i] = np.where(first, rz, (1.0 - k) * prior)
-        fresh = good & (dt > 0)
-        self.R[idx[fresh]], self.t[idx[fresh]] = R[fresh], ts[fresh]
+        if fresh.all():
+            self.quat[idx], self.t[idx] = q, ts
+        else:
+            self.quat[idx[fresh]], self.t[idx[fresh]] = q[fresh], ts[fresh]

@@ -139,33 +139,48 @@ json_values = st.recursive(st.one_of(st.none(), st.booleans(), st.integers(-10**
                            max_leaves=40)
 
 
+def _client_record(kind: bytes, payload: bytes) -> bytes:
+    """A record of the mocap client's stream (mocap/sources.ClientStream): b"MC", kind, uint32 length."""
+    return struct.pack("<2scI", b"MC", kind, len(payload)) + payload
+
+
 @settings(max_examples=300, deadline=None)
-@given(lines=st.lists(st.one_of(
+@given(records=st.lists(st.one_of(
     st.binary(max_size=40),
-    st.builds(lambda v: json.dumps({"names": v}, allow_nan=True).encode(), json_values),
-    st.builds(lambda v, lat: json.dumps({"v": v, "lat": lat}, allow_nan=True).encode(),
-              st.one_of(json_values, st.lists(st.floats(), min_size=7, max_size=21)), json_values),
-    st.just(b'{"names": ["cf1", "ghost"]}'),
-    st.builds(lambda v: json.dumps({"v": v}).encode(), st.lists(st.floats(-5, 5), min_size=14, max_size=14))),
-    max_size=12))
-def test_the_mocap_clients_lines_become_frames_or_counts_never_exceptions(lines):
-    """GIVEN any sequence of lines from the mocap client process (libmotioncapture's reader
-    of NatNet, Vicon, ...): garbage bytes, names lines and pose lines holding any JSON (NaN,
-    infinities, huge integers, nested lists, wrong lengths, latencies of any type)
-    WHEN each is parsed and fed to the client line protocol (mocap/sources.ClientLines)
+    st.builds(lambda v: _client_record(b"J", json.dumps({"names": v}, allow_nan=True).encode()), json_values),
+    st.builds(lambda v: _client_record(b"J", json.dumps(v, allow_nan=True).encode()), json_values),
+    st.builds(lambda b: _client_record(b"P", b), st.binary(max_size=80)),
+    st.builds(lambda lat, v: _client_record(b"P", struct.pack("<d", lat) + np.asarray(v, np.float32).tobytes()),
+              st.floats(), st.lists(st.floats(width=32), min_size=14, max_size=21)),
+    st.just(_client_record(b"J", b'{"names": ["cf1", "ghost"]}')),
+    st.builds(lambda k, b: struct.pack("<2scI", b"MC", k, len(b) + 5) + b, st.sampled_from([b"J", b"P", b"Q"]),
+              st.binary(max_size=20)),                     # a header whose length runs past the record
+    st.builds(lambda v: _client_record(b"P", struct.pack("<d", 0.004) + np.asarray(v, np.float32).tobytes()),
+              st.lists(st.floats(-5, 5, width=32), min_size=14, max_size=14))),
+    max_size=12), cuts=st.lists(st.integers(0, 400), max_size=6))
+def test_the_mocap_clients_stream_becomes_frames_or_counts_never_exceptions(records, cuts):
+    """GIVEN any byte stream from the mocap client process (libmotioncapture's reader of NatNet,
+    Vicon, ...): garbage bytes, control records holding any JSON, names records, pose records
+    of any length, float32 values (NaN, infinities) and latency, headers whose length runs
+    past the record or of an unknown kind, the whole cut into reads at any points
+    WHEN the reads are pushed to the client stream protocol (mocap/sources.ClientStream) and
+    each complete record is fed to it
     THEN each becomes a frame or a count (malformed, unknown, nonfinite), never an
     exception, and every frame's valid rows are finite, unit quaternions, of mapped vehicles
     only, with a sample time no later than its arrival."""
-    from microswarm.mocap.sources import ClientLines
+    from microswarm.mocap.sources import ClientStream
     stats = dict(frames=0, bodies=0, unknown=0, nonfinite=0, dropped=0, malformed=0, stalls=0)
-    cl = ClientLines({"cf1": 0, "cf2": 1}, 2, "z", 0.004, stats, lambda kind, text: None)
-    for k, line in enumerate(lines):
-        msg = cl.parse(line)
-        if msg is None:
-            continue
-        b = cl.feed(msg, 10.0 + k)
-        if b is None:
-            continue
-        assert b.valid.any() and b.t_sample <= b.t_arrival
-        assert np.isfinite(b.pos[b.valid]).all()
-        assert np.allclose(np.linalg.norm(b.quat[b.valid], axis=1), 1.0)
+    cs = ClientStream({"cf1": 0, "cf2": 1}, 2, "z", 0.004, stats, lambda kind, text: None)
+    data = b"".join(records)
+    bounds = sorted({0, len(data), *(c for c in cuts if c < len(data))})
+    k = 0
+    for a, b in zip(bounds, bounds[1:]):
+        cs.push(data[a:b])
+        while (rec := cs.next_record()) is not None:
+            k += 1
+            batch = cs.feed(*rec, 10.0 + k)
+            if batch is None:
+                continue
+            assert batch.valid.any() and batch.t_sample <= batch.t_arrival
+            assert np.isfinite(batch.pos[batch.valid]).all()
+            assert np.allclose(np.linalg.norm(batch.quat[batch.valid], axis=1), 1.0)

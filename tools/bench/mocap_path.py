@@ -1,0 +1,177 @@
+"""The mocap path's CPU per frame: the libmotioncapture client child and the daemon side.
+
+What `microswarm fly --sim N` runs for its mocap, measured alone: a NatNet server in a
+process of its own (mocap/natnet_server.py, N rigid bodies at 100 Hz, moving and turning),
+read by MotionCaptureSource (mocap/sources.py: the `python -c` client child and the reader
+thread) and ingested by MocapNode.tick (mocap/node.py: checks, velocity and attitude-rate
+filters, sightings, pose bus), ticked as each frame arrives.  After a 1.5 s warm-up, over
+``--seconds``:
+
+- child: CPU time (user + system, /proc) of the client child per frame it delivered [us];
+- daemon: CPU time of the measuring process (reader thread + ticks) per frame [us], and
+  of that the ticks alone (thread CPU time around MocapNode.tick) [us].
+
+``--before REV`` also measures the mocap code of git revision REV (its microswarm/ and
+mocap/ trees, extracted under /tmp, put first on the path of a child interpreter), in the
+same run, beside the working tree's.  CPU times, so a busy machine changes them less than
+wall times, but it still does (caches, frequency): compare figures of one run.  Prints one
+line per size and variant and one JSON line.
+
+    .venv/bin/python tools/bench/mocap_path.py [--sizes 20,250] [--seconds 5] [--before REV]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import random
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+# the simulator's role: N bodies in a grid, each circling and yawing, 100 Hz, until killed
+_SERVER = r"""
+import sys, time
+import numpy as np
+from microswarm.mocap.natnet_server import NatNetServer
+n, port = int(sys.argv[1]), int(sys.argv[2])
+srv = NatNetServer({i: f"vehicle{i}" for i in range(1, n + 1)}, command_port=port)
+print("ready", flush=True)      # bound: a client may connect now
+ids = np.arange(1, n + 1)
+grid = np.stack([ids % 16 * 0.35, ids // 16 * 0.35, np.ones(n)], 1)
+t0, k = time.monotonic(), 0
+while True:
+    t = 0.01 * k
+    ph = 0.1 * ids
+    pos = grid + 0.05 * np.stack([np.sin(t + ph), np.cos(t + ph), np.zeros(n)], 1)
+    yaw, roll = 0.5 * t + ph, 0.1 * np.sin(2 * t + ph)
+    quat = np.stack([np.cos(yaw / 2) * np.cos(roll / 2), np.cos(yaw / 2) * np.sin(roll / 2),
+                     np.sin(yaw / 2) * np.sin(roll / 2), np.sin(yaw / 2) * np.cos(roll / 2)], 1)
+    srv.publish_arrays(k, t, ids, pos, quat, latency=0.004)
+    k += 1
+    time.sleep(max(0.0, t0 + 0.01 * k - time.monotonic()))
+"""
+
+
+def _free_port() -> int:
+    """A command port on 127.0.0.1 whose data port (the next) is free too."""
+    for _ in range(200):
+        port = random.randint(20000, 60000)
+        socks = []
+        try:
+            for p in (port, port + 1):
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(s)
+                s.bind(("127.0.0.1", p))
+            return port
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    raise RuntimeError("no free UDP port pair")
+
+
+def _cpu_s(pid: int) -> float:
+    """User + system CPU time [s] of process pid so far (/proc/PID/stat)."""
+    with open(f"/proc/{pid}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def measure(n: int, seconds: float) -> dict:
+    """One size, in this interpreter (whatever microswarm it imports)."""
+    from microswarm.clock import RealClock
+    from microswarm.mocap.node import MocapNode
+    from microswarm.mocap.pose_bus import PoseBus
+    from microswarm.mocap.sources import MotionCaptureSource
+    port = _free_port()
+    server = subprocess.Popen([sys.executable, "-c", _SERVER, str(n), str(port)], stdout=subprocess.PIPE, text=True)
+    if server.stdout.readline().strip() != "ready":
+        raise RuntimeError(f"the NatNet server did not start (status {server.wait()})")
+    clock = RealClock()
+    try:
+        src = MotionCaptureSource("optitrack", "127.0.0.1", {f"vehicle{i}": i - 1 for i in range(1, n + 1)}, clock,
+                                  connect_timeout=15.0, port_command=port, latency_s=0.004)
+        with src, PoseBus(n) as bus:
+            node = MocapNode(src, n, bus)
+            child = src._proc.pid
+
+            def run(until: float) -> float:
+                tick_s = 0.0
+                while time.monotonic() < until:
+                    if src.wait(0.05):
+                        t0 = time.thread_time()
+                        node.tick(clock.now())
+                        tick_s += time.thread_time() - t0
+                return tick_s
+
+            run(time.monotonic() + 1.5)
+            frames0, c0, d0 = node.frames, _cpu_s(child), time.process_time()
+            tick_s = run(time.monotonic() + seconds)
+            frames, c1, d1 = node.frames - frames0, _cpu_s(child), time.process_time()
+            samples = node.samples
+    finally:
+        server.kill()
+        server.wait()
+    per = 1e6 / max(frames, 1)
+    return dict(bodies=n, frames=frames, hz=frames / seconds, child_us=(c1 - c0) * per,
+                daemon_us=(d1 - d0) * per, tick_us=tick_s * per, samples_per_frame=samples / max(node.frames, 1))
+
+
+def _tree_of(rev: str) -> str:
+    """A directory whose microswarm package is revision rev's microswarm/ + mocap/."""
+    sha = subprocess.run(["git", "-C", ROOT, "rev-parse", "--short", rev], capture_output=True, text=True,
+                         check=True).stdout.strip()
+    top = os.path.join(tempfile.gettempdir(), f"mocap_path_{sha}")
+    pkg = os.path.join(top, "microswarm")
+    if not os.path.isdir(os.path.join(pkg, "mocap")):
+        os.makedirs(top, exist_ok=True)
+        for folder, dest in (("microswarm", top), ("mocap", pkg)):
+            arch = subprocess.run(["git", "-C", ROOT, "archive", sha, folder], capture_output=True, check=True).stdout
+            subprocess.run(["tar", "-x", "-C", dest], input=arch, check=True)
+    return top
+
+
+def _run_variant(n: int, seconds: float, tree: str | None) -> dict:
+    env = dict(os.environ)
+    if tree:
+        env["PYTHONPATH"] = tree + os.pathsep + env.get("PYTHONPATH", "")
+    out = subprocess.run([sys.executable, os.path.abspath(__file__), "--one", str(n), "--seconds", str(seconds)],
+                         capture_output=True, text=True, env=env, timeout=120 + 2 * seconds)
+    if out.returncode:
+        raise RuntimeError(f"{n} bodies ({tree or 'working tree'}): {out.stderr.strip()[-2000:]}")
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sizes", default="20,250")
+    ap.add_argument("--seconds", type=float, default=5.0)
+    ap.add_argument("--before", metavar="REV", help="also measure the mocap code of this git revision")
+    ap.add_argument("--one", type=int, help=argparse.SUPPRESS)   # one size, here, printed as JSON
+    args = ap.parse_args()
+    if args.one:
+        r = measure(args.one, args.seconds)
+        import microswarm.mocap.sources as s
+        r["code"] = os.path.dirname(os.path.dirname(os.path.abspath(s.__file__)))
+        print(json.dumps(r))
+        return
+    variants = ([(f"before ({args.before})", _tree_of(args.before))] if args.before else []) + [("now", None)]
+    results = []
+    for n in (int(s) for s in args.sizes.split(",")):
+        for name, tree in variants:
+            r = _run_variant(n, args.seconds, tree)
+            r["variant"] = name
+            results.append(r)
+            print(f"{n:4d} bodies, {name:>18}: {r['hz']:5.1f} frames/s; child {r['child_us']:7.0f} us/frame, "
+                  f"daemon {r['daemon_us']:7.0f} us/frame (of it MocapNode.tick {r['tick_us']:6.0f} us)", flush=True)
+    print(json.dumps({"bench": "mocap_path", "seconds": args.seconds, "before": args.before, "results": results}))
+
+
+if __name__ == "__main__":
+    main()
