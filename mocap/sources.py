@@ -143,7 +143,7 @@ class ClientStream:
     :class:`MocapBatch` in ENU.  Whatever the stream holds, it is used or counted in
     ``stats`` (malformed, unknown, nonfinite), never raised: the client is another process,
     and its output is input.  A header without the magic, of an unknown kind or too long is
-    counted malformed and skipped to the next magic.  ``on_event(kind, text)`` reports what
+    counted malformed (once per run of such bytes) and skipped to the next magic.  ``on_event(kind, text)`` reports what
     a user should see."""
 
     def __init__(self, vehicles: Mapping[str, int], n: int, axis_up: str, latency_s: float, stats: dict,
@@ -156,6 +156,7 @@ class ClientStream:
         self._all_known = False                 # every body of the names is a vehicle, rows 0..n-1 in order
         self._unknown = 0
         self._buf = bytearray()
+        self._skipping = False                  # in garbage, looking for the next magic
 
     # -- the byte stream -------------------------------------------------------------------
     def push(self, data: bytes) -> None:
@@ -173,12 +174,15 @@ class ClientStream:
         while len(buf) >= REC_HEAD.size:
             magic, kind, size = REC_HEAD.unpack_from(buf)
             if magic != MAGIC or kind not in (CONTROL, POSES) or size > MAX_RECORD:
-                self.stats["malformed"] += 1
+                if not self._skipping:                # one count per run of garbage, however it is read
+                    self.stats["malformed"] += 1
+                    self._skipping = True
                 at = buf.find(MAGIC, 1)
                 if at < 0:                                          # keep a last b"M": a magic may follow
                     at = len(buf) - 1 if buf.endswith(MAGIC[:1]) else len(buf)
                 del buf[:at]
                 continue
+            self._skipping = False
             end = REC_HEAD.size + size
             if len(buf) < end:
                 return None

@@ -216,6 +216,54 @@ def test_source_feeds_mocap_node():
     assert node.frames >= 5 and node.samples == 2 * node.frames
 
 
+def test_client_stream_records_read_in_any_pieces():
+    """GIVEN the client's byte stream written here by struct (independent of ClientStream): a
+    pose record before any names, garbage, a names record with a rigid body nobody is mapped
+    to, a frame with a reported latency of 10 ms, a frame of the wrong length, a frame with no
+    latency (NaN) whose first body has a NaN x, and garbage again, pushed one byte at a time
+    WHEN each complete record is fed to ClientStream (vehicles cf1 -> row 1, cf2 -> row 0)
+    THEN two frames come out: the poses as written (float32 values; wire qx qy qz qw becomes
+    w x y z), rows by name, the sample time the arrival less 10 ms, then less the configured
+    4 ms; the unknown body is reported once and counted per frame; the early pose record, the
+    wrong-length frame, each run of garbage (once) and the header of an unknown kind are
+    counted malformed; the NaN pose nonfinite."""
+    from microswarm.mocap.sources import ClientStream
+
+    def rec(kind, payload):
+        return struct.pack("<2scI", b"MC", kind, len(payload)) + payload
+
+    def poses(lat, rows):    # rows: (x, y, z, qx, qy, qz, qw) per body
+        a = np.asarray(rows, np.float32)
+        return rec(b"P", struct.pack("<d", lat) + a[:, :3].tobytes() + a[:, 3:].tobytes())
+
+    body_a = (1.0, 2.0, 3.0, 0.0, 0.0, 0.6, 0.8)      # cf1
+    body_b = (-1.5, 0.25, 1.0, 0.6, 0.0, 0.0, 0.8)    # ghost
+    body_c = (0.5, 0.5, 0.5, 0.0, 0.0, 0.0, 1.0)      # cf2
+    stream = (poses(0.0, [body_a]) + b"garbage\n" + rec(b"J", b'{"names": ["cf1", "ghost", "cf2"]}')
+              + poses(0.010, [body_a, body_b, body_c]) + poses(0.0, [body_a, body_b])
+              + poses(math.nan, [(math.nan,) + body_a[1:], body_b, body_c]) + b"MCX\x01\x00\x00\x00zzM")
+    stats = dict(frames=0, bodies=0, unknown=0, nonfinite=0, dropped=0, malformed=0, stalls=0)
+    events = []
+    cs = ClientStream({"cf1": 1, "cf2": 0}, 2, "z", 0.004, stats, lambda kind, text: events.append((kind, text)))
+    frames = []
+    for k in range(len(stream)):
+        cs.push(stream[k:k + 1])
+        while (r := cs.next_record()) is not None:
+            b = cs.feed(*r, 100.0)
+            if b is not None:
+                frames.append(b)
+    assert len(frames) == 2
+    first, second = frames
+    assert first.valid.tolist() == [True, True] and first.t_sample == pytest.approx(100.0 - 0.010)
+    assert np.allclose(first.pos, [body_c[:3], body_a[:3]]) and np.allclose(first.quat, [[1, 0, 0, 0], [0.8, 0, 0, 0.6]])
+    assert second.valid.tolist() == [True, False] and second.t_sample == pytest.approx(100.0 - 0.004)
+    assert np.allclose(second.pos[0], body_c[:3]) and np.isnan(second.pos[1]).all()
+    assert [k for k, _ in events] == ["unknown"] and "ghost" in events[0][1]
+    assert stats["frames"] == 2 and stats["unknown"] == 2 and stats["nonfinite"] == 1 and stats["bodies"] == 3
+    assert stats["malformed"] == 4, stats       # early poses, garbage (once, read byte by byte), wrong length, unknown kind
+    assert cs.pending < 7                         # fewer bytes than a header: not judged yet
+
+
 # -- LogReplaySource ----------------------------------------------------------------------
 def _write_tlog(path, samples):
     """samples: (time_usec, q_ned_frd [w x y z], pos_ned) -> ATT_POS_MOCAP records of system 255."""

@@ -130,3 +130,90 @@ def test_several_samples_of_one_vehicle_in_one_call_are_used_in_time_order():
     b.update(np.zeros(4, int), ts[order], zs[order])
     np.testing.assert_allclose(b.v, a.v, atol=1e-15)
     assert b.late.sum() == 0
+
+
+# -- attitude rates: the closed-form rotation vector against scipy --------------------------
+from hypothesis import given, settings, strategies as st  # noqa: E402
+from scipy.spatial.transform import Rotation  # noqa: E402
+
+from microswarm.mocap.velocity import AttitudeRateFilter, relative_rotvec  # noqa: E402
+
+_unit = st.lists(st.floats(-1, 1), min_size=4, max_size=4).filter(lambda q: np.linalg.norm(q) > 1e-3)
+
+
+def _scipy_rotvec(q0, q1):
+    """log(R0^T R1) by scipy (matrices and rotation vector), quaternions [w, x, y, z]."""
+    r0, r1 = (Rotation.from_quat(np.asarray(q)[:, [1, 2, 3, 0]]).as_matrix() for q in (q0, q1))
+    return Rotation.from_matrix(np.transpose(r0, (0, 2, 1)) @ r1).as_rotvec()
+
+
+@settings(max_examples=300, deadline=None)
+@given(q0=_unit, q1=_unit, small=st.floats(0, 1e-2), axis=st.lists(st.floats(-1, 1), min_size=3, max_size=3))
+def test_relative_rotation_vector_equals_scipys(q0, q1, small, axis):
+    """GIVEN two attitudes of any kind (any quaternions, either sign), and a second pair whose
+    relative rotation is tiny (up to 0.01 rad about any axis, the Taylor-series branch)
+    WHEN the rotation vector between each pair is computed by relative_rotvec (closed form)
+    and by scipy (Rotation.from_matrix(R0^T R1).as_rotvec(), the code it replaced)
+    THEN they agree to 1e-9, up to the sign of a rotation by pi (both are the same rotation)."""
+    q0, q1 = (np.asarray(q, float) / np.linalg.norm(q) for q in (q0, q1))
+    ax = np.asarray(axis) / (np.linalg.norm(axis) or 1.0)
+    dq = np.concatenate([[np.cos(small / 2)], np.sin(small / 2) * ax])
+    w0, v0, w1, v1 = q0[0], q0[1:], dq[0], dq[1:]
+    q2 = np.concatenate([[w0 * w1 - v0 @ v1], w0 * v1 + w1 * v0 + np.cross(v0, v1)])   # q0 dq
+    a, b = np.array([q0, q0]), np.array([q1, q2])
+    got, ref = relative_rotvec(a, b), _scipy_rotvec(a, b)
+    for g, r in zip(got, ref):
+        if abs(np.linalg.norm(r) - np.pi) < 1e-6:
+            assert np.allclose(g, r, atol=1e-9) or np.allclose(g, -r, atol=1e-9)
+        else:
+            np.testing.assert_allclose(g, r, atol=1e-9)
+    np.testing.assert_allclose(got[1], _scipy_rotvec(a[1:], b[1:])[0], atol=1e-12)
+
+
+def test_attitude_rate_filter_equals_the_scipy_formulation():
+    """GIVEN 5 vehicles turning at different, changing rates, sampled every 10 ms with jitter,
+    some samples dropped (longer dt), some older than the last (ignored), and one vehicle
+    silent for 0.2 s (longer than max_dt: its rate is not updated over the gap)
+    WHEN they are fed to AttitudeRateFilter as quaternions (update_quat), to another one as
+    matrices (update), and to the filter's equations written here with scipy's rotation
+    vector of R_prev^T R
+    THEN all three have the same body rates (1e-9) and count the same ignored samples."""
+    rng = np.random.default_rng(3)
+    n, r_att, q_alpha, max_dt = 5, 0.003**2, 10.0**2, 0.1
+    fq, fm = AttitudeRateFilter(n), AttitudeRateFilter(n)
+    t_ref, R_ref = np.full(n, -np.inf), np.tile(np.eye(3), (n, 1, 1))
+    om_ref, P_ref, ignored = np.zeros((n, 3)), np.full((n, 3), np.inf), np.zeros(n, int)
+    for k in range(300):
+        t = 0.01 * k + rng.uniform(-0.002, 0.002, n)
+        rates = np.stack([np.sin(0.02 * k + j) * (j + 1) for j in range(n)])[:, None] * [1.0, -0.5, 2.0]
+        rot = Rotation.from_rotvec(rates * t[:, None]) * Rotation.from_rotvec(rng.normal(0, 1e-3, (n, 3)))
+        keep = rng.random(n) > 0.15
+        if 100 <= k < 120:
+            keep[4] = False
+        if k % 37 == 0:
+            t = t - 0.03                                            # older than the last: ignored
+        idx = np.flatnonzero(keep)
+        quat = rot.as_quat()[:, [3, 0, 1, 2]] * rng.choice([-1.0, 1.0], (n, 1))   # either sign
+        fq.update_quat(idx, t[idx], quat[idx])
+        fm.update(idx, t[idx], rot.as_matrix()[idx])
+        for i in idx:                                               # the filter's equations, scipy's log
+            dt = t[i] - t_ref[i]
+            if not dt > 0:
+                ignored[i] += 1
+                continue
+            R = rot[int(i)].as_matrix()
+            if dt <= max_dt:
+                z = Rotation.from_matrix(R_ref[i].T @ R).as_rotvec() / dt
+                rz = 2 * r_att / dt**2
+                if np.isfinite(P_ref[i]).all():
+                    prior = P_ref[i] + q_alpha * dt
+                    gain = prior / (prior + rz)
+                    om_ref[i] += gain * (z - om_ref[i])
+                    P_ref[i] = (1 - gain) * prior
+                else:
+                    om_ref[i], P_ref[i] = z, rz
+            R_ref[i], t_ref[i] = R, t[i]
+    np.testing.assert_allclose(fq.omega, om_ref, atol=1e-9)
+    np.testing.assert_allclose(fm.omega, om_ref, atol=1e-9)
+    assert (fq.ignored == ignored).all() and (fm.ignored == ignored).all() and ignored.sum() > 0
+    np.testing.assert_allclose(fq.R, R_ref, atol=1e-12)
