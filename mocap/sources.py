@@ -130,6 +130,7 @@ while True:
 
 REC_HEAD = struct.Struct("<2sBI")    # magic b"MC", kind, payload bytes
 MAGIC, CONTROL, POSES = b"MC", ord("J"), ord("P")
+_WXYZ = [3, 0, 1, 2]                 # the wire's qx qy qz qw as w x y z
 MAX_RECORD = 1 << 22                 # [bytes] longer is no record of ours: 250 names or poses are < 100 kB
 
 
@@ -152,8 +153,9 @@ class ClientStream:
         self.stats, self.on_event = stats, on_event
         self.unknown_names: set[str] = set()
         self._bodies: int | None = None        # rigid bodies per frame, from the last names
-        self._known = self._rows = np.zeros(0, np.intp)
-        self._all_known = False                 # every body of the names is a vehicle, rows 0..n-1 in order
+        self._known = self._rows = np.zeros(0, np.intp)   # bodies of vehicles, by row; their rows
+        self._complete = False                  # the known bodies are every row 0..n-1 once
+        self._in_order = False                  # ... and every body is known, in row order
         self._unknown = 0
         self._buf = bytearray()
         self._skipping = False                  # in garbage, looking for the next magic
@@ -225,12 +227,14 @@ class ClientStream:
             if idx is None and name not in self.unknown_names:
                 self.unknown_names.add(name)
                 self.on_event("unknown", f"rigid body {name!r} is not mapped to a vehicle: ignored")
-        self._known = np.array([k for k, idx in enumerate(rows) if idx is not None], np.intp)
-        self._rows = np.array([idx for idx in rows if idx is not None], np.intp)
-        self._unknown = len(rows) - len(self._known)
+        known = np.array([k for k, idx in enumerate(rows) if idx is not None], np.intp)
+        order = np.argsort([idx for idx in rows if idx is not None], kind="stable")
+        self._known = known[order]                                  # taken in row order
+        self._rows = np.array([rows[k] for k in self._known], np.intp)
+        self._unknown = len(rows) - len(known)
         self._bodies = len(rows)
-        self._all_known = (self._unknown == 0 and len(rows) == self.n
-                           and bool((self._rows == np.arange(self.n)).all()))
+        self._complete = len(self._rows) == self.n and bool((self._rows == np.arange(self.n)).all())
+        self._in_order = len(rows) == len(self._known) and bool((self._known == np.arange(len(rows))).all())
 
     def _poses(self, payload: bytes, t_arrival: float) -> MocapBatch | None:
         """A frame's bodies in the order of the last names: match to vehicles, reject
@@ -241,11 +245,14 @@ class ClientStream:
         if len(payload) != 8 + 28 * k:
             raise ValueError(f"{len(payload)} bytes of poses for {k} rigid bodies")
         (lat,) = struct.unpack_from("<d", payload)
-        vals = np.frombuffer(payload, np.float32, 7 * k, 8).astype(float)
-        pos, quat = vals[:3 * k].reshape(k, 3), vals[3 * k:].reshape(k, 4)[:, [3, 0, 1, 2]]   # w x y z
+        pos = np.frombuffer(payload, np.float32, 3 * k, 8).reshape(k, 3)
+        quat = np.frombuffer(payload, np.float32, 4 * k, 8 + 12 * k).reshape(k, 4)
+        if self._in_order:                            # the bodies are the rows: no gather
+            pos, quat = pos.astype(float), quat[:, _WXYZ].astype(float)
+        else:
+            known = self._known
+            pos, quat = pos[known].astype(float), quat[known[:, None], _WXYZ].astype(float)
         self.stats["unknown"] += self._unknown
-        if not self._all_known:
-            pos, quat = pos[self._known], quat[self._known]
         with np.errstate(all="ignore"):
             qn = np.sqrt(np.einsum("ij,ij->i", quat, quat))
             good = np.isfinite(pos).all(axis=1) & np.isfinite(qn) & (qn >= 1e-6)
@@ -261,15 +268,14 @@ class ClientStream:
         if self.axis_up != "z":
             pos, quat = system_to_enu(pos, quat, self.axis_up)
         t_sample = t_arrival - (lat if math.isfinite(lat) and 0 <= lat < 1.0 else self.latency_s)
-        if self._all_known and not bad:               # every vehicle: the arrays are the frame's rows
-            batch = MocapBatch(t_sample=t_sample, t_arrival=t_arrival, pos=pos, quat=quat,
-                               valid=np.ones(self.n, bool))
-        else:
-            batch = MocapBatch(t_sample=t_sample, t_arrival=t_arrival,
-                               pos=np.full((self.n, 3), np.nan), quat=np.full((self.n, 4), np.nan),
-                               valid=np.zeros(self.n, bool))
-            batch.pos[rows], batch.quat[rows], batch.valid[rows] = pos, quat, True
         self.stats["bodies"] += len(rows)
+        if self._complete and not bad:                # every vehicle, in row order: the frame's arrays
+            return MocapBatch(t_sample=t_sample, t_arrival=t_arrival, pos=pos, quat=quat,
+                              valid=np.ones(self.n, bool))
+        batch = MocapBatch(t_sample=t_sample, t_arrival=t_arrival,
+                           pos=np.full((self.n, 3), np.nan), quat=np.full((self.n, 4), np.nan),
+                           valid=np.zeros(self.n, bool))
+        batch.pos[rows], batch.quat[rows], batch.valid[rows] = pos, quat, True
         return batch
 
 
