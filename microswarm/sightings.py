@@ -30,11 +30,13 @@ class Sightings:
         self.stalled = 0.0                       # [s] summed length of every stall so far
         self._stalls: collections.deque = collections.deque(maxlen=self.KEEP)   # (from, to) [s]
         self._t_prev: float | None = None
+        self._from = self._to = np.zeros(0)      # the stalls as arrays [s]
 
     def tick(self, t: float) -> None:
         if self._t_prev is not None and t - self._t_prev > 2.0 * self.period:
             self._stalls.append((self._t_prev + self.period, t))
             self.stalled += t - self._t_prev - self.period
+            self._from, self._to = (np.array(x) for x in zip(*self._stalls))
         self._t_prev = t
 
     def saw(self, idx, t_sample) -> None:
@@ -45,9 +47,12 @@ class Sightings:
         """(n,) [s] unseen at time t, less the stalls between each one's latest sample and t
         (never seen: inf)."""
         out = t - self.last
-        for a, b in self._stalls:                # usually none: no per-tick cost
-            out = out - np.clip(min(b, t) - np.maximum(a, self.last), 0.0, None)
-        return out
+        # a stall that ended before every vehicle's latest sample takes nothing off any (the
+        # usual case, once the vehicles are tracked): no per-tick cost for it
+        if not self._stalls or self._to.max() <= self.last.min():
+            return out
+        taken = np.minimum(self._to, t)[:, None] - np.maximum(self._from[:, None], self.last)   # (stalls, n)
+        return out - np.clip(taken, 0.0, None).sum(axis=0)
 
 
 SET_PARTS = 12      # ids or ranges named in a set's text; a set in more pieces is counted, its first ones named

@@ -57,3 +57,34 @@ def test_a_sample_taken_before_a_stall_and_read_after_it_is_not_aged_by_the_stal
     for t in (0.53, 0.54, 0.55, 0.56, 0.57, 0.58, 0.59, 0.60):
         s.tick(t)
     assert math.isclose(s.unseen(0.60)[0], 0.60 - 0.19 - 0.29, abs_tol=1e-9)
+
+
+from hypothesis import given, settings, strategies as st  # noqa: E402
+
+
+@settings(max_examples=200, deadline=None)
+@given(gaps=st.lists(st.floats(0.001, 0.2), min_size=1, max_size=60),
+       seen=st.lists(st.tuples(st.integers(0, 59), st.integers(0, 4), st.floats(0.0, 0.3)), max_size=40))
+def test_unseen_time_equals_the_rule_stall_by_stall(gaps, seen):
+    """GIVEN 5 vehicles, a tick sequence with gaps of 1 to 200 ms at a 10 ms period (so up to
+    60 stalls, more than the 16 remembered), and vehicles seen at random ticks in samples taken
+    up to 0.3 s before the tick
+    WHEN unseen(t) is asked after every tick
+    THEN it equals the rule written here stall by stall over the remembered stalls: t less
+    the latest sample, less each stall's part between that sample and t (never seen: inf)."""
+    s, t, stalls = Sightings(5, period=0.01), 0.0, []
+    for k, gap in enumerate(gaps):
+        t_new = t + gap if k else 0.0
+        if k and t_new - t > 2 * 0.01:                # the tick's own test of a stall
+            stalls.append((t + 0.01, t_new))
+        t = t_new
+        s.tick(t)
+        for tick, vehicle, age in seen:
+            if tick == k:
+                s.saw([vehicle], t - age)
+        ref = t - s.last
+        for a, b in stalls[-Sightings.KEEP:]:
+            ref = ref - np.clip(min(b, t) - np.maximum(a, s.last), 0.0, None)
+        got = s.unseen(t)
+        assert np.array_equal(np.isinf(got), np.isinf(ref))
+        np.testing.assert_allclose(got[np.isfinite(ref)], ref[np.isfinite(ref)], atol=1e-9)
