@@ -174,6 +174,9 @@ class UdpLink(Link):
             self._net_port = np.array([p for _, p in net], np.uint16)
             self._channel_of = np.array(self._channels, np.int64)
             self._batch = SocketBatch([self._rx[ch].sock for ch in self._channels])
+            # the kernel's drop counters, as last read (they start at 0 with the sockets)
+            self._drops_now = np.zeros(len(self._channels), np.uint32)
+            self._drops_seen = np.zeros(len(self._channels), np.int64)
         except BaseException:
             self.close()
             raise
@@ -291,7 +294,12 @@ class UdpLink(Link):
     def _poll_drops(self) -> None:
         if (now := time.monotonic()) >= self._next_drop_poll:
             self._next_drop_poll = now + DROP_POLL_PERIOD
-            self.stats.dropped_rx += sum(rx.new_drops() for rx in self._rx.values())
+            if _SO_MEMINFO is None:
+                return
+            self._batch.drops(self._drops_now)               # every socket's count in one call
+            new = (self._drops_now.astype(np.int64) - self._drops_seen) & 0xFFFFFFFF
+            self._drops_seen[:] = self._drops_now
+            self.stats.dropped_rx += int(new.sum())
 
     def _read_one(self, channel: int) -> bool:
         """Read one datagram of ``channel`` into the ready queue, or count and drop it.

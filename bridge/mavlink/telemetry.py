@@ -302,7 +302,8 @@ class GroupTelemetry:
         if len(rec):
             rows, seqs = rec["row"].tolist(), rec["seq"].tolist()
             own = (rec["sysid"] == self._sysid_of[rec["row"]]).tolist()
-            stateful = np.isin(rec["msgid"], _STATEFUL)
+            msgid = rec["msgid"]
+            stateful = (msgid == _HEARTBEAT) | (msgid == _SYS_STATUS) | (msgid == _COMMAND_ACK)   # _STATEFUL
             raw = rx.raw
             start = rec["offset"].tolist()
             end = (rec["offset"].astype(np.int64) + rec["length"]).tolist()
@@ -321,11 +322,11 @@ class GroupTelemetry:
             for row in set(rows):
                 if vehicles[row]._pending is not None:
                     vehicles[row]._confirm(now)
-        self._update_bad(np.unique(np.asarray(rows_in)))
+        self._update_bad(np.asarray(rows_in, np.intp))
         return out
 
     def _update_bad(self, rows: np.ndarray) -> None:
-        """The bad-frame counts of the rows fed, where they changed."""
+        """The bad-frame counts of the rows fed (a row may come more than once), where they changed."""
         c = self.parser.counts[rows].astype(np.int64)
         bad = c[:, 1:5].sum(axis=1) + np.asarray(self._foreign, np.int64)[rows]
         changed = (bad != self._bad[rows]) | (c[:, 4] != self._bad_sig[rows])

@@ -77,6 +77,12 @@ class SocketBatch:
         self._index_of_fd[self.fds] = np.arange(self._n, dtype=np.int32)
         self._c_index = f("int32_t[]", self._index_of_fd) if self._n else _ffi.NULL
 
+    def drops(self, out: np.ndarray) -> None:
+        """Each socket's kernel count of datagrams dropped on a full buffer (Linux SO_MEMINFO) into
+        ``out`` (n,) uint32, in one call; a count that cannot be read leaves its entry as it was."""
+        if self._n:
+            self._lib.msio_drops(self._n, self._c[0], _ffi.from_buffer("uint32_t[]", out))
+
     def close(self) -> None:
         """Release the epoll instance (the sockets are the caller's); idempotent."""
         self._epoll.close()

@@ -163,3 +163,23 @@ int msio_write_many(int n, const int *fds, const uint8_t *buf, const uint64_t *o
     }
     return n;
 }
+
+#ifndef SO_MEMINFO
+#define SO_MEMINFO 55                   /* Linux asm-generic/socket.h */
+#endif
+#define MEMINFO_VARS 9                  /* SK_MEMINFO_VARS of linux/sock_diag.h */
+#define MEMINFO_DROPS 8                 /* SK_MEMINFO_DROPS */
+
+int msio_drops(int n, const int *fds, uint32_t *drops)
+{
+    int read = 0;
+    for (int k = 0; k < n; ++k) {
+        uint32_t info[MEMINFO_VARS];
+        socklen_t size = sizeof info;
+        if (getsockopt(fds[k], SOL_SOCKET, SO_MEMINFO, info, &size) == 0 && size >= sizeof info) {
+            drops[k] = info[MEMINFO_DROPS];
+            ++read;
+        }
+    }
+    return read;
+}

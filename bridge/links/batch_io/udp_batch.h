@@ -32,6 +32,11 @@ int msio_recv_epoll(int epfd, const int32_t *index_of_fd, int nfd, int rounds, u
                     int max_items, int32_t *who, uint32_t *off, uint32_t *len, uint32_t *ip, uint16_t *port,
                     int32_t *failure);
 
+/* The kernel's count of datagrams each of the n sockets dropped on a full receive buffer
+ * (Linux SO_MEMINFO, SK_MEMINFO_DROPS) into drops[k]; a socket whose count cannot be read keeps
+ * drops[k] as it was.  Returns the sockets read. */
+int msio_drops(int n, const int *fds, uint32_t *drops);
+
 /* Write item k, the bytes buf[off[k] .. off[k] + len[k]), whole to file fds[k] (retrying short writes
  * and EINTR), in order; a flight log's buffers in one call.  Returns n, or -(1 + k) where item k
  * failed with the errno put in *failure (the items after it are not written). */
