@@ -237,11 +237,11 @@ def test_an_ardupilot_vehicle_is_made_ready_before_its_arm():
 
 
 def test_an_armed_vehicle_idle_for_the_disarm_delay_is_disarmed():
-    """GIVEN vehicles 0 and 1 armed on the floor, 0 since disarm_delay ago, 1 since just after
+    """GIVEN vehicles 0 and 1 armed on the floor, 0 since disarm_delay ago, 1 since 1 ms less
     WHEN the rules step twice
     THEN vehicle 0 gets the event and a disarm wanted, sent on the next step; vehicle 1 stays
     armed, nothing sent."""
-    s = state(phase={0: Phase.ARMED, 1: Phase.ARMED}, armed_at={0: T - 10.0, 1: T - 9.99})
+    s = state(phase={0: Phase.ARMED, 1: Phase.ARMED}, armed_at={0: T - 10.0, 1: T - 9.999})
     s1, a = step(s, conds())
     assert a.events == [(0, K.ARMED_IDLE_DISARMED, {"delay": 10.0})]
     assert s1.want.tolist() == [rules.NO, NONE] and not a.arm.any() and math.isnan(s1.armed_at[0])
@@ -342,12 +342,14 @@ def test_stuck_on_the_floor_for_its_time_idles_and_disarms():
 
 def test_the_stuck_timer_starts_on_the_floor_and_stops_when_unseen():
     """GIVEN vehicle 0 flying on its floor with its reference up (no timer yet), vehicle 1
-    the same with a timer running but unseen for 0.2 s
+    the same with a timer running but unseen for 0.2 s, vehicle 2 on its floor with its
+    reference there too (a landing's end) and a timer running
     WHEN the rules step
-    THEN vehicle 0's timer starts now; vehicle 1's stops (unseen: the floor is not known)."""
-    s = flying(phase={1: Phase.FLYING}, floor_since={1: T - 1.0})
-    new, a = step(s, conds(ref_z=np.full(2, 0.5), unseen={1: 0.2}))
-    assert new.floor_since[0] == T and math.isnan(new.floor_since[1]) and not a.hold_floor.any()
+    THEN vehicle 0's timer starts now; vehicle 1's stops (unseen: the floor is not known);
+    vehicle 2's stops (it is meant to be there)."""
+    s = flying(3, phase={1: Phase.FLYING, 2: Phase.FLYING}, floor_since={1: T - 1.0, 2: T - 1.0})
+    new, a = step(s, conds(3, ref_z=np.array([0.5, 0.5, 0.0]), unseen={1: 0.2}))
+    assert new.floor_since[0] == T and np.isnan(new.floor_since[1:]).all() and not a.hold_floor.any()
 
 
 def test_leaving_the_room_lands_inside_once():
@@ -364,14 +366,18 @@ def test_leaving_the_room_lands_inside_once():
 
 
 def test_a_low_battery_lands_where_it_is_once_and_never_with_no_limit():
-    """GIVEN vehicle 0 flying at 12 %, vehicle 1 flying at 13 %, the limit 12 %
+    """GIVEN vehicle 0 flying at 12 %, vehicle 1 flying at 13 %, vehicle 2 landing at 5 %, the
+    limit 12 %
     WHEN the rules step, and the same with the limit 0 (never)
-    THEN vehicle 0 lands here with "battery low: 12 % left"; with limit 0, nothing."""
-    s = flying(phase={1: Phase.FLYING})
-    s1, a = step(s, conds(battery=np.array([12, 13]), battery_limit=12))
-    assert a.land_here.tolist() == [True, False] and phases(s1) == [Phase.LANDING, Phase.FLYING]
+    THEN vehicle 0 lands here with "battery low: 12 % left"; vehicle 2 lands on as it was;
+    with limit 0, nothing."""
+    s = flying(3, phase={1: Phase.FLYING, 2: Phase.LANDING}, airborne={1: True, 2: True})
+    charge = np.array([12, 13, 5])
+    s1, a = step(s, conds(3, battery=charge, battery_limit=12, z=np.ones(3), ref_z=np.ones(3)))
+    assert a.land_here.tolist() == [True, False, False]
+    assert phases(s1) == [Phase.LANDING, Phase.FLYING, Phase.LANDING]
     assert a.events == [(0, K.BATTERY_LOW, {"charge": 12, "limit": 12})]
-    assert not step(s, conds(battery=np.array([12, 13]), battery_limit=0))[1].land_here.any()
+    assert not step(s, conds(3, battery=charge, battery_limit=0))[1].land_here.any()
 
 
 # --- 7., 8. ends of take-off and landing, the vehicle's own disarm ---------------------------------
@@ -396,13 +402,15 @@ def test_a_landing_ended_on_the_floor_asks_the_disarm_after_the_land_detector():
 
 
 def test_a_vehicle_that_disarmed_itself_is_told_unless_it_ended_a_landing():
-    """GIVEN vehicle 0 flying at 1 m and vehicle 1 landing at 1 cm, both reporting disarmed
+    """GIVEN vehicle 0 flying at 1 m and vehicle 1 landing at 1 cm, both reporting disarmed;
+    vehicle 2 landing at 1 cm, reporting disarmed, its disarm being sent
     WHEN the rules step
-    THEN both are disarmed; only vehicle 0's is told ("while flying")."""
-    s = flying(phase={1: Phase.LANDING})
-    new, a = step(s, conds(z=np.array([1.0, 0.01]), ref_z=np.array([1.0, 0.0]), armed=np.zeros(2, bool),
-                           fw_disarmed=np.ones(2, bool)))
-    assert phases(new) == [Phase.DISARMED, Phase.DISARMED]
+    THEN vehicles 0 and 1 are disarmed; only vehicle 0's is told ("while flying"); vehicle 2
+    waits for its disarm's acknowledgement, still landing."""
+    s = flying(3, phase={1: Phase.LANDING, 2: Phase.LANDING}, want={2: rules.NO}, sent_at={2: T - 0.1})
+    new, a = step(s, conds(3, z=np.array([1.0, 0.01, 0.01]), ref_z=np.array([1.0, 0.0, 0.0]),
+                           armed=np.zeros(3, bool), fw_disarmed=np.ones(3, bool)))
+    assert phases(new) == [Phase.DISARMED, Phase.DISARMED, Phase.LANDING]
     assert a.events == [(0, K.VEHICLE_DISARMED_ITSELF, {"phase": "flying"})]
 
 

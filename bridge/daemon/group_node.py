@@ -69,6 +69,11 @@ REPEAT_WINDOW = 10.0         # [s] the same event of one vehicle within this is 
 FENCE_MARGIN = 0.3           # [m] the vehicle's own geofence, beyond the host's landing margin (acts if the host cannot)
 
 
+def _rows(mask) -> list[int]:
+    """The rows of a mask, as ints (none: at once, the common case)."""
+    return np.flatnonzero(mask).tolist() if np.count_nonzero(mask) else []
+
+
 def latency_percentiles(samples) -> dict:
     """p50, p99 and max [ms] of latencies [s]."""
     if not samples:
@@ -484,30 +489,29 @@ class GroupNode:
     def _act(self, act: Actions, t: float) -> None:
         """The step's actions: frames to the vehicles, then references, then events."""
         vs, codec = self.vehicles, self.codec
-        for i in np.flatnonzero(act.terminate).tolist():
+        for i in _rows(act.terminate):
             vs[i].module.queue(vs[i].channel, codec.terminate(i))
-        for i in np.flatnonzero(act.fence).tolist():   # the room, as the vehicle's own geofence, before it flies
+        for i in _rows(act.fence):   # the room, as the vehicle's own geofence, before it flies
             for name, value in self._fence:
                 vs[i].module.queue(vs[i].channel, codec.param_set(i, name, value))
             # and every parameter back, into its tlog: the log says which gains flew
             vs[i].module.queue(vs[i].channel, codec.param_request_list(i))
-        for i in np.flatnonzero(act.arm).tolist():
+        for i in _rows(act.arm):
             want = bool(act.arm_value[i])
             vs[i].tm.pending_arm = want
             vs[i].module.queue(vs[i].channel, codec.arm(i, want))
-        for i in np.flatnonzero(act.heartbeat).tolist():
+        for i in _rows(act.heartbeat):
             vs[i].module.queue(vs[i].channel, codec.heartbeat(i))
-        if act.take_off.any():
-            rows = np.flatnonzero(act.take_off)
-            self._take_off(rows, {i: self._kept_takeoff.pop(i) for i in rows.tolist()}, None, t)
-        for i in np.flatnonzero(act.hold_floor).tolist():      # where it is, on its floor: idle
+        if rows := _rows(act.take_off):
+            self._take_off(np.array(rows, np.intp), {i: self._kept_takeoff.pop(i) for i in rows}, None, t)
+        for i in _rows(act.hold_floor):      # where it is, on its floor: idle
             floor = np.array([self.pos[i][0], self.pos[i][1], min(self.pos[i][2], 0.0)])
             self._set_reference(i, ref_mod.hold(floor, t0=t))
-        lo, hi = np.asarray(self.settings.room_min), np.asarray(self.settings.room_max)
-        for i in np.flatnonzero(act.land_inside).tolist():
-            inside = np.clip(self._here(i), lo + limits.ROOM_MARGIN, hi - limits.ROOM_MARGIN)
+        for i in _rows(act.land_inside):
+            inside = np.clip(self._here(i), np.asarray(self.settings.room_min) + limits.ROOM_MARGIN,
+                             np.asarray(self.settings.room_max) - limits.ROOM_MARGIN)
             self._set_reference(i, ref_mod.land(inside, t, duration=self.settings.land_time))
-        for i in np.flatnonzero(act.land_here).tolist():
+        for i in _rows(act.land_here):
             self._set_reference(i, ref_mod.land(self._here(i), t, duration=self.settings.land_time))
         self._emit(act.events)
 

@@ -69,9 +69,7 @@ def outside_room(p, bounds) -> np.ndarray:
 def _acks(take, rows, n: int) -> np.ndarray:
     """The oldest unread acknowledgement of each of ``rows`` (``take(row)``), NONE elsewhere."""
     out = np.full(n, NONE, np.int16)
-    if not len(rows):
-        return out
-    for i in rows.tolist():
+    for i in rows:
         r = take(i)
         if r is not None:
             out[i] = r
@@ -90,7 +88,8 @@ def measure(t: float, *, unseen, seen, pos, R, ref_pos, ref_end, telemetry, wait
     last = np.array(list(map(_last_frame, telemetry)), float)      # None (never heard): NaN
     # the charge is read only where it may land a vehicle (flight.battery_land_percent 0: never)
     battery = np.fromiter(map(_battery, telemetry), np.int64, n) if battery_limit > 0 else np.full(n, -1)
-    arm_rows, term_rows = np.flatnonzero(waiting_arm), np.flatnonzero(waiting_termination)
+    arm_rows = np.flatnonzero(waiting_arm).tolist() if np.count_nonzero(waiting_arm) else ()
+    term_rows = np.flatnonzero(waiting_termination).tolist() if np.count_nonzero(waiting_termination) else ()
     arm_result = _acks(lambda i: telemetry[i].take_arm_ack(), arm_rows, n)
     term = _acks(lambda i: telemetry[i].take_termination_ack(), term_rows, n)
     z = pos[:, 2]

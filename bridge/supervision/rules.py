@@ -175,14 +175,18 @@ def step(state: State, c: Conditions, autopilots: Autopilots, *, arm_timeout: fl
         _arm(s, c, arming, told, autopilots, fence, arm_send, take_off, arm_timeout, arm_retries, t)
         new_ref |= take_off
     arm_value = s.want == YES            # of the rows sent: what was sent
-    idle = go & ~arming & (s.phase == ARMED) & (t - s.armed_at >= disarm_delay)     # NaN: never
+    idle = go & ~arming & (s.phase == ARMED)
+    if _any(idle):
+        idle &= t - s.armed_at >= disarm_delay       # NaN: never
     if _any(idle):
         told(idle, K.ARMED_IDLE_DISARMED, delay=disarm_delay)
         _ask_disarm(s, idle)
         s.armed_at[idle] = math.nan
 
     # 3. the firmware's own failsafe or termination
-    fw = go & (c.fw_failsafe | c.fw_terminated) & ~IN_STOPPED[s.phase]
+    fw = c.fw_failsafe | c.fw_terminated
+    if _any(fw):
+        fw &= go & ~IN_STOPPED[s.phase]
     if _any(fw):
         term = fw & c.fw_terminated
         told(term, K.VEHICLE_TERMINATED)
@@ -195,8 +199,8 @@ def step(state: State, c: Conditions, autopilots: Autopilots, *, arm_timeout: fl
     s.heartbeat_at[heartbeat] = t
 
     # 5. link lost, link back
-    lost = go & c.link_silent & ~s.link_lost & c.link_grace
-    back = go & ~c.link_silent & s.link_lost
+    lost = go & c.link_silent & ~s.link_lost if c.link_grace and _any(c.link_silent) else no
+    back = go & ~c.link_silent & s.link_lost if _any(s.link_lost) else no
     if _any(lost) or _any(back):
         told(lost, K.LINK_LOST, after=limits.LINK_LOST)
         told(back, K.LINK_BACK)
@@ -211,9 +215,12 @@ def step(state: State, c: Conditions, autopilots: Autopilots, *, arm_timeout: fl
             _to(s.phase, disarm & s.airborne, Trigger.MOCAP_DISARM)
             _ask_disarm(s, disarm)
             s.failsafe_from[disarm] = NONE
-        s.airborne[fly & (c.z > s.floor_z + limits.AIRBORNE_HEIGHT) & ~c.blind] = True
-        on_floor = (c.z < s.floor_z + limits.ON_GROUND_Z) & (c.ref_z >= s.floor_z + limits.STUCK_REF_HEIGHT)
-        stuck = fly & on_floor & IN_STEERABLE[s.phase] & ~c.blind
+        rising = fly & ~s.airborne
+        if _any(rising):
+            s.airborne[rising & (c.z > s.floor_z + limits.AIRBORNE_HEIGHT) & ~c.blind] = True
+        stuck = fly & (c.z < s.floor_z + limits.ON_GROUND_Z)          # on its floor ...
+        if _any(stuck):                                               # ... meant to be up, seen
+            stuck &= (c.ref_z >= s.floor_z + limits.STUCK_REF_HEIGHT) & IN_STEERABLE[s.phase] & ~c.blind
         s.floor_since[fly & ~stuck] = math.nan
         if _any(stuck):
             s.floor_since[stuck & np.isnan(s.floor_since)] = t
@@ -249,7 +256,9 @@ def step(state: State, c: Conditions, autopilots: Autopilots, *, arm_timeout: fl
         _ask_disarm(s, landed)
 
     # 8. the vehicle disarmed itself (at the end of a landing on the floor, not an event)
-    itself = go & IN_ARMED_OR_FLYING[s.phase] & ~c.armed & (s.want == NONE) & c.fw_disarmed
+    itself = c.fw_disarmed
+    if _any(itself):
+        itself = itself & go & IN_ARMED_OR_FLYING[s.phase] & ~c.armed & (s.want == NONE)
     if _any(itself):
         told(itself & ~((s.phase == LANDING) & c.on_ground), K.VEHICLE_DISARMED_ITSELF,
              phase=np.array([p.value for p in PHASES])[s.phase])
@@ -257,7 +266,9 @@ def step(state: State, c: Conditions, autopilots: Autopilots, *, arm_timeout: fl
 
     # 9. the host mocap failsafe of a vehicle whose setpoints go out
     setpoints = IN_SETPOINTS[s.phase] & np.isnan(s.estop_until)
-    watch = setpoints & IN_FLYING[s.phase] & (c.blind | ~np.isnan(s.blind_since))
+    watch = c.blind | ~np.isnan(s.blind_since)
+    if _any(watch):
+        watch &= setpoints & IN_FLYING[s.phase]
     if _any(watch):
         _mocap_failsafe(s, c, watch, told, t)
 
