@@ -91,7 +91,7 @@ except (OSError, AttributeError):
     pass
 out = os.fdopen(os.dup(1), "wb")
 os.dup2(2, 1)
-HEAD = struct.Struct("<2sBI")
+HEAD = struct.Struct("<2sBI")                           # REC_HEAD below
 def record(kind, payload):
     out.write(HEAD.pack(b"MC", kind, len(payload)) + payload); out.flush()
 def say(obj):
@@ -144,8 +144,9 @@ class ClientStream:
     :class:`MocapBatch` in ENU.  Whatever the stream holds, it is used or counted in
     ``stats`` (malformed, unknown, nonfinite), never raised: the client is another process,
     and its output is input.  A header without the magic, of an unknown kind or too long is
-    counted malformed (once per run of such bytes) and skipped to the next magic.  ``on_event(kind, text)`` reports what
-    a user should see."""
+    counted malformed (once per run of such bytes) and skipped to the next magic.  The child
+    sends names when the set of bodies changes and every 100 frames.  ``on_event(kind,
+    text)`` reports what a user should see."""
 
     def __init__(self, vehicles: Mapping[str, int], n: int, axis_up: str, latency_s: float, stats: dict,
                  on_event):

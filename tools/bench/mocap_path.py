@@ -9,7 +9,8 @@ filters, sightings, pose bus), ticked as each frame arrives.  After a 1.5 s warm
 
 - child: CPU time (user + system, /proc) of the client child per frame it delivered [us];
 - daemon: CPU time of the measuring process (reader thread + ticks) per frame [us], and
-  of that the ticks alone (thread CPU time around MocapNode.tick) [us].
+  of that the source's reader thread (/proc) and the ticks alone (thread CPU time around
+  MocapNode.tick) [us].
 
 ``--before REV`` also measures the mocap code of git revision REV (its microswarm/ and
 mocap/ trees, extracted under /tmp, put first on the path of a child interpreter), in the
@@ -76,9 +77,9 @@ def _free_port() -> int:
     raise RuntimeError("no free UDP port pair")
 
 
-def _cpu_s(pid: int) -> float:
-    """User + system CPU time [s] of process pid so far (/proc/PID/stat)."""
-    with open(f"/proc/{pid}/stat") as f:
+def _cpu_s(pid: int, tid: int | None = None) -> float:
+    """User + system CPU time [s] of process pid (or of its thread tid) so far (/proc)."""
+    with open(f"/proc/{pid}/stat" if tid is None else f"/proc/{pid}/task/{tid}/stat") as f:
         fields = f.read().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
@@ -100,6 +101,7 @@ def measure(n: int, seconds: float) -> dict:
         with src, PoseBus(n) as bus:
             node = MocapNode(src, n, bus)
             child = src._proc.pid
+            reader = src._thread.native_id
 
             def run(until: float) -> float:
                 tick_s = 0.0
@@ -111,16 +113,17 @@ def measure(n: int, seconds: float) -> dict:
                 return tick_s
 
             run(time.monotonic() + 1.5)
-            frames0, c0, d0 = node.frames, _cpu_s(child), time.process_time()
+            frames0, c0, d0, r0 = node.frames, _cpu_s(child), time.process_time(), _cpu_s(os.getpid(), reader)
             tick_s = run(time.monotonic() + seconds)
             frames, c1, d1 = node.frames - frames0, _cpu_s(child), time.process_time()
+            r1 = _cpu_s(os.getpid(), reader)
             samples = node.samples
     finally:
         server.kill()
         server.wait()
     per = 1e6 / max(frames, 1)
     return dict(bodies=n, frames=frames, hz=frames / seconds, child_us=(c1 - c0) * per,
-                daemon_us=(d1 - d0) * per, tick_us=tick_s * per, samples_per_frame=samples / max(node.frames, 1))
+                daemon_us=(d1 - d0) * per, reader_us=(r1 - r0) * per, tick_us=tick_s * per, samples_per_frame=samples / max(node.frames, 1))
 
 
 def _tree_of(rev: str) -> str:
@@ -169,7 +172,8 @@ def main() -> None:
             r["variant"] = name
             results.append(r)
             print(f"{n:4d} bodies, {name:>18}: {r['hz']:5.1f} frames/s; child {r['child_us']:7.0f} us/frame, "
-                  f"daemon {r['daemon_us']:7.0f} us/frame (of it MocapNode.tick {r['tick_us']:6.0f} us)", flush=True)
+                  f"daemon {r['daemon_us']:7.0f} us/frame (of it reader thread {r['reader_us']:5.0f}, "
+                  f"MocapNode.tick {r['tick_us']:5.0f} us)", flush=True)
     print(json.dumps({"bench": "mocap_path", "seconds": args.seconds, "before": args.before, "results": results}))
 
 
