@@ -577,7 +577,7 @@ class GroupNode:
         pose-to-link latency (from the pose's arrival on the bus to now, past the flush)."""
         now = time.monotonic()
         rows, slots = [], []
-        log = self._log
+        log, stamp = self._log, self._stamp
         for module, transmissions in sent:
             on_module = self._by_module.get(module)
             if on_module is None:
@@ -586,8 +586,14 @@ class GroupNode:
                 v = on_module.get(channel)
                 if v is None:
                     continue
-                for frame in frames:
-                    log(v, frame)
+                buf = v.log_buf
+                if buf is not None and stamp is not None:     # in a tick: _log's records, inline
+                    for frame in frames:
+                        buf += stamp
+                        buf += frame
+                else:
+                    for frame in frames:
+                        log(v, frame)
                 if with_setpoint:
                     rows.append(v.index)
                     slots.append(t_slot)

@@ -110,22 +110,10 @@ class SocketBatch:
 
     def recv(self, rounds: int):
         """What is waiting: ``(who, ip, port, datagrams)``, the first three numpy arrays of the
-        items' socket index and source (network order), the last a list of bytes.  An error of
-        socket i (not ECONNREFUSED, an ICMP echo of an earlier send) raises ``OSError`` with
-        ``.index = i``."""
-        fds, buf, who, off, ln, ip, port, failure = self._c
-        k = self._lib.msio_recv(self._n, fds, rounds, buf, self._cap, self._max, who, off, ln, ip, port, failure)
-        if k < 0:
-            e = OSError(int(self._failure[0]), "UDP receive failed")
-            e.index = -k - 1
-            raise e
-        view = self._view
-        offs, lens = self._off[:k].tolist(), self._len[:k].tolist()
-        data = [bytes(view[o:o + n]) for o, n in zip(offs, lens)]
-        return self._who[:k].copy(), self._ip[:k].copy(), self._port[:k].copy(), data
-
-    def recv_ready(self, rounds: int):
-        """As :meth:`recv`, over the epoll instance (:meth:`recv_arrays`): ``(who, ip, port, datagrams)``."""
+        items' socket index and source (network order), the last a list of bytes; each socket's
+        in order (the sockets in the order they became ready: epoll, :meth:`recv_arrays`).  An
+        error of socket i (not ECONNREFUSED, an ICMP echo of an earlier send) raises ``OSError``
+        with ``.index = i``."""
         who, ip, port, off, ln, data = self.recv_arrays(rounds)
         return who, ip, port, [data[o:o + n] for o, n in zip(off.tolist(), ln.tolist())]
 

@@ -4,7 +4,6 @@
 
 #include <errno.h>
 #include <netinet/in.h>
-#include <poll.h>
 #include <stdlib.h>
 #include <string.h>
 #include <sys/epoll.h>
@@ -29,70 +28,6 @@ int msio_send(int n, const int *fds, const uint32_t *ip, const uint16_t *port,
         sent += r >= 0;
     }
     return sent;
-}
-
-int msio_recv(int n, const int *fds, int rounds, uint8_t *buf, uint32_t cap, int max_items,
-              int32_t *who, uint32_t *off, uint32_t *len, uint32_t *ip, uint16_t *port,
-              int32_t *failure)
-{
-    struct pollfd stack[256];
-    struct pollfd *p = n <= 256 ? stack : malloc((size_t)n * sizeof *p);
-    if (p == NULL) {
-        *failure = ENOMEM;
-        return -1;
-    }
-    for (int i = 0; i < n; ++i) {
-        p[i].fd = fds[i];
-        p[i].events = POLLIN;
-    }
-    int items = 0;
-    uint32_t used = 0;
-    int result = 0;
-    for (int round = 0; round < rounds && result == 0; ++round) {
-        int ready = poll(p, (nfds_t)n, 0);
-        if (ready < 0) {
-            if (errno == EINTR)
-                continue;
-            *failure = errno;
-            result = -1;
-            break;
-        }
-        if (ready == 0)
-            break;
-        int got = 0;
-        for (int i = 0; i < n && ready > 0; ++i) {
-            if (p[i].revents == 0)
-                continue;
-            --ready;
-            if (items >= max_items || cap - used < MSIO_MAX_DATAGRAM) {
-                round = rounds;                 /* full: the rest waits for the next call */
-                break;
-            }
-            struct sockaddr_in from;
-            socklen_t from_len = sizeof from;
-            ssize_t r = recvfrom(fds[i], buf + used, cap - used, MSG_DONTWAIT, (struct sockaddr *)&from, &from_len);
-            if (r < 0) {
-                if (errno == EAGAIN || errno == EWOULDBLOCK || errno == EINTR || errno == ECONNREFUSED)
-                    continue;
-                *failure = errno;
-                result = -(1 + i);
-                break;
-            }
-            who[items] = i;
-            off[items] = used;
-            len[items] = (uint32_t)r;
-            ip[items] = from.sin_family == AF_INET ? from.sin_addr.s_addr : 0;
-            port[items] = from.sin_family == AF_INET ? from.sin_port : 0;
-            used += (uint32_t)r;
-            ++items;
-            ++got;
-        }
-        if (got == 0)
-            break;
-    }
-    if (p != stack)
-        free(p);
-    return result < 0 ? result : items;
 }
 
 int msio_recv_epoll(int epfd, const int32_t *index_of_fd, int nfd, int rounds, uint8_t *buf, uint32_t cap,

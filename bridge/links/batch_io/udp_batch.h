@@ -14,20 +14,15 @@
 int msio_send(int n, const int *fds, const uint32_t *ip, const uint16_t *port,
               const uint8_t *buf, const uint32_t *off, const uint32_t *len, int32_t *err);
 
-/* Poll the n sockets and read the datagrams waiting, one from each ready socket a round, at
- * most `rounds` rounds (a flooded socket cannot hold the caller), at most max_items in all, and
- * while buf (cap bytes) has room for a datagram of MSIO_MAX_DATAGRAM bytes. Item k came on socket
- * index who[k], its bytes are buf[off[k] .. off[k] + len[k]), from ip[k]:port[k].  ICMP errors
- * of earlier sends (ECONNREFUSED) are skipped. Returns the item count, or -(1 + i) where
- * socket i failed with the errno put in *failure (the items read until then are lost). */
-int msio_recv(int n, const int *fds, int rounds, uint8_t *buf, uint32_t cap, int max_items,
-              int32_t *who, uint32_t *off, uint32_t *len, uint32_t *ip, uint16_t *port,
-              int32_t *failure);
-
-/* As msio_recv, over the sockets registered (EPOLLIN, level-triggered, data.fd their fd) with the
- * epoll instance epfd: a round costs the ready sockets, not all n (250 sockets polled twice a
- * tick were half of the call). who[k] is index_of_fd[fd] (fd < nfd); the failure of the socket of
- * index i returns -(1 + i). */
+/* Read the datagrams waiting on the sockets registered (EPOLLIN, level-triggered, data.fd their
+ * fd) with the epoll instance epfd: one from each ready socket a round, at most `rounds` rounds (a
+ * flooded socket cannot hold the caller), at most max_items in all, and while buf (cap bytes) has
+ * room for a datagram of MSIO_MAX_DATAGRAM bytes; a round costs the ready sockets, not all of them
+ * (a poll of 250 sockets twice a tick was half of the call).  Item k came on the socket of index
+ * who[k] = index_of_fd[fd] (fd < nfd), its bytes are buf[off[k] .. off[k] + len[k]), from
+ * ip[k]:port[k].  ICMP errors of earlier sends (ECONNREFUSED) are skipped.  Returns the item
+ * count, or -(1 + i) where the socket of index i failed with the errno put in *failure (the items
+ * read until then are lost). */
 int msio_recv_epoll(int epfd, const int32_t *index_of_fd, int nfd, int rounds, uint8_t *buf, uint32_t cap,
                     int max_items, int32_t *who, uint32_t *off, uint32_t *len, uint32_t *ip, uint16_t *port,
                     int32_t *failure);
