@@ -47,9 +47,6 @@ import numpy as np
 from microswarm.rotations import matrix_from_quat, quat_from_matrix
 
 
-_YZX, _ZXY = [1, 2, 0], [2, 0, 1]
-
-
 def _rows(idx: np.ndarray, n: int):
     """idx (distinct rows) as a slice when it is every row 0..n-1 in order (the usual frame:
     views instead of gathers and scatters), else idx itself."""
@@ -64,23 +61,24 @@ def relative_rotvec(q0, q1) -> np.ndarray:
 
     Closed form, no per-call object: the quaternion q0* q1 taken with w >= 0, angle
     2 atan2(|v|, w), rotvec = v angle / sin(angle / 2) (a Taylor series below 1e-3 rad), as
-    scipy's Rotation.as_rotvec does (tests/test_velocity_bounds.py checks it against scipy).
+    scipy's Rotation.as_rotvec does (tests/test_velocity_filter.py checks it against scipy).
     """
-    w0, v0 = q0[:, 0], q0[:, 1:]
-    w1, v1 = q1[:, 0], q1[:, 1:]
-    w = w0 * w1 + np.einsum("ij,ij->i", v0, v1)
-    v = (w0[:, None] * v1 - w1[:, None] * v0
-         - v0[:, _YZX] * v1[:, _ZXY] + v0[:, _ZXY] * v1[:, _YZX])       # - v0 x v1
-    sign = np.where(w < 0, -1.0, 1.0)
-    w, v = w * sign, v * sign[:, None]
+    w0, x0, y0, z0 = np.asarray(q0, float).T
+    w1, x1, y1, z1 = np.asarray(q1, float).T
+    w = w0 * w1 + x0 * x1 + y0 * y1 + z0 * z1                  # q0* q1 = (w, v)
+    v = np.empty((len(w), 3))
+    v[:, 0] = w0 * x1 - w1 * x0 - y0 * z1 + z0 * y1
+    v[:, 1] = w0 * y1 - w1 * y0 - z0 * x1 + x0 * z1
+    v[:, 2] = w0 * z1 - w1 * z0 - x0 * y1 + y0 * x1
     s = np.sqrt(np.einsum("ij,ij->i", v, v))
-    norm = np.sqrt(w * w + s * s)
-    angle = 2.0 * np.arctan2(s, w)
+    angle = 2.0 * np.arctan2(s, np.abs(w))                      # of the quaternion with w >= 0
     a2 = angle * angle
     small = angle <= 1e-3
     scale = np.where(small, 2.0 + a2 / 12.0 + 7.0 * a2 * a2 / 2880.0,
                      angle / (np.sin(angle / 2.0) + small))     # (+ small: no 0/0 where unused)
-    return (scale / norm)[:, None] * v
+    scale /= np.sqrt(w * w + s * s)                             # a unit quaternion's v
+    scale[w < 0] *= -1.0                                        # -q: the same rotation
+    return scale[:, None] * v
 
 
 class VelocityFilter:
