@@ -41,9 +41,8 @@ import time
 
 import numpy as np
 
-from microswarm.bridge.commands import (MIN_FLIGHT_HEIGHT, Arm, Command, Disarm, EStop, FollowTrajectory, GoTo, Hold,
-                                        Land, TakeOff)
-from microswarm.bridge.control import reference as ref_mod
+from microswarm.bridge.commands import MIN_FLIGHT_HEIGHT, Arm, Command, Disarm, EStop, GoTo, TakeOff
+from microswarm.bridge.control import commanded, reference as ref_mod
 from microswarm.bridge.control.failsafe import failsafe_attitude
 from microswarm.bridge.control.reference import reference_to_status
 from microswarm.bridge.control.formation import formation_errors
@@ -265,55 +264,31 @@ class GroupNode:
         try:
             for i in rows.tolist():
                 v, here = self.vehicles[i], self._here(i)
-                if isinstance(cmd, Land):
-                    traj = ref_mod.land(here, t, duration=self.settings.land_time if cmd.duration is None
-                                        else cmd.duration)
-                elif isinstance(cmd, GoTo):
-                    goal = (here + np.asarray(cmd.offset, float) if cmd.offset is not None
-                            else np.asarray(cmd.position, float))
-                    if not self._in_flight_box(goal):
-                        self._event(v, K.GOTO_REFUSED, x=goal[0], y=goal[1], z=goal[2], min_height=MIN_FLIGHT_HEIGHT)
-                        continue
-                    traj = (ref_mod.step(here, goal, t) if cmd.duration <= 0
-                            else ref_mod.smooth_move(here, goal, t, cmd.duration))
-                elif isinstance(cmd, Hold):
-                    traj = ref_mod.hold(here, t0=t)
-                elif isinstance(cmd, FollowTrajectory):
-                    traj = cmd.for_vehicle(v.sysid)
-                    if traj is None:
-                        continue
-                    # one shift for the whole team, so time-separated paths (eq. 11) keep their offsets
-                    traj = traj.shifted(t - cmd.t_start) if cmd.relative else traj
-                else:
+                if isinstance(cmd, GoTo) and not commanded.in_flight_box(g := commanded.goal(cmd, here),
+                                                                         self.settings.room_min, self.settings.room_max):
+                    self._event(v, K.GOTO_REFUSED, x=g[0], y=g[1], z=g[2], min_height=MIN_FLIGHT_HEIGHT)
                     continue
-                self._set_reference(i, traj)
-                moved.append(i)
+                traj = commanded.steered(cmd, v.sysid, here, t, self.settings.land_time)
+                if traj is not None:
+                    self._set_reference(i, traj)
+                    moved.append(i)
         finally:                         # (a command that raised still moves the rows it set)
             self.sup = rules.reference_set(self.sup, np.array(moved, np.intp), cmd.kind)
 
     def _take_off(self, rows, kept: dict, cmd: TakeOff | None, t: float) -> None:
-        """Take-off references for ``rows`` (each its ``kept`` command, else ``cmd``) from the
-        floor under it; the state's part is rules.took_off (or step's, for a kept take-off)."""
+        """Take-off references for ``rows`` (each its ``kept`` command, else ``cmd``); the state's
+        part is rules.took_off (or step's, for a kept take-off)."""
         if not len(rows):
             return
+        st = self.settings
         for i in rows.tolist():
-            c = kept.get(i, cmd)
-            h = self.settings.hover_height if c.height is None else c.height
-            dur = self.settings.takeoff_time if c.duration is None else c.duration
-            floor = np.array([self.pos[i][0], self.pos[i][1], min(self.pos[i][2], 0.0)])
             ap = self.vehicles[i].ap
             t0 = t if ap is None else ap.takeoff_time(t)     # ArduPilot: once its motors spin
-            self._set_reference(i, ref_mod.take_off(floor, h, t0, duration=dur))
+            self._set_reference(i, commanded.take_off(kept.get(i, cmd), self.pos[i], t0, st.hover_height,
+                                                      st.takeoff_time))
         if cmd is not None:
             self.sup = rules.took_off(self.sup, rows, self.pos[:, 2])
         self.controller.reset(rows)
-
-    def _in_flight_box(self, p) -> bool:
-        """Inside the room, and at least MIN_FLIGHT_HEIGHT above its floor: the room is a box
-        with a floor (a goto 5 m down flew a vehicle into the floor, where it stayed "flying")."""
-        lo, hi = np.asarray(self.settings.room_min, float), np.asarray(self.settings.room_max, float)
-        return bool(np.all(np.isfinite(p)) and np.all(p[:2] >= lo[:2]) and np.all(p[:2] <= hi[:2])
-                    and lo[2] + MIN_FLIGHT_HEIGHT <= p[2] <= hi[2])
 
     def _apply(self, cmd: Command) -> None:
         """A command inside the tick: one that raises is refused (an event on each targeted

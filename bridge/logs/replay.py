@@ -19,7 +19,7 @@ What a snapshot holds, from the records at or before its time t:
 - rates over the last second (setpoints sent, telemetry frames received), telemetry loss
   from the sequence numbers so far, setpoint age at its slot, battery from SYS_STATUS;
 - link lost: no telemetry for ``LINK_LOST`` s; tracking lost: no mocap sample for
-  ``TRACKING_LOST`` s while under control (the thresholds of bridge/daemon/group_node.py);
+  ``TRACKING_LOST`` s while under control (the thresholds of bridge/supervision/limits.py);
 - events: the bridge's STATUSTEXTs and the firmware's entries into failsafe/termination.
 
 Not in a log, so shown as 0: the group nodes' tick time and CPU use.
@@ -38,8 +38,8 @@ from microswarm.bridge.status import Event, FlightStatus, GroupStatus, VehicleSt
 from microswarm.errors import ConfigError
 
 SNAPSHOT_S = 0.2          # [s] of flight time between snapshots (the daemon's status rate is ~5 Hz)
-LINK_LOST = 0.5           # [s] telemetry silent (bridge/daemon/group_node.py LINK_LOST)
-TRACKING_LOST = 0.1       # [s] unseen by mocap (bridge/daemon/group_node.py MOCAP_FAILSAFE)
+LINK_LOST = 0.5           # [s] telemetry silent (bridge/supervision/limits.py LINK_LOST)
+TRACKING_LOST = 0.1       # [s] unseen by mocap (bridge/supervision/limits.py MOCAP_FAILSAFE)
 RATE_WINDOW = 1.0         # [s] rates are counted over the last second
 _PHASE_STATE = {"take-off": "taking off", "landing": "landing"}    # other phases: "flying"
 
