@@ -131,7 +131,7 @@ while True:
 REC_HEAD = struct.Struct("<2sBI")    # magic b"MC", kind, payload bytes
 MAGIC, CONTROL, POSES = b"MC", ord("J"), ord("P")
 _WXYZ = [3, 0, 1, 2]                 # the wire's qx qy qz qw as w x y z
-MAX_RECORD = 1 << 22                 # [bytes] longer is no record of ours: 250 names or poses are < 100 kB
+MAX_RECORD = 1 << 20                 # [bytes] longer is no record of ours: 250 names or poses are < 100 kB
 
 
 class ClientStream:
@@ -144,7 +144,10 @@ class ClientStream:
     :class:`MocapBatch` in ENU.  Whatever the stream holds, it is used or counted in
     ``stats`` (malformed, unknown, nonfinite), never raised: the client is another process,
     and its output is input.  A header without the magic, of an unknown kind or too long is
-    counted malformed (once per run of such bytes) and skipped to the next magic.  The child
+    counted malformed (once per run of such bytes) and skipped to the next magic, and so is
+    a frame header whose length is not that of the last names' bodies (a corrupt length
+    would otherwise hold back the frames behind it); records are to be fed in turn, as
+    :meth:`next_record` hands them out.  The child
     sends names when the set of bodies changes and every 100 frames.  ``on_event(kind,
     text)`` reports what a user should see."""
 
@@ -172,11 +175,13 @@ class ClientStream:
         return len(self._buf)
 
     def next_record(self) -> tuple[int, bytes] | None:
-        """The next complete record (kind, payload), or None until more bytes arrive."""
+        """The next complete record (kind, payload), or None until more bytes arrive (feed
+        each before asking for the next: a names record sets the length of the frames)."""
         buf = self._buf
         while len(buf) >= REC_HEAD.size:
             magic, kind, size = REC_HEAD.unpack_from(buf)
-            if magic != MAGIC or kind not in (CONTROL, POSES) or size > MAX_RECORD:
+            if magic != MAGIC or kind not in (CONTROL, POSES) or size > MAX_RECORD or (
+                    kind == POSES and self._bodies is not None and size != 8 + 28 * self._bodies):
                 if not self._skipping:                # one count per run of garbage, however it is read
                     self.stats["malformed"] += 1
                     self._skipping = True

@@ -219,14 +219,16 @@ def test_source_feeds_mocap_node():
 def test_client_stream_records_read_in_any_pieces():
     """GIVEN the client's byte stream written here by struct (independent of ClientStream): a
     pose record before any names, garbage, a names record with a rigid body nobody is mapped
-    to, a frame with a reported latency of 10 ms, a frame of the wrong length, a frame with no
-    latency (NaN) whose first body has a NaN x, and garbage again, pushed one byte at a time
+    to, a frame header claiming 100 kB, a frame with a reported latency of 10 ms, a frame of
+    the wrong length, a frame with no latency (NaN) whose first body has a NaN x, and a
+    header of an unknown kind, pushed one byte at a time
     WHEN each complete record is fed to ClientStream (vehicles cf1 -> row 1, cf2 -> row 0)
     THEN two frames come out: the poses as written (float32 values; wire qx qy qz qw becomes
     w x y z), rows by name, the sample time the arrival less 10 ms, then less the configured
     4 ms; the unknown body is reported once and counted per frame; the early pose record, the
-    wrong-length frame, each run of garbage (once) and the header of an unknown kind are
-    counted malformed; the NaN pose nonfinite."""
+    long header (it does not hold back the frame behind it), the wrong-length frame, the run
+    of garbage (once) and the header of an unknown kind are counted malformed; the NaN pose
+    nonfinite."""
     from microswarm.mocap.sources import ClientStream
 
     def rec(kind, payload):
@@ -239,7 +241,8 @@ def test_client_stream_records_read_in_any_pieces():
     body_a = (1.0, 2.0, 3.0, 0.0, 0.0, 0.6, 0.8)      # cf1
     body_b = (-1.5, 0.25, 1.0, 0.6, 0.0, 0.0, 0.8)    # ghost
     body_c = (0.5, 0.5, 0.5, 0.0, 0.0, 0.0, 1.0)      # cf2
-    stream = (poses(0.0, [body_a]) + b"garbage\n" + rec(b"J", b'{"names": ["cf1", "ghost", "cf2"]}')
+    corrupt = struct.pack("<2scI", b"MC", b"P", 100_000)   # a frame header of a wrong, long length
+    stream = (poses(0.0, [body_a]) + b"garbage\n" + rec(b"J", b'{"names": ["cf1", "ghost", "cf2"]}') + corrupt
               + poses(0.010, [body_a, body_b, body_c]) + poses(0.0, [body_a, body_b])
               + poses(math.nan, [(math.nan,) + body_a[1:], body_b, body_c]) + b"MCX\x01\x00\x00\x00zzM")
     stats = dict(frames=0, bodies=0, unknown=0, nonfinite=0, dropped=0, malformed=0, stalls=0)
@@ -260,7 +263,8 @@ def test_client_stream_records_read_in_any_pieces():
     assert np.allclose(second.pos[0], body_c[:3]) and np.isnan(second.pos[1]).all()
     assert [k for k, _ in events] == ["unknown"] and "ghost" in events[0][1]
     assert stats["frames"] == 2 and stats["unknown"] == 2 and stats["nonfinite"] == 1 and stats["bodies"] == 3
-    assert stats["malformed"] == 4, stats       # early poses, garbage (once, read byte by byte), wrong length, unknown kind
+    assert stats["malformed"] == 5, stats       # early poses, garbage (once, read byte by byte), the long
+                                                # header (the frame behind it is read), wrong length, unknown kind
     assert cs.pending < 7                         # fewer bytes than a header: not judged yet
 
 
