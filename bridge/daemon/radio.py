@@ -167,7 +167,8 @@ class Reception:
     counted in its link's ``stats.dropped_rx``, one on a module's channel with no row is dropped."""
 
     def __init__(self, modules, rows: dict):
-        self._sources = []               # [link, row of channel (-1: none), stats of channel or None]
+        self._sources = []               # per link read: [link, row by channel (-1: none), channel known,
+                                         #   its ChannelStats, table size (the last entry: beyond it)]
         by_link: dict[int, list] = {}
         for m in modules:
             link = getattr(m.link, "shared", None) or m.link

@@ -1,0 +1,239 @@
+"""A 250-vehicle worker's receive path, log writing and status transport, each alone (issue 24).
+
+One group node over N vehicles (the default layout: groups and radio modules of 5), its links
+as a worker builds them (one UdpLink shared by every module's view, real sockets, a socket per
+vehicle on the other side), hovering; each path measured on its own:
+
+- receive: the vehicles send what they send in flight (ATTITUDE_QUATERNION at 50 Hz, SYS_STATUS
+  at 2 Hz, HEARTBEAT at 1 Hz, one datagram a frame), then ``GroupNode._receive`` reads, parses
+  and logs a tick's worth [us per tick, wall];
+- log: a tick's records of every vehicle into the tlog buffers, then one flush of the worker's
+  FlightLog written in the caller (what the writer thread does behind the tick) [us of CPU per
+  flush, process time];
+- status: the worker's status message built and pickled, sent over a Channel and taken by the
+  supervisor's NodeHandle, then its states (each tick) [us each], and the GroupStatus list (the
+  dashboard's, a few Hz) where the message carries columns.
+
+Each figure is the median over ``--reps`` runs of the median over its ticks.  ``--before REV``
+measures git revision REV's code too (its microswarm/, bridge/, mocap/ and planner/ extracted
+under /tmp with its C libraries built, put first on the path of a child interpreter), the two
+alternating in one run.  Wall and CPU times on a shared machine vary by tens of percent from
+run to run: compare the figures of one run.
+
+    .venv/bin/python tools/bench/worker_paths.py [--vehicles 250] [--reps 5] [--before REV]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pickle
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+import types
+
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+
+def measure(n: int) -> dict:
+    import numpy as np
+    from pymavlink.dialects.v20 import common as mavlink
+
+    from microswarm.airframe import load_airframe
+    from microswarm.bridge.daemon import workers
+    from microswarm.bridge.daemon.group_node import GroupNode
+    from microswarm.bridge.daemon.radio import RadioModule
+    from microswarm.bridge.daemon.supervisor import node_settings, radio_timing
+    from microswarm.bridge.logs.writer import FlightLog
+    from microswarm.bridge.phases import Phase
+    from microswarm.clock import RealClock
+    from microswarm.config import load_config
+    from microswarm.mocap.pose_bus import PoseBus
+
+    cfg = load_config(None, n_sim=n)
+    specs = list(cfg.vehicles)
+    clock = RealClock()
+    clock.wall_epoch = time.time()
+    veh = {}
+    for s in specs:
+        sock = veh[s.channel] = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        sock.bind(("127.0.0.1", 0))
+        sock.setblocking(False)
+    udp = {}
+    for s in specs:
+        udp.setdefault(s.radio_module, {})[s.channel] = veh[s.channel].getsockname()
+    links = workers._udp_links(clock, types.SimpleNamespace(udp=udp, name="w1"))
+    modules = {m: RadioModule(m, links[m], list(udp[m]), radio_timing(cfg)) for m in udp}
+    out = {}
+    with tempfile.TemporaryDirectory() as d, PoseBus(n) as bus:
+        log = FlightLog(d, None, [s.sysid for s in specs])
+        node = GroupNode("w1", specs, node_settings(cfg), load_airframe(), clock, bus, list(range(n)), modules,
+                         log=log)
+        node.take_over(0.0, {s.sysid: Phase.FLYING for s in specs})
+        mavs = {s.channel: mavlink.MAVLink(None, srcSystem=s.sysid, srcComponent=1) for s in specs}
+        local = next(iter(links.values())).shared.local_addresses
+
+        def send_tick(k: int) -> None:
+            for s in specs:
+                mav, c = mavs[s.channel], k + s.channel
+                msgs = [mav.attitude_quaternion_encode(10 * k, 1.0, 0, 0, 0, 0.01, 0.02, 0.03)] if c % 2 == 0 else []
+                if c % 100 == 0:
+                    msgs.append(mav.heartbeat_encode(2, 0, mavlink.MAV_MODE_FLAG_SAFETY_ARMED, 2, 4))
+                if c % 50 == 25:
+                    msgs.append(mav.sys_status_encode(0, 0, 0, 0, 12000, -1, 80, 0, 0, 0, 0, 0, 0))
+                for m in msgs:
+                    veh[s.channel].sendto(m.pack(mav), local[s.channel])
+                    mav.seq = (mav.seq + 1) % 256
+
+        ticks = []
+        for k in range(300):
+            send_tick(k)
+            time.sleep(0.002)                      # the datagrams are in the sockets
+            node.t = t = clock.now()
+            node._stamp = log.stamp(clock.unix_time())
+            t0 = time.perf_counter()
+            node._receive(t)
+            ticks.append(time.perf_counter() - t0)
+            node._stamp = None
+            for b in log._buf.values():
+                b.clear()
+        assert sum(v.tm.frames for v in node.vehicles) > 300 * n // 3, "telemetry did not arrive"
+        out["receive_us_per_tick"] = 1e6 * statistics.median(ticks[30:])
+
+        record = log.stamp(time.time()) + bytes(50)
+        flushes = []
+        for k in range(100):
+            for b in log._buf.values():
+                for _ in range(14):               # a 50 ms flush's records: setpoints, targets, mocap, telemetry
+                    b += record
+            c0 = time.process_time()
+            log.flush()
+            flushes.append(time.process_time() - c0)
+        log.close()
+        out["log_cpu_us_per_flush"] = 1e6 * statistics.median(flushes[10:])
+
+        node.t, node.ref_now = 1.0, node.references.sample(1.0)
+        node.latency.extend(np.random.default_rng(0).uniform(0.001, 0.003, node.latency.maxlen).tolist())
+        node._tick_ms.extend([1.0] * 200)
+        for m in modules.values():
+            for st in m.stats.values():
+                st.sent_times.extend(np.linspace(0.0, 1.0, 100).tolist())
+                st.rx_times.extend(np.linspace(0.0, 1.0, 53).tolist())
+                st.last_age = 0.001
+        node.seen[:] = 0.99
+        ch = workers.Channel()
+        columns = hasattr(workers, "status_message")
+        handle = workers.NodeHandle.__new__(workers.NodeHandle)
+        handle.status, handle.events, handle.final, handle.scheduling = ch, [], None, None
+        if columns:
+            handle.columns, handle._references, handle._latest, handle._states, handle.arrivals = None, None, None, None, 0
+        else:
+            handle.latest = None
+        ov, sent = workers.Overruns(0.01), None
+        build, transport, states, groups = [], [], [], []
+        for k in range(40):
+            t0 = time.perf_counter()
+            if columns:
+                msg, sent = workers.status_message(node, ov, [], sent)
+            else:
+                msg = ("status", (ov.stamp(node.status()), []))
+            size = len(pickle.dumps(msg, protocol=pickle.HIGHEST_PROTOCOL))
+            t1 = time.perf_counter()
+            assert ch.put(msg)
+            handle.drain_status()
+            t2 = time.perf_counter()
+            if columns:
+                handle.states()
+            else:
+                {v.sysid: v.state for g in handle.latest for v in g.vehicles}
+            t3 = time.perf_counter()
+            assert len(handle.latest) == len(node.groups)
+            t4 = time.perf_counter()
+            build.append(t1 - t0)
+            transport.append(t2 - t1)
+            states.append(t3 - t2)
+            groups.append(t4 - t3)
+        ch.close()
+        out.update(status_build_us=1e6 * statistics.median(build), status_transport_us=1e6 * statistics.median(transport),
+                   states_us=1e6 * statistics.median(states), group_status_us=1e6 * statistics.median(groups),
+                   status_bytes=size)
+    for s in veh.values():
+        s.close()
+    for link in {id(v.shared): v.shared for v in links.values()}.values():
+        link.close()
+    return out
+
+
+def _tree_of(rev: str) -> str:
+    """A directory whose microswarm package is revision rev's (microswarm/ with bridge/, mocap/ and
+    planner/ inside), its C libraries built as the Makefile builds them."""
+    sha = subprocess.run(["git", "-C", ROOT, "rev-parse", "--short", rev], capture_output=True, text=True,
+                         check=True).stdout.strip()
+    top = os.path.join(tempfile.gettempdir(), f"worker_paths_{sha}")
+    pkg = os.path.join(top, "microswarm")
+    if not os.path.isfile(os.path.join(pkg, "bridge", "links", "batch_io", "build", "libmsio.so")):
+        os.makedirs(top, exist_ok=True)
+        for folder, dest in (("microswarm", top), ("bridge", pkg), ("mocap", pkg), ("planner", pkg)):
+            arch = subprocess.run(["git", "-C", ROOT, "archive", sha, folder], capture_output=True, check=True).stdout
+            subprocess.run(["tar", "-x", "-C", dest], input=arch, check=True)
+        for folder in ("firmware_c", "params"):            # read by path from the package's root
+            if not os.path.exists(os.path.join(pkg, folder)):
+                os.symlink(os.path.join(ROOT, folder), os.path.join(pkg, folder))
+        cc = ["cc", "-std=c99", "-O2", "-fPIC", "-shared"]
+        io, codec = os.path.join(pkg, "bridge/links/batch_io"), os.path.join(pkg, "bridge/mavlink/codec")
+        for where in (io, codec):
+            os.makedirs(os.path.join(where, "build"), exist_ok=True)
+        subprocess.run(cc + ["-o", f"{io}/build/libmsio.so", f"{io}/udp_batch.c"], check=True)
+        subprocess.run(cc + ["-isystem", os.path.join(ROOT, "firmware_c/build/mavlink"), "-o",
+                             f"{codec}/build/libmscodec.so", f"{codec}/batch_codec.c"], check=True)
+    return top
+
+
+def _run_variant(n: int, tree: str | None) -> dict:
+    env = dict(os.environ)
+    if tree:
+        env["PYTHONPATH"] = tree + os.pathsep + env.get("PYTHONPATH", "")
+    out = subprocess.run([sys.executable, os.path.abspath(__file__), "--one", str(n)], capture_output=True,
+                         text=True, env=env, timeout=600)
+    if out.returncode:
+        raise RuntimeError(f"{tree or 'working tree'}: {out.stderr.strip()[-2000:]}")
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--vehicles", type=int, default=250)
+    ap.add_argument("--reps", type=int, default=5)
+    ap.add_argument("--before", metavar="REV", help="also measure the code of this git revision")
+    ap.add_argument("--one", type=int, help=argparse.SUPPRESS)   # one measurement, here, printed as JSON
+    args = ap.parse_args()
+    if args.one:
+        r = measure(args.one)
+        import microswarm.bridge.daemon.group_node as g
+        r["code"] = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(g.__file__))))
+        print(json.dumps(r))
+        return
+    variants = ([(f"before ({args.before})", _tree_of(args.before))] if args.before else []) + [("now", None)]
+    runs: dict[str, list] = {name: [] for name, _ in variants}
+    for _ in range(args.reps):                       # alternating, so both see the same machine
+        for name, tree in variants:
+            runs[name].append(_run_variant(args.vehicles, tree))
+    results = {}
+    for name, rs in runs.items():
+        med = {k: statistics.median(r[k] for r in rs) for k in rs[0] if k != "code"}
+        results[name] = {k: round(v, 1) for k, v in med.items()}
+        m = results[name]
+        print(f"{args.vehicles} vehicles, {name:>20}: receive {m['receive_us_per_tick']:6.0f} us/tick; log "
+              f"{m['log_cpu_us_per_flush']:6.0f} us CPU/flush; status build+pickle {m['status_build_us']:6.0f} us, "
+              f"transport {m['status_transport_us']:6.0f} us, states {m['states_us']:5.0f} us, GroupStatus "
+              f"{m['group_status_us']:5.0f} us, {m['status_bytes']:.0f} bytes", flush=True)
+    print(json.dumps({"bench": "worker_paths", "vehicles": args.vehicles, "reps": args.reps, "before": args.before,
+                      "results": results}))
+
+
+if __name__ == "__main__":
+    main()
