@@ -45,6 +45,7 @@ class Trigger(enum.StrEnum):
     ARM_FAILED = "arm failed"                # no pose or no acknowledgement: give up
     CLIMBED = "climbed"                      # the take-off reference has ended
     MOCAP_LOST = "mocap lost"                # host failsafe: level, descending
+    MOCAP_BACK = "mocap back"                # poses again: back to the phase the host failsafe interrupted
     MOCAP_DISARM = "mocap disarm"            # unseen for 1 s: disarming
     VEHICLE_FAILSAFE = "vehicle failsafe"    # the firmware reports its failsafe
     VEHICLE_TERMINATED = "vehicle terminated"
@@ -84,6 +85,7 @@ _TABLE: dict[Trigger, tuple[frozenset, Phase | None]] = {
     Trigger.CLIMBED: (frozenset({Phase.TAKING_OFF}), Phase.FLYING),
     Trigger.MOCAP_LOST: (FLYING - {Phase.FAILSAFE}, Phase.FAILSAFE),
     Trigger.MOCAP_DISARM: (FLYING, Phase.FAILSAFE),
+    Trigger.MOCAP_BACK: (frozenset({Phase.FAILSAFE}), None),   # to the interrupted phase, which the rules keep
     Trigger.VEHICLE_FAILSAFE: (_ANY - {Phase.FAILSAFE, Phase.TERMINATED}, Phase.FAILSAFE),
     Trigger.VEHICLE_TERMINATED: (_ANY - {Phase.FAILSAFE, Phase.TERMINATED}, Phase.TERMINATED),
     Trigger.VEHICLE_DISARMED: (ARMED_OR_FLYING, Phase.DISARMED),

@@ -175,7 +175,6 @@ class GroupNode:
         # the supervision's state (bridge/supervision/rules.py; only its functions write it): an
         # ArduPilot vehicle gets no GF_* geofence (ArduCopter has FENCE_*: its session says what guards it)
         self.sup = rules.State.initial(n, fence_sent=self._is_ap)
-        self._actions: Actions | None = None   # this tick's (rules.step), read by _control
         self._kept_takeoff: dict[int, TakeOff] = {}   # row -> a take-off given while arming
         self._walls = conditions.walls(settings.room_min, settings.room_max)
         ap_gains = PositionGains.for_attitude_lag(airframe.mass, ardupilot.ATTITUDE_TC, ardupilot.VERTICAL_TC)
@@ -342,8 +341,7 @@ class GroupNode:
             self._poses(t)
             for c in commands:
                 self._apply(c)
-            self._supervise(t)
-            self._control(t)
+            self._control(t, self._supervise(t))
             # the hop cycles' datagrams go out together, one call per link (UdpLink.flush)
             for m in self.modules.values():
                 m.link.cork()
@@ -445,7 +443,7 @@ class GroupNode:
                 self._log(v, frame)
 
     # --- supervision: conditions -> rules -> actions (bridge/supervision/) -----------------
-    def _supervise(self, t: float) -> None:
+    def _supervise(self, t: float) -> Actions:
         for i in self._ap_rows.tolist():             # ArduPilot: its connection steps first
             v = self.vehicles[i]
             v.ap.tick(t, v.state in FLYING)
@@ -458,8 +456,8 @@ class GroupNode:
             waiting_termination=estop, room=self._walls, battery_limit=st.battery_land_percent, ardupilot=self._is_ap, accepted=RESULT_ACCEPTED)
         self.sup, act = rules.step(sup, c, self._autopilots, arm_timeout=st.arm_timeout, arm_retries=st.arm_retries,
                                    disarm_delay=st.disarm_delay)
-        self._actions = act
         self._act(act, t)
+        return act
 
     def _act(self, act: Actions, t: float) -> None:
         """The step's actions: frames to the vehicles, then references, then events."""
@@ -506,10 +504,9 @@ class GroupNode:
         time this node itself was stalled meanwhile (never seen: inf)."""
         return self.sightings.unseen(t)
 
-    def _control(self, t: float) -> None:
+    def _control(self, t: float, act: Actions) -> None:
         ref = self.ref_now = self.references.sample(t)
-        act = self._actions
-        if act is None or not act.setpoints.any():
+        if not act.setpoints.any():
             return
         active = act.setpoints
         cmd = self.controller.update(self.pos, self.vel, self.R, ref, self.dt)

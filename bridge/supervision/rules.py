@@ -25,7 +25,8 @@ later rule sees what its earlier ones did this tick):
    when poses return (unless the MOCAP_DISARM disarm has begun).
 
 The phase changes are the transition table's (:func:`microswarm.bridge.phases.transition`,
-as an array :data:`NEXT`); an ArduPilot vehicle's session is asked through :class:`Autopilots`
+as an array :data:`NEXT`; mocap back returns, where the table lets it, to the phase the
+failsafe interrupted); an ArduPilot vehicle's session is asked through :class:`Autopilots`
 where the rules need it (before its arm is sent, and at the end of its landing).
 """
 from __future__ import annotations
@@ -362,8 +363,8 @@ def _mocap_failsafe(s: State, c: Conditions, watch, told: _Told, t: float) -> No
         gone = 1e3 * (t - s.blind_since + limits.MOCAP_FAILSAFE)
         s.blind_since[back] = math.nan
         going_on = back & (s.want != NO)
-        resume = going_on & (s.failsafe_from != NONE) & (s.phase == FAILSAFE)
-        s.phase[resume] = s.failsafe_from[resume]         # the phase it interrupted, not the table's
+        resume = going_on & (s.failsafe_from != NONE) & (NEXT[Trigger.MOCAP_BACK][s.phase] != NONE)
+        s.phase[resume] = s.failsafe_from[resume]         # where the table lets it: the phase it interrupted
         s.failsafe_from[resume] = NONE
         told(resume, K.MOCAP_BACK_RESUMED, ms=gone, phase=np.array(PHASES, object)[s.phase])
         told(going_on & ~resume, K.MOCAP_BACK, ms=gone)

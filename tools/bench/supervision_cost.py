@@ -70,7 +70,7 @@ def main(argv=None) -> int:
         cases = {}
         node, t, keep = steady_node(_module(ROOT / "bridge/daemon/group_node.py", "_gn_now"), args.n, f"{tmp}/a")
         cases["supervision"] = lambda: node._supervise(t)
-        cases["supervision + control"] = lambda: (node._supervise(t), node._control(t))
+        cases["supervision + control"] = lambda: node._control(t, node._supervise(t))
         kept = [keep]
         if args.before:
             old_src = Path(tmp) / "group_node_before.py"
