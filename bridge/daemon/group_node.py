@@ -372,8 +372,9 @@ class GroupNode:
         vehicles = self.vehicles
         tapped = [] if self._tap is not None else None
         stamp = self._stamp
-        for datagrams, rows, off, length, data in reception.receive(t):
-            got = self.telemetry.feed_arrays(rows, off, length, data, t, datagrams)
+        for datagrams, *batch in reception.receive(t):         # arrays over one buffer, or (row, bytes)
+            got = (self.telemetry.feed_arrays(*batch, t, datagrams) if len(batch) == 4 else
+                   self.telemetry.feed(batch[0], t, datagrams))
             if stamp is not None:        # in a tick: each frame a record of its vehicle's buffer
                 for row, frame in got:
                     buf = vehicles[row].log_buf

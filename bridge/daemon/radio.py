@@ -24,6 +24,7 @@ import math
 
 import numpy as np
 
+from microswarm.bridge.links.base import Link
 from microswarm.errors import ConfigError
 
 MAX_QUEUED_COMMANDS = 8   # command frames (arm, termination, mocap) waiting for one channel's slot
@@ -183,6 +184,9 @@ class Reception:
 
     @staticmethod
     def _source(link, mods, rows) -> list:
+        if type(link)._recv_batch is Link._recv_batch:    # no batch read of its own: items, as they come
+            return [link, {c: rows.get((m.name, c)) for m in mods for c in m.channels},
+                    {c: m.stats[c] for m in mods for c in m.channels}, None, None]
         top = max((c for m in mods for c in m.channels), default=-1) + 1
         row_of = np.full(top + 1, -1, np.int64)          # the last entry: channels beyond the table
         known = np.zeros(top + 1, bool)
@@ -193,12 +197,28 @@ class Reception:
                 row_of[c] = rows.get((m.name, c), -1)
         return [link, row_of, known, stats, top]
 
-    def receive(self, now: float) -> list[tuple[bool, np.ndarray, np.ndarray, np.ndarray, bytes]]:
-        """What arrived: ``(datagrams, rows, off, length, data)`` for each kind of link (datagram
-        links apart from byte streams), item k the bytes ``data[off[k]:off[k] + length[k]]`` of
-        the vehicle of row ``rows[k]``, in arrival order on each link."""
+    def receive(self, now: float) -> list[tuple]:
+        """What arrived, for each kind of link (datagram links apart from byte streams), in arrival
+        order on each link: ``(datagrams, rows, off, length, data)``, item k the bytes
+        ``data[off[k]:off[k] + length[k]]`` of the vehicle of row ``rows[k]``, from links that read
+        a batch into one buffer (UDP); ``(datagrams, chunks)``, ``(row, bytes)`` items, from the
+        others (a few vehicles each: numpy's fixed cost would be more than the items')."""
         parts: dict[bool, list] = {}
+        chunks: dict[bool, list] = {}
         for link, row_of, known, stats, top in self._sources:
+            if top is None:                        # row_of, known: dicts by channel (rows, stats)
+                into = chunks.setdefault(bool(link.datagrams), [])
+                for ch, data in link.recv_all():
+                    st = known.get(ch)
+                    if st is None:
+                        link.stats.dropped_rx += 1
+                        continue
+                    st.telemetry += 1
+                    st.rx_times.append(now)
+                    row = row_of[ch]
+                    if row is not None:
+                        into.append((row, data))
+                continue
             got = link.recv_batch()
             if not len(got):
                 continue
@@ -225,4 +245,5 @@ class Reception:
             out.append((datagrams, np.concatenate([r for r, *_ in items]),
                         np.concatenate([o.astype(np.int64) + b for (_, o, _, _), b in zip(items, base)]),
                         np.concatenate([n for _, _, n, _ in items]), b"".join(d for *_, d in items)))
+        out += [(datagrams, items) for datagrams, items in chunks.items() if items]
         return out

@@ -271,12 +271,7 @@ class GroupTelemetry:
             chunks = [c for c in chunks if c[0] not in self._ap]
             if not chunks:
                 return ap_out
-        k = len(chunks)
-        rows = np.fromiter((r for r, _ in chunks), np.int32, count=k)
-        lens = np.fromiter((len(b) for _, b in chunks), np.uint32, count=k)
-        offs = np.zeros(k, np.uint32)
-        np.cumsum(lens[:-1], out=offs[1:])
-        out = self._feed_c(rows, offs, lens, b"".join(b for _, b in chunks), now, datagrams)
+        out = self._feed_c(self.parser.parse(chunks, datagrams), [r for r, _ in chunks], now)
         return ap_out + out if ap_out else out
 
     def feed_arrays(self, rows, offs, lens, data: bytes, now: float, datagrams: bool = False) -> list[tuple[int, bytes]]:
@@ -288,14 +283,14 @@ class GroupTelemetry:
             chunks = [(r, data[o:o + n]) for r, o, n in zip(np.asarray(rows).tolist(), np.asarray(offs).tolist(),
                                                            np.asarray(lens).tolist())]
             return self.feed(chunks, now, datagrams)
-        return self._feed_c(rows, offs, lens, data, now, datagrams)
+        return self._feed_c(self.parser.parse_arrays(rows, offs, lens, data, datagrams), rows, now)
 
-    def _feed_c(self, rows_in, offs, lens, data: bytes, now: float, datagrams: bool) -> list[tuple[int, bytes]]:
+    def _feed_c(self, rx, rows_in, now: float) -> list[tuple[int, bytes]]:
         """The C parser's rows: one parse call, then one pass in arrival order (a frame out of the
         stream withdraws a report made before it).  At about one frame per vehicle a tick, a
         plain loop over the frames costs less than numpy passes over the rows (measured: the
-        fixed cost of some 25 numpy calls a tick is more than the loop's)."""
-        rx = self.parser.parse_arrays(rows_in, offs, lens, data, datagrams)
+        fixed cost of some 25 numpy calls a tick is more than the loop's).  ``rx``: the frames the
+        parser completed of the chunks of rows ``rows_in``."""
         rec = rx.records
         vehicles = self.vehicles
         out = []

@@ -348,11 +348,12 @@ class TelemetryParser:
         lens = np.fromiter(map(len, parts), np.uint32, count=k)
         offs = np.zeros(k, np.uint32)
         np.cumsum(lens[:-1], out=offs[1:])
-        return self.parse_arrays(rows, offs, lens, b"".join(parts), datagrams)
+        return self._parse(k, rows, offs, lens, b"".join(parts), datagrams)
 
     def parse_arrays(self, rows, offs, lens, data: bytes, datagrams: bool = False) -> RxFrames:
         """As :meth:`parse`, the chunks given as arrays: chunk k is ``data[offs[k]:offs[k] + lens[k]]``
-        for row ``rows[k]`` (a link's receive buffer as it is, no list of bytes)."""
+        for row ``rows[k]`` (a link's receive buffer as it is, no list of bytes).  Raises
+        ValueError for a chunk outside ``data``."""
         k = len(rows)
         if k == 0:
             return RxFrames(np.empty(0, RECORD), b"")
@@ -361,6 +362,9 @@ class TelemetryParser:
         lens = np.ascontiguousarray(lens, np.uint32)
         if len(offs) != k or len(lens) != k or int((offs.astype(np.int64) + lens).max()) > len(data):
             raise ValueError("parse_arrays: a chunk lies outside data")
+        return self._parse(k, rows, offs, lens, data, datagrams)
+
+    def _parse(self, k: int, rows, offs, lens, data: bytes, datagrams: bool) -> RxFrames:
         raw_cap = int(lens.sum()) + FRAME_MAX * k
         rec_cap = raw_cap // FRAME_MIN + 1
         self._raw = _grow(self._raw, raw_cap)
