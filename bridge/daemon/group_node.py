@@ -139,7 +139,8 @@ class _Autopilots:
 
 
 class GroupNode:
-    """Position control and radio for the vehicles of one group."""
+    """The wiring of one node's vehicles: bus -> conditions -> rules -> actions -> control ->
+    encode -> radio -> telemetry (module docstring)."""
 
     def __init__(self, name: str, specs, settings: NodeSettings, airframe, clock, bus, bus_index,
                  modules: dict, log=None, gains: PositionGains | None = None):

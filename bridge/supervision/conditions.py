@@ -91,7 +91,7 @@ def measure(t: float, *, unseen, seen, pos, R, ref_pos, ref_end, telemetry, wait
     arm_rows = np.flatnonzero(waiting_arm).tolist() if np.count_nonzero(waiting_arm) else ()
     term_rows = np.flatnonzero(waiting_termination).tolist() if np.count_nonzero(waiting_termination) else ()
     arm_result = _acks(lambda i: telemetry[i].take_arm_ack(), arm_rows, n)
-    term = _acks(lambda i: telemetry[i].take_termination_ack(), term_rows, n)
+    term = _acks(lambda i: telemetry[i].take_termination_ack(), term_rows, n) if term_rows else arm_result
     z = pos[:, 2]
     return Conditions(
         t=t, unseen=unseen, never_seen=~np.isfinite(seen),
@@ -104,5 +104,6 @@ def measure(t: float, *, unseen, seen, pos, R, ref_pos, ref_end, telemetry, wait
         armed=armed, fw_failsafe=fw == _FAILSAFE, fw_terminated=fw == _TERMINATED, fw_disarmed=fw == _DISARMED,
         link_silent=~(t - last <= limits.LINK_LOST), link_grace=t > limits.LINK_LOST + limits.GCS_HEARTBEAT,
         ref_ended=t >= ref_end,
-        arm_accepted=arm_result == accepted, arm_result=arm_result, termination_accepted=term == accepted,
+        arm_accepted=arm_result == accepted, arm_result=arm_result,
+        termination_accepted=term == accepted if term_rows else np.zeros(n, bool),
         ardupilot=ardupilot)

@@ -149,13 +149,13 @@ def _item(x):
 
 def step(state: State, c: Conditions, autopilots: Autopilots, *, arm_timeout: float, arm_retries: int,
          disarm_delay: float) -> tuple[State, Actions]:
-    """The new state and the actions at the conditions ``c`` (module docstring: the order)."""
+    """The new state and the actions at the conditions ``c`` (module docstring: the order).
+    Each rule first asks whether any row can fire (one count), so that a tick in which nothing
+    happens costs a few dozen numpy calls whatever the number of vehicles."""
     s, t, n = state.copy(), c.t, len(state.phase)
-    no = np.zeros(n, bool)
+    no = np.zeros(n, bool)               # (a mask below is replaced, never written in place)
     told = _Told()
-    terminate, fence, arm_send, take_off = no.copy(), no.copy(), no.copy(), no.copy()
-    hold_floor, land_inside, land_here = no.copy(), no.copy(), no.copy()
-    new_ref = no.copy()                  # a reference set this tick (it ends in the future)
+    terminate = fence = arm_send = take_off = hold_floor = land_inside = land_here = new_ref = no
 
     # 1. emergency stop: nothing else for the vehicle this tick
     estop = ~np.isnan(s.estop_until)
@@ -173,12 +173,13 @@ def step(state: State, c: Conditions, autopilots: Autopilots, *, arm_timeout: fl
     # 2. arm or disarm
     arming = go & (s.want != NONE)
     if _any(arming):
+        fence, arm_send, take_off = no.copy(), no.copy(), no.copy()
         _arm(s, c, arming, told, autopilots, fence, arm_send, take_off, arm_timeout, arm_retries, t)
-        new_ref |= take_off
-    arm_value = s.want == YES            # of the rows sent: what was sent
-    idle = go & ~arming & (s.phase == ARMED)
+        new_ref = take_off
+    arm_value = s.want == YES if _any(arm_send) else no      # of the rows sent: what was sent
+    idle = s.phase == ARMED
     if _any(idle):
-        idle &= t - s.armed_at >= disarm_delay       # NaN: never
+        idle = idle & go & ~arming & (t - s.armed_at >= disarm_delay)       # NaN: never
     if _any(idle):
         told(idle, K.ARMED_IDLE_DISARMED, delay=disarm_delay)
         _ask_disarm(s, idle)
@@ -210,7 +211,7 @@ def step(state: State, c: Conditions, autopilots: Autopilots, *, arm_timeout: fl
     # 6. in flight
     fly = go & IN_FLYING[s.phase]
     if _any(fly):
-        disarm = fly & c.lost & (s.want != NO)
+        disarm = fly & c.lost & (s.want != NO) if _any(c.lost) else no
         if _any(disarm):
             told(disarm, K.MOCAP_DISARM, after=limits.MOCAP_DISARM)
             _to(s.phase, disarm & s.airborne, Trigger.MOCAP_DISARM)
@@ -222,7 +223,9 @@ def step(state: State, c: Conditions, autopilots: Autopilots, *, arm_timeout: fl
         stuck = fly & (c.z < s.floor_z + limits.ON_GROUND_Z)          # on its floor ...
         if _any(stuck):                                               # ... meant to be up, seen
             stuck &= (c.ref_z >= s.floor_z + limits.STUCK_REF_HEIGHT) & IN_STEERABLE[s.phase] & ~c.blind
-        s.floor_since[fly & ~stuck] = math.nan
+        timing = ~np.isnan(s.floor_since)
+        if _any(timing):
+            s.floor_since[fly & ~stuck] = math.nan
         if _any(stuck):
             s.floor_since[stuck & np.isnan(s.floor_since)] = t
             fire = stuck & (t - s.floor_since >= limits.STUCK_ON_FLOOR)
@@ -234,27 +237,31 @@ def step(state: State, c: Conditions, autopilots: Autopilots, *, arm_timeout: fl
                 _to(s.phase, fire, Trigger.STUCK_ON_FLOOR)
                 _ask_disarm(s, fire)
                 s.floor_since[fire], s.airborne[fire], s.armed_at[fire] = math.nan, False, math.nan
-        land_inside = fly & ~s.out_of_room & c.outside
+        if _any(c.outside):
+            land_inside = fly & ~s.out_of_room & c.outside
         if _any(land_inside):
             s.out_of_room[land_inside] = True
             told(land_inside, K.LEFT_ROOM)
             _to(s.phase, land_inside, Trigger.LEFT_ROOM)
-        land_here = fly & ~s.battery_low & c.battery_low & IN_STEERABLE[s.phase]
+        if _any(c.battery_low):
+            land_here = fly & ~s.battery_low & c.battery_low & IN_STEERABLE[s.phase]
         if _any(land_here):
             s.battery_low[land_here] = True
             told(land_here, K.BATTERY_LOW, charge=c.battery, limit=c.battery_limit)
             _to(s.phase, land_here, Trigger.BATTERY_LOW)
-        new_ref |= hold_floor | land_inside | land_here
+        if _any(hold_floor) or _any(land_inside) or _any(land_here):
+            new_ref = new_ref | hold_floor | land_inside | land_here
 
     # 7. the take-off's and the landing's ends
-    ended = go & c.ref_ended & ~new_ref
-    climbed = ended & (s.phase == TAKING_OFF) & c.armed
-    _to(s.phase, climbed, Trigger.CLIMBED)
-    landed = ended & (s.phase == LANDING) & c.on_ground & (s.want == NONE) & c.armed
-    if _any(landed):
-        for i in np.flatnonzero(landed & c.ardupilot).tolist():     # ArduPilot: its land detector first
-            landed[i] = autopilots.landed(i, t)
-        _ask_disarm(s, landed)
+    taking, landing = s.phase == TAKING_OFF, s.phase == LANDING
+    if _any(taking) or _any(landing):
+        ended = go & c.ref_ended & ~new_ref
+        _to(s.phase, ended & taking & c.armed, Trigger.CLIMBED)
+        landed = ended & landing & c.on_ground & (s.want == NONE) & c.armed
+        if _any(landed):
+            for i in np.flatnonzero(landed & c.ardupilot).tolist():     # ArduPilot: its land detector first
+                landed[i] = autopilots.landed(i, t)
+            _ask_disarm(s, landed)
 
     # 8. the vehicle disarmed itself (at the end of a landing on the floor, not an event)
     itself = c.fw_disarmed
@@ -273,12 +280,13 @@ def step(state: State, c: Conditions, autopilots: Autopilots, *, arm_timeout: fl
     if _any(watch):
         _mocap_failsafe(s, c, watch, told, t)
 
-    level = c.blind | (s.phase == ARMED)
-    descend = s.airborne & (s.phase != ARMED)
-    told.events.sort(key=lambda e: e[0])          # by vehicle, each one's in the order of the rules
+    on_floor = s.phase == ARMED
+    if told.events:
+        told.events.sort(key=lambda e: e[0])      # by vehicle, each one's in the order of the rules
     return s, Actions(terminate=terminate, fence=fence, arm=arm_send, arm_value=arm_value, heartbeat=heartbeat,
                       take_off=take_off, hold_floor=hold_floor, land_inside=land_inside, land_here=land_here,
-                      setpoints=setpoints, level=level, descend=descend, events=told.events)
+                      setpoints=setpoints, level=c.blind | on_floor, descend=s.airborne & ~on_floor,
+                      events=told.events)
 
 
 def _arm(s: State, c: Conditions, arming, told: _Told, autopilots: Autopilots, fence, arm_send, take_off,
