@@ -49,9 +49,14 @@ FAILSAFE_KINDS = ("mocap_lost", "mocap_lost_before_lift_off", "mocap_disarm", "l
                   "stuck_on_floor", "worker_died", "worker_died_unreported")
 
 
-def _cpus() -> tuple[list[int], list[int]]:
+def _cpus(placement: str) -> tuple[list[int], list[int]]:
+    """(simulator's CPUs, daemon's CPUs): "apart" gives the simulator CPU 0 and the daemon
+    the others; "shared" the simulator CPU 0 and the daemon every CPU (it takes what the
+    simulator leaves of CPU 0)."""
     cpus = sorted(os.sched_getaffinity(0))
-    return (cpus[:1], cpus[1:]) if len(cpus) >= 2 else ([], [])
+    if len(cpus) < 2:
+        return [], []
+    return (cpus[:1], cpus[1:]) if placement == "apart" else (cpus[:1], cpus)
 
 
 def _children_cpu() -> float:
@@ -108,8 +113,8 @@ def _cpu_by_process(samples: list, root: int) -> dict[str, float]:
     return {key: round(float(np.median(v)), 1) for key, v in sorted(rates.items())}
 
 
-def fly(n: int, duration: float, d: Path) -> dict:
-    sim_cpus, daemon_cpus = _cpus()
+def fly(n: int, duration: float, d: Path, placement: str = "apart") -> dict:
+    sim_cpus, daemon_cpus = _cpus(placement)
     cfg = d / f"bench-{n}.toml"
     cfg.write_text(f"[sim]\ncpus = {sim_cpus}\n[daemon]\ncpus = {daemon_cpus}\n")
     log = d / f"log-{n}"
@@ -195,6 +200,9 @@ def main() -> None:
     ap.add_argument("--sizes", default="20,100,200,250", help="vehicle counts, comma-separated (1..250)")
     ap.add_argument("--duration", type=float, default=8.0, help="hover time [s] (plus take-off and landing)")
     ap.add_argument("--runs", type=int, default=1, help="flights of each size")
+    ap.add_argument("--placement", choices=("apart", "shared"), default="apart",
+                    help="apart: the simulator on CPU 0, the daemon on the others; shared: the simulator on "
+                         "CPU 0, the daemon on every CPU (default: %(default)s)")
     a = ap.parse_args()
     out = []
     with tempfile.TemporaryDirectory() as d:
@@ -202,7 +210,7 @@ def main() -> None:
         for n, k in runs:
             try:
                 (Path(d) / f"run{k}").mkdir(exist_ok=True)
-                r = fly(n, a.duration, Path(d) / f"run{k}")
+                r = fly(n, a.duration, Path(d) / f"run{k}", a.placement)
             except Exception as exc:                 # noqa: BLE001 - one size's failure does not hide the others
                 r = {"vehicles": n, "error": f"{type(exc).__name__}: {exc}"}
             r["run"] = k + 1
