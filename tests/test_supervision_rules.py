@@ -264,10 +264,13 @@ def test_the_firmwares_failsafe_and_termination_move_the_phase_once():
 
 def test_the_heartbeat_goes_once_a_gcs_heartbeat():
     """GIVEN vehicle 0's last HEARTBEAT GCS_HEARTBEAT ago, vehicle 1's just under
-    WHEN the rules step
-    THEN only vehicle 0 gets one, stamped now."""
+    WHEN the rules step, and again 10 ms later
+    THEN only vehicle 0 gets one, stamped now, the actions busy; 10 ms later none, not busy
+    (the node skips the actions' frames)."""
     new, a = step(state(heartbeat_at={0: T - 1.0, 1: T - 0.99}), conds())
-    assert a.heartbeat.tolist() == [True, False] and new.heartbeat_at[0] == T
+    assert a.heartbeat.tolist() == [True, False] and new.heartbeat_at[0] == T and a.busy
+    _, a = step(new, conds(t=T + 0.001))
+    assert not a.heartbeat.any() and not a.busy
 
 
 def test_a_silent_link_is_lost_after_the_grace_and_back_when_it_talks():
@@ -519,9 +522,10 @@ def test_only_the_firing_row_of_250_acts():
     """GIVEN 250 vehicles flying and seen, vehicle 137 unseen for 0.2 s
     WHEN the rules step
     THEN only vehicle 137 goes to failsafe and is told; every other row keeps flying with its
-    own setpoint."""
+    own setpoint; no frame or reference is to be sent (not busy)."""
     n = 250
     s = state(n, phase={i: Phase.FLYING for i in range(n)}, airborne={i: True for i in range(n)})
     new, a = step(s, conds(n, unseen={137: 0.2}, z=np.ones(n), ref_z=np.ones(n)))
     assert kinds(a) == [(137, K.MOCAP_LOST)] and np.flatnonzero(a.level).tolist() == [137]
     assert [p for p in phases(new)].count(Phase.FAILSAFE) == 1 and phases(new)[137] is Phase.FAILSAFE
+    assert not a.busy and a.setpoints.all()

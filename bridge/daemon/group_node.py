@@ -70,7 +70,7 @@ FENCE_MARGIN = 0.3           # [m] the vehicle's own geofence, beyond the host's
 
 def _rows(mask) -> list[int]:
     """The rows of a mask, as ints (none: at once, the common case)."""
-    return np.flatnonzero(mask).tolist() if np.count_nonzero(mask) else []
+    return np.flatnonzero(mask).tolist() if conditions.count(mask) else []
 
 
 def latency_percentiles(samples) -> dict:
@@ -463,6 +463,9 @@ class GroupNode:
 
     def _act(self, act: Actions, t: float) -> None:
         """The step's actions: frames to the vehicles, then references, then events."""
+        if not act.busy:
+            self._emit(act.events)
+            return
         vs, codec = self.vehicles, self.codec
         for i in _rows(act.terminate):
             vs[i].module.queue(vs[i].channel, codec.terminate(i))

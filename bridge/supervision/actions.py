@@ -32,13 +32,8 @@ class Actions:
     setpoints: np.ndarray       # its setpoints go out this tick
     level: np.ndarray           # its setpoint is the host failsafe attitude (unseen, or armed on the floor)
     descend: np.ndarray         # ... with the failsafe's descending thrust (airborne), else idle
+    busy: bool = True           # some row of the masks above ``setpoints`` is set (the common tick: none)
     events: list = dataclasses.field(default_factory=list)   # (row, EventKind, fields) in the order told
-
-    @property
-    def frames(self) -> bool:
-        """Whether any frame or reference is to be sent or set (the common tick: none)."""
-        return bool((self.terminate | self.fence | self.arm | self.heartbeat | self.take_off | self.hold_floor
-                     | self.land_inside | self.land_here).any())
 
 
 Event = tuple[int, EventKind, dict]

@@ -16,6 +16,10 @@ from microswarm.onboard import FwState
 from microswarm.bridge.supervision import limits
 
 NONE = -1          # an acknowledgement array's row without one
+try:               # how many rows of a mask are set: numpy's count_nonzero without its Python
+    from numpy._core.multiarray import count_nonzero as count      # dispatch (a fifth of the cost)
+except ImportError:            # pragma: no cover - another numpy's layout
+    count = np.count_nonzero
 _FW = {s: k for k, s in enumerate(FwState)}
 _FAILSAFE, _TERMINATED, _DISARMED = _FW[FwState.FAILSAFE], _FW[FwState.TERMINATED], _FW[FwState.DISARMED]
 _fw_state, _armed = attrgetter("fw_state"), attrgetter("armed")
@@ -88,8 +92,8 @@ def measure(t: float, *, unseen, seen, pos, R, ref_pos, ref_end, telemetry, wait
     last = np.array(list(map(_last_frame, telemetry)), float)      # None (never heard): NaN
     # the charge is read only where it may land a vehicle (flight.battery_land_percent 0: never)
     battery = np.fromiter(map(_battery, telemetry), np.int64, n) if battery_limit > 0 else np.full(n, -1)
-    arm_rows = np.flatnonzero(waiting_arm).tolist() if np.count_nonzero(waiting_arm) else ()
-    term_rows = np.flatnonzero(waiting_termination).tolist() if np.count_nonzero(waiting_termination) else ()
+    arm_rows = np.flatnonzero(waiting_arm).tolist() if count(waiting_arm) else ()
+    term_rows = np.flatnonzero(waiting_termination).tolist() if count(waiting_termination) else ()
     arm_result = _acks(lambda i: telemetry[i].take_arm_ack(), arm_rows, n)
     term = _acks(lambda i: telemetry[i].take_termination_ack(), term_rows, n) if term_rows else arm_result
     z = pos[:, 2]

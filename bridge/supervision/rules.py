@@ -41,7 +41,7 @@ from microswarm.bridge.events import EventKind as K
 from microswarm.bridge.phases import ARMED_OR_FLYING, FLYING, SETPOINTS, Phase, Trigger, transition
 from microswarm.bridge.supervision import limits
 from microswarm.bridge.supervision.actions import Actions
-from microswarm.bridge.supervision.conditions import NONE, Conditions
+from microswarm.bridge.supervision.conditions import NONE, Conditions, count
 
 PHASES = tuple(Phase)                           # a phase's code: its index here
 CODE = {p: k for k, p in enumerate(PHASES)}
@@ -61,7 +61,7 @@ IN_STOPPED = _in({Phase.FAILSAFE, Phase.TERMINATED})
 ARMED, TAKING_OFF, LANDING, FAILSAFE = (CODE[p] for p in (Phase.ARMED, Phase.TAKING_OFF, Phase.LANDING,
                                                            Phase.FAILSAFE))
 NO, YES = 0, 1                                  # State.want: NONE (nothing to send), NO (disarm), YES (arm)
-_any = np.count_nonzero                         # (a mask's any(), at a sixth of the cost on 250 rows)
+_any = count                                    # a mask's any() (a thirtieth of its cost on few rows)
 
 
 @dataclasses.dataclass
@@ -286,7 +286,8 @@ def step(state: State, c: Conditions, autopilots: Autopilots, *, arm_timeout: fl
     return s, Actions(terminate=terminate, fence=fence, arm=arm_send, arm_value=arm_value, heartbeat=heartbeat,
                       take_off=take_off, hold_floor=hold_floor, land_inside=land_inside, land_here=land_here,
                       setpoints=setpoints, level=c.blind | on_floor, descend=s.airborne & ~on_floor,
-                      events=told.events)
+                      busy=bool(_any(terminate) or _any(arm_send) or _any(fence) or _any(heartbeat)
+                                or _any(new_ref)), events=told.events)
 
 
 def _arm(s: State, c: Conditions, arming, told: _Told, autopilots: Autopilots, fence, arm_send, take_off,
