@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from microswarm.bridge.commands import Arm, TakeOff
-from microswarm.bridge.daemon.group_node import ON_GROUND_Z, STUCK_ON_FLOOR, STUCK_REF_HEIGHT
+from microswarm.bridge.supervision.limits import ON_GROUND_Z, STUCK_ON_FLOOR, STUCK_REF_HEIGHT
 from microswarm.bridge.daemon.scenario import Scenario
 from microswarm.bridge.mavlink.boundary import ned_to_enu
 from microswarm.config import load_config

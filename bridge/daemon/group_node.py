@@ -45,7 +45,6 @@ from microswarm.bridge.commands import MIN_FLIGHT_HEIGHT, Arm, Command, Disarm, 
 from microswarm.bridge.control import commanded, reference as ref_mod
 from microswarm.bridge.control.failsafe import failsafe_attitude
 from microswarm.bridge.control.reference import reference_to_status
-from microswarm.bridge.control.formation import formation_errors
 from microswarm.bridge.control.position import PositionController, PositionGains
 from microswarm.rotations import matrix_from_quat
 from microswarm.sightings import Sightings
@@ -53,14 +52,13 @@ from microswarm.signing import SIGNING_SLACK, timestamp_now
 from microswarm.bridge.mavlink.boundary import GroupCodec, time_boot_ms
 from microswarm.bridge.phases import FLYING, Phase
 from microswarm.bridge.events import EventKind as K, repeats_suffix
-from microswarm.bridge.status import Event, GroupStatus, VehicleStatus
+from microswarm.bridge.status import Event
 from microswarm.bridge.mavlink.telemetry import RESULT_ACCEPTED, GroupTelemetry
 from microswarm.repeats import RepeatFilter
 from microswarm.bridge.mavlink import ardupilot
 from microswarm.bridge.supervision import conditions, limits, rules
 from microswarm.bridge.supervision.actions import Actions
-# the thresholds live in bridge/supervision/limits.py; these names are also read from here
-from microswarm.bridge.supervision.limits import MOCAP_FAILSAFE, ON_GROUND_Z, STUCK_ON_FLOOR, STUCK_REF_HEIGHT  # noqa: F401
+from microswarm.bridge.supervision.limits import MOCAP_FAILSAFE
 
 _ARM_AGAIN = [rules.CODE[Phase.DISARMED], rules.CODE[Phase.FAILED]]   # phases an arm is sent from
 _NO_MOCAP = _ARM_AGAIN       # phases a vehicle's own estimator is not sent mocap in (unless it always needs it)

@@ -35,7 +35,6 @@ import multiprocessing as mp
 import os
 import pickle
 import signal
-import queue
 import select
 import socket
 import struct
