@@ -71,12 +71,38 @@ def _rows(mask) -> list[int]:
     return np.flatnonzero(mask).tolist() if conditions.count(mask) else []
 
 
+class LatencyRing:
+    """The latest ``size`` latencies [s] in a numpy ring (order kept only as a set: they are
+    read as percentiles); ``extend`` takes an array, without a Python loop."""
+
+    def __init__(self, size: int):
+        self._buf, self._next, self._n = np.zeros(size), 0, 0
+
+    def extend(self, values: np.ndarray) -> None:
+        values = np.asarray(values, float)[-len(self._buf):]
+        k, size = len(values), len(self._buf)
+        end = self._next + k
+        if end <= size:
+            self._buf[self._next:end] = values
+        else:
+            self._buf[self._next:] = values[:size - self._next]
+            self._buf[:end - size] = values[size - self._next:]
+        self._next, self._n = end % size, min(size, self._n + k)
+
+    def values(self) -> np.ndarray:
+        return self._buf[:self._n]
+
+    def __len__(self) -> int:
+        return self._n
+
+
 def latency_percentiles(samples) -> dict:
-    """p50, p99 and max [ms] of latencies [s]."""
-    if not samples:
+    """p50, p99 and max [ms] of latencies [s] (a LatencyRing or any sequence of floats)."""
+    values = samples.values() if isinstance(samples, LatencyRing) else np.fromiter(samples, float)
+    if not len(values):
         return {}
-    p50, p99, top = np.percentile(np.fromiter(samples, float), [50, 99, 100]) * 1e3
-    return {"p50": float(p50), "p99": float(p99), "max": float(top), "n": len(samples)}
+    p50, p99, top = np.percentile(values, [50, 99, 100]) * 1e3
+    return {"p50": float(p50), "p99": float(p99), "max": float(top), "n": len(values)}
 
 
 @dataclasses.dataclass
@@ -193,7 +219,7 @@ class GroupNode:
         self._setpoints = np.zeros(n, np.int64)
         self._last_setpoint = np.full(n, np.nan)
         self._max_setpoint_gap = np.zeros(n)
-        self.latency = collections.deque(maxlen=20000)  # pose on the bus -> setpoint handed to the link [s]
+        self.latency = LatencyRing(20000)  # pose on the bus -> setpoint handed to the link [s]
         self.references = ref_mod.ReferenceBatch([ref_mod.hold(p) for p in self.pos])
         self._ref_end = np.zeros(n)                   # flight time each vehicle's reference ends
         for v, p in zip(self.vehicles, self.pos):
@@ -576,7 +602,7 @@ class GroupNode:
             return
         rows = np.array(rows, np.intp)
         slots = np.array(slots)
-        self.latency.extend((now - self.pose_pub[rows]).tolist())
+        self.latency.extend(now - self.pose_pub[rows])
         last = self._last_setpoint[rows]
         gap = np.where(np.isfinite(last), slots - last, 0.0)
         self._max_setpoint_gap[rows] = np.maximum(self._max_setpoint_gap[rows], gap)
