@@ -221,6 +221,24 @@ def test_an_arm_waits_for_a_fresh_pose_then_fails():
     assert phases(s2)[0] is Phase.FAILED and (0, K.NOT_ARMED_NO_POSE) in kinds(a)
 
 
+def test_a_second_arm_waits_for_a_pose_as_long_as_the_first():
+    """GIVEN vehicle 0 whose first arm waited for a pose (never seen at T), was sent once seen
+    and accepted, then disarmed
+    WHEN it is armed again 5 s later, unseen, and the rules step
+    THEN it is arming and waits (no arm sent, no "not armed" event, not failed): its wait for
+    a pose begins with this arm, not with the first one's."""
+    unseen = dict(unseen={0: math.inf}, never_seen={0: True})
+    s, _ = step(rules.arm(state(), [0], True), conds(**unseen))
+    s, a = step(s, conds(t=T + 0.2))
+    assert a.arm[0] and a.arm_value[0]
+    s, _ = step(s, conds(t=T + 0.3, arm_result={0: 0}))
+    s, _ = step(rules.arm(s, [0], False), conds(t=T + 0.4))
+    s, _ = step(s, conds(t=T + 0.5, arm_result={0: 0}))
+    assert phases(s)[0] is Phase.DISARMED
+    s, a = step(rules.arm(s, [0], True), conds(t=T + 5.0, unseen={0: 0.5}))
+    assert phases(s)[0] is Phase.ARMING and a.events == [] and not a.arm.any() and s.want[0] == rules.YES
+
+
 def test_an_ardupilot_vehicle_is_made_ready_before_its_arm():
     """GIVEN vehicle 1 an ArduPilot vehicle to be armed, its session not ready yet (None),
     vehicle 0 a microswarm one to be armed

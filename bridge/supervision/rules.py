@@ -385,6 +385,7 @@ def arm(state: State, rows, want: bool) -> State:
     s = state.copy()
     s.want[rows], s.tries[rows], s.sent_at[rows], s.refused[rows] = YES if want else NO, 0, math.nan, NONE
     s.takeoff_pending[rows] = False
+    s.pose_wait[rows] = math.nan        # each arm waits for a pose from its own start
     return s
 
 
