@@ -69,6 +69,28 @@ def test_a_batch_sends_each_datagram_from_its_socket_to_its_peer():
         assert [(d, src) for d, src in _read_all(peer)] == want
 
 
+def test_a_run_from_one_socket_goes_out_whole_and_a_refused_datagram_has_its_errno():
+    """GIVEN one local socket and 5 peers, 150 datagrams from that socket (runs longer than a
+          sendmmsg batch), two of them one byte over UDP's maximum (positions 10 and 100)
+    WHEN one call sends them
+    THEN those two report the errno Python's own sendto raises for the same datagram and the
+         other 148 report 0; each peer reads exactly its datagrams, whole and in order."""
+    (local,), peers = _sockets(1), _sockets(5)
+    for p in peers:
+        p.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+    too_big = b"\x55" * 65508
+    with pytest.raises(OSError) as refused:
+        local.sendto(too_big, peers[0].getsockname())
+    payloads = [too_big if k in (10, 100) else bytes([k % 256]) * (k + 1) for k in range(150)]
+    dest = [network_address(peers[k % 5].getsockname()) for k in range(150)]
+    err = SocketBatch([local]).send(np.zeros(150, np.intp), np.array([a for a, _ in dest], np.uint32),
+                                    np.array([p for _, p in dest], np.uint16), payloads)
+    assert err.tolist() == [refused.value.errno if k in (10, 100) else 0 for k in range(150)]
+    for j, peer in enumerate(peers):
+        want = [payloads[k] for k in range(150) if k % 5 == j and k not in (10, 100)]
+        assert [d for d, _ in _read_all(peer)] == want
+
+
 def test_a_batch_reads_what_waits_with_its_source_and_a_flood_is_bounded_per_call():
     """GIVEN 5 local sockets; peer j sends 2 datagrams of distinct lengths to socket j, and one
           peer floods socket 4 with 100 more

@@ -10,22 +10,55 @@
 #include <sys/socket.h>
 #include <unistd.h>
 
+/* One item alone: sendto, retried on EINTR; its errno or 0. */
+static int32_t send_one(int fd, const struct sockaddr_in *to, const void *data, size_t n)
+{
+    ssize_t r;
+    do {
+        r = sendto(fd, data, n, MSG_DONTWAIT, (const struct sockaddr *)to, sizeof *to);
+    } while (r < 0 && errno == EINTR);
+    return r < 0 ? errno : 0;
+}
+
 int msio_send(int n, const int *fds, const uint32_t *ip, const uint16_t *port,
               const uint8_t *buf, const uint32_t *off, const uint32_t *len, int32_t *err)
 {
+    struct sockaddr_in to[MSIO_SEND_BATCH];
+    struct iovec iov[MSIO_SEND_BATCH];
+    struct mmsghdr msg[MSIO_SEND_BATCH];
     int sent = 0;
-    for (int k = 0; k < n; ++k) {
-        struct sockaddr_in to;
-        memset(&to, 0, sizeof to);
-        to.sin_family = AF_INET;
-        to.sin_addr.s_addr = ip[k];
-        to.sin_port = port[k];
-        ssize_t r;
+    int k = 0;
+    while (k < n) {
+        int m = 0;                         /* the run of items from fds[k], at most a batch */
+        while (k + m < n && m < MSIO_SEND_BATCH && fds[k + m] == fds[k]) {
+            memset(&to[m], 0, sizeof to[m]);
+            to[m].sin_family = AF_INET;
+            to[m].sin_addr.s_addr = ip[k + m];
+            to[m].sin_port = port[k + m];
+            iov[m].iov_base = (void *)(buf + off[k + m]);
+            iov[m].iov_len = len[k + m];
+            memset(&msg[m], 0, sizeof msg[m]);
+            msg[m].msg_hdr.msg_name = &to[m];
+            msg[m].msg_hdr.msg_namelen = sizeof to[m];
+            msg[m].msg_hdr.msg_iov = &iov[m];
+            msg[m].msg_hdr.msg_iovlen = 1;
+            ++m;
+        }
+        int r;
         do {
-            r = sendto(fds[k], buf + off[k], len[k], MSG_DONTWAIT, (const struct sockaddr *)&to, sizeof to);
+            r = sendmmsg(fds[k], msg, (unsigned)m, MSG_DONTWAIT);
         } while (r < 0 && errno == EINTR);
-        err[k] = r < 0 ? errno : 0;
-        sent += r >= 0;
+        if (r < 0)
+            r = 0;                         /* the first item failed: sent alone below */
+        for (int j = 0; j < r; ++j)
+            err[k + j] = 0;
+        sent += r;
+        k += r;
+        if (r < m) {                       /* the item it stopped at, alone: its errno */
+            err[k] = send_one(fds[k], &to[r], iov[r].iov_base, iov[r].iov_len);
+            sent += err[k] == 0;
+            k += 1;
+        }
     }
     return sent;
 }
