@@ -16,15 +16,7 @@ from microswarm.bridge.links.batch_io import SocketBatch, host_address, network_
 from microswarm.bridge.links.udp import UdpLink, UdpVehicleEndpoint
 from microswarm.clock import RealClock
 
-
-def _sockets(n):
-    out = []
-    for _ in range(n):
-        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        s.bind(("127.0.0.1", 0))
-        s.setblocking(False)
-        out.append(s)
-    return out
+from support.udp import local_sockets
 
 
 def _read_all(sock, wait=1.0):
@@ -56,7 +48,7 @@ def test_a_batch_sends_each_datagram_from_its_socket_to_its_peer():
          k % 7 to peer (3 k) % 7, 10 datagrams in all
     THEN each peer reads exactly its datagrams, whole, in order, each from the right local socket,
          and every send reports errno 0."""
-    local, peers = _sockets(7), _sockets(7)
+    local, peers = local_sockets(7), local_sockets(7)
     batch = SocketBatch(local)
     payloads = [bytes([k]) * (k * 97 + 1) for k in range(9)] + [b"\xaa" * 65507]
     index = np.array([k % 7 for k in range(10)])
@@ -75,7 +67,7 @@ def test_a_run_from_one_socket_goes_out_whole_and_a_refused_datagram_has_its_err
     WHEN one call sends them
     THEN those two report the errno Python's own sendto raises for the same datagram and the
          other 148 report 0; each peer reads exactly its datagrams, whole and in order."""
-    (local,), peers = _sockets(1), _sockets(5)
+    (local,), peers = local_sockets(1), local_sockets(5)
     for p in peers:
         p.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
     too_big = b"\x55" * 65508
@@ -97,7 +89,7 @@ def test_a_batch_reads_what_waits_with_its_source_and_a_flood_is_bounded_per_cal
     WHEN the batch reads with 8 rounds
     THEN it returns every datagram of sockets 0-3 whole with its source, and at most 8 of
          socket 4 (a flood cannot hold the call); the next call returns the rest of the flood."""
-    local, peers = _sockets(5), _sockets(5)
+    local, peers = local_sockets(5), local_sockets(5)
     for j in range(5):
         for r in range(2):
             peers[j].sendto(bytes([j, r]) * (j + 3 * r + 1), local[j].getsockname())
@@ -125,7 +117,7 @@ def test_a_refused_earlier_send_is_not_an_error_of_the_read():
     """GIVEN a local socket that sent to a port nobody listens on (the kernel queues ECONNREFUSED)
     WHEN the batch reads
     THEN it returns nothing and raises nothing; a datagram sent after that is read."""
-    (local,) = _sockets(1)
+    (local,) = local_sockets(1)
     dead = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     dead.bind(("127.0.0.1", 0))
     gone = dead.getsockname()
@@ -135,7 +127,7 @@ def test_a_refused_earlier_send_is_not_an_error_of_the_read():
     batch.send(np.array([0]), np.array([ip], np.uint32), np.array([port], np.uint16), [b"x"])
     time.sleep(0.05)
     assert batch.recv(rounds=4)[3] == []
-    (peer,) = _sockets(1)
+    (peer,) = local_sockets(1)
     peer.sendto(b"late", local.getsockname())
     time.sleep(0.05)
     assert batch.recv(rounds=4)[3] == [b"late"]
@@ -159,7 +151,7 @@ def test_a_corked_udp_link_sends_at_flush_and_counts_foreign_datagrams():
         assert [ep.recv(0.5) for ep in eps] == [b"frame%d" % k for k in range(3)]
         for k, ep in enumerate(eps):
             assert ep.send(b"reply%d" % k)
-        stranger = _sockets(1)[0]
+        stranger = local_sockets(1)[0]
         stranger.sendto(b"spoof", link.local_addresses[11])
         time.sleep(0.1)
         assert sorted(link.recv_all()) == [(10 + k, b"reply%d" % k) for k in range(3)]

@@ -8,7 +8,6 @@ pymavlink, and eq. 10 by ``control.formation.formation_errors`` group by group.
 from __future__ import annotations
 
 import os
-import socket
 import struct
 import types
 
@@ -31,15 +30,7 @@ from microswarm.clock import RealClock, VirtualClock
 from microswarm.config import load_config
 from microswarm.mocap.pose_bus import PoseBus
 
-
-def _vehicle_sockets(n):
-    out = []
-    for _ in range(n):
-        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        s.bind(("127.0.0.1", 0))
-        s.setblocking(False)
-        out.append(s)
-    return out
+from support.udp import local_sockets
 
 
 def test_every_module_of_a_shared_udp_link_is_read_in_one_call_and_handed_out_by_row():
@@ -51,7 +42,7 @@ def test_every_module_of_a_shared_udp_link_is_read_in_one_call_and_handed_out_by
     the row of its vehicle, in the vehicle's order; each channel's telemetry count is its
     datagrams, the stranger's datagram is counted as foreign and handed to no row."""
     clock = RealClock()
-    veh = _vehicle_sockets(6)
+    veh = local_sockets(6)
     eps = {10 + k: s.getsockname() for k, s in enumerate(veh)}
     spec = types.SimpleNamespace(udp={"m1": {c: eps[c] for c in (10, 11, 12)},
                                       "m2": {c: eps[c] for c in (13, 14, 15)}}, name="w1")
@@ -68,7 +59,7 @@ def test_every_module_of_a_shared_udp_link_is_read_in_one_call_and_handed_out_by
             data = bytes([k]) * (5 + 7 * j + k)
             s.sendto(data, local[10 + k])
             sent[k].append(data)
-    stranger = _vehicle_sockets(1)[0]
+    stranger = local_sockets(1)[0]
     stranger.sendto(b"not the vehicle", local[12])
     reads = []
     recv_batch = shared.recv_batch

@@ -25,8 +25,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import random
-import socket
 import subprocess
 import sys
 import tempfile
@@ -39,9 +37,9 @@ _SERVER = r"""
 import sys, time
 import numpy as np
 from microswarm.mocap.natnet_server import NatNetServer
-n, port = int(sys.argv[1]), int(sys.argv[2])
-srv = NatNetServer({i: f"vehicle{i}" for i in range(1, n + 1)}, command_port=port)
-print("ready", flush=True)      # bound: a client may connect now
+n = int(sys.argv[1])
+srv = NatNetServer({i: f"vehicle{i}" for i in range(1, n + 1)}, command_port=0)   # any free port, as the simulator
+print("ready", srv.command_port, flush=True)      # bound: a client may connect now
 ids = np.arange(1, n + 1)
 grid = np.stack([ids % 16 * 0.35, ids // 16 * 0.35, np.ones(n)], 1)
 t0, k = time.monotonic(), 0
@@ -58,25 +56,6 @@ while True:
 """
 
 
-def _free_port() -> int:
-    """A command port on 127.0.0.1 whose data port (the next) is free too."""
-    for _ in range(200):
-        port = random.randint(20000, 60000)
-        socks = []
-        try:
-            for p in (port, port + 1):
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(s)
-                s.bind(("127.0.0.1", p))
-            return port
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError("no free UDP port pair")
-
-
 def _cpu_s(pid: int, tid: int | None = None) -> float:
     """User + system CPU time [s] of process pid (or of its thread tid) so far (/proc)."""
     with open(f"/proc/{pid}/stat" if tid is None else f"/proc/{pid}/task/{tid}/stat") as f:
@@ -90,10 +69,11 @@ def measure(n: int, seconds: float) -> dict:
     from microswarm.mocap.node import MocapNode
     from microswarm.mocap.pose_bus import PoseBus
     from microswarm.mocap.sources import MotionCaptureSource
-    port = _free_port()
-    server = subprocess.Popen([sys.executable, "-c", _SERVER, str(n), str(port)], stdout=subprocess.PIPE, text=True)
-    if server.stdout.readline().strip() != "ready":
+    server = subprocess.Popen([sys.executable, "-c", _SERVER, str(n)], stdout=subprocess.PIPE, text=True)
+    ready = server.stdout.readline().split()
+    if len(ready) != 2 or ready[0] != "ready":
         raise RuntimeError(f"the NatNet server did not start (status {server.wait()})")
+    port = int(ready[1])
     clock = RealClock()
     try:
         src = MotionCaptureSource("optitrack", "127.0.0.1", {f"vehicle{i}": i - 1 for i in range(1, n + 1)}, clock,
