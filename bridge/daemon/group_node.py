@@ -52,7 +52,8 @@ from microswarm.signing import SIGNING_SLACK, timestamp_now
 from microswarm.bridge.mavlink.boundary import GroupCodec, time_boot_ms
 from microswarm.bridge.phases import FLYING, Phase
 from microswarm.bridge.events import EventKind as K, repeats_suffix
-from microswarm.bridge.status import Event
+from microswarm.bridge.status import Event, StatusColumns
+from microswarm.bridge.daemon.radio import Reception
 from microswarm.bridge.mavlink.telemetry import RESULT_ACCEPTED, GroupTelemetry
 from microswarm.repeats import RepeatFilter
 from microswarm.bridge.mavlink import ardupilot
@@ -183,7 +184,6 @@ class GroupNode:
                                         autopilots=[s.autopilot for s in specs])
         self.vehicles = [VehicleSession(s, i, modules[s.radio_module], self.telemetry.vehicles[i], self)
                          for i, s in enumerate(specs)]
-        self._datagrams = {name: m.link.datagrams for name, m in modules.items()}
         self.last_mocap_sent = np.full(len(specs), -np.inf)   # flight time of each vehicle's last ATT_POS_MOCAP
         self.by_sysid = {v.sysid: v for v in self.vehicles}
         self.groups: dict[str, list[VehicleSession]] = {}      # hosted groups, in layout order
@@ -232,6 +232,9 @@ class GroupNode:
         self._by_module: dict[str, dict[int, VehicleSession]] = {}   # module -> channel -> vehicle
         for v in self.vehicles:
             self._by_module.setdefault(v.spec.radio_module, {})[v.channel] = v
+        # every module's telemetry in one read per link (radio.Reception), handed out by row
+        self._reception = Reception(modules.values(), {(name, ch): v.index for name, on in self._by_module.items()
+                                                       for ch, v in on.items()})
         self._fresh = None                   # this tick's new mocap samples, for _mocap_frames
         lo, hi = np.asarray(settings.room_min, float), np.asarray(settings.room_max, float)
         self._fence = [("GF_X_MIN", lo[0] - FENCE_MARGIN), ("GF_X_MAX", hi[0] + FENCE_MARGIN),
@@ -388,27 +391,13 @@ class GroupNode:
         """Every chunk the modules received (one read per link: radio.Reception), parsed in one
         call per kind of link (datagram links apart from byte streams), each good frame logged
         as received."""
-        reception = self.__dict__.get("_reception")
-        if reception is None:            # built on first use: the modules and their vehicles are fixed
-            from microswarm.bridge.daemon.radio import Reception
-            reception = self._reception = Reception(
-                self.modules.values(), {(name, ch): v.index for name, on in self._by_module.items()
-                                        for ch, v in on.items()})
-        vehicles = self.vehicles
+        vehicles, log = self.vehicles, self._log
         tapped = [] if self._tap is not None else None
-        stamp = self._stamp
-        for datagrams, *batch in reception.receive(t):         # arrays over one buffer, or (row, bytes)
+        for datagrams, *batch in self._reception.receive(t):   # arrays over one buffer, or (row, bytes)
             got = (self.telemetry.feed_arrays(*batch, t, datagrams) if len(batch) == 4 else
                    self.telemetry.feed(batch[0], t, datagrams))
-            if stamp is not None:        # in a tick: each frame a record of its vehicle's buffer
-                for row, frame in got:
-                    buf = vehicles[row].log_buf
-                    if buf is not None:
-                        buf += stamp
-                        buf += frame
-            else:
-                for row, frame in got:
-                    self._log(vehicles[row], frame)
+            for row, frame in got:
+                log(vehicles[row], frame)
             if tapped is not None:
                 tapped += [frame for _, frame in got]
         if tapped:
@@ -578,7 +567,7 @@ class GroupNode:
         pose-to-link latency (from the pose's arrival on the bus to now, past the flush)."""
         now = time.monotonic()
         rows, slots = [], []
-        log, stamp = self._log, self._stamp
+        log_frames = self._log_frames
         for module, transmissions in sent:
             on_module = self._by_module.get(module)
             if on_module is None:
@@ -587,14 +576,7 @@ class GroupNode:
                 v = on_module.get(channel)
                 if v is None:
                     continue
-                buf = v.log_buf
-                if buf is not None and stamp is not None:     # in a tick: _log's records, inline
-                    for frame in frames:
-                        buf += stamp
-                        buf += frame
-                else:
-                    for frame in frames:
-                        log(v, frame)
+                log_frames(v, frames)
                 if with_setpoint:
                     rows.append(v.index)
                     slots.append(t_slot)
@@ -610,14 +592,20 @@ class GroupNode:
         self._setpoints[rows] += 1
 
     def _log(self, v: VehicleSession, frame: bytes) -> None:
-        """Append a frame to v's log: in a tick into its buffer with the tick's stamp, else
+        """Append a frame to v's log (:meth:`_log_frames`)."""
+        self._log_frames(v, (frame,))
+
+    def _log_frames(self, v: VehicleSession, frames) -> None:
+        """Append frames to v's log: in a tick into its buffer with the tick's stamp, else
         stamped now (the wall clock in real time, start + virtual time with --fast)."""
-        buf = v.log_buf
-        if buf is not None and self._stamp is not None:
-            buf += self._stamp
-            buf += frame
+        buf, stamp = v.log_buf, self._stamp
+        if buf is not None and stamp is not None:
+            for frame in frames:
+                buf += stamp
+                buf += frame
         elif self.log is not None:
-            self.log.record(v.sysid, self.clock.unix_time(), frame)
+            for frame in frames:
+                self.log.record(v.sysid, self.clock.unix_time(), frame)
 
     def _event(self, v: VehicleSession, kind: K, **fields) -> None:
         """An event of vehicle v (the flight's events and, as STATUSTEXT, its tlog), its text
@@ -636,7 +624,6 @@ class GroupNode:
         """A snapshot of each hosted group, for the dashboard (a few Hz, off the control path):
         ``[GroupStatus]``, or with ``columns`` the same as one :class:`StatusColumns` (numpy
         columns by vehicle, what a worker sends)."""
-        from microswarm.bridge.status import StatusColumns
         t = self.t
         ref = self.ref_now
         err = (self.pos - ref.pos) if ref is not None else np.full_like(self.pos, np.nan)
