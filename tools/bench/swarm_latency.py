@@ -141,8 +141,9 @@ def fly(n: int, duration: float, d: Path, placement: str = "apart") -> dict:
     r = subprocess.CompletedProcess(proc.args, proc.returncode, text, text)
     cpu, wall = _children_cpu() - cpu0, time.monotonic() - wall0
     processes = _cpu_by_process(samples, proc.pid)
-    if r.returncode not in (0, 1) or not (log / "manifest.json").exists():
-        return {"vehicles": n, "error": (r.stderr or r.stdout)[-1500:]}
+    if r.returncode not in (0, 1) or not (log / "manifest.json").exists() or "Traceback (most recent call last)" in text:
+        # (a daemon that raised still writes a finished manifest and exits 1: its traceback says why)
+        return {"vehicles": n, "error": f"fly exited {r.returncode}:\n" + (r.stderr or r.stdout)[-1500:]}
     summary = json.loads((log / "manifest.json").read_text()).get("summary", {})
     from microswarm.bridge.logs.reader import read_log
     flight = read_log(log)
