@@ -131,7 +131,7 @@ class PoseBus:
 
     # --- readers ---
     def read(self, idx, max_tries: int = 1000, timeout: float = 0.1) -> Poses:
-        """A consistent copy of the slots of vehicles ``idx``; retries torn slots.
+        """A consistent copy of the slots of vehicles ``idx`` (indices, or a slice); retries torn slots.
 
         Spins for ``max_tries`` tries, then yields the CPU between tries for up to
         ``timeout`` [s] of wall time before giving up (RuntimeError: the writer stopped
@@ -143,11 +143,21 @@ class PoseBus:
         # machine) stays mid-write longer than that, so about one whole-bus read in 15000
         # under a full-rate writer raised, which in a group node kills the node.  Now a
         # reader that has spun max_tries times yields to let the writer finish, bounded in time.
-        idx = np.asarray(idx, dtype=np.intp)
-        out = np.empty((len(idx), SLOT))
-        todo = np.arange(len(idx))
+        if isinstance(idx, slice):           # a run of slots (a worker's vehicles): one copy, no gather
+            s1 = self._seq[idx].copy()
+            out = self._data[idx].copy()
+            s2 = self._seq[idx]
+            bad = (s1 != s2) | (s1 % np.uint64(2) == np.uint64(1))
+            todo = np.flatnonzero(bad)
+            if len(todo):                    # torn slots: retried one by one, below
+                self.retries += len(todo)
+                idx = np.arange(self.n, dtype=np.intp)[idx]
+        else:
+            idx = np.asarray(idx, dtype=np.intp)
+            out = np.empty((len(idx), SLOT))
+            todo = np.arange(len(idx))
         tries, deadline = 0, None
-        while True:
+        while len(todo):
             s1 = self._seq[idx[todo]].copy()
             out[todo] = self._data[idx[todo]]
             s2 = self._seq[idx[todo]]

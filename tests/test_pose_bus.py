@@ -40,10 +40,11 @@ def _writer(name: str, n: int, started, stop, out) -> None:
     bus.close()
 
 
-def _seqlock_reader(name: str, n: int, seconds: float, out) -> None:
-    """Read the whole bus through ``PoseBus.read`` for ``seconds``; report reads, torn slots, retries."""
+def _seqlock_reader(name: str, n: int, seconds: float, out, as_slice: bool = False) -> None:
+    """Read the whole bus through ``PoseBus.read`` for ``seconds`` (its slots by index, or as one
+    slice: a worker's run of vehicles); report reads, torn slots, retries."""
     bus = PoseBus(n, name)
-    idx = np.arange(n)
+    idx = slice(0, n) if as_slice else np.arange(n)
     reads = torn = backwards = 0
     last = np.zeros(n)
     error = None
@@ -102,15 +103,16 @@ def test_readers_never_see_a_torn_pose_under_a_full_rate_writer(bus):
     """GIVEN a writer process publishing all 200 slots as fast as it can, every counter-carrying
     field of a slot equal to one counter (a torn slot shows as unequal fields), 25.6 kB a
     publish so that writes are long and readers overlap them often
-    WHEN two reader processes read the whole bus through the sequence lock for 1.5 s
+    WHEN two reader processes read the whole bus through the sequence lock for 1.5 s (one by
+    slot indices, one as a slice)
     THEN no read slot is torn, no slot goes back in time and no reader gave up; and the test was
     not vacuous: each reader made over 100 reads, the lock had to re-read slots it caught
     mid-write, the writer published over 1000 times and the readers saw the counter move on."""
     ctx = mp.get_context("fork")
     w, stop, wout = _start_writer(ctx, bus.name)
     outs = [ctx.Queue() for _ in range(2)]
-    readers = [ctx.Process(target=_seqlock_reader, args=(bus.name, N_SLOTS, READ_SECONDS, q), daemon=True)
-               for q in outs]
+    readers = [ctx.Process(target=_seqlock_reader, args=(bus.name, N_SLOTS, READ_SECONDS, q, k == 1), daemon=True)
+               for k, q in enumerate(outs)]
     for r in readers:
         r.start()
     results = [q.get(timeout=30) for q in outs]
@@ -207,3 +209,19 @@ def test_a_new_bus_reads_as_invalid_and_pickles_by_name():
         b.publish([2], [0.25], [[1, 1, 1]], [[1, 0, 0, 0]], [[1, 1, 1]], [[0, 0, 0]])
         assert c.read([2]).t_sample[0] == 0.25 and c.read([2]).valid[0]
         c.close()
+
+
+def test_a_slice_reads_the_same_slots_as_their_indices():
+    """GIVEN a bus of 6 slots, each published with its own time, position, attitude and velocity
+    WHEN slots 2..4 are read as the slice 2:5 and as the indices [2, 3, 4]
+    THEN both reads give the same rows, in order, and those are the slots published (not the
+    bus's first three: a slice that ignored its start would fail)."""
+    with PoseBus(6) as b:
+        k = np.arange(6, dtype=float)
+        b.publish(np.arange(6), 0.1 * k, k[:, None] + [0, 10, 20], np.tile([1.0, 0, 0, 0], (6, 1)),
+                  k[:, None] * [1, 1, 1], -k[:, None] * [1, 0, 0])
+        a, s = b.read([2, 3, 4]), b.read(slice(2, 5))
+        for name in ("t_sample", "raw", "quat", "pos", "vel", "valid", "tracking_lost", "t_pub"):
+            np.testing.assert_array_equal(getattr(s, name), getattr(a, name), err_msg=name)
+        np.testing.assert_array_equal(s.t_sample, 0.1 * np.arange(2, 5))
+        np.testing.assert_array_equal(s.raw[:, 1], [12, 13, 14])
