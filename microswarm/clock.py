@@ -10,6 +10,8 @@ from __future__ import annotations
 import abc
 import time
 
+import numpy as np
+
 
 class Clock(abc.ABC):
     """Monotonic seconds since the clock's start, and the matching Unix time."""
@@ -32,11 +34,10 @@ class Clock(abc.ABC):
         """Unix time [s] of clock time t (default: now)."""
         return self.wall_epoch + (self.now() if t is None else t)
 
-    def unix_usec(self, ts) -> list[int]:
-        """Unix times [us], as ints, of the clock times ts [s] (a sequence; one pass for a
-        group's mocap samples)."""
-        epoch = self.wall_epoch
-        return [int(round((epoch + t) * 1e6)) for t in ts]
+    def unix_usec(self, ts) -> np.ndarray:
+        """Unix times [us] (uint64) of the clock times ts [s] (a sequence; one pass for a
+        group's mocap samples), rounded to nearest, ties to even, as Python's round."""
+        return np.rint((self.wall_epoch + np.asarray(ts, float)) * 1e6).astype(np.uint64)
 
 
 SLEEP_QUANTUM = 0.001   # [s] longest single sleep of RealClock.sleep_until (see there)
