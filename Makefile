@@ -48,11 +48,19 @@ MAVLINK_H := firmware_c/build/mavlink/common/mavlink.h
 IO_LIB := bridge/links/batch_io/build/libmsio.so
 IO_SRC := bridge/links/batch_io/udp_batch.c bridge/links/batch_io/udp_batch.h
 
-codec: $(CODEC_LIB) $(IO_LIB)
+# the group node's position controller compiled (bridge/control/compiled/position.h): eq. 5 in one call
+CONTROL_LIB := bridge/control/compiled/build/libmscontrol.so
+CONTROL_SRC := bridge/control/compiled/position.c bridge/control/compiled/position.h
+
+codec: $(CODEC_LIB) $(IO_LIB) $(CONTROL_LIB)
 
 $(IO_LIB): $(IO_SRC)
 	@mkdir -p $(@D)
 	$(CC) -std=c99 -Wall -Wextra -Werror -pedantic -O2 -fPIC -shared -o $@ bridge/links/batch_io/udp_batch.c
+
+$(CONTROL_LIB): $(CONTROL_SRC)
+	@mkdir -p $(@D)
+	$(CC) -std=c99 -Wall -Wextra -Werror -pedantic -O2 -fPIC -shared -o $@ bridge/control/compiled/position.c -lm
 
 $(CODEC_LIB): $(CODEC_SRC) $(wildcard $(MAVLINK_H)) | firmware
 	@mkdir -p $(@D)
@@ -81,4 +89,4 @@ experiments: setup
 
 clean:
 	$(MAKE) -C firmware_c clean
-	rm -rf bridge/mavlink/codec/build bridge/links/batch_io/build
+	rm -rf bridge/mavlink/codec/build bridge/links/batch_io/build bridge/control/compiled/build

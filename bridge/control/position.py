@@ -1,4 +1,5 @@
-"""Position controller of paper 4.1 (eq. 5) for a group of n vehicles, one numpy pass.
+"""Position controller of paper 4.1 (eq. 5) for a group of n vehicles, one C call a tick
+(bridge/control/compiled) of the numpy reference written here (:func:`reference_update`).
 
 Frames: world ENU (a3 up), body FLU, R body-to-world (docs/conventions.md).
 
@@ -41,6 +42,7 @@ import dataclasses
 import numpy as np
 
 from microswarm.airframe import GRAVITY, Airframe
+from microswarm.bridge.control.compiled import PositionKernel
 from microswarm.trajectory import FlatState
 from microswarm.rotations import quat_from_matrix
 
@@ -145,9 +147,11 @@ class PositionController:
     """
 
     def __init__(self, airframe: Airframe, n: int, gains: PositionGains | None = None,
-                 vehicle_gains: dict | None = None):
+                 vehicle_gains: dict | None = None, compiled: bool = True):
         """``vehicle_gains``: {row: PositionGains} of the vehicles flown with gains of their own
-        (an autopilot's: PositionGains.for_attitude_lag); the others fly ``gains``."""
+        (an autopilot's: PositionGains.for_attitude_lag); the others fly ``gains``.  ``compiled``:
+        update in one C call (raises ControlNotBuilt here if the library is missing), else in
+        numpy (:func:`reference_update`)."""
         self.airframe = airframe
         self.n = n
         self.gains = gains if gains is not None else PositionGains.default(airframe)
@@ -168,6 +172,10 @@ class PositionController:
         # drag feed-forward: linear drag [N s/m] and rotor drag at hover rotor speed [N s/m]
         self._drag_linear = airframe.drag_coefficient
         self._drag_rotor = 4.0 * airframe.rotor_drag_coefficient * airframe.hover_rotor_speed
+        self._kernel = PositionKernel(n, self._kp, self._kv, self._ki, self._i_max, self._i_on,
+                                      self._tan_max_tilt, self.mass, GRAVITY, self.max_thrust,
+                                      self.gains.drag_feedforward, self._drag_linear,
+                                      self._drag_rotor) if compiled else None
 
     def reset(self, idx=None) -> None:
         """Clear the integral of vehicles idx (default all), e.g. on take-off."""
@@ -179,58 +187,72 @@ class PositionController:
 
         pos, vel (n, 3) world ENU [m], [m/s]; R (n, 3, 3) measured attitude body-to-world (from
         mocap); ref the group's reference at this tick, ``ReferenceBatch.sample(t)``, arrays
-        (n, 3) / (n,); dt [s] since the previous tick, for the integral.
+        (n, 3) / (n,); dt [s] since the previous tick, for the integral.  The equations are
+        :func:`reference_update`'s, in one C call (bridge/control/compiled; ``compiled=False``:
+        the numpy reference itself); the returned arrays are fresh.
         """
-        m = self.mass
-        e_p = pos - ref.pos
-        e_v = vel - ref.vel
-        # eq. 5 (full form): F_des = -Kp e_p - Kv e_v - Ki int e_p + m g a3 + m a_T
-        F = -self._kp * e_p - self._kv * e_v - self._ki * self.integral + m * ref.acc
-        F[:, 2] += m * GRAVITY
-        if self.gains.drag_feedforward:   # Faessler et al. 2018: the drag at v_T, in-plane part on the measured b3
-            b3_m = R[:, :, 2]
-            v_t = ref.vel
-            F += self._drag_linear * v_t + self._drag_rotor * (v_t - _dot(v_t, b3_m)[:, None] * b3_m)
+        if self._kernel is None:
+            return reference_update(self, pos, vel, R, ref, dt)
+        quat, thrust, rates, R_des, saturated = self._kernel.update(
+            pos, vel, R, ref.pos, ref.vel, ref.acc, ref.jerk, ref.yaw, ref.yaw_rate, dt, self.integral)
+        return AttitudeCommand(quat=quat, thrust=thrust, body_rates=rates, R_des=R_des, saturated=saturated)
 
-        # tilt limit: keep the vertical part (>= 0), shorten the horizontal one
-        Fz = np.maximum(F[:, 2], 0.0)
-        h = np.linalg.norm(F[:, :2], axis=1)
-        h_max = Fz * self._tan_max_tilt
-        tilt_limited = h > h_max
-        scale = np.where(tilt_limited, h_max / np.where(h > 0, h, 1.0), 1.0)
-        F = np.column_stack([F[:, :2] * scale[:, None], Fz])
-        F_norm = np.linalg.norm(F, axis=1)
-        ok = F_norm > 1e-9 * m * GRAVITY
-        F_safe = np.where(ok, F_norm, 1.0)
-        b3 = np.where(ok[:, None], F / F_safe[:, None], _A3)
 
-        # eq. 5: u1 = F_des . b3 (measured b3), clamped to what the rotors give
-        u1_raw = _dot(F, R[:, :, 2])
-        u1 = np.clip(u1_raw, 0.0, self.max_thrust)
-        saturated = tilt_limited | (u1 != u1_raw)
+def reference_update(ctl: PositionController, pos: np.ndarray, vel: np.ndarray, R: np.ndarray,
+                     ref: FlatState, dt: float) -> AttitudeCommand:
+    """:meth:`PositionController.update` in numpy, the reference the compiled controller is
+    tested against (tests/test_position_controller_c.py): the module docstring's equations,
+    step by step.  Advances ``ctl.integral`` (a new array)."""
+    m = ctl.mass
+    e_p = pos - ref.pos
+    e_v = vel - ref.vel
+    # eq. 5 (full form): F_des = -Kp e_p - Kv e_v - Ki int e_p + m g a3 + m a_T
+    F = -ctl._kp * e_p - ctl._kv * e_v - ctl._ki * ctl.integral + m * ref.acc
+    F[:, 2] += m * GRAVITY
+    if ctl.gains.drag_feedforward:   # Faessler et al. 2018: the drag at v_T, in-plane part on the measured b3
+        b3_m = R[:, :, 2]
+        v_t = ref.vel
+        F += ctl._drag_linear * v_t + ctl._drag_rotor * (v_t - _dot(v_t, b3_m)[:, None] * b3_m)
 
-        # R_des from b3_des and psi_T (Mellinger & Kumar 2011, sec. IV)
-        c, s = np.cos(ref.yaw), np.sin(ref.yaw)
-        zero = np.zeros_like(c)
-        x_c = np.stack([c, s, zero], axis=1)
-        y_c = np.stack([-s, c, zero], axis=1)
-        b2 = _cross(b3, x_c)
-        b2 /= np.linalg.norm(b2, axis=1, keepdims=True)
-        b1 = _cross(b2, b3)
-        R_des = np.stack([b1, b2, b3], axis=2)
+    # tilt limit: keep the vertical part (>= 0), shorten the horizontal one
+    Fz = np.maximum(F[:, 2], 0.0)
+    h = np.linalg.norm(F[:, :2], axis=1)
+    h_max = Fz * ctl._tan_max_tilt
+    tilt_limited = h > h_max
+    scale = np.where(tilt_limited, h_max / np.where(h > 0, h, 1.0), 1.0)
+    F = np.column_stack([F[:, :2] * scale[:, None], Fz])
+    F_norm = np.linalg.norm(F, axis=1)
+    ok = F_norm > 1e-9 * m * GRAVITY
+    F_safe = np.where(ok, F_norm, 1.0)
+    b3 = np.where(ok[:, None], F / F_safe[:, None], _A3)
 
-        # flatness feed-forward of the body rates (M&K eq. 7-8; exact r, module docstring)
-        j = ref.jerk
-        h_w = (m / F_safe)[:, None] * (j - _dot(b3, j)[:, None] * b3)
-        h_w[~ok] = 0.0
-        p = -_dot(h_w, b2)
-        q = _dot(h_w, b1)
-        r = (p * _dot(b3, x_c) + ref.yaw_rate * _dot(b2, y_c)) / _dot(b1, x_c)
+    # eq. 5: u1 = F_des . b3 (measured b3), clamped to what the rotors give
+    u1_raw = _dot(F, R[:, :, 2])
+    u1 = np.clip(u1_raw, 0.0, ctl.max_thrust)
+    saturated = tilt_limited | (u1 != u1_raw)
 
-        # integral with anti-windup: frozen while saturated, clamped to i_limit
-        grow = (~saturated)[:, None] & self._i_on
-        self.integral = np.clip(self.integral + np.where(grow, e_p * dt, 0.0), -self._i_max, self._i_max)
+    # R_des from b3_des and psi_T (Mellinger & Kumar 2011, sec. IV)
+    c, s = np.cos(ref.yaw), np.sin(ref.yaw)
+    zero = np.zeros_like(c)
+    x_c = np.stack([c, s, zero], axis=1)
+    y_c = np.stack([-s, c, zero], axis=1)
+    b2 = _cross(b3, x_c)
+    b2 /= np.linalg.norm(b2, axis=1, keepdims=True)
+    b1 = _cross(b2, b3)
+    R_des = np.stack([b1, b2, b3], axis=2)
 
-        return AttitudeCommand(quat=quat_from_matrix(R_des), thrust=u1 / self.max_thrust,
-                               body_rates=np.stack([p, q, r], axis=1), R_des=R_des,
-                               saturated=saturated)
+    # flatness feed-forward of the body rates (M&K eq. 7-8; exact r, module docstring)
+    j = ref.jerk
+    h_w = (m / F_safe)[:, None] * (j - _dot(b3, j)[:, None] * b3)
+    h_w[~ok] = 0.0
+    p = -_dot(h_w, b2)
+    q = _dot(h_w, b1)
+    r = (p * _dot(b3, x_c) + ref.yaw_rate * _dot(b2, y_c)) / _dot(b1, x_c)
+
+    # integral with anti-windup: frozen while saturated, clamped to i_limit
+    grow = (~saturated)[:, None] & ctl._i_on
+    ctl.integral = np.clip(ctl.integral + np.where(grow, e_p * dt, 0.0), -ctl._i_max, ctl._i_max)
+
+    return AttitudeCommand(quat=quat_from_matrix(R_des), thrust=u1 / ctl.max_thrust,
+                           body_rates=np.stack([p, q, r], axis=1), R_des=R_des,
+                           saturated=saturated)

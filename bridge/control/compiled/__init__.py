@@ -1,0 +1,116 @@
+"""cffi binding of the compiled position controller (``bridge/control/compiled/position.h``).
+
+``PositionKernel`` runs ``PositionController.update`` (paper eq. 5 with the Mellinger & Kumar
+feed-forward, documented with its numpy reference in ``bridge/control/position.py``) for a
+group in one C call: numpy's fixed cost of its ~40 calls was 300 us a tick at 20 vehicles.
+``matrix_from_quat`` and ``quat_from_matrix`` are ``microswarm.rotations``' in one call each.
+The library is ``bridge/control/compiled/build/libmscontrol.so`` (``make codec``, part of
+``make setup``), loaded in cffi ABI mode like the codec.  Arrays are float64; inputs of another
+dtype or layout are copied, a wrong shape raises ValueError (C reads exactly the shapes given).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from cffi import FFI
+
+from microswarm.cbinding import LazyLibrary, declarations
+
+_DIR = Path(__file__).resolve().parent
+LIBRARY = _DIR / "build" / "libmscontrol.so"
+_HEADER = _DIR / "position.h"
+
+
+class ControlNotBuilt(RuntimeError):
+    """The compiled controller is missing: run ``make codec`` (part of ``make setup``)."""
+
+
+_ffi = FFI()
+_ffi.cdef(declarations(_HEADER))
+_library = LazyLibrary(_ffi, LIBRARY, ControlNotBuilt, "run `make codec` (or `make setup`)")
+_f = _ffi.from_buffer
+
+
+def _f64(a, shape: tuple, name: str) -> np.ndarray:
+    a = np.ascontiguousarray(a, np.float64)
+    if a.shape != shape:
+        raise ValueError(f"{name}: shape {a.shape}, expected {shape}")
+    return a
+
+
+def matrix_from_quat(q) -> np.ndarray:
+    """Quaternions (..., 4) [w, x, y, z] (normalised here) -> rotation matrices (..., 3, 3), as
+    ``microswarm.rotations.matrix_from_quat``."""
+    q = np.ascontiguousarray(q, np.float64)
+    if q.ndim < 1 or q.shape[-1] != 4:
+        raise ValueError(f"q: shape {q.shape}, expected (..., 4)")
+    R = np.empty(q.shape[:-1] + (3, 3))
+    n = q.size // 4
+    if n:
+        _library.get().ms_matrix_from_quat(n, _f("double[]", q), _f("double[]", R))
+    return R
+
+
+def quat_from_matrix(R) -> np.ndarray:
+    """Rotation matrices (..., 3, 3) -> unit quaternions (..., 4) [w, x, y, z], w >= 0, as
+    ``microswarm.rotations.quat_from_matrix`` (Shepperd's method)."""
+    R = np.ascontiguousarray(R, np.float64)
+    if R.ndim < 2 or R.shape[-2:] != (3, 3):
+        raise ValueError(f"R: shape {R.shape}, expected (..., 3, 3)")
+    q = np.empty(R.shape[:-2] + (4,))
+    n = q.size // 4
+    if n:
+        _library.get().ms_quat_from_matrix(n, _f("double[]", R), _f("double[]", q))
+    return q
+
+
+class PositionKernel:
+    """The per-row gains and constants of one group's controller, held as C sees them.
+
+    kp, kv, ki, i_max (n, 3), i_on (n, 3) bool, tan_max_tilt (n,); mass [kg], g [m/s^2],
+    max_thrust [N]; drag: feed the drag at v_T forward with drag_linear, drag_rotor [N s/m].
+    Raises ControlNotBuilt here, at construction, when the library is missing.
+    """
+
+    def __init__(self, n: int, kp, kv, ki, i_max, i_on, tan_max_tilt, mass: float, g: float,
+                 max_thrust: float, drag: bool, drag_linear: float, drag_rotor: float):
+        self._lib = _library.get()
+        self.n = n = int(n)
+        self._fixed = (_f64(kp, (n, 3), "kp"), _f64(kv, (n, 3), "kv"), _f64(ki, (n, 3), "ki"),
+                       _f64(i_max, (n, 3), "i_max"), np.ascontiguousarray(i_on, np.uint8),
+                       _f64(tan_max_tilt, (n,), "tan_max_tilt"))
+        if self._fixed[4].shape != (n, 3):
+            raise ValueError(f"i_on: shape {self._fixed[4].shape}, expected {(n, 3)}")
+        self._c_fixed = tuple(_f("uint8_t[]" if a.dtype == np.uint8 else "double[]", a) for a in self._fixed)
+        self._scalars = (float(mass), float(g), float(max_thrust))
+        self._drag = (1 if drag else 0, float(drag_linear), float(drag_rotor))
+        self._integral = None          # the integral array last seen, and its C view
+        self._c_integral = None
+
+    def update(self, pos, vel, R, ref_pos, ref_vel, ref_acc, ref_jerk, yaw, yaw_rate, dt: float,
+               integral: np.ndarray):
+        """One tick (position.h, ms_position_update); ``integral`` (n, 3) float64 C-contiguous
+        is updated in place.  Returns fresh arrays (quat (n, 4), thrust (n,), body_rates (n, 3),
+        R_des (n, 3, 3), saturated (n,) bool)."""
+        n = self.n
+        v3 = (n, 3)
+        if integral is not self._integral:
+            if not (isinstance(integral, np.ndarray) and integral.dtype == np.float64
+                    and integral.shape == v3 and integral.flags.c_contiguous and integral.flags.writeable):
+                raise ValueError(f"integral: need a writeable C-contiguous float64 array {v3}")
+            self._integral, self._c_integral = integral, _f("double[]", integral)
+        # the outputs in one block (one allocation, one C view), contiguous views of it
+        block = np.empty(17 * n)
+        saturated = np.zeros(n, np.bool_)
+        out = _f("double[]", block)
+        d = "double[]"
+        self._lib.ms_position_update(
+            n, _f(d, _f64(pos, v3, "pos")), _f(d, _f64(vel, v3, "vel")), _f(d, _f64(R, (n, 3, 3), "R")),
+            _f(d, _f64(ref_pos, v3, "ref.pos")), _f(d, _f64(ref_vel, v3, "ref.vel")),
+            _f(d, _f64(ref_acc, v3, "ref.acc")), _f(d, _f64(ref_jerk, v3, "ref.jerk")),
+            _f(d, _f64(yaw, (n,), "ref.yaw")), _f(d, _f64(yaw_rate, (n,), "ref.yaw_rate")),
+            *self._c_fixed, *self._scalars, float(dt), *self._drag, self._c_integral,
+            out, out + 4 * n, out + 5 * n, out + 8 * n, _f("uint8_t[]", saturated))
+        return (block[:4 * n].reshape(n, 4), block[4 * n:5 * n], block[5 * n:8 * n].reshape(n, 3),
+                block[8 * n:].reshape(n, 3, 3), saturated)
