@@ -128,6 +128,37 @@ def test_compiled_controller_equals_the_numpy_reference(seed, extra, drag, zero_
     np.testing.assert_array_equal(c_ctl.integral[rows], alone.integral)
 
 
+def test_integrals_agree_after_many_ticks_at_and_inside_the_clamp():
+    """GIVEN 12 vehicles held 1-6 cm off their references (some above, some below, every axis),
+    a third of them on ArduPilot's gains, one with a NaN position, the drag feed-forward on
+    WHEN the compiled controller and the numpy reference are updated 1500 times (15 s at 100 Hz)
+    THEN their integrals agree to 1e-12 at the end, several axes sit exactly at their clamp
+    +-i_max and others inside it, the NaN vehicle's stayed zero (saturated: frozen), and the last
+    commands agree."""
+    rng = np.random.default_rng(21)
+    n = 12
+    g = PositionGains.default(AF)
+    base = PositionGains(g.kp, g.kv, g.ki, g.i_limit, g.max_tilt, drag_feedforward=True)
+    ap = PositionGains.for_attitude_lag(AF.mass, 0.25, 0.1)
+    vg = {i: ap for i in range(0, n, 3)}
+    ref = FlatState(rng.normal(size=(n, 3)) + [0, 0, 1.5], rng.normal(scale=0.5, size=(n, 3)), np.zeros((n, 3)),
+                    np.zeros((n, 3)), np.zeros((n, 3)), rng.uniform(-np.pi, np.pi, n), np.zeros(n))
+    pos = ref.pos + rng.choice([-1, 1], (n, 3)) * rng.uniform(0.01, 0.06, (n, 3))
+    pos[5, 0] = np.nan
+    R = Rotation.from_rotvec(rng.normal(scale=0.05, size=(n, 3))).as_matrix()
+    c_ctl = PositionController(AF, n, base, vg)
+    py_ctl = PositionController(AF, n, base, vg, compiled=False)
+    for _ in range(1500):
+        c = c_ctl.update(pos, ref.vel, R, ref, 0.01)
+        p = reference_update(py_ctl, pos, ref.vel, R, ref, 0.01)
+    _close(c_ctl.integral, py_ctl.integral, "integral")
+    for f in FIELDS + ("saturated",):
+        _close(getattr(c, f), getattr(p, f), f)
+    at_clamp = np.abs(c_ctl.integral) == c_ctl._i_max
+    assert 3 <= at_clamp.sum() < 3 * n - 3
+    assert c.saturated[5] and np.all(c_ctl.integral[5] == 0.0)
+
+
 def test_compiled_controller_matches_level_hover_and_yaw_by_hand():
     """GIVEN two level vehicles at rest on a hover reference, one yawed by 2.5 rad, the other 1 m
     to the +x side and 0.1 m low of it (a wrong sign or swapped axis changes the tilt direction)
