@@ -53,7 +53,8 @@ from microswarm.bridge.mavlink.boundary import GroupCodec, time_boot_ms
 from microswarm.bridge.phases import FLYING, Phase
 from microswarm.bridge.events import EventKind as K, repeats_suffix
 from microswarm.bridge.status import Event, StatusColumns
-from microswarm.bridge.daemon.radio import Reception
+from microswarm.bridge.daemon.radio import HopCycles, Reception
+from microswarm.bridge.links.batch_io import gather
 from microswarm.bridge.mavlink.telemetry import RESULT_ACCEPTED, GroupTelemetry
 from microswarm.repeats import RepeatFilter
 from microswarm.bridge.mavlink import ardupilot
@@ -232,9 +233,12 @@ class GroupNode:
         self._by_module: dict[str, dict[int, VehicleSession]] = {}   # module -> channel -> vehicle
         for v in self.vehicles:
             self._by_module.setdefault(v.spec.radio_module, {})[v.channel] = v
-        # every module's telemetry in one read per link (radio.Reception), handed out by row
-        self._reception = Reception(modules.values(), {(name, ch): v.index for name, on in self._by_module.items()
-                                                       for ch, v in on.items()})
+        # every module's hop cycle in one pass (radio.HopCycles: first, its channel figures in one
+        # table), and their telemetry in one read per link (radio.Reception), handed out by row
+        rows = {(name, ch): v.index for name, on in self._by_module.items() for ch, v in on.items()}
+        self._hops = HopCycles(modules.values(), rows)
+        self._reception = Reception(modules.values(), rows)
+        self._records = None                 # this tick's batched setpoints, logged once sent (_sent)
         self._fresh = None                   # this tick's new mocap samples, for _mocap_frames
         lo, hi = np.asarray(settings.room_min, float), np.asarray(settings.room_max, float)
         self._fence = [("GF_X_MIN", lo[0] - FENCE_MARGIN), ("GF_X_MAX", hi[0] + FENCE_MARGIN),
@@ -245,6 +249,8 @@ class GroupNode:
         if log is not None:
             for v in self.vehicles:
                 v.log_buf = log.buffer(v.sysid)
+        bufs = [v.log_buf for v in self.vehicles]         # by row, for _log_batch (None: not every vehicle has one)
+        self._log_bufs = np.array(bufs + [None], object)[:-1] if all(b is not None for b in bufs) else None
 
     def _ardupilot_session(self, v: VehicleSession):
         return ardupilot.ArduPilotSession(
@@ -370,22 +376,26 @@ class GroupNode:
             for c in commands:
                 self._apply(c)
             self._control(t, self._supervise(t))
-            # the hop cycles' datagrams go out together, one call per link (UdpLink.flush)
-            for m in self.modules.values():
-                m.link.cork()
-            sent = []
-            try:
-                for m in self.modules.values():
-                    sent.append((m.name, m.run_frame(t)))
-            finally:
-                for m in self.modules.values():
-                    m.link.flush()
-            self._sent(sent)
+            self._transmit(t)
             self._mocap_frames(t)
             self._receive(t)
         finally:
             self._ms_now = self._stamp = None
         self._tick_ms.append(1e3 * (time.perf_counter() - w0))
+
+    def _transmit(self, t: float) -> None:
+        """The hop cycles (radio.HopCycles): their datagrams go out together, one call per link
+        (UdpLink.flush), then what went is logged and counted (:meth:`_sent`)."""
+        hops = self._hops
+        hops.cork()
+        sent = None
+        try:
+            sent = hops.run(t)
+        finally:
+            try:
+                hops.flush()
+            finally:
+                self._sent(sent)
 
     def _receive(self, t: float) -> None:
         """Every chunk the modules received (one read per link: radio.Reception), parsed in one
@@ -551,22 +561,37 @@ class GroupNode:
         else:
             rows = np.flatnonzero(active)
             quat, rates, thrust = quat[rows], rates[rows], thrust[rows]
-        setpoints, frames = self.codec.control(rows, self._ms_now, quat, rates, thrust,
-                                               ref.pos[rows], ref.vel[rows], ref.acc[rows],
-                                               ref.yaw[rows], ref.yaw_rate[rows])
-        vehicles = self.vehicles
-        for i, setpoint, frame in zip(rows.tolist(), setpoints, frames):
-            v = vehicles[i]
-            v.module.submit_setpoint(v.channel, setpoint, t)
-            self._log(v, frame)
+        data, off, length = self.codec.control(rows, self._ms_now, quat, rates, thrust, ref.pos[rows], ref.vel[rows],
+                                               ref.acc[rows], ref.yaw[rows], ref.yaw_rate[rows], arrays=True)
+        # the setpoints to the hop cycles as they are (one buffer); a row the batch does not send
+        # (command frames waiting, a link without batches) is offered to its module and its log
+        # frame logged now, the batch's once sent (_sent: the same records, in the same order)
+        batched = self._hops.submit(rows, t, data, off[:, 0], length[:, 0])
+        if not batched.all():
+            vehicles = self.vehicles
+            for j in np.flatnonzero(~batched).tolist():
+                self._log(vehicles[rows[j]], data[off[j, 1]:off[j, 1] + length[j, 1]])
+        self._records = (rows[batched], data, off[batched], length[batched])
 
     # --- logging and status ---------------------------------------------------------------
-    def _sent(self, sent: list) -> None:
-        """What the modules put on the air this tick (``RadioModule.run_frame``), gone from the
-        links now: each frame logged, and per setpoint its vehicle's count, largest gap and
-        pose-to-link latency (from the pose's arrival on the bus to now, past the flush)."""
+    def _sent(self, sent: tuple | None) -> None:
+        """What the hop cycles put on the air this tick (``HopCycles.run``: the batch's rows and
+        slots, and what modules sent themselves), gone from the links now: each frame logged, and
+        per setpoint its vehicle's count, largest gap and pose-to-link latency (from the pose's
+        arrival on the bus to now, past the flush).  None: the cycle failed; the batch's log
+        frames are logged (its setpoints may not have gone)."""
         now = time.monotonic()
-        rows, slots = [], []
+        records, self._records = self._records, None
+        if sent is None:
+            if records is not None:
+                rows_b, data, off, length = records
+                for i, o, n in zip(rows_b.tolist(), off[:, 1].tolist(), length[:, 1].tolist()):
+                    self._log(self.vehicles[i], data[o:o + n])
+            return
+        rows_b, slots_b, commands, sent = sent
+        if records is not None and len(records[0]):
+            self._log_batch(*records, commands)
+        rows, slots = [rows_b], [slots_b]
         log_frames = self._log_frames
         for module, transmissions in sent:
             on_module = self._by_module.get(module)
@@ -578,18 +603,47 @@ class GroupNode:
                     continue
                 log_frames(v, frames)
                 if with_setpoint:
-                    rows.append(v.index)
-                    slots.append(t_slot)
-        if not rows:
+                    rows.append([v.index])
+                    slots.append([t_slot])
+        rows = np.concatenate(rows).astype(np.intp) if len(rows) > 1 else rows_b
+        if not len(rows):
             return
-        rows = np.array(rows, np.intp)
-        slots = np.array(slots)
+        slots = np.concatenate(slots) if len(slots) > 1 else slots_b
         self.latency.extend(now - self.pose_pub[rows])
         last = self._last_setpoint[rows]
         gap = np.where(np.isfinite(last), slots - last, 0.0)
         self._max_setpoint_gap[rows] = np.maximum(self._max_setpoint_gap[rows], gap)
         self._last_setpoint[rows] = slots
         self._setpoints[rows] += 1
+
+    def _log_batch(self, rows: np.ndarray, data: bytes, off: np.ndarray, length: np.ndarray, commands: dict) -> None:
+        """The batch's records, in each row's log: the tick's stamp + its log frame (column 1 of
+        off, length), the stamp + each command frame that went before the setpoint
+        (``commands``: row -> frames, a few rows), then the stamp + its setpoint (column 0), as
+        _log of each would write them; built in one call, then one append per vehicle."""
+        stamp = self._stamp
+        apart = np.ones(len(rows), bool) if stamp is None or self._log_bufs is None else \
+            np.isin(rows, np.fromiter(commands, np.int64, len(commands))) if commands else None
+        if apart is not None:                  # rows with command frames (a few), or no tick buffers
+            for j in np.flatnonzero(apart).tolist():
+                (o0, o1), (n0, n1) = off[j].tolist(), length[j].tolist()
+                self._log_frames(self.vehicles[rows[j]], [data[o1:o1 + n1], *commands.get(int(rows[j]), ()),
+                                                          data[o0:o0 + n0]])
+            rows, off, length = rows[~apart], off[~apart], length[~apart]
+            if not len(rows):
+                return
+        bufs = self._log_bufs[rows]
+        s, k = len(stamp), len(rows)
+        # pieces of stamp + data: stamp, log frame, stamp, setpoint per row
+        piece_off = np.zeros((k, 4), np.int64)
+        piece_off[:, 1], piece_off[:, 3] = s + off[:, 1], s + off[:, 0]
+        piece_len = np.empty((k, 4), np.int64)
+        piece_len[:, 0] = piece_len[:, 2] = s
+        piece_len[:, 1], piece_len[:, 3] = length[:, 1], length[:, 0]
+        out = memoryview(gather(stamp + data, piece_off.ravel(), piece_len.ravel()))
+        end = np.cumsum(piece_len.sum(axis=1))
+        for buf, a, b in zip(bufs.tolist(), (end - end[0]).tolist(), end.tolist()):
+            buf += out[a:b]
 
     def _log(self, v: VehicleSession, frame: bytes) -> None:
         """Append a frame to v's log (:meth:`_log_frames`)."""
@@ -653,22 +707,23 @@ class GroupNode:
             "formation_error_m": e_f_norm[k] if n else None, "local_error_m": float(e_l[k]) if n else None,
             "tick_ms": tick_ms, "cpu_percent": cpu_percent, "t": t, "latency_ms": latency, "node": self.name})
             for k, (group, a, size, n) in enumerate(zip(self.groups, starts.tolist(), sizes, n_fly.tolist()))]
-        stats = [v.module.stats[v.channel] for v in order]
+        radio, stat_rows = self._hops.table, self._hops.stat_row[idx]
         pos = self.pos[idx].copy()
         pos[~seen[idx]] = np.nan
         cols = StatusColumns(
             groups, np.array([v.sysid for v in order], np.int64), [v.spec.radio_module for v in order],
             np.array([v.channel for v in order], np.int64), [v.state for v in order],
             [v.tm.state_text for v in order], pos, err_m[idx],
-            np.array([st.rate(st.sent_times, t) for st in stats]), np.array([st.rate(st.rx_times, t) for st in stats]),
-            np.array([v.tm.loss_ratio for v in order]), 1e3 * np.array([st.last_age for st in stats]),
+            radio.sent_times.rate(stat_rows, t), radio.rx_times.rate(stat_rows, t),
+            np.array([v.tm.loss_ratio for v in order]), 1e3 * radio.last_age[stat_rows],
             np.array([v.tm.battery_remaining for v in order], np.int64), np.array([v.link_lost for v in order], bool),
             tracking_lost[idx], {k: v.ref_status for k, v in enumerate(order)})
         return cols if columns else cols.group_status()
 
     def summary(self) -> dict:
+        superseded = self._hops.table.superseded[self._hops.stat_row].tolist()
         return {str(v.sysid): {
             "group": v.group, "state": v.state, "setpoints": int(self._setpoints[v.index]),
             "max_setpoint_gap_s": round(float(self._max_setpoint_gap[v.index]), 4), "telemetry_frames": v.tm.frames,
             "telemetry_lost": v.tm.lost, "mocap_used": v.mocap_used,
-            "setpoints_superseded": v.module.stats[v.channel].superseded} for v in self.vehicles}
+            "setpoints_superseded": superseded[v.index]} for v in self.vehicles}

@@ -44,28 +44,117 @@ class RadioTiming:
         return int(math.floor(self.frame / (self.tune + self.slot) + 1e-9))
 
 
-@dataclasses.dataclass
+class Rings:
+    """The latest ``size`` values of each of n rows, in one (n, size) array (NaN where none yet):
+    a channel's setpoint ages, send times, telemetry arrival times.  Rows are pushed together."""
+
+    def __init__(self, n: int, size: int):
+        self.data = np.full((n, size), np.nan)
+        self.next = np.zeros(n, np.int64)         # where each row's next value goes
+
+    def push(self, rows, values) -> None:
+        """Append values[k] to row rows[k] (the rows distinct)."""
+        nxt = self.next[rows]
+        self.data[rows, nxt] = values
+        self.next[rows] = (nxt + 1) % self.data.shape[1]
+
+    def push_each(self, rows, value: float) -> None:
+        """Append value once for every entry of rows (a row may come several times)."""
+        rows, times = np.unique(rows, return_counts=True)
+        for k in range(int(times.max(initial=0))):
+            self.push(rows[times > k], value)
+
+    def latest(self, rows) -> np.ndarray:
+        return self.data[rows, (self.next[rows] - 1) % self.data.shape[1]]
+
+    def values(self, row: int) -> list[float]:
+        """Row's values, oldest first."""
+        k = int(self.next[row])
+        v = np.concatenate([self.data[row, k:], self.data[row, :k]])
+        return v[~np.isnan(v)].tolist()
+
+    def rate(self, rows, now: float, window: float = 1.0) -> np.ndarray:
+        """(len(rows),) events per second over the ``window`` s that end at now, or at the row's
+        latest event if that is later (slot times lie a little after the frame's start)."""
+        end = np.fmax(now, self.latest(rows))
+        return (self.data[rows] > (end - window)[:, None]).sum(axis=1) / window
+
+    def copy_rows(self, other: "Rings", src, dst) -> None:
+        self.data[dst], self.next[dst] = other.data[src], other.next[src]
+
+
+class ChannelTable:
+    """What radio modules measured for their channels, as numpy columns, a row per channel (one
+    module's, or every module of a group node's: :meth:`RadioModule.share`), so that a hop cycle
+    over hundreds of vehicles counts in one pass."""
+
+    COUNTERS = ("sent",               # setpoints transmitted
+                "superseded",         # setpoints replaced by a newer one before their slot
+                "commands_sent",      # other frames transmitted in the slot
+                "commands_dropped",   # command frames dropped because the queue was full
+                "telemetry",          # telemetry chunks received
+                "queued")             # command frames waiting for the slot now
+    SIZES = {"ages": 500, "sent_times": 200, "rx_times": 400}     # the rings' lengths
+
+    def __init__(self, n: int):
+        self.n = n
+        for name in self.COUNTERS:
+            setattr(self, name, np.zeros(n, np.int64))
+        self.waiting = np.zeros(n, bool)              # a setpoint offered (submit_setpoint), not yet sent
+        self.last_age = np.full(n, np.nan)            # setpoint age at transmit [s]
+        self.ages = Rings(n, self.SIZES["ages"])                  # setpoint ages at transmit [s]
+        self.sent_times = Rings(n, self.SIZES["sent_times"])      # slot starts of the setpoints sent
+        self.rx_times = Rings(n, self.SIZES["rx_times"])          # telemetry arrival times
+
+    def copy_rows(self, other: "ChannelTable", src, dst) -> None:
+        """Rows src of other into rows dst of this table."""
+        for name in self.COUNTERS + ("waiting", "last_age"):
+            getattr(self, name)[dst] = getattr(other, name)[src]
+        for name in self.SIZES:
+            getattr(self, name).copy_rows(getattr(other, name), src, dst)
+
+    def sent_setpoints(self, rows, slots: np.ndarray, made) -> None:
+        """Setpoints made at flight time ``made`` went out in slots starting at ``slots`` on the
+        channels of table rows ``rows`` (distinct)."""
+        age = slots - made
+        self.sent[rows] += 1
+        self.last_age[rows] = age
+        self.ages.push(rows, age)
+        self.sent_times.push(rows, slots)
+
+
+def _column(name: str, kind):
+    return property(lambda self: kind(getattr(self._module.table, name)[self._module.row[self._channel]]),
+                    doc=f"this channel's {name} (its module's ChannelTable)")
+
+
 class ChannelStats:
-    """What a module measured for one vehicle's channel."""
+    """What a module measured for one vehicle's channel: a row of its module's ChannelTable."""
 
-    sent: int = 0              # setpoints transmitted
-    superseded: int = 0        # setpoints replaced by a newer one before their slot
-    commands_sent: int = 0     # other frames transmitted in the slot
-    commands_dropped: int = 0  # command frames dropped because the queue was full
-    telemetry: int = 0         # telemetry chunks received
-    last_age: float = math.nan         # setpoint age at transmit [s]
-    ages: collections.deque = dataclasses.field(default_factory=lambda: collections.deque(maxlen=500))
-    sent_times: collections.deque = dataclasses.field(default_factory=lambda: collections.deque(maxlen=200))
-    rx_times: collections.deque = dataclasses.field(default_factory=lambda: collections.deque(maxlen=400))
+    def __init__(self, module: "RadioModule", channel: int):
+        self._module, self._channel = module, channel
 
-    def rate(self, times, now: float, window: float = 1.0) -> float:
+    sent = _column("sent", int)
+    superseded = _column("superseded", int)
+    commands_sent = _column("commands_sent", int)
+    commands_dropped = _column("commands_dropped", int)
+    telemetry = _column("telemetry", int)
+    last_age = _column("last_age", float)
+
+    def _ring(self, name: str) -> list[float]:
+        return getattr(self._module.table, name).values(self._module.row[self._channel])
+
+    ages = property(lambda self: self._ring("ages"), doc="the latest setpoint ages [s], oldest first")
+    sent_times = property(lambda self: self._ring("sent_times"), doc="the latest setpoints' slot starts")
+    rx_times = property(lambda self: self._ring("rx_times"), doc="the latest telemetry arrival times")
+
+    @staticmethod
+    def rate(times, now: float, window: float = 1.0) -> float:
         """Events per second over the ``window`` s that end at now, or at the latest event
-        if that is later (slot times lie a little after the frame's start)."""
+        if that is later (times in order)."""
         if not times:
             return 0.0
         end = max(now, times[-1])
-        # times are in order: count those after end - window by bisection (C speed, not a
-        # Python loop over the deque: status is taken for hundreds of vehicles)
         return (len(times) - bisect.bisect_right(times, end - window)) / window
 
 
@@ -82,23 +171,47 @@ class RadioModule:
                 f"{timing.capacity} visits of {1e3 * timing.tune:g} ms tune + {1e3 * timing.slot:g} ms slot"))
         self.name, self.link, self.timing = name, link, timing
         self.channels = channels
-        self.stats = {c: ChannelStats() for c in channels}
+        self.table = ChannelTable(len(channels))      # its channels' figures (rows self.row[channel])
+        self.row = {c: k for k, c in enumerate(channels)}
+        self.stats = {c: ChannelStats(self, c) for c in channels}
         self._latest: dict[int, tuple[bytes, float]] = {}
         self._queued = {c: collections.deque() for c in channels}
 
+    def share(self, table: ChannelTable, rows) -> None:
+        """Keep this module's channel figures in rows ``rows`` of ``table`` (its channels in order;
+        a node's modules in one table, for the batched hop cycle); what was counted moves there."""
+        rows = np.asarray(rows, np.int64)
+        table.copy_rows(self.table, np.array([self.row[c] for c in self.channels], np.int64), rows)
+        self.table, self.row = table, dict(zip(self.channels, rows.tolist()))
+
     def submit_setpoint(self, channel: int, frame: bytes, t: float) -> None:
         """Offer the newest setpoint for ``channel`` (made at flight time t); replaces an unsent one."""
+        r = self.row[channel]
         if channel in self._latest:
-            self.stats[channel].superseded += 1
+            self.table.superseded[r] += 1
         self._latest[channel] = (frame, t)
+        self.table.waiting[r] = True
 
     def queue(self, channel: int, frame: bytes) -> None:
         """A command frame for ``channel``'s next slot (arm, termination, mocap); never superseded."""
         q = self._queued[channel]
+        r = self.row[channel]
         if len(q) >= MAX_QUEUED_COMMANDS:
-            self.stats[channel].commands_dropped += 1
+            self.table.commands_dropped[r] += 1
             return
         q.append(frame)
+        self.table.queued[r] += 1
+
+    def take_commands(self, channel: int) -> list:
+        """The command frames waiting for ``channel``'s slot, taken (and counted sent): the caller
+        sends them, then the setpoint, in the slot."""
+        q = self._queued[channel]
+        parts = list(q)
+        q.clear()
+        r = self.row[channel]
+        self.table.queued[r] = 0
+        self.table.commands_sent[r] += len(parts)
+        return parts
 
     def run_frame(self, t0: float) -> list[tuple[int, list, float, bool]]:
         """One hop cycle starting at flight time t0: each channel's slot, in order.  Returns what
@@ -106,27 +219,25 @@ class RadioModule:
         (the setpoint last among the frames)."""
         tune, slot = self.timing.tune, self.timing.slot
         visit = tune + slot
-        queued, stats, latest_by_ch = self._queued, self.stats, self._latest
+        queued, latest_by_ch, row, table = self._queued, self._latest, self.row, self.table
         send = self.link.send
         sent = []
+        setpoints = []                     # (table row, slot start, made at) of the setpoints sent
         for k, ch in enumerate(self.channels):
             start = t0 + k * visit + tune
             q = queued[ch]
             if q:
                 parts = list(q)
                 q.clear()
+                table.queued[row[ch]] = 0
             else:
                 parts = []
             latest = latest_by_ch.pop(ch, None)
             if latest is not None:
-                st = stats[ch]
                 parts.append(latest[0])
-                st.sent += 1
-                st.last_age = age = start - latest[1]
-                st.ages.append(age)
-                st.sent_times.append(start)
+                setpoints.append((row[ch], start, latest[1]))
                 if len(parts) > 1:
-                    st.commands_sent += len(parts) - 1
+                    table.commands_sent[row[ch]] += len(parts) - 1
                     data = b"".join(parts)
                 else:
                     data = parts[0]
@@ -135,28 +246,49 @@ class RadioModule:
             elif not parts:
                 continue
             else:
-                stats[ch].commands_sent += len(parts)
+                table.commands_sent[row[ch]] += len(parts)
                 data = b"".join(parts)
             send(ch, data, slot=(start, start + slot))
             sent.append((ch, parts, start, latest is not None))
+        if setpoints:
+            rows, starts, made = (np.array(c) for c in zip(*setpoints))
+            table.waiting[rows] = False
+            table.sent_setpoints(rows, starts, made)
         return sent
 
     def receive(self, now: float) -> list[tuple[int, bytes]]:
         """Telemetry that has arrived, as (channel, bytes), for this module's channels."""
-        out = []
+        out, rows = [], []
         for ch, data in self.link.recv_all():
-            st = self.stats.get(ch)
-            if st is None:
+            r = self.row.get(ch)
+            if r is None:
                 self.link.stats.dropped_rx += 1
                 continue
-            st.telemetry += 1
-            st.rx_times.append(now)
+            rows.append(r)
             out.append((ch, data))
+        if rows:
+            np.add.at(self.table.telemetry, rows, 1)
+            self.table.rx_times.push_each(rows, now)
         return out
 
     def age_percentiles(self, channel: int, q=(50, 99)) -> list[float]:
         ages = self.stats[channel].ages
-        return list(np.percentile(np.fromiter(ages, float), q)) if ages else [math.nan] * len(q)
+        return list(np.percentile(np.array(ages), q)) if ages else [math.nan] * len(q)
+
+
+def shared_table(modules) -> ChannelTable:
+    """One ChannelTable for every channel of ``modules`` (theirs if they share one already), so
+    that their figures are columns over all of them."""
+    modules = list(modules)
+    tables = {id(m.table): m.table for m in modules}
+    if len(tables) == 1:
+        return next(iter(tables.values()))
+    table = ChannelTable(sum(len(m.channels) for m in modules))
+    base = 0
+    for m in modules:
+        m.share(table, np.arange(base, base + len(m.channels)))
+        base += len(m.channels)
+    return table
 
 
 class Reception:
@@ -169,7 +301,8 @@ class Reception:
 
     def __init__(self, modules, rows: dict):
         self._sources = []               # per link read: [link, row by channel (-1: none), channel known,
-                                         #   its ChannelStats, table size (the last entry: beyond it)]
+                                         #   its ChannelTable row, table size (the last entry: beyond it),
+                                         #   the modules' ChannelTable]
         by_link: dict[int, list] = {}
         for m in modules:
             link = getattr(m.link, "shared", None) or m.link
@@ -184,18 +317,19 @@ class Reception:
 
     @staticmethod
     def _source(link, mods, rows) -> list:
+        table = shared_table(mods)
         if type(link)._recv_batch is Link._recv_batch:    # no batch read of its own: items, as they come
             return [link, {c: rows.get((m.name, c)) for m in mods for c in m.channels},
-                    {c: m.stats[c] for m in mods for c in m.channels}, None, None]
+                    {c: m.row[c] for m in mods for c in m.channels}, None, None, table]
         top = max((c for m in mods for c in m.channels), default=-1) + 1
         row_of = np.full(top + 1, -1, np.int64)          # the last entry: channels beyond the table
         known = np.zeros(top + 1, bool)
-        stats = [None] * (top + 1)
+        stat_row = np.zeros(top + 1, np.int64)
         for m in mods:
             for c in m.channels:
-                known[c], stats[c] = True, m.stats[c]
+                known[c], stat_row[c] = True, m.row[c]
                 row_of[c] = rows.get((m.name, c), -1)
-        return [link, row_of, known, stats, top]
+        return [link, row_of, known, stat_row, top, table]
 
     def receive(self, now: float) -> list[tuple]:
         """What arrived, for each kind of link (datagram links apart from byte streams), in arrival
@@ -205,19 +339,22 @@ class Reception:
         others (a few vehicles each: numpy's fixed cost would be more than the items')."""
         parts: dict[bool, list] = {}
         chunks: dict[bool, list] = {}
-        for link, row_of, known, stats, top in self._sources:
-            if top is None:                        # row_of, known: dicts by channel (rows, stats)
+        for link, row_of, known, stat_row, top, table in self._sources:
+            if top is None:                        # row_of, known: dicts by channel (rows, table rows)
                 into = chunks.setdefault(bool(link.datagrams), [])
+                counted = []
                 for ch, data in link.recv_all():
-                    st = known.get(ch)
-                    if st is None:
+                    r = known.get(ch)
+                    if r is None:
                         link.stats.dropped_rx += 1
                         continue
-                    st.telemetry += 1
-                    st.rx_times.append(now)
+                    counted.append(r)
                     row = row_of[ch]
                     if row is not None:
                         into.append((row, data))
+                if counted:
+                    np.add.at(table.telemetry, counted, 1)
+                    table.rx_times.push_each(counted, now)
                 continue
             got = link.recv_batch()
             if not len(got):
@@ -227,10 +364,9 @@ class Reception:
             ok = known[ch]
             if not ok.all():
                 link.stats.dropped_rx += int((~ok).sum())
-            for c in ch[ok].tolist():              # per item: its channel's count and arrival time
-                st = stats[c]
-                st.telemetry += 1
-                st.rx_times.append(now)
+            counted = stat_row[ch[ok]]             # per item: its channel's count and arrival time
+            np.add.at(table.telemetry, counted, 1)
+            table.rx_times.push_each(counted, now)
             rows = row_of[ch]
             keep = rows >= 0
             item = (rows, got.off, got.length, got.data) if keep.all() else \
@@ -247,3 +383,135 @@ class Reception:
                         np.concatenate([n for _, _, n, _ in items]), b"".join(d for *_, d in items)))
         out += [(datagrams, items) for datagrams, items in chunks.items() if items]
         return out
+
+
+class HopCycles:
+    """The hop cycles of a group node's radio modules in one pass, the common case batched.
+
+    Each tick every vehicle's setpoint goes out in its channel's slot.  :meth:`submit` takes the
+    tick's setpoints of k vehicle rows as one buffer with offsets and lengths.  A row whose
+    module's link sends batches (``send_batch``: UDP) and whose channel has no setpoint offered
+    through the module is sent by :meth:`run` with the others, one call per link, its slot start
+    ``t0 + k (tune + slot) + tune`` and its statistics computed as arrays; where command frames
+    wait (arm, termination, mocap, parameters: a few rows a tick) they are taken in Python and go
+    first, the setpoint last, in one datagram.  Every other row (links without batches: loopback
+    air, serial, CAN) goes through its module's :meth:`RadioModule.run_frame`, so what goes on
+    the air and what is counted are the same.
+
+    ``rows`` maps ``(module name, channel)`` to the vehicle row there.  The modules' channel
+    figures move into one :class:`ChannelTable` (``table``; vehicle row i's is ``stat_row[i]``),
+    so build this before a :class:`Reception` of the same modules.
+    """
+
+    def __init__(self, modules, rows: dict):
+        self.modules = list(modules)
+        self.table = shared_table(self.modules)
+        n = max(rows.values(), default=-1) + 1
+        self.stat_row = np.zeros(n, np.int64)           # vehicle row -> its channel's table row
+        self._module = np.zeros(n, np.int64)            # vehicle row -> its module (index in modules)
+        self._channel = np.zeros(n, np.int64)
+        self._offset = np.zeros(n)                      # k (tune + slot) of its slot k in the cycle
+        self._tune = np.zeros(n)
+        self._target = np.full(n, -1, np.int64)         # the batch link it goes out on (-1: none)
+        self._module_of_row = np.zeros(self.table.n, np.int64)   # table row -> module
+        self.batch_links: list = []
+        links: dict[int, object] = {}
+        index = {m.name: j for j, m in enumerate(self.modules)}
+        for j, m in enumerate(self.modules):
+            self._module_of_row[[m.row[c] for c in m.channels]] = j
+            link = getattr(m.link, "shared", None) or m.link
+            links.setdefault(id(link), link)
+        self.links = list(links.values())               # corked and flushed once a tick each
+        for (name, ch), i in rows.items():
+            j = index[name]
+            m = self.modules[j]
+            self.stat_row[i], self._module[i], self._channel[i] = m.row[ch], j, ch
+            self._offset[i] = m.channels.index(ch) * (m.timing.tune + m.timing.slot)
+            self._tune[i] = m.timing.tune
+            link = getattr(m.link, "shared", None) or m.link
+            if callable(getattr(link, "send_batch", None)):
+                if link not in self.batch_links:
+                    self.batch_links.append(link)
+                self._target[i] = self.batch_links.index(link)
+        self._batch = None                              # (rows, made, data, off, length) of submit
+
+    def submit(self, rows: np.ndarray, made: float, data: bytes, off: np.ndarray, length: np.ndarray) -> np.ndarray:
+        """The newest setpoints of vehicle ``rows`` (k, distinct), made at flight time ``made``:
+        row rows[j]'s frame is ``data[off[j]:off[j] + length[j]]``.  Returns the (k,) mask of the
+        rows the batch sends; the others were offered to their modules (submit_setpoint)."""
+        if self._batch is not None:                    # a batch not sent: its rows wait in the modules
+            self._spill()
+        fast = (self._target[rows] >= 0) & ~self.table.waiting[self.stat_row[rows]]
+        if not fast.all():
+            view = memoryview(data)
+            for j in np.flatnonzero(~fast).tolist():
+                i, o = int(rows[j]), int(off[j])
+                self.modules[self._module[i]].submit_setpoint(int(self._channel[i]), bytes(view[o:o + int(length[j])]), made)
+        self._batch = (rows[fast], made, data, off[fast], length[fast])
+        return fast
+
+    def _spill(self) -> None:
+        rows, made, data, off, length = self._batch
+        self._batch = None
+        for i, o, n in zip(rows.tolist(), off.tolist(), length.tolist()):
+            self.modules[self._module[i]].submit_setpoint(int(self._channel[i]), data[o:o + n], made)
+
+    def cork(self) -> None:
+        for link in self.links:
+            link.cork()
+
+    def flush(self) -> None:
+        for link in self.links:
+            link.flush()
+
+    def run(self, t0: float) -> tuple[np.ndarray, np.ndarray, dict, list]:
+        """One hop cycle of every module starting at flight time t0.  Returns what went on the
+        air, for the log: ``(rows, slots, commands, sent)``: the vehicle rows the batch sent a
+        setpoint to and their slot starts, ``{row: [command frames]}`` of those whose datagram
+        carried command frames before the setpoint, and ``[(module name, run_frame's list)]`` of
+        the modules that had anything else to send."""
+        table = self.table
+        batch, self._batch = self._batch, None
+        rows = np.zeros(0, np.int64) if batch is None else batch[0]
+        slots, commands = np.zeros(0), {}
+        if len(rows):
+            rows, made, data, off, length = batch
+            srow = self.stat_row[rows]
+            slots = t0 + self._offset[rows] + self._tune[rows]
+            table.sent_setpoints(srow, slots, made)
+            plain = table.queued[srow] == 0
+            if not plain.all():                          # command frames first, then the setpoint
+                modules, module, channel = self.modules, self._module, self._channel
+                extra = []
+                for j in np.flatnonzero(~plain).tolist():
+                    i, o = int(rows[j]), int(off[j])
+                    parts = commands[i] = modules[module[i]].take_commands(int(channel[i]))
+                    extra.append(b"".join(parts) + data[o:o + int(length[j])])
+                with_commands = rows[~plain]
+                extra_len = np.fromiter(map(len, extra), np.int64, len(extra))
+                extra_off = np.concatenate([[0], np.cumsum(extra_len[:-1])]).astype(np.int64)
+                self._send(with_commands, b"".join(extra), extra_off, extra_len)
+                rows_plain = rows[plain]
+                self._send(rows_plain, data, off[plain], length[plain])
+            else:
+                self._send(rows, data, off, length)
+        busy = np.flatnonzero((table.queued > 0) | table.waiting)
+        sent = []
+        if len(busy):
+            for j in np.unique(self._module_of_row[busy]).tolist():
+                m = self.modules[j]
+                sent.append((m.name, m.run_frame(t0)))
+        return rows, slots, commands, sent
+
+    def _send(self, rows: np.ndarray, data, off: np.ndarray, length: np.ndarray) -> None:
+        """Datagram k, ``data[off[k]:off[k] + length[k]]``, to vehicle row rows[k]: one call per link."""
+        if not len(rows):
+            return
+        target = self._target[rows]
+        first = int(target[0])
+        if (target == first).all():
+            self.batch_links[first].send_batch(self._channel[rows], data, off, length)
+            return
+        for k in np.unique(target).tolist():
+            on = target == k
+            self.batch_links[k].send_batch(self._channel[rows[on]], data, off[on], length[on])

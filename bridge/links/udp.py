@@ -153,7 +153,8 @@ class UdpLink(Link):
         self._next_drop_poll = 0.0    # time.monotonic() of the next kernel counter read
         self._taken: set[int] = set()                 # views served in this round (take)
         self._inbox: dict[int, list[bytes]] = collections.defaultdict(list)
-        self._corked, self._pending = False, []       # sends held until flush()
+        self._corked, self._pending = False, []       # sends held until flush(): (channel, bytes)
+        self._pending_batches: list[tuple] = []       # and (rows, data, off, length) of send_batch
         try:
             for channel, endpoint in endpoints.items():
                 remote = _resolve(endpoint[0], endpoint[1])
@@ -173,6 +174,9 @@ class UdpLink(Link):
             self._net_ip = np.array([a for a, _ in net], np.uint32)
             self._net_port = np.array([p for _, p in net], np.uint16)
             self._channel_of = np.array(self._channels, np.int64)
+            self._row_of = np.full(max(self._channels, default=-1) + 2, -1, np.int64)   # channel -> row
+            self._row_of[self._channel_of] = np.arange(len(self._channels))
+            self._no_peer = np.array([self._remote[ch] is None for ch in self._channels], bool)
             self._batch = SocketBatch([self._rx[ch].sock for ch in self._channels])
             # the kernel's drop counters, as last read (they start at 0 with the sockets)
             self._drops_now = np.zeros(len(self._channels), np.uint32)
@@ -205,6 +209,35 @@ class UdpLink(Link):
                 raise LinkError(f"{self.name}: UDP send on channel {channel} failed: {e}") from e
             self.stats.dropped_tx += 1
 
+    def send_batch(self, channels: np.ndarray, data, off: np.ndarray, length: np.ndarray) -> None:
+        """Send item k, the bytes ``data[off[k]:off[k] + length[k]]``, to the vehicle on
+        ``channels[k]``, each as :meth:`send` would (held while corked, counted the same) but
+        with no Python per item: a tick's setpoints in one call.  Raises as ``send`` (nothing
+        sent): LinkError on an unknown channel or a closed link, PayloadSizeError for an empty
+        or oversized item."""
+        if self._closed:
+            raise LinkError(f"{self.name}: send on a closed link")
+        channels = np.asarray(channels, np.int64)
+        if not len(channels):
+            return
+        rows = self._row_of[np.clip(channels, -1, len(self._row_of) - 1)]
+        if (rows < 0).any():
+            raise LinkError(f"{self.name}: no UDP endpoint for channel {int(channels[rows < 0][0])}")
+        length = np.asarray(length, np.int64)
+        if ((length <= 0) | (length > MAX_DATAGRAM)).any():
+            bad = int(length[(length <= 0) | (length > MAX_DATAGRAM)][0])
+            raise PayloadSizeError(f"{self.name}: {bad} bytes do not fit one UDP datagram")
+        self.stats.frames_sent += len(rows)
+        self.stats.bytes_sent += int(length.sum())
+        off = np.asarray(off, np.int64)
+        if self._no_peer.any():              # listening channels whose vehicle has not called in
+            keep = ~self._no_peer[rows]
+            self.stats.dropped_tx += int((~keep).sum())
+            rows, off, length = rows[keep], off[keep], length[keep]
+        self._pending_batches.append((rows, data, off, length))
+        if not self._corked:
+            self.flush()
+
     def cork(self) -> None:
         """Hold sends until :meth:`flush` (a tick's datagrams then go out in one call)."""
         self._corked = True
@@ -215,12 +248,29 @@ class UdpLink(Link):
         refusal raises LinkError once the rest have gone."""
         self._corked = False
         pending, self._pending = self._pending, []
-        if not pending:
+        batches, self._pending_batches = self._pending_batches, []
+        if pending:
+            n = len(pending)
+            length = np.fromiter((len(d) for _, d in pending), np.int64, n)
+            off = np.zeros(n, np.int64)
+            np.cumsum(length[:-1], out=off[1:])
+            batches.append((np.fromiter((self._row[ch] for ch, _ in pending), np.int64, n),
+                            b"".join(d for _, d in pending), off, length))
+        if not batches:
             return
-        rows = np.fromiter((self._row[ch] for ch, _ in pending), np.int64, len(pending))
-        err = self._batch.send(rows, self._net_ip[rows], self._net_port[rows], [d for _, d in pending])
+        if len(batches) == 1:
+            rows, data, off, length = batches[0]
+        else:                                # one buffer: the batches' data back to back
+            base = np.cumsum([0] + [len(d) for _, d, _, _ in batches[:-1]])
+            rows = np.concatenate([r for r, _, _, _ in batches])
+            off = np.concatenate([o + b for (_, _, o, _), b in zip(batches, base.tolist())])
+            length = np.concatenate([n for _, _, _, n in batches])
+            data = b"".join(d for _, d, _, _ in batches)
+        if not len(rows):
+            return
+        err = self._batch.send_arrays(rows, self._net_ip[rows], self._net_port[rows], data, off, length)
         if err.any():
-            bad = [(pending[k][0], int(e)) for k, e in enumerate(err.tolist()) if e]
+            bad = [(self._channels[rows[k]], int(err[k])) for k in np.flatnonzero(err).tolist()]
             self.stats.dropped_tx += sum(1 for _, e in bad if e in _TRANSIENT_SEND)
             hard = [(ch, e) for ch, e in bad if e not in _TRANSIENT_SEND]
             if hard:
@@ -327,6 +377,7 @@ class UdpLink(Link):
             self._remote[channel] = src
             row = self._row[channel]
             self._net_ip[row], self._net_port[row] = network_address(src)
+            self._no_peer[row] = False
 
     def close(self) -> None:
         """Close every socket; idempotent."""

@@ -129,16 +129,17 @@ class GroupCodec:
                                                mavlink.MAV_STATE_ACTIVE)
 
     def control(self, rows, time_boot_ms: int, quat_enu_flu, rates_flu, thrust, pos, vel, acc, yaw=None,
-                yaw_rate=None):
+                yaw_rate=None, arrays: bool = False):
         """SET_ATTITUDE_TARGET (link) and POSITION_TARGET_LOCAL_NED (log) of the vehicles
         ``rows``: quat (k, 4) body FLU -> world ENU, rates (k, 3) FLU [rad/s], thrust (k,)
         normalised, the reference pos/vel/acc (k, 3) ENU and its yaw psi_T (k,) [rad] (from x
         towards y about z up) and yaw rate (k,) [rad/s] (None: logged as ignored).  Returns
-        two lists of k frames."""
+        two lists of k frames (with ``arrays``: one buffer and offsets, BatchCodec.control)."""
         yaw_ned = None if yaw is None else enu_yaw_to_ned(yaw)
         rate_ned = None if yaw_rate is None else -np.asarray(yaw_rate, float)   # about down, not up
         return self.batch.control(rows, time_boot_ms, quat_enu_flu_to_ned_frd(quat_enu_flu), flu_to_frd(rates_flu),
-                                  thrust, enu_to_ned(pos), enu_to_ned(vel), enu_to_ned(acc), yaw_ned, rate_ned)
+                                  thrust, enu_to_ned(pos), enu_to_ned(vel), enu_to_ned(acc), yaw_ned, rate_ned,
+                                  arrays)
 
     def att_pos_mocap(self, rows, time_usec, pos_enu, quat_enu_flu, to_vehicle) -> list[bytes]:
         """ATT_POS_MOCAP of mocap samples: time_usec (k,) Unix [us], position (k, 3) ENU,

@@ -12,7 +12,13 @@ vehicle on the other side), hovering; each path measured on its own:
   flush, process time];
 - status: the worker's status message built and pickled, sent over a Channel and taken by the
   supervisor's NodeHandle, then its states (each tick) [us each], and the GroupStatus list (the
-  dashboard's, a few Hz) where the message carries columns.
+  dashboard's, a few Hz) where the message carries columns;
+- send, at each of ``--send-sizes`` vehicles: every vehicle flying, poses on the bus each tick
+  (so mocap frames are queued for some vehicles, as in flight), the position controller's
+  output frozen (its own cost is not this path's); timed: ``_control`` (the failsafe blend, the
+  codec, the setpoints handed to the radio, the log) and the radio part of the tick (the hop
+  cycles, the flush to the sockets by sendmmsg, ``_sent``: logging and counting) [us per tick,
+  wall and CPU].
 
 Each figure is the median over ``--reps`` runs of the median over its ticks.  ``--before REV``
 measures git revision REV's code too (its microswarm/, bridge/, mocap/ and planner/ extracted
@@ -168,6 +174,99 @@ def measure(n: int) -> dict:
     return out
 
 
+def measure_send(n: int, ticks: int = 300) -> dict:
+    import numpy as np
+
+    from microswarm.airframe import load_airframe
+    from microswarm.bridge.daemon import workers
+    from microswarm.bridge.daemon.group_node import GroupNode
+    from microswarm.bridge.daemon.radio import RadioModule
+    from microswarm.bridge.daemon.supervisor import node_settings, radio_timing
+    from microswarm.bridge.logs.writer import FlightLog
+    from microswarm.bridge.mavlink.boundary import time_boot_ms
+    from microswarm.bridge.phases import Phase
+    from microswarm.clock import RealClock
+    from microswarm.config import load_config
+    from microswarm.mocap.pose_bus import PoseBus
+
+    cfg = load_config(None, n_sim=n)
+    specs = list(cfg.vehicles)
+    clock = RealClock()
+    clock.wall_epoch = time.time()
+    veh = {}
+    for s in specs:
+        sock = veh[s.channel] = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        sock.bind(("127.0.0.1", 0))
+        sock.setblocking(False)
+    udp = {}
+    for s in specs:
+        udp.setdefault(s.radio_module, {})[s.channel] = veh[s.channel].getsockname()
+    links = workers._udp_links(clock, types.SimpleNamespace(udp=udp, name="w1"))
+    modules = {m: RadioModule(m, links[m], list(udp[m]), radio_timing(cfg)) for m in udp}
+    control, radio, cpu = [], [], []
+    received = 0
+    with tempfile.TemporaryDirectory() as d, PoseBus(n) as bus:
+        log = FlightLog(d, None, [s.sysid for s in specs])
+        node = GroupNode("w1", specs, node_settings(cfg), load_airframe(), clock, bus, list(range(n)), modules,
+                         log=log)
+        node.take_over(clock.now(), {s.sysid: Phase.FLYING for s in specs})
+        start = np.array([s.start for s in specs], float)
+        quat = np.tile([1.0, 0, 0, 0], (n, 1))
+        cmd = node.controller.update(node.pos, node.vel, node.R, node.references.sample(clock.now()), node.dt)
+        node.controller.update = lambda *args, **kw: cmd          # frozen: not this path's cost
+        act = None
+        for k in range(ticks):
+            t = clock.now()
+            pos = start + [0.0, 0.0, 1.0 + 1e-4 * k]
+            bus.publish(np.arange(n), t - 0.002, pos, quat, pos, np.zeros((n, 3)))
+            node.t, node._ms_now, node._stamp = t, time_boot_ms(t), log.stamp(clock.unix_time())
+            node._poses(t)
+            if act is None:
+                act = node._supervise(t)
+            c0, w0 = time.process_time(), time.perf_counter()
+            node._control(t, act)
+            w1 = time.perf_counter()
+            if hasattr(node, "_transmit"):
+                node._transmit(t)
+            else:                                   # the code before the batched hop cycle
+                for m in node.modules.values():
+                    m.link.cork()
+                sent = []
+                try:
+                    for m in node.modules.values():
+                        sent.append((m.name, m.run_frame(t)))
+                finally:
+                    for m in node.modules.values():
+                        m.link.flush()
+                node._sent(sent)
+            w2, c2 = time.perf_counter(), time.process_time()
+            node._mocap_frames(t)                   # queued for the next tick's slots
+            node._ms_now = node._stamp = None
+            control.append(w1 - w0)
+            radio.append(w2 - w1)
+            cpu.append(c2 - c0)
+            for sock in veh.values():
+                while True:
+                    try:
+                        sock.recv(65535)
+                        received += 1
+                    except BlockingIOError:
+                        break
+            for b in log._buf.values():
+                b.clear()
+            time.sleep(0.002)
+        log.close()
+    assert received >= n * (ticks - 5), f"{received} datagrams for {n} vehicles x {ticks} ticks"
+    for s in veh.values():
+        s.close()
+    for link in {id(v.shared): v.shared for v in links.values()}.values():
+        link.close()
+    skip = ticks // 10
+    return {"control_us": 1e6 * statistics.median(control[skip:]), "radio_us": 1e6 * statistics.median(radio[skip:]),
+            "send_path_us": 1e6 * statistics.median(np.add(control, radio)[skip:].tolist()),
+            "send_path_cpu_us": 1e6 * statistics.median(cpu[skip:])}
+
+
 def _tree_of(rev: str) -> str:
     """A directory whose microswarm package is revision rev's (microswarm/ with bridge/, mocap/ and
     planner/ inside), its C libraries built as the Makefile builds them."""
@@ -193,11 +292,11 @@ def _tree_of(rev: str) -> str:
     return top
 
 
-def _run_variant(n: int, tree: str | None) -> dict:
+def _run_variant(n: int, tree: str | None, mode: str = "--one") -> dict:
     env = dict(os.environ)
     if tree:
         env["PYTHONPATH"] = tree + os.pathsep + env.get("PYTHONPATH", "")
-    out = subprocess.run([sys.executable, os.path.abspath(__file__), "--one", str(n)], capture_output=True,
+    out = subprocess.run([sys.executable, os.path.abspath(__file__), mode, str(n)], capture_output=True,
                          text=True, env=env, timeout=600)
     if out.returncode:
         raise RuntimeError(f"{tree or 'working tree'}: {out.stderr.strip()[-2000:]}")
@@ -209,21 +308,38 @@ def main() -> None:
     ap.add_argument("--vehicles", type=int, default=250)
     ap.add_argument("--reps", type=int, default=5)
     ap.add_argument("--before", metavar="REV", help="also measure the code of this git revision")
+    ap.add_argument("--send-sizes", default="20,250", help="vehicle counts of the send path (comma-separated)")
+    ap.add_argument("--only-send", action="store_true", help="measure the send path only")
     ap.add_argument("--one", type=int, help=argparse.SUPPRESS)   # one measurement, here, printed as JSON
+    ap.add_argument("--send", type=int, help=argparse.SUPPRESS)  # one send-path measurement, printed as JSON
     args = ap.parse_args()
-    if args.one:
-        r = measure(args.one)
+    if args.one or args.send:
+        r = measure(args.one) if args.one else measure_send(args.send)
         import microswarm.bridge.daemon.group_node as g
         r["code"] = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(g.__file__))))
         print(json.dumps(r))
         return
     variants = ([(f"before ({args.before})", _tree_of(args.before))] if args.before else []) + [("now", None)]
     runs: dict[str, list] = {name: [] for name, _ in variants}
+    sizes = [int(x) for x in args.send_sizes.split(",") if x]
+    send: dict[tuple, list] = {(name, n): [] for name, _ in variants for n in sizes}
     for _ in range(args.reps):                       # alternating, so both see the same machine
         for name, tree in variants:
-            runs[name].append(_run_variant(args.vehicles, tree))
+            if not args.only_send:
+                runs[name].append(_run_variant(args.vehicles, tree))
+            for n in sizes:
+                send[(name, n)].append(_run_variant(n, tree, "--send"))
+    send_results = {}
+    for (name, n), rs in send.items():
+        m = send_results.setdefault(name, {})[n] = {k: round(statistics.median(r[k] for r in rs), 1)
+                                                    for k in rs[0] if k != "code"}
+        print(f"{n:4d} vehicles, {name:>20}: send path {m['send_path_us']:6.0f} us/tick wall "
+              f"({m['send_path_cpu_us']:6.0f} us CPU): _control {m['control_us']:6.0f} us, hop cycles + flush + "
+              f"_sent {m['radio_us']:6.0f} us", flush=True)
     results = {}
     for name, rs in runs.items():
+        if not rs:
+            continue
         med = {k: statistics.median(r[k] for r in rs) for k in rs[0] if k != "code"}
         results[name] = {k: round(v, 1) for k, v in med.items()}
         m = results[name]
@@ -232,7 +348,7 @@ def main() -> None:
               f"transport {m['status_transport_us']:6.0f} us, states {m['states_us']:5.0f} us, GroupStatus "
               f"{m['group_status_us']:5.0f} us, {m['status_bytes']:.0f} bytes", flush=True)
     print(json.dumps({"bench": "worker_paths", "vehicles": args.vehicles, "reps": args.reps, "before": args.before,
-                      "results": results}))
+                      "results": results, "send": send_results}))
 
 
 if __name__ == "__main__":

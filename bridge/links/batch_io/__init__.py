@@ -126,14 +126,26 @@ class SocketBatch:
         lens = np.fromiter(map(len, datagrams), np.uint32, n)
         offs = np.zeros(n, np.uint32)
         np.cumsum(lens[:-1], out=offs[1:])
-        data = b"".join(datagrams)
+        return self.send_arrays(index, ip, port, b"".join(datagrams), offs, lens)
+
+    def send_arrays(self, index: np.ndarray, ip: np.ndarray, port: np.ndarray, data, off: np.ndarray,
+                    length: np.ndarray) -> np.ndarray:
+        """As :meth:`send`, datagram k the bytes ``data[off[k]:off[k] + length[k]]`` of one buffer
+        (no bytes object per datagram).  Raises ValueError for an item outside ``data``."""
+        n = len(index)
+        if n == 0:
+            return np.zeros(0, np.int32)
+        off = np.ascontiguousarray(off, np.uint32)
+        length = np.ascontiguousarray(length, np.uint32)
+        if len(off) != n or len(length) != n or int((off.astype(np.int64) + length).max()) > len(data):
+            raise ValueError("send_arrays: a datagram lies outside data")
         fds = np.ascontiguousarray(self.fds[index], np.int32)
         ip = np.ascontiguousarray(ip, np.uint32)
         port = np.ascontiguousarray(port, np.uint16)
         err = np.zeros(n, np.int32)
         f = _ffi.from_buffer
         self._lib.msio_send(n, f("int[]", fds), f("uint32_t[]", ip), f("uint16_t[]", port),
-                            f("uint8_t[]", data), f("uint32_t[]", offs), f("uint32_t[]", lens), f("int32_t[]", err))
+                            f("uint8_t[]", data), f("uint32_t[]", off), f("uint32_t[]", length), f("int32_t[]", err))
         return err
 
 
@@ -152,3 +164,20 @@ def write_many(fds, data, off, length) -> tuple[int, int]:
     r = _library.get().msio_write_many(n, f("int[]", fds), f("uint8_t[]", data), f("uint64_t[]", off),
                                        f("uint64_t[]", length), f("int32_t[]", failure))
     return (n, 0) if r >= 0 else (-r - 1, int(failure[0]))
+
+
+def gather(src, off: np.ndarray, length: np.ndarray) -> bytes:
+    """The pieces ``src[off[k]:off[k] + length[k]]`` back to back, in one C call (a tick's log
+    records, stamp and frames, from the codec's buffer).  Raises ValueError for a piece outside src."""
+    n = len(off)
+    if n == 0:
+        return b""
+    off = np.ascontiguousarray(off, np.uint64)
+    length = np.ascontiguousarray(length, np.uint64)
+    if len(length) != n or int((off + length).max()) > len(src):
+        raise ValueError("gather: a piece lies outside src")
+    out = bytearray(int(length.sum()))
+    f = _ffi.from_buffer
+    _library.get().msio_gather(n, f("uint8_t[]", src), f("uint64_t[]", off), f("uint64_t[]", length),
+                               f("uint8_t[]", out))
+    return bytes(out)

@@ -151,3 +151,11 @@ int msio_drops(int n, const int *fds, uint32_t *drops)
     }
     return read;
 }
+
+void msio_gather(int n, const uint8_t *src, const uint64_t *off, const uint64_t *len, uint8_t *dst)
+{
+    for (int k = 0; k < n; ++k) {
+        memcpy(dst, src + off[k], (size_t)len[k]);
+        dst += len[k];
+    }
+}

@@ -42,4 +42,8 @@ int msio_drops(int n, const int *fds, uint32_t *drops);
 int msio_write_many(int n, const int *fds, const uint8_t *buf, const uint64_t *off, const uint64_t *len,
                     int32_t *failure);
 
+/* Copy the n pieces src[off[k] .. off[k] + len[k]) back to back into dst (room for the sum of
+ * len); a tick's log records (stamp, frame, stamp, frame) from the codec's buffer in one call. */
+void msio_gather(int n, const uint8_t *src, const uint64_t *off, const uint64_t *len, uint8_t *dst);
+
 #endif

@@ -166,7 +166,7 @@ class BatchCodec:
         self._len = _grow(self._len, frames)
 
     def control(self, rows, time_boot_ms: int, q, rates, thrust, pos, vel, acc, yaw=None,
-                yaw_rate=None) -> tuple[list[bytes], list[bytes]]:
+                yaw_rate=None, arrays: bool = False):
         """One control tick of the vehicles ``rows`` (k of them): for each, SET_ATTITUDE_TARGET
         (link stream, type_mask 0, to the row's system, component 1) and
         POSITION_TARGET_LOCAL_NED (log stream, MAV_FRAME_LOCAL_NED; yaw (k,) [rad] and yaw_rate
@@ -175,13 +175,16 @@ class BatchCodec:
         time_boot_ms [ms] uint32, one for all; q (k, 4) [w, x, y, z] body FRD -> world NED;
         rates (k, 3) body FRD [rad/s]; thrust (k,) normalised; pos (k, 3) [m], vel (k, 3)
         [m/s], acc (k, 3) [m/s^2] NED.  Returns (setpoints, log_frames), k bytes each, in
-        the order of rows; each row's two sequence numbers advance by one per frame.
-        Raises IndexError for a row outside 0..n-1 (nothing packed, nothing advanced).
+        the order of rows; each row's two sequence numbers advance by one per frame.  With
+        ``arrays``, instead ``(data, off, length)``, no bytes object per frame: row j's
+        setpoint is ``data[off[j, 0]:off[j, 0] + length[j, 0]]``, its log frame column 1 (off,
+        length (k, 2) int64).  Raises IndexError for a row outside 0..n-1 (nothing packed,
+        nothing advanced).
         """
         rows = self._rows(rows)
         k = rows.size
         if k == 0:
-            return [], []
+            return (b"", np.zeros((0, 2), np.int64), np.zeros((0, 2), np.int64)) if arrays else ([], [])
         q, rates, pos, vel, acc = _f64(q, (k, 4)), _f64(rates, (k, 3)), _f64(pos, (k, 3)), \
             _f64(vel, (k, 3)), _f64(acc, (k, 3))
         thrust = _f64(thrust, (k,))
@@ -198,6 +201,9 @@ class BatchCodec:
             fb("double[]", pos), fb("double[]", vel), fb("double[]", acc), yaw_p, yaw_rate_p,
             fb("uint8_t[]", self._out), self._out.size, fb("uint32_t[]", self._off),
             fb("uint16_t[]", self._len)), "control")
+        if arrays:
+            return (self._out[:nbytes].tobytes(), self._off[:2 * k].reshape(k, 2).astype(np.int64),
+                    self._len[:2 * k].reshape(k, 2).astype(np.int64))
         frames = _split(self._out, nbytes, self._off, self._len, 2 * k)
         return frames[0::2], frames[1::2]
 
