@@ -7,6 +7,7 @@ applied is returned as plain data for the flight's manifest.
 from __future__ import annotations
 
 import ctypes
+import gc
 import os
 import signal
 
@@ -79,3 +80,36 @@ def run_profiled(name: str, fn, *args):
         return prof.runcall(fn, *args)
     finally:
         prof.dump_stats(os.path.join(where, f"{name}.prof"))
+
+
+class CollectorAtSafePoints:
+    """Python's cyclic garbage collector, run where the loop says instead of at whatever
+    allocation crosses a threshold: a collection at a threshold fell on the pose-to-setpoint
+    path, and a full one took 43 ms in a 250-vehicle worker (one in a 14 s flight: a 43 ms
+    setpoint gap).  On start the objects built so far (the node, its tables) are frozen out of
+    every later collection (``gc.freeze``), and automatic collection is off; :meth:`collect`,
+    called where a pause costs nothing (after a tick's setpoints are out), runs the collection
+    the thresholds would have run by now, of the same generation, or nothing.  ``stop`` puts
+    automatic collection back."""
+
+    def __init__(self) -> None:
+        gc.collect()
+        gc.freeze()
+        self._thresholds = gc.get_threshold()
+        self._was_enabled = gc.isenabled()
+        gc.disable()
+
+    def collect(self) -> int | None:
+        """The generation collected now (None: none was due), as CPython's thresholds decide:
+        once more than threshold0 objects were allocated, the oldest generation whose count is
+        over its threshold (1: collections of 0 since one of 1; 2: of 1 since one of 2), else 0."""
+        (c0, c1, c2), (t0, t1, t2) = gc.get_count(), self._thresholds
+        if c0 <= t0:
+            return None
+        generation = 2 if c2 > t2 else 1 if c1 > t1 else 0
+        gc.collect(generation)
+        return generation
+
+    def stop(self) -> None:
+        if self._was_enabled:
+            gc.enable()

@@ -28,6 +28,7 @@ import sys
 import time
 from typing import Callable, Protocol
 
+from microswarm import scheduling
 from microswarm.bridge.commands import Command, EStop, Land
 from microswarm.bridge.daemon.group_node import GroupNode, NodeSettings
 from microswarm.bridge.daemon.radio import RadioModule, RadioTiming
@@ -561,6 +562,7 @@ class Supervisor:
         wake_on = None
         if not self.clock.virtual and self.fleet is None and self.mocap is not None:
             wake_on = getattr(self.mocap.source, "wait", None)
+        collector = scheduling.CollectorAtSafePoints()   # garbage collected after a tick, not inside it
         try:
             while True:
                 if wake_on is not None:
@@ -592,8 +594,10 @@ class Supervisor:
                     break
                 if k % WATCH_TICKS == 0 and self._watch(t):
                     break
+                collector.collect()
                 k += 1
         finally:
+            collector.stop()
             self.host.stop()
         return self.summary()
 

@@ -440,6 +440,7 @@ def _node_main(spec: NodeSpec, commands, status, go, done, stop) -> None:
         dt = 1.0 / spec.settings.rate_hz
         overruns = Overruns(dt)
         k, next_status, sent_events, sent_refs = 0, 0.0, 0, None
+        collector = scheduling.CollectorAtSafePoints()   # garbage collected after a tick, not inside it
         while not stop.value:
             woke = go.wait(timeout=0.5 if spec.virtual else 1.5 * dt)
             if stop.value or os.getppid() != parent:     # stopped, or the supervisor is gone
@@ -467,6 +468,7 @@ def _node_main(spec: NodeSpec, commands, status, go, done, stop) -> None:
                 next_status = t + STATUS_PERIOD
             if spec.virtual:
                 done.set()
+            collector.collect()
             k += 1
         if (text := overruns.end()) is not None:      # a spell still open at the flight's end
             node.events.append(Event.of(node.t, f"worker {spec.name}", K.TICK_OVERRUNS, text=text))
