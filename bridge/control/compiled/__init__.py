@@ -30,6 +30,7 @@ _ffi = FFI()
 _ffi.cdef(declarations(_HEADER))
 _library = LazyLibrary(_ffi, LIBRARY, ControlNotBuilt, "run `make codec` (or `make setup`)")
 _f = _ffi.from_buffer
+_DOUBLES, _BYTES = _ffi.typeof("double[]"), _ffi.typeof("uint8_t[]")   # resolved once: from_buffer's cost halves
 
 
 def _f64(a, shape: tuple, name: str) -> np.ndarray:
@@ -48,7 +49,7 @@ def matrix_from_quat(q) -> np.ndarray:
     R = np.empty(q.shape[:-1] + (3, 3))
     n = q.size // 4
     if n:
-        _library.get().ms_matrix_from_quat(n, _f("double[]", q), _f("double[]", R))
+        _library.get().ms_matrix_from_quat(n, _f(_DOUBLES, q), _f(_DOUBLES, R))
     return R
 
 
@@ -61,7 +62,7 @@ def quat_from_matrix(R) -> np.ndarray:
     q = np.empty(R.shape[:-2] + (4,))
     n = q.size // 4
     if n:
-        _library.get().ms_quat_from_matrix(n, _f("double[]", R), _f("double[]", q))
+        _library.get().ms_quat_from_matrix(n, _f(_DOUBLES, R), _f(_DOUBLES, q))
     return q
 
 
@@ -82,7 +83,7 @@ class PositionKernel:
                        _f64(tan_max_tilt, (n,), "tan_max_tilt"))
         if self._fixed[4].shape != (n, 3):
             raise ValueError(f"i_on: shape {self._fixed[4].shape}, expected {(n, 3)}")
-        self._c_fixed = tuple(_f("uint8_t[]" if a.dtype == np.uint8 else "double[]", a) for a in self._fixed)
+        self._c_fixed = tuple(_f(_BYTES if a.dtype == np.uint8 else _DOUBLES, a) for a in self._fixed)
         self._scalars = (float(mass), float(g), float(max_thrust))
         self._drag = (1 if drag else 0, float(drag_linear), float(drag_rotor))
         self._integral = None          # the integral array last seen, and its C view
@@ -99,18 +100,18 @@ class PositionKernel:
             if not (isinstance(integral, np.ndarray) and integral.dtype == np.float64
                     and integral.shape == v3 and integral.flags.c_contiguous and integral.flags.writeable):
                 raise ValueError(f"integral: need a writeable C-contiguous float64 array {v3}")
-            self._integral, self._c_integral = integral, _f("double[]", integral)
+            self._integral, self._c_integral = integral, _f(_DOUBLES, integral)
         # the outputs in one block (one allocation, one C view), contiguous views of it
         block = np.empty(17 * n)
         saturated = np.zeros(n, np.bool_)
-        out = _f("double[]", block)
-        d = "double[]"
+        out = _f(_DOUBLES, block)
+        d = _DOUBLES
         self._lib.ms_position_update(
             n, _f(d, _f64(pos, v3, "pos")), _f(d, _f64(vel, v3, "vel")), _f(d, _f64(R, (n, 3, 3), "R")),
             _f(d, _f64(ref_pos, v3, "ref.pos")), _f(d, _f64(ref_vel, v3, "ref.vel")),
             _f(d, _f64(ref_acc, v3, "ref.acc")), _f(d, _f64(ref_jerk, v3, "ref.jerk")),
             _f(d, _f64(yaw, (n,), "ref.yaw")), _f(d, _f64(yaw_rate, (n,), "ref.yaw_rate")),
             *self._c_fixed, *self._scalars, float(dt), *self._drag, self._c_integral,
-            out, out + 4 * n, out + 5 * n, out + 8 * n, _f("uint8_t[]", saturated))
+            out, out + 4 * n, out + 5 * n, out + 8 * n, _f(_BYTES, saturated))
         return (block[:4 * n].reshape(n, 4), block[4 * n:5 * n], block[5 * n:8 * n].reshape(n, 3),
                 block[8 * n:].reshape(n, 3, 3), saturated)
