@@ -46,7 +46,7 @@ from microswarm.bridge.control import commanded, reference as ref_mod
 from microswarm.bridge.control.failsafe import failsafe_attitude
 from microswarm.bridge.control.reference import reference_to_status
 from microswarm.bridge.control.position import PositionController, PositionGains
-from microswarm.rotations import matrix_from_quat
+from microswarm.bridge.control.compiled import matrix_from_quat
 from microswarm.sightings import Sightings
 from microswarm.signing import SIGNING_SLACK, timestamp_now
 from microswarm.bridge.mavlink.boundary import GroupCodec, time_boot_ms
@@ -172,6 +172,10 @@ class GroupNode:
                  modules: dict, log=None, gains: PositionGains | None = None):
         self.name, self.settings, self.airframe, self.clock = name, settings, airframe, clock
         self.bus, self.bus_index = bus, np.asarray(bus_index, dtype=np.intp)
+        b = self.bus_index            # a run of slots is read as one slice (the usual layout)
+        run = len(b) > 0 and bool((np.diff(b) == 1).all())
+        self._bus_rows = slice(int(b[0]), int(b[-1]) + 1) if run else b
+        self._all_rows = np.arange(len(b))
         self.modules, self.log = modules, log
         self._repeats = RepeatFilter(REPEAT_WINDOW)   # (sysid, text): told once a window, counted between
         self._tap = None                 # every frame received, one datagram a tick, to the ground stations
@@ -431,18 +435,23 @@ class GroupNode:
     def _poses(self, t: float) -> None:
         """Read the bus: the vehicles' state for this tick's control (the samples are kept for
         :meth:`_mocap_frames`, after the setpoints have gone out)."""
-        p = self.bus.read(self.bus_index)
+        p = self.bus.read(self._bus_rows)
         fresh = p.valid & (p.t_sample > self.seen)
         self._fresh = None
         if fresh.any():
-            idx = np.flatnonzero(fresh)
-            dt = (t - p.t_sample[idx])[:, None]
-            self.pos[idx] = p.pos[idx] + dt * p.vel[idx]      # predicted to now (latency)
-            self.vel[idx] = p.vel[idx]
-            self.R[idx] = matrix_from_quat(p.quat[idx])
-            self.sightings.saw(idx, p.t_sample[idx])
-            self.pose_pub[idx] = p.t_pub[idx]
-            self._fresh = (idx, p.t_sample[idx], p.raw[idx], p.quat[idx])
+            # every vehicle at once (the usual tick): slices, no gathers
+            idx, rows = (self._all_rows, slice(None)) if fresh.all() else (np.flatnonzero(fresh),) * 2
+            self._take_poses(t, p, idx, rows)
+
+    def _take_poses(self, t: float, p, idx, rows) -> None:
+        """The fresh poses ``p[rows]`` (a slice or the row numbers ``idx``) as this tick's state."""
+        dt = (t - p.t_sample[rows])[:, None]
+        self.pos[rows] = p.pos[rows] + dt * p.vel[rows]      # predicted to now (latency)
+        self.vel[rows] = p.vel[rows]
+        self.R[rows] = matrix_from_quat(p.quat[rows])
+        self.sightings.saw(rows, p.t_sample[rows])
+        self.pose_pub[rows] = p.t_pub[rows]
+        self._fresh = (idx, p.t_sample[rows], p.raw[rows], p.quat[rows])
 
     def _mocap_frames(self, t: float) -> None:
         """This tick's new mocap samples as ATT_POS_MOCAP: each logged, and a few a second
