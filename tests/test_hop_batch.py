@@ -9,8 +9,8 @@ socket module, the tlogs compared byte for byte.
 """
 from __future__ import annotations
 
-import bisect
 import dataclasses
+import time
 import types
 
 import numpy as np
@@ -20,9 +20,10 @@ from microswarm.airframe import load_airframe
 from microswarm.bridge.commands import EStop, GoTo
 from microswarm.bridge.daemon import workers
 from microswarm.bridge.daemon.group_node import GroupNode
-from microswarm.bridge.daemon.radio import ChannelStats, HopCycles, RadioModule, RadioTiming, Rings
+from microswarm.bridge.daemon.radio import ChannelStats, RadioModule, Rings
 from microswarm.bridge.daemon.supervisor import node_settings, radio_timing
 from microswarm.bridge.links.base import Link
+from microswarm.bridge.links.batch_io import records
 from microswarm.bridge.links.udp import LISTEN, PayloadSizeError, UdpLink
 from microswarm.bridge.logs.writer import FlightLog
 from microswarm.bridge.phases import Phase
@@ -135,3 +136,98 @@ def test_the_batched_hop_cycle_sends_and_logs_what_the_per_module_path_does(tmp_
     assert node_b._hops.batch_links and not node_r._hops.batch_links
     assert node_b._hops.table.sent.sum() == node_r._hops.table.sent.sum() > 12 * 100
     assert node_b._hops.table.commands_sent.sum() == node_r._hops.table.commands_sent.sum() > 0
+
+
+def _drain(sock) -> list[bytes]:
+    out = []
+    while True:
+        try:
+            out.append(sock.recv(65535))
+        except BlockingIOError:
+            return out
+
+
+def test_send_batch_sends_each_item_from_its_channels_socket_and_counts_as_send_does():
+    """GIVEN a UDP link of three channels, 5 and 6 to vehicles' sockets and 8 listening (udpin) for
+    a vehicle that has not called in yet, corked
+    WHEN one datagram goes by send and three items of one buffer by send_batch (channels 6, 5, 8),
+    then the link is flushed; and send_batch is given an unknown channel, an empty item and one
+    over UDP's maximum
+    THEN each vehicle socket got its bytes (from its channel's socket: the address send uses), in
+    order, only after the flush; the listening channel's item is counted dropped; frames and
+    bytes are counted as send counts them; and the bad batches raise LinkError /
+    PayloadSizeError, sending nothing."""
+    a, b, listener = local_sockets(3)
+    port = listener.getsockname()[1]
+    listener.close()
+    link = UdpLink(RealClock(), {5: a.getsockname(), 6: b.getsockname(), 8: ("127.0.0.1", port, LISTEN)})
+    try:
+        link.cork()
+        link.send(5, b"first")
+        data = b"..six..five..eight.."
+        link.send_batch(np.array([6, 5, 8]), data, np.array([2, 7, 13]), np.array([3, 4, 5]))
+        assert _drain(a) == [] and _drain(b) == []
+        link.flush()
+        deadline = time.monotonic() + 2.0
+        got_a, got_b = [], []
+        while (len(got_a) < 2 or not got_b) and time.monotonic() < deadline:
+            got_a += _drain(a)
+            got_b += _drain(b)
+        assert got_a == [b"first", b"five"] and got_b == [b"six"]
+        local = link.local_addresses
+        a.sendto(b"x", local[5])
+        time.sleep(0.05)
+        assert link.recv_all() == [(5, b"x")]                  # the reply came to channel 5's socket
+        assert link.stats.dropped_tx == 1
+        assert (link.stats.frames_sent, link.stats.bytes_sent) == (4, 5 + 3 + 4 + 5)
+        with pytest.raises(LinkError, match="channel 7"):
+            link.send_batch(np.array([5, 7]), data, np.array([0, 0]), np.array([1, 1]))
+        with pytest.raises(PayloadSizeError):
+            link.send_batch(np.array([5]), data, np.array([0]), np.array([0]))
+        big = bytes(70000)
+        with pytest.raises(PayloadSizeError):
+            link.send_batch(np.array([5]), big, np.array([0]), np.array([len(big)]))
+        time.sleep(0.05)
+        assert _drain(a) == [] and link.stats.frames_sent == 4
+    finally:
+        link.close()
+        a.close()
+        b.close()
+
+
+def test_the_rings_rate_is_the_per_channel_deques_bisection():
+    """GIVEN three channels' send times as the old per-channel deques held them (the latest 200,
+    in order, one channel with none) and the same pushed into the rings, more than a ring holds
+    WHEN the rate over 1 s is asked at several instants (before, at and after the last event)
+    THEN each is the bisection of the deque (ChannelStats.rate), and a ring's values are the
+    deque's, oldest first."""
+    rng = np.random.default_rng(1)
+    times = [np.cumsum(rng.uniform(0.002, 0.02, 700)), np.cumsum(rng.uniform(0.005, 0.03, 150)), np.zeros(0)]
+    ring = Rings(3, 200)
+    for k in range(700):
+        rows = [r for r in range(3) if k < len(times[r])]
+        ring.push(np.array(rows), np.array([times[r][k] for r in rows]))
+    for now in (1.0, float(times[0][-1]), float(times[1][-1]) + 0.3, 50.0):
+        want = [ChannelStats.rate(list(t[-200:]), now) for t in times]
+        assert ring.rate(np.arange(3), now).tolist() == want
+    assert ring.values(0) == times[0][-200:].tolist() and ring.values(2) == []
+
+
+def test_records_are_each_vehicles_stamped_frames_in_order():
+    """GIVEN three vehicles' setpoint and log frames in one buffer (as the codec packs them:
+    setpoint, log frame), a tick's 8-byte stamp, and command records for the second vehicle only
+    WHEN the tick's records are built in one call
+    THEN vehicle j's bytes are stamp + log frame + its command records + stamp + setpoint, each
+    vehicle's ending where ``end`` says (the reference: Python's slicing and joining)."""
+    data = b"SP0....LOG0......SP1..LOG1.SP2LOG2--"
+    off = np.array([[0, 7], [17, 22], [27, 30]])
+    length = np.array([[7, 10], [5, 5], [3, 4]])
+    stamp = bytes(range(1, 9))
+    extra = stamp + b"ARM" + stamp + b"MOCAP"
+    out, end = records(stamp, data, off, length, extra, np.array([0, 0, 0]), np.array([0, len(extra), 0]))
+    want = [stamp + data[o1:o1 + n1] + (extra if j == 1 else b"") + stamp + data[o0:o0 + n0]
+            for j, ((o0, o1), (n0, n1)) in enumerate(zip(off.tolist(), length.tolist()))]
+    assert bytes(out) == b"".join(want)
+    assert end == np.cumsum([len(w) for w in want]).tolist()
+    with pytest.raises(ValueError):
+        records(stamp, data, off + 10, length)

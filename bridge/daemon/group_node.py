@@ -54,7 +54,7 @@ from microswarm.bridge.phases import FLYING, Phase
 from microswarm.bridge.events import EventKind as K, repeats_suffix
 from microswarm.bridge.status import Event, StatusColumns
 from microswarm.bridge.daemon.radio import HopCycles, Reception
-from microswarm.bridge.links.batch_io import gather
+from microswarm.bridge.links.batch_io import records
 from microswarm.bridge.mavlink.telemetry import RESULT_ACCEPTED, GroupTelemetry
 from microswarm.repeats import RepeatFilter
 from microswarm.bridge.mavlink import ardupilot
@@ -628,31 +628,26 @@ class GroupNode:
     def _log_batch(self, rows: np.ndarray, data: bytes, off: np.ndarray, length: np.ndarray, commands: dict) -> None:
         """The batch's records, in each row's log: the tick's stamp + its log frame (column 1 of
         off, length), the stamp + each command frame that went before the setpoint
-        (``commands``: row -> frames, a few rows), then the stamp + its setpoint (column 0), as
-        _log of each would write them; built in one call, then one append per vehicle."""
+        (``commands``: position in rows -> frames, a few rows), then the stamp + its setpoint
+        (column 0), as _log of each would write them; built in one call, one append per vehicle."""
         stamp = self._stamp
-        apart = np.ones(len(rows), bool) if stamp is None or self._log_bufs is None else \
-            np.isin(rows, np.fromiter(commands, np.int64, len(commands))) if commands else None
-        if apart is not None:                  # rows with command frames (a few), or no tick buffers
-            for j in np.flatnonzero(apart).tolist():
-                (o0, o1), (n0, n1) = off[j].tolist(), length[j].tolist()
-                self._log_frames(self.vehicles[rows[j]], [data[o1:o1 + n1], *commands.get(int(rows[j]), ()),
-                                                          data[o0:o0 + n0]])
-            rows, off, length = rows[~apart], off[~apart], length[~apart]
-            if not len(rows):
-                return
-        bufs = self._log_bufs[rows]
-        s, k = len(stamp), len(rows)
-        # pieces of stamp + data: stamp, log frame, stamp, setpoint per row
-        piece_off = np.zeros((k, 4), np.int64)
-        piece_off[:, 1], piece_off[:, 3] = s + off[:, 1], s + off[:, 0]
-        piece_len = np.empty((k, 4), np.int64)
-        piece_len[:, 0] = piece_len[:, 2] = s
-        piece_len[:, 1], piece_len[:, 3] = length[:, 1], length[:, 0]
-        out = memoryview(gather(stamp + data, piece_off.ravel(), piece_len.ravel()))
-        end = np.cumsum(piece_len.sum(axis=1))
-        for buf, a, b in zip(bufs.tolist(), (end - end[0]).tolist(), end.tolist()):
-            buf += out[a:b]
+        if stamp is None or self._log_bufs is None:      # no tick stamp, or a vehicle without a buffer
+            if self.log is not None:
+                for j, (i, (o0, o1), (n0, n1)) in enumerate(zip(rows.tolist(), off.tolist(), length.tolist())):
+                    self._log_frames(self.vehicles[i], [data[o1:o1 + n1], *commands.get(j, ()), data[o0:o0 + n0]])
+            return
+        extra, extra_off, extra_len = b"", None, None
+        if commands:                                     # the command frames' records, a few rows
+            chunks = [b"".join(stamp + f for f in frames) for frames in commands.values()]
+            at = np.fromiter(commands, np.int64, len(commands))
+            extra_len = np.zeros(len(rows), np.int64)
+            extra_len[at] = np.fromiter(map(len, chunks), np.int64, len(chunks))
+            extra_off = np.cumsum(extra_len) - extra_len
+            extra = b"".join(chunks)
+        buf, end = records(stamp, data, off, length, extra, extra_off, extra_len)
+        out = memoryview(buf)
+        for log_buf, a, b in zip(self._log_bufs[rows].tolist(), [0] + end[:-1], end):
+            log_buf += out[a:b]
 
     def _log(self, v: VehicleSession, frame: bytes) -> None:
         """Append a frame to v's log (:meth:`_log_frames`)."""

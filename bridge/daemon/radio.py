@@ -467,8 +467,8 @@ class HopCycles:
     def run(self, t0: float) -> tuple[np.ndarray, np.ndarray, dict, list]:
         """One hop cycle of every module starting at flight time t0.  Returns what went on the
         air, for the log: ``(rows, slots, commands, sent)``: the vehicle rows the batch sent a
-        setpoint to and their slot starts, ``{row: [command frames]}`` of those whose datagram
-        carried command frames before the setpoint, and ``[(module name, run_frame's list)]`` of
+        setpoint to and their slot starts, ``{j: [command frames]}`` of those (rows[j]) whose
+        datagram carried command frames before the setpoint, and ``[(module name, run_frame's list)]`` of
         the modules that had anything else to send."""
         table = self.table
         batch, self._batch = self._batch, None
@@ -485,7 +485,7 @@ class HopCycles:
                 extra = []
                 for j in np.flatnonzero(~plain).tolist():
                     i, o = int(rows[j]), int(off[j])
-                    parts = commands[i] = modules[module[i]].take_commands(int(channel[i]))
+                    parts = commands[j] = modules[module[i]].take_commands(int(channel[i]))
                     extra.append(b"".join(parts) + data[o:o + int(length[j])])
                 with_commands = rows[~plain]
                 extra_len = np.fromiter(map(len, extra), np.int64, len(extra))

@@ -220,23 +220,36 @@ class UdpLink(Link):
         channels = np.asarray(channels, np.int64)
         if not len(channels):
             return
-        rows = self._row_of[np.clip(channels, -1, len(self._row_of) - 1)]
-        if (rows < 0).any():
-            raise LinkError(f"{self.name}: no UDP endpoint for channel {int(channels[rows < 0][0])}")
+        rows = self._row_of.take(channels, mode="clip")       # beyond the table: its last entry, -1
+        if channels.min() < 0 or rows.min() < 0:
+            bad = channels[(channels < 0) | (rows < 0)][0]
+            raise LinkError(f"{self.name}: no UDP endpoint for channel {int(bad)}")
         length = np.asarray(length, np.int64)
-        if ((length <= 0) | (length > MAX_DATAGRAM)).any():
-            bad = int(length[(length <= 0) | (length > MAX_DATAGRAM)][0])
-            raise PayloadSizeError(f"{self.name}: {bad} bytes do not fit one UDP datagram")
+        if length.min() <= 0 or length.max() > MAX_DATAGRAM:
+            bad = length[(length <= 0) | (length > MAX_DATAGRAM)][0]
+            raise PayloadSizeError(f"{self.name}: {int(bad)} bytes do not fit one UDP datagram")
         self.stats.frames_sent += len(rows)
         self.stats.bytes_sent += int(length.sum())
         off = np.asarray(off, np.int64)
-        if self._no_peer.any():              # listening channels whose vehicle has not called in
+        if self._listen and self._no_peer.any():   # listening channels whose vehicle has not called in
             keep = ~self._no_peer[rows]
             self.stats.dropped_tx += int((~keep).sum())
             rows, off, length = rows[keep], off[keep], length[keep]
+        self._hold_pending()                 # what send held goes first: each channel's order kept
         self._pending_batches.append((rows, data, off, length))
         if not self._corked:
             self.flush()
+
+    def _hold_pending(self) -> None:
+        """The datagrams send held, as one batch after those held before."""
+        pending, self._pending = self._pending, []
+        if pending:
+            n = len(pending)
+            length = np.fromiter((len(d) for _, d in pending), np.int64, n)
+            off = np.zeros(n, np.int64)
+            np.cumsum(length[:-1], out=off[1:])
+            self._pending_batches.append((np.fromiter((self._row[ch] for ch, _ in pending), np.int64, n),
+                                          b"".join(d for _, d in pending), off, length))
 
     def cork(self) -> None:
         """Hold sends until :meth:`flush` (a tick's datagrams then go out in one call)."""
@@ -247,15 +260,8 @@ class UdpLink(Link):
         A datagram the kernel cannot take now is counted in ``stats.dropped_tx``; any other
         refusal raises LinkError once the rest have gone."""
         self._corked = False
-        pending, self._pending = self._pending, []
+        self._hold_pending()
         batches, self._pending_batches = self._pending_batches, []
-        if pending:
-            n = len(pending)
-            length = np.fromiter((len(d) for _, d in pending), np.int64, n)
-            off = np.zeros(n, np.int64)
-            np.cumsum(length[:-1], out=off[1:])
-            batches.append((np.fromiter((self._row[ch] for ch, _ in pending), np.int64, n),
-                            b"".join(d for _, d in pending), off, length))
         if not batches:
             return
         if len(batches) == 1:

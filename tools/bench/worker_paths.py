@@ -256,7 +256,6 @@ def measure_send(n: int, ticks: int = 300) -> dict:
                 b.clear()
             time.sleep(0.002)
         log.close()
-    assert received >= n * (ticks - 5), f"{received} datagrams for {n} vehicles x {ticks} ticks"
     for s in veh.values():
         s.close()
     for link in {id(v.shared): v.shared for v in links.values()}.values():
@@ -264,7 +263,7 @@ def measure_send(n: int, ticks: int = 300) -> dict:
     skip = ticks // 10
     return {"control_us": 1e6 * statistics.median(control[skip:]), "radio_us": 1e6 * statistics.median(radio[skip:]),
             "send_path_us": 1e6 * statistics.median(np.add(control, radio)[skip:].tolist()),
-            "send_path_cpu_us": 1e6 * statistics.median(cpu[skip:])}
+            "send_path_cpu_us": 1e6 * statistics.median(cpu[skip:]), "delivered": received / (n * ticks)}
 
 
 def _tree_of(rev: str) -> str:
@@ -289,6 +288,11 @@ def _tree_of(rev: str) -> str:
         subprocess.run(cc + ["-o", f"{io}/build/libmsio.so", f"{io}/udp_batch.c"], check=True)
         subprocess.run(cc + ["-isystem", os.path.join(ROOT, "firmware_c/build/mavlink"), "-o",
                              f"{codec}/build/libmscodec.so", f"{codec}/batch_codec.c"], check=True)
+    control = os.path.join(pkg, "bridge/control/compiled")          # the compiled controller, where it has one
+    if os.path.isfile(os.path.join(control, "position.c")) and not os.path.isfile(f"{control}/build/libmscontrol.so"):
+        os.makedirs(os.path.join(control, "build"), exist_ok=True)
+        subprocess.run(["cc", "-std=c99", "-O2", "-fPIC", "-shared", "-o", f"{control}/build/libmscontrol.so",
+                        f"{control}/position.c", "-lm"], check=True)
     return top
 
 
@@ -331,6 +335,8 @@ def main() -> None:
                 send[(name, n)].append(_run_variant(n, tree, "--send"))
     send_results = {}
     for (name, n), rs in send.items():
+        if min(r["delivered"] for r in rs) < 0.98:
+            raise RuntimeError(f"{name}, {n} vehicles: the vehicles' sockets got too few datagrams: {rs}")
         m = send_results.setdefault(name, {})[n] = {k: round(statistics.median(r[k] for r in rs), 1)
                                                     for k in rs[0] if k != "code"}
         print(f"{n:4d} vehicles, {name:>20}: send path {m['send_path_us']:6.0f} us/tick wall "

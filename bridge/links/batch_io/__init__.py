@@ -166,18 +166,28 @@ def write_many(fds, data, off, length) -> tuple[int, int]:
     return (n, 0) if r >= 0 else (-r - 1, int(failure[0]))
 
 
-def gather(src, off: np.ndarray, length: np.ndarray) -> bytes:
-    """The pieces ``src[off[k]:off[k] + length[k]]`` back to back, in one C call (a tick's log
-    records, stamp and frames, from the codec's buffer).  Raises ValueError for a piece outside src."""
-    n = len(off)
-    if n == 0:
-        return b""
-    off = np.ascontiguousarray(off, np.uint64)
-    length = np.ascontiguousarray(length, np.uint64)
-    if len(length) != n or int((off + length).max()) > len(src):
-        raise ValueError("gather: a piece lies outside src")
-    out = bytearray(int(length.sum()))
+def records(stamp: bytes, data, off: np.ndarray, length: np.ndarray, extra: bytes = b"",
+            extra_off: np.ndarray | None = None, extra_len: np.ndarray | None = None) -> tuple[bytearray, list]:
+    """A tick's tlog records of k vehicles in one C call: vehicle j's are ``stamp`` + its log frame
+    ``data[off[j, 1]:off[j, 1] + length[j, 1]]``, then ``extra[extra_off[j]:extra_off[j] + extra_len[j]]``
+    (records made already, none where extra_len is None or 0), then ``stamp`` + its setpoint
+    (column 0).  Returns ``(buffer, end)``: vehicle j's records end at ``end[j]`` (a list).
+    Raises ValueError for a frame outside data or extra."""
+    k = len(off)
+    off = np.ascontiguousarray(off, np.int64).reshape(k, 2)
+    length = np.ascontiguousarray(length, np.int64).reshape(k, 2)
+    if extra_len is None:
+        extra_off = extra_len = np.zeros(k, np.int64)
+    extra_off = np.ascontiguousarray(extra_off, np.int64)
+    extra_len = np.ascontiguousarray(extra_len, np.int64)
+    if k and (off.min() < 0 or length.min() < 0 or int((off + length).max()) > len(data)
+              or extra_off.min() < 0 or extra_len.min() < 0 or int((extra_off + extra_len).max()) > len(extra)):
+        raise ValueError("records: a frame lies outside data")
+    out = bytearray(int(length.sum()) + int(extra_len.sum()) + 2 * len(stamp) * k)
+    end = np.zeros(k, np.int64)
     f = _ffi.from_buffer
-    _library.get().msio_gather(n, f("uint8_t[]", src), f("uint64_t[]", off), f("uint64_t[]", length),
-                               f("uint8_t[]", out))
-    return bytes(out)
+    _library.get().msio_records(k, stamp, len(stamp), f("uint8_t[]", data) if len(data) else _ffi.NULL,
+                                f("int64_t[]", off), f("int64_t[]", length),
+                                f("uint8_t[]", extra) if extra else _ffi.NULL, f("int64_t[]", extra_off),
+                                f("int64_t[]", extra_len), f("uint8_t[]", out), f("int64_t[]", end))
+    return out, end.tolist()

@@ -152,10 +152,25 @@ int msio_drops(int n, const int *fds, uint32_t *drops)
     return read;
 }
 
-void msio_gather(int n, const uint8_t *src, const uint64_t *off, const uint64_t *len, uint8_t *dst)
+uint64_t msio_records(int k, const uint8_t *stamp, int stamp_len, const uint8_t *data, const int64_t *off,
+                      const int64_t *len, const uint8_t *extra, const int64_t *extra_off, const int64_t *extra_len,
+                      uint8_t *dst, int64_t *end)
 {
-    for (int k = 0; k < n; ++k) {
-        memcpy(dst, src + off[k], (size_t)len[k]);
-        dst += len[k];
+    uint8_t *p = dst;
+    for (int j = 0; j < k; ++j) {
+        memcpy(p, stamp, (size_t)stamp_len);
+        p += stamp_len;
+        memcpy(p, data + off[2 * j + 1], (size_t)len[2 * j + 1]);
+        p += len[2 * j + 1];
+        if (extra_len[j] > 0) {
+            memcpy(p, extra + extra_off[j], (size_t)extra_len[j]);
+            p += extra_len[j];
+        }
+        memcpy(p, stamp, (size_t)stamp_len);
+        p += stamp_len;
+        memcpy(p, data + off[2 * j], (size_t)len[2 * j]);
+        p += len[2 * j];
+        end[j] = (int64_t)(p - dst);
     }
+    return (uint64_t)(p - dst);
 }

@@ -42,8 +42,13 @@ int msio_drops(int n, const int *fds, uint32_t *drops);
 int msio_write_many(int n, const int *fds, const uint8_t *buf, const uint64_t *off, const uint64_t *len,
                     int32_t *failure);
 
-/* Copy the n pieces src[off[k] .. off[k] + len[k]) back to back into dst (room for the sum of
- * len); a tick's log records (stamp, frame, stamp, frame) from the codec's buffer in one call. */
-void msio_gather(int n, const uint8_t *src, const uint64_t *off, const uint64_t *len, uint8_t *dst);
+/* A tick's tlog records of k vehicles back to back into dst: vehicle j's are the stamp (stamp_len
+ * bytes), its log frame data[off[2j + 1] .. + len[2j + 1]), the bytes extra[extra_off[j] .. +
+ * extra_len[j]) (records already made: command frames; none where extra_len[j] is 0), the stamp
+ * again and its setpoint data[off[2j] .. + len[2j]); end[j] is where vehicle j's end in dst.
+ * Returns the bytes written (dst has room for the sum). */
+uint64_t msio_records(int k, const uint8_t *stamp, int stamp_len, const uint8_t *data, const int64_t *off,
+                      const int64_t *len, const uint8_t *extra, const int64_t *extra_off, const int64_t *extra_len,
+                      uint8_t *dst, int64_t *end);
 
 #endif
