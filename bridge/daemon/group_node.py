@@ -580,7 +580,9 @@ class GroupNode:
             vehicles = self.vehicles
             for j in np.flatnonzero(~batched).tolist():
                 self._log(vehicles[rows[j]], data[off[j, 1]:off[j, 1] + length[j, 1]])
-        self._records = (rows[batched], data, off[batched], length[batched])
+            self._records = (rows[batched], data, off[batched], length[batched])
+        else:
+            self._records = (rows, data, off, length)
 
     # --- logging and status ---------------------------------------------------------------
     def _sent(self, sent: tuple | None) -> None:

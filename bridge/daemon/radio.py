@@ -433,7 +433,12 @@ class HopCycles:
                 if link not in self.batch_links:
                     self.batch_links.append(link)
                 self._target[i] = self.batch_links.index(link)
-        self._batch = None                              # (rows, made, data, off, length) of submit
+        self._batch = None                              # (rows, made, data, off, length, all) of submit
+        # the usual tick: every vehicle, all on one batch link, nothing offered to a module
+        self._n = n
+        self._batchable = self._target >= 0
+        self._all_batchable = bool(self._batchable.all())
+        self._everyone = np.ones(n, bool)
 
     def submit(self, rows: np.ndarray, made: float, data: bytes, off: np.ndarray, length: np.ndarray) -> np.ndarray:
         """The newest setpoints of vehicle ``rows`` (k, distinct), made at flight time ``made``:
@@ -441,17 +446,24 @@ class HopCycles:
         rows the batch sends; the others were offered to their modules (submit_setpoint)."""
         if self._batch is not None:                    # a batch not sent: its rows wait in the modules
             self._spill()
-        fast = (self._target[rows] >= 0) & ~self.table.waiting[self.stat_row[rows]]
+        everyone = len(rows) == self._n                # rows are distinct: then rows == 0..n-1
+        waiting = self.table.waiting.any()
+        if everyone and self._all_batchable and not waiting:
+            self._batch = (rows, made, data, off, length, True)
+            return self._everyone
+        fast = self._batchable[rows]
+        if waiting:
+            fast &= ~self.table.waiting[self.stat_row[rows]]
         if not fast.all():
             view = memoryview(data)
             for j in np.flatnonzero(~fast).tolist():
                 i, o = int(rows[j]), int(off[j])
                 self.modules[self._module[i]].submit_setpoint(int(self._channel[i]), bytes(view[o:o + int(length[j])]), made)
-        self._batch = (rows[fast], made, data, off[fast], length[fast])
+        self._batch = (rows[fast], made, data, off[fast], length[fast], False)
         return fast
 
     def _spill(self) -> None:
-        rows, made, data, off, length = self._batch
+        rows, made, data, off, length, _ = self._batch
         self._batch = None
         for i, o, n in zip(rows.tolist(), off.tolist(), length.tolist()):
             self.modules[self._module[i]].submit_setpoint(int(self._channel[i]), data[o:o + n], made)
@@ -475,12 +487,14 @@ class HopCycles:
         rows = np.zeros(0, np.int64) if batch is None else batch[0]
         slots, commands = np.zeros(0), {}
         if len(rows):
-            rows, made, data, off, length = batch
-            srow = self.stat_row[rows]
-            slots = t0 + self._offset[rows] + self._tune[rows]
+            rows, made, data, off, length, everyone = batch
+            if everyone:                                 # rows == 0..n-1: the columns as they are
+                srow, slots = self.stat_row, t0 + self._offset + self._tune
+            else:
+                srow, slots = self.stat_row[rows], t0 + self._offset[rows] + self._tune[rows]
             table.sent_setpoints(srow, slots, made)
-            plain = table.queued[srow] == 0
-            if not plain.all():                          # command frames first, then the setpoint
+            plain = table.queued[srow] == 0 if table.queued.any() else None
+            if plain is not None and not plain.all():    # command frames first, then the setpoint
                 modules, module, channel = self.modules, self._module, self._channel
                 extra = []
                 for j in np.flatnonzero(~plain).tolist():
@@ -495,9 +509,9 @@ class HopCycles:
                 self._send(rows_plain, data, off[plain], length[plain])
             else:
                 self._send(rows, data, off, length)
-        busy = np.flatnonzero((table.queued > 0) | table.waiting)
         sent = []
-        if len(busy):
+        if table.queued.any() or table.waiting.any():     # rows of the modules' own path
+            busy = np.flatnonzero((table.queued > 0) | table.waiting)
             for j in np.unique(self._module_of_row[busy]).tolist():
                 m = self.modules[j]
                 sent.append((m.name, m.run_frame(t0)))
@@ -506,6 +520,9 @@ class HopCycles:
     def _send(self, rows: np.ndarray, data, off: np.ndarray, length: np.ndarray) -> None:
         """Datagram k, ``data[off[k]:off[k] + length[k]]``, to vehicle row rows[k]: one call per link."""
         if not len(rows):
+            return
+        if len(self.batch_links) == 1:
+            self.batch_links[0].send_batch(self._channel[rows], data, off, length)
             return
         target = self._target[rows]
         first = int(target[0])

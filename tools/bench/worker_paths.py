@@ -18,7 +18,8 @@ vehicle on the other side), hovering; each path measured on its own:
   output frozen (its own cost is not this path's); timed: ``_control`` (the failsafe blend, the
   codec, the setpoints handed to the radio, the log) and the radio part of the tick (the hop
   cycles, the flush to the sockets by sendmmsg, ``_sent``: logging and counting) [us per tick,
-  wall and CPU].
+  wall and CPU], and of it the C call that sends (one sendmmsg a socket, a socket a vehicle: the
+  kernel's UDP work, about 6 us a datagram here, is a floor no batching in Python removes).
 
 Each figure is the median over ``--reps`` runs of the median over its ticks.  ``--before REV``
 measures git revision REV's code too (its microswarm/, bridge/, mocap/ and planner/ extracted
@@ -203,7 +204,25 @@ def measure_send(n: int, ticks: int = 300) -> dict:
         udp.setdefault(s.radio_module, {})[s.channel] = veh[s.channel].getsockname()
     links = workers._udp_links(clock, types.SimpleNamespace(udp=udp, name="w1"))
     modules = {m: RadioModule(m, links[m], list(udp[m]), radio_timing(cfg)) for m in udp}
-    control, radio, cpu = [], [], []
+    control, radio, cpu, syscalls = [], [], [], []
+
+    class Timed:                        # the C send call (the kernel's sendmmsg work, mostly), timed
+        def __init__(self, lib):
+            self.lib, self.spent = lib, 0.0
+
+        def __getattr__(self, name):
+            return getattr(self.lib, name)
+
+        def msio_send(self, *args):
+            t0 = time.perf_counter()
+            r = self.lib.msio_send(*args)
+            self.spent += time.perf_counter() - t0
+            return r
+
+    timed = []
+    for link in {id(v.shared): v.shared for v in links.values()}.values():
+        link._batch._lib = Timed(link._batch._lib)
+        timed.append(link._batch._lib)
     received = 0
     with tempfile.TemporaryDirectory() as d, PoseBus(n) as bus:
         log = FlightLog(d, None, [s.sysid for s in specs])
@@ -223,6 +242,8 @@ def measure_send(n: int, ticks: int = 300) -> dict:
             node._poses(t)
             if act is None:
                 act = node._supervise(t)
+            for lib in timed:
+                lib.spent = 0.0
             c0, w0 = time.process_time(), time.perf_counter()
             node._control(t, act)
             w1 = time.perf_counter()
@@ -245,6 +266,7 @@ def measure_send(n: int, ticks: int = 300) -> dict:
             control.append(w1 - w0)
             radio.append(w2 - w1)
             cpu.append(c2 - c0)
+            syscalls.append(sum(lib.spent for lib in timed))
             for sock in veh.values():
                 while True:
                     try:
@@ -263,7 +285,8 @@ def measure_send(n: int, ticks: int = 300) -> dict:
     skip = ticks // 10
     return {"control_us": 1e6 * statistics.median(control[skip:]), "radio_us": 1e6 * statistics.median(radio[skip:]),
             "send_path_us": 1e6 * statistics.median(np.add(control, radio)[skip:].tolist()),
-            "send_path_cpu_us": 1e6 * statistics.median(cpu[skip:]), "delivered": received / (n * ticks)}
+            "send_path_cpu_us": 1e6 * statistics.median(cpu[skip:]), "sendmmsg_us": 1e6 * statistics.median(syscalls[skip:]),
+            "delivered": received / (n * ticks)}
 
 
 def _tree_of(rev: str) -> str:
@@ -341,7 +364,8 @@ def main() -> None:
                                                     for k in rs[0] if k != "code"}
         print(f"{n:4d} vehicles, {name:>20}: send path {m['send_path_us']:6.0f} us/tick wall "
               f"({m['send_path_cpu_us']:6.0f} us CPU): _control {m['control_us']:6.0f} us, hop cycles + flush + "
-              f"_sent {m['radio_us']:6.0f} us", flush=True)
+              f"_sent {m['radio_us']:6.0f} us (of which the C send call, the kernel's part: {m['sendmmsg_us']:5.0f} us)",
+              flush=True)
     results = {}
     for name, rs in runs.items():
         if not rs:

@@ -176,13 +176,15 @@ def records(stamp: bytes, data, off: np.ndarray, length: np.ndarray, extra: byte
     k = len(off)
     off = np.ascontiguousarray(off, np.int64).reshape(k, 2)
     length = np.ascontiguousarray(length, np.int64).reshape(k, 2)
+    if k and (off.min() < 0 or length.min() < 0 or int((off + length).max()) > len(data)):
+        raise ValueError("records: a frame lies outside data")
     if extra_len is None:
         extra_off = extra_len = np.zeros(k, np.int64)
-    extra_off = np.ascontiguousarray(extra_off, np.int64)
-    extra_len = np.ascontiguousarray(extra_len, np.int64)
-    if k and (off.min() < 0 or length.min() < 0 or int((off + length).max()) > len(data)
-              or extra_off.min() < 0 or extra_len.min() < 0 or int((extra_off + extra_len).max()) > len(extra)):
-        raise ValueError("records: a frame lies outside data")
+    else:
+        extra_off = np.ascontiguousarray(extra_off, np.int64)
+        extra_len = np.ascontiguousarray(extra_len, np.int64)
+        if k and (extra_off.min() < 0 or extra_len.min() < 0 or int((extra_off + extra_len).max()) > len(extra)):
+            raise ValueError("records: a record lies outside extra")
     out = bytearray(int(length.sum()) + int(extra_len.sum()) + 2 * len(stamp) * k)
     end = np.zeros(k, np.int64)
     f = _ffi.from_buffer
