@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import itertools
 import math
 import socket
 import time
@@ -64,6 +65,7 @@ from microswarm.bridge.supervision.limits import MOCAP_FAILSAFE
 
 _ARM_AGAIN = [rules.CODE[Phase.DISARMED], rules.CODE[Phase.FAILED]]   # phases an arm is sent from
 _NO_MOCAP = _ARM_AGAIN       # phases a vehicle's own estimator is not sent mocap in (unless it always needs it)
+_SENT_MOCAP = ~np.isin(np.arange(len(rules.PHASES)), _NO_MOCAP)   # by phase code: mocap goes to the vehicle
 REPEAT_WINDOW = 10.0         # [s] the same event of one vehicle within this is counted, not repeated
 FENCE_MARGIN = 0.3           # [m] the vehicle's own geofence, beyond the host's landing margin (acts if the host cannot)
 
@@ -137,7 +139,6 @@ class VehicleSession:
         self.tm = tm                     # its VehicleTelemetry (the node's GroupTelemetry keeps them)
         self.group = spec.group          # its group's name (the node's name if the spec has none)
         self.ref_status: dict | None = None   # its reference as plain data, for the status (set with it)
-        self.mocap_used = 0
         self.log_buf: bytearray | None = None   # this vehicle's tlog buffer (set by the node)
         self.ap = None                   # its ArduPilotSession (bridge/mavlink/ardupilot.py) if an ArduPilot vehicle
         self._node = node
@@ -149,6 +150,11 @@ class VehicleSession:
     @property
     def link_lost(self) -> bool:
         return bool(self._node.sup.link_lost[self.index])
+
+    @property
+    def mocap_used(self) -> int:
+        """Its mocap samples the node has used."""
+        return int(self._node.mocap_used[self.index])
 
 
 class _Autopilots:
@@ -190,6 +196,7 @@ class GroupNode:
         self.vehicles = [VehicleSession(s, i, modules[s.radio_module], self.telemetry.vehicles[i], self)
                          for i, s in enumerate(specs)]
         self.last_mocap_sent = np.full(len(specs), -np.inf)   # flight time of each vehicle's last ATT_POS_MOCAP
+        self.mocap_used = np.zeros(len(specs), np.int64)      # mocap samples used, per vehicle
         self.by_sysid = {v.sysid: v for v in self.vehicles}
         self.groups: dict[str, list[VehicleSession]] = {}      # hosted groups, in layout order
         for v in self.vehicles:
@@ -462,17 +469,20 @@ class GroupNode:
         idx, t_sample, raw, quat = self._fresh
         self._fresh = None
         vehicles = self.vehicles
-        rows = idx.tolist()
         forward = (t - self.last_mocap_sent[idx] >= self._mocap_every[idx] - 1e-9) & (
-            self._mocap_always[idx] | ~np.isin(self.sup.phase[idx], _NO_MOCAP))
+            self._mocap_always[idx] | _SENT_MOCAP[self.sup.phase[idx]])
         self.last_mocap_sent[idx[forward]] = t
-        usec = np.array(self.clock.unix_usec(t_sample.tolist()), np.uint64)   # time_usec of each sample
-        frames = self.codec.att_pos_mocap(idx, usec, raw, quat, forward)
-        for i, fw, frame in zip(rows, forward.tolist(), frames):
+        self.mocap_used[idx] += 1
+        frames = self.codec.att_pos_mocap(idx, self.clock.unix_usec(t_sample), raw, quat, forward)
+        sent = forward.any()
+        stamp = self._stamp
+        for i, fw, frame in zip(idx.tolist(), forward.tolist() if sent else itertools.repeat(False), frames):
             v = vehicles[i]
-            v.mocap_used += 1
             if fw:                      # logged once, when the module sends it
                 v.module.queue(v.channel, frame)
+            elif stamp is not None and (buf := v.log_buf) is not None:     # _log, inlined: 250 a tick
+                buf += stamp
+                buf += frame
             else:
                 self._log(v, frame)
 
