@@ -218,6 +218,7 @@ class Wakeup:
 
     def __init__(self) -> None:
         self.fd = os.eventfd(0, os.EFD_NONBLOCK | os.EFD_CLOEXEC)
+        self._poller = None               # made in the waiting process, on its first wait
 
     def set(self) -> None:
         try:
@@ -226,8 +227,10 @@ class Wakeup:
             pass
 
     def wait(self, timeout: float) -> bool:
-        poller = select.poll()
-        poller.register(self.fd, select.POLLIN)
+        poller = self._poller
+        if poller is None:
+            poller = self._poller = select.poll()
+            poller.register(self.fd, select.POLLIN)
         if not poller.poll(max(0.0, timeout) * 1e3):
             return False
         try:
@@ -240,7 +243,7 @@ class Wakeup:
         """Release the eventfd (idempotent; set and wait must not follow)."""
         if self.fd >= 0:
             os.close(self.fd)
-            self.fd = -1
+            self.fd, self._poller = -1, None
 
 
 class NodeHandle:
