@@ -20,7 +20,7 @@ from microswarm.airframe import load_airframe
 from microswarm.bridge.commands import EStop, GoTo
 from microswarm.bridge.daemon import workers
 from microswarm.bridge.daemon.group_node import GroupNode
-from microswarm.bridge.daemon.radio import ChannelStats, RadioModule, Rings
+from microswarm.bridge.daemon.radio import Arrivals, ChannelStats, RadioModule, Rings
 from microswarm.bridge.daemon.supervisor import node_settings, radio_timing
 from microswarm.bridge.links.base import Link
 from microswarm.bridge.links.batch_io import records
@@ -231,3 +231,26 @@ def test_records_are_each_vehicles_stamped_frames_in_order():
     assert end == np.cumsum([len(w) for w in want]).tolist()
     with pytest.raises(ValueError):
         records(stamp, data, off + 10, length)
+
+
+def test_the_arrivals_rate_is_the_per_channel_deques_bisection():
+    """GIVEN telemetry reads of 4 channels over 3 s, each read at one instant with 0 to 3 items a
+    channel (some reads twice at one instant, as several links are read in one tick), the old
+    per-channel deques (every item's time, the latest 400) filled with the same
+    WHEN the rate over 1 s is asked at several instants, and a channel's arrival times listed
+    THEN each rate is the deque's bisection (ChannelStats.rate) and the times are the deque's."""
+    rng = np.random.default_rng(2)
+    arrivals = Arrivals(4)
+    deques = [[] for _ in range(4)]
+    t = 0.0
+    for k in range(300):
+        t += 0.01
+        for _ in range(1 + (k % 5 == 0)):
+            counts = rng.integers(0, 4, 4) * (np.arange(4) != 3)          # channel 3: nothing ever
+            arrivals.add(counts.astype(np.int32), t)
+            for row, c in enumerate(counts.tolist()):
+                deques[row] += [t] * c
+    for now in (0.5, t, t + 0.4, t + 2.0):
+        want = [ChannelStats.rate(d[-400:], now) for d in deques]
+        assert arrivals.rate(np.arange(4), now).tolist() == pytest.approx(want, abs=1e-12)
+    assert arrivals.values(1)[-50:] == deques[1][-50:] and arrivals.values(3) == []

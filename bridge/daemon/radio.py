@@ -58,12 +58,6 @@ class Rings:
         self.data[rows, nxt] = values
         self.next[rows] = (nxt + 1) % self.data.shape[1]
 
-    def push_each(self, rows, value: float) -> None:
-        """Append value once for every entry of rows (a row may come several times)."""
-        rows, times = np.unique(rows, return_counts=True)
-        for k in range(int(times.max(initial=0))):
-            self.push(rows[times > k], value)
-
     def latest(self, rows) -> np.ndarray:
         return self.data[rows, (self.next[rows] - 1) % self.data.shape[1]]
 
@@ -83,6 +77,56 @@ class Rings:
         self.data[dst], self.next[dst] = other.data[src], other.next[src]
 
 
+class Arrivals:
+    """How many items each of n rows received at each of the latest ``size`` instants (a tick's
+    telemetry reads: one column a read time, the reads of one time added up), for the rate over
+    the last second: one column written a tick, not one value per item."""
+
+    def __init__(self, n: int, size: int = 512):
+        self.counts = np.zeros((n, size), np.int32)
+        self.times = np.full(size, np.nan)      # each column's time
+        self._last = -1                         # the column written last
+
+    def add(self, counts: np.ndarray, now: float) -> None:
+        """counts (n,): the items of each row that arrived at ``now``."""
+        if self._last >= 0 and self.times[self._last] == now:
+            self.counts[:, self._last] += counts
+            return
+        self._last = (self._last + 1) % len(self.times)
+        self.counts[:, self._last] = counts
+        self.times[self._last] = now
+
+    def add_rows(self, rows, now: float) -> None:
+        """One item for every entry of rows (a row may come several times) at ``now``."""
+        self.add(np.bincount(np.asarray(rows, np.int64), minlength=len(self.counts)), now)
+
+    def copy_rows(self, other: "Arrivals", src, dst) -> None:
+        """Rows src of other's arrivals as rows dst of these, column by column, oldest first."""
+        order = np.roll(np.arange(len(other.times)), -(other._last + 1))
+        for j in order[~np.isnan(other.times[order])].tolist():
+            counts = np.zeros(len(self.counts), np.int32)
+            counts[dst] = other.counts[src, j]
+            self.add(counts, float(other.times[j]))
+
+    def values(self, row: int) -> list[float]:
+        """Row's arrival times, oldest first (a time once per item)."""
+        order = np.roll(np.arange(len(self.times)), -(self._last + 1))
+        return np.repeat(self.times[order], self.counts[row, order]).tolist()
+
+    def rate(self, rows, now: float, window: float = 1.0) -> np.ndarray:
+        """(len(rows),) items per second over the ``window`` s that end at now, or at the row's
+        latest item if that is later."""
+        # a window ends at now or later: columns up to now - window never count
+        cols = np.flatnonzero(self.times > now - window)
+        c, t = self.counts[np.ix_(np.asarray(rows), cols)], self.times[cols]
+        later = t > now
+        if not later.any():
+            return c.sum(axis=1) / window
+        latest = np.where(c[:, later] > 0, t[later], -np.inf).max(axis=1)
+        end = np.maximum(now, latest)
+        return np.where(t > (end - window)[:, None], c, 0).sum(axis=1) / window
+
+
 class ChannelTable:
     """What radio modules measured for their channels, as numpy columns, a row per channel (one
     module's, or every module of a group node's: :meth:`RadioModule.share`), so that a hop cycle
@@ -94,7 +138,7 @@ class ChannelTable:
                 "commands_dropped",   # command frames dropped because the queue was full
                 "telemetry",          # telemetry chunks received
                 "queued")             # command frames waiting for the slot now
-    SIZES = {"ages": 500, "sent_times": 200, "rx_times": 400}     # the rings' lengths
+    SIZES = {"ages": 500, "sent_times": 200}     # the rings' lengths
 
     def __init__(self, n: int):
         self.n = n
@@ -104,7 +148,7 @@ class ChannelTable:
         self.last_age = np.full(n, np.nan)            # setpoint age at transmit [s]
         self.ages = Rings(n, self.SIZES["ages"])                  # setpoint ages at transmit [s]
         self.sent_times = Rings(n, self.SIZES["sent_times"])      # slot starts of the setpoints sent
-        self.rx_times = Rings(n, self.SIZES["rx_times"])          # telemetry arrival times
+        self.rx_times = Arrivals(n)                               # telemetry arrivals
 
     def copy_rows(self, other: "ChannelTable", src, dst) -> None:
         """Rows src of other into rows dst of this table."""
@@ -112,6 +156,7 @@ class ChannelTable:
             getattr(self, name)[dst] = getattr(other, name)[src]
         for name in self.SIZES:
             getattr(self, name).copy_rows(getattr(other, name), src, dst)
+        self.rx_times.copy_rows(other.rx_times, src, dst)
 
     def sent_setpoints(self, rows, slots: np.ndarray, made) -> None:
         """Setpoints made at flight time ``made`` went out in slots starting at ``slots`` on the
@@ -268,7 +313,7 @@ class RadioModule:
             out.append((ch, data))
         if rows:
             np.add.at(self.table.telemetry, rows, 1)
-            self.table.rx_times.push_each(rows, now)
+            self.table.rx_times.add_rows(rows, now)
         return out
 
     def age_percentiles(self, channel: int, q=(50, 99)) -> list[float]:
@@ -354,7 +399,7 @@ class Reception:
                         into.append((row, data))
                 if counted:
                     np.add.at(table.telemetry, counted, 1)
-                    table.rx_times.push_each(counted, now)
+                    table.rx_times.add_rows(counted, now)
                 continue
             got = link.recv_batch()
             if not len(got):
@@ -364,9 +409,9 @@ class Reception:
             ok = known[ch]
             if not ok.all():
                 link.stats.dropped_rx += int((~ok).sum())
-            counted = stat_row[ch[ok]]             # per item: its channel's count and arrival time
-            np.add.at(table.telemetry, counted, 1)
-            table.rx_times.push_each(counted, now)
+            counts = np.bincount(stat_row[ch[ok]], minlength=table.n)   # items per channel: count, arrival times
+            table.telemetry += counts
+            table.rx_times.add(counts, now)
             rows = row_of[ch]
             keep = rows >= 0
             item = (rows, got.off, got.length, got.data) if keep.all() else \

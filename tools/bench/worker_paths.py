@@ -124,9 +124,19 @@ def measure(n: int) -> dict:
         out["log_cpu_us_per_flush"] = 1e6 * statistics.median(flushes[10:])
 
         node.t, node.ref_now = 1.0, node.references.sample(1.0)
-        node.latency.extend(np.random.default_rng(0).uniform(0.001, 0.003, node.latency.maxlen).tolist())
+        node.latency.extend(np.random.default_rng(0).uniform(0.001, 0.003, 20000))
         node._tick_ms.extend([1.0] * 200)
         for m in modules.values():
+            if hasattr(m, "table"):                # channel figures as numpy columns (radio.ChannelTable)
+                rows = np.array([m.row[c] for c in m.channels])
+                for x in np.linspace(0.0, 1.0, 100):
+                    m.table.sent_times.push(rows, np.full(len(rows), x))
+                for x in np.linspace(0.0, 1.0, 53):
+                    counts = np.zeros(m.table.n, np.int32)
+                    counts[rows] = 1
+                    m.table.rx_times.add(counts, x)
+                m.table.last_age[rows] = 0.001
+                continue
             for st in m.stats.values():
                 st.sent_times.extend(np.linspace(0.0, 1.0, 100).tolist())
                 st.rx_times.extend(np.linspace(0.0, 1.0, 53).tolist())
