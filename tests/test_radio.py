@@ -3,10 +3,11 @@
 Capacity follows from the timing; a slot sends only the newest setpoint; the age of a
 setpoint at its slot is measured; two modules on one channel in one slot collide.
 """
+import numpy as np
 import pytest
 
 from microswarm.bridge.links.loopback import LoopbackLink, RadioMedium
-from microswarm.bridge.daemon.radio import RadioModule, RadioTiming
+from microswarm.bridge.daemon.radio import HopCycles, RadioModule, RadioTiming
 from microswarm.bridge.daemon.supervisor import check_radio_capacity
 from microswarm.clock import VirtualClock
 from microswarm.config import load_config
@@ -202,3 +203,60 @@ def test_slots_that_only_touch_do_not_collide_and_one_module_never_collides_with
     assert dict(air.collisions) == {3: 1}
     clock.sleep_until(0.01)
     assert air.take_for_vehicles(clock.now()) == [(3, b"1"), (4, b"3"), (4, b"4")]
+
+
+# --- the batched hop cycle of a node's modules (radio.HopCycles) ----------------------------
+
+class RecordingBatchLink(RecordingLink):
+    """A link that sends batches (as UdpLink.send_batch): keeps (channel, bytes) per item."""
+
+    def send_batch(self, channels, data, off, length):
+        self.sent += [(int(c), bytes(data[o:o + n]), None) for c, o, n in zip(channels, off, length)]
+
+    def cork(self):
+        pass
+
+    def flush(self):
+        pass
+
+
+def test_the_hop_cycles_send_and_count_what_each_modules_run_frame_does():
+    """GIVEN two modules, A (channels 3, 8, 2) on a link that sends batches and B (channels 6, 1)
+    on one that does not, a command frame queued on A's channel 8 and an older setpoint offered
+    to B's channel 1 through the module; and a twin pair of modules given the same through
+    submit_setpoint and run_frame (the reference)
+    WHEN the hop cycles take the setpoints of all five vehicles as one buffer and run one frame
+    THEN A's datagrams went by send_batch (channel 8's: the command, then the setpoint), B's by
+    send with its slots; every channel's slot start, setpoint age, count of setpoints, commands
+    and superseded setpoints are the twin's; and the run says which rows the batch sent."""
+    timing = RadioTiming()
+    chans = {"A": [3, 8, 2], "B": [6, 1]}
+    rows = {("A", 3): 0, ("A", 8): 1, ("A", 2): 2, ("B", 6): 3, ("B", 1): 4}
+    mods = {"A": RadioModule("A", RecordingBatchLink(), chans["A"], timing),
+            "B": RadioModule("B", RecordingLink(), chans["B"], timing)}
+    twin = {name: RadioModule(name, RecordingLink(), c, timing) for name, c in chans.items()}
+    hops = HopCycles(mods.values(), rows)
+    frames = [b"sp-%d" % i + bytes(i) for i in range(5)]
+    for m in (mods, twin):
+        m["A"].queue(8, b"arm")
+        m["B"].submit_setpoint(1, b"old", 0.001)
+    data = b"".join(frames)
+    length = np.array([len(f) for f in frames])
+    off = np.concatenate([[0], np.cumsum(length)[:-1]])
+    batched = hops.submit(np.arange(5), 0.004, data, off, length)
+    assert batched.tolist() == [True, True, True, False, False]
+    got_rows, slots, commands, sent = hops.run(0.010)
+    for (name, ch), i in rows.items():
+        twin[name].submit_setpoint(ch, frames[i], 0.004)
+    ref = {name: m.run_frame(0.010) for name, m in twin.items()}
+    assert sorted(mods["A"].link.sent) == [(2, frames[2], None), (3, frames[0], None), (8, b"arm" + frames[1], None)]
+    assert mods["B"].link.sent == twin["B"].link.sent
+    assert got_rows.tolist() == [0, 1, 2] and commands == {1: [b"arm"]} and [m for m, _ in sent] == ["B"]
+    ref_slot = {ch: t for ch, _, t, _ in ref["A"]}
+    assert slots.tolist() == [ref_slot[3], ref_slot[8], ref_slot[2]]
+    for name, m in mods.items():
+        for ch in m.channels:
+            a, b = m.stats[ch], twin[name].stats[ch]
+            assert (a.sent, a.superseded, a.commands_sent, a.last_age, a.ages, a.sent_times) == \
+                   (b.sent, b.superseded, b.commands_sent, b.last_age, b.ages, b.sent_times), (name, ch)
+    assert mods["B"].stats[1].superseded == 1 and mods["A"].stats[8].commands_sent == 1
