@@ -215,16 +215,16 @@ def test_the_rings_rate_is_the_per_channel_deques_bisection():
 
 def test_records_are_each_vehicles_stamped_frames_in_order():
     """GIVEN three vehicles' setpoint and log frames in one buffer (as the codec packs them:
-    setpoint, log frame), a tick's 8-byte stamp, and command records for the second vehicle only
+    setpoint, log frame), a tick's 8-byte stamp, and two command frames for the second vehicle only
     WHEN the tick's records are built in one call
-    THEN vehicle j's bytes are stamp + log frame + its command records + stamp + setpoint, each
+    THEN vehicle j's bytes are stamp + log frame + (stamp + command) each + stamp + setpoint, each
     vehicle's ending where ``end`` says (the reference: Python's slicing and joining)."""
     data = b"SP0....LOG0......SP1..LOG1.SP2LOG2--"
     off = np.array([[0, 7], [17, 22], [27, 30]])
     length = np.array([[7, 10], [5, 5], [3, 4]])
     stamp = bytes(range(1, 9))
+    out, end = records(stamp, data, off, length, {1: [b"ARM", b"MOCAP"]})
     extra = stamp + b"ARM" + stamp + b"MOCAP"
-    out, end = records(stamp, data, off, length, extra, np.array([0, 0, 0]), np.array([0, len(extra), 0]))
     want = [stamp + data[o1:o1 + n1] + (extra if j == 1 else b"") + stamp + data[o0:o0 + n0]
             for j, ((o0, o1), (n0, n1)) in enumerate(zip(off.tolist(), length.tolist()))]
     assert bytes(out) == b"".join(want)

@@ -648,15 +648,7 @@ class GroupNode:
                 for j, (i, (o0, o1), (n0, n1)) in enumerate(zip(rows.tolist(), off.tolist(), length.tolist())):
                     self._log_frames(self.vehicles[i], [data[o1:o1 + n1], *commands.get(j, ()), data[o0:o0 + n0]])
             return
-        extra, extra_off, extra_len = b"", None, None
-        if commands:                                     # the command frames' records, a few rows
-            chunks = [b"".join(stamp + f for f in frames) for frames in commands.values()]
-            at = np.fromiter(commands, np.int64, len(commands))
-            extra_len = np.zeros(len(rows), np.int64)
-            extra_len[at] = np.fromiter(map(len, chunks), np.int64, len(chunks))
-            extra_off = np.cumsum(extra_len) - extra_len
-            extra = b"".join(chunks)
-        buf, end = records(stamp, data, off, length, extra, extra_off, extra_len)
+        buf, end = records(stamp, data, off, length, commands)
         out = memoryview(buf)
         for log_buf, a, b in zip(self._log_bufs[rows].tolist(), [0] + end[:-1], end):
             log_buf += out[a:b]

@@ -166,30 +166,31 @@ def write_many(fds, data, off, length) -> tuple[int, int]:
     return (n, 0) if r >= 0 else (-r - 1, int(failure[0]))
 
 
-def records(stamp: bytes, data, off: np.ndarray, length: np.ndarray, extra: bytes = b"",
-            extra_off: np.ndarray | None = None, extra_len: np.ndarray | None = None) -> tuple[bytearray, list]:
+def records(stamp: bytes, data, off: np.ndarray, length: np.ndarray, commands: dict | None = None) -> tuple[bytearray, list]:
     """A tick's tlog records of k vehicles in one C call: vehicle j's are ``stamp`` + its log frame
-    ``data[off[j, 1]:off[j, 1] + length[j, 1]]``, then ``extra[extra_off[j]:extra_off[j] + extra_len[j]]``
-    (records made already, none where extra_len is None or 0), then ``stamp`` + its setpoint
-    (column 0).  Returns ``(buffer, end)``: vehicle j's records end at ``end[j]`` (a list).
-    Raises ValueError for a frame outside data or extra."""
+    ``data[off[j, 1]:off[j, 1] + length[j, 1]]``, ``stamp`` + each of its command frames
+    (``commands``: j -> frames, a few vehicles), then ``stamp`` + its setpoint (column 0).
+    Returns ``(buffer, end)``: vehicle j's records end at ``end[j]`` (a list).  Raises ValueError
+    for a frame outside data."""
     k = len(off)
     off = np.ascontiguousarray(off, np.int64).reshape(k, 2)
     length = np.ascontiguousarray(length, np.int64).reshape(k, 2)
     if k and (off.min() < 0 or length.min() < 0 or int((off + length).max()) > len(data)):
         raise ValueError("records: a frame lies outside data")
-    if extra_len is None:
-        extra_off = extra_len = np.zeros(k, np.int64)
-    else:
-        extra_off = np.ascontiguousarray(extra_off, np.int64)
-        extra_len = np.ascontiguousarray(extra_len, np.int64)
-        if k and (extra_off.min() < 0 or extra_len.min() < 0 or int((extra_off + extra_len).max()) > len(extra)):
-            raise ValueError("records: a record lies outside extra")
-    out = bytearray(int(length.sum()) + int(extra_len.sum()) + 2 * len(stamp) * k)
+    count = np.zeros(k, np.int64)
+    frames = []
+    if commands:
+        at = np.fromiter(commands, np.int64, len(commands))
+        count[at] = np.fromiter(map(len, commands.values()), np.int64, len(commands))
+        frames = [f for j in sorted(commands) for f in commands[j]]
+    cmd_len = np.fromiter(map(len, frames), np.int64, len(frames))
+    cmd_off = np.cumsum(cmd_len) - cmd_len
+    cmd = b"".join(frames)
+    out = bytearray(int(length.sum()) + int(cmd_len.sum()) + len(stamp) * (2 * k + len(frames)))
     end = np.zeros(k, np.int64)
     f = _ffi.from_buffer
     _library.get().msio_records(k, stamp, len(stamp), f("uint8_t[]", data) if len(data) else _ffi.NULL,
-                                f("int64_t[]", off), f("int64_t[]", length),
-                                f("uint8_t[]", extra) if extra else _ffi.NULL, f("int64_t[]", extra_off),
-                                f("int64_t[]", extra_len), f("uint8_t[]", out), f("int64_t[]", end))
+                                f("int64_t[]", off), f("int64_t[]", length), f("int64_t[]", count),
+                                f("uint8_t[]", cmd) if cmd else _ffi.NULL, f("int64_t[]", cmd_off),
+                                f("int64_t[]", cmd_len), f("uint8_t[]", out), f("int64_t[]", end))
     return out, end.tolist()

@@ -153,18 +153,21 @@ int msio_drops(int n, const int *fds, uint32_t *drops)
 }
 
 uint64_t msio_records(int k, const uint8_t *stamp, int stamp_len, const uint8_t *data, const int64_t *off,
-                      const int64_t *len, const uint8_t *extra, const int64_t *extra_off, const int64_t *extra_len,
-                      uint8_t *dst, int64_t *end)
+                      const int64_t *len, const int64_t *cmd_count, const uint8_t *cmd, const int64_t *cmd_off,
+                      const int64_t *cmd_len, uint8_t *dst, int64_t *end)
 {
     uint8_t *p = dst;
+    int64_t c = 0;                       /* the next command frame */
     for (int j = 0; j < k; ++j) {
         memcpy(p, stamp, (size_t)stamp_len);
         p += stamp_len;
         memcpy(p, data + off[2 * j + 1], (size_t)len[2 * j + 1]);
         p += len[2 * j + 1];
-        if (extra_len[j] > 0) {
-            memcpy(p, extra + extra_off[j], (size_t)extra_len[j]);
-            p += extra_len[j];
+        for (int64_t m = 0; m < cmd_count[j]; ++m, ++c) {
+            memcpy(p, stamp, (size_t)stamp_len);
+            p += stamp_len;
+            memcpy(p, cmd + cmd_off[c], (size_t)cmd_len[c]);
+            p += cmd_len[c];
         }
         memcpy(p, stamp, (size_t)stamp_len);
         p += stamp_len;

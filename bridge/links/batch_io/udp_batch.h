@@ -43,12 +43,12 @@ int msio_write_many(int n, const int *fds, const uint8_t *buf, const uint64_t *o
                     int32_t *failure);
 
 /* A tick's tlog records of k vehicles back to back into dst: vehicle j's are the stamp (stamp_len
- * bytes), its log frame data[off[2j + 1] .. + len[2j + 1]), the bytes extra[extra_off[j] .. +
- * extra_len[j]) (records already made: command frames; none where extra_len[j] is 0), the stamp
- * again and its setpoint data[off[2j] .. + len[2j]); end[j] is where vehicle j's end in dst.
- * Returns the bytes written (dst has room for the sum). */
+ * bytes) + its log frame data[off[2j + 1] .. + len[2j + 1]), then the stamp + each of its
+ * cmd_count[j] command frames (the next ones of cmd: frame c is cmd[cmd_off[c] .. + cmd_len[c]),
+ * in order), then the stamp + its setpoint data[off[2j] .. + len[2j]); end[j] is where vehicle j's
+ * records end in dst.  Returns the bytes written (dst has room for them all). */
 uint64_t msio_records(int k, const uint8_t *stamp, int stamp_len, const uint8_t *data, const int64_t *off,
-                      const int64_t *len, const uint8_t *extra, const int64_t *extra_off, const int64_t *extra_len,
-                      uint8_t *dst, int64_t *end);
+                      const int64_t *len, const int64_t *cmd_count, const uint8_t *cmd, const int64_t *cmd_off,
+                      const int64_t *cmd_len, uint8_t *dst, int64_t *end);
 
 #endif
