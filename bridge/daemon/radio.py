@@ -12,8 +12,13 @@ How many vehicles a module can serve follows from its timing: a frame fits
 which the defaults reproduce (0.2 ms tune + 1.8 ms slot = 2 ms a visit).
 
 Per vehicle the module measures the setpoint rate, the setpoint's age at its
-transmit slot and the telemetry rate; loss is counted from MAVLink sequence
-numbers by the telemetry parser (``bridge/mavlink/telemetry.py``).
+transmit slot and the telemetry rate (numpy columns, :class:`ChannelTable`); loss is
+counted from MAVLink sequence numbers by the telemetry parser
+(``bridge/mavlink/telemetry.py``).
+
+A group node's modules hop in one pass (:class:`HopCycles`): the tick's setpoints leave
+as one buffer, in one call per link where the link sends batches (UDP), each slot's
+time and figures computed as arrays; links without batches go by ``run_frame``.
 """
 from __future__ import annotations
 
@@ -46,7 +51,7 @@ class RadioTiming:
 
 class Rings:
     """The latest ``size`` values of each of n rows, in one (n, size) array (NaN where none yet):
-    a channel's setpoint ages, send times, telemetry arrival times.  Rows are pushed together."""
+    the channels' setpoint ages and send times, pushed for many rows at once."""
 
     def __init__(self, n: int, size: int):
         self.data = np.full((n, size), np.nan)

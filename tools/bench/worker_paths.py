@@ -15,8 +15,9 @@ vehicle on the other side), hovering; each path measured on its own:
   dashboard's, a few Hz) where the message carries columns;
 - send, at each of ``--send-sizes`` vehicles: every vehicle flying, poses on the bus each tick
   (so mocap frames are queued for some vehicles, as in flight), the position controller's
-  output frozen (its own cost is not this path's); timed: ``_control`` (the failsafe blend, the
-  codec, the setpoints handed to the radio, the log) and the radio part of the tick (the hop
+  output frozen; timed: ``_control`` less what comes before the codec (the controller, the
+  reference's sample, the failsafe blend: timed and taken off), so its tail (the codec, the
+  setpoints handed to the radio, the log), and the radio part of the tick (the hop
   cycles, the flush to the sockets by sendmmsg, ``_sent``: logging and counting) [us per tick,
   wall and CPU], and of it the C call that sends (one sendmmsg a socket, a socket a vehicle: the
   kernel's UDP work, about 6 us a datagram here, is a floor no batching in Python removes).
@@ -229,10 +230,10 @@ def measure_send(n: int, ticks: int = 300) -> dict:
             self.spent += time.perf_counter() - t0
             return r
 
-    timed = []
+    sends = []
     for link in {id(v.shared): v.shared for v in links.values()}.values():
         link._batch._lib = Timed(link._batch._lib)
-        timed.append(link._batch._lib)
+        sends.append(link._batch._lib)
     received = 0
     with tempfile.TemporaryDirectory() as d, PoseBus(n) as bus:
         log = FlightLog(d, None, [s.sysid for s in specs])
@@ -241,8 +242,31 @@ def measure_send(n: int, ticks: int = 300) -> dict:
         node.take_over(clock.now(), {s.sysid: Phase.FLYING for s in specs})
         start = np.array([s.start for s in specs], float)
         quat = np.tile([1.0, 0, 0, 0], (n, 1))
-        cmd = node.controller.update(node.pos, node.vel, node.R, node.references.sample(clock.now()), node.dt)
-        node.controller.update = lambda *args, **kw: cmd          # frozen: not this path's cost
+        # what _control does before the codec is not this path's: the controller (frozen: its first
+        # output again), the reference's sample and the failsafe blend (timed and taken off)
+        before_codec = [0.0]
+
+        def timed(fn):
+            def call(*args, **kw):
+                t0 = time.perf_counter()
+                r = fn(*args, **kw)
+                before_codec[0] += time.perf_counter() - t0
+                return r
+            return call
+
+        for name in ("update", "control"):               # control: a controller that blends the failsafe in
+            if hasattr(node.controller, name):
+                frozen = {}
+
+                def once(*args, _fn=getattr(node.controller, name), _out=frozen, **kw):
+                    if "out" not in _out:
+                        _out["out"] = _fn(*args, **kw)
+                    return _out["out"]
+                setattr(node.controller, name, timed(once))
+        node.references.sample = timed(node.references.sample)
+        import microswarm.bridge.daemon.group_node as gn
+        if hasattr(gn, "failsafe_attitude"):
+            gn.failsafe_attitude = timed(gn.failsafe_attitude)
         act = None
         for k in range(ticks):
             t = clock.now()
@@ -252,11 +276,13 @@ def measure_send(n: int, ticks: int = 300) -> dict:
             node._poses(t)
             if act is None:
                 act = node._supervise(t)
-            for lib in timed:
+            for lib in sends:
                 lib.spent = 0.0
+            before_codec[0] = 0.0
             c0, w0 = time.process_time(), time.perf_counter()
             node._control(t, act)
             w1 = time.perf_counter()
+            spent = before_codec[0]
             if hasattr(node, "_transmit"):
                 node._transmit(t)
             else:                                   # the code before the batched hop cycle
@@ -273,10 +299,10 @@ def measure_send(n: int, ticks: int = 300) -> dict:
             w2, c2 = time.perf_counter(), time.process_time()
             node._mocap_frames(t)                   # queued for the next tick's slots
             node._ms_now = node._stamp = None
-            control.append(w1 - w0)
+            control.append(w1 - w0 - spent)
             radio.append(w2 - w1)
-            cpu.append(c2 - c0)
-            syscalls.append(sum(lib.spent for lib in timed))
+            cpu.append(c2 - c0 - spent)
+            syscalls.append(sum(lib.spent for lib in sends))
             for sock in veh.values():
                 while True:
                     try:
@@ -373,7 +399,7 @@ def main() -> None:
         m = send_results.setdefault(name, {})[n] = {k: round(statistics.median(r[k] for r in rs), 1)
                                                     for k in rs[0] if k != "code"}
         print(f"{n:4d} vehicles, {name:>20}: send path {m['send_path_us']:6.0f} us/tick wall "
-              f"({m['send_path_cpu_us']:6.0f} us CPU): _control {m['control_us']:6.0f} us, hop cycles + flush + "
+              f"({m['send_path_cpu_us']:6.0f} us CPU): _control's tail {m['control_us']:6.0f} us, hop cycles + flush + "
               f"_sent {m['radio_us']:6.0f} us (of which the C send call, the kernel's part: {m['sendmmsg_us']:5.0f} us)",
               flush=True)
     results = {}
