@@ -44,6 +44,12 @@ int msio_send(int n, const int *fds, const uint32_t *ip, const uint16_t *port,
             msg[m].msg_hdr.msg_iovlen = 1;
             ++m;
         }
+        if (m == 1) {                      /* a run of one (a socket a vehicle): sendto, a little cheaper */
+            err[k] = send_one(fds[k], &to[0], iov[0].iov_base, iov[0].iov_len);
+            sent += err[k] == 0;
+            k += 1;
+            continue;
+        }
         int r;
         do {
             r = sendmmsg(fds[k], msg, (unsigned)m, MSG_DONTWAIT);

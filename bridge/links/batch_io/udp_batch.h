@@ -14,7 +14,7 @@
  * err[k] is 0, or the errno of a send the kernel refused. Returns the number sent.  Items in a
  * row from one socket go out by sendmmsg(2), MSIO_SEND_BATCH a call (a quarter cheaper a
  * datagram than a sendto each, measured here); the item a sendmmsg stops at is sent alone,
- * for its errno, and the rest go on. */
+ * for its errno, and the rest go on.  A run of one item (a socket per vehicle) goes by sendto. */
 int msio_send(int n, const int *fds, const uint32_t *ip, const uint16_t *port,
               const uint8_t *buf, const uint32_t *off, const uint32_t *len, int32_t *err);
 
