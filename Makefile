@@ -65,7 +65,7 @@ $(CONTROL_LIB): $(CONTROL_SRC)
 $(CODEC_LIB): $(CODEC_SRC) $(wildcard $(MAVLINK_H)) | firmware
 	@mkdir -p $(@D)
 	$(CC) -std=c99 -Wall -Wextra -Werror -pedantic -O2 -fPIC -shared \
-	  -isystem firmware_c/build/mavlink -o $@ bridge/mavlink/codec/batch_codec.c
+	  -isystem firmware_c/build/mavlink -o $@ bridge/mavlink/codec/batch_codec.c -lm
 
 demo: setup
 	$(VENV)/bin/microswarm fly --sim 4 --scenario hover --duration 10

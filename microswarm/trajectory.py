@@ -36,12 +36,15 @@ class FlatState:
     snap: np.ndarray
     yaw: np.ndarray
     yaw_rate: np.ndarray
+    # (..., N_DERIV, 4) derivative k of (x, y, z, yaw), the fields' base when they are views of
+    # one table (_from_table), else None; compiled code reads it as it is
+    table: np.ndarray | None = dataclasses.field(default=None, repr=False, compare=False)
 
     @staticmethod
     def _from_table(out: np.ndarray) -> "FlatState":
         # out (..., N_DERIV, 4): derivative k of (x, y, z, yaw)
         return FlatState(out[..., 0, :3], out[..., 1, :3], out[..., 2, :3], out[..., 3, :3],
-                         out[..., 4, :3], out[..., 0, 3], out[..., 1, 3])
+                         out[..., 4, :3], out[..., 0, 3], out[..., 1, 3], out)
 
 
 @runtime_checkable

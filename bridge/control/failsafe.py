@@ -5,6 +5,9 @@ on the floor gets, instead of its position controller's command: level at its la
 no body rates, and FAILSAFE_THRUST x hover thrust if it is airborne (a slow descent, about
 0.3 m/s^2), no thrust if it is on the floor (idle: it cannot descend).  Pure: arrays in,
 arrays out (``bridge/supervision`` decides which rows; ``bridge/daemon/group_node.py`` sends).
+The group node's tick runs it compiled with the controller (``PositionController.control``,
+ms_control_update in ``bridge/control/compiled/position.h``); this function is its reference
+(tests/test_control_frames.py).
 """
 from __future__ import annotations
 

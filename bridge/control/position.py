@@ -43,6 +43,7 @@ import numpy as np
 
 from microswarm.airframe import GRAVITY, Airframe
 from microswarm.bridge.control.compiled import PositionKernel
+from microswarm.bridge.control.failsafe import FAILSAFE_THRUST, failsafe_attitude
 from microswarm.trajectory import FlatState
 from microswarm.rotations import quat_from_matrix
 
@@ -196,6 +197,25 @@ class PositionController:
         quat, thrust, rates, R_des, saturated = self._kernel.update(
             pos, vel, R, ref.pos, ref.vel, ref.acc, ref.jerk, ref.yaw, ref.yaw_rate, dt, self.integral)
         return AttitudeCommand(quat=quat, thrust=thrust, body_rates=rates, R_des=R_des, saturated=saturated)
+
+
+    def control(self, pos: np.ndarray, vel: np.ndarray, R: np.ndarray, ref: FlatState, dt: float,
+                level: np.ndarray, descend: np.ndarray, hover_thrust: float):
+        """The group node's tick: :meth:`update`, then which rows are finite (the sum of a row's
+        quat, rates and thrust is) and the host failsafe attitude (failsafe.failsafe_attitude)
+        on the rows of ``level`` (n,) bool and on every row that is not finite, descending at
+        FAILSAFE_THRUST x ``hover_thrust`` where ``descend``.  Returns fresh (quat (n, 4) ENU/FLU,
+        body_rates (n, 3), thrust (n,), finite (n,) bool): one C call (ms_control_update, the
+        reference's table as it is), or numpy (``compiled=False``: the reference of it)."""
+        if self._kernel is None or ref.table is None:
+            cmd = self.update(pos, vel, R, ref, dt)
+            quat, rates, thrust = cmd.quat, cmd.body_rates, cmd.thrust
+            finite = np.isfinite(quat.sum(axis=1) + rates.sum(axis=1) + thrust)
+            quat, rates, thrust = failsafe_attitude(quat, rates, thrust, R, level | ~finite, descend, hover_thrust)
+            return quat, rates, thrust, finite
+        quat, thrust, rates, finite = self._kernel.control(pos, vel, R, ref.table, dt, self.integral, level, descend,
+                                                           FAILSAFE_THRUST * hover_thrust)
+        return quat, rates, thrust, finite
 
 
 def reference_update(ctl: PositionController, pos: np.ndarray, vel: np.ndarray, R: np.ndarray,

@@ -44,7 +44,6 @@ import numpy as np
 
 from microswarm.bridge.commands import MIN_FLIGHT_HEIGHT, Arm, Command, Disarm, EStop, GoTo, TakeOff
 from microswarm.bridge.control import commanded, reference as ref_mod
-from microswarm.bridge.control.failsafe import failsafe_attitude
 from microswarm.bridge.control.reference import reference_to_status
 from microswarm.bridge.control.position import PositionController, PositionGains
 from microswarm.bridge.control.compiled import matrix_from_quat
@@ -556,32 +555,22 @@ class GroupNode:
         if not act.setpoints.any():
             return
         active = act.setpoints
-        cmd = self.controller.update(self.pos, self.vel, self.R, ref, self.dt)
-        quat, rates, thrust = cmd.quat, cmd.body_rates, cmd.thrust
-        # a NaN never leaves the host: a vehicle whose setpoint is not finite gets the host
-        # failsafe's setpoint (level, descending) instead, and an event.  One sum per vehicle
-        # tells (a NaN or an infinity anywhere makes it non-finite)
-        finite = np.isfinite(quat.sum(axis=1) + rates.sum(axis=1) + thrust)
-        level = act.level
+        # the controller, each vehicle's finiteness and the host failsafe attitude in one C call
+        # (PositionController.control): a NaN never leaves the host, a vehicle whose setpoint is
+        # not finite gets the failsafe's (level, descending) instead, and an event
+        quat, rates, thrust, finite = self.controller.control(self.pos, self.vel, self.R, ref, self.dt, act.level,
+                                                              act.descend, self.airframe.hover_thrust_normalised)
         if not finite.all() or self.sup.wild.any():
             self.sup, events = rules.wild_setpoints(self.sup, active, finite)
             self._emit(events)
-            level = level | (active & ~finite)
-        quat, rates, thrust = failsafe_attitude(quat, rates, thrust, self.R, level, act.descend,
-                                                self.airframe.hover_thrust_normalised)
         if len(self._ap_rows):             # ArduPilot: its hover thrust, its own tilt compensation
             ap = self._ap_rows
-            thrust = thrust.copy()
             thrust[ap] = ardupilot.autopilot_thrust(thrust[ap], quat[ap], self.airframe.hover_thrust_normalised,
                                                     [self.vehicles[i].ap.hover for i in ap.tolist()])
-        # every active vehicle's two frames in one call (NED/FRD at the MAVLink boundary)
-        if active.all():
-            rows = np.arange(len(active))
-        else:
-            rows = np.flatnonzero(active)
-            quat, rates, thrust = quat[rows], rates[rows], thrust[rows]
-        data, off, length = self.codec.control(rows, self._ms_now, quat, rates, thrust, ref.pos[rows], ref.vel[rows],
-                                               ref.acc[rows], ref.yaw[rows], ref.yaw_rate[rows], arrays=True)
+        # every active vehicle's two frames in one call, NED/FRD at the MAVLink boundary (the
+        # group's arrays as they are, rows picked in C)
+        rows = self._all_rows if active.all() else np.flatnonzero(active)
+        data, off, length = self.codec.control_rows(rows, self._ms_now, quat, rates, thrust, ref.table)
         # the setpoints to the hop cycles as they are (one buffer); a row the batch does not send
         # (command frames waiting, a link without batches) is offered to its module and its log
         # frame logged now, the batch's once sent (_sent: the same records, in the same order)

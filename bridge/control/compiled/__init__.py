@@ -3,6 +3,8 @@
 ``PositionKernel`` runs ``PositionController.update`` (paper eq. 5 with the Mellinger & Kumar
 feed-forward, documented with its numpy reference in ``bridge/control/position.py``) for a
 group in one C call: numpy's fixed cost of its ~40 calls was 300 us a tick at 20 vehicles.
+``PositionKernel.control`` is the group node's control tick: the same controller, the reference as
+its table, and per vehicle the finiteness check and the host failsafe attitude (failsafe.py).
 ``matrix_from_quat`` and ``quat_from_matrix`` are ``microswarm.rotations``' in one call each.
 The library is ``bridge/control/compiled/build/libmscontrol.so`` (``make codec``, part of
 ``make setup``), loaded in cffi ABI mode like the codec.  Arrays are float64; inputs of another
@@ -31,6 +33,8 @@ _ffi.cdef(declarations(_HEADER))
 _library = LazyLibrary(_ffi, LIBRARY, ControlNotBuilt, "run `make codec` (or `make setup`)")
 _f = _ffi.from_buffer
 _DOUBLES, _BYTES = _ffi.typeof("double[]"), _ffi.typeof("uint8_t[]")   # resolved once: from_buffer's cost halves
+_C = _ffi.dlopen(None)   # the header's enum constants are on any library cffi opens
+REF_STRIDE = int(_C.MS_REF_STRIDE)   # doubles of a vehicle's reference table (N_DERIV x 4)
 
 
 def _f64(a, shape: tuple, name: str) -> np.ndarray:
@@ -97,10 +101,7 @@ class PositionKernel:
         n = self.n
         v3 = (n, 3)
         if integral is not self._integral:
-            if not (isinstance(integral, np.ndarray) and integral.dtype == np.float64
-                    and integral.shape == v3 and integral.flags.c_contiguous and integral.flags.writeable):
-                raise ValueError(f"integral: need a writeable C-contiguous float64 array {v3}")
-            self._integral, self._c_integral = integral, _f(_DOUBLES, integral)
+            self._bind_integral(integral)
         # the outputs in one block (one allocation, one C view), contiguous views of it
         block = np.empty(17 * n)
         saturated = np.zeros(n, np.bool_)
@@ -115,3 +116,44 @@ class PositionKernel:
             out, out + 4 * n, out + 5 * n, out + 8 * n, _f(_BYTES, saturated))
         return (block[:4 * n].reshape(n, 4), block[4 * n:5 * n], block[5 * n:8 * n].reshape(n, 3),
                 block[8 * n:].reshape(n, 3, 3), saturated)
+
+    def control(self, pos, vel, R, ref_table, dt: float, integral: np.ndarray, level, descend,
+                failsafe_thrust: float):
+        """The group node's tick (position.h, ms_control_update): :meth:`update` with the
+        reference as its table ``ref_table`` (n, N_DERIV, 4) (microswarm.trajectory.FlatState.table),
+        then the finiteness of each row and the host failsafe attitude where ``level`` (n,) bool
+        or the row is not finite (level at R's heading, zero rates, ``failsafe_thrust`` where
+        ``descend`` (n,) bool, else 0).  Returns fresh arrays (quat (n, 4), thrust (n,),
+        body_rates (n, 3), finite (n,) bool)."""
+        n = self.n
+        v3 = (n, 3)
+        if integral is not self._integral:
+            self._bind_integral(integral)
+        block = np.empty(17 * n)
+        flags = np.zeros(2 * n, np.bool_)                   # saturated, finite
+        out = _f(_DOUBLES, block)
+        fl = _f(_BYTES, flags)
+        d = _DOUBLES
+        if ref_table.shape != (n, REF_STRIDE // 4, 4):
+            raise ValueError(f"ref_table: shape {ref_table.shape}, expected {(n, REF_STRIDE // 4, 4)}")
+        self._lib.ms_control_update(
+            n, _f(d, _f64(pos, v3, "pos")), _f(d, _f64(vel, v3, "vel")), _f(d, _f64(R, (n, 3, 3), "R")),
+            _f(d, np.ascontiguousarray(ref_table, np.float64)), *self._c_fixed, *self._scalars, float(dt),
+            *self._drag, _f(_BYTES, _bool8(level, n, "level")), _f(_BYTES, _bool8(descend, n, "descend")),
+            float(failsafe_thrust), self._c_integral, out, out + 4 * n, out + 5 * n, out + 8 * n, fl, fl + n)
+        return block[:4 * n].reshape(n, 4), block[4 * n:5 * n], block[5 * n:8 * n].reshape(n, 3), flags[n:]
+
+    def _bind_integral(self, integral) -> None:
+        v3 = (self.n, 3)
+        if not (isinstance(integral, np.ndarray) and integral.dtype == np.float64
+                and integral.shape == v3 and integral.flags.c_contiguous and integral.flags.writeable):
+            raise ValueError(f"integral: need a writeable C-contiguous float64 array {v3}")
+        self._integral, self._c_integral = integral, _f(_DOUBLES, integral)
+
+
+def _bool8(a, n: int, name: str) -> np.ndarray:
+    """A (n,) mask as C's uint8_t (a bool array is viewed, not copied)."""
+    a = np.asarray(a)
+    if a.shape != (n,):
+        raise ValueError(f"{name}: shape {a.shape}, expected {(n,)}")
+    return np.ascontiguousarray(a.view(np.uint8) if a.dtype == np.bool_ else a != 0, np.uint8)

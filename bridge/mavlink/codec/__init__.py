@@ -41,6 +41,9 @@ _load = _library.get
 
 
 _C = _ffi.dlopen(None)   # the header's enum constants are on any library cffi opens
+# the types from_buffer is given, resolved once (its cost halves)
+_DOUBLES, _BYTES, _INT32 = _ffi.typeof("double[]"), _ffi.typeof("uint8_t[]"), _ffi.typeof("int32_t[]")
+_UINT32, _UINT16 = _ffi.typeof("uint32_t[]"), _ffi.typeof("uint16_t[]")
 
 
 def _constant(name: str) -> int:
@@ -139,6 +142,8 @@ class BatchCodec:
         self._out = np.empty(self.n * _CONTROL_MAX, np.uint8)
         self._off = np.empty(2 * self.n, np.uint32)
         self._len = np.empty(2 * self.n, np.uint16)
+        self._c_out = None                    # C views of the three (_buffers)
+        self._ref_at: dict = {}               # control_enu's layouts, as C arrays
         self.mav_link = mavlink.MAVLink(None, srcSystem=int(src_system), srcComponent=int(link_component))
         self.signed = key is not None
         if self.signed:                       # pymavlink's signing, on the rows' timestamps (pack_link)
@@ -161,9 +166,13 @@ class BatchCodec:
         return np.ascontiguousarray(rows, dtype=np.int32).reshape(-1)
 
     def _buffers(self, frames: int, nbytes: int) -> None:
+        out, off, length = self._out, self._off, self._len
         self._out = _grow(self._out, nbytes)
         self._off = _grow(self._off, frames)
         self._len = _grow(self._len, frames)
+        if self._out is not out or self._off is not off or self._len is not length or self._c_out is None:
+            fb = _ffi.from_buffer             # their C views, made again only when they grow
+            self._c_out, self._c_off, self._c_len = fb(_BYTES, self._out), fb(_UINT32, self._off), fb(_UINT16, self._len)
 
     def control(self, rows, time_boot_ms: int, q, rates, thrust, pos, vel, acc, yaw=None,
                 yaw_rate=None, arrays: bool = False):
@@ -206,6 +215,40 @@ class BatchCodec:
                     self._len[:2 * k].reshape(k, 2).astype(np.int64))
         frames = _split(self._out, nbytes, self._off, self._len, 2 * k)
         return frames[0::2], frames[1::2]
+
+    def control_enu(self, rows, time_boot_ms: int, q, rates, thrust, ref, ref_at):
+        """:meth:`control` (``arrays=True``) of ENU / FLU inputs indexed by row, the frame change
+        in C (batch_codec.h, msc_pack_control_enu: bridge/mavlink/boundary.py's maps, to the bit).
+        q (n, 4) [w, x, y, z] body FLU -> world ENU, rates (n, 3) FLU, thrust (n,): every row's,
+        only ``rows`` packed; ``ref`` (n, ...) float64 C-contiguous holds each row's reference,
+        ``ref_at`` (pos, vel, acc, yaw, yaw_rate) the offsets [doubles] of its ENU position,
+        velocity, acceleration (3 each), yaw and yaw rate (ENU, about up) in the row (yaw None:
+        both ignored).  Returns ``(data, off, length)`` as :meth:`control`."""
+        rows = self._rows(rows)
+        k = rows.size
+        if k == 0:
+            return b"", np.zeros((0, 2), np.int64), np.zeros((0, 2), np.int64)
+        n = self.n
+        q, rates, thrust = _f64(q, (n, 4)), _f64(rates, (n, 3)), _f64(thrust, (n,))
+        ref = np.ascontiguousarray(ref, np.float64)
+        stride = ref.size // n if ref.shape[:1] == (n,) else 0
+        at = self._ref_at.get((ref_at, stride))
+        if at is None:                    # a layout checked once
+            need = [a + 3 for a in ref_at[:3]] + [a + 1 for a in ref_at[3:] if a is not None]
+            if not stride or ref.size != n * stride or min(a for a in ref_at if a is not None) < 0 or max(need) > stride:
+                raise ValueError(f"ref: shape {ref.shape} does not hold {ref_at} for {n} rows")
+            c_at = [-1 if a is None else int(a) for a in ref_at]
+            if ref_at[3] is None or ref_at[4] is None:
+                c_at[3] = c_at[4] = -1
+            at = self._ref_at[(ref_at, stride)] = _ffi.new("int32_t[5]", c_at)
+        self._buffers(2 * k, k * _CONTROL_MAX)
+        fb = _ffi.from_buffer
+        nbytes = _check(self._lib.msc_pack_control_enu(
+            self._tx, k, fb(_INT32, rows), int(time_boot_ms), fb(_DOUBLES, q), fb(_DOUBLES, rates),
+            fb(_DOUBLES, thrust), fb(_DOUBLES, ref), stride, at, self._c_out, self._out.size,
+            self._c_off, self._c_len), "control_enu")
+        return (self._out[:nbytes].tobytes(), self._off[:2 * k].reshape(k, 2).astype(np.int64),
+                self._len[:2 * k].reshape(k, 2).astype(np.int64))
 
     def att_pos_mocap(self, rows, time_usec, pos, q, to_vehicle=False) -> list[bytes]:
         """ATT_POS_MOCAP for the vehicles ``rows`` (k): time_usec (k,) [us] uint64 (the

@@ -94,6 +94,35 @@ static void link_done(const msc_tx_t *tx, int r, const mavlink_status_t *st, con
     }
 }
 
+/* row r's two control frames (msc_pack_control's loop body): q (4), w (3) FRD, p, v, a (3) NED;
+ * yaw, yaw_rate NED, used unless mask says ignored */
+static void pack_control_row(msc_tx_t *tx, int r, uint32_t time_boot_ms, const double *qi,
+                             const double *wi, double thrust, const double *p, const double *v,
+                             const double *a, uint16_t mask, double yaw, double yaw_rate,
+                             uint8_t *out, size_t *used, uint32_t *off, uint16_t *len)
+{
+    mavlink_message_t msg;
+    mavlink_status_t st;
+    mavlink_signing_t sg;
+    float qf[4];
+    qf[0] = (float)qi[0]; qf[1] = (float)qi[1]; qf[2] = (float)qi[2]; qf[3] = (float)qi[3];
+
+    link_status(tx, r, &st, &sg);
+    mavlink_msg_set_attitude_target_pack_status(
+        tx->src_system, tx->link_component, &st, &msg, time_boot_ms, tx->sysid[r],
+        MSC_TARGET_COMPONENT, 0, qf, (float)wi[0], (float)wi[1], (float)wi[2], (float)thrust);
+    link_done(tx, r, &st, &sg);
+    emit(&msg, out, used, &off[0], &len[0]);
+
+    stream_status(&st, tx->log_seq[r]);
+    mavlink_msg_position_target_local_ned_pack_status(
+        tx->src_system, tx->log_component, &st, &msg, time_boot_ms, MAV_FRAME_LOCAL_NED, mask,
+        (float)p[0], (float)p[1], (float)p[2], (float)v[0], (float)v[1], (float)v[2],
+        (float)a[0], (float)a[1], (float)a[2], mask ? 0.0f : (float)yaw, mask ? 0.0f : (float)yaw_rate);
+    tx->log_seq[r] = st.current_tx_seq;
+    emit(&msg, out, used, &off[1], &len[1]);
+}
+
 long msc_pack_control(msc_tx_t *tx, int k, const int32_t *rows, uint32_t time_boot_ms,
                       const double *q, const double *rates, const double *thrust,
                       const double *pos, const double *vel, const double *acc,
@@ -102,9 +131,60 @@ long msc_pack_control(msc_tx_t *tx, int k, const int32_t *rows, uint32_t time_bo
 {
     /* the reference's yaw is logged when given; without it the fields say "ignored" */
     const uint16_t mask = (yaw != NULL && yaw_rate != NULL) ? 0 : PT_NO_YAW;
-    mavlink_message_t msg;
-    mavlink_status_t st;
-    mavlink_signing_t sg;
+    size_t used = 0;
+    int i;
+    if (!rows_valid(tx->n, k, rows)) {
+        return MSC_ERR_ROW;
+    }
+    if (k > 0 && out_cap / (size_t)k < (size_t)(MSC_SAT_FRAME_MAX + MSC_PTL_FRAME_MAX)) {
+        return MSC_ERR_CAPACITY;
+    }
+    for (i = 0; i < k; i++) {
+        pack_control_row(tx, rows[i], time_boot_ms, q + 4 * i, rates + 3 * i, thrust[i], pos + 3 * i,
+                         vel + 3 * i, acc + 3 * i, mask, mask ? 0.0 : yaw[i], mask ? 0.0 : yaw_rate[i],
+                         out, &used, &off[2 * i], &len[2 * i]);
+    }
+    return (long)used;
+}
+
+/* numpy's x * -1.0: the negative, a NaN kept as it is (SSE returns the NaN operand) */
+static double flip(double x)
+{
+    return isnan(x) ? x : -x;
+}
+
+/* enu_to_ned of one vector */
+static void enu_ned(const double *e, double *n)
+{
+    n[0] = e[1];
+    n[1] = e[0];
+    n[2] = flip(e[2]);
+}
+
+/* enu_yaw_to_ned: np.mod(pi/2 - yaw + pi, 2 pi) - pi, np.mod as numpy's npy_divmod (the sign
+ * of the divisor; +0 for a zero remainder) */
+static double yaw_ned(double yaw)
+{
+    const double pi = 3.14159265358979323846;     /* the double nearest pi: numpy's np.pi */
+    const double two_pi = 2 * pi;
+    double m = fmod(pi / 2 - yaw + pi, two_pi);
+    if (m != 0) {
+        if (m < 0) {
+            m += two_pi;
+        }
+    } else {
+        m = 0.0;
+    }
+    return m - pi;
+}
+
+long msc_pack_control_enu(msc_tx_t *tx, int k, const int32_t *rows, uint32_t time_boot_ms,
+                          const double *q, const double *rates, const double *thrust,
+                          const double *ref, int ref_stride, const int32_t *ref_at,
+                          uint8_t *out, size_t out_cap, uint32_t *off, uint16_t *len)
+{
+    const uint16_t mask = ref_at[3] >= 0 ? 0 : PT_NO_YAW;
+    const double s = sqrt(0.5);
     size_t used = 0;
     int i;
     if (!rows_valid(tx->n, k, rows)) {
@@ -115,25 +195,29 @@ long msc_pack_control(msc_tx_t *tx, int k, const int32_t *rows, uint32_t time_bo
     }
     for (i = 0; i < k; i++) {
         const int r = rows[i];
-        const double *qi = q + 4 * i, *wi = rates + 3 * i;
-        const double *p = pos + 3 * i, *v = vel + 3 * i, *a = acc + 3 * i;
-        float qf[4];
-        qf[0] = (float)qi[0]; qf[1] = (float)qi[1]; qf[2] = (float)qi[2]; qf[3] = (float)qi[3];
-
-        link_status(tx, r, &st, &sg);
-        mavlink_msg_set_attitude_target_pack_status(
-            tx->src_system, tx->link_component, &st, &msg, time_boot_ms, tx->sysid[r],
-            MSC_TARGET_COMPONENT, 0, qf, (float)wi[0], (float)wi[1], (float)wi[2], (float)thrust[i]);
-        link_done(tx, r, &st, &sg);
-        emit(&msg, out, &used, &off[2 * i], &len[2 * i]);
-
-        stream_status(&st, tx->log_seq[r]);
-        mavlink_msg_position_target_local_ned_pack_status(
-            tx->src_system, tx->log_component, &st, &msg, time_boot_ms, MAV_FRAME_LOCAL_NED, mask,
-            (float)p[0], (float)p[1], (float)p[2], (float)v[0], (float)v[1], (float)v[2],
-            (float)a[0], (float)a[1], (float)a[2], mask ? 0.0f : (float)yaw[i], mask ? 0.0f : (float)yaw_rate[i]);
-        tx->log_seq[r] = st.current_tx_seq;
-        emit(&msg, out, &used, &off[2 * i + 1], &len[2 * i + 1]);
+        const double *qe = q + 4 * (size_t)r, *we = rates + 3 * (size_t)r;
+        const double *f = ref + (size_t)ref_stride * (size_t)r;
+        double qn[4], wn[3], p[3], v[3], a[3];
+        int c;
+        /* quat_enu_flu_to_ned_frd: q_T q q_F written out, then w >= 0 */
+        qn[0] = (qe[0] + qe[3]) * s;
+        qn[1] = (qe[1] + qe[2]) * s;
+        qn[2] = (qe[1] - qe[2]) * s;
+        qn[3] = (qe[0] - qe[3]) * s;
+        if (qn[0] < 0) {
+            for (c = 0; c < 4; c++) {
+                qn[c] = flip(qn[c]);
+            }
+        }
+        wn[0] = we[0];
+        wn[1] = flip(we[1]);
+        wn[2] = flip(we[2]);
+        enu_ned(f + ref_at[0], p);
+        enu_ned(f + ref_at[1], v);
+        enu_ned(f + ref_at[2], a);
+        pack_control_row(tx, r, time_boot_ms, qn, wn, thrust[r], p, v, a, mask,
+                         mask ? 0.0 : yaw_ned(f[ref_at[3]]), mask ? 0.0 : -f[ref_at[4]],
+                         out, &used, &off[2 * i], &len[2 * i]);
     }
     return (long)used;
 }

@@ -80,6 +80,27 @@ long msc_pack_control(msc_tx_t *tx, int k, const int32_t *rows, uint32_t time_bo
                       uint8_t *out, size_t out_cap, uint32_t *off, uint16_t *len);
 
 /*
+ * msc_pack_control of ENU / FLU inputs indexed by row (a group's arrays as they are, no
+ * gather), the frame change of bridge/mavlink/boundary.py done here, operation for operation
+ * (the same doubles, so the same frames; docs/conventions.md):
+ *   q      body FLU -> world ENU, q[4r..4r+3] (w, x, y, z) -> s (w + z, x + y, x - y, w - z),
+ *          s = sqrt 1/2, negated if its w < 0 (quat_enu_flu_to_ned_frd);
+ *   rates  FLU -> FRD, rates[3r..]: (x, y, z) -> (x, -y, -z) (flu_to_frd);
+ *   thrust thrust[r] as it is;
+ *   pos, vel, acc  ENU -> NED: (x, y, z) -> (y, x, -z) (enu_to_ned), row r's at
+ *          ref[ref_stride * r + ref_at[0]], [.. + ref_at[1]], [.. + ref_at[2]] (3 doubles each);
+ *   yaw    ref[ref_stride * r + ref_at[3]] -> numpy's mod(pi/2 - yaw + pi, 2 pi) - pi
+ *          (enu_yaw_to_ned), yaw rate ref[.. + ref_at[4]] -> its negative (about down);
+ *          ref_at[3] < 0: no yaw (ignored, as msc_pack_control's NULL).
+ * A negation keeps a NaN as numpy's multiplication by -1 does (its sign too); NaN still
+ * passes through. Frames, off, len, capacity and errors as msc_pack_control.
+ */
+long msc_pack_control_enu(msc_tx_t *tx, int k, const int32_t *rows, uint32_t time_boot_ms,
+                          const double *q, const double *rates, const double *thrust,
+                          const double *ref, int ref_stride, const int32_t *ref_at,
+                          uint8_t *out, size_t out_cap, uint32_t *off, uint16_t *len);
+
+/*
  * For each i < k, row r = rows[i]: ATT_POS_MOCAP at time_usec[i] [us] with q[4i..] (w, x,
  * y, z; body FRD -> world NED), pos[3i..] (NED [m]) and covariance unknown (NaN, then 20
  * zeros), on the link stream if to_vehicle[i] != 0, else on the log stream (component and
