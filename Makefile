@@ -52,7 +52,11 @@ IO_SRC := bridge/links/batch_io/udp_batch.c bridge/links/batch_io/udp_batch.h
 CONTROL_LIB := bridge/control/compiled/build/libmscontrol.so
 CONTROL_SRC := bridge/control/compiled/position.c bridge/control/compiled/position.h
 
-codec: $(CODEC_LIB) $(IO_LIB) $(CONTROL_LIB)
+# the mocap node's per-frame arithmetic compiled (mocap/compiled/filters.h): the filters in one call each
+MOCAP_LIB := mocap/compiled/build/libmsmocap.so
+MOCAP_SRC := mocap/compiled/filters.c mocap/compiled/filters.h
+
+codec: $(CODEC_LIB) $(IO_LIB) $(CONTROL_LIB) $(MOCAP_LIB)
 
 $(IO_LIB): $(IO_SRC)
 	@mkdir -p $(@D)
@@ -61,6 +65,10 @@ $(IO_LIB): $(IO_SRC)
 $(CONTROL_LIB): $(CONTROL_SRC)
 	@mkdir -p $(@D)
 	$(CC) -std=c99 -Wall -Wextra -Werror -pedantic -O2 -fPIC -shared -o $@ bridge/control/compiled/position.c -lm
+
+$(MOCAP_LIB): $(MOCAP_SRC)
+	@mkdir -p $(@D)
+	$(CC) -std=c99 -Wall -Wextra -Werror -pedantic -O2 -fPIC -shared -o $@ mocap/compiled/filters.c -lm
 
 $(CODEC_LIB): $(CODEC_SRC) $(wildcard $(MAVLINK_H)) | firmware
 	@mkdir -p $(@D)
@@ -89,4 +97,4 @@ experiments: setup
 
 clean:
 	$(MAKE) -C firmware_c clean
-	rm -rf bridge/mavlink/codec/build bridge/links/batch_io/build bridge/control/compiled/build
+	rm -rf bridge/mavlink/codec/build bridge/links/batch_io/build bridge/control/compiled/build mocap/compiled/build

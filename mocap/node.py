@@ -31,6 +31,11 @@ summarised by :func:`~microswarm.sightings.vehicle_set` ("vehicles 1-37, 40-250"
 
 Body rates from successive attitudes are in :attr:`MocapNode.rates`
 (:class:`~microswarm.mocap.velocity.AttitudeRateFilter`, ``rates.omega`` body FLU [rad/s]).
+
+Cost: a frame of every vehicle is the usual one; its rows are checked in one C call
+(``mocap/compiled``, ``ms_pose_check``), the filters update in one C call each, and the
+node's arrays and the bus take it as a slice (no gathers).  ``compiled=False`` runs the numpy
+reference throughout; both publish the same (tests/test_mocap_compiled.py).
 """
 from __future__ import annotations
 
@@ -38,6 +43,7 @@ import collections
 
 import numpy as np
 
+from microswarm.mocap import compiled as _compiled
 from microswarm.mocap.pose_bus import PoseBus
 from microswarm.mocap.velocity import AttitudeRateFilter, VelocityFilter
 from microswarm.repeats import RepeatFilter
@@ -51,12 +57,19 @@ EVENT_PERIOD = 1.0       # [s] between two events of one kind (the stats count e
 
 class MocapNode:
     def __init__(self, source, n: int, bus: PoseBus, pos_noise_m: float = 3e-4,
-                 tracking_timeout: float = TRACKING_TIMEOUT, stall_timeout: float = STALL_TIMEOUT, sysids=None):
-        """``sysids``: the system id of each row, for event texts (default 1..n)."""
+                 tracking_timeout: float = TRACKING_TIMEOUT, stall_timeout: float = STALL_TIMEOUT, sysids=None,
+                 compiled: bool = True):
+        """``sysids``: the system id of each row, for event texts (default 1..n); ``compiled``:
+        the per-frame arithmetic in C (module docstring; MocapNotBuilt here if it is missing)."""
         self.source, self.n, self.bus = source, n, bus
         self.sysids = np.arange(1, n + 1) if sysids is None else np.asarray(sysids, int).reshape(n)
-        self.filter = VelocityFilter(n, pos_noise_m=max(pos_noise_m, 1e-4), accel_noise=3.0)
-        self.rates = AttitudeRateFilter(n)
+        self.filter = VelocityFilter(n, pos_noise_m=max(pos_noise_m, 1e-4), accel_noise=3.0, compiled=compiled)
+        self.rates = AttitudeRateFilter(n, compiled=compiled)
+        self._compiled = compiled
+        if compiled:
+            _compiled.library()
+        self._every = np.arange(n)                  # the rows of a frame of every vehicle, shared
+        self._every.flags.writeable = False
         self.stall_timeout = stall_timeout
         self.stats = dict(malformed=0, nonfinite=0, unknown=0, source_error=0, stalls=0)
         self.events: collections.deque = collections.deque(maxlen=1000)
@@ -102,14 +115,16 @@ class MocapNode:
                 continue
             self.filter.update(idx, ts, pos)
             self.rates.update_quat(idx, ts, quat)
-            self.sightings.saw(idx, ts)
-            self._raw[idx] = pos
-            self._quat[idx] = quat
-            back = idx[self._lost[idx]]
-            if len(back):
-                self._event(t, "tracking_regained", f"{self._named(back)}: tracked again")
-            self._lost[idx] = False
-            self.bus.publish(idx, ts, pos, quat, self.filter.p[idx], self.filter.v[idx])
+            rows = slice(None) if idx is self._every else idx   # every vehicle in order: views
+            self.sightings.saw(rows, ts)
+            self._raw[rows] = pos
+            self._quat[rows] = quat
+            if self._lost.any():
+                back = idx[self._lost[idx]]
+                if len(back):
+                    self._event(t, "tracking_regained", f"{self._named(back)}: tracked again")
+                self._lost[rows] = False
+            self.bus.publish(rows, ts, pos, quat, self.filter.p[rows], self.filter.v[rows])
             self.frames += 1
             self.samples += len(idx)
         if self._last_frame is None:
@@ -122,9 +137,9 @@ class MocapNode:
         elif self.stalled and self._last_frame == t:
             self.stalled = False
             self._event(t, "resumed", "mocap frames arrive again")
-        unseen = self.sightings.unseen(t)
-        newly_lost = (unseen > self.tracking_timeout) & ~self._lost & np.isfinite(self.last_seen)
-        if newly_lost.any():
+        over = self.sightings.unseen(t) > self.tracking_timeout
+        newly_lost = over & ~self._lost & np.isfinite(self.last_seen) if over.any() else None
+        if newly_lost is not None and newly_lost.any():
             idx = np.flatnonzero(newly_lost)
             self._lost[idx] = True
             self._event(t, "tracking_lost", f"{self._named(idx)}: unseen for more than {self.tracking_timeout:g} s")
@@ -148,16 +163,25 @@ class MocapNode:
         except (AttributeError, TypeError, ValueError) as exc:
             self._count(t, "malformed", f"malformed mocap frame dropped ({type(exc).__name__}: {exc})")
             return None
-        idx = np.flatnonzero(valid)
-        unknown = idx[idx >= self.n]
-        if len(unknown):
-            self._count(t, "unknown", f"mocap rows {unknown.tolist()} are no vehicle (0..{self.n - 1}): ignored",
-                        len(unknown))
-            idx = idx[idx < self.n]
+        if rows == self.n and valid.all():       # every vehicle (the usual frame): no search
+            idx = self._every
+        else:
+            idx = np.flatnonzero(valid)
+            unknown = idx[idx >= self.n]
+            if len(unknown):
+                self._count(t, "unknown", f"mocap rows {unknown.tolist()} are no vehicle (0..{self.n - 1}): ignored",
+                            len(unknown))
+                idx = idx[idx < self.n]
         if len(idx) == rows:                      # every row present: no copy to select them
             p, q = pos, quat
         else:
             p, q = pos[idx], quat[idx]
+        if self._compiled:                         # the rule below in one C call
+            good, q, bad = _compiled.pose_check(p, q)
+            if bad:
+                self._count(t, "nonfinite", f"non-finite pose of {self._named(idx[~good])} dropped", bad)
+                idx, p, q = idx[good], p[good], q[good]
+            return idx, np.full(len(idx), t_sample), p, q
         with np.errstate(over="ignore", invalid="ignore"):
             qn = np.sqrt(np.einsum("ij,ij->i", q, q))
         good = np.isfinite(p).all(axis=1) & np.isfinite(q).all(axis=1) & (qn > 1e-6)

@@ -102,16 +102,23 @@ class PoseBus:
 
     # --- writer ---
     def publish(self, idx, t_sample, raw, quat, pos, vel, valid=True, tracking_lost=False) -> None:
-        """Write the poses of vehicles ``idx`` (k,); never blocks.  One writer only."""
-        idx = np.asarray(idx, dtype=np.intp)
-        k = len(idx)
+        """Write the poses of vehicles ``idx`` (k,) (indices, or a slice: views, no gathers);
+        never blocks.  One writer only."""
+        if isinstance(idx, slice):
+            k = len(range(*idx.indices(self.n)))
+        else:
+            idx = np.asarray(idx, dtype=np.intp)
+            k = len(idx)
         row = np.empty((k, SLOT))
         row[:, 0] = t_sample
         row[:, 1:4] = raw
         row[:, 4:8] = quat
         row[:, 8:11] = pos
         row[:, 11:14] = vel
-        row[:, 14] = np.where(valid, VALID, 0) | np.where(tracking_lost, TRACKING_LOST, 0)
+        if isinstance(valid, bool) and isinstance(tracking_lost, bool):   # one flag for all: no arrays
+            row[:, 14] = (VALID if valid else 0) | (TRACKING_LOST if tracking_lost else 0)
+        else:
+            row[:, 14] = np.where(valid, VALID, 0) | np.where(tracking_lost, TRACKING_LOST, 0)
         row[:, 15] = time.monotonic()
         self._seq[idx] += np.uint64(1)       # odd: being written
         self._data[idx] = row

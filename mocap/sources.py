@@ -32,6 +32,7 @@ from typing import Mapping
 
 import numpy as np
 
+from microswarm.mocap import compiled as _compiled
 from microswarm.mocap.frame import MocapBatch
 from microswarm.rotations import quat_multiply
 from microswarm.errors import ConfigError, LinkError
@@ -148,13 +149,20 @@ class ClientStream:
     a frame header whose length is not that of the last names' bodies (a corrupt length
     would otherwise hold back the frames behind it); records are to be fed in turn, as
     :meth:`next_record` hands them out.  The child
-    sends names when the set of bodies changes and every 100 frames.  ``on_event(kind,
-    text)`` reports what a user should see."""
+    sends names when the set of bodies changes and every 100 frames (the same names again
+    change nothing).  ``on_event(kind, text)`` reports what a user should see.  ``compiled``:
+    a frame's poses are decoded in one C call (``mocap/compiled``, ``ms_wire_poses``; MocapNotBuilt
+    here if it is missing), else by the numpy reference in :meth:`_poses`; the two are equal."""
 
     def __init__(self, vehicles: Mapping[str, int], n: int, axis_up: str, latency_s: float, stats: dict,
-                 on_event):
+                 on_event, compiled: bool = True):
         self.vehicles, self.n, self.axis_up, self.latency_s = vehicles, n, axis_up, latency_s
         self.stats, self.on_event = stats, on_event
+        self._compiled = compiled
+        if compiled:
+            _compiled.library()
+        self._wire = None                       # the compiled decoder of the last names' frames
+        self._names_last: list | None = None    # the last names record as sent
         self.unknown_names: set[str] = set()
         self._bodies: int | None = None        # rigid bodies per frame, from the last names
         self._known = self._rows = np.zeros(0, np.intp)   # bodies of vehicles, by row; their rows
@@ -227,6 +235,10 @@ class ClientStream:
     def _names(self, names: list) -> None:
         if not isinstance(names, list):
             raise TypeError("names must be a list")
+        if names == self._names_last:           # the child's periodic repeat: nothing to redo
+            return
+        self._names_last = None                 # (set again below once taken in)
+        sent = list(names)
         names = [str(n) for n in names]
         rows = [self.vehicles.get(n) for n in names]
         for name, idx in zip(names, rows):
@@ -241,6 +253,8 @@ class ClientStream:
         self._bodies = len(rows)
         self._complete = len(self._rows) == self.n and bool((self._rows == np.arange(self.n)).all())
         self._in_order = len(rows) == len(self._known) and bool((self._known == np.arange(len(rows))).all())
+        self._wire = _compiled.WirePoses(len(rows), self._known) if self._compiled else None
+        self._names_last = sent
 
     def _poses(self, payload: bytes, t_arrival: float) -> MocapBatch | None:
         """A frame's bodies in the order of the last names: match to vehicles, reject
@@ -251,26 +265,29 @@ class ClientStream:
         if len(payload) != 8 + 28 * k:
             raise ValueError(f"{len(payload)} bytes of poses for {k} rigid bodies")
         (lat,) = struct.unpack_from("<d", payload)
-        pos = np.frombuffer(payload, np.float32, 3 * k, 8).reshape(k, 3)
-        quat = np.frombuffer(payload, np.float32, 4 * k, 8 + 12 * k).reshape(k, 4)
-        if self._in_order:                            # the bodies are the rows: no gather
-            pos, quat = pos.astype(float), quat[:, _WXYZ].astype(float)
+        if self._wire is not None:                    # the reference below, in one C call
+            pos, quat, good, bad = self._wire(payload, 8)
         else:
-            known = self._known
-            pos, quat = pos[known].astype(float), quat[known[:, None], _WXYZ].astype(float)
+            pos = np.frombuffer(payload, np.float32, 3 * k, 8).reshape(k, 3)
+            quat = np.frombuffer(payload, np.float32, 4 * k, 8 + 12 * k).reshape(k, 4)
+            if self._in_order:                        # the bodies are the rows: no gather
+                pos, quat = pos.astype(float), quat[:, _WXYZ].astype(float)
+            else:
+                known = self._known
+                pos, quat = pos[known].astype(float), quat[known[:, None], _WXYZ].astype(float)
+            with np.errstate(all="ignore"):
+                qn = np.sqrt(np.einsum("ij,ij->i", quat, quat))
+                good = np.isfinite(pos).all(axis=1) & np.isfinite(qn) & (qn >= 1e-6)
+                quat /= qn[:, None]                   # (the rows not good are dropped below)
+            bad = len(good) - int(np.count_nonzero(good))
         self.stats["unknown"] += self._unknown
-        with np.errstate(all="ignore"):
-            qn = np.sqrt(np.einsum("ij,ij->i", quat, quat))
-            good = np.isfinite(pos).all(axis=1) & np.isfinite(qn) & (qn >= 1e-6)
-        bad = len(good) - int(np.count_nonzero(good))
         self.stats["nonfinite"] += bad
         self.stats["frames"] += 1
         rows = self._rows
         if bad:
-            rows, pos, quat, qn = rows[good], pos[good], quat[good], qn[good]
+            rows, pos, quat = rows[good], pos[good], quat[good]
         if not len(rows):
             return None
-        quat /= qn[:, None]
         if self.axis_up != "z":
             pos, quat = system_to_enu(pos, quat, self.axis_up)
         t_sample = t_arrival - (lat if math.isfinite(lat) and 0 <= lat < 1.0 else self.latency_s)
@@ -333,6 +350,9 @@ class MotionCaptureSource:
         self.stream = ClientStream(self.vehicles, self.n, axis_up, self.latency_s, self.stats, self._event)
         self.unknown_names = self.stream.unknown_names
         self._proc: subprocess.Popen | None = None
+        self._poll, self._poll_fd = None, None      # a poll object of the child's stdout
+        self._chunk = bytearray(1 << 20)            # what one read takes at most
+        self._chunk_view = memoryview(self._chunk)
         self._eof = False
         self._thread: threading.Thread | None = None
         self.connect()
@@ -341,6 +361,7 @@ class MotionCaptureSource:
     def connect(self) -> None:
         """Start the client and wait for its connection, at most ``connect_timeout`` [s]."""
         what = f"{self.system_type} mocap at {self.hostname} ({self.options})"
+        self._poll_fd = None
         self._proc = subprocess.Popen([sys.executable, "-c", _WORKER, self.system_type, json.dumps(self.options)],
                                       stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
                                       stderr=subprocess.DEVNULL)
@@ -371,20 +392,23 @@ class MotionCaptureSource:
         """One record from the child within timeout [s]; None on timeout or end of file
         (then :attr:`_eof` is set)."""
         fd = self._proc.stdout.fileno()
+        if self._poll_fd != fd:                  # one poll object and read buffer per child
+            self._poll, self._poll_fd = select.poll(), fd
+            self._poll.register(fd, select.POLLIN)
         while (rec := self.stream.next_record()) is None:
             if timeout <= 0 or self._eof:
                 return None
             t0 = time.monotonic()
-            r, _, _ = select.select([fd], [], [], min(timeout, 0.05))
+            r = self._poll.poll(min(timeout, 0.05) * 1e3)
             timeout -= time.monotonic() - t0
             if self._stop.is_set():
                 return None
             if r:
-                chunk = os.read(fd, 1 << 20)
-                if not chunk:
+                got = os.readv(fd, [self._chunk])   # into the buffer kept (os.read maps 1 MB each time)
+                if not got:
                     self._eof = True
                     return None
-                self.stream.push(chunk)
+                self.stream.push(self._chunk_view[:got])
         return rec
 
     # -- reader thread --------------------------------------------------------------------

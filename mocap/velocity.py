@@ -39,11 +39,18 @@ sqrt(P00 + 2 tau P01 + tau^2 P11) at P_ss.  Timestamps are the system's: an erro
 the reported latency is a time shift, not filtered.
 
 Attitude rate: :class:`AttitudeRateFilter` estimates body rates from successive attitudes.
+
+Compiled: both filters' updates of a frame run in one C call each (``mocap/compiled``,
+``filters.h``), the numpy code here compiled operation for operation (equal bit for bit,
+tests/test_mocap_compiled.py); ``compiled=False`` runs the numpy reference.  The C call takes
+a frame of distinct vehicles (the usual one); several samples of one vehicle in a call, and
+indices outside 0..n-1, go through the reference.
 """
 from __future__ import annotations
 
 import numpy as np
 
+from microswarm.mocap.compiled import AttitudeKernel, VelocityKernel
 from microswarm.rotations import matrix_from_quat, quat_from_matrix
 
 
@@ -87,11 +94,13 @@ class VelocityFilter:
     pos_noise_m: mocap position noise std [m] (scalar or per axis (3,));
     accel_noise: acceleration noise std [m/s^2] (scalar or (3,));
     vel0_std: velocity std at the first sample [m/s];
-    max_age: a vehicle is valid only while its last sample is at most this old [s].
+    max_age: a vehicle is valid only while its last sample is at most this old [s];
+    compiled: updates in one C call (module docstring; raises MocapNotBuilt here if the
+    library is missing), else in numpy.
     """
 
     def __init__(self, n: int, pos_noise_m=5e-4, accel_noise=5.0, vel0_std: float = 1.0,
-                 max_age: float = 0.05):
+                 max_age: float = 0.05, compiled: bool = True):
         self.n = n
         self.r = np.broadcast_to(np.asarray(pos_noise_m, float) ** 2, (3,)).copy()
         self.qa = np.broadcast_to(np.asarray(accel_noise, float) ** 2, (3,)).copy()
@@ -107,6 +116,7 @@ class VelocityFilter:
         self.late = np.zeros(n, dtype=np.int64)
         self.duplicates = np.zeros(n, dtype=np.int64)
         self.rejected = np.zeros(n, dtype=np.int64)
+        self._kernel = VelocityKernel(self) if compiled else None
 
     def reset(self, idx=None) -> None:
         """Forget the state of vehicles idx (default all); their next sample starts afresh."""
@@ -120,6 +130,8 @@ class VelocityFilter:
         idx = np.asarray(idx, dtype=np.intp).reshape(-1)
         ts = np.asarray(t_sample, float).reshape(-1)
         z = np.asarray(pos, float).reshape(-1, 3)
+        if self._kernel is not None and self._kernel.update(idx, ts, z):   # distinct vehicles: done
+            return
         if len(idx) > 1 and np.bincount(idx).max() > 1:   # several samples of one vehicle: in time order
             order = np.argsort(ts, kind="stable")
             idx, ts, z = idx[order], ts[order], z[order]
@@ -220,16 +232,19 @@ class AttitudeRateFilter:
     angular acceleration noise s_alpha [rad/s^2] (var s_alpha^2 dt per interval), i.e. a
     scalar Kalman filter per axis; the estimate refers to the middle of each interval
     (a half-sample lag).  Dropped samples are a longer dt; samples not newer than the last
-    one (duplicates, late) are ignored and counted in ``ignored``.  Vectorised over vehicles.
+    one (duplicates, late) are ignored and counted in ``ignored``.  Vectorised over vehicles;
+    ``compiled``: :meth:`update_quat` in one C call (module docstring), else in numpy.
     """
 
-    def __init__(self, n: int, att_noise: float = 0.003, alpha_noise: float = 10.0, max_dt: float = 0.1):
+    def __init__(self, n: int, att_noise: float = 0.003, alpha_noise: float = 10.0, max_dt: float = 0.1,
+                 compiled: bool = True):
         self.n, self.r_att, self.q, self.max_dt = n, att_noise**2, alpha_noise**2, max_dt
         self.t = np.full(n, -np.inf)              # time of the last attitude [s]
         self.quat = np.tile([1.0, 0.0, 0.0, 0.0], (n, 1))   # last attitude, body-to-world [w, x, y, z]
         self.omega = np.zeros((n, 3))             # body rates [rad/s]
         self.P = np.full((n, 3), np.inf)          # variance per axis [(rad/s)^2]
         self.ignored = np.zeros(n, dtype=np.int64)
+        self._kernel = AttitudeKernel(self) if compiled else None
 
     @property
     def R(self) -> np.ndarray:
@@ -247,8 +262,12 @@ class AttitudeRateFilter:
         """Use attitudes quat (k, 4) [w, x, y, z] body-to-world (normalised here) of vehicles
         idx (k,) at t_sample (k,) [s] (one sample per vehicle per call).  Does not block."""
         idx = np.asarray(idx, dtype=np.intp).reshape(-1)
-        ts = np.broadcast_to(np.asarray(t_sample, float), idx.shape)
+        ts = np.asarray(t_sample, float)
+        if ts.shape != idx.shape:
+            ts = np.broadcast_to(ts, idx.shape)
         q = np.asarray(quat, float).reshape(-1, 4)
+        if self._kernel is not None and self._kernel.update(idx, ts, q):   # distinct vehicles: done
+            return
         with np.errstate(invalid="ignore", divide="ignore"):
             q = q / np.sqrt(np.einsum("ij,ij->i", q, q))[:, None]
         good = np.isfinite(ts) & np.isfinite(q).all(axis=1)

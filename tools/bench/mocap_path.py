@@ -9,22 +9,24 @@ filters, sightings, pose bus), ticked as each frame arrives.  After a 1.5 s warm
 
 - child: CPU time (user + system, /proc) of the client child per frame it delivered [us];
 - daemon: CPU time of the measuring process (reader thread + ticks) per frame [us], and
-  of that the source's reader thread (/proc) and the ticks alone (thread CPU time around
+  of that the source's reader thread (/proc schedstat) and the ticks alone (thread CPU time around
   MocapNode.tick) [us].
 
 ``--before REV`` also measures the mocap code of git revision REV (its microswarm/ and
-mocap/ trees, extracted under /tmp, put first on the path of a child interpreter), in the
+mocap/ trees, extracted under /tmp, its mocap/compiled library built there as the Makefile
+does, put first on the path of a child interpreter), in the
 same run, beside the working tree's.  CPU times, so a busy machine changes them less than
 wall times, but it still does (caches, frequency): compare figures of one run.  Prints one
 line per size and variant and one JSON line.
 
-    .venv/bin/python tools/bench/mocap_path.py [--sizes 20,250] [--seconds 5] [--before REV]
+    .venv/bin/python tools/bench/mocap_path.py [--sizes 20,250] [--seconds 5] [--before REV] [--repeat R]
 """
 from __future__ import annotations
 
 import argparse
 import json
 import os
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -57,8 +59,13 @@ while True:
 
 
 def _cpu_s(pid: int, tid: int | None = None) -> float:
-    """User + system CPU time [s] of process pid (or of its thread tid) so far (/proc)."""
-    with open(f"/proc/{pid}/stat" if tid is None else f"/proc/{pid}/task/{tid}/stat") as f:
+    """CPU time [s] of process pid (user + system, /proc/pid/stat: clock ticks, its exited
+    threads included) or of its thread tid (/proc/.../schedstat: nanoseconds; a thread's
+    ticks in stat are 10 ms samples, too coarse for a few hundred us a frame)."""
+    if tid is not None:
+        with open(f"/proc/{pid}/task/{tid}/schedstat") as f:
+            return int(f.read().split()[0]) * 1e-9
+    with open(f"/proc/{pid}/stat") as f:
         fields = f.read().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
@@ -117,6 +124,12 @@ def _tree_of(rev: str) -> str:
         for folder, dest in (("microswarm", top), ("mocap", pkg)):
             arch = subprocess.run(["git", "-C", ROOT, "archive", sha, folder], capture_output=True, check=True).stdout
             subprocess.run(["tar", "-x", "-C", dest], input=arch, check=True)
+    src = os.path.join(pkg, "mocap", "compiled", "filters.c")
+    lib = os.path.join(pkg, "mocap", "compiled", "build", "libmsmocap.so")
+    if os.path.exists(src) and not os.path.exists(lib):   # a revision with the compiled mocap code: the Makefile's build
+        os.makedirs(os.path.dirname(lib), exist_ok=True)
+        subprocess.run([os.environ.get("CC", "cc"), "-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic", "-O2",
+                        "-fPIC", "-shared", "-o", lib, src, "-lm"], check=True)
     return top
 
 
@@ -136,6 +149,7 @@ def main() -> None:
     ap.add_argument("--sizes", default="20,250")
     ap.add_argument("--seconds", type=float, default=5.0)
     ap.add_argument("--before", metavar="REV", help="also measure the mocap code of this git revision")
+    ap.add_argument("--repeat", type=int, default=1, help="runs of each variant; their medians are printed too")
     ap.add_argument("--one", type=int, help=argparse.SUPPRESS)   # one size, here, printed as JSON
     args = ap.parse_args()
     if args.one:
@@ -145,16 +159,26 @@ def main() -> None:
         print(json.dumps(r))
         return
     variants = ([(f"before ({args.before})", _tree_of(args.before))] if args.before else []) + [("now", None)]
-    results = []
+    results, keys = [], ("hz", "child_us", "daemon_us", "reader_us", "tick_us")
     for n in (int(s) for s in args.sizes.split(",")):
-        for name, tree in variants:
-            r = _run_variant(n, args.seconds, tree)
-            r["variant"] = name
-            results.append(r)
-            print(f"{n:4d} bodies, {name:>18}: {r['hz']:5.1f} frames/s; child {r['child_us']:7.0f} us/frame, "
-                  f"daemon {r['daemon_us']:7.0f} us/frame (of it reader thread {r['reader_us']:5.0f}, "
-                  f"MocapNode.tick {r['tick_us']:5.0f} us)", flush=True)
+        runs = {name: [] for name, _ in variants}
+        for rep in range(args.repeat):          # the variants alternate: a change of load falls on both
+            for name, tree in variants:
+                r = _run_variant(n, args.seconds, tree)
+                r["variant"], r["repeat"] = name, rep
+                results.append(r)
+                runs[name].append(r)
+                _line(n, name, r)
+        if args.repeat > 1:
+            for name, rs in runs.items():
+                _line(n, f"median of {len(rs)}, {name}", {k: statistics.median(r[k] for r in rs) for k in keys})
     print(json.dumps({"bench": "mocap_path", "seconds": args.seconds, "before": args.before, "results": results}))
+
+
+def _line(n: int, name: str, r: dict) -> None:
+    print(f"{n:4d} bodies, {name:>18}: {r['hz']:5.1f} frames/s; child {r['child_us']:7.0f} us/frame, "
+          f"daemon {r['daemon_us']:7.0f} us/frame (of it reader thread {r['reader_us']:5.0f}, "
+          f"MocapNode.tick {r['tick_us']:5.0f} us; the two {r['reader_us'] + r['tick_us']:5.0f})", flush=True)
 
 
 if __name__ == "__main__":
