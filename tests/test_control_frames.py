@@ -271,3 +271,64 @@ def test_the_nodes_control_tick_sends_the_numpy_paths_frames(seed):
             assert set(wild.tolist()) <= {i for i, k, _ in told if k is K.SETPOINT_NOT_FINITE} | set(
                 np.flatnonzero(node.sup.wild).tolist())
     assert any(k is K.SETPOINT_NOT_FINITE for _, k, _ in told)
+
+
+# ---- the references sampled ----
+
+class _Circle:
+    """A Trajectory that is not a PiecewisePolynomial (sampled one by one by the batch)."""
+
+    duration = 10.0
+
+    def sample(self, t):
+        return ref_mod.hold([math.cos(t), math.sin(t), 1.0]).sample(t)
+
+
+@st.composite
+def _trajectories(draw):
+    """Piecewise polynomials of 1-4 segments (zero-length ones too), degrees 0-9, yaw of its own
+    degree, and now and then a trajectory of another kind."""
+    if draw(st.integers(0, 9)) == 0:
+        return _Circle()
+    S = draw(st.integers(1, 4))
+    t0 = draw(st.floats(-5, 5))
+    steps = draw(st.lists(st.sampled_from([0.0, 0.01, 0.5, 1.0, 2.5]), min_size=S, max_size=S))
+    breaks = t0 + np.cumsum([0.0] + steps)
+    d = draw(st.integers(0, 9))
+    coef = st.floats(-3, 3)
+    coeffs = np.array(draw(st.lists(coef, min_size=S * (d + 1) * 3, max_size=S * (d + 1) * 3))).reshape(S, d + 1, 3)
+    dy = draw(st.integers(0, 3))
+    yaw = np.array(draw(st.lists(coef, min_size=S * (dy + 1), max_size=S * (dy + 1)))).reshape(S, dy + 1)
+    from microswarm.trajectory import PiecewisePolynomial
+    return PiecewisePolynomial(breaks, coeffs, yaw)
+
+
+@SETTINGS
+@given(trajs=st.lists(_trajectories(), min_size=1, max_size=12), data=st.data())
+def test_compiled_reference_sampling_equals_numpys(trajs, data):
+    """GIVEN a group's trajectories: piecewise polynomials of different segment counts and
+    degrees (zero-length segments among them) and other Trajectory objects (hypothesis)
+    WHEN the batch samples them compiled (one C call) and in numpy (compiled=False), at times
+    before, inside, on the breaks of and after them, and again after a vehicle's trajectory is
+    swapped
+    THEN every field agrees to 1e-12 of the size of its terms (the same trajectories with every
+    coefficient's magnitude: a sum's rounding), the holds' derivatives are exactly 0."""
+    from microswarm.trajectory import PiecewisePolynomial
+
+    def magnitudes(trs):
+        return ref_mod.ReferenceBatch([PiecewisePolynomial(tr.breaks, np.abs(tr.coeffs[..., :3]), np.abs(tr.coeffs[..., 3]))
+                                       if hasattr(tr, "breaks") else tr for tr in trs], compiled=False)
+    a, b, size = ref_mod.ReferenceBatch(trajs), ref_mod.ReferenceBatch(trajs, compiled=False), magnitudes(trajs)
+    edges = [float(x) for tr in trajs if hasattr(tr, "breaks") for x in tr.breaks]
+    times = data.draw(st.lists(st.one_of(st.floats(-8, 18), st.sampled_from(edges or [0.0])), min_size=1, max_size=5))
+    for k, t in enumerate(times):
+        if k == 2:
+            swap = data.draw(_trajectories())
+            a.set(0, swap)
+            b.set(0, swap)
+            size = magnitudes(a._trajs)
+        got, want = a.sample(t), b.sample(t)
+        assert got.table.shape == want.table.shape
+        assert (np.abs(got.table - want.table) <= 1e-12 * (1.0 + size.sample(t).table)).all(), t
+        still = [i for i, tr in enumerate(a._trajs) if hasattr(tr, "breaks") and not tr.breaks[0] <= t <= tr.breaks[-1]]
+        assert (got.table[still, 1:] == 0).all()

@@ -11,6 +11,7 @@ from typing import Sequence
 
 import numpy as np
 
+from microswarm.bridge.control.compiled import ReferenceKernel
 from microswarm.trajectory import (N_DERIV, FlatState, PiecewisePolynomial, Trajectory, constant_coeffs,
                                    evaluate_table, local_time)
 
@@ -102,10 +103,14 @@ class ReferenceBatch:
     numpy pass; other Trajectory objects are sampled one by one.  ``set(i, traj)`` swaps a
     vehicle's trajectory; the table is re-stacked once, at the next ``sample`` (a command
     for a whole swarm changes hundreds of trajectories in one tick: one re-stack, not one each).
+    ``compiled``: the table sampled in one C call (``bridge/control/compiled/reference.h``; raises
+    ControlNotBuilt if the library is missing), else in numpy (its reference).
     """
 
-    def __init__(self, trajs: Sequence[Trajectory]):
+    def __init__(self, trajs: Sequence[Trajectory], compiled: bool = True):
         self._trajs = list(trajs)
+        self._compiled = compiled
+        self._kernel = None
         self._stack()
         self._dirty = False
 
@@ -122,6 +127,7 @@ class ReferenceBatch:
 
     def _stack(self) -> None:
         polys = [i for i, tr in enumerate(self._trajs) if isinstance(tr, PiecewisePolynomial)]
+        self._kernel = None
         self._poly = np.array(polys, dtype=int)
         self._other = [i for i, tr in enumerate(self._trajs) if not isinstance(tr, PiecewisePolynomial)]
         if not polys:
@@ -140,6 +146,9 @@ class ReferenceBatch:
             self._nseg[r] = s
         self._rows = np.arange(len(trs))
         self._end = self._breaks[self._rows, self._nseg]
+        if self._compiled and D1 <= ReferenceKernel.MAX_D1:     # (a plan of degree 64 or more: numpy)
+            self._kernel = ReferenceKernel(self._table, self._breaks, self._nseg,
+                                           None if len(trs) == self.n else self._poly)
 
     def sample(self, t: float) -> FlatState:
         """Reference of every vehicle at flight time t [s]: arrays (n, 3) and (n,)."""
@@ -147,7 +156,9 @@ class ReferenceBatch:
             self._stack()
             self._dirty = False
         out = np.empty((self.n, N_DERIV, 4))
-        if len(self._poly):
+        if self._kernel is not None:
+            self._kernel.sample(t, out)
+        elif len(self._poly):
             interior = self._breaks[:, 1:-1]
             seg = np.minimum((interior <= t).sum(axis=1), self._nseg - 1)
             start = self._breaks[self._rows, seg]

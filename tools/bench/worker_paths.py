@@ -43,6 +43,7 @@ import sys
 import tempfile
 import time
 import types
+from pathlib import Path
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
@@ -351,7 +352,7 @@ def _tree_of(rev: str) -> str:
     if os.path.isfile(os.path.join(control, "position.c")) and not os.path.isfile(f"{control}/build/libmscontrol.so"):
         os.makedirs(os.path.join(control, "build"), exist_ok=True)
         subprocess.run(["cc", "-std=c99", "-O2", "-fPIC", "-shared", "-o", f"{control}/build/libmscontrol.so",
-                        f"{control}/position.c", "-lm"], check=True)
+                        *sorted(str(c) for c in Path(control).glob("*.c")), "-lm"], check=True)   # every source of it
     return top
 
 

@@ -5,6 +5,8 @@ feed-forward, documented with its numpy reference in ``bridge/control/position.p
 group in one C call: numpy's fixed cost of its ~40 calls was 300 us a tick at 20 vehicles.
 ``PositionKernel.control`` is the group node's control tick: the same controller, the reference as
 its table, and per vehicle the finiteness check and the host failsafe attitude (failsafe.py).
+``ReferenceKernel`` samples a group's piecewise-polynomial references at one time in one call
+(``reference.h``; ``bridge/control/reference.py``'s ReferenceBatch, whose numpy path is its reference).
 ``matrix_from_quat`` and ``quat_from_matrix`` are ``microswarm.rotations``' in one call each.
 The library is ``bridge/control/compiled/build/libmscontrol.so`` (``make codec``, part of
 ``make setup``), loaded in cffi ABI mode like the codec.  Arrays are float64; inputs of another
@@ -22,6 +24,7 @@ from microswarm.cbinding import LazyLibrary, declarations
 _DIR = Path(__file__).resolve().parent
 LIBRARY = _DIR / "build" / "libmscontrol.so"
 _HEADER = _DIR / "position.h"
+_REFERENCE_HEADER = _DIR / "reference.h"
 
 
 class ControlNotBuilt(RuntimeError):
@@ -30,6 +33,7 @@ class ControlNotBuilt(RuntimeError):
 
 _ffi = FFI()
 _ffi.cdef(declarations(_HEADER))
+_ffi.cdef(declarations(_REFERENCE_HEADER))
 _library = LazyLibrary(_ffi, LIBRARY, ControlNotBuilt, "run `make codec` (or `make setup`)")
 _f = _ffi.from_buffer
 _DOUBLES, _BYTES = _ffi.typeof("double[]"), _ffi.typeof("uint8_t[]")   # resolved once: from_buffer's cost halves
@@ -157,3 +161,31 @@ def _bool8(a, n: int, name: str) -> np.ndarray:
     if a.shape != (n,):
         raise ValueError(f"{name}: shape {a.shape}, expected {(n,)}")
     return np.ascontiguousarray(a.view(np.uint8) if a.dtype == np.bool_ else a != 0, np.uint8)
+
+
+class ReferenceKernel:
+    """The stacked references of m trajectories as C samples them (reference.h): table
+    (m, S, N_DERIV, D1, 4), breaks (m, S + 1), nseg (m,) segments each; ``dest`` (m,) the row of
+    the output each fills (None: row r).  The arrays are kept (not copied) and must not change."""
+
+    MAX_D1 = 64
+
+    def __init__(self, table: np.ndarray, breaks: np.ndarray, nseg: np.ndarray, dest=None):
+        self._lib = _library.get()
+        m, S, nd, D1, cols = table.shape
+        if breaks.shape != (m, S + 1) or nseg.shape != (m,) or cols != 4 or D1 > self.MAX_D1 or nd * cols != REF_STRIDE:
+            raise ValueError(f"reference table {table.shape}, breaks {breaks.shape}, nseg {nseg.shape} do not fit")
+        self._keep = (np.ascontiguousarray(table, np.float64), np.ascontiguousarray(breaks, np.float64),
+                      np.ascontiguousarray(nseg, np.int64),
+                      None if dest is None else np.ascontiguousarray(dest, np.int64))
+        self.m, self._S, self._D1 = m, S, D1
+        self._c = (_f(_DOUBLES, self._keep[0]), _f(_DOUBLES, self._keep[1]), _ffi.from_buffer("int64_t[]", self._keep[2]))
+        self._c_dest = _ffi.NULL if dest is None else _ffi.from_buffer("int64_t[]", self._keep[3])
+        self._rows = m if dest is None else int(self._keep[3].max()) + 1 if m else 0
+
+    def sample(self, t: float, out: np.ndarray) -> None:
+        """Fill ``out`` (n, N_DERIV, 4) float64 C-contiguous (its rows ``dest``) at flight time t [s]."""
+        if not (out.dtype == np.float64 and out.flags.c_contiguous and out.ndim == 3 and out.shape[0] >= self._rows
+                and out.shape[1] * out.shape[2] == REF_STRIDE):
+            raise ValueError(f"out: need a C-contiguous float64 array (>= {self._rows}, 5, 4), got {out.shape}")
+        self._lib.ms_reference_sample(self.m, self._S, self._D1, *self._c, float(t), self._c_dest, _f(_DOUBLES, out))
