@@ -14,7 +14,9 @@ each map is its own inverse (up to the quaternion's sign).
 Encoding is :class:`GroupCodec`: a whole group's frames of a tick in one call of the C
 codec that mavgen's headers make (``bridge/mavlink/codec``, byte for byte pymavlink's frames),
 with two gap-free sequence streams per vehicle: the frames sent to it, and the frames
-that only go to the flight log (DESIGN.md).
+that only go to the flight log (DESIGN.md).  The functions here are the reference of the frame
+change; the control tick's frames take it compiled with the packing (GroupCodec.control_rows,
+batch_codec.h msc_pack_control_enu), tested to give the same bytes as these functions.
 """
 from __future__ import annotations
 
