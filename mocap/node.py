@@ -32,9 +32,10 @@ summarised by :func:`~microswarm.sightings.vehicle_set` ("vehicles 1-37, 40-250"
 Body rates from successive attitudes are in :attr:`MocapNode.rates`
 (:class:`~microswarm.mocap.velocity.AttitudeRateFilter`, ``rates.omega`` body FLU [rad/s]).
 
-Cost: a frame of every vehicle is the usual one; its rows are checked in one C call
-(``mocap/compiled``, ``ms_pose_check``), the filters update in one C call each, and the
-node's arrays and the bus take it as a slice (no gathers).  ``compiled=False`` runs the numpy
+Cost: a frame of every vehicle is the usual one; its rows are checked and taken in by both
+filters, the node's rows and its sightings in one C call (``mocap/compiled``,
+``ms_frame_every``), and the bus takes it as a slice (no gathers); other frames go through
+``_check``'s C check and the filters' own calls.  ``compiled=False`` runs the numpy
 reference throughout; both publish the same (tests/test_mocap_compiled.py).
 """
 from __future__ import annotations
@@ -66,8 +67,6 @@ class MocapNode:
         self.filter = VelocityFilter(n, pos_noise_m=max(pos_noise_m, 1e-4), accel_noise=3.0, compiled=compiled)
         self.rates = AttitudeRateFilter(n, compiled=compiled)
         self._compiled = compiled
-        if compiled:
-            _compiled.library()
         self._every = np.arange(n)                  # the rows of a frame of every vehicle, shared
         self._every.flags.writeable = False
         self.stall_timeout = stall_timeout
@@ -86,6 +85,7 @@ class MocapNode:
         self._lost = np.zeros(n, bool)
         self._raw = np.zeros((n, 3))
         self._quat = np.tile([1.0, 0.0, 0.0, 0.0], (n, 1))
+        self._frame = _compiled.FrameKernel(self) if compiled else None   # the usual frame in one call
 
     @property
     def period(self) -> float:
@@ -109,16 +109,17 @@ class MocapNode:
             got = self._check(t, frame)
             if got is None:
                 continue
-            idx, ts, pos, quat = got
+            idx, ts, pos, quat, taken = got
             self._last_frame = t
             if len(idx) == 0:
                 continue
-            self.filter.update(idx, ts, pos)
-            self.rates.update_quat(idx, ts, quat)
             rows = slice(None) if idx is self._every else idx   # every vehicle in order: views
-            self.sightings.saw(rows, ts)
-            self._raw[rows] = pos
-            self._quat[rows] = quat
+            if not taken:                                       # (taken: all this in the check's C call)
+                self.filter.update(idx, ts, pos)
+                self.rates.update_quat(idx, ts, quat)
+                self.sightings.saw(rows, ts)
+                self._raw[rows] = pos
+                self._quat[rows] = quat
             if self._lost.any():
                 back = idx[self._lost[idx]]
                 if len(back):
@@ -148,8 +149,10 @@ class MocapNode:
                              valid=False, tracking_lost=True)
 
     def _check(self, t: float, frame):
-        """(idx (k,), t_sample (k,) [s], pos (k, 3), quat (k, 4) unit) of a frame's usable rows,
-        or None for a malformed frame; counts and reports what it drops."""
+        """(idx (k,), t_sample (k,) [s], pos (k, 3), quat (k, 4) unit, taken) of a frame's usable
+        rows, or None for a malformed frame; counts and reports what it drops.  taken: the
+        usual frame (every vehicle, every row good) checked and also taken in by the filters,
+        the node's rows and its sightings in one C call (its t_sample then a float)."""
         try:
             t_sample = float(frame.t_sample)
             valid = np.asarray(frame.valid, bool).reshape(-1)
@@ -165,6 +168,10 @@ class MocapNode:
             return None
         if rows == self.n and valid.all():       # every vehicle (the usual frame): no search
             idx = self._every
+            if self._frame is not None:
+                done = self._frame.every(t_sample, pos, quat)
+                if done is not None and done[0] == 0:
+                    return idx, t_sample, pos, done[2], True
         else:
             idx = np.flatnonzero(valid)
             unknown = idx[idx >= self.n]
@@ -181,7 +188,7 @@ class MocapNode:
             if bad:
                 self._count(t, "nonfinite", f"non-finite pose of {self._named(idx[~good])} dropped", bad)
                 idx, p, q = idx[good], p[good], q[good]
-            return idx, np.full(len(idx), t_sample), p, q
+            return idx, np.full(len(idx), t_sample), p, q, False
         with np.errstate(over="ignore", invalid="ignore"):
             qn = np.sqrt(np.einsum("ij,ij->i", q, q))
         good = np.isfinite(p).all(axis=1) & np.isfinite(q).all(axis=1) & (qn > 1e-6)
@@ -189,7 +196,7 @@ class MocapNode:
             self._count(t, "nonfinite", f"non-finite pose of {self._named(idx[~good])} dropped",
                         int((~good).sum()))
             idx, p, q, qn = idx[good], p[good], q[good], qn[good]
-        return idx, np.full(len(idx), t_sample), p, q / qn[:, None]
+        return idx, np.full(len(idx), t_sample), p, q / qn[:, None], False
 
     def _count(self, t: float, kind: str, text: str, k: int = 1) -> None:
         self.stats[kind] += k

@@ -1,7 +1,8 @@
 """cffi binding of the mocap node's compiled per-frame arithmetic (``mocap/compiled/filters.h``).
 
 The velocity filter's and the attitude-rate filter's updates, the node's check of a frame's
-rows and the mocap client's wire poses, one C call each for a frame's rows: numpy's fixed
+rows (and the node's usual frame, every vehicle: check and both filters in one call) and the
+mocap client's wire poses, one C call each for a frame's rows: numpy's fixed
 cost of their ~150 calls was most of the supervisor's CPU per mocap frame (issue 24).  Each is
 its numpy reference compiled (``mocap/velocity.py``, ``mocap/node.py``, ``mocap/sources.py``
 keep the references; tests/test_mocap_compiled.py checks them against each other).  The
@@ -43,37 +44,77 @@ def library():
     return _library.get()
 
 
-class _State:
-    """C views of an object's state arrays, taken again when one of the attributes is rebound
-    (they must stay C-contiguous and writeable, of their dtype)."""
+class _Views:
+    """C views of an object's arrays (attribute names; each C-contiguous, writeable, of its
+    dtype, of ``width`` entries a vehicle, or of -width entries), taken again when one of the
+    attributes is rebound."""
 
-    def __init__(self, owner, names: tuple[str, ...]):
-        self.owner, self.names = owner, names
-        self._get = operator.attrgetter(*names)
+    def __init__(self, owner, widths: dict[str, int]):
+        self.owner, self.widths, self.n = owner, widths, owner.n
+        self._get = operator.attrgetter(*widths)
         self.arrays: tuple = ()
         self.ptrs: tuple = ()
 
-    def views(self) -> tuple:
+    def changed(self) -> bool:
+        """True (and the views taken again) when an attribute was rebound since the last call."""
         arrays = self._get(self.owner)
-        if len(arrays) != len(self.arrays) or not all(map(operator.is_, arrays, self.arrays)):
-            for name, a in zip(self.names, arrays):
-                if not (isinstance(a, np.ndarray) and a.dtype in _ARRAY_TYPE and a.flags.c_contiguous
-                        and a.flags.writeable):
-                    raise ValueError(f"{name}: need a writeable C-contiguous array")
-            self.ptrs = tuple(_f(_ARRAY_TYPE[a.dtype], a) for a in arrays)
-            self.arrays = arrays
-        return self.ptrs
+        if self.arrays and all(map(operator.is_, arrays, self.arrays)):
+            return False
+        n = self.n
+        for (name, width), a in zip(self.widths.items(), arrays):
+            if not (isinstance(a, np.ndarray) and a.dtype in _ARRAY_TYPE and a.flags.c_contiguous
+                    and a.flags.writeable and a.size == (n * width if width > 0 else -width)):
+                raise ValueError(f"{name}: need a writeable C-contiguous array of {n} x {width} (-: in all)")
+        self.ptrs = tuple(_f(_ARRAY_TYPE[a.dtype], a) for a in arrays)
+        self.arrays = arrays
+        return True
+
+
+class _StateStruct:
+    """A filter's C state struct (filters.h), its pointers at the filter's arrays (the fields
+    of the same names) and its scalars copied from the filter at each use (fields: attributes)."""
+
+    def __init__(self, ctype: str, owner, widths: dict[str, int], scalars: dict[str, str]):
+        self.owner, self.scalars, self.n = owner, scalars, owner.n
+        self.c = _ffi.new(ctype + " *")
+        self._views = _Views(owner, widths)
+        self._names = tuple(widths)
+
+    def get(self):
+        owner, c = self.owner, self.c
+        if self._views.changed():
+            for name, ptr in zip(self._names, self._views.ptrs):
+                setattr(c, name, ptr)
+        c.n = self.n
+        for field, attr in self.scalars.items():
+            setattr(c, field, float(getattr(owner, attr)))
+        return c
+
+
+def _rows(k: int, **arrays) -> tuple | None:
+    """The arrays as C-contiguous (intp for idx, else float64), or None when one has not k rows
+    of its width (idx (k,), ts (k,), z (k, 3), q (k, 4))."""
+    width = dict(idx=None, ts=None, z=3, q=4)
+    out = []
+    for name, a in arrays.items():
+        if a.shape != ((k,) if width[name] is None else (k, width[name])):
+            return None
+        out.append(np.ascontiguousarray(a, np.intp if name == "idx" else np.float64))
+    return tuple(out)
 
 
 class VelocityKernel:
     """VelocityFilter._update_unique (and the uniqueness test of its update) in one C call,
-    on the filter's own state arrays."""
+    on the filter's own state arrays (ms_velocity_state)."""
 
     NAMES = ("t", "p", "v", "P00", "P01", "P11", "samples", "late", "duplicates", "rejected")
 
     def __init__(self, vf):
         self._lib = _library.get()
-        self._vf, self._state = vf, _State(vf, self.NAMES)
+        widths = dict(r=-3, qa=-3) | {name: 1 if name in ("t", "samples", "late", "duplicates", "rejected") else 3
+                                    for name in self.NAMES}
+        self._vf, self._n = vf, vf.n
+        self.state = _StateStruct("ms_velocity_state", vf, widths, dict(vel0_var="vel0_var"))
         self._mark = np.zeros(vf.n, np.uint8)
         self._c_mark = _f(_B, self._mark)
 
@@ -81,45 +122,74 @@ class VelocityKernel:
         """Samples of vehicles idx (k,) intp at ts (k,), z (k, 3) float64; True when done, False
         (nothing changed) for what the reference must do: a vehicle twice, an index out of
         0..n-1, arrays not of k rows."""
-        k = len(idx)
-        if ts.shape != (k,) or z.shape != (k, 3):
+        got = _rows(len(idx), idx=idx, ts=ts, z=z)
+        if got is None or self._vf.n != self._n:
             return False
-        vf = self._vf
-        if len(self._mark) != vf.n:
-            return False
-        idx, ts, z = (np.ascontiguousarray(idx, np.intp), np.ascontiguousarray(ts, np.float64),
-                      np.ascontiguousarray(z, np.float64))
-        r, qa = np.ascontiguousarray(vf.r, np.float64), np.ascontiguousarray(vf.qa, np.float64)
-        rc = self._lib.ms_velocity_update(vf.n, k, _f(_I, idx), _f(_D, ts), _f(_D, z), _f(_D, r), _f(_D, qa),
-                                          float(vf.vel0_var), *self._state.views(), self._c_mark)
-        return rc == 0
+        idx, ts, z = got
+        return self._lib.ms_velocity_update(self.state.get(), len(idx), _f(_I, idx), _f(_D, ts), _f(_D, z),
+                                            self._c_mark) == 0
 
 
 class AttitudeKernel:
-    """AttitudeRateFilter.update_quat in one C call, on the filter's own state arrays."""
+    """AttitudeRateFilter.update_quat in one C call, on the filter's own state arrays
+    (ms_attitude_state)."""
 
     NAMES = ("t", "quat", "omega", "P", "ignored")
 
     def __init__(self, arf):
         self._lib = _library.get()
-        self._arf, self._state = arf, _State(arf, self.NAMES)
+        self._arf, self._n = arf, arf.n
+        self.state = _StateStruct("ms_attitude_state", arf, dict(t=1, quat=4, omega=3, P=3, ignored=1),
+                                  dict(r_att="r_att", q_alpha="q", max_dt="max_dt"))
         self._mark = np.zeros(arf.n, np.uint8)
         self._c_mark = _f(_B, self._mark)
 
     def update(self, idx: np.ndarray, ts: np.ndarray, q: np.ndarray) -> bool:
         """Attitudes q (k, 4) of vehicles idx (k,) at ts (k,); True when done, False (nothing
         changed) for a vehicle twice, an index out of range or arrays not of k rows."""
-        k = len(idx)
-        if ts.shape != (k,) or q.shape != (k, 4):
+        got = _rows(len(idx), idx=idx, ts=ts, q=q)
+        if got is None or self._arf.n != self._n:
             return False
-        arf = self._arf
-        if len(self._mark) != arf.n:
-            return False
-        idx, ts, q = (np.ascontiguousarray(idx, np.intp), np.ascontiguousarray(ts, np.float64),
-                      np.ascontiguousarray(q, np.float64))
-        rc = self._lib.ms_attitude_update(arf.n, k, _f(_I, idx), _f(_D, ts), _f(_D, q), float(arf.r_att),
-                                          float(arf.q), float(arf.max_dt), *self._state.views(), self._c_mark)
-        return rc == 0
+        idx, ts, q = got
+        return self._lib.ms_attitude_update(self.state.get(), len(idx), _f(_I, idx), _f(_D, ts), _f(_D, q),
+                                            self._c_mark) == 0
+
+
+class FrameKernel:
+    """MocapNode's usual frame (every vehicle, in row order) checked and taken in by both
+    filters in one C call (ms_frame_every): the node's filters must be compiled."""
+
+    def __init__(self, node):
+        self._lib = _library.get()
+        self.node, self.n = node, node.n
+        self._vel, self._att = node.filter._kernel.state, node.rates._kernel.state
+        self._views = _Views(_NodeArrays(node), dict(raw=3, quat=4, last=1))
+
+    def every(self, t_sample: float, pos, quat):
+        """(rows not good, good (n,) bool, quat / |quat| (n, 4)) of a frame pos (n, 3), quat
+        (n, 4) at t_sample; when every row is good (0), both filters, the node's raw and quat
+        rows and its sightings have taken the frame in.  None: not done (nothing changed)."""
+        n = self.n
+        pos, quat = np.ascontiguousarray(pos, np.float64), np.ascontiguousarray(quat, np.float64)
+        if pos.shape != (n, 3) or quat.shape != (n, 4) or self.node.n != n:
+            return None
+        self._views.changed()
+        q, good = np.empty((n, 4)), np.empty(n, np.bool_)
+        bad = self._lib.ms_frame_every(self._vel.get(), self._att.get(), t_sample, _f(_D, pos), _f(_D, quat),
+                                       _f(_D, q), _f(_B, good.view(np.uint8)), *self._views.ptrs)
+        return None if bad < 0 else (bad, good, q)
+
+
+class _NodeArrays:
+    """The node's arrays a frame writes: its last raw positions and attitudes, its sightings."""
+
+    def __init__(self, node):
+        self.node = node
+
+    n = property(lambda self: self.node.n)
+    raw = property(lambda self: self.node._raw)
+    quat = property(lambda self: self.node._quat)
+    last = property(lambda self: self.node.sightings.last)
 
 
 def relative_rotvec(q0, q1) -> np.ndarray:

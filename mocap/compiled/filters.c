@@ -30,61 +30,63 @@ static int check_rows(intptr_t n, intptr_t k, const intptr_t *idx, uint8_t *mark
     return rc;
 }
 
-int ms_velocity_update(intptr_t n, intptr_t k, const intptr_t *idx, const double *ts, const double *z,
-                       const double *r, const double *qa, double vel0_var,
-                       double *t, double *p, double *v, double *P00, double *P01, double *P11,
-                       int64_t *samples, int64_t *late, int64_t *duplicates, int64_t *rejected,
+/* one sample of vehicle i (VelocityFilter._update_unique's row) */
+static void velocity_row(ms_velocity_state *s, intptr_t i, double tj, const double *zj)
+{
+    double *t = s->t, *p = s->p, *v = s->v, *P00 = s->P00, *P01 = s->P01, *P11 = s->P11;
+    const double *r = s->r, *qa = s->qa;
+    if (!(isfin(zj[0]) && isfin(zj[1]) && isfin(zj[2]) && isfin(tj))) {
+        s->rejected[i] += 1;
+        return;
+    }
+    if (tj < t[i]) {
+        s->late[i] += 1;
+        return;
+    }
+    if (tj == t[i]) {
+        s->duplicates[i] += 1;
+        return;
+    }
+    if (s->samples[i] == 0) {                   /* first sample: p = z, v = 0, P = diag(R, vel0_var) */
+        for (int a = 0; a < 3; a++) {
+            p[3 * i + a] = zj[a];
+            v[3 * i + a] = 0.0;
+            P00[3 * i + a] = r[a];
+            P01[3 * i + a] = 0.0;
+            P11[3 * i + a] = s->vel0_var;
+        }
+    } else {
+        const double dt = tj - t[i], dt2 = dt * dt;
+        for (int a = 0; a < 3; a++) {
+            const intptr_t e = 3 * i + a;
+            /* predict: x = F x, P = F P F^T + Q (piecewise white acceleration) */
+            const double pp = p[e] + dt * v[e];
+            const double p00 = ((P00[e] + 2.0 * dt * P01[e]) + dt2 * P11[e]) + qa[a] * dt2 * dt2 / 4.0;
+            const double p01 = (P01[e] + dt * P11[e]) + qa[a] * dt2 * dt / 2.0;
+            const double p11 = P11[e] + qa[a] * dt2;
+            /* update with H = [1, 0]: K = P H^T / (H P H^T + R), P = (I - K H) P */
+            const double S = p00 + r[a];
+            const double K0 = p00 / S, K1 = p01 / S;
+            const double y = zj[a] - pp;
+            p[e] = pp + K0 * y;
+            v[e] = v[e] + K1 * y;
+            P00[e] = (1.0 - K0) * p00;
+            P11[e] = p11 - K1 * p01;
+            P01[e] = (1.0 - K0) * p01;
+        }
+    }
+    t[i] = tj;
+    s->samples[i] += 1;
+}
+
+int ms_velocity_update(ms_velocity_state *s, intptr_t k, const intptr_t *idx, const double *ts, const double *z,
                        uint8_t *mark)
 {
-    int rc = check_rows(n, k, idx, mark);
+    int rc = check_rows(s->n, k, idx, mark);
     if (rc)
         return rc;
-    for (intptr_t j = 0; j < k; j++) {
-        const intptr_t i = idx[j];
-        const double tj = ts[j], *zj = z + 3 * j;
-        if (!(isfin(zj[0]) && isfin(zj[1]) && isfin(zj[2]) && isfin(tj))) {
-            rejected[i] += 1;
-            continue;
-        }
-        if (tj < t[i]) {
-            late[i] += 1;
-            continue;
-        }
-        if (tj == t[i]) {
-            duplicates[i] += 1;
-            continue;
-        }
-        if (samples[i] == 0) {                      /* first sample: p = z, v = 0, P = diag(R, vel0_var) */
-            for (int a = 0; a < 3; a++) {
-                p[3 * i + a] = zj[a];
-                v[3 * i + a] = 0.0;
-                P00[3 * i + a] = r[a];
-                P01[3 * i + a] = 0.0;
-                P11[3 * i + a] = vel0_var;
-            }
-        } else {
-            const double dt = tj - t[i], dt2 = dt * dt;
-            for (int a = 0; a < 3; a++) {
-                const intptr_t e = 3 * i + a;
-                /* predict: x = F x, P = F P F^T + Q (piecewise white acceleration) */
-                const double pp = p[e] + dt * v[e];
-                const double p00 = ((P00[e] + 2.0 * dt * P01[e]) + dt2 * P11[e]) + qa[a] * dt2 * dt2 / 4.0;
-                const double p01 = (P01[e] + dt * P11[e]) + qa[a] * dt2 * dt / 2.0;
-                const double p11 = P11[e] + qa[a] * dt2;
-                /* update with H = [1, 0]: K = P H^T / (H P H^T + R), P = (I - K H) P */
-                const double S = p00 + r[a];
-                const double K0 = p00 / S, K1 = p01 / S;
-                const double y = zj[a] - pp;
-                p[e] = pp + K0 * y;
-                v[e] = v[e] + K1 * y;
-                P00[e] = (1.0 - K0) * p00;
-                P11[e] = p11 - K1 * p01;
-                P01[e] = (1.0 - K0) * p01;
-            }
-        }
-        t[i] = tj;
-        samples[i] += 1;
-    }
+    for (intptr_t j = 0; j < k; j++)
+        velocity_row(s, idx[j], ts[j], z + 3 * j);
     return 0;
 }
 
@@ -119,43 +121,45 @@ void ms_relative_rotvec(intptr_t k, const double *q0, const double *q1, double *
         rotvec(q0 + 4 * j, q1 + 4 * j, out + 3 * j);
 }
 
-int ms_attitude_update(intptr_t n, intptr_t k, const intptr_t *idx, const double *ts, const double *q_in,
-                       double r_att, double q_alpha, double max_dt,
-                       double *t, double *quat, double *omega, double *P, int64_t *ignored, uint8_t *mark)
+/* one attitude of vehicle i (AttitudeRateFilter.update_quat's row) */
+static void attitude_row(ms_attitude_state *s, intptr_t i, double tj, const double *qj)
 {
-    int rc = check_rows(n, k, idx, mark);
+    double *quat = s->quat, *omega = s->omega, *P = s->P;
+    const double nq = sqrt((qj[0] * qj[0] + qj[2] * qj[2]) + (qj[1] * qj[1] + qj[3] * qj[3]));
+    const double q[4] = {qj[0] / nq, qj[1] / nq, qj[2] / nq, qj[3] / nq};
+    if (!(isfin(tj) && isfin(q[0]) && isfin(q[1]) && isfin(q[2]) && isfin(q[3])))
+        return;
+    const double dt = tj - s->t[i];
+    if (!(dt > 0)) {
+        s->ignored[i] += 1;
+        return;
+    }
+    if (dt <= s->max_dt) {
+        double z[3];
+        rotvec(quat + 4 * i, q, z);
+        const double rz = 2.0 * s->r_att / (dt * dt);
+        for (int a = 0; a < 3; a++) {
+            const intptr_t e = 3 * i + a;
+            const double za = z[a] / dt;
+            const int first = !isfin(P[e]);                       /* no rate yet: take the measurement */
+            const double prior = first ? 1.0 : P[e] + s->q_alpha * dt;
+            const double gain = first ? 1.0 : prior / (prior + rz);
+            omega[e] = omega[e] + gain * (za - omega[e]);
+            P[e] = first ? rz : (1.0 - gain) * prior;
+        }
+    }
+    memcpy(quat + 4 * i, q, sizeof q);
+    s->t[i] = tj;
+}
+
+int ms_attitude_update(ms_attitude_state *s, intptr_t k, const intptr_t *idx, const double *ts, const double *q_in,
+                       uint8_t *mark)
+{
+    int rc = check_rows(s->n, k, idx, mark);
     if (rc)
         return rc;
-    const double two_r = 2.0 * r_att;
-    for (intptr_t j = 0; j < k; j++) {
-        const intptr_t i = idx[j];
-        const double *qj = q_in + 4 * j, tj = ts[j];
-        const double nq = sqrt((qj[0] * qj[0] + qj[2] * qj[2]) + (qj[1] * qj[1] + qj[3] * qj[3]));
-        const double q[4] = {qj[0] / nq, qj[1] / nq, qj[2] / nq, qj[3] / nq};
-        if (!(isfin(tj) && isfin(q[0]) && isfin(q[1]) && isfin(q[2]) && isfin(q[3])))
-            continue;
-        const double dt = tj - t[i];
-        if (!(dt > 0)) {
-            ignored[i] += 1;
-            continue;
-        }
-        if (dt <= max_dt) {
-            double z[3];
-            rotvec(quat + 4 * i, q, z);
-            const double rz = two_r / (dt * dt);
-            for (int a = 0; a < 3; a++) {
-                const intptr_t e = 3 * i + a;
-                const double za = z[a] / dt;
-                const int first = !isfin(P[e]);                   /* no rate yet: take the measurement */
-                const double prior = first ? 1.0 : P[e] + q_alpha * dt;
-                const double gain = first ? 1.0 : prior / (prior + rz);
-                omega[e] = omega[e] + gain * (za - omega[e]);
-                P[e] = first ? rz : (1.0 - gain) * prior;
-            }
-        }
-        memcpy(quat + 4 * i, q, sizeof q);
-        t[i] = tj;
-    }
+    for (intptr_t j = 0; j < k; j++)
+        attitude_row(s, idx[j], ts[j], q_in + 4 * j);
     return 0;
 }
 
@@ -197,4 +201,25 @@ intptr_t ms_wire_poses(intptr_t m, const intptr_t *known, const uint8_t *wire_po
             q[c] /= qn;
     }
     return bad;
+}
+
+intptr_t ms_frame_every(ms_velocity_state *vs, ms_attitude_state *as, double t_sample, const double *pos,
+                        const double *quat, double *q_out, uint8_t *good, double *raw, double *quat_store,
+                        double *last_seen)
+{
+    const intptr_t n = vs->n;
+    const intptr_t bad = ms_pose_check(n, pos, quat, q_out, good);
+    if (as->n != n)
+        return MS_BAD_INDEX;
+    if (bad)
+        return bad;
+    for (intptr_t i = 0; i < n; i++)
+        velocity_row(vs, i, t_sample, pos + 3 * i);
+    for (intptr_t i = 0; i < n; i++)
+        attitude_row(as, i, t_sample, q_out + 4 * i);
+    memcpy(raw, pos, (size_t)n * 3 * sizeof *raw);
+    memcpy(quat_store, q_out, (size_t)n * 4 * sizeof *quat_store);
+    for (intptr_t i = 0; i < n; i++)
+        last_seen[i] = t_sample;
+    return 0;
 }

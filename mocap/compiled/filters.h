@@ -16,29 +16,51 @@
 #define MS_BAD_INDEX (-1)
 #define MS_REPEATED (-2)
 
+/* A velocity filter of n vehicles (VelocityFilter): position and acceleration noise variances
+ * r, qa (3,), vel0_var; state t, p, v, P00, P01, P11 (n, 3 each but t), samples, late,
+ * duplicates, rejected (n,).  The binding points these at the filter's own arrays. */
+typedef struct {
+    intptr_t n;
+    const double *r, *qa;
+    double vel0_var;
+    double *t, *p, *v, *P00, *P01, *P11;
+    int64_t *samples, *late, *duplicates, *rejected;
+} ms_velocity_state;
+
+/* An attitude-rate filter of n vehicles (AttitudeRateFilter): attitude noise variance r_att
+ * [rad^2], angular acceleration noise variance q_alpha, max_dt [s]; state t (n,), quat (n, 4),
+ * omega, P (n, 3), ignored (n,). */
+typedef struct {
+    intptr_t n;
+    double r_att, q_alpha, max_dt;
+    double *t, *quat, *omega, *P;
+    int64_t *ignored;
+} ms_attitude_state;
+
 /* VelocityFilter._update_unique: samples z (k, 3) [m] at ts (k,) [s] of vehicles idx.  A row
  * with a non-finite sample counts in rejected, one older than its filter in late, one at its
  * filter's time in duplicates; a vehicle's first sample sets p = z, v = 0, P = diag(r, vel0_var);
- * the others are one predict + update of the constant-velocity Kalman filter per axis (r, qa
- * (3,): position noise and acceleration noise variances).  State (n, ...): t, p, v, P00, P01,
- * P11 (n, 3), samples, late, duplicates, rejected (n,).  mark (n,) scratch, zero on entry and
- * on return.  Returns 0, MS_BAD_INDEX or MS_REPEATED. */
-int ms_velocity_update(intptr_t n, intptr_t k, const intptr_t *idx, const double *ts, const double *z,
-                       const double *r, const double *qa, double vel0_var,
-                       double *t, double *p, double *v, double *P00, double *P01, double *P11,
-                       int64_t *samples, int64_t *late, int64_t *duplicates, int64_t *rejected,
+ * the others are one predict + update of the constant-velocity Kalman filter per axis.
+ * mark (n,) scratch, zero on entry and on return.  Returns 0, MS_BAD_INDEX or MS_REPEATED. */
+int ms_velocity_update(ms_velocity_state *s, intptr_t k, const intptr_t *idx, const double *ts, const double *z,
                        uint8_t *mark);
 
 /* AttitudeRateFilter.update_quat: attitudes q_in (k, 4) (normalised here) at ts (k,) [s] of
  * vehicles idx.  A finite sample not newer than its vehicle's last counts in ignored; one newer
- * by at most max_dt [s] updates the rate's scalar Kalman filter per body axis (r_att attitude
- * noise variance [rad^2], q_alpha angular acceleration noise variance) with the measurement
- * log(R_prev^T R) / dt; every newer one becomes the vehicle's last attitude.  State: t (n,),
- * quat (n, 4), omega, P (n, 3), ignored (n,).  mark as above.  Returns 0, MS_BAD_INDEX or
- * MS_REPEATED. */
-int ms_attitude_update(intptr_t n, intptr_t k, const intptr_t *idx, const double *ts, const double *q_in,
-                       double r_att, double q_alpha, double max_dt,
-                       double *t, double *quat, double *omega, double *P, int64_t *ignored, uint8_t *mark);
+ * by at most max_dt [s] updates the rate's scalar Kalman filter per body axis with the
+ * measurement log(R_prev^T R) / dt; every newer one becomes the vehicle's last attitude.
+ * mark as above.  Returns 0, MS_BAD_INDEX or MS_REPEATED. */
+int ms_attitude_update(ms_attitude_state *s, intptr_t k, const intptr_t *idx, const double *ts, const double *q_in,
+                       uint8_t *mark);
+
+/* MocapNode.tick's usual frame, every vehicle 0..n-1 in row order at one t_sample: the rows
+ * checked (ms_pose_check, q_out and good); when every one is good, the velocity filter's and
+ * the attitude-rate filter's updates of every row (q_out: as the node hands them on), raw =
+ * pos, quat = q_out, last_seen = t_sample (n,).  Returns the rows not good (then nothing but
+ * q_out and good is written), or MS_BAD_INDEX when the filters are not both of n vehicles. */
+intptr_t ms_frame_every(ms_velocity_state *vs, ms_attitude_state *as, double t_sample, const double *pos,
+                        const double *quat, double *q_out, uint8_t *good, double *raw, double *quat_store,
+                        double *last_seen);
 
 /* relative_rotvec: rotation vectors out (k, 3) [rad] from unit attitudes q0 to q1 (k, 4). */
 void ms_relative_rotvec(intptr_t k, const double *q0, const double *q1, double *out);

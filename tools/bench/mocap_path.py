@@ -171,14 +171,17 @@ def main() -> None:
                 _line(n, name, r)
         if args.repeat > 1:
             for name, rs in runs.items():
-                _line(n, f"median of {len(rs)}, {name}", {k: statistics.median(r[k] for r in rs) for k in keys})
+                med = {k: statistics.median(r[k] for r in rs) for k in keys}
+                med["two_us"] = statistics.median(r["reader_us"] + r["tick_us"] for r in rs)
+                _line(n, f"median of {len(rs)}, {name}", med)
     print(json.dumps({"bench": "mocap_path", "seconds": args.seconds, "before": args.before, "results": results}))
 
 
 def _line(n: int, name: str, r: dict) -> None:
     print(f"{n:4d} bodies, {name:>18}: {r['hz']:5.1f} frames/s; child {r['child_us']:7.0f} us/frame, "
           f"daemon {r['daemon_us']:7.0f} us/frame (of it reader thread {r['reader_us']:5.0f}, "
-          f"MocapNode.tick {r['tick_us']:5.0f} us; the two {r['reader_us'] + r['tick_us']:5.0f})", flush=True)
+          f"MocapNode.tick {r['tick_us']:5.0f} us; the two {r.get('two_us', r['reader_us'] + r['tick_us']):5.0f})",
+          flush=True)
 
 
 if __name__ == "__main__":
