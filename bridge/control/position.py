@@ -198,7 +198,6 @@ class PositionController:
             pos, vel, R, ref.pos, ref.vel, ref.acc, ref.jerk, ref.yaw, ref.yaw_rate, dt, self.integral)
         return AttitudeCommand(quat=quat, thrust=thrust, body_rates=rates, R_des=R_des, saturated=saturated)
 
-
     def control(self, pos: np.ndarray, vel: np.ndarray, R: np.ndarray, ref: FlatState, dt: float,
                 level: np.ndarray, descend: np.ndarray, hover_thrust: float):
         """The group node's tick: :meth:`update`, then which rows are finite (the sum of a row's
