@@ -249,3 +249,38 @@ def test_compiled_pose_check_applies_the_nodes_rule():
     good, q, bad = compiled.pose_check(pos, quat)
     assert good.tolist() == [True, False, False, False, False, False, False, True] and bad == 6
     np.testing.assert_allclose(q[[0, 7]], [[1, 0, 0, 0], [0, 0.6, 0, 0.8]], atol=1e-15)
+
+
+def test_compiled_filters_leave_odd_indices_to_the_reference():
+    """GIVEN compiled and numpy filters of 3 vehicles with a first sample each
+    WHEN each is given an index past the last vehicle, then one sample of index -1 (numpy's
+    last row), then two samples of one vehicle in one call (in shuffled time order)
+    THEN both raise IndexError for the first, and end in the same state after the others
+    (the compiled filter changed nothing before handing them to the reference)."""
+    pairs = [(VelocityFilter(3), VelocityFilter(3, compiled=False)),
+             (AttitudeRateFilter(3), AttitudeRateFilter(3, compiled=False))]
+    q = np.array([[1.0, 0, 0, 0], [0.99, 0.1, 0, 0]])
+    for f in pairs[0]:
+        f.update([0, 1, 2], [0.0, 0.0, 0.0], np.zeros((3, 3)))
+    for f in pairs[1]:
+        f.update_quat([0, 1, 2], [0.0, 0.0, 0.0], np.tile(q[0], (3, 1)))
+    for a, b in pairs:
+        for f in (a, b):
+            try:
+                if isinstance(f, VelocityFilter):
+                    f.update([0, 3], [0.01, 0.01], np.ones((2, 3)))
+                else:
+                    f.update_quat([0, 3], [0.01, 0.01], q)
+            except IndexError:
+                pass
+            else:
+                raise AssertionError("no IndexError for vehicle 3 of 3")
+            if isinstance(f, VelocityFilter):
+                f.update([-1], [0.02], [[1.0, 2.0, 3.0]])
+                f.update([1, 1], [0.04, 0.03], [[0.2, 0, 0], [0.1, 0, 0]])
+            else:
+                f.update_quat([-1], [0.02], q[1:])
+                f.update_quat([1, 1], [0.04, 0.03], q)
+        for name in (compiled.VelocityKernel.NAMES if isinstance(a, VelocityFilter) else compiled.AttitudeKernel.NAMES):
+            _same(getattr(a, name), getattr(b, name), exact=True)
+    assert pairs[0][0].samples.tolist() == [1, 3, 2]

@@ -162,20 +162,20 @@ class FrameKernel:
     def __init__(self, node):
         self._lib = _library.get()
         self.node, self.n = node, node.n
-        self._vel, self._att = node.filter._kernel.state, node.rates._kernel.state
         self._views = _Views(_NodeArrays(node), dict(raw=3, quat=4, last=1))
 
     def every(self, t_sample: float, pos, quat):
         """(rows not good, good (n,) bool, quat / |quat| (n, 4)) of a frame pos (n, 3), quat
         (n, 4) at t_sample; when every row is good (0), both filters, the node's raw and quat
         rows and its sightings have taken the frame in.  None: not done (nothing changed)."""
-        n = self.n
+        n, node = self.n, self.node
+        vel, att = node.filter._kernel, node.rates._kernel        # (the node's filters as they are now)
         pos, quat = np.ascontiguousarray(pos, np.float64), np.ascontiguousarray(quat, np.float64)
-        if pos.shape != (n, 3) or quat.shape != (n, 4) or self.node.n != n:
+        if pos.shape != (n, 3) or quat.shape != (n, 4) or node.n != n or vel is None or att is None:
             return None
         self._views.changed()
         q, good = np.empty((n, 4)), np.empty(n, np.bool_)
-        bad = self._lib.ms_frame_every(self._vel.get(), self._att.get(), t_sample, _f(_D, pos), _f(_D, quat),
+        bad = self._lib.ms_frame_every(vel.state.get(), att.state.get(), t_sample, _f(_D, pos), _f(_D, quat),
                                        _f(_D, q), _f(_B, good.view(np.uint8)), *self._views.ptrs)
         return None if bad < 0 else (bad, good, q)
 
