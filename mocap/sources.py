@@ -162,6 +162,8 @@ class ClientStream:
         if compiled:
             _compiled.library()
         self._wire = None                       # the compiled decoder of the last names' frames
+        self._every = np.ones(n, bool)          # valid of a frame of every vehicle, shared (read only)
+        self._every.flags.writeable = False
         self._names_last: list | None = None    # the last names record as sent
         self.unknown_names: set[str] = set()
         self._bodies: int | None = None        # rigid bodies per frame, from the last names
@@ -293,8 +295,7 @@ class ClientStream:
         t_sample = t_arrival - (lat if math.isfinite(lat) and 0 <= lat < 1.0 else self.latency_s)
         self.stats["bodies"] += len(rows)
         if self._complete and not bad:                # every vehicle, in row order: the frame's arrays
-            return MocapBatch(t_sample=t_sample, t_arrival=t_arrival, pos=pos, quat=quat,
-                              valid=np.ones(self.n, bool))
+            return MocapBatch(t_sample=t_sample, t_arrival=t_arrival, pos=pos, quat=quat, valid=self._every)
         batch = MocapBatch(t_sample=t_sample, t_arrival=t_arrival,
                            pos=np.full((self.n, 3), np.nan), quat=np.full((self.n, 4), np.nan),
                            valid=np.zeros(self.n, bool))

@@ -33,7 +33,7 @@ class MocapNotBuilt(RuntimeError):
 _ffi = FFI()
 _ffi.cdef(declarations(_HEADER))
 _library = LazyLibrary(_ffi, LIBRARY, MocapNotBuilt, "run `make codec` (or `make setup`)")
-_f = _ffi.from_buffer
+_f = _ffi._backend.from_buffer     # ffi.from_buffer without its Python frame: (ctype, buffer)
 # resolved once: from_buffer given the ctype costs half of it given a name
 _D, _I, _L, _B = (_ffi.typeof(t) for t in ("double[]", "intptr_t[]", "int64_t[]", "uint8_t[]"))
 _ARRAY_TYPE = {np.dtype(np.float64): _D, np.dtype(np.intp): _I, np.dtype(np.int64): _L, np.dtype(np.uint8): _B}
@@ -176,7 +176,7 @@ class FrameKernel:
         self._views.changed()
         q, good = np.empty((n, 4)), np.empty(n, np.bool_)
         bad = self._lib.ms_frame_every(vel.state.get(), att.state.get(), t_sample, _f(_D, pos), _f(_D, quat),
-                                       _f(_D, q), _f(_B, good.view(np.uint8)), *self._views.ptrs)
+                                       _f(_D, q), _f(_B, good), *self._views.ptrs)
         return None if bad < 0 else (bad, good, q)
 
 
@@ -212,7 +212,7 @@ def pose_check(pos: np.ndarray, quat: np.ndarray):
         raise ValueError(f"pos {pos.shape}, quat {quat.shape}: expected (k, 3), (k, 4)")
     good = np.empty(k, np.bool_)
     q = np.empty((k, 4))
-    bad = _library.get().ms_pose_check(k, _f(_D, pos), _f(_D, quat), _f(_D, q), _f(_B, good.view(np.uint8))) if k else 0
+    bad = _library.get().ms_pose_check(k, _f(_D, pos), _f(_D, quat), _f(_D, q), _f(_B, good)) if k else 0
     return good, q, bad
 
 
@@ -236,5 +236,5 @@ class WirePoses:
         pos, quat, good = np.empty((m, 3)), np.empty((m, 4)), np.empty(m, np.bool_)
         buf = _f(_B, payload)
         bad = self._lib.ms_wire_poses(m, self._c_known, buf + offset, buf + offset + 12 * self.bodies,
-                                      _f(_D, pos), _f(_D, quat), _f(_B, good.view(np.uint8))) if m else 0
+                                      _f(_D, pos), _f(_D, quat), _f(_B, good)) if m else 0
         return pos, quat, good, bad
