@@ -210,7 +210,7 @@ def _old_control(node, ctl, codec, act, ref):
 
 @pytest.mark.parametrize("seed", range(6))
 def test_the_nodes_control_tick_sends_the_numpy_paths_frames(seed):
-    """GIVEN a node of 20 vehicles, some on ArduPilot (their hover thrust not the airframe's),
+    """GIVEN a node of 20 vehicles, some on ArduPilot (their hover thrust not the airframe's) or none,
     signed or not, in flight, with rows of NaN or infinite state, random active, level and
     descend masks (inactive rows among them) over three ticks
     WHEN GroupNode._control runs (two C calls)
@@ -220,7 +220,8 @@ def test_the_nodes_control_tick_sends_the_numpy_paths_frames(seed):
     setpoint_not_finite, and the ArduPilot rows carry their autopilot thrust."""
     rng = np.random.default_rng(seed)
     n = 20
-    autopilots = ["ardupilot" if rng.random() < 0.25 else "microswarm" for _ in range(n)]
+    share = 0.0 if seed == 0 else 0.25                    # seed 0: no ArduPilot row (the usual node)
+    autopilots = ["ardupilot" if rng.random() < share else "microswarm" for _ in range(n)]
     node, bus = _node(autopilots, KEY if seed % 2 else None)
     with bus:
         for i in node._ap_rows.tolist():
