@@ -33,10 +33,11 @@ Body rates from successive attitudes are in :attr:`MocapNode.rates`
 (:class:`~microswarm.mocap.velocity.AttitudeRateFilter`, ``rates.omega`` body FLU [rad/s]).
 
 Cost: a frame of every vehicle is the usual one; its rows are checked and taken in by both
-filters, the node's rows and its sightings in one C call (``mocap/compiled``,
-``ms_frame_every``), and the bus takes it as a slice (no gathers); other frames go through
-``_check``'s C check and the filters' own calls.  ``compiled=False`` runs the numpy
-reference throughout; both publish the same (tests/test_mocap_compiled.py).
+filters, the node's rows and its sightings, and its pose-bus slots built, in one C call
+(``mocap/compiled``, ``ms_frame_every``); other frames go through ``_check``'s C check and
+the filters' own calls, and the bus takes them as a slice when they hold every vehicle.
+``compiled=False`` runs the numpy reference throughout; both publish the same
+(tests/test_mocap_compiled.py).
 """
 from __future__ import annotations
 
@@ -86,6 +87,8 @@ class MocapNode:
         self._raw = np.zeros((n, 3))
         self._quat = np.tile([1.0, 0.0, 0.0, 0.0], (n, 1))
         self._frame = _compiled.FrameKernel(self) if compiled else None   # the usual frame in one call
+        # a bus of these n slots takes the usual frame's slots as built (a bus between hosts: publish)
+        self._whole_bus = callable(getattr(bus, "publish_rows", None)) and getattr(bus, "n", None) == n
 
     @property
     def period(self) -> float:
@@ -114,7 +117,7 @@ class MocapNode:
             if len(idx) == 0:
                 continue
             rows = slice(None) if idx is self._every else idx   # every vehicle in order: views
-            if not taken:                                       # (taken: all this in the check's C call)
+            if taken is None:                                   # (else all this in the check's C call)
                 self.filter.update(idx, ts, pos)
                 self.rates.update_quat(idx, ts, quat)
                 self.sightings.saw(rows, ts)
@@ -125,7 +128,10 @@ class MocapNode:
                 if len(back):
                     self._event(t, "tracking_regained", f"{self._named(back)}: tracked again")
                 self._lost[rows] = False
-            self.bus.publish(rows, ts, pos, quat, self.filter.p[rows], self.filter.v[rows])
+            if taken is not None and self._whole_bus:          # the slots built in that call too
+                self.bus.publish_rows(taken)
+            else:
+                self.bus.publish(rows, ts, pos, quat, self.filter.p[rows], self.filter.v[rows])
             self.frames += 1
             self.samples += len(idx)
         if self._last_frame is None:
@@ -150,9 +156,10 @@ class MocapNode:
 
     def _check(self, t: float, frame):
         """(idx (k,), t_sample (k,) [s], pos (k, 3), quat (k, 4) unit, taken) of a frame's usable
-        rows, or None for a malformed frame; counts and reports what it drops.  taken: the
-        usual frame (every vehicle, every row good) checked and also taken in by the filters,
-        the node's rows and its sightings in one C call (its t_sample then a float)."""
+        rows, or None for a malformed frame; counts and reports what it drops.  taken (else
+        None): the usual frame (every vehicle, every row good) checked and also taken in by the
+        filters, the node's rows and its sightings in one C call, and its pose-bus slots
+        (n, 16) built there (its t_sample then a float)."""
         try:
             t_sample = float(frame.t_sample)
             valid = np.asarray(frame.valid, bool).reshape(-1)
@@ -171,7 +178,7 @@ class MocapNode:
             if self._frame is not None:
                 done = self._frame.every(t_sample, pos, quat)
                 if done is not None and done[0] == 0:
-                    return idx, t_sample, pos, done[2], True
+                    return idx, t_sample, pos, done[2], done[3]
         else:
             idx = np.flatnonzero(valid)
             unknown = idx[idx >= self.n]
@@ -188,7 +195,7 @@ class MocapNode:
             if bad:
                 self._count(t, "nonfinite", f"non-finite pose of {self._named(idx[~good])} dropped", bad)
                 idx, p, q = idx[good], p[good], q[good]
-            return idx, np.full(len(idx), t_sample), p, q, False
+            return idx, np.full(len(idx), t_sample), p, q, None
         with np.errstate(over="ignore", invalid="ignore"):
             qn = np.sqrt(np.einsum("ij,ij->i", q, q))
         good = np.isfinite(p).all(axis=1) & np.isfinite(q).all(axis=1) & (qn > 1e-6)
@@ -196,7 +203,7 @@ class MocapNode:
             self._count(t, "nonfinite", f"non-finite pose of {self._named(idx[~good])} dropped",
                         int((~good).sum()))
             idx, p, q, qn = idx[good], p[good], q[good], qn[good]
-        return idx, np.full(len(idx), t_sample), p, q / qn[:, None], False
+        return idx, np.full(len(idx), t_sample), p, q / qn[:, None], None
 
     def _count(self, t: float, kind: str, text: str, k: int = 1) -> None:
         self.stats[kind] += k

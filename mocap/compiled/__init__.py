@@ -162,12 +162,16 @@ class FrameKernel:
     def __init__(self, node):
         self._lib = _library.get()
         self.node, self.n = node, node.n
+        self._rows = np.empty((node.n, 16))                 # the frame's pose-bus slots
+        self._c_rows = _f(_D, self._rows)
         self._views = _Views(_NodeArrays(node), dict(raw=3, quat=4, last=1))
 
     def every(self, t_sample: float, pos, quat):
-        """(rows not good, good (n,) bool, quat / |quat| (n, 4)) of a frame pos (n, 3), quat
-        (n, 4) at t_sample; when every row is good (0), both filters, the node's raw and quat
-        rows and its sightings have taken the frame in.  None: not done (nothing changed)."""
+        """(rows not good, good (n,) bool, quat / |quat| (n, 4), bus rows (n, 16)) of a frame
+        pos (n, 3), quat (n, 4) at t_sample; when every row is good (0), both filters, the node's
+        raw and quat rows and its sightings have taken the frame in, and the bus rows hold its
+        slots (PoseBus.publish_rows; valid, published now; the buffer is reused by the next
+        frame).  None: not done (nothing changed)."""
         n, node = self.n, self.node
         vel, att = node.filter._kernel, node.rates._kernel        # (the node's filters as they are now)
         pos, quat = np.ascontiguousarray(pos, np.float64), np.ascontiguousarray(quat, np.float64)
@@ -176,8 +180,8 @@ class FrameKernel:
         self._views.changed()
         q, good = np.empty((n, 4)), np.empty(n, np.bool_)
         bad = self._lib.ms_frame_every(vel.state.get(), att.state.get(), t_sample, _f(_D, pos), _f(_D, quat),
-                                       _f(_D, q), _f(_B, good), *self._views.ptrs)
-        return None if bad < 0 else (bad, good, q)
+                                       _f(_D, q), _f(_B, good), *self._views.ptrs, self._c_rows)
+        return None if bad < 0 else (bad, good, q, self._rows)
 
 
 class _NodeArrays:

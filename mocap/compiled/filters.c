@@ -1,10 +1,12 @@
 /* The mocap node's per-frame arithmetic: see filters.h.  Every expression is written in the
  * order numpy evaluates its reference (left to right, einsum's pairs), so that rounding is the
  * same; C99 without FMA contraction (-std=c99 sets -ffp-contract=off). */
+#define _POSIX_C_SOURCE 199309L             /* clock_gettime */
 #include "filters.h"
 
 #include <math.h>
 #include <string.h>
+#include <time.h>
 
 static int isfin(double x) { return isfinite(x) != 0; }
 
@@ -205,7 +207,7 @@ intptr_t ms_wire_poses(intptr_t m, const intptr_t *known, const uint8_t *wire_po
 
 intptr_t ms_frame_every(ms_velocity_state *vs, ms_attitude_state *as, double t_sample, const double *pos,
                         const double *quat, double *q_out, uint8_t *good, double *raw, double *quat_store,
-                        double *last_seen)
+                        double *last_seen, double *bus_rows)
 {
     const intptr_t n = vs->n;
     const intptr_t bad = ms_pose_check(n, pos, quat, q_out, good);
@@ -221,5 +223,19 @@ intptr_t ms_frame_every(ms_velocity_state *vs, ms_attitude_state *as, double t_s
     memcpy(quat_store, q_out, (size_t)n * 4 * sizeof *quat_store);
     for (intptr_t i = 0; i < n; i++)
         last_seen[i] = t_sample;
+    for (intptr_t i = 0; i < n; i++) {                /* PoseBus slots: t_sample raw quat pos vel flags t_pub */
+        double *row = bus_rows + 16 * i;
+        row[0] = t_sample;
+        memcpy(row + 1, pos + 3 * i, 3 * sizeof *row);
+        memcpy(row + 4, q_out + 4 * i, 4 * sizeof *row);
+        memcpy(row + 8, vs->p + 3 * i, 3 * sizeof *row);
+        memcpy(row + 11, vs->v + 3 * i, 3 * sizeof *row);
+        row[14] = 1.0;                                /* VALID */
+    }
+    struct timespec now;
+    clock_gettime(CLOCK_MONOTONIC, &now);
+    const double t_pub = (double)now.tv_sec + (double)now.tv_nsec * 1e-9;
+    for (intptr_t i = 0; i < n; i++)
+        bus_rows[16 * i + 15] = t_pub;
     return 0;
 }
