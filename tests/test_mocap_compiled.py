@@ -284,3 +284,21 @@ def test_compiled_filters_leave_odd_indices_to_the_reference():
         for name in (compiled.VelocityKernel.NAMES if isinstance(a, VelocityFilter) else compiled.AttitudeKernel.NAMES):
             _same(getattr(a, name), getattr(b, name), exact=True)
     assert pairs[0][0].samples.tolist() == [1, 3, 2]
+
+
+def test_compiled_usual_frame_is_published_at_time_monotonic():
+    """GIVEN a compiled mocap node of 5 vehicles and a frame of every vehicle (the usual frame,
+    its pose-bus slots built in C)
+    WHEN the node ticks
+    THEN every slot's publication time is on Python's time.monotonic clock, between the times
+    read just before and after the tick, and every slot is valid at the frame's sample time."""
+    import time
+    pos, quat = np.ones((5, 3)), np.tile([1.0, 0, 0, 0], (5, 1))
+    with PoseBus(5) as bus:
+        node = MocapNode(_Frames([[MocapBatch(0.996, 1.0, pos, quat, np.ones(5, bool))]]), 5, bus)
+        t0 = time.monotonic()
+        node.tick(1.0)
+        t1 = time.monotonic()
+        got = bus.read(slice(None))
+    assert (t0 <= got.t_pub).all() and (got.t_pub <= t1).all()
+    assert got.valid.all() and not got.tracking_lost.any() and (got.t_sample == 0.996).all()
