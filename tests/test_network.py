@@ -461,8 +461,11 @@ def test_three_hosts_fly_twelve_vehicles_with_two_groups_on_a_worker(hosts, tmp_
         assert not (other / f"vehicle-{sysid}.tlog").exists()
         tlog = where / f"vehicle-{sysid}.tlog"
         rates = _setpoint_rates(tlog)
-        # 100 Hz on a quiet machine; a group not run, or run at half its rate, is below 50
-        assert len(rates) >= 8 and 50 <= np.median(rates) <= 101, (sysid, rates)
+        # 100 Hz on a quiet machine; a group not run, or run at half its rate, is below 50, and a
+        # worker that ticked twice per pose sample would be near 200.  Under load a worker ticks on
+        # its clock when a sample is 1.5 periods late and again when the sample comes: 102-103 a
+        # second were seen (a CI run beside two 250-vehicle benchmarks), hence 105
+        assert len(rates) >= 8 and 50 <= np.median(rates) <= 105, (sysid, rates)
         medians[sysid] = float(np.median(rates))
         states = [m.custom_mode for m in read_tlog(tlog, ("HEARTBEAT",)) if m.get_srcSystem() == sysid]
         assert 2 in states and states[-1] == 0, (sysid, states[-5:])        # flew, ended disarmed
