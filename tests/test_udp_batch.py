@@ -83,6 +83,33 @@ def test_a_run_from_one_socket_goes_out_whole_and_a_refused_datagram_has_its_err
         assert [d for d, _ in _read_all(peer)] == want
 
 
+def test_each_datagram_is_stamped_when_the_kernel_took_it_on_pythons_monotonic_clock():
+    """GIVEN 40 sockets each sending one datagram (a socket per vehicle: sendto each) and one
+          socket sending a run of 100 (sendmmsg), every datagram 1 kB
+    WHEN one call sends them all, keeping each datagram's time
+    THEN every time lies between time.monotonic() before and after the call (the same clock),
+         the times never go back along the items, and the first 40 are apart from each other (one
+         per sendto: stamped after each send, not once for the call)."""
+    local, peers = local_sockets(41), local_sockets(1)
+    peers[0].setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
+    ip, port = network_address(peers[0].getsockname())
+    n = 140
+    index = np.array(list(range(40)) + [40] * 100)
+    data = bytes(range(256)) * 4 * n
+    times = np.full(n, np.nan)
+    before = time.monotonic()
+    err = SocketBatch(local).send_arrays(index, np.full(n, ip, np.uint32), np.full(n, port, np.uint16), data,
+                                          np.arange(n) * 1024, np.full(n, 1024), times)
+    after = time.monotonic()
+    assert err.tolist() == [0] * n
+    assert (times >= before).all() and (times <= after).all()
+    assert (np.diff(times) >= 0).all()
+    assert len(np.unique(times[:40])) > 20
+    with pytest.raises(ValueError):
+        SocketBatch(local).send_arrays(index, np.full(n, ip, np.uint32), np.full(n, port, np.uint16), data,
+                                       np.arange(n) * 1024, np.full(n, 1024), np.zeros(n, np.float32))
+
+
 def test_a_batch_reads_what_waits_with_its_source_and_a_flood_is_bounded_per_call():
     """GIVEN 5 local sockets; peer j sends 2 datagrams of distinct lengths to socket j, and one
           peer floods socket 4 with 100 more

@@ -588,7 +588,8 @@ class GroupNode:
         """What the hop cycles put on the air this tick (``HopCycles.run``: the batch's rows and
         slots, and what modules sent themselves), gone from the links now: each frame logged, and
         per setpoint its vehicle's count, largest gap and pose-to-link latency (from the pose's
-        arrival on the bus to now, past the flush).  None: the cycle failed; the batch's log
+        arrival on the bus to its datagram handed to the kernel, or to now, past the flush, for
+        the modules' own sends).  None: the cycle failed; the batch's log
         frames are logged (its setpoints may not have gone)."""
         now = time.monotonic()
         records, self._records = self._records, None
@@ -619,7 +620,13 @@ class GroupNode:
         if not len(rows):
             return
         slots = np.concatenate(slots) if len(slots) > 1 else slots_b
-        self.latency.extend(now - self.pose_pub[rows])
+        # a batch's setpoint reached the link when the kernel took its datagram; the modules' own
+        # sends (other links) when the tick's flush ended
+        handed = np.full(len(rows), now)
+        if len(rows_b):
+            at = self._hops.sent_times(rows_b)
+            handed[:len(rows_b)] = np.where(np.isnan(at), now, at)
+        self.latency.extend(handed - self.pose_pub[rows])
         last = self._last_setpoint[rows]
         gap = np.where(np.isfinite(last), slots - last, 0.0)
         self._max_setpoint_gap[rows] = np.maximum(self._max_setpoint_gap[rows], gap)

@@ -567,6 +567,19 @@ class HopCycles:
                 sent.append((m.name, m.run_frame(t0)))
         return rows, slots, commands, sent
 
+    def sent_times(self, rows: np.ndarray) -> np.ndarray:
+        """time.monotonic() at which the batch's datagram of each of vehicle ``rows`` was handed to
+        the kernel in the last flush (its link's ``sent_times``; NaN where the link keeps none)."""
+        out = np.full(len(rows), np.nan)
+        if not len(rows):
+            return out
+        target = self._target[rows]
+        for k, link in enumerate(self.batch_links):
+            on = target == k
+            if hasattr(link, "sent_times") and on.any():
+                out[on] = link.sent_times(self._channel[rows[on]])
+        return out
+
     def _send(self, rows: np.ndarray, data, off: np.ndarray, length: np.ndarray) -> None:
         """Datagram k, ``data[off[k]:off[k] + length[k]]``, to vehicle row rows[k]: one call per link."""
         if not len(rows):

@@ -180,6 +180,8 @@ class UdpLink(Link):
             self._batch = SocketBatch([self._rx[ch].sock for ch in self._channels])
             # the kernel's drop counters, as last read (they start at 0 with the sockets)
             self._drops_now = np.zeros(len(self._channels), np.uint32)
+            # time.monotonic() each channel's last datagram of a flush was handed to the kernel
+            self.sent_at = np.full(len(self._channels), np.nan)
             self._drops_seen = np.zeros(len(self._channels), np.int64)
         except BaseException:
             self.close()
@@ -274,7 +276,9 @@ class UdpLink(Link):
             data = b"".join(d for _, d, _, _ in batches)
         if not len(rows):
             return
-        err = self._batch.send_arrays(rows, self._net_ip[rows], self._net_port[rows], data, off, length)
+        times = np.empty(len(rows))
+        err = self._batch.send_arrays(rows, self._net_ip[rows], self._net_port[rows], data, off, length, times)
+        self.sent_at[rows] = times
         if err.any():
             bad = [(self._channels[rows[k]], int(err[k])) for k in np.flatnonzero(err).tolist()]
             self.stats.dropped_tx += sum(1 for _, e in bad if e in _TRANSIENT_SEND)
@@ -282,6 +286,11 @@ class UdpLink(Link):
             if hard:
                 ch, e = hard[0]
                 raise LinkError(f"{self.name}: UDP send on channel {ch} failed: {os.strerror(e)}")
+
+    def sent_times(self, channels) -> np.ndarray:
+        """time.monotonic() at which each of ``channels``' last flushed datagram was handed to the
+        kernel (NaN: none yet)."""
+        return self.sent_at[self._row_of.take(np.asarray(channels, np.int64), mode="clip")]
 
     def _recv_internal(self, timeout: float | None) -> tuple[int, bytes] | None:
         # In virtual time no thread may block on the clock: poll.

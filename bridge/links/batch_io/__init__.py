@@ -129,9 +129,11 @@ class SocketBatch:
         return self.send_arrays(index, ip, port, b"".join(datagrams), offs, lens)
 
     def send_arrays(self, index: np.ndarray, ip: np.ndarray, port: np.ndarray, data, off: np.ndarray,
-                    length: np.ndarray) -> np.ndarray:
+                    length: np.ndarray, sent_at: np.ndarray | None = None) -> np.ndarray:
         """As :meth:`send`, datagram k the bytes ``data[off[k]:off[k] + length[k]]`` of one buffer
-        (no bytes object per datagram).  Raises ValueError for an item outside ``data``."""
+        (no bytes object per datagram).  ``sent_at`` ((n,) float64, or None): filled with each
+        datagram's time.monotonic() once the kernel had it.  Raises ValueError for an item outside
+        ``data``."""
         n = len(index)
         if n == 0:
             return np.zeros(0, np.int32)
@@ -144,8 +146,11 @@ class SocketBatch:
         port = np.ascontiguousarray(port, np.uint16)
         err = np.zeros(n, np.int32)
         f = _ffi.from_buffer
+        if sent_at is not None and (sent_at.dtype != np.float64 or not sent_at.flags.c_contiguous or len(sent_at) != n):
+            raise ValueError("send_arrays: sent_at must be a contiguous float64 array of one time per datagram")
         self._lib.msio_send(n, f("int[]", fds), f("uint32_t[]", ip), f("uint16_t[]", port),
-                            f("uint8_t[]", data), f("uint32_t[]", off), f("uint32_t[]", length), f("int32_t[]", err))
+                            f("uint8_t[]", data), f("uint32_t[]", off), f("uint32_t[]", length), f("int32_t[]", err),
+                            f("double[]", sent_at) if sent_at is not None else _ffi.NULL)
         return err
 
 

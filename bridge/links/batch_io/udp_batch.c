@@ -8,7 +8,16 @@
 #include <string.h>
 #include <sys/epoll.h>
 #include <sys/socket.h>
+#include <time.h>
 #include <unistd.h>
+
+/* CLOCK_MONOTONIC [s]: Python's time.monotonic(). */
+static double monotonic_s(void)
+{
+    struct timespec ts;
+    clock_gettime(CLOCK_MONOTONIC, &ts);
+    return (double)ts.tv_sec + 1e-9 * (double)ts.tv_nsec;
+}
 
 /* One item alone: sendto, retried on EINTR; its errno or 0. */
 static int32_t send_one(int fd, const struct sockaddr_in *to, const void *data, size_t n)
@@ -21,7 +30,7 @@ static int32_t send_one(int fd, const struct sockaddr_in *to, const void *data, 
 }
 
 int msio_send(int n, const int *fds, const uint32_t *ip, const uint16_t *port,
-              const uint8_t *buf, const uint32_t *off, const uint32_t *len, int32_t *err)
+              const uint8_t *buf, const uint32_t *off, const uint32_t *len, int32_t *err, double *sent_at)
 {
     struct sockaddr_in to[MSIO_SEND_BATCH];
     struct iovec iov[MSIO_SEND_BATCH];
@@ -46,6 +55,8 @@ int msio_send(int n, const int *fds, const uint32_t *ip, const uint16_t *port,
         }
         if (m == 1) {                      /* a run of one (a socket a vehicle): sendto, a little cheaper */
             err[k] = send_one(fds[k], &to[0], iov[0].iov_base, iov[0].iov_len);
+            if (sent_at)
+                sent_at[k] = monotonic_s();
             sent += err[k] == 0;
             k += 1;
             continue;
@@ -56,12 +67,18 @@ int msio_send(int n, const int *fds, const uint32_t *ip, const uint16_t *port,
         } while (r < 0 && errno == EINTR);
         if (r < 0)
             r = 0;                         /* the first item failed: sent alone below */
-        for (int j = 0; j < r; ++j)
+        double now = sent_at ? monotonic_s() : 0.0;
+        for (int j = 0; j < r; ++j) {
             err[k + j] = 0;
+            if (sent_at)
+                sent_at[k + j] = now;
+        }
         sent += r;
         k += r;
         if (r < m) {                       /* the item it stopped at, alone: its errno */
             err[k] = send_one(fds[k], &to[r], iov[r].iov_base, iov[r].iov_len);
+            if (sent_at)
+                sent_at[k] = monotonic_s();
             sent += err[k] == 0;
             k += 1;
         }

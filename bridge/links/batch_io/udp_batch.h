@@ -14,9 +14,11 @@
  * err[k] is 0, or the errno of a send the kernel refused. Returns the number sent.  Items in a
  * row from one socket go out by sendmmsg(2), MSIO_SEND_BATCH a call (a quarter cheaper a
  * datagram than a sendto each, measured here); the item a sendmmsg stops at is sent alone,
- * for its errno, and the rest go on.  A run of one item (a socket per vehicle) goes by sendto. */
+ * for its errno, and the rest go on.  A run of one item (a socket per vehicle) goes by sendto.
+ * sent_at (NULL: not kept): item k's time on CLOCK_MONOTONIC [s] once the kernel had it (its
+ * pose-to-link latency ends there, not at the end of the tick's sends). */
 int msio_send(int n, const int *fds, const uint32_t *ip, const uint16_t *port,
-              const uint8_t *buf, const uint32_t *off, const uint32_t *len, int32_t *err);
+              const uint8_t *buf, const uint32_t *off, const uint32_t *len, int32_t *err, double *sent_at);
 
 /* Read the datagrams waiting on the sockets registered (EPOLLIN, level-triggered, data.fd their
  * fd) with the epoll instance epfd: one from each ready socket a round, at most `rounds` rounds (a
