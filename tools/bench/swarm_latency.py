@@ -21,7 +21,7 @@ flight's manifest and tlogs:
 
 A size at which vehicles did not fly is reported as such (figures of the ones that did).
 
-    .venv/bin/python tools/bench/swarm_latency.py [--sizes 20,100,200,250] [--duration 8] [--runs 1]
+    .venv/bin/python tools/bench/swarm_latency.py [--sizes 20,100,200,250] [--duration 8] [--runs 1] [--realtime]
 
 250 is the top of the range (`layout.vehicles` 1..250, one MAVLink network).  A size whose
 flight fails, or does not end within its time limit (killed then, and said so), is reported
@@ -113,10 +113,11 @@ def _cpu_by_process(samples: list, root: int) -> dict[str, float]:
     return {key: round(float(np.median(v)), 1) for key, v in sorted(rates.items())}
 
 
-def fly(n: int, duration: float, d: Path, placement: str = "apart") -> dict:
+def fly(n: int, duration: float, d: Path, placement: str = "apart", realtime: bool = False) -> dict:
     sim_cpus, daemon_cpus = _cpus(placement)
     cfg = d / f"bench-{n}.toml"
-    cfg.write_text(f"[sim]\ncpus = {sim_cpus}\n[daemon]\ncpus = {daemon_cpus}\n")
+    cfg.write_text(f"[sim]\ncpus = {sim_cpus}\n[daemon]\ncpus = {daemon_cpus}\n"
+                   + ("realtime = true\n" if realtime else ""))
     log = d / f"log-{n}"
     cpu0, wall0 = _children_cpu(), time.monotonic()
     limit = 3 * duration + 120.0
@@ -179,6 +180,7 @@ def fly(n: int, duration: float, d: Path, placement: str = "apart") -> dict:
            "tick_overruns": summary.get("tick_overruns"),
            "host_failsafe_events": sum(e.get("kind") in FAILSAFE_KINDS for e in events),
            "events": len(events), "wall_s": round(wall, 1), "flight_time_s": summary.get("flight_time_s"),
+           "policy": ((summary.get("scheduling") or {}).get("supervisor") or {}).get("policy"),
            "cpu_percent_by_process": processes}
     return out
 
@@ -204,6 +206,9 @@ def main() -> None:
     ap.add_argument("--placement", choices=("apart", "shared"), default="apart",
                     help="apart: the simulator on CPU 0, the daemon on the others; shared: the simulator on "
                          "CPU 0, the daemon on every CPU (default: %(default)s)")
+    ap.add_argument("--realtime", action="store_true",
+                    help="fly with [daemon] realtime = true (SCHED_FIFO for the supervisor and workers; needs "
+                         "CAP_SYS_NICE or an rtprio limit, else the daemon says so and flies without)")
     a = ap.parse_args()
     out = []
     with tempfile.TemporaryDirectory() as d:
@@ -211,7 +216,7 @@ def main() -> None:
         for n, k in runs:
             try:
                 (Path(d) / f"run{k}").mkdir(exist_ok=True)
-                r = fly(n, a.duration, Path(d) / f"run{k}", a.placement)
+                r = fly(n, a.duration, Path(d) / f"run{k}", a.placement, a.realtime)
             except Exception as exc:                 # noqa: BLE001 - one size's failure does not hide the others
                 r = {"vehicles": n, "error": f"{type(exc).__name__}: {exc}"}
             r["run"] = k + 1
@@ -220,7 +225,8 @@ def main() -> None:
             if "error" in r:
                 print(f"{n:4d} vehicles: the flight did not run: {r['error']}", flush=True)
                 continue
-            head = f"{n:4d} vehicles, {r['workers']} workers: {r['flew']}/{n} flew, {r['disarmed_at_end']}/{n} landed"
+            head = (f"{n:4d} vehicles, {r['workers']} workers ({r['policy']}): {r['flew']}/{n} flew, "
+                    f"{r['disarmed_at_end']}/{n} landed")
             if r["setpoint_rate_hz_median"] is None:
                 print(f"{head}; no vehicle reached a steady hover", flush=True)
                 continue
