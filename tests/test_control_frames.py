@@ -24,18 +24,13 @@ from microswarm.airframe import load_airframe
 from microswarm.bridge.control import reference as ref_mod
 from microswarm.bridge.control.failsafe import FAILSAFE_THRUST, failsafe_attitude
 from microswarm.bridge.control.position import PositionController, PositionGains
-from microswarm.bridge.daemon.group_node import GroupNode
-from microswarm.bridge.daemon.radio import RadioModule, RadioTiming
-from microswarm.bridge.daemon.supervisor import node_settings
 from microswarm.bridge.events import EventKind as K
-from microswarm.bridge.links.loopback import LoopbackLink, RadioMedium
 from microswarm.bridge.mavlink import ardupilot
 from microswarm.bridge.mavlink.boundary import GroupCodec, time_boot_ms
 from microswarm.bridge.phases import Phase
-from microswarm.clock import VirtualClock
-from microswarm.config import load_config
-from microswarm.mocap.pose_bus import PoseBus
 from microswarm.trajectory import N_DERIV
+
+from support.nodes import air_node
 
 AF = load_airframe()
 KEY = bytes(range(32))
@@ -177,17 +172,7 @@ def test_compiled_control_tick_equals_the_numpy_path(seed, n):
 # ---- the node's tick ----
 
 def _node(autopilots, key):
-    cfg = load_config(None, n_sim=len(autopilots))
-    specs = [dataclasses.replace(s, autopilot=a) for s, a in zip(cfg.vehicles, autopilots)]
-    clock, bus = VirtualClock(), PoseBus(len(specs))
-    medium = RadioMedium(clock, 0.0, 0.0)
-    modules = {}
-    for s in specs:
-        chans = [x.channel for x in specs if x.radio_module == s.radio_module]
-        modules.setdefault(s.radio_module, RadioModule(s.radio_module, LoopbackLink(medium, chans, name=s.radio_module),
-                                                       chans, RadioTiming()))
-    settings_ = dataclasses.replace(node_settings(cfg), signing_key=key)
-    node = GroupNode("w1", specs, settings_, AF, clock, bus, range(len(specs)), modules)
+    node, _, bus, _, _ = air_node(autopilots, key, AF)
     return node, bus
 
 

@@ -7,36 +7,18 @@ the node's C codec), an ArduCopter HEARTBEAT packed by pymavlink as ArduCopter s
 """
 from __future__ import annotations
 
-import dataclasses
-
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as apm
 
-from microswarm.airframe import load_airframe
 from microswarm.bridge.commands import Arm
-from microswarm.bridge.daemon.group_node import GroupNode
-from microswarm.bridge.daemon.radio import RadioModule, RadioTiming
-from microswarm.bridge.daemon.supervisor import node_settings
 from microswarm.bridge.events import EventKind as K
-from microswarm.bridge.links.loopback import LoopbackLink, RadioMedium
 from microswarm.bridge.phases import Phase
-from microswarm.clock import VirtualClock
-from microswarm.config import load_config
-from microswarm.mocap.pose_bus import PoseBus
+
+from support.nodes import air_node
 
 
 def _node(autopilots):
-    cfg = load_config(None, n_sim=len(autopilots))
-    specs = [dataclasses.replace(s, autopilot=a) for s, a in zip(cfg.vehicles, autopilots)]
-    clock, bus = VirtualClock(), PoseBus(len(specs))
-    medium = RadioMedium(clock, 0.0, 0.0)
-    modules = {}
-    for s in specs:
-        chans = [x.channel for x in specs if x.radio_module == s.radio_module]
-        modules.setdefault(s.radio_module, RadioModule(s.radio_module, LoopbackLink(medium, chans, name=s.radio_module),
-                                                       chans, RadioTiming()))
-    node = GroupNode("w1", specs, node_settings(cfg), load_airframe(), clock, bus, range(len(specs)), modules)
-    return node, clock, bus, medium, specs
+    return air_node(autopilots)
 
 
 def _fly(node, clock, bus, medium, ticks, t0=0.0, commands=None, heard=None):
