@@ -48,20 +48,14 @@ from pathlib import Path
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 
-def measure(n: int) -> dict:
-    import numpy as np
-    from pymavlink.dialects.v20 import common as mavlink
-
-    from microswarm.airframe import load_airframe
+def _udp_worker(n: int):
+    """A worker's side of n loopback vehicles over real UDP: (cfg, specs, clock, the vehicles'
+    sockets by channel, the endpoints by module, the links, the radio modules)."""
     from microswarm.bridge.daemon import workers
-    from microswarm.bridge.daemon.group_node import GroupNode
     from microswarm.bridge.daemon.radio import RadioModule
-    from microswarm.bridge.daemon.supervisor import node_settings, radio_timing
-    from microswarm.bridge.logs.writer import FlightLog
-    from microswarm.bridge.phases import Phase
+    from microswarm.bridge.daemon.supervisor import radio_timing
     from microswarm.clock import RealClock
     from microswarm.config import load_config
-    from microswarm.mocap.pose_bus import PoseBus
 
     cfg = load_config(None, n_sim=n)
     specs = list(cfg.vehicles)
@@ -77,6 +71,22 @@ def measure(n: int) -> dict:
         udp.setdefault(s.radio_module, {})[s.channel] = veh[s.channel].getsockname()
     links = workers._udp_links(clock, types.SimpleNamespace(udp=udp, name="w1"))
     modules = {m: RadioModule(m, links[m], list(udp[m]), radio_timing(cfg)) for m in udp}
+    return cfg, specs, clock, veh, udp, links, modules
+
+
+def measure(n: int) -> dict:
+    import numpy as np
+    from pymavlink.dialects.v20 import common as mavlink
+
+    from microswarm.airframe import load_airframe
+    from microswarm.bridge.daemon import workers
+    from microswarm.bridge.daemon.group_node import GroupNode
+    from microswarm.bridge.daemon.supervisor import node_settings
+    from microswarm.bridge.logs.writer import FlightLog
+    from microswarm.bridge.phases import Phase
+    from microswarm.mocap.pose_bus import PoseBus
+
+    cfg, specs, clock, veh, udp, links, modules = _udp_worker(n)
     out = {}
     with tempfile.TemporaryDirectory() as d, PoseBus(n) as bus:
         log = FlightLog(d, None, [s.sysid for s in specs])
@@ -191,31 +201,14 @@ def measure_send(n: int, ticks: int = 300) -> dict:
     import numpy as np
 
     from microswarm.airframe import load_airframe
-    from microswarm.bridge.daemon import workers
     from microswarm.bridge.daemon.group_node import GroupNode
-    from microswarm.bridge.daemon.radio import RadioModule
-    from microswarm.bridge.daemon.supervisor import node_settings, radio_timing
+    from microswarm.bridge.daemon.supervisor import node_settings
     from microswarm.bridge.logs.writer import FlightLog
     from microswarm.bridge.mavlink.boundary import time_boot_ms
     from microswarm.bridge.phases import Phase
-    from microswarm.clock import RealClock
-    from microswarm.config import load_config
     from microswarm.mocap.pose_bus import PoseBus
 
-    cfg = load_config(None, n_sim=n)
-    specs = list(cfg.vehicles)
-    clock = RealClock()
-    clock.wall_epoch = time.time()
-    veh = {}
-    for s in specs:
-        sock = veh[s.channel] = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        sock.bind(("127.0.0.1", 0))
-        sock.setblocking(False)
-    udp = {}
-    for s in specs:
-        udp.setdefault(s.radio_module, {})[s.channel] = veh[s.channel].getsockname()
-    links = workers._udp_links(clock, types.SimpleNamespace(udp=udp, name="w1"))
-    modules = {m: RadioModule(m, links[m], list(udp[m]), radio_timing(cfg)) for m in udp}
+    cfg, specs, clock, veh, udp, links, modules = _udp_worker(n)
     control, radio, cpu, syscalls = [], [], [], []
 
     class Timed:                        # the C send call (the kernel's sendmmsg work, mostly), timed
