@@ -123,6 +123,18 @@ static void pack_control_row(msc_tx_t *tx, int r, uint32_t time_boot_ms, const d
     emit(&msg, out, used, &off[1], &len[1]);
 }
 
+/* A control batch's rows and room checked: 0, or the error it is. */
+static long control_batch_error(const msc_tx_t *tx, int k, const int32_t *rows, size_t out_cap)
+{
+    if (!rows_valid(tx->n, k, rows)) {
+        return MSC_ERR_ROW;
+    }
+    if (k > 0 && out_cap / (size_t)k < (size_t)(MSC_SAT_FRAME_MAX + MSC_PTL_FRAME_MAX)) {
+        return MSC_ERR_CAPACITY;
+    }
+    return 0;
+}
+
 long msc_pack_control(msc_tx_t *tx, int k, const int32_t *rows, uint32_t time_boot_ms,
                       const double *q, const double *rates, const double *thrust,
                       const double *pos, const double *vel, const double *acc,
@@ -133,11 +145,9 @@ long msc_pack_control(msc_tx_t *tx, int k, const int32_t *rows, uint32_t time_bo
     const uint16_t mask = (yaw != NULL && yaw_rate != NULL) ? 0 : PT_NO_YAW;
     size_t used = 0;
     int i;
-    if (!rows_valid(tx->n, k, rows)) {
-        return MSC_ERR_ROW;
-    }
-    if (k > 0 && out_cap / (size_t)k < (size_t)(MSC_SAT_FRAME_MAX + MSC_PTL_FRAME_MAX)) {
-        return MSC_ERR_CAPACITY;
+    const long bad = control_batch_error(tx, k, rows, out_cap);
+    if (bad) {
+        return bad;
     }
     for (i = 0; i < k; i++) {
         pack_control_row(tx, rows[i], time_boot_ms, q + 4 * i, rates + 3 * i, thrust[i], pos + 3 * i,
@@ -187,11 +197,9 @@ long msc_pack_control_enu(msc_tx_t *tx, int k, const int32_t *rows, uint32_t tim
     const double s = sqrt(0.5);
     size_t used = 0;
     int i;
-    if (!rows_valid(tx->n, k, rows)) {
-        return MSC_ERR_ROW;
-    }
-    if (k > 0 && out_cap / (size_t)k < (size_t)(MSC_SAT_FRAME_MAX + MSC_PTL_FRAME_MAX)) {
-        return MSC_ERR_CAPACITY;
+    const long bad = control_batch_error(tx, k, rows, out_cap);
+    if (bad) {
+        return bad;
     }
     for (i = 0; i < k; i++) {
         const int r = rows[i];
