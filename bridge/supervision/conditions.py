@@ -8,6 +8,7 @@ on its floor, its reference up) is the rules', which keep the floor height.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from operator import attrgetter
 
 import numpy as np
@@ -85,29 +86,106 @@ def measure(t: float, *, unseen, seen, pos, R, ref_pos, ref_end, telemetry, wait
     """The conditions at flight time t.  ``telemetry``: each row's VehicleTelemetry; the
     acknowledgements are taken (read once) of the rows ``waiting_arm`` (an arm or disarm sent)
     and ``waiting_termination`` (a flight termination sent); ``room``: its :func:`walls`;
-    ``accepted``: MAV_RESULT_ACCEPTED."""
+    ``accepted``: MAV_RESULT_ACCEPTED.  The telemetry is read now; a field derived from it or
+    from the arrays given is computed when a rule first reads it (:class:`_Measured`)."""
     n = len(telemetry)
-    fw = np.fromiter(map(_FW.__getitem__, map(_fw_state, telemetry)), np.intp, n)
-    armed = np.fromiter(map(_armed, telemetry), bool, n)
-    last = np.array(list(map(_last_frame, telemetry)), float)      # None (never heard): NaN
-    # the charge is read only where it may land a vehicle (flight.battery_land_percent 0: never)
-    battery = np.fromiter(map(_battery, telemetry), np.int64, n) if battery_limit > 0 else np.full(n, -1)
     arm_rows = np.flatnonzero(waiting_arm).tolist() if count(waiting_arm) else ()
     term_rows = np.flatnonzero(waiting_termination).tolist() if count(waiting_termination) else ()
-    arm_result = _acks(lambda i: telemetry[i].take_arm_ack(), arm_rows, n)
-    term = _acks(lambda i: telemetry[i].take_termination_ack(), term_rows, n) if term_rows else arm_result
-    z = pos[:, 2]
-    return Conditions(
-        t=t, unseen=unseen, never_seen=~np.isfinite(seen),
-        blind=unseen > limits.MOCAP_FAILSAFE, lost=unseen > limits.MOCAP_DISARM,
-        pose_fresh=unseen <= limits.ARM_POSE_AGE,
-        z=z, ref_z=ref_pos[:, 2], on_ground=z < limits.ON_GROUND_Z, cos_tilt=R[:, 2, 2],
-        outside=outside_room(pos, room),
-        battery=battery, battery_low=(battery >= 0) & (battery <= battery_limit) & (battery_limit > 0),
-        battery_limit=battery_limit,
-        armed=armed, fw_failsafe=fw == _FAILSAFE, fw_terminated=fw == _TERMINATED, fw_disarmed=fw == _DISARMED,
-        link_silent=~(t - last <= limits.LINK_LOST), link_grace=t > limits.LINK_LOST + limits.GCS_HEARTBEAT,
-        ref_ended=t >= ref_end,
-        arm_accepted=arm_result == accepted, arm_result=arm_result,
-        termination_accepted=term == accepted if term_rows else np.zeros(n, bool),
-        ardupilot=ardupilot)
+    return _Measured(
+        t=t, unseen=unseen, ardupilot=ardupilot, battery_limit=battery_limit,
+        link_grace=t > limits.LINK_LOST + limits.GCS_HEARTBEAT,
+        _n=n, _seen=seen, _pos=pos, _R=R, _ref_pos=ref_pos, _ref_end=ref_end, _room=room, _accepted=accepted,
+        _fw=np.fromiter(map(_FW.__getitem__, map(_fw_state, telemetry)), np.intp, n),
+        armed=np.fromiter(map(_armed, telemetry), bool, n),
+        _last=np.array(list(map(_last_frame, telemetry)), float),      # None (never heard): NaN
+        # the charge is read only where it may land a vehicle (flight.battery_land_percent 0: never)
+        battery=np.fromiter(map(_battery, telemetry), np.int64, n) if battery_limit > 0 else np.full(n, -1),
+        _arm=_acks(lambda i: telemetry[i].take_arm_ack(), arm_rows, n) if arm_rows else None,
+        _term=_acks(lambda i: telemetry[i].take_termination_ack(), term_rows, n) if term_rows else None)
+
+
+class _Measured(Conditions):
+    """:func:`measure`'s Conditions: the telemetry and the acknowledgements read when measured,
+    every other field computed from them and the arrays given on its first read (a tick in which
+    nothing fires reads about half of them)."""
+
+    def __init__(self, **fields):
+        self.__dict__.update(fields)
+
+    @functools.cached_property
+    def never_seen(self):
+        return ~np.isfinite(self._seen)
+
+    @functools.cached_property
+    def blind(self):
+        return self.unseen > limits.MOCAP_FAILSAFE
+
+    @functools.cached_property
+    def lost(self):
+        return self.unseen > limits.MOCAP_DISARM
+
+    @functools.cached_property
+    def pose_fresh(self):
+        return self.unseen <= limits.ARM_POSE_AGE
+
+    @functools.cached_property
+    def z(self):
+        return self._pos[:, 2]
+
+    @functools.cached_property
+    def ref_z(self):
+        return self._ref_pos[:, 2]
+
+    @functools.cached_property
+    def on_ground(self):
+        return self.z < limits.ON_GROUND_Z
+
+    @functools.cached_property
+    def cos_tilt(self):
+        return self._R[:, 2, 2]
+
+    @functools.cached_property
+    def outside(self):
+        lo, hi = self._room
+        below, above = self._pos < lo, self._pos > hi
+        if not count(below) and not count(above):          # everyone inside: the usual tick
+            return np.zeros(self._n, bool)
+        return (below | above).max(axis=1)
+
+    @functools.cached_property
+    def battery_low(self):
+        if self.battery_limit <= 0:
+            return np.zeros(self._n, bool)
+        return self.battery.view(np.uint64) <= self.battery_limit      # -1 (not reported): never
+
+    @functools.cached_property
+    def fw_failsafe(self):
+        return self._fw == _FAILSAFE
+
+    @functools.cached_property
+    def fw_terminated(self):
+        return self._fw == _TERMINATED
+
+    @functools.cached_property
+    def fw_disarmed(self):
+        return self._fw == _DISARMED
+
+    @functools.cached_property
+    def link_silent(self):
+        return ~(self.t - self._last <= limits.LINK_LOST)
+
+    @functools.cached_property
+    def ref_ended(self):
+        return self.t >= self._ref_end
+
+    @functools.cached_property
+    def arm_result(self):
+        return self._arm if self._arm is not None else np.full(self._n, NONE, np.int16)
+
+    @functools.cached_property
+    def arm_accepted(self):
+        return self.arm_result == self._accepted
+
+    @functools.cached_property
+    def termination_accepted(self):
+        return self._term == self._accepted if self._term is not None else np.zeros(self._n, bool)

@@ -67,7 +67,8 @@ _any = count                                    # a mask's any() (a thirtieth of
 @dataclasses.dataclass
 class State:
     """Per vehicle (row i: the node's vehicle i); NaN: no such time, NONE: no such code.  The
-    arrays are written in place only on a copy (:meth:`copy`), inside this module."""
+    arrays are written in place only on a copy (:meth:`copy`, or a step's :class:`_Own`), inside
+    this module; States may share an array that neither writes."""
 
     phase: np.ndarray           # code of its Phase (PHASES)
     want: np.ndarray            # arm (YES) or disarm (NO) to be sent until acknowledged, else NONE
@@ -106,8 +107,32 @@ class State:
         new.__dict__.update({k: v.copy() for k, v in self.__dict__.items()})
         return new
 
+    def shared(self) -> "State":
+        """A State of the same arrays (a step's: each copied by :class:`_Own` before it writes it)."""
+        new = object.__new__(State)
+        new.__dict__.update(self.__dict__)
+        return new
+
     def phase_of(self, i: int) -> Phase:
         return PHASES[self.phase[i]]
+
+
+class _Own:
+    """The arrays a step writes: ``w.phase`` is its State's own copy of ``phase`` (made on the
+    first write, and then the State's), so that the State passed to the step never changes and a
+    tick copies only what it writes (the usual tick: nothing)."""
+
+    __slots__ = ("_s", "_owned")
+
+    def __init__(self, s: State):
+        self._s, self._owned = s, set()
+
+    def __getattr__(self, name: str) -> np.ndarray:
+        d = self._s.__dict__
+        if name not in self._owned:
+            d[name] = d[name].copy()
+            self._owned.add(name)
+        return d[name]
 
 
 class Autopilots(Protocol):
@@ -152,7 +177,8 @@ def step(state: State, c: Conditions, autopilots: Autopilots, *, arm_timeout: fl
     """The new state and the actions at the conditions ``c`` (module docstring: the order).
     Each rule first asks whether any row can fire (one count), so that a tick in which nothing
     happens costs a few dozen numpy calls whatever the number of vehicles."""
-    s, t, n = state.copy(), c.t, len(state.phase)
+    s, t, n = state.shared(), c.t, len(state.phase)
+    w = _Own(s)                          # s's arrays to write (copied on the first write)
     no = np.zeros(n, bool)               # (a mask below is replaced, never written in place)
     told = _Told()
     terminate = fence = arm_send = take_off = hold_floor = land_inside = land_here = new_ref = no
@@ -166,15 +192,15 @@ def step(state: State, c: Conditions, autopilots: Autopilots, *, arm_timeout: fl
         told(acked, K.TERMINATION_ACKNOWLEDGED)
         told(late, K.TERMINATION_NOT_ACKNOWLEDGED, within=limits.ESTOP_REPEAT)
         done = acked | late
-        s.estop_until[done] = math.nan
-        _to(s.phase, done, Trigger.TERMINATION_DONE)
+        w.estop_until[done] = math.nan
+        _to(w.phase, done, Trigger.TERMINATION_DONE)
         terminate = estop & ~done
 
     # 2. arm or disarm
     arming = go & (s.want != NONE)
     if _any(arming):
         fence, arm_send, take_off = no.copy(), no.copy(), no.copy()
-        _arm(s, c, arming, told, autopilots, fence, arm_send, take_off, arm_timeout, arm_retries, t)
+        _arm(s, w, c, arming, told, autopilots, fence, arm_send, take_off, arm_timeout, arm_retries, t)
         new_ref = take_off
     arm_value = s.want == YES if _any(arm_send) else no      # of the rows sent: what was sent
     idle = s.phase == ARMED
@@ -182,8 +208,8 @@ def step(state: State, c: Conditions, autopilots: Autopilots, *, arm_timeout: fl
         idle = idle & go & ~arming & (t - s.armed_at >= disarm_delay)       # NaN: never
     if _any(idle):
         told(idle, K.ARMED_IDLE_DISARMED, delay=disarm_delay)
-        _ask_disarm(s, idle)
-        s.armed_at[idle] = math.nan
+        _ask_disarm(w, idle)
+        w.armed_at[idle] = math.nan
 
     # 3. the firmware's own failsafe or termination
     fw = c.fw_failsafe | c.fw_terminated
@@ -193,12 +219,13 @@ def step(state: State, c: Conditions, autopilots: Autopilots, *, arm_timeout: fl
         term = fw & c.fw_terminated
         told(term, K.VEHICLE_TERMINATED)
         told(fw & ~term, K.VEHICLE_FAILSAFE)
-        _to(s.phase, term, Trigger.VEHICLE_TERMINATED)
-        _to(s.phase, fw & ~term, Trigger.VEHICLE_FAILSAFE)
+        _to(w.phase, term, Trigger.VEHICLE_TERMINATED)
+        _to(w.phase, fw & ~term, Trigger.VEHICLE_FAILSAFE)
 
     # 4. the base station's heartbeat
     heartbeat = go & (t - s.heartbeat_at >= limits.GCS_HEARTBEAT)
-    s.heartbeat_at[heartbeat] = t
+    if _any(heartbeat):
+        w.heartbeat_at[heartbeat] = t
 
     # 5. link lost, link back
     lost = go & c.link_silent & ~s.link_lost if c.link_grace and _any(c.link_silent) else no
@@ -206,7 +233,7 @@ def step(state: State, c: Conditions, autopilots: Autopilots, *, arm_timeout: fl
     if _any(lost) or _any(back):
         told(lost, K.LINK_LOST, after=limits.LINK_LOST)
         told(back, K.LINK_BACK)
-        s.link_lost[lost], s.link_lost[back] = True, False
+        w.link_lost[lost], w.link_lost[back] = True, False
 
     # 6. in flight
     fly = go & IN_FLYING[s.phase]
@@ -214,41 +241,41 @@ def step(state: State, c: Conditions, autopilots: Autopilots, *, arm_timeout: fl
         disarm = fly & c.lost & (s.want != NO) if _any(c.lost) else no
         if _any(disarm):
             told(disarm, K.MOCAP_DISARM, after=limits.MOCAP_DISARM)
-            _to(s.phase, disarm & s.airborne, Trigger.MOCAP_DISARM)
-            _ask_disarm(s, disarm)
-            s.failsafe_from[disarm] = NONE
+            _to(w.phase, disarm & s.airborne, Trigger.MOCAP_DISARM)
+            _ask_disarm(w, disarm)
+            w.failsafe_from[disarm] = NONE
         rising = fly & ~s.airborne
         if _any(rising):
-            s.airborne[rising & (c.z > s.floor_z + limits.AIRBORNE_HEIGHT) & ~c.blind] = True
+            w.airborne[rising & (c.z > s.floor_z + limits.AIRBORNE_HEIGHT) & ~c.blind] = True
         stuck = fly & (c.z < s.floor_z + limits.ON_GROUND_Z)          # on its floor ...
         if _any(stuck):                                               # ... meant to be up, seen
             stuck &= (c.ref_z >= s.floor_z + limits.STUCK_REF_HEIGHT) & IN_STEERABLE[s.phase] & ~c.blind
         timing = ~np.isnan(s.floor_since)
         if _any(timing):
-            s.floor_since[fly & ~stuck] = math.nan
+            w.floor_since[fly & ~stuck] = math.nan
         if _any(stuck):
-            s.floor_since[stuck & np.isnan(s.floor_since)] = t
+            w.floor_since[stuck & np.isnan(s.floor_since)] = t
             fire = stuck & (t - s.floor_since >= limits.STUCK_ON_FLOOR)
             if _any(fire):
                 tilt = np.degrees(np.arccos(np.clip(c.cos_tilt, -1.0, 1.0)))
                 told(fire, K.STUCK_ON_FLOOR, for_s=t - s.floor_since, cm=100 * limits.ON_GROUND_Z,
                      up=c.ref_z - s.floor_z, tilt=tilt)
                 hold_floor = fire
-                _to(s.phase, fire, Trigger.STUCK_ON_FLOOR)
-                _ask_disarm(s, fire)
-                s.floor_since[fire], s.airborne[fire], s.armed_at[fire] = math.nan, False, math.nan
+                _to(w.phase, fire, Trigger.STUCK_ON_FLOOR)
+                _ask_disarm(w, fire)
+                w.floor_since[fire], w.airborne[fire], w.armed_at[fire] = math.nan, False, math.nan
         if _any(c.outside):
             land_inside = fly & ~s.out_of_room & c.outside
         if _any(land_inside):
-            s.out_of_room[land_inside] = True
+            w.out_of_room[land_inside] = True
             told(land_inside, K.LEFT_ROOM)
-            _to(s.phase, land_inside, Trigger.LEFT_ROOM)
+            _to(w.phase, land_inside, Trigger.LEFT_ROOM)
         if _any(c.battery_low):
             land_here = fly & ~s.battery_low & c.battery_low & IN_STEERABLE[s.phase]
         if _any(land_here):
-            s.battery_low[land_here] = True
+            w.battery_low[land_here] = True
             told(land_here, K.BATTERY_LOW, charge=c.battery, limit=c.battery_limit)
-            _to(s.phase, land_here, Trigger.BATTERY_LOW)
+            _to(w.phase, land_here, Trigger.BATTERY_LOW)
         if _any(hold_floor) or _any(land_inside) or _any(land_here):
             new_ref = new_ref | hold_floor | land_inside | land_here
 
@@ -256,12 +283,12 @@ def step(state: State, c: Conditions, autopilots: Autopilots, *, arm_timeout: fl
     taking, landing = s.phase == TAKING_OFF, s.phase == LANDING
     if _any(taking) or _any(landing):
         ended = go & c.ref_ended & ~new_ref
-        _to(s.phase, ended & taking & c.armed, Trigger.CLIMBED)
+        _to(w.phase, ended & taking & c.armed, Trigger.CLIMBED)
         landed = ended & landing & c.on_ground & (s.want == NONE) & c.armed
         if _any(landed):
             for i in np.flatnonzero(landed & c.ardupilot).tolist():     # ArduPilot: its land detector first
                 landed[i] = autopilots.landed(i, t)
-            _ask_disarm(s, landed)
+            _ask_disarm(w, landed)
 
     # 8. the vehicle disarmed itself (at the end of a landing on the floor, not an event)
     itself = c.fw_disarmed
@@ -270,7 +297,7 @@ def step(state: State, c: Conditions, autopilots: Autopilots, *, arm_timeout: fl
     if _any(itself):
         told(itself & ~((s.phase == LANDING) & c.on_ground), K.VEHICLE_DISARMED_ITSELF,
              phase=np.array([p.value for p in PHASES])[s.phase])
-        _to(s.phase, itself, Trigger.VEHICLE_DISARMED)
+        _to(w.phase, itself, Trigger.VEHICLE_DISARMED)
 
     # 9. the host mocap failsafe of a vehicle whose setpoints go out
     setpoints = IN_SETPOINTS[s.phase] & np.isnan(s.estop_until)
@@ -278,7 +305,7 @@ def step(state: State, c: Conditions, autopilots: Autopilots, *, arm_timeout: fl
     if _any(watch):
         watch &= setpoints & IN_FLYING[s.phase]
     if _any(watch):
-        _mocap_failsafe(s, c, watch, told, t)
+        _mocap_failsafe(s, w, c, watch, told, t)
 
     on_floor = s.phase == ARMED
     if told.events:
@@ -290,44 +317,44 @@ def step(state: State, c: Conditions, autopilots: Autopilots, *, arm_timeout: fl
                                 or _any(new_ref)), events=told.events)
 
 
-def _arm(s: State, c: Conditions, arming, told: _Told, autopilots: Autopilots, fence, arm_send, take_off,
+def _arm(s: State, w: "_Own", c: Conditions, arming, told: _Told, autopilots: Autopilots, fence, arm_send, take_off,
          arm_timeout: float, arm_retries: int, t: float) -> None:
     """Rule 2: send the arm or disarm until the vehicle acknowledges it (timeout, retries)."""
     want_arm = s.want == YES
     acc = arming & c.arm_accepted
     if _any(acc):
-        _to(s.phase, acc & want_arm, Trigger.ARM_ACCEPTED)
-        _to(s.phase, acc & ~want_arm, Trigger.DISARM_ACCEPTED)
-        s.armed_at[acc] = np.where(want_arm[acc], t, math.nan)
-        s.want[acc], s.refused[acc] = NONE, NONE
+        _to(w.phase, acc & want_arm, Trigger.ARM_ACCEPTED)
+        _to(w.phase, acc & ~want_arm, Trigger.DISARM_ACCEPTED)
+        w.armed_at[acc] = np.where(want_arm[acc], t, math.nan)
+        w.want[acc], w.refused[acc] = NONE, NONE
         take_off |= acc & s.takeoff_pending & (s.phase == ARMED)
         if _any(take_off):
-            took_off_rows(s, take_off, c.z)
-        s.takeoff_pending[acc] = False
+            took_off_rows(w, take_off, c.z)
+        w.takeoff_pending[acc] = False
     rest = arming & ~acc
     refused = rest & (c.arm_result != NONE)
     if _any(refused):
-        s.refused[refused] = c.arm_result[refused]
+        w.refused[refused] = c.arm_result[refused]
         told(refused, K.ARM_REFUSED, what=np.where(want_arm, "arm", "disarm"), result=c.arm_result)
     for i in np.flatnonzero(rest & want_arm & c.ardupilot).tolist():   # made ready first (its mode, pre-arm)
         ready = autopilots.before_arm(i, t)
         if not ready:
-            _to(s.phase, np.array([i]), Trigger.ARM_SENT if ready is None else Trigger.ARM_FAILED)
+            _to(w.phase, np.array([i]), Trigger.ARM_SENT if ready is None else Trigger.ARM_FAILED)
             if ready is not None:
-                s.want[i] = NONE
+                w.want[i] = NONE
             rest[i] = False
     # never arm a vehicle the mocap does not see now (never seen, or its last pose stale): it
     # could not take off; wait for a fresh pose as long as the retries last
     blind = rest & want_arm & ~c.pose_fresh
     if _any(blind):
         start = blind & np.isnan(s.pose_wait)
-        s.pose_wait[start] = t
-        _to(s.phase, start, Trigger.ARM_SENT)
+        w.pose_wait[start] = t
+        _to(w.phase, start, Trigger.ARM_SENT)
         give_up = blind & (t - s.pose_wait > arm_timeout * arm_retries)
         told(give_up & c.never_seen, K.NOT_ARMED_NO_POSE)
         told(give_up & ~c.never_seen, K.NOT_ARMED_STALE_POSE, age=c.unseen)
-        _to(s.phase, give_up, Trigger.ARM_FAILED)
-        s.want[give_up] = NONE
+        _to(w.phase, give_up, Trigger.ARM_FAILED)
+        w.want[give_up] = NONE
         rest &= ~blind
     due = rest & ~(t - s.sent_at < arm_timeout)            # NaN: never sent
     spent = due & (s.tries >= arm_retries)
@@ -335,19 +362,19 @@ def _arm(s: State, c: Conditions, arming, told: _Told, autopilots: Autopilots, f
         what = np.where(want_arm, "arm", "disarm")
         told(spent & (s.refused == NONE), K.NO_ACKNOWLEDGEMENT, tries=s.tries, what=what)
         told(spent & (s.refused != NONE), K.REFUSED_AFTER_RETRIES, tries=s.tries, what=what, result=s.refused)
-        _to(s.phase, spent & want_arm, Trigger.ARM_FAILED)
-        s.want[spent] = NONE
+        _to(w.phase, spent & want_arm, Trigger.ARM_FAILED)
+        w.want[spent] = NONE
     send = due & ~spent
-    _to(s.phase, send & want_arm, Trigger.ARM_SENT)
+    _to(w.phase, send & want_arm, Trigger.ARM_SENT)
     fence |= send & want_arm & ~s.fence_sent
-    s.fence_sent[fence] = True
+    w.fence_sent[fence] = True
     arm_send |= send
-    s.tries[send] += 1
-    s.sent_at[send] = t
+    w.tries[send] += 1
+    w.sent_at[send] = t
 
 
-def took_off_rows(s: State, rows, z) -> None:
-    """A take-off's effect on the state (in place; the caller holds a copy): taking off from
+def took_off_rows(s, rows, z) -> None:
+    """A take-off's effect on the state (in place on a copy, or through a step's :class:`_Own`): taking off from
     its height now, not airborne, no failsafe, no timers."""
     _to(s.phase, rows, Trigger.TAKEOFF)
     s.airborne[rows], s.failsafe_from[rows], s.blind_since[rows], s.floor_since[rows] = False, NONE, math.nan, math.nan
@@ -355,26 +382,26 @@ def took_off_rows(s: State, rows, z) -> None:
     s.armed_at[rows], s.takeoff_pending[rows] = math.nan, False
 
 
-def _mocap_failsafe(s: State, c: Conditions, watch, told: _Told, t: float) -> None:
+def _mocap_failsafe(s: State, w: "_Own", c: Conditions, watch, told: _Told, t: float) -> None:
     """Rule 9: the failsafe on entry (airborne vehicles only), back to the interrupted phase
     when poses return, unless the MOCAP_DISARM disarm has begun."""
     ms = 1e3 * limits.MOCAP_FAILSAFE
     enter = watch & c.blind & np.isnan(s.blind_since)
     if _any(enter):
-        s.blind_since[enter] = t
+        w.blind_since[enter] = t
         told(enter & ~s.airborne, K.MOCAP_LOST_BEFORE_LIFT_OFF, ms=ms)
         fail = enter & s.airborne & (s.phase != FAILSAFE)
-        s.failsafe_from[fail] = s.phase[fail]
-        _to(s.phase, fail, Trigger.MOCAP_LOST)
+        w.failsafe_from[fail] = s.phase[fail]
+        _to(w.phase, fail, Trigger.MOCAP_LOST)
         told(fail, K.MOCAP_LOST, ms=ms)
     back = watch & ~c.blind & ~np.isnan(s.blind_since)
     if _any(back):
         gone = 1e3 * (t - s.blind_since + limits.MOCAP_FAILSAFE)
-        s.blind_since[back] = math.nan
+        w.blind_since[back] = math.nan
         going_on = back & (s.want != NO)
         resume = going_on & (s.failsafe_from != NONE) & (NEXT[Trigger.MOCAP_BACK][s.phase] != NONE)
-        s.phase[resume] = s.failsafe_from[resume]         # where the table lets it: the phase it interrupted
-        s.failsafe_from[resume] = NONE
+        w.phase[resume] = s.failsafe_from[resume]         # where the table lets it: the phase it interrupted
+        w.failsafe_from[resume] = NONE
         told(resume, K.MOCAP_BACK_RESUMED, ms=gone, phase=np.array(PHASES, object)[s.phase])
         told(going_on & ~resume, K.MOCAP_BACK, ms=gone)
 

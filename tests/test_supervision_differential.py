@@ -1,0 +1,204 @@
+"""The supervision's measure and step against the revision before their per-tick cost was cut.
+
+The rules of BASE (``git show BASE:bridge/supervision/...``, loaded as modules of their own)
+are the reference: on random telemetry, poses, references and states, tick after tick, the
+new ``measure`` gives the same conditions and the new ``step`` the same states, actions,
+events and ArduPilot questions; and the state passed to ``step`` never changes (its arrays
+are made read-only: a write to one raises).
+"""
+from __future__ import annotations
+
+import dataclasses
+import importlib.util
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+
+from microswarm.bridge.supervision import conditions, limits, rules
+from microswarm.onboard import FwState
+
+BASE = "0075fa8"            # the supervision as it was before lazy conditions and copy-on-write
+ROOT = Path(__file__).resolve().parents[1]
+ROOM = conditions.walls((-2.0, -2.0, 0.0), (2.0, 2.0, 3.0))
+LIMITS = dict(arm_timeout=0.5, arm_retries=2, disarm_delay=1.0)
+
+
+def _old(name: str, path: str, tmp: Path):
+    src = subprocess.run(["git", "-C", str(ROOT), "show", f"{BASE}:{path}"], capture_output=True, text=True)
+    if src.returncode:
+        pytest.skip(f"revision {BASE} not in this clone")
+    file = tmp / f"{name}.py"
+    file.write_text(src.stdout)
+    spec = importlib.util.spec_from_file_location(name, file)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[name] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.fixture(scope="module")
+def old(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("base")
+    return (_old("_conditions_base", "bridge/supervision/conditions.py", tmp),
+            _old("_rules_base", "bridge/supervision/rules.py", tmp))
+
+
+class _Tm:
+    """A vehicle's telemetry as measure reads it (its acknowledgements taken once)."""
+
+    def __init__(self, fw_state, armed, last_frame, battery, acks):
+        self.fw_state, self.armed, self.last_frame, self.battery_remaining = fw_state, armed, last_frame, battery
+        self.acks = list(acks)
+
+    def take_arm_ack(self):
+        return self.acks.pop(0) if self.acks else None
+
+    take_termination_ack = take_arm_ack
+
+
+class _Autopilots:
+    """ArduPilot answers drawn from (row, t), and the questions asked."""
+
+    def __init__(self, seed: int):
+        self.seed, self.calls = seed, []
+
+    def _draw(self, row, t) -> int:
+        return hash((self.seed, row, round(t, 6))) % 3
+
+    def before_arm(self, row, t):
+        self.calls.append(("before_arm", row, t))
+        return (True, False, None)[self._draw(row, t)]
+
+    def landed(self, row, t):
+        self.calls.append(("landed", row, t))
+        return self._draw(row, t) != 1
+
+
+def _times(rng, n, t, nan=0.3):
+    x = t - rng.uniform(-1.0, 3.0, n)
+    x[rng.random(n) < nan] = math.nan
+    return x
+
+
+def _random_state(rng, n: int, t: float) -> rules.State:
+    s = rules.State.initial(n, fence_sent=rng.random(n) < 0.5)
+    s.phase[:] = rng.integers(0, len(rules.PHASES), n)
+    s.want[:] = rng.choice([conditions.NONE, rules.NO, rules.YES], n, p=[0.6, 0.2, 0.2])
+    s.tries[:] = rng.integers(0, 4, n)
+    s.refused[:] = rng.choice([conditions.NONE, 1, 4], n)
+    s.failsafe_from[:] = rng.choice([conditions.NONE, *range(len(rules.PHASES))], n)
+    s.floor_z[:] = rng.uniform(-0.1, 0.3, n)
+    s.heartbeat_at[:] = t - rng.uniform(0, 2 * limits.GCS_HEARTBEAT, n)
+    for f in ("sent_at", "pose_wait", "armed_at", "floor_since", "blind_since"):
+        getattr(s, f)[:] = _times(rng, n, t)
+    s.estop_until[:] = _times(rng, n, t + 0.5, nan=0.8)
+    for f in ("takeoff_pending", "link_lost", "airborne", "out_of_room", "battery_low", "wild"):
+        getattr(s, f)[:] = rng.random(n) < 0.3
+    return s
+
+
+def _inputs(rng, n: int, t: float, quiet: bool) -> dict:
+    """measure's arguments but the telemetry and the waiting rows (quiet: every vehicle seen, inside, talking)."""
+    p = 0.05 if quiet else 0.4
+    unseen = np.where(rng.random(n) < p, rng.choice([0.05, 0.15, 0.6, 1.5, math.inf], n), rng.uniform(0, 0.01, n))
+    pos = np.column_stack([rng.uniform(-2.0, 2.0, n), rng.uniform(-2.0, 2.0, n), rng.uniform(-0.05, 1.5, n)])
+    out = rng.random(n) < p
+    pos[out] += rng.choice([-1, 1], (out.sum(), 1)) * [0.3, 0.3, 2.0]
+    R = np.tile(np.eye(3), (n, 1, 1))
+    R[:, 2, 2] = rng.uniform(0.5, 1.0, n)
+    return dict(unseen=unseen, seen=np.where(np.isinf(unseen), -math.inf, t - unseen), pos=pos, R=R,
+                ref_pos=pos + rng.normal(0, 0.3, (n, 3)), ref_end=t + rng.uniform(-0.5, 0.5, n), room=ROOM,
+                ardupilot=rng.random(n) < 0.3, accepted=0)
+
+
+def _telemetry(rng, n: int, t: float, quiet: bool) -> list:
+    p = 0.05 if quiet else 0.5
+    fws = list(FwState)
+    return [_Tm(fws[rng.integers(len(fws))] if rng.random() < p else FwState.FLYING, bool(rng.random() < 0.8),
+                None if rng.random() < p / 4 else t - rng.uniform(0, 1.0 if rng.random() < p else 0.05),
+                int(rng.choice([-1, 5, 10, 11, 90])), rng.choice([0, 4], rng.integers(0, 3)).tolist())
+            for _ in range(n)]
+
+
+def _frozen(s: rules.State) -> rules.State:
+    for v in s.__dict__.values():
+        v.setflags(write=False)
+    return s
+
+
+def _same(a, b) -> bool:
+    if isinstance(a, np.ndarray):
+        return a.dtype == b.dtype and a.shape == b.shape and np.array_equal(a, b, equal_nan=a.dtype.kind == "f")
+    if isinstance(a, float) and isinstance(b, float) and math.isnan(a):
+        return math.isnan(b)
+    return type(a) is type(b) and a == b
+
+
+def _events(evs) -> list:
+    return [(i, k, sorted((f, repr(v)) for f, v in fields.items())) for i, k, fields in evs]
+
+
+@settings(max_examples=150, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), n=st.integers(1, 12), quiet=st.booleans(),
+       battery_limit=st.sampled_from([0, 10]))
+def test_measure_and_step_equal_the_base_revision_tick_after_tick(old, seed, n, quiet, battery_limit):
+    """GIVEN n vehicles in a random state (any phase, arm exchange, timers, flags), random
+    telemetry (firmware state, armed, last frame, battery, acknowledgements waiting), poses,
+    references and ArduPilot rows; the state's arrays read-only
+    WHEN measured and stepped 8 ticks of 0.1 s by this tree and by BASE, each on its own copy
+    of the telemetry, the state carried over
+    THEN every condition, every state field, every action, the events and the ArduPilot
+    questions are the same each tick, and no step wrote to the state it was given."""
+    old_cond, old_rules = old
+    rng = np.random.default_rng(seed)
+    t = rng.uniform(0.0, 12.0)
+    new_s = _frozen(_random_state(rng, n, t))
+    old_s = old_rules.State(**{k: v.copy() for k, v in new_s.__dict__.items()})
+    ap_new, ap_old = _Autopilots(seed), _Autopilots(seed)
+    for _ in range(8):
+        args = _inputs(rng, n, t, quiet)
+        tel = _telemetry(rng, n, t, quiet)
+        tel_old = [_Tm(m.fw_state, m.armed, m.last_frame, m.battery_remaining, m.acks) for m in tel]
+        waiting = dict(waiting_arm=np.isnan(new_s.estop_until) & (new_s.want != conditions.NONE),
+                       waiting_termination=~np.isnan(new_s.estop_until))
+        c_new = conditions.measure(t, telemetry=tel, battery_limit=battery_limit, **args, **waiting)
+        c_old = old_cond.measure(t, telemetry=tel_old, battery_limit=battery_limit, **args, **waiting)
+        for f in dataclasses.fields(c_old):
+            assert _same(getattr(c_old, f.name), getattr(c_new, f.name)), f.name
+        assert [m.acks for m in tel] == [m.acks for m in tel_old]
+        before = {k: v.copy() for k, v in new_s.__dict__.items()}
+        s2, a_new = rules.step(new_s, c_new, ap_new, **LIMITS)
+        o2, a_old = old_rules.step(old_s, c_old, ap_old, **LIMITS)
+        assert all(_same(before[k], v) for k, v in new_s.__dict__.items())
+        for f in dataclasses.fields(o2):
+            assert _same(getattr(o2, f.name), getattr(s2, f.name)), f.name
+        for f in dataclasses.fields(a_old):
+            if f.name != "events":
+                assert _same(getattr(a_old, f.name), getattr(a_new, f.name)), f.name
+        assert _events(a_new.events) == _events(a_old.events) and ap_new.calls == ap_old.calls
+        new_s, old_s, t = _frozen(s2), o2, t + 0.1
+
+
+def test_a_step_copies_only_what_it_writes():
+    """GIVEN 20 vehicles flying, seen, talking, the heartbeat not due
+    WHEN the rules step
+    THEN the new state shares every array with the old one (nothing was written), and a tick
+    that sends the heartbeat owns a new heartbeat_at while the old state keeps its times."""
+    n, t = 20, 10.0
+    s = rules.State.initial(n)
+    s.phase[:], s.airborne[:], s.heartbeat_at[:] = rules.CODE[rules.Phase.FLYING], True, t
+    tel = [_Tm(FwState.FLYING, True, t, 90, ()) for _ in range(n)]
+    pos = np.tile([0.0, 0.0, 1.0], (n, 1))
+    c = conditions.measure(t, unseen=np.zeros(n), seen=np.full(n, t), pos=pos, R=np.tile(np.eye(3), (n, 1, 1)),
+                           ref_pos=pos, ref_end=np.full(n, t + 5), telemetry=tel, waiting_arm=np.zeros(n, bool),
+                           waiting_termination=np.zeros(n, bool), room=ROOM, battery_limit=10,
+                           ardupilot=np.zeros(n, bool), accepted=0)
+    new, a = rules.step(_frozen(s), c, _Autopilots(0), **LIMITS)
+    assert not a.busy and not a.events and all(new.__dict__[k] is v for k, v in s.__dict__.items())
+    later, a = rules.step(new, dataclasses.replace(c, t=t + limits.GCS_HEARTBEAT), _Autopilots(0), **LIMITS)
+    assert a.heartbeat.all() and later.heartbeat_at is not s.heartbeat_at and (s.heartbeat_at == t).all()
