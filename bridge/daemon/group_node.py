@@ -35,7 +35,6 @@ from __future__ import annotations
 
 import collections
 import dataclasses
-import itertools
 import math
 import socket
 import time
@@ -54,7 +53,7 @@ from microswarm.bridge.phases import FLYING, Phase
 from microswarm.bridge.events import EventKind as K, repeats_suffix
 from microswarm.bridge.status import Event, StatusColumns
 from microswarm.bridge.daemon.radio import HopCycles, Reception
-from microswarm.bridge.links.batch_io import records
+from microswarm.bridge.links.batch_io import records, stamped
 from microswarm.bridge.mavlink.telemetry import RESULT_ACCEPTED, GroupTelemetry
 from microswarm.repeats import RepeatFilter
 from microswarm.bridge.mavlink import ardupilot
@@ -138,7 +137,7 @@ class VehicleSession:
         self.tm = tm                     # its VehicleTelemetry (the node's GroupTelemetry keeps them)
         self.group = spec.group          # its group's name (the node's name if the spec has none)
         self.ref_status: dict | None = None   # its reference as plain data, for the status (set with it)
-        self.log_buf: bytearray | None = None   # this vehicle's tlog buffer (set by the node)
+        self.log_file: int | None = None   # this vehicle's tlog in the node's log (FlightLog.files; set by the node)
         self.ap = None                   # its ArduPilotSession (bridge/mavlink/ardupilot.py) if an ArduPilot vehicle
         self._node = node
 
@@ -258,9 +257,11 @@ class GroupNode:
         self._stamp: bytes | None = None
         if log is not None:
             for v in self.vehicles:
-                v.log_buf = log.buffer(v.sysid)
-        bufs = [v.log_buf for v in self.vehicles]         # by row, for _log_batch (None: not every vehicle has one)
-        self._log_bufs = np.array(bufs + [None], object)[:-1] if all(b is not None for b in bufs) else None
+                f = log.files([v.sysid])
+                v.log_file = None if f is None else int(f[0])
+        # by row, a tick's records of many vehicles in one FlightLog.append (None: not every vehicle has a tlog)
+        files = [v.log_file for v in self.vehicles]
+        self._log_files = np.array(files, np.intp) if log is not None and None not in files else None
 
     def _ardupilot_session(self, v: VehicleSession):
         return ardupilot.ArduPilotSession(
@@ -414,12 +415,24 @@ class GroupNode:
         vehicles, log = self.vehicles, self._log
         tapped = [] if self._tap is not None else None
         for datagrams, *batch in self._reception.receive(t):   # arrays over one buffer, or (row, bytes)
-            got = (self.telemetry.feed_arrays(*batch, t, datagrams) if len(batch) == 4 else
-                   self.telemetry.feed(batch[0], t, datagrams))
-            for row, frame in got:
+            if len(batch) == 4:          # the frames as arrays over one buffer: logged in one call
+                rows, raw, start, length = self.telemetry.feed_records(*batch, t, datagrams)
+                if not len(rows):
+                    continue
+                got = None
+                if self._stamp is not None and self._log_files is not None:
+                    buf, end = stamped(self._stamp, raw, start, length)
+                    self.log.append(self._log_files[rows], buf, end)
+                elif self.log is not None:
+                    got = [(r, raw[a:a + n]) for r, a, n in zip(rows.tolist(), start.tolist(), length.tolist())]
+                if tapped is not None:
+                    tapped += [raw[a:a + n] for a, n in zip(start.tolist(), length.tolist())]
+            else:
+                got = self.telemetry.feed(batch[0], t, datagrams)
+                if tapped is not None:
+                    tapped += [frame for _, frame in got]
+            for row, frame in got or ():
                 log(vehicles[row], frame)
-            if tapped is not None:
-                tapped += [frame for _, frame in got]
         if tapped:
             self._send_tap(tapped)
 
@@ -473,17 +486,20 @@ class GroupNode:
         self.last_mocap_sent[idx[forward]] = t
         self.mocap_used[idx] += 1
         frames = self.codec.att_pos_mocap(idx, self.clock.unix_usec(t_sample), raw, quat, forward)
-        sent = forward.any()
-        stamp = self._stamp
-        for i, fw, frame in zip(idx.tolist(), forward.tolist() if sent else itertools.repeat(False), frames):
-            v = vehicles[i]
-            if fw:                      # logged once, when the module sends it
-                v.module.queue(v.channel, frame)
-            elif stamp is not None and (buf := v.log_buf) is not None:     # _log, inlined: 250 a tick
-                buf += stamp
-                buf += frame
-            else:
-                self._log(v, frame)
+        kept, rows = frames, idx                 # the frames logged now: those not sent
+        if forward.any():                        # logged once, when the module sends it
+            for j in np.flatnonzero(forward).tolist():
+                v = vehicles[idx[j]]
+                v.module.queue(v.channel, frames[j])
+            kept = [frames[j] for j in np.flatnonzero(~forward).tolist()]
+            rows = idx[~forward]
+        if self._stamp is not None and self._log_files is not None:     # in one call, one append
+            length = np.fromiter(map(len, kept), np.int64, len(kept))
+            buf, end = stamped(self._stamp, b"".join(kept), np.cumsum(length) - length, length)
+            self.log.append(self._log_files[rows], buf, end)
+        else:
+            for i, frame in zip(rows.tolist(), kept):
+                self._log(vehicles[i], frame)
 
     # --- supervision: conditions -> rules -> actions (bridge/supervision/) -----------------
     def _supervise(self, t: float) -> Actions:
@@ -637,17 +653,15 @@ class GroupNode:
         """The batch's records, in each row's log: the tick's stamp + its log frame (column 1 of
         off, length), the stamp + each command frame that went before the setpoint
         (``commands``: position in rows -> frames, a few rows), then the stamp + its setpoint
-        (column 0), as _log of each would write them; built in one call, one append per vehicle."""
+        (column 0), as _log of each would write them; built in one call, appended in one."""
         stamp = self._stamp
-        if stamp is None or self._log_bufs is None:      # no tick stamp, or a vehicle without a buffer
+        if stamp is None or self._log_files is None:     # no tick stamp, or a vehicle without a tlog
             if self.log is not None:
                 for j, (i, (o0, o1), (n0, n1)) in enumerate(zip(rows.tolist(), off.tolist(), length.tolist())):
                     self._log_frames(self.vehicles[i], [data[o1:o1 + n1], *commands.get(j, ()), data[o0:o0 + n0]])
             return
         buf, end = records(stamp, data, off, length, commands)
-        out = memoryview(buf)
-        for log_buf, a, b in zip(self._log_bufs[rows].tolist(), [0] + end[:-1], end):
-            log_buf += out[a:b]
+        self.log.append(self._log_files[rows], buf, end)
 
     def _log(self, v: VehicleSession, frame: bytes) -> None:
         """Append a frame to v's log (:meth:`_log_frames`)."""
@@ -656,11 +670,11 @@ class GroupNode:
     def _log_frames(self, v: VehicleSession, frames) -> None:
         """Append frames to v's log: in a tick into its buffer with the tick's stamp, else
         stamped now (the wall clock in real time, start + virtual time with --fast)."""
-        buf, stamp = v.log_buf, self._stamp
-        if buf is not None and stamp is not None:
+        f, stamp = v.log_file, self._stamp
+        if f is not None and stamp is not None:
+            put = self.log.put
             for frame in frames:
-                buf += stamp
-                buf += frame
+                put(f, stamp + frame)
         elif self.log is not None:
             for frame in frames:
                 self.log.record(v.sysid, self.clock.unix_time(), frame)

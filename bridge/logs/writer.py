@@ -6,8 +6,10 @@ and every MAVLink tool read it as it is.  Records are buffered per vehicle and
 written with one ``os.write`` of whole records at most every ``flush_interval`` of
 flight time (50 ms), so a daemon killed with SIGKILL leaves files that read back
 to within the last 100 ms and never end inside a record written by a whole write.
-All the buffers of one flush go out in one C call (one write(2) per file, no Python per
-file: at 250 vehicles the writer's Python per file was a sixth of a worker's time).
+The records of every file go into one buffer, in the order given, each with its file's
+number (a tick's records of all vehicles in one append: :meth:`FlightLog.append`, no
+Python per vehicle); a flush sorts them by file (stable: each file's records in their
+order), gathers them in one C call and writes them in one more (one write(2) per file).
 With ``background=True`` (the real-time workers) the writes happen in a writer
 thread: the tick only copies its buffers and hands them over, so nothing on the
 pose-to-setpoint path waits for the disk.
@@ -34,7 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from microswarm import __version__
-from microswarm.bridge.links.batch_io import write_many
+from microswarm.bridge.links.batch_io import gather, write_many
 from microswarm.errors import ConfigError
 
 LOG_FORMAT = 1
@@ -97,7 +99,15 @@ class FlightLog:
                                   f"{exc.strerror or exc}") from None
         flags = os.O_WRONLY | os.O_CREAT | os.O_APPEND | (0 if append else os.O_TRUNC)
         self._fd = {s: os.open(self.dir / f"vehicle-{s}.tlog", flags, 0o644) for s in sysids}
-        self._buf = {s: bytearray() for s in sysids}
+        self._file_of = {s: k for k, s in enumerate(self._fd)}      # sysid -> its file's number
+        self._fds = np.array(list(self._fd.values()), np.int32)
+        # the records not yet flushed: their bytes back to back, and per record its file's number
+        # and where it ends in _data (chunks of arrays, and the single records since the last chunk)
+        self._data = bytearray()
+        self._files: list[np.ndarray] = []
+        self._ends: list[np.ndarray] = []
+        self._one_file: list[int] = []
+        self._one_end: list[int] = []
         self.flush_interval = flush_interval
         self._closed = False
         self._last_flush = None
@@ -193,19 +203,51 @@ class FlightLog:
 
     def record(self, sysid: int, unix_time: float, frame: bytes) -> None:
         """Append one frame, stamped with the flight clock's Unix time [s]."""
-        buf = self._buf[sysid]
-        buf += self.stamp(unix_time)
-        buf += frame
+        self.put(self._file_of[sysid], self.stamp(unix_time) + frame)
+
+    def put(self, file: int, data) -> None:
+        """Append bytes of whole records to file number ``file`` (:meth:`files`)."""
+        self._data += data
+        self._one_file.append(file)
+        self._one_end.append(len(self._data))
+
+    def append(self, files: np.ndarray, data, end: np.ndarray) -> None:
+        """Append k pieces of whole records, piece j ``data[end[j - 1]:end[j]]`` (from 0) to file
+        number ``files[j]`` (:meth:`files`), in that order: a tick's records of many vehicles in
+        one call (batch_io.records, batch_io.stamped)."""
+        if not len(end):
+            return
+        self._seal()
+        base = len(self._data)
+        self._data += data
+        self._files.append(np.asarray(files, np.intp))
+        self._ends.append(np.asarray(end, np.int64) + base)
+
+    def files(self, sysids) -> np.ndarray | None:
+        """The file numbers of ``sysids`` (for :meth:`append`), or None if one has no tlog here."""
+        try:
+            return np.array([self._file_of[s] for s in sysids], np.intp)
+        except KeyError:
+            return None
+
+    def _seal(self) -> None:
+        """The single records as a chunk (before a chunk of many: the order is kept)."""
+        if self._one_file:
+            self._files.append(np.array(self._one_file, np.intp))
+            self._ends.append(np.array(self._one_end, np.int64))
+            self._one_file, self._one_end = [], []
 
     @staticmethod
     def stamp(unix_time: float) -> bytes:
         """A record's 8-byte stamp for Unix time [s] (what ``record`` puts before a frame)."""
         return _STAMP.pack(int(unix_time * 1e6))
 
-    def buffer(self, sysid: int) -> bytearray | None:
-        """sysid's record buffer (stamp + frame appended to it is one record; the buffer
-        object lives as long as the log), or None if this log has no tlog for sysid."""
-        return self._buf.get(sysid)
+    def buffer(self, sysid: int) -> "_FileBuffer | None":
+        """sysid's record buffer (``buf += stamp; buf += frame`` appends one record, in order
+        with :meth:`record` and :meth:`append`; the object lives as long as the log), or None if
+        this log has no tlog for sysid."""
+        k = self._file_of.get(sysid)
+        return None if k is None else _FileBuffer(self, k)
 
     def tick(self, flight_time: float) -> None:
         """Call once per control tick; writes out the buffers every ``flush_interval``."""
@@ -214,8 +256,9 @@ class FlightLog:
             self._last_flush = flight_time
 
     def flush(self) -> None:
-        """Write out every buffer (with ``background``: hand them to the writer thread), all of
-        them in one C call (batch_io.write_many: one write(2) per file, no Python per file)."""
+        """Write out every record (with ``background``: hand them to the writer thread, which
+        sorts and writes them), all files in one C call (batch_io.write_many: one write(2) per
+        file, no Python per file)."""
         batch = self._take()
         if batch is None:
             return
@@ -225,27 +268,35 @@ class FlightLog:
             self._queue.put(batch)
 
     def _take(self):
-        """Every non-empty buffer, emptied: ``(fds, data, off, length)``, file k's bytes
-        ``data[off[k]:off[k] + length[k]]`` (one copy of them all), or None if all are empty."""
-        fds, parts = [], []
-        for sysid, buf in self._buf.items():
-            if buf:
-                fds.append(self._fd[sysid])
-                parts.append(buf)
-        if not parts:
+        """The records since the last flush, taken (no copy): ``(data, files, ends)``, or None."""
+        self._seal()
+        if not self._data:
             return None
-        length = np.fromiter(map(len, parts), np.uint64, len(parts))
-        off = np.zeros(len(parts), np.uint64)
+        batch = (self._data, np.concatenate(self._files), np.concatenate(self._ends))
+        self._data, self._files, self._ends = bytearray(), [], []
+        return batch
+
+    def _by_file(self, batch):
+        """``(fds, out, off, length)``: file k's records ``out[off[k]:off[k] + length[k]]``, in the
+        order given (a stable sort by file, gathered in one C call)."""
+        data, files, ends = batch
+        starts = np.empty_like(ends)
+        starts[0] = 0
+        starts[1:] = ends[:-1]
+        sizes = ends - starts
+        order = np.argsort(files, kind="stable")
+        out = gather(data, starts[order], sizes[order])
+        per_file = np.bincount(files, weights=sizes, minlength=len(self._fds)).astype(np.uint64)
+        used = np.flatnonzero(per_file)
+        length = per_file[used]
+        off = np.zeros(len(used), np.uint64)
         np.cumsum(length[:-1], out=off[1:])
-        data = b"".join(parts)
-        for buf in parts:
-            buf.clear()
-        return fds, data, off, length
+        return self._fds[used], out, off, length
 
     def _write_batch(self, batch) -> None:
         if self.write_error is not None:
             return         # logging stopped at the first disk error: the files end where it hit
-        fds, data, off, length = batch
+        fds, data, off, length = self._by_file(batch)
         written, err = write_many(fds, data, off, length)
         self.bytes_written += int(length[:written].sum())
         if err:
@@ -309,3 +360,16 @@ def _write_all(fd: int, data, offset: int | None = None) -> None:
                 offset += n
     finally:
         view.release()              # the caller may clear its buffer next
+
+
+class _FileBuffer:
+    """One tlog's buffer (:meth:`FlightLog.buffer`): ``+=`` appends bytes of records to it."""
+
+    __slots__ = ("_log", "_file")
+
+    def __init__(self, log: FlightLog, file: int):
+        self._log, self._file = log, file
+
+    def __iadd__(self, data):
+        self._log.put(self._file, data)
+        return self

@@ -271,37 +271,44 @@ class GroupTelemetry:
             chunks = [c for c in chunks if c[0] not in self._ap]
             if not chunks:
                 return ap_out
-        out = self._feed_c(self.parser.parse(chunks, datagrams), [r for r, _ in chunks], now)
+        out = _frames(*self._feed_c(self.parser.parse(chunks, datagrams), [r for r, _ in chunks], now))
         return ap_out + out if ap_out else out
 
     def feed_arrays(self, rows, offs, lens, data: bytes, now: float, datagrams: bool = False) -> list[tuple[int, bytes]]:
         """As :meth:`feed`, the chunks as arrays: chunk k is ``data[offs[k]:offs[k] + lens[k]]`` of
         row ``rows[k]`` (what :class:`~microswarm.bridge.daemon.radio.Reception` hands out)."""
+        return _frames(*self.feed_records(rows, offs, lens, data, now, datagrams))
+
+    def feed_records(self, rows, offs, lens, data: bytes, now: float, datagrams: bool = False):
+        """As :meth:`feed_arrays`, the good frames as arrays over one buffer: ``(rows, raw, start,
+        length)``, frame k of row ``rows[k]`` the bytes ``raw[start[k]:start[k] + length[k]]``."""
         if not len(rows):
-            return []
+            return _NO_RECORDS
         if self._ap:
             chunks = [(r, data[o:o + n]) for r, o, n in zip(np.asarray(rows).tolist(), np.asarray(offs).tolist(),
                                                            np.asarray(lens).tolist())]
-            return self.feed(chunks, now, datagrams)
+            got = self.feed(chunks, now, datagrams)
+            length = np.fromiter((len(f) for _, f in got), np.int64, len(got))
+            return (np.fromiter((r for r, _ in got), np.intp, len(got)), b"".join(f for _, f in got),
+                    np.cumsum(length) - length, length)
         return self._feed_c(self.parser.parse_arrays(rows, offs, lens, data, datagrams), rows, now)
 
-    def _feed_c(self, rx, rows_in, now: float) -> list[tuple[int, bytes]]:
+    def _feed_c(self, rx, rows_in, now: float):
         """The C parser's rows: one parse call, then one pass in arrival order (a frame out of the
         stream withdraws a report made before it).  At about one frame per vehicle a tick, a
         plain loop over the frames costs less than numpy passes over the rows (measured: the
         fixed cost of some 25 numpy calls a tick is more than the loop's).  ``rx``: the frames the
-        parser completed of the chunks of rows ``rows_in``."""
+        parser completed of the chunks of rows ``rows_in``.  Returns the good frames of the rows'
+        own systems as :meth:`feed_records` does."""
         rec = rx.records
         vehicles = self.vehicles
-        out = []
+        out = _NO_RECORDS
         if len(rec):
             rows, seqs = rec["row"].tolist(), rec["seq"].tolist()
-            own = (rec["sysid"] == self._sysid_of[rec["row"]]).tolist()
+            mine_ = rec["sysid"] == self._sysid_of[rec["row"]]
+            own = mine_.tolist()
             msgid = rec["msgid"]
             stateful = (msgid == _HEARTBEAT) | (msgid == _SYS_STATUS) | (msgid == _COMMAND_ACK)   # _STATEFUL
-            raw = rx.raw
-            start = rec["offset"].tolist()
-            end = (rec["offset"].astype(np.int64) + rec["length"]).tolist()
             st = set(np.flatnonzero(stateful).tolist()) if stateful.any() else ()
             for k, (row, seq, mine) in enumerate(zip(rows, seqs, own)):
                 tm = vehicles[row]
@@ -311,12 +318,13 @@ class GroupTelemetry:
                 in_sequence = tm._count_seq(seq, now)   # noqa: SLF001 - one class pair, one module
                 tm.frames += 1
                 tm.last_frame = now
-                out.append((row, raw[start[k]:end[k]]))
                 if k in st:
                     self._stateful(tm, rec[k], in_sequence, now)
             for row in set(rows):
                 if vehicles[row]._pending is not None:
                     vehicles[row]._confirm(now)
+            good = rec[mine_]
+            out = (good["row"].astype(np.intp), rx.raw, good["offset"].astype(np.int64), good["length"].astype(np.int64))
         self._update_bad(np.asarray(rows_in, np.intp))
         return out
 
@@ -389,6 +397,14 @@ class GroupTelemetry:
             tm._ack(int(r["command"]), int(r["result"]), now)
         else:                            # the answer to a ground station's command, not ours
             tm.foreign_acks += 1
+
+
+_NO_RECORDS = (np.zeros(0, np.intp), b"", np.zeros(0, np.int64), np.zeros(0, np.int64))
+
+
+def _frames(rows, raw, start, length) -> list[tuple[int, bytes]]:
+    """(row, frame) of records as :meth:`GroupTelemetry.feed_records` gives them."""
+    return [(r, raw[a:a + n]) for r, a, n in zip(rows.tolist(), start.tolist(), length.tolist())]
 
 
 class _DialectParser:

@@ -7,9 +7,10 @@ vehicle on the other side), hovering; each path measured on its own:
 - receive: the vehicles send what they send in flight (ATTITUDE_QUATERNION at 50 Hz, SYS_STATUS
   at 2 Hz, HEARTBEAT at 1 Hz, one datagram a frame), then ``GroupNode._receive`` reads, parses
   and logs a tick's worth [us per tick, wall];
-- log: a tick's records of every vehicle into the tlog buffers, then one flush of the worker's
-  FlightLog written in the caller (what the writer thread does behind the tick) [us of CPU per
-  flush, process time];
+- log: a flush's records of every vehicle into the tlog buffers, 14 batches of one record each as
+  the node appends a tick's batch [us of CPU per flush], then one flush of the worker's
+  FlightLog written in the caller [us of CPU per flush, process time], and of it the part that
+  stays in the tick with a writer thread (``_take``);
 - status: the worker's status message built and pickled, sent over a Channel and taken by the
   supervisor's NodeHandle, then its states (each tick) [us each], and the GroupStatus list (the
   dashboard's, a few Hz) where the message carries columns;
@@ -20,7 +21,8 @@ vehicle on the other side), hovering; each path measured on its own:
   setpoints handed to the radio, the log), and the radio part of the tick (the hop
   cycles, the flush to the sockets by sendmmsg, ``_sent``: logging and counting) [us per tick,
   wall and CPU], and of it the C call that sends (one sendmmsg a socket, a socket a vehicle: the
-  kernel's UDP work, about 6 us a datagram here, is a floor no batching in Python removes).
+  kernel's UDP work, about 6 us a datagram here, is a floor no batching in Python removes);
+  then ``_mocap_frames`` (every vehicle's ATT_POS_MOCAP logged, a few queued) [us, wall].
 
 Each figure is the median over ``--reps`` runs of the median over its ticks.  ``--before REV``
 measures git revision REV's code too (its microswarm/, bridge/, mocap/ and planner/ extracted
@@ -118,22 +120,38 @@ def measure(n: int) -> dict:
             node._receive(t)
             ticks.append(time.perf_counter() - t0)
             node._stamp = None
-            for b in log._buf.values():
-                b.clear()
+            _discard(log)
         assert sum(v.tm.frames for v in node.vehicles) > 300 * n // 3, "telemetry did not arrive"
         out["receive_us_per_tick"] = 1e6 * statistics.median(ticks[30:])
 
         record = log.stamp(time.time()) + bytes(50)
-        flushes = []
+        flushes, takes, fills = [], [], []
+        bufs = [log.buffer(s.sysid) for s in specs]
+        files = log.files([s.sysid for s in specs]) if hasattr(log, "append") else None
+        batch_of = record * n                     # one record of every vehicle, as the node builds them
+        ends = np.arange(1, n + 1, dtype=np.int64) * len(record)
+        view = memoryview(batch_of)
         for k in range(100):
-            for b in log._buf.values():
-                for _ in range(14):               # a 50 ms flush's records: setpoints, targets, mocap, telemetry
-                    b += record
+            # a 50 ms flush's records: setpoints, targets, mocap, telemetry; put in as the node puts a
+            # tick's batch of records in: one append (FlightLog.append), or one per vehicle (before)
             c0 = time.process_time()
-            log.flush()
+            for _ in range(14):
+                if files is not None:
+                    log.append(files, batch_of, ends)
+                else:
+                    for b, e in zip(bufs, ends.tolist()):
+                        b += view[e - len(record):e]
+            fills.append(time.process_time() - c0)
+            c0 = time.process_time()
+            batch = log._take()                   # the tick's part (with a writer thread) ...
+            c1 = time.process_time()
+            log._write_batch(batch)               # ... and the writer thread's
             flushes.append(time.process_time() - c0)
+            takes.append(c1 - c0)
         log.close()
         out["log_cpu_us_per_flush"] = 1e6 * statistics.median(flushes[10:])
+        out["log_take_us"] = 1e6 * statistics.median(takes[10:])
+        out["log_fill_us"] = 1e6 * statistics.median(fills[10:])
 
         node.t, node.ref_now = 1.0, node.references.sample(1.0)
         node.latency.extend(np.random.default_rng(0).uniform(0.001, 0.003, 20000))
@@ -209,7 +227,7 @@ def measure_send(n: int, ticks: int = 300) -> dict:
     from microswarm.mocap.pose_bus import PoseBus
 
     cfg, specs, clock, veh, udp, links, modules = _udp_worker(n)
-    control, radio, cpu, syscalls = [], [], [], []
+    control, radio, cpu, syscalls, mocap = [], [], [], [], []
 
     class Timed:                        # the C send call (the kernel's sendmmsg work, mostly), timed
         def __init__(self, lib):
@@ -292,6 +310,7 @@ def measure_send(n: int, ticks: int = 300) -> dict:
                 node._sent(sent)
             w2, c2 = time.perf_counter(), time.process_time()
             node._mocap_frames(t)                   # queued for the next tick's slots
+            mocap.append(time.perf_counter() - w2)
             node._ms_now = node._stamp = None
             control.append(w1 - w0 - spent)
             radio.append(w2 - w1)
@@ -304,8 +323,7 @@ def measure_send(n: int, ticks: int = 300) -> dict:
                         received += 1
                     except BlockingIOError:
                         break
-            for b in log._buf.values():
-                b.clear()
+            _discard(log)
             time.sleep(0.002)
         log.close()
     for s in veh.values():
@@ -316,7 +334,18 @@ def measure_send(n: int, ticks: int = 300) -> dict:
     return {"control_us": 1e6 * statistics.median(control[skip:]), "radio_us": 1e6 * statistics.median(radio[skip:]),
             "send_path_us": 1e6 * statistics.median(np.add(control, radio)[skip:].tolist()),
             "send_path_cpu_us": 1e6 * statistics.median(cpu[skip:]), "sendmmsg_us": 1e6 * statistics.median(syscalls[skip:]),
+            "mocap_frames_us": 1e6 * statistics.median(mocap[skip:]),
             "delivered": received / (n * ticks)}
+
+
+def _discard(log) -> None:
+    """Drop the log's buffered records unwritten (per-vehicle bytearrays before issue 24's
+    buffering, one buffer of records after)."""
+    if hasattr(log, "_buf"):
+        for b in log._buf.values():
+            b.clear()
+    else:
+        log._take()
 
 
 def _tree_of(rev: str) -> str:
@@ -394,7 +423,8 @@ def main() -> None:
                                                     for k in rs[0] if k != "code"}
         print(f"{n:4d} vehicles, {name:>20}: send path {m['send_path_us']:6.0f} us/tick wall "
               f"({m['send_path_cpu_us']:6.0f} us CPU): _control's tail {m['control_us']:6.0f} us, hop cycles + flush + "
-              f"_sent {m['radio_us']:6.0f} us (of which the C send call, the kernel's part: {m['sendmmsg_us']:5.0f} us)",
+              f"_sent {m['radio_us']:6.0f} us (of which the C send call, the kernel's part: {m['sendmmsg_us']:5.0f} us); "
+              f"_mocap_frames {m['mocap_frames_us']:5.0f} us",
               flush=True)
     results = {}
     for name, rs in runs.items():
@@ -404,7 +434,7 @@ def main() -> None:
         results[name] = {k: round(v, 1) for k, v in med.items()}
         m = results[name]
         print(f"{args.vehicles} vehicles, {name:>20}: receive {m['receive_us_per_tick']:6.0f} us/tick; log "
-              f"{m['log_cpu_us_per_flush']:6.0f} us CPU/flush; status build+pickle {m['status_build_us']:6.0f} us, "
+              f"{m['log_cpu_us_per_flush']:6.0f} us CPU/flush (the tick's part {m['log_take_us']:5.0f} us), its records put in {m['log_fill_us']:5.0f} us; status build+pickle {m['status_build_us']:6.0f} us, "
               f"transport {m['status_transport_us']:6.0f} us, states {m['states_us']:5.0f} us, GroupStatus "
               f"{m['group_status_us']:5.0f} us, {m['status_bytes']:.0f} bytes", flush=True)
     print(json.dumps({"bench": "worker_paths", "vehicles": args.vehicles, "reps": args.reps, "before": args.before,

@@ -199,3 +199,38 @@ def records(stamp: bytes, data, off: np.ndarray, length: np.ndarray, commands: d
                                 f("uint8_t[]", cmd) if cmd else _ffi.NULL, f("int64_t[]", cmd_off),
                                 f("int64_t[]", cmd_len), f("uint8_t[]", out), f("int64_t[]", end))
     return out, end.tolist()
+
+
+def stamped(stamp: bytes, data, off: np.ndarray, length: np.ndarray) -> tuple[bytearray, np.ndarray]:
+    """k tlog records in one C call: record j is ``stamp`` + the frame ``data[off[j]:off[j] + length[j]]``.
+    Returns ``(buffer, end)``: record j ends at ``end[j]`` ((k,) int64).  Raises ValueError for a
+    frame outside data."""
+    k = len(off)
+    off = np.ascontiguousarray(off, np.int64)
+    length = np.ascontiguousarray(length, np.int64)
+    if len(length) != k or (k and (off.min() < 0 or length.min() < 0 or int((off + length).max()) > len(data))):
+        raise ValueError("stamped: a frame lies outside data")
+    out = bytearray(int(length.sum()) + len(stamp) * k)
+    end = np.zeros(k, np.int64)
+    if k:
+        f = _ffi.from_buffer
+        _library.get().msio_stamped(k, stamp, len(stamp), f("uint8_t[]", data) if len(data) else _ffi.NULL,
+                                    f("int64_t[]", off), f("int64_t[]", length), f("uint8_t[]", out),
+                                    f("int64_t[]", end))
+    return out, end
+
+
+def gather(data, off: np.ndarray, length: np.ndarray) -> bytearray:
+    """The pieces ``data[off[j]:off[j] + length[j]]`` back to back, in one C call.  Raises
+    ValueError for a piece outside data."""
+    off = np.ascontiguousarray(off, np.int64)
+    length = np.ascontiguousarray(length, np.int64)
+    k = len(off)
+    if len(length) != k or (k and (off.min() < 0 or length.min() < 0 or int((off + length).max()) > len(data))):
+        raise ValueError("gather: a piece lies outside data")
+    out = bytearray(int(length.sum()))
+    if len(out):
+        f = _ffi.from_buffer
+        _library.get().msio_gather(k, f("uint8_t[]", data), f("int64_t[]", off), f("int64_t[]", length),
+                                   f("uint8_t[]", out))
+    return out

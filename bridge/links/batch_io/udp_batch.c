@@ -200,3 +200,27 @@ uint64_t msio_records(int k, const uint8_t *stamp, int stamp_len, const uint8_t 
     }
     return (uint64_t)(p - dst);
 }
+
+uint64_t msio_stamped(int64_t k, const uint8_t *stamp, int stamp_len, const uint8_t *data, const int64_t *off,
+                      const int64_t *len, uint8_t *dst, int64_t *end)
+{
+    uint8_t *p = dst;
+    for (int64_t j = 0; j < k; ++j) {
+        memcpy(p, stamp, (size_t)stamp_len);
+        p += stamp_len;
+        memcpy(p, data + off[j], (size_t)len[j]);
+        p += len[j];
+        end[j] = (int64_t)(p - dst);
+    }
+    return (uint64_t)(p - dst);
+}
+
+uint64_t msio_gather(int64_t n, const uint8_t *src, const int64_t *off, const int64_t *len, uint8_t *dst)
+{
+    uint8_t *p = dst;
+    for (int64_t j = 0; j < n; ++j) {
+        memcpy(p, src + off[j], (size_t)len[j]);
+        p += len[j];
+    }
+    return (uint64_t)(p - dst);
+}

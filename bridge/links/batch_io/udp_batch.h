@@ -53,4 +53,14 @@ uint64_t msio_records(int k, const uint8_t *stamp, int stamp_len, const uint8_t 
                       const int64_t *len, const int64_t *cmd_count, const uint8_t *cmd, const int64_t *cmd_off,
                       const int64_t *cmd_len, uint8_t *dst, int64_t *end);
 
+/* k tlog records back to back into dst: record j is the stamp (stamp_len bytes) + the frame
+ * data[off[j] .. + len[j]); end[j] is where record j ends in dst.  Returns the bytes written
+ * (dst has room for them all). */
+uint64_t msio_stamped(int64_t k, const uint8_t *stamp, int stamp_len, const uint8_t *data, const int64_t *off,
+                      const int64_t *len, uint8_t *dst, int64_t *end);
+
+/* The n pieces src[off[j] .. + len[j]) back to back into dst, in order (a flight log's records
+ * sorted by file).  Returns the bytes written. */
+uint64_t msio_gather(int64_t n, const uint8_t *src, const int64_t *off, const int64_t *len, uint8_t *dst);
+
 #endif
