@@ -35,5 +35,13 @@ class Actions:
     busy: bool = True           # some row of the masks above ``setpoints`` is set (the common tick: none)
     events: list = dataclasses.field(default_factory=list)   # (row, EventKind, fields) in the order told
 
+    @classmethod
+    def of(cls, **fields) -> "Actions":
+        """Actions of every field given (a step's, once a tick: without the frozen dataclass's
+        setattr per field)."""
+        new = object.__new__(cls)
+        new.__dict__.update(fields)
+        return new
+
 
 Event = tuple[int, EventKind, dict]

@@ -8,7 +8,6 @@ on its floor, its reference up) is the rules', which keep the floor height.
 from __future__ import annotations
 
 import dataclasses
-import functools
 from operator import attrgetter
 
 import numpy as np
@@ -23,6 +22,7 @@ except ImportError:            # pragma: no cover - another numpy's layout
     count = np.count_nonzero
 _FW = {s: k for k, s in enumerate(FwState)}
 _FAILSAFE, _TERMINATED, _DISARMED = _FW[FwState.FAILSAFE], _FW[FwState.TERMINATED], _FW[FwState.DISARMED]
+_FW_ALARM = np.isin(np.arange(len(_FW)), [_FAILSAFE, _TERMINATED, _DISARMED])   # by code: a rule reads it
 _fw_state, _armed = attrgetter("fw_state"), attrgetter("armed")
 _last_frame, _battery = attrgetter("last_frame"), attrgetter("battery_remaining")
 
@@ -104,6 +104,22 @@ def measure(t: float, *, unseen, seen, pos, R, ref_pos, ref_end, telemetry, wait
         _term=_acks(lambda i: telemetry[i].take_termination_ack(), term_rows, n) if term_rows else None)
 
 
+class _lazy:
+    """A field computed on its first read, then the instance's own (functools.cached_property
+    without its lock: a tenth of the cost)."""
+
+    __slots__ = ("f", "name")
+
+    def __init__(self, f):
+        self.f, self.name = f, f.__name__
+
+    def __get__(self, obj, cls=None):
+        if obj is None:
+            return self
+        v = obj.__dict__[self.name] = self.f(obj)
+        return v
+
+
 class _Measured(Conditions):
     """:func:`measure`'s Conditions: the telemetry and the acknowledgements read when measured,
     every other field computed from them and the arrays given on its first read (a tick in which
@@ -112,39 +128,39 @@ class _Measured(Conditions):
     def __init__(self, **fields):
         self.__dict__.update(fields)
 
-    @functools.cached_property
+    @_lazy
     def never_seen(self):
         return ~np.isfinite(self._seen)
 
-    @functools.cached_property
+    @_lazy
     def blind(self):
         return self.unseen > limits.MOCAP_FAILSAFE
 
-    @functools.cached_property
+    @_lazy
     def lost(self):
         return self.unseen > limits.MOCAP_DISARM
 
-    @functools.cached_property
+    @_lazy
     def pose_fresh(self):
         return self.unseen <= limits.ARM_POSE_AGE
 
-    @functools.cached_property
+    @_lazy
     def z(self):
         return self._pos[:, 2]
 
-    @functools.cached_property
+    @_lazy
     def ref_z(self):
         return self._ref_pos[:, 2]
 
-    @functools.cached_property
+    @_lazy
     def on_ground(self):
         return self.z < limits.ON_GROUND_Z
 
-    @functools.cached_property
+    @_lazy
     def cos_tilt(self):
         return self._R[:, 2, 2]
 
-    @functools.cached_property
+    @_lazy
     def outside(self):
         lo, hi = self._room
         below, above = self._pos < lo, self._pos > hi
@@ -152,40 +168,44 @@ class _Measured(Conditions):
             return np.zeros(self._n, bool)
         return (below | above).max(axis=1)
 
-    @functools.cached_property
+    @_lazy
     def battery_low(self):
         if self.battery_limit <= 0:
             return np.zeros(self._n, bool)
         return self.battery.view(np.uint64) <= self.battery_limit      # -1 (not reported): never
 
-    @functools.cached_property
+    @_lazy
+    def _fw_quiet(self) -> bool:        # no firmware reports its failsafe, termination or disarm
+        return not count(_FW_ALARM[self._fw])
+
+    @_lazy
     def fw_failsafe(self):
-        return self._fw == _FAILSAFE
+        return np.zeros(self._n, bool) if self._fw_quiet else self._fw == _FAILSAFE
 
-    @functools.cached_property
+    @_lazy
     def fw_terminated(self):
-        return self._fw == _TERMINATED
+        return np.zeros(self._n, bool) if self._fw_quiet else self._fw == _TERMINATED
 
-    @functools.cached_property
+    @_lazy
     def fw_disarmed(self):
-        return self._fw == _DISARMED
+        return np.zeros(self._n, bool) if self._fw_quiet else self._fw == _DISARMED
 
-    @functools.cached_property
+    @_lazy
     def link_silent(self):
         return ~(self.t - self._last <= limits.LINK_LOST)
 
-    @functools.cached_property
+    @_lazy
     def ref_ended(self):
         return self.t >= self._ref_end
 
-    @functools.cached_property
+    @_lazy
     def arm_result(self):
         return self._arm if self._arm is not None else np.full(self._n, NONE, np.int16)
 
-    @functools.cached_property
+    @_lazy
     def arm_accepted(self):
         return self.arm_result == self._accepted
 
-    @functools.cached_property
+    @_lazy
     def termination_accepted(self):
         return self._term == self._accepted if self._term is not None else np.zeros(self._n, bool)

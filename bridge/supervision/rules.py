@@ -184,9 +184,10 @@ def step(state: State, c: Conditions, autopilots: Autopilots, *, arm_timeout: fl
     terminate = fence = arm_send = take_off = hold_floor = land_inside = land_here = new_ref = no
 
     # 1. emergency stop: nothing else for the vehicle this tick
-    estop = ~np.isnan(s.estop_until)
-    go = ~estop
-    if _any(estop):
+    estop = s.estop_until == s.estop_until             # not NaN
+    stopping = bool(_any(estop))
+    go = ~estop                # (no emergency stop, the usual tick: every row goes, go & x is x)
+    if stopping:
         acked = estop & c.termination_accepted
         late = estop & ~acked & (t > s.estop_until)
         told(acked, K.TERMINATION_ACKNOWLEDGED)
@@ -197,7 +198,7 @@ def step(state: State, c: Conditions, autopilots: Autopilots, *, arm_timeout: fl
         terminate = estop & ~done
 
     # 2. arm or disarm
-    arming = go & (s.want != NONE)
+    arming = go & (s.want != NONE) if stopping else s.want != NONE
     if _any(arming):
         fence, arm_send, take_off = no.copy(), no.copy(), no.copy()
         _arm(s, w, c, arming, told, autopilots, fence, arm_send, take_off, arm_timeout, arm_retries, t)
@@ -223,7 +224,9 @@ def step(state: State, c: Conditions, autopilots: Autopilots, *, arm_timeout: fl
         _to(w.phase, fw & ~term, Trigger.VEHICLE_FAILSAFE)
 
     # 4. the base station's heartbeat
-    heartbeat = go & (t - s.heartbeat_at >= limits.GCS_HEARTBEAT)
+    heartbeat = t - s.heartbeat_at >= limits.GCS_HEARTBEAT
+    if stopping:
+        heartbeat &= go
     if _any(heartbeat):
         w.heartbeat_at[heartbeat] = t
 
@@ -236,7 +239,7 @@ def step(state: State, c: Conditions, autopilots: Autopilots, *, arm_timeout: fl
         w.link_lost[lost], w.link_lost[back] = True, False
 
     # 6. in flight
-    fly = go & IN_FLYING[s.phase]
+    fly = go & IN_FLYING[s.phase] if stopping else IN_FLYING[s.phase]
     if _any(fly):
         disarm = fly & c.lost & (s.want != NO) if _any(c.lost) else no
         if _any(disarm):
@@ -250,7 +253,7 @@ def step(state: State, c: Conditions, autopilots: Autopilots, *, arm_timeout: fl
         stuck = fly & (c.z < s.floor_z + limits.ON_GROUND_Z)          # on its floor ...
         if _any(stuck):                                               # ... meant to be up, seen
             stuck &= (c.ref_z >= s.floor_z + limits.STUCK_REF_HEIGHT) & IN_STEERABLE[s.phase] & ~c.blind
-        timing = ~np.isnan(s.floor_since)
+        timing = s.floor_since == s.floor_since          # not NaN
         if _any(timing):
             w.floor_since[fly & ~stuck] = math.nan
         if _any(stuck):
@@ -300,8 +303,8 @@ def step(state: State, c: Conditions, autopilots: Autopilots, *, arm_timeout: fl
         _to(w.phase, itself, Trigger.VEHICLE_DISARMED)
 
     # 9. the host mocap failsafe of a vehicle whose setpoints go out
-    setpoints = IN_SETPOINTS[s.phase] & np.isnan(s.estop_until)
-    watch = c.blind | ~np.isnan(s.blind_since)
+    setpoints = IN_SETPOINTS[s.phase] & np.isnan(s.estop_until) if stopping else IN_SETPOINTS[s.phase]
+    watch = c.blind | (s.blind_since == s.blind_since)     # or not NaN
     if _any(watch):
         watch &= setpoints & IN_FLYING[s.phase]
     if _any(watch):
@@ -310,7 +313,7 @@ def step(state: State, c: Conditions, autopilots: Autopilots, *, arm_timeout: fl
     on_floor = s.phase == ARMED
     if told.events:
         told.events.sort(key=lambda e: e[0])      # by vehicle, each one's in the order of the rules
-    return s, Actions(terminate=terminate, fence=fence, arm=arm_send, arm_value=arm_value, heartbeat=heartbeat,
+    return s, Actions.of(terminate=terminate, fence=fence, arm=arm_send, arm_value=arm_value, heartbeat=heartbeat,
                       take_off=take_off, hold_floor=hold_floor, land_inside=land_inside, land_here=land_here,
                       setpoints=setpoints, level=c.blind | on_floor, descend=s.airborne & ~on_floor,
                       busy=bool(_any(terminate) or _any(arm_send) or _any(fence) or _any(heartbeat)

@@ -5,9 +5,12 @@ telemetry fresh, nothing firing) is ticked to a steady state; then its supervisi
 (``GroupNode._supervise``: the ArduPilot hooks, conditions.measure, rules.step, the actions)
 and, beside it, supervision plus control are timed with timeit.  With ``--before REV`` the
 group node of that git revision (its per-vehicle ``_sequence``) is built and timed in the same
-run, alternating with the current one, so both see the same machine.
+run, alternating with the current one, so both see the same machine (its ``_supervise``, or
+before that its ``_sequence``).  With ``--supervision-before REV`` the current group node is
+built a second time over the supervision modules of REV (bridge/supervision/conditions.py and
+rules.py of that revision): the cost of the supervision's own changes, the node's aside.
 
-    .venv/bin/python tools/bench/supervision_cost.py [--n 250] [--before 9b3e928~1]
+    .venv/bin/python tools/bench/supervision_cost.py [--n 250] [--before 9b3e928~1] [--supervision-before 0075fa8]
 """
 from __future__ import annotations
 
@@ -37,6 +40,14 @@ def _module(path: Path, name: str):
     return mod
 
 
+def _shown(rev: str, path: str, tmp: str) -> Path:
+    """The file ``path`` of git revision ``rev``, written under tmp."""
+    out = Path(tmp) / f"{rev}_{Path(path).name}"
+    out.write_text(subprocess.run(["git", "-C", str(ROOT), "show", f"{rev}:{path}"], capture_output=True, text=True,
+                                  check=True).stdout)
+    return out
+
+
 def steady_node(mod, n: int, tmp: str, ticks: int = 30):
     """A node of module ``mod`` over n vehicles flying, after ``ticks`` ticks with poses."""
     bridge_cost.GroupNode = mod.GroupNode
@@ -63,6 +74,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=250)
     ap.add_argument("--before", help="git revision whose group node (per-vehicle _sequence) is timed beside")
+    ap.add_argument("--supervision-before", metavar="REV",
+                    help="git revision whose bridge/supervision/{conditions,rules}.py the current node is timed over beside")
     ap.add_argument("--number", type=int, default=200)
     ap.add_argument("--repeat", type=int, default=9)
     args = ap.parse_args(argv)
@@ -78,8 +91,19 @@ def main(argv=None) -> int:
                                               capture_output=True, text=True, check=True).stdout)
             old, t_old, keep = steady_node(_module(old_src, "_gn_before"), args.n, f"{tmp}/b")
             kept.append(keep)
-            cases["before: _sequence"] = lambda: old._sequence(t_old)
-            cases["before: _sequence + _control"] = lambda: (old._sequence(t_old), old._control(t_old))
+            if hasattr(old, "_supervise"):
+                cases["before: supervision"] = lambda: old._supervise(t_old)
+            else:
+                cases["before: _sequence"] = lambda: old._sequence(t_old)
+                cases["before: _sequence + _control"] = lambda: (old._sequence(t_old), old._control(t_old))
+        if args.supervision_before:
+            rev = args.supervision_before
+            node_b = _module(ROOT / "bridge/daemon/group_node.py", "_gn_sup_before")
+            node_b.conditions = _module(_shown(rev, "bridge/supervision/conditions.py", tmp), "_conditions_before")
+            node_b.rules = _module(_shown(rev, "bridge/supervision/rules.py", tmp), "_rules_before")
+            sup_b, t_b, keep = steady_node(node_b, args.n, f"{tmp}/c")
+            kept.append(keep)
+            cases[f"supervision of {rev}"] = lambda: sup_b._supervise(t_b)
         runs = {k: [] for k in cases}
         for _ in range(args.repeat):                 # alternating: every case sees the same machine
             for name, fn in cases.items():
