@@ -58,6 +58,7 @@ def _in(phases) -> np.ndarray:
 IN_FLYING, IN_SETPOINTS, IN_ARMED_OR_FLYING = _in(FLYING), _in(SETPOINTS), _in(ARMED_OR_FLYING)
 IN_STEERABLE = _in({Phase.TAKING_OFF, Phase.FLYING})
 IN_STOPPED = _in({Phase.FAILSAFE, Phase.TERMINATED})
+IN_ENDING = _in({Phase.TAKING_OFF, Phase.LANDING})        # a reference's end moves them
 ARMED, TAKING_OFF, LANDING, FAILSAFE = (CODE[p] for p in (Phase.ARMED, Phase.TAKING_OFF, Phase.LANDING,
                                                            Phase.FAILSAFE))
 NO, YES = 0, 1                                  # State.want: NONE (nothing to send), NO (disarm), YES (arm)
@@ -247,7 +248,7 @@ def step(state: State, c: Conditions, autopilots: Autopilots, *, arm_timeout: fl
             _to(w.phase, disarm & s.airborne, Trigger.MOCAP_DISARM)
             _ask_disarm(w, disarm)
             w.failsafe_from[disarm] = NONE
-        rising = fly & ~s.airborne
+        rising = fly > s.airborne                    # (bool a > b: a and not b)
         if _any(rising):
             w.airborne[rising & (c.z > s.floor_z + limits.AIRBORNE_HEIGHT) & ~c.blind] = True
         stuck = fly & (c.z < s.floor_z + limits.ON_GROUND_Z)          # on its floor ...
@@ -283,8 +284,8 @@ def step(state: State, c: Conditions, autopilots: Autopilots, *, arm_timeout: fl
             new_ref = new_ref | hold_floor | land_inside | land_here
 
     # 7. the take-off's and the landing's ends
-    taking, landing = s.phase == TAKING_OFF, s.phase == LANDING
-    if _any(taking) or _any(landing):
+    if _any(IN_ENDING[s.phase]):
+        taking, landing = s.phase == TAKING_OFF, s.phase == LANDING
         ended = go & c.ref_ended & ~new_ref
         _to(w.phase, ended & taking & c.armed, Trigger.CLIMBED)
         landed = ended & landing & c.on_ground & (s.want == NONE) & c.armed
@@ -315,7 +316,7 @@ def step(state: State, c: Conditions, autopilots: Autopilots, *, arm_timeout: fl
         told.events.sort(key=lambda e: e[0])      # by vehicle, each one's in the order of the rules
     return s, Actions.of(terminate=terminate, fence=fence, arm=arm_send, arm_value=arm_value, heartbeat=heartbeat,
                       take_off=take_off, hold_floor=hold_floor, land_inside=land_inside, land_here=land_here,
-                      setpoints=setpoints, level=c.blind | on_floor, descend=s.airborne & ~on_floor,
+                      setpoints=setpoints, level=c.blind | on_floor, descend=s.airborne > on_floor,
                       busy=bool(_any(terminate) or _any(arm_send) or _any(fence) or _any(heartbeat)
                                 or _any(new_ref)), events=told.events)
 

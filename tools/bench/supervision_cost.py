@@ -6,7 +6,7 @@ telemetry fresh, nothing firing) is ticked to a steady state; then its supervisi
 and, beside it, supervision plus control are timed with timeit.  With ``--before REV`` the
 group node of that git revision (its per-vehicle ``_sequence``) is built and timed in the same
 run, alternating with the current one, so both see the same machine (its ``_supervise``, or
-before that its ``_sequence``).  With ``--supervision-before REV`` the current group node is
+before that its ``_sequence``; the supervision modules it imports are this tree's).  With ``--supervision-before REV`` the current group node is
 built a second time over the supervision modules of REV (bridge/supervision/conditions.py and
 rules.py of that revision): the cost of the supervision's own changes, the node's aside.
 
@@ -75,7 +75,7 @@ def main(argv=None) -> int:
     ap.add_argument("--n", type=int, default=250)
     ap.add_argument("--before", help="git revision whose group node (per-vehicle _sequence) is timed beside")
     ap.add_argument("--supervision-before", metavar="REV",
-                    help="git revision whose bridge/supervision/{conditions,rules}.py the current node is timed over beside")
+                    help="git revision whose bridge/supervision/{conditions,rules}.py the node is timed over beside")
     ap.add_argument("--number", type=int, default=200)
     ap.add_argument("--repeat", type=int, default=9)
     args = ap.parse_args(argv)
@@ -86,9 +86,7 @@ def main(argv=None) -> int:
         cases["supervision + control"] = lambda: node._control(t, node._supervise(t))
         kept = [keep]
         if args.before:
-            old_src = Path(tmp) / "group_node_before.py"
-            old_src.write_text(subprocess.run(["git", "-C", str(ROOT), "show", f"{args.before}:bridge/daemon/group_node.py"],
-                                              capture_output=True, text=True, check=True).stdout)
+            old_src = _shown(args.before, "bridge/daemon/group_node.py", tmp)
             old, t_old, keep = steady_node(_module(old_src, "_gn_before"), args.n, f"{tmp}/b")
             kept.append(keep)
             if hasattr(old, "_supervise"):
