@@ -4,11 +4,11 @@ A hand-built node (tools/bench/bridge_cost.py's: n vehicles flying, poses on the
 telemetry fresh, nothing firing) is ticked to a steady state; then its supervision
 (``GroupNode._supervise``: the ArduPilot hooks, conditions.measure, rules.step, the actions)
 and, beside it, supervision plus control are timed with timeit.  With ``--before REV`` the
-group node of that git revision (its per-vehicle ``_sequence``) is built and timed in the same
-run, alternating with the current one, so both see the same machine (its ``_supervise``, or
-before that its ``_sequence``; the supervision modules it imports are this tree's).  With ``--supervision-before REV`` the current group node is
-built a second time over the supervision modules of REV (bridge/supervision/conditions.py and
-rules.py of that revision): the cost of the supervision's own changes, the node's aside.
+group node of that git revision is built and timed in the same run, alternating with the
+current one, so both see the same machine (its ``_supervise``, or before that its per-vehicle
+``_sequence``; the supervision modules it imports are this tree's).  With
+``--supervision-before REV`` the current group node is built a second time over REV's
+bridge/supervision/conditions.py and rules.py: the cost of the supervision's own changes.
 
     .venv/bin/python tools/bench/supervision_cost.py [--n 250] [--before 9b3e928~1] [--supervision-before 0075fa8]
 """
