@@ -16,6 +16,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from microswarm.bridge.links.batch_io import gather, stamped
 from microswarm.bridge.logs.writer import FlightLog
+from microswarm.bridge.mavlink.telemetry import GroupTelemetry
 
 
 def _frames(rng, n: int, sysid: int = 7) -> list[bytes]:
@@ -111,3 +112,104 @@ def test_stamped_and_gather_are_the_pieces_of_python_slicing():
             stamped(stamp, data, np.array(bad[0]), np.array(bad[1]))
         with pytest.raises(ValueError):
             gather(data, np.array(bad[0]), np.array(bad[1]))
+
+
+def _telemetry_state(tm) -> dict:
+    """Everything a VehicleTelemetry holds (its counters, stream and states)."""
+    d = dict(vars(tm))
+    d.pop("_alone", None)
+    d["acks"] = list(d["acks"])
+    return d
+
+
+def test_the_bad_counts_shortcut_gives_the_telemetry_of_the_full_count_on_random_streams():
+    """GIVEN two GroupTelemetry of 6 vehicles, one updating its bad-frame counts only when their
+    total moved (_update_bad), one made to recount every row fed every time (HEAD's way)
+    WHEN both are fed the same 600 ticks of random datagrams: ATTITUDE_QUATERNION mostly, and
+    HEARTBEATs of every state (terminated, failsafe, disarmed while armed), SYS_STATUS and
+    COMMAND_ACKs; sequence gaps of 1 to 16 (now and then to 40), duplicates, reboots (a new
+    random sequence), a second talker with the vehicle's system id, another system's frames,
+    a corrupted byte, silences of 0.5 s, two frames in one datagram, now and then two datagrams
+    swapped
+    THEN after every tick each vehicle's whole telemetry state (frames, loss, sequence and
+    candidate stream, pending report, states, acknowledgements, bad counts) and the frames
+    handed back for the log (feed_records) are the same, and bad frames were counted."""
+    rng = np.random.default_rng(24)
+    n = 6
+    sysids = list(range(1, n + 1))
+    fast, ref = GroupTelemetry(sysids), GroupTelemetry(sysids)
+    mavs = [mavlink.MAVLink(None, srcSystem=s, srcComponent=1) for s in sysids]
+    talkers = [mavlink.MAVLink(None, srcSystem=s, srcComponent=1) for s in sysids]
+    stranger = mavlink.MAVLink(None, srcSystem=77, srcComponent=1)
+    quiet_until = np.zeros(n)
+    for tick in range(600):
+        now = 0.01 * tick
+        rows, parts = [], []
+        for row in range(n):
+            if now < quiet_until[row]:
+                continue
+            if rng.random() < 0.003:
+                quiet_until[row] = now + 0.5
+            u = rng.random()
+            mav = mavs[row]
+            if u < 0.003:
+                mav.seq = int(rng.integers(256))                    # a reboot
+            elif u < 0.03:
+                mav.seq = (mav.seq + int(rng.integers(1, 17 if rng.random() < 0.9 else 41))) % 256   # a gap
+            elif u < 0.04:
+                mav.seq = (mav.seq - 1) % 256                         # a duplicate
+            frames = []
+            for _ in range(int(rng.choice([0, 1, 1, 1, 2, 3]))):
+                v = rng.random()
+                if v < 0.08:            # flying, mostly; now and then any state (or none known)
+                    armed, mode = ((mavlink.MAV_MODE_FLAG_SAFETY_ARMED, 2) if rng.random() < 0.8 else
+                                   (int(rng.choice([0, mavlink.MAV_MODE_FLAG_SAFETY_ARMED])), int(rng.integers(0, 8))))
+                    msg = mav.heartbeat_encode(2, 0, armed, mode, 4)
+                elif v < 0.12:
+                    msg = mav.sys_status_encode(0, 0, 0, 0, 12000, -1, int(rng.integers(0, 100)), 0, 0, 0, 0, 0, 0)
+                elif v < 0.15:
+                    msg = mav.command_ack_encode(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 0, 0, 255, 190)
+                else:
+                    msg = mav.attitude_quaternion_encode(tick, 1.0, 0, 0, 0, 0, 0, 0)
+                frames.append(msg.pack(mav))
+                mav.seq = (mav.seq + 1) % 256
+            if rng.random() < 0.03:                                   # a second talker, or another system
+                other = talkers[row] if rng.random() < 0.7 else stranger
+                m = (other.heartbeat_encode(2, 0, 0, int(rng.integers(0, 8)), 4) if rng.random() < 0.3 else
+                     other.attitude_quaternion_encode(tick, 1.0, 0, 0, 0, 0, 0, 0))
+                frames.insert(int(rng.integers(len(frames) + 1)), m.pack(other))
+                other.seq = (other.seq + 1) % 256
+            if frames and rng.random() < 0.02:                        # a corrupted byte
+                k = int(rng.integers(len(frames)))
+                f = bytearray(frames[k])
+                f[int(rng.integers(len(f)))] ^= 0x5A
+                frames[k] = bytes(f)
+            while frames:
+                k = 2 if len(frames) > 1 and rng.random() < 0.2 else 1
+                rows.append(row)
+                parts.append(b"".join(frames[:k]))
+                frames = frames[k:]
+        # rows interleaved at random, each row's datagrams in order (now and then two swapped)
+        rows = np.array(rows, np.int32)
+        order = np.empty(len(rows), np.intp)
+        slots = rows[rng.permutation(len(rows))]
+        for r in range(n):
+            order[slots == r] = np.flatnonzero(rows == r)
+        if len(order) > 1 and rng.random() < 0.05:
+            k = int(rng.integers(len(order) - 1))
+            order[k], order[k + 1] = order[k + 1], order[k]
+        rows = rows[order]
+        parts = [parts[k] for k in order.tolist()]
+        lens = np.array([len(p) for p in parts], np.uint32)
+        offs = (np.cumsum(lens) - lens).astype(np.uint32)
+        data = b"".join(parts)
+        ref._bad_total = -1                                           # recount: never the total seen
+        a = fast.feed_records(rows, offs, lens, data, now, True)
+        b = ref.feed_records(rows, offs, lens, data, now, True)
+        assert a[0].tolist() == b[0].tolist()
+        assert [a[1][x:x + m] for x, m in zip(a[2].tolist(), a[3].tolist())] == \
+               [b[1][x:x + m] for x, m in zip(b[2].tolist(), b[3].tolist())]
+        for va, vb in zip(fast.vehicles, ref.vehicles):
+            assert _telemetry_state(va) == _telemetry_state(vb), (tick, va.sysid)
+    assert sum(v.bad for v in ref.vehicles) > 10
+    assert sum(v.out_of_sequence for v in ref.vehicles) > 0 and sum(v.refuted + v.unconfirmed for v in ref.vehicles) > 0

@@ -253,6 +253,7 @@ class GroupTelemetry:
         self._sysid_of = np.array(self.sysids, np.int64)
         self._bad = np.zeros(len(self.sysids), np.int64)        # what vehicles[i].bad and bad_signature hold
         self._bad_sig = np.zeros(len(self.sysids), np.int64)
+        self._bad_total = 0                                     # the sum of the counts of bad frames last seen
         self._ap: dict[int, "_DialectParser"] = {}        # row -> parser of an ArduPilot vehicle
         for row, autopilot in enumerate(autopilots or ()):
             if autopilot == "ardupilot":
@@ -329,7 +330,12 @@ class GroupTelemetry:
         return out
 
     def _update_bad(self, rows: np.ndarray) -> None:
-        """The bad-frame counts of the rows fed (a row may come more than once), where they changed."""
+        """The bad-frame counts of the rows fed (a row may come more than once), where they changed.
+        The counts only grow: where their total is what it was, none changed (the usual tick)."""
+        total = int(self.parser.counts[:, 1:5].sum(dtype=np.int64)) + sum(self._foreign)
+        if total == self._bad_total:
+            return
+        self._bad_total = total
         c = self.parser.counts[rows].astype(np.int64)
         bad = c[:, 1:5].sum(axis=1) + np.asarray(self._foreign, np.int64)[rows]
         changed = (bad != self._bad[rows]) | (c[:, 4] != self._bad_sig[rows])
