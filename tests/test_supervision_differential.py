@@ -151,7 +151,8 @@ def test_measure_and_step_equal_the_base_revision_tick_after_tick(old, seed, n, 
     telemetry (firmware state, armed, last frame, battery, acknowledgements waiting), poses,
     references and ArduPilot rows; the state's arrays read-only
     WHEN measured and stepped 8 ticks of 0.1 s by this tree and by BASE, each on its own copy
-    of the telemetry, the state carried over
+    of the telemetry, the state carried over (and by this tree once more on conditions whose
+    lazy fields only the rules read)
     THEN every condition, every state field, every action, the events and the ArduPilot
     questions are the same each tick, and no step wrote to the state it was given."""
     old_cond, old_rules = old
@@ -163,11 +164,13 @@ def test_measure_and_step_equal_the_base_revision_tick_after_tick(old, seed, n, 
     for _ in range(8):
         args = _inputs(rng, n, t, quiet)
         tel = _telemetry(rng, n, t, quiet)
-        tel_old = [_Tm(m.fw_state, m.armed, m.last_frame, m.battery_remaining, m.acks) for m in tel]
+        tel_old, tel_lazy = ([_Tm(m.fw_state, m.armed, m.last_frame, m.battery_remaining, m.acks) for m in tel]
+                             for _ in range(2))
         waiting = dict(waiting_arm=np.isnan(new_s.estop_until) & (new_s.want != conditions.NONE),
                        waiting_termination=~np.isnan(new_s.estop_until))
         c_new = conditions.measure(t, telemetry=tel, battery_limit=battery_limit, **args, **waiting)
         c_old = old_cond.measure(t, telemetry=tel_old, battery_limit=battery_limit, **args, **waiting)
+        c_lazy = conditions.measure(t, telemetry=tel_lazy, battery_limit=battery_limit, **args, **waiting)
         for f in dataclasses.fields(c_old):
             assert _same(getattr(c_old, f.name), getattr(c_new, f.name)), f.name
         assert [m.acks for m in tel] == [m.acks for m in tel_old]
@@ -175,6 +178,9 @@ def test_measure_and_step_equal_the_base_revision_tick_after_tick(old, seed, n, 
         s2, a_new = rules.step(new_s, c_new, ap_new, **LIMITS)
         o2, a_old = old_rules.step(old_s, c_old, ap_old, **LIMITS)
         assert all(_same(before[k], v) for k, v in new_s.__dict__.items())
+        s3, a_lazy = rules.step(new_s, c_lazy, _Autopilots(seed), **LIMITS)       # its fields read by the rules only
+        assert all(_same(v, getattr(s3, k)) for k, v in s2.__dict__.items())
+        assert _events(a_lazy.events) == _events(a_new.events) and a_lazy.busy == a_new.busy
         for f in dataclasses.fields(o2):
             assert _same(getattr(o2, f.name), getattr(s2, f.name)), f.name
         for f in dataclasses.fields(a_old):

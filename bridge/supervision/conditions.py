@@ -86,8 +86,10 @@ def measure(t: float, *, unseen, seen, pos, R, ref_pos, ref_end, telemetry, wait
     """The conditions at flight time t.  ``telemetry``: each row's VehicleTelemetry; the
     acknowledgements are taken (read once) of the rows ``waiting_arm`` (an arm or disarm sent)
     and ``waiting_termination`` (a flight termination sent); ``room``: its :func:`walls`;
-    ``accepted``: MAV_RESULT_ACCEPTED.  The telemetry is read now; a field derived from it or
-    from the arrays given is computed when a rule first reads it (:class:`_Measured`)."""
+    ``accepted``: MAV_RESULT_ACCEPTED.  The telemetry is read now (but ``armed``, which only
+    the rules of a take-off's or landing's end and of a vehicle disarmed by itself read: in the
+    step of this tick, before any telemetry is fed); a field derived from it or from the arrays
+    given is computed when a rule first reads it (:class:`_Measured`)."""
     n = len(telemetry)
     arm_rows = np.flatnonzero(waiting_arm).tolist() if count(waiting_arm) else ()
     term_rows = np.flatnonzero(waiting_termination).tolist() if count(waiting_termination) else ()
@@ -96,7 +98,7 @@ def measure(t: float, *, unseen, seen, pos, R, ref_pos, ref_end, telemetry, wait
         link_grace=t > limits.LINK_LOST + limits.GCS_HEARTBEAT,
         _n=n, _seen=seen, _pos=pos, _R=R, _ref_pos=ref_pos, _ref_end=ref_end, _room=room, _accepted=accepted,
         _fw=np.fromiter(map(_FW.__getitem__, map(_fw_state, telemetry)), np.intp, n),
-        armed=np.fromiter(map(_armed, telemetry), bool, n),
+        _tel=telemetry,
         _last=np.array(list(map(_last_frame, telemetry)), float),      # None (never heard): NaN
         # the charge is read only where it may land a vehicle (flight.battery_land_percent 0: never)
         battery=np.fromiter(map(_battery, telemetry), np.int64, n) if battery_limit > 0 else np.full(n, -1),
@@ -127,6 +129,10 @@ class _Measured(Conditions):
 
     def __init__(self, **fields):
         self.__dict__.update(fields)
+
+    @_lazy
+    def armed(self):
+        return np.fromiter(map(_armed, self._tel), bool, self._n)
 
     @_lazy
     def never_seen(self):
