@@ -99,11 +99,19 @@ def measure(t: float, *, unseen, seen, pos, R, ref_pos, ref_end, telemetry, wait
         _n=n, _seen=seen, _pos=pos, _R=R, _ref_pos=ref_pos, _ref_end=ref_end, _room=room, _accepted=accepted,
         _fw=np.fromiter(map(_FW.__getitem__, map(_fw_state, telemetry)), np.intp, n),
         _tel=telemetry,
-        _last=np.array(list(map(_last_frame, telemetry)), float),      # None (never heard): NaN
+        _last=_last_frames(telemetry, n),
         # the charge is read only where it may land a vehicle (flight.battery_land_percent 0: never)
         battery=np.fromiter(map(_battery, telemetry), np.int64, n) if battery_limit > 0 else np.full(n, -1),
         _arm=_acks(lambda i: telemetry[i].take_arm_ack(), arm_rows, n) if arm_rows else None,
         _term=_acks(lambda i: telemetry[i].take_termination_ack(), term_rows, n) if term_rows else None)
+
+
+def _last_frames(telemetry, n: int) -> np.ndarray:
+    """Each row's last_frame; None (never heard): NaN."""
+    try:
+        return np.fromiter(map(_last_frame, telemetry), float, n)
+    except TypeError:          # a vehicle not heard yet (a flight's first second)
+        return np.array(list(map(_last_frame, telemetry)), float)
 
 
 class _lazy:
