@@ -507,11 +507,12 @@ class GroupNode:
             v = self.vehicles[i]
             v.ap.tick(t, v.state in FLYING)
         st, sup = self.settings, self.sup
-        estop = ~np.isnan(sup.estop_until)
+        estop = sup.estop_until == sup.estop_until          # not NaN: a flight termination being sent
+        arming = sup.want != conditions.NONE
         c = conditions.measure(
             t, unseen=self.unseen(t), seen=self.seen, pos=self.pos, R=self.R,
             ref_pos=self.ref_now.pos if self.ref_now is not None else self.pos, ref_end=self._ref_end,
-            telemetry=self.telemetry.vehicles, waiting_arm=~estop & (sup.want != conditions.NONE),
+            telemetry=self.telemetry.vehicles, waiting_arm=arming & ~estop if conditions.count(estop) else arming,
             waiting_termination=estop, room=self._walls, battery_limit=st.battery_land_percent, ardupilot=self._is_ap, accepted=RESULT_ACCEPTED)
         self.sup, act = rules.step(sup, c, self._autopilots, arm_timeout=st.arm_timeout, arm_retries=st.arm_retries,
                                    disarm_delay=st.disarm_delay)
