@@ -213,3 +213,33 @@ def test_the_bad_counts_shortcut_gives_the_telemetry_of_the_full_count_on_random
             assert _telemetry_state(va) == _telemetry_state(vb), (tick, va.sysid)
     assert sum(v.bad for v in ref.vehicles) > 10
     assert sum(v.out_of_sequence for v in ref.vehicles) > 0 and sum(v.refuted + v.unconfirmed for v in ref.vehicles) > 0
+
+
+def test_each_mocap_sample_is_in_its_vehicles_tlog_once_with_the_tick_stamp(tmp_path):
+    """GIVEN a worker's node of 6 vehicles over UDP, flying, poses moving on the bus every tick
+    (vehicle 1's missing every 7th tick), its log written in the caller
+    WHEN it ticks 60 times (the ATT_POS_MOCAP of each new sample logged in one batch a tick, a
+    few a second sent to the vehicle instead and logged when sent)
+    THEN pymavlink reads from each tlog one ATT_POS_MOCAP per sample (none twice, none of a tick
+    without one, none but the last ticks' missing), its time and NED position those of the
+    published pose, and its record stamped at the tick, not before the sample."""
+    from test_hop_batch import _fly
+    from tlogs import read_tlog
+    ticks, n = 60, 6
+    got, tlogs, summary, cols, node = _fly(tmp_path, "mocap", n, True, None, ticks=ticks)
+    clock = node.clock
+    for row, v in enumerate(node.vehicles):
+        want = {}
+        for k in range(ticks):
+            if row == 0 and k % 7 == 0:
+                continue
+            t = 0.01 * (k + 1)
+            want[int(clock.unix_usec(t - 0.004))] = (np.array(v.spec.start) + [0.0, 0.0, 0.5 + 0.002 * k], t)
+        msgs = read_tlog(tmp_path / "mocap" / f"vehicle-{v.sysid}.tlog", ("ATT_POS_MOCAP",))
+        seen = [m.time_usec for m in msgs]
+        assert len(seen) == len(set(seen)) and set(seen) <= set(want)
+        assert len(seen) >= len(want) - 2
+        for m in msgs:
+            p, t = want[m.time_usec]
+            assert (m.x, m.y, m.z) == pytest.approx((p[1], p[0], -p[2]), abs=1e-6)
+            assert m.time_usec / 1e6 <= m._timestamp <= m.time_usec / 1e6 + 0.03

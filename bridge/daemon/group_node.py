@@ -485,21 +485,20 @@ class GroupNode:
             self._mocap_always[idx] | _SENT_MOCAP[self.sup.phase[idx]])
         self.last_mocap_sent[idx[forward]] = t
         self.mocap_used[idx] += 1
-        frames = self.codec.att_pos_mocap(idx, self.clock.unix_usec(t_sample), raw, quat, forward)
-        kept, rows = frames, idx                 # the frames logged now: those not sent
+        data, off, length = self.codec.att_pos_mocap(idx, self.clock.unix_usec(t_sample), raw, quat, forward,
+                                                     arrays=True)
+        rows = idx                               # the frames logged now: those not sent
         if forward.any():                        # logged once, when the module sends it
-            for j in np.flatnonzero(forward).tolist():
+            for j, o, n in zip(np.flatnonzero(forward).tolist(), off[forward].tolist(), length[forward].tolist()):
                 v = vehicles[idx[j]]
-                v.module.queue(v.channel, frames[j])
-            kept = [frames[j] for j in np.flatnonzero(~forward).tolist()]
-            rows = idx[~forward]
+                v.module.queue(v.channel, data[o:o + n])
+            rows, off, length = idx[~forward], off[~forward], length[~forward]
         if self._stamp is not None and self._log_files is not None:     # in one call, one append
-            length = np.fromiter(map(len, kept), np.int64, len(kept))
-            buf, end = stamped(self._stamp, b"".join(kept), np.cumsum(length) - length, length)
+            buf, end = stamped(self._stamp, data, off, length)
             self.log.append(self._log_files[rows], buf, end)
         else:
-            for i, frame in zip(rows.tolist(), kept):
-                self._log(vehicles[i], frame)
+            for i, o, n in zip(rows.tolist(), off.tolist(), length.tolist()):
+                self._log(vehicles[i], data[o:o + n])
 
     # --- supervision: conditions -> rules -> actions (bridge/supervision/) -----------------
     def _supervise(self, t: float) -> Actions:

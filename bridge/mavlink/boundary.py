@@ -157,11 +157,12 @@ class GroupCodec:
         return self.batch.control_enu(rows, time_boot_ms, quat_enu_flu, rates_flu, thrust, ref_table,
                                       self.REF_TABLE_AT)
 
-    def att_pos_mocap(self, rows, time_usec, pos_enu, quat_enu_flu, to_vehicle) -> list[bytes]:
+    def att_pos_mocap(self, rows, time_usec, pos_enu, quat_enu_flu, to_vehicle, arrays: bool = False):
         """ATT_POS_MOCAP of mocap samples: time_usec (k,) Unix [us], position (k, 3) ENU,
-        attitude (k, 4); on the link stream where ``to_vehicle`` (k,) is set, else the log's."""
+        attitude (k, 4); on the link stream where ``to_vehicle`` (k,) is set, else the log's
+        (``arrays``: as BatchCodec.att_pos_mocap's, one buffer)."""
         return self.batch.att_pos_mocap(rows, time_usec, enu_to_ned(pos_enu), quat_enu_flu_to_ned_frd(quat_enu_flu),
-                                        to_vehicle)
+                                        to_vehicle, arrays)
 
     def arm(self, row: int, armed: bool) -> bytes:
         """COMMAND_LONG MAV_CMD_COMPONENT_ARM_DISARM (param1 1 arm, 0 disarm), link stream."""

@@ -250,17 +250,18 @@ class BatchCodec:
         return (self._out[:nbytes].tobytes(), self._off[:2 * k].reshape(k, 2).astype(np.int64),
                 self._len[:2 * k].reshape(k, 2).astype(np.int64))
 
-    def att_pos_mocap(self, rows, time_usec, pos, q, to_vehicle=False) -> list[bytes]:
+    def att_pos_mocap(self, rows, time_usec, pos, q, to_vehicle=False, arrays: bool = False):
         """ATT_POS_MOCAP for the vehicles ``rows`` (k): time_usec (k,) [us] uint64 (the
         sample's Unix time), pos (k, 3) NED [m], q (k, 4) [w, x, y, z] body FRD -> world
         NED, covariance unknown.  to_vehicle (bool, or (k,) bools): the frame goes on the
         row's link stream (sent to the vehicle) if true, else on its log stream.  Returns
-        k frames in the order of rows.  Raises IndexError as ``control``.
+        k frames in the order of rows; with ``arrays``, ``(data, off, length)``, frame j the bytes
+        ``data[off[j]:off[j] + length[j]]``.  Raises IndexError as ``control``.
         """
         rows = self._rows(rows)
         k = rows.size
         if k == 0:
-            return []
+            return (b"", np.zeros(0, np.int64), np.zeros(0, np.int64)) if arrays else []
         usec = np.ascontiguousarray(np.broadcast_to(np.asarray(time_usec, dtype=np.uint64), (k,)))
         flags = np.ascontiguousarray(np.broadcast_to(np.asarray(to_vehicle, dtype=bool), (k,)), dtype=np.uint8)
         pos, q = _f64(pos, (k, 3)), _f64(q, (k, 4))
@@ -270,6 +271,8 @@ class BatchCodec:
             self._tx, k, fb("int32_t[]", rows), fb("uint8_t[]", flags), fb("uint64_t[]", usec),
             fb("double[]", pos), fb("double[]", q), fb("uint8_t[]", self._out), self._out.size,
             fb("uint32_t[]", self._off), fb("uint16_t[]", self._len)), "att_pos_mocap")
+        if arrays:
+            return self._out[:nbytes].tobytes(), self._off[:k].astype(np.int64), self._len[:k].astype(np.int64)
         return _split(self._out, nbytes, self._off, self._len, k)
 
     def pack_link(self, row: int, msg) -> bytes:
