@@ -177,7 +177,8 @@ def step(state: State, c: Conditions, autopilots: Autopilots, *, arm_timeout: fl
          disarm_delay: float) -> tuple[State, Actions]:
     """The new state and the actions at the conditions ``c`` (module docstring: the order).
     Each rule first asks whether any row can fire (one count), so that a tick in which nothing
-    happens costs a few dozen numpy calls whatever the number of vehicles."""
+    happens costs a few dozen numpy calls whatever the number of vehicles.  ``state`` is never
+    changed; the new State shares with it the arrays this tick did not write."""
     s, t, n = state.shared(), c.t, len(state.phase)
     w = _Own(s)                          # s's arrays to write (copied on the first write)
     no = np.zeros(n, bool)               # (a mask below is replaced, never written in place)
