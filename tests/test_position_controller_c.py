@@ -112,7 +112,8 @@ def test_compiled_controller_equals_the_numpy_reference(seed, extra, drag, zero_
         step = rng.normal(scale=0.01, size=(n, 3))        # the state moves between ticks
         pos, vel = pos + step, vel + step
         c = c_ctl.update(pos, vel, R, ref, dt)
-        p = reference_update(py_ctl, pos, vel, R, ref, dt)
+        with np.errstate(invalid="ignore", divide="ignore"):      # the NaN rows, on purpose
+            p = reference_update(py_ctl, pos, vel, R, ref, dt)
         for f in FIELDS + ("saturated",):
             _close(getattr(c, f), getattr(p, f), f"{f} at tick {tick}")
         _close(c_ctl.integral, py_ctl.integral, f"integral at tick {tick}")
