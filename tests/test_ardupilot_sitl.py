@@ -287,9 +287,20 @@ def _hover_figures(log: Path, sysid: int) -> np.ndarray:
     return error_in(mocap, ref, *hover_window(ref)).std(axis=0)
 
 
+def vehicle_texts(log: Path, vehicles) -> str:
+    """What each ArduCopter said (its STATUSTEXTs in its tlog), for a failed flight's message: why
+    it disarmed or refused is there, and pytest deletes the tlogs with its old directories."""
+    lines = []
+    for k in vehicles:
+        tlog = log / f"vehicle-{k}.tlog"
+        if tlog.exists():
+            lines += [f"vehicle {k}: {m.text}" for m in read_tlog(tlog, ("STATUSTEXT",)) if m.get_srcSystem() == k]
+    return "\n".join(lines[-60:])
+
+
 def _check_hover_flight(sitl, tmp_path, vehicles):
     code, out, log = fly(sitl, tmp_path, vehicles, "--duration", "11")   # 10.5 s held: its take-off waits 2.5 s
-    assert code == 0, out[-3000:]
+    assert code == 0, out[-3000:] + "\nwhat the vehicles said:\n" + vehicle_texts(log, vehicles)
     worst = np.zeros(3)
     for k in vehicles:
         std = _hover_figures(log, k)
