@@ -11,12 +11,13 @@ import struct
 
 import numpy as np
 import pytest
-from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
 from microswarm.bridge.links.batch_io import gather, stamped
 from microswarm.bridge.logs.writer import FlightLog
 from microswarm.bridge.mavlink.telemetry import GroupTelemetry
+
+from tlogs import assert_written
 
 
 def _frames(rng, n: int, sysid: int = 7) -> list[bytes]:
@@ -79,13 +80,7 @@ def test_records_of_single_calls_and_of_batches_reach_each_tlog_in_the_order_giv
             if step % 7 == 6:
                 log.flush()
         log.close()
-        assert log.write_error is None
-        assert log.bytes_written == sum(map(len, want.values()))
-        for s, data in want.items():
-            path = d / f"vehicle-{s}.tlog"
-            assert path.read_bytes() == data
-            m = mavutil.mavlink_connection(str(path), dialect="common")
-            assert sum(1 for _ in iter(lambda: m.recv_match(), None)) == count[s]
+        assert_written(d, log, want, count)
 
 
 def test_stamped_and_gather_are_the_pieces_of_python_slicing():

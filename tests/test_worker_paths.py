@@ -12,7 +12,6 @@ import struct
 import types
 
 import numpy as np
-from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
 from microswarm.airframe import load_airframe
@@ -31,6 +30,7 @@ from microswarm.config import load_config
 from microswarm.mocap.pose_bus import PoseBus
 
 from support.udp import local_sockets
+from tlogs import assert_written
 
 
 def test_every_module_of_a_shared_udp_link_is_read_in_one_call_and_handed_out_by_row():
@@ -163,13 +163,7 @@ def test_the_log_writes_each_flush_in_one_call_and_the_tlogs_are_the_records_as_
             if k % 7 == 6:
                 log.flush()
         log.close()
-        assert log.write_error is None
-        assert log.bytes_written == sum(map(len, want.values()))
-        for sysid, data in want.items():
-            path = d / f"vehicle-{sysid}.tlog"
-            assert path.read_bytes() == data
-            m = mavutil.mavlink_connection(str(path), dialect="common")
-            assert sum(1 for _ in iter(lambda: m.recv_match(), None)) == 20
+        assert_written(d, log, want, {sysid: 20 for sysid in want})
 
 
 def test_one_write_call_stops_at_the_first_file_that_fails(tmp_path):

@@ -19,3 +19,15 @@ def read_tlog(path: str | Path, types: tuple[str, ...] | None = None) -> list:
     finally:
         conn.close()
     return out
+
+
+def assert_written(directory: Path, log, want: dict, counts: dict) -> None:
+    """A closed FlightLog wrote exactly ``want`` (sysid -> the bytes of its records) into
+    ``directory``'s tlogs, none failed, and pymavlink reads ``counts[sysid]`` frames back from each."""
+    assert log.write_error is None
+    assert log.bytes_written == sum(map(len, want.values()))
+    for sysid, data in want.items():
+        path = Path(directory) / f"vehicle-{sysid}.tlog"
+        assert path.read_bytes() == data
+        m = mavutil.mavlink_connection(str(path), dialect="common")
+        assert sum(1 for _ in iter(lambda: m.recv_match(), None)) == counts[sysid], sysid
