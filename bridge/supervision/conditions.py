@@ -68,7 +68,10 @@ def walls(room_min, room_max) -> tuple[np.ndarray, np.ndarray]:
 def outside_room(p, bounds) -> np.ndarray:
     """(n,) True where a position (n, 3) is beyond the room's ``walls``."""
     lo, hi = bounds
-    return ((p < lo) | (p > hi)).max(axis=1)
+    below, above = p < lo, p > hi
+    if not count(below) and not count(above):          # everyone inside: the usual tick
+        return np.zeros(len(p), bool)
+    return (below | above).max(axis=1)
 
 
 def _acks(take, rows, n: int) -> np.ndarray:
@@ -176,11 +179,7 @@ class _Measured(Conditions):
 
     @_lazy
     def outside(self):
-        lo, hi = self._room
-        below, above = self._pos < lo, self._pos > hi
-        if not count(below) and not count(above):          # everyone inside: the usual tick
-            return np.zeros(self._n, bool)
-        return (below | above).max(axis=1)
+        return outside_room(self._pos, self._room)
 
     @_lazy
     def battery_low(self):
