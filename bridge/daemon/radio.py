@@ -569,14 +569,14 @@ class HopCycles:
 
     def sent_times(self, rows: np.ndarray) -> np.ndarray:
         """time.monotonic() at which the batch's datagram of each of vehicle ``rows`` was handed to
-        the kernel in the last flush (its link's ``sent_times``; NaN where the link keeps none)."""
+        the kernel in the last flush (its batch link's ``sent_times``; NaN: none sent yet)."""
         out = np.full(len(rows), np.nan)
         if not len(rows):
             return out
         target = self._target[rows]
-        for k, link in enumerate(self.batch_links):
+        for k, link in enumerate(self.batch_links):    # every batch link is a UdpLink (send_batch)
             on = target == k
-            if hasattr(link, "sent_times") and on.any():
+            if on.any():
                 out[on] = link.sent_times(self._channel[rows[on]])
         return out
 
