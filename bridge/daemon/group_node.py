@@ -107,6 +107,20 @@ def latency_percentiles(samples) -> dict:
     return {"p50": float(p50), "p99": float(p99), "max": float(top), "n": len(values)}
 
 
+@dataclasses.dataclass(frozen=True)
+class _StatusLayout:
+    """A node's vehicles in group order and the status columns that never change."""
+
+    order: list                  # VehicleSession, by group
+    idx: np.ndarray              # their rows
+    sizes: list                  # vehicles per group
+    starts: np.ndarray           # each group's first position in order
+    stat_rows: np.ndarray        # their rows of the hop cycles' channel table
+    sysid: np.ndarray
+    radio_module: list
+    channel: np.ndarray
+
+
 @dataclasses.dataclass
 class NodeSettings:
     """What a group node needs from the configuration (picklable, for node processes)."""
@@ -262,6 +276,7 @@ class GroupNode:
         # by row, a tick's records of many vehicles in one FlightLog.append (None: not every vehicle has a tlog)
         files = [v.log_file for v in self.vehicles]
         self._log_files = np.array(files, np.intp) if log is not None and None not in files else None
+        self._layout = None                  # the status's fixed columns (_status_layout)
 
     def _ardupilot_session(self, v: VehicleSession):
         return ardupilot.ArduPilotSession(
@@ -695,11 +710,14 @@ class GroupNode:
     def status(self, columns: bool = False):
         """A snapshot of each hosted group, for the dashboard (a few Hz, off the control path):
         ``[GroupStatus]``, or with ``columns`` the same as one :class:`StatusColumns` (numpy
-        columns by vehicle, what a worker sends)."""
+        columns by vehicle, what a worker sends).  Between two ticks of a worker at 250
+        vehicles: the columns come from the node's arrays; Python per vehicle only for what
+        only the vehicle's objects hold (its telemetry's state text, loss, battery)."""
         t = self.t
         ref = self.ref_now
         err = (self.pos - ref.pos) if ref is not None else np.full_like(self.pos, np.nan)
-        flying = np.array([v.state in FLYING for v in self.vehicles])
+        phase = self.sup.phase
+        flying = rules.IN_FLYING[phase]
         cpu, wall = time.process_time() - self._cpu0[0], time.monotonic() - self._cpu0[1]
         tick_ms = float(np.median(self._tick_ms)) if self._tick_ms else 0.0
         cpu_percent = 100.0 * cpu / wall if wall > 0 else 0.0
@@ -708,10 +726,8 @@ class GroupNode:
         seen = np.isfinite(self.seen)
         err_m = np.where(seen & flying, np.linalg.norm(err, axis=1), np.nan)
         tracking_lost = seen & (unseen > MOCAP_FAILSAFE)
-        order = [v for members in self.groups.values() for v in members]       # by group
-        idx = np.array([v.index for v in order], np.intp)
-        sizes = [len(members) for members in self.groups.values()]
-        starts = np.cumsum([0] + sizes[:-1])
+        st = self._status_layout()
+        order, idx, sizes, starts = st.order, st.idx, st.sizes, st.starts
         # eq. 10 over the flying vehicles of every group at once (formation_errors, by group):
         # e_f the mean error of the group, e_l the largest |e_pq - e_f|
         fl = flying[idx]
@@ -725,18 +741,30 @@ class GroupNode:
             "formation_error_m": e_f_norm[k] if n else None, "local_error_m": float(e_l[k]) if n else None,
             "tick_ms": tick_ms, "cpu_percent": cpu_percent, "t": t, "latency_ms": latency, "node": self.name})
             for k, (group, a, size, n) in enumerate(zip(self.groups, starts.tolist(), sizes, n_fly.tolist()))]
-        radio, stat_rows = self._hops.table, self._hops.stat_row[idx]
+        radio, stat_rows = self._hops.table, st.stat_rows
         pos = self.pos[idx].copy()
         pos[~seen[idx]] = np.nan
+        tms = [v.tm for v in order]
         cols = StatusColumns(
-            groups, np.array([v.sysid for v in order], np.int64), [v.spec.radio_module for v in order],
-            np.array([v.channel for v in order], np.int64), [v.state for v in order],
-            [v.tm.state_text for v in order], pos, err_m[idx],
+            groups, st.sysid, st.radio_module, st.channel, [rules.PHASES[c] for c in phase[idx].tolist()],
+            [tm.state_text for tm in tms], pos, err_m[idx],
             radio.sent_times.rate(stat_rows, t), radio.rx_times.rate(stat_rows, t),
-            np.array([v.tm.loss_ratio for v in order]), 1e3 * radio.last_age[stat_rows],
-            np.array([v.tm.battery_remaining for v in order], np.int64), np.array([v.link_lost for v in order], bool),
+            np.array([tm.loss_ratio for tm in tms]), 1e3 * radio.last_age[stat_rows],
+            np.array([tm.battery_remaining for tm in tms], np.int64), self.sup.link_lost[idx].astype(bool),
             tracking_lost[idx], {k: v.ref_status for k, v in enumerate(order)})
         return cols if columns else cols.group_status()
+
+    def _status_layout(self) -> "_StatusLayout":
+        """What every status shares (the vehicles in group order and their fixed columns), made once."""
+        if self._layout is None:
+            order = [v for members in self.groups.values() for v in members]       # by group
+            idx = np.array([v.index for v in order], np.intp)
+            sizes = [len(members) for members in self.groups.values()]
+            self._layout = _StatusLayout(
+                order, idx, sizes, np.cumsum([0] + sizes[:-1]), self._hops.stat_row[idx],
+                np.array([v.sysid for v in order], np.int64), [v.spec.radio_module for v in order],
+                np.array([v.channel for v in order], np.int64))
+        return self._layout
 
     def summary(self) -> dict:
         superseded = self._hops.table.superseded[self._hops.stat_row].tolist()

@@ -52,9 +52,9 @@ FAILSAFE_KINDS = ("mocap_lost", "mocap_lost_before_lift_off", "mocap_disarm", "l
 def _cpus(placement: str) -> tuple[list[int], list[int]]:
     """(simulator's CPUs, daemon's CPUs): "apart" gives the simulator CPU 0 and the daemon
     the others; "shared" the simulator CPU 0 and the daemon every CPU (it takes what the
-    simulator leaves of CPU 0)."""
+    simulator leaves of CPU 0); "free" pins neither (what `fly --sim N` without a config does)."""
     cpus = sorted(os.sched_getaffinity(0))
-    if len(cpus) < 2:
+    if len(cpus) < 2 or placement == "free":
         return [], []
     return (cpus[:1], cpus[1:]) if placement == "apart" else (cpus[:1], cpus)
 
@@ -203,9 +203,10 @@ def main() -> None:
     ap.add_argument("--sizes", default="20,100,200,250", help="vehicle counts, comma-separated (1..250)")
     ap.add_argument("--duration", type=float, default=8.0, help="hover time [s] (plus take-off and landing)")
     ap.add_argument("--runs", type=int, default=1, help="flights of each size")
-    ap.add_argument("--placement", choices=("apart", "shared"), default="apart",
+    ap.add_argument("--placement", choices=("apart", "shared", "free"), default="apart",
                     help="apart: the simulator on CPU 0, the daemon on the others; shared: the simulator on "
-                         "CPU 0, the daemon on every CPU (default: %(default)s)")
+                         "CPU 0, the daemon on every CPU; free: neither pinned, as `fly --sim N` without a config "
+                         "(default: %(default)s)")
     ap.add_argument("--realtime", action="store_true",
                     help="fly with [daemon] realtime = true (SCHED_FIFO for the supervisor and workers; needs "
                          "CAP_SYS_NICE or an rtprio limit, else the daemon says so and flies without)")
