@@ -2,21 +2,27 @@
 
 Contract (DESIGN.md, ``microswarm sim``): vehicle k listens on 127.0.0.1:(PORT + k - 1)
 and sends to the address of the last datagram it received.  So the bridge side,
-:class:`UdpLink`, opens one local socket per channel and sends that channel's frames
-from it to the vehicle's address; the vehicle's replies come back to that socket,
-which is how a datagram is mapped back to its channel.  A datagram on a channel's
-socket from any other source is counted (``stats.foreign``) and dropped.
+:class:`UdpLink`, sends every listening vehicle's frames from ONE local socket per bind
+address (127.0.0.1 for loopback vehicles, ``bind_host`` for the others) and each vehicle
+replies to it; a reply is mapped back to its channel by its source address (ip, port),
+which is the vehicle's own and differs from vehicle to vehicle.  One socket, not one per
+vehicle, because a tick's datagrams then go out in one ``sendmmsg`` and come in through a few
+``recvmmsg`` (at 250 vehicles a quarter less kernel time a datagram sent, half received, than
+one socket each).  A datagram from any source that is not one of the socket's vehicles is
+counted (``stats.foreign``) and dropped: a stranger cannot speak for a vehicle.  Channels
+given the same vehicle address (a misconfiguration) keep a socket each, so a reply is never
+mapped to the wrong one of them.
 
 A vehicle that sends first (ArduPilot SITL, many WiFi bridges: a UDP *client*) is an endpoint
-``(host, port, LISTEN)`` (config ``vehicles[].udp = "udpin:HOST:PORT"``): its channel's socket
-is bound to that address, and its frames go to the address its last datagram came from;
+``(host, port, LISTEN)`` (config ``vehicles[].udp = "udpin:HOST:PORT"``): its channel has its
+own socket, bound to that address, and its frames go to the address its last datagram came from;
 before it has sent anything they are counted in ``stats.dropped_tx``.
 
 One datagram carries the bytes of one ``send`` (one or more whole MAVLink frames).
 IPv4 only.  Each socket's kernel receive buffer is the link's bounded receive queue
-(``rcvbuf`` bytes); on Linux the count of datagrams the kernel dropped because it was
-full is read with ``SO_MEMINFO`` (at most every ``DROP_POLL_PERIOD``) into
-``stats.dropped_rx``.
+(``rcvbuf`` bytes a channel: a shared socket asks for that times its channels); on Linux
+the count of datagrams the kernel dropped because it was full is read with ``SO_MEMINFO``
+(at most every ``DROP_POLL_PERIOD``) into ``stats.dropped_rx``.
 
 :class:`UdpVehicleEndpoint` is the vehicle side that ``microswarm sim`` uses.
 """
@@ -42,7 +48,15 @@ from microswarm.errors import LinkError
 
 MAX_DATAGRAM = 65507          # [bytes] largest IPv4 UDP payload
 _DRAIN_LIMIT = 1024           # foreign datagrams one recv call may consume
-_PER_SOCKET = 64              # datagrams one recv_all takes from one channel's socket (its passes)
+_PER_SOCKET = 64              # datagrams one recv_all takes from one channel's own socket (its passes)
+# Datagrams one recv_all takes from a shared socket: this many a vehicle on it, so a flood
+# cannot hold the tick (250 vehicles: 2000, about 2 ms of recvmmsg here) and a vehicle's
+# telemetry (about one datagram a tick) is drained 16 times as fast as it comes.
+SHARED_QUOTA_PER_VEHICLE = 8
+SHARED_RCVBUF_PER_VEHICLE = 1 << 16   # [bytes] a shared socket's receive buffer, a vehicle (unless rcvbuf)
+SHARED_SNDBUF_PER_VEHICLE = 1 << 13   # [bytes] its send buffer, a vehicle (a tick's datagrams queued at once)
+_SO_RCVBUFFORCE = getattr(socket, "SO_RCVBUFFORCE", 33)
+_SO_SNDBUFFORCE = getattr(socket, "SO_SNDBUFFORCE", 32)
 DROP_POLL_PERIOD = 0.1        # [s] between two reads of the kernel's drop counters
 # Linux: SO_MEMINFO reads the socket's u32[9] memory counters; index 8 counts the
 # datagrams dropped because the receive buffer was full.
@@ -78,10 +92,31 @@ def _resolve(host: str, port: int) -> tuple[str, int]:
         raise LinkError(f"cannot resolve UDP address {host}:{port}: {e}") from e
 
 
-def _open_socket(bind: tuple[str, int], rcvbuf: int | None) -> socket.socket:
+def _set_buffer(sock: socket.socket, force: int, option: int, size: int) -> None:
+    """A socket buffer of ``size`` bytes: past the system's maximum where the process may
+    (CAP_NET_ADMIN), else as much as the maximum allows."""
+    if sys.platform.startswith("linux"):
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, force, size)
+            return
+        except OSError:
+            pass
+    sock.setsockopt(socket.SOL_SOCKET, option, size)
+
+
+def _open_socket(bind: tuple[str, int], rcvbuf: int | None, vehicles: int = 0) -> socket.socket:
+    """A non-blocking UDP socket bound to ``bind``; ``vehicles`` > 0: shared by that many
+    vehicles, its buffers sized for them (``rcvbuf`` a vehicle, when given)."""
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
-        if rcvbuf is not None:
+        if vehicles:
+            have = sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+            want = vehicles * (rcvbuf if rcvbuf is not None else SHARED_RCVBUF_PER_VEHICLE)
+            if rcvbuf is not None or want > have:
+                _set_buffer(sock, _SO_RCVBUFFORCE, socket.SO_RCVBUF, want)
+            if (want := vehicles * SHARED_SNDBUF_PER_VEHICLE) > sock.getsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF):
+                _set_buffer(sock, _SO_SNDBUFFORCE, socket.SO_SNDBUF, want)
+        elif rcvbuf is not None:
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, rcvbuf)
         sock.setblocking(False)
         sock.bind(bind)
@@ -89,6 +124,12 @@ def _open_socket(bind: tuple[str, int], rcvbuf: int | None) -> socket.socket:
         sock.close()
         raise LinkError(f"cannot bind UDP {bind[0]}:{bind[1]}: {e}") from e
     return sock
+
+
+def _source_keys(sock: np.ndarray, ip: np.ndarray, port: np.ndarray) -> np.ndarray:
+    """One uint64 a (socket index, source address, source port): how a datagram finds its row."""
+    return (np.asarray(sock).astype(np.uint64) << np.uint64(48)) | (np.asarray(ip).astype(np.uint64) << np.uint64(16)) \
+        | np.asarray(port).astype(np.uint64)
 
 
 class _Receiver:
@@ -123,15 +164,18 @@ class _Receiver:
 
 
 class UdpLink(Link):
-    """Bridge side: one local UDP socket per channel, talking to one vehicle address each.
+    """Bridge side: one local UDP socket for the link's listening vehicles (a socket per bind
+    address), a socket of its own for each vehicle that sends first.
 
-    ``endpoints`` maps channel -> ``(host, port)`` of that vehicle.  Each channel's socket
-    binds an ephemeral port on 127.0.0.1 when the vehicle is on the loopback network,
-    otherwise on ``bind_host`` (default all interfaces).  A ``(host, port, LISTEN)``
-    endpoint binds ``host:port`` itself and answers the address the vehicle sends from.  ``send`` never blocks: a
+    ``endpoints`` maps channel -> ``(host, port)`` of that vehicle.  Those vehicles share one
+    socket bound to an ephemeral port on 127.0.0.1 when they are on the loopback network, and
+    one on ``bind_host`` (default all interfaces) otherwise; a reply is the channel's whose
+    vehicle address it comes from.  A ``(host, port, LISTEN)`` endpoint binds ``host:port``
+    itself and answers the address the vehicle sends from.  ``send`` never blocks: a
     datagram the kernel cannot take now, or one refused by the host, is counted in
     ``stats.dropped_tx``.  ``recv`` waits on all sockets at once with ``selectors`` and
-    serves ready channels in turn, so a busy vehicle cannot starve the others.
+    serves ready sockets in turn; ``recv_batch`` takes a bounded count from each socket, so a
+    flood cannot hold the tick.
 
     Raises :class:`~microswarm.errors.LinkError` if an address cannot be resolved or
     bound, on an unknown channel and on use after ``close``; :class:`PayloadSizeError`
@@ -147,7 +191,7 @@ class UdpLink(Link):
         self.stats = UdpLinkStats()
         self._remote: dict[int, tuple[str, int] | None] = {}
         self._listen: set[int] = set()                # channels whose vehicle sends first
-        self._rx: dict[int, _Receiver] = {}
+        self._rx: list[_Receiver] = []                # the sockets, by index
         self._selector = selectors.DefaultSelector()
         self._ready: collections.deque[tuple[int, bytes]] = collections.deque()
         self._next_drop_poll = 0.0    # time.monotonic() of the next kernel counter read
@@ -156,41 +200,74 @@ class UdpLink(Link):
         self._corked, self._pending = False, []       # sends held until flush(): (channel, bytes)
         self._pending_batches: list[tuple] = []       # and (rows, data, off, length) of send_batch
         try:
+            sock_of: dict[int, int] = {}              # channel -> index of its socket
+            local_of: dict[int, str] = {}             # listening vehicles' channels -> their bind address
             for channel, endpoint in endpoints.items():
                 remote = _resolve(endpoint[0], endpoint[1])
                 if is_listening(endpoint):
-                    rx, remote = _Receiver(_open_socket(remote, rcvbuf)), None
                     self._listen.add(channel)
+                    self._remote[channel] = None
+                    sock_of[channel] = self._add_socket(_open_socket(remote, rcvbuf))
                 else:
-                    local = "127.0.0.1" if ipaddress.ip_address(remote[0]).is_loopback else bind_host
-                    rx = _Receiver(_open_socket((local, 0), rcvbuf))
-                self._remote[channel], self._rx[channel] = remote, rx
-                self._selector.register(rx.sock, selectors.EVENT_READ, channel)
-            # the batched calls: sockets by row, the vehicles' addresses as the kernel holds them
-            self._channels = list(self._rx)
+                    self._remote[channel] = remote
+                    local_of[channel] = "127.0.0.1" if ipaddress.ip_address(remote[0]).is_loopback else bind_host
+            # a vehicle address given to two channels: a socket each, else one socket a bind address
+            users = collections.Counter((local_of[ch], self._remote[ch]) for ch in local_of)
+            groups: dict[str | int, list[int]] = collections.defaultdict(list)
+            for ch, local in local_of.items():
+                groups[local if users[(local, self._remote[ch])] == 1 else ch].append(ch)
+            quota = {}
+            for key, chs in groups.items():
+                local = local_of[chs[0]]
+                if isinstance(key, str):
+                    index = self._add_socket(_open_socket((local, 0), rcvbuf, vehicles=len(chs)))
+                    quota[index] = max(_PER_SOCKET, SHARED_QUOTA_PER_VEHICLE * len(chs))
+                else:
+                    index = self._add_socket(_open_socket((local, 0), rcvbuf))
+                sock_of.update(dict.fromkeys(chs, index))
+            # the batched calls: rows (channels, in the endpoints' order), their sockets, the
+            # vehicles' addresses as the kernel holds them
+            self._channels = list(endpoints)
             self._row = {ch: k for k, ch in enumerate(self._channels)}
             net = [network_address(self._remote[ch] or ("0.0.0.0", 0)) for ch in self._channels]
-            self._listen_rows = np.array([ch in self._listen for ch in self._channels], bool)
+            self._sock_of = np.array([sock_of[ch] for ch in self._channels], np.int64)   # row -> socket
             self._net_ip = np.array([a for a, _ in net], np.uint32)
             self._net_port = np.array([p for _, p in net], np.uint16)
             self._channel_of = np.array(self._channels, np.int64)
             self._row_of = np.full(max(self._channels, default=-1) + 2, -1, np.int64)   # channel -> row
             self._row_of[self._channel_of] = np.arange(len(self._channels))
             self._no_peer = np.array([self._remote[ch] is None for ch in self._channels], bool)
-            self._batch = SocketBatch([self._rx[ch].sock for ch in self._channels])
+            # a datagram's row: a listening channel's by its socket, the others' by (socket, source)
+            self._listen_row = np.full(len(self._rx), -1, np.int64)
+            for ch in self._listen:
+                self._listen_row[sock_of[ch]] = self._row[ch]
+            rows = np.array([self._row[ch] for ch in local_of], np.int64)
+            keys = _source_keys(self._sock_of[rows], self._net_ip[rows], self._net_port[rows])
+            order = np.argsort(keys)
+            self._keys = np.append(keys[order], np.uint64(2 ** 64 - 1))     # a key no datagram has, last
+            self._key_row = np.append(rows[order], -1)
+            self._by_source = {(sock_of[ch], self._remote[ch]): ch for ch in local_of}
+            self._batch = SocketBatch([rx.sock for rx in self._rx], shared=quota)
             # the kernel's drop counters, as last read (they start at 0 with the sockets)
-            self._drops_now = np.zeros(len(self._channels), np.uint32)
+            self._drops_now = np.zeros(len(self._rx), np.uint32)
             # time.monotonic() each channel's last datagram of a flush was handed to the kernel
             self.sent_at = np.full(len(self._channels), np.nan)
-            self._drops_seen = np.zeros(len(self._channels), np.int64)
+            self._drops_seen = np.zeros(len(self._rx), np.int64)
         except BaseException:
             self.close()
             raise
 
+    def _add_socket(self, sock: socket.socket) -> int:
+        self._rx.append(_Receiver(sock))
+        self._selector.register(sock, selectors.EVENT_READ, len(self._rx) - 1)
+        return len(self._rx) - 1
+
     @property
     def local_addresses(self) -> dict[int, tuple[str, int]]:
-        """channel -> local ``(address, port)`` its vehicle's replies must be sent to."""
-        return {ch: rx.sock.getsockname()[:2] for ch, rx in self._rx.items()}
+        """channel -> local ``(address, port)`` its vehicle's replies must be sent to (one
+        address for the vehicles that share a socket)."""
+        names = [rx.sock.getsockname()[:2] for rx in self._rx]
+        return {ch: names[self._sock_of[row]] for ch, row in self._row.items()}
 
     def _send_internal(self, channel: int, data: bytes, slot: tuple[float, float] | None = None) -> None:
         # ``slot`` (air time) only matters to emulated air; a real radio keeps its own slots.
@@ -205,7 +282,7 @@ class UdpLink(Link):
             self._pending.append((channel, data))
             return
         try:
-            self._rx[channel].sock.sendto(data, self._remote[channel])
+            self._rx[self._sock_of[self._row[channel]]].sock.sendto(data, self._remote[channel])
         except OSError as e:
             if e.errno not in _TRANSIENT_SEND:
                 raise LinkError(f"{self.name}: UDP send on channel {channel} failed: {e}") from e
@@ -276,8 +353,12 @@ class UdpLink(Link):
             data = b"".join(d for _, d, _, _ in batches)
         if not len(rows):
             return
+        socks = self._sock_of[rows]
+        if socks.min() != socks.max():       # each socket's rows one run (one sendmmsg), each channel's order kept
+            order = np.argsort(socks, kind="stable")
+            rows, socks, off, length = rows[order], socks[order], off[order], length[order]
         times = np.empty(len(rows))
-        err = self._batch.send_arrays(rows, self._net_ip[rows], self._net_port[rows], data, off, length, times)
+        err = self._batch.send_arrays(socks, self._net_ip[rows], self._net_port[rows], data, off, length, times)
         self.sent_at[rows] = times
         if err.any():
             bad = [(self._channels[rows[k]], int(err[k])) for k in np.flatnonzero(err).tolist()]
@@ -307,35 +388,51 @@ class UdpLink(Link):
         return None      # a flood of foreign datagrams: give the caller its turn
 
     def _recv_batch(self) -> Received:
-        """Everything waiting, in a few passes, in one C call: the ready sockets (epoll), one
-        datagram from each, and again while any is still ready (a vehicle sends about one a
-        tick: one pass), at most ``_PER_SOCKET`` passes, so a flooded channel cannot hold the
-        tick.  Per tick, not per datagram: the items stay in one buffer."""
+        """Everything waiting, bounded, in one C call: a shared socket's datagrams by recvmmsg,
+        at most SHARED_QUOTA_PER_VEHICLE a vehicle on it; the other sockets' (epoll) one from
+        each ready socket a pass, and again while any is still ready (a vehicle sends about one
+        a tick: one pass), at most ``_PER_SOCKET`` passes; so a flood cannot hold the tick.
+        Each datagram's channel is found by its socket and source in numpy, not per datagram in
+        Python; the items stay in one buffer."""
         self._poll_drops()
         try:
             who, ip, port, off, length, data = self._batch.recv_arrays(_PER_SOCKET)
         except OSError as e:
-            raise LinkError(f"UDP receive failed on channel {self._channels[e.index]}: "
-                            f"{os.strerror(e.errno)}") from e
+            raise LinkError(f"{self.name}: UDP receive failed on the socket of "
+                            f"{self._socket_channels(e.index)}: {os.strerror(e.errno)}") from e
         if self._ready:                      # what recv() read ahead of a batch comes first
             early = Received.of(list(self._ready))
             self._ready.clear()
             if len(who):
-                rest = Received(self._channel_of[who], off, length, data)
-                both = early.items() + rest.items()
-                return Received.of(both)
+                rest = self._demux(who, ip, port, off, length, data)
+                return Received.of(early.items() + rest.items())
             return early
         if not len(who):
             return Received(np.zeros(0, np.int64), off, length, data)
+        return self._demux(who, ip, port, off, length, data)
+
+    def _demux(self, who, ip, port, off, length, data) -> Received:
+        """The items' channels: a listening channel's socket is its own (its peer learnt from
+        the source), any other datagram the row whose socket and vehicle address it has; the
+        rest (foreign) counted and dropped."""
+        keys = _source_keys(who, ip, port)
+        at = np.searchsorted(self._keys, keys)          # the sentinel last: always inside
+        row = np.where(self._keys[at] == keys, self._key_row[at], -1)
         if self._listen:
-            for k in np.flatnonzero(self._listen_rows[who]).tolist():
-                self._learn(self._channels[who[k]], host_address(ip[k], port[k]))
-        foreign = (ip != self._net_ip[who]) | (port != self._net_port[who])
+            mine = self._listen_row[who]
+            for k in np.flatnonzero(mine >= 0).tolist():
+                self._learn(self._channels[mine[k]], host_address(ip[k], port[k]))
+            row = np.where(mine >= 0, mine, row)
+        foreign = row < 0
         if foreign.any():
             self.stats.foreign += int(foreign.sum())
             keep = ~foreign
-            who, off, length = who[keep], off[keep], length[keep]
-        return Received(self._channel_of[who], off, length, data)
+            row, off, length = row[keep], off[keep], length[keep]
+        return Received(self._channel_of[row], off, length, data)
+
+    def _socket_channels(self, index: int) -> str:
+        chs = [ch for ch, row in self._row.items() if self._sock_of[row] == index]
+        return f"channel {chs[0]}" if len(chs) == 1 else f"channels {chs}"
 
     def _recv_ready(self) -> list[tuple[int, bytes]]:
         return self._recv_batch().items()
@@ -366,18 +463,21 @@ class UdpLink(Link):
             self._drops_seen[:] = self._drops_now
             self.stats.dropped_rx += int(new.sum())
 
-    def _read_one(self, channel: int) -> bool:
-        """Read one datagram of ``channel`` into the ready queue, or count and drop it.
+    def _read_one(self, index: int) -> bool:
+        """Read one datagram of socket ``index`` into the ready queue, or count and drop it.
 
         Returns whether a datagram was consumed.
         """
-        got = self._rx[channel].read()
+        got = self._rx[index].read()
         if got is None:
             return False
         data, src = got
-        if channel in self._listen:
+        if (row := self._listen_row[index]) >= 0:
+            channel = self._channels[row]
             self._learn(channel, src)
-        if src != self._remote[channel]:
+        else:
+            channel = self._by_source.get((index, src))
+        if channel is None:
             self.stats.foreign += 1
         else:
             self._ready.append((channel, data))
@@ -399,7 +499,7 @@ class UdpLink(Link):
         super().close()
         if hasattr(self, "_batch"):
             self._batch.close()
-        for rx in self._rx.values():
+        for rx in self._rx:
             rx.sock.close()
         self._selector.close()
 

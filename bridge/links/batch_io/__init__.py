@@ -1,12 +1,13 @@
 """cffi binding of the batched UDP calls (``bridge/links/batch_io/udp_batch.h``).
 
-A link with one socket per channel sends a tick's datagrams and reads what arrived in one
-C call each, not one Python call (and one ``select``) per datagram: at 250 vehicles that
-loop was a quarter of a worker's tick.  The library is ``bridge/links/batch_io/build/libmsio.so``
+A link sends a tick's datagrams and reads what arrived in one C call each, not one Python
+call (and one ``select``) per datagram: at 250 vehicles that loop was a quarter of a worker's
+tick.  A socket that many vehicles share goes by one sendmmsg and a few recvmmsg a tick.  The library is ``bridge/links/batch_io/build/libmsio.so``
 (``make codec``, part of ``make setup``), loaded in cffi ABI mode like the codec.
 """
 from __future__ import annotations
 
+import mmap
 import select
 import socket
 from pathlib import Path
@@ -20,6 +21,7 @@ _DIR = Path(__file__).resolve().parent
 LIBRARY = _DIR / "build" / "libmsio.so"
 _HEADER = _DIR / "udp_batch.h"
 MAX_DATAGRAM = 65507
+RECV_BATCH = 64             # datagrams a recvmmsg (MSIO_RECV_BATCH)
 
 
 class BatchIoNotBuilt(RuntimeError):
@@ -47,17 +49,26 @@ def host_address(ip: int, port: int) -> tuple[str, int]:
 class SocketBatch:
     """The sockets of one link, read and written in one call each.
 
-    ``socks`` in the order of their index (``who`` of a read, ``index`` of a send).
-    ``capacity`` bytes are read at most per call (the rest waits for the next).
+    ``socks`` in the order of their index (``who`` of a read, ``index`` of a send).  ``shared``
+    (socket index -> quota): sockets that carry many vehicles' datagrams (told apart by their
+    source), read by recvmmsg, at most ``quota`` datagrams each a read; the others are read
+    through epoll, one datagram a ready socket a round.  ``capacity`` bytes are read at most per
+    call (the rest waits for the next); with shared sockets at least two recvmmsg batches of
+    whole datagrams (the buffer is mapped lazily: only the pages written are memory).
     """
 
-    def __init__(self, socks, capacity: int = 1 << 20, max_items: int = 4096):
+    def __init__(self, socks, capacity: int = 1 << 20, max_items: int = 4096, shared: dict | None = None):
         self._lib = _library.get()
         self.fds = np.array([s.fileno() for s in socks], np.int32)
         self._n = len(self.fds)
+        shared = {int(i): int(q) for i, q in (shared or {}).items()}
+        if any(not 0 <= i < self._n or q < 1 for i, q in shared.items()):
+            raise ValueError(f"SocketBatch: shared sockets {shared} outside 0..{self._n - 1} or with no quota")
+        if shared:
+            capacity = max(int(capacity), 2 * RECV_BATCH * MAX_DATAGRAM)
         self._cap = max(int(capacity), MAX_DATAGRAM)
         self._max = int(max_items)
-        self._buf = bytearray(self._cap)
+        self._buf = mmap.mmap(-1, self._cap)
         self._view = memoryview(self._buf)
         self._who = np.zeros(self._max, np.int32)
         self._off = np.zeros(self._max, np.uint32)
@@ -69,10 +80,17 @@ class SocketBatch:
         self._c = (f("int[]", self.fds), f("uint8_t[]", self._buf), f("int32_t[]", self._who),
                    f("uint32_t[]", self._off), f("uint32_t[]", self._len), f("uint32_t[]", self._ip),
                    f("uint16_t[]", self._port), f("int32_t[]", self._failure))
-        # the sockets in one epoll instance: a read costs the ready sockets, not a poll of all
+        self._shared_index = np.array(sorted(shared), np.int32)
+        self._shared_fd = np.ascontiguousarray(self.fds[self._shared_index], np.int32)
+        self._quota = np.array([shared[i] for i in sorted(shared)], np.int32)
+        self._c_shared = ((f("int[]", self._shared_fd), f("int32_t[]", self._shared_index),
+                           f("int32_t[]", self._quota)) if shared else (_ffi.NULL,) * 3)
+        # the other sockets in one epoll instance: a read costs the ready sockets, not a poll of all
         self._epoll = select.epoll()
-        for fd in self.fds.tolist():
+        polled = [fd for i, fd in enumerate(self.fds.tolist()) if i not in shared]
+        for fd in polled:
             self._epoll.register(fd, select.EPOLLIN)
+        self._epfd = self._epoll.fileno() if polled else -1
         self._index_of_fd = np.full(int(self.fds.max(initial=-1)) + 1, -1, np.int32)
         self._index_of_fd[self.fds] = np.arange(self._n, dtype=np.int32)
         self._c_index = f("int32_t[]", self._index_of_fd) if self._n else _ffi.NULL
@@ -95,8 +113,9 @@ class SocketBatch:
             z = np.zeros(0, np.uint32)
             return np.zeros(0, np.int32), z, np.zeros(0, np.uint16), z, z, b""
         fds, buf, who, off, ln, ip, port, failure = self._c
-        k = self._lib.msio_recv_epoll(self._epoll.fileno(), self._c_index, len(self._index_of_fd), rounds,
-                                      buf, self._cap, self._max, who, off, ln, ip, port, failure)
+        k = self._lib.msio_recv(len(self._shared_index), *self._c_shared, self._epfd, self._c_index,
+                                len(self._index_of_fd), rounds, buf, self._cap, self._max, who, off, ln, ip, port,
+                                failure)
         if k < 0:
             e = OSError(int(self._failure[0]), "UDP receive failed")
             e.index = -k - 1

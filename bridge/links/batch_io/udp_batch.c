@@ -86,15 +86,83 @@ int msio_send(int n, const int *fds, const uint32_t *ip, const uint16_t *port,
     return sent;
 }
 
-int msio_recv_epoll(int epfd, const int32_t *index_of_fd, int nfd, int rounds, uint8_t *buf, uint32_t cap,
-                    int max_items, int32_t *who, uint32_t *off, uint32_t *len, uint32_t *ip, uint16_t *port,
-                    int32_t *failure)
+/* The datagrams waiting on one socket by recvmmsg(2), at most `quota`, appended to the items:
+ * each call reads into slots of MSIO_MAX_DATAGRAM bytes at buf + *used (no datagram is cut),
+ * then moves each down to follow the one before (slot j starts at or after where item j goes:
+ * every item is at most a slot long, so no item overwrites one not yet moved).  Returns 0, or
+ * the errno of a failed read. */
+static int32_t recv_burst(int fd, int32_t index, int quota, uint8_t *buf, uint32_t cap, uint32_t *used,
+                          int *items, int max_items, int32_t *who, uint32_t *off, uint32_t *len,
+                          uint32_t *ip, uint16_t *port)
+{
+    struct sockaddr_in from[MSIO_RECV_BATCH];
+    struct iovec iov[MSIO_RECV_BATCH];
+    struct mmsghdr msg[MSIO_RECV_BATCH];
+    int taken = 0;
+    int refused = 0;                       /* ICMP errors of earlier sends reported (each once) */
+    while (taken < quota) {
+        int m = quota - taken;
+        if (m > MSIO_RECV_BATCH)
+            m = MSIO_RECV_BATCH;
+        if (m > max_items - *items)
+            m = max_items - *items;
+        if ((uint32_t)m > (cap - *used) / MSIO_MAX_DATAGRAM)
+            m = (int)((cap - *used) / MSIO_MAX_DATAGRAM);
+        if (m <= 0)
+            return 0;                      /* full: the rest waits for the next call */
+        for (int j = 0; j < m; ++j) {
+            iov[j].iov_base = buf + *used + (size_t)j * MSIO_MAX_DATAGRAM;
+            iov[j].iov_len = MSIO_MAX_DATAGRAM;
+            memset(&msg[j], 0, sizeof msg[j]);
+            msg[j].msg_hdr.msg_name = &from[j];
+            msg[j].msg_hdr.msg_namelen = sizeof from[j];
+            msg[j].msg_hdr.msg_iov = &iov[j];
+            msg[j].msg_hdr.msg_iovlen = 1;
+        }
+        int r = recvmmsg(fd, msg, (unsigned)m, MSG_DONTWAIT, NULL);
+        if (r < 0) {
+            if (errno == EINTR || (errno == ECONNREFUSED && ++refused < MSIO_RECV_BATCH))
+                continue;
+            if (errno == EAGAIN || errno == EWOULDBLOCK || errno == ECONNREFUSED)
+                return 0;
+            return errno;
+        }
+        for (int j = 0; j < r; ++j) {
+            uint32_t n = msg[j].msg_len;
+            memmove(buf + *used, iov[j].iov_base, n);
+            who[*items] = index;
+            off[*items] = *used;
+            len[*items] = n;
+            int v4 = from[j].sin_family == AF_INET && msg[j].msg_hdr.msg_namelen >= sizeof from[j];
+            ip[*items] = v4 ? from[j].sin_addr.s_addr : 0;
+            port[*items] = v4 ? from[j].sin_port : 0;
+            *used += n;
+            ++*items;
+        }
+        taken += r;
+        if (r < m)
+            return 0;                      /* nothing more waits */
+    }
+    return 0;
+}
+
+int msio_recv(int nshared, const int *shared_fd, const int32_t *shared_index, const int32_t *quota, int epfd,
+              const int32_t *index_of_fd, int nfd, int rounds, uint8_t *buf, uint32_t cap, int max_items,
+              int32_t *who, uint32_t *off, uint32_t *len, uint32_t *ip, uint16_t *port, int32_t *failure)
 {
     enum { EVENTS = 256 };
     struct epoll_event ev[EVENTS];
     int items = 0;
     uint32_t used = 0;
-    for (int round = 0; round < rounds; ++round) {
+    for (int s = 0; s < nshared; ++s) {
+        int32_t e = recv_burst(shared_fd[s], shared_index[s], quota[s], buf, cap, &used, &items, max_items,
+                               who, off, len, ip, port);
+        if (e) {
+            *failure = e;
+            return -(1 + shared_index[s]);
+        }
+    }
+    for (int round = 0; epfd >= 0 && round < rounds; ++round) {
         int ready = epoll_wait(epfd, ev, EVENTS, 0);
         if (ready < 0) {
             if (errno == EINTR)
@@ -132,6 +200,14 @@ int msio_recv_epoll(int epfd, const int32_t *index_of_fd, int nfd, int rounds, u
             break;
     }
     return items;
+}
+
+int msio_recv_epoll(int epfd, const int32_t *index_of_fd, int nfd, int rounds, uint8_t *buf, uint32_t cap,
+                    int max_items, int32_t *who, uint32_t *off, uint32_t *len, uint32_t *ip, uint16_t *port,
+                    int32_t *failure)
+{
+    return msio_recv(0, NULL, NULL, NULL, epfd, index_of_fd, nfd, rounds, buf, cap, max_items, who, off, len, ip,
+                     port, failure);
 }
 
 int msio_write_many(int n, const int *fds, const uint8_t *buf, const uint64_t *off, const uint64_t *len,

@@ -8,27 +8,36 @@
 #include <stdint.h>
 
 #define MSIO_MAX_DATAGRAM 65507
-#define MSIO_SEND_BATCH 64
+#define MSIO_SEND_BATCH 256              /* datagrams a sendmmsg: a tick's of one shared socket */
+#define MSIO_RECV_BATCH 64               /* datagrams a recvmmsg */
 
 /* Send item k, the bytes buf[off[k] .. off[k] + len[k]), from socket fds[k] to ip[k]:port[k].
  * err[k] is 0, or the errno of a send the kernel refused. Returns the number sent.  Items in a
  * row from one socket go out by sendmmsg(2), MSIO_SEND_BATCH a call (a quarter cheaper a
  * datagram than a sendto each, measured here); the item a sendmmsg stops at is sent alone,
- * for its errno, and the rest go on.  A run of one item (a socket per vehicle) goes by sendto.
+ * for its errno, and the rest go on.  A run of one item (a socket of one vehicle) goes by sendto.
  * sent_at (NULL: not kept): item k's time on CLOCK_MONOTONIC [s] once the kernel had it (its
  * pose-to-link latency ends there, not at the end of the tick's sends). */
 int msio_send(int n, const int *fds, const uint32_t *ip, const uint16_t *port,
               const uint8_t *buf, const uint32_t *off, const uint32_t *len, int32_t *err, double *sent_at);
 
-/* Read the datagrams waiting on the sockets registered (EPOLLIN, level-triggered, data.fd their
- * fd) with the epoll instance epfd: one from each ready socket a round, at most `rounds` rounds (a
- * flooded socket cannot hold the caller), at most max_items in all, and while buf (cap bytes) has
- * room for a datagram of MSIO_MAX_DATAGRAM bytes; a round costs the ready sockets, not all of them
- * (a poll of 250 sockets twice a tick was half of the call).  Item k came on the socket of index
- * who[k] = index_of_fd[fd] (fd < nfd), its bytes are buf[off[k] .. off[k] + len[k]), from
- * ip[k]:port[k].  ICMP errors of earlier sends (ECONNREFUSED) are skipped.  Returns the item
+/* Read what waits on a link's sockets into buf (cap bytes): first each of the nshared shared
+ * sockets shared_fd[s] (socket index shared_index[s], many vehicles' datagrams told apart by their
+ * source) by recvmmsg(2), at most quota[s] datagrams from it (a flood cannot hold the caller), then,
+ * if epfd >= 0, the sockets registered (EPOLLIN, level-triggered, data.fd their fd) with the epoll
+ * instance epfd: one from each ready socket a round, at most `rounds` rounds; a round costs the
+ * ready sockets, not all of them.  At most max_items in all, and while buf has room for a datagram
+ * of MSIO_MAX_DATAGRAM bytes (a recvmmsg of m datagrams needs room for m of them: no datagram is
+ * ever cut).  Item k came on the socket of index who[k] (index_of_fd[fd] for an epoll socket,
+ * fd < nfd), its bytes are buf[off[k] .. off[k] + len[k]), from ip[k]:port[k]; each socket's in the
+ * order they arrived.  ICMP errors of earlier sends (ECONNREFUSED) are skipped.  Returns the item
  * count, or -(1 + i) where the socket of index i failed with the errno put in *failure (the items
  * read until then are lost). */
+int msio_recv(int nshared, const int *shared_fd, const int32_t *shared_index, const int32_t *quota, int epfd,
+              const int32_t *index_of_fd, int nfd, int rounds, uint8_t *buf, uint32_t cap, int max_items,
+              int32_t *who, uint32_t *off, uint32_t *len, uint32_t *ip, uint16_t *port, int32_t *failure);
+
+/* msio_recv of the epoll sockets alone (no shared socket). */
 int msio_recv_epoll(int epfd, const int32_t *index_of_fd, int nfd, int rounds, uint8_t *buf, uint32_t cap,
                     int max_items, int32_t *who, uint32_t *off, uint32_t *len, uint32_t *ip, uint16_t *port,
                     int32_t *failure);
