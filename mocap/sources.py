@@ -79,11 +79,13 @@ def enu_to_system(pos, quat, axis_up: str = "z") -> tuple[np.ndarray, np.ndarray
 # blocked in waitForNextFrame cannot be stopped.  The child writes records (ClientStream) on a
 # private copy of stdout; its fd 1 goes to stderr, where libmotioncapture prints.  Per frame
 # it does no per-body Python beyond the binding's attribute reads (no bulk accessor in
-# motioncapture 1.1): positions are float32 arrays, joined as buffers; the quaternions' four
-# floats are read by one C-level attrgetter per body.
+# motioncapture 1.1), each by the binding's property getter called directly (no attribute
+# lookup): positions are float32 arrays, joined as buffers; rotations are read once a body and
+# their four floats gathered a component at a time into one float32 array.  The bodies are
+# views of the binding's map, which each access of ``rigidBodies`` rebuilds: it is read once
+# a frame.
 _WORKER = r"""
 import ctypes, json, os, signal, struct, sys
-from array import array
 from itertools import chain
 from operator import attrgetter
 try:   # die with the daemon (even killed by SIGKILL): waitForNextFrame would block forever
@@ -92,9 +94,9 @@ except (OSError, AttributeError):
     pass
 out = os.fdopen(os.dup(1), "wb")
 os.dup2(2, 1)
-HEAD = struct.Struct("<2sBI")                           # REC_HEAD below
-def record(kind, payload):
-    out.write(HEAD.pack(b"MC", kind, len(payload)) + payload); out.flush()
+HEAD, LAT = struct.Struct("<2sBI"), struct.Struct("<d")  # REC_HEAD below; a frame's latency
+def record(kind, *parts):
+    out.write(b"".join((HEAD.pack(b"MC", kind, sum(map(len, parts))),) + parts)); out.flush()
 def say(obj):
     record(74, json.dumps(obj).encode())                # "J": a control message
 try:
@@ -104,13 +106,18 @@ try:
 except Exception as e:
     say({"error": f"{type(e).__name__}: {e}"}); sys.exit(3)
 say({"connected": True})
-POS, ROT, XYZW = attrgetter("position"), attrgetter("rotation"), attrgetter("x", "y", "z", "w")
+def getter(cls, name):     # the binding's property getter itself (an attrgetter if it has none)
+    prop = getattr(cls, name, None)
+    return prop.fget if isinstance(prop, property) else attrgetter(name)
+BODIES = getter(type(mc), "rigidBodies")
+POS, ROT = getter(motioncapture.RigidBody, "position"), getter(motioncapture.RigidBody, "rotation")
+XYZW = [getter(motioncapture.Quaternion, c) for c in "xyzw"]
 has_latency = hasattr(mc, "latency")   # libmotioncapture's C++ API has latency(); the binding of 1.1 not
 f32 = None
 names, count = None, 0
 while True:
     mc.waitForNextFrame()
-    bodies = mc.rigidBodies                   # a dict name -> body, built anew by each access
+    bodies = BODIES(mc)                       # a dict name -> body, built anew by each access
     count += 1
     if names is None or count % 100 == 0 or len(bodies) != len(names) or list(bodies) != names:
         names = list(bodies)
@@ -125,8 +132,10 @@ while True:
         except Exception:
             pass
     pos = b"".join(map(POS, rbs)) if f32 else numpy.array(list(map(POS, rbs)), numpy.float32).tobytes()
-    quat = array("f", chain.from_iterable(map(XYZW, map(ROT, rbs))))
-    record(80, struct.pack("<d", lat) + pos + quat.tobytes())   # "P": poses
+    rots = list(map(ROT, rbs))
+    k = len(rots)                             # qx of every body, then qy, qz, qw; sent body by body
+    quat = numpy.fromiter(chain.from_iterable(map(c, rots) for c in XYZW), numpy.float32, 4 * k)
+    record(80, LAT.pack(lat), pos, quat.reshape(4, k).T.tobytes())   # "P": poses
 """
 
 REC_HEAD = struct.Struct("<2sBI")    # magic b"MC", kind, payload bytes
