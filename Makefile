@@ -49,10 +49,11 @@ IO_LIB := bridge/links/batch_io/build/libmsio.so
 IO_SRC := bridge/links/batch_io/udp_batch.c bridge/links/batch_io/udp_batch.h
 
 # the group node's position controller compiled (bridge/control/compiled/position.h): eq. 5 in one call;
-# its references sampled in one call (reference.h)
+# its references sampled in one call (reference.h); a tick's poses taken from the pose bus in one call (intake.h)
 CONTROL_LIB := bridge/control/compiled/build/libmscontrol.so
 CONTROL_SRC := bridge/control/compiled/position.c bridge/control/compiled/position.h \
-               bridge/control/compiled/reference.c bridge/control/compiled/reference.h
+               bridge/control/compiled/reference.c bridge/control/compiled/reference.h \
+               bridge/control/compiled/intake.c bridge/control/compiled/intake.h
 
 # the mocap node's per-frame arithmetic compiled (mocap/compiled/filters.h): the filters in one call each
 MOCAP_LIB := mocap/compiled/build/libmsmocap.so
@@ -67,7 +68,7 @@ $(IO_LIB): $(IO_SRC)
 $(CONTROL_LIB): $(CONTROL_SRC)
 	@mkdir -p $(@D)
 	$(CC) -std=c99 -Wall -Wextra -Werror -pedantic -O2 -fPIC -shared -o $@ bridge/control/compiled/position.c \
-	  bridge/control/compiled/reference.c -lm
+	  bridge/control/compiled/reference.c bridge/control/compiled/intake.c -lm
 
 $(MOCAP_LIB): $(MOCAP_SRC)
 	@mkdir -p $(@D)

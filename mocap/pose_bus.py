@@ -137,6 +137,12 @@ class PoseBus:
         return self._data.copy()
 
     # --- readers ---
+    @property
+    def shared(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(data, seq)``: the block itself, (n, SLOT) float64 and (n,) uint64, for a reader that
+        keeps the read protocol above in compiled code (bridge/control/compiled/intake.h)."""
+        return self._data, self._seq
+
     def read(self, idx, max_tries: int = 1000, timeout: float = 0.1) -> Poses:
         """A consistent copy of the slots of vehicles ``idx`` (indices, or a slice); retries torn slots.
 

@@ -45,7 +45,7 @@ from microswarm.bridge.commands import MIN_FLIGHT_HEIGHT, Arm, Command, Disarm, 
 from microswarm.bridge.control import commanded, reference as ref_mod
 from microswarm.bridge.control.reference import reference_to_status
 from microswarm.bridge.control.position import PositionController, PositionGains
-from microswarm.bridge.control.compiled import matrix_from_quat
+from microswarm.bridge.control.compiled import PoseIntake, matrix_from_quat
 from microswarm.sightings import Sightings
 from microswarm.signing import SIGNING_SLACK, timestamp_now
 from microswarm.bridge.mavlink.boundary import GroupCodec, time_boot_ms
@@ -239,6 +239,11 @@ class GroupNode:
         self.sightings = Sightings(n, self.dt)        # latest pose of each vehicle, less this node's stalls
         self.seen = self.sightings.last               # t_sample of the latest valid pose (the same array)
         self.pose_pub = np.full(n, np.nan)            # time.monotonic() the pose bus got that pose
+        # the tick's poses in one C call when the node's vehicles are a run of a pose bus's slots
+        # (the usual layout); else, and for a slot being written, the numpy path (_take_poses)
+        shared = getattr(bus, "shared", None)
+        self._intake = None if shared is None or not isinstance(self._bus_rows, slice) else PoseIntake(
+            *shared, self._bus_rows.start, n, self.seen, self.pos, self.vel, self.R, self.pose_pub)
         # per vehicle: setpoints put on the air, the flight time of the last, the largest gap [s]
         self._setpoints = np.zeros(n, np.int64)
         self._last_setpoint = np.full(n, np.nan)
@@ -469,13 +474,43 @@ class GroupNode:
     def _poses(self, t: float) -> None:
         """Read the bus: the vehicles' state for this tick's control (the samples are kept for
         :meth:`_mocap_frames`, after the setpoints have gone out)."""
-        p = self.bus.read(self._bus_rows)
-        fresh = p.valid & (p.t_sample > self.seen)
         self._fresh = None
-        if fresh.any():
-            # every vehicle at once (the usual tick): slices, no gathers
-            idx, rows = (self._all_rows, slice(None)) if fresh.all() else (np.flatnonzero(fresh),) * 2
-            self._take_poses(t, p, idx, rows)
+        intake = self._intake
+        if intake is None:
+            p = self.bus.read(self._bus_rows)
+            fresh = p.valid & (p.t_sample > self.seen)
+            if fresh.any():
+                # every vehicle at once (the usual tick): slices, no gathers
+                idx, rows = (self._all_rows, slice(None)) if fresh.all() else (np.flatnonzero(fresh),) * 2
+                self._take_poses(t, p, idx, rows)
+            return
+        count = intake(t)              # as the numpy path above, each row's fields written in C
+        if intake.torn.any():          # slots the mocap node was writing: read again, as above
+            count += self._take_torn(t, intake)
+        if count:
+            sample, n = intake.sample, len(self.vehicles)
+            idx = self._all_rows if count == n else np.flatnonzero(intake.fresh)
+            if count < n:
+                sample = sample[idx]
+            self._fresh = (idx, sample[:, 0], sample[:, 1:4], sample[:, 4:8])
+
+    def _take_torn(self, t: float, intake: PoseIntake) -> int:
+        """The rows whose slot the intake found being written, through the bus's own read (it
+        waits for the writer), into the node's arrays and the intake's; their fresh count."""
+        torn = np.flatnonzero(intake.torn)
+        p = self.bus.read(self.bus_index[torn])
+        fresh = p.valid & (p.t_sample > self.seen[torn])
+        if not fresh.any():
+            return 0
+        rows, t_sample = torn[fresh], p.t_sample[fresh]
+        self.pos[rows] = p.pos[fresh] + (t - t_sample)[:, None] * p.vel[fresh]      # predicted to now (latency)
+        self.vel[rows] = p.vel[fresh]
+        self.R[rows] = matrix_from_quat(p.quat[fresh])
+        self.sightings.saw(rows, t_sample)
+        self.pose_pub[rows] = p.t_pub[fresh]
+        intake.sample[rows, 0], intake.sample[rows, 1:4], intake.sample[rows, 4:8] = t_sample, p.raw[fresh], p.quat[fresh]
+        intake.fresh[rows] = 1
+        return len(rows)
 
     def _take_poses(self, t: float, p, idx, rows) -> None:
         """The fresh poses ``p[rows]`` (a slice or the row numbers ``idx``) as this tick's state."""

@@ -8,6 +8,8 @@ its table, and per vehicle the finiteness check and the host failsafe attitude (
 ``ReferenceKernel`` samples a group's piecewise-polynomial references at one time in one call
 (``reference.h``; ``bridge/control/reference.py``'s ReferenceBatch, whose numpy path is its reference).
 ``matrix_from_quat`` and ``quat_from_matrix`` are ``microswarm.rotations``' in one call each.
+``PoseIntake`` takes a group's poses of a tick from the pose bus in one call (``intake.h``;
+``GroupNode._poses``' numpy path is its reference).
 The library is ``bridge/control/compiled/build/libmscontrol.so`` (``make codec``, part of
 ``make setup``), loaded in cffi ABI mode like the codec.  Arrays are float64; inputs of another
 dtype or layout are copied, a wrong shape raises ValueError (C reads exactly the shapes given).
@@ -25,6 +27,7 @@ _DIR = Path(__file__).resolve().parent
 LIBRARY = _DIR / "build" / "libmscontrol.so"
 _HEADER = _DIR / "position.h"
 _REFERENCE_HEADER = _DIR / "reference.h"
+_INTAKE_HEADER = _DIR / "intake.h"
 
 
 class ControlNotBuilt(RuntimeError):
@@ -34,11 +37,13 @@ class ControlNotBuilt(RuntimeError):
 _ffi = FFI()
 _ffi.cdef(declarations(_HEADER))
 _ffi.cdef(declarations(_REFERENCE_HEADER))
+_ffi.cdef(declarations(_INTAKE_HEADER))
 _library = LazyLibrary(_ffi, LIBRARY, ControlNotBuilt, "run `make codec` (or `make setup`)")
 _f = _ffi.from_buffer
 _DOUBLES, _BYTES = _ffi.typeof("double[]"), _ffi.typeof("uint8_t[]")   # resolved once: from_buffer's cost halves
 _C = _ffi.dlopen(None)   # the header's enum constants are on any library cffi opens
 REF_STRIDE = int(_C.MS_REF_STRIDE)   # doubles of a vehicle's reference table (N_DERIV x 4)
+BUS_SLOT, BUS_VALID, SAMPLE = int(_C.MS_BUS_SLOT), int(_C.MS_BUS_VALID), int(_C.MS_SAMPLE)   # intake.h
 
 
 def _f64(a, shape: tuple, name: str) -> np.ndarray:
@@ -72,6 +77,43 @@ def quat_from_matrix(R) -> np.ndarray:
     if n:
         _library.get().ms_quat_from_matrix(n, _f(_DOUBLES, R), _f(_DOUBLES, q))
     return q
+
+
+class PoseIntake:
+    """A group node's pose intake (``intake.h``): slots ``slot0 .. slot0 + n - 1`` of a pose bus's
+    ``data`` (N, BUS_SLOT) float64 and ``seq`` (N,) uint64 arrays, into the node's own arrays,
+    written in place: ``seen`` (n,), ``pos``, ``vel`` (n, 3), ``R`` (n, 3, 3), ``pub`` (n,), all
+    C-contiguous float64 that live as long as this object (their pointers are made once).
+    After a call, ``fresh`` and ``torn`` (n,) uint8 say which rows were fresh and which slots
+    were being written (left alone), and ``sample`` (n, SAMPLE) holds each fresh row's
+    (t_sample, raw, quat)."""
+
+    def __init__(self, data: np.ndarray, seq: np.ndarray, slot0: int, n: int, seen, pos, vel, R, pub):
+        if data.dtype != np.float64 or data.ndim != 2 or data.shape[1] != BUS_SLOT or not data.flags.c_contiguous:
+            raise ValueError(f"data: {data.dtype} {data.shape}, expected C-contiguous float64 (N, {BUS_SLOT})")
+        if seq.dtype != np.uint64 or seq.shape != data.shape[:1]:
+            raise ValueError(f"seq: {seq.dtype} {seq.shape}, expected uint64 ({len(data)},)")
+        if not 0 <= slot0 <= slot0 + n <= len(data):
+            raise ValueError(f"slots {slot0}..{slot0 + n - 1} are not on a bus of {len(data)}")
+        for name, a, shape in (("seen", seen, (n,)), ("pos", pos, (n, 3)), ("vel", vel, (n, 3)),
+                               ("R", R, (n, 3, 3)), ("pub", pub, (n,))):
+            if a.dtype != np.float64 or a.shape != shape or not a.flags.c_contiguous:
+                raise ValueError(f"{name}: {a.dtype} {a.shape}, expected C-contiguous float64 {shape}")
+        self.n, self.slot0 = int(n), int(slot0)
+        self.sample = np.zeros((n, SAMPLE))
+        self.fresh = np.zeros(n, np.uint8)
+        self.torn = np.zeros(n, np.uint8)
+        f = _ffi.from_buffer
+        self._args = (f(_DOUBLES, data), f("uint64_t[]", seq), f(_DOUBLES, seen), f(_DOUBLES, pos),
+                      f(_DOUBLES, vel), f(_DOUBLES, R), f(_DOUBLES, pub), f(_DOUBLES, self.sample),
+                      f(_BYTES, self.fresh), f(_BYTES, self.torn))
+        self._lib = _library.get()
+
+    def __call__(self, t: float) -> int:
+        """Take the tick's poses at flight time t [s]; returns the count of fresh rows."""
+        data, seq, seen, pos, vel, R, pub, sample, fresh, torn = self._args
+        return self._lib.ms_take_poses(self.n, data, seq, self.slot0, float(t), seen, pos, vel, R, pub, sample,
+                                       fresh, torn)
 
 
 class PositionKernel:
