@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
+from microswarm.bridge.links.batch_io import SocketBatch, host_address
 from microswarm.bridge.links.udp import (
     LISTEN, SHARED_QUOTA_PER_VEHICLE, UdpLink, UdpVehicleEndpoint, _PER_SOCKET)
 from microswarm.clock import RealClock
@@ -39,6 +40,45 @@ def _wait_for(link: UdpLink, count: int, timeout: float = 2.0) -> list[tuple[int
         got += link.recv_batch().items()
         time.sleep(0.005)
     return got
+
+
+def test_a_shared_socket_is_read_whole_by_recvmmsg_within_its_quota_beside_polled_sockets():
+    """GIVEN 3 local sockets, socket 1 shared (quota 100 a read), 3 peers sending it 150 datagrams
+         in turn, of lengths 1..1400 bytes and one of 65507 (the largest), and a peer sending 2
+         datagrams to each of sockets 0 and 2
+    WHEN the batch reads twice
+    THEN the first read has the first 100 datagrams of socket 1 and the 4 of the others, the
+         second the last 50; each datagram whole, byte for byte, with its sender's address, each
+         socket's in the order sent; a third read has nothing."""
+    local, peers = local_sockets(3), local_sockets(3)
+    local[1].setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+    sent = []
+    for k in range(150):
+        data = bytes([k % 256]) * (65507 if k == 77 else (k * 37) % 1400 + 1)
+        peers[k % 3].sendto(data, local[1].getsockname())
+        sent.append((1, data, peers[k % 3].getsockname()))
+    for j in (0, 2):
+        for r in range(2):
+            data = b"polled%d.%d" % (j, r)
+            peers[j].sendto(data, local[j].getsockname())
+            sent.append((j, data, peers[j].getsockname()))
+    time.sleep(0.1)
+    batch = SocketBatch(local, shared={1: 100})
+    try:
+        reads = []
+        for _ in range(3):
+            who, ip, port, data = batch.recv(rounds=8)
+            reads.append([(w, d, host_address(a, p)) for w, a, p, d in zip(who.tolist(), ip.tolist(),
+                                                                         port.tolist(), data)])
+        first = [x for x in sent if x[0] != 1] + [x for x in sent if x[0] == 1][:100]
+        assert sorted(reads[0]) == sorted(first)
+        assert [x for x in reads[0] if x[0] == 1] == [x for x in sent if x[0] == 1][:100]   # in order
+        assert reads[1] == [x for x in sent if x[0] == 1][100:]
+        assert reads[2] == []
+    finally:
+        batch.close()
+        for s in local + peers:
+            s.close()
 
 
 @pytest.fixture
