@@ -282,6 +282,7 @@ class GroupNode:
         files = [v.log_file for v in self.vehicles]
         self._log_files = np.array(files, np.intp) if log is not None and None not in files else None
         self._layout = None                  # the status's fixed columns (_status_layout)
+        self._received_late = False          # the last tick left its telemetry to this one (tick)
 
     def _ardupilot_session(self, v: VehicleSession):
         return ardupilot.ArduPilotSession(
@@ -388,8 +389,12 @@ class GroupNode:
             v.tm.assume(armed=bool(flying[v.index]))
 
     # --- one tick -------------------------------------------------------------------------
-    def tick(self, t: float, commands=()) -> None:
-        """One 100 Hz tick at flight time t [s]; never blocks."""
+    def tick(self, t: float, commands=(), pose_waiting=None) -> None:
+        """One 100 Hz tick at flight time t [s]; never blocks.  ``pose_waiting()`` (real time):
+        the next tick's poses have arrived already; then the telemetry that arrived is left in
+        the links for the next tick (which takes it after its setpoints), so that a late tick
+        does not make the next poses wait too; never twice in a row (telemetry is at most one
+        tick older than it would be)."""
         w0 = time.perf_counter()
         self.sightings.tick(t)
         self.t = t
@@ -409,7 +414,11 @@ class GroupNode:
             self._control(t, self._supervise(t))
             self._transmit(t)
             self._mocap_frames(t)
-            self._receive(t)
+            if self._received_late or pose_waiting is None or not pose_waiting():
+                self._received_late = False
+                self._receive(t)
+            else:
+                self._received_late = True
         finally:
             self._ms_now = self._stamp = None
         self._tick_ms.append(1e3 * (time.perf_counter() - w0))

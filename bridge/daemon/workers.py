@@ -239,6 +239,14 @@ class Wakeup:
             return False
         return True
 
+    def is_set(self) -> bool:
+        """Set and not yet taken (the next ``wait`` returns at once); never blocks."""
+        poller = self._poller
+        if poller is None:
+            poller = self._poller = select.poll()
+            poller.register(self.fd, select.POLLIN)
+        return bool(poller.poll(0))
+
     def close(self) -> None:
         """Release the eventfd (idempotent; set and wait must not follow)."""
         if self.fd >= 0:
@@ -443,6 +451,10 @@ def _node_main(spec: NodeSpec, commands, status, go, done, stop) -> None:
         dt = 1.0 / spec.settings.rate_hz
         overruns = Overruns(dt)
         k, next_status, sent_events, sent_refs = 0, 0.0, 0, None
+        # in real time, the next tick's poses may arrive while this tick is still at its tail: a
+        # status is then put off to the next tick (never twice in a row), as the node puts off
+        # its telemetry (GroupNode.tick), so that those poses wait for neither
+        pose_waiting, status_put_off = (None if spec.virtual else go.is_set), False
         collector = scheduling.CollectorAtSafePoints()   # garbage collected after a tick, not inside it
         while not stop.value:
             woke = go.wait(timeout=0.5 if spec.virtual else 1.5 * dt)
@@ -453,7 +465,7 @@ def _node_main(spec: NodeSpec, commands, status, go, done, stop) -> None:
             w0 = time.monotonic()
             t = k * dt if spec.virtual else clock.now()
             clock.sleep_until(t)
-            node.tick(t, commands.take(limit=1024))
+            node.tick(t, commands.take(limit=1024), pose_waiting)
             if log is not None:
                 log.tick(t)                  # the tick's buffers to the writer thread
                 if (text := log.failure()) is not None:
@@ -462,13 +474,15 @@ def _node_main(spec: NodeSpec, commands, status, go, done, stop) -> None:
                 overruns.tick(w0, time.monotonic())
                 if (text := overruns.report(time.monotonic())) is not None:
                     node.events.append(Event.of(t, f"worker {spec.name}", K.TICK_OVERRUNS, text=text))
-            if t >= next_status:
+            if t >= next_status and (status_put_off or pose_waiting is None or not pose_waiting()):
                 # never waits: a status the supervisor has no room for is dropped (the next one is
                 # 0.2 s away); its events go with the next status that does get through
                 message, refs = status_message(node, overruns, node.events[sent_events:], sent_refs)
                 if status.put(message, die_mid=fault == "die-mid-status" and t >= 1.0):
                     sent_events, sent_refs = len(node.events), refs
-                next_status = t + STATUS_PERIOD
+                next_status, status_put_off = t + STATUS_PERIOD, False
+            elif t >= next_status:
+                status_put_off = True
             if spec.virtual:
                 done.set()
             collector.collect()
