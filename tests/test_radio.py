@@ -246,6 +246,7 @@ def test_the_hop_cycles_send_and_count_what_each_modules_run_frame_does():
     batched = hops.submit(np.arange(5), 0.004, data, off, length)
     assert batched.tolist() == [True, True, True, False, False]
     got_rows, slots, commands, sent = hops.run(0.010)
+    hops.account()                         # the batch's statistics, as the node counts them once flushed
     for (name, ch), i in rows.items():
         twin[name].submit_setpoint(ch, frames[i], 0.004)
     ref = {name: m.run_frame(0.010) for name, m in twin.items()}

@@ -435,6 +435,7 @@ class GroupNode:
             try:
                 hops.flush()
             finally:
+                hops.account()
                 self._sent(sent)
 
     def _receive(self, t: float) -> None:

@@ -484,6 +484,7 @@ class HopCycles:
                     self.batch_links.append(link)
                 self._target[i] = self.batch_links.index(link)
         self._batch = None                              # (rows, made, data, off, length, all) of submit
+        self._sent_stats = None                         # (table rows, slots, made) of run's batch, for account
         # the usual tick: every vehicle, all on one batch link, nothing offered to a module
         self._n = n
         self._batchable = self._target >= 0
@@ -542,7 +543,7 @@ class HopCycles:
                 srow, slots = self.stat_row, t0 + self._offset + self._tune
             else:
                 srow, slots = self.stat_row[rows], t0 + self._offset[rows] + self._tune[rows]
-            table.sent_setpoints(srow, slots, made)
+            self._sent_stats = (srow, slots, made)          # counted once the datagrams are out (account)
             plain = table.queued[srow] == 0 if table.queued.any() else None
             if plain is not None and not plain.all():    # command frames first, then the setpoint
                 modules, module, channel = self.modules, self._module, self._channel
@@ -566,6 +567,13 @@ class HopCycles:
                 m = self.modules[j]
                 sent.append((m.name, m.run_frame(t0)))
         return rows, slots, commands, sent
+
+    def account(self) -> None:
+        """The statistics of the last :meth:`run`'s batch (ChannelTable.sent_setpoints), after the
+        links' flush: bookkeeping, kept off the pose-to-link path."""
+        stats, self._sent_stats = self._sent_stats, None
+        if stats is not None:
+            self.table.sent_setpoints(*stats)
 
     def sent_times(self, rows: np.ndarray) -> np.ndarray:
         """time.monotonic() at which the batch's datagram of each of vehicle ``rows`` was handed to
