@@ -1,4 +1,4 @@
-"""One local UDP socket for all of a link's listening vehicles (bridge/links/udp.py, issue 24).
+"""One local UDP socket for all of a link's vehicles that listen (bridge/links/udp.py, issue 24).
 
 The vehicles are real ``UdpVehicleEndpoint`` sockets (the ``microswarm sim`` side, which answers
 whoever sent to it last) and the strangers plain sockets; frames are real MAVLink from pymavlink.
@@ -209,7 +209,7 @@ def _free_port() -> int:
 
 
 def test_udpin_channels_keep_their_own_socket_beside_the_shared_one():
-    """GIVEN a link to 3 listening vehicles (channels 1-3) and 2 vehicles that send first (udpin
+    """GIVEN a link to 3 vehicles that listen (channels 1-3) and 2 vehicles that send first (udpin
          channels 8 and 9, each a plain client socket)
     WHEN the clients call in, the link sends to all five, everyone answers, and a stranger sends
          to the shared socket
@@ -253,11 +253,11 @@ def test_udpin_channels_keep_their_own_socket_beside_the_shared_one():
 
 
 def test_a_flush_sends_the_shared_sockets_datagrams_in_one_call_each_channel_in_order():
-    """GIVEN a corked link to 5 listening vehicles and 1 udpin client (called in), and each of
+    """GIVEN a corked link to 5 vehicles that listen and 1 udpin client (called in), and each of
          the 6 channels sending 3 datagrams, the channels interleaved (a, b, c, ... a, b, c ...)
     WHEN the link flushes
     THEN each vehicle receives exactly its 3 datagrams, in the order sent; every channel's send
-         time lies within the flush on time.monotonic(); and the 5 listening vehicles' times are
+         time lies within the flush on time.monotonic(); and the 5 vehicles' times are
          one (their 15 datagrams were one sendmmsg: the shared socket's rows one run despite the
          udpin channel's between them)."""
     vehicles = {ch: UdpVehicleEndpoint(0) for ch in (11, 12, 13, 14, 15)}

@@ -1,17 +1,21 @@
-"""UDP links: one datagram endpoint per channel, for WiFi vehicles and ``microswarm sim``.
+"""UDP links, for WiFi vehicles and ``microswarm sim``.
 
 Contract (DESIGN.md, ``microswarm sim``): vehicle k listens on 127.0.0.1:(PORT + k - 1)
 and sends to the address of the last datagram it received.  So the bridge side,
-:class:`UdpLink`, sends every listening vehicle's frames from ONE local socket per bind
-address (127.0.0.1 for loopback vehicles, ``bind_host`` for the others) and each vehicle
-replies to it; a reply is mapped back to its channel by its source address (ip, port),
-which is the vehicle's own and differs from vehicle to vehicle.  One socket, not one per
-vehicle, because a tick's datagrams then go out in one ``sendmmsg`` and come in through a few
-``recvmmsg`` (at 250 vehicles a quarter less kernel time a datagram sent, half received, than
-one socket each).  A datagram from any source that is not one of the socket's vehicles is
-counted (``stats.foreign``) and dropped: a stranger cannot speak for a vehicle.  Channels
-given the same vehicle address (a misconfiguration) keep a socket each, so a reply is never
-mapped to the wrong one of them.
+:class:`UdpLink`, sends the frames of every vehicle that listens (a ``(host, port)``
+endpoint) from ONE local socket per bind address (127.0.0.1 for loopback vehicles,
+``bind_host`` for the others) and each vehicle replies to it; a reply is mapped back to its
+channel by its source address (ip, port), which is the vehicle's own and differs from
+vehicle to vehicle.  One socket, not one per vehicle, because a tick's datagrams then go out
+in one ``sendmmsg`` and come in through a few ``recvmmsg`` (at 250 vehicles a quarter less
+kernel time a datagram sent, half less received, than a socket each).  A datagram from any
+source that is not one of the socket's vehicles is counted (``stats.foreign``) and dropped:
+a stranger cannot speak for a vehicle.  Channels given the same vehicle address (a
+misconfiguration) keep a socket each, so a reply is never mapped to the wrong one of them.
+The price: the vehicles share one receive buffer, so a stranger flooding the shared port
+faster than the link reads it (SHARED_QUOTA_PER_VEHICLE datagrams a vehicle a tick) fills it
+and costs every vehicle datagrams (counted in ``stats.dropped_rx``), where a socket each kept
+that to the flooded channel.
 
 A vehicle that sends first (ArduPilot SITL, many WiFi bridges: a UDP *client*) is an endpoint
 ``(host, port, LISTEN)`` (config ``vehicles[].udp = "udpin:HOST:PORT"``): its channel has its
@@ -164,8 +168,8 @@ class _Receiver:
 
 
 class UdpLink(Link):
-    """Bridge side: one local UDP socket for the link's listening vehicles (a socket per bind
-    address), a socket of its own for each vehicle that sends first.
+    """Bridge side: one local UDP socket for all of the link's vehicles that listen (a socket
+    per bind address), a socket of its own for each vehicle that sends first.
 
     ``endpoints`` maps channel -> ``(host, port)`` of that vehicle.  Those vehicles share one
     socket bound to an ephemeral port on 127.0.0.1 when they are on the loopback network, and
@@ -201,7 +205,7 @@ class UdpLink(Link):
         self._pending_batches: list[tuple] = []       # and (rows, data, off, length) of send_batch
         try:
             sock_of: dict[int, int] = {}              # channel -> index of its socket
-            local_of: dict[int, str] = {}             # listening vehicles' channels -> their bind address
+            local_of: dict[int, str] = {}             # channels of vehicles that listen -> the bind address
             for channel, endpoint in endpoints.items():
                 remote = _resolve(endpoint[0], endpoint[1])
                 if is_listening(endpoint):
