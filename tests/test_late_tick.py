@@ -60,3 +60,26 @@ def test_a_wakeup_says_it_is_set_without_taking_it():
         assert not w.is_set()
     finally:
         w.close()
+
+
+def test_the_late_poses_of_a_tick_made_on_the_clock_wait_for_the_next_wake_up():
+    """GIVEN a worker's tick gate at 100 Hz
+    WHEN wake-ups come on time, then none for 1.5 periods (a clock tick), then the late poses
+    2 ms after it, then the next poses 8 ms later; and again a clock tick whose late poses come
+    with a command waiting, and a clock tick whose poses come 6 ms late
+    THEN every on-time wake-up and every clock tick ticks; the late poses 2 ms after a clock tick
+    are passed over (one tick in that radio frame), unless a command waits; poses 6 ms after
+    one (more than half a period) tick."""
+    from microswarm.bridge.daemon.workers import TickGate
+    gate = TickGate(0.01)
+    asked = []
+    none_waiting = lambda timeout: asked.append(timeout) or False   # noqa: E731
+    assert gate.admit(True, 0.000, none_waiting) and gate.admit(True, 0.010, none_waiting)
+    assert gate.admit(False, 0.025, none_waiting)                    # 1.5 periods without poses
+    assert not gate.admit(True, 0.027, none_waiting)                 # the late poses: passed over
+    assert gate.admit(True, 0.035, none_waiting)                     # the next ones tick
+    assert gate.admit(False, 0.050, none_waiting)
+    assert gate.admit(True, 0.052, lambda timeout: True)             # a command waits: tick
+    assert gate.admit(False, 0.067, none_waiting)
+    assert gate.admit(True, 0.073, none_waiting)                     # 6 ms late: its own tick
+    assert asked == [0.0]                                            # asked only when it would pass over

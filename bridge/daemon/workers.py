@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import ctypes
 import dataclasses
+import math
 import multiprocessing as mp
 import os
 import pickle
@@ -332,6 +333,27 @@ def _udp_links(clock, spec: NodeSpec) -> dict:
     return {name: UdpLinkView(shared, list(eps), name=name) for name, eps in spec.udp.items()}
 
 
+class TickGate:
+    """When a real-time worker ticks: on each wake-up (its poses are on the bus), and on its
+    clock when none came for 1.5 periods (the vehicles keep their setpoints and failsafes).
+    A wake-up within half a period of such a clock tick (the late poses) is passed over: the
+    next one takes them.  Two ticks then would put two setpoints on a vehicle's channel in one
+    radio frame, and load a late worker twice.  Never while commands wait: an emergency stop
+    waits for no tick.  Times are time.monotonic() [s]."""
+
+    def __init__(self, period: float):
+        self.period = period
+        self._clock_tick = -math.inf      # the last tick made on the clock
+
+    def admit(self, woke: bool, now: float, commands_waiting) -> bool:
+        """Tick now?  ``woke``: a wake-up came (else the wait timed out); ``commands_waiting(0.0)``
+        says whether commands wait (asked only for a wake-up that would be passed over)."""
+        if not woke:
+            self._clock_tick = now
+            return True
+        return now - self._clock_tick >= 0.5 * self.period or commands_waiting(0.0)
+
+
 class Overruns:
     """Counts a real-time worker's tick overruns: a tick whose compute took longer than the
     control period, or that began more than two periods after the one before (the worker
@@ -456,6 +478,7 @@ def _node_main(spec: NodeSpec, commands, status, go, done, stop) -> None:
         # its telemetry (GroupNode.tick), so that those poses wait for neither
         pose_waiting, status_put_off = (None if spec.virtual else go.is_set), False
         collector = scheduling.CollectorAtSafePoints()   # garbage collected after a tick, not inside it
+        gate = None if spec.virtual else TickGate(dt)
         while not stop.value:
             woke = go.wait(timeout=0.5 if spec.virtual else 1.5 * dt)
             if stop.value or os.getppid() != parent:     # stopped, or the supervisor is gone
@@ -463,6 +486,8 @@ def _node_main(spec: NodeSpec, commands, status, go, done, stop) -> None:
             if spec.virtual and not woke:
                 continue
             w0 = time.monotonic()
+            if gate is not None and not gate.admit(woke, w0, commands.wait):
+                continue
             t = k * dt if spec.virtual else clock.now()
             clock.sleep_until(t)
             node.tick(t, commands.take(limit=1024), pose_waiting)
