@@ -258,8 +258,8 @@ def test_a_flush_sends_the_shared_sockets_datagrams_in_one_call_each_channel_in_
     WHEN the link flushes
     THEN each vehicle receives exactly its 3 datagrams, in the order sent; every channel's send
          time lies within the flush on time.monotonic(); and the 5 vehicles' times are
-         one (their 15 datagrams were one sendmmsg: the shared socket's rows one run despite the
-         udpin channel's between them)."""
+         one (their 15 datagrams were one sendmmsg, MSIO_SEND_BATCH = 32 a call: the shared socket's
+         rows one run despite the udpin channel's between them)."""
     vehicles = {ch: UdpVehicleEndpoint(0) for ch in (11, 12, 13, 14, 15)}
     port = _free_port()
     endpoints = {ch: v.address for ch, v in vehicles.items()}
@@ -318,3 +318,32 @@ def test_two_channels_given_one_vehicle_address_keep_a_socket_each():
         link.close()
         for v in (a, b, c):
             v.close()
+
+
+def test_a_flush_of_100_vehicles_is_stamped_per_sendmmsg_of_32_in_the_order_sent():
+    """GIVEN a link to 100 vehicles that listen (local sockets), corked, one datagram each
+    WHEN the link flushes
+    THEN every vehicle gets its datagram; the send times, in the order sent, never go back, lie
+         within the flush, and take 4 values, one a sendmmsg of 32 (a datagram's stamp is its
+         call's return, so at most 32 datagrams late, not the end of all 100)."""
+    peers = local_sockets(100)
+    chs = list(range(1, 101))
+    link = UdpLink(RealClock(), {ch: p.getsockname() for ch, p in zip(chs, peers)})
+    try:
+        link.cork()
+        for ch in chs:
+            link.send(ch, b"sp%03d" % ch)
+        t0 = time.monotonic()
+        link.flush()
+        t1 = time.monotonic()
+        for ch, p in zip(chs, peers):
+            p.settimeout(1.0)
+            assert p.recvfrom(100) == (b"sp%03d" % ch, link.local_addresses[ch])
+        times = link.sent_times(chs)
+        assert np.all(np.diff(times) >= 0) and times[0] >= t0 and times[-1] <= t1
+        assert [len(set(times[k:k + 32].tolist())) for k in range(0, 100, 32)] == [1, 1, 1, 1]
+        assert len(set(times.tolist())) == 4
+    finally:
+        link.close()
+        for p in peers:
+            p.close()

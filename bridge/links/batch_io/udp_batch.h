@@ -8,7 +8,9 @@
 #include <stdint.h>
 
 #define MSIO_MAX_DATAGRAM 65507
-#define MSIO_SEND_BATCH 256              /* datagrams a sendmmsg: a tick's of one shared socket */
+/* Datagrams a sendmmsg: as cheap a datagram as 250 in one call (3.0 vs 2.9-3.0 us on loopback,
+ * measured here), and each item's stamp (that of its call's return) at most 32 datagrams late. */
+#define MSIO_SEND_BATCH 32
 #define MSIO_RECV_BATCH 64               /* datagrams a recvmmsg */
 
 /* Send item k, the bytes buf[off[k] .. off[k] + len[k]), from socket fds[k] to ip[k]:port[k].
@@ -16,8 +18,9 @@
  * row from one socket go out by sendmmsg(2), MSIO_SEND_BATCH a call (a quarter cheaper a
  * datagram than a sendto each, measured here); the item a sendmmsg stops at is sent alone,
  * for its errno, and the rest go on.  A run of one item (a socket of one vehicle) goes by sendto.
- * sent_at (NULL: not kept): item k's time on CLOCK_MONOTONIC [s] once the kernel had it (its
- * pose-to-link latency ends there, not at the end of the tick's sends). */
+ * sent_at (NULL: not kept): item k's time on CLOCK_MONOTONIC [s] once the kernel had it, the
+ * return of its sendmmsg (its pose-to-link latency ends there, not at the end of the tick's
+ * sends). */
 int msio_send(int n, const int *fds, const uint32_t *ip, const uint16_t *port,
               const uint8_t *buf, const uint32_t *off, const uint32_t *len, int32_t *err, double *sent_at);
 
