@@ -41,7 +41,7 @@ firmware: $(STAMP)
 # the bridge's batched MAVLink codec (bridge/mavlink/codec/batch_codec.h); it includes the headers
 # mavgen generates for the firmware, hence after firmware (order-only: a no-op once built)
 CODEC_LIB := bridge/mavlink/codec/build/libmscodec.so
-CODEC_SRC := bridge/mavlink/codec/batch_codec.c bridge/mavlink/codec/batch_codec.h
+CODEC_SRC := bridge/mavlink/codec/batch_codec.c bridge/mavlink/codec/batch_codec.h bridge/mavlink/codec/rx_book.c bridge/mavlink/codec/rx_book.h
 MAVLINK_H := firmware_c/build/mavlink/common/mavlink.h
 
 # the links' batched UDP calls (bridge/links/batch_io/udp_batch.h): a tick's datagrams in one call
@@ -77,7 +77,7 @@ $(MOCAP_LIB): $(MOCAP_SRC)
 $(CODEC_LIB): $(CODEC_SRC) $(wildcard $(MAVLINK_H)) | firmware
 	@mkdir -p $(@D)
 	$(CC) -std=c99 -Wall -Wextra -Werror -pedantic -O2 -fPIC -shared \
-	  -isystem firmware_c/build/mavlink -o $@ bridge/mavlink/codec/batch_codec.c -lm
+	  -isystem firmware_c/build/mavlink -o $@ bridge/mavlink/codec/batch_codec.c bridge/mavlink/codec/rx_book.c -lm
 
 demo: setup
 	$(VENV)/bin/microswarm fly --sim 4 --scenario hover --duration 10

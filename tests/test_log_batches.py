@@ -7,6 +7,7 @@ by record, read back with pymavlink.
 """
 from __future__ import annotations
 
+import dataclasses
 import struct
 
 import numpy as np
@@ -111,8 +112,7 @@ def test_stamped_and_gather_are_the_pieces_of_python_slicing():
 
 def _telemetry_state(tm) -> dict:
     """Everything a VehicleTelemetry holds (its counters, stream and states)."""
-    d = dict(vars(tm))
-    d.pop("_alone", None)
+    d = {f.name: getattr(tm, f.name) for f in dataclasses.fields(tm) if f.name != "_alone"}
     d["acks"] = list(d["acks"])
     return d
 

@@ -9,6 +9,13 @@ Loss is counted from MAVLink sequence numbers, and the vehicle's firmware state 
 from its HEARTBEAT (``custom_mode``, the failsafe state of ``firmware_c``) and
 COMMAND_ACKs.  Nothing here is assumed from what was sent.
 
+The bookkeeping of a tick's frames (sequence, loss, the candidate stream, frame counts) is one
+C call too (``codec/rx_book.h``), on arrays of the group that are the truth of its vehicles'
+fields (:class:`_RowTelemetry` reads and writes them); the frames whose content changes the
+state (HEARTBEAT, SYS_STATUS, COMMAND_ACK) and a stream switch that believes a kept HEARTBEAT
+come back to the Python methods here, in arrival order.  ``GroupTelemetry(compiled=False)``
+runs the Python bookkeeping alone: the reference (tests/test_rx_book_differential.py).
+
 An ArduPilot vehicle (``autopilot = "ardupilot"``) speaks the ardupilotmega dialect (SIMSTATE,
 AHRS2, ESC telemetry, ...), which the C parser, built from common.xml, cannot check: its frames
 would be dropped as unknown ids and their sequence numbers counted as loss.  Its bytes are
@@ -35,6 +42,7 @@ _HEARTBEAT = mavlink.MAVLINK_MSG_ID_HEARTBEAT
 _SYS_STATUS = mavlink.MAVLINK_MSG_ID_SYS_STATUS
 _COMMAND_ACK = mavlink.MAVLINK_MSG_ID_COMMAND_ACK
 _STATEFUL = np.array([_HEARTBEAT, _SYS_STATUS, _COMMAND_ACK])
+_STATEFUL_IDS = frozenset(_STATEFUL.tolist())
 RESULT_ACCEPTED = mavlink.MAV_RESULT_ACCEPTED     # a COMMAND_ACK's result: done
 IN_SEQUENCE_GAP = 16    # frames a vehicle's stream may lose between two and still be one stream (a blind
                         # spoofer's guess lands in it 1 time in 16; with signing on, none is accepted)
@@ -233,23 +241,140 @@ class VehicleTelemetry:
         return self.lost / total if total else 0.0
 
 
+_STATES = tuple(FwState)      # a pending report's state as RxBook.pending holds it (its index)
+
+
+class _RowList(list):
+    """A list field of a :class:`_RowTelemetry` as read (a copy: what the code that holds it
+    took), whose item assignments also go to the row's arrays (``c[1] += 1``)."""
+
+    __slots__ = ("_tm", "_put")
+
+    def __init__(self, values, tm, put):
+        super().__init__(values)
+        self._tm, self._put = tm, put
+
+    def __setitem__(self, k, v):
+        super().__setitem__(k, v)
+        self._put(self._tm, k, v)
+
+
+def _put_candidate(tm, k: int, v) -> None:
+    b, i = tm._book, tm._row
+    if k == 0:
+        b.cand_seq[i] = v
+    elif k == 1:
+        b.cand_run[i] = v
+    elif k == 2:
+        b.cand_heard[i] = v is not None
+        if v is not None:
+            b.cand_base[i], b.cand_custom[i], b.cand_time[i] = v
+    else:
+        b.cand_first[i] = v
+
+
+def _put_pending(tm, k: int, v) -> None:
+    b, i = tm._book, tm._row
+    if k == 0:
+        b.pending[i] = _STATES.index(v)
+    elif k == 1:
+        b.pend_armed[i] = v
+    elif k == 2:
+        b.pend_since[i] = v
+    else:
+        b.pending_frames[i] = v
+
+
+def _column(name: str, none=None):
+    """A field held in the group's RxBook array ``name`` at the row (``none``: the array's
+    "none" value read as None)."""
+    def get(self):
+        v = self._views[name][self._row]
+        return None if none is not None and (v == none or v != v) else v
+
+    def put(self, v):
+        self._views[name][self._row] = none if v is None else v
+    return property(get, put, doc=f"RxBook.{name} of the row")
+
+
+class _RowTelemetry(VehicleTelemetry):
+    """A vehicle of a compiled :class:`GroupTelemetry`: the fields the C bookkeeping keeps are its
+    group's arrays (``RxBook``) at its row, read and written here as VehicleTelemetry's."""
+
+    __slots__ = ("_book", "_views", "_row")
+
+    def __init__(self, sysid: int, book, views: dict, row: int):
+        self._book, self._views, self._row = book, views, row
+        super().__init__(sysid)
+
+    frames = _column("frames")
+    lost = _column("lost")
+    out_of_sequence = _column("out_of_sequence")
+    refuted = _column("refuted")
+    _seq = _column("seq", -1)
+    _seq_time = _column("seq_time")
+
+    @property
+    def _candidate(self):
+        b, i = self._book, self._row
+        if b.cand_seq[i] < 0:
+            return None
+        heard = (int(b.cand_base[i]), int(b.cand_custom[i]), float(b.cand_time[i])) if b.cand_heard[i] else None
+        return _RowList((int(b.cand_seq[i]), int(b.cand_run[i]), heard, int(b.cand_first[i])), self, _put_candidate)
+
+    @_candidate.setter
+    def _candidate(self, c) -> None:
+        if c is None:
+            self._book.cand_seq[self._row], self._book.cand_heard[self._row] = -1, 0
+        else:
+            for k, v in enumerate(c):
+                _put_candidate(self, k, v)
+
+    @property
+    def _pending(self):
+        b, i = self._book, self._row
+        if b.pending[i] < 0:
+            return None
+        return _RowList((_STATES[b.pending[i]], bool(b.pend_armed[i]), float(b.pend_since[i]),
+                         int(b.pending_frames[i])), self, _put_pending)
+
+    @_pending.setter
+    def _pending(self, p) -> None:
+        if p is None:
+            self._book.pending[self._row] = -1
+        else:
+            for k, v in enumerate(p):
+                _put_pending(self, k, v)
+
+
 class GroupTelemetry:
     """The telemetry of a group node's vehicles (row i: ``sysids[i]``), parsed a tick at a time.
 
     :meth:`feed` takes every chunk that arrived, parses them in one C call and updates
-    each vehicle's :class:`VehicleTelemetry` (``vehicles[i]``)."""
+    each vehicle's :class:`VehicleTelemetry` (``vehicles[i]``), the bookkeeping of the frames in
+    one C call more (module docstring)."""
 
     def __init__(self, sysids, vehicles: list[VehicleTelemetry] | None = None, key: bytes | None = None,
-                 timestamp: int = 0, autopilots=None):
+                 timestamp: int = 0, autopilots=None, compiled: bool = True):
         """``key``: accept only frames signed with this MAVLink 2 key (the others are counted in
         each vehicle's ``bad_signature``), none older than ``timestamp``.  ``autopilots``: each
         row's autopilot (config ``autopilot``); "ardupilot" rows are parsed as the ardupilotmega
-        dialect by pymavlink (module docstring)."""
-        from microswarm.bridge.mavlink.codec import TelemetryParser
+        dialect by pymavlink (module docstring).  ``vehicles`` (objects of the caller's) or
+        ``compiled=False``: the bookkeeping in Python (the reference of the C)."""
+        from microswarm.bridge.mavlink.codec import BOOK_STATEFUL, RxBook, TelemetryParser
         self.sysids = [int(s) for s in sysids]
-        self.vehicles = vehicles if vehicles is not None else [VehicleTelemetry(s) for s in self.sysids]
-        self.parser = TelemetryParser(len(self.sysids), key=key, timestamp=timestamp)
-        self._foreign = [0] * len(self.sysids)
+        n = len(self.sysids)
+        self.compiled = compiled and vehicles is None
+        if self.compiled:
+            self._book = RxBook(self.sysids, IN_SEQUENCE_GAP, STREAM_SWITCH, STREAM_SILENCE)
+            self._book_stateful = BOOK_STATEFUL
+            views = {name: memoryview(getattr(self._book, name)) for name, _, _ in RxBook._SHARED}
+            self.vehicles = [_RowTelemetry(s, self._book, views, i) for i, s in enumerate(self.sysids)]
+            self._foreign = self._book.foreign
+        else:
+            self.vehicles = vehicles if vehicles is not None else [VehicleTelemetry(s) for s in self.sysids]
+            self._foreign = np.zeros(n, np.int64)
+        self.parser = TelemetryParser(n, key=key, timestamp=timestamp)
         self._sysid_of = np.array(self.sysids, np.int64)
         self._bad = np.zeros(len(self.sysids), np.int64)        # what vehicles[i].bad and bad_signature hold
         self._bad_sig = np.zeros(len(self.sysids), np.int64)
@@ -295,12 +420,47 @@ class GroupTelemetry:
         return self._feed_c(self.parser.parse_arrays(rows, offs, lens, data, datagrams), rows, now)
 
     def _feed_c(self, rx, rows_in, now: float):
-        """The C parser's rows: one parse call, then one pass in arrival order (a frame out of the
-        stream withdraws a report made before it).  At about one frame per vehicle a tick, a
-        plain loop over the frames costs less than numpy passes over the rows (measured: the
-        fixed cost of some 25 numpy calls a tick is more than the loop's).  ``rx``: the frames the
-        parser completed of the chunks of rows ``rows_in``.  Returns the good frames of the rows'
-        own systems as :meth:`feed_records` does."""
+        """The C parser's frames ``rx`` of the chunks of rows ``rows_in``, taken in arrival order
+        (a frame out of the stream withdraws a report made before it): one C pass (rx_book.h),
+        which hands back the few frames of the Python methods one at a time.  At about one frame
+        per vehicle a tick a loop over the frames is the work (numpy passes over the rows cost
+        more: some 25 calls' fixed cost); in Python it was most of the receive path's time.
+        Returns the good frames of the rows' own systems as :meth:`feed_records` does."""
+        if not self.compiled:
+            return self._feed_python(rx, rows_in, now)
+        rec = rx.records
+        out = _NO_RECORDS
+        if len(rec):
+            book, vehicles, m = self._book, self.vehicles, len(rec)
+            book.start(rec)
+            j = book.feed(0, now)
+            while j < m:                 # a frame of the Python methods, then C again after it
+                r = rec[j]
+                tm = vehicles[int(r["row"])]
+                if book.stop == self._book_stateful:
+                    self._stateful(tm, r, book.in_sequence, now)
+                else:                    # a stream switch that believes the HEARTBEAT kept of it
+                    self._frame(tm, r, now)
+                j = book.feed(j + 1, now)
+            rows, start, length = book.good()
+            for row in rows.tolist():    # a plain attribute: read every tick (supervision)
+                vehicles[row].last_frame = now
+            for row in book.confirm_rows():
+                vehicles[row]._confirm(now)
+            out = (rows, rx.raw, start, length)
+        self._update_bad(np.asarray(rows_in, np.intp))
+        return out
+
+    def _frame(self, tm: VehicleTelemetry, r, now: float) -> None:
+        """One frame of the vehicle's system (record ``r``), all of its bookkeeping."""
+        in_sequence = tm._count_seq(int(r["seq"]), now)   # noqa: SLF001 - one class pair, one module
+        tm.frames += 1
+        tm.last_frame = now
+        if int(r["msgid"]) in _STATEFUL_IDS:
+            self._stateful(tm, r, in_sequence, now)
+
+    def _feed_python(self, rx, rows_in, now: float):
+        """:meth:`_feed_c` in Python, one pass over the frames (the reference of the C)."""
         rec = rx.records
         vehicles = self.vehicles
         out = _NO_RECORDS
@@ -332,12 +492,12 @@ class GroupTelemetry:
     def _update_bad(self, rows: np.ndarray) -> None:
         """The bad-frame counts of the rows fed (a row may come more than once), where they changed.
         The counts only grow: where their total is what it was, none changed (the usual tick)."""
-        total = int(self.parser.counts[:, 1:5].sum(dtype=np.int64)) + sum(self._foreign)
+        total = int(self.parser.counts[:, 1:5].sum(dtype=np.int64)) + int(self._foreign.sum())
         if total == self._bad_total:
             return
         self._bad_total = total
         c = self.parser.counts[rows].astype(np.int64)
-        bad = c[:, 1:5].sum(axis=1) + np.asarray(self._foreign, np.int64)[rows]
+        bad = c[:, 1:5].sum(axis=1) + self._foreign[rows]
         changed = (bad != self._bad[rows]) | (c[:, 4] != self._bad_sig[rows])
         if changed.any():
             for r, b_, s_ in zip(rows[changed].tolist(), bad[changed].tolist(), c[changed, 4].tolist()):
@@ -359,7 +519,7 @@ class GroupTelemetry:
                 tm.last_frame = now
                 out.append((row, bytes(msg.get_msgbuf())))
                 self._dialect_state(tm, msg, in_sequence, now)
-            tm.bad = parser.bad + parser.bad_signature + self._foreign[row]
+            tm.bad = parser.bad + parser.bad_signature + int(self._foreign[row])
             tm.bad_signature = parser.bad_signature
             if tm._pending is not None:
                 tm._confirm(now)

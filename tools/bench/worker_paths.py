@@ -6,7 +6,8 @@ vehicle on the other side), hovering; each path measured on its own:
 
 - receive: the vehicles send what they send in flight (ATTITUDE_QUATERNION at 50 Hz, SYS_STATUS
   at 2 Hz, HEARTBEAT at 1 Hz, one datagram a frame), then ``GroupNode._receive`` reads, parses
-  and logs a tick's worth [us per tick, wall];
+  and logs a tick's worth [us per tick, wall], and of it the bookkeeping of the parsed frames
+  (``GroupTelemetry._feed_c``: sequence, loss, states);
 - log: a flush's records of every vehicle into the tlog buffers, 14 batches of one record each as
   the node appends a tick's batch [us of CPU per flush], then one flush of the worker's
   FlightLog written in the caller [us of CPU per flush, process time], and of it the part that
@@ -110,19 +111,30 @@ def measure(n: int) -> dict:
                     veh[s.channel].sendto(m.pack(mav), local[s.channel])
                     mav.seq = (mav.seq + 1) % 256
 
-        ticks = []
+        ticks, feeds = [], []
+        feed_c, fed = node.telemetry._feed_c, [0.0]
+
+        def timed_feed(*args):                     # the bookkeeping of the parsed frames, alone
+            t0 = time.perf_counter()
+            r = feed_c(*args)
+            fed[0] += time.perf_counter() - t0
+            return r
+        node.telemetry._feed_c = timed_feed
         for k in range(300):
             send_tick(k)
             time.sleep(0.002)                      # the datagrams are in the sockets
             node.t = t = clock.now()
             node._stamp = log.stamp(clock.unix_time())
+            fed[0] = 0.0
             t0 = time.perf_counter()
             node._receive(t)
             ticks.append(time.perf_counter() - t0)
+            feeds.append(fed[0])
             node._stamp = None
             _discard(log)
         assert sum(v.tm.frames for v in node.vehicles) > 300 * n // 3, "telemetry did not arrive"
         out["receive_us_per_tick"] = 1e6 * statistics.median(ticks[30:])
+        out["feed_us_per_tick"] = 1e6 * statistics.median(feeds[30:])
 
         record = log.stamp(time.time()) + bytes(50)
         flushes, takes, fills = [], [], []
@@ -369,7 +381,8 @@ def _tree_of(rev: str) -> str:
             os.makedirs(os.path.join(where, "build"), exist_ok=True)
         subprocess.run(cc + ["-o", f"{io}/build/libmsio.so", f"{io}/udp_batch.c"], check=True)
         subprocess.run(cc + ["-isystem", os.path.join(ROOT, "firmware_c/build/mavlink"), "-o",
-                             f"{codec}/build/libmscodec.so", f"{codec}/batch_codec.c"], check=True)
+                             f"{codec}/build/libmscodec.so", *sorted(str(c) for c in Path(codec).glob("*.c"))],
+                       check=True)                                  # every source of it
     control = os.path.join(pkg, "bridge/control/compiled")          # the compiled controller, where it has one
     if os.path.isfile(os.path.join(control, "position.c")) and not os.path.isfile(f"{control}/build/libmscontrol.so"):
         os.makedirs(os.path.join(control, "build"), exist_ok=True)
@@ -433,7 +446,8 @@ def main() -> None:
         med = {k: statistics.median(r[k] for r in rs) for k in rs[0] if k != "code"}
         results[name] = {k: round(v, 1) for k, v in med.items()}
         m = results[name]
-        print(f"{args.vehicles} vehicles, {name:>20}: receive {m['receive_us_per_tick']:6.0f} us/tick; log "
+        print(f"{args.vehicles} vehicles, {name:>20}: receive {m['receive_us_per_tick']:6.0f} us/tick (its telemetry "
+              f"bookkeeping {m['feed_us_per_tick']:5.0f} us); log "
               f"{m['log_cpu_us_per_flush']:6.0f} us CPU/flush (the tick's part {m['log_take_us']:5.0f} us), its records put in {m['log_fill_us']:5.0f} us; status build+pickle {m['status_build_us']:6.0f} us, "
               f"transport {m['status_transport_us']:6.0f} us, states {m['states_us']:5.0f} us, GroupStatus "
               f"{m['group_status_us']:5.0f} us, {m['status_bytes']:.0f} bytes", flush=True)

@@ -4,7 +4,8 @@
 pymavlink's ``*_encode(...).pack(mav)`` (used through ``bridge/mavlink_boundary.GroupCodec``);
 ``TelemetryParser`` parses a group's received bytes in one call, each vehicle with its
 own mavgen parser state, and returns the frames as a numpy structured array plus
-their raw bytes.  The library is ``bridge/mavlink/codec/build/libmscodec.so`` (``make codec``,
+their raw bytes; ``RxBook`` does the sequence and loss bookkeeping of those frames
+(``rx_book.h``; bridge/mavlink/telemetry.py's GroupTelemetry drives it).  The library is ``bridge/mavlink/codec/build/libmscodec.so`` (``make codec``,
 part of ``make setup``), loaded in cffi ABI mode like ``bridge/loopback/firmware.py``.
 
 Rows are vehicle indexes 0..n-1 (the order of ``sysids``); a batch names its rows in
@@ -28,6 +29,7 @@ from pymavlink.dialects.v20 import common as mavlink
 _DIR = Path(__file__).resolve().parent
 LIBRARY = _DIR / "build" / "libmscodec.so"
 _HEADER = _DIR / "batch_codec.h"
+_BOOK_HEADER = _DIR / "rx_book.h"
 
 
 class CodecNotBuilt(RuntimeError):
@@ -36,6 +38,7 @@ class CodecNotBuilt(RuntimeError):
 
 _ffi = FFI()
 _ffi.cdef(declarations(_HEADER))
+_ffi.cdef(declarations(_BOOK_HEADER))
 _library = LazyLibrary(_ffi, LIBRARY, CodecNotBuilt, "run `make codec` (or `make setup`)")
 _load = _library.get
 
@@ -430,3 +433,89 @@ class TelemetryParser:
             fb("uint8_t[]", self._raw), self._raw.size, used, self._pcounts), "parse")
         records = self._rec[:m * RECORD.itemsize].view(RECORD).copy()
         return RxFrames(records, self._raw[:used[0]].tobytes())
+
+
+BOOK_DONE, BOOK_STATEFUL, BOOK_SWITCH = _constant("MSC_BOOK_DONE"), _constant("MSC_BOOK_STATEFUL"), \
+    _constant("MSC_BOOK_SWITCH")
+BOOK_STATEFUL_IDS = tuple(_constant(f"MSC_BOOK_{m}") for m in ("HEARTBEAT", "SYS_STATUS", "COMMAND_ACK"))
+assert BOOK_STATEFUL_IDS == (mavlink.MAVLINK_MSG_ID_HEARTBEAT, mavlink.MAVLINK_MSG_ID_SYS_STATUS,
+                             mavlink.MAVLINK_MSG_ID_COMMAND_ACK)
+_INT64 = _ffi.typeof("int64_t[]")
+_C_TYPES = {np.int32: _INT32, np.int64: _INT64, np.float64: _DOUBLES, np.uint8: _BYTES}
+
+
+class RxBook:
+    """Each row's stream bookkeeping (``rx_book.h``'s msc_book_t) as numpy arrays shared with C:
+    read and write them in place, never rebind them.  ``seq``, ``cand_seq`` -1 and ``pending``
+    -1 are "none", ``last_frame`` NaN "never"; ``pend_armed``, ``pend_since``, ``cand_base``,
+    ``cand_custom``, ``cand_time`` are the caller's alone (C never reads them).
+
+    A tick: :meth:`start` with the parser's records, then :meth:`feed` from 0 and again from
+    j + 1 after the caller has taken record j, until ``stop`` is ``BOOK_DONE``."""
+
+    _SHARED = (("seq", np.int32, -1), ("seq_time", np.float64, -1e300), ("frames", np.int64, 0),
+               ("lost", np.int64, 0), ("out_of_sequence", np.int64, 0), ("refuted", np.int64, 0),
+               ("foreign", np.int64, 0), ("cand_seq", np.int32, -1), ("cand_run", np.int32, 0),
+               ("cand_first", np.int32, 0), ("cand_heard", np.uint8, 0), ("pending", np.int32, -1),
+               ("pending_frames", np.int64, 0))
+    _OWN = (("pend_armed", np.uint8, 0), ("pend_since", np.float64, 0.0), ("cand_base", np.int32, 0),
+            ("cand_custom", np.int64, 0), ("cand_time", np.float64, 0.0))
+
+    def __init__(self, sysids, in_sequence_gap: int, stream_switch: int, stream_silence: float):
+        self._lib = _load()
+        ids = [int(s) for s in sysids]
+        if not ids or any(not 0 <= s <= 255 for s in ids):
+            raise ValueError(f"system ids must be 0..255, got {ids}")
+        self.n = len(ids)
+        self.sysid = np.array(ids, np.uint8)
+        for name, dtype, none in self._SHARED + self._OWN:
+            setattr(self, name, np.full(self.n, none, dtype))
+        self._keep = {"sysid": _ffi.from_buffer("uint8_t[]", self.sysid)}
+        for name, dtype, _ in self._SHARED:
+            self._keep[name] = _ffi.from_buffer(_C_TYPES[dtype], getattr(self, name))
+        self._b = _ffi.new("msc_book_t *", dict(n=self.n, in_sequence_gap=int(in_sequence_gap),
+                                                 stream_switch=int(stream_switch),
+                                                 stream_silence=float(stream_silence), **self._keep))
+        self._t = _ffi.new("msc_book_tick_t *")
+        self._feed = self._lib.msc_book_feed
+        self._tick = None                   # what the tick's C pointers point into
+
+    @property
+    def stop(self) -> int:
+        """Why the last :meth:`feed` returned: BOOK_DONE, BOOK_STATEFUL or BOOK_SWITCH."""
+        return self._t.stop
+
+    @property
+    def in_sequence(self) -> bool:
+        """With BOOK_STATEFUL: the record continued its row's stream."""
+        return bool(self._t.in_sequence)
+
+    def start(self, records: np.ndarray) -> None:
+        """A tick's records (dtype RECORD, C-contiguous), kept until the next start."""
+        if records.dtype != RECORD or not records.flags.c_contiguous:
+            raise ValueError("records: a C-contiguous array of dtype RECORD")
+        m = len(records)
+        good, confirm = np.empty((3, m), np.int64), np.empty(m, np.int32)
+        self._tick = (records, good, confirm)
+        t, g = self._t, _ffi.from_buffer(_INT64, good)
+        t.rec = _ffi.cast("msc_rx_record_t *", _ffi.from_buffer(records))
+        t.m = t.cap = m
+        t.good_row, t.good_off, t.good_len = g, g + m, g + 2 * m
+        t.confirm_rows = _ffi.from_buffer(_INT32, confirm)
+        t.good = t.confirm = 0
+
+    def feed(self, j: int, now: float) -> int:
+        """Take the tick's records from j on; returns the index it stopped at (len(records) when done)."""
+        got = self._feed(self._b, self._t, j, now)
+        if got < 0:
+            _check(got, "RxBook.feed")
+        return got
+
+    def good(self):
+        """(rows, offset, length) int64 of the records of the rows' own systems taken this tick."""
+        g, good = self._t.good, self._tick[1]
+        return good[0, :g], good[1, :g], good[2, :g]
+
+    def confirm_rows(self) -> list[int]:
+        """When done: the rows of the tick's records with a report pending, each once."""
+        return self._tick[2][:self._t.confirm].tolist()
