@@ -245,7 +245,7 @@ def test_every_rare_path_is_taken_and_equal_on_a_long_random_run():
 
         def counted(j, now):
             got = feed(j, now)
-            if got < fast._book._t.m and fast._book.stop == BOOK_SWITCH:
+            if got < fast._book.tick.m and fast._book.tick.stop == BOOK_SWITCH:
                 switches.append(got)
             return got
         fast._book.feed = counted

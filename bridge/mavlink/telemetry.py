@@ -11,10 +11,11 @@ COMMAND_ACKs.  Nothing here is assumed from what was sent.
 
 The bookkeeping of a tick's frames (sequence, loss, the candidate stream, frame counts) is one
 C call too (``codec/rx_book.h``), on arrays of the group that are the truth of its vehicles'
-fields (:class:`_RowTelemetry` reads and writes them); the frames whose content changes the
-state (HEARTBEAT, SYS_STATUS, COMMAND_ACK) and a stream switch that believes a kept HEARTBEAT
-come back to the Python methods here, in arrival order.  ``GroupTelemetry(compiled=False)``
-runs the Python bookkeeping alone: the reference (tests/test_rx_book_differential.py).
+fields (:class:`_RowTelemetry` reads and writes them).  The frames whose content changes the
+state (HEARTBEAT, COMMAND_ACK) and a stream switch that believes a kept HEARTBEAT come back to
+the Python methods here, in arrival order; a SYS_STATUS's battery level, which touches nothing
+else, is set after the pass.  ``GroupTelemetry(compiled=False)`` runs the Python bookkeeping
+alone: the reference (tests/test_rx_book_differential.py).
 
 An ArduPilot vehicle (``autopilot = "ardupilot"``) speaks the ardupilotmega dialect (SIMSTATE,
 AHRS2, ESC telemetry, ...), which the C parser, built from common.xml, cannot check: its frames
@@ -433,18 +434,23 @@ class GroupTelemetry:
         if len(rec):
             book, vehicles, m = self._book, self.vehicles, len(rec)
             book.start(rec)
+            tick = book.tick
             j = book.feed(0, now)
             while j < m:                 # a frame of the Python methods, then C again after it
                 r = rec[j]
                 tm = vehicles[int(r["row"])]
-                if book.stop == self._book_stateful:
-                    self._stateful(tm, r, book.in_sequence, now)
+                if tick.stop == self._book_stateful:
+                    self._stateful(tm, r, bool(tick.in_sequence), now)
                 else:                    # a stream switch that believes the HEARTBEAT kept of it
                     self._frame(tm, r, now)
                 j = book.feed(j + 1, now)
             rows, start, length = book.good()
             for row in rows.tolist():    # a plain attribute: read every tick (supervision)
                 vehicles[row].last_frame = now
+            if tick.batteries:           # SYS_STATUS: sets the battery only, the last one wins
+                b = book.batteries()
+                for row, battery in zip(b[::2], b[1::2]):
+                    vehicles[row].battery_remaining = battery
             for row in book.confirm_rows():
                 vehicles[row]._confirm(now)
             out = (rows, rx.raw, start, length)

@@ -437,9 +437,8 @@ class TelemetryParser:
 
 BOOK_DONE, BOOK_STATEFUL, BOOK_SWITCH = _constant("MSC_BOOK_DONE"), _constant("MSC_BOOK_STATEFUL"), \
     _constant("MSC_BOOK_SWITCH")
-BOOK_STATEFUL_IDS = tuple(_constant(f"MSC_BOOK_{m}") for m in ("HEARTBEAT", "SYS_STATUS", "COMMAND_ACK"))
-assert BOOK_STATEFUL_IDS == (mavlink.MAVLINK_MSG_ID_HEARTBEAT, mavlink.MAVLINK_MSG_ID_SYS_STATUS,
-                             mavlink.MAVLINK_MSG_ID_COMMAND_ACK)
+assert tuple(_constant(f"MSC_BOOK_{m}") for m in ("HEARTBEAT", "SYS_STATUS", "COMMAND_ACK")) == \
+    (mavlink.MAVLINK_MSG_ID_HEARTBEAT, mavlink.MAVLINK_MSG_ID_SYS_STATUS, mavlink.MAVLINK_MSG_ID_COMMAND_ACK)
 _INT64 = _ffi.typeof("int64_t[]")
 _C_TYPES = {np.int32: _INT32, np.int64: _INT64, np.float64: _DOUBLES, np.uint8: _BYTES}
 
@@ -479,30 +478,31 @@ class RxBook:
         self._t = _ffi.new("msc_book_tick_t *")
         self._feed = self._lib.msc_book_feed
         self._tick = None                   # what the tick's C pointers point into
+        self._rows = np.empty(0, np.int32)  # the tick's confirm_rows (m), then battery (2 m)
 
     @property
-    def stop(self) -> int:
-        """Why the last :meth:`feed` returned: BOOK_DONE, BOOK_STATEFUL or BOOK_SWITCH."""
-        return self._t.stop
-
-    @property
-    def in_sequence(self) -> bool:
-        """With BOOK_STATEFUL: the record continued its row's stream."""
-        return bool(self._t.in_sequence)
+    def tick(self):
+        """The tick's msc_book_tick_t: after :meth:`feed`, ``stop`` (why it returned: BOOK_DONE,
+        BOOK_STATEFUL or BOOK_SWITCH) and, with BOOK_STATEFUL, ``in_sequence`` (the record
+        continued its row's stream)."""
+        return self._t
 
     def start(self, records: np.ndarray) -> None:
         """A tick's records (dtype RECORD, C-contiguous), kept until the next start."""
         if records.dtype != RECORD or not records.flags.c_contiguous:
             raise ValueError("records: a C-contiguous array of dtype RECORD")
         m = len(records)
-        good, confirm = np.empty((3, m), np.int64), np.empty(m, np.int32)
-        self._tick = (records, good, confirm)
+        good = np.empty((3, m), np.int64)           # handed out: a new one each tick
         t, g = self._t, _ffi.from_buffer(_INT64, good)
+        if self._rows.size < 3 * m:                 # used within the tick: kept, grown
+            self._rows = np.empty(6 * m, np.int32)
+            self._c_rows = _ffi.from_buffer(_INT32, self._rows)
+        self._tick = (records, good)
         t.rec = _ffi.cast("msc_rx_record_t *", _ffi.from_buffer(records))
         t.m = t.cap = m
         t.good_row, t.good_off, t.good_len = g, g + m, g + 2 * m
-        t.confirm_rows = _ffi.from_buffer(_INT32, confirm)
-        t.good = t.confirm = 0
+        t.confirm_rows, t.battery = self._c_rows, self._c_rows + m
+        t.good = t.confirm = t.batteries = 0
 
     def feed(self, j: int, now: float) -> int:
         """Take the tick's records from j on; returns the index it stopped at (len(records) when done)."""
@@ -518,4 +518,9 @@ class RxBook:
 
     def confirm_rows(self) -> list[int]:
         """When done: the rows of the tick's records with a report pending, each once."""
-        return self._tick[2][:self._t.confirm].tolist()
+        return self._rows[:self._t.confirm].tolist()
+
+    def batteries(self) -> list[int]:
+        """row, battery_remaining, row, ... of the SYS_STATUS records taken this tick, in order."""
+        m = self._t.m
+        return self._rows[m:m + 2 * self._t.batteries].tolist()

@@ -11,9 +11,10 @@ static int seq_gap(int a, int b)
     return (a - b - 1 + 512) % 256;
 }
 
+/* the messages whose effect on the vehicle's state is the caller's, in arrival order */
 static int stateful(uint32_t msgid)
 {
-    return msgid == MSC_BOOK_HEARTBEAT || msgid == MSC_BOOK_SYS_STATUS || msgid == MSC_BOOK_COMMAND_ACK;
+    return msgid == MSC_BOOK_HEARTBEAT || msgid == MSC_BOOK_COMMAND_ACK;
 }
 
 static void drop_candidate(msc_book_t *b, int r)
@@ -128,6 +129,14 @@ long msc_book_feed(msc_book_t *b, msc_book_tick_t *t, long from, double now)
             t->stop = MSC_BOOK_STATEFUL;
             t->in_sequence = in_sequence;
             return j;
+        }
+        if (x->msgid == MSC_BOOK_SYS_STATUS) {
+            if (t->batteries >= t->cap) {
+                return MSC_ERR_CAPACITY;
+            }
+            t->battery[2 * t->batteries] = r;
+            t->battery[2 * t->batteries + 1] = x->battery_remaining;
+            t->batteries += 1;
         }
     }
     t->stop = MSC_BOOK_DONE;

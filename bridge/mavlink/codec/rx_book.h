@@ -21,8 +21,8 @@ enum {
     MSC_BOOK_COMMAND_ACK = 77,
     /* why msc_book_feed returned (msc_book_out_t.stop) */
     MSC_BOOK_DONE = 0,            /* every record taken */
-    MSC_BOOK_STATEFUL = 1,        /* record j counted; its message is the caller's (in_sequence says
-                                     whether it continued the vehicle's stream) */
+    MSC_BOOK_STATEFUL = 1,        /* record j counted; its message (a HEARTBEAT or COMMAND_ACK) is the
+                                     caller's (in_sequence says whether it continued the stream) */
     MSC_BOOK_SWITCH = 2           /* record j untouched (but listed as good): it makes a candidate
                                      stream the vehicle's, whose kept HEARTBEAT the caller believes,
                                      so its whole bookkeeping is the caller's */
@@ -54,26 +54,29 @@ typedef struct {
 typedef struct {
     const msc_rx_record_t *rec;   /* the tick's records, msc_parse's, in arrival order */
     long m;                       /* how many */
-    long cap;                     /* entries each of good_* and confirm_rows holds (m suffices) */
+    long cap;                     /* entries each of good_* and confirm_rows holds, pairs battery (m suffices) */
     int64_t *good_row;            /* the records of the rows' own systems: row, */
     int64_t *good_off;            /* offset and */
     int64_t *good_len;            /* length of the frame */
     int32_t *confirm_rows;        /* when done: the rows of the tick with a report pending */
+    int32_t *battery;             /* (row, battery_remaining) of each SYS_STATUS counted, 2 entries */
     long good;                    /* in/out: entries of good_* written so far (0 at the tick's start) */
     int stop;                     /* out: MSC_BOOK_DONE, _STATEFUL or _SWITCH */
     int in_sequence;              /* out, with MSC_BOOK_STATEFUL */
     long confirm;                 /* out, with MSC_BOOK_DONE: rows written to confirm_rows */
+    long batteries;               /* in/out: pairs written to battery (0 at the tick's start) */
 } msc_book_tick_t;
 
 /*
  * Take records rec[from .. m) of the tick t, each of row rec[i].row. A record of another
  * system than the row's counts in foreign. One of the row's system is listed (row, offset,
- * length) at good_*[t->good++] and counted as VehicleTelemetry._count_seq does, and frames + 1.
- * Returns the index j of the record it stopped at (t->stop): m when done, else a record left to
- * the caller, which calls again from j + 1. When done, confirm_rows[0 .. t->confirm) are the
+ * length) at good_*[t->good++] and counted as VehicleTelemetry._count_seq does, and frames + 1;
+ * a SYS_STATUS's battery_remaining is listed in battery (the caller sets it, in this order: it
+ * changes nothing else). Returns the index j of the record it stopped at (t->stop): m when done,
+ * else a record left to the caller, which calls again from j + 1. When done, confirm_rows[0 .. t->confirm) are the
  * rows of rec[0 .. m) with a report pending, each once. Returns MSC_ERR_ROW at a record of a row
- * outside 0..n-1, MSC_ERR_CAPACITY where good_* or confirm_rows are full (the records before it
- * taken; a caller bug).
+ * outside 0..n-1, MSC_ERR_CAPACITY where good_*, confirm_rows or battery are full (the records
+ * before it taken; a caller bug).
  */
 long msc_book_feed(msc_book_t *b, msc_book_tick_t *t, long from, double now);
 
