@@ -42,6 +42,7 @@ the filters' own calls, and the bus takes them as a slice when they hold every v
 from __future__ import annotations
 
 import collections
+import math
 
 import numpy as np
 
@@ -84,6 +85,8 @@ class MocapNode:
         self.frames = 0
         self.samples = 0
         self._lost = np.zeros(n, bool)
+        self._any_lost = False                      # self._lost.any()
+        self._seen_all = -math.inf                  # [s] every vehicle's latest sample is this (a usual frame's)
         self._raw = np.zeros((n, 3))
         self._quat = np.tile([1.0, 0.0, 0.0, 0.0], (n, 1))
         self._frame = _compiled.FrameKernel(self) if compiled else None   # the usual frame in one call
@@ -121,15 +124,20 @@ class MocapNode:
                 self.filter.update(idx, ts, pos)
                 self.rates.update_quat(idx, ts, quat)
                 self.sightings.saw(rows, ts)
+                self._seen_all = -math.inf
                 self._raw[rows] = pos
                 self._quat[rows] = quat
-            if self._lost.any():
+            else:                                               # the C call saw every vehicle at ts
+                self._seen_all = ts
+            if self._any_lost:
                 back = idx[self._lost[idx]]
                 if len(back):
                     self._event(t, "tracking_regained", f"{self._named(back)}: tracked again")
                 self._lost[rows] = False
+                self._any_lost = bool(self._lost.any())
             if taken is not None and self._whole_bus:          # the slots built in that call too
-                self.bus.publish_rows(taken)
+                if not self._frame.on_bus:                      # (else written onto the bus there)
+                    self.bus.publish_rows(taken)
             else:
                 self.bus.publish(rows, ts, pos, quat, self.filter.p[rows], self.filter.v[rows])
             self.frames += 1
@@ -144,11 +152,18 @@ class MocapNode:
         elif self.stalled and self._last_frame == t:
             self.stalled = False
             self._event(t, "resumed", "mocap frames arrive again")
+        if t - self._seen_all > self.tracking_timeout:    # (else every vehicle was seen since: none lost)
+            self._lose(t)
+
+    def _lose(self, t: float) -> None:
+        """Vehicles unseen for more than the tracking timeout at t [s], not lost before: lost
+        (an event, and published as tracking lost)."""
         over = self.sightings.unseen(t) > self.tracking_timeout
         newly_lost = over & ~self._lost & np.isfinite(self.last_seen) if over.any() else None
         if newly_lost is not None and newly_lost.any():
             idx = np.flatnonzero(newly_lost)
             self._lost[idx] = True
+            self._any_lost = True
             self._event(t, "tracking_lost", f"{self._named(idx)}: unseen for more than {self.tracking_timeout:g} s")
             self.bus.publish(idx, self.last_seen[idx], self._raw[idx], self._quat[idx],
                              self.filter.p[idx], self.filter.v[idx],
@@ -165,7 +180,7 @@ class MocapNode:
             valid = np.asarray(frame.valid, bool).reshape(-1)
             pos = np.asarray(frame.pos, float)
             quat = np.asarray(frame.quat, float)
-            if not np.isfinite(t_sample):
+            if not math.isfinite(t_sample):
                 raise ValueError(f"t_sample {t_sample}")
             rows = len(valid)
             if pos.shape != (rows, 3) or quat.shape != (rows, 4):
@@ -173,7 +188,7 @@ class MocapNode:
         except (AttributeError, TypeError, ValueError) as exc:
             self._count(t, "malformed", f"malformed mocap frame dropped ({type(exc).__name__}: {exc})")
             return None
-        if rows == self.n and valid.all():       # every vehicle (the usual frame): no search
+        if rows == self.n and np.count_nonzero(valid) == rows:   # every vehicle (the usual frame): no search
             idx = self._every
             if self._frame is not None:
                 done = self._frame.every(t_sample, pos, quat)

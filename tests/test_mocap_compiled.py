@@ -302,3 +302,54 @@ def test_compiled_usual_frame_is_published_at_time_monotonic():
         got = bus.read(slice(None))
     assert (t0 <= got.t_pub).all() and (got.t_pub <= t1).all()
     assert got.valid.all() and not got.tracking_lost.any() and (got.t_sample == 0.996).all()
+
+
+def _consistent_reads(name: str, n: int, seconds: float, out) -> None:
+    """A reader process: whole-bus reads for ``seconds``; puts (reads, slots whose raw x, y, z
+    or sample time disagree) on ``out``."""
+    import time
+    bus = PoseBus(n, name)
+    reads = torn = 0
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        got = bus.read(slice(None))
+        seen = np.isfinite(got.t_sample)
+        raw = got.raw[seen]
+        k = np.rint((got.t_sample[seen] - 0.996) / 0.01)
+        torn += int(np.count_nonzero((raw[:, 0] != raw[:, 1]) | (raw[:, 1] != raw[:, 2]) | (raw[:, 0] != k)))
+        reads += 1
+    bus.close()
+    out.put((reads, torn))
+
+
+def test_compiled_usual_frame_is_written_onto_the_bus_under_its_sequence_locks():
+    """GIVEN a compiled mocap node of 250 vehicles on a pose bus, and a reader process reading the
+    whole bus as fast as it can
+    WHEN the node ticks 3000 usual frames (frame k: every vehicle at (k, k, k), sampled at
+    0.996 + 0.01 k) with no pause between them
+    THEN the node's C call wrote each frame's slots onto the bus itself (FrameKernel.on_bus), every
+    slot's sequence lock is even and advanced by 2 a frame, and the reader, which read the bus
+    many times while it was being written, never saw a slot of two frames (x, y, z and the sample
+    time of one frame)."""
+    import multiprocessing as mp
+    n, frames = 250, 3000
+    quat = np.tile([1.0, 0.0, 0.0, 0.0], (n, 1))
+    ticks = [[MocapBatch(0.996 + 0.01 * k, 1.0 + 0.01 * k, np.full((n, 3), float(k)), quat, np.ones(n, bool))]
+             for k in range(frames)]
+    ctx = mp.get_context("fork")
+    with PoseBus(n) as bus:
+        node = MocapNode(_Frames(ticks), n, bus)
+        out = ctx.Queue()
+        reader = ctx.Process(target=_consistent_reads, args=(bus.name, n, 1.0, out), daemon=True)
+        reader.start()
+        seq0 = bus.shared[1].copy()
+        on_bus = []
+        for k in range(frames):
+            node.tick(1.0 + 0.01 * k)
+            on_bus.append(node._frame.on_bus)
+        seq = bus.shared[1].copy()
+        reads, torn = out.get(timeout=10.0)
+        reader.join(timeout=5.0)
+    assert all(on_bus)
+    assert (seq - seq0 == 2 * frames).all() and (seq % 2 == 0).all()
+    assert reads > 10 and torn == 0

@@ -35,7 +35,7 @@ _ffi.cdef(declarations(_HEADER))
 _library = LazyLibrary(_ffi, LIBRARY, MocapNotBuilt, "run `make codec` (or `make setup`)")
 _f = _ffi._backend.from_buffer     # ffi.from_buffer without its Python frame: (ctype, buffer)
 # resolved once: from_buffer given the ctype costs half of it given a name
-_D, _I, _L, _B = (_ffi.typeof(t) for t in ("double[]", "intptr_t[]", "int64_t[]", "uint8_t[]"))
+_D, _I, _L, _B, _U = (_ffi.typeof(t) for t in ("double[]", "intptr_t[]", "int64_t[]", "uint8_t[]", "uint64_t[]"))
 _ARRAY_TYPE = {np.dtype(np.float64): _D, np.dtype(np.intp): _I, np.dtype(np.int64): _L, np.dtype(np.uint8): _B}
 
 
@@ -79,15 +79,21 @@ class _StateStruct:
         self.c = _ffi.new(ctype + " *")
         self._views = _Views(owner, widths)
         self._names = tuple(widths)
+        get = operator.attrgetter(*scalars.values())
+        self._scalars = get if len(scalars) > 1 else lambda owner: (get(owner),)   # a tuple of their values
+        self._values: tuple | None = None        # the scalars as last copied
 
     def get(self):
-        owner, c = self.owner, self.c
+        c = self.c
         if self._views.changed():
             for name, ptr in zip(self._names, self._views.ptrs):
                 setattr(c, name, ptr)
-        c.n = self.n
-        for field, attr in self.scalars.items():
-            setattr(c, field, float(getattr(owner, attr)))
+            c.n = self.n
+        values = self._scalars(self.owner)
+        if values != self._values:               # (NaN: copied each time)
+            for field, value in zip(self.scalars, values):
+                setattr(c, field, float(value))
+            self._values = values
         return c
 
 
@@ -157,31 +163,43 @@ class AttitudeKernel:
 
 class FrameKernel:
     """MocapNode's usual frame (every vehicle, in row order) checked and taken in by both
-    filters in one C call (ms_frame_every): the node's filters must be compiled."""
+    filters in one C call (ms_frame_every): the node's filters must be compiled.  When the node
+    publishes the frame's slots whole to a bus that shows its block (PoseBus.shared), the call
+    writes them there itself, under the bus's sequence locks (:attr:`on_bus`)."""
 
     def __init__(self, node):
         self._lib = _library.get()
         self.node, self.n = node, node.n
         self._rows = np.empty((node.n, 16))                 # the frame's pose-bus slots
+        self._q, self._good = np.empty((node.n, 4)), np.empty(node.n, np.bool_)   # and its unit quaternions
+        self._c_out = (_f(_D, self._q), _f(_B, self._good))
         self._c_rows = _f(_D, self._rows)
         self._views = _Views(_NodeArrays(node), dict(raw=3, quat=4, last=1))
+        self.on_bus = False          # the last frame's slots went onto the node's bus in the call
 
     def every(self, t_sample: float, pos, quat):
         """(rows not good, good (n,) bool, quat / |quat| (n, 4), bus rows (n, 16)) of a frame
         pos (n, 3), quat (n, 4) at t_sample; when every row is good (0), both filters, the node's
         raw and quat rows and its sightings have taken the frame in, and the bus rows hold its
-        slots (PoseBus.publish_rows; valid, published now; the buffer is reused by the next
-        frame).  None: not done (nothing changed)."""
+        slots (PoseBus.publish_rows; valid, published now), unless the call wrote them onto the
+        node's bus itself (then :attr:`on_bus`, and the rows are not written).  The buffers of
+        good, quat and the bus rows are the kernel's, reused by the next frame.  None: not done
+        (nothing changed)."""
         n, node = self.n, self.node
         vel, att = node.filter._kernel, node.rates._kernel        # (the node's filters as they are now)
         pos, quat = np.ascontiguousarray(pos, np.float64), np.ascontiguousarray(quat, np.float64)
         if pos.shape != (n, 3) or quat.shape != (n, 4) or node.n != n or vel is None or att is None:
             return None
         self._views.changed()
-        q, good = np.empty((n, 4)), np.empty(n, np.bool_)
+        rows, seq = self._c_rows, _ffi.NULL
+        if node._whole_bus:          # (data (n, 16) float64, seq (n,) uint64) of an open PoseBus, else None
+            data, locks = getattr(node.bus, "shared", (None, None))
+            if data is not None and len(locks) == n:
+                rows, seq = _f(_D, data), _f(_U, locks)
         bad = self._lib.ms_frame_every(vel.state.get(), att.state.get(), t_sample, _f(_D, pos), _f(_D, quat),
-                                       _f(_D, q), _f(_B, good), *self._views.ptrs, self._c_rows)
-        return None if bad < 0 else (bad, good, q, self._rows)
+                                       *self._c_out, *self._views.ptrs, rows, seq)
+        self.on_bus = bad == 0 and seq != _ffi.NULL
+        return None if bad < 0 else (bad, self._good, self._q, self._rows)
 
 
 class _NodeArrays:

@@ -207,7 +207,7 @@ intptr_t ms_wire_poses(intptr_t m, const intptr_t *known, const uint8_t *wire_po
 
 intptr_t ms_frame_every(ms_velocity_state *vs, ms_attitude_state *as, double t_sample, const double *pos,
                         const double *quat, double *q_out, uint8_t *good, double *raw, double *quat_store,
-                        double *last_seen, double *bus_rows)
+                        double *last_seen, double *bus_rows, uint64_t *bus_seq)
 {
     const intptr_t n = vs->n;
     const intptr_t bad = ms_pose_check(n, pos, quat, q_out, good);
@@ -223,6 +223,11 @@ intptr_t ms_frame_every(ms_velocity_state *vs, ms_attitude_state *as, double t_s
     memcpy(quat_store, q_out, (size_t)n * 4 * sizeof *quat_store);
     for (intptr_t i = 0; i < n; i++)
         last_seen[i] = t_sample;
+    if (bus_seq != NULL) {                            /* the sequence locks' write side: odd, then the */
+        for (intptr_t i = 0; i < n; i++)              /* slots' stores after it (release) */
+            __atomic_store_n(&bus_seq[i], bus_seq[i] + 1, __ATOMIC_RELAXED);
+        __atomic_thread_fence(__ATOMIC_RELEASE);
+    }
     for (intptr_t i = 0; i < n; i++) {                /* PoseBus slots: t_sample raw quat pos vel flags t_pub */
         double *row = bus_rows + 16 * i;
         row[0] = t_sample;
@@ -237,5 +242,8 @@ intptr_t ms_frame_every(ms_velocity_state *vs, ms_attitude_state *as, double t_s
     const double t_pub = (double)now.tv_sec + (double)now.tv_nsec * 1e-9;
     for (intptr_t i = 0; i < n; i++)
         bus_rows[16 * i + 15] = t_pub;
+    if (bus_seq != NULL)                              /* even: the slots' stores before it (release) */
+        for (intptr_t i = 0; i < n; i++)
+            __atomic_store_n(&bus_seq[i], bus_seq[i] + 1, __ATOMIC_RELEASE);
     return 0;
 }

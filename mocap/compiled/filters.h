@@ -58,11 +58,13 @@ int ms_attitude_update(ms_attitude_state *s, intptr_t k, const intptr_t *idx, co
  * the attitude-rate filter's updates of every row (q_out: as the node hands them on), raw =
  * pos, quat = q_out, last_seen = t_sample (n,), and the pose bus's slots of the frame in
  * bus_rows (n, 16; mocap/pose_bus.py's layout, flags valid, t_pub CLOCK_MONOTONIC [s] as
- * Python's time.monotonic, taken last).  Returns the rows not good (then nothing but q_out and
- * good is written), or MS_BAD_INDEX when the filters are not both of n vehicles. */
+ * Python's time.monotonic, taken last).  bus_seq: NULL, or the pose bus's sequence locks (n,)
+ * when bus_rows is the bus's own block: then the slots are written under them as PoseBus.publish_rows
+ * does (every lock odd, the slots, every lock even).  Returns the rows not good (then nothing but
+ * q_out and good is written), or MS_BAD_INDEX when the filters are not both of n vehicles. */
 intptr_t ms_frame_every(ms_velocity_state *vs, ms_attitude_state *as, double t_sample, const double *pos,
                         const double *quat, double *q_out, uint8_t *good, double *raw, double *quat_store,
-                        double *last_seen, double *bus_rows);
+                        double *last_seen, double *bus_rows, uint64_t *bus_seq);
 
 /* relative_rotvec: rotation vectors out (k, 3) [rad] from unit attitudes q0 to q1 (k, 4). */
 void ms_relative_rotvec(intptr_t k, const double *q0, const double *q1, double *out);

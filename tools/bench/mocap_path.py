@@ -8,9 +8,14 @@ filters, sightings, pose bus), ticked as each frame arrives.  After a 1.5 s warm
 ``--seconds``:
 
 - child: CPU time (user + system, /proc) of the client child per frame it delivered [us];
-- daemon: CPU time of the measuring process (reader thread + ticks) per frame [us], and
-  of that the source's reader thread (/proc schedstat) and the ticks alone (thread CPU time around
-  MocapNode.tick) [us].
+- daemon: CPU time of the measuring process (reader thread + waits + ticks) per frame [us],
+  and of that the source's reader thread (/proc schedstat), the loop's waits on the source
+  (thread CPU time around MotionCaptureSource.wait, which reads the child's records itself
+  since the loop waits on it) and the ticks alone (thread CPU time around MocapNode.tick) [us];
+  "source" is the reader thread and the waits together;
+- send to pose bus: from the server's send of a frame (its time travels as vehicle 1's x) to
+  the pose bus slot the tick published (its t_pub), p50 and p99 [us] (the latency the daemon's
+  workers see, less the wake-up of a worker).
 
 ``--before REV`` also measures the mocap code of git revision REV (its microswarm/ and
 mocap/ trees, extracted under /tmp, its mocap/compiled library built there as the Makefile
@@ -32,6 +37,9 @@ import sys
 import tempfile
 import time
 
+import numpy as np
+
+CLOCK_WRAP = 8.0   # [s] the send time travels as vehicle 1's x, time.monotonic() modulo this (float32: < 1 us)
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 # the simulator's role: N bodies in a grid, each circling and yawing, 100 Hz, until killed
@@ -39,7 +47,7 @@ _SERVER = r"""
 import sys, time
 import numpy as np
 from microswarm.mocap.natnet_server import NatNetServer
-n = int(sys.argv[1])
+n, CLOCK_WRAP = int(sys.argv[1]), float(sys.argv[2])
 srv = NatNetServer({i: f"vehicle{i}" for i in range(1, n + 1)}, command_port=0)   # any free port, as the simulator
 print("ready", srv.command_port, flush=True)      # bound: a client may connect now
 ids = np.arange(1, n + 1)
@@ -52,6 +60,7 @@ while True:
     yaw, roll = 0.5 * t + ph, 0.1 * np.sin(2 * t + ph)
     quat = np.stack([np.cos(yaw / 2) * np.cos(roll / 2), np.cos(yaw / 2) * np.sin(roll / 2),
                      np.sin(yaw / 2) * np.sin(roll / 2), np.sin(yaw / 2) * np.cos(roll / 2)], 1)
+    pos[0, 0] = time.monotonic() % CLOCK_WRAP      # the send time, for the latency figure
     srv.publish_arrays(k, t, ids, pos, quat, latency=0.004)
     k += 1
     time.sleep(max(0.0, t0 + 0.01 * k - time.monotonic()))
@@ -76,7 +85,8 @@ def measure(n: int, seconds: float) -> dict:
     from microswarm.mocap.node import MocapNode
     from microswarm.mocap.pose_bus import PoseBus
     from microswarm.mocap.sources import MotionCaptureSource
-    server = subprocess.Popen([sys.executable, "-c", _SERVER, str(n)], stdout=subprocess.PIPE, text=True)
+    server = subprocess.Popen([sys.executable, "-c", _SERVER, str(n), str(CLOCK_WRAP)], stdout=subprocess.PIPE,
+                              text=True)
     ready = server.stdout.readline().split()
     if len(ready) != 2 or ready[0] != "ready":
         raise RuntimeError(f"the NatNet server did not start (status {server.wait()})")
@@ -90,18 +100,27 @@ def measure(n: int, seconds: float) -> dict:
             child = src._proc.pid
             reader = src._thread.native_id
 
-            def run(until: float) -> float:
-                tick_s = 0.0
-                while time.monotonic() < until:
-                    if src.wait(0.05):
-                        t0 = time.thread_time()
-                        node.tick(clock.now())
-                        tick_s += time.thread_time() - t0
-                return tick_s
+            slot0 = bus._data[0]             # vehicle 1's pose-bus slot: x [1] is the send time, t_pub [15]
 
-            run(time.monotonic() + 1.5)
+            def run(until: float, latency: list) -> tuple[float, float]:
+                tick_s = wait_s = 0.0
+                while time.monotonic() < until:
+                    t0 = time.thread_time()
+                    arrived = src.wait(0.05)
+                    t1 = time.thread_time()
+                    wait_s += t1 - t0
+                    if arrived:
+                        frames = node.frames
+                        node.tick(clock.now())
+                        tick_s += time.thread_time() - t1
+                        if node.frames != frames:
+                            latency.append(slot0[15] - slot0[1])
+                return tick_s, wait_s
+
+            run(time.monotonic() + 1.5, [])
             frames0, c0, d0, r0 = node.frames, _cpu_s(child), time.process_time(), _cpu_s(os.getpid(), reader)
-            tick_s = run(time.monotonic() + seconds)
+            latency: list = []
+            tick_s, wait_s = run(time.monotonic() + seconds, latency)
             frames, c1, d1 = node.frames - frames0, _cpu_s(child), time.process_time()
             r1 = _cpu_s(os.getpid(), reader)
             samples = node.samples
@@ -109,8 +128,10 @@ def measure(n: int, seconds: float) -> dict:
         server.kill()
         server.wait()
     per = 1e6 / max(frames, 1)
+    lat = np.sort(np.mod(latency, CLOCK_WRAP)) * 1e6 if latency else np.full(1, np.nan)
     return dict(bodies=n, frames=frames, hz=frames / seconds, child_us=(c1 - c0) * per,
-                daemon_us=(d1 - d0) * per, reader_us=(r1 - r0) * per, tick_us=tick_s * per, samples_per_frame=samples / max(node.frames, 1))
+                daemon_us=(d1 - d0) * per, reader_us=(r1 - r0) * per, wait_us=wait_s * per, tick_us=tick_s * per,
+                latency_p50_us=float(np.percentile(lat, 50)), latency_p99_us=float(np.percentile(lat, 99)), samples_per_frame=samples / max(node.frames, 1))
 
 
 def _tree_of(rev: str) -> str:
@@ -159,7 +180,8 @@ def main() -> None:
         print(json.dumps(r))
         return
     variants = ([(f"before ({args.before})", _tree_of(args.before))] if args.before else []) + [("now", None)]
-    results, keys = [], ("hz", "child_us", "daemon_us", "reader_us", "tick_us")
+    results, keys = [], ("hz", "child_us", "daemon_us", "reader_us", "wait_us", "tick_us", "latency_p50_us",
+                         "latency_p99_us")
     for n in (int(s) for s in args.sizes.split(",")):
         runs = {name: [] for name, _ in variants}
         for rep in range(args.repeat):          # the variants alternate: a change of load falls on both
@@ -172,16 +194,24 @@ def main() -> None:
         if args.repeat > 1:
             for name, rs in runs.items():
                 med = {k: statistics.median(r[k] for r in rs) for k in keys}
-                med["two_us"] = statistics.median(r["reader_us"] + r["tick_us"] for r in rs)
+                med["source_us"] = statistics.median(_source_us(r) for r in rs)
+                med["two_us"] = statistics.median(_source_us(r) + r["tick_us"] for r in rs)
                 _line(n, f"median of {len(rs)}, {name}", med)
     print(json.dumps({"bench": "mocap_path", "seconds": args.seconds, "before": args.before, "results": results}))
 
 
+def _source_us(r: dict) -> float:
+    """The source's CPU a frame: its reader thread and the loop's waits on it."""
+    return r["reader_us"] + r.get("wait_us", 0.0)
+
+
 def _line(n: int, name: str, r: dict) -> None:
+    source = r.get("source_us", _source_us(r))
     print(f"{n:4d} bodies, {name:>18}: {r['hz']:5.1f} frames/s; child {r['child_us']:7.0f} us/frame, "
-          f"daemon {r['daemon_us']:7.0f} us/frame (of it reader thread {r['reader_us']:5.0f}, "
-          f"MocapNode.tick {r['tick_us']:5.0f} us; the two {r.get('two_us', r['reader_us'] + r['tick_us']):5.0f})",
-          flush=True)
+          f"daemon {r['daemon_us']:7.0f} us/frame (of it source {source:5.0f} = reader thread "
+          f"{r['reader_us']:5.0f} + waits {r.get('wait_us', 0.0):5.0f}, MocapNode.tick {r['tick_us']:5.0f} us; "
+          f"the two {r.get('two_us', source + r['tick_us']):5.0f}); send to pose bus p50 "
+          f"{r['latency_p50_us']:5.0f} us, p99 {r['latency_p99_us']:5.0f} us", flush=True)
 
 
 if __name__ == "__main__":
