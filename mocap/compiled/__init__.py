@@ -241,7 +241,7 @@ def pose_check(pos: np.ndarray, quat: np.ndarray):
 class WirePoses:
     """ClientStream._poses' decoding of a frame's payload, for the bodies ``known`` (m,) taken in
     turn (indices into the frame's bodies): pos (m, 3), quat (m, 4) [w, x, y, z] unit, good
-    (m,) bool, rows not good."""
+    (m,) bool (the decoder's buffer, written again by its next call), rows not good."""
 
     def __init__(self, bodies: int, known):
         self._lib = _library.get()
@@ -250,13 +250,15 @@ class WirePoses:
         if len(self.known) and (self.known.min() < 0 or self.known.max() >= self.bodies):
             raise ValueError(f"known bodies out of 0..{self.bodies - 1}")
         self._c_known = _f(_I, self.known)
+        self._good = np.empty(len(self.known), np.bool_)
+        self._c_good = _f(_B, self._good)
 
     def __call__(self, payload: bytes, offset: int):
         """payload: bytes; the frame's float32 positions start at ``offset``, its quaternions
         12 * bodies bytes later (the length is the caller's to check)."""
         m = len(self.known)
-        pos, quat, good = np.empty((m, 3)), np.empty((m, 4)), np.empty(m, np.bool_)
+        pos, quat = np.empty((m, 3)), np.empty((m, 4))
         buf = _f(_B, payload)
         bad = self._lib.ms_wire_poses(m, self._c_known, buf + offset, buf + offset + 12 * self.bodies,
-                                      _f(_D, pos), _f(_D, quat), _f(_B, good)) if m else 0
-        return pos, quat, good, bad
+                                      _f(_D, pos), _f(_D, quat), self._c_good) if m else 0
+        return pos, quat, self._good, bad
