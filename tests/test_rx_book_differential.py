@@ -280,7 +280,7 @@ def test_the_book_refuses_rows_outside_the_group_and_a_full_output():
     WHEN a tick's record names row 3, or the records are taken twice in one tick
     THEN IndexError, then RuntimeError (the output full), never a write past the arrays."""
     from microswarm.bridge.mavlink.codec import RECORD
-    book = RxBook([1, 2, 3], 16, 20, 0.3)
+    book = RxBook([1, 2, 3], 16, 20, 0.3, np.zeros((3, 5), np.uint32))
     rec = np.zeros(4, RECORD)
     rec["row"], rec["sysid"], rec["msgid"] = [0, 1, 2, 0], [1, 2, 3, 1], mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION
     book.start(rec)

@@ -366,8 +366,9 @@ class GroupTelemetry:
         self.sysids = [int(s) for s in sysids]
         n = len(self.sysids)
         self.compiled = compiled and vehicles is None
+        self.parser = TelemetryParser(n, key=key, timestamp=timestamp)
         if self.compiled:
-            self._book = RxBook(self.sysids, IN_SEQUENCE_GAP, STREAM_SWITCH, STREAM_SILENCE)
+            self._book = RxBook(self.sysids, IN_SEQUENCE_GAP, STREAM_SWITCH, STREAM_SILENCE, self.parser.counts)
             self._book_stateful = BOOK_STATEFUL
             views = {name: memoryview(getattr(self._book, name)) for name, _, _ in RxBook._SHARED}
             self.vehicles = [_RowTelemetry(s, self._book, views, i) for i, s in enumerate(self.sysids)]
@@ -375,7 +376,6 @@ class GroupTelemetry:
         else:
             self.vehicles = vehicles if vehicles is not None else [VehicleTelemetry(s) for s in self.sysids]
             self._foreign = np.zeros(n, np.int64)
-        self.parser = TelemetryParser(n, key=key, timestamp=timestamp)
         self._sysid_of = np.array(self.sysids, np.int64)
         self._bad = np.zeros(len(self.sysids), np.int64)        # what vehicles[i].bad and bad_signature hold
         self._bad_sig = np.zeros(len(self.sysids), np.int64)
@@ -437,8 +437,8 @@ class GroupTelemetry:
             tick = book.tick
             j = book.feed(0, now)
             while j < m:                 # a frame of the Python methods, then C again after it
-                r = rec[j]
-                tm = vehicles[int(r["row"])]
+                r = _Record(tick.rec[j])
+                tm = vehicles[r.x.row]
                 if tick.stop == self._book_stateful:
                     self._stateful(tm, r, bool(tick.in_sequence), now)
                 else:                    # a stream switch that believes the HEARTBEAT kept of it
@@ -454,6 +454,8 @@ class GroupTelemetry:
             for row in book.confirm_rows():
                 vehicles[row]._confirm(now)
             out = (rows, rx.raw, start, length)
+            if tick.bad == self._bad_total:     # no bad count moved (the total C made)
+                return out
         self._update_bad(np.asarray(rows_in, np.intp))
         return out
 
@@ -572,6 +574,19 @@ class GroupTelemetry:
 
 
 _NO_RECORDS = (np.zeros(0, np.intp), b"", np.zeros(0, np.int64), np.zeros(0, np.int64))
+
+
+class _Record:
+    """A record as C holds it (cffi's msc_rx_record_t), read as a numpy record is (``r["seq"]``):
+    a few times quicker than a numpy record's fields."""
+
+    __slots__ = ("x",)
+
+    def __init__(self, x):
+        self.x = x
+
+    def __getitem__(self, name: str):
+        return getattr(self.x, name)
 
 
 def _frames(rows, raw, start, length) -> list[tuple[int, bytes]]:

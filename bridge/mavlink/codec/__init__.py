@@ -460,7 +460,9 @@ class RxBook:
     _OWN = (("pend_armed", np.uint8, 0), ("pend_since", np.float64, 0.0), ("cand_base", np.int32, 0),
             ("cand_custom", np.int64, 0), ("cand_time", np.float64, 0.0))
 
-    def __init__(self, sysids, in_sequence_gap: int, stream_switch: int, stream_silence: float):
+    def __init__(self, sysids, in_sequence_gap: int, stream_switch: int, stream_silence: float,
+                 counts: np.ndarray):
+        """``counts``: the rows' TelemetryParser.counts, read for the tick's total of bad frames."""
         self._lib = _load()
         ids = [int(s) for s in sysids]
         if not ids or any(not 0 <= s <= 255 for s in ids):
@@ -469,7 +471,10 @@ class RxBook:
         self.sysid = np.array(ids, np.uint8)
         for name, dtype, none in self._SHARED + self._OWN:
             setattr(self, name, np.full(self.n, none, dtype))
-        self._keep = {"sysid": _ffi.from_buffer("uint8_t[]", self.sysid)}
+        if counts.shape != (len(ids), len(COUNTS)) or counts.dtype != np.uint32 or not counts.flags.c_contiguous:
+            raise ValueError(f"counts: ({len(ids)}, {len(COUNTS)}) uint32, C-contiguous (TelemetryParser.counts)")
+        self._counts = counts
+        self._keep = {"sysid": _ffi.from_buffer("uint8_t[]", self.sysid), "counts": _ffi.from_buffer(_UINT32, counts)}
         for name, dtype, _ in self._SHARED:
             self._keep[name] = _ffi.from_buffer(_C_TYPES[dtype], getattr(self, name))
         self._b = _ffi.new("msc_book_t *", dict(n=self.n, in_sequence_gap=int(in_sequence_gap),
@@ -477,8 +482,9 @@ class RxBook:
                                                  stream_silence=float(stream_silence), **self._keep))
         self._t = _ffi.new("msc_book_tick_t *")
         self._feed = self._lib.msc_book_feed
-        self._tick = None                   # what the tick's C pointers point into
-        self._rows = np.empty(0, np.int32)  # the tick's confirm_rows (m), then battery (2 m)
+        self._records = None                # the tick's, which C reads
+        self._good = np.empty((3, 0), np.int64)   # the tick's good rows, offsets, lengths (cap),
+        self._rows = np.empty(0, np.int32)        # confirm_rows (cap), then battery (2 cap)
 
     @property
     def tick(self):
@@ -491,18 +497,17 @@ class RxBook:
         """A tick's records (dtype RECORD, C-contiguous), kept until the next start."""
         if records.dtype != RECORD or not records.flags.c_contiguous:
             raise ValueError("records: a C-contiguous array of dtype RECORD")
-        m = len(records)
-        good = np.empty((3, m), np.int64)           # handed out: a new one each tick
-        t, g = self._t, _ffi.from_buffer(_INT64, good)
-        if self._rows.size < 3 * m:                 # used within the tick: kept, grown
-            self._rows = np.empty(6 * m, np.int32)
-            self._c_rows = _ffi.from_buffer(_INT32, self._rows)
-        self._tick = (records, good)
+        m, t = len(records), self._t
+        if m > t.cap:                       # the tick's outputs, grown (their C views made again)
+            cap = max(m, 2 * t.cap)
+            self._good, self._rows = np.empty((3, cap), np.int64), np.empty(3 * cap, np.int32)
+            g, r = _ffi.from_buffer(_INT64, self._good), _ffi.from_buffer(_INT32, self._rows)
+            t.good_row, t.good_off, t.good_len, t.confirm_rows, t.battery = g, g + cap, g + 2 * cap, r, r + cap
+            t.cap = cap
+        self._records = records
         t.rec = _ffi.cast("msc_rx_record_t *", _ffi.from_buffer(records))
-        t.m = t.cap = m
-        t.good_row, t.good_off, t.good_len = g, g + m, g + 2 * m
-        t.confirm_rows, t.battery = self._c_rows, self._c_rows + m
-        t.good = t.confirm = t.batteries = 0
+        t.m = m
+        t.good = t.batteries = t.confirm = 0
 
     def feed(self, j: int, now: float) -> int:
         """Take the tick's records from j on; returns the index it stopped at (len(records) when done)."""
@@ -512,9 +517,10 @@ class RxBook:
         return got
 
     def good(self):
-        """(rows, offset, length) int64 of the records of the rows' own systems taken this tick."""
-        g, good = self._t.good, self._tick[1]
-        return good[0, :g], good[1, :g], good[2, :g]
+        """(rows, offset, length) int64 of the records of the rows' own systems taken this tick
+        (new arrays)."""
+        g = self._good[:, :self._t.good].copy()
+        return g[0], g[1], g[2]
 
     def confirm_rows(self) -> list[int]:
         """When done: the rows of the tick's records with a report pending, each once."""
@@ -522,5 +528,5 @@ class RxBook:
 
     def batteries(self) -> list[int]:
         """row, battery_remaining, row, ... of the SYS_STATUS records taken this tick, in order."""
-        m = self._t.m
-        return self._rows[m:m + 2 * self._t.batteries].tolist()
+        cap = self._t.cap
+        return self._rows[cap:cap + 2 * self._t.batteries].tolist()

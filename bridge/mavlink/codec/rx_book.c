@@ -140,6 +140,12 @@ long msc_book_feed(msc_book_t *b, msc_book_tick_t *t, long from, double now)
         }
     }
     t->stop = MSC_BOOK_DONE;
+    t->bad = 0;
+    for (k = 0; k < b->n; k++) {
+        const uint32_t *c = &b->counts[k * MSC_RX_NCOUNTS];
+        t->bad += (int64_t)c[MSC_RX_BAD_CRC] + c[MSC_RX_UNKNOWN_ID] + c[MSC_RX_BAD_BYTES] + c[MSC_RX_BAD_SIGNATURE]
+                  + b->foreign[k];
+    }
     t->confirm = 0;
     for (k = 0; k < t->m; k++) {          /* the rows fed this tick with a report pending */
         int32_t r = t->rec[k].row;

@@ -48,6 +48,7 @@ typedef struct {
     uint8_t *cand_heard;          /* 1: the caller keeps a HEARTBEAT of it (cleared with it) */
     int32_t *pending;             /* -1: no setpoint-stopping report pending (else the caller's code) */
     int64_t *pending_frames;      /* frames of the stream since the report */
+    const uint32_t *counts;       /* [n x MSC_RX_NCOUNTS] the rows' parser counts (msc_parse's) */
 } msc_book_t;
 
 /* One tick's records and what msc_book_feed gives back of them; the caller's arrays. */
@@ -65,6 +66,8 @@ typedef struct {
     int in_sequence;              /* out, with MSC_BOOK_STATEFUL */
     long confirm;                 /* out, with MSC_BOOK_DONE: rows written to confirm_rows */
     long batteries;               /* in/out: pairs written to battery (0 at the tick's start) */
+    int64_t bad;                  /* out, with MSC_BOOK_DONE: the bad frames and bytes of all rows,
+                                     counts' MSC_RX_BAD_CRC .. MSC_RX_BAD_SIGNATURE plus foreign */
 } msc_book_tick_t;
 
 /*
