@@ -312,6 +312,40 @@ class ClientStream:
         return batch
 
 
+class _Flag:
+    """threading.Event's set, clear, is_set and wait on one raw lock, held while the flag is
+    clear: a wait is one lock acquire, a set one release (Event's Condition, a new waiter lock
+    a wait, cost a third of the reader's CPU a frame at 100 Hz)."""
+
+    def __init__(self):
+        self._free = threading.Lock()       # held while clear
+        self._free.acquire()
+        self._set = False
+        self._guard = threading.Lock()      # set and clear, one at a time
+
+    def is_set(self) -> bool:
+        return self._set
+
+    def set(self) -> None:
+        with self._guard:
+            if not self._set:
+                self._set = True
+                self._free.release()
+
+    def clear(self) -> None:
+        with self._guard:
+            if self._set:
+                self._free.acquire()        # free while set (or a wait holds it for an instant)
+                self._set = False
+
+    def wait(self, timeout: float) -> bool:
+        """True once the flag is set, at most timeout [s] from now; False if it was not."""
+        if not self._free.acquire(timeout=max(0.0, timeout)):
+            return False
+        self._free.release()
+        return True
+
+
 class MotionCaptureSource:
     """Rigid bodies of a mocap system through libmotioncapture (``motioncapture`` package).
 
@@ -356,7 +390,7 @@ class MotionCaptureSource:
         self._lock = threading.Lock()          # the queue
         self._state_lock = threading.Lock()    # stalled / last_arrival
         self._stop = threading.Event()
-        self._arrived = threading.Event()      # set when a frame is queued: wait() returns at once
+        self._arrived = _Flag()                # set when a frame is queued: wait() returns at once
         self.stream = ClientStream(self.vehicles, self.n, axis_up, self.latency_s, self.stats, self._event)
         self.unknown_names = self.stream.unknown_names
         self._proc: subprocess.Popen | None = None

@@ -318,3 +318,51 @@ def test_log_replay_ned_to_enu(tmp_path):
     assert src.done and src.ready(2000.0) == []
     # one file, default mapping
     assert LogReplaySource(tmp_path / "vehicle-5.tlog", None, clock).sysid_to_index == {5: 0}
+
+
+def test_source_arrival_flag_waits_as_an_event():
+    """GIVEN the flag by which the reader thread wakes a MotionCaptureSource's wait() (one raw lock)
+    WHEN it is waited on clear, set by another thread during a wait, waited on set, cleared, and
+    set and cleared 5000 times each by two threads while a third waits
+    THEN a wait on it clear returns False after its timeout, a wait returns True as soon as the other
+    thread sets it, a wait on it set returns True at once (and leaves it set), a clear makes the
+    next wait time out again, and the race raises nothing and leaves it as the last call does."""
+    import threading
+    from microswarm.mocap.sources import _Flag
+    flag = _Flag()
+    t0 = time.monotonic()
+    assert not flag.wait(0.05) and time.monotonic() - t0 >= 0.05 and not flag.is_set()
+    setter = threading.Timer(0.05, flag.set)
+    t0 = time.monotonic()
+    setter.start()
+    assert flag.wait(5.0) and time.monotonic() - t0 < 2.0
+    t0 = time.monotonic()
+    assert flag.wait(5.0) and flag.wait(0.0) and flag.is_set() and time.monotonic() - t0 < 0.5
+    flag.clear()
+    flag.clear()                                              # twice: no error
+    assert not flag.is_set() and not flag.wait(0.01)
+
+    stop = threading.Event()
+    waits = []
+    waiter = threading.Thread(target=lambda: [waits.append(flag.wait(0.001)) for _ in iter(stop.is_set, True)])
+    waiter.start()
+    errors = []
+
+    def hammer_with(f):
+        try:
+            for _ in range(5000):
+                f()
+        except Exception as exc:   # noqa: BLE001 - a double release would raise here, in the thread
+            errors.append(exc)
+
+    hammer = [threading.Thread(target=hammer_with, args=(f,)) for f in (flag.set, flag.clear)]
+    for h in hammer:
+        h.start()
+    for h in hammer:
+        h.join()
+    stop.set()
+    waiter.join()
+    flag.set()
+    assert flag.is_set() and flag.wait(0.0)
+    flag.clear()
+    assert not flag.is_set() and not flag.wait(0.0) and waits and not errors
