@@ -45,9 +45,9 @@ def library():
 
 
 class _Views:
-    """C views of an object's arrays (attribute names; each C-contiguous, writeable, of its
-    dtype, of ``width`` entries a vehicle, or of -width entries), taken again when one of the
-    attributes is rebound."""
+    """C views of an object's arrays (attribute names, dotted for an attribute's own; each
+    C-contiguous, writeable, of its dtype, of ``width`` entries a vehicle, or of -width
+    entries), taken again when one of the attributes is rebound."""
 
     def __init__(self, owner, widths: dict[str, int]):
         self.owner, self.widths, self.n = owner, widths, owner.n
@@ -174,7 +174,8 @@ class FrameKernel:
         self._q, self._good = np.empty((node.n, 4)), np.empty(node.n, np.bool_)   # and its unit quaternions
         self._c_out = (_f(_D, self._q), _f(_B, self._good))
         self._c_rows = _f(_D, self._rows)
-        self._views = _Views(_NodeArrays(node), dict(raw=3, quat=4, last=1))
+        # the node's arrays a frame writes: its last raw positions and attitudes, its sightings
+        self._views = _Views(node, {"_raw": 3, "_quat": 4, "sightings.last": 1})
         self.on_bus = False          # the last frame's slots went onto the node's bus in the call
 
     def every(self, t_sample: float, pos, quat):
@@ -200,18 +201,6 @@ class FrameKernel:
                                        *self._c_out, *self._views.ptrs, rows, seq)
         self.on_bus = bad == 0 and seq != _ffi.NULL
         return None if bad < 0 else (bad, self._good, self._q, self._rows)
-
-
-class _NodeArrays:
-    """The node's arrays a frame writes: its last raw positions and attitudes, its sightings."""
-
-    def __init__(self, node):
-        self.node = node
-
-    n = property(lambda self: self.node.n)
-    raw = property(lambda self: self.node._raw)
-    quat = property(lambda self: self.node._quat)
-    last = property(lambda self: self.node.sightings.last)
 
 
 def relative_rotvec(q0, q1) -> np.ndarray:
