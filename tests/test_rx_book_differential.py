@@ -70,9 +70,12 @@ class _Sky:
     silences), a spoofer on its system now and then (single frames, bursts, takeovers while the
     vehicle is silent), another system's frames, a corrupted byte."""
 
-    def __init__(self, rng, sysids, rates: dict):
+    def __init__(self, rng, sysids, rates: dict, key: bytes | None = None):
         self.rng, self.sysids, self.r = rng, sysids, rates
         self.mavs = [mavlink.MAVLink(None, srcSystem=s, srcComponent=1) for s in sysids]
+        if key is not None:               # the vehicles sign (MAVLink 2); spoofers and others cannot
+            for m in self.mavs:
+                m.signing.secret_key, m.signing.sign_outgoing, m.signing.timestamp = key, True, 1
         self.spoofers = [mavlink.MAVLink(None, srcSystem=s, srcComponent=1) for s in sysids]
         for m in self.mavs + self.spoofers:
             m.seq = int(rng.integers(256))
@@ -173,20 +176,21 @@ def _limits(gap: int, switch: int, silence: float):
         telemetry.IN_SEQUENCE_GAP, telemetry.STREAM_SWITCH, telemetry.STREAM_SILENCE = saved
 
 
-def _fly(seed: int, n: int, ticks: int, rates: dict, ardupilot: bool, spy=None, limits=None):
+def _fly(seed: int, n: int, ticks: int, rates: dict, ardupilot: bool, spy=None, limits=None, signed=False):
     if limits is not None:
         with _limits(*limits):
-            return _fly(seed, n, ticks, rates, ardupilot, spy)
+            return _fly(seed, n, ticks, rates, ardupilot, spy, signed=signed)
     rng = np.random.default_rng(seed)
     sysids = [int(s) for s in rng.choice(np.arange(1, 200), n, replace=False)]
     autopilots = ["ardupilot" if ardupilot and i == n - 1 else "microswarm" for i in range(n)]
-    fast = GroupTelemetry(sysids, autopilots=autopilots)
-    ref = GroupTelemetry(sysids, autopilots=autopilots, compiled=False)
+    key = bytes(rng.integers(0, 256, 32, np.uint8)) if signed else None
+    fast = GroupTelemetry(sysids, autopilots=autopilots, key=key)
+    ref = GroupTelemetry(sysids, autopilots=autopilots, key=key, compiled=False)
     assert fast.compiled and not ref.compiled
     if spy is not None:
         spy(fast)
     phases = rates if isinstance(rates, list) else [rates]
-    sky = _Sky(rng, sysids, phases[0])
+    sky = _Sky(rng, sysids, phases[0], key)
     for tick in range(ticks):
         sky.r = phases[tick // 300 % len(phases)]
         _host(rng, fast, ref)
@@ -215,19 +219,21 @@ LIMITS = st.sampled_from([(telemetry.IN_SEQUENCE_GAP, telemetry.STREAM_SWITCH, t
 
 
 @settings(max_examples=60, deadline=None)
-@given(seed=st.integers(0, 2**32 - 1), n=st.integers(1, 5), rates=RATES, ardupilot=st.booleans(), limits=LIMITS)
-def test_the_compiled_bookkeeping_equals_the_python_one_tick_after_tick(seed, n, rates, ardupilot, limits):
+@given(seed=st.integers(0, 2**32 - 1), n=st.integers(1, 5), rates=RATES, ardupilot=st.booleans(), limits=LIMITS,
+       signed=st.sampled_from([False, False, True]))
+def test_the_compiled_bookkeeping_equals_the_python_one_tick_after_tick(seed, n, rates, ardupilot, limits, signed):
     """GIVEN n vehicles' channels over 150 ticks of 1/128 s at random rates of silences, reboots,
     losses within and beyond IN_SEQUENCE_GAP (and wraps at 256), HEARTBEATs of every state,
     SYS_STATUS, acknowledgements (to us and to others), a peer component's HEARTBEATs, spoofers'
     frames (single, bursts, takeovers), another system's frames and corrupted bytes; the host
     setting pending_arm, assuming a state, taking acknowledgements; an ArduPilot row or not; the
-    stream limits telemetry.py's or others (tighter, and silences a tick's exact multiple)
+    stream limits telemetry.py's or others (tighter, and silences a tick's exact multiple); signing
+    on (the vehicles sign, the others cannot) or off
     WHEN a compiled GroupTelemetry and a Python one (compiled=False) are fed the same datagrams
     THEN after every tick both return the same frames and every field of every vehicle
     (counters, stream, candidate, pending report, states, acknowledgements, bad counts) and
     each row's count of other systems' frames are the same."""
-    _fly(seed, n, 150, rates, ardupilot, limits=limits)
+    _fly(seed, n, 150, rates, ardupilot, limits=limits, signed=signed)
 
 
 def test_every_rare_path_is_taken_and_equal_on_a_long_random_run():

@@ -445,12 +445,13 @@ _C_TYPES = {np.int32: _INT32, np.int64: _INT64, np.float64: _DOUBLES, np.uint8: 
 
 class RxBook:
     """Each row's stream bookkeeping (``rx_book.h``'s msc_book_t) as numpy arrays shared with C:
-    read and write them in place, never rebind them.  ``seq``, ``cand_seq`` -1 and ``pending``
-    -1 are "none", ``last_frame`` NaN "never"; ``pend_armed``, ``pend_since``, ``cand_base``,
-    ``cand_custom``, ``cand_time`` are the caller's alone (C never reads them).
+    read and write them in place, never rebind them.  ``seq``, ``cand_seq`` and ``pending`` -1
+    are "none"; ``pend_armed``, ``pend_since``, ``cand_base``, ``cand_custom`` and ``cand_time``
+    are the caller's alone (C never reads them).
 
-    A tick: :meth:`start` with the parser's records, then :meth:`feed` from 0 and again from
-    j + 1 after the caller has taken record j, until ``stop`` is ``BOOK_DONE``."""
+    A tick: :meth:`start` with the parser's records, then :meth:`feed` from 0, and again from
+    j + 1 after the caller has taken record j, until ``tick.stop`` is ``BOOK_DONE``; then
+    :meth:`good`, :meth:`batteries`, :meth:`confirm_rows` and ``tick.bad``."""
 
     _SHARED = (("seq", np.int32, -1), ("seq_time", np.float64, -1e300), ("frames", np.int64, 0),
                ("lost", np.int64, 0), ("out_of_sequence", np.int64, 0), ("refuted", np.int64, 0),
