@@ -22,6 +22,11 @@ flight's manifest and tlogs:
 A size at which vehicles did not fly is reported as such (figures of the ones that did).
 
     .venv/bin/python tools/bench/swarm_latency.py [--sizes 20,100,200,250] [--duration 8] [--runs 1] [--realtime]
+        [--before REV]
+
+``--before REV`` flies git revision REV too, each of its flights just before the working
+tree's same one (tools/bench/revision.py), so that a change is measured against the old code
+on the same machine minutes apart.
 
 250 is the top of the range (`layout.vehicles` 1..250, one MAVLink network).  A size whose
 flight fails, or does not end within its time limit (killed then, and said so), is reported
@@ -44,6 +49,8 @@ from pathlib import Path
 import numpy as np
 
 EXE = str(Path(sys.executable).with_name("microswarm"))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import revision  # noqa: E402 - tools/bench/revision.py, beside this file
 # the host failsafes counted, by event kind (bridge/events.py EventKind values)
 FAILSAFE_KINDS = ("mocap_lost", "mocap_lost_before_lift_off", "mocap_disarm", "link_lost", "left_room",
                   "stuck_on_floor", "worker_died", "worker_died_unreported")
@@ -113,7 +120,8 @@ def _cpu_by_process(samples: list, root: int) -> dict[str, float]:
     return {key: round(float(np.median(v)), 1) for key, v in sorted(rates.items())}
 
 
-def fly(n: int, duration: float, d: Path, placement: str = "apart", realtime: bool = False) -> dict:
+def fly(n: int, duration: float, d: Path, placement: str = "apart", realtime: bool = False,
+        tree: str | None = None) -> dict:
     sim_cpus, daemon_cpus = _cpus(placement)
     cfg = d / f"bench-{n}.toml"
     cfg.write_text(f"[sim]\ncpus = {sim_cpus}\n[daemon]\ncpus = {daemon_cpus}\n"
@@ -125,7 +133,7 @@ def fly(n: int, duration: float, d: Path, placement: str = "apart", realtime: bo
     with open(d / f"fly-{n}.out", "w+") as out:
         proc = subprocess.Popen([EXE, "fly", str(cfg), "--sim", str(n), "--duration", str(duration), "--headless",
                                  "--log", str(log), "--socket", str(d / f"ctl-{n}.sock")],
-                                stdout=out, stderr=subprocess.STDOUT, text=True)
+                                stdout=out, stderr=subprocess.STDOUT, text=True, cwd=d, env=revision.env_of(tree))
         try:
             while proc.poll() is None:
                 if time.monotonic() - wall0 > limit:
@@ -207,26 +215,33 @@ def main() -> None:
                     help="apart: the simulator on CPU 0, the daemon on the others; shared: the simulator on "
                          "CPU 0, the daemon on every CPU; free: neither pinned, as `fly --sim N` without a config "
                          "(default: %(default)s)")
+    ap.add_argument("--before", metavar="REV",
+                    help="also fly git revision REV, each of its flights just before the working tree's same "
+                         "flight (the same machine, minutes apart: a ratio worth quoting)")
     ap.add_argument("--realtime", action="store_true",
                     help="fly with [daemon] realtime = true (SCHED_FIFO for the supervisor and workers; needs "
                          "CAP_SYS_NICE or an rtprio limit, else the daemon says so and flies without)")
     a = ap.parse_args()
     out = []
     with tempfile.TemporaryDirectory() as d:
-        runs = [(int(x), k) for x in a.sizes.split(",") for k in range(a.runs)]
-        for n, k in runs:
+        variants = ([(f"before {a.before}", revision.tree_of(a.before))] if a.before else []) + [("now", None)]
+        runs = [(int(x), k, label, tree) for x in a.sizes.split(",") for k in range(a.runs) for label, tree in variants]
+        for n, k, label, tree in runs:
+            where = Path(d) / f"run{k}-{label.replace(' ', '-')}"
             try:
-                (Path(d) / f"run{k}").mkdir(exist_ok=True)
-                r = fly(n, a.duration, Path(d) / f"run{k}", a.placement, a.realtime)
+                where.mkdir(exist_ok=True)
+                r = fly(n, a.duration, where, a.placement, a.realtime, tree)
             except Exception as exc:                 # noqa: BLE001 - one size's failure does not hide the others
                 r = {"vehicles": n, "error": f"{type(exc).__name__}: {exc}"}
             r["run"] = k + 1
+            r["revision"] = label
             r["meets_targets"] = _meets(r)
             out.append(r)
+            tag = f" [{label}]" if a.before else ""
             if "error" in r:
-                print(f"{n:4d} vehicles: the flight did not run: {r['error']}", flush=True)
+                print(f"{n:4d} vehicles{tag}: the flight did not run: {r['error']}", flush=True)
                 continue
-            head = (f"{n:4d} vehicles, {r['workers']} workers ({r['policy']}): {r['flew']}/{n} flew, "
+            head = (f"{n:4d} vehicles{tag}, {r['workers']} workers ({r['policy']}): {r['flew']}/{n} flew, "
                     f"{r['disarmed_at_end']}/{n} landed")
             if r["setpoint_rate_hz_median"] is None:
                 print(f"{head}; no vehicle reached a steady hover", flush=True)
