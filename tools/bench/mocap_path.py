@@ -10,9 +10,8 @@ filters, sightings, pose bus), ticked as each frame arrives.  After a 1.5 s warm
 - child: CPU time (user + system, /proc) of the client child per frame it delivered [us];
 - daemon: CPU time of the measuring process (reader thread + waits + ticks) per frame [us],
   and of that the source's reader thread (/proc schedstat), the loop's waits on the source
-  (thread CPU time around MotionCaptureSource.wait, which reads the child's records itself
-  since the loop waits on it) and the ticks alone (thread CPU time around MocapNode.tick) [us];
-  "source" is the reader thread and the waits together;
+  (thread CPU time around MotionCaptureSource.wait: its wake-up) and the ticks alone (thread
+  CPU time around MocapNode.tick) [us]; "source" is the reader thread and the waits together;
 - send to pose bus: from the server's send of a frame (its time travels as vehicle 1's x) to
   the pose bus slot the tick published (its t_pub), p50 and p99 [us] (the latency the daemon's
   workers see, less the wake-up of a worker).
@@ -22,9 +21,12 @@ mocap/ trees, extracted under /tmp, its mocap/compiled library built there as th
 does, put first on the path of a child interpreter), in the
 same run, beside the working tree's.  CPU times, so a busy machine changes them less than
 wall times, but it still does (caches, frequency): compare figures of one run.  Prints one
-line per size and variant and one JSON line.
+line per size and variant and one JSON line.  ``--placement apart`` (the default) puts the
+server on the first CPU and the measured process and its client child on the others, as
+tools/bench/swarm_latency.py places the simulator and the daemon.
 
     .venv/bin/python tools/bench/mocap_path.py [--sizes 20,250] [--seconds 5] [--before REV] [--repeat R]
+                                               [--placement apart|free]
 """
 from __future__ import annotations
 
@@ -79,14 +81,27 @@ def _cpu_s(pid: int, tid: int | None = None) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def measure(n: int, seconds: float) -> dict:
+def _cpus(placement: str) -> tuple[list[int], list[int]]:
+    """(the server's CPUs, the measured daemon side's and its child's): "apart" as
+    tools/bench/swarm_latency.py places the simulator and the daemon (one CPU for the server,
+    the others for the daemon), "free" where the scheduler likes."""
+    cpus = sorted(os.sched_getaffinity(0))
+    if len(cpus) < 2 or placement == "free":
+        return cpus, cpus
+    return cpus[:1], cpus[1:]
+
+
+def measure(n: int, seconds: float, placement: str = "free") -> dict:
     """One size, in this interpreter (whatever microswarm it imports)."""
     from microswarm.clock import RealClock
     from microswarm.mocap.node import MocapNode
     from microswarm.mocap.pose_bus import PoseBus
     from microswarm.mocap.sources import MotionCaptureSource
+    server_cpus, daemon_cpus = _cpus(placement)
     server = subprocess.Popen([sys.executable, "-c", _SERVER, str(n), str(CLOCK_WRAP)], stdout=subprocess.PIPE,
                               text=True)
+    os.sched_setaffinity(server.pid, server_cpus)
+    os.sched_setaffinity(0, daemon_cpus)                 # the client child inherits it
     ready = server.stdout.readline().split()
     if len(ready) != 2 or ready[0] != "ready":
         raise RuntimeError(f"the NatNet server did not start (status {server.wait()})")
@@ -154,11 +169,12 @@ def _tree_of(rev: str) -> str:
     return top
 
 
-def _run_variant(n: int, seconds: float, tree: str | None) -> dict:
+def _run_variant(n: int, seconds: float, tree: str | None, placement: str) -> dict:
     env = dict(os.environ)
     if tree:
         env["PYTHONPATH"] = tree + os.pathsep + env.get("PYTHONPATH", "")
-    out = subprocess.run([sys.executable, os.path.abspath(__file__), "--one", str(n), "--seconds", str(seconds)],
+    out = subprocess.run([sys.executable, os.path.abspath(__file__), "--one", str(n), "--seconds", str(seconds),
+                          "--placement", placement],
                          capture_output=True, text=True, env=env, timeout=120 + 2 * seconds)
     if out.returncode:
         raise RuntimeError(f"{n} bodies ({tree or 'working tree'}): {out.stderr.strip()[-2000:]}")
@@ -171,10 +187,13 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=5.0)
     ap.add_argument("--before", metavar="REV", help="also measure the mocap code of this git revision")
     ap.add_argument("--repeat", type=int, default=1, help="runs of each variant; their medians are printed too")
+    ap.add_argument("--placement", choices=("apart", "free"), default="apart",
+                    help="apart: the server on one CPU, the daemon side on the others (as swarm_latency.py); "
+                         "free: anywhere")
     ap.add_argument("--one", type=int, help=argparse.SUPPRESS)   # one size, here, printed as JSON
     args = ap.parse_args()
     if args.one:
-        r = measure(args.one, args.seconds)
+        r = measure(args.one, args.seconds, args.placement)
         import microswarm.mocap.sources as s
         r["code"] = os.path.dirname(os.path.dirname(os.path.abspath(s.__file__)))
         print(json.dumps(r))
@@ -186,7 +205,7 @@ def main() -> None:
         runs = {name: [] for name, _ in variants}
         for rep in range(args.repeat):          # the variants alternate: a change of load falls on both
             for name, tree in variants:
-                r = _run_variant(n, args.seconds, tree)
+                r = _run_variant(n, args.seconds, tree, args.placement)
                 r["variant"], r["repeat"] = name, rep
                 results.append(r)
                 runs[name].append(r)
@@ -197,7 +216,8 @@ def main() -> None:
                 med["source_us"] = statistics.median(_source_us(r) for r in rs)
                 med["two_us"] = statistics.median(_source_us(r) + r["tick_us"] for r in rs)
                 _line(n, f"median of {len(rs)}, {name}", med)
-    print(json.dumps({"bench": "mocap_path", "seconds": args.seconds, "before": args.before, "results": results}))
+    print(json.dumps({"bench": "mocap_path", "seconds": args.seconds, "before": args.before,
+                      "placement": args.placement, "results": results}))
 
 
 def _source_us(r: dict) -> float:
