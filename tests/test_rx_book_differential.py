@@ -19,6 +19,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from microswarm.bridge.mavlink.codec import BOOK_SWITCH, RxBook
 from microswarm.bridge.mavlink import telemetry
 from microswarm.bridge.mavlink.telemetry import FW_STATES, GroupTelemetry, VehicleTelemetry
+from microswarm.bridge.supervision import conditions
 
 ARMED = mavlink.MAV_MODE_FLAG_SAFETY_ARMED
 FLYING, FAILSAFE, TERMINATED = (FW_STATES.index(s) for s in ("flying", "failsafe", "terminated"))
@@ -203,7 +204,24 @@ def _fly(seed: int, n: int, ticks: int, rates: dict, ardupilot: bool, spy=None, 
         for a, b in zip(fast.vehicles, ref.vehicles):
             assert _state(a) == _state(b), (tick, a.sysid)
         assert fast._foreign.tolist() == ref._foreign.tolist(), tick
+        _same_conditions(fast, ref, tick * TICK)
     return fast, ref
+
+
+def _same_conditions(fast: GroupTelemetry, ref: GroupTelemetry, t: float) -> None:
+    """The supervision's telemetry conditions read from the compiled group's columns are the
+    ones read a vehicle at a time from the reference's objects."""
+    n = len(ref.vehicles)
+    args = dict(unseen=np.zeros(n), seen=np.zeros(n), pos=np.zeros((n, 3)), R=np.tile(np.eye(3), (n, 1, 1)),
+                ref_pos=np.zeros((n, 3)), ref_end=np.zeros(n), waiting_arm=np.zeros(n, bool),
+                waiting_termination=np.zeros(n, bool), room=conditions.walls((-1, -1, 0), (1, 1, 2)), battery_limit=30,
+                ardupilot=np.zeros(n, bool), accepted=0)
+    a = conditions.measure(t, telemetry=fast.vehicles, columns=fast, **args)
+    b = conditions.measure(t, telemetry=ref.vehicles, **args)
+    for name in ("fw_failsafe", "fw_terminated", "fw_disarmed", "link_silent", "battery", "battery_low", "armed"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=f"t {t}: {name}")
+    np.testing.assert_array_equal(a._fw, b._fw)
+    np.testing.assert_array_equal(a._last, b._last)
 
 
 RATES = st.fixed_dictionaries({

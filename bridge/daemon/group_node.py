@@ -572,7 +572,8 @@ class GroupNode:
             t, unseen=self.unseen(t), seen=self.seen, pos=self.pos, R=self.R,
             ref_pos=self.ref_now.pos if self.ref_now is not None else self.pos, ref_end=self._ref_end,
             telemetry=self.telemetry.vehicles, waiting_arm=arming & ~estop if conditions.count(estop) else arming,
-            waiting_termination=estop, room=self._walls, battery_limit=st.battery_land_percent, ardupilot=self._is_ap, accepted=RESULT_ACCEPTED)
+            waiting_termination=estop, room=self._walls, battery_limit=st.battery_land_percent, ardupilot=self._is_ap, accepted=RESULT_ACCEPTED,
+            columns=self.telemetry if self.telemetry.compiled else None)
         self.sup, act = rules.step(sup, c, self._autopilots, arm_timeout=st.arm_timeout, arm_retries=st.arm_retries,
                                    disarm_delay=st.disarm_delay)
         self._act(act, t)

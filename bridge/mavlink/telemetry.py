@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import math
 
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega
@@ -39,6 +40,8 @@ from microswarm.bridge.mavlink.boundary import BASE_COMPONENT, BASE_SYSTEM, VEHI
 from microswarm.onboard import ONBOARD, FwState
 
 FW_STATES = tuple(FwState(n) for n in ONBOARD.state_names)   # by HEARTBEAT.custom_mode (microswarm/onboard.toml)
+FW_CODE = {s: k for k, s in enumerate(FwState)}    # a firmware state as a number: GroupTelemetry.fw_code
+_BY_CODE = tuple(FwState)
 _HEARTBEAT = mavlink.MAVLINK_MSG_ID_HEARTBEAT
 _SYS_STATUS = mavlink.MAVLINK_MSG_ID_SYS_STATUS
 _COMMAND_ACK = mavlink.MAVLINK_MSG_ID_COMMAND_ACK
@@ -309,6 +312,26 @@ class _RowTelemetry(VehicleTelemetry):
         super().__init__(sysid)
 
     frames = _column("frames")
+    # what the supervision reads of every vehicle every tick: GroupTelemetry's columns
+    last_frame = _column("last_frame", math.nan)
+    battery_remaining = _column("battery")
+
+    @property
+    def armed(self) -> bool:
+        return bool(self._views["armed"][self._row])
+
+    @armed.setter
+    def armed(self, v) -> None:
+        self._views["armed"][self._row] = 1 if v else 0
+
+    @property
+    def fw_state(self) -> FwState:
+        return _BY_CODE[self._views["fw_code"][self._row]]
+
+    @fw_state.setter
+    def fw_state(self, v) -> None:
+        self._views["fw_code"][self._row] = FW_CODE[FwState(v)]
+
     lost = _column("lost")
     out_of_sequence = _column("out_of_sequence")
     refuted = _column("refuted")
@@ -370,7 +393,15 @@ class GroupTelemetry:
         if self.compiled:
             self._book = RxBook(self.sysids, IN_SEQUENCE_GAP, STREAM_SWITCH, STREAM_SILENCE, self.parser.counts)
             self._book_stateful = BOOK_STATEFUL
+            # what the supervision reads every tick, as columns (conditions.measure): each vehicle's
+            # last frame's time (NaN: never), battery, armed and firmware state (FW_CODE)
+            self.last_frame = np.full(n, np.nan)
+            self.battery = np.full(n, -1, np.int64)
+            self.armed = np.zeros(n, np.uint8)
+            self.fw_code = np.full(n, FW_CODE[FwState.UNKNOWN], np.int64)
             views = {name: memoryview(getattr(self._book, name)) for name, _, _ in RxBook._SHARED}
+            views.update(last_frame=memoryview(self.last_frame), battery=memoryview(self.battery),
+                         armed=memoryview(self.armed), fw_code=memoryview(self.fw_code))
             self.vehicles = [_RowTelemetry(s, self._book, views, i) for i, s in enumerate(self.sysids)]
             self._foreign = self._book.foreign
         else:
@@ -445,8 +476,7 @@ class GroupTelemetry:
                     self._frame(tm, r, now)
                 j = book.feed(j + 1, now)
             rows, start, length = book.good()
-            for row in rows.tolist():    # a plain attribute: read every tick (supervision)
-                vehicles[row].last_frame = now
+            self.last_frame[rows] = now  # each vehicle heard (its last_frame), in one pass
             if tick.batteries:           # SYS_STATUS: sets the battery only, the last one wins
                 b = book.batteries()
                 for row, battery in zip(b[::2], b[1::2]):

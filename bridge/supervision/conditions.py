@@ -85,26 +85,31 @@ def _acks(take, rows, n: int) -> np.ndarray:
 
 
 def measure(t: float, *, unseen, seen, pos, R, ref_pos, ref_end, telemetry, waiting_arm, waiting_termination,
-            room, battery_limit: int, ardupilot, accepted: int) -> Conditions:
+            room, battery_limit: int, ardupilot, accepted: int, columns=None) -> Conditions:
     """The conditions at flight time t.  ``telemetry``: each row's VehicleTelemetry; the
     acknowledgements are taken (read once) of the rows ``waiting_arm`` (an arm or disarm sent)
     and ``waiting_termination`` (a flight termination sent); ``room``: its :func:`walls`;
     ``accepted``: MAV_RESULT_ACCEPTED.  The telemetry is read now (but ``armed``, which only
     the rules of a take-off's or landing's end and of a vehicle disarmed by itself read: in the
     step of this tick, before any telemetry is fed); a field derived from it or from the arrays
-    given is computed when a rule first reads it (:class:`_Measured`)."""
+    given is computed when a rule first reads it (:class:`_Measured`).  ``columns``: the same
+    telemetry's columns (a compiled GroupTelemetry: ``last_frame``, ``battery``, ``armed``,
+    ``fw_code``), read as arrays instead of a vehicle at a time."""
     n = len(telemetry)
+    if columns is not None:
+        fw, last = columns.fw_code.copy(), columns.last_frame.copy()
+        battery = columns.battery.copy() if battery_limit > 0 else np.full(n, -1)
+    else:
+        fw, last = np.fromiter(map(_FW.__getitem__, map(_fw_state, telemetry)), np.intp, n), _last_frames(telemetry, n)
+        # the charge is read only where it may land a vehicle (flight.battery_land_percent 0: never)
+        battery = np.fromiter(map(_battery, telemetry), np.int64, n) if battery_limit > 0 else np.full(n, -1)
     arm_rows = np.flatnonzero(waiting_arm).tolist() if count(waiting_arm) else ()
     term_rows = np.flatnonzero(waiting_termination).tolist() if count(waiting_termination) else ()
     return _Measured(
         t=t, unseen=unseen, ardupilot=ardupilot, battery_limit=battery_limit,
         link_grace=t > limits.LINK_LOST + limits.GCS_HEARTBEAT,
         _n=n, _seen=seen, _pos=pos, _R=R, _ref_pos=ref_pos, _ref_end=ref_end, _room=room, _accepted=accepted,
-        _fw=np.fromiter(map(_FW.__getitem__, map(_fw_state, telemetry)), np.intp, n),
-        _tel=telemetry,
-        _last=_last_frames(telemetry, n),
-        # the charge is read only where it may land a vehicle (flight.battery_land_percent 0: never)
-        battery=np.fromiter(map(_battery, telemetry), np.int64, n) if battery_limit > 0 else np.full(n, -1),
+        _fw=fw, _tel=telemetry, _columns=columns, _last=last, battery=battery,
         _arm=_acks(lambda i: telemetry[i].take_arm_ack(), arm_rows, n) if arm_rows else None,
         _term=_acks(lambda i: telemetry[i].take_termination_ack(), term_rows, n) if term_rows else None)
 
@@ -143,6 +148,8 @@ class _Measured(Conditions):
 
     @_lazy
     def armed(self):
+        if self._columns is not None:
+            return self._columns.armed.astype(bool)
         return np.fromiter(map(_armed, self._tel), bool, self._n)
 
     @_lazy
