@@ -609,3 +609,46 @@ def test_nodes_exit_when_their_supervisor_dies_even_with_their_status_undrained(
             os.killpg(proc.pid, signal.SIGKILL)
         except ProcessLookupError:
             pass
+
+
+@pytest.mark.realtime
+def test_the_simulator_serves_each_mocap_frame_when_it_arrives_not_when_its_step_ends():
+    """GIVEN the real-time loopback world of 3 vehicles whose every other fleet step costs 6 ms
+    more (as the steps that carry the vehicles' telemetry cost more at 250 vehicles)
+    WHEN it runs for 0.5 s
+    THEN every mocap frame was served with the mocap's latency exactly (8 ms after its sample),
+    never before that time on the wall clock, and one frame a step: the frames' serving
+    times do not take the steps' costs by turns."""
+    from microswarm import airframe as airframe_mod
+    from microswarm.bridge.loopback import sim_server
+    from microswarm.bridge.loopback.sensors import MocapNoise
+    cfg = load_config(None, n_sim=3)
+    world = None
+    for base in np.random.default_rng().integers(20000, 60000 - 256, 8):
+        try:
+            world = sim_server.SimWorld(cfg, airframe_mod.load_airframe(), int(base), 0)
+            break
+        except OSError:
+            continue
+    assert world is not None
+    advance, publish, served = world.fleet.advance_to, world.natnet.publish_arrays, []
+
+    def costly(t):
+        if round(t / sim_server.TICK) % 2:
+            time.sleep(0.006)
+        return advance(t)
+
+    def recorded(frame_no, t_sample, ids, pos, quat, latency):
+        served.append((time.monotonic(), t_sample, latency))
+        return publish(frame_no, t_sample, ids, pos, quat, latency=latency)
+    world.fleet.advance_to, world.natnet.publish_arrays = costly, recorded
+    try:
+        t0 = time.monotonic()
+        world.run(lambda: False, duration=0.5)
+    finally:
+        world.close()
+    wall, t_sample, latency = (np.array(x) for x in zip(*served))
+    assert len(served) >= 45
+    np.testing.assert_allclose(latency, MocapNoise.latency, atol=1e-9)
+    assert (wall - t0 >= t_sample + latency - 1e-3).all()     # never early (a loaded machine: only later)
+    assert np.allclose(np.diff(t_sample), sim_server.TICK)

@@ -133,6 +133,10 @@ class MocapModel:
         quat[~valid] = np.nan
         self._queue.append(MocapBatch(t, t + nz.latency, pos, quat, valid))
 
+    def next_arrival(self) -> float | None:
+        """When the oldest frame taken arrives [s] (None: none waiting)."""
+        return self._queue[0].t_arrival if self._queue else None
+
     def ready(self, t: float) -> list[MocapBatch]:
         """Frames that have arrived by time t [s], oldest first (removed from the queue).
 

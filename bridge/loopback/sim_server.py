@@ -126,7 +126,11 @@ class SimWorld:
         self.frame_no = 0              # NatNet frames published
 
     def run(self, should_stop, duration: float | None = None, report=None) -> None:
-        """Advance in real time, 10 ms at a time, until ``should_stop()`` or ``duration`` [s]."""
+        """Advance in real time, 10 ms at a time, until ``should_stop()`` or ``duration`` [s]; each
+        mocap frame is served when it arrives (its sample time + the mocap latency), as a mocap
+        system serves its frames: not when the fleet's step that took it ends, which would move
+        each frame with the step's cost (every other step carries the vehicles' telemetry: at 250
+        vehicles the frames came 7.5 and 12.5 ms apart by turns)."""
         clock = RealClock()
         k, next_report = 0, REPORT_PERIOD
         fleet, natnet = self.fleet, self.natnet
@@ -151,13 +155,24 @@ class SimWorld:
                        f"{natnet.stats['frames']} mocap frames, {len(natnet.clients)} NatNet clients, "
                        f"behind real time {1e3 * max(0.0, clock.now() - t):.1f} ms")
                 next_report += REPORT_PERIOD
+            self._serve_until(clock, t + TICK)
             k += 1
         self.ticks = k
+
+    def _serve_until(self, clock, end: float) -> None:
+        """The mocap frames due before ``end`` [s], each at its arrival time (waiting for it)."""
+        while (arrival := self.fleet.mocap.next_arrival()) is not None and arrival < end:
+            clock.sleep_until(arrival)
+            self._serve(self.fleet.mocap.ready(arrival), arrival)
 
     def step(self, t: float) -> None:
         """Advance the fleet to t [s] and serve the mocap frames that have arrived by then."""
         self.fleet.advance_to(t)
-        for frame in self.fleet.mocap.ready(t):
+        self._serve(self.fleet.mocap.ready(t), t)
+
+    def _serve(self, frames, t: float) -> None:
+        """Mocap frames to the NatNet clients at time t [s] (their latency: t less the sample time)."""
+        for frame in frames:
             self.frame_no += 1
             seen = frame.vehicle
             self.natnet.publish_arrays(self.frame_no, frame.t_sample, self.sysid_of[seen], frame.pos[seen],
