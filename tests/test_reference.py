@@ -147,3 +147,19 @@ def test_batch_shapes():
     batch = ReferenceBatch([smooth_move([0, 0, 0], [i, 0, 1], 0, 2) for i in range(100)])
     s = batch.sample(1.0)
     assert s.pos.shape == (100, 3) and s.yaw.shape == (100,)
+
+
+def test_sample_kept_gives_the_same_references_into_two_tables_by_turns():
+    """GIVEN a batch of moving references
+    WHEN it is sampled kept (a group node's tick) at three times, and fresh at the same times
+    THEN each kept sample equals the fresh one, the first still holds its values after the
+    second call, and the third call reuses the first one's table (no allocation a tick)."""
+    batch = ReferenceBatch([smooth_move([0, 0, 0], [i, 1, 1], 0, 2, 0.5 * i) for i in range(7)])
+    a, b = batch.sample_kept(0.3), batch.sample_kept(0.9)
+    for got, t in ((a, 0.3), (b, 0.9)):
+        want = batch.sample(t)
+        for f in ("pos", "vel", "acc", "jerk", "snap", "yaw", "yaw_rate"):
+            np.testing.assert_array_equal(getattr(got, f), getattr(want, f), err_msg=f"{f} t={t}")
+    c = batch.sample_kept(1.5)
+    assert c is a and c.table is a.table and b is not a
+    np.testing.assert_array_equal(c.pos, batch.sample(1.5).pos)

@@ -203,9 +203,10 @@ class PositionController:
         """The group node's tick: :meth:`update`, then which rows are finite (the sum of a row's
         quat, rates and thrust is) and the host failsafe attitude (failsafe.failsafe_attitude)
         on the rows of ``level`` (n,) bool and on every row that is not finite, descending at
-        FAILSAFE_THRUST x ``hover_thrust`` where ``descend``.  Returns fresh (quat (n, 4) ENU/FLU,
+        FAILSAFE_THRUST x ``hover_thrust`` where ``descend``.  Returns (quat (n, 4) ENU/FLU,
         body_rates (n, 3), thrust (n,), finite (n,) bool): one C call (ms_control_update, the
-        reference's table as it is), or numpy (``compiled=False``: the reference of it)."""
+        reference's table as it is; its arrays are rewritten by the next call), or numpy
+        (``compiled=False``: the reference of it, fresh arrays)."""
         if self._kernel is None or ref.table is None:
             cmd = self.update(pos, vel, R, ref, dt)
             quat, rates, thrust = cmd.quat, cmd.body_rates, cmd.thrust

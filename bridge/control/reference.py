@@ -113,6 +113,8 @@ class ReferenceBatch:
         self._kernel = None
         self._stack()
         self._dirty = False
+        self._kept = None                # sample_kept's two (table, FlatState) and the one used last
+        self._flip = 0
 
     @property
     def n(self) -> int:
@@ -152,10 +154,26 @@ class ReferenceBatch:
 
     def sample(self, t: float) -> FlatState:
         """Reference of every vehicle at flight time t [s]: arrays (n, 3) and (n,)."""
+        out = np.empty((self.n, N_DERIV, 4))
+        self._fill(t, out)
+        return FlatState._from_table(out)
+
+    def sample_kept(self, t: float) -> FlatState:
+        """:meth:`sample` into one of two tables the batch keeps, by turns (no allocation: a group
+        node's tick): what it returns holds until the second call after this one."""
+        if self._kept is None:
+            tables = [np.empty((self.n, N_DERIV, 4)) for _ in range(2)]
+            self._kept = [(table, FlatState._from_table(table)) for table in tables]
+        self._flip ^= 1
+        out, state = self._kept[self._flip]
+        self._fill(t, out)
+        return state
+
+    def _fill(self, t: float, out: np.ndarray) -> None:
+        """Every vehicle's reference at t into ``out`` (n, N_DERIV, 4)."""
         if self._dirty:
             self._stack()
             self._dirty = False
-        out = np.empty((self.n, N_DERIV, 4))
         if self._kernel is not None:
             self._kernel.sample(t, out)
         elif len(self._poly):
@@ -170,4 +188,3 @@ class ReferenceBatch:
             out[i, :, :3] = np.stack([s.pos, s.vel, s.acc, s.jerk, s.snap])
             out[i, :2, 3] = s.yaw, s.yaw_rate
             out[i, 2:, 3] = 0.0
-        return FlatState._from_table(out)

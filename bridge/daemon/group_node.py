@@ -628,7 +628,7 @@ class GroupNode:
         return self.sightings.unseen(t)
 
     def _control(self, t: float, act: Actions) -> None:
-        ref = self.ref_now = self.references.sample(t)
+        ref = self.ref_now = self.references.sample_kept(t)     # holds until the next tick's is taken
         if not act.setpoints.any():
             return
         active = act.setpoints

@@ -138,6 +138,8 @@ class PositionKernel:
         self._drag = (1 if drag else 0, float(drag_linear), float(drag_rotor))
         self._integral = None          # the integral array last seen, and its C view
         self._c_integral = None
+        self._out = None               # control's output arrays and their C views (made at its first call)
+        self._views: dict = {}         # id -> (input array, its C view), of the arrays control was given lately
 
     def update(self, pos, vel, R, ref_pos, ref_vel, ref_acc, ref_jerk, yaw, yaw_rate, dt: float,
                integral: np.ndarray):
@@ -169,25 +171,41 @@ class PositionKernel:
         reference as its table ``ref_table`` (n, N_DERIV, 4) (microswarm.trajectory.FlatState.table),
         then the finiteness of each row and the host failsafe attitude where ``level`` (n,) bool
         or the row is not finite (level at R's heading, zero rates, ``failsafe_thrust`` where
-        ``descend`` (n,) bool, else 0).  Returns fresh arrays (quat (n, 4), thrust (n,),
-        body_rates (n, 3), finite (n,) bool)."""
+        ``descend`` (n,) bool, else 0).  Returns (quat (n, 4), thrust (n,), body_rates (n, 3),
+        finite (n,) bool): arrays of the kernel's own, rewritten by the next call."""
         n = self.n
-        v3 = (n, 3)
         if integral is not self._integral:
             self._bind_integral(integral)
-        block = np.empty(17 * n)
-        flags = np.zeros(2 * n, np.bool_)                   # saturated, finite
-        out = _f(_DOUBLES, block)
-        fl = _f(_BYTES, flags)
-        d = _DOUBLES
         if ref_table.shape != (n, REF_STRIDE // 4, 4):
             raise ValueError(f"ref_table: shape {ref_table.shape}, expected {(n, REF_STRIDE // 4, 4)}")
+        # the node passes the same state arrays and two reference tables tick after tick: their C
+        # views are made once (_view); the outputs are the kernel's own block, rewritten each call
+        if self._out is None:
+            block, flags = np.empty(17 * n), np.zeros(2 * n, np.bool_)       # ..., saturated, finite
+            out, fl = _f(_DOUBLES, block), _f(_BYTES, flags)
+            self._out = ((block[:4 * n].reshape(n, 4), block[4 * n:5 * n], block[5 * n:8 * n].reshape(n, 3), flags[n:]),
+                         (out, out + 4 * n, out + 5 * n, out + 8 * n, fl, fl + n))
+        views, c_out = self._out
         self._lib.ms_control_update(
-            n, _f(d, _f64(pos, v3, "pos")), _f(d, _f64(vel, v3, "vel")), _f(d, _f64(R, (n, 3, 3), "R")),
-            _f(d, np.ascontiguousarray(ref_table, np.float64)), *self._c_fixed, *self._scalars, float(dt),
+            n, self._view(pos, (n, 3), "pos"), self._view(vel, (n, 3), "vel"), self._view(R, (n, 3, 3), "R"),
+            self._view(ref_table, ref_table.shape, "ref_table"), *self._c_fixed, *self._scalars, float(dt),
             *self._drag, _f(_BYTES, _bool8(level, n, "level")), _f(_BYTES, _bool8(descend, n, "descend")),
-            float(failsafe_thrust), self._c_integral, out, out + 4 * n, out + 5 * n, out + 8 * n, fl, fl + n)
-        return block[:4 * n].reshape(n, 4), block[4 * n:5 * n], block[5 * n:8 * n].reshape(n, 3), flags[n:]
+            float(failsafe_thrust), self._c_integral, *c_out)
+        return views
+
+    def _view(self, a, shape: tuple, name: str):
+        """The C view of input ``a`` (float64 of ``shape``): kept for the arrays passed lately, made
+        anew (on a C-contiguous copy if need be) for any other."""
+        kept = self._views.get(id(a))
+        if kept is not None and kept[0] is a:
+            return kept[1]
+        c = _f64(a, shape, name)
+        if c is not a:                   # a copy: its view is good for this call only
+            return _f(_DOUBLES, c)
+        if len(self._views) >= 8:
+            self._views.clear()
+        self._views[id(a)] = (a, view := _f(_DOUBLES, a))
+        return view
 
     def _bind_integral(self, integral) -> None:
         v3 = (self.n, 3)
@@ -224,10 +242,16 @@ class ReferenceKernel:
         self._c = (_f(_DOUBLES, self._keep[0]), _f(_DOUBLES, self._keep[1]), _ffi.from_buffer("int64_t[]", self._keep[2]))
         self._c_dest = _ffi.NULL if dest is None else _ffi.from_buffer("int64_t[]", self._keep[3])
         self._rows = m if dest is None else int(self._keep[3].max()) + 1 if m else 0
+        self._outs: dict = {}            # id -> (out table, its C view), of the tables filled lately
 
     def sample(self, t: float, out: np.ndarray) -> None:
         """Fill ``out`` (n, N_DERIV, 4) float64 C-contiguous (its rows ``dest``) at flight time t [s]."""
         if not (out.dtype == np.float64 and out.flags.c_contiguous and out.ndim == 3 and out.shape[0] >= self._rows
                 and out.shape[1] * out.shape[2] == REF_STRIDE):
             raise ValueError(f"out: need a C-contiguous float64 array (>= {self._rows}, 5, 4), got {out.shape}")
-        self._lib.ms_reference_sample(self.m, self._S, self._D1, *self._c, float(t), self._c_dest, _f(_DOUBLES, out))
+        kept = self._outs.get(id(out))
+        if kept is None or kept[0] is not out:    # a table not seen before (a node's two: their views made once)
+            if len(self._outs) >= 4:
+                self._outs.clear()
+            kept = self._outs[id(out)] = (out, _f(_DOUBLES, out))
+        self._lib.ms_reference_sample(self.m, self._S, self._D1, *self._c, float(t), self._c_dest, kept[1])

@@ -147,6 +147,7 @@ class BatchCodec:
         self._len = np.empty(2 * self.n, np.uint16)
         self._c_out = None                    # C views of the three (_buffers)
         self._ref_at: dict = {}               # control_enu's layouts, as C arrays
+        self._enu_views: dict = {}            # id -> (array, its C view): control_enu's inputs lately
         self.mav_link = mavlink.MAVLink(None, srcSystem=int(src_system), srcComponent=int(link_component))
         self.signed = key is not None
         if self.signed:                       # pymavlink's signing, on the rows' timestamps (pack_link)
@@ -245,13 +246,23 @@ class BatchCodec:
                 c_at[3] = c_at[4] = -1
             at = self._ref_at[(ref_at, stride)] = _ffi.new("int32_t[5]", c_at)
         self._buffers(2 * k, k * _CONTROL_MAX)
-        fb = _ffi.from_buffer
+        view = self._enu_view
         nbytes = _check(self._lib.msc_pack_control_enu(
-            self._tx, k, fb(_INT32, rows), int(time_boot_ms), fb(_DOUBLES, q), fb(_DOUBLES, rates),
-            fb(_DOUBLES, thrust), fb(_DOUBLES, ref), stride, at, self._c_out, self._out.size,
-            self._c_off, self._c_len), "control_enu")
+            self._tx, k, _ffi.from_buffer(_INT32, rows), int(time_boot_ms), view(q), view(rates), view(thrust), view(ref), stride, at,
+            self._c_out, self._out.size, self._c_off, self._c_len), "control_enu")
         return (self._out[:nbytes].tobytes(), self._off[:2 * k].reshape(k, 2).astype(np.int64),
                 self._len[:2 * k].reshape(k, 2).astype(np.int64))
+
+    def _enu_view(self, a: np.ndarray):
+        """The C view of a float64 C-contiguous input of control_enu: kept for the arrays a node
+        passes tick after tick (the controller's outputs, its two reference tables)."""
+        kept = self._enu_views.get(id(a))
+        if kept is not None and kept[0] is a:
+            return kept[1]
+        if len(self._enu_views) >= 8:
+            self._enu_views.clear()
+        self._enu_views[id(a)] = (a, view := _ffi.from_buffer(_DOUBLES, a))
+        return view
 
     def att_pos_mocap(self, rows, time_usec, pos, q, to_vehicle=False, arrays: bool = False):
         """ATT_POS_MOCAP for the vehicles ``rows`` (k): time_usec (k,) [us] uint64 (the
