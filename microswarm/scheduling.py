@@ -3,6 +3,16 @@
 Real-time scheduling (``SCHED_FIFO``) needs CAP_SYS_NICE or an rtprio limit; where it
 is refused, the nice value is applied instead and the report says so.  What was
 applied is returned as plain data for the flight's manifest.
+
+The real-time processes are the control path: the supervisor (the mocap ingest, the pose
+bus, commands, the emergency stop), its libmotioncapture client and the workers, at one
+priority (the supervisor hands a worker the CPU when the poses are on the bus; measured:
+the supervisor above the workers made it finish its housekeeping first, 250 vehicles'
+pose-to-link p50 1.6 -> 2.2 ms).  Any other child process starts on the normal scheduling
+again (``SCHED_RESET_ON_FORK``): the dashboard, the ground-station router and the Foxglove
+feed never run at real-time priority, so no flood on one of their doors takes a CPU from
+the control loop.  ``fly --sim``'s simulator, the stand-in for the mocap system and the
+vehicles, asks for a priority of its own below the daemon's.
 """
 from __future__ import annotations
 
@@ -11,12 +21,18 @@ import gc
 import os
 import signal
 
-FIFO_PRIORITY = 10   # low among real-time priorities: above every normal process, below the kernel's threads
+# low among real-time priorities: above every normal process, below the kernel's threads
+SUPERVISOR_PRIORITY = 10     # the supervisor and its mocap client
+WORKER_PRIORITY = 10         # the workers (the same: module docstring)
+SIM_PRIORITY = 9             # fly --sim's simulator process (the vehicles' and the mocap's stand-in)
+FIFO_PRIORITY = WORKER_PRIORITY
+_RESET_ON_FORK = getattr(os, "SCHED_RESET_ON_FORK", 0)
 
 
-def apply(cpus=(), realtime: bool = False, nice: int = 0) -> dict:
-    """Pin this process to ``cpus`` (empty: leave the mask), ask for SCHED_FIFO if ``realtime``,
-    else (or if refused) add ``nice``.  Never raises for a refusal; returns what holds now."""
+def apply(cpus=(), realtime: bool = False, nice: int = 0, priority: int = FIFO_PRIORITY) -> dict:
+    """Pin this process to ``cpus`` (empty: leave the mask), ask for SCHED_FIFO at ``priority``
+    if ``realtime`` (its children start on the normal scheduling: module docstring), else (or
+    if refused) add ``nice``.  Never raises for a refusal; returns what holds now."""
     out: dict = {}
     if cpus:
         try:
@@ -30,8 +46,8 @@ def apply(cpus=(), realtime: bool = False, nice: int = 0) -> dict:
     policy = "SCHED_OTHER"
     if realtime:
         try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(FIFO_PRIORITY))
-            policy = f"SCHED_FIFO {FIFO_PRIORITY}"
+            os.sched_setscheduler(0, os.SCHED_FIFO | _RESET_ON_FORK, os.sched_param(priority))
+            policy = f"SCHED_FIFO {priority}"
         except (OSError, AttributeError) as exc:
             out["realtime_error"] = f"SCHED_FIFO refused ({exc}); nice {nice} instead"
     if policy == "SCHED_OTHER" and nice:
@@ -42,6 +58,18 @@ def apply(cpus=(), realtime: bool = False, nice: int = 0) -> dict:
     out["policy"] = policy
     out["nice"] = os.nice(0)
     return out
+
+
+def share_realtime(pid: int) -> str | None:
+    """Give process ``pid`` (a child on the control path: the mocap client) this process's
+    real-time policy and priority, if this process has one; None, or why not."""
+    try:
+        if os.sched_getscheduler(0) & ~_RESET_ON_FORK != os.SCHED_FIFO:
+            return None
+        os.sched_setscheduler(pid, os.SCHED_FIFO | _RESET_ON_FORK, os.sched_getparam(0))
+    except (OSError, AttributeError) as exc:
+        return str(exc)
+    return None
 
 
 def name_process(name: str) -> None:

@@ -32,6 +32,7 @@ from typing import Mapping
 
 import numpy as np
 
+from microswarm import scheduling
 from microswarm.mocap import compiled as _compiled
 from microswarm.mocap.frame import MocapBatch
 from microswarm.rotations import quat_multiply
@@ -409,6 +410,7 @@ class MotionCaptureSource:
         self._proc = subprocess.Popen([sys.executable, "-c", _WORKER, self.system_type, json.dumps(self.options)],
                                       stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
                                       stderr=subprocess.DEVNULL)
+        scheduling.share_realtime(self._proc.pid)      # on the pose's path: the daemon's priority, if it has one
         # the network wait is in real time whatever the flight clock does
         deadline = time.monotonic() + self.connect_timeout
         while True:

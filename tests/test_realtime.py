@@ -652,3 +652,39 @@ def test_the_simulator_serves_each_mocap_frame_when_it_arrives_not_when_its_step
     np.testing.assert_allclose(latency, MocapNoise.latency, atol=1e-9)
     assert (wall - t0 >= t_sample + latency - 1e-3).all()     # never early (a loaded machine: only later)
     assert np.allclose(np.diff(t_sample), sim_server.TICK)
+
+
+def _realtime_family(out):
+    import subprocess
+    from microswarm import scheduling
+    got = scheduling.apply((), True, 0, priority=scheduling.SUPERVISOR_PRIORITY)
+    if "realtime_error" in got:
+        out.put({"refused": got["realtime_error"]})
+        return
+    policy = "import os; print(os.sched_getscheduler(0) & ~getattr(os, 'SCHED_RESET_ON_FORK', 0), os.sched_getparam(0).sched_priority)"
+    plain = subprocess.run([sys.executable, "-c", policy], capture_output=True, text=True).stdout.split()
+    child = subprocess.Popen([sys.executable, "-c", "import sys; sys.stdin.read(); " + policy], stdin=subprocess.PIPE,
+                             stdout=subprocess.PIPE, text=True)
+    why = scheduling.share_realtime(child.pid)
+    shared = child.communicate("")[0].split()
+    out.put({"plain": plain, "shared": shared, "why": why, "fifo": os.SCHED_FIFO})
+
+
+def test_real_time_children_start_normal_and_the_mocap_client_shares_the_supervisors_priority():
+    """GIVEN a process (a child of the test runner) on SCHED_FIFO at the supervisor's priority
+    WHEN it starts a process (as the dashboard, the ground-station router, the simulator are
+    started), and another that it gives its own priority (the mocap client)
+    THEN the first runs on the normal scheduling (SCHED_OTHER, priority 0) and the second on
+    SCHED_FIFO at the supervisor's priority (the workers', and above the simulator's)."""
+    import multiprocessing as mp
+    from microswarm import scheduling
+    q = mp.get_context("fork").Queue()
+    p = mp.get_context("fork").Process(target=_realtime_family, args=(q,))
+    p.start()
+    got = q.get(timeout=60)
+    p.join(timeout=30)
+    if "refused" in got:
+        pytest.skip(f"SCHED_FIFO not permitted here: {got['refused']}")
+    assert got["plain"] == [str(os.SCHED_OTHER), "0"]
+    assert got["why"] is None and got["shared"] == [str(got["fifo"]), str(scheduling.SUPERVISOR_PRIORITY)]
+    assert scheduling.SUPERVISOR_PRIORITY == scheduling.WORKER_PRIORITY > scheduling.SIM_PRIORITY

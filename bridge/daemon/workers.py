@@ -458,7 +458,7 @@ def _node_main(spec: NodeSpec, commands, status, go, done, stop) -> None:
     signal.signal(signal.SIGTERM, _stop)
     signal.signal(signal.SIGUSR1, signal.SIG_IGN)    # the supervisor's emergency stop, not a worker's
     try:
-        sched = scheduling.apply(spec.cpus, spec.realtime, spec.nice)
+        sched = scheduling.apply(spec.cpus, spec.realtime, spec.nice, priority=scheduling.WORKER_PRIORITY)
         clock = _clock(spec)
         links = _udp_links(clock, spec)
         modules = {name: RadioModule(name, links[name], list(spec.udp[name]), spec.timing) for name in spec.udp}

@@ -200,7 +200,9 @@ def _sim_process_main(cfg, airframe, host: str, ready, stop, seed_ports: int) ->
     parent = scheduling.die_with_parent()
     scheduling.name_process("microswarm-sim")
     signal.signal(signal.SIGINT, signal.SIG_IGN)        # the daemon decides when the world ends
-    sched = scheduling.apply(cfg["sim"]["cpus"])
+    # the world stands in for the mocap system and the vehicles: with a real-time daemon it runs
+    # at real-time priority too, below the daemon's (nothing of the host's cuts into a frame)
+    sched = scheduling.apply(cfg["sim"]["cpus"], cfg["daemon"]["realtime"], priority=scheduling.SIM_PRIORITY)
     rng = np.random.default_rng(seed_ports)
     world, error = None, None
     for _ in range(8):
