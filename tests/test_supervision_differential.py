@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
+from microswarm.bridge.phases import Phase
 from microswarm.bridge.supervision import conditions, limits, rules
 from microswarm.onboard import FwState
 
@@ -208,3 +209,75 @@ def test_a_step_copies_only_what_it_writes():
     assert not a.busy and not a.events and all(new.__dict__[k] is v for k, v in s.__dict__.items())
     later, a = rules.step(new, dataclasses.replace(c, t=t + limits.GCS_HEARTBEAT), _Autopilots(0), **LIMITS)
     assert a.heartbeat.all() and later.heartbeat_at is not s.heartbeat_at and (s.heartbeat_at == t).all()
+
+
+def _steady_state(rng, n: int, t: float) -> rules.State:
+    """A hover's state (every vehicle flying and airborne, nothing pending), a few rows off it."""
+    s = rules.State.initial(n, fence_sent=np.ones(n, bool))
+    s.phase[:] = rules.CODE[Phase.FLYING]
+    s.airborne[:] = True
+    s.floor_z[:] = rng.uniform(-0.1, 0.3, n)
+    s.heartbeat_at[:] = t - rng.uniform(0, 1.5 * limits.GCS_HEARTBEAT, n)
+    off = rng.random(n) < 0.15                     # rows made unsteady, each in one way
+    for i in np.flatnonzero(off).tolist():
+        way = rng.integers(0, 7)
+        if way == 0:
+            s.estop_until[i] = t + 0.5
+        elif way == 1:
+            s.want[i] = rng.choice([rules.NO, rules.YES])
+        elif way == 2:
+            s.phase[i] = rng.integers(0, len(rules.PHASES))
+        elif way == 3:
+            s.link_lost[i] = True
+        elif way == 4:
+            s.airborne[i] = False
+        elif way == 5:
+            s.floor_since[i] = t - 0.5
+        else:
+            s.blind_since[i] = t - 0.05
+    return s
+
+
+@settings(max_examples=120, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), n=st.integers(1, 12), quiet=st.booleans(), battery_limit=st.sampled_from([0, 10]))
+def test_the_quiet_path_steps_as_the_rules_do(seed, n, quiet, battery_limit):
+    """GIVEN hover states (every vehicle flying and airborne, nothing pending; now and then a row
+    off it in one way: an emergency stop, an arm, another phase, a link lost, not airborne, a
+    floor or failsafe timer) and random conditions (quiet: nearly every vehicle seen, inside,
+    high enough, talking), tick after tick
+    WHEN rules.step runs with the quiet path and without it (the rules alone), on read-only
+    states
+    THEN both give the same state (every array) and the same actions and events; and the quiet
+    path was taken in a good share of the quiet ticks."""
+    rng = np.random.default_rng(seed)
+    taken, ticks = 0, 0
+    for k in range(8):
+        t = 2.0 + 0.37 * k
+        s0 = _frozen(_steady_state(rng, n, t))
+        inputs = _inputs(rng, n, t, quiet)
+        inputs["pos"][:, 2] = np.where(rng.random(n) < (0.9 if quiet else 0.5), s0.floor_z + 1.0, inputs["pos"][:, 2])
+        inputs["pos"][rng.random(n) < 0.05, 0] += 5.0          # now and then one out of the room
+        tel = _telemetry(rng, n, t, quiet)
+        got = []
+        for fast in (True, False):
+            rules.QUIET_PATH = fast
+            try:
+                c = conditions.measure(t, telemetry=[_Tm(x.fw_state, x.armed, x.last_frame, x.battery_remaining, x.acks)
+                                                     for x in tel], battery_limit=battery_limit,
+                                       waiting_arm=s0.want != conditions.NONE, waiting_termination=s0.estop_until == s0.estop_until,
+                                       **inputs)
+                if fast:
+                    taken += rules._quiet(s0, c) is not None
+                got.append(rules.step(s0, c, _Autopilots(seed), **LIMITS))
+            finally:
+                rules.QUIET_PATH = True
+        ticks += 1
+        (sa, aa), (sb, ab) = got
+        for f in sa.__dict__:
+            assert _same(getattr(sa, f), getattr(sb, f)), (k, f)
+        for f in ("terminate", "fence", "arm", "arm_value", "heartbeat", "take_off", "hold_floor", "land_inside",
+                  "land_here", "setpoints", "level", "descend"):
+            assert _same(getattr(aa, f), getattr(ab, f)), (k, f)
+        assert aa.busy == ab.busy and aa.events == ab.events, k
+    if quiet and n <= 3:
+        assert taken >= 1, "the quiet path was never taken"

@@ -173,12 +173,65 @@ def _item(x):
     return x.item() if isinstance(x, np.generic) else x
 
 
+QUIET_PATH = True    # step takes the steady hover's tick by _quiet (False: every tick by the rules below)
+_steady = [(), False]   # the State arrays _steady_state last looked at, and its answer
+
+
+def _steady_state(s: State) -> bool:
+    """No rule but the base station's heartbeat can fire on this state whatever the conditions
+    say of the flight, telemetry and time: no emergency stop, nothing to arm or disarm, none
+    armed on its floor, no link lost, every flying vehicle airborne, no floor or failsafe
+    timer, none taking off or landing.  Kept on the arrays' identity (a State's arrays are
+    never written in place: a step or a command writes copies), so a hover asks once."""
+    arrays = (s.estop_until, s.want, s.phase, s.link_lost, s.airborne, s.floor_since, s.blind_since)
+    kept, answer = _steady
+    if len(kept) == len(arrays) and all(a is b for a, b in zip(kept, arrays)):
+        return answer
+    answer = not (_any(s.estop_until == s.estop_until) or _any(s.want != NONE) or _any(s.phase == ARMED)
+                  or _any(s.link_lost) or _any(IN_FLYING[s.phase] > s.airborne)
+                  or _any(s.floor_since == s.floor_since) or _any(IN_ENDING[s.phase])
+                  or _any(s.blind_since == s.blind_since))
+    _steady[0], _steady[1] = arrays, answer
+    return answer
+
+
+def _quiet(state: State, c: Conditions) -> tuple[State, Actions] | None:
+    """The step of a tick in which no rule fires (a steady hover), in a third of the numpy
+    calls, or None when one might (then the rules decide): the state steady, no firmware
+    alarm, no link silent, none unseen, no flying vehicle on its floor, none outside the room,
+    none low on battery.  What it returns is what the rules return then: the heartbeats due
+    (and their time kept), the setpoints of the phases that have them, none level, the
+    airborne ones descending should they be failed; tests/test_supervision_rules.py checks it
+    against them."""
+    if not _steady_state(state):
+        return None
+    if not getattr(c, "_fw_quiet", False) and (_any(c.fw_failsafe) or _any(c.fw_terminated) or _any(c.fw_disarmed)):
+        return None
+    if (c.link_grace and _any(c.link_silent)) or _any(c.blind) or _any(c.lost):
+        return None
+    if _any(IN_FLYING[state.phase] & (c.z < state.floor_z + limits.ON_GROUND_Z)) or _any(c.outside) \
+            or _any(c.battery_low):
+        return None
+    s, t, n = state.shared(), c.t, len(state.phase)
+    heartbeat = t - s.heartbeat_at >= limits.GCS_HEARTBEAT
+    busy = bool(_any(heartbeat))
+    if busy:
+        _Own(s).heartbeat_at[heartbeat] = t
+    no = np.zeros(n, bool)
+    return s, Actions.of(terminate=no, fence=no, arm=no, arm_value=no, heartbeat=heartbeat, take_off=no,
+                         hold_floor=no, land_inside=no, land_here=no, setpoints=IN_SETPOINTS[s.phase],
+                         level=np.zeros(n, bool), descend=s.airborne.copy(), busy=busy, events=[])
+
+
 def step(state: State, c: Conditions, autopilots: Autopilots, *, arm_timeout: float, arm_retries: int,
          disarm_delay: float) -> tuple[State, Actions]:
     """The new state and the actions at the conditions ``c`` (module docstring: the order).
     Each rule first asks whether any row can fire (one count), so that a tick in which nothing
-    happens costs a few dozen numpy calls whatever the number of vehicles.  ``state`` is never
-    changed; the new State shares with it the arrays this tick did not write."""
+    happens costs a few dozen numpy calls whatever the number of vehicles (and a steady hover's
+    tick a third of them: :func:`_quiet`).  ``state`` is never changed; the new State shares
+    with it the arrays this tick did not write."""
+    if QUIET_PATH and (quiet := _quiet(state, c)) is not None:
+        return quiet
     s, t, n = state.shared(), c.t, len(state.phase)
     w = _Own(s)                          # s's arrays to write (copied on the first write)
     no = np.zeros(n, bool)               # (a mask below is replaced, never written in place)
