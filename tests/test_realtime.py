@@ -360,6 +360,19 @@ def test_modules_of_a_worker_share_one_udp_link_and_each_gets_its_own_channels()
             ep.close()
 
 
+def _sim_world(n: int):
+    """fly --sim's real-time loopback world of n vehicles on free ports (tried at random bases)."""
+    from microswarm import airframe as airframe_mod
+    from microswarm.bridge.loopback import sim_server
+    cfg = load_config(None, n_sim=n)
+    for base in np.random.default_rng().integers(20000, 60000 - 256, 8):
+        try:
+            return sim_server.SimWorld(cfg, airframe_mod.load_airframe(), int(base), 0)
+        except OSError:
+            continue
+    raise AssertionError("no free UDP ports for the simulator")
+
+
 @pytest.mark.realtime
 def test_a_simulator_that_was_not_run_slips_instead_of_flying_the_lost_time_in_a_burst():
     """GIVEN the real-time loopback world of 2 vehicles, whose process is stopped for 150 ms once
@@ -368,17 +381,8 @@ def test_a_simulator_that_was_not_run_slips_instead_of_flying_the_lost_time_in_a
     THEN it slipped at least once (more, if this machine paused it too) by at least 130 ms, and
     simulated its whole second in 100 steps of 10 ms: no step ever jumped the lost time, nor was
     it made up by running faster (the wall time is at least 1 s + the slip)."""
-    from microswarm import airframe as airframe_mod
     from microswarm.bridge.loopback import sim_server
-    cfg = load_config(None, n_sim=2)
-    world = None
-    for base in np.random.default_rng().integers(20000, 60000 - 256, 8):
-        try:
-            world = sim_server.SimWorld(cfg, airframe_mod.load_airframe(), int(base), 0)
-            break
-        except OSError:
-            continue
-    assert world is not None
+    world = _sim_world(2)
     advance, calls = world.fleet.advance_to, []
 
     def paused(t):
@@ -619,18 +623,9 @@ def test_the_simulator_serves_each_mocap_frame_when_it_arrives_not_when_its_step
     THEN every mocap frame was served with the mocap's latency exactly (8 ms after its sample),
     never before that time on the wall clock, and one frame a step: the frames' serving
     times do not take the steps' costs by turns."""
-    from microswarm import airframe as airframe_mod
     from microswarm.bridge.loopback import sim_server
     from microswarm.bridge.loopback.sensors import MocapNoise
-    cfg = load_config(None, n_sim=3)
-    world = None
-    for base in np.random.default_rng().integers(20000, 60000 - 256, 8):
-        try:
-            world = sim_server.SimWorld(cfg, airframe_mod.load_airframe(), int(base), 0)
-            break
-        except OSError:
-            continue
-    assert world is not None
+    world = _sim_world(3)
     advance, publish, served = world.fleet.advance_to, world.natnet.publish_arrays, []
 
     def costly(t):
