@@ -21,8 +21,9 @@ vehicle on the other side), hovering; each path measured on its own:
   reference's sample, the failsafe blend: timed and taken off), so its tail (the codec, the
   setpoints handed to the radio, the log), and the radio part of the tick (the hop
   cycles, the flush to the sockets by sendmmsg, ``_sent``: logging and counting) [us per tick,
-  wall and CPU], and of it the C call that sends (one sendmmsg a socket, a socket a vehicle: the
-  kernel's UDP work, about 6 us a datagram here, is a floor no batching in Python removes);
+  wall and CPU], and of it the C call that sends (sendmmsg calls of 32 through the link's one
+  socket for its vehicles: the kernel's UDP work, about 4 us a datagram here, is a floor no
+  batching in Python removes);
   then ``_mocap_frames`` (every vehicle's ATT_POS_MOCAP logged, a few queued) [us, wall].
 
 Each figure is the median over ``--reps`` runs of the median over its ticks.  ``--before REV``
