@@ -247,10 +247,8 @@ def test_the_quiet_path_steps_as_the_rules_do(seed, n, quiet, battery_limit):
     high enough, talking), tick after tick
     WHEN rules.step runs with the quiet path and without it (the rules alone), on read-only
     states
-    THEN both give the same state (every array) and the same actions and events; and the quiet
-    path was taken in a good share of the quiet ticks."""
+    THEN both give the same state (every array) and the same actions and events."""
     rng = np.random.default_rng(seed)
-    taken, ticks = 0, 0
     for k in range(8):
         t = 2.0 + 0.37 * k
         s0 = _frozen(_steady_state(rng, n, t))
@@ -266,12 +264,9 @@ def test_the_quiet_path_steps_as_the_rules_do(seed, n, quiet, battery_limit):
                                                      for x in tel], battery_limit=battery_limit,
                                        waiting_arm=s0.want != conditions.NONE, waiting_termination=s0.estop_until == s0.estop_until,
                                        **inputs)
-                if fast:
-                    taken += rules._quiet(s0, c) is not None
                 got.append(rules.step(s0, c, _Autopilots(seed), **LIMITS))
             finally:
                 rules.QUIET_PATH = True
-        ticks += 1
         (sa, aa), (sb, ab) = got
         for f in sa.__dict__:
             assert _same(getattr(sa, f), getattr(sb, f)), (k, f)
@@ -279,5 +274,37 @@ def test_the_quiet_path_steps_as_the_rules_do(seed, n, quiet, battery_limit):
                   "land_here", "setpoints", "level", "descend"):
             assert _same(getattr(aa, f), getattr(ab, f)), (k, f)
         assert aa.busy == ab.busy and aa.events == ab.events, k
-    if quiet and n <= 3:
-        assert taken >= 1, "the quiet path was never taken"
+
+
+def test_a_steady_hover_takes_the_quiet_path():
+    """GIVEN five vehicles hovering (flying, airborne, nothing pending), seen, inside the room,
+    talking, their firmware flying, two of them due their base-station heartbeat
+    WHEN the rules step
+    THEN the quiet path takes the tick (it answers), and gives what the rules alone give: the
+    heartbeats of the two, their time kept, every setpoint out, none level, all descending
+    should they fail, no event."""
+    n, t = 5, 3.0
+    s0 = rules.State.initial(n, fence_sent=np.ones(n, bool))
+    s0.phase[:], s0.airborne[:] = rules.CODE[Phase.FLYING], True
+    s0.heartbeat_at[:] = [t - 0.2, t - 1.2, t - 0.5, t - 1.0, t - 0.1]
+    s0 = _frozen(s0)
+    pos = np.column_stack([np.linspace(-1, 1, n), np.zeros(n), np.full(n, 1.0)])
+    tel = [_Tm(FwState.FLYING, True, t - 0.01, 80, []) for _ in range(n)]
+    c = conditions.measure(t, unseen=np.full(n, 0.005), seen=np.full(n, t - 0.005), pos=pos,
+                           R=np.tile(np.eye(3), (n, 1, 1)), ref_pos=pos, ref_end=np.full(n, t + 5.0), room=ROOM,
+                           ardupilot=np.zeros(n, bool), accepted=0, telemetry=tel, battery_limit=10,
+                           waiting_arm=np.zeros(n, bool), waiting_termination=np.zeros(n, bool))
+    assert rules._quiet(s0, c) is not None
+    rules.QUIET_PATH = False
+    try:
+        sb, ab = rules.step(s0, c, _Autopilots(0), **LIMITS)
+    finally:
+        rules.QUIET_PATH = True
+    sa, aa = rules.step(s0, c, _Autopilots(0), **LIMITS)
+    assert aa.heartbeat.tolist() == [False, True, False, True, False] and aa.busy and aa.events == []
+    assert aa.setpoints.all() and not aa.level.any() and aa.descend.all()
+    for f in sa.__dict__:
+        assert _same(getattr(sa, f), getattr(sb, f)), f
+    for f in ("terminate", "fence", "arm", "arm_value", "heartbeat", "take_off", "hold_floor", "land_inside",
+              "land_here", "setpoints", "level", "descend"):
+        assert _same(getattr(aa, f), getattr(ab, f)), f
