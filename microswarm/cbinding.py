@@ -26,3 +26,25 @@ class LazyLibrary:
                 raise self.missing(f"{self.path} not found: {self.hint}")
             self._lib = self.ffi.dlopen(str(self.path))
         return self._lib
+
+
+class KeptViews:
+    """C views (``ffi.from_buffer(ctype, a)``) of the arrays a binding is given call after call (a
+    group node passes the same state arrays, its two reference tables, the controller's outputs
+    every tick): made once per array object and kept, a few at a time.  A view is of the array's
+    memory, read by C at each call, so keeping it is safe as long as the array lives: the entry
+    holds the array, whose id therefore cannot be reused meanwhile."""
+
+    def __init__(self, ffi: FFI, ctype, keep: int = 8):
+        self._ffi, self._ctype, self._keep = ffi, ctype, keep
+        self._views: dict = {}            # id -> (array, its view)
+
+    def __call__(self, a):
+        kept = self._views.get(id(a))
+        if kept is not None and kept[0] is a:
+            return kept[1]
+        if len(self._views) >= self._keep:
+            self._views.clear()
+        view = self._ffi.from_buffer(self._ctype, a)
+        self._views[id(a)] = (a, view)
+        return view

@@ -22,10 +22,8 @@ import os
 import signal
 
 # low among real-time priorities: above every normal process, below the kernel's threads
-SUPERVISOR_PRIORITY = 10     # the supervisor and its mocap client
-WORKER_PRIORITY = 10         # the workers (the same: module docstring)
+FIFO_PRIORITY = 10           # the control path: the supervisor, its mocap client, the workers
 SIM_PRIORITY = 9             # fly --sim's simulator process (the vehicles' and the mocap's stand-in)
-FIFO_PRIORITY = WORKER_PRIORITY
 _RESET_ON_FORK = getattr(os, "SCHED_RESET_ON_FORK", 0)
 
 
@@ -60,16 +58,15 @@ def apply(cpus=(), realtime: bool = False, nice: int = 0, priority: int = FIFO_P
     return out
 
 
-def share_realtime(pid: int) -> str | None:
+def share_realtime(pid: int) -> None:
     """Give process ``pid`` (a child on the control path: the mocap client) this process's
-    real-time policy and priority, if this process has one; None, or why not."""
+    real-time policy and priority, if this process has one (a child of ours may be given what
+    we hold; should the system refuse, the child stays on the normal scheduling)."""
     try:
-        if os.sched_getscheduler(0) & ~_RESET_ON_FORK != os.SCHED_FIFO:
-            return None
-        os.sched_setscheduler(pid, os.SCHED_FIFO | _RESET_ON_FORK, os.sched_getparam(0))
-    except (OSError, AttributeError) as exc:
-        return str(exc)
-    return None
+        if os.sched_getscheduler(0) & ~_RESET_ON_FORK == os.SCHED_FIFO:
+            os.sched_setscheduler(pid, os.SCHED_FIFO | _RESET_ON_FORK, os.sched_getparam(0))
+    except (OSError, AttributeError):
+        pass
 
 
 def name_process(name: str) -> None:

@@ -652,7 +652,7 @@ def test_the_simulator_serves_each_mocap_frame_when_it_arrives_not_when_its_step
 def _realtime_family(out):
     import subprocess
     from microswarm import scheduling
-    got = scheduling.apply((), True, 0, priority=scheduling.SUPERVISOR_PRIORITY)
+    got = scheduling.apply((), True, 0)
     if "realtime_error" in got:
         out.put({"refused": got["realtime_error"]})
         return
@@ -660,9 +660,9 @@ def _realtime_family(out):
     plain = subprocess.run([sys.executable, "-c", policy], capture_output=True, text=True).stdout.split()
     child = subprocess.Popen([sys.executable, "-c", "import sys; sys.stdin.read(); " + policy], stdin=subprocess.PIPE,
                              stdout=subprocess.PIPE, text=True)
-    why = scheduling.share_realtime(child.pid)
+    scheduling.share_realtime(child.pid)
     shared = child.communicate("")[0].split()
-    out.put({"plain": plain, "shared": shared, "why": why, "fifo": os.SCHED_FIFO})
+    out.put({"plain": plain, "shared": shared, "fifo": os.SCHED_FIFO})
 
 
 def test_real_time_children_start_normal_and_the_mocap_client_shares_the_supervisors_priority():
@@ -670,7 +670,8 @@ def test_real_time_children_start_normal_and_the_mocap_client_shares_the_supervi
     WHEN it starts a process (as the dashboard, the ground-station router, the simulator are
     started), and another that it gives its own priority (the mocap client)
     THEN the first runs on the normal scheduling (SCHED_OTHER, priority 0) and the second on
-    SCHED_FIFO at the supervisor's priority (the workers', and above the simulator's)."""
+    SCHED_FIFO at the control path's priority (the supervisor's and the workers', above the
+    simulator's)."""
     import multiprocessing as mp
     from microswarm import scheduling
     q = mp.get_context("fork").Queue()
@@ -681,5 +682,5 @@ def test_real_time_children_start_normal_and_the_mocap_client_shares_the_supervi
     if "refused" in got:
         pytest.skip(f"SCHED_FIFO not permitted here: {got['refused']}")
     assert got["plain"] == [str(os.SCHED_OTHER), "0"]
-    assert got["why"] is None and got["shared"] == [str(got["fifo"]), str(scheduling.SUPERVISOR_PRIORITY)]
-    assert scheduling.SUPERVISOR_PRIORITY == scheduling.WORKER_PRIORITY > scheduling.SIM_PRIORITY
+    assert got["shared"] == [str(got["fifo"]), str(scheduling.FIFO_PRIORITY)]
+    assert scheduling.FIFO_PRIORITY > scheduling.SIM_PRIORITY

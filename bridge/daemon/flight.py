@@ -340,7 +340,7 @@ def _sim_figures(sim: SimProcess) -> dict:
 def _apply_daemon_scheduling(cfg: Config) -> dict:
     from microswarm import scheduling
     d = cfg["daemon"]
-    return scheduling.apply(d["cpus"], d["realtime"], d["nice"], priority=scheduling.SUPERVISOR_PRIORITY)
+    return scheduling.apply(d["cpus"], d["realtime"], d["nice"])
 
 
 def _profiled(run):

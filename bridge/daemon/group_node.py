@@ -492,7 +492,7 @@ class GroupNode:
             if fresh.any():
                 # every vehicle at once (the usual tick): slices, no gathers
                 idx, rows = (self._all_rows, slice(None)) if fresh.all() else (np.flatnonzero(fresh),) * 2
-                self._take_poses(t, p, idx, rows)
+                self._fresh = (idx, self._take_poses(t, p, rows, rows), p.raw[rows], p.quat[rows])
             return
         count = intake(t)              # as the numpy path above, each row's fields written in C
         if intake.torn.any():          # slots the mocap node was writing: read again, as above
@@ -512,25 +512,22 @@ class GroupNode:
         fresh = p.valid & (p.t_sample > self.seen[torn])
         if not fresh.any():
             return 0
-        rows, t_sample = torn[fresh], p.t_sample[fresh]
-        self.pos[rows] = p.pos[fresh] + (t - t_sample)[:, None] * p.vel[fresh]      # predicted to now (latency)
-        self.vel[rows] = p.vel[fresh]
-        self.R[rows] = matrix_from_quat(p.quat[fresh])
-        self.sightings.saw(rows, t_sample)
-        self.pose_pub[rows] = p.t_pub[fresh]
+        rows = torn[fresh]
+        t_sample = self._take_poses(t, p, fresh, rows)
         intake.sample[rows, 0], intake.sample[rows, 1:4], intake.sample[rows, 4:8] = t_sample, p.raw[fresh], p.quat[fresh]
         intake.fresh[rows] = 1
         return len(rows)
 
-    def _take_poses(self, t: float, p, idx, rows) -> None:
-        """The fresh poses ``p[rows]`` (a slice or the row numbers ``idx``) as this tick's state."""
-        dt = (t - p.t_sample[rows])[:, None]
-        self.pos[rows] = p.pos[rows] + dt * p.vel[rows]      # predicted to now (latency)
-        self.vel[rows] = p.vel[rows]
-        self.R[rows] = matrix_from_quat(p.quat[rows])
-        self.sightings.saw(rows, p.t_sample[rows])
-        self.pose_pub[rows] = p.t_pub[rows]
-        self._fresh = (idx, p.t_sample[rows], p.raw[rows], p.quat[rows])
+    def _take_poses(self, t: float, p, src, rows) -> np.ndarray:
+        """The fresh poses ``p[src]`` as the state of the node's ``rows`` (slices or indices);
+        returns their sample times."""
+        t_sample = p.t_sample[src]
+        self.pos[rows] = p.pos[src] + (t - t_sample)[:, None] * p.vel[src]      # predicted to now (latency)
+        self.vel[rows] = p.vel[src]
+        self.R[rows] = matrix_from_quat(p.quat[src])
+        self.sightings.saw(rows, t_sample)
+        self.pose_pub[rows] = p.t_pub[src]
+        return t_sample
 
     def _mocap_frames(self, t: float) -> None:
         """This tick's new mocap samples as ATT_POS_MOCAP: each logged, and a few a second

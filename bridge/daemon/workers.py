@@ -227,12 +227,15 @@ class Wakeup:
         except BlockingIOError:          # the counter is full: it is set already
             pass
 
-    def wait(self, timeout: float) -> bool:
+    def _poll(self, timeout_ms: float) -> bool:
         poller = self._poller
         if poller is None:
             poller = self._poller = select.poll()
             poller.register(self.fd, select.POLLIN)
-        if not poller.poll(max(0.0, timeout) * 1e3):
+        return bool(poller.poll(timeout_ms))
+
+    def wait(self, timeout: float) -> bool:
+        if not self._poll(max(0.0, timeout) * 1e3):
             return False
         try:
             os.eventfd_read(self.fd)
@@ -242,11 +245,7 @@ class Wakeup:
 
     def is_set(self) -> bool:
         """Set and not yet taken (the next ``wait`` returns at once); never blocks."""
-        poller = self._poller
-        if poller is None:
-            poller = self._poller = select.poll()
-            poller.register(self.fd, select.POLLIN)
-        return bool(poller.poll(0))
+        return self._poll(0)
 
     def close(self) -> None:
         """Release the eventfd (idempotent; set and wait must not follow)."""
@@ -458,7 +457,7 @@ def _node_main(spec: NodeSpec, commands, status, go, done, stop) -> None:
     signal.signal(signal.SIGTERM, _stop)
     signal.signal(signal.SIGUSR1, signal.SIG_IGN)    # the supervisor's emergency stop, not a worker's
     try:
-        sched = scheduling.apply(spec.cpus, spec.realtime, spec.nice, priority=scheduling.WORKER_PRIORITY)
+        sched = scheduling.apply(spec.cpus, spec.realtime, spec.nice)
         clock = _clock(spec)
         links = _udp_links(clock, spec)
         modules = {name: RadioModule(name, links[name], list(spec.udp[name]), spec.timing) for name in spec.udp}

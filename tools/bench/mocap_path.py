@@ -36,13 +36,14 @@ import os
 import statistics
 import subprocess
 import sys
-import tempfile
 import time
 
 import numpy as np
 
 CLOCK_WRAP = 8.0   # [s] the send time travels as vehicle 1's x, time.monotonic() modulo this (float32: < 1 us)
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import revision  # noqa: E402 - tools/bench/revision.py: an older revision's tree, built once
 
 # the simulator's role: N bodies in a grid, each circling and yawing, 100 Hz, until killed
 _SERVER = r"""
@@ -149,30 +150,8 @@ def measure(n: int, seconds: float, placement: str = "free") -> dict:
                 latency_p50_us=float(np.percentile(lat, 50)), latency_p99_us=float(np.percentile(lat, 99)), samples_per_frame=samples / max(node.frames, 1))
 
 
-def _tree_of(rev: str) -> str:
-    """A directory whose microswarm package is revision rev's microswarm/ + mocap/."""
-    sha = subprocess.run(["git", "-C", ROOT, "rev-parse", "--short", rev], capture_output=True, text=True,
-                         check=True).stdout.strip()
-    top = os.path.join(tempfile.gettempdir(), f"mocap_path_{sha}")
-    pkg = os.path.join(top, "microswarm")
-    if not os.path.isdir(os.path.join(pkg, "mocap")):
-        os.makedirs(top, exist_ok=True)
-        for folder, dest in (("microswarm", top), ("mocap", pkg)):
-            arch = subprocess.run(["git", "-C", ROOT, "archive", sha, folder], capture_output=True, check=True).stdout
-            subprocess.run(["tar", "-x", "-C", dest], input=arch, check=True)
-    src = os.path.join(pkg, "mocap", "compiled", "filters.c")
-    lib = os.path.join(pkg, "mocap", "compiled", "build", "libmsmocap.so")
-    if os.path.exists(src) and not os.path.exists(lib):   # a revision with the compiled mocap code: the Makefile's build
-        os.makedirs(os.path.dirname(lib), exist_ok=True)
-        subprocess.run([os.environ.get("CC", "cc"), "-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic", "-O2",
-                        "-fPIC", "-shared", "-o", lib, src, "-lm"], check=True)
-    return top
-
-
 def _run_variant(n: int, seconds: float, tree: str | None, placement: str) -> dict:
-    env = dict(os.environ)
-    if tree:
-        env["PYTHONPATH"] = tree + os.pathsep + env.get("PYTHONPATH", "")
+    env = revision.env_of(tree)
     out = subprocess.run([sys.executable, os.path.abspath(__file__), "--one", str(n), "--seconds", str(seconds),
                           "--placement", placement],
                          capture_output=True, text=True, env=env, timeout=120 + 2 * seconds)
@@ -198,7 +177,7 @@ def main() -> None:
         r["code"] = os.path.dirname(os.path.dirname(os.path.abspath(s.__file__)))
         print(json.dumps(r))
         return
-    variants = ([(f"before ({args.before})", _tree_of(args.before))] if args.before else []) + [("now", None)]
+    variants = ([(f"before ({args.before})", revision.tree_of(args.before))] if args.before else []) + [("now", None)]
     results, keys = [], ("hz", "child_us", "daemon_us", "reader_us", "wait_us", "tick_us", "latency_p50_us",
                          "latency_p99_us")
     for n in (int(s) for s in args.sizes.split(",")):

@@ -47,9 +47,10 @@ import sys
 import tempfile
 import time
 import types
-from pathlib import Path
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import revision  # noqa: E402 - tools/bench/revision.py: an older revision's tree, built once
 
 
 def _udp_worker(n: int):
@@ -361,41 +362,8 @@ def _discard(log) -> None:
         log._take()
 
 
-def _tree_of(rev: str) -> str:
-    """A directory whose microswarm package is revision rev's (microswarm/ with bridge/, mocap/ and
-    planner/ inside), its C libraries built as the Makefile builds them."""
-    sha = subprocess.run(["git", "-C", ROOT, "rev-parse", "--short", rev], capture_output=True, text=True,
-                         check=True).stdout.strip()
-    top = os.path.join(tempfile.gettempdir(), f"worker_paths_{sha}")
-    pkg = os.path.join(top, "microswarm")
-    if not os.path.isfile(os.path.join(pkg, "bridge", "links", "batch_io", "build", "libmsio.so")):
-        os.makedirs(top, exist_ok=True)
-        for folder, dest in (("microswarm", top), ("bridge", pkg), ("mocap", pkg), ("planner", pkg)):
-            arch = subprocess.run(["git", "-C", ROOT, "archive", sha, folder], capture_output=True, check=True).stdout
-            subprocess.run(["tar", "-x", "-C", dest], input=arch, check=True)
-        for folder in ("firmware_c", "params"):            # read by path from the package's root
-            if not os.path.exists(os.path.join(pkg, folder)):
-                os.symlink(os.path.join(ROOT, folder), os.path.join(pkg, folder))
-        cc = ["cc", "-std=c99", "-O2", "-fPIC", "-shared"]
-        io, codec = os.path.join(pkg, "bridge/links/batch_io"), os.path.join(pkg, "bridge/mavlink/codec")
-        for where in (io, codec):
-            os.makedirs(os.path.join(where, "build"), exist_ok=True)
-        subprocess.run(cc + ["-o", f"{io}/build/libmsio.so", f"{io}/udp_batch.c"], check=True)
-        subprocess.run(cc + ["-isystem", os.path.join(ROOT, "firmware_c/build/mavlink"), "-o",
-                             f"{codec}/build/libmscodec.so", *sorted(str(c) for c in Path(codec).glob("*.c"))],
-                       check=True)                                  # every source of it
-    control = os.path.join(pkg, "bridge/control/compiled")          # the compiled controller, where it has one
-    if os.path.isfile(os.path.join(control, "position.c")) and not os.path.isfile(f"{control}/build/libmscontrol.so"):
-        os.makedirs(os.path.join(control, "build"), exist_ok=True)
-        subprocess.run(["cc", "-std=c99", "-O2", "-fPIC", "-shared", "-o", f"{control}/build/libmscontrol.so",
-                        *sorted(str(c) for c in Path(control).glob("*.c")), "-lm"], check=True)   # every source of it
-    return top
-
-
 def _run_variant(n: int, tree: str | None, mode: str = "--one") -> dict:
-    env = dict(os.environ)
-    if tree:
-        env["PYTHONPATH"] = tree + os.pathsep + env.get("PYTHONPATH", "")
+    env = revision.env_of(tree)
     out = subprocess.run([sys.executable, os.path.abspath(__file__), mode, str(n)], capture_output=True,
                          text=True, env=env, timeout=600)
     if out.returncode:
@@ -419,7 +387,7 @@ def main() -> None:
         r["code"] = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(g.__file__))))
         print(json.dumps(r))
         return
-    variants = ([(f"before ({args.before})", _tree_of(args.before))] if args.before else []) + [("now", None)]
+    variants = ([(f"before ({args.before})", revision.tree_of(args.before))] if args.before else []) + [("now", None)]
     runs: dict[str, list] = {name: [] for name, _ in variants}
     sizes = [int(x) for x in args.send_sizes.split(",") if x]
     send: dict[tuple, list] = {(name, n): [] for name, _ in variants for n in sizes}

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 from cffi import FFI
 
-from microswarm.cbinding import LazyLibrary, declarations
+from microswarm.cbinding import KeptViews, LazyLibrary, declarations
 
 _DIR = Path(__file__).resolve().parent
 LIBRARY = _DIR / "build" / "libmscontrol.so"
@@ -139,7 +139,7 @@ class PositionKernel:
         self._integral = None          # the integral array last seen, and its C view
         self._c_integral = None
         self._out = None               # control's output arrays and their C views (made at its first call)
-        self._views: dict = {}         # id -> (input array, its C view), of the arrays control was given lately
+        self._views = KeptViews(_ffi, _DOUBLES)   # the C views of the arrays control was given lately
 
     def update(self, pos, vel, R, ref_pos, ref_vel, ref_acc, ref_jerk, yaw, yaw_rate, dt: float,
                integral: np.ndarray):
@@ -194,18 +194,10 @@ class PositionKernel:
         return views
 
     def _view(self, a, shape: tuple, name: str):
-        """The C view of input ``a`` (float64 of ``shape``): kept for the arrays passed lately, made
-        anew (on a C-contiguous copy if need be) for any other."""
-        kept = self._views.get(id(a))
-        if kept is not None and kept[0] is a:
-            return kept[1]
+        """The C view of input ``a`` (float64 of ``shape``): kept for the arrays passed lately
+        (KeptViews), made anew on a C-contiguous copy for any other layout."""
         c = _f64(a, shape, name)
-        if c is not a:                   # a copy: its view is good for this call only
-            return _f(_DOUBLES, c)
-        if len(self._views) >= 8:
-            self._views.clear()
-        self._views[id(a)] = (a, view := _f(_DOUBLES, a))
-        return view
+        return self._views(a) if c is a else _f(_DOUBLES, c)
 
     def _bind_integral(self, integral) -> None:
         v3 = (self.n, 3)
@@ -242,16 +234,11 @@ class ReferenceKernel:
         self._c = (_f(_DOUBLES, self._keep[0]), _f(_DOUBLES, self._keep[1]), _ffi.from_buffer("int64_t[]", self._keep[2]))
         self._c_dest = _ffi.NULL if dest is None else _ffi.from_buffer("int64_t[]", self._keep[3])
         self._rows = m if dest is None else int(self._keep[3].max()) + 1 if m else 0
-        self._outs: dict = {}            # id -> (out table, its C view), of the tables filled lately
+        self._outs = KeptViews(_ffi, _DOUBLES, keep=4)   # the C views of the tables filled lately
 
     def sample(self, t: float, out: np.ndarray) -> None:
         """Fill ``out`` (n, N_DERIV, 4) float64 C-contiguous (its rows ``dest``) at flight time t [s]."""
         if not (out.dtype == np.float64 and out.flags.c_contiguous and out.ndim == 3 and out.shape[0] >= self._rows
                 and out.shape[1] * out.shape[2] == REF_STRIDE):
             raise ValueError(f"out: need a C-contiguous float64 array (>= {self._rows}, 5, 4), got {out.shape}")
-        kept = self._outs.get(id(out))
-        if kept is None or kept[0] is not out:    # a table not seen before (a node's two: their views made once)
-            if len(self._outs) >= 4:
-                self._outs.clear()
-            kept = self._outs[id(out)] = (out, _f(_DOUBLES, out))
-        self._lib.ms_reference_sample(self.m, self._S, self._D1, *self._c, float(t), self._c_dest, kept[1])
+        self._lib.ms_reference_sample(self.m, self._S, self._D1, *self._c, float(t), self._c_dest, self._outs(out))

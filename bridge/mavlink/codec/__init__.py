@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 from cffi import FFI
 
-from microswarm.cbinding import LazyLibrary, declarations
+from microswarm.cbinding import KeptViews, LazyLibrary, declarations
 from pymavlink.dialects.v20 import common as mavlink
 
 _DIR = Path(__file__).resolve().parent
@@ -147,7 +147,7 @@ class BatchCodec:
         self._len = np.empty(2 * self.n, np.uint16)
         self._c_out = None                    # C views of the three (_buffers)
         self._ref_at: dict = {}               # control_enu's layouts, as C arrays
-        self._enu_views: dict = {}            # id -> (array, its C view): control_enu's inputs lately
+        self._enu_view = KeptViews(_ffi, _DOUBLES)   # the C views of control_enu's inputs lately
         self.mav_link = mavlink.MAVLink(None, srcSystem=int(src_system), srcComponent=int(link_component))
         self.signed = key is not None
         if self.signed:                       # pymavlink's signing, on the rows' timestamps (pack_link)
@@ -252,17 +252,6 @@ class BatchCodec:
             self._c_out, self._out.size, self._c_off, self._c_len), "control_enu")
         return (self._out[:nbytes].tobytes(), self._off[:2 * k].reshape(k, 2).astype(np.int64),
                 self._len[:2 * k].reshape(k, 2).astype(np.int64))
-
-    def _enu_view(self, a: np.ndarray):
-        """The C view of a float64 C-contiguous input of control_enu: kept for the arrays a node
-        passes tick after tick (the controller's outputs, its two reference tables)."""
-        kept = self._enu_views.get(id(a))
-        if kept is not None and kept[0] is a:
-            return kept[1]
-        if len(self._enu_views) >= 8:
-            self._enu_views.clear()
-        self._enu_views[id(a)] = (a, view := _ffi.from_buffer(_DOUBLES, a))
-        return view
 
     def att_pos_mocap(self, rows, time_usec, pos, q, to_vehicle=False, arrays: bool = False):
         """ATT_POS_MOCAP for the vehicles ``rows`` (k): time_usec (k,) [us] uint64 (the
