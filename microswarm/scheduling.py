@@ -23,7 +23,7 @@ import signal
 
 # low among real-time priorities: above every normal process, below the kernel's threads
 FIFO_PRIORITY = 10           # the control path: the supervisor, its mocap client, the workers
-SIM_PRIORITY = 9             # fly --sim's simulator process (the vehicles' and the mocap's stand-in)
+SIM_PRIORITY = 8             # fly --sim's simulator process (the vehicles' stand-in); its mocap thread one above
 _RESET_ON_FORK = getattr(os, "SCHED_RESET_ON_FORK", 0)
 
 

@@ -376,18 +376,17 @@ def _sim_world(n: int):
 @pytest.mark.realtime
 def test_a_simulator_that_was_not_run_slips_instead_of_flying_the_lost_time_in_a_burst():
     """GIVEN the real-time loopback world of 2 vehicles, whose process is stopped for 150 ms once
-    (its 50th fleet step sleeps), as a paused host would stop it
+    (its 300th firmware tick sleeps), as a paused host would stop it
     WHEN it runs for 1 s of simulated time
     THEN it slipped at least once (more, if this machine paused it too) by at least 130 ms, and
-    simulated its whole second in 100 steps of 10 ms: no step ever jumped the lost time, nor was
-    it made up by running faster (the wall time is at least 1 s + the slip)."""
-    from microswarm.bridge.loopback import sim_server
+    simulated its whole second in 600 ticks of 1/600 s: no tick ever jumped the lost time, nor
+    was it made up by running faster (the wall time is at least 1 s + the slip)."""
     world = _sim_world(2)
     advance, calls = world.fleet.advance_to, []
 
     def paused(t):
         calls.append(t)
-        if len(calls) == 50:
+        if len(calls) == 300:
             time.sleep(0.15)
         return advance(t)
     world.fleet.advance_to = paused
@@ -398,11 +397,11 @@ def test_a_simulator_that_was_not_run_slips_instead_of_flying_the_lost_time_in_a
     finally:
         world.close()
     assert world.slips >= 1 and world.slipped >= 0.13
-    assert len(calls) == 100 and np.allclose(np.diff(calls), sim_server.TICK)
+    assert len(calls) == 600 and np.allclose(np.diff(calls), world.fleet.dt)
     # the lost time was not made up by running faster: a lower bound only (a loaded machine
     # can only make the run longer), no upper bound on the wall time
     assert wall >= 1.0 + 0.13
-    assert world.fleet.time == pytest.approx(1.0 - sim_server.TICK, abs=1e-9)
+    assert world.fleet.time == pytest.approx(1.0, abs=1e-9) and world.ticks == 600
 
 
 def _apply_in_child(out, cpus, realtime, nice):
@@ -616,21 +615,24 @@ def test_nodes_exit_when_their_supervisor_dies_even_with_their_status_undrained(
 
 
 @pytest.mark.realtime
-def test_the_simulator_serves_each_mocap_frame_when_it_arrives_not_when_its_step_ends():
-    """GIVEN the real-time loopback world of 3 vehicles whose every other fleet step costs 6 ms
-    more (as the steps that carry the vehicles' telemetry cost more at 250 vehicles)
+def test_the_simulator_serves_each_mocap_frame_when_it_arrives_while_its_ticks_run_long():
+    """GIVEN the real-time loopback world of 3 vehicles whose firmware tick that runs over each
+    mocap frame's arrival costs 5 ms more (as a 250-vehicle world's ticks take most of a core)
     WHEN it runs for 0.5 s
     THEN every mocap frame was served with the mocap's latency exactly (8 ms after its sample),
-    never before that time on the wall clock, and one frame a step: the frames' serving
-    times do not take the steps' costs by turns."""
-    from microswarm.bridge.loopback import sim_server
+    never before that time on the wall clock, one every 10 ms of samples; and served when it
+    arrived, not when that tick ended: the median frame less than 2 ms late (served after the
+    tick, each would be at least 3.6 ms late); and each tick of the world ran on the datagrams
+    that had arrived by its start, not later ones: a tick starts no earlier than its time."""
     from microswarm.bridge.loopback.sensors import MocapNoise
     world = _sim_world(3)
-    advance, publish, served = world.fleet.advance_to, world.natnet.publish_arrays, []
+    advance, publish, served, started = world.fleet.advance_to, world.natnet.publish_arrays, [], []
+    dt = world.fleet.dt
 
     def costly(t):
-        if round(t / sim_server.TICK) % 2:
-            time.sleep(0.006)
+        started.append((time.monotonic(), t - dt))
+        if round(t / dt) % 6 == 5:           # the tick from 6.7 to 8.3 ms after a sample
+            time.sleep(0.005)
         return advance(t)
 
     def recorded(frame_no, t_sample, ids, pos, quat, latency):
@@ -643,10 +645,14 @@ def test_the_simulator_serves_each_mocap_frame_when_it_arrives_not_when_its_step
     finally:
         world.close()
     wall, t_sample, latency = (np.array(x) for x in zip(*served))
-    assert len(served) >= 45
+    assert len(served) >= 40
     np.testing.assert_allclose(latency, MocapNoise.latency, atol=1e-9)
-    assert (wall - t0 >= t_sample + latency - 1e-3).all()     # never early (a loaded machine: only later)
-    assert np.allclose(np.diff(t_sample), sim_server.TICK)
+    late = (wall - t0) - (t_sample + latency)
+    assert (late >= -1e-3).all()          # never early (a loaded machine: only later)
+    assert np.median(late) < 2e-3
+    assert np.allclose(np.diff(t_sample), 0.01)
+    begun, tick_start = (np.array(x) for x in zip(*started))
+    assert ((begun - t0) >= tick_start - 1e-3).all()
 
 
 def _realtime_family(out):

@@ -12,6 +12,7 @@ Runs until interrupted.
 """
 from __future__ import annotations
 
+import os
 import signal
 import socket
 import sys
@@ -28,7 +29,6 @@ from microswarm.signing import load_key
 from microswarm.errors import ConfigError
 
 DEFAULT_NATNET_PORT = 1510
-TICK = 0.01                 # [s] the loop advances the fleet and serves mocap every 10 ms
 SLIP = 0.05                 # [s] further behind real time than this: the world slips (see SimWorld.run)
 MAX_DURATION = 7 * 24 * 3600.0   # [s] the longest run asked for on the command line
 REPORT_PERIOD = 5.0         # [s] between one-line progress reports
@@ -122,51 +122,60 @@ class SimWorld:
         self.slips = 0                 # times the world fell more than SLIP behind and slipped
         self.slipped = 0.0             # [s] real time the world did not simulate
         self.slip_times: list[tuple[float, float]] = []   # (Unix time [s], length [s]) of each slip
-        self.ticks = 0
+        self.ticks = 0                 # 600 Hz ticks run
+        self._next_report = REPORT_PERIOD
         self.frame_no = 0              # NatNet frames published
 
     def run(self, should_stop, duration: float | None = None, report=None) -> None:
-        """Advance in real time, 10 ms at a time, until ``should_stop()`` or ``duration`` [s]; each
-        mocap frame is served when it arrives (its sample time + the mocap latency), as a mocap
-        system serves its frames: not when the fleet's step that took it ends, which would move
-        each frame with the step's cost (every other step carries the vehicles' telemetry: at 250
-        vehicles the frames came 7.5 and 12.5 ms apart by turns)."""
+        """Advance in real time, one 600 Hz firmware tick at a time, until ``should_stop()`` or
+        ``duration`` [s].  The tick from s to s + dt runs when the wall clock reaches s, on the
+        datagrams that have arrived by then, as a vehicle's firmware takes them at its tick; each
+        mocap frame is served when it arrives (its sample time + the mocap latency), by :class:`_MocapService`'s thread, as a mocap system serves its frames whatever the
+        vehicles cost.  (The world once ran 10 ms of ticks at the end of each 10 ms, and served
+        its frames between steps: a setpoint was taken up to 10 ms before it was sent, and at
+        250 vehicles, whose steps take most of a core, frames came 6 to 14 ms apart, p1 to p99.)"""
         clock = RealClock()
-        k, next_report = 0, REPORT_PERIOD
-        fleet, natnet = self.fleet, self.natnet
-        while not should_stop() and (duration is None or k * TICK < duration):
-            t = k * TICK
-            clock.sleep_until(t)
-            self.step(t)
-            behind = clock.now() - t
-            self.behind_max = max(self.behind_max, behind)
-            if behind > SLIP:
-                # The process was not run for a while (a loaded or paused host): rather than
-                # fly the vehicles through the lost time in a burst, with their setpoints held
-                # back, the world slips, as a paused world would.  Counted and reported.
-                clock.shift(behind - TICK)
-                self.slips += 1
-                self.slipped += behind - TICK
-                if len(self.slip_times) < 1000:
-                    self.slip_times.append((round(time.time(), 3), round(behind - TICK, 4)))
-            if report is not None and t >= next_report:
-                st = [fleet.firmware.status(i)["state_name"] for i in range(fleet.n)]
-                report(f"  t = {t:6.1f} s: {sum(s == 'flying' for s in st)} flying, {st.count('disarmed')} disarmed, "
-                       f"{natnet.stats['frames']} mocap frames, {len(natnet.clients)} NatNet clients, "
-                       f"behind real time {1e3 * max(0.0, clock.now() - t):.1f} ms")
-                next_report += REPORT_PERIOD
-            self._serve_until(clock, t + TICK)
-            k += 1
-        self.ticks = k
+        fleet = self.fleet
+        dt = fleet.dt
+        k, self._next_report = 0, REPORT_PERIOD
+        service = _MocapService(self, clock)
+        try:
+            while not should_stop() and (duration is None or k * dt < duration):
+                s = k * dt
+                clock.sleep_until(s)
+                fleet.advance_to(s + dt)
+                service.captured()
+                k += 1
+                self._account(clock, s, dt, report)
+        finally:
+            service.stop()
+            self.ticks = k
 
-    def _serve_until(self, clock, end: float) -> None:
-        """The mocap frames due before ``end`` [s], each at its arrival time (waiting for it)."""
-        while (arrival := self.fleet.mocap.next_arrival()) is not None and arrival < end:
-            clock.sleep_until(arrival)
-            self._serve(self.fleet.mocap.ready(arrival), arrival)
+    def _account(self, clock, s: float, dt: float, report) -> None:
+        """After the tick from s [s]: its lateness, a slip if the world fell too far behind, and
+        the progress line every REPORT_PERIOD."""
+        behind = clock.now() - s            # this tick's lateness, its compute included
+        self.behind_max = max(self.behind_max, behind)
+        if behind > SLIP:
+            # The process was not run for a while (a loaded or paused host): rather than
+            # fly the vehicles through the lost time in a burst, with their setpoints held
+            # back, the world slips, as a paused world would.  Counted and reported.
+            clock.shift(behind - dt)
+            self.slips += 1
+            self.slipped += behind - dt
+            if len(self.slip_times) < 1000:
+                self.slip_times.append((round(time.time(), 3), round(behind - dt, 4)))
+        if report is not None and s >= self._next_report:
+            fleet = self.fleet
+            st = [fleet.firmware.status(i)["state_name"] for i in range(fleet.n)]
+            report(f"  t = {s:6.1f} s: {sum(v == 'flying' for v in st)} flying, {st.count('disarmed')} disarmed, "
+                   f"{self.natnet.stats['frames']} mocap frames, {len(self.natnet.clients)} NatNet clients, "
+                   f"behind real time {1e3 * max(0.0, clock.now() - s - dt):.1f} ms")
+            self._next_report += REPORT_PERIOD
 
     def step(self, t: float) -> None:
-        """Advance the fleet to t [s] and serve the mocap frames that have arrived by then."""
+        """Advance the fleet to t [s] and serve the mocap frames that have arrived by then, at
+        once (tools/bench/loopback_speed.py: the world's cost, not its timing)."""
         self.fleet.advance_to(t)
         self._serve(self.fleet.mocap.ready(t), t)
 
@@ -183,6 +192,74 @@ class SimWorld:
         self.io.close()
 
 
+
+
+class _MocapService:
+    """The world's mocap frames served from a thread of their own, each when it arrives: the
+    thread sleeps until the oldest captured frame's arrival (its sample time + the mocap
+    latency) and sends it, while the world's thread goes on with the vehicles' ticks (the
+    firmware and the plant, mostly in C and numpy, which let the thread in).  At real-time
+    priority it runs one above the world's ticks.  A failure in the thread is raised in the
+    world's, at its next tick."""
+
+    SWITCH_INTERVAL = 0.0002     # [s] the interpreter hands the thread the GIL within this
+
+    def __init__(self, world: SimWorld, clock) -> None:
+        import sys
+        import threading
+        self.world, self.clock, self.mocap = world, clock, world.fleet.mocap
+        self.error: BaseException | None = None
+        self._halt = False
+        self._queued = threading.Event()
+        self._switch = sys.getswitchinterval()
+        sys.setswitchinterval(self.SWITCH_INTERVAL)
+        self._policy = _thread_policy()
+        self._thread = threading.Thread(target=self._run, name="mocap-service", daemon=True)
+        self._thread.start()
+
+    def captured(self) -> None:
+        """After each tick: a frame may wait now (raises what the thread met)."""
+        if self.error is not None:
+            raise self.error
+        if not self._queued.is_set() and self.mocap.next_arrival() is not None:
+            self._queued.set()
+
+    def stop(self) -> None:
+        import sys
+        self._halt = True
+        self._queued.set()
+        self._thread.join(timeout=1.0)
+        sys.setswitchinterval(self._switch)
+
+    def _run(self) -> None:
+        try:
+            if self._policy is not None:
+                try:
+                    os.sched_setscheduler(0, *self._policy)    # 0: this thread
+                except OSError:              # refused: the thread serves on the normal policy
+                    pass
+            while not self._halt:
+                arrival = self.mocap.next_arrival()
+                if arrival is None:
+                    self._queued.wait(0.05)
+                    self._queued.clear()
+                    continue
+                # one sleep, not the clock's 1 ms pieces: each piece would take the GIL back
+                # from the world's thread (this CPU is awake with its 600 Hz ticks anyway)
+                time.sleep(max(0.0, min(arrival - self.clock.now(), 0.05)))
+                if self.clock.now() >= arrival:
+                    self.world._serve(self.mocap.ready(arrival), arrival)
+        except BaseException as exc:     # the world's thread raises it
+            self.error = exc
+
+
+def _thread_policy():
+    """The mocap thread's scheduling: one real-time priority above this process's, if it has
+    one (a thread starts on the normal policy under SCHED_RESET_ON_FORK), else None."""
+    policy = os.sched_getscheduler(0) & ~getattr(os, "SCHED_RESET_ON_FORK", 0)
+    if policy != getattr(os, "SCHED_FIFO", -1):
+        return None
+    return os.SCHED_FIFO, os.sched_param(os.sched_getparam(0).sched_priority + 1)
 
 
 def sim_process_main(cfg, airframe, host: str, ready, stop, seed_ports: int) -> None:
@@ -216,7 +293,6 @@ def _sim_process_main(cfg, airframe, host: str, ready, stop, seed_ports: int) ->
         ready.send({"error": str(error)})
         return
     ready.send({"udp_base": base, "natnet_port": world.natnet.command_port, "scheduling": sched})
-    import os
     try:
         world.run(lambda: stop.is_set() or os.getppid() != parent)
     finally:
