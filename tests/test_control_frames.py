@@ -48,6 +48,16 @@ def _numpy_frames(codec: GroupCodec, rows, ms, quat, rates, thrust, table):
                          table[rows, 0, 3], table[rows, 1, 3], arrays=True)
 
 
+def _same_each(got, want):
+    """Frame j, c of got is frame j, c of want, byte for byte (the buffers' layouts may differ:
+    the node packs its setpoints first, their log frames after the send), and nothing else."""
+    (g, g_off, g_len), (w, w_off, w_len) = got, want
+    assert g_off.shape == w_off.shape and len(g) == len(w)
+    for j in range(len(w_off)):
+        for c in range(w_off.shape[1]):
+            assert g[g_off[j, c]:g_off[j, c] + g_len[j, c]] == w[w_off[j, c]:w_off[j, c] + w_len[j, c]]
+
+
 def _same_frames(got, want):
     data, off, length = got
     w_data, w_off, w_length = want
@@ -63,9 +73,13 @@ def test_control_rows_packs_the_numpy_boundarys_frames(data):
     quaternions (either sign of w), rates, thrust and a reference table with headings across
     many turns, and a batch of rows in any order (hypothesis)
     WHEN the frames are packed by control_rows (the frame change in C) and by the numpy maps and
-    GroupCodec.control from the same starting state
+    GroupCodec.control from the same starting state; or by control_rows(log=False), then
+    another call on the codec's buffers (ATT_POS_MOCAP), then control_log (the node's way: the
+    setpoints go before their log frames are packed)
     THEN the two are the same bytes, frame for frame, the sequence numbers and signing timestamps
-    advanced alike, and pymavlink reads back the boundary's maps of the inputs as float32."""
+    advanced alike, and pymavlink reads back the boundary's maps of the inputs as float32; the
+    setpoints of log=False are already those bytes, with no log frame yet (column 1 is -1),
+    and control_log has nothing more to give after its one call."""
     n = data.draw(st.integers(1, 8), label="n")
     key = data.draw(st.sampled_from([None, KEY]), label="key")
     seq = data.draw(st.lists(st.integers(250, 255), min_size=n, max_size=n), label="seq")
@@ -78,8 +92,23 @@ def test_control_rows_packs_the_numpy_boundarys_frames(data):
     table = v(n * N_DERIV * 4).reshape(n, N_DERIV, 4)
     rows = np.array(data.draw(st.lists(st.integers(0, n - 1), min_size=1, max_size=2 * n), label="rows"), np.intp)
     ms = data.draw(st.integers(0, 2 ** 32 - 1), label="ms")
-    got = codecs[0].control_rows(rows, ms, quat, rates, thrust, table)
-    _same_frames(got, _numpy_frames(codecs[1], rows, ms, quat, rates, thrust, table))
+    want = _numpy_frames(codecs[1], rows, ms, quat, rates, thrust, table)
+    if data.draw(st.booleans(), label="log after"):
+        first, f_off, f_len = codecs[0].control_rows(rows, ms, quat, rates, thrust, table, log=False)
+        assert (f_off[:, 1] == -1).all() and (f_len[:, 1] == -1).all()
+        for j in range(len(rows)):
+            o, size = f_off[j, 0], f_len[j, 0]
+            assert first[o:o + size] == want[0][want[1][j, 0]:want[1][j, 0] + want[2][j, 0]]
+        for c in codecs:              # to the vehicles: the link stream, after the setpoints either way
+            c.att_pos_mocap(np.arange(n), np.zeros(n, np.uint64), np.ones((n, 3)), np.tile([1.0, 0, 0, 0], (n, 1)),
+                            True, arrays=True)
+        got = codecs[0].control_log()
+        assert codecs[0].control_log() is None
+        assert got[0][:len(first)] == first     # the setpoints as they went, then the log frames
+        _same_each(got, want)
+    else:
+        got = codecs[0].control_rows(rows, ms, quat, rates, thrust, table)
+        _same_frames(got, want)
     for a in ("link_seq", "log_seq", "sign_ts"):
         np.testing.assert_array_equal(getattr(codecs[0].batch, a), getattr(codecs[1].batch, a))
     # pymavlink's reading of the first row's frames
@@ -232,14 +261,16 @@ def test_the_nodes_control_tick_sends_the_numpy_paths_frames(seed):
             codec = GroupCodec(node.codec.sysids, node.settings.signing_key)
             for a in ("link_seq", "log_seq", "sign_ts"):
                 getattr(codec.batch, a)[:] = getattr(node.codec.batch, a)
-            got = []
-            real = node.codec.control_rows
-            node.codec.control_rows = lambda *args: got.append(real(*args)) or got[-1]
+            got = []                  # the tick's frames whole, once their log frames are packed
+            real = node.codec.control_log
+            node.codec.control_log = lambda: got.append(real()) or got[-1]
             with np.errstate(all="ignore"):
                 node._control(t, act)
+                node._whole_records()
                 rows, want, finite = _old_control(node, ctl, codec, act, node.references.sample(t))
-            del node.codec.control_rows
-            _same_frames(got[0], want)
+            del node.codec.control_log
+            assert len(got) == 1
+            _same_each(got[0], want)
             np.testing.assert_array_equal(node.controller.integral, ctl.integral)
             data, off, length = got[0]
             ap = set(node._ap_rows.tolist())

@@ -644,18 +644,20 @@ class GroupNode:
         # every active vehicle's two frames in one call, NED/FRD at the MAVLink boundary (the
         # group's arrays as they are, rows picked in C)
         rows = self._all_rows if active.all() else np.flatnonzero(active)
-        data, off, length = self.codec.control_rows(rows, self._ms_now, quat, rates, thrust, ref.table)
+        # the setpoints only: their log frames are packed once the datagrams have gone (_sent)
+        data, off, length = self.codec.control_rows(rows, self._ms_now, quat, rates, thrust, ref.table, log=False)
         # the setpoints to the hop cycles as they are (one buffer); a row the batch does not send
         # (command frames waiting, a link without batches) is offered to its module and its log
         # frame logged now, the batch's once sent (_sent: the same records, in the same order)
         batched = self._hops.submit(rows, t, data, off[:, 0], length[:, 0])
         if not batched.all():
+            data, off, length = self.codec.control_log()
             vehicles = self.vehicles
             for j in np.flatnonzero(~batched).tolist():
                 self._log(vehicles[rows[j]], data[off[j, 1]:off[j, 1] + length[j, 1]])
             self._records = (rows[batched], data, off[batched], length[batched])
         else:
-            self._records = (rows, data, off, length)
+            self._records = (rows, None, None, None)
 
     # --- logging and status ---------------------------------------------------------------
     def _sent(self, sent: tuple | None) -> None:
@@ -666,7 +668,7 @@ class GroupNode:
         the modules' own sends).  None: the cycle failed; the batch's log
         frames are logged (its setpoints may not have gone)."""
         now = time.monotonic()
-        records, self._records = self._records, None
+        records = self._whole_records()
         if sent is None:
             if records is not None:
                 rows_b, data, off, length = records
@@ -706,6 +708,15 @@ class GroupNode:
         self._max_setpoint_gap[rows] = np.maximum(self._max_setpoint_gap[rows], gap)
         self._last_setpoint[rows] = slots
         self._setpoints[rows] += 1
+
+    def _whole_records(self):
+        """The tick's batch records (rows, data, off, length), taken: the setpoints' log frames
+        packed now if they were left for after the send (_control); None if none."""
+        records, self._records = self._records, None
+        if records is not None and records[1] is None:
+            data, off, length = self.codec.control_log()
+            records = (records[0], data, off, length)
+        return records
 
     def _log_batch(self, rows: np.ndarray, data: bytes, off: np.ndarray, length: np.ndarray, commands: dict) -> None:
         """The batch's records, in each row's log: the tick's stamp + its log frame (column 1 of

@@ -147,15 +147,21 @@ class GroupCodec:
     # at 4 k + column): position 0, velocity 4, acceleration 8, yaw 3, yaw rate 7
     REF_TABLE_AT = (0, 4, 8, 3, 7)
 
-    def control_rows(self, rows, time_boot_ms: int, quat_enu_flu, rates_flu, thrust, ref_table):
+    def control_rows(self, rows, time_boot_ms: int, quat_enu_flu, rates_flu, thrust, ref_table, log: bool = True):
         """:meth:`control` (``arrays=True``) of the whole group's arrays as they are: quat (n, 4),
         rates (n, 3), thrust (n,) and the reference ``ref_table`` (n, N_DERIV, 4) (FlatState.table),
         of which the rows ``rows`` are sent.  The same frames, byte for byte: this module's maps
         (enu_to_ned, flu_to_frd, quat_enu_flu_to_ned_frd, enu_yaw_to_ned, the yaw rate negated)
         done in C with the packing, one call (BatchCodec.control_enu; tests/test_control_frames.py
-        checks them against these functions)."""
+        checks them against these functions).  ``log=False``: the setpoints now, the log frames
+        by :meth:`control_log` (after the setpoints have gone)."""
         return self.batch.control_enu(rows, time_boot_ms, quat_enu_flu, rates_flu, thrust, ref_table,
-                                      self.REF_TABLE_AT)
+                                      self.REF_TABLE_AT, log)
+
+    def control_log(self):
+        """The last ``control_rows(..., log=False)`` whole, its log frames packed now
+        (BatchCodec.control_enu_log); None if none waits."""
+        return self.batch.control_enu_log()
 
     def att_pos_mocap(self, rows, time_usec, pos_enu, quat_enu_flu, to_vehicle, arrays: bool = False):
         """ATT_POS_MOCAP of mocap samples: time_usec (k,) Unix [us], position (k, 3) ENU,

@@ -130,11 +130,9 @@ def measure_node(n: int, ticks: int = 300) -> dict:
 
 
 def _node_variant(n: int, tree: str | None) -> dict:
-    env = dict(os.environ)
-    if tree:
-        env["PYTHONPATH"] = tree + os.pathsep + env.get("PYTHONPATH", "")
+    import revision
     out = subprocess.run([sys.executable, os.path.abspath(__file__), "--node-one", str(n)], capture_output=True,
-                         text=True, env=env, timeout=600)
+                         text=True, env=revision.env_of(tree), timeout=600, cwd=tempfile.gettempdir())
     if out.returncode:
         raise RuntimeError(f"{tree or 'working tree'}: {out.stderr.strip()[-2000:]}")
     return json.loads(out.stdout.strip().splitlines()[-1])
@@ -142,9 +140,9 @@ def _node_variant(n: int, tree: str | None) -> dict:
 
 def node_main(args) -> int:
     sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-    from worker_paths import _tree_of                    # the same extracted, built revision
+    import revision                                      # the older revision extracted and built
 
-    variants = ([(f"before ({args.before})", _tree_of(args.before))] if args.before else []) + [("now", None)]
+    variants = ([(f"before ({args.before})", revision.tree_of(args.before))] if args.before else []) + [("now", None)]
     sizes = [int(x) for x in args.node_sizes.split(",") if x]
     runs = {(name, n): [] for name, _ in variants for n in sizes}
     for _ in range(args.repeat):                         # alternating, so both see the same machine

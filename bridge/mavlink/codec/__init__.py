@@ -56,6 +56,8 @@ def _constant(name: str) -> int:
 FRAME_MAX = _constant("MSC_FRAME_MAX")
 FRAME_MIN = _constant("MSC_FRAME_MIN")
 _CONTROL_MAX = _constant("MSC_SAT_FRAME_MAX") + _constant("MSC_PTL_FRAME_MAX")
+_CONTROL_LINK, _CONTROL_LOG = _constant("MSC_CONTROL_LINK"), _constant("MSC_CONTROL_LOG")
+_CONTROL_BOTH = _CONTROL_LINK | _CONTROL_LOG
 _MOCAP_MAX = _constant("MSC_APM_FRAME_MAX")
 _ERR_ROW, _ERR_CAPACITY = _constant("MSC_ERR_ROW"), _constant("MSC_ERR_CAPACITY")
 COUNTS = ("frames", "bad_crc", "unknown_id", "bad_bytes", "bad_signature")   # columns of TelemetryParser.counts
@@ -148,6 +150,7 @@ class BatchCodec:
         self._c_out = None                    # C views of the three (_buffers)
         self._ref_at: dict = {}               # control_enu's layouts, as C arrays
         self._enu_view = KeptViews(_ffi, _DOUBLES)   # the C views of control_enu's inputs lately
+        self._log_due = None                  # a control_enu(log=False)'s rows etc., for control_enu_log
         self.mav_link = mavlink.MAVLink(None, srcSystem=int(src_system), srcComponent=int(link_component))
         self.signed = key is not None
         if self.signed:                       # pymavlink's signing, on the rows' timestamps (pack_link)
@@ -220,16 +223,22 @@ class BatchCodec:
         frames = _split(self._out, nbytes, self._off, self._len, 2 * k)
         return frames[0::2], frames[1::2]
 
-    def control_enu(self, rows, time_boot_ms: int, q, rates, thrust, ref, ref_at):
+    def control_enu(self, rows, time_boot_ms: int, q, rates, thrust, ref, ref_at, log: bool = True):
         """:meth:`control` (``arrays=True``) of ENU / FLU inputs indexed by row, the frame change
         in C (batch_codec.h, msc_pack_control_enu: bridge/mavlink/boundary.py's maps, to the bit).
         q (n, 4) [w, x, y, z] body FLU -> world ENU, rates (n, 3) FLU, thrust (n,): every row's,
         only ``rows`` packed; ``ref`` (n, ...) float64 C-contiguous holds each row's reference,
         ``ref_at`` (pos, vel, acc, yaw, yaw_rate) the offsets [doubles] of its ENU position,
         velocity, acceleration (3 each), yaw and yaw rate (ENU, about up) in the row (yaw None:
-        both ignored).  Returns ``(data, off, length)`` as :meth:`control`."""
+        both ignored).  Returns ``(data, off, length)`` as :meth:`control`.
+
+        ``log=False``: the setpoints only (column 0 of off and length; column 1 is -1), so that
+        they can go before the log frames are made; :meth:`control_enu_log` then packs the log
+        frames of the same rows from the same ``ref`` (which must hold its values until then)
+        and returns the whole, the bytes and sequence numbers one call would have given."""
         rows = self._rows(rows)
         k = rows.size
+        self._log_due = None
         if k == 0:
             return b"", np.zeros((0, 2), np.int64), np.zeros((0, 2), np.int64)
         n = self.n
@@ -247,11 +256,35 @@ class BatchCodec:
             at = self._ref_at[(ref_at, stride)] = _ffi.new("int32_t[5]", c_at)
         self._buffers(2 * k, k * _CONTROL_MAX)
         view = self._enu_view
+        c_rows = _ffi.from_buffer(_INT32, rows)
+        parts = _CONTROL_BOTH if log else _CONTROL_LINK
         nbytes = _check(self._lib.msc_pack_control_enu(
-            self._tx, k, _ffi.from_buffer(_INT32, rows), int(time_boot_ms), view(q), view(rates), view(thrust), view(ref), stride, at,
-            self._c_out, self._out.size, self._c_off, self._c_len), "control_enu")
-        return (self._out[:nbytes].tobytes(), self._off[:2 * k].reshape(k, 2).astype(np.int64),
-                self._len[:2 * k].reshape(k, 2).astype(np.int64))
+            self._tx, k, c_rows, int(time_boot_ms), view(q), view(rates), view(thrust), view(ref), stride, at,
+            parts, self._c_out, self._out.size, 0, self._c_off, self._c_len), "control_enu")
+        off = self._off[:2 * k].reshape(k, 2).astype(np.int64)
+        length = self._len[:2 * k].reshape(k, 2).astype(np.int64)
+        data = self._out[:nbytes].tobytes()
+        if not log:
+            off[:, 1] = length[:, 1] = -1
+            self._log_due = (rows, int(time_boot_ms), ref, stride, at, data, off, length)
+        return data, off, length
+
+    def control_enu_log(self):
+        """The log frames of the last ``control_enu(..., log=False)``, packed now: returns its
+        ``(data, off, length)`` whole (its setpoints as they went, then the log frames), as a
+        ``log=True`` call would have; None if no such call waits."""
+        due, self._log_due = self._log_due, None
+        if due is None:
+            return None
+        rows, ms, ref, stride, at, sent, off, length = due
+        k, start = rows.size, len(sent)
+        self._buffers(2 * k, start + k * _CONTROL_MAX)
+        nbytes = _check(self._lib.msc_pack_control_enu(
+            self._tx, k, _ffi.from_buffer(_INT32, rows), ms, _ffi.NULL, _ffi.NULL, _ffi.NULL, self._enu_view(ref),
+            stride, at, _CONTROL_LOG, self._c_out, self._out.size, start, self._c_off, self._c_len), "control_enu")
+        off[:, 1] = self._off[1:2 * k:2]
+        length[:, 1] = self._len[1:2 * k:2]
+        return sent + self._out[start:start + nbytes].tobytes(), off, length
 
     def att_pos_mocap(self, rows, time_usec, pos, q, to_vehicle=False, arrays: bool = False):
         """ATT_POS_MOCAP for the vehicles ``rows`` (k): time_usec (k,) [us] uint64 (the

@@ -94,12 +94,10 @@ static void link_done(const msc_tx_t *tx, int r, const mavlink_status_t *st, con
     }
 }
 
-/* row r's two control frames (msc_pack_control's loop body): q (4), w (3) FRD, p, v, a (3) NED;
- * yaw, yaw_rate NED, used unless mask says ignored */
-static void pack_control_row(msc_tx_t *tx, int r, uint32_t time_boot_ms, const double *qi,
-                             const double *wi, double thrust, const double *p, const double *v,
-                             const double *a, uint16_t mask, double yaw, double yaw_rate,
-                             uint8_t *out, size_t *used, uint32_t *off, uint16_t *len)
+/* row r's setpoint, SET_ATTITUDE_TARGET on its link stream: q (4), w (3) FRD */
+static void pack_setpoint_row(msc_tx_t *tx, int r, uint32_t time_boot_ms, const double *qi,
+                              const double *wi, double thrust, uint8_t *out, size_t *used,
+                              uint32_t *off, uint16_t *len)
 {
     mavlink_message_t msg;
     mavlink_status_t st;
@@ -112,7 +110,17 @@ static void pack_control_row(msc_tx_t *tx, int r, uint32_t time_boot_ms, const d
         tx->src_system, tx->link_component, &st, &msg, time_boot_ms, tx->sysid[r],
         MSC_TARGET_COMPONENT, 0, qf, (float)wi[0], (float)wi[1], (float)wi[2], (float)thrust);
     link_done(tx, r, &st, &sg);
-    emit(&msg, out, used, &off[0], &len[0]);
+    emit(&msg, out, used, off, len);
+}
+
+/* row r's log frame, POSITION_TARGET_LOCAL_NED of its reference on its log stream: p, v, a
+ * (3) NED; yaw, yaw_rate NED, used unless mask says ignored */
+static void pack_log_row(msc_tx_t *tx, int r, uint32_t time_boot_ms, const double *p, const double *v,
+                         const double *a, uint16_t mask, double yaw, double yaw_rate,
+                         uint8_t *out, size_t *used, uint32_t *off, uint16_t *len)
+{
+    mavlink_message_t msg;
+    mavlink_status_t st;
 
     stream_status(&st, tx->log_seq[r]);
     mavlink_msg_position_target_local_ned_pack_status(
@@ -120,16 +128,18 @@ static void pack_control_row(msc_tx_t *tx, int r, uint32_t time_boot_ms, const d
         (float)p[0], (float)p[1], (float)p[2], (float)v[0], (float)v[1], (float)v[2],
         (float)a[0], (float)a[1], (float)a[2], mask ? 0.0f : (float)yaw, mask ? 0.0f : (float)yaw_rate);
     tx->log_seq[r] = st.current_tx_seq;
-    emit(&msg, out, used, &off[1], &len[1]);
+    emit(&msg, out, used, off, len);
 }
 
-/* A control batch's rows and room checked: 0, or the error it is. */
-static long control_batch_error(const msc_tx_t *tx, int k, const int32_t *rows, size_t out_cap)
+/* A control batch's rows and room checked (per_row bytes a row from out + start on): 0, or
+ * the error it is. */
+static long control_batch_error(const msc_tx_t *tx, int k, const int32_t *rows, size_t out_cap,
+                                size_t start, size_t per_row)
 {
     if (!rows_valid(tx->n, k, rows)) {
         return MSC_ERR_ROW;
     }
-    if (k > 0 && out_cap / (size_t)k < (size_t)(MSC_SAT_FRAME_MAX + MSC_PTL_FRAME_MAX)) {
+    if (k > 0 && (start > out_cap || (out_cap - start) / (size_t)k < per_row)) {
         return MSC_ERR_CAPACITY;
     }
     return 0;
@@ -145,14 +155,15 @@ long msc_pack_control(msc_tx_t *tx, int k, const int32_t *rows, uint32_t time_bo
     const uint16_t mask = (yaw != NULL && yaw_rate != NULL) ? 0 : PT_NO_YAW;
     size_t used = 0;
     int i;
-    const long bad = control_batch_error(tx, k, rows, out_cap);
+    const long bad = control_batch_error(tx, k, rows, out_cap, 0, MSC_SAT_FRAME_MAX + MSC_PTL_FRAME_MAX);
     if (bad) {
         return bad;
     }
     for (i = 0; i < k; i++) {
-        pack_control_row(tx, rows[i], time_boot_ms, q + 4 * i, rates + 3 * i, thrust[i], pos + 3 * i,
-                         vel + 3 * i, acc + 3 * i, mask, mask ? 0.0 : yaw[i], mask ? 0.0 : yaw_rate[i],
-                         out, &used, &off[2 * i], &len[2 * i]);
+        pack_setpoint_row(tx, rows[i], time_boot_ms, q + 4 * i, rates + 3 * i, thrust[i], out, &used,
+                          &off[2 * i], &len[2 * i]);
+        pack_log_row(tx, rows[i], time_boot_ms, pos + 3 * i, vel + 3 * i, acc + 3 * i, mask,
+                     mask ? 0.0 : yaw[i], mask ? 0.0 : yaw_rate[i], out, &used, &off[2 * i + 1], &len[2 * i + 1]);
     }
     return (long)used;
 }
@@ -190,44 +201,51 @@ static double yaw_ned(double yaw)
 
 long msc_pack_control_enu(msc_tx_t *tx, int k, const int32_t *rows, uint32_t time_boot_ms,
                           const double *q, const double *rates, const double *thrust,
-                          const double *ref, int ref_stride, const int32_t *ref_at,
-                          uint8_t *out, size_t out_cap, uint32_t *off, uint16_t *len)
+                          const double *ref, int ref_stride, const int32_t *ref_at, int parts,
+                          uint8_t *out, size_t out_cap, size_t start, uint32_t *off, uint16_t *len)
 {
     const uint16_t mask = ref_at[3] >= 0 ? 0 : PT_NO_YAW;
     const double s = sqrt(0.5);
-    size_t used = 0;
+    const int link = (parts & MSC_CONTROL_LINK) != 0, log = (parts & MSC_CONTROL_LOG) != 0;
+    size_t used = start;
     int i;
-    const long bad = control_batch_error(tx, k, rows, out_cap);
+    const long bad = control_batch_error(tx, k, rows, out_cap, start,
+                                         (link ? MSC_SAT_FRAME_MAX : 0) + (log ? MSC_PTL_FRAME_MAX : 0));
     if (bad) {
         return bad;
     }
     for (i = 0; i < k; i++) {
         const int r = rows[i];
-        const double *qe = q + 4 * (size_t)r, *we = rates + 3 * (size_t)r;
-        const double *f = ref + (size_t)ref_stride * (size_t)r;
-        double qn[4], wn[3], p[3], v[3], a[3];
-        int c;
-        /* quat_enu_flu_to_ned_frd: q_T q q_F written out, then w >= 0 */
-        qn[0] = (qe[0] + qe[3]) * s;
-        qn[1] = (qe[1] + qe[2]) * s;
-        qn[2] = (qe[1] - qe[2]) * s;
-        qn[3] = (qe[0] - qe[3]) * s;
-        if (qn[0] < 0) {
-            for (c = 0; c < 4; c++) {
-                qn[c] = flip(qn[c]);
+        if (link) {
+            const double *qe = q + 4 * (size_t)r, *we = rates + 3 * (size_t)r;
+            double qn[4], wn[3];
+            int c;
+            /* quat_enu_flu_to_ned_frd: q_T q q_F written out, then w >= 0 */
+            qn[0] = (qe[0] + qe[3]) * s;
+            qn[1] = (qe[1] + qe[2]) * s;
+            qn[2] = (qe[1] - qe[2]) * s;
+            qn[3] = (qe[0] - qe[3]) * s;
+            if (qn[0] < 0) {
+                for (c = 0; c < 4; c++) {
+                    qn[c] = flip(qn[c]);
+                }
             }
+            wn[0] = we[0];
+            wn[1] = flip(we[1]);
+            wn[2] = flip(we[2]);
+            pack_setpoint_row(tx, r, time_boot_ms, qn, wn, thrust[r], out, &used, &off[2 * i], &len[2 * i]);
         }
-        wn[0] = we[0];
-        wn[1] = flip(we[1]);
-        wn[2] = flip(we[2]);
-        enu_ned(f + ref_at[0], p);
-        enu_ned(f + ref_at[1], v);
-        enu_ned(f + ref_at[2], a);
-        pack_control_row(tx, r, time_boot_ms, qn, wn, thrust[r], p, v, a, mask,
-                         mask ? 0.0 : yaw_ned(f[ref_at[3]]), mask ? 0.0 : -f[ref_at[4]],
-                         out, &used, &off[2 * i], &len[2 * i]);
+        if (log) {
+            const double *f = ref + (size_t)ref_stride * (size_t)r;
+            double p[3], v[3], a[3];
+            enu_ned(f + ref_at[0], p);
+            enu_ned(f + ref_at[1], v);
+            enu_ned(f + ref_at[2], a);
+            pack_log_row(tx, r, time_boot_ms, p, v, a, mask, mask ? 0.0 : yaw_ned(f[ref_at[3]]),
+                         mask ? 0.0 : -f[ref_at[4]], out, &used, &off[2 * i + 1], &len[2 * i + 1]);
+        }
     }
-    return (long)used;
+    return (long)(used - start);
 }
 
 long msc_pack_att_pos_mocap(msc_tx_t *tx, int k, const int32_t *rows, const uint8_t *to_vehicle,

@@ -40,6 +40,9 @@ enum {
     MSC_RX_BAD_SIGNATURE = 4,     /* with a key: frames unsigned, badly signed or older than their sender's last */
     MSC_RX_NCOUNTS = 5,
     /* errors returned (negative) */
+    /* the frames msc_pack_control_enu packs (parts: either or both) */
+    MSC_CONTROL_LINK = 1,         /* the setpoints, SET_ATTITUDE_TARGET (frames 2i) */
+    MSC_CONTROL_LOG = 2,          /* the log frames, POSITION_TARGET_LOCAL_NED (frames 2i + 1) */
     MSC_ERR_ROW = -1,             /* a row outside 0..n-1 */
     MSC_ERR_CAPACITY = -2         /* an output buffer is too small */
 };
@@ -93,12 +96,17 @@ long msc_pack_control(msc_tx_t *tx, int k, const int32_t *rows, uint32_t time_bo
  *          (enu_yaw_to_ned), yaw rate ref[.. + ref_at[4]] -> its negative (about down);
  *          ref_at[3] < 0: no yaw (ignored, as msc_pack_control's NULL).
  * A negation keeps a NaN as numpy's multiplication by -1 does (its sign too); NaN still
- * passes through. Frames, off, len, capacity and errors as msc_pack_control.
+ * passes through. Frames, off, len, capacity and errors as msc_pack_control, with two
+ * differences: only the frames of ``parts`` are packed (MSC_CONTROL_LINK, MSC_CONTROL_LOG or
+ * both; the other entries of off and len untouched, so the setpoints can be packed and sent
+ * first and the log frames packed after, each stream's sequence numbers as one call would
+ * give them), and from out + start on (start bytes of out already used; off counts from out).
+ * The room checked is that of the parts asked for. Returns the bytes written after start.
  */
 long msc_pack_control_enu(msc_tx_t *tx, int k, const int32_t *rows, uint32_t time_boot_ms,
                           const double *q, const double *rates, const double *thrust,
-                          const double *ref, int ref_stride, const int32_t *ref_at,
-                          uint8_t *out, size_t out_cap, uint32_t *off, uint16_t *len);
+                          const double *ref, int ref_stride, const int32_t *ref_at, int parts,
+                          uint8_t *out, size_t out_cap, size_t start, uint32_t *off, uint16_t *len);
 
 /*
  * For each i < k, row r = rows[i]: ATT_POS_MOCAP at time_usec[i] [us] with q[4i..] (w, x,
