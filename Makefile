@@ -55,11 +55,15 @@ CONTROL_SRC := bridge/control/compiled/position.c bridge/control/compiled/positi
                bridge/control/compiled/reference.c bridge/control/compiled/reference.h \
                bridge/control/compiled/intake.c bridge/control/compiled/intake.h
 
+# the supervision's quiet check compiled (bridge/supervision/compiled/quiet.h): a steady hover's tick in one call
+SUPERVISION_LIB := bridge/supervision/compiled/build/libmssupervision.so
+SUPERVISION_SRC := bridge/supervision/compiled/quiet.c bridge/supervision/compiled/quiet.h
+
 # the mocap node's per-frame arithmetic compiled (mocap/compiled/filters.h): the filters in one call each
 MOCAP_LIB := mocap/compiled/build/libmsmocap.so
 MOCAP_SRC := mocap/compiled/filters.c mocap/compiled/filters.h
 
-codec: $(CODEC_LIB) $(IO_LIB) $(CONTROL_LIB) $(MOCAP_LIB)
+codec: $(CODEC_LIB) $(IO_LIB) $(CONTROL_LIB) $(SUPERVISION_LIB) $(MOCAP_LIB)
 
 $(IO_LIB): $(IO_SRC)
 	@mkdir -p $(@D)
@@ -69,6 +73,10 @@ $(CONTROL_LIB): $(CONTROL_SRC)
 	@mkdir -p $(@D)
 	$(CC) -std=c99 -Wall -Wextra -Werror -pedantic -O2 -fPIC -shared -o $@ bridge/control/compiled/position.c \
 	  bridge/control/compiled/reference.c bridge/control/compiled/intake.c -lm
+
+$(SUPERVISION_LIB): $(SUPERVISION_SRC)
+	@mkdir -p $(@D)
+	$(CC) -std=c99 -Wall -Wextra -Werror -pedantic -O2 -fPIC -shared -o $@ bridge/supervision/compiled/quiet.c
 
 $(MOCAP_LIB): $(MOCAP_SRC)
 	@mkdir -p $(@D)
@@ -101,4 +109,5 @@ experiments: setup
 
 clean:
 	$(MAKE) -C firmware_c clean
-	rm -rf bridge/mavlink/codec/build bridge/links/batch_io/build bridge/control/compiled/build mocap/compiled/build
+	rm -rf bridge/mavlink/codec/build bridge/links/batch_io/build bridge/control/compiled/build \
+	  bridge/supervision/compiled/build mocap/compiled/build

@@ -308,3 +308,69 @@ def test_a_steady_hover_takes_the_quiet_path():
     for f in ("terminate", "fence", "arm", "arm_value", "heartbeat", "take_off", "hold_floor", "land_inside",
               "land_here", "setpoints", "level", "descend"):
         assert _same(getattr(aa, f), getattr(ab, f)), f
+
+
+class _Columns:
+    """A compiled GroupTelemetry's columns as the quiet check reads them, from _Tm rows."""
+
+    def __init__(self, tel):
+        self.fw_code = np.array([conditions._FW[x.fw_state] for x in tel], np.int64)
+        self.last_frame = np.array([math.nan if x.last_frame is None else x.last_frame for x in tel], float)
+        self.battery = np.array([x.battery_remaining for x in tel], np.int64)
+
+
+@settings(max_examples=200, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), n=st.integers(1, 12), quiet=st.booleans(), battery_limit=st.sampled_from([0, 10]),
+       early=st.booleans())
+def test_the_compiled_quiet_check_answers_as_the_quiet_path(seed, n, quiet, battery_limit, early):
+    """GIVEN hover states (a few rows off them in one way each) and random conditions (quiet:
+    nearly every vehicle seen, inside, high enough, talking; unseen, NaN and infinite times,
+    poses beyond every wall, firmware states of every kind, batteries unreported, low and
+    full), early in a flight (the links' grace not yet over) or later
+    WHEN the compiled check (bridge/supervision/compiled: one C call) and rules._quiet (the
+    Python over measure's conditions) judge each tick of a steady state
+    THEN they agree: the C call says quiet exactly when _quiet takes the tick."""
+    from microswarm.bridge.supervision.compiled import QuietCheck
+    rng = np.random.default_rng(seed)
+    check = QuietCheck(ROOM)
+    for k in range(8):
+        t = (0.3 if early else 2.0) + 0.37 * k
+        s0 = _frozen(_steady_state(rng, n, t))
+        if not rules.steady(s0):
+            continue
+        inputs = _inputs(rng, n, t, quiet)
+        inputs["pos"][:, 2] = np.where(rng.random(n) < (0.9 if quiet else 0.5), s0.floor_z + 1.0, inputs["pos"][:, 2])
+        inputs["pos"][rng.random(n) < 0.05, rng.integers(0, 3)] += rng.choice([-5.0, 5.0, math.nan])
+        tel = _telemetry(rng, n, t, quiet)
+        c = conditions.measure(t, telemetry=tel, battery_limit=battery_limit, waiting_arm=np.zeros(n, bool),
+                               waiting_termination=np.zeros(n, bool), **inputs)
+        want = rules._quiet(s0, c) is not None
+        got = check(t, s0, inputs["unseen"], _Columns(tel), inputs["pos"], battery_limit)
+        assert got == want, k
+
+
+def test_the_compiled_quiet_check_takes_a_steady_hover_and_refuses_each_alarm():
+    """GIVEN five vehicles hovering as test_a_steady_hover_takes_the_quiet_path's, then the same
+    with one thing changed for one vehicle each time: its firmware in failsafe, its telemetry
+    silent 0.6 s, unseen 0.2 s, 1 cm above its floor, 10 cm beyond a wall, its battery at the
+    landing limit
+    WHEN the compiled check judges the tick
+    THEN it takes the hover as quiet, and none of the six."""
+    from microswarm.bridge.supervision.compiled import QuietCheck
+    n, t = 5, 3.0
+    s0 = rules.State.initial(n, fence_sent=np.ones(n, bool))
+    s0.phase[:], s0.airborne[:] = rules.CODE[Phase.FLYING], True
+    s0 = _frozen(s0)
+    check = QuietCheck(ROOM)
+
+    def judge(fw=FwState.FLYING, last=t - 0.01, unseen=0.005, z=1.0, x=0.0, battery=80):
+        tel = [_Tm(FwState.FLYING, True, t - 0.01, 80, []) for _ in range(n)]
+        tel[2] = _Tm(fw, True, last, battery, [])
+        pos = np.column_stack([np.zeros(n), np.zeros(n), np.full(n, 1.0)])
+        pos[2] = [x, 0.0, z]
+        gone = np.full(n, 0.005)
+        gone[2] = unseen
+        return check(t, s0, gone, _Columns(tel), pos, 10)
+    assert rules.steady(s0) and judge()
+    assert not any([judge(fw=FwState.FAILSAFE), judge(last=t - 0.6), judge(unseen=0.2), judge(z=0.01),
+                    judge(x=2.0 + limits.ROOM_MARGIN + 0.1), judge(battery=10)])

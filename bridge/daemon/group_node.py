@@ -59,6 +59,7 @@ from microswarm.repeats import RepeatFilter
 from microswarm.bridge.mavlink import ardupilot
 from microswarm.bridge.supervision import conditions, limits, rules
 from microswarm.bridge.supervision.actions import Actions
+from microswarm.bridge.supervision.compiled import QuietCheck
 from microswarm.bridge.supervision.limits import MOCAP_FAILSAFE
 
 _ARM_AGAIN = [rules.CODE[Phase.DISARMED], rules.CODE[Phase.FAILED]]   # phases an arm is sent from
@@ -226,6 +227,8 @@ class GroupNode:
         self.sup = rules.State.initial(n, fence_sent=self._is_ap)
         self._kept_takeoff: dict[int, TakeOff] = {}   # row -> a take-off given while arming
         self._walls = conditions.walls(settings.room_min, settings.room_max)
+        # the quiet check compiled, over the compiled telemetry's columns (else measure and the rules)
+        self._quiet = QuietCheck(self._walls) if self.telemetry.compiled else None
         ap_gains = PositionGains.for_attitude_lag(airframe.mass, ardupilot.ATTITUDE_TC, ardupilot.VERTICAL_TC)
         self.controller = PositionController(airframe, n, gains, {i: ap_gains for i in self._ap_rows.tolist()})
         hz = settings.mocap_to_vehicle_hz
@@ -563,10 +566,17 @@ class GroupNode:
             v = self.vehicles[i]
             v.ap.tick(t, v.state in FLYING)
         st, sup = self.settings, self.sup
+        unseen = self.unseen(t)
+        # a steady hover's quiet tick in one C call, with no conditions measured (rules.quiet_step)
+        if self._quiet is not None and rules.QUIET_PATH and rules.steady(sup) and \
+                self._quiet(t, sup, unseen, self.telemetry, self.pos, st.battery_land_percent):
+            self.sup, act = rules.quiet_step(sup, t)
+            self._act(act, t)
+            return act
         estop = sup.estop_until == sup.estop_until          # not NaN: a flight termination being sent
         arming = sup.want != conditions.NONE
         c = conditions.measure(
-            t, unseen=self.unseen(t), seen=self.seen, pos=self.pos, R=self.R,
+            t, unseen=unseen, seen=self.seen, pos=self.pos, R=self.R,
             ref_pos=self.ref_now.pos if self.ref_now is not None else self.pos, ref_end=self._ref_end,
             telemetry=self.telemetry.vehicles, waiting_arm=arming & ~estop if conditions.count(estop) else arming,
             waiting_termination=estop, room=self._walls, battery_limit=st.battery_land_percent, ardupilot=self._is_ap, accepted=RESULT_ACCEPTED,

@@ -22,7 +22,7 @@ except ImportError:            # pragma: no cover - another numpy's layout
     count = np.count_nonzero
 _FW = {s: k for k, s in enumerate(FwState)}
 _FAILSAFE, _TERMINATED, _DISARMED = _FW[FwState.FAILSAFE], _FW[FwState.TERMINATED], _FW[FwState.DISARMED]
-_FW_ALARM = np.isin(np.arange(len(_FW)), [_FAILSAFE, _TERMINATED, _DISARMED])   # by code: a rule reads it
+FW_ALARM = np.isin(np.arange(len(_FW)), [_FAILSAFE, _TERMINATED, _DISARMED])   # by code: a rule reads it
 _fw_state, _armed = attrgetter("fw_state"), attrgetter("armed")
 _last_frame, _battery = attrgetter("last_frame"), attrgetter("battery_remaining")
 
@@ -196,7 +196,7 @@ class _Measured(Conditions):
 
     @_lazy
     def _fw_quiet(self) -> bool:        # no firmware reports its failsafe, termination or disarm
-        return not count(_FW_ALARM[self._fw])
+        return not count(FW_ALARM[self._fw])
 
     @_lazy
     def fw_failsafe(self):

@@ -212,7 +212,21 @@ def _quiet(state: State, c: Conditions) -> tuple[State, Actions] | None:
     if _any(IN_FLYING[state.phase] & (c.z < state.floor_z + limits.ON_GROUND_Z)) or _any(c.outside) \
             or _any(c.battery_low):
         return None
-    s, t, n = state.shared(), c.t, len(state.phase)
+    return quiet_step(state, c.t)
+
+
+def steady(state: State) -> bool:
+    """Whether no rule but the base station's heartbeat can fire on ``state`` whatever the
+    conditions (:func:`_steady_state`; kept on the state's arrays)."""
+    return _steady_state(state)
+
+
+def quiet_step(state: State, t: float) -> tuple[State, Actions]:
+    """:func:`step` at flight time t of a tick known to be quiet (:func:`_quiet`'s checks, or
+    the compiled check of bridge/supervision/compiled, passed on a :func:`steady` state): the
+    heartbeats due, the setpoints of the phases that have them, none level, the airborne ones
+    descending should they be failed."""
+    s, n = state.shared(), len(state.phase)
     heartbeat = t - s.heartbeat_at >= limits.GCS_HEARTBEAT
     busy = bool(_any(heartbeat))
     if busy:
