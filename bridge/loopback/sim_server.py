@@ -16,6 +16,7 @@ import os
 import signal
 import socket
 import sys
+import threading
 import time
 
 import numpy as np
@@ -130,7 +131,8 @@ class SimWorld:
         """Advance in real time, one 600 Hz firmware tick at a time, until ``should_stop()`` or
         ``duration`` [s].  The tick from s to s + dt runs when the wall clock reaches s, on the
         datagrams that have arrived by then, as a vehicle's firmware takes them at its tick; each
-        mocap frame is served when it arrives (its sample time + the mocap latency), by :class:`_MocapService`'s thread, as a mocap system serves its frames whatever the
+        mocap frame is served when it arrives (its sample time + the mocap latency) by
+        :class:`_MocapService`'s thread, as a mocap system serves its frames whatever the
         vehicles cost.  (The world once ran 10 ms of ticks at the end of each 10 ms, and served
         its frames between steps: a setpoint was taken up to 10 ms before it was sent, and at
         250 vehicles, whose steps take most of a core, frames came 6 to 14 ms apart, p1 to p99.)"""
@@ -205,8 +207,6 @@ class _MocapService:
     SWITCH_INTERVAL = 0.0002     # [s] the interpreter hands the thread the GIL within this
 
     def __init__(self, world: SimWorld, clock) -> None:
-        import sys
-        import threading
         self.world, self.clock, self.mocap = world, clock, world.fleet.mocap
         self.error: BaseException | None = None
         self._halt = False
@@ -225,7 +225,6 @@ class _MocapService:
             self._queued.set()
 
     def stop(self) -> None:
-        import sys
         self._halt = True
         self._queued.set()
         self._thread.join(timeout=1.0)
