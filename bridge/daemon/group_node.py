@@ -724,8 +724,11 @@ class GroupNode:
         packed now if they were left for after the send (_control); None if none."""
         records, self._records = self._records, None
         if records is not None and records[1] is None:
-            data, off, length = self.codec.control_log()
-            records = (records[0], data, off, length)
+            whole = self.codec.control_log()
+            if whole is None:               # a control_rows call in between took them: a bug
+                raise RuntimeError("the tick's setpoints lost their log frames (control_rows called "
+                                   "between GroupNode._control and _sent)")
+            records = (records[0], *whole)
         return records
 
     def _log_batch(self, rows: np.ndarray, data: bytes, off: np.ndarray, length: np.ndarray, commands: dict) -> None:

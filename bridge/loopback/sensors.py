@@ -134,8 +134,13 @@ class MocapModel:
         self._queue.append(MocapBatch(t, t + nz.latency, pos, quat, valid))
 
     def next_arrival(self) -> float | None:
-        """When the oldest frame taken arrives [s] (None: none waiting)."""
-        return self._queue[0].t_arrival if self._queue else None
+        """When the oldest frame taken arrives [s] (None: none waiting).  One thread may take
+        frames (:meth:`capture`) while another serves them (:meth:`ready`): the deque's
+        append and popleft are atomic, and this reads its head once."""
+        try:
+            return self._queue[0].t_arrival
+        except IndexError:
+            return None
 
     def ready(self, t: float) -> list[MocapBatch]:
         """Frames that have arrived by time t [s], oldest first (removed from the queue).

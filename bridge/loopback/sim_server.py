@@ -124,6 +124,7 @@ class SimWorld:
         self.slipped = 0.0             # [s] real time the world did not simulate
         self.slip_times: list[tuple[float, float]] = []   # (Unix time [s], length [s]) of each slip
         self.ticks = 0                 # 600 Hz ticks run
+        self.mocap_policy = None       # the mocap thread's scheduling, once run
         self._next_report = REPORT_PERIOD
         self.frame_no = 0              # NatNet frames published
 
@@ -133,9 +134,7 @@ class SimWorld:
         datagrams that have arrived by then, as a vehicle's firmware takes them at its tick; each
         mocap frame is served when it arrives (its sample time + the mocap latency) by
         :class:`_MocapService`'s thread, as a mocap system serves its frames whatever the
-        vehicles cost.  (The world once ran 10 ms of ticks at the end of each 10 ms, and served
-        its frames between steps: a setpoint was taken up to 10 ms before it was sent, and at
-        250 vehicles, whose steps take most of a core, frames came 6 to 14 ms apart, p1 to p99.)"""
+        vehicles cost.  Raises what the mocap thread met."""
         clock = RealClock()
         fleet = self.fleet
         dt = fleet.dt
@@ -152,6 +151,8 @@ class SimWorld:
         finally:
             service.stop()
             self.ticks = k
+            self.mocap_policy = service.policy
+        service.check()
 
     def _account(self, clock, s: float, dt: float, report) -> None:
         """After the tick from s [s]: its lateness, a slip if the world fell too far behind, and
@@ -214,15 +215,20 @@ class _MocapService:
         self._switch = sys.getswitchinterval()
         sys.setswitchinterval(self.SWITCH_INTERVAL)
         self._policy = _thread_policy()
+        self.policy = "SCHED_OTHER" if self._policy is None else f"SCHED_FIFO {self._policy[1].sched_priority}"
         self._thread = threading.Thread(target=self._run, name="mocap-service", daemon=True)
         self._thread.start()
 
     def captured(self) -> None:
         """After each tick: a frame may wait now (raises what the thread met)."""
-        if self.error is not None:
-            raise self.error
+        self.check()
         if not self._queued.is_set() and self.mocap.next_arrival() is not None:
             self._queued.set()
+
+    def check(self) -> None:
+        """Raise what the thread met, if anything."""
+        if self.error is not None:
+            raise self.error
 
     def stop(self) -> None:
         self._halt = True
@@ -235,8 +241,8 @@ class _MocapService:
             if self._policy is not None:
                 try:
                     os.sched_setscheduler(0, *self._policy)    # 0: this thread
-                except OSError:              # refused: the thread serves on the normal policy
-                    pass
+                except OSError as exc:       # refused: the thread serves on the normal policy
+                    self.policy = f"SCHED_OTHER (SCHED_FIFO refused: {exc})"
             while not self._halt:
                 arrival = self.mocap.next_arrival()
                 if arrival is None:
@@ -298,4 +304,5 @@ def _sim_process_main(cfg, airframe, host: str, ready, stop, seed_ports: int) ->
         world.close()
         ready.send({"behind_max_ms": round(1e3 * world.behind_max, 2), "ticks": world.ticks,
                     "slips": world.slips, "cpu_s": round(time.process_time(), 3), "slip_times": world.slip_times, "slipped_ms": round(1e3 * world.slipped, 1),
-                    "natnet_frames": world.natnet.stats["frames"], "scheduling": sched})
+                    "natnet_frames": world.natnet.stats["frames"], "scheduling": sched,
+                    "mocap_thread": world.mocap_policy})

@@ -74,6 +74,12 @@ def outside_room(p, bounds) -> np.ndarray:
     return (below | above).max(axis=1)
 
 
+def link_grace(t: float) -> bool:
+    """Whether the flight at time t [s] is past its links' grace: older than LINK_LOST and a
+    base-station heartbeat, so that a silent link counts."""
+    return t > limits.LINK_LOST + limits.GCS_HEARTBEAT
+
+
 def _acks(take, rows, n: int) -> np.ndarray:
     """The oldest unread acknowledgement of each of ``rows`` (``take(row)``), NONE elsewhere."""
     out = np.full(n, NONE, np.int16)
@@ -107,7 +113,7 @@ def measure(t: float, *, unseen, seen, pos, R, ref_pos, ref_end, telemetry, wait
     term_rows = np.flatnonzero(waiting_termination).tolist() if count(waiting_termination) else ()
     return _Measured(
         t=t, unseen=unseen, ardupilot=ardupilot, battery_limit=battery_limit,
-        link_grace=t > limits.LINK_LOST + limits.GCS_HEARTBEAT,
+        link_grace=link_grace(t),
         _n=n, _seen=seen, _pos=pos, _R=R, _ref_pos=ref_pos, _ref_end=ref_end, _room=room, _accepted=accepted,
         _fw=fw, _tel=telemetry, _columns=columns, _last=last, battery=battery,
         _arm=_acks(lambda i: telemetry[i].take_arm_ack(), arm_rows, n) if arm_rows else None,

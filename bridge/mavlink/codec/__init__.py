@@ -235,7 +235,8 @@ class BatchCodec:
         ``log=False``: the setpoints only (column 0 of off and length; column 1 is -1), so that
         they can go before the log frames are made; :meth:`control_enu_log` then packs the log
         frames of the same rows from the same ``ref`` (which must hold its values until then)
-        and returns the whole, the bytes and sequence numbers one call would have given."""
+        and returns the whole: the bytes and sequence numbers one call would have given, so
+        long as nothing else is packed on the log stream in between."""
         rows = self._rows(rows)
         k = rows.size
         self._log_due = None
@@ -272,7 +273,8 @@ class BatchCodec:
     def control_enu_log(self):
         """The log frames of the last ``control_enu(..., log=False)``, packed now: returns its
         ``(data, off, length)`` whole (its setpoints as they went, then the log frames), as a
-        ``log=True`` call would have; None if no such call waits."""
+        ``log=True`` call would have; None if no such call waits.  ``off`` and ``length`` are
+        that call's arrays, their column 1 filled in."""
         due, self._log_due = self._log_due, None
         if due is None:
             return None

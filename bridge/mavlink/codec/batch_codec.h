@@ -39,10 +39,10 @@ enum {
     MSC_RX_BAD_BYTES = 3,         /* bytes in no frame: see msc_parse */
     MSC_RX_BAD_SIGNATURE = 4,     /* with a key: frames unsigned, badly signed or older than their sender's last */
     MSC_RX_NCOUNTS = 5,
-    /* errors returned (negative) */
     /* the frames msc_pack_control_enu packs (parts: either or both) */
     MSC_CONTROL_LINK = 1,         /* the setpoints, SET_ATTITUDE_TARGET (frames 2i) */
     MSC_CONTROL_LOG = 2,          /* the log frames, POSITION_TARGET_LOCAL_NED (frames 2i + 1) */
+    /* errors returned (negative) */
     MSC_ERR_ROW = -1,             /* a row outside 0..n-1 */
     MSC_ERR_CAPACITY = -2         /* an output buffer is too small */
 };

@@ -30,24 +30,23 @@ class SupervisionNotBuilt(RuntimeError):
 _ffi = FFI()
 _ffi.cdef(declarations(_HEADER))
 _library = LazyLibrary(_ffi, LIBRARY, SupervisionNotBuilt, "run `make codec` (or `make setup`)")
-_C = _ffi.dlopen(None)   # the header's enum constants are on any library cffi opens
 
 
 class QuietCheck:
     """``check(t, state, unseen, columns, pos, battery_limit)``: True when the tick at flight time
-    t is quiet for ``state`` (a State that rules._steady_state finds steady: the caller asks
+    t is quiet for ``state`` (a State that :func:`rules.steady` finds steady: the caller asks
     that first), the vehicles unseen for ``unseen`` (n,) [s], their telemetry's ``columns`` (a
     compiled GroupTelemetry: fw_code, last_frame, battery) and poses ``pos`` (n, 3) [m]."""
 
     def __init__(self, walls) -> None:
-        self._lib = _library.get()
+        lib = self._lib = _library.get()        # the header's enum constants are on it too
         lo, hi = walls
         self._walls = np.concatenate([lo, hi]).astype(np.float64)
-        limit = np.zeros(int(_C.MS_QUIET_LIMITS))
-        limit[int(_C.MS_QUIET_MOCAP_FAILSAFE)] = limits.MOCAP_FAILSAFE
-        limit[int(_C.MS_QUIET_MOCAP_DISARM)] = limits.MOCAP_DISARM
-        limit[int(_C.MS_QUIET_LINK_LOST)] = limits.LINK_LOST
-        limit[int(_C.MS_QUIET_ON_GROUND_Z)] = limits.ON_GROUND_Z
+        limit = np.zeros(int(lib.MS_QUIET_LIMITS))
+        limit[int(lib.MS_QUIET_MOCAP_FAILSAFE)] = limits.MOCAP_FAILSAFE
+        limit[int(lib.MS_QUIET_MOCAP_DISARM)] = limits.MOCAP_DISARM
+        limit[int(lib.MS_QUIET_LINK_LOST)] = limits.LINK_LOST
+        limit[int(lib.MS_QUIET_ON_GROUND_Z)] = limits.ON_GROUND_Z
         self._limit = limit
         self._fw_alarm = conditions.FW_ALARM.astype(np.uint8)
         self._flying = rules.IN_FLYING.astype(np.uint8)
@@ -61,12 +60,14 @@ class QuietCheck:
     def __call__(self, t: float, state, unseen, columns, pos, battery_limit: int) -> bool:
         n = len(state.phase)
         d, i64 = self._doubles, self._int64
-        arrays = (unseen, columns.last_frame, pos, state.floor_z)
-        if any(a.dtype != np.float64 or not a.flags.c_contiguous for a in arrays) or pos.shape != (n, 3) \
-                or columns.fw_code.dtype != np.int64 or columns.battery.dtype != np.int64 \
+        rows = (unseen, columns.last_frame, state.floor_z)
+        if any(a.dtype != np.float64 or a.shape != (n,) or not a.flags.c_contiguous for a in rows) \
+                or pos.dtype != np.float64 or pos.shape != (n, 3) or not pos.flags.c_contiguous \
+                or any(a.dtype != np.int64 or a.shape != (n,) or not a.flags.c_contiguous
+                       for a in (columns.fw_code, columns.battery)) \
                 or state.phase.dtype != np.intp or not state.phase.flags.c_contiguous:
-            return False                    # not the layout C reads: the rules decide
+            return False                    # not the layout C reads: the rules decide (slower, as right)
         return bool(self._lib.ms_supervision_quiet(
             n, float(t), d(unseen), i64(columns.fw_code), self._c_alarm, len(self._fw_alarm), d(columns.last_frame),
-            int(t > limits.LINK_LOST + limits.GCS_HEARTBEAT), i64(columns.battery), int(battery_limit), d(pos),
+            int(conditions.link_grace(t)), i64(columns.battery), int(battery_limit), d(pos),
             self._intp(state.phase), self._c_flying, len(self._flying), d(state.floor_z), self._c_walls, self._c_limit))
