@@ -103,9 +103,9 @@ SCHEMA: dict[str, dict[str, Key]] = {
                        "daemon may use)", 0, 250),
         "cpus": Key("ints", [], "CPUs the daemon (supervisor and workers) is pinned to, e.g. [1]; empty: not pinned",
                     0, 4095),
-        "realtime": Key("bool", False, "ask for SCHED_FIFO scheduling (needs CAP_SYS_NICE or an rtprio limit; "
+        "realtime": Key("bool", False, "ask for SCHED_RR scheduling (needs CAP_SYS_NICE or an rtprio limit; "
                         "refused: daemon.nice instead); what was applied is in the manifest's summary"),
-        "nice": Key("int", 0, "nice value added to the daemon's processes when not SCHED_FIFO (negative needs "
+        "nice": Key("int", 0, "nice value added to the daemon's processes when not SCHED_RR (negative needs "
                     "privileges)", -20, 19),
         "udp_host": Key("str", "", "hardware flights: the address of vehicles without vehicles[].udp, vehicle k on "
                         "port udp_base + k - 1 (udp_base 0: 14560, `microswarm sim`'s; `sim --host ADDR`)"),

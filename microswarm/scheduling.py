@@ -1,7 +1,12 @@
 """CPU affinity and scheduling of the daemon's processes (``[daemon] cpus``, ``realtime``, ``nice``).
 
-Real-time scheduling (``SCHED_FIFO``) needs CAP_SYS_NICE or an rtprio limit; where it
-is refused, the nice value is applied instead and the report says so.  What was
+Real-time scheduling (``SCHED_RR``) needs CAP_SYS_NICE or an rtprio limit; where it
+is refused, the nice value is applied instead and the report says so.  Round-robin, not
+FIFO: the processes of the control path share one priority, and under FIFO one stuck in a
+loop would hold its CPU from the others for good (the real-time throttle's share goes to the
+normal processes, not to them), so the supervisor could never end the flight; under RR it
+gets the CPU back every quantum (100 ms).  A healthy tick blocks long before a quantum ends,
+so the two run alike.  What was
 applied is returned as plain data for the flight's manifest.
 
 The real-time processes are the control path: the supervisor (the mocap ingest, the pose
@@ -22,13 +27,20 @@ import os
 import signal
 
 # low among real-time priorities: above every normal process, below the kernel's threads
-FIFO_PRIORITY = 10           # the control path: the supervisor, its mocap client, the workers
+REALTIME_PRIORITY = 10       # the control path: the supervisor, its mocap client, the workers
 SIM_PRIORITY = 8             # fly --sim's simulator process (the vehicles' stand-in); its mocap thread one above
+REALTIME_POLICY = getattr(os, "SCHED_RR", 2)   # round-robin at one priority (module docstring)
 _RESET_ON_FORK = getattr(os, "SCHED_RESET_ON_FORK", 0)
+_POLICY_NAMES = {getattr(os, "SCHED_RR", 2): "SCHED_RR", getattr(os, "SCHED_FIFO", 1): "SCHED_FIFO"}
 
 
-def apply(cpus=(), realtime: bool = False, nice: int = 0, priority: int = FIFO_PRIORITY) -> dict:
-    """Pin this process to ``cpus`` (empty: leave the mask), ask for SCHED_FIFO at ``priority``
+def policy_name(policy: int) -> str:
+    """``"SCHED_RR"``, ``"SCHED_FIFO"`` or ``"SCHED_OTHER"`` of a policy number."""
+    return _POLICY_NAMES.get(policy & ~_RESET_ON_FORK, "SCHED_OTHER")
+
+
+def apply(cpus=(), realtime: bool = False, nice: int = 0, priority: int = REALTIME_PRIORITY) -> dict:
+    """Pin this process to ``cpus`` (empty: leave the mask), ask for SCHED_RR at ``priority``
     if ``realtime`` (its children start on the normal scheduling: module docstring), else (or
     if refused) add ``nice``.  Never raises for a refusal; returns what holds now."""
     out: dict = {}
@@ -44,10 +56,10 @@ def apply(cpus=(), realtime: bool = False, nice: int = 0, priority: int = FIFO_P
     policy = "SCHED_OTHER"
     if realtime:
         try:
-            os.sched_setscheduler(0, os.SCHED_FIFO | _RESET_ON_FORK, os.sched_param(priority))
-            policy = f"SCHED_FIFO {priority}"
+            os.sched_setscheduler(0, REALTIME_POLICY | _RESET_ON_FORK, os.sched_param(priority))
+            policy = f"{policy_name(REALTIME_POLICY)} {priority}"
         except (OSError, AttributeError) as exc:
-            out["realtime_error"] = f"SCHED_FIFO refused ({exc}); nice {nice} instead"
+            out["realtime_error"] = f"{policy_name(REALTIME_POLICY)} refused ({exc}); nice {nice} instead"
     if policy == "SCHED_OTHER" and nice:
         try:
             os.nice(int(nice))
@@ -63,8 +75,8 @@ def share_realtime(pid: int) -> None:
     real-time policy and priority, if this process has one (a child of ours may be given what
     we hold; should the system refuse, the child stays on the normal scheduling)."""
     try:
-        if os.sched_getscheduler(0) & ~_RESET_ON_FORK == os.SCHED_FIFO:
-            os.sched_setscheduler(pid, os.SCHED_FIFO | _RESET_ON_FORK, os.sched_getparam(0))
+        if os.sched_getscheduler(0) & ~_RESET_ON_FORK == REALTIME_POLICY:
+            os.sched_setscheduler(pid, REALTIME_POLICY | _RESET_ON_FORK, os.sched_getparam(0))
     except (OSError, AttributeError):
         pass
 

@@ -99,3 +99,39 @@ def test_a_worker_killed_while_sending_a_large_report_leaves_a_flight_that_ends(
     last = max(v.end_t for v in data.vehicles.values())
     assert t0 < last and t_exit - last < 2.0, (t_exit - last)
     assert all(not v.problems or all("cut" in p for p in v.problems) for v in data.vehicles.values())
+
+
+@pytest.mark.realtime
+def test_a_worker_stuck_in_a_loop_at_real_time_priority_leaves_a_flight_that_ends(tmp_path):
+    """GIVEN `fly --sim 2 --duration 2` in real time with `[daemon] realtime = true`, the daemon and
+    the simulator pinned to one CPU, whose worker loops for good at t = 1 s without blocking
+    (MICROSWARM_FAULT=spin), at the control path's real-time priority
+    WHEN the flight runs
+    THEN fly ends by itself (exit 1, the flight failed) with its manifest whole: the supervisor,
+    at the worker's priority, still gets the CPU (round-robin; at SCHED_FIFO the stuck worker
+    would hold it for good and the daemon would never end)."""
+    from microswarm import scheduling
+    probe = subprocess.run([sys.executable, "-c", "import os; os.sched_setscheduler(0, os.SCHED_RR, os.sched_param(1))"],
+                           capture_output=True, text=True)
+    if probe.returncode:
+        pytest.skip("real-time scheduling not permitted here")
+    cpu = min(os.sched_getaffinity(0))
+    cfg = tmp_path / "stuck.toml"
+    cfg.write_text(f"[daemon]\nrealtime = true\ncpus = [{cpu}]\n[sim]\ncpus = [{cpu}]\n")
+    log = tmp_path / "log"
+    t0 = time.monotonic()
+    proc = subprocess.Popen([EXE, "fly", str(cfg), "--sim", "2", "--duration", "2", "--headless", "--log", str(log)],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True,
+                            env=dict(os.environ, MICROSWARM_FAULT="spin"))
+    try:
+        out, _ = proc.communicate(timeout=120)
+    finally:                      # a daemon that did not end: its stuck worker must not outlive the test
+        try:
+            os.killpg(proc.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+    assert proc.returncode == 1, out[-3000:]
+    manifest = json.loads((log / "manifest.json").read_text())
+    assert "ended_at" in manifest and "summary" in manifest
+    assert manifest["summary"]["scheduling"]["supervisor"]["policy"] == f"SCHED_RR {scheduling.REALTIME_PRIORITY}"
+    print(f"ended in {time.monotonic() - t0:.1f} s")

@@ -410,10 +410,10 @@ def _apply_in_child(out, cpus, realtime, nice):
 
 
 def test_cpu_affinity_and_scheduling_are_applied_and_reported():
-    """GIVEN a child process (SCHED_FIFO must not reach the test runner itself) pinned to this
-    machine's first CPU, asked for nice 3 without and then with real-time scheduling
+    """GIVEN a child process (real-time scheduling must not reach the test runner itself) pinned
+    to this machine's first CPU, asked for nice 3 without and then with real-time scheduling
     WHEN scheduling.apply runs in it
-    THEN it reports the CPU set applied, and SCHED_FIFO where real time was asked for and
+    THEN it reports the CPU set applied, and SCHED_RR where real time was asked for and
     permitted, else SCHED_OTHER with a nice value of at least 3."""
     import multiprocessing as mp
     ctx = mp.get_context("fork")
@@ -426,7 +426,7 @@ def test_cpu_affinity_and_scheduling_are_applied_and_reported():
         p.join(timeout=30)
         assert got["cpus"] == [first]
         if realtime and "realtime_error" not in got:
-            assert got["policy"].startswith("SCHED_FIFO")       # permitted here (root)
+            assert got["policy"].startswith("SCHED_RR")         # permitted here (root)
         else:                                                   # refused or not asked: the nice value
             assert got["policy"] == "SCHED_OTHER" and got["nice"] >= nice
 
@@ -668,15 +668,15 @@ def _realtime_family(out):
                              stdout=subprocess.PIPE, text=True)
     scheduling.share_realtime(child.pid)
     shared = child.communicate("")[0].split()
-    out.put({"plain": plain, "shared": shared, "fifo": os.SCHED_FIFO})
+    out.put({"plain": plain, "shared": shared, "rr": os.SCHED_RR})
 
 
 def test_real_time_children_start_normal_and_the_mocap_client_shares_the_supervisors_priority():
-    """GIVEN a process (a child of the test runner) on SCHED_FIFO at the supervisor's priority
+    """GIVEN a process (a child of the test runner) on SCHED_RR at the supervisor's priority
     WHEN it starts a process (as the dashboard, the ground-station router, the simulator are
     started), and another that it gives its own priority (the mocap client)
     THEN the first runs on the normal scheduling (SCHED_OTHER, priority 0) and the second on
-    SCHED_FIFO at the control path's priority (the supervisor's and the workers', above the
+    SCHED_RR at the control path's priority (the supervisor's and the workers', above the
     simulator's)."""
     import multiprocessing as mp
     from microswarm import scheduling
@@ -686,7 +686,7 @@ def test_real_time_children_start_normal_and_the_mocap_client_shares_the_supervi
     got = q.get(timeout=60)
     p.join(timeout=30)
     if "refused" in got:
-        pytest.skip(f"SCHED_FIFO not permitted here: {got['refused']}")
+        pytest.skip(f"real-time scheduling not permitted here: {got['refused']}")
     assert got["plain"] == [str(os.SCHED_OTHER), "0"]
-    assert got["shared"] == [str(got["fifo"]), str(scheduling.FIFO_PRIORITY)]
-    assert scheduling.FIFO_PRIORITY > scheduling.SIM_PRIORITY
+    assert got["shared"] == [str(got["rr"]), str(scheduling.REALTIME_PRIORITY)]
+    assert scheduling.REALTIME_PRIORITY > scheduling.SIM_PRIORITY

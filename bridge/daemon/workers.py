@@ -57,7 +57,8 @@ STOP_DEADLINE = 3.0     # [s] the workers' own ending at the flight's end; then 
 CHUNK = 48 << 10        # [bytes] largest packet of a Channel (a message is cut into chunks of this)
 CHANNEL_BUFFER = 4 << 20  # [bytes] kernel buffer asked for each way (root may exceed net.core.wmem_max)
 FAULT_ENV = "MICROSWARM_FAULT"   # tests: "die-mid-status" / "die-mid-final": a worker sends the first chunk of a
-                                 # status (at t >= 1 s) / of its final report, then dies (SIGKILL in mid-write)
+                                 # status (at t >= 1 s) / of its final report, then dies (SIGKILL in mid-write);
+                                 # "spin": at t >= 1 s a worker loops for good without blocking (a stuck worker)
 _HEADER = struct.Struct("<IHH")  # message number, chunk index, chunk count
 
 
@@ -205,7 +206,7 @@ class NodeSpec:
     wall_epoch: float                 # Unix time of flight time 0 (log timestamps)
     groups: list = dataclasses.field(default_factory=list)   # the group names it hosts
     cpus: list = dataclasses.field(default_factory=list)     # CPU affinity ([] : inherited)
-    realtime: bool = False            # SCHED_FIFO where permitted (else the nice value)
+    realtime: bool = False            # SCHED_RR where permitted (else the nice value)
     nice: int = 0
 
 
@@ -489,6 +490,9 @@ def _node_main(spec: NodeSpec, commands, status, go, done, stop) -> None:
                 continue
             t = k * dt if spec.virtual else clock.now()
             clock.sleep_until(t)
+            if fault == "spin" and t >= 1.0:
+                while True:                  # stuck: ignores its stop, its SIGTERM; ended by SIGKILL
+                    pass
             node.tick(t, commands.take(limit=1024), pose_waiting)
             if log is not None:
                 log.tick(t)                  # the tick's buffers to the writer thread

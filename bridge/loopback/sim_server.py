@@ -21,7 +21,7 @@ import time
 
 import numpy as np
 
-from microswarm import airframe as airframe_mod
+from microswarm import airframe as airframe_mod, scheduling
 from microswarm.bridge.loopback.firmware import check_airframe
 from microswarm.bridge.loopback.udp_vehicles import DEFAULT_UDP_BASE, UdpVehicles
 from microswarm.clock import RealClock
@@ -215,7 +215,8 @@ class _MocapService:
         self._switch = sys.getswitchinterval()
         sys.setswitchinterval(self.SWITCH_INTERVAL)
         self._policy = _thread_policy()
-        self.policy = "SCHED_OTHER" if self._policy is None else f"SCHED_FIFO {self._policy[1].sched_priority}"
+        self.policy = "SCHED_OTHER" if self._policy is None else \
+            f"{scheduling.policy_name(self._policy[0])} {self._policy[1].sched_priority}"
         self._thread = threading.Thread(target=self._run, name="mocap-service", daemon=True)
         self._thread.start()
 
@@ -242,7 +243,7 @@ class _MocapService:
                 try:
                     os.sched_setscheduler(0, *self._policy)    # 0: this thread
                 except OSError as exc:       # refused: the thread serves on the normal policy
-                    self.policy = f"SCHED_OTHER (SCHED_FIFO refused: {exc})"
+                    self.policy = f"SCHED_OTHER ({self.policy} refused: {exc})"
             while not self._halt:
                 arrival = self.mocap.next_arrival()
                 if arrival is None:
@@ -259,12 +260,12 @@ class _MocapService:
 
 
 def _thread_policy():
-    """The mocap thread's scheduling: one real-time priority above this process's, if it has
-    one (a thread starts on the normal policy under SCHED_RESET_ON_FORK), else None."""
+    """The mocap thread's scheduling: this process's real-time policy one priority above, if it
+    has one (a thread starts on the normal policy under SCHED_RESET_ON_FORK), else None."""
     policy = os.sched_getscheduler(0) & ~getattr(os, "SCHED_RESET_ON_FORK", 0)
-    if policy != getattr(os, "SCHED_FIFO", -1):
+    if policy not in (getattr(os, "SCHED_FIFO", -1), getattr(os, "SCHED_RR", -1)):
         return None
-    return os.SCHED_FIFO, os.sched_param(os.sched_getparam(0).sched_priority + 1)
+    return policy, os.sched_param(os.sched_getparam(0).sched_priority + 1)
 
 
 def sim_process_main(cfg, airframe, host: str, ready, stop, seed_ports: int) -> None:
@@ -272,12 +273,10 @@ def sim_process_main(cfg, airframe, host: str, ready, stop, seed_ports: int) -> 
     where (``ready.send``), run until ``stop`` is set or the daemon dies, then send its
     figures.  Pinned to ``[sim] cpus`` if given.  With ``$MICROSWARM_PROFILE_DIR`` set, the
     run is profiled into ``sim.prof`` there (as the workers are, bridge/daemon/workers.py)."""
-    from microswarm import scheduling
     return scheduling.run_profiled("sim", _sim_process_main, cfg, airframe, host, ready, stop, seed_ports)
 
 
 def _sim_process_main(cfg, airframe, host: str, ready, stop, seed_ports: int) -> None:
-    from microswarm import scheduling
     from microswarm.mocap.natnet_server import NatNetError
     parent = scheduling.die_with_parent()
     scheduling.name_process("microswarm-sim")

@@ -219,7 +219,7 @@ def main() -> None:
                     help="also fly git revision REV, each of its flights just before the working tree's same "
                          "flight (the same machine, minutes apart: a ratio worth quoting)")
     ap.add_argument("--realtime", action="store_true",
-                    help="fly with [daemon] realtime = true (SCHED_FIFO for the supervisor and workers; needs "
+                    help="fly with [daemon] realtime = true (SCHED_RR for the supervisor and workers; needs "
                          "CAP_SYS_NICE or an rtprio limit, else the daemon says so and flies without)")
     a = ap.parse_args()
     out = []
