@@ -28,6 +28,18 @@ class LazyLibrary:
         return self._lib
 
 
+BUILD_HINT = "run `make codec` (or `make setup`)"   # how the bridge's and mocap's libraries are built
+
+
+def compiled_library(headers, path: Path, missing: type[Exception], hint: str = BUILD_HINT) -> tuple[FFI, "LazyLibrary"]:
+    """A binding's ``(ffi, library)``: an FFI given every header's declarations, and its library
+    at ``path`` opened on first use (:class:`LazyLibrary`)."""
+    ffi = FFI()
+    for header in headers:
+        ffi.cdef(declarations(header))
+    return ffi, LazyLibrary(ffi, path, missing, hint)
+
+
 class KeptViews:
     """C views (``ffi.from_buffer(ctype, a)``) of the arrays a binding is given call after call (a
     group node passes the same state arrays, its two reference tables, the controller's outputs

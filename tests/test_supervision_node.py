@@ -66,3 +66,47 @@ def test_an_arm_reaches_the_air_and_an_ardupilot_vehicle_is_made_ready_first():
     assert [v.state for v in node.vehicles] == [Phase.ARMING, Phase.ARMING]
     steps = [e.text for e in node.events if e.source == f"vehicle {specs[1].sysid}" and e.kind is K.AUTOPILOT_STEP]
     assert steps and steps[0].startswith("ArduPilot vehicle heard")
+
+
+def test_a_hovering_node_takes_its_quiet_ticks_by_the_compiled_check_and_asks_the_rules_once_a_vehicle_is_lost(
+        monkeypatch):
+    """GIVEN a node of three vehicles taken over in flight (airborne, 1 m above their floor,
+    inside the room, seen every tick), then one of them no longer seen
+    WHEN it ticks 20 times hovering, then 30 times with vehicle 3 unseen
+    THEN every hover tick is the compiled check's (rules.quiet_step) and the Python quiet path is
+    never asked (no tick judged twice); once vehicle 3 has been unseen for longer than the
+    host failsafe's limit the rules decide (measure runs, the quiet path still not asked) and
+    vehicle 3 goes to its failsafe, the other two hovering on."""
+    from microswarm.bridge.supervision import rules
+    node, clock, bus, medium, specs = _node(["microswarm"] * 3)
+    assert node._quiet is not None                 # the compiled telemetry: the compiled check
+    calls = {"quiet_step": 0, "_quiet": 0}
+    for name in calls:
+        real = getattr(rules, name)
+
+        def counted(*a, _real=real, _name=name, **k):
+            calls[_name] += 1
+            return _real(*a, **k)
+        monkeypatch.setattr(rules, name, counted)
+    n = len(specs)
+    pos, quat = np.array([s.start for s in specs], float) + [0.0, 0.0, 1.0], np.tile([1.0, 0, 0, 0], (n, 1))
+    try:
+        def tick(t, rows):
+            clock.sleep_until(t)
+            bus.publish(rows, t - 0.005, pos[rows], quat[rows], pos[rows], np.zeros((len(rows), 3)))
+            node.tick(t)
+            medium.take_for_vehicles(t + 1.0)
+        tick(0.01, np.arange(n))
+        node.take_over(0.01, {s.sysid: Phase.FLYING for s in specs})
+        calls.update(quiet_step=0, _quiet=0)
+        for k in range(20):
+            tick(0.02 + 0.01 * k, np.arange(n))
+        hover = dict(calls)
+        for k in range(30):
+            tick(0.22 + 0.01 * k, np.arange(n - 1))
+    finally:
+        bus.close()
+    assert hover == {"quiet_step": 20, "_quiet": 0}
+    assert calls["_quiet"] == 0 and calls["quiet_step"] < 20 + 30
+    assert [v.state for v in node.vehicles][:2] == [Phase.FLYING, Phase.FLYING]
+    assert node.vehicles[2].state is not Phase.FLYING

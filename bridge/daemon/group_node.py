@@ -581,8 +581,9 @@ class GroupNode:
             telemetry=self.telemetry.vehicles, waiting_arm=arming & ~estop if conditions.count(estop) else arming,
             waiting_termination=estop, room=self._walls, battery_limit=st.battery_land_percent, ardupilot=self._is_ap, accepted=RESULT_ACCEPTED,
             columns=self.telemetry if self.telemetry.compiled else None)
+        # the compiled check, when there is one, has judged the tick not quiet: not asked again
         self.sup, act = rules.step(sup, c, self._autopilots, arm_timeout=st.arm_timeout, arm_retries=st.arm_retries,
-                                   disarm_delay=st.disarm_delay)
+                                   disarm_delay=st.disarm_delay, quiet=self._quiet is None)
         self._act(act, t)
         return act
 

@@ -468,6 +468,7 @@ def _node_main(spec: NodeSpec, commands, status, go, done, stop) -> None:
                          spec.bus_index, modules, log=log, gains=spec.gains)
         status.put(("ready", sched), timeout=FLUSH_TIMEOUT)
         fault = os.environ.get(FAULT_ENV, "")
+        spin = fault == "spin"
         if fault:
             status.chunk = 1024              # every status in several chunks
         dt = 1.0 / spec.settings.rate_hz
@@ -490,7 +491,7 @@ def _node_main(spec: NodeSpec, commands, status, go, done, stop) -> None:
                 continue
             t = k * dt if spec.virtual else clock.now()
             clock.sleep_until(t)
-            if fault == "spin" and t >= 1.0:
+            if spin and t >= 1.0:
                 while True:                  # stuck: ignores its stop, its SIGTERM; ended by SIGKILL
                     pass
             node.tick(t, commands.take(limit=1024), pose_waiting)

@@ -238,14 +238,15 @@ def quiet_step(state: State, t: float) -> tuple[State, Actions]:
 
 
 def step(state: State, c: Conditions, autopilots: Autopilots, *, arm_timeout: float, arm_retries: int,
-         disarm_delay: float) -> tuple[State, Actions]:
+         disarm_delay: float, quiet: bool = True) -> tuple[State, Actions]:
     """The new state and the actions at the conditions ``c`` (module docstring: the order).
     Each rule first asks whether any row can fire (one count), so that a tick in which nothing
     happens costs a few dozen numpy calls whatever the number of vehicles (and a steady hover's
-    tick a third of them: :func:`_quiet`).  ``state`` is never changed; the new State shares
-    with it the arrays this tick did not write."""
-    if QUIET_PATH and (quiet := _quiet(state, c)) is not None:
-        return quiet
+    tick a third of them: :func:`_quiet`; ``quiet=False``: not asked, the caller has judged the
+    tick not quiet already).  ``state`` is never changed; the new State shares with it the
+    arrays this tick did not write."""
+    if quiet and QUIET_PATH and (taken := _quiet(state, c)) is not None:
+        return taken
     s, t, n = state.shared(), c.t, len(state.phase)
     w = _Own(s)                          # s's arrays to write (copied on the first write)
     no = np.zeros(n, bool)               # (a mask below is replaced, never written in place)

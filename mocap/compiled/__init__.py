@@ -17,9 +17,8 @@ import operator
 from pathlib import Path
 
 import numpy as np
-from cffi import FFI
 
-from microswarm.cbinding import LazyLibrary, declarations
+from microswarm.cbinding import compiled_library
 
 _DIR = Path(__file__).resolve().parent
 LIBRARY = _DIR / "build" / "libmsmocap.so"
@@ -30,9 +29,7 @@ class MocapNotBuilt(RuntimeError):
     """The compiled mocap arithmetic is missing: run ``make codec`` (part of ``make setup``)."""
 
 
-_ffi = FFI()
-_ffi.cdef(declarations(_HEADER))
-_library = LazyLibrary(_ffi, LIBRARY, MocapNotBuilt, "run `make codec` (or `make setup`)")
+_ffi, _library = compiled_library([_HEADER], LIBRARY, MocapNotBuilt)
 _f = _ffi._backend.from_buffer     # ffi.from_buffer without its Python frame: (ctype, buffer)
 # resolved once: from_buffer given the ctype costs half of it given a name
 _D, _I, _L, _B, _U = (_ffi.typeof(t) for t in ("double[]", "intptr_t[]", "int64_t[]", "uint8_t[]", "uint64_t[]"))

@@ -19,9 +19,8 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-from cffi import FFI
 
-from microswarm.cbinding import KeptViews, LazyLibrary, declarations
+from microswarm.cbinding import KeptViews, compiled_library
 
 _DIR = Path(__file__).resolve().parent
 LIBRARY = _DIR / "build" / "libmscontrol.so"
@@ -34,11 +33,7 @@ class ControlNotBuilt(RuntimeError):
     """The compiled controller is missing: run ``make codec`` (part of ``make setup``)."""
 
 
-_ffi = FFI()
-_ffi.cdef(declarations(_HEADER))
-_ffi.cdef(declarations(_REFERENCE_HEADER))
-_ffi.cdef(declarations(_INTAKE_HEADER))
-_library = LazyLibrary(_ffi, LIBRARY, ControlNotBuilt, "run `make codec` (or `make setup`)")
+_ffi, _library = compiled_library([_HEADER, _REFERENCE_HEADER, _INTAKE_HEADER], LIBRARY, ControlNotBuilt)
 _f = _ffi.from_buffer
 _DOUBLES, _BYTES = _ffi.typeof("double[]"), _ffi.typeof("uint8_t[]")   # resolved once: from_buffer's cost halves
 _C = _ffi.dlopen(None)   # the header's enum constants are on any library cffi opens

@@ -13,9 +13,8 @@ import socket
 from pathlib import Path
 
 import numpy as np
-from cffi import FFI
 
-from microswarm.cbinding import LazyLibrary, declarations
+from microswarm.cbinding import compiled_library
 
 _DIR = Path(__file__).resolve().parent
 LIBRARY = _DIR / "build" / "libmsio.so"
@@ -28,9 +27,7 @@ class BatchIoNotBuilt(RuntimeError):
     """The batched UDP library is missing: run ``make codec`` (part of ``make setup``)."""
 
 
-_ffi = FFI()
-_ffi.cdef(declarations(_HEADER))
-_library = LazyLibrary(_ffi, LIBRARY, BatchIoNotBuilt, "run `make codec` (or `make setup`)")
+_ffi, _library = compiled_library([_HEADER], LIBRARY, BatchIoNotBuilt)
 
 
 def network_address(addr: tuple[str, int]) -> tuple[int, int]:

@@ -21,9 +21,8 @@ import dataclasses
 from pathlib import Path
 
 import numpy as np
-from cffi import FFI
 
-from microswarm.cbinding import KeptViews, LazyLibrary, declarations
+from microswarm.cbinding import KeptViews, compiled_library
 from pymavlink.dialects.v20 import common as mavlink
 
 _DIR = Path(__file__).resolve().parent
@@ -36,10 +35,7 @@ class CodecNotBuilt(RuntimeError):
     """The codec library is missing: run ``make codec`` (part of ``make setup``)."""
 
 
-_ffi = FFI()
-_ffi.cdef(declarations(_HEADER))
-_ffi.cdef(declarations(_BOOK_HEADER))
-_library = LazyLibrary(_ffi, LIBRARY, CodecNotBuilt, "run `make codec` (or `make setup`)")
+_ffi, _library = compiled_library([_HEADER, _BOOK_HEADER], LIBRARY, CodecNotBuilt)
 _load = _library.get
 
 

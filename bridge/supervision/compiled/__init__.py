@@ -13,10 +13,9 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-from cffi import FFI
 
 from microswarm.bridge.supervision import conditions, limits, rules
-from microswarm.cbinding import KeptViews, LazyLibrary, declarations
+from microswarm.cbinding import KeptViews, compiled_library
 
 _DIR = Path(__file__).resolve().parent
 LIBRARY = _DIR / "build" / "libmssupervision.so"
@@ -27,9 +26,7 @@ class SupervisionNotBuilt(RuntimeError):
     """The compiled quiet check is missing: run ``make codec`` (part of ``make setup``)."""
 
 
-_ffi = FFI()
-_ffi.cdef(declarations(_HEADER))
-_library = LazyLibrary(_ffi, LIBRARY, SupervisionNotBuilt, "run `make codec` (or `make setup`)")
+_ffi, _library = compiled_library([_HEADER], LIBRARY, SupervisionNotBuilt)
 
 
 class QuietCheck:
